@@ -1,0 +1,43 @@
+"""forestgen: adaptive ankle-torque random forests, exported to bit-exact fixed-point C.
+
+Public names are imported lazily (PEP 562) so that ``import forestgen`` stays fast and a
+command only pays for the modules it uses.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    # data and features
+    "load_cycles": "forestgen.data",
+    "GaitCycle": "forestgen.data",
+    "make_synthetic_cycles": "forestgen.synthetic",
+    "FeatureConfig": "forestgen.features",
+    "FEATURE_SETS": "forestgen.features",
+    "build_dataset": "forestgen.features",
+    "normative_torque": "forestgen.normative",
+    # models
+    "HybridForestRegressor": "forestgen.hybrid",
+    "Segment": "forestgen.hybrid",
+    "TreeArrays": "forestgen.trees",
+    "save_model": "forestgen.modelio",
+    "load_model": "forestgen.modelio",
+    # fixed point and C
+    "to_ir": "forestgen.ir",
+    "quantize": "forestgen.quantize",
+    "export": "forestgen.codegen",
+    "verify": "forestgen.harness",
+}
+
+__all__ = sorted(_LAZY) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'forestgen' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)

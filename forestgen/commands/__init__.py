@@ -1,0 +1,1 @@
+"""Sub-commands of the forestgen CLI, one module each (see forestgen.cli)."""
