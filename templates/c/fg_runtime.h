@@ -1,0 +1,140 @@
+/*
+ * fg_runtime.h - forestgen fixed-point forest runtime (C99, integer only, no malloc, no recursion).
+ *
+ * Self-contained: needs only <stdint.h>. Shared by the exported model (NAME.c), the firmware and
+ * the runtime update-segment loader (fg_segment.h). The layout is fixed by docs/architecture.md:
+ *
+ *   node word (uint32_t), trees stored in pre-order, left child of node i is i + 1:
+ *    31            20 19   16 15                0
+ *   +----------------+-------+-------------------+
+ *   | r (12 bits)    | f (4) | v (int16, 2's c.) |
+ *   +----------------+-------+-------------------+
+ *   r == 0      : leaf, v = leaf value in the leaf Q format (f == 0)
+ *   r in 2..4095: internal, go left (i + 1) iff x[f] <= v, else right (i + r)
+ *
+ * Output: acc = sum_s weight_s * sum_{t in s} leaf_t (int32_t), W = sum_s weight_s * n_trees_s,
+ *         y = floor((2 * acc + W) / (2 * W))   (round half up, in the leaf Q format).
+ * The exporter proves 2 * sum_s weight_s * n_trees_s * max|leaf_s| + W <= INT32_MAX and
+ * 2 * W <= INT32_MAX, so no expression below can overflow for ANY int16 input vector.
+ * The hot path does no checks: tables must come from the exporter or a validated blob.
+ */
+#ifndef FG_RUNTIME_H
+#define FG_RUNTIME_H
+
+#include <stdint.h>
+
+#define FG_RUNTIME_VERSION 1u
+
+#define FG_NODE_R_SHIFT 20u
+#define FG_NODE_R_MAX 4095u
+#define FG_NODE_F_SHIFT 16u
+#define FG_NODE_F_MASK 0xFu
+#define FG_NODE_V_MASK 0xFFFFu
+#define FG_MAX_FEATURES 16u
+
+/* Build a node word from an offset r, feature f and int16 value v (v may be negative). */
+#define FG_NODE_WORD(r, f, v)                                                      \
+    ((((uint32_t)(r) & FG_NODE_R_MAX) << FG_NODE_R_SHIFT) |                       \
+     (((uint32_t)(f) & FG_NODE_F_MASK) << FG_NODE_F_SHIFT) | ((uint32_t)(v) & FG_NODE_V_MASK))
+
+/* One segment of trees (the base forest or one update), with an integer weight >= 1. */
+typedef struct {
+    const uint32_t *nodes; /* pre-order node words of all trees of the segment */
+    const uint32_t *roots; /* index in nodes[] of each tree's root */
+    uint32_t n_nodes;
+    uint16_t n_trees;
+    uint16_t weight;
+} fg_segment_t;
+
+/* Status codes for loaders and validators (fg_segment.h). Values are stable (ABI). */
+typedef enum {
+    FG_OK = 0,
+    FG_ERR_NULL = 1,          /* a required pointer is NULL */
+    FG_ERR_LENGTH = 2,        /* buffer too short / length fields inconsistent */
+    FG_ERR_MAGIC = 3,         /* not a forestgen blob */
+    FG_ERR_VERSION = 4,       /* unsupported format version */
+    FG_ERR_ABI = 5,           /* built for other input/leaf Q formats or feature set */
+    FG_ERR_CRC = 6,           /* CRC-32 mismatch */
+    FG_ERR_HASH = 7,          /* SHA-256 mismatch */
+    FG_ERR_ROOT = 8,          /* a root index outside nodes[] */
+    FG_ERR_CHILD = 9,         /* a child offset outside its tree, backwards or shared */
+    FG_ERR_FEATURE = 10,      /* a feature index >= n_features */
+    FG_ERR_DEPTH = 11,        /* a tree deeper than allowed */
+    FG_ERR_LEAF = 12,         /* a leaf value outside the declared range */
+    FG_ERR_OVERFLOW = 13,     /* the int32 accumulator bound would not hold */
+    FG_ERR_BUDGET = 14,       /* memory / tree / node budget exceeded */
+    FG_ERR_WEIGHT = 15,       /* weight == 0 or n_trees == 0 */
+    FG_ERR_SELFTEST = 16,     /* embedded self-test vectors do not reproduce */
+    FG_ERR_FLASH = 17,        /* flash erase/program failed */
+    FG_ERR_STATE = 18         /* operation not allowed in the current state */
+} fg_status_t;
+
+/* Right-child offset r of a node word (0 for a leaf). */
+static inline uint32_t fg_node_offset(uint32_t w) { return w >> FG_NODE_R_SHIFT; }
+
+/* Feature index f of a node word. */
+static inline uint32_t fg_node_feature(uint32_t w) { return (w >> FG_NODE_F_SHIFT) & FG_NODE_F_MASK; }
+
+/* Sign-extended value v of a node word, without implementation-defined conversions. */
+static inline int32_t fg_node_value(uint32_t w)
+{
+    return (int32_t)(w & 0xFFFFu) - (int32_t)((w & 0x8000u) << 1);
+}
+
+/* Leaf value reached by x in the tree whose root is nodes[root]. */
+static inline int32_t fg_tree_predict(const uint32_t *nodes, uint32_t root, const int16_t *x)
+{
+    uint32_t i = root;
+    uint32_t w = nodes[i];
+    while ((w >> FG_NODE_R_SHIFT) != 0u) {
+        if ((int32_t)x[(w >> FG_NODE_F_SHIFT) & FG_NODE_F_MASK] <= fg_node_value(w)) {
+            i += 1u;
+        } else {
+            i += w >> FG_NODE_R_SHIFT;
+        }
+        w = nodes[i];
+    }
+    return fg_node_value(w);
+}
+
+/* Unweighted sum of the leaves reached by x over the trees of one segment. */
+static inline int32_t fg_segment_sum(const fg_segment_t *seg, const int16_t *x)
+{
+    int32_t acc = 0;
+    uint32_t t;
+    for (t = 0u; t < (uint32_t)seg->n_trees; ++t) {
+        acc += fg_tree_predict(seg->nodes, seg->roots[t], x);
+    }
+    return acc;
+}
+
+/* floor((2 * acc + W) / (2 * W)): C '/' truncates toward zero, so correct negative quotients. */
+static inline int32_t fg_output_round(int32_t acc, uint32_t total_weight)
+{
+    const int32_t w = (int32_t)total_weight;
+    const int32_t num = 2 * acc + w;
+    const int32_t den = 2 * w;
+    int32_t q;
+    if (total_weight == 0u) {
+        return 0;
+    }
+    q = num / den;
+    if ((num % den != 0) && (num < 0)) {
+        q -= 1;
+    }
+    return q;
+}
+
+/* Weighted mean over all trees of all segments, rounded half up, in the leaf Q format. */
+static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight,
+                                        const int16_t *x)
+{
+    int32_t acc = 0;
+    uint32_t s;
+    for (s = 0u; s < n_segs; ++s) {
+        acc += (int32_t)segs[s].weight * fg_segment_sum(&segs[s], x);
+    }
+    return fg_output_round(acc, total_weight);
+}
+
+#endif /* FG_RUNTIME_H */
