@@ -45,11 +45,12 @@ def _kinematics(phase: np.ndarray, pelvis_offset: float, rng: np.random.Generato
 
 def _kinetics(phase: np.ndarray, peak: float, stance_end: float) -> dict[str, np.ndarray]:
     stance = phase < stance_end
-    push = peak * _bump(phase, stance_end - 0.13, 0.085) - 0.15 * _bump(phase, 0.05, 0.03)
+    off = 1.0 / (1.0 + np.exp((phase - stance_end + 0.03) / 0.012))  # smooth unloading before toe-off
+    push = (peak * _bump(phase, stance_end - 0.13, 0.085) - 0.15 * _bump(phase, 0.05, 0.03)) * off
     vgrf = np.where(stance, 10.5 * _bump(phase, 0.13, 0.08) + 10.0 * _bump(phase, stance_end - 0.14, 0.08)
                     + 7.0 * _bump(phase, 0.3, 0.12), 0.0)
     return {
-        "ankle_torque": push * stance,
+        "ankle_torque": push,
         "hip_moment": -0.9 * np.cos(2 * np.pi * (phase - 0.05)) * stance + 0.1 * np.sin(2 * np.pi * phase),
         "knee_moment": (-0.6 * _bump(phase, 0.15, 0.07) + 0.3 * _bump(phase, 0.45, 0.1)) * stance,
         "vgrf": vgrf,
