@@ -1,0 +1,76 @@
+/* Linker script of the forestgen Cortex-M4 images (firmware_sim and measurement images).
+ * Flash = .isr_vector + .text + .rodata + .data (load image); RAM = .data + .bss + .stack. */
+INCLUDE fg_m4_memory.ld
+
+ENTRY(Reset_Handler)
+
+SECTIONS
+{
+  .isr_vector :
+  {
+    . = ALIGN(4);
+    KEEP(*(.isr_vector))
+    . = ALIGN(4);
+  } > FLASH
+
+  .text :
+  {
+    . = ALIGN(4);
+    *(.text)
+    *(.text*)
+    *(.glue_7)
+    *(.glue_7t)
+    . = ALIGN(4);
+  } > FLASH
+
+  .rodata :
+  {
+    . = ALIGN(4);
+    *(.rodata)
+    *(.rodata*)
+    . = ALIGN(4);
+  } > FLASH
+
+  .ARM.exidx :
+  {
+    *(.ARM.exidx* .gnu.linkonce.armexidx.*)
+  } > FLASH
+
+  _sidata = LOADADDR(.data);
+
+  .data :
+  {
+    . = ALIGN(4);
+    _sdata = .;
+    *(.data)
+    *(.data*)
+    . = ALIGN(4);
+    _edata = .;
+  } > RAM AT > FLASH
+
+  .bss (NOLOAD) :
+  {
+    . = ALIGN(4);
+    _sbss = .;
+    *(.bss)
+    *(.bss*)
+    *(COMMON)
+    . = ALIGN(4);
+    _ebss = .;
+  } > RAM
+
+  .stack (NOLOAD) :
+  {
+    . = ALIGN(8);
+    _sstack = .;
+    . = . + __fg_stack_size;
+    . = ALIGN(8);
+    _estack = .;
+  } > RAM
+
+  /DISCARD/ :
+  {
+    *(.ARM.attributes)
+    *(.comment)
+  }
+}
