@@ -1,0 +1,70 @@
+"""Normative ankle torque: the sample-by-sample median of able-bodied cycles at a similar speed."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .data import GaitCycle
+from .errors import DataError
+from .features import TARGET, resample_cycle
+
+@dataclass(frozen=True, eq=False)
+class NormativeTarget:
+    """Median torque curve (N·m/kg, plantar-flexion positive) over ``n_cycles`` cycles whose speed
+    was within ±``window_used`` m/s of the requested speed."""
+
+    torque: np.ndarray
+    n_cycles: int
+    window_used: float
+
+
+def _check_inputs(reference: Sequence[GaitCycle], speed_m_s: float, window_m_s: float, n_samples: int) -> None:
+    if not (np.isfinite(speed_m_s) and speed_m_s > 0):
+        raise DataError(f"speed_m_s must be a positive number, got {speed_m_s}")
+    if not (np.isfinite(window_m_s) and window_m_s > 0):
+        raise DataError(f"window_m_s must be a positive number, got {window_m_s}")
+    if n_samples < 2:
+        raise DataError(f"n_samples must be at least 2, got {n_samples}")
+    if len(reference) == 0:
+        raise DataError("the reference set of able-bodied cycles is empty (after exclusions)")
+    bad = [c.key for c in reference if not np.isfinite(c.speed_m_s) or TARGET not in c.channels
+           or not np.all(np.isfinite(c.channels[TARGET]))]
+    if bad:
+        raise DataError(f"reference cycle(s) without a finite speed and {TARGET}: {', '.join(bad)}")
+
+
+def _widened_window(nearest: float, window: float) -> float:
+    """``window`` doubled as often as needed to reach the nearest speed difference."""
+    while nearest > window:
+        window *= 2.0
+    return window
+
+
+def normative_torque(
+    reference: Sequence[GaitCycle],
+    speed_m_s: float,
+    window_m_s: float = 0.1,
+    n_samples: int = 200,
+    exclude_subjects: Sequence[str] = (),
+) -> NormativeTarget:
+    """Median ankle torque of the ``reference`` cycles within ±``window_m_s`` of ``speed_m_s``.
+
+    Cycles of ``exclude_subjects`` are left out (e.g. the user being evaluated). If no cycle is in
+    the window, the window is doubled until some are, with a warning."""
+    excluded = set([exclude_subjects] if isinstance(exclude_subjects, str) else exclude_subjects)
+    cycles = [c for c in reference if c.subject not in excluded]
+    _check_inputs(cycles, speed_m_s, window_m_s, n_samples)
+    speeds = np.array([c.speed_m_s for c in cycles])
+    window = _widened_window(float(np.min(np.abs(speeds - speed_m_s))), float(window_m_s))
+    chosen = np.flatnonzero(np.abs(speeds - speed_m_s) <= window)
+    if window != window_m_s:
+        warnings.warn(f"no reference cycle within ±{window_m_s} m/s of {speed_m_s} m/s; "
+                      f"window widened to ±{window:g} m/s ({chosen.size} cycles)", stacklevel=2)
+    curves = np.stack([resample_cycle(cycles[i].channels[TARGET], n_samples) for i in chosen])
+    torque = np.median(curves, axis=0)
+    torque.flags.writeable = False
+    return NormativeTarget(torque=torque, n_cycles=int(chosen.size), window_used=window)
