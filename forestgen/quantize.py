@@ -217,7 +217,7 @@ class FixedPointForest:
             j = int(np.nonzero(bad.any(axis=0))[0][0])
             lim = INT16_MAX / 2.0 ** self.input_frac_bits[j]
             raise DataError(
-                f"feature {self.feature_names[j]} leaves its Q{self.input_frac_bits[j]} range ±{lim:g}; "
+                f"feature {self.feature_names[j]} leaves its Q{15 - self.input_frac_bits[j]}.{self.input_frac_bits[j]} range ±{lim:g}; "
                 "use fewer input_frac_bits or strict=False (saturate)"
             )
         return np.clip(q, INT16_MIN, INT16_MAX).astype(np.int16)
