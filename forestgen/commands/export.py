@@ -1,0 +1,68 @@
+"""``forestgen export MODEL --out DIR --name NAME``: write the fixed-point C model."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+HELP = "export a model file to integer-only C (NAME.h, NAME.c, fg_runtime.h, NAME.json)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", type=Path, help="model file written by forestgen train/adapt")
+    p.add_argument("--out", type=Path, required=True, help="output folder (created if missing)")
+    p.add_argument("--name", default="model", help="C prefix of the generated symbols (default: model)")
+    p.add_argument("--input-frac-bits", default=None, metavar="F0,F1,...",
+                   help="fractional bits of each int16 input (the firmware's sensor formats); "
+                        "default: from the training range with --headroom")
+    p.add_argument("--headroom", type=float, default=2.0, help="input range headroom factor (default 2.0)")
+    p.add_argument("--leaf-frac-bits", type=int, default=None, help="leaf/output fractional bits (default: largest that fits)")
+    p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/)")
+
+
+def parse_frac_bits(text: str | None) -> list[int] | None:
+    """``"9,5,5,6"`` -> ``[9, 5, 5, 6]`` (ExportError on anything else)."""
+    from ..errors import ExportError
+
+    if text is None:
+        return None
+    try:
+        return [int(v) for v in text.split(",")]
+    except ValueError:
+        raise ExportError(f"--input-frac-bits takes comma-separated integers, got {text!r}") from None
+
+
+def model_metadata(model: Any) -> dict[str, Any]:
+    """Feature names/units stored in a model file's header (if any), as quantize() keywords."""
+    info = getattr(model, "model_info_", None) or {}
+    out = {}
+    if info.get("feature_names"):
+        out["feature_names"] = list(info["feature_names"])
+    if info.get("feature_units") and len(info["feature_units"]) == len(info.get("feature_names") or []):
+        out["feature_units"] = list(info["feature_units"])
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..codegen import export, validate_name
+    from ..modelio import load_model
+
+    validate_name(args.name)
+    model = load_model(args.model)
+    result = export(model, args.out, name=args.name, input_frac_bits=parse_frac_bits(args.input_frac_bits),
+                    headroom=args.headroom, leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
+    fp = result.forest
+    print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
+          f"{fp.table_bytes} table bytes, in {result.seconds:.2f} s")
+    print(f"inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
+    print(f"output Q{31 - fp.output_frac_bits}.{fp.output_frac_bits}; error bound {fp.error_bound():.3g}; "
+          f"hash {fp.model_hash[:16]}")
+    for path in result.files:
+        print(f"  {path}")
+    if args.blob:
+        from ..blob import export_blobs
+
+        for path in export_blobs(fp, args.out / f"{args.name}_blobs"):
+            print(f"  {path}")
+    return 0
