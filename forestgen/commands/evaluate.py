@@ -1,0 +1,83 @@
+"""``forestgen evaluate``: the study's protocol on the bundled real data (JSON, Markdown, plots)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "run the study's evaluation protocol (leave-one-subject-out, updates per policy) on the bundled real data"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("results/protocol"), help="output folder (default: results/protocol)")
+    p.add_argument("--feature-set", default="study4", help="feature set (see forestgen ablation; default: study4)")
+    p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all 18)")
+    p.add_argument("--policies", nargs="*", default=None, metavar="NAME=SPEC",
+                   help="policies to compare as name=spec (default: the built-in set, see forestgen.protocol.DEFAULT_POLICIES)")
+    p.add_argument("--n-estimators", type=int, default=100)
+    p.add_argument("--max-depth", type=int, default=6)
+    p.add_argument("--update-n-estimators", type=int, default=100)
+    p.add_argument("--update-max-depth", type=int, default=10)
+    p.add_argument("--no-normative", action="store_true", help="skip the amputee (normative target) variant")
+    p.add_argument("--no-cross-speed", action="store_true", help="skip the cross-speed design")
+    p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--quiet", action="store_true")
+
+
+def parse_policies(items: list[str] | None) -> dict[str, str] | None:
+    """``["ζ=0.9=threshold:0.9", ...]`` style is ambiguous, so the name ends at the first '='."""
+    from ..errors import ForestgenError
+    from ..policies import policy_from_spec
+
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, sep, spec = item.partition("=")
+        if not sep or not name or not spec:
+            raise ForestgenError(f"--policies takes NAME=SPEC items, got {item!r}")
+        policy_from_spec(spec)  # validate now, before any work
+        out[name] = spec
+    return out
+
+
+def run_protocol_job(args: argparse.Namespace) -> dict:
+    """Load data, run the protocol and write protocol.json / protocol.md / plots into args.out."""
+    from ..data import load_cycles
+    from ..features import FeatureConfig, build_dataset
+    from ..protocol import ProtocolConfig, example_curves, run_protocol
+    from ..report import protocol_markdown, protocol_plots, write_atomic, write_json
+
+    fcfg = FeatureConfig(feature_set=args.feature_set)
+    data = build_dataset(load_cycles(), fcfg)
+    kwargs = dict(
+        n_estimators=args.n_estimators,
+        max_depth=args.max_depth,
+        update_n_estimators=args.update_n_estimators,
+        update_max_depth=args.update_max_depth,
+        subjects=tuple(args.subjects) if args.subjects else None,
+        normative=not args.no_normative,
+        cross_speed=not args.no_cross_speed,
+        n_jobs=args.jobs,
+    )
+    policies = parse_policies(args.policies)
+    if policies:
+        kwargs["policies"] = policies
+    config = ProtocolConfig(**kwargs)
+    result = run_protocol(data, config, progress=not args.quiet)
+    result["curves"] = example_curves(data, result["subjects"][0], config)
+    out = Path(args.out)
+    write_json(out / "protocol.json", result)
+    md = protocol_markdown(result)
+    write_atomic(out / "protocol.md", md)
+    result["figures"] = [str(p) for p in protocol_plots(result, out)]
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    result = run_protocol_job(args)
+    from ..report import protocol_markdown
+
+    print(protocol_markdown(result))
+    print(f"wrote {args.out}/protocol.json, protocol.md and figures: {', '.join(result['figures'])}")
+    return 0

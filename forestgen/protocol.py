@@ -1,0 +1,347 @@
+"""The study's evaluation protocol (Dey et al.), adapted honestly to the bundled data.
+
+The bundled Schreiber & Moissenet subset has 4 cycles per subject (2 speeds × left/right), not
+the study's 8, so the protocol is (see docs/protocol.md for the deviations):
+
+* **Leave-one-subject-out base models**: one base forest per test subject, trained on the others.
+* **Held-out adaptation** (primary): for each test subject, each of its cycles is held out in
+  turn; the other three are the adaptation stream, presented in every rotation of their order
+  (3 rotations). After each iteration k = 0 (base), 1, 2, 3 the model is scored on the held-out
+  cycle, so every iteration is scored on the same data and iterations can be paired.
+* **Cross-speed transfer**: adapt on the two cycles of one speed (both rotations), score on the two
+  cycles of the other speed.
+* **Amputee variant**: the stream's targets are the *normative* torque (median of the other
+  subjects' cycles within ±0.1 m/s), the inputs the subject's own kinematics; scored against the
+  subject's measured torque and against the normative target.
+* **Comparators**: the base model, and a pure individual forest fit on the stream cycles only.
+
+Each evaluation records R², RMSE, the update decisions, trees, nodes, fit and predict times.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+from scipy.stats import wilcoxon
+from sklearn.ensemble import RandomForestRegressor
+from sklearn.metrics import mean_squared_error, r2_score
+
+from .errors import DataError
+from .features import Dataset
+from .hybrid import HybridForestRegressor
+from .normative import normative_torque
+from .policies import policy_from_spec
+from .progress import Progress
+
+#: The policies the main job compares, by name -> policy spec (see forestgen.policies).
+DEFAULT_POLICIES: dict[str, str] = {
+    "always (ζ=1.0)": "threshold:1.0",
+    "ζ=0.99": "threshold:0.99",
+    "ζ=0.95": "threshold:0.95",
+    "weighted 20×5": "threshold:1.0,weighted:20x5",
+    "drop-oldest K=1": "threshold:1.0,drop-oldest:1",
+    "drop-redundant K=1": "threshold:1.0,drop-redundant:1",
+    "node budget 40k": "threshold:1.0,node-budget:40000",
+}
+
+#: The study's headline figures (Dey et al.), for the side-by-side table.
+STUDY_FIGURES = {
+    "base_r2": 0.86,
+    "after_updates_r2": 0.98,
+    "zeta_0.95_r2_cost_pct": 0.7,
+}
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """What to run: base hyper-parameters, update shape, policies, subjects."""
+
+    n_estimators: int = 100
+    max_depth: int = 6
+    update_n_estimators: int = 100
+    update_max_depth: int = 10
+    policies: Mapping[str, str] = field(default_factory=lambda: dict(DEFAULT_POLICIES))
+    subjects: tuple[str, ...] | None = None  # test subjects (None: all)
+    normative: bool = True  # also run the amputee (normative-target) variant
+    cross_speed: bool = True
+    n_jobs: int = 2
+    random_state: int = 0
+
+
+@dataclass
+class Evaluation:
+    """One score of one model state on one evaluation cycle."""
+
+    subject: str
+    design: str  # 'held-out' | 'cross-speed' | 'normative'
+    policy: str
+    sequence: int
+    iteration: int  # 0 = base
+    eval_cycle: str
+    r2: float
+    rmse: float
+    updated: bool
+    n_trees: int
+    n_nodes: int
+    fit_time_s: float
+    predict_time_s: float
+    r2_vs_normative: float | None = None
+
+
+def _score(y: np.ndarray, p: np.ndarray) -> tuple[float, float]:
+    return float(r2_score(y, p)), float(np.sqrt(mean_squared_error(y, p)))
+
+
+def _timed_predict(model, X: np.ndarray) -> tuple[np.ndarray, float]:
+    t0 = time.perf_counter()
+    p = model.predict(X)
+    return p, time.perf_counter() - t0
+
+
+def rotations(items: Sequence[int]) -> list[list[int]]:
+    """Every rotation of a sequence, as the study presents a subject's cycles."""
+    items = list(items)
+    return [items[i:] + items[:i] for i in range(len(items))]
+
+
+def _subject_cycle_ids(data: Dataset, subject: str) -> list[int]:
+    ids = sorted({int(c) for c, g in zip(data.cycle_id, data.groups) if g == subject})
+    if not ids:
+        raise DataError(f"subject {subject!r} has no cycles in the data set")
+    return ids
+
+
+def _cycle_label(data: Dataset, cid: int) -> str:
+    c = data.cycles[cid]
+    return f"{c.condition}/{c.side}"
+
+
+def _normative_target(data: Dataset, cid: int, train_subjects: set[str]) -> tuple[np.ndarray, np.ndarray]:
+    cyc = data.cycles[cid]
+    ref = [c for c in data.cycles if c.subject in train_subjects]
+    with warnings.catch_warnings():
+        # fast walkers (> 2 m/s) have no able-bodied neighbour within ±0.1 m/s; the widened
+        # window is part of the method (docs/protocol.md), so it is not repeated per call here
+        warnings.simplefilter("ignore", UserWarning)
+        target = normative_torque(ref, cyc.speed_m_s, n_samples=data.config.n_samples)
+    X, _ = data.cycle(cid)
+    return X, np.asarray(target.torque, dtype=np.float64)
+
+
+def _run_stream(
+    base: HybridForestRegressor,
+    policy_spec: str,
+    stream: Sequence[tuple[np.ndarray, np.ndarray]],
+    evals: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
+    meta: dict,
+) -> list[Evaluation]:
+    """Adapt a copy of ``base`` cycle by cycle, scoring every state on every evaluation cycle."""
+    model = copy.deepcopy(base)
+    model.policy = policy_from_spec(policy_spec)
+    out: list[Evaluation] = []
+    report = None
+    for k in range(len(stream) + 1):
+        if k > 0:
+            report = model.adapt(*stream[k - 1])
+        for label, X, y, y_norm in evals:
+            p, dt = _timed_predict(model, X)
+            r2, rmse = _score(y, p)
+            out.append(
+                Evaluation(
+                    **meta,
+                    iteration=k,
+                    eval_cycle=label,
+                    r2=r2,
+                    rmse=rmse,
+                    updated=bool(report.updated) if report is not None else False,
+                    n_trees=int(model.n_trees_),
+                    n_nodes=int(model.n_nodes_),
+                    fit_time_s=float(report.fit_time_s) if report is not None and report.updated else 0.0,
+                    predict_time_s=dt,
+                    r2_vs_normative=None if y_norm is None else _score(y_norm, p)[0],
+                )
+            )
+    return out
+
+
+def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dict:
+    """Run every design and policy for one test subject; returns evaluations and comparators."""
+    train_mask = data.groups != subject
+    train_subjects = set(np.unique(data.groups[train_mask]))
+    if len(train_subjects) < 2:
+        raise DataError("the protocol needs at least 2 training subjects besides the test subject")
+    t0 = time.perf_counter()
+    base = HybridForestRegressor(
+        n_estimators=config.n_estimators,
+        max_depth=config.max_depth,
+        update_n_estimators=config.update_n_estimators,
+        update_max_depth=config.update_max_depth,
+        n_jobs=1,
+        random_state=config.random_state,
+    ).fit(data.X[train_mask], data.y[train_mask])
+    base_fit_s = time.perf_counter() - t0
+    ids = _subject_cycle_ids(data, subject)
+    cyc = {cid: data.cycle(cid) for cid in ids}
+    evals: list[Evaluation] = []
+    individual: list[dict] = []
+    seq = 0
+    for held in ids:
+        stream_ids = [c for c in ids if c != held]
+        Xh, yh = cyc[held]
+        for order in rotations(stream_ids):
+            stream = [cyc[c] for c in order]
+            ev = [(_cycle_label(data, held), Xh, yh, None)]
+            for name, spec in config.policies.items():
+                evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="held-out", policy=name, sequence=seq))
+            seq += 1
+        # pure individual model on the three stream cycles (order does not matter)
+        ind = RandomForestRegressor(
+            n_estimators=config.update_n_estimators, max_depth=config.update_max_depth, random_state=config.random_state, n_jobs=1
+        ).fit(np.vstack([cyc[c][0] for c in stream_ids]), np.concatenate([cyc[c][1] for c in stream_ids]))
+        r2, rmse = _score(yh, ind.predict(Xh))
+        individual.append(dict(subject=subject, eval_cycle=_cycle_label(data, held), r2=r2, rmse=rmse))
+        if config.normative:
+            norm_stream = [_normative_target(data, c, train_subjects) for c in stream_ids]
+            y_norm_h = _normative_target(data, held, train_subjects)[1]
+            ev = [(_cycle_label(data, held), Xh, yh, y_norm_h)]
+            spec = config.policies.get("always (ζ=1.0)", next(iter(config.policies.values())))
+            evals += _run_stream(base, spec, norm_stream, ev, dict(subject=subject, design="normative", policy="normative targets", sequence=seq))
+            seq += 1
+    if config.cross_speed:
+        by_speed: dict[str, list[int]] = {}
+        for cid in ids:
+            by_speed.setdefault(data.cycles[cid].condition, []).append(cid)
+        for cond, adapt_ids in sorted(by_speed.items()):
+            others = [c for c in ids if data.cycles[c].condition != cond]
+            if not others:
+                continue
+            ev = [(_cycle_label(data, c), *cyc[c], None) for c in others]
+            for order in rotations(adapt_ids):
+                stream = [cyc[c] for c in order]
+                for name, spec in config.policies.items():
+                    evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="cross-speed", policy=name, sequence=seq))
+                seq += 1
+    return dict(subject=subject, base_fit_s=base_fit_s, evaluations=[asdict(e) for e in evals], individual=individual)
+
+
+def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progress: bool = True) -> dict:
+    """Run the protocol for every test subject (in parallel over ``config.n_jobs`` processes)."""
+    subjects = list(config.subjects) if config.subjects else sorted(np.unique(data.groups).tolist())
+    known = set(np.unique(data.groups).tolist())
+    unknown = [s for s in subjects if s not in known]
+    if unknown:
+        raise DataError(f"unknown subject(s) {unknown}; known: {sorted(known)}")
+    if len(known) < 3:
+        raise DataError("the protocol needs at least 3 subjects (1 test + 2 training)")
+    t0 = time.perf_counter()
+    results = []
+    with Progress(len(subjects), "protocol", enabled=progress) as bar:
+        if config.n_jobs > 1 and len(subjects) > 1:
+            from joblib import Parallel, delayed
+
+            gen = Parallel(n_jobs=config.n_jobs, return_as="generator_unordered")(
+                delayed(evaluate_subject)(data, s, config) for s in subjects
+            )
+            for res in gen:
+                results.append(res)
+                bar.step(note=res["subject"])
+        else:
+            for s in subjects:
+                results.append(evaluate_subject(data, s, config))
+                bar.step(note=s)
+    results.sort(key=lambda r: r["subject"])
+    evaluations = [e for r in results for e in r["evaluations"]]
+    individual = [i for r in results for i in r["individual"]]
+    return dict(
+        config=dict(asdict(config), policies=dict(config.policies), feature_set=data.config.feature_set),
+        subjects=subjects,
+        elapsed_s=time.perf_counter() - t0,
+        base_fit_s=[r["base_fit_s"] for r in results],
+        evaluations=evaluations,
+        individual=individual,
+        summary=summarize(evaluations, individual),
+    )
+
+
+def _per_subject_mean(rows: list[dict], key: str = "r2") -> dict[str, float]:
+    acc: dict[str, list[float]] = {}
+    for r in rows:
+        acc.setdefault(r["subject"], []).append(r[key])
+    return {s: float(np.mean(v)) for s, v in sorted(acc.items())}
+
+
+def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
+    """Per design, policy and iteration: mean/median R² and RMSE, sizes, times, Wilcoxon tests."""
+    out: dict = {"designs": {}}
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for e in evaluations:
+        groups.setdefault((e["design"], e["policy"]), []).append(e)
+    for (design, policy), rows in sorted(groups.items()):
+        its = sorted({r["iteration"] for r in rows})
+        per_it = []
+        prev_subject_means = None
+        for k in its:
+            rk = [r for r in rows if r["iteration"] == k]
+            subj = _per_subject_mean(rk)
+            entry = dict(
+                iteration=k,
+                n=len(rk),
+                r2_mean=float(np.mean([r["r2"] for r in rk])),
+                r2_median=float(np.median([r["r2"] for r in rk])),
+                r2_subject_median=float(np.median(list(subj.values()))),
+                rmse_mean=float(np.mean([r["rmse"] for r in rk])),
+                update_rate=float(np.mean([r["updated"] for r in rk])) if k > 0 else 0.0,
+                trees_mean=float(np.mean([r["n_trees"] for r in rk])),
+                nodes_mean=float(np.mean([r["n_nodes"] for r in rk])),
+                fit_ms_mean=float(np.mean([r["fit_time_s"] for r in rk if r["updated"]] or [0.0]) * 1e3),
+                predict_ms_mean=float(np.mean([r["predict_time_s"] for r in rk]) * 1e3),
+            )
+            if rk[0].get("r2_vs_normative") is not None:
+                entry["r2_vs_normative_mean"] = float(np.mean([r["r2_vs_normative"] for r in rk]))
+            if prev_subject_means is not None:
+                common = sorted(set(subj) & set(prev_subject_means))
+                a = np.array([prev_subject_means[s] for s in common])
+                b = np.array([subj[s] for s in common])
+                if len(common) >= 2 and np.any(a != b):
+                    stat = wilcoxon(b, a)
+                    entry["wilcoxon_vs_prev"] = dict(statistic=float(stat.statistic), p=float(stat.pvalue), n_subjects=len(common))
+            prev_subject_means = subj
+            per_it.append(entry)
+        out["designs"].setdefault(design, {})[policy] = per_it
+    if individual:
+        out["individual"] = dict(
+            r2_mean=float(np.mean([i["r2"] for i in individual])),
+            r2_median=float(np.median([i["r2"] for i in individual])),
+            rmse_mean=float(np.mean([i["rmse"] for i in individual])),
+        )
+    return out
+
+
+def example_curves(data: Dataset, subject: str, config: ProtocolConfig = ProtocolConfig()) -> dict:
+    """Predicted vs measured torque on one held-out cycle: base and after each update (always-update)."""
+    ids = _subject_cycle_ids(data, subject)
+    train_mask = data.groups != subject
+    base = HybridForestRegressor(
+        n_estimators=config.n_estimators,
+        max_depth=config.max_depth,
+        update_n_estimators=config.update_n_estimators,
+        update_max_depth=config.update_max_depth,
+        random_state=config.random_state,
+        policy=policy_from_spec("threshold:1.0"),
+    ).fit(data.X[train_mask], data.y[train_mask])
+    held, stream = ids[0], ids[1:]
+    Xh, yh = data.cycle(held)
+    preds = {"base": base.predict(Xh).tolist()}
+    for k, cid in enumerate(stream, start=1):
+        base.adapt(*data.cycle(cid))
+        preds[f"after {k} update{'s' if k > 1 else ''}"] = base.predict(Xh).tolist()
+    return dict(
+        title=f"subject {subject}, held-out cycle {_cycle_label(data, held)}",
+        target=yh.tolist(),
+        predictions=preds,
+    )

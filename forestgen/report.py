@@ -1,0 +1,184 @@
+"""Readable outputs of the protocol: a Markdown report beside the study's figures, JSON, plots."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .protocol import STUDY_FIGURES
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write text to ``path`` via a temp file in the same folder, so a failure leaves the old file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, obj: Any) -> None:
+    write_atomic(path, json.dumps(obj, indent=1, default=_json_default, ensure_ascii=False) + "\n")
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _fmt_p(entry: dict) -> str:
+    w = entry.get("wilcoxon_vs_prev")
+    return "" if w is None else f"{w['p']:.3g}"
+
+
+def protocol_markdown(result: dict) -> str:
+    """The protocol's Markdown report: per design and policy, one row per iteration."""
+    s = result["summary"]
+    cfg = result["config"]
+    lines = [
+        "# Protocol results (real data: Schreiber & Moissenet 2019 subset)",
+        "",
+        f"Feature set `{cfg['feature_set']}`; base {cfg['n_estimators']} trees depth {cfg['max_depth']}; "
+        f"updates {cfg['update_n_estimators']} trees depth {cfg['update_max_depth']}; "
+        f"{len(result['subjects'])} test subjects (leave-one-subject-out); {result['elapsed_s']:.0f} s.",
+        "",
+    ]
+    held = s["designs"].get("held-out", {})
+    if held:
+        lines += _study_side_by_side(held)
+    titles = {
+        "held-out": "Held-out cycle, adaptation stream = the subject's 3 other cycles in every rotation",
+        "cross-speed": "Cross-speed: adapt on one speed's 2 cycles, score on the other speed's",
+        "normative": "Amputee variant: stream targets = normative torque; R² vs the subject's own torque (and vs the normative target)",
+    }
+    for design, per_policy in s["designs"].items():
+        lines += [f"## {titles.get(design, design)}", ""]
+        has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
+        head = "| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms | predict ms/cycle | Wilcoxon p (k vs k−1) |"
+        if has_norm:
+            head = head[:-1] + " R² vs normative |"
+        lines += [head, "|" + "---|" * (head.count("|") - 1)]
+        for policy, rows in per_policy.items():
+            for e in rows:
+                row = (
+                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {e['r2_subject_median']:.3f} | "
+                    f"{e['rmse_mean']:.3f} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
+                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_p(e)} |"
+                )
+                if has_norm:
+                    row += f" {e.get('r2_vs_normative_mean', float('nan')):.3f} |"
+                lines.append(row)
+        lines.append("")
+    if "individual" in s:
+        i = s["individual"]
+        lines += [
+            "## Pure individual model (100 trees depth 10 on the 3 stream cycles, scored on the held-out cycle)",
+            "",
+            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; RMSE {i['rmse_mean']:.3f} N·m/kg.",
+            "",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def _study_side_by_side(held: dict) -> list[str]:
+    always = held.get("always (ζ=1.0)") or next(iter(held.values()))
+    base = always[0]["r2_mean"]
+    final = always[-1]["r2_mean"]
+    lines = [
+        "## Side by side with the study (Dey et al.)",
+        "",
+        "| figure | study | here |",
+        "|---|---|---|",
+        f"| base model R² (inter-individual) | {STUDY_FIGURES['base_r2']:.2f} | {base:.3f} |",
+        f"| R² after updates (final iteration) | {STUDY_FIGURES['after_updates_r2']:.2f} | {final:.3f} |",
+    ]
+    z = held.get("ζ=0.95")
+    if z:
+        cost = 100.0 * (final - z[-1]["r2_mean"]) / max(abs(final), 1e-12)
+        trees = f"{z[-1]['trees_mean']:.0f} vs {always[-1]['trees_mean']:.0f} trees"
+        lines.append(f"| R² cost of ζ = 0.95 vs always updating | {STUDY_FIGURES['zeta_0.95_r2_cost_pct']:.1f} % | {cost:.1f} % ({trees}) |")
+    lines.append("")
+    return lines
+
+
+def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
+    """R²/RMSE vs iteration per policy, time vs iteration, predicted-vs-target curves (if present)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    designs = result["summary"]["designs"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    held = designs.get("held-out", {})
+    for policy, rows in held.items():
+        k = [e["iteration"] for e in rows]
+        axes[0].plot(k, [e["r2_mean"] for e in rows], marker="o", label=policy)
+        axes[1].plot(k, [e["rmse_mean"] for e in rows], marker="o", label=policy)
+        axes[2].plot(k, [e["trees_mean"] for e in rows], marker="o", label=policy)
+    axes[0].axhline(0.98, color="grey", ls=":", lw=1, label="study after updates (0.98)")
+    axes[0].axhline(0.86, color="grey", ls="--", lw=1, label="study base (0.86)")
+    for ax, t in zip(axes, ("R² on held-out cycle", "RMSE (N·m/kg)", "trees in model")):
+        ax.set_xlabel("update iteration k")
+        ax.set_title(t)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    p = out_dir / "accuracy_per_update.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for policy, rows in held.items():
+        k = [e["iteration"] for e in rows]
+        axes[0].plot(k[1:], [e["fit_ms_mean"] for e in rows[1:]], marker="o", label=policy)
+        axes[1].plot(k, [e["predict_ms_mean"] for e in rows], marker="o", label=policy)
+    axes[0].set_title("update fit time (ms, when updated)")
+    axes[1].set_title("prediction time per 200-sample cycle (ms, Python)")
+    for ax in axes:
+        ax.set_xlabel("update iteration k")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    fig.tight_layout()
+    p = out_dir / "time_per_update.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    paths.append(p)
+
+    curves = result.get("curves")
+    if curves:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        pct = np.linspace(0, 100, len(curves["target"]))
+        ax.plot(pct, curves["target"], color="k", lw=2, label="measured torque")
+        for label, y in curves["predictions"].items():
+            ax.plot(pct, y, label=label)
+        ax.set_xlabel("gait cycle (%)")
+        ax.set_ylabel("ankle torque (N·m/kg, plantar-flexion +)")
+        ax.set_title(curves["title"])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        p = out_dir / "torque_curves.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

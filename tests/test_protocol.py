@@ -1,0 +1,71 @@
+"""The evaluation protocol on small synthetic data: structure, pairing and statistics."""
+
+import numpy as np
+import pytest
+
+from forestgen.errors import DataError
+from forestgen.features import FeatureConfig, build_dataset
+from forestgen.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
+from forestgen.report import protocol_markdown, protocol_plots
+from forestgen.synthetic import make_synthetic_cycles
+
+SMALL = dict(n_estimators=5, max_depth=4, update_n_estimators=4, update_max_depth=4, n_jobs=1)
+POLICIES = {"always (ζ=1.0)": "threshold:1.0", "ζ=0.95": "threshold:0.95", "weighted 2×2": "threshold:1.0,weighted:2x2"}
+
+
+@pytest.fixture(scope="module")
+def data():
+    return build_dataset(make_synthetic_cycles(n_subjects=4, seed=3), FeatureConfig(n_samples=60))
+
+
+def test_rotations_cover_every_start():
+    assert rotations([1, 2, 3]) == [[1, 2, 3], [2, 3, 1], [3, 1, 2]]
+
+
+def test_subject_evaluations_are_paired_and_grow(data):
+    cfg = ProtocolConfig(policies=POLICIES, **SMALL)
+    res = evaluate_subject(data, "S00", cfg)
+    ev = res["evaluations"]
+    held = [e for e in ev if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)"]
+    # 4 held-out cycles × 3 rotations × iterations 0..3
+    assert len(held) == 4 * 3 * 4
+    for e in held:
+        assert e["n_trees"] == 5 + 4 * e["iteration"]
+        assert e["updated"] == (e["iteration"] > 0)
+    weighted = [e for e in ev if e["design"] == "held-out" and e["policy"] == "weighted 2×2"]
+    assert {e["n_trees"] for e in weighted if e["iteration"] == 3} == {5 + 3 * 2}
+    # iteration 0 is the same base model for every policy: identical scores per (sequence, cycle)
+    base = {(e["sequence"], e["eval_cycle"], e["policy"]): e["r2"] for e in ev if e["iteration"] == 0 and e["design"] == "held-out"}
+    by_key = {}
+    for (seq, cyc, _), r2 in base.items():
+        by_key.setdefault((seq, cyc), set()).add(round(r2, 12))
+    assert all(len(v) == 1 for v in by_key.values())
+    assert {e["design"] for e in ev} == {"held-out", "cross-speed", "normative"}
+    assert all(e["r2_vs_normative"] is not None for e in ev if e["design"] == "normative")
+    assert len(res["individual"]) == 4
+
+
+def test_run_protocol_summary_and_report(data, tmp_path):
+    cfg = ProtocolConfig(policies=POLICIES, subjects=("S00", "S01", "S02"), cross_speed=False, **SMALL)
+    res = run_protocol(data, cfg, progress=False)
+    rows = res["summary"]["designs"]["held-out"]["always (ζ=1.0)"]
+    assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
+    k1 = [e["r2"] for e in res["evaluations"] if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)" and e["iteration"] == 1]
+    assert rows[1]["r2_mean"] == pytest.approx(np.mean(k1))
+    assert "wilcoxon_vs_prev" in rows[1] and 0.0 <= rows[1]["wilcoxon_vs_prev"]["p"] <= 1.0
+    md = protocol_markdown(res)
+    assert "Side by side with the study" in md and "| always (ζ=1.0) | 3 |" in md
+    paths = protocol_plots(res, tmp_path)
+    assert all(p.stat().st_size > 5000 for p in paths)
+
+
+def test_protocol_rejects_unknown_subject_and_tiny_sets(data):
+    with pytest.raises(DataError, match="unknown subject"):
+        run_protocol(data, ProtocolConfig(policies=POLICIES, subjects=("nobody",), **SMALL), progress=False)
+    two = build_dataset(make_synthetic_cycles(n_subjects=2, seed=1), FeatureConfig(n_samples=60))
+    with pytest.raises(DataError, match="at least 3 subjects"):
+        run_protocol(two, ProtocolConfig(policies=POLICIES, **SMALL), progress=False)
+
+
+def test_summary_of_empty_individual_is_absent():
+    assert "individual" not in summarize([], [])
