@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
           f"{fp.table_bytes} table bytes, in {result.seconds:.2f} s")
-    print(f"inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
+    print("inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
     print(f"output Q{31 - fp.output_frac_bits}.{fp.output_frac_bits}; error bound {fp.error_bound():.3g}; "
           f"hash {fp.model_hash[:16]}")
     for path in result.files:
