@@ -1,0 +1,78 @@
+"""``forestgen verify MODEL``: exported C == Python fixed-point reference, bit for bit."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+HELP = "compile the exported C on the host and check it bit-exact against the fixed-point reference"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", type=Path, help="model file (forestgen train/adapt) or an export folder")
+    p.add_argument("--export-dir", type=Path, default=None, help="where to export a model file (default: temporary)")
+    p.add_argument("--name", default="model", help="C prefix (default: model; for an export folder: its NAME.json)")
+    p.add_argument("--subject", default=None, help="use only this subject's real rows (default: all subjects)")
+    p.add_argument("--random", type=int, default=20000, metavar="N", help="random int16 rows (default 20000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sanitize", action="store_true", help="also run an ASan+UBSan build on every row")
+    p.add_argument("--input-frac-bits", default=None, metavar="F0,F1,...", help="as for forestgen export")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def feature_set_for(names: tuple[str, ...] | list[str], info: dict[str, Any] | None = None) -> str | None:
+    """The bundled feature set whose columns are ``names`` (or the one recorded in the model file)."""
+    from ..features import FEATURE_SETS
+
+    recorded = ((info or {}).get("metadata") or {}).get("feature_set")
+    if recorded in FEATURE_SETS:
+        return recorded
+    return next((k for k, v in FEATURE_SETS.items() if tuple(v) == tuple(names)), None)
+
+
+def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None):
+    """(X, y, note) of the bundled real data in the model's feature set (None, None, why if impossible)."""
+    from ..data import load_cycles
+    from ..errors import DataError
+    from ..features import FeatureConfig, build_dataset
+
+    fset = feature_set_for(names, info)
+    if fset is None:
+        return None, None, f"features {list(names)} match no bundled feature set: real rows skipped"
+    cycles = load_cycles(subjects=[subject] if subject else None)
+    data = build_dataset(cycles, FeatureConfig(feature_set=fset))
+    if data.X.shape[0] == 0:
+        raise DataError(f"no real rows for subject {subject}")
+    return data.X, data.y, f"real rows: {data.X.shape[0]} ({fset}, {subject or 'all subjects'})"
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..codegen import read_manifest
+    from ..errors import VerificationError
+    from ..harness import verify
+    from .export import model_metadata, parse_frac_bits
+
+    if args.model.is_dir():
+        manifest = read_manifest(args.model, None if args.name == "model" else args.name)
+        model, info, names, kwargs = args.model, None, [f["name"] for f in manifest["features"]], {}
+        name = manifest["name"]
+    else:
+        from ..modelio import load_model
+
+        model = load_model(args.model)
+        info, kwargs, name = getattr(model, "model_info_", None), model_metadata(model), args.name
+        names = kwargs.get("feature_names") or list(getattr(model, "feature_names_in_", []))
+        kwargs["input_frac_bits"] = parse_frac_bits(args.input_frac_bits)
+    X, y, note = real_rows(names, info, args.subject)
+    report = verify(model, X_real=X, y_real=y, n_random=args.random, seed=args.seed, sanitize=args.sanitize,
+                    export_dir=args.export_dir, name=name, progress=not args.quiet, **kwargs)
+    report.notes.insert(0, note)
+    print(report.format())
+    try:
+        report.raise_on_mismatch()
+    except VerificationError as exc:
+        print(f"forestgen verify: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
