@@ -34,9 +34,9 @@ class ModelNotFittedError(ForestgenError, NotFittedError):
     """The model is used (predict, adapt, save) before ``fit``."""
 
 
-@dataclass
+@dataclass(eq=False)
 class Segment:
-    """A group of trees added together: the base forest or one update."""
+    """A group of trees added together: the base forest or one update (compared by identity)."""
 
     trees: list[TreeArrays]
     weight: int = 1

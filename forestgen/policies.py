@@ -329,7 +329,7 @@ class Compose(Rule):
 
         def drop_one(why: str) -> None:
             victim = drop.victim(candidates(), segs, segment_means)
-            segs.remove(victim)
+            segs[:] = [s for s in segs if s is not victim]
             dropped.append(victim.seq)
             notes.append(f"dropped {victim.label} ({why})")
 
