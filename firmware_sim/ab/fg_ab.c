@@ -1,0 +1,352 @@
+/* fg_ab.c - A/B activation of model-update images (see fg_ab.h). C99, no malloc, no recursion. */
+#include "fg_ab.h"
+
+#define FG_AB_ANY_STATE 0u
+#define FG_AB_SEQ_ANY 0xFFFFFFFFu
+
+static uint32_t fg__ab_slot_addr(const fg_ab_t *ab, uint32_t slot)
+{
+    return (2u + slot * ab->slot_sectors) * ab->flash->sector_size;
+}
+
+static uint32_t fg__ab_slot_bytes(const fg_ab_t *ab) { return ab->slot_sectors * ab->flash->sector_size; }
+
+static uint32_t fg__ab_records_per_sector(const fg_ab_t *ab) { return ab->flash->sector_size / FG_AB_RECORD_SIZE; }
+
+static const uint8_t *fg__ab_record_ptr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
+{
+    return ab->flash->mem + sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE;
+}
+
+static void fg__le32_write(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+    p[2] = (uint8_t)(v >> 16);
+    p[3] = (uint8_t)(v >> 24);
+}
+
+static void fg__ab_record_encode(const fg_ab_record_t *r, uint8_t out[FG_AB_RECORD_SIZE])
+{
+    uint32_t i;
+    for (i = 0u; i < FG_AB_RECORD_SIZE; ++i) {
+        out[i] = 0u;
+    }
+    fg__le32_write(out, FG_AB_RECORD_MAGIC);
+    fg__le32_write(out + 4, r->seq);
+    fg__le32_write(out + 8, r->image_len);
+    fg__le32_write(out + 12, r->image_crc);
+    out[16] = (uint8_t)r->slot;
+    out[17] = (uint8_t)r->state;
+    out[18] = (uint8_t)r->n_blobs;
+    out[19] = (uint8_t)(r->n_blobs >> 8);
+    fg__le32_write(out + 28, fg_crc32_update(0u, out, 28u));
+}
+
+/* 1 if p holds a complete record (magic, CRC, known state and slot). */
+static uint32_t fg__ab_record_decode(const uint8_t *p, fg_ab_record_t *r)
+{
+    if (fg_le32_read(p) != FG_AB_RECORD_MAGIC || fg_crc32_update(0u, p, 28u) != fg_le32_read(p + 28)) {
+        return 0u;
+    }
+    r->magic = FG_AB_RECORD_MAGIC;
+    r->seq = fg_le32_read(p + 4);
+    r->image_len = fg_le32_read(p + 8);
+    r->image_crc = fg_le32_read(p + 12);
+    r->slot = p[16];
+    r->state = p[17];
+    r->n_blobs = (uint32_t)fg_le16_read(p + 18);
+    return (r->slot < 2u && (r->state == FG_AB_STATE_TEST || r->state == FG_AB_STATE_CONFIRMED)) ? 1u : 0u;
+}
+
+/* Newest record of one sector with seq < below and the given state (0: any); 1 if found. */
+static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t below, uint32_t state,
+                                   fg_ab_record_t *best)
+{
+    uint32_t i, found = 0u;
+    fg_ab_record_t r;
+    for (i = 0u; i < fg__ab_records_per_sector(ab); ++i) {
+        if (fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u && r.seq < below &&
+            (state == FG_AB_ANY_STATE || r.state == state) && (found == 0u || r.seq > best->seq)) {
+            *best = r;
+            found = 1u;
+        }
+    }
+    return found;
+}
+
+/* Newest record of both sectors with seq < below and the given state; 1 if found. */
+static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, fg_ab_record_t *best)
+{
+    fg_ab_record_t r1;
+    const uint32_t f0 = fg__ab_sector_best(ab, 0u, below, state, best);
+    const uint32_t f1 = fg__ab_sector_best(ab, 1u, below, state, &r1);
+    if (f1 != 0u && (f0 == 0u || r1.seq > best->seq)) {
+        *best = r1;
+    }
+    return f0 | f1;
+}
+
+/* Index after the last record slot of a sector that is not fully erased. */
+static uint32_t fg__ab_sector_fill(const fg_ab_t *ab, uint32_t sector)
+{
+    uint32_t n = fg__ab_records_per_sector(ab), i;
+    while (n > 0u) {
+        const uint8_t *p = fg__ab_record_ptr(ab, sector, n - 1u);
+        for (i = 0u; i < FG_AB_RECORD_SIZE; ++i) {
+            if (p[i] != 0xFFu) {
+                return n;
+            }
+        }
+        --n;
+    }
+    return 0u;
+}
+
+/* Sector to append to: the one holding the newest record (on a tie the one with room). */
+static uint32_t fg__ab_current_sector(const fg_ab_t *ab)
+{
+    fg_ab_record_t r0, r1;
+    const uint32_t f0 = fg__ab_sector_best(ab, 0u, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r0);
+    const uint32_t f1 = fg__ab_sector_best(ab, 1u, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r1);
+    if (f1 != 0u && (f0 == 0u || r1.seq > r0.seq)) {
+        return 1u;
+    }
+    if (f1 != 0u && f0 != 0u && r1.seq == r0.seq) {
+        return (fg__ab_sector_fill(ab, 0u) < fg__ab_records_per_sector(ab)) ? 0u : 1u;
+    }
+    return 0u;
+}
+
+static fg_status_t fg__ab_record_program(fg_ab_t *ab, uint32_t sector, uint32_t idx, const fg_ab_record_t *r)
+{
+    uint8_t buf[FG_AB_RECORD_SIZE];
+    fg__ab_record_encode(r, buf);
+    return fg_flash_program(ab->flash, sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE, buf,
+                            FG_AB_RECORD_SIZE);
+}
+
+/* Append a record (seq assigned here), compacting into the other sector when full. */
+static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
+{
+    uint32_t sector = fg__ab_current_sector(ab);
+    uint32_t idx = fg__ab_sector_fill(ab, sector);
+    fg_status_t st = FG_OK;
+    r->seq = ab->next_seq++;
+    if (idx >= fg__ab_records_per_sector(ab)) {
+        fg_ab_record_t keep;
+        sector = 1u - sector;
+        idx = 0u;
+        st = fg_flash_erase(ab->flash, sector * ab->flash->sector_size);
+        if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
+            st = fg__ab_record_program(ab, sector, idx++, &keep);
+        }
+    }
+    return (st == FG_OK) ? fg__ab_record_program(ab, sector, idx, r) : st;
+}
+
+/* Validate and self-test the image a record describes; fills segs/totals/n_blobs on FG_OK. */
+static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs,
+                               fg_totals_t *totals, uint32_t *n_blobs)
+{
+    const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
+    uint32_t off = 0u, j = 0u, prev_seq = 0u;
+    fg_status_t st;
+    *totals = ab->base_totals;
+    if (rec->slot > 1u || rec->image_len == 0u || rec->image_len > fg__ab_slot_bytes(ab)) {
+        return FG_ERR_LENGTH;
+    }
+    if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
+        return FG_ERR_CRC;
+    }
+    while (off < rec->image_len) {
+        const uint32_t blen = fg_blob_length(img + off, rec->image_len - off);
+        const uint8_t *blob = img + off;
+        if (blen == 0u || blen > rec->image_len - off) {
+            return FG_ERR_LENGTH;
+        }
+        if (ab->n_base + j >= FG_AB_MAX_SEGS) {
+            return FG_ERR_BUDGET;
+        }
+        st = fg_segment_validate(blob, blen, &ab->abi, totals, &segs[ab->n_base + j]);
+        if (st == FG_OK && j > 0u && fg_blob_seq(blob) <= prev_seq) {
+            st = FG_ERR_STATE; /* segment sequence numbers must increase within an image */
+        }
+        if (st == FG_OK) {
+            st = fg_segment_selftest(blob, segs, ab->n_base + j + 1u, totals->total_weight);
+        }
+        if (st != FG_OK) {
+            return st;
+        }
+        prev_seq = fg_blob_seq(blob);
+        off += blen;
+        ++j;
+    }
+    *n_blobs = j;
+    return FG_OK;
+}
+
+/* Make the image of rec (already loaded into segs/totals) the running model. */
+static void fg__ab_activate(fg_ab_t *ab, const fg_ab_record_t *rec, const fg_segment_t *segs,
+                            const fg_totals_t *totals, uint32_t n_blobs)
+{
+    uint32_t i;
+    for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) {
+        ab->segs[i] = segs[i];
+    }
+    ab->n_segs = ab->n_base + n_blobs;
+    ab->totals = *totals;
+    ab->active = *rec;
+}
+
+fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
+                       const fg_segment_t *base, uint32_t n_base)
+{
+    fg_segment_t segs[FG_AB_MAX_SEGS];
+    fg_totals_t totals;
+    fg_ab_record_t rec;
+    uint32_t i, n_blobs = 0u, found;
+    if (ab == 0 || flash == 0 || flash->mem == 0 || abi == 0 || base == 0) {
+        return FG_ERR_NULL;
+    }
+    if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || slot_sectors == 0u || flash->sector_size < FG_AB_RECORD_SIZE ||
+        flash->sector_size % FG_AB_RECORD_SIZE != 0u || flash->prog_unit == 0u ||
+        FG_AB_RECORD_SIZE % flash->prog_unit != 0u || flash->size / flash->sector_size < 2u + 2u * slot_sectors) {
+        return FG_ERR_BUDGET;
+    }
+    ab->flash = flash;
+    ab->slot_sectors = slot_sectors;
+    ab->abi = *abi;
+    ab->n_base = n_base;
+    ab->base_totals.n_trees = 0u;
+    ab->base_totals.total_weight = 0u;
+    ab->base_totals.leaf_mass = 0u;
+    for (i = 0u; i < n_base; ++i) {
+        ab->segs[i] = base[i];
+        segs[i] = base[i];
+        fg_totals_add_segment(&ab->base_totals, &base[i]);
+    }
+    ab->n_segs = n_base;
+    ab->totals = ab->base_totals;
+    ab->active.slot = FG_AB_NO_SLOT;
+    ab->active.seq = 0u;
+    ab->trial = 0u;
+    ab->boot = FG_AB_BOOT_BASE;
+    ab->last_error = FG_OK;
+    found = fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &rec);
+    ab->next_seq = (found != 0u) ? rec.seq + 1u : 1u;
+    if (found != 0u && rec.state == FG_AB_STATE_TEST) {
+        ab->boot = FG_AB_BOOT_ROLLBACK;
+        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
+    }
+    while (found != 0u) {
+        fg_status_t st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs);
+        if (st == FG_OK && n_blobs == rec.n_blobs) {
+            fg__ab_activate(ab, &rec, segs, &totals, n_blobs);
+            if (ab->boot == FG_AB_BOOT_BASE) {
+                ab->boot = FG_AB_BOOT_CONFIRMED;
+            }
+            return FG_OK;
+        }
+        ab->last_error = (st == FG_OK) ? FG_ERR_LENGTH : st;
+        if (ab->boot != FG_AB_BOOT_ROLLBACK) {
+            ab->boot = FG_AB_BOOT_FALLBACK;
+        }
+        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
+    }
+    return FG_OK;
+}
+
+/* Erase the sectors an image of len bytes needs, program it (last unit padded with 0xFF), verify. */
+static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t *image, uint32_t len)
+{
+    const uint32_t base = fg__ab_slot_addr(ab, slot);
+    const uint32_t unit = ab->flash->prog_unit;
+    const uint32_t whole = len - len % unit;
+    uint8_t tail[FG_AB_RECORD_SIZE];
+    uint32_t a, i;
+    fg_status_t st = FG_OK;
+    for (a = 0u; st == FG_OK && a < len; a += ab->flash->sector_size) {
+        st = fg_flash_erase(ab->flash, base + a);
+    }
+    if (st == FG_OK && whole > 0u) {
+        st = fg_flash_program(ab->flash, base, image, whole);
+    }
+    if (st == FG_OK && whole < len) {
+        for (i = 0u; i < unit; ++i) {
+            tail[i] = (whole + i < len) ? image[whole + i] : 0xFFu;
+        }
+        st = fg_flash_program(ab->flash, base + whole, tail, unit);
+    }
+    for (i = 0u; st == FG_OK && i < len; ++i) {
+        if (ab->flash->mem[base + i] != image[i]) {
+            st = FG_ERR_FLASH;
+        }
+    }
+    return st;
+}
+
+fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
+{
+    fg_segment_t segs[FG_AB_MAX_SEGS];
+    fg_totals_t totals;
+    fg_ab_record_t rec;
+    uint32_t i, n_blobs = 0u;
+    fg_status_t st;
+    if (ab == 0 || ab->flash == 0 || image == 0) {
+        return FG_ERR_NULL;
+    }
+    if (ab->trial != 0u) {
+        return ab->last_error = FG_ERR_STATE; /* confirm (or reboot) the running trial first */
+    }
+    if (len == 0u || len > fg__ab_slot_bytes(ab)) {
+        return ab->last_error = FG_ERR_BUDGET;
+    }
+    rec.magic = FG_AB_RECORD_MAGIC;
+    rec.slot = (ab->active.slot == 0u) ? 1u : 0u;
+    rec.state = FG_AB_STATE_TEST;
+    rec.image_len = len;
+    for (i = 0u; i < ab->n_base; ++i) {
+        segs[i] = ab->segs[i];
+    }
+    st = fg__ab_write_image(ab, rec.slot, image, len);
+    rec.image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, rec.slot), len);
+    if (st == FG_OK) {
+        st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs);
+    }
+    rec.n_blobs = n_blobs;
+    if (st == FG_OK) {
+        st = fg__ab_record_append(ab, &rec);
+    }
+    if (st != FG_OK) {
+        return ab->last_error = st;
+    }
+    fg__ab_activate(ab, &rec, segs, &totals, n_blobs);
+    ab->trial = 1u;
+    return FG_OK;
+}
+
+fg_status_t fg_ab_confirm(fg_ab_t *ab)
+{
+    fg_ab_record_t rec;
+    fg_status_t st;
+    if (ab == 0 || ab->flash == 0) {
+        return FG_ERR_NULL;
+    }
+    if (ab->trial == 0u) {
+        return FG_ERR_STATE;
+    }
+    rec = ab->active;
+    rec.state = FG_AB_STATE_CONFIRMED;
+    st = fg__ab_record_append(ab, &rec);
+    if (st == FG_OK) {
+        ab->active = rec;
+        ab->trial = 0u;
+    }
+    return st;
+}
+
+int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x)
+{
+    return fg_forest_predict(ab->segs, ab->n_segs, ab->totals.total_weight, x);
+}

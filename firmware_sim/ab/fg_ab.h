@@ -1,0 +1,78 @@
+/*
+ * fg_ab.h - A/B activation of model-update images over a flash region (MCUboot-style).
+ *
+ * Flash layout (sector_size S, slot_sectors K):
+ *   [record sector 0][record sector 1][slot 0: K sectors][slot 1: K sectors]
+ * An update image is one or more segment blobs back to back (fg_segment.h). Install erases the
+ * inactive slot, programs the image, validates every blob from flash (running totals from the
+ * base model), runs each blob's self-test vectors against base + blobs so far, and only then
+ * appends a commit record {seq, slot, image length, image CRC, state TEST}; the new model runs
+ * as a trial. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest
+ * seq wins: CONFIRMED -> that image; TEST (not confirmed) -> rolled back to the latest CONFIRMED
+ * image that still validates; none -> base model only. Records are 32 bytes, CRC'd, written
+ * last; a torn record fails its CRC and is ignored. A full record sector is compacted into the
+ * other one (erase, copy the latest CONFIRMED record, then append). Boot never writes flash.
+ * Segments point into flash (zero copy); the active slot is never erased while in use.
+ */
+#ifndef FG_AB_H
+#define FG_AB_H
+
+#include <stdint.h>
+
+#include "fg_flash_sim.h"
+#include "fg_runtime.h"
+#include "fg_segment.h"
+
+#ifndef FG_AB_MAX_SEGS
+#define FG_AB_MAX_SEGS 16u /* base segments + update segments held in RAM descriptors */
+#endif
+
+#define FG_AB_RECORD_SIZE 32u
+#define FG_AB_RECORD_MAGIC 0x52434746u /* "FGCR" */
+#define FG_AB_STATE_TEST 1u
+#define FG_AB_STATE_CONFIRMED 2u
+#define FG_AB_NO_SLOT 0xFFFFFFFFu
+
+/* How the last boot chose its model. */
+typedef enum {
+    FG_AB_BOOT_BASE = 0,      /* no usable record: base model only */
+    FG_AB_BOOT_CONFIRMED = 1, /* newest record is CONFIRMED and its image validated */
+    FG_AB_BOOT_ROLLBACK = 2,  /* newest record was an unconfirmed TEST: older image (or base) */
+    FG_AB_BOOT_FALLBACK = 3   /* newest CONFIRMED image failed validation: older image (or base) */
+} fg_ab_boot_t;
+
+typedef struct {
+    uint32_t magic, seq, image_len, image_crc;
+    uint32_t slot, state, n_blobs;
+} fg_ab_record_t;
+
+typedef struct {
+    fg_flash_t *flash;
+    uint32_t slot_sectors;
+    fg_abi_t abi;
+    fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the active image's segments */
+    uint32_t n_base, n_segs;
+    fg_totals_t base_totals, totals;
+    fg_ab_record_t active; /* record of the running image; slot == FG_AB_NO_SLOT for base only */
+    uint32_t trial;        /* 1 while running an installed image that is not confirmed */
+    uint32_t next_seq;     /* seq of the next commit record */
+    fg_ab_boot_t boot;     /* how the last boot chose */
+    fg_status_t last_error; /* status of the last rejected image (boot or install) */
+} fg_ab_t;
+
+/* Boot: choose and validate the image to run (never writes flash). A usable model (at worst
+ * the base) is always active afterwards; returns FG_ERR_NULL/BUDGET on a bad configuration. */
+fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
+                       const fg_segment_t *base, uint32_t n_base);
+
+/* Install an image of len bytes into the inactive slot and run it as a trial (see above).
+ * On any failure the running model is unchanged and the error is returned. */
+fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
+
+/* Confirm the trial image (appends a CONFIRMED record); FG_ERR_STATE if there is no trial. */
+fg_status_t fg_ab_confirm(fg_ab_t *ab);
+
+/* Output of the active model for one int16 input vector (check-free hot path). */
+int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+
+#endif /* FG_AB_H */

@@ -1,0 +1,53 @@
+/* fg_flash_sim.c - simulated NOR flash with power cuts (see fg_flash_sim.h). */
+#include "fg_flash_sim.h"
+
+/* Count one operation; returns the number of bytes of it that take effect (n, or tear_bytes). */
+static uint32_t fg__flash_begin(fg_flash_t *fl, uint32_t n)
+{
+    if (fl->dead != 0u) {
+        return 0u;
+    }
+    fl->ops += 1u;
+    if (fl->cut_at != 0u && fl->ops == fl->cut_at) {
+        fl->dead = 1u;
+        return (fl->tear_bytes < n) ? fl->tear_bytes : n;
+    }
+    return n;
+}
+
+fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
+{
+    uint32_t i, done;
+    if (fl == 0 || addr % fl->sector_size != 0u || addr >= fl->size) {
+        return FG_ERR_FLASH;
+    }
+    done = fg__flash_begin(fl, fl->sector_size);
+    for (i = 0u; i < done; ++i) {
+        fl->mem[addr + i] = 0xFFu;
+    }
+    return (fl->dead != 0u) ? FG_ERR_FLASH : FG_OK;
+}
+
+fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, uint32_t n)
+{
+    uint32_t u, i, done;
+    if (fl == 0 || src == 0 || addr % fl->prog_unit != 0u || n % fl->prog_unit != 0u || addr > fl->size ||
+        n > fl->size - addr) {
+        return FG_ERR_FLASH;
+    }
+    for (u = 0u; u < n; u += fl->prog_unit) {
+        for (i = 0u; i < fl->prog_unit; ++i) {
+            if (fl->mem[addr + u + i] != 0xFFu) {
+                return FG_ERR_FLASH; /* programming a unit that is not erased */
+            }
+        }
+        done = fg__flash_begin(fl, fl->prog_unit);
+        for (i = 0u; i < done; ++i) {
+            fl->mem[addr + u + i] = (uint8_t)(fl->mem[addr + u + i] & src[u + i]);
+        }
+        if (fl->dead != 0u) {
+            return FG_ERR_FLASH;
+        }
+    }
+    return FG_OK;
+}

@@ -1,0 +1,262 @@
+"""Host driver of the C update loader and A/B slots (``templates/c/fg_segment.h``,
+``firmware_sim/ab/``), built with cffi: a simulated flash device with power cuts.
+
+:class:`AbDevice` is one device: base model compiled in, two update slots and commit records in
+a simulated flash. ``install`` / ``confirm`` / ``boot`` call the firmware code; ``power_cut_at``
+makes the n-th flash operation the last one. :func:`c_validate` runs ``fg_segment_validate()``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import sys
+from dataclasses import dataclass
+from enum import IntEnum
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals
+from .errors import ToolchainError, VerificationError
+from .paths import REPO_DIR, firmware_dir, templates_dir
+
+C_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror", "-O1"]
+AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
+AB_HEADERS = ("fg_ab.h", "fg_flash_sim.h")
+
+_CDEF_TYPES = """
+typedef int... fg_status_t;
+typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
+                 uint16_t weight; } fg_segment_t;
+typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
+                 uint32_t max_total_trees; } fg_abi_t;
+typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
+typedef struct { uint32_t state[8]; ...; } fg_sha256_t;
+typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
+                 uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; } fg_flash_t;
+typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs; } fg_ab_record_t;
+typedef int... fg_ab_boot_t;
+typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
+                 uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error; ...; } fg_ab_t;
+"""
+_CDEF_FUNCS = """
+fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
+                                fg_segment_t *out);
+fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight);
+uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n);
+void fg_sha256_init(fg_sha256_t *c);
+void fg_sha256_update(fg_sha256_t *c, const uint8_t *p, uint32_t n);
+void fg_sha256_final(fg_sha256_t *c, uint8_t digest[32]);
+int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight, const int16_t *x);
+fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
+                       const fg_segment_t *base, uint32_t n_base);
+fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
+fg_status_t fg_ab_confirm(fg_ab_t *ab);
+int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+#define FG_AB_MAX_SEGS ...
+#define FG_AB_NO_SLOT ...
+#define FG_AB_STATE_TEST ...
+#define FG_AB_STATE_CONFIRMED ...
+"""
+
+
+class BootKind(IntEnum):
+    """How a boot chose its model (``fg_ab_boot_t``)."""
+
+    BASE = 0
+    CONFIRMED = 1
+    ROLLBACK = 2
+    FALLBACK = 3
+
+
+def _sources_digest() -> str:
+    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS)).encode())
+    for p in [templates_dir() / "fg_runtime.h", templates_dir() / "fg_segment.h"] + \
+             [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@lru_cache(maxsize=1)
+def load_lib() -> tuple[Any, Any]:
+    """Build (once per source version, cached under ``build/``) and import the cffi module."""
+    try:
+        import cffi
+    except ImportError as exc:  # pragma: no cover - cffi is a dependency
+        raise ToolchainError("cffi is needed to run the C loader (pip install cffi)") from exc
+    name = f"_fg_ab_{_sources_digest()}"
+    out = REPO_DIR / "build" / "abslots"
+    out.mkdir(parents=True, exist_ok=True)
+    built = sorted(out.glob(f"{name}*.so"))
+    if not built:
+        ffi = cffi.FFI()
+        consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
+        ffi.cdef(_CDEF_TYPES + consts + _CDEF_FUNCS)
+        ab = firmware_dir() / "ab"
+        ffi.set_source(name, '#include "fg_ab.h"\n', sources=[str(ab / n) for n in AB_SOURCES],
+                       include_dirs=[str(templates_dir()), str(ab)], extra_compile_args=C_FLAGS)
+        try:
+            built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
+        except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
+            raise ToolchainError(f"building the C loader failed: {exc}") from exc
+    spec = importlib.util.spec_from_file_location(name, built[0])
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    sys.modules[name] = module
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    _check_status_values(module.lib)
+    return module.ffi, module.lib
+
+
+def _check_status_values(lib: Any) -> None:
+    for s in Status:
+        c = getattr(lib, f"FG_{'OK' if s == Status.OK else 'ERR_' + s.name}")
+        if c != int(s):
+            raise VerificationError(f"fg_status_t {s.name} is {c} in C but {int(s)} in forestgen.blob.Status")
+
+
+def _c_abi(ffi: Any, abi: BaseAbi, limits: LoaderLimits) -> Any:
+    c = ffi.new("fg_abi_t *")
+    c.abi_id, c.n_features, c.max_depth = abi.abi_id, abi.n_features, limits.max_depth
+    c.max_nodes, c.max_total_trees = min(limits.max_nodes, 0xFFFFFFFF), min(limits.max_total_trees, 0xFFFFFFFF)
+    return c
+
+
+def aligned_copy(ffi: Any, data: bytes) -> Any:
+    """``data`` in a fresh 4-byte-aligned C buffer of exactly ``len(data)`` bytes (kept alive by the result)."""
+    buf = ffi.new("uint32_t[]", max(1, (len(data) + 3) // 4))
+    ffi.memmove(buf, data, len(data))
+    return buf
+
+
+def c_validate(data: bytes, base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
+               totals: Totals = Totals()) -> tuple[Status, Totals]:
+    """Run the C ``fg_segment_validate()`` on ``data``; returns its status and the totals after."""
+    ffi, lib = load_lib()
+    buf = aligned_copy(ffi, data)
+    t = ffi.new("fg_totals_t *", [totals.n_trees, totals.total_weight, totals.leaf_mass])
+    seg = ffi.new("fg_segment_t *")
+    st = lib.fg_segment_validate(ffi.cast("uint8_t *", buf), len(data), _c_abi(ffi, base_abi, limits), t, seg)
+    return Status(st), Totals(t.n_trees, t.total_weight, t.leaf_mass)
+
+
+def c_sha256(data: bytes) -> bytes:
+    """SHA-256 of ``data`` computed by the C implementation in fg_segment.h."""
+    ffi, lib = load_lib()
+    ctx = ffi.new("fg_sha256_t *")
+    out = ffi.new("uint8_t[32]")
+    lib.fg_sha256_init(ctx)
+    lib.fg_sha256_update(ctx, data, len(data))
+    lib.fg_sha256_final(ctx, out)
+    return bytes(ffi.buffer(out, 32))
+
+
+def c_crc32(data: bytes) -> int:
+    """CRC-32 of ``data`` computed by the C implementation in fg_segment.h."""
+    ffi, lib = load_lib()
+    return int(lib.fg_crc32_update(0, data, len(data)))
+
+
+@dataclass(frozen=True)
+class FlashGeometry:
+    """Simulated flash: sector (erase) size, program unit, sectors per update slot."""
+
+    sector_size: int = 1024
+    prog_unit: int = 8
+    slot_sectors: int = 8
+
+    @property
+    def size(self) -> int:
+        return (2 + 2 * self.slot_sectors) * self.sector_size
+
+
+class AbDevice:
+    """A simulated device: base segments in 'ROM', A/B slots + commit records in flash."""
+
+    def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
+                 geometry: FlashGeometry = FlashGeometry()) -> None:
+        self.ffi, self.lib = load_lib()
+        self.geometry = geometry
+        self.n_features = base_abi.n_features
+        self._abi = _c_abi(self.ffi, base_abi, limits)
+        self._keep: list[Any] = []
+        self._base = self.ffi.new("fg_segment_t[]", len(base_segments))
+        for c, s in zip(self._base, base_segments):
+            nodes = self.ffi.new("uint32_t[]", [int(w) for w in np.asarray(s.nodes, dtype=np.uint32)])
+            roots = self.ffi.new("uint32_t[]", [int(r) for r in np.asarray(s.roots, dtype=np.uint32)])
+            self._keep += [nodes, roots]
+            c.nodes, c.roots, c.n_nodes, c.n_trees, c.weight = nodes, roots, len(nodes), int(s.n_trees), int(s.weight)
+        self._mem = self.ffi.new("uint8_t[]", geometry.size)
+        self.ffi.memmove(self._mem, b"\xff" * geometry.size, geometry.size)
+        self._flash = self.ffi.new("fg_flash_t *")
+        self._flash.mem, self._flash.size = self._mem, geometry.size
+        self._flash.sector_size, self._flash.prog_unit = geometry.sector_size, geometry.prog_unit
+        self._ab = self.ffi.new("fg_ab_t *")
+        self._image: Any = None
+        self.boot()
+
+    # -- power and flash
+    def power_cut_at(self, op: int, tear_bytes: int = 0) -> None:
+        """Cut power during the ``op``-th flash operation from now (1 = the next one)."""
+        self._flash.cut_at = self._flash.ops + op if op > 0 else 0
+        self._flash.tear_bytes = tear_bytes
+
+    @property
+    def flash_ops(self) -> int:
+        """Erase/program operations performed since the device was created."""
+        return int(self._flash.ops)
+
+    @property
+    def powered(self) -> bool:
+        return not self._flash.dead
+
+    def flash_image(self) -> bytes:
+        return bytes(self.ffi.buffer(self._mem, self.geometry.size))
+
+    def restore_flash(self, content: bytes) -> None:
+        """Overwrite the simulated flash contents (to replay a scenario from a snapshot)."""
+        self.ffi.memmove(self._mem, content, self.geometry.size)
+
+    # -- firmware calls
+    def boot(self) -> Status:
+        """Power on (restore power, clear RAM) and run ``fg_ab_boot``."""
+        self._flash.dead, self._flash.cut_at = 0, 0
+        self._ab = self.ffi.new("fg_ab_t *")
+        return Status(self.lib.fg_ab_boot(self._ab, self._flash, self.geometry.slot_sectors, self._abi,
+                                          self._base, len(self._base)))
+
+    def install(self, image: bytes) -> Status:
+        """Install an update image (blobs back to back) and run it as a trial."""
+        self._image = aligned_copy(self.ffi, image)
+        return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
+
+    def confirm(self) -> Status:
+        return Status(self.lib.fg_ab_confirm(self._ab))
+
+    def predict(self, Xq: np.ndarray) -> np.ndarray:
+        """Active model's int32 outputs for int16 rows ``Xq`` (n, n_features)."""
+        X = np.ascontiguousarray(Xq, dtype=np.int16).reshape(-1, self.n_features)
+        x = self.ffi.new("int16_t[]", self.n_features)
+        out = np.empty(X.shape[0], dtype=np.int32)
+        for i, row in enumerate(X):
+            self.ffi.memmove(x, row.tobytes(), 2 * self.n_features)
+            out[i] = self.lib.fg_ab_predict(self._ab, x)
+        return out
+
+    # -- state
+    @property
+    def state(self) -> dict[str, int]:
+        """Active slot (-1: base only), seq of its record, segments, trial flag, boot kind, last error."""
+        a = self._ab
+        return {"slot": -1 if a.active.slot == self.lib.FG_AB_NO_SLOT else int(a.active.slot),
+                "record_seq": int(a.active.seq), "n_segments": int(a.n_segs), "trial": int(a.trial),
+                "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight)}
+
+
+def build_image(blobs: Sequence[bytes]) -> bytes:
+    """An update image for one slot: blobs back to back (each a multiple of 4 bytes)."""
+    if any(len(b) % 4 or len(b) < HEADER_SIZE for b in blobs):
+        raise VerificationError("every blob must be a whole blob (multiple of 4 bytes)")
+    return b"".join(blobs)

@@ -1,0 +1,538 @@
+"""Runtime model-update blobs: one update segment as a self-checking binary (docs/blob-format.md).
+
+:func:`write_segment_blob` packs a segment (the node words and roots the C runtime walks), an
+optional set of self-test vectors and the integrity trailer (CRC-32, optionally SHA-256).
+:func:`validate_blob` is the Python mirror of the C loader ``fg_segment_validate()``
+(``templates/c/fg_segment.h``): same checks, same order, same :class:`Status` codes, so the
+first failure reported by both is identical for any input bytes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+import struct
+import tempfile
+import zlib
+from dataclasses import dataclass, field
+from enum import IntEnum
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import ExportError, ModelFormatError
+
+MAGIC = b"FGSB"
+FORMAT_VERSION = 1
+HEADER_SIZE = 64
+CRC_SIZE = 4
+SHA_SIZE = 32
+INTEGRITY_CRC32 = 1
+INTEGRITY_CRC32_SHA256 = 2
+FLAG_SELFTEST = 0x01
+MAX_FEATURES = 16
+LOADER_MAX_DEPTH = 16  # FG_SEGMENT_MAX_DEPTH in fg_segment.h (size of the validator's stack)
+INT32_MAX = 0x7FFFFFFF
+
+# magic, version, header_size, total_len, abi_id, seq, n_nodes, payload_len, n_trees, weight,
+# leaf_min, leaf_max, max_depth, n_features, integrity, flags, n_tests, reserved0, tests_len, reserved
+HEADER = struct.Struct("<4sHHIIIIIHHhhBBBBHHI16s")
+assert HEADER.size == HEADER_SIZE
+_HEADER_FIELDS = (
+    "magic version header_size total_len abi_id seq n_nodes payload_len n_trees weight leaf_min "
+    "leaf_max max_depth n_features integrity flags n_tests reserved0 tests_len reserved"
+).split()
+
+
+class Status(IntEnum):
+    """Loader status codes; values equal ``fg_status_t`` in ``templates/c/fg_runtime.h``."""
+
+    OK = 0
+    NULL = 1
+    LENGTH = 2
+    MAGIC = 3
+    VERSION = 4
+    ABI = 5
+    CRC = 6
+    HASH = 7
+    ROOT = 8
+    CHILD = 9
+    FEATURE = 10
+    DEPTH = 11
+    LEAF = 12
+    OVERFLOW = 13
+    BUDGET = 14
+    WEIGHT = 15
+    SELFTEST = 16
+    FLASH = 17
+    STATE = 18
+
+
+class BlobError(ModelFormatError):
+    """A blob the loader rejects; ``status`` is the first failed check (same code as the C loader)."""
+
+    def __init__(self, status: Status, message: str) -> None:
+        super().__init__(f"{status.name}: {message}")
+        self.status = status
+
+
+@dataclass(frozen=True)
+class BaseAbi:
+    """What an update segment must agree on with the base model it extends.
+
+    ``abi_id`` binds the input Q formats, the leaf Q format and the feature set; a blob built
+    for another base model (other scaling or features) is refused with ``Status.ABI``.
+    """
+
+    n_features: int
+    input_frac_bits: tuple[int, ...]
+    leaf_frac_bits: int
+    feature_names: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_features <= MAX_FEATURES:
+            raise ExportError(f"n_features must be in 1..{MAX_FEATURES}, got {self.n_features}")
+        if len(self.input_frac_bits) != self.n_features:
+            raise ExportError("input_frac_bits needs one entry per feature")
+        if self.feature_names and len(self.feature_names) != self.n_features:
+            raise ExportError("feature_names needs one entry per feature (or none)")
+
+    @property
+    def abi_id(self) -> int:
+        """First 4 bytes (little-endian) of SHA-256 over a canonical text of the fields."""
+        text = "fgabi1|{}|{}|{}|{}".format(
+            self.n_features,
+            ",".join(str(int(b)) for b in self.input_frac_bits),
+            int(self.leaf_frac_bits),
+            ",".join(self.feature_names),
+        )
+        return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+
+    @classmethod
+    def from_forest(cls, forest: Any, feature_names: Sequence[str] | None = None) -> "BaseAbi":
+        """ABI of a quantized forest (``forestgen.quantize`` result or any object alike)."""
+        bits = np.atleast_1d(np.asarray(forest.input_frac_bits, dtype=np.int64))
+        n_features = int(getattr(forest, "n_features", bits.shape[0]))
+        if bits.shape[0] == 1 and n_features > 1:
+            bits = np.repeat(bits, n_features)
+        names = feature_names if feature_names is not None else getattr(forest, "feature_names", ())
+        return cls(n_features, tuple(int(b) for b in bits), int(forest.leaf_frac_bits), tuple(names or ()))
+
+
+@dataclass(frozen=True)
+class LoaderLimits:
+    """Budgets the device loader enforces (``fg_abi_t`` besides the ABI id and feature count)."""
+
+    max_depth: int = 12
+    max_nodes: int = 1 << 20
+    max_total_trees: int = 4096
+
+
+@dataclass(frozen=True)
+class Totals:
+    """Running totals of the active forest: trees, ``W`` and ``Σ weight·n_trees·max|leaf|``."""
+
+    n_trees: int = 0
+    total_weight: int = 0
+    leaf_mass: int = 0
+
+    @classmethod
+    def of_segments(cls, segments: Sequence[Any]) -> "Totals":
+        """Totals of already-trusted segments (e.g. the compiled-in base forest)."""
+        t = cls()
+        for s in segments:
+            nodes = np.asarray(s.nodes, dtype=np.uint32)
+            leaves = _node_value(nodes[(nodes >> 20) == 0])
+            m = int(np.abs(leaves).max(initial=0))
+            t = cls(t.n_trees + int(s.n_trees), t.total_weight + int(s.weight) * int(s.n_trees),
+                    t.leaf_mass + int(s.weight) * int(s.n_trees) * m)
+        return t
+
+
+@dataclass(frozen=True)
+class BlobInfo:
+    """A validated blob: header fields, the segment arrays, self-tests and the new totals."""
+
+    header: dict[str, Any]
+    nodes: np.ndarray  # uint32 node words
+    roots: np.ndarray  # uint32
+    tests_x: np.ndarray  # int16 (n_tests, n_features)
+    tests_y: np.ndarray  # int32 (n_tests,)
+    totals: Totals  # after adding this segment
+    sizes: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def seq(self) -> int:
+        return int(self.header["seq"])
+
+    @property
+    def n_trees(self) -> int:
+        return int(self.header["n_trees"])
+
+    @property
+    def weight(self) -> int:
+        return int(self.header["weight"])
+
+    @property
+    def overhead(self) -> int:
+        """Bytes beyond the node words and roots (header + self-tests + integrity)."""
+        return self.sizes["total"] - self.sizes["payload"]
+
+
+def _node_value(words: np.ndarray) -> np.ndarray:
+    return ((words & 0xFFFF).astype(np.int64) - ((words & 0x8000).astype(np.int64) << 1)).astype(np.int64)
+
+
+def _pad4(n: int) -> int:
+    return (n + 3) & ~3
+
+
+def tests_length(n_tests: int, n_features: int) -> int:
+    """Bytes of the self-test section: int16 inputs (padded to 4) then int32 outputs."""
+    return _pad4(2 * n_features * n_tests) + 4 * n_tests
+
+
+def reseal(blob: bytes) -> bytes:
+    """Recompute SHA-256 (if the header asks for it) and the CRC-32 trailer of ``blob``.
+
+    For tests and fuzzing: turns any edited blob into one whose integrity check passes.
+    """
+    b = bytearray(blob)
+    if len(b) >= HEADER_SIZE + CRC_SIZE + SHA_SIZE and b[38] == INTEGRITY_CRC32_SHA256:
+        end = len(b) - CRC_SIZE - SHA_SIZE
+        b[end : end + SHA_SIZE] = hashlib.sha256(bytes(b[:end])).digest()
+    if len(b) >= CRC_SIZE:
+        b[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(b[:-CRC_SIZE])))
+    return bytes(b)
+
+
+# ------------------------------------------------------------------------------------- writer
+
+
+def tree_depths(nodes: np.ndarray, roots: np.ndarray) -> list[int]:
+    """Depth of each pre-order tree (a lone leaf has depth 0); ExportError if malformed."""
+    nodes = np.asarray(nodes, dtype=np.uint32).tolist()
+    starts = [int(r) for r in np.asarray(roots).tolist()]
+    out = []
+    for start, end in zip(starts, starts[1:] + [len(nodes)]):
+        i, d, maxd, stack = start, 0, 0, []
+        while 0 <= i < end:
+            maxd = max(maxd, d)
+            r = nodes[i] >> 20
+            if r:
+                stack.append((i + r, d + 1))
+                i, d = i + 1, d + 1
+            elif stack and stack[-1][0] == i + 1:
+                i, d = stack.pop()
+            else:
+                break
+        if stack or i + 1 != end:
+            raise ExportError(f"tree at node {start} is not a contiguous pre-order tree")
+        out.append(maxd)
+    return out
+
+
+def write_segment_blob(
+    segment: Any,
+    base_abi: BaseAbi,
+    seq: int,
+    *,
+    tests_x: np.ndarray | None = None,
+    tests_y: np.ndarray | None = None,
+    sha256: bool = False,
+    max_depth: int | None = None,
+) -> bytes:
+    """Pack one segment (``nodes``, ``roots``, ``n_trees``, ``weight``) as a blob (bytes).
+
+    ``tests_x`` (int16, n × n_features) and ``tests_y`` (int32, n) are the self-test vectors of
+    the whole model after activation. The result is checked with :func:`validate_blob`.
+    """
+    nodes = np.ascontiguousarray(segment.nodes, dtype="<u4")
+    roots = np.ascontiguousarray(segment.roots, dtype="<u4")
+    n_trees, weight = int(segment.n_trees), int(segment.weight)
+    if roots.shape[0] != n_trees or n_trees == 0 or not 1 <= weight <= 0xFFFF or n_trees > 0xFFFF:
+        raise ExportError("segment needs 1..65535 trees, one root each, and a weight in 1..65535")
+    depth = max(tree_depths(nodes, roots)) if max_depth is None else int(max_depth)
+    leaves = _node_value(nodes[(nodes >> 20) == 0])
+    tx, ty = _tests_arrays(tests_x, tests_y, base_abi.n_features)
+    tests = tx.astype("<i2").tobytes().ljust(_pad4(tx.size * 2), b"\0") + ty.astype("<i4").tobytes()
+    trailer = CRC_SIZE + (SHA_SIZE if sha256 else 0)
+    payload = nodes.tobytes() + roots.tobytes()
+    header = HEADER.pack(
+        MAGIC, FORMAT_VERSION, HEADER_SIZE, HEADER_SIZE + len(payload) + len(tests) + trailer,
+        base_abi.abi_id, int(seq) & 0xFFFFFFFF, nodes.shape[0], len(payload), n_trees, weight,
+        int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
+        INTEGRITY_CRC32_SHA256 if sha256 else INTEGRITY_CRC32, FLAG_SELFTEST if ty.size else 0,
+        ty.size, 0, len(tests), bytes(16),
+    )
+    blob = reseal(header + payload + tests + bytes(trailer))
+    validate_blob(blob, base_abi, LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 31,
+                                               max_total_trees=1 << 31))
+    return blob
+
+
+def _tests_arrays(tests_x, tests_y, n_features: int) -> tuple[np.ndarray, np.ndarray]:
+    if tests_x is None and tests_y is None:
+        return np.zeros((0, n_features), np.int16), np.zeros(0, np.int32)
+    tx = np.asarray(tests_x)
+    ty = np.asarray(tests_y)
+    if tx.ndim != 2 or tx.shape[1] != n_features or ty.shape != (tx.shape[0],) or tx.shape[0] > 0xFFFF:
+        raise ExportError(f"self-tests need X of shape (n, {n_features}) and y of shape (n,), n <= 65535")
+    if np.any(tx < -32768) or np.any(tx > 32767) or np.any(ty < -(2**31)) or np.any(ty > INT32_MAX):
+        raise ExportError("self-test inputs must fit int16 and outputs int32")
+    return tx.astype(np.int16), ty.astype(np.int32)
+
+
+# ---------------------------------------------------------------------------------- validator
+
+
+def _fail(status: Status, message: str) -> None:
+    raise BlobError(status, message)
+
+
+def read_header(data: bytes) -> dict[str, Any]:
+    """Header fields of ``data`` (no checks beyond its length)."""
+    if len(data) < HEADER_SIZE:
+        _fail(Status.LENGTH, f"{len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
+    return dict(zip(_HEADER_FIELDS, HEADER.unpack_from(data, 0)))
+
+
+def _check_envelope(data: bytes) -> dict[str, Any]:
+    """Length, magic, version, CRC-32, integrity kind and SHA-256 (steps 2-8 of the C loader)."""
+    n = len(data)
+    if n < HEADER_SIZE + CRC_SIZE:
+        _fail(Status.LENGTH, f"{n} bytes is shorter than header + CRC ({HEADER_SIZE + CRC_SIZE})")
+    h = read_header(data)
+    if h["magic"] != MAGIC:
+        _fail(Status.MAGIC, f"magic is {h['magic']!r}, not {MAGIC!r}: not a forestgen segment blob")
+    if h["version"] != FORMAT_VERSION:
+        _fail(Status.VERSION, f"format version {h['version']} (this loader reads {FORMAT_VERSION})")
+    if h["header_size"] != HEADER_SIZE or h["total_len"] != n:
+        _fail(Status.LENGTH, f"blob is {n} bytes but its header says {h['total_len']} (truncated or padded?)")
+    if zlib.crc32(data[:-CRC_SIZE]) != struct.unpack_from("<I", data, n - CRC_SIZE)[0]:
+        _fail(Status.CRC, "CRC-32 mismatch: the blob is corrupt")
+    if h["integrity"] not in (INTEGRITY_CRC32, INTEGRITY_CRC32_SHA256) or h["flags"] & ~FLAG_SELFTEST \
+            or h["reserved0"] or any(h["reserved"]):
+        _fail(Status.VERSION, "unknown integrity kind, flags or non-zero reserved fields (newer format?)")
+    if h["integrity"] == INTEGRITY_CRC32_SHA256:
+        if n < HEADER_SIZE + SHA_SIZE + CRC_SIZE:
+            _fail(Status.LENGTH, "too short for a SHA-256 trailer")
+        end = n - CRC_SIZE - SHA_SIZE
+        if hashlib.sha256(data[:end]).digest() != data[end : end + SHA_SIZE]:
+            _fail(Status.HASH, "SHA-256 mismatch: the blob is corrupt or was altered")
+    return h
+
+
+def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLimits, totals: Totals) -> int:
+    """ABI, layout, budgets and the accumulator bound (steps 9-15); returns the depth limit."""
+    if h["abi_id"] != base_abi.abi_id or h["n_features"] != base_abi.n_features:
+        _fail(Status.ABI, f"blob ABI {h['abi_id']:#010x}/{h['n_features']} features does not match the base "
+                          f"model's {base_abi.abi_id:#010x}/{base_abi.n_features} (other Q formats or features)")
+    if h["n_trees"] == 0 or h["weight"] == 0:
+        _fail(Status.WEIGHT, "a segment needs n_trees >= 1 and weight >= 1")
+    trailer = CRC_SIZE + (SHA_SIZE if h["integrity"] == INTEGRITY_CRC32_SHA256 else 0)
+    if (h["n_nodes"] < h["n_trees"] or h["payload_len"] != 4 * (h["n_nodes"] + h["n_trees"])
+            or bool(h["flags"] & FLAG_SELFTEST) != (h["n_tests"] > 0)
+            or h["tests_len"] != tests_length(h["n_tests"], h["n_features"])
+            or HEADER_SIZE + h["payload_len"] + h["tests_len"] + trailer != n):
+        _fail(Status.LENGTH, "section lengths in the header are inconsistent with the blob length")
+    depth_limit = min(limits.max_depth, LOADER_MAX_DEPTH)
+    if h["max_depth"] > depth_limit:
+        _fail(Status.DEPTH, f"declared depth {h['max_depth']} exceeds the loader's {depth_limit}")
+    if h["leaf_min"] > h["leaf_max"]:
+        _fail(Status.LEAF, "leaf_min > leaf_max")
+    if h["n_nodes"] > limits.max_nodes or totals.n_trees + h["n_trees"] > limits.max_total_trees:
+        _fail(Status.BUDGET, f"{h['n_nodes']} nodes / {totals.n_trees + h['n_trees']} trees exceed the budget "
+                             f"({limits.max_nodes} nodes, {limits.max_total_trees} trees)")
+    wn = h["weight"] * h["n_trees"]
+    mass = totals.leaf_mass + wn * max(abs(h["leaf_min"]), abs(h["leaf_max"]))
+    if 2 * mass + totals.total_weight + wn > INT32_MAX:
+        _fail(Status.OVERFLOW, "2·Σ w·n·max|leaf| + W would exceed INT32_MAX after adding this segment")
+    return min(h["max_depth"], depth_limit)
+
+
+def _check_roots(roots: np.ndarray, n_nodes: int) -> None:
+    prev = -1
+    for t, r in enumerate(roots.tolist()):
+        if (t == 0 and r != 0) or r <= prev or r >= n_nodes:
+            _fail(Status.ROOT, f"root {t} = {r} is not 0 / increasing / < {n_nodes}")
+        prev = r
+
+
+def _check_tree(nodes: list[int], start: int, end: int, h: dict[str, Any], depth_limit: int) -> None:
+    """Pre-order shape, features, depth and leaf range of one tree (mirror of fg__tree_check)."""
+    stack: list[tuple[int, int]] = []
+    i, depth, nf = start, 0, h["n_features"]
+    while True:
+        w = nodes[i]
+        r, f, v = w >> 20, (w >> 16) & 0xF, (w & 0xFFFF) - ((w & 0x8000) << 1)
+        if r:
+            if f >= nf:
+                _fail(Status.FEATURE, f"node {i}: feature {f} >= n_features {nf}")
+            if depth >= depth_limit:
+                _fail(Status.DEPTH, f"node {i}: tree deeper than {depth_limit}")
+            if r < 2 or r >= end - i:
+                _fail(Status.CHILD, f"node {i}: right child {i}+{r} is not inside its tree [{start}, {end})")
+            stack.append((i + r, depth + 1))
+            i, depth = i + 1, depth + 1
+            continue
+        if f:
+            _fail(Status.FEATURE, f"node {i}: leaf with a non-zero feature field")
+        if not h["leaf_min"] <= v <= h["leaf_max"]:
+            _fail(Status.LEAF, f"node {i}: leaf {v} outside [{h['leaf_min']}, {h['leaf_max']}]")
+        if not stack:
+            if i + 1 != end:
+                _fail(Status.CHILD, f"tree [{start}, {end}) ends at node {i}: unreachable nodes")
+            return
+        nxt, depth = stack.pop()
+        if nxt != i + 1:
+            _fail(Status.CHILD, f"node {i + 1}: expected the right child at {nxt} (shared or misplaced child)")
+        i = nxt
+
+
+def validate_blob(
+    data: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits = LoaderLimits(), totals: Totals = Totals()
+) -> BlobInfo:
+    """Check ``data`` exactly as ``fg_segment_validate()`` does; raise :class:`BlobError` on the
+    first failure, else return the parsed :class:`BlobInfo` (with ``totals`` after activation)."""
+    data = bytes(data)
+    h = _check_envelope(data)
+    depth_limit = _check_header(h, len(data), base_abi, limits, totals)
+    n_nodes, n_trees = h["n_nodes"], h["n_trees"]
+    words = np.frombuffer(data, dtype="<u4", count=n_nodes + n_trees, offset=HEADER_SIZE)
+    nodes, roots = words[:n_nodes], words[n_nodes:]
+    _check_roots(roots, n_nodes)
+    node_list, ends = nodes.tolist(), roots[1:].tolist() + [n_nodes]
+    for start, end in zip(roots.tolist(), ends):
+        _check_tree(node_list, start, end, h, depth_limit)
+    return _info(data, h, nodes, roots, totals)
+
+
+def _info(data: bytes, h: dict[str, Any], nodes: np.ndarray, roots: np.ndarray, totals: Totals) -> BlobInfo:
+    nt, nf = h["n_tests"], h["n_features"]
+    off = HEADER_SIZE + h["payload_len"]
+    tx = np.frombuffer(data, dtype="<i2", count=nt * nf, offset=off).reshape(nt, nf)
+    ty = np.frombuffer(data, dtype="<i4", count=nt, offset=off + _pad4(2 * nt * nf))
+    wn = h["weight"] * h["n_trees"]
+    after = Totals(totals.n_trees + h["n_trees"], totals.total_weight + wn,
+                   totals.leaf_mass + wn * max(abs(h["leaf_min"]), abs(h["leaf_max"])))
+    sizes = {"header": HEADER_SIZE, "payload": h["payload_len"], "tests": h["tests_len"],
+             "integrity": len(data) - HEADER_SIZE - h["payload_len"] - h["tests_len"], "total": len(data)}
+    return BlobInfo(h, nodes.astype(np.uint32), roots.astype(np.uint32), tx.astype(np.int16),
+                    ty.astype(np.int32), after, sizes)
+
+
+def check_blob(data: bytes, base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
+               totals: Totals = Totals()) -> Status:
+    """:func:`validate_blob` as a status code (``Status.OK`` when valid)."""
+    try:
+        validate_blob(data, base_abi, limits, totals)
+    except BlobError as exc:
+        return exc.status
+    return Status.OK
+
+
+def read_blob(data: bytes) -> BlobInfo:
+    """Parse and structurally validate a blob against the ABI it declares (for inspection)."""
+    h = _check_envelope(bytes(data))
+    if not 1 <= h["n_features"] <= MAX_FEATURES:
+        _fail(Status.ABI, f"declared n_features {h['n_features']} is outside 1..{MAX_FEATURES}")
+    return validate_blob(data, AbiRef(h["abi_id"], h["n_features"]),
+                         LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 32, max_total_trees=1 << 32))
+
+
+@dataclass(frozen=True)
+class AbiRef:
+    """Just the two numbers the loader compares (``fg_abi_t.abi_id`` and ``n_features``)."""
+
+    abi_id: int
+    n_features: int
+
+
+def split_image(image: bytes) -> list[bytes]:
+    """Split an update image (blobs back to back, as stored in an A/B slot) into its blobs."""
+    out, off = [], 0
+    while off < len(image):
+        if len(image) - off < HEADER_SIZE + CRC_SIZE:
+            _fail(Status.LENGTH, f"trailing {len(image) - off} bytes are not a blob")
+        n = struct.unpack_from("<I", image, off + 8)[0]
+        if n < HEADER_SIZE + CRC_SIZE or n > len(image) - off:
+            _fail(Status.LENGTH, f"blob at offset {off} declares {n} bytes")
+        out.append(bytes(image[off : off + n]))
+        off += n
+    return out
+
+
+# ---------------------------------------------------------------------------------- exporting
+
+
+def selftest_inputs(segments: Sequence[Any], n_features: int, n: int, seed: int = 0) -> np.ndarray:
+    """int16 inputs that sit on and next to the thresholds the segments use (seeded)."""
+    rng = np.random.default_rng(seed)
+    X = rng.integers(-32768, 32768, size=(n, n_features)).astype(np.int64)
+    for f in range(n_features):
+        thr = []
+        for s in segments:
+            w = np.asarray(s.nodes, dtype=np.uint32)
+            internal = (w >> 20) != 0
+            thr.append(_node_value(w[internal & (((w >> 16) & 0xF) == f)]))
+        cand = np.concatenate(thr + [np.zeros(1, np.int64)])
+        pick = rng.integers(0, cand.shape[0], size=n)
+        X[:, f] = np.clip(cand[pick] + rng.integers(-1, 2, size=n), -32768, 32767)
+    return X.astype(np.int16)
+
+
+def _prefix_forest(forest: Any, k: int) -> Any:
+    """The forest with only its first ``k`` segments (base + updates 1..k-1)."""
+    if k == len(forest.segments):
+        return forest
+    if hasattr(type(forest), "from_words"):  # forestgen.quantize.FixedPointForest
+        meta = {n: getattr(forest, n) for n in ("feature_names", "feature_units") if hasattr(forest, n)}
+        return type(forest).from_words(list(forest.segments[:k]), forest.input_frac_bits,
+                                       forest.leaf_frac_bits, **meta)
+    if dataclasses.is_dataclass(forest):
+        return dataclasses.replace(forest, segments=type(forest.segments)(forest.segments[:k]))
+    raise ExportError("export_blobs needs a FixedPointForest (forestgen.quantize) to build prefix models")
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def export_blobs(
+    forest: Any,
+    out_dir: str | Path,
+    base_abi: BaseAbi | None = None,
+    *,
+    n_selftest: int = 8,
+    sha256: bool = False,
+    seed: int = 0,
+    prefix: str = "segment",
+) -> list[Path]:
+    """Write one blob per update segment of a quantized forest (segments[1:]; segment 0 is the
+    compiled-in base) as ``out_dir/<prefix>_<seq:04d>.fgsb``; blob ``k`` carries self-tests of
+    the model base + updates 1..k, computed with ``forest.predict_q``."""
+    base_abi = base_abi or BaseAbi.from_forest(forest)
+    segments = list(forest.segments)
+    if len(segments) < 2:
+        raise ExportError("the forest has no update segments to export as blobs")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k in range(1, len(segments)):
+        X = selftest_inputs(segments[: k + 1], base_abi.n_features, n_selftest, seed + k)
+        y = np.asarray(_prefix_forest(forest, k + 1).predict_q(X)).astype(np.int64).reshape(-1)
+        blob = write_segment_blob(segments[k], base_abi, k, tests_x=X, tests_y=y, sha256=sha256)
+        path = out / f"{prefix}_{k:04d}.fgsb"
+        _write_atomic(path, blob)
+        paths.append(path)
+    return paths

@@ -1,0 +1,1 @@
+"""Fuzzing of the C update-segment loader (see fuzz/run.py)."""

@@ -1,0 +1,81 @@
+"""Seeded random fixed-point forests and valid blobs: fuzz seeds and test models.
+
+The trees are random pre-order node-word trees (docs/architecture.md) built directly, so the
+loader can be exercised on any shape (lone leaves, full trees, 16 features, negative values)
+without training a model; ``forestgen.quantize.FixedPointForest`` is the Python reference.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from forestgen.blob import BaseAbi, export_blobs, split_image, write_segment_blob
+from forestgen.quantize import FixedPointForest, FixedSegment, encode_nodes
+
+
+def random_tree(rng: np.random.Generator, depth: int, n_features: int, leaf_abs: int,
+                p_split: float = 0.8) -> list[tuple[int, int, int]]:
+    """(r, f, v) of one random pre-order tree of depth <= ``depth`` (root always split if depth>0)."""
+    out: list[tuple[int, int, int]] = []
+
+    def grow(d: int) -> None:
+        if d < depth and (d == 0 or rng.random() < p_split):
+            i = len(out)
+            out.append((0, int(rng.integers(n_features)), int(rng.integers(-1000, 1001))))
+            grow(d + 1)
+            out[i] = (len(out) - i, out[i][1], out[i][2])
+            grow(d + 1)
+        else:
+            out.append((0, 0, int(rng.integers(-leaf_abs, leaf_abs + 1))))
+
+    grow(0)
+    return out
+
+
+def random_segment(rng: np.random.Generator, n_trees: int, depth: int, n_features: int, weight: int = 1,
+                   leaf_abs: int = 3000, label: str = "") -> FixedSegment:
+    """A segment of ``n_trees`` random trees."""
+    trees = [random_tree(rng, depth, n_features, leaf_abs) for _ in range(n_trees)]
+    sizes = np.array([len(t) for t in trees])
+    rfv = np.array([n for t in trees for n in t], dtype=np.int64)
+    nodes = encode_nodes(rfv[:, 0], rfv[:, 1], rfv[:, 2])
+    roots = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint32)
+    return FixedSegment(nodes.astype(np.uint32), roots, n_trees, weight, label)
+
+
+def random_forest(seed: int, n_features: int = 3, n_updates: int = 2, base_trees: int = 4, base_depth: int = 3,
+                  update_trees: int = 3, update_depth: int = 4, weights: tuple[int, ...] = ()) -> FixedPointForest:
+    """Base segment + ``n_updates`` update segments, as a FixedPointForest (Q formats fixed)."""
+    rng = np.random.default_rng(seed)
+    segs = [random_segment(rng, base_trees, base_depth, n_features, 1, label="base")]
+    for k in range(n_updates):
+        w = weights[k] if k < len(weights) else 1
+        segs.append(random_segment(rng, update_trees, update_depth, n_features, w, label=f"update{k + 1}"))
+    return FixedPointForest.from_words(segs, [8] * n_features, 10)
+
+
+def small_blob(seed: int = 0, sha256: bool = False, n_tests: int = 2) -> tuple[bytes, BaseAbi]:
+    """A small valid blob (2 trees of depth 2, 3 features) and its base ABI: for exhaustive tests."""
+    rng = np.random.default_rng(seed)
+    abi = BaseAbi(3, (8, 8, 8), 10, ("a", "b", "c"))
+    seg = random_segment(rng, 2, 2, 3, weight=2, leaf_abs=500)
+    x = rng.integers(-1000, 1001, size=(n_tests, 3))
+    y = rng.integers(-500, 501, size=n_tests)
+    return write_segment_blob(seg, abi, 1, tests_x=x, tests_y=y, sha256=sha256), abi
+
+
+def write_seeds(out_dir: Path) -> list[Path]:
+    """Valid blobs of several shapes (CRC only / SHA-256, with and without self-tests) for the fuzzer."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for k, (sha, nf) in enumerate([(False, 3), (True, 3), (False, 16), (True, 1)]):
+        fp = random_forest(100 + k, n_features=nf, n_updates=2, update_depth=4 + k % 2, weights=(1, 3))
+        paths += export_blobs(fp, out_dir, BaseAbi.from_forest(fp), sha256=sha, n_selftest=2 + k,
+                              prefix=f"seed{k}")
+    blob, _ = small_blob(7, n_tests=0)
+    (out_dir / "seed_small.fgsb").write_bytes(blob)
+    paths.append(out_dir / "seed_small.fgsb")
+    assert all(split_image(p.read_bytes()) for p in paths)
+    return paths

@@ -1,0 +1,309 @@
+"""Update-segment blobs: format round trip, C == Python validation, every bit flip and every
+truncation rejected, hostile blobs with a correct CRC rejected with the right code (C and Python)."""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import sys
+import zlib
+
+import numpy as np
+import pytest
+
+from forestgen import blob as fb
+from forestgen.abslots import c_crc32, c_sha256, c_validate, load_lib, aligned_copy
+from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, reseal
+from forestgen.cli import main
+from forestgen.errors import ExportError, ForestgenError
+from forestgen.paths import REPO_DIR
+
+sys.path.insert(0, str(REPO_DIR))
+from fuzz import seeds  # noqa: E402
+
+S = Status
+
+
+def both(data: bytes, abi, limits=LoaderLimits(), totals=Totals()) -> tuple[Status, Status]:
+    return check_blob(data, abi, limits, totals), c_validate(data, abi, limits, totals)[0]
+
+
+@pytest.fixture(scope="module")
+def small():
+    return seeds.small_blob(0)
+
+
+@pytest.fixture(scope="module")
+def small_sha():
+    return seeds.small_blob(1, sha256=True)
+
+
+# ------------------------------------------------------------------------------ primitives
+
+
+def test_c_sha256_matches_hashlib():
+    rng = np.random.default_rng(0)
+    for n in list(range(0, 130)) + [1000, 65536 + 7]:
+        msg = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert c_sha256(msg) == hashlib.sha256(msg).digest(), n
+
+
+def test_c_crc32_matches_zlib():
+    rng = np.random.default_rng(1)
+    for n in (0, 1, 3, 4, 63, 64, 1000):
+        msg = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert c_crc32(msg) == zlib.crc32(msg)
+
+
+def test_status_codes_equal_the_c_enum():
+    ffi, lib = load_lib()
+    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(19))
+
+
+# ------------------------------------------------------------------------------ round trip
+
+
+def test_roundtrip_fields_arrays_and_totals():
+    fp = seeds.random_forest(3, n_features=5, n_updates=1, weights=(3,))
+    abi = BaseAbi.from_forest(fp)
+    seg = fp.segments[1]
+    x = np.arange(10, dtype=np.int16).reshape(2, 5)
+    y = np.array([7, -9])
+    for sha in (False, True):
+        data = fb.write_segment_blob(seg, abi, 42, tests_x=x, tests_y=y, sha256=sha)
+        base = Totals.of_segments(fp.segments[:1])
+        info = fb.validate_blob(data, abi, totals=base)
+        assert info.seq == 42 and info.weight == 3 and info.n_trees == seg.n_trees
+        assert np.array_equal(info.nodes, seg.nodes) and np.array_equal(info.roots, seg.roots)
+        assert np.array_equal(info.tests_x, x) and np.array_equal(info.tests_y, y)
+        assert info.header["max_depth"] == max(fb.tree_depths(seg.nodes, seg.roots))
+        assert info.totals == Totals.of_segments(fp.segments)
+        assert c_validate(data, abi, totals=base) == (S.OK, info.totals)
+        assert len(data) % 4 == 0
+        assert info.overhead == 64 + info.sizes["tests"] + (36 if sha else 4)
+
+
+def test_abi_binds_q_formats_and_features():
+    a = BaseAbi(2, (8, 8), 10, ("knee", "ankle"))
+    assert a.abi_id == BaseAbi(2, (8, 8), 10, ("knee", "ankle")).abi_id
+    others = [BaseAbi(2, (8, 7), 10, ("knee", "ankle")), BaseAbi(2, (8, 8), 11, ("knee", "ankle")),
+              BaseAbi(2, (8, 8), 10, ("knee", "hip"))]
+    assert len({a.abi_id} | {o.abi_id for o in others}) == 4
+    with pytest.raises(ExportError, match="n_features"):
+        BaseAbi(17, (8,) * 17, 10)
+    with pytest.raises(ExportError, match="input_frac_bits"):
+        BaseAbi(2, (8,), 10)
+    with pytest.raises(ExportError, match="feature_names"):
+        BaseAbi(2, (8, 8), 10, ("a",))
+
+
+def test_writer_refuses_bad_segments_and_tests(small):
+    _, abi = small
+    seg = seeds.random_segment(np.random.default_rng(0), 2, 2, 3)
+    with pytest.raises(ExportError, match="self-tests need"):
+        fb.write_segment_blob(seg, abi, 1, tests_x=np.zeros((2, 4)), tests_y=np.zeros(2))
+    with pytest.raises(ExportError, match="int16"):
+        fb.write_segment_blob(seg, abi, 1, tests_x=np.full((1, 3), 40000), tests_y=np.zeros(1))
+    broken = seeds.FixedSegment(seg.nodes, seg.roots[:1], 1, 1)  # one tree spanning two
+    with pytest.raises(ExportError, match="pre-order"):
+        fb.write_segment_blob(broken, abi, 1)
+    with pytest.raises(ExportError, match="weight"):
+        fb.write_segment_blob(seeds.FixedSegment(seg.nodes, seg.roots, 2, 0), abi, 1)
+    wide = seeds.random_segment(np.random.default_rng(0), 2, 2, 16)
+    with pytest.raises(fb.BlobError, match="FEATURE"):
+        fb.write_segment_blob(wide, abi, 1)
+
+
+def test_export_blobs_selftests_are_predict_q_of_each_prefix(tmp_path):
+    fp = seeds.random_forest(5, n_updates=3, weights=(1, 2, 5))
+    paths = fb.export_blobs(fp, tmp_path, n_selftest=6, sha256=True)
+    assert [p.name for p in paths] == ["segment_0001.fgsb", "segment_0002.fgsb", "segment_0003.fgsb"]
+    abi = BaseAbi.from_forest(fp)
+    totals = Totals.of_segments(fp.segments[:1])
+    for k, p in enumerate(paths, start=1):
+        info = fb.validate_blob(p.read_bytes(), abi, totals=totals)
+        prefix = type(fp).from_words(fp.segments[: k + 1], fp.input_frac_bits, fp.leaf_frac_bits)
+        assert np.array_equal(info.tests_y, prefix.predict_q(info.tests_x)) and info.seq == k
+        totals = info.totals
+    assert not list(tmp_path.glob(".*tmp"))
+    with pytest.raises(ExportError, match="no update segments"):
+        fb.export_blobs(seeds.random_forest(5, n_updates=0), tmp_path)
+
+
+# ------------------------------------------------------------------------------ corruption
+
+
+@pytest.mark.parametrize("which", ["small", "small_sha"])
+def test_every_single_bit_flip_is_rejected_identically(which, request):
+    data, abi = request.getfixturevalue(which)
+    assert both(data, abi) == (S.OK, S.OK)
+    codes = {}
+    for bit in range(8 * len(data)):
+        bad = bytearray(data)
+        bad[bit // 8] ^= 1 << (bit % 8)
+        py, c = both(bytes(bad), abi)
+        assert py == c != S.OK, (bit, py, c)
+        codes[py] = codes.get(py, 0) + 1
+    assert sum(codes.values()) == 8 * len(data)
+    assert set(codes) <= {S.CRC, S.MAGIC, S.VERSION, S.LENGTH, S.HASH}
+    assert codes[S.CRC] > 0.8 * 8 * len(data)
+
+
+@pytest.mark.parametrize("which", ["small", "small_sha"])
+def test_every_truncation_and_extension_is_rejected(which, request):
+    data, abi = request.getfixturevalue(which)
+    for n in range(len(data)):
+        assert both(data[:n], abi) == (S.LENGTH, S.LENGTH), n
+    for extra in (b"\0", b"\xff" * 4, data):
+        assert both(data + extra, abi) == (S.LENGTH, S.LENGTH)
+
+
+def test_misaligned_and_null_inputs_are_refused_in_c(small):
+    data, abi = small
+    ffi, lib = load_lib()
+    buf = aligned_copy(ffi, b"\0" + data)
+    cabi = ffi.new("fg_abi_t *", [abi.abi_id, 3, 12, 1000, 1000])
+    tot, seg = ffi.new("fg_totals_t *"), ffi.new("fg_segment_t *")
+    p = ffi.cast("uint8_t *", buf)
+    assert lib.fg_segment_validate(p + 1, len(data), cabi, tot, seg) == S.NULL
+    assert lib.fg_segment_validate(ffi.NULL, len(data), cabi, tot, seg) == S.NULL
+    assert lib.fg_segment_validate(p + 1, len(data), ffi.NULL, tot, seg) == S.NULL
+
+
+# ------------------------------------------------------------------------------ hostile blobs
+
+
+def _field(data: bytes, name: str, value: int, fmt: str) -> bytes:
+    off = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "n_nodes": 20, "payload_len": 24,
+           "n_trees": 28, "weight": 30, "leaf_min": 32, "leaf_max": 34, "max_depth": 36, "n_features": 37,
+           "integrity": 38, "flags": 39, "n_tests": 40, "reserved0": 42, "tests_len": 44, "reserved": 50}[name]
+    b = bytearray(data)
+    struct.pack_into("<" + fmt, b, off, value)
+    return bytes(b)
+
+
+def _node(data: bytes, i: int, r: int | None = None, f: int | None = None, v: int | None = None) -> bytes:
+    b = bytearray(data)
+    w = struct.unpack_from("<I", b, 64 + 4 * i)[0]
+    r0, f0, v0 = w >> 20, (w >> 16) & 15, w & 0xFFFF
+    w = ((r0 if r is None else r) << 20) | ((f0 if f is None else f) << 16) | ((v0 if v is None else v) & 0xFFFF)
+    struct.pack_into("<I", b, 64 + 4 * i, w)
+    return bytes(b)
+
+
+def _root(data: bytes, t: int, value: int) -> bytes:
+    n_nodes = struct.unpack_from("<I", data, 20)[0]
+    b = bytearray(data)
+    struct.pack_into("<I", b, 64 + 4 * (n_nodes + t), value)
+    return bytes(b)
+
+
+@pytest.fixture(scope="module")
+def hostile_base():
+    """A valid blob (3 trees, depth 3, 4 features) + ABI + facts about its first tree."""
+    rng = np.random.default_rng(11)
+    abi = BaseAbi(4, (8,) * 4, 10)
+    while True:  # want a first tree whose root's left child is internal
+        seg = seeds.random_segment(rng, 3, 3, 4, weight=2, leaf_abs=2000)
+        if seg.nodes[1] >> 20:
+            break
+    data = fb.write_segment_blob(seg, abi, 9, tests_x=np.zeros((1, 4)), tests_y=[0], max_depth=3)
+    leaves = [i for i, w in enumerate(seg.nodes.tolist()) if w >> 20 == 0]
+    return data, abi, seg, leaves
+
+
+def _hostile_cases(data, abi, seg, leaves):
+    n, end0 = len(data), int(seg.roots[1])
+    r0 = int(seg.nodes[0]) >> 20
+    lmin, lmax = struct.unpack_from("<hh", data, 32)
+    big = fb.write_segment_blob(seeds.FixedSegment(np.array([0x7FFF, 0x8001], np.uint32), np.array([0, 1], np.uint32),
+                                                   2, 1), abi, 1)
+    return {
+        "child beyond its tree": (_node(data, 0, r=end0), S.CHILD),
+        "child beyond segment": (_node(data, 0, r=4095), S.CHILD),
+        "right child == left child (r=1)": (_node(data, 0, r=1), S.CHILD),
+        "right child inside left subtree (backward)": (_node(data, 0, r=r0 - 1), S.CHILD),
+        "leaf at root leaves nodes unreachable": (_node(data, 0, r=0, f=0, v=0), S.CHILD),
+        "root out of range": (_root(data, 2, seg.n_nodes), S.ROOT),
+        "roots not increasing (trees overlap)": (_root(data, 2, int(seg.roots[1])), S.ROOT),
+        "first root not 0": (_root(data, 0, 1), S.ROOT),
+        "feature index == n_features": (_node(data, 0, f=4), S.FEATURE),
+        "leaf with a feature field": (_node(data, leaves[0], f=1), S.FEATURE),
+        "tree deeper than declared": (_field(data, "max_depth", 2, "B"), S.DEPTH),
+        "declared depth above the loader's": (_field(data, "max_depth", 13, "B"), S.DEPTH),
+        "leaf above declared max": (_field(data, "leaf_max", lmax - 1, "h"), S.LEAF),
+        "leaf below declared min": (_field(data, "leaf_min", lmin + 1, "h"), S.LEAF),
+        "leaf_min > leaf_max": (_field(_field(data, "leaf_min", 5, "h"), "leaf_max", 4, "h"), S.LEAF),
+        "overflowing weight x leaves": (_field(_field(_field(data, "weight", 0xFFFF, "H"), "leaf_min", -32768, "h"),
+                                               "leaf_max", 32767, "h"), S.OVERFLOW),
+        "overflowing leaves (65535 x 32767)": (_field(big, "weight", 0xFFFF, "H"), S.OVERFLOW),
+        "weight 0": (_field(data, "weight", 0, "H"), S.WEIGHT),
+        "n_trees 0": (_field(data, "n_trees", 0, "H"), S.WEIGHT),
+        "wrong ABI id": (_field(data, "abi_id", abi.abi_id ^ 1, "I"), S.ABI),
+        "wrong n_features": (_field(data, "n_features", 3, "B"), S.ABI),
+        "wrong version": (_field(data, "version", 2, "H"), S.VERSION),
+        "unknown flag": (_field(data, "flags", 3, "B"), S.VERSION),
+        "unknown integrity kind": (_field(data, "integrity", 3, "B"), S.VERSION),
+        "non-zero reserved byte": (_field(data, "reserved", 1, "B"), S.VERSION),
+        "wrong magic": (b"FGSX" + data[4:], S.MAGIC),
+        "total_len != length": (_field(data, "total_len", n + 4, "I") + b"\0\0\0\0", S.LENGTH),
+        "header_size wrong": (_field(data, "header_size", 60, "H"), S.LENGTH),
+        "payload_len inconsistent": (_field(data, "payload_len", 4 * (seg.n_nodes + 3) - 4, "I"), S.LENGTH),
+        "n_nodes inconsistent": (_field(data, "n_nodes", seg.n_nodes + 1, "I"), S.LENGTH),
+        "n_tests inconsistent": (_field(data, "n_tests", 2, "H"), S.LENGTH),
+        "self-test flag without tests": (_field(_field(data, "n_tests", 0, "H"), "tests_len", 0, "I"), S.LENGTH),
+    }
+
+
+def test_hostile_blobs_with_valid_crc_get_the_right_code_in_c_and_python(hostile_base):
+    data, abi, seg, leaves = hostile_base
+    assert both(data, abi) == (S.OK, S.OK)
+    cases = _hostile_cases(data, abi, seg, leaves)
+    for name, (bad, want) in cases.items():
+        assert both(reseal(bad), abi) == (want, want), name
+    assert len(cases) >= 30
+
+
+def test_hostile_budgets_and_accumulated_overflow(hostile_base):
+    data, abi, seg, _ = hostile_base
+    assert both(data, abi, LoaderLimits(max_nodes=seg.n_nodes - 1)) == (S.BUDGET, S.BUDGET)
+    assert both(data, abi, LoaderLimits(max_total_trees=10), Totals(n_trees=8)) == (S.BUDGET, S.BUDGET)
+    assert both(data, abi, LoaderLimits(max_depth=2)) == (S.DEPTH, S.DEPTH)
+    lmax = max(abs(v) for v in struct.unpack_from("<hh", data, 32))
+    room = (fb.INT32_MAX - 6) // 2 - 6 * lmax  # exactly what still fits with W_before = 0
+    assert both(data, abi, totals=Totals(0, 0, room)) == (S.OK, S.OK)
+    assert both(data, abi, totals=Totals(0, 0, room + 1)) == (S.OVERFLOW, S.OVERFLOW)
+
+
+def test_sha_mismatch_behind_a_valid_crc_is_a_hash_error(small_sha):
+    data, abi = small_sha
+    bad = bytearray(data)
+    bad[70] ^= 0x10
+    bad[-4:] = struct.pack("<I", zlib.crc32(bytes(bad[:-4])))
+    assert both(bytes(bad), abi) == (S.HASH, S.HASH)
+
+
+# ------------------------------------------------------------------------------ CLI
+
+
+def test_inspect_prints_and_validates(tmp_path, capsys, small):
+    data, abi = small
+    path = tmp_path / "s.fgsb"
+    path.write_bytes(data)
+    assert main(["inspect", str(path), "--abi-id", hex(abi.abi_id)]) == 0
+    out = capsys.readouterr().out
+    assert "2 trees, 10 nodes" in out and f"ABI {abi.abi_id:#010x}" in out and out.strip().endswith("OK")
+    path.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
+    assert main(["inspect", str(path)]) == 2
+    assert "CRC-32 mismatch" in capsys.readouterr().err
+    assert main(["inspect", str(tmp_path / "missing.fgsb")]) == 2
+    assert "cannot read" in capsys.readouterr().err
+
+
+def test_read_blob_errors_are_forestgen_errors(small):
+    data, _ = small
+    with pytest.raises(ForestgenError, match="LENGTH"):
+        fb.read_blob(data[:10])
+    with pytest.raises(fb.BlobError) as exc:
+        fb.split_image(data + data[:30])
+    assert exc.value.status == S.LENGTH
