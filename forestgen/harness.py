@@ -281,8 +281,9 @@ def _float_model(model: Any, fp: FixedPointForest) -> Any:
     return fp.ir  # a list of estimators: the IR's float prediction (None for from_words models)
 
 
-def _check_set(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness, float_model: Any,
-               sanitize: bool) -> SetResult:
+def check_rows(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness, float_model: Any = None,
+               sanitize: bool = False) -> SetResult:
+    """Run one set of int16 rows through C (and the sanitizer build) and ``predict_q``; count mismatches."""
     ref = fp.predict_q(Xq)
     c = harness.predict_batch(Xq)
     san = int(np.count_nonzero(harness.predict_sanitized(Xq) != ref)) if sanitize else None
@@ -338,7 +339,7 @@ def verify(
     results = []
     with Progress(len(sets), "verify", enabled=progress) as bar:
         for set_name, Xq in sets:
-            results.append(_check_set(set_name, Xq, fp, harness, float_model, sanitize))
+            results.append(check_rows(set_name, Xq, fp, harness, float_model, sanitize))
             bar.step(note=set_name)
     report = VerifyReport(fp.model_hash, str(out), results, fp.error_bound(), None, sanitized=sanitize,
                           target_unit=fp.target_unit)

@@ -1,0 +1,156 @@
+"""C export: files, names, strict compiles (host + Cortex-M4), speed, refusals, atomicity."""
+
+import json
+import os
+import shutil
+import subprocess
+import time
+
+import numpy as np
+import pytest
+from sklearn.ensemble import GradientBoostingRegressor, RandomForestRegressor
+
+from forestgen import cli
+from forestgen.codegen import export, load_export, validate_name
+from forestgen.errors import ExportError, QuantizationError
+from forestgen.harness import STRICT_FLAGS
+from forestgen.paths import templates_dir
+from test_quantize import _leaf, gait_like, hybrid, sk_trees
+
+ARM = ["arm-none-eabi-gcc", "-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Os", "-c"]
+
+
+@pytest.fixture(scope="module")
+def small():
+    X, y = gait_like(300)
+    _, trees = sk_trees(X, y, n=6, depth=5)
+    _, upd = sk_trees(X[:100], y[:100], n=4, depth=7, seed=1)
+    return hybrid([(trees, 1, "base"), (upd, 3, "update 1 */")], X), X
+
+
+def _compile(cmd_prefix, out_dir, name, tmp_path):
+    cmd = [*cmd_prefix, *STRICT_FLAGS, "-pedantic", "-I", str(out_dir), str(out_dir / f"{name}.c"),
+           "-o", str(tmp_path / f"{name}.o")]
+    if "-c" not in cmd:
+        cmd.insert(1, "-c")
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
+    model, X = small
+    res = export(model, tmp_path / "out", name="ankle", feature_names=["hip_angle", "knee_velocity", "shank_velocity",
+                                                                     "hip_velocity"])
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["ankle.c", "ankle.h", "ankle.json", "fg_runtime.h"]
+    h, c = res.header.read_text(), res.source.read_text()
+    fp = res.forest
+    for macro, value in [("N_FEATURES", "4u"), ("N_TREES", "10u"), ("N_NODES", f"{fp.n_nodes}u"),
+                         ("TOTAL_WEIGHT", "18u"), ("OUTPUT_FRAC_BITS", str(fp.output_frac_bits)),
+                         ("FEATURE_1_FRAC_BITS", str(fp.input_frac_bits[1]))]:
+        assert f"#define ankle_{macro} {value}" in h and f"#define ANKLE_{macro} {value}" in h
+    assert "#ifndef ANKLE_H" in h and "int32_t ankle_predict(const int16_t *features);" in h
+    assert "knee_velocity [deg/s]" in h
+    assert 'segment 1 "update 1 * /": 4 trees' in c and "weight 3" in c
+    assert "static const uint32_t ankle_seg1_nodes[" in c
+    m = json.loads(res.manifest.read_text())
+    assert m["model_hash"] == fp.model_hash and m["bytes_per_node"] == 4 and m["n_trees"] == 10
+    assert [s["n_trees"] for s in m["segments"]] == [6, 4] and m["rounding_rule"].startswith("y = floor(")
+    assert m["features"][0]["name"] == "hip_angle" and m["forestgen_version"]
+    assert res.runtime.read_text() == (templates_dir() / "fg_runtime.h").read_text()
+    again = load_export(tmp_path / "out")
+    assert again.model_hash == fp.model_hash
+    np.testing.assert_array_equal(again.predict_q(fp.quantize_inputs(X)), fp.predict_q(fp.quantize_inputs(X)))
+
+
+def test_generated_c_compiles_strict_on_host_and_cortex_m4(small, tmp_path):
+    model, _ = small
+    export(model, tmp_path, name="m4model")
+    _compile(["gcc"], tmp_path, "m4model", tmp_path)
+    if shutil.which("arm-none-eabi-gcc") is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("arm-none-eabi-gcc missing on CI")
+        pytest.skip("arm-none-eabi-gcc not installed")
+    _compile(ARM, tmp_path, "m4model", tmp_path)
+
+
+def test_800_tree_export_is_fast_and_compiles(tmp_path):
+    X, y = gait_like(400)
+    _, base = sk_trees(X, y, n=100, depth=6)
+    _, upd = sk_trees(X[:200], y[:200], n=100, depth=10, seed=1)
+    model = hybrid([(base, 1, "base")] + [(upd, 1, f"u{k}") for k in range(7)], X)
+    t = time.perf_counter()
+    res = export(model, tmp_path, name="big")
+    assert time.perf_counter() - t <= 2.0
+    assert res.forest.n_trees == 800
+    t = time.perf_counter()
+    _compile(["gcc", "-O2"], tmp_path, "big", tmp_path)
+    assert time.perf_counter() - t <= 5.0
+
+
+@pytest.mark.parametrize("name", ["1abc", "int", "a-b", "fg_model", "", "_x", "x" * 41, "static"])
+def test_bad_names_are_refused(name):
+    with pytest.raises(ExportError):
+        validate_name(name)
+
+
+def test_out_that_is_a_file_is_refused(small, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("keep")
+    with pytest.raises(ExportError, match="not a directory"):
+        export(small[0], f)
+    assert f.read_text() == "keep"
+
+
+def test_failed_exports_leave_no_partial_files(tmp_path):
+    X = np.zeros((2, 1))
+    target = tmp_path / "out"
+    with pytest.raises(QuantizationError, match="accumulator"):
+        export(hybrid([([_leaf(1.0)] * 200, 60000, "heavy")], X), target, leaf_frac_bits=14)
+    assert not target.exists() or not any(target.iterdir())
+    target.mkdir(exist_ok=True)
+    (target / "model.c").write_text("old")
+    with pytest.raises(QuantizationError):
+        export(hybrid([([_leaf(np.nan)], 1, "nan")], X), target)
+    assert [p.name for p in target.iterdir()] == ["model.c"] and (target / "model.c").read_text() == "old"
+
+
+def test_export_refusals(tmp_path):
+    X, y = gait_like(100)
+    with pytest.raises(ExportError, match="unsupported estimator"):
+        export(GradientBoostingRegressor(n_estimators=2).fit(X, y), tmp_path, input_frac_bits=[0] * 4)
+    with pytest.raises(ExportError, match="empty model"):
+        export([], tmp_path)
+    with pytest.raises(QuantizationError, match="17 features"):
+        Xw = np.random.default_rng(0).normal(size=(50, 17))
+        export(RandomForestRegressor(2, max_depth=2).fit(Xw, Xw[:, 0]), tmp_path, X_train=Xw)
+    rf = RandomForestRegressor(2, max_depth=2).fit(X, y)
+    with pytest.raises(QuantizationError, match="X_train"):
+        export(rf, tmp_path)
+    assert export(rf, tmp_path, X_train=X).forest.n_trees == 2
+
+
+def test_tampered_export_is_detected_on_load(small, tmp_path):
+    res = export(small[0], tmp_path, name="t")
+    text = res.source.read_text()
+    first = text.index("0x", text.index("_nodes["))
+    res.source.write_text(text[:first] + "0x0000FFFFu" + text[first + 11:])
+    with pytest.raises(ExportError, match="do not match the manifest hash"):
+        load_export(tmp_path)
+
+
+def test_cli_export(tmp_path, capsys):
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.modelio import save_model
+
+    X, y = gait_like(200)
+    model = HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y)
+    path = save_model(model, tmp_path / "m.fgm", metadata={"feature_names": ["a", "b", "c", "d"],
+                                                        "feature_units": ["deg", "deg/s", "deg/s", "deg/s"]})
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "ank"]) == 0
+    assert "exported 5 trees" in capsys.readouterr().out
+    assert json.loads((tmp_path / "e/ank.json").read_text())["features"][1]["unit"] == "deg/s"
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "int"]) == 2
+    assert "C keyword" in capsys.readouterr().err
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e2"), "--input-frac-bits", "1,x"]) == 2
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e3"), "--input-frac-bits", "8,5,5,6"]) == 0
+    assert json.loads((tmp_path / "e3/model.json").read_text())["features"][0]["frac_bits"] == 8
