@@ -22,10 +22,11 @@ import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.exceptions import NotFittedError
+from sklearn.utils.validation import validate_data
 
 from .errors import DataError, ForestgenError
 from .policies import SegmentShape, as_policy
-from .trees import TreeArrays, from_sklearn, pack, predict_packed
+from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
 FITTERS = ("fast", "sklearn")
 
@@ -44,9 +45,22 @@ class Segment:
     seq: int = 0  # 0 for the base, k for the k-th update ever applied (never reused)
     max_depth: int = 6
 
+    _cache: tuple | None = field(default=None, init=False, repr=False)
+
     @property
     def n_trees(self) -> int:
         return len(self.trees)
+
+    def packed(self) -> PackedTrees:
+        """The trees packed for vectorised prediction (cached; rebuilt if ``trees`` changes)."""
+        key = tuple(map(id, self.trees))
+        if self._cache is None or self._cache[0] != key:
+            self._cache = (key, pack(self.trees))
+        return self._cache[1]
+
+    def tree_sum(self, X: np.ndarray) -> np.ndarray:
+        """Σ over this segment's trees of the prediction for each row of X."""
+        return predict_packed(self.packed(), X).sum(axis=1)
 
     @property
     def n_nodes(self) -> int:
@@ -66,19 +80,6 @@ class UpdateReport:
     dropped_seqs: tuple[int, ...]
     n_trees: int  # after the step
     n_nodes: int  # after the step
-
-
-@dataclass
-class _Packed:
-    key: tuple
-    packed: object
-    tree_weight: np.ndarray  # weight of each tree's segment
-    bounds: np.ndarray  # start index of each segment in the packed tree order
-    extra: dict = field(default_factory=dict)
-
-
-def _segments_key(segments: list[Segment]) -> tuple:
-    return tuple((id(s), s.weight, s.n_trees, id(s.trees[0]) if s.trees else 0) for s in segments)
 
 
 class HybridForestRegressor(RegressorMixin, BaseEstimator):
@@ -125,43 +126,23 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
             )
 
     def _check_X(self, X, reset: bool) -> np.ndarray:
-        names = getattr(X, "columns", None)
-        try:
-            arr = np.asarray(X, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"X must be a numeric 2-D array: {exc}") from None
-        if arr.ndim != 2:
-            raise DataError(f"X must be 2-D (rows × features), got shape {arr.shape}; reshape(-1, 1) a single feature")
-        if arr.shape[0] == 0 or arr.shape[1] == 0:
-            raise DataError(f"X is empty (shape {arr.shape}); need at least one row and one feature")
-        if not np.all(np.isfinite(arr)):
-            raise DataError("X contains NaN or infinity; clean or interpolate the input first")
-        if reset:
-            self.n_features_in_ = arr.shape[1]
-            if names is not None and all(isinstance(n, str) for n in names):
-                self.feature_names_in_ = np.asarray(list(names), dtype=object)
-            elif hasattr(self, "feature_names_in_"):
-                del self.feature_names_in_
-        elif arr.shape[1] != self.n_features_in_:
-            raise DataError(
-                f"X has {arr.shape[1]} features, but {type(self).__name__} is expecting "
-                f"{self.n_features_in_} features as input"
-            )
-        return arr
+        """X as a finite float64 2-D array (scikit-learn's validation, errors as DataError)."""
+        return self._validate(X, None, reset)[0]
 
-    @staticmethod
-    def _check_y(y, n_rows: int) -> np.ndarray:
+    def _check_Xy(self, X, y, reset: bool) -> tuple[np.ndarray, np.ndarray]:
+        return self._validate(X, y, reset)
+
+    def _validate(self, X, y, reset: bool):
+        kwargs = {"dtype": np.float64, "ensure_all_finite": True, "reset": reset}
         try:
-            arr = np.asarray(y, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise DataError(f"y must be a numeric 1-D array: {exc}") from None
-        if arr.ndim == 2 and arr.shape[1] == 1:
-            arr = arr[:, 0]
-        if arr.ndim != 1 or arr.shape[0] != n_rows:
-            raise DataError(f"y must be 1-D with one value per row of X ({n_rows}), got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise DataError("y contains NaN or infinity; clean or interpolate the target first")
-        return arr
+            if y is None and not reset:
+                return validate_data(self, X, **kwargs), None
+            X, y = validate_data(self, X, y, y_numeric=True, **kwargs)
+        except ValueError as exc:
+            if isinstance(exc, DataError):
+                raise
+            raise DataError(f"{exc} (clean, interpolate or reshape the input)") from None
+        return X, y
 
     def _check_params(self) -> None:
         if self.fitter not in FITTERS:
@@ -176,8 +157,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     def fit(self, X, y) -> "HybridForestRegressor":
         """Fit the base segment on (X, y); forgets all updates."""
         self._check_params()
-        X = self._check_X(X, reset=True)
-        y = self._check_y(y, X.shape[0])
+        X, y = self._check_Xy(X, y, reset=True)
         self.seed_ = self._root_seed()
         base = RandomForestRegressor(
             n_estimators=self.n_estimators,
@@ -230,8 +210,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         """Show the model one gait cycle; add an update segment if the policy says so."""
         self._check_fitted()
         self._check_params()
-        X = self._check_X(X, reset=False)
-        y = self._check_y(y, X.shape[0])
+        X, y = self._check_Xy(X, y, reset=False)
         if X.shape[0] < 2:
             raise DataError("adapt needs at least 2 rows (one gait cycle) to compute R²")
         policy = as_policy(self.policy)
@@ -263,27 +242,16 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return report
 
     # ------------------------------------------------------------------ prediction
-    def _packed(self) -> _Packed:
-        key = _segments_key(self.segments_)
-        cached = getattr(self, "_pack_cache", None)
-        if cached is None or cached.key != key:
-            cached = _pack_segments(self.segments_, key)
-            self._pack_cache = cached
-        return cached
-
     def predict(self, X) -> np.ndarray:
         """Weighted mean over all trees of all segments."""
         self._check_fitted()
-        X = self._check_X(X, reset=False)
-        p = self._packed()
-        per_tree = predict_packed(p.packed, X)
-        return per_tree @ p.tree_weight / p.tree_weight.sum()
+        return _weighted_mean(self.segments_, self._check_X(X, reset=False))
 
     def segment_predictions(self, X) -> np.ndarray:
         """Mean prediction of each segment, shape (n_segments, n_rows)."""
         self._check_fitted()
         X = self._check_X(X, reset=False)
-        return _segment_means_of(self._packed(), self.segments_, X)
+        return np.stack([s.tree_sum(X) / s.n_trees for s in self.segments_])
 
     # ------------------------------------------------------------------ size
     @property
@@ -296,11 +264,6 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         self._check_fitted()
         return sum(s.n_nodes for s in self.segments_)
 
-    def __sklearn_tags__(self):
-        tags = super().__sklearn_tags__()
-        tags.input_tags.allow_nan = False
-        return tags
-
 
 def _r2(y: np.ndarray, pred: np.ndarray) -> float:
     """R² as scikit-learn's r2_score (constant y: 1.0 if perfectly predicted, else 0.0)."""
@@ -311,23 +274,15 @@ def _r2(y: np.ndarray, pred: np.ndarray) -> float:
     return 1.0 - ss_res / ss_tot
 
 
-def _pack_segments(segments: list[Segment], key: tuple = ()) -> _Packed:
-    trees = [t for s in segments for t in s.trees]
-    weights = np.concatenate([np.full(s.n_trees, float(s.weight)) for s in segments])
-    bounds = np.concatenate([[0], np.cumsum([s.n_trees for s in segments])[:-1]]).astype(np.int64)
-    return _Packed(key, pack(trees), weights, bounds)
+def _weighted_mean(segments: list[Segment], X: np.ndarray) -> np.ndarray:
+    """Σ_s w_s Σ_{t∈s} tree_t(x) / Σ_s w_s n_s."""
+    total = sum(float(s.weight) * s.tree_sum(X) for s in segments)
+    return total / float(sum(s.weight * s.n_trees for s in segments))
 
 
 def _segment_means(segments: list[Segment], X: np.ndarray) -> dict[int, np.ndarray]:
     """Per-segment mean prediction on X, keyed by segment seq (for redundancy rules)."""
-    means = _segment_means_of(_pack_segments(segments), segments, X)
-    return {s.seq: means[i] for i, s in enumerate(segments)}
-
-
-def _segment_means_of(p: _Packed, segments: list[Segment], X: np.ndarray) -> np.ndarray:
-    sums = np.add.reduceat(predict_packed(p.packed, X), p.bounds, axis=1)
-    counts = np.array([s.n_trees for s in segments], dtype=np.float64)
-    return (sums / counts).T
+    return {s.seq: s.tree_sum(X) / s.n_trees for s in segments}
 
 
 __all__ = ["HybridForestRegressor", "Segment", "UpdateReport", "ModelNotFittedError", "FITTERS"]
