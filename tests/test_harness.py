@@ -1,0 +1,169 @@
+"""C == predict_q, bit for bit: cffi harness, sanitizer build, verify(), forestgen verify."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+from forestgen import cli
+from forestgen.codegen import export, export_forest
+from forestgen.errors import ToolchainError, VerificationError
+from forestgen.harness import adversarial_rows, build_harness, check_rows, verify
+from forestgen.quantize import FixedPointForest, decode_nodes, encode_nodes
+from test_quantize import gait_like, hybrid, sk_trees
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _cache(tmp_path_factory):
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FORESTGEN_CACHE", str(tmp_path_factory.mktemp("cache")))
+    yield
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def model():
+    X, y = gait_like(400)
+    _, base = sk_trees(X, y, n=8, depth=6)
+    _, upd = sk_trees(X[:150], y[:150] - 0.3, n=5, depth=9, seed=2)
+    return hybrid([(base, 1, "base"), (upd, 2, "update1")], X), X, y
+
+
+def test_verify_zero_mismatches_and_error_within_bound(model):
+    m, X, y = model
+    rep = verify(m, X_real=X, y_real=y, n_random=3000)
+    counts = {s.name: s.n_rows for s in rep.sets}
+    assert counts["real"] == 400 and counts["random"] == 3000 and counts["adversarial"] > 300
+    assert rep.mismatches == 0 and rep.within_bound and rep.ok
+    assert max(s.max_abs_err for s in rep.sets) <= rep.error_bound
+    assert rep.raw_max_abs_err >= 0 and abs(rep.r2_fixed - rep.r2_float) < 1e-3
+    assert "OK: 0 mismatches" in rep.format()
+    rep.raise_on_mismatch()
+
+
+def test_adversarial_rows_cover_every_threshold_at_t_minus_1_t_t_plus_1(model):
+    m, X, _ = model
+    from forestgen.quantize import quantize
+
+    fp = quantize(m)
+    bases = fp.quantize_inputs(X[:5])
+    rows = adversarial_rows(fp, bases).astype(np.int64)
+    for seg in fp.segments:
+        r, f, v = decode_nodes(seg.nodes)
+        for fi, vi in zip(f[r != 0][:50], v[r != 0][:50]):
+            for d in (-1, 0, 1):
+                assert np.any(rows[:, fi] == vi + d)
+    assert rows[-3:].tolist() == [[-32768] * 4, [32767] * 4, [0] * 4]
+
+
+def test_c_rounding_matches_floor_half_up_for_negative_values_and_ties(tmp_path):
+    rng = np.random.default_rng(3)
+    segs, acc_w = [], []
+    for k in range(3):
+        leaves = rng.integers(-50, 50, size=k + 2)
+        leaves[0] = -7 if k == 0 else leaves[0]
+        # one stump per tree so the leaf depends on x[0] sign: two outputs per model
+        nodes = np.concatenate([encode_nodes([2, 0, 0], [0, 0, 0], [0, lv, -lv - 1]) for lv in leaves])
+        segs.append((nodes, np.arange(leaves.size) * 3, k + 1))
+        acc_w.append((k + 1, leaves))
+    fp = FixedPointForest.from_words(segs, [0], 0)
+    export_forest(fp, tmp_path, "rnd")
+    h = build_harness(tmp_path, "rnd")
+    Xq = np.array([[-5], [0], [1], [32767]])
+    W = sum(w * lv.size for w, lv in acc_w)
+    left = sum(w * int(lv.sum()) for w, lv in acc_w)
+    right = sum(w * int((-lv - 1).sum()) for w, lv in acc_w)
+    expect = [int(np.floor(Fraction(a, W) + Fraction(1, 2))) for a in (left, left, right, right)]
+    assert h.predict_batch(Xq).tolist() == fp.predict_q(Xq).tolist() == expect
+    assert h.predict_one([1]) == expect[2]
+    # exact ties, negative and positive: two trees, leaves (-3, 0) -> -1.5 -> -1 ; (3, 0) -> 1.5 -> 2
+    for leaves, want in [((-3, 0), -1), ((3, 0), 2), ((-5, 0), -2), ((-1, 0), 0), ((-4, -1), -2)]:
+        tie = FixedPointForest.from_words([(encode_nodes([0, 0], [0, 0], leaves), [0, 1], 1)], [0], 0)
+        name = f"tie{abs(leaves[0])}{abs(leaves[1])}{'n' if leaves[0] < 0 else 'p'}"
+        export_forest(tie, tmp_path / name, name)
+        assert build_harness(tmp_path / name).predict_batch([[0]]).tolist() == tie.predict_q([[0]]).tolist() == [want]
+
+
+def test_tampered_c_tables_are_mismatches(model, tmp_path):
+    m, X, _ = model
+    res = export(m, tmp_path, name="tamp")
+    fp = res.forest
+    text = res.source.read_text()
+    r, _, v = decode_nodes(fp.segments[0].nodes)
+    leaf = int(np.nonzero(r == 0)[0][0])
+    old = f"0x{int(fp.segments[0].nodes[leaf]):08X}u"
+    new = f"0x{(int(fp.segments[0].nodes[leaf]) ^ 0x0100):08X}u"
+    res.source.write_text(text.replace(old, new, 1))
+    h = build_harness(tmp_path, "tamp")
+    result = check_rows("random", np.random.default_rng(0).integers(-32768, 32768, (4000, 4)).astype(np.int16), fp, h)
+    assert result.mismatches > 0
+
+
+def test_sanitizer_build_agrees_and_catches_out_of_bounds_reads(model, tmp_path):
+    m, X, _ = model
+    rep = verify(m, X_real=X[:50], n_random=500, sanitize=True)
+    assert rep.sanitized and all(s.sanitizer_mismatches == 0 for s in rep.sets) and rep.ok
+    # a word with feature index 15 (> n_features) in a 4-feature model: ASan must flag the read of x[15]
+    fp = FixedPointForest.from_words([(encode_nodes([2, 0, 0], [3, 0, 0], [0, 1, 2]), [0], 1)], [0] * 4, 0)
+    res = export_forest(fp, tmp_path, "oob")
+    good = f"0x{int(fp.segments[0].nodes[0]):08X}u"
+    res.source.write_text(res.source.read_text().replace(good, f"0x{int(fp.segments[0].nodes[0]) | 0xF0000:08X}u"))
+    h = build_harness(tmp_path, "oob", sanitize=True)
+    with pytest.raises(ToolchainError, match="AddressSanitizer|runtime error"):
+        h.predict_sanitized(np.zeros((2, 4), np.int16))
+
+
+def test_report_with_mismatches_raises(model):
+    m, X, _ = model
+    rep = verify(m, n_random=10)
+    assert rep.ok and [s.name for s in rep.sets] == ["adversarial", "random"]
+    rep.sets[0] = type(rep.sets[0])(**{**rep.sets[0].__dict__, "mismatches": 2})
+    with pytest.raises(VerificationError, match="2 mismatches"):
+        rep.raise_on_mismatch()
+
+
+def test_harness_input_errors(model, tmp_path):
+    m, _, _ = model
+    export(m, tmp_path, name="inp")
+    h = build_harness(tmp_path, "inp")
+    with pytest.raises(VerificationError, match="4 int16"):
+        h.predict_batch(np.zeros((2, 3), np.int16))
+    with pytest.raises(VerificationError, match="int16 range"):
+        h.predict_batch(np.full((1, 4), 40000))
+    with pytest.raises(ToolchainError, match="without sanitize"):
+        h.predict_sanitized(np.zeros((1, 4), np.int16))
+    with pytest.raises(ToolchainError, match="missing"):
+        (tmp_path / "inp.c").unlink()
+        build_harness(tmp_path, "inp")
+
+
+def _model_file(tmp_path):
+    from forestgen.features import FeatureConfig
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.modelio import save_model
+
+    X, y = gait_like(200)
+    model = HybridForestRegressor(n_estimators=6, max_depth=5, random_state=0).fit(X, y)
+    cfg = FeatureConfig()
+    return save_model(model, tmp_path / "m.fgm", metadata={"feature_names": list(cfg.names),
+                                                          "feature_units": list(cfg.units)})
+
+
+def test_cli_verify_model_file_and_export_dir(tmp_path, capsys):
+    path = _model_file(tmp_path)
+    assert cli.main(["verify", str(path), "--subject", "2014001", "--random", "500", "--quiet",
+                     "--export-dir", str(tmp_path / "e")]) == 0
+    out = capsys.readouterr().out
+    assert "OK: 0 mismatches" in out and "real rows:" in out and "study4" in out
+    assert cli.main(["verify", str(tmp_path / "e"), "--random", "500", "--quiet", "--subject", "2014001"]) == 0
+    assert "no float model" in capsys.readouterr().out
+
+
+def test_cli_verify_exit_1_when_the_runtime_rounds_wrong(tmp_path, capsys):
+    path = _model_file(tmp_path)
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "bug"]) == 0
+    rt = tmp_path / "e" / "fg_runtime.h"
+    rt.write_text(rt.read_text().replace("q -= 1;", "q -= 0;"))  # truncating division: wrong for negatives
+    code = cli.main(["verify", str(tmp_path / "e"), "--random", "3000", "--quiet", "--subject", "2014001"])
+    captured = capsys.readouterr()
+    assert code == 1 and "FAILED" in captured.out and "mismatches between C and predict_q" in captured.err
