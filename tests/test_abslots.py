@@ -1,0 +1,177 @@
+"""A/B activation over a simulated flash: bit-exact after activation, rollback of unconfirmed
+trials, the last good model on any failure, and a power cut at every erase/program step."""
+
+from __future__ import annotations
+
+import struct
+import sys
+
+import numpy as np
+import pytest
+
+from forestgen import blob as fb
+from forestgen.abslots import AbDevice, BootKind, FlashGeometry, build_image
+from forestgen.blob import BaseAbi, Status
+from forestgen.errors import VerificationError
+from forestgen.paths import REPO_DIR
+
+sys.path.insert(0, str(REPO_DIR))
+from fuzz import seeds  # noqa: E402
+
+S = Status
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    """Base + 2 weighted updates; images 'u1' (update 1) and 'u12' (updates 1 and 2)."""
+    fp = seeds.random_forest(21, n_features=4, n_updates=2, base_trees=5, update_trees=3, weights=(2, 3))
+    blobs = [p.read_bytes() for p in fb.export_blobs(fp, tmp_path_factory.mktemp("blobs"), n_selftest=6)]
+    rng = np.random.default_rng(0)
+    X = np.vstack([fb.selftest_inputs(fp.segments, 4, 200, seed=1), rng.integers(-32768, 32768, (100, 4))])
+    X = X.astype(np.int16)
+    prefix = [type(fp).from_words(fp.segments[:k], fp.input_frac_bits, fp.leaf_frac_bits) for k in (1, 2, 3)]
+    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "u1": build_image(blobs[:1]), "u12": build_image(blobs),
+            "X": X, "y": {"base": prefix[0].predict_q(X), "u1": prefix[1].predict_q(X), "u12": prefix[2].predict_q(X)}}
+
+
+def device(model, geometry=FlashGeometry()) -> AbDevice:
+    return AbDevice(model["fp"].segments[:1], model["abi"], geometry=geometry)
+
+
+def runs(dev: AbDevice, model, name: str, rows: int = 300) -> bool:
+    return bool(np.array_equal(dev.predict(model["X"][:rows]), model["y"][name][:rows]))
+
+
+def test_fresh_device_runs_the_base_model(model):
+    dev = device(model)
+    assert dev.state["boot"] == BootKind.BASE and dev.state["slot"] == -1 and runs(dev, model, "base")
+
+
+def test_install_confirm_reboot_is_bit_exact_with_predict_q(model):
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.state["trial"] == 1 and runs(dev, model, "u1")
+    assert dev.confirm() == S.OK
+    ops = dev.flash_ops
+    assert dev.boot() == S.OK and dev.flash_ops == ops  # boot never writes flash
+    assert dev.state["boot"] == BootKind.CONFIRMED and dev.state["slot"] == 0 and runs(dev, model, "u1")
+    assert dev.install(model["u12"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
+    st = dev.state
+    assert st["slot"] == 1 and st["n_segments"] == 3 and st["total_weight"] == model["fp"].total_weight
+    assert runs(dev, model, "u12", rows=len(model["X"]))  # all 300 rows, bit for bit
+
+
+def test_unconfirmed_trial_is_rolled_back_at_boot(model):
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
+    assert dev.install(model["u12"]) == S.OK and runs(dev, model, "u12")
+    assert dev.install(model["u1"]) == S.STATE  # no second install over a running trial
+    dev.boot()
+    assert dev.state["boot"] == BootKind.ROLLBACK and dev.state["slot"] == 0 and runs(dev, model, "u1")
+    assert dev.confirm() == S.STATE
+    assert dev.install(model["u12"]) == S.OK and dev.confirm() == S.OK  # the rolled-back slot is reused
+    dev.boot()
+    assert dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u12")
+
+
+def _with_expected_y(image: bytes, delta: int) -> bytes:
+    """Change the first self-test output of the last blob (and reseal it)."""
+    blobs = fb.split_image(image)
+    last = bytearray(blobs[-1])
+    h = fb.read_header(bytes(last))
+    off = fb.HEADER_SIZE + h["payload_len"] + ((2 * h["n_tests"] * h["n_features"] + 3) & ~3)
+    struct.pack_into("<i", last, off, struct.unpack_from("<i", last, off)[0] + delta)
+    return build_image(blobs[:-1] + [fb.reseal(bytes(last))])
+
+
+def test_any_failed_install_keeps_the_last_good_model(model):
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
+    b1, b2 = fb.split_image(model["u12"])
+    other_abi = seeds.random_forest(21, n_features=4, n_updates=2, base_trees=5, update_trees=3, weights=(2, 3))
+    bad = {
+        "self-test output off by one": (_with_expected_y(model["u12"], 1), S.SELFTEST),
+        "corrupt byte": (model["u12"][:100] + bytes([model["u12"][100] ^ 4]) + model["u12"][101:], S.CRC),
+        "truncated image": (model["u12"][:-8], S.LENGTH),
+        "segments out of order": (build_image([b2, b1]), S.SELFTEST),
+        "same segment twice": (build_image([b1, b1]), S.STATE),
+        "too large for a slot": (model["u12"] * 40, S.BUDGET),
+        "empty": (b"", S.BUDGET),
+        "other base model": (fb.write_segment_blob(other_abi.segments[1], BaseAbi(4, (7,) * 4, 10), 1), S.ABI),
+    }
+    for name, (image, want) in bad.items():
+        assert dev.install(image) == want, name
+        assert dev.state["last_error"] == want and dev.state["trial"] == 0 and runs(dev, model, "u1", 50), name
+    dev.boot()
+    assert dev.state["boot"] == BootKind.CONFIRMED and dev.state["slot"] == 0 and runs(dev, model, "u1")
+
+
+def test_corrupted_active_slot_falls_back_to_an_older_good_image(model):
+    dev = device(model)
+    for image in ("u1", "u12"):
+        assert dev.install(model[image]) == S.OK and dev.confirm() == S.OK
+    flash = bytearray(dev.flash_image())
+    slot1 = (2 + 8) * 1024
+    flash[slot1 + 70] ^= 1  # bit rot in the active image (slot 1)
+    dev.restore_flash(bytes(flash))
+    dev.boot()  # slot 0 still holds u1 under an older CONFIRMED record
+    assert dev.state["boot"] == BootKind.FALLBACK and dev.state["last_error"] == S.CRC
+    assert dev.state["slot"] == 0 and runs(dev, model, "u1")
+
+
+def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int) -> dict[str, int]:
+    """Cut power at every flash operation of install(new)+confirm; check every reboot."""
+    snapshot, start = dev.flash_image(), dev.flash_ops
+    old_boot = dev.state["boot"]
+    assert dev.install(model[new]) == S.OK
+    confirm_start = dev.flash_ops
+    assert dev.confirm() == S.OK
+    n_ops, n_install = dev.flash_ops - start, confirm_start - start
+    outcomes = {"old": 0, "rollback": 0, "new": 0}
+    for k in range(1, n_ops + 1):
+        dev.restore_flash(snapshot)
+        dev.boot()
+        dev.power_cut_at(k, tear)
+        st = dev.install(model[new])
+        if st == S.OK:
+            st = dev.confirm()
+        assert st == S.FLASH and not dev.powered, k
+        assert dev.boot() == S.OK
+        if k <= n_install:  # cut before the TEST record was complete: the old image, as before
+            assert dev.state["boot"] == old_boot and runs(dev, model, old, 40), k
+            outcomes["old"] += 1
+        else:  # TEST written, CONFIRMED torn or missing: rolled back to the old image
+            assert dev.state["boot"] == BootKind.ROLLBACK and runs(dev, model, old, 40), k
+            outcomes["rollback"] += 1
+    dev.restore_flash(snapshot)
+    dev.boot()
+    assert dev.install(model[new]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK  # power stays on
+    assert runs(dev, model, new, 40)
+    outcomes["new"] += 1
+    outcomes["ops"] = n_ops
+    return outcomes
+
+
+@pytest.mark.parametrize("tear", [0, 4])
+def test_power_cut_at_every_step_leaves_a_valid_model(model, tear):
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
+    out = _power_cut_sweep(dev, model, "u1", "u12", tear)
+    assert out["ops"] > 60 and out["old"] > 0 and out["rollback"] >= 4  # the TEST record's own 4 units
+
+
+def test_power_cuts_across_record_sector_compaction(model):
+    geo = FlashGeometry(sector_size=256, prog_unit=8, slot_sectors=8)  # 8 commit records per sector
+    dev = device(model, geo)
+    total_ops, names = 0, ["u1", "u12"]
+    for cycle in range(10):  # 20 records: two compactions, each swept at every operation
+        old = names[cycle % 2] if cycle else "base"
+        out = _power_cut_sweep(dev, model, old, names[(cycle + 1) % 2], tear=4 if cycle % 2 else 0)
+        total_ops += out["ops"]
+    assert total_ops > 600
+    dev.boot()
+    assert dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1")
+
+
+def test_build_image_refuses_partial_blobs(model):
+    with pytest.raises(VerificationError, match="whole blob"):
+        build_image([model["u1"][:-2]])
