@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import datetime as _dt
 import hashlib
+import io
 import json
 import os
+import struct
 import tempfile
 import zipfile
 from pathlib import Path
@@ -28,6 +30,9 @@ from .trees import TreeArrays
 MAGIC = "forestgen-model"
 FORMAT_VERSION = 1
 HEADER_KEY = "header"
+TRAILER_PREFIX = b"forestgen-sha256:"
+_TRAILER_SIZE = len(TRAILER_PREFIX) + 64
+_EOCD_SIZE = 22  # zip end-of-central-directory record without comment
 TREE_FIELDS = ("feature", "threshold", "left", "right", "value")
 _DTYPES = {"feature": np.int32, "threshold": np.float64, "left": np.int32, "right": np.int32, "value": np.float64}
 _REQUIRED = ("magic", "format_version", "forestgen_version", "n_features", "feature_names", "feature_units",
@@ -46,7 +51,7 @@ def save_model(model: HybridForestRegressor, path: str | os.PathLike, metadata: 
     arrays = _model_arrays(model)
     header = _header(model, metadata, arrays)
     arrays[HEADER_KEY] = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
-    return _atomic_savez(Path(path), arrays)
+    return _atomic_write(Path(path), archive_bytes(arrays))
 
 
 def _model_arrays(model: HybridForestRegressor) -> dict[str, np.ndarray]:
@@ -122,14 +127,25 @@ def arrays_digest(arrays: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+def archive_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """The .npz bytes of ``arrays`` with the whole-file SHA-256 as the zip comment (the trailer)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    body = buf.getvalue()
+    if body[-_EOCD_SIZE:-_EOCD_SIZE + 4] != b"PK\x05\x06" or body[-2:] != b"\x00\x00":
+        raise ModelFormatError("numpy wrote an unexpected zip layout; cannot add the checksum trailer")
+    body = body[:-2] + struct.pack("<H", _TRAILER_SIZE)
+    return body + TRAILER_PREFIX + hashlib.sha256(body).hexdigest().encode("ascii")
+
+
+def _atomic_write(path: Path, data: bytes) -> Path:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise ModelFormatError(f"cannot write {path}: folder {folder} does not exist")
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
@@ -186,16 +202,20 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
     try:
-        with open(path, "rb") as fh:
-            head = fh.read(4)
+        data = path.read_bytes()
     except FileNotFoundError:
         raise ModelFormatError(f"model file {path} does not exist") from None
     except OSError as exc:
         raise ModelFormatError(f"cannot read model file {path}: {exc}") from None
-    if head != b"PK\x03\x04":
+    if data[:4] != b"PK\x03\x04":
         raise ModelFormatError(f"{path} is not a forestgen model file (not an .npz archive)")
+    body, trailer = data[:-_TRAILER_SIZE], data[-_TRAILER_SIZE:]
+    if not trailer.startswith(TRAILER_PREFIX) or body[-2:] != struct.pack("<H", _TRAILER_SIZE):
+        raise ModelFormatError(f"{path} is truncated or lacks the forestgen checksum trailer (not written by save_model)")
+    if hashlib.sha256(body).hexdigest().encode("ascii") != trailer[len(TRAILER_PREFIX):]:
+        raise ModelFormatError(f"{path} is corrupt: file SHA-256 does not match its trailer (bytes were changed)")
     try:
-        with np.load(path, allow_pickle=False) as npz:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
             return {name: npz[name] for name in npz.files}
     except (zipfile.BadZipFile, EOFError) as exc:
         raise ModelFormatError(f"{path} is corrupt or truncated ({exc})") from None
@@ -299,4 +319,4 @@ def _segments(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Seg
     return out
 
 
-__all__ = ["save_model", "load_model", "read_header", "arrays_digest", "MAGIC", "FORMAT_VERSION"]
+__all__ = ["save_model", "load_model", "read_header", "arrays_digest", "archive_bytes", "MAGIC", "FORMAT_VERSION"]
