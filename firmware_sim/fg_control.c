@@ -3,7 +3,8 @@
 
 static fg_features_t fg_ctl_features;
 static int16_t fg_ctl_x[FG_FEATURES_N_FEATURES];
-static int32_t fg_ctl_torque_nm;
+static int32_t fg_ctl_torque;    /* N*m/kg */
+static int32_t fg_ctl_torque_nm; /* N*m */
 static uint32_t fg_ctl_mass_g = 70000u;
 static uint32_t fg_ctl_overruns;
 static volatile uint32_t fg_ctl_ticks; /* written only by the timer ISR */
@@ -26,6 +27,7 @@ int32_t fg_control_init(uint32_t body_mass_g)
     }
     fg_ctl_mass_g = body_mass_g;
     fg_features_init(&fg_ctl_features);
+    fg_ctl_torque = 0;
     fg_ctl_torque_nm = 0;
     fg_ctl_overruns = 0u;
     fg_ctl_served = fg_ctl_ticks;
@@ -38,6 +40,7 @@ int32_t fg_control_step(const int16_t *raw)
     fg_features_step(&fg_ctl_features, raw, fg_ctl_x);
     torque = FG_MODEL_PREDICT(fg_ctl_x);
     /* N*m = N*m/kg * mass_g / 1000, round half up; |torque| < 2^31 / 2 and mass <= 5e5 keep int64 exact */
+    fg_ctl_torque = torque;
     fg_ctl_torque_nm = (int32_t)fg_div_floor(2 * (int64_t)torque * (int64_t)fg_ctl_mass_g + 1000, 2000);
     return torque;
 }
@@ -64,6 +67,11 @@ uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm)
     (void)fg_control_step(raw);
     *torque_nm = fg_ctl_torque_nm;
     return 1u;
+}
+
+int32_t fg_control_torque(void)
+{
+    return fg_ctl_torque;
 }
 
 int32_t fg_control_torque_nm(void)

@@ -31,6 +31,7 @@ uint32_t fg_control_pending(void);
  * Returns the number of steps run (0 or 1); writes the torque in N*m to *torque_nm when it ran. */
 uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm);
 
+int32_t fg_control_torque(void);          /* last torque in N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
 int32_t fg_control_torque_nm(void);       /* last torque in N*m, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
 uint32_t fg_control_overruns(void);       /* ticks dropped because the loop was late */
 void fg_control_features(int16_t *out);   /* last feature vector (FG_FEATURES_N_FEATURES int16) */

@@ -218,15 +218,17 @@ def build_model_image(
     *,
     memory: MemoryConfig = MemoryConfig(),
     extra_sources: Sequence[Path | str] = (),
+    source: Path | str | None = None,
     toolchain: Toolchain | None = None,
 ) -> Image:
     """Measurement image of an exported model ``export_dir/NAME.{h,c}`` with ``fg_bench_main.c``.
 
     The emulator calls ``NAME_predict`` on the RAM buffer ``fg_bench_input``. The model's tables
-    are checked to be in flash.
+    are checked to be in flash. ``source`` replaces NAME.c (e.g. the unrolled variant).
     """
     export_dir = Path(export_dir)
-    header, source = export_dir / f"{name}.h", export_dir / f"{name}.c"
+    header = export_dir / f"{name}.h"
+    source = Path(source) if source is not None else export_dir / f"{name}.c"
     for path in (header, source):
         if not path.is_file():
             raise ToolchainError(f"exported model file not found: {path} (run forestgen export first)")
@@ -240,5 +242,5 @@ def build_model_image(
         name=name,
         toolchain=toolchain,
     )
-    check_tables_in_flash(image, name)
+    check_tables_in_flash(image, source.stem)
     return image

@@ -1,0 +1,221 @@
+"""Host driver of ``firmware_sim/``: render the per-model feature C, build the control loop for
+the host (shared library, driven through cffi) or the Cortex-M4, and replay real trials.
+
+The same C sources (``fg_features.c`` rendered from ``templates/c/fg_features.c.j2``,
+``firmware_sim/fg_control.c``, the exported ``NAME.c``) build for both targets.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .device_features import (DeviceFeatureConfig, dequantize_features, device_features, float_features,
+                              quantize_sensors, template_context)
+from .errors import DataError, ToolchainError, VerificationError
+from .paths import firmware_dir, templates_dir
+from .target.toolchain import WARNING_FLAGS
+
+_CDEF = """
+int32_t fg_control_init(uint32_t body_mass_g);
+int32_t fg_control_step(const int16_t *raw);
+void fg_control_tick(void);
+uint32_t fg_control_pending(void);
+uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm);
+int32_t fg_control_torque(void);
+int32_t fg_control_torque_nm(void);
+uint32_t fg_control_overruns(void);
+void fg_control_features(int16_t *out);
+int16_t fg_sensor_saturate(int32_t q6);
+"""
+
+
+def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str) -> list[Path]:
+    """Write ``fg_features.h`` and ``fg_features.c`` for model ``name`` into ``out_dir``."""
+    import jinja2
+
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
+                             lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = dict(template_context(config), name=name)
+    paths = []
+    for fname in ("fg_features.h", "fg_features.c"):
+        path = out / fname
+        path.write_text(env.get_template(fname + ".j2").render(**ctx))
+        paths.append(path)
+    return paths
+
+
+def _manifest(export_dir: Path, name: str | None) -> dict[str, Any]:
+    from .codegen import read_manifest
+
+    return read_manifest(export_dir, name)
+
+
+class HostFirmware:
+    """The firmware control loop built for the host as a shared library, called through cffi."""
+
+    def __init__(self, export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
+                 cutoff_hz: float = 6.0, build_dir: Path | str | None = None) -> None:
+        from cffi import FFI
+
+        self.export_dir = Path(export_dir)
+        manifest = _manifest(self.export_dir, name)
+        self.name = manifest["name"]
+        self.output_frac_bits = int(manifest["output_frac_bits"])
+        self.config = DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz)
+        self.build_dir = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_fw_"))
+        lib_path = self._build()
+        self.ffi = FFI()
+        self.ffi.cdef(_CDEF)
+        self.lib = self.ffi.dlopen(str(lib_path))
+
+    def _build(self) -> Path:
+        cc = shutil.which("cc") or shutil.which("gcc")
+        if cc is None:
+            raise ToolchainError("no host C compiler (cc/gcc) on PATH; install it with: apt-get install gcc")
+        feat_c = render_features(self.config, self.name, self.build_dir)[1]
+        out = self.build_dir / f"libfg_firmware_{self.name}.so"
+        cmd = [cc, *WARNING_FLAGS, "-O2", "-shared", "-fPIC", f"-I{self.build_dir}", f"-I{self.export_dir}",
+               f"-I{firmware_dir()}", str(feat_c), str(firmware_dir() / "fg_control.c"),
+               str(self.export_dir / f"{self.name}.c"), "-o", str(out)]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise ToolchainError(f"host build of the firmware failed: {proc.stderr.strip()}")
+        return out
+
+    def init(self, body_mass_kg: float) -> None:
+        """Reset the controller for a body mass in kg (1..500)."""
+        if self.lib.fg_control_init(int(round(body_mass_kg * 1000))) != 0:
+            raise DataError(f"body mass {body_mass_kg} kg is outside 1..500 kg")
+
+    def run(self, raw: np.ndarray, body_mass_kg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Drive the fixed-rate loop (one tick, one poll per sample) over raw Q9.6 samples.
+
+        Returns torque N·m/kg and N·m (both int32 in Q(output_frac_bits)) and the int16 features."""
+        raw = np.ascontiguousarray(raw, dtype=np.int16)
+        n_ch, n_f = len(self.config.channels), len(self.config.feature_names)
+        if raw.ndim != 2 or raw.shape[1] != n_ch:
+            raise DataError(f"raw samples must have shape (n, {n_ch}), got {raw.shape}")
+        self.init(body_mass_kg)
+        lib, ffi = self.lib, self.ffi
+        nm = ffi.new("int32_t *")
+        feats = ffi.new(f"int16_t[{n_f}]")
+        out_kg = np.empty(raw.shape[0], dtype=np.int32)
+        out_nm = np.empty(raw.shape[0], dtype=np.int32)
+        out_x = np.empty((raw.shape[0], n_f), dtype=np.int16)
+        buf = ffi.new(f"int16_t[{n_ch}]")
+        for k, row in enumerate(raw):
+            buf[0:n_ch] = row.tolist()
+            lib.fg_control_tick()
+            if lib.fg_control_poll(buf, nm) != 1:
+                raise VerificationError(f"sample {k}: the control loop did not run on its tick")
+            lib.fg_control_features(feats)
+            out_x[k] = list(feats)
+            out_nm[k] = nm[0]
+            out_kg[k] = lib.fg_control_torque()
+        if lib.fg_control_overruns() != 0:
+            raise VerificationError(f"the control loop counted {lib.fg_control_overruns()} overruns")
+        return out_kg, out_nm, out_x
+
+
+def torque_nm_reference(torque_q: np.ndarray, body_mass_kg: float) -> np.ndarray:
+    """N·m from N·m/kg (same Q format) as fg_control_step rounds it: floor((2·t·g + 1000) / 2000)."""
+    grams = int(round(body_mass_kg * 1000))
+    return np.floor_divide(2 * np.asarray(torque_q, dtype=np.int64) * grams + 1000, 2000).astype(np.int32)
+
+
+@dataclass(frozen=True)
+class TrialSignals:
+    """A bundled trial resampled to the loop rate: sensor angles (deg) and measured torque (N·m/kg)."""
+
+    time_s: np.ndarray
+    angles_deg: np.ndarray  # (n, n_channels), columns in config.channels order
+    torque: np.ndarray  # measured ankle torque, N·m/kg, plantar-flexion positive
+    in_cycle: np.ndarray  # bool: inside one of the trial's two annotated gait cycles
+    mass_kg: float
+
+
+def trial_signals(subject: str, condition: str, channels: Sequence[str], fs_hz: int, side: str = "r") -> TrialSignals:
+    """Load ``subject``'s whole trial and resample it (cubic spline) from 100 Hz to ``fs_hz``."""
+    from scipy.interpolate import CubicSpline
+
+    from .data import SIDES, load_trial_timeseries
+
+    if side not in SIDES:
+        raise DataError(f"side must be one of {', '.join(SIDES)}, got {side!r}")
+    trial = load_trial_timeseries(subject, condition)
+    t = np.asarray(trial.time_s)
+    t_new = np.arange(t[0], t[-1], 1.0 / fs_hz)
+    chans = trial.channels[side]
+    angles = np.column_stack([CubicSpline(t, chans[c])(t_new) for c in channels])
+    torque = CubicSpline(t, chans["ankle_torque"])(t_new)
+    ev = trial.events[side]
+    in_cycle = (t_new >= ev.foot_strike_s) & (t_new <= ev.next_foot_strike_s)
+    return TrialSignals(t_new, angles, torque, in_cycle, float(trial.mass_kg))
+
+
+@dataclass(frozen=True)
+class FirmwareReport:
+    """Result of replaying one trial through the host-built firmware."""
+
+    n_samples: int
+    fs_hz: int
+    features_bit_exact: bool
+    torque_bit_exact: bool
+    torque_nm_bit_exact: bool
+    feature_names: tuple[str, ...]
+    feature_rms_error: np.ndarray  # device (fixed point) vs float causal pipeline, physical units
+    feature_max_error: np.ndarray
+    torque_rmse: float  # N·m/kg vs measured, whole trial
+    torque_rmse_cycle: float  # N·m/kg vs measured, inside the side's annotated gait cycle
+    torque_r2_cycle: float
+    peak_torque_nm: float
+
+
+def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "C4", side: str = "r") -> FirmwareReport:
+    """Run the firmware over a real trial; check features and torque against the Python references."""
+    cfg = fw.config
+    sig = trial_signals(subject, condition, cfg.channels, cfg.fs_hz, side)
+    raw = quantize_sensors(sig.angles_deg)
+    kg, nm, X = fw.run(raw, sig.mass_kg)
+    X_ref = device_features(cfg, raw)
+    y_ref = forest.predict_q(X_ref)
+    err = dequantize_features(cfg, X) - float_features(cfg, sig.angles_deg)
+    y = kg / 2.0**fw.output_frac_bits
+    c = sig.in_cycle
+    resid = y[c] - sig.torque[c]
+    ss = float(np.sum((sig.torque[c] - sig.torque[c].mean()) ** 2))
+    return FirmwareReport(
+        n_samples=int(raw.shape[0]), fs_hz=int(cfg.fs_hz),
+        features_bit_exact=bool(np.array_equal(X, X_ref)), torque_bit_exact=bool(np.array_equal(kg, y_ref)),
+        torque_nm_bit_exact=bool(np.array_equal(nm, torque_nm_reference(y_ref, sig.mass_kg))),
+        feature_names=cfg.feature_names,
+        feature_rms_error=np.sqrt(np.mean(err**2, axis=0)), feature_max_error=np.abs(err).max(axis=0),
+        torque_rmse=float(np.sqrt(np.mean((y - sig.torque) ** 2))),
+        torque_rmse_cycle=float(np.sqrt(np.mean(resid**2))) if c.any() else float("nan"),
+        torque_r2_cycle=float(1 - np.sum(resid**2) / ss) if c.any() and ss > 0 else float("nan"),
+        peak_torque_nm=float(np.abs(nm).max() / 2.0**fw.output_frac_bits),
+    )
+
+
+def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
+                         cutoff_hz: float = 6.0, out_dir: Path | str | None = None, **image_kwargs: Any):
+    """The Cortex-M4 firmware image (fg_firmware_main.c + control loop + features + model)."""
+    from .target.image import build_image
+
+    export_dir = Path(export_dir)
+    manifest = _manifest(export_dir, name)
+    name = manifest["name"]
+    build = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="fg_fw_m4_"))
+    feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build)[1]
+    return build_image([feat_c, firmware_dir() / "fg_control.c", firmware_dir() / "fg_firmware_main.c",
+                        export_dir / f"{name}.c"], build, include_dirs=[build, export_dir], name=f"{name}_firmware",
+                       **image_kwargs)

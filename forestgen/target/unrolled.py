@@ -1,0 +1,88 @@
+"""A faster Cortex-M4 variant of ``NAME_predict``: every tree compiled to nested if/else code.
+
+The generic walk of ``fg_runtime.h`` decodes a node word per visited node (~14 instructions,
+~17 cycles on the M4). Here each internal node becomes ``if (x_f <= v)`` with the feature in a
+register and the threshold as an immediate (``movw/cmp/b<cc>``: 3 instructions), each leaf
+``s += v``. Routing (go left iff ``x[f] <= v``), the weighted accumulation and the output rounding
+(``fg_output_round`` of fg_runtime.h) are those of the table walk, so the result is bit-exact with
+``FixedPointForest.predict_q``. Cost: flash, ~8-10 bytes per node instead of 4; no tables, so
+``NAME_segments`` is not defined (runtime update segments keep using the table walk).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ExportError
+from ..quantize import decode_nodes
+
+
+def _tree_code(r: np.ndarray, f: np.ndarray, v: np.ndarray, root: int, indent: str) -> list[str]:
+    lines: list[str] = []
+
+    def emit(i: int, pad: str) -> None:  # depth <= 11 (the node word's offset limit): recursion is shallow
+        if r[i] == 0:
+            lines.append(f"{pad}s += {int(v[i])};")
+            return
+        lines.append(f"{pad}if (x{int(f[i])} <= {int(v[i])}) {{")
+        emit(i + 1, pad + "    ")
+        lines.append(f"{pad}}} else {{")
+        emit(i + int(r[i]), pad + "    ")
+        lines.append(f"{pad}}}")
+
+    emit(root, indent)
+    return lines
+
+
+def render_unrolled(forest: Any, name: str, trees_per_function: int = 50) -> str:
+    """C source defining ``int32_t NAME_predict(const int16_t *features)`` as unrolled trees."""
+    if trees_per_function < 1:
+        raise ExportError("trees_per_function must be >= 1")
+    n_feat = forest.n_features
+    loads = " ".join(f"const int32_t x{j} = features[{j}];" for j in range(n_feat))
+    out = [f"/* {name} predict, unrolled if/else trees (forestgen.target.unrolled); model hash {forest.model_hash} */",
+           f'#include "{name}.h"', "",
+           "/* Hide s from the optimizer between trees: without it GCC threads the known partial sums",
+           "   through the following trees and duplicates their code (3x the flash, 30x the compile time). */",
+           "#if defined(__GNUC__)",
+           '#define FG_OPAQUE(v) __asm__("" : "+r"(v))',
+           "#if !defined(__clang__)",
+           "/* Jump threading / dominator opts duplicate subtrees: 2.3x the code for no speed. */",
+           '#pragma GCC optimize("no-thread-jumps", "no-tree-dominator-opts")',
+           "#endif",
+           "#else",
+           "#define FG_OPAQUE(v) ((void)0)",
+           "#endif", ""]
+    calls: list[tuple[int, list[str]]] = []
+    k = 0
+    for seg in forest.segments:
+        r, f, v = decode_nodes(seg.nodes)
+        funcs = []
+        for lo in range(0, seg.n_trees, trees_per_function):
+            fn = f"{name}_trees{k}"
+            k += 1
+            body = [f"static int32_t {fn}(const int16_t *features)", "{", f"    {loads}", "    int32_t s = 0;"]
+            for t in range(lo, min(lo + trees_per_function, seg.n_trees)):
+                body += _tree_code(r, f, v, int(seg.roots[t]), "    ")
+                body.append("    FG_OPAQUE(s);")
+            unused = [f"(void)x{j};" for j in range(n_feat)]
+            body += ["    " + " ".join(unused), "    return s;", "}", ""]
+            out += body
+            funcs.append(fn)
+        calls.append((seg.weight, funcs))
+    out += [f"int32_t {name}_predict(const int16_t *features)", "{", "    int32_t acc = 0;"]
+    for weight, funcs in calls:
+        total = " + ".join(f"{fn}(features)" for fn in funcs)
+        out.append(f"    acc += {weight} * ({total});" if weight != 1 else f"    acc += {total};")
+    out += [f"    return fg_output_round(acc, {forest.total_weight}u);", "}", ""]
+    return "\n".join(out)
+
+
+def write_unrolled(forest: Any, out_dir: Path | str, name: str, trees_per_function: int = 50) -> Path:
+    """Write ``out_dir/NAME_unrolled.c`` (compile it instead of NAME.c, with NAME.h and fg_runtime.h)."""
+    path = Path(out_dir) / f"{name}_unrolled.c"
+    path.write_text(render_unrolled(forest, name, trees_per_function))
+    return path
