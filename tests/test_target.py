@@ -1,0 +1,188 @@
+"""Cortex-M4 target measurement: image build and sizes, emulation == predict_q, counting, cycles, budget."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+from sklearn.ensemble import RandomForestRegressor
+
+import forestgen
+from forestgen.errors import BudgetError, ToolchainError
+from forestgen.quantize import decode_nodes
+from forestgen.target import Emulator, MemoryConfig, build_image, build_model_image, estimate_cycles, find_toolchain
+from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
+from forestgen.target.emulator import Block, Insn
+from forestgen.target.image import check_tables_in_flash
+from forestgen.target.unrolled import write_unrolled
+
+pytestmark = pytest.mark.target
+
+
+def require_toolchain() -> None:
+    """Skip without the cross toolchain, except under CI=true where it is a failure."""
+    try:
+        find_toolchain()
+    except ToolchainError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
+        pytest.skip(str(exc))
+
+
+@pytest.fixture(scope="module")
+def real_data():
+    from forestgen.data import load_cycles
+    from forestgen.features import FeatureConfig, build_dataset
+
+    ds = build_dataset(load_cycles(), FeatureConfig("study4"))
+    test_subject = np.unique(ds.groups)[0]
+    return ds, ds.groups != test_subject
+
+
+@pytest.fixture(scope="module")
+def exported(real_data, tmp_path_factory):
+    ds, train = real_data
+    rf = RandomForestRegressor(n_estimators=12, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
+    out = tmp_path_factory.mktemp("export")
+    res = forestgen.export(rf, out, "m4t", X_train=ds.X[train], feature_names=ds.config.names)
+    Xq = res.forest.quantize_inputs(ds.X[~train][::7][:80])
+    return out, res.forest, Xq
+
+
+@pytest.fixture(scope="module")
+def image(exported, tmp_path_factory):
+    require_toolchain()
+    out, _, _ = exported
+    return build_model_image(out, "m4t", tmp_path_factory.mktemp("build"))
+
+
+def visited_nodes(fp, Xq: np.ndarray) -> np.ndarray:
+    """Nodes (leaf included) visited per row by the table walk, from the node words."""
+    counts = np.zeros(Xq.shape[0], dtype=np.int64)
+    for seg in fp.segments:
+        r, f, v = decode_nodes(seg.nodes)
+        for k, x in enumerate(Xq):
+            for root in seg.roots:
+                i = int(root)
+                counts[k] += 1
+                while r[i] != 0:
+                    i += 1 if x[f[i]] <= v[i] else int(r[i])
+                    counts[k] += 1
+    return counts
+
+
+def test_missing_toolchain_names_the_install_command():
+    with pytest.raises(ToolchainError, match="apt-get install --no-install-recommends gcc-arm-none-eabi"):
+        find_toolchain("no-such-prefix-")
+
+
+def test_image_sizes_and_tables_in_flash(image, exported):
+    _, fp, _ = exported
+    s = image.sections
+    assert image.flash_bytes == s[".isr_vector"] + s[".text"] + s[".rodata"] + s.get(".ARM.exidx", 0) + s.get(".data", 0)
+    assert image.ram_bytes == s.get(".data", 0) + s.get(".bss", 0) + s[".stack"]
+    model = image.bytes_of("m4t")
+    assert model["data"] == 0 and model["bss"] == 0
+    assert 4 * fp.n_nodes + 4 * fp.n_trees <= model["rodata"] <= fp.table_bytes + 64
+    tables = check_tables_in_flash(image, "m4t")
+    assert tables and all(0x08000000 <= t.address < 0x08100000 for t in tables)
+    assert image.flash_bytes < 4 * fp.n_nodes + 2048  # vectors + startup + walk are small
+    assert image.symbol("m4t_predict").address >> 20 == 0x080
+
+
+def test_emulated_predict_equals_python_reference(image, exported):
+    _, fp, Xq = exported
+    em = Emulator(image, "m4t_predict", collect_flash_reads=True)
+    out, stats = em.run(Xq)
+    np.testing.assert_array_equal(out, fp.predict_q(Xq))
+    ins = np.array([s.instructions for s in stats])
+    assert ins.min() > 0 and ins.mean() <= ins.max()
+    # the flash data reads are the visited node words + one root per tree + a few literals
+    reads = np.array([len(s.flash_reads) for s in stats])
+    extra = reads - visited_nodes(fp, Xq) - fp.n_trees
+    assert extra.min() == extra.max() and 0 <= extra[0] <= 8
+    per_node = ins / visited_nodes(fp, Xq)
+    assert 5 < per_node.min() <= per_node.max() < 30
+
+
+def test_cycle_estimates_are_ordered(image, exported):
+    _, _, Xq = exported
+    em = Emulator(image, "m4t_predict", collect_flash_reads=True)
+    _, st = em.call(Xq[0])
+    est = estimate_cycles(em, st, flash_reads=st.flash_reads)
+    assert st.instructions <= est.min <= est.typical <= est.max
+    assert 0 < est.flash_wait_typical <= 5 * len(st.flash_reads)
+    assert est.us(est.typical) == pytest.approx(est.typical / 168.0)
+    bound = estimate_cycles(em, st)
+    assert np.isnan(bound.flash_wait_typical) and bound.flash_wait_max >= est.flash_wait_typical
+
+
+def test_budget_error_names_the_sizes(exported, tmp_path):
+    require_toolchain()
+    out, fp, _ = exported
+    with pytest.raises(BudgetError, match=r"flash needs \d+ B > 2048 B"):
+        build_model_image(out, "m4t", tmp_path, memory=MemoryConfig(flash_size=2048))
+    with pytest.raises(BudgetError, match="stack_size"):
+        MemoryConfig(ram_size=4096, stack_size=4096)
+
+
+def test_table_in_ram_is_refused(tmp_path):
+    require_toolchain()
+    src = tmp_path / "badtab.c"
+    src.write_text("#include <stdint.h>\nuint32_t badtab_nodes[4] = {1u, 2u, 3u, 4u};\nint main(void);\n"
+                   "int main(void)\n{\n    return (int)badtab_nodes[1];\n}\n")
+    img = build_image([src], tmp_path / "b")
+    with pytest.raises(BudgetError, match="badtab_nodes .* static const"):
+        check_tables_in_flash(img, "badtab")
+
+
+def test_compiler_errors_are_reported(tmp_path):
+    require_toolchain()
+    src = tmp_path / "warn.c"
+    src.write_text("int main(void);\nint main(void)\n{\n    unsigned u = 1u;\n    int i = u;\n    return i;\n}\n")
+    with pytest.raises(ToolchainError, match="sign-conversion"):
+        build_image([src], tmp_path / "b")
+
+
+def test_bad_emulator_input(image):
+    em = Emulator(image, "m4t_predict")
+    with pytest.raises(ToolchainError, match="input buffer holds 4"):
+        em.call(np.zeros(3, dtype=np.int16))
+    with pytest.raises(ToolchainError, match="not found"):
+        Emulator(image, "no_such_function")
+
+
+def test_unrolled_variant_is_bit_exact_and_faster(image, exported, tmp_path):
+    out, fp, Xq = exported
+    src = write_unrolled(fp, tmp_path, "m4t", trees_per_function=5)
+    fast = build_model_image(out, "m4t", tmp_path / "b", source=src)
+    em_fast, em_table = Emulator(fast, "m4t_predict"), Emulator(image, "m4t_predict")
+    y_fast, st_fast = em_fast.run(Xq[:30])
+    _, st_table = em_table.run(Xq[:30])
+    np.testing.assert_array_equal(y_fast, fp.predict_q(Xq[:30]))
+    ratio = np.mean([s.instructions for s in st_table]) / np.mean([s.instructions for s in st_fast])
+    assert ratio > 3
+
+
+def _insn(cls: str, size: int = 2, **kw) -> Insn:
+    return Insn(0, size, cls, "", cls, **kw)
+
+
+def test_cycle_model_rules():
+    m = CycleModel()
+    # two back-to-back loads pipeline (2 + 1), an ALU op is 1
+    assert list(block_cycles(Block(0, 6, (_insn("load", nregs=1), _insn("load", nregs=1), _insn("alu"))), m)) == [4, 4, 5]
+    # IT folds behind a 16-bit instruction (0) but costs 1 behind a 32-bit one in the typical case
+    assert block_cycles(Block(0, 4, (_insn("alu"), _insn("it"))), m)[1] == 1
+    assert block_cycles(Block(0, 6, (_insn("alu", size=4), _insn("it"))), m)[1] == 2
+    assert list(block_cycles(Block(0, 2, (_insn("div"),)), m)) == [2, 7, 12]
+    assert list(block_cycles(Block(0, 2, (_insn("ldm", nregs=4),)), m)) == [5, 5, 5]
+
+
+def test_dcache_model_is_lru_of_16_byte_lines():
+    base = 0x08000000
+    assert dcache_misses([base, base + 4, base + 12, base + 16]) == 2
+    lines = [base + 16 * k for k in range(8)]
+    assert dcache_misses(lines + lines) == 8  # 8 lines fit
+    assert dcache_misses(lines + [base + 16 * 8] + lines) == 8 + 1 + 8  # a 9th line evicts in LRU order
