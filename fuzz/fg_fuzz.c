@@ -1,0 +1,339 @@
+/*
+ * fg_fuzz.c - seeded mutation fuzzer of fg_segment_validate() (build with ASan + UBSan, see run.py).
+ *
+ *   fg_fuzz ITERATIONS SEED seed1.fgsb [seed2.fgsb ...]
+ *
+ * Each input is a valid seed blob mutated 1..8 times (bit flips, bytes, words, node fields,
+ * header fields, truncation, extension, deletion, duplication, splicing), then usually
+ * "resealed" (total_len, SHA-256 and CRC-32 fixed up) so the deep structural checks are reached.
+ * The input sits in a malloc'd buffer of exactly its length, so any read outside it is an ASan
+ * error. For every accepted blob an independent oracle (a visited-bitmap walk, not the
+ * validator's pre-order stack) re-checks the trees, then the model is run on random inputs and
+ * the self-tests are executed: a validated blob must be safe to walk. Findings abort; at the end
+ * a summary line "inputs N accepted A findings 0 codes c0 c1 ..." is printed.
+ */
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fg_segment.h"
+
+#define MAX_SEEDS 64u
+#define MAX_LEN (1u << 20)
+#define N_CODES 19u
+
+typedef struct {
+    uint8_t *data;
+    uint32_t len;
+} seed_t;
+
+static uint64_t rng_state;
+
+static uint32_t rnd(void)
+{
+    rng_state ^= rng_state << 13;
+    rng_state ^= rng_state >> 7;
+    rng_state ^= rng_state << 17;
+    return (uint32_t)(rng_state >> 16);
+}
+
+static uint32_t below(uint32_t n) { return (n == 0u) ? 0u : rnd() % n; }
+
+static void put32(uint8_t *p, uint32_t v)
+{
+    p[0] = (uint8_t)v;
+    p[1] = (uint8_t)(v >> 8);
+    p[2] = (uint8_t)(v >> 16);
+    p[3] = (uint8_t)(v >> 24);
+}
+
+static uint32_t interesting32(uint32_t len)
+{
+    static const uint32_t v[] = {0u, 1u, 2u, 3u, 4u, 0x7Fu, 0x80u, 0xFFu, 0x7FFFu, 0x8000u, 0xFFFFu,
+                                 0x10000u, 0x7FFFFFFFu, 0x80000000u, 0xFFFFFFFFu, 0xFFFFFFFEu};
+    const uint32_t k = below(20u);
+    if (k < 16u) {
+        return v[k];
+    }
+    return (k == 16u) ? len : (k == 17u) ? len / 4u : rnd();
+}
+
+/* One mutation of buf[0..*len) in place (buf has MAX_LEN bytes of room). */
+static void mutate(uint8_t *buf, uint32_t *len, const seed_t *seeds, uint32_t n_seeds)
+{
+    const uint32_t n = *len;
+    const uint32_t n_nodes = (n >= 64u) ? fg_le32_read(buf + FG_BLOB_OFF_N_NODES) : 0u;
+    uint32_t a, b, i;
+    switch (below(12u)) {
+    case 0: /* bit flip */
+        if (n > 0u) {
+            a = below(8u * n);
+            buf[a / 8u] = (uint8_t)(buf[a / 8u] ^ (1u << (a % 8u)));
+        }
+        break;
+    case 1: /* random byte */
+        if (n > 0u) {
+            buf[below(n)] = (uint8_t)rnd();
+        }
+        break;
+    case 2: /* interesting word at an aligned offset */
+        if (n >= 4u) {
+            put32(buf + 4u * below(n / 4u), interesting32(n));
+        }
+        break;
+    case 3: /* header field: small or interesting value */
+        if (n >= 64u) {
+            a = below(16u) * 4u;
+            put32(buf + a, (below(2u) == 0u) ? below(40u) : interesting32(n));
+        }
+        break;
+    case 4: /* one byte of the header */
+        if (n >= 64u) {
+            buf[below(64u)] = (uint8_t)((below(2u) == 0u) ? below(20u) : rnd());
+        }
+        break;
+    case 5: /* a node word: new r, f or v */
+        if (n_nodes > 0u && n_nodes < (n - 64u) / 4u) {
+            uint8_t *p = buf + 64u + 4u * below(n_nodes);
+            uint32_t w = fg_le32_read(p);
+            b = below(3u);
+            if (b == 0u) {
+                w = (w & 0x000FFFFFu) | ((below(4u) == 0u ? below(4096u) : below(12u)) << 20);
+            } else if (b == 1u) {
+                w = (w & 0xFFF0FFFFu) | (below(16u) << 16);
+            } else {
+                w = (w & 0xFFFF0000u) | (interesting32(n) & 0xFFFFu);
+            }
+            put32(p, w);
+        }
+        break;
+    case 11: /* a root: near n_nodes, near its neighbours, or anything */
+        if (n_nodes > 0u && n >= 64u) {
+            const uint32_t n_trees = fg_le16_read(buf + FG_BLOB_OFF_N_TREES);
+            if (n_trees > 0u && 64u + 4u * ((uint64_t)n_nodes + n_trees) <= n) {
+                uint8_t *p = buf + 64u + 4u * (n_nodes + below(n_trees));
+                const uint32_t r = fg_le32_read(p);
+                b = below(4u);
+                put32(p, (b == 0u) ? n_nodes - 1u + below(3u) : (b == 1u) ? r + below(5u) - 2u
+                                                                      : (b == 2u) ? interesting32(n) : rnd());
+            }
+        }
+        break;
+    case 6: /* truncate */
+        *len = below(n + 1u);
+        break;
+    case 7: /* extend with random bytes */
+        b = 1u + below(64u);
+        if (n + b <= MAX_LEN) {
+            for (i = 0u; i < b; ++i) {
+                buf[n + i] = (uint8_t)rnd();
+            }
+            *len = n + b;
+        }
+        break;
+    case 8: /* delete a chunk */
+        if (n > 1u) {
+            a = below(n);
+            b = 1u + below(n - a);
+            memmove(buf + a, buf + a + b, n - a - b);
+            *len = n - b;
+        }
+        break;
+    case 9: /* duplicate a chunk */
+        if (n > 1u) {
+            a = below(n);
+            b = 1u + below(((n - a) < 64u) ? (n - a) : 64u);
+            if (n + b <= MAX_LEN) {
+                memmove(buf + a + b, buf + a, n - a);
+                *len = n + b;
+            }
+        }
+        break;
+    default: { /* splice: tail from another seed */
+        const seed_t *s = &seeds[below(n_seeds)];
+        a = below(n + 1u);
+        b = below(s->len + 1u);
+        if (a + (s->len - b) <= MAX_LEN) {
+            memcpy(buf + a, s->data + b, s->len - b);
+            *len = a + (s->len - b);
+        }
+        break;
+    }
+    }
+}
+
+/* Fix total_len, SHA-256 and CRC-32 so the mutated blob gets past the envelope checks. */
+static void reseal(uint8_t *buf, uint32_t len)
+{
+    if (len >= 12u) {
+        put32(buf + FG_BLOB_OFF_TOTAL_LEN, len);
+    }
+    if (len >= FG_BLOB_HEADER_SIZE + FG_BLOB_SHA_SIZE + FG_BLOB_CRC_SIZE &&
+        buf[FG_BLOB_OFF_INTEGRITY] == FG_BLOB_INTEGRITY_CRC32_SHA256) {
+        fg_sha256_t sha;
+        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SHA_SIZE;
+        fg_sha256_init(&sha);
+        fg_sha256_update(&sha, buf, end);
+        fg_sha256_final(&sha, buf + end);
+    }
+    if (len >= 4u) {
+        put32(buf + len - 4u, fg_crc32_update(0u, buf, len - 4u));
+    }
+}
+
+static void finding(const char *what, const uint8_t *p, uint32_t len)
+{
+    FILE *f = fopen("fg_fuzz_finding.bin", "wb");
+    if (f != NULL) {
+        fwrite(p, 1u, len, f);
+        fclose(f);
+    }
+    fprintf(stderr, "FINDING: %s (input written to fg_fuzz_finding.bin, %u bytes)\n", what, (unsigned)len);
+    abort();
+}
+
+/* Independent check of an accepted blob: every node of every tree reached exactly once. */
+static void oracle(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, const fg_abi_t *abi)
+{
+    static uint8_t depth_of[MAX_LEN / 4u];
+    static uint8_t seen[MAX_LEN / 4u];
+    fg_blob_header_t h;
+    uint32_t t, i;
+    fg_blob_header_read(blob, &h);
+    if (seg->n_nodes != h.n_nodes || 64u + 4u * ((uint64_t)h.n_nodes + h.n_trees) > len) {
+        finding("accepted blob with inconsistent node count", blob, len);
+    }
+    memset(seen, 0, h.n_nodes);
+    for (t = 0u; t < seg->n_trees; ++t) {
+        const uint32_t start = seg->roots[t];
+        const uint32_t end = (t + 1u < seg->n_trees) ? seg->roots[t + 1u] : seg->n_nodes;
+        if (start >= end || end > seg->n_nodes) {
+            finding("accepted blob with bad roots", blob, len);
+        }
+        seen[start] = 1u;
+        depth_of[start] = 0u;
+        for (i = start; i < end; ++i) { /* children come after parents: one forward sweep */
+            const uint32_t w = seg->nodes[i];
+            const uint32_t r = fg_node_offset(w);
+            if (seen[i] != 1u) {
+                finding("accepted blob with an unreachable or shared node", blob, len);
+            }
+            if (r == 0u) {
+                if (fg_node_value(w) < h.leaf_min || fg_node_value(w) > h.leaf_max) {
+                    finding("accepted blob with a leaf out of range", blob, len);
+                }
+                continue;
+            }
+            if (fg_node_feature(w) >= abi->n_features || depth_of[i] >= h.max_depth || i + r >= end ||
+                seen[i + 1u] != 0u || seen[i + r] != 0u || r < 2u) {
+                finding("accepted blob with a bad internal node", blob, len);
+            }
+            seen[i + 1u] = 1u;
+            seen[i + r] = 1u;
+            depth_of[i + 1u] = (uint8_t)(depth_of[i] + 1u);
+            depth_of[i + r] = (uint8_t)(depth_of[i] + 1u);
+        }
+    }
+}
+
+static uint8_t *read_file(const char *path, uint32_t *len)
+{
+    FILE *f = fopen(path, "rb");
+    uint8_t *p;
+    long n;
+    if (f == NULL || fseek(f, 0, SEEK_END) != 0 || (n = ftell(f)) <= 0 || n > (long)MAX_LEN) {
+        fprintf(stderr, "cannot read seed %s\n", path);
+        exit(2);
+    }
+    rewind(f);
+    p = malloc((size_t)n);
+    if (p == NULL || fread(p, 1u, (size_t)n, f) != (size_t)n) {
+        exit(2);
+    }
+    fclose(f);
+    *len = (uint32_t)n;
+    return p;
+}
+
+int main(int argc, char **argv)
+{
+    static uint8_t work[MAX_LEN + 64u];
+    seed_t seeds[MAX_SEEDS];
+    uint64_t codes[N_CODES + 1u] = {0u};
+    uint64_t iters, it, accepted = 0u;
+    uint32_t n_seeds = 0u, k;
+    int a;
+    if (argc < 4) {
+        fprintf(stderr, "usage: %s ITERATIONS SEED seed.fgsb...\n", argv[0]);
+        return 2;
+    }
+    iters = strtoull(argv[1], NULL, 10);
+    rng_state = strtoull(argv[2], NULL, 10) * 0x9E3779B97F4A7C15ull + 1u;
+    for (a = 3; a < argc && n_seeds < MAX_SEEDS; ++a) {
+        seeds[n_seeds].data = read_file(argv[a], &seeds[n_seeds].len);
+        ++n_seeds;
+    }
+    for (it = 0u; it < iters; ++it) {
+        const seed_t *s = &seeds[below(n_seeds)];
+        fg_abi_t abi;
+        fg_totals_t totals = {0u, 0u, 0u};
+        fg_segment_t seg;
+        uint32_t len = s->len, m, n_mut = 1u + below(8u);
+        uint8_t *input;
+        fg_status_t st;
+        abi.abi_id = fg_le32_read(s->data + FG_BLOB_OFF_ABI_ID);
+        abi.n_features = s->data[FG_BLOB_OFF_N_FEATURES];
+        abi.max_depth = 4u + below(14u);
+        abi.max_nodes = (below(4u) == 0u) ? below(64u) : 0xFFFFFFFFu;
+        abi.max_total_trees = 0xFFFFFFFFu;
+        if (below(16u) == 0u) {
+            totals.leaf_mass = rnd() >> 1;
+            totals.total_weight = rnd() >> 8;
+        }
+        memcpy(work, s->data, len);
+        for (m = 0u; m < n_mut; ++m) {
+            mutate(work, &len, seeds, n_seeds);
+        }
+        if (below(8u) != 0u) {
+            reseal(work, len);
+        }
+        input = malloc(len ? len : 1u); /* exact size: any overread is an ASan error */
+        if (input == NULL) {
+            return 2;
+        }
+        memcpy(input, work, len);
+        st = fg_segment_validate(input, len, &abi, &totals, &seg);
+        codes[((uint32_t)st <= N_CODES) ? (uint32_t)st : N_CODES] += 1u;
+        if (st == FG_OK) {
+            int16_t x[FG_MAX_FEATURES];
+            ++accepted;
+            oracle(input, len, &seg, &abi);
+            if (2u * (uint64_t)totals.leaf_mass + totals.total_weight > (uint64_t)INT32_MAX) {
+                finding("accepted blob breaks the accumulator bound", input, len);
+            }
+            for (k = 0u; k < 4u; ++k) {
+                uint32_t f;
+                for (f = 0u; f < FG_MAX_FEATURES; ++f) {
+                    x[f] = (int16_t)((int32_t)below(65536u) - 32768);
+                }
+                (void)fg_forest_predict(&seg, 1u, totals.total_weight, x);
+            }
+            (void)fg_segment_selftest(input, &seg, 1u, totals.total_weight);
+        }
+        free(input);
+        if ((it + 1u) % 200000u == 0u) {
+            fprintf(stderr, "[fuzz] %llu/%llu inputs, %llu accepted\n", (unsigned long long)(it + 1u),
+                    (unsigned long long)iters, (unsigned long long)accepted);
+        }
+    }
+    printf("inputs %llu accepted %llu findings 0 codes", (unsigned long long)iters, (unsigned long long)accepted);
+    for (k = 0u; k <= N_CODES; ++k) {
+        printf(" %llu", (unsigned long long)codes[k]);
+    }
+    printf("\n");
+    for (k = 0u; k < n_seeds; ++k) {
+        free(seeds[k].data);
+    }
+    return 0;
+}
