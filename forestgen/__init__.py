@@ -20,6 +20,8 @@ _LAZY = {
     "FEATURE_SETS": "forestgen.features",
     "build_dataset": "forestgen.features",
     "normative_torque": "forestgen.normative",
+    "load_trial_timeseries": "forestgen.data",
+    "Dataset": "forestgen.features",
     # models
     "HybridForestRegressor": "forestgen.hybrid",
     "Segment": "forestgen.hybrid",
