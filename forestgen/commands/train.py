@@ -1,0 +1,105 @@
+"""``forestgen train``: fit the base forest on the bundled real data and write a model file."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+HELP = "train the base forest on the bundled real gait data (optionally grid-searched) and save a model file"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--subjects", nargs="+", metavar="ID", help="train on these subjects only (default: all)")
+    who.add_argument("--exclude-subjects", nargs="+", metavar="ID", help="train on all subjects but these")
+    p.add_argument("--feature-set", default="study4", help="feature set (forestgen.features.FEATURE_SETS; default study4)")
+    p.add_argument("--grid", choices=("none", "quick", "study"), default="none",
+                   help="grid-search the base forest by subject-grouped 5-fold CV (default: none = the study's "
+                        "fixed 100 trees, depth 6; 'study' is the full 6x6 grid and takes tens of minutes)")
+    p.add_argument("--n-estimators", type=int, default=100, help="base trees when --grid none (default 100)")
+    p.add_argument("--max-depth", type=int, default=6, help="base depth when --grid none (default 6)")
+    p.add_argument("--update-n-estimators", type=int, default=100, help="trees per update segment (default 100)")
+    p.add_argument("--update-max-depth", type=int, default=10, help="depth of update trees (default 10)")
+    p.add_argument("--policy", default=None, metavar="SPEC", help="update policy stored with the model "
+                   "(e.g. threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3; default: threshold:0.95)")
+    p.add_argument("--n-jobs", type=int, default=2, help="parallel workers (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
+
+
+def check_out_path(path: Path) -> None:
+    """Fail before any work if the output folder is missing (the file itself is written atomically)."""
+    from ..errors import ForestgenError
+
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise ForestgenError(f"output folder {folder} does not exist; create it first")
+    if path.is_dir():
+        raise ForestgenError(f"--out {path} is a folder; give a file name such as {path / 'model.npz'}")
+
+
+def select_cycles(subjects: list[str] | None, exclude: list[str] | None) -> list:
+    """Cycles of the chosen subjects; refuses fewer than 2 subjects."""
+    from ..data import list_subjects, load_cycles
+    from ..errors import DataError
+
+    if exclude:
+        known = list_subjects()
+        unknown = [s for s in exclude if s not in known]
+        if unknown:
+            raise DataError(f"unknown subject(s) {', '.join(unknown)} in --exclude-subjects; known: {', '.join(known)}")
+        subjects = [s for s in known if s not in set(exclude)]
+    cycles = load_cycles(subjects) if subjects is None or subjects else []
+    n_subjects = len({c.subject for c in cycles})
+    if n_subjects < 2:
+        raise DataError(f"training needs cycles of at least 2 subjects, got {n_subjects}; choose more --subjects")
+    return cycles
+
+
+def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Base hyper-parameters: fixed from the options, or the grid-search winner."""
+    if args.grid == "none":
+        return {"n_estimators": args.n_estimators, "max_depth": args.max_depth}, None
+    from ..gridsearch import GRIDS, format_table, grid_search_base
+
+    result = grid_search_base(data.X, data.y, data.groups, GRIDS[args.grid], n_jobs=args.n_jobs,
+                              progress=not args.quiet, random_state=args.seed)
+    print(format_table(result))
+    print(f"grid search ({args.grid}, {result.n_splits} subject-grouped folds): best {result.best_params}, "
+          f"held-out R² {result.best_score:.3f}, {result.elapsed_s:.1f} s")
+    summary = {"grid": args.grid, "n_splits": result.n_splits, "best_params": result.best_params,
+               "best_r2": result.best_score, "table": result.table}
+    return dict(result.best_params), summary
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..features import FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset
+    from ..hybrid import HybridForestRegressor
+    from ..modelio import save_model
+    from ..policies import policy_from_spec
+
+    check_out_path(args.out)
+    policy = policy_from_spec(args.policy) if args.policy else None
+    config = FeatureConfig(feature_set=args.feature_set)
+    cycles = select_cycles(args.subjects, args.exclude_subjects)
+    data = build_dataset(cycles, config)
+    params, grid = choose_params(args, data)
+    model = HybridForestRegressor(**params, update_n_estimators=args.update_n_estimators,
+                                  update_max_depth=args.update_max_depth, policy=policy,
+                                  n_jobs=args.n_jobs, random_state=args.seed).fit(data.X, data.y)
+    names = list(FEATURE_SETS[config.feature_set])
+    provenance = {"data": "schreiber2019", "subjects": data.subjects, "n_cycles": data.n_cycles,
+                  "n_rows": int(data.y.shape[0]), "feature_config": dataclasses.asdict(config), "command": "train"}
+    if grid:
+        provenance["grid_search"] = grid
+    save_model(model, args.out, {"feature_names": names, "feature_units": [FEATURE_UNITS[n] for n in names],
+                                 "provenance": provenance})
+    print(f"trained base forest: n_estimators={model.n_estimators}, max_depth={model.max_depth} on "
+          f"{len(data.subjects)} subjects, {data.n_cycles} cycles, {data.y.shape[0]} rows "
+          f"({config.feature_set}: {', '.join(names)})")
+    print(f"training R² {model.score(data.X, data.y):.3f}; {model.n_trees_} trees, {model.n_nodes_} nodes; wrote {args.out}")
+    return 0
+
