@@ -154,3 +154,25 @@ def test_cli_export(tmp_path, capsys):
     assert cli.main(["export", str(path), "--out", str(tmp_path / "e2"), "--input-frac-bits", "1,x"]) == 2
     assert cli.main(["export", str(path), "--out", str(tmp_path / "e3"), "--input-frac-bits", "8,5,5,6"]) == 0
     assert json.loads((tmp_path / "e3/model.json").read_text())["features"][0]["frac_bits"] == 8
+
+
+def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path):
+    from forestgen.quantize import encode_nodes
+
+    src = tmp_path / "nodes.c"
+    src.write_text(
+        '#include <stdio.h>\n#include "fg_runtime.h"\n'
+        "int main(void) {\n"
+        "    uint32_t v, bad = 0u;\n"
+        "    for (v = 0u; v < 65536u; ++v) {\n"
+        "        uint32_t w = FG_NODE_WORD(4095u, 15u, v);\n"
+        "        int32_t ref = (int32_t)(w & 0xFFFFu) - (int32_t)((w & 0x8000u) << 1);\n"
+        "        if (fg_node_value(w) != ref || fg_node_offset(w) != 4095u || fg_node_feature(w) != 15u) bad++;\n"
+        "    }\n"
+        "    printf(\"%u %08X\\n\", (unsigned)bad, (unsigned)FG_NODE_WORD(17, 3, -5));\n"
+        "    return bad != 0u;\n}\n"
+    )
+    exe = tmp_path / "nodes"
+    subprocess.run(["gcc", *STRICT_FLAGS, "-I", str(templates_dir()), str(src), "-o", str(exe)], check=True)
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "0" and int(out[1], 16) == int(encode_nodes([17], [3], [-5])[0])
