@@ -33,6 +33,11 @@ _LAZY = {
     "quantize": "forestgen.quantize",
     "export": "forestgen.codegen",
     "verify": "forestgen.harness",
+    # runtime update blobs
+    "BaseAbi": "forestgen.blob",
+    "write_segment_blob": "forestgen.blob",
+    "validate_blob": "forestgen.blob",
+    "export_blobs": "forestgen.blob",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

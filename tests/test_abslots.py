@@ -175,3 +175,23 @@ def test_power_cuts_across_record_sector_compaction(model):
 def test_build_image_refuses_partial_blobs(model):
     with pytest.raises(VerificationError, match="whole blob"):
         build_image([model["u1"][:-2]])
+
+
+def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
+    """HybridForestRegressor -> quantize -> export_blobs -> install/confirm/boot == predict_q."""
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.quantize import quantize
+
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(300, 4))
+    m = HybridForestRegressor(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_depth=6,
+                              random_state=0).fit(X, np.sin(X[:, 0]) + X[:, 1])
+    X2 = rng.normal(size=(200, 4))
+    assert m.adapt(X2, np.cos(2 * X2[:, 0]) - X2[:, 2]).updated
+    fp = quantize(m, X)
+    paths = fb.export_blobs(fp, tmp_path, sha256=True)
+    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp))
+    assert dev.install(build_image([p.read_bytes() for p in paths])) == S.OK
+    assert dev.confirm() == S.OK and dev.boot() == S.OK and dev.state["n_segments"] == 2
+    Xq = fp.quantize_inputs(rng.normal(size=(400, 4)) * 2)
+    assert np.array_equal(dev.predict(Xq), fp.predict_q(Xq))
