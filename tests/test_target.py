@@ -15,6 +15,7 @@ from forestgen.target import Emulator, MemoryConfig, build_image, build_model_im
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
 from forestgen.target.emulator import Block, Insn
 from forestgen.target.image import check_tables_in_flash
+from forestgen.target.measure import visited_nodes
 from forestgen.target.unrolled import write_unrolled
 
 pytestmark = pytest.mark.target
@@ -57,7 +58,7 @@ def image(exported, tmp_path_factory):
     return build_model_image(out, "m4t", tmp_path_factory.mktemp("build"))
 
 
-def visited_nodes(fp, Xq: np.ndarray) -> np.ndarray:
+def visited_nodes_slow(fp, Xq: np.ndarray) -> np.ndarray:
     """Nodes (leaf included) visited per row by the table walk, from the node words."""
     counts = np.zeros(Xq.shape[0], dtype=np.int64)
     for seg in fp.segments:
@@ -100,6 +101,7 @@ def test_emulated_predict_equals_python_reference(image, exported):
     assert ins.min() > 0 and ins.mean() <= ins.max()
     # the flash data reads are the visited node words + one root per tree + a few literals
     reads = np.array([len(s.flash_reads) for s in stats])
+    np.testing.assert_array_equal(visited_nodes(fp, Xq), visited_nodes_slow(fp, Xq))
     extra = reads - visited_nodes(fp, Xq) - fp.n_trees
     assert extra.min() == extra.max() and 0 <= extra[0] <= 8
     per_node = ins / visited_nodes(fp, Xq)
@@ -186,3 +188,21 @@ def test_dcache_model_is_lru_of_16_byte_lines():
     lines = [base + 16 * k for k in range(8)]
     assert dcache_misses(lines + lines) == 8  # 8 lines fit
     assert dcache_misses(lines + [base + 16 * 8] + lines) == 8 + 1 + 8  # a 9th line evicts in LRU order
+
+
+def test_cli_target_on_export_dir(exported, capsys):
+    require_toolchain()
+    from forestgen.cli import main
+
+    out, fp, _ = exported
+    assert main(["target", str(out), "--rows", "20", "--variant", "both"]) == 0
+    text = capsys.readouterr().out
+    assert f"{fp.n_nodes} nodes" in text and "[table] flash" in text and "[unrolled] flash" in text
+    assert "emulated outputs == predict_q on all 20 rows" in text
+
+
+def test_cli_target_bad_path(tmp_path, capsys):
+    from forestgen.cli import main
+
+    assert main(["target", str(tmp_path / "missing")]) == 2
+    assert "neither an export folder nor a model file" in capsys.readouterr().err

@@ -17,12 +17,14 @@ Zero-wait-state cycles per instruction, after the Cortex-M4 TRM (r0p1, table 3-1
 P, the pipeline refill, is 1..3: min 1; typical 1, plus 1 when the target is a 32-bit
 instruction on a half-word (not word) address (two fetches); max 3.
 
-Flash wait states (STM32F4 at 168 MHz: 5 WS, ART accelerator): code runs from the 1 KB ART
-instruction cache after the first call (the kernels are far smaller), so instruction fetches add
-nothing; every *load from flash* that misses the ART data cache (8 lines × 16 B, LRU) costs WS
-extra cycles. With the flash load addresses of a call (``Emulator(collect_flash_reads=True)``)
-the data cache is simulated exactly; without them the bound is "every load misses" (max) and
-"every load hits" (min).
+Flash wait states (STM32F4 at 168 MHz: 5 WS, ART accelerator): every instruction fetch of a
+16-byte line that misses the ART instruction cache (64 lines × 16 B, LRU, simulated over the
+executed blocks of the call, cold at the call's start; the sequential prefetch is ignored, which
+over-counts straight-line code) and every *load from flash* that misses the ART data cache
+(8 lines × 16 B, LRU) costs WS extra cycles. The table walk's kernel fits the I-cache (a few
+misses per call); unrolled trees miss about once per visited node. With the flash load addresses
+of a call (``Emulator(collect_flash_reads=True)``) the data cache is simulated exactly; without
+them the bound is "every load misses" (max).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class CycleModel:
     clock_hz: float = 168e6
     flash_wait_states: int = 5
     dcache_lines: int = 8
+    icache_lines: int = 64
     line_bytes: int = 16
     refill_min: int = 1
     refill_max: int = 3
@@ -137,17 +140,21 @@ def estimate_cycles(emulator: Emulator, stats: CallStats, model: CycleModel = Cy
     loads = sum(n * sum(1 for i in emulator.block(k).insns if i.cls in ("load", "ldm"))
                 for k, n in stats.blocks.items())
     ws = model.flash_wait_states
+    lb = model.line_bytes
+    lines = (line * lb for key in stats.trace for line in range(key[0] // lb, (key[0] + key[1] - 1) // lb + 1))
+    i_wait = ws * dcache_misses(lines, model, model.icache_lines)
     if flash_reads is not None:
-        wait_typ = ws * dcache_misses(flash_reads, model)
+        wait_typ = i_wait + ws * dcache_misses(flash_reads, model)
         wait_max = wait_typ
     else:
-        wait_typ, wait_max = float("nan"), float(ws * loads)
+        wait_typ, wait_max = float("nan"), float(i_wait + ws * loads)
     return CycleEstimate(float(total[0]), float(total[1]), float(total[2]), float(wait_typ), float(wait_max),
                          model.clock_hz)
 
 
-def dcache_misses(addresses: Iterable[int], model: CycleModel = CycleModel()) -> int:
-    """Misses of an LRU cache of ``dcache_lines`` lines of ``line_bytes`` on a read address stream."""
+def dcache_misses(addresses: Iterable[int], model: CycleModel = CycleModel(), lines: int | None = None) -> int:
+    """Misses of an LRU cache of ``lines`` (default ``dcache_lines``) lines of ``line_bytes`` on an address stream."""
+    n_lines = model.dcache_lines if lines is None else lines
     cache: OrderedDict[int, None] = OrderedDict()
     misses = 0
     for addr in addresses:
@@ -157,12 +164,6 @@ def dcache_misses(addresses: Iterable[int], model: CycleModel = CycleModel()) ->
             continue
         misses += 1
         cache[line] = None
-        if len(cache) > model.dcache_lines:
+        if len(cache) > n_lines:
             cache.popitem(last=False)
     return misses
-
-
-def static_worst_instructions(per_tree: float, per_node: float, fixed: float, path_nodes: int,
-                              n_trees: int) -> float:
-    """Worst-case instructions of a walk from its linear cost model and the summed longest paths."""
-    return fixed + per_tree * n_trees + per_node * path_nodes

@@ -55,6 +55,7 @@ class CallStats:
     mix: Counter = field(default_factory=Counter)  # instruction class -> count
     taken_branches: int = 0
     flash_reads: list = field(default_factory=list)  # data read addresses in flash (if collected)
+    trace: list = field(default_factory=list)  # executed blocks (start, size) in order
 
 
 _LOAD = {"ldr", "ldrb", "ldrh", "ldrsb", "ldrsh", "ldrd", "ldrex", "ldrt", "ldrbt", "ldrht"}
@@ -220,6 +221,7 @@ class Emulator:
         stats = CallStats()
         trace = [t for t in trace if self._lo <= t[0] < self._hi]
         stats.blocks.update(trace)
+        stats.trace = trace
         stats.edges.update(zip(trace, [t[0] for t in trace[1:]] + [SENTINEL]))
         for key, n in stats.blocks.items():
             blk = self.block(key)

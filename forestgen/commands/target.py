@@ -1,0 +1,80 @@
+"""``forestgen target MODEL_OR_EXPORT_DIR``: Cortex-M4 flash/RAM, instructions and cycles."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+HELP = "measure a model on a Cortex-M4F (flash/RAM, emulated instructions, cycle and µs estimates)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", type=Path, help="an export folder (NAME.h/.c/.json) or a model file")
+    p.add_argument("--name", default=None, help="model name inside the export folder (default: the only one)")
+    p.add_argument("--variant", choices=("table", "unrolled", "both"), default="table",
+                   help="table walk of fg_runtime.h, unrolled if/else trees, or both (default: table)")
+    p.add_argument("--rows", type=int, default=100, help="real feature rows to emulate (default 100)")
+    p.add_argument("--flash-kb", type=int, default=1024, help="flash size of the part in KiB (default 1024)")
+    p.add_argument("--ram-kb", type=int, default=192, help="RAM size of the part in KiB (default 192)")
+    p.add_argument("--mhz", type=float, default=168.0, help="core clock in MHz (default 168)")
+    p.add_argument("--wait-states", type=int, default=5, help="flash wait states (default 5 at 168 MHz)")
+
+
+def export_dir_of(path: Path, name: str | None) -> tuple[Path, str, Any]:
+    """(export folder, name, FixedPointForest) for an export folder or a model file (exported to a temp dir)."""
+    from ..codegen import export, load_export, read_manifest
+    from ..errors import ExportError
+
+    if path.is_dir():
+        manifest = read_manifest(path, name)
+        return path, manifest["name"], load_export(path, manifest["name"])
+    if not path.is_file():
+        raise ExportError(f"{path} is neither an export folder nor a model file")
+    from ..modelio import load_model
+    from .export import model_metadata
+
+    model = load_model(path)
+    out = Path(tempfile.mkdtemp(prefix="fg_target_export_"))
+    res = export(model, out, name=name or "model", **model_metadata(model))
+    return out, res.name, res.forest
+
+
+def real_rows(forest: Any, n_rows: int) -> np.ndarray:
+    """Quantized real feature rows (every k-th row of the bundled cycles) for the model's feature set."""
+    from ..data import load_cycles
+    from ..errors import DataError
+    from ..features import FEATURE_SETS, FeatureConfig, build_dataset
+
+    names = tuple(forest.feature_names)
+    match = [k for k, v in FEATURE_SETS.items() if v == names]
+    if not match:
+        raise DataError(f"no bundled feature set has the model's features {names}; cannot pick real rows")
+    ds = build_dataset(load_cycles(), FeatureConfig(match[0]))
+    step = max(1, ds.X.shape[0] // max(n_rows, 1))
+    return forest.quantize_inputs(ds.X[::step][:n_rows])
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import DataError
+    from ..target.cycles import CycleModel
+    from ..target.image import MemoryConfig
+    from ..target.measure import format_measurement, measure
+
+    if not 1 <= args.rows <= 5000:
+        raise DataError(f"--rows must be 1..5000, got {args.rows}")
+    export_dir, name, fp = export_dir_of(args.model, args.name)
+    Xq = real_rows(fp, args.rows)
+    memory = MemoryConfig(flash_size=args.flash_kb * 1024, ram_size=args.ram_kb * 1024)
+    cycles = CycleModel(clock_hz=args.mhz * 1e6, flash_wait_states=args.wait_states)
+    print(f"model {name}: {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes; "
+          f"part: {args.flash_kb} KiB flash, {args.ram_kb} KiB RAM, {args.mhz:g} MHz, {args.wait_states} WS")
+    variants = ("table", "unrolled") if args.variant == "both" else (args.variant,)
+    for variant in variants:
+        m = measure(export_dir, name, fp, Xq, variant, memory, cycles)
+        print(format_measurement(m))
+        print(f"[{variant}] emulated outputs == predict_q on all {m.rows} rows")
+    return 0

@@ -1,0 +1,123 @@
+"""One-call measurement of an exported model on the Cortex-M4: build, size, emulate real rows,
+count instructions, estimate cycles (used by ``forestgen target`` and the docs' numbers)."""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import VerificationError
+from .cycles import CycleModel, estimate_cycles
+from .emulator import Emulator
+from .image import MemoryConfig, build_model_image
+from .unrolled import write_unrolled
+
+VARIANTS = ("table", "unrolled")
+
+
+def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
+    """Nodes visited per row (leaves included) by a walk of all trees (vectorised over rows × trees)."""
+    from ..quantize import decode_nodes
+
+    Xq = np.asarray(Xq, dtype=np.int64)
+    total = np.zeros(Xq.shape[0], dtype=np.int64)
+    rows = np.arange(Xq.shape[0])[:, None]
+    for seg in forest.segments:
+        r, f, v = decode_nodes(seg.nodes)
+        node = np.broadcast_to(seg.roots.astype(np.int64), (Xq.shape[0], seg.n_trees)).copy()
+        total += seg.n_trees
+        for _ in range(int(seg.path_nodes.max()) - 1):
+            inner = r[node] != 0
+            step = np.where(Xq[rows, f[node]] <= v[node], 1, r[node])
+            node += np.where(inner, step, 0)
+            total += inner.sum(axis=1)
+    return total
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """Sizes, instruction counts and cycle estimates of one variant of a model on the M4."""
+
+    variant: str
+    flash_bytes: int
+    ram_bytes: int
+    model_code_bytes: int
+    model_table_bytes: int
+    n_nodes: int
+    n_trees: int
+    rows: int
+    instructions_mean: float
+    instructions_worst: int
+    visited_mean: float
+    cycles_min: float
+    cycles_typical: float
+    cycles_max: float
+    cycles_flash_typical: float  # typical + flash wait states (simulated ART I and D caches)
+    static_worst_instructions: float  # max instructions/visited-node ratio × max_path_nodes
+    max_path_nodes: int
+    clock_hz: float
+
+    @property
+    def model_bytes(self) -> int:
+        return self.model_code_bytes + self.model_table_bytes
+
+    @property
+    def bytes_per_node(self) -> float:
+        return self.model_bytes / self.n_nodes
+
+    @property
+    def cycles_per_visited_node(self) -> float:
+        return self.cycles_typical / self.visited_mean
+
+    def us(self, cycles: float) -> float:
+        return cycles / self.clock_hz * 1e6
+
+
+def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str = "table",
+            memory: MemoryConfig = MemoryConfig(), cycle_model: CycleModel = CycleModel(),
+            build_dir: Path | str | None = None) -> Measurement:
+    """Build ``variant`` of the exported model, emulate it on rows ``Xq`` and check == predict_q."""
+    build = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_measure_"))
+    source = write_unrolled(forest, build, name) if variant == "unrolled" else None
+    image = build_model_image(export_dir, name, build / variant, memory=memory, source=source)
+    em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
+    out, stats = em.run(Xq)
+    ref = forest.predict_q(Xq)
+    if not np.array_equal(out, ref):
+        bad = int(np.nonzero(out != ref)[0][0])
+        raise VerificationError(f"{variant}: emulated M4 output {out[bad]} != predict_q {ref[bad]} on row {bad}")
+    est = [estimate_cycles(em, s, cycle_model, flash_reads=s.flash_reads) for s in stats]
+    ins = np.array([s.instructions for s in stats], dtype=np.float64)
+    visited = visited_nodes(forest, Xq)
+    sizes = image.bytes_of(Path(source).stem if source else name)
+    return Measurement(
+        variant=variant, flash_bytes=image.flash_bytes, ram_bytes=image.ram_bytes,
+        model_code_bytes=sizes["code"], model_table_bytes=sizes["rodata"] + sizes["data"],
+        n_nodes=forest.n_nodes, n_trees=forest.n_trees, rows=int(Xq.shape[0]),
+        instructions_mean=float(ins.mean()), instructions_worst=int(ins.max()), visited_mean=float(visited.mean()),
+        cycles_min=float(np.mean([e.min for e in est])), cycles_typical=float(np.mean([e.typical for e in est])),
+        cycles_max=float(np.mean([e.max for e in est])),
+        cycles_flash_typical=float(np.mean([e.typical_flash for e in est])),
+        static_worst_instructions=float((ins / visited).max() * forest.max_path_nodes()),
+        max_path_nodes=forest.max_path_nodes(), clock_hz=cycle_model.clock_hz,
+    )
+
+
+def format_measurement(m: Measurement) -> str:
+    """Human-readable lines for the CLI."""
+    mhz = m.clock_hz / 1e6
+    return "\n".join([
+        f"[{m.variant}] flash {m.flash_bytes} B (model {m.model_bytes} B = {m.bytes_per_node:.2f} B/node: "
+        f"code {m.model_code_bytes} B, tables {m.model_table_bytes} B), RAM {m.ram_bytes} B",
+        f"[{m.variant}] instructions/call over {m.rows} real rows: mean {m.instructions_mean:.0f}, worst "
+        f"{m.instructions_worst}; static worst ≈ {m.static_worst_instructions:.0f} "
+        f"({m.max_path_nodes} nodes on the longest paths); {m.visited_mean:.0f} nodes visited on average",
+        f"[{m.variant}] cycles/call (zero wait) min {m.cycles_min:.0f} / typical {m.cycles_typical:.0f} / max "
+        f"{m.cycles_max:.0f} = {m.us(m.cycles_typical):.1f} µs typical at {mhz:.0f} MHz; with flash wait states "
+        f"(ART I/D caches simulated) {m.cycles_flash_typical:.0f} = {m.us(m.cycles_flash_typical):.1f} µs; "
+        f"{m.cycles_per_visited_node:.2f} cycles per visited node",
+    ])
