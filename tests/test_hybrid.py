@@ -197,3 +197,72 @@ def test_errors():
         _model(update_n_estimators=0).fit(X, y)
     with pytest.raises(ForestgenError, match="policy"):
         _model(policy="bogus:1").fit(X, y)
+
+
+# ---------------------------------------------------------------------- the adapt command
+from forestgen.cli import main  # noqa: E402
+from forestgen.modelio import load_model, read_header  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    path = tmp_path_factory.mktemp("adapt") / "base.npz"
+    argv = ["train", "--subjects", "2014001", "2014004", "2014007", "--n-estimators", "10", "--max-depth", "4",
+            "--update-n-estimators", "8", "--update-max-depth", "6", "--quiet", "--out", str(path)]
+    assert main(argv) == 0
+    return path
+
+
+def test_adapt_command_own_torque(trained, tmp_path, capsys):
+    out = tmp_path / "a.npz"
+    assert main(["adapt", str(trained), "--subject", "2014014", "--policy", "always", "--out", str(out)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 5 and lines[0].startswith("2014014/C4_05/r") and "updated" in lines[0]
+    assert "trees    18" in lines[0] and " ms " in lines[0] and "4 of 4 cycles updated" in lines[-1]
+    model = load_model(out)
+    assert [s.seq for s in model.segments_] == [0, 1, 2, 3, 4] and model.n_trees_ == 10 + 4 * 8
+    info = read_header(out)
+    assert info["policy"] == "always" and info["feature_names"] == read_header(trained)["feature_names"]
+    step = info["provenance"]["adaptations"][0]
+    assert step["subject"] == "2014014" and [c["cycle"][8:] for c in step["cycles"]][:1] == ["C4_05/r"]
+    assert info["provenance"]["subjects"] == ["2014001", "2014004", "2014007"]
+
+
+def test_adapt_command_cycles_normative_and_budget(trained, tmp_path, capsys):
+    out = tmp_path / "n.npz"
+    argv = ["adapt", str(trained), "--subject", "2014014", "--cycles", "C5/l,C4/r,C4/l", "--normative",
+            "--policy", "always,tree-budget:26,drop-oldest:4", "--out", str(out)]
+    assert main(argv) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split()[0] for ln in lines[:3]] == ["2014014/C5_04/l", "2014014/C4_05/r", "2014014/C4_05/l"]
+    assert "dropped update-1 (tree budget 26 exceeded (34 trees))" in lines[2]
+    model = load_model(out)
+    assert model.n_trees_ == 26 and [s.seq for s in model.segments_] == [0, 2, 3]
+    # the normative target differs from the subject's own torque: the R² before differs
+    own = tmp_path / "own.npz"
+    assert main(["adapt", str(trained), "--subject", "2014014", "--cycles", "C5/l", "--out", str(own)]) == 0
+    own_r2 = capsys.readouterr().out.split()[2]
+    assert own_r2 != lines[0].split()[2]
+
+
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--subject", "0000000"], "unknown subject"),
+        (["--subject", "2014014", "--cycles", "C9/r"], "matches no cycle"),
+        (["--subject", "2014014", "--cycles", "C4/x"], "matches no cycle"),
+        (["--subject", "2014014", "--policy", "threshold:x"], "bad argument"),
+    ],
+)
+def test_adapt_command_errors(trained, tmp_path, capsys, argv, match):
+    out = tmp_path / "x.npz"
+    assert main(["adapt", str(trained), *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_adapt_command_bad_model_file(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"nope")
+    assert main(["adapt", str(bad), "--subject", "2014014", "--out", str(tmp_path / "o.npz")]) == 2
+    assert "not a forestgen model file" in capsys.readouterr().err
