@@ -1,0 +1,58 @@
+"""``forestgen firmware MODEL --subject S``: run the firmware control loop over a real trial."""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+HELP = "replay a real trial through the firmware control loop (host build): bit-exactness and torque error"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", type=Path, help="an export folder (NAME.h/.c/.json) or a model file")
+    p.add_argument("--subject", required=True, help="bundled subject id, e.g. 2014001")
+    p.add_argument("--condition", default="C4", choices=("C4", "C5"), help="trial condition (default C4)")
+    p.add_argument("--side", default="r", choices=("r", "l"), help="leg (default r)")
+    p.add_argument("--name", default=None, help="model name inside the export folder")
+    p.add_argument("--fs", type=int, default=1000, help="control loop rate in Hz (default 1000)")
+    p.add_argument("--cutoff", type=float, default=6.0, help="feature low-pass cutoff in Hz (default 6)")
+    p.add_argument("--m4", action="store_true", help="also build the Cortex-M4 firmware image and count a step")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..errors import VerificationError
+    from ..firmware import HostFirmware, replay_trial
+    from .target import export_dir_of
+
+    export_dir, name, fp = export_dir_of(args.model, args.name)
+    fw = HostFirmware(export_dir, name, fs_hz=args.fs, cutoff_hz=args.cutoff,
+                      build_dir=tempfile.mkdtemp(prefix="fg_firmware_"))
+    rep = replay_trial(fw, fp, args.subject, args.condition, args.side)
+    print(f"trial {args.subject} {args.condition} side {args.side}: {rep.n_samples} samples at {rep.fs_hz} Hz "
+          f"through fg_control_step (host build)")
+    print(f"features == Python fixed-point reference: {rep.features_bit_exact}; torque == predict_q: "
+          f"{rep.torque_bit_exact}; N·m == reference: {rep.torque_nm_bit_exact}")
+    print("feature error vs float causal pipeline (rms / max): " + ", ".join(
+        f"{n} {r:.3g}/{m:.3g}" for n, r, m in zip(rep.feature_names, rep.feature_rms_error, rep.feature_max_error)))
+    print(f"torque vs measured: RMSE {rep.torque_rmse:.3f} N·m/kg (whole trial), {rep.torque_rmse_cycle:.3f} N·m/kg "
+          f"in the gait cycle (R² {rep.torque_r2_cycle:.3f}); peak command {rep.peak_torque_nm:.1f} N·m")
+    if args.m4:
+        _m4_report(export_dir, name, args)
+    if not (rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
+        raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
+    return 0
+
+
+def _m4_report(export_dir: Path, name: str, args: argparse.Namespace) -> None:
+    import numpy as np
+
+    from ..firmware import build_firmware_image
+    from ..target.emulator import Emulator
+
+    img = build_firmware_image(export_dir, name, args.fs, args.cutoff)
+    em = Emulator(img, "fg_control_step", input_symbol="fg_firmware_raw")
+    n_ch = img.symbol("fg_firmware_raw").size // 2
+    counts = [em.call(np.full(n_ch, 64 * k, dtype=np.int16))[1].instructions for k in range(20)]
+    print(f"Cortex-M4 firmware image: flash {img.flash_bytes} B, RAM {img.ram_bytes} B; fg_control_step "
+          f"{np.mean(counts):.0f} instructions (mean of 20 steps)")
