@@ -28,6 +28,11 @@ _LAZY = {
     "TreeArrays": "forestgen.trees",
     "save_model": "forestgen.modelio",
     "load_model": "forestgen.modelio",
+    "read_header": "forestgen.modelio",
+    "UpdateReport": "forestgen.hybrid",
+    "fit_forest": "forestgen.fastfit",
+    "policy_from_spec": "forestgen.policies",
+    "grid_search_base": "forestgen.gridsearch",
     # fixed point and C
     "to_ir": "forestgen.ir",
     "quantize": "forestgen.quantize",
