@@ -48,12 +48,13 @@ class TreeArrays:
 
     def depth(self) -> int:
         """Length of the longest root-to-leaf path (a single leaf has depth 0)."""
-        depth = np.zeros(self.node_count, dtype=np.int32)
-        for i in range(self.node_count):  # parents precede children in sklearn order
-            if self.left[i] != LEAF:
-                depth[self.left[i]] = depth[i] + 1
-                depth[self.right[i]] = depth[i] + 1
-        return int(depth.max(initial=0))
+        level = np.zeros(1, dtype=np.int64)
+        depth = -1
+        while level.size:  # breadth-first, one numpy step per level
+            depth += 1
+            inner = level[self.left[level] != LEAF]
+            level = np.concatenate([self.left[inner], self.right[inner]])
+        return depth
 
     def validate(self, n_features: int) -> None:
         """Raise ModelFormatError unless this is a well-formed tree over ``n_features`` inputs."""
