@@ -128,6 +128,7 @@ def bench_model(name: str, forest, segments, X: np.ndarray, emlearn_timeout: flo
     Xq = fp.quantize_inputs(X)
     assert np.array_equal(harness.predict_batch(Xq), fp.predict_q(Xq)), "C != predict_q"
     ours = best_of(lambda: harness.predict_batch(Xq)) / Xq.shape[0]
+    forest.set_params(n_jobs=1)  # single-thread like our C (joblib dispatch would dominate single-row calls)
     rows = X[:N_SINGLE]
     single = best_of(lambda: [forest.predict(rows[i : i + 1]) for i in range(N_SINGLE)], 1) / N_SINGLE
     batch = best_of(lambda: forest.predict(X)) / X.shape[0]
@@ -154,8 +155,8 @@ def to_markdown(results: list[dict]) -> str:
         ("host compile gcc -O2 (strict flags)", [f"{r['compile_s']:.2f} s" for r in results]),
         ("cffi harness build", [f"{r['cffi_build_s']:.2f} s" for r in results]),
         ("our C, host, per prediction (batch loop)", [_fmt_ns(r["ours_ns"]) for r in results]),
-        ("scikit-learn single-row predict", [_fmt_ns(r["sk_single_ns"]) for r in results]),
-        ("scikit-learn batch predict, per row", [_fmt_ns(r["sk_batch_ns"]) for r in results]),
+        ("scikit-learn single-row predict (n_jobs=1)", [_fmt_ns(r["sk_single_ns"]) for r in results]),
+        ("scikit-learn batch predict (n_jobs=1), per row", [_fmt_ns(r["sk_batch_ns"]) for r in results]),
         ("speed-up vs sklearn single-row", [f"{r['sk_single_ns'] / r['ours_ns']:.0f}×" for r in results]),
         ("speed-up vs sklearn batch", [f"{r['sk_batch_ns'] / r['ours_ns']:.1f}×" for r in results]),
     ]
@@ -163,7 +164,7 @@ def to_markdown(results: list[dict]) -> str:
     for r in results:
         e = r["emlearn"]
         em.append(f"{_fmt_ns(e['ns_per_pred'])} (convert {e['convert_s']:.0f} s, compile {e['compile_s']:.1f} s; "
-                  f"ours {e['ns_per_pred'] / r['ours_ns']:.1f}× faster)" if e["status"] == "ok" else e["status"])
+                  f"emlearn/ours time {e['ns_per_pred'] / r['ours_ns']:.2f})" if e["status"] == "ok" else e["status"])
     rows.append(("emlearn 0.23 inline C, per prediction", em))
     lines = ["| | " + " | ".join(hdr) + " |", "|---|" + "---|" * len(hdr)]
     lines += [f"| {k} | " + " | ".join(v) + " |" for k, v in rows]

@@ -176,3 +176,21 @@ def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path
     subprocess.run(["gcc", *STRICT_FLAGS, "-I", str(templates_dir()), str(src), "-o", str(exe)], check=True)
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
     assert out[0] == "0" and int(out[1], 16) == int(encode_nodes([17], [3], [-5])[0])
+
+
+def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
+    from forestgen.blob import BaseAbi, check_blob
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.modelio import save_model
+    from forestgen.policies import policy_from_spec
+
+    X, y = gait_like(400)
+    model = HybridForestRegressor(n_estimators=4, max_depth=4, update_n_estimators=3, update_max_depth=5,
+                                  policy=policy_from_spec("always"), random_state=0).fit(X, y)
+    model.adapt(X[:200], y[:200] + 0.2)
+    path = save_model(model, tmp_path / "m.fgm")
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "ab", "--blob"]) == 0
+    blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
+    assert [b.name for b in blobs] == ["segment_0001.fgsb"]
+    fp = load_export(tmp_path / "e")
+    check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp))
