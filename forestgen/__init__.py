@@ -38,6 +38,9 @@ _LAZY = {
     "quantize": "forestgen.quantize",
     "export": "forestgen.codegen",
     "verify": "forestgen.harness",
+    "ForestIR": "forestgen.ir",
+    "FixedPointForest": "forestgen.quantize",
+    "build_harness": "forestgen.harness",
     # runtime update blobs
     "BaseAbi": "forestgen.blob",
     "write_segment_blob": "forestgen.blob",
