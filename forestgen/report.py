@@ -71,7 +71,7 @@ def protocol_markdown(result: dict) -> str:
         has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
         head = "| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms | predict ms/cycle | Wilcoxon p (k vs k−1) |"
         if has_norm:
-            head = head[:-1] + " R² vs normative |"
+            head += " R² vs normative |"
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
         for policy, rows in per_policy.items():
             for e in rows:

@@ -1,0 +1,270 @@
+"""``forestgen bench``: what each update policy costs on the MCU, per update iteration.
+
+For each policy and each update iteration k, on the real data (leave-one-subject-out base, the
+subject's other cycles as the adaptation stream, one held-out cycle), it records accuracy (float
+and fixed point), trees, nodes, and from the real Cortex-M4 image flash, RAM, instructions and
+estimated µs per sample, plus host ns per sample of the same C. Identical models (iteration 0, or
+a policy that did not update) are measured once (cached by model hash).
+"""
+
+from __future__ import annotations
+
+import copy
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from sklearn.metrics import r2_score
+
+from .codegen import export
+from .features import Dataset
+from .harness import build_harness
+from .hybrid import HybridForestRegressor
+from .policies import policy_from_spec
+from .progress import Progress
+from .quantize import quantize
+
+#: Policies of the bench (issue: ζ ∈ {1.0, 0.99, 0.95}, a flash budget, drop-oldest, weighted).
+BENCH_POLICIES: dict[str, str] = {
+    "always (ζ=1.0)": "threshold:1.0",
+    "ζ=0.99": "threshold:0.99",
+    "ζ=0.95": "threshold:0.95",
+    "flash budget 160 KiB": "threshold:1.0,node-budget:40000",
+    "drop-oldest K=1": "threshold:1.0,drop-oldest:1",
+    "weighted 20×5": "threshold:1.0,weighted:20x5",
+}
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What the prosthesis can afford: loop rate, share of a tick for the model, model flash."""
+
+    loop_hz: float = 1000.0
+    tick_share: float = 0.20
+    flash_bytes: int = 256 * 1024
+
+    @property
+    def latency_us(self) -> float:
+        return 1e6 / self.loop_hz * self.tick_share
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    subjects: tuple[str, ...] = ("2014001",)
+    policies: Mapping[str, str] = field(default_factory=lambda: dict(BENCH_POLICIES))
+    n_estimators: int = 100
+    max_depth: int = 6
+    update_n_estimators: int = 100
+    update_max_depth: int = 10
+    rows_emulated: int = 24  # M4 calls per measurement (emulation is ~ms per call)
+    budget: Budget = Budget()
+    random_state: int = 0
+
+
+def _host_ns_per_row(harness, Xq: np.ndarray, min_time: float = 0.05) -> float:
+    """Median over 5 repeats of the C batch loop, each long enough to time reliably."""
+    reps = 1
+    while True:
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            harness.predict_batch(Xq)
+        if time.perf_counter() - t0 > min_time:
+            break
+        reps *= 4
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            harness.predict_batch(Xq)
+        times.append((time.perf_counter() - t0) / (reps * Xq.shape[0]))
+    return float(np.median(times) * 1e9)
+
+
+class _Measurer:
+    """Export + host harness + M4 image of a model, cached by model hash."""
+
+    def __init__(self, workdir: Path, config: BenchConfig) -> None:
+        self.workdir = workdir
+        self.config = config
+        self.cache: dict[str, dict] = {}
+
+    def __call__(self, model: HybridForestRegressor, X_eval: np.ndarray, y_eval: np.ndarray, X_range: np.ndarray) -> dict:
+        from .target.measure import measure
+
+        fp = quantize(model, X_train=X_range)
+        key = fp.model_hash
+        if key not in self.cache:
+            out = self.workdir / key[:16]
+            export(model, out, name="model", X_train=X_range)
+            harness = build_harness(out, "model")
+            Xq = fp.quantize_inputs(X_eval)
+            c_out = harness.predict_batch(Xq)
+            mismatches = int(np.count_nonzero(c_out != fp.predict_q(Xq)))
+            rows = Xq[np.linspace(0, Xq.shape[0] - 1, min(self.config.rows_emulated, Xq.shape[0])).astype(int)]
+            m = measure(out, "model", fp, rows, build_dir=out / "m4")
+            self.cache[key] = dict(
+                model_hash=key,
+                mismatches=mismatches,
+                r2_fixed=float(r2_score(y_eval, fp.dequantize(c_out))),
+                flash_bytes=m.flash_bytes,
+                ram_bytes=m.ram_bytes,
+                model_bytes=m.model_bytes,
+                bytes_per_node=m.bytes_per_node,
+                m4_instructions_mean=m.instructions_mean,
+                m4_instructions_worst=m.instructions_worst,
+                m4_us_typical=m.us(m.cycles_typical),
+                m4_us_flash=m.us(m.cycles_flash_typical),
+                m4_cycles_per_visited_node=m.cycles_per_visited_node,
+                host_ns=_host_ns_per_row(harness, Xq),
+            )
+        return self.cache[key]
+
+
+def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool = True, workdir: Path | None = None) -> dict:
+    """Policies × update iterations × cost, for each configured test subject."""
+    rows: list[dict] = []
+    tmp = tempfile.TemporaryDirectory(prefix="forestgen-bench-") if workdir is None else None
+    measurer = _Measurer(Path(tmp.name if tmp else workdir), config)
+    steps = len(config.subjects) * len(config.policies) * 4
+    try:
+        with Progress(steps, "bench", enabled=progress) as bar:
+            for subject in config.subjects:
+                train = data.groups != subject
+                if not np.any(~train):
+                    from .errors import DataError
+
+                    raise DataError(f"unknown subject {subject!r}")
+                base = HybridForestRegressor(
+                    n_estimators=config.n_estimators, max_depth=config.max_depth,
+                    update_n_estimators=config.update_n_estimators, update_max_depth=config.update_max_depth,
+                    random_state=config.random_state, n_jobs=2,
+                ).fit(data.X[train], data.y[train])
+                ids = sorted({int(c) for c, g in zip(data.cycle_id, data.groups) if g == subject})
+                held, stream = ids[0], ids[1:]
+                Xh, yh = data.cycle(held)
+                X_range = np.vstack([data.X[train], data.X[~train]])  # the device's sensor range
+                for name, spec in config.policies.items():
+                    model = copy.deepcopy(base)
+                    model.policy = policy_from_spec(spec)
+                    for k in range(len(stream) + 1):
+                        report = model.adapt(*data.cycle(stream[k - 1])) if k else None
+                        cost = measurer(model, Xh, yh, X_range)
+                        rows.append(dict(
+                            subject=subject, policy=name, spec=spec, iteration=k,
+                            updated=bool(report.updated) if report else False,
+                            r2=float(r2_score(yh, model.predict(Xh))),
+                            n_trees=int(model.n_trees_), n_nodes=int(model.n_nodes_), **cost,
+                        ))
+                        bar.step(note=f"{subject} {name} k={k}")
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    return dict(config=_config_dict(config), rows=rows, fits=fits_budget(rows, config.budget))
+
+
+def _config_dict(config: BenchConfig) -> dict:
+    d = asdict(config)
+    d["policies"] = dict(config.policies)
+    d["budget"]["latency_us"] = config.budget.latency_us
+    return d
+
+
+def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
+    """Per policy: worst flash and M4 µs over iterations, and whether it fits the budget."""
+    out: dict[str, dict] = {}
+    for r in rows:
+        p = out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, final_r2=[], fits=True))
+        p["max_model_bytes"] = max(p["max_model_bytes"], r["model_bytes"])
+        p["max_us_flash"] = max(p["max_us_flash"], r["m4_us_flash"])
+    finals: dict[str, list[float]] = {}
+    last_k = max((r["iteration"] for r in rows), default=0)
+    for r in rows:
+        if r["iteration"] == last_k:
+            finals.setdefault(r["policy"], []).append(r["r2"])
+    for name, p in out.items():
+        p["final_r2"] = float(np.mean(finals.get(name, [np.nan])))
+        p["fits"] = p["max_model_bytes"] <= budget.flash_bytes and p["max_us_flash"] <= budget.latency_us
+    return out
+
+
+def bench_markdown(result: dict) -> str:
+    b = result["config"]["budget"]
+    lines = [
+        "# Update policies on the Cortex-M4 (real data)",
+        "",
+        f"Budget: {b['loop_hz']:.0f} Hz loop, ≤ {100 * b['tick_share']:.0f} % of a tick for the model "
+        f"({b['latency_us']:.0f} µs), ≤ {b['flash_bytes'] / 1024:.0f} KiB of model flash. "
+        "µs at 168 MHz from emulated instruction counts and the cycle model of docs/target.md "
+        "(zero-wait / with 5 flash wait states behind the ART cache). 'mism.' = C vs Python fixed-point mismatches.",
+        "",
+        "| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B | M4 instr mean/worst | µs 0-wait | µs flash | host ns | mism. |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['subject']} | {r['policy']} | {r['iteration']} | {'y' if r['updated'] else '-'} | {r['r2']:.3f} | {r['r2_fixed']:.3f} | "
+            f"{r['n_trees']} | {r['n_nodes']} | {r['model_bytes'] / 1024:.1f} | {r['bytes_per_node']:.2f} | {r['flash_bytes'] / 1024:.1f} | "
+            f"{r['ram_bytes']} | {r['m4_instructions_mean']:.0f}/{r['m4_instructions_worst']} | {r['m4_us_typical']:.0f} | "
+            f"{r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
+        )
+    lines += ["", "## Which policies fit the budget", "", "| policy | final R² | max model KiB | max µs (flash) | fits |", "|---|---|---|---|---|"]
+    for name, p in result["fits"].items():
+        lines.append(f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | {'yes' if p['fits'] else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def bench_plots(result: dict, out_dir: Path) -> list[Path]:
+    """R², µs and flash vs k per policy, and the R²-vs-flash Pareto front."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    by_policy: dict[str, list[dict]] = {}
+    for r in result["rows"]:
+        by_policy.setdefault(r["policy"], []).append(r)
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    for name, rs in by_policy.items():
+        ks = sorted({r["iteration"] for r in rs})
+        mean = lambda key: [np.mean([r[key] for r in rs if r["iteration"] == k]) for k in ks]  # noqa: E731
+        axes[0].plot(ks, mean("r2"), marker="o", label=name)
+        axes[1].plot(ks, mean("m4_us_flash"), marker="o", label=name)
+        axes[2].plot(ks, [v / 1024 for v in mean("model_bytes")], marker="o", label=name)
+    b = result["config"]["budget"]
+    axes[1].axhline(b["latency_us"], color="r", ls="--", lw=1, label="latency budget")
+    axes[2].axhline(b["flash_bytes"] / 1024, color="r", ls="--", lw=1, label="flash budget")
+    for ax, t in zip(axes, ("R² on held-out cycle", "M4 µs per sample @168 MHz (flash WS)", "model flash (KiB)")):
+        ax.set_title(t)
+        ax.set_xlabel("update iteration k")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    p1 = out_dir / "policies_per_update.png"
+    fig.savefig(p1, dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    pts = np.array([(r["model_bytes"] / 1024, r["r2"]) for r in result["rows"]])
+    for name, rs in by_policy.items():
+        ax.scatter([r["model_bytes"] / 1024 for r in rs], [r["r2"] for r in rs], label=name, s=25)
+    order = np.argsort(pts[:, 0])
+    front, best = [], -np.inf
+    for i in order:
+        if pts[i, 1] > best:
+            best = pts[i, 1]
+            front.append(pts[i])
+    front = np.array(front)
+    ax.step(front[:, 0], front[:, 1], where="post", color="k", lw=1, label="Pareto front")
+    ax.set_xlabel("model flash (KiB)")
+    ax.set_ylabel("R² on held-out cycle")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    p2 = out_dir / "pareto_r2_flash.png"
+    fig.savefig(p2, dpi=110)
+    plt.close(fig)
+    return [p1, p2]

@@ -1,0 +1,61 @@
+"""``forestgen run``: the main job on the bundled real data, end to end.
+
+1. the study's protocol (``forestgen evaluate``) → results/protocol/
+2. a personalised model for one subject: ``train`` on the other 17 subjects, ``adapt`` on the
+   subject's cycles, ``export`` to C, ``verify`` bit-exactness and the error vs the float model
+3. the policy table on the Cortex-M4 (``forestgen bench``, a short default run) → results/bench/
+
+Each step is the same code as its own sub-command, called with the arguments printed here, so every
+number can be reproduced step by step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import time
+from pathlib import Path
+
+HELP = "the main job: protocol, a personalised model exported to C and verified, and the M4 policy table"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results)")
+    p.add_argument("--feature-set", default="thigh4",
+                   help="feature set (default thigh4: global thigh angle; see docs/features.md for why not study4)")
+    p.add_argument("--subject", default="2014001", help="the subject to personalise for (default 2014001)")
+    p.add_argument("--policy", default="threshold:0.95", help="update policy of the personalised model")
+    p.add_argument("--quick", action="store_true", help="protocol on 4 subjects only (a smoke run, ~1 min)")
+    p.add_argument("--skip-protocol", action="store_true")
+    p.add_argument("--skip-bench", action="store_true")
+
+
+def _step(title: str, argv: list[str]) -> None:
+    from ..cli import main
+    from ..errors import ForestgenError
+
+    print(f"\n=== {title}\n$ forestgen {shlex.join(argv)}", flush=True)
+    t0 = time.perf_counter()
+    code = main(argv)
+    if code != 0:
+        raise ForestgenError(f"step '{title}' failed (exit {code})")
+    print(f"--- {title}: {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    fs = ["--feature-set", args.feature_set]
+    if not args.skip_protocol:
+        subjects = ["--subjects", "2014001", "2014019", "2014048", "2015026"] if args.quick else []
+        _step("1. the study's protocol on the real data", ["evaluate", "--out", str(out / "protocol"), *fs, *subjects])
+    base, mine = out / "model" / "base.npz", out / "model" / "personalised.npz"
+    base.parent.mkdir(parents=True, exist_ok=True)
+    _step("2a. base model on the other subjects", ["train", "--exclude-subjects", args.subject, *fs, "--out", str(base)])
+    _step("2b. personalise cycle by cycle", ["adapt", str(base), "--subject", args.subject, "--policy", args.policy, "--out", str(mine)])
+    _step("2c. export to fixed-point C", ["export", str(mine), "--out", str(out / "export"), "--name", "ankle"])
+    _step("2d. verify C == Python fixed point, and the error vs the float model",
+          ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
+    if not args.skip_bench:
+        _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject])
+    print(f"\nall outputs under {out}/")
+    return 0

@@ -1,0 +1,63 @@
+"""The policy bench (small synthetic run through the real M4 image) and the main job's model steps."""
+
+import json
+import os
+
+import pytest
+
+from forestgen.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
+from forestgen.cli import main
+from forestgen.errors import DataError, ToolchainError
+from forestgen.features import FeatureConfig, build_dataset
+from forestgen.synthetic import make_synthetic_cycles
+from forestgen.target.toolchain import find_toolchain
+
+
+def _require_toolchain():
+    try:
+        find_toolchain()
+    except ToolchainError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
+        pytest.skip(str(exc))
+
+
+SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_depth=5, rows_emulated=4)
+
+
+@pytest.mark.target
+def test_bench_rows_policies_and_budget(tmp_path):
+    _require_toolchain()
+    data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
+    policies = {"always": "threshold:1.0", "weighted 2×3": "threshold:1.0,weighted:2x3", "tree budget": "threshold:1.0,tree-budget:11"}
+    cfg = BenchConfig(subjects=("S01",), policies=policies, budget=Budget(flash_bytes=10**6), **SMALL)
+    res = run_bench(data, cfg, progress=False, workdir=tmp_path / "w")
+    rows = res["rows"]
+    assert len(rows) == 3 * 4
+    assert all(r["mismatches"] == 0 for r in rows)
+    always = [r for r in rows if r["policy"] == "always"]
+    assert [r["n_trees"] for r in always] == [6, 11, 16, 21]
+    # flash and M4 cost grow with the model; host timing is positive
+    assert always[0]["model_bytes"] < always[-1]["model_bytes"]
+    assert always[0]["m4_instructions_mean"] < always[-1]["m4_instructions_mean"]
+    assert all(r["host_ns"] > 0 and r["ram_bytes"] > 0 for r in rows)
+    budget = [r for r in rows if r["policy"] == "tree budget"]
+    assert max(r["n_trees"] for r in budget) == 11
+    assert res["fits"]["always"]["fits"] is True
+    tight = fits_budget(rows, Budget(flash_bytes=always[1]["model_bytes"]))
+    assert tight["always"]["fits"] is False and tight["tree budget"]["fits"] is True
+    md = bench_markdown(res)
+    assert "| S01 | always | 3 |" in md and "Which policies fit" in md
+    assert all(p.stat().st_size > 5000 for p in bench_plots(res, tmp_path))
+    with pytest.raises(DataError):
+        run_bench(data, BenchConfig(subjects=("nobody",), policies=policies, **SMALL), progress=False)
+
+
+def test_main_job_model_steps_on_real_data(tmp_path, capsys):
+    """forestgen run without the long protocol and bench: train, adapt, export, verify (0 mismatches)."""
+    assert main(["run", "--out", str(tmp_path), "--skip-protocol", "--skip-bench"]) == 0
+    out = capsys.readouterr().out
+    assert "OK: 0 mismatches" in out and "error bound" in out
+    manifest = json.loads((tmp_path / "export" / "ankle.json").read_text())
+    assert manifest["name"] == "ankle"
+    assert (tmp_path / "model" / "personalised.npz").stat().st_size > 0
