@@ -23,9 +23,11 @@ from .codegen import export
 from .features import Dataset
 from .harness import build_harness
 from .hybrid import HybridForestRegressor
+from .protocol import make_base
 from .policies import policy_from_spec
 from .progress import Progress
 from .quantize import quantize
+from .report import pyplot, save_figure
 
 #: Policies of the bench (issue: ζ ∈ {1.0, 0.99, 0.95}, a flash budget, drop-oldest, weighted).
 BENCH_POLICIES: dict[str, str] = {
@@ -137,11 +139,7 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
                     from .errors import DataError
 
                     raise DataError(f"unknown subject {subject!r}")
-                base = HybridForestRegressor(
-                    n_estimators=config.n_estimators, max_depth=config.max_depth,
-                    update_n_estimators=config.update_n_estimators, update_max_depth=config.update_max_depth,
-                    random_state=config.random_state, n_jobs=2,
-                ).fit(data.X[train], data.y[train])
+                base = make_base(config, data.X[train], data.y[train], n_jobs=2)
                 ids = sorted({int(c) for c, g in zip(data.cycle_id, data.groups) if g == subject})
                 held, stream = ids[0], ids[1:]
                 Xh, yh = data.cycle(held)
@@ -218,11 +216,7 @@ def bench_markdown(result: dict) -> str:
 
 def bench_plots(result: dict, out_dir: Path) -> list[Path]:
     """R², µs and flash vs k per policy, and the R²-vs-flash Pareto front."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     out_dir.mkdir(parents=True, exist_ok=True)
     by_policy: dict[str, list[dict]] = {}
     for r in result["rows"]:
@@ -242,10 +236,7 @@ def bench_plots(result: dict, out_dir: Path) -> list[Path]:
         ax.set_xlabel("update iteration k")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    p1 = out_dir / "policies_per_update.png"
-    fig.savefig(p1, dpi=110)
-    plt.close(fig)
+    p1 = save_figure(fig, out_dir / "policies_per_update.png")
 
     fig, ax = plt.subplots(figsize=(6.5, 4.5))
     pts = np.array([(r["model_bytes"] / 1024, r["r2"]) for r in result["rows"]])
@@ -263,8 +254,5 @@ def bench_plots(result: dict, out_dir: Path) -> list[Path]:
     ax.set_ylabel("R² on held-out cycle")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    p2 = out_dir / "pareto_r2_flash.png"
-    fig.savefig(p2, dpi=110)
-    plt.close(fig)
+    p2 = save_figure(fig, out_dir / "pareto_r2_flash.png")
     return [p1, p2]

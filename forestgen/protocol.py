@@ -93,6 +93,19 @@ class Evaluation:
     r2_vs_normative: float | None = None
 
 
+def make_base(config, X: np.ndarray, y: np.ndarray, policy: str | None = None, n_jobs: int = 1) -> HybridForestRegressor:
+    """The base forest of a protocol/bench configuration (any object with the four shape fields)."""
+    return HybridForestRegressor(
+        n_estimators=config.n_estimators,
+        max_depth=config.max_depth,
+        update_n_estimators=config.update_n_estimators,
+        update_max_depth=config.update_max_depth,
+        policy=None if policy is None else policy_from_spec(policy),
+        n_jobs=n_jobs,
+        random_state=config.random_state,
+    ).fit(X, y)
+
+
 def _score(y: np.ndarray, p: np.ndarray) -> tuple[float, float]:
     return float(r2_score(y, p)), float(np.sqrt(mean_squared_error(y, p)))
 
@@ -176,14 +189,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     if len(train_subjects) < 2:
         raise DataError("the protocol needs at least 2 training subjects besides the test subject")
     t0 = time.perf_counter()
-    base = HybridForestRegressor(
-        n_estimators=config.n_estimators,
-        max_depth=config.max_depth,
-        update_n_estimators=config.update_n_estimators,
-        update_max_depth=config.update_max_depth,
-        n_jobs=1,
-        random_state=config.random_state,
-    ).fit(data.X[train_mask], data.y[train_mask])
+    base = make_base(config, data.X[train_mask], data.y[train_mask])
     base_fit_s = time.perf_counter() - t0
     ids = _subject_cycle_ids(data, subject)
     cyc = {cid: data.cycle(cid) for cid in ids}
@@ -326,14 +332,7 @@ def example_curves(data: Dataset, subject: str, config: ProtocolConfig = Protoco
     """Predicted vs measured torque on one held-out cycle: base and after each update (always-update)."""
     ids = _subject_cycle_ids(data, subject)
     train_mask = data.groups != subject
-    base = HybridForestRegressor(
-        n_estimators=config.n_estimators,
-        max_depth=config.max_depth,
-        update_n_estimators=config.update_n_estimators,
-        update_max_depth=config.update_max_depth,
-        random_state=config.random_state,
-        policy=policy_from_spec("threshold:1.0"),
-    ).fit(data.X[train_mask], data.y[train_mask])
+    base = make_base(config, data.X[train_mask], data.y[train_mask], policy="threshold:1.0")
     held, stream = ids[0], ids[1:]
     Xh, yh = data.cycle(held)
     preds = {"base": base.predict(Xh).tolist()}

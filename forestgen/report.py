@@ -116,12 +116,35 @@ def _study_side_by_side(held: dict) -> list[str]:
     return lines
 
 
-def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
-    """R²/RMSE vs iteration per policy, time vs iteration, predicted-vs-target curves (if present)."""
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, save (110 dpi PNG) and close a figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    pyplot().close(fig)
+    return path
+
+
+def write_outputs(out_dir: Path, stem: str, result: dict, markdown: str, plots) -> list[str]:
+    """``stem.json`` + ``stem.md`` (atomic) and the figures of ``plots(result, out_dir)``."""
+    out_dir = Path(out_dir)
+    write_json(out_dir / f"{stem}.json", result)
+    write_atomic(out_dir / f"{stem}.md", markdown)
+    return [str(p) for p in plots(result, out_dir)]
+
+
+def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
+    """R²/RMSE vs iteration per policy, time vs iteration, predicted-vs-target curves (if present)."""
+    plt = pyplot()
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -141,11 +164,7 @@ def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
         ax.set_title(t)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    p = out_dir / "accuracy_per_update.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "accuracy_per_update.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for policy, rows in held.items():
@@ -158,11 +177,7 @@ def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
         ax.set_xlabel("update iteration k")
         ax.grid(alpha=0.3)
     axes[1].legend(fontsize=7)
-    fig.tight_layout()
-    p = out_dir / "time_per_update.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    paths.append(p)
+    paths.append(save_figure(fig, out_dir / "time_per_update.png"))
 
     curves = result.get("curves")
     if curves:
@@ -176,9 +191,5 @@ def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
         ax.set_title(curves["title"])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        p = out_dir / "torque_curves.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        paths.append(save_figure(fig, out_dir / "torque_curves.png"))
     return paths

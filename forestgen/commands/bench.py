@@ -23,7 +23,7 @@ def run_bench_job(args: argparse.Namespace) -> dict:
     from ..bench import BenchConfig, Budget, bench_markdown, bench_plots, run_bench
     from ..data import load_cycles
     from ..features import FeatureConfig, build_dataset
-    from ..report import write_atomic, write_json
+    from ..report import write_outputs
     from ..target.toolchain import find_toolchain
 
     find_toolchain()  # fail fast with the install hint
@@ -33,10 +33,7 @@ def run_bench_job(args: argparse.Namespace) -> dict:
         budget=Budget(loop_hz=args.loop_hz, tick_share=args.tick_share, flash_bytes=int(args.flash_kib * 1024)),
     )
     result = run_bench(data, config, progress=not args.quiet)
-    out = Path(args.out)
-    write_json(out / "bench.json", result)
-    write_atomic(out / "bench.md", bench_markdown(result))
-    result["figures"] = [str(p) for p in bench_plots(result, out)]
+    result["figures"] = write_outputs(args.out, "bench", result, bench_markdown(result), bench_plots)
     return result
 
 

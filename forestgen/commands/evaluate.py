@@ -46,7 +46,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     from ..data import load_cycles
     from ..features import FeatureConfig, build_dataset
     from ..protocol import ProtocolConfig, example_curves, run_protocol
-    from ..report import protocol_markdown, protocol_plots, write_atomic, write_json
+    from ..report import protocol_markdown, protocol_plots, write_outputs
 
     fcfg = FeatureConfig(feature_set=args.feature_set)
     data = build_dataset(load_cycles(), fcfg)
@@ -66,11 +66,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     config = ProtocolConfig(**kwargs)
     result = run_protocol(data, config, progress=not args.quiet)
     result["curves"] = example_curves(data, result["subjects"][0], config)
-    out = Path(args.out)
-    write_json(out / "protocol.json", result)
-    md = protocol_markdown(result)
-    write_atomic(out / "protocol.md", md)
-    result["figures"] = [str(p) for p in protocol_plots(result, out)]
+    result["figures"] = write_outputs(args.out, "protocol", result, protocol_markdown(result), protocol_plots)
     return result
 
 
