@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pickle
 import subprocess
 import sys
@@ -178,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     X, _, models = build_models()
     with tempfile.TemporaryDirectory() as tmp:
+        os.environ["FORESTGEN_CACHE"] = str(Path(tmp) / "cache")  # measure a fresh cffi build
         results = [bench_model(n, f, s, X, args.emlearn_timeout, Path(tmp)) for n, (f, s) in models.items()]
     md = "# Tooling benchmark (host, `python benchmarks/bench_tooling.py`)\n\n" + to_markdown(results)
     md += f"\n{X.shape[0]} real rows (study4), 2-core machine; times are best of 3 except single-row (1 pass of {N_SINGLE}).\n"
