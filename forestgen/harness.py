@@ -120,7 +120,7 @@ def _load_module(path: Path, module_name: str) -> Any:
     return module
 
 
-def _build_cffi(export_dir: Path, name: str, n_features: int, target: Path, module_name: str) -> None:
+def _build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> None:
     import cffi
 
     ffi = cffi.FFI()
@@ -168,7 +168,7 @@ def build_harness(export_dir: str | os.PathLike, name: str | None = None, saniti
     module_name = f"_fgh_{name}_{key}"
     module_path = folder / f"{module_name}.so"
     if not module_path.exists():
-        _build_cffi(export_dir, name, n_features, module_path, module_name)
+        _build_cffi(export_dir, name, module_path, module_name)
     module = _load_module(module_path, module_name)
     sanitizer = None
     if sanitize:

@@ -7,7 +7,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
-from sklearn.tree import DecisionTreeRegressor
 
 from forestgen.errors import DataError, ModelFormatError, QuantizationError
 from forestgen.quantize import (
@@ -202,7 +201,7 @@ def test_leaf_format_is_the_largest_that_fits(data):
     assert fp.leaf_frac_bits == min(14, int(np.floor(np.log2(32767 / peak))))
     assert fp.output_frac_bits == fp.leaf_frac_bits
     with pytest.raises(QuantizationError, match="leaf_frac_bits=14: max"):
-        quantize(hybrid([(trees, 1, "b")], X * 0 + 1) if False else _scaled(trees, 4.0, X), leaf_frac_bits=14)
+        quantize(_scaled(trees, 4.0, X), leaf_frac_bits=14)
 
 
 def _scaled(trees, k, X):
