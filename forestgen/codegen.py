@@ -25,6 +25,7 @@ from .paths import templates_dir
 from .quantize import FixedPointForest, quantize
 
 RUNTIME_HEADER = "fg_runtime.h"
+SEGMENT_HEADER = "fg_segment.h"  # runtime update-blob loader, for firmware that accepts updates
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 C_KEYWORDS = frozenset(
     "auto break case char const continue default do double else enum extern float for goto if inline int "
@@ -49,7 +50,7 @@ class ExportResult:
 
     @property
     def files(self) -> list[Path]:
-        return [self.header, self.source, self.runtime, self.manifest]
+        return [self.header, self.source, self.runtime, self.runtime.parent / SEGMENT_HEADER, self.manifest]
 
 
 def validate_name(name: str) -> str:
@@ -85,8 +86,10 @@ def _context(fp: FixedPointForest, name: str) -> dict[str, Any]:
          "nodes": c_words(s.nodes), "roots": c_words(s.roots, "{}u", 16)}
         for k, s in enumerate(fp.segments)
     ]
+    from .blob import BaseAbi
+
     return dict(
-        manifest, name=name, version=manifest["forestgen_version"], guard=f"{name.upper()}_H",
+        manifest, name=name, version=manifest["forestgen_version"], abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}", guard=f"{name.upper()}_H",
         prefixes=[name] if name == name.upper() else [name, name.upper()], features=features, segments=segments,
         target_name=_comment_safe(fp.target_name), target_unit=_comment_safe(fp.target_unit),
         input_formats=", ".join(f"{f['name']} {f['q_format']}" for f in features),
@@ -107,6 +110,7 @@ def render(fp: FixedPointForest, name: str) -> dict[str, str]:
         f"{name}.h": env.get_template("model.h.j2").render(ctx),
         f"{name}.c": env.get_template("model.c.j2").render(ctx),
         RUNTIME_HEADER: (templates_dir() / RUNTIME_HEADER).read_text(),
+        SEGMENT_HEADER: (templates_dir() / SEGMENT_HEADER).read_text(),
     }
 
 

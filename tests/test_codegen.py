@@ -41,7 +41,7 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     model, X = small
     res = export(model, tmp_path / "out", name="ankle", feature_names=["hip_angle", "knee_velocity", "shank_velocity",
                                                                      "hip_velocity"])
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["ankle.c", "ankle.h", "ankle.json", "fg_runtime.h"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["ankle.c", "ankle.h", "ankle.json", "fg_runtime.h", "fg_segment.h"]
     h, c = res.header.read_text(), res.source.read_text()
     fp = res.forest
     for macro, value in [("N_FEATURES", "4u"), ("N_TREES", "10u"), ("N_NODES", f"{fp.n_nodes}u"),
@@ -57,6 +57,9 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     assert [s["n_trees"] for s in m["segments"]] == [6, 4] and m["rounding_rule"].startswith("y = floor(")
     assert m["features"][0]["name"] == "hip_angle" and m["forestgen_version"]
     assert res.runtime.read_text() == (templates_dir() / "fg_runtime.h").read_text()
+    from forestgen.blob import BaseAbi
+
+    assert f"#define ankle_ABI_ID 0x{BaseAbi.from_forest(fp).abi_id:08X}u" in h
     again = load_export(tmp_path / "out")
     assert again.model_hash == fp.model_hash
     np.testing.assert_array_equal(again.predict_q(fp.quantize_inputs(X)), fp.predict_q(fp.quantize_inputs(X)))
@@ -194,3 +197,17 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
     check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp))
+
+
+def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_path):
+    """A firmware TU that includes NAME.h and the shipped fg_segment.h builds warning-free."""
+    model, _ = small
+    export(model, tmp_path, name="fw")
+    (tmp_path / "use.c").write_text(
+        '#include "fw.h"\n#include "fg_segment.h"\n'
+        "uint32_t use_abi(void);\nuint32_t use_abi(void) { return fw_ABI_ID; }\n"
+    )
+    for cc in (["gcc"], ARM):
+        cmd = [*cc, *STRICT_FLAGS, "-pedantic", "-c", str(tmp_path / "use.c"), "-o", str(tmp_path / "use.o")]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
