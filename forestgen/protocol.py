@@ -49,6 +49,9 @@ DEFAULT_POLICIES: dict[str, str] = {
     "node budget 40k": "threshold:1.0,node-budget:40000",
 }
 
+#: The designs, in report order (docs/protocol.md).
+DESIGNS = ("held-out", "same-speed", "cross-speed", "normative")
+
 #: The study's headline figures (Dey et al.), for the side-by-side table.
 STUDY_FIGURES = {
     "base_r2": 0.86,
@@ -218,10 +221,20 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
             spec = config.policies.get("always (ζ=1.0)", next(iter(config.policies.values())))
             evals += _run_stream(base, spec, norm_stream, ev, dict(subject=subject, design="normative", policy="normative targets", sequence=seq))
             seq += 1
+    by_speed: dict[str, list[int]] = {}
+    for cid in ids:
+        by_speed.setdefault(data.cycles[cid].condition, []).append(cid)
+    # same speed (closest to the study: adapt on one stride, score on another at the same speed)
+    for cond, same in sorted(by_speed.items()):
+        for cid in same:
+            others = [c for c in same if c != cid]
+            if not others:
+                continue
+            ev = [(_cycle_label(data, c), *cyc[c], None) for c in others]
+            for name, spec in config.policies.items():
+                evals += _run_stream(base, spec, [cyc[cid]], ev, dict(subject=subject, design="same-speed", policy=name, sequence=seq))
+            seq += 1
     if config.cross_speed:
-        by_speed: dict[str, list[int]] = {}
-        for cid in ids:
-            by_speed.setdefault(data.cycles[cid].condition, []).append(cid)
         for cond, adapt_ids in sorted(by_speed.items()):
             others = [c for c in ids if data.cycles[c].condition != cond]
             if not others:
@@ -287,7 +300,8 @@ def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
     groups: dict[tuple[str, str], list[dict]] = {}
     for e in evaluations:
         groups.setdefault((e["design"], e["policy"]), []).append(e)
-    for (design, policy), rows in sorted(groups.items()):
+    order = {d: i for i, d in enumerate(DESIGNS)}
+    for (design, policy), rows in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1])):
         its = sorted({r["iteration"] for r in rows})
         per_it = []
         prev_subject_means = None

@@ -58,11 +58,11 @@ def protocol_markdown(result: dict) -> str:
         f"{len(result['subjects'])} test subjects (leave-one-subject-out); {result['elapsed_s']:.0f} s.",
         "",
     ]
-    held = s["designs"].get("held-out", {})
-    if held:
-        lines += _study_side_by_side(held)
+    if s["designs"].get("held-out"):
+        lines += _study_side_by_side(s["designs"])
     titles = {
         "held-out": "Held-out cycle, adaptation stream = the subject's 3 other cycles in every rotation",
+        "same-speed": "Same speed: adapt on one cycle, score on the other cycle of the same speed (closest to the study)",
         "cross-speed": "Cross-speed: adapt on one speed's 2 cycles, score on the other speed's",
         "normative": "Amputee variant: stream targets = normative torque; R² vs the subject's own torque (and vs the normative target)",
     }
@@ -95,7 +95,8 @@ def protocol_markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _study_side_by_side(held: dict) -> list[str]:
+def _study_side_by_side(designs: dict) -> list[str]:
+    held = designs["held-out"]
     always = held.get("always (ζ=1.0)") or next(iter(held.values()))
     base = always[0]["r2_mean"]
     final = always[-1]["r2_mean"]
@@ -105,8 +106,11 @@ def _study_side_by_side(held: dict) -> list[str]:
         "| figure | study | here |",
         "|---|---|---|",
         f"| base model R² (inter-individual) | {STUDY_FIGURES['base_r2']:.2f} | {base:.3f} |",
-        f"| R² after updates (final iteration) | {STUDY_FIGURES['after_updates_r2']:.2f} | {final:.3f} |",
+        f"| R² after updates (held-out design, k = {always[-1]['iteration']}) | {STUDY_FIGURES['after_updates_r2']:.2f} | {final:.3f} |",
     ]
+    same = designs.get("same-speed", {}).get("always (ζ=1.0)")
+    if same:
+        lines.append(f"| R² after 1 update at the same speed (same-speed design) | — | {same[0]['r2_mean']:.3f} → {same[-1]['r2_mean']:.3f} |")
     z = held.get("ζ=0.95")
     if z:
         cost = 100.0 * (final - z[-1]["r2_mean"]) / max(abs(final), 1e-12)

@@ -40,7 +40,9 @@ def test_subject_evaluations_are_paired_and_grow(data):
     for (seq, cyc, _), r2 in base.items():
         by_key.setdefault((seq, cyc), set()).add(round(r2, 12))
     assert all(len(v) == 1 for v in by_key.values())
-    assert {e["design"] for e in ev} == {"held-out", "cross-speed", "normative"}
+    assert {e["design"] for e in ev} == {"held-out", "same-speed", "cross-speed", "normative"}
+    same = [e for e in ev if e["design"] == "same-speed" and e["policy"] == "always (ζ=1.0)"]
+    assert len(same) == 4 * 2 and {e["iteration"] for e in same} == {0, 1}
     assert all(e["r2_vs_normative"] is not None for e in ev if e["design"] == "normative")
     assert len(res["individual"]) == 4
 
