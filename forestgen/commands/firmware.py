@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fs", type=int, default=1000, help="control loop rate in Hz (default 1000)")
     p.add_argument("--cutoff", type=float, default=6.0, help="feature low-pass cutoff in Hz (default 6)")
     p.add_argument("--m4", action="store_true", help="also build the Cortex-M4 firmware image and count a step")
+    p.add_argument("--write-features", type=Path, default=None, metavar="DIR",
+                   help="write the rendered fg_features.h/.c (for examples/m4_firmware) into DIR")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,6 +41,11 @@ def run(args: argparse.Namespace) -> int:
           f"in the gait cycle (R² {rep.torque_r2_cycle:.3f}); peak command {rep.peak_torque_nm:.1f} N·m")
     if args.m4:
         _m4_report(export_dir, name, args)
+    if args.write_features is not None:
+        from ..firmware import render_features
+
+        paths = render_features(fw.config, name, args.write_features)
+        print("wrote " + ", ".join(str(p) for p in paths))
     if not (rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
     return 0
