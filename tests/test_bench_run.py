@@ -54,10 +54,11 @@ def test_bench_rows_policies_and_budget(tmp_path):
 
 
 def test_main_job_model_steps_on_real_data(tmp_path, capsys):
-    """forestgen run without the long protocol and bench: train, adapt, export, verify (0 mismatches)."""
+    """forestgen run without the long protocol and bench: train, adapt, export, verify, firmware replay."""
     assert main(["run", "--out", str(tmp_path), "--skip-protocol", "--skip-bench"]) == 0
     out = capsys.readouterr().out
     assert "OK: 0 mismatches" in out and "error bound" in out
+    assert "features == Python fixed-point reference: True; torque == predict_q: True" in out
     manifest = json.loads((tmp_path / "export" / "ankle.json").read_text())
     assert manifest["name"] == "ankle"
     assert (tmp_path / "model" / "personalised.npz").stat().st_size > 0

@@ -1,8 +1,10 @@
 """``forestgen run``: the main job on the bundled real data, end to end.
 
 1. the study's protocol (``forestgen evaluate``) → results/protocol/
-2. a personalised model for one subject: ``train`` on the other 17 subjects, ``adapt`` on the
-   subject's cycles, ``export`` to C, ``verify`` bit-exactness and the error vs the float model
+2. a personalised model for one subject: ``train`` on the other 17 subjects (causal features, as
+   the device computes them), ``adapt`` on the subject's cycles, ``export`` to C, ``verify``
+   bit-exactness and the error vs the float model, and run it in ``firmware`` (1 kHz control loop
+   over the subject's real recording, fixed-point features on the device)
 3. the policy table on the Cortex-M4 (``forestgen bench``, a short default run) → results/bench/
 
 Each step is the same code as its own sub-command, called with the arguments printed here, so every
@@ -50,11 +52,15 @@ def run(args: argparse.Namespace) -> int:
         _step("1. the study's protocol on the real data", ["evaluate", "--out", str(out / "protocol"), *fs, *subjects])
     base, mine = out / "model" / "base.npz", out / "model" / "personalised.npz"
     base.parent.mkdir(parents=True, exist_ok=True)
-    _step("2a. base model on the other subjects", ["train", "--exclude-subjects", args.subject, *fs, "--out", str(base)])
+    # the deployable model uses the device's causal feature pipeline (docs/features.md, docs/target.md)
+    _step("2a. base model on the other subjects (causal features, as the device computes them)",
+          ["train", "--exclude-subjects", args.subject, *fs, "--causal", "--out", str(base)])
     _step("2b. personalise cycle by cycle", ["adapt", str(base), "--subject", args.subject, "--policy", args.policy, "--out", str(mine)])
     _step("2c. export to fixed-point C", ["export", str(mine), "--out", str(out / "export"), "--name", "ankle"])
     _step("2d. verify C == Python fixed point, and the error vs the float model",
           ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
+    _step("2e. firmware control loop at 1 kHz over the subject's real recording",
+          ["firmware", str(out / "export"), "--subject", args.subject])
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject])
     print(f"\nall outputs under {out}/")

@@ -15,6 +15,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     who.add_argument("--subjects", nargs="+", metavar="ID", help="train on these subjects only (default: all)")
     who.add_argument("--exclude-subjects", nargs="+", metavar="ID", help="train on all subjects but these")
     p.add_argument("--feature-set", default="study4", help="feature set (forestgen.features.FEATURE_SETS; default study4)")
+    p.add_argument("--causal", action="store_true",
+                   help="causal low-pass and backward-difference velocities (the device's pipeline; "
+                        "default: zero-phase, as the study)")
     p.add_argument("--grid", choices=("none", "quick", "study"), default="none",
                    help="grid-search the base forest by subject-grouped 5-fold CV (default: none = the study's "
                         "fixed 100 trees, depth 6; 'study' is the full 6x6 grid and takes tens of minutes)")
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     check_out_path(args.out)
     policy = policy_from_spec(args.policy) if args.policy else None
-    config = FeatureConfig(feature_set=args.feature_set)
+    config = FeatureConfig(feature_set=args.feature_set, causal=args.causal)
     cycles = select_cycles(args.subjects, args.exclude_subjects)
     data = build_dataset(cycles, config)
     params, grid = choose_params(args, data)

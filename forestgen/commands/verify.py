@@ -42,10 +42,12 @@ def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None
     if fset is None:
         return None, None, f"features {list(names)} match no bundled feature set: real rows skipped"
     cycles = load_cycles(subjects=[subject] if subject else None)
-    data = build_dataset(cycles, FeatureConfig(feature_set=fset))
+    stored = ((info or {}).get("provenance") or {}).get("feature_config")
+    config = FeatureConfig(**stored) if isinstance(stored, dict) and stored.get("feature_set") == fset else FeatureConfig(feature_set=fset)
+    data = build_dataset(cycles, config)
     if data.X.shape[0] == 0:
         raise DataError(f"no real rows for subject {subject}")
-    return data.X, data.y, f"real rows: {data.X.shape[0]} ({fset}, {subject or 'all subjects'})"
+    return data.X, data.y, f"real rows: {data.X.shape[0]} ({fset}{', causal' if config.causal else ''}, {subject or 'all subjects'})"
 
 
 def run(args: argparse.Namespace) -> int:
