@@ -227,6 +227,7 @@ class VerifyReport:
     seconds: float = 0.0
     target_unit: str = "N·m/kg"
     notes: list[str] = field(default_factory=list)
+    walk: str = "table"
 
     @property
     def mismatches(self) -> int:
@@ -250,7 +251,7 @@ class VerifyReport:
     def format(self) -> str:
         """Readable multi-line summary."""
         u = self.target_unit
-        lines = [f"model {self.model_hash[:16]}  export {self.export_dir}",
+        lines = [f"model {self.model_hash[:16]}  export {self.export_dir}  walk {self.walk}",
                  f"{'set':<12}{'rows':>9}{'mismatch':>10}{'asan/ubsan':>12}{'max|Δ| ' + u:>20}{'mean|Δ|':>11}"]
         for s in self.sets:
             san = "-" if s.sanitizer_mismatches is None else str(s.sanitizer_mismatches)
@@ -294,18 +295,23 @@ def check_rows(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness
     return SetResult(name, int(Xq.shape[0]), int(np.count_nonzero(c != ref)), san, mx, mn)
 
 
-def _resolve(model: Any, export_dir: Any, name: str, quantize_kwargs: dict) -> tuple[FixedPointForest, Path, str, Any]:
-    """(forest, export folder, name, float model) for a model, a FixedPointForest or an export folder."""
-    from .codegen import export_forest, load_export, read_manifest
+def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,
+             quantize_kwargs: dict) -> tuple[FixedPointForest, Path, str, Any, str]:
+    """(forest, export folder, name, float model, walk) for a model, a FixedPointForest or an export folder."""
+    from .codegen import export_forest, load_export, read_manifest, validate_walk
+    from .errors import ExportError
     from .quantize import quantize
 
     if isinstance(model, (str, os.PathLike)) and Path(model).is_dir():
         manifest = read_manifest(model, None if name == "model" and not (Path(model) / "model.json").exists() else name)
-        return load_export(model, manifest["name"]), Path(model), manifest["name"], None
+        if walk is not None and validate_walk(walk) != manifest["walk"]:
+            raise ExportError(f"{model} holds a {manifest['walk']} export, not {walk}; re-export with --walk {walk}")
+        return load_export(model, manifest["name"]), Path(model), manifest["name"], None, manifest["walk"]
+    walk = validate_walk(walk or "table")
     fp = model if isinstance(model, FixedPointForest) else quantize(model, **quantize_kwargs)
     out = Path(export_dir)
-    export_forest(fp, out, name)
-    return fp, out, name, _float_model(model, fp)
+    export_forest(fp, out, name, walk)
+    return fp, out, name, _float_model(model, fp), walk
 
 
 def verify(
@@ -318,13 +324,17 @@ def verify(
     export_dir: str | os.PathLike | None = None,
     name: str = "model",
     progress: bool = False,
+    walk: str | None = None,
     **quantize_kwargs: Any,
 ) -> VerifyReport:
-    """Export (or load an export folder), compile, and compare C with ``predict_q`` bit for bit."""
+    """Export (or load an export folder), compile, and compare C with ``predict_q`` bit for bit.
+
+    ``walk`` ("table", "unrolled", "hybrid") is the export's walk (default table); for an export
+    folder it is read from the manifest (a different ``walk`` is an ExportError)."""
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="forestgen-verify-") as tmp:
-        fp, out, name, float_model = _resolve(model, export_dir if export_dir is not None else tmp, name,
-                                              quantize_kwargs)
+        fp, out, name, float_model, walk = _resolve(model, export_dir if export_dir is not None else tmp, name,
+                                                    walk, quantize_kwargs)
         harness = build_harness(out, name, sanitize=sanitize)  # compiled into the cache, outlives tmp
     if export_dir is None and not (isinstance(model, (str, os.PathLike)) and Path(model).is_dir()):
         out = Path("(temporary export, removed)")
@@ -342,7 +352,7 @@ def verify(
             results.append(check_rows(set_name, Xq, fp, harness, float_model, sanitize))
             bar.step(note=set_name)
     report = VerifyReport(fp.model_hash, str(out), results, fp.error_bound(), None, sanitized=sanitize,
-                          target_unit=fp.target_unit)
+                          target_unit=fp.target_unit, walk=walk)
     if float_model is None:
         report.notes.append("no float model (export folder or raw tables): only C vs predict_q was checked")
     else:

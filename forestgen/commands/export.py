@@ -1,4 +1,4 @@
-"""``forestgen export MODEL --out DIR --name NAME``: write the fixed-point C model."""
+"""``forestgen export MODEL --out DIR --name NAME [--walk table|unrolled|hybrid]``: write the fixed-point C model."""
 
 from __future__ import annotations
 
@@ -18,6 +18,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: from the training range with --headroom")
     p.add_argument("--headroom", type=float, default=2.0, help="input range headroom factor (default 2.0)")
     p.add_argument("--leaf-frac-bits", type=int, default=None, help="leaf/output fractional bits (default: largest that fits)")
+    p.add_argument("--walk", choices=("table", "unrolled", "hybrid"), default="table",
+                   help="table: node-word tables (4 B/node, smallest); unrolled: every tree as if/else code "
+                        "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
+                        "(default: table; sizes and cycles: forestgen target DIR)")
     p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/)")
 
 
@@ -44,17 +48,30 @@ def model_metadata(model: Any) -> dict[str, Any]:
     return out
 
 
+def walk_summary(fp: Any, walk: str, name: str) -> str:
+    """One line on what the walk compiles in (tables vs code) and where its sizes come from."""
+    from ..codegen import walk_manifest
+
+    resident = walk_manifest(fp, walk)["resident_table_bytes"]
+    if walk == "table":
+        return f"tables {resident} B (all segments; {name}_segments defined)"
+    coded = "all trees" if walk == "unrolled" else "the base segment"
+    return (f"{coded} as code (flash known after compiling: forestgen target DIR), resident tables {resident} B; "
+            f"{name}_segments only with -D{name.upper()}_WITH_SEGMENTS (+{fp.table_bytes - resident} B)")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..codegen import export, validate_name
     from ..modelio import load_model
 
     validate_name(args.name)
     model = load_model(args.model)
-    result = export(model, args.out, name=args.name, input_frac_bits=parse_frac_bits(args.input_frac_bits),
+    result = export(model, args.out, name=args.name, walk=args.walk, input_frac_bits=parse_frac_bits(args.input_frac_bits),
                     headroom=args.headroom, leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
-          f"{fp.table_bytes} table bytes, in {result.seconds:.2f} s")
+          f"{args.walk} walk, in {result.seconds:.2f} s")
+    print(walk_summary(fp, args.walk, args.name))
     print("inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
     print(f"output Q{31 - fp.output_frac_bits}.{fp.output_frac_bits}; error bound {fp.error_bound():.3g}; "
           f"hash {fp.model_hash[:16]}")

@@ -18,6 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--random", type=int, default=20000, metavar="N", help="random int16 rows (default 20000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sanitize", action="store_true", help="also run an ASan+UBSan build on every row")
+    p.add_argument("--walk", choices=("table", "unrolled", "hybrid"), default=None,
+                   help="walk to export a model file with (default table); an export folder's walk is read "
+                        "from its manifest")
     p.add_argument("--input-frac-bits", default=None, metavar="F0,F1,...", help="as for forestgen export")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         kwargs["input_frac_bits"] = parse_frac_bits(args.input_frac_bits)
     X, y, note = real_rows(names, info, args.subject)
     report = verify(model, X_real=X, y_real=y, n_random=args.random, seed=args.seed, sanitize=args.sanitize,
-                    export_dir=args.export_dir, name=name, progress=not args.quiet, **kwargs)
+                    export_dir=args.export_dir, name=name, progress=not args.quiet, walk=args.walk, **kwargs)
     report.notes.insert(0, note)
     print(report.format())
     try:

@@ -1,5 +1,9 @@
 """One-call measurement of an exported model on the Cortex-M4: build, size, emulate real rows,
-count instructions, estimate cycles (used by ``forestgen target`` and the docs' numbers)."""
+count instructions, estimate cycles (used by ``forestgen target`` and the docs' numbers).
+
+:func:`measure` builds the walk the export holds (its manifest's ``walk``: table, unrolled or
+hybrid), or another walk of the same forest when ``variant`` names one (re-exported into the build
+folder, so the export is never touched)."""
 
 from __future__ import annotations
 
@@ -14,9 +18,8 @@ from ..errors import VerificationError
 from .cycles import CycleModel, estimate_cycles
 from .emulator import Emulator
 from .image import MemoryConfig, build_model_image
-from .unrolled import write_unrolled
 
-VARIANTS = ("table", "unrolled")
+VARIANTS = ("table", "unrolled", "hybrid")
 
 
 def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
@@ -77,13 +80,23 @@ class Measurement:
         return cycles / self.clock_hz * 1e6
 
 
-def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str = "table",
+def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str | None = None,
             memory: MemoryConfig = MemoryConfig(), cycle_model: CycleModel = CycleModel(),
             build_dir: Path | str | None = None) -> Measurement:
-    """Build ``variant`` of the exported model, emulate it on rows ``Xq`` and check == predict_q."""
+    """Build the export's walk (``variant=None``, read from the manifest) or the walk ``variant`` of
+    ``forest``, emulate it on rows ``Xq`` and check == predict_q."""
+    from ..codegen import export_forest, read_manifest, validate_walk
+
     build = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_measure_"))
-    source = write_unrolled(forest, build, name) if variant == "unrolled" else None
-    image = build_model_image(export_dir, name, build / variant, memory=memory, source=source)
+    manifest = read_manifest(export_dir, name)
+    if manifest["model_hash"] != forest.model_hash:
+        raise VerificationError(f"{export_dir}: the export holds model {manifest['model_hash'][:16]}, not the "
+                                f"forest given ({forest.model_hash[:16]}); pass the forest of that export")
+    exported = manifest["walk"]
+    variant = exported if variant is None else validate_walk(variant)
+    if variant != exported:  # another walk of the same forest, exported next to its build
+        export_dir = export_forest(forest, build / f"{variant}_export", name, variant).out_dir
+    image = build_model_image(export_dir, name, build / variant, memory=memory)
     em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
     out, stats = em.run(Xq)
     ref = forest.predict_q(Xq)
@@ -93,7 +106,7 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
     est = [estimate_cycles(em, s, cycle_model, flash_reads=s.flash_reads) for s in stats]
     ins = np.array([s.instructions for s in stats], dtype=np.float64)
     visited = visited_nodes(forest, Xq)
-    sizes = image.bytes_of(Path(source).stem if source else name)
+    sizes = image.bytes_of(name)
     return Measurement(
         variant=variant, flash_bytes=image.flash_bytes, ram_bytes=image.ram_bytes,
         model_code_bytes=sizes["code"], model_table_bytes=sizes["rodata"] + sizes["data"],
