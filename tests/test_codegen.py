@@ -211,3 +211,113 @@ def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_p
         cmd = [*cc, *STRICT_FLAGS, "-pedantic", "-c", str(tmp_path / "use.c"), "-o", str(tmp_path / "use.o")]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
+
+
+# ---------------------------------------------------------------- walks: table, unrolled, hybrid
+
+WALKS = ("table", "unrolled", "hybrid")
+
+
+@pytest.fixture(scope="module")
+def walk_exports(small, tmp_path_factory):
+    """The small two-segment model exported with each walk (name 'ankle')."""
+    model, _ = small
+    return {w: export(model, tmp_path_factory.mktemp(w), name="ankle", walk=w) for w in WALKS}
+
+
+def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, small):
+    _, X = small
+    table = walk_exports["table"]
+    macros = [line for line in table.header.read_text().splitlines() if line.startswith("#define ANKLE_")]
+    fp = table.forest
+    upd = fp.segments[1]
+    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": 4 * upd.n_nodes + 4 * upd.n_trees + 16}
+    for walk, res in walk_exports.items():
+        h, c = res.header.read_text(), res.source.read_text()
+        assert res.walk == walk and f'#define ankle_WALK "{walk}"' in h
+        assert "int32_t ankle_predict(const int16_t *features);" in h
+        assert [line for line in h.splitlines() if line.startswith("#define ANKLE_")] == macros
+        m = json.loads(res.manifest.read_text())
+        assert m["walk"] == walk and m["code_bytes"] is None and "after compiling" in m["sizes_note"]
+        assert m["resident_table_bytes"] == resident[walk] and m["model_hash"] == fp.model_hash
+        assert load_export(res.out_dir).model_hash == fp.model_hash  # tables always rebuildable
+        assert c.count("static int32_t ankle_trees") == {"table": 0, "unrolled": 2, "hybrid": 1}[walk]  # if/else
+        assert ("fg_forest_predict(" in c) == (walk == "table") and ("fg_segment_sum(" in c) == (walk == "hybrid")
+
+
+@pytest.mark.parametrize("walk", WALKS)
+def test_every_walk_compiles_strict_pedantic_with_and_without_tables_and_gnu_extensions(walk, walk_exports, tmp_path):
+    out = walk_exports[walk].out_dir
+    compilers = [["gcc"]] + ([ARM] if shutil.which("arm-none-eabi-gcc") else [])
+    if len(compilers) == 1 and os.environ.get("CI") == "true":
+        pytest.fail("arm-none-eabi-gcc missing on CI")
+    for cc in compilers:
+        for extra in ([], ["-DANKLE_WITH_SEGMENTS"]):
+            _compile([*cc, *extra], out, "ankle", tmp_path)
+    # a non-GNU compiler sees neither the asm barrier nor the GCC pragmas (-U__GNUC__ emulates one)
+    _compile(["gcc", "-U__GNUC__"], out, "ankle", tmp_path)
+    pre = subprocess.run(["gcc", "-E", "-P", "-U__GNUC__", "-I", str(out), str(out / "ankle.c")],
+                         capture_output=True, text=True, check=True).stdout
+    assert "__asm__" not in pre and "pragma GCC" not in pre
+    gnu = subprocess.run(["gcc", "-E", "-P", "-I", str(out), str(out / "ankle.c")],
+                         capture_output=True, text=True, check=True).stdout
+    assert ("__asm__" in gnu) == ("ankle_segments" not in gnu) == (walk != "table")  # tables only on request
+
+
+@pytest.mark.parametrize("walk", ["unrolled", "hybrid"])
+def test_with_segments_defines_tables_equal_to_the_code(walk, walk_exports, tmp_path):
+    """-DANKLE_WITH_SEGMENTS: ankle_segments walked by fg_forest_predict == ankle_predict on random rows."""
+    out = walk_exports[walk].out_dir
+    src = tmp_path / "both.c"
+    src.write_text(
+        '#include <stdio.h>\n#include "ankle.h"\n'
+        "int main(void) {\n"
+        "    uint32_t k, s = 12345u, bad = 0u;\n"
+        "    int16_t x[ankle_N_FEATURES];\n"
+        "    for (k = 0u; k < 20000u; ++k) {\n"
+        "        uint32_t j;\n"
+        "        for (j = 0u; j < ankle_N_FEATURES; ++j) {\n"
+        "            s = s * 1103515245u + 12345u;\n"
+        "            x[j] = (int16_t)((int32_t)((s >> 8) & 0xFFFFu) - 32768);\n"
+        "        }\n"
+        "        if (fg_forest_predict(ankle_segments, ankle_N_SEGMENTS, ankle_TOTAL_WEIGHT, x) != ankle_predict(x)) {\n"
+        "            bad++;\n"
+        "        }\n"
+        "    }\n"
+        '    printf("%u\\n", (unsigned)bad);\n'
+        "    return bad != 0u;\n}\n")
+    exe = tmp_path / "both"
+    subprocess.run(["gcc", *STRICT_FLAGS, "-O1", "-DANKLE_WITH_SEGMENTS", "-I", str(out), str(out / "ankle.c"),
+                    str(src), "-o", str(exe)], check=True)
+    assert subprocess.run([str(exe)], capture_output=True, text=True).stdout.strip() == "0"
+    # without the macro the tables are not part of the program: using them is a compile error
+    proc = subprocess.run(["gcc", *STRICT_FLAGS, "-c", "-I", str(out), str(src), "-o", str(tmp_path / "n.o")],
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "ankle_segments" in proc.stderr
+
+
+def test_bad_walk_and_trees_per_function_are_refused(small, tmp_path):
+    from forestgen.codegen import export_forest
+
+    with pytest.raises(ExportError, match="unknown walk 'fast'; choose one of table, unrolled, hybrid"):
+        export(small[0], tmp_path / "w", walk="fast")
+    assert not (tmp_path / "w").exists()
+    fp = export(small[0], tmp_path / "ok").forest
+    with pytest.raises(ExportError, match="trees_per_function must be an integer >= 1"):
+        export_forest(fp, tmp_path / "t", "m", walk="unrolled", trees_per_function=0)
+
+
+def test_cli_export_walks(tmp_path, capsys):
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.modelio import save_model
+
+    X, y = gait_like(200)
+    path = save_model(HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y), tmp_path / "m.fgm")
+    for walk in WALKS:
+        assert cli.main(["export", str(path), "--out", str(tmp_path / walk), "--walk", walk]) == 0
+        out = capsys.readouterr().out
+        assert f"{walk} walk" in out and json.loads((tmp_path / walk / "model.json").read_text())["walk"] == walk
+        assert ("MODEL_WITH_SEGMENTS" in out) == (walk != "table")
+    with pytest.raises(SystemExit):
+        cli.main(["export", str(path), "--out", str(tmp_path / "x"), "--walk", "fast"])
+    assert "invalid choice: 'fast'" in capsys.readouterr().err

@@ -167,3 +167,51 @@ def test_cli_verify_exit_1_when_the_runtime_rounds_wrong(tmp_path, capsys):
     code = cli.main(["verify", str(tmp_path / "e"), "--random", "3000", "--quiet", "--subject", "2014001"])
     captured = capsys.readouterr()
     assert code == 1 and "FAILED" in captured.out and "mismatches between C and predict_q" in captured.err
+
+
+# ---------------------------------------------------------------- every walk
+
+
+@pytest.mark.parametrize("walk", ["table", "unrolled", "hybrid"])
+def test_every_walk_is_bit_exact_on_real_adversarial_random_rows_and_under_sanitizers(walk, model, tmp_path):
+    m, X, y = model
+    rep = verify(m, X_real=X, y_real=y, n_random=2000, sanitize=True, walk=walk, export_dir=tmp_path, name="w")
+    assert rep.walk == walk and f"walk {walk}" in rep.format()
+    assert [s.name for s in rep.sets] == ["real", "adversarial", "random"] and rep.sets[1].n_rows > 300
+    assert rep.mismatches == 0 and all(s.sanitizer_mismatches == 0 for s in rep.sets) and rep.ok
+    assert f'#define w_WALK "{walk}"' in (tmp_path / "w.h").read_text()
+
+
+@pytest.mark.parametrize("walk", ["unrolled", "hybrid"])
+def test_tampered_unrolled_code_is_a_mismatch(walk, model, tmp_path):
+    """The harness runs the if/else code, not the (unused) tables: one changed leaf is caught."""
+    m, _, _ = model
+    res = export(m, tmp_path, name="tc", walk=walk)
+    text = res.source.read_text()
+    start = text.index("    s += ", text.index("static int32_t tc_trees0"))
+    end = text.index(";", start)
+    res.source.write_text(text[:start] + f"    s += {int(text[start + 9:end]) + 1000}" + text[end:])
+    h = build_harness(tmp_path, "tc")
+    rows = np.random.default_rng(1).integers(-32768, 32768, (4000, 4)).astype(np.int16)
+    assert check_rows("random", rows, res.forest, h).mismatches > 0
+
+
+def test_verify_export_dir_of_another_walk_is_refused(model, tmp_path):
+    from forestgen.errors import ExportError
+
+    export(model[0], tmp_path, name="model", walk="hybrid")
+    assert verify(tmp_path, n_random=100).walk == "hybrid"
+    with pytest.raises(ExportError, match="holds a hybrid export, not table; re-export with --walk table"):
+        verify(tmp_path, n_random=100, walk="table")
+    with pytest.raises(ExportError, match="unknown walk"):
+        verify(model[0], n_random=100, walk="fast")
+
+
+def test_cli_verify_walks(tmp_path, capsys):
+    path = _model_file(tmp_path)
+    assert cli.main(["verify", str(path), "--walk", "unrolled", "--random", "300", "--quiet", "--subject", "2014001",
+                     "--export-dir", str(tmp_path / "e")]) == 0
+    out = capsys.readouterr().out
+    assert "walk unrolled" in out and "OK: 0 mismatches" in out
+    assert cli.main(["verify", str(tmp_path / "e"), "--random", "300", "--quiet", "--subject", "2014001"]) == 0
+    assert "walk unrolled" in capsys.readouterr().out

@@ -9,7 +9,7 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
-from forestgen.errors import BudgetError, ToolchainError
+from forestgen.errors import BudgetError, ToolchainError, VerificationError
 from forestgen.quantize import decode_nodes
 from forestgen.target import Emulator, MemoryConfig, build_image, build_model_image, estimate_cycles, find_toolchain
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
@@ -206,3 +206,57 @@ def test_cli_target_bad_path(tmp_path, capsys):
 
     assert main(["target", str(tmp_path / "missing")]) == 2
     assert "neither an export folder nor a model file" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- measure() on every walk
+
+
+@pytest.fixture(scope="module")
+def two_segments(real_data, tmp_path_factory):
+    """A base (8 × d6) + one update segment (5 × d8, weight 2) forest on real study4 rows, table export."""
+    from test_quantize import hybrid
+
+    from forestgen.trees import from_sklearn
+
+    ds, train = real_data
+    base = RandomForestRegressor(n_estimators=8, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
+    held = np.nonzero(~train)[0][:400]
+    upd = RandomForestRegressor(n_estimators=5, max_depth=8, random_state=1, n_jobs=1).fit(ds.X[held], ds.y[held])
+    model = hybrid([([from_sklearn(t) for t in base.estimators_], 1, "base"),
+                    ([from_sklearn(t) for t in upd.estimators_], 2, "update")], ds.X[train])
+    out = tmp_path_factory.mktemp("two")
+    res = forestgen.export(model, out, "two")
+    return out, res.forest, res.forest.quantize_inputs(ds.X[~train][::11][:20])
+
+
+def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segments, tmp_path):
+    require_toolchain()
+    from forestgen.codegen import export_forest
+    from forestgen.target.measure import measure
+
+    out, fp, Xq = two_segments
+    table = measure(out, "two", fp, Xq, build_dir=tmp_path / "t")
+    upd = fp.segments[1]
+    assert table.variant == "table" and table.model_table_bytes >= 4 * fp.n_nodes + 4 * fp.n_trees
+    ms = {"table": table}
+    for walk in ("unrolled", "hybrid"):
+        export_forest(fp, tmp_path / walk, "two", walk)
+        ms[walk] = measure(tmp_path / walk, "two", fp, Xq, build_dir=tmp_path / f"b{walk}")  # == predict_q inside
+        assert ms[walk].variant == walk and ms[walk].visited_mean == table.visited_mean
+    assert ms["unrolled"].model_table_bytes == 0 and ms["unrolled"].model_code_bytes > 4 * fp.n_nodes
+    assert 4 * upd.n_nodes + 4 * upd.n_trees <= ms["hybrid"].model_table_bytes <= 4 * upd.n_nodes + 4 * upd.n_trees + 64
+    assert ms["unrolled"].instructions_mean < ms["hybrid"].instructions_mean < table.instructions_mean
+    again = measure(out, "two", fp, Xq, variant="hybrid", build_dir=tmp_path / "v")  # variant= re-exports
+    assert again.instructions_mean == ms["hybrid"].instructions_mean and again.flash_bytes == ms["hybrid"].flash_bytes
+    assert (out / "two.json").read_text().count('"walk": "table"') == 1  # the export was not touched
+
+
+def test_measure_refuses_a_forest_that_is_not_the_exports(two_segments, exported, tmp_path):
+    from forestgen.errors import ExportError
+    from forestgen.target.measure import measure
+
+    out, _, Xq = two_segments
+    with pytest.raises(VerificationError, match="the export holds model"):
+        measure(out, "two", exported[1], Xq, build_dir=tmp_path)
+    with pytest.raises(ExportError, match="unknown walk"):
+        measure(out, "two", two_segments[1], Xq, variant="fast", build_dir=tmp_path)

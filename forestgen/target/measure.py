@@ -80,6 +80,24 @@ class Measurement:
         return cycles / self.clock_hz * 1e6
 
 
+def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant: str) -> tuple[list, Emulator]:
+    """Per-call stats with flash reads; outputs checked == predict_q on a run WITHOUT the read hook.
+
+    unicorn's UC_HOOK_MEM_READ (``collect_flash_reads``) corrupts r0 of the unrolled code on a few
+    rows (same executed blocks, wrong sum), so the outputs come from a plain run and the hooked run
+    only supplies the addresses; both runs must execute the same instructions."""
+    out, plain = Emulator(image, f"{name}_predict").run(Xq)
+    ref = forest.predict_q(Xq)
+    if not np.array_equal(out, ref):
+        bad = int(np.nonzero(out != ref)[0][0])
+        raise VerificationError(f"{variant}: emulated M4 output {out[bad]} != predict_q {ref[bad]} on row {bad}")
+    em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
+    _, stats = em.run(Xq)
+    if [s.instructions for s in stats] != [s.instructions for s in plain]:
+        raise VerificationError(f"{variant}: the emulator executed different code with the flash-read hook")
+    return stats, em
+
+
 def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str | None = None,
             memory: MemoryConfig = MemoryConfig(), cycle_model: CycleModel = CycleModel(),
             build_dir: Path | str | None = None) -> Measurement:
@@ -97,12 +115,7 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
     if variant != exported:  # another walk of the same forest, exported next to its build
         export_dir = export_forest(forest, build / f"{variant}_export", name, variant).out_dir
     image = build_model_image(export_dir, name, build / variant, memory=memory)
-    em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
-    out, stats = em.run(Xq)
-    ref = forest.predict_q(Xq)
-    if not np.array_equal(out, ref):
-        bad = int(np.nonzero(out != ref)[0][0])
-        raise VerificationError(f"{variant}: emulated M4 output {out[bad]} != predict_q {ref[bad]} on row {bad}")
+    stats, em = _emulate_checked(image, name, forest, Xq, variant)
     est = [estimate_cycles(em, s, cycle_model, flash_reads=s.flash_reads) for s in stats]
     ins = np.array([s.instructions for s in stats], dtype=np.float64)
     visited = visited_nodes(forest, Xq)
