@@ -1,4 +1,5 @@
-"""Bit-exact verification of the exported C against the Python fixed-point reference.
+"""Bit-exact verification of the exported C (any walk: table, unrolled, hybrid) against the Python
+fixed-point reference.
 
 * :func:`build_harness` compiles an export folder on the host with cffi (plus a C batch loop),
   cached by the hash of the C sources; optionally also a standalone program built with
