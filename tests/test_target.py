@@ -117,7 +117,7 @@ def test_cycle_estimates_are_ordered(image, exported):
     assert 0 < est.flash_wait_typical <= 5 * len(st.flash_reads)
     assert est.us(est.typical) == pytest.approx(est.typical / 168.0)
     bound = estimate_cycles(em, st)
-    assert np.isnan(bound.flash_wait_typical) and bound.flash_wait_max >= est.flash_wait_typical
+    assert bound.flash_wait_typical == bound.flash_wait_max >= est.flash_wait_typical  # no addresses: all loads miss
 
 
 def test_budget_error_names_the_sizes(exported, tmp_path):
@@ -195,7 +195,7 @@ def test_cli_target_on_export_dir(exported, capsys):
     from forestgen.cli import main
 
     out, fp, _ = exported
-    assert main(["target", str(out), "--rows", "20", "--variant", "both"]) == 0
+    assert main(["target", str(out), "--rows", "20", "--variant", "all"]) == 0
     text = capsys.readouterr().out
     assert f"{fp.n_nodes} nodes" in text and "[table] flash" in text and "[unrolled] flash" in text
     assert "emulated outputs == predict_q on all 20 rows" in text

@@ -15,8 +15,9 @@ HELP = "measure a model on a Cortex-M4F (flash/RAM, emulated instructions, cycle
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=Path, help="an export folder (NAME.h/.c/.json) or a model file")
     p.add_argument("--name", default=None, help="model name inside the export folder (default: the only one)")
-    p.add_argument("--variant", choices=("table", "unrolled", "both"), default="table",
-                   help="table walk of fg_runtime.h, unrolled if/else trees, or both (default: table)")
+    p.add_argument("--variant", choices=("export", "table", "unrolled", "hybrid", "all"), default="export",
+                   help="walk to measure: the one the export holds (default), table (fg_runtime.h), unrolled "
+                        "if/else trees, hybrid (unrolled base + update tables), or all three side by side")
     p.add_argument("--rows", type=int, default=100, help="real feature rows to emulate (default 100)")
     p.add_argument("--flash-kb", type=int, default=1024, help="flash size of the part in KiB (default 1024)")
     p.add_argument("--ram-kb", type=int, default=192, help="RAM size of the part in KiB (default 192)")
@@ -72,9 +73,9 @@ def run(args: argparse.Namespace) -> int:
     cycles = CycleModel(clock_hz=args.mhz * 1e6, flash_wait_states=args.wait_states)
     print(f"model {name}: {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes; "
           f"part: {args.flash_kb} KiB flash, {args.ram_kb} KiB RAM, {args.mhz:g} MHz, {args.wait_states} WS")
-    variants = ("table", "unrolled") if args.variant == "both" else (args.variant,)
+    variants = {"all": ("table", "unrolled", "hybrid"), "export": (None,)}.get(args.variant, (args.variant,))
     for variant in variants:
         m = measure(export_dir, name, fp, Xq, variant, memory, cycles)
         print(format_measurement(m))
-        print(f"[{variant}] emulated outputs == predict_q on all {m.rows} rows")
+        print(f"[{m.variant}] emulated outputs == predict_q on all {m.rows} rows")
     return 0

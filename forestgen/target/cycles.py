@@ -147,7 +147,7 @@ def estimate_cycles(emulator: Emulator, stats: CallStats, model: CycleModel = Cy
         wait_typ = i_wait + ws * dcache_misses(flash_reads, model)
         wait_max = wait_typ
     else:
-        wait_typ, wait_max = float("nan"), float(i_wait + ws * loads)
+        wait_typ = wait_max = float(i_wait + ws * loads)  # no addresses: every load misses (bound)
     return CycleEstimate(float(total[0]), float(total[1]), float(total[2]), float(wait_typ), float(wait_max),
                          model.clock_hz)
 

@@ -8,11 +8,13 @@ folder, so the export is never touched)."""
 from __future__ import annotations
 
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from unicorn import UcError
 
 from ..errors import VerificationError
 from .cycles import CycleModel, estimate_cycles
@@ -86,16 +88,31 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
     unicorn's UC_HOOK_MEM_READ (``collect_flash_reads``) corrupts r0 of the unrolled code on a few
     rows (same executed blocks, wrong sum), so the outputs come from a plain run and the hooked run
     only supplies the addresses; both runs must execute the same instructions."""
-    out, plain = Emulator(image, f"{name}_predict").run(Xq)
+    plain_em = Emulator(image, f"{name}_predict")
+    out, plain = plain_em.run(Xq)
     ref = forest.predict_q(Xq)
     if not np.array_equal(out, ref):
         bad = int(np.nonzero(out != ref)[0][0])
         raise VerificationError(f"{variant}: emulated M4 output {out[bad]} != predict_q {ref[bad]} on row {bad}")
     em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
-    _, stats = em.run(Xq)
-    if [s.instructions for s in stats] != [s.instructions for s in plain]:
+    try:
+        _, stats = em.run(Xq)
+        same = [s.instructions for s in stats] == [s.instructions for s in plain]
+    except UcError:
+        same = False
+    if same:
+        return stats, em
+    if variant == "table":
         raise VerificationError(f"{variant}: the emulator executed different code with the flash-read hook")
-    return stats, em
+    # The hook also fails outright on some unrolled images ("invalid instruction"). Unrolled trees
+    # keep thresholds as immediates and read only the RAM inputs, so their data-side flash reads
+    # are taken as none (literal-pool loads, if any, are not charged wait states).
+    # A hybrid's update tables do read flash: without the addresses every load is charged (bound).
+    warnings.warn(f"{variant}: unicorn's memory-read hook failed; data-side flash reads "
+                  + ("assumed none" if variant == "unrolled" else "charged as all missing (upper bound)"))
+    for st in plain:
+        st.flash_reads = [] if variant == "unrolled" else None
+    return plain, plain_em
 
 
 def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str | None = None,
