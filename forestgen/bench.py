@@ -62,6 +62,9 @@ class BenchConfig:
     update_n_estimators: int = 100
     update_max_depth: int = 10
     rows_emulated: int = 24  # M4 calls per measurement (emulation is ~ms per call)
+    unrolled: bool = True  # also measure the unrolled walk (faster, more flash)
+    peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
+    peer_timeout_s: float = 180.0
     budget: Budget = Budget()
     random_state: int = 0
 
@@ -94,6 +97,7 @@ class _Measurer:
         self.cache: dict[str, dict] = {}
 
     def __call__(self, model: HybridForestRegressor, X_eval: np.ndarray, y_eval: np.ndarray, X_range: np.ndarray) -> dict:
+        from .target.image import MemoryConfig
         from .target.measure import measure
 
         fp = quantize(model, X_train=X_range)
@@ -122,12 +126,24 @@ class _Measurer:
                 m4_cycles_per_visited_node=m.cycles_per_visited_node,
                 host_ns=_host_ns_per_row(harness, Xq),
             )
+            if self.config.unrolled:
+                # the faster walk costs flash: measured on a 2 MiB part so that large models still link
+                u = measure(out, "model", fp, rows, variant="unrolled", build_dir=out / "m4u",
+                            memory=MemoryConfig(flash_size=2 * 1024 * 1024))
+                self.cache[key].update(
+                    unrolled_model_bytes=u.model_bytes,
+                    unrolled_instructions_mean=u.instructions_mean,
+                    unrolled_us_typical=u.us(u.cycles_typical),
+                    unrolled_us_flash=u.us(u.cycles_flash_typical),
+                    unrolled_cycles_per_visited_node=u.cycles_per_visited_node,
+                )
         return self.cache[key]
 
 
 def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool = True, workdir: Path | None = None) -> dict:
     """Policies × update iterations × cost, for each configured test subject."""
     rows: list[dict] = []
+    peers: list[dict] = []
     tmp = tempfile.TemporaryDirectory(prefix="forestgen-bench-") if workdir is None else None
     measurer = _Measurer(Path(tmp.name if tmp else workdir), config)
     steps = len(config.subjects) * len(config.policies) * 4
@@ -144,6 +160,7 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
                 held, stream = ids[0], ids[1:]
                 Xh, yh = data.cycle(held)
                 X_range = np.vstack([data.X[train], data.X[~train]])  # the device's sensor range
+                peer_models = {f"base ({base.n_trees_} trees)": base}
                 for name, spec in config.policies.items():
                     model = copy.deepcopy(base)
                     model.policy = policy_from_spec(spec)
@@ -157,10 +174,50 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
                             n_trees=int(model.n_trees_), n_nodes=int(model.n_nodes_), **cost,
                         ))
                         bar.step(note=f"{subject} {name} k={k}")
+                    if len(peer_models) == 1 and all(seg.weight == 1 for seg in model.segments_) and model.n_trees_ > base.n_trees_:
+                        peer_models[f"hybrid, {name}, k={len(stream)} ({model.n_trees_} trees)"] = model
+                if config.peers and subject == config.subjects[0]:
+                    peers = _peer_rows(peer_models, Xh, X_range, config, measurer.workdir / "peers", progress)
     finally:
         if tmp is not None:
             tmp.cleanup()
-    return dict(config=_config_dict(config), rows=rows, fits=fits_budget(rows, config.budget))
+    return dict(config=_config_dict(config), rows=rows, fits=fits_budget(rows, config.budget), peers=peers)
+
+
+def _peer_rows(models: dict, X_eval: np.ndarray, X_range: np.ndarray, config: BenchConfig, workdir: Path, progress: bool) -> list[dict]:
+    """emlearn vs ours on the same models and rows (conversion in a subprocess with a timeout)."""
+    from .peers import side_by_side
+
+    out = []
+    with Progress(len(models), "emlearn", enabled=progress) as bar:
+        for label, model in models.items():
+            fp = quantize(model, X_train=X_range)
+            Xq = fp.quantize_inputs(X_eval)
+            rows = Xq[np.linspace(0, Xq.shape[0] - 1, min(config.rows_emulated, Xq.shape[0])).astype(int)]
+            res = side_by_side(model, fp, rows, timeout_s=config.peer_timeout_s, workdir=workdir / fp.model_hash[:12])
+            out.append(dict(model=label, n_trees=fp.n_trees, n_nodes=fp.n_nodes, **res))
+            bar.step(note=label)
+    return out
+
+
+def peers_markdown(peers: Sequence[dict]) -> list[str]:
+    """One row per model: ours, emlearn, and emlearn/ours ratios (or 'did not finish')."""
+    lines = [
+        "| model | ours: model B / M4 instr / host ns | emlearn: model B / M4 instr / host ns | emlearn ÷ ours: flash, M4 instr, host ns | emlearn rows ≠ ours |",
+        "|---|---|---|---|---|",
+    ]
+    for p in peers:
+        o, e, r = p["ours"], p["peer"], p["ratios"]
+        ours = f"{o['model_bytes']} / {o['instructions_mean']:.0f} / {o['host_ns_per_row']:.0f}"
+        if r is None:
+            lines.append(f"| {p['model']} | {ours} | conversion did not finish in {e['timeout_s']:.0f} s | — | — |")
+            continue
+        lines.append(
+            f"| {p['model']} | {ours} | {e['model_bytes']} / {e['instructions_mean']:.0f} / {e['host_ns_per_row']:.0f} "
+            f"(converted in {e['convert_seconds']:.0f} s) | {r['model_bytes_ratio']:.2f}×, {r['instructions_mean_ratio']:.2f}×, "
+            f"{r['host_ns_per_row_ratio']:.2f}× | {e['n_differ']} of {e['rows']} |"
+        )
+    return lines
 
 
 def _config_dict(config: BenchConfig) -> dict:
@@ -171,46 +228,69 @@ def _config_dict(config: BenchConfig) -> dict:
 
 
 def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
-    """Per policy: worst flash and M4 µs over iterations, and whether it fits the budget."""
+    """Per policy: worst flash and M4 µs (with flash wait states) over iterations per walk, final
+    R², and whether it fits the budget with the table walk and with the unrolled walk."""
     out: dict[str, dict] = {}
-    for r in rows:
-        p = out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, final_r2=[], fits=True))
-        p["max_model_bytes"] = max(p["max_model_bytes"], r["model_bytes"])
-        p["max_us_flash"] = max(p["max_us_flash"], r["m4_us_flash"])
-    finals: dict[str, list[float]] = {}
     last_k = max((r["iteration"] for r in rows), default=0)
     for r in rows:
+        p = out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, _final=[]))
+        p["max_model_bytes"] = max(p["max_model_bytes"], r["model_bytes"])
+        p["max_us_flash"] = max(p["max_us_flash"], r["m4_us_flash"])
+        if "unrolled_model_bytes" in r:
+            p["max_unrolled_bytes"] = max(p.get("max_unrolled_bytes", 0), r["unrolled_model_bytes"])
+            p["max_unrolled_us_flash"] = max(p.get("max_unrolled_us_flash", 0.0), r["unrolled_us_flash"])
         if r["iteration"] == last_k:
-            finals.setdefault(r["policy"], []).append(r["r2"])
-    for name, p in out.items():
-        p["final_r2"] = float(np.mean(finals.get(name, [np.nan])))
+            p["_final"].append(r["r2"])
+    for p in out.values():
+        p["final_r2"] = float(np.mean(p.pop("_final") or [np.nan]))
         p["fits"] = p["max_model_bytes"] <= budget.flash_bytes and p["max_us_flash"] <= budget.latency_us
+        if "max_unrolled_bytes" in p:
+            p["fits_unrolled"] = p["max_unrolled_bytes"] <= budget.flash_bytes and p["max_unrolled_us_flash"] <= budget.latency_us
     return out
 
 
 def bench_markdown(result: dict) -> str:
     b = result["config"]["budget"]
+    unrolled = any("unrolled_model_bytes" in r for r in result["rows"])
+    head = ("| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B "
+            "| M4 instr mean/worst | µs 0-wait | µs flash | host ns | mism. |")
+    if unrolled:
+        head += " unrolled KiB | unrolled µs 0-wait / flash |"
     lines = [
         "# Update policies on the Cortex-M4 (real data)",
         "",
         f"Budget: {b['loop_hz']:.0f} Hz loop, ≤ {100 * b['tick_share']:.0f} % of a tick for the model "
         f"({b['latency_us']:.0f} µs), ≤ {b['flash_bytes'] / 1024:.0f} KiB of model flash. "
         "µs at 168 MHz from emulated instruction counts and the cycle model of docs/target.md "
-        "(zero-wait / with 5 flash wait states behind the ART cache). 'mism.' = C vs Python fixed-point mismatches.",
+        "(zero-wait / with 5 flash wait states behind the ART cache). Table walk: 4 B/node (fg_runtime.h); "
+        "unrolled: if/else code (`forestgen export --walk unrolled`). 'mism.' = C vs Python fixed-point mismatches.",
         "",
-        "| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B | M4 instr mean/worst | µs 0-wait | µs flash | host ns | mism. |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        head,
+        "|" + "---|" * (head.count("|") - 1),
     ]
     for r in result["rows"]:
-        lines.append(
+        line = (
             f"| {r['subject']} | {r['policy']} | {r['iteration']} | {'y' if r['updated'] else '-'} | {r['r2']:.3f} | {r['r2_fixed']:.3f} | "
             f"{r['n_trees']} | {r['n_nodes']} | {r['model_bytes'] / 1024:.1f} | {r['bytes_per_node']:.2f} | {r['flash_bytes'] / 1024:.1f} | "
             f"{r['ram_bytes']} | {r['m4_instructions_mean']:.0f}/{r['m4_instructions_worst']} | {r['m4_us_typical']:.0f} | "
             f"{r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
         )
-    lines += ["", "## Which policies fit the budget", "", "| policy | final R² | max model KiB | max µs (flash) | fits |", "|---|---|---|---|---|"]
+        if unrolled:
+            line += f" {r['unrolled_model_bytes'] / 1024:.1f} | {r['unrolled_us_typical']:.0f} / {r['unrolled_us_flash']:.0f} |"
+        lines.append(line)
+    head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) |"
+    if unrolled:
+        head += " max unrolled KiB | max unrolled µs | fits (unrolled) |"
+    lines += ["", "## Which policies fit the budget", "", head, "|" + "---|" * (head.count("|") - 1)]
     for name, p in result["fits"].items():
-        lines.append(f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | {'yes' if p['fits'] else 'no'} |")
+        line = f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | {'yes' if p['fits'] else 'no'} |"
+        if unrolled:
+            line += f" {p['max_unrolled_bytes'] / 1024:.1f} | {p['max_unrolled_us_flash']:.0f} | {'yes' if p['fits_unrolled'] else 'no'} |"
+        lines.append(line)
+    peers = result.get("peers")
+    if peers:
+        lines += ["", "## Side by side with emlearn (same trees, same int16 inputs, same M4 image)", ""]
+        lines += peers_markdown(peers)
     return "\n".join(lines) + "\n"
 
 

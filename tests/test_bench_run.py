@@ -47,7 +47,14 @@ def test_bench_rows_policies_and_budget(tmp_path):
     tight = fits_budget(rows, Budget(flash_bytes=always[1]["model_bytes"]))
     assert tight["always"]["fits"] is False and tight["tree budget"]["fits"] is True
     md = bench_markdown(res)
-    assert "| S01 | always | 3 |" in md and "Which policies fit" in md
+    assert "| S01 | always | 3 |" in md and "Which policies fit" in md and "Side by side with emlearn" in md
+    # the unrolled walk: faster per visited node, more flash
+    assert all(r["unrolled_model_bytes"] > r["model_bytes"] and r["unrolled_instructions_mean"] < r["m4_instructions_mean"] for r in rows)
+    assert "fits_unrolled" in res["fits"]["always"]
+    # emlearn side by side on the base and the final unweighted hybrid, same rows
+    assert [p["n_trees"] for p in res["peers"]] == [6, 21]
+    for p in res["peers"]:
+        assert p["ratios"] is None or p["ratios"]["instructions_mean_ratio"] > 0
     assert all(p.stat().st_size > 5000 for p in bench_plots(res, tmp_path))
     with pytest.raises(DataError):
         run_bench(data, BenchConfig(subjects=("nobody",), policies=policies, **SMALL), progress=False)

@@ -16,6 +16,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-hz", type=float, default=1000.0, help="control loop rate (default 1000)")
     p.add_argument("--tick-share", type=float, default=0.20, help="share of a tick the model may use (default 0.20)")
     p.add_argument("--flash-kib", type=float, default=256.0, help="model flash budget in KiB (default 256)")
+    p.add_argument("--no-unrolled", action="store_true", help="skip the unrolled-walk measurement")
+    p.add_argument("--no-peers", action="store_true", help="skip the emlearn side-by-side")
+    p.add_argument("--peer-timeout", type=float, default=180.0, help="seconds emlearn may take to convert one model (default 180)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -29,7 +32,8 @@ def run_bench_job(args: argparse.Namespace) -> dict:
     find_toolchain()  # fail fast with the install hint
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
     config = BenchConfig(
-        subjects=tuple(args.subjects), rows_emulated=args.rows,
+        subjects=tuple(args.subjects), rows_emulated=args.rows, unrolled=not args.no_unrolled,
+        peers=not args.no_peers, peer_timeout_s=args.peer_timeout,
         budget=Budget(loop_hz=args.loop_hz, tick_share=args.tick_share, flash_bytes=int(args.flash_kib * 1024)),
     )
     result = run_bench(data, config, progress=not args.quiet)

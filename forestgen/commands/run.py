@@ -62,6 +62,6 @@ def run(args: argparse.Namespace) -> int:
     _step("2e. firmware control loop at 1 kHz over the subject's real recording",
           ["firmware", str(out / "export"), "--subject", args.subject])
     if not args.skip_bench:
-        _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject])
+        _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])
     print(f"\nall outputs under {out}/")
     return 0
