@@ -237,9 +237,20 @@ def _convert(rf: RandomForestRegressor, work: Path, method: str, timeout_s: floa
 # ---------------------------------------------------------------------------- builds and timing
 
 
+def _import_emlearn():
+    """``import emlearn`` without its side effect: emlearn.bayes calls ``numpy.seterr(all='raise')``
+    at import, which would turn harmless underflows elsewhere in this process into exceptions."""
+    saved = np.geterr()
+    try:
+        import emlearn
+    finally:
+        np.seterr(**saved)
+    return emlearn
+
+
 def _write_sources(work: Path, n_features: int) -> Path:
     """emlwrap.{h,c}, a copy of emlearn's headers (host build) and the stub libc folder (M4 build)."""
-    import emlearn
+    emlearn = _import_emlearn()
 
     (work / f"{WRAP_NAME}.h").write_text(_WRAP_H.format(n=n_features))
     (work / f"{WRAP_NAME}.c").write_text(_WRAP_C.format(eml=EML_NAME))

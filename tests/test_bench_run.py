@@ -1,25 +1,15 @@
 """The policy bench (small synthetic run through the real M4 image) and the main job's model steps."""
 
 import json
-import os
 
 import pytest
 
 from forestgen.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
 from forestgen.cli import main
-from forestgen.errors import DataError, ToolchainError
+from forestgen.errors import DataError
 from forestgen.features import FeatureConfig, build_dataset
 from forestgen.synthetic import make_synthetic_cycles
-from forestgen.target.toolchain import find_toolchain
 
-
-def _require_toolchain():
-    try:
-        find_toolchain()
-    except ToolchainError as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
-        pytest.skip(str(exc))
 
 
 SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_depth=5, rows_emulated=4)
@@ -27,7 +17,6 @@ SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_dept
 
 @pytest.mark.target
 def test_bench_rows_policies_and_budget(tmp_path):
-    _require_toolchain()
     data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
     policies = {"always": "threshold:1.0", "weighted 2×3": "threshold:1.0,weighted:2x3", "tree budget": "threshold:1.0,tree-budget:11"}
     cfg = BenchConfig(subjects=("S01",), policies=policies, budget=Budget(flash_bytes=10**6), **SMALL)

@@ -65,14 +65,11 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     np.testing.assert_array_equal(again.predict_q(fp.quantize_inputs(X)), fp.predict_q(fp.quantize_inputs(X)))
 
 
+@pytest.mark.target
 def test_generated_c_compiles_strict_on_host_and_cortex_m4(small, tmp_path):
     model, _ = small
     export(model, tmp_path, name="m4model")
     _compile(["gcc"], tmp_path, "m4model", tmp_path)
-    if shutil.which("arm-none-eabi-gcc") is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("arm-none-eabi-gcc missing on CI")
-        pytest.skip("arm-none-eabi-gcc not installed")
     _compile(ARM, tmp_path, "m4model", tmp_path)
 
 
@@ -199,6 +196,7 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp))
 
 
+@pytest.mark.target
 def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_path):
     """A firmware TU that includes NAME.h and the shipped fg_segment.h builds warning-free."""
     model, _ = small

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -10,9 +9,9 @@ from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
 from forestgen.device_features import quantize_sensors
-from forestgen.errors import DataError, ToolchainError
+from forestgen.errors import DataError
 from forestgen.firmware import HostFirmware, build_firmware_image, replay_trial, torque_nm_reference, trial_signals
-from forestgen.target import Emulator, find_toolchain
+from forestgen.target import Emulator
 
 
 @pytest.fixture(scope="module")
@@ -75,13 +74,8 @@ def test_unknown_subject(host, model):
         replay_trial(host, model[1], "nobody")
 
 
+@pytest.mark.target
 def test_m4_firmware_matches_host(host, model, tmp_path):
-    try:
-        find_toolchain()
-    except ToolchainError as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(str(exc))
-        pytest.skip(str(exc))
     img = build_firmware_image(model[0], "fwm", out_dir=tmp_path)
     assert img.memory.in_flash(img.symbol("fg_control_step").address)
     assert img.ram_bytes < 8192 and img.flash_bytes < 4 * model[1].n_nodes + 8192

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import os
+
+import importlib.util
 
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor as SkForest
 
-from forestgen.errors import DataError, ExportError, ToolchainError
+from forestgen.errors import DataError, ExportError
 from forestgen.hybrid import HybridForestRegressor, Segment
 from forestgen.peers import (
     PeerMeasurement,
@@ -22,20 +23,11 @@ from forestgen.peers import (
     measure_emlearn,
 )
 from forestgen.quantize import quantize
-from forestgen.target import find_toolchain
 from forestgen.trees import from_sklearn
 
-pytest.importorskip("emlearn")
+if importlib.util.find_spec("emlearn") is None:  # not importorskip: importing emlearn changes numpy.seterr
+    pytest.skip("emlearn is not installed (pip install emlearn)", allow_module_level=True)
 
-
-def require_toolchain() -> None:
-    """Skip without the cross toolchain, except under CI=true where it is a failure."""
-    try:
-        find_toolchain()
-    except ToolchainError as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
-        pytest.skip(str(exc))
 
 
 @pytest.fixture(scope="module")
@@ -162,11 +154,11 @@ def test_timeout_returns_peer_timeout(tiny, tmp_path):
 
 @pytest.fixture(scope="module")
 def measured(tiny, tmp_path_factory):
-    require_toolchain()
     rf, fp, Xq = tiny
     return measure_emlearn(rf, fp, Xq, timeout_s=60, workdir=tmp_path_factory.mktemp("m4"))
 
 
+@pytest.mark.target
 def test_m4_build_and_emulation(tiny, measured):
     rf, fp, Xq = tiny
     m = measured
@@ -179,6 +171,7 @@ def test_m4_build_and_emulation(tiny, measured):
     assert m.n_differ <= m.rows and m.max_abs_diff < 1.0  # same trees: differences only at thresholds
 
 
+@pytest.mark.target
 def test_compare_ratios(measured):
     ours = {"flash_bytes": 1000, "model_bytes": 100, "instructions_mean": 200.0, "host_ns_per_row": 10.0}
     r = compare(ours, measured)
@@ -191,3 +184,11 @@ def test_compare_ratios(measured):
         compare({"flash_bytes": 1}, measured)
     with pytest.raises(DataError, match="positive"):
         compare(dict(ours, host_ns_per_row=0), measured)
+
+
+def test_importing_emlearn_leaves_numpy_error_state_alone():
+    from forestgen.peers import _import_emlearn
+
+    before = np.geterr()
+    _import_emlearn()
+    assert np.geterr() == before

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -20,15 +19,6 @@ from forestgen.target.unrolled import write_unrolled
 
 pytestmark = pytest.mark.target
 
-
-def require_toolchain() -> None:
-    """Skip without the cross toolchain, except under CI=true where it is a failure."""
-    try:
-        find_toolchain()
-    except ToolchainError as exc:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
-        pytest.skip(str(exc))
 
 
 @pytest.fixture(scope="module")
@@ -53,7 +43,6 @@ def exported(real_data, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def image(exported, tmp_path_factory):
-    require_toolchain()
     out, _, _ = exported
     return build_model_image(out, "m4t", tmp_path_factory.mktemp("build"))
 
@@ -121,7 +110,6 @@ def test_cycle_estimates_are_ordered(image, exported):
 
 
 def test_budget_error_names_the_sizes(exported, tmp_path):
-    require_toolchain()
     out, fp, _ = exported
     with pytest.raises(BudgetError, match=r"flash needs \d+ B > 2048 B"):
         build_model_image(out, "m4t", tmp_path, memory=MemoryConfig(flash_size=2048))
@@ -130,7 +118,6 @@ def test_budget_error_names_the_sizes(exported, tmp_path):
 
 
 def test_table_in_ram_is_refused(tmp_path):
-    require_toolchain()
     src = tmp_path / "badtab.c"
     src.write_text("#include <stdint.h>\nuint32_t badtab_nodes[4] = {1u, 2u, 3u, 4u};\nint main(void);\n"
                    "int main(void)\n{\n    return (int)badtab_nodes[1];\n}\n")
@@ -140,7 +127,6 @@ def test_table_in_ram_is_refused(tmp_path):
 
 
 def test_compiler_errors_are_reported(tmp_path):
-    require_toolchain()
     src = tmp_path / "warn.c"
     src.write_text("int main(void);\nint main(void)\n{\n    unsigned u = 1u;\n    int i = u;\n    return i;\n}\n")
     with pytest.raises(ToolchainError, match="sign-conversion"):
@@ -191,7 +177,6 @@ def test_dcache_model_is_lru_of_16_byte_lines():
 
 
 def test_cli_target_on_export_dir(exported, capsys):
-    require_toolchain()
     from forestgen.cli import main
 
     out, fp, _ = exported
@@ -230,7 +215,6 @@ def two_segments(real_data, tmp_path_factory):
 
 
 def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segments, tmp_path):
-    require_toolchain()
     from forestgen.codegen import export_forest
     from forestgen.target.measure import measure
 

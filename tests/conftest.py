@@ -1,0 +1,22 @@
+"""Shared test policy: tests marked ``target`` need the Cortex-M4 cross toolchain.
+
+Without it they are skipped with the install hint, except under ``CI=true``, where a missing
+toolchain is a failure (CI installs it: see install.sh)."""
+
+import os
+
+import pytest
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("target") is None:
+        return
+    from forestgen.errors import ToolchainError
+    from forestgen.target.toolchain import find_toolchain
+
+    try:
+        find_toolchain()
+    except ToolchainError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true but the cross toolchain is missing: {exc}")
+        pytest.skip(str(exc))
