@@ -55,12 +55,14 @@ def run(args: argparse.Namespace) -> int:
     # the deployable model uses the device's causal feature pipeline (docs/features.md, docs/target.md)
     _step("2a. base model on the other subjects (causal features, as the device computes them)",
           ["train", "--exclude-subjects", args.subject, *fs, "--causal", "--out", str(base)])
-    _step("2b. personalise cycle by cycle", ["adapt", str(base), "--subject", args.subject, "--policy", args.policy, "--out", str(mine)])
+    # C4 right is held out: the firmware step replays that trial, which the model has not seen
+    _step("2b. personalise cycle by cycle (C4 right held out)",
+          ["adapt", str(base), "--subject", args.subject, "--cycles", "C4/l,C5/r,C5/l", "--policy", args.policy, "--out", str(mine)])
     _step("2c. export to fixed-point C", ["export", str(mine), "--out", str(out / "export"), "--name", "ankle"])
     _step("2d. verify C == Python fixed point, and the error vs the float model",
           ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
     _step("2e. firmware control loop at 1 kHz over the subject's real recording",
-          ["firmware", str(out / "export"), "--subject", args.subject])
+          ["firmware", str(out / "export"), "--subject", args.subject, "--condition", "C4", "--side", "r"])
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])
     print(f"\nall outputs under {out}/")
