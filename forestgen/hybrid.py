@@ -159,17 +159,9 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         self._check_params()
         X, y = self._check_Xy(X, y, reset=True)
         self.seed_ = self._root_seed()
-        base = RandomForestRegressor(
-            n_estimators=self.n_estimators,
-            max_depth=self.max_depth,
-            min_samples_leaf=self.min_samples_leaf,
-            max_features=self.max_features,
-            bootstrap=self.bootstrap,
-            n_jobs=self.n_jobs,
-            random_state=self.seed_,
-        ).fit(X, y)
-        depth = self.max_depth if self.max_depth is not None else max(e.get_depth() for e in base.estimators_)
-        self.segments_ = [Segment([from_sklearn(e) for e in base.estimators_], 1, "base", 0, int(depth))]
+        trees = self._sklearn_trees(X, y, self.n_estimators, self.max_depth, self.n_jobs, self.seed_)
+        depth = self.max_depth if self.max_depth is not None else max(t.depth() for t in trees)
+        self.segments_ = [Segment(trees, 1, "base", 0, int(depth))]
         self.feature_min_ = X.min(axis=0)
         self.feature_max_ = X.max(axis=0)
         self.last_seq_ = 0
@@ -195,14 +187,18 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
                 X, y, shape.n_trees, shape.max_depth, rng,
                 bootstrap=self.bootstrap, max_features=self.max_features, min_samples_leaf=self.min_samples_leaf,
             )
+        return self._sklearn_trees(X, y, shape.n_trees, shape.max_depth, 1, int(rng.integers(2**31)))
+
+    def _sklearn_trees(self, X, y, n_trees: int, max_depth, n_jobs: int, seed: int) -> list[TreeArrays]:
+        """A scikit-learn RandomForestRegressor with this estimator's tree parameters, as TreeArrays."""
         rf = RandomForestRegressor(
-            n_estimators=shape.n_trees,
-            max_depth=shape.max_depth,
+            n_estimators=n_trees,
+            max_depth=max_depth,
             min_samples_leaf=self.min_samples_leaf,
             max_features=self.max_features,
             bootstrap=self.bootstrap,
-            n_jobs=1,
-            random_state=int(rng.integers(2**31)),
+            n_jobs=n_jobs,
+            random_state=seed,
         ).fit(X, y)
         return [from_sklearn(e) for e in rf.estimators_]
 
