@@ -1,0 +1,99 @@
+/* Measurement image of the update-blob loader (forestgen.blobcost): the emulator calls
+ * fg_vb_validate() / fg_vb_selftest() on the RAM buffer fg_bench_input, which holds
+ *
+ *   word  0      blob length in bytes
+ *   words 1..5   fg_abi_t (abi_id, n_features, max_depth, max_nodes, max_total_trees)
+ *   words 6..8   fg_totals_t of the forest the blob joins (n_trees, total_weight, leaf_mass)
+ *   words 9..11  base segment for the self-test: n_nodes, n_trees (0 = none), weight
+ *   words 12..15 0
+ *   byte  64     the blob, zero-padded to 4 bytes, then the base node words and roots.
+ *
+ * fg_vb_validate() returns fg_segment_validate()'s status; fg_vb_selftest() runs
+ * fg_segment_selftest() of the (validated) blob against base + its segment. Each call stands
+ * alone (no state between calls), so each can run in its own emulator.
+ * Build with -DFG_VB_INPUT_BYTES=<multiple of 4, at least 64>. */
+#include <stdint.h>
+
+#include "fg_runtime.h"
+#include "fg_segment.h"
+
+#ifndef FG_VB_INPUT_BYTES
+#error "define FG_VB_INPUT_BYTES (size of the input buffer in bytes)"
+#endif
+#if (FG_VB_INPUT_BYTES % 4) != 0 || FG_VB_INPUT_BYTES < 64
+#error "FG_VB_INPUT_BYTES must be a multiple of 4 and at least 64"
+#endif
+
+#define FG_VB_PARAM_BYTES 64u
+
+/* int16 view for the emulator, word view for the loader (4-byte aligned). */
+union fg_vb_buffer {
+    int16_t h[FG_VB_INPUT_BYTES / 2];
+    uint32_t w[FG_VB_INPUT_BYTES / 4];
+};
+
+union fg_vb_buffer fg_bench_input;
+volatile int32_t fg_bench_output;
+
+static const uint32_t *fg_vb_words(const int16_t *in) { return (const uint32_t *)(const void *)in; }
+
+static const uint8_t *fg_vb_blob(const uint32_t *p) { return (const uint8_t *)(const void *)(p + FG_VB_PARAM_BYTES / 4u); }
+
+/* The base segment of the buffer into *seg; returns 1, or 0 when the buffer has none. */
+static uint32_t fg_vb_base(const uint32_t *p, fg_segment_t *seg)
+{
+    const uint32_t *base = p + (FG_VB_PARAM_BYTES + ((p[0] + 3u) & ~3u)) / 4u;
+    if (p[10] == 0u) {
+        return 0u;
+    }
+    seg->nodes = base;
+    seg->roots = base + p[9];
+    seg->n_nodes = p[9];
+    seg->n_trees = (uint16_t)p[10];
+    seg->weight = (uint16_t)p[11];
+    return 1u;
+}
+
+/* fg_segment_validate() of the buffer's blob: its status. */
+int32_t fg_vb_validate(const int16_t *in)
+{
+    const uint32_t *p = fg_vb_words(in);
+    fg_abi_t abi;
+    fg_totals_t totals;
+    fg_segment_t seg;
+    abi.abi_id = p[1];
+    abi.n_features = p[2];
+    abi.max_depth = p[3];
+    abi.max_nodes = p[4];
+    abi.max_total_trees = p[5];
+    totals.n_trees = p[6];
+    totals.total_weight = p[7];
+    totals.leaf_mass = p[8];
+    return (int32_t)fg_segment_validate(fg_vb_blob(p), p[0], &abi, &totals, &seg);
+}
+
+/* fg_segment_selftest() of the buffer's blob, which must have passed fg_vb_validate(), against
+ * base + its segment (the segment descriptor is rebuilt from the header, as the A/B layer keeps it). */
+int32_t fg_vb_selftest(const int16_t *in)
+{
+    const uint32_t *p = fg_vb_words(in);
+    const uint8_t *blob = fg_vb_blob(p);
+    fg_segment_t segs[2];
+    fg_blob_header_t h;
+    const uint32_t n = fg_vb_base(p, &segs[0]);
+    fg_blob_header_read(blob, &h);
+    segs[n].nodes = (const uint32_t *)(const void *)(blob + FG_BLOB_HEADER_SIZE);
+    segs[n].roots = segs[n].nodes + h.n_nodes;
+    segs[n].n_nodes = h.n_nodes;
+    segs[n].n_trees = h.n_trees;
+    segs[n].weight = h.weight;
+    return (int32_t)fg_segment_selftest(blob, segs, n + 1u, p[7] + (uint32_t)h.weight * h.n_trees);
+}
+
+int main(void)
+{
+    for (;;) {
+        fg_bench_output = fg_vb_validate(fg_bench_input.h);
+        fg_bench_output = fg_vb_selftest(fg_bench_input.h);
+    }
+}
