@@ -14,7 +14,7 @@ from forestgen.target import Emulator, MemoryConfig, build_image, build_model_im
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
 from forestgen.target.emulator import Block, Insn
 from forestgen.target.image import check_tables_in_flash
-from forestgen.target.measure import visited_nodes
+from forestgen.target.measure import measure, visited_nodes
 from forestgen.target.unrolled import write_unrolled
 
 pytestmark = pytest.mark.target
@@ -244,3 +244,30 @@ def test_measure_refuses_a_forest_that_is_not_the_exports(two_segments, exported
         measure(out, "two", exported[1], Xq, build_dir=tmp_path)
     with pytest.raises(ExportError, match="unknown walk"):
         measure(out, "two", two_segments[1], Xq, variant="fast", build_dir=tmp_path)
+
+
+def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp_path, monkeypatch):
+    """unicorn's read hook can fail on unrolled code: unrolled falls back (no data-side flash
+    reads), the table walk refuses rather than report cycles without its table reads."""
+    import forestgen.target.measure as measure_mod
+    from unicorn import UcError
+
+    out, fp, Xq = exported
+    real = measure_mod.Emulator
+
+    class HookFails(real):
+        def run(self, X):
+            if self._collect_reads:
+                raise UcError(10)  # UC_ERR_INSN_INVALID, as seen on unrolled images
+            return super().run(X)
+
+        def __init__(self, *a, collect_flash_reads=False, **k):
+            super().__init__(*a, collect_flash_reads=collect_flash_reads, **k)
+            self._collect_reads = collect_flash_reads
+
+    monkeypatch.setattr(measure_mod, "Emulator", HookFails)
+    with pytest.warns(UserWarning, match="data-side flash reads assumed none"):
+        m = measure(out, "m4t", fp, Xq[:3], variant="unrolled", build_dir=tmp_path / "u")
+    assert m.cycles_flash_typical >= m.cycles_typical > 0
+    with pytest.raises(VerificationError, match="flash-read hook"):
+        measure(out, "m4t", fp, Xq[:3], build_dir=tmp_path / "t")
