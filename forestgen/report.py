@@ -138,12 +138,17 @@ def save_figure(fig, path: Path) -> Path:
     return path
 
 
-def write_outputs(out_dir: Path, stem: str, result: dict, markdown: str, plots) -> list[str]:
-    """``stem.json`` + ``stem.md`` (atomic) and the figures of ``plots(result, out_dir)``."""
+def write_outputs(out_dir: Path, stem: str, result: dict, markdown: str, plots, echo: bool = True) -> list[str]:
+    """``stem.json`` + ``stem.md`` (atomic) and the figures of ``plots(result, out_dir)``; with
+    ``echo`` the Markdown and the written paths are printed too."""
     out_dir = Path(out_dir)
     write_json(out_dir / f"{stem}.json", result)
     write_atomic(out_dir / f"{stem}.md", markdown)
-    return [str(p) for p in plots(result, out_dir)]
+    figures = [str(p) for p in plots(result, out_dir)]
+    if echo:
+        print(markdown)
+        print(f"wrote {out_dir / stem}.json, {stem}.md and figures: {', '.join(figures)}")
+    return figures
 
 
 def protocol_plots(result: dict, out_dir: Path) -> list[Path]:

@@ -71,3 +71,29 @@ def test_protocol_rejects_unknown_subject_and_tiny_sets(data):
 
 def test_summary_of_empty_individual_is_absent():
     assert "individual" not in summarize([], [])
+
+
+def test_evaluate_command_on_real_data(tmp_path, capsys):
+    """forestgen evaluate end to end (one test subject, one policy) writes JSON, Markdown and plots."""
+    import json
+
+    from forestgen.cli import main
+
+    out = tmp_path / "ev"
+    code = main(["evaluate", "--out", str(out), "--feature-set", "thigh4", "--subjects", "2014001",
+                 "--policies", "always=threshold:1.0", "--no-normative", "--no-cross-speed", "--jobs", "1", "--quiet"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "Side by side with the study" in printed and "| always | 3 |" in printed
+    res = json.loads((out / "protocol.json").read_text())
+    assert res["subjects"] == ["2014001"] and {e["design"] for e in res["evaluations"]} == {"held-out", "same-speed"}
+    assert (out / "protocol.md").read_text() in printed
+    assert all((out / f).stat().st_size > 5000 for f in ("accuracy_per_update.png", "torque_curves.png"))
+
+
+def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):
+    from forestgen.cli import main
+
+    assert main(["evaluate", "--out", str(tmp_path), "--policies", "nonsense"]) == 2
+    assert main(["evaluate", "--out", str(tmp_path), "--policies", "x=threshold:abc"]) == 2
+    assert "error" in capsys.readouterr().err

@@ -42,9 +42,5 @@ def run_bench_job(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..bench import bench_markdown
-
-    result = run_bench_job(args)
-    print(bench_markdown(result))
-    print(f"wrote {args.out}/bench.json, bench.md and {', '.join(result['figures'])}")
+    run_bench_job(args)
     return 0

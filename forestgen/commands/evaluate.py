@@ -71,9 +71,5 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    result = run_protocol_job(args)
-    from ..report import protocol_markdown
-
-    print(protocol_markdown(result))
-    print(f"wrote {args.out}/protocol.json, protocol.md and figures: {', '.join(result['figures'])}")
+    run_protocol_job(args)
     return 0
