@@ -50,7 +50,7 @@ DEFAULT_POLICIES: dict[str, str] = {
 }
 
 #: The designs, in report order (docs/protocol.md).
-DESIGNS = ("held-out", "same-speed", "cross-speed", "normative")
+DESIGNS = ("held-out", "remaining", "same-speed", "cross-speed", "normative")
 
 #: The study's headline figures (Dey et al.), for the side-by-side table.
 STUDY_FIGURES = {
@@ -72,6 +72,7 @@ class ProtocolConfig:
     subjects: tuple[str, ...] | None = None  # test subjects (None: all)
     normative: bool = True  # also run the amputee (normative-target) variant
     cross_speed: bool = True
+    remaining: bool = True  # the study's literal design (scores on a shrinking set of cycles)
     n_jobs: int = 2
     random_state: int = 0
 
@@ -155,8 +156,11 @@ def _run_stream(
     stream: Sequence[tuple[np.ndarray, np.ndarray]],
     evals: Sequence[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
     meta: dict,
+    remaining: bool = False,
 ) -> list[Evaluation]:
-    """Adapt a copy of ``base`` cycle by cycle, scoring every state on every evaluation cycle."""
+    """Adapt a copy of ``base`` cycle by cycle, scoring every state on every evaluation cycle
+    (``remaining``: ``evals`` follow the presentation order and state k is scored on ``evals[k:]``,
+    the cycles not yet shown, as the study does)."""
     model = copy.deepcopy(base)
     model.policy = policy_from_spec(policy_spec)
     out: list[Evaluation] = []
@@ -164,7 +168,7 @@ def _run_stream(
     for k in range(len(stream) + 1):
         if k > 0:
             report = model.adapt(*stream[k - 1])
-        for label, X, y, y_norm in evals:
+        for label, X, y, y_norm in evals[k:] if remaining else evals:
             p, dt = _timed_predict(model, X)
             r2, rmse = _score(y, p)
             out.append(
@@ -224,6 +228,15 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     by_speed: dict[str, list[int]] = {}
     for cid in ids:
         by_speed.setdefault(data.cycles[cid].condition, []).append(cid)
+    # the study's own design: every rotation of all cycles, state k scored on the cycles not yet shown
+    if config.remaining:
+        for order in rotations(ids):
+            ev = [(_cycle_label(data, c), *cyc[c], None) for c in order]
+            stream = [cyc[c] for c in order[:-1]]
+            for name, spec in config.policies.items():
+                evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="remaining", policy=name, sequence=seq),
+                                     remaining=True)
+            seq += 1
     # same speed (closest to the study: adapt on one stride, score on another at the same speed)
     for cond, same in sorted(by_speed.items()):
         for cid in same:

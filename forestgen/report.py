@@ -62,6 +62,7 @@ def protocol_markdown(result: dict) -> str:
         lines += _study_side_by_side(s["designs"])
     titles = {
         "held-out": "Held-out cycle, adaptation stream = the subject's 3 other cycles in every rotation",
+        "remaining": "The study's design: every rotation of the 4 cycles, state k scored on the 4 − k cycles not yet shown (the scored set shrinks)",
         "same-speed": "Same speed: adapt on one cycle, score on the other cycle of the same speed (closest to the study)",
         "cross-speed": "Cross-speed: adapt on one speed's 2 cycles, score on the other speed's",
         "normative": "Amputee variant: stream targets = normative torque; R² vs the subject's own torque (and vs the normative target)",

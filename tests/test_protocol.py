@@ -40,7 +40,13 @@ def test_subject_evaluations_are_paired_and_grow(data):
     for (seq, cyc, _), r2 in base.items():
         by_key.setdefault((seq, cyc), set()).add(round(r2, 12))
     assert all(len(v) == 1 for v in by_key.values())
-    assert {e["design"] for e in ev} == {"held-out", "same-speed", "cross-speed", "normative"}
+    assert {e["design"] for e in ev} == {"held-out", "remaining", "same-speed", "cross-speed", "normative"}
+    rem = [e for e in ev if e["design"] == "remaining" and e["policy"] == "always (ζ=1.0)"]
+    # 4 rotations; state k is scored on the 4 - k cycles not yet shown
+    assert len(rem) == 4 * (4 + 3 + 2 + 1)
+    for seq in {e["sequence"] for e in rem}:
+        per_k = [sum(1 for e in rem if e["sequence"] == seq and e["iteration"] == k) for k in range(4)]
+        assert per_k == [4, 3, 2, 1]
     same = [e for e in ev if e["design"] == "same-speed" and e["policy"] == "always (ζ=1.0)"]
     assert len(same) == 4 * 2 and {e["iteration"] for e in same} == {0, 1}
     assert all(e["r2_vs_normative"] is not None for e in ev if e["design"] == "normative")
@@ -86,7 +92,7 @@ def test_evaluate_command_on_real_data(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "Side by side with the study" in printed and "| always | 3 |" in printed
     res = json.loads((out / "protocol.json").read_text())
-    assert res["subjects"] == ["2014001"] and {e["design"] for e in res["evaluations"]} == {"held-out", "same-speed"}
+    assert res["subjects"] == ["2014001"] and {e["design"] for e in res["evaluations"]} == {"held-out", "remaining", "same-speed"}
     assert (out / "protocol.md").read_text() in printed
     assert all((out / f).stat().st_size > 5000 for f in ("accuracy_per_update.png", "torque_curves.png"))
 
