@@ -20,7 +20,11 @@ def _command_modules():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="forestgen", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="forestgen",
+        description="Adaptive ankle-torque random forests for a powered prosthesis, exported to bit-exact "
+                    "fixed-point C and measured on a Cortex-M4. 'forestgen run' is the main job.",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name, module in _command_modules():
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
