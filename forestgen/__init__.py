@@ -35,11 +35,11 @@ _LAZY = {
     "grid_search_base": "forestgen.gridsearch",
     # fixed point and C
     "to_ir": "forestgen.ir",
-    "quantize": "forestgen.quantize",
+    "quantize": "forestgen.fixedpoint",
     "export": "forestgen.codegen",
     "verify": "forestgen.harness",
     "ForestIR": "forestgen.ir",
-    "FixedPointForest": "forestgen.quantize",
+    "FixedPointForest": "forestgen.fixedpoint",
     "build_harness": "forestgen.harness",
     # runtime update blobs
     "BaseAbi": "forestgen.blob",

@@ -26,7 +26,7 @@ from .hybrid import HybridForestRegressor
 from .protocol import make_base
 from .policies import policy_from_spec
 from .progress import Progress
-from .quantize import quantize
+from .fixedpoint import quantize
 from .report import pyplot, save_figure
 
 #: Policies of the bench (issue: ζ ∈ {1.0, 0.99, 0.95}, a flash budget, drop-oldest, weighted).

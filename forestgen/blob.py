@@ -112,7 +112,7 @@ class BaseAbi:
 
     @classmethod
     def from_forest(cls, forest: Any, feature_names: Sequence[str] | None = None) -> "BaseAbi":
-        """ABI of a quantized forest (``forestgen.quantize`` result or any object alike)."""
+        """ABI of a quantized forest (``forestgen.fixedpoint`` result or any object alike)."""
         bits = np.atleast_1d(np.asarray(forest.input_frac_bits, dtype=np.int64))
         n_features = int(getattr(forest, "n_features", bits.shape[0]))
         if bits.shape[0] == 1 and n_features > 1:
@@ -488,13 +488,13 @@ def _prefix_forest(forest: Any, k: int) -> Any:
     """The forest with only its first ``k`` segments (base + updates 1..k-1)."""
     if k == len(forest.segments):
         return forest
-    if hasattr(type(forest), "from_words"):  # forestgen.quantize.FixedPointForest
+    if hasattr(type(forest), "from_words"):  # forestgen.fixedpoint.FixedPointForest
         meta = {n: getattr(forest, n) for n in ("feature_names", "feature_units") if hasattr(forest, n)}
         return type(forest).from_words(list(forest.segments[:k]), forest.input_frac_bits,
                                        forest.leaf_frac_bits, **meta)
     if dataclasses.is_dataclass(forest):
         return dataclasses.replace(forest, segments=type(forest.segments)(forest.segments[:k]))
-    raise ExportError("export_blobs needs a FixedPointForest (forestgen.quantize) to build prefix models")
+    raise ExportError("export_blobs needs a FixedPointForest (forestgen.fixedpoint) to build prefix models")
 
 
 def _write_atomic(path: Path, data: bytes) -> None:

@@ -103,7 +103,7 @@ def _cost(emulator: Any, stats: Any) -> dict[str, float]:
 
 
 def _python_selftest(blob: bytes, abi: BaseAbi, base: Sequence[Any], totals: Totals, limits: LoaderLimits) -> Status:
-    from .quantize import FixedPointForest, FixedSegment
+    from .fixedpoint import FixedPointForest, FixedSegment
 
     info = validate_blob(blob, abi, limits, totals)
     if info.tests_y.size == 0:
@@ -173,7 +173,7 @@ def _measure_selftest(bench: LoaderBench, buffer: np.ndarray, blob: bytes, abi: 
 def update_blobs(forest: Any, n_trees: int | None = None, n_selftest: int = 8) -> dict[bool, bytes]:
     """Blob of the first update segment of a quantized forest (optionally its first ``n_trees``
     trees only), CRC-32 only (False) and with SHA-256 (True); self-tests of base + segment."""
-    from .quantize import FixedPointForest, FixedSegment
+    from .fixedpoint import FixedPointForest, FixedSegment
 
     if len(forest.segments) < 2:
         raise ExportError("the forest has no update segment")
@@ -240,7 +240,7 @@ def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the validation-cost table for the first update segment of MODEL (a forestgen .npz)."""
     from .modelio import load_model
-    from .quantize import quantize
+    from .fixedpoint import quantize
 
     p = argparse.ArgumentParser(prog="python -m forestgen.blobcost", description=main.__doc__)
     p.add_argument("model", help="adapted model (.npz) with at least one update segment")

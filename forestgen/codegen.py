@@ -31,7 +31,7 @@ import numpy as np
 
 from .errors import ExportError
 from .paths import templates_dir
-from .quantize import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
+from .fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
 
 WALKS = ("table", "unrolled", "hybrid")
 RUNTIME_HEADER = "fg_runtime.h"

@@ -28,7 +28,7 @@ import numpy as np
 from .errors import ToolchainError, VerificationError
 from .paths import templates_dir
 from .progress import Progress
-from .quantize import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
+from .fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
 
 HOST_CC = os.environ.get("CC", "gcc")
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror"]
@@ -301,7 +301,7 @@ def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,
     """(forest, export folder, name, float model, walk) for a model, a FixedPointForest or an export folder."""
     from .codegen import export_forest, load_export, read_manifest, validate_walk
     from .errors import ExportError
-    from .quantize import quantize
+    from .fixedpoint import quantize
 
     if isinstance(model, (str, os.PathLike)) and Path(model).is_dir():
         manifest = read_manifest(model, None if name == "model" and not (Path(model) / "model.json").exists() else name)

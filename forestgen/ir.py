@@ -3,7 +3,7 @@
 :func:`to_ir` accepts forestgen's ``HybridForestRegressor`` (any object with ``segments_`` whose
 items have ``trees``, ``weight`` and ``label``), a fitted scikit-learn ``DecisionTreeRegressor``,
 ``RandomForestRegressor`` or ``ExtraTreesRegressor``, or a list of those (one segment each, weight 1).
-The IR keeps the float trees exactly; :mod:`forestgen.quantize` turns it into fixed point.
+The IR keeps the float trees exactly; :mod:`forestgen.fixedpoint` turns it into fixed point.
 """
 
 from __future__ import annotations

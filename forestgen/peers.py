@@ -30,7 +30,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .errors import DataError, ExportError, ToolchainError
-from .quantize import INT16_MAX, INT16_MIN, FixedPointForest
+from .fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest
 from .trees import LEAF, TreeArrays, pack, predict_packed
 
 EML_NAME = "emlm"  # emlearn's model name in the generated C

@@ -2,7 +2,7 @@
 
 The trees are random pre-order node-word trees (docs/architecture.md) built directly, so the
 loader can be exercised on any shape (lone leaves, full trees, 16 features, negative values)
-without training a model; ``forestgen.quantize.FixedPointForest`` is the Python reference.
+without training a model; ``forestgen.fixedpoint.FixedPointForest`` is the Python reference.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from forestgen.blob import BaseAbi, export_blobs, split_image, write_segment_blob
-from forestgen.quantize import FixedPointForest, FixedSegment, encode_nodes
+from forestgen.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
 
 
 def random_tree(rng: np.random.Generator, depth: int, n_features: int, leaf_abs: int,

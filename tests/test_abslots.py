@@ -180,7 +180,7 @@ def test_build_image_refuses_partial_blobs(model):
 def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
     """HybridForestRegressor -> quantize -> export_blobs -> install/confirm/boot == predict_q."""
     from forestgen.hybrid import HybridForestRegressor
-    from forestgen.quantize import quantize
+    from forestgen.fixedpoint import quantize
 
     rng = np.random.default_rng(0)
     X = rng.normal(size=(300, 4))

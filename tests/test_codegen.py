@@ -15,7 +15,7 @@ from forestgen.codegen import export, load_export, validate_name
 from forestgen.errors import ExportError, QuantizationError
 from forestgen.harness import STRICT_FLAGS
 from forestgen.paths import templates_dir
-from test_quantize import _leaf, gait_like, hybrid, sk_trees
+from test_fixedpoint import _leaf, gait_like, hybrid, sk_trees
 
 ARM = ["arm-none-eabi-gcc", "-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Os", "-c"]
 
@@ -157,7 +157,7 @@ def test_cli_export(tmp_path, capsys):
 
 
 def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path):
-    from forestgen.quantize import encode_nodes
+    from forestgen.fixedpoint import encode_nodes
 
     src = tmp_path / "nodes.c"
     src.write_text(

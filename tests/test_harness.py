@@ -9,8 +9,8 @@ from forestgen import cli
 from forestgen.codegen import export, export_forest
 from forestgen.errors import ToolchainError, VerificationError
 from forestgen.harness import adversarial_rows, build_harness, check_rows, verify
-from forestgen.quantize import FixedPointForest, decode_nodes, encode_nodes
-from test_quantize import gait_like, hybrid, sk_trees
+from forestgen.fixedpoint import FixedPointForest, decode_nodes, encode_nodes
+from test_fixedpoint import gait_like, hybrid, sk_trees
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -43,7 +43,7 @@ def test_verify_zero_mismatches_and_error_within_bound(model):
 
 def test_adversarial_rows_cover_every_threshold_at_t_minus_1_t_t_plus_1(model):
     m, X, _ = model
-    from forestgen.quantize import quantize
+    from forestgen.fixedpoint import quantize
 
     fp = quantize(m)
     bases = fp.quantize_inputs(X[:5])

@@ -22,7 +22,7 @@ from forestgen.peers import (
     emlearn_forest_from,
     measure_emlearn,
 )
-from forestgen.quantize import quantize
+from forestgen.fixedpoint import quantize
 from forestgen.trees import from_sklearn
 
 if importlib.util.find_spec("emlearn") is None:  # not importorskip: importing emlearn changes numpy.seterr

@@ -9,7 +9,7 @@ from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
 from forestgen.errors import BudgetError, ToolchainError, VerificationError
-from forestgen.quantize import decode_nodes
+from forestgen.fixedpoint import decode_nodes
 from forestgen.target import Emulator, MemoryConfig, build_image, build_model_image, estimate_cycles, find_toolchain
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
 from forestgen.target.emulator import Block, Insn
@@ -199,7 +199,7 @@ def test_cli_target_bad_path(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def two_segments(real_data, tmp_path_factory):
     """A base (8 × d6) + one update segment (5 × d8, weight 2) forest on real study4 rows, table export."""
-    from test_quantize import hybrid
+    from test_fixedpoint import hybrid
 
     from forestgen.trees import from_sklearn
 

@@ -26,7 +26,7 @@ VARIANTS = ("table", "unrolled", "hybrid")
 
 def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
     """Nodes visited per row (leaves included) by a walk of all trees (vectorised over rows × trees)."""
-    from ..quantize import decode_nodes
+    from ..fixedpoint import decode_nodes
 
     Xq = np.asarray(Xq, dtype=np.int64)
     total = np.zeros(Xq.shape[0], dtype=np.int64)

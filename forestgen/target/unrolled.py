@@ -18,7 +18,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import ExportError
-from ..quantize import decode_nodes
+from ..fixedpoint import decode_nodes
 
 #: Lines that open the unrolled code: the optimizer barrier and GCC-only pragmas, guarded so that
 #: other compilers build the same file (without the barrier, which only affects code size).

@@ -9,7 +9,7 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 from forestgen.errors import DataError, ModelFormatError, QuantizationError
-from forestgen.quantize import (
+from forestgen.fixedpoint import (
     FixedPointForest, decode_nodes, encode_nodes, input_frac_bits_for, quantize, threshold_ints,
 )
 from forestgen.trees import TreeArrays, from_sklearn
