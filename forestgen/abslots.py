@@ -21,7 +21,7 @@ import numpy as np
 
 from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals
 from .errors import ToolchainError, VerificationError
-from .paths import REPO_DIR, firmware_dir, templates_dir
+from .paths import cache_dir, firmware_dir, templates_dir
 
 C_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror", "-O1"]
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
@@ -88,7 +88,7 @@ def load_lib() -> tuple[Any, Any]:
     except ImportError as exc:  # pragma: no cover - cffi is a dependency
         raise ToolchainError("cffi is needed to run the C loader (pip install cffi)") from exc
     name = f"_fg_ab_{_sources_digest()}"
-    out = REPO_DIR / "build" / "abslots"
+    out = cache_dir("abslots")
     out.mkdir(parents=True, exist_ok=True)
     built = sorted(out.glob(f"{name}*.so"))
     if not built:

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ToolchainError, VerificationError
-from .paths import templates_dir
+from .paths import cache_dir, templates_dir
 from .progress import Progress
 from .fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
 
@@ -46,8 +46,7 @@ def _render(template: str, name: str) -> str:
 
 def cache_root() -> Path:
     """Per-user folder of compiled harnesses (``$FORESTGEN_CACHE`` or the temp folder)."""
-    base = os.environ.get("FORESTGEN_CACHE") or os.path.join(tempfile.gettempdir(), f"forestgen-{os.getuid()}")
-    return Path(base) / "harness"
+    return cache_dir("harness")
 
 
 def _sources_key(export_dir: Path, name: str, extra: str) -> str:
