@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import os
 import struct
-import tempfile
 import zlib
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -497,42 +495,39 @@ def _prefix_forest(forest: Any, k: int) -> Any:
     raise ExportError("export_blobs needs a FixedPointForest (forestgen.fixedpoint) to build prefix models")
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def export_blobs(
+def blob_files(
     forest: Any,
-    out_dir: str | Path,
     base_abi: BaseAbi | None = None,
     *,
     n_selftest: int = 8,
     sha256: bool = False,
     seed: int = 0,
     prefix: str = "segment",
-) -> list[Path]:
-    """Write one blob per update segment of a quantized forest (segments[1:]; segment 0 is the
-    compiled-in base) as ``out_dir/<prefix>_<seq:04d>.fgsb``; blob ``k`` carries self-tests of
-    the model base + updates 1..k, computed with ``forest.predict_q``."""
+) -> dict[str, bytes]:
+    """One blob per update segment of a quantized forest (segments[1:]; segment 0 is the compiled-in
+    base) as ``{"<prefix>_<seq:04d>.fgsb": bytes}``; blob ``k`` carries self-tests of the model base +
+    updates 1..k, computed with ``forest.predict_q``."""
     base_abi = base_abi or BaseAbi.from_forest(forest)
     segments = list(forest.segments)
     if len(segments) < 2:
         raise ExportError("the forest has no update segments to export as blobs")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
+    files = {}
     for k in range(1, len(segments)):
         X = selftest_inputs(segments[: k + 1], base_abi.n_features, n_selftest, seed + k)
         y = np.asarray(_prefix_forest(forest, k + 1).predict_q(X)).astype(np.int64).reshape(-1)
-        blob = write_segment_blob(segments[k], base_abi, k, tests_x=X, tests_y=y, sha256=sha256)
-        path = out / f"{prefix}_{k:04d}.fgsb"
-        _write_atomic(path, blob)
-        paths.append(path)
-    return paths
+        files[f"{prefix}_{k:04d}.fgsb"] = write_segment_blob(segments[k], base_abi, k, tests_x=X, tests_y=y,
+                                                              sha256=sha256)
+    return files
+
+
+def export_blobs(forest: Any, out_dir: str | Path, base_abi: BaseAbi | None = None, **kwargs: Any) -> list[Path]:
+    """Write :func:`blob_files` into ``out_dir`` (each file atomically); returns the paths."""
+    from .outputs import write_atomic
+
+    files = blob_files(forest, base_abi, **kwargs)
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ExportError(f"cannot create {out}: {exc.strerror}") from exc
+    return [write_atomic(out / fname, data) for fname, data in files.items()]

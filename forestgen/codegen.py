@@ -11,27 +11,32 @@
 ``NAME_segments`` (all segments as tables, needed by firmware that appends runtime update blobs) is
 always defined by the table walk and, for the other walks, when ``NAME.c`` is compiled with
 ``-DUPPERNAME_WITH_SEGMENTS``. Tables are formatted with ``str.join`` (not per-node template loops), so an
-800-tree forest renders in well under a second. Files are written to a temporary folder next to
-``out_dir`` and moved into place only when everything rendered, so a failed export leaves nothing.
+800-tree forest renders in well under a second.
+
+An export is one **set** of files (``export_files`` + ``extra_files``, e.g. update blobs in
+``NAME_blobs/``), listed in the manifest's ``files`` and written by :func:`forestgen.outputs.write_set`:
+the folder holds the old complete set or the new one, never a mix; files of the previous set of
+``NAME`` that the new one lacks are removed; concurrent exports into one folder wait for each other.
+``NAME.c`` refuses to compile (``#error``) against a ``NAME.h`` of another export (``UPPER_EXPORT_ID``).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
 from .errors import ExportError
-from .paths import templates_dir
 from .fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
+from .outputs import set_lock, write_set
+from .paths import templates_dir
 
 WALKS = ("table", "unrolled", "hybrid")
 RUNTIME_HEADER = "fg_runtime.h"
@@ -42,6 +47,12 @@ C_KEYWORDS = frozenset(
     "long register restrict return short signed sizeof static struct switch typedef union unsigned void "
     "volatile while _Bool _Complex _Imaginary _Alignas _Alignof _Atomic _Generic _Noreturn _Static_assert "
     "_Thread_local bool true false NULL main".split()
+)
+# NAME.h must not shadow a header of the C (C99/C11) or POSIX library for code that includes the folder
+C_HEADERS = frozenset(
+    "assert complex ctype errno fenv float inttypes iso646 limits locale math setjmp signal stdalign stdarg "
+    "stdatomic stdbool stddef stdint stdio stdlib stdnoreturn string tgmath threads time uchar wchar wctype "
+    "unistd fcntl strings alloca malloc memory endian".split()
 )
 
 
@@ -58,10 +69,12 @@ class ExportResult:
     forest: FixedPointForest
     seconds: float
     walk: str = "table"
+    extra: tuple[Path, ...] = ()  # the set's other files (update blobs, ...)
 
     @property
     def files(self) -> list[Path]:
-        return [self.header, self.source, self.runtime, self.runtime.parent / SEGMENT_HEADER, self.manifest]
+        return [self.header, self.source, self.runtime, self.runtime.parent / SEGMENT_HEADER, self.manifest,
+                *self.extra]
 
 
 def validate_name(name: str) -> str:
@@ -70,6 +83,9 @@ def validate_name(name: str) -> str:
         raise ExportError(f"model name {name!r} is not a C identifier (letters, digits, _; at most 40 chars)")
     if name in C_KEYWORDS:
         raise ExportError(f"model name {name!r} is a C keyword or reserved name; choose another --name")
+    if name.lower() in C_HEADERS:
+        raise ExportError(f"model name {name!r}: {name}.h would shadow the C library header <{name.lower()}.h>; "
+                          "choose another --name")
     if name.lower().startswith("fg_") or name.startswith("_"):
         raise ExportError(f"model name {name!r}: the prefixes 'fg_' and '_' are reserved (runtime, C library)")
     return name
@@ -139,12 +155,20 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, 
 
     upper = name.upper()
     return dict(
-        manifest, name=name, version=manifest["forestgen_version"], abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}", guard=f"{upper}_H",
+        manifest, name=name, version=manifest["forestgen_version"], abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}",
+        export_id=export_id(fp, name, walk), guard=f"{upper}_H",
         prefixes=[name] if name == upper else [name, upper], features=features, segments=segments,
         target_name=_comment_safe(fp.target_name), target_unit=_comment_safe(fp.target_unit),
         input_formats=", ".join(f"{f['name']} {f['q_format']}" for f in features),
         walk=walk, upper=upper, walk_note=_WALK_NOTES[walk].format(name=name, upper=upper),
     )
+
+
+def export_id(fp: FixedPointForest, name: str, walk: str) -> str:
+    """32-bit id of one export (model hash, name, walk, version): ``NAME.c`` checks ``NAME.h`` carries it."""
+    from . import __version__
+
+    return hashlib.sha256(f"{fp.model_hash}|{name}|{walk}|{__version__}".encode()).hexdigest()[:8].upper()
 
 
 def _unrolled_context(fp: FixedPointForest, name: str, walk: str, trees_per_function: int) -> dict[str, str]:
@@ -180,49 +204,52 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
     }
 
 
-def _prepare_out_dir(out_dir: Path) -> None:
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ExportError(f"--out {out_dir} exists and is not a directory; give a folder path")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ExportError(f"cannot create output folder {out_dir}: {exc.strerror}") from exc
+def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
+                 extra_files: Mapping[str, str | bytes] | None = None) -> dict[str, str | bytes]:
+    """The whole export set, relative path -> content: the rendered C, ``extra_files`` and the manifest
+    ``NAME.json`` (whose ``files`` lists the set)."""
+    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function), **(extra_files or {})}
+    mname = f"{name}.json"
+    manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk), files=sorted([*files, mname]))
+    files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
+    return files
 
 
-def write_files(files: dict[str, str], out_dir: Path) -> list[Path]:
-    """Write all files into a temp folder inside ``out_dir``, then move each into place."""
-    _prepare_out_dir(out_dir)
-    tmp = Path(tempfile.mkdtemp(prefix=".forestgen-export-", dir=out_dir))
-    try:
-        for fname, text in files.items():
-            (tmp / fname).write_text(text, encoding="utf-8")
-        paths = []
-        for fname in files:
-            os.replace(tmp / fname, out_dir / fname)
-            paths.append(out_dir / fname)
-        return paths
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+def previous_set(name: str):
+    """``previous(out)`` for :func:`write_set`: the top-level entries of the set ``NAME`` in ``out`` now
+    (from its manifest's ``files``; exports older than that list: NAME.h/.c/.json and NAME_blobs/)."""
+    def previous(out: Path) -> set[str]:
+        entries = {f"{name}.h", f"{name}.c", f"{name}.json"}
+        if (out / f"{name}_blobs").is_dir() and not (out / f"{name}_blobs").is_symlink():
+            entries.add(f"{name}_blobs")
+        try:
+            listed = json.loads((out / f"{name}.json").read_text(encoding="utf-8")).get("files", [])
+            entries |= {Path(str(f)).parts[0] for f in listed if str(f) and not Path(str(f)).is_absolute()
+                        and ".." not in Path(str(f)).parts}
+        except (OSError, ValueError, AttributeError, TypeError):
+            pass  # no readable previous manifest: the default entries
+        return entries
+    return previous
 
 
 def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
-                  trees_per_function: int = 50) -> ExportResult:
-    """Export an already quantized forest with the given walk (see the module doc)."""
+                  trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None) -> ExportResult:
+    """Export an already quantized forest with the given walk as one set (see the module doc);
+    ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set."""
     start = time.perf_counter()
     out = Path(out_dir)
-    files = render(fp, name, walk, trees_per_function)
-    manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk))
-    files[f"{name}.json"] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
-    write_files(files, out)
+    files = export_files(fp, name, walk, trees_per_function, extra_files)
+    write_set(out, files, previous_set(name))
     return ExportResult(out, name, out / f"{name}.h", out / f"{name}.c", out / RUNTIME_HEADER, out / f"{name}.json",
-                        fp, time.perf_counter() - start, walk)
+                        fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
 
 
-def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
+def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
            **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
-    "hybrid"). ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
+    "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set.
+    ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
     needed when the model carries no training range)."""
     validate_name(name)
     validate_walk(walk)
@@ -231,13 +258,22 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
         raise ExportError(f"--out {out} exists and is not a directory; give a folder path")
     start = time.perf_counter()
     fp = model if isinstance(model, FixedPointForest) else quantize(model, **quantize_kwargs)
-    result = export_forest(fp, out, name, walk)
+    extra = None
+    if blobs:
+        from .blob import blob_files
+
+        extra = {f"{name}_blobs/{fname}": data for fname, data in blob_files(fp).items()}
+    result = export_forest(fp, out, name, walk, extra_files=extra)
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 
 def read_manifest(export_dir: str | os.PathLike, name: str | None = None) -> dict[str, Any]:
     """The manifest of an export folder (the only ``*.json`` there, or ``NAME.json``)."""
-    d = Path(export_dir)
+    with set_lock(export_dir):
+        return _read_manifest(Path(export_dir), name)
+
+
+def _read_manifest(d: Path, name: str | None) -> dict[str, Any]:
     if name is None:
         found = sorted(p for p in d.glob("*.json") if (d / (p.stem + ".c")).exists())
         if len(found) != 1:
@@ -256,9 +292,13 @@ _TABLE = re.compile(r"static const uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\
 
 def load_export(export_dir: str | os.PathLike, name: str | None = None) -> FixedPointForest:
     """Rebuild the FixedPointForest from an export folder's C tables; the hash must match the manifest."""
-    manifest = read_manifest(export_dir, name)
-    name = manifest["name"]
-    text = (Path(export_dir) / f"{name}.c").read_text(encoding="utf-8")
+    with set_lock(export_dir):  # the manifest and NAME.c of one set (write_set swaps under LOCK_EX)
+        manifest = _read_manifest(Path(export_dir), name)
+        name = manifest["name"]
+        try:
+            text = (Path(export_dir) / f"{name}.c").read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ExportError(f"cannot read {Path(export_dir) / (name + '.c')}: {exc}") from exc
     tables: dict[tuple[int, str], np.ndarray] = {}
     for m in _TABLE.finditer(text):
         body = m.group(5).replace("u", "").split(",")

@@ -34,3 +34,7 @@ class ToolchainError(ForestgenError):
 
 class VerificationError(ForestgenError):
     """C and the Python fixed-point reference disagree."""
+
+
+class OutputError(ForestgenError):
+    """An output that cannot be written: missing or read-only folder, full disk, not a regular file."""

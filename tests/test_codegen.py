@@ -226,7 +226,8 @@ def walk_exports(small, tmp_path_factory):
 def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, small):
     _, X = small
     table = walk_exports["table"]
-    macros = [line for line in table.header.read_text().splitlines() if line.startswith("#define ANKLE_")]
+    api = lambda h: [ln for ln in h.splitlines() if ln.startswith("#define ANKLE_") and "EXPORT_ID" not in ln]
+    macros = api(table.header.read_text())
     fp = table.forest
     upd = fp.segments[1]
     resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": 4 * upd.n_nodes + 4 * upd.n_trees + 16}
@@ -234,7 +235,7 @@ def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, s
         h, c = res.header.read_text(), res.source.read_text()
         assert res.walk == walk and f'#define ankle_WALK "{walk}"' in h
         assert "int32_t ankle_predict(const int16_t *features);" in h
-        assert [line for line in h.splitlines() if line.startswith("#define ANKLE_")] == macros
+        assert api(h) == macros  # the export id differs per walk: NAME.c of one walk refuses NAME.h of another
         m = json.loads(res.manifest.read_text())
         assert m["walk"] == walk and m["code_bytes"] is None and "after compiling" in m["sizes_note"]
         assert m["resident_table_bytes"] == resident[walk] and m["model_hash"] == fp.model_hash

@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="table: node-word tables (4 B/node, smallest); unrolled: every tree as if/else code "
                         "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
                         "(default: table; sizes and cycles: forestgen target DIR)")
-    p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/)")
+    p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/, part of the set)")
 
 
 def parse_frac_bits(text: str | None) -> list[int] | None:
@@ -66,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
 
     validate_name(args.name)
     model = load_model(args.model)
-    result = export(model, args.out, name=args.name, walk=args.walk, input_frac_bits=parse_frac_bits(args.input_frac_bits),
-                    headroom=args.headroom, leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
+    result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob,
+                    input_frac_bits=parse_frac_bits(args.input_frac_bits), headroom=args.headroom,
+                    leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
           f"{args.walk} walk, in {result.seconds:.2f} s")
@@ -77,9 +78,4 @@ def run(args: argparse.Namespace) -> int:
           f"hash {fp.model_hash[:16]}")
     for path in result.files:
         print(f"  {path}")
-    if args.blob:
-        from ..blob import export_blobs
-
-        for path in export_blobs(fp, args.out / f"{args.name}_blobs"):
-            print(f"  {path}")
     return 0
