@@ -14,7 +14,6 @@ import io
 import json
 import os
 import struct
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import numpy as np
 
 from . import __version__
 from .errors import ModelFormatError
+from .outputs import write_atomic
 from .hybrid import HybridForestRegressor, Segment
 from .policies import as_policy, policy_from_spec
 from .trees import TreeArrays
@@ -51,7 +51,7 @@ def save_model(model: HybridForestRegressor, path: str | os.PathLike, metadata: 
     arrays = _model_arrays(model)
     header = _header(model, metadata, arrays)
     arrays[HEADER_KEY] = np.frombuffer(json.dumps(header, sort_keys=True).encode("utf-8"), dtype=np.uint8)
-    return _atomic_write(Path(path), archive_bytes(arrays))
+    return write_atomic(Path(path), archive_bytes(arrays))
 
 
 def _model_arrays(model: HybridForestRegressor) -> dict[str, np.ndarray]:
@@ -136,31 +136,6 @@ def archive_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         raise ModelFormatError("numpy wrote an unexpected zip layout; cannot add the checksum trailer")
     body = body[:-2] + struct.pack("<H", _TRAILER_SIZE)
     return body + TRAILER_PREFIX + hashlib.sha256(body).hexdigest().encode("ascii")
-
-
-def _atomic_write(path: Path, data: bytes) -> Path:
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise ModelFormatError(f"cannot write {path}: folder {folder} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 # ---------------------------------------------------------------------- reading

@@ -2,33 +2,32 @@
 
 from __future__ import annotations
 
+import io
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .errors import OutputError
+from .outputs import write_atomic
 from .protocol import STUDY_FIGURES
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write text to ``path`` via a temp file in the same folder, so a failure leaves the old file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def write_json(path: Path, obj: Any) -> Path:
+    """``obj`` as indented UTF-8 JSON (numpy values as Python numbers), written atomically."""
+    return write_atomic(path, json.dumps(obj, indent=1, default=_json_default, ensure_ascii=False) + "\n")
+
+
+def make_dir(folder: Path) -> Path:
+    """Create an output folder (and its parents); OutputError when that is impossible."""
     try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json(path: Path, obj: Any) -> None:
-    write_atomic(path, json.dumps(obj, indent=1, default=_json_default, ensure_ascii=False) + "\n")
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {folder}: {exc.strerror}") from exc
+    if not Path(folder).is_dir():
+        raise OutputError(f"{folder} is not a folder")
+    return Path(folder)
 
 
 def _json_default(o: Any) -> Any:
@@ -132,17 +131,18 @@ def pyplot():
 
 
 def save_figure(fig, path: Path) -> Path:
-    """Lay out, save (110 dpi PNG) and close a figure."""
+    """Lay out, save (110 dpi PNG, atomically) and close a figure."""
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
     pyplot().close(fig)
-    return path
+    return write_atomic(path, buf.getvalue())
 
 
 def write_outputs(out_dir: Path, stem: str, result: dict, markdown: str, plots, echo: bool = True) -> list[str]:
     """``stem.json`` + ``stem.md`` (atomic) and the figures of ``plots(result, out_dir)``; with
     ``echo`` the Markdown and the written paths are printed too."""
-    out_dir = Path(out_dir)
+    out_dir = make_dir(Path(out_dir))
     write_json(out_dir / f"{stem}.json", result)
     write_atomic(out_dir / f"{stem}.md", markdown)
     figures = [str(p) for p in plots(result, out_dir)]

@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 
 from forestgen.cli import main
-from forestgen.commands.ablation import markdown_table, run_ablation, write_json_atomic
+from forestgen.ablation import markdown_table, run_ablation
 from forestgen.data import GaitCycle, load_cycles
-from forestgen.errors import DataError
+from forestgen.errors import DataError, OutputError
 from forestgen.features import (FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset, cycle_features,
                                 derivative, filter_signal, resample_cycle)
+from forestgen.report import write_json
 from forestgen.synthetic import make_synthetic_cycles
 
 PCT = np.linspace(0.0, 1.0, 101)
@@ -202,10 +203,10 @@ def test_ablation_command_errors(tmp_path, capsys):
     assert main(["ablation", "--subjects", "123", "--no-progress"]) == 2
     assert "unknown subject(s) 123" in capsys.readouterr().err
     assert main(["ablation", "--feature-sets", " , ", "--no-progress"]) == 2
-    with pytest.raises(DataError, match="output folder .* does not exist"):
-        write_json_atomic(tmp_path / "missing" / "x.json", {})
+    with pytest.raises(OutputError, match="folder .* does not exist"):
+        write_json(tmp_path / "missing" / "x.json", {})
     target = tmp_path / "keep.json"
     target.write_text("old")
     with pytest.raises(TypeError):
-        write_json_atomic(target, {"x": object()})
+        write_json(target, {"x": object()})
     assert target.read_text() == "old" and [p.name for p in tmp_path.iterdir()] == ["keep.json"]

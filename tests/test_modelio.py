@@ -8,7 +8,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from forestgen.errors import ModelFormatError
+from forestgen.errors import ModelFormatError, OutputError
 from forestgen.hybrid import HybridForestRegressor, ModelNotFittedError
 from forestgen.modelio import FORMAT_VERSION, MAGIC, archive_bytes, arrays_digest, load_model, read_header, save_model
 from forestgen.policies import Compose, ThresholdPolicy, TreeBudget, WeightedSegments
@@ -92,10 +92,10 @@ def test_atomic_write_keeps_existing_file(model, tmp_path, monkeypatch):
     before = path.read_bytes()
 
     def boom(*a, **k):
-        raise OSError("disk full")
+        raise OSError(28, "disk full")
 
     monkeypatch.setattr(os, "fsync", boom)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(OutputError, match="disk full"):
         save_model(model, path, META)
     assert path.read_bytes() == before
     assert sorted(os.listdir(tmp_path)) == ["m.npz"]  # no temp file left
@@ -104,7 +104,7 @@ def test_atomic_write_keeps_existing_file(model, tmp_path, monkeypatch):
 def test_save_errors(model, tmp_path):
     with pytest.raises(ModelNotFittedError):
         save_model(HybridForestRegressor(), tmp_path / "x.npz")
-    with pytest.raises(ModelFormatError, match="does not exist"):
+    with pytest.raises(OutputError, match="does not exist"):
         save_model(model, tmp_path / "no" / "x.npz")
     with pytest.raises(ModelFormatError, match="feature_units has 2 entries"):
         save_model(model, tmp_path / "x.npz", {"feature_units": ["a", "b"]})

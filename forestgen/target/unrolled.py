@@ -111,6 +111,6 @@ def render_unrolled(forest: Any, name: str, trees_per_function: int = 50) -> str
 
 def write_unrolled(forest: Any, out_dir: Path | str, name: str, trees_per_function: int = 50) -> Path:
     """Write ``out_dir/NAME_unrolled.c`` (compile it instead of NAME.c, with NAME.h and fg_runtime.h)."""
-    path = Path(out_dir) / f"{name}_unrolled.c"
-    path.write_text(render_unrolled(forest, name, trees_per_function))
-    return path
+    from ..outputs import write_atomic
+
+    return write_atomic(Path(out_dir) / f"{name}_unrolled.c", render_unrolled(forest, name, trees_per_function))
