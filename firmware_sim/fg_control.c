@@ -1,48 +1,195 @@
-/* fg_control.c - fixed-rate torque control loop (see fg_control.h). */
+/* fg_control.c - fixed-rate torque control loop with the torque safety envelope (see fg_control.h). */
 #include "fg_control.h"
+
+#if !defined(FG_ENVELOPE_TORQUE_MIN) || !defined(FG_ENVELOPE_TORQUE_MAX) || !defined(FG_ENVELOPE_SLEW_MAX) || \
+    !defined(FG_ENVELOPE_FAULT_WINDOW) || !defined(FG_ENVELOPE_FAULT_LIMIT)
+#error "fg_features.h must define the FG_ENVELOPE_* defaults (render it with forestgen firmware --write-features)"
+#endif
 
 static fg_features_t fg_ctl_features;
 static int16_t fg_ctl_x[FG_FEATURES_N_FEATURES];
-static int32_t fg_ctl_torque;    /* N*m/kg */
-static int32_t fg_ctl_torque_nm; /* N*m */
-static uint32_t fg_ctl_mass_g = 70000u;
+static int32_t fg_ctl_torque;    /* command, N*m/kg */
+static int32_t fg_ctl_torque_nm; /* command, N*m */
+static uint32_t fg_ctl_mass_q16 = 4587520u; /* 70 kg */
 static uint32_t fg_ctl_overruns;
 static volatile uint32_t fg_ctl_ticks; /* written only by the timer ISR */
 static uint32_t fg_ctl_served;         /* written only by the loop */
 
-/* floor(n / d) for d > 0 (C '/' truncates toward zero). */
-static int64_t fg_div_floor(int64_t n, int64_t d)
+#define FG_ENVELOPE_DEFAULTS                                                                                   \
+    {FG_ENVELOPE_TORQUE_MIN, FG_ENVELOPE_TORQUE_MAX, FG_ENVELOPE_SLEW_MAX, FG_ENVELOPE_FAULT_WINDOW,             \
+     FG_ENVELOPE_FAULT_LIMIT}
+
+/* The defaults must be a valid envelope (the rules of fg_control_set_envelope). */
+typedef char fg_envelope_defaults_valid[(FG_ENVELOPE_TORQUE_MIN >= -FG_ENVELOPE_LIMIT_MAX && FG_ENVELOPE_TORQUE_MIN <= 0 &&
+                                         FG_ENVELOPE_TORQUE_MAX >= 0 && FG_ENVELOPE_TORQUE_MAX <= FG_ENVELOPE_LIMIT_MAX &&
+                                         FG_ENVELOPE_SLEW_MAX >= 1 && FG_ENVELOPE_SLEW_MAX <= FG_ENVELOPE_LIMIT_MAX &&
+                                         FG_ENVELOPE_FAULT_WINDOW >= 1u &&
+                                         FG_ENVELOPE_FAULT_WINDOW <= FG_ENVELOPE_WINDOW_MAX &&
+                                         FG_ENVELOPE_FAULT_LIMIT < FG_ENVELOPE_FAULT_WINDOW) ? 1 : -1];
+
+static fg_envelope_t fg_ctl_env = FG_ENVELOPE_DEFAULTS;
+static fg_envelope_stats_t fg_ctl_stats;
+static uint32_t fg_ctl_history; /* bit i: the update model's output was out of range i steps ago */
+static fg_control_model_t fg_ctl_model;
+static const void *fg_ctl_model_ctx;
+
+static uint32_t fg_count(uint32_t n)
 {
-    int64_t q = n / d;
-    if ((n % d != 0) && (n < 0)) {
-        q -= 1;
-    }
-    return q;
+    return (n == UINT32_MAX) ? n : n + 1u;
+}
+
+static int32_t fg_base_predict(const int16_t *x)
+{
+    return FG_MODEL_PREDICT(x);
+}
+
+static int32_t fg_envelope_ok(const fg_envelope_t *env)
+{
+    const int32_t lim = FG_ENVELOPE_LIMIT_MAX;
+    return (env->torque_min >= -lim && env->torque_min <= 0 && env->torque_max >= 0 && env->torque_max <= lim &&
+            env->slew_max >= 1 && env->slew_max <= lim && env->fault_window >= 1u &&
+            env->fault_window <= FG_ENVELOPE_WINDOW_MAX && env->fault_limit < env->fault_window)
+               ? 1
+               : 0;
+}
+
+/* Field by field: struct assignment may become a memcpy/memset call (absent: -nostdlib). */
+static void fg_envelope_copy(fg_envelope_t *dst, const fg_envelope_t *src)
+{
+    dst->torque_min = src->torque_min;
+    dst->torque_max = src->torque_max;
+    dst->slew_max = src->slew_max;
+    dst->fault_window = src->fault_window;
+    dst->fault_limit = src->fault_limit;
+}
+
+static void fg_watchdog_clear(void)
+{
+    fg_ctl_history = 0u;
+    fg_ctl_stats.window_faults = 0u;
+    fg_ctl_stats.fallback = 0u;
+    fg_ctl_stats.fallback_step = 0u;
 }
 
 int32_t fg_control_init(uint32_t body_mass_g)
 {
+    static const fg_envelope_t defaults = FG_ENVELOPE_DEFAULTS;
     if (body_mass_g < FG_CONTROL_MASS_MIN_G || body_mass_g > FG_CONTROL_MASS_MAX_G) {
         return -1;
     }
-    fg_ctl_mass_g = body_mass_g;
+    fg_ctl_mass_q16 = fg_mass_q16(body_mass_g);
     fg_features_init(&fg_ctl_features);
     fg_ctl_torque = 0;
     fg_ctl_torque_nm = 0;
     fg_ctl_overruns = 0u;
     fg_ctl_served = fg_ctl_ticks;
+    fg_envelope_copy(&fg_ctl_env, &defaults);
+    fg_ctl_stats.steps = 0u;
+    fg_ctl_stats.range_clips = 0u;
+    fg_ctl_stats.slew_clips = 0u;
+    fg_ctl_stats.model_output = 0;
+    fg_watchdog_clear();
+    fg_ctl_model = (fg_control_model_t)0;
+    fg_ctl_model_ctx = (const void *)0;
     return 0;
+}
+
+int32_t fg_control_set_envelope(const fg_envelope_t *env)
+{
+    if (env == (const fg_envelope_t *)0 || fg_envelope_ok(env) == 0) {
+        return -1;
+    }
+    fg_envelope_copy(&fg_ctl_env, env);
+    fg_watchdog_clear();
+    /* keep the invariant "the previous command is inside the range" (the range contains 0) */
+    if (fg_ctl_torque > env->torque_max) {
+        fg_ctl_torque = env->torque_max;
+    } else if (fg_ctl_torque < env->torque_min) {
+        fg_ctl_torque = env->torque_min;
+    } else {
+        /* inside */
+    }
+    fg_ctl_torque_nm = fg_torque_nm(fg_ctl_torque, fg_ctl_mass_q16);
+    return 0;
+}
+
+void fg_control_envelope(fg_envelope_t *out)
+{
+    fg_envelope_copy(out, &fg_ctl_env);
+}
+
+void fg_control_set_model(fg_control_model_t predict, const void *ctx)
+{
+    fg_ctl_model = predict;
+    fg_ctl_model_ctx = ctx;
+    fg_watchdog_clear();
+}
+
+void fg_control_stats(fg_envelope_stats_t *out)
+{
+    out->steps = fg_ctl_stats.steps;
+    out->range_clips = fg_ctl_stats.range_clips;
+    out->slew_clips = fg_ctl_stats.slew_clips;
+    out->window_faults = fg_ctl_stats.window_faults;
+    out->fallback = fg_ctl_stats.fallback;
+    out->fallback_step = fg_ctl_stats.fallback_step;
+    out->model_output = fg_ctl_stats.model_output;
+}
+
+/* Step 4: sliding-window count of out-of-range outputs of the update model; latch the fallback. */
+static void fg_watchdog_step(uint32_t out_of_range)
+{
+    const uint32_t w = fg_ctl_env.fault_window;
+    const uint32_t mask = (w >= 32u) ? UINT32_MAX : ((1u << w) - 1u);
+    fg_ctl_stats.window_faults -= (fg_ctl_history >> (w - 1u)) & 1u; /* the step leaving the window */
+    fg_ctl_history = ((fg_ctl_history << 1) | out_of_range) & mask;
+    fg_ctl_stats.window_faults += out_of_range;
+    if (fg_ctl_stats.window_faults > fg_ctl_env.fault_limit) {
+        fg_ctl_stats.fallback = 1u;
+        fg_ctl_stats.fallback_step = fg_ctl_stats.steps;
+    }
 }
 
 int32_t fg_control_step(const int16_t *raw)
 {
-    int32_t torque;
+    const int32_t prev = fg_ctl_torque;
+    const uint32_t update = (fg_ctl_model != (fg_control_model_t)0 && fg_ctl_stats.fallback == 0u) ? 1u : 0u;
+    uint32_t out_of_range = 0u;
+    int32_t y;
+    int32_t c;
     fg_features_step(&fg_ctl_features, raw, fg_ctl_x);
-    torque = FG_MODEL_PREDICT(fg_ctl_x);
-    /* N*m = N*m/kg * mass_g / 1000, round half up; |torque| < 2^31 / 2 and mass <= 5e5 keep int64 exact */
-    fg_ctl_torque = torque;
-    fg_ctl_torque_nm = (int32_t)fg_div_floor(2 * (int64_t)torque * (int64_t)fg_ctl_mass_g + 1000, 2000);
-    return torque;
+    y = (update != 0u) ? fg_ctl_model(fg_ctl_model_ctx, fg_ctl_x) : fg_base_predict(fg_ctl_x);
+    fg_ctl_stats.steps = fg_count(fg_ctl_stats.steps);
+    fg_ctl_stats.model_output = y;
+    c = y;
+    if (c > fg_ctl_env.torque_max) {
+        c = fg_ctl_env.torque_max;
+        out_of_range = 1u;
+    } else if (c < fg_ctl_env.torque_min) {
+        c = fg_ctl_env.torque_min;
+        out_of_range = 1u;
+    } else {
+        /* inside the range */
+    }
+    if (out_of_range != 0u) {
+        fg_ctl_stats.range_clips = fg_count(fg_ctl_stats.range_clips);
+    }
+    if (update != 0u) {
+        fg_watchdog_step(out_of_range);
+    }
+    /* prev and c lie in [-2^30, 2^30]: the differences below fit in int32 */
+    if (c - prev > fg_ctl_env.slew_max) {
+        c = prev + fg_ctl_env.slew_max;
+        fg_ctl_stats.slew_clips = fg_count(fg_ctl_stats.slew_clips);
+    } else if (prev - c > fg_ctl_env.slew_max) {
+        c = prev - fg_ctl_env.slew_max;
+        fg_ctl_stats.slew_clips = fg_count(fg_ctl_stats.slew_clips);
+    } else {
+        /* within the slew limit */
+    }
+    fg_ctl_torque = c;
+    fg_ctl_torque_nm = fg_torque_nm(c, fg_ctl_mass_q16);
+    return c;
 }
 
 void fg_control_tick(void)
@@ -90,6 +237,31 @@ void fg_control_features(int16_t *out)
     for (j = 0u; j < FG_FEATURES_N_FEATURES; ++j) {
         out[j] = fg_ctl_x[j];
     }
+}
+
+uint32_t fg_mass_q16(uint32_t mass_g)
+{
+    const uint32_t g = (mass_g > FG_CONTROL_MASS_MAX_G) ? FG_CONTROL_MASS_MAX_G : mass_g;
+    return (g * 8192u + 62u) / 125u;
+}
+
+int32_t fg_torque_nm(int32_t torque, uint32_t mass_q16)
+{
+    const int64_t p = (int64_t)torque * (int64_t)mass_q16; /* |p| < 2^63 */
+    const uint64_t u = (uint64_t)p + 32768u;                /* v = p + 2^15, modulo 2^64 */
+    int64_t q;
+    if (p >= -32768) {
+        q = (int64_t)(u >> 16); /* v >= 0 */
+    } else {
+        q = -(int64_t)((~u) >> 16) - 1; /* v < 0: floor(v / 2^16) = -floor((-v - 1) / 2^16) - 1, ~u = -v - 1 */
+    }
+    if (q > INT32_MAX) {
+        return INT32_MAX;
+    }
+    if (q < INT32_MIN) {
+        return INT32_MIN;
+    }
+    return (int32_t)q;
 }
 
 int16_t fg_sensor_saturate(int32_t q6)

@@ -1,10 +1,25 @@
 /*
  * fg_control.h - firmware-shaped fixed-rate torque control loop of forestgen (C99, no malloc,
- * no floats). One static controller instance:
+ * no floats, no 64-bit division). One static controller instance:
  *   SysTick (or any timer) ISR at FG_FEATURES_FS_HZ -> fg_control_tick()
  *   main loop: if (fg_control_pending()) { read sensors; fg_control_poll(raw, &torque_nm); actuate; }
  * Torques are in the model's output Q format (FG_MODEL_OUTPUT_FRAC_BITS fractional bits):
  * N*m/kg (plantar-flexion positive) and N*m for the configured body mass.
+ *
+ * One step (fg_control_step), in this order (docs/target.md "Torque safety envelope"):
+ *   1. features   x = fg_features_step(raw)
+ *   2. model      y = active update model (fg_control_set_model) unless the fallback is latched,
+ *                     else the image's base model FG_MODEL_PREDICT(x)
+ *   3. range      c = clamp(y, torque_min, torque_max)            (counts range_clips when c != y)
+ *   4. watchdog   only while an update model runs: if more than fault_limit of the last
+ *                 fault_window steps had y outside [torque_min, torque_max], latch the fallback:
+ *                 from the NEXT step on the base model runs (until fg_control_init/set_model)
+ *   5. slew       c = clamp(c, prev - slew_max, prev + slew_max)  (counts slew_clips when limited)
+ *   6. command    prev = c; N*m = fg_torque_nm(c, mass_q16)
+ * The command is always inside [torque_min, torque_max] and changes by at most slew_max per step;
+ * after fg_control_init it starts from 0 (the envelope must contain 0).
+ * Extension point: an on-device update task installs its model with fg_control_set_model() from
+ * the main loop (between two polls, never from an ISR); the envelope then guards it.
  */
 #ifndef FG_CONTROL_H
 #define FG_CONTROL_H
@@ -12,13 +27,53 @@
 #include <stdint.h>
 #include "fg_features.h"
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 #define FG_CONTROL_MASS_MIN_G 1000u   /* 1 kg */
 #define FG_CONTROL_MASS_MAX_G 500000u /* 500 kg */
+#define FG_ENVELOPE_LIMIT_MAX 1073741824 /* |torque_min|, |torque_max|, slew_max <= 2^30 */
+#define FG_ENVELOPE_WINDOW_MAX 32u
 
-/* Reset the controller; body mass in grams. Returns 0, or -1 (and keeps the old mass) if outside 1..500 kg. */
+/* A predictor: output in Q(FG_MODEL_OUTPUT_FRAC_BITS) N*m/kg for FG_FEATURES_N_FEATURES int16 inputs. */
+typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
+
+/* Torque safety envelope; defaults FG_ENVELOPE_* from fg_features.h (the export's manifest). */
+typedef struct {
+    int32_t torque_min;    /* N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS); -2^30 <= torque_min <= 0 */
+    int32_t torque_max;    /* 0 <= torque_max <= 2^30 */
+    int32_t slew_max;      /* largest change of the command per step, 1..2^30 */
+    uint32_t fault_window; /* steps the watchdog looks back, 1..32 */
+    uint32_t fault_limit;  /* fall back when MORE than this many of them were out of range, < fault_window */
+} fg_envelope_t;
+
+/* Counters since fg_control_init (saturating at UINT32_MAX). */
+typedef struct {
+    uint32_t steps;          /* control steps run */
+    uint32_t range_clips;    /* steps whose model output was outside [torque_min, torque_max] */
+    uint32_t slew_clips;     /* steps whose command was limited by slew_max */
+    uint32_t window_faults;  /* out-of-range steps of the update model in the last fault_window steps */
+    uint32_t fallback;       /* 1 once the update model was dropped for the base model (latched) */
+    uint32_t fallback_step;  /* steps counted when the fallback latched (0 if none) */
+    int32_t model_output;    /* last raw model output y (before the envelope) */
+} fg_envelope_stats_t;
+
+/* Reset the controller (features, counters, command 0, base model, default envelope); body mass in
+ * grams. Returns 0, or -1 (and changes nothing) if outside 1..500 kg. */
 int32_t fg_control_init(uint32_t body_mass_g);
 
-/* One control step on one raw sample per channel (Q9.6 deg); returns the torque in N*m/kg. */
+/* Replace the envelope; returns 0, or -1 (and keeps the old one) if env is NULL or out of its ranges. */
+int32_t fg_control_set_envelope(const fg_envelope_t *env);
+void fg_control_envelope(fg_envelope_t *out);
+
+/* Run predict(ctx, x) as the active (update) model from the next step and clear the fallback latch
+ * and the watchdog window; predict == NULL selects the base model. */
+void fg_control_set_model(fg_control_model_t predict, const void *ctx);
+
+void fg_control_stats(fg_envelope_stats_t *out);
+
+/* One control step on one raw sample per channel (Q9.6 deg); returns the command in N*m/kg. */
 int32_t fg_control_step(const int16_t *raw);
 
 /* Timer ISR: one sample period has elapsed. */
@@ -28,15 +83,27 @@ void fg_control_tick(void);
 uint32_t fg_control_pending(void);
 
 /* Serve pending ticks with one step (a late loop drops extra ticks and counts an overrun).
- * Returns the number of steps run (0 or 1); writes the torque in N*m to *torque_nm when it ran. */
+ * Returns the number of steps run (0 or 1); writes the command in N*m to *torque_nm when it ran. */
 uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm);
 
-int32_t fg_control_torque(void);          /* last torque in N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
-int32_t fg_control_torque_nm(void);       /* last torque in N*m, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
+int32_t fg_control_torque(void);          /* last command in N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
+int32_t fg_control_torque_nm(void);       /* last command in N*m, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
 uint32_t fg_control_overruns(void);       /* ticks dropped because the loop was late */
 void fg_control_features(int16_t *out);   /* last feature vector (FG_FEATURES_N_FEATURES int16) */
 
+/* Body mass in kg as Q16: round(mass_g * 65536 / 1000) = floor((mass_g * 8192 + 62) / 125), exact in
+ * uint32 for mass_g <= 524287 (125 is odd: no ties). */
+uint32_t fg_mass_q16(uint32_t mass_g);
+
+/* N*m from N*m/kg (same Q format): floor((torque * mass_q16 + 2^15) / 2^16) (round half up),
+ * saturated to int32. One 32x32->64 multiply and shifts, no division. */
+int32_t fg_torque_nm(int32_t torque, uint32_t mass_q16);
+
 /* Clamp a wider sensor reading (Q9.6 deg in int32) to the int16 input range. */
 int16_t fg_sensor_saturate(int32_t q6);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* FG_CONTROL_H */

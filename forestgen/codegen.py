@@ -210,7 +210,10 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
     ``NAME.json`` (whose ``files`` lists the set)."""
     files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function), **(extra_files or {})}
     mname = f"{name}.json"
-    manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk), files=sorted([*files, mname]))
+    from .envelope import envelope_manifest
+
+    manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk), torque_envelope=envelope_manifest(fp),
+                    files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files
 

@@ -18,12 +18,24 @@ import numpy as np
 
 from .device_features import (DeviceFeatureConfig, dequantize_features, device_features, float_features,
                               quantize_sensors, template_context)
+from .envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
 from .errors import DataError, ToolchainError, VerificationError
 from .paths import firmware_dir, templates_dir
 from .target.toolchain import WARNING_FLAGS
 
 _CDEF = """
+typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
+typedef struct { int32_t torque_min, torque_max, slew_max; uint32_t fault_window, fault_limit; } fg_envelope_t;
+typedef struct { uint32_t steps, range_clips, slew_clips, window_faults, fallback, fallback_step;
+                 int32_t model_output; } fg_envelope_stats_t;
 int32_t fg_control_init(uint32_t body_mass_g);
+int32_t fg_control_set_envelope(const fg_envelope_t *env);
+void fg_control_envelope(fg_envelope_t *out);
+void fg_control_set_model(fg_control_model_t predict, const void *ctx);
+void fg_control_stats(fg_envelope_stats_t *out);
+uint32_t fg_mass_q16(uint32_t mass_g);
+int32_t fg_torque_nm(int32_t torque, uint32_t mass_q16);
+int32_t fg_control_update_predict(const void *ctx, const int16_t *x);
 int32_t fg_control_step(const int16_t *raw);
 void fg_control_tick(void);
 uint32_t fg_control_pending(void);
@@ -36,15 +48,17 @@ int16_t fg_sensor_saturate(int32_t q6);
 """
 
 
-def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str) -> list[Path]:
-    """Write ``fg_features.h`` and ``fg_features.c`` for model ``name`` into ``out_dir``."""
+def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str, envelope: TorqueEnvelope,
+                    output_frac_bits: int) -> list[Path]:
+    """Write ``fg_features.h`` (with the envelope defaults) and ``fg_features.c`` for model ``name``."""
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
                              lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ctx = dict(template_context(config), name=name)
+    ctx = dict(template_context(config), name=name, envelope=envelope, output_frac_bits=int(output_frac_bits),
+               envelope_source="the model's leaf range widened to contain 0, slew limit")
     paths = []
     for fname in ("fg_features.h", "fg_features.c"):
         path = out / fname
@@ -59,11 +73,28 @@ def _manifest(export_dir: Path, name: str | None) -> dict[str, Any]:
     return read_manifest(export_dir, name)
 
 
+@dataclass(frozen=True)
+class LoopTrace:
+    """One run of the host-built loop: per-step command, features, raw model output; final counters."""
+
+    torque: np.ndarray  # command, N·m/kg, int32 Q(output_frac_bits)
+    torque_nm: np.ndarray  # command, N·m, int32 Q(output_frac_bits)
+    features: np.ndarray  # int16 (n, n_features)
+    model_output: np.ndarray  # raw output of the model that ran, before the envelope
+    stats: dict[str, int]  # fg_envelope_stats_t at the end
+
+
 class HostFirmware:
-    """The firmware control loop built for the host as a shared library, called through cffi."""
+    """The firmware control loop built for the host as a shared library, called through cffi.
+
+    ``update_dir``/``update_name``: an exported model compiled in as the loop's update model
+    (``fg_control_set_model``), as an on-device update would run; ``envelope`` overrides the defaults
+    from the export's manifest."""
 
     def __init__(self, export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
-                 cutoff_hz: float = 6.0, build_dir: Path | str | None = None) -> None:
+                 cutoff_hz: float = 6.0, build_dir: Path | str | None = None,
+                 update_dir: Path | str | None = None, update_name: str | None = None,
+                 envelope: TorqueEnvelope | None = None) -> None:
         from cffi import FFI
 
         self.export_dir = Path(export_dir)
@@ -71,6 +102,11 @@ class HostFirmware:
         self.name = manifest["name"]
         self.output_frac_bits = int(manifest["output_frac_bits"])
         self.config = DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz)
+        self.envelope = envelope or TorqueEnvelope.from_manifest(manifest, fs_hz)
+        self.update = None if update_dir is None else _manifest(Path(update_dir), update_name)
+        if self.update is not None:
+            self.update_dir = Path(update_dir)  # type: ignore[arg-type]
+            _check_update(manifest, self.update)
         self.build_dir = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_fw_"))
         lib_path = self._build()
         self.ffi = FFI()
@@ -81,25 +117,39 @@ class HostFirmware:
         cc = shutil.which("cc") or shutil.which("gcc")
         if cc is None:
             raise ToolchainError("no host C compiler (cc/gcc) on PATH; install it with: apt-get install gcc")
-        feat_c = render_features(self.config, self.name, self.build_dir)[1]
+        feat_c = render_features(self.config, self.name, self.build_dir, self.envelope, self.output_frac_bits)[1]
         out = self.build_dir / f"libfg_firmware_{self.name}.so"
         cmd = [cc, *WARNING_FLAGS, "-O2", "-shared", "-fPIC", f"-I{self.build_dir}", f"-I{self.export_dir}",
                f"-I{firmware_dir()}", str(feat_c), str(firmware_dir() / "fg_control.c"),
-               str(self.export_dir / f"{self.name}.c"), "-o", str(out)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+               str(self.export_dir / f"{self.name}.c")]
+        if self.update is not None:
+            cmd += [f"-I{self.update_dir}", *update_model_flags(self.update["name"]),
+                    str(firmware_dir() / "fg_control_model.c"), str(self.update_dir / f"{self.update['name']}.c")]
+        proc = subprocess.run([*cmd, "-o", str(out)], capture_output=True, text=True)
         if proc.returncode != 0:
             raise ToolchainError(f"host build of the firmware failed: {proc.stderr.strip()}")
         return out
 
     def init(self, body_mass_kg: float) -> None:
-        """Reset the controller for a body mass in kg (1..500)."""
+        """Reset the controller for a body mass in kg (1..500) and select the update model if built in."""
         if self.lib.fg_control_init(int(round(body_mass_kg * 1000))) != 0:
             raise DataError(f"body mass {body_mass_kg} kg is outside 1..500 kg")
+        e = self.envelope
+        env = self.ffi.new("fg_envelope_t *", [e.torque_min, e.torque_max, e.slew_max, e.fault_window, e.fault_limit])
+        if self.lib.fg_control_set_envelope(env) != 0:
+            raise DataError(f"the firmware refused the envelope {e}")
+        if self.update is not None:
+            self.lib.fg_control_set_model(self.lib.fg_control_update_predict, self.ffi.NULL)
 
-    def run(self, raw: np.ndarray, body_mass_kg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Drive the fixed-rate loop (one tick, one poll per sample) over raw Q9.6 samples.
+    def stats(self) -> dict[str, int]:
+        """The loop's fg_envelope_stats_t."""
+        st = self.ffi.new("fg_envelope_stats_t *")
+        self.lib.fg_control_stats(st)
+        return {k: int(getattr(st, k)) for k in ("steps", "range_clips", "slew_clips", "window_faults", "fallback",
+                                                  "fallback_step", "model_output")}
 
-        Returns torque N·m/kg and N·m (both int32 in Q(output_frac_bits)) and the int16 features."""
+    def trace(self, raw: np.ndarray, body_mass_kg: float) -> LoopTrace:
+        """Drive the fixed-rate loop (one tick, one poll per sample) over raw Q9.6 samples from init."""
         raw = np.ascontiguousarray(raw, dtype=np.int16)
         n_ch, n_f = len(self.config.channels), len(self.config.feature_names)
         if raw.ndim != 2 or raw.shape[1] != n_ch:
@@ -108,8 +158,10 @@ class HostFirmware:
         lib, ffi = self.lib, self.ffi
         nm = ffi.new("int32_t *")
         feats = ffi.new(f"int16_t[{n_f}]")
+        st = ffi.new("fg_envelope_stats_t *")
         out_kg = np.empty(raw.shape[0], dtype=np.int32)
         out_nm = np.empty(raw.shape[0], dtype=np.int32)
+        out_y = np.empty(raw.shape[0], dtype=np.int32)
         out_x = np.empty((raw.shape[0], n_f), dtype=np.int16)
         buf = ffi.new(f"int16_t[{n_ch}]")
         for k, row in enumerate(raw):
@@ -118,18 +170,47 @@ class HostFirmware:
             if lib.fg_control_poll(buf, nm) != 1:
                 raise VerificationError(f"sample {k}: the control loop did not run on its tick")
             lib.fg_control_features(feats)
+            lib.fg_control_stats(st)
             out_x[k] = list(feats)
             out_nm[k] = nm[0]
             out_kg[k] = lib.fg_control_torque()
+            out_y[k] = st.model_output
         if lib.fg_control_overruns() != 0:
             raise VerificationError(f"the control loop counted {lib.fg_control_overruns()} overruns")
-        return out_kg, out_nm, out_x
+        return LoopTrace(out_kg, out_nm, out_x, out_y, self.stats())
+
+    def run(self, raw: np.ndarray, body_mass_kg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Torque command N·m/kg and N·m (int32, Q(output_frac_bits)) and the int16 features per sample."""
+        t = self.trace(raw, body_mass_kg)
+        return t.torque, t.torque_nm, t.features
+
+
+def update_model_flags(update_name: str) -> list[str]:
+    """Compiler flags of ``firmware_sim/fg_control_model.c`` for the exported model ``update_name``."""
+    return [f'-DFG_UPDATE_HEADER="{update_name}.h"', f"-DFG_UPDATE_PREDICT={update_name}_predict"]
+
+
+def _check_update(base: dict[str, Any], update: dict[str, Any]) -> None:
+    if update["name"] == base["name"]:
+        raise DataError(f"the update model needs another name than the base model ({base['name']!r})")
+    if [f["frac_bits"] for f in update["features"]] != [f["frac_bits"] for f in base["features"]] or \
+            update["output_frac_bits"] != base["output_frac_bits"]:
+        raise DataError("the update model must have the base model's input and output Q formats")
+
+
+def loop_reference(fw: HostFirmware, raw: np.ndarray, body_mass_kg: float, forest: Any,
+                   update_forest: Any = None) -> tuple[EnvelopeTrace, np.ndarray, np.ndarray]:
+    """Python reference of :meth:`HostFirmware.trace`: envelope trace, N·m command and features."""
+    X = device_features(fw.config, np.asarray(raw, dtype=np.int16))
+    base = forest.predict_q(X)
+    upd = None if update_forest is None else update_forest.predict_q(X)
+    ref = envelope_reference(fw.envelope, base, upd)
+    return ref, torque_nm_q(ref.command, int(round(body_mass_kg * 1000))), X
 
 
 def torque_nm_reference(torque_q: np.ndarray, body_mass_kg: float) -> np.ndarray:
-    """N·m from N·m/kg (same Q format) as fg_control_step rounds it: floor((2·t·g + 1000) / 2000)."""
-    grams = int(round(body_mass_kg * 1000))
-    return np.floor_divide(2 * np.asarray(torque_q, dtype=np.int64) * grams + 1000, 2000).astype(np.int32)
+    """N·m from N·m/kg (same Q format) as ``fg_torque_nm`` rounds it (see :func:`forestgen.envelope.torque_nm_q`)."""
+    return torque_nm_q(torque_q, int(round(body_mass_kg * 1000)))
 
 
 @dataclass(frozen=True)
@@ -178,31 +259,43 @@ class FirmwareReport:
     torque_rmse_cycle: float  # N·m/kg vs measured, inside the side's annotated gait cycle
     torque_r2_cycle: float
     peak_torque_nm: float
+    range_clips: int  # envelope counters of the run (fg_envelope_stats_t)
+    slew_clips: int
+    fallback: bool
+    fallback_step: int
 
 
-def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "C4", side: str = "r") -> FirmwareReport:
-    """Run the firmware over a real trial; check features and torque against the Python references."""
+def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "C4", side: str = "r",
+                 update_forest: Any = None) -> FirmwareReport:
+    """Run the firmware over a real trial; check features, model output and the envelope's command
+    stream against the Python references (``update_forest``: the update model ``fw`` was built with)."""
     cfg = fw.config
     sig = trial_signals(subject, condition, cfg.channels, cfg.fs_hz, side)
     raw = quantize_sensors(sig.angles_deg)
-    kg, nm, X = fw.run(raw, sig.mass_kg)
-    X_ref = device_features(cfg, raw)
-    y_ref = forest.predict_q(X_ref)
-    err = dequantize_features(cfg, X) - float_features(cfg, sig.angles_deg)
-    y = kg / 2.0**fw.output_frac_bits
+    tr = fw.trace(raw, sig.mass_kg)
+    ref, nm_ref, X_ref = loop_reference(fw, raw, sig.mass_kg, forest, update_forest)
+    err = dequantize_features(cfg, tr.features) - float_features(cfg, sig.angles_deg)
+    y = tr.torque / 2.0**fw.output_frac_bits
     c = sig.in_cycle
     resid = y[c] - sig.torque[c]
     ss = float(np.sum((sig.torque[c] - sig.torque[c].mean()) ** 2))
+    counters = (ref.range_clips, ref.slew_clips, int(ref.fallback), ref.fallback_step)
     return FirmwareReport(
         n_samples=int(raw.shape[0]), fs_hz=int(cfg.fs_hz),
-        features_bit_exact=bool(np.array_equal(X, X_ref)), torque_bit_exact=bool(np.array_equal(kg, y_ref)),
-        torque_nm_bit_exact=bool(np.array_equal(nm, torque_nm_reference(y_ref, sig.mass_kg))),
+        features_bit_exact=bool(np.array_equal(tr.features, X_ref)),
+        torque_bit_exact=bool(np.array_equal(tr.model_output, ref.model_output)
+                              and np.array_equal(tr.torque, ref.command)
+                              and counters == tuple(tr.stats[k] for k in ("range_clips", "slew_clips", "fallback",
+                                                                          "fallback_step"))),
+        torque_nm_bit_exact=bool(np.array_equal(tr.torque_nm, nm_ref)),
         feature_names=cfg.feature_names,
         feature_rms_error=np.sqrt(np.mean(err**2, axis=0)), feature_max_error=np.abs(err).max(axis=0),
         torque_rmse=float(np.sqrt(np.mean((y - sig.torque) ** 2))),
         torque_rmse_cycle=float(np.sqrt(np.mean(resid**2))) if c.any() else float("nan"),
         torque_r2_cycle=float(1 - np.sum(resid**2) / ss) if c.any() and ss > 0 else float("nan"),
-        peak_torque_nm=float(np.abs(nm).max() / 2.0**fw.output_frac_bits),
+        peak_torque_nm=float(np.abs(tr.torque_nm).max() / 2.0**fw.output_frac_bits),
+        range_clips=tr.stats["range_clips"], slew_clips=tr.stats["slew_clips"], fallback=bool(tr.stats["fallback"]),
+        fallback_step=tr.stats["fallback_step"],
     )
 
 
@@ -215,7 +308,8 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
     manifest = _manifest(export_dir, name)
     name = manifest["name"]
     build = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="fg_fw_m4_"))
-    feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build)[1]
+    feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build,
+                             TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))[1]
     return build_image([feat_c, firmware_dir() / "fg_control.c", firmware_dir() / "fg_firmware_main.c",
                         export_dir / f"{name}.c"], build, include_dirs=[build, export_dir], name=f"{name}_firmware",
                        **image_kwargs)

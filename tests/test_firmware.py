@@ -10,7 +10,9 @@ from sklearn.ensemble import RandomForestRegressor
 import forestgen
 from forestgen.device_features import quantize_sensors
 from forestgen.errors import DataError
-from forestgen.firmware import HostFirmware, build_firmware_image, replay_trial, torque_nm_reference, trial_signals
+from forestgen.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
+from forestgen.firmware import (HostFirmware, build_firmware_image, loop_reference, replay_trial, torque_nm_reference,
+                                trial_signals)
 from forestgen.target import Emulator
 
 
@@ -24,7 +26,20 @@ def model(tmp_path_factory):
     rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
     out = tmp_path_factory.mktemp("export")
     res = forestgen.export(rf, out, "fwm", X_train=ds.X[train], feature_names=ds.config.names)
-    return out, res.forest
+    # a bad update: 1.5x the torque (leaves up to ~2 N·m/kg), outside the base's envelope in every push-off
+    bad = RandomForestRegressor(n_estimators=4, max_depth=5, random_state=1, n_jobs=1)
+    bad.fit(ds.X[train], np.minimum(1.5 * ds.y[train], 1.95))
+    upd = tmp_path_factory.mktemp("update")
+    ures = forestgen.export(bad, upd, "upd", input_frac_bits=list(res.forest.input_frac_bits),
+                            leaf_frac_bits=res.forest.leaf_frac_bits, feature_names=ds.config.names)
+    return out, res.forest, upd, ures.forest
+
+
+@pytest.fixture(scope="module")
+def guarded(model, tmp_path_factory):
+    """The loop with the bad update model installed (fg_control_set_model)."""
+    return HostFirmware(model[0], "fwm", build_dir=tmp_path_factory.mktemp("fwu"), update_dir=model[2],
+                        update_name="upd")
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +50,7 @@ def host(model, tmp_path_factory):
 def test_replay_real_trial_is_bit_exact(host, model):
     rep = replay_trial(host, model[1], "2014001", "C4", "r")
     assert rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact
+    assert rep.range_clips == 0 and not rep.fallback  # the base model never leaves its own leaf range
     assert rep.n_samples > 1000 and rep.fs_hz == 1000
     assert rep.torque_rmse_cycle < 0.4 and rep.torque_r2_cycle > 0.5  # held-out subject, small forest
     assert np.all(rep.feature_rms_error[1:] < 0.2)
@@ -92,5 +108,116 @@ def test_cli_firmware(model, capsys):
 
     assert main(["firmware", str(model[0]), "--subject", "2014001"]) == 0
     out = capsys.readouterr().out
-    assert "features == Python fixed-point reference: True; torque == predict_q: True" in out
+    assert "features == Python fixed-point reference: True; torque == predict_q + envelope: True" in out
+    assert "0 range clips" in out and "fallback False" in out
     assert "RMSE" in out
+
+
+def test_envelope_clips_slews_and_falls_back_to_base(guarded, model):
+    """A bad update jumps out of the envelope: the command is clipped and slew-limited, the watchdog
+    latches the base model, and the C equals the Python reference step for step (and its counters)."""
+    env = guarded.envelope
+    sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)
+    tr = guarded.trace(raw, sig.mass_kg)
+    ref, nm_ref, _ = loop_reference(guarded, raw, sig.mass_kg, model[1], model[3])
+    np.testing.assert_array_equal(tr.model_output, ref.model_output)
+    np.testing.assert_array_equal(tr.torque, ref.command)
+    np.testing.assert_array_equal(tr.torque_nm, nm_ref)
+    assert (tr.stats["range_clips"], tr.stats["slew_clips"], tr.stats["window_faults"], tr.stats["fallback"],
+            tr.stats["fallback_step"]) == (ref.range_clips, ref.slew_clips, ref.window_faults, 1, ref.fallback_step)
+    k = tr.stats["fallback_step"]  # steps 1..k ran the update, k+1.. the base
+    assert env.fault_limit < k < len(raw) - 100
+    X = guarded.trace(raw, sig.mass_kg).features
+    upd_y, base_y = model[3].predict_q(X), model[1].predict_q(X)
+    np.testing.assert_array_equal(tr.model_output[:k], upd_y[:k])
+    np.testing.assert_array_equal(tr.model_output[k:], base_y[k:])
+    assert upd_y[:k].max() > env.torque_max and tr.stats["range_clips"] > env.fault_limit  # it did leave the range
+    assert tr.torque.max() <= env.torque_max and tr.torque.min() >= env.torque_min
+    assert np.abs(np.diff(tr.torque.astype(np.int64), prepend=0)).max() == env.slew_max
+    assert tr.stats["slew_clips"] > 0
+
+
+@pytest.mark.parametrize("window,limit", [(1, 0), (4, 2), (32, 31)])
+def test_envelope_watchdog_window_matches_reference(guarded, model, window, limit):
+    env = guarded.envelope
+    guarded.envelope = TorqueEnvelope(env.torque_min, env.torque_max // 2, env.slew_max, window, limit)
+    try:
+        sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
+        raw = quantize_sensors(sig.angles_deg)[:1500]
+        tr = guarded.trace(raw, sig.mass_kg)
+        ref, _, _ = loop_reference(guarded, raw, sig.mass_kg, model[1], model[3])
+    finally:
+        guarded.envelope = env
+    np.testing.assert_array_equal(tr.torque, ref.command)
+    assert (tr.stats["fallback"], tr.stats["fallback_step"], tr.stats["window_faults"]) == \
+        (int(ref.fallback), ref.fallback_step, ref.window_faults)
+    assert ref.fallback
+
+
+def test_envelope_reference_window_semantics():
+    env = TorqueEnvelope(-100, 100, 1000, fault_window=32, fault_limit=16)
+    base = np.zeros(200, dtype=np.int64)
+    alternating = np.where(np.arange(200) % 2 == 0, 500, 0)  # 16 of every 32 steps out of range: never more
+    r = envelope_reference(env, base, alternating)
+    assert not r.fallback and r.range_clips == 100 and r.window_faults == 16
+    burst = np.where(np.arange(200) >= 50, -500, 0)  # out of range from step 51 on: the 17th trips
+    r = envelope_reference(env, base, burst)
+    assert r.fallback and r.fallback_step == 50 + 17 and np.all(r.model_output[67:] == 0)
+    assert r.command.min() == -100 and r.slew_clips == 0
+
+
+def test_envelope_refuses_bad_limits(host):
+    lib, ffi = host.lib, host.ffi
+    host.init(70.0)
+    good = ffi.new("fg_envelope_t *")
+    lib.fg_control_envelope(good)
+    assert lib.fg_control_set_envelope(good) == 0
+    e = host.envelope
+    for bad in ([1, 10, 1, 32, 16], [-10, -1, 1, 32, 16], [-10, 10, 0, 32, 16], [-10, 10, 1, 0, 0],
+                [-10, 10, 1, 33, 16], [-10, 10, 1, 8, 8], [-(2**30) - 1, 10, 1, 8, 0]):
+        assert lib.fg_control_set_envelope(ffi.new("fg_envelope_t *", bad)) == -1, bad
+        with pytest.raises(DataError):
+            TorqueEnvelope(*bad)
+    assert lib.fg_control_set_envelope(ffi.NULL) == -1
+    kept = ffi.new("fg_envelope_t *")
+    lib.fg_control_envelope(kept)
+    assert (kept.torque_min, kept.torque_max, kept.slew_max) == (e.torque_min, e.torque_max, e.slew_max)
+
+
+def test_manifest_carries_the_envelope(model, host):
+    import json
+
+    env = json.loads((model[0] / "fwm.json").read_text())["torque_envelope"]
+    lo, hi = model[1].leaf_range()
+    assert (env["min_q"], env["max_q"]) == (min(lo, 0), max(hi, 0)) and env["slew_per_s"] == 40.0
+    assert host.envelope.slew_max == -(-env["slew_q_per_s"] // 1000)
+    header = (host.build_dir / "fg_features.h").read_text()
+    assert f"#define FG_ENVELOPE_TORQUE_MAX ({hi})" in header and "#define FG_ENVELOPE_FAULT_LIMIT 16u" in header
+
+
+def test_newton_metres_multiply_shift_equals_reference(host):
+    """fg_mass_q16 for every gram 1..500 kg, fg_torque_nm at the extremes of every mass decade."""
+    lib = host.lib
+    grams = np.arange(1000, 500_001)
+    c_mass = np.array([lib.fg_mass_q16(int(g)) for g in grams[::7]])
+    np.testing.assert_array_equal(c_mass, [mass_q16(int(g)) for g in grams[::7]])
+    assert mass_q16(70_000) == 70 * 65536 and lib.fg_mass_q16(600_000) == mass_q16(500_000)
+    t = np.array([-(2**31), -(2**31) + 1, -(2**30), -32769, -32768, -1, 0, 1, 32767, 2**30, 2**31 - 1]
+                 + list(np.random.default_rng(0).integers(-(2**31), 2**31, 200)), dtype=np.int64)
+    for g in (1000, 1001, 69_999, 70_000, 123_457, 500_000):
+        m = mass_q16(g)
+        c = np.array([lib.fg_torque_nm(int(v), m) for v in t])
+        np.testing.assert_array_equal(c, torque_nm_q(t, g))
+        small = np.abs(t) < 2**20  # no saturation: within 1/2 + |t|·2^-17 of the exact t·g/1000
+        assert np.all(np.abs(c[small] - t[small] * g / 1000) <= 0.5 + np.abs(t[small]) * 2.0**-17 + 1e-9)
+    assert lib.fg_torque_nm(2**31 - 1, mass_q16(500_000)) == 2**31 - 1
+    assert lib.fg_torque_nm(-(2**31), mass_q16(500_000)) == -(2**31)
+
+
+@pytest.mark.target
+def test_m4_tick_has_no_64bit_division(model, tmp_path):
+    img = build_firmware_image(model[0], "fwm", out_dir=tmp_path)
+    helpers = [n for n in img.symbols if "div" in n.lower() and n.startswith("__")]
+    assert "fg_control_step" in img.symbols and "fg_torque_nm" in img.symbols
+    assert not [n for n in helpers if "ldiv" in n or "uldiv" in n or "divdi" in n], helpers

@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default=None, help="model name inside the export folder")
     p.add_argument("--fs", type=int, default=1000, help="control loop rate in Hz (default 1000)")
     p.add_argument("--cutoff", type=float, default=6.0, help="feature low-pass cutoff in Hz (default 6)")
+    p.add_argument("--update", type=Path, default=None, metavar="DIR",
+                   help="an export folder run as the loop's update model, guarded by the torque envelope")
     p.add_argument("--m4", action="store_true", help="also build the Cortex-M4 firmware image and count a step")
     p.add_argument("--write-features", type=Path, default=None, metavar="DIR",
                    help="write the rendered fg_features.h/.c (for examples/m4_firmware) into DIR")
@@ -28,13 +30,18 @@ def run(args: argparse.Namespace) -> int:
     from .target import export_dir_of
 
     export_dir, name, fp = export_dir_of(args.model, args.name)
+    upd_dir, upd_name, upd_fp = export_dir_of(args.update, None) if args.update is not None else (None, None, None)
     fw = HostFirmware(export_dir, name, fs_hz=args.fs, cutoff_hz=args.cutoff,
-                      build_dir=tempfile.mkdtemp(prefix="fg_firmware_"))
-    rep = replay_trial(fw, fp, args.subject, args.condition, args.side)
+                      build_dir=tempfile.mkdtemp(prefix="fg_firmware_"), update_dir=upd_dir, update_name=upd_name)
+    rep = replay_trial(fw, fp, args.subject, args.condition, args.side, update_forest=upd_fp)
     print(f"trial {args.subject} {args.condition} side {args.side}: {rep.n_samples} samples at {rep.fs_hz} Hz "
           f"through fg_control_step (host build)")
-    print(f"features == Python fixed-point reference: {rep.features_bit_exact}; torque == predict_q: "
+    print(f"features == Python fixed-point reference: {rep.features_bit_exact}; torque == predict_q + envelope: "
           f"{rep.torque_bit_exact}; N·m == reference: {rep.torque_nm_bit_exact}")
+    e = fw.envelope
+    print(f"torque envelope [{e.torque_min}, {e.torque_max}] Q{fw.output_frac_bits}, slew {e.slew_max}/step: "
+          f"{rep.range_clips} range clips, {rep.slew_clips} slew clips, fallback {rep.fallback}"
+          + (f" (update {upd_name} dropped for the base model at step {rep.fallback_step})" if rep.fallback else ""))
     print("feature error vs float causal pipeline (rms / max): " + ", ".join(
         f"{n} {r:.3g}/{m:.3g}" for n, r, m in zip(rep.feature_names, rep.feature_rms_error, rep.feature_max_error)))
     print(f"torque vs measured: RMSE {rep.torque_rmse:.3f} N·m/kg (whole trial), {rep.torque_rmse_cycle:.3f} N·m/kg "
@@ -44,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write_features is not None:
         from ..firmware import render_features
 
-        paths = render_features(fw.config, name, args.write_features)
+        paths = render_features(fw.config, name, args.write_features, fw.envelope, fw.output_frac_bits)
         print("wrote " + ", ".join(str(p) for p in paths))
     if not (rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
