@@ -250,7 +250,8 @@ class FirmwareReport:
     n_samples: int
     fs_hz: int
     features_bit_exact: bool
-    torque_bit_exact: bool
+    model_bit_exact: bool  # raw model output == predict_q of the model that ran
+    torque_bit_exact: bool  # command stream and envelope counters == the Python envelope reference
     torque_nm_bit_exact: bool
     feature_names: tuple[str, ...]
     feature_rms_error: np.ndarray  # device (fixed point) vs float causal pipeline, physical units
@@ -283,8 +284,8 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
     return FirmwareReport(
         n_samples=int(raw.shape[0]), fs_hz=int(cfg.fs_hz),
         features_bit_exact=bool(np.array_equal(tr.features, X_ref)),
-        torque_bit_exact=bool(np.array_equal(tr.model_output, ref.model_output)
-                              and np.array_equal(tr.torque, ref.command)
+        model_bit_exact=bool(np.array_equal(tr.model_output, ref.model_output)),
+        torque_bit_exact=bool(np.array_equal(tr.torque, ref.command)
                               and counters == tuple(tr.stats[k] for k in ("range_clips", "slew_clips", "fallback",
                                                                           "fallback_step"))),
         torque_nm_bit_exact=bool(np.array_equal(tr.torque_nm, nm_ref)),

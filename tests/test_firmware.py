@@ -49,7 +49,7 @@ def host(model, tmp_path_factory):
 
 def test_replay_real_trial_is_bit_exact(host, model):
     rep = replay_trial(host, model[1], "2014001", "C4", "r")
-    assert rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact
+    assert rep.features_bit_exact and rep.model_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact
     assert rep.range_clips == 0 and not rep.fallback  # the base model never leaves its own leaf range
     assert rep.n_samples > 1000 and rep.fs_hz == 1000
     assert rep.torque_rmse_cycle < 0.4 and rep.torque_r2_cycle > 0.5  # held-out subject, small forest
@@ -108,7 +108,7 @@ def test_cli_firmware(model, capsys):
 
     assert main(["firmware", str(model[0]), "--subject", "2014001"]) == 0
     out = capsys.readouterr().out
-    assert "features == Python fixed-point reference: True; torque == predict_q + envelope: True" in out
+    assert "features == Python fixed-point reference: True; torque == predict_q: True; command == envelope reference: True" in out
     assert "0 range clips" in out and "fallback False" in out
     assert "RMSE" in out
 

@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     rep = replay_trial(fw, fp, args.subject, args.condition, args.side, update_forest=upd_fp)
     print(f"trial {args.subject} {args.condition} side {args.side}: {rep.n_samples} samples at {rep.fs_hz} Hz "
           f"through fg_control_step (host build)")
-    print(f"features == Python fixed-point reference: {rep.features_bit_exact}; torque == predict_q + envelope: "
-          f"{rep.torque_bit_exact}; N·m == reference: {rep.torque_nm_bit_exact}")
+    print(f"features == Python fixed-point reference: {rep.features_bit_exact}; torque == predict_q: "
+          f"{rep.model_bit_exact}; command == envelope reference: {rep.torque_bit_exact}; N·m == reference: "
+          f"{rep.torque_nm_bit_exact}")
     e = fw.envelope
     print(f"torque envelope [{e.torque_min}, {e.torque_max}] Q{fw.output_frac_bits}, slew {e.slew_max}/step: "
           f"{rep.range_clips} range clips, {rep.slew_clips} slew clips, fallback {rep.fallback}"
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
 
         paths = render_features(fw.config, name, args.write_features, fw.envelope, fw.output_frac_bits)
         print("wrote " + ", ".join(str(p) for p in paths))
-    if not (rep.features_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
+    if not (rep.features_bit_exact and rep.model_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
     return 0
 
