@@ -205,15 +205,16 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
 
 
 def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
-                 extra_files: Mapping[str, str | bytes] | None = None) -> dict[str, str | bytes]:
+                 extra_files: Mapping[str, str | bytes] | None = None,
+                 pipeline: dict[str, Any] | None = None) -> dict[str, str | bytes]:
     """The whole export set, relative path -> content: the rendered C, ``extra_files`` and the manifest
-    ``NAME.json`` (whose ``files`` lists the set)."""
+    ``NAME.json`` (whose ``files`` lists the set; ``feature_pipeline`` is ``pipeline``)."""
     files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function), **(extra_files or {})}
     mname = f"{name}.json"
     from .envelope import envelope_manifest
 
     manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk), torque_envelope=envelope_manifest(fp),
-                    files=sorted([*files, mname]))
+                    feature_pipeline=pipeline, files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files
 
@@ -236,24 +237,29 @@ def previous_set(name: str):
 
 
 def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
-                  trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None) -> ExportResult:
+                  trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None,
+                  pipeline: dict[str, Any] | None = None) -> ExportResult:
     """Export an already quantized forest with the given walk as one set (see the module doc);
-    ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set."""
+    ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set;
+    ``pipeline`` is the model's feature-pipeline record (``modelio.feature_pipeline``), kept in the manifest."""
     start = time.perf_counter()
     out = Path(out_dir)
-    files = export_files(fp, name, walk, trees_per_function, extra_files)
+    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline)
     write_set(out, files, previous_set(name))
     return ExportResult(out, name, out / f"{name}.h", out / f"{name}.c", out / RUNTIME_HEADER, out / f"{name}.json",
                         fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
 
 
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
-           **quantize_kwargs: Any) -> ExportResult:
+           pipeline: dict[str, Any] | None = None, **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
     "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set.
     ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
-    needed when the model carries no training range)."""
+    needed when the model carries no training range). The manifest's ``feature_pipeline`` is
+    ``pipeline``, else that of a loaded model file (``model.model_info_``), else null."""
+    if pipeline is None:
+        pipeline = (getattr(model, "model_info_", None) or {}).get("feature_pipeline")
     validate_name(name)
     validate_walk(walk)
     out = Path(out_dir)
@@ -266,7 +272,7 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
         from .blob import blob_files
 
         extra = {f"{name}_blobs/{fname}": data for fname, data in blob_files(fp).items()}
-    result = export_forest(fp, out, name, walk, extra_files=extra)
+    result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline)
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 

@@ -16,12 +16,12 @@ import os
 import struct
 import zipfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 
 from . import __version__
-from .errors import ModelFormatError
+from .errors import ExportError, ModelFormatError
 from .outputs import write_atomic
 from .hybrid import HybridForestRegressor, Segment
 from .policies import as_policy, policy_from_spec
@@ -35,6 +35,8 @@ _TRAILER_SIZE = len(TRAILER_PREFIX) + 64
 _EOCD_SIZE = 22  # zip end-of-central-directory record without comment
 TREE_FIELDS = ("feature", "threshold", "left", "right", "value")
 _DTYPES = {"feature": np.int32, "threshold": np.float64, "left": np.int32, "right": np.int32, "value": np.float64}
+PIPELINE_MODES = ("causal", "zero-phase")
+DEVICE_PIPELINE = "causal"  # what firmware_sim/fg_features computes (forestgen.device_features)
 _REQUIRED = ("magic", "format_version", "forestgen_version", "n_features", "feature_names", "feature_units",
              "estimator", "policy", "seed", "last_seq", "segments", "provenance", "metadata", "arrays_sha256")
 
@@ -42,8 +44,9 @@ _REQUIRED = ("magic", "format_version", "forestgen_version", "n_features", "feat
 # ---------------------------------------------------------------------- writing
 def save_model(model: HybridForestRegressor, path: str | os.PathLike, metadata: dict | None = None) -> Path:
     """Write ``model`` to ``path`` atomically. ``metadata`` (JSON-serialisable) may hold
-    ``feature_names``, ``feature_units`` and ``provenance`` (dict: data, subjects, ...); other keys
-    are kept under ``metadata``. Returns the path written."""
+    ``feature_names``, ``feature_units``, ``feature_pipeline`` (:func:`feature_pipeline`) and
+    ``provenance`` (dict: data, subjects, ...); other keys are kept under ``metadata``. Returns the
+    path written."""
     if not isinstance(model, HybridForestRegressor):
         raise ModelFormatError(f"save_model expects a HybridForestRegressor, got {type(model).__name__}")
     model._check_fitted()
@@ -75,6 +78,9 @@ def _header(model: HybridForestRegressor, metadata: dict, arrays: dict[str, np.n
     for what, value in (("feature_names", names), ("feature_units", units)):
         if value is not None and len(value) != n:
             raise ModelFormatError(f"metadata {what} has {len(value)} entries but the model has {n} features")
+    pipeline = metadata.pop("feature_pipeline", None)
+    if pipeline is not None:
+        check_pipeline(pipeline, [str(v) for v in names], "metadata feature_pipeline")
     provenance = {"created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
     provenance.update(metadata.pop("provenance", None) or {})
     policy = None if model.policy is None else as_policy(model.policy).spec
@@ -85,6 +91,7 @@ def _header(model: HybridForestRegressor, metadata: dict, arrays: dict[str, np.n
         "n_features": n,
         "feature_names": [str(v) for v in names],
         "feature_units": None if units is None else [str(v) for v in units],
+        "feature_pipeline": pipeline,
         "estimator": {"class": type(model).__name__, "params": _json_params(model)},
         "policy": policy,
         "seed": int(model.seed_),
@@ -136,6 +143,57 @@ def archive_bytes(arrays: dict[str, np.ndarray]) -> bytes:
         raise ModelFormatError("numpy wrote an unexpected zip layout; cannot add the checksum trailer")
     body = body[:-2] + struct.pack("<H", _TRAILER_SIZE)
     return body + TRAILER_PREFIX + hashlib.sha256(body).hexdigest().encode("ascii")
+
+
+# ---------------------------------------------------------------------- feature pipeline
+def feature_pipeline(config: Any, cycles: Sequence[Any] = ()) -> dict[str, Any]:
+    """The record of how a model's inputs were computed (``features.FeatureConfig`` ``config`` over
+    the training ``cycles``): feature set, names and units, causal or zero-phase, filter, velocity
+    rule and the training sample rate (``n_samples`` points per cycle: fs = (n_samples - 1) / duration)."""
+    from .features import FEATURE_UNITS
+
+    fs = np.array([(config.n_samples - 1) / c.duration_s for c in cycles], dtype=np.float64)
+    causal = bool(config.causal)
+    return {
+        "feature_set": config.feature_set,
+        "features": [{"name": n, "unit": FEATURE_UNITS[n]} for n in config.names],
+        "mode": "causal" if causal else "zero-phase",
+        "filter": {"kind": "butterworth-lowpass", "order": int(config.filter_order), "cutoff_hz": float(config.cutoff_hz),
+                   "applied": "lfilter from the steady state of the first sample" if causal
+                   else "filtfilt, odd padding of the whole cycle"},
+        "velocity": "backward difference of the filtered angle, deg/s" if causal
+                    else "central differences (numpy.gradient) of the filtered angle, deg/s",
+        "n_samples_per_cycle": int(config.n_samples),
+        "sample_rate_hz": None if fs.size == 0 else {"min": round(float(fs.min()), 3), "median": round(float(np.median(fs)), 3),
+                                                     "max": round(float(fs.max()), 3)},
+    }
+
+
+def check_pipeline(pipeline: Any, feature_names: Sequence[str], what: str) -> None:
+    """ModelFormatError unless ``pipeline`` is a feature-pipeline record for ``feature_names``."""
+    if not isinstance(pipeline, dict) or pipeline.get("mode") not in PIPELINE_MODES:
+        raise ModelFormatError(f"{what} must be a dict whose mode is one of {', '.join(PIPELINE_MODES)}")
+    feats = pipeline.get("features")
+    if not isinstance(feats, list) or [f.get("name") if isinstance(f, dict) else f for f in feats] != list(feature_names):
+        raise ModelFormatError(f"{what} features do not match the model's feature_names {list(feature_names)}")
+    filt = pipeline.get("filter")
+    if not isinstance(filt, dict) or not isinstance(filt.get("order"), int) or not isinstance(filt.get("cutoff_hz"), (int, float)):
+        raise ModelFormatError(f"{what} needs a filter with an integer order and a cutoff_hz")
+
+
+def check_device_pipeline(pipeline: dict[str, Any] | None, source: str, allow_zero_phase: bool = False) -> None:
+    """ExportError unless ``pipeline`` (a model's or manifest's ``feature_pipeline``) is the device's
+    causal one; ``allow_zero_phase`` accepts zero-phase and unrecorded pipelines (the caller's risk)."""
+    if allow_zero_phase:
+        return
+    if pipeline is None:
+        raise ExportError(f"{source} does not record its feature pipeline (written by an older forestgen or "
+                          f"without metadata), so it may be zero-phase while the device computes causal features; "
+                          f"re-train with forestgen train, or pass --allow-zero-phase")
+    if pipeline.get("mode") != DEVICE_PIPELINE:
+        raise ExportError(f"{source} was trained on {pipeline.get('mode')} features but the device computes causal "
+                          f"ones (the deployed model would lose accuracy); re-train with forestgen train (causal by "
+                          f"default), or pass --allow-zero-phase")
 
 
 # ---------------------------------------------------------------------- reading
@@ -232,6 +290,11 @@ def _check_consistency(path: Path, header: dict[str, Any], arrays: dict[str, np.
     for key in ("feature_names",) + (("feature_units",) if header["feature_units"] is not None else ()):
         if not isinstance(header[key], list) or len(header[key]) != n:
             _fail(path, f"{key} must list {n} entries")
+    if header.get("feature_pipeline") is not None:  # absent in files of forestgen <= 0.1.0 before it
+        try:
+            check_pipeline(header["feature_pipeline"], header["feature_names"], "feature_pipeline")
+        except ModelFormatError as exc:
+            _fail(path, str(exc))
     if header["estimator"].get("class") != HybridForestRegressor.__name__ or not isinstance(
             header["estimator"].get("params"), dict):
         _fail(path, f"estimator must be a {HybridForestRegressor.__name__} with params")
@@ -294,4 +357,5 @@ def _segments(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Seg
     return out
 
 
-__all__ = ["save_model", "load_model", "read_header", "arrays_digest", "archive_bytes", "MAGIC", "FORMAT_VERSION"]
+__all__ = ["save_model", "load_model", "read_header", "arrays_digest", "archive_bytes", "feature_pipeline",
+           "check_pipeline", "check_device_pipeline", "MAGIC", "FORMAT_VERSION", "PIPELINE_MODES"]

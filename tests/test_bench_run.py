@@ -57,4 +57,5 @@ def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     assert "features == Python fixed-point reference: True; torque == predict_q: True" in out
     manifest = json.loads((tmp_path / "export" / "ankle.json").read_text())
     assert manifest["name"] == "ankle"
+    assert manifest["feature_pipeline"]["mode"] == "causal"  # the device's pipeline, else export refuses
     assert (tmp_path / "model" / "personalised.npz").stat().st_size > 0

@@ -146,13 +146,13 @@ def test_cli_export(tmp_path, capsys):
     model = HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y)
     path = save_model(model, tmp_path / "m.fgm", metadata={"feature_names": ["a", "b", "c", "d"],
                                                         "feature_units": ["deg", "deg/s", "deg/s", "deg/s"]})
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "ank"]) == 0
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "ank"]) == 0
     assert "exported 5 trees" in capsys.readouterr().out
     assert json.loads((tmp_path / "e/ank.json").read_text())["features"][1]["unit"] == "deg/s"
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "int"]) == 2
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "int"]) == 2
     assert "C keyword" in capsys.readouterr().err
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e2"), "--input-frac-bits", "1,x"]) == 2
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e3"), "--input-frac-bits", "8,5,5,6"]) == 0
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e2"), "--input-frac-bits", "1,x"]) == 2
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e3"), "--input-frac-bits", "8,5,5,6"]) == 0
     assert json.loads((tmp_path / "e3/model.json").read_text())["features"][0]["frac_bits"] == 8
 
 
@@ -189,7 +189,7 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
                                   policy=policy_from_spec("always"), random_state=0).fit(X, y)
     model.adapt(X[:200], y[:200] + 0.2)
     path = save_model(model, tmp_path / "m.fgm")
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "ab", "--blob"]) == 0
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "ab", "--blob"]) == 0
     blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
@@ -313,10 +313,10 @@ def test_cli_export_walks(tmp_path, capsys):
     X, y = gait_like(200)
     path = save_model(HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y), tmp_path / "m.fgm")
     for walk in WALKS:
-        assert cli.main(["export", str(path), "--out", str(tmp_path / walk), "--walk", walk]) == 0
+        assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / walk), "--walk", walk]) == 0
         out = capsys.readouterr().out
         assert f"{walk} walk" in out and json.loads((tmp_path / walk / "model.json").read_text())["walk"] == walk
         assert ("MODEL_WITH_SEGMENTS" in out) == (walk != "table")
     with pytest.raises(SystemExit):
-        cli.main(["export", str(path), "--out", str(tmp_path / "x"), "--walk", "fast"])
+        cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "x"), "--walk", "fast"])
     assert "invalid choice: 'fast'" in capsys.readouterr().err

@@ -161,7 +161,7 @@ def test_cli_verify_model_file_and_export_dir(tmp_path, capsys):
 
 def test_cli_verify_exit_1_when_the_runtime_rounds_wrong(tmp_path, capsys):
     path = _model_file(tmp_path)
-    assert cli.main(["export", str(path), "--out", str(tmp_path / "e"), "--name", "bug"]) == 0
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "bug"]) == 0
     rt = tmp_path / "e" / "fg_runtime.h"
     rt.write_text(rt.read_text().replace("q -= 1;", "q -= 0;"))  # truncating division: wrong for negatives
     code = cli.main(["verify", str(tmp_path / "e"), "--random", "3000", "--quiet", "--subject", "2014001"])

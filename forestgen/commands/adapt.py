@@ -103,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
         "subject": args.subject, "normative": bool(args.normative), "policy": as_policy(model.policy).spec,
         "cycles": log}]
     save_model(model, args.out, {"feature_names": info["feature_names"], "feature_units": info["feature_units"],
-                                 "provenance": provenance, **(info.get("metadata") or {})})
+                                 "feature_pipeline": info.get("feature_pipeline"), "provenance": provenance,
+                                 **(info.get("metadata") or {})})
     n_up = sum(entry["updated"] for entry in log)
     print(f"{n_up} of {len(log)} cycles updated the model: {model.n_trees_} trees, {model.n_nodes_} nodes in "
           f"{len(model.segments_)} segments; wrote {args.out}")

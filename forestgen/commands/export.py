@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
                         "(default: table; sizes and cycles: forestgen target DIR)")
     p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/, part of the set)")
+    p.add_argument("--allow-zero-phase", action="store_true",
+                   help="export a model trained on zero-phase features (or one that does not record its feature "
+                        "pipeline) although the device computes causal ones")
 
 
 def parse_frac_bits(text: str | None) -> list[int] | None:
@@ -62,10 +65,11 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     from ..codegen import export, validate_name
-    from ..modelio import load_model
+    from ..modelio import check_device_pipeline, load_model
 
     validate_name(args.name)
     model = load_model(args.model)
+    check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob,
                     input_frac_bits=parse_frac_bits(args.input_frac_bits), headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
@@ -74,6 +78,10 @@ def run(args: argparse.Namespace) -> int:
           f"{args.walk} walk, in {result.seconds:.2f} s")
     print(walk_summary(fp, args.walk, args.name))
     print("inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
+    pipeline = model.model_info_.get("feature_pipeline")
+    print("feature pipeline: " + ("not recorded" if pipeline is None else
+                                  f"{pipeline['mode']}, {pipeline['filter']['order']}-pole Butterworth "
+                                  f"{pipeline['filter']['cutoff_hz']:g} Hz ({pipeline['feature_set']})"))
     print(f"output Q{31 - fp.output_frac_bits}.{fp.output_frac_bits}; error bound {fp.error_bound():.3g}; "
           f"hash {fp.model_hash[:16]}")
     for path in result.files:

@@ -16,12 +16,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--side", default="r", choices=("r", "l"), help="leg (default r)")
     p.add_argument("--name", default=None, help="model name inside the export folder")
     p.add_argument("--fs", type=int, default=1000, help="control loop rate in Hz (default 1000)")
-    p.add_argument("--cutoff", type=float, default=6.0, help="feature low-pass cutoff in Hz (default 6)")
+    p.add_argument("--cutoff", type=float, default=None,
+                   help="feature low-pass cutoff in Hz (default: the model's training cutoff, else 6)")
     p.add_argument("--update", type=Path, default=None, metavar="DIR",
                    help="an export folder run as the loop's update model, guarded by the torque envelope")
     p.add_argument("--m4", action="store_true", help="also build the Cortex-M4 firmware image and count a step")
     p.add_argument("--write-features", type=Path, default=None, metavar="DIR",
                    help="write the rendered fg_features.h/.c (for examples/m4_firmware) into DIR")
+    p.add_argument("--allow-zero-phase", action="store_true",
+                   help="write device features for a model trained on zero-phase features (or one that does not "
+                        "record its feature pipeline)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -30,6 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from .target import export_dir_of
 
     export_dir, name, fp = export_dir_of(args.model, args.name)
+    args.cutoff = device_cutoff(export_dir, name, args)
     upd_dir, upd_name, upd_fp = export_dir_of(args.update, None) if args.update is not None else (None, None, None)
     fw = HostFirmware(export_dir, name, fs_hz=args.fs, cutoff_hz=args.cutoff,
                       build_dir=tempfile.mkdtemp(prefix="fg_firmware_"), update_dir=upd_dir, update_name=upd_name)
@@ -57,6 +62,25 @@ def run(args: argparse.Namespace) -> int:
     if not (rep.features_bit_exact and rep.model_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
     return 0
+
+
+def device_cutoff(export_dir: Path, name: str, args: argparse.Namespace) -> float:
+    """The feature cutoff for the device: ``--cutoff``, else the model's training cutoff, else 6 Hz.
+    With ``--write-features`` (the device's code) the model must be causal and the cutoff its own."""
+    from ..codegen import read_manifest
+    from ..errors import ExportError
+    from ..modelio import check_device_pipeline
+
+    pipeline = read_manifest(export_dir, name).get("feature_pipeline")
+    trained = None if pipeline is None else float(pipeline["filter"]["cutoff_hz"])
+    if args.write_features is not None:
+        check_device_pipeline(pipeline, f"model {args.model}", args.allow_zero_phase)
+        if trained is not None and args.cutoff is not None and args.cutoff != trained and not args.allow_zero_phase:
+            raise ExportError(f"--cutoff {args.cutoff:g} Hz differs from the model's training cutoff {trained:g} Hz: "
+                              f"the device would compute other features; drop --cutoff")
+    if args.cutoff is not None:
+        return float(args.cutoff)
+    return trained if trained is not None else 6.0
 
 
 def _m4_report(export_dir: Path, name: str, args: argparse.Namespace) -> None:

@@ -15,9 +15,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     who.add_argument("--subjects", nargs="+", metavar="ID", help="train on these subjects only (default: all)")
     who.add_argument("--exclude-subjects", nargs="+", metavar="ID", help="train on all subjects but these")
     p.add_argument("--feature-set", default="study4", help="feature set (forestgen.features.FEATURE_SETS; default study4)")
-    p.add_argument("--causal", action="store_true",
-                   help="causal low-pass and backward-difference velocities (the device's pipeline; "
-                        "default: zero-phase, as the study)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--causal", dest="causal", action="store_true", default=True,
+                      help="causal low-pass and backward-difference velocities: the device's pipeline (the default)")
+    mode.add_argument("--zero-phase", dest="causal", action="store_false",
+                      help="zero-phase features as in the study (offline evaluation only: export and "
+                           "firmware --write-features refuse such a model unless --allow-zero-phase)")
     p.add_argument("--grid", choices=("none", "quick", "study"), default="none",
                    help="grid-search the base forest by subject-grouped 5-fold CV (default: none = the study's "
                         "fixed 100 trees, depth 6; 'study' is the full 6x6 grid and takes tens of minutes)")
@@ -81,7 +84,7 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
 def run(args: argparse.Namespace) -> int:
     from ..features import FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset
     from ..hybrid import HybridForestRegressor
-    from ..modelio import save_model
+    from ..modelio import feature_pipeline, save_model
     from ..policies import policy_from_spec
 
     check_out_path(args.out)
@@ -99,10 +102,10 @@ def run(args: argparse.Namespace) -> int:
     if grid:
         provenance["grid_search"] = grid
     save_model(model, args.out, {"feature_names": names, "feature_units": [FEATURE_UNITS[n] for n in names],
-                                 "provenance": provenance})
+                                 "feature_pipeline": feature_pipeline(config, data.cycles), "provenance": provenance})
     print(f"trained base forest: n_estimators={model.n_estimators}, max_depth={model.max_depth} on "
           f"{len(data.subjects)} subjects, {data.n_cycles} cycles, {data.y.shape[0]} rows "
-          f"({config.feature_set}: {', '.join(names)})")
+          f"({config.feature_set}: {', '.join(names)}; {'causal' if config.causal else 'zero-phase'} features)")
     print(f"training R² {model.score(data.X, data.y):.3f}; {model.n_trees_} trees, {model.n_nodes_} nodes; wrote {args.out}")
     return 0
 
