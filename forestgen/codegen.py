@@ -250,6 +250,11 @@ def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = 
                         fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
 
 
+def model_pipeline(model: Any) -> dict[str, Any] | None:
+    """The feature-pipeline record of a model loaded from a model file (``model_info_``), else None."""
+    return (getattr(model, "model_info_", None) or {}).get("feature_pipeline")
+
+
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
            pipeline: dict[str, Any] | None = None, **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
@@ -259,7 +264,7 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     needed when the model carries no training range). The manifest's ``feature_pipeline`` is
     ``pipeline``, else that of a loaded model file (``model.model_info_``), else null."""
     if pipeline is None:
-        pipeline = (getattr(model, "model_info_", None) or {}).get("feature_pipeline")
+        pipeline = model_pipeline(model)
     validate_name(name)
     validate_walk(walk)
     out = Path(out_dir)

@@ -298,7 +298,7 @@ def check_rows(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness
 def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,
              quantize_kwargs: dict) -> tuple[FixedPointForest, Path, str, Any, str]:
     """(forest, export folder, name, float model, walk) for a model, a FixedPointForest or an export folder."""
-    from .codegen import export_forest, load_export, read_manifest, validate_walk
+    from .codegen import export_forest, load_export, model_pipeline, read_manifest, validate_walk
     from .errors import ExportError
     from .fixedpoint import quantize
 
@@ -310,7 +310,7 @@ def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,
     walk = validate_walk(walk or "table")
     fp = model if isinstance(model, FixedPointForest) else quantize(model, **quantize_kwargs)
     out = Path(export_dir)
-    export_forest(fp, out, name, walk)
+    export_forest(fp, out, name, walk, pipeline=model_pipeline(model))
     return fp, out, name, _float_model(model, fp), walk
 
 
