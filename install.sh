@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
 # Install forestgen and everything its tests and measurements use:
-#   apt: gcc-arm-none-eabi (Cortex-M4 cross toolchain; skipped if present)
+#   apt: gcc-arm-none-eabi (Cortex-M4 cross toolchain), clang, cppcheck (each skipped if present)
 #   pip: forestgen (editable: the checkout's templates/c and firmware_sim are used; a plain
 #        `pip install .` or the wheel ships them inside the package) + test/target/peer extras
 set -euo pipefail
 cd "$(dirname "$0")"
-if ! command -v arm-none-eabi-gcc >/dev/null 2>&1; then
+need=()  # apt packages whose command is missing
+command -v arm-none-eabi-gcc >/dev/null 2>&1 || need+=(gcc-arm-none-eabi)
+command -v clang >/dev/null 2>&1 || need+=(clang)        # NAME.h for thumbv7em (tests/test_header.py)
+command -v cppcheck >/dev/null 2>&1 || need+=(cppcheck)  # + its MISRA addon (tests/test_misra.py)
+if [ ${#need[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   export DEBIAN_FRONTEND=noninteractive
   $SUDO apt-get update -q
-  $SUDO apt-get install -y -q --no-install-recommends gcc-arm-none-eabi
+  $SUDO apt-get install -y -q --no-install-recommends "${need[@]}"
 fi
 python3 -m pip install -q -e ".[test]"

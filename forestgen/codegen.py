@@ -98,6 +98,38 @@ def _comment_safe(text: str) -> str:
     return re.sub(r"[^\x20-\x7e]", "?", str(text)).replace("*/", "* /")
 
 
+def _c_string(text: str) -> str:
+    """A C string literal's body: the comment-safe ASCII text with backslash and quote escaped."""
+    return _comment_safe(text).replace("\\", "\\\\").replace('"', '\\"')
+
+
+def _c_int(value: int) -> str:
+    """An int literal usable in any expression (INT16_MIN as ``(-32767 - 1)`` keeps it an int)."""
+    return "(-32767 - 1)" if value == -32768 else (f"({value})" if value < 0 else str(value))
+
+
+def feature_descriptors(fp: FixedPointForest) -> list[dict[str, Any]]:
+    """Per input, the manifest entry (index, name, unit, frac_bits, q_format) plus ``ident`` (its
+    macro name part) and the training range, physical (``train_min``/``train_max``) and in int16
+    (``train_min_q``/``train_max_q``, quantize_inputs' rounding); the range is None when the model
+    carries none."""
+    feats = [dict(f) for f in fp.to_manifest()["features"]]
+    idents = [re.sub(r"[^A-Za-z0-9]", "_", f["name"]).upper() for f in feats]
+    lo = hi = None
+    ir = fp.ir
+    if ir is not None and ir.feature_min is not None and ir.feature_max is not None:
+        lo, hi = np.asarray(ir.feature_min, dtype=np.float64), np.asarray(ir.feature_max, dtype=np.float64)
+        qlo, qhi = fp.quantize_inputs(lo)[0], fp.quantize_inputs(hi)[0]
+    for k, f in enumerate(feats):
+        unique = idents.count(idents[k]) == 1 and not idents[k][:1].isdigit() and idents[k]
+        f["ident"] = idents[k] if unique else f"{idents[k]}_{k}".lstrip("_") or f"X{k}"
+        f["train_min"] = None if lo is None else float(lo[k])
+        f["train_max"] = None if hi is None else float(hi[k])
+        f["train_min_q"] = None if lo is None else int(qlo[k])
+        f["train_max_q"] = None if hi is None else int(qhi[k])
+    return feats
+
+
 def c_words(values: np.ndarray, fmt: str = "0x{:08X}u", per_line: int = 8) -> str:
     """Comma-separated C literals, ``per_line`` per line (fast: one join over a list)."""
     items = [fmt.format(v) for v in np.asarray(values).tolist()]
@@ -144,7 +176,12 @@ _WALK_NOTES = {
 
 def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, Any]:
     manifest = fp.to_manifest()
-    features = [dict(f, name=_comment_safe(f["name"]), unit=_comment_safe(f["unit"])) for f in manifest["features"]]
+    features = [dict(f, name=_comment_safe(f["name"]), unit=_comment_safe(f["unit"]), c_name=_c_string(f["name"]),
+                     c_unit=_c_string(f["unit"]),
+                     c_train=None if f["train_min"] is None else
+                     {"min_q": _c_int(f["train_min_q"]), "max_q": _c_int(f["train_max_q"]),
+                      "min": repr(f["train_min"]), "max": repr(f["train_max"])})
+                for f in feature_descriptors(fp)]
     keep = set(resident_segments(fp, walk))
     segments = [
         {"index": k, "label": _comment_safe(s.label), "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
@@ -159,6 +196,7 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, 
         export_id=export_id(fp, name, walk), guard=f"{upper}_H",
         prefixes=[name] if name == upper else [name, upper], features=features, segments=segments,
         target_name=_comment_safe(fp.target_name), target_unit=_comment_safe(fp.target_unit),
+        c_target_unit=_c_string(fp.target_unit), output_one=2 ** fp.output_frac_bits,
         input_formats=", ".join(f"{f['name']} {f['q_format']}" for f in features),
         walk=walk, upper=upper, walk_note=_WALK_NOTES[walk].format(name=name, upper=upper),
     )
@@ -213,7 +251,8 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
     mname = f"{name}.json"
     from .envelope import envelope_manifest
 
-    manifest = dict(fp.to_manifest(), name=name, **walk_manifest(fp, walk), torque_envelope=envelope_manifest(fp),
+    manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk),
+                    torque_envelope=envelope_manifest(fp),
                     feature_pipeline=pipeline, files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files

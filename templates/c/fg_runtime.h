@@ -23,6 +23,10 @@
 
 #include <stdint.h>
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 #define FG_RUNTIME_VERSION 1u
 
 #define FG_NODE_R_SHIFT 20u
@@ -138,5 +142,37 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
     }
     return fg_output_round(acc, total_weight);
 }
+
+/* The int16 input for the physical value v / den in Q(15-f).f (den 1..65535, frac_bits 0..15; else 0):
+ * round(v * 2^f / den) exactly, ties to even (as FixedPointForest.quantize_inputs), saturated to
+ * [-32768, 32767]. Integer only: |v| <= (2^31 - 1) >> f keeps v * 2^f in int32; a larger |v| gives
+ * |v * 2^f / den| > 32767.5 for every den <= 65535, so it saturates. */
+static inline int16_t fg_q16_from_scaled(int32_t v, uint32_t den, uint32_t frac_bits)
+{
+    int32_t q = 0;
+    if ((den != 0u) && (den <= 65535u) && (frac_bits <= 15u)) {
+        const int32_t lim = (int32_t)(0x7FFFFFFFu >> frac_bits);
+        if (v > lim) {
+            q = INT16_MAX;
+        } else if (v < -lim) {
+            q = INT16_MIN;
+        } else {
+            const int32_t p = v * (int32_t)(1u << frac_bits);
+            const int32_t d = (int32_t)den;
+            const int32_t r = p % d;
+            const int32_t twice = (r < 0) ? (-2 * r) : (2 * r);
+            q = p / d;
+            if ((twice > d) || ((twice == d) && ((q % 2) != 0))) {
+                q += (p < 0) ? -1 : 1;
+            }
+            q = (q > INT16_MAX) ? INT16_MAX : ((q < INT16_MIN) ? INT16_MIN : q);
+        }
+    }
+    return (int16_t)q;
+}
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* FG_RUNTIME_H */
