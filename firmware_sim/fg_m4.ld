@@ -1,5 +1,9 @@
 /* Linker script of the forestgen Cortex-M4 images (firmware_sim and measurement images).
- * Flash = .isr_vector + .text + .rodata + .data (load image); RAM = .data + .bss + .stack. */
+ * Flash = .isr_vector + .text + .rodata + .data (load image); RAM = .data + .bss + .stack.
+ * The memory comes from the first fg_m4_memory.ld on the -L path: firmware_sim/ (default,
+ * STM32F4-class 1 MB / 192 KB), firmware_sim/boards/BOARD/ (per board), or the one
+ * forestgen.target.image writes. It defines the regions FLASH, RAM and STACK_RAM (an alias of
+ * RAM, or the core-coupled RAM on STM32F4 boards) and __fg_stack_size. */
 INCLUDE fg_m4_memory.ld
 
 ENTRY(Reset_Handler)
@@ -66,7 +70,7 @@ SECTIONS
     . = . + __fg_stack_size;
     . = ALIGN(8);
     _estack = .;
-  } > RAM
+  } > STACK_RAM
 
   /DISCARD/ :
   {

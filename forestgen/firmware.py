@@ -198,13 +198,14 @@ def _check_update(base: dict[str, Any], update: dict[str, Any]) -> None:
         raise DataError("the update model must have the base model's input and output Q formats")
 
 
-def loop_reference(fw: HostFirmware, raw: np.ndarray, body_mass_kg: float, forest: Any,
-                   update_forest: Any = None) -> tuple[EnvelopeTrace, np.ndarray, np.ndarray]:
-    """Python reference of :meth:`HostFirmware.trace`: envelope trace, N·m command and features."""
-    X = device_features(fw.config, np.asarray(raw, dtype=np.int16))
+def loop_reference(config: DeviceFeatureConfig, envelope: TorqueEnvelope, raw: np.ndarray, body_mass_kg: float,
+                   forest: Any, update_forest: Any = None) -> tuple[EnvelopeTrace, np.ndarray, np.ndarray]:
+    """Python reference of the loop from ``fg_control_init`` (:meth:`HostFirmware.trace`, the qemu
+    firmware): envelope trace, N·m command and features."""
+    X = device_features(config, np.asarray(raw, dtype=np.int16))
     base = forest.predict_q(X)
     upd = None if update_forest is None else update_forest.predict_q(X)
-    ref = envelope_reference(fw.envelope, base, upd)
+    ref = envelope_reference(envelope, base, upd)
     return ref, torque_nm_q(ref.command, int(round(body_mass_kg * 1000))), X
 
 
@@ -274,7 +275,7 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
     sig = trial_signals(subject, condition, cfg.channels, cfg.fs_hz, side)
     raw = quantize_sensors(sig.angles_deg)
     tr = fw.trace(raw, sig.mass_kg)
-    ref, nm_ref, X_ref = loop_reference(fw, raw, sig.mass_kg, forest, update_forest)
+    ref, nm_ref, X_ref = loop_reference(cfg, fw.envelope, raw, sig.mass_kg, forest, update_forest)
     err = dequantize_features(cfg, tr.features) - float_features(cfg, sig.angles_deg)
     y = tr.torque / 2.0**fw.output_frac_bits
     c = sig.in_cycle
@@ -302,7 +303,8 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
 
 def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
                          cutoff_hz: float = 6.0, out_dir: Path | str | None = None, **image_kwargs: Any):
-    """The Cortex-M4 firmware image (fg_firmware_main.c + control loop + features + model)."""
+    """The Cortex-M4 firmware image for the unicorn emulator (fg_firmware_main.c + control loop + features +
+    model, the STM32F4 bring-up and the emulator's explicit no-hardware hooks ``fg_board_emu.c``)."""
     from .target.image import build_image
 
     export_dir = Path(export_dir)
@@ -311,6 +313,7 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
     build = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="fg_fw_m4_"))
     feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build,
                              TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))[1]
-    return build_image([feat_c, firmware_dir() / "fg_control.c", firmware_dir() / "fg_firmware_main.c",
-                        export_dir / f"{name}.c"], build, include_dirs=[build, export_dir], name=f"{name}_firmware",
+    fw = firmware_dir()
+    return build_image([feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_board_stm32f4.c",
+                        fw / "fg_board_emu.c", export_dir / f"{name}.c"], build, include_dirs=[build, export_dir], name=f"{name}_firmware",
                        **image_kwargs)

@@ -120,7 +120,7 @@ def test_envelope_clips_slews_and_falls_back_to_base(guarded, model):
     sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
     raw = quantize_sensors(sig.angles_deg)
     tr = guarded.trace(raw, sig.mass_kg)
-    ref, nm_ref, _ = loop_reference(guarded, raw, sig.mass_kg, model[1], model[3])
+    ref, nm_ref, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
     np.testing.assert_array_equal(tr.model_output, ref.model_output)
     np.testing.assert_array_equal(tr.torque, ref.command)
     np.testing.assert_array_equal(tr.torque_nm, nm_ref)
@@ -146,7 +146,7 @@ def test_envelope_watchdog_window_matches_reference(guarded, model, window, limi
         sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
         raw = quantize_sensors(sig.angles_deg)[:1500]
         tr = guarded.trace(raw, sig.mass_kg)
-        ref, _, _ = loop_reference(guarded, raw, sig.mass_kg, model[1], model[3])
+        ref, _, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
     finally:
         guarded.envelope = env
     np.testing.assert_array_equal(tr.torque, ref.command)

@@ -1,43 +1,106 @@
-# forestgen Cortex-M4F firmware example: the fixed-rate torque control loop of firmware_sim/
-# around an exported model.  make MODEL_DIR=/path/to/export [NAME=model] [FS_HZ=1000]
+# forestgen Cortex-M4F firmware example: the fixed-rate torque control loop of firmware_sim/ around
+# an exported model, for one board, built out of tree (nothing is written inside the repository):
 #
-# MODEL_DIR must hold NAME.h, NAME.c, fg_runtime.h (forestgen export) and fg_features.h/.c
-# (forestgen firmware-features, see README.md).
+#   make -C examples/m4_firmware MODEL_DIR=/abs/export [NAME=model] [BOARD=stm32f407] [COMPILER=gcc]
+#        [BUILD_DIR=/abs/build] [MASS_G=70000] [HOOKS=/abs/my_board_hooks.c]
+#
+# MODEL_DIR: NAME.h, NAME.c, fg_runtime.h (forestgen export) and fg_features.h/.c
+#            (forestgen firmware EXPORT --subject S --write-features MODEL_DIR).
+# BOARD:     stm32f405 | stm32f407 | stm32f429 | mps2_an386 (qemu -M mps2-an386)
+# COMPILER:  gcc (arm-none-eabi-gcc) | clang (--target=thumbv7em-none-eabihf -ffreestanding,
+#            linked by arm-none-eabi-gcc with libgcc)
+# BUILD_DIR: default MODEL_DIR/m4_BOARD_COMPILER
+# HOOKS:     the board's fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable
+#            (required; default: board_hooks_stm32f4.c here; on mps2_an386 the semihosting replay
+#            hooks of firmware_sim/fg_board_replay.c with REPLAY_DATA=/abs/fg_replay_data.c)
+# UPDATE_DIR/UPDATE_NAME (optional, with the replay hooks): an exported update model run under the
+#            torque envelope from the first step.
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
-FG_DIR    ?= ../../firmware_sim
-CPU_HZ    ?= 168000000
+BOARD     ?= stm32f407
+COMPILER  ?= gcc
+BUILD_DIR ?= $(MODEL_DIR)/m4_$(BOARD)_$(COMPILER)
 MASS_G    ?= 70000
 
-CC   = arm-none-eabi-gcc
+HERE   := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
+FG_DIR := $(abspath $(HERE)/../../firmware_sim)
+
+ifeq ($(BOARD),stm32f405)
+  BOARD_DEF := FG_BOARD_STM32F405
+  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
+  BOARD_LD  := $(FG_DIR)/boards/stm32f407
+else ifeq ($(BOARD),stm32f407)
+  BOARD_DEF := FG_BOARD_STM32F407
+  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
+  BOARD_LD  := $(FG_DIR)/boards/stm32f407
+else ifeq ($(BOARD),stm32f429)
+  BOARD_DEF := FG_BOARD_STM32F429
+  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
+  BOARD_LD  := $(FG_DIR)/boards/stm32f429
+else ifeq ($(BOARD),mps2_an386)
+  BOARD_DEF := FG_BOARD_MPS2_AN386
+  BOARD_SRC := $(FG_DIR)/fg_board_mps2.c
+  BOARD_LD  := $(FG_DIR)/boards/mps2_an386
+else
+  $(error BOARD must be stm32f405, stm32f407, stm32f429 or mps2_an386, got '$(BOARD)')
+endif
+
+ifeq ($(BOARD),mps2_an386)
+  REPLAY_DATA ?= $(error BOARD=mps2_an386 replays a recording: set REPLAY_DATA=/abs/fg_replay_data.c)
+  HOOKS ?= $(FG_DIR)/fg_board_replay.c $(FG_DIR)/fg_semihost.c $(REPLAY_DATA)
+else
+  HOOKS ?= $(HERE)/board_hooks_stm32f4.c
+endif
+
+CPU  = -mthumb -mcpu=cortex-m4 -mfloat-abi=hard -mfpu=fpv4-sp-d16
+ifeq ($(COMPILER),gcc)
+  CC = arm-none-eabi-gcc
+  CC_FLAGS = $(CPU)
+else ifeq ($(COMPILER),clang)
+  CC = clang
+  CC_FLAGS = --target=thumbv7em-none-eabihf $(CPU) -ffreestanding
+else
+  $(error COMPILER must be gcc or clang, got '$(COMPILER)')
+endif
+LD   = arm-none-eabi-gcc
 SIZE = arm-none-eabi-size
 
-CPU    = -mthumb -mcpu=cortex-m4 -mfloat-abi=hard -mfpu=fpv4-sp-d16
+UPDATE_FLAGS =
+UPDATE_SRCS  =
+ifneq ($(UPDATE_DIR),)
+  UPDATE_NAME ?= $(error set UPDATE_NAME with UPDATE_DIR)
+  UPDATE_FLAGS = -I$(UPDATE_DIR) -DFG_REPLAY_UPDATE '-DFG_UPDATE_HEADER="$(UPDATE_NAME).h"' \
+                 -DFG_UPDATE_PREDICT=$(UPDATE_NAME)_predict
+  UPDATE_SRCS  = $(FG_DIR)/fg_control_model.c $(UPDATE_DIR)/$(UPDATE_NAME).c
+endif
+
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
-CFLAGS = $(CPU) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
-         -DFG_CPU_HZ=$(CPU_HZ)u -DFG_BODY_MASS_G=$(MASS_G)u
-LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(FG_DIR) -T fg_m4.ld -Wl,-Map,build/firmware.map
+CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
+         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS)
+LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_LD) -L$(FG_DIR) -T fg_m4.ld \
+          -Wl,-Map,$(BUILD_DIR)/firmware.map
 
-SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c \
-       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c
-OBJS = $(patsubst %.c,build/%.o,$(notdir $(SRCS)))
+SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRC) \
+       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS)
+OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
-vpath %.c $(FG_DIR) $(MODEL_DIR)
+all: $(BUILD_DIR)/firmware.elf
+	$(SIZE) -A $(BUILD_DIR)/firmware.elf
 
-all: build/firmware.elf
-	$(SIZE) -A build/firmware.elf
+define compile_rule
+$(BUILD_DIR)/$(basename $(notdir $(1))).o: $(1) | $(BUILD_DIR)
+	$$(CC) $$(CFLAGS) -c $$< -o $$@
+endef
+$(foreach src,$(SRCS),$(eval $(call compile_rule,$(src))))
 
-build/%.o: %.c | build
-	$(CC) $(CFLAGS) -c $< -o $@
+$(BUILD_DIR)/firmware.elf: $(OBJS)
+	$(LD) $(LDFLAGS) $(OBJS) -lgcc -o $@
 
-build/firmware.elf: $(OBJS)
-	$(CC) $(LDFLAGS) $(OBJS) -lgcc -o $@
-
-build:
-	mkdir -p build
+$(BUILD_DIR):
+	mkdir -p $@
 
 clean:
-	rm -rf build
+	rm -rf $(BUILD_DIR)
 
 .PHONY: all clean

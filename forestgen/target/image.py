@@ -50,6 +50,7 @@ class MemoryConfig:
             f"  FLASH (rx)  : ORIGIN = {self.flash_origin:#010x}, LENGTH = {self.flash_size}\n"
             f"  RAM   (rwx) : ORIGIN = {self.ram_origin:#010x}, LENGTH = {self.ram_size}\n"
             "}\n"
+            'REGION_ALIAS("STACK_RAM", RAM);\n'
             f"__fg_stack_size = {self.stack_size};\n"
         )
 

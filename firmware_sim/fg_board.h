@@ -1,0 +1,43 @@
+/*
+ * fg_board.h - what fg_firmware_main.c needs from a board (C99).
+ *
+ * Bring-up, implemented once per board family in firmware_sim/ (fg_board_stm32f4.c,
+ * fg_board_mps2.c), selected by the build (examples/m4_firmware BOARD=...):
+ *   fg_board_clock_init()   core clock, flash wait states, caches; returns the core clock in Hz
+ *   fg_board_watchdog_start() / fg_board_watchdog_feed()   independent hardware watchdog
+ *
+ * Application hooks: REQUIRED, no weak defaults. A firmware that does not define one of them (or
+ * misspells it) fails to link, instead of commanding a constant torque:
+ *   fg_board_read_sensors(raw)      one sample per channel, Q9.6 deg, order FG_CHANNEL_* (fg_features.h)
+ *   fg_board_write_torque(nm)       the motor command in N*m, Q(FG_MODEL_OUTPUT_FRAC_BITS)
+ *   fg_board_motor_disable()        put the motor driver in its safe (disabled, zero-torque) state
+ */
+#ifndef FG_BOARD_H
+#define FG_BOARD_H
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* How fg_board_clock_init() got its clock (fg_board_clock_source()). */
+#define FG_CLOCK_PLL_HSE 0u /* PLL from the crystal: the nominal core clock */
+#define FG_CLOCK_PLL_HSI 1u /* the crystal did not start: PLL from the internal RC (same Hz, ~1 % accuracy) */
+#define FG_CLOCK_HSI 2u     /* the PLL did not lock: internal RC only (16 MHz on STM32F4) */
+#define FG_CLOCK_FIXED 3u   /* the board has one fixed clock (MPS2) */
+
+uint32_t fg_board_clock_init(void);
+uint32_t fg_board_clock_source(void);
+void fg_board_watchdog_start(void);
+void fg_board_watchdog_feed(void);
+
+void fg_board_read_sensors(int16_t *raw);
+void fg_board_write_torque(int32_t torque_nm);
+void fg_board_motor_disable(void);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* FG_BOARD_H */

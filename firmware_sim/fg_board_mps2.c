@@ -1,0 +1,47 @@
+/*
+ * fg_board_mps2.c - bring-up of the Arm MPS2 AN386 (Cortex-M4 FPGA image; qemu -M mps2-an386) for
+ * the forestgen firmware: one fixed 25 MHz clock (nothing to configure, FG_CLOCK_FIXED) and the
+ * CMSDK APB watchdog at 0x40008000 (reset on the second time-out; one count per clock cycle).
+ */
+#include <stdint.h>
+
+#include "fg_board.h"
+
+#ifndef FG_MPS2_CLOCK_HZ
+#define FG_MPS2_CLOCK_HZ 25000000u
+#endif
+#ifndef FG_MPS2_WATCHDOG_CYCLES
+#define FG_MPS2_WATCHDOG_CYCLES (FG_MPS2_CLOCK_HZ / 20u) /* 50 ms to the interrupt, 100 ms to the reset */
+#endif
+
+#define FG_REG(addr) (*(volatile uint32_t *)(addr))
+#define FG_WDOG_LOAD FG_REG(0x40008000u)
+#define FG_WDOG_CTRL FG_REG(0x40008008u)
+#define FG_WDOG_INTCLR FG_REG(0x4000800Cu)
+#define FG_WDOG_LOCK FG_REG(0x40008C00u)
+#define FG_WDOG_UNLOCK_KEY 0x1ACCE551u
+
+uint32_t fg_board_clock_init(void)
+{
+    return FG_MPS2_CLOCK_HZ;
+}
+
+uint32_t fg_board_clock_source(void)
+{
+    return FG_CLOCK_FIXED;
+}
+
+void fg_board_watchdog_start(void)
+{
+    FG_WDOG_LOCK = FG_WDOG_UNLOCK_KEY;
+    FG_WDOG_LOAD = FG_MPS2_WATCHDOG_CYCLES;
+    FG_WDOG_CTRL = 3u; /* INTEN | RESEN */
+    FG_WDOG_LOCK = 0u;
+}
+
+void fg_board_watchdog_feed(void)
+{
+    FG_WDOG_LOCK = FG_WDOG_UNLOCK_KEY;
+    FG_WDOG_INTCLR = 1u; /* clears the interrupt and reloads the counter */
+    FG_WDOG_LOCK = 0u;
+}

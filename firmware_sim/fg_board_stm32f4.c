@@ -1,0 +1,145 @@
+/*
+ * fg_board_stm32f4.c - STM32F405/407/429 bring-up for the forestgen firmware (RM0090 register map).
+ *
+ * Clock: HSE crystal (FG_HSE_HZ, default 8 MHz) -> PLL (M = HSE/1 MHz, N = 336, P = 2, Q = 7) ->
+ * SYSCLK = HCLK = 168 MHz, APB1 = 42 MHz, APB2 = 84 MHz, 48 MHz for USB/SDIO. If the crystal does
+ * not start within FG_HSE_TIMEOUT polls, the PLL runs from the 16 MHz HSI (M = 16): still 168 MHz,
+ * with the RC's accuracy (about 1 %, fg_board_clock_source() == FG_CLOCK_PLL_HSI). If the PLL does
+ * not lock, the core stays on the HSI at 16 MHz (FG_CLOCK_HSI) and the caller derives SysTick from
+ * the returned frequency, so the loop rate stays right.
+ * Flash: 5 wait states (168 MHz at 2.7-3.6 V, RM0090 table 10), set and read back BEFORE the switch;
+ * ART accelerator: prefetch, instruction and data cache (caches reset first).
+ * Voltage: regulator scale 1 (needed above 144 MHz); no over-drive (F429 only needs it above 168 MHz).
+ * Watchdog: IWDG on the ~32 kHz LSI, prescaler /32 (~1 ms per count), reload FG_IWDG_RELOAD
+ * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
+ */
+#include <stdint.h>
+
+#include "fg_board.h"
+
+#ifndef FG_HSE_HZ
+#define FG_HSE_HZ 8000000u
+#endif
+#ifndef FG_HSE_TIMEOUT
+#define FG_HSE_TIMEOUT 100000u
+#endif
+#ifndef FG_IWDG_RELOAD
+#define FG_IWDG_RELOAD 50u
+#endif
+
+typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 4000000u && FG_HSE_HZ <= 26000000u) ? 1
+                                                                                                           : -1];
+
+#define FG_REG(addr) (*(volatile uint32_t *)(addr))
+#define FG_RCC_CR FG_REG(0x40023800u)
+#define FG_RCC_PLLCFGR FG_REG(0x40023804u)
+#define FG_RCC_CFGR FG_REG(0x40023808u)
+#define FG_RCC_APB1ENR FG_REG(0x40023840u)
+#define FG_FLASH_ACR FG_REG(0x40023C00u)
+#define FG_PWR_CR FG_REG(0x40007000u)
+#define FG_IWDG_KR FG_REG(0x40003000u)
+#define FG_IWDG_PR FG_REG(0x40003004u)
+#define FG_IWDG_RLR FG_REG(0x40003008u)
+#define FG_IWDG_SR FG_REG(0x4000300Cu)
+
+#define FG_RCC_CR_HSEON (1u << 16)
+#define FG_RCC_CR_HSERDY (1u << 17)
+#define FG_RCC_CR_PLLON (1u << 24)
+#define FG_RCC_CR_PLLRDY (1u << 25)
+#define FG_RCC_PLLCFGR_SRC_HSE (1u << 22)
+#define FG_RCC_PLLCFGR_RESERVED 0xF0BC8000u /* bits 31:28, 23, 21:18, 15: keep at their reset value */
+#define FG_RCC_CFGR_SW_PLL 2u
+#define FG_RCC_CFGR_SWS_MASK (3u << 2)
+#define FG_RCC_CFGR_SWS_PLL (2u << 2)
+#define FG_RCC_CFGR_PPRE1_DIV4 (5u << 10)
+#define FG_RCC_CFGR_PPRE2_DIV2 (4u << 13)
+#define FG_RCC_APB1ENR_PWREN (1u << 28)
+#define FG_PWR_CR_VOS_SCALE1 (3u << 14) /* F405/407: bit 14 only (bit 15 reads 0); F429: VOS = 11 */
+#define FG_FLASH_ACR_LATENCY_5WS 5u
+#define FG_FLASH_ACR_LATENCY_MASK 0xFu
+#define FG_FLASH_ACR_PRFTEN (1u << 8)
+#define FG_FLASH_ACR_ICEN (1u << 9)
+#define FG_FLASH_ACR_DCEN (1u << 10)
+#define FG_FLASH_ACR_ICRST (1u << 11)
+#define FG_FLASH_ACR_DCRST (1u << 12)
+#define FG_PLL_N 336u
+#define FG_PLL_Q 7u
+#define FG_HSI_HZ 16000000u
+#define FG_CORE_HZ 168000000u
+
+static uint32_t fg_clock_source = FG_CLOCK_HSI;
+
+/* Poll until (reg & mask) == want, at most FG_HSE_TIMEOUT times; 1 when it happened. */
+static uint32_t fg_wait(volatile uint32_t *reg, uint32_t mask, uint32_t want)
+{
+    uint32_t n;
+    for (n = 0u; n < FG_HSE_TIMEOUT; ++n) {
+        if ((*reg & mask) == want) {
+            return 1u;
+        }
+    }
+    return 0u;
+}
+
+uint32_t fg_board_clock_init(void)
+{
+    uint32_t pll_m;
+    uint32_t src;
+    FG_RCC_APB1ENR |= FG_RCC_APB1ENR_PWREN;
+    FG_PWR_CR |= FG_PWR_CR_VOS_SCALE1;
+    FG_RCC_CR |= FG_RCC_CR_HSEON;
+    if (fg_wait(&FG_RCC_CR, FG_RCC_CR_HSERDY, FG_RCC_CR_HSERDY) != 0u) {
+        pll_m = FG_HSE_HZ / 1000000u;
+        src = FG_RCC_PLLCFGR_SRC_HSE;
+        fg_clock_source = FG_CLOCK_PLL_HSE;
+    } else {
+        FG_RCC_CR &= ~FG_RCC_CR_HSEON; /* documented HSI fallback: PLL from the 16 MHz RC */
+        pll_m = FG_HSI_HZ / 1000000u;
+        src = 0u;
+        fg_clock_source = FG_CLOCK_PLL_HSI;
+    }
+    /* VCO in = 1 MHz, VCO = 336 MHz, SYSCLK = VCO / 2 = 168 MHz, 48 MHz = VCO / 7 */
+    FG_RCC_PLLCFGR = (FG_RCC_PLLCFGR & FG_RCC_PLLCFGR_RESERVED) | pll_m | (FG_PLL_N << 6) | (0u << 16) /* P = 2 */ |
+                     src | (FG_PLL_Q << 24);
+    FG_RCC_CR |= FG_RCC_CR_PLLON;
+    if (fg_wait(&FG_RCC_CR, FG_RCC_CR_PLLRDY, FG_RCC_CR_PLLRDY) == 0u) {
+        FG_RCC_CR &= ~FG_RCC_CR_PLLON;
+        fg_clock_source = FG_CLOCK_HSI;
+        return FG_HSI_HZ; /* reset state: HSI, 0 wait states are enough at 16 MHz */
+    }
+    /* wait states before the clock goes up; reset then enable the ART caches */
+    FG_FLASH_ACR = FG_FLASH_ACR_LATENCY_5WS | FG_FLASH_ACR_ICRST | FG_FLASH_ACR_DCRST;
+    FG_FLASH_ACR = FG_FLASH_ACR_LATENCY_5WS | FG_FLASH_ACR_PRFTEN | FG_FLASH_ACR_ICEN | FG_FLASH_ACR_DCEN;
+    if ((FG_FLASH_ACR & FG_FLASH_ACR_LATENCY_MASK) != FG_FLASH_ACR_LATENCY_5WS) {
+        fg_clock_source = FG_CLOCK_HSI;
+        return FG_HSI_HZ; /* never run 168 MHz on too few wait states */
+    }
+    FG_RCC_CFGR = (FG_RCC_CFGR & ~0xFFF3u) | FG_RCC_CFGR_PPRE1_DIV4 | FG_RCC_CFGR_PPRE2_DIV2; /* HPRE = 1 */
+    FG_RCC_CFGR = (FG_RCC_CFGR & ~3u) | FG_RCC_CFGR_SW_PLL;
+    if (fg_wait(&FG_RCC_CFGR, FG_RCC_CFGR_SWS_MASK, FG_RCC_CFGR_SWS_PLL) == 0u) {
+        FG_RCC_CFGR &= ~3u;
+        fg_clock_source = FG_CLOCK_HSI;
+        return FG_HSI_HZ;
+    }
+    return FG_CORE_HZ;
+}
+
+uint32_t fg_board_clock_source(void)
+{
+    return fg_clock_source;
+}
+
+void fg_board_watchdog_start(void)
+{
+    FG_IWDG_KR = 0xCCCCu; /* start (cannot be stopped again until reset) */
+    FG_IWDG_KR = 0x5555u; /* unlock PR/RLR */
+    FG_IWDG_PR = 3u;      /* LSI / 32 */
+    FG_IWDG_RLR = FG_IWDG_RELOAD;
+    (void)fg_wait(&FG_IWDG_SR, 3u, 0u); /* PVU/RVU: the new values reached the watchdog domain */
+    FG_IWDG_KR = 0xAAAAu;
+}
+
+void fg_board_watchdog_feed(void)
+{
+    FG_IWDG_KR = 0xAAAAu;
+}
