@@ -70,7 +70,7 @@ typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 400000
 static uint32_t fg_clock_source = FG_CLOCK_HSI;
 
 /* Poll until (reg & mask) == want, at most FG_HSE_TIMEOUT times; 1 when it happened. */
-static uint32_t fg_wait(volatile uint32_t *reg, uint32_t mask, uint32_t want)
+static uint32_t fg_wait(const volatile uint32_t *reg, uint32_t mask, uint32_t want)
 {
     uint32_t n;
     for (n = 0u; n < FG_HSE_TIMEOUT; ++n) {
@@ -99,8 +99,8 @@ uint32_t fg_board_clock_init(void)
         fg_clock_source = FG_CLOCK_PLL_HSI;
     }
     /* VCO in = 1 MHz, VCO = 336 MHz, SYSCLK = VCO / 2 = 168 MHz, 48 MHz = VCO / 7 */
-    FG_RCC_PLLCFGR = (FG_RCC_PLLCFGR & FG_RCC_PLLCFGR_RESERVED) | pll_m | (FG_PLL_N << 6) | (0u << 16) /* P = 2 */ |
-                     src | (FG_PLL_Q << 24);
+    /* PLLP (bits 17:16) = 00: P = 2 */
+    FG_RCC_PLLCFGR = (FG_RCC_PLLCFGR & FG_RCC_PLLCFGR_RESERVED) | pll_m | (FG_PLL_N << 6) | src | (FG_PLL_Q << 24);
     FG_RCC_CR |= FG_RCC_CR_PLLON;
     if (fg_wait(&FG_RCC_CR, FG_RCC_CR_PLLRDY, FG_RCC_CR_PLLRDY) == 0u) {
         FG_RCC_CR &= ~FG_RCC_CR_PLLON;

@@ -6,7 +6,7 @@
  * void TIM2_IRQHandler(void) to take the interrupt. */
 #include <stdint.h>
 
-extern uint32_t _sidata, _sdata, _edata, _sbss, _ebss, _estack;
+extern uint32_t _sidata[], _sdata[], _edata[], _sbss[], _ebss[], _estack[]; /* linker script symbols */
 extern int main(void);
 
 void Reset_Handler(void);
@@ -69,15 +69,15 @@ FG_DEVICE_IRQS(FG_IRQ_DECLARE)
  * uintptr_t, not as pointers to distinct objects: cppcheck comparePointers). */
 void Reset_Handler(void)
 {
-    const uint32_t *src = &_sidata;
-    volatile uint32_t *dst = &_sdata;
-    uint32_t n = (uint32_t)(((uintptr_t)&_edata - (uintptr_t)&_sdata) / sizeof(uint32_t));
+    const uint32_t *src = _sidata;
+    volatile uint32_t *dst = _sdata;
+    uint32_t n = (uint32_t)(((uintptr_t)_edata - (uintptr_t)_sdata) / sizeof(uint32_t));
     uint32_t i;
     for (i = 0u; i < n; ++i) {
         dst[i] = src[i];
     }
-    dst = &_sbss;
-    n = (uint32_t)(((uintptr_t)&_ebss - (uintptr_t)&_sbss) / sizeof(uint32_t));
+    dst = _sbss;
+    n = (uint32_t)(((uintptr_t)_ebss - (uintptr_t)_sbss) / sizeof(uint32_t));
     for (i = 0u; i < n; ++i) {
         dst[i] = 0u;
     }
@@ -99,7 +99,7 @@ typedef void (*fg_vector_t)(void);
 #define FG_N_VECTORS (16 FG_DEVICE_IRQS(FG_IRQ_COUNT))
 
 __attribute__((section(".isr_vector"), used)) const fg_vector_t fg_vector_table[FG_N_VECTORS] = {
-    (fg_vector_t)(uintptr_t)&_estack,
+    (fg_vector_t)(uintptr_t)_estack,
     Reset_Handler,
     NMI_Handler,
     HardFault_Handler,

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sklearn.ensemble import RandomForestRegressor
 
-import forestgen
+from fwmodels import base_and_bad_update
 from forestgen.device_features import quantize_sensors
 from forestgen.errors import DataError
 from forestgen.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
@@ -18,21 +17,7 @@ from forestgen.target import Emulator
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    from forestgen.data import load_cycles
-    from forestgen.features import FeatureConfig, build_dataset
-
-    ds = build_dataset(load_cycles(), FeatureConfig("study4"))
-    train = ds.groups != "2014001"
-    rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
-    out = tmp_path_factory.mktemp("export")
-    res = forestgen.export(rf, out, "fwm", X_train=ds.X[train], feature_names=ds.config.names)
-    # a bad update: 1.5x the torque (leaves up to ~2 N·m/kg), outside the base's envelope in every push-off
-    bad = RandomForestRegressor(n_estimators=4, max_depth=5, random_state=1, n_jobs=1)
-    bad.fit(ds.X[train], np.minimum(1.5 * ds.y[train], 1.95))
-    upd = tmp_path_factory.mktemp("update")
-    ures = forestgen.export(bad, upd, "upd", input_frac_bits=list(res.forest.input_frac_bits),
-                            leaf_frac_bits=res.forest.leaf_frac_bits, feature_names=ds.config.names)
-    return out, res.forest, upd, ures.forest
+    return base_and_bad_update(tmp_path_factory.mktemp("export"), tmp_path_factory.mktemp("update"), "fwm", "upd")
 
 
 @pytest.fixture(scope="module")

@@ -10,9 +10,8 @@ import subprocess
 
 import numpy as np
 import pytest
-from sklearn.ensemble import RandomForestRegressor
+from fwmodels import base_and_bad_update
 
-import forestgen
 from forestgen.codegen import read_manifest
 from forestgen.device_features import DeviceFeatureConfig, quantize_sensors
 from forestgen.envelope import TorqueEnvelope
@@ -37,21 +36,8 @@ def need(tool: str) -> None:
 
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
-    """A small study4 base (held-out subject 2014001) and a bad update (1.5x torque), same Q formats."""
-    from forestgen.data import load_cycles
-    from forestgen.features import FeatureConfig, build_dataset
-
-    ds = build_dataset(load_cycles(), FeatureConfig("study4"))
-    train = ds.groups != "2014001"
-    rf = RandomForestRegressor(n_estimators=8, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
-    base = tmp_path_factory.mktemp("qbase")
-    res = forestgen.export(rf, base, "qm", X_train=ds.X[train], feature_names=ds.config.names)
-    bad = RandomForestRegressor(n_estimators=4, max_depth=5, random_state=1, n_jobs=1)
-    bad.fit(ds.X[train], np.minimum(1.5 * ds.y[train], 1.95))
-    upd = tmp_path_factory.mktemp("qupd")
-    ures = forestgen.export(bad, upd, "qupd", input_frac_bits=list(res.forest.input_frac_bits),
-                            leaf_frac_bits=res.forest.leaf_frac_bits, feature_names=ds.config.names)
-    return base, res.forest, upd, ures.forest
+    return base_and_bad_update(tmp_path_factory.mktemp("qbase"), tmp_path_factory.mktemp("qupd"), "qm", "qupd",
+                               n_trees=8)
 
 
 @pytest.fixture(scope="module")
