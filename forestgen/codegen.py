@@ -35,7 +35,7 @@ import numpy as np
 
 from .errors import ExportError
 from .fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
-from .outputs import set_lock, write_set
+from .outputs import read_bounded, set_lock, write_set
 from .paths import templates_dir
 
 WALKS = ("table", "unrolled", "hybrid")
@@ -334,10 +334,59 @@ def _read_manifest(d: Path, name: str | None) -> dict[str, Any]:
         name = found[0].stem
     path = d / f"{name}.json"
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+        manifest = json.loads(read_bounded(path, MAX_MANIFEST_BYTES, "manifest", ExportError).decode("utf-8"))
+    except ValueError as exc:
+        if isinstance(exc, ExportError):
+            raise
         raise ExportError(f"cannot read manifest {path}: {exc}") from exc
+    check_manifest(manifest, path)
     return dict(manifest, name=name, walk=manifest.get("walk", "table"))  # exports before walks were table walks
+
+
+MAX_MANIFEST_BYTES = 64 << 20
+MAX_SOURCE_BYTES = 512 << 20
+
+# field -> (type, check) of every manifest field a reader uses; sub-lists are checked item by item
+_INT = (int,)
+_MANIFEST_FIELDS: dict[str, tuple[type | tuple, Any]] = {
+    "model_hash": (str, lambda v: re.fullmatch(r"[0-9a-f]{64}", v)),
+    "n_features": (_INT, lambda v: 1 <= v <= 16),
+    "leaf_frac_bits": (_INT, lambda v: 0 <= v <= 15),
+    "output_frac_bits": (_INT, lambda v: 0 <= v <= 31),
+    "features": (list, lambda v: len(v) >= 1),
+    "segments": (list, lambda v: len(v) >= 1),
+    "target": (dict, None),
+}
+_FEATURE_FIELDS = {"index": (_INT, lambda v: 0 <= v < 16), "name": (str, None), "unit": (str, None),
+                   "frac_bits": (_INT, lambda v: 0 <= v <= 15)}
+_SEGMENT_FIELDS = {"weight": (_INT, lambda v: 1 <= v <= 65535), "label": (str, None)}
+_TARGET_FIELDS = {"name": (str, None), "unit": (str, None)}
+
+
+def _check_fields(obj: Any, fields: dict, where: str, path: Path) -> None:
+    if not isinstance(obj, dict):
+        raise ExportError(f"manifest {path}: {where} must be an object, got {type(obj).__name__}; re-export")
+    for key, (kind, ok) in fields.items():
+        if key not in obj:
+            raise ExportError(f"manifest {path}: {where} has no {key!r}; re-export")
+        v = obj[key]
+        if isinstance(v, bool) or not isinstance(v, kind) or (ok is not None and not ok(v)):
+            raise ExportError(f"manifest {path}: {where}{key} = {str(v)[:40]!r} is not valid; re-export")
+
+
+def check_manifest(manifest: Any, path: Path) -> None:
+    """ExportError (one line) unless every manifest field a reader uses is there with a valid type/range."""
+    _check_fields(manifest, _MANIFEST_FIELDS, "", path)
+    if len(manifest["features"]) != manifest["n_features"]:
+        raise ExportError(f"manifest {path}: {len(manifest['features'])} features listed but n_features = "
+                          f"{manifest['n_features']}; re-export")
+    for k, f in enumerate(manifest["features"]):
+        _check_fields(f, _FEATURE_FIELDS, f"features[{k}].", path)
+    for k, s in enumerate(manifest["segments"]):
+        _check_fields(s, _SEGMENT_FIELDS, f"segments[{k}].", path)
+    _check_fields(manifest["target"], _TARGET_FIELDS, "target.", path)
+    if manifest.get("walk", "table") not in WALKS:
+        raise ExportError(f"manifest {path}: walk {str(manifest.get('walk'))[:20]!r} is not one of {', '.join(WALKS)}")
 
 
 _TABLE = re.compile(r"static const uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\] = \{([^}]*)\};")
@@ -348,10 +397,11 @@ def load_export(export_dir: str | os.PathLike, name: str | None = None) -> Fixed
     with set_lock(export_dir):  # the manifest and NAME.c of one set (write_set swaps under LOCK_EX)
         manifest = _read_manifest(Path(export_dir), name)
         name = manifest["name"]
+        source = Path(export_dir) / f"{name}.c"
         try:
-            text = (Path(export_dir) / f"{name}.c").read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ExportError(f"cannot read {Path(export_dir) / (name + '.c')}: {exc}") from exc
+            text = read_bounded(source, MAX_SOURCE_BYTES, "C source", ExportError).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ExportError(f"cannot read {source}: {exc}") from exc
     tables: dict[tuple[int, str], np.ndarray] = {}
     for m in _TABLE.finditer(text):
         body = m.group(5).replace("u", "").split(",")

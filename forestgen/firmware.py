@@ -20,6 +20,7 @@ from .device_features import (DeviceFeatureConfig, dequantize_features, device_f
                               quantize_sensors, template_context)
 from .envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
 from .errors import DataError, ToolchainError, VerificationError
+from .outputs import write_atomic
 from .paths import firmware_dir, templates_dir
 from .target.toolchain import WARNING_FLAGS
 
@@ -61,9 +62,7 @@ def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str,
                envelope_source="the model's leaf range widened to contain 0, slew limit")
     paths = []
     for fname in ("fg_features.h", "fg_features.c"):
-        path = out / fname
-        path.write_text(env.get_template(fname + ".j2").render(**ctx))
-        paths.append(path)
+        paths.append(write_atomic(out / fname, env.get_template(fname + ".j2").render(**ctx)))
     return paths
 
 

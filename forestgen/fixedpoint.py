@@ -482,6 +482,39 @@ def _choose_leaf_frac_bits(laid: list[list[_LaidTree]], weights: list[int], requ
     )
 
 
+def _training_range(ir: ForestIR, X_train: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    if X_train is not None:
+        X = np.asarray(X_train, dtype=np.float64)
+        return X.min(axis=0), X.max(axis=0)
+    if ir.feature_min is not None and ir.feature_max is not None:
+        return np.asarray(ir.feature_min, np.float64), np.asarray(ir.feature_max, np.float64)
+    return None
+
+
+def _check_collapse(ir: ForestIR, laid: list[list[_LaidTree]], ifb: np.ndarray, X_train: Any) -> None:
+    """Refuse collapsed nodes unless the input formats cover the training range (then every collapsed
+    node goes one way for every training input too: the documented always-left/always-right rule)."""
+    total = sum(tree.node_count for seg in ir.segments for tree in seg.trees)
+    kept = sum(t.order.size for ts in laid for t in ts)
+    if kept == total:
+        return
+    rng = _training_range(ir, X_train)
+    scale = np.ldexp(1.0, -ifb.astype(np.int64))
+    if rng is not None:
+        outside = (rng[0] < INT16_MIN * scale) | (rng[1] > INT16_MAX * scale)
+        if not outside.any():
+            return
+        names = ir.feature_names or [f"x{j}" for j in range(ir.n_features)]
+        why = "the input formats do not cover the training range of " + ", ".join(
+            f"{names[j]} [{rng[0][j]:.3g}, {rng[1][j]:.3g}] (Q{15 - ifb[j]}.{ifb[j]}: ±{32768 * scale[j]:.3g})"
+            for j in np.nonzero(outside)[0])
+    else:
+        why = "the model carries no training range to show the collapsed nodes are one-way"
+    raise QuantizationError(
+        f"quantization would collapse {total - kept} of {total} nodes ({total} -> {kept}): {why}; choose fewer "
+        "input fractional bits or a larger headroom, or allow it explicitly (--allow-collapse, allow_collapse=True)")
+
+
 def _pack_segment(trees: list[_LaidTree], weight: int, label: str, fl: int) -> FixedSegment:
     sizes = np.array([t.order.size for t in trees], dtype=np.int64)
     roots = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint32)
@@ -500,14 +533,21 @@ def quantize(
     leaf_frac_bits: int | None = None,
     feature_names: Sequence[str] | None = None,
     feature_units: Sequence[str] | None = None,
+    allow_collapse: bool = False,
 ) -> FixedPointForest:
-    """Quantize a supported model (or a ForestIR) to the fixed-point reference (see module doc)."""
+    """Quantize a supported model (or a ForestIR) to the fixed-point reference (see module doc).
+
+    QuantizationError when the input formats do not cover the training range and nodes collapse
+    (the model's structure would change for training inputs; docs/fixed-point.md, "Collapse"),
+    unless ``allow_collapse``."""
     ir = model if isinstance(model, ForestIR) else to_ir(model, feature_names, feature_units)
     ifb = _choose_input_frac_bits(ir, X_train, input_frac_bits, headroom)
     laid = [
         [_layout_tree(tree, ifb, f"segment {k} ({seg.label}) tree {t}") for t, tree in enumerate(seg.trees)]
         for k, seg in enumerate(ir.segments)
     ]
+    if not allow_collapse:
+        _check_collapse(ir, laid, ifb, X_train)
     weights = [seg.weight for seg in ir.segments]
     fl = _choose_leaf_frac_bits(laid, weights, leaf_frac_bits)
     segments = [_pack_segment(ts, seg.weight, seg.label, fl) for ts, seg in zip(laid, ir.segments)]

@@ -82,6 +82,10 @@ class UpdateReport:
     n_nodes: int  # after the step
 
 
+def _is_int(v: object) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, bool)
+
+
 class HybridForestRegressor(RegressorMixin, BaseEstimator):
     """Adaptive random forest: base segment from ``fit``, update segments from ``adapt``.
 
@@ -151,6 +155,13 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
                 raise ForestgenError(f"{name} must be a positive integer, got {value!r}")
+        for name, ok, what in (("max_depth", lambda v: v is None or _is_int(v) and v >= 1, "None or an integer >= 1"),
+                               ("n_jobs", lambda v: v is None or _is_int(v) and (v >= 1 or v == -1),
+                                "None, -1 or an integer >= 1"),
+                               ("random_state", lambda v: v is None or isinstance(v, np.random.RandomState)
+                                or _is_int(v) and 0 <= v < 2**32, "None, a RandomState or an integer 0..2**32-1")):
+            if not ok(getattr(self, name)):
+                raise ForestgenError(f"{name} must be {what}, got {getattr(self, name)!r}")
         as_policy(self.policy)
 
     # ------------------------------------------------------------------ fitting

@@ -22,7 +22,7 @@ import numpy as np
 
 from . import __version__
 from .errors import ExportError, ModelFormatError
-from .outputs import write_atomic
+from .outputs import read_bounded, write_atomic
 from .hybrid import HybridForestRegressor, Segment
 from .policies import as_policy, policy_from_spec
 from .trees import TreeArrays
@@ -32,6 +32,7 @@ FORMAT_VERSION = 1
 HEADER_KEY = "header"
 TRAILER_PREFIX = b"forestgen-sha256:"
 _TRAILER_SIZE = len(TRAILER_PREFIX) + 64
+MAX_MODEL_BYTES = 1 << 30  # a read bound (inspect /dev/zero, a wrong path): far above any real model
 _EOCD_SIZE = 22  # zip end-of-central-directory record without comment
 TREE_FIELDS = ("feature", "threshold", "left", "right", "value")
 _DTYPES = {"feature": np.int32, "threshold": np.float64, "left": np.int32, "right": np.int32, "value": np.float64}
@@ -234,12 +235,7 @@ def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise ModelFormatError(f"model file {path} does not exist") from None
-    except OSError as exc:
-        raise ModelFormatError(f"cannot read model file {path}: {exc}") from None
+    data = read_bounded(path, MAX_MODEL_BYTES, "model file", ModelFormatError)
     if data[:4] != b"PK\x03\x04":
         raise ModelFormatError(f"{path} is not a forestgen model file (not an .npz archive)")
     body, trailer = data[:-_TRAILER_SIZE], data[-_TRAILER_SIZE:]

@@ -1,4 +1,5 @@
-"""The one way forestgen writes files: single files atomically, export folders as one complete set.
+"""The one way forestgen writes files: single files atomically, export folders as one complete set
+(and reads its inputs with a size bound: :func:`read_bounded`).
 
 ``write_atomic(path, data)`` — every single output (model files, reports, JSON, blobs, plots):
 
@@ -142,6 +143,21 @@ def check_output(path: str | os.PathLike) -> Path:
     return path
 
 
+def check_output_dir(folder: str | os.PathLike) -> Path:
+    """Fail now (OutputError) if ``folder`` cannot be created or written (probe file in it or in its
+    nearest existing ancestor, which ``mkdir -p`` would write)."""
+    folder = Path(folder)
+    if os.path.lexists(folder) and not folder.is_dir():
+        raise OutputError(f"{folder} exists and is not a folder; give a folder path")
+    probe_in = folder.absolute()
+    while not probe_in.exists() and probe_in != probe_in.parent:
+        probe_in = probe_in.parent
+    if not probe_in.is_dir():
+        raise OutputError(f"cannot create folder {folder}: {probe_in} is not a folder")
+    check_output(probe_in / ".forestgen-probe")
+    return folder
+
+
 # ---------------------------------------------------------------------- export sets
 def _set_dir(out_dir: str | os.PathLike) -> Path:
     out = Path(os.path.realpath(out_dir))
@@ -153,6 +169,15 @@ def _set_dir(out_dir: str | os.PathLike) -> Path:
     if cwd == out or out in cwd.parents:
         raise OutputError(f"--out {out_dir} is or contains the current folder; the export folder is replaced "
                           "as a whole, so give a sub-folder")
+    return out
+
+
+def check_set_dir(out_dir: str | os.PathLike, files: Iterable[str] = ()) -> Path:
+    """Fail now (OutputError) if :func:`write_set` could not write ``files`` into ``out_dir``."""
+    out = _set_dir(out_dir)
+    check_output_dir(out.parent)
+    if out.is_dir():
+        _check_set_entries(out, files)
     return out
 
 
@@ -285,3 +310,31 @@ def write_set(out_dir: str | os.PathLike, files: Mapping[str, Data],
                 shutil.rmtree(stage, ignore_errors=True)
     return [out / rel for rel in blobs]
 
+
+
+# ---------------------------------------------------------------------- bounded reads
+def read_bounded(path: str | os.PathLike, limit: int, what: str = "file",
+                 error: type[Exception] = OutputError) -> bytes:
+    """The bytes of the regular file ``path`` if it holds at most ``limit`` bytes, else ``error``
+    (``inspect /dev/zero`` or a huge file never reads without end)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise error(f"cannot read {what} {path}: it does not exist") from None
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{what} {path} is not a regular file")
+        if st.st_size > limit:
+            raise error(f"{what} {path} has {st.st_size} bytes, more than the {limit} a {what} may have")
+        with os.fdopen(fd, "rb", closefd=False) as fh:
+            data = fh.read(limit + 1)
+        if len(data) > limit:
+            raise error(f"{what} {path} grew past {limit} bytes while being read")
+        return data
+    except OSError as exc:
+        raise error(f"cannot read {what} {path}: {exc.strerror}") from None
+    finally:
+        os.close(fd)

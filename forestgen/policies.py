@@ -154,12 +154,21 @@ class WeightedSegments(Rule):
     name: ClassVar[str] = "weighted"
 
     def __post_init__(self) -> None:
+        from .blob import LoaderLimits
+
+        limits = LoaderLimits()
         _positive_int(self.n_trees, "weighted: number of trees")
         _positive_int(self.weight, "weighted: weight")
+        if self.n_trees > limits.max_total_trees:
+            raise PolicyError(f"weighted: at most {limits.max_total_trees} trees per segment (the update loader's "
+                              f"tree budget, LoaderLimits.max_total_trees), got {self.n_trees}")
         if self.weight > 65535:
             raise PolicyError(f"weighted: weight must fit uint16 (<= 65535), got {self.weight}")
         if self.max_depth is not None:
             _positive_int(self.max_depth, "weighted: max depth")
+            if self.max_depth > limits.max_depth:
+                raise PolicyError(f"weighted: depth at most {limits.max_depth} (the update loader's default depth "
+                                  f"limit, LoaderLimits.max_depth), got d{self.max_depth}")
 
     @property
     def spec(self) -> str:

@@ -58,7 +58,8 @@ def test_integer_routing_equals_float_routing_for_every_int16(data, frac_bits):
     q = np.arange(-32768, 32768, dtype=np.int64)
     collapsed = 0
     for est, tree in zip(rf.estimators_, trees):
-        fp = quantize(hybrid([([_with_ids(tree)], 1, "t")], X), input_frac_bits=frac_bits, leaf_frac_bits=0)
+        fp = quantize(hybrid([([_with_ids(tree)], 1, "t")], X), input_frac_bits=frac_bits, leaf_frac_bits=0,
+                      allow_collapse=True)
         collapsed += tree.node_count - fp.n_nodes
         base = fp.quantize_inputs(X[:1])[0]
         for j in np.unique(tree.feature[~tree.is_leaf]):
@@ -85,7 +86,9 @@ def test_threshold_floor_is_exact_at_and_around_representable_points():
 def test_stored_thresholds_can_go_both_ways_and_collapse_keeps_predictions(data):
     X, y = data
     _, trees = sk_trees(X, y, n=5, depth=6)
-    fp = quantize(hybrid([(trees, 1, "base")], X), input_frac_bits=[14, 6, 6, 6])
+    with pytest.raises(QuantizationError, match=r"would collapse \d+ of \d+ nodes.*x0 \[.*Q1\.14"):
+        quantize(hybrid([(trees, 1, "base")], X), input_frac_bits=[14, 6, 6, 6])  # refused by default
+    fp = quantize(hybrid([(trees, 1, "base")], X), input_frac_bits=[14, 6, 6, 6], allow_collapse=True)
     assert fp.n_nodes < sum(t.node_count for t in trees)  # feature 0 range ±25 deg overflows Q1.14
     r, _, v = decode_nodes(fp.segments[0].nodes)
     assert v[r != 0].min() >= -32768 and v[r != 0].max() <= 32766

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .. import options
 from ..errors import DataError
 
 HELP = "leave-one-subject-out random forest per feature set on the bundled real data (Markdown table)"
@@ -12,25 +13,18 @@ HELP = "leave-one-subject-out random forest per feature set on the bundled real 
 QUICK_TREES = 20
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..features import FEATURE_SETS
 
     parser.add_argument("--feature-sets", default="study4,study9,thigh4,thigh9,thigh_knee_shank,shank2",
                         help=f"comma-separated, from: {', '.join(FEATURE_SETS)} (default: all of these)")
-    parser.add_argument("--n-estimators", type=_positive_int, default=100, help="trees per forest (default 100)")
-    parser.add_argument("--max-depth", type=_positive_int, default=6, help="tree depth (default 6)")
+    parser.add_argument("--n-estimators", type=options.n_trees, default=100, help="trees per forest (default 100)")
+    parser.add_argument("--max-depth", type=options.base_depth, default=6, help="tree depth (default 6)")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_TREES} trees instead of --n-estimators")
     parser.add_argument("--causal", action="store_true", help="causal filter + backward differences (device path)")
     parser.add_argument("--importance", choices=("impurity", "permutation"), default="impurity",
                         help="feature importance: impurity (training) or permutation (held-out subject)")
-    parser.add_argument("--seed", type=int, default=0, help="random_state of the forests")
+    parser.add_argument("--seed", type=options.seed, default=0, help="random_state of the forests")
     parser.add_argument("--subjects", default=None, help="comma-separated subject ids (default: all)")
     parser.add_argument("--out", type=Path, default=None, help="also write the results as JSON (atomic)")
     parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .. import options
+
 HELP = "per update policy and iteration: R², trees, nodes, flash/RAM, M4 instructions and µs, host ns (real data)"
 
 
@@ -12,13 +14,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("results/bench"), help="output folder (default: results/bench)")
     p.add_argument("--feature-set", default="thigh4", help="feature set (default: thigh4)")
     p.add_argument("--subjects", nargs="+", default=["2014001", "2014019", "2015026"], help="test subjects")
-    p.add_argument("--rows", type=int, default=24, help="M4 calls emulated per measurement (default 24)")
-    p.add_argument("--loop-hz", type=float, default=1000.0, help="control loop rate (default 1000)")
-    p.add_argument("--tick-share", type=float, default=0.20, help="share of a tick the model may use (default 0.20)")
-    p.add_argument("--flash-kib", type=float, default=256.0, help="model flash budget in KiB (default 256)")
+    p.add_argument("--rows", type=options.int_range(1, 5000), default=24, help="M4 calls emulated per measurement (default 24)")
+    p.add_argument("--loop-hz", type=options.float_range(0.0, 1e6, lo_open=True), default=1000.0, help="control loop rate (default 1000)")
+    p.add_argument("--tick-share", type=options.float_range(0.0, 1.0, lo_open=True), default=0.20, help="share of a tick the model may use (default 0.20)")
+    p.add_argument("--flash-kib", type=options.float_range(0.0, 1 << 16, lo_open=True), default=256.0, help="model flash budget in KiB (default 256)")
     p.add_argument("--no-unrolled", action="store_true", help="skip the unrolled-walk measurement")
     p.add_argument("--no-peers", action="store_true", help="skip the emlearn side-by-side")
-    p.add_argument("--peer-timeout", type=float, default=180.0, help="seconds emlearn may take to convert one model (default 180)")
+    p.add_argument("--peer-timeout", type=options.float_range(0.0, 86400.0, lo_open=True), default=180.0, help="seconds emlearn may take to convert one model (default 180)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -29,7 +31,10 @@ def run_bench_job(args: argparse.Namespace) -> dict:
     from ..report import write_outputs
     from ..target.toolchain import find_toolchain
 
-    find_toolchain()  # fail fast with the install hint
+    from ..outputs import check_output_dir
+
+    check_output_dir(args.out)  # fail fast: a bad --out, or a missing toolchain with the install hint
+    find_toolchain()
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
     config = BenchConfig(
         subjects=tuple(args.subjects), rows_emulated=args.rows, unrolled=not args.no_unrolled,

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .. import options
+
 HELP = "run the study's evaluation protocol (leave-one-subject-out, updates per policy) on the bundled real data"
 
 
@@ -14,13 +16,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all 18)")
     p.add_argument("--policies", nargs="*", default=None, metavar="NAME=SPEC",
                    help="policies to compare as name=spec (default: the built-in set, see forestgen.protocol.DEFAULT_POLICIES)")
-    p.add_argument("--n-estimators", type=int, default=100)
-    p.add_argument("--max-depth", type=int, default=6)
-    p.add_argument("--update-n-estimators", type=int, default=100)
-    p.add_argument("--update-max-depth", type=int, default=10)
+    p.add_argument("--n-estimators", type=options.n_trees, default=100)
+    p.add_argument("--max-depth", type=options.base_depth, default=6)
+    p.add_argument("--update-n-estimators", type=options.n_trees, default=100)
+    p.add_argument("--update-max-depth", type=options.update_depth, default=10)
     p.add_argument("--no-normative", action="store_true", help="skip the amputee (normative target) variant")
     p.add_argument("--no-cross-speed", action="store_true", help="skip the cross-speed design")
-    p.add_argument("--jobs", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--jobs", type=options.n_jobs, default=2, help="parallel processes (default 2)")
     p.add_argument("--quiet", action="store_true")
 
 
@@ -46,8 +48,11 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     from ..data import load_cycles
     from ..features import FeatureConfig, build_dataset
     from ..protocol import ProtocolConfig, example_curves, run_protocol
+    from ..outputs import check_output_dir
     from ..report import protocol_markdown, protocol_plots, write_outputs
 
+    check_output_dir(args.out)
+    policies = parse_policies(args.policies)
     fcfg = FeatureConfig(feature_set=args.feature_set)
     data = build_dataset(load_cycles(), fcfg)
     kwargs = dict(
@@ -60,7 +65,6 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
         cross_speed=not args.no_cross_speed,
         n_jobs=args.jobs,
     )
-    policies = parse_policies(args.policies)
     if policies:
         kwargs["policies"] = policies
     config = ProtocolConfig(**kwargs)

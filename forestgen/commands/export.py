@@ -6,6 +6,8 @@ import argparse
 from pathlib import Path
 from typing import Any
 
+from .. import options
+
 HELP = "export a model file to integer-only C (NAME.h, NAME.c, fg_runtime.h, NAME.json)"
 
 
@@ -16,12 +18,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-frac-bits", default=None, metavar="F0,F1,...",
                    help="fractional bits of each int16 input (the firmware's sensor formats); "
                         "default: from the training range with --headroom")
-    p.add_argument("--headroom", type=float, default=2.0, help="input range headroom factor (default 2.0)")
-    p.add_argument("--leaf-frac-bits", type=int, default=None, help="leaf/output fractional bits (default: largest that fits)")
+    p.add_argument("--headroom", type=options.float_range(0.0, 1e6, lo_open=True), default=2.0,
+                   help="input range headroom factor, (0, 1e6] (default 2.0; below 1 inputs of the training "
+                        "range saturate and the export is refused unless --allow-collapse)")
+    p.add_argument("--leaf-frac-bits", type=options.int_range(0, 15), default=None, help="leaf/output fractional bits (default: largest that fits)")
     p.add_argument("--walk", choices=("table", "unrolled", "hybrid"), default="table",
                    help="table: node-word tables (4 B/node, smallest); unrolled: every tree as if/else code "
                         "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
                         "(default: table; sizes and cycles: forestgen target DIR)")
+    p.add_argument("--allow-collapse", action="store_true",
+                   help="export even if the input formats do not cover the training range and nodes collapse "
+                        "(default: refused with the number of nodes lost; docs/fixed-point.md)")
     p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/, part of the set)")
     p.add_argument("--allow-zero-phase", action="store_true",
                    help="export a model trained on zero-phase features (or one that does not record its feature "
@@ -35,9 +42,12 @@ def parse_frac_bits(text: str | None) -> list[int] | None:
     if text is None:
         return None
     try:
-        return [int(v) for v in text.split(",")]
+        bits = [int(v) for v in text.split(",")]
     except ValueError:
         raise ExportError(f"--input-frac-bits takes comma-separated integers, got {text!r}") from None
+    if not all(0 <= b <= 15 for b in bits):
+        raise ExportError(f"--input-frac-bits: each value must be 0..15 (int16 inputs), got {text!r}")
+    return bits
 
 
 def model_metadata(model: Any) -> dict[str, Any]:
@@ -67,12 +77,17 @@ def run(args: argparse.Namespace) -> int:
     from ..codegen import export, validate_name
     from ..modelio import check_device_pipeline, load_model
 
+    from ..outputs import check_set_dir
+
     validate_name(args.name)
+    frac_bits = parse_frac_bits(args.input_frac_bits)
+    check_set_dir(args.out, [f"{args.name}.h", f"{args.name}.c", f"{args.name}.json"]
+                  + ([f"{args.name}_blobs/x"] if args.blob else []))
     model = load_model(args.model)
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob,
-                    input_frac_bits=parse_frac_bits(args.input_frac_bits), headroom=args.headroom,
-                    leaf_frac_bits=args.leaf_frac_bits, **model_metadata(model))
+                    input_frac_bits=frac_bits, headroom=args.headroom,
+                    leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
           f"{args.walk} walk, in {result.seconds:.2f} s")

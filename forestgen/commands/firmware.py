@@ -6,6 +6,8 @@ import argparse
 import tempfile
 from pathlib import Path
 
+from .. import options
+
 HELP = "replay a real trial through the firmware control loop (host build): bit-exactness and torque error"
 
 
@@ -15,8 +17,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--condition", default="C4", choices=("C4", "C5"), help="trial condition (default C4)")
     p.add_argument("--side", default="r", choices=("r", "l"), help="leg (default r)")
     p.add_argument("--name", default=None, help="model name inside the export folder")
-    p.add_argument("--fs", type=int, default=1000, help="control loop rate in Hz (default 1000)")
-    p.add_argument("--cutoff", type=float, default=None,
+    p.add_argument("--fs", type=options.int_range(100, 100_000), default=1000,
+                   help="control loop rate in Hz (default 1000)")
+    p.add_argument("--cutoff", type=options.float_range(0.0, 1000.0, lo_open=True), default=None,
                    help="feature low-pass cutoff in Hz (default: the model's training cutoff, else 6)")
     p.add_argument("--update", type=Path, default=None, metavar="DIR",
                    help="an export folder run as the loop's update model, guarded by the torque envelope")
@@ -33,6 +36,16 @@ def run(args: argparse.Namespace) -> int:
     from ..firmware import HostFirmware, replay_trial
     from .target import export_dir_of
 
+    if args.m4:
+        from ..target.emulator import require_emulator
+        from ..target.toolchain import find_toolchain
+
+        find_toolchain()
+        require_emulator()
+    if args.write_features is not None:
+        from ..outputs import check_output_dir
+
+        check_output_dir(args.write_features)
     export_dir, name, fp = export_dir_of(args.model, args.name)
     args.cutoff = device_cutoff(export_dir, name, args)
     upd_dir, upd_name, upd_fp = export_dir_of(args.update, None) if args.update is not None else (None, None, None)

@@ -6,18 +6,22 @@ import argparse
 from pathlib import Path
 
 from ..blob import AbiRef, BlobInfo, LoaderLimits, Status, Totals, read_blob, split_image, validate_blob
+from .. import options
 from ..errors import ModelFormatError
+from ..outputs import read_bounded
+
+MAX_IMAGE_BYTES = 64 << 20  # far above any A/B slot image
 
 HELP = "print the header of an update blob (or image of blobs) and validate it like the C loader"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("blob", type=Path, help="segment blob (.fgsb) or an update image (blobs back to back)")
-    parser.add_argument("--abi-id", type=lambda s: int(s, 0), default=None,
+    parser.add_argument("--abi-id", type=options.int_range(0, 2**32 - 1), default=None,
                         help="base model ABI id to check against (e.g. 0x1234abcd); default: the blob's own")
-    parser.add_argument("--max-depth", type=int, default=LoaderLimits.max_depth, help="loader depth limit")
-    parser.add_argument("--max-nodes", type=int, default=LoaderLimits.max_nodes, help="node budget per segment")
-    parser.add_argument("--max-trees", type=int, default=LoaderLimits.max_total_trees, help="total tree budget")
+    parser.add_argument("--max-depth", type=options.int_range(0, 255), default=LoaderLimits.max_depth, help="loader depth limit")
+    parser.add_argument("--max-nodes", type=options.int_range(0, 2**32 - 1), default=LoaderLimits.max_nodes, help="node budget per segment")
+    parser.add_argument("--max-trees", type=options.int_range(0, 2**32 - 1), default=LoaderLimits.max_total_trees, help="total tree budget")
 
 
 def _describe(k: int, info: BlobInfo) -> str:
@@ -35,10 +39,7 @@ def _describe(k: int, info: BlobInfo) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        data = args.blob.read_bytes()
-    except OSError as exc:
-        raise ModelFormatError(f"cannot read {args.blob}: {exc.strerror}") from exc
+    data = read_bounded(args.blob, MAX_IMAGE_BYTES, "update blob", ModelFormatError)
     limits = LoaderLimits(args.max_depth, args.max_nodes, args.max_trees)
     totals = Totals()
     for k, blob in enumerate(split_image(data)):

@@ -45,13 +45,18 @@ def _step(title: str, argv: list[str]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    out = Path(args.out)
+    from ..outputs import check_output_dir
+    from ..policies import policy_from_spec
+    from ..report import make_dir
+
+    out = check_output_dir(Path(args.out))
+    policy_from_spec(args.policy)  # before the first step
     fs = ["--feature-set", args.feature_set]
     if not args.skip_protocol:
         subjects = ["--subjects", "2014001", "2014019", "2014048", "2015026"] if args.quick else []
         _step("1. the study's protocol on the real data", ["evaluate", "--out", str(out / "protocol"), *fs, *subjects])
     base, mine = out / "model" / "base.npz", out / "model" / "personalised.npz"
-    base.parent.mkdir(parents=True, exist_ok=True)
+    make_dir(base.parent)
     # the deployable model uses the device's causal feature pipeline (docs/features.md, docs/target.md)
     _step("2a. base model on the other subjects (causal features, as the device computes them)",
           ["train", "--exclude-subjects", args.subject, *fs, "--causal", "--out", str(base)])

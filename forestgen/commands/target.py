@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from .. import options
+
 HELP = "measure a model on a Cortex-M4F (flash/RAM, emulated instructions, cycle and µs estimates)"
 
 
@@ -18,11 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--variant", choices=("export", "table", "unrolled", "hybrid", "all"), default="export",
                    help="walk to measure: the one the export holds (default), table (fg_runtime.h), unrolled "
                         "if/else trees, hybrid (unrolled base + update tables), or all three side by side")
-    p.add_argument("--rows", type=int, default=100, help="real feature rows to emulate (default 100)")
-    p.add_argument("--flash-kb", type=int, default=1024, help="flash size of the part in KiB (default 1024)")
-    p.add_argument("--ram-kb", type=int, default=192, help="RAM size of the part in KiB (default 192)")
-    p.add_argument("--mhz", type=float, default=168.0, help="core clock in MHz (default 168)")
-    p.add_argument("--wait-states", type=int, default=5, help="flash wait states (default 5 at 168 MHz)")
+    p.add_argument("--rows", type=options.int_range(1, 5000), default=100, help="real feature rows to emulate, 1..5000 (default 100)")
+    p.add_argument("--flash-kb", type=options.int_range(1, 1 << 16), default=1024, help="flash size of the part in KiB (default 1024)")
+    p.add_argument("--ram-kb", type=options.int_range(1, 1 << 16), default=192, help="RAM size of the part in KiB (default 192)")
+    p.add_argument("--mhz", type=options.float_range(0.0, 1000.0, lo_open=True), default=168.0,
+                   help="core clock in MHz, (0, 1000] (default 168)")
+    p.add_argument("--wait-states", type=options.int_range(0, 15), default=5, help="flash wait states (default 5 at 168 MHz)")
 
 
 def export_dir_of(path: Path, name: str | None) -> tuple[Path, str, Any]:
@@ -60,13 +63,14 @@ def real_rows(forest: Any, n_rows: int) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import DataError
     from ..target.cycles import CycleModel
     from ..target.image import MemoryConfig
+    from ..target.emulator import require_emulator
     from ..target.measure import format_measurement, measure
+    from ..target.toolchain import find_toolchain
 
-    if not 1 <= args.rows <= 5000:
-        raise DataError(f"--rows must be 1..5000, got {args.rows}")
+    find_toolchain()  # both before any export or build: one line with the install hint
+    require_emulator()
     export_dir, name, fp = export_dir_of(args.model, args.name)
     Xq = real_rows(fp, args.rows)
     memory = MemoryConfig(flash_size=args.flash_kb * 1024, ram_size=args.ram_kb * 1024)

@@ -7,6 +7,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from .. import options
+
 HELP = "train the base forest on the bundled real gait data (optionally grid-searched) and save a model file"
 
 
@@ -24,27 +26,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--grid", choices=("none", "quick", "study"), default="none",
                    help="grid-search the base forest by subject-grouped 5-fold CV (default: none = the study's "
                         "fixed 100 trees, depth 6; 'study' is the full 6x6 grid and takes tens of minutes)")
-    p.add_argument("--n-estimators", type=int, default=100, help="base trees when --grid none (default 100)")
-    p.add_argument("--max-depth", type=int, default=6, help="base depth when --grid none (default 6)")
-    p.add_argument("--update-n-estimators", type=int, default=100, help="trees per update segment (default 100)")
-    p.add_argument("--update-max-depth", type=int, default=10, help="depth of update trees (default 10)")
+    p.add_argument("--n-estimators", type=options.n_trees, default=100, help="base trees when --grid none (default 100)")
+    p.add_argument("--max-depth", type=options.base_depth, default=6, help="base depth when --grid none (default 6)")
+    p.add_argument("--update-n-estimators", type=options.n_trees, default=100, help="trees per update segment (default 100)")
+    p.add_argument("--update-max-depth", type=options.update_depth, default=10, help="depth of update trees (default 10)")
     p.add_argument("--policy", default=None, metavar="SPEC", help="update policy stored with the model "
                    "(e.g. threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3; default: threshold:0.95)")
-    p.add_argument("--n-jobs", type=int, default=2, help="parallel workers (default 2)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--n-jobs", type=options.n_jobs, default=2, help="parallel workers (default 2)")
+    p.add_argument("--seed", type=options.seed, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
 
 
 def check_out_path(path: Path) -> None:
-    """Fail before any work if the output folder is missing (the file itself is written atomically)."""
-    from ..errors import ForestgenError
+    """Fail before any work if ``--out`` cannot be written (missing, read-only or full folder; a
+    device, symlink or folder at the path); the file itself is written atomically at the end."""
+    from ..errors import OutputError
+    from ..outputs import check_output
 
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise ForestgenError(f"output folder {folder} does not exist; create it first")
-    if path.is_dir():
-        raise ForestgenError(f"--out {path} is a folder; give a file name such as {path / 'model.npz'}")
+    if path.is_dir() and not path.is_symlink():
+        raise OutputError(f"--out {path} is a folder; give a file name such as {path / 'model.npz'}")
+    check_output(path)
 
 
 def select_cycles(subjects: list[str] | None, exclude: list[str] | None) -> list:

@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from .. import options
+
 HELP = "compile the exported C on the host and check it bit-exact against the fixed-point reference"
 
 
@@ -15,13 +17,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--export-dir", type=Path, default=None, help="where to export a model file (default: temporary)")
     p.add_argument("--name", default="model", help="C prefix (default: model; for an export folder: its NAME.json)")
     p.add_argument("--subject", default=None, help="use only this subject's real rows (default: all subjects)")
-    p.add_argument("--random", type=int, default=20000, metavar="N", help="random int16 rows (default 20000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--random", type=options.int_range(0, 10_000_000), default=20000, metavar="N", help="random int16 rows (default 20000)")
+    p.add_argument("--seed", type=options.seed, default=0, help="seed of the random rows (default 0)")
     p.add_argument("--sanitize", action="store_true", help="also run an ASan+UBSan build on every row")
     p.add_argument("--walk", choices=("table", "unrolled", "hybrid"), default=None,
                    help="walk to export a model file with (default table); an export folder's walk is read "
                         "from its manifest")
     p.add_argument("--input-frac-bits", default=None, metavar="F0,F1,...", help="as for forestgen export")
+    p.add_argument("--allow-collapse", action="store_true", help="as for forestgen export")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -59,6 +62,10 @@ def run(args: argparse.Namespace) -> int:
     from ..harness import verify
     from .export import model_metadata, parse_frac_bits
 
+    if args.export_dir is not None:
+        from ..outputs import check_set_dir
+
+        check_set_dir(args.export_dir)
     if args.model.is_dir():
         manifest = read_manifest(args.model, None if args.name == "model" else args.name)
         model, info, names, kwargs = args.model, None, [f["name"] for f in manifest["features"]], {}
@@ -70,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         info, kwargs, name = getattr(model, "model_info_", None), model_metadata(model), args.name
         names = kwargs.get("feature_names") or list(getattr(model, "feature_names_in_", []))
         kwargs["input_frac_bits"] = parse_frac_bits(args.input_frac_bits)
+        kwargs["allow_collapse"] = args.allow_collapse
     X, y, note = real_rows(names, info, args.subject)
     report = verify(model, X_real=X, y_real=y, n_random=args.random, seed=args.seed, sanitize=args.sanitize,
                     export_dir=args.export_dir, name=name, progress=not args.quiet, walk=args.walk, **kwargs)

@@ -135,17 +135,26 @@ class _Decoder:
         return "alu", 0, writes_pc
 
 
+def require_emulator() -> None:
+    """ToolchainError (one line, with the install hint) unless unicorn, capstone and pyelftools import."""
+    try:
+        import capstone  # noqa: F401
+        import elftools  # noqa: F401
+        import unicorn  # noqa: F401
+    except ImportError as exc:
+        raise ToolchainError(f"the emulator needs unicorn, capstone and pyelftools ({exc}): "
+                             "pip install 'forestgen[target]'") from exc
+
+
 class Emulator:
     """An image loaded in unicorn (Cortex-M4, THUMB|MCLASS), ready to call ``function(int16 *in)``."""
 
     def __init__(self, image: Image, function: str, input_symbol: str = "fg_bench_input",
                  timeout_s: float = 20.0, collect_flash_reads: bool = False) -> None:
-        try:
-            import unicorn
-            from unicorn import arm_const
-        except ImportError as exc:  # pragma: no cover - depends on the environment
-            raise ToolchainError("the emulator needs unicorn, capstone and pyelftools: "
-                                 "pip install 'forestgen[target]'") from exc
+        require_emulator()
+        import unicorn
+        from unicorn import arm_const
+
         self.image = image
         self._func = image.symbol(function)
         self._input = image.symbol(input_symbol)

@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from unicorn import UcError
 
 from ..errors import VerificationError
 from .cycles import CycleModel, estimate_cycles
@@ -94,6 +93,8 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
     if not np.array_equal(out, ref):
         bad = int(np.nonzero(out != ref)[0][0])
         raise VerificationError(f"{variant}: emulated M4 output {out[bad]} != predict_q {ref[bad]} on row {bad}")
+    from unicorn import UcError  # here, not at import: without unicorn Emulator() raised ToolchainError above
+
     em = Emulator(image, f"{name}_predict", collect_flash_reads=True)
     try:
         _, stats = em.run(Xq)

@@ -1,0 +1,200 @@
+"""Every command × every bad input: exit 2, exactly one line on stderr, no traceback, nothing written.
+
+In-process (``forestgen.cli.main``) except where only a real process shows it (SIGPIPE, a missing
+emulator package)."""
+
+import hashlib
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from forestgen.cli import main
+from forestgen.codegen import export
+from forestgen.hybrid import HybridForestRegressor
+from forestgen.modelio import save_model
+from test_fixedpoint import gait_like
+
+NAMES = ["thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity"]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    """A small model file, its export folder and broken copies of the export's manifest."""
+    root = tmp_path_factory.mktemp("bad")
+    X, y = gait_like(300)
+    model = HybridForestRegressor(n_estimators=3, max_depth=4, update_n_estimators=2, random_state=0).fit(X, y)
+    model.adapt(X[:80], y[:80] + 0.2)
+    save_model(model, root / "m.npz", {"feature_names": NAMES, "feature_units": ["deg"] + ["deg/s"] * 3})
+    export(model, root / "exp", name="m")
+    manifest = json.loads((root / "exp" / "m.json").read_text())
+    broken = {
+        "nokey": {k: v for k, v in manifest.items() if k != "segments"},
+        "wrongtype": dict(manifest, features="thigh_angle"),
+        "badweight": dict(manifest, segments=[dict(manifest["segments"][0], weight=0)]),
+        "strint": dict(manifest, n_features="4"),
+    }
+    for key, m in broken.items():
+        shutil.copytree(root / "exp", root / key)
+        (root / key / "m.json").write_text(json.dumps(m))
+    (root / "blobsfile").mkdir()
+    (root / "blobsfile" / "m_blobs").write_text("a file, not a folder")
+    (root / "afolder").mkdir()
+    return root
+
+
+def _state(root):
+    """Path -> (mode, sha256) of everything under root."""
+    out = {}
+    for d, dirs, files in os.walk(root):
+        for n in dirs + files:
+            p = os.path.join(d, n)
+            st = os.lstat(p)
+            digest = hashlib.sha256(open(p, "rb").read()).hexdigest() if stat.S_ISREG(st.st_mode) else ""
+            out[os.path.relpath(p, root)] = (st.st_mode, digest)
+    return out
+
+
+M, E, OUT = "{model}", "{export}", "{out}"
+BAD = [  # (argv with placeholders, a fragment of the one error line)
+    (["train", "--seed", "-1", "--out", OUT], "--seed: must be 0..4294967295, got -1"),
+    (["train", "--max-depth", "0", "--out", OUT], "--max-depth: must be 1..16, got 0"),
+    (["train", "--n-jobs", "0", "--out", OUT], "--n-jobs: must be 1..64, got 0"),
+    (["train", "--n-estimators", "0", "--out", OUT], "--n-estimators: must be 1..4096"),
+    (["train", "--update-max-depth", "40", "--out", OUT], "--update-max-depth: must be 1..12"),
+    (["train", "--seed", "x", "--out", OUT], "expected an integer, got 'x'"),
+    (["train", "--out", "/dev/full"], "/dev/full is not a regular file"),
+    (["train", "--out", "/proc/forestgen.npz"], "cannot write /proc/forestgen.npz"),
+    (["train", "--out", "{root}/afolder"], "is a folder"),
+    (["train", "--out", "{root}/missing/m.npz"], "does not exist"),
+    (["train", "--policy", "weighted:99999x1", "--out", OUT], "at most 4096 trees per segment"),
+    (["train", "--policy", "weighted:20x5d40", "--out", OUT], "depth at most 12"),
+    (["adapt", M, "--subject", "2014001", "--out", "/dev/full"], "/dev/full is not a regular file"),
+    (["adapt", M, "--subject", "2014001", "--out", "/proc/x.npz"], "cannot write /proc/x.npz"),
+    (["adapt", M, "--subject", "2014001", "--policy", "weighted:99999x1", "--out", OUT], "at most 4096"),
+    (["adapt", "/dev/zero", "--subject", "2014001", "--out", OUT], "/dev/zero is not a regular file"),
+    (["export", M, "--out", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["export", M, "--out", "/proc/fgx"], "/proc"),
+    (["export", M, "--out", OUT, "--name", "stdint"], "would shadow the C library header <stdint.h>"),
+    (["export", M, "--out", OUT, "--name", "int"], "C keyword"),
+    (["export", M, "--out", "{root}/blobsfile", "--name", "m", "--blob"], "m_blobs exists and is not a folder"),
+    (["export", "/dev/zero", "--out", OUT], "/dev/zero is not a regular file"),
+    (["export", M, "--out", OUT, "--input-frac-bits", "15,15,15,15"], "would collapse"),
+    (["export", M, "--out", OUT, "--headroom", "1e-300"], "would collapse"),
+    (["export", M, "--out", OUT, "--headroom", "nan"], "--headroom: must be a finite number"),
+    (["export", M, "--out", OUT, "--headroom", "0"], "--headroom: must be a finite number > 0"),
+    (["export", M, "--out", OUT, "--input-frac-bits", "16,0,0,0"], "each value must be 0..15"),
+    (["export", M, "--out", OUT, "--input-frac-bits", "a,b"], "comma-separated integers"),
+    (["export", M, "--out", OUT, "--input-frac-bits", "8,8"], "input_frac_bits must be 4 integers"),
+    (["export", M, "--out", OUT, "--leaf-frac-bits", "16"], "--leaf-frac-bits: must be 0..15"),
+    (["verify", M, "--random", "-1"], "--random: must be 0..10000000, got -1"),
+    (["verify", M, "--export-dir", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["verify", "{root}/nokey"], "has no 'segments'"),
+    (["verify", "{root}/wrongtype"], "features = 'thigh_angle' is not valid"),
+    (["verify", "{root}/strint"], "n_features = '4' is not valid"),
+    (["target", E, "--mhz", "0"], "--mhz: must be a finite number > 0"),
+    (["target", E, "--mhz", "nan"], "--mhz: must be a finite number"),
+    (["target", E, "--mhz", "inf"], "--mhz: must be a finite number"),
+    (["target", E, "--wait-states", "-1"], "--wait-states: must be 0..15, got -1"),
+    (["target", E, "--rows", "0"], "--rows: must be 1..5000"),
+    (["target", "{root}/nokey"], "has no 'segments'"),
+    (["target", "{root}/badweight"], "segments[0].weight = '0' is not valid"),
+    (["firmware", "{root}/wrongtype", "--subject", "2014001"], "features = 'thigh_angle' is not valid"),
+    (["firmware", "{root}/badweight", "--subject", "2014001"], "segments[0].weight"),
+    (["firmware", E, "--subject", "2014001", "--fs", "0"], "--fs: must be 100..100000"),
+    (["firmware", E, "--subject", "2014001", "--cutoff", "-1"], "--cutoff: must be a finite number > 0"),
+    (["firmware", E, "--subject", "2014001", "--write-features", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["inspect", "/dev/zero"], "/dev/zero is not a regular file"),
+    (["inspect", "{root}/missing.fgsb"], "it does not exist"),
+    (["inspect", M, "--max-depth", "-1"], "--max-depth: must be 0..255"),
+    (["ablation", "--out", "/dev/full"], "/dev/full is not a regular file"),
+    (["ablation", "--seed", "-1"], "--seed: must be"),
+    (["ablation", "--n-estimators", "0"], "--n-estimators: must be 1..4096"),
+    (["evaluate", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["evaluate", "--jobs", "0"], "--jobs: must be 1..64"),
+    (["evaluate", "--policies", "x=weighted:20x5d40", "--out", "{root}/newdir"], "depth at most 12"),
+    (["bench", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["bench", "--tick-share", "1.5"], "--tick-share: must be a finite number > 0 and <= 1"),
+    (["run", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["run", "--policy", "weighted:99999x1", "--out", "{root}/newdir"], "at most 4096"),
+    (["nosuchcommand"], "invalid choice"),
+]
+
+
+@pytest.mark.parametrize("argv,fragment", BAD, ids=[" ".join(a[:3]) + f" #{k}" for k, (a, _) in enumerate(BAD)])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(work, capsys, monkeypatch, argv, fragment):
+    import forestgen.codegen
+    import forestgen.features
+
+    def work_started(*a, **k):
+        raise AssertionError("the bad input was found only after the work started")
+    monkeypatch.setattr(HybridForestRegressor, "fit", work_started)  # every check comes before any training,
+    monkeypatch.setattr(HybridForestRegressor, "adapt", work_started)
+    monkeypatch.setattr(forestgen.features, "build_dataset", work_started)  # data loading
+    if "collapse" not in fragment and "input_frac_bits" not in fragment:  # ... and before quantizing
+        monkeypatch.setattr(forestgen.codegen, "quantize", work_started)
+    subs = {"model": str(work / "m.npz"), "export": str(work / "exp"), "out": str(work / "new_out"),
+            "root": str(work)}
+    argv = [a.format(**subs) for a in argv]
+    before = _state(work)
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert code == 2, captured.err
+    assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
+    assert fragment in lines[0], lines[0]
+    assert lines[0].startswith("forestgen")
+    assert _state(work) == before  # nothing written, nothing removed
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode) and not os.path.exists("/proc/forestgen.npz")
+
+
+def _run(code, *args, **kw):
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, **kw)
+
+
+def test_closed_stdout_is_quiet(work):
+    """``forestgen inspect ... | head -0``: no BrokenPipeError traceback, exit 141 (as SIGPIPE)."""
+    r, w = os.pipe()
+    os.close(r)
+    proc = subprocess.run([sys.executable, "-m", "forestgen.cli", "export", str(work / "m.npz"), "--out",
+                           str(work / "pipe_out")], stdout=w, stderr=subprocess.PIPE, text=True)
+    os.close(w)
+    assert proc.returncode == 141 and proc.stderr == "", proc.stderr
+    shutil.rmtree(work / "pipe_out")
+
+
+def test_target_without_unicorn_is_the_toolchain_error_line(work):
+    code = ("import sys; sys.modules['unicorn'] = None\n"
+            "from forestgen.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = _run(code, "target", str(work / "exp"))
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "the emulator needs unicorn, capstone and pyelftools" in lines[0] or "not found on PATH" in lines[0]
+    proc = _run("import sys; sys.modules['unicorn'] = None\nimport forestgen.target.measure")
+    assert proc.returncode == 0, proc.stderr  # no module-level unicorn import left
+
+
+def test_library_parameters_are_checked_too():
+    from forestgen.errors import ForestgenError
+
+    X, y = gait_like(50)
+    for bad in [dict(random_state=-1), dict(max_depth=0), dict(n_jobs=0), dict(random_state=2**32)]:
+        with pytest.raises(ForestgenError, match=next(iter(bad))):
+            HybridForestRegressor(n_estimators=2, **bad).fit(X, y)
+    assert np.isfinite(HybridForestRegressor(n_estimators=2, n_jobs=-1, random_state=2**32 - 1).fit(X, y).predict(X)).all()
+
+
+def test_allow_collapse_overrides_the_refusal(work, capsys, tmp_path):
+    args = ["export", str(work / "m.npz"), "--out", str(tmp_path / "e"), "--headroom", "1e-300"]
+    assert main(args) == 2 and "would collapse" in capsys.readouterr().err
+    assert main([*args, "--allow-collapse"]) == 0
+    m = json.loads((tmp_path / "e" / "model.json").read_text())
+    assert [f["frac_bits"] for f in m["features"]] == [15] * 4
