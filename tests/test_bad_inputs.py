@@ -17,11 +17,9 @@ import pytest
 from forestgen.cli import main
 from forestgen.codegen import export
 from forestgen.hybrid import HybridForestRegressor
-from forestgen.modelio import save_model
+from forestgen.features import FEATURE_UNITS, FeatureConfig
+from forestgen.modelio import feature_pipeline, save_model
 from test_fixedpoint import gait_like
-
-NAMES = ["thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity"]
-
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
@@ -30,7 +28,9 @@ def work(tmp_path_factory):
     X, y = gait_like(300)
     model = HybridForestRegressor(n_estimators=3, max_depth=4, update_n_estimators=2, random_state=0).fit(X, y)
     model.adapt(X[:80], y[:80] + 0.2)
-    save_model(model, root / "m.npz", {"feature_names": NAMES, "feature_units": ["deg"] + ["deg/s"] * 3})
+    config = FeatureConfig(feature_set="thigh4", causal=True)
+    save_model(model, root / "m.npz", {"feature_names": list(config.names), "feature_pipeline": feature_pipeline(config),
+                                       "feature_units": [FEATURE_UNITS[n] for n in config.names]})
     export(model, root / "exp", name="m")
     manifest = json.loads((root / "exp" / "m.json").read_text())
     broken = {
