@@ -84,7 +84,8 @@ static inline uint32_t fg_node_feature(uint32_t w) { return (w >> FG_NODE_F_SHIF
  * form compiles to a single SXTH on Cortex-M4 (the other needs four instructions). */
 static inline int32_t fg_node_value(uint32_t w)
 {
-    return (int32_t)((w & 0xFFFFu) ^ 0x8000u) - 32768;
+    const uint32_t biased = (w & 0xFFFFu) ^ 0x8000u; /* v + 32768, in 0..65535 */
+    return (int32_t)biased - 32768;
 }
 
 /* Leaf value reached by x in the tree whose root is nodes[root]. */
@@ -151,13 +152,15 @@ static inline int16_t fg_q16_from_scaled(int32_t v, uint32_t den, uint32_t frac_
 {
     int32_t q = 0;
     if ((den != 0u) && (den <= 65535u) && (frac_bits <= 15u)) {
-        const int32_t lim = (int32_t)(0x7FFFFFFFu >> frac_bits);
+        const uint32_t ulim = 0x7FFFFFFFu >> frac_bits;
+        const uint32_t uscale = (uint32_t)1u << frac_bits;
+        const int32_t lim = (int32_t)ulim;
         if (v > lim) {
             q = INT16_MAX;
         } else if (v < -lim) {
             q = INT16_MIN;
         } else {
-            const int32_t p = v * (int32_t)(1u << frac_bits);
+            const int32_t p = v * (int32_t)uscale;
             const int32_t d = (int32_t)den;
             const int32_t r = p % d;
             const int32_t twice = (r < 0) ? (-2 * r) : (2 * r);

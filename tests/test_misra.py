@@ -1,0 +1,115 @@
+"""MISRA C:2012 with cppcheck's addon over the exported C of a small model (table and hybrid walks,
+fg_runtime.h, the update loader headers, the rendered fg_features.c/.h): every Required or Mandatory
+finding must be fixed or recorded, with its count, in docs/misra.md (and no stale record stays)."""
+
+import collections
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from forestgen.cli import main
+from forestgen.paths import REPO_DIR
+
+NAME = "ank"
+RECORD = REPO_DIR / "docs" / "misra.md"
+# MISRA C:2012 (with Amendments 1-2) guideline categories of the rules cppcheck checks; every
+# other rule is Required. Advisory findings are counted, not gated.
+ADVISORY = {"1.2", "2.3", "2.4", "2.5", "2.6", "2.7", "4.2", "5.9", "8.7", "8.9", "8.11", "8.13", "10.5", "11.4",
+            "11.5", "12.1", "12.3", "12.4", "13.3", "13.4", "15.1", "15.4", "15.5", "17.5", "17.8", "18.4", "18.5",
+            "19.2", "20.1", "20.5", "20.10", "21.12"}
+MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21.17", "21.18", "21.19", "21.20",
+             "22.2", "22.4", "22.5", "22.6"}
+VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
+_FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
+
+
+def category(rule: str) -> str:
+    return "Advisory" if rule in ADVISORY else "Mandatory" if rule in MANDATORY else "Required"
+
+
+def _cppcheck_or_skip() -> str:
+    exe = shutil.which("cppcheck")
+    if exe is None:
+        if os.environ.get("CI") == "true":
+            pytest.fail("CI=true but cppcheck is missing (install.sh installs it)")
+        pytest.skip("cppcheck not installed (install.sh installs it): MISRA check not run")
+    return exe
+
+
+@pytest.fixture(scope="module")
+def exports(tmp_path_factory):
+    d = tmp_path_factory.mktemp("misra")
+    base, me = d / "base.npz", d / "me.npz"
+    assert main(["train", "--subjects", "2014001", "2014004", "--n-estimators", "4", "--max-depth", "4",
+                 "--update-n-estimators", "3", "--update-max-depth", "4", "--quiet", "--out", str(base)]) == 0
+    assert main(["adapt", str(base), "--subject", "2014007", "--cycles", "C4/r", "--policy", "always",
+                 "--out", str(me)]) == 0
+    out = {}
+    for walk, template in (("table", "model.c.j2"), ("hybrid", "model_unrolled.c.j2")):
+        e = d / walk
+        assert main(["export", str(me), "--out", str(e), "--name", NAME, "--walk", walk]) == 0
+        assert main(["firmware", str(e), "--subject", "2014007", "--write-features", str(e)]) == 0
+        headers = sorted(p.name for p in e.glob("*.h") if not VENDORED.match(p.name))
+        (e / "all_headers.c").write_text("".join(f'#include "{h}"\n' for h in headers))
+        out[walk] = (e, template)
+    return out
+
+
+def misra_findings(cppcheck: str, exports) -> collections.Counter:
+    """(template or header, rule) -> number of distinct findings over both walks."""
+    seen = set()
+    for e, template in exports.values():
+        names = {f"{NAME}.c": template, f"{NAME}.h": "model.h.j2", "fg_features.c": "fg_features.c.j2",
+                 "fg_features.h": "fg_features.h.j2"}
+        proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
+                               "-I", ".", f"{NAME}.c", "fg_features.c", "all_headers.c"],
+                              cwd=e, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        for line in proc.stderr.splitlines():
+            m = _FINDING.match(line.strip())
+            if m and not VENDORED.match(Path(m["file"]).name):
+                seen.add((names.get(Path(m["file"]).name, Path(m["file"]).name), int(m["line"]), m["rule"]))
+    return collections.Counter((f, r) for f, _, r in seen)
+
+
+def recorded_deviations() -> collections.Counter:
+    """The deviation table of docs/misra.md: | file | rule | category | count | reason |."""
+    rows = collections.Counter()
+    for line in RECORD.read_text(encoding="utf-8").splitlines():
+        cells = [c.strip().strip("`") for c in line.strip().strip("|").split("|")]
+        if len(cells) == 5 and re.fullmatch(r"\d+\.\d+", cells[1]) and cells[3].isdigit():
+            assert cells[2] == category(cells[1]), f"docs/misra.md: rule {cells[1]} is {category(cells[1])}"
+            assert cells[4], f"docs/misra.md: deviation {cells[0]} {cells[1]} has no reason"
+            rows[(cells[0], cells[1])] += int(cells[3])
+    return rows
+
+
+def test_every_required_finding_is_fixed_or_recorded(exports):
+    found = misra_findings(_cppcheck_or_skip(), exports)
+    gated = collections.Counter({k: n for k, n in found.items() if category(k[1]) != "Advisory"})
+    advisory = sum(n for k, n in found.items() if category(k[1]) == "Advisory")
+    print(f"\nMISRA C:2012 (cppcheck addon): {sum(gated.values())} Required/Mandatory, {advisory} Advisory")
+    for (f, r), n in sorted(gated.items()):
+        print(f"  {f} {r} ({category(r)}) x{n}")
+    recorded = recorded_deviations()
+    unrecorded = {k: n - recorded[k] for k, n in gated.items() if n > recorded[k]}
+    stale = {k: n - gated[k] for k, n in recorded.items() if n > gated[k]}
+    assert not unrecorded, f"fix these or record them in docs/misra.md (file, rule: count): {unrecorded}"
+    assert not stale, f"docs/misra.md records deviations that are gone (fixed?): {stale}; update the table"
+
+
+def test_the_gate_catches_a_new_violation(exports, tmp_path):
+    """A Required violation added to the exported C is found (11.9: 0 used as the null pointer)."""
+    cppcheck = _cppcheck_or_skip()
+    e, template = exports["table"]
+    bad = tmp_path / "bad"
+    shutil.copytree(e, bad)
+    src = bad / f"{NAME}.c"
+    src.write_text(src.read_text() + "\nint ank_is_null(const int16_t *p);\n"
+                   "int ank_is_null(const int16_t *p)\n{\n    return (p == 0) ? 1 : 0;\n}\n")
+    found = misra_findings(cppcheck, {"table": (bad, template)})
+    assert found[(template, "11.9")] >= 1
