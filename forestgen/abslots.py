@@ -4,13 +4,17 @@
 :class:`AbDevice` is one device: base model compiled in, two update slots and commit records in
 a simulated flash. ``install`` / ``confirm`` / ``boot`` call the firmware code; ``power_cut_at``
 makes the n-th flash operation the last one. :func:`c_validate` runs ``fg_segment_validate()``.
+Two builds: the production loader, and ``dev=True`` (``-DFG_ALLOW_UNSIGNED_DEV``, accepts unsigned
+blobs). Both compile Monocypher (``forestgen.paths.monocypher_dir``) for Ed25519.
 """
 
 from __future__ import annotations
 
 import hashlib
 import importlib.util
+import struct
 import sys
+import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
@@ -19,37 +23,45 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals
+from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 from .errors import ToolchainError, VerificationError
-from .paths import cache_dir, firmware_dir, templates_dir
+from .paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
 
 C_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror", "-O1"]
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
 AB_HEADERS = ("fg_ab.h", "fg_flash_sim.h")
+LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
+DEV_DEFINE = "FG_ALLOW_UNSIGNED_DEV"
 
 _CDEF_TYPES = """
-typedef int... fg_status_t;
+typedef int32_t fg_status_t;
 typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
                  uint16_t weight; } fg_segment_t;
 typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
-                 uint32_t max_total_trees; } fg_abi_t;
+                 uint32_t max_total_trees; const uint8_t *public_key; const uint8_t *base_id;
+                 uint32_t min_security_counter; } fg_abi_t;
 typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
-typedef struct { uint32_t state[8]; ...; } fg_sha256_t;
+typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
 typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
                  uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; } fg_flash_t;
-typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs; } fg_ab_record_t;
+typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
+                 uint32_t security_counter; } fg_ab_record_t;
 typedef int... fg_ab_boot_t;
 typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
-                 uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error; ...; } fg_ab_t;
+                 uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error;
+                 uint32_t security_floor; ...; } fg_ab_t;
 """
 _CDEF_FUNCS = """
 fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
                                 fg_segment_t *out);
 fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight);
 uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n);
-void fg_sha256_init(fg_sha256_t *c);
-void fg_sha256_update(fg_sha256_t *c, const uint8_t *p, uint32_t n);
-void fg_sha256_final(fg_sha256_t *c, uint8_t digest[32]);
+void fg_sha512_init(fg_sha512_t *c);
+void fg_sha512_update(fg_sha512_t *c, const uint8_t *p, uint32_t n);
+void fg_sha512_final(fg_sha512_t *c, uint8_t digest[64]);
+fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg, uint32_t len);
+const char *fg_status_str(fg_status_t st);
+int sizeof_fg_status(void);
 int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight, const int16_t *x);
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base);
@@ -72,22 +84,23 @@ class BootKind(IntEnum):
     FALLBACK = 3
 
 
-def _sources_digest() -> str:
-    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS)).encode())
-    for p in [templates_dir() / "fg_runtime.h", templates_dir() / "fg_segment.h"] + \
+def _sources_digest(dev: bool) -> str:
+    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}").encode())
+    for p in [templates_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
              [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
 
 
-@lru_cache(maxsize=1)
-def load_lib() -> tuple[Any, Any]:
-    """Build (once per source version, cached under ``build/``) and import the cffi module."""
+@lru_cache(maxsize=2)
+def load_lib(dev: bool = False) -> tuple[Any, Any]:
+    """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
+    builds the loader with -DFG_ALLOW_UNSIGNED_DEV."""
     try:
         import cffi
     except ImportError as exc:  # pragma: no cover - cffi is a dependency
         raise ToolchainError("cffi is needed to run the C loader (pip install cffi)") from exc
-    name = f"_fg_ab_{_sources_digest()}"
+    name = f"_fg_ab_{'dev_' if dev else ''}{_sources_digest(dev)}"
     out = cache_dir("abslots")
     out.mkdir(parents=True, exist_ok=True)
     built = sorted(out.glob(f"{name}*.so"))
@@ -96,8 +109,11 @@ def load_lib() -> tuple[Any, Any]:
         consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
         ffi.cdef(_CDEF_TYPES + consts + _CDEF_FUNCS)
         ab = firmware_dir() / "ab"
-        ffi.set_source(name, '#include "fg_ab.h"\n', sources=[str(ab / n) for n in AB_SOURCES],
-                       include_dirs=[str(templates_dir()), str(ab)], extra_compile_args=C_FLAGS)
+        mono = monocypher_dir()
+        ffi.set_source(name, '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
+                       sources=[str(ab / n) for n in AB_SOURCES] + [str(mono / "monocypher.c")],
+                       include_dirs=[str(templates_dir()), str(ab), str(mono)],
+                       extra_compile_args=C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []))
         try:
             built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
         except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
@@ -117,11 +133,18 @@ def _check_status_values(lib: Any) -> None:
             raise VerificationError(f"fg_status_t {s.name} is {c} in C but {int(s)} in forestgen.blob.Status")
 
 
-def _c_abi(ffi: Any, abi: BaseAbi, limits: LoaderLimits) -> Any:
-    c = ffi.new("fg_abi_t *")
-    c.abi_id, c.n_features, c.max_depth = abi.abi_id, abi.n_features, limits.max_depth
-    c.max_nodes, c.max_total_trees = min(limits.max_nodes, 0xFFFFFFFF), min(limits.max_total_trees, 0xFFFFFFFF)
-    return c
+class _CAbi:
+    """An ``fg_abi_t`` and the key / base id buffers it points to (kept alive together)."""
+
+    def __init__(self, ffi: Any, abi: Any, limits: LoaderLimits, trust: Trust) -> None:
+        self.c = ffi.new("fg_abi_t *")
+        self.c.abi_id, self.c.n_features, self.c.max_depth = abi.abi_id, abi.n_features, limits.max_depth
+        self.c.max_nodes = min(limits.max_nodes, 0xFFFFFFFF)
+        self.c.max_total_trees = min(limits.max_total_trees, 0xFFFFFFFF)
+        self._key = ffi.new("uint8_t[32]", trust.public_key) if trust.public_key is not None else ffi.NULL
+        self._base = ffi.new("uint8_t[32]", bytes(trust.base_id)) if trust.base_id is not None else ffi.NULL
+        self.c.public_key, self.c.base_id = self._key, self._base
+        self.c.min_security_counter = min(int(trust.min_counter), 0xFFFFFFFF)
 
 
 def aligned_copy(ffi: Any, data: bytes) -> Any:
@@ -131,26 +154,36 @@ def aligned_copy(ffi: Any, data: bytes) -> Any:
     return buf
 
 
-def c_validate(data: bytes, base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
-               totals: Totals = Totals()) -> tuple[Status, Totals]:
-    """Run the C ``fg_segment_validate()`` on ``data``; returns its status and the totals after."""
-    ffi, lib = load_lib()
+def c_validate(data: bytes, base_abi: Any, limits: LoaderLimits = LoaderLimits(),
+               totals: Totals = Totals(), trust: Trust = Trust()) -> tuple[Status, Totals]:
+    """Run the C ``fg_segment_validate()`` on ``data`` (the dev build if ``trust.allow_unsigned``);
+    returns its status and the totals after."""
+    ffi, lib = load_lib(trust.allow_unsigned)
     buf = aligned_copy(ffi, data)
     t = ffi.new("fg_totals_t *", [totals.n_trees, totals.total_weight, totals.leaf_mass])
     seg = ffi.new("fg_segment_t *")
-    st = lib.fg_segment_validate(ffi.cast("uint8_t *", buf), len(data), _c_abi(ffi, base_abi, limits), t, seg)
+    abi = _CAbi(ffi, base_abi, limits, trust)
+    st = lib.fg_segment_validate(ffi.cast("uint8_t *", buf), len(data), abi.c, t, seg)
     return Status(st), Totals(t.n_trees, t.total_weight, t.leaf_mass)
 
 
-def c_sha256(data: bytes) -> bytes:
-    """SHA-256 of ``data`` computed by the C implementation in fg_segment.h."""
+def c_sha512(data: bytes) -> bytes:
+    """SHA-512 of ``data`` computed by ``fg_sha512.h``."""
     ffi, lib = load_lib()
-    ctx = ffi.new("fg_sha256_t *")
-    out = ffi.new("uint8_t[32]")
-    lib.fg_sha256_init(ctx)
-    lib.fg_sha256_update(ctx, data, len(data))
-    lib.fg_sha256_final(ctx, out)
-    return bytes(ffi.buffer(out, 32))
+    ctx = ffi.new("fg_sha512_t *")
+    out = ffi.new("uint8_t[64]")
+    lib.fg_sha512_init(ctx)
+    lib.fg_sha512_update(ctx, data, len(data))
+    lib.fg_sha512_final(ctx, out)
+    return bytes(ffi.buffer(out, 64))
+
+
+def c_ed25519_verify(public_key: bytes, signature: bytes, message: bytes) -> bool:
+    """The device's ``fg_ed25519_verify`` (fg_sha512 + Monocypher) on host."""
+    ffi, lib = load_lib()
+    msg = ffi.new("uint8_t[]", max(1, len(message)))
+    ffi.memmove(msg, message, len(message))
+    return lib.fg_ed25519_verify(bytes(signature), bytes(public_key), msg, len(message)) == Status.OK
 
 
 def c_crc32(data: bytes) -> int:
@@ -173,14 +206,20 @@ class FlashGeometry:
 
 
 class AbDevice:
-    """A simulated device: base segments in 'ROM', A/B slots + commit records in flash."""
+    """A simulated device: base segments and trusted key in 'ROM', A/B slots + commit records in flash.
+
+    ``public_key`` (32 bytes) is the key blobs must be signed with; ``dev=True`` runs the loader
+    built with -DFG_ALLOW_UNSIGNED_DEV. The base identity is computed from ``base_segments``."""
 
     def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
-                 geometry: FlashGeometry = FlashGeometry()) -> None:
-        self.ffi, self.lib = load_lib()
+                 geometry: FlashGeometry = FlashGeometry(), *, public_key: bytes | None = None,
+                 dev: bool = False) -> None:
+        self.ffi, self.lib = load_lib(dev)
         self.geometry = geometry
         self.n_features = base_abi.n_features
-        self._abi = _c_abi(self.ffi, base_abi, limits)
+        self.base_id = base_identity(base_segments, base_abi)
+        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id))
+        self._abi = self._abi_keep.c
         self._keep: list[Any] = []
         self._base = self.ffi.new("fg_segment_t[]", len(base_segments))
         for c, s in zip(self._base, base_segments):
@@ -247,12 +286,39 @@ class AbDevice:
 
     # -- state
     @property
-    def state(self) -> dict[str, int]:
-        """Active slot (-1: base only), seq of its record, segments, trial flag, boot kind, last error."""
+    def state(self) -> dict[str, Any]:
+        """Active slot (-1: base only), seq of its record, segments, trial flag, boot kind, last error,
+        the active image's security counter and the highest confirmed one (the floor)."""
         a = self._ab
-        return {"slot": -1 if a.active.slot == self.lib.FG_AB_NO_SLOT else int(a.active.slot),
+        base_only = a.active.slot == self.lib.FG_AB_NO_SLOT
+        return {"slot": -1 if base_only else int(a.active.slot),
                 "record_seq": int(a.active.seq), "n_segments": int(a.n_segs), "trial": int(a.trial),
-                "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight)}
+                "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight),
+                "security_counter": 0 if base_only else int(a.active.security_counter),
+                "security_floor": int(a.security_floor)}
+
+    def records(self) -> list[dict[str, int]]:
+        """Every complete commit record in flash (Python decoder of the 32-byte record)."""
+        return read_records(self.flash_image(), self.geometry)
+
+
+RECORD_MAGIC = 0x52434746  # "FGCR"
+RECORD = struct.Struct("<IIIIBBHI4sI")  # magic seq image_len image_crc slot state n_blobs counter pad crc
+STATE_NAMES = {1: "TEST", 2: "CONFIRMED"}
+
+
+def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, int]]:
+    """Decode the valid commit records of both record sectors (as ``fg__ab_record_decode``)."""
+    out = []
+    for sector in (0, 1):
+        for i in range(geometry.sector_size // RECORD.size):
+            off = sector * geometry.sector_size + i * RECORD.size
+            magic, seq, ilen, icrc, slot, state, nb, counter, _, crc = RECORD.unpack_from(flash, off)
+            if magic != RECORD_MAGIC or zlib.crc32(flash[off : off + 28]) != crc or slot > 1 or state not in STATE_NAMES:
+                continue
+            out.append({"sector": sector, "seq": seq, "slot": slot, "state": state, "image_len": ilen,
+                        "n_blobs": nb, "security_counter": counter})
+    return sorted(out, key=lambda r: r["seq"])
 
 
 def build_image(blobs: Sequence[bytes]) -> bytes:

@@ -1,10 +1,10 @@
-"""Runtime model-update blobs: one update segment as a self-checking binary (docs/blob-format.md).
+"""Runtime model-update blobs: one update segment as a signed, self-checking binary (docs/blob-format.md).
 
-:func:`write_segment_blob` packs a segment (the node words and roots the C runtime walks), an
-optional set of self-test vectors and the integrity trailer (CRC-32, optionally SHA-256).
-:func:`validate_blob` is the Python mirror of the C loader ``fg_segment_validate()``
-(``templates/c/fg_segment.h``): same checks, same order, same :class:`Status` codes, so the
-first failure reported by both is identical for any input bytes.
+:func:`write_segment_blob` packs a segment (the node words and roots the C runtime walks), its
+self-test vectors, the security counter and base identity, an Ed25519 signature
+(:mod:`forestgen.signing`) and the CRC-32 trailer. :func:`validate_blob` is the Python mirror of
+the C loader ``fg_segment_validate()`` (``templates/c/fg_segment.h``): same checks, same order,
+same :class:`Status` codes, so the first failure reported by both is identical for any input bytes.
 """
 
 from __future__ import annotations
@@ -21,27 +21,35 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import ExportError, ModelFormatError
+from .signing import SIGNATURE_SIZE, SigningKey, key_id, verify
 
 MAGIC = b"FGSB"
-FORMAT_VERSION = 1
-HEADER_SIZE = 64
+FORMAT_VERSION = 2
+HEADER_SIZE = 128
 CRC_SIZE = 4
-SHA_SIZE = 32
-INTEGRITY_CRC32 = 1
-INTEGRITY_CRC32_SHA256 = 2
+SIG_SIZE = SIGNATURE_SIZE
+SIG_NONE = 0  # unsigned: accepted only by loaders built with -DFG_ALLOW_UNSIGNED_DEV
+SIG_ED25519 = 1
+BASE_ID_SIZE = 32
 FLAG_SELFTEST = 0x01
 MAX_FEATURES = 16
 LOADER_MAX_DEPTH = 16  # FG_SEGMENT_MAX_DEPTH in fg_segment.h (size of the validator's stack)
 INT32_MAX = 0x7FFFFFFF
 
-# magic, version, header_size, total_len, abi_id, seq, n_nodes, payload_len, n_trees, weight,
-# leaf_min, leaf_max, max_depth, n_features, integrity, flags, n_tests, reserved0, tests_len, reserved
-HEADER = struct.Struct("<4sHHIIIIIHHhhBBBBHHI16s")
+# magic, version, header_size, total_len, abi_id, seq, security_counter, n_nodes, payload_len, n_trees,
+# weight, leaf_min, leaf_max, max_depth, n_features, sig_kind, flags, n_tests, layout, reserved0,
+# tests_len, reserved1, key_id, base_id, reserved
+HEADER = struct.Struct("<4sHHIIIIIIHHhhBBBBHBBII8s32s32s")
 assert HEADER.size == HEADER_SIZE
 _HEADER_FIELDS = (
-    "magic version header_size total_len abi_id seq n_nodes payload_len n_trees weight leaf_min "
-    "leaf_max max_depth n_features integrity flags n_tests reserved0 tests_len reserved"
+    "magic version header_size total_len abi_id seq security_counter n_nodes payload_len n_trees weight "
+    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout reserved0 tests_len reserved1 "
+    "key_id base_id reserved"
 ).split()
+HEADER_OFFSETS = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "seq": 16, "security_counter": 20,
+                  "n_nodes": 24, "payload_len": 28, "n_trees": 32, "weight": 34, "leaf_min": 36, "leaf_max": 38,
+                  "max_depth": 40, "n_features": 41, "sig_kind": 42, "flags": 43, "n_tests": 44, "layout": 46,
+                  "reserved0": 47, "tests_len": 48, "reserved1": 52, "key_id": 56, "base_id": 64, "reserved": 96}
 
 
 class Status(IntEnum):
@@ -54,7 +62,7 @@ class Status(IntEnum):
     VERSION = 4
     ABI = 5
     CRC = 6
-    HASH = 7
+    SIGNATURE = 7
     ROOT = 8
     CHILD = 9
     FEATURE = 10
@@ -66,6 +74,10 @@ class Status(IntEnum):
     SELFTEST = 16
     FLASH = 17
     STATE = 18
+    KEY = 19
+    BASE = 20
+    ROLLBACK = 21
+    UNSIGNED = 22
 
 
 class BlobError(ModelFormatError):
@@ -98,15 +110,19 @@ class BaseAbi:
             raise ExportError("feature_names needs one entry per feature (or none)")
 
     @property
-    def abi_id(self) -> int:
-        """First 4 bytes (little-endian) of SHA-256 over a canonical text of the fields."""
-        text = "fgabi1|{}|{}|{}|{}".format(
+    def text(self) -> str:
+        """Canonical text of the fields (hashed into ``abi_id`` and the base identity)."""
+        return "fgabi1|{}|{}|{}|{}".format(
             self.n_features,
             ",".join(str(int(b)) for b in self.input_frac_bits),
             int(self.leaf_frac_bits),
             ",".join(self.feature_names),
         )
-        return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little")
+
+    @property
+    def abi_id(self) -> int:
+        """First 4 bytes (little-endian) of SHA-256 over :attr:`text`."""
+        return int.from_bytes(hashlib.sha256(self.text.encode()).digest()[:4], "little")
 
     @classmethod
     def from_forest(cls, forest: Any, feature_names: Sequence[str] | None = None) -> "BaseAbi":
@@ -117,6 +133,33 @@ class BaseAbi:
             bits = np.repeat(bits, n_features)
         names = feature_names if feature_names is not None else getattr(forest, "feature_names", ())
         return cls(n_features, tuple(int(b) for b in bits), int(forest.leaf_frac_bits), tuple(names or ()))
+
+
+def base_identity(base_segments: Sequence[Any], base_abi: BaseAbi) -> bytes:
+    """32-byte identity of a base model: SHA-256 of its ABI text (input and leaf Q formats, features)
+    and, per base segment, weight, tree and node counts, node words and roots (little-endian).
+    Bound into every blob's signed header; ``NAME_BASE_ID`` in the exported ``NAME_trust.h``."""
+    h = hashlib.sha256(b"fgbase2|" + base_abi.text.encode() + b"|")
+    for s in base_segments:
+        nodes = np.ascontiguousarray(s.nodes, dtype="<u4")
+        roots = np.ascontiguousarray(s.roots, dtype="<u4")
+        h.update(struct.pack("<III", int(s.weight), int(s.n_trees), nodes.shape[0]))
+        h.update(nodes.tobytes())
+        h.update(roots.tobytes())
+    return h.digest()
+
+
+@dataclass(frozen=True)
+class Trust:
+    """What the device trusts beyond the ABI (``fg_abi_t.public_key``, ``base_id``,
+    ``min_security_counter``; ``allow_unsigned`` = a loader built with -DFG_ALLOW_UNSIGNED_DEV).
+    ``verify=False`` skips signature, base and counter checks (inspection of a blob's structure)."""
+
+    public_key: bytes | None = None
+    base_id: bytes | None = None
+    min_counter: int = 0
+    allow_unsigned: bool = False
+    verify: bool = True
 
 
 @dataclass(frozen=True)
@@ -166,6 +209,14 @@ class BlobInfo:
         return int(self.header["seq"])
 
     @property
+    def security_counter(self) -> int:
+        return int(self.header["security_counter"])
+
+    @property
+    def signed(self) -> bool:
+        return self.header["sig_kind"] == SIG_ED25519
+
+    @property
     def n_trees(self) -> int:
         return int(self.header["n_trees"])
 
@@ -175,7 +226,7 @@ class BlobInfo:
 
     @property
     def overhead(self) -> int:
-        """Bytes beyond the node words and roots (header + self-tests + integrity)."""
+        """Bytes beyond the node words and roots (header + self-tests + signature + CRC)."""
         return self.sizes["total"] - self.sizes["payload"]
 
 
@@ -192,15 +243,15 @@ def tests_length(n_tests: int, n_features: int) -> int:
     return _pad4(2 * n_features * n_tests) + 4 * n_tests
 
 
-def reseal(blob: bytes) -> bytes:
-    """Recompute SHA-256 (if the header asks for it) and the CRC-32 trailer of ``blob``.
+def reseal(blob: bytes, key: SigningKey | None = None) -> bytes:
+    """Recompute the signature (with ``key``, if the header asks for one) and the CRC-32 trailer.
 
-    For tests and fuzzing: turns any edited blob into one whose integrity check passes.
+    For tests and fuzzing: turns any edited blob into one whose integrity checks pass.
     """
     b = bytearray(blob)
-    if len(b) >= HEADER_SIZE + CRC_SIZE + SHA_SIZE and b[38] == INTEGRITY_CRC32_SHA256:
-        end = len(b) - CRC_SIZE - SHA_SIZE
-        b[end : end + SHA_SIZE] = hashlib.sha256(bytes(b[:end])).digest()
+    if key is not None and len(b) >= HEADER_SIZE + CRC_SIZE + SIG_SIZE and b[HEADER_OFFSETS["sig_kind"]] == SIG_ED25519:
+        end = len(b) - CRC_SIZE - SIG_SIZE
+        b[end : end + SIG_SIZE] = key.sign(bytes(b[:end]))
     if len(b) >= CRC_SIZE:
         b[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(b[:-CRC_SIZE])))
     return bytes(b)
@@ -237,13 +288,18 @@ def write_segment_blob(
     base_abi: BaseAbi,
     seq: int,
     *,
+    security_counter: int,
+    base_id: bytes,
+    key: SigningKey | None = None,
     tests_x: np.ndarray | None = None,
     tests_y: np.ndarray | None = None,
-    sha256: bool = False,
     max_depth: int | None = None,
 ) -> bytes:
     """Pack one segment (``nodes``, ``roots``, ``n_trees``, ``weight``) as a blob (bytes).
 
+    ``seq`` is the segment's position in its image (1..n), ``security_counter`` (>= 1) the
+    anti-rollback counter, ``base_id`` the :func:`base_identity` of the base it extends. With
+    ``key`` the blob is signed (and must carry self-tests); without, it is an unsigned dev blob.
     ``tests_x`` (int16, n × n_features) and ``tests_y`` (int32, n) are the self-test vectors of
     the whole model after activation. The result is checked with :func:`validate_blob`.
     """
@@ -252,22 +308,28 @@ def write_segment_blob(
     n_trees, weight = int(segment.n_trees), int(segment.weight)
     if roots.shape[0] != n_trees or n_trees == 0 or not 1 <= weight <= 0xFFFF or n_trees > 0xFFFF:
         raise ExportError("segment needs 1..65535 trees, one root each, and a weight in 1..65535")
+    if not 1 <= int(security_counter) <= 0xFFFFFFFF:
+        raise ExportError(f"security counter must be in 1..2^32-1, got {security_counter}")
+    if len(bytes(base_id)) != BASE_ID_SIZE:
+        raise ExportError(f"base identity must be {BASE_ID_SIZE} bytes (forestgen.blob.base_identity)")
     depth = max(tree_depths(nodes, roots)) if max_depth is None else int(max_depth)
     leaves = _node_value(nodes[(nodes >> 20) == 0])
     tx, ty = _tests_arrays(tests_x, tests_y, base_abi.n_features)
+    if key is not None and not ty.size:
+        raise ExportError("a signed blob needs self-test vectors (the device refuses one without)")
     tests = tx.astype("<i2").tobytes().ljust(_pad4(tx.size * 2), b"\0") + ty.astype("<i4").tobytes()
-    trailer = CRC_SIZE + (SHA_SIZE if sha256 else 0)
+    trailer = CRC_SIZE + (SIG_SIZE if key is not None else 0)
     payload = nodes.tobytes() + roots.tobytes()
     header = HEADER.pack(
         MAGIC, FORMAT_VERSION, HEADER_SIZE, HEADER_SIZE + len(payload) + len(tests) + trailer,
-        base_abi.abi_id, int(seq) & 0xFFFFFFFF, nodes.shape[0], len(payload), n_trees, weight,
-        int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
-        INTEGRITY_CRC32_SHA256 if sha256 else INTEGRITY_CRC32, FLAG_SELFTEST if ty.size else 0,
-        ty.size, 0, len(tests), bytes(16),
+        base_abi.abi_id, int(seq) & 0xFFFFFFFF, int(security_counter), nodes.shape[0], len(payload), n_trees,
+        weight, int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
+        SIG_NONE if key is None else SIG_ED25519, FLAG_SELFTEST if ty.size else 0, ty.size, 0, 0, len(tests), 0,
+        bytes(8) if key is None else key.key_id, bytes(base_id), bytes(32),
     )
-    blob = reseal(header + payload + tests + bytes(trailer))
-    validate_blob(blob, base_abi, LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 31,
-                                               max_total_trees=1 << 31))
+    blob = reseal(header + payload + tests + bytes(trailer), key)
+    validate_blob(blob, base_abi, LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 31, max_total_trees=1 << 31),
+                  trust=Trust(None if key is None else key.public_key, bytes(base_id), allow_unsigned=True))
     return blob
 
 
@@ -297,8 +359,8 @@ def read_header(data: bytes) -> dict[str, Any]:
     return dict(zip(_HEADER_FIELDS, HEADER.unpack_from(data, 0)))
 
 
-def _check_envelope(data: bytes) -> dict[str, Any]:
-    """Length, magic, version, CRC-32, integrity kind and SHA-256 (steps 2-8 of the C loader)."""
+def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
+    """Length, magic, version, CRC-32, field kinds and the signature (steps 2-10 of the C loader)."""
     n = len(data)
     if n < HEADER_SIZE + CRC_SIZE:
         _fail(Status.LENGTH, f"{n} bytes is shorter than header + CRC ({HEADER_SIZE + CRC_SIZE})")
@@ -311,31 +373,48 @@ def _check_envelope(data: bytes) -> dict[str, Any]:
         _fail(Status.LENGTH, f"blob is {n} bytes but its header says {h['total_len']} (truncated or padded?)")
     if zlib.crc32(data[:-CRC_SIZE]) != struct.unpack_from("<I", data, n - CRC_SIZE)[0]:
         _fail(Status.CRC, "CRC-32 mismatch: the blob is corrupt")
-    if h["integrity"] not in (INTEGRITY_CRC32, INTEGRITY_CRC32_SHA256) or h["flags"] & ~FLAG_SELFTEST \
-            or h["reserved0"] or any(h["reserved"]):
-        _fail(Status.VERSION, "unknown integrity kind, flags or non-zero reserved fields (newer format?)")
-    if h["integrity"] == INTEGRITY_CRC32_SHA256:
-        if n < HEADER_SIZE + SHA_SIZE + CRC_SIZE:
-            _fail(Status.LENGTH, "too short for a SHA-256 trailer")
-        end = n - CRC_SIZE - SHA_SIZE
-        if hashlib.sha256(data[:end]).digest() != data[end : end + SHA_SIZE]:
-            _fail(Status.HASH, "SHA-256 mismatch: the blob is corrupt or was altered")
+    if h["sig_kind"] not in (SIG_NONE, SIG_ED25519) or h["flags"] & ~FLAG_SELFTEST or h["layout"] \
+            or h["reserved0"] or h["reserved1"] or any(h["reserved"]):
+        _fail(Status.VERSION, "unknown signature kind, flags, layout or non-zero reserved fields (newer format?)")
+    if h["sig_kind"] == SIG_NONE:
+        if trust.verify and not trust.allow_unsigned:
+            _fail(Status.UNSIGNED, "unsigned blob: only a loader built with -DFG_ALLOW_UNSIGNED_DEV accepts it")
+        return h
+    if n < HEADER_SIZE + SIG_SIZE + CRC_SIZE:
+        _fail(Status.LENGTH, "too short for a signature")
+    if not trust.verify:
+        return h
+    if trust.public_key is None or h["key_id"] != key_id(trust.public_key):
+        _fail(Status.KEY, f"signed by key {h['key_id'].hex()}, the device trusts "
+                          f"{'no key' if trust.public_key is None else key_id(trust.public_key).hex()}")
+    end = n - CRC_SIZE - SIG_SIZE
+    if not verify(trust.public_key, data[end : end + SIG_SIZE], data[:end]):
+        _fail(Status.SIGNATURE, "Ed25519 signature does not verify: the blob was forged or altered")
     return h
 
 
-def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLimits, totals: Totals) -> int:
-    """ABI, layout, budgets and the accumulator bound (steps 9-15); returns the depth limit."""
+def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLimits, totals: Totals,
+                  trust: Trust) -> int:
+    """ABI, base identity, counter, layout, budgets and the accumulator bound; returns the depth limit."""
     if h["abi_id"] != base_abi.abi_id or h["n_features"] != base_abi.n_features:
         _fail(Status.ABI, f"blob ABI {h['abi_id']:#010x}/{h['n_features']} features does not match the base "
                           f"model's {base_abi.abi_id:#010x}/{base_abi.n_features} (other Q formats or features)")
+    if trust.verify and (trust.base_id is None or h["base_id"] != bytes(trust.base_id)):
+        _fail(Status.BASE, f"made for base model {h['base_id'][:8].hex()}…, the device runs "
+                           f"{'an unknown base' if trust.base_id is None else bytes(trust.base_id)[:8].hex() + '…'}")
+    if trust.verify and h["security_counter"] < max(1, trust.min_counter):
+        _fail(Status.ROLLBACK, f"security counter {h['security_counter']} is below the lowest accepted "
+                               f"{max(1, trust.min_counter)} (an older or already installed update)")
     if h["n_trees"] == 0 or h["weight"] == 0:
         _fail(Status.WEIGHT, "a segment needs n_trees >= 1 and weight >= 1")
-    trailer = CRC_SIZE + (SHA_SIZE if h["integrity"] == INTEGRITY_CRC32_SHA256 else 0)
+    trailer = CRC_SIZE + (SIG_SIZE if h["sig_kind"] == SIG_ED25519 else 0)
     if (h["n_nodes"] < h["n_trees"] or h["payload_len"] != 4 * (h["n_nodes"] + h["n_trees"])
             or bool(h["flags"] & FLAG_SELFTEST) != (h["n_tests"] > 0)
             or h["tests_len"] != tests_length(h["n_tests"], h["n_features"])
             or HEADER_SIZE + h["payload_len"] + h["tests_len"] + trailer != n):
         _fail(Status.LENGTH, "section lengths in the header are inconsistent with the blob length")
+    if h["sig_kind"] == SIG_ED25519 and h["n_tests"] == 0:
+        _fail(Status.SELFTEST, "a signed blob must carry self-test vectors")
     depth_limit = min(limits.max_depth, LOADER_MAX_DEPTH)
     if h["max_depth"] > depth_limit:
         _fail(Status.DEPTH, f"declared depth {h['max_depth']} exceeds the loader's {depth_limit}")
@@ -346,8 +425,10 @@ def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLi
                              f"({limits.max_nodes} nodes, {limits.max_total_trees} trees)")
     wn = h["weight"] * h["n_trees"]
     mass = totals.leaf_mass + wn * max(abs(h["leaf_min"]), abs(h["leaf_max"]))
-    if 2 * mass + totals.total_weight + wn > INT32_MAX:
-        _fail(Status.OVERFLOW, "2·Σ w·n·max|leaf| + W would exceed INT32_MAX after adding this segment")
+    w_after = totals.total_weight + wn
+    if 2 * mass + w_after > INT32_MAX or 2 * w_after > INT32_MAX:
+        _fail(Status.OVERFLOW, f"2·Σ w·n·max|leaf| + W = {2 * mass + w_after} or 2·W = {2 * w_after} would exceed "
+                               "INT32_MAX after adding this segment")
     return min(h["max_depth"], depth_limit)
 
 
@@ -391,13 +472,14 @@ def _check_tree(nodes: list[int], start: int, end: int, h: dict[str, Any], depth
 
 
 def validate_blob(
-    data: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits = LoaderLimits(), totals: Totals = Totals()
+    data: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits = LoaderLimits(), totals: Totals = Totals(),
+    trust: Trust = Trust(),
 ) -> BlobInfo:
     """Check ``data`` exactly as ``fg_segment_validate()`` does; raise :class:`BlobError` on the
     first failure, else return the parsed :class:`BlobInfo` (with ``totals`` after activation)."""
     data = bytes(data)
-    h = _check_envelope(data)
-    depth_limit = _check_header(h, len(data), base_abi, limits, totals)
+    h = _check_envelope(data, trust)
+    depth_limit = _check_header(h, len(data), base_abi, limits, totals, trust)
     n_nodes, n_trees = h["n_nodes"], h["n_trees"]
     words = np.frombuffer(data, dtype="<u4", count=n_nodes + n_trees, offset=HEADER_SIZE)
     nodes, roots = words[:n_nodes], words[n_nodes:]
@@ -422,23 +504,26 @@ def _info(data: bytes, h: dict[str, Any], nodes: np.ndarray, roots: np.ndarray, 
                     ty.astype(np.int32), after, sizes)
 
 
-def check_blob(data: bytes, base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
-               totals: Totals = Totals()) -> Status:
+def check_blob(data: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits = LoaderLimits(),
+               totals: Totals = Totals(), trust: Trust = Trust()) -> Status:
     """:func:`validate_blob` as a status code (``Status.OK`` when valid)."""
     try:
-        validate_blob(data, base_abi, limits, totals)
+        validate_blob(data, base_abi, limits, totals, trust)
     except BlobError as exc:
         return exc.status
     return Status.OK
 
 
 def read_blob(data: bytes) -> BlobInfo:
-    """Parse and structurally validate a blob against the ABI it declares (for inspection)."""
-    h = _check_envelope(bytes(data))
+    """Parse and structurally validate a blob against the ABI it declares, without checking its
+    signature, base identity or counter (for inspection: :func:`validate_blob` decides)."""
+    unchecked = Trust(verify=False)
+    h = _check_envelope(bytes(data), unchecked)
     if not 1 <= h["n_features"] <= MAX_FEATURES:
         _fail(Status.ABI, f"declared n_features {h['n_features']} is outside 1..{MAX_FEATURES}")
     return validate_blob(data, AbiRef(h["abi_id"], h["n_features"]),
-                         LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 32, max_total_trees=1 << 32))
+                         LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 32, max_total_trees=1 << 32),
+                         trust=unchecked)
 
 
 @dataclass(frozen=True)
@@ -461,6 +546,31 @@ def split_image(image: bytes) -> list[bytes]:
         out.append(bytes(image[off : off + n]))
         off += n
     return out
+
+
+def validate_image(image: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits, base_segments: Sequence[Any],
+                   trust: Trust, *, selftest: bool = True) -> list[BlobInfo]:
+    """Python mirror of the A/B layer's image check (``fg__ab_check_image``): every blob validated
+    with running totals from the base, ``seq`` increasing under one security counter
+    (``Status.STATE``), then each blob's self-tests on base + segments so far (``Status.SELFTEST``;
+    needs a :class:`BaseAbi` with Q formats)."""
+    totals = Totals.of_segments(base_segments)
+    infos: list[BlobInfo] = []
+    for blob in split_image(image):
+        info = validate_blob(blob, base_abi, limits, totals, trust)
+        if infos and (info.seq <= infos[-1].seq or info.security_counter != infos[-1].security_counter):
+            _fail(Status.STATE, f"blob seq {info.seq} / counter {info.security_counter} after seq {infos[-1].seq} / "
+                                f"counter {infos[-1].security_counter}: one image, increasing seq, one counter")
+        infos.append(info)
+        if selftest and info.tests_y.size:
+            from .fixedpoint import FixedPointForest, FixedSegment
+
+            segs = [*base_segments, *(FixedSegment(i.nodes, i.roots, i.n_trees, i.weight) for i in infos)]
+            forest = FixedPointForest.from_words(segs, base_abi.input_frac_bits, base_abi.leaf_frac_bits)
+            if not np.array_equal(forest.predict_q(info.tests_x), info.tests_y):
+                _fail(Status.SELFTEST, f"blob seq {info.seq}: its self-test vectors do not reproduce on this base")
+        totals = info.totals
+    return infos
 
 
 # ---------------------------------------------------------------------------------- exporting
@@ -499,24 +609,29 @@ def blob_files(
     forest: Any,
     base_abi: BaseAbi | None = None,
     *,
+    security_counter: int,
+    key: SigningKey | None = None,
     n_selftest: int = 8,
-    sha256: bool = False,
     seed: int = 0,
     prefix: str = "segment",
 ) -> dict[str, bytes]:
     """One blob per update segment of a quantized forest (segments[1:]; segment 0 is the compiled-in
-    base) as ``{"<prefix>_<seq:04d>.fgsb": bytes}``; blob ``k`` carries self-tests of the model base +
+    base) as ``{"<prefix>_<seq:04d>.fgsb": bytes}``, all under one ``security_counter`` and signed
+    with ``key`` (unsigned dev blobs without); blob ``k`` carries self-tests of the model base +
     updates 1..k, computed with ``forest.predict_q``."""
     base_abi = base_abi or BaseAbi.from_forest(forest)
     segments = list(forest.segments)
     if len(segments) < 2:
         raise ExportError("the forest has no update segments to export as blobs")
+    if n_selftest < 1:
+        raise ExportError("blobs need at least one self-test vector")
+    base_id = base_identity(segments[:1], base_abi)
     files = {}
     for k in range(1, len(segments)):
         X = selftest_inputs(segments[: k + 1], base_abi.n_features, n_selftest, seed + k)
         y = np.asarray(_prefix_forest(forest, k + 1).predict_q(X)).astype(np.int64).reshape(-1)
-        files[f"{prefix}_{k:04d}.fgsb"] = write_segment_blob(segments[k], base_abi, k, tests_x=X, tests_y=y,
-                                                              sha256=sha256)
+        files[f"{prefix}_{k:04d}.fgsb"] = write_segment_blob(segments[k], base_abi, k, security_counter=security_counter,
+                                                              base_id=base_id, key=key, tests_x=X, tests_y=y)
     return files
 
 

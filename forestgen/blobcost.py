@@ -22,12 +22,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .blob import (HEADER_SIZE, INTEGRITY_CRC32_SHA256, BaseAbi, LoaderLimits, Status, Totals, check_blob,
+from .blob import (HEADER_SIZE, SIG_ED25519, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob,
                    export_blobs, read_header, validate_blob)
 from .errors import ExportError, VerificationError
-from .paths import firmware_dir, templates_dir
+from .paths import firmware_dir, monocypher_dir, templates_dir
 
-PARAM_BYTES = 64  # FG_VB_PARAM_BYTES in fg_validate_bench.c
+PARAM_BYTES = 128  # FG_VB_PARAM_BYTES in fg_validate_bench.c
 BENCH_SOURCE = "fg_validate_bench.c"
 _GRANULE = 4096  # input buffer sizes are rounded up to this, so one image serves many blobs
 
@@ -47,15 +47,22 @@ class LoaderBench:
 
     def code_bytes(self) -> dict[str, int]:
         """Flash bytes of the loader in the image: validator code (+ the bench's few unpacking
-        instructions), its constant tables (CRC nibble table, SHA-256 constants) and the self-test."""
-        syms = [self.image.symbols[n] for n in self.image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
-                if n in self.image.symbols]
-        code = {s.name: s.size for s in syms if s.kind.lower() == "t"}
+        instructions; fg_sha512 is inlined here), its constant tables (CRC nibble table, SHA-512
+        constants), the self-test, and the Monocypher functions and tables the linker kept."""
+        def syms(stem: str) -> list[Any]:
+            return [self.image.symbols[n] for n in self.image.object_symbols.get(stem, ()) if n in self.image.symbols]
+
+        bench = syms(Path(BENCH_SOURCE).stem)
+        code = {s.name: s.size for s in bench if s.kind.lower() == "t"}
         selftest = code.pop("fg_vb_selftest", 0)
         code.pop("main", None)
-        tables = sum(s.size for s in syms if s.kind.lower() == "r")
+        tables = sum(s.size for s in bench if s.kind.lower() == "r")
+        mono = syms("monocypher")
+        mono_code = sum(s.size for s in mono if s.kind.lower() == "t")
+        mono_tables = sum(s.size for s in mono if s.kind.lower() == "r")
         return {"validate_code": sum(code.values()), "tables": tables, "selftest_code": selftest,
-                "total": sum(code.values()) + tables + selftest}
+                "monocypher_code": mono_code, "monocypher_tables": mono_tables,
+                "total": sum(code.values()) + tables + selftest + mono_code + mono_tables}
 
 
 def _needed_bytes(blob: bytes, base: Sequence[Any]) -> int:
@@ -64,28 +71,32 @@ def _needed_bytes(blob: bytes, base: Sequence[Any]) -> int:
 
 
 @lru_cache(maxsize=4)
-def loader_bench(capacity: int) -> LoaderBench:
-    """Build (once per capacity) the bench image with an input buffer of ``capacity`` bytes."""
+def loader_bench(capacity: int, dev: bool = False) -> LoaderBench:
+    """Build (once per capacity) the bench image with an input buffer of ``capacity`` bytes;
+    ``dev``: the -DFG_ALLOW_UNSIGNED_DEV loader."""
     from .target import Emulator, MemoryConfig, build_image
 
     if capacity < PARAM_BYTES or capacity % 4:
         raise ExportError(f"bench buffer must be a multiple of 4 bytes >= {PARAM_BYTES}, got {capacity}")
     ram = max(MemoryConfig().ram_size, -(-(capacity + 16384) // _GRANULE) * _GRANULE)
-    image = build_image([firmware_dir() / "ab" / BENCH_SOURCE], tempfile.mkdtemp(prefix="fg_blobcost_"),
-                        include_dirs=[templates_dir()], defines={"FG_VB_INPUT_BYTES": str(capacity)},
-                        memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
+    defines = {"FG_VB_INPUT_BYTES": str(capacity), **({"FG_ALLOW_UNSIGNED_DEV": ""} if dev else {})}
+    image = build_image([firmware_dir() / "ab" / BENCH_SOURCE, monocypher_dir() / "monocypher.c"],
+                        tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[templates_dir(), monocypher_dir()],
+                        defines=defines, memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
     return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity)
 
 
 def pack_input(blob: bytes, abi: BaseAbi, totals: Totals, limits: LoaderLimits,
-               base: Sequence[Any], capacity: int) -> np.ndarray:
+               base: Sequence[Any], capacity: int, trust: Trust = Trust()) -> np.ndarray:
     """The bench's input buffer (layout in fg_validate_bench.c) as int16 values."""
     seg = base[0] if base else None
     n_nodes = int(np.asarray(seg.nodes).size) if seg is not None else 0
-    params = struct.pack("<12I", len(blob), abi.abi_id, abi.n_features, limits.max_depth, limits.max_nodes,
+    params = struct.pack("<14I", len(blob), abi.abi_id, abi.n_features, limits.max_depth, limits.max_nodes,
                          limits.max_total_trees, totals.n_trees, totals.total_weight, totals.leaf_mass, n_nodes,
-                         int(seg.n_trees) if seg is not None else 0, int(seg.weight) if seg is not None else 0)
-    data = params.ljust(PARAM_BYTES, b"\0") + bytes(blob).ljust(_pad4(len(blob)), b"\0")
+                         int(seg.n_trees) if seg is not None else 0, int(seg.weight) if seg is not None else 0,
+                         trust.min_counter, int(trust.public_key is not None))
+    params = params.ljust(64, b"\0") + bytes(trust.public_key or bytes(32)) + bytes(trust.base_id or bytes(32))
+    data = params + bytes(blob).ljust(_pad4(len(blob)), b"\0")
     if seg is not None:
         data += np.asarray(seg.nodes, dtype="<u4").tobytes() + np.asarray(seg.roots, dtype="<u4").tobytes()
     if len(data) > capacity:
@@ -102,10 +113,11 @@ def _cost(emulator: Any, stats: Any) -> dict[str, float]:
             "us_5ws": est.us(est.typical_flash)}
 
 
-def _python_selftest(blob: bytes, abi: BaseAbi, base: Sequence[Any], totals: Totals, limits: LoaderLimits) -> Status:
+def _python_selftest(blob: bytes, abi: BaseAbi, base: Sequence[Any], totals: Totals, limits: LoaderLimits,
+                     trust: Trust) -> Status:
     from .fixedpoint import FixedPointForest, FixedSegment
 
-    info = validate_blob(blob, abi, limits, totals)
+    info = validate_blob(blob, abi, limits, totals, trust)
     if info.tests_y.size == 0:
         return Status.OK
     seg = FixedSegment(info.nodes, info.roots, info.n_trees, info.weight, "update")
@@ -119,47 +131,46 @@ def measure_validation(
     totals: Totals = Totals(),
     limits: LoaderLimits = LoaderLimits(),
     *,
+    trust: Trust = Trust(),
     base_segments: Sequence[Any] = (),
-    sha256: bool | None = None,
     bench: LoaderBench | None = None,
 ) -> dict[str, Any]:
     """Emulated cost of ``fg_segment_validate(blob)`` on the Cortex-M4 (buffer in RAM).
 
-    ``totals`` are those of the forest the blob joins, ``limits`` the loader's budgets.
-    ``sha256``, if given, must match the blob's integrity kind. With ``base_segments`` (the
-    base forest: at most one segment) a valid blob's self-test is measured too (``selftest``).
-    Raises VerificationError when the emulated status differs from :func:`check_blob`.
+    ``totals`` are those of the forest the blob joins, ``limits`` the loader's budgets, ``trust``
+    the key / base identity / counter floor the device trusts (``allow_unsigned``: the dev build).
+    With ``base_segments`` (the base forest: at most one segment) a valid blob's self-test is
+    measured too (``selftest``). Raises VerificationError when the emulated status differs from
+    :func:`check_blob`.
     """
     blob = bytes(blob)
     if len(blob) < HEADER_SIZE:
         raise ExportError(f"a blob has at least {HEADER_SIZE} bytes, got {len(blob)}")
     header = read_header(blob)
-    if sha256 is not None and bool(sha256) != (header["integrity"] == INTEGRITY_CRC32_SHA256):
-        raise ExportError(f"sha256={sha256} but the blob's integrity kind is {header['integrity']}")
     if len(base_segments) > 1:
         raise ExportError("the bench holds one base segment (the compiled-in base forest)")
     needed = _needed_bytes(blob, base_segments)
-    bench = bench or loader_bench(-(-needed // _GRANULE) * _GRANULE)
-    expected = check_blob(blob, abi, limits, totals)
-    buffer = pack_input(blob, abi, totals, limits, base_segments, bench.capacity)
+    bench = bench or loader_bench(-(-needed // _GRANULE) * _GRANULE, trust.allow_unsigned)
+    expected = check_blob(blob, abi, limits, totals, trust)
+    buffer = pack_input(blob, abi, totals, limits, base_segments, bench.capacity, trust)
     status, stats = bench.validate.call(buffer)
     if Status(status) != expected:
         raise VerificationError(f"emulated fg_segment_validate returned {Status(status).name}, "
                                 f"Python validate_blob says {expected.name}")
     n_nodes = int(header["n_nodes"])
     out: dict[str, Any] = {"status": expected, "blob_bytes": len(blob), "n_nodes": n_nodes,
-                           "n_trees": int(header["n_trees"]), "sha256": header["integrity"] == INTEGRITY_CRC32_SHA256,
+                           "n_trees": int(header["n_trees"]), "signed": header["sig_kind"] == SIG_ED25519,
                            **_cost(bench.validate, stats), "loader_bytes": bench.code_bytes()}
     out["instructions_per_node"] = out["instructions"] / n_nodes if n_nodes else float("nan")
     out["instructions_per_byte"] = out["instructions"] / len(blob)
     if base_segments and expected == Status.OK:
-        out["selftest"] = _measure_selftest(bench, buffer, blob, abi, base_segments, totals, limits)
+        out["selftest"] = _measure_selftest(bench, buffer, blob, abi, base_segments, totals, limits, trust)
     return out
 
 
 def _measure_selftest(bench: LoaderBench, buffer: np.ndarray, blob: bytes, abi: BaseAbi, base: Sequence[Any], totals: Totals,
-                      limits: LoaderLimits) -> dict[str, Any]:
-    expected = _python_selftest(blob, abi, base, totals, limits)
+                      limits: LoaderLimits, trust: Trust) -> dict[str, Any]:
+    expected = _python_selftest(blob, abi, base, totals, limits, trust)
     status, stats = bench.selftest.call(buffer)
     if Status(status) != expected:
         raise VerificationError(f"emulated fg_segment_selftest returned {Status(status).name}, "
@@ -170,9 +181,9 @@ def _measure_selftest(bench: LoaderBench, buffer: np.ndarray, blob: bytes, abi: 
 # ----------------------------------------------------------------------------- command line
 
 
-def update_blobs(forest: Any, n_trees: int | None = None, n_selftest: int = 8) -> dict[bool, bytes]:
+def update_blobs(forest: Any, key: Any, n_trees: int | None = None, n_selftest: int = 8) -> dict[bool, bytes]:
     """Blob of the first update segment of a quantized forest (optionally its first ``n_trees``
-    trees only), CRC-32 only (False) and with SHA-256 (True); self-tests of base + segment."""
+    trees only), unsigned (False) and signed with ``key`` (True); self-tests of base + segment."""
     from .fixedpoint import FixedPointForest, FixedSegment
 
     if len(forest.segments) < 2:
@@ -186,9 +197,10 @@ def update_blobs(forest: Any, n_trees: int | None = None, n_selftest: int = 8) -
                                      feature_names=forest.feature_names)
     out = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for sha in (False, True):
-            out[sha] = export_blobs(fp, tmp, BaseAbi.from_forest(forest), n_selftest=n_selftest, sha256=sha,
-                                    prefix=f"s{int(sha)}")[0].read_bytes()
+        for signed in (False, True):
+            out[signed] = export_blobs(fp, tmp, BaseAbi.from_forest(forest), n_selftest=n_selftest,
+                                       key=key if signed else None, security_counter=1,
+                                       prefix=f"s{int(signed)}")[0].read_bytes()
     return out
 
 
@@ -200,7 +212,7 @@ def flip_bit(blob: bytes, offset: int, bit: int = 0) -> bytes:
 
 
 def recrc(blob: bytes) -> bytes:
-    """``blob`` with only its CRC-32 trailer recomputed (a SHA-256 digest is left as it is)."""
+    """``blob`` with only its CRC-32 trailer recomputed (the signature is left as it is)."""
     return blob[:-4] + struct.pack("<I", zlib.crc32(blob[:-4]))
 
 
@@ -212,28 +224,35 @@ def _row(label: str, m: dict[str, Any]) -> str:
     st = m.get("selftest")
     test = f"{_fmt(st['instructions'])} / {st['n_tests']} ({_fmt(st['us'])} µs)" if st else "–"
     return (f"| {label} | {m['n_trees']} / {m['n_nodes']} | {m['blob_bytes']} | "
-            f"{'SHA-256 + CRC-32' if m['sha256'] else 'CRC-32'} | {m['status'].name} | {_fmt(m['instructions'])} | "
-            f"{m['instructions_per_node']:.1f} | {_fmt(m['cycles'])} ({_fmt(m['us'])} µs) | "
+            f"{'Ed25519 + CRC-32' if m['signed'] else 'unsigned (dev build)'} | {m['status'].name} | "
+            f"{_fmt(m['instructions'])} | {m['instructions_per_node']:.1f} | {_fmt(m['cycles'])} ({_fmt(m['us'])} µs) | "
             f"{_fmt(m['cycles_5ws'])} ({_fmt(m['us_5ws'])} µs) | {test} |")
 
 
 def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, int]]:
     """Table rows (Markdown) for the first update segment of ``forest`` and a ``small_trees``
-    prefix of it: CRC-32 and SHA-256 blobs, plus the cost of the integrity stages alone (a
-    corrupted CRC trailer; an altered SHA-256 digest behind a valid CRC)."""
+    prefix of it: signed and unsigned (dev build) blobs, plus the cost of the early stages alone
+    (a corrupted CRC trailer; a payload byte altered behind a valid CRC, refused by the signature)."""
+    from .signing import SigningKey
+
+    key = SigningKey.from_seed(bytes(32))  # a measurement key: the cost does not depend on it
     base = forest.segments[:1]
     totals = Totals.of_segments(base)
     abi = BaseAbi.from_forest(forest)
+    trust = Trust(key.public_key, base_identity(base, abi))
+    dev = Trust(key.public_key, base_identity(base, abi), allow_unsigned=True)
     rows, measured = [], None
     for label, n in (("update segment", None), ("small segment", small_trees)):
-        blobs = update_blobs(forest, n)
-        for sha, blob in blobs.items():
-            measured = measure_validation(blob, abi, totals, base_segments=base, sha256=sha)
+        blobs = update_blobs(forest, key, n)
+        for signed, blob in blobs.items():
+            measured = measure_validation(blob, abi, totals, trust=trust if signed else dev, base_segments=base)
             rows.append(_row(label, measured))
         if n is None:
-            rows.append(_row("  same, CRC trailer corrupted", measure_validation(flip_bit(blobs[False], -1), abi, totals)))
-            altered = recrc(flip_bit(blobs[True], -5))
-            rows.append(_row("  same, SHA-256 digest altered", measure_validation(altered, abi, totals)))
+            rows.append(_row("  same, CRC trailer corrupted", measure_validation(flip_bit(blobs[True], -1), abi, totals,
+                                                                                 trust=trust)))
+            altered = recrc(flip_bit(blobs[True], HEADER_SIZE + 8))
+            rows.append(_row("  same, a node word altered (valid CRC)", measure_validation(altered, abi, totals,
+                                                                                          trust=trust)))
     return rows, measured["loader_bytes"]
 
 
@@ -247,12 +266,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--small-trees", type=int, default=10, help="trees of the small segment (default 10)")
     args = p.parse_args(argv)
     rows, lb = cost_rows(quantize(load_model(args.model)), args.small_trees)
-    print("| blob | trees / nodes | bytes | integrity | status | validate instr. | instr./node "
+    print("| blob | trees / nodes | bytes | signature | status | validate instr. | instr./node "
           "| cycles typ. 0 WS | + code fetch 5 WS | self-test instr. / vectors |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     print("\n".join(rows))
-    print(f"\nloader flash: validate {lb['validate_code']} B code + {lb['tables']} B tables, "
-          f"self-test {lb['selftest_code']} B (firmware_sim/ab/fg_validate_bench.c, arm-none-eabi-gcc -Os)")
+    print(f"\nloader flash (signed loader): validate {lb['validate_code']} B code + {lb['tables']} B tables, "
+          f"self-test {lb['selftest_code']} B, Monocypher (kept by the linker) {lb['monocypher_code']} B code + "
+          f"{lb['monocypher_tables']} B tables (firmware_sim/ab/fg_validate_bench.c, arm-none-eabi-gcc -Os)")
     return 0
 
 

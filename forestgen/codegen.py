@@ -1,7 +1,8 @@
 """C code generation: render ``templates/c`` for a :class:`FixedPointForest` and :func:`export` it.
 
 ``export(model, out_dir, name, walk=...)`` writes ``NAME.h``, ``NAME.c``, copies of ``fg_runtime.h`` and
-``fg_segment.h`` and the manifest ``NAME.json``. Three walks, same ``NAME.h`` API and bit-exact results
+the update-blob loader (``fg_segment.h``, ``fg_sha512.h``, Monocypher 4.0.3's ``monocypher.c/.h`` and its
+licence), ``NAME_trust.h`` (the trusted Ed25519 key, if any, and the base identity) and the manifest ``NAME.json``. Three walks, same ``NAME.h`` API and bit-exact results
 (docs/target.md has the measured trade-off):
 
 * ``table`` (default): node-word tables walked by ``fg_forest_predict`` (4 B/node, ~15 cycles/node on the M4);
@@ -41,6 +42,9 @@ from .paths import templates_dir
 WALKS = ("table", "unrolled", "hybrid")
 RUNTIME_HEADER = "fg_runtime.h"
 SEGMENT_HEADER = "fg_segment.h"  # runtime update-blob loader, for firmware that accepts updates
+LOADER_FILES = ("fg_sha512.h",)  # used by fg_segment.h, copied from templates/c
+MONOCYPHER_FILES = {"monocypher.c": "monocypher.c", "monocypher.h": "monocypher.h",
+                    "LICENSE.txt": "monocypher_LICENSE.txt"}  # vendored file -> exported name
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 C_KEYWORDS = frozenset(
     "auto break case char const continue default do double else enum extern float for goto if inline int "
@@ -73,7 +77,8 @@ class ExportResult:
 
     @property
     def files(self) -> list[Path]:
-        return [self.header, self.source, self.runtime, self.runtime.parent / SEGMENT_HEADER, self.manifest,
+        loader = [SEGMENT_HEADER, *LOADER_FILES, f"{self.name}_trust.h", *MONOCYPHER_FILES.values()]
+        return [self.header, self.source, self.runtime, *(self.runtime.parent / f for f in loader), self.manifest,
                 *self.extra]
 
 
@@ -217,8 +222,39 @@ def _unrolled_context(fp: FixedPointForest, name: str, walk: str, trees_per_func
     return {"unrolled_code": "\n".join([*PREAMBLE, *code, *POSTAMBLE]), "accumulate": "\n".join(accumulate_lines(calls))}
 
 
-def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50) -> dict[str, str]:
-    """File name -> text of the exported C model (header, source, runtime copies) for ``walk``."""
+def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, Any]:
+    """Manifest ``trust`` section: blob format, base identity, trusted Ed25519 key (hex) or None."""
+    from .blob import FORMAT_VERSION, BaseAbi, base_identity
+    from .signing import key_id
+
+    return {"blob_format": FORMAT_VERSION,
+            "base_id": base_identity(fp.segments[:1], BaseAbi.from_forest(fp)).hex(),
+            "public_key": None if public_key is None else bytes(public_key).hex(),
+            "key_id": None if public_key is None else key_id(public_key).hex()}
+
+
+def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes | None) -> dict[str, str]:
+    """The update-blob loader next to the model: fg_segment.h + fg_sha512.h, Monocypher, NAME_trust.h."""
+    from .blob import BaseAbi
+    from .paths import monocypher_dir
+
+    mono = monocypher_dir()
+    files = {f: (templates_dir() / f).read_text() for f in (SEGMENT_HEADER, *LOADER_FILES)}
+    files.update({out: (mono / src).read_text(encoding="utf-8") for src, out in MONOCYPHER_FILES.items()})
+    trust = trust_manifest(fp, public_key)
+    base_id = bytes.fromhex(trust["base_id"])
+    files[f"{name}_trust.h"] = env.get_template("model_trust.h.j2").render(
+        name=name, upper=name.upper(), version=fp.to_manifest()["forestgen_version"],
+        abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}", has_key=public_key is not None,
+        public_key=c_words(list(public_key or b""), "0x{:02X}u", 8), key_id=trust["key_id"],
+        base_id=c_words(list(base_id), "0x{:02X}u", 8), base_id_hex=trust["base_id"])
+    return files
+
+
+def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
+           public_key: bytes | None = None) -> dict[str, str]:
+    """File name -> text of the exported C model (header, source, runtime and loader copies) for
+    ``walk``; ``public_key`` (32 bytes) is the Ed25519 key the update loader trusts (NAME_trust.h)."""
     import jinja2
 
     validate_name(name)
@@ -238,22 +274,23 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
         f"{name}.h": env.get_template("model.h.j2").render(ctx),
         f"{name}.c": source,
         RUNTIME_HEADER: (templates_dir() / RUNTIME_HEADER).read_text(),
-        SEGMENT_HEADER: (templates_dir() / SEGMENT_HEADER).read_text(),
+        **_loader_files(fp, name, env, public_key),
     }
 
 
 def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
                  extra_files: Mapping[str, str | bytes] | None = None,
-                 pipeline: dict[str, Any] | None = None) -> dict[str, str | bytes]:
-    """The whole export set, relative path -> content: the rendered C, ``extra_files`` and the manifest
-    ``NAME.json`` (whose ``files`` lists the set; ``feature_pipeline`` is ``pipeline``)."""
-    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function), **(extra_files or {})}
+                 pipeline: dict[str, Any] | None = None, public_key: bytes | None = None) -> dict[str, str | bytes]:
+    """The whole export set, relative path -> content: the rendered C (with the update loader trusting
+    ``public_key``), ``extra_files`` and the manifest ``NAME.json`` (whose ``files`` lists the set;
+    ``feature_pipeline`` is ``pipeline``; ``trust`` the blob format, base identity and key)."""
+    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key), **(extra_files or {})}
     mname = f"{name}.json"
     from .envelope import envelope_manifest
 
     manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk),
-                    torque_envelope=envelope_manifest(fp),
-                    feature_pipeline=pipeline, files=sorted([*files, mname]))
+                    torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline,
+                    trust=trust_manifest(fp, public_key), files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files
 
@@ -277,13 +314,14 @@ def previous_set(name: str):
 
 def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
                   trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None,
-                  pipeline: dict[str, Any] | None = None) -> ExportResult:
+                  pipeline: dict[str, Any] | None = None, public_key: bytes | None = None) -> ExportResult:
     """Export an already quantized forest with the given walk as one set (see the module doc);
     ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set;
-    ``pipeline`` is the model's feature-pipeline record (``modelio.feature_pipeline``), kept in the manifest."""
+    ``pipeline`` is the model's feature-pipeline record (``modelio.feature_pipeline``), kept in the manifest;
+    the update loader trusts ``public_key`` (Ed25519, 32 bytes; None: no key, signed blobs are refused)."""
     start = time.perf_counter()
     out = Path(out_dir)
-    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline)
+    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline, public_key)
     write_set(out, files, previous_set(name))
     return ExportResult(out, name, out / f"{name}.h", out / f"{name}.c", out / RUNTIME_HEADER, out / f"{name}.json",
                         fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
@@ -294,11 +332,25 @@ def model_pipeline(model: Any) -> dict[str, Any] | None:
     return (getattr(model, "model_info_", None) or {}).get("feature_pipeline")
 
 
+def security_counter_of(model: Any, override: int | None = None) -> int:
+    """Security counter of a model's blobs: ``override``, else the model's update history
+    (``last_seq_``: updates ever applied, never reused by later updates of the same model file), so
+    a later export never restarts at 1. ExportError outside 1..2^32-1."""
+    counter = int(getattr(model, "last_seq_", 0)) if override is None else int(override)
+    if not 1 <= counter <= 0xFFFFFFFF:
+        raise ExportError(f"security counter must be in 1..4294967295, got {counter} "
+                          "(a model without an update history has none: pass --security-counter N)")
+    return counter
+
+
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
-           pipeline: dict[str, Any] | None = None, **quantize_kwargs: Any) -> ExportResult:
+           pipeline: dict[str, Any] | None = None, key: Any = None, security_counter: int | None = None,
+           **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
-    "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set.
+    "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set,
+    signed with ``key`` (a :class:`forestgen.signing.SigningKey`, whose public key NAME_trust.h then
+    trusts; None: unsigned dev blobs) under ``security_counter`` (default: :func:`security_counter_of`).
     ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
     needed when the model carries no training range). The manifest's ``feature_pipeline`` is
     ``pipeline``, else that of a loaded model file (``model.model_info_``), else null."""
@@ -315,8 +367,11 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     if blobs:
         from .blob import blob_files
 
-        extra = {f"{name}_blobs/{fname}": data for fname, data in blob_files(fp).items()}
-    result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline)
+        counter = security_counter_of(model, security_counter)
+        extra = {f"{name}_blobs/{fname}": data
+                 for fname, data in blob_files(fp, key=key, security_counter=counter).items()}
+    result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline,
+                           public_key=None if key is None else key.public_key)
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 

@@ -57,3 +57,18 @@ def cache_dir(what: str) -> Path:
     never inside the package, which may be read-only once installed."""
     base = os.environ.get("FORESTGEN_CACHE") or os.path.join(tempfile.gettempdir(), f"forestgen-{os.getuid()}")
     return Path(base) / what
+
+
+def monocypher_dir() -> Path:
+    """Folder of the Monocypher 4.0.3 sources (``monocypher.c``, ``monocypher.h``, ``LICENSE.txt``)
+    that ``install.sh`` fetches (``python3 -m forestgen.vendor``): ``vendor_dir() / "monocypher"``,
+    else the per-user cache. Each file must match its pinned SHA-256."""
+    from .vendor import cache_vendor_dir, package_vendor_dir, verified
+
+    for path in (package_vendor_dir(), cache_vendor_dir()):
+        if verified(path):
+            return path
+    from .errors import ToolchainError
+
+    raise ToolchainError("Monocypher sources (Ed25519 verification of update blobs) are missing or altered: "
+                         "run `python3 -m forestgen.vendor` (part of install.sh)")

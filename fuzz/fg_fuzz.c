@@ -1,11 +1,15 @@
 /*
  * fg_fuzz.c - seeded mutation fuzzer of fg_segment_validate() (build with ASan + UBSan, see run.py).
  *
- *   fg_fuzz ITERATIONS SEED seed1.fgsb [seed2.fgsb ...]
+ *   fg_fuzz ITERATIONS SEED KEYSEED_HEX seed1.fgsb [seed2.fgsb ...]
  *
  * Each input is a valid seed blob mutated 1..8 times (bit flips, bytes, words, node fields,
  * header fields, truncation, extension, deletion, duplication, splicing), then usually
- * "resealed" (total_len, SHA-256 and CRC-32 fixed up) so the deep structural checks are reached.
+ * "resealed": total_len fixed, the Ed25519 signature recomputed with the test key (KEYSEED_HEX,
+ * the 32-byte seed of fuzz/seeds.py test_key(); RFC 8032 signing from Monocypher's low-level
+ * scalar functions and fg_sha512.h) and the CRC-32 recomputed, so the fuzzer gets past the
+ * signature to the semantic and structural checks. The loaded device trusts that key and the
+ * base identity of fuzz/seeds.py (SMALL_BASE_ID = bytes 0..31).
  * The input sits in a malloc'd buffer of exactly its length, so any read outside it is an ASan
  * error. For every accepted blob an independent oracle (a visited-bitmap walk, not the
  * validator's pre-order stack) re-checks the trees, then the model is run on random inputs and
@@ -21,7 +25,42 @@
 
 #define MAX_SEEDS 64u
 #define MAX_LEN (1u << 20)
-#define N_CODES 19u
+#define N_CODES FG_STATUS_COUNT
+
+static uint8_t key_a[32], key_prefix[32], key_public[32], base_id[32];
+
+static void sha512(uint8_t out[64], const uint8_t *a, uint32_t na, const uint8_t *b, uint32_t nb, const uint8_t *c,
+                   uint32_t nc)
+{
+    fg_sha512_t h;
+    fg_sha512_init(&h);
+    fg_sha512_update(&h, a, na);
+    fg_sha512_update(&h, b, nb);
+    fg_sha512_update(&h, c, nc);
+    fg_sha512_final(&h, out);
+}
+
+/* RFC 8032 key expansion of a 32-byte seed: a = clamp(H(seed)[0..32)), prefix, A = [a]B. */
+static void key_init(const uint8_t seed[32])
+{
+    uint8_t h[64];
+    sha512(h, seed, 32u, seed, 0u, seed, 0u);
+    crypto_eddsa_trim_scalar(key_a, h);
+    memcpy(key_prefix, h + 32, 32u);
+    crypto_eddsa_scalarbase(key_public, key_a);
+}
+
+/* RFC 8032 signature of m[0..n): r = H(prefix || m) mod L, R = [r]B, S = H(R || A || m) * a + r. */
+static void sign(uint8_t sig[64], const uint8_t *m, uint32_t n)
+{
+    uint8_t h[64], r[32], hram[32];
+    sha512(h, key_prefix, 32u, m, n, m, 0u);
+    crypto_eddsa_reduce(r, h);
+    crypto_eddsa_scalarbase(sig, r);
+    sha512(h, sig, 32u, key_public, 32u, m, n);
+    crypto_eddsa_reduce(hram, h);
+    crypto_eddsa_mul_add(sig + 32, hram, key_a, r);
+}
 
 typedef struct {
     uint8_t *data;
@@ -63,7 +102,7 @@ static uint32_t interesting32(uint32_t len)
 static void mutate(uint8_t *buf, uint32_t *len, const seed_t *seeds, uint32_t n_seeds)
 {
     const uint32_t n = *len;
-    const uint32_t n_nodes = (n >= 64u) ? fg_le32_read(buf + FG_BLOB_OFF_N_NODES) : 0u;
+    const uint32_t n_nodes = (n >= FG_BLOB_HEADER_SIZE) ? fg_le32_read(buf + FG_BLOB_OFF_N_NODES) : 0u;
     uint32_t a, b, i;
     switch (below(12u)) {
     case 0: /* bit flip */
@@ -83,19 +122,19 @@ static void mutate(uint8_t *buf, uint32_t *len, const seed_t *seeds, uint32_t n_
         }
         break;
     case 3: /* header field: small or interesting value */
-        if (n >= 64u) {
-            a = below(16u) * 4u;
+        if (n >= FG_BLOB_HEADER_SIZE) {
+            a = below(14u) * 4u;
             put32(buf + a, (below(2u) == 0u) ? below(40u) : interesting32(n));
         }
         break;
-    case 4: /* one byte of the header */
-        if (n >= 64u) {
-            buf[below(64u)] = (uint8_t)((below(2u) == 0u) ? below(20u) : rnd());
+    case 4: /* one byte of the header (mostly the fields before the key id and base id) */
+        if (n >= FG_BLOB_HEADER_SIZE) {
+            buf[below(below(4u) == 0u ? FG_BLOB_HEADER_SIZE : 56u)] = (uint8_t)((below(2u) == 0u) ? below(20u) : rnd());
         }
         break;
     case 5: /* a node word: new r, f or v */
-        if (n_nodes > 0u && n_nodes < (n - 64u) / 4u) {
-            uint8_t *p = buf + 64u + 4u * below(n_nodes);
+        if (n >= FG_BLOB_HEADER_SIZE && n_nodes > 0u && n_nodes < (n - FG_BLOB_HEADER_SIZE) / 4u) {
+            uint8_t *p = buf + FG_BLOB_HEADER_SIZE + 4u * below(n_nodes);
             uint32_t w = fg_le32_read(p);
             b = below(3u);
             if (b == 0u) {
@@ -109,10 +148,10 @@ static void mutate(uint8_t *buf, uint32_t *len, const seed_t *seeds, uint32_t n_
         }
         break;
     case 11: /* a root: near n_nodes, near its neighbours, or anything */
-        if (n_nodes > 0u && n >= 64u) {
+        if (n_nodes > 0u && n >= FG_BLOB_HEADER_SIZE) {
             const uint32_t n_trees = fg_le16_read(buf + FG_BLOB_OFF_N_TREES);
-            if (n_trees > 0u && 64u + 4u * ((uint64_t)n_nodes + n_trees) <= n) {
-                uint8_t *p = buf + 64u + 4u * (n_nodes + below(n_trees));
+            if (n_trees > 0u && FG_BLOB_HEADER_SIZE + 4u * ((uint64_t)n_nodes + n_trees) <= n) {
+                uint8_t *p = buf + FG_BLOB_HEADER_SIZE + 4u * (n_nodes + below(n_trees));
                 const uint32_t r = fg_le32_read(p);
                 b = below(4u);
                 put32(p, (b == 0u) ? n_nodes - 1u + below(3u) : (b == 1u) ? r + below(5u) - 2u
@@ -163,19 +202,15 @@ static void mutate(uint8_t *buf, uint32_t *len, const seed_t *seeds, uint32_t n_
     }
 }
 
-/* Fix total_len, SHA-256 and CRC-32 so the mutated blob gets past the envelope checks. */
+/* Fix total_len, the signature and CRC-32 so the mutated blob gets past the envelope checks. */
 static void reseal(uint8_t *buf, uint32_t len)
 {
     if (len >= 12u) {
         put32(buf + FG_BLOB_OFF_TOTAL_LEN, len);
     }
-    if (len >= FG_BLOB_HEADER_SIZE + FG_BLOB_SHA_SIZE + FG_BLOB_CRC_SIZE &&
-        buf[FG_BLOB_OFF_INTEGRITY] == FG_BLOB_INTEGRITY_CRC32_SHA256) {
-        fg_sha256_t sha;
-        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SHA_SIZE;
-        fg_sha256_init(&sha);
-        fg_sha256_update(&sha, buf, end);
-        fg_sha256_final(&sha, buf + end);
+    if (len >= FG_BLOB_HEADER_SIZE + FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE && buf[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_ED25519) {
+        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
+        sign(buf + end, buf, end);
     }
     if (len >= 4u) {
         put32(buf + len - 4u, fg_crc32_update(0u, buf, len - 4u));
@@ -201,8 +236,17 @@ static void oracle(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, c
     fg_blob_header_t h;
     uint32_t t, i;
     fg_blob_header_read(blob, &h);
-    if (seg->n_nodes != h.n_nodes || 64u + 4u * ((uint64_t)h.n_nodes + h.n_trees) > len) {
+    if (seg->n_nodes != h.n_nodes || FG_BLOB_HEADER_SIZE + 4u * ((uint64_t)h.n_nodes + h.n_trees) > len) {
         finding("accepted blob with inconsistent node count", blob, len);
+    }
+#if !defined(FG_ALLOW_UNSIGNED_DEV)
+    if (h.sig_kind != FG_BLOB_SIG_ED25519 || h.n_tests == 0u) {
+        finding("production loader accepted an unsigned blob or one without self-tests", blob, len);
+    }
+#endif
+    if (memcmp(blob + FG_BLOB_OFF_BASE_ID, base_id, 32u) != 0 || h.security_counter < abi->min_security_counter ||
+        h.security_counter == 0u) {
+        finding("accepted blob for another base or below the security counter", blob, len);
     }
     memset(seen, 0, h.n_nodes);
     for (t = 0u; t < seg->n_trees; ++t) {
@@ -264,13 +308,22 @@ int main(int argc, char **argv)
     uint64_t iters, it, accepted = 0u;
     uint32_t n_seeds = 0u, k;
     int a;
-    if (argc < 4) {
-        fprintf(stderr, "usage: %s ITERATIONS SEED seed.fgsb...\n", argv[0]);
+    if (argc < 5 || strlen(argv[3]) != 64u) {
+        fprintf(stderr, "usage: %s ITERATIONS SEED KEYSEED_HEX(64) seed.fgsb...\n", argv[0]);
         return 2;
     }
     iters = strtoull(argv[1], NULL, 10);
     rng_state = strtoull(argv[2], NULL, 10) * 0x9E3779B97F4A7C15ull + 1u;
-    for (a = 3; a < argc && n_seeds < MAX_SEEDS; ++a) {
+    {
+        uint8_t key_seed[32];
+        for (k = 0u; k < 32u; ++k) {
+            char hex[3] = {argv[3][2u * k], argv[3][2u * k + 1u], 0};
+            key_seed[k] = (uint8_t)strtoul(hex, NULL, 16);
+            base_id[k] = (uint8_t)k; /* fuzz/seeds.py SMALL_BASE_ID */
+        }
+        key_init(key_seed);
+    }
+    for (a = 4; a < argc && n_seeds < MAX_SEEDS; ++a) {
         seeds[n_seeds].data = read_file(argv[a], &seeds[n_seeds].len);
         ++n_seeds;
     }
@@ -287,6 +340,9 @@ int main(int argc, char **argv)
         abi.max_depth = 4u + below(14u);
         abi.max_nodes = (below(4u) == 0u) ? below(64u) : 0xFFFFFFFFu;
         abi.max_total_trees = 0xFFFFFFFFu;
+        abi.public_key = key_public;
+        abi.base_id = base_id;
+        abi.min_security_counter = (below(4u) == 0u) ? below(12u) : 0u;
         if (below(16u) == 0u) {
             totals.leaf_mass = rnd() >> 1;
             totals.total_weight = rnd() >> 8;
@@ -295,8 +351,11 @@ int main(int argc, char **argv)
         for (m = 0u; m < n_mut; ++m) {
             mutate(work, &len, seeds, n_seeds);
         }
-        if (below(8u) != 0u) {
-            reseal(work, len);
+        m = below(16u);
+        if (m >= 3u) {
+            reseal(work, len); /* signature and CRC */
+        } else if (m == 2u && len >= 4u) {
+            put32(work + len - 4u, fg_crc32_update(0u, work, len - 4u)); /* CRC only: reaches the signature check */
         }
         input = malloc(len ? len : 1u); /* exact size: any overread is an ASan error */
         if (input == NULL) {
@@ -309,7 +368,8 @@ int main(int argc, char **argv)
             int16_t x[FG_MAX_FEATURES];
             ++accepted;
             oracle(input, len, &seg, &abi);
-            if (2u * (uint64_t)totals.leaf_mass + totals.total_weight > (uint64_t)INT32_MAX) {
+            if (2u * (uint64_t)totals.leaf_mass + totals.total_weight > (uint64_t)INT32_MAX ||
+                2u * (uint64_t)totals.total_weight > (uint64_t)INT32_MAX) {
                 finding("accepted blob breaks the accumulator bound", input, len);
             }
             for (k = 0u; k < 4u; ++k) {

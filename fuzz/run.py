@@ -1,15 +1,18 @@
 """Fuzz the C update loader: ``python fuzz/run.py [--iterations N] [--seed S] [--diff M]``.
 
-1. Builds ``fuzz/fg_fuzz.c`` with ``-fsanitize=address,undefined -fno-sanitize-recover=all``
-   (any out-of-bounds read, overflow or UB aborts the run) and runs N seeded mutations of valid
-   seed blobs (default 10^6). 0 findings = the process exits 0 and prints its summary line.
-2. ``--diff M``: M Python-side mutations, each checked by both the Python mirror
+1. Builds ``fuzz/fg_fuzz.c`` (the production loader, or ``--dev``: -DFG_ALLOW_UNSIGNED_DEV) with
+   Monocypher and ``-fsanitize=address,undefined -fno-sanitize-recover=all`` (any out-of-bounds
+   read, overflow or UB aborts the run) and runs N seeded mutations of valid seed blobs (default
+   10^6), re-signed with the test key and re-checksummed so they reach the semantic checks.
+   0 findings = the process exits 0 and prints its summary line.
+2. ``--diff M``: M Python-side mutations (re-signed too), each checked by both the Python mirror
    (``forestgen.blob.check_blob``) and the C loader; any disagreement on the status is a finding.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import subprocess
 import sys
@@ -23,22 +26,33 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from forestgen.abslots import C_FLAGS, c_validate  # noqa: E402
+from forestgen.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
 from forestgen.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from forestgen.errors import ToolchainError  # noqa: E402
-from forestgen.paths import templates_dir  # noqa: E402
-from fuzz.seeds import write_seeds  # noqa: E402
+from forestgen.paths import monocypher_dir, templates_dir  # noqa: E402
+from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
 
+MONOCYPHER_FLAGS = [f for f in C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion") and not f.startswith("-O")]
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g", "-O1"]
 
 
-def build(out: Path) -> Path:
-    """Compile the fuzz target with ASan + UBSan (and the project's warning flags)."""
-    exe = out / "fg_fuzz"
-    flags = [f for f in C_FLAGS if not f.startswith("-O")]
-    cmd = ["gcc", *flags, *SANITIZE, "-I", str(templates_dir()), str(REPO / "fuzz" / "fg_fuzz.c"), "-o", str(exe)]
+def build(out: Path, dev: bool = False) -> Path:
+    """Compile the fuzz target and Monocypher with ASan + UBSan (and the project's warning flags)."""
+    exe = out / ("fg_fuzz_dev" if dev else "fg_fuzz")
+    flags = [f for f in C_FLAGS if not f.startswith("-O")] + ([f"-D{DEV_DEFINE}"] if dev else [])
+    mono = monocypher_dir()
+    # Monocypher itself: the project's flags minus -Wconversion/-Wsign-conversion (UBSan's
+    # instrumentation makes gcc 12 flag its `(u8)x << 7`); -Werror stays on for our code.
+    tag = hashlib.sha256(((mono / "monocypher.c").read_bytes() + " ".join(MONOCYPHER_FLAGS + SANITIZE).encode())).hexdigest()
+    mono_obj = REPO / "build" / "fuzz" / f"monocypher_san_{tag[:12]}.o"  # shared by builds (the planted-bug tests)
+    mono_obj.parent.mkdir(parents=True, exist_ok=True)
+    cmds = [] if mono_obj.is_file() else [
+        ["gcc", *MONOCYPHER_FLAGS, *SANITIZE, "-c", str(mono / "monocypher.c"), "-o", str(mono_obj)]]
+    cmds += [["gcc", *flags, *SANITIZE, "-I", str(templates_dir()), "-I", str(mono), str(REPO / "fuzz" / "fg_fuzz.c"),
+             str(mono_obj), "-o", str(exe)]]
     try:
-        subprocess.run(cmd, check=True, capture_output=True, text=True)
+        for cmd in cmds:
+            subprocess.run(cmd, check=True, capture_output=True, text=True)
     except FileNotFoundError as exc:
         raise ToolchainError("gcc not found: install gcc to build the fuzz target") from exc
     except subprocess.CalledProcessError as exc:
@@ -46,14 +60,14 @@ def build(out: Path) -> Path:
     return exe
 
 
-def run_c(iterations: int, seed: int, out: Path) -> dict[str, object]:
+def run_c(iterations: int, seed: int, out: Path, dev: bool = False) -> dict[str, object]:
     """Run the sanitized mutation loop; returns the parsed summary (raises on a finding)."""
-    exe = build(out)
+    exe = build(out, dev)
     seeds = write_seeds(out / "seeds")
     env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=1", UBSAN_OPTIONS="print_stacktrace=1")
     t0 = time.perf_counter()
-    proc = subprocess.run([str(exe), str(iterations), str(seed), *map(str, seeds)], cwd=out, env=env,
-                          capture_output=True, text=True)
+    proc = subprocess.run([str(exe), str(iterations), str(seed), TEST_KEY_SEED.hex(), *map(str, seeds)], cwd=out,
+                          env=env, capture_output=True, text=True)
     if proc.returncode != 0:
         raise AssertionError(f"fuzz target failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
     words = proc.stdout.split()
@@ -74,14 +88,14 @@ def mutate_py(data: bytes, rng: np.random.Generator) -> bytes:
         elif kind == 1 and len(b) >= 4:
             i = 4 * int(rng.integers(len(b) // 4))
             b[i : i + 4] = int(rng.choice([0, 1, 2, 0xFFFF, 0x7FFFFFFF, 0xFFFFFFFF, int(rng.integers(2**32))])).to_bytes(4, "little")
-        elif kind == 2 and len(b) > 64:
-            i = 64 + 4 * int(rng.integers((len(b) - 64) // 4))
+        elif kind == 2 and len(b) > 128:
+            i = 128 + 4 * int(rng.integers((len(b) - 128) // 4))
             b[i + 2 + int(rng.integers(2))] = int(rng.integers(256))  # r or f field of a node word
         elif b:
-            b[int(rng.integers(64 if len(b) >= 64 else len(b)))] = int(rng.integers(256))
+            b[int(rng.integers(56 if len(b) >= 56 else len(b)))] = int(rng.integers(256))
     if len(b) >= 12:
         b[8:12] = len(b).to_bytes(4, "little")
-    return reseal(bytes(b)) if rng.random() < 0.9 else bytes(b)
+    return reseal(bytes(b), test_key()) if rng.random() < 0.9 else bytes(b)
 
 
 def run_diff(n: int, seed: int, out: Path) -> dict[str, object]:
@@ -95,8 +109,10 @@ def run_diff(n: int, seed: int, out: Path) -> dict[str, object]:
         abi = AbiRef(h["abi_id"], h["n_features"])
         limits = LoaderLimits(max_depth=int(rng.integers(3, 14)))
         totals = Totals(0, 0, int(rng.integers(2**31)) if rng.random() < 0.05 else 0)
+        trust = small_trust(min_counter=int(rng.integers(12)) if rng.random() < 0.2 else 0,
+                            allow_unsigned=bool(rng.random() < 0.3))
         bad = mutate_py(data, rng)
-        py, (c, _) = check_blob(bad, abi, limits, totals), c_validate(bad, abi, limits, totals)  # type: ignore[arg-type]
+        py, (c, _) = check_blob(bad, abi, limits, totals, trust), c_validate(bad, abi, limits, totals, trust)  # type: ignore[arg-type]
         if py != c:
             (out / "diff_finding.bin").write_bytes(bad)
             raise AssertionError(f"Python says {py.name}, C says {c.name} (input in {out / 'diff_finding.bin'})")
@@ -109,12 +125,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--iterations", type=int, default=1_000_000, help="C mutation inputs (0: skip)")
     ap.add_argument("--diff", type=int, default=0, help="Python-vs-C differential inputs")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dev", action="store_true", help="fuzz the -DFG_ALLOW_UNSIGNED_DEV build")
     ap.add_argument("--out", type=Path, default=None, help="work folder (default: a temp folder)")
     args = ap.parse_args(argv)
     out = args.out or Path(tempfile.mkdtemp(prefix="fg_fuzz_"))
     out.mkdir(parents=True, exist_ok=True)
     if args.iterations:
-        print("C (ASan+UBSan):", run_c(args.iterations, args.seed, out))
+        print("C (ASan+UBSan):", run_c(args.iterations, args.seed, out, args.dev))
     if args.diff:
         print("Python vs C:", run_diff(args.diff, args.seed, out))
     return 0

@@ -11,8 +11,27 @@ from pathlib import Path
 
 import numpy as np
 
-from forestgen.blob import BaseAbi, export_blobs, split_image, write_segment_blob
+from forestgen.blob import BaseAbi, Trust, base_identity, export_blobs, split_image, write_segment_blob
 from forestgen.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
+from forestgen.signing import SigningKey
+
+TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed
+OTHER_KEY_SEED = b"forestgen other key: not trusted!!!"[:32]
+
+
+def test_key() -> SigningKey:
+    """The fixed test signing key of the suite and the fuzzer (public, so worthless on a device)."""
+    return SigningKey.from_seed(TEST_KEY_SEED)
+
+
+def other_key() -> SigningKey:
+    """A second fixed key: blobs signed with it must be refused by a device trusting test_key()."""
+    return SigningKey.from_seed(OTHER_KEY_SEED)
+
+
+def trust_for(base_segments, abi: BaseAbi, **kw) -> Trust:
+    """What a device with these base segments and the test key trusts."""
+    return Trust(test_key().public_key, base_identity(base_segments, abi), **kw)
 
 
 def random_tree(rng: np.random.Generator, depth: int, n_features: int, leaf_abs: int,
@@ -56,25 +75,43 @@ def random_forest(seed: int, n_features: int = 3, n_updates: int = 2, base_trees
     return FixedPointForest.from_words(segs, [8] * n_features, 10)
 
 
-def small_blob(seed: int = 0, sha256: bool = False, n_tests: int = 2) -> tuple[bytes, BaseAbi]:
-    """A small valid blob (2 trees of depth 2, 3 features) and its base ABI: for exhaustive tests."""
+SMALL_BASE_ID = bytes(range(32))  # base identity of the small blobs (no base model behind them)
+
+
+def small_blob(seed: int = 0, signed: bool = True, n_tests: int = 2, counter: int = 1) -> tuple[bytes, BaseAbi]:
+    """A small valid blob (2 trees of depth 2, 3 features; signed with test_key() unless
+    ``signed=False``) and its base ABI: for exhaustive tests. Base identity SMALL_BASE_ID."""
     rng = np.random.default_rng(seed)
     abi = BaseAbi(3, (8, 8, 8), 10, ("a", "b", "c"))
     seg = random_segment(rng, 2, 2, 3, weight=2, leaf_abs=500)
     x = rng.integers(-1000, 1001, size=(n_tests, 3))
     y = rng.integers(-500, 501, size=n_tests)
-    return write_segment_blob(seg, abi, 1, tests_x=x, tests_y=y, sha256=sha256), abi
+    return write_segment_blob(seg, abi, 1, security_counter=counter, base_id=SMALL_BASE_ID,
+                              key=test_key() if signed else None, tests_x=x, tests_y=y), abi
+
+
+def small_trust(**kw) -> Trust:
+    """What a device trusts for small_blob(): the test key and SMALL_BASE_ID."""
+    return Trust(test_key().public_key, SMALL_BASE_ID, **kw)
 
 
 def write_seeds(out_dir: Path) -> list[Path]:
-    """Valid blobs of several shapes (CRC only / SHA-256, with and without self-tests) for the fuzzer."""
+    """Valid blobs of several shapes (signed with test_key() or unsigned, 1..16 features) for the
+    fuzzer; their base identity is SMALL_BASE_ID (the fuzzer's device trusts it)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for k, (sha, nf) in enumerate([(False, 3), (True, 3), (False, 16), (True, 1)]):
+    for k, (signed, nf) in enumerate([(True, 3), (False, 3), (True, 16), (True, 1)]):
         fp = random_forest(100 + k, n_features=nf, n_updates=2, update_depth=4 + k % 2, weights=(1, 3))
-        paths += export_blobs(fp, out_dir, BaseAbi.from_forest(fp), sha256=sha, n_selftest=2 + k,
-                              prefix=f"seed{k}")
-    blob, _ = small_blob(7, n_tests=0)
+        for i, seg in enumerate(fp.segments[1:], start=1):
+            abi = BaseAbi.from_forest(fp)
+            x = np.random.default_rng(k).integers(-2000, 2001, size=(2 + k, nf))
+            blob = write_segment_blob(seg, abi, i, security_counter=5 + k, base_id=SMALL_BASE_ID,
+                                      key=test_key() if signed else None, tests_x=x,
+                                      tests_y=type(fp).from_words(fp.segments[: i + 1], fp.input_frac_bits,
+                                                                  fp.leaf_frac_bits).predict_q(x))
+            paths.append(out_dir / f"seed{k}_{i}.fgsb")
+            paths[-1].write_bytes(blob)
+    blob, _ = small_blob(7, signed=False, n_tests=0)
     (out_dir / "seed_small.fgsb").write_bytes(blob)
     paths.append(out_dir / "seed_small.fgsb")
     assert all(split_image(p.read_bytes()) for p in paths)

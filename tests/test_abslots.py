@@ -1,5 +1,6 @@
-"""A/B activation over a simulated flash: bit-exact after activation, rollback of unconfirmed
-trials, the last good model on any failure, and a power cut at every erase/program step."""
+"""A/B activation over a simulated flash, with signed blobs: bit-exact after activation, rollback of
+unconfirmed trials, the last good model on any failure, anti-rollback of the security counter across
+reboots, and a power cut at every erase/program step (never leaving the counter ahead of the model)."""
 
 from __future__ import annotations
 
@@ -21,21 +22,34 @@ from fuzz import seeds  # noqa: E402
 S = Status
 
 
+KEY = seeds.test_key()
+
+
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    """Base + 2 weighted updates; images 'u1' (update 1) and 'u12' (updates 1 and 2)."""
+    """Base + 2 weighted updates; images 'u1' (update 1, counter 1) and 'u12' (updates 1 and 2,
+    counter 2), signed with the test key; ``image(name, counter)`` makes them with any counter."""
     fp = seeds.random_forest(21, n_features=4, n_updates=2, base_trees=5, update_trees=3, weights=(2, 3))
-    blobs = [p.read_bytes() for p in fb.export_blobs(fp, tmp_path_factory.mktemp("blobs"), n_selftest=6)]
+    folder = tmp_path_factory.mktemp("blobs")
+    cache: dict = {}
+
+    def image(name: str, counter: int, key=KEY) -> bytes:
+        if (name, counter, key) not in cache:
+            paths = fb.export_blobs(fp, folder, n_selftest=6, key=key, security_counter=counter, prefix=f"c{counter}")
+            blobs = [p.read_bytes() for p in paths]
+            cache[(name, counter, key)] = build_image(blobs[:1] if name == "u1" else blobs)
+        return cache[(name, counter, key)]
+
     rng = np.random.default_rng(0)
     X = np.vstack([fb.selftest_inputs(fp.segments, 4, 200, seed=1), rng.integers(-32768, 32768, (100, 4))])
     X = X.astype(np.int16)
     prefix = [type(fp).from_words(fp.segments[:k], fp.input_frac_bits, fp.leaf_frac_bits) for k in (1, 2, 3)]
-    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "u1": build_image(blobs[:1]), "u12": build_image(blobs),
+    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "u1": image("u1", 1), "u12": image("u12", 2), "image": image,
             "X": X, "y": {"base": prefix[0].predict_q(X), "u1": prefix[1].predict_q(X), "u12": prefix[2].predict_q(X)}}
 
 
-def device(model, geometry=FlashGeometry()) -> AbDevice:
-    return AbDevice(model["fp"].segments[:1], model["abi"], geometry=geometry)
+def device(model, geometry=FlashGeometry(), **kw) -> AbDevice:
+    return AbDevice(model["fp"].segments[:1], model["abi"], geometry=geometry, public_key=KEY.public_key, **kw)
 
 
 def runs(dev: AbDevice, model, name: str, rows: int = 300) -> bool:
@@ -80,7 +94,7 @@ def _with_expected_y(image: bytes, delta: int) -> bytes:
     h = fb.read_header(bytes(last))
     off = fb.HEADER_SIZE + h["payload_len"] + ((2 * h["n_tests"] * h["n_features"] + 3) & ~3)
     struct.pack_into("<i", last, off, struct.unpack_from("<i", last, off)[0] + delta)
-    return build_image(blobs[:-1] + [fb.reseal(bytes(last))])
+    return build_image(blobs[:-1] + [fb.reseal(bytes(last), KEY)])
 
 
 def test_any_failed_install_keeps_the_last_good_model(model):
@@ -96,7 +110,13 @@ def test_any_failed_install_keeps_the_last_good_model(model):
         "same segment twice": (build_image([b1, b1]), S.STATE),
         "too large for a slot": (model["u12"] * 40, S.BUDGET),
         "empty": (b"", S.BUDGET),
-        "other base model": (fb.write_segment_blob(other_abi.segments[1], BaseAbi(4, (7,) * 4, 10), 1), S.ABI),
+        "other ABI": (fb.write_segment_blob(other_abi.segments[1], BaseAbi(4, (7,) * 4, 10), 1, security_counter=5,
+                                            base_id=dev.base_id, key=KEY, tests_x=np.zeros((1, 4)), tests_y=[0]),
+                      S.ABI),
+        "older counter (replay of u1)": (model["u1"], S.ROLLBACK),
+        "signed by another key": (model["image"]("u12", 3, seeds.other_key()), S.KEY),
+        "unsigned": (build_image([fb.write_segment_blob(other_abi.segments[1], model["abi"], 1, security_counter=5,
+                                                        base_id=dev.base_id)]), S.UNSIGNED),
     }
     for name, (image, want) in bad.items():
         assert dev.install(image) == want, name
@@ -116,13 +136,18 @@ def test_corrupted_active_slot_falls_back_to_an_older_good_image(model):
     dev.boot()  # slot 0 still holds u1 under an older CONFIRMED record
     assert dev.state["boot"] == BootKind.FALLBACK and dev.state["last_error"] == S.CRC
     assert dev.state["slot"] == 0 and runs(dev, model, "u1")
+    assert dev.state["security_floor"] == 2 and dev.install(model["u12"]) == S.ROLLBACK  # u12 stays confirmed once
 
 
-def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int) -> dict[str, int]:
-    """Cut power at every flash operation of install(new)+confirm; check every reboot."""
+def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counter: int | None = None) -> dict[str, int]:
+    """Cut power at every flash operation of install(new)+confirm; check every reboot: the old
+    model runs and the confirmed security counter is still the old model's."""
     snapshot, start = dev.flash_image(), dev.flash_ops
-    old_boot = dev.state["boot"]
-    assert dev.install(model[new]) == S.OK
+    old_boot, old_counter = dev.state["boot"], dev.state["security_counter"]
+    new_image = model[new] if counter is None else model["image"](new, counter)
+    new_counter = fb.read_header(new_image)["security_counter"]
+    assert new_counter > old_counter == dev.state["security_floor"]
+    assert dev.install(new_image) == S.OK
     confirm_start = dev.flash_ops
     assert dev.confirm() == S.OK
     n_ops, n_install = dev.flash_ops - start, confirm_start - start
@@ -131,11 +156,13 @@ def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int) -> dic
         dev.restore_flash(snapshot)
         dev.boot()
         dev.power_cut_at(k, tear)
-        st = dev.install(model[new])
+        st = dev.install(new_image)
         if st == S.OK:
             st = dev.confirm()
         assert st == S.FLASH and not dev.powered, k
         assert dev.boot() == S.OK
+        # the counter never runs ahead of the active model (an older update cannot be locked out early)
+        assert dev.state["security_floor"] == dev.state["security_counter"] == old_counter, k
         if k <= n_install:  # cut before the TEST record was complete: the old image, as before
             assert dev.state["boot"] == old_boot and runs(dev, model, old, 40), k
             outcomes["old"] += 1
@@ -144,8 +171,8 @@ def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int) -> dic
             outcomes["rollback"] += 1
     dev.restore_flash(snapshot)
     dev.boot()
-    assert dev.install(model[new]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK  # power stays on
-    assert runs(dev, model, new, 40)
+    assert dev.install(new_image) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK  # power stays on
+    assert runs(dev, model, new, 40) and dev.state["security_floor"] == dev.state["security_counter"] == new_counter
     outcomes["new"] += 1
     outcomes["ops"] = n_ops
     return outcomes
@@ -163,13 +190,14 @@ def test_power_cuts_across_record_sector_compaction(model):
     geo = FlashGeometry(sector_size=256, prog_unit=8, slot_sectors=8)  # 8 commit records per sector
     dev = device(model, geo)
     total_ops, names = 0, ["u1", "u12"]
-    for cycle in range(10):  # 20 records: two compactions, each swept at every operation
+    for cycle in range(10):  # 20 records: two compactions, each swept at every operation, counter 1..10
         old = names[cycle % 2] if cycle else "base"
-        out = _power_cut_sweep(dev, model, old, names[(cycle + 1) % 2], tear=4 if cycle % 2 else 0)
+        out = _power_cut_sweep(dev, model, old, names[(cycle + 1) % 2], tear=4 if cycle % 2 else 0, counter=cycle + 1)
         total_ops += out["ops"]
     assert total_ops > 600
     dev.boot()
-    assert dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1")
+    assert dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1") and dev.state["security_floor"] == 10
+    assert dev.install(model["image"]("u12", 9)) == S.ROLLBACK  # the floor survived both compactions
 
 
 def test_build_image_refuses_partial_blobs(model):
@@ -189,8 +217,8 @@ def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
     X2 = rng.normal(size=(200, 4))
     assert m.adapt(X2, np.cos(2 * X2[:, 0]) - X2[:, 2]).updated
     fp = quantize(m, X)
-    paths = fb.export_blobs(fp, tmp_path, sha256=True)
-    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp))
+    paths = fb.export_blobs(fp, tmp_path, key=KEY, security_counter=1)
+    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=KEY.public_key)
     assert dev.install(build_image([p.read_bytes() for p in paths])) == S.OK
     assert dev.confirm() == S.OK and dev.boot() == S.OK and dev.state["n_segments"] == 2
     Xq = fp.quantize_inputs(rng.normal(size=(400, 4)) * 2)

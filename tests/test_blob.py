@@ -1,5 +1,6 @@
 """Update-segment blobs: format round trip, C == Python validation, every bit flip and every
-truncation rejected, hostile blobs with a correct CRC rejected with the right code (C and Python)."""
+truncation rejected, hostile blobs re-signed with the trusted key and re-checksummed rejected with
+the right code (C and Python)."""
 
 from __future__ import annotations
 
@@ -12,8 +13,8 @@ import numpy as np
 import pytest
 
 from forestgen import blob as fb
-from forestgen.abslots import c_crc32, c_sha256, c_validate, load_lib, aligned_copy
-from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, reseal
+from forestgen.abslots import c_crc32, c_validate, load_lib, aligned_copy
+from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, check_blob, reseal
 from forestgen.cli import main
 from forestgen.errors import ExportError, ForestgenError
 from forestgen.paths import REPO_DIR
@@ -24,8 +25,13 @@ from fuzz import seeds  # noqa: E402
 S = Status
 
 
-def both(data: bytes, abi, limits=LoaderLimits(), totals=Totals()) -> tuple[Status, Status]:
-    return check_blob(data, abi, limits, totals), c_validate(data, abi, limits, totals)[0]
+KEY = seeds.test_key()
+TRUST = seeds.small_trust()
+DEV = seeds.small_trust(allow_unsigned=True)
+
+
+def both(data: bytes, abi, limits=LoaderLimits(), totals=Totals(), trust=TRUST) -> tuple[Status, Status]:
+    return check_blob(data, abi, limits, totals, trust), c_validate(data, abi, limits, totals, trust)[0]
 
 
 @pytest.fixture(scope="module")
@@ -34,18 +40,11 @@ def small():
 
 
 @pytest.fixture(scope="module")
-def small_sha():
-    return seeds.small_blob(1, sha256=True)
+def small_unsigned():
+    return seeds.small_blob(1, signed=False)
 
 
 # ------------------------------------------------------------------------------ primitives
-
-
-def test_c_sha256_matches_hashlib():
-    rng = np.random.default_rng(0)
-    for n in list(range(0, 130)) + [1000, 65536 + 7]:
-        msg = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
-        assert c_sha256(msg) == hashlib.sha256(msg).digest(), n
 
 
 def test_c_crc32_matches_zlib():
@@ -55,9 +54,13 @@ def test_c_crc32_matches_zlib():
         assert c_crc32(msg) == zlib.crc32(msg)
 
 
-def test_status_codes_equal_the_c_enum():
+def test_status_codes_equal_the_c_values_and_names():
     ffi, lib = load_lib()
-    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(19))
+    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(23))
+    assert lib.sizeof_fg_status() == 4  # int32_t, whatever the compiler does with enums
+    names = [ffi.string(lib.fg_status_str(int(s))).decode() for s in Status]
+    assert names == ["OK"] + [f"ERR_{s.name}" for s in list(Status)[1:]]
+    assert ffi.string(lib.fg_status_str(23)) == ffi.string(lib.fg_status_str(-1)) == b"ERR_UNKNOWN"
 
 
 # ------------------------------------------------------------------------------ round trip
@@ -69,18 +72,22 @@ def test_roundtrip_fields_arrays_and_totals():
     seg = fp.segments[1]
     x = np.arange(10, dtype=np.int16).reshape(2, 5)
     y = np.array([7, -9])
-    for sha in (False, True):
-        data = fb.write_segment_blob(seg, abi, 42, tests_x=x, tests_y=y, sha256=sha)
+    trust = seeds.trust_for(fp.segments[:1], abi, allow_unsigned=True)
+    for key in (None, KEY):
+        data = fb.write_segment_blob(seg, abi, 42, security_counter=77, base_id=trust.base_id, key=key,
+                                     tests_x=x, tests_y=y)
         base = Totals.of_segments(fp.segments[:1])
-        info = fb.validate_blob(data, abi, totals=base)
+        info = fb.validate_blob(data, abi, totals=base, trust=trust)
         assert info.seq == 42 and info.weight == 3 and info.n_trees == seg.n_trees
+        assert info.security_counter == 77 and info.signed == (key is not None)
+        assert info.header["base_id"] == trust.base_id and info.header["layout"] == 0
         assert np.array_equal(info.nodes, seg.nodes) and np.array_equal(info.roots, seg.roots)
         assert np.array_equal(info.tests_x, x) and np.array_equal(info.tests_y, y)
         assert info.header["max_depth"] == max(fb.tree_depths(seg.nodes, seg.roots))
         assert info.totals == Totals.of_segments(fp.segments)
-        assert c_validate(data, abi, totals=base) == (S.OK, info.totals)
+        assert c_validate(data, abi, totals=base, trust=trust) == (S.OK, info.totals)
         assert len(data) % 4 == 0
-        assert info.overhead == 64 + info.sizes["tests"] + (36 if sha else 4)
+        assert info.overhead == 128 + info.sizes["tests"] + (68 if key else 4)
 
 
 def test_abi_binds_q_formats_and_features():
@@ -97,72 +104,111 @@ def test_abi_binds_q_formats_and_features():
         BaseAbi(2, (8, 8), 10, ("a",))
 
 
+def _write(seg, abi, **kw):
+    return fb.write_segment_blob(seg, abi, 1, **{"security_counter": 1, "base_id": seeds.SMALL_BASE_ID, **kw})
+
+
 def test_writer_refuses_bad_segments_and_tests(small):
     _, abi = small
     seg = seeds.random_segment(np.random.default_rng(0), 2, 2, 3)
     with pytest.raises(ExportError, match="self-tests need"):
-        fb.write_segment_blob(seg, abi, 1, tests_x=np.zeros((2, 4)), tests_y=np.zeros(2))
+        _write(seg, abi, tests_x=np.zeros((2, 4)), tests_y=np.zeros(2))
     with pytest.raises(ExportError, match="int16"):
-        fb.write_segment_blob(seg, abi, 1, tests_x=np.full((1, 3), 40000), tests_y=np.zeros(1))
+        _write(seg, abi, tests_x=np.full((1, 3), 40000), tests_y=np.zeros(1))
+    with pytest.raises(ExportError, match="signed blob needs self-test"):
+        _write(seg, abi, key=KEY)
+    with pytest.raises(ExportError, match="security counter"):
+        _write(seg, abi, security_counter=0)
+    with pytest.raises(ExportError, match="base identity"):
+        _write(seg, abi, base_id=b"short")
     broken = seeds.FixedSegment(seg.nodes, seg.roots[:1], 1, 1)  # one tree spanning two
     with pytest.raises(ExportError, match="pre-order"):
-        fb.write_segment_blob(broken, abi, 1)
+        _write(broken, abi)
     with pytest.raises(ExportError, match="weight"):
-        fb.write_segment_blob(seeds.FixedSegment(seg.nodes, seg.roots, 2, 0), abi, 1)
+        _write(seeds.FixedSegment(seg.nodes, seg.roots, 2, 0), abi)
     wide = seeds.random_segment(np.random.default_rng(0), 2, 2, 16)
     with pytest.raises(fb.BlobError, match="FEATURE"):
-        fb.write_segment_blob(wide, abi, 1)
+        _write(wide, abi)
 
 
 def test_export_blobs_selftests_are_predict_q_of_each_prefix(tmp_path):
     fp = seeds.random_forest(5, n_updates=3, weights=(1, 2, 5))
-    paths = fb.export_blobs(fp, tmp_path, n_selftest=6, sha256=True)
+    paths = fb.export_blobs(fp, tmp_path, n_selftest=6, key=KEY, security_counter=9)
     assert [p.name for p in paths] == ["segment_0001.fgsb", "segment_0002.fgsb", "segment_0003.fgsb"]
     abi = BaseAbi.from_forest(fp)
+    trust = seeds.trust_for(fp.segments[:1], abi)
     totals = Totals.of_segments(fp.segments[:1])
     for k, p in enumerate(paths, start=1):
-        info = fb.validate_blob(p.read_bytes(), abi, totals=totals)
+        info = fb.validate_blob(p.read_bytes(), abi, totals=totals, trust=trust)
         prefix = type(fp).from_words(fp.segments[: k + 1], fp.input_frac_bits, fp.leaf_frac_bits)
         assert np.array_equal(info.tests_y, prefix.predict_q(info.tests_x)) and info.seq == k
+        assert info.security_counter == 9 and info.signed
         totals = info.totals
     assert not list(tmp_path.glob(".*tmp"))
     with pytest.raises(ExportError, match="no update segments"):
-        fb.export_blobs(seeds.random_forest(5, n_updates=0), tmp_path)
+        fb.export_blobs(seeds.random_forest(5, n_updates=0), tmp_path, security_counter=1)
+
+
+def test_base_identity_binds_node_words_roots_weights_and_q_formats():
+    fp = seeds.random_forest(5, n_updates=1)
+    abi = BaseAbi.from_forest(fp)
+    base = fp.segments[0]
+    ident = fb.base_identity([base], abi)
+    nodes = base.nodes.copy()
+    nodes[-1] ^= 1
+    others = [fb.base_identity([seeds.FixedSegment(nodes, base.roots, base.n_trees, base.weight)], abi),
+              fb.base_identity([seeds.FixedSegment(base.nodes, base.roots, base.n_trees, 2)], abi),
+              fb.base_identity([seeds.FixedSegment(base.nodes[:-1], base.roots, base.n_trees, base.weight)], abi),
+              fb.base_identity([base], BaseAbi(abi.n_features, (7,) * abi.n_features, abi.leaf_frac_bits)),
+              fb.base_identity([base], BaseAbi(abi.n_features, abi.input_frac_bits, abi.leaf_frac_bits + 1))]
+    assert len(ident) == 32 and len({ident, *others}) == 6
+    assert fb.base_identity([base], abi) == ident
 
 
 # ------------------------------------------------------------------------------ corruption
 
 
-@pytest.mark.parametrize("which", ["small", "small_sha"])
+@pytest.mark.parametrize("which", ["small", "small_unsigned"])
 def test_every_single_bit_flip_is_rejected_identically(which, request):
     data, abi = request.getfixturevalue(which)
-    assert both(data, abi) == (S.OK, S.OK)
+    trust = TRUST if which == "small" else DEV
+    assert both(data, abi, trust=trust) == (S.OK, S.OK)
     codes = {}
     for bit in range(8 * len(data)):
         bad = bytearray(data)
         bad[bit // 8] ^= 1 << (bit % 8)
-        py, c = both(bytes(bad), abi)
+        py, c = both(bytes(bad), abi, trust=trust)
         assert py == c != S.OK, (bit, py, c)
         codes[py] = codes.get(py, 0) + 1
     assert sum(codes.values()) == 8 * len(data)
-    assert set(codes) <= {S.CRC, S.MAGIC, S.VERSION, S.LENGTH, S.HASH}
+    assert set(codes) <= {S.CRC, S.MAGIC, S.VERSION, S.LENGTH}
     assert codes[S.CRC] > 0.8 * 8 * len(data)
 
 
-@pytest.mark.parametrize("which", ["small", "small_sha"])
+@pytest.mark.parametrize("which", ["small", "small_unsigned"])
 def test_every_truncation_and_extension_is_rejected(which, request):
     data, abi = request.getfixturevalue(which)
+    trust = TRUST if which == "small" else DEV
     for n in range(len(data)):
-        assert both(data[:n], abi) == (S.LENGTH, S.LENGTH), n
+        assert both(data[:n], abi, trust=trust) == (S.LENGTH, S.LENGTH), n
     for extra in (b"\0", b"\xff" * 4, data):
-        assert both(data + extra, abi) == (S.LENGTH, S.LENGTH)
+        assert both(data + extra, abi, trust=trust) == (S.LENGTH, S.LENGTH)
+
+
+def test_unsigned_blobs_need_the_dev_build(small_unsigned):
+    data, abi = small_unsigned
+    assert both(data, abi) == (S.UNSIGNED, S.UNSIGNED)
+    assert both(data, abi, trust=DEV) == (S.OK, S.OK)
+    signed, _ = seeds.small_blob(1)
+    assert both(signed, abi, trust=DEV) == (S.OK, S.OK)  # the dev build still verifies signed blobs
+    assert both(reseal(signed[:-70] + bytes([signed[-70] ^ 1]) + signed[-69:]), abi, trust=DEV) == (S.SIGNATURE,) * 2
 
 
 def test_misaligned_and_null_inputs_are_refused_in_c(small):
     data, abi = small
     ffi, lib = load_lib()
     buf = aligned_copy(ffi, b"\0" + data)
-    cabi = ffi.new("fg_abi_t *", [abi.abi_id, 3, 12, 1000, 1000])
+    cabi = ffi.new("fg_abi_t *", [abi.abi_id, 3, 12, 1000, 1000, ffi.NULL, ffi.NULL, 0])
     tot, seg = ffi.new("fg_totals_t *"), ffi.new("fg_segment_t *")
     p = ffi.cast("uint8_t *", buf)
     assert lib.fg_segment_validate(p + 1, len(data), cabi, tot, seg) == S.NULL
@@ -173,28 +219,28 @@ def test_misaligned_and_null_inputs_are_refused_in_c(small):
 # ------------------------------------------------------------------------------ hostile blobs
 
 
-def _field(data: bytes, name: str, value: int, fmt: str) -> bytes:
-    off = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "n_nodes": 20, "payload_len": 24,
-           "n_trees": 28, "weight": 30, "leaf_min": 32, "leaf_max": 34, "max_depth": 36, "n_features": 37,
-           "integrity": 38, "flags": 39, "n_tests": 40, "reserved0": 42, "tests_len": 44, "reserved": 50}[name]
+H = fb.HEADER_SIZE
+
+
+def _field(data: bytes, name: str, value, fmt: str, extra: int = 0) -> bytes:
     b = bytearray(data)
-    struct.pack_into("<" + fmt, b, off, value)
+    struct.pack_into("<" + fmt, b, fb.HEADER_OFFSETS[name] + extra, value)
     return bytes(b)
 
 
 def _node(data: bytes, i: int, r: int | None = None, f: int | None = None, v: int | None = None) -> bytes:
     b = bytearray(data)
-    w = struct.unpack_from("<I", b, 64 + 4 * i)[0]
+    w = struct.unpack_from("<I", b, H + 4 * i)[0]
     r0, f0, v0 = w >> 20, (w >> 16) & 15, w & 0xFFFF
     w = ((r0 if r is None else r) << 20) | ((f0 if f is None else f) << 16) | ((v0 if v is None else v) & 0xFFFF)
-    struct.pack_into("<I", b, 64 + 4 * i, w)
+    struct.pack_into("<I", b, H + 4 * i, w)
     return bytes(b)
 
 
 def _root(data: bytes, t: int, value: int) -> bytes:
-    n_nodes = struct.unpack_from("<I", data, 20)[0]
+    n_nodes = struct.unpack_from("<I", data, fb.HEADER_OFFSETS["n_nodes"])[0]
     b = bytearray(data)
-    struct.pack_into("<I", b, 64 + 4 * (n_nodes + t), value)
+    struct.pack_into("<I", b, H + 4 * (n_nodes + t), value)
     return bytes(b)
 
 
@@ -207,7 +253,8 @@ def hostile_base():
         seg = seeds.random_segment(rng, 3, 3, 4, weight=2, leaf_abs=2000)
         if seg.nodes[1] >> 20:
             break
-    data = fb.write_segment_blob(seg, abi, 9, tests_x=np.zeros((1, 4)), tests_y=[0], max_depth=3)
+    data = fb.write_segment_blob(seg, abi, 9, security_counter=3, base_id=seeds.SMALL_BASE_ID, key=KEY,
+                                 tests_x=np.zeros((1, 4)), tests_y=[0], max_depth=3)
     leaves = [i for i, w in enumerate(seg.nodes.tolist()) if w >> 20 == 0]
     return data, abi, seg, leaves
 
@@ -215,9 +262,12 @@ def hostile_base():
 def _hostile_cases(data, abi, seg, leaves):
     n, end0 = len(data), int(seg.roots[1])
     r0 = int(seg.nodes[0]) >> 20
-    lmin, lmax = struct.unpack_from("<hh", data, 32)
-    big = fb.write_segment_blob(seeds.FixedSegment(np.array([0x7FFF, 0x8001], np.uint32), np.array([0, 1], np.uint32),
-                                                   2, 1), abi, 1)
+    lmin, lmax = struct.unpack_from("<hh", data, fb.HEADER_OFFSETS["leaf_min"])
+    big = _write(seeds.FixedSegment(np.array([0x7FFF, 0x8001], np.uint32), np.array([0, 1], np.uint32), 2, 1), abi,
+                 key=KEY, tests_x=np.zeros((1, 4)), tests_y=[0])
+    untested = _write(seg, abi, max_depth=3)  # unsigned, no self-tests: made "signed" below
+    untested = _field(untested, "sig_kind", 1, "B")[:-4] + bytes(68)
+    untested = _field(_field(untested, "total_len", len(untested), "I"), "key_id", KEY.key_id, "8s")
     return {
         "child beyond its tree": (_node(data, 0, r=end0), S.CHILD),
         "child beyond segment": (_node(data, 0, r=4095), S.CHILD),
@@ -241,10 +291,16 @@ def _hostile_cases(data, abi, seg, leaves):
         "n_trees 0": (_field(data, "n_trees", 0, "H"), S.WEIGHT),
         "wrong ABI id": (_field(data, "abi_id", abi.abi_id ^ 1, "I"), S.ABI),
         "wrong n_features": (_field(data, "n_features", 3, "B"), S.ABI),
-        "wrong version": (_field(data, "version", 2, "H"), S.VERSION),
+        "version 1 blob": (_field(data, "version", 1, "H"), S.VERSION),
         "unknown flag": (_field(data, "flags", 3, "B"), S.VERSION),
-        "unknown integrity kind": (_field(data, "integrity", 3, "B"), S.VERSION),
-        "non-zero reserved byte": (_field(data, "reserved", 1, "B"), S.VERSION),
+        "unknown signature kind": (_field(data, "sig_kind", 2, "B"), S.VERSION),
+        "layout field set (reserved in v2)": (_field(data, "layout", 1, "B"), S.VERSION),
+        "non-zero reserved byte": (_field(data, "reserved", 1, "B", extra=5), S.VERSION),
+        "non-zero reserved word": (_field(data, "reserved1", 1, "I"), S.VERSION),
+        "security counter 0": (_field(data, "security_counter", 0, "I"), S.ROLLBACK),
+        "segment for another base (re-signed)": (_field(data, "base_id", 1, "B", extra=31), S.BASE),
+        "key id of another key": (_field(data, "key_id", 0, "B"), S.KEY),
+        "signed without self-tests": (untested, S.SELFTEST),
         "wrong magic": (b"FGSX" + data[4:], S.MAGIC),
         "total_len != length": (_field(data, "total_len", n + 4, "I") + b"\0\0\0\0", S.LENGTH),
         "header_size wrong": (_field(data, "header_size", 60, "H"), S.LENGTH),
@@ -255,13 +311,15 @@ def _hostile_cases(data, abi, seg, leaves):
     }
 
 
-def test_hostile_blobs_with_valid_crc_get_the_right_code_in_c_and_python(hostile_base):
+def test_hostile_blobs_resigned_and_rechecksummed_get_the_right_code_in_c_and_python(hostile_base):
     data, abi, seg, leaves = hostile_base
     assert both(data, abi) == (S.OK, S.OK)
     cases = _hostile_cases(data, abi, seg, leaves)
     for name, (bad, want) in cases.items():
-        assert both(reseal(bad), abi) == (want, want), name
-    assert len(cases) >= 30
+        assert both(reseal(bad, KEY), abi) == (want, want), name
+        if want not in (S.LENGTH, S.MAGIC, S.VERSION):  # behind the signature: only the key holder gets there
+            assert both(reseal(bad), abi)[0] in (S.SIGNATURE, S.KEY), name
+    assert len(cases) >= 38
 
 
 def test_hostile_budgets_and_accumulated_overflow(hostile_base):
@@ -269,18 +327,29 @@ def test_hostile_budgets_and_accumulated_overflow(hostile_base):
     assert both(data, abi, LoaderLimits(max_nodes=seg.n_nodes - 1)) == (S.BUDGET, S.BUDGET)
     assert both(data, abi, LoaderLimits(max_total_trees=10), Totals(n_trees=8)) == (S.BUDGET, S.BUDGET)
     assert both(data, abi, LoaderLimits(max_depth=2)) == (S.DEPTH, S.DEPTH)
-    lmax = max(abs(v) for v in struct.unpack_from("<hh", data, 32))
+    lmax = max(abs(v) for v in struct.unpack_from("<hh", data, fb.HEADER_OFFSETS["leaf_min"]))
     room = (fb.INT32_MAX - 6) // 2 - 6 * lmax  # exactly what still fits with W_before = 0
     assert both(data, abi, totals=Totals(0, 0, room)) == (S.OK, S.OK)
     assert both(data, abi, totals=Totals(0, 0, room + 1)) == (S.OVERFLOW, S.OVERFLOW)
 
 
-def test_sha_mismatch_behind_a_valid_crc_is_a_hash_error(small_sha):
-    data, abi = small_sha
-    bad = bytearray(data)
-    bad[70] ^= 0x10
-    bad[-4:] = struct.pack("<I", zlib.crc32(bytes(bad[:-4])))
-    assert both(bytes(bad), abi) == (S.HASH, S.HASH)
+def test_altered_byte_behind_a_valid_crc_is_a_signature_error(small):
+    data, abi = small
+    for off in (fb.HEADER_OFFSETS["weight"], H + 4, len(data) - 80, len(data) - 40):  # header, node, tests, sig
+        bad = bytearray(data)
+        bad[off] ^= 0x10
+        bad[-4:] = struct.pack("<I", zlib.crc32(bytes(bad[:-4])))
+        assert both(bytes(bad), abi) == (S.SIGNATURE, S.SIGNATURE), off
+
+
+def test_blob_signed_by_another_key_is_refused(small):
+    data, abi = small
+    other = seeds.other_key()
+    assert both(reseal(data, other), abi) == (S.SIGNATURE, S.SIGNATURE)  # claims our key id, other signature
+    renamed = reseal(_field(data, "key_id", other.key_id, "8s"), other)
+    assert both(renamed, abi) == (S.KEY, S.KEY)
+    assert both(renamed, abi, trust=Trust(other.public_key, seeds.SMALL_BASE_ID)) == (S.OK, S.OK)
+    assert both(data, abi, trust=Trust(None, seeds.SMALL_BASE_ID)) == (S.KEY, S.KEY)  # a device without a key
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -292,12 +361,16 @@ def test_inspect_prints_and_validates(tmp_path, capsys, small):
     path.write_bytes(data)
     assert main(["inspect", str(path), "--abi-id", hex(abi.abi_id)]) == 0
     out = capsys.readouterr().out
-    assert "2 trees, 10 nodes" in out and f"ABI {abi.abi_id:#010x}" in out and out.strip().endswith("OK")
+    assert "2 trees, 10 nodes" in out and f"ABI {abi.abi_id:#010x}" in out and "NOT CHECKED: pass --pubkey" in out
+    assert out.strip().endswith("OK (not checked: signature, base)")
     path.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
     assert main(["inspect", str(path)]) == 2
     assert "CRC-32 mismatch" in capsys.readouterr().err
     assert main(["inspect", str(tmp_path / "missing.fgsb")]) == 2
     assert "cannot read" in capsys.readouterr().err
+    path.write_bytes(b"")
+    assert main(["inspect", str(path)]) == 2
+    assert "empty" in capsys.readouterr().err
 
 
 def test_read_blob_errors_are_forestgen_errors(small):

@@ -1,5 +1,5 @@
 """Cortex-M4 cost of validating an update blob: emulated status == Python, corrupt blobs fail
-early, cost grows with nodes and with SHA-256 (small random segments, a few emulated calls)."""
+early, cost grows with nodes and with the signature (small random segments, a few emulated calls)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from forestgen import blobcost as bc
-from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, export_blobs
+from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob, export_blobs
 from forestgen.errors import ExportError, VerificationError
 from forestgen.paths import REPO_DIR
 
@@ -23,17 +23,24 @@ def _forest(update_trees: int, seed: int = 3):
                                update_depth=5)
 
 
+KEY = seeds.test_key()
+
+
+def _trust(fp, **kw) -> Trust:
+    return Trust(KEY.public_key, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), **kw)
+
+
 @pytest.fixture(scope="module")
 def case(tmp_path_factory):
     fp = _forest(3)
-    blob = export_blobs(fp, tmp_path_factory.mktemp("b"), n_selftest=4)[0].read_bytes()
+    blob = export_blobs(fp, tmp_path_factory.mktemp("b"), n_selftest=4, key=KEY, security_counter=1)[0].read_bytes()
     return fp, blob, BaseAbi.from_forest(fp), Totals.of_segments(fp.segments[:1])
 
 
 @pytest.fixture(scope="module")
 def valid(case):
     fp, blob, abi, totals = case
-    return bc.measure_validation(blob, abi, totals, base_segments=fp.segments[:1], sha256=False)
+    return bc.measure_validation(blob, abi, totals, trust=_trust(fp), base_segments=fp.segments[:1])
 
 
 # ------------------------------------------------------------------------------ no toolchain
@@ -42,9 +49,11 @@ def valid(case):
 def test_pack_input_layout(case):
     fp, blob, abi, totals = case
     base = fp.segments[0]
-    buf = bc.pack_input(blob, abi, totals, LoaderLimits(), fp.segments[:1], 16384).tobytes()
+    trust = _trust(fp, min_counter=5)
+    buf = bc.pack_input(blob, abi, totals, LoaderLimits(), fp.segments[:1], 16384, trust).tobytes()
     assert len(buf) == 16384
-    words = struct.unpack_from("<12I", buf)
+    words = struct.unpack_from("<14I", buf)
+    assert words[12:14] == (5, 1) and buf[64:96] == KEY.public_key and buf[96:128] == trust.base_id
     assert words[0] == len(blob) and words[1] == abi.abi_id and words[2] == abi.n_features
     assert words[6:9] == (totals.n_trees, totals.total_weight, totals.leaf_mass)
     assert words[9:12] == (base.nodes.size, base.n_trees, base.weight)
@@ -55,18 +64,16 @@ def test_pack_input_layout(case):
 
 def test_bad_arguments_are_clear_errors(case):
     fp, blob, abi, totals = case
-    with pytest.raises(ExportError, match="integrity kind"):
-        bc.measure_validation(blob, abi, totals, sha256=True)
-    with pytest.raises(ExportError, match="at least 64 bytes"):
+    with pytest.raises(ExportError, match="at least 128 bytes"):
         bc.measure_validation(blob[:10], abi, totals)
     with pytest.raises(ExportError, match="one base segment"):
         bc.measure_validation(blob, abi, totals, base_segments=fp.segments)
-    with pytest.raises(ExportError, match="buffer holds 128 B"):
-        bc.pack_input(blob, abi, totals, LoaderLimits(), (), 128)
+    with pytest.raises(ExportError, match="buffer holds 256 B"):
+        bc.pack_input(blob, abi, totals, LoaderLimits(), (), 256)
     with pytest.raises(ExportError, match="multiple of 4"):
         bc.loader_bench(66)
     with pytest.raises(ExportError, match="no update segment"):
-        bc.update_blobs(seeds.random_forest(1, n_updates=0))
+        bc.update_blobs(seeds.random_forest(1, n_updates=0), KEY)
 
 
 # ------------------------------------------------------------------------------ emulated
@@ -75,13 +82,14 @@ def test_bad_arguments_are_clear_errors(case):
 @pytest.mark.target
 def test_valid_blob_numbers_are_positive_and_match_python(case, valid):
     _, blob, _, _ = case
-    assert valid["status"] == Status.OK and valid["blob_bytes"] == len(blob) and not valid["sha256"]
+    assert valid["status"] == Status.OK and valid["blob_bytes"] == len(blob) and valid["signed"]
     for key in ("instructions", "cycles", "cycles_min", "cycles_5ws", "us", "instructions_per_node"):
         assert valid[key] > 0, key
     assert valid["cycles_min"] <= valid["cycles"] <= valid["cycles_max"] and valid["cycles"] <= valid["cycles_5ws"]
     assert abs(valid["us"] - valid["cycles"] / 168.0) < 1e-6
     lb = valid["loader_bytes"]
-    assert lb["validate_code"] > 500 and lb["tables"] >= 64 + 256 and lb["selftest_code"] > 0
+    assert lb["validate_code"] > 500 and lb["tables"] >= 64 + 640 and lb["selftest_code"] > 0
+    assert lb["monocypher_code"] > 2000 and lb["monocypher_tables"] > 1000
     st = valid["selftest"]
     assert st["status"] == Status.OK and st["n_tests"] == 4 and st["instructions"] > 0
 
@@ -90,28 +98,31 @@ def test_valid_blob_numbers_are_positive_and_match_python(case, valid):
 def test_corrupt_blobs_fail_early_with_the_python_status(case, valid):
     fp, blob, abi, totals = case
     bench = bc.loader_bench(4096)
-    node_flip = bc.flip_bit(blob, 64 + 4 * 1, 3)  # a node word: CRC mismatch
-    m = bc.measure_validation(node_flip, abi, totals, bench=bench)
+    trust = _trust(fp)
+    node_flip = bc.flip_bit(blob, 128 + 4 * 1, 3)  # a node word: CRC mismatch
+    m = bc.measure_validation(node_flip, abi, totals, trust=trust, bench=bench)
     assert m["status"] == Status.CRC and 0 < m["instructions"] < valid["instructions"]
     assert "selftest" not in m
-    feature = bc.recrc(bc.flip_bit(blob, 64 + 2, 3))  # root's feature field 8+: FEATURE behind a valid CRC
-    expected = check_blob(feature, abi, totals=totals)
-    assert expected == Status.FEATURE
-    m2 = bc.measure_validation(feature, abi, totals, bench=bench)
-    assert m2["status"] == expected and m["instructions"] < m2["instructions"] < valid["instructions"]
-    magic = bc.measure_validation(bc.flip_bit(blob, 0), abi, totals, bench=bench)
+    feature = bc.recrc(bc.flip_bit(blob, 128 + 2, 3))  # root's feature field behind a valid CRC: the signature
+    expected = check_blob(feature, abi, totals=totals, trust=trust)
+    assert expected == Status.SIGNATURE
+    m2 = bc.measure_validation(feature, abi, totals, trust=trust, bench=bench)
+    assert m2["status"] == expected and m["instructions"] < m2["instructions"] <= valid["instructions"]
+    magic = bc.measure_validation(bc.flip_bit(blob, 0), abi, totals, trust=trust, bench=bench)
     assert magic["status"] == Status.MAGIC and magic["instructions"] < 100
 
 
 @pytest.mark.target
-def test_instructions_grow_with_nodes_and_with_sha256(tmp_path, valid, case):
+def test_instructions_grow_with_nodes_and_with_the_signature(tmp_path, valid, case):
     _, _, abi, totals = case
     big = _forest(12)
-    blob = export_blobs(big, tmp_path, n_selftest=0)[0].read_bytes()
-    m = bc.measure_validation(blob, abi, totals)
-    assert m["n_nodes"] > 2 * valid["n_nodes"] and m["instructions"] > 2 * valid["instructions"]
-    sha = export_blobs(big, tmp_path, n_selftest=0, sha256=True, prefix="sha")[0].read_bytes()
-    assert bc.measure_validation(sha, abi, totals, sha256=True)["instructions"] > 2 * m["instructions"]
+    unsigned = export_blobs(big, tmp_path, n_selftest=1, security_counter=1)[0].read_bytes()
+    m = bc.measure_validation(unsigned, abi, totals, trust=_trust(big, allow_unsigned=True))
+    small = bc.measure_validation(export_blobs(_forest(3), tmp_path, n_selftest=1, security_counter=1, prefix="s")[0]
+                                  .read_bytes(), abi, totals, trust=_trust(_forest(3), allow_unsigned=True))
+    assert m["n_nodes"] > 2 * small["n_nodes"] and m["instructions"] > 2 * small["instructions"]
+    signed = export_blobs(big, tmp_path, n_selftest=1, key=KEY, security_counter=1, prefix="k")[0].read_bytes()
+    assert bc.measure_validation(signed, abi, totals, trust=_trust(big))["instructions"] > 10 * m["instructions"]
 
 
 @pytest.mark.target
@@ -119,12 +130,12 @@ def test_status_mismatch_is_a_verification_error(case, monkeypatch):
     _, blob, abi, totals = case
     monkeypatch.setattr(bc, "check_blob", lambda *a, **k: Status.CRC)
     with pytest.raises(VerificationError, match="returned OK, Python validate_blob says CRC"):
-        bc.measure_validation(blob, abi, totals)
+        bc.measure_validation(blob, abi, totals, trust=_trust(_forest(3)))
 
 
 @pytest.mark.target
-def test_cost_rows_cover_crc_sha_and_the_integrity_stages():
+def test_cost_rows_cover_signed_unsigned_and_the_early_stages():
     rows, lb = bc.cost_rows(_forest(3), small_trees=2)
     assert len(rows) == 6 and lb["total"] > 0
     statuses = [r.split(" | ")[4] for r in rows]
-    assert statuses == ["OK", "OK", "CRC", "HASH", "OK", "OK"]
+    assert statuses == ["OK", "OK", "CRC", "SIGNATURE", "OK", "OK"]

@@ -41,7 +41,10 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     model, X = small
     res = export(model, tmp_path / "out", name="ankle", feature_names=["hip_angle", "knee_velocity", "shank_velocity",
                                                                      "hip_velocity"])
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["ankle.c", "ankle.h", "ankle.json", "fg_runtime.h", "fg_segment.h"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
+        "ankle.c", "ankle.h", "ankle.json", "ankle_trust.h", "fg_runtime.h", "fg_segment.h", "fg_sha512.h",
+        "monocypher.c", "monocypher.h", "monocypher_LICENSE.txt"]
+    assert sorted(p.name for p in res.files) == sorted(p.name for p in (tmp_path / "out").iterdir())
     h, c = res.header.read_text(), res.source.read_text()
     fp = res.forest
     for macro, value in [("N_FEATURES", "4u"), ("N_TREES", "10u"), ("N_NODES", f"{fp.n_nodes}u"),
@@ -190,25 +193,35 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     model.adapt(X[:200], y[:200] + 0.2)
     path = save_model(model, tmp_path / "m.fgm")
     assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "ab", "--blob"]) == 0
+    assert "UNSIGNED" in capsys.readouterr().out
     blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
-    check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp))
+    from forestgen.blob import Status, Trust, base_identity
+
+    dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True)
+    assert check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp), trust=dev) == Status.OK
+    assert check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp)) == Status.UNSIGNED
 
 
 @pytest.mark.target
 def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_path):
-    """A firmware TU that includes NAME.h and the shipped fg_segment.h builds warning-free."""
+    """A firmware TU that includes NAME.h, NAME_trust.h and the shipped loader (fg_segment.h,
+    fg_sha512.h, Monocypher) builds warning-free; so does the shipped monocypher.c, same flags."""
     model, _ = small
     export(model, tmp_path, name="fw")
     (tmp_path / "use.c").write_text(
-        '#include "fw.h"\n#include "fg_segment.h"\n'
-        "uint32_t use_abi(void);\nuint32_t use_abi(void) { return fw_ABI_ID; }\n"
+        '#include "fw.h"\n#include "fw_trust.h"\n#include "fg_segment.h"\n'
+        "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg);\n"
+        "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg) {\n"
+        "    const fg_abi_t abi = {fw_ABI_ID, fw_N_FEATURES, 12u, 4096u, 512u, fw_TRUSTED_KEY, fw_BASE_ID, 0u};\n"
+        "    return fg_segment_validate(blob, len, &abi, t, seg);\n}\n"
     )
     for cc in (["gcc"], ARM):
-        cmd = [*cc, *STRICT_FLAGS, "-pedantic", "-c", str(tmp_path / "use.c"), "-o", str(tmp_path / "use.o")]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr
+        for src in ("use.c", "monocypher.c"):
+            cmd = [*cc, *STRICT_FLAGS, "-pedantic", "-c", str(tmp_path / src), "-o", str(tmp_path / "x.o")]
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            assert proc.returncode == 0, proc.stderr
 
 
 # ---------------------------------------------------------------- walks: table, unrolled, hybrid

@@ -37,8 +37,9 @@ def test_short_sanitized_fuzz_run_has_no_findings(workdir):
     assert res["inputs"] == 10_000 and res["findings"] == 0
     codes = res["codes"]
     assert codes["OK"] > 0  # mutations that stay valid are walked and self-tested
-    deep = {"ROOT", "CHILD", "FEATURE", "DEPTH", "LEAF", "OVERFLOW"}
-    assert deep <= set(codes), codes  # resealing gets past the CRC to the structural checks
+    deep = {"ROOT", "CHILD", "FEATURE", "DEPTH", "LEAF", "OVERFLOW", "ROLLBACK"}
+    assert deep <= set(codes), codes  # re-signing + resealing gets past the signature to the semantic checks
+    assert {"SIGNATURE", "KEY", "BASE", "UNSIGNED"} <= set(codes), codes
 
 
 def test_python_mirror_agrees_with_c_on_mutated_blobs(workdir):
@@ -58,7 +59,8 @@ def test_fuzzer_catches_a_planted_bug(bug, workdir, tmp_path, monkeypatch):
     """A loader with one check removed must make the run abort (oracle finding or ASan)."""
     inc = tmp_path / "inc"
     inc.mkdir()
-    shutil.copy(templates_dir() / "fg_runtime.h", inc)
+    for name in ("fg_runtime.h", "fg_sha512.h"):
+        shutil.copy(templates_dir() / name, inc)
     text = (templates_dir() / "fg_segment.h").read_text()
     old, new = PLANTED[bug]
     assert text.count(old) == 1

@@ -40,6 +40,7 @@ static void fg__ab_record_encode(const fg_ab_record_t *r, uint8_t out[FG_AB_RECO
     out[17] = (uint8_t)r->state;
     out[18] = (uint8_t)r->n_blobs;
     out[19] = (uint8_t)(r->n_blobs >> 8);
+    fg__le32_write(out + 20, r->security_counter);
     fg__le32_write(out + 28, fg_crc32_update(0u, out, 28u));
 }
 
@@ -56,6 +57,7 @@ static uint32_t fg__ab_record_decode(const uint8_t *p, fg_ab_record_t *r)
     r->slot = p[16];
     r->state = p[17];
     r->n_blobs = (uint32_t)fg_le16_read(p + 18);
+    r->security_counter = fg_le32_read(p + 20);
     return (r->slot < 2u && (r->state == FG_AB_STATE_TEST || r->state == FG_AB_STATE_CONFIRMED)) ? 1u : 0u;
 }
 
@@ -85,6 +87,23 @@ static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, f
         *best = r1;
     }
     return f0 | f1;
+}
+
+/* Highest security counter of a valid CONFIRMED record in either sector (0: none). Confirmed
+ * counters only increase, so the newest CONFIRMED record (the one compaction keeps) holds it. */
+static uint32_t fg__ab_floor(const fg_ab_t *ab)
+{
+    uint32_t sector, i, floor = 0u;
+    fg_ab_record_t r;
+    for (sector = 0u; sector < 2u; ++sector) {
+        for (i = 0u; i < fg__ab_records_per_sector(ab); ++i) {
+            if (fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u &&
+                r.state == FG_AB_STATE_CONFIRMED && r.security_counter > floor) {
+                floor = r.security_counter;
+            }
+        }
+    }
+    return floor;
 }
 
 /* Index after the last record slot of a sector that is not fully erased. */
@@ -145,32 +164,28 @@ static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
     return (st == FG_OK) ? fg__ab_record_program(ab, sector, idx, r) : st;
 }
 
-/* Validate and self-test the image a record describes; fills segs/totals/n_blobs on FG_OK. */
-static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs,
-                               fg_totals_t *totals, uint32_t *n_blobs)
+/* Validate and self-test an image of len bytes at img (4-byte aligned); fills segs/totals/
+ * n_blobs and the counter on FG_OK. Every blob must carry a security counter >= min_counter, all the same. */
+static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uint32_t len, uint32_t min_counter,
+                                      fg_segment_t *segs, fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
 {
-    const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
     uint32_t off = 0u, j = 0u, prev_seq = 0u;
+    fg_abi_t abi = ab->abi;
     fg_status_t st;
+    abi.min_security_counter = min_counter;
     *totals = ab->base_totals;
-    if (rec->slot > 1u || rec->image_len == 0u || rec->image_len > fg__ab_slot_bytes(ab)) {
-        return FG_ERR_LENGTH;
-    }
-    if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
-        return FG_ERR_CRC;
-    }
-    while (off < rec->image_len) {
-        const uint32_t blen = fg_blob_length(img + off, rec->image_len - off);
+    while (off < len) {
+        const uint32_t blen = fg_blob_length(img + off, len - off);
         const uint8_t *blob = img + off;
-        if (blen == 0u || blen > rec->image_len - off) {
+        if (blen == 0u || blen > len - off) {
             return FG_ERR_LENGTH;
         }
         if (ab->n_base + j >= FG_AB_MAX_SEGS) {
             return FG_ERR_BUDGET;
         }
-        st = fg_segment_validate(blob, blen, &ab->abi, totals, &segs[ab->n_base + j]);
-        if (st == FG_OK && j > 0u && fg_blob_seq(blob) <= prev_seq) {
-            st = FG_ERR_STATE; /* segment sequence numbers must increase within an image */
+        st = fg_segment_validate(blob, blen, &abi, totals, &segs[ab->n_base + j]);
+        if (st == FG_OK && j > 0u && (fg_blob_seq(blob) <= prev_seq || fg_blob_counter(blob) != *counter)) {
+            st = FG_ERR_STATE; /* seq must increase within an image, under one security counter */
         }
         if (st == FG_OK) {
             st = fg_segment_selftest(blob, segs, ab->n_base + j + 1u, totals->total_weight);
@@ -179,11 +194,26 @@ static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_
             return st;
         }
         prev_seq = fg_blob_seq(blob);
+        *counter = fg_blob_counter(blob);
         off += blen;
         ++j;
     }
     *n_blobs = j;
     return FG_OK;
+}
+
+/* Check the image a record describes, in its slot (boot): length, image CRC, then every blob. */
+static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs,
+                               fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
+{
+    const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
+    if (rec->slot > 1u || rec->image_len == 0u || rec->image_len > fg__ab_slot_bytes(ab)) {
+        return FG_ERR_LENGTH;
+    }
+    if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
+        return FG_ERR_CRC;
+    }
+    return fg__ab_check_image(ab, img, rec->image_len, 1u, segs, totals, n_blobs, counter);
 }
 
 /* Make the image of rec (already loaded into segs/totals) the running model. */
@@ -233,6 +263,7 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     ab->trial = 0u;
     ab->boot = FG_AB_BOOT_BASE;
     ab->last_error = FG_OK;
+    ab->security_floor = fg__ab_floor(ab);
     found = fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &rec);
     ab->next_seq = (found != 0u) ? rec.seq + 1u : 1u;
     if (found != 0u && rec.state == FG_AB_STATE_TEST) {
@@ -240,15 +271,19 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
         found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
     }
     while (found != 0u) {
-        fg_status_t st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs);
-        if (st == FG_OK && n_blobs == rec.n_blobs) {
+        uint32_t counter = 0u;
+        fg_status_t st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs, &counter);
+        if (st == FG_OK && (n_blobs != rec.n_blobs || counter != rec.security_counter)) {
+            st = FG_ERR_STATE; /* the image is not the one its record committed */
+        }
+        if (st == FG_OK) {
             fg__ab_activate(ab, &rec, segs, &totals, n_blobs);
             if (ab->boot == FG_AB_BOOT_BASE) {
                 ab->boot = FG_AB_BOOT_CONFIRMED;
             }
             return FG_OK;
         }
-        ab->last_error = (st == FG_OK) ? FG_ERR_LENGTH : st;
+        ab->last_error = st;
         if (ab->boot != FG_AB_BOOT_ROLLBACK) {
             ab->boot = FG_AB_BOOT_FALLBACK;
         }
@@ -302,20 +337,34 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (len == 0u || len > fg__ab_slot_bytes(ab)) {
         return ab->last_error = FG_ERR_BUDGET;
     }
+    if (ab->security_floor == 0xFFFFFFFFu) {
+        return ab->last_error = FG_ERR_ROLLBACK; /* counter exhausted: nothing can be newer */
+    }
+    if (((uintptr_t)image & 3u) != 0u) {
+        return ab->last_error = FG_ERR_NULL;
+    }
     rec.magic = FG_AB_RECORD_MAGIC;
     rec.slot = (ab->active.slot == 0u) ? 1u : 0u;
     rec.state = FG_AB_STATE_TEST;
     rec.image_len = len;
+    rec.security_counter = 0u;
     for (i = 0u; i < ab->n_base; ++i) {
         segs[i] = ab->segs[i];
     }
-    st = fg__ab_write_image(ab, rec.slot, image, len);
-    rec.image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, rec.slot), len);
+    /* Everything (signatures first) is checked in RAM before the inactive slot is erased, so a
+     * refused image never costs the fallback image stored there. */
+    st = fg__ab_check_image(ab, image, len, ab->security_floor + 1u, segs, &totals, &n_blobs, &rec.security_counter);
     if (st == FG_OK) {
-        st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs);
+        st = fg__ab_write_image(ab, rec.slot, image, len); /* erase, program, read back == image */
     }
-    rec.n_blobs = n_blobs;
     if (st == FG_OK) {
+        const uint8_t *slot = ab->flash->mem + fg__ab_slot_addr(ab, rec.slot);
+        for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) { /* same bytes: walk them in flash */
+            segs[i].nodes = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].nodes - image));
+            segs[i].roots = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].roots - image));
+        }
+        rec.image_crc = fg_crc32_update(0u, slot, len);
+        rec.n_blobs = n_blobs;
         st = fg__ab_record_append(ab, &rec);
     }
     if (st != FG_OK) {
@@ -342,6 +391,7 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab)
     if (st == FG_OK) {
         ab->active = rec;
         ab->trial = 0u;
+        ab->security_floor = rec.security_counter; /* > the old floor: install refused anything else */
     }
     return st;
 }

@@ -6,13 +6,19 @@
  * An update image is one or more segment blobs back to back (fg_segment.h). Install erases the
  * inactive slot, programs the image, validates every blob from flash (running totals from the
  * base model), runs each blob's self-test vectors against base + blobs so far, and only then
- * appends a commit record {seq, slot, image length, image CRC, state TEST}; the new model runs
- * as a trial. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest
+ * appends a commit record {seq, slot, image length, image CRC, security counter, state TEST}; the
+ * new model runs as a trial. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest
  * seq wins: CONFIRMED -> that image; TEST (not confirmed) -> rolled back to the latest CONFIRMED
  * image that still validates; none -> base model only. Records are 32 bytes, CRC'd, written
  * last; a torn record fails its CRC and is ignored. A full record sector is compacted into the
  * other one (erase, copy the latest CONFIRMED record, then append). Boot never writes flash.
  * Segments point into flash (zero copy); the active slot is never erased while in use.
+ *
+ * Anti-rollback: every blob of an image carries the same signed security counter. The highest
+ * counter of a CONFIRMED record (security_floor) only rises when a confirm record is complete;
+ * install refuses an image whose counter is not above it (FG_ERR_ROLLBACK: an older update, or
+ * the same one again), across reboots. A power cut before the CONFIRMED record is complete
+ * leaves the floor at the running model's counter.
  */
 #ifndef FG_AB_H
 #define FG_AB_H
@@ -22,6 +28,10 @@
 #include "fg_flash_sim.h"
 #include "fg_runtime.h"
 #include "fg_segment.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
 
 #ifndef FG_AB_MAX_SEGS
 #define FG_AB_MAX_SEGS 16u /* base segments + update segments held in RAM descriptors */
@@ -44,12 +54,13 @@ typedef enum {
 typedef struct {
     uint32_t magic, seq, image_len, image_crc;
     uint32_t slot, state, n_blobs;
+    uint32_t security_counter; /* of every blob in the image */
 } fg_ab_record_t;
 
 typedef struct {
     fg_flash_t *flash;
     uint32_t slot_sectors;
-    fg_abi_t abi;
+    fg_abi_t abi; /* its public_key and base_id must stay valid (e.g. static const arrays) */
     fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the active image's segments */
     uint32_t n_base, n_segs;
     fg_totals_t base_totals, totals;
@@ -58,6 +69,7 @@ typedef struct {
     uint32_t next_seq;     /* seq of the next commit record */
     fg_ab_boot_t boot;     /* how the last boot chose */
     fg_status_t last_error; /* status of the last rejected image (boot or install) */
+    uint32_t security_floor; /* highest security counter of a CONFIRMED record (0: none) */
 } fg_ab_t;
 
 /* Boot: choose and validate the image to run (never writes flash). A usable model (at worst
@@ -74,5 +86,9 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab);
 
 /* Output of the active model for one int16 input vector (check-free hot path). */
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* FG_AB_H */

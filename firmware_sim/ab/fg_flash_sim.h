@@ -14,6 +14,10 @@
 
 #include "fg_runtime.h"
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 typedef struct {
     uint8_t *mem;         /* memory-mapped flash contents (reads are plain loads) */
     uint32_t size;        /* bytes, a multiple of sector_size */
@@ -30,5 +34,9 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr);
 
 /* Program n bytes (n and addr multiples of prog_unit) into erased units; one operation per unit. */
 fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, uint32_t n);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* FG_FLASH_SIM_H */

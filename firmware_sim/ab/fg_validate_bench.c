@@ -5,13 +5,17 @@
  *   words 1..5   fg_abi_t (abi_id, n_features, max_depth, max_nodes, max_total_trees)
  *   words 6..8   fg_totals_t of the forest the blob joins (n_trees, total_weight, leaf_mass)
  *   words 9..11  base segment for the self-test: n_nodes, n_trees (0 = none), weight
- *   words 12..15 0
- *   byte  64     the blob, zero-padded to 4 bytes, then the base node words and roots.
+ *   word  12     fg_abi_t.min_security_counter
+ *   word  13     1 if bytes 64..95 hold the trusted Ed25519 public key (else none)
+ *   words 14..15 0
+ *   bytes 64..95 trusted public key, bytes 96..127 base identity
+ *   byte  128    the blob, zero-padded to 4 bytes, then the base node words and roots.
  *
  * fg_vb_validate() returns fg_segment_validate()'s status; fg_vb_selftest() runs
  * fg_segment_selftest() of the (validated) blob against base + its segment. Each call stands
  * alone (no state between calls), so each can run in its own emulator.
- * Build with -DFG_VB_INPUT_BYTES=<multiple of 4, at least 64>. */
+ * Build with -DFG_VB_INPUT_BYTES=<multiple of 4, at least 128> (and Monocypher's monocypher.c). */
+#include <stddef.h>
 #include <stdint.h>
 
 #include "fg_runtime.h"
@@ -20,17 +24,43 @@
 #ifndef FG_VB_INPUT_BYTES
 #error "define FG_VB_INPUT_BYTES (size of the input buffer in bytes)"
 #endif
-#if (FG_VB_INPUT_BYTES % 4) != 0 || FG_VB_INPUT_BYTES < 64
-#error "FG_VB_INPUT_BYTES must be a multiple of 4 and at least 64"
+#if (FG_VB_INPUT_BYTES % 4) != 0 || FG_VB_INPUT_BYTES < 128
+#error "FG_VB_INPUT_BYTES must be a multiple of 4 and at least 128"
 #endif
 
-#define FG_VB_PARAM_BYTES 64u
+#define FG_VB_PARAM_BYTES 128u
 
 /* int16 view for the emulator, word view for the loader (4-byte aligned). */
 union fg_vb_buffer {
     int16_t h[FG_VB_INPUT_BYTES / 2];
     uint32_t w[FG_VB_INPUT_BYTES / 4];
 };
+
+/* The image links no C library: gcc turns Monocypher's zeroing / copy loops into these calls.
+ * Volatile stores keep gcc from compiling the loops back into memset/memcpy calls. */
+void *memset(void *dst, int c, size_t n);
+void *memcpy(void *dst, const void *src, size_t n);
+
+void *memset(void *dst, int c, size_t n)
+{
+    volatile uint8_t *d = (volatile uint8_t *)dst;
+    size_t i;
+    for (i = 0u; i < n; ++i) {
+        d[i] = (uint8_t)c;
+    }
+    return dst;
+}
+
+void *memcpy(void *dst, const void *src, size_t n)
+{
+    volatile uint8_t *d = (volatile uint8_t *)dst;
+    const uint8_t *s = (const uint8_t *)src;
+    size_t i;
+    for (i = 0u; i < n; ++i) {
+        d[i] = s[i];
+    }
+    return dst;
+}
 
 union fg_vb_buffer fg_bench_input;
 volatile int32_t fg_bench_output;
@@ -66,6 +96,9 @@ int32_t fg_vb_validate(const int16_t *in)
     abi.max_depth = p[3];
     abi.max_nodes = p[4];
     abi.max_total_trees = p[5];
+    abi.min_security_counter = p[12];
+    abi.public_key = (p[13] != 0u) ? (const uint8_t *)(const void *)(p + 16) : 0;
+    abi.base_id = (const uint8_t *)(const void *)(p + 24);
     totals.n_trees = p[6];
     totals.total_weight = p[7];
     totals.leaf_mass = p[8];

@@ -33,6 +33,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-zero-phase", action="store_true",
                    help="export a model trained on zero-phase features (or one that does not record its feature "
                         "pipeline) although the device computes causal ones")
+    p.add_argument("--sign", type=Path, default=None, metavar="KEY.pem",
+                   help="Ed25519 private key (forestgen keygen): sign every blob and make NAME_trust.h trust its "
+                        "public key (without: unsigned blobs, accepted only by -DFG_ALLOW_UNSIGNED_DEV builds)")
+    p.add_argument("--security-counter", type=int, default=None, metavar="N",
+                   help="anti-rollback counter of the blobs (default: the number of updates in the model's "
+                        "history; a device refuses a counter not above the highest it confirmed)")
 
 
 def parse_frac_bits(text: str | None) -> list[int] | None:
@@ -74,18 +80,24 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import export, validate_name
+    from ..codegen import export, security_counter_of, validate_name
+    from ..errors import ExportError
     from ..modelio import check_device_pipeline, load_model
+    from ..signing import load_signing_key
 
     from ..outputs import check_set_dir
 
     validate_name(args.name)
     frac_bits = parse_frac_bits(args.input_frac_bits)
+    key = load_signing_key(args.sign) if args.sign is not None else None
+    if args.security_counter is not None and not args.blob:
+        raise ExportError("--security-counter needs --blob (it is the counter of the blobs)")
     check_set_dir(args.out, [f"{args.name}.h", f"{args.name}.c", f"{args.name}.json"]
                   + ([f"{args.name}_blobs/x"] if args.blob else []))
     model = load_model(args.model)
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
-    result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob,
+    counter = security_counter_of(model, args.security_counter) if args.blob else None
+    result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob, key=key, security_counter=counter,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest
@@ -101,4 +113,9 @@ def run(args: argparse.Namespace) -> int:
           f"hash {fp.model_hash[:16]}")
     for path in result.files:
         print(f"  {path}")
+    if args.blob:
+        source = "--security-counter" if args.security_counter is not None else "the model's update history"
+        signed = f"signed (Ed25519, key id {key.key_id.hex()})" if key else \
+            "UNSIGNED (accepted only by firmware built with -DFG_ALLOW_UNSIGNED_DEV)"
+        print(f"update blobs ({args.name}_blobs/): {signed}, security counter {counter} (from {source})")
     return 0

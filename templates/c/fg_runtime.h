@@ -50,28 +50,45 @@ typedef struct {
     uint16_t weight;
 } fg_segment_t;
 
-/* Status codes for loaders and validators (fg_segment.h). Values are stable (ABI). */
-typedef enum {
-    FG_OK = 0,
-    FG_ERR_NULL = 1,          /* a required pointer is NULL */
-    FG_ERR_LENGTH = 2,        /* buffer too short / length fields inconsistent */
-    FG_ERR_MAGIC = 3,         /* not a forestgen blob */
-    FG_ERR_VERSION = 4,       /* unsupported format version */
-    FG_ERR_ABI = 5,           /* built for other input/leaf Q formats or feature set */
-    FG_ERR_CRC = 6,           /* CRC-32 mismatch */
-    FG_ERR_HASH = 7,          /* SHA-256 mismatch */
-    FG_ERR_ROOT = 8,          /* a root index outside nodes[] */
-    FG_ERR_CHILD = 9,         /* a child offset outside its tree, backwards or shared */
-    FG_ERR_FEATURE = 10,      /* a feature index >= n_features */
-    FG_ERR_DEPTH = 11,        /* a tree deeper than allowed */
-    FG_ERR_LEAF = 12,         /* a leaf value outside the declared range */
-    FG_ERR_OVERFLOW = 13,     /* the int32 accumulator bound would not hold */
-    FG_ERR_BUDGET = 14,       /* memory / tree / node budget exceeded */
-    FG_ERR_WEIGHT = 15,       /* weight == 0 or n_trees == 0 */
-    FG_ERR_SELFTEST = 16,     /* embedded self-test vectors do not reproduce */
-    FG_ERR_FLASH = 17,        /* flash erase/program failed */
-    FG_ERR_STATE = 18         /* operation not allowed in the current state */
-} fg_status_t;
+/* Status codes of the loaders and validators (fg_segment.h, fg_ab.h). A fixed-size integer, not an
+ * enum (whose size differs between compilers: 1 byte with gcc -fshort-enums, 4 with clang): the
+ * type sits in structs shared across toolchains. Values are stable (forestgen.blob.Status). */
+typedef int32_t fg_status_t;
+#define FG_OK ((fg_status_t)0)
+#define FG_ERR_NULL ((fg_status_t)1)       /* a required pointer is NULL, or the blob is not 4-byte aligned */
+#define FG_ERR_LENGTH ((fg_status_t)2)     /* buffer too short / length fields inconsistent */
+#define FG_ERR_MAGIC ((fg_status_t)3)      /* not a forestgen blob */
+#define FG_ERR_VERSION ((fg_status_t)4)    /* unsupported format version, field or flag */
+#define FG_ERR_ABI ((fg_status_t)5)        /* built for other input/leaf Q formats or feature set */
+#define FG_ERR_CRC ((fg_status_t)6)        /* CRC-32 mismatch (corrupt bytes) */
+#define FG_ERR_SIGNATURE ((fg_status_t)7)  /* Ed25519 signature invalid: forged or altered */
+#define FG_ERR_ROOT ((fg_status_t)8)       /* a root index outside nodes[] */
+#define FG_ERR_CHILD ((fg_status_t)9)      /* a child offset outside its tree, backwards or shared */
+#define FG_ERR_FEATURE ((fg_status_t)10)   /* a feature index >= n_features */
+#define FG_ERR_DEPTH ((fg_status_t)11)     /* a tree deeper than allowed */
+#define FG_ERR_LEAF ((fg_status_t)12)      /* a leaf value outside the declared range */
+#define FG_ERR_OVERFLOW ((fg_status_t)13)  /* the int32 accumulator bound would not hold */
+#define FG_ERR_BUDGET ((fg_status_t)14)    /* memory / tree / node budget exceeded */
+#define FG_ERR_WEIGHT ((fg_status_t)15)    /* weight == 0 or n_trees == 0 */
+#define FG_ERR_SELFTEST ((fg_status_t)16)  /* self-tests missing (signed blob) or not reproduced */
+#define FG_ERR_FLASH ((fg_status_t)17)     /* flash erase/program failed */
+#define FG_ERR_STATE ((fg_status_t)18)     /* operation not allowed in the current state */
+#define FG_ERR_KEY ((fg_status_t)19)       /* signed with another key than the trusted one */
+#define FG_ERR_BASE ((fg_status_t)20)      /* segment made for another base model */
+#define FG_ERR_ROLLBACK ((fg_status_t)21)  /* security counter not above the highest confirmed one */
+#define FG_ERR_UNSIGNED ((fg_status_t)22)  /* unsigned blob (accepted only with -DFG_ALLOW_UNSIGNED_DEV) */
+#define FG_STATUS_COUNT 23u
+
+/* Name of a status code ("OK", "ERR_CRC", ...; "ERR_UNKNOWN" for any other value). */
+static inline const char *fg_status_str(fg_status_t st)
+{
+    static const char *const names[FG_STATUS_COUNT] = {
+        "OK", "ERR_NULL", "ERR_LENGTH", "ERR_MAGIC", "ERR_VERSION", "ERR_ABI", "ERR_CRC", "ERR_SIGNATURE",
+        "ERR_ROOT", "ERR_CHILD", "ERR_FEATURE", "ERR_DEPTH", "ERR_LEAF", "ERR_OVERFLOW", "ERR_BUDGET",
+        "ERR_WEIGHT", "ERR_SELFTEST", "ERR_FLASH", "ERR_STATE", "ERR_KEY", "ERR_BASE", "ERR_ROLLBACK",
+        "ERR_UNSIGNED"};
+    return (st >= 0 && (uint32_t)st < FG_STATUS_COUNT) ? names[(uint32_t)st] : "ERR_UNKNOWN";
+}
 
 /* Right-child offset r of a node word (0 for a leaf). */
 static inline uint32_t fg_node_offset(uint32_t w) { return w >> FG_NODE_R_SHIFT; }

@@ -1,35 +1,52 @@
 /*
  * fg_segment.h - loader of runtime model-update blobs (C99, integer only, no malloc, no recursion).
  *
- * A blob (docs/blob-format.md) carries one update segment: a 64-byte little-endian header, the
- * node words + roots that fg_runtime.h walks, optional self-test vectors and an integrity trailer
- * (optional SHA-256, then CRC-32). fg_segment_validate() checks EVERYTHING once, before use, and
- * returns the FIRST failed check; on success the returned fg_segment_t points into the blob
- * (zero copy), so the hot path fg_forest_predict() stays check-free. The validator reads the blob
- * byte by byte and never outside [blob, blob + len) for any input bytes (fuzzed under ASan/UBSan).
- * forestgen.blob.validate_blob() is the Python mirror: same checks, same order, same codes.
+ * A blob (docs/blob-format.md, format version 2) carries one update segment: a 128-byte
+ * little-endian header, the node words + roots that fg_runtime.h walks, self-test vectors, an
+ * Ed25519 signature (RFC 8032, over header + payload + self-tests) and a CRC-32 trailer.
+ * fg_segment_validate() checks EVERYTHING once, before use, and returns the FIRST failed check;
+ * the signature is verified right after the fixed header and the CRC, before any other field is
+ * trusted. On success the returned fg_segment_t points into the blob (zero copy), so the hot path
+ * fg_forest_predict() stays check-free. forestgen.blob.validate_blob() is the Python mirror:
+ * same checks, same order, same codes.
+ *
+ * Memory rule: the validator reads the blob only with byte loads (no alignment or aliasing
+ * assumption, never outside [blob, blob + len) for any input bytes; fuzzed under ASan/UBSan). The
+ * runtime walk then reads the node words in place as const uint32_t, so the blob must sit at a
+ * 4-byte-aligned address in memory that may be read as uint32_t: a uint32_t array, or flash /
+ * memory with no declared type (FG_ERR_NULL if misaligned).
+ *
+ * Signatures: Ed25519 verification uses Monocypher 4.0.3 (monocypher.c/.h next to this header,
+ * fetched by install.sh, exported with the model) for the curve arithmetic and fg_sha512.h for the
+ * hash. Unsigned blobs (sig_kind 0) are refused with FG_ERR_UNSIGNED unless the loader is compiled
+ * with -DFG_ALLOW_UNSIGNED_DEV (development builds only).
  *
  * Check order (first failure wins):
- *   NULL     blob/abi/totals/out NULL, or blob not 4-byte aligned
- *   LENGTH   len < 68 (header + CRC)
- *   MAGIC    bytes 0..3 != "FGSB"
- *   VERSION  format version != 1
- *   LENGTH   header_size != 64 or total_len != len
- *   CRC      CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
- *   VERSION  unknown integrity kind / flags, non-zero reserved bytes
- *   LENGTH   SHA-256 trailer declared but len < 100;  HASH  SHA-256 of [0, len-36) mismatch
- *   ABI      abi_id or n_features differ from the base model's, or host is not little-endian
- *   WEIGHT   n_trees == 0 or weight == 0
- *   LENGTH   n_nodes < n_trees, payload/tests/trailer lengths inconsistent with len
- *   DEPTH    declared max depth > min(abi->max_depth, FG_SEGMENT_MAX_DEPTH)
- *   LEAF     leaf_min > leaf_max
- *   BUDGET   n_nodes > abi->max_nodes, or total trees after > abi->max_total_trees
- *   OVERFLOW 2 * (mass + w*n*max|leaf|) + W_after > INT32_MAX (architecture.md accumulator bound)
- *   ROOT     roots[0] != 0, roots not strictly increasing, or a root >= n_nodes
+ *   NULL      blob/abi/totals/out NULL, or blob not 4-byte aligned
+ *   LENGTH    len < 132 (header + CRC)
+ *   MAGIC     bytes 0..3 != "FGSB"
+ *   VERSION   format version != 2
+ *   LENGTH    header_size != 128 or total_len != len
+ *   CRC       CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
+ *   VERSION   unknown sig_kind / flags, layout != 0, non-zero reserved bytes
+ *   UNSIGNED  sig_kind 0 and not built with FG_ALLOW_UNSIGNED_DEV
+ *   LENGTH    signed but len < 196;  KEY  no trusted key or key_id != its first 8 bytes
+ *   SIGNATURE Ed25519 check of the 64 bytes before the CRC over [0, len-68) fails
+ *   ABI       abi_id or n_features differ from the base model's
+ *   BASE      base_id differs from the compiled-in base model's identity
+ *   ROLLBACK  security_counter < max(1, abi->min_security_counter)
+ *   WEIGHT    n_trees == 0 or weight == 0
+ *   LENGTH    n_nodes < n_trees, payload/tests/trailer lengths inconsistent with len
+ *   SELFTEST  signed blob without self-test vectors
+ *   DEPTH     declared max depth > min(abi->max_depth, FG_SEGMENT_MAX_DEPTH)
+ *   LEAF      leaf_min > leaf_max
+ *   BUDGET    n_nodes > abi->max_nodes, or total trees after > abi->max_total_trees
+ *   OVERFLOW  2 * (mass + w*n*max|leaf|) + W_after > INT32_MAX or 2 * W_after > INT32_MAX
+ *   ROOT      roots[0] != 0, roots not strictly increasing, or a root >= n_nodes
  *   per tree, node by node in pre-order: FEATURE (internal f >= n_features or leaf f != 0),
- *            DEPTH (node below the depth limit), CHILD (r < 2, right child outside its own tree,
- *            not exactly after the left subtree, or nodes left unreachable), LEAF (leaf value
- *            outside [leaf_min, leaf_max]).
+ *             DEPTH (node below the depth limit), CHILD (r < 2, right child outside its own tree,
+ *             not exactly after the left subtree, or nodes left unreachable), LEAF (leaf value
+ *             outside [leaf_min, leaf_max]).
  */
 #ifndef FG_SEGMENT_H
 #define FG_SEGMENT_H
@@ -37,14 +54,23 @@
 #include <stdint.h>
 
 #include "fg_runtime.h"
+#include "fg_sha512.h"
+#include "monocypher.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
 
 #define FG_BLOB_MAGIC 0x42534746u /* "FGSB" read as a little-endian uint32 */
-#define FG_BLOB_VERSION 1u
-#define FG_BLOB_HEADER_SIZE 64u
+#define FG_BLOB_VERSION 2u
+#define FG_BLOB_HEADER_SIZE 128u
 #define FG_BLOB_CRC_SIZE 4u
-#define FG_BLOB_SHA_SIZE 32u
-#define FG_BLOB_INTEGRITY_CRC32 1u
-#define FG_BLOB_INTEGRITY_CRC32_SHA256 2u
+#define FG_BLOB_SIG_SIZE 64u
+#define FG_BLOB_KEY_ID_SIZE 8u
+#define FG_BLOB_BASE_ID_SIZE 32u
+#define FG_ED25519_KEY_SIZE 32u
+#define FG_BLOB_SIG_NONE 0u    /* unsigned: development builds only */
+#define FG_BLOB_SIG_ED25519 1u /* Ed25519 (RFC 8032, SHA-512) */
 #define FG_BLOB_FLAG_SELFTEST 0x01u
 #ifndef FG_SEGMENT_MAX_DEPTH
 #define FG_SEGMENT_MAX_DEPTH 16u /* size of the validator's explicit stack (words on the C stack) */
@@ -56,28 +82,36 @@
 #define FG_BLOB_OFF_TOTAL_LEN 8u
 #define FG_BLOB_OFF_ABI_ID 12u
 #define FG_BLOB_OFF_SEQ 16u
-#define FG_BLOB_OFF_N_NODES 20u
-#define FG_BLOB_OFF_PAYLOAD_LEN 24u
-#define FG_BLOB_OFF_N_TREES 28u
-#define FG_BLOB_OFF_WEIGHT 30u
-#define FG_BLOB_OFF_LEAF_MIN 32u
-#define FG_BLOB_OFF_LEAF_MAX 34u
-#define FG_BLOB_OFF_MAX_DEPTH 36u
-#define FG_BLOB_OFF_N_FEATURES 37u
-#define FG_BLOB_OFF_INTEGRITY 38u
-#define FG_BLOB_OFF_FLAGS 39u
-#define FG_BLOB_OFF_N_TESTS 40u
-#define FG_BLOB_OFF_RESERVED0 42u
-#define FG_BLOB_OFF_TESTS_LEN 44u
-#define FG_BLOB_OFF_RESERVED 48u
+#define FG_BLOB_OFF_COUNTER 20u
+#define FG_BLOB_OFF_N_NODES 24u
+#define FG_BLOB_OFF_PAYLOAD_LEN 28u
+#define FG_BLOB_OFF_N_TREES 32u
+#define FG_BLOB_OFF_WEIGHT 34u
+#define FG_BLOB_OFF_LEAF_MIN 36u
+#define FG_BLOB_OFF_LEAF_MAX 38u
+#define FG_BLOB_OFF_MAX_DEPTH 40u
+#define FG_BLOB_OFF_N_FEATURES 41u
+#define FG_BLOB_OFF_SIG_KIND 42u
+#define FG_BLOB_OFF_FLAGS 43u
+#define FG_BLOB_OFF_N_TESTS 44u
+#define FG_BLOB_OFF_LAYOUT 46u /* per-tree layout: must be 0 in format v2 (reserved for the next one) */
+#define FG_BLOB_OFF_RESERVED0 47u
+#define FG_BLOB_OFF_TESTS_LEN 48u
+#define FG_BLOB_OFF_RESERVED1 52u
+#define FG_BLOB_OFF_KEY_ID 56u
+#define FG_BLOB_OFF_BASE_ID 64u
+#define FG_BLOB_OFF_RESERVED 96u
 
-/* What the device accepts: the base model's ABI id and feature count, plus budgets. */
+/* What the device accepts: the base model's ABI, identity and trusted key, plus budgets. */
 typedef struct {
-    uint32_t abi_id;          /* forestgen.blob.BaseAbi.abi_id of the compiled-in base model */
-    uint32_t n_features;      /* inputs of the base model (1..16) */
-    uint32_t max_depth;       /* deepest tree accepted (capped at FG_SEGMENT_MAX_DEPTH) */
-    uint32_t max_nodes;       /* memory budget: node words of one segment */
-    uint32_t max_total_trees; /* tree budget of the whole forest after activation */
+    uint32_t abi_id;               /* forestgen.blob.BaseAbi.abi_id of the compiled-in base model */
+    uint32_t n_features;           /* inputs of the base model (1..16) */
+    uint32_t max_depth;            /* deepest tree accepted (capped at FG_SEGMENT_MAX_DEPTH) */
+    uint32_t max_nodes;            /* memory budget: node words of one segment */
+    uint32_t max_total_trees;      /* tree budget of the whole forest after activation */
+    const uint8_t *public_key;     /* 32-byte Ed25519 key blobs must be signed with (NULL: none) */
+    const uint8_t *base_id;        /* 32-byte identity of the compiled-in base (NAME_BASE_ID) */
+    uint32_t min_security_counter; /* lowest security counter accepted (A/B: highest confirmed + 1) */
 } fg_abi_t;
 
 /* Running totals of the active forest (base + validated segments). */
@@ -89,10 +123,10 @@ typedef struct {
 
 /* Parsed header of a blob (filled by fg_blob_header_read; meaningful after validation). */
 typedef struct {
-    uint32_t total_len, abi_id, seq, n_nodes, payload_len, tests_len;
-    uint16_t version, header_size, n_trees, weight, n_tests, reserved0;
+    uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, reserved1;
+    uint16_t version, header_size, n_trees, weight, n_tests;
     int16_t leaf_min, leaf_max;
-    uint8_t max_depth, n_features, integrity, flags;
+    uint8_t max_depth, n_features, sig_kind, flags, layout, reserved0;
 } fg_blob_header_t;
 
 /* ---------------------------------------------------------------- little-endian reads */
@@ -129,114 +163,51 @@ static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t 
     return ~crc;
 }
 
-/* ---------------------------------------------------------------- SHA-256 (FIPS 180-4) */
+/* ---------------------------------------------------------------- Ed25519 (RFC 8032) */
 
-typedef struct {
-    uint32_t state[8];
-    uint32_t total_lo, total_hi; /* message length in bytes */
-    uint8_t buf[64];
-    uint32_t used;
-} fg_sha256_t;
-
-static inline uint32_t fg__ror32(uint32_t x, uint32_t n) { return (x >> n) | (x << (32u - n)); }
-
-static inline void fg__sha256_block(uint32_t st[8], const uint8_t *blk)
+/* 1 if p is the canonical encoding of a curve y coordinate: y < 2^255 - 19, and no sign bit on
+ * the two points with x = 0 (y = 1, y = p - 1). Monocypher accepts non-canonical A and R. */
+static inline uint32_t fg__ed25519_canonical(const uint8_t p[32])
 {
-    static const uint32_t k[64] = {
-        0x428a2f98u, 0x71374491u, 0xb5c0fbcfu, 0xe9b5dba5u, 0x3956c25bu, 0x59f111f1u, 0x923f82a4u, 0xab1c5ed5u,
-        0xd807aa98u, 0x12835b01u, 0x243185beu, 0x550c7dc3u, 0x72be5d74u, 0x80deb1feu, 0x9bdc06a7u, 0xc19bf174u,
-        0xe49b69c1u, 0xefbe4786u, 0x0fc19dc6u, 0x240ca1ccu, 0x2de92c6fu, 0x4a7484aau, 0x5cb0a9dcu, 0x76f988dau,
-        0x983e5152u, 0xa831c66du, 0xb00327c8u, 0xbf597fc7u, 0xc6e00bf3u, 0xd5a79147u, 0x06ca6351u, 0x14292967u,
-        0x27b70a85u, 0x2e1b2138u, 0x4d2c6dfcu, 0x53380d13u, 0x650a7354u, 0x766a0abbu, 0x81c2c92eu, 0x92722c85u,
-        0xa2bfe8a1u, 0xa81a664bu, 0xc24b8b70u, 0xc76c51a3u, 0xd192e819u, 0xd6990624u, 0xf40e3585u, 0x106aa070u,
-        0x19a4c116u, 0x1e376c08u, 0x2748774cu, 0x34b0bcb5u, 0x391c0cb3u, 0x4ed8aa4au, 0x5b9cca4fu, 0x682e6ff3u,
-        0x748f82eeu, 0x78a5636fu, 0x84c87814u, 0x8cc70208u, 0x90befffau, 0xa4506cebu, 0xbef9a3f7u, 0xc67178f2u};
-    uint32_t w[64], v[8], t1, t2;
-    uint32_t i;
-    for (i = 0u; i < 16u; ++i) {
-        w[i] = ((uint32_t)blk[4u * i] << 24) | ((uint32_t)blk[4u * i + 1u] << 16) |
-               ((uint32_t)blk[4u * i + 2u] << 8) | (uint32_t)blk[4u * i + 3u];
+    uint32_t i, ones = 1u, zeros = 1u;
+    for (i = 1u; i < 31u; ++i) {
+        ones &= (p[i] == 0xFFu) ? 1u : 0u;
+        zeros &= (p[i] == 0u) ? 1u : 0u;
     }
-    for (i = 16u; i < 64u; ++i) {
-        uint32_t s0 = fg__ror32(w[i - 15u], 7u) ^ fg__ror32(w[i - 15u], 18u) ^ (w[i - 15u] >> 3);
-        uint32_t s1 = fg__ror32(w[i - 2u], 17u) ^ fg__ror32(w[i - 2u], 19u) ^ (w[i - 2u] >> 10);
-        w[i] = w[i - 16u] + s0 + w[i - 7u] + s1;
-    }
-    for (i = 0u; i < 8u; ++i) {
-        v[i] = st[i];
-    }
-    for (i = 0u; i < 64u; ++i) {
-        t1 = v[7] + (fg__ror32(v[4], 6u) ^ fg__ror32(v[4], 11u) ^ fg__ror32(v[4], 25u)) +
-             ((v[4] & v[5]) ^ (~v[4] & v[6])) + k[i] + w[i];
-        t2 = (fg__ror32(v[0], 2u) ^ fg__ror32(v[0], 13u) ^ fg__ror32(v[0], 22u)) +
-             ((v[0] & v[1]) ^ (v[0] & v[2]) ^ (v[1] & v[2]));
-        v[7] = v[6];
-        v[6] = v[5];
-        v[5] = v[4];
-        v[4] = v[3] + t1;
-        v[3] = v[2];
-        v[2] = v[1];
-        v[1] = v[0];
-        v[0] = t1 + t2;
-    }
-    for (i = 0u; i < 8u; ++i) {
-        st[i] += v[i];
-    }
-}
-
-static inline void fg_sha256_init(fg_sha256_t *c)
-{
-    static const uint32_t iv[8] = {0x6a09e667u, 0xbb67ae85u, 0x3c6ef372u, 0xa54ff53au,
-                                   0x510e527fu, 0x9b05688cu, 0x1f83d9abu, 0x5be0cd19u};
-    uint32_t i;
-    for (i = 0u; i < 8u; ++i) {
-        c->state[i] = iv[i];
-    }
-    c->total_lo = 0u;
-    c->total_hi = 0u;
-    c->used = 0u;
-}
-
-static inline void fg_sha256_update(fg_sha256_t *c, const uint8_t *p, uint32_t n)
-{
-    uint32_t i;
-    for (i = 0u; i < n; ++i) {
-        c->buf[c->used++] = p[i];
-        if (c->used == 64u) {
-            fg__sha256_block(c->state, c->buf);
-            c->used = 0u;
+    if (ones != 0u && (p[31] & 0x7Fu) == 0x7Fu) {
+        if (p[0] >= 0xEDu) {
+            return 0u; /* y >= p */
+        }
+        if (p[0] == 0xECu && (p[31] & 0x80u) != 0u) {
+            return 0u; /* y = p - 1 (x = 0) with the sign bit set */
         }
     }
-    c->total_lo += n;
-    if (c->total_lo < n) {
-        c->total_hi += 1u;
+    if (zeros != 0u && p[31] == 0x80u && p[0] == 1u) {
+        return 0u; /* y = 1 (x = 0) with the sign bit set */
     }
+    return 1u;
 }
 
-static inline void fg_sha256_final(fg_sha256_t *c, uint8_t digest[32])
+/* Ed25519 verification of sig (R || S) over msg[0..len) with public key pub: FG_OK or
+ * FG_ERR_SIGNATURE. S >= L and points off the curve are refused by Monocypher, non-canonical
+ * encodings of R and A here; h = SHA-512(R || A || M) mod L (RFC 8032 section 5.1.7; Monocypher
+ * checks the cofactored equation [8][S]B = [8]R + [8][h]A). */
+static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg,
+                                            uint32_t len)
 {
-    const uint32_t bits_hi = (c->total_hi << 3) | (c->total_lo >> 29);
-    const uint32_t bits_lo = c->total_lo << 3;
-    uint32_t i;
-    c->buf[c->used++] = 0x80u;
-    if (c->used > 56u) {
-        while (c->used < 64u) {
-            c->buf[c->used++] = 0u;
-        }
-        fg__sha256_block(c->state, c->buf);
-        c->used = 0u;
+    fg_sha512_t sha;
+    uint8_t digest[64];
+    uint8_t h_ram[32];
+    if (fg__ed25519_canonical(sig) == 0u || fg__ed25519_canonical(pub) == 0u) {
+        return FG_ERR_SIGNATURE;
     }
-    while (c->used < 56u) {
-        c->buf[c->used++] = 0u;
-    }
-    for (i = 0u; i < 4u; ++i) {
-        c->buf[56u + i] = (uint8_t)(bits_hi >> (24u - 8u * i));
-        c->buf[60u + i] = (uint8_t)(bits_lo >> (24u - 8u * i));
-    }
-    fg__sha256_block(c->state, c->buf);
-    for (i = 0u; i < 32u; ++i) {
-        digest[i] = (uint8_t)(c->state[i / 4u] >> (24u - 8u * (i % 4u)));
-    }
+    fg_sha512_init(&sha);
+    fg_sha512_update(&sha, sig, 32u);
+    fg_sha512_update(&sha, pub, 32u);
+    fg_sha512_update(&sha, msg, len);
+    fg_sha512_final(&sha, digest);
+    crypto_eddsa_reduce(h_ram, digest);
+    return (crypto_eddsa_check_equation(sig, pub, h_ram) == 0) ? FG_OK : FG_ERR_SIGNATURE;
 }
 
 /* ---------------------------------------------------------------- header */
@@ -255,6 +226,7 @@ static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
     h->total_len = fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN);
     h->abi_id = fg_le32_read(p + FG_BLOB_OFF_ABI_ID);
     h->seq = fg_le32_read(p + FG_BLOB_OFF_SEQ);
+    h->security_counter = fg_le32_read(p + FG_BLOB_OFF_COUNTER);
     h->n_nodes = fg_le32_read(p + FG_BLOB_OFF_N_NODES);
     h->payload_len = fg_le32_read(p + FG_BLOB_OFF_PAYLOAD_LEN);
     h->n_trees = fg_le16_read(p + FG_BLOB_OFF_N_TREES);
@@ -263,11 +235,13 @@ static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
     h->leaf_max = fg_s16_from_u16(fg_le16_read(p + FG_BLOB_OFF_LEAF_MAX));
     h->max_depth = p[FG_BLOB_OFF_MAX_DEPTH];
     h->n_features = p[FG_BLOB_OFF_N_FEATURES];
-    h->integrity = p[FG_BLOB_OFF_INTEGRITY];
+    h->sig_kind = p[FG_BLOB_OFF_SIG_KIND];
     h->flags = p[FG_BLOB_OFF_FLAGS];
     h->n_tests = fg_le16_read(p + FG_BLOB_OFF_N_TESTS);
-    h->reserved0 = fg_le16_read(p + FG_BLOB_OFF_RESERVED0);
+    h->layout = p[FG_BLOB_OFF_LAYOUT];
+    h->reserved0 = p[FG_BLOB_OFF_RESERVED0];
     h->tests_len = fg_le32_read(p + FG_BLOB_OFF_TESTS_LEN);
+    h->reserved1 = fg_le32_read(p + FG_BLOB_OFF_RESERVED1);
 }
 
 /* Bytes of the self-test section: int16 inputs padded to 4, then int32 outputs. */
@@ -277,10 +251,21 @@ static inline uint64_t fg_blob_tests_length(uint32_t n_tests, uint32_t n_feature
     return ((x_bytes + 3u) & ~(uint64_t)3u) + 4u * (uint64_t)n_tests;
 }
 
+/* 1 if n bytes at a equal those at b. */
+static inline uint32_t fg__bytes_equal(const uint8_t *a, const uint8_t *b, uint32_t n)
+{
+    uint32_t i, diff = 0u;
+    for (i = 0u; i < n; ++i) {
+        diff |= (uint32_t)a[i] ^ (uint32_t)b[i];
+    }
+    return (diff == 0u) ? 1u : 0u;
+}
+
 /* ---------------------------------------------------------------- validation steps */
 
-/* Length, magic, version, CRC-32, integrity kind and SHA-256; fills *h. */
-static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t len, fg_blob_header_t *h)
+/* Length, magic, version, CRC-32, field/flag kinds and the signature; fills *h. */
+static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
+                                                  fg_blob_header_t *h)
 {
     uint32_t i;
     if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_CRC_SIZE) {
@@ -299,8 +284,9 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     if (fg_crc32_update(0u, blob, len - FG_BLOB_CRC_SIZE) != fg_le32_read(blob + len - FG_BLOB_CRC_SIZE)) {
         return FG_ERR_CRC;
     }
-    if ((h->integrity != FG_BLOB_INTEGRITY_CRC32 && h->integrity != FG_BLOB_INTEGRITY_CRC32_SHA256) ||
-        ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u || h->reserved0 != 0u) {
+    if ((h->sig_kind != FG_BLOB_SIG_NONE && h->sig_kind != FG_BLOB_SIG_ED25519) ||
+        ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u || h->layout != 0u || h->reserved0 != 0u ||
+        h->reserved1 != 0u) {
         return FG_ERR_VERSION;
     }
     for (i = FG_BLOB_OFF_RESERVED; i < FG_BLOB_HEADER_SIZE; ++i) {
@@ -308,43 +294,50 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
             return FG_ERR_VERSION;
         }
     }
-    if (h->integrity == FG_BLOB_INTEGRITY_CRC32_SHA256) {
-        fg_sha256_t sha;
-        uint8_t digest[32];
-        uint32_t end;
-        if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_SHA_SIZE + FG_BLOB_CRC_SIZE) {
-            return FG_ERR_LENGTH;
-        }
-        end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SHA_SIZE;
-        fg_sha256_init(&sha);
-        fg_sha256_update(&sha, blob, end);
-        fg_sha256_final(&sha, digest);
-        for (i = 0u; i < FG_BLOB_SHA_SIZE; ++i) {
-            if (digest[i] != blob[end + i]) {
-                return FG_ERR_HASH;
-            }
-        }
+    if (h->sig_kind == FG_BLOB_SIG_NONE) {
+#if defined(FG_ALLOW_UNSIGNED_DEV)
+        return FG_OK;
+#else
+        return FG_ERR_UNSIGNED;
+#endif
     }
-    return FG_OK;
+    if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE) {
+        return FG_ERR_LENGTH;
+    }
+    if (abi->public_key == 0 || fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, abi->public_key, FG_BLOB_KEY_ID_SIZE) == 0u) {
+        return FG_ERR_KEY;
+    }
+    {
+        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
+        return fg_ed25519_verify(blob + end, abi->public_key, blob, end);
+    }
 }
 
-/* Little-endian host check: the magic bytes read natively must give FG_BLOB_MAGIC. */
-static inline int fg__host_is_little_endian(const uint8_t *blob)
+/* 1 on a little-endian host (the blob's node words are walked in place as native uint32_t). */
+static inline uint32_t fg__host_is_little_endian(void)
 {
-    return *(const uint32_t *)(const void *)blob == FG_BLOB_MAGIC;
+    const uint32_t one = 1u;
+    return (*(const unsigned char *)(const void *)&one == 1u) ? 1u : 0u; /* character access: no aliasing issue */
 }
 
-/* ABI, layout, budgets and the accumulator bound; *depth_limit = depth accepted per tree. */
+/* ABI, base identity, counter, layout, budgets and the accumulator bound; *depth_limit = depth
+ * accepted per tree. Only reached for a blob whose signature verified (or a dev build). */
 static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t len, const fg_blob_header_t *h,
                                                 const fg_abi_t *abi, const fg_totals_t *before,
                                                 uint32_t *depth_limit)
 {
-    const uint64_t trailer = FG_BLOB_CRC_SIZE + ((h->integrity == FG_BLOB_INTEGRITY_CRC32_SHA256) ? FG_BLOB_SHA_SIZE : 0u);
+    const uint64_t trailer = FG_BLOB_CRC_SIZE + ((h->sig_kind == FG_BLOB_SIG_ED25519) ? FG_BLOB_SIG_SIZE : 0u);
     const uint32_t cap = (abi->max_depth < FG_SEGMENT_MAX_DEPTH) ? abi->max_depth : FG_SEGMENT_MAX_DEPTH;
-    uint64_t wn, m, mass;
-    if (h->abi_id != abi->abi_id || (uint32_t)h->n_features != abi->n_features ||
-        !fg__host_is_little_endian(blob)) {
+    const uint32_t min_counter = (abi->min_security_counter > 1u) ? abi->min_security_counter : 1u;
+    uint64_t wn, m, mass, w_after;
+    if (h->abi_id != abi->abi_id || (uint32_t)h->n_features != abi->n_features || fg__host_is_little_endian() == 0u) {
         return FG_ERR_ABI;
+    }
+    if (abi->base_id == 0 || fg__bytes_equal(blob + FG_BLOB_OFF_BASE_ID, abi->base_id, FG_BLOB_BASE_ID_SIZE) == 0u) {
+        return FG_ERR_BASE;
+    }
+    if (h->security_counter < min_counter) {
+        return FG_ERR_ROLLBACK;
     }
     if (h->n_trees == 0u || h->weight == 0u) {
         return FG_ERR_WEIGHT;
@@ -355,6 +348,9 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
         (uint64_t)h->tests_len != fg_blob_tests_length(h->n_tests, h->n_features) ||
         FG_BLOB_HEADER_SIZE + (uint64_t)h->payload_len + h->tests_len + trailer != (uint64_t)len) {
         return FG_ERR_LENGTH;
+    }
+    if (h->sig_kind == FG_BLOB_SIG_ED25519 && h->n_tests == 0u) {
+        return FG_ERR_SELFTEST; /* self-tests are mandatory for signed blobs */
     }
     if ((uint32_t)h->max_depth > cap) {
         return FG_ERR_DEPTH;
@@ -368,8 +364,9 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
     wn = (uint64_t)h->weight * h->n_trees;
     m = (uint64_t)((h->leaf_max > -h->leaf_min) ? (int32_t)h->leaf_max : -(int32_t)h->leaf_min);
     mass = (uint64_t)before->leaf_mass + wn * m;
-    if (2u * mass + (uint64_t)before->total_weight + wn > (uint64_t)INT32_MAX) {
-        return FG_ERR_OVERFLOW;
+    w_after = (uint64_t)before->total_weight + wn;
+    if (2u * mass + w_after > (uint64_t)INT32_MAX || 2u * w_after > (uint64_t)INT32_MAX) {
+        return FG_ERR_OVERFLOW; /* fg_output_round computes 2 * acc + W and 2 * W in int32_t */
     }
     *depth_limit = h->max_depth;
     return FG_OK;
@@ -452,7 +449,7 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     if (blob == 0 || abi == 0 || totals == 0 || out == 0 || ((uintptr_t)blob & 3u) != 0u) {
         return FG_ERR_NULL;
     }
-    st = fg__blob_check_envelope(blob, len, &h);
+    st = fg__blob_check_envelope(blob, len, abi, &h);
     if (st == FG_OK) {
         st = fg__blob_check_header(blob, len, &h, abi, totals, &depth_limit);
     }
@@ -476,6 +473,7 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
         totals->total_weight += wn;
         totals->leaf_mass += wn * m;
     }
+    /* In-place walk of the node words (alignment checked above; see the memory rule at the top). */
     out->nodes = (const uint32_t *)(const void *)nodes;
     out->roots = (const uint32_t *)(const void *)roots;
     out->n_nodes = h.n_nodes;
@@ -511,8 +509,11 @@ static inline fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segm
     return FG_OK;
 }
 
-/* Sequence number of a blob (header field; meaningful after validation). */
+/* Sequence number of a blob in its image (header field; meaningful after validation). */
 static inline uint32_t fg_blob_seq(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_SEQ); }
+
+/* Security counter of a blob (header field; meaningful after validation). */
+static inline uint32_t fg_blob_counter(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_COUNTER); }
 
 /* Add a trusted segment (e.g. the compiled-in base forest) to *totals; scans its leaves once. */
 static inline void fg_totals_add_segment(fg_totals_t *totals, const fg_segment_t *seg)
@@ -531,5 +532,9 @@ static inline void fg_totals_add_segment(fg_totals_t *totals, const fg_segment_t
     totals->total_weight += wn;
     totals->leaf_mass += wn * m;
 }
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* FG_SEGMENT_H */
