@@ -29,7 +29,7 @@ if str(REPO) not in sys.path:
 from forestgen.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
 from forestgen.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from forestgen.errors import ToolchainError  # noqa: E402
-from forestgen.paths import monocypher_dir, templates_dir  # noqa: E402
+from forestgen.paths import cache_dir, monocypher_dir, templates_dir  # noqa: E402
 from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
 
 MONOCYPHER_FLAGS = [f for f in C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion") and not f.startswith("-O")]
@@ -44,7 +44,7 @@ def build(out: Path, dev: bool = False) -> Path:
     # Monocypher itself: the project's flags minus -Wconversion/-Wsign-conversion (UBSan's
     # instrumentation makes gcc 12 flag its `(u8)x << 7`); -Werror stays on for our code.
     tag = hashlib.sha256(((mono / "monocypher.c").read_bytes() + " ".join(MONOCYPHER_FLAGS + SANITIZE).encode())).hexdigest()
-    mono_obj = REPO / "build" / "fuzz" / f"monocypher_san_{tag[:12]}.o"  # shared by builds (the planted-bug tests)
+    mono_obj = cache_dir("fuzz") / f"monocypher_san_{tag[:12]}.o"  # shared by builds (the planted-bug tests)
     mono_obj.parent.mkdir(parents=True, exist_ok=True)
     cmds = [] if mono_obj.is_file() else [
         ["gcc", *MONOCYPHER_FLAGS, *SANITIZE, "-c", str(mono / "monocypher.c"), "-o", str(mono_obj)]]

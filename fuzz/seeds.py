@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from forestgen.blob import BaseAbi, Trust, base_identity, export_blobs, split_image, write_segment_blob
+from forestgen.blob import BaseAbi, Trust, base_identity, split_image, write_segment_blob
 from forestgen.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
 from forestgen.signing import SigningKey
 

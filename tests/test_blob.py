@@ -4,7 +4,6 @@ the right code (C and Python)."""
 
 from __future__ import annotations
 
-import hashlib
 import struct
 import sys
 import zlib

@@ -132,7 +132,7 @@ def exported(tmp_path_factory):
         m.adapt(X[:100], np.sin(X[:100, 0]) + 0.3 * (k + 1))
     path = save_model(m, d / "m.npz")
     assert main(["keygen", "--out", str(d / "clinic")]) == 0
-    assert main(["export", str(path), "--out", str(d / "e"), "--name", "ank", "--blob", "--sign",
+    assert main(["export", str(path), "--allow-zero-phase", "--out", str(d / "e"), "--name", "ank", "--blob", "--sign",
                  str(d / "clinic.pem")]) == 0
     return d, m
 
@@ -154,7 +154,7 @@ def test_export_signs_with_the_counter_from_the_history_and_the_device_installs_
     assert dev.boot() == S.OK and dev.state["security_counter"] == 3 and dev.state["n_segments"] == 4
     Xq = fp.quantize_inputs(np.random.default_rng(1).normal(size=(200, 4)))
     assert np.array_equal(dev.predict(Xq), fp.predict_q(Xq))
-    assert main(["export", str(d / "m.npz"), "--out", str(d / "e2"), "--name", "ank", "--blob", "--sign",
+    assert main(["export", str(d / "m.npz"), "--allow-zero-phase", "--out", str(d / "e2"), "--name", "ank", "--blob", "--sign",
                  str(d / "clinic.pem"), "--security-counter", "40"]) == 0
     assert "security counter 40 (from --security-counter)" in capsys.readouterr().out
     assert fb.read_blob((d / "e2" / "ank_blobs" / "segment_0001.fgsb").read_bytes()).security_counter == 40
