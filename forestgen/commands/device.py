@@ -1,0 +1,173 @@
+"""``forestgen device --flash FILE install BLOB | confirm | reboot | status``: a host device
+simulator on the real C loader (``firmware_sim/ab`` + ``fg_segment.h``, via cffi).
+
+FILE keeps the simulated device between calls: its "ROM" (the base model of an export folder,
+its trusted Ed25519 key, dev or production loader, flash geometry) and its flash. RAM does not
+survive a process, so FILE also keeps the flash as it was at the last boot plus the successful
+install/confirm calls since, which every call replays on the real loader before its own action
+(the loader is deterministic); ``reboot`` starts a new session from the current flash.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import zlib
+from pathlib import Path
+from typing import Any
+
+from ..errors import ForestgenError, ModelFormatError
+
+HELP = ("simulated device on the real C update loader: install BLOB | confirm | reboot | status, "
+        "state kept in --flash FILE")
+FORMAT = "forestgen-device-sim"
+VERSION = 1
+
+
+class DeviceRefused(ForestgenError):
+    """The loader refused an operation; the message starts with its status name (``ERR_ROLLBACK``)."""
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("action", choices=("install", "confirm", "reboot", "status"))
+    p.add_argument("blob", nargs="?", type=Path, help="install: a blob (.fgsb) or an image of blobs back to back")
+    p.add_argument("--flash", type=Path, required=True, metavar="FILE", help="the device's state file (created if missing)")
+    p.add_argument("--base", type=Path, default=None, metavar="DIR",
+                   help="export folder of the base model (forestgen export); needed to create FILE")
+    p.add_argument("--name", default=None, help="model name in --base (default: the only one)")
+    p.add_argument("--pubkey", type=Path, default=None, metavar="KEY.pub",
+                   help="trusted Ed25519 key (default: the one in --base's NAME_trust.h / manifest)")
+    p.add_argument("--dev", action="store_true", help="with --base: a -DFG_ALLOW_UNSIGNED_DEV loader (accepts unsigned blobs)")
+    p.add_argument("--sector-size", type=int, default=16384, help="with --base: flash erase sector bytes")
+    p.add_argument("--slot-sectors", type=int, default=8, help="with --base: sectors per update slot")
+
+
+def _b64(data: bytes) -> str:
+    return base64.b64encode(zlib.compress(data, 6)).decode("ascii")
+
+
+def _unb64(text: str) -> bytes:
+    return zlib.decompress(base64.b64decode(text))
+
+
+def _new_state(args: argparse.Namespace) -> dict[str, Any]:
+    import numpy as np
+
+    from ..abslots import FlashGeometry
+    from ..codegen import load_export, read_manifest
+    from ..signing import load_public_key
+
+    if args.base is None:
+        raise ForestgenError(f"{args.flash} does not exist yet: pass --base DIR (an export folder) to create the device")
+    fp = load_export(args.base, args.name)
+    key = load_public_key(args.pubkey) if args.pubkey is not None else None
+    manifest_key = (read_manifest(args.base, args.name).get("trust") or {}).get("public_key")
+    if key is None and manifest_key:
+        key = bytes.fromhex(manifest_key)
+    geometry = FlashGeometry(args.sector_size, 8, args.slot_sectors)
+    base = fp.segments[0]
+    return {
+        "format": FORMAT, "version": VERSION, "export": str(args.base),
+        "abi": {"n_features": fp.n_features, "input_frac_bits": [int(b) for b in fp.input_frac_bits],
+                "leaf_frac_bits": int(fp.leaf_frac_bits), "feature_names": list(fp.feature_names)},
+        "base": {"nodes": _b64(np.asarray(base.nodes, "<u4").tobytes()), "roots": _b64(np.asarray(base.roots, "<u4").tobytes()),
+                 "n_trees": int(base.n_trees), "weight": int(base.weight)},
+        "public_key": None if key is None else key.hex(), "dev": bool(args.dev),
+        "geometry": {"sector_size": geometry.sector_size, "prog_unit": geometry.prog_unit,
+                     "slot_sectors": geometry.slot_sectors},
+        "flash_at_boot": _b64(b"\xff" * geometry.size), "session": [],
+    }
+
+
+def _load_state(path: Path) -> dict[str, Any]:
+    try:
+        state = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ModelFormatError(f"cannot read device file {path}: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT or state.get("version") != VERSION:
+        raise ModelFormatError(f"{path} is not a forestgen device file (format {FORMAT} v{VERSION})")
+    return state
+
+
+def _device(state: dict[str, Any]):
+    import numpy as np
+
+    from ..abslots import AbDevice, FlashGeometry
+    from ..blob import BaseAbi
+    from ..fixedpoint import FixedSegment
+
+    a, b = state["abi"], state["base"]
+    abi = BaseAbi(a["n_features"], tuple(a["input_frac_bits"]), a["leaf_frac_bits"], tuple(a["feature_names"]))
+    base = FixedSegment(np.frombuffer(_unb64(b["nodes"]), "<u4").copy(), np.frombuffer(_unb64(b["roots"]), "<u4").copy(),
+                        b["n_trees"], b["weight"], "base")
+    key = bytes.fromhex(state["public_key"]) if state["public_key"] else None
+    dev = AbDevice([base], abi, geometry=FlashGeometry(**state["geometry"]), public_key=key, dev=state["dev"])
+    dev.restore_flash(_unb64(state["flash_at_boot"]))
+    dev.boot()
+    for op in state["session"]:  # replay this power-on session (only calls that succeeded are kept)
+        st = dev.install(_unb64(op["image"])) if op["op"] == "install" else dev.confirm()
+        if st != 0:
+            raise ModelFormatError(f"replaying the device session failed ({st.name}): the device file is inconsistent")
+    return dev
+
+
+def _status_name(dev: Any, status: int) -> str:
+    return dev.ffi.string(dev.lib.fg_status_str(int(status))).decode()
+
+
+def describe(dev: Any) -> list[str]:
+    """Slot states and the running model, as printed by the command."""
+    from ..abslots import STATE_NAMES
+
+    st = dev.state
+    active = "base model only" if st["slot"] < 0 else (
+        f"slot {st['slot']} (record {st['record_seq']}, security counter {st['security_counter']}, "
+        f"{'TRIAL: confirm or reboot' if st['trial'] else 'confirmed'})")
+    lines = [f"running: {active}; {st['n_segments']} segment(s), W = {st['total_weight']}",
+             f"boot: {st['boot'].name}; highest confirmed security counter {st['security_floor']}; "
+             f"last refused: {_status_name(dev, st['last_error'])}"]
+    records = dev.records()
+    for slot in (0, 1):
+        mine = [r for r in records if r["slot"] == slot]
+        if not mine:
+            lines.append(f"slot {slot}: empty")
+            continue
+        r = mine[-1]
+        tag = " [running]" if slot == st["slot"] else ""
+        lines.append(f"slot {slot}: {STATE_NAMES[r['state']]} record {r['seq']}, security counter "
+                     f"{r['security_counter']}, {r['n_blobs']} blob(s), {r['image_len']} bytes{tag}")
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..outputs import write_atomic
+
+    if (args.action == "install") != (args.blob is not None):
+        raise ForestgenError("install takes one BLOB; confirm, reboot and status take none")
+    state = _load_state(args.flash) if args.flash.exists() else _new_state(args)
+    dev = _device(state)
+    status = 0
+    if args.action == "install":
+        try:
+            image = args.blob.read_bytes()
+        except OSError as exc:
+            raise ModelFormatError(f"cannot read {args.blob}: {exc.strerror}") from exc
+        status = dev.install(image)
+        if status == 0:
+            state["session"].append({"op": "install", "image": _b64(image)})
+    elif args.action == "confirm":
+        status = dev.confirm()
+        if status == 0:
+            state["session"].append({"op": "confirm"})
+    elif args.action == "reboot":
+        state["flash_at_boot"], state["session"] = _b64(dev.flash_image()), []
+        dev.boot()
+    write_atomic(args.flash, (json.dumps(state) + "\n").encode())
+    for line in describe(dev):
+        print(line)
+    if status != 0:
+        raise DeviceRefused(f"{_status_name(dev, status)}: the loader refused {args.action}"
+                            + (f" {args.blob}" if args.blob else "") + "; the running model is unchanged")
+    print(f"{args.action}: {_status_name(dev, status)}")
+    return 0
