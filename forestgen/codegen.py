@@ -335,11 +335,17 @@ def model_pipeline(model: Any) -> dict[str, Any] | None:
 def security_counter_of(model: Any, override: int | None = None) -> int:
     """Security counter of a model's blobs: ``override``, else the model's update history
     (``last_seq_``: updates ever applied, never reused by later updates of the same model file), so
-    a later export never restarts at 1. ExportError outside 1..2^32-1."""
-    counter = int(getattr(model, "last_seq_", 0)) if override is None else int(override)
+    a later export never restarts at 1; a model without a history (a FixedPointForest, scikit-learn
+    forests) counts its update segments (the device refuses it if that is not above what it
+    confirmed: pass ``override``). ExportError outside 1..2^32-1."""
+    if override is not None:
+        counter = int(override)
+    elif hasattr(model, "last_seq_"):
+        counter = max(1, int(model.last_seq_))  # 0 only without updates: blob_files says so
+    else:
+        counter = max(1, len(getattr(model, "segments", ())) - 1)
     if not 1 <= counter <= 0xFFFFFFFF:
-        raise ExportError(f"security counter must be in 1..4294967295, got {counter} "
-                          "(a model without an update history has none: pass --security-counter N)")
+        raise ExportError(f"security counter must be in 1..4294967295, got {counter}")
     return counter
 
 

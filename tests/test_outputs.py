@@ -33,7 +33,8 @@ def forests():
 def _set(fp, name="m"):
     from forestgen.blob import blob_files
 
-    return export_files(fp, name, extra_files={f"{name}_blobs/{k}": v for k, v in blob_files(fp).items()})
+    return export_files(fp, name, extra_files={f"{name}_blobs/{k}": v
+                                               for k, v in blob_files(fp, security_counter=1).items()})
 
 
 def _tree(folder):
