@@ -99,13 +99,16 @@ def generate_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path,
     return pem, pub
 
 
+def _read_key_file(path: str | os.PathLike, what: str) -> bytes:
+    from .outputs import read_bounded
+
+    return read_bounded(path, 1 << 16, what, ExportError)
+
+
 def load_signing_key(path: str | os.PathLike) -> SigningKey:
     """The Ed25519 private key in a PEM file written by :func:`generate_keypair`."""
     ed25519, serialization, _ = _crypto()
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise ExportError(f"cannot read signing key {path}: {exc.strerror}") from exc
+    data = _read_key_file(path, "signing key")
     try:
         key = serialization.load_pem_private_key(data, password=None)
     except (ValueError, TypeError) as exc:
@@ -118,10 +121,7 @@ def load_signing_key(path: str | os.PathLike) -> SigningKey:
 def load_public_key(path: str | os.PathLike) -> bytes:
     """The raw 32-byte Ed25519 public key in a ``.pub`` PEM file (or a ``.pem`` private key)."""
     ed25519, serialization, _ = _crypto()
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise ExportError(f"cannot read public key {path}: {exc.strerror}") from exc
+    data = _read_key_file(path, "public key")
     if b"PRIVATE KEY" in data:
         return load_signing_key(path).public_key
     try:
