@@ -206,3 +206,21 @@ def test_m4_tick_has_no_64bit_division(model, tmp_path):
     helpers = [n for n in img.symbols if "div" in n.lower() and n.startswith("__")]
     assert "fg_control_step" in img.symbols and "fg_torque_nm" in img.symbols
     assert not [n for n in helpers if "ldiv" in n or "uldiv" in n or "divdi" in n], helpers
+
+
+@pytest.mark.target
+def test_bench_harness_survives_lto(model, tmp_path):
+    """-flto sees the whole program: the harness must keep an out-of-line NAME_predict that computes."""
+    from forestgen.paths import firmware_dir
+    from forestgen.target.image import build_image
+
+    img = build_image([model[0] / "fwm.c", firmware_dir() / "fg_bench_main.c"], tmp_path, include_dirs=[model[0]],
+                      extra_cflags=["-flto"], name="lto",
+                      defines={"FG_MODEL_HEADER": '"fwm.h"', "FG_MODEL_PREDICT": "fwm_predict",
+                               "FG_MODEL_N_FEATURES": "FWM_N_FEATURES"})
+    assert img.symbol("fwm_predict").size > 16 and img.symbol("fwm_seg0_nodes").size == 4 * model[1].segments[0].n_nodes
+    rows = np.random.default_rng(1).integers(-3000, 3000, (20, model[1].n_features)).astype(np.int16)
+    em = Emulator(img, "fwm_predict", input_symbol="fg_bench_input")
+    got = [em.call(r) for r in rows]
+    np.testing.assert_array_equal([g[0] for g in got], model[1].predict_q(rows))
+    assert min(g[1].instructions for g in got) > 10 * model[1].n_trees  # it walks the trees, nothing folded
