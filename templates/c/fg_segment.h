@@ -51,6 +51,7 @@
 #ifndef FG_SEGMENT_H
 #define FG_SEGMENT_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 #include "fg_runtime.h"
@@ -66,6 +67,7 @@ extern "C" {
 #define FG_BLOB_HEADER_SIZE 128u
 #define FG_BLOB_CRC_SIZE 4u
 #define FG_BLOB_SIG_SIZE 64u
+#define FG_BLOB_SIGNED_TRAILER 68u /* signature + CRC */
 #define FG_BLOB_KEY_ID_SIZE 8u
 #define FG_BLOB_BASE_ID_SIZE 32u
 #define FG_ED25519_KEY_SIZE 32u
@@ -215,7 +217,7 @@ static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t
 /* Declared total length of the blob starting at p (0 if fewer than 12 bytes are available). */
 static inline uint32_t fg_blob_length(const uint8_t *p, uint32_t avail)
 {
-    return (p != 0 && avail >= 12u) ? fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN) : 0u;
+    return (p != NULL && avail >= 12u) ? fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN) : 0u;
 }
 
 /* Decode the header fields of a blob of at least FG_BLOB_HEADER_SIZE bytes (no checks). */
@@ -304,7 +306,7 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE) {
         return FG_ERR_LENGTH;
     }
-    if (abi->public_key == 0 || fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, abi->public_key, FG_BLOB_KEY_ID_SIZE) == 0u) {
+    if (abi->public_key == NULL || fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, abi->public_key, FG_BLOB_KEY_ID_SIZE) == 0u) {
         return FG_ERR_KEY;
     }
     {
@@ -326,14 +328,17 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
                                                 const fg_abi_t *abi, const fg_totals_t *before,
                                                 uint32_t *depth_limit)
 {
-    const uint64_t trailer = FG_BLOB_CRC_SIZE + ((h->sig_kind == FG_BLOB_SIG_ED25519) ? FG_BLOB_SIG_SIZE : 0u);
+    uint32_t trailer = FG_BLOB_CRC_SIZE;
     const uint32_t cap = (abi->max_depth < FG_SEGMENT_MAX_DEPTH) ? abi->max_depth : FG_SEGMENT_MAX_DEPTH;
     const uint32_t min_counter = (abi->min_security_counter > 1u) ? abi->min_security_counter : 1u;
     uint64_t wn, m, mass, w_after;
+    if (h->sig_kind == FG_BLOB_SIG_ED25519) {
+        trailer = FG_BLOB_SIGNED_TRAILER;
+    }
     if (h->abi_id != abi->abi_id || (uint32_t)h->n_features != abi->n_features || fg__host_is_little_endian() == 0u) {
         return FG_ERR_ABI;
     }
-    if (abi->base_id == 0 || fg__bytes_equal(blob + FG_BLOB_OFF_BASE_ID, abi->base_id, FG_BLOB_BASE_ID_SIZE) == 0u) {
+    if (abi->base_id == NULL || fg__bytes_equal(blob + FG_BLOB_OFF_BASE_ID, abi->base_id, FG_BLOB_BASE_ID_SIZE) == 0u) {
         return FG_ERR_BASE;
     }
     if (h->security_counter < min_counter) {
@@ -446,7 +451,7 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     uint32_t t, depth_limit = 0u;
     const uint8_t *nodes;
     const uint8_t *roots;
-    if (blob == 0 || abi == 0 || totals == 0 || out == 0 || ((uintptr_t)blob & 3u) != 0u) {
+    if (blob == NULL || abi == NULL || totals == NULL || out == NULL || ((uintptr_t)blob & 3u) != 0u) {
         return FG_ERR_NULL;
     }
     st = fg__blob_check_envelope(blob, len, abi, &h);

@@ -22,7 +22,11 @@ typedef struct {
     uint32_t used;
 } fg_sha512_t;
 
-static inline uint64_t fg__ror64(uint64_t x, uint32_t n) { return (x >> n) | (x << (64u - n)); }
+static inline uint64_t fg__ror64(uint64_t x, uint32_t n)
+{
+    const uint32_t left = 64u - n; /* n in 1..63 */
+    return (x >> n) | (x << left);
+}
 
 static inline uint64_t fg__be64_read(const uint8_t *p)
 {
@@ -134,7 +138,8 @@ static inline void fg_sha512_final(fg_sha512_t *c, uint8_t digest[64])
         c->buf[c->used++] = 0u; /* bytes 112..119: high 64 bits of the 128-bit length, 0 */
     }
     for (i = 0u; i < 8u; ++i) {
-        c->buf[120u + i] = (uint8_t)(bits >> (56u - 8u * i));
+        const uint32_t shift = 56u - (8u * i);
+        c->buf[120u + i] = (uint8_t)(bits >> shift);
     }
     fg__sha512_block(c->state, c->buf);
     for (i = 0u; i < 64u; ++i) {
