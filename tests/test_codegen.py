@@ -4,7 +4,6 @@ import json
 import os
 import shutil
 import subprocess
-import time
 
 import numpy as np
 import pytest
@@ -76,18 +75,15 @@ def test_generated_c_compiles_strict_on_host_and_cortex_m4(small, tmp_path):
     _compile(ARM, tmp_path, "m4model", tmp_path)
 
 
-def test_800_tree_export_is_fast_and_compiles(tmp_path):
+def test_800_tree_export_compiles(tmp_path):
+    """800 trees export and compile (their speed is measured in benchmarks/bench_tooling.py, not here)."""
     X, y = gait_like(400)
     _, base = sk_trees(X, y, n=100, depth=6)
     _, upd = sk_trees(X[:200], y[:200], n=100, depth=10, seed=1)
     model = hybrid([(base, 1, "base")] + [(upd, 1, f"u{k}") for k in range(7)], X)
-    t = time.perf_counter()
     res = export(model, tmp_path, name="big")
-    assert time.perf_counter() - t <= 2.0
     assert res.forest.n_trees == 800
-    t = time.perf_counter()
     _compile(["gcc", "-O2"], tmp_path, "big", tmp_path)
-    assert time.perf_counter() - t <= 5.0
 
 
 @pytest.mark.parametrize("name", ["1abc", "int", "a-b", "fg_model", "", "_x", "x" * 41, "static"])

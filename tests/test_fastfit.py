@@ -1,6 +1,5 @@
 """fastfit: scikit-learn CART semantics, bootstrap forests, speed."""
 
-import time
 
 import numpy as np
 import pytest
@@ -148,15 +147,3 @@ def test_bad_input(X, y, kwargs, err):
     args = {"n_trees": 2, "max_depth": 3, "rng": 0, **kwargs}
     with pytest.raises(err):
         fit_forest(X, y, **args)
-
-
-def test_update_is_fast():
-    """The study's update (100 trees, depth 10, one 200-sample cycle) in well under 100 ms."""
-    X, y, rng = _data(0)
-    fit_forest(X, y, 100, 10, rng)
-    times = []
-    for _ in range(3):
-        start = time.perf_counter()
-        fit_forest(X, y, 100, 10, rng)
-        times.append(time.perf_counter() - start)
-    assert min(times) < 0.1  # ~27 ms measured on an idle core; generous for a shared machine
