@@ -2,8 +2,11 @@
 
 import json
 
+import numpy as np
 import pytest
 
+from figures import assert_png_drawn, record_figures
+from forestgen import bench
 from forestgen.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
 from forestgen.cli import main
 from forestgen.errors import DataError
@@ -16,7 +19,7 @@ SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_dept
 
 
 @pytest.mark.target
-def test_bench_rows_policies_and_budget(tmp_path):
+def test_bench_rows_policies_and_budget(tmp_path, monkeypatch):
     data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
     policies = {"always": "threshold:1.0", "weighted 2×3": "threshold:1.0,weighted:2x3", "tree budget": "threshold:1.0,tree-budget:11"}
     cfg = BenchConfig(subjects=("S01",), policies=policies, budget=Budget(flash_bytes=10**6), **SMALL)
@@ -42,9 +45,21 @@ def test_bench_rows_policies_and_budget(tmp_path):
     assert "fits_unrolled" in res["fits"]["always"]
     # emlearn side by side on the base and the final unweighted hybrid, same rows
     assert [p["n_trees"] for p in res["peers"]] == [6, 21]
-    for p in res["peers"]:
-        assert p["ratios"] is None or p["ratios"]["instructions_mean_ratio"] > 0
-    assert all(p.stat().st_size > 5000 for p in bench_plots(res, tmp_path))
+    for p in res["peers"]:  # emlearn on the same model, its ratio = emlearn's count over ours (None: no emlearn)
+        if p["ratios"] is not None:
+            assert p["peer"]["n_trees"] == p["n_trees"] and p["peer"]["rows"] == SMALL["rows_emulated"]
+            assert p["ratios"]["instructions_mean_ratio"] == pytest.approx(
+                p["peer"]["instructions_mean"] / p["ours"]["instructions_mean"], rel=1e-9)
+    seen = record_figures(monkeypatch, bench)
+    paths = bench_plots(res, tmp_path)
+    assert [p.name for p in paths] == ["policies_per_update.png", "pareto_r2_flash.png"]
+    per_update, pareto = seen
+    assert len(per_update["titles"]) == 3 and len(per_update["lines"][0]) == len(policies)
+    always_r2 = [r["r2"] for r in always]
+    assert any(np.allclose(y, always_r2) for _, y in per_update["lines"][0])  # the R² curve of 'always'
+    assert pareto["collections"] == [len(policies)]  # one scatter per policy
+    for p in paths:
+        assert_png_drawn(p)
     with pytest.raises(DataError):
         run_bench(data, BenchConfig(subjects=("nobody",), policies=policies, **SMALL), progress=False)
 

@@ -360,8 +360,10 @@ def test_inspect_prints_and_validates(tmp_path, capsys, small):
     path.write_bytes(data)
     assert main(["inspect", str(path), "--abi-id", hex(abi.abi_id)]) == 0
     out = capsys.readouterr().out
-    assert "2 trees, 10 nodes" in out and f"ABI {abi.abi_id:#010x}" in out and "NOT CHECKED: pass --pubkey" in out
-    assert out.strip().endswith("OK (not checked: signature, base)")
+    seg = seeds.random_segment(np.random.default_rng(0), 2, 2, 3, weight=2, leaf_abs=500)  # what small_blob(0) wrote
+    assert f"{seg.n_trees} trees, {seg.n_nodes} nodes" in out and f"weight {seg.weight}" in out
+    assert f"ABI {abi.abi_id:#010x}, 3 features" in out and f"{len(data)} bytes" in out
+    assert "NOT CHECKED: pass --pubkey" in out and out.strip().endswith("OK (not checked: signature, base)")
     path.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
     assert main(["inspect", str(path)]) == 2
     assert "CRC-32 mismatch" in capsys.readouterr().err

@@ -1,8 +1,6 @@
 """C export: files, names, strict compiles (host + Cortex-M4), speed, refusals, atomicity."""
 
 import json
-import os
-import shutil
 import subprocess
 
 import numpy as np
@@ -178,7 +176,7 @@ def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path
 
 
 def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
-    from forestgen.blob import BaseAbi, check_blob
+    from forestgen.blob import BaseAbi, Status, check_blob, read_blob
     from forestgen.hybrid import HybridForestRegressor
     from forestgen.modelio import save_model
     from forestgen.policies import policy_from_spec
@@ -196,8 +194,12 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     from forestgen.blob import Status, Trust, base_identity
 
     dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True)
-    assert check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp), trust=dev) == Status.OK
-    assert check_blob(blobs[0].read_bytes(), BaseAbi.from_forest(fp)) == Status.UNSIGNED
+    data = blobs[0].read_bytes()
+    assert check_blob(data, BaseAbi.from_forest(fp), trust=dev) == Status.OK
+    assert check_blob(data, BaseAbi.from_forest(fp)) == Status.UNSIGNED
+    h = read_blob(data).header
+    assert (h["seq"], h["n_trees"], h["n_nodes"], h["weight"]) == (1, 3, fp.segments[1].n_nodes, 1)
+    assert check_blob(data[:-1] + bytes([data[-1] ^ 1]), BaseAbi.from_forest(fp), trust=dev) != Status.OK
 
 
 @pytest.mark.target
@@ -256,12 +258,8 @@ def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, s
 @pytest.mark.parametrize("walk", WALKS)
 def test_every_walk_compiles_strict_pedantic_with_and_without_tables_and_gnu_extensions(walk, walk_exports, tmp_path):
     out = walk_exports[walk].out_dir
-    compilers = [["gcc"]] + ([ARM] if shutil.which("arm-none-eabi-gcc") else [])
-    if len(compilers) == 1 and os.environ.get("CI") == "true":
-        pytest.fail("arm-none-eabi-gcc missing on CI")
-    for cc in compilers:
-        for extra in ([], ["-DANKLE_WITH_SEGMENTS"]):
-            _compile([*cc, *extra], out, "ankle", tmp_path)
+    for extra in ([], ["-DANKLE_WITH_SEGMENTS"]):
+        _compile(["gcc", *extra], out, "ankle", tmp_path)
     # a non-GNU compiler sees neither the asm barrier nor the GCC pragmas (-U__GNUC__ emulates one)
     _compile(["gcc", "-U__GNUC__"], out, "ankle", tmp_path)
     pre = subprocess.run(["gcc", "-E", "-P", "-U__GNUC__", "-I", str(out), str(out / "ankle.c")],
@@ -270,6 +268,13 @@ def test_every_walk_compiles_strict_pedantic_with_and_without_tables_and_gnu_ext
     gnu = subprocess.run(["gcc", "-E", "-P", "-I", str(out), str(out / "ankle.c")],
                          capture_output=True, text=True, check=True).stdout
     assert ("__asm__" in gnu) == ("ankle_segments" not in gnu) == (walk != "table")  # tables only on request
+
+
+@pytest.mark.target  # the cross toolchain: skipped with the install hint, a failure under CI=true (conftest)
+@pytest.mark.parametrize("walk", WALKS)
+def test_every_walk_compiles_strict_pedantic_for_the_cortex_m4(walk, walk_exports, tmp_path):
+    for extra in ([], ["-DANKLE_WITH_SEGMENTS"]):
+        _compile([*ARM, *extra], walk_exports[walk].out_dir, "ankle", tmp_path)
 
 
 @pytest.mark.parametrize("walk", ["unrolled", "hybrid"])

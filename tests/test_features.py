@@ -103,10 +103,29 @@ def test_zero_phase_has_no_lag_but_causal_does():
     assert lag(filter_signal(x, fs, FeatureConfig(causal=True))) > 0
 
 
+def lerp_by_hand(x, n):
+    """Linear interpolation of the curve x (points at 0..1 evenly) to n points, written out per point."""
+    m, out = len(x), []
+    for i in range(n):
+        pos = i * (m - 1) / (n - 1)
+        k = min(int(pos), m - 2)
+        frac = pos - k
+        out.append(x[k] * (1 - frac) + x[k + 1] * frac)
+    return np.array(out)
+
+
+def test_resample_is_linear_interpolation():
+    np.testing.assert_allclose(resample_cycle(np.linspace(0.0, 100.0, 101), 201), np.linspace(0.0, 100.0, 201),
+                               atol=1e-12)  # a ramp stays the same ramp
+    x = np.cos(np.linspace(0, 3, 101)) ** 3
+    np.testing.assert_allclose(resample_cycle(x, 37), lerp_by_hand(x, 37), rtol=0, atol=1e-12)
+    assert resample_cycle(x, 37)[0] == x[0] and resample_cycle(x, 37)[-1] == x[-1]
+
+
 def test_target_is_resampled_torque_unfiltered(synthetic):
     config = FeatureConfig("study9", n_samples=150)
     X, y = cycle_features(synthetic[5], config)
-    np.testing.assert_array_equal(y, resample_cycle(synthetic[5].channels["ankle_torque"], 150))
+    np.testing.assert_allclose(y, lerp_by_hand(synthetic[5].channels["ankle_torque"], 150), rtol=0, atol=1e-12)
     assert X.shape == (150, 9) and X.dtype == np.float64
     c = synthetic[5]
     np.testing.assert_array_equal(X[:, 6:], np.tile([c.height_m, c.mass_kg, c.leg_length_m], (150, 1)))

@@ -5,7 +5,8 @@ import pytest
 
 from forestgen.cli import main
 from forestgen.errors import DataError, ForestgenError
-from forestgen.features import FEATURE_SETS, build_dataset
+from forestgen.data import load_cycles
+from forestgen.features import FEATURE_SETS, FeatureConfig, build_dataset
 from forestgen.gridsearch import QUICK_GRID, STUDY_GRID, format_table, grid_search_base
 from forestgen.modelio import load_model, read_header
 from forestgen.synthetic import make_synthetic_cycles
@@ -84,8 +85,13 @@ def test_train_command_fixed_params(tmp_path, capsys):
     assert main(["train", "--subjects", *SUBJECTS3, "--n-estimators", "12", "--max-depth", "5",
                  "--quiet", "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "n_estimators=12, max_depth=5" in text and "training R² 0.9" in text
     model = load_model(out)
+    info = read_header(out)
+    data = build_dataset(load_cycles(SUBJECTS3), FeatureConfig(**info["provenance"]["feature_config"]))
+    pred = model.predict(data.X)
+    r2 = 1 - np.sum((data.y - pred) ** 2) / np.sum((data.y - data.y.mean()) ** 2)  # by hand
+    assert 0.8 < r2 < 1.0
+    assert "n_estimators=12, max_depth=5" in text and f"training R² {r2:.3f};" in text
     assert model.n_trees_ == 12 and model.segments_[0].max_depth == 5 and model.n_features_in_ == 4
     info = read_header(out)
     assert info["feature_names"] == list(FEATURE_SETS["study4"])

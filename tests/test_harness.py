@@ -9,7 +9,7 @@ from forestgen import cli
 from forestgen.codegen import export, export_forest
 from forestgen.errors import ToolchainError, VerificationError
 from forestgen.harness import adversarial_rows, build_harness, check_rows, verify
-from forestgen.fixedpoint import FixedPointForest, decode_nodes, encode_nodes
+from forestgen.fixedpoint import FixedPointForest, decode_nodes, encode_nodes, quantize
 from test_fixedpoint import gait_like, hybrid, sk_trees
 
 
@@ -36,7 +36,18 @@ def test_verify_zero_mismatches_and_error_within_bound(model):
     assert counts["real"] == 400 and counts["random"] == 3000 and counts["adversarial"] > 300
     assert rep.mismatches == 0 and rep.within_bound and rep.ok
     assert max(s.max_abs_err for s in rep.sets) <= rep.error_bound
-    assert rep.raw_max_abs_err >= 0 and abs(rep.r2_fixed - rep.r2_float) < 1e-3
+    # the raw-input error recomputed independently: scikit-learn's forests (weights 1 and 2) vs predict_q
+    rf_base, _ = sk_trees(X, y, n=8, depth=6)
+    rf_upd, _ = sk_trees(X[:150], y[:150] - 0.3, n=5, depth=9, seed=2)
+    flt = (8 * rf_base.predict(X) + 2 * 5 * rf_upd.predict(X)) / 18
+    fp = quantize(m)
+    fixed = fp.dequantize(fp.predict_q(fp.quantize_inputs(X)))
+    assert rep.raw_max_abs_err == pytest.approx(np.abs(fixed - flt).max(), rel=1e-9)
+    assert rep.raw_mean_abs_err == pytest.approx(np.abs(fixed - flt).mean(), rel=1e-9)
+    assert rep.raw_max_abs_err > 0  # raw inputs are rounded to int16 first: some rows change leaf
+    ss = np.sum((y - y.mean()) ** 2)
+    assert rep.r2_float == pytest.approx(1 - np.sum((y - flt) ** 2) / ss, rel=1e-9)
+    assert rep.r2_fixed == pytest.approx(1 - np.sum((y - fixed) ** 2) / ss, rel=1e-9)
     assert "OK: 0 mismatches" in rep.format()
     rep.raise_on_mismatch()
 

@@ -9,9 +9,9 @@ import pytest
 
 from forestgen.data import GaitCycle, load_cycles
 from forestgen.errors import DataError
-from forestgen.features import resample_cycle
 from forestgen.normative import normative_torque
 from forestgen.synthetic import make_synthetic_cycles
+from test_features import lerp_by_hand
 
 
 def _at_speed(cycle: GaitCycle, speed: float, subject: str | None = None) -> GaitCycle:
@@ -30,8 +30,8 @@ def test_median_of_cycles_within_the_window(reference):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         target = normative_torque(reference, speed)
-    expected = np.median([resample_cycle(c.channels["ankle_torque"], 200) for c in chosen], axis=0)
-    np.testing.assert_array_equal(target.torque, expected)
+    expected = np.median([lerp_by_hand(c.channels["ankle_torque"], 200) for c in chosen], axis=0)
+    np.testing.assert_allclose(target.torque, expected, rtol=0, atol=1e-12)
     assert target.n_cycles == len(chosen) and target.window_used == 0.1
     assert target.torque.shape == (200,) and not target.torque.flags.writeable
     assert 1.2 < target.torque.max() < 1.8 and 80 < np.argmax(target.torque) < 110  # PF positive, ~45-55 %

@@ -23,6 +23,7 @@ from forestgen.peers import (
     measure_emlearn,
 )
 from forestgen.fixedpoint import quantize
+from forestgen.target.measure import visited_nodes
 from forestgen.trees import from_sklearn
 
 if importlib.util.find_spec("emlearn") is None:  # not importorskip: importing emlearn changes numpy.seterr
@@ -164,11 +165,16 @@ def test_m4_build_and_emulation(tiny, measured):
     m = measured
     assert isinstance(m, PeerMeasurement) and m.rows == Xq.shape[0] and m.peer.startswith("emlearn ")
     assert 0 < m.model_bytes < m.flash_bytes
-    # at least one visited node per tree and a few instructions each
-    assert m.instructions_mean > 5 * 3 * 4 and m.instructions_worst >= m.instructions_mean
-    assert m.cycles_typical >= m.instructions_mean
-    assert m.host_ns_per_row > 0 and m.convert_seconds >= 0
-    assert m.n_differ <= m.rows and m.max_abs_diff < 1.0  # same trees: differences only at thresholds
+    # the same trees: emlearn's node count is scikit-learn's, its walk a few instructions per visited node
+    assert m.decision_nodes == sum(int((e.tree_.children_left >= 0).sum()) for e in rf.estimators_)
+    assert m.leaves <= sum(int(e.tree_.n_leaves) for e in rf.estimators_)
+    visited = visited_nodes(fp, Xq)
+    assert 4 * visited.mean() <= m.instructions_mean <= 40 * visited.mean()
+    assert m.instructions_mean <= m.instructions_worst <= 40 * visited.max()
+    assert m.instructions_mean <= m.cycles_typical <= 3 * m.instructions_mean  # M4: 1..3 cycles per instruction
+    assert 0 < m.host_ns_per_row < 1e5 and m.convert_seconds > 0
+    # held-out rows never sit exactly on a threshold: emlearn == ours within the leaf rounding
+    assert m.n_differ == 0 and m.n_differ_float == 0 and m.max_abs_diff <= m.tolerance
 
 
 @pytest.mark.target

@@ -2,12 +2,15 @@
 
 import numpy as np
 import pytest
+from scipy.stats import wilcoxon
 
 from forestgen.errors import DataError
 from forestgen.features import FeatureConfig, build_dataset
 from forestgen.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
+from forestgen import report
 from forestgen.report import protocol_markdown, protocol_plots
 from forestgen.synthetic import make_synthetic_cycles
+from figures import assert_png_drawn, record_figures
 
 SMALL = dict(n_estimators=5, max_depth=4, update_n_estimators=4, update_max_depth=4, n_jobs=1)
 POLICIES = {"always (ζ=1.0)": "threshold:1.0", "ζ=0.95": "threshold:0.95", "weighted 2×2": "threshold:1.0,weighted:2x2"}
@@ -53,18 +56,37 @@ def test_subject_evaluations_are_paired_and_grow(data):
     assert len(res["individual"]) == 4
 
 
-def test_run_protocol_summary_and_report(data, tmp_path):
+def test_run_protocol_summary_and_report(data, tmp_path, monkeypatch):
     cfg = ProtocolConfig(policies=POLICIES, subjects=("S00", "S01", "S02"), cross_speed=False, **SMALL)
     res = run_protocol(data, cfg, progress=False)
     rows = res["summary"]["designs"]["held-out"]["always (ζ=1.0)"]
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     k1 = [e["r2"] for e in res["evaluations"] if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)" and e["iteration"] == 1]
     assert rows[1]["r2_mean"] == pytest.approx(np.mean(k1))
-    assert "wilcoxon_vs_prev" in rows[1] and 0.0 <= rows[1]["wilcoxon_vs_prev"]["p"] <= 1.0
+    # the paired test recomputed: per-subject mean R² at k=1 vs k=0, scipy's Wilcoxon signed-rank
+    def subject_means(k):
+        ev = [e for e in res["evaluations"] if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)"
+              and e["iteration"] == k]
+        return np.array([np.mean([e["r2"] for e in ev if e["subject"] == s]) for s in ("S00", "S01", "S02")])
+    for k in (1, 2, 3):
+        expect = wilcoxon(subject_means(k), subject_means(k - 1))
+        got = rows[k]["wilcoxon_vs_prev"]
+        assert got["n_subjects"] == 3 and got["statistic"] == pytest.approx(expect.statistic)
+        assert got["p"] == pytest.approx(expect.pvalue)
     md = protocol_markdown(res)
     assert "Side by side with the study" in md and "| always (ζ=1.0) | 3 |" in md
+    seen = record_figures(monkeypatch, report)
     paths = protocol_plots(res, tmp_path)
-    assert all(p.stat().st_size > 5000 for p in paths)
+    assert [p.name for p in paths] == ["accuracy_per_update.png", "time_per_update.png"]
+    acc = seen[0]
+    assert acc["titles"] == ["R² on held-out cycle", "RMSE (N·m/kg)", "trees in model"]
+    held = res["summary"]["designs"]["held-out"]
+    curves = {tuple(np.round(y, 9)) for _, y in acc["lines"][0]}
+    for policy, prow in held.items():  # one line per policy with its mean R² per iteration
+        assert tuple(np.round([e["r2_mean"] for e in prow], 9)) in curves
+    assert len(acc["lines"][2]) == len(POLICIES)
+    for p in paths:
+        assert_png_drawn(p)
 
 
 def test_protocol_rejects_unknown_subject_and_tiny_sets(data):
@@ -94,7 +116,8 @@ def test_evaluate_command_on_real_data(tmp_path, capsys):
     res = json.loads((out / "protocol.json").read_text())
     assert res["subjects"] == ["2014001"] and {e["design"] for e in res["evaluations"]} == {"held-out", "remaining", "same-speed"}
     assert (out / "protocol.md").read_text() in printed
-    assert all((out / f).stat().st_size > 5000 for f in ("accuracy_per_update.png", "torque_curves.png"))
+    for f in ("accuracy_per_update.png", "time_per_update.png", "torque_curves.png"):
+        assert_png_drawn(out / f)
 
 
 def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):

@@ -17,8 +17,8 @@ from forestgen.target.image import check_tables_in_flash
 from forestgen.target.measure import measure, visited_nodes
 from forestgen.target.unrolled import write_unrolled
 
-pytestmark = pytest.mark.target
-
+# Tests that build or emulate an image are marked ``target`` (conftest: skipped without the cross
+# toolchain or unicorn, a failure under CI=true); the cycle/cache models and the refusals are pure Python.
 
 
 @pytest.fixture(scope="module")
@@ -62,11 +62,18 @@ def visited_nodes_slow(fp, Xq: np.ndarray) -> np.ndarray:
     return counts
 
 
+def test_visited_nodes_is_the_table_walk(exported):
+    _, fp, Xq = exported
+    np.testing.assert_array_equal(visited_nodes(fp, Xq), visited_nodes_slow(fp, Xq))
+    assert visited_nodes(fp, Xq).min() >= fp.n_trees + 1  # a root and at least one more node in some tree
+
+
 def test_missing_toolchain_names_the_install_command():
     with pytest.raises(ToolchainError, match="apt-get install --no-install-recommends gcc-arm-none-eabi"):
         find_toolchain("no-such-prefix-")
 
 
+@pytest.mark.target
 def test_image_sizes_and_tables_in_flash(image, exported):
     _, fp, _ = exported
     s = image.sections
@@ -81,22 +88,25 @@ def test_image_sizes_and_tables_in_flash(image, exported):
     assert image.symbol("m4t_predict").address >> 20 == 0x080
 
 
+@pytest.mark.target
 def test_emulated_predict_equals_python_reference(image, exported):
     _, fp, Xq = exported
     em = Emulator(image, "m4t_predict", collect_flash_reads=True)
     out, stats = em.run(Xq)
     np.testing.assert_array_equal(out, fp.predict_q(Xq))
     ins = np.array([s.instructions for s in stats])
-    assert ins.min() > 0 and ins.mean() <= ins.max()
+    visited = visited_nodes_slow(fp, Xq)
+    # the table walk executes ~11 instructions per visited node (docs/target.md) plus a small call overhead
+    assert np.all(8 * visited <= ins) and np.all(ins <= 14 * visited + 64), (ins.min(), ins.max(), visited.min())
     # the flash data reads are the visited node words + one root per tree + a few literals
     reads = np.array([len(s.flash_reads) for s in stats])
-    np.testing.assert_array_equal(visited_nodes(fp, Xq), visited_nodes_slow(fp, Xq))
     extra = reads - visited_nodes(fp, Xq) - fp.n_trees
     assert extra.min() == extra.max() and 0 <= extra[0] <= 8
     per_node = ins / visited_nodes(fp, Xq)
     assert 5 < per_node.min() <= per_node.max() < 30
 
 
+@pytest.mark.target
 def test_cycle_estimates_are_ordered(image, exported):
     _, _, Xq = exported
     em = Emulator(image, "m4t_predict", collect_flash_reads=True)
@@ -109,6 +119,7 @@ def test_cycle_estimates_are_ordered(image, exported):
     assert bound.flash_wait_typical == bound.flash_wait_max >= est.flash_wait_typical  # no addresses: all loads miss
 
 
+@pytest.mark.target
 def test_budget_error_names_the_sizes(exported, tmp_path):
     out, fp, _ = exported
     with pytest.raises(BudgetError, match=r"flash needs \d+ B > 2048 B"):
@@ -117,6 +128,7 @@ def test_budget_error_names_the_sizes(exported, tmp_path):
         MemoryConfig(ram_size=4096, stack_size=4096)
 
 
+@pytest.mark.target
 def test_table_in_ram_is_refused(tmp_path):
     src = tmp_path / "badtab.c"
     src.write_text("#include <stdint.h>\nuint32_t badtab_nodes[4] = {1u, 2u, 3u, 4u};\nint main(void);\n"
@@ -126,6 +138,7 @@ def test_table_in_ram_is_refused(tmp_path):
         check_tables_in_flash(img, "badtab")
 
 
+@pytest.mark.target
 def test_compiler_errors_are_reported(tmp_path):
     src = tmp_path / "warn.c"
     src.write_text("int main(void);\nint main(void)\n{\n    unsigned u = 1u;\n    int i = u;\n    return i;\n}\n")
@@ -133,6 +146,7 @@ def test_compiler_errors_are_reported(tmp_path):
         build_image([src], tmp_path / "b")
 
 
+@pytest.mark.target
 def test_bad_emulator_input(image):
     em = Emulator(image, "m4t_predict")
     with pytest.raises(ToolchainError, match="input buffer holds 4"):
@@ -141,6 +155,7 @@ def test_bad_emulator_input(image):
         Emulator(image, "no_such_function")
 
 
+@pytest.mark.target
 def test_unrolled_variant_is_bit_exact_and_faster(image, exported, tmp_path):
     out, fp, Xq = exported
     src = write_unrolled(fp, tmp_path, "m4t", trees_per_function=5)
@@ -176,6 +191,7 @@ def test_dcache_model_is_lru_of_16_byte_lines():
     assert dcache_misses(lines + [base + 16 * 8] + lines) == 8 + 1 + 8  # a 9th line evicts in LRU order
 
 
+@pytest.mark.target
 def test_cli_target_on_export_dir(exported, capsys):
     from forestgen.cli import main
 
@@ -214,6 +230,7 @@ def two_segments(real_data, tmp_path_factory):
     return out, res.forest, res.forest.quantize_inputs(ds.X[~train][::11][:20])
 
 
+@pytest.mark.target
 def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segments, tmp_path):
     from forestgen.codegen import export_forest
     from forestgen.target.measure import measure
@@ -246,6 +263,7 @@ def test_measure_refuses_a_forest_that_is_not_the_exports(two_segments, exported
         measure(out, "two", two_segments[1], Xq, variant="fast", build_dir=tmp_path)
 
 
+@pytest.mark.target
 def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp_path, monkeypatch):
     """unicorn's read hook can fail on unrolled code: unrolled falls back (no data-side flash
     reads), the table walk refuses rather than report cycles without its table reads."""

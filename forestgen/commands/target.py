@@ -69,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
     from ..target.measure import format_measurement, measure
     from ..target.toolchain import find_toolchain
 
+    if not args.model.is_dir() and not args.model.is_file():
+        from ..errors import ExportError
+
+        raise ExportError(f"{args.model} is neither an export folder nor a model file")
     find_toolchain()  # both before any export or build: one line with the install hint
     require_emulator()
     export_dir, name, fp = export_dir_of(args.model, args.name)
