@@ -191,7 +191,7 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
-    from forestgen.blob import Status, Trust, base_identity
+    from forestgen.blob import Trust, base_identity
 
     dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True)
     data = blobs[0].read_bytes()
