@@ -31,6 +31,7 @@ _LAZY = {
     "read_header": "forestgen.modelio",
     "UpdateReport": "forestgen.hybrid",
     "fit_forest": "forestgen.fastfit",
+    "fit_segment_q": "forestgen.fit_q",
     "policy_from_spec": "forestgen.policies",
     "grid_search_base": "forestgen.gridsearch",
     # fixed point and C

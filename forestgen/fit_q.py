@@ -1,0 +1,232 @@
+"""The integer update fitter, Python reference of ``templates/c/fg_fit.h`` (spec: docs/fit-q.md).
+
+:func:`fit_segment_q` fits a bootstrap forest on one int16 cycle (inputs in the model's input Q
+formats, targets in its leaf Q format) with integer rules only and returns the segment as the
+C runtime walks it (a :class:`~forestgen.fixedpoint.FixedSegment`: pre-order node words, roots,
+weight). ``fg_fit_segment()`` in C produces the same node words.
+
+The C fits tree by tree, depth first; this reference grows all trees level by level at once
+(the entry layout of :mod:`forestgen.fastfit`), which gives the same trees because every node's
+split depends only on its own rows. Sums of integers are carried in float64 where numpy needs
+it; every such sum stays below 2^53 and is exact (docs/fit-q.md, "No overflow").
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import DataError, ForestgenError
+from .fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _left_sums, _partition, _segments
+from .fixedpoint import FixedSegment, _layout_tree, _pack_segment, decode_nodes
+from .trees import LEAF, TreeArrays
+
+MAX_ROWS = 256  # FG_FIT_MAX_ROWS
+MAX_FEATURES = 16  # FG_FIT_MAX_FEATURES
+MAX_DEPTH = 16  # FG_FIT_MAX_DEPTH (the loader's FG_SEGMENT_MAX_DEPTH)
+SEED_GOLDEN = 0x9E3779B9
+SEED_ZERO = 0x6D2B79F5
+_M32 = np.uint64(0xFFFFFFFF)
+
+
+def mix32(z: np.ndarray) -> np.ndarray:
+    """murmur3's 32-bit finaliser (``fg_fit_mix32``), on uint64 arrays holding uint32 values."""
+    z = np.asarray(z, dtype=np.uint64) & _M32
+    z ^= z >> np.uint64(16)
+    z = (z * np.uint64(0x85EBCA6B)) & _M32
+    z ^= z >> np.uint64(13)
+    z = (z * np.uint64(0xC2B2AE35)) & _M32
+    z ^= z >> np.uint64(16)
+    return z
+
+
+def tree_seeds(seed: int, n_trees: int) -> np.ndarray:
+    """The xorshift32 start state of each tree (``fg_fit_tree_seed``), never 0."""
+    t = np.arange(1, n_trees + 1, dtype=np.uint64)
+    s = mix32((np.uint64(seed) + np.uint64(SEED_GOLDEN) * t) & _M32)
+    return np.where(s == 0, np.uint64(SEED_ZERO), s)
+
+
+def bootstrap_counts_q(seed: int, n_trees: int, n: int) -> np.ndarray:
+    """(n_trees, n) bootstrap counts: n xorshift32 draws per tree, row = (state · n) >> 32."""
+    state = tree_seeds(seed, n_trees)
+    counts = np.zeros((n_trees, n), dtype=np.int64)
+    trees = np.arange(n_trees)
+    for _ in range(n):
+        state ^= (state << np.uint64(13)) & _M32
+        state ^= state >> np.uint64(17)
+        state ^= (state << np.uint64(5)) & _M32
+        counts[trees, ((state * np.uint64(n)) >> np.uint64(32)).astype(np.int64)] += 1
+    return counts
+
+
+def _int(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
+        raise ForestgenError(f"{name} must be an integer in {lo}..{hi}, got {value!r}")
+    return int(value)
+
+
+def _check(Xq: Any, yq: Any, n_features: int | None) -> tuple[np.ndarray, np.ndarray]:
+    X, y = np.asarray(Xq), np.asarray(yq)
+    if X.ndim != 2 or not 1 <= X.shape[0] <= MAX_ROWS or not 1 <= X.shape[1] <= MAX_FEATURES:
+        raise DataError(f"Xq must be (n, F) with n in 1..{MAX_ROWS} and F in 1..{MAX_FEATURES}, got {X.shape}")
+    if n_features is not None and n_features != X.shape[1]:
+        raise DataError(f"n_features={n_features} but Xq has {X.shape[1]} columns")
+    if y.shape != (X.shape[0],):
+        raise DataError(f"yq must hold one value per row of Xq ({X.shape[0]}), got shape {y.shape}")
+    for name, a in (("Xq", X), ("yq", y)):
+        if not np.issubdtype(a.dtype, np.integer) or a.min() < -32768 or a.max() > 32767:
+            raise DataError(f"{name} must be int16 values (quantize the cycle with the model's Q formats first)")
+    return X.astype(np.int64), y.astype(np.int64)
+
+
+def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, msl: int):
+    """Best split of every node in ``ent.perm``: node ids, feature, threshold, ok.
+
+    Maximises G = D²/(W_L·W_R), D = S_L·W − S·W_L, exactly: G = q + rem/d with
+    q = D² // d (int64) and rem/d in float64, which ranks rem/d exactly (denominators
+    <= 2^14, so distinct fractions differ by >= 2^-28 and equal ones round equally).
+    Ties: lowest feature, then lowest position (= lowest threshold).
+    """
+    P = ent.perm
+    p, m = P.shape
+    nd = ent.node[P[0]]
+    starts, last, seg_of = _segments(nd)
+    n_seg = starts.shape[0]
+    starts_f = (starts[None, :] + (np.arange(p) * m)[:, None]).ravel()
+    seg_of_f = (seg_of[None, :] + (np.arange(p) * n_seg)[:, None]).ravel()
+    flat = P.ravel()
+    wl = _left_sums(ent.w.take(flat), starts_f, seg_of_f).reshape(p, m).astype(np.int64)
+    sl = _left_sums(ent.wy.take(flat), starts_f, seg_of_f).reshape(p, m).astype(np.int64)
+    node_of = nd.take(starts).take(seg_of)
+    w, s = W.take(node_of), S.take(node_of)
+    cl = np.arange(1, m + 1) - starts.take(seg_of)
+    cr = C.take(node_of) - cl
+    xs = ent.xT.take(P + ent.feature_offset)
+    valid = np.zeros((p, m), dtype=bool)
+    np.greater(xs[:, 1:], xs[:, :-1], out=valid[:, :-1])
+    valid[:, last] = False
+    valid &= (cl >= msl) & (cr >= msl)
+    delta = sl * w - s * wl
+    a2 = delta * delta  # <= 2^60
+    d = np.where(valid, wl * (w - wl), 1)
+    q = np.where(valid, a2 // d, -1)
+    rem = a2 - (a2 // d) * d
+
+    def per_node_max(v: np.ndarray) -> np.ndarray:
+        return np.maximum.reduceat(v.ravel(), starts_f).reshape(p, n_seg).max(axis=0).take(seg_of)
+
+    top = valid & (q == per_node_max(q))
+    frac = np.where(top, rem / d, -1.0)
+    win = top & (frac == per_node_max(frac))
+    key = np.where(win, np.arange(p)[:, None] * m + np.arange(m), p * m)
+    first = np.minimum.reduceat(key.ravel(), starts_f).reshape(p, n_seg).min(axis=0)
+    ok = first < p * m
+    first = np.where(ok, first, 0)
+    feat, at = first // m, first % m
+    return nd.take(starts), feat, xs.ravel().take(feat * m + at), ok
+
+
+def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, max_depth: int, mss: int, msl: int) -> list[TreeArrays]:
+    """All trees level by level (the loop of fastfit.fit_forest with the integer rules)."""
+    n_trees = counts.shape[0]
+    ent = _Entries(counts, X.astype(np.float64), y.astype(np.float64))
+    node_tree = np.arange(n_trees)
+    node_id = np.zeros(n_trees, dtype=np.int64)
+    next_id = np.ones(n_trees, dtype=np.int64)
+    levels, depth = [], 0
+    while node_tree.size:
+        k = node_tree.shape[0]
+        e = ent.perm[0]
+        nd = ent.node.take(e)
+        W = np.bincount(nd, ent.w.take(e), minlength=k).astype(np.int64)  # exact: integers < 2^53
+        S = np.bincount(nd, ent.wy.take(e), minlength=k).astype(np.int64)
+        Syy = np.bincount(nd, ent.wy2.take(e), minlength=k).astype(np.int64)
+        C = np.bincount(nd, minlength=k)
+        value = np.floor_divide(2 * S + W, 2 * W)
+        can = (C >= mss) & (W * Syy - S * S > 0) & (depth < max_depth)
+        feat = np.full(k, UNDEFINED, dtype=np.int64)
+        thr = np.full(k, float(UNDEFINED))
+        if can.any():
+            ent.perm = _drop_entries(ent.perm, can.take(nd))
+            seg_node, f, t, ok = _best_splits_q(ent, W, S, C, msl)
+            feat[seg_node[ok]] = f[ok]
+            thr[seg_node[ok]] = t[ok]
+        left = np.full(k, LEAF, dtype=np.int64)
+        sk = np.flatnonzero(feat != UNDEFINED)
+        s_tree = node_tree[sk]
+        rank = np.arange(sk.shape[0]) - np.searchsorted(s_tree, s_tree, side="left")
+        left[sk] = next_id[s_tree] + 2 * rank
+        next_id += 2 * np.bincount(s_tree, minlength=n_trees)
+        levels.append((node_tree, node_id, feat, thr, value.astype(np.float64), left))
+        if not sk.size:
+            break
+        ent.perm = _partition(ent, feat, thr, sk)
+        node_tree = np.repeat(s_tree, 2)
+        node_id = np.stack([left[sk], left[sk] + 1], axis=1).ravel()
+        depth += 1
+    return _assemble(levels, next_id)
+
+
+def fit_segment_q(
+    Xq: Any,
+    yq: Any,
+    n_trees: int,
+    max_depth: int,
+    seed: int,
+    *,
+    n_features: int | None = None,
+    min_samples_split: int = 2,
+    min_samples_leaf: int = 1,
+    weight: int = 1,
+    label: str = "update-q",
+) -> FixedSegment:
+    """Fit one update segment in integer arithmetic (docs/fit-q.md); same words as ``fg_fit_segment``.
+
+    ``Xq`` int16 (n × F, the model's input Q formats), ``yq`` int16 (leaf Q format), n <= 256,
+    F <= 16. ``min_samples_split`` 0/1 mean 2, ``min_samples_leaf`` 0 means 1 (as the C config).
+    Returns a :class:`~forestgen.fixedpoint.FixedSegment` (``.nodes`` uint32 pre-order node words,
+    ``.roots``, ``.n_trees``, ``.weight``) for ``FixedPointForest.from_words``/``export_blobs``.
+    """
+    n_trees = _int("n_trees", n_trees, 1, 0xFFFF)
+    max_depth = _int("max_depth", max_depth, 0, MAX_DEPTH)
+    seed = _int("seed", seed, 0, 0xFFFFFFFF)
+    msl = max(_int("min_samples_leaf", min_samples_leaf, 0, 0xFFFF), 1)
+    mss = max(_int("min_samples_split", min_samples_split, 0, 0xFFFF), 2, 2 * msl)
+    weight = _int("weight", weight, 1, 0xFFFF)
+    X, y = _check(Xq, yq, n_features)
+    counts = bootstrap_counts_q(seed, n_trees, X.shape[0])
+    trees = _grow(X, y, counts, max_depth, mss, msl)
+    zero = np.zeros(X.shape[1], dtype=np.int64)
+    laid = [_layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
+    return _pack_segment(laid, weight, label, 0)
+
+
+def segment_trees(segment: Any, input_frac_bits: Sequence[int], leaf_frac_bits: int) -> list[TreeArrays]:
+    """The float trees of an integer segment, for :class:`~forestgen.hybrid.Segment`.
+
+    Threshold ``(v + 0.5)·2^-f`` and leaf ``v·2^-fl``: ``quantize(..., input_frac_bits,
+    leaf_frac_bits)`` of a model holding these trees gives back exactly the same node words, and
+    on raw float inputs the float tree routes like ``rint(x·2^f) <= v`` (up to the tie at .5).
+    """
+    nodes = np.asarray(segment.nodes, dtype=np.uint32)
+    roots = [int(r) for r in np.asarray(segment.roots)] + [nodes.size]
+    ifb = np.asarray(input_frac_bits, dtype=np.int64)
+    out = []
+    for a, b in zip(roots[:-1], roots[1:]):
+        r, f, v = decode_nodes(nodes[a:b])
+        idx = np.arange(b - a)
+        inner = r != 0
+        out.append(TreeArrays(
+            feature=np.where(inner, f, UNDEFINED).astype(np.int32),
+            threshold=np.where(inner, np.ldexp(v + 0.5, -ifb[f]), float(UNDEFINED)),
+            left=np.where(inner, idx + 1, LEAF).astype(np.int32),
+            right=np.where(inner, idx + r, LEAF).astype(np.int32),
+            value=np.ldexp(v.astype(np.float64), -int(leaf_frac_bits)),
+        ))
+    return out
+
+
+__all__ = ["fit_segment_q", "segment_trees", "bootstrap_counts_q", "tree_seeds", "mix32"]

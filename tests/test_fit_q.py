@@ -1,0 +1,168 @@
+"""The integer update fitter: fg_fit.h (cffi and ASan/UBSan builds) gives the same node words as
+forestgen.fit_segment_q on real cycles and adversarial ones, and the segment works everywhere a
+quantized segment does (predict_q, export_blobs, quantize of the float trees)."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+import forestgen
+from forestgen.blob import BaseAbi, export_blobs, validate_blob, LoaderLimits, Totals
+from forestgen.errors import DataError, ForestgenError
+from forestgen.fit_harness import build_fit_harness
+from forestgen.fit_q import bootstrap_counts_q, fit_segment_q, mix32, segment_trees, tree_seeds
+from forestgen.fixedpoint import FixedPointForest, decode_nodes, quantize
+
+FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
+
+
+@pytest.fixture(scope="module")
+def c():
+    return build_fit_harness()
+
+
+@pytest.fixture(scope="module")
+def real():
+    """A small base model on 3 subjects, its Q formats, and 2 cycles of a 4th subject quantized with them."""
+    from forestgen.data import list_subjects, load_cycles
+    from forestgen.features import FeatureConfig, build_dataset
+    from forestgen.hybrid import HybridForestRegressor
+
+    subjects = list_subjects()[:4]
+    config = FeatureConfig(feature_set="thigh4")
+    train = build_dataset(load_cycles(subjects[:3]), config)
+    test = build_dataset(load_cycles(subjects[3:4]), config)
+    model = HybridForestRegressor(n_estimators=10, max_depth=4, random_state=0).fit(train.X, train.y)
+    fp = quantize(model, X_train=train.X)
+    cycles = []
+    for k in range(2):
+        rows = test.cycle_id == k
+        yq = np.clip(np.rint(test.y[rows] * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
+        cycles.append((fp.quantize_inputs(test.X[rows]), yq))
+    return model, fp, cycles
+
+
+def same(c, X, y, n_trees, max_depth, seed, sanitized=False, **kw):
+    seg = fit_segment_q(X, y, n_trees, max_depth, seed, **kw)
+    st, nodes, roots = c.fit(X, y, n_trees, max_depth, seed, **kw)
+    assert st == FG_OK
+    assert np.array_equal(nodes, seg.nodes) and np.array_equal(roots, seg.roots)
+    if sanitized:
+        st, nodes, roots = c.fit_sanitized(X, y, n_trees, max_depth, seed, **kw)
+        assert st == FG_OK and np.array_equal(nodes, seg.nodes) and np.array_equal(roots, seg.roots)
+    return seg
+
+
+def test_prng_reference_values():
+    # fmix32 and xorshift32 are standard: fmix32(1) = 0x514E28B7, and the first xorshift32 step of 1 is 270369
+    assert int(mix32(np.array([1]))[0]) == 0x514E28B7
+    assert int(mix32(np.array([0]))[0]) == 0
+    assert tree_seeds(0, 3).min() > 0
+    counts = bootstrap_counts_q(7, 5, 200)
+    assert counts.shape == (5, 200) and np.all(counts.sum(axis=1) == 200)
+    assert 0.55 < np.mean(counts > 0) < 0.72  # ~63% distinct rows in a bootstrap
+    assert not np.array_equal(counts[0], counts[1])
+
+
+def test_real_cycles_are_bit_exact_and_the_segment_works_everywhere(c, real, tmp_path):
+    model, fp, cycles = real
+    for k, (X, y) in enumerate(cycles):
+        seg = same(c, X, y, 20, 10, 1000 + k, sanitized=(k == 0))
+        assert seg.n_trees == 20 and max(decode_nodes(seg.nodes)[0]) > 0
+    # predict_q / export_blobs take it as a segment
+    forest = FixedPointForest.from_words([fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits)
+    X, y = cycles[1]
+    alone = FixedPointForest.from_words([seg], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(X)
+    assert np.corrcoef(alone, y)[0, 1] > 0.95
+    (path,) = export_blobs(forest, tmp_path)
+    info = validate_blob(path.read_bytes(), BaseAbi.from_forest(fp), LoaderLimits(), Totals.of_segments(fp.segments[:1]))
+    assert np.array_equal(info.nodes, seg.nodes)
+    # quantize of the float trees gives back the same words, and the float trees predict like predict_q
+    from forestgen.hybrid import Segment
+
+    model.segments_.append(Segment(segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits), 1, "update-1", 1, 10))
+    again = quantize(model, input_frac_bits=fp.input_frac_bits, leaf_frac_bits=fp.leaf_frac_bits)
+    assert np.array_equal(again.segments[1].nodes, seg.nodes) and np.array_equal(again.segments[1].roots, seg.roots)
+    assert np.array_equal(again.predict_q(X), forest.predict_q(X))
+    float_pred = model.segments_[1].tree_sum(fp.dequantize_inputs(X)) / 20
+    assert np.max(np.abs(float_pred - fp.dequantize(alone))) <= 2.0 ** -fp.leaf_frac_bits
+    model.segments_.pop()
+
+
+def test_public_name():
+    assert forestgen.fit_segment_q is fit_segment_q
+
+
+@pytest.mark.parametrize("case", ["equal-features", "duplicated-rows", "constant-target", "int16-extremes",
+                                  "n1", "n2", "n256", "min-samples", "depth0", "few-values"])
+def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
+    rng = np.random.default_rng(zlib.crc32(case.encode()))
+    n, kw, depth = 64, {}, 10
+    X = rng.integers(-2000, 2000, size=(n, 3))
+    y = rng.integers(-30000, 30000, size=n)
+    if case == "equal-features":
+        X[:] = 17
+    elif case == "duplicated-rows":
+        X, y = np.repeat(X[:8], 8, axis=0), np.repeat(y[:8], 8)
+    elif case == "constant-target":
+        y[:] = -5
+    elif case == "int16-extremes":
+        n = 256
+        X = rng.choice([-32768, -32767, 0, 32766, 32767], size=(n, 4))
+        y = rng.choice([-32768, 32767], size=n)
+    elif case in ("n1", "n2", "n256"):
+        n = int(case[1:])
+        X, y = rng.integers(-32768, 32768, size=(n, 16)), rng.integers(-32768, 32768, size=n)
+    elif case == "min-samples":
+        kw = {"min_samples_split": 9, "min_samples_leaf": 3}
+    elif case == "depth0":
+        depth = 0
+    elif case == "few-values":
+        X = rng.integers(0, 3, size=(n, 5))
+    X, y = X.astype(np.int16), y.astype(np.int16)
+    seg = same(c, X, y, 12, depth, 99, sanitized=True, **kw)
+    r, _, v = decode_nodes(seg.nodes)
+    if case in ("equal-features", "constant-target", "n1", "depth0"):
+        assert np.all(r == 0)  # every tree is one leaf
+    if case == "constant-target":
+        assert np.all(v == -5)
+    if case == "int16-extremes":
+        assert v[r != 0].max() <= 32766  # a threshold is the lower of two distinct values
+        assert v[r == 0].min() >= -32768 and v[r == 0].max() <= 32767
+
+
+def test_exact_criterion_ties_and_leaf_rounding():
+    # two rows: every feature separates them equally well -> the lowest feature; threshold = lower value
+    seg = fit_segment_q(np.array([[5, 9], [7, 1]], np.int16), np.array([3, 4], np.int16), 30, 3, 5)
+    r, f, v = decode_nodes(seg.nodes)
+    assert set(f[r != 0].tolist()) == {0} and set(v[r != 0].tolist()) == {5}
+    # leaves are floor((2S + W) / (2W)): the mean of {-3, -2} (one draw each) is -2.5 -> -2
+    counts = bootstrap_counts_q(5, 30, 2)
+    both = np.flatnonzero((counts[:, 0] > 0) & (counts[:, 1] > 0))
+    t = int(both[0])
+    one = fit_segment_q(np.array([[0], [0]], np.int16), np.array([-3, -2], np.int16), 30, 3, 5)
+    w0, w1 = counts[t]
+    assert decode_nodes(one.nodes)[2][t] == (2 * (-3 * w0 - 2 * w1) + (w0 + w1)) // (2 * (w0 + w1))
+
+
+def test_errors_are_clear_and_the_c_refuses_the_same(c):
+    X, y = np.zeros((4, 2), np.int16), np.zeros(4, np.int16)
+    with pytest.raises(DataError, match="int16"):
+        fit_segment_q(X.astype(np.int64) + 40000, y, 1, 2, 0)
+    with pytest.raises(DataError, match="n in 1..256"):
+        fit_segment_q(np.zeros((257, 2), np.int16), np.zeros(257, np.int16), 1, 2, 0)
+    with pytest.raises(ForestgenError, match="max_depth"):
+        fit_segment_q(X, y, 1, 17, 0)
+    with pytest.raises(DataError, match="n_features"):
+        fit_segment_q(X, y, 1, 2, 0, n_features=3)
+    assert c.fit(X, y, 1, 17, 0)[0] == FG_ERR_DEPTH
+    assert c.fit(np.zeros((0, 2), np.int16), np.zeros(0, np.int16), 1, 2, 0, nodes_cap=4)[0] == FG_ERR_LENGTH
+    assert c.fit(np.zeros((4, 0), np.int16), y, 1, 2, 0)[0] == FG_ERR_FEATURE
+    rng = np.random.default_rng(3)
+    Xr, yr = rng.integers(-99, 99, size=(50, 2)).astype(np.int16), rng.integers(-99, 99, size=50).astype(np.int16)
+    need = fit_segment_q(Xr, yr, 4, 8, 1).n_nodes
+    assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need - 1)[0] == FG_ERR_BUDGET
+    assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need)[0] == FG_OK
