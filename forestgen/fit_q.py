@@ -26,6 +26,7 @@ from .trees import LEAF, TreeArrays
 MAX_ROWS = 256  # FG_FIT_MAX_ROWS
 MAX_FEATURES = 16  # FG_FIT_MAX_FEATURES
 MAX_DEPTH = 16  # FG_FIT_MAX_DEPTH (the loader's FG_SEGMENT_MAX_DEPTH)
+THRESHOLD_RULES = {"lower": 0, "mid": 1}  # FG_FIT_THRESHOLD_LOWER / FG_FIT_THRESHOLD_MID
 SEED_GOLDEN = 0x9E3779B9
 SEED_ZERO = 0x6D2B79F5
 _M32 = np.uint64(0xFFFFFFFF)
@@ -47,6 +48,12 @@ def tree_seeds(seed: int, n_trees: int) -> np.ndarray:
     t = np.arange(1, n_trees + 1, dtype=np.uint64)
     s = mix32((np.uint64(seed) + np.uint64(SEED_GOLDEN) * t) & _M32)
     return np.where(s == 0, np.uint64(SEED_ZERO), s)
+
+
+def node_rotation(state: np.ndarray, heap: np.ndarray, n_features: int) -> np.ndarray:
+    """First feature the search of node ``heap`` visits (``fg_fit_node_rotation``)."""
+    key = mix32((np.asarray(state, np.uint64) + np.asarray(heap, np.uint64) * np.uint64(0x85EBCA6B)) & _M32)
+    return ((key * np.uint64(n_features)) >> np.uint64(32)).astype(np.int64)
 
 
 def bootstrap_counts_q(seed: int, n_trees: int, n: int) -> np.ndarray:
@@ -82,13 +89,15 @@ def _check(Xq: Any, yq: Any, n_features: int | None) -> tuple[np.ndarray, np.nda
     return X.astype(np.int64), y.astype(np.int64)
 
 
-def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, msl: int):
+def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, rot: np.ndarray, msl: int,
+                   mid: bool):
     """Best split of every node in ``ent.perm``: node ids, feature, threshold, ok.
 
     Maximises G = D²/(W_L·W_R), D = S_L·W − S·W_L, exactly: G = q + rem/d with
     q = D² // d (int64) and rem/d in float64, which ranks rem/d exactly (denominators
     <= 2^14, so distinct fractions differ by >= 2^-28 and equal ones round equally).
-    Ties: lowest feature, then lowest position (= lowest threshold).
+    Ties: the feature visited first (features ``rot[node], rot+1, ...`` cyclic), then the lowest
+    position (= lowest threshold).
     """
     P = ent.perm
     p, m = P.shape
@@ -121,17 +130,25 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, m
     top = valid & (q == per_node_max(q))
     frac = np.where(top, rem / d, -1.0)
     win = top & (frac == per_node_max(frac))
-    key = np.where(win, np.arange(p)[:, None] * m + np.arange(m), p * m)
+    r_seg = rot.take(nd.take(starts))
+    visit = (np.arange(p)[:, None] - r_seg.take(seg_of)[None, :]) % p
+    key = np.where(win, visit * m + np.arange(m), p * m)
     first = np.minimum.reduceat(key.ravel(), starts_f).reshape(p, n_seg).min(axis=0)
     ok = first < p * m
     first = np.where(ok, first, 0)
-    feat, at = first // m, first % m
-    return nd.take(starts), feat, xs.ravel().take(feat * m + at), ok
+    feat, at = (first // m + r_seg) % p, first % m
+    lower = xs.ravel().take(feat * m + at)
+    if mid:  # floor of the mean of the two adjacent distinct values (at + 1 is inside the node)
+        lower = np.floor_divide(lower + xs.ravel().take(feat * m + np.minimum(at + 1, m - 1)), 2)
+    return nd.take(starts), feat, lower, ok
 
 
-def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, max_depth: int, mss: int, msl: int) -> list[TreeArrays]:
-    """All trees level by level (the loop of fastfit.fit_forest with the integer rules)."""
+def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, max_depth: int, mss: int, msl: int,
+          mid: bool) -> list[TreeArrays]:
+    """All trees level by level (the loop of fastfit.fit_forest with the integer rules);
+    ``states`` are the trees' start states (for the per-node feature rotation)."""
     n_trees = counts.shape[0]
+    heap = np.ones(n_trees, dtype=np.int64)
     ent = _Entries(counts, X.astype(np.float64), y.astype(np.float64))
     node_tree = np.arange(n_trees)
     node_id = np.zeros(n_trees, dtype=np.int64)
@@ -151,7 +168,8 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, max_depth: int, mss:
         thr = np.full(k, float(UNDEFINED))
         if can.any():
             ent.perm = _drop_entries(ent.perm, can.take(nd))
-            seg_node, f, t, ok = _best_splits_q(ent, W, S, C, msl)
+            rot = node_rotation(states.take(node_tree), heap, X.shape[1])
+            seg_node, f, t, ok = _best_splits_q(ent, W, S, C, rot, msl, mid)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
         left = np.full(k, LEAF, dtype=np.int64)
@@ -166,6 +184,7 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, max_depth: int, mss:
         ent.perm = _partition(ent, feat, thr, sk)
         node_tree = np.repeat(s_tree, 2)
         node_id = np.stack([left[sk], left[sk] + 1], axis=1).ravel()
+        heap = np.stack([2 * heap[sk], 2 * heap[sk] + 1], axis=1).ravel()
         depth += 1
     return _assemble(levels, next_id)
 
@@ -180,6 +199,7 @@ def fit_segment_q(
     n_features: int | None = None,
     min_samples_split: int = 2,
     min_samples_leaf: int = 1,
+    threshold: str = "lower",
     weight: int = 1,
     label: str = "update-q",
 ) -> FixedSegment:
@@ -187,6 +207,8 @@ def fit_segment_q(
 
     ``Xq`` int16 (n × F, the model's input Q formats), ``yq`` int16 (leaf Q format), n <= 256,
     F <= 16. ``min_samples_split`` 0/1 mean 2, ``min_samples_leaf`` 0 means 1 (as the C config).
+    ``threshold`` 'lower' (the lower of the two adjacent distinct values, the default) or 'mid'
+    (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``).
     Returns a :class:`~forestgen.fixedpoint.FixedSegment` (``.nodes`` uint32 pre-order node words,
     ``.roots``, ``.n_trees``, ``.weight``) for ``FixedPointForest.from_words``/``export_blobs``.
     """
@@ -196,9 +218,11 @@ def fit_segment_q(
     msl = max(_int("min_samples_leaf", min_samples_leaf, 0, 0xFFFF), 1)
     mss = max(_int("min_samples_split", min_samples_split, 0, 0xFFFF), 2, 2 * msl)
     weight = _int("weight", weight, 1, 0xFFFF)
+    if threshold not in THRESHOLD_RULES:
+        raise ForestgenError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {threshold!r}")
     X, y = _check(Xq, yq, n_features)
     counts = bootstrap_counts_q(seed, n_trees, X.shape[0])
-    trees = _grow(X, y, counts, max_depth, mss, msl)
+    trees = _grow(X, y, counts, tree_seeds(seed, n_trees), max_depth, mss, msl, threshold == "mid")
     zero = np.zeros(X.shape[1], dtype=np.int64)
     laid = [_layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
     return _pack_segment(laid, weight, label, 0)
@@ -229,4 +253,34 @@ def segment_trees(segment: Any, input_frac_bits: Sequence[int], leaf_frac_bits: 
     return out
 
 
-__all__ = ["fit_segment_q", "segment_trees", "bootstrap_counts_q", "tree_seeds", "mix32"]
+
+
+
+def base_fixed_point(model: Any) -> Any:
+    """The base segment of a hybrid model quantized as its export has it (``quantize`` of the base
+    alone: the device's input and leaf Q formats); cached on the model as ``q_base_``."""
+    fp = getattr(model, "q_base_", None)
+    if fp is None:
+        import copy
+
+        from .fixedpoint import quantize
+
+        base = copy.copy(model)
+        base.segments_ = model.segments_[:1]
+        fp = model.q_base_ = quantize(base)
+    return fp
+
+
+def fit_trees_q(model: Any, X: np.ndarray, y: np.ndarray, n_trees: int, max_depth: int, seed: int,
+                threshold: str = "lower") -> list[TreeArrays]:
+    """Float trees of an integer-fitted update of ``model`` on one float cycle (the 'integer' fitter
+    of HybridForestRegressor): quantize the cycle with the base formats (targets saturate to int16),
+    :func:`fit_segment_q`, back to float trees (:func:`segment_trees`)."""
+    fp = base_fixed_point(model)
+    yq = np.clip(np.rint(np.asarray(y, dtype=np.float64) * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
+    seg = fit_segment_q(fp.quantize_inputs(X), yq, n_trees, max_depth, seed,
+                        min_samples_leaf=int(model.min_samples_leaf), threshold=threshold)
+    return segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits)
+
+
+__all__ = ["fit_segment_q", "segment_trees", "fit_trees_q", "base_fixed_point", "bootstrap_counts_q", "tree_seeds", "mix32"]

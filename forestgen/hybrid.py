@@ -28,7 +28,7 @@ from .errors import DataError, ForestgenError
 from .policies import SegmentShape, as_policy
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
-FITTERS = ("fast", "sklearn")
+FITTERS = ("fast", "sklearn", "integer")
 
 
 class ModelNotFittedError(ForestgenError, NotFittedError):
@@ -93,7 +93,9 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     ``update_n_estimators`` / ``update_max_depth`` shape the update segments (a
     :class:`~forestgen.policies.WeightedSegments` rule in ``policy`` overrides them).
     ``policy`` is a rule from :mod:`forestgen.policies`, a spec string, or None (update iff
-    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.fastfit.fit_forest`) or 'sklearn'.
+    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.fastfit.fit_forest`), 'sklearn', or 'integer'
+    (:func:`forestgen.fit_q.fit_segment_q`, the device's fitter, on the cycle quantized with the base
+    segment's Q formats; ``max_features`` and ``bootstrap`` do not apply to it).
     """
 
     def __init__(
@@ -173,6 +175,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         trees = self._sklearn_trees(X, y, self.n_estimators, self.max_depth, self.n_jobs, self.seed_)
         depth = self.max_depth if self.max_depth is not None else max(t.depth() for t in trees)
         self.segments_ = [Segment(trees, 1, "base", 0, int(depth))]
+        self.q_base_ = None  # the base in fixed point, for the 'integer' fitter (fit_q.base_fixed_point)
         self.feature_min_ = X.min(axis=0)
         self.feature_max_ = X.max(axis=0)
         self.last_seq_ = 0
@@ -191,6 +194,10 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
 
     def _fit_segment_trees(self, X: np.ndarray, y: np.ndarray, shape: SegmentShape, seq: int) -> list[TreeArrays]:
         rng = np.random.default_rng([self.seed_, seq])
+        if self.fitter == "integer":
+            from .fit_q import fit_trees_q
+
+            return fit_trees_q(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)))
         if self.fitter == "fast":
             from .fastfit import fit_forest
 

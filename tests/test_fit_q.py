@@ -13,7 +13,7 @@ import forestgen
 from forestgen.blob import BaseAbi, export_blobs, validate_blob, LoaderLimits, Totals
 from forestgen.errors import DataError, ForestgenError
 from forestgen.fit_harness import build_fit_harness
-from forestgen.fit_q import bootstrap_counts_q, fit_segment_q, mix32, segment_trees, tree_seeds
+from forestgen.fit_q import bootstrap_counts_q, fit_segment_q, mix32, node_rotation, segment_trees, tree_seeds
 from forestgen.fixedpoint import FixedPointForest, decode_nodes, quantize
 
 FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
@@ -97,7 +97,7 @@ def test_public_name():
 
 
 @pytest.mark.parametrize("case", ["equal-features", "duplicated-rows", "constant-target", "int16-extremes",
-                                  "n1", "n2", "n256", "min-samples", "depth0", "few-values"])
+                                  "n1", "n2", "n256", "min-samples", "depth0", "few-values", "mid-threshold"])
 def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
     rng = np.random.default_rng(zlib.crc32(case.encode()))
     n, kw, depth = 64, {}, 10
@@ -122,6 +122,9 @@ def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
         depth = 0
     elif case == "few-values":
         X = rng.integers(0, 3, size=(n, 5))
+    elif case == "mid-threshold":
+        X = rng.choice([-32768, -32767, -1, 0, 1, 32766, 32767], size=(n, 6))
+        kw = {"threshold": "mid"}
     X, y = X.astype(np.int16), y.astype(np.int16)
     seg = same(c, X, y, 12, depth, 99, sanitized=True, **kw)
     r, _, v = decode_nodes(seg.nodes)
@@ -135,10 +138,17 @@ def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
 
 
 def test_exact_criterion_ties_and_leaf_rounding():
-    # two rows: every feature separates them equally well -> the lowest feature; threshold = lower value
-    seg = fit_segment_q(np.array([[5, 9], [7, 1]], np.int16), np.array([3, 4], np.int16), 30, 3, 5)
-    r, f, v = decode_nodes(seg.nodes)
-    assert set(f[r != 0].tolist()) == {0} and set(v[r != 0].tolist()) == {5}
+    # two rows: both features separate them equally well -> the root's first visited feature
+    # (node_rotation), threshold = the lower value (or the floor of the mean)
+    X2 = np.array([[5, 9], [7, 1]], np.int16)
+    for rule, thr in (("lower", (5, 1)), ("mid", (6, 5))):
+        seg = fit_segment_q(X2, np.array([3, 4], np.int16), 30, 3, 5, threshold=rule)
+        r, f, v = decode_nodes(seg.nodes)
+        split = r[seg.roots] != 0
+        want = node_rotation(tree_seeds(5, 30), np.ones(30, np.int64), 2)
+        assert split.sum() > 5 and set(want.tolist()) == {0, 1}
+        assert np.array_equal(f[seg.roots][split], want[split])
+        assert np.array_equal(v[seg.roots][split], np.where(want[split] == 0, thr[0], thr[1]))
     # leaves are floor((2S + W) / (2W)): the mean of {-3, -2} (one draw each) is -2.5 -> -2
     counts = bootstrap_counts_q(5, 30, 2)
     both = np.flatnonzero((counts[:, 0] > 0) & (counts[:, 1] > 0))

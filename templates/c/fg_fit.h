@@ -13,8 +13,9 @@
  * PRNG: xorshift32 per tree, state_t = fmix32(seed + 0x9E3779B9 * (t + 1)) (0 -> 0x6D2B79F5);
  * bootstrap: n draws row = (state * n) >> 32. Split: maximise G = D^2 / (W_L * W_R) with
  * D = S_L * W - S * W_L (exactly the weighted variance reduction times W), compared by
- * cross-multiplication in 96 bits; threshold = the lower of two adjacent distinct values; ties
- * go to the lowest feature, then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
+ * cross-multiplication in 96 bits; threshold = the lower of two adjacent distinct values (or,
+ * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
+ * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
  *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
  * RAM: FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS * 2 + FG_FIT_MAX_ROWS * 8 bytes (FG_FIT_WORK_BYTES).
@@ -45,6 +46,8 @@
 #error "FG_FIT_MAX_DEPTH must be in 1..16"
 #endif
 
+#define FG_FIT_THRESHOLD_LOWER 0u /* t = the lower of the two adjacent distinct values */
+#define FG_FIT_THRESHOLD_MID 1u   /* t = floor((lower + upper) / 2) */
 #define FG_FIT_SEED_GOLDEN 0x9E3779B9u
 #define FG_FIT_SEED_ZERO 0x6D2B79F5u
 /* Node words one segment can need: a tree has at most 2 * n - 1 nodes. */
@@ -58,6 +61,7 @@ typedef struct {
     uint16_t n_features;        /* 1..FG_FIT_MAX_FEATURES, columns of X */
     uint16_t min_samples_split; /* a node with fewer distinct in-bag rows is a leaf; 0 and 1 mean 2 */
     uint16_t min_samples_leaf;  /* distinct in-bag rows on each side of a split; 0 means 1 */
+    uint16_t threshold_rule;    /* FG_FIT_THRESHOLD_LOWER (0) or FG_FIT_THRESHOLD_MID */
     uint16_t reserved;          /* 0 */
 } fg_fit_config_t;
 
@@ -83,6 +87,7 @@ typedef struct {
 typedef struct {
     uint16_t lo, hi, depth, pad;
     uint32_t parent; /* node index whose right offset points here */
+    uint32_t heap;   /* 1 at the root, children 2h and 2h + 1 */
 } fg__fit_pending_t;
 
 /* murmur3's 32-bit finaliser (a bijection of uint32_t). */
@@ -101,6 +106,13 @@ static inline uint32_t fg_fit_tree_seed(uint32_t seed, uint32_t t)
 {
     uint32_t s = fg_fit_mix32(seed + FG_FIT_SEED_GOLDEN * (t + 1u));
     return s != 0u ? s : FG_FIT_SEED_ZERO;
+}
+
+/* The feature the split search of node `heap` (root 1, children 2h, 2h + 1) of the tree with start
+ * state `state` visits first: (fmix32(state + heap * 0x85EBCA6B) * nf) >> 32. */
+static inline uint32_t fg_fit_node_rotation(uint32_t state, uint32_t heap, uint32_t nf)
+{
+    return (uint32_t)(((uint64_t)fg_fit_mix32(state + heap * 0x85EBCA6Bu) * nf) >> 32);
 }
 
 /* xorshift32 (Marsaglia 13/17/5): the next state. */
@@ -191,15 +203,16 @@ typedef struct {
 
 /* Best split of the node [lo, hi) with weight w and weighted sum s (see the header comment). */
 static inline void fg__fit_search(const fg__fit_work_t *wk, const int16_t *X, uint32_t nf, uint32_t lo,
-                                  uint32_t hi, int32_t w, int32_t s, uint32_t msl, fg__fit_best_t *best)
+                                  uint32_t hi, int32_t w, int32_t s, uint32_t msl, uint32_t mid, uint32_t rot,
+                                  fg__fit_best_t *best)
 {
-    uint32_t f, k;
+    uint32_t i, f, k;
     best->f = FG_FIT_MAX_FEATURES;
     best->a2 = 0;
     best->d = 1;
     best->pos = 0;
     best->thr = 0;
-    for (f = 0; f < nf; f++) {
+    for (i = 0, f = rot; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from rot, cyclic */
         const uint8_t *o = wk->order[f];
         int32_t wl = 0, sl = 0;
         uint32_t first = lo + msl - 1u, last = hi - msl; /* candidate k: rows lo..k go left */
@@ -209,10 +222,10 @@ static inline void fg__fit_search(const fg__fit_work_t *wk, const int16_t *X, ui
         }
         for (k = first; k < last; k++) {
             uint32_t r = o[k];
-            int16_t xk = X[r * nf + f];
+            int16_t xk = X[r * nf + f], xn = X[(uint32_t)o[k + 1u] * nf + f];
             wl += (int32_t)wk->count[r];
             sl += wk->cy[r];
-            if (xk != X[(uint32_t)o[k + 1u] * nf + f]) {
+            if (xk != xn) {
                 /* |sl * w|, |s * wl| < 2^31 and |delta| <= 2^14 * 65535 (docs/fit-q.md, "No overflow") */
                 int32_t delta = sl * w - s * wl;
                 uint32_t mag = delta < 0 ? (uint32_t)(-delta) : (uint32_t)delta;
@@ -223,7 +236,8 @@ static inline void fg__fit_search(const fg__fit_work_t *wk, const int16_t *X, ui
                     best->d = d;
                     best->pos = k;
                     best->f = f;
-                    best->thr = xk;
+                    /* xn > xk: floor((xk + xn) / 2) = xk + (xn - xk) / 2, no negative shift */
+                    best->thr = mid ? (int16_t)(xk + (int32_t)((uint32_t)((int32_t)xn - (int32_t)xk) >> 1)) : xk;
                 }
             }
         }
@@ -263,7 +277,7 @@ static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t l
 /* Fit cfg->n_trees trees on (X, y) into nodes[0..nodes_cap) (pre-order node words, trees one
  * after the other) and roots[0..n_trees). Returns FG_OK, FG_ERR_NULL, FG_ERR_LENGTH (n outside
  * 1..FG_FIT_MAX_ROWS), FG_ERR_FEATURE (n_features), FG_ERR_WEIGHT (n_trees == 0), FG_ERR_DEPTH
- * (max_depth), FG_ERR_STATE (reserved field set) or FG_ERR_BUDGET (nodes_cap too small; the
+ * (max_depth), FG_ERR_STATE (reserved field set, unknown threshold_rule) or FG_ERR_BUDGET (nodes_cap too small; the
  * bound FG_FIT_NODES_BOUND always suffices). `out` may be NULL. */
 static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg,
                                          uint32_t seed, uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots,
@@ -289,7 +303,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     if (cfg->max_depth > FG_FIT_MAX_DEPTH) {
         return FG_ERR_DEPTH;
     }
-    if (cfg->reserved != 0u) {
+    if (cfg->reserved != 0u || cfg->threshold_rule > FG_FIT_THRESHOLD_MID) {
         return FG_ERR_STATE;
     }
     msl = cfg->min_samples_leaf > 0u ? cfg->min_samples_leaf : 1u;
@@ -299,8 +313,8 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     }
     fg__fit_presort(&wk, X, n, nf);
     for (t = 0; t < cfg->n_trees; t++) {
-        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX;
-        hi = fg__fit_bootstrap(&wk, y, n, nf, fg_fit_tree_seed(seed, t));
+        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
+        hi = fg__fit_bootstrap(&wk, y, n, nf, state);
         roots[t] = pos;
         for (;;) {
             uint32_t idx = pos, k, pure = 1;
@@ -322,7 +336,8 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             }
             best.f = FG_FIT_MAX_FEATURES;
             if (depth < cfg->max_depth && hi - lo >= split_min && !pure) {
-                fg__fit_search(&wk, X, nf, lo, hi, w, s, msl, &best);
+                fg__fit_search(&wk, X, nf, lo, hi, w, s, msl, cfg->threshold_rule,
+                               fg_fit_node_rotation(state, heap, nf), &best);
             }
             if (best.f != FG_FIT_MAX_FEATURES) {
                 nodes[idx] = FG_NODE_WORD(0u, best.f, (uint16_t)best.thr);
@@ -331,9 +346,11 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 stack[sp].hi = (uint16_t)hi;
                 stack[sp].depth = (uint16_t)(depth + 1u);
                 stack[sp].parent = idx;
+                stack[sp].heap = 2u * heap + 1u;
                 sp++;
                 hi = best.pos + 1u;
                 depth++;
+                heap = 2u * heap;
                 parent = UINT32_MAX; /* the left child is idx + 1 */
                 continue;
             }
@@ -353,6 +370,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             hi = stack[sp].hi;
             depth = stack[sp].depth;
             parent = stack[sp].parent;
+            heap = stack[sp].heap;
         }
     }
     if (out != 0) {

@@ -2,7 +2,7 @@
  * stdin and writes the fitted segment to stdout, all little-endian:
  *
  *   in : uint32 n, n_features, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
- *        nodes_cap; int16 X[n * n_features]; int16 y[n]
+ *        nodes_cap, threshold_rule; int16 X[n * n_features]; int16 y[n]
  *   out: int32 status; uint32 n_nodes; uint32 nodes[n_nodes]; uint32 roots[n_trees]
  *
  * Built with -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror and
@@ -21,14 +21,14 @@ static int read_all(void *dst, size_t size, size_t count)
 
 int main(void)
 {
-    uint32_t p[8];
+    uint32_t p[9];
     int16_t *X, *y;
     uint32_t *nodes, *roots;
     fg_fit_config_t cfg = {0};
     fg_fit_stats_t stats = {0};
     fg_status_t st;
     int32_t code;
-    if (read_all(p, sizeof p[0], 8) || p[0] > FG_FIT_MAX_ROWS || p[1] > FG_FIT_MAX_FEATURES || p[2] > 0xFFFFu) {
+    if (read_all(p, sizeof p[0], 9) || p[0] > FG_FIT_MAX_ROWS || p[1] > FG_FIT_MAX_FEATURES || p[2] > 0xFFFFu) {
         return 2;
     }
     X = (int16_t *)malloc(sizeof(int16_t) * (p[0] * p[1] + 1u));
@@ -44,6 +44,7 @@ int main(void)
     cfg.n_features = (uint16_t)p[1];
     cfg.min_samples_split = (uint16_t)p[4];
     cfg.min_samples_leaf = (uint16_t)p[5];
+    cfg.threshold_rule = (uint16_t)p[8];
     st = fg_fit_segment(X, y, (uint16_t)p[0], &cfg, p[6], nodes, p[7], roots, &stats);
     code = (int32_t)st;
     fwrite(&code, sizeof code, 1, stdout);
