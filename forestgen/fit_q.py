@@ -117,9 +117,9 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
     valid = np.zeros((p, m), dtype=bool)
     np.greater(xs[:, 1:], xs[:, :-1], out=valid[:, :-1])
     valid[:, last] = False
-    valid &= (cl >= msl) & (cr >= msl)
     delta = sl * w - s * wl
     a2 = delta * delta  # <= 2^60
+    valid &= (cl >= msl) & (cr >= msl) & (a2 > 0)  # a split must reduce the impurity (G > 0)
     d = np.where(valid, wl * (w - wl), 1)
     q = np.where(valid, a2 // d, -1)
     rem = a2 - (a2 // d) * d
@@ -160,10 +160,9 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, 
         nd = ent.node.take(e)
         W = np.bincount(nd, ent.w.take(e), minlength=k).astype(np.int64)  # exact: integers < 2^53
         S = np.bincount(nd, ent.wy.take(e), minlength=k).astype(np.int64)
-        Syy = np.bincount(nd, ent.wy2.take(e), minlength=k).astype(np.int64)
         C = np.bincount(nd, minlength=k)
         value = np.floor_divide(2 * S + W, 2 * W)
-        can = (C >= mss) & (W * Syy - S * S > 0) & (depth < max_depth)
+        can = (C >= mss) & (depth < max_depth)  # a pure node has no split with D != 0: a leaf
         feat = np.full(k, UNDEFINED, dtype=np.int64)
         thr = np.full(k, float(UNDEFINED))
         if can.any():

@@ -28,7 +28,7 @@ from .errors import DataError, ForestgenError
 from .policies import SegmentShape, as_policy
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
-FITTERS = ("fast", "sklearn", "integer")
+FITTERS = ("fast", "sklearn", "integer", "integer-mid")
 
 
 class ModelNotFittedError(ForestgenError, NotFittedError):
@@ -93,9 +93,10 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     ``update_n_estimators`` / ``update_max_depth`` shape the update segments (a
     :class:`~forestgen.policies.WeightedSegments` rule in ``policy`` overrides them).
     ``policy`` is a rule from :mod:`forestgen.policies`, a spec string, or None (update iff
-    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.fastfit.fit_forest`), 'sklearn', or 'integer'
-    (:func:`forestgen.fit_q.fit_segment_q`, the device's fitter, on the cycle quantized with the base
-    segment's Q formats; ``max_features`` and ``bootstrap`` do not apply to it).
+    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.fastfit.fit_forest`), 'sklearn', 'integer'
+    or 'integer-mid' (:func:`forestgen.fit_q.fit_segment_q`, the device's fitter, threshold rule
+    'lower' or 'mid', on the cycle quantized with the base segment's Q formats; ``max_features``
+    and ``bootstrap`` do not apply to it).
     """
 
     def __init__(
@@ -194,10 +195,11 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
 
     def _fit_segment_trees(self, X: np.ndarray, y: np.ndarray, shape: SegmentShape, seq: int) -> list[TreeArrays]:
         rng = np.random.default_rng([self.seed_, seq])
-        if self.fitter == "integer":
+        if self.fitter.startswith("integer"):
             from .fit_q import fit_trees_q
 
-            return fit_trees_q(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)))
+            return fit_trees_q(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)),
+                               threshold="mid" if self.fitter == "integer-mid" else "lower")
         if self.fitter == "fast":
             from .fastfit import fit_forest
 

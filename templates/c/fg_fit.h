@@ -18,7 +18,7 @@
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
  *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
- * RAM: FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS * 2 + FG_FIT_MAX_ROWS * 8 bytes (FG_FIT_WORK_BYTES).
+ * RAM: 5 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 12 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
  */
 #ifndef FG_FIT_H
 #define FG_FIT_H
@@ -52,7 +52,7 @@
 #define FG_FIT_SEED_ZERO 0x6D2B79F5u
 /* Node words one segment can need: a tree has at most 2 * n - 1 nodes. */
 #define FG_FIT_NODES_BOUND(n_trees, n) ((uint32_t)(n_trees) * (2u * (uint32_t)(n) - 1u))
-#define FG_FIT_WORK_BYTES (2u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 8u * FG_FIT_MAX_ROWS)
+#define FG_FIT_WORK_BYTES (5u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 12u * FG_FIT_MAX_ROWS)
 
 /* What to fit. A zero-initialised config with the five first fields set is valid. */
 typedef struct {
@@ -75,19 +75,32 @@ typedef struct {
     uint16_t reserved;
 } fg_fit_stats_t;
 
+#if defined(__GNUC__)
+#define FG_FIT_NOINLINE __attribute__((noinline, unused)) /* the scan loop keeps its registers to itself */
+#else
+#define FG_FIT_NOINLINE
+#endif
+
+typedef struct {
+    int32_t cy;     /* count * y */
+    uint16_t count; /* bootstrap count */
+    uint8_t left;   /* 1: the row goes to the left child of the node being split */
+    uint8_t pad;
+} fg__fit_row_t;
+
 typedef struct {
     uint8_t sorted[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* all rows by (x_f, row), once per call */
-    uint8_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS];  /* in-bag rows of the tree, grouped by node */
-    int32_t cy[FG_FIT_MAX_ROWS];                           /* count * y */
-    uint16_t count[FG_FIT_MAX_ROWS];                       /* bootstrap count */
-    uint8_t left[FG_FIT_MAX_ROWS];                         /* 1: row goes to the left child */
-    uint8_t tmp[FG_FIT_MAX_ROWS];                          /* stable-partition buffer */
+    uint32_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
+                                                             (uint16 x_f << 16) | (count - 1) << 8 | row */
+    fg__fit_row_t rows[FG_FIT_MAX_ROWS];
+    uint32_t tmp[FG_FIT_MAX_ROWS]; /* stable-partition buffer */
 } fg__fit_work_t;
 
 typedef struct {
     uint16_t lo, hi, depth, pad;
     uint32_t parent; /* node index whose right offset points here */
     uint32_t heap;   /* 1 at the root, children 2h and 2h + 1 */
+    int32_t w, s;    /* weight (sum of counts) and weighted sum of y of the node */
 } fg__fit_pending_t;
 
 /* murmur3's 32-bit finaliser (a bijection of uint32_t). */
@@ -124,13 +137,18 @@ static inline uint32_t fg_fit_xorshift32(uint32_t x)
     return x;
 }
 
-/* a2 * db > b2 * da, exactly (a2, b2 < 2^61, da, db <= 2^14: products < 2^75, kept as hi:lo). */
+/* a2 * db > b2 * da, exactly (a2, b2 <= 2^60, da, db <= 2^14: products < 2^74). When both a2 and
+ * b2 are below 2^50 the products fit uint64; otherwise they are formed as 96-bit hi:lo pairs. */
 static inline int fg__fit_gain_gt(uint64_t a2, uint32_t db, uint64_t b2, uint32_t da)
 {
-    uint64_t al = (a2 & 0xFFFFFFFFu) * db;
-    uint64_t ah = (a2 >> 32) * db + (al >> 32);
-    uint64_t bl = (b2 & 0xFFFFFFFFu) * da;
-    uint64_t bh = (b2 >> 32) * da + (bl >> 32);
+    uint64_t al, ah, bl, bh;
+    if (((a2 | b2) >> 50) == 0u) {
+        return a2 * db > b2 * da;
+    }
+    al = (a2 & 0xFFFFFFFFu) * db;
+    ah = (a2 >> 32) * db + (al >> 32);
+    bl = (b2 & 0xFFFFFFFFu) * da;
+    bh = (b2 >> 32) * da + (bl >> 32);
     return ah > bh || (ah == bh && (uint32_t)al > (uint32_t)bl);
 }
 
@@ -151,134 +169,140 @@ static inline void fg__fit_presort(fg__fit_work_t *wk, const int16_t *X, uint32_
 {
     uint32_t f, i;
     for (f = 0; f < nf; f++) {
-        uint8_t *s = wk->sorted[f];
+        uint8_t *srt = wk->sorted[f];
         for (i = 0; i < n; i++) {
             int16_t xi = X[i * nf + f];
             uint32_t j = i;
-            while (j > 0u && X[(uint32_t)s[j - 1u] * nf + f] > xi) {
-                s[j] = s[j - 1u];
+            while (j > 0u && X[(uint32_t)srt[j - 1u] * nf + f] > xi) {
+                srt[j] = srt[j - 1u];
                 j--;
             }
-            s[j] = (uint8_t)i;
+            srt[j] = (uint8_t)i;
         }
     }
 }
 
 /* Bootstrap counts of one tree, count * y, and the per-feature in-bag orders; returns the
- * number of distinct in-bag rows. */
-static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *y, uint32_t n, uint32_t nf,
-                                         uint32_t state)
+ * number of distinct in-bag rows and the weighted sum of y in *s. */
+static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t n,
+                                         uint32_t nf, uint32_t state, int32_t *s)
 {
     uint32_t i, f, m = 0;
+    int32_t sum = 0;
     for (i = 0; i < n; i++) {
-        wk->count[i] = 0;
+        wk->rows[i].count = 0;
     }
     for (i = 0; i < n; i++) {
         state = fg_fit_xorshift32(state);
-        wk->count[(uint32_t)(((uint64_t)state * n) >> 32)]++;
+        wk->rows[(uint32_t)(((uint64_t)state * n) >> 32)].count++;
     }
     for (i = 0; i < n; i++) {
-        wk->cy[i] = (int32_t)wk->count[i] * (int32_t)y[i];
+        wk->rows[i].cy = (int32_t)wk->rows[i].count * (int32_t)y[i];
+        sum += wk->rows[i].cy;
     }
     for (f = 0; f < nf; f++) {
-        const uint8_t *s = wk->sorted[f];
-        uint8_t *o = wk->order[f];
+        const uint8_t *srt = wk->sorted[f];
+        uint32_t *o = wk->order[f];
         m = 0;
         for (i = 0; i < n; i++) {
-            if (wk->count[s[i]] != 0u) {
-                o[m++] = s[i];
+            uint32_t r = srt[i];
+            if (wk->rows[r].count != 0u) {
+                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((uint32_t)(wk->rows[r].count - 1u) << 8) | r;
             }
         }
     }
+    *s = sum;
     return m;
 }
 
 typedef struct {
-    uint64_t a2;    /* D^2 of the best candidate */
-    uint32_t d;     /* W_L * W_R of the best candidate */
-    uint32_t pos;   /* last position (in order[f]) of the left child */
-    uint32_t f;     /* feature, FG_FIT_MAX_FEATURES when no valid split exists */
-    int16_t thr;
+    uint64_t a2;         /* D^2 of the best candidate (0: none yet) */
+    uint32_t d;          /* W_L * W_R of the best candidate */
+    const uint32_t *at;  /* its position in order[f]: the last row of the left child */
 } fg__fit_best_t;
 
-/* Best split of the node [lo, hi) with weight w and weighted sum s (see the header comment). */
-static inline void fg__fit_search(const fg__fit_work_t *wk, const int16_t *X, uint32_t nf, uint32_t lo,
-                                  uint32_t hi, int32_t w, int32_t s, uint32_t msl, uint32_t mid, uint32_t rot,
-                                  fg__fit_best_t *best)
+/* x_f of an order word, sign-extended without implementation-defined conversions. */
+static inline int32_t fg__fit_x(uint32_t word)
 {
-    uint32_t i, f, k;
-    best->f = FG_FIT_MAX_FEATURES;
-    best->a2 = 0;
-    best->d = 1;
-    best->pos = 0;
-    best->thr = 0;
-    for (i = 0, f = rot; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from rot, cyclic */
-        const uint8_t *o = wk->order[f];
-        int32_t wl = 0, sl = 0;
-        uint32_t first = lo + msl - 1u, last = hi - msl; /* candidate k: rows lo..k go left */
-        for (k = lo; k < first; k++) {
-            wl += (int32_t)wk->count[o[k]];
-            sl += wk->cy[o[k]];
-        }
-        for (k = first; k < last; k++) {
-            uint32_t r = o[k];
-            int16_t xk = X[r * nf + f], xn = X[(uint32_t)o[k + 1u] * nf + f];
-            wl += (int32_t)wk->count[r];
-            sl += wk->cy[r];
-            if (xk != xn) {
-                /* |sl * w|, |s * wl| < 2^31 and |delta| <= 2^14 * 65535 (docs/fit-q.md, "No overflow") */
-                int32_t delta = sl * w - s * wl;
-                uint32_t mag = delta < 0 ? (uint32_t)(-delta) : (uint32_t)delta;
-                uint64_t a2 = (uint64_t)mag * mag;
-                uint32_t d = (uint32_t)wl * (uint32_t)(w - wl);
-                if (best->f == FG_FIT_MAX_FEATURES || fg__fit_gain_gt(a2, best->d, best->a2, d)) {
-                    best->a2 = a2;
-                    best->d = d;
-                    best->pos = k;
-                    best->f = f;
-                    /* xn > xk: floor((xk + xn) / 2) = xk + (xn - xk) / 2, no negative shift */
-                    best->thr = mid ? (int16_t)(xk + (int32_t)((uint32_t)((int32_t)xn - (int32_t)xk) >> 1)) : xk;
-                }
-            }
-        }
-    }
+    return (int32_t)((word >> 16) ^ 0x8000u) - 32768;
 }
 
-/* Stable partition of every feature's order[lo, hi) into the rows of the left child, then the
- * right; the chosen feature fb is already partitioned (sorted by it). */
+/* One feature's candidates: positions o[0..end) of the node's order, with the prefix sums wl, sl
+ * of the rows before o[0]. Keeps the best in *best (strictly greater gain only: the first
+ * candidate of the visit order wins ties). */
+static FG_FIT_NOINLINE void fg__fit_scan(const uint32_t *o, const uint32_t *end, const fg__fit_row_t *rows,
+                                         int32_t w, int32_t s, int32_t wl, int32_t sl, fg__fit_best_t *best)
+{
+    uint64_t b2 = best->a2;
+    uint32_t bd = best->d;
+    uint32_t word = o[0];
+    for (; o < end; o++) {
+        uint32_t next = o[1];
+        wl += (int32_t)((word >> 8) & 0xFFu) + 1; /* count: 1..256 in-bag draws */
+        sl += rows[word & 0xFFu].cy;
+        if ((word ^ next) >> 16) { /* x differs from the next row's */
+            /* |sl * w|, |s * wl| < 2^31 and |delta| <= 2^14 * 65535 (docs/fit-q.md, "No overflow") */
+            int32_t delta = sl * w - s * wl;
+            uint32_t mag = delta < 0 ? (uint32_t)(-delta) : (uint32_t)delta;
+            uint64_t a2 = (uint64_t)mag * mag;
+            uint32_t d = (uint32_t)wl * (uint32_t)(w - wl);
+            if (fg__fit_gain_gt(a2, bd, b2, d)) {
+                b2 = a2;
+                bd = d;
+                best->at = o;
+            }
+        }
+        word = next;
+    }
+    best->a2 = b2;
+    best->d = bd;
+}
+
+/* Stable partition of every feature's order[lo, hi) into the rows of the left child (the first
+ * mid - lo rows of order[fb], which is sorted by feature fb), then the right; returns the left
+ * child's weight and weighted sum in *wl, *sl. */
 static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid, uint32_t hi,
-                                     uint32_t fb)
+                                     uint32_t fb, int32_t *wl, int32_t *sl)
 {
     uint32_t f, k;
-    const uint8_t *ob = wk->order[fb];
-    for (k = lo; k < hi; k++) {
-        wk->left[ob[k]] = (uint8_t)(k < mid);
+    const uint32_t *ob = wk->order[fb];
+    int32_t w = 0, s = 0;
+    for (k = lo; k < mid; k++) {
+        fg__fit_row_t *r = &wk->rows[ob[k] & 0xFFu];
+        r->left = 1u;
+        w += (int32_t)r->count;
+        s += r->cy;
+    }
+    for (k = mid; k < hi; k++) {
+        wk->rows[ob[k] & 0xFFu].left = 0u;
     }
     for (f = 0; f < nf; f++) {
-        uint8_t *o = wk->order[f];
+        uint32_t *o = wk->order[f];
         uint32_t i = lo, j = 0;
         if (f == fb) {
             continue;
         }
         for (k = lo; k < hi; k++) {
-            uint8_t r = o[k];
-            if (wk->left[r]) {
-                o[i++] = r;
+            uint32_t word = o[k];
+            if (wk->rows[word & 0xFFu].left) {
+                o[i++] = word;
             } else {
-                wk->tmp[j++] = r;
+                wk->tmp[j++] = word;
             }
         }
         for (k = 0; k < j; k++) {
             o[i + k] = wk->tmp[k];
         }
     }
+    *wl = w;
+    *sl = s;
 }
 
 /* Fit cfg->n_trees trees on (X, y) into nodes[0..nodes_cap) (pre-order node words, trees one
  * after the other) and roots[0..n_trees). Returns FG_OK, FG_ERR_NULL, FG_ERR_LENGTH (n outside
  * 1..FG_FIT_MAX_ROWS), FG_ERR_FEATURE (n_features), FG_ERR_WEIGHT (n_trees == 0), FG_ERR_DEPTH
- * (max_depth), FG_ERR_STATE (reserved field set, unknown threshold_rule) or FG_ERR_BUDGET (nodes_cap too small; the
- * bound FG_FIT_NODES_BOUND always suffices). `out` may be NULL. */
+ * (max_depth), FG_ERR_STATE (reserved field set, unknown threshold_rule) or FG_ERR_BUDGET
+ * (nodes_cap too small; FG_FIT_NODES_BOUND always suffices). `out` may be NULL. */
 static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg,
                                          uint32_t seed, uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots,
                                          fg_fit_stats_t *out)
@@ -314,12 +338,11 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     fg__fit_presort(&wk, X, n, nf);
     for (t = 0; t < cfg->n_trees; t++) {
         uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
-        hi = fg__fit_bootstrap(&wk, y, n, nf, state);
+        int32_t w = (int32_t)n, s;
+        hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
         roots[t] = pos;
         for (;;) {
-            uint32_t idx = pos, k, pure = 1;
-            int32_t w = 0, s = 0;
-            int16_t y0 = y[wk.order[0][lo]];
+            uint32_t idx = pos, fb = FG_FIT_MAX_FEATURES;
             fg__fit_best_t best;
             if (idx >= nodes_cap) {
                 return FG_ERR_BUDGET;
@@ -328,29 +351,50 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             if (parent != UINT32_MAX) {
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
-            for (k = lo; k < hi; k++) {
-                uint8_t r = wk.order[0][k];
-                w += (int32_t)wk.count[r];
-                s += wk.cy[r];
-                pure &= (uint32_t)(y[r] == y0);
+            best.a2 = 0; /* a split must have D != 0 (reduce the impurity) */
+            best.d = 1;
+            best.at = 0;
+            if (depth < cfg->max_depth && hi - lo >= split_min) {
+                uint32_t i, f = fg_fit_node_rotation(state, heap, nf);
+                for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from the rotation, cyclic */
+                    const uint32_t *o = wk.order[f];
+                    const uint32_t *at = best.at;
+                    int32_t wl = 0, sl = 0;
+                    uint32_t k;
+                    for (k = lo; k + 1u < lo + msl; k++) { /* rows lo..k go left: k >= lo + msl - 1 */
+                        wl += (int32_t)wk.rows[o[k] & 0xFFu].count;
+                        sl += wk.rows[o[k] & 0xFFu].cy;
+                    }
+                    fg__fit_scan(o + k, o + (hi - msl), wk.rows, w, s, wl, sl, &best);
+                    if (best.at != at) {
+                        fb = f;
+                    }
+                }
             }
-            best.f = FG_FIT_MAX_FEATURES;
-            if (depth < cfg->max_depth && hi - lo >= split_min && !pure) {
-                fg__fit_search(&wk, X, nf, lo, hi, w, s, msl, cfg->threshold_rule,
-                               fg_fit_node_rotation(state, heap, nf), &best);
-            }
-            if (best.f != FG_FIT_MAX_FEATURES) {
-                nodes[idx] = FG_NODE_WORD(0u, best.f, (uint16_t)best.thr);
-                fg__fit_partition(&wk, nf, lo, best.pos + 1u, hi, best.f);
-                stack[sp].lo = (uint16_t)(best.pos + 1u);
+            if (fb != FG_FIT_MAX_FEATURES) {
+                const uint32_t *ob = wk.order[fb];
+                uint32_t mid = (uint32_t)(best.at - ob) + 1u;
+                int32_t lower = fg__fit_x(ob[mid - 1u]), upper = fg__fit_x(ob[mid]);
+                /* upper > lower: floor((lower + upper) / 2) = lower + (upper - lower) / 2, no negative shift */
+                int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID
+                                            ? lower + (int32_t)((uint32_t)(upper - lower) >> 1)
+                                            : lower);
+                int32_t wl, sl;
+                nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
+                fg__fit_partition(&wk, nf, lo, mid, hi, fb, &wl, &sl);
+                stack[sp].lo = (uint16_t)mid;
                 stack[sp].hi = (uint16_t)hi;
                 stack[sp].depth = (uint16_t)(depth + 1u);
                 stack[sp].parent = idx;
                 stack[sp].heap = 2u * heap + 1u;
+                stack[sp].w = w - wl;
+                stack[sp].s = s - sl;
                 sp++;
-                hi = best.pos + 1u;
+                hi = mid;
                 depth++;
                 heap = 2u * heap;
+                w = wl;
+                s = sl;
                 parent = UINT32_MAX; /* the left child is idx + 1 */
                 continue;
             }
@@ -371,6 +415,8 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             depth = stack[sp].depth;
             parent = stack[sp].parent;
             heap = stack[sp].heap;
+            w = stack[sp].w;
+            s = stack[sp].s;
         }
     }
     if (out != 0) {

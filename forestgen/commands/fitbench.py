@@ -1,0 +1,60 @@
+"""``forestgen fitbench``: what an on-device update costs (Cortex-M4, host) and what it is worth."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+HELP = "the integer update fitter: M4 cost of one update, host times beside scikit-learn, R² on the protocol"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("results/fitbench"), help="output folder (default: results/fitbench)")
+    p.add_argument("--feature-set", default="thigh4", help="feature set (default: thigh4)")
+    p.add_argument("--subject", default="2014001", help="whose first cycle is fitted for the cost (default 2014001)")
+    p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
+    p.add_argument("--trees", type=int, default=100, help="trees per update (default 100)")
+    p.add_argument("--depth", type=int, default=10, help="max depth (default 10)")
+    p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
+    p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
+    p.add_argument("--quiet", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..data import load_cycles
+    from ..errors import DataError
+    from ..features import FeatureConfig, build_dataset
+    from ..fit_q import base_fixed_point
+    from ..fitcost import host_times, markdown, measure_m4, protocol_accuracy
+    from ..protocol import ProtocolConfig, make_base
+    from ..report import write_outputs
+
+    data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
+    mine = np.flatnonzero(data.groups == args.subject)
+    if not mine.size:
+        raise DataError(f"unknown subject {args.subject!r}")
+    train = data.groups != args.subject
+    base = make_base(ProtocolConfig(), data.X[train], data.y[train])
+    fp = base_fixed_point(base)
+    X, y = data.cycle(int(data.cycle_id[mine[0]]))
+    Xq = fp.quantize_inputs(X)
+    yq = np.clip(np.rint(y * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
+    result = {"subject": args.subject, "feature_set": args.feature_set, "input_frac_bits": fp.input_frac_bits.tolist(),
+              "leaf_frac_bits": fp.leaf_frac_bits}
+    if not args.no_m4:
+        from ..target.toolchain import find_toolchain
+
+        find_toolchain()  # fail fast with the install hint
+        result["m4"] = measure_m4(Xq, yq, args.trees, args.depth)
+    result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth)
+    if not args.no_accuracy:
+        result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet)
+    given = sys.argv[sys.argv.index("fitbench") + 1:] if "fitbench" in sys.argv else []
+    command = shlex.join(["forestgen", "fitbench", *given])
+    write_outputs(args.out, "fitbench", result, markdown(result.get("m4"), result["host"], result.get("accuracy"), command),
+                  lambda r, d: [])
+    return 0

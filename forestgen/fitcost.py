@@ -1,0 +1,199 @@
+"""What one on-device update costs, and what it is worth (docs/fit-q.md, "Measured").
+
+* :func:`measure_m4`: ``fg_fit_segment()`` in the Cortex-M4 emulator (``firmware_sim/fg_fit_bench.c``):
+  instructions, cycles, ms at 168 MHz, static work RAM, stack (``-fstack-usage``), code bytes; the
+  node words it writes must equal :func:`forestgen.fit_q.fit_segment_q` (else VerificationError).
+* :func:`host_times`: the same update on the host: the C (cffi, -O2), the Python reference,
+  forestgen's float fitter and ``RandomForestRegressor.fit``.
+* :func:`protocol_accuracy`: the held-out design of the protocol (leave one subject out, always
+  update) with the float fitter and the integer fitter (both threshold rules): R² per iteration.
+
+``forestgen fitbench`` runs all three and writes the table.
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import struct
+import tempfile
+import time
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import VerificationError
+from .fit_q import THRESHOLD_RULES, fit_segment_q
+from .paths import firmware_dir, templates_dir
+
+BENCH_SOURCE = "fg_fit_bench.c"
+PARAMS = 9  # FG_FIT_BENCH_PARAMS (uint32 words before X)
+FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
+
+
+@lru_cache(maxsize=2)
+def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes: int = 40000) -> Any:
+    """Build (once per size) the M4 fitter image; returns (image, emulator)."""
+    from .target import Emulator, MemoryConfig, build_image
+
+    build = Path(tempfile.mkdtemp(prefix="fg_fitcost_"))
+    input_bytes = 4 * PARAMS + 2 * n_rows * (n_features + 1)
+    input_bytes = -(-input_bytes // 4) * 4
+    image = build_image([firmware_dir() / BENCH_SOURCE], build, include_dirs=[templates_dir()],
+                        defines={"FG_FIT_BENCH_INPUT_BYTES": str(input_bytes), "FG_FIT_BENCH_NODES": str(nodes),
+                                 "FG_FIT_BENCH_TREES": str(n_trees), "FG_FIT_MAX_ROWS": f"{n_rows}u",
+                                 "FG_FIT_MAX_FEATURES": f"{n_features}u"},
+                        memory=MemoryConfig(ram_size=-(-(4 * nodes + 65536) // 4096) * 4096),
+                        extra_cflags=["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"], name="fg_fit_bench")
+    return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0)
+
+
+_PAINT = 0xA5
+
+
+def _paint_stack(emu: Any, image: Any) -> tuple[int, int]:
+    """Fill the stack with a pattern before a call (the high-water mark is read after it)."""
+    top = image.symbol("_estack").address
+    size = image.memory.stack_size
+    emu._uc.mem_write(top - size, bytes([_PAINT]) * size)  # noqa: SLF001 - the emulator's memory
+    return top, size
+
+
+def _stack_used(emu: Any, top: int, size: int) -> int:
+    raw = bytes(emu._uc.mem_read(top - size, size))  # noqa: SLF001
+    first = next((i for i, b in enumerate(raw) if b != _PAINT), size)
+    return size - first
+
+
+def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
+               threshold: str = "lower") -> dict[str, Any]:
+    """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python)."""
+    from .target import estimate_cycles
+
+    X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
+    n, nf = X.shape
+    image, emu = fit_bench(n_features=nf, n_trees=max(n_trees, 100))
+    params = struct.pack("<9I", n, nf, n_trees, max_depth, 2, 1, seed, THRESHOLD_RULES[threshold], 0)
+    data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()
+    n_in = emu._input.size // 2  # noqa: SLF001 - the image's input buffer size
+    top, size = _paint_stack(emu, image)
+    status, stats = emu.call(np.frombuffer(data.ljust(2 * n_in, b"\0"), dtype="<i2"))
+    stack = _stack_used(emu, top, size)
+    want = fit_segment_q(X, y, n_trees, max_depth, seed, threshold=threshold)
+    got = _read_words(emu, image, "fg_fit_bench_nodes", want.n_nodes)
+    roots = _read_words(emu, image, "fg_fit_bench_roots", n_trees)
+    if status != 0 or not (np.array_equal(got, want.nodes) and np.array_equal(roots, want.roots)):
+        raise VerificationError(f"emulated fg_fit_segment (status {status}) differs from fit_segment_q")
+    if stats.mix.get("fpu"):
+        raise VerificationError(f"fg_fit_segment executed {stats.mix['fpu']} FPU instructions (integer only)")
+    est = estimate_cycles(emu, stats, flash_reads=[])  # work buffers and segment in RAM
+    syms = image.symbols
+    work = sum(s.size for name, s in syms.items() if name.startswith("wk."))
+    code = sum(syms[s].size for s in image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
+               if s in syms and syms[s].kind.lower() == "t")
+    return {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "n_nodes": want.n_nodes,
+            "instructions": stats.instructions, "cycles": est.typical, "cycles_5ws": est.typical_flash,
+            "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
+            "work_bytes": work, "stack_bytes": stack, "code_bytes": code,
+            "segment_bytes": 4 * (want.n_nodes + n_trees), "mix": dict(stats.mix)}
+
+
+def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
+    raw = emu._uc.mem_read(image.symbol(symbol).address, 4 * count)  # noqa: SLF001 - read back the output
+    return np.frombuffer(bytes(raw), dtype="<u4").astype(np.uint32)
+
+
+def _median_ms(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t0))
+    return statistics.median(times)
+
+
+def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100,
+               max_depth: int = 10, repeats: int = 5) -> dict[str, float]:
+    """Median host ms of one update: C fitter (cffi), Python reference, float fitter, scikit-learn."""
+    from sklearn.ensemble import RandomForestRegressor
+
+    from .fastfit import fit_forest
+    from .fit_harness import build_fit_harness
+
+    c = build_fit_harness()
+    return {
+        "fg_fit_segment (C, host -O2)": _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats),
+        "fit_segment_q (Python reference)": _median_ms(lambda: fit_segment_q(Xq, yq, n_trees, max_depth, 1), repeats),
+        "fastfit.fit_forest (float)": _median_ms(lambda: fit_forest(X, y, n_trees, max_depth, 1), repeats),
+        "RandomForestRegressor.fit": _median_ms(
+            lambda: RandomForestRegressor(n_trees, max_depth=max_depth, n_jobs=1, random_state=0).fit(X, y), repeats),
+    }
+
+
+def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: Any = None,
+                      progress: bool = True) -> dict[str, Any]:
+    """Held-out design (every held-out cycle × every rotation of the other cycles, always update):
+    R² after each update with each fitter of :data:`FITTERS`; per fitter and iteration the
+    median/mean over streams and the paired median difference to the float fitter."""
+    from .progress import Progress
+    from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
+
+    config = config or ProtocolConfig()
+    subjects = list(subjects) if subjects else sorted(np.unique(data.groups).tolist())
+    scores: dict[str, list[list[float]]] = {name: [] for name in FITTERS}
+    with Progress(len(subjects), "fitter accuracy", enabled=progress) as bar:
+        for subject in subjects:
+            train = data.groups != subject
+            base = make_base(config, data.X[train], data.y[train])
+            ids = _subject_cycle_ids(data, subject)
+            for held in ids:
+                Xh, yh = data.cycle(held)
+                for order in rotations([c for c in ids if c != held]):
+                    stream = [data.cycle(c) for c in order]
+                    for name, fitter in FITTERS.items():
+                        model = copy.deepcopy(base)
+                        model.fitter = fitter
+                        ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
+                                         dict(subject=subject, design="held-out", policy=name, sequence=0))
+                        scores[name].append([e.r2 for e in ev])
+            bar.step(note=subject)
+    ref = np.array(scores["float (fastfit)"])
+    out: dict[str, Any] = {"subjects": subjects, "n_streams": int(ref.shape[0]), "fitters": {}}
+    for name, rows in scores.items():
+        a = np.array(rows)
+        out["fitters"][name] = {"r2_median": np.median(a, axis=0).tolist(), "r2_mean": a.mean(axis=0).tolist(),
+                                "median_minus_float": (np.median(a, axis=0) - np.median(ref, axis=0)).tolist(),
+                                "paired_median_diff": np.median(a - ref, axis=0).tolist()}
+    return out
+
+
+def markdown(m4: dict | None, host: dict | None, acc: dict | None, command: str) -> str:
+    """The tables of docs/fit-q.md."""
+    lines = [f"Reproduce: `{command}`", ""]
+    if m4:
+        lines += ["| Cortex-M4 (emulated), one update | value |", "| --- | --- |",
+                  f"| shape | {m4['n_trees']} trees, depth ≤ {m4['max_depth']}, {m4['n_rows']} rows × {m4['n_features']} features |",
+                  f"| node words written | {m4['n_nodes']} ({m4['segment_bytes']} B segment with roots) |",
+                  f"| instructions | {m4['instructions']:,} |",
+                  f"| cycles (0 wait states) | {m4['cycles']:,.0f} → **{m4['ms']:.1f} ms** at 168 MHz |",
+                  f"| cycles (5 flash WS, ART cache model) | {m4['cycles_5ws']:,.0f} → {m4['ms_5ws']:.1f} ms |",
+                  f"| work buffers (static, FG_FIT_MAX_ROWS=256, FG_FIT_MAX_FEATURES={m4['n_features']}) | {m4['work_bytes']} B |",
+                  f"| stack high-water mark of the call (painted stack) | {m4['stack_bytes']} B |",
+                  f"| code (arm-none-eabi-gcc -O2 -mgeneral-regs-only) | {m4['code_bytes']} B |", ""]
+    if host:
+        lines += ["| host, one update (median) | ms |", "| --- | --- |"]
+        lines += [f"| {k} | {v:.1f} |" for k, v in host.items()] + [""]
+    if acc:
+        k = len(next(iter(acc["fitters"].values()))["r2_median"])
+        head = " | ".join(f"k={i}" for i in range(k))
+        lines += [f"Held-out design, {len(acc['subjects'])} subjects, {acc['n_streams']} streams, always update: "
+                  "median R² after k updates (difference of medians to the float fitter, median of paired differences)", "",
+                  f"| fitter | {head} |", "| --- |" + " --- |" * k]
+        for name, f in acc["fitters"].items():
+            cells = " | ".join(f"{m:.4f} ({dm:+.4f}, {d:+.4f})" for m, dm, d in
+                               zip(f["r2_median"], f["median_minus_float"], f["paired_median_diff"]))
+            lines.append(f"| {name} | {cells} |")
+        lines.append("")
+    return "\n".join(lines)
