@@ -29,6 +29,7 @@ from __future__ import annotations
 import numbers
 import statistics
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -122,10 +123,26 @@ def _left_sums(values: np.ndarray, starts_flat: np.ndarray, seg_of_flat: np.ndar
     return c - before.take(seg_of_flat)
 
 
-def _best_splits(ent: _Entries, totals, mf: int, msl: int, rng) -> tuple:
-    """Best (feature, threshold) of every node present in ``ent.perm``; returns node ids,
-    feature, threshold and ok (a valid split exists)."""
-    Wn, WYn, Cn = totals
+@dataclass(frozen=True)
+class _Level:
+    """Per (feature, position) prefix sums of the entries of one level, grouped by node."""
+
+    p: int  # features
+    m: int  # entries (positions per feature)
+    nd: np.ndarray  # node of each position (row 0's order; the same in every row)
+    starts: np.ndarray  # first position of each node segment
+    last: np.ndarray  # last position of each node segment
+    seg_of: np.ndarray  # segment of each position
+    starts_f: np.ndarray  # segment starts in the flattened (p × m) array
+    node_of: np.ndarray  # node id of each position
+    wl: np.ndarray  # (p, m) left weight if the split is after this position
+    wyl: np.ndarray  # (p, m) left weighted sum of y
+    cl: np.ndarray  # (m,) left rows
+    xs: np.ndarray  # (p, m) feature values in the sorted order
+
+
+def _level(ent: _Entries) -> _Level:
+    """The prefix sums of every node and feature of ``ent.perm`` (shared with forestgen.fit_q)."""
     P = ent.perm
     p, m = P.shape
     nd = ent.node[P[0]]
@@ -136,13 +153,21 @@ def _best_splits(ent: _Entries, totals, mf: int, msl: int, rng) -> tuple:
     flat = P.ravel()
     wl = _left_sums(ent.w.take(flat), starts_f, seg_of_f).reshape(p, m)
     wyl = _left_sums(ent.wy.take(flat), starts_f, seg_of_f).reshape(p, m)
-    node_of = nd.take(starts).take(seg_of)
+    return _Level(p, m, nd, starts, last, seg_of, starts_f, nd.take(starts).take(seg_of), wl, wyl,
+                  np.arange(1, m + 1) - starts.take(seg_of), ent.xT.take(P + ent.feature_offset))
+
+
+def _best_splits(ent: _Entries, totals, mf: int, msl: int, rng) -> tuple:
+    """Best (feature, threshold) of every node present in ``ent.perm``; returns node ids,
+    feature, threshold and ok (a valid split exists)."""
+    Wn, WYn, Cn = totals
+    lv = _level(ent)
+    p, m, nd, starts, last, seg_of, starts_f = lv.p, lv.m, lv.nd, lv.starts, lv.last, lv.seg_of, lv.starts_f
+    wl, wyl, node_of, cl, xs = lv.wl, lv.wyl, lv.node_of, lv.cl, lv.xs
+    n_seg = starts.shape[0]
     wr = Wn.take(node_of) - wl
     wyr = WYn.take(node_of) - wyl
-    cl = np.arange(1, m + 1) - starts.take(seg_of)
     cr = Cn.take(node_of) - cl
-
-    xs = ent.xT.take(P + ent.feature_offset)
     valid = np.zeros((p, m), dtype=bool)
     np.greater(xs[:, 1:], xs[:, :-1] + FEATURE_THRESHOLD, out=valid[:, :-1])
     valid[:, last] = False

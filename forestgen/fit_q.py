@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import DataError, ForestgenError
-from .fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _left_sums, _partition, _segments
+from .fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _level, _partition
 from .fixedpoint import FixedSegment, _layout_tree, _pack_segment, decode_nodes
 from .trees import LEAF, TreeArrays
 
@@ -99,21 +99,13 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
     Ties: the feature visited first (features ``rot[node], rot+1, ...`` cyclic), then the lowest
     position (= lowest threshold).
     """
-    P = ent.perm
-    p, m = P.shape
-    nd = ent.node[P[0]]
-    starts, last, seg_of = _segments(nd)
+    lv = _level(ent)
+    p, m, nd, starts, last, seg_of, starts_f = lv.p, lv.m, lv.nd, lv.starts, lv.last, lv.seg_of, lv.starts_f
+    wl, sl, cl, xs = lv.wl.astype(np.int64), lv.wyl.astype(np.int64), lv.cl, lv.xs
+    node_of = lv.node_of
     n_seg = starts.shape[0]
-    starts_f = (starts[None, :] + (np.arange(p) * m)[:, None]).ravel()
-    seg_of_f = (seg_of[None, :] + (np.arange(p) * n_seg)[:, None]).ravel()
-    flat = P.ravel()
-    wl = _left_sums(ent.w.take(flat), starts_f, seg_of_f).reshape(p, m).astype(np.int64)
-    sl = _left_sums(ent.wy.take(flat), starts_f, seg_of_f).reshape(p, m).astype(np.int64)
-    node_of = nd.take(starts).take(seg_of)
     w, s = W.take(node_of), S.take(node_of)
-    cl = np.arange(1, m + 1) - starts.take(seg_of)
     cr = C.take(node_of) - cl
-    xs = ent.xT.take(P + ent.feature_offset)
     valid = np.zeros((p, m), dtype=bool)
     np.greater(xs[:, 1:], xs[:, :-1], out=valid[:, :-1])
     valid[:, last] = False

@@ -14,10 +14,8 @@
 from __future__ import annotations
 
 import copy
-import statistics
 import struct
 import tempfile
-import time
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Sequence
@@ -105,21 +103,12 @@ def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
     return np.frombuffer(bytes(raw), dtype="<u4").astype(np.uint32)
 
 
-def _median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(1e3 * (time.perf_counter() - t0))
-    return statistics.median(times)
-
-
 def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100,
                max_depth: int = 10, repeats: int = 5) -> dict[str, float]:
     """Median host ms of one update: C fitter (cffi), Python reference, float fitter, scikit-learn."""
     from sklearn.ensemble import RandomForestRegressor
 
-    from .fastfit import fit_forest
+    from .fastfit import _median_ms, fit_forest
     from .fit_harness import build_fit_harness
 
     c = build_fit_harness()
