@@ -176,3 +176,17 @@ def test_errors_are_clear_and_the_c_refuses_the_same(c):
     need = fit_segment_q(Xr, yr, 4, 8, 1).n_nodes
     assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need - 1)[0] == FG_ERR_BUDGET
     assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need)[0] == FG_OK
+
+
+@pytest.mark.target
+def test_m4_build_writes_the_same_words_without_fpu_instructions():
+    from forestgen.fitcost import measure_m4
+
+    rng = np.random.default_rng(11)
+    X = rng.integers(-32768, 32768, size=(200, 4)).astype(np.int16)
+    y = rng.integers(-32768, 32768, size=200).astype(np.int16)
+    for threshold in ("lower", "mid"):
+        m = measure_m4(X, y, n_trees=4, max_depth=10, seed=3, threshold=threshold)  # raises unless bit-exact
+        assert m["n_nodes"] == fit_segment_q(X, y, 4, 10, 3, threshold=threshold).n_nodes
+        assert "fpu" not in m["mix"] and m["instructions"] > 0
+        assert 0 < m["work_bytes"] <= 16 * 1024 and 0 < m["stack_bytes"] < 4096

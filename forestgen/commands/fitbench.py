@@ -7,6 +7,8 @@ import shlex
 import sys
 from pathlib import Path
 
+from .. import options
+
 HELP = "the integer update fitter: M4 cost of one update, host times beside scikit-learn, R² on the protocol"
 
 
@@ -15,8 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feature-set", default="thigh4", help="feature set (default: thigh4)")
     p.add_argument("--subject", default="2014001", help="whose first cycle is fitted for the cost (default 2014001)")
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
-    p.add_argument("--trees", type=int, default=100, help="trees per update (default 100)")
-    p.add_argument("--depth", type=int, default=10, help="max depth (default 10)")
+    p.add_argument("--trees", type=options.int_range(1, 256), default=100, help="trees per update (default 100)")
+    p.add_argument("--depth", type=options.int_range(0, 16), default=10, help="max depth (default 10)")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -34,9 +36,11 @@ def run(args: argparse.Namespace) -> int:
     from ..report import write_outputs
 
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
+    known = set(np.unique(data.groups).tolist())
+    unknown = sorted({args.subject, *(args.subjects or [])} - known)
+    if unknown:
+        raise DataError(f"unknown subject(s) {unknown}; known: {sorted(known)}")
     mine = np.flatnonzero(data.groups == args.subject)
-    if not mine.size:
-        raise DataError(f"unknown subject {args.subject!r}")
     train = data.groups != args.subject
     base = make_base(ProtocolConfig(), data.X[train], data.y[train])
     fp = base_fixed_point(base)
