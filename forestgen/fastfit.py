@@ -242,12 +242,7 @@ def fit_forest(
             seg_node, f, t, ok = _best_splits(ent, (Wn, WYn, Cn), mf, msl, rng)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
-        left = np.full(k, LEAF, dtype=np.int64)
-        sk = np.flatnonzero(feat != UNDEFINED)
-        s_tree = node_tree[sk]
-        rank = np.arange(sk.shape[0]) - np.searchsorted(s_tree, s_tree, side="left")
-        left[sk] = next_id[s_tree] + 2 * rank
-        next_id += 2 * np.bincount(s_tree, minlength=n_trees)
+        left, sk, s_tree = _number_children(node_tree, feat, next_id)
         levels.append((node_tree, node_id, feat, thr, value, left))
         if not sk.size:
             break
@@ -256,6 +251,18 @@ def fit_forest(
         node_id = np.stack([left[sk], left[sk] + 1], axis=1).ravel()
         depth += 1
     return _assemble(levels, next_id)
+
+
+def _number_children(node_tree: np.ndarray, feat: np.ndarray, next_id: np.ndarray):
+    """Per-tree ids of the children of this level's split nodes (left = id, right = id + 1);
+    advances ``next_id`` in place. Returns (left id per node or LEAF, split nodes, their trees)."""
+    left = np.full(node_tree.shape[0], LEAF, dtype=np.int64)
+    sk = np.flatnonzero(feat != UNDEFINED)
+    s_tree = node_tree[sk]
+    rank = np.arange(sk.shape[0]) - np.searchsorted(s_tree, s_tree, side="left")
+    left[sk] = next_id[s_tree] + 2 * rank
+    next_id += 2 * np.bincount(s_tree, minlength=next_id.shape[0])
+    return left, sk, s_tree
 
 
 def _drop_entries(perm: np.ndarray, keep_first_row: np.ndarray) -> np.ndarray:

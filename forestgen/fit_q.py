@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .errors import DataError, ForestgenError
-from .fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _level, _partition
+from .fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _level, _number_children, _partition
 from .fixedpoint import FixedSegment, _layout_tree, _pack_segment, decode_nodes
 from .trees import LEAF, TreeArrays
 
@@ -163,12 +163,7 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, 
             seg_node, f, t, ok = _best_splits_q(ent, W, S, C, rot, msl, mid)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
-        left = np.full(k, LEAF, dtype=np.int64)
-        sk = np.flatnonzero(feat != UNDEFINED)
-        s_tree = node_tree[sk]
-        rank = np.arange(sk.shape[0]) - np.searchsorted(s_tree, s_tree, side="left")
-        left[sk] = next_id[s_tree] + 2 * rank
-        next_id += 2 * np.bincount(s_tree, minlength=n_trees)
+        left, sk, s_tree = _number_children(node_tree, feat, next_id)
         levels.append((node_tree, node_id, feat, thr, value.astype(np.float64), left))
         if not sk.size:
             break
