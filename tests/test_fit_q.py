@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import forestgen
-from forestgen.blob import BaseAbi, export_blobs, validate_blob, LoaderLimits, Totals
+from forestgen.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
 from forestgen.errors import DataError, ForestgenError
 from forestgen.fit_harness import build_fit_harness
 from forestgen.fit_q import bootstrap_counts_q, fit_segment_q, mix32, node_rotation, segment_trees, tree_seeds
@@ -77,8 +77,11 @@ def test_real_cycles_are_bit_exact_and_the_segment_works_everywhere(c, real, tmp
     X, y = cycles[1]
     alone = FixedPointForest.from_words([seg], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(X)
     assert np.corrcoef(alone, y)[0, 1] > 0.95
-    (path,) = export_blobs(forest, tmp_path)
-    info = validate_blob(path.read_bytes(), BaseAbi.from_forest(fp), LoaderLimits(), Totals.of_segments(fp.segments[:1]))
+    # a device-fitted segment is not signed by the clinic: the loader's structural checks
+    # (Trust(verify=False): everything but signature, base identity and counter) accept it
+    (path,) = export_blobs(forest, tmp_path, security_counter=1)
+    info = validate_blob(path.read_bytes(), BaseAbi.from_forest(fp), LoaderLimits(), Totals.of_segments(fp.segments[:1]),
+                         Trust(verify=False))
     assert np.array_equal(info.nodes, seg.nodes)
     # quantize of the float trees gives back the same words, and the float trees predict like predict_q
     from forestgen.hybrid import Segment
