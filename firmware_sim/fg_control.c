@@ -177,7 +177,7 @@ int32_t fg_control_step(const int16_t *raw)
     if (update != 0u) {
         fg_watchdog_step(out_of_range);
     }
-    /* prev and c lie in [-2^30, 2^30]: the differences below fit in int32 */
+    /* prev, c in [-(2^30 - 1), 2^30 - 1] and slew <= 2^30 - 1: c - prev, prev - c and prev +- slew fit in int32 */
     if (c - prev > fg_ctl_env.slew_max) {
         c = prev + fg_ctl_env.slew_max;
         fg_ctl_stats.slew_clips = fg_count(fg_ctl_stats.slew_clips);

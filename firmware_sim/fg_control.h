@@ -33,7 +33,7 @@ extern "C" {
 
 #define FG_CONTROL_MASS_MIN_G 1000u   /* 1 kg */
 #define FG_CONTROL_MASS_MAX_G 500000u /* 500 kg */
-#define FG_ENVELOPE_LIMIT_MAX 1073741824 /* |torque_min|, |torque_max|, slew_max <= 2^30 */
+#define FG_ENVELOPE_LIMIT_MAX 1073741823 /* |torque_min|, |torque_max|, slew_max <= 2^30 - 1 */
 #define FG_ENVELOPE_WINDOW_MAX 32u
 
 /* A predictor: output in Q(FG_MODEL_OUTPUT_FRAC_BITS) N*m/kg for FG_FEATURES_N_FEATURES int16 inputs. */
@@ -41,9 +41,9 @@ typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
 
 /* Torque safety envelope; defaults FG_ENVELOPE_* from fg_features.h (the export's manifest). */
 typedef struct {
-    int32_t torque_min;    /* N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS); -2^30 <= torque_min <= 0 */
-    int32_t torque_max;    /* 0 <= torque_max <= 2^30 */
-    int32_t slew_max;      /* largest change of the command per step, 1..2^30 */
+    int32_t torque_min;    /* N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS); -(2^30 - 1) <= torque_min <= 0 */
+    int32_t torque_max;    /* 0 <= torque_max <= 2^30 - 1 */
+    int32_t slew_max;      /* largest change of the command per step, 1..2^30 - 1 */
     uint32_t fault_window; /* steps the watchdog looks back, 1..32 */
     uint32_t fault_limit;  /* fall back when MORE than this many of them were out of range, < fault_window */
 } fg_envelope_t;

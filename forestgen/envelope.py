@@ -22,7 +22,7 @@ from .errors import DataError
 DEFAULT_SLEW_PER_S = 40.0  # N·m/kg per second; bundled data: max |dτ/dt| = 30.0 N·m/kg/s (100 Hz cycles)
 DEFAULT_FAULT_WINDOW = 32  # steps
 DEFAULT_FAULT_LIMIT = 16  # more than this many out-of-range update outputs in the window -> base model
-LIMIT_MAX = 1 << 30  # |torque_min|, |torque_max|, slew_max (fg_control.h FG_ENVELOPE_LIMIT_MAX)
+LIMIT_MAX = (1 << 30) - 1  # |torque_min|, |torque_max|, slew_max (fg_control.h FG_ENVELOPE_LIMIT_MAX)
 WINDOW_MAX = 32
 
 
@@ -48,9 +48,9 @@ class TorqueEnvelope:
 
     def __post_init__(self) -> None:
         if not (-LIMIT_MAX <= self.torque_min <= 0 <= self.torque_max <= LIMIT_MAX):
-            raise DataError(f"torque envelope [{self.torque_min}, {self.torque_max}] must contain 0 and lie in ±2^30")
+            raise DataError(f"torque envelope [{self.torque_min}, {self.torque_max}] must contain 0 and lie in ±(2^30 - 1)")
         if not 1 <= self.slew_max <= LIMIT_MAX:
-            raise DataError(f"slew_max must be 1..2^30 per step, got {self.slew_max}")
+            raise DataError(f"slew_max must be 1..2^30 - 1 per step, got {self.slew_max}")
         if not (1 <= self.fault_window <= WINDOW_MAX and 0 <= self.fault_limit < self.fault_window):
             raise DataError(f"fault window must be 1..{WINDOW_MAX} steps with 0 <= fault_limit < window, "
                             f"got {self.fault_window}/{self.fault_limit}")

@@ -160,7 +160,7 @@ def test_envelope_refuses_bad_limits(host):
     assert lib.fg_control_set_envelope(good) == 0
     e = host.envelope
     for bad in ([1, 10, 1, 32, 16], [-10, -1, 1, 32, 16], [-10, 10, 0, 32, 16], [-10, 10, 1, 0, 0],
-                [-10, 10, 1, 33, 16], [-10, 10, 1, 8, 8], [-(2**30) - 1, 10, 1, 8, 0]):
+                [-10, 10, 1, 33, 16], [-10, 10, 1, 8, 8], [-(2**30), 10, 1, 8, 0], [-10, 2**30, 1, 8, 0], [-10, 10, 2**30, 8, 0]):
         assert lib.fg_control_set_envelope(ffi.new("fg_envelope_t *", bad)) == -1, bad
         with pytest.raises(DataError):
             TorqueEnvelope(*bad)
@@ -224,3 +224,25 @@ def test_bench_harness_survives_lto(model, tmp_path):
     got = [em.call(r) for r in rows]
     np.testing.assert_array_equal([g[0] for g in got], model[1].predict_q(rows))
     assert min(g[1].instructions for g in got) > 10 * model[1].n_trees  # it walks the trees, nothing folded
+
+
+def test_envelope_under_sanitizers(host, tmp_path):
+    """The widest envelope, 500 kg, int16-extreme samples, an update that outputs the int32 extremes:
+    invariants hold on every step and ASan/UBSan find nothing (fg_control_sanitize_main.c)."""
+    import shutil
+    import subprocess
+
+    from forestgen.paths import firmware_dir
+    from forestgen.target.toolchain import WARNING_FLAGS
+
+    cc = shutil.which("gcc")
+    exe = tmp_path / "stress"
+    fw = firmware_dir()
+    cmd = [cc, *WARNING_FLAGS, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+           f"-I{host.build_dir}", f"-I{host.export_dir}", f"-I{fw}", str(host.build_dir / "fg_features.c"),
+           str(fw / "fg_control.c"), str(host.export_dir / "fwm.c"), str(fw / "fg_control_sanitize_main.c"),
+           "-o", str(exe)]
+    subprocess.run(cmd, check=True, capture_output=True)
+    proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "steps 20000" in proc.stdout and "fallback 1" in proc.stdout and "runtime error" not in proc.stderr
