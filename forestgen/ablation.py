@@ -8,6 +8,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import DataError
+from .metrics import r2_score
 from .progress import Progress
 
 @dataclass(frozen=True)
@@ -39,11 +40,6 @@ class AblationResult:
                 "importances": self.importances, "feature_config": self.config}
 
 
-def _r2(y: np.ndarray, p: np.ndarray) -> float:
-    ss = float(np.sum((y - y.mean()) ** 2))
-    return 1.0 - float(np.sum((y - p) ** 2)) / ss if ss > 0 else float("nan")
-
-
 def _fold_importance(forest, X: np.ndarray, y: np.ndarray, kind: str, seed: int) -> np.ndarray:
     if kind == "impurity":
         return forest.feature_importances_
@@ -72,9 +68,9 @@ def loso_evaluate(dataset, n_estimators: int = 100, max_depth: int = 6, importan
             progress.step(note=f"{dataset.config.feature_set} {s}")
     cfg = dataset.config
     return AblationResult(
-        feature_set=cfg.feature_set, features=cfg.names, pooled_r2=_r2(dataset.y, pred),
+        feature_set=cfg.feature_set, features=cfg.names, pooled_r2=r2_score(dataset.y, pred),
         rmse=float(np.sqrt(np.mean((dataset.y - pred) ** 2))),
-        subject_r2={s: _r2(dataset.y[dataset.groups == s], pred[dataset.groups == s]) for s in subjects},
+        subject_r2={s: r2_score(dataset.y[dataset.groups == s], pred[dataset.groups == s]) for s in subjects},
         importances=dict(zip(cfg.names, map(float, np.mean(imps, axis=0)))), importance_kind=importance,
         config={"n_samples": cfg.n_samples, "cutoff_hz": cfg.cutoff_hz, "filter_order": cfg.filter_order,
                 "causal": cfg.causal, "n_estimators": n_estimators, "max_depth": max_depth, "seed": seed},

@@ -26,8 +26,9 @@ import numpy as np
 from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 from .errors import ToolchainError, VerificationError
 from .paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
+from .target.toolchain import WARNING_FLAGS
 
-C_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror", "-O1"]
+C_FLAGS = [*WARNING_FLAGS, "-O1"]
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
 AB_HEADERS = ("fg_ab.h", "fg_flash_sim.h")
 LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")

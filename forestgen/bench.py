@@ -17,10 +17,9 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from sklearn.metrics import r2_score
-
 from .codegen import export
 from .features import Dataset
+from .metrics import r2_score
 from .harness import build_harness
 from .hybrid import HybridForestRegressor
 from .protocol import make_base

@@ -381,6 +381,34 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 
+def model_metadata(model: Any) -> dict[str, Any]:
+    """Feature names/units stored in a model file's header (if any), as quantize() keywords."""
+    info = getattr(model, "model_info_", None) or {}
+    out = {}
+    if info.get("feature_names"):
+        out["feature_names"] = list(info["feature_names"])
+    if info.get("feature_units") and len(info["feature_units"]) == len(info.get("feature_names") or []):
+        out["feature_units"] = list(info["feature_units"])
+    return out
+
+
+def export_dir_of(path: Path, name: str | None) -> tuple[Path, str, Any]:
+    """(export folder, name, FixedPointForest) for an export folder or a model file (exported to a temp dir)."""
+    import tempfile
+
+    if path.is_dir():
+        manifest = read_manifest(path, name)
+        return path, manifest["name"], load_export(path, manifest["name"])
+    if not path.is_file():
+        raise ExportError(f"{path} is neither an export folder nor a model file")
+    from .modelio import load_model
+
+    model = load_model(path)
+    out = Path(tempfile.mkdtemp(prefix="fg_target_export_"))
+    res = export(model, out, name=name or "model", **model_metadata(model))
+    return out, res.name, res.forest
+
+
 def read_manifest(export_dir: str | os.PathLike, name: str | None = None) -> dict[str, Any]:
     """The manifest of an export folder (the only ``*.json`` there, or ``NAME.json``)."""
     with set_lock(export_dir):

@@ -20,6 +20,7 @@ from .device_features import (DeviceFeatureConfig, dequantize_features, device_f
                               quantize_sensors, template_context)
 from .envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
 from .errors import DataError, ToolchainError, VerificationError
+from .metrics import r2_score
 from .outputs import write_atomic
 from .paths import firmware_dir, templates_dir
 from .target.toolchain import WARNING_FLAGS
@@ -279,7 +280,6 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
     y = tr.torque / 2.0**fw.output_frac_bits
     c = sig.in_cycle
     resid = y[c] - sig.torque[c]
-    ss = float(np.sum((sig.torque[c] - sig.torque[c].mean()) ** 2))
     counters = (ref.range_clips, ref.slew_clips, int(ref.fallback), ref.fallback_step)
     return FirmwareReport(
         n_samples=int(raw.shape[0]), fs_hz=int(cfg.fs_hz),
@@ -293,7 +293,7 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
         feature_rms_error=np.sqrt(np.mean(err**2, axis=0)), feature_max_error=np.abs(err).max(axis=0),
         torque_rmse=float(np.sqrt(np.mean((y - sig.torque) ** 2))),
         torque_rmse_cycle=float(np.sqrt(np.mean(resid**2))) if c.any() else float("nan"),
-        torque_r2_cycle=float(1 - np.sum(resid**2) / ss) if c.any() and ss > 0 else float("nan"),
+        torque_r2_cycle=r2_score(sig.torque[c], y[c]),
         peak_torque_nm=float(np.abs(tr.torque_nm).max() / 2.0**fw.output_frac_bits),
         range_clips=tr.stats["range_clips"], slew_clips=tr.stats["slew_clips"], fallback=bool(tr.stats["fallback"]),
         fallback_step=tr.stats["fallback_step"],

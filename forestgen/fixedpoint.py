@@ -327,13 +327,9 @@ def _walk(words: np.ndarray, seg: FixedSegment, Xq: np.ndarray) -> np.ndarray:
     flat = Xq.reshape(-1)
     base = (np.arange(n_rows, dtype=np.int64) * n_feat)[:, None]
     for _ in range(int(seg.path_nodes.max()) - 1):
-        w = words[node]
-        r = w >> 20
-        v = ((w & 0xFFFF) ^ 0x8000) - 0x8000
-        go_left = flat[base + ((w >> 16) & 0xF)] <= v
-        node += np.where(go_left, r != 0, r)
-    leaves = words[node]
-    return (((leaves & 0xFFFF) ^ 0x8000) - 0x8000).sum(axis=1)
+        r, f, v = decode_nodes(words[node])
+        node += np.where(flat[base + f] <= v, r != 0, r)
+    return decode_nodes(words[node])[2].sum(axis=1)
 
 
 def _leaf_min_max(seg: FixedSegment) -> tuple[int, int]:

@@ -18,6 +18,7 @@ from sklearn.ensemble import RandomForestRegressor
 from sklearn.model_selection import GroupKFold
 
 from .errors import DataError, ForestgenError
+from .metrics import r2_score
 from .progress import Progress
 
 STUDY_GRID: dict[str, list] = {"max_depth": [4, 6, 10, 20, 50, 100], "n_estimators": [10, 20, 50, 100, 500, 1000]}
@@ -72,9 +73,7 @@ def _fit_score(params: dict[str, Any], X, y, train, test, seed: int) -> tuple[fl
     rf = RandomForestRegressor(**params, n_jobs=1, random_state=seed).fit(X[train], y[train])
     pred = rf.predict(X[test])
     resid = y[test] - pred
-    ss_tot = float(np.sum((y[test] - y[test].mean()) ** 2))
-    r2 = 1.0 - float(np.sum(resid**2)) / ss_tot if ss_tot > 0 else 0.0
-    return r2, float(np.sqrt(np.mean(resid**2))), time.perf_counter() - start
+    return r2_score(y[test], pred), float(np.sqrt(np.mean(resid**2))), time.perf_counter() - start
 
 
 def grid_search_base(

@@ -26,12 +26,13 @@ from typing import Any
 import numpy as np
 
 from .errors import ToolchainError, VerificationError
+from .metrics import r2_score
 from .paths import cache_dir, templates_dir
 from .progress import Progress
+from .target.toolchain import WARNING_FLAGS as STRICT_FLAGS  # the one set of C warning flags
 from .fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
 
 HOST_CC = os.environ.get("CC", "gcc")
-STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror"]
 SANITIZE_FLAGS = ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
 CFFI_FLAGS = ["-O2"]
 
@@ -272,10 +273,6 @@ class VerifyReport:
         return "\n".join(lines)
 
 
-def _r2(y: np.ndarray, p: np.ndarray) -> float:
-    return float(1 - np.sum((y - p) ** 2) / np.sum((y - y.mean()) ** 2))
-
-
 def _float_model(model: Any, fp: FixedPointForest) -> Any:
     if hasattr(model, "predict") and not isinstance(model, (FixedPointForest, str, os.PathLike)):
         return model
@@ -365,6 +362,6 @@ def verify(
         report.raw_mean_abs_err = float(np.abs(fixed - flt).mean())
         if y_real is not None:
             y = np.asarray(y_real, dtype=np.float64)
-            report.r2_float, report.r2_fixed = _r2(y, flt), _r2(y, fixed)
+            report.r2_float, report.r2_fixed = r2_score(y, flt), r2_score(y, fixed)
     report.seconds = time.perf_counter() - start
     return report

@@ -25,6 +25,7 @@ from sklearn.exceptions import NotFittedError
 from sklearn.utils.validation import validate_data
 
 from .errors import DataError, ForestgenError
+from .metrics import r2_score
 from .policies import SegmentShape, as_policy
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
@@ -231,7 +232,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
             raise DataError("adapt needs at least 2 rows (one gait cycle) to compute R²")
         policy = as_policy(self.policy)
         pred = self.predict(X)
-        r2, rmse = _r2(y, pred), float(np.sqrt(np.mean((y - pred) ** 2)))
+        r2, rmse = r2_score(y, pred), float(np.sqrt(np.mean((y - pred) ** 2)))
         go, reason = policy.should_update(r2)
         if not go:
             return self._log(False, r2, rmse, 0.0, reason, None, ())
@@ -281,13 +282,6 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return sum(s.n_nodes for s in self.segments_)
 
 
-def _r2(y: np.ndarray, pred: np.ndarray) -> float:
-    """R² as scikit-learn's r2_score (constant y: 1.0 if perfectly predicted, else 0.0)."""
-    ss_res = float(np.sum((y - pred) ** 2))
-    ss_tot = float(np.sum((y - y.mean()) ** 2))
-    if ss_tot == 0.0:
-        return 1.0 if ss_res == 0.0 else 0.0
-    return 1.0 - ss_res / ss_tot
 
 
 def _weighted_mean(segments: list[Segment], X: np.ndarray) -> np.ndarray:

@@ -475,7 +475,8 @@ def _main(argv: Sequence[str]) -> int:
     """``python -m forestgen.peers MODEL [--rows N] [--timeout S] [--exact]``: side by side as JSON."""
     import argparse
 
-    from .commands.target import export_dir_of, real_rows
+    from .codegen import export_dir_of
+    from .target.measure import real_rows
 
     p = argparse.ArgumentParser(prog="python -m forestgen.peers", description=_main.__doc__)
     p.add_argument("model", type=Path)

@@ -5,7 +5,7 @@ A policy answers three questions for each new gait cycle:
 1. **trigger** -- does the cycle cause an update? (:class:`ThresholdPolicy`, :class:`AlwaysUpdate`)
 2. **shape** -- how many trees, how deep, with which integer weight? (:class:`WeightedSegments`)
 3. **settle** -- after adding the new segment, what is dropped? (:class:`DropOldest`,
-   :class:`DropMostRedundant`) and is a budget exceeded? (:class:`TreeBudget`, :class:`NodeBudget`)
+   :class:`DropMostRedundant`) and is a budget exceeded? (:class:`CountBudget`: :func:`TreeBudget`, :func:`NodeBudget`)
 
 Rules combine with :class:`Compose` or the ``&`` operator; a composition holds at most one
 trigger, one shape and one drop rule, and any number of budgets. Missing parts take defaults:
@@ -180,80 +180,75 @@ class WeightedSegments(Rule):
 
 
 @dataclass(frozen=True)
-class TreeBudget(Rule):
-    """At most ``max_trees`` trees in the whole model (base included)."""
+class CountBudget(Rule):
+    """At most ``limit`` trees or nodes in the whole model (base included); ``unit`` is "trees" or
+    "nodes" (a proxy of flash: one 32-bit word per node). Built by :func:`TreeBudget` / :func:`NodeBudget`."""
 
-    max_trees: int
+    unit: str
+    limit: int
     kind: ClassVar[str] = "budget"
-    name: ClassVar[str] = "tree-budget"
+    UNITS: ClassVar[dict[str, str]] = {"trees": "n_trees", "nodes": "n_nodes"}  # unit -> Segment attribute
 
     def __post_init__(self) -> None:
-        _positive_int(self.max_trees, "tree-budget")
+        if self.unit not in self.UNITS:
+            raise PolicyError(f"a count budget counts {' or '.join(self.UNITS)}, got {self.unit!r}")
+        _positive_int(self.limit, f"{self.name}")
+
+    @property
+    def name(self) -> str:  # type: ignore[override]
+        return f"{self.unit[:-1]}-budget"
 
     @property
     def spec(self) -> str:
-        return f"tree-budget:{self.max_trees}"
+        return f"{self.name}:{self.limit}"
 
     def excess(self, segments: Sequence) -> str | None:
-        total = sum(s.n_trees for s in segments)
-        return None if total <= self.max_trees else f"tree budget {self.max_trees} exceeded ({total} trees)"
+        total = sum(getattr(s, self.UNITS[self.unit]) for s in segments)
+        return None if total <= self.limit else f"{self.unit[:-1]} budget {self.limit} exceeded ({total} {self.unit})"
+
+
+def TreeBudget(max_trees: int) -> CountBudget:  # noqa: N802 - the rule's public name
+    """At most ``max_trees`` trees in the whole model (spec ``tree-budget:N``)."""
+    return CountBudget("trees", max_trees)
+
+
+def NodeBudget(max_nodes: int) -> CountBudget:  # noqa: N802 - the rule's public name
+    """At most ``max_nodes`` nodes in the whole model (spec ``node-budget:N``)."""
+    return CountBudget("nodes", max_nodes)
 
 
 @dataclass(frozen=True)
-class NodeBudget(Rule):
-    """At most ``max_nodes`` nodes in the whole model (a proxy of flash: one 32-bit word per node)."""
-
-    max_nodes: int
-    kind: ClassVar[str] = "budget"
-    name: ClassVar[str] = "node-budget"
-
-    def __post_init__(self) -> None:
-        _positive_int(self.max_nodes, "node-budget")
-
-    @property
-    def spec(self) -> str:
-        return f"node-budget:{self.max_nodes}"
-
-    def excess(self, segments: Sequence) -> str | None:
-        total = sum(s.n_nodes for s in segments)
-        return None if total <= self.max_nodes else f"node budget {self.max_nodes} exceeded ({total} nodes)"
-
-
-@dataclass(frozen=True)
-class DropOldest(Rule):
-    """Keep the ``keep`` newest update segments (the base is never dropped)."""
+class _DropRule(Rule):
+    """A drop rule: keep at most ``keep`` update segments (the base is never dropped); ``victim`` picks."""
 
     keep: int
     kind: ClassVar[str] = "drop"
-    name: ClassVar[str] = "drop-oldest"
 
     def __post_init__(self) -> None:
-        _positive_int(self.keep, "drop-oldest: number of update segments to keep")
+        _positive_int(self.keep, f"{self.name}: number of update segments to keep")
 
     @property
     def spec(self) -> str:
-        return f"drop-oldest:{self.keep}"
+        return f"{self.name}:{self.keep}"
+
+
+@dataclass(frozen=True)
+class DropOldest(_DropRule):
+    """Keep the ``keep`` newest update segments (the base is never dropped)."""
+
+    name: ClassVar[str] = "drop-oldest"
 
     def victim(self, candidates: Sequence, segments: Sequence, segment_means: SegmentMeans):
         return min(candidates, key=lambda s: s.seq)
 
 
 @dataclass(frozen=True)
-class DropMostRedundant(Rule):
+class DropMostRedundant(_DropRule):
     """Keep ``keep`` update segments; drop the one whose predictions on the new cycle correlate
     most with the (weighted) mean prediction of all other segments. A constant-prediction
     segment counts as fully redundant (correlation 1)."""
 
-    keep: int
-    kind: ClassVar[str] = "drop"
     name: ClassVar[str] = "drop-redundant"
-
-    def __post_init__(self) -> None:
-        _positive_int(self.keep, "drop-redundant: number of update segments to keep")
-
-    @property
-    def spec(self) -> str:
-        return f"drop-redundant:{self.keep}"
 
     def victim(self, candidates: Sequence, segments: Sequence, segment_means: SegmentMeans):
         means = segment_means()

@@ -29,10 +29,11 @@ from typing import Mapping, Sequence
 import numpy as np
 from scipy.stats import wilcoxon
 from sklearn.ensemble import RandomForestRegressor
-from sklearn.metrics import mean_squared_error, r2_score
+from sklearn.metrics import mean_squared_error
 
 from .errors import DataError
 from .features import Dataset
+from .metrics import r2_score
 from .hybrid import HybridForestRegressor
 from .normative import normative_torque
 from .policies import policy_from_spec

@@ -3,8 +3,6 @@ clang; its macros, read back by a program compiled as C and as C++, equal the ma
 integer input conversion equals the exact rounding rule; predict_checked checks lengths."""
 
 import json
-import os
-import shutil
 import subprocess
 from fractions import Fraction
 
@@ -13,8 +11,10 @@ import pytest
 
 from forestgen.codegen import export
 from forestgen.hybrid import HybridForestRegressor
+from forestgen.target.toolchain import WARNING_FLAGS
+from needs import tool_or_skip
 
-WARN = ["-Wall", "-Wextra", "-Wpedantic", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror"]
+WARN = [f for f in WARNING_FLAGS if not f.startswith("-std=")] + ["-Wpedantic"]  # the project flags, any -std
 C_STDS = ["c99", "c11"]
 CXX_STDS = ["c++11", "c++17"]
 NAME = "ank"
@@ -158,12 +158,7 @@ def test_fg_q16_from_scaled_is_exact_for_every_frac_bits(tmp_path, exported):
 
 
 def _clang_or_skip() -> str:
-    clang = shutil.which("clang")
-    if clang is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but clang is missing (install.sh installs it)")
-        pytest.skip("clang not installed (install.sh installs it): the thumbv7em compile is not checked")
-    return clang
+    return tool_or_skip("clang", "the thumbv7em compile is not checked")
 
 
 @pytest.mark.parametrize("std", C_STDS)

@@ -3,7 +3,6 @@ fg_runtime.h, the update loader headers, the rendered fg_features.c/.h): every R
 finding must be fixed or recorded, with its count, in docs/misra.md (and no stale record stays)."""
 
 import collections
-import os
 import re
 import shutil
 import subprocess
@@ -13,6 +12,7 @@ import pytest
 
 from forestgen.cli import main
 from forestgen.paths import REPO_DIR
+from needs import tool_or_skip
 
 NAME = "ank"
 RECORD = REPO_DIR / "docs" / "misra.md"
@@ -32,12 +32,7 @@ def category(rule: str) -> str:
 
 
 def _cppcheck_or_skip() -> str:
-    exe = shutil.which("cppcheck")
-    if exe is None:
-        if os.environ.get("CI") == "true":
-            pytest.fail("CI=true but cppcheck is missing (install.sh installs it)")
-        pytest.skip("cppcheck not installed (install.sh installs it): MISRA check not run")
-    return exe
+    return tool_or_skip("cppcheck", "MISRA check not run")
 
 
 @pytest.fixture(scope="module")

@@ -56,17 +56,6 @@ def parse_frac_bits(text: str | None) -> list[int] | None:
     return bits
 
 
-def model_metadata(model: Any) -> dict[str, Any]:
-    """Feature names/units stored in a model file's header (if any), as quantize() keywords."""
-    info = getattr(model, "model_info_", None) or {}
-    out = {}
-    if info.get("feature_names"):
-        out["feature_names"] = list(info["feature_names"])
-    if info.get("feature_units") and len(info["feature_units"]) == len(info.get("feature_names") or []):
-        out["feature_units"] = list(info["feature_units"])
-    return out
-
-
 def walk_summary(fp: Any, walk: str, name: str) -> str:
     """One line on what the walk compiles in (tables vs code) and where its sizes come from."""
     from ..codegen import walk_manifest
@@ -80,7 +69,7 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import export, security_counter_of, validate_name
+    from ..codegen import export, model_metadata, security_counter_of, validate_name
     from ..errors import ExportError
     from ..modelio import check_device_pipeline, load_model
     from ..signing import load_signing_key

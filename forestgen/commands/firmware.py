@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..errors import VerificationError
     from ..firmware import HostFirmware, replay_trial
-    from .target import export_dir_of
+    from ..codegen import export_dir_of
 
     if args.m4:
         from ..target.emulator import require_emulator

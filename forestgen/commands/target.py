@@ -3,11 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import tempfile
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from .. import options
 
@@ -28,45 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait-states", type=options.int_range(0, 15), default=5, help="flash wait states (default 5 at 168 MHz)")
 
 
-def export_dir_of(path: Path, name: str | None) -> tuple[Path, str, Any]:
-    """(export folder, name, FixedPointForest) for an export folder or a model file (exported to a temp dir)."""
-    from ..codegen import export, load_export, read_manifest
-    from ..errors import ExportError
-
-    if path.is_dir():
-        manifest = read_manifest(path, name)
-        return path, manifest["name"], load_export(path, manifest["name"])
-    if not path.is_file():
-        raise ExportError(f"{path} is neither an export folder nor a model file")
-    from ..modelio import load_model
-    from .export import model_metadata
-
-    model = load_model(path)
-    out = Path(tempfile.mkdtemp(prefix="fg_target_export_"))
-    res = export(model, out, name=name or "model", **model_metadata(model))
-    return out, res.name, res.forest
-
-
-def real_rows(forest: Any, n_rows: int) -> np.ndarray:
-    """Quantized real feature rows (every k-th row of the bundled cycles) for the model's feature set."""
-    from ..data import load_cycles
-    from ..errors import DataError
-    from ..features import FEATURE_SETS, FeatureConfig, build_dataset
-
-    names = tuple(forest.feature_names)
-    match = [k for k, v in FEATURE_SETS.items() if v == names]
-    if not match:
-        raise DataError(f"no bundled feature set has the model's features {names}; cannot pick real rows")
-    ds = build_dataset(load_cycles(), FeatureConfig(match[0]))
-    step = max(1, ds.X.shape[0] // max(n_rows, 1))
-    return forest.quantize_inputs(ds.X[::step][:n_rows])
-
-
 def run(args: argparse.Namespace) -> int:
+    from ..codegen import export_dir_of
     from ..target.cycles import CycleModel
     from ..target.image import MemoryConfig
     from ..target.emulator import require_emulator
-    from ..target.measure import format_measurement, measure
+    from ..target.measure import format_measurement, measure, real_rows
     from ..target.toolchain import find_toolchain
 
     if not args.model.is_dir() and not args.model.is_file():

@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     from ..codegen import read_manifest
     from ..errors import VerificationError
     from ..harness import verify
-    from .export import model_metadata, parse_frac_bits
+    from ..codegen import model_metadata
+    from .export import parse_frac_bits
 
     if args.export_dir is not None:
         from ..outputs import check_set_dir

@@ -165,3 +165,18 @@ def format_measurement(m: Measurement) -> str:
         f"(ART I/D caches simulated) {m.cycles_flash_typical:.0f} = {m.us(m.cycles_flash_typical):.1f} µs; "
         f"{m.cycles_per_visited_node:.2f} cycles per visited node",
     ])
+
+
+def real_rows(forest: Any, n_rows: int) -> np.ndarray:
+    """Quantized real feature rows (every k-th row of the bundled cycles) for the model's feature set."""
+    from ..data import load_cycles
+    from ..errors import DataError
+    from ..features import FEATURE_SETS, FeatureConfig, build_dataset
+
+    names = tuple(forest.feature_names)
+    match = [k for k, v in FEATURE_SETS.items() if v == names]
+    if not match:
+        raise DataError(f"no bundled feature set has the model's features {names}; cannot pick real rows")
+    ds = build_dataset(load_cycles(), FeatureConfig(match[0]))
+    step = max(1, ds.X.shape[0] // max(n_rows, 1))
+    return forest.quantize_inputs(ds.X[::step][:n_rows])
