@@ -29,10 +29,11 @@ from .errors import ToolchainError, VerificationError
 from .metrics import r2_score
 from .paths import cache_dir, templates_dir
 from .progress import Progress
-from .target.toolchain import WARNING_FLAGS as STRICT_FLAGS  # the one set of C warning flags
+from .target.toolchain import WARNING_FLAGS
 from .fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
 
 HOST_CC = os.environ.get("CC", "gcc")
+STRICT_FLAGS = list(WARNING_FLAGS)  # the one set of C warning flags (toolchain.WARNING_FLAGS), as a list
 SANITIZE_FLAGS = ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
 CFFI_FLAGS = ["-O2"]
 
