@@ -269,6 +269,8 @@ def test_parallel_exports_and_sigkills_leave_the_old_or_the_new_complete_set(for
             killed += os.WIFSIGNALED(status)
             completed += os.WIFEXITED(status)
         assert _tree(out) in valid  # after the round: one complete set, the user's file kept
+    print(f"20 rounds x 4 exporters: {killed} SIGKILLed mid-export, {completed} completed, {snapshots} lock-free "
+          "snapshots, 0 mixes")
     assert killed >= 5 and completed >= 20 and snapshots > 0
     outputs.write_set(out, sets[1], previous_set("m"))  # the next export cleans up after killed ones
     assert _tree(out) == valid[1] and os.listdir(tmp_path) == ["out"]
