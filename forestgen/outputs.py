@@ -91,10 +91,13 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def _create(path: Path, data: bytes) -> None:
-    """Write a new file (must not exist) with mode 0666 & ~umask and fsync it."""
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC | os.O_NOFOLLOW, 0o666)
+def _create(path: Path, data: bytes, mode: int | None = None) -> None:
+    """Write a new file (must not exist) with mode 0666 & ~umask (or exactly ``mode``) and fsync it."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC | os.O_NOFOLLOW,
+                 0o666 if mode is None else mode & 0o666)
     try:
+        if mode is not None:
+            os.fchmod(fd, mode)
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view):]
@@ -107,14 +110,15 @@ def _temp_name(folder: Path, name: str, kind: str) -> Path:
     return folder / f".{name}{_LEFTOVER}{kind}-{secrets.token_hex(4)}"
 
 
-def write_atomic(path: str | os.PathLike, data: Data) -> Path:
-    """Write ``data`` (bytes, or str as UTF-8) to ``path`` atomically (see the module doc)."""
+def write_atomic(path: str | os.PathLike, data: Data, mode: int | None = None) -> Path:
+    """Write ``data`` (bytes, or str as UTF-8) to ``path`` atomically (see the module doc); ``mode``
+    (e.g. 0o600 for a private key) sets the file's exact mode instead of 0666 & ~umask."""
     path = Path(path)
     _check_target(path)
     folder = _folder(path)
     tmp = _temp_name(folder, path.name, "tmp")
     try:
-        _create(tmp, _as_bytes(data))
+        _create(tmp, _as_bytes(data), mode)
         os.replace(tmp, path)
         _fsync_dir(folder)
     except OSError as exc:

@@ -9,10 +9,10 @@ and A, then the RFC 8032 equation. The device's key id of a public key is its fi
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 from .errors import ExportError
+from .outputs import write_atomic
 
 PUBLIC_KEY_SIZE = 32
 SIGNATURE_SIZE = 64
@@ -73,18 +73,6 @@ def key_id(public_key: bytes) -> bytes:
     return bytes(public_key[:KEY_ID_SIZE])
 
 
-def _write_new(path: Path, data: bytes, mode: int) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")  # created 0600
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def generate_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path, Path]:
     """Write a new key pair ``OUT.pem`` (private, 0600) and ``OUT.pub``; refuses to overwrite."""
     base = Path(out)
@@ -94,8 +82,8 @@ def generate_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path,
     if not force and (pem.exists() or pub.exists()):
         raise ExportError(f"{pem} or {pub} already exists: refusing to overwrite a key (choose another --out)")
     key = SigningKey.generate()
-    _write_new(pem, key.private_pem(), 0o600)
-    _write_new(pub, key.public_pem(), 0o644)
+    write_atomic(pem, key.private_pem(), mode=0o600)  # created 0600: never readable by others
+    write_atomic(pub, key.public_pem(), mode=0o644)
     return pem, pub
 
 

@@ -64,6 +64,13 @@ def test_write_atomic_mode_follows_umask_and_fsyncs(tmp_path, monkeypatch):
     assert stat.S_IMODE(os.stat(p).st_mode) == 0o640 and p.read_text() == "x"
     assert len(synced) == 2  # the file and its folder
     assert [q.name for q in tmp_path.iterdir()] == ["a.json"]
+    old = os.umask(0)
+    try:
+        key = outputs.write_atomic(tmp_path / "k.pem", b"secret", mode=0o600)  # exact, whatever the umask
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(key).st_mode) == 0o600
+    key.unlink()
 
 
 def test_write_atomic_refuses_non_regular_targets_and_keeps_them(tmp_path):
