@@ -96,6 +96,7 @@ class Evaluation:
     fit_time_s: float
     predict_time_s: float
     r2_vs_normative: float | None = None
+    direction: str | None = None  # cross-speed: 'C4→C5' (adapt on C4, score on C5)
 
 
 def make_base(config, X: np.ndarray, y: np.ndarray, policy: str | None = None, n_jobs: int = 1) -> HybridForestRegressor:
@@ -254,10 +255,12 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
             if not others:
                 continue
             ev = [(_cycle_label(data, c), *cyc[c], None) for c in others]
+            direction = f"{cond}→{'+'.join(sorted({data.cycles[c].condition for c in others}))}"
             for order in rotations(adapt_ids):
                 stream = [cyc[c] for c in order]
                 for name, spec in config.policies.items():
-                    evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="cross-speed", policy=name, sequence=seq))
+                    evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="cross-speed", policy=name,
+                                                                      sequence=seq, direction=direction))
                 seq += 1
     return dict(subject=subject, base_fit_s=base_fit_s, evaluations=[asdict(e) for e in evals], individual=individual)
 
@@ -308,17 +311,49 @@ def _per_subject_mean(rows: list[dict], key: str = "r2") -> dict[str, float]:
     return {s: float(np.mean(v)) for s, v in sorted(acc.items())}
 
 
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm–Bonferroni adjusted p-values (step-down, monotone, capped at 1), in input order."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    out, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        out[i] = running
+    return out
+
+
+def _paired(after: dict[str, float], before: dict[str, float]) -> dict | None:
+    """Wilcoxon signed-rank of per-subject means (None with < 2 subjects or no difference)."""
+    common = sorted(set(after) & set(before))
+    a = np.array([before[s] for s in common])
+    b = np.array([after[s] for s in common])
+    if len(common) < 2 or not np.any(a != b):
+        return None
+    stat = wilcoxon(b, a)
+    return dict(statistic=float(stat.statistic), p=float(stat.pvalue), n_subjects=len(common),
+                median_diff=float(np.median(b - a)))
+
+
+def design_key(e: dict) -> str:
+    """The summary's design name: cross-speed evaluations are split by direction."""
+    return e["design"] if not e.get("direction") else f"{e['design']} {e['direction']}"
+
+
 def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
-    """Per design, policy and iteration: mean/median R² and RMSE, sizes, times, Wilcoxon tests."""
+    """Per design, policy and iteration: mean/median R² and RMSE, sizes, times, and Wilcoxon
+    signed-rank tests on per-subject mean R² (k vs k−1, k vs the base k = 0, and the pure
+    individual model vs each policy's final hybrid on the held-out design), all Holm-corrected
+    together (``p_holm``; ``tests`` counts them)."""
     out: dict = {"designs": {}}
     groups: dict[tuple[str, str], list[dict]] = {}
     for e in evaluations:
-        groups.setdefault((e["design"], e["policy"]), []).append(e)
+        groups.setdefault((design_key(e), e["policy"]), []).append(e)
     order = {d: i for i, d in enumerate(DESIGNS)}
-    for (design, policy), rows in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 99), kv[0][1])):
+    tests: list[dict] = []
+    for (design, policy), rows in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0].split()[0], 99), kv[0])):
         its = sorted({r["iteration"] for r in rows})
         per_it = []
-        prev_subject_means = None
+        prev_subject_means = base_subject_means = None
         for k in its:
             rk = [r for r in rows if r["iteration"] == k]
             subj = _per_subject_mean(rk)
@@ -337,22 +372,34 @@ def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
             )
             if rk[0].get("r2_vs_normative") is not None:
                 entry["r2_vs_normative_mean"] = float(np.mean([r["r2_vs_normative"] for r in rk]))
-            if prev_subject_means is not None:
-                common = sorted(set(subj) & set(prev_subject_means))
-                a = np.array([prev_subject_means[s] for s in common])
-                b = np.array([subj[s] for s in common])
-                if len(common) >= 2 and np.any(a != b):
-                    stat = wilcoxon(b, a)
-                    entry["wilcoxon_vs_prev"] = dict(statistic=float(stat.statistic), p=float(stat.pvalue), n_subjects=len(common))
+            for key, ref in (("wilcoxon_vs_prev", prev_subject_means), ("wilcoxon_vs_base", base_subject_means)):
+                test = _paired(subj, ref) if ref is not None and not (key == "wilcoxon_vs_base" and k == 1) else None
+                if test is not None:
+                    entry[key] = test
+                    tests.append(test)
             prev_subject_means = subj
+            base_subject_means = subj if base_subject_means is None else base_subject_means
             per_it.append(entry)
         out["designs"].setdefault(design, {})[policy] = per_it
     if individual:
+        ind_subj = _per_subject_mean(individual)
         out["individual"] = dict(
             r2_mean=float(np.mean([i["r2"] for i in individual])),
             r2_median=float(np.median([i["r2"] for i in individual])),
             rmse_mean=float(np.mean([i["rmse"] for i in individual])),
+            wilcoxon_vs_hybrid={},
         )
+        for policy, rows in out["designs"].get("held-out", {}).items():
+            final = [e for e in groups[("held-out", policy)] if e["iteration"] == rows[-1]["iteration"]]
+            test = _paired(_per_subject_mean(final), ind_subj)  # hybrid minus individual
+            if test is not None:
+                out["individual"]["wilcoxon_vs_hybrid"][policy] = test
+                tests.append(test)
+    for test, adj in zip(tests, holm([t["p"] for t in tests])):
+        test["p_holm"] = adj
+        test["n_tests"] = len(tests)
+    out["multiple_comparisons"] = dict(method="Holm–Bonferroni", n_tests=len(tests),
+                                       family="every Wilcoxon test of this summary")
     return out
 
 

@@ -40,9 +40,21 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def _fmt_p(entry: dict) -> str:
-    w = entry.get("wilcoxon_vs_prev")
-    return "" if w is None else f"{w['p']:.3g}"
+def _fmt_p(entry: dict, key: str = "wilcoxon_vs_prev") -> str:
+    """``p (Holm p)`` of one Wilcoxon test of the summary, or empty."""
+    w = entry.get(key)
+    if w is None:
+        return ""
+    return f"{w['p']:.3g} ({w['p_holm']:.3g})" if "p_holm" in w else f"{w['p']:.3g}"
+
+
+def _design_title(design: str, titles: dict) -> str:
+    if design.startswith("cross-speed "):
+        direction = design.split(" ", 1)[1]
+        which = "comfortable → fast, the study's direction" if direction == "C4→C5" else (
+            "fast → comfortable" if direction == "C5→C4" else direction)
+        return f"Cross-speed {direction} ({which}): adapt on one speed's 2 cycles, score on the other speed's"
+    return titles.get(design, design)
 
 
 def protocol_markdown(result: dict) -> str:
@@ -57,6 +69,17 @@ def protocol_markdown(result: dict) -> str:
         f"{len(result['subjects'])} test subjects (leave-one-subject-out); {result['elapsed_s']:.0f} s.",
         "",
     ]
+    mc = s.get("multiple_comparisons")
+    if mc:
+        lines += [
+            f"Statistics: Wilcoxon signed-rank tests on per-subject mean R² (paired by subject), k vs k−1, "
+            f"k vs the base (k = 0), and the pure individual model vs each policy's final hybrid; p-values in "
+            f"parentheses are {mc['method']}-corrected over all {mc['n_tests']} tests of this report.",
+            "",
+            "Policies: ζ = 0.95 is forestgen's default update threshold (`HybridForestRegressor(policy=None)`), "
+            "not the study's: the study used ζ = 0.99 (row `ζ=0.99`).",
+            "",
+        ]
     if s["designs"].get("held-out"):
         lines += _study_side_by_side(s["designs"])
     titles = {
@@ -67,9 +90,10 @@ def protocol_markdown(result: dict) -> str:
         "normative": "Amputee variant: stream targets = normative torque; R² vs the subject's own torque (and vs the normative target)",
     }
     for design, per_policy in s["designs"].items():
-        lines += [f"## {titles.get(design, design)}", ""]
+        lines += [f"## {_design_title(design, titles)}", ""]
         has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
-        head = "| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms | predict ms/cycle | Wilcoxon p (k vs k−1) |"
+        head = ("| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms "
+                "| predict ms/cycle | Wilcoxon p k vs k−1 (Holm) | p k vs 0 (Holm) |")
         if has_norm:
             head += " R² vs normative |"
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
@@ -78,7 +102,7 @@ def protocol_markdown(result: dict) -> str:
                 row = (
                     f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {e['r2_subject_median']:.3f} | "
                     f"{e['rmse_mean']:.3f} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
-                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_p(e)} |"
+                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_p(e)} | {_fmt_p(e, 'wilcoxon_vs_base')} |"
                 )
                 if has_norm:
                     row += f" {e.get('r2_vs_normative_mean', float('nan')):.3f} |"
@@ -92,6 +116,12 @@ def protocol_markdown(result: dict) -> str:
             f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; RMSE {i['rmse_mean']:.3f} N·m/kg.",
             "",
         ]
+        if i.get("wilcoxon_vs_hybrid"):
+            lines += ["| hybrid policy (final k, held-out) vs individual | median Δ R² (hybrid − individual) | subjects | p (Holm) |",
+                      "|---|---|---|---|"]
+            for policy, w in i["wilcoxon_vs_hybrid"].items():
+                lines.append(f"| {policy} | {w['median_diff']:+.3f} | {w['n_subjects']} | {_fmt_p({'w': w}, 'w')} |")
+            lines.append("")
     return "\n".join(lines) + "\n"
 
 

@@ -126,3 +126,43 @@ def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):
     assert main(["evaluate", "--out", str(tmp_path), "--policies", "nonsense"]) == 2
     assert main(["evaluate", "--out", str(tmp_path), "--policies", "x=threshold:abc"]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_holm_step_down_by_hand():
+    from forestgen.protocol import holm
+
+    # sorted 0.005, 0.01, 0.03, 0.04 -> ×4, ×3, ×2, ×1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.9]) == [1.0, 1.0] and holm([]) == []
+
+
+def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
+    cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0"}, subjects=("S00", "S01", "S02"),
+                         normative=False, remaining=False, **SMALL)
+    res = run_protocol(data, cfg, progress=False)
+    s, ev = res["summary"], res["evaluations"]
+    conds = sorted({c.condition for c in data.cycles})
+    assert {k for k in s["designs"] if k.startswith("cross-speed")} == {
+        f"cross-speed {conds[0]}→{conds[1]}", f"cross-speed {conds[1]}→{conds[0]}"}
+
+    def means(design, k, direction=None):
+        rows = [e for e in ev if e["design"] == design and e["iteration"] == k and e.get("direction") == direction]
+        return np.array([np.mean([e["r2"] for e in rows if e["subject"] == x]) for x in ("S00", "S01", "S02")])
+
+    rows = s["designs"]["held-out"]["always (ζ=1.0)"]
+    for k in (2, 3):
+        expect = wilcoxon(means("held-out", k), means("held-out", 0))
+        assert rows[k]["wilcoxon_vs_base"]["p"] == pytest.approx(expect.pvalue)
+    assert "wilcoxon_vs_base" not in rows[1]  # k = 1 vs 0 is the k vs k−1 test already
+    ind = np.array([np.mean([i["r2"] for i in res["individual"] if i["subject"] == x]) for x in ("S00", "S01", "S02")])
+    got = s["individual"]["wilcoxon_vs_hybrid"]["always (ζ=1.0)"]
+    assert got["p"] == pytest.approx(wilcoxon(means("held-out", 3), ind).pvalue)
+    tests = [e[key] for rs in s["designs"].values() for r in rs.values() for e in r
+             for key in ("wilcoxon_vs_prev", "wilcoxon_vs_base") if key in e] + [got]
+    n = s["multiple_comparisons"]["n_tests"]
+    assert n == len(tests) > 5
+    assert all(t["p_holm"] >= t["p"] and t["n_tests"] == n for t in tests)
+    assert min(t["p_holm"] for t in tests) == pytest.approx(min(1.0, n * min(t["p"] for t in tests)))
+    md = protocol_markdown(res)
+    assert "Holm–Bonferroni-corrected over all" in md and "the study used ζ = 0.99" in md
+    assert f"Cross-speed {conds[0]}→{conds[1]}" in md and "hybrid policy (final k, held-out) vs individual" in md

@@ -2,7 +2,8 @@
 
 1. the study's protocol (``forestgen evaluate``) → results/protocol/
 2. a personalised model for one subject: ``train`` on the other 17 subjects (causal features, as
-   the device computes them), ``adapt`` on the subject's cycles, ``export`` to C, ``verify``
+   the device computes them), ``adapt`` on the subject's cycle of the replayed speed (per speed, as
+   the protocol advises), ``export`` to C, ``verify``
    bit-exactness and the error vs the float model, and run it in ``firmware`` (1 kHz control loop
    over the subject's real recording, fixed-point features on the device)
 3. the policy table on the Cortex-M4 (``forestgen bench``, a short default run) → results/bench/
@@ -60,9 +61,10 @@ def run(args: argparse.Namespace) -> int:
     # the deployable model uses the device's causal feature pipeline (docs/features.md, docs/target.md)
     _step("2a. base model on the other subjects (causal features, as the device computes them)",
           ["train", "--exclude-subjects", args.subject, *fs, "--causal", "--out", str(base)])
-    # C4 right is held out: the firmware step replays that trial, which the model has not seen
-    _step("2b. personalise cycle by cycle (C4 right held out)",
-          ["adapt", str(base), "--subject", args.subject, "--cycles", "C4/l,C5/r,C5/l", "--policy", args.policy, "--out", str(mine)])
+    # personalised per speed (updates from the other speed lower R², docs/protocol.md): the firmware
+    # step replays the comfortable-speed trial C4 right, so the model adapts on C4 left only
+    _step("2b. personalise at the replayed speed (C4 left; C4 right held out for the replay)",
+          ["adapt", str(base), "--subject", args.subject, "--cycles", "C4/l", "--policy", args.policy, "--out", str(mine)])
     _step("2c. export to fixed-point C", ["export", str(mine), "--out", str(out / "export"), "--name", "ankle"])
     _step("2d. verify C == Python fixed point, and the error vs the float model",
           ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
