@@ -45,6 +45,7 @@ class Segment:
     label: str = "base"  # 'base', 'update-1', ...
     seq: int = 0  # 0 for the base, k for the k-th update ever applied (never reused)
     max_depth: int = 6
+    band: str = ""  # speed band the update was fitted on ('' = every band: the base, untagged updates)
 
     _cache: tuple | None = field(default=None, init=False, repr=False)
 
@@ -223,8 +224,11 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         ).fit(X, y)
         return [from_sklearn(e) for e in rf.estimators_]
 
-    def adapt(self, X, y) -> UpdateReport:
-        """Show the model one gait cycle; add an update segment if the policy says so."""
+    def adapt(self, X, y, band: str = "") -> UpdateReport:
+        """Show the model one gait cycle; add an update segment if the policy says so.
+
+        ``band`` tags the new segment with the speed band of the cycle (:func:`speed_band` of its
+        stride time); ``predict(X, band=...)`` can then use the base plus that band's segments."""
         self._check_fitted()
         self._check_params()
         X, y = self._check_Xy(X, y, reset=False)
@@ -241,7 +245,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         start = time.perf_counter()
         trees = self._fit_segment_trees(X, y, shape, seq)
         fit_time = time.perf_counter() - start
-        new = Segment(trees, shape.weight, f"update-{seq}", seq, shape.max_depth)
+        new = Segment(trees, shape.weight, f"update-{seq}", seq, shape.max_depth, str(band))
         candidate = [*self.segments_, new]
         outcome = policy.settle(candidate, seq, lambda: _segment_means(candidate, X))
         reason = "; ".join(r for r in (reason, outcome.reason) if r)
@@ -259,10 +263,12 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return report
 
     # ------------------------------------------------------------------ prediction
-    def predict(self, X) -> np.ndarray:
-        """Weighted mean over all trees of all segments."""
+    def predict(self, X, band: str | None = None) -> np.ndarray:
+        """Weighted mean over all trees of all segments (``band``: only the untagged segments, the
+        base among them, and those fitted in that speed band)."""
         self._check_fitted()
-        return _weighted_mean(self.segments_, self._check_X(X, reset=False))
+        segments = self.segments_ if band is None else [s for s in self.segments_ if s.band in ("", band)]
+        return _weighted_mean(segments, self._check_X(X, reset=False))
 
     def segment_predictions(self, X) -> np.ndarray:
         """Mean prediction of each segment, shape (n_segments, n_rows)."""
@@ -282,6 +288,16 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return sum(s.n_nodes for s in self.segments_)
 
 
+#: Stride time (s) below which a cycle is in the 'fast' band (bundled data: comfortable-speed strides
+#: 0.93–1.50 s, median 1.10; fast 0.75–1.08 s, median 0.92).
+FAST_STRIDE_S = 1.0
+
+
+def speed_band(stride_time_s: float, fast_below_s: float = FAST_STRIDE_S) -> str:
+    """The speed band of a gait cycle from its stride time (what the device measures): 'fast' or 'comfortable'."""
+    if not stride_time_s > 0:
+        raise DataError(f"stride time must be positive, got {stride_time_s!r}")
+    return "fast" if stride_time_s < fast_below_s else "comfortable"
 
 
 def _weighted_mean(segments: list[Segment], X: np.ndarray) -> np.ndarray:
@@ -295,4 +311,4 @@ def _segment_means(segments: list[Segment], X: np.ndarray) -> dict[int, np.ndarr
     return {s.seq: s.tree_sum(X) / s.n_trees for s in segments}
 
 
-__all__ = ["HybridForestRegressor", "Segment", "UpdateReport", "ModelNotFittedError", "FITTERS"]
+__all__ = ["HybridForestRegressor", "Segment", "UpdateReport", "ModelNotFittedError", "FITTERS", "speed_band"]

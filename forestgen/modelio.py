@@ -98,7 +98,7 @@ def _header(model: HybridForestRegressor, metadata: dict, arrays: dict[str, np.n
         "seed": int(model.seed_),
         "last_seq": int(model.last_seq_),
         "segments": [
-            {"label": s.label, "seq": int(s.seq), "weight": int(s.weight), "max_depth": int(s.max_depth),
+            {"label": s.label, "seq": int(s.seq), "weight": int(s.weight), "max_depth": int(s.max_depth), "band": str(s.band),
              "n_trees": s.n_trees, "n_nodes": s.n_nodes}
             for s in model.segments_
         ],
@@ -349,7 +349,10 @@ def _segments(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[Seg
                 raise ModelFormatError(f"segment {i} ({seg['label']}) tree {k}: {exc}") from None
             if tree.depth() > seg["max_depth"]:
                 raise ModelFormatError(f"segment {i} ({seg['label']}) tree {k} is deeper than max_depth {seg['max_depth']}")
-        out.append(Segment(trees, seg["weight"], seg["label"], seg["seq"], seg["max_depth"]))
+        band = seg.get("band", "")
+        if not isinstance(band, str):
+            raise ModelFormatError(f"segment {i} ({seg['label']}): band must be a string")
+        out.append(Segment(trees, seg["weight"], seg["label"], seg["seq"], seg["max_depth"], band))
     return out
 
 

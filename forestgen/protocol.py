@@ -34,7 +34,7 @@ from sklearn.metrics import mean_squared_error
 from .errors import DataError
 from .features import Dataset
 from .metrics import r2_score
-from .hybrid import HybridForestRegressor
+from .hybrid import HybridForestRegressor, speed_band
 from .normative import normative_torque
 from .policies import policy_from_spec
 from .progress import Progress
@@ -97,6 +97,7 @@ class Evaluation:
     predict_time_s: float
     r2_vs_normative: float | None = None
     direction: str | None = None  # cross-speed: 'C4→C5' (adapt on C4, score on C5)
+    r2_speed_aware: float | None = None  # predict with the base + the segments of the cycle's speed band
 
 
 def make_base(config, X: np.ndarray, y: np.ndarray, policy: str | None = None, n_jobs: int = 1) -> HybridForestRegressor:
@@ -170,9 +171,10 @@ def _run_stream(
     for k in range(len(stream) + 1):
         if k > 0:
             report = model.adapt(*stream[k - 1])
-        for label, X, y, y_norm in evals[k:] if remaining else evals:
+        for label, X, y, y_norm, *band in evals[k:] if remaining else evals:
             p, dt = _timed_predict(model, X)
             r2, rmse = _score(y, p)
+            r2_band = _score(y, model.predict(X, band=band[0]))[0] if band else None
             out.append(
                 Evaluation(
                     **meta,
@@ -186,6 +188,7 @@ def _run_stream(
                     fit_time_s=float(report.fit_time_s) if report is not None and report.updated else 0.0,
                     predict_time_s=dt,
                     r2_vs_normative=None if y_norm is None else _score(y_norm, p)[0],
+                    r2_speed_aware=r2_band,
                 )
             )
     return out
@@ -202,6 +205,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     base_fit_s = time.perf_counter() - t0
     ids = _subject_cycle_ids(data, subject)
     cyc = {cid: data.cycle(cid) for cid in ids}
+    band = {cid: speed_band(data.cycles[cid].duration_s) for cid in ids}  # from the stride time
     evals: list[Evaluation] = []
     individual: list[dict] = []
     seq = 0
@@ -209,8 +213,8 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
         stream_ids = [c for c in ids if c != held]
         Xh, yh = cyc[held]
         for order in rotations(stream_ids):
-            stream = [cyc[c] for c in order]
-            ev = [(_cycle_label(data, held), Xh, yh, None)]
+            stream = [(*cyc[c], band[c]) for c in order]
+            ev = [(_cycle_label(data, held), Xh, yh, None, band[held])]
             for name, spec in config.policies.items():
                 evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="held-out", policy=name, sequence=seq))
             seq += 1
@@ -254,10 +258,10 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
             others = [c for c in ids if data.cycles[c].condition != cond]
             if not others:
                 continue
-            ev = [(_cycle_label(data, c), *cyc[c], None) for c in others]
+            ev = [(_cycle_label(data, c), *cyc[c], None, band[c]) for c in others]
             direction = f"{cond}→{'+'.join(sorted({data.cycles[c].condition for c in others}))}"
             for order in rotations(adapt_ids):
-                stream = [cyc[c] for c in order]
+                stream = [(*cyc[c], band[c]) for c in order]
                 for name, spec in config.policies.items():
                     evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="cross-speed", policy=name,
                                                                       sequence=seq, direction=direction))
@@ -341,8 +345,8 @@ def design_key(e: dict) -> str:
 
 def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
     """Per design, policy and iteration: mean/median R² and RMSE, sizes, times, and Wilcoxon
-    signed-rank tests on per-subject mean R² (k vs k−1, k vs the base k = 0, and the pure
-    individual model vs each policy's final hybrid on the held-out design), all Holm-corrected
+    signed-rank tests on per-subject mean R² (k vs k−1, k vs the base k = 0, speed-aware vs plain
+    prediction, and the pure individual model vs each policy's final hybrid on the held-out design), all Holm-corrected
     together (``p_holm``; ``tests`` counts them)."""
     out: dict = {"designs": {}}
     groups: dict[tuple[str, str], list[dict]] = {}
@@ -372,6 +376,13 @@ def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
             )
             if rk[0].get("r2_vs_normative") is not None:
                 entry["r2_vs_normative_mean"] = float(np.mean([r["r2_vs_normative"] for r in rk]))
+            if rk[0].get("r2_speed_aware") is not None:
+                entry["r2_speed_aware_mean"] = float(np.mean([r["r2_speed_aware"] for r in rk]))
+                entry["r2_speed_aware_median"] = float(np.median([r["r2_speed_aware"] for r in rk]))
+                test = _paired(_per_subject_mean(rk, "r2_speed_aware"), subj) if k > 0 else None
+                if test is not None:  # speed-aware minus plain averaging, same models
+                    entry["wilcoxon_speed_aware"] = test
+                    tests.append(test)
             for key, ref in (("wilcoxon_vs_prev", prev_subject_means), ("wilcoxon_vs_base", base_subject_means)):
                 test = _paired(subj, ref) if ref is not None and not (key == "wilcoxon_vs_base" and k == 1) else None
                 if test is not None:

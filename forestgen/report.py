@@ -76,6 +76,9 @@ def protocol_markdown(result: dict) -> str:
             f"k vs the base (k = 0), and the pure individual model vs each policy's final hybrid; p-values in "
             f"parentheses are {mc['method']}-corrected over all {mc['n_tests']} tests of this report.",
             "",
+            "Speed-aware: the same models predicting with the base plus only the segments fitted in the scored "
+            "cycle's speed band (stride time < 1.0 s = fast), beside plain averaging over all segments.",
+            "",
             "Policies: ζ = 0.95 is forestgen's default update threshold (`HybridForestRegressor(policy=None)`), "
             "not the study's: the study used ζ = 0.99 (row `ζ=0.99`).",
             "",
@@ -92,10 +95,13 @@ def protocol_markdown(result: dict) -> str:
     for design, per_policy in s["designs"].items():
         lines += [f"## {_design_title(design, titles)}", ""]
         has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
+        has_band = any("r2_speed_aware_mean" in e for rows in per_policy.values() for e in rows)
         head = ("| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms "
                 "| predict ms/cycle | Wilcoxon p k vs k−1 (Holm) | p k vs 0 (Holm) |")
         if has_norm:
             head += " R² vs normative |"
+        if has_band:
+            head += " R² speed-aware mean / median, p vs plain (Holm) |"
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
         for policy, rows in per_policy.items():
             for e in rows:
@@ -106,6 +112,9 @@ def protocol_markdown(result: dict) -> str:
                 )
                 if has_norm:
                     row += f" {e.get('r2_vs_normative_mean', float('nan')):.3f} |"
+                if has_band:
+                    row += (f" {e.get('r2_speed_aware_mean', float('nan')):.3f} / {e.get('r2_speed_aware_median', float('nan')):.3f}"
+                            f" {_fmt_p(e, 'wilcoxon_speed_aware')} |")
                 lines.append(row)
         lines.append("")
     if "individual" in s:

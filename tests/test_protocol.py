@@ -158,7 +158,7 @@ def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
     got = s["individual"]["wilcoxon_vs_hybrid"]["always (ζ=1.0)"]
     assert got["p"] == pytest.approx(wilcoxon(means("held-out", 3), ind).pvalue)
     tests = [e[key] for rs in s["designs"].values() for r in rs.values() for e in r
-             for key in ("wilcoxon_vs_prev", "wilcoxon_vs_base") if key in e] + [got]
+             for key in ("wilcoxon_vs_prev", "wilcoxon_vs_base", "wilcoxon_speed_aware") if key in e] + [got]
     n = s["multiple_comparisons"]["n_tests"]
     assert n == len(tests) > 5
     assert all(t["p_holm"] >= t["p"] and t["n_tests"] == n for t in tests)
@@ -166,3 +166,24 @@ def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
     md = protocol_markdown(res)
     assert "Holm–Bonferroni-corrected over all" in md and "the study used ζ = 0.99" in md
     assert f"Cross-speed {conds[0]}→{conds[1]}" in md and "hybrid policy (final k, held-out) vs individual" in md
+
+
+def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
+    from forestgen.hybrid import HybridForestRegressor, speed_band
+
+    assert speed_band(0.9) == "fast" and speed_band(1.1) == "comfortable"
+    X0, y0 = data.cycle(0)
+    m = HybridForestRegressor(n_estimators=4, max_depth=3, update_n_estimators=3, update_max_depth=3,
+                              policy="threshold:1.0", random_state=0).fit(data.X, data.y)
+    m.adapt(*data.cycle(1), band="fast")
+    m.adapt(*data.cycle(2), band="comfortable")
+    base, fast, comf = (s.tree_sum(X0) for s in m.segments_)
+    assert np.allclose(m.predict(X0, band="fast"), (base + fast) / 7)
+    assert np.allclose(m.predict(X0, band="comfortable"), (base + comf) / 7)
+    assert np.allclose(m.predict(X0), (base + fast + comf) / 10)
+    # the protocol scores both on the same models: at k = 0 (base only) they agree
+    cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0"}, normative=False, remaining=False, **SMALL)
+    ev = evaluate_subject(data, "S01", cfg)["evaluations"]
+    held = [e for e in ev if e["design"] == "held-out"]
+    assert all(e["r2_speed_aware"] is not None for e in held)
+    assert all(e["r2_speed_aware"] == pytest.approx(e["r2"]) for e in held if e["iteration"] == 0)
