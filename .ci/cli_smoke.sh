@@ -8,6 +8,7 @@ repo=$(cd "$(dirname "$0")/.." && pwd)
 work=$(mktemp -d "${TMPDIR:-/tmp}/fg_cli_smoke.XXXXXX")
 trap 'rm -rf "$work"' EXIT
 cd "$work"
+export XDG_CACHE_HOME="$work/cache"  # no per-user Monocypher copy: the package must ship its own
 "$venv/bin/python" - "$repo" <<'PY'
 import sys
 from pathlib import Path

@@ -21,8 +21,10 @@ py=${FG_MIN_PYTHON:-python3}
 echo "minimum versions on $($py --version): $(echo $pins)"
 $py -m venv "$tmp/venv"
 "$tmp/venv/bin/python" -m pip install -q --only-binary=:all: $pins "pytest>=7"
+(cd "$repo" && python3 -m forestgen.vendor)
 "$tmp/venv/bin/python" -m pip install -q --no-deps "$repo"
 bash "$repo/.ci/cli_smoke.sh" "$tmp/venv"
 cd "$repo"
 "$tmp/venv/bin/python" -m pytest -q -p no:cacheprovider --disable-warnings -m "not target" tests/test_hybrid.py tests/test_modelio.py \
-  tests/test_features.py tests/test_protocol.py tests/test_codegen.py tests/test_harness.py tests/test_device_features.py
+  tests/test_features.py tests/test_protocol.py tests/test_codegen.py tests/test_harness.py tests/test_device_features.py \
+  tests/test_signing.py

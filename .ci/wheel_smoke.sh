@@ -5,13 +5,14 @@ set -euo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/fg_wheel.XXXXXX")
 trap 'rm -rf "$tmp"' EXIT
+(cd "$repo" && python3 -m forestgen.vendor)  # forestgen/_vendor/ (gitignored) must be in the wheel
 python3 -m pip wheel -q --no-deps -w "$tmp/dist" "$repo"
 wheel=$(ls "$tmp"/dist/forestgen-*.whl)
 python3 - "$wheel" <<'PY'
 import sys, zipfile
 names = set(zipfile.ZipFile(sys.argv[1]).namelist())
 need = ["forestgen/templates/c/model.h.j2", "forestgen/templates/c/fg_runtime.h", "forestgen/firmware_sim/fg_control.c",
-        "forestgen/datasets/schreiber2019/cycles_101.csv"]
+        "forestgen/datasets/schreiber2019/cycles_101.csv", "forestgen/_vendor/monocypher/monocypher.c"]
 missing = [n for n in need if n not in names]
 if missing:
     sys.exit(f"wheel lacks {missing}")
