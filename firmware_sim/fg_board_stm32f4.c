@@ -42,26 +42,26 @@ typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 400000
 #define FG_IWDG_RLR FG_REG(0x40003008u)
 #define FG_IWDG_SR FG_REG(0x4000300Cu)
 
-#define FG_RCC_CR_HSEON (1u << 16)
-#define FG_RCC_CR_HSERDY (1u << 17)
-#define FG_RCC_CR_PLLON (1u << 24)
-#define FG_RCC_CR_PLLRDY (1u << 25)
-#define FG_RCC_PLLCFGR_SRC_HSE (1u << 22)
+#define FG_RCC_CR_HSEON ((uint32_t)1u << 16)
+#define FG_RCC_CR_HSERDY ((uint32_t)1u << 17)
+#define FG_RCC_CR_PLLON ((uint32_t)1u << 24)
+#define FG_RCC_CR_PLLRDY ((uint32_t)1u << 25)
+#define FG_RCC_PLLCFGR_SRC_HSE ((uint32_t)1u << 22)
 #define FG_RCC_PLLCFGR_RESERVED 0xF0BC8000u /* bits 31:28, 23, 21:18, 15: keep at their reset value */
 #define FG_RCC_CFGR_SW_PLL 2u
 #define FG_RCC_CFGR_SWS_MASK (3u << 2)
 #define FG_RCC_CFGR_SWS_PLL (2u << 2)
 #define FG_RCC_CFGR_PPRE1_DIV4 (5u << 10)
 #define FG_RCC_CFGR_PPRE2_DIV2 (4u << 13)
-#define FG_RCC_APB1ENR_PWREN (1u << 28)
+#define FG_RCC_APB1ENR_PWREN ((uint32_t)1u << 28)
 #define FG_PWR_CR_VOS_SCALE1 (3u << 14) /* F405/407: bit 14 only (bit 15 reads 0); F429: VOS = 11 */
 #define FG_FLASH_ACR_LATENCY_5WS 5u
 #define FG_FLASH_ACR_LATENCY_MASK 0xFu
-#define FG_FLASH_ACR_PRFTEN (1u << 8)
-#define FG_FLASH_ACR_ICEN (1u << 9)
-#define FG_FLASH_ACR_DCEN (1u << 10)
-#define FG_FLASH_ACR_ICRST (1u << 11)
-#define FG_FLASH_ACR_DCRST (1u << 12)
+#define FG_FLASH_ACR_PRFTEN ((uint32_t)1u << 8)
+#define FG_FLASH_ACR_ICEN ((uint32_t)1u << 9)
+#define FG_FLASH_ACR_DCEN ((uint32_t)1u << 10)
+#define FG_FLASH_ACR_ICRST ((uint32_t)1u << 11)
+#define FG_FLASH_ACR_DCRST ((uint32_t)1u << 12)
 #define FG_PLL_N 336u
 #define FG_PLL_Q 7u
 #define FG_HSI_HZ 16000000u

@@ -140,7 +140,7 @@ void fg_control_stats(fg_envelope_stats_t *out)
 static void fg_watchdog_step(uint32_t out_of_range)
 {
     const uint32_t w = fg_ctl_env.fault_window;
-    const uint32_t mask = (w >= 32u) ? UINT32_MAX : ((1u << w) - 1u);
+    const uint32_t mask = (w >= 32u) ? UINT32_MAX : (((uint32_t)1u << w) - 1u);
     fg_ctl_stats.window_faults -= (fg_ctl_history >> (w - 1u)) & 1u; /* the step leaving the window */
     fg_ctl_history = ((fg_ctl_history << 1) | out_of_range) & mask;
     fg_ctl_stats.window_faults += out_of_range;
@@ -153,7 +153,7 @@ static void fg_watchdog_step(uint32_t out_of_range)
 int32_t fg_control_step(const int16_t *raw)
 {
     const int32_t prev = fg_ctl_torque;
-    const uint32_t update = (fg_ctl_model != (fg_control_model_t)0 && fg_ctl_stats.fallback == 0u) ? 1u : 0u;
+    const uint32_t update = (fg_ctl_model != (fg_control_model_t)0 && fg_ctl_stats.fallback == 0u) ? (uint32_t)1u : (uint32_t)0u;
     uint32_t out_of_range = 0u;
     int32_t y;
     int32_t c;

@@ -28,6 +28,7 @@
 #define FG_SYST_CVR (*(volatile uint32_t *)0xE000E018u)
 #define FG_SYST_RELOAD_MAX 0x00FFFFFFu
 
+extern int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* external: a debugger, DMA or the emulator writes it */
 int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* last sensor sample (Q9.6 deg) */
 
 void SysTick_Handler(void);

@@ -98,6 +98,7 @@ typedef void (*fg_vector_t)(void);
 
 #define FG_N_VECTORS (16 FG_DEVICE_IRQS(FG_IRQ_COUNT))
 
+extern const fg_vector_t fg_vector_table[FG_N_VECTORS]; /* the linker script places .isr_vector */
 __attribute__((section(".isr_vector"), used)) const fg_vector_t fg_vector_table[FG_N_VECTORS] = {
     (fg_vector_t)(uintptr_t)_estack,
     Reset_Handler,

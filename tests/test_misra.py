@@ -1,5 +1,6 @@
 """MISRA C:2012 with cppcheck's addon over the exported C of a small model (table and hybrid walks,
-fg_runtime.h, the update loader headers, the rendered fg_features.c/.h): every Required or Mandatory
+fg_runtime.h, the update loader headers, the rendered fg_features.c/.h) and over the example firmware's
+device sources (start-up, control loop, main, board support, A/B slots): every Required or Mandatory
 finding must be fixed or recorded, with its count, in docs/misra.md (and no stale record stays)."""
 
 import collections
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from forestgen.cli import main
-from forestgen.paths import REPO_DIR
+from forestgen.paths import REPO_DIR, firmware_dir
 from needs import tool_or_skip
 
 NAME = "ank"
@@ -24,6 +25,11 @@ ADVISORY = {"1.2", "2.3", "2.4", "2.5", "2.6", "2.7", "4.2", "5.9", "8.7", "8.9"
 MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21.17", "21.18", "21.19", "21.20",
              "22.2", "22.4", "22.5", "22.6"}
 VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
+# The example firmware's device code (issue 9: the bring-up a firmware team copies), per board define;
+# host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
+FIRMWARE = {"FG_BOARD_STM32F407": ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_stm32f4.c",
+                                   "ab/fg_ab.c"),
+            "FG_BOARD_MPS2_AN386": ("fg_startup.c", "fg_board_mps2.c")}
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 
 
@@ -71,6 +77,24 @@ def misra_findings(cppcheck: str, exports) -> collections.Counter:
     return collections.Counter((f, r) for f, _, r in seen)
 
 
+def firmware_findings(cppcheck: str, export_dir: Path) -> collections.Counter:
+    """("firmware_sim/<file>", rule) -> distinct findings in the example firmware's device sources."""
+    fw = firmware_dir()
+    seen = set()
+    for board, sources in FIRMWARE.items():
+        proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
+                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), f"-D{board}",
+                               "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources)],
+                              capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr
+        for line in proc.stderr.splitlines():
+            m = _FINDING.match(line.strip())
+            if m and Path(m["file"]).resolve().is_relative_to(fw.resolve()):
+                rel = Path(m["file"]).resolve().relative_to(fw.resolve()).as_posix()
+                seen.add((f"firmware_sim/{rel}", int(m["line"]), m["rule"]))
+    return collections.Counter((f, r) for f, _, r in seen)
+
+
 def recorded_deviations() -> collections.Counter:
     """The deviation table of docs/misra.md: | file | rule | category | count | reason |."""
     rows = collections.Counter()
@@ -84,7 +108,8 @@ def recorded_deviations() -> collections.Counter:
 
 
 def test_every_required_finding_is_fixed_or_recorded(exports):
-    found = misra_findings(_cppcheck_or_skip(), exports)
+    cppcheck = _cppcheck_or_skip()
+    found = misra_findings(cppcheck, exports) + firmware_findings(cppcheck, exports["table"][0])
     gated = collections.Counter({k: n for k, n in found.items() if category(k[1]) != "Advisory"})
     advisory = sum(n for k, n in found.items() if category(k[1]) == "Advisory")
     print(f"\nMISRA C:2012 (cppcheck addon): {sum(gated.values())} Required/Mandatory, {advisory} Advisory")
@@ -108,3 +133,16 @@ def test_the_gate_catches_a_new_violation(exports, tmp_path):
                    "int ank_is_null(const int16_t *p)\n{\n    return (p == 0) ? 1 : 0;\n}\n")
     found = misra_findings(cppcheck, {"table": (bad, template)})
     assert found[(template, "11.9")] >= 1
+
+
+def test_the_gate_covers_the_example_firmware(exports, tmp_path, monkeypatch):
+    """A Required violation added to the device firmware (fg_control.c) is found too."""
+    cppcheck = _cppcheck_or_skip()
+    fw = tmp_path / "firmware_sim"
+    shutil.copytree(firmware_dir(), fw)
+    src = fw / "fg_control.c"
+    src.write_text(src.read_text() + "\nint32_t fg_control_is_null(const int16_t *p);\n"
+                   "int32_t fg_control_is_null(const int16_t *p)\n{\n    return (p == 0) ? 1 : 0;\n}\n")
+    monkeypatch.setattr(__import__(__name__), "firmware_dir", lambda: fw)
+    found = firmware_findings(cppcheck, exports["table"][0])
+    assert found[("firmware_sim/fg_control.c", "11.9")] >= 1

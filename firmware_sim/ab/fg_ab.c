@@ -1,4 +1,5 @@
 /* fg_ab.c - A/B activation of model-update images (see fg_ab.h). C99, no malloc, no recursion. */
+#include <stddef.h>
 #include "fg_ab.h"
 
 #define FG_AB_ANY_STATE 0u
@@ -236,7 +237,7 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     fg_totals_t totals;
     fg_ab_record_t rec;
     uint32_t i, n_blobs = 0u, found;
-    if (ab == 0 || flash == 0 || flash->mem == 0 || abi == 0 || base == 0) {
+    if (ab == NULL || flash == NULL || flash->mem == NULL || abi == NULL || base == NULL) {
         return FG_ERR_NULL;
     }
     if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || slot_sectors == 0u || flash->sector_size < FG_AB_RECORD_SIZE ||
@@ -328,7 +329,7 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     fg_ab_record_t rec;
     uint32_t i, n_blobs = 0u;
     fg_status_t st;
-    if (ab == 0 || ab->flash == 0 || image == 0) {
+    if (ab == NULL || ab->flash == NULL || image == NULL) {
         return FG_ERR_NULL;
     }
     if (ab->trial != 0u) {
@@ -344,7 +345,7 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
         return ab->last_error = FG_ERR_NULL;
     }
     rec.magic = FG_AB_RECORD_MAGIC;
-    rec.slot = (ab->active.slot == 0u) ? 1u : 0u;
+    rec.slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
     rec.state = FG_AB_STATE_TEST;
     rec.image_len = len;
     rec.security_counter = 0u;
@@ -379,7 +380,7 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab)
 {
     fg_ab_record_t rec;
     fg_status_t st;
-    if (ab == 0 || ab->flash == 0) {
+    if (ab == NULL || ab->flash == NULL) {
         return FG_ERR_NULL;
     }
     if (ab->trial == 0u) {
