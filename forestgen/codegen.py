@@ -5,7 +5,8 @@ the update-blob loader (``fg_segment.h``, ``fg_sha512.h``, Monocypher 4.0.3's ``
 licence), ``NAME_trust.h`` (the trusted Ed25519 key, if any, and the base identity) and the manifest ``NAME.json``. Three walks, same ``NAME.h`` API and bit-exact results
 (docs/target.md has the measured trade-off):
 
-* ``table`` (default): node-word tables walked by ``fg_forest_predict`` (4 B/node, ~15 cycles/node on the M4);
+* ``table`` (default): node-word tables (pair layout, forestgen.layout) walked by ``fg_forest_predict`` (4 B/node,
+  ~9-10 cycles per comparison on the M4);
 * ``unrolled``: every tree as nested if/else code (~7.5 B/node, ~3.2 cycles/node);
 * ``hybrid``: the base segment unrolled, the update segments as tables (one accumulator).
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from .errors import ExportError
 from .fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
+from .layout import PAIR, PREORDER, pair_decode
 from .outputs import read_bounded, set_lock, write_set
 from .paths import templates_dir
 
@@ -190,8 +192,10 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, 
     keep = set(resident_segments(fp, walk))
     segments = [
         {"index": k, "label": _comment_safe(s.label), "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
-         "nodes": c_words(s.nodes), "roots": c_words(s.roots, "{}u", 16), "resident": k in keep}
-        for k, s in enumerate(fp.segments)
+         "nodes": c_words(t.nodes), "roots": c_words(t.roots, "{}u", 16), "resident": k in keep, "layout": t.layout,
+         "init": f"{{{name}_seg{k}_nodes, {name}_seg{k}_roots, {s.n_nodes}u, {s.n_trees}u, {s.weight}u, "
+                 f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, 0u}}"}
+        for k, (s, t) in enumerate(zip(fp.segments, fp.tables))
     ]
     from .blob import BaseAbi
 
@@ -478,6 +482,20 @@ def check_manifest(manifest: Any, path: Path) -> None:
         raise ExportError(f"manifest {path}: walk {str(manifest.get('walk'))[:20]!r} is not one of {', '.join(WALKS)}")
 
 
+def _canonical(nodes: np.ndarray, roots: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """Pre-order (nodes, roots) of exported tables in ``layout``."""
+    if layout == PAIR:
+        return pair_decode(nodes, roots)
+    if layout != PREORDER:
+        raise ValueError(f"unknown node layout {layout!r}")
+    return nodes, roots
+
+
+def _layout_request(layouts: list[str]) -> str:
+    """The ``layout`` argument that reproduces an export's per-segment layouts."""
+    return PREORDER if all(x == PREORDER for x in layouts) else "auto"
+
+
 _TABLE = re.compile(r"static const uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\] = \{([^}]*)\};")
 
 
@@ -497,15 +515,24 @@ def load_export(export_dir: str | os.PathLike, name: str | None = None) -> Fixed
         tables[(int(m.group(2)), m.group(3))] = np.array([int(v, 0) for v in body if v.strip()], dtype=np.uint32)
     segs = manifest["segments"]
     try:
-        words = [(tables[(k, "nodes")], tables[(k, "roots")], s["weight"], s["label"]) for k, s in enumerate(segs)]
+        words = [(*_canonical(tables[(k, "nodes")], tables[(k, "roots")], s.get("layout", PREORDER)), s["weight"],
+                  s["label"]) for k, s in enumerate(segs)]
     except KeyError as exc:
         raise ExportError(f"{name}.c does not hold the tables its manifest lists ({exc}); re-export") from exc
+    except (IndexError, ValueError) as exc:
+        raise ExportError(f"{name}.c: a table does not decode in its manifest's layout ({exc}); re-export") from exc
     feats = manifest["features"]
     fp = FixedPointForest.from_words(
         words, [f["frac_bits"] for f in feats], manifest["leaf_frac_bits"],
         feature_names=[f["name"] for f in feats], feature_units=[f["unit"] for f in feats],
         target_name=manifest["target"]["name"], target_unit=manifest["target"]["unit"],
+        layout=_layout_request([s.get("layout", PREORDER) for s in segs]),
     )
     if fp.model_hash != manifest["model_hash"]:
         raise ExportError(f"{export_dir}: tables in {name}.c do not match the manifest hash; re-export")
+    if fp.layouts != [s.get("layout", PREORDER) for s in segs] or any(
+            not (np.array_equal(t.nodes, tables[(k, "nodes")]) and np.array_equal(t.roots, tables[(k, "roots")]))
+            for k, t in enumerate(fp.tables)):
+        raise ExportError(f"{export_dir}: tables in {name}.c are not the {'/'.join(sorted(set(fp.layouts)))} "
+                          "layout of the model they decode to; re-export")
     return fp

@@ -6,7 +6,8 @@ The rules (each argued in docs/fixed-point.md and enforced by tests/test_fixedpo
 * thresholds: float tree sends left iff ``float32(x) <= t``; for int16 ``q`` in Q(f) that is
   ``q <= floor(t·2^f)`` exactly; nodes whose threshold leaves the int16 range always go one way
   and are collapsed into their live child;
-* layout: pre-order node words (docs/architecture.md), right offset <= 4095;
+* layout: pre-order node words (docs/architecture.md), right offset <= 4095, the canonical form; each
+  segment is walked in the pair layout of ``forestgen.layout`` when it fits (``layout="auto"``);
 * leaves: int16 in Q(leaf_frac_bits), ``rint``; int32 accumulator bound proven here;
 * output: ``floor((2·acc + W) / (2·W))`` in the leaf Q format.
 """
@@ -23,6 +24,8 @@ import numpy as np
 
 from .errors import DataError, ModelFormatError, QuantizationError
 from .ir import MAX_FEATURES, MAX_WEIGHT, ForestIR, to_ir
+from .layout import (LAYOUTS, PAIR, PREORDER, SegmentTables, pair_check, pair_encode, pair_inputs, pair_sums,
+                     pair_unsupported)
 from .trees import TreeArrays
 
 INT16_MIN, INT16_MAX = -32768, 32767
@@ -31,7 +34,7 @@ R_MAX = 4095
 MAX_INPUT_FRAC_BITS = 15
 MAX_LEAF_FRAC_BITS = 14
 BYTES_PER_NODE = 4
-SEGMENT_STRUCT_BYTES = 16  # sizeof(fg_segment_t) on a 32-bit target (2 pointers, u32, 2×u16)
+SEGMENT_STRUCT_BYTES = 20  # sizeof(fg_segment_t) on a 32-bit target (2 pointers, u32, 2×u16, 2×u8, u16)
 ROUNDING_RULE = "y = floor((2*acc + W) / (2*W)), acc = sum_s w_s*sum_t leaf_t, W = sum_s w_s*n_s (round half up)"
 INPUT_ROUNDING = "q = clip(rint(x*2^f), -32768, 32767), rint = round half to even; saturating"
 FORMAT_VERSION = 1
@@ -127,6 +130,7 @@ class FixedPointForest:
         target_name: str = "ankle_torque",
         target_unit: str = "N·m/kg",
         ir: ForestIR | None = None,
+        layout: str = "auto",
     ) -> None:
         ifb = np.asarray(input_frac_bits, dtype=np.int64).reshape(-1)
         if not 1 <= ifb.size <= MAX_FEATURES or np.any(ifb < 0) or np.any(ifb > MAX_INPUT_FRAC_BITS):
@@ -152,6 +156,30 @@ class FixedPointForest:
         self.target_name, self.target_unit, self.ir = target_name, target_unit, ir
         check_accumulator(self.segments)
         self._decoded = [np.asarray(s.nodes, dtype=np.int64) for s in self.segments]
+        self.tables = [self._tables(s, layout) for s in self.segments]
+
+    def _tables(self, seg: FixedSegment, layout: str) -> SegmentTables:
+        """The tables the C walks for one segment: pair layout when it fits (or asked), else pre-order."""
+        if layout not in ("auto", *LAYOUTS):
+            raise QuantizationError(f"unknown node layout {layout!r}; choose auto, {' or '.join(LAYOUTS)}")
+        why = pair_unsupported(seg.nodes, seg.roots, self.n_features, seg.path_nodes)
+        if layout == PAIR and why:
+            raise QuantizationError(f"segment {seg.label!r} cannot use the pair layout: {why}")
+        if layout == PREORDER or why:
+            return SegmentTables(PREORDER, seg.nodes, seg.roots)
+        tables = pair_encode(seg.nodes, seg.roots, seg.path_nodes)
+        pair_check(tables, self.n_features, f"segment {seg.label!r}")  # the encoder is checked every time
+        return tables
+
+    def with_layout(self, layout: str) -> "FixedPointForest":
+        """The same model (same hash, same outputs) with its C tables in ``layout`` (auto, pair, preorder)."""
+        return FixedPointForest(self.segments, self.input_frac_bits, self.leaf_frac_bits, self.feature_names,
+                                self.feature_units, self.target_name, self.target_unit, ir=self.ir, layout=layout)
+
+    @property
+    def layouts(self) -> list[str]:
+        """Node layout of each segment's C tables ("pair" or "preorder")."""
+        return [t.layout for t in self.tables]
 
     @classmethod
     def from_words(
@@ -249,8 +277,9 @@ class FixedPointForest:
         out = np.empty((len(self.segments), Xq.shape[0]), dtype=np.int64)
         for lo in range(0, Xq.shape[0], _ROW_CHUNK):
             chunk = Xq[lo : lo + _ROW_CHUNK]
-            for k, (seg, words) in enumerate(zip(self.segments, self._decoded)):
-                out[k, lo : lo + chunk.shape[0]] = _walk(words, seg, chunk)
+            xb = pair_inputs(chunk)
+            for k, (seg, words, tab) in enumerate(zip(self.segments, self._decoded, self.tables)):
+                out[k, lo : lo + chunk.shape[0]] = pair_sums(tab, xb) if tab.layout == PAIR else _walk(words, seg, chunk)
         return out
 
     def predict_q(self, Xq: Any) -> np.ndarray:
@@ -314,8 +343,8 @@ class FixedPointForest:
             "accumulator": acc,
             "segments": [
                 {"label": s.label, "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
-                 "max_path_nodes": int(s.path_nodes.max()), "leaf_range": list(_leaf_min_max(s))}
-                for s in self.segments
+                 "max_path_nodes": int(s.path_nodes.max()), "leaf_range": list(_leaf_min_max(s)), "layout": t.layout}
+                for s, t in zip(self.segments, self.tables)
             ],
         }
 
@@ -530,12 +559,14 @@ def quantize(
     feature_names: Sequence[str] | None = None,
     feature_units: Sequence[str] | None = None,
     allow_collapse: bool = False,
+    layout: str = "auto",
 ) -> FixedPointForest:
     """Quantize a supported model (or a ForestIR) to the fixed-point reference (see module doc).
 
     QuantizationError when the input formats do not cover the training range and nodes collapse
     (the model's structure would change for training inputs; docs/fixed-point.md, "Collapse"),
-    unless ``allow_collapse``."""
+    unless ``allow_collapse``. ``layout`` = "auto" (pair layout per segment when it fits), "pair"
+    or "preorder" (the C tables' node layout; the model and its hash are the same)."""
     ir = model if isinstance(model, ForestIR) else to_ir(model, feature_names, feature_units)
     ifb = _choose_input_frac_bits(ir, X_train, input_frac_bits, headroom)
     laid = [
@@ -548,5 +579,5 @@ def quantize(
     fl = _choose_leaf_frac_bits(laid, weights, leaf_frac_bits)
     segments = [_pack_segment(ts, seg.weight, seg.label, fl) for ts, seg in zip(laid, ir.segments)]
     return FixedPointForest(
-        segments, ifb, fl, ir.feature_names, ir.feature_units, ir.target_name, ir.target_unit, ir=ir
+        segments, ifb, fl, ir.feature_names, ir.feature_units, ir.target_name, ir.target_unit, ir=ir, layout=layout
     )

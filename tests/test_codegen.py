@@ -241,7 +241,7 @@ def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, s
     macros = api(table.header.read_text())
     fp = table.forest
     upd = fp.segments[1]
-    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": 4 * upd.n_nodes + 4 * upd.n_trees + 16}
+    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": 4 * upd.n_nodes + 4 * upd.n_trees + 20}
     for walk, res in walk_exports.items():
         h, c = res.header.read_text(), res.source.read_text()
         assert res.walk == walk and f'#define ankle_WALK "{walk}"' in h

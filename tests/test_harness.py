@@ -100,10 +100,11 @@ def test_tampered_c_tables_are_mismatches(model, tmp_path):
     res = export(m, tmp_path, name="tamp")
     fp = res.forest
     text = res.source.read_text()
-    r, _, v = decode_nodes(fp.segments[0].nodes)
-    leaf = int(np.nonzero(r == 0)[0][0])
-    old = f"0x{int(fp.segments[0].nodes[leaf]):08X}u"
-    new = f"0x{(int(fp.segments[0].nodes[leaf]) ^ 0x0100):08X}u"
+    words = fp.tables[0].nodes  # the words the C walks (pair layout: a leaf has feature slot 15)
+    assert fp.tables[0].layout == "pair"
+    leaf = int(np.nonzero((words & 0xF) == 15)[0][0])
+    old = f"0x{int(words[leaf]):08X}u"
+    new = f"0x{(int(words[leaf]) ^ 0x0100):08X}u"
     res.source.write_text(text.replace(old, new, 1))
     h = build_harness(tmp_path, "tamp")
     result = check_rows("random", np.random.default_rng(0).integers(-32768, 32768, (4000, 4)).astype(np.int16), fp, h)
@@ -114,14 +115,18 @@ def test_sanitizer_build_agrees_and_catches_out_of_bounds_reads(model, tmp_path)
     m, X, _ = model
     rep = verify(m, X_real=X[:50], n_random=500, sanitize=True)
     assert rep.sanitized and all(s.sanitizer_mismatches == 0 for s in rep.sets) and rep.ok
-    # a word with feature index 15 (> n_features) in a 4-feature model: ASan must flag the read of x[15]
-    fp = FixedPointForest.from_words([(encode_nodes([2, 0, 0], [3, 0, 0], [0, 1, 2]), [0], 1)], [0] * 4, 0)
-    res = export_forest(fp, tmp_path, "oob")
-    good = f"0x{int(fp.segments[0].nodes[0]):08X}u"
-    res.source.write_text(res.source.read_text().replace(good, f"0x{int(fp.segments[0].nodes[0]) | 0xF0000:08X}u"))
-    h = build_harness(tmp_path, "oob", sanitize=True)
-    with pytest.raises(ToolchainError, match="AddressSanitizer|runtime error"):
-        h.predict_sanitized(np.zeros((2, 4), np.int16))
+    # pre-order: a word with feature index 15 (> n_features) in a 4-feature model: ASan flags the read of x[15]
+    words = encode_nodes([2, 0, 0], [3, 0, 0], [0, 1, 2])
+    fp = FixedPointForest.from_words([(words, [0], 1)], [0] * 4, 0, layout="preorder")
+    # pair: a root whose child pair (bits 31..20: L = 3) lies just past the 3-node table
+    fq = FixedPointForest.from_words([(words, [0], 1)], [0] * 4, 0)
+    for k, (f, bad) in enumerate([(fp, int(words[0]) | 0xF0000), (fq, (int(fq.tables[0].nodes[0]) & 0xFFFFF) | (3 << 20))]):
+        res = export_forest(f, tmp_path / str(k), "oob")
+        good = f"0x{int(f.tables[0].nodes[0]):08X}u"
+        res.source.write_text(res.source.read_text().replace(good, f"0x{bad:08X}u"))
+        h = build_harness(tmp_path / str(k), "oob", sanitize=True)
+        with pytest.raises(ToolchainError, match="AddressSanitizer|runtime error"):
+            h.predict_sanitized(np.zeros((2, 4), np.int16))
 
 
 def test_report_with_mismatches_raises(model):

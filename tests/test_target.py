@@ -113,7 +113,8 @@ def test_cycle_estimates_are_ordered(image, exported):
     _, st = em.call(Xq[0])
     est = estimate_cycles(em, st, flash_reads=st.flash_reads)
     assert st.instructions <= est.min <= est.typical <= est.max
-    assert 0 < est.flash_wait_typical <= 5 * len(st.flash_reads)
+    code_lines = {line for start, size in st.trace for line in range(start // 16, (start + size - 1) // 16 + 1)}
+    assert 0 < est.flash_wait_typical <= 5 * (len(st.flash_reads) + len(code_lines))  # cold caches: each line once
     assert est.us(est.typical) == pytest.approx(est.typical / 168.0)
     bound = estimate_cycles(em, st)
     assert bound.flash_wait_typical == bound.flash_wait_max >= est.flash_wait_typical  # no addresses: all loads miss
@@ -165,7 +166,7 @@ def test_unrolled_variant_is_bit_exact_and_faster(image, exported, tmp_path):
     _, st_table = em_table.run(Xq[:30])
     np.testing.assert_array_equal(y_fast, fp.predict_q(Xq[:30]))
     ratio = np.mean([s.instructions for s in st_table]) / np.mean([s.instructions for s in st_fast])
-    assert ratio > 3
+    assert ratio > 2  # vs the pair-layout table walk (it was > 3 vs the pre-order walk)
 
 
 def _insn(cls: str, size: int = 2, **kw) -> Insn:
@@ -289,3 +290,22 @@ def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp
     assert m.cycles_flash_typical >= m.cycles_typical > 0
     with pytest.raises(VerificationError, match="flash-read hook"):
         measure(out, "m4t", fp, Xq[:3], build_dir=tmp_path / "t")
+
+
+@pytest.mark.parametrize("opt", ["-Os", "-O2"])
+def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_path):
+    from forestgen.paths import templates_dir
+    from forestgen.target.walkcode import pair_loops
+
+    def two_tree_loops(runtime_dir=None):
+        return [lp for lp in pair_loops(opt, runtime_dir) if lp.inner_branches == 0 and lp.steps == 4]
+
+    loops = two_tree_loops()
+    assert loops and all(lp.per_step <= 7 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
+    # the count sees a regression: a step with a leaf test (a branch per level) is no longer a flat 4-step loop
+    text = (templates_dir() / "fg_runtime.h").read_text()
+    step = "#define FG_PAIR_STEP(t, i) ((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT"
+    assert step in text
+    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "#define FG_PAIR_STEP(t, i) (((t)[i] & 15u) == 15u ? "
+                                                              "(i) : (((t)[i] + xb[(t)[i] & 15u]) >> 20))"))
+    assert not [lp for lp in two_tree_loops(tmp_path) if lp.per_step <= 7]

@@ -81,6 +81,9 @@ static uint32_t fg_vb_base(const uint32_t *p, fg_segment_t *seg)
     seg->n_nodes = p[9];
     seg->n_trees = (uint16_t)p[10];
     seg->weight = (uint16_t)p[11];
+    seg->layout = (uint8_t)FG_LAYOUT_PREORDER; /* blobcost passes pre-order base words */
+    seg->n_features = (uint8_t)p[2];
+    seg->reserved = 0u;
     return 1u;
 }
 

@@ -20,7 +20,7 @@ from .cycles import CycleModel, estimate_cycles
 from .emulator import Emulator
 from .image import MemoryConfig, build_model_image
 
-VARIANTS = ("table", "unrolled", "hybrid")
+VARIANTS = ("table", "unrolled", "hybrid", "preorder")  # preorder = the table walk over pre-order words
 
 
 def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
@@ -77,6 +77,19 @@ class Measurement:
     def cycles_per_visited_node(self) -> float:
         return self.cycles_typical / self.visited_mean
 
+    @property
+    def comparisons_mean(self) -> float:
+        """Internal nodes visited per call (the visited nodes minus one leaf per tree)."""
+        return self.visited_mean - self.n_trees
+
+    @property
+    def instructions_per_comparison(self) -> float:
+        return self.instructions_mean / self.comparisons_mean
+
+    @property
+    def cycles_per_comparison(self) -> float:
+        return self.cycles_typical / self.comparisons_mean
+
     def us(self, cycles: float) -> float:
         return cycles / self.clock_hz * 1e6
 
@@ -103,7 +116,7 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
         same = False
     if same:
         return stats, em
-    if variant == "table":
+    if variant in ("table", "preorder"):
         raise VerificationError(f"{variant}: the emulator executed different code with the flash-read hook")
     # The hook also fails outright on some unrolled images ("invalid instruction"). Unrolled trees
     # keep thresholds as immediates and read only the RAM inputs, so their data-side flash reads
@@ -129,9 +142,11 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
         raise VerificationError(f"{export_dir}: the export holds model {manifest['model_hash'][:16]}, not the "
                                 f"forest given ({forest.model_hash[:16]}); pass the forest of that export")
     exported = manifest["walk"]
-    variant = exported if variant is None else validate_walk(variant)
-    if variant != exported:  # another walk of the same forest, exported next to its build
+    if variant == "preorder":  # the table walk over the canonical pre-order words (the walk before issue 12)
+        export_dir = export_forest(forest.with_layout("preorder"), build / "preorder_export", name, "table").out_dir
+    elif variant is not None and validate_walk(variant) != exported:  # another walk of the same forest
         export_dir = export_forest(forest, build / f"{variant}_export", name, variant).out_dir
+    variant = exported if variant is None else variant
     image = build_model_image(export_dir, name, build / variant, memory=memory)
     stats, em = _emulate_checked(image, name, forest, Xq, variant)
     est = [estimate_cycles(em, s, cycle_model, flash_reads=s.flash_reads) for s in stats]
@@ -164,6 +179,9 @@ def format_measurement(m: Measurement) -> str:
         f"{m.cycles_max:.0f} = {m.us(m.cycles_typical):.1f} µs typical at {mhz:.0f} MHz; with flash wait states "
         f"(ART I/D caches simulated) {m.cycles_flash_typical:.0f} = {m.us(m.cycles_flash_typical):.1f} µs; "
         f"{m.cycles_per_visited_node:.2f} cycles per visited node",
+        f"[{m.variant}] per comparison (internal node visited, {m.comparisons_mean:.0f} per call): "
+        f"{m.instructions_per_comparison:.2f} instructions, {m.cycles_per_comparison:.2f} cycles zero-wait, "
+        f"{m.cycles_flash_typical / m.comparisons_mean:.2f} with flash wait states",
     ])
 
 

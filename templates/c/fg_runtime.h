@@ -2,15 +2,31 @@
  * fg_runtime.h - forestgen fixed-point forest runtime (C99, integer only, no malloc, no recursion).
  *
  * Self-contained: needs only <stdint.h>. Shared by the exported model (NAME.c), the firmware and
- * the runtime update-segment loader (fg_segment.h). The layout is fixed by docs/architecture.md:
+ * the runtime update-segment loader (fg_segment.h). Two node layouts (docs/architecture.md), chosen
+ * per segment by fg_segment_t.layout:
  *
- *   node word (uint32_t), trees stored in pre-order, left child of node i is i + 1:
+ * FG_LAYOUT_PREORDER (0, the canonical form, runtime update blobs): trees in pre-order, left child
+ * of node i is i + 1:
  *    31            20 19   16 15                0
  *   +----------------+-------+-------------------+
  *   | r (12 bits)    | f (4) | v (int16, 2's c.) |
  *   +----------------+-------+-------------------+
  *   r == 0      : leaf, v = leaf value in the leaf Q format (f == 0)
  *   r in 2..4095: internal, go left (i + 1) iff x[f] <= v, else right (i + r)
+ *
+ * FG_LAYOUT_PAIR (1, the exporter's default): each tree's nodes indexed from its own start, the
+ * two children of a node stored side by side (left at L, right at L + 1), leaves point to themselves:
+ *    31            20 19                  4 3     0
+ *   +----------------+---------------------+-------+
+ *   | L (12 bits)    | c (16 bits)         | f (4) |
+ *   +----------------+---------------------+-------+
+ *   internal: f < n_features <= 15, c = 32767 - T (T = threshold, go left iff x[f] <= T), L + 1 < tree size
+ *   leaf    : f == 15, c = leaf value (int16, 2's c.), L == its own index
+ *   one level: i = (w + xb[w & 15]) >> 20 with xb[j] = (x[j] + 32768) << 4 and xb[15] = 0; the 16-bit
+ *   sum (x[f] + 32768) + c carries into L exactly when x[f] > T, and a leaf adds 0 (stays put).
+ *   roots[t] = (start of the tree in nodes[] << 8) | levels; trees are walked two at a time, `levels`
+ *   steps each (even, >= the depth of both trees of the pair, the same for roots 2k and 2k + 1), with
+ *   no leaf test.
  *
  * Output: acc = sum_s weight_s * sum_{t in s} leaf_t (int32_t), W = sum_s weight_s * n_trees_s,
  *         y = floor((2 * acc + W) / (2 * W))   (round half up, in the leaf Q format).
@@ -27,7 +43,7 @@
 extern "C" {
 #endif
 
-#define FG_RUNTIME_VERSION 1u
+#define FG_RUNTIME_VERSION 2u
 
 #define FG_NODE_R_SHIFT 20u
 #define FG_NODE_R_MAX 4095u
@@ -36,18 +52,38 @@ extern "C" {
 #define FG_NODE_V_MASK 0xFFFFu
 #define FG_MAX_FEATURES 16u
 
+/* Node layouts of a segment (fg_segment_t.layout). */
+#define FG_LAYOUT_PREORDER 0u
+#define FG_LAYOUT_PAIR 1u
+#define FG_PAIR_L_SHIFT 20u
+#define FG_PAIR_C_SHIFT 4u
+#define FG_PAIR_F_MASK 0xFu
+#define FG_PAIR_LEAF_F 15u       /* feature slot of a leaf: xb[15] == 0 */
+#define FG_PAIR_MAX_FEATURES 15u /* inputs a pair-layout segment may use */
+#define FG_PAIR_MAX_TREE_NODES 4096u
+#define FG_PAIR_START_SHIFT 8u    /* roots[t] = (start << 8) | levels */
+#define FG_PAIR_LEVELS_MASK 0xFFu /* levels walked: even, >= the tree's depth, equal for trees 2k, 2k+1 */
+
 /* Build a node word from an offset r, feature f and int16 value v (v may be negative). */
 #define FG_NODE_WORD(r, f, v)                                                      \
     ((((uint32_t)(r) & FG_NODE_R_MAX) << FG_NODE_R_SHIFT) |                       \
      (((uint32_t)(f) & FG_NODE_F_MASK) << FG_NODE_F_SHIFT) | ((uint32_t)(v) & FG_NODE_V_MASK))
 
+/* Build a pair-layout word from a child-pair index L, a 16-bit field c and a feature slot f. */
+#define FG_PAIR_WORD(l, c, f)                                                      \
+    ((((uint32_t)(l) & 0xFFFu) << FG_PAIR_L_SHIFT) | (((uint32_t)(c) & 0xFFFFu) << FG_PAIR_C_SHIFT) | \
+     ((uint32_t)(f) & FG_PAIR_F_MASK))
+
 /* One segment of trees (the base forest or one update), with an integer weight >= 1. */
 typedef struct {
-    const uint32_t *nodes; /* pre-order node words of all trees of the segment */
-    const uint32_t *roots; /* index in nodes[] of each tree's root */
+    const uint32_t *nodes; /* node words of all trees of the segment, in `layout` */
+    const uint32_t *roots; /* PREORDER: index of each tree's root; PAIR: (levels << 24) | tree start */
     uint32_t n_nodes;
     uint16_t n_trees;
     uint16_t weight;
+    uint8_t layout;     /* FG_LAYOUT_PREORDER (0) or FG_LAYOUT_PAIR */
+    uint8_t n_features; /* inputs x[0..n_features) the PAIR walk biases (<= 15); unused by PREORDER */
+    uint16_t reserved;  /* 0 */
 } fg_segment_t;
 
 /* Status codes of the loaders and validators (fg_segment.h, fg_ab.h). A fixed-size integer, not an
@@ -121,15 +157,104 @@ static inline int32_t fg_tree_predict(const uint32_t *nodes, uint32_t root, cons
     return fg_node_value(w);
 }
 
-/* Unweighted sum of the leaves reached by x over the trees of one segment. */
+/* Leaf value (int16, sign-extended) of a pair-layout leaf word. */
+static inline int32_t fg_pair_leaf(uint32_t w)
+{
+    return (int32_t)(((w >> FG_PAIR_C_SHIFT) & 0xFFFFu) ^ 0x8000u) - 32768;
+}
+
+/* Biased inputs of the pair walk: xb[j] = (x[j] + 32768) << 4 for j < n (n <= 15), else 0. */
+static inline void fg_pair_inputs(const int16_t *x, uint32_t n, uint32_t xb[FG_PAIR_F_MASK + 1u])
+{
+    uint32_t j;
+    for (j = 0u; j <= FG_PAIR_F_MASK; ++j) {
+        xb[j] = (j < n && j < FG_PAIR_MAX_FEATURES) ? ((uint32_t)((int32_t)x[j] + 32768) << FG_PAIR_C_SHIFT) : 0u;
+    }
+}
+
+/* One pair-layout step of the tree at t from node i (a leaf stays put). */
+#define FG_PAIR_STEP(t, i) ((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT
+
+/* Leaf value reached by one pair-layout tree (root word r of the roots table). */
+static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint32_t *xb)
+{
+    const uint32_t *ta = nodes + (r >> FG_PAIR_START_SHIFT);
+    uint32_t a = 0u, k = (r & FG_PAIR_LEVELS_MASK) >> 1;
+    do {
+        a = FG_PAIR_STEP(ta, a);
+        a = FG_PAIR_STEP(ta, a);
+    } while (--k != 0u);
+    return fg_pair_leaf(ta[a]);
+}
+
+/* Unweighted leaf sum of a pair-layout segment: two trees in flight (roots t and t + 1 carry the same
+ * even level count), two levels per loop pass, loads grouped so they pipeline, no branch inside a
+ * tree (extra steps on a leaf are no-ops). One step is ldr, and, ldr, add, lsr on the Cortex-M4
+ * (tests/test_target.py counts the loop). */
+static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
+{
+    const uint32_t *nodes = seg->nodes;
+    const uint32_t *roots = seg->roots;
+    const uint32_t n = seg->n_trees;
+    int32_t acc = 0;
+    uint32_t t;
+    for (t = 0u; t + 1u < n; t += 2u) {
+        const uint32_t ra = roots[t];
+        const uint32_t *ta = nodes + (ra >> FG_PAIR_START_SHIFT);
+        const uint32_t *tb = nodes + (roots[t + 1u] >> FG_PAIR_START_SHIFT);
+        uint32_t a = 0u, b = 0u, k = (ra & FG_PAIR_LEVELS_MASK) >> 1;
+        do {
+            uint32_t wa = ta[a];
+            uint32_t wb = tb[b];
+            uint32_t xa = xb[wa & FG_PAIR_F_MASK];
+            uint32_t xc = xb[wb & FG_PAIR_F_MASK];
+            a = (wa + xa) >> FG_PAIR_L_SHIFT;
+            b = (wb + xc) >> FG_PAIR_L_SHIFT;
+            wa = ta[a];
+            wb = tb[b];
+            xa = xb[wa & FG_PAIR_F_MASK];
+            xc = xb[wb & FG_PAIR_F_MASK];
+            a = (wa + xa) >> FG_PAIR_L_SHIFT;
+            b = (wb + xc) >> FG_PAIR_L_SHIFT;
+        } while (--k != 0u);
+        acc += fg_pair_leaf(ta[a]) + fg_pair_leaf(tb[b]);
+    }
+    if (t < n) {
+        acc += fg_pair_tree(nodes, roots[t], xb);
+    }
+    return acc;
+}
+
+/* Unweighted sum of the leaves reached by x over the trees of one segment (either layout). */
 static inline int32_t fg_segment_sum(const fg_segment_t *seg, const int16_t *x)
 {
     int32_t acc = 0;
     uint32_t t;
+    if (seg->layout == FG_LAYOUT_PAIR) {
+        uint32_t xb[FG_PAIR_F_MASK + 1u];
+        fg_pair_inputs(x, seg->n_features, xb);
+        return fg_pair_sum(seg, xb);
+    }
     for (t = 0u; t < (uint32_t)seg->n_trees; ++t) {
         acc += fg_tree_predict(seg->nodes, seg->roots[t], x);
     }
     return acc;
+}
+
+/* Largest |leaf value| of a segment (either layout), for the accumulator bound of fg_segment.h. */
+static inline uint32_t fg_segment_leaf_max_abs(const fg_segment_t *seg)
+{
+    uint32_t i, m = 0u;
+    for (i = 0u; i < seg->n_nodes; ++i) {
+        const uint32_t w = seg->nodes[i];
+        const int pair = (seg->layout == FG_LAYOUT_PAIR);
+        if (pair ? ((w & FG_PAIR_F_MASK) == FG_PAIR_LEAF_F) : (fg_node_offset(w) == 0u)) {
+            const int32_t v = pair ? fg_pair_leaf(w) : fg_node_value(w);
+            const uint32_t a = (uint32_t)((v < 0) ? -v : v);
+            m = (a > m) ? a : m;
+        }
+    }
+    return m;
 }
 
 /* floor((2 * acc + W) / (2 * W)): C '/' truncates toward zero, so correct negative quotients. */
@@ -149,14 +274,26 @@ static inline int32_t fg_output_round(int32_t acc, uint32_t total_weight)
     return q;
 }
 
-/* Weighted mean over all trees of all segments, rounded half up, in the leaf Q format. */
+/* Weighted mean over all trees of all segments, rounded half up, in the leaf Q format. The pair
+ * walk's biased inputs are built once per call (again only if a segment declares other n_features). */
 static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight,
                                         const int16_t *x)
 {
     int32_t acc = 0;
-    uint32_t s;
+    uint32_t s, xb_n = 0xFFFFFFFFu;
+    uint32_t xb[FG_PAIR_F_MASK + 1u];
     for (s = 0u; s < n_segs; ++s) {
-        acc += (int32_t)segs[s].weight * fg_segment_sum(&segs[s], x);
+        int32_t sum;
+        if (segs[s].layout == FG_LAYOUT_PAIR) {
+            if ((uint32_t)segs[s].n_features != xb_n) {
+                xb_n = segs[s].n_features;
+                fg_pair_inputs(x, xb_n, xb);
+            }
+            sum = fg_pair_sum(&segs[s], xb);
+        } else {
+            sum = fg_segment_sum(&segs[s], x);
+        }
+        acc += (int32_t)segs[s].weight * sum;
     }
     return fg_output_round(acc, total_weight);
 }

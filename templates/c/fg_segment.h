@@ -484,6 +484,9 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     out->n_nodes = h.n_nodes;
     out->n_trees = h.n_trees;
     out->weight = h.weight;
+    out->layout = (uint8_t)FG_LAYOUT_PREORDER;
+    out->n_features = (uint8_t)h.n_features;
+    out->reserved = 0u;
     return FG_OK;
 }
 
@@ -523,16 +526,8 @@ static inline uint32_t fg_blob_counter(const uint8_t *blob) { return fg_le32_rea
 /* Add a trusted segment (e.g. the compiled-in base forest) to *totals; scans its leaves once. */
 static inline void fg_totals_add_segment(fg_totals_t *totals, const fg_segment_t *seg)
 {
-    uint32_t i, m = 0u;
+    const uint32_t m = fg_segment_leaf_max_abs(seg); /* either node layout */
     const uint32_t wn = (uint32_t)seg->weight * (uint32_t)seg->n_trees;
-    for (i = 0u; i < seg->n_nodes; ++i) {
-        const uint32_t w = seg->nodes[i];
-        if (fg_node_offset(w) == 0u) {
-            const int32_t v = fg_node_value(w);
-            const uint32_t a = (uint32_t)((v < 0) ? -v : v);
-            m = (a > m) ? a : m;
-        }
-    }
     totals->n_trees += seg->n_trees;
     totals->total_weight += wn;
     totals->leaf_mass += wn * m;

@@ -1,0 +1,199 @@
+"""Node layouts of a segment's tables: the canonical pre-order words and the fast "pair" layout.
+
+The pre-order words (docs/architecture.md) are the canonical form: the quantizer and the fitters
+emit them, the model hash and runtime update blobs use them. :func:`pair_encode` converts one
+segment to the pair layout walked by ``fg_pair_sum`` in ``fg_runtime.h``; :func:`pair_decode` is its
+inverse; :func:`pair_sums` is the Python specification of the C walk (same integer steps);
+:func:`pair_check` validates pair tables as strictly as the loader checks pre-order ones.
+
+Pair word (uint32), per tree indices start at 0 at the tree's root::
+
+    bits 31..20  L   index of the left child; the right child is L + 1 (children stored side by side)
+    bits 19..4   c   internal: 32767 - T (go left iff x[f] <= T);  leaf: the int16 leaf value
+    bits  3..0   f   internal: feature (< n_features <= 15);        leaf: 15, and L = its own index
+
+One step: ``i = (w + xb[w & 15]) >> 20`` with ``xb[j] = (x[j] + 32768) << 4`` and ``xb[15] = 0``:
+``(x + 32768) + (32767 - T) >= 65536`` exactly when ``x > T``, so the carry out of the 16-bit field
+adds 1 to L; a leaf adds 0 and stays put. ``roots[t] = (start << 8) | levels``: the C walks roots
+2k and 2k+1 together for ``levels`` steps, an even number >= the depth of both (the same value in
+both root words; an odd last tree alone). Roots are sorted by depth (stable) so that the two trees
+of a pair have about the same depth, while the trees stay in ``nodes`` in their original order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ModelFormatError
+
+PREORDER, PAIR = "preorder", "pair"
+LAYOUTS = (PREORDER, PAIR)
+LAYOUT_CODES = {PREORDER: 0, PAIR: 1}  # fg_segment_t.layout (FG_LAYOUT_*)
+PAIR_MAX_FEATURES = 15
+PAIR_LEAF_F = 15
+PAIR_MAX_TREE_NODES = 4096
+PAIR_MAX_START = (1 << 24) - 1
+PAIR_MAX_LEVELS = 254
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentTables:
+    """The words and roots of one segment as the C walks them, and their layout name."""
+
+    layout: str
+    nodes: np.ndarray
+    roots: np.ndarray
+
+
+def _decode_preorder(words: np.ndarray) -> tuple[list[int], list[int], list[int]]:
+    w = np.asarray(words, dtype=np.int64)
+    return (w >> 20).tolist(), ((w >> 16) & 0xF).tolist(), (((w & 0xFFFF) ^ 0x8000) - 0x8000).tolist()
+
+
+def pair_unsupported(nodes: np.ndarray, roots: np.ndarray, n_features: int, path_nodes: np.ndarray) -> str | None:
+    """Why a (validated) pre-order segment cannot use the pair layout, or None when it can."""
+    if n_features > PAIR_MAX_FEATURES:
+        return f"{n_features} features > {PAIR_MAX_FEATURES} (the pair word keeps feature slot 15 for leaves)"
+    sizes = np.diff(np.r_[np.sort(roots.astype(np.int64)), nodes.size])
+    if sizes.max(initial=0) > PAIR_MAX_TREE_NODES:
+        return f"a tree of {int(sizes.max())} nodes > {PAIR_MAX_TREE_NODES} (12-bit child index)"
+    if nodes.size - 1 > PAIR_MAX_START or int(path_nodes.max()) - 1 > PAIR_MAX_LEVELS:
+        return "segment too large for the 24-bit tree start / 8-bit level count of a root word"
+    return None
+
+
+def pair_encode(nodes: np.ndarray, roots: np.ndarray, path_nodes: np.ndarray) -> SegmentTables:
+    """Pair-layout tables of a validated pre-order segment (see the module doc)."""
+    r, f, v = _decode_preorder(nodes)
+    out = np.zeros(len(r), dtype=np.uint32)
+    order_roots = np.argsort(roots, kind="stable")
+    starts = np.zeros(roots.size, dtype=np.int64)
+    pos = 0
+    for t in order_roots.tolist():
+        starts[t] = pos
+        order, left = [int(roots[t])], {}
+        stack = [0]
+        while stack:  # place each internal node's children side by side, children of the left first
+            k = stack.pop()
+            n = order[k]
+            if r[n]:
+                left[k] = len(order)
+                order += [n + 1, n + r[n]]
+                stack += [left[k] + 1, left[k]]
+        for k, n in enumerate(order):
+            if r[n]:
+                word = (left[k] << 20) | (((32767 - v[n]) & 0xFFFF) << 4) | f[n]
+            else:
+                word = (k << 20) | ((v[n] & 0xFFFF) << 4) | PAIR_LEAF_F
+            out[pos + k] = word
+        pos += len(order)
+    if pos != len(r):
+        raise ModelFormatError("segment has nodes that belong to no tree; cannot convert to the pair layout")
+    depth = np.asarray(path_nodes, dtype=np.int64) - 1
+    walk_order = np.argsort(depth, kind="stable")
+    packed = ((starts[walk_order] << 8) | walk_levels(depth[walk_order])).astype(np.uint32)
+    return SegmentTables(PAIR, out, packed)
+
+
+def walk_levels(depth: np.ndarray) -> np.ndarray:
+    """Steps the C walks each tree (in walk order): the pair's larger depth rounded up to even, >= 2."""
+    d = np.maximum(np.asarray(depth, dtype=np.int64), 1)
+    pair_max, n2 = d.copy(), d.size // 2 * 2
+    pair_max[0:n2:2] = pair_max[1:n2:2] = np.maximum(d[0:n2:2], d[1:n2:2])
+    return 2 * ((pair_max + 1) // 2)
+
+
+def pair_decode(words: np.ndarray, roots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Canonical pre-order (nodes, roots) of pair tables (inverse of :func:`pair_encode`)."""
+    w = np.asarray(words, dtype=np.int64).tolist()
+    starts = sorted(int(x) >> 8 for x in np.asarray(roots, dtype=np.int64).tolist())
+    r: list[int] = []
+    f: list[int] = []
+    v: list[int] = []
+    out_roots = []
+    for s in starts:
+        out_roots.append(len(r))
+        stack = [(0, -1)]
+        while stack:
+            k, parent = stack.pop()
+            if parent >= 0:
+                r[parent] = len(r) - parent
+            x = w[s + k]
+            c = (x >> 4) & 0xFFFF
+            if (x & 0xF) == PAIR_LEAF_F:
+                r.append(0), f.append(0), v.append(((c ^ 0x8000) - 0x8000))
+            else:
+                r.append(0), f.append(x & 0xF), v.append(32767 - c)
+                stack += [((x >> 20) + 1, len(r) - 1), (x >> 20, -1)]
+    from .fixedpoint import encode_nodes
+
+    return encode_nodes(np.array(r), np.array(f), np.array(v)), np.array(out_roots, dtype=np.uint32)
+
+
+def pair_check(tables: SegmentTables, n_features: int, where: str) -> np.ndarray:
+    """Validate pair tables (ModelFormatError): trees tile the node table, every child pair inside
+    its own tree, every node reached exactly once from its root (no sharing, no cycles), self-loops
+    only on leaves, level counts = :func:`walk_levels` of the depths. Returns the depths."""
+    w = np.asarray(tables.nodes, dtype=np.int64)
+    packed = np.asarray(tables.roots, dtype=np.int64)
+    starts, levels = packed >> 8, packed & 0xFF
+    order = np.argsort(starts, kind="stable")
+    ends = np.r_[starts[order][1:], w.size]
+    if starts[order][0] != 0 or np.any(ends <= starts[order]):
+        raise ModelFormatError(f"{where}: pair roots must start the trees at 0 and tile the node table")
+    depths = np.zeros(starts.size, dtype=np.int64)
+    for t, s, e in zip(order.tolist(), starts[order].tolist(), ends.tolist()):
+        tree = w[s:e]
+        if e - s > PAIR_MAX_TREE_NODES:
+            raise ModelFormatError(f"{where}: tree {t} has {e - s} nodes > {PAIR_MAX_TREE_NODES}")
+        f, idx = tree & 0xF, tree >> 20
+        leaf = f == PAIR_LEAF_F
+        if np.any(f[~leaf] >= n_features):
+            raise ModelFormatError(f"{where}: tree {t}: a feature index is >= {n_features}")
+        if np.any(idx[leaf] != np.nonzero(leaf)[0]):
+            raise ModelFormatError(f"{where}: tree {t}: a leaf does not point to itself")
+        if np.any(idx[~leaf] < 1) or np.any(idx[~leaf] + 1 >= tree.size):
+            raise ModelFormatError(f"{where}: tree {t}: a child pair lies outside its tree")
+        seen = np.zeros(tree.size, dtype=np.int64)
+        seen[0] = 1
+        frontier, depth = np.array([0]), 0
+        while True:
+            frontier = frontier[~leaf[frontier]]
+            if not frontier.size:
+                break
+            depth += 1
+            frontier = np.concatenate([idx[frontier], idx[frontier] + 1])
+            np.add.at(seen, frontier, 1)
+            if seen.max() > 1:
+                raise ModelFormatError(f"{where}: tree {t}: a node is reached twice (shared node or cycle)")
+        if not np.all(seen == 1):
+            raise ModelFormatError(f"{where}: tree {t}: nodes unreachable from its root")
+        depths[t] = depth
+    if not np.array_equal(levels, walk_levels(depths)):
+        raise ModelFormatError(f"{where}: pair root level counts are not the pairs' depths rounded up to even")
+    return depths
+
+
+def pair_inputs(Xq: np.ndarray) -> np.ndarray:
+    """Biased inputs of the pair walk per row: xb[j] = (x[j] + 32768) << 4, xb[15 ..] = 0 (16 slots)."""
+    xb = np.zeros((Xq.shape[0], PAIR_LEAF_F + 1), dtype=np.int64)
+    xb[:, : Xq.shape[1]] = (Xq.astype(np.int64) + 32768) << 4
+    return xb
+
+
+def pair_sums(tables: SegmentTables, xb: np.ndarray) -> np.ndarray:
+    """Leaf sum per row of a pair segment: the C walk's integer steps, vectorised over rows x trees."""
+    w = np.asarray(tables.nodes, dtype=np.int64)
+    packed = np.asarray(tables.roots, dtype=np.int64)
+    start, levels = packed >> 8, packed & 0xFF
+    n_rows = xb.shape[0]
+    i = np.zeros((n_rows, start.size), dtype=np.int64)
+    rows = np.arange(n_rows)[:, None]
+    for step in range(int(levels.max())):
+        word = w[start + i]
+        nxt = (word + xb[rows, word & 0xF]) >> 20
+        i = np.where(step < levels, nxt, i)
+    c = (w[start + i] >> 4) & 0xFFFF
+    return ((c ^ 0x8000) - 0x8000).sum(axis=1)
