@@ -62,6 +62,7 @@ class BenchConfig:
     update_max_depth: int = 10
     rows_emulated: int = 24  # M4 calls per measurement (emulation is ~ms per call)
     unrolled: bool = True  # also measure the unrolled walk (faster, more flash)
+    preorder: bool = True  # also measure the table walk over pre-order words (the walk before the pair layout)
     peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
     peer_timeout_s: float = 180.0
     budget: Budget = Budget()
@@ -123,8 +124,18 @@ class _Measurer:
                 m4_us_typical=m.us(m.cycles_typical),
                 m4_us_flash=m.us(m.cycles_flash_typical),
                 m4_cycles_per_visited_node=m.cycles_per_visited_node,
+                m4_instructions_per_cmp=m.instructions_per_comparison,
+                m4_cycles_per_cmp=m.cycles_per_comparison,
                 host_ns=_host_ns_per_row(harness, Xq),
             )
+            if self.config.preorder:  # the previous default on the same rows, same run
+                p = measure(out, "model", fp, rows, variant="preorder", build_dir=out / "m4p")
+                self.cache[key].update(
+                    preorder_instructions_mean=p.instructions_mean,
+                    preorder_us_typical=p.us(p.cycles_typical),
+                    preorder_us_flash=p.us(p.cycles_flash_typical),
+                    preorder_cycles_per_cmp=p.cycles_per_comparison,
+                )
             if self.config.unrolled:
                 # the faster walk costs flash: measured on a 2 MiB part so that large models still link
                 u = measure(out, "model", fp, rows, variant="unrolled", build_dir=out / "m4u",
@@ -228,13 +239,23 @@ def _config_dict(config: BenchConfig) -> dict:
 
 def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
     """Per policy: worst flash and M4 µs (with flash wait states) over iterations per walk, final
-    R², and whether it fits the budget with the table walk and with the unrolled walk."""
+    R², whether it fits the budget with the table walk (pair layout, the default), the pre-order
+    table walk (before) and the unrolled walk, and why not (``why``: the first iteration over budget)."""
     out: dict[str, dict] = {}
     last_k = max((r["iteration"] for r in rows), default=0)
     for r in rows:
         p = out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, _final=[]))
         p["max_model_bytes"] = max(p["max_model_bytes"], r["model_bytes"])
         p["max_us_flash"] = max(p["max_us_flash"], r["m4_us_flash"])
+        p["max_us_zero_wait"] = max(p.get("max_us_zero_wait", 0.0), r["m4_us_typical"])
+        if "preorder_us_flash" in r:
+            p["max_preorder_us_flash"] = max(p.get("max_preorder_us_flash", 0.0), r["preorder_us_flash"])
+        over = [w for w, bad in ((f"flash {r['model_bytes'] / 1024:.0f} KiB > {budget.flash_bytes / 1024:.0f} KiB",
+                                  r["model_bytes"] > budget.flash_bytes),
+                                 (f"{r['m4_us_flash']:.0f} µs with flash wait states > {budget.latency_us:.0f} µs "
+                                  f"({r['m4_us_typical']:.0f} µs zero-wait)", r["m4_us_flash"] > budget.latency_us)) if bad]
+        if over and "why" not in p:
+            p["why"] = f"k={r['iteration']}: " + "; ".join(over)
         if "unrolled_model_bytes" in r:
             p["max_unrolled_bytes"] = max(p.get("max_unrolled_bytes", 0), r["unrolled_model_bytes"])
             p["max_unrolled_us_flash"] = max(p.get("max_unrolled_us_flash", 0.0), r["unrolled_us_flash"])
@@ -243,6 +264,9 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
     for p in out.values():
         p["final_r2"] = float(np.mean(p.pop("_final") or [np.nan]))
         p["fits"] = p["max_model_bytes"] <= budget.flash_bytes and p["max_us_flash"] <= budget.latency_us
+        p.setdefault("why", "")
+        if "max_preorder_us_flash" in p:
+            p["fits_preorder"] = p["max_model_bytes"] <= budget.flash_bytes and p["max_preorder_us_flash"] <= budget.latency_us
         if "max_unrolled_bytes" in p:
             p["fits_unrolled"] = p["max_unrolled_bytes"] <= budget.flash_bytes and p["max_unrolled_us_flash"] <= budget.latency_us
     return out
@@ -251,8 +275,11 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
 def bench_markdown(result: dict) -> str:
     b = result["config"]["budget"]
     unrolled = any("unrolled_model_bytes" in r for r in result["rows"])
+    preorder = any("preorder_us_flash" in r for r in result["rows"])
     head = ("| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B "
-            "| M4 instr mean/worst | µs 0-wait | µs flash | host ns | mism. |")
+            "| M4 instr mean/worst | instr / cycles per cmp | µs 0-wait | µs flash | host ns | mism. |")
+    if preorder:
+        head += " pre-order walk (before): instr, µs 0-wait / flash |"
     if unrolled:
         head += " unrolled KiB | unrolled µs 0-wait / flash |"
     lines = [
@@ -261,8 +288,10 @@ def bench_markdown(result: dict) -> str:
         f"Budget: {b['loop_hz']:.0f} Hz loop, ≤ {100 * b['tick_share']:.0f} % of a tick for the model "
         f"({b['latency_us']:.0f} µs), ≤ {b['flash_bytes'] / 1024:.0f} KiB of model flash. "
         "µs at 168 MHz from emulated instruction counts and the cycle model of docs/target.md "
-        "(zero-wait / with 5 flash wait states behind the ART cache). Table walk: 4 B/node (fg_runtime.h); "
-        "unrolled: if/else code (`forestgen export --walk unrolled`). 'mism.' = C vs Python fixed-point mismatches.",
+        "(zero-wait / with 5 flash wait states behind the ART cache). Table walk: 4 B/node (fg_runtime.h), pair "
+        "layout (the default, docs/architecture.md); 'cmp' = an internal node visited; pre-order walk: the table "
+        "walk before the pair layout, same model and rows; unrolled: if/else code (`forestgen export --walk "
+        "unrolled`). 'mism.' = C vs Python fixed-point mismatches.",
         "",
         head,
         "|" + "---|" * (head.count("|") - 1),
@@ -271,18 +300,26 @@ def bench_markdown(result: dict) -> str:
         line = (
             f"| {r['subject']} | {r['policy']} | {r['iteration']} | {'y' if r['updated'] else '-'} | {r['r2']:.3f} | {r['r2_fixed']:.3f} | "
             f"{r['n_trees']} | {r['n_nodes']} | {r['model_bytes'] / 1024:.1f} | {r['bytes_per_node']:.2f} | {r['flash_bytes'] / 1024:.1f} | "
-            f"{r['ram_bytes']} | {r['m4_instructions_mean']:.0f}/{r['m4_instructions_worst']} | {r['m4_us_typical']:.0f} | "
-            f"{r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
+            f"{r['ram_bytes']} | {r['m4_instructions_mean']:.0f}/{r['m4_instructions_worst']} | "
+            f"{r.get('m4_instructions_per_cmp', float('nan')):.2f} / {r.get('m4_cycles_per_cmp', float('nan')):.2f} | "
+            f"{r['m4_us_typical']:.0f} | {r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
         )
+        if preorder:
+            line += f" {r['preorder_instructions_mean']:.0f}, {r['preorder_us_typical']:.0f} / {r['preorder_us_flash']:.0f} |"
         if unrolled:
             line += f" {r['unrolled_model_bytes'] / 1024:.1f} | {r['unrolled_us_typical']:.0f} / {r['unrolled_us_flash']:.0f} |"
         lines.append(line)
-    head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) |"
+    head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) | why not |"
+    if preorder:
+        head += " max µs pre-order (before) | fits (before) |"
     if unrolled:
         head += " max unrolled KiB | max unrolled µs | fits (unrolled) |"
     lines += ["", "## Which policies fit the budget", "", head, "|" + "---|" * (head.count("|") - 1)]
     for name, p in result["fits"].items():
-        line = f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | {'yes' if p['fits'] else 'no'} |"
+        line = (f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | "
+                f"{'yes' if p['fits'] else 'no'} | {p.get('why') or '—'} |")
+        if preorder:
+            line += f" {p['max_preorder_us_flash']:.0f} | {'yes' if p['fits_preorder'] else 'no'} |"
         if unrolled:
             line += f" {p['max_unrolled_bytes'] / 1024:.1f} | {p['max_unrolled_us_flash']:.0f} | {'yes' if p['fits_unrolled'] else 'no'} |"
         lines.append(line)

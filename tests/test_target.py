@@ -304,8 +304,7 @@ def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_p
     assert loops and all(lp.per_step <= 7 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
     # the count sees a regression: a step with a leaf test (a branch per level) is no longer a flat 4-step loop
     text = (templates_dir() / "fg_runtime.h").read_text()
-    step = "#define FG_PAIR_STEP(t, i) ((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT"
-    assert step in text
-    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "#define FG_PAIR_STEP(t, i) (((t)[i] & 15u) == 15u ? "
-                                                              "(i) : (((t)[i] + xb[(t)[i] & 15u]) >> 20))"))
+    step = "a = (wa + xa) >> FG_PAIR_L_SHIFT;"
+    assert text.count(step) == 2
+    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "a = ((wa & 15u) == 15u) ? a : ((wa + xa) >> 20);"))
     assert not [lp for lp in two_tree_loops(tmp_path) if lp.per_step <= 7]
