@@ -157,13 +157,44 @@ def resident_segments(fp: FixedPointForest, walk: str) -> list[int]:
         validate_walk(walk)]
 
 
-def walk_manifest(fp: FixedPointForest, walk: str) -> dict[str, Any]:
-    """Manifest fields of a walk: ``walk``, resident table bytes, and that code bytes need a compile."""
+PLACES = ("flash", "ram")
+DEFAULT_RAM_TABLE_KIB = 112  # STM32F4: 128 KiB SRAM + 64 KiB CCM; leaves room for stack and application
+
+
+def _segment_table_bytes(seg: Any) -> int:
+    return 4 * seg.n_nodes + 4 * seg.n_trees
+
+
+def ram_segments(fp: FixedPointForest, walk: str, place: str = "flash") -> list[int]:
+    """Segments whose tables ``place`` puts in RAM (copied from flash at boot, read with no wait states):
+    ``flash`` none; ``ram`` or ``ram:KIB`` the resident segments in order (base first) while their
+    tables fit KIB (default 112 KiB). ExportError on another spec."""
+    mode, _, kib = str(place).partition(":")
+    if mode not in PLACES or (mode == "flash" and kib) or (kib and not kib.isdigit()):
+        raise ExportError(f"unknown placement {place!r}; use flash, ram or ram:KIB (RAM for tables, KiB)")
+    if mode == "flash":
+        return []
+    budget, used, out = 1024 * (int(kib) if kib else DEFAULT_RAM_TABLE_KIB), 0, []
+    for k in resident_segments(fp, walk):
+        size = _segment_table_bytes(fp.segments[k])
+        if used + size > budget:
+            break
+        used += size
+        out.append(k)
+    return out
+
+
+def walk_manifest(fp: FixedPointForest, walk: str, place: str = "flash") -> dict[str, Any]:
+    """Manifest fields of a walk: ``walk``, placement, resident table bytes, and that code bytes need a compile."""
     keep = resident_segments(fp, walk)
     segs = [fp.segments[k] for k in keep]
-    table = sum(4 * s.n_nodes + 4 * s.n_trees + SEGMENT_STRUCT_BYTES for s in segs)
+    table = sum(_segment_table_bytes(s) + SEGMENT_STRUCT_BYTES for s in segs)
+    ram = ram_segments(fp, walk, place)
     return {
         "walk": walk,
+        "place": str(place),
+        "ram_segments": ram,
+        "ram_table_bytes": int(sum(_segment_table_bytes(fp.segments[k]) for k in ram)),
         "resident_table_bytes": int(table),
         "code_bytes": None,
         "sizes_note": "table_bytes = all segments as tables (NAME_segments); resident_table_bytes = the tables "
@@ -181,7 +212,7 @@ _WALK_NOTES = {
 }
 
 
-def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, Any]:
+def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = "flash") -> dict[str, Any]:
     manifest = fp.to_manifest()
     features = [dict(f, name=_comment_safe(f["name"]), unit=_comment_safe(f["unit"]), c_name=_c_string(f["name"]),
                      c_unit=_c_string(f["unit"]),
@@ -190,11 +221,13 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table") -> dict[str, 
                       "min": repr(f["train_min"]), "max": repr(f["train_max"])})
                 for f in feature_descriptors(fp)]
     keep = set(resident_segments(fp, walk))
+    in_ram = set(ram_segments(fp, walk, place))
     segments = [
         {"index": k, "label": _comment_safe(s.label), "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
          "nodes": c_words(t.nodes), "roots": c_words(t.roots, "{}u", 16), "resident": k in keep, "layout": t.layout,
          "init": f"{{{name}_seg{k}_nodes, {name}_seg{k}_roots, {s.n_nodes}u, {s.n_trees}u, {s.weight}u, "
-                 f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, 0u}}"}
+                 f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, 0u}}",
+         "qual": "" if k in in_ram else "const ", "in_ram": k in in_ram}
         for k, (s, t) in enumerate(zip(fp.segments, fp.tables))
     ]
     from .blob import BaseAbi
@@ -256,9 +289,10 @@ def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes |
 
 
 def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
-           public_key: bytes | None = None) -> dict[str, str]:
+           public_key: bytes | None = None, place: str = "flash") -> dict[str, str]:
     """File name -> text of the exported C model (header, source, runtime and loader copies) for
-    ``walk``; ``public_key`` (32 bytes) is the Ed25519 key the update loader trusts (NAME_trust.h)."""
+    ``walk``; ``public_key`` (32 bytes) is the Ed25519 key the update loader trusts (NAME_trust.h);
+    the tables :func:`ram_segments` picks for ``place`` go to RAM (non-const: copied from flash at boot)."""
     import jinja2
 
     validate_name(name)
@@ -267,7 +301,7 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
         loader=jinja2.FileSystemLoader(str(templates_dir())), undefined=jinja2.StrictUndefined,
         keep_trailing_newline=True, autoescape=False,
     )
-    ctx = _context(fp, name, walk)
+    ctx = _context(fp, name, walk, place)
     if walk == "table":
         source = env.get_template("model.c.j2").render(ctx)
     else:
@@ -284,15 +318,17 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
 
 def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
                  extra_files: Mapping[str, str | bytes] | None = None,
-                 pipeline: dict[str, Any] | None = None, public_key: bytes | None = None) -> dict[str, str | bytes]:
+                 pipeline: dict[str, Any] | None = None, public_key: bytes | None = None,
+                 place: str = "flash") -> dict[str, str | bytes]:
     """The whole export set, relative path -> content: the rendered C (with the update loader trusting
     ``public_key``), ``extra_files`` and the manifest ``NAME.json`` (whose ``files`` lists the set;
     ``feature_pipeline`` is ``pipeline``; ``trust`` the blob format, base identity and key)."""
-    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key), **(extra_files or {})}
+    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key, place),
+                                        **(extra_files or {})}
     mname = f"{name}.json"
     from .envelope import envelope_manifest
 
-    manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk),
+    manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk, place),
                     torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline,
                     trust=trust_manifest(fp, public_key), files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
@@ -318,14 +354,16 @@ def previous_set(name: str):
 
 def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
                   trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None,
-                  pipeline: dict[str, Any] | None = None, public_key: bytes | None = None) -> ExportResult:
-    """Export an already quantized forest with the given walk as one set (see the module doc);
+                  pipeline: dict[str, Any] | None = None, public_key: bytes | None = None,
+                  place: str = "flash") -> ExportResult:
+    """Export an already quantized forest with the given walk (and table ``place``: flash, ram, ram:KIB)
+    as one set (see the module doc);
     ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set;
     ``pipeline`` is the model's feature-pipeline record (``modelio.feature_pipeline``), kept in the manifest;
     the update loader trusts ``public_key`` (Ed25519, 32 bytes; None: no key, signed blobs are refused)."""
     start = time.perf_counter()
     out = Path(out_dir)
-    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline, public_key)
+    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline, public_key, place)
     write_set(out, files, previous_set(name))
     return ExportResult(out, name, out / f"{name}.h", out / f"{name}.c", out / RUNTIME_HEADER, out / f"{name}.json",
                         fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
@@ -355,7 +393,7 @@ def security_counter_of(model: Any, override: int | None = None) -> int:
 
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
            pipeline: dict[str, Any] | None = None, key: Any = None, security_counter: int | None = None,
-           **quantize_kwargs: Any) -> ExportResult:
+           place: str = "flash", **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
     "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set,
@@ -363,7 +401,8 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     trusts; None: unsigned dev blobs) under ``security_counter`` (default: :func:`security_counter_of`).
     ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
     needed when the model carries no training range). The manifest's ``feature_pipeline`` is
-    ``pipeline``, else that of a loaded model file (``model.model_info_``), else null."""
+    ``pipeline``, else that of a loaded model file (``model.model_info_``), else null. ``place``:
+    where the tables live at run time (:func:`ram_segments`: flash, ram, ram:KIB)."""
     if pipeline is None:
         pipeline = model_pipeline(model)
     validate_name(name)
@@ -381,7 +420,7 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
         extra = {f"{name}_blobs/{fname}": data
                  for fname, data in blob_files(fp, key=key, security_counter=counter).items()}
     result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline,
-                           public_key=None if key is None else key.public_key)
+                           public_key=None if key is None else key.public_key, place=place)
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 
@@ -496,7 +535,7 @@ def _layout_request(layouts: list[str]) -> str:
     return PREORDER if all(x == PREORDER for x in layouts) else "auto"
 
 
-_TABLE = re.compile(r"static const uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\] = \{([^}]*)\};")
+_TABLE = re.compile(r"static (?:const )?uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\] = \{([^}]*)\};")
 
 
 def load_export(export_dir: str | os.PathLike, name: str | None = None) -> FixedPointForest:

@@ -308,3 +308,21 @@ def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_p
     assert text.count(step) == 2
     (tmp_path / "fg_runtime.h").write_text(text.replace(step, "a = ((wa & 15u) == 15u) ? a : ((wa + xa) >> 20);"))
     assert not [lp for lp in two_tree_loops(tmp_path) if lp.per_step <= 7]
+
+
+def test_place_ram_copies_tables_at_boot_and_saves_the_flash_wait_states(exported, tmp_path):
+    from forestgen.codegen import export_forest, ram_segments
+    from forestgen.errors import ExportError
+
+    _, fp, Xq = exported
+    assert ram_segments(fp, "table", "ram:0") == [] and ram_segments(fp, "table", "ram") == [0]
+    with pytest.raises(ExportError, match="unknown placement"):
+        ram_segments(fp, "table", "ccm")
+    res = {p: export_forest(fp, tmp_path / p.replace(":", ""), "m4t", place=p) for p in ("flash", "ram")}
+    assert "static uint32_t m4t_seg0_nodes" in res["ram"].source.read_text()
+    ms = {p: measure(r.out_dir, "m4t", fp, Xq[:20], build_dir=tmp_path / f"b{p}") for p, r in res.items()}
+    img = build_model_image(res["ram"].out_dir, "m4t", tmp_path / "img")
+    assert not img.memory.in_flash(img.symbols["m4t_seg0_nodes"].address)  # in RAM, and accepted as such
+    assert ms["ram"].ram_bytes >= ms["flash"].ram_bytes + 4 * fp.n_nodes
+    assert ms["ram"].instructions_mean == ms["flash"].instructions_mean  # same walk, outputs checked by measure
+    assert ms["ram"].cycles_flash_typical < ms["flash"].cycles_flash_typical - fp.n_trees  # node reads: no WS

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-collapse", action="store_true",
                    help="export even if the input formats do not cover the training range and nodes collapse "
                         "(default: refused with the number of nodes lost; docs/fixed-point.md)")
+    p.add_argument("--place", default="flash", metavar="flash|ram|ram:KIB",
+                   help="where the tables live at run time: flash (default), or ram: the resident segments, base "
+                        "first, while they fit KIB (default 112) are copied to RAM at boot and read with no flash "
+                        "wait states (costs that RAM; the flash copy stays)")
     p.add_argument("--blob", action="store_true", help="also write one update blob per update segment (NAME_blobs/, part of the set)")
     p.add_argument("--allow-zero-phase", action="store_true",
                    help="export a model trained on zero-phase features (or one that does not record its feature "
@@ -87,12 +92,16 @@ def run(args: argparse.Namespace) -> int:
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     counter = security_counter_of(model, args.security_counter) if args.blob else None
     result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob, key=key, security_counter=counter,
+                    place=args.place,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
           f"{args.walk} walk, in {result.seconds:.2f} s")
     print(walk_summary(fp, args.walk, args.name))
+    ram = json.loads(result.manifest.read_text(encoding="utf-8"))
+    if ram["ram_segments"]:
+        print(f"tables in RAM (copied at boot): segments {ram['ram_segments']}, {ram['ram_table_bytes']} B")
     print("inputs Q formats: " + ", ".join(f"{n} Q{15 - f}.{f}" for n, f in zip(fp.feature_names, fp.input_frac_bits)))
     pipeline = model.model_info_.get("feature_pipeline")
     print("feature pipeline: " + ("not recorded" if pipeline is None else

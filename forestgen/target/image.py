@@ -201,11 +201,12 @@ def _check_budget(image: Image) -> None:
                           f"the part has {mem.flash_size} B / {mem.ram_size} B")
 
 
-def check_tables_in_flash(image: Image, stem: str) -> list[Symbol]:
-    """Data objects of source ``stem``; raise BudgetError if any of them is in RAM (not ``static const``)."""
+def check_tables_in_flash(image: Image, stem: str, ram_ok: Sequence[str] = ()) -> list[Symbol]:
+    """Data objects of source ``stem``; raise BudgetError if any of them is in RAM (not ``static const``),
+    except the symbols ``ram_ok`` (tables an export places in RAM on purpose, ``--place ram``)."""
     tables = [image.symbols[n] for n in image.object_symbols.get(stem, ())
               if n in image.symbols and image.symbols[n].kind.lower() in "rdb" and image.symbols[n].size > 0]
-    in_ram = [s for s in tables if not image.memory.in_flash(s.address)]
+    in_ram = [s for s in tables if not image.memory.in_flash(s.address) and s.name not in set(ram_ok)]
     if in_ram:
         names = ", ".join(f"{s.name} ({s.size} B at {s.address:#010x})" for s in in_ram)
         raise BudgetError(f"model tables in RAM instead of flash: {names}; declare them static const")
@@ -225,7 +226,8 @@ def build_model_image(
     """Measurement image of an exported model ``export_dir/NAME.{h,c}`` with ``fg_bench_main.c``.
 
     The emulator calls ``NAME_predict`` on the RAM buffer ``fg_bench_input``. The model's tables
-    are checked to be in flash. ``source`` replaces NAME.c (e.g. the unrolled variant).
+    are checked to be in flash, except those the manifest's ``ram_segments`` places in RAM.
+    ``source`` replaces NAME.c (e.g. the unrolled variant).
     """
     export_dir = Path(export_dir)
     header = export_dir / f"{name}.h"
@@ -243,5 +245,16 @@ def build_model_image(
         name=name,
         toolchain=toolchain,
     )
-    check_tables_in_flash(image, source.stem)
+    check_tables_in_flash(image, source.stem, _ram_tables(export_dir, name))
     return image
+
+
+def _ram_tables(export_dir: Path, name: str) -> list[str]:
+    """Table symbols the export's manifest places in RAM (``forestgen export --place ram``)."""
+    import json
+
+    try:
+        manifest = json.loads((export_dir / f"{name}.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return []
+    return [f"{name}_seg{k}_{part}" for k in manifest.get("ram_segments") or [] for part in ("nodes", "roots")]

@@ -141,11 +141,12 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
     if manifest["model_hash"] != forest.model_hash:
         raise VerificationError(f"{export_dir}: the export holds model {manifest['model_hash'][:16]}, not the "
                                 f"forest given ({forest.model_hash[:16]}); pass the forest of that export")
-    exported = manifest["walk"]
+    exported, place = manifest["walk"], manifest.get("place", "flash")
     if variant == "preorder":  # the table walk over the canonical pre-order words (the walk before issue 12)
-        export_dir = export_forest(forest.with_layout("preorder"), build / "preorder_export", name, "table").out_dir
+        export_dir = export_forest(forest.with_layout("preorder"), build / "preorder_export", name, "table",
+                                   place=place).out_dir
     elif variant is not None and validate_walk(variant) != exported:  # another walk of the same forest
-        export_dir = export_forest(forest, build / f"{variant}_export", name, variant).out_dir
+        export_dir = export_forest(forest, build / f"{variant}_export", name, variant, place=place).out_dir
     variant = exported if variant is None else variant
     image = build_model_image(export_dir, name, build / variant, memory=memory)
     stats, em = _emulate_checked(image, name, forest, Xq, variant)
