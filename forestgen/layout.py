@@ -65,35 +65,36 @@ def pair_unsupported(nodes: np.ndarray, roots: np.ndarray, n_features: int, path
 
 
 def pair_encode(nodes: np.ndarray, roots: np.ndarray, path_nodes: np.ndarray) -> SegmentTables:
-    """Pair-layout tables of a validated pre-order segment (see the module doc)."""
-    r, f, v = _decode_preorder(nodes)
-    out = np.zeros(len(r), dtype=np.uint32)
-    order_roots = np.argsort(roots, kind="stable")
-    starts = np.zeros(roots.size, dtype=np.int64)
-    pos = 0
-    for t in order_roots.tolist():
-        starts[t] = pos
-        order, left = [int(roots[t])], {}
-        stack = [0]
-        while stack:  # place each internal node's children side by side, children of the left first
-            k = stack.pop()
-            n = order[k]
-            if r[n]:
-                left[k] = len(order)
-                order += [n + 1, n + r[n]]
-                stack += [left[k] + 1, left[k]]
-        for k, n in enumerate(order):
-            if r[n]:
-                word = (left[k] << 20) | (((32767 - v[n]) & 0xFFFF) << 4) | f[n]
-            else:
-                word = (k << 20) | ((v[n] & 0xFFFF) << 4) | PAIR_LEAF_F
-            out[pos + k] = word
-        pos += len(order)
-    if pos != len(r):
+    """Pair-layout tables of a validated pre-order segment (see the module doc), vectorised.
+
+    Within a tree, the children of the j-th internal node (in pre-order) are placed at 2j+1 and
+    2j+2: the pairs follow their parents' pre-order, so the leftmost path is sequential."""
+    w = np.asarray(nodes, dtype=np.int64)
+    r, f, v = w >> 20, (w >> 16) & 0xF, ((w & 0xFFFF) ^ 0x8000) - 0x8000
+    order = np.argsort(roots, kind="stable")
+    starts = np.asarray(roots, dtype=np.int64)[order]
+    tree = np.searchsorted(starts, np.arange(w.size), side="right") - 1
+    internal = r != 0
+    rank = np.cumsum(internal) - internal  # internal nodes before each node in the segment ...
+    rank -= np.r_[0, np.cumsum(internal)][starts][tree]  # ... and in its tree
+    pos = np.full(w.size, -1, dtype=np.int64)
+    pos[starts] = 0
+    ii = np.nonzero(internal)[0]
+    if ii.size and (np.any(ii + 1 >= w.size) or np.any(ii + r[ii] >= w.size)):
+        raise ModelFormatError("a child offset points past the node table; cannot convert to the pair layout")
+    pos[ii + 1] = 2 * rank[ii] + 1
+    pos[ii + r[ii]] = 2 * rank[ii] + 2
+    if np.any(pos < 0) or np.any(tree < 0):
         raise ModelFormatError("segment has nodes that belong to no tree; cannot convert to the pair layout")
+    word = np.where(internal, ((2 * rank + 1) << 20) | (((32767 - v) & 0xFFFF) << 4) | f,
+                    (pos << 20) | ((v & 0xFFFF) << 4) | PAIR_LEAF_F)
+    out = np.zeros(w.size, dtype=np.uint32)
+    out[starts[tree] + pos] = word
+    new_start = np.empty(roots.size, dtype=np.int64)
+    new_start[order] = starts
     depth = np.asarray(path_nodes, dtype=np.int64) - 1
     walk_order = np.argsort(depth, kind="stable")
-    packed = ((starts[walk_order] << 8) | walk_levels(depth[walk_order])).astype(np.uint32)
+    packed = ((new_start[walk_order] << 8) | walk_levels(depth[walk_order])).astype(np.uint32)
     return SegmentTables(PAIR, out, packed)
 
 
@@ -135,42 +136,48 @@ def pair_decode(words: np.ndarray, roots: np.ndarray) -> tuple[np.ndarray, np.nd
 def pair_check(tables: SegmentTables, n_features: int, where: str) -> np.ndarray:
     """Validate pair tables (ModelFormatError): trees tile the node table, every child pair inside
     its own tree, every node reached exactly once from its root (no sharing, no cycles), self-loops
-    only on leaves, level counts = :func:`walk_levels` of the depths. Returns the depths."""
+    only on leaves, level counts = :func:`walk_levels` of the depths. Returns the depths (vectorised
+    over the segment: one pass per tree level)."""
     w = np.asarray(tables.nodes, dtype=np.int64)
     packed = np.asarray(tables.roots, dtype=np.int64)
     starts, levels = packed >> 8, packed & 0xFF
     order = np.argsort(starts, kind="stable")
-    ends = np.r_[starts[order][1:], w.size]
-    if starts[order][0] != 0 or np.any(ends <= starts[order]):
+    s_sorted = starts[order]
+    ends = np.r_[s_sorted[1:], w.size]
+    if s_sorted[0] != 0 or np.any(ends <= s_sorted):
         raise ModelFormatError(f"{where}: pair roots must start the trees at 0 and tile the node table")
-    depths = np.zeros(starts.size, dtype=np.int64)
-    for t, s, e in zip(order.tolist(), starts[order].tolist(), ends.tolist()):
-        tree = w[s:e]
-        if e - s > PAIR_MAX_TREE_NODES:
-            raise ModelFormatError(f"{where}: tree {t} has {e - s} nodes > {PAIR_MAX_TREE_NODES}")
-        f, idx = tree & 0xF, tree >> 20
-        leaf = f == PAIR_LEAF_F
-        if np.any(f[~leaf] >= n_features):
-            raise ModelFormatError(f"{where}: tree {t}: a feature index is >= {n_features}")
-        if np.any(idx[leaf] != np.nonzero(leaf)[0]):
-            raise ModelFormatError(f"{where}: tree {t}: a leaf does not point to itself")
-        if np.any(idx[~leaf] < 1) or np.any(idx[~leaf] + 1 >= tree.size):
-            raise ModelFormatError(f"{where}: tree {t}: a child pair lies outside its tree")
-        seen = np.zeros(tree.size, dtype=np.int64)
-        seen[0] = 1
-        frontier, depth = np.array([0]), 0
-        while True:
-            frontier = frontier[~leaf[frontier]]
-            if not frontier.size:
-                break
-            depth += 1
-            frontier = np.concatenate([idx[frontier], idx[frontier] + 1])
-            np.add.at(seen, frontier, 1)
-            if seen.max() > 1:
-                raise ModelFormatError(f"{where}: tree {t}: a node is reached twice (shared node or cycle)")
-        if not np.all(seen == 1):
-            raise ModelFormatError(f"{where}: tree {t}: nodes unreachable from its root")
-        depths[t] = depth
+    sizes = ends - s_sorted
+    if sizes.max() > PAIR_MAX_TREE_NODES:
+        raise ModelFormatError(f"{where}: a tree has {int(sizes.max())} nodes > {PAIR_MAX_TREE_NODES}")
+    rank_of = np.empty(starts.size, dtype=np.int64)
+    rank_of[order] = np.arange(starts.size)  # root index -> position in start order
+    tree = np.searchsorted(s_sorted, np.arange(w.size), side="right") - 1  # start-order tree of each node
+    local = np.arange(w.size) - s_sorted[tree]
+    f, idx = w & 0xF, w >> 20
+    leaf = f == PAIR_LEAF_F
+    if np.any(f[~leaf] >= n_features):
+        raise ModelFormatError(f"{where}: a feature index is >= {n_features}")
+    if np.any(idx[leaf] != local[leaf]):
+        raise ModelFormatError(f"{where}: a leaf does not point to itself")
+    if np.any(idx[~leaf] < 1) or np.any(idx[~leaf] + 1 >= sizes[tree[~leaf]]):
+        raise ModelFormatError(f"{where}: a child pair lies outside its tree")
+    seen = np.zeros(w.size, dtype=np.int64)
+    seen[s_sorted] = 1
+    frontier, depth_sorted, level = s_sorted.copy(), np.zeros(starts.size, dtype=np.int64), 0
+    while True:
+        frontier = frontier[~leaf[frontier]]
+        if not frontier.size:
+            break
+        level += 1
+        depth_sorted[tree[frontier]] = level
+        child = s_sorted[tree[frontier]] + idx[frontier]
+        frontier = np.concatenate([child, child + 1])
+        np.add.at(seen, frontier, 1)
+        if seen.max() > 1 or level > PAIR_MAX_TREE_NODES:
+            raise ModelFormatError(f"{where}: a node is reached twice (shared node or cycle)")
+    if not np.all(seen == 1):
+        raise ModelFormatError(f"{where}: nodes unreachable from their tree's root")
+    depths = depth_sorted[rank_of]
     if not np.array_equal(levels, walk_levels(depths)):
         raise ModelFormatError(f"{where}: pair root level counts are not the pairs' depths rounded up to even")
     return depths

@@ -98,7 +98,7 @@ def test_pair_check_refuses_every_broken_table(forest):
         "reached twice": _broken(tab, 2, (int(w[2]) & 0xFFFFF) | (int(w[1]) >> 20 << 20)),  # 1 and 2 share children
         "level counts": _broken(tab, 0, roots=tab.roots ^ 2),
         "tile the node table": _broken(tab, 0, roots=tab.roots + (1 << 8)),
-        "unreachable": _broken(tab, 0, roots=np.where(tab.roots >> 8 == n0, tab.roots + (1 << 8), tab.roots)),
+        "unreachable": _broken(tab, 0, (root & 0xFFFFF) | (int(w[1]) >> 20 << 20)),  # root adopts 1's children
     }
     pair_check(tab, fp.n_features, "ok")
     for why, bad in cases.items():
