@@ -160,7 +160,8 @@ static inline int32_t fg_tree_predict(const uint32_t *nodes, uint32_t root, cons
 /* Leaf value (int16, sign-extended) of a pair-layout leaf word. */
 static inline int32_t fg_pair_leaf(uint32_t w)
 {
-    return (int32_t)(((w >> FG_PAIR_C_SHIFT) & 0xFFFFu) ^ 0x8000u) - 32768;
+    const uint32_t u = ((w >> FG_PAIR_C_SHIFT) & 0xFFFFu) ^ 0x8000u;
+    return (int32_t)u - 32768;
 }
 
 /* Biased inputs of the pair walk: xb[j] = (x[j] + 32768) << 4 for j < n (n <= 15), else 0. */
@@ -168,7 +169,8 @@ static inline void fg_pair_inputs(const int16_t *x, uint32_t n, uint32_t xb[FG_P
 {
     uint32_t j;
     for (j = 0u; j <= FG_PAIR_F_MASK; ++j) {
-        xb[j] = (j < n && j < FG_PAIR_MAX_FEATURES) ? ((uint32_t)((int32_t)x[j] + 32768) << FG_PAIR_C_SHIFT) : 0u;
+        const int32_t v = (j < n && j < FG_PAIR_MAX_FEATURES) ? ((int32_t)x[j] + 32768) : 0;
+        xb[j] = (uint32_t)v << FG_PAIR_C_SHIFT;
     }
 }
 
@@ -245,14 +247,22 @@ static inline int32_t fg_segment_sum(const fg_segment_t *seg, const int16_t *x)
 static inline uint32_t fg_segment_leaf_max_abs(const fg_segment_t *seg)
 {
     uint32_t i, m = 0u;
+    const uint32_t layout = seg->layout;
     for (i = 0u; i < seg->n_nodes; ++i) {
         const uint32_t w = seg->nodes[i];
-        const int pair = (seg->layout == FG_LAYOUT_PAIR);
-        if (pair ? ((w & FG_PAIR_F_MASK) == FG_PAIR_LEAF_F) : (fg_node_offset(w) == 0u)) {
-            const int32_t v = pair ? fg_pair_leaf(w) : fg_node_value(w);
-            const uint32_t a = (uint32_t)((v < 0) ? -v : v);
-            m = (a > m) ? a : m;
+        int32_t v = 0; /* internal nodes count as 0 */
+        uint32_t a;
+        if (layout == FG_LAYOUT_PAIR) {
+            if ((w & FG_PAIR_F_MASK) == FG_PAIR_LEAF_F) {
+                v = fg_pair_leaf(w);
+            }
+        } else if (fg_node_offset(w) == 0u) {
+            v = fg_node_value(w);
+        } else {
+            /* pre-order internal node */
         }
+        a = (uint32_t)((v < 0) ? -v : v);
+        m = (a > m) ? a : m;
     }
     return m;
 }
