@@ -123,6 +123,9 @@ int32_t fg_vb_selftest(const int16_t *in)
     segs[n].n_nodes = h.n_nodes;
     segs[n].n_trees = h.n_trees;
     segs[n].weight = h.weight;
+    segs[n].layout = (uint8_t)FG_LAYOUT_PREORDER; /* blobs carry pre-order words */
+    segs[n].n_features = h.n_features;
+    segs[n].reserved = 0u;
     return (int32_t)fg_segment_selftest(blob, segs, n + 1u, p[7] + (uint32_t)h.weight * h.n_trees);
 }
 
