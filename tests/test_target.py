@@ -96,12 +96,17 @@ def test_emulated_predict_equals_python_reference(image, exported):
     np.testing.assert_array_equal(out, fp.predict_q(Xq))
     ins = np.array([s.instructions for s in stats])
     visited = visited_nodes_slow(fp, Xq)
-    # the table walk executes ~11 instructions per visited node (docs/target.md) plus a small call overhead
-    assert np.all(8 * visited <= ins) and np.all(ins <= 14 * visited + 64), (ins.min(), ins.max(), visited.min())
-    # the flash data reads are the visited node words + one root per tree + a few literals
+    assert fp.layouts == ["pair"]
+    # the pair walk does a fixed number of steps per tree: the same instructions for every input (only the
+    # output rounding of a negative sum adds a few), 5.5 per loop step (tests below) plus per-tree work
+    assert 0 <= ins.max() - ins.min() <= 4, (ins.min(), ins.max())
+    assert np.all(5 * visited <= ins) and np.all(ins <= 14 * visited + 64), (ins.min(), ins.max(), visited.min())
+    # the flash data reads are, per tree, its root word, one node word per step and the leaf word, plus a few
+    # constant reads (the segment descriptor, literals): recomputed from the roots' level counts
+    steps = sum(int((t.roots & 0xFF).astype(np.int64).sum()) for t in fp.tables)
     reads = np.array([len(s.flash_reads) for s in stats])
-    extra = reads - visited_nodes(fp, Xq) - fp.n_trees
-    assert extra.min() == extra.max() and 0 <= extra[0] <= 8
+    extra = reads - steps - 2 * fp.n_trees
+    assert extra.min() == extra.max() and 0 <= extra[0] <= 8, (reads.min(), steps, fp.n_trees)
     per_node = ins / visited_nodes(fp, Xq)
     assert 5 < per_node.min() <= per_node.max() < 30
 
