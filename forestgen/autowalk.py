@@ -57,67 +57,80 @@ class WalkChoice:
         out = [f"walk auto: budget {self.budget.flash_bytes / 1024:.0f} KiB model flash, {self.budget.latency_us:.0f} µs "
                f"per call with flash wait states, {self.budget.ram_kib} KiB RAM for tables"]
         for c in self.candidates:
-            cost = ("skipped" if c.get("us_flash") is None else
+            cost = ("" if c.get("us_flash") is None else
                     f"{c['model_bytes'] / 1024:.1f} KiB, {c['us_zero_wait']:.0f} µs zero-wait / {c['us_flash']:.0f} µs "
-                    f"with wait states, RAM tables {c['ram_table_bytes'] / 1024:.1f} KiB")
-            out.append(f"  {c['walk']:8s} {c['place']:12s} {cost}: {c['verdict']}")
+                    f"with wait states, RAM tables {c['ram_table_bytes'] / 1024:.1f} KiB: ")
+            out.append(f"  {c['walk']:8s} {c['place']:12s} {cost}{c['verdict']}")
         out.append(f"picked: {self.walk} walk, tables in {self.place} — {self.why}" if self.walk else
                    f"nothing fits — {self.why}")
         return out
 
 
-def choose_walk(fp: Any, name: str, budget: WalkBudget, Xq: np.ndarray, memory: Any = None,
-                cycle_model: Any = None, workdir: Path | None = None) -> WalkChoice:
-    """Measure the candidates on rows ``Xq`` and pick the fastest that fits ``budget`` (see the module doc)."""
+def measure_candidates(fp: Any, name: str, Xq: np.ndarray, ram_kib: int = 112, flash_budget: int | None = None,
+                       memory: Any = None, cycle_model: Any = None, workdir: Path | None = None) -> list[dict[str, Any]]:
+    """Build and emulate every candidate of :data:`CANDIDATES` on rows ``Xq`` (outputs checked ==
+    predict_q); the unrolled walk is skipped when it cannot fit ``flash_budget``."""
+    import json
+
     from .codegen import export_forest
     from .target.cycles import CycleModel
     from .target.image import MemoryConfig
     from .target.measure import measure
 
-    memory = memory or MemoryConfig(flash_size=max(2 * 1024 * 1024, MemoryConfig().flash_size))
+    memory = memory or MemoryConfig(flash_size=2 * 1024 * 1024)
     cycle_model = cycle_model or CycleModel()
     work = Path(workdir or tempfile.mkdtemp(prefix="fg_walk_auto_"))
-    choice = WalkChoice(budget)
+    rows = []
     for walk, place in CANDIDATES:
-        spec = place if place == "flash" else f"ram:{budget.ram_kib}"
-        row: dict[str, Any] = {"walk": walk, "place": spec}
-        if walk == "unrolled" and UNROLLED_MIN_BYTES_PER_NODE * fp.n_nodes > budget.flash_bytes:
-            row.update(us_flash=None, verdict=f"skipped: ≥ {UNROLLED_MIN_BYTES_PER_NODE:.0f} B/node × {fp.n_nodes} "
-                                              f"nodes > {budget.flash_bytes / 1024:.0f} KiB")
-            choice.candidates.append(row)
+        spec = place if place == "flash" else f"ram:{ram_kib}"
+        row: dict[str, Any] = {"walk": walk, "place": spec, "us_flash": None}
+        if walk == "unrolled" and flash_budget is not None and UNROLLED_MIN_BYTES_PER_NODE * fp.n_nodes > flash_budget:
+            row["skipped"] = f"≥ {UNROLLED_MIN_BYTES_PER_NODE:.0f} B/node × {fp.n_nodes} nodes > {flash_budget / 1024:.0f} KiB"
+            rows.append(row)
             continue
         out = export_forest(fp, work / f"{walk}_{place}", name, walk, place=spec).out_dir
-        m = measure(out, name, fp, Xq, memory=memory, cycle_model=cycle_model, build_dir=work / f"m_{walk}_{place}")
-        import json
-
-        ram = json.loads((out / f"{name}.json").read_text(encoding="utf-8"))
-        if place == "ram" and not ram["ram_segments"]:
-            row.update(us_flash=None, verdict=f"skipped: no segment's tables fit {budget.ram_kib} KiB of RAM")
-            choice.candidates.append(row)
+        manifest = json.loads((out / f"{name}.json").read_text(encoding="utf-8"))
+        if place == "ram" and not manifest["ram_segments"]:
+            row["skipped"] = f"no segment's tables fit {ram_kib} KiB of RAM"
+            rows.append(row)
             continue
-        over = [why for why, bad in ((f"flash {m.model_bytes / 1024:.1f} KiB > {budget.flash_bytes / 1024:.0f} KiB",
-                                      m.model_bytes > budget.flash_bytes),
-                                     (f"{m.us(m.cycles_flash_typical):.0f} µs > {budget.latency_us:.0f} µs",
-                                      m.us(m.cycles_flash_typical) > budget.latency_us)) if bad]
+        m = measure(out, name, fp, Xq, memory=memory, cycle_model=cycle_model, build_dir=work / f"m_{walk}_{place}")
         row.update(model_bytes=m.model_bytes, us_zero_wait=m.us(m.cycles_typical), us_flash=m.us(m.cycles_flash_typical),
-                   ram_table_bytes=ram["ram_table_bytes"], ram_segments=ram["ram_segments"], fits=not over,
-                   verdict="fits" if not over else "does not fit: " + "; ".join(over))
-        choice.candidates.append(row)
-    fitting = [c for c in choice.candidates if c.get("fits")]
+                   ram_table_bytes=manifest["ram_table_bytes"], ram_segments=manifest["ram_segments"])
+        rows.append(row)
+    return rows
+
+
+def pick(candidates: list[dict[str, Any]], budget: WalkBudget) -> WalkChoice:
+    """The fastest measured candidate within both budgets, every candidate's verdict and the reason."""
+    choice = WalkChoice(budget, [dict(c) for c in candidates])
+    for c in choice.candidates:
+        if c.get("us_flash") is None:
+            c["fits"], c["verdict"] = False, "skipped: " + c.get("skipped", "not measured")
+            continue
+        over = [why for why, bad in ((f"flash {c['model_bytes'] / 1024:.1f} KiB > {budget.flash_bytes / 1024:.0f} KiB",
+                                      c["model_bytes"] > budget.flash_bytes),
+                                     (f"{c['us_flash']:.0f} µs > {budget.latency_us:.0f} µs",
+                                      c["us_flash"] > budget.latency_us)) if bad]
+        c["fits"], c["verdict"] = not over, "fits" if not over else "does not fit: " + "; ".join(over)
+    fitting = sorted((c for c in choice.candidates if c["fits"]), key=lambda c: c["us_flash"])
     if fitting:
-        best = min(fitting, key=lambda c: c["us_flash"])
+        best = fitting[0]
         choice.walk, choice.place = best["walk"], best["place"]
-        others = [c for c in fitting if c is not best]
-        choice.why = (f"the fastest that fits: {best['us_flash']:.0f} µs with wait states, "
-                      f"{best['model_bytes'] / 1024:.1f} KiB" + (f" (next: {min(others, key=lambda c: c['us_flash'])['walk']} "
-                                                                 f"{min(c['us_flash'] for c in others):.0f} µs)" if others else ""))
-        for c in choice.candidates:
-            if c is best:
-                c["verdict"] = "picked: " + c["verdict"]
-    else:
-        measured = [c for c in choice.candidates if c.get("us_flash") is not None]
-        fastest = min(measured, key=lambda c: c["us_flash"]) if measured else None
-        choice.why = ("no walk/placement meets both budgets" +
-                      (f"; the fastest, {fastest['walk']} with tables in {fastest['place']}, needs "
-                       f"{fastest['us_flash']:.0f} µs and {fastest['model_bytes'] / 1024:.1f} KiB" if fastest else ""))
+        choice.why = (f"the fastest that fits: {best['us_flash']:.0f} µs with wait states, {best['model_bytes'] / 1024:.1f} KiB"
+                      + (f" (next: {fitting[1]['walk']} / {fitting[1]['place']}, {fitting[1]['us_flash']:.0f} µs)"
+                         if len(fitting) > 1 else ""))
+        best["verdict"] = "picked: " + best["verdict"]
+        return choice
+    measured = sorted((c for c in choice.candidates if c.get("us_flash") is not None), key=lambda c: c["us_flash"])
+    choice.why = "no walk/placement meets both budgets" + (
+        f"; the fastest, {measured[0]['walk']} with tables in {measured[0]['place']}, needs {measured[0]['us_flash']:.0f} µs "
+        f"and {measured[0]['model_bytes'] / 1024:.1f} KiB" if measured else "")
     return choice
+
+
+def choose_walk(fp: Any, name: str, budget: WalkBudget, Xq: np.ndarray, memory: Any = None,
+                cycle_model: Any = None, workdir: Path | None = None) -> WalkChoice:
+    """Measure the candidates on rows ``Xq`` and pick the fastest that fits ``budget`` (see the module doc)."""
+    return pick(measure_candidates(fp, name, Xq, budget.ram_kib, budget.flash_bytes, memory, cycle_model, workdir),
+                budget)

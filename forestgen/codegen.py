@@ -319,7 +319,7 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
 def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
                  extra_files: Mapping[str, str | bytes] | None = None,
                  pipeline: dict[str, Any] | None = None, public_key: bytes | None = None,
-                 place: str = "flash") -> dict[str, str | bytes]:
+                 place: str = "flash", extra_manifest: Mapping[str, Any] | None = None) -> dict[str, str | bytes]:
     """The whole export set, relative path -> content: the rendered C (with the update loader trusting
     ``public_key``), ``extra_files`` and the manifest ``NAME.json`` (whose ``files`` lists the set;
     ``feature_pipeline`` is ``pipeline``; ``trust`` the blob format, base identity and key)."""
@@ -330,7 +330,7 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
 
     manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk, place),
                     torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline,
-                    trust=trust_manifest(fp, public_key), files=sorted([*files, mname]))
+                    trust=trust_manifest(fp, public_key), **(extra_manifest or {}), files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files
 
@@ -355,7 +355,7 @@ def previous_set(name: str):
 def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = "model", walk: str = "table",
                   trees_per_function: int = 50, extra_files: Mapping[str, str | bytes] | None = None,
                   pipeline: dict[str, Any] | None = None, public_key: bytes | None = None,
-                  place: str = "flash") -> ExportResult:
+                  place: str = "flash", extra_manifest: Mapping[str, Any] | None = None) -> ExportResult:
     """Export an already quantized forest with the given walk (and table ``place``: flash, ram, ram:KIB)
     as one set (see the module doc);
     ``extra_files`` (relative path -> content, e.g. ``NAME_blobs/segment_0001.fgsb``) join the set;
@@ -363,7 +363,7 @@ def export_forest(fp: FixedPointForest, out_dir: str | os.PathLike, name: str = 
     the update loader trusts ``public_key`` (Ed25519, 32 bytes; None: no key, signed blobs are refused)."""
     start = time.perf_counter()
     out = Path(out_dir)
-    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline, public_key, place)
+    files = export_files(fp, name, walk, trees_per_function, extra_files, pipeline, public_key, place, extra_manifest)
     write_set(out, files, previous_set(name))
     return ExportResult(out, name, out / f"{name}.h", out / f"{name}.c", out / RUNTIME_HEADER, out / f"{name}.json",
                         fp, time.perf_counter() - start, walk, tuple(out / rel for rel in (extra_files or {})))
@@ -393,7 +393,8 @@ def security_counter_of(model: Any, override: int | None = None) -> int:
 
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
            pipeline: dict[str, Any] | None = None, key: Any = None, security_counter: int | None = None,
-           place: str = "flash", **quantize_kwargs: Any) -> ExportResult:
+           place: str = "flash", extra_manifest: Mapping[str, Any] | None = None,
+           **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
     "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set,
@@ -420,7 +421,8 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
         extra = {f"{name}_blobs/{fname}": data
                  for fname, data in blob_files(fp, key=key, security_counter=counter).items()}
     result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline,
-                           public_key=None if key is None else key.public_key, place=place)
+                           public_key=None if key is None else key.public_key, place=place,
+                           extra_manifest=extra_manifest)
     return ExportResult(**{**result.__dict__, "seconds": time.perf_counter() - start})
 
 

@@ -331,3 +331,24 @@ def test_place_ram_copies_tables_at_boot_and_saves_the_flash_wait_states(exporte
     assert ms["ram"].ram_bytes >= ms["flash"].ram_bytes + 4 * fp.n_nodes
     assert ms["ram"].instructions_mean == ms["flash"].instructions_mean  # same walk, outputs checked by measure
     assert ms["ram"].cycles_flash_typical < ms["flash"].cycles_flash_typical - fp.n_trees  # node reads: no WS
+
+
+def test_walk_auto_picks_the_fastest_walk_that_fits_and_says_why(exported, tmp_path):
+    from forestgen.autowalk import WalkBudget, measure_candidates, pick
+
+    _, fp, Xq = exported
+    cands = measure_candidates(fp, "m4t", Xq[:6], workdir=tmp_path)
+    measured = [c for c in cands if c["us_flash"] is not None]
+    assert {(c["walk"], c["place"].split(":")[0]) for c in measured} >= {("table", "flash"), ("table", "ram"),
+                                                                         ("unrolled", "flash")}
+    roomy = pick(cands, WalkBudget(flash_bytes=1 << 20, latency_us=1e4))
+    best = min(measured, key=lambda c: c["us_flash"])
+    assert (roomy.walk, roomy.place) == (best["walk"], best["place"]) and "fastest that fits" in roomy.why
+    table = next(c for c in measured if (c["walk"], c["place"]) == ("table", "flash"))
+    # a flash budget that only the tables meet: the table walk, and every other candidate says "flash"
+    tight = pick(cands, WalkBudget(flash_bytes=table["model_bytes"], latency_us=1e4))
+    assert tight.walk == "table"
+    assert all("flash" in c["verdict"] for c in tight.candidates if c["us_flash"] is not None and not c["fits"])
+    none = pick(cands, WalkBudget(flash_bytes=1 << 20, latency_us=0.01))
+    assert none.walk is None and "no walk/placement meets both budgets" in none.why
+    assert any(line.startswith("picked:") for line in roomy.lines()) and none.lines()[-1].startswith("nothing fits")

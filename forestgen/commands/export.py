@@ -23,10 +23,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="input range headroom factor, (0, 1e6] (default 2.0; below 1 inputs of the training "
                         "range saturate and the export is refused unless --allow-collapse)")
     p.add_argument("--leaf-frac-bits", type=options.int_range(0, 15), default=None, help="leaf/output fractional bits (default: largest that fits)")
-    p.add_argument("--walk", choices=("table", "unrolled", "hybrid"), default="table",
+    p.add_argument("--walk", choices=("table", "unrolled", "hybrid", "auto"), default="table",
                    help="table: node-word tables (4 B/node, smallest); unrolled: every tree as if/else code "
                         "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
-                        "(default: table; sizes and cycles: forestgen target DIR)")
+                        "(default: table; sizes and cycles: forestgen target DIR); auto: build and emulate every "
+                        "walk/placement on the M4 and keep the fastest within --flash-budget-kb and --latency-us")
+    p.add_argument("--flash-budget-kb", type=float, default=None,
+                   help="--walk auto: model flash budget in KiB (default: the previous manifest's, else 256)")
+    p.add_argument("--latency-us", type=float, default=None,
+                   help="--walk auto: µs per call with flash wait states at 168 MHz (default: the previous "
+                        "manifest's, else 200 = 20 %% of a 1 kHz tick)")
     p.add_argument("--allow-collapse", action="store_true",
                    help="export even if the input formats do not cover the training range and nodes collapse "
                         "(default: refused with the number of nodes lost; docs/fixed-point.md)")
@@ -73,6 +79,43 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
             f"{name}_segments only with -D{name.upper()}_WITH_SEGMENTS (+{fp.table_bytes - resident} B)")
 
 
+def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None) -> tuple[str, str, dict]:
+    """``--walk auto``: measure the candidates (forestgen.autowalk) on real rows, print the choice, return
+    (walk, place, manifest fields); BudgetError when nothing fits."""
+    import numpy as np
+
+    from ..autowalk import WalkBudget, choose_walk
+    from ..codegen import model_metadata
+    from ..errors import BudgetError, DataError
+    from ..fixedpoint import quantize
+    from ..target.measure import real_rows
+
+    previous: dict = {}
+    try:
+        previous = (json.loads((args.out / f"{args.name}.json").read_text(encoding="utf-8")).get("walk_choice")
+                    or {}).get("budget") or {}
+    except (OSError, ValueError, AttributeError):
+        previous = {}
+    mode, _, kib = str(args.place).partition(":")
+    budget = WalkBudget(
+        flash_bytes=int(1024 * (args.flash_budget_kb if args.flash_budget_kb is not None else
+                                previous.get("flash_bytes", 256 * 1024) / 1024)),
+        latency_us=float(args.latency_us if args.latency_us is not None else previous.get("latency_us", 200.0)),
+        ram_kib=int(kib) if mode == "ram" and kib.isdigit() else int(previous.get("ram_kib", 112)))
+    fp = quantize(model, input_frac_bits=frac_bits, headroom=args.headroom, leaf_frac_bits=args.leaf_frac_bits,
+                  allow_collapse=args.allow_collapse, **model_metadata(model))
+    try:
+        rows = real_rows(fp, 24)
+    except DataError:  # features of no bundled set: the training range's corners and centre
+        rows = fp.quantize_inputs(np.linspace(fp.ir.feature_min, fp.ir.feature_max, 24))
+    choice = choose_walk(fp, args.name, budget, rows)
+    for line in choice.lines():
+        print(line)
+    if choice.walk is None:
+        raise BudgetError(f"--walk auto: {choice.why}")
+    return choice.walk, choice.place, {"walk_choice": choice.to_manifest()}
+
+
 def run(args: argparse.Namespace) -> int:
     from ..codegen import export, model_metadata, security_counter_of, validate_name
     from ..errors import ExportError
@@ -91,14 +134,17 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     counter = security_counter_of(model, args.security_counter) if args.blob else None
-    result = export(model, args.out, name=args.name, walk=args.walk, blobs=args.blob, key=key, security_counter=counter,
-                    place=args.place,
+    walk, place, extra = args.walk, args.place, None
+    if walk == "auto":
+        walk, place, extra = auto_walk(args, model, frac_bits)
+    result = export(model, args.out, name=args.name, walk=walk, blobs=args.blob, key=key, security_counter=counter,
+                    place=place, extra_manifest=extra,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest
     print(f"exported {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes, "
-          f"{args.walk} walk, in {result.seconds:.2f} s")
-    print(walk_summary(fp, args.walk, args.name))
+          f"{walk} walk, in {result.seconds:.2f} s")
+    print(walk_summary(fp, walk, args.name))
     ram = json.loads(result.manifest.read_text(encoding="utf-8"))
     if ram["ram_segments"]:
         print(f"tables in RAM (copied at boot): segments {ram['ram_segments']}, {ram['ram_table_bytes']} B")
