@@ -45,6 +45,7 @@ def work(tmp_path_factory):
     (root / "blobsfile").mkdir()
     (root / "blobsfile" / "m_blobs").write_text("a file, not a folder")
     (root / "afolder").mkdir()
+    (root / "empty.fgsb").write_bytes(b"")
     return root
 
 
@@ -122,6 +123,20 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["bench", "--tick-share", "1.5"], "--tick-share: must be a finite number > 0 and <= 1"),
     (["run", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
     (["run", "--policy", "weighted:99999x1", "--out", "{root}/newdir"], "at most 4096"),
+    (["inspect", "{root}/empty.fgsb"], "is empty (0 bytes)"),
+    (["fitbench", "--depth", "0"], "--depth: must be 1..16, got 0"),
+    (["fitbench", "--trees", "0"], "--trees: must be 1..256, got 0"),
+    (["fitbench", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["device", "--flash", "/dev/full", "status"], "device file /dev/full is not a regular file"),
+    (["device", "--flash", "/dev/zero", "status"], "device file /dev/zero is not a regular file"),
+    (["device", "--flash", "{root}/nodev.json", "status"], "does not exist yet: pass --base DIR"),
+    (["device", "--flash", "{root}/dev.json", "install"], "install takes one BLOB"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--sector-size", "100", "status"], "multiple of 32"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--slot-sectors", "0", "status"],
+     "--slot-sectors: must be 1..64, got 0"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--dev", "install", "/dev/zero"],
+     "blob /dev/zero is not a regular file"),
+    (["keygen", "--out", "{root}/missing/k"], "folder {root}/missing does not exist"),
     (["nosuchcommand"], "invalid choice"),
 ]
 
@@ -150,7 +165,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(work, capsys, monkeypat
     lines = captured.err.splitlines()
     assert code == 2, captured.err
     assert len(lines) == 1 and "Traceback" not in captured.err, captured.err
-    assert fragment in lines[0], lines[0]
+    assert fragment.format(**subs) in lines[0], lines[0]
     assert lines[0].startswith("forestgen")
     assert _state(work) == before  # nothing written, nothing removed
     assert stat.S_ISCHR(os.stat("/dev/full").st_mode) and not os.path.exists("/proc/forestgen.npz")

@@ -17,12 +17,23 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+from .. import options
 from ..errors import ForestgenError, ModelFormatError
 
 HELP = ("simulated device on the real C update loader: install BLOB | confirm | reboot | status, "
         "state kept in --flash FILE")
 FORMAT = "forestgen-device-sim"
 VERSION = 1
+BLOB_LIMIT = 64 << 20  # an update image never exceeds a slot (at most 64 sectors of 256 KiB)
+STATE_LIMIT = 256 << 20  # the flash (base64) plus the session's images
+RECORD_SIZE = 32  # FG_AB_RECORD_SIZE: a sector holds whole commit records
+
+
+def _sector_size(text: str) -> int:
+    value = options.int_range(64, 1 << 18)(text)
+    if value % RECORD_SIZE:
+        raise argparse.ArgumentTypeError(f"must be a multiple of {RECORD_SIZE} (whole commit records), got {value}")
+    return value
 
 
 class DeviceRefused(ForestgenError):
@@ -39,8 +50,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pubkey", type=Path, default=None, metavar="KEY.pub",
                    help="trusted Ed25519 key (default: the one in --base's NAME_trust.h / manifest)")
     p.add_argument("--dev", action="store_true", help="with --base: a -DFG_ALLOW_UNSIGNED_DEV loader (accepts unsigned blobs)")
-    p.add_argument("--sector-size", type=int, default=16384, help="with --base: flash erase sector bytes")
-    p.add_argument("--slot-sectors", type=int, default=8, help="with --base: sectors per update slot")
+    p.add_argument("--sector-size", type=_sector_size, default=16384,
+                   help="with --base: flash erase sector bytes (64 .. 256 KiB)")
+    p.add_argument("--slot-sectors", type=options.int_range(1, 64), default=8,
+                   help="with --base: sectors per update slot (1 .. 64)")
 
 
 def _b64(data: bytes) -> str:
@@ -81,9 +94,12 @@ def _new_state(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _load_state(path: Path) -> dict[str, Any]:
+    from ..outputs import read_bounded
+
+    raw = read_bounded(path, STATE_LIMIT, "device file", ModelFormatError)
     try:
-        state = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
+        state = json.loads(raw.decode("utf-8"))
+    except ValueError as exc:
         raise ModelFormatError(f"cannot read device file {path}: {exc}") from exc
     if not isinstance(state, dict) or state.get("format") != FORMAT or state.get("version") != VERSION:
         raise ModelFormatError(f"{path} is not a forestgen device file (format {FORMAT} v{VERSION})")
@@ -149,10 +165,9 @@ def run(args: argparse.Namespace) -> int:
     dev = _device(state)
     status = 0
     if args.action == "install":
-        try:
-            image = args.blob.read_bytes()
-        except OSError as exc:
-            raise ModelFormatError(f"cannot read {args.blob}: {exc.strerror}") from exc
+        from ..outputs import read_bounded
+
+        image = read_bounded(args.blob, BLOB_LIMIT, "blob", ModelFormatError)
         status = dev.install(image)
         if status == 0:
             state["session"].append({"op": "install", "image": _b64(image)})

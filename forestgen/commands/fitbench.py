@@ -18,7 +18,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subject", default="2014001", help="whose first cycle is fitted for the cost (default 2014001)")
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
     p.add_argument("--trees", type=options.int_range(1, 256), default=100, help="trees per update (default 100)")
-    p.add_argument("--depth", type=options.int_range(0, 16), default=10, help="max depth (default 10)")
+    p.add_argument("--depth", type=options.int_range(1, 16), default=10, help="max depth (default 10)")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -33,8 +33,10 @@ def run(args: argparse.Namespace) -> int:
     from ..fit_q import base_fixed_point
     from ..fitcost import host_times, markdown, measure_m4, protocol_accuracy
     from ..protocol import ProtocolConfig, make_base
+    from ..outputs import check_output_dir
     from ..report import write_outputs
 
+    check_output_dir(args.out)  # a bad --out fails before any work
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
     known = set(np.unique(data.groups).tolist())
     unknown = sorted({args.subject, *(args.subjects or [])} - known)
