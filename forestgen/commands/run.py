@@ -33,19 +33,43 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--skip-bench", action="store_true")
 
 
-def _step(title: str, argv: list[str]) -> None:
+def _step(title: str, argv: list[str], expect: int = 0) -> None:
+    """Run one forestgen command in-process; ``expect`` is its required exit code (2: a refusal)."""
     from ..cli import main
     from ..errors import ForestgenError
 
     print(f"\n=== {title}\n$ forestgen {shlex.join(argv)}", flush=True)
     t0 = time.perf_counter()
     code = main(argv)
-    if code != 0:
-        raise ForestgenError(f"step '{title}' failed (exit {code})")
-    print(f"--- {title}: {time.perf_counter() - t0:.1f} s", flush=True)
+    if code != expect:
+        raise ForestgenError(f"step '{title}' exited {code}, expected {expect}")
+    done = "refused, as it must be" if expect else f"{time.perf_counter() - t0:.1f} s"
+    print(f"--- {title}: {done}", flush=True)
+
+
+def _deliver_signed_update(model: Path, out: Path) -> None:
+    """Step 2f: the clinic signs the update segment and a (simulated) device running the real C
+    loader installs it, confirms it, reboots, and refuses the same blob again (anti-rollback)."""
+    from ..report import make_dir
+
+    key, release = out / "keys" / "clinic", out / "release"
+    flash, blob = out / "device" / "flash.json", release / "ankle_blobs" / "segment_0001.fgsb"
+    make_dir(key.parent)
+    make_dir(flash.parent)
+    flash.unlink(missing_ok=True)  # a new device each run
+    _step("2f. the clinic's Ed25519 signing key (a demo key: a clinic keeps its own off the device)",
+          ["keygen", "--out", str(key), "--force"])
+    _step("2f. the release: the export with its update segment as a signed blob (the device trusts this key)",
+          ["export", str(model), "--out", str(release), "--name", "ankle", "--blob", "--sign", f"{key}.pem"])
+    dev = ["device", "--flash", str(flash)]
+    _step("2f. install the signed update on the device (A/B slot, trial)", [*dev, "--base", str(release), "install", str(blob)])
+    _step("2f. confirm the trial", [*dev, "confirm"])
+    _step("2f. reboot", [*dev, "reboot"])
+    _step("2f. replay the same blob after the reboot (anti-rollback)", [*dev, "install", str(blob)], expect=2)
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..modelio import load_model
     from ..outputs import check_output_dir
     from ..policies import policy_from_spec
     from ..report import make_dir
@@ -70,6 +94,10 @@ def run(args: argparse.Namespace) -> int:
           ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
     _step("2e. firmware control loop at 1 kHz over the subject's real recording",
           ["firmware", str(out / "export"), "--subject", args.subject, "--condition", "C4", "--side", "r"])
+    if len(load_model(mine).segments_) > 1:  # the policy may have kept the base model alone
+        _deliver_signed_update(mine, out)
+    else:
+        print("\n(no update segment: the policy kept the base model, nothing to deliver to the device)")
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])
     print(f"\nall outputs under {out}/")
