@@ -20,6 +20,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .fixedpoint import decode_nodes
+
 from .errors import ExportError, ModelFormatError
 from .signing import SIGNATURE_SIZE, SigningKey, key_id, verify
 
@@ -184,8 +186,8 @@ class Totals:
         """Totals of already-trusted segments (e.g. the compiled-in base forest)."""
         t = cls()
         for s in segments:
-            nodes = np.asarray(s.nodes, dtype=np.uint32)
-            leaves = _node_value(nodes[(nodes >> 20) == 0])
+            r, _, v = decode_nodes(s.nodes)
+            leaves = v[r == 0]
             m = int(np.abs(leaves).max(initial=0))
             t = cls(t.n_trees + int(s.n_trees), t.total_weight + int(s.weight) * int(s.n_trees),
                     t.leaf_mass + int(s.weight) * int(s.n_trees) * m)
@@ -228,10 +230,6 @@ class BlobInfo:
     def overhead(self) -> int:
         """Bytes beyond the node words and roots (header + self-tests + signature + CRC)."""
         return self.sizes["total"] - self.sizes["payload"]
-
-
-def _node_value(words: np.ndarray) -> np.ndarray:
-    return ((words & 0xFFFF).astype(np.int64) - ((words & 0x8000).astype(np.int64) << 1)).astype(np.int64)
 
 
 def _pad4(n: int) -> int:
@@ -313,7 +311,8 @@ def write_segment_blob(
     if len(bytes(base_id)) != BASE_ID_SIZE:
         raise ExportError(f"base identity must be {BASE_ID_SIZE} bytes (forestgen.blob.base_identity)")
     depth = max(tree_depths(nodes, roots)) if max_depth is None else int(max_depth)
-    leaves = _node_value(nodes[(nodes >> 20) == 0])
+    r, _, v = decode_nodes(nodes)
+    leaves = v[r == 0]
     tx, ty = _tests_arrays(tests_x, tests_y, base_abi.n_features)
     if key is not None and not ty.size:
         raise ExportError("a signed blob needs self-test vectors (the device refuses one without)")
@@ -440,13 +439,15 @@ def _check_roots(roots: np.ndarray, n_nodes: int) -> None:
         prev = r
 
 
-def _check_tree(nodes: list[int], start: int, end: int, h: dict[str, Any], depth_limit: int) -> None:
-    """Pre-order shape, features, depth and leaf range of one tree (mirror of fg__tree_check)."""
+def _check_tree(fields: tuple[list[int], list[int], list[int]], start: int, end: int, h: dict[str, Any],
+                depth_limit: int) -> None:
+    """Pre-order shape, features, depth and leaf range of one tree (mirror of fg__tree_check);
+    ``fields`` = the decoded (r, f, v) of every node word."""
+    offsets, features, values = fields
     stack: list[tuple[int, int]] = []
     i, depth, nf = start, 0, h["n_features"]
     while True:
-        w = nodes[i]
-        r, f, v = w >> 20, (w >> 16) & 0xF, (w & 0xFFFF) - ((w & 0x8000) << 1)
+        r, f, v = offsets[i], features[i], values[i]
         if r:
             if f >= nf:
                 _fail(Status.FEATURE, f"node {i}: feature {f} >= n_features {nf}")
@@ -484,9 +485,10 @@ def validate_blob(
     words = np.frombuffer(data, dtype="<u4", count=n_nodes + n_trees, offset=HEADER_SIZE)
     nodes, roots = words[:n_nodes], words[n_nodes:]
     _check_roots(roots, n_nodes)
-    node_list, ends = nodes.tolist(), roots[1:].tolist() + [n_nodes]
+    fields = tuple(a.tolist() for a in decode_nodes(nodes))
+    ends = roots[1:].tolist() + [n_nodes]
     for start, end in zip(roots.tolist(), ends):
-        _check_tree(node_list, start, end, h, depth_limit)
+        _check_tree(fields, start, end, h, depth_limit)
     return _info(data, h, nodes, roots, totals)
 
 
@@ -583,9 +585,8 @@ def selftest_inputs(segments: Sequence[Any], n_features: int, n: int, seed: int 
     for f in range(n_features):
         thr = []
         for s in segments:
-            w = np.asarray(s.nodes, dtype=np.uint32)
-            internal = (w >> 20) != 0
-            thr.append(_node_value(w[internal & (((w >> 16) & 0xF) == f)]))
+            r, feat, v = decode_nodes(s.nodes)
+            thr.append(v[(r != 0) & (feat == f)])
         cand = np.concatenate(thr + [np.zeros(1, np.int64)])
         pick = rng.integers(0, cand.shape[0], size=n)
         X[:, f] = np.clip(cand[pick] + rng.integers(-1, 2, size=n), -32768, 32767)
