@@ -40,7 +40,7 @@ typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes;
                  uint16_t weight; uint8_t layout; uint8_t n_features; uint16_t reserved; } fg_segment_t;
 typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
                  uint32_t max_total_trees; const uint8_t *public_key; const uint8_t *base_id;
-                 uint32_t min_security_counter; } fg_abi_t;
+                 uint32_t min_security_counter; const uint8_t *local_key; } fg_abi_t;
 typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
 typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
 typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
@@ -60,6 +60,7 @@ uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n);
 void fg_sha512_init(fg_sha512_t *c);
 void fg_sha512_update(fg_sha512_t *c, const uint8_t *p, uint32_t n);
 void fg_sha512_final(fg_sha512_t *c, uint8_t digest[64]);
+void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t key[32]);
 fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg, uint32_t len);
 const char *fg_status_str(fg_status_t st);
 int sizeof_fg_status(void);
@@ -145,6 +146,8 @@ class _CAbi:
         self._key = ffi.new("uint8_t[32]", trust.public_key) if trust.public_key is not None else ffi.NULL
         self._base = ffi.new("uint8_t[32]", bytes(trust.base_id)) if trust.base_id is not None else ffi.NULL
         self.c.public_key, self.c.base_id = self._key, self._base
+        self._local = ffi.new("uint8_t[32]", bytes(trust.local_key)) if trust.local_key is not None else ffi.NULL
+        self.c.local_key = self._local
         self.c.min_security_counter = min(int(trust.min_counter), 0xFFFFFFFF)
 
 
@@ -187,6 +190,14 @@ def c_ed25519_verify(public_key: bytes, signature: bytes, message: bytes) -> boo
     return lib.fg_ed25519_verify(bytes(signature), bytes(public_key), msg, len(message)) == Status.OK
 
 
+def c_local_seal(data: bytes, key: bytes) -> bytes:
+    """``fg_blob_local_seal`` (key id, keyed BLAKE2b MAC, CRC) applied by the C loader header."""
+    ffi, lib = load_lib()
+    buf = ffi.new("uint8_t[]", bytes(data))
+    lib.fg_blob_local_seal(buf, len(data), bytes(key))
+    return bytes(ffi.buffer(buf, len(data)))
+
+
 def c_crc32(data: bytes) -> int:
     """CRC-32 of ``data`` computed by the C implementation in fg_segment.h."""
     ffi, lib = load_lib()
@@ -209,17 +220,19 @@ class FlashGeometry:
 class AbDevice:
     """A simulated device: base segments and trusted key in 'ROM', A/B slots + commit records in flash.
 
-    ``public_key`` (32 bytes) is the key blobs must be signed with; ``dev=True`` runs the loader
-    built with -DFG_ALLOW_UNSIGNED_DEV. The base identity is computed from ``base_segments``."""
+    ``public_key`` (32 bytes) is the key blobs must be signed with, ``local_key`` the board's own
+    secret for the segments it fits itself (sig_kind 2); ``dev=True`` runs the loader
+    built with -DFG_ALLOW_UNSIGNED_DEV; ``libs`` = another cffi build holding the same loader
+    (``forestgen.personalise_c``). The base identity is computed from ``base_segments``."""
 
     def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
                  geometry: FlashGeometry = FlashGeometry(), *, public_key: bytes | None = None,
-                 dev: bool = False) -> None:
-        self.ffi, self.lib = load_lib(dev)
+                 dev: bool = False, local_key: bytes | None = None, libs: tuple[Any, Any] | None = None) -> None:
+        self.ffi, self.lib = libs if libs is not None else load_lib(dev)
         self.geometry = geometry
         self.n_features = base_abi.n_features
         self.base_id = base_identity(base_segments, base_abi)
-        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id))
+        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id, local_key=local_key))
         self._abi = self._abi_keep.c
         self._keep: list[Any] = []
         self._base = self.ffi.new("fg_segment_t[]", len(base_segments))

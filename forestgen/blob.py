@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import hmac
 import struct
 import zlib
 from dataclasses import dataclass, field
@@ -32,6 +33,10 @@ CRC_SIZE = 4
 SIG_SIZE = SIGNATURE_SIZE
 SIG_NONE = 0  # unsigned: accepted only by loaders built with -DFG_ALLOW_UNSIGNED_DEV
 SIG_ED25519 = 1
+SIG_LOCAL = 2  # device-local: keyed BLAKE2b-512 MAC under the board's secret key (docs/personalise.md)
+LOCAL_KEY_SIZE = 32
+BANDS = {"": 0, "any": 0, "comfortable": 1, "fast": 2}  # header byte 47: speed band of the segment
+BAND_NAMES = {0: "any", 1: "comfortable", 2: "fast"}
 BASE_ID_SIZE = 32
 FLAG_SELFTEST = 0x01
 MAX_FEATURES = 16
@@ -39,19 +44,19 @@ LOADER_MAX_DEPTH = 16  # FG_SEGMENT_MAX_DEPTH in fg_segment.h (size of the valid
 INT32_MAX = 0x7FFFFFFF
 
 # magic, version, header_size, total_len, abi_id, seq, security_counter, n_nodes, payload_len, n_trees,
-# weight, leaf_min, leaf_max, max_depth, n_features, sig_kind, flags, n_tests, layout, reserved0,
+# weight, leaf_min, leaf_max, max_depth, n_features, sig_kind, flags, n_tests, layout, band,
 # tests_len, reserved1, key_id, base_id, reserved
 HEADER = struct.Struct("<4sHHIIIIIIHHhhBBBBHBBII8s32s32s")
 assert HEADER.size == HEADER_SIZE
 _HEADER_FIELDS = (
     "magic version header_size total_len abi_id seq security_counter n_nodes payload_len n_trees weight "
-    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout reserved0 tests_len reserved1 "
+    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout band tests_len reserved1 "
     "key_id base_id reserved"
 ).split()
 HEADER_OFFSETS = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "seq": 16, "security_counter": 20,
                   "n_nodes": 24, "payload_len": 28, "n_trees": 32, "weight": 34, "leaf_min": 36, "leaf_max": 38,
                   "max_depth": 40, "n_features": 41, "sig_kind": 42, "flags": 43, "n_tests": 44, "layout": 46,
-                  "reserved0": 47, "tests_len": 48, "reserved1": 52, "key_id": 56, "base_id": 64, "reserved": 96}
+                  "band": 47, "tests_len": 48, "reserved1": 52, "key_id": 56, "base_id": 64, "reserved": 96}
 
 
 class Status(IntEnum):
@@ -162,6 +167,35 @@ class Trust:
     min_counter: int = 0
     allow_unsigned: bool = False
     verify: bool = True
+    local_key: bytes | None = None  # the board's secret for sig_kind 2 (fg_abi_t.local_key)
+
+
+def local_key_id(key: bytes) -> bytes:
+    """Key id of a device-local key: BLAKE2b-512 keyed with it over ``b"fgkeyid1"``, first 8 bytes
+    (``fg_blob_local_key_id``)."""
+    return hashlib.blake2b(b"fgkeyid1", key=_local_key(key), digest_size=64).digest()[:8]
+
+
+def local_mac(key: bytes, message: bytes) -> bytes:
+    """The 64-byte MAC of a local blob: keyed BLAKE2b-512 (Monocypher ``crypto_blake2b_keyed``)."""
+    return hashlib.blake2b(bytes(message), key=_local_key(key), digest_size=64).digest()
+
+
+def _local_key(key: bytes) -> bytes:
+    key = bytes(key)
+    if len(key) != LOCAL_KEY_SIZE:
+        raise ExportError(f"a device-local key is {LOCAL_KEY_SIZE} bytes, got {len(key)}")
+    return key
+
+
+def seal_local(blob: bytes, key: bytes) -> bytes:
+    """Mirror of ``fg_blob_local_seal``: key id, MAC of ``[0, len-68)`` and CRC of a sig_kind-2 blob."""
+    b = bytearray(blob)
+    b[HEADER_OFFSETS["key_id"] : HEADER_OFFSETS["key_id"] + 8] = local_key_id(key)
+    end = len(b) - CRC_SIZE - SIG_SIZE
+    b[end : end + SIG_SIZE] = local_mac(key, bytes(b[:end]))
+    b[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(b[:-CRC_SIZE])))
+    return bytes(b)
 
 
 @dataclass(frozen=True)
@@ -292,6 +326,8 @@ def write_segment_blob(
     tests_x: np.ndarray | None = None,
     tests_y: np.ndarray | None = None,
     max_depth: int | None = None,
+    local_key: bytes | None = None,
+    band: int = 0,
 ) -> bytes:
     """Pack one segment (``nodes``, ``roots``, ``n_trees``, ``weight``) as a blob (bytes).
 
@@ -299,7 +335,10 @@ def write_segment_blob(
     anti-rollback counter, ``base_id`` the :func:`base_identity` of the base it extends. With
     ``key`` the blob is signed (and must carry self-tests); without, it is an unsigned dev blob.
     ``tests_x`` (int16, n × n_features) and ``tests_y`` (int32, n) are the self-test vectors of
-    the whole model after activation. The result is checked with :func:`validate_blob`.
+    the whole model after activation. With ``local_key`` instead of ``key`` it is a device-local
+    blob (sig_kind 2, MAC'd with that board secret, as the device's ``fg_blob_local_seal``);
+    ``band`` (0 any, 1 comfortable, 2 fast) is the speed band it was fitted on. The result is
+    checked with :func:`validate_blob`.
     """
     nodes = np.ascontiguousarray(segment.nodes, dtype="<u4")
     roots = np.ascontiguousarray(segment.roots, dtype="<u4")
@@ -314,21 +353,29 @@ def write_segment_blob(
     r, _, v = decode_nodes(nodes)
     leaves = v[r == 0]
     tx, ty = _tests_arrays(tests_x, tests_y, base_abi.n_features)
-    if key is not None and not ty.size:
+    if key is not None and local_key is not None:
+        raise ExportError("a blob is signed by the clinic's key or sealed by the device's key, not both")
+    sealed = key is not None or local_key is not None
+    if sealed and not ty.size:
         raise ExportError("a signed blob needs self-test vectors (the device refuses one without)")
+    if int(band) not in BAND_NAMES:
+        raise ExportError(f"band must be one of {sorted(BAND_NAMES)}, got {band}")
+    kind = SIG_ED25519 if key is not None else SIG_LOCAL if local_key is not None else SIG_NONE
     tests = tx.astype("<i2").tobytes().ljust(_pad4(tx.size * 2), b"\0") + ty.astype("<i4").tobytes()
-    trailer = CRC_SIZE + (SIG_SIZE if key is not None else 0)
+    trailer = CRC_SIZE + (SIG_SIZE if sealed else 0)
     payload = nodes.tobytes() + roots.tobytes()
     header = HEADER.pack(
         MAGIC, FORMAT_VERSION, HEADER_SIZE, HEADER_SIZE + len(payload) + len(tests) + trailer,
         base_abi.abi_id, int(seq) & 0xFFFFFFFF, int(security_counter), nodes.shape[0], len(payload), n_trees,
         weight, int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
-        SIG_NONE if key is None else SIG_ED25519, FLAG_SELFTEST if ty.size else 0, ty.size, 0, 0, len(tests), 0,
+        kind, FLAG_SELFTEST if ty.size else 0, ty.size, 0, int(band), len(tests), 0,
         bytes(8) if key is None else key.key_id, bytes(base_id), bytes(32),
     )
-    blob = reseal(header + payload + tests + bytes(trailer), key)
+    raw = header + payload + tests + bytes(trailer)
+    blob = seal_local(raw, local_key) if local_key is not None else reseal(raw, key)
     validate_blob(blob, base_abi, LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 31, max_total_trees=1 << 31),
-                  trust=Trust(None if key is None else key.public_key, bytes(base_id), allow_unsigned=True))
+                  trust=Trust(None if key is None else key.public_key, bytes(base_id), allow_unsigned=True,
+                              local_key=local_key))
     return blob
 
 
@@ -372,9 +419,9 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
         _fail(Status.LENGTH, f"blob is {n} bytes but its header says {h['total_len']} (truncated or padded?)")
     if zlib.crc32(data[:-CRC_SIZE]) != struct.unpack_from("<I", data, n - CRC_SIZE)[0]:
         _fail(Status.CRC, "CRC-32 mismatch: the blob is corrupt")
-    if h["sig_kind"] not in (SIG_NONE, SIG_ED25519) or h["flags"] & ~FLAG_SELFTEST or h["layout"] \
-            or h["reserved0"] or h["reserved1"] or any(h["reserved"]):
-        _fail(Status.VERSION, "unknown signature kind, flags, layout or non-zero reserved fields (newer format?)")
+    if h["sig_kind"] not in (SIG_NONE, SIG_ED25519, SIG_LOCAL) or h["flags"] & ~FLAG_SELFTEST or h["layout"] \
+            or h["band"] not in BAND_NAMES or h["reserved1"] or any(h["reserved"]):
+        _fail(Status.VERSION, "unknown signature kind, flags, layout, band or non-zero reserved fields (newer format?)")
     if h["sig_kind"] == SIG_NONE:
         if trust.verify and not trust.allow_unsigned:
             _fail(Status.UNSIGNED, "unsigned blob: only a loader built with -DFG_ALLOW_UNSIGNED_DEV accepts it")
@@ -382,6 +429,14 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
     if n < HEADER_SIZE + SIG_SIZE + CRC_SIZE:
         _fail(Status.LENGTH, "too short for a signature")
     if not trust.verify:
+        return h
+    end = n - CRC_SIZE - SIG_SIZE
+    if h["sig_kind"] == SIG_LOCAL:
+        if trust.local_key is None or h["key_id"] != local_key_id(trust.local_key):
+            _fail(Status.KEY, f"sealed by device key {h['key_id'].hex()}, this device's is "
+                              f"{'none' if trust.local_key is None else local_key_id(trust.local_key).hex()}")
+        if not hmac.compare_digest(local_mac(trust.local_key, data[:end]), data[end : end + SIG_SIZE]):
+            _fail(Status.SIGNATURE, "device-local MAC does not verify: the blob was forged or altered")
         return h
     if trust.public_key is None or h["key_id"] != key_id(trust.public_key):
         _fail(Status.KEY, f"signed by key {h['key_id'].hex()}, the device trusts "
@@ -406,13 +461,13 @@ def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLi
                                f"{max(1, trust.min_counter)} (an older or already installed update)")
     if h["n_trees"] == 0 or h["weight"] == 0:
         _fail(Status.WEIGHT, "a segment needs n_trees >= 1 and weight >= 1")
-    trailer = CRC_SIZE + (SIG_SIZE if h["sig_kind"] == SIG_ED25519 else 0)
+    trailer = CRC_SIZE + (SIG_SIZE if h["sig_kind"] != SIG_NONE else 0)
     if (h["n_nodes"] < h["n_trees"] or h["payload_len"] != 4 * (h["n_nodes"] + h["n_trees"])
             or bool(h["flags"] & FLAG_SELFTEST) != (h["n_tests"] > 0)
             or h["tests_len"] != tests_length(h["n_tests"], h["n_features"])
             or HEADER_SIZE + h["payload_len"] + h["tests_len"] + trailer != n):
         _fail(Status.LENGTH, "section lengths in the header are inconsistent with the blob length")
-    if h["sig_kind"] == SIG_ED25519 and h["n_tests"] == 0:
+    if h["sig_kind"] != SIG_NONE and h["n_tests"] == 0:
         _fail(Status.SELFTEST, "a signed blob must carry self-test vectors")
     depth_limit = min(limits.max_depth, LOADER_MAX_DEPTH)
     if h["max_depth"] > depth_limit:

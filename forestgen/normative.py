@@ -68,3 +68,24 @@ def normative_torque(
     torque = np.median(curves, axis=0)
     torque.flags.writeable = False
     return NormativeTarget(torque=torque, n_cycles=int(chosen.size), window_used=window)
+
+
+def band_normative(
+    reference: Sequence[GaitCycle],
+    band: str,
+    n_samples: int = 200,
+    exclude_subjects: Sequence[str] = (),
+) -> NormativeTarget:
+    """Median ankle torque of the ``reference`` cycles of one speed band (``hybrid.speed_band`` of their
+    stride time: 'comfortable' or 'fast'), ``exclude_subjects`` left out: the target the device
+    personalises towards (exported into flash, docs/personalise.md). ``window_used`` is 0."""
+    from .hybrid import speed_band
+
+    excluded = set([exclude_subjects] if isinstance(exclude_subjects, str) else exclude_subjects)
+    cycles = [c for c in reference if c.subject not in excluded and speed_band(c.duration_s) == band]
+    if band not in ("comfortable", "fast"):
+        raise DataError(f"band must be 'comfortable' or 'fast', got {band!r}")
+    _check_inputs(cycles, 1.0, 1.0, n_samples)
+    torque = np.median(np.stack([resample_cycle(c.channels[TARGET], n_samples) for c in cycles]), axis=0)
+    torque.flags.writeable = False
+    return NormativeTarget(torque=torque, n_cycles=len(cycles), window_used=0.0)

@@ -342,6 +342,7 @@ int main(int argc, char **argv)
         abi.max_total_trees = 0xFFFFFFFFu;
         abi.public_key = key_public;
         abi.base_id = base_id;
+        abi.local_key = NULL; /* local (sig_kind 2) blobs: refused with KEY here */
         abi.min_security_counter = (below(4u) == 0u) ? below(12u) : 0u;
         if (below(16u) == 0u) {
             totals.leaf_mass = rnd() >> 1;

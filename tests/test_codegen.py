@@ -212,7 +212,7 @@ def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_p
         '#include "fw.h"\n#include "fw_trust.h"\n#include "fg_segment.h"\n'
         "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg);\n"
         "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg) {\n"
-        "    const fg_abi_t abi = {fw_ABI_ID, fw_N_FEATURES, 12u, 4096u, 512u, fw_TRUSTED_KEY, fw_BASE_ID, 0u};\n"
+        "    const fg_abi_t abi = {fw_ABI_ID, fw_N_FEATURES, 12u, 4096u, 512u, fw_TRUSTED_KEY, fw_BASE_ID, 0u, 0};\n"
         "    return fg_segment_validate(blob, len, &abi, t, seg);\n}\n"
     )
     for cc in (["gcc"], ARM):

@@ -176,7 +176,7 @@ int main(int argc, char **argv) {
     static uint32_t buf[1 << 16];
     FILE *f = fopen(argv[1], "rb");
     size_t n = fread(buf, 1, sizeof buf, f);
-    const fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 1u << 16, 4096u, ank_TRUSTED_KEY, ank_BASE_ID, 0u};
+    const fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 1u << 16, 4096u, ank_TRUSTED_KEY, ank_BASE_ID, 0u, 0};
     fg_totals_t t = {0u, 0u, 0u};
     fg_segment_t seg;
     (void)argc;

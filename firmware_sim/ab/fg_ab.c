@@ -168,7 +168,8 @@ static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
 /* Validate and self-test an image of len bytes at img (4-byte aligned); fills segs/totals/
  * n_blobs and the counter on FG_OK. Every blob must carry a security counter >= min_counter, all the same. */
 static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uint32_t len, uint32_t min_counter,
-                                      fg_segment_t *segs, fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
+                                      fg_segment_t *segs, uint8_t *bands, fg_totals_t *totals, uint32_t *n_blobs,
+                                      uint32_t *counter)
 {
     uint32_t off = 0u, j = 0u, prev_seq = 0u;
     fg_abi_t abi = ab->abi;
@@ -196,6 +197,7 @@ static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uin
         }
         prev_seq = fg_blob_seq(blob);
         *counter = fg_blob_counter(blob);
+        bands[ab->n_base + j] = (uint8_t)fg_blob_band(blob);
         off += blen;
         ++j;
     }
@@ -204,7 +206,7 @@ static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uin
 }
 
 /* Check the image a record describes, in its slot (boot): length, image CRC, then every blob. */
-static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs,
+static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs, uint8_t *bands,
                                fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
 {
     const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
@@ -214,16 +216,17 @@ static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_
     if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
         return FG_ERR_CRC;
     }
-    return fg__ab_check_image(ab, img, rec->image_len, 1u, segs, totals, n_blobs, counter);
+    return fg__ab_check_image(ab, img, rec->image_len, 1u, segs, bands, totals, n_blobs, counter);
 }
 
 /* Make the image of rec (already loaded into segs/totals) the running model. */
-static void fg__ab_activate(fg_ab_t *ab, const fg_ab_record_t *rec, const fg_segment_t *segs,
+static void fg__ab_activate(fg_ab_t *ab, const fg_ab_record_t *rec, const fg_segment_t *segs, const uint8_t *bands,
                             const fg_totals_t *totals, uint32_t n_blobs)
 {
     uint32_t i;
     for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) {
         ab->segs[i] = segs[i];
+        ab->bands[i] = bands[i];
     }
     ab->n_segs = ab->n_base + n_blobs;
     ab->totals = *totals;
@@ -234,6 +237,7 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
                        const fg_segment_t *base, uint32_t n_base)
 {
     fg_segment_t segs[FG_AB_MAX_SEGS];
+    uint8_t bands[FG_AB_MAX_SEGS];
     fg_totals_t totals;
     fg_ab_record_t rec;
     uint32_t i, n_blobs = 0u, found;
@@ -254,6 +258,7 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     ab->base_totals.leaf_mass = 0u;
     for (i = 0u; i < n_base; ++i) {
         ab->segs[i] = base[i];
+        ab->bands[i] = (uint8_t)FG_BAND_ANY;
         segs[i] = base[i];
         fg_totals_add_segment(&ab->base_totals, &base[i]);
     }
@@ -273,12 +278,12 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     }
     while (found != 0u) {
         uint32_t counter = 0u;
-        fg_status_t st = fg__ab_load(ab, &rec, segs, &totals, &n_blobs, &counter);
+        fg_status_t st = fg__ab_load(ab, &rec, segs, bands, &totals, &n_blobs, &counter);
         if (st == FG_OK && (n_blobs != rec.n_blobs || counter != rec.security_counter)) {
             st = FG_ERR_STATE; /* the image is not the one its record committed */
         }
         if (st == FG_OK) {
-            fg__ab_activate(ab, &rec, segs, &totals, n_blobs);
+            fg__ab_activate(ab, &rec, segs, bands, &totals, n_blobs);
             if (ab->boot == FG_AB_BOOT_BASE) {
                 ab->boot = FG_AB_BOOT_CONFIRMED;
             }
@@ -325,6 +330,7 @@ static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t 
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
 {
     fg_segment_t segs[FG_AB_MAX_SEGS];
+    uint8_t bands[FG_AB_MAX_SEGS];
     fg_totals_t totals;
     fg_ab_record_t rec;
     uint32_t i, n_blobs = 0u;
@@ -354,7 +360,8 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     }
     /* Everything (signatures first) is checked in RAM before the inactive slot is erased, so a
      * refused image never costs the fallback image stored there. */
-    st = fg__ab_check_image(ab, image, len, ab->security_floor + 1u, segs, &totals, &n_blobs, &rec.security_counter);
+    st = fg__ab_check_image(ab, image, len, ab->security_floor + 1u, segs, bands, &totals, &n_blobs,
+                            &rec.security_counter);
     if (st == FG_OK) {
         st = fg__ab_write_image(ab, rec.slot, image, len); /* erase, program, read back == image */
     }
@@ -371,7 +378,7 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (st != FG_OK) {
         return ab->last_error = st;
     }
-    fg__ab_activate(ab, &rec, segs, &totals, n_blobs);
+    fg__ab_activate(ab, &rec, segs, bands, &totals, n_blobs);
     ab->trial = 1u;
     return FG_OK;
 }
@@ -400,4 +407,25 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab)
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x)
 {
     return fg_forest_predict(ab->segs, ab->n_segs, ab->totals.total_weight, x);
+}
+
+void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out)
+{
+    uint32_t i, n = 0u, w = 0u;
+    for (i = 0u; i < ab->n_segs; ++i) {
+        if (band == FG_BAND_ANY || ab->bands[i] == FG_BAND_ANY || ab->bands[i] == band) {
+            out->segs[n] = ab->segs[i];
+            w += (uint32_t)ab->segs[i].weight * (uint32_t)ab->segs[i].n_trees;
+            ++n;
+        }
+    }
+    out->n_segs = n;
+    out->total_weight = w;
+    out->band = band;
+}
+
+int32_t fg_ab_view_predict(const void *view, const int16_t *x)
+{
+    const fg_ab_view_t *v = (const fg_ab_view_t *)view;
+    return fg_forest_predict(v->segs, v->n_segs, v->total_weight, x);
 }

@@ -70,7 +70,16 @@ typedef struct {
     fg_ab_boot_t boot;     /* how the last boot chose */
     fg_status_t last_error; /* status of the last rejected image (boot or install) */
     uint32_t security_floor; /* highest security counter of a CONFIRMED record (0: none) */
+    uint8_t bands[FG_AB_MAX_SEGS]; /* speed band of each segment (FG_BAND_*; base segments: FG_BAND_ANY) */
 } fg_ab_t;
+
+/* One model to walk: the active forest, or its base + the segments of one speed band. A view is a
+ * copy of descriptors: it stays valid while the slot it points into is not erased (the next install
+ * erases the other slot, so a view of the running image survives the install of its successor). */
+typedef struct {
+    fg_segment_t segs[FG_AB_MAX_SEGS];
+    uint32_t n_segs, total_weight, band;
+} fg_ab_view_t;
 
 /* Boot: choose and validate the image to run (never writes flash). A usable model (at worst
  * the base) is always active afterwards; returns FG_ERR_NULL/BUDGET on a bad configuration. */
@@ -86,6 +95,14 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab);
 
 /* Output of the active model for one int16 input vector (check-free hot path). */
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+
+/* The active model for speed band `band`: base + the segments tagged `band` or FG_BAND_ANY;
+ * band FG_BAND_ANY selects every segment (plain averaging, = fg_ab_predict). A subset of validated
+ * segments keeps the accumulator bound (its W and leaf mass are at most the whole forest's). */
+void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
+
+/* Output of a view (an fg_control_model_t: pass the view as ctx to fg_control_set_model). */
+int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 
 #ifdef __cplusplus
 }

@@ -102,6 +102,7 @@ int32_t fg_vb_validate(const int16_t *in)
     abi.min_security_counter = p[12];
     abi.public_key = (p[13] != 0u) ? (const uint8_t *)(const void *)(p + 16) : 0;
     abi.base_id = (const uint8_t *)(const void *)(p + 24);
+    abi.local_key = 0;
     totals.n_trees = p[6];
     totals.total_weight = p[7];
     totals.leaf_mass = p[8];

@@ -19,7 +19,12 @@
  * Signatures: Ed25519 verification uses Monocypher 4.0.3 (monocypher.c/.h next to this header,
  * fetched by install.sh, exported with the model) for the curve arithmetic and fg_sha512.h for the
  * hash. Unsigned blobs (sig_kind 0) are refused with FG_ERR_UNSIGNED unless the loader is compiled
- * with -DFG_ALLOW_UNSIGNED_DEV (development builds only).
+ * with -DFG_ALLOW_UNSIGNED_DEV (development builds only). Segments the device fitted itself
+ * (sig_kind 2, docs/personalise.md) carry a keyed BLAKE2b-512 MAC (Monocypher crypto_blake2b_keyed)
+ * under the board's secret 32-byte key (fg_abi_t.local_key, never exported, never in a blob) in the
+ * same 64-byte trailer field, checked at the same step as a signature: a forged or other-device
+ * local blob fails KEY / SIGNATURE before any other field is read. Header byte 47 is the speed band
+ * the segment was fitted on (0 any, 1 comfortable, 2 fast).
  *
  * Check order (first failure wins):
  *   NULL      blob/abi/totals/out NULL, or blob not 4-byte aligned
@@ -28,16 +33,19 @@
  *   VERSION   format version != 2
  *   LENGTH    header_size != 128 or total_len != len
  *   CRC       CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
- *   VERSION   unknown sig_kind / flags, layout != 0, non-zero reserved bytes
+ *   VERSION   unknown sig_kind / flags, layout != 0, band > 2, non-zero reserved bytes
  *   UNSIGNED  sig_kind 0 and not built with FG_ALLOW_UNSIGNED_DEV
- *   LENGTH    signed but len < 196;  KEY  no trusted key or key_id != its first 8 bytes
- *   SIGNATURE Ed25519 check of the 64 bytes before the CRC over [0, len-68) fails
+ *   LENGTH    signed (kind 1 or 2) but len < 196
+ *   KEY       kind 1: no trusted key or key_id != its first 8 bytes;
+ *             kind 2: no local key or key_id != fg_blob_local_key_id(local key)
+ *   SIGNATURE kind 1: Ed25519 check of the 64 bytes before the CRC over [0, len-68) fails;
+ *             kind 2: those 64 bytes != keyed BLAKE2b-512 of [0, len-68) (constant-time compare)
  *   ABI       abi_id or n_features differ from the base model's
  *   BASE      base_id differs from the compiled-in base model's identity
  *   ROLLBACK  security_counter < max(1, abi->min_security_counter)
  *   WEIGHT    n_trees == 0 or weight == 0
  *   LENGTH    n_nodes < n_trees, payload/tests/trailer lengths inconsistent with len
- *   SELFTEST  signed blob without self-test vectors
+ *   SELFTEST  signed (kind 1 or 2) blob without self-test vectors
  *   DEPTH     declared max depth > min(abi->max_depth, FG_SEGMENT_MAX_DEPTH)
  *   LEAF      leaf_min > leaf_max
  *   BUDGET    n_nodes > abi->max_nodes, or total trees after > abi->max_total_trees
@@ -73,6 +81,12 @@ extern "C" {
 #define FG_ED25519_KEY_SIZE 32u
 #define FG_BLOB_SIG_NONE 0u    /* unsigned: development builds only */
 #define FG_BLOB_SIG_ED25519 1u /* Ed25519 (RFC 8032, SHA-512) */
+#define FG_BLOB_SIG_LOCAL 2u   /* device-local: keyed BLAKE2b-512 MAC under the board's secret key */
+#define FG_LOCAL_KEY_SIZE 32u
+#define FG_BAND_ANY 0u         /* header byte 47: speed band the segment was fitted on */
+#define FG_BAND_COMFORTABLE 1u
+#define FG_BAND_FAST 2u
+#define FG_BAND_MAX 2u
 #define FG_BLOB_FLAG_SELFTEST 0x01u
 #ifndef FG_SEGMENT_MAX_DEPTH
 #define FG_SEGMENT_MAX_DEPTH 16u /* size of the validator's explicit stack (words on the C stack) */
@@ -97,7 +111,7 @@ extern "C" {
 #define FG_BLOB_OFF_FLAGS 43u
 #define FG_BLOB_OFF_N_TESTS 44u
 #define FG_BLOB_OFF_LAYOUT 46u /* per-tree layout: must be 0 in format v2 (reserved for the next one) */
-#define FG_BLOB_OFF_RESERVED0 47u
+#define FG_BLOB_OFF_BAND 47u /* speed band (FG_BAND_*) */
 #define FG_BLOB_OFF_TESTS_LEN 48u
 #define FG_BLOB_OFF_RESERVED1 52u
 #define FG_BLOB_OFF_KEY_ID 56u
@@ -114,6 +128,7 @@ typedef struct {
     const uint8_t *public_key;     /* 32-byte Ed25519 key blobs must be signed with (NULL: none) */
     const uint8_t *base_id;        /* 32-byte identity of the compiled-in base (NAME_BASE_ID) */
     uint32_t min_security_counter; /* lowest security counter accepted (A/B: highest confirmed + 1) */
+    const uint8_t *local_key;      /* 32-byte secret of this board for sig_kind 2 (NULL: local blobs refused) */
 } fg_abi_t;
 
 /* Running totals of the active forest (base + validated segments). */
@@ -128,7 +143,7 @@ typedef struct {
     uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, reserved1;
     uint16_t version, header_size, n_trees, weight, n_tests;
     int16_t leaf_min, leaf_max;
-    uint8_t max_depth, n_features, sig_kind, flags, layout, reserved0;
+    uint8_t max_depth, n_features, sig_kind, flags, layout, band;
 } fg_blob_header_t;
 
 /* ---------------------------------------------------------------- little-endian reads */
@@ -212,6 +227,48 @@ static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t
     return (crypto_eddsa_check_equation(sig, pub, h_ram) == 0) ? FG_OK : FG_ERR_SIGNATURE;
 }
 
+/* ---------------------------------------------------------------- device-local MAC (sig_kind 2) */
+
+/* Key id of a local key: the first 8 bytes of BLAKE2b-512 keyed with it over "fgkeyid1" (names the
+ * key without revealing it). */
+static inline void fg_blob_local_key_id(const uint8_t key[32], uint8_t id[8])
+{
+    static const uint8_t label[8] = {0x66u, 0x67u, 0x6Bu, 0x65u, 0x79u, 0x69u, 0x64u, 0x31u}; /* "fgkeyid1" */
+    uint8_t digest[64];
+    uint32_t i;
+    crypto_blake2b_keyed(digest, 64u, key, FG_LOCAL_KEY_SIZE, label, 8u);
+    for (i = 0u; i < FG_BLOB_KEY_ID_SIZE; ++i) {
+        id[i] = digest[i];
+    }
+    crypto_wipe(digest, sizeof digest);
+}
+
+/* Local MAC check: FG_OK iff mac == keyed BLAKE2b-512(key, msg[0..len)) (constant-time compare). */
+static inline fg_status_t fg_blob_local_verify(const uint8_t mac[64], const uint8_t key[32], const uint8_t *msg,
+                                               uint32_t len)
+{
+    uint8_t want[64];
+    int diff;
+    crypto_blake2b_keyed(want, 64u, key, FG_LOCAL_KEY_SIZE, msg, len);
+    diff = crypto_verify64(want, mac);
+    crypto_wipe(want, sizeof want);
+    return (diff == 0) ? FG_OK : FG_ERR_SIGNATURE;
+}
+
+/* Seal a local blob in place (len bytes, header and sections written, sig_kind 2): its key id,
+ * the MAC of [0, len-68) and the CRC-32 trailer. The device's only signing operation. */
+static inline void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t key[32])
+{
+    const uint32_t end = len - FG_BLOB_SIGNED_TRAILER;
+    uint32_t crc, i;
+    fg_blob_local_key_id(key, blob + FG_BLOB_OFF_KEY_ID);
+    crypto_blake2b_keyed(blob + end, 64u, key, FG_LOCAL_KEY_SIZE, blob, end);
+    crc = fg_crc32_update(0u, blob, len - FG_BLOB_CRC_SIZE);
+    for (i = 0u; i < 4u; ++i) {
+        blob[len - FG_BLOB_CRC_SIZE + i] = (uint8_t)(crc >> (8u * i));
+    }
+}
+
 /* ---------------------------------------------------------------- header */
 
 /* Declared total length of the blob starting at p (0 if fewer than 12 bytes are available). */
@@ -241,7 +298,7 @@ static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
     h->flags = p[FG_BLOB_OFF_FLAGS];
     h->n_tests = fg_le16_read(p + FG_BLOB_OFF_N_TESTS);
     h->layout = p[FG_BLOB_OFF_LAYOUT];
-    h->reserved0 = p[FG_BLOB_OFF_RESERVED0];
+    h->band = p[FG_BLOB_OFF_BAND];
     h->tests_len = fg_le32_read(p + FG_BLOB_OFF_TESTS_LEN);
     h->reserved1 = fg_le32_read(p + FG_BLOB_OFF_RESERVED1);
 }
@@ -286,9 +343,8 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     if (fg_crc32_update(0u, blob, len - FG_BLOB_CRC_SIZE) != fg_le32_read(blob + len - FG_BLOB_CRC_SIZE)) {
         return FG_ERR_CRC;
     }
-    if ((h->sig_kind != FG_BLOB_SIG_NONE && h->sig_kind != FG_BLOB_SIG_ED25519) ||
-        ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u || h->layout != 0u || h->reserved0 != 0u ||
-        h->reserved1 != 0u) {
+    if (h->sig_kind > FG_BLOB_SIG_LOCAL || ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u ||
+        h->layout != 0u || h->band > FG_BAND_MAX || h->reserved1 != 0u) {
         return FG_ERR_VERSION;
     }
     for (i = FG_BLOB_OFF_RESERVED; i < FG_BLOB_HEADER_SIZE; ++i) {
@@ -305,6 +361,18 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     }
     if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE) {
         return FG_ERR_LENGTH;
+    }
+    if (h->sig_kind == FG_BLOB_SIG_LOCAL) {
+        uint8_t id[FG_BLOB_KEY_ID_SIZE];
+        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
+        if (abi->local_key == NULL) {
+            return FG_ERR_KEY;
+        }
+        fg_blob_local_key_id(abi->local_key, id);
+        if (fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, id, FG_BLOB_KEY_ID_SIZE) == 0u) {
+            return FG_ERR_KEY;
+        }
+        return fg_blob_local_verify(blob + end, abi->local_key, blob, end);
     }
     if (abi->public_key == NULL || fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, abi->public_key, FG_BLOB_KEY_ID_SIZE) == 0u) {
         return FG_ERR_KEY;
@@ -332,7 +400,7 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
     const uint32_t cap = (abi->max_depth < FG_SEGMENT_MAX_DEPTH) ? abi->max_depth : FG_SEGMENT_MAX_DEPTH;
     const uint32_t min_counter = (abi->min_security_counter > 1u) ? abi->min_security_counter : 1u;
     uint64_t wn, m, mass, w_after;
-    if (h->sig_kind == FG_BLOB_SIG_ED25519) {
+    if (h->sig_kind != FG_BLOB_SIG_NONE) {
         trailer = FG_BLOB_SIGNED_TRAILER;
     }
     if (h->abi_id != abi->abi_id || (uint32_t)h->n_features != abi->n_features || fg__host_is_little_endian() == 0u) {
@@ -354,7 +422,7 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
         FG_BLOB_HEADER_SIZE + (uint64_t)h->payload_len + h->tests_len + trailer != (uint64_t)len) {
         return FG_ERR_LENGTH;
     }
-    if (h->sig_kind == FG_BLOB_SIG_ED25519 && h->n_tests == 0u) {
+    if (h->sig_kind != FG_BLOB_SIG_NONE && h->n_tests == 0u) {
         return FG_ERR_SELFTEST; /* self-tests are mandatory for signed blobs */
     }
     if ((uint32_t)h->max_depth > cap) {
@@ -519,6 +587,9 @@ static inline fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segm
 
 /* Sequence number of a blob in its image (header field; meaningful after validation). */
 static inline uint32_t fg_blob_seq(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_SEQ); }
+
+/* Speed band a blob's segment was fitted on (FG_BAND_*; meaningful after validation). */
+static inline uint32_t fg_blob_band(const uint8_t *blob) { return blob[FG_BLOB_OFF_BAND]; }
 
 /* Security counter of a blob (header field; meaningful after validation). */
 static inline uint32_t fg_blob_counter(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_COUNTER); }

@@ -1,0 +1,161 @@
+/*
+ * fg_personalise.h - the device personalises itself (docs/personalise.md). C99, integer only, no
+ * malloc, no recursion, static buffers sized by macros.
+ *
+ * Two halves with one hand-over (a single-producer / single-consumer pair of cycle buffers):
+ *   fg_pers_sample(p, x)   every control tick, with the feature vector the loop computed (tick side:
+ *                          bounded, a few dozen instructions): decimation, heel-strike detector,
+ *                          one cycle buffered, a finished cycle handed to the task side;
+ *   fg_pers_step(p, fb)    in the background (thread mode / idle loop; never in the tick): one
+ *                          finished cycle -> duration, feature-range and base-fit gates (rejections
+ *                          counted per reason), resample to FG_PERS_ROWS rows, target = the
+ *                          normative torque of the cycle's speed band (flash table), fg_fit_segment,
+ *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key,
+ *                          band in byte 47) installed through the A/B loader as a TRIAL; the
+ *                          following cycles of that band confirm it after confirm_cycles good ones
+ *                          (trial error at most worse_pct % above the base's on the normative target,
+ *                          and the control loop's envelope did not fall back), else it is
+ *                          rolled back (fg_ab_boot: the boot rule, without a reset).
+ * forestgen.personalise is the Python specification: same events, same node words, same blob bytes.
+ */
+#ifndef FG_PERSONALISE_H
+#define FG_PERSONALISE_H
+
+#include <stdint.h>
+
+#include "fg_ab.h"
+#include "fg_fit.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#ifndef FG_PERS_MAX_FEATURES
+#define FG_PERS_MAX_FEATURES 4u /* features buffered per sample */
+#endif
+#ifndef FG_PERS_MAX_SAMPLES
+#define FG_PERS_MAX_SAMPLES 256u /* kept samples per cycle buffer (two buffers) */
+#endif
+#ifndef FG_PERS_MAX_TREES
+#define FG_PERS_MAX_TREES 16u
+#endif
+#ifndef FG_PERS_NODES_CAP
+#define FG_PERS_NODES_CAP 2048u /* node words of one fitted segment */
+#endif
+#define FG_PERS_ROWS 200u  /* one cycle resampled */
+#define FG_PERS_N_TESTS 8u /* self-test vectors per blob: rows 0, 25, ..., 175 of the fitted cycle */
+#define FG_PERS_TESTS_BYTES (((2u * FG_PERS_N_TESTS * FG_PERS_MAX_FEATURES + 3u) & ~3u) + 4u * FG_PERS_N_TESTS)
+#define FG_PERS_BLOB_WORDS                                                                                    \
+    ((FG_BLOB_HEADER_SIZE + 4u * (FG_PERS_NODES_CAP + FG_PERS_MAX_TREES) + FG_PERS_TESTS_BYTES +              \
+      FG_BLOB_SIGNED_TRAILER) / 4u)
+#if FG_PERS_MAX_FEATURES < 1 || FG_PERS_MAX_FEATURES > FG_FIT_MAX_FEATURES
+#error "FG_PERS_MAX_FEATURES must be in 1..FG_FIT_MAX_FEATURES"
+#endif
+#if FG_PERS_MAX_SAMPLES < 2 || FG_PERS_MAX_SAMPLES > 65535
+#error "FG_PERS_MAX_SAMPLES must be in 2..65535"
+#endif
+
+/* Why a cycle was not used (fg_pers_t.rejected[reason]). */
+#define FG_PERS_REJ_SHORT 0u /* fewer than min_samples kept samples */
+#define FG_PERS_REJ_LONG 1u  /* more than max_samples (the buffer stopped) */
+#define FG_PERS_REJ_RANGE 2u /* a feature left [feat_min, feat_max] or moved less than span_min */
+#define FG_PERS_REJ_FIT 3u   /* base model's R^2 on the normative target below r2_min */
+#define FG_PERS_REJ_BUSY 4u  /* the task had not taken the previous cycle yet */
+#define FG_PERS_N_REASONS 5u
+
+/* What fg_pers_step did. */
+#define FG_PERS_EV_NONE 0       /* no finished cycle waiting */
+#define FG_PERS_EV_REJECTED 1   /* a gate refused the cycle (reason in last_reason) */
+#define FG_PERS_EV_SKIPPED 2    /* the active model already fits (R^2 >= r2_skip) */
+#define FG_PERS_EV_INSTALLED 3  /* a segment was fitted and runs as a trial */
+#define FG_PERS_EV_FAILED 4     /* fit or install refused (status in last_status) */
+#define FG_PERS_EV_GOOD 5       /* a trial cycle was good (not yet enough to confirm) */
+#define FG_PERS_EV_CONFIRMED 6  /* the trial was confirmed */
+#define FG_PERS_EV_ROLLED_BACK 7 /* the trial was worse than the base or the envelope fell back */
+#define FG_PERS_EV_OTHER_BAND 8 /* a trial is running for another band: cycle not used */
+
+typedef struct {
+    uint16_t n_features;     /* columns of x (the model's inputs), 1..FG_PERS_MAX_FEATURES */
+    uint16_t hs_feature;     /* heel-strike signal: x[hs_feature] (e.g. shank angular velocity) */
+    int16_t hs_arm;          /* the detector arms when the signal is > hs_arm (swing) ...        */
+    int16_t hs_fire;         /* ... and fires (heel strike) at the first kept sample <= hs_fire */
+    uint16_t decimate;       /* keep one of every `decimate` ticks (>= 1) */
+    uint16_t min_samples;    /* duration gate, in kept samples, both heel strikes included (>= 2) */
+    uint16_t max_samples;    /* <= FG_PERS_MAX_SAMPLES */
+    uint16_t fast_below;     /* band: FAST if kept samples - 1 < fast_below, else COMFORTABLE */
+    uint16_t confirm_cycles; /* good trial cycles to confirm (>= 1) */
+    uint16_t weight;         /* weight of a fitted segment (>= 1) */
+    uint16_t speed_aware;    /* 1: the loop runs base + the segments of the current band */
+    uint16_t worse_pct;      /* a trial cycle is good if SSE_trial * 100 <= SSE_base * (100 + worse_pct) */
+    int32_t r2_min_q15;      /* base-fit gate: R^2 >= r2_min_q15 / 32768 (-32768..32768) */
+    int32_t r2_skip_q15;     /* no update when the active model's R^2 >= this (> 32768: never) */
+    int16_t feat_min[FG_PERS_MAX_FEATURES]; /* every kept sample inside [feat_min, feat_max] */
+    int16_t feat_max[FG_PERS_MAX_FEATURES];
+    uint16_t span_min[FG_PERS_MAX_FEATURES]; /* max - min over the cycle >= span_min (stuck sensor) */
+    uint32_t seed;           /* fit seed of the k-th fit: seed + k */
+    fg_fit_config_t fit;     /* n_trees <= FG_PERS_MAX_TREES, n_features = n_features */
+} fg_pers_config_t;
+
+typedef struct {
+    const fg_pers_config_t *cfg;
+    fg_ab_t *ab;
+    const int16_t *normative; /* [2][FG_PERS_ROWS]: comfortable, fast (leaf Q format) */
+    /* tick side */
+    int16_t buf[2][FG_PERS_MAX_SAMPLES][FG_PERS_MAX_FEATURES];
+    uint32_t phase;     /* decimation counter */
+    uint32_t armed;     /* detector armed by a swing */
+    uint32_t recording; /* 1 after the first heel strike */
+    uint32_t fill;      /* which buffer the tick side fills */
+    uint32_t count;     /* samples in it */
+    uint32_t overflow;  /* 1: more than max_samples */
+    volatile uint32_t ready;       /* 1: buf[1 - fill] holds a finished cycle for the task */
+    volatile uint32_t ready_count; /* its samples (0 with ready_long) */
+    volatile uint32_t ready_long;
+    /* task side */
+    int16_t X[FG_PERS_ROWS * FG_PERS_MAX_FEATURES]; /* the resampled cycle, row-major ROWS x n_features */
+    int32_t pred[FG_PERS_ROWS];
+    uint32_t roots[FG_PERS_MAX_TREES];
+    uint32_t blob[FG_PERS_BLOB_WORDS];
+    fg_ab_view_t base_view, views[2];
+    uint32_t view;       /* views[view] is the one the loop should run (fg_pers_model) */
+    uint32_t band;       /* band of the last used cycle (FG_BAND_*; 0 before the first) */
+    uint32_t trial_band; /* band of the running trial */
+    uint32_t good;       /* good cycles of the running trial */
+    /* counters */
+    uint32_t cycles, rejected[FG_PERS_N_REASONS], skipped, fitted, installed, confirmed, rolled_back, failed;
+    uint32_t last_reason;
+    fg_status_t last_status;
+    uint32_t last_len;   /* bytes of the last blob built */
+    int64_t last_sse_base, last_sse_active; /* of the last cycle that reached the fit gate */
+} fg_pers_t;
+
+/* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK or
+ * FG_ERR_STATE (invalid configuration) / FG_ERR_NULL. */
+fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
+
+/* Tick side: one feature vector (cfg->n_features int16). */
+void fg_pers_sample(fg_pers_t *p, const int16_t *x);
+
+/* Task side: process at most one finished cycle; envelope_fallback = the control loop's latched
+ * fallback flag (fg_envelope_stats_t.fallback) since the trial started. Returns FG_PERS_EV_*. */
+uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
+
+/* The model the loop should run now (a fg_ab_view_t for fg_ab_view_predict); changes only in
+ * fg_pers_step, so call fg_control_set_model(fg_ab_view_predict, fg_pers_model(p)) after a step
+ * that returned INSTALLED, CONFIRMED or ROLLED_BACK, or whose band changed. */
+const fg_ab_view_t *fg_pers_model(const fg_pers_t *p);
+
+/* Resample m >= 2 rows of n_features int16 (row stride in_stride) to FG_PERS_ROWS rows (stride n_features):
+ * row j sits at u = j (m - 1) / (ROWS - 1), i = floor(u), r = j (m - 1) mod (ROWS - 1);
+ * out = floor((2 (x[i] (ROWS-1-r) + x[i+1] r) + ROWS-1) / (2 (ROWS-1))) (linear, rounded half up). */
+void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_t n_features, int16_t *out);
+
+/* 1 if R^2 of pred against target (FG_PERS_ROWS values) >= r2_q15 / 32768, exactly:
+ * n SSE 2^15 <= (2^15 - r2) (n S2 - S1^2) in uint64 (0 when the target is constant). */
+uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t r2_q15, int64_t *sse);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* FG_PERSONALISE_H */

@@ -1,0 +1,403 @@
+"""The device personalises itself: the Python specification of ``firmware_sim/fg_personalise.c``
+(docs/personalise.md). Same heel-strike detector, cycle buffer, integer resampling, gates, fit
+(:func:`forestgen.fit_segment_q`), self-tests, device-local blob (sig_kind 2,
+:func:`forestgen.blob.write_segment_blob` with ``local_key``), trial, confirm and rollback, so the
+C task and :class:`Personaliser` produce the same events, node words and blob bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any, Sequence
+
+import numpy as np
+
+from .blob import BaseAbi, LoaderLimits, Totals, Trust, base_identity, validate_image, write_segment_blob
+from .errors import DataError
+from .fit_q import fit_segment_q
+from .fixedpoint import FixedPointForest, FixedSegment
+
+ROWS = 200
+N_TESTS = 8
+MAX_SAMPLES = 256  # FG_PERS_MAX_SAMPLES
+MAX_TREES = 16  # FG_PERS_MAX_TREES
+NODES_CAP = 2048  # FG_PERS_NODES_CAP
+BAND_ANY, BAND_COMFORTABLE, BAND_FAST = 0, 1, 2
+REASONS = ("short", "long", "range", "fit", "busy")
+EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band")
+EV = {name: i for i, name in enumerate(EVENTS)}
+
+
+@dataclass(frozen=True)
+class PersonaliseConfig:
+    """Mirror of ``fg_pers_config_t`` (units: the model's input / leaf Q formats, kept samples)."""
+
+    n_features: int
+    hs_feature: int
+    hs_arm: int
+    hs_fire: int
+    decimate: int
+    min_samples: int
+    max_samples: int
+    fast_below: int
+    confirm_cycles: int
+    feat_min: tuple[int, ...]
+    feat_max: tuple[int, ...]
+    span_min: tuple[int, ...]
+    r2_min_q15: int = 0
+    r2_skip_q15: int = 32769  # > 32768: never skip
+    weight: int = 1
+    speed_aware: int = 1
+    worse_pct: int = 50
+    seed: int = 0
+    n_trees: int = 10
+    max_depth: int = 6
+    min_samples_split: int = 2
+    min_samples_leaf: int = 1
+    threshold_rule: int = 0
+
+    def __post_init__(self) -> None:
+        nf = self.n_features
+        ok = (1 <= nf <= 16 and 0 <= self.hs_feature < nf and self.decimate >= 1
+              and 2 <= self.min_samples <= self.max_samples <= MAX_SAMPLES and self.confirm_cycles >= 1
+              and self.weight >= 1 and self.speed_aware in (0, 1) and 0 <= self.worse_pct <= 1000 and -32768 <= self.r2_min_q15 <= 32768
+              and 1 <= self.n_trees <= MAX_TREES and len(self.feat_min) == nf == len(self.feat_max) == len(self.span_min))
+        if not ok:
+            raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
+
+    def c_fields(self) -> dict[str, Any]:
+        """The ``fg_pers_config_t`` initialiser (cffi)."""
+        names = ("n_features hs_feature hs_arm hs_fire decimate min_samples max_samples fast_below confirm_cycles "
+                 "weight speed_aware worse_pct r2_min_q15 r2_skip_q15 seed").split()
+        out: dict[str, Any] = {n: int(getattr(self, n)) for n in names}
+        out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
+                   fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,
+                        "min_samples_split": self.min_samples_split, "min_samples_leaf": self.min_samples_leaf,
+                        "threshold_rule": self.threshold_rule})
+        return out
+
+
+def resample_q(buf: np.ndarray, rows: int = ROWS) -> np.ndarray:
+    """``fg_pers_resample``: m >= 2 int16 rows to ``rows`` rows, linear, rounded half up, exactly."""
+    x = np.asarray(buf, dtype=np.int64)
+    m, d = x.shape[0], rows - 1
+    num = np.arange(rows, dtype=np.int64) * (m - 1)
+    i, r = num // d, num % d
+    nxt = np.minimum(i + 1, m - 1)
+    v = x[i] * (d - r)[:, None] + x[nxt] * r[:, None]
+    out = np.floor_divide(2 * v + d, 2 * d)
+    return np.where((r == 0)[:, None], x[i], out).astype(np.int16)
+
+
+def r2_at_least(pred: np.ndarray, target: np.ndarray, r2_q15: int) -> tuple[bool, int]:
+    """``fg_pers_r2_at_least``: (R² >= r2_q15/32768 exactly, SSE) with n·SSE·2^15 <= (2^15 − r)·n·SST."""
+    p, t = (np.asarray(a, dtype=np.int64) for a in (pred, target))
+    sse = int(np.sum((p - t) ** 2))
+    n = t.shape[0]
+    sst_n = n * int(np.sum(t * t)) - int(np.sum(t)) ** 2
+    return (sst_n != 0 and n * sse * 32768 <= (32768 - int(r2_q15)) * sst_n), sse
+
+
+@dataclass
+class _Ab:
+    """What the task needs of the A/B layer: running segments (+ bands), trial, floor."""
+
+    base: list[FixedSegment]
+    confirmed: list[tuple[FixedSegment, int]] = field(default_factory=list)
+    active: list[tuple[FixedSegment, int]] = field(default_factory=list)
+    trial: bool = False
+    floor: int = 0
+    trial_counter: int = 0
+
+
+class Personaliser:
+    """The task of ``fg_personalise.c`` on a base model (its segments, Q formats, ABI) and a board key.
+
+    Feed :meth:`sample` every tick and call :meth:`step` after it; the counters, events and
+    blobs equal the C task's for the same inputs."""
+
+    def __init__(self, cfg: PersonaliseConfig, base_segments: Sequence[Any], base_abi: BaseAbi,
+                 normative: np.ndarray, local_key: bytes, limits: LoaderLimits = LoaderLimits()) -> None:
+        self.cfg, self.abi, self.key, self.limits = cfg, base_abi, bytes(local_key), limits
+        self.normative = np.asarray(normative, dtype=np.int16).reshape(2, ROWS)
+        self.base = [FixedSegment(np.asarray(s.nodes, np.uint32), np.asarray(s.roots, np.uint32), int(s.n_trees),
+                                  int(s.weight)) for s in base_segments]
+        self.base_id = base_identity(self.base, base_abi)
+        self.ab = _Ab(self.base)
+        self.phase = self.armed = self.recording = 0
+        self.rows: list[np.ndarray] = []
+        self.overflow = False
+        self.ready: tuple[np.ndarray, bool] | None = None
+        self.band = BAND_ANY
+        self.trial_band = BAND_ANY
+        self.good = 0
+        self.cycles = self.skipped = self.fitted = self.installed = self.confirmed = self.rolled_back = self.failed = 0
+        self.rejected = dict.fromkeys(REASONS, 0)
+        self.blobs: list[bytes] = []  # every blob built, in order
+        self.log: list[dict[str, Any]] = []  # one entry per step that did something
+
+    # ------------------------------------------------------------------ models
+    def _forest(self, segs: Sequence[tuple[FixedSegment, int]]) -> FixedPointForest:
+        return FixedPointForest.from_words(self.base + [s for s, _ in segs], self.abi.input_frac_bits,
+                                           self.abi.leaf_frac_bits)
+
+    def model(self) -> FixedPointForest:
+        """What the loop runs now (``fg_pers_model``): base + active segments of the band (speed-aware)."""
+        band = self.band if self.cfg.speed_aware else BAND_ANY
+        return self._forest([(s, b) for s, b in self.ab.active if band == BAND_ANY or b in (BAND_ANY, band)])
+
+    # ------------------------------------------------------------------ tick side
+    def sample(self, x: np.ndarray) -> None:
+        """``fg_pers_sample``: one feature vector (int16, n_features)."""
+        c = self.cfg
+        keep = self.phase == 0
+        self.phase = 0 if self.phase + 1 >= c.decimate else self.phase + 1
+        if not keep:
+            return
+        v = int(x[c.hs_feature])
+        if not self.armed:
+            self.armed = int(v > c.hs_arm)
+        elif v <= c.hs_fire:
+            self.armed = 0
+            if self.recording:
+                self._push(x)
+                if self.ready is None:
+                    self.ready = (np.array(self.rows, dtype=np.int16), self.overflow)
+                else:
+                    self.rejected["busy"] += 1
+            self.recording, self.rows, self.overflow = 1, [], False
+        if self.recording:
+            self._push(x)
+
+    def _push(self, x: np.ndarray) -> None:
+        if len(self.rows) >= self.cfg.max_samples:
+            self.overflow = True
+        else:
+            self.rows.append(np.asarray(x[: self.cfg.n_features], dtype=np.int16).copy())
+
+    # ------------------------------------------------------------------ task side
+    def step(self, envelope_fallback: bool = False) -> str:
+        """``fg_pers_step``: process at most one finished cycle; returns the event name."""
+        if self.ready is None:
+            return "none"
+        buf, too_long = self.ready
+        self.ready = None
+        self.cycles += 1
+        ev, info = self._process(buf, too_long, envelope_fallback)
+        self.log.append(dict(info, event=ev, cycle=self.cycles))
+        return ev
+
+    def _gate(self, buf: np.ndarray, too_long: bool) -> str | None:
+        c = self.cfg
+        if too_long:
+            return "long"
+        if buf.shape[0] < c.min_samples:
+            return "short"
+        lo, hi = buf.min(axis=0).astype(int), buf.max(axis=0).astype(int)
+        for f in range(c.n_features):
+            if lo[f] < c.feat_min[f] or hi[f] > c.feat_max[f] or hi[f] - lo[f] < c.span_min[f]:
+                return "range"
+        return None
+
+    def _process(self, buf: np.ndarray, too_long: bool, fallback: bool) -> tuple[str, dict[str, Any]]:
+        c = self.cfg
+        reason = self._gate(buf, too_long)
+        if reason is not None:
+            self.rejected[reason] += 1
+            return "rejected", {"reason": reason, "samples": int(buf.shape[0])}
+        m = buf.shape[0]
+        X = resample_q(buf)
+        self.band = BAND_FAST if m - 1 < c.fast_below else BAND_COMFORTABLE
+        target = self.normative[self.band - 1]
+        info: dict[str, Any] = {"samples": m, "band": self.band, "X": X, "target": target}
+        ok, sse_base = r2_at_least(FixedPointForest.from_words(self.base, self.abi.input_frac_bits,
+                                                               self.abi.leaf_frac_bits).predict_q(X), target, c.r2_min_q15)
+        info["sse_base"] = sse_base
+        if not ok:
+            self.rejected["fit"] += 1
+            return "rejected", dict(info, reason="fit")
+        if self.ab.trial:
+            if self.band != self.trial_band:
+                return "other_band", info
+            _, sse = r2_at_least(self.model().predict_q(X), target, 0)
+            info["sse_active"] = sse
+            if fallback or sse * 100 > sse_base * (100 + c.worse_pct):
+                self._rollback()
+                return "rolled_back", info
+            self.good += 1
+            if self.good < c.confirm_cycles:
+                return "good", info
+            self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, self.ab.trial_counter
+            self.confirmed += 1
+            return "confirmed", info
+        if c.r2_skip_q15 <= 32768:
+            ok, sse = r2_at_least(self.model().predict_q(X), target, c.r2_skip_q15)
+            if ok:
+                self.skipped += 1
+                return "skipped", dict(info, sse_active=sse)
+        return self._fit_install(X, target, info)
+
+    def _fit_install(self, X: np.ndarray, target: np.ndarray, info: dict[str, Any]) -> tuple[str, dict[str, Any]]:
+        c = self.cfg
+        seg = fit_segment_q(X, target, c.n_trees, c.max_depth, (c.seed + self.fitted) & 0xFFFFFFFF,
+                            n_features=c.n_features, min_samples_split=c.min_samples_split,
+                            min_samples_leaf=c.min_samples_leaf, threshold=("lower", "mid")[c.threshold_rule],
+                            weight=c.weight)
+        if seg.nodes.shape[0] > NODES_CAP:
+            self.failed += 1
+            return "failed", dict(info, status="BUDGET")
+        self.fitted += 1
+        rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
+        tests_y = self._forest([(seg, self.band)]).predict_q(X[rows])
+        counter = self.ab.floor + 1
+        blob = write_segment_blob(seg, self.abi, 1, security_counter=counter, base_id=self.base_id, local_key=self.key,
+                                  tests_x=X[rows], tests_y=tests_y, band=self.band)
+        self.blobs.append(blob)
+        validate_image(blob, self.abi, self.limits, self.base,
+                       Trust(base_id=self.base_id, min_counter=counter, local_key=self.key))
+        self.ab.active, self.ab.trial, self.ab.trial_counter = [(seg, self.band)], True, counter
+        self.installed += 1
+        self.trial_band, self.good = self.band, 0
+        return "installed", dict(info, segment=seg, blob=blob)
+
+    def _rollback(self) -> None:
+        self.ab.active, self.ab.trial = list(self.ab.confirmed), False
+        self.rolled_back += 1
+        self.good = 0
+
+    @property
+    def counters(self) -> dict[str, Any]:
+        """The counters of ``fg_pers_t`` (rejections per reason included)."""
+        return {"cycles": self.cycles, "rejected": dict(self.rejected), "skipped": self.skipped, "fitted": self.fitted,
+                "installed": self.installed, "confirmed": self.confirmed, "rolled_back": self.rolled_back,
+                "failed": self.failed}
+
+
+# ------------------------------------------------------------------------------ inputs
+
+HS_ARM_DEG_S = 150.0  # the detector arms above this shank velocity (swing) ...
+HS_FIRE_DEG_S = 0.0  # ... and fires when it falls to <= 0 (terminal swing, ~10-20 ms after heel strike)
+KEEP_HZ = 100  # kept samples per second (the data's rate)
+MIN_STRIDE_S, MAX_STRIDE_S = 0.6, 2.0
+
+
+def normative_table(reference: Sequence[Any], leaf_frac_bits: int, exclude_subjects: Sequence[str] = ()
+                    ) -> tuple[np.ndarray, tuple[int, int]]:
+    """int16 (2, 200) normative torque per band (comfortable, fast) in the leaf Q format
+    (``clip(rint(t·2^f))``) from :func:`forestgen.normative.band_normative`, and the cycle counts."""
+    from .normative import band_normative
+
+    rows, counts = [], []
+    for band in ("comfortable", "fast"):
+        nt = band_normative(reference, band, ROWS, exclude_subjects)
+        rows.append(np.clip(np.rint(nt.torque * 2.0**leaf_frac_bits), -32768, 32767).astype(np.int16))
+        counts.append(nt.n_cycles)
+    return np.stack(rows), (counts[0], counts[1])
+
+
+def render_normative(table: np.ndarray, leaf_frac_bits: int, n_cycles: tuple[int, int], source: str) -> str:
+    """``fg_normative.h`` (templates/c/fg_normative.h.j2): the table in flash."""
+    import jinja2
+
+    from . import __version__
+    from .paths import templates_dir
+
+    env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
+                             lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
+    rows = [[", ".join(str(int(v)) for v in row[i : i + 12]) for i in range(0, row.shape[0], 12)]
+            for row in np.asarray(table, np.int16)]
+    return env.get_template("fg_normative.h.j2").render(table=rows, rows=ROWS, leaf_frac_bits=int(leaf_frac_bits),
+                                                        n_cycles=n_cycles, source=source, version=__version__)
+
+
+def default_config(fp: Any, X_reference: np.ndarray, fs_hz: int = 1000, n_trees: int = 10, max_depth: int = 6,
+                   **overrides: Any) -> PersonaliseConfig:
+    """A configuration for a quantized forest ``fp``: heel strikes from its ``shank_velocity`` input,
+    100 Hz kept samples, strides of 0.6..2.0 s, feature envelope = the reference features' range
+    (``X_reference``, physical units) widened by 25 % of its span (saturated int16 values excluded), a
+    stuck sensor = a feature whose span over the cycle is below a tenth of that range; the segment's
+    weight makes it count as much as the base (base trees / n_trees)."""
+    names = list(fp.feature_names)
+    if "shank_velocity" not in names:
+        raise DataError("on-device personalisation detects heel strikes from the shank_velocity input; "
+                        f"the model's inputs are {', '.join(names)}")
+    fb = np.asarray(fp.input_frac_bits, dtype=np.int64)
+    hs = names.index("shank_velocity")
+    q = np.clip(np.rint(np.asarray(X_reference, float) * 2.0**fb), -32768, 32767)
+    lo, hi = q.min(axis=0), q.max(axis=0)
+    span = hi - lo
+    decimate = max(1, int(fs_hz) // KEEP_HZ)
+    keep_hz = fs_hz / decimate
+    from .hybrid import FAST_STRIDE_S
+
+    base_trees = int(sum(s.n_trees * s.weight for s in fp.segments[:1]))
+    args: dict[str, Any] = dict(
+        n_features=len(names), hs_feature=hs, hs_arm=int(round(HS_ARM_DEG_S * 2.0 ** fb[hs])),
+        hs_fire=int(round(HS_FIRE_DEG_S * 2.0 ** fb[hs])), decimate=decimate,
+        min_samples=int(round(MIN_STRIDE_S * keep_hz)) + 1, max_samples=int(round(MAX_STRIDE_S * keep_hz)) + 1,
+        fast_below=int(round(FAST_STRIDE_S * keep_hz)), confirm_cycles=3,
+        feat_min=tuple(int(max(-32767, v)) for v in lo - span // 4),
+        feat_max=tuple(int(min(32766, v)) for v in hi + span // 4),
+        span_min=tuple(int(v) for v in span // 10), weight=max(1, round(base_trees / n_trees)),
+        n_trees=n_trees, max_depth=max_depth)
+    args.update(overrides)
+    return PersonaliseConfig(**args)
+
+
+@dataclass(frozen=True)
+class WalkStream:
+    """Real gait cycles back to back at the loop rate: the device's features and the measured torque."""
+
+    X: np.ndarray  # int16 (ticks, n_features), the device features (forestgen.device_features)
+    torque: np.ndarray  # measured ankle torque, N·m/kg
+    heel_strikes: np.ndarray  # annotated heel strikes, tick index
+    keys: tuple[str, ...]  # the cycles, in order
+    mass_kg: float
+
+
+def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")),
+                   repeats: int = 3) -> WalkStream:
+    """The annotated heel-strike-to-heel-strike cycles of ``subject`` (``(condition, side)``, each trial
+    has one per side) played ``repeats`` times back to back at 100 Hz, resampled to the loop rate
+    (cubic spline, as :func:`forestgen.firmware.trial_signals`) and run through the device feature
+    pipeline (``config``: a :class:`~forestgen.device_features.DeviceFeatureConfig`)."""
+    from scipy.interpolate import CubicSpline
+
+    from .data import load_trial_timeseries
+    from .device_features import device_features, quantize_sensors
+
+    trials = {c: load_trial_timeseries(subject, c) for c in {c for c, _ in cycles}}
+    pieces, torque, hs, keys, n = [], [], [], [], 0
+    for _ in range(int(repeats)):
+        for cond, side in cycles:
+            t = trials[cond]
+            sl = t.cycle_slice(side)
+            ang = np.column_stack([t.channels[side][ch] for ch in config.channels])[sl][:-1]
+            pieces.append(ang)
+            torque.append(np.asarray(t.channels[side]["ankle_torque"])[sl][:-1])
+            hs.append(n)
+            keys.append(f"{subject}/{t.trial}/{side}")
+            n += ang.shape[0]
+    A, T = np.concatenate(pieces), np.concatenate(torque)
+    t100 = np.arange(A.shape[0]) / 100.0
+    t_new = np.arange(0.0, t100[-1], 1.0 / config.fs_hz)
+    ang = np.column_stack([CubicSpline(t100, A[:, j])(t_new) for j in range(A.shape[1])])
+    X = device_features(config, quantize_sensors(ang))
+    ticks = np.rint(np.asarray(hs) * config.fs_hz / 100.0).astype(np.int64)
+    return WalkStream(X, CubicSpline(t100, T)(t_new), ticks, tuple(keys), float(next(iter(trials.values())).mass_kg))
+
+
+def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> list[tuple[int, str]]:
+    """Feed ``X`` (ticks × n_features int16) to a task (:class:`Personaliser` or the C one): sample then
+    step every tick; returns ``(tick, event)`` for every step that did something."""
+    out = []
+    for k, x in enumerate(np.asarray(X, dtype=np.int16)):
+        task.sample(x)
+        ev = task.step(bool(fallback[k]) if fallback is not None else False)
+        if ev != "none":
+            out.append((k, ev))
+    return out
+
+
+__all__ = ["PersonaliseConfig", "Personaliser", "resample_q", "r2_at_least", "run_stream", "REASONS", "EVENTS",
+           "normative_table", "render_normative", "default_config", "walking_stream", "WalkStream"]

@@ -1,0 +1,173 @@
+"""Host build of the device's personalisation task (``firmware_sim/fg_personalise.c`` with the A/B
+loader, ``fg_fit.h`` and Monocypher) through cffi, driven like :class:`forestgen.personalise.Personaliser`.
+
+:class:`CPersonaliser` boots an :class:`forestgen.abslots.AbDevice` (the real loader, with the board's
+local key) on the same cffi module and runs the C task over a stream of feature vectors:
+:meth:`~CPersonaliser.run` loops in C (one sample + one step per tick) and stops at every event, so the
+events, counters and every blob the device built can be compared with the Python specification.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import sys
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import abslots
+from .abslots import AbDevice, FlashGeometry
+from .blob import BaseAbi, LoaderLimits, Status
+from .errors import ToolchainError
+from .paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
+from .personalise import EVENTS, REASONS, PersonaliseConfig
+
+SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
+HEADERS = ("fg_personalise.h", "ab/fg_ab.h", "ab/fg_flash_sim.h")
+_CDEF = """
+typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
+                 reserved; } fg_fit_config_t;
+typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint16_t decimate, min_samples,
+                 max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct; int32_t r2_min_q15,
+                 r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
+                 fg_fit_config_t fit; } fg_pers_config_t;
+typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
+typedef struct { uint32_t cycles; uint32_t rejected[5]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
+                 failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t blob[...];
+                 ...; } fg_pers_t;
+fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
+void fg_pers_sample(fg_pers_t *p, const int16_t *x);
+uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
+void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_t n_features, int16_t *out);
+uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t r2_q15, int64_t *sse);
+uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32_t n, uint32_t nf,
+                          const uint8_t *fallback, int32_t *model_out, uint32_t *event);
+#define FG_PERS_MAX_FEATURES ...
+"""
+_SOURCE = """#include "fg_personalise.h"
+int sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }
+/* Ticks start..n-1: the loop's model output (model_out[k], the model running in that tick), then
+ * sample + step; stops after the first step that did something (returns its tick, *event). */
+uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32_t n, uint32_t nf,
+                          const uint8_t *fallback, int32_t *model_out, uint32_t *event)
+{
+    uint32_t k;
+    for (k = start; k < n; ++k) {
+        model_out[k] = fg_ab_view_predict(fg_pers_model(p), X + (size_t)k * nf);
+        fg_pers_sample(p, X + (size_t)k * nf);
+        *event = fg_pers_step(p, fallback[k]);
+        if (*event != FG_PERS_EV_NONE) {
+            return k;
+        }
+    }
+    *event = FG_PERS_EV_NONE;
+    return n;
+}
+"""
+
+
+def _digest() -> str:
+    h = hashlib.sha256((_CDEF + _SOURCE + abslots._CDEF_TYPES + abslots._CDEF_FUNCS).encode())
+    for p in [firmware_dir() / n for n in SOURCES + HEADERS] + \
+             [templates_dir() / n for n in (*abslots.LOADER_HEADERS, "fg_fit.h")] + [monocypher_dir() / "monocypher.c"]:
+        h.update(p.read_bytes())
+    h.update(" ".join(abslots.C_FLAGS).encode())
+    return h.hexdigest()[:12]
+
+
+@lru_cache(maxsize=1)
+def load_lib() -> tuple[Any, Any]:
+    """Build (cached by the sources' hash) and import the cffi module: loader + A/B + task."""
+    import cffi
+
+    name = f"_fg_pers_{_digest()}"
+    out = cache_dir("personalise")
+    out.mkdir(parents=True, exist_ok=True)
+    built = sorted(out.glob(f"{name}*.so"))
+    if not built:
+        ffi = cffi.FFI()
+        consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
+        ffi.cdef(abslots._CDEF_TYPES + consts + abslots._CDEF_FUNCS + _CDEF)
+        fw, mono = firmware_dir(), monocypher_dir()
+        ffi.set_source(name, _SOURCE, sources=[str(fw / n) for n in SOURCES] + [str(mono / "monocypher.c")],
+                       include_dirs=[str(fw), str(fw / "ab"), str(templates_dir()), str(mono)],
+                       extra_compile_args=list(abslots.C_FLAGS))
+        try:
+            built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
+        except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
+            raise ToolchainError(f"building the personalisation task failed: {exc}") from exc
+    spec = importlib.util.spec_from_file_location(name, built[0])
+    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+    sys.modules[name] = module
+    spec.loader.exec_module(module)  # type: ignore[union-attr]
+    return module.ffi, module.lib
+
+
+class CPersonaliser:
+    """The C task on a simulated device (base model in ROM, A/B slots in flash, the board's local key)."""
+
+    def __init__(self, cfg: PersonaliseConfig, base_segments: Sequence[Any], base_abi: BaseAbi,
+                 normative: np.ndarray, local_key: bytes, limits: LoaderLimits = LoaderLimits(),
+                 geometry: FlashGeometry = FlashGeometry(sector_size=4096, slot_sectors=4)) -> None:
+        self.ffi, self.lib = load_lib()
+        if cfg.n_features > self.lib.FG_PERS_MAX_FEATURES:
+            raise ToolchainError(f"the task is built for {self.lib.FG_PERS_MAX_FEATURES} features")
+        self.cfg = cfg
+        self.device = AbDevice(base_segments, base_abi, limits, geometry, local_key=local_key, libs=(self.ffi, self.lib))
+        self._cfg = self.ffi.new("fg_pers_config_t *", cfg.c_fields())
+        self._norm = self.ffi.new("int16_t[]", [int(v) for v in np.asarray(normative, np.int16).reshape(-1)])
+        self._p = self.ffi.new("fg_pers_t *")
+        self.blobs: list[bytes] = []
+        self.init()
+
+    def init(self) -> None:
+        st = self.lib.fg_pers_init(self._p, self._cfg, self.device._ab, self._norm)
+        if st != Status.OK:
+            raise ToolchainError(f"fg_pers_init refused the configuration: {Status(st).name}")
+
+    def sample(self, x: np.ndarray) -> None:
+        self.lib.fg_pers_sample(self._p, self.ffi.new("int16_t[]", [int(v) for v in x]))
+
+    def step(self, envelope_fallback: bool = False) -> str:
+        ev = EVENTS[self.lib.fg_pers_step(self._p, int(bool(envelope_fallback)))]
+        if ev == "installed":
+            self.blobs.append(self.last_blob())
+        return ev
+
+    def last_blob(self) -> bytes:
+        return bytes(self.ffi.buffer(self._p.blob, self._p.last_len))
+
+    def run(self, X: np.ndarray, fallback: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:
+        """All ticks of ``X`` in C; ``(tick, event)`` of every step that did something and the output of
+        the model the loop ran at every tick (int32, leaf Q format)."""
+        X = np.ascontiguousarray(X, dtype=np.int16)
+        n, nf = X.shape
+        fb = np.zeros(n, np.uint8) if fallback is None else np.ascontiguousarray(fallback, dtype=np.uint8)
+        out = np.zeros(n, np.int32)
+        cx = self.ffi.from_buffer("int16_t[]", X)
+        cf = self.ffi.from_buffer("uint8_t[]", fb)
+        co = self.ffi.from_buffer("int32_t[]", out)
+        ev = self.ffi.new("uint32_t *")
+        events, k = [], 0
+        while k < n:
+            k = self.lib.fg_pers_host_run(self._p, cx, k, n, nf, cf, co, ev)
+            if k < n:
+                events.append((k, EVENTS[ev[0]]))
+                if ev[0] == EVENTS.index("installed"):
+                    self.blobs.append(self.last_blob())
+                k += 1
+        return events, out
+
+    @property
+    def counters(self) -> dict[str, Any]:
+        p = self._p
+        return {"cycles": p.cycles, "rejected": {r: int(p.rejected[i]) for i, r in enumerate(REASONS)},
+                "skipped": p.skipped, "fitted": p.fitted, "installed": p.installed, "confirmed": p.confirmed,
+                "rolled_back": p.rolled_back, "failed": p.failed}
+
+    @property
+    def last_status(self) -> Status:
+        return Status(self._p.last_status)
