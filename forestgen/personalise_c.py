@@ -38,6 +38,8 @@ typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
 typedef struct { uint32_t cycles; uint32_t rejected[5]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t blob[...];
                  ...; } fg_pers_t;
+void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
+int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 void fg_pers_sample(fg_pers_t *p, const int16_t *x);
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
@@ -167,6 +169,31 @@ class CPersonaliser:
         return {"cycles": p.cycles, "rejected": {r: int(p.rejected[i]) for i, r in enumerate(REASONS)},
                 "skipped": p.skipped, "fitted": p.fitted, "installed": p.installed, "confirmed": p.confirmed,
                 "rolled_back": p.rolled_back, "failed": p.failed}
+
+    def view_predict(self, band: int, Xq: np.ndarray) -> np.ndarray:
+        """Outputs of ``fg_ab_view(ab, band)`` (base + that band's segments; 0: all) for int16 rows."""
+        view = self.ffi.new("fg_ab_view_t *")
+        self.lib.fg_ab_view(self.device._ab, int(band), view)
+        X = np.ascontiguousarray(Xq, dtype=np.int16)
+        return np.array([self.lib.fg_ab_view_predict(view, self.ffi.from_buffer("int16_t[]", row)) for row in X],
+                        dtype=np.int32)
+
+    def resample(self, buf: np.ndarray) -> np.ndarray:
+        """``fg_pers_resample`` of m rows (int16, m x n_features) to 200 rows."""
+        b = np.ascontiguousarray(buf, dtype=np.int16)
+        out = np.zeros((200, b.shape[1]), np.int16)
+        self.lib.fg_pers_resample(self.ffi.from_buffer("int16_t[]", b), b.shape[1], b.shape[0], b.shape[1],
+                                  self.ffi.from_buffer("int16_t[]", out))
+        return out
+
+    def r2_at_least(self, pred: np.ndarray, target: np.ndarray, r2_q15: int) -> tuple[bool, int]:
+        """``fg_pers_r2_at_least`` on 200 values."""
+        sse = self.ffi.new("int64_t *")
+        p = np.ascontiguousarray(pred, dtype=np.int32)
+        t = np.ascontiguousarray(target, dtype=np.int16)
+        ok = self.lib.fg_pers_r2_at_least(self.ffi.from_buffer("int32_t[]", p), self.ffi.from_buffer("int16_t[]", t),
+                                          int(r2_q15), sse)
+        return bool(ok), int(sse[0])
 
     @property
     def last_status(self) -> Status:

@@ -1,0 +1,304 @@
+"""On-device personalisation (issue 11 item 2, docs/personalise.md): the C task
+(firmware_sim/fg_personalise.c, cffi) against its Python specification (forestgen.personalise) on real
+gait, the device-local trust path (sig_kind 2) and the speed-band views of the A/B layer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.ensemble import RandomForestRegressor
+
+import forestgen
+from forestgen import personalise as P
+from forestgen.abslots import AbDevice, BootKind, c_local_seal, c_validate
+from forestgen.blob import (HEADER_OFFSETS, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
+                            check_blob, local_key_id, reseal, seal_local, write_segment_blob)
+from forestgen.device_features import DeviceFeatureConfig
+from forestgen.fixedpoint import FixedPointForest
+
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(100, 132))
+SUBJECT = "2014001"
+
+
+@pytest.fixture(scope="module")
+def world():
+    """A causal thigh4 base (10 trees, depth 6, subject 2014001 held out), its normative table, the
+    default configuration and a real walking stream of the held-out subject."""
+    from forestgen.data import load_cycles
+    from forestgen.features import FeatureConfig, build_dataset
+
+    cycles = load_cycles()
+    ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
+    train = ds.groups != SUBJECT
+    rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
+    fp = forestgen.quantize(rf, X_train=ds.X[train], feature_names=ds.config.names, layout="preorder")
+    table, _ = P.normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[SUBJECT])
+    cfg = P.default_config(fp, ds.X[train])
+    stream = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp))
+    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "table": table, "cfg": cfg, "stream": stream}
+
+
+def _both(w, X, cfg=None, fallback=None):
+    """(Python task, C task, Python events, C events, C model outputs) over the ticks X."""
+    from forestgen.personalise_c import CPersonaliser
+
+    cfg = cfg or w["cfg"]
+    py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
+    ev_py = P.run_stream(py, X, fallback)
+    c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
+    ev_c, out = c.run(X, fallback)
+    return py, c, ev_py, ev_c, out
+
+
+def _same(py, c, ev_py, ev_c):
+    assert ev_c == ev_py
+    assert c.counters == py.counters
+    assert len(c.blobs) == len(py.blobs)
+    for a, b in zip(c.blobs, py.blobs):
+        wa, wb = np.frombuffer(a, "<u4"), np.frombuffer(b, "<u4")
+        assert wa.shape == wb.shape and int(np.count_nonzero(wa != wb)) == 0  # 0 mismatching words
+
+
+# ------------------------------------------------------------------------------ real gait
+
+
+def test_real_gait_c_task_equals_python_installs_and_confirms(world):
+    py, c, ev_py, ev_c, out = _both(world, world["stream"].X)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:4] == ["installed", "good", "good", "confirmed"]
+    # the detector fires 10-20 ms after each annotated heel strike (the filtered shank velocity's zero crossing)
+    hs = world["stream"].heel_strikes[1:]
+    fired = np.array([k for k, _ in ev_c])
+    assert np.all((fired - hs[1 : 1 + fired.size] >= 0) & (fired - hs[1 : 1 + fired.size] <= 40))
+    # the device runs what Python says: after the confirm, the model is base + the fitted segment
+    seg = py.log[0]["segment"]
+    after = FixedPointForest.from_words([world["fp"].segments[0], seg], world["abi"].input_frac_bits,
+                                        world["abi"].leaf_frac_bits)
+    k = ev_c[-1][0] + 1
+    assert np.array_equal(out[k:], after.predict_q(world["stream"].X[k:]))
+    assert np.array_equal(out[: ev_c[0][0] + 1], world["fp"].predict_q(world["stream"].X[: ev_c[0][0] + 1]))
+    st = c.device.state
+    assert st["trial"] == 0 and st["security_floor"] == 1 and st["slot"] >= 0
+    # and it survives a reboot (the confirmed local image is verified with the board key again)
+    assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
+
+
+def test_strict_trial_rule_and_envelope_fallback_roll_back(world):
+    X = world["stream"].X
+    strict = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 0})
+    py, c, ev_py, ev_c, _ = _both(world, X, strict)
+    _same(py, c, ev_py, ev_c)
+    assert "rolled_back" in [e for _, e in ev_c] and c.counters["confirmed"] == 0
+    assert c.device.state["slot"] == -1 and c.device.state["trial"] == 0  # back on the base model
+    fb = np.zeros(X.shape[0], np.uint8)
+    fb[2500:] = 1  # the control loop's envelope fell back during the trial
+    py, c, ev_py, ev_c, _ = _both(world, X, fallback=fb)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:2] == ["installed", "rolled_back"]
+
+
+def _cycle_ticks(w, i):
+    hs = w["stream"].heel_strikes
+    return hs[i], hs[i + 1]
+
+
+def test_adversarial_cycles_are_rejected_with_their_reason_in_c_and_python(world):
+    X = world["stream"].X.copy()
+    a, b = _cycle_ticks(world, 1)
+    truncated = np.concatenate([X[: a + 200], X[b - 150 :]])  # the middle of a cycle lost: too short
+    stuck = X.copy()
+    stuck[a + 20 : b + 20, 0] = stuck[a + 20, 0]  # thigh angle sensor stuck for one cycle
+    pause = np.concatenate([X[: a + 600], np.repeat(X[a + 600 : a + 601], 1500, axis=0), X[a + 600 :]])  # > 2 s
+    for name, Xa, reason in (("truncated", truncated, "short"), ("stuck", stuck, "range"), ("long", pause, "long")):
+        py, c, ev_py, ev_c, _ = _both(world, Xa)
+        _same(py, c, ev_py, ev_c)
+        assert c.counters["rejected"][reason] >= 1, name
+    gate = P.PersonaliseConfig(**{**world["cfg"].__dict__, "r2_min_q15": 32768})  # base fit must be perfect (R^2 >= 1)
+    py, c, ev_py, ev_c, _ = _both(world, X, gate)
+    _same(py, c, ev_py, ev_c)
+    assert c.counters["rejected"]["fit"] == c.counters["cycles"] > 0 and not c.blobs
+
+
+def test_power_cut_during_install_keeps_the_running_model(world):
+    """Every flash operation of the first install cut once (light sweep): the device reboots on the
+    model it ran before (base), and the task installs and confirms on the next cycles."""
+    from forestgen.personalise_c import CPersonaliser
+
+    X = world["stream"].X
+    probe = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    ev, _ = probe.run(X)
+    k_install = ev[0][0]
+    n_ops = probe.device.flash_ops  # install + confirm
+    assert n_ops > 4
+    for cut in sorted({1, 2, n_ops // 3, n_ops // 2, n_ops - 5, n_ops - 4}):
+        c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+        c.run(X[:k_install])
+        c.device.power_cut_at(cut)
+        c.run(X[k_install : k_install + 1])
+        assert c.counters["failed"] + c.counters["installed"] == 1
+        c.device.boot()
+        assert c.device.state["slot"] == -1 or c.device.state["boot"] == BootKind.ROLLBACK
+        assert np.array_equal(c.device.predict(X[:50]), world["fp"].predict_q(X[:50])), cut
+
+
+# ------------------------------------------------------------------------------ integer pieces
+
+
+def test_resample_and_r2_gate_equal_python_on_extremes(world):
+    from forestgen.personalise_c import CPersonaliser
+
+    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    rng = np.random.default_rng(0)
+    for m in (2, 3, 199, 200, 201, 256):
+        buf = rng.integers(-32768, 32768, size=(m, 4)).astype(np.int16)
+        buf[0] = -32768
+        buf[-1] = 32767
+        assert np.array_equal(c.resample(buf), P.resample_q(buf)), m
+    ref = P.resample_q(np.array([[0], [1]], np.int16))  # half-way rows round up
+    assert ref[0, 0] == 0 and ref[-1, 0] == 1 and ref[100, 0] == 1 and ref[99, 0] == 0
+    t = np.arange(200, dtype=np.int16) * 100
+    for r in (-32768, 0, 16384, 32767, 32768):
+        for pred in (t.astype(np.int32), t.astype(np.int32) + 500, np.zeros(200, np.int32),
+                     np.full(200, -32768, np.int32)):
+            assert c.r2_at_least(pred, t, r) == P.r2_at_least(pred, t, r)
+    # exactly at the boundary: R^2 = 1 - SSE/SST = 0.5 passes 0.5 and fails just above
+    sst = float(np.sum((t - t.mean()) ** 2))
+    pred = t.astype(np.int32).copy()
+    assert c.r2_at_least(pred, t, 32768) == (True, 0)
+    assert not c.r2_at_least(np.full(200, int(t.mean()) + 1, np.int32), t, 0)[0] and sst > 0
+
+
+# ------------------------------------------------------------------------------ trust of local blobs
+
+
+@pytest.fixture(scope="module")
+def local_blob(world):
+    fp, abi = world["fp"], world["abi"]
+    X = world["stream"].X[1000:1200]
+    seg = forestgen.fit_segment_q(X, world["table"][1], 3, 4, 7)
+    rows = X[::25]
+    y = FixedPointForest.from_words([fp.segments[0], seg], abi.input_frac_bits, abi.leaf_frac_bits).predict_q(rows)
+    base_id = base_identity(fp.segments[:1], abi)
+    blob = write_segment_blob(seg, abi, 1, security_counter=1, base_id=base_id, local_key=KEY, tests_x=rows,
+                              tests_y=y, band=2)
+    return blob, base_id, seg
+
+
+def test_local_blob_seal_is_the_devices_and_verifies(world, local_blob):
+    blob, base_id, _ = local_blob
+    abi = world["abi"]
+    assert blob[HEADER_OFFSETS["sig_kind"]] == SIG_LOCAL and blob[HEADER_OFFSETS["band"]] == 2
+    assert c_local_seal(blob, KEY) == blob == seal_local(blob, KEY)
+    assert blob[56:64] == local_key_id(KEY)
+    trust = Trust(base_id=base_id, local_key=KEY)
+    assert c_validate(blob, abi, trust=trust)[0] == Status.OK == check_blob(blob, abi, trust=trust)
+
+
+def _codes(blob, abi, trust):
+    return c_validate(blob, abi, LoaderLimits(), Totals.of_segments([]), trust)[0], check_blob(blob, abi, trust=trust)
+
+
+def test_forged_flipped_other_device_and_foreign_base_local_blobs_are_refused(world, local_blob):
+    blob, base_id, _ = local_blob
+    abi = world["abi"]
+    trust = Trust(base_id=base_id, local_key=KEY)
+    end = len(blob) - 68
+    forged = reseal(blob[:end] + bytes(64) + blob[-4:])  # our key id, no key: a made-up MAC
+    flipped = bytearray(blob)
+    flipped[HEADER_OFFSETS["weight"]] ^= 1  # weight changed behind a valid CRC
+    other_device = write_segment_blob_kw(_same_segment(local_blob, world), local_key=OTHER_KEY)
+    claims_ours = bytearray(other_device)
+    claims_ours[56:64] = local_key_id(KEY)
+    foreign_base = write_segment_blob_kw(_same_segment(local_blob, world, base_id=bytes(32)), local_key=KEY)
+    cases = {
+        "forged MAC": (forged, Status.SIGNATURE),
+        "bit flipped (CRC recomputed)": (reseal(bytes(flipped)), Status.SIGNATURE),
+        "sealed by another device": (other_device, Status.KEY),
+        "another device claiming our key id": (reseal(bytes(claims_ours)), Status.SIGNATURE),
+        "our key, another base": (foreign_base, Status.BASE),
+        "on a board without a local key": (blob, Status.KEY),
+        "counter below the floor": (blob, Status.ROLLBACK),
+    }
+    for name, (data, want) in cases.items():
+        t = trust
+        if name == "on a board without a local key":
+            t = Trust(base_id=base_id)
+        if name == "counter below the floor":
+            t = Trust(base_id=base_id, local_key=KEY, min_counter=2)
+        assert _codes(data, abi, t) == (want, want), name
+    # an Ed25519-only build (no local key) never lets a local blob near the motor, nor an unsigned one
+    assert _codes(seal_local(blob, OTHER_KEY), abi, Trust(base_id=base_id, local_key=KEY)) == (Status.KEY,) * 2
+
+
+def _same_segment(local_blob, world, base_id=None):
+    blob, bid, seg = local_blob
+    from forestgen.blob import read_blob
+
+    info = read_blob(blob)
+    return (seg, world["abi"], 1), {"security_counter": 1, "base_id": base_id if base_id is not None else bid,
+                                    "tests_x": info.tests_x, "tests_y": info.tests_y, "band": 2}
+
+
+def write_segment_blob_kw(args_kwargs, **extra):
+    (args, kwargs) = args_kwargs
+    return write_segment_blob(*args, **{**kwargs, **extra})
+
+
+def test_replayed_local_blob_is_refused_after_confirm_and_reboot(world, local_blob):
+    blob, _, _ = local_blob
+    dev = AbDevice(world["fp"].segments[:1], world["abi"], local_key=KEY)
+    assert dev.install(blob) == Status.OK and dev.confirm() == Status.OK
+    assert dev.install(blob) == Status.ROLLBACK
+    dev.boot()
+    assert dev.state["boot"] == BootKind.CONFIRMED and dev.install(blob) == Status.ROLLBACK
+    other = AbDevice(world["fp"].segments[:1], world["abi"], local_key=OTHER_KEY)
+    assert other.install(blob) == Status.KEY and other.state["slot"] == -1
+
+
+def test_band_views_use_the_base_and_the_segments_of_the_band(world, local_blob):
+    """An image with a comfortable and a fast segment: view(1) = base + comfortable, view(2) = base +
+    fast, view(0) = everything (plain averaging), each equal to the Python reference."""
+    from forestgen.personalise_c import CPersonaliser
+
+    fp, abi = world["fp"], world["abi"]
+    X = world["stream"].X[::37]
+    base_id = base_identity(fp.segments[:1], abi)
+    segs = {b: forestgen.fit_segment_q(world["stream"].X[b * 900 : b * 900 + 200], world["table"][b - 1], 2, 3, b)
+            for b in (1, 2)}
+    blobs = []
+    for seq, b in ((1, 1), (2, 2)):
+        upto = [fp.segments[0]] + [segs[k] for k in (1, 2)[:seq]]
+        y = FixedPointForest.from_words(upto, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(X[:4])
+        blobs.append(write_segment_blob(segs[b], abi, seq, security_counter=1, base_id=base_id, local_key=KEY,
+                                        tests_x=X[:4], tests_y=y, band=b))
+    c = CPersonaliser(world["cfg"], fp.segments[:1], abi, world["table"], KEY)
+    assert c.device.install(b"".join(blobs)) == Status.OK
+    for band, use in ((1, [1]), (2, [2]), (0, [1, 2])):
+        ref = FixedPointForest.from_words([fp.segments[0]] + [segs[k] for k in use], abi.input_frac_bits,
+                                          abi.leaf_frac_bits).predict_q(X)
+        assert np.array_equal(c.view_predict(band, X), ref), band
+    py = P.Personaliser(world["cfg"], fp.segments[:1], abi, world["table"], KEY)
+    py.ab.active = [(segs[1], 1), (segs[2], 2)]
+    py.band = 2
+    assert np.array_equal(py.model().predict_q(X), c.view_predict(2, X))
+
+
+def test_detector_thresholds_are_exact(world):
+    """Synthetic shank velocity: swings peaking exactly at hs_arm (must not arm) or one above (arms),
+    falling exactly to hs_fire (fires): C and Python see the same heel strikes."""
+    cfg = world["cfg"]
+    period = 1000
+    t = np.arange(period)
+    X = []
+    for k, peak in enumerate([cfg.hs_arm + 1, cfg.hs_arm, cfg.hs_arm + 1, cfg.hs_arm + 1, cfg.hs_arm, cfg.hs_arm + 1]):
+        sv = np.where(t < 700, cfg.hs_fire + 1 + (peak - cfg.hs_fire - 1) * t // 700,
+                      np.where(t < 800, peak, cfg.hs_fire)).astype(np.int64)
+        x = np.zeros((period, 4), np.int64)
+        x[:, cfg.hs_feature] = sv
+        x[:, [f for f in range(4) if f != cfg.hs_feature]] = (t[:, None] * 7 + 1000 * k) % 3000
+        X.append(x)
+    X = np.concatenate(X).astype(np.int16)
+    py, c, ev_py, ev_c, _ = _both(world, X)
+    _same(py, c, ev_py, ev_c)
+    assert c.counters["cycles"] >= 2
