@@ -98,33 +98,42 @@ def _sources_digest(dev: bool) -> str:
 def load_lib(dev: bool = False) -> tuple[Any, Any]:
     """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
     builds the loader with -DFG_ALLOW_UNSIGNED_DEV."""
+    ab = firmware_dir() / "ab"
+    mono = monocypher_dir()
+    ffi, lib = build_module(f"_fg_ab_{'dev_' if dev else ''}{_sources_digest(dev)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
+                            '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
+                            [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [templates_dir(), ab, mono],
+                            C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []), "the C loader")
+    _check_status_values(lib)
+    return ffi, lib
+
+
+def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequence[Path], include_dirs: Sequence[Path],
+                 flags: Sequence[str], what: str) -> tuple[Any, Any]:
+    """Compile (once: cached under ``paths.cache_dir(cache)`` by ``name``) and import a cffi module whose
+    cdef is ``cdef`` plus the ``fg_status_t`` codes; ToolchainError naming ``what`` if it fails."""
     try:
         import cffi
     except ImportError as exc:  # pragma: no cover - cffi is a dependency
-        raise ToolchainError("cffi is needed to run the C loader (pip install cffi)") from exc
-    name = f"_fg_ab_{'dev_' if dev else ''}{_sources_digest(dev)}"
-    out = cache_dir("abslots")
+        raise ToolchainError(f"cffi is needed to run {what} (pip install cffi)") from exc
+
+    out = cache_dir(cache)
     out.mkdir(parents=True, exist_ok=True)
     built = sorted(out.glob(f"{name}*.so"))
     if not built:
         ffi = cffi.FFI()
         consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
-        ffi.cdef(_CDEF_TYPES + consts + _CDEF_FUNCS)
-        ab = firmware_dir() / "ab"
-        mono = monocypher_dir()
-        ffi.set_source(name, '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
-                       sources=[str(ab / n) for n in AB_SOURCES] + [str(mono / "monocypher.c")],
-                       include_dirs=[str(templates_dir()), str(ab), str(mono)],
-                       extra_compile_args=C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []))
+        ffi.cdef(cdef + consts)
+        ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
+                       extra_compile_args=list(flags))
         try:
             built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
         except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
-            raise ToolchainError(f"building the C loader failed: {exc}") from exc
+            raise ToolchainError(f"building {what} failed: {exc}") from exc
     spec = importlib.util.spec_from_file_location(name, built[0])
     module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
     sys.modules[name] = module
     spec.loader.exec_module(module)  # type: ignore[union-attr]
-    _check_status_values(module.lib)
     return module.ffi, module.lib
 
 

@@ -10,10 +10,7 @@ events, counters and every blob the device built can be compared with the Python
 from __future__ import annotations
 
 import hashlib
-import importlib.util
-import sys
 from functools import lru_cache
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -22,7 +19,7 @@ from . import abslots
 from .abslots import AbDevice, FlashGeometry
 from .blob import BaseAbi, LoaderLimits, Status
 from .errors import ToolchainError
-from .paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
+from .paths import firmware_dir, monocypher_dir, templates_dir
 from .personalise import EVENTS, REASONS, PersonaliseConfig
 
 SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
@@ -83,29 +80,10 @@ def _digest() -> str:
 @lru_cache(maxsize=1)
 def load_lib() -> tuple[Any, Any]:
     """Build (cached by the sources' hash) and import the cffi module: loader + A/B + task."""
-    import cffi
-
-    name = f"_fg_pers_{_digest()}"
-    out = cache_dir("personalise")
-    out.mkdir(parents=True, exist_ok=True)
-    built = sorted(out.glob(f"{name}*.so"))
-    if not built:
-        ffi = cffi.FFI()
-        consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
-        ffi.cdef(abslots._CDEF_TYPES + consts + abslots._CDEF_FUNCS + _CDEF)
-        fw, mono = firmware_dir(), monocypher_dir()
-        ffi.set_source(name, _SOURCE, sources=[str(fw / n) for n in SOURCES] + [str(mono / "monocypher.c")],
-                       include_dirs=[str(fw), str(fw / "ab"), str(templates_dir()), str(mono)],
-                       extra_compile_args=list(abslots.C_FLAGS))
-        try:
-            built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
-        except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
-            raise ToolchainError(f"building the personalisation task failed: {exc}") from exc
-    spec = importlib.util.spec_from_file_location(name, built[0])
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules[name] = module
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
-    return module.ffi, module.lib
+    fw, mono = firmware_dir(), monocypher_dir()
+    return abslots.build_module(f"_fg_pers_{_digest()}", "personalise", abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF,
+                                _SOURCE, [fw / n for n in SOURCES] + [mono / "monocypher.c"],
+                                [fw, fw / "ab", templates_dir(), mono], abslots.C_FLAGS, "the personalisation task")
 
 
 class CPersonaliser:
