@@ -76,24 +76,19 @@ typedef struct {
 } fg_fit_stats_t;
 
 #if defined(__GNUC__)
-#define FG_FIT_NOINLINE __attribute__((noinline, unused)) /* the scan loop keeps its registers to itself */
+#define FG_FIT_NOINLINE __attribute__((noinline, noclone, unused)) /* the scan loop keeps its registers to itself */
 #else
 #define FG_FIT_NOINLINE
 #endif
 
 typedef struct {
-    int32_t cy;     /* count * y */
-    uint16_t count; /* bootstrap count */
-    uint8_t left;   /* 1: the row goes to the left child of the node being split */
-    uint8_t pad;
-} fg__fit_row_t;
-
-typedef struct {
     uint8_t sorted[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* all rows by (x_f, row), once per call */
     uint32_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
                                                              (uint16 x_f << 16) | (count - 1) << 8 | row */
-    fg__fit_row_t rows[FG_FIT_MAX_ROWS];
+    int32_t cy[FG_FIT_MAX_ROWS];   /* count * y of each row */
+    uint32_t e[FG_FIT_MAX_ROWS];   /* per node: cy * W - S * count (mod 2^32; scratch counts in the bootstrap) */
     uint32_t tmp[FG_FIT_MAX_ROWS]; /* stable-partition buffer */
+    uint8_t left[FG_FIT_MAX_ROWS]; /* 1: the row goes to the left child of the node being split */
 } fg__fit_work_t;
 
 typedef struct {
@@ -189,16 +184,17 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
 {
     uint32_t i, f, m = 0;
     int32_t sum = 0;
+    uint32_t *count = wk->e; /* scratch until the first node's search */
     for (i = 0; i < n; i++) {
-        wk->rows[i].count = 0;
+        count[i] = 0;
     }
     for (i = 0; i < n; i++) {
         state = fg_fit_xorshift32(state);
-        wk->rows[(uint32_t)(((uint64_t)state * n) >> 32)].count++;
+        count[(uint32_t)(((uint64_t)state * n) >> 32)]++;
     }
     for (i = 0; i < n; i++) {
-        wk->rows[i].cy = (int32_t)wk->rows[i].count * (int32_t)y[i];
-        sum += wk->rows[i].cy;
+        wk->cy[i] = (int32_t)count[i] * (int32_t)y[i];
+        sum += wk->cy[i];
     }
     for (f = 0; f < nf; f++) {
         const uint8_t *srt = wk->sorted[f];
@@ -206,8 +202,9 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
         m = 0;
         for (i = 0; i < n; i++) {
             uint32_t r = srt[i];
-            if (wk->rows[r].count != 0u) {
-                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((uint32_t)(wk->rows[r].count - 1u) << 8) | r;
+            uint32_t c = count[r];
+            if (c != 0u) {
+                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((c - 1u) << 8) | r;
             }
         }
     }
@@ -215,67 +212,214 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
     return m;
 }
 
-typedef struct {
-    uint64_t a2;         /* D^2 of the best candidate (0: none yet) */
-    uint32_t d;          /* W_L * W_R of the best candidate */
-    const uint32_t *at;  /* its position in order[f]: the last row of the left child */
-} fg__fit_best_t;
-
 /* x_f of an order word, sign-extended without implementation-defined conversions. */
 static inline int32_t fg__fit_x(uint32_t word)
 {
     return (int32_t)((word >> 16) ^ 0x8000u) - 32768;
 }
 
-/* One feature's candidates: positions o[0..end) of the node's order, with the prefix sums wl, sl
- * of the rows before o[0]. Keeps the best in *best (strictly greater gain only: the first
- * candidate of the visit order wins ties). */
-static FG_FIT_NOINLINE void fg__fit_scan(const uint32_t *o, const uint32_t *end, const fg__fit_row_t *rows,
-                                         int32_t w, int32_t s, int32_t wl, int32_t sl, fg__fit_best_t *best)
+/* The bootstrap count of an order word's row (1..256). */
+static inline uint32_t fg__fit_count(uint32_t word)
 {
-    uint64_t b2 = best->a2;
-    uint32_t bd = best->d;
-    uint32_t word = o[0];
+    return ((word >> 8) & 0xFFu) + 1u;
+}
+
+/* State of one feature's scan (offsets fixed: the Thumb-2 scan reads them). */
+typedef struct {
+    uint32_t w;     /* 0: W of the node */
+    uint32_t wl;    /* 4: W_L of the rows before the first position */
+    uint32_t delta; /* 8: S_L * W - S * W_L of those rows (mod 2^32) */
+    uint32_t b2lo;  /* 12: D^2 of the best candidate so far (0: none), low word */
+    uint32_t b2hi;  /* 16: high word */
+    uint32_t bd;    /* 20: W_L * W_R of the best candidate */
+} fg__fit_scan_t;
+
+/* One feature's candidates: the positions p in [o, end) (rows up to p go left; end[0] is still a
+ * row of the node). e[row] = cy * W - S * count (mod 2^32), so after row p delta = S_L * W - S * W_L,
+ * exact although the terms wrap: |S_L * W - S * W_L| < 2^30 (docs/fit-q.md, "No overflow").
+ * A candidate (x differs from the next row's) replaces the best in *st only if its gain is strictly
+ * greater (the first candidate of the visit order wins ties). Returns the position of the last
+ * replacement, or 0 if none. */
+static inline const uint32_t *fg__fit_scan_c(const uint32_t *o, const uint32_t *end, const uint32_t *e,
+                                             fg__fit_scan_t *st)
+{
+    const uint32_t *at = 0;
+    const uint32_t w = st->w;
+    uint32_t wl = st->wl, delta = st->delta, bd = st->bd;
+    uint64_t b2 = ((uint64_t)st->b2hi << 32) | st->b2lo;
     for (; o < end; o++) {
-        uint32_t next = o[1];
-        wl += (int32_t)((word >> 8) & 0xFFu) + 1; /* count: 1..256 in-bag draws */
-        sl += rows[word & 0xFFu].cy;
-        if ((word ^ next) >> 16) { /* x differs from the next row's */
-            /* |sl * w|, |s * wl| < 2^31 and |delta| <= 2^14 * 65535 (docs/fit-q.md, "No overflow") */
-            int32_t delta = sl * w - s * wl;
-            uint32_t mag = delta < 0 ? (uint32_t)(-delta) : (uint32_t)delta;
+        uint32_t word = o[0];
+        wl += fg__fit_count(word);
+        delta += e[word & 0xFFu];
+        if ((word ^ o[1]) >> 16) { /* x differs from the next row's */
+            uint32_t mag = (delta & 0x80000000u) != 0u ? 0u - delta : delta;
             uint64_t a2 = (uint64_t)mag * mag;
-            uint32_t d = (uint32_t)wl * (uint32_t)(w - wl);
+            uint32_t d = wl * (w - wl);
             if (fg__fit_gain_gt(a2, bd, b2, d)) {
                 b2 = a2;
                 bd = d;
-                best->at = o;
+                at = o;
             }
         }
-        word = next;
     }
-    best->a2 = b2;
-    best->d = bd;
+    st->b2lo = (uint32_t)b2;
+    st->b2hi = (uint32_t)(b2 >> 32);
+    st->bd = bd;
+    return at;
+}
+
+#if defined(__GNUC__) && defined(__thumb2__) && (defined(__ARM_ARCH_7EM__) || defined(__ARM_ARCH_7M__)) && \
+    !defined(FG_FIT_PORTABLE)
+#define FG_FIT_SCAN_THUMB2 1
+/* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the loop in a register.
+ * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
+ * are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt. Build with -DFG_FIT_PORTABLE
+ * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
+ * r0 o, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2 (lo, hi), r8 best W_L * W_R. */
+#define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
+__attribute__((naked, noinline)) static const uint32_t *fg__fit_scan_t2(FG__FIT_ARG const uint32_t *o,
+                                                                        FG__FIT_ARG const uint32_t *end,
+                                                                        FG__FIT_ARG const uint32_t *e,
+                                                                        FG__FIT_ARG fg__fit_scan_t *st)
+{
+    __asm__ volatile(
+        "push   {r3-r11, lr}\n\t"
+        "sub    sp, sp, #8\n\t"          /* [sp] = position of the last replacement (0: none) */
+        "movs   r4, #0\n\t"
+        "str    r4, [sp]\n\t"
+        "ldr    r4, [r3, #4]\n\t"
+        "ldr    r5, [r3, #8]\n\t"
+        "ldr    r6, [r3, #12]\n\t"
+        "ldr    r7, [r3, #16]\n\t"
+        "ldr    r8, [r3, #20]\n\t"
+        "ldr    r3, [r3, #0]\n\t"
+        "cmp    r0, r1\n\t"
+        "bhs    9f\n"
+        "1:\n\t"
+        "ldr    r9, [r0], #4\n\t"        /* word; r0 -> the next row */
+        "ldr    r10, [r0]\n\t"           /* next word */
+        "uxtb   r11, r9\n\t"
+        "ldr    r11, [r2, r11, lsl #2]\n\t"
+        "ubfx   r12, r9, #8, #8\n\t"
+        "add    r5, r5, r11\n\t"         /* delta += e[row] */
+        "add    r4, r4, r12\n\t"
+        "add    r4, r4, #1\n\t"          /* wl += count */
+        "eor    r9, r9, r10\n\t"
+        "cmp    r9, #0x10000\n\t"
+        "blo    3f\n\t"                  /* same x as the next row: not a candidate */
+        "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 (r10:r9) */
+        "sub    r11, r3, r4\n\t"
+        "mul    r11, r11, r4\n\t"        /* d = wl * (w - wl) */
+        "orr    r12, r10, r7\n\t"
+        "cmp    r12, #0x40000\n\t"
+        "bhs    5f\n\t"                  /* a square >= 2^50: 96-bit products */
+        "umull  r12, lr, r6, r11\n\t"
+        "mla    lr, r7, r11, lr\n\t"     /* Q = b2 * d (lr:r12) */
+        "umull  r9, r11, r9, r8\n\t"
+        "mla    r11, r10, r8, r11\n\t"   /* P = a2 * bd (r11:r9) */
+        "cmp    r12, r9\n\t"
+        "sbcs   lr, lr, r11\n\t"
+        "blo    4f\n"                    /* Q < P: a better candidate */
+        "3:\n\t"
+        "cmp    r0, r1\n\t"
+        "blo    1b\n"
+        "9:\n\t"
+        "ldr    r3, [sp, #8]\n\t"
+        "str    r6, [r3, #12]\n\t"
+        "str    r7, [r3, #16]\n\t"
+        "str    r8, [r3, #20]\n\t"
+        "ldr    r0, [sp]\n\t"
+        "add    sp, sp, #8\n\t"
+        "pop    {r3-r11, pc}\n"
+        "4:\n\t"                         /* the best = this candidate (recomputed: its registers are gone) */
+        "smull  r6, r7, r5, r5\n\t"
+        "sub    r8, r3, r4\n\t"
+        "mul    r8, r8, r4\n\t"
+        "sub    r9, r0, #4\n\t"
+        "str    r9, [sp]\n\t"
+        "b      3b\n"
+        "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
+        "push   {r0-r3}\n\t"
+        "umull  r0, r1, r9, r8\n\t"
+        "umull  r2, r3, r10, r8\n\t"
+        "adds   r2, r2, r1\n\t"
+        "adc    r3, r3, #0\n\t"          /* P = r3:r2:r0 */
+        "umull  r12, lr, r6, r11\n\t"
+        "umull  r1, r9, r7, r11\n\t"
+        "adds   r1, r1, lr\n\t"
+        "adc    r9, r9, #0\n\t"          /* Q = r9:r1:r12 */
+        "cmp    r12, r0\n\t"
+        "sbcs   r1, r1, r2\n\t"
+        "sbcs   r9, r9, r3\n\t"
+        "pop    {r0-r3}\n\t"             /* (flags kept) */
+        "blo    4b\n\t"
+        "b      3b\n");
+}
+#define FG__FIT_SCAN fg__fit_scan_t2
+#else
+#define FG__FIT_SCAN fg__fit_scan_c
+#endif
+
+/* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
+ * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
+ * last row in order[feature]. */
+static FG_FIT_NOINLINE uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi,
+                                               uint32_t msl, uint32_t rot, int32_t w, uint32_t *at)
+{
+    uint32_t i, k, f = rot, fb = nf;
+    fg__fit_scan_t st;
+    st.w = (uint32_t)w;
+    st.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
+    st.b2hi = 0;
+    st.bd = 1;
+    for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from the rotation, cyclic */
+        const uint32_t *o = wk->order[f], *hit;
+        st.wl = 0;
+        st.delta = 0;
+        for (k = lo; k + 1u < lo + msl; k++) { /* rows lo..k go left: k >= lo + msl - 1 */
+            st.wl += fg__fit_count(o[k]);
+            st.delta += wk->e[o[k] & 0xFFu];
+        }
+        hit = FG__FIT_SCAN(o + k, o + (hi - msl), wk->e, &st);
+        if (hit != 0) {
+            fb = f;
+            *at = (uint32_t)(hit - o);
+        }
+    }
+    return fb;
+}
+
+/* e[row] = cy * W - S * count (mod 2^32) for the rows order[f][lo, hi) of a node (weight w, sum s). */
+static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t lo, uint32_t hi, int32_t w, int32_t s)
+{
+    uint32_t k;
+    for (k = lo; k < hi; k++) {
+        uint32_t r = o[k] & 0xFFu;
+        wk->e[r] = (uint32_t)wk->cy[r] * (uint32_t)w - (uint32_t)s * fg__fit_count(o[k]);
+    }
 }
 
 /* Stable partition of every feature's order[lo, hi) into the rows of the left child (the first
- * mid - lo rows of order[fb], which is sorted by feature fb), then the right; returns the left
- * child's weight and weighted sum in *wl, *sl. */
+ * mid - lo rows of order[fb], which is sorted by feature fb), then the right; writes both children's
+ * terms e (the rows of the two children are disjoint, so the right child's survive the left subtree)
+ * and returns the left child's weight and weighted sum in *wl, *sl (the node's are w, s). */
 static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid, uint32_t hi,
-                                     uint32_t fb, int32_t *wl, int32_t *sl)
+                                     uint32_t fb, int32_t w, int32_t s, int32_t *wl, int32_t *sl)
 {
     uint32_t f, k;
     const uint32_t *ob = wk->order[fb];
-    int32_t w = 0, s = 0;
+    int32_t lw = 0, ls = 0;
     for (k = lo; k < mid; k++) {
-        fg__fit_row_t *r = &wk->rows[ob[k] & 0xFFu];
-        r->left = 1u;
-        w += (int32_t)r->count;
-        s += r->cy;
+        uint32_t r = ob[k] & 0xFFu;
+        wk->left[r] = 1u;
+        lw += (int32_t)fg__fit_count(ob[k]);
+        ls += wk->cy[r];
     }
     for (k = mid; k < hi; k++) {
-        wk->rows[ob[k] & 0xFFu].left = 0u;
+        wk->left[ob[k] & 0xFFu] = 0u;
     }
+    fg__fit_terms(wk, ob, lo, mid, lw, ls);
+    fg__fit_terms(wk, ob, mid, hi, w - lw, s - ls);
     for (f = 0; f < nf; f++) {
         uint32_t *o = wk->order[f];
         uint32_t i = lo, j = 0;
@@ -284,7 +428,7 @@ static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t l
         }
         for (k = lo; k < hi; k++) {
             uint32_t word = o[k];
-            if (wk->rows[word & 0xFFu].left) {
+            if (wk->left[word & 0xFFu]) {
                 o[i++] = word;
             } else {
                 wk->tmp[j++] = word;
@@ -294,8 +438,8 @@ static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t l
             o[i + k] = wk->tmp[k];
         }
     }
-    *wl = w;
-    *sl = s;
+    *wl = lw;
+    *sl = ls;
 }
 
 /* Fit cfg->n_trees trees on (X, y) into nodes[0..nodes_cap) (pre-order node words, trees one
@@ -340,10 +484,10 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
+        fg__fit_terms(&wk, wk.order[0], 0, hi, w, s);
         roots[t] = pos;
         for (;;) {
-            uint32_t idx = pos, fb = FG_FIT_MAX_FEATURES;
-            fg__fit_best_t best;
+            uint32_t idx = pos, fb = nf, at = 0;
             if (idx >= nodes_cap) {
                 return FG_ERR_BUDGET;
             }
@@ -351,29 +495,12 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             if (parent != UINT32_MAX) {
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
-            best.a2 = 0; /* a split must have D != 0 (reduce the impurity) */
-            best.d = 1;
-            best.at = 0;
             if (depth < cfg->max_depth && hi - lo >= split_min) {
-                uint32_t i, f = fg_fit_node_rotation(state, heap, nf);
-                for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from the rotation, cyclic */
-                    const uint32_t *o = wk.order[f];
-                    const uint32_t *at = best.at;
-                    int32_t wl = 0, sl = 0;
-                    uint32_t k;
-                    for (k = lo; k + 1u < lo + msl; k++) { /* rows lo..k go left: k >= lo + msl - 1 */
-                        wl += (int32_t)wk.rows[o[k] & 0xFFu].count;
-                        sl += wk.rows[o[k] & 0xFFu].cy;
-                    }
-                    fg__fit_scan(o + k, o + (hi - msl), wk.rows, w, s, wl, sl, &best);
-                    if (best.at != at) {
-                        fb = f;
-                    }
-                }
+                fb = fg__fit_search(&wk, nf, lo, hi, msl, fg_fit_node_rotation(state, heap, nf), w, &at);
             }
-            if (fb != FG_FIT_MAX_FEATURES) {
+            if (fb != nf) {
                 const uint32_t *ob = wk.order[fb];
-                uint32_t mid = (uint32_t)(best.at - ob) + 1u;
+                uint32_t mid = at + 1u;
                 int32_t lower = fg__fit_x(ob[mid - 1u]), upper = fg__fit_x(ob[mid]);
                 /* upper > lower: floor((lower + upper) / 2) = lower + (upper - lower) / 2, no negative shift */
                 int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID
@@ -381,7 +508,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                                             : lower);
                 int32_t wl, sl;
                 nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
-                fg__fit_partition(&wk, nf, lo, mid, hi, fb, &wl, &sl);
+                fg__fit_partition(&wk, nf, lo, mid, hi, fb, w, s, &wl, &sl);
                 stack[sp].lo = (uint16_t)mid;
                 stack[sp].hi = (uint16_t)hi;
                 stack[sp].depth = (uint16_t)(depth + 1u);
