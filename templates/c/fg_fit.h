@@ -23,6 +23,7 @@
 #ifndef FG_FIT_H
 #define FG_FIT_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 #include "fg_runtime.h"
@@ -224,77 +225,100 @@ static inline uint32_t fg__fit_count(uint32_t word)
     return ((word >> 8) & 0xFFu) + 1u;
 }
 
-/* State of one feature's scan (offsets fixed: the Thumb-2 scan reads them). */
+/* One feature's share of a node's split search: the candidate positions p in [o, end) (rows up to
+ * p go left; end[0] is still a row of the node) and the W_L, delta of the rows before o. */
 typedef struct {
-    uint32_t w;     /* 0: W of the node */
-    uint32_t wl;    /* 4: W_L of the rows before the first position */
-    uint32_t delta; /* 8: S_L * W - S * W_L of those rows (mod 2^32) */
-    uint32_t b2lo;  /* 12: D^2 of the best candidate so far (0: none), low word */
-    uint32_t b2hi;  /* 16: high word */
-    uint32_t bd;    /* 20: W_L * W_R of the best candidate */
-} fg__fit_scan_t;
+    const uint32_t *o;
+    const uint32_t *end;
+    uint32_t wl;
+    uint32_t delta;
+} fg__fit_lane_t;
 
-/* One feature's candidates: the positions p in [o, end) (rows up to p go left; end[0] is still a
- * row of the node). e[row] = cy * W - S * count (mod 2^32), so after row p delta = S_L * W - S * W_L,
- * exact although the terms wrap: |S_L * W - S * W_L| < 2^30 (docs/fit-q.md, "No overflow").
- * A candidate (x differs from the next row's) replaces the best in *st only if its gain is strictly
- * greater (the first candidate of the visit order wins ties). Returns the position of the last
- * replacement, or 0 if none. */
-static inline const uint32_t *fg__fit_scan_c(const uint32_t *o, const uint32_t *end, const uint32_t *e,
-                                             fg__fit_scan_t *st)
+/* A node's split search (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). */
+typedef struct {
+    uint32_t w;                /* 0: W of the node */
+    const uint32_t *e;         /* 4: the node's terms e[row] */
+    uint32_t b2lo, b2hi;       /* 8, 12: D^2 of the best candidate so far (0: none) */
+    uint32_t bd;               /* 16: W_L * W_R of the best candidate */
+    uint32_t n;                /* 20: lanes, in visit order */
+    const uint32_t *at;        /* 24: out: the best position (0: no candidate beat the start) */
+    const fg__fit_lane_t *hit; /* 28: out: its lane */
+    fg__fit_lane_t lane[FG_FIT_MAX_FEATURES]; /* 32 */
+} fg__fit_job_t;
+
+/* The candidates of every lane in order. e[row] = cy * W - S * count (mod 2^32), so after row p
+ * delta = S_L * W - S * W_L, exact although the terms wrap: |S_L * W - S * W_L| < 2^30 (docs/fit-q.md,
+ * "No overflow"). A candidate (x differs from the next row's) replaces the best only if its gain is
+ * strictly greater (the first candidate of the visit order wins ties). */
+static inline void fg__fit_scan_c(fg__fit_job_t *job)
 {
-    const uint32_t *at = 0;
-    const uint32_t w = st->w;
-    uint32_t wl = st->wl, delta = st->delta, bd = st->bd;
-    uint64_t b2 = ((uint64_t)st->b2hi << 32) | st->b2lo;
-    for (; o < end; o++) {
-        uint32_t word = o[0];
-        wl += fg__fit_count(word);
-        delta += e[word & 0xFFu];
-        if ((word ^ o[1]) >> 16) { /* x differs from the next row's */
-            uint32_t mag = (delta & 0x80000000u) != 0u ? 0u - delta : delta;
-            uint64_t a2 = (uint64_t)mag * mag;
-            uint32_t d = wl * (w - wl);
-            if (fg__fit_gain_gt(a2, bd, b2, d)) {
-                b2 = a2;
-                bd = d;
-                at = o;
+    const uint32_t w = job->w, *e = job->e;
+    uint32_t i, bd = job->bd;
+    uint64_t b2 = ((uint64_t)job->b2hi << 32) | job->b2lo;
+    for (i = 0; i < job->n; i++) {
+        const fg__fit_lane_t *lane = &job->lane[i];
+        const uint32_t *o = lane->o;
+        uint32_t wl = lane->wl, delta = lane->delta;
+        for (; o < lane->end; o++) {
+            uint32_t word = o[0];
+            wl += fg__fit_count(word);
+            delta += e[word & 0xFFu];
+            if ((word ^ o[1]) >> 16) { /* x differs from the next row's */
+                uint32_t mag = (delta & 0x80000000u) != 0u ? 0u - delta : delta;
+                uint64_t a2 = (uint64_t)mag * mag;
+                uint32_t d = wl * (w - wl);
+                if (fg__fit_gain_gt(a2, bd, b2, d)) {
+                    b2 = a2;
+                    bd = d;
+                    job->at = o;
+                    job->hit = lane;
+                }
             }
         }
     }
-    st->b2lo = (uint32_t)b2;
-    st->b2hi = (uint32_t)(b2 >> 32);
-    st->bd = bd;
-    return at;
+    job->b2lo = (uint32_t)b2;
+    job->b2hi = (uint32_t)(b2 >> 32);
+    job->bd = bd;
 }
 
 #if defined(__GNUC__) && defined(__thumb2__) && (defined(__ARM_ARCH_7EM__) || defined(__ARM_ARCH_7M__)) && \
     !defined(FG_FIT_PORTABLE)
 #define FG_FIT_SCAN_THUMB2 1
-/* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the loop in a register.
+#define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
+typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, lane) == 32u &&
+                                 sizeof(fg__fit_lane_t) == 16u) ? 1 : -1];
+/* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
  * are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt. Build with -DFG_FIT_PORTABLE
  * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
- * r0 o, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2 (lo, hi), r8 best W_L * W_R. */
-#define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
-__attribute__((naked, noinline)) static const uint32_t *fg__fit_scan_t2(FG__FIT_ARG const uint32_t *o,
-                                                                        FG__FIT_ARG const uint32_t *end,
-                                                                        FG__FIT_ARG const uint32_t *e,
-                                                                        FG__FIT_ARG fg__fit_scan_t *st)
+ * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R, r10 lane;
+ * [sp] at, [sp+4] hit, [sp+8] next lane, [sp+12] lanes end, [sp+16] job. */
+__attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
 {
     __asm__ volatile(
-        "push   {r3-r11, lr}\n\t"
-        "sub    sp, sp, #8\n\t"          /* [sp] = position of the last replacement (0: none) */
+        "push   {r4-r11, lr}\n\t"
+        "sub    sp, sp, #20\n\t"
         "movs   r4, #0\n\t"
         "str    r4, [sp]\n\t"
-        "ldr    r4, [r3, #4]\n\t"
-        "ldr    r5, [r3, #8]\n\t"
-        "ldr    r6, [r3, #12]\n\t"
-        "ldr    r7, [r3, #16]\n\t"
-        "ldr    r8, [r3, #20]\n\t"
-        "ldr    r3, [r3, #0]\n\t"
+        "str    r4, [sp, #4]\n\t"
+        "str    r0, [sp, #16]\n\t"
+        "ldr    r3, [r0, #0]\n\t"
+        "ldr    r2, [r0, #4]\n\t"
+        "ldr    r6, [r0, #8]\n\t"
+        "ldr    r7, [r0, #12]\n\t"
+        "ldr    r8, [r0, #16]\n\t"
+        "ldr    r9, [r0, #20]\n\t"
+        "add    r10, r0, #32\n\t"
+        "add    r9, r10, r9, lsl #4\n\t"
+        "str    r9, [sp, #12]\n"
+        "0:\n\t"                         /* next lane (r10) */
+        "ldr    r9, [sp, #12]\n\t"
+        "cmp    r10, r9\n\t"
+        "bhs    9f\n\t"
+        "ldm    r10!, {r0, r1, r4, r5}\n\t"
+        "str    r10, [sp, #8]\n\t"
         "cmp    r0, r1\n\t"
-        "bhs    9f\n"
+        "bhs    7f\n"
         "1:\n\t"
         "ldr    r9, [r0], #4\n\t"        /* word; r0 -> the next row */
         "ldr    r10, [r0]\n\t"           /* next word */
@@ -307,9 +331,44 @@ __attribute__((naked, noinline)) static const uint32_t *fg__fit_scan_t2(FG__FIT_
         "eor    r9, r9, r10\n\t"
         "cmp    r9, #0x10000\n\t"
         "blo    3f\n\t"                  /* same x as the next row: not a candidate */
-        "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 (r10:r9) */
+        "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 = A * 2^32 + a (r10:r9) */
         "sub    r11, r3, r4\n\t"
         "mul    r11, r11, r4\n\t"        /* d = wl * (w - wl) */
+        "add    r12, r10, #1\n\t"        /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
+        "umull  r12, lr, r12, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
+        "umull  r9, r10, r7, r11\n\t"    /* B * d >= (A + 1) * bd means not better */
+        "cmp    r9, r12\n\t"
+        "sbcs   r10, r10, lr\n\t"
+        "blo    6f\n"                    /* maybe better: the exact comparison */
+        "3:\n\t"
+        "cmp    r0, r1\n\t"
+        "blo    1b\n"
+        "7:\n\t"
+        "ldr    r10, [sp, #8]\n\t"
+        "b      0b\n"
+        "9:\n\t"
+        "ldr    r0, [sp, #16]\n\t"
+        "str    r6, [r0, #8]\n\t"
+        "str    r7, [r0, #12]\n\t"
+        "str    r8, [r0, #16]\n\t"
+        "ldr    r1, [sp]\n\t"
+        "str    r1, [r0, #24]\n\t"
+        "ldr    r1, [sp, #4]\n\t"
+        "str    r1, [r0, #28]\n\t"
+        "add    sp, sp, #20\n\t"
+        "pop    {r4-r11, pc}\n"
+        "4:\n\t"                         /* the best = this candidate (recomputed: its registers are gone) */
+        "smull  r6, r7, r5, r5\n\t"
+        "sub    r8, r3, r4\n\t"
+        "mul    r8, r8, r4\n\t"
+        "sub    r9, r0, #4\n\t"
+        "str    r9, [sp]\n\t"
+        "ldr    r9, [sp, #8]\n\t"
+        "sub    r9, r9, #16\n\t"
+        "str    r9, [sp, #4]\n\t"
+        "b      3b\n"
+        "6:\n\t"
+        "smull  r9, r10, r5, r5\n\t"     /* a2 again */
         "orr    r12, r10, r7\n\t"
         "cmp    r12, #0x40000\n\t"
         "bhs    5f\n\t"                  /* a square >= 2^50: 96-bit products */
@@ -319,24 +378,7 @@ __attribute__((naked, noinline)) static const uint32_t *fg__fit_scan_t2(FG__FIT_
         "mla    r11, r10, r8, r11\n\t"   /* P = a2 * bd (r11:r9) */
         "cmp    r12, r9\n\t"
         "sbcs   lr, lr, r11\n\t"
-        "blo    4f\n"                    /* Q < P: a better candidate */
-        "3:\n\t"
-        "cmp    r0, r1\n\t"
-        "blo    1b\n"
-        "9:\n\t"
-        "ldr    r3, [sp, #8]\n\t"
-        "str    r6, [r3, #12]\n\t"
-        "str    r7, [r3, #16]\n\t"
-        "str    r8, [r3, #20]\n\t"
-        "ldr    r0, [sp]\n\t"
-        "add    sp, sp, #8\n\t"
-        "pop    {r3-r11, pc}\n"
-        "4:\n\t"                         /* the best = this candidate (recomputed: its registers are gone) */
-        "smull  r6, r7, r5, r5\n\t"
-        "sub    r8, r3, r4\n\t"
-        "mul    r8, r8, r4\n\t"
-        "sub    r9, r0, #4\n\t"
-        "str    r9, [sp]\n\t"
+        "blo    4b\n\t"                  /* Q < P: a better candidate */
         "b      3b\n"
         "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
         "push   {r0-r3}\n\t"
@@ -363,79 +405,155 @@ __attribute__((naked, noinline)) static const uint32_t *fg__fit_scan_t2(FG__FIT_
 /* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
  * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
  * last row in order[feature]. */
-static FG_FIT_NOINLINE uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi,
-                                               uint32_t msl, uint32_t rot, int32_t w, uint32_t *at)
+static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
+                                      uint32_t rot, int32_t w, uint32_t *at)
 {
-    uint32_t i, k, f = rot, fb = nf;
-    fg__fit_scan_t st;
-    st.w = (uint32_t)w;
-    st.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
-    st.b2hi = 0;
-    st.bd = 1;
+    uint32_t i, k, f = rot;
+    fg__fit_job_t job;
+    job.w = (uint32_t)w;
+    job.e = wk->e;
+    job.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
+    job.b2hi = 0;
+    job.bd = 1;
+    job.n = nf;
+    job.at = 0;
+    job.hit = 0;
     for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from the rotation, cyclic */
-        const uint32_t *o = wk->order[f], *hit;
-        st.wl = 0;
-        st.delta = 0;
+        const uint32_t *o = wk->order[f];
+        fg__fit_lane_t *lane = &job.lane[i];
+        lane->wl = 0;
+        lane->delta = 0;
         for (k = lo; k + 1u < lo + msl; k++) { /* rows lo..k go left: k >= lo + msl - 1 */
-            st.wl += fg__fit_count(o[k]);
-            st.delta += wk->e[o[k] & 0xFFu];
+            lane->wl += fg__fit_count(o[k]);
+            lane->delta += wk->e[o[k] & 0xFFu];
         }
-        hit = FG__FIT_SCAN(o + k, o + (hi - msl), wk->e, &st);
-        if (hit != 0) {
-            fb = f;
-            *at = (uint32_t)(hit - o);
-        }
+        lane->o = o + k;
+        lane->end = o + (hi - msl);
     }
-    return fb;
+    FG__FIT_SCAN(&job);
+    if (job.hit == 0) {
+        return nf;
+    }
+    f = rot + (uint32_t)(job.hit - job.lane);
+    f = f < nf ? f : f - nf;
+    *at = (uint32_t)(job.at - wk->order[f]);
+    return f;
 }
 
-/* e[row] = cy * W - S * count (mod 2^32) for the rows order[f][lo, hi) of a node (weight w, sum s). */
-static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t lo, uint32_t hi, int32_t w, int32_t s)
+/* e[row] = cy * W - S * count (mod 2^32) for the rows o[0, m) of a node (weight w, sum s); with
+ * `flag`, also marks them left[row] = flag. */
+static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t m, int32_t w, int32_t s)
 {
-    uint32_t k;
-    for (k = lo; k < hi; k++) {
-        uint32_t r = o[k] & 0xFFu;
-        wk->e[r] = (uint32_t)wk->cy[r] * (uint32_t)w - (uint32_t)s * fg__fit_count(o[k]);
+    const uint32_t *end = o + m;
+    const int32_t *cy = wk->cy;
+    uint32_t *e = wk->e;
+    const uint32_t uw = (uint32_t)w, us = (uint32_t)s;
+    for (; o < end; o++) {
+        uint32_t word = *o, r = word & 0xFFu;
+        e[r] = (uint32_t)cy[r] * uw - us * fg__fit_count(word);
     }
 }
+
+/* Stable partition of one feature's o[0, m) by left[row]: the left rows first, then the right. */
+static inline void fg__fit_split_c(uint32_t *o, uint32_t m, const uint8_t *left, uint32_t *tmp)
+{
+    const uint32_t *src = o, *end = o + m;
+    uint32_t *dl = o, *dr = tmp;
+    for (; src < end; src++) {
+        uint32_t word = *src;
+        if (left[word & 0xFFu] != 0u) {
+            *dl++ = word;
+        } else {
+            *dr++ = word;
+        }
+    }
+    for (src = tmp; src < dr; src++) {
+        *dl++ = *src;
+    }
+}
+
+#ifdef FG_FIT_SCAN_THUMB2
+/* fg__fit_split_c by hand (r0 o, r1 m, r2 left, r3 tmp). */
+__attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG uint32_t m,
+                                                              FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *tmp)
+{
+    __asm__ volatile(
+        "push   {r4-r7, lr}\n\t"
+        "add    r1, r0, r1, lsl #2\n\t"  /* end */
+        "mov    r4, r0\n\t"              /* left rows go here */
+        "mov    r5, r3\n\t"              /* right rows to tmp */
+        "cmp    r0, r1\n\t"
+        "bhs    9f\n"
+        "1:\n\t"
+        "ldr    r6, [r0], #4\n\t"
+        "uxtb   r7, r6\n\t"
+        "ldrb   r7, [r2, r7]\n\t"
+        "cbz    r7, 2f\n\t"
+        "str    r6, [r4], #4\n\t"
+        "cmp    r0, r1\n\t"
+        "blo    1b\n\t"
+        "b      8f\n"
+        "2:\n\t"
+        "str    r6, [r5], #4\n\t"
+        "cmp    r0, r1\n\t"
+        "blo    1b\n"
+        "8:\n\t"                         /* the right rows after the left ones */
+        "cmp    r3, r5\n\t"
+        "bhs    9f\n"
+        "3:\n\t"
+        "ldr    r6, [r3], #4\n\t"
+        "str    r6, [r4], #4\n\t"
+        "cmp    r3, r5\n\t"
+        "blo    3b\n"
+        "9:\n\t"
+        "pop    {r4-r7, pc}\n");
+}
+#define FG__FIT_SPLIT fg__fit_split_t2
+#else
+#define FG__FIT_SPLIT fg__fit_split_c
+#endif
 
 /* Stable partition of every feature's order[lo, hi) into the rows of the left child (the first
- * mid - lo rows of order[fb], which is sorted by feature fb), then the right; writes both children's
- * terms e (the rows of the two children are disjoint, so the right child's survive the left subtree)
- * and returns the left child's weight and weighted sum in *wl, *sl (the node's are w, s). */
+ * mid - lo rows of order[fb], which is sorted by feature fb), then the right, and the terms e of
+ * the children that will be searched (`search`: bit 0 left, bit 1 right; the rows of the two
+ * children are disjoint, so the right child's terms survive the left subtree). Nothing is moved
+ * when neither child is searched (a leaf needs only its sums). Returns the left child's weight and
+ * weighted sum in *wl, *sl (the node's are w, s). */
 static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid, uint32_t hi,
-                                     uint32_t fb, int32_t w, int32_t s, int32_t *wl, int32_t *sl)
+                                     uint32_t fb, int32_t w, int32_t s, uint32_t search, int32_t *wl, int32_t *sl)
 {
-    uint32_t f, k;
-    const uint32_t *ob = wk->order[fb];
+    uint32_t f;
+    const uint32_t *ob = wk->order[fb] + lo, *k, *end;
+    uint8_t *left = wk->left;
+    const int32_t *cy = wk->cy;
     int32_t lw = 0, ls = 0;
-    for (k = lo; k < mid; k++) {
-        uint32_t r = ob[k] & 0xFFu;
-        wk->left[r] = 1u;
-        lw += (int32_t)fg__fit_count(ob[k]);
-        ls += wk->cy[r];
+    if (search == 0u) {
+        for (k = ob, end = ob + (mid - lo); k < end; k++) {
+            lw += (int32_t)fg__fit_count(*k);
+            ls += cy[*k & 0xFFu];
+        }
+        *wl = lw;
+        *sl = ls;
+        return;
     }
-    for (k = mid; k < hi; k++) {
-        wk->left[ob[k] & 0xFFu] = 0u;
+    for (k = ob, end = ob + (mid - lo); k < end; k++) {
+        uint32_t r = *k & 0xFFu;
+        left[r] = 1u;
+        lw += (int32_t)fg__fit_count(*k);
+        ls += cy[r];
     }
-    fg__fit_terms(wk, ob, lo, mid, lw, ls);
-    fg__fit_terms(wk, ob, mid, hi, w - lw, s - ls);
+    for (end = ob + (hi - lo); k < end; k++) {
+        left[*k & 0xFFu] = 0u;
+    }
+    if ((search & 1u) != 0u) {
+        fg__fit_terms(wk, ob, mid - lo, lw, ls);
+    }
+    if ((search & 2u) != 0u) {
+        fg__fit_terms(wk, ob + (mid - lo), hi - mid, w - lw, s - ls);
+    }
     for (f = 0; f < nf; f++) {
-        uint32_t *o = wk->order[f];
-        uint32_t i = lo, j = 0;
-        if (f == fb) {
-            continue;
-        }
-        for (k = lo; k < hi; k++) {
-            uint32_t word = o[k];
-            if (wk->left[word & 0xFFu]) {
-                o[i++] = word;
-            } else {
-                wk->tmp[j++] = word;
-            }
-        }
-        for (k = 0; k < j; k++) {
-            o[i + k] = wk->tmp[k];
+        if (f != fb) {
+            FG__FIT_SPLIT(wk->order[f] + lo, hi - lo, left, wk->tmp);
         }
     }
     *wl = lw;
@@ -484,7 +602,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
-        fg__fit_terms(&wk, wk.order[0], 0, hi, w, s);
+        fg__fit_terms(&wk, wk.order[0], hi, w, s);
         roots[t] = pos;
         for (;;) {
             uint32_t idx = pos, fb = nf, at = 0;
@@ -508,7 +626,11 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                                             : lower);
                 int32_t wl, sl;
                 nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
-                fg__fit_partition(&wk, nf, lo, mid, hi, fb, w, s, &wl, &sl);
+                /* a child is searched iff it is below max_depth and has split_min rows */
+                uint32_t search = depth + 1u < cfg->max_depth
+                                      ? (mid - lo >= split_min ? 1u : 0u) | (hi - mid >= split_min ? 2u : 0u)
+                                      : 0u;
+                fg__fit_partition(&wk, nf, lo, mid, hi, fb, w, s, search, &wl, &sl);
                 stack[sp].lo = (uint16_t)mid;
                 stack[sp].hi = (uint16_t)hi;
                 stack[sp].depth = (uint16_t)(depth + 1u);
