@@ -1,9 +1,8 @@
 /* Measurement image of the integer update fitter (forestgen.fitcost): the emulator calls
  * fg_fit_bench_run() on the RAM buffer fg_bench_input, which holds
  *
- *   words 0..8   n, n_features, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
- *                threshold_rule, 0
- *   then         int16 X[n * n_features] (row-major), int16 y[n]
+ *   the job header of templates/c/fg_fit_job.h (nodes_cap ignored: the segment goes to
+ *   fg_fit_bench_nodes), then int16 X[n * n_features] (row-major), int16 y[n]
  *
  * and returns fg_fit_segment()'s status; the segment is left in fg_fit_bench_nodes /
  * fg_fit_bench_roots and its size in fg_fit_bench_stats, where the host reads it back to compare
@@ -11,7 +10,7 @@
  * -DFG_FIT_BENCH_NODES=<words> (the segment buffer) and the FG_FIT_MAX_* macros of fg_fit.h. */
 #include <stdint.h>
 
-#include "fg_fit.h"
+#include "fg_fit_job.h"
 
 #ifndef FG_FIT_BENCH_INPUT_BYTES
 #error "define FG_FIT_BENCH_INPUT_BYTES (size of the input buffer in bytes)"
@@ -22,8 +21,6 @@
 #ifndef FG_FIT_BENCH_TREES
 #define FG_FIT_BENCH_TREES 256u
 #endif
-
-#define FG_FIT_BENCH_PARAMS 9u
 
 union fg_fit_bench_buffer {
     int16_t h[FG_FIT_BENCH_INPUT_BYTES / 2];
@@ -38,19 +35,13 @@ fg_fit_stats_t fg_fit_bench_stats;
 __attribute__((noinline, used)) int32_t fg_fit_bench_run(const int16_t *in)
 {
     const uint32_t *p = (const uint32_t *)(const void *)in;
-    const int16_t *X = in + 2u * FG_FIT_BENCH_PARAMS;
-    fg_fit_config_t cfg; /* every field set below (an initialiser would call memset: no libc here) */
-    if (p[2] > FG_FIT_BENCH_TREES || p[0] > FG_FIT_MAX_ROWS || p[1] > FG_FIT_MAX_FEATURES ||
-        2u * FG_FIT_BENCH_PARAMS + p[0] * (p[1] + 1u) > FG_FIT_BENCH_INPUT_BYTES / 2u) {
+    const int16_t *X = in + 2u * FG_FIT_JOB_WORDS;
+    fg_fit_config_t cfg;
+    if (!fg_fit_job_fits(p, FG_FIT_BENCH_TREES) ||
+        2u * FG_FIT_JOB_WORDS + p[0] * (p[1] + 1u) > FG_FIT_BENCH_INPUT_BYTES / 2u) {
         return -1;
     }
-    cfg.n_trees = (uint16_t)p[2];
-    cfg.max_depth = (uint16_t)p[3];
-    cfg.n_features = (uint16_t)p[1];
-    cfg.min_samples_split = (uint16_t)p[4];
-    cfg.min_samples_leaf = (uint16_t)p[5];
-    cfg.threshold_rule = (uint16_t)p[7];
-    cfg.reserved = 0;
+    fg_fit_job_config(p, &cfg);
     return (int32_t)fg_fit_segment(X, X + p[0] * p[1], (uint16_t)p[0], &cfg, p[6], fg_fit_bench_nodes,
                                    FG_FIT_BENCH_NODES, fg_fit_bench_roots, &fg_fit_bench_stats);
 }

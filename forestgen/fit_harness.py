@@ -25,7 +25,7 @@ from .harness import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, STRICT_FLAGS, _load_mo
 from .fit_q import THRESHOLD_RULES
 from .paths import templates_dir
 
-SOURCES = ("fg_fit.h", "fg_fit_main.c", "fg_runtime.h")
+SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_fit_main.c", "fg_runtime.h")
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, reserved; } fg_fit_config_t;
 typedef struct { uint32_t n_nodes, n_leaves; uint16_t depth; int16_t leaf_min, leaf_max; uint16_t reserved; } fg_fit_stats_t;
@@ -73,8 +73,8 @@ class FitHarness:
         X, y = _arrays(Xq, yq)
         n, nf = X.shape
         cap = _cap(n_trees, n) if nodes_cap is None else int(nodes_cap)
-        job = struct.pack("<9I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed, cap,
-                          THRESHOLD_RULES[threshold])
+        job = struct.pack("<9I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
+                          THRESHOLD_RULES[threshold], cap)  # fg_fit_job.h
         proc = subprocess.run([str(self.sanitizer_binary)], input=job + X.tobytes() + y.tobytes(),
                               capture_output=True, timeout=600)
         if proc.returncode != 0 or proc.stderr:

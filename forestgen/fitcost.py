@@ -27,22 +27,25 @@ from .fit_q import THRESHOLD_RULES, fit_segment_q
 from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
-PARAMS = 9  # FG_FIT_BENCH_PARAMS (uint32 words before X)
+PARAMS = 9  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
 FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
 
 
-@lru_cache(maxsize=2)
-def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes: int = 40000) -> Any:
-    """Build (once per size) the M4 fitter image; returns (image, emulator)."""
+@lru_cache(maxsize=4)
+def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes: int = 40000,
+              portable: bool = False) -> Any:
+    """Build (once per size) the M4 fitter image; returns (image, emulator). ``portable`` builds the
+    C scan and partition (-DFG_FIT_PORTABLE) instead of fg_fit.h's Thumb-2 ones."""
     from .target import Emulator, MemoryConfig, build_image
 
     build = Path(tempfile.mkdtemp(prefix="fg_fitcost_"))
     input_bytes = 4 * PARAMS + 2 * n_rows * (n_features + 1)
     input_bytes = -(-input_bytes // 4) * 4
-    image = build_image([firmware_dir() / BENCH_SOURCE], build, include_dirs=[templates_dir()],
-                        defines={"FG_FIT_BENCH_INPUT_BYTES": str(input_bytes), "FG_FIT_BENCH_NODES": str(nodes),
-                                 "FG_FIT_BENCH_TREES": str(n_trees), "FG_FIT_MAX_ROWS": f"{n_rows}u",
-                                 "FG_FIT_MAX_FEATURES": f"{n_features}u"},
+    defines = {"FG_FIT_BENCH_INPUT_BYTES": str(input_bytes), "FG_FIT_BENCH_NODES": str(nodes),
+               "FG_FIT_BENCH_TREES": str(n_trees), "FG_FIT_MAX_ROWS": f"{n_rows}u", "FG_FIT_MAX_FEATURES": f"{n_features}u"}
+    if portable:
+        defines["FG_FIT_PORTABLE"] = ""
+    image = build_image([firmware_dir() / BENCH_SOURCE], build, include_dirs=[templates_dir()], defines=defines,
                         memory=MemoryConfig(ram_size=-(-(4 * nodes + 65536) // 4096) * 4096),
                         extra_cflags=["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"], name="fg_fit_bench")
     return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0)
@@ -66,20 +69,24 @@ def _stack_used(emu: Any, top: int, size: int) -> int:
 
 
 def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
-               threshold: str = "lower") -> dict[str, Any]:
-    """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python)."""
+               threshold: str = "lower", min_samples_split: int = 2, min_samples_leaf: int = 1,
+               portable: bool = False) -> dict[str, Any]:
+    """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
+    ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones."""
     from .target import estimate_cycles
 
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
-    image, emu = fit_bench(n_features=nf, n_trees=max(n_trees, 100))
-    params = struct.pack("<9I", n, nf, n_trees, max_depth, 2, 1, seed, THRESHOLD_RULES[threshold], 0)
+    image, emu = fit_bench(n_features=nf, n_trees=max(n_trees, 100), portable=portable)
+    params = struct.pack("<9I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
+                         THRESHOLD_RULES[threshold], 0)
     data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()
     n_in = emu._input.size // 2  # noqa: SLF001 - the image's input buffer size
     top, size = _paint_stack(emu, image)
     status, stats = emu.call(np.frombuffer(data.ljust(2 * n_in, b"\0"), dtype="<i2"))
     stack = _stack_used(emu, top, size)
-    want = fit_segment_q(X, y, n_trees, max_depth, seed, threshold=threshold)
+    want = fit_segment_q(X, y, n_trees, max_depth, seed, threshold=threshold, min_samples_split=min_samples_split,
+                         min_samples_leaf=min_samples_leaf)
     got = _read_words(emu, image, "fg_fit_bench_nodes", want.n_nodes)
     roots = _read_words(emu, image, "fg_fit_bench_roots", n_trees)
     if status != 0 or not (np.array_equal(got, want.nodes) and np.array_equal(roots, want.roots)):
@@ -95,6 +102,7 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
             "instructions": stats.instructions, "cycles": est.typical, "cycles_5ws": est.typical_flash,
             "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "work_bytes": work, "stack_bytes": stack, "code_bytes": code,
+            "scan": "c" if portable or "fg__fit_scan_t2" not in syms else "thumb2",
             "segment_bytes": 4 * (want.n_nodes + n_trees), "mix": dict(stats.mix)}
 
 

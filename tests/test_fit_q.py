@@ -182,14 +182,22 @@ def test_errors_are_clear_and_the_c_refuses_the_same(c):
 
 
 @pytest.mark.target
-def test_m4_build_writes_the_same_words_without_fpu_instructions():
+@pytest.mark.parametrize("portable", [False, True], ids=["thumb2", "portable-c"])
+def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
+    # the default M4 build runs fg_fit.h's Thumb-2 scan and partition, -DFG_FIT_PORTABLE its C loops:
+    # both must write fit_segment_q's words (measure_m4 raises otherwise) on full-range int16 values
+    # (the 96-bit comparison), few distinct values (ties, equal x) and min-samples limits (the prefix)
     from forestgen.fitcost import measure_m4
 
     rng = np.random.default_rng(11)
     X = rng.integers(-32768, 32768, size=(200, 4)).astype(np.int16)
     y = rng.integers(-32768, 32768, size=200).astype(np.int16)
-    for threshold in ("lower", "mid"):
-        m = measure_m4(X, y, n_trees=4, max_depth=10, seed=3, threshold=threshold)  # raises unless bit-exact
-        assert m["n_nodes"] == fit_segment_q(X, y, 4, 10, 3, threshold=threshold).n_nodes
+    few = rng.integers(0, 3, size=(200, 4)).astype(np.int16)
+    cases = [(X, y, "lower", {}), (X, y, "mid", {}), (few, y, "lower", {}),
+             (X, (y // 64).astype(np.int16), "lower", {"min_samples_split": 9, "min_samples_leaf": 3})]
+    for Xc, yc, threshold, kw in cases:
+        m = measure_m4(Xc, yc, n_trees=4, max_depth=10, seed=3, threshold=threshold, portable=portable, **kw)
+        assert m["n_nodes"] == fit_segment_q(Xc, yc, 4, 10, 3, threshold=threshold, **kw).n_nodes > 4
+        assert m["scan"] == ("c" if portable else "thumb2")
         assert "fpu" not in m["mix"] and m["instructions"] > 0
         assert 0 < m["work_bytes"] <= 16 * 1024 and 0 < m["stack_bytes"] < 4096

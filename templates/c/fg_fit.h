@@ -17,8 +17,15 @@
  * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
  *
+ * Speed (docs/fit-q.md, "Measured"): the split scan adds one precomputed term per row
+ * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum); on ARMv7-M
+ * (Cortex-M3/M4/M7, GCC) the scan and the stable partition are hand-written Thumb-2
+ * (fg__fit_scan_t2, which also rejects most candidates with an exact pre-test on the high words
+ * before the cross products, and fg__fit_split_t2) beside their portable C (fg__fit_scan_c,
+ * fg__fit_split_c: every other target, or -DFG_FIT_PORTABLE); both give the same words.
+ *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
- * RAM: 5 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 12 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
+ * RAM: 5 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 13 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
  */
 #ifndef FG_FIT_H
 #define FG_FIT_H
@@ -53,7 +60,7 @@
 #define FG_FIT_SEED_ZERO 0x6D2B79F5u
 /* Node words one segment can need: a tree has at most 2 * n - 1 nodes. */
 #define FG_FIT_NODES_BOUND(n_trees, n) ((uint32_t)(n_trees) * (2u * (uint32_t)(n) - 1u))
-#define FG_FIT_WORK_BYTES (5u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 12u * FG_FIT_MAX_ROWS)
+#define FG_FIT_WORK_BYTES (5u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 13u * FG_FIT_MAX_ROWS)
 
 /* What to fit. A zero-initialised config with the five first fields set is valid. */
 typedef struct {

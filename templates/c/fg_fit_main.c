@@ -1,8 +1,8 @@
 /* Host driver of fg_fit.h for the sanitizer tests (forestgen.fit_harness): reads one job from
  * stdin and writes the fitted segment to stdout, all little-endian:
  *
- *   in : uint32 n, n_features, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
- *        nodes_cap, threshold_rule; int16 X[n * n_features]; int16 y[n]
+ *   in : the job header of fg_fit_job.h (nodes_cap: the node buffer's words); int16 X[n * n_features];
+ *        int16 y[n]
  *   out: int32 status; uint32 n_nodes; uint32 nodes[n_nodes]; uint32 roots[n_trees]
  *
  * Built with -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror and
@@ -12,7 +12,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 
-#include "fg_fit.h"
+#include "fg_fit_job.h"
 
 static int read_all(void *dst, size_t size, size_t count)
 {
@@ -21,31 +21,26 @@ static int read_all(void *dst, size_t size, size_t count)
 
 int main(void)
 {
-    uint32_t p[9];
+    uint32_t p[FG_FIT_JOB_WORDS];
     int16_t *X, *y;
     uint32_t *nodes, *roots;
     fg_fit_config_t cfg = {0};
     fg_fit_stats_t stats = {0};
     fg_status_t st;
     int32_t code;
-    if (read_all(p, sizeof p[0], 9) || p[0] > FG_FIT_MAX_ROWS || p[1] > FG_FIT_MAX_FEATURES || p[2] > 0xFFFFu) {
+    if (read_all(p, sizeof p[0], FG_FIT_JOB_WORDS) || !fg_fit_job_fits(p, 0xFFFFu)) {
         return 2;
     }
     X = (int16_t *)malloc(sizeof(int16_t) * (p[0] * p[1] + 1u));
     y = (int16_t *)malloc(sizeof(int16_t) * (p[0] + 1u));
-    nodes = (uint32_t *)malloc(sizeof(uint32_t) * (p[7] > 0u ? p[7] : 1u));
+    nodes = (uint32_t *)malloc(sizeof(uint32_t) * (p[8] > 0u ? p[8] : 1u));
     roots = (uint32_t *)malloc(sizeof(uint32_t) * (p[2] + 1u));
     if (X == NULL || y == NULL || nodes == NULL || roots == NULL || read_all(X, sizeof X[0], p[0] * p[1]) ||
         read_all(y, sizeof y[0], p[0])) {
         return 2;
     }
-    cfg.n_trees = (uint16_t)p[2];
-    cfg.max_depth = (uint16_t)p[3];
-    cfg.n_features = (uint16_t)p[1];
-    cfg.min_samples_split = (uint16_t)p[4];
-    cfg.min_samples_leaf = (uint16_t)p[5];
-    cfg.threshold_rule = (uint16_t)p[8];
-    st = fg_fit_segment(X, y, (uint16_t)p[0], &cfg, p[6], nodes, p[7], roots, &stats);
+    fg_fit_job_config(p, &cfg);
+    st = fg_fit_segment(X, y, (uint16_t)p[0], &cfg, p[6], nodes, p[8], roots, &stats);
     code = (int32_t)st;
     fwrite(&code, sizeof code, 1, stdout);
     if (st != FG_OK) {
