@@ -103,9 +103,8 @@ def test_emulated_predict_equals_python_reference(image, exported):
     assert np.all(5 * visited <= ins) and np.all(ins <= 14 * visited + 64), (ins.min(), ins.max(), visited.min())
     # the flash data reads are, per tree, its root word, one node word per step and the leaf word, plus a few
     # constant reads (the segment descriptor, literals): recomputed from the roots' level counts
-    steps = sum(int((t.roots & 0xFF).astype(np.int64).sum()) for t in fp.tables)
     reads = np.array([len(s.flash_reads) for s in stats])
-    extra = reads - steps - 2 * fp.n_trees
+    extra = reads - table_reads(fp, m4=True)
     assert extra.min() == extra.max() and 0 <= extra[0] <= 8, (reads.min(), steps, fp.n_trees)
     per_node = ins / visited_nodes(fp, Xq)
     assert 5 < per_node.min() <= per_node.max() < 30
@@ -307,6 +306,9 @@ def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_p
 
     loops = two_tree_loops()
     assert loops and all(lp.per_step <= 7 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
+    # the M4 walk (fg_pair_sum_m4, any -O): four trees x two levels, 5 instructions per step + the counter
+    quad = [lp for lp in pair_loops(opt) if lp.steps == 8 and lp.inner_branches == 0]
+    assert [lp.instructions for lp in quad] == [42], [lp.mnemonics for lp in quad]
     # the count sees a regression: a step with a leaf test (a branch per level) is no longer a flat 4-step loop
     text = (templates_dir() / "fg_runtime.h").read_text()
     step = "a = (wa + xa) >> FG_PAIR_L_SHIFT;"
@@ -352,3 +354,57 @@ def test_walk_auto_picks_the_fastest_walk_that_fits_and_says_why(exported, tmp_p
     none = pick(cands, WalkBudget(flash_bytes=1 << 20, latency_us=0.01))
     assert none.walk is None and "no walk/placement meets both budgets" in none.why
     assert any(line.startswith("picked:") for line in roomy.lines()) and none.lines()[-1].startswith("nothing fits")
+
+
+@pytest.fixture(scope="module")
+def quads(tmp_path_factory):
+    """Pair-layout segments of 7, 6, 5 and 4 trees (every n % 4 of the four-tree M4 walk), mixed depths (groups
+    whose two pairs walk different level counts) and single-leaf trees, with edge rows (thresholds ±1, extremes)."""
+    from forestgen.codegen import export_forest
+    from forestgen.fixedpoint import quantize
+    from forestgen.harness import adversarial_rows
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(400, 5)) * [1, 50, 200, 5, 30]
+    y = np.sin(X[:, 0]) + X[:, 1] / 50 + 0.1 * rng.normal(size=400)
+    rfs = [RandomForestRegressor(7, max_depth=9, min_samples_leaf=12, random_state=0).fit(X, y),
+           RandomForestRegressor(6, max_depth=3, min_samples_leaf=40, random_state=1).fit(X, y),
+           RandomForestRegressor(5, max_depth=5, random_state=2).fit(X, y),
+           RandomForestRegressor(4, max_depth=4, random_state=3).fit(X, np.full(400, 0.5))]  # one leaf each
+    fp = quantize(rfs, X_train=X)
+    out = tmp_path_factory.mktemp("quads")
+    export_forest(fp, out, "quad")
+    base = fp.quantize_inputs(X[:40])
+    Xq = np.concatenate([adversarial_rows(fp, base), rng.integers(-32768, 32768, (60, 5))]).astype(np.int16)
+    return out, fp, Xq
+
+
+def table_reads(fp, m4: bool) -> int:
+    """Flash reads of node tables per call: per tree its root word, one node word per step and the leaf word;
+    the M4 walk steps each group of four trees max(levels of its two pairs) times (n % 4 trees: the C walk)."""
+    reads = 0
+    for t in fp.tables:
+        lv = (t.roots & 0xFF).astype(np.int64)
+        g = 4 * (lv.size // 4) if m4 else 0
+        reads += int(4 * np.maximum(lv[0:g:4], lv[2:g:4]).sum() + 2 * g + (lv[g:] + 2).sum())
+    return reads
+
+
+@pytest.mark.target
+def test_m4_four_tree_walk_equals_predict_q_and_the_portable_walk(quads, tmp_path):
+    out, fp, Xq = quads
+    levels = [(t.roots & 0xFF).astype(np.int64) for t in fp.tables]
+    assert fp.layouts == ["pair"] * 4 and [lv.size % 4 for lv in levels] == [3, 2, 1, 0]
+    assert any(lv[g] != lv[g + 2] for lv in levels for g in range(0, lv.size - 3, 4))  # pairs of unequal depth
+    ref = fp.predict_q(Xq)
+    extra = {}
+    for walk, defines in (("m4", None), ("portable", {"FG_PORTABLE_WALK": ""})):
+        img = build_model_image(out, "quad", tmp_path / walk, defines=defines)
+        assert ("fg_pair_sum_m4" in img.symbols) == (walk == "m4")
+        outs, stats = Emulator(img, "quad_predict", collect_flash_reads=True).run(Xq)
+        np.testing.assert_array_equal(outs, ref)
+        assert np.array_equal(Emulator(img, "quad_predict").run(Xq)[0], ref)  # without the read hook too
+        reads = np.array([len(s.flash_reads) for s in stats]) - table_reads(fp, walk == "m4")
+        assert reads.min() == reads.max(), walk  # input-independent: fixed level counts
+        extra[walk] = int(reads[0])
+    assert extra["m4"] == extra["portable"] <= 8 * len(fp.segments), extra  # segment descriptors, literals

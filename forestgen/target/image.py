@@ -222,12 +222,14 @@ def build_model_image(
     extra_sources: Sequence[Path | str] = (),
     source: Path | str | None = None,
     toolchain: Toolchain | None = None,
+    defines: Mapping[str, str] | None = None,
 ) -> Image:
     """Measurement image of an exported model ``export_dir/NAME.{h,c}`` with ``fg_bench_main.c``.
 
     The emulator calls ``NAME_predict`` on the RAM buffer ``fg_bench_input``. The model's tables
     are checked to be in flash, except those the manifest's ``ram_segments`` places in RAM.
-    ``source`` replaces NAME.c (e.g. the unrolled variant).
+    ``source`` replaces NAME.c (e.g. the unrolled variant); ``defines`` adds preprocessor macros
+    (e.g. ``FG_PORTABLE_WALK``).
     """
     export_dir = Path(export_dir)
     header = export_dir / f"{name}.h"
@@ -240,7 +242,7 @@ def build_model_image(
         out_dir,
         include_dirs=[export_dir],
         defines={"FG_MODEL_HEADER": f'"{name}.h"', "FG_MODEL_PREDICT": f"{name}_predict",
-                 "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES"},
+                 "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES", **(defines or {})},
         memory=memory,
         name=name,
         toolchain=toolchain,

@@ -189,6 +189,69 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
     return fg_pair_leaf(ta[a]);
 }
 
+#if defined(__ARM_ARCH_7EM__) && defined(__thumb2__) && defined(__GNUC__) && !defined(FG_PORTABLE_WALK)
+#define FG_PAIR_SUM_M4 1
+/* One pair-layout level of trees a..d (r0-r3: node index -> next index, r4-r7: node word -> next word,
+ * r8-r11: the trees' node tables, r12: xb). Loads grouped by four so that three of them pipeline. */
+#define FG_PAIR_LEVEL_M4                                                                               \
+    "and r0, r4, #15\n\tand r1, r5, #15\n\tand r2, r6, #15\n\tand r3, r7, #15\n\t"                      \
+    "ldr r0, [r12, r0, lsl #2]\n\tldr r1, [r12, r1, lsl #2]\n\t"                                         \
+    "ldr r2, [r12, r2, lsl #2]\n\tldr r3, [r12, r3, lsl #2]\n\t"                                         \
+    "add r0, r4\n\tadd r1, r5\n\tadd r2, r6\n\tadd r3, r7\n\t"                                           \
+    "lsrs r0, r0, #20\n\tlsrs r1, r1, #20\n\tlsrs r2, r2, #20\n\tlsrs r3, r3, #20\n\t"                   \
+    "ldr r4, [r8, r0, lsl #2]\n\tldr r5, [r9, r1, lsl #2]\n\t"                                          \
+    "ldr r6, [r10, r2, lsl #2]\n\tldr r7, [r11, r3, lsl #2]\n\t"
+
+/* Cortex-M4 (ARMv7E-M) schedule of fg_pair_sum for n_groups >= 1 groups of four trees (roots[0 ..
+ * 4 n_groups)): the same steps as the portable loop below, four trees in flight so that the node-word
+ * and input loads issue back to back, max(levels of roots 4g, 4g + 2) steps per group (extra steps on a
+ * leaf are no-ops), the root word loaded before the loop and the leaf word by its last step. Register
+ * use is fixed (r0-r12, lr), hence a naked function (AAPCS: r0 = nodes, r1 = roots, r2 = n_groups,
+ * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/test_target.py checks it == predict_q in
+ * the emulator; -DFG_PORTABLE_WALK builds the portable C instead. */
+#define FG_ASM_ARG __attribute__((unused)) /* read from r0-r3 by the asm */
+__attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const uint32_t *nodes,
+                                                            FG_ASM_ARG const uint32_t *roots,
+                                                            FG_ASM_ARG uint32_t n_groups, FG_ASM_ARG const uint32_t *xb)
+{
+    __asm__ volatile(
+        "push {r4-r11, lr}\n\t"
+        "sub sp, #20\n\t"
+        "add r2, r1, r2, lsl #4\n\t" /* end of the group roots */
+        "str r0, [sp]\n\t"
+        "str r2, [sp, #8]\n\t"
+        "movs r2, #0\n\t"
+        "str r2, [sp, #12]\n\t" /* leaf sum */
+        "mov r12, r3\n\t"
+        "1:\n\t"
+        "ldm r1!, {r4-r7}\n\t"
+        "str r1, [sp, #4]\n\t"
+        "usub8 lr, r6, r4\n\t" /* byte 0: levels of roots 4g + 2 and 4g; k = max / 2 */
+        "sel lr, r6, r4\n\t"
+        "ubfx lr, lr, #1, #7\n\t"
+        "ldr r0, [sp]\n\t"
+        "lsrs r4, r4, #8\n\tadd r8, r0, r4, lsl #2\n\t"
+        "lsrs r5, r5, #8\n\tadd r9, r0, r5, lsl #2\n\t"
+        "lsrs r6, r6, #8\n\tadd r10, r0, r6, lsl #2\n\t"
+        "lsrs r7, r7, #8\n\tadd r11, r0, r7, lsl #2\n\t"
+        "ldr r4, [r8]\n\tldr r5, [r9]\n\tldr r6, [r10]\n\tldr r7, [r11]\n\t"
+        "2:\n\t" FG_PAIR_LEVEL_M4 FG_PAIR_LEVEL_M4
+        "subs lr, lr, #1\n\t"
+        "bne 2b\n\t"
+        "sbfx r4, r4, #4, #16\n\tsbfx r5, r5, #4, #16\n\tsbfx r6, r6, #4, #16\n\tsbfx r7, r7, #4, #16\n\t"
+        "add r4, r5\n\tadd r6, r7\n\tadd r4, r6\n\t"
+        "ldr r0, [sp, #12]\n\t"
+        "add r0, r4\n\t"
+        "str r0, [sp, #12]\n\t"
+        "ldr r1, [sp, #4]\n\t"
+        "ldr r2, [sp, #8]\n\t"
+        "cmp r1, r2\n\t"
+        "bne 1b\n\t"
+        "add sp, #20\n\t"
+        "pop {r4-r11, pc}\n\t");
+}
+#endif
+
 /* Unweighted leaf sum of a pair-layout segment: two trees in flight (roots t and t + 1 carry the same
  * even level count), two levels per loop pass, no branch inside a
  * tree (extra steps on a leaf are no-ops). One step is ldr, and, ldr, add, lsr on the Cortex-M4
@@ -199,8 +262,14 @@ static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
     const uint32_t *roots = seg->roots;
     const uint32_t n = seg->n_trees;
     int32_t acc = 0;
-    uint32_t t;
-    for (t = 0u; t + 1u < n; t += 2u) {
+    uint32_t t = 0u;
+#if defined(FG_PAIR_SUM_M4)
+    if (n >= 4u) {
+        acc = fg_pair_sum_m4(nodes, roots, n >> 2, xb);
+        t = n & ~3u;
+    }
+#endif
+    for (; t + 1u < n; t += 2u) {
         const uint32_t ra = roots[t];
         const uint32_t *ta = nodes + (ra >> FG_PAIR_START_SHIFT);
         const uint32_t *tb = nodes + (roots[t + 1u] >> FG_PAIR_START_SHIFT);
