@@ -67,9 +67,11 @@ class WalkChoice:
 
 
 def measure_candidates(fp: Any, name: str, Xq: np.ndarray, ram_kib: int = 112, flash_budget: int | None = None,
-                       memory: Any = None, cycle_model: Any = None, workdir: Path | None = None) -> list[dict[str, Any]]:
+                       memory: Any = None, cycle_model: Any = None, workdir: Path | None = None,
+                       measured: dict[str, Any] | None = None) -> list[dict[str, Any]]:
     """Build and emulate every candidate of :data:`CANDIDATES` on rows ``Xq`` (outputs checked ==
-    predict_q); the unrolled walk is skipped when it cannot fit ``flash_budget``."""
+    predict_q); the unrolled walk is skipped when it cannot fit ``flash_budget``. ``measured`` maps a
+    walk with its tables in flash to a ``Measurement`` already made on the same rows (not rebuilt)."""
     import json
 
     from .codegen import export_forest
@@ -86,6 +88,12 @@ def measure_candidates(fp: Any, name: str, Xq: np.ndarray, ram_kib: int = 112, f
         row: dict[str, Any] = {"walk": walk, "place": spec, "us_flash": None}
         if walk == "unrolled" and flash_budget is not None and UNROLLED_MIN_BYTES_PER_NODE * fp.n_nodes > flash_budget:
             row["skipped"] = f"≥ {UNROLLED_MIN_BYTES_PER_NODE:.0f} B/node × {fp.n_nodes} nodes > {flash_budget / 1024:.0f} KiB"
+            rows.append(row)
+            continue
+        if place == "flash" and walk in (measured or {}):
+            m = measured[walk]  # type: ignore[index]
+            row.update(model_bytes=m.model_bytes, us_zero_wait=m.us(m.cycles_typical),
+                       us_flash=m.us(m.cycles_flash_typical), ram_table_bytes=0, ram_segments=[])
             rows.append(row)
             continue
         out = export_forest(fp, work / f"{walk}_{place}", name, walk, place=spec).out_dir

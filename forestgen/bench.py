@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from .codegen import export
+from .codegen import DEFAULT_RAM_TABLE_KIB, export
 from .features import Dataset
 from .metrics import r2_score
 from .harness import build_harness
@@ -46,6 +46,7 @@ class Budget:
     loop_hz: float = 1000.0
     tick_share: float = 0.20
     flash_bytes: int = 256 * 1024
+    ram_kib: int = DEFAULT_RAM_TABLE_KIB  # RAM for tables (the --place ram:KIB default)
 
     @property
     def latency_us(self) -> float:
@@ -63,6 +64,7 @@ class BenchConfig:
     rows_emulated: int = 24  # M4 calls per measurement (emulation is ~ms per call)
     unrolled: bool = True  # also measure the unrolled walk (faster, more flash)
     preorder: bool = True  # also measure the table walk over pre-order words (the walk before the pair layout)
+    auto: bool = True  # also let `--walk auto` pick walk and table placement (RAM) per model within the budget
     peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
     peer_timeout_s: float = 180.0
     budget: Budget = Budget()
@@ -147,7 +149,29 @@ class _Measurer:
                     unrolled_us_flash=u.us(u.cycles_flash_typical),
                     unrolled_cycles_per_visited_node=u.cycles_per_visited_node,
                 )
+            if self.config.auto:
+                known = {"table": m, **({"unrolled": u} if self.config.unrolled else {})}
+                self.cache[key].update(_auto_pick(fp, rows, self.config.budget, out / "auto", known))
         return self.cache[key]
+
+
+def _auto_pick(fp, rows: np.ndarray, budget: Budget, workdir: Path, known: dict) -> dict:
+    """Every candidate of ``forestgen export --walk auto`` (walk × table placement, ``forestgen.autowalk``)
+    built and emulated for this model (``known``: the walks with flash tables the bench measured
+    already): its model flash and µs with and without flash wait states."""
+    from .autowalk import measure_candidates
+
+    cands = measure_candidates(fp, "model", rows, ram_kib=budget.ram_kib, flash_budget=budget.flash_bytes,
+                               workdir=workdir, measured=known)
+    keep = ("walk", "place", "model_bytes", "us_zero_wait", "us_flash", "ram_table_bytes", "skipped")
+    return dict(auto_candidates=[{k: c[k] for k in keep if k in c} for c in cands])
+
+
+def auto_choice(row: dict, budget: Budget):
+    """What ``--walk auto`` picks for a measured bench row within ``budget`` (a ``WalkChoice``)."""
+    from .autowalk import WalkBudget, pick
+
+    return pick(row["auto_candidates"], WalkBudget(budget.flash_bytes, budget.latency_us, budget.ram_kib))
 
 
 def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool = True, workdir: Path | None = None) -> dict:
@@ -259,6 +283,12 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
         if "unrolled_model_bytes" in r:
             p["max_unrolled_bytes"] = max(p.get("max_unrolled_bytes", 0), r["unrolled_model_bytes"])
             p["max_unrolled_us_flash"] = max(p.get("max_unrolled_us_flash", 0.0), r["unrolled_us_flash"])
+        if "auto_candidates" in r:
+            choice = auto_choice(r, budget)
+            p["max_auto_us_flash"] = max(p.get("max_auto_us_flash", 0.0), _auto_us(choice))
+            p.setdefault("auto_picks", []).append(f"{choice.walk}/{choice.place}" if choice.walk else "none")
+            if not choice.walk and "why_auto" not in p:
+                p["why_auto"] = f"k={r['iteration']}: " + _auto_why(choice.candidates, budget)
         if r["iteration"] == last_k:
             p["_final"].append(r["r2"])
     for p in out.values():
@@ -269,19 +299,48 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
             p["fits_preorder"] = p["max_model_bytes"] <= budget.flash_bytes and p["max_preorder_us_flash"] <= budget.latency_us
         if "max_unrolled_bytes" in p:
             p["fits_unrolled"] = p["max_unrolled_bytes"] <= budget.flash_bytes and p["max_unrolled_us_flash"] <= budget.latency_us
+        if "auto_picks" in p:
+            p["fits_auto"] = "none" not in p["auto_picks"]
+            p.setdefault("why_auto", "")
     return out
+
+
+def _auto_us(choice) -> float:
+    """µs with flash wait states of the pick, or of the fastest measured candidate when nothing fits."""
+    measured = [c for c in choice.candidates if c.get("us_flash") is not None]
+    got = [c for c in measured if (c["walk"], c["place"]) == (choice.walk, choice.place)]
+    return float((got or sorted(measured, key=lambda c: c["us_flash"]))[0]["us_flash"])
+
+
+def _auto_why(candidates: Sequence[dict], budget: Budget) -> str:
+    """Why no walk/placement fits one model: each measured candidate's flash and µs against the budget."""
+    parts = []
+    for c in candidates:
+        if c["us_flash"] is None:
+            continue
+        kib, us = c["model_bytes"] / 1024, c["us_flash"]
+        flags = [f"{kib:.0f} KiB > {budget.flash_bytes / 1024:.0f}" if c["model_bytes"] > budget.flash_bytes else f"{kib:.0f} KiB ok",
+                 f"{us:.0f} µs > {budget.latency_us:.0f}" if us > budget.latency_us else f"{us:.0f} µs ok"]
+        parts.append(f"{c['walk']}/{c['place']} " + ", ".join(flags))
+    skipped = [f"{c['walk']}/{c['place']} skipped ({c['verdict'].removeprefix('skipped: ')})"
+               for c in candidates if c["us_flash"] is None]
+    return "nothing fits (µs with flash wait states; RAM tables keep their flash copy): " + "; ".join(parts + skipped)
 
 
 def bench_markdown(result: dict) -> str:
     b = result["config"]["budget"]
     unrolled = any("unrolled_model_bytes" in r for r in result["rows"])
     preorder = any("preorder_us_flash" in r for r in result["rows"])
+    auto = any("auto_candidates" in r for r in result["rows"])
+    budget = Budget(**{k: v for k, v in b.items() if k != "latency_us"})
     head = ("| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B "
             "| M4 instr mean/worst | instr / cycles per cmp | µs 0-wait | µs flash | host ns | mism. |")
     if preorder:
         head += " pre-order walk (before): instr, µs 0-wait / flash |"
     if unrolled:
         head += " unrolled KiB | unrolled µs 0-wait / flash |"
+    if auto:
+        head += " walk auto: pick, µs flash |"
     lines = [
         "# Update policies on the Cortex-M4 (real data)",
         "",
@@ -308,12 +367,18 @@ def bench_markdown(result: dict) -> str:
             line += f" {r['preorder_instructions_mean']:.0f}, {r['preorder_us_typical']:.0f} / {r['preorder_us_flash']:.0f} |"
         if unrolled:
             line += f" {r['unrolled_model_bytes'] / 1024:.1f} | {r['unrolled_us_typical']:.0f} / {r['unrolled_us_flash']:.0f} |"
+        if auto:
+            choice = auto_choice(r, budget)
+            line += (f" {choice.walk}/{choice.place}, {_auto_us(choice):.0f} |" if choice.walk else
+                     f" nothing fits (fastest {_auto_us(choice):.0f}) |")
         lines.append(line)
     head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) | why not |"
     if preorder:
         head += " max µs pre-order (before) | fits (before) |"
     if unrolled:
         head += " max unrolled KiB | max unrolled µs | fits (unrolled) |"
+    if auto:
+        head += " fits (walk auto, placement per iteration) | auto picks k=0.. | max µs (auto) | why not (auto) |"
     lines += ["", "## Which policies fit the budget", "", head, "|" + "---|" * (head.count("|") - 1)]
     for name, p in result["fits"].items():
         line = (f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | "
@@ -322,6 +387,9 @@ def bench_markdown(result: dict) -> str:
             line += f" {p['max_preorder_us_flash']:.0f} | {'yes' if p['fits_preorder'] else 'no'} |"
         if unrolled:
             line += f" {p['max_unrolled_bytes'] / 1024:.1f} | {p['max_unrolled_us_flash']:.0f} | {'yes' if p['fits_unrolled'] else 'no'} |"
+        if auto:
+            line += (f" {'yes' if p['fits_auto'] else 'no'} | {', '.join(p['auto_picks'])} | {p['max_auto_us_flash']:.0f} | "
+                     f"{p['why_auto'] or '—'} |")
         lines.append(line)
     peers = result.get("peers")
     if peers:

@@ -16,8 +16,10 @@ One step: ``i = (w + xb[w & 15]) >> 20`` with ``xb[j] = (x[j] + 32768) << 4`` an
 ``(x + 32768) + (32767 - T) >= 65536`` exactly when ``x > T``, so the carry out of the 16-bit field
 adds 1 to L; a leaf adds 0 and stays put. ``roots[t] = (start << 8) | levels``: the C walks roots
 2k and 2k+1 together for ``levels`` steps, an even number >= the depth of both (the same value in
-both root words; an odd last tree alone). Roots are sorted by depth (stable) so that the two trees
-of a pair have about the same depth, while the trees stay in ``nodes`` in their original order.
+both root words; an odd last tree alone; the Cortex-M4 schedule walks roots 4g..4g+3 together
+for the larger level count of their two pairs — extra steps on a leaf change nothing). Roots are
+sorted by depth (stable) so that the trees walked together have about the same depth, while the
+trees stay in ``nodes`` in their original order.
 """
 
 from __future__ import annotations

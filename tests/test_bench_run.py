@@ -22,7 +22,7 @@ SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_dept
 def test_bench_rows_policies_and_budget(tmp_path, monkeypatch):
     data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
     policies = {"always": "threshold:1.0", "weighted 2×3": "threshold:1.0,weighted:2x3", "tree budget": "threshold:1.0,tree-budget:11"}
-    cfg = BenchConfig(subjects=("S01",), policies=policies, budget=Budget(flash_bytes=10**6), **SMALL)
+    cfg = BenchConfig(subjects=("S01",), policies=policies, budget=Budget(flash_bytes=10**6), auto=False, **SMALL)
     res = run_bench(data, cfg, progress=False, workdir=tmp_path / "w")
     rows = res["rows"]
     assert len(rows) == 3 * 4
@@ -48,8 +48,10 @@ def test_bench_rows_policies_and_budget(tmp_path, monkeypatch):
     md = bench_markdown(res)
     assert "| S01 | always | 3 |" in md and "Which policies fit" in md and "Side by side with emlearn" in md
     assert "pre-order walk (before)" in md and "why not" in md
-    # the unrolled walk: faster per visited node, more flash
-    assert all(r["unrolled_model_bytes"] > r["model_bytes"] and r["unrolled_instructions_mean"] < r["m4_instructions_mean"] for r in rows)
+    # the unrolled walk: faster per visited node, more flash per node (on the largest model: on the smallest the
+    # table walk's code, 0.7 KB with the M4 four-tree schedule, weighs more than a few tiny trees)
+    assert all(r["unrolled_instructions_mean"] < r["m4_instructions_mean"] for r in rows)
+    assert always[-1]["unrolled_model_bytes"] > always[-1]["model_bytes"]
     assert "fits_unrolled" in res["fits"]["always"]
     # emlearn side by side on the base and the final unweighted hybrid, same rows
     assert [p["n_trees"] for p in res["peers"]] == [6, 21]
@@ -70,6 +72,33 @@ def test_bench_rows_policies_and_budget(tmp_path, monkeypatch):
         assert_png_drawn(p)
     with pytest.raises(DataError):
         run_bench(data, BenchConfig(subjects=("nobody",), policies=policies, **SMALL), progress=False)
+
+
+@pytest.mark.target
+def test_bench_fits_table_lets_walk_auto_place_the_tables_and_says_why_not(tmp_path):
+    data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
+    cfg = BenchConfig(subjects=("S01",), policies={"always": "threshold:1.0"}, preorder=False, unrolled=False,
+                      peers=False, budget=Budget(flash_bytes=10**6, ram_kib=1), **SMALL)
+    rows = run_bench(data, cfg, progress=False, workdir=tmp_path / "w")["rows"]
+    cands = [{(c["walk"], c["place"].split(":")[0]): c for c in r["auto_candidates"]} for r in rows]
+    assert all(c[("table", "flash")]["us_flash"] > 0 for c in cands)
+    # 1 KiB of RAM holds the 6-tree base's tables (base first): RAM reads without wait states, same flash
+    first = cands[0][("table", "ram")]
+    assert first["ram_table_bytes"] > 0 and first["us_flash"] < cands[0][("table", "flash")]["us_flash"]
+    last = cands[-1][("table", "flash")]
+    # a latency budget only the RAM placement meets at k=0: auto picks it where the flash-only column says no
+    tight = Budget(flash_bytes=10**6, ram_kib=1, tick_share=(first["us_flash"] + 0.01) / 1000)
+    fits = fits_budget(rows, tight)["always"]
+    ok = [c for c in cands[0].values() if c["us_flash"] is not None and c["us_flash"] <= tight.latency_us]
+    best = min(ok, key=lambda c: c["us_flash"])
+    assert fits["auto_picks"][0] == f"{best['walk']}/{best['place']}" and fits["why"].startswith("k=0: ")
+    # over budget at the last iteration whatever the walk: the table says so and gives every candidate's cost
+    small = Budget(flash_bytes=last["model_bytes"] - 1, ram_kib=1)
+    fits = fits_budget(rows, small)["always"]
+    assert not fits["fits_auto"] and fits["auto_picks"][-1] == "none" and fits["why_auto"].startswith("k=3: nothing fits")
+    assert f"table/flash {last['model_bytes'] / 1024:.0f} KiB > {(last['model_bytes'] - 1) / 1024:.0f}" in fits["why_auto"]
+    res = dict(config=bench._config_dict(BenchConfig(budget=small)), rows=rows, fits={"always": fits}, peers=[])
+    assert "fits (walk auto, placement per iteration)" in bench_markdown(res)
 
 
 def test_main_job_model_steps_on_real_data(tmp_path, capsys):

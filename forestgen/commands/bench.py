@@ -18,7 +18,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-hz", type=options.float_range(0.0, 1e6, lo_open=True), default=1000.0, help="control loop rate (default 1000)")
     p.add_argument("--tick-share", type=options.float_range(0.0, 1.0, lo_open=True), default=0.20, help="share of a tick the model may use (default 0.20)")
     p.add_argument("--flash-kib", type=options.float_range(0.0, 1 << 16, lo_open=True), default=256.0, help="model flash budget in KiB (default 256)")
+    p.add_argument("--ram-kib", type=options.int_range(0, 1 << 16), default=112,
+                   help="RAM for tables that --walk auto may use per model (default 112: 128 KiB SRAM less the application)")
     p.add_argument("--no-unrolled", action="store_true", help="skip the unrolled-walk measurement")
+    p.add_argument("--no-auto", action="store_true", help="skip the --walk auto pick (walk and RAM placement) per model")
     p.add_argument("--no-peers", action="store_true", help="skip the emlearn side-by-side")
     p.add_argument("--peer-timeout", type=options.float_range(0.0, 86400.0, lo_open=True), default=180.0, help="seconds emlearn may take to convert one model (default 180)")
     p.add_argument("--quiet", action="store_true")
@@ -38,8 +41,9 @@ def run_bench_job(args: argparse.Namespace) -> dict:
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
     config = BenchConfig(
         subjects=tuple(args.subjects), rows_emulated=args.rows, unrolled=not args.no_unrolled,
-        peers=not args.no_peers, peer_timeout_s=args.peer_timeout,
-        budget=Budget(loop_hz=args.loop_hz, tick_share=args.tick_share, flash_bytes=int(args.flash_kib * 1024)),
+        peers=not args.no_peers, peer_timeout_s=args.peer_timeout, auto=not args.no_auto,
+        budget=Budget(loop_hz=args.loop_hz, tick_share=args.tick_share, flash_bytes=int(args.flash_kib * 1024),
+                      ram_kib=args.ram_kib),
     )
     result = run_bench(data, config, progress=not args.quiet)
     result["figures"] = write_outputs(args.out, "bench", result, bench_markdown(result), bench_plots)

@@ -26,7 +26,9 @@
  *   sum (x[f] + 32768) + c carries into L exactly when x[f] > T, and a leaf adds 0 (stays put).
  *   roots[t] = (start of the tree in nodes[] << 8) | levels; trees are walked two at a time, `levels`
  *   steps each (even, >= the depth of both trees of the pair, the same for roots 2k and 2k + 1), with
- *   no leaf test.
+ *   no leaf test; on ARMv7E-M (Cortex-M4/M7) four at a time (roots 4g .. 4g + 3, max of the two pairs'
+ *   levels: fg_pair_sum_m4), the rest by the portable loop. Both do a fixed number of steps per tree
+ *   (the same work for every input) and reach the same leaves.
  *
  * Output: acc = sum_s weight_s * sum_{t in s} leaf_t (int32_t), W = sum_s weight_s * n_trees_s,
  *         y = floor((2 * acc + W) / (2 * W))   (round half up, in the leaf Q format).
