@@ -109,7 +109,7 @@ def load_lib(dev: bool = False) -> tuple[Any, Any]:
 
 
 def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequence[Path], include_dirs: Sequence[Path],
-                 flags: Sequence[str], what: str) -> tuple[Any, Any]:
+                 flags: Sequence[str], what: str, link_flags: Sequence[str] = ()) -> tuple[Any, Any]:
     """Compile (once: cached under ``paths.cache_dir(cache)`` by ``name``) and import a cffi module whose
     cdef is ``cdef`` plus the ``fg_status_t`` codes; ToolchainError naming ``what`` if it fails."""
     try:
@@ -125,7 +125,7 @@ def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequenc
         consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
         ffi.cdef(cdef + consts)
         ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
-                       extra_compile_args=list(flags))
+                       extra_compile_args=list(flags), extra_link_args=list(link_flags))
         try:
             built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
         except Exception as exc:  # noqa: BLE001 - compiler errors come in several types

@@ -10,6 +10,7 @@ events, counters and every blob the device built can be compared with the Python
 from __future__ import annotations
 
 import hashlib
+import os
 from functools import lru_cache
 from typing import Any, Sequence
 
@@ -19,6 +20,7 @@ from . import abslots
 from .abslots import AbDevice, FlashGeometry
 from .blob import BaseAbi, LoaderLimits, Status
 from .errors import ToolchainError
+from .harness import SANITIZE_FLAGS
 from .paths import firmware_dir, monocypher_dir, templates_dir
 from .personalise import EVENTS, REASONS, PersonaliseConfig
 
@@ -77,13 +79,24 @@ def _digest() -> str:
     return h.hexdigest()[:12]
 
 
+SANITIZE_ENV = "FORESTGEN_PERSONALISE_SANITIZE"  # "1": build with ASan/UBSan (run under LD_PRELOAD=libasan)
+
+
 @lru_cache(maxsize=1)
 def load_lib() -> tuple[Any, Any]:
-    """Build (cached by the sources' hash) and import the cffi module: loader + A/B + task."""
+    """Build (cached by the sources' hash) and import the cffi module: loader + A/B + task; with
+    ``$FORESTGEN_PERSONALISE_SANITIZE=1`` the ASan/UBSan build (``tests/test_personalise.py`` runs it in a
+    child process with the sanitizer runtime preloaded)."""
     fw, mono = firmware_dir(), monocypher_dir()
-    return abslots.build_module(f"_fg_pers_{_digest()}", "personalise", abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF,
-                                _SOURCE, [fw / n for n in SOURCES] + [mono / "monocypher.c"],
-                                [fw, fw / "ab", templates_dir(), mono], abslots.C_FLAGS, "the personalisation task")
+    san = os.environ.get(SANITIZE_ENV) == "1"
+    # sanitized: without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
+    # as in fuzz/run.py); the normal build compiles everything with the full strict flags
+    flags = [*(f for f in abslots.C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion")), *SANITIZE_FLAGS] \
+        if san else abslots.C_FLAGS
+    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
+                                abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
+                                [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", templates_dir(), mono],
+                                flags, "the personalisation task", link_flags=SANITIZE_FLAGS if san else ())
 
 
 class CPersonaliser:

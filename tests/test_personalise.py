@@ -302,3 +302,30 @@ def test_detector_thresholds_are_exact(world):
     py, c, ev_py, ev_c, _ = _both(world, X)
     _same(py, c, ev_py, ev_c)
     assert c.counters["cycles"] >= 2
+
+
+SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector"
+
+
+def test_c_task_is_clean_under_asan_ubsan():
+    """The C tests above again, on the -fsanitize=address,undefined build of the task + loader +
+    fitter (a child process with the ASan runtime preloaded; any report fails it)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from forestgen.personalise_c import SANITIZE_ENV
+
+    libasan = subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True).stdout.strip()
+    if not Path(libasan).is_file():
+        pytest.skip("gcc's libasan.so is not installed")
+    repo = Path(__file__).resolve().parent.parent
+    env = {**os.environ, SANITIZE_ENV: "1"}
+    # compile first without the preloaded runtime (gcc must not run under it); importing it here fails, fine
+    subprocess.run([sys.executable, "-c", "from forestgen.personalise_c import load_lib; load_lib()"], env=env,
+                   cwd=repo, capture_output=True, timeout=600)
+    env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
+                        "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0 and "5 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
