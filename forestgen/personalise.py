@@ -387,6 +387,54 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
     return WalkStream(X, CubicSpline(t100, T)(t_new), ticks, tuple(keys), float(next(iter(trials.values())).mass_kg))
 
 
+def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
+           local_key: bytes = bytes(range(32)), fs_hz: int = 1000, **overrides: Any) -> dict[str, Any]:
+    """Run the device task (the C build, :mod:`forestgen.personalise_c`) and its Python specification
+    over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
+    the base): counters, events, whether C == Python (events, counters, blob words), and R² of the base
+    vs the model the device ran on the ticks after the confirm (measured torque and normative target).
+    The reference data (feature envelope, normative table) leaves ``subject`` out."""
+    from .data import load_cycles
+    from .device_features import DeviceFeatureConfig
+    from .features import FEATURE_SETS, FeatureConfig, build_dataset
+    from .metrics import r2_score
+    from .personalise_c import CPersonaliser
+
+    names = tuple(fp.feature_names)
+    fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
+    if fset is None:
+        raise DataError(f"the model's inputs {list(names)} are no bundled feature set: no reference data")
+    ref = load_cycles()
+    if subject not in {c.subject for c in ref}:
+        raise DataError(f"unknown subject {subject!r}; known: {', '.join(sorted({c.subject for c in ref}))}")
+    ds = build_dataset(ref, FeatureConfig(fset, causal=True))
+    cfg = default_config(fp, ds.X[ds.groups != subject], fs_hz, **overrides)
+    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject])
+    stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
+    base = list(fp.segments[:1])
+    abi = BaseAbi.from_forest(fp)
+    py = Personaliser(cfg, base, abi, table, local_key)
+    ev_py = run_stream(py, stream.X)
+    c = CPersonaliser(cfg, base, abi, table, local_key)
+    ev_c, out = c.run(stream.X)
+    mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
+                     if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
+    base_out = FixedPointForest.from_words(base, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(stream.X)
+    confirm = next((k for k, e in ev_c if e == "confirmed"), None)
+    r2: dict[str, float] = {}
+    if confirm is not None and confirm + 1 < stream.X.shape[0]:
+        after = slice(confirm + 1, None)
+        scale = 2.0**-fp.leaf_frac_bits
+        r2 = {"base_measured": r2_score(stream.torque[after], base_out[after] * scale),
+              "device_measured": r2_score(stream.torque[after], out[after] * scale),
+              "ticks_after": int(stream.X.shape[0] - confirm - 1)}
+    return {"subject": subject, "cycles": list(stream.keys), "ticks": int(stream.X.shape[0]), "config": cfg,
+            "counters": c.counters, "events": ev_c, "normative_cycles": counts,
+            "c_equals_python": ev_c == ev_py and c.counters == py.counters and len(c.blobs) == len(py.blobs)
+            and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,
+            "device": c.device.state}
+
+
 def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> list[tuple[int, str]]:
     """Feed ``X`` (ticks × n_features int16) to a task (:class:`Personaliser` or the C one): sample then
     step every tick; returns ``(tick, event)`` for every step that did something."""
@@ -400,4 +448,4 @@ def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> 
 
 
 __all__ = ["PersonaliseConfig", "Personaliser", "resample_q", "r2_at_least", "run_stream", "REASONS", "EVENTS",
-           "normative_table", "render_normative", "default_config", "walking_stream", "WalkStream"]
+           "normative_table", "render_normative", "default_config", "walking_stream", "WalkStream", "replay"]

@@ -137,6 +137,11 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["device", "--flash", "{root}/dev.json", "--base", E, "--dev", "install", "/dev/zero"],
      "blob /dev/zero is not a regular file"),
     (["keygen", "--out", "{root}/missing/k"], "folder {root}/missing does not exist"),
+    (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject 'nobody'"),
+    (["personalise", "{root}/missing.npz", "--subject", "2014001"], "no such model file or export folder"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "17"], "--trees: must be 1..16, got 17"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--skip-above", "2"], "--skip-above: must be"),
     (["nosuchcommand"], "invalid choice"),
 ]
 

@@ -329,3 +329,22 @@ def test_c_task_is_clean_under_asan_ubsan():
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
                         "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0 and "5 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
+
+
+def test_personalise_command_prints_the_table(tmp_path, capsys):
+    from forestgen.cli import main
+    from forestgen.data import load_cycles
+    from forestgen.features import FEATURE_UNITS, FeatureConfig, build_dataset
+    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.modelio import feature_pipeline, save_model
+
+    config = FeatureConfig("thigh4", causal=True)
+    ds = build_dataset(load_cycles(), config)
+    train = ds.groups != "2014004"
+    model = HybridForestRegressor(n_estimators=10, max_depth=6, random_state=0).fit(ds.X[train], ds.y[train])
+    save_model(model, tmp_path / "m.npz", {"feature_names": list(config.names), "feature_pipeline": feature_pipeline(config),
+                                           "feature_units": [FEATURE_UNITS[n] for n in config.names]})
+    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004", "--repeats", "4"]) == 0
+    out = capsys.readouterr().out
+    assert "| cycles seen | rejected short |" in out and "confirmed" in out
+    assert "yes, 0 mismatching words" in out and "R² vs the measured torque" in out

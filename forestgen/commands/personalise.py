@@ -1,0 +1,88 @@
+"""``forestgen personalise MODEL --subject S``: the device personalises itself over a recorded walk."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+from typing import Any
+
+from .. import options
+
+HELP = ("run the on-device personalisation task (C, checked against its Python specification) over a "
+        "subject's recorded gait cycles and print what it did")
+
+
+def _cycle(text: str) -> tuple[str, str]:
+    m = re.fullmatch(r"(C4|C5)/([rl])", text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"a cycle is CONDITION/SIDE, e.g. C4/r or C5/l; got {text!r}")
+    return m.group(1), m.group(2)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", type=Path, help="model file (forestgen train/adapt; its base segment) or an export folder")
+    p.add_argument("--subject", required=True, help="whose recorded cycles the device walks (left out of the reference)")
+    p.add_argument("--cycles", nargs="+", type=_cycle, default=[("C4", "r"), ("C4", "l")], metavar="COND/SIDE",
+                   help="recorded cycles played back to back (default: C4/r C4/l)")
+    p.add_argument("--repeats", type=options.int_range(1, 50), default=3, help="times the cycles are played (default 3)")
+    p.add_argument("--trees", type=options.int_range(1, 16), default=10, help="trees per fitted segment (default 10)")
+    p.add_argument("--depth", type=options.int_range(1, 10), default=6, help="max depth (default 6)")
+    p.add_argument("--confirm", type=options.int_range(1, 1000), default=3, help="good cycles to confirm (default 3)")
+    p.add_argument("--worse-pct", type=options.int_range(0, 1000), default=50,
+                   help="a trial cycle is good if its error is at most this %% above the base's (default 50)")
+    p.add_argument("--r2-min", type=options.float_range(-1.0, 1.0), default=0.0,
+                   help="base-fit gate: reject cycles whose base-model R² on the target is below (default 0)")
+    p.add_argument("--skip-above", type=options.float_range(-1.0, 1.0), default=None, metavar="R2",
+                   help="no update while the running model's R² on the target is at least this (default: always update)")
+    p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
+
+
+def _base(path: Path) -> Any:
+    from ..errors import ModelFormatError
+
+    if path.is_dir():
+        from ..codegen import load_export
+
+        return load_export(path)
+    if not path.is_file():
+        raise ModelFormatError(f"{path}: no such model file or export folder")
+    from ..fixedpoint import quantize
+    from ..codegen import model_metadata
+    from ..modelio import load_model
+
+    model = load_model(path)
+    return quantize(model, **model_metadata(model))  # the export's Q formats; its first segment is the base
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..personalise import REASONS, replay
+
+    fp = _base(args.model)
+    res = replay(fp, args.subject, args.cycles, args.repeats, n_trees=args.trees, max_depth=args.depth,
+                 confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
+                 speed_aware=0 if args.plain else 1,
+                 r2_skip_q15=32769 if args.skip_above is None else int(round(args.skip_above * 32768)))
+    c = res["counters"]
+    print(f"# on-device personalisation: subject {res['subject']}, {len(res['cycles'])} recorded cycles "
+          f"({', '.join(dict.fromkeys(res['cycles']))}), {res['ticks']} ticks at 1 kHz")
+    print()
+    print("| cycles seen | " + " | ".join(f"rejected {r}" for r in REASONS) +
+          " | skipped | fitted | installed | confirmed | rolled back | failed |")
+    print("|" + " --- |" * (len(REASONS) + 7))
+    print(f"| {c['cycles']} | " + " | ".join(str(c["rejected"][r]) for r in REASONS) +
+          f" | {c['skipped']} | {c['fitted']} | {c['installed']} | {c['confirmed']} | {c['rolled_back']} | {c['failed']} |")
+    print()
+    print("events (tick: event): " + ", ".join(f"{k}: {e}" for k, e in res["events"]))
+    r2 = res["r2"]
+    if r2:
+        print(f"R² vs the measured torque on the {r2['ticks_after']} ticks after the confirm: base "
+              f"{r2['base_measured']:.3f}, personalised (what the device ran) {r2['device_measured']:.3f}")
+    else:
+        print("R² after the confirm: no confirmed update in this walk")
+    same = "yes" if res["c_equals_python"] else "NO"
+    print(f"C task == Python specification (events, counters, blob words): {same}, "
+          f"{res['mismatched_words']} mismatching words in {len(res['blobs'])} blob(s) of {res['blobs']} bytes")
+    d = res["device"]
+    print(f"device: slot {d['slot']}, trial {d['trial']}, security floor {d['security_floor']}")
+    return 0 if res["c_equals_python"] else 1
