@@ -91,8 +91,7 @@ def load_lib() -> tuple[Any, Any]:
     san = os.environ.get(SANITIZE_ENV) == "1"
     # sanitized: without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
     # as in fuzz/run.py); the normal build compiles everything with the full strict flags
-    flags = [*(f for f in abslots.C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion")), *SANITIZE_FLAGS] \
-        if san else abslots.C_FLAGS
+    flags = [*(f for f in abslots.C_FLAGS if "conversion" not in f), *SANITIZE_FLAGS] if san else abslots.C_FLAGS
     return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
                                 abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
                                 [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", templates_dir(), mono],
