@@ -409,6 +409,24 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
 #define FG__FIT_SCAN fg__fit_scan_c
 #endif
 
+/* The search of a node of two rows a, b (msl = 1): on every feature whose x differs, the one
+ * candidate puts one row left, with delta = +-c_a * c_b * (y_a - y_b) and D = c_a * c_b either way,
+ * so all such candidates tie and the first feature of the visit order whose x differs wins (no
+ * candidate if y_a = y_b: delta = 0). The same result as fg__fit_search, without the scan. */
+static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, uint32_t nf, uint32_t lo, uint32_t rot)
+{
+    uint32_t i, f = rot;
+    if (y[wk->order[0][lo] & 0xFFu] == y[wk->order[0][lo + 1u] & 0xFFu]) {
+        return nf;
+    }
+    for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) {
+        if (((wk->order[f][lo] ^ wk->order[f][lo + 1u]) >> 16) != 0u) {
+            return f;
+        }
+    }
+    return nf;
+}
+
 /* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
  * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
  * last row in order[feature]. */
@@ -447,8 +465,7 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     return f;
 }
 
-/* e[row] = cy * W - S * count (mod 2^32) for the rows o[0, m) of a node (weight w, sum s); with
- * `flag`, also marks them left[row] = flag. */
+/* e[row] = cy * W - S * count (mod 2^32) for the rows o[0, m) of a node (weight w, sum s). */
 static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t m, int32_t w, int32_t s)
 {
     const uint32_t *end = o + m;
@@ -480,40 +497,63 @@ static inline void fg__fit_split_c(uint32_t *o, uint32_t m, const uint8_t *left,
 }
 
 #ifdef FG_FIT_SCAN_THUMB2
-/* fg__fit_split_c by hand (r0 o, r1 m, r2 left, r3 tmp). */
+/* fg__fit_split_c by hand (r0 o, r1 m, r2 left, r3 tmp; two rows per step, the copy 4 words per step). */
 __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG uint32_t m,
                                                               FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *tmp)
 {
     __asm__ volatile(
-        "push   {r4-r7, lr}\n\t"
+        "push   {r4-r9, lr}\n\t"
         "add    r1, r0, r1, lsl #2\n\t"  /* end */
         "mov    r4, r0\n\t"              /* left rows go here */
         "mov    r5, r3\n\t"              /* right rows to tmp */
-        "cmp    r0, r1\n\t"
-        "bhs    9f\n"
-        "1:\n\t"
+        "sub    r8, r1, #4\n\t"
+        "b      5f\n"
+        "1:\n\t"                         /* two rows at a time while two are left */
+        "ldr    r6, [r0], #4\n\t"
+        "ldr    r9, [r0], #4\n\t"
+        "uxtb   r7, r6\n\t"
+        "ldrb   r7, [r2, r7]\n\t"
+        "cmp    r7, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r6, [r4], #4\n\t"
+        "streq  r6, [r5], #4\n\t"
+        "uxtb   r7, r9\n\t"
+        "ldrb   r7, [r2, r7]\n\t"
+        "cmp    r7, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r9, [r4], #4\n\t"
+        "streq  r9, [r5], #4\n"
+        "5:\n\t"
+        "cmp    r0, r8\n\t"
+        "blo    1b\n\t"
+        "cmp    r0, r1\n\t"              /* the last row of an odd count */
+        "bhs    6f\n\t"
         "ldr    r6, [r0], #4\n\t"
         "uxtb   r7, r6\n\t"
         "ldrb   r7, [r2, r7]\n\t"
-        "cbz    r7, 2f\n\t"
-        "str    r6, [r4], #4\n\t"
-        "cmp    r0, r1\n\t"
-        "blo    1b\n\t"
-        "b      8f\n"
+        "cmp    r7, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r6, [r4], #4\n\t"
+        "streq  r6, [r5], #4\n"
+        "6:\n\t"
+        "sub    r5, r5, r3\n\t"          /* the right rows after the left ones, 4 at a time */
+        "subs   r5, r5, #16\n\t"
+        "blo    3f\n"
         "2:\n\t"
-        "str    r6, [r5], #4\n\t"
-        "cmp    r0, r1\n\t"
-        "blo    1b\n"
-        "8:\n\t"                         /* the right rows after the left ones */
-        "cmp    r3, r5\n\t"
-        "bhs    9f\n"
+        "ldm    r3!, {r6, r7, r8, r9}\n\t"
+        "stm    r4!, {r6, r7, r8, r9}\n\t"
+        "subs   r5, r5, #16\n\t"
+        "bhs    2b\n"
         "3:\n\t"
+        "adds   r5, r5, #16\n\t"
+        "beq    9f\n"
+        "4:\n\t"
         "ldr    r6, [r3], #4\n\t"
         "str    r6, [r4], #4\n\t"
-        "cmp    r3, r5\n\t"
-        "blo    3b\n"
+        "subs   r5, r5, #4\n\t"
+        "bne    4b\n"
         "9:\n\t"
-        "pop    {r4-r7, pc}\n");
+        "pop    {r4-r9, pc}\n");
 }
 #define FG__FIT_SPLIT fg__fit_split_t2
 #else
@@ -526,16 +566,18 @@ __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG uint32
  * children are disjoint, so the right child's terms survive the left subtree). Nothing is moved
  * when neither child is searched (a leaf needs only its sums). Returns the left child's weight and
  * weighted sum in *wl, *sl (the node's are w, s). */
-static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid, uint32_t hi,
-                                     uint32_t fb, int32_t w, int32_t s, uint32_t search, int32_t *wl, int32_t *sl)
+static FG_FIT_NOINLINE void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid,
+                                              uint32_t hi, uint32_t fb, int32_t w, int32_t s, uint32_t search,
+                                              int32_t *wl, int32_t *sl)
 {
     uint32_t f;
-    const uint32_t *ob = wk->order[fb] + lo, *k, *end;
+    const uint32_t *ob = wk->order[fb] + lo, *k, *end = ob + (mid - lo);
     uint8_t *left = wk->left;
     const int32_t *cy = wk->cy;
+    uint32_t *e = wk->e;
     int32_t lw = 0, ls = 0;
     if (search == 0u) {
-        for (k = ob, end = ob + (mid - lo); k < end; k++) {
+        for (k = ob; k < end; k++) {
             lw += (int32_t)fg__fit_count(*k);
             ls += cy[*k & 0xFFu];
         }
@@ -543,20 +585,27 @@ static inline void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t l
         *sl = ls;
         return;
     }
-    for (k = ob, end = ob + (mid - lo); k < end; k++) {
+    for (k = ob; k < end; k++) {
         uint32_t r = *k & 0xFFu;
         left[r] = 1u;
         lw += (int32_t)fg__fit_count(*k);
         ls += cy[r];
     }
-    for (end = ob + (hi - lo); k < end; k++) {
-        left[*k & 0xFFu] = 0u;
+    end = ob + (hi - lo);
+    if ((search & 2u) != 0u) { /* the right child's terms with its marks */
+        const uint32_t rw = (uint32_t)(w - lw), rs = (uint32_t)(s - ls);
+        for (; k < end; k++) {
+            uint32_t word = *k, r = word & 0xFFu;
+            left[r] = 0u;
+            e[r] = (uint32_t)cy[r] * rw - rs * fg__fit_count(word);
+        }
+    } else {
+        for (; k < end; k++) {
+            left[*k & 0xFFu] = 0u;
+        }
     }
     if ((search & 1u) != 0u) {
         fg__fit_terms(wk, ob, mid - lo, lw, ls);
-    }
-    if ((search & 2u) != 0u) {
-        fg__fit_terms(wk, ob + (mid - lo), hi - mid, w - lw, s - ls);
     }
     for (f = 0; f < nf; f++) {
         if (f != fb) {
@@ -621,7 +670,13 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
             if (depth < cfg->max_depth && hi - lo >= split_min) {
-                fb = fg__fit_search(&wk, nf, lo, hi, msl, fg_fit_node_rotation(state, heap, nf), w, &at);
+                uint32_t rot = fg_fit_node_rotation(state, heap, nf);
+                if (hi - lo == 2u) { /* a third of the searched nodes */
+                    fb = fg__fit_pair(&wk, y, nf, lo, rot);
+                    at = lo;
+                } else {
+                    fb = fg__fit_search(&wk, nf, lo, hi, msl, rot, w, &at);
+                }
             }
             if (fb != nf) {
                 const uint32_t *ob = wk.order[fb];
