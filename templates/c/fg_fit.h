@@ -430,11 +430,12 @@ static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, 
 /* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
  * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
  * last row in order[feature]. */
-static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
-                                      uint32_t rot, int32_t w, uint32_t *at)
+static FG_FIT_NOINLINE uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi,
+                                               uint32_t msl, uint32_t rot, int32_t w, uint32_t *at)
 {
     uint32_t i, k, f = rot;
     fg__fit_job_t job;
+    fg__fit_lane_t *lane = job.lane;
     job.w = (uint32_t)w;
     job.e = wk->e;
     job.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
@@ -443,17 +444,20 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     job.n = nf;
     job.at = 0;
     job.hit = 0;
-    for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) { /* features from the rotation, cyclic */
+    for (i = 0; i < nf; i++, lane++) { /* features from the rotation, cyclic */
         const uint32_t *o = wk->order[f];
-        fg__fit_lane_t *lane = &job.lane[i];
+        lane->o = o + lo;
+        lane->end = o + (hi - msl);
         lane->wl = 0;
         lane->delta = 0;
-        for (k = lo; k + 1u < lo + msl; k++) { /* rows lo..k go left: k >= lo + msl - 1 */
-            lane->wl += fg__fit_count(o[k]);
-            lane->delta += wk->e[o[k] & 0xFFu];
+        for (k = 1; k < msl; k++) { /* rows lo..p go left: p >= lo + msl - 1 */
+            uint32_t word = *lane->o++;
+            lane->wl += fg__fit_count(word);
+            lane->delta += wk->e[word & 0xFFu];
         }
-        lane->o = o + k;
-        lane->end = o + (hi - msl);
+        if (++f == nf) {
+            f = 0;
+        }
     }
     FG__FIT_SCAN(&job);
     if (job.hit == 0) {
