@@ -84,7 +84,7 @@ typedef struct {
 } fg_fit_stats_t;
 
 #if defined(__GNUC__)
-#define FG_FIT_NOINLINE __attribute__((noinline, noclone, unused)) /* the scan loop keeps its registers to itself */
+#define FG_FIT_NOINLINE __attribute__((noinline, unused)) /* the loops keep their registers to themselves */
 #else
 #define FG_FIT_NOINLINE
 #endif
@@ -92,7 +92,7 @@ typedef struct {
 typedef struct {
     uint8_t sorted[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* all rows by (x_f, row), once per call */
     uint32_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
-                                                             (uint16 x_f << 16) | (count - 1) << 8 | row */
+                                                             (uint16 x_f << 16) | (count mod 256) << 8 | row */
     int32_t cy[FG_FIT_MAX_ROWS];   /* count * y of each row */
     uint32_t e[FG_FIT_MAX_ROWS];   /* per node: cy * W - S * count (mod 2^32; scratch counts in the bootstrap) */
     uint32_t tmp[FG_FIT_MAX_ROWS]; /* stable-partition buffer */
@@ -212,7 +212,7 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
             uint32_t r = srt[i];
             uint32_t c = count[r];
             if (c != 0u) {
-                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((c - 1u) << 8) | r;
+                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((c & 0xFFu) << 8) | r;
             }
         }
     }
@@ -226,10 +226,12 @@ static inline int32_t fg__fit_x(uint32_t word)
     return (int32_t)((word >> 16) ^ 0x8000u) - 32768;
 }
 
-/* The bootstrap count of an order word's row (1..256). */
+/* The bootstrap count of an order word's row. The word keeps it mod 256: a count of 256 means all
+ * n = 256 draws hit one row, a one-row tree whose counts are never read (a node of two or more
+ * rows has every count <= 255; the root's W and S come from the bootstrap itself). */
 static inline uint32_t fg__fit_count(uint32_t word)
 {
-    return ((word >> 8) & 0xFFu) + 1u;
+    return (word >> 8) & 0xFFu;
 }
 
 /* One feature's share of a node's split search: the candidate positions p in [o, end) (rows up to
@@ -333,8 +335,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldr    r11, [r2, r11, lsl #2]\n\t"
         "ubfx   r12, r9, #8, #8\n\t"
         "add    r5, r5, r11\n\t"         /* delta += e[row] */
-        "add    r4, r4, r12\n\t"
-        "add    r4, r4, #1\n\t"          /* wl += count */
+        "add    r4, r4, r12\n\t"         /* wl += count */
         "eor    r9, r9, r10\n\t"
         "cmp    r9, #0x10000\n\t"
         "blo    3f\n\t"                  /* same x as the next row: not a candidate */
