@@ -28,6 +28,7 @@ from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 9  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
+SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
 
 
@@ -178,7 +179,8 @@ def markdown(m4: dict | None, host: dict | None, acc: dict | None, command: str)
                   f"| cycles (5 flash WS, ART cache model) | {m4['cycles_5ws']:,.0f} → {m4['ms_5ws']:.1f} ms |",
                   f"| work buffers (static, FG_FIT_MAX_ROWS=256, FG_FIT_MAX_FEATURES={m4['n_features']}) | {m4['work_bytes']} B |",
                   f"| stack high-water mark of the call (painted stack) | {m4['stack_bytes']} B |",
-                  f"| code (arm-none-eabi-gcc -O2 -mgeneral-regs-only) | {m4['code_bytes']} B |", ""]
+                  f"| code (arm-none-eabi-gcc -O2 -mgeneral-regs-only) | {m4['code_bytes']} B |",
+                  f"| split scan and partition | {SCAN_NAMES[m4.get('scan', 'thumb2')]} |", ""]
     if host:
         lines += ["| host, one update (median) | ms |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in host.items()] + [""]
