@@ -33,8 +33,8 @@ static void fg__pers_refresh(fg_pers_t *p)
 {
     const uint32_t next = 1u - p->view;
     const uint32_t band = (p->cfg->speed_aware != 0u) ? p->band : FG_BAND_ANY;
-    fg_ab_view(p->ab, band, &p->views[next]);
-    p->view = next;
+    fg_ab_view(p->ab, band, &p->views[next]); /* the view the loop is not reading */
+    p->view = next;                            /* publish: one aligned store */
 }
 
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative)
@@ -88,6 +88,11 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
 }
 
 const fg_ab_view_t *fg_pers_model(const fg_pers_t *p) { return &p->views[p->view]; }
+
+int32_t fg_pers_predict(const void *p, const int16_t *x)
+{
+    return fg_ab_view_predict(fg_pers_model((const fg_pers_t *)p), x);
+}
 
 /* ------------------------------------------------------------------------------ tick side */
 

@@ -105,7 +105,7 @@ typedef struct {
     uint32_t phase;     /* decimation counter */
     uint32_t armed;     /* detector armed by a swing */
     uint32_t recording; /* 1 after the first heel strike */
-    uint32_t fill;      /* which buffer the tick side fills */
+    volatile uint32_t fill; /* which buffer the tick side fills (read by the task after ready) */
     uint32_t count;     /* samples in it */
     uint32_t overflow;  /* 1: more than max_samples */
     volatile uint32_t ready;       /* 1: buf[1 - fill] holds a finished cycle for the task */
@@ -117,7 +117,7 @@ typedef struct {
     uint32_t roots[FG_PERS_MAX_TREES];
     uint32_t blob[FG_PERS_BLOB_WORDS];
     fg_ab_view_t base_view, views[2];
-    uint32_t view;       /* views[view] is the one the loop should run (fg_pers_model) */
+    volatile uint32_t view; /* views[view] is the one the loop runs (fg_pers_model): written last, one store */
     uint32_t band;       /* band of the last used cycle (FG_BAND_*; 0 before the first) */
     uint32_t trial_band; /* band of the running trial */
     uint32_t good;       /* good cycles of the running trial */
@@ -140,10 +140,15 @@ void fg_pers_sample(fg_pers_t *p, const int16_t *x);
  * fallback flag (fg_envelope_stats_t.fallback) since the trial started. Returns FG_PERS_EV_*. */
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
 
-/* The model the loop should run now (a fg_ab_view_t for fg_ab_view_predict); changes only in
- * fg_pers_step, so call fg_control_set_model(fg_ab_view_predict, fg_pers_model(p)) after a step
- * that returned INSTALLED, CONFIRMED or ROLLED_BACK, or whose band changed. */
+/* The model the loop runs now: base + the active segments (of the current band when speed_aware).
+ * fg_pers_step rebuilds the view the loop does not use and then publishes it with one aligned 32-bit
+ * store, so the tick may read it at any time, also from an interrupt that preempts the task:
+ * fg_control_set_model(fg_pers_predict, p) once, and the control loop's torque envelope guards every
+ * model the task installs (a trial included). */
 const fg_ab_view_t *fg_pers_model(const fg_pers_t *p);
+
+/* Output of fg_pers_model(p) for x (an fg_control_model_t with ctx = the task). */
+int32_t fg_pers_predict(const void *p, const int16_t *x);
 
 /* Resample m >= 2 rows of n_features int16 (row stride in_stride) to FG_PERS_ROWS rows (stride n_features):
  * row j sits at u = j (m - 1) / (ROWS - 1), i = floor(u), r = j (m - 1) mod (ROWS - 1);

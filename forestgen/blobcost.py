@@ -52,7 +52,7 @@ class LoaderBench:
         def syms(stem: str) -> list[Any]:
             return [self.image.symbols[n] for n in self.image.object_symbols.get(stem, ()) if n in self.image.symbols]
 
-        bench = syms(Path(BENCH_SOURCE).stem)
+        bench = syms(Path(BENCH_SOURCE).stem) + syms("fg_mem")  # memset/memcpy counted with the validator, as before
         code = {s.name: s.size for s in bench if s.kind.lower() == "t"}
         selftest = code.pop("fg_vb_selftest", 0)
         code.pop("main", None)
@@ -80,7 +80,7 @@ def loader_bench(capacity: int, dev: bool = False) -> LoaderBench:
         raise ExportError(f"bench buffer must be a multiple of 4 bytes >= {PARAM_BYTES}, got {capacity}")
     ram = max(MemoryConfig().ram_size, -(-(capacity + 16384) // _GRANULE) * _GRANULE)
     defines = {"FG_VB_INPUT_BYTES": str(capacity), **({"FG_ALLOW_UNSIGNED_DEV": ""} if dev else {})}
-    image = build_image([firmware_dir() / "ab" / BENCH_SOURCE, monocypher_dir() / "monocypher.c"],
+    image = build_image([firmware_dir() / "ab" / BENCH_SOURCE, firmware_dir() / "fg_mem.c", monocypher_dir() / "monocypher.c"],
                         tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[templates_dir(), monocypher_dir()],
                         defines=defines, memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
     return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity)

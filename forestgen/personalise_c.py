@@ -57,7 +57,7 @@ uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32
 {
     uint32_t k;
     for (k = start; k < n; ++k) {
-        model_out[k] = fg_ab_view_predict(fg_pers_model(p), X + (size_t)k * nf);
+        model_out[k] = fg_pers_predict(p, X + (size_t)k * nf);
         fg_pers_sample(p, X + (size_t)k * nf);
         *event = fg_pers_step(p, fallback[k]);
         if (*event != FG_PERS_EV_NONE) {
@@ -89,10 +89,10 @@ def load_lib() -> tuple[Any, Any]:
     child process with the sanitizer runtime preloaded)."""
     fw, mono = firmware_dir(), monocypher_dir()
     san = os.environ.get(SANITIZE_ENV) == "1"
-    # sanitized: without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
+    # sanitized: its own build folder (distutils reuses up-to-date objects of the same sources); without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
     # as in fuzz/run.py); the normal build compiles everything with the full strict flags
     flags = [*(f for f in abslots.C_FLAGS if "conversion" not in f), *SANITIZE_FLAGS] if san else abslots.C_FLAGS
-    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
+    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise_san" if san else "personalise",
                                 abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
                                 [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", templates_dir(), mono],
                                 flags, "the personalisation task", link_flags=SANITIZE_FLAGS if san else ())

@@ -348,3 +348,30 @@ def test_personalise_command_prints_the_table(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| cycles seen | rejected short |" in out and "confirmed" in out
     assert "yes, 0 mismatching words" in out and "R² vs the measured torque" in out
+
+
+@pytest.mark.target
+def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
+    """The tick from the SysTick interrupt, the task in thread mode, on qemu (-icount: 1 instruction =
+    1 ns; a tick every 100 000 instructions, fewer than 1 ms of a 168 MHz M4): every one of the 5 780
+    ticks meets its deadline while the fit + install runs for tens of ticks, and the device does
+    exactly what the Python specification does. With a period shorter than the ISR the check fails."""
+    from needs import tool_or_skip
+
+    from forestgen.personalise_qemu import run_on_qemu
+
+    tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
+    tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
+    X = world["stream"].X
+    q = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path / "ok")
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    ev = P.run_stream(py, X)
+    assert q.status == 0 and q.ticks == X.shape[0] and q.late == 0
+    assert q.max_latency_instr + q.max_isr_instr < q.period_instr
+    assert [e for _, e in q.events] == [e for _, e in ev] and q.counters == py.counters
+    assert q.blobs == py.blobs
+    # the install came tens of ticks after its heel strike: the fit ran across them, preempted by each
+    assert q.events[0][0] - ev[0][0] >= 10
+    tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:300],
+                        tmp_path / "tight", instr_per_tick=q.max_isr_instr // 2)
+    assert tight.late > 0

@@ -36,31 +36,7 @@ union fg_vb_buffer {
     uint32_t w[FG_VB_INPUT_BYTES / 4];
 };
 
-/* The image links no C library: gcc turns Monocypher's zeroing / copy loops into these calls.
- * Volatile stores keep gcc from compiling the loops back into memset/memcpy calls. */
-void *memset(void *dst, int c, size_t n);
-void *memcpy(void *dst, const void *src, size_t n);
-
-void *memset(void *dst, int c, size_t n)
-{
-    volatile uint8_t *d = (volatile uint8_t *)dst;
-    size_t i;
-    for (i = 0u; i < n; ++i) {
-        d[i] = (uint8_t)c;
-    }
-    return dst;
-}
-
-void *memcpy(void *dst, const void *src, size_t n)
-{
-    volatile uint8_t *d = (volatile uint8_t *)dst;
-    const uint8_t *s = (const uint8_t *)src;
-    size_t i;
-    for (i = 0u; i < n; ++i) {
-        d[i] = s[i];
-    }
-    return dst;
-}
+/* The image links no C library: memset/memcpy come from firmware_sim/fg_mem.c. */
 
 union fg_vb_buffer fg_bench_input;
 volatile int32_t fg_bench_output;

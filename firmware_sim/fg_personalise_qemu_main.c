@@ -1,0 +1,166 @@
+/*
+ * fg_personalise_qemu_main.c - proof image (qemu -M mps2-an386, -icount): the personalisation task
+ * runs in thread mode while the tick runs from the SysTick interrupt, so a fit (hundreds of ticks
+ * long) never delays a tick. Every tick: the model the loop runs (fg_pers_predict) on the next
+ * recorded feature vector, then fg_pers_sample; its deadline is checked in the ISR itself against a
+ * free-running CMSDK timer (TIMER1, the same 25 MHz clock as SysTick, started with it): tick k is
+ * due at (k + 1) periods and must have returned before tick k + 1 is due, and no further tick may be
+ * pending when it returns (SCB ICSR.PENDSTSET). main() calls fg_pers_step in a
+ * loop. The data (recording, base model, keys, table, configuration) is linked in from
+ * fg_pq_data.c (forestgen.personalise_qemu); results go to the host file "fg_pq.bin" by semihosting:
+ *   words 0..7   ticks served, late ticks, max entry latency, max ISR time (timer counts), reload,
+ *                n_events, blob bytes written, status
+ *   then         the fg_pers_t counters (cycles, rejected[5], skipped, fitted, installed, confirmed,
+ *                rolled_back, failed), the events (tick << 8 | event), every installed blob.
+ */
+#include <stddef.h>
+#include <stdint.h>
+
+#include "fg_personalise.h"
+#include "fg_semihost.h"
+
+#define FG_SYST_CSR (*(volatile uint32_t *)0xE000E010u)
+#define FG_SYST_RVR (*(volatile uint32_t *)0xE000E014u)
+#define FG_SYST_CVR (*(volatile uint32_t *)0xE000E018u)
+#define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
+#define FG_ICSR_PENDSTSET (1u << 26)
+#define FG_T1_CTRL (*(volatile uint32_t *)0x40001000u) /* CMSDK APB TIMER1: down counter at 25 MHz */
+#define FG_T1_VALUE (*(volatile uint32_t *)0x40001004u)
+#define FG_T1_RELOAD (*(volatile uint32_t *)0x40001008u)
+#define FG_PQ_SECTOR 4096u
+#define FG_PQ_SLOT_SECTORS 4u
+#define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
+#define FG_PQ_MAX_EVENTS 64u
+#define FG_PQ_OUT_WORDS (8u + 13u + FG_PQ_MAX_EVENTS + 4u * FG_PERS_BLOB_WORDS)
+
+extern const uint32_t fg_pq_n_ticks, fg_pq_reload, fg_pq_base_n_nodes, fg_pq_base_n_trees, fg_pq_base_weight;
+extern const uint32_t fg_pq_abi_id;
+extern const int16_t fg_pq_X[];
+extern const uint32_t fg_pq_base_nodes[], fg_pq_base_roots[];
+extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
+extern const int16_t fg_pq_normative[];
+extern const fg_pers_config_t fg_pq_cfg;
+
+void SysTick_Handler(void);
+
+static uint8_t fg_pq_flash_mem[FG_PQ_FLASH_BYTES];
+static fg_flash_t fg_pq_flash;
+static fg_ab_t fg_pq_ab;
+static fg_pers_t fg_pq_pers;
+static uint32_t fg_pq_out[FG_PQ_OUT_WORDS];
+static volatile uint32_t fg_pq_tick, fg_pq_late, fg_pq_max_latency, fg_pq_max_busy, fg_pq_t0;
+static volatile int32_t fg_pq_torque; /* the model's output of the last tick (the motor command's input) */
+
+void SysTick_Handler(void)
+{
+    const uint32_t entry = fg_pq_t0 - FG_T1_VALUE; /* timer counts since SysTick started */
+    const uint32_t k = fg_pq_tick;
+    const uint32_t due = (k + 1u) * fg_pq_reload; /* tick k fires one period after tick k - 1 */
+    uint32_t done, latency, busy;
+    if (k < fg_pq_n_ticks) {
+        const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];
+        fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
+        fg_pers_sample(&fg_pq_pers, x);
+    }
+    fg_pq_tick = k + 1u;
+    done = fg_pq_t0 - FG_T1_VALUE;
+    latency = (entry >= due) ? entry - due : 0u;
+    busy = done - entry;
+    if (latency > fg_pq_max_latency) {
+        fg_pq_max_latency = latency;
+    }
+    if (busy > fg_pq_max_busy) {
+        fg_pq_max_busy = busy;
+    }
+    if ((FG_SCB_ICSR & FG_ICSR_PENDSTSET) != 0u || done >= due + fg_pq_reload) {
+        fg_pq_late = fg_pq_late + 1u; /* the next tick was due before this one was served */
+    }
+}
+
+static void fg_pq_copy(uint32_t *dst, const uint32_t *src, uint32_t n)
+{
+    uint32_t i;
+    for (i = 0u; i < n; ++i) {
+        dst[i] = src[i];
+    }
+}
+
+int main(void)
+{
+    static const char path[] = "fg_pq.bin";
+    fg_segment_t base;
+    fg_abi_t abi;
+    uint32_t i, n_events = 0u, blob_words = 0u, o;
+    fg_status_t st;
+    for (i = 0u; i < FG_PQ_FLASH_BYTES; ++i) {
+        fg_pq_flash_mem[i] = 0xFFu;
+    }
+    fg_pq_flash.mem = fg_pq_flash_mem;
+    fg_pq_flash.size = FG_PQ_FLASH_BYTES;
+    fg_pq_flash.sector_size = FG_PQ_SECTOR;
+    fg_pq_flash.prog_unit = 8u;
+    base.nodes = fg_pq_base_nodes;
+    base.roots = fg_pq_base_roots;
+    base.n_nodes = fg_pq_base_n_nodes;
+    base.n_trees = (uint16_t)fg_pq_base_n_trees;
+    base.weight = (uint16_t)fg_pq_base_weight;
+    base.layout = (uint8_t)FG_LAYOUT_PREORDER;
+    base.n_features = (uint8_t)fg_pq_cfg.n_features;
+    base.reserved = 0u;
+    abi.abi_id = fg_pq_abi_id;
+    abi.n_features = fg_pq_cfg.n_features;
+    abi.max_depth = 12u;
+    abi.max_nodes = FG_PERS_NODES_CAP;
+    abi.max_total_trees = 4096u;
+    abi.public_key = NULL;
+    abi.base_id = fg_pq_base_id;
+    abi.min_security_counter = 0u;
+    abi.local_key = fg_pq_key;
+    st = fg_ab_boot(&fg_pq_ab, &fg_pq_flash, FG_PQ_SLOT_SECTORS, &abi, &base, 1u);
+    if (st == FG_OK) {
+        st = fg_pers_init(&fg_pq_pers, &fg_pq_cfg, &fg_pq_ab, fg_pq_normative);
+    }
+    o = 8u + 13u + FG_PQ_MAX_EVENTS;
+    if (st == FG_OK) {
+        FG_T1_RELOAD = 0xFFFFFFFFu;
+        FG_T1_VALUE = 0xFFFFFFFFu;
+        FG_SYST_RVR = fg_pq_reload - 1u;
+        FG_SYST_CVR = 0u;
+        FG_T1_CTRL = 1u;  /* enable, no interrupt */
+        FG_SYST_CSR = 7u; /* processor clock, interrupt, enable */
+        fg_pq_t0 = FG_T1_VALUE;
+        while (fg_pq_tick < fg_pq_n_ticks) {
+            const uint32_t ev = fg_pers_step(&fg_pq_pers, 0u); /* preempted by every tick */
+            if (ev != FG_PERS_EV_NONE && n_events < FG_PQ_MAX_EVENTS) {
+                fg_pq_out[8u + 13u + n_events] = (fg_pq_tick << 8) | ev;
+                n_events += 1u;
+                if (ev == FG_PERS_EV_INSTALLED && blob_words + fg_pq_pers.last_len / 4u <= 4u * FG_PERS_BLOB_WORDS) {
+                    fg_pq_copy(&fg_pq_out[o + blob_words], fg_pq_pers.blob, fg_pq_pers.last_len / 4u);
+                    blob_words += fg_pq_pers.last_len / 4u;
+                }
+            }
+        }
+        FG_SYST_CSR = 0u;
+    }
+    fg_pq_out[0] = fg_pq_tick;
+    fg_pq_out[1] = fg_pq_late;
+    fg_pq_out[2] = fg_pq_max_latency;
+    fg_pq_out[3] = fg_pq_max_busy;
+    fg_pq_out[4] = fg_pq_reload;
+    fg_pq_out[5] = n_events;
+    fg_pq_out[6] = 4u * blob_words;
+    fg_pq_out[7] = (uint32_t)st;
+    fg_pq_out[8] = fg_pq_pers.cycles;
+    for (i = 0u; i < FG_PERS_N_REASONS; ++i) {
+        fg_pq_out[9u + i] = fg_pq_pers.rejected[i];
+    }
+    fg_pq_out[14] = fg_pq_pers.skipped;
+    fg_pq_out[15] = fg_pq_pers.fitted;
+    fg_pq_out[16] = fg_pq_pers.installed;
+    fg_pq_out[17] = fg_pq_pers.confirmed;
+    fg_pq_out[18] = fg_pq_pers.rolled_back;
+    fg_pq_out[19] = fg_pq_pers.failed;
+    fg_pq_out[20] = (uint32_t)fg_pq_torque;
+    fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_pq_out,
+                                            4u * (o + blob_words)));
+}
