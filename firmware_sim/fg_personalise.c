@@ -224,11 +224,87 @@ static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, uint32_t m,
     return 1u;
 }
 
-/* Header, roots and self-tests of the blob whose nodes fg_fit_segment wrote at blob + 128; seal. */
-static uint32_t fg__pers_blob_write(fg_pers_t *p, const fg_fit_stats_t *st)
+/* Descriptor of the pre-order segment whose blob header is at b (node words follow it). */
+static fg_segment_t fg__pers_segment(const uint32_t *b)
+{
+    const uint8_t *h = (const uint8_t *)(const void *)b;
+    fg_segment_t s;
+    s.n_nodes = fg_le32_read(h + FG_BLOB_OFF_N_NODES);
+    s.nodes = b + FG_BLOB_HEADER_SIZE / 4u;
+    s.roots = b + FG_BLOB_HEADER_SIZE / 4u + s.n_nodes;
+    s.n_trees = fg_le16_read(h + FG_BLOB_OFF_N_TREES);
+    s.weight = fg_le16_read(h + FG_BLOB_OFF_WEIGHT);
+    s.layout = (uint8_t)FG_LAYOUT_PREORDER;
+    s.n_features = h[FG_BLOB_OFF_N_FEATURES];
+    s.reserved = 0u;
+    return s;
+}
+
+/* Append the segment of the blob at b to view v (the model after the blob's activation). */
+static void fg__pers_view_add(fg_ab_view_t *v, const uint32_t *b)
+{
+    v->segs[v->n_segs] = fg__pers_segment(b);
+    v->total_weight += (uint32_t)v->segs[v->n_segs].weight * (uint32_t)v->segs[v->n_segs].n_trees;
+    v->n_segs += 1u;
+}
+
+/* Seq, counter, self-test outputs (the blob's inputs through v) and seal of the len-byte blob at b. */
+static void fg__pers_blob_finish(fg_pers_t *p, uint32_t *b, uint32_t len, uint32_t seq, const fg_ab_view_t *v)
+{
+    uint8_t *h = (uint8_t *)(void *)b;
+    const uint32_t nf = h[FG_BLOB_OFF_N_FEATURES], nt = fg_le16_read(h + FG_BLOB_OFF_N_TESTS);
+    const uint32_t x_bytes = (2u * nt * nf + 3u) & ~3u;
+    const uint8_t *tx = h + FG_BLOB_HEADER_SIZE + fg_le32_read(h + FG_BLOB_OFF_PAYLOAD_LEN);
+    int16_t x[FG_PERS_MAX_FEATURES];
+    uint32_t k, f;
+    fg__pers_le32(h + FG_BLOB_OFF_SEQ, seq);
+    fg__pers_le32(h + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
+    for (k = 0u; k < nt; ++k) {
+        for (f = 0u; f < nf; ++f) {
+            x[f] = fg_s16_from_u16(fg_le16_read(tx + 2u * (k * nf + f)));
+        }
+        fg__pers_le32(h + (tx - h) + x_bytes + 4u * k, (uint32_t)fg_ab_view_predict(v, x));
+    }
+    fg_blob_local_seal(h, len, p->ab->abi.local_key);
+}
+
+/* Copy the running image's local segments of the other speed band (validated when installed or
+ * booted) to the start of the image buffer, re-sequenced under the new counter, their self-tests
+ * recomputed on base + the carried ones; v = that model. Returns the words used. */
+static uint32_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v, uint32_t *seq)
+{
+    uint32_t len = 0u, off = 0u, used = 0u, i;
+    const uint8_t *img = fg_ab_active_image(p->ab, &len);
+    while (img != NULL && off + FG_BLOB_HEADER_SIZE <= len) {
+        const uint8_t *b = img + off;
+        const uint32_t blen = fg_blob_length(b, len - off);
+        const uint32_t band = fg_blob_band(b);
+        if (blen < FG_BLOB_HEADER_SIZE || blen > len - off) {
+            break; /* cannot happen for a validated image */
+        }
+        if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band &&
+            used + blen / 4u + FG_PERS_BLOB_WORDS <= FG_PERS_IMAGE_WORDS) {
+            uint8_t *dst = (uint8_t *)(void *)(p->blob + used);
+            for (i = 0u; i < blen; ++i) {
+                dst[i] = b[i];
+            }
+            fg__pers_view_add(v, p->blob + used);
+            *seq += 1u;
+            fg__pers_blob_finish(p, p->blob + used, blen, *seq, v);
+            used += blen / 4u;
+        }
+        off += blen;
+    }
+    return used;
+}
+
+/* Header, roots and self-test inputs of the new blob at w, whose nodes fg_fit_segment wrote at
+ * w + 128 bytes; then its seq, self-test outputs (through v + this segment) and seal. */
+static uint32_t fg__pers_blob_write(fg_pers_t *p, uint32_t *w, const fg_fit_stats_t *st, uint32_t seq,
+                                    fg_ab_view_t *v)
 {
     const fg_pers_config_t *c = p->cfg;
-    uint8_t *b = (uint8_t *)(void *)p->blob;
+    uint8_t *b = (uint8_t *)(void *)w;
     const uint32_t nf = c->n_features, nt = c->fit.n_trees;
     const uint32_t payload = 4u * (st->n_nodes + nt);
     const uint32_t x_bytes = (2u * FG_PERS_N_TESTS * nf + 3u) & ~3u;
@@ -236,7 +312,6 @@ static uint32_t fg__pers_blob_write(fg_pers_t *p, const fg_fit_stats_t *st)
     const uint32_t len = FG_BLOB_HEADER_SIZE + payload + tests + FG_BLOB_SIGNED_TRAILER;
     uint8_t *tx = b + FG_BLOB_HEADER_SIZE + payload;
     uint32_t i, t, f;
-    fg_ab_view_t after;
     for (i = 0u; i < FG_BLOB_HEADER_SIZE; ++i) {
         b[i] = 0u;
     }
@@ -245,8 +320,6 @@ static uint32_t fg__pers_blob_write(fg_pers_t *p, const fg_fit_stats_t *st)
     fg__pers_le16(b + FG_BLOB_OFF_HEADER_SIZE, FG_BLOB_HEADER_SIZE);
     fg__pers_le32(b + FG_BLOB_OFF_TOTAL_LEN, len);
     fg__pers_le32(b + FG_BLOB_OFF_ABI_ID, p->ab->abi.abi_id);
-    fg__pers_le32(b + FG_BLOB_OFF_SEQ, 1u);
-    fg__pers_le32(b + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
     fg__pers_le32(b + FG_BLOB_OFF_N_NODES, st->n_nodes);
     fg__pers_le32(b + FG_BLOB_OFF_PAYLOAD_LEN, payload);
     fg__pers_le16(b + FG_BLOB_OFF_N_TREES, nt);
@@ -266,50 +339,39 @@ static uint32_t fg__pers_blob_write(fg_pers_t *p, const fg_fit_stats_t *st)
     for (t = 0u; t < nt; ++t) {
         fg__pers_le32(b + FG_BLOB_HEADER_SIZE + 4u * (st->n_nodes + t), p->roots[t]);
     }
-    /* self-tests: the whole model after activation = base + this segment (the image is this blob) */
-    after = p->base_view;
-    after.segs[after.n_segs].nodes = p->blob + FG_BLOB_HEADER_SIZE / 4u;
-    after.segs[after.n_segs].roots = p->blob + FG_BLOB_HEADER_SIZE / 4u + st->n_nodes;
-    after.segs[after.n_segs].n_nodes = st->n_nodes;
-    after.segs[after.n_segs].n_trees = (uint16_t)nt;
-    after.segs[after.n_segs].weight = c->weight;
-    after.segs[after.n_segs].layout = (uint8_t)FG_LAYOUT_PREORDER;
-    after.segs[after.n_segs].n_features = (uint8_t)nf;
-    after.segs[after.n_segs].reserved = 0u;
-    after.n_segs += 1u;
-    after.total_weight += (uint32_t)c->weight * nt;
-    for (i = 0u; i < x_bytes; ++i) {
+    for (i = 0u; i < tests + FG_BLOB_SIGNED_TRAILER; ++i) {
         tx[i] = 0u;
     }
-    for (i = 0u; i < FG_PERS_N_TESTS; ++i) {
+    for (i = 0u; i < FG_PERS_N_TESTS; ++i) { /* rows 0, 25, ..., 175 of the fitted cycle */
         const uint32_t row = i * (FG_PERS_ROWS / FG_PERS_N_TESTS);
         for (f = 0u; f < nf; ++f) {
             fg__pers_le16(tx + 2u * (i * nf + f), (uint32_t)(uint16_t)p->X[row * nf + f]);
         }
-        fg__pers_le32(tx + x_bytes + 4u * i, (uint32_t)fg_ab_view_predict(&after, &p->X[row * nf]));
     }
-    for (i = len - FG_BLOB_SIGNED_TRAILER; i < len; ++i) {
-        b[i] = 0u;
-    }
-    fg_blob_local_seal(b, len, p->ab->abi.local_key);
+    fg__pers_view_add(v, w);
+    fg__pers_blob_finish(p, w, len, seq, v);
     return len;
 }
 
-/* Fit the cycle in X against target, build and seal the blob, install it as a trial. */
+/* Fit the cycle in X against target, build and seal the image (the other band's running local
+ * segment, then the new one), install it as a trial. */
 static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
 {
     const fg_pers_config_t *c = p->cfg;
     fg_fit_stats_t st;
     fg_status_t s;
+    fg_ab_view_t v = p->base_view;
+    uint32_t seq = 0u;
+    const uint32_t used = fg__pers_carry(p, &v, &seq);
     s = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &c->fit, c->seed + p->fitted,
-                       p->blob + FG_BLOB_HEADER_SIZE / 4u, FG_PERS_NODES_CAP, p->roots, &st);
+                       p->blob + used + FG_BLOB_HEADER_SIZE / 4u, FG_PERS_NODES_CAP, p->roots, &st);
     if (s != FG_OK) {
         p->last_status = s;
         p->failed += 1u;
         return FG_PERS_EV_FAILED;
     }
     p->fitted += 1u;
-    p->last_len = fg__pers_blob_write(p, &st);
+    p->last_len = 4u * used + fg__pers_blob_write(p, p->blob + used, &st, seq + 1u, &v);
     s = fg_ab_install(p->ab, (const uint8_t *)(const void *)p->blob, p->last_len);
     p->last_status = s;
     if (s != FG_OK) {
@@ -404,6 +466,7 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
     p->last_sse_base = sse;
     if (p->ab->trial != 0u) {
         if (band != p->trial_band) {
+            fg__pers_rollback(p); /* a trial is judged on consecutive cycles of its band */
             return FG_PERS_EV_OTHER_BAND;
         }
         return fg__pers_trial_cycle(p, sse, envelope_fallback);

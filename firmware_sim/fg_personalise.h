@@ -11,10 +11,12 @@
  *                          counted per reason), resample to FG_PERS_ROWS rows, target = the
  *                          normative torque of the cycle's speed band (flash table), fg_fit_segment,
  *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key,
- *                          band in byte 47) installed through the A/B loader as a TRIAL; the
+ *                          band in byte 47) installed through the A/B loader as a TRIAL (the image:
+ *                          the running local segment of the other band, re-sealed, then the new one); the
  *                          following cycles of that band confirm it after confirm_cycles good ones
  *                          (trial error at most worse_pct % above the base's on the normative target,
- *                          and the control loop's envelope did not fall back), else it is
+ *                          and the control loop's envelope did not fall back; a cycle of another band
+ *                          ends the trial), else it is
  *                          rolled back (fg_ab_boot: the boot rule, without a reset).
  * forestgen.personalise is the Python specification: same events, same node words, same blob bytes.
  */
@@ -48,6 +50,7 @@ extern "C" {
 #define FG_PERS_BLOB_WORDS                                                                                    \
     ((FG_BLOB_HEADER_SIZE + 4u * (FG_PERS_NODES_CAP + FG_PERS_MAX_TREES) + FG_PERS_TESTS_BYTES +              \
       FG_BLOB_SIGNED_TRAILER) / 4u)
+#define FG_PERS_IMAGE_WORDS (2u * FG_PERS_BLOB_WORDS) /* the other band's local segment + the new one */
 #if FG_PERS_MAX_FEATURES < 1 || FG_PERS_MAX_FEATURES > FG_FIT_MAX_FEATURES
 #error "FG_PERS_MAX_FEATURES must be in 1..FG_FIT_MAX_FEATURES"
 #endif
@@ -72,7 +75,7 @@ extern "C" {
 #define FG_PERS_EV_GOOD 5       /* a trial cycle was good (not yet enough to confirm) */
 #define FG_PERS_EV_CONFIRMED 6  /* the trial was confirmed */
 #define FG_PERS_EV_ROLLED_BACK 7 /* the trial was worse than the base or the envelope fell back */
-#define FG_PERS_EV_OTHER_BAND 8 /* a trial is running for another band: cycle not used */
+#define FG_PERS_EV_OTHER_BAND 8 /* a cycle of another band ended the trial (rolled back, counted) */
 
 typedef struct {
     uint16_t n_features;     /* columns of x (the model's inputs), 1..FG_PERS_MAX_FEATURES */
@@ -115,7 +118,7 @@ typedef struct {
     int16_t X[FG_PERS_ROWS * FG_PERS_MAX_FEATURES]; /* the resampled cycle, row-major ROWS x n_features */
     int32_t pred[FG_PERS_ROWS];
     uint32_t roots[FG_PERS_MAX_TREES];
-    uint32_t blob[FG_PERS_BLOB_WORDS];
+    uint32_t blob[FG_PERS_IMAGE_WORDS]; /* the image being installed: carried blob (if any), new blob */
     fg_ab_view_t base_view, views[2];
     volatile uint32_t view; /* views[view] is the one the loop runs (fg_pers_model): written last, one store */
     uint32_t band;       /* band of the last used cycle (FG_BAND_*; 0 before the first) */
@@ -125,7 +128,7 @@ typedef struct {
     uint32_t cycles, rejected[FG_PERS_N_REASONS], skipped, fitted, installed, confirmed, rolled_back, failed;
     uint32_t last_reason;
     fg_status_t last_status;
-    uint32_t last_len;   /* bytes of the last blob built */
+    uint32_t last_len;   /* bytes of the last image built */
     int64_t last_sse_base, last_sse_active; /* of the last cycle that reached the fit gate */
 } fg_pers_t;
 

@@ -103,8 +103,8 @@ class _Ab:
     """What the task needs of the A/B layer: running segments (+ bands), trial, floor."""
 
     base: list[FixedSegment]
-    confirmed: list[tuple[FixedSegment, int]] = field(default_factory=list)
-    active: list[tuple[FixedSegment, int]] = field(default_factory=list)
+    confirmed: list[tuple[FixedSegment, int, np.ndarray]] = field(default_factory=list)  # segment, band, test x
+    active: list[tuple[FixedSegment, int, np.ndarray]] = field(default_factory=list)
     trial: bool = False
     floor: int = 0
     trial_counter: int = 0
@@ -133,18 +133,18 @@ class Personaliser:
         self.good = 0
         self.cycles = self.skipped = self.fitted = self.installed = self.confirmed = self.rolled_back = self.failed = 0
         self.rejected = dict.fromkeys(REASONS, 0)
-        self.blobs: list[bytes] = []  # every blob built, in order
+        self.blobs: list[bytes] = []  # every image built (its blobs back to back), in order
         self.log: list[dict[str, Any]] = []  # one entry per step that did something
 
     # ------------------------------------------------------------------ models
-    def _forest(self, segs: Sequence[tuple[FixedSegment, int]]) -> FixedPointForest:
-        return FixedPointForest.from_words(self.base + [s for s, _ in segs], self.abi.input_frac_bits,
+    def _forest(self, segs: Sequence[tuple[Any, ...]]) -> FixedPointForest:
+        return FixedPointForest.from_words(self.base + [s[0] for s in segs], self.abi.input_frac_bits,
                                            self.abi.leaf_frac_bits)
 
     def model(self) -> FixedPointForest:
         """What the loop runs now (``fg_pers_model``): base + active segments of the band (speed-aware)."""
         band = self.band if self.cfg.speed_aware else BAND_ANY
-        return self._forest([(s, b) for s, b in self.ab.active if band == BAND_ANY or b in (BAND_ANY, band)])
+        return self._forest([a for a in self.ab.active if band == BAND_ANY or a[1] in (BAND_ANY, band)])
 
     # ------------------------------------------------------------------ tick side
     def sample(self, x: np.ndarray) -> None:
@@ -218,6 +218,7 @@ class Personaliser:
             return "rejected", dict(info, reason="fit")
         if self.ab.trial:
             if self.band != self.trial_band:
+                self._rollback()  # a trial is judged on consecutive cycles of its band
                 return "other_band", info
             _, sse = r2_at_least(self.model().predict_q(X), target, 0)
             info["sse_active"] = sse
@@ -248,17 +249,20 @@ class Personaliser:
             return "failed", dict(info, status="BUDGET")
         self.fitted += 1
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
-        tests_y = self._forest([(seg, self.band)]).predict_q(X[rows])
         counter = self.ab.floor + 1
-        blob = write_segment_blob(seg, self.abi, 1, security_counter=counter, base_id=self.base_id, local_key=self.key,
-                                  tests_x=X[rows], tests_y=tests_y, band=self.band)
-        self.blobs.append(blob)
-        validate_image(blob, self.abi, self.limits, self.base,
+        # the image: the running local segments of the other band (re-sequenced, self-tests on base +
+        # the carried ones), then the new one
+        image = [a for a in self.ab.active if a[1] not in (BAND_ANY, self.band)] + [(seg, self.band, X[rows])]
+        blobs = [write_segment_blob(s, self.abi, k + 1, security_counter=counter, base_id=self.base_id,
+                                    local_key=self.key, tests_x=tx, tests_y=self._forest(image[: k + 1]).predict_q(tx),
+                                    band=b) for k, (s, b, tx) in enumerate(image)]
+        self.blobs.append(b"".join(blobs))
+        validate_image(self.blobs[-1], self.abi, self.limits, self.base,
                        Trust(base_id=self.base_id, min_counter=counter, local_key=self.key))
-        self.ab.active, self.ab.trial, self.ab.trial_counter = [(seg, self.band)], True, counter
+        self.ab.active, self.ab.trial, self.ab.trial_counter = image, True, counter
         self.installed += 1
         self.trial_band, self.good = self.band, 0
-        return "installed", dict(info, segment=seg, blob=blob)
+        return "installed", dict(info, segment=seg, image=self.blobs[-1])
 
     def _rollback(self) -> None:
         self.ab.active, self.ab.trial = list(self.ab.confirmed), False

@@ -279,7 +279,7 @@ def test_band_views_use_the_base_and_the_segments_of_the_band(world, local_blob)
                                           abi.leaf_frac_bits).predict_q(X)
         assert np.array_equal(c.view_predict(band, X), ref), band
     py = P.Personaliser(world["cfg"], fp.segments[:1], abi, world["table"], KEY)
-    py.ab.active = [(segs[1], 1), (segs[2], 2)]
+    py.ab.active = [(segs[1], 1, None), (segs[2], 2, None)]
     py.band = 2
     assert np.array_equal(py.model().predict_q(X), c.view_predict(2, X))
 
@@ -304,7 +304,7 @@ def test_detector_thresholds_are_exact(world):
     assert c.counters["cycles"] >= 2
 
 
-SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector"
+SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed"
 
 
 def test_c_task_is_clean_under_asan_ubsan():
@@ -328,7 +328,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
                         "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0 and "5 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
+    assert r.returncode == 0 and "6 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
 
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):
@@ -375,3 +375,31 @@ def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
     tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:300],
                         tmp_path / "tight", instr_per_tick=q.max_isr_instr // 2)
     assert tight.late > 0
+
+
+def test_two_speed_bands_keep_one_local_segment_each(world):
+    """Comfortable then fast walking (2014004 C4 then C5): the comfortable segment is confirmed, then
+    carried (re-sequenced, re-sealed, same node words) into the image with the new fast one; a trial
+    ended by a cycle of the other band is rolled back; the band views run base + that band's segment."""
+    from forestgen.blob import read_blob, split_image
+
+    cycles = [("C4", "r"), ("C4", "l")] * 3 + [("C5", "r"), ("C5", "l")] * 3
+    stream = P.walking_stream("2014004", DeviceFeatureConfig.from_forest(world["fp"]), cycles, 1)
+    py, c, ev_py, ev_c, _ = _both(world, stream.X)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c] == ["installed", "good", "good", "confirmed", "installed", "other_band", "installed",
+                                    "good", "good", "confirmed"]
+    first, last = split_image(c.blobs[0]), split_image(c.blobs[-1])
+    assert len(first) == 1 and len(last) == 2
+    carried, new = read_blob(last[0]), read_blob(last[1])
+    assert carried.header["band"] == 1 and new.header["band"] == 2 and carried.seq == 1 and new.seq == 2
+    assert np.array_equal(carried.nodes, read_blob(first[0]).nodes)
+    assert carried.security_counter == new.security_counter == 2 and c.device.state["n_segments"] == 3
+    X = stream.X[::50]
+    fp, abi = world["fp"], world["abi"]
+    from forestgen.fixedpoint import FixedSegment
+
+    for band, blob in ((1, carried), (2, new)):
+        ref = FixedPointForest.from_words([fp.segments[0], FixedSegment(blob.nodes, blob.roots, blob.n_trees, blob.weight)],
+                                          abi.input_frac_bits, abi.leaf_frac_bits).predict_q(X)
+        assert np.array_equal(c.view_predict(band, X), ref), band

@@ -404,6 +404,16 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab)
     return st;
 }
 
+const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len)
+{
+    if (ab->active.slot == FG_AB_NO_SLOT) {
+        *len = 0u;
+        return NULL;
+    }
+    *len = ab->active.image_len;
+    return ab->flash->mem + fg__ab_slot_addr(ab, ab->active.slot);
+}
+
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x)
 {
     return fg_forest_predict(ab->segs, ab->n_segs, ab->totals.total_weight, x);

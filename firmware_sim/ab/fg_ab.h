@@ -93,6 +93,9 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
 /* Confirm the trial image (appends a CONFIRMED record); FG_ERR_STATE if there is no trial. */
 fg_status_t fg_ab_confirm(fg_ab_t *ab);
 
+/* The running image in flash (NULL and *len = 0 when only the base model runs). */
+const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
+
 /* Output of the active model for one int16 input vector (check-free hot path). */
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
 
