@@ -6,8 +6,9 @@
  * free-running CMSDK timer (TIMER1, the same 25 MHz clock as SysTick, started with it): tick k is
  * due at (k + 1) periods and must have returned before tick k + 1 is due, and no further tick may be
  * pending when it returns (SCB ICSR.PENDSTSET). main() calls fg_pers_step in a
- * loop. The data (recording, base model, keys, table, configuration) is linked in from
- * fg_pq_data.c (forestgen.personalise_qemu); results go to the host file "fg_pq.bin" by semihosting:
+ * loop. The data (recording, base model, keys, configuration, and the normative table of the
+ * generated fg_normative.h) is linked in from fg_pq_data.c (forestgen.personalise_qemu); results go
+ * to the host file "fg_pq.bin" by semihosting:
  *   words 0..7   ticks served, late ticks, max entry latency, max ISR time (timer counts), reload,
  *                n_events, blob bytes written, status
  *   then         the fg_pers_t counters (cycles, rejected[5], skipped, fitted, installed, confirmed,
@@ -38,7 +39,7 @@ extern const uint32_t fg_pq_abi_id;
 extern const int16_t fg_pq_X[];
 extern const uint32_t fg_pq_base_nodes[], fg_pq_base_roots[];
 extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
-extern const int16_t fg_pq_normative[];
+extern const int16_t *const fg_pq_normative; /* fg_normative_torque of the generated fg_normative.h */
 extern const fg_pers_config_t fg_pq_cfg;
 
 void SysTick_Handler(void);

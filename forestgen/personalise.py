@@ -432,7 +432,10 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
         r2 = {"base_measured": r2_score(stream.torque[after], base_out[after] * scale),
               "device_measured": r2_score(stream.torque[after], out[after] * scale),
               "ticks_after": int(stream.X.shape[0] - confirm - 1)}
+    header = render_normative(table, fp.leaf_frac_bits, counts,
+                              f"forestgen.normative.band_normative of the bundled cycles, subject {subject} left out")
     return {"subject": subject, "cycles": list(stream.keys), "ticks": int(stream.X.shape[0]), "config": cfg,
+            "normative_header": header,
             "counters": c.counters, "events": ev_c, "normative_cycles": counts,
             "c_equals_python": ev_c == ev_py and c.counters == py.counters and len(c.blobs) == len(py.blobs)
             and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,

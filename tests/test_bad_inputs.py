@@ -142,6 +142,8 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "17"], "--trees: must be 1..16, got 17"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--skip-above", "2"], "--skip-above: must be"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--write-normative", "{root}/missing/n.h"],
+     "folder {root}/missing does not exist"),
     (["nosuchcommand"], "invalid choice"),
 ]
 

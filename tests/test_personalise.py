@@ -344,8 +344,11 @@ def test_personalise_command_prints_the_table(tmp_path, capsys):
     model = HybridForestRegressor(n_estimators=10, max_depth=6, random_state=0).fit(ds.X[train], ds.y[train])
     save_model(model, tmp_path / "m.npz", {"feature_names": list(config.names), "feature_pipeline": feature_pipeline(config),
                                            "feature_units": [FEATURE_UNITS[n] for n in config.names]})
-    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004", "--repeats", "4"]) == 0
+    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004", "--repeats", "4",
+                 "--write-normative", str(tmp_path / "fg_normative.h")]) == 0
     out = capsys.readouterr().out
+    header = (tmp_path / "fg_normative.h").read_text()
+    assert "2014004 left out" in header and "#define FG_NORMATIVE_ROWS 200u" in header
     assert "| cycles seen | rejected short |" in out and "confirmed" in out
     assert "yes, 0 mismatching words" in out and "R² vs the measured torque" in out
 

@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="base-fit gate: reject cycles whose base-model R² on the target is below (default 0)")
     p.add_argument("--skip-above", type=options.float_range(-1.0, 1.0), default=None, metavar="R2",
                    help="no update while the running model's R² on the target is at least this (default: always update)")
+    p.add_argument("--write-normative", type=Path, default=None, metavar="FILE",
+                   help="also write the flash table of the target (fg_normative.h, the subject left out) to FILE")
     p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
 
 
@@ -56,8 +58,11 @@ def _base(path: Path) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..outputs import check_output, write_atomic
     from ..personalise import REASONS, replay
 
+    if args.write_normative is not None:
+        check_output(args.write_normative)  # a bad path fails before any work
     fp = _base(args.model)
     res = replay(fp, args.subject, args.cycles, args.repeats, n_trees=args.trees, max_depth=args.depth,
                  confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
@@ -83,6 +88,8 @@ def run(args: argparse.Namespace) -> int:
     same = "yes" if res["c_equals_python"] else "NO"
     print(f"C task == Python specification (events, counters, blob words): {same}, "
           f"{res['mismatched_words']} mismatching words in {len(res['blobs'])} blob(s) of {res['blobs']} bytes")
+    if args.write_normative is not None:
+        print(f"wrote {write_atomic(args.write_normative, res['normative_header'])}")
     d = res["device"]
     print(f"device: slot {d['slot']}, trial {d['trial']}, security floor {d['security_floor']}")
     return 0 if res["c_equals_python"] else 1
