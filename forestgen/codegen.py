@@ -35,9 +35,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .errors import ExportError
+from .errors import ExportError, ModelFormatError
 from .fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
-from .layout import PAIR, PREORDER, pair_decode
+from .heaplayout import heap_check, heap_decode
+from .layout import HEAP, PAIR, PREORDER, SegmentTables, pair_decode
 from .outputs import read_bounded, set_lock, write_set
 from .paths import templates_dir
 
@@ -161,8 +162,8 @@ PLACES = ("flash", "ram")
 DEFAULT_RAM_TABLE_KIB = 112  # STM32F4: 128 KiB SRAM + 64 KiB CCM; leaves room for stack and application
 
 
-def _segment_table_bytes(seg: Any) -> int:
-    return 4 * seg.n_nodes + 4 * seg.n_trees
+def _segment_table_bytes(fp: FixedPointForest, k: int) -> int:
+    return fp.tables[k].table_bytes
 
 
 def ram_segments(fp: FixedPointForest, walk: str, place: str = "flash") -> list[int]:
@@ -176,7 +177,7 @@ def ram_segments(fp: FixedPointForest, walk: str, place: str = "flash") -> list[
         return []
     budget, used, out = 1024 * (int(kib) if kib else DEFAULT_RAM_TABLE_KIB), 0, []
     for k in resident_segments(fp, walk):
-        size = _segment_table_bytes(fp.segments[k])
+        size = _segment_table_bytes(fp, k)
         if used + size > budget:
             break
         used += size
@@ -188,13 +189,13 @@ def walk_manifest(fp: FixedPointForest, walk: str, place: str = "flash") -> dict
     """Manifest fields of a walk: ``walk``, placement, resident table bytes, and that code bytes need a compile."""
     keep = resident_segments(fp, walk)
     segs = [fp.segments[k] for k in keep]
-    table = sum(_segment_table_bytes(s) + SEGMENT_STRUCT_BYTES for s in segs)
+    table = sum(_segment_table_bytes(fp, k) + SEGMENT_STRUCT_BYTES for k in keep)
     ram = ram_segments(fp, walk, place)
     return {
         "walk": walk,
         "place": str(place),
         "ram_segments": ram,
-        "ram_table_bytes": int(sum(_segment_table_bytes(fp.segments[k]) for k in ram)),
+        "ram_table_bytes": int(sum(_segment_table_bytes(fp, k) for k in ram)),
         "resident_table_bytes": int(table),
         "code_bytes": None,
         "sizes_note": "table_bytes = all segments as tables (NAME_segments); resident_table_bytes = the tables "
@@ -224,9 +225,15 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
     in_ram = set(ram_segments(fp, walk, place))
     segments = [
         {"index": k, "label": _comment_safe(s.label), "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
-         "nodes": c_words(t.nodes), "roots": c_words(t.roots, "{}u", 16), "resident": k in keep, "layout": t.layout,
-         "init": f"{{{name}_seg{k}_nodes, {name}_seg{k}_roots, {s.n_nodes}u, {s.n_trees}u, {s.weight}u, "
-                 f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, 0u}}",
+         "n_words": int(t.nodes.size), "nodes": c_words(t.nodes), "roots": c_words(t.roots, "{}u", 16),
+         "resident": k in keep, "layout": t.layout, "n_heap": t.n_heap,
+         "n_leaves": 0 if t.leaves is None else int(t.leaves.size),
+         "leaves": "" if t.leaves is None else c_words(t.leaves, "{}", 16),
+         "init": f"{{{name}_seg{k}_nodes, {f'{name}_seg{k}_roots' if t.roots.size else 'NULL'}, {t.nodes.size}u, "
+                 f"{s.n_trees}u, {s.weight}u, "
+                 f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, {t.n_heap}u, "
+                 f"{'NULL' if t.leaves is None else f'{name}_seg{k}_leaves'}, {t.heap_depth}u}}",
+         "n_roots": int(t.roots.size), "heap_depth": t.heap_depth,
          "qual": "" if k in in_ram else "const ", "in_ram": k in in_ram}
         for k, (s, t) in enumerate(zip(fp.segments, fp.tables))
     ]
@@ -523,21 +530,44 @@ def check_manifest(manifest: Any, path: Path) -> None:
         raise ExportError(f"manifest {path}: walk {str(manifest.get('walk'))[:20]!r} is not one of {', '.join(WALKS)}")
 
 
-def _canonical(nodes: np.ndarray, roots: np.ndarray, layout: str) -> tuple[np.ndarray, np.ndarray]:
-    """Pre-order (nodes, roots) of exported tables in ``layout``."""
-    if layout == PAIR:
-        return pair_decode(nodes, roots)
-    if layout != PREORDER:
-        raise ValueError(f"unknown node layout {layout!r}")
-    return nodes, roots
+def _exported_tables(tables: dict[tuple[int, str], np.ndarray], k: int, seg: dict[str, Any]) -> SegmentTables:
+    """Segment k's tables as exported (KeyError if one is missing)."""
+    layout = seg.get("layout", PREORDER)
+    if layout == HEAP:
+        kinds = str(seg.get("tree_layouts", ""))
+        depth = seg.get("heap_depth")
+        return SegmentTables(HEAP, tables[(k, "nodes")], tables.get((k, "roots"), np.zeros(0, np.uint32)),
+                             tables.get((k, "leaves")), kinds.count("h"), kinds, depth if type(depth) is int else -1)
+    return SegmentTables(layout, tables[(k, "nodes")], tables[(k, "roots")])
 
 
-def _layout_request(layouts: list[str]) -> str:
+def _canonical(tab: SegmentTables, n_features: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pre-order (nodes, roots) of exported tables in their layout (heap tables are checked first)."""
+    if tab.layout == PAIR:
+        return pair_decode(tab.nodes, tab.roots)
+    if tab.layout == HEAP:
+        if tab.leaves is None:
+            raise ValueError("heap leaves missing")
+        heap_check(tab, n_features, "exported tables")
+        return heap_decode(tab)
+    if tab.layout != PREORDER:
+        raise ValueError(f"unknown node layout {tab.layout!r}")
+    return tab.nodes, tab.roots
+
+
+def _layout_request(layouts: list[str]) -> list[str]:
     """The ``layout`` argument that reproduces an export's per-segment layouts."""
-    return PREORDER if all(x == PREORDER for x in layouts) else "auto"
+    return [str(x) for x in layouts]
 
 
-_TABLE = re.compile(r"static (?:const )?uint32_t (\w+)_seg(\d+)_(nodes|roots)\[(\d+)\] = \{([^}]*)\};")
+def _same_tables(a: SegmentTables, b: SegmentTables) -> bool:
+    """Exactly the same C tables (words, roots, heap leaves and per-tree kinds)."""
+    leaves = [np.zeros(0) if t.leaves is None else t.leaves for t in (a, b)]
+    return (np.array_equal(a.nodes, b.nodes) and np.array_equal(a.roots, b.roots) and np.array_equal(*leaves)
+            and a.kinds == b.kinds and a.n_heap == b.n_heap and a.heap_depth == b.heap_depth)
+
+
+_TABLE = re.compile(r"static (?:const )?(uint32_t|int16_t) (\w+)_seg(\d+)_(nodes|roots|leaves)\[(\d+)\] = \{([^}]*)\};")
 
 
 def load_export(export_dir: str | os.PathLike, name: str | None = None) -> FixedPointForest:
@@ -552,17 +582,18 @@ def load_export(export_dir: str | os.PathLike, name: str | None = None) -> Fixed
             raise ExportError(f"cannot read {source}: {exc}") from exc
     tables: dict[tuple[int, str], np.ndarray] = {}
     for m in _TABLE.finditer(text):
-        body = m.group(5).replace("u", "").split(",")
-        tables[(int(m.group(2)), m.group(3))] = np.array([int(v, 0) for v in body if v.strip()], dtype=np.uint32)
+        body = m.group(6).replace("u", "").split(",")
+        tables[(int(m.group(3)), m.group(4))] = np.array([int(v, 0) for v in body if v.strip()],
+                                                         dtype=np.uint32 if m.group(1) == "uint32_t" else np.int16)
     segs = manifest["segments"]
+    feats = manifest["features"]
     try:
-        words = [(*_canonical(tables[(k, "nodes")], tables[(k, "roots")], s.get("layout", PREORDER)), s["weight"],
-                  s["label"]) for k, s in enumerate(segs)]
+        exported = [_exported_tables(tables, k, s) for k, s in enumerate(segs)]
+        words = [(*_canonical(t, len(feats)), s["weight"], s["label"]) for t, s in zip(exported, segs)]
     except KeyError as exc:
         raise ExportError(f"{name}.c does not hold the tables its manifest lists ({exc}); re-export") from exc
-    except (IndexError, ValueError) as exc:
+    except (IndexError, ValueError, ModelFormatError, OverflowError) as exc:
         raise ExportError(f"{name}.c: a table does not decode in its manifest's layout ({exc}); re-export") from exc
-    feats = manifest["features"]
     fp = FixedPointForest.from_words(
         words, [f["frac_bits"] for f in feats], manifest["leaf_frac_bits"],
         feature_names=[f["name"] for f in feats], feature_units=[f["unit"] for f in feats],
@@ -571,9 +602,7 @@ def load_export(export_dir: str | os.PathLike, name: str | None = None) -> Fixed
     )
     if fp.model_hash != manifest["model_hash"]:
         raise ExportError(f"{export_dir}: tables in {name}.c do not match the manifest hash; re-export")
-    if fp.layouts != [s.get("layout", PREORDER) for s in segs] or any(
-            not (np.array_equal(t.nodes, tables[(k, "nodes")]) and np.array_equal(t.roots, tables[(k, "roots")]))
-            for k, t in enumerate(fp.tables)):
+    if fp.layouts != [s.get("layout", PREORDER) for s in segs] or any(not _same_tables(t, e) for t, e in zip(fp.tables, exported)):
         raise ExportError(f"{export_dir}: tables in {name}.c are not the {'/'.join(sorted(set(fp.layouts)))} "
                           "layout of the model they decode to; re-export")
     return fp

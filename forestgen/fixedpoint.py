@@ -7,7 +7,8 @@ The rules (each argued in docs/fixed-point.md and enforced by tests/test_fixedpo
   ``q <= floor(t·2^f)`` exactly; nodes whose threshold leaves the int16 range always go one way
   and are collapsed into their live child;
 * layout: pre-order node words (docs/architecture.md), right offset <= 4095, the canonical form; each
-  segment is walked in the pair layout of ``forestgen.layout`` when it fits (``layout="auto"``);
+  segment is walked in the pair layout of ``forestgen.layout`` when it fits, with its complete-enough
+  trees in the heap layout of ``forestgen.heaplayout`` (``layout="auto"``);
 * leaves: int16 in Q(leaf_frac_bits), ``rint``; int32 accumulator bound proven here;
 * output: ``floor((2·acc + W) / (2·W))`` in the leaf Q format.
 """
@@ -24,7 +25,8 @@ import numpy as np
 
 from .errors import DataError, ModelFormatError, QuantizationError
 from .ir import MAX_FEATURES, MAX_WEIGHT, ForestIR, to_ir
-from .layout import (LAYOUTS, PAIR, PREORDER, SegmentTables, pair_check, pair_encode, pair_inputs, pair_sums,
+from .heaplayout import heap_check, heap_encode, heap_sums, heap_trees
+from .layout import (HEAP, LAYOUTS, PAIR, PREORDER, SegmentTables, pair_check, pair_encode, pair_inputs, pair_sums,
                      pair_unsupported)
 from .trees import TreeArrays
 
@@ -34,7 +36,7 @@ R_MAX = 4095
 MAX_INPUT_FRAC_BITS = 15
 MAX_LEAF_FRAC_BITS = 14
 BYTES_PER_NODE = 4
-SEGMENT_STRUCT_BYTES = 20  # sizeof(fg_segment_t) on a 32-bit target (2 pointers, u32, 2×u16, 2×u8, u16)
+SEGMENT_STRUCT_BYTES = 24  # sizeof(fg_segment_t) on a 32-bit target (3 pointers, u32, 2×u16, 2×u8, u16)
 ROUNDING_RULE = "y = floor((2*acc + W) / (2*W)), acc = sum_s w_s*sum_t leaf_t, W = sum_s w_s*n_s (round half up)"
 INPUT_ROUNDING = "q = clip(rint(x*2^f), -32768, 32767), rint = round half to even; saturating"
 FORMAT_VERSION = 1
@@ -130,7 +132,7 @@ class FixedPointForest:
         target_name: str = "ankle_torque",
         target_unit: str = "N·m/kg",
         ir: ForestIR | None = None,
-        layout: str = "auto",
+        layout: str | Sequence[str] = "auto",
     ) -> None:
         ifb = np.asarray(input_frac_bits, dtype=np.int64).reshape(-1)
         if not 1 <= ifb.size <= MAX_FEATURES or np.any(ifb < 0) or np.any(ifb > MAX_INPUT_FRAC_BITS):
@@ -156,29 +158,41 @@ class FixedPointForest:
         self.target_name, self.target_unit, self.ir = target_name, target_unit, ir
         check_accumulator(self.segments)
         self._decoded = [np.asarray(s.nodes, dtype=np.int64) for s in self.segments]
-        self.tables = [self._tables(s, layout) for s in self.segments]
+        per_segment = [layout] * len(self.segments) if isinstance(layout, str) else list(layout)
+        if len(per_segment) != len(self.segments):
+            raise QuantizationError(f"{len(per_segment)} layouts given for {len(self.segments)} segments")
+        self.tables = [self._tables(s, lay) for s, lay in zip(self.segments, per_segment)]
 
     def _tables(self, seg: FixedSegment, layout: str) -> SegmentTables:
         """The tables the C walks for one segment: pair layout when it fits (or asked), else pre-order."""
         if layout not in ("auto", *LAYOUTS):
             raise QuantizationError(f"unknown node layout {layout!r}; choose auto, {' or '.join(LAYOUTS)}")
         why = pair_unsupported(seg.nodes, seg.roots, self.n_features, seg.path_nodes)
-        if layout == PAIR and why:
-            raise QuantizationError(f"segment {seg.label!r} cannot use the pair layout: {why}")
+        if layout in (PAIR, HEAP) and why:
+            raise QuantizationError(f"segment {seg.label!r} cannot use the {layout} layout: {why}")
         if layout == PREORDER or why:
             return SegmentTables(PREORDER, seg.nodes, seg.roots)
+        heap = heap_trees(seg.nodes, seg.roots, seg.path_nodes)[0] if layout != PAIR else None
+        if layout == HEAP and not heap.any():
+            raise QuantizationError(f"segment {seg.label!r} cannot use the heap layout: no tree is complete enough "
+                                    "(padding would cost more bytes than the heap layout saves)")
+        if heap is not None and heap.any():
+            tables = heap_encode(seg.nodes, seg.roots, seg.path_nodes)
+            heap_check(tables, self.n_features, f"segment {seg.label!r}")  # the encoder is checked every time
+            return tables
         tables = pair_encode(seg.nodes, seg.roots, seg.path_nodes)
         pair_check(tables, self.n_features, f"segment {seg.label!r}")  # the encoder is checked every time
         return tables
 
-    def with_layout(self, layout: str) -> "FixedPointForest":
-        """The same model (same hash, same outputs) with its C tables in ``layout`` (auto, pair, preorder)."""
+    def with_layout(self, layout: str | Sequence[str]) -> "FixedPointForest":
+        """The same model (same hash, same outputs) with its C tables in ``layout`` (auto, heap, pair,
+        preorder; or one per segment)."""
         return FixedPointForest(self.segments, self.input_frac_bits, self.leaf_frac_bits, self.feature_names,
                                 self.feature_units, self.target_name, self.target_unit, ir=self.ir, layout=layout)
 
     @property
     def layouts(self) -> list[str]:
-        """Node layout of each segment's C tables ("pair" or "preorder")."""
+        """Node layout of each segment's C tables ("heap", "pair" or "preorder")."""
         return [t.layout for t in self.tables]
 
     @classmethod
@@ -223,8 +237,9 @@ class FixedPointForest:
 
     @property
     def table_bytes(self) -> int:
-        """Flash bytes of the tables: node words + roots + one fg_segment_t (32-bit target) per segment."""
-        return BYTES_PER_NODE * self.n_nodes + 4 * self.n_trees + SEGMENT_STRUCT_BYTES * len(self.segments)
+        """Flash bytes of the C tables in their layouts (node words, roots, heap leaves) + one fg_segment_t
+        (32-bit target) per segment."""
+        return sum(t.table_bytes for t in self.tables) + SEGMENT_STRUCT_BYTES * len(self.segments)
 
     def max_path_nodes(self) -> int:
         """Worst-case nodes visited by one prediction: longest path (leaf included) per tree, summed."""
@@ -279,7 +294,8 @@ class FixedPointForest:
             chunk = Xq[lo : lo + _ROW_CHUNK]
             xb = pair_inputs(chunk)
             for k, (seg, words, tab) in enumerate(zip(self.segments, self._decoded, self.tables)):
-                out[k, lo : lo + chunk.shape[0]] = pair_sums(tab, xb) if tab.layout == PAIR else _walk(words, seg, chunk)
+                walk = {PAIR: pair_sums, HEAP: heap_sums}.get(tab.layout)
+                out[k, lo : lo + chunk.shape[0]] = walk(tab, xb) if walk else _walk(words, seg, chunk)
         return out
 
     def predict_q(self, Xq: Any) -> np.ndarray:
@@ -343,7 +359,8 @@ class FixedPointForest:
             "accumulator": acc,
             "segments": [
                 {"label": s.label, "n_trees": s.n_trees, "n_nodes": s.n_nodes, "weight": s.weight,
-                 "max_path_nodes": int(s.path_nodes.max()), "leaf_range": list(_leaf_min_max(s)), "layout": t.layout}
+                 "max_path_nodes": int(s.path_nodes.max()), "leaf_range": list(_leaf_min_max(s)), "layout": t.layout,
+                 **({"tree_layouts": t.kinds, "n_heap": t.n_heap, "heap_depth": t.heap_depth} if t.layout == HEAP else {})}
                 for s, t in zip(self.segments, self.tables)
             ],
         }
@@ -565,8 +582,9 @@ def quantize(
 
     QuantizationError when the input formats do not cover the training range and nodes collapse
     (the model's structure would change for training inputs; docs/fixed-point.md, "Collapse"),
-    unless ``allow_collapse``. ``layout`` = "auto" (pair layout per segment when it fits), "pair"
-    or "preorder" (the C tables' node layout; the model and its hash are the same)."""
+    unless ``allow_collapse``. ``layout`` = "auto" (pair layout per segment when it fits, complete-enough
+    trees in the heap layout), "heap", "pair" (no heap trees) or "preorder" (the C tables' node layout;
+    the model and its hash are the same)."""
     ir = model if isinstance(model, ForestIR) else to_ir(model, feature_names, feature_units)
     ifb = _choose_input_frac_bits(ir, X_train, input_frac_bits, headroom)
     laid = [

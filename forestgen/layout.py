@@ -30,9 +30,9 @@ import numpy as np
 
 from .errors import ModelFormatError
 
-PREORDER, PAIR = "preorder", "pair"
-LAYOUTS = (PREORDER, PAIR)
-LAYOUT_CODES = {PREORDER: 0, PAIR: 1}  # fg_segment_t.layout (FG_LAYOUT_*)
+PREORDER, PAIR, HEAP = "preorder", "pair", "heap"
+LAYOUTS = (PREORDER, PAIR, HEAP)
+LAYOUT_CODES = {PREORDER: 0, PAIR: 1, HEAP: 2}  # fg_segment_t.layout (FG_LAYOUT_*); heap: forestgen.heaplayout
 PAIR_MAX_FEATURES = 15
 PAIR_LEAF_F = 15
 PAIR_MAX_TREE_NODES = 4096
@@ -42,11 +42,24 @@ PAIR_MAX_LEVELS = 254
 
 @dataclass(frozen=True, eq=False)
 class SegmentTables:
-    """The words and roots of one segment as the C walks them, and their layout name."""
+    """The words and roots of one segment as the C walks them, and their layout name. The heap layout
+    (:mod:`forestgen.heaplayout`) adds ``leaves`` (int16, apart), ``n_heap`` heap trees of depth
+    ``heap_depth`` (no root words; ``roots`` are the pair trees') and ``kinds`` (per tree in the
+    canonical order: "h" heap or "p" pair)."""
 
     layout: str
     nodes: np.ndarray
     roots: np.ndarray
+    leaves: np.ndarray | None = None
+    n_heap: int = 0
+    kinds: str = ""
+    heap_depth: int = 0
+
+    @property
+    def table_bytes(self) -> int:
+        """Bytes of the C tables: node words, roots and the int16 leaves (padded to 4)."""
+        n_leaves = 0 if self.leaves is None else int(self.leaves.size)
+        return 4 * int(self.nodes.size) + 4 * int(self.roots.size) + 4 * ((n_leaves + 1) // 2)
 
 
 def _decode_preorder(words: np.ndarray) -> tuple[list[int], list[int], list[int]]:

@@ -131,7 +131,7 @@ def test_tampered_export_is_detected_on_load(small, tmp_path):
     text = res.source.read_text()
     first = text.index("0x", text.index("_nodes["))
     res.source.write_text(text[:first] + "0x0000FFFFu" + text[first + 11:])
-    with pytest.raises(ExportError, match="do not match the manifest hash"):
+    with pytest.raises(ExportError, match="do not match the manifest hash|does not decode in its manifest's layout"):
         load_export(tmp_path)
 
 
@@ -241,7 +241,9 @@ def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, s
     macros = api(table.header.read_text())
     fp = table.forest
     upd = fp.segments[1]
-    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": 4 * upd.n_nodes + 4 * upd.n_trees + 20}
+    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": fp.tables[1].table_bytes + 24}
+    assert fp.tables[1].table_bytes == (4 * upd.n_nodes + 4 * upd.n_trees if fp.layouts[1] == "pair" else
+                                        4 * fp.tables[1].nodes.size + 4 * upd.n_trees + 2 * fp.tables[1].leaves.size)
     for walk, res in walk_exports.items():
         h, c = res.header.read_text(), res.source.read_text()
         assert res.walk == walk and f'#define ankle_WALK "{walk}"' in h

@@ -97,7 +97,7 @@ def test_c_rounding_matches_floor_half_up_for_negative_values_and_ties(tmp_path)
 
 def test_tampered_c_tables_are_mismatches(model, tmp_path):
     m, X, _ = model
-    res = export(m, tmp_path, name="tamp")
+    res = export(m, tmp_path, name="tamp", layout="pair")  # heap tables: tests/test_heap_layout.py
     fp = res.forest
     text = res.source.read_text()
     words = fp.tables[0].nodes  # the words the C walks (pair layout: a leaf has feature slot 15)
@@ -119,7 +119,7 @@ def test_sanitizer_build_agrees_and_catches_out_of_bounds_reads(model, tmp_path)
     words = encode_nodes([2, 0, 0], [3, 0, 0], [0, 1, 2])
     fp = FixedPointForest.from_words([(words, [0], 1)], [0] * 4, 0, layout="preorder")
     # pair: a root whose child pair (bits 31..20: L = 3) lies just past the 3-node table
-    fq = FixedPointForest.from_words([(words, [0], 1)], [0] * 4, 0)
+    fq = FixedPointForest.from_words([(words, [0], 1)], [0] * 4, 0, layout="pair")
     for k, (f, bad) in enumerate([(fp, int(words[0]) | 0xF0000), (fq, (int(fq.tables[0].nodes[0]) & 0xFFFFF) | (3 << 20))]):
         res = export_forest(f, tmp_path / str(k), "oob")
         good = f"0x{int(f.tables[0].nodes[0]):08X}u"

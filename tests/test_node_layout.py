@@ -17,7 +17,7 @@ def forest():
     y = np.sin(X[:, 0]) + X[:, 1] / 50 + 0.1 * rng.normal(size=500)
     a = RandomForestRegressor(9, max_depth=7, random_state=0).fit(X, y)  # odd tree count: the lone last tree
     b = RandomForestRegressor(6, max_depth=3, min_samples_leaf=40, random_state=1).fit(X, y)  # mixed depths
-    return quantize([a, b], X_train=X), X
+    return quantize([a, b], X_train=X, layout="pair"), X  # heap trees: tests/test_heap_layout.py
 
 
 def _edge_rows(fp, rng, n=3000):
@@ -51,7 +51,7 @@ def test_pair_tables_round_trip_and_walk_like_preorder(forest):
 def test_extreme_words_convert_exactly():
     # thresholds -32768 and 32767 (always left), leaves -32768 and 32767, 15 features (slot 14 used)
     nodes = encode_nodes([2, 0, 2, 0, 0], [14, 0, 3, 0, 0], [-32768, -32768, 32767, 32767, 0])
-    fp = FixedPointForest.from_words([(nodes, [0], 1)], [0] * 15, 0)
+    fp = FixedPointForest.from_words([(nodes, [0], 1)], [0] * 15, 0, layout="pair")
     assert fp.layouts == ["pair"]
     Xq = np.zeros((4, 15), np.int16)
     Xq[:, 14] = [-32768, -32767, 0, 32767]

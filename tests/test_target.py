@@ -36,7 +36,8 @@ def exported(real_data, tmp_path_factory):
     ds, train = real_data
     rf = RandomForestRegressor(n_estimators=12, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
     out = tmp_path_factory.mktemp("export")
-    res = forestgen.export(rf, out, "m4t", X_train=ds.X[train], feature_names=ds.config.names)
+    res = forestgen.export(rf, out, "m4t", X_train=ds.X[train], feature_names=ds.config.names,
+                           layout="pair")  # the heap layout on the M4: tests/test_heap_layout.py
     Xq = res.forest.quantize_inputs(ds.X[~train][::7][:80])
     return out, res.forest, Xq
 
@@ -243,14 +244,16 @@ def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segme
     out, fp, Xq = two_segments
     table = measure(out, "two", fp, Xq, build_dir=tmp_path / "t")
     upd = fp.segments[1]
-    assert table.variant == "table" and table.model_table_bytes >= 4 * fp.n_nodes + 4 * fp.n_trees
+    assert table.variant == "table" and table.model_table_bytes >= sum(t.table_bytes for t in fp.tables)
     ms = {"table": table}
     for walk in ("unrolled", "hybrid"):
         export_forest(fp, tmp_path / walk, "two", walk)
         ms[walk] = measure(tmp_path / walk, "two", fp, Xq, build_dir=tmp_path / f"b{walk}")  # == predict_q inside
         assert ms[walk].variant == walk and ms[walk].visited_mean == table.visited_mean
     assert ms["unrolled"].model_table_bytes == 0 and ms["unrolled"].model_code_bytes > 4 * fp.n_nodes
-    assert 4 * upd.n_nodes + 4 * upd.n_trees <= ms["hybrid"].model_table_bytes <= 4 * upd.n_nodes + 4 * upd.n_trees + 64
+    upd_bytes = fp.tables[1].table_bytes  # its layout's words, roots (and heap leaves)
+    assert upd_bytes >= (4 * upd.n_nodes + 4 * upd.n_trees if fp.layouts[1] == "pair" else 0)
+    assert upd_bytes <= ms["hybrid"].model_table_bytes <= upd_bytes + 64
     assert ms["unrolled"].instructions_mean < ms["hybrid"].instructions_mean < table.instructions_mean
     again = measure(out, "two", fp, Xq, variant="hybrid", build_dir=tmp_path / "v")  # variant= re-exports
     assert again.instructions_mean == ms["hybrid"].instructions_mean and again.flash_bytes == ms["hybrid"].flash_bytes

@@ -59,7 +59,8 @@ static uint32_t fg_vb_base(const uint32_t *p, fg_segment_t *seg)
     seg->weight = (uint16_t)p[11];
     seg->layout = (uint8_t)FG_LAYOUT_PREORDER; /* blobcost passes pre-order base words */
     seg->n_features = (uint8_t)p[2];
-    seg->reserved = 0u;
+    seg->n_heap = 0u;
+    seg->leaves = NULL;
     return 1u;
 }
 
@@ -102,7 +103,8 @@ int32_t fg_vb_selftest(const int16_t *in)
     segs[n].weight = h.weight;
     segs[n].layout = (uint8_t)FG_LAYOUT_PREORDER; /* blobs carry pre-order words */
     segs[n].n_features = h.n_features;
-    segs[n].reserved = 0u;
+    segs[n].n_heap = 0u;
+    segs[n].leaves = NULL;
     return (int32_t)fg_segment_selftest(blob, segs, n + 1u, p[7] + (uint32_t)h.weight * h.n_trees);
 }
 

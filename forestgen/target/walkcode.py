@@ -1,7 +1,7 @@
-"""Thumb-2 of the pair walk's inner loops: compile ``fg_pair_sum`` alone and count each loop's
-instructions per tree step (the issue-12 budget: <= 7 per visited node at -Os and -O2).
+"""Thumb-2 of the table walks' inner loops: compile ``fg_pair_sum`` (or ``fg_heap_sum``) alone and
+count each loop's instructions per tree step (the issue-12 budget: <= 7 per visited node at -Os and -O2).
 
-:func:`pair_loops` cross-compiles a one-line wrapper of ``fg_pair_sum`` (``fg_runtime.h`` from
+:func:`pair_loops` (:func:`heap_loops`) cross-compiles a one-line wrapper of ``fg_pair_sum`` (``fg_runtime.h`` from
 ``templates/c``, or another copy), disassembles the object with capstone and returns every loop
 (a backward conditional branch and the instructions it closes) with the number of node-word
 steps it does (the loads through a feature index: one per step), so a regression that adds
@@ -19,7 +19,7 @@ from .toolchain import CPU_FLAGS, WARNING_FLAGS, find_toolchain
 
 _WRAPPER = ('#include "fg_runtime.h"\n'
             "int32_t fg_walk_probe(const fg_segment_t *seg, const uint32_t *xb);\n"
-            "int32_t fg_walk_probe(const fg_segment_t *seg, const uint32_t *xb) { return fg_pair_sum(seg, xb); }\n")
+            "int32_t fg_walk_probe(const fg_segment_t *seg, const uint32_t *xb) { return WALK(seg, xb); }\n")
 
 
 @dataclass(frozen=True)
@@ -41,14 +41,14 @@ class Loop:
         return self.instructions / self.steps if self.steps else float("inf")
 
 
-def _sections(opt: str, runtime_dir: Path) -> list[bytes]:
+def _sections(opt: str, runtime_dir: Path, walk: str = "fg_pair_sum") -> list[bytes]:
     """Code of every non-empty .text section of the probe object (a section each with -ffunction-sections)."""
     from elftools.elf.elffile import ELFFile
 
     tc = find_toolchain()
     with tempfile.TemporaryDirectory(prefix="fg_walkcode_") as tmp:
         src, obj = Path(tmp) / "probe.c", Path(tmp) / "probe.o"
-        src.write_text(_WRAPPER)
+        src.write_text(_WRAPPER.replace("WALK", walk))
         tc.run([tc.gcc, *CPU_FLAGS, opt, *WARNING_FLAGS, "-ffunction-sections", "-I", str(runtime_dir),
                 "-c", str(src), "-o", str(obj)])
         with open(obj, "rb") as fh:
@@ -60,13 +60,13 @@ def _is_branch(mnemonic: str) -> bool:
     return mnemonic.startswith(("b", "cb", "it")) and mnemonic not in ("bic", "bics", "bfi", "bfc")
 
 
-def pair_loops(opt: str = "-Os", runtime_dir: Path | None = None) -> list[Loop]:
-    """The loops of ``fg_pair_sum`` compiled with ``opt``; steps = feature extractions (``and #15``)."""
+def pair_loops(opt: str = "-Os", runtime_dir: Path | None = None, walk: str = "fg_pair_sum") -> list[Loop]:
+    """The loops of ``walk`` (``fg_pair_sum``) compiled with ``opt``; steps = feature extractions (``and #15``)."""
     import capstone
 
     md = capstone.Cs(capstone.CS_ARCH_ARM, capstone.CS_MODE_THUMB | capstone.CS_MODE_MCLASS)
     loops = []
-    for code in _sections(opt, runtime_dir or templates_dir()):
+    for code in _sections(opt, runtime_dir or templates_dir(), walk):
         insns = list(md.disasm(code, 0))
         for k, ins in enumerate(insns):
             if not (_is_branch(ins.mnemonic) and ins.mnemonic.startswith("b") and ins.op_str.startswith("#")):
@@ -79,3 +79,8 @@ def pair_loops(opt: str = "-Os", runtime_dir: Path | None = None) -> list[Loop]:
             inner = sum(1 for i in body[:-1] if _is_branch(i.mnemonic))
             loops.append(Loop(target, ins.address, tuple(i.mnemonic for i in body), steps, inner))
     return loops
+
+
+def heap_loops(opt: str = "-Os", runtime_dir: Path | None = None) -> list[Loop]:
+    """The loops of ``fg_heap_sum`` (heap trees, then the pair trees' loops) compiled with ``opt``."""
+    return pair_loops(opt, runtime_dir, "fg_heap_sum")

@@ -1,7 +1,7 @@
 /*
  * fg_runtime.h - forestgen fixed-point forest runtime (C99, integer only, no malloc, no recursion).
  *
- * Self-contained: needs only <stdint.h>. Shared by the exported model (NAME.c), the firmware and
+ * Self-contained: needs only <stdint.h> and <stddef.h> (NULL). Shared by the exported model (NAME.c), the firmware and
  * the runtime update-segment loader (fg_segment.h). Two node layouts (docs/architecture.md), chosen
  * per segment by fg_segment_t.layout:
  *
@@ -30,6 +30,15 @@
  *   levels: fg_pair_sum_m4), the rest by the portable loop. Both do a fixed number of steps per tree
  *   (the same work for every input) and reach the same leaves.
  *
+ * FG_LAYOUT_HEAP (2, complete-enough trees): n_heap heap trees of one depth d = heap_depth, then pair
+ * trees (pair words and roots as above; roots[] holds only the pair trees' roots, their starts counted
+ * after the heap words). A heap tree is the complete tree of depth d: S = 2^d - 1 + e words (e = d & 1:
+ * an odd depth starts with the pre-root pad, L = its root), pair-format, breadth-first (node q at
+ * o + e + q, L = o + e + 2q + 1; a pad below an early leaf: c = 0, f = 15, goes left), and 2^d int16
+ * leaves in leaves[]; tree j's words start at j * S, its leaves at j * 2^d; trees 2k, 2k + 1 form a
+ * block indexed from its start (o = S for the second tree, else 0). Exactly d + e steps
+ * i = (w + xb[w & 15]) >> 20 from i = o, then the leaf leaves[j * 2^d + i - o - S].
+ *
  * Output: acc = sum_s weight_s * sum_{t in s} leaf_t (int32_t), W = sum_s weight_s * n_trees_s,
  *         y = floor((2 * acc + W) / (2 * W))   (round half up, in the leaf Q format).
  * The exporter proves 2 * sum_s weight_s * n_trees_s * max|leaf_s| + W <= INT32_MAX and
@@ -39,6 +48,7 @@
 #ifndef FG_RUNTIME_H
 #define FG_RUNTIME_H
 
+#include <stddef.h>
 #include <stdint.h>
 
 #ifdef __cplusplus
@@ -65,6 +75,10 @@ extern "C" {
 #define FG_PAIR_MAX_TREE_NODES 4096u
 #define FG_PAIR_START_SHIFT 8u    /* roots[t] = (start << 8) | levels */
 #define FG_PAIR_LEVELS_MASK 0xFFu /* levels walked: even, >= the tree's depth, equal for trees 2k, 2k+1 */
+#define FG_LAYOUT_HEAP 2u
+#define FG_HEAP_MIN_DEPTH 2u
+#define FG_HEAP_MAX_DEPTH 10u   /* L = size + 2q + 1 fits 12 bits */
+#define FG_HEAP_PAD_F 15u       /* feature slot of a pad: xb[15] == 0, always left */
 
 /* Build a node word from an offset r, feature f and int16 value v (v may be negative). */
 #define FG_NODE_WORD(r, f, v)                                                      \
@@ -79,13 +93,16 @@ extern "C" {
 /* One segment of trees (the base forest or one update), with an integer weight >= 1. */
 typedef struct {
     const uint32_t *nodes; /* node words of all trees of the segment, in `layout` */
-    const uint32_t *roots; /* PREORDER: index of each tree's root; PAIR: (levels << 24) | tree start */
+    const uint32_t *roots; /* PREORDER: index of each tree's root; PAIR and HEAP: pair roots (tree start << 8) | levels
+                              (HEAP: of its n_trees - n_heap pair trees, starts after the heap words) */
     uint32_t n_nodes;
     uint16_t n_trees;
     uint16_t weight;
-    uint8_t layout;     /* FG_LAYOUT_PREORDER (0) or FG_LAYOUT_PAIR */
-    uint8_t n_features; /* inputs x[0..n_features) the PAIR walk biases (<= 15); unused by PREORDER */
-    uint16_t reserved;  /* 0 */
+    uint8_t layout;        /* FG_LAYOUT_PREORDER (0), FG_LAYOUT_PAIR (1) or FG_LAYOUT_HEAP (2) */
+    uint8_t n_features;    /* inputs x[0..n_features) the PAIR/HEAP walk biases (<= 15); unused by PREORDER */
+    uint16_t n_heap;       /* HEAP: trees in the heap layout (no root words: uniform stride); else 0 */
+    const int16_t *leaves; /* HEAP: the heap trees' leaves (n_heap * 2^heap_depth); else NULL */
+    uint32_t heap_depth;   /* HEAP: depth of every heap tree (2..10); else 0 */
 } fg_segment_t;
 
 /* Status codes of the loaders and validators (fg_segment.h, fg_ab.h). A fixed-size integer, not an
@@ -298,15 +315,72 @@ static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
     return acc;
 }
 
-/* Unweighted sum of the leaves reached by x over the trees of one segment (either layout). */
+/* ---------------------------------------------------------------- heap layout */
+
+/* One heap step (a pair step: L = 2q + 1 in the word). */
+#define FG_HEAP_STEP(t, i) (((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT)
+
+/* Leaf sum of a heap-layout segment: its n_heap heap trees of depth d = heap_depth (2..10) stored back
+ * to back, S = 2^d - 1 + (d & 1) words each (an odd depth starts with the pre-root pad), leaves 2^d each;
+ * walked two at a time from one base pointer (trees 2k, 2k + 1 form a block; the second tree's indices
+ * count from the block: it starts at S), two levels per loop pass, exactly d + (d & 1) branchless steps
+ * (the first tree's index stays below S until the leaf level); then its pair trees (all of roots[]). */
+static inline int32_t fg_heap_sum(const fg_segment_t *seg, const uint32_t *xb)
+{
+    const uint32_t d = seg->heap_depth;
+    const uint32_t stride = ((uint32_t)1u << d) - 1u + (d & 1u);
+    const uint32_t *t = seg->nodes;
+    const int16_t *leaves = seg->leaves;
+    const uint32_t boff = 1u - (d & 1u); /* = 2^d - S: tree 2's leaves follow tree 1's 2^d, its index counts from S */
+    uint32_t lb = 0u - stride; /* leaves[lb + i] = leaf of index i of the block's first tree (modulo 2^32) */
+    uint32_t m = seg->n_heap;
+    int32_t acc = 0;
+    for (; m >= 2u; m -= 2u) {
+        uint32_t i = 0u, j = stride; /* tree 1 at 0, tree 2 at S */
+        do { /* two levels of both trees per pass, their loads side by side */
+            uint32_t wi = t[i];
+            uint32_t wj = t[j];
+            uint32_t xi = xb[wi & FG_PAIR_F_MASK];
+            uint32_t xj = xb[wj & FG_PAIR_F_MASK];
+            i = (wi + xi) >> FG_PAIR_L_SHIFT;
+            j = (wj + xj) >> FG_PAIR_L_SHIFT;
+            wi = t[i];
+            wj = t[j];
+            xi = xb[wi & FG_PAIR_F_MASK];
+            xj = xb[wj & FG_PAIR_F_MASK];
+            i = (wi + xi) >> FG_PAIR_L_SHIFT;
+            j = (wj + xj) >> FG_PAIR_L_SHIFT;
+        } while (i < stride);
+        acc += (int32_t)leaves[lb + i] + (int32_t)leaves[(lb + j) + boff];
+        t += 2u * stride;
+        lb += (uint32_t)2u << d;
+    }
+    if (m != 0u) { /* a last odd tree alone */
+        uint32_t i = 0u;
+        do {
+            i = FG_HEAP_STEP(t, i);
+            i = FG_HEAP_STEP(t, i);
+        } while (i < stride);
+        acc += (int32_t)leaves[lb + i];
+    }
+    if (seg->n_heap < seg->n_trees) {
+        fg_segment_t pair = *seg; /* the pair trees: every root */
+        pair.n_trees = (uint16_t)((uint32_t)seg->n_trees - (uint32_t)seg->n_heap);
+        pair.layout = (uint8_t)FG_LAYOUT_PAIR;
+        acc += fg_pair_sum(&pair, xb);
+    }
+    return acc;
+}
+
+/* Unweighted sum of the leaves reached by x over the trees of one segment (any layout). */
 static inline int32_t fg_segment_sum(const fg_segment_t *seg, const int16_t *x)
 {
     int32_t acc = 0;
     uint32_t t;
-    if (seg->layout == FG_LAYOUT_PAIR) {
+    if (seg->layout == FG_LAYOUT_PAIR || seg->layout == FG_LAYOUT_HEAP) {
         uint32_t xb[FG_PAIR_F_MASK + 1u];
         fg_pair_inputs(x, seg->n_features, xb);
-        return fg_pair_sum(seg, xb);
+        return (seg->layout == FG_LAYOUT_HEAP) ? fg_heap_sum(seg, xb) : fg_pair_sum(seg, xb);
     }
     for (t = 0u; t < (uint32_t)seg->n_trees; ++t) {
         acc += fg_tree_predict(seg->nodes, seg->roots[t], x);
@@ -314,16 +388,26 @@ static inline int32_t fg_segment_sum(const fg_segment_t *seg, const int16_t *x)
     return acc;
 }
 
-/* Largest |leaf value| of a segment (either layout), for the accumulator bound of fg_segment.h. */
+/* Largest |leaf value| of a segment (any layout), for the accumulator bound of fg_segment.h. */
 static inline uint32_t fg_segment_leaf_max_abs(const fg_segment_t *seg)
 {
     uint32_t i, m = 0u;
     const uint32_t layout = seg->layout;
-    for (i = 0u; i < seg->n_nodes; ++i) {
+    uint32_t first = 0u; /* HEAP: the heap words (no leaves there); their leaves are in leaves[] */
+    if (layout == FG_LAYOUT_HEAP) {
+        const uint32_t n_leaves = (uint32_t)seg->n_heap << seg->heap_depth;
+        first = (uint32_t)seg->n_heap * (((uint32_t)1u << seg->heap_depth) - 1u + (seg->heap_depth & 1u)); /* heap words */
+        for (i = 0u; i < n_leaves; ++i) {
+            const int32_t v = (int32_t)seg->leaves[i];
+            const uint32_t a = (uint32_t)((v < 0) ? -v : v);
+            m = (a > m) ? a : m;
+        }
+    }
+    for (i = first; i < seg->n_nodes; ++i) {
         const uint32_t w = seg->nodes[i];
         int32_t v = 0; /* internal nodes count as 0 */
         uint32_t a;
-        if (layout == FG_LAYOUT_PAIR) {
+        if (layout != FG_LAYOUT_PREORDER) {
             if ((w & FG_PAIR_F_MASK) == FG_PAIR_LEAF_F) {
                 v = fg_pair_leaf(w);
             }
@@ -365,12 +449,12 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
     uint32_t xb[FG_PAIR_F_MASK + 1u];
     for (s = 0u; s < n_segs; ++s) {
         int32_t sum;
-        if (segs[s].layout == FG_LAYOUT_PAIR) {
+        if (segs[s].layout == FG_LAYOUT_PAIR || segs[s].layout == FG_LAYOUT_HEAP) {
             if ((uint32_t)segs[s].n_features != xb_n) {
                 xb_n = segs[s].n_features;
                 fg_pair_inputs(x, xb_n, xb);
             }
-            sum = fg_pair_sum(&segs[s], xb);
+            sum = (segs[s].layout == FG_LAYOUT_HEAP) ? fg_heap_sum(&segs[s], xb) : fg_pair_sum(&segs[s], xb);
         } else {
             sum = fg_segment_sum(&segs[s], x);
         }

@@ -554,7 +554,8 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     out->weight = h.weight;
     out->layout = (uint8_t)FG_LAYOUT_PREORDER;
     out->n_features = (uint8_t)h.n_features;
-    out->reserved = 0u;
+    out->n_heap = 0u;
+    out->leaves = NULL;
     return FG_OK;
 }
 

@@ -1,0 +1,183 @@
+"""The heap layout (forestgen.heaplayout, fg_heap_sum): the per-tree choice, exact inverse of the
+pre-order words, same outputs on every input in Python, C (ASan/UBSan) and on the M4, strict validation
+of hand-broken tables, tampering caught."""
+
+import numpy as np
+import pytest
+from sklearn.ensemble import RandomForestRegressor
+
+from forestgen.codegen import c_words, export_forest, load_export
+from forestgen.errors import ExportError, ModelFormatError, QuantizationError, ToolchainError
+from forestgen.fixedpoint import FixedPointForest, encode_nodes, quantize
+from forestgen.harness import build_harness, check_rows
+from forestgen.heaplayout import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
+from forestgen.layout import SegmentTables
+from forestgen.trees import from_sklearn
+from test_fixedpoint import hybrid
+from test_node_layout import _edge_rows
+
+
+@pytest.fixture(scope="module")
+def forest():
+    """Segment 0: 7 complete-enough depth-6 trees + sparse ones (heap + pair, odd count); segment 1:
+    depth-5 trees (odd depth: the pre-root pad) with early leaves (pads)."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(3000, 5)) * [1, 50, 200, 5, 30]
+    y = np.sin(X[:, 0]) + X[:, 1] / 50 + 0.1 * rng.normal(size=3000)
+    a = RandomForestRegressor(7, max_depth=6, random_state=0).fit(X, y)
+    b = RandomForestRegressor(2, max_depth=6, min_samples_leaf=200, random_state=2).fit(X, y)  # sparse: pair
+    c = RandomForestRegressor(5, max_depth=5, min_samples_leaf=8, random_state=1).fit(X[:500], y[:500])
+    seg0 = [from_sklearn(t) for t in a.estimators_ + b.estimators_]
+    return quantize(hybrid([(seg0, 1, "base"), ([from_sklearn(t) for t in c.estimators_], 2, "upd")], X), X_train=X), X
+
+
+def test_heap_tables_round_trip_and_walk_like_preorder(forest):
+    fp, _ = forest
+    assert fp.layouts == ["heap", "heap"]
+    t0, t1 = fp.tables
+    assert t0.kinds == "h" * 7 + "pp" and t0.heap_depth == 6 and t0.roots.size == 2  # roots: the pair trees only
+    d = t1.heap_depth  # odd: 2^d - 1 words + the pre-root pad per tree
+    assert d % 2 == 1 and t1.n_heap >= 2 and "p" in t1.kinds and t1.nodes.size > t1.n_heap << d
+    assert (t1.nodes[: t1.n_heap << d] & 0xF == HEAP_PAD_F).sum() > t1.n_heap  # early leaves became pads
+    pre = fp.with_layout("preorder")
+    assert pre.model_hash == fp.model_hash
+    for seg, tab in zip(fp.segments, fp.tables):
+        heap_check(tab, fp.n_features, "ok")
+        nodes, roots = heap_decode(tab)
+        np.testing.assert_array_equal(nodes, seg.nodes)
+        np.testing.assert_array_equal(roots, seg.roots)
+    Xq = _edge_rows(fp, np.random.default_rng(1))
+    np.testing.assert_array_equal(fp.segment_sums(Xq), pre.segment_sums(Xq))
+    np.testing.assert_array_equal(fp.segment_sums(Xq), fp.with_layout("pair").segment_sums(Xq))
+
+
+def test_heap_choice_is_the_byte_rule_per_tree():
+    # a complete depth-2 tree (7 nodes: 4*3 + 2*4 = 20 B <= 28 B) and a depth-2 tree of 5 nodes (20 <= 20 B)
+    # are heap trees; a depth-3 path of 7 nodes (4*8 + 2*8 = 48 B > 28 B) stays a pair tree
+    full = encode_nodes([4, 2, 0, 0, 2, 0, 0], [0, 1, 0, 0, 2, 0, 0], [5, -3, 1, 2, 7, 3, 4])
+    five = encode_nodes([2, 0, 2, 0, 0], [1, 0, 0, 0, 0], [0, 9, 4, 8, 7])
+    path = encode_nodes([2, 0, 2, 0, 2, 0, 0], [0, 0, 1, 0, 2, 0, 0], [1, 1, 2, 2, 3, 3, 4])
+    words = np.concatenate([full, path, five])
+    fp = FixedPointForest.from_words([(words, [0, 7, 14], 1)], [0] * 3, 0)
+    tab = fp.tables[0]
+    assert fp.layouts == ["heap"] and tab.kinds == "hph" and tab.heap_depth == 2
+    assert heap_tree_bytes(np.array([2, 3])).tolist() == [20, 48]
+    assert fp.table_bytes == 2 * 4 * 3 + 2 * 2 * 4 + 4 * 7 + 4 * 1 + 24  # heap words + leaves, pair words + root
+    with pytest.raises(QuantizationError, match="no tree is complete enough"):
+        FixedPointForest.from_words([(path, [0], 1)], [0] * 3, 0, layout="heap")
+    sixteen = FixedPointForest.from_words([(full, [0], 1)], [0] * 16, 0)
+    assert sixteen.layouts == ["preorder"]  # slot 15 is the pads'
+
+
+def _broken(tab: SegmentTables, k: int | None = None, word: int | None = None, **changes) -> SegmentTables:
+    nodes = tab.nodes.copy()
+    if k is not None:
+        nodes[k] = word
+    fields = dict(layout=tab.layout, nodes=nodes, roots=tab.roots, leaves=tab.leaves, n_heap=tab.n_heap,
+                  kinds=tab.kinds, heap_depth=tab.heap_depth)
+    return SegmentTables(**{**fields, **changes})
+
+
+def test_heap_check_refuses_every_broken_table(forest):
+    fp, _ = forest
+    tab, odd = fp.tables
+    w = tab.nodes.astype(np.int64)
+    S = 1 << odd.heap_depth  # words per odd-depth tree (with the pre-root)
+    pads = np.nonzero((odd.nodes[: odd.n_heap * S] & 0xF) == HEAP_PAD_F)[0]
+    pad = int(pads[pads % S != 0][0])  # a pad below an early leaf (not a pre-root)
+    ispad = set(pads.tolist())
+    under = [p for p in pads.tolist() if p % S > 1 and (p // S) * S + 1 + (p % S - 2) // 2 in ispad]
+    assert under, "the fixture needs an early leaf two levels above the leaves"
+    cases = {
+        "children are not at": (tab, _broken(tab, 3, int(w[3]) + (2 << 20))),
+        "feature index": (tab, _broken(tab, 0, (int(w[0]) & ~0xF) | 6)),
+        "pad word is not exact": (odd, _broken(odd, pad, int(odd.nodes[pad]) | 0x10)),
+        "real node below a pad": (odd, _broken(odd, under[0], (int(odd.nodes[under[0]]) & ~0xF) | 1)),
+        "pre-root word": (odd, _broken(odd, 0, int(odd.nodes[0]) + (1 << 20))),
+        "kinds": (tab, _broken(tab, kinds="p" + tab.kinds[1:])),
+        "leaves": (tab, _broken(tab, leaves=tab.leaves[:-1])),
+        "heap depth": (tab, _broken(tab, heap_depth=11)),
+        "starts inside the heap words": (tab, _broken(tab, roots=tab.roots - (8 << 8))),
+    }
+    # a leaf slot below a pad that differs from the leaf it repeats (an unreachable slot)
+    tree, q = divmod(pad, S)
+    q -= 1  # heap index of the pad in its tree (after the pre-root)
+    while q < S - 1:
+        q = 2 * q + 2  # rightmost descent below the pad: a slot the walk never reads
+    bad = odd.leaves.copy()
+    bad[tree * S + q - (S - 1)] += 1
+    cases["differs from the leaf it repeats"] = (odd, _broken(odd, leaves=bad))
+    heap_check(tab, fp.n_features, "ok")
+    heap_check(odd, fp.n_features, "ok")
+    for why, (good, bad_tab) in cases.items():
+        with pytest.raises(ModelFormatError, match=why):
+            heap_check(bad_tab, fp.n_features, "t")
+        assert good is not bad_tab
+
+
+@pytest.mark.target
+def test_heap_walk_in_c_is_bit_exact_under_sanitizers_and_tampering_is_caught(forest, tmp_path):
+    fp, _ = forest
+    res = export_forest(fp, tmp_path / "ok", "hp")
+    back = load_export(tmp_path / "ok")
+    assert back.layouts == ["heap", "heap"] and back.model_hash == fp.model_hash
+    h = build_harness(tmp_path / "ok", "hp", sanitize=True)
+    rows = _edge_rows(fp, np.random.default_rng(2), n=500)
+    result = check_rows("edge", rows, fp, h, sanitize=True)
+    assert result.n_rows == rows.shape[0] and result.mismatches == 0 and result.sanitizer_mismatches == 0
+    text = res.source.read_text()
+    # a changed heap leaf in NAME.c: C != predict_q, and load_export refuses the tables
+    leaves = fp.tables[0].leaves
+    body = c_words(leaves, "{}", 16)
+    assert body in text
+    changed = text.replace(body, c_words(leaves[:8] ^ 1, "{}", 16) + ",\n    " + c_words(leaves[8:], "{}", 16), 1)
+    (tmp_path / "leaf").mkdir()
+    export_forest(fp, tmp_path / "leaf", "hp")
+    (tmp_path / "leaf" / "hp.c").write_text(changed)
+    bad = build_harness(tmp_path / "leaf", "hp")
+    assert check_rows("random", np.random.default_rng(0).integers(-32768, 32768, (4000, 5)).astype(np.int16),
+                      fp, bad).mismatches > 0
+    with pytest.raises(ExportError):
+        load_export(tmp_path / "leaf")
+    # a heap word whose child index leaves the table: ASan reports the read
+    w0 = int(fp.tables[1].nodes[-1]) if fp.tables[1].roots.size == 0 else int(fp.tables[1].nodes[0])
+    good = f"0x{w0:08X}u"
+    assert good in text
+    oob = f"0x{(w0 & 0xFFFFF) | (0xFFF << 20):08X}u"
+    (tmp_path / "oob").mkdir()
+    export_forest(fp, tmp_path / "oob", "hp")
+    seg1 = text.index("_seg1_nodes[")
+    (tmp_path / "oob" / "hp.c").write_text(text[:seg1] + text[seg1:].replace(good, oob, 1))
+    asan = build_harness(tmp_path / "oob", "hp", sanitize=True)
+    with pytest.raises(ToolchainError, match="AddressSanitizer|runtime error"):
+        asan.predict_sanitized(np.zeros((2, 5), np.int16))
+
+
+@pytest.mark.target
+def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_step(forest, tmp_path):
+    from forestgen.paths import templates_dir
+    from forestgen.target import Emulator, build_model_image
+    from forestgen.target.walkcode import heap_loops
+
+    fp, _ = forest
+    export_forest(fp, tmp_path / "e", "hp")
+    em = Emulator(build_model_image(tmp_path / "e", "hp", tmp_path / "b"), "hp_predict", collect_flash_reads=True)
+    Xq = _edge_rows(fp, np.random.default_rng(3), n=50)[::5]
+    out, stats = em.run(Xq)
+    np.testing.assert_array_equal(out, fp.predict_q(Xq))
+    # the walk is input-independent: heap trees read d + (d & 1) words and one leaf each, no root word
+    reads = np.array([len(s.flash_reads) for s in stats])
+    assert reads.min() == reads.max()
+
+    def flat(runtime_dir=None, opt="-Os"):
+        return [lp for lp in heap_loops(opt, runtime_dir) if lp.inner_branches == 0 and lp.steps == 4]
+
+    for opt in ("-Os", "-O2"):
+        loops = flat(opt=opt)
+        assert loops and all(lp.per_step <= 6 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
+    # the count sees a regression: a leaf test per level in the heap loop leaves one flat loop (the pair one)
+    text = (templates_dir() / "fg_runtime.h").read_text()
+    step = "i = (wi + xi) >> FG_PAIR_L_SHIFT;"
+    assert text.count(step) == 2
+    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "i = ((wi & 15u) == 15u) ? i : ((wi + xi) >> 20);"))
+    assert len(flat(tmp_path)) < len(flat())
