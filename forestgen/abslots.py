@@ -38,7 +38,7 @@ _CDEF_TYPES = """
 typedef int32_t fg_status_t;
 typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
                  uint16_t weight; uint8_t layout; uint8_t n_features; uint16_t n_heap;
-                 const int16_t *leaves; } fg_segment_t;
+                 const int16_t *leaves; uint32_t heap_depth; } fg_segment_t;
 typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
                  uint32_t max_total_trees; const uint8_t *public_key; const uint8_t *base_id;
                  uint32_t min_security_counter; const uint8_t *local_key; } fg_abi_t;

@@ -65,6 +65,7 @@ class BenchConfig:
     unrolled: bool = True  # also measure the unrolled walk (faster, more flash)
     preorder: bool = True  # also measure the table walk over pre-order words (the walk before the pair layout)
     auto: bool = True  # also let `--walk auto` pick walk and table placement (RAM) per model within the budget
+    pair: bool = True  # also measure the pair walk without heap trees (the walk before the heap layout)
     peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
     peer_timeout_s: float = 180.0
     budget: Budget = Budget()
@@ -137,6 +138,14 @@ class _Measurer:
                     preorder_us_typical=p.us(p.cycles_typical),
                     preorder_us_flash=p.us(p.cycles_flash_typical),
                     preorder_cycles_per_cmp=p.cycles_per_comparison,
+                )
+            if self.config.pair:  # the walk before the heap layout, same rows, same run
+                q = m if "heap" not in fp.layouts else measure(out, "model", fp, rows, variant="pair",
+                                                               build_dir=out / "m4pair")
+                self.cache[key].update(
+                    pair_model_bytes=q.model_bytes, pair_bytes_per_node=q.bytes_per_node,
+                    pair_instructions_mean=q.instructions_mean, pair_us_typical=q.us(q.cycles_typical),
+                    pair_us_flash=q.us(q.cycles_flash_typical),
                 )
             if self.config.unrolled:
                 # the faster walk costs flash: measured on a 2 MiB part so that large models still link
@@ -335,6 +344,9 @@ def bench_markdown(result: dict) -> str:
     budget = Budget(**{k: v for k, v in b.items() if k != "latency_us"})
     head = ("| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B "
             "| M4 instr mean/worst | instr / cycles per cmp | µs 0-wait | µs flash | host ns | mism. |")
+    pair = any("pair_us_flash" in r for r in result["rows"])
+    if pair:
+        head += " pair walk (before heap): B/node, instr, µs 0-wait / flash |"
     if preorder:
         head += " pre-order walk (before): instr, µs 0-wait / flash |"
     if unrolled:
@@ -347,9 +359,10 @@ def bench_markdown(result: dict) -> str:
         f"Budget: {b['loop_hz']:.0f} Hz loop, ≤ {100 * b['tick_share']:.0f} % of a tick for the model "
         f"({b['latency_us']:.0f} µs), ≤ {b['flash_bytes'] / 1024:.0f} KiB of model flash. "
         "µs at 168 MHz from emulated instruction counts and the cycle model of docs/target.md "
-        "(zero-wait / with 5 flash wait states behind the ART cache). Table walk: 4 B/node (fg_runtime.h), pair "
-        "layout (the default, docs/architecture.md); 'cmp' = an internal node visited; pre-order walk: the table "
-        "walk before the pair layout, same model and rows; unrolled: if/else code (`forestgen export --walk "
+        "(zero-wait / with 5 flash wait states behind the ART cache). Table walk (fg_runtime.h, the default): "
+        "complete-enough trees in the heap layout (≈ 3 B/node), the others in the pair layout (4 B/node; "
+        "docs/architecture.md); 'cmp' = an internal node visited; pair walk: the table walk without heap trees "
+        "(before the heap layout); pre-order walk: the table walk before the pair layout, same model and rows; unrolled: if/else code (`forestgen export --walk "
         "unrolled`). 'mism.' = C vs Python fixed-point mismatches.",
         "",
         head,
@@ -363,6 +376,9 @@ def bench_markdown(result: dict) -> str:
             f"{r.get('m4_instructions_per_cmp', float('nan')):.2f} / {r.get('m4_cycles_per_cmp', float('nan')):.2f} | "
             f"{r['m4_us_typical']:.0f} | {r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
         )
+        if pair:
+            line += (f" {r['pair_bytes_per_node']:.2f}, {r['pair_instructions_mean']:.0f}, {r['pair_us_typical']:.0f} / "
+                     f"{r['pair_us_flash']:.0f} |")
         if preorder:
             line += f" {r['preorder_instructions_mean']:.0f}, {r['preorder_us_typical']:.0f} / {r['preorder_us_flash']:.0f} |"
         if unrolled:

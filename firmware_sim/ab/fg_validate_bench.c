@@ -61,6 +61,7 @@ static uint32_t fg_vb_base(const uint32_t *p, fg_segment_t *seg)
     seg->n_features = (uint8_t)p[2];
     seg->n_heap = 0u;
     seg->leaves = NULL;
+    seg->heap_depth = 0u;
     return 1u;
 }
 
@@ -105,6 +106,7 @@ int32_t fg_vb_selftest(const int16_t *in)
     segs[n].n_features = h.n_features;
     segs[n].n_heap = 0u;
     segs[n].leaves = NULL;
+    segs[n].heap_depth = 0u;
     return (int32_t)fg_segment_selftest(blob, segs, n + 1u, p[7] + (uint32_t)h.weight * h.n_trees);
 }
 

@@ -129,6 +129,14 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
     return plain, plain_em
 
 
+#: ``measure`` variants that re-export the table walk in an earlier node layout: ``preorder`` (the walk
+#: before issue 12) and ``pair`` (no heap trees: the walk before the heap layout).
+LAYOUT_VARIANTS = {
+    "preorder": lambda fp: "preorder",
+    "pair": lambda fp: ["pair" if lay == "heap" else lay for lay in fp.layouts],
+}
+
+
 def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, variant: str | None = None,
             memory: MemoryConfig = MemoryConfig(), cycle_model: CycleModel = CycleModel(),
             build_dir: Path | str | None = None) -> Measurement:
@@ -142,9 +150,9 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
         raise VerificationError(f"{export_dir}: the export holds model {manifest['model_hash'][:16]}, not the "
                                 f"forest given ({forest.model_hash[:16]}); pass the forest of that export")
     exported, place = manifest["walk"], manifest.get("place", "flash")
-    if variant == "preorder":  # the table walk over the canonical pre-order words (the walk before issue 12)
-        export_dir = export_forest(forest.with_layout("preorder"), build / "preorder_export", name, "table",
-                                   place=place).out_dir
+    if variant in LAYOUT_VARIANTS:  # the table walk with every segment in an earlier layout (same model)
+        export_dir = export_forest(forest.with_layout(LAYOUT_VARIANTS[variant](forest)), build / f"{variant}_export",
+                                   name, "table", place=place).out_dir
     elif variant is not None and validate_walk(variant) != exported:  # another walk of the same forest
         export_dir = export_forest(forest, build / f"{variant}_export", name, variant, place=place).out_dir
     variant = exported if variant is None else variant

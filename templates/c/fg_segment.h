@@ -556,6 +556,7 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     out->n_features = (uint8_t)h.n_features;
     out->n_heap = 0u;
     out->leaves = NULL;
+    out->heap_depth = 0u;
     return FG_OK;
 }
 
