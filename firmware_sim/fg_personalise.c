@@ -236,7 +236,9 @@ static fg_segment_t fg__pers_segment(const uint32_t *b)
     s.weight = fg_le16_read(h + FG_BLOB_OFF_WEIGHT);
     s.layout = (uint8_t)FG_LAYOUT_PREORDER;
     s.n_features = h[FG_BLOB_OFF_N_FEATURES];
-    s.reserved = 0u;
+    s.n_heap = 0u;
+    s.leaves = NULL;
+    s.heap_depth = 0u;
     return s;
 }
 

@@ -36,7 +36,7 @@ R_MAX = 4095
 MAX_INPUT_FRAC_BITS = 15
 MAX_LEAF_FRAC_BITS = 14
 BYTES_PER_NODE = 4
-SEGMENT_STRUCT_BYTES = 24  # sizeof(fg_segment_t) on a 32-bit target (3 pointers, u32, 2×u16, 2×u8, u16)
+SEGMENT_STRUCT_BYTES = 28  # sizeof(fg_segment_t) on a 32-bit target (3 pointers, 2×u32, 2×u16, 2×u8, u16)
 ROUNDING_RULE = "y = floor((2*acc + W) / (2*W)), acc = sum_s w_s*sum_t leaf_t, W = sum_s w_s*n_s (round half up)"
 INPUT_ROUNDING = "q = clip(rint(x*2^f), -32768, 32767), rint = round half to even; saturating"
 FORMAT_VERSION = 1

@@ -241,7 +241,7 @@ def test_every_walk_has_the_same_header_api_and_records_its_walk(walk_exports, s
     macros = api(table.header.read_text())
     fp = table.forest
     upd = fp.segments[1]
-    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": fp.tables[1].table_bytes + 24}
+    resident = {"table": fp.table_bytes, "unrolled": 0, "hybrid": fp.tables[1].table_bytes + 28}
     assert fp.tables[1].table_bytes == (4 * upd.n_nodes + 4 * upd.n_trees if fp.layouts[1] == "pair" else
                                         4 * fp.tables[1].nodes.size + 4 * upd.n_trees + 2 * fp.tables[1].leaves.size)
     for walk, res in walk_exports.items():

@@ -62,7 +62,7 @@ def test_heap_choice_is_the_byte_rule_per_tree():
     tab = fp.tables[0]
     assert fp.layouts == ["heap"] and tab.kinds == "hph" and tab.heap_depth == 2
     assert heap_tree_bytes(np.array([2, 3])).tolist() == [20, 48]
-    assert fp.table_bytes == 2 * 4 * 3 + 2 * 2 * 4 + 4 * 7 + 4 * 1 + 24  # heap words + leaves, pair words + root
+    assert fp.table_bytes == 2 * 4 * 3 + 2 * 2 * 4 + 4 * 7 + 4 * 1 + 28  # heap words + leaves, pair words + root
     with pytest.raises(QuantizationError, match="no tree is complete enough"):
         FixedPointForest.from_words([(path, [0], 1)], [0] * 3, 0, layout="heap")
     sixteen = FixedPointForest.from_words([(full, [0], 1)], [0] * 16, 0)
@@ -161,7 +161,9 @@ def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_s
 
     fp, _ = forest
     export_forest(fp, tmp_path / "e", "hp")
-    em = Emulator(build_model_image(tmp_path / "e", "hp", tmp_path / "b"), "hp_predict", collect_flash_reads=True)
+    image = build_model_image(tmp_path / "e", "hp", tmp_path / "b")
+    assert image.bytes_of("hp")["rodata"] == fp.table_bytes  # words, roots, int16 leaves, 28-byte fg_segment_t
+    em = Emulator(image, "hp_predict", collect_flash_reads=True)
     Xq = _edge_rows(fp, np.random.default_rng(3), n=50)[::5]
     out, stats = em.run(Xq)
     np.testing.assert_array_equal(out, fp.predict_q(Xq))
