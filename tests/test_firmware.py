@@ -218,7 +218,7 @@ def test_bench_harness_survives_lto(model, tmp_path):
                       extra_cflags=["-flto"], name="lto",
                       defines={"FG_MODEL_HEADER": '"fwm.h"', "FG_MODEL_PREDICT": "fwm_predict",
                                "FG_MODEL_N_FEATURES": "FWM_N_FEATURES"})
-    assert img.symbol("fwm_predict").size > 16 and img.symbol("fwm_seg0_nodes").size == 4 * model[1].segments[0].n_nodes
+    assert img.symbol("fwm_predict").size > 16 and img.symbol("fwm_seg0_nodes").size == 4 * model[1].tables[0].nodes.size
     rows = np.random.default_rng(1).integers(-3000, 3000, (20, model[1].n_features)).astype(np.int16)
     em = Emulator(img, "fwm_predict", input_symbol="fg_bench_input")
     got = [em.call(r) for r in rows]
