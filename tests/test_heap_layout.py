@@ -179,7 +179,7 @@ def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_s
         assert loops and all(lp.per_step <= 6 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
     # the count sees a regression: a leaf test per level in the heap loop leaves one flat loop (the pair one)
     text = (templates_dir() / "fg_runtime.h").read_text()
-    step = "i = (wi + xi) >> FG_PAIR_L_SHIFT;"
-    assert text.count(step) == 2
-    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "i = ((wi & 15u) == 15u) ? i : ((wi + xi) >> 20);"))
+    step = "(i) = (wi_ + xi_) >> FG_PAIR_L_SHIFT;"
+    assert text.count(step) == 1
+    (tmp_path / "fg_runtime.h").write_text(text.replace(step, "(i) = ((wi_ & 15u) == 15u) ? (i) : ((wi_ + xi_) >> 20);"))
     assert len(flat(tmp_path)) < len(flat())

@@ -317,6 +317,18 @@ static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
 
 /* ---------------------------------------------------------------- heap layout */
 
+/* One level of two heap trees of a block (indices i, j from the block's base t), the two word loads
+ * first, then the two input loads, so that the compiler keeps each pair of loads together. */
+#define FG_HEAP_STEP2(t, i, j)                                                                     \
+    do {                                                                                           \
+        const uint32_t wi_ = (t)[i];                                                               \
+        const uint32_t wj_ = (t)[j];                                                               \
+        const uint32_t xi_ = xb[wi_ & FG_PAIR_F_MASK];                                             \
+        const uint32_t xj_ = xb[wj_ & FG_PAIR_F_MASK];                                             \
+        (i) = (wi_ + xi_) >> FG_PAIR_L_SHIFT;                                                      \
+        (j) = (wj_ + xj_) >> FG_PAIR_L_SHIFT;                                                      \
+    } while (0)
+
 /* One heap step (a pair step: L = 2q + 1 in the word). */
 #define FG_HEAP_STEP(t, i) (((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT)
 
@@ -338,18 +350,8 @@ static inline int32_t fg_heap_sum(const fg_segment_t *seg, const uint32_t *xb)
     for (; m >= 2u; m -= 2u) {
         uint32_t i = 0u, j = stride; /* tree 1 at 0, tree 2 at S */
         do { /* two levels of both trees per pass, their loads side by side */
-            uint32_t wi = t[i];
-            uint32_t wj = t[j];
-            uint32_t xi = xb[wi & FG_PAIR_F_MASK];
-            uint32_t xj = xb[wj & FG_PAIR_F_MASK];
-            i = (wi + xi) >> FG_PAIR_L_SHIFT;
-            j = (wj + xj) >> FG_PAIR_L_SHIFT;
-            wi = t[i];
-            wj = t[j];
-            xi = xb[wi & FG_PAIR_F_MASK];
-            xj = xb[wj & FG_PAIR_F_MASK];
-            i = (wi + xi) >> FG_PAIR_L_SHIFT;
-            j = (wj + xj) >> FG_PAIR_L_SHIFT;
+            FG_HEAP_STEP2(t, i, j);
+            FG_HEAP_STEP2(t, i, j);
         } while (i < stride);
         acc += (int32_t)leaves[lb + i] + (int32_t)leaves[(lb + j) + boff];
         t += 2u * stride;
