@@ -65,7 +65,7 @@ class BenchConfig:
     unrolled: bool = True  # also measure the unrolled walk (faster, more flash)
     preorder: bool = True  # also measure the table walk over pre-order words (the walk before the pair layout)
     auto: bool = True  # also let `--walk auto` pick walk and table placement (RAM) per model within the budget
-    pair: bool = True  # also measure the pair walk without heap trees (the walk before the heap layout)
+    heap: bool = True  # also measure the table walk with complete-enough trees in the heap layout (fewer bytes)
     peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
     peer_timeout_s: float = 180.0
     budget: Budget = Budget()
@@ -139,13 +139,13 @@ class _Measurer:
                     preorder_us_flash=p.us(p.cycles_flash_typical),
                     preorder_cycles_per_cmp=p.cycles_per_comparison,
                 )
-            if self.config.pair:  # the walk before the heap layout, same rows, same run
-                q = m if "heap" not in fp.layouts else measure(out, "model", fp, rows, variant="pair",
-                                                               build_dir=out / "m4pair")
+            if self.config.heap:  # the heap layout beside the default, same rows, same run
+                q = m if "heap" not in fp.with_layout("heap").layouts else measure(
+                    out, "model", fp, rows, variant="heap", build_dir=out / "m4heap")
                 self.cache[key].update(
-                    pair_model_bytes=q.model_bytes, pair_bytes_per_node=q.bytes_per_node,
-                    pair_instructions_mean=q.instructions_mean, pair_us_typical=q.us(q.cycles_typical),
-                    pair_us_flash=q.us(q.cycles_flash_typical),
+                    heap_model_bytes=q.model_bytes, heap_bytes_per_node=q.bytes_per_node,
+                    heap_instructions_mean=q.instructions_mean, heap_us_typical=q.us(q.cycles_typical),
+                    heap_us_flash=q.us(q.cycles_flash_typical),
                 )
             if self.config.unrolled:
                 # the faster walk costs flash: measured on a 2 MiB part so that large models still link
@@ -344,9 +344,9 @@ def bench_markdown(result: dict) -> str:
     budget = Budget(**{k: v for k, v in b.items() if k != "latency_us"})
     head = ("| subject | policy | k | upd | R² float | R² fixed | trees | nodes | model KiB | B/node | flash KiB | RAM B "
             "| M4 instr mean/worst | instr / cycles per cmp | µs 0-wait | µs flash | host ns | mism. |")
-    pair = any("pair_us_flash" in r for r in result["rows"])
-    if pair:
-        head += " pair walk (before heap): B/node, instr, µs 0-wait / flash |"
+    heap = any("heap_us_flash" in r for r in result["rows"])
+    if heap:
+        head += " heap layout: B/node, instr, µs 0-wait / flash |"
     if preorder:
         head += " pre-order walk (before): instr, µs 0-wait / flash |"
     if unrolled:
@@ -360,9 +360,9 @@ def bench_markdown(result: dict) -> str:
         f"({b['latency_us']:.0f} µs), ≤ {b['flash_bytes'] / 1024:.0f} KiB of model flash. "
         "µs at 168 MHz from emulated instruction counts and the cycle model of docs/target.md "
         "(zero-wait / with 5 flash wait states behind the ART cache). Table walk (fg_runtime.h, the default): "
-        "complete-enough trees in the heap layout (≈ 3 B/node), the others in the pair layout (4 B/node; "
-        "docs/architecture.md); 'cmp' = an internal node visited; pair walk: the table walk without heap trees "
-        "(before the heap layout); pre-order walk: the table walk before the pair layout, same model and rows; unrolled: if/else code (`forestgen export --walk "
+        "pair layout (4 B/node, docs/architecture.md); 'cmp' = an internal node visited; heap layout: the table "
+        "walk with complete-enough trees in the heap layout (≈ 3 B/node, `forestgen export --layout heap`); "
+        "pre-order walk: the table walk before the pair layout, same model and rows; unrolled: if/else code (`forestgen export --walk "
         "unrolled`). 'mism.' = C vs Python fixed-point mismatches.",
         "",
         head,
@@ -376,9 +376,9 @@ def bench_markdown(result: dict) -> str:
             f"{r.get('m4_instructions_per_cmp', float('nan')):.2f} / {r.get('m4_cycles_per_cmp', float('nan')):.2f} | "
             f"{r['m4_us_typical']:.0f} | {r['m4_us_flash']:.0f} | {r['host_ns']:.0f} | {r['mismatches']} |"
         )
-        if pair:
-            line += (f" {r['pair_bytes_per_node']:.2f}, {r['pair_instructions_mean']:.0f}, {r['pair_us_typical']:.0f} / "
-                     f"{r['pair_us_flash']:.0f} |")
+        if heap:
+            line += (f" {r['heap_bytes_per_node']:.2f}, {r['heap_instructions_mean']:.0f}, {r['heap_us_typical']:.0f} / "
+                     f"{r['heap_us_flash']:.0f} |")
         if preorder:
             line += f" {r['preorder_instructions_mean']:.0f}, {r['preorder_us_typical']:.0f} / {r['preorder_us_flash']:.0f} |"
         if unrolled:

@@ -7,8 +7,8 @@ The rules (each argued in docs/fixed-point.md and enforced by tests/test_fixedpo
   ``q <= floor(t·2^f)`` exactly; nodes whose threshold leaves the int16 range always go one way
   and are collapsed into their live child;
 * layout: pre-order node words (docs/architecture.md), right offset <= 4095, the canonical form; each
-  segment is walked in the pair layout of ``forestgen.layout`` when it fits, with its complete-enough
-  trees in the heap layout of ``forestgen.heaplayout`` (``layout="auto"``);
+  segment is walked in the pair layout of ``forestgen.layout`` when it fits (``layout="auto"``), or
+  with its complete-enough trees in the heap layout of ``forestgen.heaplayout`` (``layout="heap"``);
 * leaves: int16 in Q(leaf_frac_bits), ``rint``; int32 accumulator bound proven here;
 * output: ``floor((2·acc + W) / (2·W))`` in the leaf Q format.
 """
@@ -164,19 +164,16 @@ class FixedPointForest:
         self.tables = [self._tables(s, lay) for s, lay in zip(self.segments, per_segment)]
 
     def _tables(self, seg: FixedSegment, layout: str) -> SegmentTables:
-        """The tables the C walks for one segment: pair layout when it fits (or asked), else pre-order."""
+        """The tables the C walks for one segment: pair layout when it fits (or asked), else pre-order;
+        ``heap``: the heap layout when a tree is complete enough, else as ``auto``."""
         if layout not in ("auto", *LAYOUTS):
             raise QuantizationError(f"unknown node layout {layout!r}; choose auto, {' or '.join(LAYOUTS)}")
         why = pair_unsupported(seg.nodes, seg.roots, self.n_features, seg.path_nodes)
-        if layout in (PAIR, HEAP) and why:
+        if layout == PAIR and why:
             raise QuantizationError(f"segment {seg.label!r} cannot use the {layout} layout: {why}")
         if layout == PREORDER or why:
             return SegmentTables(PREORDER, seg.nodes, seg.roots)
-        heap = heap_trees(seg.nodes, seg.roots, seg.path_nodes)[0] if layout != PAIR else None
-        if layout == HEAP and not heap.any():
-            raise QuantizationError(f"segment {seg.label!r} cannot use the heap layout: no tree is complete enough "
-                                    "(padding would cost more bytes than the heap layout saves)")
-        if heap is not None and heap.any():
+        if layout == HEAP and heap_trees(seg.nodes, seg.roots, seg.path_nodes)[0].any():
             tables = heap_encode(seg.nodes, seg.roots, seg.path_nodes)
             heap_check(tables, self.n_features, f"segment {seg.label!r}")  # the encoder is checked every time
             return tables
@@ -582,9 +579,9 @@ def quantize(
 
     QuantizationError when the input formats do not cover the training range and nodes collapse
     (the model's structure would change for training inputs; docs/fixed-point.md, "Collapse"),
-    unless ``allow_collapse``. ``layout`` = "auto" (pair layout per segment when it fits, complete-enough
-    trees in the heap layout), "heap", "pair" (no heap trees) or "preorder" (the C tables' node layout;
-    the model and its hash are the same)."""
+    unless ``allow_collapse``. ``layout`` = "auto" or "pair" (pair layout per segment when it fits),
+    "heap" (complete-enough trees in the heap layout: fewer bytes; segments without such a tree as
+    "auto") or "preorder" (the C tables' node layout; the model and its hash are the same)."""
     ir = model if isinstance(model, ForestIR) else to_ir(model, feature_names, feature_units)
     ifb = _choose_input_frac_bits(ir, X_train, input_frac_bits, headroom)
     laid = [

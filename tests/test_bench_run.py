@@ -48,9 +48,9 @@ def test_bench_rows_policies_and_budget(tmp_path, monkeypatch):
     md = bench_markdown(res)
     assert "| S01 | always | 3 |" in md and "Which policies fit" in md and "Side by side with emlearn" in md
     assert "pre-order walk (before)" in md and "why not" in md
-    # the pair walk without heap trees (the walk before the heap layout), same rows, same run
-    assert all(r["pair_instructions_mean"] > 0 and r["pair_us_flash"] > 0 and r["pair_bytes_per_node"] > 0 for r in rows)
-    assert "pair walk (before heap)" in md
+    # the heap layout beside the default walk, same rows, same run (fewer table bytes where trees are complete)
+    assert all(r["heap_instructions_mean"] > 0 and r["heap_us_flash"] > 0 and r["heap_bytes_per_node"] > 0 for r in rows)
+    assert "heap layout: B/node" in md
     # the unrolled walk: faster per visited node, more flash per node (on the largest model: on the smallest the
     # table walk's code, 0.7 KB with the M4 four-tree schedule, weighs more than a few tiny trees)
     assert all(r["unrolled_instructions_mean"] < r["m4_instructions_mean"] for r in rows)

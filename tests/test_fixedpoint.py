@@ -127,7 +127,8 @@ def test_layout_is_preorder_with_implicit_left_child(data):
     np.testing.assert_array_equal(fa.segments[0].nodes, fb.segments[0].nodes)
     assert fa.max_path_nodes() == t.depth() + 1
     assert fa.with_layout("pair").table_bytes == 4 * fa.n_nodes + 4 * 1 + 28  # + sizeof(fg_segment_t)
-    assert fa.layouts == ["heap"] and fa.table_bytes == 4 * 32 + 2 * 32 + 28  # depth 5 (+ the pre-root pad), no root word
+    fh = fa.with_layout("heap")  # complete enough: depth 5 (+ the pre-root pad), no root word
+    assert fa.layouts == ["pair"] and fh.layouts == ["heap"] and fh.table_bytes == 4 * 32 + 2 * 32 + 28
 
 
 def _left_comb(m):

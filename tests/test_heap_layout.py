@@ -28,7 +28,8 @@ def forest():
     b = RandomForestRegressor(2, max_depth=6, min_samples_leaf=200, random_state=2).fit(X, y)  # sparse: pair
     c = RandomForestRegressor(5, max_depth=5, min_samples_leaf=8, random_state=1).fit(X[:500], y[:500])
     seg0 = [from_sklearn(t) for t in a.estimators_ + b.estimators_]
-    return quantize(hybrid([(seg0, 1, "base"), ([from_sklearn(t) for t in c.estimators_], 2, "upd")], X), X_train=X), X
+    model = hybrid([(seg0, 1, "base"), ([from_sklearn(t) for t in c.estimators_], 2, "upd")], X)
+    return quantize(model, X_train=X, layout="heap"), X
 
 
 def test_heap_tables_round_trip_and_walk_like_preorder(forest):
@@ -58,15 +59,17 @@ def test_heap_choice_is_the_byte_rule_per_tree():
     five = encode_nodes([2, 0, 2, 0, 0], [1, 0, 0, 0, 0], [0, 9, 4, 8, 7])
     path = encode_nodes([2, 0, 2, 0, 2, 0, 0], [0, 0, 1, 0, 2, 0, 0], [1, 1, 2, 2, 3, 3, 4])
     words = np.concatenate([full, path, five])
-    fp = FixedPointForest.from_words([(words, [0, 7, 14], 1)], [0] * 3, 0)
+    fp = FixedPointForest.from_words([(words, [0, 7, 14], 1)], [0] * 3, 0, layout="heap")
     tab = fp.tables[0]
+    assert FixedPointForest.from_words([(words, [0, 7, 14], 1)], [0] * 3, 0).layouts == ["pair"]  # auto: pair
     assert fp.layouts == ["heap"] and tab.kinds == "hph" and tab.heap_depth == 2
     assert heap_tree_bytes(np.array([2, 3])).tolist() == [20, 48]
     assert fp.table_bytes == 2 * 4 * 3 + 2 * 2 * 4 + 4 * 7 + 4 * 1 + 28  # heap words + leaves, pair words + root
-    with pytest.raises(QuantizationError, match="no tree is complete enough"):
-        FixedPointForest.from_words([(path, [0], 1)], [0] * 3, 0, layout="heap")
-    sixteen = FixedPointForest.from_words([(full, [0], 1)], [0] * 16, 0)
-    assert sixteen.layouts == ["preorder"]  # slot 15 is the pads'
+    # no tree complete enough: the pair layout; 16 features: pre-order (slot 15 is the pads')
+    assert FixedPointForest.from_words([(path, [0], 1)], [0] * 3, 0, layout="heap").layouts == ["pair"]
+    assert FixedPointForest.from_words([(full, [0], 1)], [0] * 16, 0, layout="heap").layouts == ["preorder"]
+    with pytest.raises(QuantizationError, match="unknown node layout"):
+        FixedPointForest.from_words([(full, [0], 1)], [0] * 3, 0, layout="heaps")
 
 
 def _broken(tab: SegmentTables, k: int | None = None, word: int | None = None, **changes) -> SegmentTables:

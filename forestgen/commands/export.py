@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-collapse", action="store_true",
                    help="export even if the input formats do not cover the training range and nodes collapse "
                         "(default: refused with the number of nodes lost; docs/fixed-point.md)")
+    p.add_argument("--layout", choices=("auto", "heap", "pair", "preorder"), default="auto",
+                   help="node layout of the tables: auto/pair (the pair layout, default), heap (complete-enough trees "
+                        "breadth-first with int16 leaves: fewer bytes, docs/architecture.md), preorder")
     p.add_argument("--place", default="flash", metavar="flash|ram|ram:KIB",
                    help="where the tables live at run time: flash (default), or ram: the resident segments, base "
                         "first, while they fit KIB (default 112) are copied to RAM at boot and read with no flash "
@@ -138,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
     if walk == "auto":
         walk, place, extra = auto_walk(args, model, frac_bits)
     result = export(model, args.out, name=args.name, walk=walk, blobs=args.blob, key=key, security_counter=counter,
-                    place=place, extra_manifest=extra,
+                    place=place, extra_manifest=extra, layout=args.layout,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest

@@ -13,12 +13,12 @@ HELP = "measure a model on a Cortex-M4F (flash/RAM, emulated instructions, cycle
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=Path, help="an export folder (NAME.h/.c/.json) or a model file")
     p.add_argument("--name", default=None, help="model name inside the export folder (default: the only one)")
-    p.add_argument("--variant", choices=("export", "table", "unrolled", "hybrid", "pair", "preorder", "all"),
+    p.add_argument("--variant", choices=("export", "table", "unrolled", "hybrid", "heap", "pair", "preorder", "all"),
                    default="export",
-                   help="walk to measure: the one the export holds (default), table (fg_runtime.h, heap/pair layouts), "
-                        "unrolled if/else trees, hybrid (unrolled base + update tables), pair (the table walk without "
-                        "heap trees), preorder (the table walk over pre-order words, the walk before the pair layout), "
-                        "or all side by side")
+                   help="walk to measure: the one the export holds (default), table (fg_runtime.h), unrolled if/else "
+                        "trees, hybrid (unrolled base + update tables), heap (the table walk with complete-enough "
+                        "trees in the heap layout), pair (no heap trees), preorder (the table walk over pre-order "
+                        "words, the walk before the pair layout), or all side by side")
     p.add_argument("--rows", type=options.int_range(1, 5000), default=100, help="real feature rows to emulate, 1..5000 (default 100)")
     p.add_argument("--flash-kb", type=options.int_range(1, 1 << 16), default=1024, help="flash size of the part in KiB (default 1024)")
     p.add_argument("--ram-kb", type=options.int_range(1, 1 << 16), default=192, help="RAM size of the part in KiB (default 192)")
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     cycles = CycleModel(clock_hz=args.mhz * 1e6, flash_wait_states=args.wait_states)
     print(f"model {name}: {fp.n_trees} trees in {len(fp.segments)} segment(s), {fp.n_nodes} nodes; "
           f"part: {args.flash_kb} KiB flash, {args.ram_kb} KiB RAM, {args.mhz:g} MHz, {args.wait_states} WS")
-    variants = {"all": ("table", "pair", "preorder", "unrolled", "hybrid"), "export": (None,)}.get(args.variant, (args.variant,))
+    variants = {"all": ("table", "heap", "pair", "preorder", "unrolled", "hybrid"), "export": (None,)}.get(args.variant, (args.variant,))
     for variant in variants:
         m = measure(export_dir, name, fp, Xq, variant, memory, cycles)
         print(format_measurement(m))

@@ -129,11 +129,12 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
     return plain, plain_em
 
 
-#: ``measure`` variants that re-export the table walk in an earlier node layout: ``preorder`` (the walk
-#: before issue 12) and ``pair`` (no heap trees: the walk before the heap layout).
+#: ``measure`` variants that re-export the table walk in another node layout: ``heap`` (complete-enough
+#: trees in the heap layout), ``pair`` (no heap trees) and ``preorder`` (the walk before issue 12).
 LAYOUT_VARIANTS = {
-    "preorder": lambda fp: "preorder",
+    "heap": lambda fp: "heap",
     "pair": lambda fp: ["pair" if lay == "heap" else lay for lay in fp.layouts],
+    "preorder": lambda fp: "preorder",
 }
 
 
