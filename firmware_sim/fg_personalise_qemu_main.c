@@ -107,7 +107,9 @@ int main(void)
     base.weight = (uint16_t)fg_pq_base_weight;
     base.layout = (uint8_t)FG_LAYOUT_PREORDER;
     base.n_features = (uint8_t)fg_pq_cfg.n_features;
-    base.reserved = 0u;
+    base.n_heap = 0u;
+    base.leaves = NULL;
+    base.heap_depth = 0u;
     abi.abi_id = fg_pq_abi_id;
     abi.n_features = fg_pq_cfg.n_features;
     abi.max_depth = 12u;
