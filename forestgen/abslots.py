@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import os
 import struct
 import sys
+import tempfile
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum
@@ -127,10 +129,16 @@ def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequenc
         ffi.cdef(cdef + consts)
         ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
                        extra_compile_args=list(flags), extra_link_args=list(link_flags))
-        try:
-            built = [Path(ffi.compile(tmpdir=str(out), verbose=False))]
-        except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
-            raise ToolchainError(f"building {what} failed: {exc}") from exc
+        # A private build folder per build, then one atomic rename: builds of other flags (the
+        # FG_ALLOW_UNSIGNED_DEV loader, sanitized builds) or other processes sharing the cache never
+        # mix object files, and nobody imports a half-written module.
+        with tempfile.TemporaryDirectory(prefix=f"{name}-", dir=out) as tmp:
+            try:
+                so = Path(ffi.compile(tmpdir=tmp, verbose=False))
+            except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
+                raise ToolchainError(f"building {what} failed: {exc}") from exc
+            built = [out / so.name]
+            os.replace(so, built[0])
     spec = importlib.util.spec_from_file_location(name, built[0])
     module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
     sys.modules[name] = module
