@@ -234,41 +234,43 @@ static inline uint32_t fg__fit_count(uint32_t word)
     return (word >> 8) & 0xFFu;
 }
 
-/* One feature's share of a node's split search: the candidate positions p in [o, end) (rows up to
- * p go left; end[0] is still a row of the node) and the W_L, delta of the rows before o. */
+/* A node's split search: the rows order[f][lo, hi) of every feature f, visited from `rot` on,
+ * cyclic (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). In each feature
+ * the first msl - 1 rows only enter the sums; the candidates are the positions p in
+ * [lo + msl - 1, hi - msl) (rows up to p go left; the row after p is still in the node). */
 typedef struct {
-    const uint32_t *o;
-    const uint32_t *end;
-    uint32_t wl;
-    uint32_t delta;
-} fg__fit_lane_t;
-
-/* A node's split search (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). */
-typedef struct {
-    uint32_t w;                /* 0: W of the node */
-    const uint32_t *e;         /* 4: the node's terms e[row] */
-    uint32_t b2lo, b2hi;       /* 8, 12: D^2 of the best candidate so far (0: none) */
-    uint32_t bd;               /* 16: W_L * W_R of the best candidate */
-    uint32_t n;                /* 20: lanes, in visit order */
-    const uint32_t *at;        /* 24: out: the best position (0: no candidate beat the start) */
-    const fg__fit_lane_t *hit; /* 28: out: its lane */
-    fg__fit_lane_t lane[FG_FIT_MAX_FEATURES]; /* 32 */
+    uint32_t w;                                 /* 0: W of the node */
+    const uint32_t *e;                          /* 4: the node's terms e[row] */
+    uint32_t b2lo, b2hi;                        /* 8, 12: D^2 of the best candidate so far (0: none) */
+    uint32_t bd;                                /* 16: W_L * W_R of the best candidate */
+    uint32_t nf;                                /* 20: features */
+    const uint32_t *at;                         /* 24: out: the best position (0: none beat the start) */
+    uint32_t hit;                               /* 28: out: its feature */
+    const uint32_t (*order)[FG_FIT_MAX_ROWS];   /* 32: the work's order[][] */
+    uint32_t stride;                            /* 36: bytes of one order[f] */
+    uint32_t lo;                                /* 40 */
+    uint32_t end;                               /* 44: hi - msl */
+    uint32_t prefix;                            /* 48: msl - 1 */
+    uint32_t rot;                               /* 52: the first feature */
 } fg__fit_job_t;
 
-/* The candidates of every lane in order. e[row] = cy * W - S * count (mod 2^32), so after row p
- * delta = S_L * W - S * W_L, exact although the terms wrap: |S_L * W - S * W_L| < 2^30 (docs/fit-q.md,
- * "No overflow"). A candidate (x differs from the next row's) replaces the best only if its gain is
- * strictly greater (the first candidate of the visit order wins ties). */
+/* The candidates of every feature in visit order. e[row] = cy * W - S * count (mod 2^32), so after
+ * row p delta = S_L * W - S * W_L, exact although the terms wrap: |S_L * W - S * W_L| < 2^30
+ * (docs/fit-q.md, "No overflow"). A candidate (x differs from the next row's) replaces the best only
+ * if its gain is strictly greater (the first candidate of the visit order wins ties). */
 static inline void fg__fit_scan_c(fg__fit_job_t *job)
 {
     const uint32_t w = job->w, *e = job->e;
-    uint32_t i, bd = job->bd;
+    uint32_t i, k, f = job->rot, bd = job->bd;
     uint64_t b2 = ((uint64_t)job->b2hi << 32) | job->b2lo;
-    for (i = 0; i < job->n; i++) {
-        const fg__fit_lane_t *lane = &job->lane[i];
-        const uint32_t *o = lane->o;
-        uint32_t wl = lane->wl, delta = lane->delta;
-        for (; o < lane->end; o++) {
+    for (i = 0; i < job->nf; i++) {
+        const uint32_t *o = job->order[f] + job->lo, *end = job->order[f] + job->end;
+        uint32_t wl = 0, delta = 0;
+        for (k = 0; k < job->prefix; k++, o++) {
+            wl += fg__fit_count(*o);
+            delta += e[*o & 0xFFu];
+        }
+        for (; o < end; o++) {
             uint32_t word = o[0];
             wl += fg__fit_count(word);
             delta += e[word & 0xFFu];
@@ -280,10 +282,11 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
                     b2 = a2;
                     bd = d;
                     job->at = o;
-                    job->hit = lane;
+                    job->hit = f;
                 }
             }
         }
+        f = f + 1u < job->nf ? f + 1u : 0u;
     }
     job->b2lo = (uint32_t)b2;
     job->b2hi = (uint32_t)(b2 >> 32);
@@ -294,14 +297,13 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
     !defined(FG_FIT_PORTABLE)
 #define FG_FIT_SCAN_THUMB2 1
 #define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
-typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, lane) == 32u &&
-                                 sizeof(fg__fit_lane_t) == 16u) ? 1 : -1];
+typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, rot) == 52u) ? 1 : -1];
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
  * are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt. Build with -DFG_FIT_PORTABLE
  * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
- * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R, r10 lane;
- * [sp] at, [sp+4] hit, [sp+8] next lane, [sp+12] lanes end, [sp+16] job. */
+ * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R;
+ * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job. */
 __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
 {
     __asm__ volatile(
@@ -317,15 +319,38 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldr    r7, [r0, #12]\n\t"
         "ldr    r8, [r0, #16]\n\t"
         "ldr    r9, [r0, #20]\n\t"
-        "add    r10, r0, #32\n\t"
-        "add    r9, r10, r9, lsl #4\n\t"
-        "str    r9, [sp, #12]\n"
-        "0:\n\t"                         /* next lane (r10) */
+        "str    r9, [sp, #12]\n\t"
+        "ldr    r9, [r0, #52]\n\t"
+        "str    r9, [sp, #8]\n"
+        "0:\n\t"                         /* the next feature */
         "ldr    r9, [sp, #12]\n\t"
-        "cmp    r10, r9\n\t"
-        "bhs    9f\n\t"
-        "ldm    r10!, {r0, r1, r4, r5}\n\t"
-        "str    r10, [sp, #8]\n\t"
+        "subs   r9, r9, #1\n\t"
+        "blo    9f\n\t"
+        "str    r9, [sp, #12]\n\t"
+        "ldr    r10, [sp, #16]\n\t"
+        "ldr    r11, [sp, #8]\n\t"
+        "ldr    r12, [r10, #36]\n\t"
+        "ldr    r0, [r10, #32]\n\t"
+        "mla    r0, r11, r12, r0\n\t"    /* order[f] */
+        "ldr    r12, [r10, #40]\n\t"
+        "ldr    r1, [r10, #44]\n\t"
+        "ldr    lr, [r10, #48]\n\t"
+        "add    r1, r0, r1, lsl #2\n\t"  /* end */
+        "add    r0, r0, r12, lsl #2\n\t" /* first row */
+        "movs   r4, #0\n\t"
+        "movs   r5, #0\n\t"
+        "cmp    lr, #0\n\t"
+        "beq    2f\n"
+        "8:\n\t"                         /* the msl - 1 rows that must go left */
+        "ldr    r9, [r0], #4\n\t"
+        "uxtb   r11, r9\n\t"
+        "ldr    r11, [r2, r11, lsl #2]\n\t"
+        "ubfx   r12, r9, #8, #8\n\t"
+        "add    r5, r5, r11\n\t"
+        "add    r4, r4, r12\n\t"
+        "subs   lr, lr, #1\n\t"
+        "bne    8b\n"
+        "2:\n\t"
         "cmp    r0, r1\n\t"
         "bhs    7f\n"
         "1:\n\t"
@@ -351,8 +376,15 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "3:\n\t"
         "cmp    r0, r1\n\t"
         "blo    1b\n"
-        "7:\n\t"
-        "ldr    r10, [sp, #8]\n\t"
+        "7:\n\t"                         /* feature + 1, cyclic */
+        "ldr    r10, [sp, #16]\n\t"
+        "ldr    r9, [r10, #20]\n\t"
+        "ldr    r11, [sp, #8]\n\t"
+        "add    r11, r11, #1\n\t"
+        "cmp    r11, r9\n\t"
+        "it     eq\n\t"
+        "moveq  r11, #0\n\t"
+        "str    r11, [sp, #8]\n\t"
         "b      0b\n"
         "9:\n\t"
         "ldr    r0, [sp, #16]\n\t"
@@ -372,7 +404,6 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "sub    r9, r0, #4\n\t"
         "str    r9, [sp]\n\t"
         "ldr    r9, [sp, #8]\n\t"
-        "sub    r9, r9, #16\n\t"
         "str    r9, [sp, #4]\n\t"
         "b      3b\n"
         "6:\n\t"
@@ -431,43 +462,30 @@ static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, 
 /* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
  * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
  * last row in order[feature]. */
-static FG_FIT_NOINLINE uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi,
-                                               uint32_t msl, uint32_t rot, int32_t w, uint32_t *at)
+static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
+                                      uint32_t rot, int32_t w, uint32_t *at)
 {
-    uint32_t i, k, f = rot;
     fg__fit_job_t job;
-    fg__fit_lane_t *lane = job.lane;
     job.w = (uint32_t)w;
     job.e = wk->e;
     job.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
     job.b2hi = 0;
     job.bd = 1;
-    job.n = nf;
+    job.nf = nf;
     job.at = 0;
     job.hit = 0;
-    for (i = 0; i < nf; i++, lane++) { /* features from the rotation, cyclic */
-        const uint32_t *o = wk->order[f];
-        lane->o = o + lo;
-        lane->end = o + (hi - msl);
-        lane->wl = 0;
-        lane->delta = 0;
-        for (k = 1; k < msl; k++) { /* rows lo..p go left: p >= lo + msl - 1 */
-            uint32_t word = *lane->o++;
-            lane->wl += fg__fit_count(word);
-            lane->delta += wk->e[word & 0xFFu];
-        }
-        if (++f == nf) {
-            f = 0;
-        }
-    }
+    job.order = wk->order;
+    job.stride = (uint32_t)sizeof(wk->order[0]);
+    job.lo = lo;
+    job.end = hi - msl;
+    job.prefix = msl - 1u;
+    job.rot = rot;
     FG__FIT_SCAN(&job);
-    if (job.hit == 0) {
+    if (job.at == 0) {
         return nf;
     }
-    f = rot + (uint32_t)(job.hit - job.lane);
-    f = f < nf ? f : f - nf;
-    *at = (uint32_t)(job.at - wk->order[f]);
-    return f;
+    *at = (uint32_t)(job.at - wk->order[job.hit]);
+    return job.hit;
 }
 
 /* e[row] = cy * W - S * count (mod 2^32) for the rows o[0, m) of a node (weight w, sum s). */
