@@ -367,6 +367,8 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 = A * 2^32 + a (r10:r9) */
         "sub    r11, r3, r4\n\t"
         "mul    r11, r11, r4\n\t"        /* d = wl * (w - wl) */
+        "orrs   r12, r10, r7\n\t"
+        "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */
         "add    r12, r10, #1\n\t"        /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
         "umull  r12, lr, r12, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
         "umull  r9, r10, r7, r11\n\t"    /* B * d >= (A + 1) * bd means not better */
@@ -418,6 +420,13 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "cmp    r12, r9\n\t"
         "sbcs   lr, lr, r11\n\t"
         "blo    4b\n\t"                  /* Q < P: a better candidate */
+        "b      3b\n"
+        "10:\n\t"                        /* Q = b2 * d, P = a2 * bd in 64 bits */
+        "umull  r12, lr, r6, r11\n\t"
+        "umull  r9, r10, r9, r8\n\t"
+        "cmp    r12, r9\n\t"
+        "sbcs   lr, lr, r10\n\t"
+        "blo    4b\n\t"
         "b      3b\n"
         "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
         "push   {r0-r3}\n\t"
