@@ -89,6 +89,14 @@ typedef struct {
 #define FG_FIT_NOINLINE
 #endif
 
+/* The hand-written Thumb-2 loops (scan, gather, partition) on ARMv7-M with GCC or clang; the
+ * portable C loops everywhere else or with -DFG_FIT_PORTABLE. */
+#if defined(__GNUC__) && defined(__thumb2__) && (defined(__ARM_ARCH_7EM__) || defined(__ARM_ARCH_7M__)) && \
+    !defined(FG_FIT_PORTABLE)
+#define FG_FIT_SCAN_THUMB2 1
+#define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
+#endif
+
 typedef struct {
     uint8_t sorted[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* all rows by (x_f, row), once per call */
     uint32_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
@@ -185,6 +193,65 @@ static inline void fg__fit_presort(fg__fit_work_t *wk, const int16_t *X, uint32_
     }
 }
 
+/* One feature's column for fg__fit_gather: the tree's bootstrap counts by row, X + f and the byte
+ * stride of X's rows (the Thumb-2 gather reads the fields at these offsets). */
+typedef struct {
+    const uint32_t *count; /* 0 */
+    const int16_t *xf;     /* 4 */
+    uint32_t stride;       /* 8: 2 * n_features */
+} fg__fit_gather_t;
+
+/* The in-bag rows of srt[0, end) (all rows, sorted by x_f) as order words
+ * x_f << 16 | (count mod 256) << 8 | row, in that order; returns how many. */
+static inline uint32_t fg__fit_gather_c(uint32_t *o, const uint8_t *srt, const uint8_t *end, const fg__fit_gather_t *g)
+{
+    const uint32_t *start = o;
+    for (; srt < end; srt++) {
+        uint32_t r = *srt, c = g->count[r];
+        if (c != 0u) {
+            *o++ = ((uint32_t)(uint16_t)g->xf[r * (g->stride / 2u)] << 16) | ((c & 0xFFu) << 8) | r;
+        }
+    }
+    return (uint32_t)(o - start);
+}
+
+#if defined(FG_FIT_SCAN_THUMB2)
+/* fg__fit_gather_c by hand (r0 o, r1 srt, r2 end, r3 g). */
+__attribute__((naked, noinline)) static uint32_t fg__fit_gather_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG const uint8_t *srt,
+                                                                   FG__FIT_ARG const uint8_t *end,
+                                                                   FG__FIT_ARG const fg__fit_gather_t *g)
+{
+    __asm__ volatile(
+        "push   {r4-r8, lr}\n\t"
+        "ldr    r7, [r3, #0]\n\t"
+        "ldr    r8, [r3, #4]\n\t"
+        "ldr    lr, [r3, #8]\n\t"
+        "mov    r12, r0\n\t"
+        "cmp    r1, r2\n\t"
+        "bhs    9f\n"
+        "1:\n\t"
+        "ldrb   r5, [r1], #1\n\t"        /* row */
+        "ldr    r4, [r7, r5, lsl #2]\n\t" /* its count */
+        "cbz    r4, 2f\n\t"              /* out of the bag */
+        "mul    r6, r5, lr\n\t"
+        "ldrh   r6, [r8, r6]\n\t"        /* x_f */
+        "uxtb   r4, r4\n\t"
+        "orr    r4, r5, r4, lsl #8\n\t"
+        "orr    r4, r4, r6, lsl #16\n\t"
+        "str    r4, [r0], #4\n"
+        "2:\n\t"
+        "cmp    r1, r2\n\t"
+        "blo    1b\n"
+        "9:\n\t"
+        "sub    r0, r0, r12\n\t"
+        "lsrs   r0, r0, #2\n\t"
+        "pop    {r4-r8, pc}\n");
+}
+#define FG__FIT_GATHER fg__fit_gather_t2
+#else
+#define FG__FIT_GATHER fg__fit_gather_c
+#endif
+
 /* Bootstrap counts of one tree, count * y, and the per-feature in-bag orders; returns the
  * number of distinct in-bag rows and the weighted sum of y in *s. */
 static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t n,
@@ -205,16 +272,11 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
         sum += wk->cy[i];
     }
     for (f = 0; f < nf; f++) {
-        const uint8_t *srt = wk->sorted[f];
-        uint32_t *o = wk->order[f];
-        m = 0;
-        for (i = 0; i < n; i++) {
-            uint32_t r = srt[i];
-            uint32_t c = count[r];
-            if (c != 0u) {
-                o[m++] = ((uint32_t)(uint16_t)X[r * nf + f] << 16) | ((c & 0xFFu) << 8) | r;
-            }
-        }
+        fg__fit_gather_t g;
+        g.count = count;
+        g.xf = X + f;
+        g.stride = 2u * nf;
+        m = FG__FIT_GATHER(wk->order[f], wk->sorted[f], wk->sorted[f] + n, &g);
     }
     *s = sum;
     return m;
@@ -293,10 +355,7 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
     job->bd = bd;
 }
 
-#if defined(__GNUC__) && defined(__thumb2__) && (defined(__ARM_ARCH_7EM__) || defined(__ARM_ARCH_7M__)) && \
-    !defined(FG_FIT_PORTABLE)
-#define FG_FIT_SCAN_THUMB2 1
-#define FG__FIT_ARG __attribute__((unused)) /* read by the assembly (AAPCS: r0..r3) */
+#if defined(FG_FIT_SCAN_THUMB2)
 typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, rot) == 52u) ? 1 : -1];
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
@@ -528,7 +587,7 @@ static inline void fg__fit_split_c(uint32_t *o, uint32_t m, const uint8_t *left,
     }
 }
 
-#ifdef FG_FIT_SCAN_THUMB2
+#if defined(FG_FIT_SCAN_THUMB2)
 /* fg__fit_split_c by hand (r0 o, r1 m, r2 left, r3 tmp; two rows per step, the copy 4 words per step). */
 __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG uint32_t m,
                                                               FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *tmp)
