@@ -28,7 +28,7 @@ from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 9  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
-SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
+SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
 
 

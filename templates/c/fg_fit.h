@@ -19,10 +19,11 @@
  *
  * Speed (docs/fit-q.md, "Measured"): the split scan adds one precomputed term per row
  * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum); on ARMv7-M
- * (Cortex-M3/M4/M7, GCC) the scan and the stable partition are hand-written Thumb-2
- * (fg__fit_scan_t2, which also rejects most candidates with an exact pre-test on the high words
- * before the cross products, and fg__fit_split_t2) beside their portable C (fg__fit_scan_c,
- * fg__fit_split_c: every other target, or -DFG_FIT_PORTABLE); both give the same words.
+ * (Cortex-M3/M4/M7, GCC or clang) the scan, the stable partition and the bootstrap's gather are
+ * hand-written Thumb-2 (fg__fit_scan_t2, which also rejects most candidates with an exact pre-test
+ * on the high words before the cross products, fg__fit_split_t2, fg__fit_gather_t2) beside their
+ * portable C (fg__fit_scan_c, fg__fit_split_c, fg__fit_gather_c: every other target, or
+ * -DFG_FIT_PORTABLE); both give the same words.
  *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
  * RAM: 5 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 13 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
