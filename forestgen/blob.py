@@ -21,7 +21,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .bloblayout import canonical, check_layout, heap_fields_bad, pack_tables, payload_length
 from .fixedpoint import decode_nodes
+from .layout import PREORDER, SegmentTables
 
 from .errors import ExportError, ModelFormatError
 from .signing import SIGNATURE_SIZE, SigningKey, key_id, verify
@@ -45,18 +47,18 @@ INT32_MAX = 0x7FFFFFFF
 
 # magic, version, header_size, total_len, abi_id, seq, security_counter, n_nodes, payload_len, n_trees,
 # weight, leaf_min, leaf_max, max_depth, n_features, sig_kind, flags, n_tests, layout, band,
-# tests_len, reserved1, key_id, base_id, reserved
+# tests_len, layout_info, key_id, base_id, reserved
 HEADER = struct.Struct("<4sHHIIIIIIHHhhBBBBHBBII8s32s32s")
 assert HEADER.size == HEADER_SIZE
 _HEADER_FIELDS = (
     "magic version header_size total_len abi_id seq security_counter n_nodes payload_len n_trees weight "
-    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout band tests_len reserved1 "
+    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout band tests_len layout_info "
     "key_id base_id reserved"
 ).split()
 HEADER_OFFSETS = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "seq": 16, "security_counter": 20,
                   "n_nodes": 24, "payload_len": 28, "n_trees": 32, "weight": 34, "leaf_min": 36, "leaf_max": 38,
                   "max_depth": 40, "n_features": 41, "sig_kind": 42, "flags": 43, "n_tests": 44, "layout": 46,
-                  "band": 47, "tests_len": 48, "reserved1": 52, "key_id": 56, "base_id": 64, "reserved": 96}
+                  "band": 47, "tests_len": 48, "layout_info": 52, "key_id": 56, "base_id": 64, "reserved": 96}
 
 
 class Status(IntEnum):
@@ -239,6 +241,7 @@ class BlobInfo:
     tests_y: np.ndarray  # int32 (n_tests,)
     totals: Totals  # after adding this segment
     sizes: dict[str, int] = field(default_factory=dict)
+    tables: SegmentTables | None = None  # the pair/heap tables as carried (None: pre-order words)
 
     @property
     def seq(self) -> int:
@@ -328,6 +331,7 @@ def write_segment_blob(
     max_depth: int | None = None,
     local_key: bytes | None = None,
     band: int = 0,
+    tables: SegmentTables | None = None,
 ) -> bytes:
     """Pack one segment (``nodes``, ``roots``, ``n_trees``, ``weight``) as a blob (bytes).
 
@@ -337,8 +341,9 @@ def write_segment_blob(
     ``tests_x`` (int16, n × n_features) and ``tests_y`` (int32, n) are the self-test vectors of
     the whole model after activation. With ``local_key`` instead of ``key`` it is a device-local
     blob (sig_kind 2, MAC'd with that board secret, as the device's ``fg_blob_local_seal``);
-    ``band`` (0 any, 1 comfortable, 2 fast) is the speed band it was fitted on. The result is
-    checked with :func:`validate_blob`.
+    ``band`` (0 any, 1 comfortable, 2 fast) is the speed band it was fitted on. ``tables`` (the
+    segment's C tables, ``FixedPointForest.tables[k]``) carries them in their pair or heap layout
+    instead of the pre-order words. The result is checked with :func:`validate_blob`.
     """
     nodes = np.ascontiguousarray(segment.nodes, dtype="<u4")
     roots = np.ascontiguousarray(segment.roots, dtype="<u4")
@@ -363,12 +368,15 @@ def write_segment_blob(
     kind = SIG_ED25519 if key is not None else SIG_LOCAL if local_key is not None else SIG_NONE
     tests = tx.astype("<i2").tobytes().ljust(_pad4(tx.size * 2), b"\0") + ty.astype("<i4").tobytes()
     trailer = CRC_SIZE + (SIG_SIZE if sealed else 0)
-    payload = nodes.tobytes() + roots.tobytes()
+    payload, layout, layout_info, n_words = nodes.tobytes() + roots.tobytes(), 0, 0, nodes.shape[0]
+    if tables is not None and tables.layout != PREORDER:
+        payload, layout, layout_info = pack_tables(tables)
+        n_words = int(tables.nodes.size)
     header = HEADER.pack(
         MAGIC, FORMAT_VERSION, HEADER_SIZE, HEADER_SIZE + len(payload) + len(tests) + trailer,
-        base_abi.abi_id, int(seq) & 0xFFFFFFFF, int(security_counter), nodes.shape[0], len(payload), n_trees,
+        base_abi.abi_id, int(seq) & 0xFFFFFFFF, int(security_counter), n_words, len(payload), n_trees,
         weight, int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
-        kind, FLAG_SELFTEST if ty.size else 0, ty.size, 0, int(band), len(tests), 0,
+        kind, FLAG_SELFTEST if ty.size else 0, ty.size, layout, int(band), len(tests), layout_info,
         bytes(8) if key is None else key.key_id, bytes(base_id), bytes(32),
     )
     raw = header + payload + tests + bytes(trailer)
@@ -419,8 +427,9 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
         _fail(Status.LENGTH, f"blob is {n} bytes but its header says {h['total_len']} (truncated or padded?)")
     if zlib.crc32(data[:-CRC_SIZE]) != struct.unpack_from("<I", data, n - CRC_SIZE)[0]:
         _fail(Status.CRC, "CRC-32 mismatch: the blob is corrupt")
-    if h["sig_kind"] not in (SIG_NONE, SIG_ED25519, SIG_LOCAL) or h["flags"] & ~FLAG_SELFTEST or h["layout"] \
-            or h["band"] not in BAND_NAMES or h["reserved1"] or any(h["reserved"]):
+    if h["sig_kind"] not in (SIG_NONE, SIG_ED25519, SIG_LOCAL) or h["flags"] & ~FLAG_SELFTEST or h["layout"] > 2 \
+            or (h["layout"] != 2 and h["layout_info"]) or h["layout_info"] >> 24 \
+            or h["band"] not in BAND_NAMES or any(h["reserved"]):
         _fail(Status.VERSION, "unknown signature kind, flags, layout, band or non-zero reserved fields (newer format?)")
     if h["sig_kind"] == SIG_NONE:
         if trust.verify and not trust.allow_unsigned:
@@ -462,7 +471,7 @@ def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLi
     if h["n_trees"] == 0 or h["weight"] == 0:
         _fail(Status.WEIGHT, "a segment needs n_trees >= 1 and weight >= 1")
     trailer = CRC_SIZE + (SIG_SIZE if h["sig_kind"] != SIG_NONE else 0)
-    if (h["n_nodes"] < h["n_trees"] or h["payload_len"] != 4 * (h["n_nodes"] + h["n_trees"])
+    if (h["n_nodes"] < h["n_trees"] or heap_fields_bad(h) or h["payload_len"] != payload_length(h)
             or bool(h["flags"] & FLAG_SELFTEST) != (h["n_tests"] > 0)
             or h["tests_len"] != tests_length(h["n_tests"], h["n_features"])
             or HEADER_SIZE + h["payload_len"] + h["tests_len"] + trailer != n):
@@ -537,6 +546,9 @@ def validate_blob(
     h = _check_envelope(data, trust)
     depth_limit = _check_header(h, len(data), base_abi, limits, totals, trust)
     n_nodes, n_trees = h["n_nodes"], h["n_trees"]
+    if h["layout"]:  # pair or heap tables (docs/blob-format.md, "Layouts"); BlobInfo holds the pre-order words
+        tables = check_layout(data, h, depth_limit, lambda code, msg: _fail(Status[code], msg), HEADER_SIZE)
+        return _info(data, h, *canonical(tables), totals, tables)
     words = np.frombuffer(data, dtype="<u4", count=n_nodes + n_trees, offset=HEADER_SIZE)
     nodes, roots = words[:n_nodes], words[n_nodes:]
     _check_roots(roots, n_nodes)
@@ -547,7 +559,8 @@ def validate_blob(
     return _info(data, h, nodes, roots, totals)
 
 
-def _info(data: bytes, h: dict[str, Any], nodes: np.ndarray, roots: np.ndarray, totals: Totals) -> BlobInfo:
+def _info(data: bytes, h: dict[str, Any], nodes: np.ndarray, roots: np.ndarray, totals: Totals,
+          tables: SegmentTables | None = None) -> BlobInfo:
     nt, nf = h["n_tests"], h["n_features"]
     off = HEADER_SIZE + h["payload_len"]
     tx = np.frombuffer(data, dtype="<i2", count=nt * nf, offset=off).reshape(nt, nf)
@@ -558,7 +571,7 @@ def _info(data: bytes, h: dict[str, Any], nodes: np.ndarray, roots: np.ndarray, 
     sizes = {"header": HEADER_SIZE, "payload": h["payload_len"], "tests": h["tests_len"],
              "integrity": len(data) - HEADER_SIZE - h["payload_len"] - h["tests_len"], "total": len(data)}
     return BlobInfo(h, nodes.astype(np.uint32), roots.astype(np.uint32), tx.astype(np.int16),
-                    ty.astype(np.int32), after, sizes)
+                    ty.astype(np.int32), after, sizes, tables)
 
 
 def check_blob(data: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits = LoaderLimits(),
@@ -686,8 +699,10 @@ def blob_files(
     for k in range(1, len(segments)):
         X = selftest_inputs(segments[: k + 1], base_abi.n_features, n_selftest, seed + k)
         y = np.asarray(_prefix_forest(forest, k + 1).predict_q(X)).astype(np.int64).reshape(-1)
+        tables = forest.tables[k] if hasattr(forest, "tables") else None  # the segment's layout (pair/heap)
         files[f"{prefix}_{k:04d}.fgsb"] = write_segment_blob(segments[k], base_abi, k, security_counter=security_counter,
-                                                              base_id=base_id, key=key, tests_x=X, tests_y=y)
+                                                              base_id=base_id, key=key, tests_x=X, tests_y=y,
+                                                              tables=tables)
     return files
 
 

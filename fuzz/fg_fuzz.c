@@ -228,6 +228,82 @@ static void finding(const char *what, const uint8_t *p, uint32_t len)
     abort();
 }
 
+/* Independent check of an accepted pair/heap blob's tables (fg_runtime.h, not the loader's code): every
+ * heap tree's paths stay inside its block for its d + (d & 1) steps and end on its own leaves; every
+ * pair tree's nodes are reached once (a global bitmap: no sharing within or across trees), leaves point
+ * to themselves, children inside the table, depth <= its level count; all leaves in range. */
+static void oracle_layout(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, const fg_abi_t *abi,
+                          const fg_blob_header_t *h, uint8_t *seen)
+{
+    static uint32_t stack[2u * MAX_LEN / 4u];
+    const uint32_t d = seg->heap_depth, n_heap = seg->n_heap;
+    const uint32_t stride = (n_heap != 0u) ? ((1u << d) - 1u + (d & 1u)) : 0u;
+    uint32_t k, t, i;
+    memset(seen, 0, seg->n_nodes);
+    for (k = 0u; k < n_heap; ++k) { /* heap trees: expand every path level by level */
+        const uint32_t base = (k & ~1u) * stride, o = (k & 1u) * stride;
+        uint32_t lo = o, hi = o + 1u, step;
+        for (step = 0u; step < d + (d & 1u); ++step) {
+            uint32_t nlo = 0xFFFFFFFFu, nhi = 0u;
+            for (i = lo; i < hi; ++i) {
+                uint32_t w, l;
+                if (i < o || i >= o + stride || base + i >= seg->n_nodes) {
+                    finding("accepted heap tree reads outside its block", blob, len);
+                }
+                w = seg->nodes[base + i];
+                l = w >> FG_PAIR_L_SHIFT;
+                const uint32_t reach = ((w & FG_PAIR_F_MASK) == FG_HEAP_PAD_F) ? 1u : 2u; /* a pad goes left */
+                nlo = (l < nlo) ? l : nlo;
+                nhi = (l + reach > nhi) ? l + reach : nhi;
+            }
+            lo = nlo;
+            hi = nhi;
+        }
+        if (lo < o + stride || hi > o + stride + (1u << d)) {
+            finding("accepted heap tree ends outside its leaves", blob, len);
+        }
+        for (i = 0u; i < (1u << d); ++i) {
+            const int32_t v = seg->leaves[(k << d) + i];
+            if (v < h->leaf_min || v > h->leaf_max) {
+                finding("accepted heap leaf out of range", blob, len);
+            }
+        }
+    }
+    for (t = 0u; t + n_heap < seg->n_trees; ++t) { /* pair trees */
+        const uint32_t r = seg->roots[t], start = r >> FG_PAIR_START_SHIFT, levels = r & FG_PAIR_LEVELS_MASK;
+        uint32_t sp = 0u;
+        if (start < n_heap * stride || start >= seg->n_nodes || levels < 2u || (levels & 1u) != 0u) {
+            finding("accepted blob with a bad pair root", blob, len);
+        }
+        stack[sp++] = 0u; /* local index, depth in the high half */
+        seen[start] = 1u;
+        while (sp != 0u) {
+            const uint32_t e = stack[--sp], li = e & 0xFFFFu, dep = e >> 16;
+            const uint32_t w = seg->nodes[start + li], l = w >> FG_PAIR_L_SHIFT;
+            if ((w & FG_PAIR_F_MASK) == FG_PAIR_LEAF_F) {
+                const int32_t v = fg_pair_leaf(w);
+                if (l != li || v < h->leaf_min || v > h->leaf_max) {
+                    finding("accepted pair leaf that moves or is out of range", blob, len);
+                }
+                continue;
+            }
+            if ((w & FG_PAIR_F_MASK) >= abi->n_features || dep >= levels || dep >= h->max_depth ||
+                start + l + 1u >= seg->n_nodes || seen[start + l] != 0u || seen[start + l + 1u] != 0u) {
+                finding("accepted pair node with a bad or shared child pair", blob, len);
+            }
+            seen[start + l] = 1u;
+            seen[start + l + 1u] = 1u;
+            stack[sp++] = l | ((dep + 1u) << 16);
+            stack[sp++] = (l + 1u) | ((dep + 1u) << 16);
+        }
+    }
+    for (i = n_heap * stride; i < seg->n_nodes; ++i) {
+        if (seen[i] != 1u) {
+            finding("accepted pair table with an unreachable word", blob, len);
+        }
+    }
+}
+
 /* Independent check of an accepted blob: every node of every tree reached exactly once. */
 static void oracle(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, const fg_abi_t *abi)
 {
@@ -236,7 +312,8 @@ static void oracle(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, c
     fg_blob_header_t h;
     uint32_t t, i;
     fg_blob_header_read(blob, &h);
-    if (seg->n_nodes != h.n_nodes || FG_BLOB_HEADER_SIZE + 4u * ((uint64_t)h.n_nodes + h.n_trees) > len) {
+    if (seg->n_nodes != h.n_nodes || FG_BLOB_HEADER_SIZE + 4u * ((uint64_t)h.n_nodes + h.n_trees) > len ||
+        seg->layout != h.layout) {
         finding("accepted blob with inconsistent node count", blob, len);
     }
 #if !defined(FG_ALLOW_UNSIGNED_DEV)
@@ -247,6 +324,10 @@ static void oracle(const uint8_t *blob, uint32_t len, const fg_segment_t *seg, c
     if (memcmp(blob + FG_BLOB_OFF_BASE_ID, base_id, 32u) != 0 || h.security_counter < abi->min_security_counter ||
         h.security_counter == 0u) {
         finding("accepted blob for another base or below the security counter", blob, len);
+    }
+    if (seg->layout != FG_LAYOUT_PREORDER) {
+        oracle_layout(blob, len, seg, abi, &h, seen);
+        return;
     }
     memset(seen, 0, h.n_nodes);
     for (t = 0u; t < seg->n_trees; ++t) {

@@ -54,9 +54,9 @@ def random_tree(rng: np.random.Generator, depth: int, n_features: int, leaf_abs:
 
 
 def random_segment(rng: np.random.Generator, n_trees: int, depth: int, n_features: int, weight: int = 1,
-                   leaf_abs: int = 3000, label: str = "") -> FixedSegment:
-    """A segment of ``n_trees`` random trees."""
-    trees = [random_tree(rng, depth, n_features, leaf_abs) for _ in range(n_trees)]
+                   leaf_abs: int = 3000, label: str = "", p_split: float = 0.8) -> FixedSegment:
+    """A segment of ``n_trees`` random trees (``p_split`` = 1: complete trees)."""
+    trees = [random_tree(rng, depth, n_features, leaf_abs, p_split) for _ in range(n_trees)]
     sizes = np.array([len(t) for t in trees])
     rfv = np.array([n for t in trees for n in t], dtype=np.int64)
     nodes = encode_nodes(rfv[:, 0], rfv[:, 1], rfv[:, 2])
@@ -95,6 +95,53 @@ def small_trust(**kw) -> Trust:
     return Trust(test_key().public_key, SMALL_BASE_ID, **kw)
 
 
+def layout_forest(seed: int = 3) -> FixedPointForest:
+    """Base + two updates, each with complete trees (depth 3, odd: pre-roots) and sparse ones, so that
+    ``layout="heap"`` gives mixed heap/pair segments; 3 features."""
+    rng = np.random.default_rng(seed)
+    segs = [random_segment(rng, 3, 3, 3, 1, label="base")]
+    for k, w in enumerate((1, 2)):
+        full = _with_early_leaf(random_segment(rng, 3 + k, 3, 3, w, p_split=1.0), rng)
+        sparse = random_segment(rng, 2, 4, 3, w, p_split=0.6)
+        nodes = np.concatenate([sparse.nodes[: sparse.roots[1]], full.nodes, sparse.nodes[sparse.roots[1]:]])
+        sizes = [int(sparse.roots[1])] + np.diff(np.r_[full.roots, full.nodes.size]).tolist() + \
+                [int(sparse.nodes.size - sparse.roots[1])]
+        roots = np.r_[0, np.cumsum(sizes)[:-1]].astype(np.uint32)
+        segs.append(FixedSegment(nodes, roots, roots.size, w, f"update{k + 1}"))
+    return FixedPointForest.from_words(segs, [8] * 3, 10, layout="heap")
+
+
+def _with_early_leaf(seg: FixedSegment, rng: np.random.Generator) -> FixedSegment:
+    """``seg`` with its last (complete, depth-3) tree's rightmost depth-2 node made a leaf: 13 nodes, still
+    complete enough for the heap layout, with a pad below that leaf."""
+    last = int(seg.roots[-1])
+    words = seg.nodes[last:]
+    cut = words.size - 3  # the last depth-2 subtree: internal node + its two leaves (pre-order tail)
+    leaf = encode_nodes([0], [0], [int(rng.integers(-3000, 3001))])
+    nodes = np.concatenate([seg.nodes[:last], words[:cut], leaf]).astype(np.uint32)
+    r = (nodes.astype(np.int64) >> 20)
+    fixed = [((int(x) & 0xFFFFF) | ((int(ri) if last + i + int(ri) < nodes.size else 0) << 20))
+             for i, (x, ri) in enumerate(zip(nodes[last:], r[last:]))]
+    nodes[last:] = np.array(fixed, dtype=np.uint32)
+    return FixedSegment(nodes, seg.roots, seg.n_trees, seg.weight, seg.label)
+
+
+def layout_blobs(signed: bool = True) -> dict[str, bytes]:
+    """Blobs of layout_forest()'s updates in the heap layout (mixed) and the pair layout (base
+    identity SMALL_BASE_ID, test key)."""
+    fp = layout_forest()
+    abi = BaseAbi.from_forest(fp)
+    out = {}
+    for name, forest in (("heap", fp), ("pair", fp.with_layout("pair"))):
+        for i in (1, 2):
+            x = np.random.default_rng(i).integers(-2000, 2001, size=(3, 3))
+            y = type(fp).from_words(fp.segments[: i + 1], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(x)
+            out[f"{name}{i}"] = write_segment_blob(fp.segments[i], abi, i, security_counter=9, base_id=SMALL_BASE_ID,
+                                                   key=test_key() if signed else None, tests_x=x, tests_y=y,
+                                                   tables=forest.tables[i])
+    return out
+
+
 def write_seeds(out_dir: Path) -> list[Path]:
     """Valid blobs of several shapes (signed with test_key() or unsigned, 1..16 features) for the
     fuzzer; their base identity is SMALL_BASE_ID (the fuzzer's device trusts it)."""
@@ -111,6 +158,9 @@ def write_seeds(out_dir: Path) -> list[Path]:
                                                                   fp.leaf_frac_bits).predict_q(x))
             paths.append(out_dir / f"seed{k}_{i}.fgsb")
             paths[-1].write_bytes(blob)
+    for name, blob in layout_blobs().items():  # the pair and heap layouts (docs/blob-format.md, "Layouts")
+        paths.append(out_dir / f"seed_{name}.fgsb")
+        paths[-1].write_bytes(blob)
     blob, _ = small_blob(7, signed=False, n_tests=0)
     (out_dir / "seed_small.fgsb").write_bytes(blob)
     paths.append(out_dir / "seed_small.fgsb")

@@ -65,6 +65,23 @@ static uint32_t fg_vb_base(const uint32_t *p, fg_segment_t *seg)
     return 1u;
 }
 
+/* The ABI and the totals of the forest the blob joins, from the parameter block. */
+static void fg_vb_abi(const uint32_t *p, fg_abi_t *abi, fg_totals_t *totals)
+{
+    abi->abi_id = p[1];
+    abi->n_features = p[2];
+    abi->max_depth = p[3];
+    abi->max_nodes = p[4];
+    abi->max_total_trees = p[5];
+    abi->min_security_counter = p[12];
+    abi->public_key = (p[13] != 0u) ? (const uint8_t *)(const void *)(p + 16) : 0;
+    abi->base_id = (const uint8_t *)(const void *)(p + 24);
+    abi->local_key = 0;
+    totals->n_trees = p[6];
+    totals->total_weight = p[7];
+    totals->leaf_mass = p[8];
+}
+
 /* fg_segment_validate() of the buffer's blob: its status. */
 int32_t fg_vb_validate(const int16_t *in)
 {
@@ -72,41 +89,26 @@ int32_t fg_vb_validate(const int16_t *in)
     fg_abi_t abi;
     fg_totals_t totals;
     fg_segment_t seg;
-    abi.abi_id = p[1];
-    abi.n_features = p[2];
-    abi.max_depth = p[3];
-    abi.max_nodes = p[4];
-    abi.max_total_trees = p[5];
-    abi.min_security_counter = p[12];
-    abi.public_key = (p[13] != 0u) ? (const uint8_t *)(const void *)(p + 16) : 0;
-    abi.base_id = (const uint8_t *)(const void *)(p + 24);
-    abi.local_key = 0;
-    totals.n_trees = p[6];
-    totals.total_weight = p[7];
-    totals.leaf_mass = p[8];
+    fg_vb_abi(p, &abi, &totals);
     return (int32_t)fg_segment_validate(fg_vb_blob(p), p[0], &abi, &totals, &seg);
 }
 
 /* fg_segment_selftest() of the buffer's blob, which must have passed fg_vb_validate(), against
- * base + its segment (the segment descriptor is rebuilt from the header, as the A/B layer keeps it). */
+ * base + its segment (the descriptor fg_segment_validate() returns, in the blob's node layout). */
 int32_t fg_vb_selftest(const int16_t *in)
 {
     const uint32_t *p = fg_vb_words(in);
     const uint8_t *blob = fg_vb_blob(p);
     fg_segment_t segs[2];
     fg_blob_header_t h;
+    fg_abi_t abi;
+    fg_totals_t totals;
     const uint32_t n = fg_vb_base(p, &segs[0]);
     fg_blob_header_read(blob, &h);
-    segs[n].nodes = (const uint32_t *)(const void *)(blob + FG_BLOB_HEADER_SIZE);
-    segs[n].roots = segs[n].nodes + h.n_nodes;
-    segs[n].n_nodes = h.n_nodes;
-    segs[n].n_trees = h.n_trees;
-    segs[n].weight = h.weight;
-    segs[n].layout = (uint8_t)FG_LAYOUT_PREORDER; /* blobs carry pre-order words */
-    segs[n].n_features = h.n_features;
-    segs[n].n_heap = 0u;
-    segs[n].leaves = NULL;
-    segs[n].heap_depth = 0u;
+    fg_vb_abi(p, &abi, &totals);
+    if (fg_segment_validate(blob, p[0], &abi, &totals, &segs[n]) != FG_OK) {
+        return (int32_t)FG_ERR_STATE;
+    }
     return (int32_t)fg_segment_selftest(blob, segs, n + 1u, p[7] + (uint32_t)h.weight * h.n_trees);
 }
 

@@ -48,11 +48,20 @@ def _describe(k: int, info: BlobInfo, checked: dict[str, str]) -> str:
         f"  format v{h['version']}, ABI {h['abi_id']:#010x}, {h['n_features']} features",
         f"  signature: {sig}",
         f"  base identity {h['base_id'].hex()[:16]}… ({checked['base']})",
-        f"  {h['n_trees']} trees, {h['n_nodes']} nodes, max depth {h['max_depth']}, weight {h['weight']}, "
+        f"  {h['n_trees']} trees, {h['n_nodes']} node words ({_layout(info)}), max depth {h['max_depth']}, "
+        f"weight {h['weight']}, "
         f"leaves [{h['leaf_min']}, {h['leaf_max']}], {h['n_tests']} self-test vectors",
         f"  forest after: {info.totals.n_trees} trees, W = {info.totals.total_weight}, "
         f"leaf mass {info.totals.leaf_mass}",
     ])
+
+
+def _layout(info) -> str:
+    """The blob's node layout, with its heap trees."""
+    t = info.tables
+    if t is None:
+        return "pre-order"
+    return t.layout if t.layout != "heap" else f"heap: {t.n_heap} trees of depth {t.heap_depth}, the rest pair"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -33,7 +33,8 @@
  *   VERSION   format version != 2
  *   LENGTH    header_size != 128 or total_len != len
  *   CRC       CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
- *   VERSION   unknown sig_kind / flags, layout != 0, band > 2, non-zero reserved bytes
+ *   VERSION   unknown sig_kind / flags, layout > 2, layout_info != 0 unless layout 2 (or its top
+ *             byte), band > 2, non-zero reserved bytes
  *   UNSIGNED  sig_kind 0 and not built with FG_ALLOW_UNSIGNED_DEV
  *   LENGTH    signed (kind 1 or 2) but len < 196
  *   KEY       kind 1: no trusted key or key_id != its first 8 bytes;
@@ -44,17 +45,29 @@
  *   BASE      base_id differs from the compiled-in base model's identity
  *   ROLLBACK  security_counter < max(1, abi->min_security_counter)
  *   WEIGHT    n_trees == 0 or weight == 0
- *   LENGTH    n_nodes < n_trees, payload/tests/trailer lengths inconsistent with len
+ *   LENGTH    n_nodes < n_trees, layout 2 with n_heap outside 1..n_trees, heap depth outside 2..10 or
+ *             fewer words than the heap trees need, payload/tests/trailer lengths inconsistent with len
  *   SELFTEST  signed (kind 1 or 2) blob without self-test vectors
  *   DEPTH     declared max depth > min(abi->max_depth, FG_SEGMENT_MAX_DEPTH)
  *   LEAF      leaf_min > leaf_max
  *   BUDGET    n_nodes > abi->max_nodes, or total trees after > abi->max_total_trees
  *   OVERFLOW  2 * (mass + w*n*max|leaf|) + W_after > INT32_MAX or 2 * W_after > INT32_MAX
+ *   layout 0 (pre-order):
  *   ROOT      roots[0] != 0, roots not strictly increasing, or a root >= n_nodes
  *   per tree, node by node in pre-order: FEATURE (internal f >= n_features or leaf f != 0),
  *             DEPTH (node below the depth limit), CHILD (r < 2, right child outside its own tree,
  *             not exactly after the left subtree, or nodes left unreachable), LEAF (leaf value
  *             outside [leaf_min, leaf_max]).
+ *   layouts 1 (pair) and 2 (heap), exactly the exporter's encoding (docs/blob-format.md, "Layouts"):
+ *   ROOT      layout 2: a per-tree layout byte not 1 or 2, non-zero padding, or not n_heap heap bytes
+ *   DEPTH     layout 2: heap depth > the depth limit
+ *   per heap tree, word by word: CHILD (pre-root, L != o + e + 2q + 1, a real node below a pad),
+ *             FEATURE (a pad with c != 0, f >= n_features), DEPTH (no real node on the last level),
+ *             then per leaf slot LEAF (out of range, or not the leaf it repeats below a pad)
+ *   per pair tree in storage order, node by node in pre-order: CHILD (past the table, L != 2j + 1,
+ *             a leaf not pointing to itself), FEATURE, DEPTH, LEAF; CHILD (words left after the
+ *             trees); then ROOT (a pair root is not (start << 8) | levels of its walk position:
+ *             roots sorted by depth, stable; levels = the pair's depth rounded up to even, >= 2).
  */
 #ifndef FG_SEGMENT_H
 #define FG_SEGMENT_H
@@ -110,10 +123,10 @@ extern "C" {
 #define FG_BLOB_OFF_SIG_KIND 42u
 #define FG_BLOB_OFF_FLAGS 43u
 #define FG_BLOB_OFF_N_TESTS 44u
-#define FG_BLOB_OFF_LAYOUT 46u /* per-tree layout: must be 0 in format v2 (reserved for the next one) */
+#define FG_BLOB_OFF_LAYOUT 46u /* node layout of the segment: FG_LAYOUT_PREORDER, _PAIR or _HEAP */
 #define FG_BLOB_OFF_BAND 47u /* speed band (FG_BAND_*) */
 #define FG_BLOB_OFF_TESTS_LEN 48u
-#define FG_BLOB_OFF_RESERVED1 52u
+#define FG_BLOB_OFF_LAYOUT_INFO 52u /* layout 2: n_heap | heap_depth << 16 (bits 24..31 zero); else 0 */
 #define FG_BLOB_OFF_KEY_ID 56u
 #define FG_BLOB_OFF_BASE_ID 64u
 #define FG_BLOB_OFF_RESERVED 96u
@@ -140,7 +153,7 @@ typedef struct {
 
 /* Parsed header of a blob (filled by fg_blob_header_read; meaningful after validation). */
 typedef struct {
-    uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, reserved1;
+    uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, layout_info;
     uint16_t version, header_size, n_trees, weight, n_tests;
     int16_t leaf_min, leaf_max;
     uint8_t max_depth, n_features, sig_kind, flags, layout, band;
@@ -300,7 +313,7 @@ static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
     h->layout = p[FG_BLOB_OFF_LAYOUT];
     h->band = p[FG_BLOB_OFF_BAND];
     h->tests_len = fg_le32_read(p + FG_BLOB_OFF_TESTS_LEN);
-    h->reserved1 = fg_le32_read(p + FG_BLOB_OFF_RESERVED1);
+    h->layout_info = fg_le32_read(p + FG_BLOB_OFF_LAYOUT_INFO);
 }
 
 /* Bytes of the self-test section: int16 inputs padded to 4, then int32 outputs. */
@@ -318,6 +331,42 @@ static inline uint32_t fg__bytes_equal(const uint8_t *a, const uint8_t *b, uint3
         diff |= (uint32_t)a[i] ^ (uint32_t)b[i];
     }
     return (diff == 0u) ? 1u : 0u;
+}
+
+/* ---------------------------------------------------------------- node layouts (docs/blob-format.md) */
+
+/* Heap trees, their depth and the pair roots of a blob's segment (layout_info; 0 unless FG_LAYOUT_HEAP). */
+static inline uint32_t fg__blob_n_heap(const fg_blob_header_t *h) { return h->layout_info & 0xFFFFu; }
+static inline uint32_t fg__blob_heap_depth(const fg_blob_header_t *h) { return (h->layout_info >> 16) & 0xFFu; }
+
+/* Words per heap tree of depth d: 2^d - 1, + the pre-root pad when d is odd. */
+static inline uint32_t fg_heap_stride(uint32_t d) { return ((uint32_t)1u << d) - 1u + (d & 1u); }
+
+/* 1 when a heap segment's counts are impossible: n_heap outside 1..n_trees, depth outside 2..10 or
+ * fewer node words than the heap trees need (checked before the payload length uses them). */
+static inline uint32_t fg__blob_heap_fields_bad(const fg_blob_header_t *h)
+{
+    const uint32_t n_heap = fg__blob_n_heap(h), d = fg__blob_heap_depth(h);
+    if (h->layout != FG_LAYOUT_HEAP) {
+        return 0u;
+    }
+    if (n_heap == 0u || n_heap > (uint32_t)h->n_trees || d < FG_HEAP_MIN_DEPTH || d > FG_HEAP_MAX_DEPTH) {
+        return 1u;
+    }
+    return ((uint64_t)n_heap * fg_heap_stride(d) > (uint64_t)h->n_nodes) ? 1u : 0u;
+}
+
+/* Payload bytes: node words and roots (pre-order, pair: one root per tree; heap: one per pair tree),
+ * then for the heap layout the per-tree layout table (n_trees bytes) and the int16 leaves, each
+ * padded to 4. */
+static inline uint64_t fg_blob_payload_length(const fg_blob_header_t *h)
+{
+    const uint64_t n_heap = fg__blob_n_heap(h);
+    uint64_t n = 4u * ((uint64_t)h->n_nodes + h->n_trees - n_heap);
+    if (h->layout == FG_LAYOUT_HEAP) {
+        n += (((uint64_t)h->n_trees + 3u) & ~(uint64_t)3u) + (((2u * (n_heap << fg__blob_heap_depth(h))) + 3u) & ~(uint64_t)3u);
+    }
+    return n;
 }
 
 /* ---------------------------------------------------------------- validation steps */
@@ -344,7 +393,8 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         return FG_ERR_CRC;
     }
     if (h->sig_kind > FG_BLOB_SIG_LOCAL || ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u ||
-        h->layout != 0u || h->band > FG_BAND_MAX || h->reserved1 != 0u) {
+        h->layout > FG_LAYOUT_HEAP || (h->layout != FG_LAYOUT_HEAP && h->layout_info != 0u) ||
+        (h->layout_info >> 24) != 0u || h->band > FG_BAND_MAX) {
         return FG_ERR_VERSION;
     }
     for (i = FG_BLOB_OFF_RESERVED; i < FG_BLOB_HEADER_SIZE; ++i) {
@@ -415,8 +465,8 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
     if (h->n_trees == 0u || h->weight == 0u) {
         return FG_ERR_WEIGHT;
     }
-    if (h->n_nodes < (uint32_t)h->n_trees ||
-        (uint64_t)h->payload_len != 4u * ((uint64_t)h->n_nodes + h->n_trees) ||
+    if (h->n_nodes < (uint32_t)h->n_trees || fg__blob_heap_fields_bad(h) != 0u ||
+        (uint64_t)h->payload_len != fg_blob_payload_length(h) ||
         (((uint32_t)h->flags & FG_BLOB_FLAG_SELFTEST) != 0u) != (h->n_tests > 0u) ||
         (uint64_t)h->tests_len != fg_blob_tests_length(h->n_tests, h->n_features) ||
         FG_BLOB_HEADER_SIZE + (uint64_t)h->payload_len + h->tests_len + trailer != (uint64_t)len) {
@@ -505,6 +555,235 @@ static inline fg_status_t fg__blob_check_tree(const uint8_t *nodes, uint32_t sta
     }
 }
 
+/* 1 if word q of the heap tree whose node 0 is at t is a pad. */
+static inline uint32_t fg__heap_is_pad(const uint8_t *t, uint32_t q)
+{
+    return ((fg_le32_read(t + 4u * q) & FG_PAIR_F_MASK) == FG_HEAP_PAD_F) ? 1u : 0u;
+}
+
+/* Heap tree k of a heap segment (words t = its first word, leaves lv = its first leaf, depth d): the
+ * pre-root pad (odd d) and every word's child index (CHILD), pads exact and real features (FEATURE),
+ * no real node below a pad (CHILD), a real node on the last internal level (DEPTH), every leaf slot
+ * in range and equal to the leaf it repeats below a pad (LEAF). */
+static inline fg_status_t fg__blob_check_heap_tree(const uint8_t *t, const uint8_t *lv, uint32_t k, uint32_t d,
+                                                   const fg_blob_header_t *h)
+{
+    const uint32_t e = d & 1u, n_int = ((uint32_t)1u << d) - 1u;
+    const uint32_t o = (((k & 1u) != 0u) ? fg_heap_stride(d) : 0u) + e; /* index of node 0 in the block */
+    const uint8_t *q0 = t + 4u * e;                                     /* node 0's word */
+    uint32_t q, last_real = 0u;
+    if (e != 0u && fg_le32_read(t) != ((o << FG_PAIR_L_SHIFT) | FG_HEAP_PAD_F)) {
+        return FG_ERR_CHILD;
+    }
+    for (q = 0u; q < n_int; ++q) {
+        const uint32_t w = fg_le32_read(q0 + 4u * q);
+        const uint32_t f = w & FG_PAIR_F_MASK;
+        if ((w >> FG_PAIR_L_SHIFT) != o + 2u * q + 1u) {
+            return FG_ERR_CHILD;
+        }
+        if (f == FG_HEAP_PAD_F) {
+            if ((w & 0xFFFF0u) != 0u) {
+                return FG_ERR_FEATURE; /* a pad's c field is 0 */
+            }
+        } else {
+            if (f >= (uint32_t)h->n_features) {
+                return FG_ERR_FEATURE;
+            }
+            if (q > 0u && fg__heap_is_pad(q0, (q - 1u) >> 1) != 0u) {
+                return FG_ERR_CHILD; /* a real node below a pad: unreachable */
+            }
+            if (2u * q + 1u >= n_int) {
+                last_real = 1u;
+            }
+        }
+    }
+    if (last_real == 0u) {
+        return FG_ERR_DEPTH; /* the tree is not of the declared depth */
+    }
+    for (q = 0u; q <= n_int; ++q) {
+        const int32_t v = (int32_t)fg_s16_from_u16(fg_le16_read(lv + 2u * q));
+        uint32_t a = n_int + q;
+        if (v < (int32_t)h->leaf_min || v > (int32_t)h->leaf_max) {
+            return FG_ERR_LEAF;
+        }
+        while (a > 0u && fg__heap_is_pad(q0, (a - 1u) >> 1) != 0u) {
+            a = (a - 1u) >> 1;
+        }
+        while (a < n_int) {
+            a = 2u * a + 1u;
+        }
+        if ((int32_t)fg_s16_from_u16(fg_le16_read(lv + 2u * (a - n_int))) != v) {
+            return FG_ERR_LEAF; /* a repeated slot below a pad differs from the leaf the walk reads */
+        }
+    }
+    return FG_OK;
+}
+
+/* One pair tree starting at word s (exactly the canonical pair encoding: the children of the j-th
+ * internal node in pre-order at 2j + 1, 2j + 2, leaves pointing to themselves), node by node in
+ * pre-order: CHILD (a word past the table, L != 2j + 1, more than 2048 internal nodes, a leaf not
+ * pointing to itself), FEATURE, DEPTH (an internal node at the depth limit), LEAF (range). Its size
+ * and depth in *size, *depth. Every index it reads is below n_nodes. */
+static inline fg_status_t fg__blob_check_pair_tree(const uint8_t *nodes, uint32_t s, uint32_t n_nodes,
+                                                   const fg_blob_header_t *h, uint32_t depth_limit,
+                                                   uint32_t *size, uint32_t *depth)
+{
+    uint32_t pend[FG_SEGMENT_MAX_DEPTH];   /* pending right child (local index) per open internal node */
+    uint32_t pdepth[FG_SEGMENT_MAX_DEPTH]; /* its depth */
+    uint32_t sp = 0u, i = 0u, dep = 0u, j = 0u, maxd = 0u;
+    for (;;) {
+        uint32_t w, f, l;
+        if (i >= n_nodes - s) {
+            return FG_ERR_CHILD;
+        }
+        w = fg_le32_read(nodes + 4u * (s + i));
+        f = w & FG_PAIR_F_MASK;
+        l = w >> FG_PAIR_L_SHIFT;
+        if (f != FG_PAIR_LEAF_F) {
+            if (f >= (uint32_t)h->n_features) {
+                return FG_ERR_FEATURE;
+            }
+            if (dep >= depth_limit) {
+                return FG_ERR_DEPTH;
+            }
+            if (l != 2u * j + 1u || j >= FG_PAIR_MAX_TREE_NODES / 2u) {
+                return FG_ERR_CHILD;
+            }
+            ++j;
+            pend[sp] = l + 1u;
+            pdepth[sp] = dep + 1u;
+            ++sp;
+            i = l;
+            ++dep;
+            continue;
+        }
+        if (l != i) {
+            return FG_ERR_CHILD;
+        }
+        {
+            const int32_t v = (int32_t)fg_s16_from_u16((uint16_t)((w >> FG_PAIR_C_SHIFT) & 0xFFFFu));
+            if (v < (int32_t)h->leaf_min || v > (int32_t)h->leaf_max) {
+                return FG_ERR_LEAF;
+            }
+        }
+        maxd = (dep > maxd) ? dep : maxd;
+        if (sp == 0u) {
+            break;
+        }
+        --sp;
+        i = pend[sp];
+        dep = pdepth[sp];
+    }
+    *size = 2u * j + 1u;
+    *depth = maxd;
+    return FG_OK;
+}
+
+/* Depth of the tree at walk position p of n pair roots sorted by depth, from the depth histogram's
+ * running sums base[d] (trees shallower than d). */
+static inline uint32_t fg__pair_depth_at(const uint32_t *base, uint32_t p)
+{
+    uint32_t d = 0u;
+    while (d < FG_SEGMENT_MAX_DEPTH && base[d + 1u] <= p) {
+        ++d;
+    }
+    return d;
+}
+
+/* The pair trees of a pair or heap segment, stored from word first (after the heap words) in the
+ * canonical order: pass 1 checks each tree (fg__blob_check_pair_tree) where the previous one ends and
+ * that they end at n_nodes (CHILD); pass 2 walks them again and checks the root table: the tree of
+ * storage rank m of depth d sits at walk position base[d] + (trees of depth d before it) (roots
+ * sorted by depth, stable), its root word is (start << 8) | levels with levels = the larger depth of
+ * it and its walk partner (position ^ 1) rounded up to even, >= 2 (ROOT). */
+static inline fg_status_t fg__blob_check_pair_trees(const uint8_t *nodes, const uint8_t *roots, uint32_t first,
+                                                    uint32_t n_roots, const fg_blob_header_t *h,
+                                                    uint32_t depth_limit)
+{
+    uint32_t hist[FG_SEGMENT_MAX_DEPTH + 2u];
+    uint32_t seen[FG_SEGMENT_MAX_DEPTH + 1u];
+    uint32_t m, d, at = first, size = 0u, dep = 0u, pass;
+    fg_status_t st;
+    for (d = 0u; d <= FG_SEGMENT_MAX_DEPTH + 1u; ++d) {
+        hist[d] = 0u;
+    }
+    for (m = 0u; m < n_roots; ++m) {
+        st = fg__blob_check_pair_tree(nodes, at, h->n_nodes, h, depth_limit, &size, &dep);
+        if (st != FG_OK) {
+            return st;
+        }
+        hist[dep + 1u] += 1u; /* dep < depth_limit <= FG_SEGMENT_MAX_DEPTH */
+        at += size;
+    }
+    if (at != h->n_nodes) {
+        return FG_ERR_CHILD; /* node words that belong to no tree */
+    }
+    for (d = 0u; d <= FG_SEGMENT_MAX_DEPTH; ++d) {
+        hist[d + 1u] += hist[d]; /* now base[d] = hist[d]: trees shallower than d */
+        seen[d] = 0u;
+    }
+    at = first;
+    for (pass = 0u; pass < n_roots; ++pass) {
+        uint32_t p, partner, dmax, levels;
+        (void)fg__blob_check_pair_tree(nodes, at, h->n_nodes, h, depth_limit, &size, &dep); /* checked above */
+        p = hist[dep] + seen[dep];
+        seen[dep] += 1u;
+        partner = p ^ 1u;
+        dmax = (partner < n_roots) ? fg__pair_depth_at(hist, partner) : 0u;
+        dmax = (dmax > dep) ? dmax : dep;
+        dmax = (dmax > 1u) ? dmax : 1u;
+        levels = 2u * ((dmax + 1u) >> 1);
+        if (at > 0xFFFFFFu || fg_le32_read(roots + 4u * p) != ((at << FG_PAIR_START_SHIFT) | levels)) {
+            return FG_ERR_ROOT;
+        }
+        at += size;
+    }
+    return FG_OK;
+}
+
+/* The tables of a pair (1) or heap (2) segment: the per-tree layout table (ROOT: each byte 1 = pair
+ * or 2 = heap, n_heap heap bytes, zero padding), the heap depth within the limit (DEPTH), each heap
+ * tree (fg__blob_check_heap_tree), then the pair trees (fg__blob_check_pair_trees). */
+static inline fg_status_t fg__blob_check_layout(const uint8_t *nodes, const fg_blob_header_t *h, uint32_t depth_limit)
+{
+    const uint32_t n_heap = fg__blob_n_heap(h), d = fg__blob_heap_depth(h);
+    const uint32_t n_roots = (uint32_t)h->n_trees - n_heap;
+    const uint8_t *roots = nodes + 4u * h->n_nodes;
+    const uint8_t *kinds = roots + 4u * n_roots;
+    const uint32_t kinds_len = ((uint32_t)h->n_trees + 3u) & ~3u;
+    const uint8_t *lv = kinds + kinds_len;
+    uint32_t k, heaps = 0u;
+    fg_status_t st = FG_OK;
+    if (h->layout == FG_LAYOUT_HEAP) {
+        for (k = 0u; k < kinds_len; ++k) {
+            const uint32_t b = kinds[k];
+            if (k >= (uint32_t)h->n_trees) {
+                if (b != 0u) {
+                    return FG_ERR_ROOT; /* padding */
+                }
+            } else if (b != FG_LAYOUT_PAIR && b != FG_LAYOUT_HEAP) {
+                return FG_ERR_ROOT;
+            } else {
+                /* a pair or heap tree */
+            }
+            heaps += (b == FG_LAYOUT_HEAP) ? 1u : 0u;
+        }
+        if (heaps != n_heap) {
+            return FG_ERR_ROOT;
+        }
+        if (d > depth_limit) {
+            return FG_ERR_DEPTH;
+        }
+        for (k = 0u; st == FG_OK && k < n_heap; ++k) {
+            st = fg__blob_check_heap_tree(nodes + 4u * k * fg_heap_stride(d), lv + 2u * (k << d), k, d, h);
+        }
+    }
+    if (st == FG_OK) {
+        st = fg__blob_check_pair_trees(nodes, roots, n_heap * fg_heap_stride(d), n_roots, h, depth_limit);
+    }
+    return st;
+}
+
 /*
  * Validate a blob of len bytes for the base model described by abi, given the totals of the
  * forest it will join (*totals: base + segments already accepted). On FG_OK, *out points into
@@ -531,10 +810,14 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     }
     nodes = blob + FG_BLOB_HEADER_SIZE;
     roots = nodes + 4u * h.n_nodes;
-    st = fg__blob_check_roots(roots, h.n_trees, h.n_nodes);
-    for (t = 0u; st == FG_OK && t < (uint32_t)h.n_trees; ++t) {
-        const uint32_t end = (t + 1u < (uint32_t)h.n_trees) ? fg_le32_read(roots + 4u * (t + 1u)) : h.n_nodes;
-        st = fg__blob_check_tree(nodes, fg_le32_read(roots + 4u * t), end, &h, depth_limit);
+    if (h.layout == FG_LAYOUT_PREORDER) {
+        st = fg__blob_check_roots(roots, h.n_trees, h.n_nodes);
+        for (t = 0u; st == FG_OK && t < (uint32_t)h.n_trees; ++t) {
+            const uint32_t end = (t + 1u < (uint32_t)h.n_trees) ? fg_le32_read(roots + 4u * (t + 1u)) : h.n_nodes;
+            st = fg__blob_check_tree(nodes, fg_le32_read(roots + 4u * t), end, &h, depth_limit);
+        }
+    } else {
+        st = fg__blob_check_layout(nodes, &h, depth_limit);
     }
     if (st != FG_OK) {
         return st;
@@ -552,11 +835,16 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     out->n_nodes = h.n_nodes;
     out->n_trees = h.n_trees;
     out->weight = h.weight;
-    out->layout = (uint8_t)FG_LAYOUT_PREORDER;
+    out->layout = h.layout;
     out->n_features = (uint8_t)h.n_features;
-    out->n_heap = 0u;
+    out->n_heap = (uint16_t)fg__blob_n_heap(&h);
+    out->heap_depth = fg__blob_heap_depth(&h);
     out->leaves = NULL;
-    out->heap_depth = 0u;
+    if (h.layout == FG_LAYOUT_HEAP) { /* int16 leaves after the per-tree layout table (4-byte aligned) */
+        const uint32_t off = 4u * (h.n_nodes + (uint32_t)h.n_trees - (uint32_t)out->n_heap) +
+                             (((uint32_t)h.n_trees + 3u) & ~3u);
+        out->leaves = (const int16_t *)(const void *)(nodes + off);
+    }
     return FG_OK;
 }
 
