@@ -48,7 +48,7 @@ def _describe(k: int, info: BlobInfo, checked: dict[str, str]) -> str:
         f"  format v{h['version']}, ABI {h['abi_id']:#010x}, {h['n_features']} features",
         f"  signature: {sig}",
         f"  base identity {h['base_id'].hex()[:16]}… ({checked['base']})",
-        f"  {h['n_trees']} trees, {h['n_nodes']} node words ({_layout(info)}), max depth {h['max_depth']}, "
+        f"  {h['n_trees']} trees, {h['n_nodes']} nodes ({_layout(info)} words), max depth {h['max_depth']}, "
         f"weight {h['weight']}, "
         f"leaves [{h['leaf_min']}, {h['leaf_max']}], {h['n_tests']} self-test vectors",
         f"  forest after: {info.totals.n_trees} trees, W = {info.totals.total_weight}, "
