@@ -364,7 +364,13 @@ static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
     fg_status_t s;
     fg_ab_view_t v = p->base_view;
     uint32_t seq = 0u;
-    const uint32_t used = fg__pers_carry(p, &v, &seq);
+    uint32_t used;
+    if ((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK) {
+        p->last_status = FG_ERR_ROLLBACK; /* this release's local counters are used up: the next is the clinic's */
+        p->failed += 1u;
+        return FG_PERS_EV_FAILED;
+    }
+    used = fg__pers_carry(p, &v, &seq);
     s = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &c->fit, c->seed + p->fitted,
                        p->blob + used + FG_BLOB_HEADER_SIZE / 4u, FG_PERS_NODES_CAP, p->roots, &st);
     if (s != FG_OK) {

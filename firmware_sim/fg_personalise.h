@@ -68,6 +68,10 @@ extern "C" {
 
 /* What fg_pers_step did. */
 #define FG_PERS_EV_NONE 0       /* no finished cycle waiting */
+/* Security counter = release << 16 | local (docs/blob-format.md): a local fit takes floor + 1 only
+ * while the low half has room, so it never reaches the clinic's next release number. */
+#define FG_PERS_COUNTER_LOCAL_MASK 0xFFFFu
+
 #define FG_PERS_EV_REJECTED 1   /* a gate refused the cycle (reason in last_reason) */
 #define FG_PERS_EV_SKIPPED 2    /* the active model already fits (R^2 >= r2_skip) */
 #define FG_PERS_EV_INSTALLED 3  /* a segment was fitted and runs as a trial */

@@ -37,6 +37,12 @@ SIG_NONE = 0  # unsigned: accepted only by loaders built with -DFG_ALLOW_UNSIGNE
 SIG_ED25519 = 1
 SIG_LOCAL = 2  # device-local: keyed BLAKE2b-512 MAC under the board's secret key (docs/personalise.md)
 LOCAL_KEY_SIZE = 32
+# Security counter = release << 16 | local: the clinic's releases own the high half (local = 0), the
+# device's own fits count in the low half under the running release, so a clinic release always
+# outranks every local fit of the releases before it (docs/blob-format.md "Security counter").
+COUNTER_LOCAL_BITS = 16
+COUNTER_LOCAL_MASK = (1 << COUNTER_LOCAL_BITS) - 1
+MAX_RELEASE = 0xFFFF
 BANDS = {"": 0, "any": 0, "comfortable": 1, "fast": 2}  # header byte 47: speed band of the segment
 BAND_NAMES = {0: "any", 1: "comfortable", 2: "fast"}
 BASE_ID_SIZE = 32
@@ -267,6 +273,13 @@ class BlobInfo:
     def overhead(self) -> int:
         """Bytes beyond the node words and roots (header + self-tests + signature + CRC)."""
         return self.sizes["total"] - self.sizes["payload"]
+
+
+def release_counter(release: int) -> int:
+    """Security counter of the clinic's release number ``release`` (1..65535): ``release << 16``."""
+    if not 1 <= int(release) <= MAX_RELEASE:
+        raise ValueError(f"release must be in 1..{MAX_RELEASE}, got {release}")
+    return int(release) << COUNTER_LOCAL_BITS
 
 
 def _pad4(n: int) -> int:

@@ -382,20 +382,23 @@ def model_pipeline(model: Any) -> dict[str, Any] | None:
 
 
 def security_counter_of(model: Any, override: int | None = None) -> int:
-    """Security counter of a model's blobs: ``override``, else the model's update history
-    (``last_seq_``: updates ever applied, never reused by later updates of the same model file), so
-    a later export never restarts at 1; a model without a history (a FixedPointForest, scikit-learn
-    forests) counts its update segments (the device refuses it if that is not above what it
-    confirmed: pass ``override``). ExportError outside 1..2^32-1."""
+    """Security counter of a model's blobs: ``release << 16`` (:func:`forestgen.blob.release_counter`;
+    the low half is the device's own fits, docs/blob-format.md) for the release ``override``, else the
+    model's update history (``last_seq_``: updates ever applied, never reused by later updates of the
+    same model file), so a later export never restarts at 1; a model without a history (a
+    FixedPointForest, scikit-learn forests) counts its update segments (the device refuses it if that
+    is not above what it confirmed: pass ``override``). ExportError outside 1..65535."""
+    from .blob import MAX_RELEASE, release_counter
+
     if override is not None:
-        counter = int(override)
+        release = int(override)
     elif hasattr(model, "last_seq_"):
-        counter = max(1, int(model.last_seq_))  # 0 only without updates: blob_files says so
+        release = max(1, int(model.last_seq_))  # 0 only without updates: blob_files says so
     else:
-        counter = max(1, len(getattr(model, "segments", ())) - 1)
-    if not 1 <= counter <= 0xFFFFFFFF:
-        raise ExportError(f"security counter must be in 1..4294967295, got {counter}")
-    return counter
+        release = max(1, len(getattr(model, "segments", ())) - 1)
+    if not 1 <= release <= MAX_RELEASE:
+        raise ExportError(f"release (security counter >> 16) must be in 1..{MAX_RELEASE}, got {release}")
+    return release_counter(release)
 
 
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
@@ -406,7 +409,8 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
     "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set,
     signed with ``key`` (a :class:`forestgen.signing.SigningKey`, whose public key NAME_trust.h then
-    trusts; None: unsigned dev blobs) under ``security_counter`` (default: :func:`security_counter_of`).
+    trusts; None: unsigned dev blobs) under the raw counter ``security_counter`` (default:
+    :func:`security_counter_of`, the model's release << 16).
     ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
     needed when the model carries no training range). The manifest's ``feature_pipeline`` is
     ``pipeline``, else that of a loaded model file (``model.model_info_``), else null. ``place``:
@@ -424,7 +428,7 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     if blobs:
         from .blob import blob_files
 
-        counter = security_counter_of(model, security_counter)
+        counter = security_counter_of(model) if security_counter is None else int(security_counter)
         extra = {f"{name}_blobs/{fname}": data
                  for fname, data in blob_files(fp, key=key, security_counter=counter).items()}
     result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline,

@@ -12,7 +12,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .blob import BaseAbi, LoaderLimits, Totals, Trust, base_identity, validate_image, write_segment_blob
+from .blob import (COUNTER_LOCAL_MASK, BaseAbi, LoaderLimits, Totals, Trust, base_identity, validate_image,
+                   write_segment_blob)
 from .errors import DataError
 from .fit_q import fit_segment_q
 from .fixedpoint import FixedPointForest, FixedSegment
@@ -240,6 +241,10 @@ class Personaliser:
 
     def _fit_install(self, X: np.ndarray, target: np.ndarray, info: dict[str, Any]) -> tuple[str, dict[str, Any]]:
         c = self.cfg
+        if self.ab.floor & COUNTER_LOCAL_MASK == COUNTER_LOCAL_MASK:
+            # the running release's local counters are used up: the next one is the clinic's
+            self.failed += 1
+            return "failed", dict(info, status="ROLLBACK")
         seg = fit_segment_q(X, target, c.n_trees, c.max_depth, (c.seed + self.fitted) & 0xFFFFFFFF,
                             n_features=c.n_features, min_samples_split=c.min_samples_split,
                             min_samples_leaf=c.min_samples_leaf, threshold=("lower", "mid")[c.threshold_rule],

@@ -115,5 +115,5 @@ def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     assert manifest["feature_pipeline"]["mode"] == "causal"  # the device's pipeline, else export refuses
     assert (tmp_path / "model" / "personalised.npz").stat().st_size > 0
     assert "signed (Ed25519" in out and "install: OK" in out and "confirm: OK" in out
-    assert "boot: CONFIRMED; highest confirmed security counter 1" in out
+    assert "boot: CONFIRMED; highest confirmed security counter 65536" in out  # release 1
     assert "last refused: ERR_ROLLBACK" in out  # the replay after the reboot

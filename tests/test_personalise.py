@@ -84,6 +84,33 @@ def test_real_gait_c_task_equals_python_installs_and_confirms(world):
     assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
 
 
+@pytest.mark.parametrize("low", [0xFFFE, 0xFFFF])
+def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
+    """Security counter = release << 16 | local: on a device whose floor is release 7's counter with
+    local part ``low``, a local fit takes floor + 1 only while the low half has room (0xFFFE -> the
+    trial carries 7 << 16 | 0xFFFF); at 0xFFFF it is refused (ROLLBACK, counted as failed) in C and
+    Python alike, so the clinic's release 8 (8 << 16) stays above every local counter."""
+    import forestgen.blob as fb
+    from forestgen.blob import release_counter
+    from forestgen.personalise_c import CPersonaliser
+
+    floor = release_counter(7) | low
+    X = world["stream"].X[:2600]
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    py.ab.floor = floor
+    ev_py = P.run_stream(py, X)
+    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    c.device._ab.security_floor = floor
+    ev_c, _ = c.run(X)
+    _same(py, c, ev_py, ev_c)
+    if low == 0xFFFF:
+        assert [e for _, e in ev_c] and {e for _, e in ev_c} == {"failed"} and c.last_status == Status.ROLLBACK
+        assert c.device.state["trial"] == 0 and not c.blobs
+    else:
+        assert [e for _, e in ev_c][0] == "installed" and c.device.state["trial"] == 1
+        assert fb.read_blob(fb.split_image(c.blobs[0])[-1]).security_counter == release_counter(8) - 1
+
+
 def test_strict_trial_rule_and_envelope_fallback_roll_back(world):
     X = world["stream"].X
     strict = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 0})

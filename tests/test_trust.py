@@ -145,19 +145,19 @@ def test_export_signs_with_the_counter_from_the_history_and_the_device_installs_
     blobs = sorted((d / "e" / "ank_blobs").iterdir())
     assert len(blobs) == 3 and model.last_seq_ == 3
     infos = [fb.read_blob(p.read_bytes()) for p in blobs]
-    assert [i.security_counter for i in infos] == [3, 3, 3] and all(i.signed for i in infos)
+    assert [i.security_counter for i in infos] == [3 << 16] * 3 and all(i.signed for i in infos)  # release 3
     fp = load_export(d / "e")
     key = load_public_key(d / "clinic.pub")
     assert read_manifest(d / "e")["trust"]["public_key"] == key.hex()
     dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=key)
     assert dev.install(build_image([p.read_bytes() for p in blobs])) == S.OK and dev.confirm() == S.OK
-    assert dev.boot() == S.OK and dev.state["security_counter"] == 3 and dev.state["n_segments"] == 4
+    assert dev.boot() == S.OK and dev.state["security_counter"] == 3 << 16 and dev.state["n_segments"] == 4
     Xq = fp.quantize_inputs(np.random.default_rng(1).normal(size=(200, 4)))
     assert np.array_equal(dev.predict(Xq), fp.predict_q(Xq))
     assert main(["export", str(d / "m.npz"), "--allow-zero-phase", "--out", str(d / "e2"), "--name", "ank", "--blob", "--sign",
                  str(d / "clinic.pem"), "--security-counter", "40"]) == 0
-    assert "security counter 40 (from --security-counter)" in capsys.readouterr().out
-    assert fb.read_blob((d / "e2" / "ank_blobs" / "segment_0001.fgsb").read_bytes()).security_counter == 40
+    assert "security counter 2621440 = release 40 << 16 (from --security-counter)" in capsys.readouterr().out
+    assert fb.read_blob((d / "e2" / "ank_blobs" / "segment_0001.fgsb").read_bytes()).security_counter == 40 << 16
 
 
 def test_exported_trust_header_drives_the_c_loader(exported, tmp_path):
@@ -213,5 +213,5 @@ def test_inspect_checks_signature_base_and_totals_against_an_export(exported, tm
     assert main(["keygen", "--out", str(other)]) == 0
     assert main(["inspect", str(blob), "--pubkey", str(tmp_path / "other.pub"), "--base", str(d / "e")]) == 2
     assert "KEY" in capsys.readouterr().err
-    assert main(["inspect", str(image), "--base", str(d / "e"), "--min-counter", "4"]) == 2
+    assert main(["inspect", str(image), "--base", str(d / "e"), "--min-counter", str((3 << 16) + 1)]) == 2
     assert "ROLLBACK" in capsys.readouterr().err

@@ -51,7 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Ed25519 private key (forestgen keygen): sign every blob and make NAME_trust.h trust its "
                         "public key (without: unsigned blobs, accepted only by -DFG_ALLOW_UNSIGNED_DEV builds)")
     p.add_argument("--security-counter", type=int, default=None, metavar="N",
-                   help="anti-rollback counter of the blobs (default: the number of updates in the model's "
+                   help="release number N (1..65535) of the blobs: their anti-rollback counter is N << 16, the low "
+                        "half being the device's own fits (default: the number of updates in the model's "
                         "history; a device refuses a counter not above the highest it confirmed)")
 
 
@@ -164,5 +165,5 @@ def run(args: argparse.Namespace) -> int:
         source = "--security-counter" if args.security_counter is not None else "the model's update history"
         signed = f"signed (Ed25519, key id {key.key_id.hex()})" if key else \
             "UNSIGNED (accepted only by firmware built with -DFG_ALLOW_UNSIGNED_DEV)"
-        print(f"update blobs ({args.name}_blobs/): {signed}, security counter {counter} (from {source})")
+        print(f"update blobs ({args.name}_blobs/): {signed}, security counter {counter} = release {counter >> 16} << 16 (from {source})")
     return 0
