@@ -27,7 +27,7 @@ from .paths import templates_dir
 
 SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_fit_main.c", "fg_runtime.h")
 _CDEF = """
-typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, reserved; } fg_fit_config_t;
+typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, max_features; } fg_fit_config_t;
 typedef struct { uint32_t n_nodes, n_leaves; uint16_t depth; int16_t leaf_min, leaf_max; uint16_t reserved; } fg_fit_stats_t;
 int fg_fit_segment_host(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg, uint32_t seed,
                         uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots, fg_fit_stats_t *out);
@@ -48,7 +48,8 @@ class FitHarness:
     sanitizer_binary: Path
 
     def fit(self, Xq: Any, yq: Any, n_trees: int, max_depth: int, seed: int, *, min_samples_split: int = 2,
-            min_samples_leaf: int = 1, threshold: str = "lower", nodes_cap: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+            min_samples_leaf: int = 1, threshold: str = "lower", max_features: int = 0,
+            nodes_cap: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """(status, node words, roots) of the cffi build (nodes/roots empty unless status 0)."""
         X, y = _arrays(Xq, yq)
         n, nf = X.shape
@@ -56,7 +57,8 @@ class FitHarness:
         cfg = self.ffi.new("fg_fit_config_t *", {"n_trees": n_trees, "max_depth": max_depth, "n_features": nf,
                                                  "min_samples_split": min_samples_split,
                                                  "min_samples_leaf": min_samples_leaf,
-                                                 "threshold_rule": THRESHOLD_RULES[threshold]})
+                                                 "threshold_rule": THRESHOLD_RULES[threshold],
+                                                 "max_features": max_features})
         nodes, roots = np.zeros(max(cap, 1), np.uint32), np.zeros(n_trees, np.uint32)
         stats = self.ffi.new("fg_fit_stats_t *")
         ptr = self.ffi.from_buffer
@@ -68,13 +70,14 @@ class FitHarness:
         return 0, nodes[: stats.n_nodes].copy(), roots
 
     def fit_sanitized(self, Xq: Any, yq: Any, n_trees: int, max_depth: int, seed: int, *, min_samples_split: int = 2,
-                      min_samples_leaf: int = 1, threshold: str = "lower", nodes_cap: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+                      min_samples_leaf: int = 1, threshold: str = "lower", max_features: int = 0,
+            nodes_cap: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
         """The same through the ASan/UBSan program; ToolchainError on any sanitizer report."""
         X, y = _arrays(Xq, yq)
         n, nf = X.shape
         cap = _cap(n_trees, n) if nodes_cap is None else int(nodes_cap)
-        job = struct.pack("<9I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
-                          THRESHOLD_RULES[threshold], cap)  # fg_fit_job.h
+        job = struct.pack("<10I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
+                          THRESHOLD_RULES[threshold], cap, max_features)  # fg_fit_job.h
         proc = subprocess.run([str(self.sanitizer_binary)], input=job + X.tobytes() + y.tobytes(),
                               capture_output=True, timeout=600)
         if proc.returncode != 0 or proc.stderr:

@@ -56,6 +56,32 @@ def node_rotation(state: np.ndarray, heap: np.ndarray, n_features: int) -> np.nd
     return ((key * np.uint64(n_features)) >> np.uint64(32)).astype(np.int64)
 
 
+def node_visit_rank(state: np.ndarray, heap: np.ndarray, n_features: int, max_features: int = 0) -> np.ndarray:
+    """(nodes, F): the position of each feature in the visit order of each node (``fg_fit_node_visit``).
+
+    All features (``max_features`` 0 or >= F): from :func:`node_rotation` on, cyclic. Else a
+    Fisher-Yates shuffle from z = fmix32(state + heap · 0x85EBCA6B): for i = 0..F-2, z = xorshift32(z),
+    j = i + ((z · (F − i)) >> 32), swap positions i and j of 0..F-1.
+    """
+    f = np.arange(n_features, dtype=np.int64)
+    if max_features == 0 or max_features >= n_features:
+        return (f[None, :] - node_rotation(state, heap, n_features)[:, None]) % n_features
+    z = mix32((np.asarray(state, np.uint64) + np.asarray(heap, np.uint64) * np.uint64(0x85EBCA6B)) & _M32)
+    visit = np.tile(f, (z.shape[0], 1))
+    rows = np.arange(z.shape[0])
+    for i in range(n_features - 1):
+        z ^= (z << np.uint64(13)) & _M32
+        z ^= z >> np.uint64(17)
+        z ^= (z << np.uint64(5)) & _M32
+        j = i + ((z * np.uint64(n_features - i)) >> np.uint64(32)).astype(np.int64)
+        vi = visit[:, i].copy()
+        visit[:, i] = visit[rows, j]
+        visit[rows, j] = vi
+    rank = np.empty_like(visit)
+    rank[rows[:, None], visit] = f[None, :]
+    return rank
+
+
 def bootstrap_counts_q(seed: int, n_trees: int, n: int) -> np.ndarray:
     """(n_trees, n) bootstrap counts: n xorshift32 draws per tree, row = (state · n) >> 32."""
     state = tree_seeds(seed, n_trees)
@@ -89,15 +115,16 @@ def _check(Xq: Any, yq: Any, n_features: int | None) -> tuple[np.ndarray, np.nda
     return X.astype(np.int64), y.astype(np.int64)
 
 
-def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, rot: np.ndarray, msl: int,
-                   mid: bool):
+def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, rank: np.ndarray, msl: int,
+                   mid: bool, mf: int):
     """Best split of every node in ``ent.perm``: node ids, feature, threshold, ok.
 
     Maximises G = D²/(W_L·W_R), D = S_L·W − S·W_L, exactly: G = q + rem/d with
     q = D² // d (int64) and rem/d in float64, which ranks rem/d exactly (denominators
     <= 2^14, so distinct fractions differ by >= 2^-28 and equal ones round equally).
-    Ties: the feature visited first (features ``rot[node], rot+1, ...`` cyclic), then the lowest
-    position (= lowest threshold).
+    Ties: the feature visited first (``rank[node, f]``, :func:`node_visit_rank`), then the lowest
+    position (= lowest threshold). With ``mf`` (0 < mf < F) a node searches the features of rank
+    < max(mf, j + 1), j = the lowest rank of a feature that has a candidate.
     """
     lv = _level(ent)
     p, m, nd, starts, last, seg_of, starts_f = lv.p, lv.m, lv.nd, lv.starts, lv.last, lv.seg_of, lv.starts_f
@@ -112,6 +139,12 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
     delta = sl * w - s * wl
     a2 = delta * delta  # <= 2^60
     valid &= (cl >= msl) & (cr >= msl) & (a2 > 0)  # a split must reduce the impurity (G > 0)
+    seg_rank = rank.take(nd.take(starts), axis=0)  # (n_seg, p): each node's rank of each feature
+    visit = seg_rank.T.take(seg_of, axis=1)  # (p, m)
+    if 0 < mf < p:  # the features of rank < max(mf, first rank with a candidate + 1)
+        has = np.maximum.reduceat(valid.ravel().astype(np.int8), starts_f).reshape(p, n_seg) > 0
+        j = np.where(has, seg_rank.T, p).min(axis=0)
+        valid &= visit < np.maximum(mf, j + 1).take(seg_of)[None, :]
     d = np.where(valid, wl * (w - wl), 1)
     q = np.where(valid, a2 // d, -1)
     rem = a2 - (a2 // d) * d
@@ -122,13 +155,12 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
     top = valid & (q == per_node_max(q))
     frac = np.where(top, rem / d, -1.0)
     win = top & (frac == per_node_max(frac))
-    r_seg = rot.take(nd.take(starts))
-    visit = (np.arange(p)[:, None] - r_seg.take(seg_of)[None, :]) % p
     key = np.where(win, visit * m + np.arange(m), p * m)
     first = np.minimum.reduceat(key.ravel(), starts_f).reshape(p, n_seg).min(axis=0)
     ok = first < p * m
     first = np.where(ok, first, 0)
-    feat, at = (first // m + r_seg) % p, first % m
+    feat = np.argmax(seg_rank == (first // m)[:, None], axis=1)
+    at = first % m
     lower = xs.ravel().take(feat * m + at)
     if mid:  # floor of the mean of the two adjacent distinct values (at + 1 is inside the node)
         lower = np.floor_divide(lower + xs.ravel().take(feat * m + np.minimum(at + 1, m - 1)), 2)
@@ -136,9 +168,9 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
 
 
 def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, max_depth: int, mss: int, msl: int,
-          mid: bool) -> list[TreeArrays]:
+          mid: bool, mf: int = 0) -> list[TreeArrays]:
     """All trees level by level (the loop of fastfit.fit_forest with the integer rules);
-    ``states`` are the trees' start states (for the per-node feature rotation)."""
+    ``states`` are the trees' start states (for the per-node feature order), ``mf`` max_features."""
     n_trees = counts.shape[0]
     heap = np.ones(n_trees, dtype=np.int64)
     ent = _Entries(counts, X.astype(np.float64), y.astype(np.float64))
@@ -159,8 +191,8 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, 
         thr = np.full(k, float(UNDEFINED))
         if can.any():
             ent.perm = _drop_entries(ent.perm, can.take(nd))
-            rot = node_rotation(states.take(node_tree), heap, X.shape[1])
-            seg_node, f, t, ok = _best_splits_q(ent, W, S, C, rot, msl, mid)
+            rank = node_visit_rank(states.take(node_tree), heap, X.shape[1], mf)
+            seg_node, f, t, ok = _best_splits_q(ent, W, S, C, rank, msl, mid, mf)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
         left, sk, s_tree = _number_children(node_tree, feat, next_id)
@@ -186,6 +218,7 @@ def fit_segment_q(
     min_samples_split: int = 2,
     min_samples_leaf: int = 1,
     threshold: str = "lower",
+    max_features: int = 0,
     weight: int = 1,
     label: str = "update-q",
 ) -> FixedSegment:
@@ -194,7 +227,8 @@ def fit_segment_q(
     ``Xq`` int16 (n × F, the model's input Q formats), ``yq`` int16 (leaf Q format), n <= 256,
     F <= 16. ``min_samples_split`` 0/1 mean 2, ``min_samples_leaf`` 0 means 1 (as the C config).
     ``threshold`` 'lower' (the lower of the two adjacent distinct values, the default) or 'mid'
-    (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``).
+    (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``). ``max_features`` 0 (or >= F):
+    every node searches all features; else that many of a per-node shuffle, and more while none splits.
     Returns a :class:`~forestgen.fixedpoint.FixedSegment` (``.nodes`` uint32 pre-order node words,
     ``.roots``, ``.n_trees``, ``.weight``) for ``FixedPointForest.from_words``/``export_blobs``.
     """
@@ -204,11 +238,12 @@ def fit_segment_q(
     msl = max(_int("min_samples_leaf", min_samples_leaf, 0, 0xFFFF), 1)
     mss = max(_int("min_samples_split", min_samples_split, 0, 0xFFFF), 2, 2 * msl)
     weight = _int("weight", weight, 1, 0xFFFF)
+    mf = _int("max_features", max_features, 0, 0xFFFF)
     if threshold not in THRESHOLD_RULES:
         raise ForestgenError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {threshold!r}")
     X, y = _check(Xq, yq, n_features)
     counts = bootstrap_counts_q(seed, n_trees, X.shape[0])
-    trees = _grow(X, y, counts, tree_seeds(seed, n_trees), max_depth, mss, msl, threshold == "mid")
+    trees = _grow(X, y, counts, tree_seeds(seed, n_trees), max_depth, mss, msl, threshold == "mid", mf)
     zero = np.zeros(X.shape[1], dtype=np.int64)
     laid = [_layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
     return _pack_segment(laid, weight, label, 0)
@@ -269,4 +304,5 @@ def fit_trees_q(model: Any, X: np.ndarray, y: np.ndarray, n_trees: int, max_dept
     return segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits)
 
 
-__all__ = ["fit_segment_q", "segment_trees", "fit_trees_q", "base_fixed_point", "bootstrap_counts_q", "tree_seeds", "mix32"]
+__all__ = ["fit_segment_q", "segment_trees", "fit_trees_q", "base_fixed_point", "bootstrap_counts_q", "tree_seeds", "mix32",
+           "node_visit_rank"]

@@ -27,7 +27,7 @@ from .fit_q import THRESHOLD_RULES, fit_segment_q
 from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
-PARAMS = 9  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
+PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
 SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
 
@@ -71,7 +71,7 @@ def _stack_used(emu: Any, top: int, size: int) -> int:
 
 def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
                threshold: str = "lower", min_samples_split: int = 2, min_samples_leaf: int = 1,
-               portable: bool = False) -> dict[str, Any]:
+               portable: bool = False, max_features: int = 0) -> dict[str, Any]:
     """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
     ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones."""
     from .target import estimate_cycles
@@ -79,15 +79,15 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
     image, emu = fit_bench(n_features=nf, n_trees=max(n_trees, 100), portable=portable)
-    params = struct.pack("<9I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
-                         THRESHOLD_RULES[threshold], 0)
+    params = struct.pack("<10I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
+                         THRESHOLD_RULES[threshold], 0, max_features)
     data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()
     n_in = emu._input.size // 2  # noqa: SLF001 - the image's input buffer size
     top, size = _paint_stack(emu, image)
     status, stats = emu.call(np.frombuffer(data.ljust(2 * n_in, b"\0"), dtype="<i2"))
     stack = _stack_used(emu, top, size)
     want = fit_segment_q(X, y, n_trees, max_depth, seed, threshold=threshold, min_samples_split=min_samples_split,
-                         min_samples_leaf=min_samples_leaf)
+                         min_samples_leaf=min_samples_leaf, max_features=max_features)
     got = _read_words(emu, image, "fg_fit_bench_nodes", want.n_nodes)
     roots = _read_words(emu, image, "fg_fit_bench_roots", n_trees)
     if status != 0 or not (np.array_equal(got, want.nodes) and np.array_equal(roots, want.roots)):
@@ -99,7 +99,8 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     work = sum(s.size for name, s in syms.items() if name.startswith("wk."))
     code = sum(syms[s].size for s in image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
                if s in syms and syms[s].kind.lower() == "t")
-    return {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "n_nodes": want.n_nodes,
+    return {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "max_features": max_features,
+            "n_nodes": want.n_nodes,
             "instructions": stats.instructions, "cycles": est.typical, "cycles_5ws": est.typical_flash,
             "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "work_bytes": work, "stack_bytes": stack, "code_bytes": code,

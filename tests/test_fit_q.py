@@ -13,7 +13,8 @@ import forestgen
 from forestgen.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
 from forestgen.errors import DataError, ForestgenError
 from forestgen.fit_harness import build_fit_harness
-from forestgen.fit_q import bootstrap_counts_q, fit_segment_q, mix32, node_rotation, segment_trees, tree_seeds
+from forestgen.fit_q import (bootstrap_counts_q, fit_segment_q, mix32, node_rotation, node_visit_rank, segment_trees,
+                              tree_seeds)
 from forestgen.fixedpoint import FixedPointForest, decode_nodes, quantize
 
 FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
@@ -72,6 +73,9 @@ def test_real_cycles_are_bit_exact_and_the_segment_works_everywhere(c, real, tmp
     for k, (X, y) in enumerate(cycles):
         seg = same(c, X, y, 20, 10, 1000 + k, sanitized=(k == 0))
         assert seg.n_trees == 20 and max(decode_nodes(seg.nodes)[0]) > 0
+        for mf in (1, 2, 3, 4):  # per-node feature subsampling (4 = all: the same words as 0)
+            sub = same(c, X, y, 20, 10, 1000 + k, max_features=mf)
+            assert np.array_equal(sub.nodes, seg.nodes) == (mf == 4)
     # predict_q / export_blobs take it as a segment
     forest = FixedPointForest.from_words([fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits)
     X, y = cycles[1]
@@ -100,7 +104,8 @@ def test_public_name():
 
 
 @pytest.mark.parametrize("case", ["equal-features", "duplicated-rows", "constant-target", "int16-extremes",
-                                  "n1", "n2", "n256", "min-samples", "depth0", "few-values", "mid-threshold"])
+                                  "n1", "n2", "n256", "min-samples", "depth0", "few-values", "mid-threshold",
+                                  "max-features-1", "max-features-2-min-samples"])
 def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
     rng = np.random.default_rng(zlib.crc32(case.encode()))
     n, kw, depth = 64, {}, 10
@@ -128,6 +133,13 @@ def test_adversarial_cycles_are_bit_exact_under_sanitizers(c, case):
     elif case == "mid-threshold":
         X = rng.choice([-32768, -32767, -1, 0, 1, 32766, 32767], size=(n, 6))
         kw = {"threshold": "mid"}
+    elif case == "max-features-1":  # few values and two constant columns: the search must go on past mf
+        X = rng.integers(0, 3, size=(n, 5))
+        X[:, 1:3] = 4
+        kw = {"max_features": 1}
+    elif case == "max-features-2-min-samples":
+        X = rng.integers(0, 4, size=(n, 4))
+        kw = {"max_features": 2, "min_samples_split": 9, "min_samples_leaf": 3}
     X, y = X.astype(np.int16), y.astype(np.int16)
     seg = same(c, X, y, 12, depth, 99, sanitized=True, **kw)
     r, _, v = decode_nodes(seg.nodes)
@@ -161,6 +173,23 @@ def test_exact_criterion_ties_and_leaf_rounding():
     assert decode_nodes(one.nodes)[2][t] == (2 * (-3 * w0 - 2 * w1) + (w0 + w1)) // (2 * (w0 + w1))
 
 
+def test_max_features_draws_a_per_node_shuffle_and_searches_on_until_a_split():
+    # the visit order is a permutation per node, the same for 0 and F (the rotation), a shuffle otherwise
+    state, heap = tree_seeds(3, 40), np.arange(1, 41, dtype=np.int64)
+    rot = node_visit_rank(state, heap, 5, 0)
+    assert np.array_equal(rot, node_visit_rank(state, heap, 5, 5))
+    shuf = node_visit_rank(state, heap, 5, 2)
+    assert np.all(np.sort(shuf, axis=1) == np.arange(5)) and not np.array_equal(shuf, rot)
+    # feature 0 constant, mf = 1: a root that drew feature 0 first searches feature 1 as well, so every
+    # root splits on feature 1 (stopping after mf features would leave about half of them leaves)
+    rng = np.random.default_rng(4)
+    X = np.stack([np.full(60, 7), rng.integers(-500, 500, 60)], axis=1).astype(np.int16)
+    y = rng.integers(-999, 999, 60).astype(np.int16)
+    seg = fit_segment_q(X, y, 30, 1, 2, max_features=1)
+    r, f, _ = decode_nodes(seg.nodes)
+    assert np.all(r[seg.roots] != 0) and np.all(f[seg.roots] == 1)
+
+
 def test_errors_are_clear_and_the_c_refuses_the_same(c):
     X, y = np.zeros((4, 2), np.int16), np.zeros(4, np.int16)
     with pytest.raises(DataError, match="int16"):
@@ -171,6 +200,8 @@ def test_errors_are_clear_and_the_c_refuses_the_same(c):
         fit_segment_q(X, y, 1, 17, 0)
     with pytest.raises(DataError, match="n_features"):
         fit_segment_q(X, y, 1, 2, 0, n_features=3)
+    with pytest.raises(ForestgenError, match="max_features"):
+        fit_segment_q(X, y, 1, 2, 0, max_features=-1)
     assert c.fit(X, y, 1, 17, 0)[0] == FG_ERR_DEPTH
     assert c.fit(np.zeros((0, 2), np.int16), np.zeros(0, np.int16), 1, 2, 0, nodes_cap=4)[0] == FG_ERR_LENGTH
     assert c.fit(np.zeros((4, 0), np.int16), y, 1, 2, 0)[0] == FG_ERR_FEATURE
@@ -194,7 +225,10 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
     y = rng.integers(-32768, 32768, size=200).astype(np.int16)
     few = rng.integers(0, 3, size=(200, 4)).astype(np.int16)
     cases = [(X, y, "lower", {}), (X, y, "mid", {}), (few, y, "lower", {}),
-             (X, (y // 64).astype(np.int16), "lower", {"min_samples_split": 9, "min_samples_leaf": 3})]
+             (X, (y // 64).astype(np.int16), "lower", {"min_samples_split": 9, "min_samples_leaf": 3}),
+             # per-node feature subsampling: the drawn subset, and the search past it when it has no split
+             (X, y, "mid", {"max_features": 1}), (few, y, "lower", {"max_features": 2}),
+             (X, (y // 64).astype(np.int16), "lower", {"max_features": 3, "min_samples_split": 9, "min_samples_leaf": 3})]
     for Xc, yc, threshold, kw in cases:
         m = measure_m4(Xc, yc, n_trees=4, max_depth=10, seed=3, threshold=threshold, portable=portable, **kw)
         assert m["n_nodes"] == fit_segment_q(Xc, yc, 4, 10, 3, threshold=threshold, **kw).n_nodes > 4

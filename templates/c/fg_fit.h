@@ -16,6 +16,8 @@
  * cross-multiplication in 96 bits; threshold = the lower of two adjacent distinct values (or,
  * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
+ * max_features = mf (0 < mf < n_features): each node searches mf features of a per-node shuffle
+ * (fg_fit_node_visit), and more of them, in that order, while none has a split (scikit-learn's rule).
  *
  * Speed (docs/fit-q.md, "Measured"): the split scan adds one precomputed term per row
  * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum); on ARMv7-M
@@ -71,7 +73,7 @@ typedef struct {
     uint16_t min_samples_split; /* a node with fewer distinct in-bag rows is a leaf; 0 and 1 mean 2 */
     uint16_t min_samples_leaf;  /* distinct in-bag rows on each side of a split; 0 means 1 */
     uint16_t threshold_rule;    /* FG_FIT_THRESHOLD_LOWER (0) or FG_FIT_THRESHOLD_MID */
-    uint16_t reserved;          /* 0 */
+    uint16_t max_features;      /* features drawn per node (fg_fit_node_visit); 0 or >= n_features: all */
 } fg_fit_config_t;
 
 /* What was fitted. */
@@ -147,6 +149,37 @@ static inline uint32_t fg_fit_xorshift32(uint32_t x)
     x ^= x >> 17;
     x ^= x << 5;
     return x;
+}
+
+/* The order in which the split search of node `heap` visits the features (visit[0, nf)), and how
+ * many it must visit before it may stop (returned: nf, or mf when 0 < mf < nf; docs/fit-q.md step 4).
+ * All features (mf 0 or >= nf): rot, rot + 1, ..., cyclic (fg_fit_node_rotation). Else a
+ * Fisher-Yates shuffle of 0..nf-1 from z = fmix32(state + heap * 0x85EBCA6B): for i = 0..nf-2,
+ * z = xorshift32(z), j = i + ((z * (nf - i)) >> 32), swap visit[i] and visit[j]. */
+static inline uint32_t fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf, uint8_t *visit)
+{
+    uint32_t i, z;
+    if (mf == 0u || mf >= nf) {
+        uint32_t f = fg_fit_node_rotation(state, heap, nf);
+        for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) {
+            visit[i] = (uint8_t)f;
+        }
+        return nf;
+    }
+    for (i = 0; i < nf; i++) {
+        visit[i] = (uint8_t)i;
+    }
+    z = fg_fit_mix32(state + heap * 0x85EBCA6Bu);
+    for (i = 0; i + 1u < nf; i++) {
+        uint32_t j;
+        uint8_t v;
+        z = fg_fit_xorshift32(z);
+        j = i + (uint32_t)(((uint64_t)z * (nf - i)) >> 32);
+        v = visit[i];
+        visit[i] = visit[j];
+        visit[j] = v;
+    }
+    return mf;
 }
 
 /* a2 * db > b2 * da, exactly (a2, b2 <= 2^60, da, db <= 2^14: products < 2^74). When both a2 and
@@ -297,8 +330,8 @@ static inline uint32_t fg__fit_count(uint32_t word)
     return (word >> 8) & 0xFFu;
 }
 
-/* A node's split search: the rows order[f][lo, hi) of every feature f, visited from `rot` on,
- * cyclic (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). In each feature
+/* A node's split search: the rows order[f][lo, hi) of the features visit[0, nf) in that order, until
+ * at least mf = nf - stop of them are visited and a candidate was found (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). In each feature
  * the first msl - 1 rows only enter the sums; the candidates are the positions p in
  * [lo + msl - 1, hi - msl) (rows up to p go left; the row after p is still in the node). */
 typedef struct {
@@ -314,7 +347,8 @@ typedef struct {
     uint32_t lo;                                /* 40 */
     uint32_t end;                               /* 44: hi - msl */
     uint32_t prefix;                            /* 48: msl - 1 */
-    uint32_t rot;                               /* 52: the first feature */
+    const uint8_t *visit;                       /* 52: the features in visit order (nf of them) */
+    uint32_t stop;                              /* 56: nf - mf: once this few are left and a best exists, stop */
 } fg__fit_job_t;
 
 /* The candidates of every feature in visit order. e[row] = cy * W - S * count (mod 2^32), so after
@@ -324,9 +358,10 @@ typedef struct {
 static inline void fg__fit_scan_c(fg__fit_job_t *job)
 {
     const uint32_t w = job->w, *e = job->e;
-    uint32_t i, k, f = job->rot, bd = job->bd;
+    uint32_t i, k, bd = job->bd;
     uint64_t b2 = ((uint64_t)job->b2hi << 32) | job->b2lo;
     for (i = 0; i < job->nf; i++) {
+        const uint32_t f = job->visit[i];
         const uint32_t *o = job->order[f] + job->lo, *end = job->order[f] + job->end;
         uint32_t wl = 0, delta = 0;
         for (k = 0; k < job->prefix; k++, o++) {
@@ -349,7 +384,9 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
                 }
             }
         }
-        f = f + 1u < job->nf ? f + 1u : 0u;
+        if (job->nf - 1u - i <= job->stop && job->at != 0) {
+            break; /* mf features visited and a split found */
+        }
     }
     job->b2lo = (uint32_t)b2;
     job->b2hi = (uint32_t)(b2 >> 32);
@@ -357,18 +394,18 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
-typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, rot) == 52u) ? 1 : -1];
+typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, stop) == 56u) ? 1 : -1];
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
  * are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt. Build with -DFG_FIT_PORTABLE
  * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
  * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R;
- * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job. */
+ * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job, [sp+20] next visit entry. */
 __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
 {
     __asm__ volatile(
         "push   {r4-r11, lr}\n\t"
-        "sub    sp, sp, #20\n\t"
+        "sub    sp, sp, #24\n\t"
         "movs   r4, #0\n\t"
         "str    r4, [sp]\n\t"
         "str    r4, [sp, #4]\n\t"
@@ -381,14 +418,17 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldr    r9, [r0, #20]\n\t"
         "str    r9, [sp, #12]\n\t"
         "ldr    r9, [r0, #52]\n\t"
-        "str    r9, [sp, #8]\n"
+        "str    r9, [sp, #20]\n"
         "0:\n\t"                         /* the next feature */
         "ldr    r9, [sp, #12]\n\t"
         "subs   r9, r9, #1\n\t"
         "blo    9f\n\t"
         "str    r9, [sp, #12]\n\t"
         "ldr    r10, [sp, #16]\n\t"
-        "ldr    r11, [sp, #8]\n\t"
+        "ldr    r12, [sp, #20]\n\t"
+        "ldrb   r11, [r12], #1\n\t"     /* f = *visit++ */
+        "str    r12, [sp, #20]\n\t"
+        "str    r11, [sp, #8]\n\t"
         "ldr    r12, [r10, #36]\n\t"
         "ldr    r0, [r10, #32]\n\t"
         "mla    r0, r11, r12, r0\n\t"    /* order[f] */
@@ -438,16 +478,15 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "3:\n\t"
         "cmp    r0, r1\n\t"
         "blo    1b\n"
-        "7:\n\t"                         /* feature + 1, cyclic */
+        "7:\n\t"                         /* stop once mf features are visited and a best exists */
         "ldr    r10, [sp, #16]\n\t"
-        "ldr    r9, [r10, #20]\n\t"
-        "ldr    r11, [sp, #8]\n\t"
-        "add    r11, r11, #1\n\t"
+        "ldr    r9, [r10, #56]\n\t"
+        "ldr    r11, [sp, #12]\n\t"
         "cmp    r11, r9\n\t"
-        "it     eq\n\t"
-        "moveq  r11, #0\n\t"
-        "str    r11, [sp, #8]\n\t"
-        "b      0b\n"
+        "bhi    0b\n\t"
+        "ldr    r11, [sp]\n\t"
+        "cmp    r11, #0\n\t"
+        "beq    0b\n"
         "9:\n\t"
         "ldr    r0, [sp, #16]\n\t"
         "str    r6, [r0, #8]\n\t"
@@ -457,7 +496,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "str    r1, [r0, #24]\n\t"
         "ldr    r1, [sp, #4]\n\t"
         "str    r1, [r0, #28]\n\t"
-        "add    sp, sp, #20\n\t"
+        "add    sp, sp, #24\n\t"
         "pop    {r4-r11, pc}\n"
         "4:\n\t"                         /* the best = this candidate (recomputed: its registers are gone) */
         "smull  r6, r7, r5, r5\n\t"
@@ -513,14 +552,17 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
 /* The search of a node of two rows a, b (msl = 1): on every feature whose x differs, the one
  * candidate puts one row left, with delta = +-c_a * c_b * (y_a - y_b) and D = c_a * c_b either way,
  * so all such candidates tie and the first feature of the visit order whose x differs wins (no
- * candidate if y_a = y_b: delta = 0). The same result as fg__fit_search, without the scan. */
-static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, uint32_t nf, uint32_t lo, uint32_t rot)
+ * candidate if y_a = y_b: delta = 0; the search visits features until it has found one, so mf does
+ * not matter). The same result as fg__fit_search, without the scan. */
+static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, uint32_t nf, uint32_t lo,
+                                    const uint8_t *visit)
 {
-    uint32_t i, f = rot;
+    uint32_t i;
     if (y[wk->order[0][lo] & 0xFFu] == y[wk->order[0][lo + 1u] & 0xFFu]) {
         return nf;
     }
-    for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) {
+    for (i = 0; i < nf; i++) {
+        const uint32_t f = visit[i];
         if (((wk->order[f][lo] ^ wk->order[f][lo + 1u]) >> 16) != 0u) {
             return f;
         }
@@ -528,11 +570,11 @@ static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, 
     return nf;
 }
 
-/* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): all features
- * from `rot`, cyclic; returns the feature (nf: none) and in *at the position of the left child's
+/* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): the features
+ * visit[0, nf) in that order, at least mf of them and then until a candidate is found; returns the feature (nf: none) and in *at the position of the left child's
  * last row in order[feature]. */
 static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
-                                      uint32_t rot, int32_t w, uint32_t *at)
+                                      const uint8_t *visit, uint32_t mf, int32_t w, uint32_t *at)
 {
     fg__fit_job_t job;
     job.w = (uint32_t)w;
@@ -548,7 +590,8 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     job.lo = lo;
     job.end = hi - msl;
     job.prefix = msl - 1u;
-    job.rot = rot;
+    job.visit = visit;
+    job.stop = nf - mf;
     FG__FIT_SCAN(&job);
     if (job.at == 0) {
         return nf;
@@ -711,7 +754,7 @@ static FG_FIT_NOINLINE void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, u
 /* Fit cfg->n_trees trees on (X, y) into nodes[0..nodes_cap) (pre-order node words, trees one
  * after the other) and roots[0..n_trees). Returns FG_OK, FG_ERR_NULL, FG_ERR_LENGTH (n outside
  * 1..FG_FIT_MAX_ROWS), FG_ERR_FEATURE (n_features), FG_ERR_WEIGHT (n_trees == 0), FG_ERR_DEPTH
- * (max_depth), FG_ERR_STATE (reserved field set, unknown threshold_rule) or FG_ERR_BUDGET
+ * (max_depth), FG_ERR_STATE (unknown threshold_rule) or FG_ERR_BUDGET
  * (nodes_cap too small; FG_FIT_NODES_BOUND always suffices). `out` may be NULL. */
 static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg,
                                          uint32_t seed, uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots,
@@ -737,7 +780,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     if (cfg->max_depth > FG_FIT_MAX_DEPTH) {
         return FG_ERR_DEPTH;
     }
-    if (cfg->reserved != 0u || cfg->threshold_rule > FG_FIT_THRESHOLD_MID) {
+    if (cfg->threshold_rule > FG_FIT_THRESHOLD_MID) {
         return FG_ERR_STATE;
     }
     msl = cfg->min_samples_leaf > 0u ? cfg->min_samples_leaf : 1u;
@@ -762,12 +805,13 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
             if (depth < cfg->max_depth && hi - lo >= split_min) {
-                uint32_t rot = fg_fit_node_rotation(state, heap, nf);
+                uint8_t visit[FG_FIT_MAX_FEATURES];
+                uint32_t mf = fg_fit_node_visit(state, heap, nf, cfg->max_features, visit);
                 if (hi - lo == 2u) { /* a third of the searched nodes */
-                    fb = fg__fit_pair(&wk, y, nf, lo, rot);
+                    fb = fg__fit_pair(&wk, y, nf, lo, visit);
                     at = lo;
                 } else {
-                    fb = fg__fit_search(&wk, nf, lo, hi, msl, rot, w, &at);
+                    fb = fg__fit_search(&wk, nf, lo, hi, msl, visit, mf, w, &at);
                 }
             }
             if (fb != nf) {

@@ -3,7 +3,7 @@
  * host, firmware_sim/fg_fit_bench.c in the emulator): FG_FIT_JOB_WORDS little-endian uint32 words
  *
  *   n, n_features, n_trees, max_depth, min_samples_split, min_samples_leaf, seed, threshold_rule,
- *   nodes_cap (0 in the bench: its static segment buffer)
+ *   nodes_cap (0 in the bench: its static segment buffer), max_features
  *
  * followed by int16 X[n * n_features] (row-major) and int16 y[n].
  */
@@ -14,7 +14,7 @@
 
 #include "fg_fit.h"
 
-#define FG_FIT_JOB_WORDS 9u
+#define FG_FIT_JOB_WORDS 10u
 
 /* 1 if the header's sizes fit the build (rows, features, at most max_trees trees), else 0. */
 static inline int fg_fit_job_fits(const uint32_t *p, uint32_t max_trees)
@@ -31,7 +31,7 @@ static inline void fg_fit_job_config(const uint32_t *p, fg_fit_config_t *cfg)
     cfg->min_samples_split = (uint16_t)p[4];
     cfg->min_samples_leaf = (uint16_t)p[5];
     cfg->threshold_rule = (uint16_t)p[7];
-    cfg->reserved = 0;
+    cfg->max_features = (uint16_t)p[9];
 }
 
 #endif /* FG_FIT_JOB_H */
