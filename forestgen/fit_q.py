@@ -293,14 +293,14 @@ def base_fixed_point(model: Any) -> Any:
 
 
 def fit_trees_q(model: Any, X: np.ndarray, y: np.ndarray, n_trees: int, max_depth: int, seed: int,
-                threshold: str = "lower") -> list[TreeArrays]:
+                threshold: str = "lower", max_features: int = 0) -> list[TreeArrays]:
     """Float trees of an integer-fitted update of ``model`` on one float cycle (the 'integer' fitter
     of HybridForestRegressor): quantize the cycle with the base formats (targets saturate to int16),
     :func:`fit_segment_q`, back to float trees (:func:`segment_trees`)."""
     fp = base_fixed_point(model)
     yq = np.clip(np.rint(np.asarray(y, dtype=np.float64) * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
     seg = fit_segment_q(fp.quantize_inputs(X), yq, n_trees, max_depth, seed,
-                        min_samples_leaf=int(model.min_samples_leaf), threshold=threshold)
+                        min_samples_leaf=int(model.min_samples_leaf), threshold=threshold, max_features=max_features)
     return segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits)
 
 

@@ -6,7 +6,8 @@
 * :func:`host_times`: the same update on the host: the C (cffi, -O2), the Python reference,
   forestgen's float fitter and ``RandomForestRegressor.fit``.
 * :func:`protocol_accuracy`: the held-out design of the protocol (leave one subject out, always
-  update) with the float fitter and the integer fitter (both threshold rules): R² per iteration.
+  update) with the float fitter and the integer fitter (both threshold rules; with ``max_features``
+  the float and mid-threshold integer fitters at all features and at that per-node subset): R² per iteration.
 
 ``forestgen fitbench`` runs all three and writes the table.
 """
@@ -30,6 +31,16 @@ BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
 SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
+REFERENCE = "float (fastfit)"
+
+
+def accuracy_fitters(max_features: int = 0) -> dict[str, tuple[str, Any]]:
+    """Name -> (HybridForestRegressor fitter, max_features of the updates; None = the model's, all)."""
+    if not max_features:
+        return {name: (fitter, None) for name, fitter in FITTERS.items()}
+    return {REFERENCE: ("fast", None), "integer, mid threshold": ("integer-mid", None),
+            f"float (fastfit), max_features={max_features}": ("fast", max_features),
+            f"integer, mid threshold, max_features={max_features}": ("integer-mid", max_features)}
 
 
 @lru_cache(maxsize=4)
@@ -114,16 +125,19 @@ def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
 
 
 def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100,
-               max_depth: int = 10, repeats: int = 5) -> dict[str, float]:
-    """Median host ms of one update: C fitter (cffi), Python reference, float fitter, scikit-learn."""
+               max_depth: int = 10, repeats: int = 5, max_features: int = 0) -> dict[str, float]:
+    """Median host ms of one update: C fitter (cffi), Python reference, float fitter, scikit-learn
+    (and the C fitter at ``max_features`` when given)."""
     from sklearn.ensemble import RandomForestRegressor
 
     from .fastfit import _median_ms, fit_forest
     from .fit_harness import build_fit_harness
 
     c = build_fit_harness()
+    sub = {f"fg_fit_segment (C, host -O2), max_features={max_features}":
+           _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1, max_features=max_features), repeats)} if max_features else {}
     return {
-        "fg_fit_segment (C, host -O2)": _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats),
+        "fg_fit_segment (C, host -O2)": _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats), **sub,
         "fit_segment_q (Python reference)": _median_ms(lambda: fit_segment_q(Xq, yq, n_trees, max_depth, 1), repeats),
         "fastfit.fit_forest (float)": _median_ms(lambda: fit_forest(X, y, n_trees, max_depth, 1), repeats),
         "RandomForestRegressor.fit": _median_ms(
@@ -132,16 +146,17 @@ def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_t
 
 
 def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: Any = None,
-                      progress: bool = True) -> dict[str, Any]:
+                      progress: bool = True, max_features: int = 0) -> dict[str, Any]:
     """Held-out design (every held-out cycle × every rotation of the other cycles, always update):
-    R² after each update with each fitter of :data:`FITTERS`; per fitter and iteration the
-    median/mean over streams and the paired median difference to the float fitter."""
+    R² after each update with each fitter of :func:`accuracy_fitters`; per fitter and iteration the
+    median/mean over streams and the paired median difference to the float fitter (all features)."""
     from .progress import Progress
     from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
     config = config or ProtocolConfig()
     subjects = list(subjects) if subjects else sorted(np.unique(data.groups).tolist())
-    scores: dict[str, list[list[float]]] = {name: [] for name in FITTERS}
+    fitters = accuracy_fitters(max_features)
+    scores: dict[str, list[list[float]]] = {name: [] for name in fitters}
     with Progress(len(subjects), "fitter accuracy", enabled=progress) as bar:
         for subject in subjects:
             train = data.groups != subject
@@ -151,14 +166,16 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
                 Xh, yh = data.cycle(held)
                 for order in rotations([c for c in ids if c != held]):
                     stream = [data.cycle(c) for c in order]
-                    for name, fitter in FITTERS.items():
+                    for name, (fitter, mf) in fitters.items():
                         model = copy.deepcopy(base)
                         model.fitter = fitter
+                        if mf is not None:
+                            model.max_features = mf
                         ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
                                          dict(subject=subject, design="held-out", policy=name, sequence=0))
                         scores[name].append([e.r2 for e in ev])
             bar.step(note=subject)
-    ref = np.array(scores["float (fastfit)"])
+    ref = np.array(scores[REFERENCE])
     out: dict[str, Any] = {"subjects": subjects, "n_streams": int(ref.shape[0]), "fitters": {}}
     for name, rows in scores.items():
         a = np.array(rows)
@@ -168,20 +185,26 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
     return out
 
 
-def markdown(m4: dict | None, host: dict | None, acc: dict | None, command: str) -> str:
-    """The tables of docs/fit-q.md."""
+def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, command: str) -> str:
+    """The tables of docs/fit-q.md (``m4``: one measurement, or several side by side, e.g. max_features all and 2)."""
     lines = [f"Reproduce: `{command}`", ""]
-    if m4:
-        lines += ["| Cortex-M4 (emulated), one update | value |", "| --- | --- |",
-                  f"| shape | {m4['n_trees']} trees, depth ≤ {m4['max_depth']}, {m4['n_rows']} rows × {m4['n_features']} features |",
-                  f"| node words written | {m4['n_nodes']} ({m4['segment_bytes']} B segment with roots) |",
-                  f"| instructions | {m4['instructions']:,} |",
-                  f"| cycles (0 wait states) | {m4['cycles']:,.0f} → **{m4['ms']:.1f} ms** at 168 MHz |",
-                  f"| cycles (5 flash WS, ART cache model) | {m4['cycles_5ws']:,.0f} → {m4['ms_5ws']:.1f} ms |",
-                  f"| work buffers (static, FG_FIT_MAX_ROWS=256, FG_FIT_MAX_FEATURES={m4['n_features']}) | {m4['work_bytes']} B |",
-                  f"| stack high-water mark of the call (painted stack) | {m4['stack_bytes']} B |",
-                  f"| code (arm-none-eabi-gcc -O2 -mgeneral-regs-only) | {m4['code_bytes']} B |",
-                  f"| split scan and partition | {SCAN_NAMES[m4.get('scan', 'thumb2')]} |", ""]
+    runs = [m4] if isinstance(m4, dict) else list(m4 or [])
+    if runs:
+        def row(label: str, cell) -> str:
+            return f"| {label} | " + " | ".join(cell(m) for m in runs) + " |"
+
+        m = runs[0]
+        head = " | ".join(f"max_features = {r['max_features'] or 'all'}" for r in runs) if len(runs) > 1 else "value"
+        lines += [f"| Cortex-M4 (emulated), one update | {head} |", "| --- |" + " --- |" * len(runs),
+                  row("shape", lambda r: f"{r['n_trees']} trees, depth ≤ {r['max_depth']}, {r['n_rows']} rows × {r['n_features']} features"),
+                  row("node words written", lambda r: f"{r['n_nodes']} ({r['segment_bytes']} B segment with roots)"),
+                  row("instructions", lambda r: f"{r['instructions']:,}"),
+                  row("cycles (0 wait states)", lambda r: f"{r['cycles']:,.0f} → **{r['ms']:.1f} ms** at 168 MHz"),
+                  row("cycles (5 flash WS, ART cache model)", lambda r: f"{r['cycles_5ws']:,.0f} → {r['ms_5ws']:.1f} ms"),
+                  row(f"work buffers (static, FG_FIT_MAX_ROWS=256, FG_FIT_MAX_FEATURES={m['n_features']})", lambda r: f"{r['work_bytes']} B"),
+                  row("stack high-water mark of the call (painted stack)", lambda r: f"{r['stack_bytes']} B"),
+                  row("code (arm-none-eabi-gcc -O2 -mgeneral-regs-only)", lambda r: f"{r['code_bytes']} B"),
+                  row("split scan and partition", lambda r: SCAN_NAMES[r.get('scan', 'thumb2')]), ""]
     if host:
         lines += ["| host, one update (median) | ms |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in host.items()] + [""]

@@ -98,7 +98,8 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.fastfit.fit_forest`), 'sklearn', 'integer'
     or 'integer-mid' (:func:`forestgen.fit_q.fit_segment_q`, the device's fitter, threshold rule
     'lower' or 'mid', on the cycle quantized with the base segment's Q formats; ``max_features``
-    and ``bootstrap`` do not apply to it).
+    is its per-node feature subset, all features = its ``max_features=0``; ``bootstrap`` does not
+    apply to it).
     """
 
     def __init__(
@@ -200,8 +201,12 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         if self.fitter.startswith("integer"):
             from .fit_q import fit_trees_q
 
+            from .fastfit import resolve_max_features
+
+            mf = resolve_max_features(self.max_features, X.shape[1])
             return fit_trees_q(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)),
-                               threshold="mid" if self.fitter == "integer-mid" else "lower")
+                               threshold="mid" if self.fitter == "integer-mid" else "lower",
+                               max_features=0 if mf >= X.shape[1] else mf)
         if self.fitter == "fast":
             from .fastfit import fit_forest
 

@@ -19,6 +19,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
     p.add_argument("--trees", type=options.int_range(1, 256), default=100, help="trees per update (default 100)")
     p.add_argument("--depth", type=options.int_range(1, 16), default=10, help="max depth (default 10)")
+    p.add_argument("--max-features", type=options.int_range(0, 16), default=0,
+                   help="per-node feature subset of the integer fitter: besides all features, measure it at this "
+                        "value (M4 side by side, host, accuracy); default 0: all features only")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -56,11 +59,14 @@ def run(args: argparse.Namespace) -> int:
 
         find_toolchain()  # fail fast with the install hint
         result["m4"] = measure_m4(Xq, yq, args.trees, args.depth)
-    result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth)
+        if args.max_features:
+            result["m4_max_features"] = measure_m4(Xq, yq, args.trees, args.depth, max_features=args.max_features)
+    result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth, max_features=args.max_features)
     if not args.no_accuracy:
-        result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet)
+        result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet, max_features=args.max_features)
+    m4 = [result[k] for k in ("m4", "m4_max_features") if k in result]
     given = sys.argv[sys.argv.index("fitbench") + 1:] if "fitbench" in sys.argv else []
     command = shlex.join(["forestgen", "fitbench", *given])
-    write_outputs(args.out, "fitbench", result, markdown(result.get("m4"), result["host"], result.get("accuracy"), command),
+    write_outputs(args.out, "fitbench", result, markdown(m4, result["host"], result.get("accuracy"), command),
                   lambda r, d: [])
     return 0

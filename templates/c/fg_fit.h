@@ -151,21 +151,21 @@ static inline uint32_t fg_fit_xorshift32(uint32_t x)
     return x;
 }
 
-/* The order in which the split search of node `heap` visits the features (visit[0, nf)), and how
- * many it must visit before it may stop (returned: nf, or mf when 0 < mf < nf; docs/fit-q.md step 4).
- * All features (mf 0 or >= nf): rot, rot + 1, ..., cyclic (fg_fit_node_rotation). Else a
- * Fisher-Yates shuffle of 0..nf-1 from z = fmix32(state + heap * 0x85EBCA6B): for i = 0..nf-2,
- * z = xorshift32(z), j = i + ((z * (nf - i)) >> 32), swap visit[i] and visit[j]. */
-static inline uint32_t fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf, uint8_t *visit)
+/* The order in which the split search of node `heap` visits the features (returned: visit[0, nf)),
+ * and how many it must visit before it may stop (*need: nf, or mf when 0 < mf < nf; docs/fit-q.md
+ * step 4). All features (mf 0 or >= nf): rot, rot + 1, ..., cyclic (fg_fit_node_rotation), read from
+ * cyc = 0..nf-1 written twice. Else a Fisher-Yates shuffle of 0..nf-1 into buf from
+ * z = fmix32(state + heap * 0x85EBCA6B): for i = 0..nf-2, z = xorshift32(z),
+ * j = i + ((z * (nf - i)) >> 32), swap visit[i] and visit[j]. */
+static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf,
+                                               const uint8_t *cyc, uint8_t *visit, uint32_t *need)
 {
     uint32_t i, z;
     if (mf == 0u || mf >= nf) {
-        uint32_t f = fg_fit_node_rotation(state, heap, nf);
-        for (i = 0; i < nf; i++, f = (f + 1u < nf) ? f + 1u : 0u) {
-            visit[i] = (uint8_t)f;
-        }
-        return nf;
+        *need = nf;
+        return cyc + fg_fit_node_rotation(state, heap, nf);
     }
+    *need = mf;
     for (i = 0; i < nf; i++) {
         visit[i] = (uint8_t)i;
     }
@@ -179,7 +179,7 @@ static inline uint32_t fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t
         visit[i] = visit[j];
         visit[j] = v;
     }
-    return mf;
+    return visit;
 }
 
 /* a2 * db > b2 * da, exactly (a2, b2 <= 2^60, da, db <= 2^14: products < 2^74). When both a2 and
@@ -762,6 +762,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
 {
     static fg__fit_work_t wk;
     fg__fit_pending_t stack[FG_FIT_MAX_DEPTH + 1u];
+    uint8_t cyc[2u * FG_FIT_MAX_FEATURES]; /* 0..nf-1 twice: the visit order from any rotation */
     uint32_t nf, t, pos = 0, n_leaves = 0, deepest = 0, msl, split_min;
     int16_t leaf_min = INT16_MAX, leaf_max = INT16_MIN;
     if (X == 0 || y == 0 || cfg == 0 || nodes == 0 || roots == 0) {
@@ -789,6 +790,9 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         split_min = 2u * msl;
     }
     fg__fit_presort(&wk, X, n, nf);
+    for (t = 0; t < 2u * nf; t++) {
+        cyc[t] = (uint8_t)(t < nf ? t : t - nf);
+    }
     for (t = 0; t < cfg->n_trees; t++) {
         uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
         int32_t w = (int32_t)n, s;
@@ -805,8 +809,9 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
             if (depth < cfg->max_depth && hi - lo >= split_min) {
-                uint8_t visit[FG_FIT_MAX_FEATURES];
-                uint32_t mf = fg_fit_node_visit(state, heap, nf, cfg->max_features, visit);
+                uint8_t buf[FG_FIT_MAX_FEATURES];
+                uint32_t mf;
+                const uint8_t *visit = fg_fit_node_visit(state, heap, nf, cfg->max_features, cyc, buf, &mf);
                 if (hi - lo == 2u) { /* a third of the searched nodes */
                     fb = fg__fit_pair(&wk, y, nf, lo, visit);
                     at = lo;
