@@ -89,24 +89,28 @@ class BootKind(IntEnum):
     FALLBACK = 3
 
 
-def _sources_digest(dev: bool) -> str:
-    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}").encode())
+def _sources_digest(dev: bool, heap_only: bool = False) -> str:
+    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}"
+                        + (" heap_only" if heap_only else "")).encode())
     for p in [templates_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
              [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
 
 
-@lru_cache(maxsize=2)
-def load_lib(dev: bool = False) -> tuple[Any, Any]:
+@lru_cache(maxsize=4)
+def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
     """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
-    builds the loader with -DFG_ALLOW_UNSIGNED_DEV."""
+    builds the loader with -DFG_ALLOW_UNSIGNED_DEV, ``heap_only`` with -DFG_WALK_HEAP_ONLY (the walk
+    without pair and pre-order code: the loader refuses every blob that is not all heap trees)."""
     ab = firmware_dir() / "ab"
     mono = monocypher_dir()
-    ffi, lib = build_module(f"_fg_ab_{'dev_' if dev else ''}{_sources_digest(dev)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
+    tag = ("dev_" if dev else "") + ("heap_" if heap_only else "")
+    ffi, lib = build_module(f"_fg_ab_{tag}{_sources_digest(dev, heap_only)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
                             '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
                             [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [templates_dir(), ab, mono],
-                            C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []), "the C loader")
+                            C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []) + (["-DFG_WALK_HEAP_ONLY"] if heap_only else []),
+                            "the C loader")
     _check_status_values(lib)
     return ffi, lib
 
@@ -177,10 +181,10 @@ def aligned_copy(ffi: Any, data: bytes) -> Any:
 
 
 def c_validate(data: bytes, base_abi: Any, limits: LoaderLimits = LoaderLimits(),
-               totals: Totals = Totals(), trust: Trust = Trust()) -> tuple[Status, Totals]:
-    """Run the C ``fg_segment_validate()`` on ``data`` (the dev build if ``trust.allow_unsigned``);
-    returns its status and the totals after."""
-    ffi, lib = load_lib(trust.allow_unsigned)
+               totals: Totals = Totals(), trust: Trust = Trust(), heap_only: bool = False) -> tuple[Status, Totals]:
+    """Run the C ``fg_segment_validate()`` on ``data`` (the dev build if ``trust.allow_unsigned``, the
+    heap-only build if ``heap_only``); returns its status and the totals after."""
+    ffi, lib = load_lib(trust.allow_unsigned, heap_only)
     buf = aligned_copy(ffi, data)
     t = ffi.new("fg_totals_t *", [totals.n_trees, totals.total_weight, totals.leaf_mass])
     seg = ffi.new("fg_segment_t *")

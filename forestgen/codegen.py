@@ -244,6 +244,7 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
         manifest, name=name, version=manifest["forestgen_version"], abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}",
         export_id=export_id(fp, name, walk), guard=f"{upper}_H",
         prefixes=[name] if name == upper else [name, upper], features=features, segments=segments,
+        heap_only=all(t.layout == "heap" and t.n_heap == s.n_trees for s, t in zip(fp.segments, fp.tables)),
         target_name=_comment_safe(fp.target_name), target_unit=_comment_safe(fp.target_unit),
         c_target_unit=_c_string(fp.target_unit), output_one=2 ** fp.output_frac_bits,
         input_formats=", ".join(f"{f['name']} {f['q_format']}" for f in features),

@@ -158,3 +158,23 @@ def test_random_mutations_of_layout_blobs_agree_in_c_and_python(layouts):
         assert py == c, (it, py, c)
         seen.add(py)
     assert {S.CHILD, S.FEATURE, S.ROOT} <= seen, seen  # the mutations reach the layout checks
+
+
+def test_the_heap_only_loader_refuses_every_blob_the_heap_only_walk_cannot_walk(layouts):
+    # -DFG_WALK_HEAP_ONLY links no pair or pre-order walk (fg_runtime.h): the loader built with it accepts
+    # only blobs of heap trees alone and refuses pair, mixed heap/pair and pre-order blobs (VERSION)
+    fp, abi, blobs = layouts
+    for name, data in blobs.items():  # the mixed heap blobs and the pair blobs
+        assert c_validate(data, abi, trust=TRUST)[0] == S.OK, name
+        assert c_validate(data, abi, trust=TRUST, heap_only=True)[0] == S.VERSION, name
+    full = seeds.random_segment(np.random.default_rng(4), 3, 3, 3, 1, p_split=1.0, label="full")
+    pure = type(fp).from_words([fp.segments[0], full], fp.input_frac_bits, fp.leaf_frac_bits, layout="heap")
+    assert pure.tables[1].n_heap == full.n_trees and pure.tables[1].roots.size == 0
+    x = np.random.default_rng(1).integers(-2000, 2001, size=(3, 3))
+    made = {lay: fb.write_segment_blob(full, abi, 1, security_counter=9, base_id=seeds.SMALL_BASE_ID, key=KEY,
+                                       tests_x=x, tests_y=pure.predict_q(x), tables=tabs)
+            for lay, tabs in (("heap", pure.tables[1]), ("preorder", None))}
+    assert made["heap"][fb.HEADER_OFFSETS["layout"]] == 2 and made["preorder"][fb.HEADER_OFFSETS["layout"]] == 0
+    assert c_validate(made["heap"], abi, trust=TRUST, heap_only=True)[0] == S.OK
+    assert c_validate(made["preorder"], abi, trust=TRUST)[0] == S.OK
+    assert c_validate(made["preorder"], abi, trust=TRUST, heap_only=True)[0] == S.VERSION

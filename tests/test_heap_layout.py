@@ -186,3 +186,78 @@ def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_s
     assert text.count(step) == 1
     (tmp_path / "fg_runtime.h").write_text(text.replace(step, "(i) = ((wi_ & 15u) == 15u) ? (i) : ((wi_ + xi_) >> 20);"))
     assert len(flat(tmp_path)) < len(flat())
+
+
+@pytest.fixture(scope="module")
+def heap_quads(tmp_path_factory):
+    """Heap segments whose heap trees cover every n_heap % 4 of the four-tree M4 walk, even and odd depths
+    (pre-root pads, early leaves), depth 2 (the portable loop only) and pair trees beside them; plus a model
+    of heap trees only (the heap-only walk). Rows: thresholds ±1, int16 extremes, random."""
+    from forestgen.harness import adversarial_rows
+
+    rng = np.random.default_rng(5)
+    X = rng.normal(size=(2000, 5)) * [1, 50, 200, 5, 30]
+    y = np.sin(X[:, 0]) + X[:, 1] / 50 + 0.1 * rng.normal(size=2000)
+
+    def trees(n, depth, seed, **kw):
+        return [from_sklearn(t) for t in
+                RandomForestRegressor(n, max_depth=depth, random_state=seed, **kw).fit(X, y).estimators_]
+
+    sparse = trees(2, 6, 9, min_samples_leaf=300)  # pair trees in a heap segment
+    mixed = hybrid([(trees(9, 6, 0) + sparse, 1, "d6"), (trees(6, 5, 1, min_samples_leaf=20), 2, "d5"),
+                    (trees(7, 3, 2), 1, "d3"), (trees(4, 2, 3), 3, "d2")], X)
+    only = hybrid([(trees(8, 4, 4), 1, "d4"), (trees(5, 3, 5), 2, "d3")], X)
+    out = {}
+    for name, model in (("hq", mixed), ("ho", only)):
+        fp = quantize(model, X_train=X, layout="heap")
+        export = export_forest(fp, tmp_path_factory.mktemp(name), name).out_dir
+        Xq = np.concatenate([adversarial_rows(fp, fp.quantize_inputs(X[:30])),
+                             rng.integers(-32768, 32768, (60, 5))]).astype(np.int16)
+        out[name] = (fp, Xq, export)
+    return out
+
+
+def _heap_reads(fp) -> int:
+    """Flash reads of the heap trees per call: d + (d & 1) node words and one leaf each (both schedules)."""
+    return sum(t.n_heap * (t.heap_depth + (t.heap_depth & 1) + 1) for t in fp.tables if t.layout == "heap")
+
+
+@pytest.mark.target
+@pytest.mark.parametrize("name", ["hq", "ho"])
+def test_m4_four_tree_heap_walk_equals_predict_q_and_the_portable_walk(heap_quads, name, tmp_path):
+    from forestgen.target import Emulator, build_model_image
+    from test_target import table_reads
+
+    fp, Xq, export = heap_quads[name]
+    tabs = fp.tables
+    assert fp.layouts == ["heap"] * len(tabs)
+    if name == "hq":
+        assert [t.n_heap % 4 for t in tabs] == [1, 2, 3, 0] and [t.heap_depth for t in tabs] == [6, 5, 3, 2]
+        assert tabs[0].roots.size == 2 and any((t.nodes[: t.n_heap] & 0xF == HEAP_PAD_F).any() for t in tabs[1:])
+    else:
+        assert all(t.roots.size == 0 and t.n_heap == s.n_trees for s, t in zip(fp.segments, tabs))
+        assert [t.heap_depth for t in tabs] == [4, 3]
+    ref = fp.predict_q(Xq)
+    extra = {}
+    for walk, defines in (("m4", None), ("portable", {"FG_PORTABLE_WALK": ""})):
+        img = build_model_image(export, name, tmp_path / walk, defines=defines)
+        assert ("fg_heap_sum_m4" in img.symbols) == (walk == "m4")
+        assert ("fg_pair_sum_m4" in img.symbols) == (walk == "m4" and name == "hq")  # heap-only: no pair walk
+        outs, stats = Emulator(img, f"{name}_predict", collect_flash_reads=True).run(Xq)
+        np.testing.assert_array_equal(outs, ref)
+        assert np.array_equal(Emulator(img, f"{name}_predict").run(Xq)[0], ref)  # without the read hook too
+        reads = np.array([len(s.flash_reads) for s in stats]) - _heap_reads(fp) - table_reads(fp, walk == "m4")
+        assert reads.min() == reads.max(), walk  # input-independent
+        extra[walk] = int(reads[0])
+    assert max(extra.values()) <= 12 * len(tabs), extra  # segment descriptors (a mixed one copied), literals
+    if name == "hq":  # the heap-only walk cannot be forced on a model with pair trees
+        with pytest.raises(ToolchainError, match="FG_WALK_HEAP_ONLY"):
+            build_model_image(export, name, tmp_path / "forced", defines={"FG_WALK_HEAP_ONLY": ""})
+
+
+@pytest.mark.parametrize("name", ["hq", "ho"])
+def test_heap_walks_on_the_host_are_bit_exact_under_sanitizers(heap_quads, name):
+    fp, Xq, export = heap_quads[name]
+    assert ("#define FG_WALK_HEAP_ONLY" in (export / f"{name}.c").read_text()) == (name == "ho")
+    result = check_rows("edge", Xq, fp, build_harness(export, name, sanitize=True), sanitize=True)
+    assert result.n_rows == Xq.shape[0] and result.mismatches == 0 and result.sanitizer_mismatches == 0

@@ -209,17 +209,24 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
 }
 
 #if defined(__ARM_ARCH_7EM__) && defined(__thumb2__) && defined(__GNUC__) && !defined(FG_PORTABLE_WALK)
+#define FG_WALK_M4 1
+#if !defined(FG_WALK_HEAP_ONLY)
 #define FG_PAIR_SUM_M4 1
-/* One pair-layout level of trees a..d (r0-r3: node index -> next index, r4-r7: node word -> next word,
- * r8-r11: the trees' node tables, r12: xb). Loads grouped by four so that three of them pipeline. */
-#define FG_PAIR_LEVEL_M4                                                                               \
+#endif
+/* One level of trees a..d in the pair word format (pair and heap layouts): the next indices r0-r3 from
+ * the node words r4-r7 and xb (r12), then the next words from the trees' tables. Loads grouped by four
+ * so that three of them pipeline. */
+#define FG_INDEX_M4                                                                                    \
     "and r0, r4, #15\n\tand r1, r5, #15\n\tand r2, r6, #15\n\tand r3, r7, #15\n\t"                      \
     "ldr r0, [r12, r0, lsl #2]\n\tldr r1, [r12, r1, lsl #2]\n\t"                                         \
     "ldr r2, [r12, r2, lsl #2]\n\tldr r3, [r12, r3, lsl #2]\n\t"                                         \
     "add r0, r4\n\tadd r1, r5\n\tadd r2, r6\n\tadd r3, r7\n\t"                                           \
-    "lsrs r0, r0, #20\n\tlsrs r1, r1, #20\n\tlsrs r2, r2, #20\n\tlsrs r3, r3, #20\n\t"                   \
-    "ldr r4, [r8, r0, lsl #2]\n\tldr r5, [r9, r1, lsl #2]\n\t"                                          \
-    "ldr r6, [r10, r2, lsl #2]\n\tldr r7, [r11, r3, lsl #2]\n\t"
+    "lsrs r0, r0, #20\n\tlsrs r1, r1, #20\n\tlsrs r2, r2, #20\n\tlsrs r3, r3, #20\n\t"
+/* The next node words of trees a..d, from the tables b0..b3 (registers). */
+#define FG_WORDS_M4(b0, b1, b2, b3)                                                                     \
+    "ldr r4, [" b0 ", r0, lsl #2]\n\tldr r5, [" b1 ", r1, lsl #2]\n\t"                                   \
+    "ldr r6, [" b2 ", r2, lsl #2]\n\tldr r7, [" b3 ", r3, lsl #2]\n\t"
+#define FG_PAIR_LEVEL_M4 FG_INDEX_M4 FG_WORDS_M4("r8", "r9", "r10", "r11")
 
 /* Cortex-M4 (ARMv7E-M) schedule of fg_pair_sum for n_groups >= 1 groups of four trees (roots[0 ..
  * 4 n_groups)): the same steps as the portable loop below, four trees in flight so that the node-word
@@ -229,6 +236,7 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
  * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/test_target.py checks it == predict_q in
  * the emulator; -DFG_PORTABLE_WALK builds the portable C instead. */
 #define FG_ASM_ARG __attribute__((unused)) /* read from r0-r3 by the asm */
+#if defined(FG_PAIR_SUM_M4)
 __attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const uint32_t *nodes,
                                                             FG_ASM_ARG const uint32_t *roots,
                                                             FG_ASM_ARG uint32_t n_groups, FG_ASM_ARG const uint32_t *xb)
@@ -269,7 +277,8 @@ __attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const ui
         "add sp, #20\n\t"
         "pop {r4-r11, pc}\n\t");
 }
-#endif
+#endif /* FG_PAIR_SUM_M4 */
+#endif /* FG_WALK_M4 */
 
 /* Unweighted leaf sum of a pair-layout segment: two trees in flight (roots t and t + 1 carry the same
  * even level count), two levels per loop pass, no branch inside a
@@ -332,6 +341,76 @@ static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
 /* One heap step (a pair step: L = 2q + 1 in the word). */
 #define FG_HEAP_STEP(t, i) (((t)[i] + xb[(t)[i] & FG_PAIR_F_MASK]) >> FG_PAIR_L_SHIFT)
 
+#if defined(FG_WALK_M4)
+/* Cortex-M4 (ARMv7E-M) schedule of the heap walk for n_groups >= 1 groups of four heap trees of depth d
+ * (3..10: at least two passes; `gd` = n_groups << 4 | d) from nodes[0] and leaves[0]: the same steps as
+ * the portable loop below, four trees in flight (two blocks: bases r8, r9), the pair walk's level
+ * (FG_INDEX_M4), d + (d & 1) steps, the first word of each tree loaded before the loop, the last step
+ * computes the leaf index only (no word read past the tree) and the leaf is read from leaves[]. No
+ * root words (the stride S is fixed), no IT block. AAPCS: r0 = nodes, r1 = leaves, r2 = gd, r3 = xb,
+ * returns the leaf sum in r0; r4-r11 saved. Stack: [0] groups left, [4] passes - 1, [8] 1 - (d & 1)
+ * (the second tree's leaf offset), [12] 4 * 2^d (bytes from a block's leaves to the next's), [16] sum.
+ * tests/test_heap_layout.py checks it == predict_q in the emulator; -DFG_PORTABLE_WALK builds the C. */
+__attribute__((naked, unused)) static int32_t fg_heap_sum_m4(FG_ASM_ARG const uint32_t *nodes,
+                                                            FG_ASM_ARG const int16_t *leaves, FG_ASM_ARG uint32_t gd,
+                                                            FG_ASM_ARG const uint32_t *xb)
+{
+    __asm__ volatile(
+        "push {r4-r11, lr}\n\t"
+        "sub sp, #20\n\t"
+        "mov r12, r3\n\t"
+        "and r4, r2, #15\n\t" /* d */
+        "lsrs r2, r2, #4\n\t"
+        "str r2, [sp]\n\t"
+        "movs r5, #1\n\t"
+        "lsls r5, r4\n\t"     /* 2^d */
+        "and r6, r4, #1\n\t"  /* e */
+        "add r11, r5, r6\n\t"
+        "subs r11, r11, #1\n\t" /* S = 2^d - 1 + e */
+        "add r7, r4, r6\n\t"
+        "lsrs r7, r7, #1\n\t"
+        "subs r7, r7, #1\n\t"
+        "str r7, [sp, #4]\n\t" /* (d + e) / 2 - 1 passes before the last two levels */
+        "eor r6, r6, #1\n\t"
+        "str r6, [sp, #8]\n\t"
+        "lsls r5, r5, #2\n\t"
+        "str r5, [sp, #12]\n\t"
+        "sub r10, r1, r11, lsl #1\n\t" /* leaves - S: leaf of tree 1 = [r10 + 2 i] */
+        "movs r5, #0\n\t"
+        "str r5, [sp, #16]\n\t"
+        "mov r8, r0\n\t"
+        "1:\n\t"
+        "add r9, r8, r11, lsl #3\n\t" /* the second block: 2 S words on */
+        "ldr r4, [r8]\n\tldr r5, [r8, r11, lsl #2]\n\tldr r6, [r9]\n\tldr r7, [r9, r11, lsl #2]\n\t"
+        "ldr lr, [sp, #4]\n\t"
+        "2:\n\t" FG_INDEX_M4 FG_WORDS_M4("r8", "r8", "r9", "r9") FG_INDEX_M4 FG_WORDS_M4("r8", "r8", "r9", "r9")
+        "subs lr, lr, #1\n\t"
+        "bne 2b\n\t"
+        FG_INDEX_M4 FG_WORDS_M4("r8", "r8", "r9", "r9") FG_INDEX_M4
+        "add r8, r9, r11, lsl #3\n\t" /* the next group */
+        "ldr lr, [sp, #8]\n\t"
+        "ldr r9, [sp, #12]\n\t"
+        "ldrsh r4, [r10, r0, lsl #1]\n\t"
+        "add r1, lr\n\t"
+        "ldrsh r5, [r10, r1, lsl #1]\n\t"
+        "add r10, r9\n\t"
+        "ldrsh r6, [r10, r2, lsl #1]\n\t"
+        "add r3, lr\n\t"
+        "ldrsh r7, [r10, r3, lsl #1]\n\t"
+        "add r10, r9\n\t"
+        "add r4, r5\n\tadd r6, r7\n\tadd r4, r6\n\t"
+        "ldr r0, [sp, #16]\n\t"
+        "add r0, r4\n\t"
+        "str r0, [sp, #16]\n\t"
+        "ldr r1, [sp]\n\t"
+        "subs r1, r1, #1\n\t"
+        "str r1, [sp]\n\t"
+        "bne 1b\n\t"
+        "add sp, #20\n\t"
+        "pop {r4-r11, pc}\n\t");
+}
+#endif
+
 /* Leaf sum of a heap-layout segment: its n_heap heap trees of depth d = heap_depth (2..10) stored back
  * to back, S = 2^d - 1 + (d & 1) words each (an odd depth starts with the pre-root pad), leaves 2^d each;
  * walked two at a time from one base pointer (trees 2k, 2k + 1 form a block; the second tree's indices
@@ -347,6 +426,15 @@ static inline int32_t fg_heap_sum(const fg_segment_t *seg, const uint32_t *xb)
     uint32_t lb = 0u - stride; /* leaves[lb + i] = leaf of index i of the block's first tree (modulo 2^32) */
     uint32_t m = seg->n_heap;
     int32_t acc = 0;
+#if defined(FG_WALK_M4)
+    if (m >= 4u && d >= 3u) { /* groups of four by the M4 schedule, the rest below */
+        const uint32_t g = m & ~3u;
+        acc = fg_heap_sum_m4(t, leaves, ((m >> 2) << 4) | d, xb);
+        t += g * stride;
+        lb += g << d;
+        m -= g;
+    }
+#endif
     for (; m >= 2u; m -= 2u) {
         uint32_t i = 0u, j = stride; /* tree 1 at 0, tree 2 at S */
         do { /* two levels of both trees per pass, their loads side by side */
@@ -365,12 +453,14 @@ static inline int32_t fg_heap_sum(const fg_segment_t *seg, const uint32_t *xb)
         } while (i < stride);
         acc += (int32_t)leaves[lb + i];
     }
+#if !defined(FG_WALK_HEAP_ONLY)
     if (seg->n_heap < seg->n_trees) {
         fg_segment_t pair = *seg; /* the pair trees: every root */
         pair.n_trees = (uint16_t)((uint32_t)seg->n_trees - (uint32_t)seg->n_heap);
         pair.layout = (uint8_t)FG_LAYOUT_PAIR;
         acc += fg_pair_sum(&pair, xb);
     }
+#endif
     return acc;
 }
 
@@ -451,6 +541,13 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
     uint32_t xb[FG_PAIR_F_MASK + 1u];
     for (s = 0u; s < n_segs; ++s) {
         int32_t sum;
+#if defined(FG_WALK_HEAP_ONLY) /* every segment all heap trees: the exporter's image, or fg_segment.h refused it */
+        if ((uint32_t)segs[s].n_features != xb_n) {
+            xb_n = segs[s].n_features;
+            fg_pair_inputs(x, xb_n, xb);
+        }
+        sum = fg_heap_sum(&segs[s], xb);
+#else
         if (segs[s].layout == FG_LAYOUT_PAIR || segs[s].layout == FG_LAYOUT_HEAP) {
             if ((uint32_t)segs[s].n_features != xb_n) {
                 xb_n = segs[s].n_features;
@@ -460,6 +557,7 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
         } else {
             sum = fg_segment_sum(&segs[s], x);
         }
+#endif
         acc += (int32_t)segs[s].weight * sum;
     }
     return fg_output_round(acc, total_weight);

@@ -397,6 +397,11 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         (h->layout_info >> 24) != 0u || h->band > FG_BAND_MAX) {
         return FG_ERR_VERSION;
     }
+#if defined(FG_WALK_HEAP_ONLY) /* a heap-only walk (fg_runtime.h) has no pair or pre-order walk: refuse such blobs */
+    if (h->layout != FG_LAYOUT_HEAP || fg__blob_n_heap(h) != (uint32_t)h->n_trees) {
+        return FG_ERR_VERSION;
+    }
+#endif
     for (i = FG_BLOB_OFF_RESERVED; i < FG_BLOB_HEADER_SIZE; ++i) {
         if (blob[i] != 0u) {
             return FG_ERR_VERSION;
