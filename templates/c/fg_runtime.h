@@ -38,6 +38,9 @@
  * leaves in leaves[]; tree j's words start at j * S, its leaves at j * 2^d; trees 2k, 2k + 1 form a
  * block indexed from its start (o = S for the second tree, else 0). Exactly d + e steps
  * i = (w + xb[w & 15]) >> 20 from i = o, then the leaf leaves[j * 2^d + i - o - S].
+ * On ARMv7E-M four heap trees at a time (fg_heap_sum_m4), the rest by the portable loop. A model whose
+ * segments are all heap trees defines FG_WALK_HEAP_ONLY (its NAME.c): only the heap walk is compiled
+ * (fg_segment.h built with it refuses every other blob).
  *
  * Output: acc = sum_s weight_s * sum_{t in s} leaf_t (int32_t), W = sum_s weight_s * n_trees_s,
  *         y = floor((2 * acc + W) / (2 * W))   (round half up, in the leaf Q format).

@@ -34,7 +34,8 @@
  *   LENGTH    header_size != 128 or total_len != len
  *   CRC       CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
  *   VERSION   unknown sig_kind / flags, layout > 2, layout_info != 0 unless layout 2 (or its top
- *             byte), band > 2, non-zero reserved bytes
+ *             byte), band > 2, non-zero reserved bytes; built with FG_WALK_HEAP_ONLY (fg_runtime.h: no
+ *             pair/pre-order walk): any blob that is not layout 2 with n_heap == n_trees
  *   UNSIGNED  sig_kind 0 and not built with FG_ALLOW_UNSIGNED_DEV
  *   LENGTH    signed (kind 1 or 2) but len < 196
  *   KEY       kind 1: no trusted key or key_id != its first 8 bytes;
