@@ -235,3 +235,22 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
         assert m["scan"] == ("c" if portable else "thumb2")
         assert "fpu" not in m["mix"] and m["instructions"] > 0
         assert 0 < m["work_bytes"] <= 16 * 1024 and 0 < m["stack_bytes"] < 4096
+
+
+@pytest.mark.parametrize("max_features, want", [(1.0, 0), (4, 0), (2, 2), ("sqrt", 2)])
+def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_features, want):
+    # HybridForestRegressor(fitter="integer-mid").max_features (scikit-learn meaning) becomes the
+    # integer fitter's max_features (all features -> 0, the default words); F = 4, sqrt(4) = 2 -> 2
+    import forestgen.fit_q as fq
+    from forestgen.hybrid import HybridForestRegressor
+
+    seen = []
+    real_fit = fq.fit_segment_q
+    monkeypatch.setattr(fq, "fit_segment_q", lambda *a, **kw: seen.append(kw["max_features"]) or real_fit(*a, **kw))
+    rng = np.random.default_rng(0)
+    X, y = rng.normal(size=(80, 4)), rng.normal(size=80)
+    model = HybridForestRegressor(n_estimators=3, max_depth=3, update_n_estimators=3, update_max_depth=3,
+                                  policy="threshold:1.0", random_state=0).fit(X, y)
+    model.fitter, model.max_features = "integer-mid", max_features
+    assert model.adapt(X[:40], y[:40]).updated
+    assert seen == [want]
