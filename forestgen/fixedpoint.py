@@ -119,6 +119,13 @@ def _validate_segment(seg: FixedSegment, n_features: int, where: str) -> FixedSe
 # ---------------------------------------------------------------------------- the reference
 
 
+def _auto_heap(heap: np.ndarray, depth: int) -> bool:
+    """``layout="auto"`` walks a segment in the heap layout when every tree is a heap tree and the M4
+    four-tree schedule walks them (depth >= 3, >= 4 trees): smaller tables, faster than the pair walk,
+    and an all-heap model links only the heap walk (FG_WALK_HEAP_ONLY); else the pair layout."""
+    return bool(heap.size >= 4 and heap.all() and depth >= 3)
+
+
 class FixedPointForest:
     """The integer-only model: the exact Python reference of the exported C."""
 
@@ -164,8 +171,9 @@ class FixedPointForest:
         self.tables = [self._tables(s, lay) for s, lay in zip(self.segments, per_segment)]
 
     def _tables(self, seg: FixedSegment, layout: str) -> SegmentTables:
-        """The tables the C walks for one segment: pair layout when it fits (or asked), else pre-order;
-        ``heap``: the heap layout when a tree is complete enough, else as ``auto``."""
+        """The tables the C walks for one segment: ``auto``: the heap layout when every tree is complete
+        enough (_auto_heap), else the pair layout when it fits, else pre-order; ``heap``: the heap layout
+        when a tree is complete enough, else as ``auto``; ``pair``/``preorder`` as asked."""
         if layout not in ("auto", *LAYOUTS):
             raise QuantizationError(f"unknown node layout {layout!r}; choose auto, {' or '.join(LAYOUTS)}")
         why = pair_unsupported(seg.nodes, seg.roots, self.n_features, seg.path_nodes)
@@ -173,7 +181,8 @@ class FixedPointForest:
             raise QuantizationError(f"segment {seg.label!r} cannot use the {layout} layout: {why}")
         if layout == PREORDER or why:
             return SegmentTables(PREORDER, seg.nodes, seg.roots)
-        if layout == HEAP and heap_trees(seg.nodes, seg.roots, seg.path_nodes)[0].any():
+        heap, depth = heap_trees(seg.nodes, seg.roots, seg.path_nodes)
+        if (layout == HEAP and heap.any()) or (layout == "auto" and _auto_heap(heap, depth)):
             tables = heap_encode(seg.nodes, seg.roots, seg.path_nodes)
             heap_check(tables, self.n_features, f"segment {seg.label!r}")  # the encoder is checked every time
             return tables
