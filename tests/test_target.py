@@ -374,7 +374,7 @@ def quads(tmp_path_factory):
            RandomForestRegressor(6, max_depth=3, min_samples_leaf=40, random_state=1).fit(X, y),
            RandomForestRegressor(5, max_depth=5, random_state=2).fit(X, y),
            RandomForestRegressor(4, max_depth=4, random_state=3).fit(X, np.full(400, 0.5))]  # one leaf each
-    fp = quantize(rfs, X_train=X)
+    fp = quantize(rfs, X_train=X, layout="pair")  # the pair walk (auto would take the complete segment as heap)
     out = tmp_path_factory.mktemp("quads")
     export_forest(fp, out, "quad")
     base = fp.quantize_inputs(X[:40])

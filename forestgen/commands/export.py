@@ -37,8 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="export even if the input formats do not cover the training range and nodes collapse "
                         "(default: refused with the number of nodes lost; docs/fixed-point.md)")
     p.add_argument("--layout", choices=("auto", "heap", "pair", "preorder"), default="auto",
-                   help="node layout of the tables: auto/pair (the pair layout, default), heap (complete-enough trees "
-                        "breadth-first with int16 leaves: fewer bytes, docs/architecture.md), preorder")
+                   help="node layout of the tables: auto (default: heap for a segment of heap trees only, else "
+                        "pair), heap (complete-enough trees breadth-first with int16 leaves, the rest pair: fewer "
+                        "bytes, docs/architecture.md), pair, preorder")
     p.add_argument("--place", default="flash", metavar="flash|ram|ram:KIB",
                    help="where the tables live at run time: flash (default), or ram: the resident segments, base "
                         "first, while they fit KIB (default 112) are copied to RAM at boot and read with no flash "

@@ -259,4 +259,5 @@ def _ram_tables(export_dir: Path, name: str) -> list[str]:
         manifest = json.loads((export_dir / f"{name}.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return []
-    return [f"{name}_seg{k}_{part}" for k in manifest.get("ram_segments") or [] for part in ("nodes", "roots")]
+    return [f"{name}_seg{k}_{part}" for k in manifest.get("ram_segments") or []
+            for part in ("nodes", "roots", "leaves")]
