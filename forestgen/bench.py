@@ -172,7 +172,7 @@ def _auto_pick(fp, rows: np.ndarray, budget: Budget, workdir: Path, known: dict)
 
     cands = measure_candidates(fp, "model", rows, ram_kib=budget.ram_kib, flash_budget=budget.flash_bytes,
                                workdir=workdir, measured=known)
-    keep = ("walk", "place", "model_bytes", "us_zero_wait", "us_flash", "ram_table_bytes", "skipped")
+    keep = ("walk", "place", "layout", "layouts", "model_bytes", "us_zero_wait", "us_flash", "ram_table_bytes", "skipped")
     return dict(auto_candidates=[{k: c[k] for k in keep if k in c} for c in cands])
 
 
@@ -295,7 +295,7 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
         if "auto_candidates" in r:
             choice = auto_choice(r, budget)
             p["max_auto_us_flash"] = max(p.get("max_auto_us_flash", 0.0), _auto_us(choice))
-            p.setdefault("auto_picks", []).append(f"{choice.walk}/{choice.place}" if choice.walk else "none")
+            p.setdefault("auto_picks", []).append(_auto_label(choice) if choice.walk else "none")
             if not choice.walk and "why_auto" not in p:
                 p["why_auto"] = f"k={r['iteration']}: " + _auto_why(choice.candidates, budget)
         if r["iteration"] == last_k:
@@ -314,15 +314,23 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
     return out
 
 
+def _auto_label(choice) -> str:
+    """walk/place of a pick, with its node layouts when the pick is not the model's own layout."""
+    got = [c for c in choice.candidates if (c["walk"], c["place"], c.get("layout", "auto")) ==
+           (choice.walk, choice.place, choice.layout)]
+    extra = f" ({got[0]['layouts']})" if got and got[0].get("layout", "auto") != "auto" else ""
+    return f"{choice.walk}/{choice.place}{extra}"
+
+
 def _auto_us(choice) -> float:
     """µs with flash wait states of the pick, or of the fastest measured candidate when nothing fits."""
     measured = [c for c in choice.candidates if c.get("us_flash") is not None]
-    got = [c for c in measured if (c["walk"], c["place"]) == (choice.walk, choice.place)]
+    got = [c for c in measured if (c["walk"], c["place"], c.get("layout", "auto")) == (choice.walk, choice.place, choice.layout)]
     return float((got or sorted(measured, key=lambda c: c["us_flash"]))[0]["us_flash"])
 
 
 def _auto_why(candidates: Sequence[dict], budget: Budget) -> str:
-    """Why no walk/placement fits one model: each measured candidate's flash and µs against the budget."""
+    """Why no walk/layout/placement fits one model: each measured candidate's flash and µs against the budget."""
     parts = []
     for c in candidates:
         if c["us_flash"] is None:
@@ -330,7 +338,8 @@ def _auto_why(candidates: Sequence[dict], budget: Budget) -> str:
         kib, us = c["model_bytes"] / 1024, c["us_flash"]
         flags = [f"{kib:.0f} KiB > {budget.flash_bytes / 1024:.0f}" if c["model_bytes"] > budget.flash_bytes else f"{kib:.0f} KiB ok",
                  f"{us:.0f} µs > {budget.latency_us:.0f}" if us > budget.latency_us else f"{us:.0f} µs ok"]
-        parts.append(f"{c['walk']}/{c['place']} " + ", ".join(flags))
+        lay = f" ({c['layouts']})" if c["walk"] == "table" and c.get("layouts") else ""
+        parts.append(f"{c['walk']}/{c['place']}{lay} " + ", ".join(flags))
     skipped = [f"{c['walk']}/{c['place']} skipped ({c['verdict'].removeprefix('skipped: ')})"
                for c in candidates if c["us_flash"] is None]
     return "nothing fits (µs with flash wait states; RAM tables keep their flash copy): " + "; ".join(parts + skipped)
@@ -385,7 +394,7 @@ def bench_markdown(result: dict) -> str:
             line += f" {r['unrolled_model_bytes'] / 1024:.1f} | {r['unrolled_us_typical']:.0f} / {r['unrolled_us_flash']:.0f} |"
         if auto:
             choice = auto_choice(r, budget)
-            line += (f" {choice.walk}/{choice.place}, {_auto_us(choice):.0f} |" if choice.walk else
+            line += (f" {_auto_label(choice)}, {_auto_us(choice):.0f} |" if choice.walk else
                      f" nothing fits (fastest {_auto_us(choice):.0f}) |")
         lines.append(line)
     head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) | why not |"

@@ -83,7 +83,10 @@ def test_bench_fits_table_lets_walk_auto_place_the_tables_and_says_why_not(tmp_p
     cfg = BenchConfig(subjects=("S01",), policies={"always": "threshold:1.0"}, preorder=False, unrolled=False,
                       peers=False, budget=Budget(flash_bytes=10**6, ram_kib=1), **SMALL)
     rows = run_bench(data, cfg, progress=False, workdir=tmp_path / "w")["rows"]
-    cands = [{(c["walk"], c["place"].split(":")[0]): c for c in r["auto_candidates"]} for r in rows]
+    cands = [{(c["walk"], c["place"].split(":")[0]): c for c in r["auto_candidates"] if c["layout"] == "auto"}
+             for r in rows]
+    # the table walk is measured in the other node layouts too (here heap trees beside pair ones)
+    assert all({c["layout"] for c in r["auto_candidates"] if c["walk"] == "table"} > {"auto"} for r in rows)
     assert all(c[("table", "flash")]["us_flash"] > 0 for c in cands)
     # 1 KiB of RAM holds the 6-tree base's tables (base first): RAM reads without wait states, same flash
     first = cands[0][("table", "ram")]
@@ -95,11 +98,15 @@ def test_bench_fits_table_lets_walk_auto_place_the_tables_and_says_why_not(tmp_p
     ok = [c for c in cands[0].values() if c["us_flash"] is not None and c["us_flash"] <= tight.latency_us]
     best = min(ok, key=lambda c: c["us_flash"])
     assert fits["auto_picks"][0] == f"{best['walk']}/{best['place']}" and fits["why"].startswith("k=0: ")
-    # over budget at the last iteration whatever the walk: the table says so and gives every candidate's cost
-    small = Budget(flash_bytes=last["model_bytes"] - 1, ram_kib=1)
+    # over budget at the last iteration whatever the walk and layout: the table says so and gives every candidate's cost
+    smallest = min(c["model_bytes"] for c in rows[-1]["auto_candidates"] if c["us_flash"] is not None)
+    small = Budget(flash_bytes=smallest - 1, ram_kib=1)
     fits = fits_budget(rows, small)["always"]
     assert not fits["fits_auto"] and fits["auto_picks"][-1] == "none" and fits["why_auto"].startswith("k=3: nothing fits")
-    assert f"table/flash {last['model_bytes'] / 1024:.0f} KiB > {(last['model_bytes'] - 1) / 1024:.0f}" in fits["why_auto"]
+    assert f"table/flash ({last['layouts']}) {last['model_bytes'] / 1024:.0f} KiB > {(smallest - 1) / 1024:.0f}" in \
+        fits["why_auto"]
+    labels = {c["layouts"] for c in rows[-1]["auto_candidates"] if c["walk"] == "table"}
+    assert len(labels) == 2 and all(f"table/flash ({lab})" in fits["why_auto"] for lab in labels)  # each layout listed
     res = dict(config=bench._config_dict(BenchConfig(budget=small)), rows=rows, fits={"always": fits}, peers=[])
     assert "fits (walk auto, placement per iteration)" in bench_markdown(res)
 

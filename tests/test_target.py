@@ -342,20 +342,27 @@ def test_walk_auto_picks_the_fastest_walk_that_fits_and_says_why(exported, tmp_p
     from forestgen.autowalk import WalkBudget, measure_candidates, pick
 
     _, fp, Xq = exported
-    cands = measure_candidates(fp, "m4t", Xq[:6], workdir=tmp_path)
+    cands = measure_candidates(fp, "m4t", Xq[:6], workdir=tmp_path, layout="pair")
     measured = [c for c in cands if c["us_flash"] is not None]
     assert {(c["walk"], c["place"].split(":")[0]) for c in measured} >= {("table", "flash"), ("table", "ram"),
                                                                          ("unrolled", "flash")}
+    # the table walk is measured in the model's layout and in the heap layout too (outputs checked == predict_q)
+    assert {(c["place"].split(":")[0], c["layout"]) for c in measured if c["walk"] == "table"} == \
+        {("flash", "pair"), ("ram", "pair"), ("flash", "heap"), ("ram", "heap")}
+    heap = next(c for c in measured if (c["walk"], c["place"], c["layout"]) == ("table", "flash", "heap"))
+    pair = next(c for c in measured if (c["walk"], c["place"], c["layout"]) == ("table", "flash", "pair"))
+    assert "heap" in heap["layouts"] and heap["model_bytes"] != pair["model_bytes"]
     roomy = pick(cands, WalkBudget(flash_bytes=1 << 20, latency_us=1e4))
     best = min(measured, key=lambda c: c["us_flash"])
-    assert (roomy.walk, roomy.place) == (best["walk"], best["place"]) and "fastest that fits" in roomy.why
+    assert (roomy.walk, roomy.place, roomy.layout) == (best["walk"], best["place"], best["layout"])
+    assert "fastest that fits" in roomy.why and roomy.to_manifest()["layout"] == best["layout"]
     table = next(c for c in measured if (c["walk"], c["place"]) == ("table", "flash"))
     # a flash budget that only the tables meet: the table walk, and every other candidate says "flash"
     tight = pick(cands, WalkBudget(flash_bytes=table["model_bytes"], latency_us=1e4))
-    assert tight.walk == "table"
+    assert tight.walk == "table" and tight.layout in ("pair", "heap")
     assert all("flash" in c["verdict"] for c in tight.candidates if c["us_flash"] is not None and not c["fits"])
     none = pick(cands, WalkBudget(flash_bytes=1 << 20, latency_us=0.01))
-    assert none.walk is None and "no walk/placement meets both budgets" in none.why
+    assert none.walk is None and "no walk/layout/placement meets both budgets" in none.why
     assert any(line.startswith("picked:") for line in roomy.lines()) and none.lines()[-1].startswith("nothing fits")
 
 

@@ -84,9 +84,9 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
             f"{name}_segments only with -D{name.upper()}_WITH_SEGMENTS (+{fp.table_bytes - resident} B)")
 
 
-def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None) -> tuple[str, str, dict]:
+def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None) -> tuple[str, str, str, dict]:
     """``--walk auto``: measure the candidates (forestgen.autowalk) on real rows, print the choice, return
-    (walk, place, manifest fields); BudgetError when nothing fits."""
+    (walk, place, layout, manifest fields); BudgetError when nothing fits."""
     import numpy as np
 
     from ..autowalk import WalkBudget, choose_walk
@@ -108,17 +108,17 @@ def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None)
         latency_us=float(args.latency_us if args.latency_us is not None else previous.get("latency_us", 200.0)),
         ram_kib=int(kib) if mode == "ram" and kib.isdigit() else int(previous.get("ram_kib", 112)))
     fp = quantize(model, input_frac_bits=frac_bits, headroom=args.headroom, leaf_frac_bits=args.leaf_frac_bits,
-                  allow_collapse=args.allow_collapse, **model_metadata(model))
+                  allow_collapse=args.allow_collapse, layout=args.layout, **model_metadata(model))
     try:
         rows = real_rows(fp, 24)
     except DataError:  # features of no bundled set: the training range's corners and centre
         rows = fp.quantize_inputs(np.linspace(fp.ir.feature_min, fp.ir.feature_max, 24))
-    choice = choose_walk(fp, args.name, budget, rows)
+    choice = choose_walk(fp, args.name, budget, rows, layout=args.layout)
     for line in choice.lines():
         print(line)
     if choice.walk is None:
         raise BudgetError(f"--walk auto: {choice.why}")
-    return choice.walk, choice.place, {"walk_choice": choice.to_manifest()}
+    return choice.walk, choice.place, str(choice.layout), {"walk_choice": choice.to_manifest()}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -139,11 +139,11 @@ def run(args: argparse.Namespace) -> int:
     model = load_model(args.model)
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     counter = security_counter_of(model, args.security_counter) if args.blob else None
-    walk, place, extra = args.walk, args.place, None
+    walk, place, layout, extra = args.walk, args.place, args.layout, None
     if walk == "auto":
-        walk, place, extra = auto_walk(args, model, frac_bits)
+        walk, place, layout, extra = auto_walk(args, model, frac_bits)
     result = export(model, args.out, name=args.name, walk=walk, blobs=args.blob, key=key, security_counter=counter,
-                    place=place, extra_manifest=extra, layout=args.layout,
+                    place=place, extra_manifest=extra, layout=layout,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
     fp = result.forest
