@@ -124,3 +124,4 @@ def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     assert "signed (Ed25519" in out and "install: OK" in out and "confirm: OK" in out
     assert "boot: CONFIRMED; highest confirmed security counter 65536" in out  # release 1
     assert "last refused: ERR_ROLLBACK" in out  # the replay after the reboot
+    assert "C task == Python specification (events, counters, blob words): yes, 0 mismatching words" in out

@@ -98,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
         _deliver_signed_update(mine, out)
     else:
         print("\n(no update segment: the policy kept the base model, nothing to deliver to the device)")
+    # the device closes the loop itself: heel strikes, gates, integer fit, device-sealed blob, trial, confirm
+    _step("2g. the device personalises itself while the subject walks both speeds (the C task, checked against Python)",
+          ["personalise", str(base), "--subject", args.subject, "--cycles", "C4/r", "C4/l", "C5/r", "C5/l"])
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])
     print(f"\nall outputs under {out}/")
