@@ -11,11 +11,7 @@ blobs). Both compile Monocypher (``forestgen.paths.monocypher_dir``) for Ed25519
 from __future__ import annotations
 
 import hashlib
-import importlib.util
-import os
 import struct
-import sys
-import tempfile
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum
@@ -26,6 +22,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
+from .cffibuild import compile_module, load_module
 from .errors import ToolchainError, VerificationError
 from .paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
 from .target.toolchain import WARNING_FLAGS
@@ -133,20 +130,9 @@ def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequenc
         ffi.cdef(cdef + consts)
         ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
                        extra_compile_args=list(flags), extra_link_args=list(link_flags))
-        # A private build folder per build, then one atomic rename: builds of other flags (the
-        # FG_ALLOW_UNSIGNED_DEV loader, sanitized builds) or other processes sharing the cache never
-        # mix object files, and nobody imports a half-written module.
-        with tempfile.TemporaryDirectory(prefix=f"{name}-", dir=out) as tmp:
-            try:
-                so = Path(ffi.compile(tmpdir=tmp, verbose=False))
-            except Exception as exc:  # noqa: BLE001 - compiler errors come in several types
-                raise ToolchainError(f"building {what} failed: {exc}") from exc
-            built = [out / so.name]
-            os.replace(so, built[0])
-    spec = importlib.util.spec_from_file_location(name, built[0])
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    sys.modules[name] = module
-    spec.loader.exec_module(module)  # type: ignore[union-attr]
+        built = [out / f"{name}.so"]
+        compile_module(ffi, built[0], f"building {what}")
+    module = load_module(built[0], name)
     return module.ffi, module.lib
 
 

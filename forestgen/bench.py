@@ -314,10 +314,15 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
     return out
 
 
+def _picked(choice) -> list[dict]:
+    """The measured candidate ``choice`` picked (empty when nothing fits)."""
+    return [c for c in choice.candidates if c.get("us_flash") is not None and
+            (c["walk"], c["place"], c.get("layout", "auto")) == (choice.walk, choice.place, choice.layout)]
+
+
 def _auto_label(choice) -> str:
     """walk/place of a pick, with its node layouts when the pick is not the model's own layout."""
-    got = [c for c in choice.candidates if (c["walk"], c["place"], c.get("layout", "auto")) ==
-           (choice.walk, choice.place, choice.layout)]
+    got = _picked(choice)
     extra = f" ({got[0]['layouts']})" if got and got[0].get("layout", "auto") != "auto" else ""
     return f"{choice.walk}/{choice.place}{extra}"
 
@@ -325,8 +330,7 @@ def _auto_label(choice) -> str:
 def _auto_us(choice) -> float:
     """µs with flash wait states of the pick, or of the fastest measured candidate when nothing fits."""
     measured = [c for c in choice.candidates if c.get("us_flash") is not None]
-    got = [c for c in measured if (c["walk"], c["place"], c.get("layout", "auto")) == (choice.walk, choice.place, choice.layout)]
-    return float((got or sorted(measured, key=lambda c: c["us_flash"]))[0]["us_flash"])
+    return float((_picked(choice) or sorted(measured, key=lambda c: c["us_flash"]))[0]["us_flash"])
 
 
 def _auto_why(candidates: Sequence[dict], budget: Budget) -> str:

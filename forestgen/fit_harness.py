@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from .errors import ToolchainError
-from .harness import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, STRICT_FLAGS, _load_module, cache_root
+from .cffibuild import compile_module, load_module
+from .harness import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, STRICT_FLAGS, cache_root
 from .fit_q import THRESHOLD_RULES
 from .paths import templates_dir
 
@@ -124,12 +125,7 @@ def build_fit_harness() -> FitHarness:
         ffi = cffi.FFI()
         ffi.cdef(_CDEF)
         ffi.set_source(module_name, _SOURCE, include_dirs=[inc], extra_compile_args=[*CFFI_FLAGS, *STRICT_FLAGS[1:]])
-        with tempfile.TemporaryDirectory(prefix="forestgen-build-", dir=folder) as tmp:
-            try:
-                built = Path(ffi.compile(tmpdir=tmp, verbose=False))
-            except Exception as exc:  # noqa: BLE001 - distutils raises many types
-                raise ToolchainError(f"host compile of fg_fit.h failed: {exc}") from exc
-            os.replace(built, module_path)
+        compile_module(ffi, module_path, "host compile of fg_fit.h")
     binary = folder / "fg_fit_asan"
     if not binary.exists():
         with tempfile.TemporaryDirectory(prefix="forestgen-asan-", dir=folder) as tmp:
@@ -139,5 +135,5 @@ def build_fit_harness() -> FitHarness:
             if proc.returncode != 0:
                 raise ToolchainError(f"sanitizer build of fg_fit.h failed: {' '.join(cmd)}\n{proc.stderr[:2000]}")
             os.replace(out, binary)
-    module = _load_module(module_path, module_name)
+    module = load_module(module_path, module_name)
     return FitHarness(module.lib, module.ffi, binary)

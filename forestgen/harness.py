@@ -13,7 +13,6 @@ fixed-point reference.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import os
 import shutil
 import subprocess
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from .cffibuild import compile_module, load_module
 from .errors import ToolchainError, VerificationError
 from .metrics import r2_score
 from .paths import cache_dir, templates_dir
@@ -113,15 +113,6 @@ class Harness:
         return out
 
 
-def _load_module(path: Path, module_name: str) -> Any:
-    spec = importlib.util.spec_from_file_location(module_name, path)
-    if spec is None or spec.loader is None:
-        raise ToolchainError(f"cannot load the compiled harness {path}")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> None:
     import cffi
 
@@ -134,11 +125,7 @@ def _build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> 
         ffi.set_source(module_name, f'#include "{name}.h"\nvoid {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);\n',
                        sources=[str(export_dir / f"{name}.c"), str(batch)], include_dirs=[str(export_dir)],
                        extra_compile_args=CFFI_FLAGS)
-        try:
-            built = Path(ffi.compile(tmpdir=tmp, verbose=False))
-        except Exception as exc:  # noqa: BLE001 - distutils raises many types
-            raise ToolchainError(f"host compile of {export_dir / (name + '.c')} failed: {exc}") from exc
-        os.replace(built, target)
+        compile_module(ffi, target, f"host compile of {export_dir / (name + '.c')}")
 
 
 def build_sanitizer_binary(export_dir: Path, name: str, target: Path) -> None:
@@ -171,7 +158,7 @@ def build_harness(export_dir: str | os.PathLike, name: str | None = None, saniti
     module_path = folder / f"{module_name}.so"
     if not module_path.exists():
         _build_cffi(export_dir, name, module_path, module_name)
-    module = _load_module(module_path, module_name)
+    module = load_module(module_path, module_name)
     sanitizer = None
     if sanitize:
         sanitizer = folder / "harness_asan"

@@ -279,7 +279,8 @@ def _build_m4(work: Path, stubs: Path) -> Any:
 
 def _build_host(work: Path, n_features: int) -> Any:
     """cffi build of emlwrap.c + the harness batch loop (same template and flags as our harness)."""
-    from .harness import Harness, _build_cffi, _load_module
+    from .cffibuild import load_module
+    from .harness import Harness, _build_cffi
 
     h = hashlib.sha256()
     for f in sorted(work.glob("*.[ch]")):
@@ -288,7 +289,7 @@ def _build_host(work: Path, n_features: int) -> Any:
     target = work / f"{module_name}.so"
     if not target.exists():
         _build_cffi(work, WRAP_NAME, target, module_name)
-    module = _load_module(target, module_name)
+    module = load_module(target, module_name)
     return Harness(WRAP_NAME, n_features, target, None, module.lib, module.ffi)
 
 
