@@ -89,10 +89,11 @@ def load_lib() -> tuple[Any, Any]:
     child process with the sanitizer runtime preloaded)."""
     fw, mono = firmware_dir(), monocypher_dir()
     san = os.environ.get(SANITIZE_ENV) == "1"
-    # sanitized: its own build folder (distutils reuses up-to-date objects of the same sources); without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
-    # as in fuzz/run.py); the normal build compiles everything with the full strict flags
+    # sanitized: without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
+    # as in fuzz/run.py); the normal build compiles everything with the full strict flags. Each build
+    # compiles in its own folder (forestgen.cffibuild), so the two never share object files.
     flags = [*(f for f in abslots.C_FLAGS if "conversion" not in f), *SANITIZE_FLAGS] if san else abslots.C_FLAGS
-    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise_san" if san else "personalise",
+    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
                                 abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
                                 [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", templates_dir(), mono],
                                 flags, "the personalisation task", link_flags=SANITIZE_FLAGS if san else ())
