@@ -28,7 +28,7 @@
  * -DFG_FIT_PORTABLE); both give the same words.
  *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
- * RAM: 5 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 13 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
+ * RAM: 9 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 9 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
  */
 #ifndef FG_FIT_H
 #define FG_FIT_H
@@ -63,7 +63,7 @@
 #define FG_FIT_SEED_ZERO 0x6D2B79F5u
 /* Node words one segment can need: a tree has at most 2 * n - 1 nodes. */
 #define FG_FIT_NODES_BOUND(n_trees, n) ((uint32_t)(n_trees) * (2u * (uint32_t)(n) - 1u))
-#define FG_FIT_WORK_BYTES (5u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 13u * FG_FIT_MAX_ROWS)
+#define FG_FIT_WORK_BYTES (9u * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 9u * FG_FIT_MAX_ROWS)
 
 /* What to fit. A zero-initialised config with the five first fields set is valid. */
 typedef struct {
@@ -102,20 +102,28 @@ typedef struct {
 
 typedef struct {
     uint8_t sorted[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* all rows by (x_f, row), once per call */
-    uint32_t order[FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
-                                                             (uint16 x_f << 16) | (count mod 256) << 8 | row */
+    uint32_t order[2][FG_FIT_MAX_FEATURES][FG_FIT_MAX_ROWS]; /* in-bag rows of the tree, grouped by node:
+                                                                (uint16 x_f << 16) | (count mod 256) << 8 | row;
+                                                                two buffers: a node's list of feature f is in
+                                                                order[(mask >> f) & 1][f], its partition goes to
+                                                                the other buffer (no copy back) */
     int32_t cy[FG_FIT_MAX_ROWS];   /* count * y of each row */
     uint32_t e[FG_FIT_MAX_ROWS];   /* per node: cy * W - S * count (mod 2^32; scratch counts in the bootstrap) */
-    uint32_t tmp[FG_FIT_MAX_ROWS]; /* stable-partition buffer */
     uint8_t left[FG_FIT_MAX_ROWS]; /* 1: the row goes to the left child of the node being split */
 } fg__fit_work_t;
 
 typedef struct {
-    uint16_t lo, hi, depth, pad;
+    uint16_t lo, hi, depth, mask; /* mask: bit f = the buffer of feature f's list (fg__fit_list) */
     uint32_t parent; /* node index whose right offset points here */
     uint32_t heap;   /* 1 at the root, children 2h and 2h + 1 */
     int32_t w, s;    /* weight (sum of counts) and weighted sum of y of the node */
 } fg__fit_pending_t;
+
+/* The node's list of feature f: order[(mask >> f) & 1][f] (the buffer its last partition wrote). */
+static inline const uint32_t *fg__fit_list(const fg__fit_work_t *wk, uint32_t mask, uint32_t f)
+{
+    return wk->order[(mask >> f) & 1u][f];
+}
 
 /* murmur3's 32-bit finaliser (a bijection of uint32_t). */
 static inline uint32_t fg_fit_mix32(uint32_t z)
@@ -310,7 +318,7 @@ static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, c
         g.count = count;
         g.xf = X + f;
         g.stride = 2u * nf;
-        m = FG__FIT_GATHER(wk->order[f], wk->sorted[f], wk->sorted[f] + n, &g);
+        m = FG__FIT_GATHER(wk->order[0][f], wk->sorted[f], wk->sorted[f] + n, &g);
     }
     *s = sum;
     return m;
@@ -330,25 +338,24 @@ static inline uint32_t fg__fit_count(uint32_t word)
     return (word >> 8) & 0xFFu;
 }
 
-/* A node's split search: the rows order[f][lo, hi) of the features visit[0, nf) in that order, until
- * at least mf = nf - stop of them are visited and a candidate was found (the Thumb-2 scan reads the fields at these offsets with 32-bit pointers). In each feature
- * the first msl - 1 rows only enter the sums; the candidates are the positions p in
- * [lo + msl - 1, hi - msl) (rows up to p go left; the row after p is still in the node). */
+/* A node's split search (the Thumb-2 scan reads the fields at these offsets): the features visit[0, nf)
+ * in that order, until at least mf = nf - stop of them are visited and a candidate was found. list[f]
+ * is feature f's list at the node's first row; in each feature the first msl - 1 rows only enter the
+ * sums, the candidates are the positions p in [msl - 1, hi - lo - msl) (rows up to p go left; the row
+ * after p is still in the node). */
 typedef struct {
-    uint32_t w;                                 /* 0: W of the node */
-    const uint32_t *e;                          /* 4: the node's terms e[row] */
-    uint32_t b2lo, b2hi;                        /* 8, 12: D^2 of the best candidate so far (0: none) */
-    uint32_t bd;                                /* 16: W_L * W_R of the best candidate */
-    uint32_t nf;                                /* 20: features */
-    const uint32_t *at;                         /* 24: out: the best position (0: none beat the start) */
-    uint32_t hit;                               /* 28: out: its feature */
-    const uint32_t (*order)[FG_FIT_MAX_ROWS];   /* 32: the work's order[][] */
-    uint32_t stride;                            /* 36: bytes of one order[f] */
-    uint32_t lo;                                /* 40 */
-    uint32_t end;                               /* 44: hi - msl */
-    uint32_t prefix;                            /* 48: msl - 1 */
-    const uint8_t *visit;                       /* 52: the features in visit order (nf of them) */
-    uint32_t stop;                              /* 56: nf - mf: once this few are left and a best exists, stop */
+    uint32_t w;                  /* 0: W of the node */
+    const uint32_t *e;           /* 4: the node's terms e[row] */
+    const uint32_t *const *list; /* 8: list[f]: feature f's list at the node's first row */
+    uint32_t span;               /* 12: 4 * (hi - lo - msl): bytes from list[f] to its end of candidates */
+    uint32_t prefix;             /* 16: msl - 1 */
+    const uint8_t *visit;        /* 20: the features in visit order (nf of them) */
+    uint32_t nf;                 /* 24: features */
+    uint32_t stop;               /* 28: nf - mf: once this few are left and a best exists, stop */
+    const uint32_t *at;          /* 32: out: the best position (0: none) */
+    uint32_t hit;                /* 36: out: its feature */
+    uint32_t wl;                 /* 40: out: W_L of the best */
+    uint32_t delta;              /* 44: out: delta of the best */
 } fg__fit_job_t;
 
 /* The candidates of every feature in visit order. e[row] = cy * W - S * count (mod 2^32), so after
@@ -358,11 +365,15 @@ typedef struct {
 static inline void fg__fit_scan_c(fg__fit_job_t *job)
 {
     const uint32_t w = job->w, *e = job->e;
-    uint32_t i, k, bd = job->bd;
-    uint64_t b2 = ((uint64_t)job->b2hi << 32) | job->b2lo;
+    uint32_t i, k, bd = 1;
+    uint64_t b2 = 0; /* a split must have delta != 0 (reduce the impurity) */
+    job->at = 0;
+    job->hit = 0;
+    job->wl = 0;
+    job->delta = 0;
     for (i = 0; i < job->nf; i++) {
         const uint32_t f = job->visit[i];
-        const uint32_t *o = job->order[f] + job->lo, *end = job->order[f] + job->end;
+        const uint32_t *o = job->list[f], *end = o + job->span / 4u;
         uint32_t wl = 0, delta = 0;
         for (k = 0; k < job->prefix; k++, o++) {
             wl += fg__fit_count(*o);
@@ -381,6 +392,8 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
                     bd = d;
                     job->at = o;
                     job->hit = f;
+                    job->wl = wl;
+                    job->delta = delta;
                 }
             }
         }
@@ -388,37 +401,40 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
             break; /* mf features visited and a split found */
         }
     }
-    job->b2lo = (uint32_t)b2;
-    job->b2hi = (uint32_t)(b2 >> 32);
-    job->bd = bd;
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
-typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, stop) == 56u) ? 1 : -1];
+typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, delta) == 44u) ? 1 : -1];
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
- * The same arithmetic: delta^2 by SMULL (= |delta|^2), the 64-bit cross products when both squares
- * are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt. Build with -DFG_FIT_PORTABLE
+ * The same result: delta^2 by SMULL (= |delta|^2); both squares below 2^32: the 64-bit cross products;
+ * else an exact pre-test on the high words (below), and the candidates it passes get the 64-bit cross
+ * products when both squares are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt.
+ * The inner loop does not compare x with the next row's: only a candidate that beats the best checks
+ * it (an equal x is no candidate: it is skipped there, the same result). Build with -DFG_FIT_PORTABLE
  * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
  * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R;
- * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job, [sp+20] next visit entry. */
+ * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job, [sp+20] next visit entry,
+ * [sp+24] wl and [sp+28] delta of the best. */
 __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
 {
     __asm__ volatile(
         "push   {r4-r11, lr}\n\t"
-        "sub    sp, sp, #24\n\t"
+        "sub    sp, sp, #32\n\t"
         "movs   r4, #0\n\t"
         "str    r4, [sp]\n\t"
         "str    r4, [sp, #4]\n\t"
+        "str    r4, [sp, #24]\n\t"
+        "str    r4, [sp, #28]\n\t"
         "str    r0, [sp, #16]\n\t"
         "ldr    r3, [r0, #0]\n\t"
         "ldr    r2, [r0, #4]\n\t"
-        "ldr    r6, [r0, #8]\n\t"
-        "ldr    r7, [r0, #12]\n\t"
-        "ldr    r8, [r0, #16]\n\t"
-        "ldr    r9, [r0, #20]\n\t"
+        "ldr    r9, [r0, #24]\n\t"
         "str    r9, [sp, #12]\n\t"
-        "ldr    r9, [r0, #52]\n\t"
-        "str    r9, [sp, #20]\n"
+        "ldr    r9, [r0, #20]\n\t"
+        "str    r9, [sp, #20]\n\t"
+        "movs   r6, #0\n\t"              /* best D^2 = 0, W_L * W_R = 1: a split needs delta != 0 */
+        "movs   r7, #0\n\t"
+        "mov    r8, #1\n"
         "0:\n\t"                         /* the next feature */
         "ldr    r9, [sp, #12]\n\t"
         "subs   r9, r9, #1\n\t"
@@ -429,41 +445,30 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldrb   r11, [r12], #1\n\t"     /* f = *visit++ */
         "str    r12, [sp, #20]\n\t"
         "str    r11, [sp, #8]\n\t"
-        "ldr    r12, [r10, #36]\n\t"
-        "ldr    r0, [r10, #32]\n\t"
-        "mla    r0, r11, r12, r0\n\t"    /* order[f] */
-        "ldr    r12, [r10, #40]\n\t"
-        "ldr    r1, [r10, #44]\n\t"
-        "ldr    lr, [r10, #48]\n\t"
-        "add    r1, r0, r1, lsl #2\n\t"  /* end */
-        "add    r0, r0, r12, lsl #2\n\t" /* first row */
+        "ldr    r12, [r10, #8]\n\t"
+        "ldr    r0, [r12, r11, lsl #2]\n\t" /* list[f] */
+        "ldr    r1, [r10, #12]\n\t"
+        "ldr    lr, [r10, #16]\n\t"
+        "add    r1, r0, r1\n\t"          /* end */
         "movs   r4, #0\n\t"
         "movs   r5, #0\n\t"
         "cmp    lr, #0\n\t"
-        "beq    2f\n"
+        "beq    1f\n"
         "8:\n\t"                         /* the msl - 1 rows that must go left */
         "ldr    r9, [r0], #4\n\t"
         "uxtb   r11, r9\n\t"
         "ldr    r11, [r2, r11, lsl #2]\n\t"
-        "ubfx   r12, r9, #8, #8\n\t"
+        "uxtab  r4, r4, r9, ror #8\n\t"
         "add    r5, r5, r11\n\t"
-        "add    r4, r4, r12\n\t"
         "subs   lr, lr, #1\n\t"
-        "bne    8b\n"
-        "2:\n\t"
-        "cmp    r0, r1\n\t"
-        "bhs    7f\n"
+        "bne    8b\n\t"
+        ".p2align 2\n"
         "1:\n\t"
         "ldr    r9, [r0], #4\n\t"        /* word; r0 -> the next row */
-        "ldr    r10, [r0]\n\t"           /* next word */
         "uxtb   r11, r9\n\t"
         "ldr    r11, [r2, r11, lsl #2]\n\t"
-        "ubfx   r12, r9, #8, #8\n\t"
+        "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */
         "add    r5, r5, r11\n\t"         /* delta += e[row] */
-        "add    r4, r4, r12\n\t"         /* wl += count */
-        "eor    r9, r9, r10\n\t"
-        "cmp    r9, #0x10000\n\t"
-        "blo    3f\n\t"                  /* same x as the next row: not a candidate */
         "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 = A * 2^32 + a (r10:r9) */
         "sub    r11, r3, r4\n\t"
         "mul    r11, r11, r4\n\t"        /* d = wl * (w - wl) */
@@ -480,7 +485,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "blo    1b\n"
         "7:\n\t"                         /* stop once mf features are visited and a best exists */
         "ldr    r10, [sp, #16]\n\t"
-        "ldr    r9, [r10, #56]\n\t"
+        "ldr    r9, [r10, #28]\n\t"
         "ldr    r11, [sp, #12]\n\t"
         "cmp    r11, r9\n\t"
         "bhi    0b\n\t"
@@ -489,23 +494,40 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "beq    0b\n"
         "9:\n\t"
         "ldr    r0, [sp, #16]\n\t"
-        "str    r6, [r0, #8]\n\t"
-        "str    r7, [r0, #12]\n\t"
-        "str    r8, [r0, #16]\n\t"
         "ldr    r1, [sp]\n\t"
-        "str    r1, [r0, #24]\n\t"
+        "str    r1, [r0, #32]\n\t"
         "ldr    r1, [sp, #4]\n\t"
-        "str    r1, [r0, #28]\n\t"
-        "add    sp, sp, #24\n\t"
+        "str    r1, [r0, #36]\n\t"
+        "ldr    r1, [sp, #24]\n\t"
+        "str    r1, [r0, #40]\n\t"
+        "ldr    r1, [sp, #28]\n\t"
+        "str    r1, [r0, #44]\n\t"
+        "add    sp, sp, #32\n\t"
         "pop    {r4-r11, pc}\n"
-        "4:\n\t"                         /* the best = this candidate (recomputed: its registers are gone) */
-        "smull  r6, r7, r5, r5\n\t"
+        "10:\n\t"                        /* Q = b2 * d, P = a2 * bd in 64 bits (both squares < 2^32) */
+        "umull  r12, lr, r6, r11\n\t"
+        "umull  r9, r10, r9, r8\n\t"
+        "cmp    r12, r9\n\t"
+        "sbcs   lr, lr, r10\n\t"
+        "blo    4f\n\t"                  /* Q < P: a better candidate */
+        "cmp    r0, r1\n\t"
+        "blo    1b\n\t"
+        "b      7b\n"
+        "4:\n\t"                         /* better, if x differs from the next row's (else no candidate) */
+        "ldr    r9, [r0, #-4]\n\t"
+        "ldr    r10, [r0]\n\t"
+        "eor    r9, r9, r10\n\t"
+        "cmp    r9, #0x10000\n\t"
+        "blo    3b\n\t"
+        "smull  r6, r7, r5, r5\n\t"      /* the best = this candidate (recomputed: its registers are gone) */
         "sub    r8, r3, r4\n\t"
         "mul    r8, r8, r4\n\t"
         "sub    r9, r0, #4\n\t"
         "str    r9, [sp]\n\t"
         "ldr    r9, [sp, #8]\n\t"
         "str    r9, [sp, #4]\n\t"
+        "str    r4, [sp, #24]\n\t"
+        "str    r5, [sp, #28]\n\t"
         "b      3b\n"
         "6:\n\t"
         "smull  r9, r10, r5, r5\n\t"     /* a2 again */
@@ -519,13 +541,6 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "cmp    r12, r9\n\t"
         "sbcs   lr, lr, r11\n\t"
         "blo    4b\n\t"                  /* Q < P: a better candidate */
-        "b      3b\n"
-        "10:\n\t"                        /* Q = b2 * d, P = a2 * bd in 64 bits */
-        "umull  r12, lr, r6, r11\n\t"
-        "umull  r9, r10, r9, r8\n\t"
-        "cmp    r12, r9\n\t"
-        "sbcs   lr, lr, r10\n\t"
-        "blo    4b\n\t"
         "b      3b\n"
         "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
         "push   {r0-r3}\n\t"
@@ -555,69 +570,83 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
  * candidate if y_a = y_b: delta = 0; the search visits features until it has found one, so mf does
  * not matter). The same result as fg__fit_search, without the scan. */
 static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, uint32_t nf, uint32_t lo,
-                                    const uint8_t *visit)
+                                    const uint8_t *visit, uint32_t mask)
 {
     uint32_t i;
-    if (y[wk->order[0][lo] & 0xFFu] == y[wk->order[0][lo + 1u] & 0xFFu]) {
+    const uint32_t *o0 = fg__fit_list(wk, mask, 0) + lo;
+    if (y[o0[0] & 0xFFu] == y[o0[1] & 0xFFu]) {
         return nf;
     }
     for (i = 0; i < nf; i++) {
         const uint32_t f = visit[i];
-        if (((wk->order[f][lo] ^ wk->order[f][lo + 1u]) >> 16) != 0u) {
+        const uint32_t *o = fg__fit_list(wk, mask, f) + lo;
+        if (((o[0] ^ o[1]) >> 16) != 0u) {
             return f;
         }
     }
     return nf;
 }
 
-/* The best split of the node order[.][lo, hi) (weight w; wk->e holds its rows' terms): the features
- * visit[0, nf) in that order, at least mf of them and then until a candidate is found; returns the feature (nf: none) and in *at the position of the left child's
- * last row in order[feature]. */
+/* int32 of a uint32 bit pattern (two's complement), without implementation-defined conversions. */
+static inline int32_t fg__fit_s32(uint32_t u)
+{
+    return u < 0x80000000u ? (int32_t)u : -(int32_t)(~u) - 1;
+}
+
+/* The best split of the node [lo, hi) (weight w, sum s; wk->e holds its rows' terms; mask names its
+ * lists' buffers): the features visit[0, nf) in that order, at least mf of them and then until a
+ * candidate is found. Returns the feature (nf: none), in *at the position of the left child's last row
+ * in the feature's list, and the left child's weight and sum in *wl, *sl (S_L = (delta + S * W_L) / W,
+ * exact: |S_L * W| < 2^31). */
 static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
-                                      const uint8_t *visit, uint32_t mf, int32_t w, uint32_t *at)
+                                      const uint8_t *visit, uint32_t mf, uint32_t mask, int32_t w, int32_t s,
+                                      uint32_t *at, int32_t *wl, int32_t *sl)
 {
     fg__fit_job_t job;
+    const uint32_t *list[FG_FIT_MAX_FEATURES];
+    uint32_t f;
+    for (f = 0; f < nf; f++) {
+        list[f] = fg__fit_list(wk, mask, f) + lo;
+    }
     job.w = (uint32_t)w;
     job.e = wk->e;
-    job.b2lo = 0; /* a split must have D != 0 (reduce the impurity) */
-    job.b2hi = 0;
-    job.bd = 1;
-    job.nf = nf;
-    job.at = 0;
-    job.hit = 0;
-    job.order = wk->order;
-    job.stride = (uint32_t)sizeof(wk->order[0]);
-    job.lo = lo;
-    job.end = hi - msl;
+    job.list = list;
+    job.span = 4u * (hi - lo - msl);
     job.prefix = msl - 1u;
     job.visit = visit;
+    job.nf = nf;
     job.stop = nf - mf;
     FG__FIT_SCAN(&job);
     if (job.at == 0) {
         return nf;
     }
-    *at = (uint32_t)(job.at - wk->order[job.hit]);
+    *at = lo + (uint32_t)(job.at - list[job.hit]);
+    *wl = (int32_t)job.wl;
+    *sl = fg__fit_s32(job.delta + (uint32_t)s * job.wl) / w;
     return job.hit;
 }
 
-/* e[row] = cy * W - S * count (mod 2^32) for the rows o[0, m) of a node (weight w, sum s). */
-static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t m, int32_t w, int32_t s)
+/* e[row] = cy * W - S * count (mod 2^32) and left[row] = side for the rows o[0, m) of a node (weight
+ * w, sum s). */
+static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t m, uint8_t side, int32_t w, int32_t s)
 {
     const uint32_t *end = o + m;
     const int32_t *cy = wk->cy;
     uint32_t *e = wk->e;
+    uint8_t *left = wk->left;
     const uint32_t uw = (uint32_t)w, us = (uint32_t)s;
     for (; o < end; o++) {
         uint32_t word = *o, r = word & 0xFFu;
+        left[r] = side;
         e[r] = (uint32_t)cy[r] * uw - us * fg__fit_count(word);
     }
 }
 
-/* Stable partition of one feature's o[0, m) by left[row]: the left rows first, then the right. */
-static inline void fg__fit_split_c(uint32_t *o, uint32_t m, const uint8_t *left, uint32_t *tmp)
+/* Stable partition of one feature's src[0, m) by left[row] into the other buffer: the left rows
+ * to dl, the right rows to dr (= dl + the left child's row count). */
+static inline void fg__fit_split_c(const uint32_t *src, uint32_t m, const uint8_t *left, uint32_t *dl, uint32_t *dr)
 {
-    const uint32_t *src = o, *end = o + m;
-    uint32_t *dl = o, *dr = tmp;
+    const uint32_t *end = src + m;
     for (; src < end; src++) {
         uint32_t word = *src;
         if (left[word & 0xFFu] != 0u) {
@@ -626,129 +655,78 @@ static inline void fg__fit_split_c(uint32_t *o, uint32_t m, const uint8_t *left,
             *dr++ = word;
         }
     }
-    for (src = tmp; src < dr; src++) {
-        *dl++ = *src;
-    }
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
-/* fg__fit_split_c by hand (r0 o, r1 m, r2 left, r3 tmp; two rows per step, the copy 4 words per step). */
-__attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG uint32_t m,
-                                                              FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *tmp)
+/* fg__fit_split_c by hand (r0 src, r1 m, r2 left, r3 dl, [sp] dr; two rows per step). */
+__attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG const uint32_t *src, FG__FIT_ARG uint32_t m,
+                                                              FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *dl,
+                                                              FG__FIT_ARG uint32_t *dr)
 {
     __asm__ volatile(
-        "push   {r4-r9, lr}\n\t"
+        "push   {r4-r7, lr}\n\t"
+        "ldr    r4, [sp, #20]\n\t"       /* dr */
         "add    r1, r0, r1, lsl #2\n\t"  /* end */
-        "mov    r4, r0\n\t"              /* left rows go here */
-        "mov    r5, r3\n\t"              /* right rows to tmp */
-        "sub    r8, r1, #4\n\t"
+        "sub    lr, r1, #4\n\t"
         "b      5f\n"
         "1:\n\t"                         /* two rows at a time while two are left */
         "ldr    r6, [r0], #4\n\t"
-        "ldr    r9, [r0], #4\n\t"
+        "ldr    r5, [r0], #4\n\t"
         "uxtb   r7, r6\n\t"
+        "uxtb   r12, r5\n\t"
         "ldrb   r7, [r2, r7]\n\t"
+        "ldrb   r12, [r2, r12]\n\t"
         "cmp    r7, #0\n\t"
         "ite    ne\n\t"
-        "strne  r6, [r4], #4\n\t"
-        "streq  r6, [r5], #4\n\t"
-        "uxtb   r7, r9\n\t"
-        "ldrb   r7, [r2, r7]\n\t"
-        "cmp    r7, #0\n\t"
+        "strne  r6, [r3], #4\n\t"
+        "streq  r6, [r4], #4\n\t"
+        "cmp    r12, #0\n\t"
         "ite    ne\n\t"
-        "strne  r9, [r4], #4\n\t"
-        "streq  r9, [r5], #4\n"
+        "strne  r5, [r3], #4\n\t"
+        "streq  r5, [r4], #4\n"
         "5:\n\t"
-        "cmp    r0, r8\n\t"
+        "cmp    r0, lr\n\t"
         "blo    1b\n\t"
         "cmp    r0, r1\n\t"              /* the last row of an odd count */
-        "bhs    6f\n\t"
-        "ldr    r6, [r0], #4\n\t"
+        "bhs    9f\n\t"
+        "ldr    r6, [r0]\n\t"
         "uxtb   r7, r6\n\t"
         "ldrb   r7, [r2, r7]\n\t"
         "cmp    r7, #0\n\t"
         "ite    ne\n\t"
-        "strne  r6, [r4], #4\n\t"
-        "streq  r6, [r5], #4\n"
-        "6:\n\t"
-        "sub    r5, r5, r3\n\t"          /* the right rows after the left ones, 4 at a time */
-        "subs   r5, r5, #16\n\t"
-        "blo    3f\n"
-        "2:\n\t"
-        "ldm    r3!, {r6, r7, r8, r9}\n\t"
-        "stm    r4!, {r6, r7, r8, r9}\n\t"
-        "subs   r5, r5, #16\n\t"
-        "bhs    2b\n"
-        "3:\n\t"
-        "adds   r5, r5, #16\n\t"
-        "beq    9f\n"
-        "4:\n\t"
-        "ldr    r6, [r3], #4\n\t"
-        "str    r6, [r4], #4\n\t"
-        "subs   r5, r5, #4\n\t"
-        "bne    4b\n"
+        "strne  r6, [r3]\n\t"
+        "streq  r6, [r4]\n"
         "9:\n\t"
-        "pop    {r4-r9, pc}\n");
+        "pop    {r4-r7, pc}\n");
 }
 #define FG__FIT_SPLIT fg__fit_split_t2
 #else
 #define FG__FIT_SPLIT fg__fit_split_c
 #endif
 
-/* Stable partition of every feature's order[lo, hi) into the rows of the left child (the first
- * mid - lo rows of order[fb], which is sorted by feature fb), then the right, and the terms e of
- * the children that will be searched (`search`: bit 0 left, bit 1 right; the rows of the two
- * children are disjoint, so the right child's terms survive the left subtree). Nothing is moved
- * when neither child is searched (a leaf needs only its sums). Returns the left child's weight and
- * weighted sum in *wl, *sl (the node's are w, s). */
-static FG_FIT_NOINLINE void fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid,
-                                              uint32_t hi, uint32_t fb, int32_t w, int32_t s, uint32_t search,
-                                              int32_t *wl, int32_t *sl)
+/* Stable partition of every feature's list [lo, hi) into the rows of the left child (the first
+ * mid - lo rows of feature fb's list, which is sorted by feature fb), then the right, and the terms e
+ * of both children (weights and sums wl, sl and w - wl, s - sl; the rows of the two children are
+ * disjoint, so the right child's terms survive the left subtree). Each list but fb's goes from the
+ * buffer `mask` names into the other one at the same [lo, hi) (the left subtree only writes inside
+ * [lo, mid) of either buffer, so the right child's lists survive it); returns the children's mask
+ * (fb's bit kept). Called only when a child will be searched (a leaf needs only its sums). */
+static FG_FIT_NOINLINE uint32_t fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid,
+                                                  uint32_t hi, uint32_t fb, uint32_t mask, int32_t w, int32_t s,
+                                                  int32_t wl, int32_t sl)
 {
     uint32_t f;
-    const uint32_t *ob = wk->order[fb] + lo, *k, *end = ob + (mid - lo);
-    uint8_t *left = wk->left;
-    const int32_t *cy = wk->cy;
-    uint32_t *e = wk->e;
-    int32_t lw = 0, ls = 0;
-    if (search == 0u) {
-        for (k = ob; k < end; k++) {
-            lw += (int32_t)fg__fit_count(*k);
-            ls += cy[*k & 0xFFu];
-        }
-        *wl = lw;
-        *sl = ls;
-        return;
-    }
-    for (k = ob; k < end; k++) {
-        uint32_t r = *k & 0xFFu;
-        left[r] = 1u;
-        lw += (int32_t)fg__fit_count(*k);
-        ls += cy[r];
-    }
-    end = ob + (hi - lo);
-    if ((search & 2u) != 0u) { /* the right child's terms with its marks */
-        const uint32_t rw = (uint32_t)(w - lw), rs = (uint32_t)(s - ls);
-        for (; k < end; k++) {
-            uint32_t word = *k, r = word & 0xFFu;
-            left[r] = 0u;
-            e[r] = (uint32_t)cy[r] * rw - rs * fg__fit_count(word);
-        }
-    } else {
-        for (; k < end; k++) {
-            left[*k & 0xFFu] = 0u;
-        }
-    }
-    if ((search & 1u) != 0u) {
-        fg__fit_terms(wk, ob, mid - lo, lw, ls);
-    }
+    const uint32_t *ob = fg__fit_list(wk, mask, fb) + lo;
+    fg__fit_terms(wk, ob, mid - lo, 1u, wl, sl);
+    fg__fit_terms(wk, ob + (mid - lo), hi - mid, 0u, w - wl, s - sl);
     for (f = 0; f < nf; f++) {
         if (f != fb) {
-            FG__FIT_SPLIT(wk->order[f] + lo, hi - lo, left, wk->tmp);
+            const uint32_t b = (mask >> f) & 1u;
+            uint32_t *dst = wk->order[b ^ 1u][f] + lo;
+            FG__FIT_SPLIT(wk->order[b][f] + lo, hi - lo, wk->left, dst, dst + (mid - lo));
         }
     }
-    *wl = lw;
-    *sl = ls;
+    return mask ^ (((1u << nf) - 1u) & ~(1u << fb));
 }
 
 /* Fit cfg->n_trees trees on (X, y) into nodes[0..nodes_cap) (pre-order node words, trees one
@@ -794,13 +772,14 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         cyc[t] = (uint8_t)(t < nf ? t : t - nf);
     }
     for (t = 0; t < cfg->n_trees; t++) {
-        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, state = fg_fit_tree_seed(seed, t);
+        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, mask = 0, state = fg_fit_tree_seed(seed, t);
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
-        fg__fit_terms(&wk, wk.order[0], hi, w, s);
+        fg__fit_terms(&wk, wk.order[0][0], hi, 0u, w, s);
         roots[t] = pos;
         for (;;) {
             uint32_t idx = pos, fb = nf, at = 0;
+            int32_t wl = 0, sl = 0;
             if (idx >= nodes_cap) {
                 return FG_ERR_BUDGET;
             }
@@ -813,28 +792,32 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 uint32_t mf;
                 const uint8_t *visit = fg_fit_node_visit(state, heap, nf, cfg->max_features, cyc, buf, &mf);
                 if (hi - lo == 2u) { /* a third of the searched nodes */
-                    fb = fg__fit_pair(&wk, y, nf, lo, visit);
-                    at = lo;
+                    fb = fg__fit_pair(&wk, y, nf, lo, visit, mask);
+                    if (fb != nf) { /* the left row: the first of fb's list */
+                        const uint32_t first = fg__fit_list(&wk, mask, fb)[lo];
+                        at = lo;
+                        wl = (int32_t)fg__fit_count(first);
+                        sl = wk.cy[first & 0xFFu];
+                    }
                 } else {
-                    fb = fg__fit_search(&wk, nf, lo, hi, msl, visit, mf, w, &at);
+                    fb = fg__fit_search(&wk, nf, lo, hi, msl, visit, mf, mask, w, s, &at, &wl, &sl);
                 }
             }
             if (fb != nf) {
-                const uint32_t *ob = wk.order[fb];
+                const uint32_t *ob = fg__fit_list(&wk, mask, fb);
                 uint32_t mid = at + 1u;
                 int32_t lower = fg__fit_x(ob[mid - 1u]), upper = fg__fit_x(ob[mid]);
                 /* upper > lower: floor((lower + upper) / 2) = lower + (upper - lower) / 2, no negative shift */
                 int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID
                                             ? lower + (int32_t)((uint32_t)(upper - lower) >> 1)
                                             : lower);
-                int32_t wl, sl;
                 nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
                 /* a child is searched iff it is below max_depth and has split_min rows */
-                uint32_t search = depth + 1u < cfg->max_depth
-                                      ? (mid - lo >= split_min ? 1u : 0u) | (hi - mid >= split_min ? 2u : 0u)
-                                      : 0u;
-                fg__fit_partition(&wk, nf, lo, mid, hi, fb, w, s, search, &wl, &sl);
+                if (depth + 1u < cfg->max_depth && (mid - lo >= split_min || hi - mid >= split_min)) {
+                    mask = fg__fit_partition(&wk, nf, lo, mid, hi, fb, mask, w, s, wl, sl);
+                }
                 stack[sp].lo = (uint16_t)mid;
+                stack[sp].mask = (uint16_t)mask;
                 stack[sp].hi = (uint16_t)hi;
                 stack[sp].depth = (uint16_t)(depth + 1u);
                 stack[sp].parent = idx;
@@ -864,6 +847,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             sp--;
             lo = stack[sp].lo;
             hi = stack[sp].hi;
+            mask = stack[sp].mask;
             depth = stack[sp].depth;
             parent = stack[sp].parent;
             heap = stack[sp].heap;
