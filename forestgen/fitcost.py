@@ -6,8 +6,8 @@
 * :func:`host_times`: the same update on the host: the C (cffi, -O2), the Python reference,
   forestgen's float fitter and ``RandomForestRegressor.fit``.
 * :func:`protocol_accuracy`: the held-out design of the protocol (leave one subject out, always
-  update) with the float fitter and the integer fitter (both threshold rules; with ``max_features``
-  the float and mid-threshold integer fitters at all features and at that per-node subset): R² per iteration.
+  update) with the float fitter at all features (the reference) and, per ``max_features`` value, the
+  float fitter at that per-node subset and the integer fitter with each threshold rule: R² per iteration.
 
 ``forestgen fitbench`` runs all three and writes the table.
 """
@@ -30,17 +30,25 @@ from .paths import firmware_dir, templates_dir
 BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
 SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
-FITTERS = {"float (fastfit)": "fast", "integer, lower threshold": "integer", "integer, mid threshold": "integer-mid"}
 REFERENCE = "float (fastfit)"
 
 
-def accuracy_fitters(max_features: int = 0) -> dict[str, tuple[str, Any]]:
-    """Name -> (HybridForestRegressor fitter, max_features of the updates; None = the model's, all)."""
-    if not max_features:
-        return {name: (fitter, None) for name, fitter in FITTERS.items()}
-    return {REFERENCE: ("fast", None), "integer, mid threshold": ("integer-mid", None),
-            f"float (fastfit), max_features={max_features}": ("fast", max_features),
-            f"integer, mid threshold, max_features={max_features}": ("integer-mid", max_features)}
+def accuracy_fitters(max_features: Sequence[int] = (0,), thresholds: Sequence[str] = ("lower", "mid")
+                     ) -> dict[str, tuple[str, int | None]]:
+    """Name -> (HybridForestRegressor fitter, max_features of the updates; None = all features): the
+    float reference at all features (once), then per ``max_features`` value (0 = all) the float fitter
+    at that subset (not again at 0) and the integer fitter with each threshold rule."""
+    for rule in thresholds:
+        if rule not in THRESHOLD_RULES:
+            raise ValueError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {rule!r}")
+    out: dict[str, tuple[str, int | None]] = {REFERENCE: ("fast", None)}
+    for mf in dict.fromkeys(max_features):
+        tag = f", max_features={mf}" if mf else ""
+        if mf:
+            out[f"float (fastfit){tag}"] = ("fast", mf)
+        for rule in dict.fromkeys(thresholds):
+            out[f"integer, {rule} threshold{tag}"] = ("integer" if rule == "lower" else f"integer-{rule}", mf or None)
+    return out
 
 
 @lru_cache(maxsize=4)
@@ -111,7 +119,7 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     code = sum(syms[s].size for s in image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
                if s in syms and syms[s].kind.lower() == "t")
     return {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "max_features": max_features,
-            "n_nodes": want.n_nodes,
+            "threshold": threshold, "n_nodes": want.n_nodes,
             "instructions": stats.instructions, "cycles": est.typical, "cycles_5ws": est.typical_flash,
             "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "work_bytes": work, "stack_bytes": stack, "code_bytes": code,
@@ -125,17 +133,18 @@ def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
 
 
 def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100,
-               max_depth: int = 10, repeats: int = 5, max_features: int = 0) -> dict[str, float]:
+               max_depth: int = 10, repeats: int = 5, max_features: Sequence[int] = ()) -> dict[str, float]:
     """Median host ms of one update: C fitter (cffi), Python reference, float fitter, scikit-learn
-    (and the C fitter at ``max_features`` when given)."""
+    (and the C fitter at each non-zero ``max_features``)."""
     from sklearn.ensemble import RandomForestRegressor
 
     from .fastfit import _median_ms, fit_forest
     from .fit_harness import build_fit_harness
 
     c = build_fit_harness()
-    sub = {f"fg_fit_segment (C, host -O2), max_features={max_features}":
-           _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1, max_features=max_features), repeats)} if max_features else {}
+    sub = {f"fg_fit_segment (C, host -O2), max_features={mf}":
+           _median_ms(lambda mf=mf: c.fit(Xq, yq, n_trees, max_depth, 1, max_features=mf), repeats)
+           for mf in dict.fromkeys(max_features) if mf}
     return {
         "fg_fit_segment (C, host -O2)": _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats), **sub,
         "fit_segment_q (Python reference)": _median_ms(lambda: fit_segment_q(Xq, yq, n_trees, max_depth, 1), repeats),
@@ -146,42 +155,56 @@ def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_t
 
 
 def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: Any = None,
-                      progress: bool = True, max_features: int = 0) -> dict[str, Any]:
+                      progress: bool = True, max_features: Sequence[int] = (0,),
+                      thresholds: Sequence[str] = ("lower", "mid")) -> dict[str, Any]:
     """Held-out design (every held-out cycle × every rotation of the other cycles, always update):
-    R² after each update with each fitter of :func:`accuracy_fitters`; per fitter and iteration the
-    median/mean over streams and the paired median difference to the float fitter (all features)."""
+    R² after each update with each fitter of :func:`accuracy_fitters` (each fitted once per stream);
+    per fitter and iteration the median/mean over streams, the difference of medians and the paired
+    median difference to the float fitter at all features (and to the float fitter at the same
+    ``max_features``)."""
     from .progress import Progress
     from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
     config = config or ProtocolConfig()
     subjects = list(subjects) if subjects else sorted(np.unique(data.groups).tolist())
-    fitters = accuracy_fitters(max_features)
+    fitters = accuracy_fitters(max_features, thresholds)
     scores: dict[str, list[list[float]]] = {name: [] for name in fitters}
-    with Progress(len(subjects), "fitter accuracy", enabled=progress) as bar:
+    streams = {s: [(held, order) for ids in [_subject_cycle_ids(data, s)] for held in ids
+                   for order in rotations([c for c in ids if c != held])] for s in subjects}
+    with Progress(sum(map(len, streams.values())), f"fitter accuracy, {len(fitters)} fitters", enabled=progress) as bar:
         for subject in subjects:
             train = data.groups != subject
             base = make_base(config, data.X[train], data.y[train])
-            ids = _subject_cycle_ids(data, subject)
-            for held in ids:
+            for held, order in streams[subject]:
                 Xh, yh = data.cycle(held)
-                for order in rotations([c for c in ids if c != held]):
-                    stream = [data.cycle(c) for c in order]
-                    for name, (fitter, mf) in fitters.items():
-                        model = copy.deepcopy(base)
-                        model.fitter = fitter
-                        if mf is not None:
-                            model.max_features = mf
-                        ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
-                                         dict(subject=subject, design="held-out", policy=name, sequence=0))
-                        scores[name].append([e.r2 for e in ev])
-            bar.step(note=subject)
-    ref = np.array(scores[REFERENCE])
-    out: dict[str, Any] = {"subjects": subjects, "n_streams": int(ref.shape[0]), "fitters": {}}
-    for name, rows in scores.items():
-        a = np.array(rows)
-        out["fitters"][name] = {"r2_median": np.median(a, axis=0).tolist(), "r2_mean": a.mean(axis=0).tolist(),
-                                "median_minus_float": (np.median(a, axis=0) - np.median(ref, axis=0)).tolist(),
-                                "paired_median_diff": np.median(a - ref, axis=0).tolist()}
+                stream = [data.cycle(c) for c in order]
+                for name, (fitter, mf) in fitters.items():
+                    model = copy.deepcopy(base)
+                    model.fitter = fitter
+                    if mf is not None:
+                        model.max_features = mf
+                    ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
+                                     dict(subject=subject, design="held-out", policy=name, sequence=0))
+                    scores[name].append([e.r2 for e in ev])
+                bar.step(note=subject)
+    arrays = {name: np.array(rows) for name, rows in scores.items()}
+    same = {mf: name for name, (fitter, mf) in fitters.items() if fitter == "fast"}
+
+    def versus(a: np.ndarray, ref: np.ndarray) -> dict[str, list[float]]:
+        return {"median_minus": (np.median(a, axis=0) - np.median(ref, axis=0)).tolist(),
+                "paired_median_diff": np.median(a - ref, axis=0).tolist()}
+
+    out: dict[str, Any] = {"subjects": subjects, "n_streams": int(arrays[REFERENCE].shape[0]), "reference": REFERENCE,
+                           "fitters": {}}
+    for name, a in arrays.items():
+        fitter, mf = fitters[name]
+        ref = versus(a, arrays[REFERENCE])
+        row = {"fitter": fitter, "max_features": mf or 0, "r2_median": np.median(a, axis=0).tolist(),
+               "r2_mean": a.mean(axis=0).tolist(), "median_minus_float": ref["median_minus"],
+               "paired_median_diff": ref["paired_median_diff"]}
+        if mf and fitter != "fast":
+            row["vs_float_same_max_features"] = versus(a, arrays[same[mf]])
+        out["fitters"][name] = row
     return out
 
 
@@ -196,7 +219,8 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
         m = runs[0]
         head = " | ".join(f"max_features = {r['max_features'] or 'all'}" for r in runs) if len(runs) > 1 else "value"
         lines += [f"| Cortex-M4 (emulated), one update | {head} |", "| --- |" + " --- |" * len(runs),
-                  row("shape", lambda r: f"{r['n_trees']} trees, depth ≤ {r['max_depth']}, {r['n_rows']} rows × {r['n_features']} features"),
+                  row("shape", lambda r: f"{r['n_trees']} trees, depth ≤ {r['max_depth']}, {r['n_rows']} rows × {r['n_features']} features"
+                                         + (f", {r['threshold']} threshold" if 'threshold' in r else "")),
                   row("node words written", lambda r: f"{r['n_nodes']} ({r['segment_bytes']} B segment with roots)"),
                   row("instructions", lambda r: f"{r['instructions']:,}"),
                   row("cycles (0 wait states)", lambda r: f"{r['cycles']:,.0f} → **{r['ms']:.1f} ms** at 168 MHz"),
@@ -209,14 +233,36 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
         lines += ["| host, one update (median) | ms |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in host.items()] + [""]
     if acc:
-        k = len(next(iter(acc["fitters"].values()))["r2_median"])
-        head = " | ".join(f"k={i}" for i in range(k))
-        lines += [f"Held-out design, {len(acc['subjects'])} subjects, {acc['n_streams']} streams, always update: "
-                  "median R² after k updates (difference of medians to the float fitter, median of paired differences)", "",
-                  f"| fitter | {head} |", "| --- |" + " --- |" * k]
-        for name, f in acc["fitters"].items():
-            cells = " | ".join(f"{m:.4f} ({dm:+.4f}, {d:+.4f})" for m, dm, d in
-                               zip(f["r2_median"], f["median_minus_float"], f["paired_median_diff"]))
-            lines.append(f"| {name} | {cells} |")
-        lines.append("")
+        lines += accuracy_markdown(acc)
     return "\n".join(lines)
+
+
+BAR = 0.005  # issue 11: within 0.005 median R² of the float fitter
+
+
+def accuracy_markdown(acc: dict) -> list[str]:
+    """The accuracy tables: every fitter against the float fitter at all features (k = 0 is the base,
+    the same for all), the worst difference of medians over k ≥ 1 against the bar, and each integer
+    fitter with a feature subset against the float fitter at the same subset."""
+    fitters = acc["fitters"]
+    k = len(next(iter(fitters.values()))["r2_median"])
+    head = " | ".join(f"k={i}" for i in range(k))
+    lines = [f"Held-out design, {len(acc['subjects'])} subjects, {acc['n_streams']} streams, always update: "
+             "median R² after k updates (difference of medians to the float fitter at all features, median of "
+             f"paired differences); last column: the lowest difference of medians over k ≥ 1 (bar: ≥ −{BAR})", "",
+             f"| fitter | {head} | worst |", "| --- |" + " --- |" * (k + 1)]
+    for name, f in fitters.items():
+        cells = " | ".join(f"{m:.4f} ({dm:+.4f}, {d:+.4f})" for m, dm, d in
+                           zip(f["r2_median"], f["median_minus_float"], f["paired_median_diff"]))
+        worst = min(f["median_minus_float"][1:], default=0.0)
+        mark = "" if name == acc.get("reference", REFERENCE) else (" ok" if worst >= -BAR else " **below**")
+        lines.append(f"| {name} | {cells} | {worst:+.4f}{mark} |")
+    same = [(name, f["vs_float_same_max_features"]) for name, f in fitters.items() if "vs_float_same_max_features" in f]
+    if same:
+        lines += ["", "The integer fitters against the float fitter at the same max_features "
+                  "(difference of medians, median of paired differences):", "",
+                  f"| fitter | {' | '.join(f'k={i}' for i in range(1, k))} |", "| --- |" + " --- |" * (k - 1)]
+        for name, v in same:
+            cells = " | ".join(f"{dm:+.4f}, {d:+.4f}" for dm, d in zip(v["median_minus"][1:], v["paired_median_diff"][1:]))
+            lines.append(f"| {name} | {cells} |")
+    return lines + [""]

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from .. import options
+from ..fit_q import THRESHOLD_RULES
 
 HELP = "the integer update fitter: M4 cost of one update, host times beside scikit-learn, R² on the protocol"
 
@@ -19,9 +20,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
     p.add_argument("--trees", type=options.int_range(1, 256), default=100, help="trees per update (default 100)")
     p.add_argument("--depth", type=options.int_range(1, 16), default=10, help="max depth (default 10)")
-    p.add_argument("--max-features", type=options.int_range(0, 16), default=0,
-                   help="per-node feature subset of the integer fitter: besides all features, measure it at this "
-                        "value (M4 side by side, host, accuracy); default 0: all features only")
+    p.add_argument("--max-features", type=options.int_range(0, 16), nargs="+", default=[0], metavar="N",
+                   help="per-node feature subsets of the fitters, 0 = all features (default 0): the M4 and host C "
+                        "beside all features, and the accuracy of the float fitter and the integer fitter at each")
+    p.add_argument("--threshold", nargs="+", choices=sorted(THRESHOLD_RULES), default=["lower", "mid"], metavar="RULE",
+                   help="threshold rules of the integer fitter in the accuracy run (lower, mid; default both); "
+                        "the M4 cost uses the first")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -58,15 +62,14 @@ def run(args: argparse.Namespace) -> int:
         from ..target.toolchain import find_toolchain
 
         find_toolchain()  # fail fast with the install hint
-        result["m4"] = measure_m4(Xq, yq, args.trees, args.depth)
-        if args.max_features:
-            result["m4_max_features"] = measure_m4(Xq, yq, args.trees, args.depth, max_features=args.max_features)
+        result["m4"] = [measure_m4(Xq, yq, args.trees, args.depth, threshold=args.threshold[0], max_features=mf)
+                        for mf in dict.fromkeys([0, *args.max_features])]
     result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth, max_features=args.max_features)
     if not args.no_accuracy:
-        result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet, max_features=args.max_features)
-    m4 = [result[k] for k in ("m4", "m4_max_features") if k in result]
+        result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet,
+                                               max_features=args.max_features, thresholds=args.threshold)
     given = sys.argv[sys.argv.index("fitbench") + 1:] if "fitbench" in sys.argv else []
     command = shlex.join(["forestgen", "fitbench", *given])
-    write_outputs(args.out, "fitbench", result, markdown(m4, result["host"], result.get("accuracy"), command),
+    write_outputs(args.out, "fitbench", result, markdown(result.get("m4"), result["host"], result.get("accuracy"), command),
                   lambda r, d: [])
     return 0

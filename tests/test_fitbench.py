@@ -1,0 +1,58 @@
+"""``forestgen fitbench``'s accuracy run (forestgen.fitcost, docs/fit-q.md): which fitters, each
+fitted once per stream, with the max_features and threshold rule it is named for."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from forestgen import fitcost
+from forestgen.features import FeatureConfig, build_dataset
+from forestgen.protocol import ProtocolConfig
+from forestgen.synthetic import make_synthetic_cycles
+
+
+def test_accuracy_fitters_reference_once_then_float_and_each_rule_per_subset():
+    got = fitcost.accuracy_fitters((1, 2, 1), ("lower", "mid"))
+    assert got == {"float (fastfit)": ("fast", None),
+                   "float (fastfit), max_features=1": ("fast", 1),
+                   "integer, lower threshold, max_features=1": ("integer", 1),
+                   "integer, mid threshold, max_features=1": ("integer-mid", 1),
+                   "float (fastfit), max_features=2": ("fast", 2),
+                   "integer, lower threshold, max_features=2": ("integer", 2),
+                   "integer, mid threshold, max_features=2": ("integer-mid", 2)}
+    # 0 = all features: the table of before (the float reference is not repeated)
+    assert list(fitcost.accuracy_fitters()) == ["float (fastfit)", "integer, lower threshold", "integer, mid threshold"]
+    with pytest.raises(ValueError, match="threshold"):
+        fitcost.accuracy_fitters((1,), ("upper",))
+
+
+def test_protocol_accuracy_fits_each_configuration_as_named(monkeypatch):
+    data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
+    from forestgen import hybrid
+
+    seen = []
+    fit = hybrid.HybridForestRegressor._fit_segment_trees
+
+    def spy(self, *a, **k):
+        seen.append((self.fitter, repr(self.max_features)))  # 1.0 (all, the default) != 1
+        return fit(self, *a, **k)
+
+    monkeypatch.setattr(hybrid.HybridForestRegressor, "_fit_segment_trees", spy)
+    cfg = ProtocolConfig(n_estimators=4, max_depth=3, update_n_estimators=4, update_max_depth=4)
+    acc = fitcost.protocol_accuracy(data, ["S00"], cfg, progress=False, max_features=(1,), thresholds=("lower", "mid"))
+    assert acc["n_streams"] == 12  # 4 held-out cycles × 3 rotations of the other 3
+    # every configuration once per update of every stream: 12 streams × 3 updates
+    assert set(seen) == {("fast", "1.0"), ("fast", "1"), ("integer", "1"), ("integer-mid", "1")}
+    assert all(seen.count(c) == 36 for c in set(seen))
+    f = acc["fitters"]
+    ref = np.array(f["float (fastfit)"]["r2_median"])
+    for name, row in f.items():
+        assert row["r2_median"][0] == ref[0]  # k = 0 is the same base
+        assert np.allclose(row["median_minus_float"], np.array(row["r2_median"]) - ref)
+    same = f["float (fastfit), max_features=1"]["r2_median"]
+    lower = f["integer, lower threshold, max_features=1"]
+    assert np.allclose(lower["vs_float_same_max_features"]["median_minus"], np.array(lower["r2_median"]) - same)
+    assert lower["r2_median"][1:] != f["integer, mid threshold, max_features=1"]["r2_median"][1:]
+    text = "\n".join(fitcost.accuracy_markdown(acc))
+    assert "| integer, mid threshold, max_features=1 |" in text and "same max_features" in text
