@@ -23,7 +23,8 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
             c->decimate >= 1u && c->min_samples >= 2u && c->min_samples <= c->max_samples &&
             c->max_samples <= FG_PERS_MAX_SAMPLES && c->confirm_cycles >= 1u && c->weight >= 1u &&
             c->speed_aware <= 1u && c->worse_pct <= 1000u && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
-            c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features)
+            c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
+            c->fit.first_tree == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH)
                ? 1u
                : 0u;
 }
@@ -43,8 +44,21 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     if (p == NULL || cfg == NULL || ab == NULL || normative == NULL) {
         return FG_ERR_NULL;
     }
-    if (fg__pers_config_ok(cfg) == 0u || ab->abi.local_key == NULL || ab->abi.n_features != cfg->n_features) {
+    if (fg__pers_config_ok(cfg) == 0u || ab->abi.local_key == NULL || ab->abi.n_features != cfg->n_features ||
+        ab->flash == NULL) {
         return FG_ERR_STATE;
+    }
+    {
+        /* a tree has at most min(2 ROWS - 1, 2^(depth+1) - 1) nodes: that many trees fit one chunk */
+        const uint32_t by_depth = (2u << cfg->fit.max_depth) - 1u;
+        const uint32_t per_tree = (by_depth < 2u * FG_PERS_ROWS - 1u) ? by_depth : 2u * FG_PERS_ROWS - 1u;
+        /* the new segment's self-tests walk its node words in flash once roots and test inputs follow
+         * them: those must fill at least one program unit */
+        const uint32_t after_nodes = 4u * cfg->fit.n_trees + ((2u * FG_PERS_N_TESTS * cfg->n_features + 3u) & ~3u);
+        if (after_nodes < ab->flash->prog_unit) {
+            return FG_ERR_STATE;
+        }
+        p->chunk_trees = FG_PERS_CHUNK_WORDS / per_tree;
     }
     p->cfg = cfg;
     p->ab = ab;
@@ -224,14 +238,13 @@ static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, uint32_t m,
     return 1u;
 }
 
-/* Descriptor of the pre-order segment whose blob header is at b (node words follow it). */
-static fg_segment_t fg__pers_segment(const uint32_t *b)
+/* Descriptor of a pre-order segment: header fields from h, node words at nodes, roots at roots. */
+static fg_segment_t fg__pers_segment(const uint8_t *h, const uint32_t *nodes, const uint32_t *roots)
 {
-    const uint8_t *h = (const uint8_t *)(const void *)b;
     fg_segment_t s;
     s.n_nodes = fg_le32_read(h + FG_BLOB_OFF_N_NODES);
-    s.nodes = b + FG_BLOB_HEADER_SIZE / 4u;
-    s.roots = b + FG_BLOB_HEADER_SIZE / 4u + s.n_nodes;
+    s.nodes = nodes;
+    s.roots = roots;
     s.n_trees = fg_le16_read(h + FG_BLOB_OFF_N_TREES);
     s.weight = fg_le16_read(h + FG_BLOB_OFF_WEIGHT);
     s.layout = (uint8_t)FG_LAYOUT_PREORDER;
@@ -242,78 +255,152 @@ static fg_segment_t fg__pers_segment(const uint32_t *b)
     return s;
 }
 
-/* Append the segment of the blob at b to view v (the model after the blob's activation). */
-static void fg__pers_view_add(fg_ab_view_t *v, const uint32_t *b)
+/* Append segment s to view v (the model after the segment's activation). */
+static void fg__pers_view_add(fg_ab_view_t *v, const fg_segment_t *s)
 {
-    v->segs[v->n_segs] = fg__pers_segment(b);
-    v->total_weight += (uint32_t)v->segs[v->n_segs].weight * (uint32_t)v->segs[v->n_segs].n_trees;
+    v->segs[v->n_segs] = *s;
+    v->total_weight += (uint32_t)s->weight * (uint32_t)s->n_trees;
     v->n_segs += 1u;
 }
 
-/* Seq, counter, self-test outputs (the blob's inputs through v) and seal of the len-byte blob at b. */
-static void fg__pers_blob_finish(fg_pers_t *p, uint32_t *b, uint32_t len, uint32_t seq, const fg_ab_view_t *v)
+/* Self-test outputs: the nt inputs at tx (int16 LE, nt x nf) through v, as int32 LE into y. */
+static void fg__pers_tests_y(const fg_ab_view_t *v, const uint8_t *tx, uint32_t nt, uint32_t nf, uint8_t *y)
 {
-    uint8_t *h = (uint8_t *)(void *)b;
-    const uint32_t nf = h[FG_BLOB_OFF_N_FEATURES], nt = fg_le16_read(h + FG_BLOB_OFF_N_TESTS);
-    const uint32_t x_bytes = (2u * nt * nf + 3u) & ~3u;
-    const uint8_t *tx = h + FG_BLOB_HEADER_SIZE + fg_le32_read(h + FG_BLOB_OFF_PAYLOAD_LEN);
     int16_t x[FG_PERS_MAX_FEATURES];
     uint32_t k, f;
-    fg__pers_le32(h + FG_BLOB_OFF_SEQ, seq);
-    fg__pers_le32(h + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
     for (k = 0u; k < nt; ++k) {
         for (f = 0u; f < nf; ++f) {
             x[f] = fg_s16_from_u16(fg_le16_read(tx + 2u * (k * nf + f)));
         }
-        fg__pers_le32(h + (tx - h) + x_bytes + 4u * k, (uint32_t)fg_ab_view_predict(v, x));
+        fg__pers_le32(y + 4u * k, (uint32_t)fg_ab_view_predict(v, x));
     }
-    fg_blob_local_seal(h, len, p->ab->abi.local_key);
 }
 
-/* Copy the running image's local segments of the other speed band (validated when installed or
- * booted) to the start of the image buffer, re-sequenced under the new counter, their self-tests
- * recomputed on base + the carried ones; v = that model. Returns the words used. */
-static uint32_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v, uint32_t *seq)
+/* Stage n bytes and add them to the blob's MAC and CRC (a blob whose header is known first). */
+static fg_status_t fg__pers_emit(fg_pers_t *p, crypto_blake2b_ctx *mac, uint32_t *crc, const uint8_t *data, uint32_t n)
 {
-    uint32_t len = 0u, off = 0u, used = 0u, i;
+    crypto_blake2b_update(mac, data, n);
+    *crc = fg_crc32_update(*crc, data, n);
+    return fg_ab_stage_write(p->ab, &p->stage, data, n);
+}
+
+/* Stage the MAC (the 64 bytes after the sealed bytes) and the CRC trailer of a blob. */
+static fg_status_t fg__pers_seal_trailer(fg_pers_t *p, crypto_blake2b_ctx *mac, uint32_t crc)
+{
+    uint8_t t[FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE];
+    crypto_blake2b_final(mac, t);
+    crc = fg_crc32_update(crc, t, FG_BLOB_SIG_SIZE);
+    fg__pers_le32(t + FG_BLOB_SIG_SIZE, crc);
+    return fg_ab_stage_write(p->ab, &p->stage, t, (uint32_t)sizeof t);
+}
+
+/* Carry one local blob b (blen bytes, validated, in the active slot) into the image at seq: the same
+ * bytes re-sequenced under the new counter, self-tests recomputed on v + its segment (walked in the
+ * active slot: the same words), re-sealed, streamed with its MAC and CRC. */
+static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t blen, uint32_t seq, fg_ab_view_t *v)
+{
+    uint8_t *h = (uint8_t *)(void *)p->hdr;
+    const uint32_t nf = b[FG_BLOB_OFF_N_FEATURES], nt = fg_le16_read(b + FG_BLOB_OFF_N_TESTS);
+    const uint32_t payload = fg_le32_read(b + FG_BLOB_OFF_PAYLOAD_LEN);
+    const uint32_t x_end = FG_BLOB_HEADER_SIZE + payload + ((2u * nt * nf + 3u) & ~3u);
+    const uint32_t *nodes = (const uint32_t *)(const void *)(b + FG_BLOB_HEADER_SIZE);
+    uint8_t y[4u * FG_PERS_N_TESTS];
+    crypto_blake2b_ctx mac;
+    uint32_t crc = 0u, i;
+    fg_segment_t seg;
+    fg_status_t st;
+    if (nf > FG_PERS_MAX_FEATURES || nt > FG_PERS_N_TESTS || x_end + 4u * nt + FG_BLOB_SIGNED_TRAILER != blen) {
+        return FG_ERR_LENGTH; /* not one of this task's blobs */
+    }
+    for (i = 0u; i < FG_BLOB_HEADER_SIZE; ++i) {
+        h[i] = b[i];
+    }
+    fg__pers_le32(h + FG_BLOB_OFF_SEQ, seq);
+    fg__pers_le32(h + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
+    seg = fg__pers_segment(b, nodes, nodes + fg_le32_read(b + FG_BLOB_OFF_N_NODES));
+    fg__pers_view_add(v, &seg);
+    fg__pers_tests_y(v, b + FG_BLOB_HEADER_SIZE + payload, nt, nf, y);
+    crypto_blake2b_keyed_init(&mac, FG_BLOB_SIG_SIZE, p->ab->abi.local_key, FG_LOCAL_KEY_SIZE);
+    st = fg__pers_emit(p, &mac, &crc, h, FG_BLOB_HEADER_SIZE);
+    if (st == FG_OK) {
+        st = fg__pers_emit(p, &mac, &crc, b + FG_BLOB_HEADER_SIZE, x_end - FG_BLOB_HEADER_SIZE);
+    }
+    if (st == FG_OK) {
+        st = fg__pers_emit(p, &mac, &crc, y, 4u * nt);
+    }
+    if (st == FG_OK) {
+        st = fg__pers_seal_trailer(p, &mac, crc);
+    }
+    crypto_wipe(&mac, sizeof mac);
+    return st;
+}
+
+/* Carry the running image's local segments of the other speed band after the new blob (seq 2, ...). */
+static fg_status_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v)
+{
+    uint32_t len = 0u, off = 0u, seq = 1u;
+    fg_status_t st = FG_OK;
     const uint8_t *img = fg_ab_active_image(p->ab, &len);
-    while (img != NULL && off + FG_BLOB_HEADER_SIZE <= len) {
+    while (st == FG_OK && img != NULL && off + FG_BLOB_HEADER_SIZE <= len) {
         const uint8_t *b = img + off;
         const uint32_t blen = fg_blob_length(b, len - off);
         const uint32_t band = fg_blob_band(b);
         if (blen < FG_BLOB_HEADER_SIZE || blen > len - off) {
             break; /* cannot happen for a validated image */
         }
-        if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band &&
-            used + blen / 4u + FG_PERS_BLOB_WORDS <= FG_PERS_IMAGE_WORDS) {
-            uint8_t *dst = (uint8_t *)(void *)(p->blob + used);
-            for (i = 0u; i < blen; ++i) {
-                dst[i] = b[i];
-            }
-            fg__pers_view_add(v, p->blob + used);
-            *seq += 1u;
-            fg__pers_blob_finish(p, p->blob + used, blen, *seq, v);
-            used += blen / 4u;
+        if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band) {
+            seq += 1u;
+            st = fg__pers_carry_one(p, b, blen, seq, v);
         }
         off += blen;
     }
-    return used;
+    return st;
 }
 
-/* Header, roots and self-test inputs of the new blob at w, whose nodes fg_fit_segment wrote at
- * w + 128 bytes; then its seq, self-test outputs (through v + this segment) and seal. */
-static uint32_t fg__pers_blob_write(fg_pers_t *p, uint32_t *w, const fg_fit_stats_t *st, uint32_t seq,
-                                    fg_ab_view_t *v)
+/* Fit the segment in chunks of chunk_trees trees into p->chunk and stream each chunk's node words
+ * to the stage (image offset 128 on); roots[t] and the stats of the whole segment. */
+static fg_status_t fg__pers_fit_stream(fg_pers_t *p, const int16_t *target, fg_fit_stats_t *all)
 {
     const fg_pers_config_t *c = p->cfg;
-    uint8_t *b = (uint8_t *)(void *)w;
-    const uint32_t nf = c->n_features, nt = c->fit.n_trees;
-    const uint32_t payload = 4u * (st->n_nodes + nt);
-    const uint32_t x_bytes = (2u * FG_PERS_N_TESTS * nf + 3u) & ~3u;
-    const uint32_t tests = x_bytes + 4u * FG_PERS_N_TESTS;
-    const uint32_t len = FG_BLOB_HEADER_SIZE + payload + tests + FG_BLOB_SIGNED_TRAILER;
-    uint8_t *tx = b + FG_BLOB_HEADER_SIZE + payload;
-    uint32_t i, t, f;
+    fg_fit_config_t fc = c->fit;
+    uint32_t t0, i;
+    fg_status_t st = FG_OK;
+    all->n_nodes = 0u;
+    all->n_leaves = 0u;
+    all->depth = 0u;
+    all->leaf_min = INT16_MAX;
+    all->leaf_max = INT16_MIN;
+    for (t0 = 0u; st == FG_OK && t0 < (uint32_t)c->fit.n_trees; t0 += p->chunk_trees) {
+        const uint32_t k = ((uint32_t)c->fit.n_trees - t0 < p->chunk_trees) ? (uint32_t)c->fit.n_trees - t0
+                                                                               : p->chunk_trees;
+        fg_fit_stats_t one;
+        fc.n_trees = (uint16_t)k;
+        fc.first_tree = (uint16_t)t0; /* the trees depend only on (seed, tree index) */
+        st = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &fc, c->seed + p->fitted, p->chunk,
+                            FG_PERS_CHUNK_WORDS, p->roots + t0, &one);
+        if (st == FG_OK) { /* node words are little-endian uint32 (the loader refuses other hosts) */
+            st = fg_ab_stage_write(p->ab, &p->stage, (const uint8_t *)(const void *)p->chunk, 4u * one.n_nodes);
+        }
+        if (st == FG_OK) {
+            for (i = 0u; i < k; ++i) {
+                p->roots[t0 + i] += all->n_nodes;
+            }
+            all->n_nodes += one.n_nodes;
+            all->n_leaves += one.n_leaves;
+            all->depth = (one.depth > all->depth) ? one.depth : all->depth;
+            all->leaf_min = (one.leaf_min < all->leaf_min) ? one.leaf_min : all->leaf_min;
+            all->leaf_max = (one.leaf_max > all->leaf_max) ? one.leaf_max : all->leaf_max;
+        }
+    }
+    return st;
+}
+
+/* The new blob's header (everything but the seal) in p->hdr, from the fitted segment's stats. */
+static void fg__pers_header(fg_pers_t *p, const fg_fit_stats_t *st, uint32_t len, uint32_t tests)
+{
+    const fg_pers_config_t *c = p->cfg;
+    uint8_t *b = (uint8_t *)(void *)p->hdr;
+    uint32_t i;
     for (i = 0u; i < FG_BLOB_HEADER_SIZE; ++i) {
         b[i] = 0u;
     }
@@ -322,65 +409,123 @@ static uint32_t fg__pers_blob_write(fg_pers_t *p, uint32_t *w, const fg_fit_stat
     fg__pers_le16(b + FG_BLOB_OFF_HEADER_SIZE, FG_BLOB_HEADER_SIZE);
     fg__pers_le32(b + FG_BLOB_OFF_TOTAL_LEN, len);
     fg__pers_le32(b + FG_BLOB_OFF_ABI_ID, p->ab->abi.abi_id);
+    fg__pers_le32(b + FG_BLOB_OFF_SEQ, 1u);
+    fg__pers_le32(b + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
     fg__pers_le32(b + FG_BLOB_OFF_N_NODES, st->n_nodes);
-    fg__pers_le32(b + FG_BLOB_OFF_PAYLOAD_LEN, payload);
-    fg__pers_le16(b + FG_BLOB_OFF_N_TREES, nt);
+    fg__pers_le32(b + FG_BLOB_OFF_PAYLOAD_LEN, 4u * (st->n_nodes + (uint32_t)c->fit.n_trees));
+    fg__pers_le16(b + FG_BLOB_OFF_N_TREES, c->fit.n_trees);
     fg__pers_le16(b + FG_BLOB_OFF_WEIGHT, c->weight);
     fg__pers_le16(b + FG_BLOB_OFF_LEAF_MIN, (uint32_t)(uint16_t)st->leaf_min);
     fg__pers_le16(b + FG_BLOB_OFF_LEAF_MAX, (uint32_t)(uint16_t)st->leaf_max);
     b[FG_BLOB_OFF_MAX_DEPTH] = (uint8_t)st->depth;
-    b[FG_BLOB_OFF_N_FEATURES] = (uint8_t)nf;
+    b[FG_BLOB_OFF_N_FEATURES] = (uint8_t)c->n_features;
     b[FG_BLOB_OFF_SIG_KIND] = (uint8_t)FG_BLOB_SIG_LOCAL;
     b[FG_BLOB_OFF_FLAGS] = (uint8_t)FG_BLOB_FLAG_SELFTEST;
     fg__pers_le16(b + FG_BLOB_OFF_N_TESTS, FG_PERS_N_TESTS);
     b[FG_BLOB_OFF_BAND] = (uint8_t)p->band;
     fg__pers_le32(b + FG_BLOB_OFF_TESTS_LEN, tests);
+    fg_blob_local_key_id(p->ab->abi.local_key, b + FG_BLOB_OFF_KEY_ID);
     for (i = 0u; i < FG_BLOB_BASE_ID_SIZE; ++i) {
         b[FG_BLOB_OFF_BASE_ID + i] = p->ab->abi.base_id[i];
     }
-    for (t = 0u; t < nt; ++t) {
-        fg__pers_le32(b + FG_BLOB_HEADER_SIZE + 4u * (st->n_nodes + t), p->roots[t]);
+}
+
+/* The new blob, first in the image (seq 1): its header reserved (known only after the fit), the
+ * node words streamed chunk by chunk, roots, self-test inputs (rows 0, 25, ..., 175 of the cycle) and
+ * outputs (base + the segment, walked in flash), then the header, MAC and CRC from one pass over
+ * the staged bytes. v gets the segment. */
+static fg_status_t fg__pers_new_blob(fg_pers_t *p, const int16_t *target, fg_ab_view_t *v)
+{
+    const fg_pers_config_t *c = p->cfg;
+    const uint32_t nf = c->n_features, nt = c->fit.n_trees;
+    const uint32_t x_bytes = (2u * FG_PERS_N_TESTS * nf + 3u) & ~3u;
+    const uint32_t tests = x_bytes + 4u * FG_PERS_N_TESTS;
+    uint8_t tx[((2u * FG_PERS_N_TESTS * FG_PERS_MAX_FEATURES + 3u) & ~3u) + 4u * FG_PERS_N_TESTS];
+    const uint8_t *at;
+    crypto_blake2b_ctx mac;
+    fg_fit_stats_t fs;
+    fg_segment_t seg;
+    uint32_t i, f, n = 0u, off, crc = 0u, end;
+    fg_status_t st = fg_ab_stage_reserve(p->ab, &p->stage, FG_BLOB_HEADER_SIZE);
+    if (st == FG_OK) {
+        st = fg__pers_fit_stream(p, target, &fs);
     }
-    for (i = 0u; i < tests + FG_BLOB_SIGNED_TRAILER; ++i) {
+    if (st != FG_OK) {
+        return st;
+    }
+    p->fitted += 1u;
+    st = fg_ab_stage_write(p->ab, &p->stage, (const uint8_t *)(const void *)p->roots, 4u * nt);
+    for (i = 0u; i < sizeof tx; ++i) {
         tx[i] = 0u;
     }
-    for (i = 0u; i < FG_PERS_N_TESTS; ++i) { /* rows 0, 25, ..., 175 of the fitted cycle */
+    for (i = 0u; i < FG_PERS_N_TESTS; ++i) {
         const uint32_t row = i * (FG_PERS_ROWS / FG_PERS_N_TESTS);
         for (f = 0u; f < nf; ++f) {
             fg__pers_le16(tx + 2u * (i * nf + f), (uint32_t)(uint16_t)p->X[row * nf + f]);
         }
     }
-    fg__pers_view_add(v, w);
-    fg__pers_blob_finish(p, w, len, seq, v);
-    return len;
+    if (st == FG_OK) {
+        st = fg_ab_stage_write(p->ab, &p->stage, tx, x_bytes);
+    }
+    end = FG_BLOB_HEADER_SIZE + 4u * (fs.n_nodes + nt) + tests; /* the sealed bytes */
+    fg__pers_header(p, &fs, end + FG_BLOB_SIGNED_TRAILER, tests);
+    at = fg_ab_stage_bytes(p->ab, &p->stage, FG_BLOB_HEADER_SIZE, &n);
+    if (st == FG_OK && (at == NULL || n < 4u * fs.n_nodes)) {
+        st = FG_ERR_STATE; /* node words not yet in flash: see fg_pers_init's program-unit rule */
+    }
+    if (st != FG_OK) {
+        return st;
+    }
+    seg = fg__pers_segment((const uint8_t *)(const void *)p->hdr, (const uint32_t *)(const void *)at, p->roots);
+    fg__pers_view_add(v, &seg);
+    fg__pers_tests_y(v, tx, FG_PERS_N_TESTS, nf, tx + x_bytes);
+    st = fg_ab_stage_write(p->ab, &p->stage, tx + x_bytes, 4u * FG_PERS_N_TESTS);
+    crypto_blake2b_keyed_init(&mac, FG_BLOB_SIG_SIZE, p->ab->abi.local_key, FG_LOCAL_KEY_SIZE);
+    crypto_blake2b_update(&mac, (const uint8_t *)(const void *)p->hdr, FG_BLOB_HEADER_SIZE);
+    crc = fg_crc32_update(crc, (const uint8_t *)(const void *)p->hdr, FG_BLOB_HEADER_SIZE);
+    for (off = FG_BLOB_HEADER_SIZE; st == FG_OK && off < end; off += n) { /* read back what was staged */
+        at = fg_ab_stage_bytes(p->ab, &p->stage, off, &n);
+        if (at == NULL) {
+            st = FG_ERR_STATE;
+        } else {
+            n = (n < end - off) ? n : end - off;
+            crypto_blake2b_update(&mac, at, n);
+            crc = fg_crc32_update(crc, at, n);
+        }
+    }
+    if (st == FG_OK) {
+        st = fg__pers_seal_trailer(p, &mac, crc);
+    }
+    crypto_wipe(&mac, sizeof mac);
+    if (st == FG_OK) {
+        st = fg_ab_stage_fill(p->ab, &p->stage, 0u, (const uint8_t *)(const void *)p->hdr, FG_BLOB_HEADER_SIZE);
+    }
+    return st;
 }
 
-/* Fit the cycle in X against target, build and seal the image (the other band's running local
- * segment, then the new one), install it as a trial. */
+/* Fit the cycle in X against target and stage the image straight into the inactive slot (the new
+ * segment, then the running local segment of the other band), validate it there and run it as a
+ * trial. */
 static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
 {
-    const fg_pers_config_t *c = p->cfg;
-    fg_fit_stats_t st;
     fg_status_t s;
     fg_ab_view_t v = p->base_view;
-    uint32_t seq = 0u;
-    uint32_t used;
     if ((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK) {
         p->last_status = FG_ERR_ROLLBACK; /* this release's local counters are used up: the next is the clinic's */
         p->failed += 1u;
         return FG_PERS_EV_FAILED;
     }
-    used = fg__pers_carry(p, &v, &seq);
-    s = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &c->fit, c->seed + p->fitted,
-                       p->blob + used + FG_BLOB_HEADER_SIZE / 4u, FG_PERS_NODES_CAP, p->roots, &st);
-    if (s != FG_OK) {
-        p->last_status = s;
-        p->failed += 1u;
-        return FG_PERS_EV_FAILED;
+    s = fg_ab_stage_begin(p->ab, &p->stage);
+    if (s == FG_OK) {
+        s = fg__pers_new_blob(p, target, &v);
     }
-    p->fitted += 1u;
-    p->last_len = 4u * used + fg__pers_blob_write(p, p->blob + used, &st, seq + 1u, &v);
-    s = fg_ab_install(p->ab, (const uint8_t *)(const void *)p->blob, p->last_len);
+    if (s == FG_OK) {
+        s = fg__pers_carry(p, &v);
+    }
+    p->last_len = p->stage.pos;
+    if (s == FG_OK) {
+        s = fg_ab_stage_commit(p->ab, &p->stage);
+    }
     p->last_status = s;
     if (s != FG_OK) {
         p->failed += 1u;

@@ -11,8 +11,10 @@
  *                          counted per reason), resample to FG_PERS_ROWS rows, target = the
  *                          normative torque of the cycle's speed band (flash table), fg_fit_segment,
  *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key,
- *                          band in byte 47) installed through the A/B loader as a TRIAL (the image:
- *                          the running local segment of the other band, re-sealed, then the new one); the
+ *                          band in byte 47) staged straight into the inactive A/B slot (the fit
+ *                          streams FG_PERS_CHUNK_WORDS node words at a time: no RAM image), validated
+ *                          there by the loader and run as a TRIAL (the image: the new segment, then
+ *                          the running local segment of the other band, re-sealed); the
  *                          following cycles of that band confirm it after confirm_cycles good ones
  *                          (trial error at most worse_pct % above the base's on the normative target,
  *                          and the control loop's envelope did not fall back; a cycle of another band
@@ -26,31 +28,42 @@
 #include <stdint.h>
 
 #include "fg_ab.h"
+
+#ifndef FG_PERS_MAX_FEATURES
+#define FG_PERS_MAX_FEATURES 4u /* features buffered per sample */
+#endif
+#define FG_PERS_ROWS 200u  /* one cycle resampled */
+/* The fitter's static work buffers sized for the task (docs/fit-q.md: 5 F R + 13 R bytes = 6 600). */
+#ifndef FG_FIT_MAX_FEATURES
+#define FG_FIT_MAX_FEATURES FG_PERS_MAX_FEATURES
+#endif
+#ifndef FG_FIT_MAX_ROWS
+#define FG_FIT_MAX_ROWS FG_PERS_ROWS
+#endif
 #include "fg_fit.h"
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-#ifndef FG_PERS_MAX_FEATURES
-#define FG_PERS_MAX_FEATURES 4u /* features buffered per sample */
-#endif
 #ifndef FG_PERS_MAX_SAMPLES
 #define FG_PERS_MAX_SAMPLES 256u /* kept samples per cycle buffer (two buffers) */
 #endif
 #ifndef FG_PERS_MAX_TREES
-#define FG_PERS_MAX_TREES 16u
+#define FG_PERS_MAX_TREES 128u /* trees of one fitted segment (roots: 4 bytes each) */
 #endif
-#ifndef FG_PERS_NODES_CAP
-#define FG_PERS_NODES_CAP 2048u /* node words of one fitted segment */
+#ifndef FG_PERS_CHUNK_WORDS
+/* Node words fitted at once (RAM, 4 bytes each) and streamed to the slot: at least one tree of
+ * FG_PERS_ROWS rows (2 * 200 - 1); depth-10 trees: 5 per chunk, depth 6 (<= 127 nodes): 16. */
+#define FG_PERS_CHUNK_WORDS 2048u
 #endif
-#define FG_PERS_ROWS 200u  /* one cycle resampled */
 #define FG_PERS_N_TESTS 8u /* self-test vectors per blob: rows 0, 25, ..., 175 of the fitted cycle */
-#define FG_PERS_TESTS_BYTES (((2u * FG_PERS_N_TESTS * FG_PERS_MAX_FEATURES + 3u) & ~3u) + 4u * FG_PERS_N_TESTS)
-#define FG_PERS_BLOB_WORDS                                                                                    \
-    ((FG_BLOB_HEADER_SIZE + 4u * (FG_PERS_NODES_CAP + FG_PERS_MAX_TREES) + FG_PERS_TESTS_BYTES +              \
-      FG_BLOB_SIGNED_TRAILER) / 4u)
-#define FG_PERS_IMAGE_WORDS (2u * FG_PERS_BLOB_WORDS) /* the other band's local segment + the new one */
+#if FG_PERS_CHUNK_WORDS < 2u * FG_PERS_ROWS - 1u
+#error "FG_PERS_CHUNK_WORDS must hold one tree: at least 2 * FG_PERS_ROWS - 1"
+#endif
+#if FG_PERS_MAX_TREES < 1 || FG_PERS_MAX_TREES > 65535
+#error "FG_PERS_MAX_TREES must be in 1..65535"
+#endif
 #if FG_PERS_MAX_FEATURES < 1 || FG_PERS_MAX_FEATURES > FG_FIT_MAX_FEATURES
 #error "FG_PERS_MAX_FEATURES must be in 1..FG_FIT_MAX_FEATURES"
 #endif
@@ -100,7 +113,7 @@ typedef struct {
     int16_t feat_max[FG_PERS_MAX_FEATURES];
     uint16_t span_min[FG_PERS_MAX_FEATURES]; /* max - min over the cycle >= span_min (stuck sensor) */
     uint32_t seed;           /* fit seed of the k-th fit: seed + k */
-    fg_fit_config_t fit;     /* n_trees <= FG_PERS_MAX_TREES, n_features = n_features */
+    fg_fit_config_t fit;     /* n_trees <= FG_PERS_MAX_TREES, n_features = n_features, first_tree = 0 */
 } fg_pers_config_t;
 
 typedef struct {
@@ -122,7 +135,10 @@ typedef struct {
     int16_t X[FG_PERS_ROWS * FG_PERS_MAX_FEATURES]; /* the resampled cycle, row-major ROWS x n_features */
     int32_t pred[FG_PERS_ROWS];
     uint32_t roots[FG_PERS_MAX_TREES];
-    uint32_t blob[FG_PERS_IMAGE_WORDS]; /* the image being installed: carried blob (if any), new blob */
+    uint32_t chunk[FG_PERS_CHUNK_WORDS]; /* node words of the trees being fitted, then streamed */
+    uint32_t hdr[FG_BLOB_HEADER_SIZE / 4u]; /* the header of the blob being staged */
+    uint32_t chunk_trees; /* trees per chunk (fg_pers_init: FG_PERS_CHUNK_WORDS / nodes per tree) */
+    fg_ab_stage_t stage;  /* the image streamed into the inactive slot */
     fg_ab_view_t base_view, views[2];
     volatile uint32_t view; /* views[view] is the one the loop runs (fg_pers_model): written last, one store */
     uint32_t band;       /* band of the last used cycle (FG_BAND_*; 0 before the first) */
@@ -132,12 +148,13 @@ typedef struct {
     uint32_t cycles, rejected[FG_PERS_N_REASONS], skipped, fitted, installed, confirmed, rolled_back, failed;
     uint32_t last_reason;
     fg_status_t last_status;
-    uint32_t last_len;   /* bytes of the last image built */
+    uint32_t last_len;   /* bytes of the last image staged */
     int64_t last_sse_base, last_sse_active; /* of the last cycle that reached the fit gate */
 } fg_pers_t;
 
 /* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK or
- * FG_ERR_STATE (invalid configuration) / FG_ERR_NULL. */
+ * FG_ERR_STATE (invalid configuration; also when 4 n_trees + the self-test inputs' bytes are fewer
+ * than the flash program unit: the segment's words must reach flash before its self-tests) / FG_ERR_NULL. */
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 
 /* Tick side: one feature vector (cfg->n_features int16). */

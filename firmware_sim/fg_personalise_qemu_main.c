@@ -32,7 +32,8 @@
 #define FG_PQ_SLOT_SECTORS 4u
 #define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
 #define FG_PQ_MAX_EVENTS 64u
-#define FG_PQ_OUT_WORDS (8u + 13u + FG_PQ_MAX_EVENTS + 4u * FG_PERS_BLOB_WORDS)
+#define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
+#define FG_PQ_OUT_WORDS (8u + 13u + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
 
 extern const uint32_t fg_pq_n_ticks, fg_pq_reload, fg_pq_base_n_nodes, fg_pq_base_n_trees, fg_pq_base_weight;
 extern const uint32_t fg_pq_abi_id;
@@ -113,7 +114,7 @@ int main(void)
     abi.abi_id = fg_pq_abi_id;
     abi.n_features = fg_pq_cfg.n_features;
     abi.max_depth = 12u;
-    abi.max_nodes = FG_PERS_NODES_CAP;
+    abi.max_nodes = FG_PQ_SLOT_WORDS;
     abi.max_total_trees = 4096u;
     abi.public_key = NULL;
     abi.base_id = fg_pq_base_id;
@@ -137,9 +138,13 @@ int main(void)
             if (ev != FG_PERS_EV_NONE && n_events < FG_PQ_MAX_EVENTS) {
                 fg_pq_out[8u + 13u + n_events] = (fg_pq_tick << 8) | ev;
                 n_events += 1u;
-                if (ev == FG_PERS_EV_INSTALLED && blob_words + fg_pq_pers.last_len / 4u <= 4u * FG_PERS_BLOB_WORDS) {
-                    fg_pq_copy(&fg_pq_out[o + blob_words], fg_pq_pers.blob, fg_pq_pers.last_len / 4u);
-                    blob_words += fg_pq_pers.last_len / 4u;
+                if (ev == FG_PERS_EV_INSTALLED) { /* the image as the task staged it in the slot */
+                    uint32_t len = 0u;
+                    const uint8_t *img = fg_ab_active_image(&fg_pq_ab, &len);
+                    if (img != NULL && blob_words + len / 4u <= 2u * FG_PQ_SLOT_WORDS) {
+                        fg_pq_copy(&fg_pq_out[o + blob_words], (const uint32_t *)(const void *)img, len / 4u);
+                        blob_words += len / 4u;
+                    }
                 }
             }
         }

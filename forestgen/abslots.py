@@ -51,6 +51,7 @@ typedef int... fg_ab_boot_t;
 typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
                  uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error;
                  uint32_t security_floor; ...; } fg_ab_t;
+typedef struct { uint32_t slot, pos, flushed, erased, hole, hole_len, open; fg_status_t status; ...; } fg_ab_stage_t;
 """
 _CDEF_FUNCS = """
 fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
@@ -69,6 +70,11 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
                        const fg_segment_t *base, uint32_t n_base);
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
 fg_status_t fg_ab_confirm(fg_ab_t *ab);
+fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s);
+fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data, uint32_t n);
+fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
+fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
+fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
 #define FG_AB_MAX_SEGS ...
 #define FG_AB_NO_SLOT ...
@@ -292,6 +298,25 @@ class AbDevice:
         """Install an update image (blobs back to back) and run it as a trial."""
         self._image = aligned_copy(self.ffi, image)
         return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
+
+    def stage(self, image: bytes, chunk: int = 1000, header: int = 128) -> Status:
+        """Install ``image`` through the staging API (``fg_ab_stage_*``), as a device streams an image too
+        large for RAM: its first ``header`` bytes reserved and programmed last, the rest written in
+        ``chunk``-byte pieces, then validated in flash and committed as a trial. The first failing
+        call's status (the stage is sticky: a failure mid-way is what commit returns)."""
+        s = self.ffi.new("fg_ab_stage_t *")
+        lib, ab = self.lib, self._ab
+        st = lib.fg_ab_stage_begin(ab, s)
+        if st == Status.OK and header:
+            st = lib.fg_ab_stage_reserve(ab, s, header)
+        for off in range(header, len(image), chunk):
+            if st == Status.OK:
+                st = lib.fg_ab_stage_write(ab, s, image[off : off + chunk], len(image[off : off + chunk]))
+        if st == Status.OK and header:
+            st = lib.fg_ab_stage_fill(ab, s, 0, image[:header], header)
+        if st == Status.OK:
+            st = lib.fg_ab_stage_commit(ab, s)
+        return Status(st)
 
     def confirm(self) -> Status:
         return Status(self.lib.fg_ab_confirm(self._ab))

@@ -43,9 +43,9 @@ def mix32(z: np.ndarray) -> np.ndarray:
     return z
 
 
-def tree_seeds(seed: int, n_trees: int) -> np.ndarray:
-    """The xorshift32 start state of each tree (``fg_fit_tree_seed``), never 0."""
-    t = np.arange(1, n_trees + 1, dtype=np.uint64)
+def tree_seeds(seed: int, n_trees: int, first_tree: int = 0) -> np.ndarray:
+    """The xorshift32 start state of trees ``first_tree ..`` (``fg_fit_tree_seed``), never 0."""
+    t = np.arange(first_tree + 1, first_tree + n_trees + 1, dtype=np.uint64)
     s = mix32((np.uint64(seed) + np.uint64(SEED_GOLDEN) * t) & _M32)
     return np.where(s == 0, np.uint64(SEED_ZERO), s)
 
@@ -82,9 +82,9 @@ def node_visit_rank(state: np.ndarray, heap: np.ndarray, n_features: int, max_fe
     return rank
 
 
-def bootstrap_counts_q(seed: int, n_trees: int, n: int) -> np.ndarray:
+def bootstrap_counts_q(seed: int, n_trees: int, n: int, first_tree: int = 0) -> np.ndarray:
     """(n_trees, n) bootstrap counts: n xorshift32 draws per tree, row = (state · n) >> 32."""
-    state = tree_seeds(seed, n_trees)
+    state = tree_seeds(seed, n_trees, first_tree)
     counts = np.zeros((n_trees, n), dtype=np.int64)
     trees = np.arange(n_trees)
     for _ in range(n):
@@ -221,6 +221,7 @@ def fit_segment_q(
     max_features: int = 0,
     weight: int = 1,
     label: str = "update-q",
+    first_tree: int = 0,
 ) -> FixedSegment:
     """Fit one update segment in integer arithmetic (docs/fit-q.md); same words as ``fg_fit_segment``.
 
@@ -229,8 +230,10 @@ def fit_segment_q(
     ``threshold`` 'lower' (the lower of the two adjacent distinct values, the default) or 'mid'
     (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``). ``max_features`` 0 (or >= F):
     every node searches all features; else that many of a per-node shuffle, and more while none splits.
-    Returns a :class:`~forestgen.fixedpoint.FixedSegment` (``.nodes`` uint32 pre-order node words,
-    ``.roots``, ``.n_trees``, ``.weight``) for ``FixedPointForest.from_words``/``export_blobs``.
+    ``first_tree`` (``fg_fit_config_t.first_tree``): fit trees ``first_tree .. first_tree + n_trees - 1``
+    of the seed's stream (each tree depends only on (seed, tree index): a segment fitted in chunks
+    concatenates to the one fitted at once). Returns a :class:`~forestgen.fixedpoint.FixedSegment`
+    (``.nodes`` uint32 pre-order node words, ``.roots``, ``.n_trees``, ``.weight``) for ``FixedPointForest.from_words``/``export_blobs``.
     """
     n_trees = _int("n_trees", n_trees, 1, 0xFFFF)
     max_depth = _int("max_depth", max_depth, 0, MAX_DEPTH)
@@ -239,11 +242,12 @@ def fit_segment_q(
     mss = max(_int("min_samples_split", min_samples_split, 0, 0xFFFF), 2, 2 * msl)
     weight = _int("weight", weight, 1, 0xFFFF)
     mf = _int("max_features", max_features, 0, 0xFFFF)
+    first = _int("first_tree", first_tree, 0, 0xFFFF)
     if threshold not in THRESHOLD_RULES:
         raise ForestgenError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {threshold!r}")
     X, y = _check(Xq, yq, n_features)
-    counts = bootstrap_counts_q(seed, n_trees, X.shape[0])
-    trees = _grow(X, y, counts, tree_seeds(seed, n_trees), max_depth, mss, msl, threshold == "mid", mf)
+    counts = bootstrap_counts_q(seed, n_trees, X.shape[0], first)
+    trees = _grow(X, y, counts, tree_seeds(seed, n_trees, first), max_depth, mss, msl, threshold == "mid", mf)
     zero = np.zeros(X.shape[1], dtype=np.int64)
     laid = [_layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
     return _pack_segment(laid, weight, label, 0)

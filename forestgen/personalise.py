@@ -21,8 +21,7 @@ from .fixedpoint import FixedPointForest, FixedSegment
 ROWS = 200
 N_TESTS = 8
 MAX_SAMPLES = 256  # FG_PERS_MAX_SAMPLES
-MAX_TREES = 16  # FG_PERS_MAX_TREES
-NODES_CAP = 2048  # FG_PERS_NODES_CAP
+MAX_TREES = 128  # FG_PERS_MAX_TREES
 BAND_ANY, BAND_COMFORTABLE, BAND_FAST = 0, 1, 2
 REASONS = ("short", "long", "range", "fit", "busy")
 EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band")
@@ -249,15 +248,13 @@ class Personaliser:
                             n_features=c.n_features, min_samples_split=c.min_samples_split,
                             min_samples_leaf=c.min_samples_leaf, threshold=("lower", "mid")[c.threshold_rule],
                             weight=c.weight)
-        if seg.nodes.shape[0] > NODES_CAP:
-            self.failed += 1
-            return "failed", dict(info, status="BUDGET")
         self.fitted += 1
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
         counter = self.ab.floor + 1
-        # the image: the running local segments of the other band (re-sequenced, self-tests on base +
-        # the carried ones), then the new one
-        image = [a for a in self.ab.active if a[1] not in (BAND_ANY, self.band)] + [(seg, self.band, X[rows])]
+        # the image: the new segment first (seq 1; the device streams it into the slot, its header known
+        # last), then the running local segments of the other band (re-sequenced, self-tests on base +
+        # the new one + the carried ones)
+        image = [(seg, self.band, X[rows])] + [a for a in self.ab.active if a[1] not in (BAND_ANY, self.band)]
         blobs = [write_segment_blob(s, self.abi, k + 1, security_counter=counter, base_id=self.base_id,
                                     local_key=self.key, tests_x=tx, tests_y=self._forest(image[: k + 1]).predict_q(tx),
                                     band=b) for k, (s, b, tx) in enumerate(image)]

@@ -28,15 +28,16 @@ SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
 HEADERS = ("fg_personalise.h", "ab/fg_ab.h", "ab/fg_flash_sim.h")
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
-                 max_features; } fg_fit_config_t;
+                 max_features, first_tree; } fg_fit_config_t;
 typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint16_t decimate, min_samples,
                  max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
                  fg_fit_config_t fit; } fg_pers_config_t;
 typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
 typedef struct { uint32_t cycles; uint32_t rejected[5]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
-                 failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t blob[...];
+                 failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
                  ...; } fg_pers_t;
+const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
@@ -47,6 +48,7 @@ uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t
 uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32_t n, uint32_t nf,
                           const uint8_t *fallback, int32_t *model_out, uint32_t *event);
 #define FG_PERS_MAX_FEATURES ...
+#define FG_PERS_CHUNK_WORDS ...
 """
 _SOURCE = """#include "fg_personalise.h"
 int sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }
@@ -131,7 +133,10 @@ class CPersonaliser:
         return ev
 
     def last_blob(self) -> bytes:
-        return bytes(self.ffi.buffer(self._p.blob, self._p.last_len))
+        """The image the task just installed, read from the slot it staged it into."""
+        n = self.ffi.new("uint32_t *")
+        img = self.lib.fg_ab_active_image(self.device._ab, n)
+        return bytes(self.ffi.buffer(img, n[0])) if img != self.ffi.NULL else b""
 
     def run(self, X: np.ndarray, fallback: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:
         """All ticks of ``X`` in C; ``(tick, event)`` of every step that did something and the output of

@@ -139,15 +139,18 @@ def test_corrupted_active_slot_falls_back_to_an_older_good_image(model):
     assert dev.state["security_floor"] == 2 and dev.install(model["u12"]) == S.ROLLBACK  # u12 stays confirmed once
 
 
-def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counter: int | None = None) -> dict[str, int]:
-    """Cut power at every flash operation of install(new)+confirm; check every reboot: the old
-    model runs and the confirmed security counter is still the old model's."""
+def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counter: int | None = None,
+                     staged: bool = False) -> dict[str, int]:
+    """Cut power at every flash operation of install(new)+confirm (``staged``: streamed through
+    fg_ab_stage_*); check every reboot: the old model runs and the confirmed security counter is still
+    the old model's."""
     snapshot, start = dev.flash_image(), dev.flash_ops
     old_boot, old_counter = dev.state["boot"], dev.state["security_counter"]
     new_image = model[new] if counter is None else model["image"](new, counter)
     new_counter = fb.read_header(new_image)["security_counter"]
     assert new_counter > old_counter == dev.state["security_floor"]
-    assert dev.install(new_image) == S.OK
+    install = dev.stage if staged else dev.install
+    assert install(new_image) == S.OK
     confirm_start = dev.flash_ops
     assert dev.confirm() == S.OK
     n_ops, n_install = dev.flash_ops - start, confirm_start - start
@@ -156,7 +159,7 @@ def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counte
         dev.restore_flash(snapshot)
         dev.boot()
         dev.power_cut_at(k, tear)
-        st = dev.install(new_image)
+        st = (dev.stage if staged else dev.install)(new_image)
         if st == S.OK:
             st = dev.confirm()
         assert st == S.FLASH and not dev.powered, k
@@ -171,7 +174,7 @@ def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counte
             outcomes["rollback"] += 1
     dev.restore_flash(snapshot)
     dev.boot()
-    assert dev.install(new_image) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK  # power stays on
+    assert install(new_image) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK  # power stays on
     assert runs(dev, model, new, 40) and dev.state["security_floor"] == dev.state["security_counter"] == new_counter
     outcomes["new"] += 1
     outcomes["ops"] = n_ops
@@ -223,3 +226,50 @@ def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
     assert dev.confirm() == S.OK and dev.boot() == S.OK and dev.state["n_segments"] == 2
     Xq = fp.quantize_inputs(rng.normal(size=(400, 4)) * 2)
     assert np.array_equal(dev.predict(Xq), fp.predict_q(Xq))
+
+
+def test_staged_install_validates_in_flash_like_install(model):
+    """An image streamed into the inactive slot (header reserved and programmed last, odd-sized pieces)
+    runs exactly like an installed one, and every bad image is refused after staging with install's
+    code, the running model unchanged; the price (docs/blob-format.md): the inactive slot was erased."""
+    dev = device(model)
+    assert dev.stage(model["u1"], chunk=37) == S.OK and dev.state["trial"] == 1 and runs(dev, model, "u1")
+    assert dev.confirm() == S.OK and dev.boot() == S.OK and dev.state["boot"] == BootKind.CONFIRMED
+    ref = device(model)
+    assert ref.install(model["u1"]) == S.OK and ref.confirm() == S.OK
+    assert dev.flash_image() == ref.flash_image()  # the same bytes, records included
+    b1, b2 = fb.split_image(model["u12"])
+    flipped = bytearray(b1)
+    flipped[fb.HEADER_SIZE + 9] ^= 1  # a node word, CRC recomputed: only the signature catches it
+    bad = {"self-test output off by one": (_with_expected_y(model["u12"], 1), S.SELFTEST),
+           "corrupt byte": (model["u12"][:100] + bytes([model["u12"][100] ^ 4]) + model["u12"][101:], S.CRC),
+           "node word changed behind a valid CRC": (build_image([fb.reseal(bytes(flipped)), b2]), S.SIGNATURE),
+           "segments out of order": (build_image([b2, b1]), S.SELFTEST),
+           "older counter (replay of u1)": (model["u1"], S.ROLLBACK),
+           "signed by another key": (model["image"]("u12", 3, seeds.other_key()), S.KEY),
+           "too large for a slot": (model["u12"] * 40, S.BUDGET)}
+    for name, (image, want) in bad.items():
+        assert dev.install(image) == want, name
+        assert dev.stage(image) == want, name
+        assert dev.state["last_error"] == want and dev.state["trial"] == 0 and runs(dev, model, "u1", 50), name
+    dev.boot()
+    assert dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1")
+    # misuse of the API: a trial running, the reserved header never programmed, a fill outside it
+    lib, ffi = dev.lib, dev.ffi
+    s = ffi.new("fg_ab_stage_t *")
+    assert lib.fg_ab_stage_begin(dev._ab, s) == S.OK and lib.fg_ab_stage_reserve(dev._ab, s, 128) == S.OK
+    assert lib.fg_ab_stage_write(dev._ab, s, model["u12"][128:], len(model["u12"]) - 128) == S.OK
+    assert lib.fg_ab_stage_fill(dev._ab, s, 8, model["u12"][:128], 128) == S.STATE
+    assert lib.fg_ab_stage_commit(dev._ab, s) == S.STATE  # sticky: the stage failed
+    assert lib.fg_ab_stage_begin(dev._ab, s) == S.OK and lib.fg_ab_stage_reserve(dev._ab, s, 128) == S.OK
+    assert lib.fg_ab_stage_write(dev._ab, s, model["u12"][128:], len(model["u12"]) - 128) == S.OK
+    assert lib.fg_ab_stage_commit(dev._ab, s) == S.STATE and runs(dev, model, "u1", 50)  # header never programmed
+    assert dev.stage(model["u12"]) == S.OK and dev.stage(model["u12"]) == S.STATE  # a trial runs
+
+
+@pytest.mark.parametrize("tear", [0, 4])
+def test_power_cut_at_every_step_of_a_staged_install(model, tear):
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
+    out = _power_cut_sweep(dev, model, "u1", "u12", tear, staged=True)
+    assert out["ops"] > 60 and out["old"] > 0 and out["rollback"] >= 4

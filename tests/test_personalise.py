@@ -39,14 +39,14 @@ def world():
     return {"fp": fp, "abi": BaseAbi.from_forest(fp), "table": table, "cfg": cfg, "stream": stream}
 
 
-def _both(w, X, cfg=None, fallback=None):
+def _both(w, X, cfg=None, fallback=None, **device):
     """(Python task, C task, Python events, C events, C model outputs) over the ticks X."""
     from forestgen.personalise_c import CPersonaliser
 
     cfg = cfg or w["cfg"]
     py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
     ev_py = P.run_stream(py, X, fallback)
-    c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
+    c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY, **device)
     ev_c, out = c.run(X, fallback)
     return py, c, ev_py, ev_c, out
 
@@ -82,6 +82,25 @@ def test_real_gait_c_task_equals_python_installs_and_confirms(world):
     assert st["trial"] == 0 and st["security_floor"] == 1 and st["slot"] >= 0
     # and it survives a reboot (the confirmed local image is verified with the board key again)
     assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
+
+
+def test_study_size_update_streams_through_a_small_buffer_into_the_slot(world):
+    """The study's update, 100 trees of depth 10 (a ~77 KB blob), fitted 5 trees at a time into the
+    task's 8 KiB chunk buffer and streamed into a 128 KiB slot, header programmed last, validated there:
+    C == Python byte for byte, and the loop then runs base + that segment from flash."""
+    from forestgen.abslots import FlashGeometry
+
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
+    X = world["stream"].X[:2300]
+    py, c, ev_py, ev_c, out = _both(world, X, cfg, geometry=FlashGeometry(sector_size=16384, slot_sectors=8))
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c] == ["installed"] and c.device.state["trial"] == 1
+    seg = py.log[0]["segment"]
+    assert c._p.chunk_trees == 5 and len(c.blobs[0]) > 8 * 4 * c.lib.FG_PERS_CHUNK_WORDS and seg.nodes.size > 15000
+    k = ev_c[0][0] + 1
+    after = FixedPointForest.from_words([world["fp"].segments[0], seg], world["abi"].input_frac_bits,
+                                        world["abi"].leaf_frac_bits)
+    assert np.array_equal(out[k:], after.predict_q(X[k:]))
 
 
 @pytest.mark.parametrize("low", [0xFFFE, 0xFFFF])
@@ -331,7 +350,7 @@ def test_detector_thresholds_are_exact(world):
     assert c.counters["cycles"] >= 2
 
 
-SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed"
+SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed or study_size"
 
 
 def test_c_task_is_clean_under_asan_ubsan():
@@ -355,7 +374,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
                         "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0 and "6 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
+    assert r.returncode == 0 and "7 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
 
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):
@@ -409,7 +428,7 @@ def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
 
 def test_two_speed_bands_keep_one_local_segment_each(world):
     """Comfortable then fast walking (2014004 C4 then C5): the comfortable segment is confirmed, then
-    carried (re-sequenced, re-sealed, same node words) into the image with the new fast one; a trial
+    carried (re-sequenced, re-sealed, same node words) into the image after the new fast one; a trial
     ended by a cycle of the other band is rolled back; the band views run base + that band's segment."""
     from forestgen.blob import read_blob, split_image
 
@@ -421,8 +440,8 @@ def test_two_speed_bands_keep_one_local_segment_each(world):
                                     "good", "good", "confirmed"]
     first, last = split_image(c.blobs[0]), split_image(c.blobs[-1])
     assert len(first) == 1 and len(last) == 2
-    carried, new = read_blob(last[0]), read_blob(last[1])
-    assert carried.header["band"] == 1 and new.header["band"] == 2 and carried.seq == 1 and new.seq == 2
+    new, carried = read_blob(last[0]), read_blob(last[1])
+    assert carried.header["band"] == 1 and new.header["band"] == 2 and new.seq == 1 and carried.seq == 2
     assert np.array_equal(carried.nodes, read_blob(first[0]).nodes)
     assert carried.security_counter == new.security_counter == 2 and c.device.state["n_segments"] == 3
     X = stream.X[::50]

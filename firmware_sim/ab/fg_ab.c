@@ -327,6 +327,48 @@ static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t 
     return st;
 }
 
+/* Whether an image may be installed now (no trial running, counter not exhausted); FG_OK or the status. */
+static fg_status_t fg__ab_install_ready(const fg_ab_t *ab)
+{
+    if (ab->trial != 0u) {
+        return FG_ERR_STATE; /* confirm (or reboot) the running trial first */
+    }
+    if (ab->security_floor == 0xFFFFFFFFu) {
+        return FG_ERR_ROLLBACK; /* counter exhausted: nothing can be newer */
+    }
+    return FG_OK;
+}
+
+/* Record and run as a trial the checked image of rec->image_len bytes in slot rec->slot (segs point
+ * into that slot). */
+static fg_status_t fg__ab_commit(fg_ab_t *ab, fg_ab_record_t *rec, const fg_segment_t *segs, const uint8_t *bands,
+                                 const fg_totals_t *totals, uint32_t n_blobs)
+{
+    fg_status_t st;
+    rec->image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, rec->slot), rec->image_len);
+    rec->n_blobs = n_blobs;
+    st = fg__ab_record_append(ab, rec);
+    if (st != FG_OK) {
+        return ab->last_error = st;
+    }
+    fg__ab_activate(ab, rec, segs, bands, totals, n_blobs);
+    ab->trial = 1u;
+    return FG_OK;
+}
+
+/* A TEST record for the inactive slot (length, CRC, blobs and counter filled in later). */
+static void fg__ab_record_new(const fg_ab_t *ab, fg_ab_record_t *rec)
+{
+    rec->magic = FG_AB_RECORD_MAGIC;
+    rec->seq = 0u;
+    rec->slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
+    rec->state = FG_AB_STATE_TEST;
+    rec->image_len = 0u;
+    rec->image_crc = 0u;
+    rec->n_blobs = 0u;
+    rec->security_counter = 0u;
+}
+
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
 {
     fg_segment_t segs[FG_AB_MAX_SEGS];
@@ -338,23 +380,18 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (ab == NULL || ab->flash == NULL || image == NULL) {
         return FG_ERR_NULL;
     }
-    if (ab->trial != 0u) {
-        return ab->last_error = FG_ERR_STATE; /* confirm (or reboot) the running trial first */
+    st = fg__ab_install_ready(ab);
+    if (st == FG_OK && (len == 0u || len > fg__ab_slot_bytes(ab))) {
+        st = FG_ERR_BUDGET;
     }
-    if (len == 0u || len > fg__ab_slot_bytes(ab)) {
-        return ab->last_error = FG_ERR_BUDGET;
+    if (st == FG_OK && ((uintptr_t)image & 3u) != 0u) {
+        st = FG_ERR_NULL;
     }
-    if (ab->security_floor == 0xFFFFFFFFu) {
-        return ab->last_error = FG_ERR_ROLLBACK; /* counter exhausted: nothing can be newer */
+    if (st != FG_OK) {
+        return ab->last_error = st;
     }
-    if (((uintptr_t)image & 3u) != 0u) {
-        return ab->last_error = FG_ERR_NULL;
-    }
-    rec.magic = FG_AB_RECORD_MAGIC;
-    rec.slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
-    rec.state = FG_AB_STATE_TEST;
+    fg__ab_record_new(ab, &rec);
     rec.image_len = len;
-    rec.security_counter = 0u;
     for (i = 0u; i < ab->n_base; ++i) {
         segs[i] = ab->segs[i];
     }
@@ -365,22 +402,220 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (st == FG_OK) {
         st = fg__ab_write_image(ab, rec.slot, image, len); /* erase, program, read back == image */
     }
-    if (st == FG_OK) {
+    if (st != FG_OK) {
+        return ab->last_error = st;
+    }
+    {
         const uint8_t *slot = ab->flash->mem + fg__ab_slot_addr(ab, rec.slot);
         for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) { /* same bytes: walk them in flash */
             segs[i].nodes = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].nodes - image));
             segs[i].roots = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].roots - image));
         }
-        rec.image_crc = fg_crc32_update(0u, slot, len);
-        rec.n_blobs = n_blobs;
-        st = fg__ab_record_append(ab, &rec);
+    }
+    return fg__ab_commit(ab, &rec, segs, bands, &totals, n_blobs);
+}
+
+/* ------------------------------------------------------------------------------ staging */
+
+static fg_status_t fg__ab_stage_fail(fg_ab_t *ab, fg_ab_stage_t *s, fg_status_t st)
+{
+    if (s->status == FG_OK) {
+        s->status = st;
+    }
+    s->open = 0u;
+    return ab->last_error = s->status;
+}
+
+/* Erase the slot's sectors up to image byte end (exclusive). */
+static fg_status_t fg__ab_stage_erase_to(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t end)
+{
+    fg_status_t st = FG_OK;
+    if (end > fg__ab_slot_bytes(ab)) {
+        return FG_ERR_BUDGET;
+    }
+    while (st == FG_OK && s->erased < end) {
+        st = fg_flash_erase(ab->flash, fg__ab_slot_addr(ab, s->slot) + s->erased);
+        s->erased += ab->flash->sector_size;
+    }
+    return st;
+}
+
+/* Program n bytes (whole units) at image offset off, erasing the sectors they reach first. */
+static fg_status_t fg__ab_stage_program(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *src, uint32_t n)
+{
+    const fg_status_t st = fg__ab_stage_erase_to(ab, s, off + n);
+    return (st == FG_OK) ? fg_flash_program(ab->flash, fg__ab_slot_addr(ab, s->slot) + off, src, n) : st;
+}
+
+/* FG_OK if s is an open, healthy stage (else its status: sticky). */
+static fg_status_t fg__ab_stage_usable(const fg_ab_stage_t *s)
+{
+    if (s->status != FG_OK) {
+        return s->status;
+    }
+    return (s->open != 0u) ? FG_OK : FG_ERR_STATE;
+}
+
+fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s)
+{
+    fg_ab_record_t rec;
+    fg_status_t st;
+    if (ab == NULL || ab->flash == NULL || s == NULL) {
+        return FG_ERR_NULL;
+    }
+    fg__ab_record_new(ab, &rec);
+    s->slot = rec.slot;
+    s->pos = 0u;
+    s->flushed = 0u;
+    s->erased = 0u;
+    s->hole = 0u;
+    s->hole_len = 0u;
+    s->open = 1u;
+    s->status = FG_OK;
+    st = fg__ab_install_ready(ab);
+    if (st == FG_OK && ab->flash->prog_unit > FG_AB_STAGE_UNIT_MAX) {
+        st = FG_ERR_BUDGET;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_stage_erase_to(ab, s, 1u); /* the first sector: the slot is no longer a fallback */
+    }
+    return (st == FG_OK) ? FG_OK : fg__ab_stage_fail(ab, s, st);
+}
+
+fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data, uint32_t n)
+{
+    fg_status_t st;
+    uint32_t unit;
+    if (ab == NULL || s == NULL || (data == NULL && n > 0u)) {
+        return FG_ERR_NULL;
+    }
+    st = fg__ab_stage_usable(s);
+    if (st == FG_OK && n > fg__ab_slot_bytes(ab) - s->pos) {
+        st = FG_ERR_BUDGET;
+    }
+    unit = ab->flash->prog_unit;
+    while (st == FG_OK && n > 0u) {
+        if (s->pos == s->flushed && n >= unit) { /* whole units straight from the caller's buffer */
+            const uint32_t k = n - n % unit;
+            st = fg__ab_stage_program(ab, s, s->pos, data, k);
+            s->pos += k;
+            s->flushed += k;
+            data += k;
+            n -= k;
+        } else {
+            s->pend[s->pos - s->flushed] = *data;
+            ++data;
+            --n;
+            ++s->pos;
+            if (s->pos - s->flushed == unit) {
+                st = fg__ab_stage_program(ab, s, s->flushed, s->pend, unit);
+                s->flushed += unit;
+            }
+        }
+    }
+    return (st == FG_OK) ? FG_OK : fg__ab_stage_fail(ab, s, st);
+}
+
+fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n)
+{
+    fg_status_t st;
+    if (ab == NULL || s == NULL) {
+        return FG_ERR_NULL;
+    }
+    st = fg__ab_stage_usable(s);
+    if (st == FG_OK && (n == 0u || s->pos != s->flushed || n % ab->flash->prog_unit != 0u || s->hole_len != 0u)) {
+        st = FG_ERR_STATE;
+    }
+    if (st == FG_OK && n > fg__ab_slot_bytes(ab) - s->pos) {
+        st = FG_ERR_BUDGET;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_stage_erase_to(ab, s, s->pos + n);
     }
     if (st != FG_OK) {
-        return ab->last_error = st;
+        return fg__ab_stage_fail(ab, s, st);
     }
-    fg__ab_activate(ab, &rec, segs, bands, &totals, n_blobs);
-    ab->trial = 1u;
+    s->hole = s->pos;
+    s->hole_len = n;
+    s->pos += n;
+    s->flushed += n;
     return FG_OK;
+}
+
+fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n)
+{
+    fg_status_t st;
+    if (ab == NULL || s == NULL || data == NULL) {
+        return FG_ERR_NULL;
+    }
+    st = fg__ab_stage_usable(s);
+    if (st == FG_OK && (s->hole_len == 0u || off != s->hole || n != s->hole_len)) {
+        st = FG_ERR_STATE;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_stage_program(ab, s, off, data, n);
+    }
+    if (st != FG_OK) {
+        return fg__ab_stage_fail(ab, s, st);
+    }
+    s->hole_len = 0u;
+    return FG_OK;
+}
+
+const uint8_t *fg_ab_stage_bytes(const fg_ab_t *ab, const fg_ab_stage_t *s, uint32_t off, uint32_t *n)
+{
+    if (off < s->flushed) {
+        *n = s->flushed - off;
+        return ab->flash->mem + fg__ab_slot_addr(ab, s->slot) + off;
+    }
+    if (off < s->pos) {
+        *n = s->pos - off;
+        return &s->pend[off - s->flushed];
+    }
+    *n = 0u;
+    return NULL;
+}
+
+fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
+{
+    fg_segment_t segs[FG_AB_MAX_SEGS];
+    uint8_t bands[FG_AB_MAX_SEGS];
+    fg_totals_t totals;
+    fg_ab_record_t rec;
+    uint32_t i, n_blobs = 0u;
+    fg_status_t st;
+    if (ab == NULL || ab->flash == NULL || s == NULL) {
+        return FG_ERR_NULL;
+    }
+    st = fg__ab_stage_usable(s);
+    if (st == FG_OK && (s->hole_len != 0u || s->pos == 0u || s->slot == ab->active.slot)) {
+        st = FG_ERR_STATE; /* a reserved region never programmed, nothing staged, or the slot became active */
+    }
+    if (st == FG_OK && s->pos > s->flushed) { /* the last unit, padded with 0xFF */
+        for (i = s->pos - s->flushed; i < ab->flash->prog_unit; ++i) {
+            s->pend[i] = 0xFFu;
+        }
+        st = fg__ab_stage_program(ab, s, s->flushed, s->pend, ab->flash->prog_unit);
+        s->flushed += ab->flash->prog_unit;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_install_ready(ab);
+    }
+    if (st == FG_OK) { /* fg_ab_install's checks, on the bytes in flash */
+        fg__ab_record_new(ab, &rec);
+        rec.slot = s->slot;
+        rec.image_len = s->pos;
+        for (i = 0u; i < ab->n_base; ++i) {
+            segs[i] = ab->segs[i];
+        }
+        st = fg__ab_check_image(ab, ab->flash->mem + fg__ab_slot_addr(ab, s->slot), s->pos, ab->security_floor + 1u,
+                                segs, bands, &totals, &n_blobs, &rec.security_counter);
+    }
+    if (st != FG_OK) {
+        return fg__ab_stage_fail(ab, s, st);
+    }
+    s->open = 0u;
+    return fg__ab_commit(ab, &rec, segs, bands, &totals, n_blobs);
 }
 
 fg_status_t fg_ab_confirm(fg_ab_t *ab)

@@ -14,6 +14,15 @@
  * other one (erase, copy the latest CONFIRMED record, then append). Boot never writes flash.
  * Segments point into flash (zero copy); the active slot is never erased while in use.
  *
+ * Staging (fg_ab_stage_*, MCUboot's "write the download into the secondary slot, validate it in
+ * place"): an image too large for RAM is streamed into the inactive slot in order (sectors erased as
+ * the write reaches them, whole program units programmed as they fill, one region - e.g. a header
+ * known last - reserved erased and programmed later), then fg_ab_stage_commit validates it FROM
+ * FLASH with exactly fg_ab_install's checks (MAC / signature first, CRC, counters, base identity,
+ * self-tests) before the TEST record. A refused or interrupted staging leaves the running model
+ * unchanged, but it has erased the inactive slot: the older fallback image that slot held is lost
+ * (the base model stays the last fallback). fg_ab_install checks in RAM first and never costs it.
+ *
  * Anti-rollback: every blob of an image carries the same signed security counter. The highest
  * counter of a CONFIRMED record (security_floor) only rises when a confirm record is complete;
  * install refuses an image whose counter is not above it (FG_ERR_ROLLBACK: an older update, or
@@ -89,6 +98,47 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
 /* Install an image of len bytes into the inactive slot and run it as a trial (see above).
  * On any failure the running model is unchanged and the error is returned. */
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
+
+#ifndef FG_AB_STAGE_UNIT_MAX
+#define FG_AB_STAGE_UNIT_MAX 32u /* largest flash program unit staging supports */
+#endif
+
+/* An image being streamed into the inactive slot (fg_ab_stage_*). Image bytes [0, flushed) are
+ * programmed (or reserved, still erased), [flushed, pos) wait in pend for their unit to fill. */
+typedef struct {
+    uint32_t slot;    /* the inactive slot being written */
+    uint32_t pos;     /* image bytes written or reserved so far */
+    uint32_t flushed; /* a multiple of the program unit */
+    uint32_t erased;  /* slot bytes erased so far (whole sectors) */
+    uint32_t hole, hole_len; /* the reserved region still to program (hole_len 0: none) */
+    uint32_t open;    /* 1 between fg_ab_stage_begin and fg_ab_stage_commit */
+    fg_status_t status; /* first failure (sticky: every later call returns it) */
+    uint8_t pend[FG_AB_STAGE_UNIT_MAX];
+} fg_ab_stage_t;
+
+/* Start staging an image into the inactive slot (erases its first sector). FG_ERR_STATE during a
+ * trial, FG_ERR_ROLLBACK when the counter is exhausted, FG_ERR_BUDGET if the program unit is larger
+ * than FG_AB_STAGE_UNIT_MAX. */
+fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s);
+
+/* Append n bytes to the image (FG_ERR_BUDGET past the slot, FG_ERR_FLASH on a flash failure). */
+fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data, uint32_t n);
+
+/* Append n bytes left erased, to be programmed later with fg_ab_stage_fill (one region per image;
+ * the image position and n must be multiples of the program unit: FG_ERR_STATE otherwise). */
+fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
+
+/* Program the reserved region (off, n must be exactly it). */
+fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
+
+/* The staged bytes readable at image offset off (in flash, or still in the pending unit): a pointer
+ * and *n contiguous bytes (NULL, 0 past the end). Reserved bytes read as erased until filled. */
+const uint8_t *fg_ab_stage_bytes(const fg_ab_t *ab, const fg_ab_stage_t *s, uint32_t off, uint32_t *n);
+
+/* Program the last unit (padded with 0xFF), validate the whole image from flash as fg_ab_install
+ * does, append the TEST record and run it as a trial. On any failure the running model is unchanged
+ * and the error is returned; the stage is closed either way. */
+fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
 
 /* Confirm the trial image (appends a CONFIRMED record); FG_ERR_STATE if there is no trial. */
 fg_status_t fg_ab_confirm(fg_ab_t *ab);

@@ -74,6 +74,7 @@ typedef struct {
     uint16_t min_samples_leaf;  /* distinct in-bag rows on each side of a split; 0 means 1 */
     uint16_t threshold_rule;    /* FG_FIT_THRESHOLD_LOWER (0) or FG_FIT_THRESHOLD_MID */
     uint16_t max_features;      /* features drawn per node (fg_fit_node_visit); 0 or >= n_features: all */
+    uint16_t first_tree;        /* the i-th tree fitted is tree first_tree + i of the seed's stream (0: today's) */
 } fg_fit_config_t;
 
 /* What was fitted. */
@@ -772,7 +773,8 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         cyc[t] = (uint8_t)(t < nf ? t : t - nf);
     }
     for (t = 0; t < cfg->n_trees; t++) {
-        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, mask = 0, state = fg_fit_tree_seed(seed, t);
+        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, mask = 0;
+        uint32_t state = fg_fit_tree_seed(seed, cfg->first_tree + t); /* tree first_tree + t of the stream */
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
         fg__fit_terms(&wk, wk.order[0][0], hi, 0u, w, s);
