@@ -339,43 +339,54 @@ static fg_status_t fg__ab_install_ready(const fg_ab_t *ab)
     return FG_OK;
 }
 
-/* Record and run as a trial the checked image of rec->image_len bytes in slot rec->slot (segs point
- * into that slot). */
-static fg_status_t fg__ab_commit(fg_ab_t *ab, fg_ab_record_t *rec, const fg_segment_t *segs, const uint8_t *bands,
-                                 const fg_totals_t *totals, uint32_t n_blobs)
+/* An image checked for the inactive slot: its TEST record and the model it makes. */
+typedef struct {
+    fg_ab_record_t rec;
+    fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the image's */
+    uint8_t bands[FG_AB_MAX_SEGS];
+    fg_totals_t totals;
+    uint32_t n_blobs;
+} fg__ab_candidate_t;
+
+/* fg_ab_install's checks of the len-byte image at img (in RAM, or already in the inactive slot):
+ * every blob validated (counter above the floor) and self-tested on the base + the blobs before it. */
+static fg_status_t fg__ab_check_new(const fg_ab_t *ab, const uint8_t *img, uint32_t len, fg__ab_candidate_t *c)
+{
+    uint32_t i;
+    c->rec.magic = FG_AB_RECORD_MAGIC;
+    c->rec.seq = 0u;
+    c->rec.slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
+    c->rec.state = FG_AB_STATE_TEST;
+    c->rec.image_len = len;
+    c->rec.image_crc = 0u;
+    c->rec.security_counter = 0u;
+    c->n_blobs = 0u;
+    for (i = 0u; i < ab->n_base; ++i) {
+        c->segs[i] = ab->segs[i];
+    }
+    return fg__ab_check_image(ab, img, len, ab->security_floor + 1u, c->segs, c->bands, &c->totals, &c->n_blobs,
+                              &c->rec.security_counter);
+}
+
+/* Record and run as a trial the checked image now in slot c->rec.slot (c->segs point into it). */
+static fg_status_t fg__ab_commit(fg_ab_t *ab, fg__ab_candidate_t *c)
 {
     fg_status_t st;
-    rec->image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, rec->slot), rec->image_len);
-    rec->n_blobs = n_blobs;
-    st = fg__ab_record_append(ab, rec);
+    c->rec.image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, c->rec.slot), c->rec.image_len);
+    c->rec.n_blobs = c->n_blobs;
+    st = fg__ab_record_append(ab, &c->rec);
     if (st != FG_OK) {
         return ab->last_error = st;
     }
-    fg__ab_activate(ab, rec, segs, bands, totals, n_blobs);
+    fg__ab_activate(ab, &c->rec, c->segs, c->bands, &c->totals, c->n_blobs);
     ab->trial = 1u;
     return FG_OK;
 }
 
-/* A TEST record for the inactive slot (length, CRC, blobs and counter filled in later). */
-static void fg__ab_record_new(const fg_ab_t *ab, fg_ab_record_t *rec)
-{
-    rec->magic = FG_AB_RECORD_MAGIC;
-    rec->seq = 0u;
-    rec->slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
-    rec->state = FG_AB_STATE_TEST;
-    rec->image_len = 0u;
-    rec->image_crc = 0u;
-    rec->n_blobs = 0u;
-    rec->security_counter = 0u;
-}
-
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
 {
-    fg_segment_t segs[FG_AB_MAX_SEGS];
-    uint8_t bands[FG_AB_MAX_SEGS];
-    fg_totals_t totals;
-    fg_ab_record_t rec;
-    uint32_t i, n_blobs = 0u;
+    fg__ab_candidate_t c;
+    uint32_t i;
     fg_status_t st;
     if (ab == NULL || ab->flash == NULL || image == NULL) {
         return FG_ERR_NULL;
@@ -387,32 +398,25 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (st == FG_OK && ((uintptr_t)image & 3u) != 0u) {
         st = FG_ERR_NULL;
     }
-    if (st != FG_OK) {
-        return ab->last_error = st;
-    }
-    fg__ab_record_new(ab, &rec);
-    rec.image_len = len;
-    for (i = 0u; i < ab->n_base; ++i) {
-        segs[i] = ab->segs[i];
-    }
     /* Everything (signatures first) is checked in RAM before the inactive slot is erased, so a
      * refused image never costs the fallback image stored there. */
-    st = fg__ab_check_image(ab, image, len, ab->security_floor + 1u, segs, bands, &totals, &n_blobs,
-                            &rec.security_counter);
     if (st == FG_OK) {
-        st = fg__ab_write_image(ab, rec.slot, image, len); /* erase, program, read back == image */
+        st = fg__ab_check_new(ab, image, len, &c);
+    }
+    if (st == FG_OK) {
+        st = fg__ab_write_image(ab, c.rec.slot, image, len); /* erase, program, read back == image */
     }
     if (st != FG_OK) {
         return ab->last_error = st;
     }
     {
-        const uint8_t *slot = ab->flash->mem + fg__ab_slot_addr(ab, rec.slot);
-        for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) { /* same bytes: walk them in flash */
-            segs[i].nodes = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].nodes - image));
-            segs[i].roots = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)segs[i].roots - image));
+        const uint8_t *slot = ab->flash->mem + fg__ab_slot_addr(ab, c.rec.slot);
+        for (i = ab->n_base; i < ab->n_base + c.n_blobs; ++i) { /* same bytes: walk them in flash */
+            c.segs[i].nodes = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)c.segs[i].nodes - image));
+            c.segs[i].roots = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)c.segs[i].roots - image));
         }
     }
-    return fg__ab_commit(ab, &rec, segs, bands, &totals, n_blobs);
+    return fg__ab_commit(ab, &c);
 }
 
 /* ------------------------------------------------------------------------------ staging */
@@ -458,13 +462,11 @@ static fg_status_t fg__ab_stage_usable(const fg_ab_stage_t *s)
 
 fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s)
 {
-    fg_ab_record_t rec;
     fg_status_t st;
     if (ab == NULL || ab->flash == NULL || s == NULL) {
         return FG_ERR_NULL;
     }
-    fg__ab_record_new(ab, &rec);
-    s->slot = rec.slot;
+    s->slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u; /* the inactive slot */
     s->pos = 0u;
     s->flushed = 0u;
     s->erased = 0u;
@@ -578,11 +580,8 @@ const uint8_t *fg_ab_stage_bytes(const fg_ab_t *ab, const fg_ab_stage_t *s, uint
 
 fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
 {
-    fg_segment_t segs[FG_AB_MAX_SEGS];
-    uint8_t bands[FG_AB_MAX_SEGS];
-    fg_totals_t totals;
-    fg_ab_record_t rec;
-    uint32_t i, n_blobs = 0u;
+    fg__ab_candidate_t c;
+    uint32_t i;
     fg_status_t st;
     if (ab == NULL || ab->flash == NULL || s == NULL) {
         return FG_ERR_NULL;
@@ -602,20 +601,13 @@ fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
         st = fg__ab_install_ready(ab);
     }
     if (st == FG_OK) { /* fg_ab_install's checks, on the bytes in flash */
-        fg__ab_record_new(ab, &rec);
-        rec.slot = s->slot;
-        rec.image_len = s->pos;
-        for (i = 0u; i < ab->n_base; ++i) {
-            segs[i] = ab->segs[i];
-        }
-        st = fg__ab_check_image(ab, ab->flash->mem + fg__ab_slot_addr(ab, s->slot), s->pos, ab->security_floor + 1u,
-                                segs, bands, &totals, &n_blobs, &rec.security_counter);
+        st = fg__ab_check_new(ab, ab->flash->mem + fg__ab_slot_addr(ab, s->slot), s->pos, &c);
     }
     if (st != FG_OK) {
         return fg__ab_stage_fail(ab, s, st);
     }
     s->open = 0u;
-    return fg__ab_commit(ab, &rec, segs, bands, &totals, n_blobs);
+    return fg__ab_commit(ab, &c);
 }
 
 fg_status_t fg_ab_confirm(fg_ab_t *ab)
