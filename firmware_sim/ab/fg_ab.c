@@ -502,7 +502,7 @@ fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data
             st = fg__ab_stage_program(ab, s, s->pos, data, k);
             s->pos += k;
             s->flushed += k;
-            data += k;
+            data = &data[k];
             n -= k;
         } else {
             s->pend[s->pos - s->flushed] = *data;
