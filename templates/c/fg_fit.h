@@ -176,14 +176,14 @@ static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, ui
     }
     *need = mf;
     for (i = 0; i < nf; i++) {
-        visit[i] = (uint8_t)i;
+        visit[i] = cyc[i];
     }
     z = fg_fit_mix32(state + heap * 0x85EBCA6Bu);
     for (i = 0; i + 1u < nf; i++) {
         uint32_t j;
         uint8_t v;
         z = fg_fit_xorshift32(z);
-        j = i + (uint32_t)(((uint64_t)z * (nf - i)) >> 32);
+        j = i + (uint32_t)(((uint64_t)z * (uint32_t)(nf - i)) >> 32); /* one 32 x 32 -> 64 multiply */
         v = visit[i];
         visit[i] = visit[j];
         visit[j] = v;
@@ -627,20 +627,108 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     return job.hit;
 }
 
-/* e[row] = cy * W - S * count (mod 2^32) and left[row] = side for the rows o[0, m) of a node (weight
- * w, sum s). */
-static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t m, uint8_t side, int32_t w, int32_t s)
+/* What fg__fit_terms writes for the rows of the two children of a node (the Thumb-2 loop reads the
+ * fields at these offsets): e[row] = cy * w - s * count (mod 2^32) with the child's w and s, and
+ * left[row] = 1 in the left child, 0 in the right. */
+typedef struct {
+    const int32_t *cy; /* 0: count * y of each row */
+    uint32_t *e;       /* 4: out */
+    uint8_t *left;     /* 8: out */
+    uint32_t wl, sl;   /* 12, 16: the left child's weight and sum (mod 2^32) */
+    uint32_t wr, sr;   /* 20, 24: the right child's */
+} fg__fit_terms_t;
+
+/* The terms and marks of the left child's rows o[0, nl) and the right child's o[nl, nl + nr). */
+static inline void fg__fit_terms_c(const uint32_t *o, uint32_t nl, const fg__fit_terms_t *t, uint32_t nr)
 {
-    const uint32_t *end = o + m;
-    const int32_t *cy = wk->cy;
-    uint32_t *e = wk->e;
-    uint8_t *left = wk->left;
-    const uint32_t uw = (uint32_t)w, us = (uint32_t)s;
+    const uint32_t *end = o + nl;
     for (; o < end; o++) {
         uint32_t word = *o, r = word & 0xFFu;
-        left[r] = side;
-        e[r] = (uint32_t)cy[r] * uw - us * fg__fit_count(word);
+        t->left[r] = 1u;
+        t->e[r] = (uint32_t)t->cy[r] * t->wl - t->sl * fg__fit_count(word);
     }
+    end = o + nr;
+    for (; o < end; o++) {
+        uint32_t word = *o, r = word & 0xFFu;
+        t->left[r] = 0u;
+        t->e[r] = (uint32_t)t->cy[r] * t->wr - t->sr * fg__fit_count(word);
+    }
+}
+
+#if defined(FG_FIT_SCAN_THUMB2)
+typedef char fg__fit_terms_layout[(sizeof(void *) == 4u && offsetof(fg__fit_terms_t, sr) == 24u) ? 1 : -1];
+/* fg__fit_terms_c by hand (r0 o, r1 nl, r2 t, r3 nr; two rows per step, the left rows then the right). */
+__attribute__((naked, noinline)) static void fg__fit_terms_t2(FG__FIT_ARG const uint32_t *o, FG__FIT_ARG uint32_t nl,
+                                                              FG__FIT_ARG const fg__fit_terms_t *t, FG__FIT_ARG uint32_t nr)
+{
+    __asm__ volatile(
+        "push   {r2, r4-r11, lr}\n\t"
+        "ldm    r2, {r4-r8}\n\t"         /* cy, e, left, wl, sl */
+        "movs   r9, #1\n\t"              /* side */
+        "add    lr, r0, r1, lsl #2\n\t"
+        "mov    r1, r3\n"
+        "0:\n\t"
+        "sub    lr, lr, #4\n\t"
+        "b      5f\n"
+        "1:\n\t"
+        "ldr    r2, [r0], #4\n\t"
+        "ldr    r3, [r0], #4\n\t"
+        "uxtb   r10, r2\n\t"
+        "uxtb   r11, r3\n\t"
+        "ldr    r12, [r4, r10, lsl #2]\n\t"
+        "strb   r9, [r6, r10]\n\t"
+        "ubfx   r2, r2, #8, #8\n\t"
+        "mul    r12, r12, r7\n\t"
+        "mls    r12, r8, r2, r12\n\t"
+        "str    r12, [r5, r10, lsl #2]\n\t"
+        "ldr    r12, [r4, r11, lsl #2]\n\t"
+        "strb   r9, [r6, r11]\n\t"
+        "ubfx   r3, r3, #8, #8\n\t"
+        "mul    r12, r12, r7\n\t"
+        "mls    r12, r8, r3, r12\n\t"
+        "str    r12, [r5, r11, lsl #2]\n"
+        "5:\n\t"
+        "cmp    r0, lr\n\t"
+        "blo    1b\n\t"
+        "bne    8f\n\t"                  /* r0 == end - 4: the last row of an odd count */
+        "ldr    r2, [r0], #4\n\t"
+        "uxtb   r10, r2\n\t"
+        "ldr    r12, [r4, r10, lsl #2]\n\t"
+        "strb   r9, [r6, r10]\n\t"
+        "ubfx   r2, r2, #8, #8\n\t"
+        "mul    r12, r12, r7\n\t"
+        "mls    r12, r8, r2, r12\n\t"
+        "str    r12, [r5, r10, lsl #2]\n"
+        "8:\n\t"
+        "cmp    r9, #0\n\t"
+        "beq    9f\n\t"
+        "movs   r9, #0\n\t"              /* the right child's rows */
+        "ldr    r2, [sp]\n\t"
+        "ldrd   r7, r8, [r2, #20]\n\t"
+        "add    lr, r0, r1, lsl #2\n\t"
+        "b      0b\n"
+        "9:\n\t"
+        "pop    {r2, r4-r11, pc}\n");
+}
+#define FG__FIT_TERMS fg__fit_terms_t2
+#else
+#define FG__FIT_TERMS fg__fit_terms_c
+#endif
+
+/* The terms and marks of the children [0, nl) (weight wl, sum sl) and [nl, m) (the rest of w, s) of
+ * the node o[0, m) (fg__fit_terms_t; nl = 0: the node's own terms). */
+static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t nl, uint32_t m, int32_t w, int32_t s,
+                                 int32_t wl, int32_t sl)
+{
+    fg__fit_terms_t t;
+    t.cy = wk->cy;
+    t.e = wk->e;
+    t.left = wk->left;
+    t.wl = (uint32_t)wl;
+    t.sl = (uint32_t)sl;
+    t.wr = (uint32_t)(w - wl);
+    t.sr = (uint32_t)(s - sl);
+    FG__FIT_TERMS(o, nl, &t, m - nl);
 }
 
 /* Stable partition of one feature's src[0, m) by left[row] into the other buffer: the left rows
@@ -667,29 +755,28 @@ __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG const 
     __asm__ volatile(
         "push   {r4-r7, lr}\n\t"
         "ldr    r4, [sp, #20]\n\t"       /* dr */
-        "add    r1, r0, r1, lsl #2\n\t"  /* end */
-        "sub    lr, r1, #4\n\t"
+        "add    lr, r0, r1, lsl #2\n\t"  /* end */
+        "sub    lr, lr, #4\n\t"          /* two rows left while r0 < end - 4 */
         "b      5f\n"
-        "1:\n\t"                         /* two rows at a time while two are left */
+        "1:\n\t"                         /* two rows at a time (low registers: 16-bit cmp, the IT folded) */
         "ldr    r6, [r0], #4\n\t"
         "ldr    r5, [r0], #4\n\t"
         "uxtb   r7, r6\n\t"
-        "uxtb   r12, r5\n\t"
+        "uxtb   r1, r5\n\t"
         "ldrb   r7, [r2, r7]\n\t"
-        "ldrb   r12, [r2, r12]\n\t"
+        "ldrb   r1, [r2, r1]\n\t"
         "cmp    r7, #0\n\t"
         "ite    ne\n\t"
         "strne  r6, [r3], #4\n\t"
         "streq  r6, [r4], #4\n\t"
-        "cmp    r12, #0\n\t"
+        "cmp    r1, #0\n\t"
         "ite    ne\n\t"
         "strne  r5, [r3], #4\n\t"
         "streq  r5, [r4], #4\n"
         "5:\n\t"
         "cmp    r0, lr\n\t"
         "blo    1b\n\t"
-        "cmp    r0, r1\n\t"              /* the last row of an odd count */
-        "bhs    9f\n\t"
+        "bne    9f\n\t"                  /* r0 == end - 4: the last row of an odd count */
         "ldr    r6, [r0]\n\t"
         "uxtb   r7, r6\n\t"
         "ldrb   r7, [r2, r7]\n\t"
@@ -712,14 +799,13 @@ __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG const 
  * buffer `mask` names into the other one at the same [lo, hi) (the left subtree only writes inside
  * [lo, mid) of either buffer, so the right child's lists survive it); returns the children's mask
  * (fb's bit kept). Called only when a child will be searched (a leaf needs only its sums). */
-static FG_FIT_NOINLINE uint32_t fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid,
+static inline uint32_t fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t mid,
                                                   uint32_t hi, uint32_t fb, uint32_t mask, int32_t w, int32_t s,
                                                   int32_t wl, int32_t sl)
 {
     uint32_t f;
     const uint32_t *ob = fg__fit_list(wk, mask, fb) + lo;
-    fg__fit_terms(wk, ob, mid - lo, 1u, wl, sl);
-    fg__fit_terms(wk, ob + (mid - lo), hi - mid, 0u, w - wl, s - sl);
+    fg__fit_terms(wk, ob, mid - lo, hi - lo, w, s, wl, sl);
     for (f = 0; f < nf; f++) {
         if (f != fb) {
             const uint32_t b = (mask >> f) & 1u;
@@ -777,7 +863,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         uint32_t state = fg_fit_tree_seed(seed, cfg->first_tree + t); /* tree first_tree + t of the stream */
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
-        fg__fit_terms(&wk, wk.order[0][0], hi, 0u, w, s);
+        fg__fit_terms(&wk, wk.order[0][0], 0u, hi, w, s, 0, 0);
         roots[t] = pos;
         for (;;) {
             uint32_t idx = pos, fb = nf, at = 0;
