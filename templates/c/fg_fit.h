@@ -169,7 +169,7 @@ static inline uint32_t fg_fit_xorshift32(uint32_t x)
 static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf,
                                                const uint8_t *cyc, uint8_t *visit, uint32_t *need)
 {
-    uint32_t i, z;
+    uint32_t i, k, z;
     if (mf == 0u || mf >= nf) {
         *need = nf;
         return cyc + fg_fit_node_rotation(state, heap, nf);
@@ -179,11 +179,11 @@ static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, ui
         visit[i] = cyc[i];
     }
     z = fg_fit_mix32(state + heap * 0x85EBCA6Bu);
-    for (i = 0; i + 1u < nf; i++) {
+    for (k = nf, i = 0; k > 1u; k--, i++) { /* k = nf - i */
         uint32_t j;
         uint8_t v;
         z = fg_fit_xorshift32(z);
-        j = i + (uint32_t)(((uint64_t)z * (uint32_t)(nf - i)) >> 32); /* one 32 x 32 -> 64 multiply */
+        j = i + (uint32_t)(((uint64_t)z * k) >> 32);
         v = visit[i];
         visit[i] = visit[j];
         visit[j] = v;
@@ -218,20 +218,36 @@ static inline int16_t fg__fit_leaf(int32_t s, int32_t w)
     return (int16_t)q;
 }
 
-/* Insertion sort of the rows by (x_f, row): stable, in place, once per call. */
+/* The rows sorted by (x_f, row) for every feature, once per call: the keys (x_f + 32768) << 8 | row
+ * (distinct) by a bottom-up merge sort in e and cy (scratch until the first tree's bootstrap). */
 static inline void fg__fit_presort(fg__fit_work_t *wk, const int16_t *X, uint32_t n, uint32_t nf)
 {
-    uint32_t f, i;
+    uint32_t f, i, run;
     for (f = 0; f < nf; f++) {
-        uint8_t *srt = wk->sorted[f];
+        uint32_t *src = wk->e, *dst = (uint32_t *)wk->cy, *t;
         for (i = 0; i < n; i++) {
-            int16_t xi = X[i * nf + f];
-            uint32_t j = i;
-            while (j > 0u && X[(uint32_t)srt[j - 1u] * nf + f] > xi) {
-                srt[j] = srt[j - 1u];
-                j--;
+            src[i] = ((uint32_t)(X[i * nf + f] + 32768) << 8) | i;
+        }
+        for (run = 1; run < n; run *= 2u) {
+            for (i = 0; i < n; i += 2u * run) {
+                uint32_t a = i, am = i + run < n ? i + run : n, b = am, bm = i + 2u * run < n ? i + 2u * run : n;
+                uint32_t *o = dst + i;
+                while (a < am && b < bm) {
+                    *o++ = src[a] < src[b] ? src[a++] : src[b++];
+                }
+                while (a < am) {
+                    *o++ = src[a++];
+                }
+                while (b < bm) {
+                    *o++ = src[b++];
+                }
             }
-            srt[j] = (uint8_t)i;
+            t = src;
+            src = dst;
+            dst = t;
+        }
+        for (i = 0; i < n; i++) {
+            wk->sorted[f][i] = (uint8_t)src[i];
         }
     }
 }
@@ -454,7 +470,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "movs   r4, #0\n\t"
         "movs   r5, #0\n\t"
         "cmp    lr, #0\n\t"
-        "beq    1f\n"
+        "beq    2f\n"
         "8:\n\t"                         /* the msl - 1 rows that must go left */
         "ldr    r9, [r0], #4\n\t"
         "uxtb   r11, r9\n\t"
@@ -463,27 +479,29 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "add    r5, r5, r11\n\t"
         "subs   lr, lr, #1\n\t"
         "bne    8b\n\t"
+        "2:\n\t"
+        "ldr    r9, [r0], #4\n\t"        /* the first candidate's word; r0 -> the next row */
         ".p2align 2\n"
-        "1:\n\t"
-        "ldr    r9, [r0], #4\n\t"        /* word; r0 -> the next row */
+        "1:\n\t"                         /* r9 = the word at p, r0 = p + 1 */
         "uxtb   r11, r9\n\t"
-        "ldr    r11, [r2, r11, lsl #2]\n\t"
         "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */
+        "ldr    r11, [r2, r11, lsl #2]\n\t"
+        "ldr    r9, [r0], #4\n\t"        /* the next word (at most the node's last row) */
         "add    r5, r5, r11\n\t"         /* delta += e[row] */
-        "smull  r9, r10, r5, r5\n\t"     /* a2 = delta^2 = A * 2^32 + a (r10:r9) */
-        "sub    r11, r3, r4\n\t"
-        "mul    r11, r11, r4\n\t"        /* d = wl * (w - wl) */
-        "orrs   r12, r10, r7\n\t"
+        "smull  r10, r11, r5, r5\n\t"    /* a2 = delta^2 = A * 2^32 + a (r11:r10) */
+        "sub    r12, r3, r4\n\t"
+        "mul    r12, r12, r4\n\t"        /* d = wl * (w - wl) */
+        "orrs   lr, r11, r7\n\t"
         "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */
-        "add    r12, r10, #1\n\t"        /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
-        "umull  r12, lr, r12, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
-        "umull  r9, r10, r7, r11\n\t"    /* B * d >= (A + 1) * bd means not better */
-        "cmp    r9, r12\n\t"
-        "sbcs   r10, r10, lr\n\t"
+        "add    lr, r11, #1\n\t"         /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
+        "umull  r10, r11, lr, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
+        "umull  lr, r12, r7, r12\n\t"    /* B * d >= (A + 1) * bd means not better */
+        "cmp    lr, r10\n\t"
+        "sbcs   r12, r12, r11\n\t"
         "blo    6f\n"                    /* maybe better: the exact comparison */
         "3:\n\t"
         "cmp    r0, r1\n\t"
-        "blo    1b\n"
+        "bls    1b\n"
         "7:\n\t"                         /* stop once mf features are visited and a best exists */
         "ldr    r10, [sp, #16]\n\t"
         "ldr    r9, [r10, #28]\n\t"
@@ -506,32 +524,37 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "add    sp, sp, #32\n\t"
         "pop    {r4-r11, pc}\n"
         "10:\n\t"                        /* Q = b2 * d, P = a2 * bd in 64 bits (both squares < 2^32) */
-        "umull  r12, lr, r6, r11\n\t"
-        "umull  r9, r10, r9, r8\n\t"
-        "cmp    r12, r9\n\t"
-        "sbcs   lr, lr, r10\n\t"
+        "umull  lr, r11, r6, r12\n\t"
+        "umull  r10, r12, r10, r8\n\t"
+        "cmp    lr, r10\n\t"
+        "sbcs   r11, r11, r12\n\t"
         "blo    4f\n\t"                  /* Q < P: a better candidate */
         "cmp    r0, r1\n\t"
-        "blo    1b\n\t"
+        "bls    1b\n\t"
         "b      7b\n"
         "4:\n\t"                         /* better, if x differs from the next row's (else no candidate) */
-        "ldr    r9, [r0, #-4]\n\t"
-        "ldr    r10, [r0]\n\t"
-        "eor    r9, r9, r10\n\t"
-        "cmp    r9, #0x10000\n\t"
+        "ldr    r9, [r0, #-4]\n\t"       /* the next word (again: the slow paths use r9) */
+        "ldr    r10, [r0, #-8]\n\t"
+        "eor    r10, r10, r9\n\t"
+        "cmp    r10, #0x10000\n\t"
         "blo    3b\n\t"
         "smull  r6, r7, r5, r5\n\t"      /* the best = this candidate (recomputed: its registers are gone) */
         "sub    r8, r3, r4\n\t"
         "mul    r8, r8, r4\n\t"
-        "sub    r9, r0, #4\n\t"
-        "str    r9, [sp]\n\t"
-        "ldr    r9, [sp, #8]\n\t"
-        "str    r9, [sp, #4]\n\t"
+        "sub    r10, r0, #8\n\t"
+        "str    r10, [sp]\n\t"
+        "ldr    r10, [sp, #8]\n\t"
+        "str    r10, [sp, #4]\n\t"
         "str    r4, [sp, #24]\n\t"
         "str    r5, [sp, #28]\n\t"
         "b      3b\n"
+        "11:\n\t"                        /* not better (from the slow paths): the next word again */
+        "ldr    r9, [r0, #-4]\n\t"
+        "b      3b\n"
         "6:\n\t"
-        "smull  r9, r10, r5, r5\n\t"     /* a2 again */
+        "smull  r9, r10, r5, r5\n\t"     /* a2 and d again (r9: scratch here) */
+        "sub    r11, r3, r4\n\t"
+        "mul    r11, r11, r4\n\t"
         "orr    r12, r10, r7\n\t"
         "cmp    r12, #0x40000\n\t"
         "bhs    5f\n\t"                  /* a square >= 2^50: 96-bit products */
@@ -542,7 +565,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "cmp    r12, r9\n\t"
         "sbcs   lr, lr, r11\n\t"
         "blo    4b\n\t"                  /* Q < P: a better candidate */
-        "b      3b\n"
+        "b      11b\n"
         "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
         "push   {r0-r3}\n\t"
         "umull  r0, r1, r9, r8\n\t"
@@ -558,7 +581,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "sbcs   r9, r9, r3\n\t"
         "pop    {r0-r3}\n\t"             /* (flags kept) */
         "blo    4b\n\t"
-        "b      3b\n");
+        "b      11b\n");
 }
 #define FG__FIT_SCAN fg__fit_scan_t2
 #else
