@@ -114,7 +114,9 @@ typedef struct {
 } fg__fit_work_t;
 
 typedef struct {
-    uint16_t lo, hi, depth, mask; /* mask: bit f = the buffer of feature f's list (fg__fit_list) */
+    uint16_t lo, hi, mask; /* mask: bit f = the buffer of feature f's list (fg__fit_list) */
+    uint8_t depth, pfb;    /* pfb: the parent's split feature (its list is the node's even when the
+                              other features were not partitioned) */
     uint32_t parent; /* node index whose right offset points here */
     uint32_t heap;   /* 1 at the root, children 2h and 2h + 1 */
     int32_t w, s;    /* weight (sum of counts) and weighted sum of y of the node */
@@ -313,7 +315,7 @@ __attribute__((naked, noinline)) static uint32_t fg__fit_gather_t2(FG__FIT_ARG u
 
 /* Bootstrap counts of one tree, count * y, and the per-feature in-bag orders; returns the
  * number of distinct in-bag rows and the weighted sum of y in *s. */
-static inline uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t n,
+static FG_FIT_NOINLINE uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t n,
                                          uint32_t nf, uint32_t state, int32_t *s)
 {
     uint32_t i, f, m = 0;
@@ -592,19 +594,28 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
  * candidate puts one row left, with delta = +-c_a * c_b * (y_a - y_b) and D = c_a * c_b either way,
  * so all such candidates tie and the first feature of the visit order whose x differs wins (no
  * candidate if y_a = y_b: delta = 0; the search visits features until it has found one, so mf does
- * not matter). The same result as fg__fit_search, without the scan. */
-static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *y, uint32_t nf, uint32_t lo,
-                                    const uint8_t *visit, uint32_t mask)
+ * not matter). The same result as fg__fit_search, without the scan. o: the node's two order words in
+ * any list (the parent's split feature's: the only one kept when the parent moved no list); the x
+ * values come from X. Returns the feature (nf: none) and the lower and upper x, the left row's count
+ * and count * y. */
+static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t nf,
+                                    const uint32_t *o, const uint8_t *visit, int32_t *lower, int32_t *upper,
+                                    int32_t *wl, int32_t *sl)
 {
     uint32_t i;
-    const uint32_t *o0 = fg__fit_list(wk, mask, 0) + lo;
-    if (y[o0[0] & 0xFFu] == y[o0[1] & 0xFFu]) {
+    const uint32_t a = o[0] & 0xFFu, b = o[1] & 0xFFu;
+    if (y[a] == y[b]) {
         return nf;
     }
     for (i = 0; i < nf; i++) {
         const uint32_t f = visit[i];
-        const uint32_t *o = fg__fit_list(wk, mask, f) + lo;
-        if (((o[0] ^ o[1]) >> 16) != 0u) {
+        const int32_t xa = X[a * nf + f], xb = X[b * nf + f];
+        if (xa != xb) {
+            const uint32_t first = xa < xb ? o[0] : o[1]; /* the left row */
+            *lower = xa < xb ? xa : xb;
+            *upper = xa < xb ? xb : xa;
+            *wl = (int32_t)fg__fit_count(first);
+            *sl = wk->cy[first & 0xFFu];
             return f;
         }
     }
@@ -882,7 +893,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         cyc[t] = (uint8_t)(t < nf ? t : t - nf);
     }
     for (t = 0; t < cfg->n_trees; t++) {
-        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, mask = 0;
+        uint32_t sp = 0, lo = 0, hi, depth = 0, parent = UINT32_MAX, heap = 1, mask = 0, pfb = 0;
         uint32_t state = fg_fit_tree_seed(seed, cfg->first_tree + t); /* tree first_tree + t of the stream */
         int32_t w = (int32_t)n, s;
         hi = fg__fit_bootstrap(&wk, X, y, n, nf, state, &s);
@@ -890,7 +901,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
         roots[t] = pos;
         for (;;) {
             uint32_t idx = pos, fb = nf, at = 0;
-            int32_t wl = 0, sl = 0;
+            int32_t wl = 0, sl = 0, lower = 0, upper = 0;
             if (idx >= nodes_cap) {
                 return FG_ERR_BUDGET;
             }
@@ -903,34 +914,35 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 uint32_t mf;
                 const uint8_t *visit = fg_fit_node_visit(state, heap, nf, cfg->max_features, cyc, buf, &mf);
                 if (hi - lo == 2u) { /* a third of the searched nodes */
-                    fb = fg__fit_pair(&wk, y, nf, lo, visit, mask);
-                    if (fb != nf) { /* the left row: the first of fb's list */
-                        const uint32_t first = fg__fit_list(&wk, mask, fb)[lo];
-                        at = lo;
-                        wl = (int32_t)fg__fit_count(first);
-                        sl = wk.cy[first & 0xFFu];
-                    }
+                    fb = fg__fit_pair(&wk, X, y, nf, fg__fit_list(&wk, mask, pfb) + lo, visit, &lower, &upper, &wl, &sl);
+                    at = lo;
                 } else {
                     fb = fg__fit_search(&wk, nf, lo, hi, msl, visit, mf, mask, w, s, &at, &wl, &sl);
+                    if (fb != nf) {
+                        const uint32_t *ob = fg__fit_list(&wk, mask, fb);
+                        lower = fg__fit_x(ob[at]);
+                        upper = fg__fit_x(ob[at + 1u]);
+                    }
                 }
             }
             if (fb != nf) {
-                const uint32_t *ob = fg__fit_list(&wk, mask, fb);
                 uint32_t mid = at + 1u;
-                int32_t lower = fg__fit_x(ob[mid - 1u]), upper = fg__fit_x(ob[mid]);
                 /* upper > lower: floor((lower + upper) / 2) = lower + (upper - lower) / 2, no negative shift */
                 int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID
                                             ? lower + (int32_t)((uint32_t)(upper - lower) >> 1)
                                             : lower);
                 nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
-                /* a child is searched iff it is below max_depth and has split_min rows */
-                if (depth + 1u < cfg->max_depth && (mid - lo >= split_min || hi - mid >= split_min)) {
+                /* a child is searched iff it is below max_depth and has split_min rows; one of two rows
+                 * (fg__fit_pair) needs only the list of fb, which stays where it is */
+                if (depth + 1u < cfg->max_depth && ((mid - lo >= split_min && mid - lo > 2u) ||
+                                                   (hi - mid >= split_min && hi - mid > 2u))) {
                     mask = fg__fit_partition(&wk, nf, lo, mid, hi, fb, mask, w, s, wl, sl);
                 }
                 stack[sp].lo = (uint16_t)mid;
                 stack[sp].mask = (uint16_t)mask;
                 stack[sp].hi = (uint16_t)hi;
-                stack[sp].depth = (uint16_t)(depth + 1u);
+                stack[sp].depth = (uint8_t)(depth + 1u);
+                stack[sp].pfb = (uint8_t)fb;
                 stack[sp].parent = idx;
                 stack[sp].heap = 2u * heap + 1u;
                 stack[sp].w = w - wl;
@@ -939,6 +951,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 hi = mid;
                 depth++;
                 heap = 2u * heap;
+                pfb = fb;
                 w = wl;
                 s = sl;
                 parent = UINT32_MAX; /* the left child is idx + 1 */
@@ -960,6 +973,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             hi = stack[sp].hi;
             mask = stack[sp].mask;
             depth = stack[sp].depth;
+            pfb = stack[sp].pfb;
             parent = stack[sp].parent;
             heap = stack[sp].heap;
             w = stack[sp].w;
