@@ -20,6 +20,7 @@ class NormativeTarget:
     torque: np.ndarray
     n_cycles: int
     window_used: float
+    stride_s: float = float("nan")  # median stride time of the cycles (band_normative)
 
 
 def _check_inputs(reference: Sequence[GaitCycle], speed_m_s: float, window_m_s: float, n_samples: int) -> None:
@@ -88,4 +89,13 @@ def band_normative(
     _check_inputs(cycles, 1.0, 1.0, n_samples)
     torque = np.median(np.stack([resample_cycle(c.channels[TARGET], n_samples) for c in cycles]), axis=0)
     torque.flags.writeable = False
-    return NormativeTarget(torque=torque, n_cycles=len(cycles), window_used=0.0)
+    return NormativeTarget(torque=torque, n_cycles=len(cycles), window_used=0.0,
+                           stride_s=float(np.median([c.duration_s for c in cycles])))
+
+
+def shift_cycle(curve: np.ndarray, phase: float) -> np.ndarray:
+    """A heel-strike-to-heel-strike curve (both ends included) read ``phase`` of a cycle later,
+    circularly: ``out[j] = curve(j/(n−1) + phase mod 1)``, linear between samples."""
+    x = np.asarray(curve, dtype=np.float64)
+    grid = np.linspace(0.0, 1.0, x.shape[0])
+    return np.interp(np.mod(grid + float(phase), 1.0), grid, x)

@@ -54,14 +54,16 @@ class PersonaliseConfig:
     max_depth: int = 6
     min_samples_split: int = 2
     min_samples_leaf: int = 1
-    threshold_rule: int = 0
+    threshold_rule: int = 1  # FG_FIT_THRESHOLD_MID and 2 features per node: the configuration that meets issue
+    max_features: int = 2  # 11's accuracy bar at the least M4 cost (docs/fit-q.md, "on-device candidates")
 
     def __post_init__(self) -> None:
         nf = self.n_features
         ok = (1 <= nf <= 16 and 0 <= self.hs_feature < nf and self.decimate >= 1
               and 2 <= self.min_samples <= self.max_samples <= MAX_SAMPLES and self.confirm_cycles >= 1
               and self.weight >= 1 and self.speed_aware in (0, 1) and 0 <= self.worse_pct <= 1000 and -32768 <= self.r2_min_q15 <= 32768
-              and 1 <= self.n_trees <= MAX_TREES and len(self.feat_min) == nf == len(self.feat_max) == len(self.span_min))
+              and 1 <= self.n_trees <= MAX_TREES and len(self.feat_min) == nf == len(self.feat_max) == len(self.span_min)
+              and self.threshold_rule in (0, 1) and 0 <= self.max_features <= 16)
         if not ok:
             raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
 
@@ -73,7 +75,7 @@ class PersonaliseConfig:
         out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
                    fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,
                         "min_samples_split": self.min_samples_split, "min_samples_leaf": self.min_samples_leaf,
-                        "threshold_rule": self.threshold_rule})
+                        "threshold_rule": self.threshold_rule, "max_features": self.max_features})
         return out
 
 
@@ -247,7 +249,7 @@ class Personaliser:
         seg = fit_segment_q(X, target, c.n_trees, c.max_depth, (c.seed + self.fitted) & 0xFFFFFFFF,
                             n_features=c.n_features, min_samples_split=c.min_samples_split,
                             min_samples_leaf=c.min_samples_leaf, threshold=("lower", "mid")[c.threshold_rule],
-                            weight=c.weight)
+                            max_features=c.max_features, weight=c.weight)
         self.fitted += 1
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
         counter = self.ab.floor + 1
@@ -285,18 +287,23 @@ HS_ARM_DEG_S = 150.0  # the detector arms above this shank velocity (swing) ...
 HS_FIRE_DEG_S = 0.0  # ... and fires when it falls to <= 0 (terminal swing, ~10-20 ms after heel strike)
 KEEP_HZ = 100  # kept samples per second (the data's rate)
 MIN_STRIDE_S, MAX_STRIDE_S = 0.6, 2.0
+NORMATIVE_LAG_MS = 10.0  # the table is read this much late: the detector's median lag on the bundled trials (docs/personalise.md)
 
 
-def normative_table(reference: Sequence[Any], leaf_frac_bits: int, exclude_subjects: Sequence[str] = ()
-                    ) -> tuple[np.ndarray, tuple[int, int]]:
+def normative_table(reference: Sequence[Any], leaf_frac_bits: int, exclude_subjects: Sequence[str] = (),
+                    lag_ms: float = NORMATIVE_LAG_MS) -> tuple[np.ndarray, tuple[int, int]]:
     """int16 (2, 200) normative torque per band (comfortable, fast) in the leaf Q format
-    (``clip(rint(t·2^f))``) from :func:`forestgen.normative.band_normative`, and the cycle counts."""
-    from .normative import band_normative
+    (``clip(rint(t·2^f))``) from :func:`forestgen.normative.band_normative`, and the cycle counts.
+    ``lag_ms``: the heel-strike detector's lag; each band's curve is read that much later
+    (:func:`~forestgen.normative.shift_cycle` by ``lag / the band's median stride``), so row j is the
+    torque at the device's row j (its cycle starts at the detection, not the annotated strike)."""
+    from .normative import band_normative, shift_cycle
 
     rows, counts = [], []
     for band in ("comfortable", "fast"):
         nt = band_normative(reference, band, ROWS, exclude_subjects)
-        rows.append(np.clip(np.rint(nt.torque * 2.0**leaf_frac_bits), -32768, 32767).astype(np.int16))
+        torque = shift_cycle(nt.torque, lag_ms / 1000.0 / nt.stride_s) if lag_ms else nt.torque
+        rows.append(np.clip(np.rint(torque * 2.0**leaf_frac_bits), -32768, 32767).astype(np.int16))
         counts.append(nt.n_cycles)
     return np.stack(rows), (counts[0], counts[1])
 
@@ -394,12 +401,14 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
 
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
-           local_key: bytes = bytes(range(32)), fs_hz: int = 1000, **overrides: Any) -> dict[str, Any]:
+           local_key: bytes = bytes(range(32)), fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
+           **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.personalise_c`) and its Python specification
     over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
     the base): counters, events, whether C == Python (events, counters, blob words), and R² of the base
     vs the model the device ran on the ticks after the confirm (measured torque and normative target).
-    The reference data (feature envelope, normative table) leaves ``subject`` out."""
+    The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
+    ``subject`` out."""
     from .data import load_cycles
     from .device_features import DeviceFeatureConfig
     from .features import FEATURE_SETS, FeatureConfig, build_dataset
@@ -415,7 +424,7 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
         raise DataError(f"unknown subject {subject!r}; known: {', '.join(sorted({c.subject for c in ref}))}")
     ds = build_dataset(ref, FeatureConfig(fset, causal=True))
     cfg = default_config(fp, ds.X[ds.groups != subject], fs_hz, **overrides)
-    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject])
+    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
     stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
     base = list(fp.segments[:1])
     abi = BaseAbi.from_forest(fp)
@@ -435,12 +444,15 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
               "device_measured": r2_score(stream.torque[after], out[after] * scale),
               "ticks_after": int(stream.X.shape[0] - confirm - 1)}
     header = render_normative(table, fp.leaf_frac_bits, counts,
-                              f"forestgen.normative.band_normative of the bundled cycles, subject {subject} left out")
+                              f"forestgen.normative.band_normative of the bundled cycles, subject {subject} left out, "
+                              f"read {normative_lag_ms:g} ms late (the heel-strike detector's lag)")
     return {"subject": subject, "cycles": list(stream.keys), "ticks": int(stream.X.shape[0]), "config": cfg,
             "normative_header": header,
             "counters": c.counters, "events": ev_c, "normative_cycles": counts,
             "c_equals_python": ev_c == ev_py and c.counters == py.counters and len(c.blobs) == len(py.blobs)
             and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,
+            "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
+            "base_output": base_out * 2.0**-fp.leaf_frac_bits,
             "device": c.device.state}
 
 

@@ -103,6 +103,52 @@ def test_study_size_update_streams_through_a_small_buffer_into_the_slot(world):
     assert np.array_equal(out[k:], after.predict_q(X[k:]))
 
 
+def test_normative_shift_reads_the_curve_later_and_the_c_task_still_equals_python(world):
+    """The detector's lag (docs/personalise.md): the table read ``lag`` later is a circular shift by
+    lag / the band's median stride (a whole number of rows = a roll over the 199 intervals); the C
+    task and Python give the same blobs on it; hslag's detector fires where the task's events are."""
+    from forestgen import hslag
+    from forestgen.data import load_cycles
+    from forestgen.normative import band_normative, shift_cycle
+
+    x = np.sin(2 * np.pi * np.arange(200) / 199.0) + np.arange(200) % 7
+    x[199] = x[0]
+    assert np.allclose(shift_cycle(x, 5 / 199.0)[:199], np.roll(x[:199], -5))
+    assert np.allclose(shift_cycle(x, 5 / 199.0)[199], x[5])
+    cycles = load_cycles()
+    f = world["fp"].leaf_frac_bits
+    t0, _ = P.normative_table(cycles, f, [SUBJECT], lag_ms=0.0)
+    for band, name in enumerate(("comfortable", "fast")):
+        stride = band_normative(cycles, name, P.ROWS, [SUBJECT]).stride_s
+        t3, _ = P.normative_table(cycles, f, [SUBJECT], lag_ms=1000.0 * stride * 3 / 199)
+        assert np.abs(t3[band, :199].astype(int) - np.roll(t0[band, :199], -3)).max() <= 1
+        assert t3[band, 199] == t3[band, 0]
+    shifted = dict(world, table=P.normative_table(cycles, f, [SUBJECT], lag_ms=10.0)[0])
+    py, c, ev_py, ev_c, _ = _both(shifted, world["stream"].X)
+    _same(py, c, ev_py, ev_c)
+    assert c.blobs and not np.array_equal(py.log[0]["target"], t0[py.log[0]["band"] - 1])
+    fires = hslag.detector_fires(world["fp"], world["cfg"], world["stream"].X)
+    assert np.array_equal(fires[1:], [k for k, _ in ev_c])  # the first strike only starts a cycle
+
+
+def test_heel_strike_lag_on_whole_trials_and_the_shifted_target_fits_the_measured_torque_better(world):
+    """hslag on 2014001's four whole trials: the second strike of every trial is detected 0-40 ms late
+    (a multiple of the 10 ms kept-sample period), and on the cycles cut by the detector the table read
+    10 ms late is closer to the measured torque than the unshifted one."""
+    from forestgen import hslag
+    from forestgen.data import load_cycles
+
+    f = world["fp"].leaf_frac_bits
+    tables = {lag: P.normative_table(load_cycles(), f, [SUBJECT], lag_ms=lag)[0] for lag in (0.0, 10.0)}
+    rows = hslag.heel_strike_lags(world["fp"], world["cfg"], [SUBJECT], tables=tables)
+    assert len(rows) == 8
+    second = np.array([r["lag_ms"] for r in rows if r["which"] == 1])
+    assert np.all((second >= 0) & (second <= 40) & (second % 10 == 0))
+    scored = [r["r2"] for r in rows if "r2" in r]
+    assert scored and np.median([s[10.0] - s[0.0] for s in scored]) > 0
+    assert "| all |" in "\n".join(hslag.lag_summary(rows)) and hslag.alignment_summary(rows)
+
+
 @pytest.mark.parametrize("low", [0xFFFE, 0xFFFF])
 def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
     """Security counter = release << 16 | local: on a device whose floor is release 7's counter with
@@ -133,9 +179,18 @@ def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
 def test_strict_trial_rule_and_envelope_fallback_roll_back(world):
     X = world["stream"].X
     strict = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 0})
-    py, c, ev_py, ev_c, _ = _both(world, X, strict)
+    # with the default (lag-shifted) target every trial of this walk is at least as good as the base on
+    # the next cycle; the unshifted one makes the first trial worse, which is what this test needs
+    from forestgen.data import load_cycles
+
+    unshifted = dict(world, table=P.normative_table(load_cycles(), world["fp"].leaf_frac_bits, [SUBJECT], lag_ms=0.0)[0])
+    py, c, ev_py, ev_c, _ = _both(unshifted, X, strict)
     _same(py, c, ev_py, ev_c)
     assert "rolled_back" in [e for _, e in ev_c] and c.counters["confirmed"] == 0
+    k = next(k for k, e in ev_c if e == "rolled_back")
+    py, c, ev_py, ev_c, _ = _both(unshifted, X[: k + 1], strict)  # the walk up to the rollback
+    _same(py, c, ev_py, ev_c)
+    assert ev_c[-1] == (k, "rolled_back")
     assert c.device.state["slot"] == -1 and c.device.state["trial"] == 0  # back on the base model
     fb = np.zeros(X.shape[0], np.uint8)
     fb[2500:] = 1  # the control loop's envelope fell back during the trial

@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no update while the running model's R² on the target is at least this (default: always update)")
     p.add_argument("--write-normative", type=Path, default=None, metavar="FILE",
                    help="also write the flash table of the target (fg_normative.h, the subject left out) to FILE")
+    p.add_argument("--normative-lag-ms", type=options.float_range(-500.0, 500.0), default=None, metavar="MS",
+                   help="read the normative target this much later, circularly (the heel-strike detector's lag; "
+                        "default: forestgen.personalise.NORMATIVE_LAG_MS, docs/personalise.md)")
     p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
 
 
@@ -59,7 +62,7 @@ def _base(path: Path) -> Any:
 
 def run(args: argparse.Namespace) -> int:
     from ..outputs import check_output, write_atomic
-    from ..personalise import REASONS, replay
+    from ..personalise import NORMATIVE_LAG_MS, REASONS, replay
 
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
@@ -67,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
     res = replay(fp, args.subject, args.cycles, args.repeats, n_trees=args.trees, max_depth=args.depth,
                  confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
                  speed_aware=0 if args.plain else 1,
+                 normative_lag_ms=NORMATIVE_LAG_MS if args.normative_lag_ms is None else args.normative_lag_ms,
                  r2_skip_q15=32769 if args.skip_above is None else int(round(args.skip_above * 32768)))
     c = res["counters"]
     print(f"# on-device personalisation: subject {res['subject']}, {len(res['cycles'])} recorded cycles "
