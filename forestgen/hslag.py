@@ -136,13 +136,16 @@ def _base(subject: str, work: Path) -> Any:
     import io
 
     from .cli import main as cli
-    from .commands.personalise import _base as load
+    from .codegen import model_metadata
+    from .fixedpoint import quantize
+    from .modelio import load_model
 
     path = work / f"base_{subject}.npz"
     with contextlib.redirect_stdout(io.StringIO()):
         if cli(["train", "--exclude-subjects", subject, "--feature-set", "thigh4", "--causal", "--out", str(path)]):
             raise RuntimeError(f"forestgen train failed for {subject}")
-    return load(path)
+    model = load_model(path)
+    return quantize(model, **model_metadata(model))  # the export's Q formats, as forestgen personalise
 
 
 def main(argv: Sequence[str] | None = None) -> int:
