@@ -153,6 +153,19 @@ static inline uint32_t fg_fit_node_rotation(uint32_t state, uint32_t heap, uint3
     return (uint32_t)(((uint64_t)fg_fit_mix32(state + heap * 0x85EBCA6Bu) * nf) >> 32);
 }
 
+/* (a * b) >> 32 (the Thumb-2 build: one UMULL; GCC otherwise widens a loop counter b to 64 bits). */
+static inline uint32_t fg__fit_mulhi(uint32_t a, uint32_t b)
+{
+#if defined(FG_FIT_SCAN_THUMB2)
+    uint32_t lo, hi;
+    __asm__("umull %0, %1, %2, %3" : "=r"(lo), "=r"(hi) : "r"(a), "r"(b));
+    (void)lo;
+    return hi;
+#else
+    return (uint32_t)(((uint64_t)a * b) >> 32);
+#endif
+}
+
 /* xorshift32 (Marsaglia 13/17/5): the next state. */
 static inline uint32_t fg_fit_xorshift32(uint32_t x)
 {
@@ -185,7 +198,7 @@ static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, ui
         uint32_t j;
         uint8_t v;
         z = fg_fit_xorshift32(z);
-        j = i + (uint32_t)(((uint64_t)z * k) >> 32);
+        j = i + fg__fit_mulhi(z, k);
         v = visit[i];
         visit[i] = visit[j];
         visit[j] = v;
@@ -358,14 +371,15 @@ static inline uint32_t fg__fit_count(uint32_t word)
 }
 
 /* A node's split search (the Thumb-2 scan reads the fields at these offsets): the features visit[0, nf)
- * in that order, until at least mf = nf - stop of them are visited and a candidate was found. list[f]
- * is feature f's list at the node's first row; in each feature the first msl - 1 rows only enter the
+ * in that order, until at least mf = nf - stop of them are visited and a candidate was found. Feature
+ * f's list at the node's first row is fg__fit_list(wk, mask, f) + lo (in bytes: base + f * stride, plus
+ * half when bit f of mask is set; found only for the features visited); in each feature the first msl - 1 rows only enter the
  * sums, the candidates are the positions p in [msl - 1, hi - lo - msl) (rows up to p go left; the row
  * after p is still in the node). */
 typedef struct {
     uint32_t w;                  /* 0: W of the node */
     const uint32_t *e;           /* 4: the node's terms e[row] */
-    const uint32_t *const *list; /* 8: list[f]: feature f's list at the node's first row */
+    const uint32_t *base;        /* 8: wk->order[0][0] + lo */
     uint32_t span;               /* 12: 4 * (hi - lo - msl): bytes from list[f] to its end of candidates */
     uint32_t prefix;             /* 16: msl - 1 */
     const uint8_t *visit;        /* 20: the features in visit order (nf of them) */
@@ -375,6 +389,11 @@ typedef struct {
     uint32_t hit;                /* 36: out: its feature */
     uint32_t wl;                 /* 40: out: W_L of the best */
     uint32_t delta;              /* 44: out: delta of the best */
+    uint32_t stride;             /* 48: bytes of one wk->order[b][f] */
+    uint32_t mask;               /* 52: the node's mask (fg__fit_list) */
+    uint32_t half;               /* 56: bytes of one wk->order[b] */
+    const fg__fit_work_t *wk;    /* 60: (the C scan) */
+    uint32_t lo;                 /* 64: (the C scan) */
 } fg__fit_job_t;
 
 /* The candidates of every feature in visit order. e[row] = cy * W - S * count (mod 2^32), so after
@@ -392,7 +411,7 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
     job->delta = 0;
     for (i = 0; i < job->nf; i++) {
         const uint32_t f = job->visit[i];
-        const uint32_t *o = job->list[f], *end = o + job->span / 4u;
+        const uint32_t *o = fg__fit_list(job->wk, job->mask, f) + job->lo, *end = o + job->span / 4u;
         uint32_t wl = 0, delta = 0;
         for (k = 0; k < job->prefix; k++, o++) {
             wl += fg__fit_count(*o);
@@ -464,8 +483,15 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldrb   r11, [r12], #1\n\t"     /* f = *visit++ */
         "str    r12, [sp, #20]\n\t"
         "str    r11, [sp, #8]\n\t"
-        "ldr    r12, [r10, #8]\n\t"
-        "ldr    r0, [r12, r11, lsl #2]\n\t" /* list[f] */
+        "ldr    r12, [r10, #48]\n\t"
+        "ldr    r0, [r10, #8]\n\t"
+        "mla    r0, r11, r12, r0\n\t"    /* base + f * stride */
+        "ldr    r12, [r10, #52]\n\t"
+        "lsr    r12, r12, r11\n\t"
+        "lsls   r12, r12, #31\n\t"      /* bit f of the mask */
+        "itt    ne\n\t"
+        "ldrne  r12, [r10, #56]\n\t"
+        "addne  r0, r0, r12\n\t"        /* the other buffer */
         "ldr    r1, [r10, #12]\n\t"
         "ldr    lr, [r10, #16]\n\t"
         "add    r1, r0, r1\n\t"          /* end */
@@ -638,14 +664,14 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
                                       uint32_t *at, int32_t *wl, int32_t *sl)
 {
     fg__fit_job_t job;
-    const uint32_t *list[FG_FIT_MAX_FEATURES];
-    uint32_t f;
-    for (f = 0; f < nf; f++) {
-        list[f] = fg__fit_list(wk, mask, f) + lo;
-    }
     job.w = (uint32_t)w;
     job.e = wk->e;
-    job.list = list;
+    job.base = wk->order[0][0] + lo;
+    job.stride = (uint32_t)sizeof(wk->order[0][0]);
+    job.mask = mask;
+    job.half = (uint32_t)sizeof(wk->order[0]);
+    job.wk = wk;
+    job.lo = lo;
     job.span = 4u * (hi - lo - msl);
     job.prefix = msl - 1u;
     job.visit = visit;
@@ -655,7 +681,7 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     if (job.at == 0) {
         return nf;
     }
-    *at = lo + (uint32_t)(job.at - list[job.hit]);
+    *at = (uint32_t)(job.at - fg__fit_list(wk, mask, job.hit));
     *wl = (int32_t)job.wl;
     *sl = fg__fit_s32(job.delta + (uint32_t)s * job.wl) / w;
     return job.hit;
@@ -781,45 +807,60 @@ static inline void fg__fit_split_c(const uint32_t *src, uint32_t m, const uint8_
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
-/* fg__fit_split_c by hand (r0 src, r1 m, r2 left, r3 dl, [sp] dr; two rows per step). */
+/* fg__fit_split_c by hand (r0 src, r1 m, r2 left, r3 dl, [sp] dr; four rows per step, the flags in low
+ * registers so that each compare is 16-bit and its IT folds). */
 __attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG const uint32_t *src, FG__FIT_ARG uint32_t m,
                                                               FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *dl,
                                                               FG__FIT_ARG uint32_t *dr)
 {
     __asm__ volatile(
-        "push   {r4-r7, lr}\n\t"
-        "ldr    r4, [sp, #20]\n\t"       /* dr */
+        "push   {r4-r11, lr}\n\t"
+        "ldr    r4, [sp, #36]\n\t"       /* dr */
         "add    lr, r0, r1, lsl #2\n\t"  /* end */
-        "sub    lr, lr, #4\n\t"          /* two rows left while r0 < end - 4 */
+        "sub    r12, lr, #12\n\t"        /* four rows left while r0 < end - 12 */
         "b      5f\n"
-        "1:\n\t"                         /* two rows at a time (low registers: 16-bit cmp, the IT folded) */
-        "ldr    r6, [r0], #4\n\t"
-        "ldr    r5, [r0], #4\n\t"
-        "uxtb   r7, r6\n\t"
-        "uxtb   r1, r5\n\t"
-        "ldrb   r7, [r2, r7]\n\t"
+        "1:\n\t"
+        "ldm    r0!, {r8-r11}\n\t"
+        "uxtb   r1, r8\n\t"
+        "uxtb   r5, r9\n\t"
+        "uxtb   r6, r10\n\t"
+        "uxtb   r7, r11\n\t"
         "ldrb   r1, [r2, r1]\n\t"
+        "ldrb   r5, [r2, r5]\n\t"
+        "ldrb   r6, [r2, r6]\n\t"
+        "ldrb   r7, [r2, r7]\n\t"
+        "cmp    r1, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r8, [r3], #4\n\t"
+        "streq  r8, [r4], #4\n\t"
+        "cmp    r5, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r9, [r3], #4\n\t"
+        "streq  r9, [r4], #4\n\t"
+        "cmp    r6, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r10, [r3], #4\n\t"
+        "streq  r10, [r4], #4\n\t"
+        "cmp    r7, #0\n\t"
+        "ite    ne\n\t"
+        "strne  r11, [r3], #4\n\t"
+        "streq  r11, [r4], #4\n"
+        "5:\n\t"
+        "cmp    r0, r12\n\t"
+        "blo    1b\n\t"
+        "b      6f\n"
+        "2:\n\t"                         /* the last 0..3 rows one at a time */
+        "ldr    r6, [r0], #4\n\t"
+        "uxtb   r7, r6\n\t"
+        "ldrb   r7, [r2, r7]\n\t"
         "cmp    r7, #0\n\t"
         "ite    ne\n\t"
         "strne  r6, [r3], #4\n\t"
-        "streq  r6, [r4], #4\n\t"
-        "cmp    r1, #0\n\t"
-        "ite    ne\n\t"
-        "strne  r5, [r3], #4\n\t"
-        "streq  r5, [r4], #4\n"
-        "5:\n\t"
+        "streq  r6, [r4], #4\n"
+        "6:\n\t"
         "cmp    r0, lr\n\t"
-        "blo    1b\n\t"
-        "bne    9f\n\t"                  /* r0 == end - 4: the last row of an odd count */
-        "ldr    r6, [r0]\n\t"
-        "uxtb   r7, r6\n\t"
-        "ldrb   r7, [r2, r7]\n\t"
-        "cmp    r7, #0\n\t"
-        "ite    ne\n\t"
-        "strne  r6, [r3]\n\t"
-        "streq  r6, [r4]\n"
-        "9:\n\t"
-        "pop    {r4-r7, pc}\n");
+        "blo    2b\n\t"
+        "pop    {r4-r11, pc}\n");
 }
 #define FG__FIT_SPLIT fg__fit_split_t2
 #else
