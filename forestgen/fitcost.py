@@ -29,7 +29,7 @@ from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
-SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
+SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_terms_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 REFERENCE = "float (fastfit)"
 
 

@@ -19,13 +19,16 @@
  * max_features = mf (0 < mf < n_features): each node searches mf features of a per-node shuffle
  * (fg_fit_node_visit), and more of them, in that order, while none has a split (scikit-learn's rule).
  *
- * Speed (docs/fit-q.md, "Measured"): the split scan adds one precomputed term per row
- * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum); on ARMv7-M
- * (Cortex-M3/M4/M7, GCC or clang) the scan, the stable partition and the bootstrap's gather are
- * hand-written Thumb-2 (fg__fit_scan_t2, which also rejects most candidates with an exact pre-test
- * on the high words before the cross products, fg__fit_split_t2, fg__fit_gather_t2) beside their
- * portable C (fg__fit_scan_c, fg__fit_split_c, fg__fit_gather_c: every other target, or
- * -DFG_FIT_PORTABLE); both give the same words.
+ * Speed (docs/fit-q.md, "Measured" and "Speed"): the split scan adds one precomputed term per row
+ * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum) and returns the best's W_L
+ * and delta (S_L by one exact division); each partition moves the lists from one of two order
+ * buffers into the other (ping-pong, no copy back); a two-row node reads its x from X, so its parent
+ * moves no list for it. On ARMv7-M (Cortex-M3/M4/M7, GCC or clang) the scan, the stable partition,
+ * the children's terms and the bootstrap's gather are hand-written Thumb-2 (fg__fit_scan_t2, which
+ * also rejects most candidates with an exact pre-test on the high words before the cross products,
+ * fg__fit_split_t2, fg__fit_terms_t2, fg__fit_gather_t2) beside their portable C (fg__fit_scan_c,
+ * fg__fit_split_c, fg__fit_terms_c, fg__fit_gather_c: every other target, or -DFG_FIT_PORTABLE);
+ * both give the same words.
  *
  * Work buffers are static (one set per translation unit): fg_fit_segment is not reentrant.
  * RAM: 9 * FG_FIT_MAX_FEATURES * FG_FIT_MAX_ROWS + 9 * FG_FIT_MAX_ROWS bytes (FG_FIT_WORK_BYTES).
