@@ -24,7 +24,7 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
             c->max_samples <= FG_PERS_MAX_SAMPLES && c->confirm_cycles >= 1u && c->weight >= 1u &&
             c->speed_aware <= 1u && c->worse_pct <= 1000u && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
             c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
-            c->fit.first_tree == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH)
+            c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH)
                ? 1u
                : 0u;
 }
@@ -376,6 +376,7 @@ static fg_status_t fg__pers_fit_stream(fg_pers_t *p, const int16_t *target, fg_f
         fg_fit_stats_t one;
         fc.n_trees = (uint16_t)k;
         fc.first_tree = (uint16_t)t0; /* the trees depend only on (seed, tree index) */
+        fc.keep_sort = (t0 > 0u) ? 1u : 0u; /* the same X: sort it once per fit */
         st = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &fc, c->seed + p->fitted, p->chunk,
                             FG_PERS_CHUNK_WORDS, p->roots + t0, &one);
         if (st == FG_OK) { /* node words are little-endian uint32 (the loader refuses other hosts) */

@@ -33,7 +33,7 @@
 #define FG_PERS_MAX_FEATURES 4u /* features buffered per sample */
 #endif
 #define FG_PERS_ROWS 200u  /* one cycle resampled */
-/* The fitter's static work buffers sized for the task (docs/fit-q.md: 9 F R + 9 R bytes = 9 000). */
+/* The fitter's static work buffers sized for the task (FG_FIT_WORK_BYTES: 9 000 B at 4 features, 200 rows). */
 #ifndef FG_FIT_MAX_FEATURES
 #define FG_FIT_MAX_FEATURES FG_PERS_MAX_FEATURES
 #endif

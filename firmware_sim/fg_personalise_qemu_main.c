@@ -17,7 +17,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
-#include "fg_personalise.h"
+#include "fg_pq_data.h"
 #include "fg_semihost.h"
 
 #define FG_SYST_CSR (*(volatile uint32_t *)0xE000E010u)
@@ -28,20 +28,16 @@
 #define FG_T1_CTRL (*(volatile uint32_t *)0x40001000u) /* CMSDK APB TIMER1: down counter at 25 MHz */
 #define FG_T1_VALUE (*(volatile uint32_t *)0x40001004u)
 #define FG_T1_RELOAD (*(volatile uint32_t *)0x40001008u)
+#ifndef FG_PQ_SECTOR
 #define FG_PQ_SECTOR 4096u
-#define FG_PQ_SLOT_SECTORS 4u
+#endif
+#ifndef FG_PQ_SLOT_SECTORS
+#define FG_PQ_SLOT_SECTORS 4u /* 16 KiB slots; the study's 100 x depth-10 update needs 80 KiB */
+#endif
 #define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
 #define FG_PQ_OUT_WORDS (8u + 13u + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
-
-extern const uint32_t fg_pq_n_ticks, fg_pq_reload, fg_pq_base_n_nodes, fg_pq_base_n_trees, fg_pq_base_weight;
-extern const uint32_t fg_pq_abi_id;
-extern const int16_t fg_pq_X[];
-extern const uint32_t fg_pq_base_nodes[], fg_pq_base_roots[];
-extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
-extern const int16_t *const fg_pq_normative; /* fg_normative_torque of the generated fg_normative.h */
-extern const fg_pers_config_t fg_pq_cfg;
 
 void SysTick_Handler(void);
 
@@ -90,40 +86,11 @@ static void fg_pq_copy(uint32_t *dst, const uint32_t *src, uint32_t n)
 int main(void)
 {
     static const char path[] = "fg_pq.bin";
-    fg_segment_t base;
-    fg_abi_t abi;
+    static fg_segment_t base;
     uint32_t i, n_events = 0u, blob_words = 0u, o;
     fg_status_t st;
-    for (i = 0u; i < FG_PQ_FLASH_BYTES; ++i) {
-        fg_pq_flash_mem[i] = 0xFFu;
-    }
-    fg_pq_flash.mem = fg_pq_flash_mem;
-    fg_pq_flash.size = FG_PQ_FLASH_BYTES;
-    fg_pq_flash.sector_size = FG_PQ_SECTOR;
-    fg_pq_flash.prog_unit = 8u;
-    base.nodes = fg_pq_base_nodes;
-    base.roots = fg_pq_base_roots;
-    base.n_nodes = fg_pq_base_n_nodes;
-    base.n_trees = (uint16_t)fg_pq_base_n_trees;
-    base.weight = (uint16_t)fg_pq_base_weight;
-    base.layout = (uint8_t)FG_LAYOUT_PREORDER;
-    base.n_features = (uint8_t)fg_pq_cfg.n_features;
-    base.n_heap = 0u;
-    base.leaves = NULL;
-    base.heap_depth = 0u;
-    abi.abi_id = fg_pq_abi_id;
-    abi.n_features = fg_pq_cfg.n_features;
-    abi.max_depth = 12u;
-    abi.max_nodes = FG_PQ_SLOT_WORDS;
-    abi.max_total_trees = 4096u;
-    abi.public_key = NULL;
-    abi.base_id = fg_pq_base_id;
-    abi.min_security_counter = 0u;
-    abi.local_key = fg_pq_key;
-    st = fg_ab_boot(&fg_pq_ab, &fg_pq_flash, FG_PQ_SLOT_SECTORS, &abi, &base, 1u);
-    if (st == FG_OK) {
-        st = fg_pers_init(&fg_pq_pers, &fg_pq_cfg, &fg_pq_ab, fg_pq_normative);
-    }
+    st = fg_pq_boot(&fg_pq_flash, fg_pq_flash_mem, FG_PQ_FLASH_BYTES, FG_PQ_SECTOR, FG_PQ_SLOT_SECTORS, &base,
+                    &fg_pq_ab, &fg_pq_pers);
     o = 8u + 13u + FG_PQ_MAX_EVENTS;
     if (st == FG_OK) {
         FG_T1_RELOAD = 0xFFFFFFFFu;

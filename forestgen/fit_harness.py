@@ -28,7 +28,7 @@ from .paths import templates_dir
 
 SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_fit_main.c", "fg_runtime.h")
 _CDEF = """
-typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, max_features, first_tree; } fg_fit_config_t;
+typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, max_features, first_tree, keep_sort; } fg_fit_config_t;
 typedef struct { uint32_t n_nodes, n_leaves; uint16_t depth; int16_t leaf_min, leaf_max; uint16_t reserved; } fg_fit_stats_t;
 int fg_fit_segment_host(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg, uint32_t seed,
                         uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots, fg_fit_stats_t *out);
@@ -50,7 +50,7 @@ class FitHarness:
 
     def fit(self, Xq: Any, yq: Any, n_trees: int, max_depth: int, seed: int, *, min_samples_split: int = 2,
             min_samples_leaf: int = 1, threshold: str = "lower", max_features: int = 0,
-            nodes_cap: int | None = None, first_tree: int = 0) -> tuple[int, np.ndarray, np.ndarray]:
+            nodes_cap: int | None = None, first_tree: int = 0, keep_sort: int = 0) -> tuple[int, np.ndarray, np.ndarray]:
         """(status, node words, roots) of the cffi build (nodes/roots empty unless status 0)."""
         X, y = _arrays(Xq, yq)
         n, nf = X.shape
@@ -59,7 +59,8 @@ class FitHarness:
                                                  "min_samples_split": min_samples_split,
                                                  "min_samples_leaf": min_samples_leaf,
                                                  "threshold_rule": THRESHOLD_RULES[threshold],
-                                                 "max_features": max_features, "first_tree": first_tree})
+                                                 "max_features": max_features, "first_tree": first_tree,
+                                                 "keep_sort": keep_sort})
         nodes, roots = np.zeros(max(cap, 1), np.uint32), np.zeros(n_trees, np.uint32)
         stats = self.ffi.new("fg_fit_stats_t *")
         ptr = self.ffi.from_buffer

@@ -8,6 +8,7 @@ C task and :class:`Personaliser` produce the same events, node words and blob by
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -402,18 +403,22 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
            local_key: bytes = bytes(range(32)), fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
+           m4_work: Any = None,
            **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.personalise_c`) and its Python specification
     over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
     the base): counters, events, whether C == Python (events, counters, blob words), and R² of the base
     vs the model the device ran on the ticks after the confirm (measured torque and normative target).
     The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
-    ``subject`` out."""
+    ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
+    first (:mod:`forestgen.personalise_m4`)."""
+    from .abslots import FlashGeometry
     from .data import load_cycles
     from .device_features import DeviceFeatureConfig
     from .features import FEATURE_SETS, FeatureConfig, build_dataset
     from .metrics import r2_score
     from .personalise_c import CPersonaliser
+    from .personalise_m4 import measure_step_m4
 
     names = tuple(fp.feature_names)
     fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
@@ -430,7 +435,8 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     abi = BaseAbi.from_forest(fp)
     py = Personaliser(cfg, base, abi, table, local_key)
     ev_py = run_stream(py, stream.X)
-    c = CPersonaliser(cfg, base, abi, table, local_key)
+    # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
+    c = CPersonaliser(cfg, base, abi, table, local_key, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
     ev_c, out = c.run(stream.X)
     mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
                      if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
@@ -453,7 +459,11 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
             and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,
             "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
             "base_output": base_out * 2.0**-fp.leaf_frac_bits,
-            "device": c.device.state}
+            "device": c.device.state,
+            "m4": None if m4_work is None else [  # the task's default chunk buffer, and one chunk for the whole segment
+                measure_step_m4(cfg, base, abi, table, local_key, stream.X, Path(m4_work) / "chunked"),
+                measure_step_m4(cfg, base, abi, table, local_key, stream.X, Path(m4_work) / "one_chunk",
+                                chunk_words=cfg.n_trees * (2 * ROWS - 1))]}
 
 
 def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> list[tuple[int, str]]:

@@ -28,7 +28,7 @@ SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
 HEADERS = ("fg_personalise.h", "ab/fg_ab.h", "ab/fg_flash_sim.h")
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
-                 max_features, first_tree; } fg_fit_config_t;
+                 max_features, first_tree, keep_sort; } fg_fit_config_t;
 typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint16_t decimate, min_samples,
                  max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;

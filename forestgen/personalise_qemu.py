@@ -77,8 +77,9 @@ def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key:
 
 def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray, key: bytes,
                 X: np.ndarray, work: Path | str, instr_per_tick: int = INSTR_PER_TICK,
-                timeout_s: float = 300.0) -> QemuPersonalise:
-    """Build the proof image around ``X`` (ticks × features) and run it on qemu."""
+                timeout_s: float = 300.0, slot_kib: int = 16) -> QemuPersonalise:
+    """Build the proof image around ``X`` (ticks × features) and run it on qemu; ``slot_kib``: A/B slot
+    size (4 KiB sectors; the study's 100 × depth-10 update needs 80)."""
     from .firmware_qemu import run_qemu
     from .paths import firmware_dir, monocypher_dir, templates_dir
     from .target.image import MemoryConfig, build_image
@@ -93,7 +94,8 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     img = build_image([fw / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
                        fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c", fw / "fg_mem.c", mono / "monocypher.c", data],
                       work / "build", memory=memory, include_dirs=[work, fw / "ab", templates_dir(), mono],
-                      name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": ""})
+                      name="fg_personalise_qemu",
+                      defines={"FG_BOARD_MPS2_AN386": "", "FG_PQ_SLOT_SECTORS": f"{max(1, int(slot_kib) // 4)}u"})
     out = work / "fg_pq.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)

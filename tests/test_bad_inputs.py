@@ -141,7 +141,7 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject 'nobody'"),
     (["personalise", "{root}/missing.npz", "--subject", "2014001"], "no such model file or export folder"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),
-    (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "17"], "--trees: must be 1..16, got 17"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "129"], "--trees: must be 1..128, got 129"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--skip-above", "2"], "--skip-above: must be"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--normative-lag-ms", "600"], "--normative-lag-ms: must be"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--write-normative", "{root}/missing/n.h"],

@@ -258,14 +258,19 @@ def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_featu
 
 def test_first_tree_fits_a_segment_in_chunks_of_trees(c):
     """Trees depend only on (seed, tree index): chunks fitted with first_tree = 0, 3, 5 concatenate to the
-    segment fitted at once, node for node, in C and Python (the device streams a large segment this way)."""
+    segment fitted at once, node for node, in C (later chunks with keep_sort) and Python (the device
+    streams a large segment this way)."""
     rng = np.random.default_rng(3)
     X = rng.integers(-3000, 3000, size=(120, 3)).astype(np.int16)
     y = rng.integers(-2000, 2000, size=120).astype(np.int16)
     whole = fit_segment_q(X, y, 7, 5, 11)
     parts = [fit_segment_q(X, y, k, 5, 11, first_tree=t0) for t0, k in ((0, 3), (3, 2), (5, 2))]
     assert np.array_equal(np.concatenate([p.nodes for p in parts]), whole.nodes)
-    c_parts = [c.fit(X, y, k, 5, 11, first_tree=t0) for t0, k in ((0, 3), (3, 2), (5, 2))]
+    c_parts = [c.fit(X, y, k, 5, 11, first_tree=t0, keep_sort=int(t0 > 0)) for t0, k in ((0, 3), (3, 2), (5, 2))]
     assert all(st == 0 for st, _, _ in c_parts)
     assert np.array_equal(np.concatenate([n for _, n, _ in c_parts]), whole.nodes)
+    # keep_sort reuses the sort only for the same rows: other X (or fewer rows) right after is sorted anew
+    X2 = X[::-1].copy()
+    assert np.array_equal(c.fit(X2, y, 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2, y, 2, 5, 11).nodes)
+    assert np.array_equal(c.fit(X2[:60], y[:60], 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2[:60], y[:60], 2, 5, 11).nodes)
     assert not np.array_equal(parts[1].nodes, fit_segment_q(X, y, 2, 5, 11).nodes)  # tree 3 is not tree 0

@@ -459,7 +459,8 @@ def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
     """The tick from the SysTick interrupt, the task in thread mode, on qemu (-icount: 1 instruction =
     1 ns; a tick every 100 000 instructions, fewer than 1 ms of a 168 MHz M4): every one of the 5 780
     ticks meets its deadline while the fit + install runs for tens of ticks, and the device does
-    exactly what the Python specification does. With a period shorter than the ISR the check fails."""
+    exactly what the Python specification does; so does the study's 100 x depth-10 update over hundreds
+    of ticks. With a period shorter than the ISR the check fails."""
     from needs import tool_or_skip
 
     from forestgen.personalise_qemu import run_on_qemu
@@ -479,6 +480,15 @@ def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
     tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:300],
                         tmp_path / "tight", instr_per_tick=q.max_isr_instr // 2)
     assert tight.late > 0
+    # the study's update (100 trees, depth 10: ~30 M instructions of fit, MAC, staging, validation) spans
+    # hundreds of ticks, all on time, and streams the Python specification's bytes into a 96 KiB slot
+    big = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
+    qb = run_on_qemu(big, world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:2600], tmp_path / "big",
+                     slot_kib=96)
+    pyb = P.Personaliser(big, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    evb = P.run_stream(pyb, X[:2600])
+    assert qb.status == 0 and qb.late == 0 and [e for _, e in qb.events] == [e for _, e in evb] == ["installed"]
+    assert qb.blobs == pyb.blobs and len(qb.blobs[0]) > 70000 and qb.events[0][0] - evb[0][0] >= 200
 
 
 def test_two_speed_bands_keep_one_local_segment_each(world):
@@ -507,3 +517,22 @@ def test_two_speed_bands_keep_one_local_segment_each(world):
         ref = FixedPointForest.from_words([fp.segments[0], FixedSegment(blob.nodes, blob.roots, blob.n_trees, blob.weight)],
                                           abi.input_frac_bits, abi.leaf_frac_bits).predict_q(X)
         assert np.array_equal(c.view_predict(band, X), ref), band
+
+
+@pytest.mark.target
+def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, tmp_path):
+    """`forestgen personalise --m4-cost`'s measurement on the small segment: the emulated step installs
+    exactly the Python specification's image, integer only, and its cost splits into the named parts."""
+    from needs import tool_or_skip
+
+    from forestgen.personalise_m4 import markdown, measure_step_m4
+
+    tool_or_skip("arm-none-eabi-gcc", "the Cortex-M4 cost of the personalisation step")
+    m = measure_step_m4(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY,
+                        world["stream"].X[:2300], tmp_path)
+    assert m["image_bytes"] > 3000 and m["chunk_trees"] == 10 and m["flash_ops"] > m["image_bytes"] // 8
+    assert sum(m["groups"].values()) == m["instructions"] and m["groups"]["fit (fg_fit_segment in chunks)"] > m["instructions"] / 3
+    assert m["groups"]["MAC (BLAKE2b, Monocypher)"] > 0 and m["groups"]["validation from flash"] > 0
+    assert 0 < m["ms"] < m["ms_5ws"] and 1000 < m["stack_bytes"] < 16384 and m["ram"]["task (fg_pers_t)"] > 8192
+    table = markdown(m, "forestgen personalise base.npz --subject 2014001 --m4-cost")
+    assert "| peak RAM (static + stack) |" in table and "ms** at 168 MHz" in table

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import re
+import shlex
+import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", nargs="+", type=_cycle, default=[("C4", "r"), ("C4", "l")], metavar="COND/SIDE",
                    help="recorded cycles played back to back (default: C4/r C4/l)")
     p.add_argument("--repeats", type=options.int_range(1, 50), default=3, help="times the cycles are played (default 3)")
-    p.add_argument("--trees", type=options.int_range(1, 16), default=10, help="trees per fitted segment (default 10)")
+    p.add_argument("--trees", type=options.int_range(1, 128), default=10,
+                   help="trees per fitted segment (default 10; the study's update: 100, --depth 10)")
     p.add_argument("--depth", type=options.int_range(1, 10), default=6, help="max depth (default 6)")
     p.add_argument("--confirm", type=options.int_range(1, 1000), default=3, help="good cycles to confirm (default 3)")
     p.add_argument("--worse-pct", type=options.int_range(0, 1000), default=50,
@@ -41,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="read the normative target this much later, circularly (the heel-strike detector's lag; "
                         "default: forestgen.personalise.NORMATIVE_LAG_MS, docs/personalise.md)")
     p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
+    p.add_argument("--m4-cost", action="store_true",
+                   help="also measure the Cortex-M4 cost of the background step that installs first (emulated: "
+                        "instructions, cycles, ms at 168 MHz, RAM, stack, code; docs/personalise.md)")
 
 
 def _base(path: Path) -> Any:
@@ -67,7 +74,12 @@ def run(args: argparse.Namespace) -> int:
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
     fp = _base(args.model)
-    res = replay(fp, args.subject, args.cycles, args.repeats, n_trees=args.trees, max_depth=args.depth,
+    if args.m4_cost:
+        from ..target.toolchain import find_toolchain
+
+        find_toolchain()  # fail fast with the install hint
+    work = Path(tempfile.mkdtemp(prefix="fg_pers_m4_")) if args.m4_cost else None
+    res = replay(fp, args.subject, args.cycles, args.repeats, m4_work=work, n_trees=args.trees, max_depth=args.depth,
                  confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
                  speed_aware=0 if args.plain else 1,
                  normative_lag_ms=NORMATIVE_LAG_MS if args.normative_lag_ms is None else args.normative_lag_ms,
@@ -96,4 +108,10 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {write_atomic(args.write_normative, res['normative_header'])}")
     d = res["device"]
     print(f"device: slot {d['slot']}, trial {d['trial']}, security floor {d['security_floor']}")
+    if res["m4"] is not None:
+        from ..personalise_m4 import markdown
+
+        given = sys.argv[sys.argv.index("personalise") + 1:] if "personalise" in sys.argv else []
+        print()
+        print(markdown(res["m4"], shlex.join(["forestgen", "personalise", *given])), end="")
     return 0 if res["c_equals_python"] else 1

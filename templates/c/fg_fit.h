@@ -78,6 +78,8 @@ typedef struct {
     uint16_t threshold_rule;    /* FG_FIT_THRESHOLD_LOWER (0) or FG_FIT_THRESHOLD_MID */
     uint16_t max_features;      /* features drawn per node (fg_fit_node_visit); 0 or >= n_features: all */
     uint16_t first_tree;        /* the i-th tree fitted is tree first_tree + i of the seed's stream (0: today's) */
+    uint16_t keep_sort;         /* 1: reuse the last call's sort of X if X, n, n_features are the same (a fit in
+                                   chunks; the caller keeps X unchanged); 0: sort X (the words never differ) */
 } fg_fit_config_t;
 
 /* What was fitted. */
@@ -904,6 +906,8 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                                          fg_fit_stats_t *out)
 {
     static fg__fit_work_t wk;
+    static const int16_t *sorted_x;    /* the rows wk.sorted was sorted for (keep_sort) */
+    static uint32_t sorted_shape;      /* their n | n_features << 16 */
     fg__fit_pending_t stack[FG_FIT_MAX_DEPTH + 1u];
     uint8_t cyc[2u * FG_FIT_MAX_FEATURES]; /* 0..nf-1 twice: the visit order from any rotation */
     uint32_t nf, t, pos = 0, n_leaves = 0, deepest = 0, msl, split_min;
@@ -932,7 +936,11 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     if (split_min < 2u * msl) {
         split_min = 2u * msl;
     }
-    fg__fit_presort(&wk, X, n, nf);
+    if (cfg->keep_sort == 0u || sorted_x != X || sorted_shape != (n | (nf << 16))) {
+        fg__fit_presort(&wk, X, n, nf);
+        sorted_x = X;
+        sorted_shape = n | (nf << 16);
+    }
     for (t = 0; t < 2u * nf; t++) {
         cyc[t] = (uint8_t)(t < nf ? t : t - nf);
     }

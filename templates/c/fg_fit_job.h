@@ -33,6 +33,7 @@ static inline void fg_fit_job_config(const uint32_t *p, fg_fit_config_t *cfg)
     cfg->threshold_rule = (uint16_t)p[7];
     cfg->max_features = (uint16_t)p[9];
     cfg->first_tree = 0u;
+    cfg->keep_sort = 0u;
 }
 
 #endif /* FG_FIT_JOB_H */

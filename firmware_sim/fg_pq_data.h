@@ -1,0 +1,64 @@
+/*
+ * fg_pq_data.h - the data the personalisation proof and bench images link in (fg_pq_data.c, generated
+ * by forestgen.personalise_qemu.write_data: recorded ticks, base model, board key, configuration,
+ * normative table) and the device bring-up both images share.
+ */
+#ifndef FG_PQ_DATA_H
+#define FG_PQ_DATA_H
+
+#include <stddef.h>
+#include <stdint.h>
+
+#include "fg_personalise.h"
+
+extern const uint32_t fg_pq_n_ticks, fg_pq_reload, fg_pq_base_n_nodes, fg_pq_base_n_trees, fg_pq_base_weight;
+extern const uint32_t fg_pq_abi_id;
+extern const int16_t fg_pq_X[];
+extern const uint32_t fg_pq_base_nodes[], fg_pq_base_roots[];
+extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
+extern const int16_t *const fg_pq_normative; /* fg_normative_torque of the generated fg_normative.h */
+extern const fg_pers_config_t fg_pq_cfg;
+
+/* Erased flash of `size` bytes at mem (8-byte program unit), the linked-in base model in *base, the
+ * A/B boot (the board key, slots of slot_sectors sectors) and fg_pers_init: FG_OK or the first status. */
+static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector,
+                                     uint32_t slot_sectors, fg_segment_t *base, fg_ab_t *ab, fg_pers_t *p)
+{
+    fg_abi_t abi;
+    uint32_t i;
+    fg_status_t st;
+    for (i = 0u; i < size; ++i) {
+        mem[i] = 0xFFu;
+    }
+    fl->mem = mem;
+    fl->size = size;
+    fl->sector_size = sector;
+    fl->prog_unit = 8u;
+    fl->ops = 0u;
+    fl->cut_at = 0u;
+    fl->tear_bytes = 0u;
+    fl->dead = 0u;
+    base->nodes = fg_pq_base_nodes;
+    base->roots = fg_pq_base_roots;
+    base->n_nodes = fg_pq_base_n_nodes;
+    base->n_trees = (uint16_t)fg_pq_base_n_trees;
+    base->weight = (uint16_t)fg_pq_base_weight;
+    base->layout = (uint8_t)FG_LAYOUT_PREORDER;
+    base->n_features = (uint8_t)fg_pq_cfg.n_features;
+    base->n_heap = 0u;
+    base->leaves = NULL;
+    base->heap_depth = 0u;
+    abi.abi_id = fg_pq_abi_id;
+    abi.n_features = fg_pq_cfg.n_features;
+    abi.max_depth = 12u;
+    abi.max_nodes = slot_sectors * sector / 4u;
+    abi.max_total_trees = 4096u;
+    abi.public_key = NULL;
+    abi.base_id = fg_pq_base_id;
+    abi.min_security_counter = 0u;
+    abi.local_key = fg_pq_key;
+    st = fg_ab_boot(ab, fl, slot_sectors, &abi, base, 1u);
+    return (st == FG_OK) ? fg_pers_init(p, &fg_pq_cfg, ab, fg_pq_normative) : st;
+}
+
+#endif /* FG_PQ_DATA_H */
