@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import bisect
 import copy
 import struct
 import tempfile
@@ -94,6 +95,7 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
     ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones."""
     from .target import estimate_cycles
+    from .target.cycles import cycles_per_block
 
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
@@ -115,6 +117,7 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
         raise VerificationError(f"fg_fit_segment executed {stats.mix['fpu']} FPU instructions (integer only)")
     est = estimate_cycles(emu, stats, flash_reads=[])  # work buffers and segment in RAM
     syms = image.symbols
+    profile = function_cycles(image, cycles_per_block(emu, stats))
     work = sum(s.size for name, s in syms.items() if name.startswith("wk."))
     code = sum(syms[s].size for s in image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
                if s in syms and syms[s].kind.lower() == "t")
@@ -124,7 +127,21 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
             "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "work_bytes": work, "stack_bytes": stack, "code_bytes": code,
             "scan": "c" if portable or "fg__fit_scan_t2" not in syms else "thumb2",
-            "segment_bytes": 4 * (want.n_nodes + n_trees), "mix": dict(stats.mix)}
+            "segment_bytes": 4 * (want.n_nodes + n_trees), "mix": dict(stats.mix), "profile": profile}
+
+
+def function_cycles(image: Any, per_block: dict) -> dict[str, float]:
+    """Typical zero-wait cycles per function of the image (from :func:`cycles_per_block`), most first;
+    the inlined helpers count in the function they were inlined into."""
+    funcs = sorted((s.address & ~1, s.size, name) for name, s in image.symbols.items()
+                   if s.kind.lower() == "t" and s.size > 0)
+    starts = [f[0] for f in funcs]
+    out: dict[str, float] = {}
+    for (start, _size), cycles in per_block.items():
+        i = bisect.bisect_right(starts, start) - 1
+        name = funcs[i][2] if i >= 0 and start < funcs[i][0] + funcs[i][1] else "?"
+        out[name] = out.get(name, 0.0) + float(cycles[1])
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
@@ -229,6 +246,10 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
                   row("stack high-water mark of the call (painted stack)", lambda r: f"{r['stack_bytes']} B"),
                   row("code (arm-none-eabi-gcc -O2 -mgeneral-regs-only)", lambda r: f"{r['code_bytes']} B"),
                   row("split scan and partition", lambda r: SCAN_NAMES[r.get('scan', 'thumb2')]), ""]
+        names = list(m.get("profile", {}))[:8]  # where the cycles go (fg_fit_segment: the C node loop)
+        if names:
+            lines += [f"| cycles per function (0 wait states, millions) | {head} |", "| --- |" + " --- |" * len(runs)]
+            lines += [row(f"`{name}`", lambda r, n=name: f"{r['profile'].get(n, 0.0) / 1e6:.2f}") for name in names] + [""]
     if host:
         lines += ["| host, one update (median) | ms |", "| --- | --- |"]
         lines += [f"| {k} | {v:.1f} |" for k, v in host.items()] + [""]

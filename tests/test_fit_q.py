@@ -234,6 +234,8 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
         assert m["n_nodes"] == fit_segment_q(Xc, yc, 4, 10, 3, threshold=threshold, **kw).n_nodes > 4
         assert m["scan"] == ("c" if portable else "thumb2")
         assert "fpu" not in m["mix"] and m["instructions"] > 0
+        # the per-function profile (fitbench's table) adds up to the call's cycles, the scan in its own function
+        assert abs(sum(m["profile"].values()) - m["cycles"]) < 1 and ("fg__fit_scan_t2" in m["profile"]) != portable
         assert 0 < m["work_bytes"] <= 16 * 1024 and 0 < m["stack_bytes"] < 4096
 
 

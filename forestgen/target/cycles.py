@@ -126,17 +126,24 @@ def _taken_extra(last: Insn, refill: tuple[int, int, int]) -> np.ndarray:
     return p  # b/bl/bx/cbz/tbb/alu writing pc: 1+P (or 2+P for tbb) vs 1 (2) not taken
 
 
-def estimate_cycles(emulator: Emulator, stats: CallStats, model: CycleModel = CycleModel(),
-                    flash_reads: Sequence[int] | None = None) -> CycleEstimate:
-    """Apply the cycle model to one emulated call (see the module doc)."""
-    total = np.zeros(3)
-    for key, n in stats.blocks.items():
-        total += n * block_cycles(emulator.block(key), model)
+def cycles_per_block(emulator: Emulator, stats: CallStats, model: CycleModel = CycleModel()) -> dict:
+    """Zero-wait (min, typical, max) cycles each executed block of the call spent, its taken branches
+    included: block (start, size) -> array of 3 (their sum is :func:`estimate_cycles` without waits)."""
+    out = {key: n * block_cycles(emulator.block(key), model) for key, n in stats.blocks.items()}
     starts = {k[0]: emulator.block(k) for k in stats.blocks}
     for (key, nxt), n in stats.edges.items():
         blk = emulator.block(key)
         if nxt != blk.end and blk.insns:
-            total += n * _taken_extra(blk.insns[-1], _refill(model, starts.get(nxt)))
+            out[key] = out[key] + n * _taken_extra(blk.insns[-1], _refill(model, starts.get(nxt)))
+    return out
+
+
+def estimate_cycles(emulator: Emulator, stats: CallStats, model: CycleModel = CycleModel(),
+                    flash_reads: Sequence[int] | None = None) -> CycleEstimate:
+    """Apply the cycle model to one emulated call (see the module doc)."""
+    total = np.zeros(3)
+    for cycles in cycles_per_block(emulator, stats, model).values():
+        total += cycles
     loads = sum(n * sum(1 for i in emulator.block(k).insns if i.cls in ("load", "ldm"))
                 for k, n in stats.blocks.items())
     ws = model.flash_wait_states
