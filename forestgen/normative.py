@@ -45,6 +45,14 @@ def _widened_window(nearest: float, window: float) -> float:
     return window
 
 
+def window_for(reference: Sequence[GaitCycle], speed_m_s: float, window_m_s: float = 0.1) -> tuple[float, int]:
+    """The window ``normative_torque`` uses for ``speed_m_s`` (``window_m_s`` or widened) and how many
+    ``reference`` cycles fall in it."""
+    speeds = np.array([c.speed_m_s for c in reference])
+    window = _widened_window(float(np.min(np.abs(speeds - speed_m_s))), float(window_m_s))
+    return window, int(np.count_nonzero(np.abs(speeds - speed_m_s) <= window))
+
+
 def normative_torque(
     reference: Sequence[GaitCycle],
     speed_m_s: float,
@@ -60,7 +68,7 @@ def normative_torque(
     cycles = [c for c in reference if c.subject not in excluded]
     _check_inputs(cycles, speed_m_s, window_m_s, n_samples)
     speeds = np.array([c.speed_m_s for c in cycles])
-    window = _widened_window(float(np.min(np.abs(speeds - speed_m_s))), float(window_m_s))
+    window, _ = window_for(cycles, speed_m_s, window_m_s)
     chosen = np.flatnonzero(np.abs(speeds - speed_m_s) <= window)
     if window != window_m_s:
         warnings.warn(f"no reference cycle within ±{window_m_s} m/s of {speed_m_s} m/s; "

@@ -35,7 +35,7 @@ from .errors import DataError
 from .features import Dataset
 from .metrics import r2_score
 from .hybrid import HybridForestRegressor, speed_band
-from .normative import normative_torque
+from .normative import normative_torque, window_for
 from .policies import policy_from_spec
 from .progress import Progress
 
@@ -269,6 +269,21 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     return dict(subject=subject, base_fit_s=base_fit_s, evaluations=[asdict(e) for e in evals], individual=individual)
 
 
+def widened_windows(data: Dataset, subjects: Sequence[str], window_m_s: float = 0.1) -> dict:
+    """The normative windows of the test subjects' cycles, with the protocol's references (the other
+    subjects): how many cycles there are and which of them needed a window wider than ±window_m_s."""
+    known = set(np.unique(data.groups).tolist())
+    widened, n = [], 0
+    for subject in subjects:
+        ref = [c for c in data.cycles if c.subject in known - {subject}]
+        for c in (c for c in data.cycles if c.subject == subject):
+            n += 1
+            window, n_ref = window_for(ref, c.speed_m_s, window_m_s)
+            if window != window_m_s:
+                widened.append(dict(cycle=c.key, speed_m_s=float(c.speed_m_s), window_m_s=window, n_reference=n_ref))
+    return dict(window_m_s=window_m_s, n_cycles=n, widened=widened)
+
+
 def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progress: bool = True) -> dict:
     """Run the protocol for every test subject (in parallel over ``config.n_jobs`` processes)."""
     subjects = list(config.subjects) if config.subjects else sorted(np.unique(data.groups).tolist())
@@ -305,6 +320,7 @@ def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progr
         evaluations=evaluations,
         individual=individual,
         summary=summarize(evaluations, individual),
+        normative_windows=widened_windows(data, subjects) if config.normative else None,
     )
 
 

@@ -57,6 +57,14 @@ def _design_title(design: str, titles: dict) -> str:
     return titles.get(design, design)
 
 
+def _widened_line(w: dict) -> str:
+    """How many normative windows had to be widened (docs/protocol.md), and which."""
+    cycles = "; ".join(f"{c['cycle']} {c['speed_m_s']:.2f} m/s → ±{c['window_m_s']:g} m/s ({c['n_reference']} cycles)"
+                       for c in w["widened"])
+    return (f"Normative window ±{w['window_m_s']:g} m/s widened (doubled until a reference cycle is in it) for "
+            f"{len(w['widened'])} of {w['n_cycles']} cycles" + (f": {cycles}." if cycles else "."))
+
+
 def protocol_markdown(result: dict) -> str:
     """The protocol's Markdown report: per design and policy, one row per iteration."""
     s = result["summary"]
@@ -117,6 +125,8 @@ def protocol_markdown(result: dict) -> str:
                             f" {_fmt_p(e, 'wilcoxon_speed_aware')} |")
                 lines.append(row)
         lines.append("")
+        if design == "normative" and result.get("normative_windows"):
+            lines += [_widened_line(result["normative_windows"]), ""]
     if "individual" in s:
         i = s["individual"]
         lines += [

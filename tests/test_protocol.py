@@ -75,6 +75,8 @@ def test_run_protocol_summary_and_report(data, tmp_path, monkeypatch):
         assert got["p"] == pytest.approx(expect.pvalue)
     md = protocol_markdown(res)
     assert "Side by side with the study" in md and "| always (ζ=1.0) | 3 |" in md
+    nw = res["normative_windows"]
+    assert nw["n_cycles"] == 3 * 4 and f"widened (doubled until a reference cycle is in it) for {len(nw['widened'])} of 12 cycles" in md
     seen = record_figures(monkeypatch, report)
     paths = protocol_plots(res, tmp_path)
     assert [p.name for p in paths] == ["accuracy_per_update.png", "time_per_update.png"]
@@ -187,3 +189,17 @@ def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
     held = [e for e in ev if e["design"] == "held-out"]
     assert all(e["r2_speed_aware"] is not None for e in held)
     assert all(e["r2_speed_aware"] == pytest.approx(e["r2"]) for e in held if e["iteration"] == 0)
+
+
+def test_the_normative_windows_widened_on_the_bundled_data_are_the_four_docs_protocol_names():
+    """docs/protocol.md: the ±0.1 m/s window is widened for 4 of the 72 cycles (the fast walkers
+    2014001 and 2014025), with the other 17 subjects as references."""
+    from forestgen.data import load_cycles
+    from forestgen.protocol import widened_windows
+
+    real = build_dataset(load_cycles(), FeatureConfig(n_samples=60))
+    w = widened_windows(real, sorted(np.unique(real.groups).tolist()))
+    got = {(c["cycle"], c["window_m_s"], c["n_reference"]) for c in w["widened"]}
+    assert w["n_cycles"] == 72
+    assert got == {("2014001/C5_01/r", 0.4, 2), ("2014001/C5_01/l", 0.4, 3),
+                   ("2014025/C5_02/r", 0.2, 4), ("2014025/C5_02/l", 0.2, 4)}
