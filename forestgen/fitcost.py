@@ -16,11 +16,12 @@ from __future__ import annotations
 
 import bisect
 import copy
+import re
 import struct
 import tempfile
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
@@ -115,6 +116,9 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
         raise VerificationError(f"emulated fg_fit_segment (status {status}) differs from fit_segment_q")
     if stats.mix.get("fpu"):
         raise VerificationError(f"fg_fit_segment executed {stats.mix['fpu']} FPU instructions (integer only)")
+    soft = soft_float_symbols(image.symbols)
+    if soft:
+        raise VerificationError(f"the fitter image links soft-float helpers {', '.join(soft)} (integer only)")
     est = estimate_cycles(emu, stats, flash_reads=[])  # work buffers and segment in RAM
     syms = image.symbols
     profile = function_cycles(image, cycles_per_block(emu, stats))
@@ -142,6 +146,18 @@ def function_cycles(image: Any, per_block: dict) -> dict[str, float]:
         name = funcs[i][2] if i >= 0 and start < funcs[i][0] + funcs[i][1] else "?"
         out[name] = out.get(name, 0.0) + float(cycles[1])
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+_SOFT_FLOAT = re.compile(r"^__aeabi_(?:[fd]\w+|u?[il]2[fd])$|^__(?:add|sub|mul|div)[sd]f3$|^__(?:neg|abs)[sd]f2$"
+                         r"|^__(?:eq|ne|lt|le|gt|ge|unord|cmp)[sd]f2$|^__float(?:un)?[sdt]i[sd]f$|^__fix(?:uns)?[sd]f[sdt]i$"
+                         r"|^__extendsfdf2$|^__truncdfsf2$")
+
+
+def soft_float_symbols(names: Iterable[str]) -> list[str]:
+    """The names among ``names`` that are compiler soft-float helpers (AEABI ``__aeabi_f*``/``d*`` and
+    libgcc's ``__addsf3``, ``__floatsidf``, ``__fixdfsi``, ...): an image calling them does float
+    arithmetic without an FPU instruction."""
+    return sorted(n for n in names if _SOFT_FLOAT.match(n))
 
 
 def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:

@@ -56,3 +56,16 @@ def test_protocol_accuracy_fits_each_configuration_as_named(monkeypatch):
     assert lower["r2_median"][1:] != f["integer, mid threshold, max_features=1"]["r2_median"][1:]
     text = "\n".join(fitcost.accuracy_markdown(acc))
     assert "| integer, mid threshold, max_features=1 |" in text and "same max_features" in text
+
+
+def test_soft_float_helpers_are_recognised_and_integer_helpers_are_not():
+    """The M4 fitter image must not link soft-float helpers (fitcost.measure_m4 refuses it): an FPU
+    instruction count of 0 says nothing about float arithmetic done in library calls."""
+    from forestgen.fitcost import soft_float_symbols
+
+    floats = ["__aeabi_fdiv", "__aeabi_fmul", "__aeabi_i2f", "__aeabi_f2iz", "__aeabi_dadd", "__aeabi_l2d",
+              "__aeabi_ui2d", "__aeabi_ul2f", "__aeabi_dcmplt", "__addsf3", "__divdf3", "__floatsisf", "__floatunsidf",
+              "__fixdfsi", "__fixunssfsi", "__extendsfdf2", "__truncdfsf2", "__ltdf2", "__unordsf2"]
+    integers = ["__aeabi_idiv", "__aeabi_uidivmod", "__aeabi_ldivmod", "__aeabi_lmul", "__aeabi_llsl", "__aeabi_memcpy",
+                "__fg_stack_size", "fg_fit_segment", "__divsi3", "__udivdi3", "floatish", "wk.0"]
+    assert soft_float_symbols(floats + integers) == sorted(floats)
