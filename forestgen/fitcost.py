@@ -26,7 +26,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from .errors import VerificationError
-from .fit_q import THRESHOLD_RULES, fit_segment_q
+from .fit_q import THRESHOLD_RULES, base_fixed_point, fit_segment_q
 from .paths import firmware_dir, templates_dir
 
 BENCH_SOURCE = "fg_fit_bench.c"
@@ -239,6 +239,61 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
             row["vs_float_same_max_features"] = versus(a, arrays[same[mf]])
         out["fitters"][name] = row
     return out
+
+
+def quantized_cycles(data: Any, subject: str) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """The subject's cycles in the Q formats of the protocol's base trained on the other subjects
+    (what the device of that subject fits): (cycle key, X, y, Xq, yq) each."""
+    from .protocol import ProtocolConfig, make_base
+
+    train = data.groups != subject
+    fp = base_fixed_point(make_base(ProtocolConfig(), data.X[train], data.y[train]))
+    out = []
+    for cid in np.unique(data.cycle_id[data.groups == subject]):
+        X, y = data.cycle(int(cid))
+        yq = np.clip(np.rint(y * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
+        out.append((data.cycles[int(cid)].key, X, y, fp.quantize_inputs(X), yq))
+    return out
+
+
+def m4_over_cycles(data: Any, subjects: Sequence[str], n_trees: int = 100, max_depth: int = 10,
+                   max_features: Sequence[int] = (0,), threshold: str = "lower", progress: bool = True) -> dict[str, Any]:
+    """The M4 cost of one update on every cycle of ``subjects`` (each checked word for word against
+    fit_segment_q), per max_features: the distribution and the worst cycle."""
+    from .progress import Progress
+
+    mfs = list(dict.fromkeys(max_features))
+    rows: list[dict[str, Any]] = []
+    with Progress(len(subjects), "M4 fit per cycle", enabled=progress) as bar:
+        for subject in subjects:
+            for key, _, _, Xq, yq in quantized_cycles(data, subject):
+                for mf in mfs:
+                    m = measure_m4(Xq, yq, n_trees, max_depth, threshold=threshold, max_features=mf)
+                    rows.append({"cycle": key, "max_features": mf, "n_nodes": m["n_nodes"], "ms": m["ms"],
+                                 "ms_5ws": m["ms_5ws"], "instructions": m["instructions"]})
+            bar.step(note=subject)
+    summary = {}
+    for mf in mfs:
+        mine = [r for r in rows if r["max_features"] == mf]
+        ms = np.array([r["ms"] for r in mine])
+        worst = mine[int(np.argmax(ms))]
+        summary[str(mf)] = {"n_cycles": len(mine), "ms_min": float(ms.min()), "ms_median": float(np.median(ms)),
+                            "ms_max": float(ms.max()), "ms_5ws_max": float(max(r["ms_5ws"] for r in mine)),
+                            "over_100ms": int(np.count_nonzero(ms > 100.0)), "worst_cycle": worst["cycle"],
+                            "worst_nodes": worst["n_nodes"]}
+    return {"n_trees": n_trees, "max_depth": max_depth, "threshold": threshold, "rows": rows, "summary": summary}
+
+
+def cycles_markdown(over: dict[str, Any]) -> list[str]:
+    """The per-cycle distribution table of m4_over_cycles."""
+    lines = [f"Cortex-M4 (emulated), one update of {over['n_trees']} trees, depth ≤ {over['max_depth']}, "
+             f"{over['threshold']} threshold, on every cycle (each checked word for word against fit_segment_q):", "",
+             "| max_features | cycles | ms at 168 MHz, 0 WS: min / median / max | > 100 ms | max at 5 WS | worst cycle (node words) |",
+             "| --- | --- | --- | --- | --- | --- |"]
+    for mf, s in over["summary"].items():
+        lines.append(f"| {'all' if mf == '0' else mf} | {s['n_cycles']} | {s['ms_min']:.1f} / {s['ms_median']:.1f} / "
+                     f"**{s['ms_max']:.1f}** | {s['over_100ms']} | {s['ms_5ws_max']:.1f} | {s['worst_cycle']} ({s['worst_nodes']}) |")
+    return lines + [""]
 
 
 def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, command: str) -> str:

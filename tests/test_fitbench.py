@@ -69,3 +69,26 @@ def test_soft_float_helpers_are_recognised_and_integer_helpers_are_not():
     integers = ["__aeabi_idiv", "__aeabi_uidivmod", "__aeabi_ldivmod", "__aeabi_lmul", "__aeabi_llsl", "__aeabi_memcpy",
                 "__fg_stack_size", "fg_fit_segment", "__divsi3", "__udivdi3", "floatish", "wk.0"]
     assert soft_float_symbols(floats + integers) == sorted(floats)
+
+
+def test_m4_over_cycles_reports_the_worst_cycle_and_how_many_exceed_100_ms(monkeypatch):
+    """fitbench --cycles all: the distribution per max_features and the worst cycle (the M4 emulation
+    itself is replaced by a table here; tests/test_fit_q.py runs it)."""
+    from forestgen import fitcost
+
+    cycles = [("S/a", None, None, np.zeros((3, 2)), np.zeros(3)), ("S/b", None, None, np.ones((3, 2)), np.zeros(3))]
+    cost = {("S/a", 0): 120.0, ("S/b", 0): 110.0, ("S/a", 2): 99.0, ("S/b", 2): 101.5}
+    monkeypatch.setattr(fitcost, "quantized_cycles", lambda data, subject: cycles)
+
+    def fake(Xq, yq, n_trees, max_depth, threshold, max_features):
+        key = "S/a" if not Xq.any() else "S/b"
+        ms = cost[(key, max_features)]
+        return {"n_nodes": int(ms * 10), "ms": ms, "ms_5ws": ms + 15, "instructions": 1}
+
+    monkeypatch.setattr(fitcost, "measure_m4", fake)
+    over = fitcost.m4_over_cycles(None, ["S"], max_features=[0, 2], threshold="mid", progress=False)
+    s0, s2 = over["summary"]["0"], over["summary"]["2"]
+    assert (s0["ms_max"], s0["over_100ms"], s0["worst_cycle"], s0["ms_median"]) == (120.0, 2, "S/a", 115.0)
+    assert (s2["ms_max"], s2["over_100ms"], s2["worst_cycle"], s2["worst_nodes"], s2["ms_5ws_max"]) == (101.5, 1, "S/b", 1015, 116.5)
+    md = "\n".join(fitcost.cycles_markdown(over))
+    assert "| 2 | 2 | 99.0 / 100.2 / **101.5** | 1 | 116.5 | S/b (1015) |" in md

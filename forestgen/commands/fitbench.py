@@ -26,6 +26,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", nargs="+", choices=sorted(THRESHOLD_RULES), default=["lower", "mid"], metavar="RULE",
                    help="threshold rules of the integer fitter in the accuracy run (lower, mid; default both); "
                         "the M4 cost uses the first")
+    p.add_argument("--cycles", choices=("first", "all"), default="first",
+                   help="M4 cost on --subject's first cycle (default), or also on every cycle of --subjects: the "
+                        "distribution and the worst cycle (~4 s per cycle and max_features value)")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -37,9 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from ..data import load_cycles
     from ..errors import DataError
     from ..features import FeatureConfig, build_dataset
-    from ..fit_q import base_fixed_point
-    from ..fitcost import host_times, markdown, measure_m4, protocol_accuracy
-    from ..protocol import ProtocolConfig, make_base
+    from ..fitcost import cycles_markdown, host_times, m4_over_cycles, markdown, measure_m4, protocol_accuracy, quantized_cycles
     from ..outputs import check_output_dir
     from ..report import write_outputs
 
@@ -49,27 +50,25 @@ def run(args: argparse.Namespace) -> int:
     unknown = sorted({args.subject, *(args.subjects or [])} - known)
     if unknown:
         raise DataError(f"unknown subject(s) {unknown}; known: {sorted(known)}")
-    mine = np.flatnonzero(data.groups == args.subject)
-    train = data.groups != args.subject
-    base = make_base(ProtocolConfig(), data.X[train], data.y[train])
-    fp = base_fixed_point(base)
-    X, y = data.cycle(int(data.cycle_id[mine[0]]))
-    Xq = fp.quantize_inputs(X)
-    yq = np.clip(np.rint(y * 2.0**fp.leaf_frac_bits), -32768, 32767).astype(np.int16)
-    result = {"subject": args.subject, "feature_set": args.feature_set, "input_frac_bits": fp.input_frac_bits.tolist(),
-              "leaf_frac_bits": fp.leaf_frac_bits}
+    key, X, y, Xq, yq = quantized_cycles(data, args.subject)[0]
+    result = {"subject": args.subject, "cycle": key, "feature_set": args.feature_set}
     if not args.no_m4:
         from ..target.toolchain import find_toolchain
 
         find_toolchain()  # fail fast with the install hint
         result["m4"] = [measure_m4(Xq, yq, args.trees, args.depth, threshold=args.threshold[0], max_features=mf)
                         for mf in dict.fromkeys([0, *args.max_features])]
+        if args.cycles == "all":
+            result["m4_cycles"] = m4_over_cycles(data, args.subjects or sorted(known), args.trees, args.depth,
+                                                 [0, *args.max_features], args.threshold[0], progress=not args.quiet)
     result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth, max_features=args.max_features)
     if not args.no_accuracy:
         result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet,
                                                max_features=args.max_features, thresholds=args.threshold)
     given = sys.argv[sys.argv.index("fitbench") + 1:] if "fitbench" in sys.argv else []
     command = shlex.join(["forestgen", "fitbench", *given])
-    write_outputs(args.out, "fitbench", result, markdown(result.get("m4"), result["host"], result.get("accuracy"), command),
-                  lambda r, d: [])
+    md = markdown(result.get("m4"), result["host"], result.get("accuracy"), command)
+    if "m4_cycles" in result:
+        md += "\n" + "\n".join(cycles_markdown(result["m4_cycles"]))
+    write_outputs(args.out, "fitbench", result, md, lambda r, d: [])
     return 0
