@@ -294,39 +294,42 @@ static fg_status_t fg__pers_seal_trailer(fg_pers_t *p, crypto_blake2b_ctx *mac, 
     return fg_ab_stage_write(p->ab, &p->stage, t, (uint32_t)sizeof t);
 }
 
-/* Carry one local blob b (blen bytes, validated, in the active slot) into the image at seq: the same
- * bytes re-sequenced under the new counter, self-tests recomputed on v + its segment (walked in the
- * active slot: the same words), re-sealed, streamed with its MAC and CRC. */
-static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t blen, uint32_t seq, fg_ab_view_t *v)
+/* Carry one blob b (blen bytes, validated, in the active slot; seg = its validated descriptor) into the
+ * image at seq: the same bytes (node words, layout tables, self-test inputs) as a device-local blob
+ * (sig_kind 2, the board's key id) re-sequenced under the new counter, its self-test outputs recomputed
+ * on v + its segment (walked in the active slot), re-sealed: MAC and CRC run as it is streamed. A
+ * clinic blob (Ed25519) is re-sealed so; it was verified when its image was installed or booted, and
+ * the loader checks the MAC at commit. */
+static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t blen, const fg_segment_t *seg,
+                                      uint32_t seq, fg_ab_view_t *v)
 {
     uint8_t *h = (uint8_t *)(void *)p->hdr;
     const uint32_t nf = b[FG_BLOB_OFF_N_FEATURES], nt = fg_le16_read(b + FG_BLOB_OFF_N_TESTS);
     const uint32_t payload = fg_le32_read(b + FG_BLOB_OFF_PAYLOAD_LEN);
     const uint32_t x_end = FG_BLOB_HEADER_SIZE + payload + ((2u * nt * nf + 3u) & ~3u);
-    const uint32_t *nodes = (const uint32_t *)(const void *)(b + FG_BLOB_HEADER_SIZE);
-    uint8_t y[4u * FG_PERS_N_TESTS];
     crypto_blake2b_ctx mac;
     uint32_t crc = 0u, i;
-    fg_segment_t seg;
     fg_status_t st;
-    if (nf > FG_PERS_MAX_FEATURES || nt > FG_PERS_N_TESTS || x_end + 4u * nt + FG_BLOB_SIGNED_TRAILER != blen) {
-        return FG_ERR_LENGTH; /* not one of this task's blobs */
+    if (nf > FG_PERS_MAX_FEATURES || x_end > blen || blen - x_end != 4u * nt + FG_BLOB_SIGNED_TRAILER) {
+        return FG_ERR_LENGTH; /* cannot happen for a validated blob */
     }
     for (i = 0u; i < FG_BLOB_HEADER_SIZE; ++i) {
         h[i] = b[i];
     }
+    h[FG_BLOB_OFF_SIG_KIND] = (uint8_t)FG_BLOB_SIG_LOCAL;
+    fg_blob_local_key_id(p->ab->abi.local_key, h + FG_BLOB_OFF_KEY_ID);
     fg__pers_le32(h + FG_BLOB_OFF_SEQ, seq);
     fg__pers_le32(h + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
-    seg = fg__pers_segment(b, nodes, nodes + fg_le32_read(b + FG_BLOB_OFF_N_NODES));
-    fg__pers_view_add(v, &seg);
-    fg__pers_tests_y(v, b + FG_BLOB_HEADER_SIZE + payload, nt, nf, y);
+    fg__pers_view_add(v, seg);
     crypto_blake2b_keyed_init(&mac, FG_BLOB_SIG_SIZE, p->ab->abi.local_key, FG_LOCAL_KEY_SIZE);
     st = fg__pers_emit(p, &mac, &crc, h, FG_BLOB_HEADER_SIZE);
     if (st == FG_OK) {
         st = fg__pers_emit(p, &mac, &crc, b + FG_BLOB_HEADER_SIZE, x_end - FG_BLOB_HEADER_SIZE);
     }
-    if (st == FG_OK) {
-        st = fg__pers_emit(p, &mac, &crc, y, 4u * nt);
+    for (i = 0u; st == FG_OK && i < nt; ++i) { /* one output at a time: any number of self-tests */
+        uint8_t y[4];
+        fg__pers_tests_y(v, b + FG_BLOB_HEADER_SIZE + payload + 2u * i * nf, 1u, nf, y);
+        st = fg__pers_emit(p, &mac, &crc, y, 4u);
     }
     if (st == FG_OK) {
         st = fg__pers_seal_trailer(p, &mac, crc);
@@ -335,24 +338,26 @@ static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t b
     return st;
 }
 
-/* Carry the running image's local segments of the other speed band after the new blob (seq 2, ...). */
+/* Carry after the new blob (seq 2, ...) the running image's clinic segments (any band) and its local
+ * segments of the other speed band. */
 static fg_status_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v)
 {
-    uint32_t len = 0u, off = 0u, seq = 1u;
+    uint32_t len = 0u, off = 0u, seq = 1u, j = 0u;
     fg_status_t st = FG_OK;
     const uint8_t *img = fg_ab_active_image(p->ab, &len);
-    while (st == FG_OK && img != NULL && off + FG_BLOB_HEADER_SIZE <= len) {
+    while (st == FG_OK && img != NULL && off + FG_BLOB_HEADER_SIZE <= len && p->ab->n_base + j < p->ab->n_segs) {
         const uint8_t *b = img + off;
         const uint32_t blen = fg_blob_length(b, len - off);
-        const uint32_t band = fg_blob_band(b);
+        const uint32_t band = fg_blob_band(b), kind = b[FG_BLOB_OFF_SIG_KIND];
         if (blen < FG_BLOB_HEADER_SIZE || blen > len - off) {
             break; /* cannot happen for a validated image */
         }
-        if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band) {
+        if (kind == FG_BLOB_SIG_ED25519 || (kind == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band)) {
             seq += 1u;
-            st = fg__pers_carry_one(p, b, blen, seq, v);
+            st = fg__pers_carry_one(p, b, blen, &p->ab->segs[p->ab->n_base + j], seq, v);
         }
         off += blen;
+        j += 1u;
     }
     return st;
 }

@@ -14,7 +14,7 @@
  *                          band in byte 47) staged straight into the inactive A/B slot (the fit
  *                          streams FG_PERS_CHUNK_WORDS node words at a time: no RAM image), validated
  *                          there by the loader and run as a TRIAL (the image: the new segment, then
- *                          the running local segment of the other band, re-sealed); the
+ *                          the running clinic segments and local segment of the other band, re-sealed); the
  *                          following cycles of that band confirm it after confirm_cycles good ones
  *                          (trial error at most worse_pct % above the base's on the normative target,
  *                          and the control loop's envelope did not fall back; a cycle of another band

@@ -7,14 +7,15 @@ C task and :class:`Personaliser` produce the same events, node words and blob by
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from .blob import (COUNTER_LOCAL_MASK, BaseAbi, LoaderLimits, Totals, Trust, base_identity, validate_image,
-                   write_segment_blob)
+from .blob import (COUNTER_LOCAL_MASK, HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Totals,
+                   Trust, base_identity, read_header, seal_local, split_image, validate_image, write_segment_blob)
 from .errors import DataError
 from .fit_q import fit_segment_q
 from .fixedpoint import FixedPointForest, FixedSegment
@@ -103,11 +104,12 @@ def r2_at_least(pred: np.ndarray, target: np.ndarray, r2_q15: int) -> tuple[bool
 
 @dataclass
 class _Ab:
-    """What the task needs of the A/B layer: running segments (+ bands), trial, floor."""
+    """What the task needs of the A/B layer: running segments (+ bands), trial, floor. An entry is
+    (segment, band, self-test x) for a local blob, + its bytes for a clinic (Ed25519) blob."""
 
     base: list[FixedSegment]
-    confirmed: list[tuple[FixedSegment, int, np.ndarray]] = field(default_factory=list)  # segment, band, test x
-    active: list[tuple[FixedSegment, int, np.ndarray]] = field(default_factory=list)
+    confirmed: list[tuple[Any, ...]] = field(default_factory=list)
+    active: list[tuple[Any, ...]] = field(default_factory=list)
     trial: bool = False
     floor: int = 0
     trial_counter: int = 0
@@ -255,12 +257,16 @@ class Personaliser:
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
         counter = self.ab.floor + 1
         # the image: the new segment first (seq 1; the device streams it into the slot, its header known
-        # last), then the running local segments of the other band (re-sequenced, self-tests on base +
-        # the new one + the carried ones)
-        image = [(seg, self.band, X[rows])] + [a for a in self.ab.active if a[1] not in (BAND_ANY, self.band)]
-        blobs = [write_segment_blob(s, self.abi, k + 1, security_counter=counter, base_id=self.base_id,
-                                    local_key=self.key, tests_x=tx, tests_y=self._forest(image[: k + 1]).predict_q(tx),
-                                    band=b) for k, (s, b, tx) in enumerate(image)]
+        # last), then the running clinic segments and the local ones of the other band (re-sequenced,
+        # re-sealed with the board's key, self-tests on base + the new one + the carried ones)
+        image = [(seg, self.band, X[rows])] + [a for a in self.ab.active
+                                               if len(a) > 3 or a[1] not in (BAND_ANY, self.band)]
+        blobs = []
+        for k, a in enumerate(image):
+            y = self._forest(image[: k + 1]).predict_q(a[2])
+            blobs.append(_reseal_local(a[3], k + 1, counter, y, self.key) if len(a) > 3 else
+                         write_segment_blob(a[0], self.abi, k + 1, security_counter=counter, base_id=self.base_id,
+                                            local_key=self.key, tests_x=a[2], tests_y=y, band=a[1]))
         self.blobs.append(b"".join(blobs))
         validate_image(self.blobs[-1], self.abi, self.limits, self.base,
                        Trust(base_id=self.base_id, min_counter=counter, local_key=self.key))
@@ -268,6 +274,15 @@ class Personaliser:
         self.installed += 1
         self.trial_band, self.good = self.band, 0
         return "installed", dict(info, segment=seg, image=self.blobs[-1])
+
+    def install_clinic(self, image: bytes, public_key: bytes) -> None:
+        """A clinic image (Ed25519-signed blobs) installed and confirmed on the device (``fg_ab_install`` +
+        ``fg_ab_confirm``): it runs, raises the floor, and its segments are carried into local images."""
+        infos = validate_image(image, self.abi, self.limits, self.base,
+                               Trust(public_key, self.base_id, min_counter=self.ab.floor + 1, local_key=self.key))
+        self.ab.active = [(FixedSegment(i.nodes, i.roots, i.n_trees, i.weight), int(i.header["band"]), i.tests_x, raw)
+                          for i, raw in zip(infos, split_image(image))]
+        self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, infos[0].security_counter
 
     def _rollback(self) -> None:
         self.ab.active, self.ab.trial = list(self.ab.confirmed), False
@@ -280,6 +295,18 @@ class Personaliser:
         return {"cycles": self.cycles, "rejected": dict(self.rejected), "skipped": self.skipped, "fitted": self.fitted,
                 "installed": self.installed, "confirmed": self.confirmed, "rolled_back": self.rolled_back,
                 "failed": self.failed}
+
+
+def _reseal_local(blob: bytes, seq: int, counter: int, tests_y: np.ndarray, key: bytes) -> bytes:
+    """A validated blob (a clinic one) carried into a local image as ``fg__pers_carry_one`` does: the same
+    bytes, sig_kind 2, seq and counter of the new image, its self-test outputs, sealed with the board key."""
+    b = bytearray(blob)
+    h = read_header(blob)
+    b[HEADER_OFFSETS["sig_kind"]] = SIG_LOCAL
+    struct.pack_into("<II", b, HEADER_OFFSETS["seq"], seq, counter)
+    off = HEADER_SIZE + h["payload_len"] + ((2 * h["n_tests"] * h["n_features"] + 3) & ~3)
+    b[off : off + 4 * h["n_tests"]] = np.asarray(tests_y, dtype="<i4").tobytes()
+    return seal_local(bytes(b), key)
 
 
 # ------------------------------------------------------------------------------ inputs

@@ -106,12 +106,14 @@ class CPersonaliser:
 
     def __init__(self, cfg: PersonaliseConfig, base_segments: Sequence[Any], base_abi: BaseAbi,
                  normative: np.ndarray, local_key: bytes, limits: LoaderLimits = LoaderLimits(),
-                 geometry: FlashGeometry = FlashGeometry(sector_size=4096, slot_sectors=4)) -> None:
+                 geometry: FlashGeometry = FlashGeometry(sector_size=4096, slot_sectors=4),
+                 public_key: bytes | None = None) -> None:
         self.ffi, self.lib = load_lib()
         if cfg.n_features > self.lib.FG_PERS_MAX_FEATURES:
             raise ToolchainError(f"the task is built for {self.lib.FG_PERS_MAX_FEATURES} features")
         self.cfg = cfg
-        self.device = AbDevice(base_segments, base_abi, limits, geometry, local_key=local_key, libs=(self.ffi, self.lib))
+        self.device = AbDevice(base_segments, base_abi, limits, geometry, local_key=local_key, public_key=public_key,
+                               libs=(self.ffi, self.lib))
         self._cfg = self.ffi.new("fg_pers_config_t *", cfg.c_fields())
         self._norm = self.ffi.new("int16_t[]", [int(v) for v in np.asarray(normative, np.int16).reshape(-1)])
         self._p = self.ffi.new("fg_pers_t *")

@@ -11,7 +11,7 @@ from sklearn.ensemble import RandomForestRegressor
 import forestgen
 from forestgen import personalise as P
 from forestgen.abslots import AbDevice, BootKind, c_local_seal, c_validate
-from forestgen.blob import (HEADER_OFFSETS, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
+from forestgen.blob import (HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
                             check_blob, local_key_id, reseal, seal_local, write_segment_blob)
 from forestgen.device_features import DeviceFeatureConfig
 from forestgen.fixedpoint import FixedPointForest
@@ -536,3 +536,52 @@ def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, 
     assert 0 < m["ms"] < m["ms_5ws"] and 1000 < m["stack_bytes"] < 16384 and m["ram"]["task (fg_pers_t)"] > 8192
     table = markdown(m, "forestgen personalise base.npz --subject 2014001 --m4-cost")
     assert "| peak RAM (static + stack) |" in table and "ms** at 168 MHz" in table
+
+
+def test_clinic_segments_are_carried_into_local_images_resealed(world):
+    """A confirmed clinic update (an Ed25519-signed pair-layout segment, release 1) is carried into the
+    device's own image after the new segment: the same bytes (node words, layout table, self-test
+    inputs) re-sealed with the board key, seq 2, counter release 1 | 1 (the clinic's release 2 still
+    outranks it); C == Python byte for byte; the loop runs base + clinic + local segment, also after a
+    reboot (the carried blob verified by its MAC); a cycle of the other band carries it again."""
+    import sys
+
+    from forestgen.blob import SIG_ED25519, read_blob, release_counter, split_image
+    from forestgen.paths import REPO_DIR
+    from forestgen.personalise_c import CPersonaliser
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    key = seeds.test_key()
+    fp, abi, X = world["fp"], world["abi"], world["stream"].X
+    seg = forestgen.fit_segment_q(X[500:700], world["table"][0], 6, 4, 99)
+    two = FixedPointForest([fp.segments[0], seg], abi.input_frac_bits, abi.leaf_frac_bits, layout=["preorder", "pair"])
+    tx = X[::700][:6]
+    clinic = write_segment_blob(seg, abi, 1, security_counter=release_counter(1), base_id=base_identity(fp.segments[:1], abi),
+                                key=key, tests_x=tx, tests_y=two.predict_q(tx), tables=two.tables[1])
+    assert clinic[HEADER_OFFSETS["sig_kind"]] == SIG_ED25519 and clinic[HEADER_OFFSETS["layout"]] == 1
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 1000})  # judge the carry, not the fit
+    py = P.Personaliser(cfg, fp.segments[:1], abi, world["table"], KEY)
+    py.install_clinic(clinic, key.public_key)
+    c = CPersonaliser(cfg, fp.segments[:1], abi, world["table"], KEY, public_key=key.public_key)
+    assert c.device.install(clinic) == Status.OK and c.device.confirm() == Status.OK
+    c.init()
+    ev_py = P.run_stream(py, X)
+    ev_c, out = c.run(X)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:4] == ["installed", "good", "good", "confirmed"]
+    new, carried = (read_blob(b) for b in split_image(c.blobs[0]))
+    assert carried.header["sig_kind"] == SIG_LOCAL and carried.seq == 2 and new.seq == 1
+    assert carried.security_counter == new.security_counter == release_counter(1) + 1
+    assert carried.header["layout"] == 1 and np.array_equal(carried.nodes, seg.nodes)
+    assert split_image(c.blobs[0])[1][HEADER_SIZE:-68 - 4 * 6] == clinic[HEADER_SIZE:-68 - 4 * 6]  # same payload, tests x
+    model = FixedPointForest.from_words([fp.segments[0], seg, py.log[0]["segment"]], abi.input_frac_bits,
+                                        abi.leaf_frac_bits)
+    k = ev_c[3][0] + 1
+    assert np.array_equal(out[k:], model.predict_q(X[k:]))
+    assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
+    assert c.device.state["n_segments"] == 3 and np.array_equal(c.device.predict(X[:300]), model.predict_q(X[:300]))
+    release2 = write_segment_blob(seg, abi, 1, security_counter=release_counter(2), base_id=base_identity(fp.segments[:1], abi),
+                                  key=key, tests_x=tx, tests_y=two.predict_q(tx))
+    assert c.device.install(release2) == Status.OK  # the clinic's next release outranks every local fit
