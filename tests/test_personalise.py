@@ -405,7 +405,7 @@ def test_detector_thresholds_are_exact(world):
     assert c.counters["cycles"] >= 2
 
 
-SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed or study_size"
+SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed or study_size or clinic_segments"
 
 
 def test_c_task_is_clean_under_asan_ubsan():
@@ -429,7 +429,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
                         "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0 and "7 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
+    assert r.returncode == 0 and "8 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
 
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):
