@@ -22,7 +22,8 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
     return (c->n_features >= 1u && c->n_features <= FG_PERS_MAX_FEATURES && c->hs_feature < c->n_features &&
             c->decimate >= 1u && c->min_samples >= 2u && c->min_samples <= c->max_samples &&
             c->max_samples <= FG_PERS_MAX_SAMPLES && c->confirm_cycles >= 1u && c->weight >= 1u &&
-            c->speed_aware <= 1u && c->worse_pct <= 1000u && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
+            c->speed_aware <= 1u && c->worse_pct <= 1000u && c->rig_torque <= 1u &&
+            c->target_measured <= c->rig_torque && c->tau_min <= c->tau_max && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
             c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
             c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH)
                ? 1u
@@ -72,6 +73,8 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     p->ready = 0u;
     p->ready_count = 0u;
     p->ready_long = 0u;
+    p->tbad = 0u;
+    p->ready_tbad = 0u;
     p->band = FG_BAND_ANY;
     p->trial_band = FG_BAND_ANY;
     p->good = 0u;
@@ -110,20 +113,30 @@ int32_t fg_pers_predict(const void *p, const int16_t *x)
 
 /* ------------------------------------------------------------------------------ tick side */
 
-static void fg__pers_push(fg_pers_t *p, const int16_t *x)
+static void fg__pers_push(fg_pers_t *p, const int16_t *x, int32_t tau)
 {
+    const fg_pers_config_t *c = p->cfg;
     uint32_t f;
-    if (p->count >= (uint32_t)p->cfg->max_samples) {
+    if (p->count >= (uint32_t)c->max_samples) {
         p->overflow = 1u;
         return;
     }
-    for (f = 0u; f < (uint32_t)p->cfg->n_features; ++f) {
+    for (f = 0u; f < (uint32_t)c->n_features; ++f) {
         p->buf[p->fill][p->count][f] = x[f];
+    }
+    if (c->rig_torque != 0u) { /* saturated into [tau_min, tau_max]; a value outside marks the cycle */
+        const int32_t lo = c->tau_min, hi = c->tau_max;
+        if (tau < lo || tau > hi) {
+            p->tbad = 1u;
+        }
+        p->tbuf[p->fill][p->count] = (int16_t)((tau < lo) ? lo : ((tau > hi) ? hi : tau));
     }
     ++p->count;
 }
 
-void fg_pers_sample(fg_pers_t *p, const int16_t *x)
+void fg_pers_sample(fg_pers_t *p, const int16_t *x) { fg_pers_sample_rig(p, x, FG_PERS_TAU_NONE); }
+
+void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
 {
     const fg_pers_config_t *c = p->cfg;
     const int16_t v = x[c->hs_feature];
@@ -137,10 +150,11 @@ void fg_pers_sample(fg_pers_t *p, const int16_t *x)
     } else if (v <= c->hs_fire) { /* heel strike: this sample ends one cycle and starts the next */
         p->armed = 0u;
         if (p->recording != 0u) {
-            fg__pers_push(p, x);
+            fg__pers_push(p, x, tau);
             if (p->ready == 0u) {
                 p->ready_count = p->count;
                 p->ready_long = p->overflow;
+                p->ready_tbad = p->tbad;
                 p->fill = 1u - p->fill;
                 p->ready = 1u; /* hand-over: written last */
             } else {
@@ -150,9 +164,10 @@ void fg_pers_sample(fg_pers_t *p, const int16_t *x)
         p->recording = 1u;
         p->count = 0u;
         p->overflow = 0u;
+        p->tbad = 0u;
     }
     if (p->recording != 0u) {
-        fg__pers_push(p, x);
+        fg__pers_push(p, x, tau);
     }
 }
 
@@ -209,9 +224,10 @@ static void fg__pers_predict(fg_pers_t *p, const fg_ab_view_t *v)
     }
 }
 
-/* Gates on the raw buffered samples: duration, then per feature range and span. */
-static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, uint32_t m, uint32_t too_long,
-                              uint32_t *reason)
+/* Gates on the raw buffered samples: duration, then per feature range and span, then (rig_torque)
+ * the torque channel: every sample valid, span >= tau_span_min. */
+static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, const int16_t *tau, uint32_t m,
+                              uint32_t too_long, uint32_t *reason)
 {
     const fg_pers_config_t *c = p->cfg;
     uint32_t f, i;
@@ -232,6 +248,17 @@ static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, uint32_t m,
         }
         if (lo < c->feat_min[f] || hi > c->feat_max[f] || (uint32_t)((int32_t)hi - (int32_t)lo) < c->span_min[f]) {
             *reason = FG_PERS_REJ_RANGE;
+            return 0u;
+        }
+    }
+    if (c->rig_torque != 0u) {
+        int16_t lo = tau[0], hi = tau[0];
+        for (i = 1u; i < m; ++i) {
+            lo = (tau[i] < lo) ? tau[i] : lo;
+            hi = (tau[i] > hi) ? tau[i] : hi;
+        }
+        if (p->ready_tbad != 0u || (uint32_t)((int32_t)hi - (int32_t)lo) < c->tau_span_min) {
+            *reason = FG_PERS_REJ_TORQUE;
             return 0u;
         }
     }
@@ -561,12 +588,12 @@ static void fg__pers_rollback(fg_pers_t *p)
     fg__pers_refresh(p);
 }
 
-/* A cycle of the trial's band: good (trial error <= base error * (1 + worse_pct/100), no envelope
- * fallback) or not. SSE <= 200 * 2^32 < 2^40: the products fit uint64. */
-static uint32_t fg__pers_trial_cycle(fg_pers_t *p, int64_t sse_base, uint32_t envelope_fallback)
+/* A cycle of the trial's band: good (trial error <= base error * (1 + worse_pct/100) on target, the
+ * cycle's measured torque on a rig, else the normative one; no envelope fallback) or not.
+ * SSE <= 200 * 2^32 < 2^40: the products fit uint64. */
+static uint32_t fg__pers_trial_cycle(fg_pers_t *p, const int16_t *target, int64_t sse_base, uint32_t envelope_fallback)
 {
     int64_t sse;
-    const int16_t *target = p->normative + (size_t)(p->band - 1u) * FG_PERS_ROWS;
     fg__pers_predict(p, &p->views[p->view]);
     (void)fg_pers_r2_at_least(p->pred, target, 0, &sse);
     p->last_sse_active = sse;
@@ -591,30 +618,36 @@ static uint32_t fg__pers_trial_cycle(fg_pers_t *p, int64_t sse_base, uint32_t en
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
 {
     const fg_pers_config_t *c = p->cfg;
-    const int16_t *target;
-    const int16_t *src;
+    const int16_t *target, *judge, *norm;
+    const int16_t *src, *tsrc;
     uint32_t m, reason = 0u, band;
     int64_t sse;
     if (p->ready == 0u) {
         return FG_PERS_EV_NONE;
     }
     src = &p->buf[1u - p->fill][0][0]; /* fill changes only while ready == 0 */
+    tsrc = &p->tbuf[1u - p->fill][0];
     m = p->ready_count;
     p->cycles += 1u;
-    if (fg__pers_gate(p, src, m, p->ready_long, &reason) == 0u) {
+    if (fg__pers_gate(p, src, tsrc, m, p->ready_long, &reason) == 0u) {
         p->ready = 0u;
         p->rejected[reason] += 1u;
         p->last_reason = reason;
         return FG_PERS_EV_REJECTED;
     }
     fg_pers_resample(src, FG_PERS_MAX_FEATURES, m, c->n_features, p->X);
+    if (c->rig_torque != 0u) {
+        fg_pers_resample(tsrc, 1u, m, 1u, p->tq); /* the same rows, the same rule */
+    }
     p->ready = 0u; /* the buffer is free again: the tick side may hand over the next cycle */
     band = (m - 1u < (uint32_t)c->fast_below) ? FG_BAND_FAST : FG_BAND_COMFORTABLE;
     if (band != p->band) {
         p->band = band;
         fg__pers_refresh(p);
     }
-    target = p->normative + (size_t)(band - 1u) * FG_PERS_ROWS;
+    norm = p->normative + (size_t)(band - 1u) * FG_PERS_ROWS;
+    target = (c->target_measured != 0u) ? p->tq : norm; /* what the fit and the gates use */
+    judge = (c->rig_torque != 0u) ? p->tq : norm;       /* what a trial cycle is judged on */
     fg__pers_predict(p, &p->base_view);
     if (fg_pers_r2_at_least(p->pred, target, c->r2_min_q15, &sse) == 0u) {
         p->last_sse_base = sse;
@@ -628,7 +661,11 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
             fg__pers_rollback(p); /* a trial is judged on consecutive cycles of its band */
             return FG_PERS_EV_OTHER_BAND;
         }
-        return fg__pers_trial_cycle(p, sse, envelope_fallback);
+        if (judge != target) {
+            (void)fg_pers_r2_at_least(p->pred, judge, 0, &sse);
+            p->last_sse_base = sse;
+        }
+        return fg__pers_trial_cycle(p, judge, sse, envelope_fallback);
     }
     if (c->r2_skip_q15 <= 32768) {
         int64_t sse_active;

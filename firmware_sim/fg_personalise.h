@@ -7,16 +7,18 @@
  *                          bounded, a few dozen instructions): decimation, heel-strike detector,
  *                          one cycle buffered, a finished cycle handed to the task side;
  *   fg_pers_step(p, fb)    in the background (thread mode / idle loop; never in the tick): one
- *                          finished cycle -> duration, feature-range and base-fit gates (rejections
- *                          counted per reason), resample to FG_PERS_ROWS rows, target = the
- *                          normative torque of the cycle's speed band (flash table), fg_fit_segment,
+ *                          finished cycle -> duration, feature-range, torque (rig) and base-fit gates
+ *                          (rejections counted per reason), resample to FG_PERS_ROWS rows, target = the
+ *                          normative torque of the cycle's speed band (flash table) or, on a rig
+ *                          (rig_torque, target_measured), the cycle's measured torque, fg_fit_segment,
  *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key,
  *                          band in byte 47) staged straight into the inactive A/B slot (the fit
  *                          streams FG_PERS_CHUNK_WORDS node words at a time: no RAM image), validated
  *                          there by the loader and run as a TRIAL (the image: the new segment, then
  *                          the running clinic segments and local segment of the other band, re-sealed); the
  *                          following cycles of that band confirm it after confirm_cycles good ones
- *                          (trial error at most worse_pct % above the base's on the normative target,
+ *                          (trial error at most worse_pct % above the base's on the cycle's measured
+ *                          torque with rig_torque, else on the normative target,
  *                          and the control loop's envelope did not fall back; a cycle of another band
  *                          ends the trial), else it is
  *                          rolled back (fg_ab_boot: the boot rule, without a reset).
@@ -77,7 +79,9 @@ extern "C" {
 #define FG_PERS_REJ_RANGE 2u /* a feature left [feat_min, feat_max] or moved less than span_min */
 #define FG_PERS_REJ_FIT 3u   /* base model's R^2 on the normative target below r2_min */
 #define FG_PERS_REJ_BUSY 4u  /* the task had not taken the previous cycle yet */
-#define FG_PERS_N_REASONS 5u
+#define FG_PERS_REJ_TORQUE 5u /* rig_torque: a tick without a valid torque (outside [tau_min, tau_max],
+                               * fg_pers_sample's "none") or the torque moved less than tau_span_min */
+#define FG_PERS_N_REASONS 6u
 
 /* What fg_pers_step did. */
 #define FG_PERS_EV_NONE 0       /* no finished cycle waiting */
@@ -107,6 +111,12 @@ typedef struct {
     uint16_t weight;         /* weight of a fitted segment (>= 1) */
     uint16_t speed_aware;    /* 1: the loop runs base + the segments of the current band */
     uint16_t worse_pct;      /* a trial cycle is good if SSE_trial * 100 <= SSE_base * (100 + worse_pct) */
+    uint16_t rig_torque;     /* 1: the rig measures torque (fg_pers_sample_rig), buffered beside x, gated,
+                              * resampled like x; the trial is judged on it (held out: later cycles) */
+    uint16_t target_measured; /* 1 (needs rig_torque): fit to the cycle's measured torque, 0: the normative table */
+    int16_t tau_min;         /* rig_torque: a torque sample is valid in [tau_min, tau_max] (leaf Q format) */
+    int16_t tau_max;
+    uint16_t tau_span_min;   /* rig_torque: max - min of the cycle's torque >= this (stuck channel) */
     int32_t r2_min_q15;      /* base-fit gate: R^2 >= r2_min_q15 / 32768 (-32768..32768) */
     int32_t r2_skip_q15;     /* no update when the active model's R^2 >= this (> 32768: never) */
     int16_t feat_min[FG_PERS_MAX_FEATURES]; /* every kept sample inside [feat_min, feat_max] */
@@ -131,9 +141,13 @@ typedef struct {
     volatile uint32_t ready;       /* 1: buf[1 - fill] holds a finished cycle for the task */
     volatile uint32_t ready_count; /* its samples (0 with ready_long) */
     volatile uint32_t ready_long;
+    int16_t tbuf[2][FG_PERS_MAX_SAMPLES]; /* rig_torque: the torque beside buf (saturated to [tau_min, tau_max]) */
+    uint32_t tbad;                        /* rig_torque: 1 once a sample of the cycle being filled was invalid */
+    volatile uint32_t ready_tbad;         /* ... of the handed-over cycle */
     /* task side */
     int16_t X[FG_PERS_ROWS * FG_PERS_MAX_FEATURES]; /* the resampled cycle, row-major ROWS x n_features */
     int32_t pred[FG_PERS_ROWS];
+    int16_t tq[FG_PERS_ROWS]; /* rig_torque: the cycle's measured torque resampled (fg_pers_resample's rule) */
     uint32_t roots[FG_PERS_MAX_TREES];
     uint32_t chunk[FG_PERS_CHUNK_WORDS]; /* node words of the trees being fitted, then streamed */
     uint32_t hdr[FG_BLOB_HEADER_SIZE / 4u]; /* the header of the blob being staged */
@@ -157,8 +171,14 @@ typedef struct {
  * than the flash program unit: the segment's words must reach flash before its self-tests) / FG_ERR_NULL. */
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 
-/* Tick side: one feature vector (cfg->n_features int16). */
+/* Tick side: one feature vector (cfg->n_features int16); with rig_torque the tick has no torque
+ * (FG_PERS_TAU_NONE: the cycle is rejected, FG_PERS_REJ_TORQUE). */
 void fg_pers_sample(fg_pers_t *p, const int16_t *x);
+
+/* Tick side on a rig: x and the measured torque tau in the leaf Q format, before any saturation
+ * (int32: a value outside [tau_min, tau_max] marks the cycle invalid and is buffered saturated). */
+#define FG_PERS_TAU_NONE INT32_MIN
+void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau);
 
 /* Task side: process at most one finished cycle; envelope_fallback = the control loop's latched
  * fallback flag (fg_envelope_stats_t.fallback) since the trial started. Returns FG_PERS_EV_*. */

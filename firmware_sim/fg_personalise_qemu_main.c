@@ -11,7 +11,7 @@
  * to the host file "fg_pq.bin" by semihosting:
  *   words 0..7   ticks served, late ticks, max entry latency, max ISR time (timer counts), reload,
  *                n_events, blob bytes written, status
- *   then         the fg_pers_t counters (cycles, rejected[5], skipped, fitted, installed, confirmed,
+ *   then         the fg_pers_t counters (cycles, rejected[6], skipped, fitted, installed, confirmed,
  *                rolled_back, failed), the events (tick << 8 | event), every installed blob.
  */
 #include <stddef.h>
@@ -37,7 +37,7 @@
 #define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
-#define FG_PQ_OUT_WORDS (8u + 13u + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
+#define FG_PQ_OUT_WORDS (8u + 14u + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
 
 void SysTick_Handler(void);
 
@@ -91,7 +91,7 @@ int main(void)
     fg_status_t st;
     st = fg_pq_boot(&fg_pq_flash, fg_pq_flash_mem, FG_PQ_FLASH_BYTES, FG_PQ_SECTOR, FG_PQ_SLOT_SECTORS, &base,
                     &fg_pq_ab, &fg_pq_pers);
-    o = 8u + 13u + FG_PQ_MAX_EVENTS;
+    o = 8u + 14u + FG_PQ_MAX_EVENTS;
     if (st == FG_OK) {
         FG_T1_RELOAD = 0xFFFFFFFFu;
         FG_T1_VALUE = 0xFFFFFFFFu;
@@ -103,7 +103,7 @@ int main(void)
         while (fg_pq_tick < fg_pq_n_ticks) {
             const uint32_t ev = fg_pers_step(&fg_pq_pers, 0u); /* preempted by every tick */
             if (ev != FG_PERS_EV_NONE && n_events < FG_PQ_MAX_EVENTS) {
-                fg_pq_out[8u + 13u + n_events] = (fg_pq_tick << 8) | ev;
+                fg_pq_out[8u + 14u + n_events] = (fg_pq_tick << 8) | ev;
                 n_events += 1u;
                 if (ev == FG_PERS_EV_INSTALLED) { /* the image as the task staged it in the slot */
                     uint32_t len = 0u;
@@ -129,13 +129,13 @@ int main(void)
     for (i = 0u; i < FG_PERS_N_REASONS; ++i) {
         fg_pq_out[9u + i] = fg_pq_pers.rejected[i];
     }
-    fg_pq_out[14] = fg_pq_pers.skipped;
-    fg_pq_out[15] = fg_pq_pers.fitted;
-    fg_pq_out[16] = fg_pq_pers.installed;
-    fg_pq_out[17] = fg_pq_pers.confirmed;
-    fg_pq_out[18] = fg_pq_pers.rolled_back;
-    fg_pq_out[19] = fg_pq_pers.failed;
-    fg_pq_out[20] = (uint32_t)fg_pq_torque;
+    fg_pq_out[15] = fg_pq_pers.skipped;
+    fg_pq_out[16] = fg_pq_pers.fitted;
+    fg_pq_out[17] = fg_pq_pers.installed;
+    fg_pq_out[18] = fg_pq_pers.confirmed;
+    fg_pq_out[19] = fg_pq_pers.rolled_back;
+    fg_pq_out[20] = fg_pq_pers.failed;
+    fg_pq_out[21] = (uint32_t)fg_pq_torque;
     fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_pq_out,
                                             4u * (o + blob_words)));
 }

@@ -25,7 +25,8 @@ N_TESTS = 8
 MAX_SAMPLES = 256  # FG_PERS_MAX_SAMPLES
 MAX_TREES = 128  # FG_PERS_MAX_TREES
 BAND_ANY, BAND_COMFORTABLE, BAND_FAST = 0, 1, 2
-REASONS = ("short", "long", "range", "fit", "busy")
+REASONS = ("short", "long", "range", "fit", "busy", "torque")
+TAU_NONE = -(2**31)  # FG_PERS_TAU_NONE: a tick without a torque (fg_pers_sample on a rig)
 EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band")
 EV = {name: i for i, name in enumerate(EVENTS)}
 
@@ -51,6 +52,11 @@ class PersonaliseConfig:
     weight: int = 1
     speed_aware: int = 1
     worse_pct: int = 50
+    rig_torque: int = 0  # 1: a measured torque channel beside x (gated, resampled; judges the trial)
+    target_measured: int = 0  # 1 (needs rig_torque): fit to the cycle's measured torque, not the normative table
+    tau_min: int = -32768  # rig_torque: a sample is valid in [tau_min, tau_max] (leaf Q format)
+    tau_max: int = 32767
+    tau_span_min: int = 0  # rig_torque: the cycle's torque span must reach this (stuck channel)
     seed: int = 0
     n_trees: int = 10
     max_depth: int = 6
@@ -65,14 +71,17 @@ class PersonaliseConfig:
               and 2 <= self.min_samples <= self.max_samples <= MAX_SAMPLES and self.confirm_cycles >= 1
               and self.weight >= 1 and self.speed_aware in (0, 1) and 0 <= self.worse_pct <= 1000 and -32768 <= self.r2_min_q15 <= 32768
               and 1 <= self.n_trees <= MAX_TREES and len(self.feat_min) == nf == len(self.feat_max) == len(self.span_min)
-              and self.threshold_rule in (0, 1) and 0 <= self.max_features <= 16)
+              and self.threshold_rule in (0, 1) and 0 <= self.max_features <= 16
+              and self.rig_torque in (0, 1) and self.target_measured in (0, self.rig_torque)
+              and -32768 <= self.tau_min <= self.tau_max <= 32767 and 0 <= self.tau_span_min <= 65535)
         if not ok:
             raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
 
     def c_fields(self) -> dict[str, Any]:
         """The ``fg_pers_config_t`` initialiser (cffi)."""
         names = ("n_features hs_feature hs_arm hs_fire decimate min_samples max_samples fast_below confirm_cycles "
-                 "weight speed_aware worse_pct r2_min_q15 r2_skip_q15 seed").split()
+                 "weight speed_aware worse_pct rig_torque target_measured tau_min tau_max tau_span_min r2_min_q15 "
+                 "r2_skip_q15 seed").split()
         out: dict[str, Any] = {n: int(getattr(self, n)) for n in names}
         out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
                    fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,
@@ -131,8 +140,9 @@ class Personaliser:
         self.ab = _Ab(self.base)
         self.phase = self.armed = self.recording = 0
         self.rows: list[np.ndarray] = []
-        self.overflow = False
-        self.ready: tuple[np.ndarray, bool] | None = None
+        self.taus: list[int] = []
+        self.overflow = self.tbad = False
+        self.ready: tuple[np.ndarray, bool, np.ndarray, bool] | None = None
         self.band = BAND_ANY
         self.trial_band = BAND_ANY
         self.good = 0
@@ -152,8 +162,10 @@ class Personaliser:
         return self._forest([a for a in self.ab.active if band == BAND_ANY or a[1] in (BAND_ANY, band)])
 
     # ------------------------------------------------------------------ tick side
-    def sample(self, x: np.ndarray) -> None:
-        """``fg_pers_sample``: one feature vector (int16, n_features)."""
+    def sample(self, x: np.ndarray, tau: int | None = None) -> None:
+        """``fg_pers_sample`` (``tau`` None) / ``fg_pers_sample_rig``: one feature vector (int16,
+        n_features) and the rig's torque (int32, leaf Q format, before saturation)."""
+        tau = TAU_NONE if tau is None else int(tau)
         c = self.cfg
         keep = self.phase == 0
         self.phase = 0 if self.phase + 1 >= c.decimate else self.phase + 1
@@ -165,34 +177,39 @@ class Personaliser:
         elif v <= c.hs_fire:
             self.armed = 0
             if self.recording:
-                self._push(x)
+                self._push(x, tau)
                 if self.ready is None:
-                    self.ready = (np.array(self.rows, dtype=np.int16), self.overflow)
+                    self.ready = (np.array(self.rows, dtype=np.int16), self.overflow,
+                                  np.array(self.taus, dtype=np.int16), self.tbad)
                 else:
                     self.rejected["busy"] += 1
-            self.recording, self.rows, self.overflow = 1, [], False
+            self.recording, self.rows, self.taus, self.overflow, self.tbad = 1, [], [], False, False
         if self.recording:
-            self._push(x)
+            self._push(x, tau)
 
-    def _push(self, x: np.ndarray) -> None:
-        if len(self.rows) >= self.cfg.max_samples:
+    def _push(self, x: np.ndarray, tau: int) -> None:
+        c = self.cfg
+        if len(self.rows) >= c.max_samples:
             self.overflow = True
-        else:
-            self.rows.append(np.asarray(x[: self.cfg.n_features], dtype=np.int16).copy())
+            return
+        self.rows.append(np.asarray(x[: c.n_features], dtype=np.int16).copy())
+        if c.rig_torque:  # saturated into [tau_min, tau_max]; a value outside marks the cycle
+            self.tbad = self.tbad or not c.tau_min <= tau <= c.tau_max
+            self.taus.append(min(max(tau, c.tau_min), c.tau_max))
 
     # ------------------------------------------------------------------ task side
     def step(self, envelope_fallback: bool = False) -> str:
         """``fg_pers_step``: process at most one finished cycle; returns the event name."""
         if self.ready is None:
             return "none"
-        buf, too_long = self.ready
+        buf, too_long, taus, tbad = self.ready
         self.ready = None
         self.cycles += 1
-        ev, info = self._process(buf, too_long, envelope_fallback)
+        ev, info = self._process(buf, too_long, envelope_fallback, taus, tbad)
         self.log.append(dict(info, event=ev, cycle=self.cycles))
         return ev
 
-    def _gate(self, buf: np.ndarray, too_long: bool) -> str | None:
+    def _gate(self, buf: np.ndarray, too_long: bool, taus: np.ndarray, tbad: bool) -> str | None:
         c = self.cfg
         if too_long:
             return "long"
@@ -202,21 +219,27 @@ class Personaliser:
         for f in range(c.n_features):
             if lo[f] < c.feat_min[f] or hi[f] > c.feat_max[f] or hi[f] - lo[f] < c.span_min[f]:
                 return "range"
+        if c.rig_torque and (tbad or int(taus.max()) - int(taus.min()) < c.tau_span_min):
+            return "torque"
         return None
 
-    def _process(self, buf: np.ndarray, too_long: bool, fallback: bool) -> tuple[str, dict[str, Any]]:
+    def _process(self, buf: np.ndarray, too_long: bool, fallback: bool, taus: np.ndarray,
+                 tbad: bool) -> tuple[str, dict[str, Any]]:
         c = self.cfg
-        reason = self._gate(buf, too_long)
+        reason = self._gate(buf, too_long, taus, tbad)
         if reason is not None:
             self.rejected[reason] += 1
             return "rejected", {"reason": reason, "samples": int(buf.shape[0])}
         m = buf.shape[0]
         X = resample_q(buf)
         self.band = BAND_FAST if m - 1 < c.fast_below else BAND_COMFORTABLE
-        target = self.normative[self.band - 1]
-        info: dict[str, Any] = {"samples": m, "band": self.band, "X": X, "target": target}
-        ok, sse_base = r2_at_least(FixedPointForest.from_words(self.base, self.abi.input_frac_bits,
-                                                               self.abi.leaf_frac_bits).predict_q(X), target, c.r2_min_q15)
+        norm = self.normative[self.band - 1]
+        tq = resample_q(taus[:, None])[:, 0] if c.rig_torque else None  # the same rows, the same rule
+        target = tq if c.target_measured else norm  # what the fit and the gates use
+        judge = tq if c.rig_torque else norm  # what a trial cycle is judged on
+        info: dict[str, Any] = {"samples": m, "band": self.band, "X": X, "target": target, "measured": tq}
+        base_pred = FixedPointForest.from_words(self.base, self.abi.input_frac_bits, self.abi.leaf_frac_bits).predict_q(X)
+        ok, sse_base = r2_at_least(base_pred, target, c.r2_min_q15)
         info["sse_base"] = sse_base
         if not ok:
             self.rejected["fit"] += 1
@@ -225,7 +248,9 @@ class Personaliser:
             if self.band != self.trial_band:
                 self._rollback()  # a trial is judged on consecutive cycles of its band
                 return "other_band", info
-            _, sse = r2_at_least(self.model().predict_q(X), target, 0)
+            if judge is not target:
+                sse_base = info["sse_base"] = r2_at_least(base_pred, judge, 0)[1]
+            _, sse = r2_at_least(self.model().predict_q(X), judge, 0)
             info["sse_active"] = sse
             if fallback or sse * 100 > sse_base * (100 + c.worse_pct):
                 self._rollback()
@@ -290,6 +315,11 @@ class Personaliser:
         self.good = 0
 
     @property
+    def last_sse(self) -> tuple[int, int]:
+        """``fg_pers_t.last_sse_base / last_sse_active``: the SSEs of the last step that computed them."""
+        return tuple(next((e[k] for e in reversed(self.log) if k in e), 0) for k in ("sse_base", "sse_active"))
+
+    @property
     def counters(self) -> dict[str, Any]:
         """The counters of ``fg_pers_t`` (rejections per reason included)."""
         return {"cycles": self.cycles, "rejected": dict(self.rejected), "skipped": self.skipped, "fitted": self.fitted,
@@ -351,13 +381,22 @@ def render_normative(table: np.ndarray, leaf_frac_bits: int, n_cycles: tuple[int
                                                         n_cycles=n_cycles, source=source, version=__version__)
 
 
+def rig_torque_q(torque: np.ndarray, leaf_frac_bits: int) -> np.ndarray:
+    """The rig's torque channel as the task takes it (``fg_pers_sample_rig``): ``rint(t·2^f)`` in the
+    leaf Q format, int32, *not* saturated (the task saturates and rejects out-of-range cycles)."""
+    q = np.rint(np.asarray(torque, float) * 2.0**leaf_frac_bits)
+    return np.clip(np.nan_to_num(q, nan=TAU_NONE), TAU_NONE, 2**31 - 1).astype(np.int32)
+
+
 def default_config(fp: Any, X_reference: np.ndarray, fs_hz: int = 1000, n_trees: int = 10, max_depth: int = 6,
-                   **overrides: Any) -> PersonaliseConfig:
+                   y_reference: np.ndarray | None = None, **overrides: Any) -> PersonaliseConfig:
     """A configuration for a quantized forest ``fp``: heel strikes from its ``shank_velocity`` input,
     100 Hz kept samples, strides of 0.6..2.0 s, feature envelope = the reference features' range
     (``X_reference``, physical units) widened by 25 % of its span (saturated int16 values excluded), a
     stuck sensor = a feature whose span over the cycle is below a tenth of that range; the segment's
-    weight makes it count as much as the base (base trees / n_trees)."""
+    weight makes it count as much as the base (base trees / n_trees). ``y_reference`` (torques, N·m/kg):
+    the rig's torque envelope the same way (range widened by 25 % of its span, a stuck channel = a span
+    below a tenth of it); without it any int16 torque is valid."""
     names = list(fp.feature_names)
     if "shank_velocity" not in names:
         raise DataError("on-device personalisation detects heel strikes from the shank_velocity input; "
@@ -381,6 +420,11 @@ def default_config(fp: Any, X_reference: np.ndarray, fs_hz: int = 1000, n_trees:
         feat_max=tuple(int(min(32766, v)) for v in hi + span // 4),
         span_min=tuple(int(v) for v in span // 10), weight=max(1, round(base_trees / n_trees)),
         n_trees=n_trees, max_depth=max_depth)
+    if y_reference is not None:
+        t = np.clip(np.rint(np.asarray(y_reference, float) * 2.0**fp.leaf_frac_bits), -32768, 32767)
+        t_span = int(t.max() - t.min())
+        args.update(tau_min=int(max(-32768, t.min() - t_span // 4)), tau_max=int(min(32767, t.max() + t_span // 4)),
+                    tau_span_min=t_span // 10)
     args.update(overrides)
     return PersonaliseConfig(**args)
 
@@ -430,7 +474,7 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
            local_key: bytes = bytes(range(32)), fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
-           m4_work: Any = None,
+           m4_work: Any = None, target: str = "normative", rig: bool = False,
            **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.personalise_c`) and its Python specification
     over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
@@ -438,7 +482,9 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     vs the model the device ran on the ticks after the confirm (measured torque and normative target).
     The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
     ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
-    first (:mod:`forestgen.personalise_m4`)."""
+    first (:mod:`forestgen.personalise_m4`). ``target="measured"``: the rig's torque channel (the recorded
+    ankle moment, :func:`rig_torque_q`) is the fit target and judges the trial; ``rig=True`` with the
+    normative target: the rig's torque only judges the trial."""
     from .abslots import FlashGeometry
     from .data import load_cycles
     from .device_features import DeviceFeatureConfig
@@ -454,17 +500,23 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     ref = load_cycles()
     if subject not in {c.subject for c in ref}:
         raise DataError(f"unknown subject {subject!r}; known: {', '.join(sorted({c.subject for c in ref}))}")
+    if target not in ("normative", "measured"):
+        raise DataError(f"target is 'normative' or 'measured', not {target!r}")
     ds = build_dataset(ref, FeatureConfig(fset, causal=True))
-    cfg = default_config(fp, ds.X[ds.groups != subject], fs_hz, **overrides)
+    others = ds.groups != subject
+    measured = target == "measured"
+    overrides = {"rig_torque": int(measured or rig), "target_measured": int(measured), **overrides}
+    cfg = default_config(fp, ds.X[others], fs_hz, y_reference=ds.y[others], **overrides)
     table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
     stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
     base = list(fp.segments[:1])
     abi = BaseAbi.from_forest(fp)
+    tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
     py = Personaliser(cfg, base, abi, table, local_key)
-    ev_py = run_stream(py, stream.X)
+    ev_py = run_stream(py, stream.X, tau=tau)
     # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
     c = CPersonaliser(cfg, base, abi, table, local_key, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
-    ev_c, out = c.run(stream.X)
+    ev_c, out = c.run(stream.X, tau=tau)
     mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
                      if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
     base_out = FixedPointForest.from_words(base, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(stream.X)
@@ -493,12 +545,14 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
                                 chunk_words=cfg.n_trees * (2 * ROWS - 1))]}
 
 
-def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> list[tuple[int, str]]:
-    """Feed ``X`` (ticks × n_features int16) to a task (:class:`Personaliser` or the C one): sample then
-    step every tick; returns ``(tick, event)`` for every step that did something."""
+def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,
+               tau: np.ndarray | None = None) -> list[tuple[int, str]]:
+    """Feed ``X`` (ticks × n_features int16; ``tau``: the rig's torque per tick, int32 leaf Q) to a task
+    (:class:`Personaliser` or the C one): sample then step every tick; returns ``(tick, event)`` for
+    every step that did something."""
     out = []
     for k, x in enumerate(np.asarray(X, dtype=np.int16)):
-        task.sample(x)
+        task.sample(x, None if tau is None else int(tau[k]))
         ev = task.step(bool(fallback[k]) if fallback is not None else False)
         if ev != "none":
             out.append((k, ev))
@@ -506,4 +560,4 @@ def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None) -> 
 
 
 __all__ = ["PersonaliseConfig", "Personaliser", "resample_q", "r2_at_least", "run_stream", "REASONS", "EVENTS",
-           "normative_table", "render_normative", "default_config", "walking_stream", "WalkStream", "replay"]
+           "normative_table", "render_normative", "default_config", "rig_torque_q", "TAU_NONE", "walking_stream", "WalkStream", "replay"]

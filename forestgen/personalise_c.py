@@ -30,37 +30,44 @@ _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
                  max_features, first_tree, keep_sort; } fg_fit_config_t;
 typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint16_t decimate, min_samples,
-                 max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct; int32_t r2_min_q15,
+                 max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct, rig_torque,
+                 target_measured; int16_t tau_min, tau_max; uint16_t tau_span_min; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
                  fg_fit_config_t fit; } fg_pers_config_t;
 typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
-typedef struct { uint32_t cycles; uint32_t rejected[5]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
+typedef struct { uint32_t cycles; uint32_t rejected[6]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
-                 ...; } fg_pers_t;
+                 int64_t last_sse_base, last_sse_active; ...; } fg_pers_t;
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 void fg_pers_sample(fg_pers_t *p, const int16_t *x);
+void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau);
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
 void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_t n_features, int16_t *out);
 uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t r2_q15, int64_t *sse);
-uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32_t n, uint32_t nf,
-                          const uint8_t *fallback, int32_t *model_out, uint32_t *event);
+uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, uint32_t start, uint32_t n,
+                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, uint32_t *event);
 #define FG_PERS_MAX_FEATURES ...
 #define FG_PERS_CHUNK_WORDS ...
 """
 _SOURCE = """#include "fg_personalise.h"
 int sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }
 /* Ticks start..n-1: the loop's model output (model_out[k], the model running in that tick), then
- * sample + step; stops after the first step that did something (returns its tick, *event). */
-uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, uint32_t start, uint32_t n, uint32_t nf,
-                          const uint8_t *fallback, int32_t *model_out, uint32_t *event)
+ * sample (with the rig's torque tau[k] unless tau is NULL) + step; stops after the first step that
+ * did something (returns its tick, *event). */
+uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, uint32_t start, uint32_t n,
+                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, uint32_t *event)
 {
     uint32_t k;
     for (k = start; k < n; ++k) {
         model_out[k] = fg_pers_predict(p, X + (size_t)k * nf);
-        fg_pers_sample(p, X + (size_t)k * nf);
+        if (tau != NULL) {
+            fg_pers_sample_rig(p, X + (size_t)k * nf, tau[k]);
+        } else {
+            fg_pers_sample(p, X + (size_t)k * nf);
+        }
         *event = fg_pers_step(p, fallback[k]);
         if (*event != FG_PERS_EV_NONE) {
             return k;
@@ -125,8 +132,12 @@ class CPersonaliser:
         if st != Status.OK:
             raise ToolchainError(f"fg_pers_init refused the configuration: {Status(st).name}")
 
-    def sample(self, x: np.ndarray) -> None:
-        self.lib.fg_pers_sample(self._p, self.ffi.new("int16_t[]", [int(v) for v in x]))
+    def sample(self, x: np.ndarray, tau: int | None = None) -> None:
+        cx = self.ffi.new("int16_t[]", [int(v) for v in x])
+        if tau is None:
+            self.lib.fg_pers_sample(self._p, cx)
+        else:
+            self.lib.fg_pers_sample_rig(self._p, cx, int(tau))
 
     def step(self, envelope_fallback: bool = False) -> str:
         ev = EVENTS[self.lib.fg_pers_step(self._p, int(bool(envelope_fallback)))]
@@ -140,9 +151,11 @@ class CPersonaliser:
         img = self.lib.fg_ab_active_image(self.device._ab, n)
         return bytes(self.ffi.buffer(img, n[0])) if img != self.ffi.NULL else b""
 
-    def run(self, X: np.ndarray, fallback: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:
-        """All ticks of ``X`` in C; ``(tick, event)`` of every step that did something and the output of
-        the model the loop ran at every tick (int32, leaf Q format)."""
+    def run(self, X: np.ndarray, fallback: np.ndarray | None = None,
+            tau: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:
+        """All ticks of ``X`` in C (``tau``: the rig's torque channel per tick, int32 leaf Q); ``(tick,
+        event)`` of every step that did something and the output of the model the loop ran at every
+        tick (int32, leaf Q format)."""
         X = np.ascontiguousarray(X, dtype=np.int16)
         n, nf = X.shape
         fb = np.zeros(n, np.uint8) if fallback is None else np.ascontiguousarray(fallback, dtype=np.uint8)
@@ -150,10 +163,16 @@ class CPersonaliser:
         cx = self.ffi.from_buffer("int16_t[]", X)
         cf = self.ffi.from_buffer("uint8_t[]", fb)
         co = self.ffi.from_buffer("int32_t[]", out)
+        ct = self.ffi.NULL
+        if tau is not None:
+            t = np.ascontiguousarray(tau, dtype=np.int32)
+            if t.shape != (n,):
+                raise ValueError("tau: one int32 torque per tick")
+            ct = self.ffi.from_buffer("int32_t[]", t)
         ev = self.ffi.new("uint32_t *")
         events, k = [], 0
         while k < n:
-            k = self.lib.fg_pers_host_run(self._p, cx, k, n, nf, cf, co, ev)
+            k = self.lib.fg_pers_host_run(self._p, cx, ct, k, n, nf, cf, co, ev)
             if k < n:
                 events.append((k, EVENTS[ev[0]]))
                 if ev[0] == EVENTS.index("installed"):
@@ -192,6 +211,11 @@ class CPersonaliser:
         ok = self.lib.fg_pers_r2_at_least(self.ffi.from_buffer("int32_t[]", p), self.ffi.from_buffer("int16_t[]", t),
                                           int(r2_q15), sse)
         return bool(ok), int(sse[0])
+
+    @property
+    def last_sse(self) -> tuple[int, int]:
+        """(SSE of the base, of the running model) of the last cycle that reached them (trial: on the judge's target)."""
+        return int(self._p.last_sse_base), int(self._p.last_sse_active)
 
     @property
     def last_status(self) -> Status:

@@ -20,7 +20,7 @@ from .personalise import EVENTS, REASONS, PersonaliseConfig
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
-N_HEADER, N_COUNTERS = 8, 13
+N_HEADER, N_COUNTERS = 8, 14
 
 
 @dataclass(frozen=True)
@@ -104,8 +104,8 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     w = np.fromfile(out, dtype="<u4")
     n_events, blob_bytes = int(w[5]), int(w[6])
     c = [int(v) for v in w[N_HEADER : N_HEADER + N_COUNTERS]]
-    counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:6])), "skipped": c[6], "fitted": c[7],
-                "installed": c[8], "confirmed": c[9], "rolled_back": c[10], "failed": c[11]}
+    counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:7])), "skipped": c[7], "fitted": c[8],
+                "installed": c[9], "confirmed": c[10], "rolled_back": c[11], "failed": c[12]}
     ev_off = N_HEADER + N_COUNTERS
     events = [(int(v) >> 8, EVENTS[int(v) & 0xFF]) for v in w[ev_off : ev_off + n_events]]
     raw = w[ev_off + 64 :].tobytes()[:blob_bytes]

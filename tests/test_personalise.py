@@ -36,24 +36,26 @@ def world():
     table, _ = P.normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[SUBJECT])
     cfg = P.default_config(fp, ds.X[train])
     stream = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp))
-    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "table": table, "cfg": cfg, "stream": stream}
+    return {"fp": fp, "abi": BaseAbi.from_forest(fp), "table": table, "cfg": cfg, "stream": stream,
+            "X_ref": ds.X[train], "y_ref": ds.y[train]}
 
 
-def _both(w, X, cfg=None, fallback=None, **device):
-    """(Python task, C task, Python events, C events, C model outputs) over the ticks X."""
+def _both(w, X, cfg=None, fallback=None, tau=None, **device):
+    """(Python task, C task, Python events, C events, C model outputs) over the ticks X (tau: the rig's torque)."""
     from forestgen.personalise_c import CPersonaliser
 
     cfg = cfg or w["cfg"]
     py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
-    ev_py = P.run_stream(py, X, fallback)
+    ev_py = P.run_stream(py, X, fallback, tau)
     c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY, **device)
-    ev_c, out = c.run(X, fallback)
+    ev_c, out = c.run(X, fallback, tau)
     return py, c, ev_py, ev_c, out
 
 
 def _same(py, c, ev_py, ev_c):
     assert ev_c == ev_py
     assert c.counters == py.counters
+    assert c.last_sse == py.last_sse  # the gate's and the judge's errors, on the same targets
     assert len(c.blobs) == len(py.blobs)
     for a, b in zip(c.blobs, py.blobs):
         wa, wb = np.frombuffer(a, "<u4"), np.frombuffer(b, "<u4")
@@ -197,6 +199,98 @@ def test_strict_trial_rule_and_envelope_fallback_roll_back(world):
     py, c, ev_py, ev_c, _ = _both(world, X, fallback=fb)
     _same(py, c, ev_py, ev_c)
     assert [e for _, e in ev_c][:2] == ["installed", "rolled_back"]
+
+
+# ------------------------------------------------------------------------------ a rig that measures torque
+
+
+def _rig(w, **kw):
+    """The rig configuration: the torque channel's envelope from the reference torques (other subjects)."""
+    return P.default_config(w["fp"], w["X_ref"], y_reference=w["y_ref"], rig_torque=1, **kw)
+
+
+def test_rig_measured_target_fits_the_measured_torque_c_equals_python(world):
+    """target_measured: the recorded ankle moment as the rig's torque channel is buffered beside x,
+    resampled by the same rule, fitted to and judged on; C == Python (events, counters, blob bytes)."""
+    s = world["stream"]
+    tau = P.rig_torque_q(s.torque, world["fp"].leaf_frac_bits)
+    cfg = _rig(world, target_measured=1)
+    py, c, ev_py, ev_c, out = _both(world, s.X, cfg, tau=tau)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:4] == ["installed", "good", "good", "confirmed"]
+    first = py.log[0]
+    # the target is the cycle's own torque, resampled like X: the buffered ticks of that cycle
+    a = next(k for k, _ in ev_c) - (first["samples"] - 1) * cfg.decimate
+    kept = tau[a : a + first["samples"] * cfg.decimate : cfg.decimate]
+    assert np.array_equal(first["target"], P.resample_q(kept[:, None].astype(np.int16))[:, 0])
+    assert not np.array_equal(first["target"], world["table"][first["band"] - 1])
+    seg = forestgen.fit_segment_q(first["X"], first["target"], cfg.n_trees, cfg.max_depth, cfg.seed, threshold="mid",
+                                  max_features=cfg.max_features, weight=cfg.weight)
+    assert np.array_equal(first["segment"].nodes, seg.nodes)
+    # fitted to the user's torque, the device after the confirm explains the measured torque better than the base
+    from forestgen.metrics import r2_score
+
+    k = ev_c[3][0] + 1
+    assert r2_score(s.torque[k:], out[k:] * 2.0**-world["fp"].leaf_frac_bits) > r2_score(
+        s.torque[k:], world["fp"].predict_q(s.X[k:]) * 2.0**-world["fp"].leaf_frac_bits)
+
+
+def test_rig_adversarial_torque_is_rejected_and_saturated_in_c_and_python(world):
+    """Saturated (beyond the envelope, int32 extremes), stuck or missing torque: the cycle is rejected
+    (reason torque), nothing is fitted on it; C == Python."""
+    s = world["stream"]
+    tau = P.rig_torque_q(s.torque, world["fp"].leaf_frac_bits)
+    cfg = _rig(world, target_measured=1)
+    a, b = _cycle_ticks(world, 1)
+    spike, stuck, extreme = tau.copy(), tau.copy(), tau.copy()
+    spike[a + 300] = cfg.tau_max + 1  # one tick beyond the envelope (a saturated sensor)
+    stuck[a + 20 : b + 20] = tau[a + 20]  # the channel stuck for one cycle
+    extreme[a + 300], extreme[a + 310] = 2**31 - 1, -(2**31)  # int32 extremes (the latter = no torque)
+    for name, t in (("spike", spike), ("stuck", stuck), ("extreme", extreme)):
+        py, c, ev_py, ev_c, _ = _both(world, s.X, cfg, tau=t)
+        _same(py, c, ev_py, ev_c)
+        assert c.counters["rejected"]["torque"] == 1, name
+    edge = tau.copy()
+    edge[a + 300], edge[a + 310] = cfg.tau_max, cfg.tau_min  # at the envelope's ends: valid
+    py, c, ev_py, ev_c, _ = _both(world, s.X, cfg, tau=edge)
+    _same(py, c, ev_py, ev_c)
+    assert c.counters["rejected"]["torque"] == 0 and c.counters["installed"] >= 1
+    py, c, ev_py, ev_c, _ = _both(world, s.X, cfg)  # a rig configuration fed without torque (fg_pers_sample)
+    _same(py, c, ev_py, ev_c)
+    assert c.counters["rejected"]["torque"] == c.counters["cycles"] > 0 and not c.blobs
+    with pytest.raises(forestgen.errors.DataError):
+        P.PersonaliseConfig(**{**world["cfg"].__dict__, "target_measured": 1})  # measured target without a rig
+
+
+def test_rig_judges_a_harmful_segment_on_later_cycles_and_rolls_it_back(world):
+    """A harmful update: during the first cycle the torque channel lags 100 ms (a latency fault; in
+    range, so every gate passes), and the segment fitted to it would look better than the base on that
+    cycle. The trial is judged on the measured torque of the *following* cycle (held out) and rolled
+    back at the default 50 % slack; C == Python."""
+    s = world["stream"]
+    tau = P.rig_torque_q(s.torque, world["fp"].leaf_frac_bits)
+    cfg = _rig(world, target_measured=1)
+    a, b = _cycle_ticks(world, 1)
+    bad = tau.copy()
+    bad[a - 100 : b + 100] = tau[a - 200 : b]
+    py, c, ev_py, ev_c, _ = _both(world, s.X, cfg, tau=bad)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:2] == ["installed", "rolled_back"]
+    fitted, judged = py.log[0], py.log[1]
+    trial = FixedPointForest.from_words([world["fp"].segments[0], fitted["segment"]], world["abi"].input_frac_bits,
+                                        world["abi"].leaf_frac_bits)
+    assert P.r2_at_least(trial.predict_q(fitted["X"]), fitted["target"], 0)[1] < fitted["sse_base"]  # looks good there
+    assert judged["sse_active"] * 100 > judged["sse_base"] * (100 + cfg.worse_pct)  # worse on the next cycle
+    assert np.array_equal(judged["target"], judged["measured"])
+    k = ev_c[1][0]
+    py, c, ev_py, ev_c, _ = _both(world, s.X[: k + 1], cfg, tau=bad[: k + 1])  # the walk up to the rollback
+    _same(py, c, ev_py, ev_c)
+    assert c.device.state["slot"] == -1 and c.device.state["trial"] == 0  # back on the base model
+    # normative fit, the rig's torque only judges: the same walk, C == Python on the judge's errors too
+    py, c, ev_py, ev_c, _ = _both(world, s.X, _rig(world), tau=tau)
+    _same(py, c, ev_py, ev_c)
+    assert py.log[1]["target"] is not py.log[1]["measured"] and c.last_sse[0] == P.r2_at_least(
+        world["fp"].predict_q(py.log[-1]["X"]), py.log[-1]["measured"], 0)[1]
 
 
 def _cycle_ticks(w, i):
@@ -405,7 +499,7 @@ def test_detector_thresholds_are_exact(world):
     assert c.counters["cycles"] >= 2
 
 
-SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed or study_size or clinic_segments"
+SANITIZED_TESTS = "real_gait or adversarial or resample or power or detector or two_speed or study_size or clinic_segments or rig_"
 
 
 def test_c_task_is_clean_under_asan_ubsan():
@@ -429,7 +523,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
                         "-k", SANITIZED_TESTS], env=env, cwd=repo, capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0 and "8 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
+    assert r.returncode == 0 and "11 passed" in r.stdout, (r.stdout[-3000:], r.stderr[-3000:])
 
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):

@@ -48,6 +48,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--m4-cost", action="store_true",
                    help="also measure the Cortex-M4 cost of the background step that installs first (emulated: "
                         "instructions, cycles, ms at 168 MHz, RAM, stack, code; docs/personalise.md)")
+    p.add_argument("--target", choices=("normative", "measured"), default="normative",
+                   help="fit target: the normative torque of the band (flash table, default) or the rig's measured "
+                        "torque (the recorded ankle moment as the rig's torque channel; it also judges the trial)")
+    p.add_argument("--rig-judge", action="store_true",
+                   help="with --target normative: the rig's measured torque judges the trial (held-out cycles)")
 
 
 def _base(path: Path) -> Any:
@@ -74,6 +79,11 @@ def run(args: argparse.Namespace) -> int:
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
     fp = _base(args.model)
+    if args.m4_cost and (args.target == "measured" or args.rig_judge):
+        from ..errors import DataError
+
+        raise DataError("--m4-cost measures the step with the normative target (the bench image has no torque "
+                        "channel); drop --target measured / --rig-judge")
     if args.m4_cost:
         from ..target.toolchain import find_toolchain
 
@@ -81,12 +91,14 @@ def run(args: argparse.Namespace) -> int:
     work = Path(tempfile.mkdtemp(prefix="fg_pers_m4_")) if args.m4_cost else None
     res = replay(fp, args.subject, args.cycles, args.repeats, m4_work=work, n_trees=args.trees, max_depth=args.depth,
                  confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
-                 speed_aware=0 if args.plain else 1,
+                 speed_aware=0 if args.plain else 1, target=args.target, rig=args.rig_judge,
                  normative_lag_ms=NORMATIVE_LAG_MS if args.normative_lag_ms is None else args.normative_lag_ms,
                  r2_skip_q15=32769 if args.skip_above is None else int(round(args.skip_above * 32768)))
     c = res["counters"]
+    judge = "measured torque" if res["config"].rig_torque else "normative target"
     print(f"# on-device personalisation: subject {res['subject']}, {len(res['cycles'])} recorded cycles "
-          f"({', '.join(dict.fromkeys(res['cycles']))}), {res['ticks']} ticks at 1 kHz")
+          f"({', '.join(dict.fromkeys(res['cycles']))}), {res['ticks']} ticks at 1 kHz; target {args.target}, "
+          f"trial judged on the {judge}")
     print()
     print("| cycles seen | " + " | ".join(f"rejected {r}" for r in REASONS) +
           " | skipped | fitted | installed | confirmed | rolled back | failed |")
