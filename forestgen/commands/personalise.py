@@ -76,14 +76,14 @@ def run(args: argparse.Namespace) -> int:
     from ..outputs import check_output, write_atomic
     from ..personalise import NORMATIVE_LAG_MS, REASONS, replay
 
-    if args.write_normative is not None:
-        check_output(args.write_normative)  # a bad path fails before any work
-    fp = _base(args.model)
     if args.m4_cost and (args.target == "measured" or args.rig_judge):
         from ..errors import DataError
 
         raise DataError("--m4-cost measures the step with the normative target (the bench image has no torque "
                         "channel); drop --target measured / --rig-judge")
+    if args.write_normative is not None:
+        check_output(args.write_normative)  # a bad path fails before any work
+    fp = _base(args.model)
     if args.m4_cost:
         from ..target.toolchain import find_toolchain
 
