@@ -5,6 +5,7 @@
  * fg_board_mps2.c), selected by the build (examples/m4_firmware BOARD=...):
  *   fg_board_clock_init()   core clock, flash wait states, caches; returns the core clock in Hz
  *   fg_board_watchdog_start() / fg_board_watchdog_feed()   independent hardware watchdog
+ *   fg_board_flash_bank_bytes()  the flash bank size (the A/B layer's bank rule, fg_flash_sim.h)
  *
  * Application hooks: REQUIRED, no weak defaults. A firmware that does not define one of them (or
  * misspells it) fails to link, instead of commanding a constant torque:
@@ -29,6 +30,9 @@ extern "C" {
 
 uint32_t fg_board_clock_init(void);
 uint32_t fg_board_clock_source(void);
+/* Bytes of one flash bank (erasing or programming stalls every read of its bank): fill
+ * fg_flash_t.bank_size with it (docs/personalise.md "Flash stalls"); 0 = no on-chip flash. */
+uint32_t fg_board_flash_bank_bytes(void);
 void fg_board_watchdog_start(void);
 void fg_board_watchdog_feed(void);
 

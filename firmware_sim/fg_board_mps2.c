@@ -31,6 +31,11 @@ uint32_t fg_board_clock_source(void)
     return FG_CLOCK_FIXED;
 }
 
+uint32_t fg_board_flash_bank_bytes(void)
+{
+    return 0u; /* no on-chip flash: code and data in SSRAM */
+}
+
 void fg_board_watchdog_start(void)
 {
     FG_WDOG_LOCK = FG_WDOG_UNLOCK_KEY;

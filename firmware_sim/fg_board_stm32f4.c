@@ -12,6 +12,11 @@
  * Voltage: regulator scale 1 (needed above 144 MHz); no over-drive (F429 only needs it above 168 MHz).
  * Watchdog: IWDG on the ~32 kHz LSI, prescaler /32 (~1 ms per count), reload FG_IWDG_RELOAD
  * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
+ * Flash banks (RM0090 "Embedded flash memory"): F405/407 one bank of 1 MB (sectors 0-3 16 KB, 4 64 KB,
+ * 5-11 128 KB); F42x/43x 2 MB two banks of 1 MB (each 4 x 16 KB, 64 KB, 7 x 128 KB; read-while-write).
+ * An erase or program stalls every fetch from its bank (DS8626, x32: word 16 us typ / 100 us max,
+ * 128 KB sector 1 s / 2 s, 16 KB 250 / 500 ms); no erase suspend. The tick (vector table, ISR, walk,
+ * tables) must not read the bank being written: docs/personalise.md "Flash stalls".
  */
 #include <stdint.h>
 
@@ -127,6 +132,13 @@ uint32_t fg_board_clock_init(void)
 uint32_t fg_board_clock_source(void)
 {
     return fg_clock_source;
+}
+
+uint32_t fg_board_flash_bank_bytes(void)
+{
+    /* F405/407: the whole 1 MB is one bank; F429 (2 MB): bank 1 at 0x08000000, bank 2 at 0x08100000.
+     * (A 1 MB F42x with the DB1M option bit has two 512 KB banks: not this board's default.) */
+    return 1024u * 1024u;
 }
 
 void fg_board_watchdog_start(void)

@@ -12,7 +12,19 @@
  *   words 0..7   ticks served, late ticks, max entry latency, max ISR time (timer counts), reload,
  *                n_events, blob bytes written, status
  *   then         the fg_pers_t counters (cycles, rejected[6], skipped, fitted, installed, confirmed,
- *                rolled_back, failed), the events (tick << 8 | event), every installed blob.
+ *                rolled_back, failed), the last torque, the flash words (sector erases, program units,
+ *                stall window total, ticks the ISR stalled, longest ISR stall, tick of the first erase),
+ *                the task's last_status,
+ *                the events (tick << 8 | event), every installed blob.
+ *
+ * Flash stalls (docs/personalise.md "Flash stalls"): the simulated flash (a RAM array, FG_PQ_SECTOR x
+ * (2 + 2 FG_PQ_SLOT_SECTORS)) is split into banks of FG_PQ_BANK_SIZE bytes. fg_flash_sim_stall makes
+ * every erase / program unit a stall window of FG_PQ_ERASE_STALL / FG_PQ_PROG_STALL timer counts: a
+ * busy wait in thread mode, interrupts enabled (the CPU runs from memory the operation does not
+ * touch). A tick that reads the bank being erased/programmed - FG_PQ_TICK_IN_BANKS (where this build
+ * declares the ISR, the control law, the walk and the base tables) or the bank of a segment of the view
+ * it walks - waits in the ISR until the window ends (a real part stalls its fetches). FG_PQ_TICK_BANKS
+ * is what the board descriptor tells the A/B layer (fg_flash_t.tick_banks), which refuses such erases.
  */
 #include <stddef.h>
 #include <stdint.h>
@@ -34,10 +46,28 @@
 #ifndef FG_PQ_SLOT_SECTORS
 #define FG_PQ_SLOT_SECTORS 4u /* 16 KiB slots; the study's 100 x depth-10 update needs 80 KiB */
 #endif
+#ifndef FG_PQ_BANK_SIZE
+#define FG_PQ_BANK_SIZE 0u /* 0: no banks declared (one bank, nothing refused) */
+#endif
+#ifndef FG_PQ_TICK_BANKS
+#define FG_PQ_TICK_BANKS 0u /* the board descriptor: banks the tick reads outside the slots */
+#endif
+#ifndef FG_PQ_TICK_IN_BANKS
+#define FG_PQ_TICK_IN_BANKS FG_PQ_TICK_BANKS /* where the build really put them (a wrong descriptor differs) */
+#endif
+#ifndef FG_PQ_ERASE_STALL
+#define FG_PQ_ERASE_STALL 0u /* timer counts one sector erase stalls its bank */
+#endif
+#ifndef FG_PQ_PROG_STALL
+#define FG_PQ_PROG_STALL 0u /* timer counts one program unit stalls its bank */
+#endif
 #define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
-#define FG_PQ_OUT_WORDS (8u + 14u + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
+#define FG_PQ_N_COUNTERS 14u /* cycles, rejected[6], skipped .. failed, the last torque */
+#define FG_PQ_N_FLASH 7u
+#define FG_PQ_EV_OFF (8u + FG_PQ_N_COUNTERS + FG_PQ_N_FLASH)
+#define FG_PQ_OUT_WORDS (FG_PQ_EV_OFF + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
 
 void SysTick_Handler(void);
 
@@ -48,20 +78,91 @@ static fg_pers_t fg_pq_pers;
 static uint32_t fg_pq_out[FG_PQ_OUT_WORDS];
 static volatile uint32_t fg_pq_tick, fg_pq_late, fg_pq_max_latency, fg_pq_max_busy, fg_pq_t0;
 static volatile int32_t fg_pq_torque; /* the model's output of the last tick (the motor command's input) */
+static volatile uint32_t fg_pq_busy_banks, fg_pq_busy_until; /* the flash operation in progress (its window) */
+static uint32_t fg_pq_erases, fg_pq_programs, fg_pq_stall_total, fg_pq_first_erase_tick;
+static volatile uint32_t fg_pq_isr_stalled, fg_pq_isr_max_stall;
+
+static uint32_t fg_pq_now(void)
+{
+    return fg_pq_t0 - FG_T1_VALUE; /* timer counts since SysTick started */
+}
+
+static const uint32_t fg_pq_bank_size = FG_PQ_BANK_SIZE;
+
+/* Wait until the flash operation's window ends (the timer is read every 32 loops: a device register
+ * read is slow on qemu; the window overruns by about 100 instructions). */
+static void fg_pq_wait_window(void)
+{
+    while ((int32_t)(fg_pq_now() - fg_pq_busy_until) < 0) {
+        volatile uint32_t i;
+        for (i = 0u; i < 32u; ++i) {
+        }
+    }
+}
+
+static uint32_t fg_pq_bank_bit(uint32_t off)
+{
+    return (fg_pq_bank_size == 0u) ? 1u : (uint32_t)1u << ((off / fg_pq_bank_size) & 31u);
+}
+
+void fg_flash_sim_stall(const fg_flash_t *fl, uint32_t addr, uint32_t erase)
+{
+    const uint32_t n = (erase != 0u) ? FG_PQ_ERASE_STALL : FG_PQ_PROG_STALL;
+    (void)fl;
+    if (erase != 0u) {
+        if (fg_pq_erases == 0u) {
+            fg_pq_first_erase_tick = fg_pq_tick;
+        }
+        fg_pq_erases += 1u;
+    } else {
+        fg_pq_programs += 1u;
+    }
+    if (n == 0u) {
+        return;
+    }
+    fg_pq_busy_until = fg_pq_now() + n;
+    fg_pq_busy_banks = fg_pq_bank_bit(addr); /* written last: the window is open */
+    fg_pq_wait_window(); /* the operation runs; thread mode waits, every tick preempts it */
+    fg_pq_busy_banks = 0u;
+    fg_pq_stall_total += n;
+}
+
+/* The banks the tick reads: where the build put its code and tables, and the view's segments in flash. */
+static uint32_t fg_pq_tick_reads(void)
+{
+    const fg_ab_view_t *v = fg_pers_model(&fg_pq_pers);
+    const uintptr_t lo = (uintptr_t)fg_pq_flash_mem;
+    uint32_t i, m = FG_PQ_TICK_IN_BANKS;
+    for (i = 0u; i < v->n_segs; ++i) {
+        const uintptr_t a = (uintptr_t)v->segs[i].nodes;
+        if (a >= lo && a < lo + FG_PQ_FLASH_BYTES) {
+            const uint32_t off = (uint32_t)(a - lo);
+            m |= fg_pq_bank_bit(off) | fg_pq_bank_bit(off + 4u * v->segs[i].n_nodes - 1u);
+        }
+    }
+    return m;
+}
 
 void SysTick_Handler(void)
 {
-    const uint32_t entry = fg_pq_t0 - FG_T1_VALUE; /* timer counts since SysTick started */
+    const uint32_t entry = fg_pq_now();
     const uint32_t k = fg_pq_tick;
     const uint32_t due = (k + 1u) * fg_pq_reload; /* tick k fires one period after tick k - 1 */
     uint32_t done, latency, busy;
+    if ((fg_pq_busy_banks & fg_pq_tick_reads()) != 0u) { /* a fetch from the busy bank: wait for the op */
+        fg_pq_wait_window();
+        fg_pq_isr_stalled = fg_pq_isr_stalled + 1u;
+        if (fg_pq_now() - entry > fg_pq_isr_max_stall) {
+            fg_pq_isr_max_stall = fg_pq_now() - entry;
+        }
+    }
     if (k < fg_pq_n_ticks) {
         const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];
         fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
         fg_pers_sample(&fg_pq_pers, x);
     }
     fg_pq_tick = k + 1u;
-    done = fg_pq_t0 - FG_T1_VALUE;
+    done = fg_pq_now();
     latency = (entry >= due) ? entry - due : 0u;
     busy = done - entry;
     if (latency > fg_pq_max_latency) {
@@ -91,7 +192,9 @@ int main(void)
     fg_status_t st;
     st = fg_pq_boot(&fg_pq_flash, fg_pq_flash_mem, FG_PQ_FLASH_BYTES, FG_PQ_SECTOR, FG_PQ_SLOT_SECTORS, &base,
                     &fg_pq_ab, &fg_pq_pers);
-    o = 8u + 14u + FG_PQ_MAX_EVENTS;
+    fg_pq_flash.bank_size = FG_PQ_BANK_SIZE; /* the board descriptor (boot never erases) */
+    fg_pq_flash.tick_banks = FG_PQ_TICK_BANKS;
+    o = FG_PQ_EV_OFF + FG_PQ_MAX_EVENTS;
     if (st == FG_OK) {
         FG_T1_RELOAD = 0xFFFFFFFFu;
         FG_T1_VALUE = 0xFFFFFFFFu;
@@ -103,7 +206,7 @@ int main(void)
         while (fg_pq_tick < fg_pq_n_ticks) {
             const uint32_t ev = fg_pers_step(&fg_pq_pers, 0u); /* preempted by every tick */
             if (ev != FG_PERS_EV_NONE && n_events < FG_PQ_MAX_EVENTS) {
-                fg_pq_out[8u + 14u + n_events] = (fg_pq_tick << 8) | ev;
+                fg_pq_out[FG_PQ_EV_OFF + n_events] = (fg_pq_tick << 8) | ev;
                 n_events += 1u;
                 if (ev == FG_PERS_EV_INSTALLED) { /* the image as the task staged it in the slot */
                     uint32_t len = 0u;
@@ -136,6 +239,12 @@ int main(void)
     fg_pq_out[19] = fg_pq_pers.rolled_back;
     fg_pq_out[20] = fg_pq_pers.failed;
     fg_pq_out[21] = (uint32_t)fg_pq_torque;
+    {
+        const uint32_t flash[FG_PQ_N_FLASH] = {fg_pq_erases, fg_pq_programs, fg_pq_stall_total, fg_pq_isr_stalled,
+                                               fg_pq_isr_max_stall, fg_pq_first_erase_tick,
+                                               (uint32_t)fg_pq_pers.last_status};
+        fg_pq_copy(&fg_pq_out[8u + FG_PQ_N_COUNTERS], flash, FG_PQ_N_FLASH);
+    }
     fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_pq_out,
                                             4u * (o + blob_words)));
 }

@@ -38,6 +38,8 @@ static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size
     fl->cut_at = 0u;
     fl->tear_bytes = 0u;
     fl->dead = 0u;
+    fl->bank_size = 0u; /* no banks declared: the caller sets its board descriptor */
+    fl->tick_banks = 0u;
     base->nodes = fg_pq_base_nodes;
     base->roots = fg_pq_base_roots;
     base->n_nodes = fg_pq_base_n_nodes;

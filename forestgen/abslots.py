@@ -44,7 +44,8 @@ typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint3
 typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
 typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
 typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
-                 uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; } fg_flash_t;
+                 uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; uint32_t bank_size;
+                 uint32_t tick_banks; } fg_flash_t;
 typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
                  uint32_t security_counter; } fg_ab_record_t;
 typedef int... fg_ab_boot_t;
@@ -220,11 +221,15 @@ def c_crc32(data: bytes) -> int:
 
 @dataclass(frozen=True)
 class FlashGeometry:
-    """Simulated flash: sector (erase) size, program unit, sectors per update slot."""
+    """Simulated flash: sector (erase) size, program unit, sectors per update slot; the board's bank
+    descriptor (``fg_flash_t``): banks of ``bank_size`` bytes from the region's start (0: none declared)
+    and ``tick_banks``, the banks the tick reads outside the slots (bit b = bank b)."""
 
     sector_size: int = 1024
     prog_unit: int = 8
     slot_sectors: int = 8
+    bank_size: int = 0
+    tick_banks: int = 0
 
     @property
     def size(self) -> int:
@@ -260,6 +265,7 @@ class AbDevice:
         self._flash = self.ffi.new("fg_flash_t *")
         self._flash.mem, self._flash.size = self._mem, geometry.size
         self._flash.sector_size, self._flash.prog_unit = geometry.sector_size, geometry.prog_unit
+        self._flash.bank_size, self._flash.tick_banks = geometry.bank_size, geometry.tick_banks
         self._ab = self.ffi.new("fg_ab_t *")
         self._image: Any = None
         self.boot()

@@ -93,6 +93,7 @@ class Status(IntEnum):
     BASE = 20
     ROLLBACK = 21
     UNSIGNED = 22
+    BANK = 23  # erase refused: the tick reads that flash bank (firmware_sim/ab/fg_flash_sim.h)
 
 
 class BlobError(ModelFormatError):

@@ -4,6 +4,8 @@ the SysTick interrupt, the task in thread mode (docs/personalise.md, "Never dela
 
 :func:`run_on_qemu` links the recording, base model, board key, normative table and configuration
 into the image, runs it and returns what the device did plus the ISR's deadline statistics.
+:class:`FlashModel` sets the simulated flash's geometry, banks and stalls ("Flash stalls");
+:data:`STM32F4_WORST` is the STM32F4's datasheet maximum with the tick out of the erased bank.
 """
 
 from __future__ import annotations
@@ -20,7 +22,45 @@ from .personalise import EVENTS, REASONS, PersonaliseConfig
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
-N_HEADER, N_COUNTERS = 8, 14
+N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 7, 64
+TICK_US = 1000  # one tick = 1 ms of the device: stalls in µs become timer counts of the period
+
+
+@dataclass(frozen=True)
+class FlashModel:
+    """The proof image's simulated flash (docs/personalise.md, "Flash stalls"): uniform sectors,
+    ``[record 0][record 1][slot 0][slot 1]``, split into banks of ``bank_size`` bytes (0: none declared).
+    ``tick_banks`` is the board descriptor given to the A/B layer (``fg_flash_t.tick_banks``: banks the
+    tick reads outside the slots), ``tick_in_banks`` where the build really put the ISR, control law,
+    walk and base tables (None: as declared). Every sector erase stalls its bank ``erase_us``, every
+    32-bit word programmed ``word_us`` (the ISR waits if it reads that bank)."""
+
+    sector_size: int = 4096
+    slot_sectors: int = 4
+    bank_size: int = 0
+    tick_banks: int = 0
+    tick_in_banks: int | None = None
+    erase_us: int = 0
+    word_us: int = 0
+    prog_unit: int = 8
+
+    def defines(self, reload: int) -> dict[str, str]:
+        counts = lambda us: max(0, int(us) * int(reload) // TICK_US)  # noqa: E731
+        inside = self.tick_banks if self.tick_in_banks is None else self.tick_in_banks
+        return {"FG_PQ_SECTOR": f"{self.sector_size}u", "FG_PQ_SLOT_SECTORS": f"{self.slot_sectors}u",
+                "FG_PQ_BANK_SIZE": f"{self.bank_size}u", "FG_PQ_TICK_BANKS": f"{self.tick_banks}u",
+                "FG_PQ_TICK_IN_BANKS": f"{inside}u", "FG_PQ_ERASE_STALL": f"{counts(self.erase_us)}u",
+                "FG_PQ_PROG_STALL": f"{counts(self.word_us * self.prog_unit // 4)}u", "FG_FLASH_SIM_STALL": ""}
+
+
+# STM32F405/407/42x at 2.7-3.6 V, x32 parallelism, the datasheets' maxima (DS8626 / DS9405, "Flash memory
+# programming"): a 128 KB sector erase 2 s, a 32-bit word 100 µs. One 128 KB sector per slot; slot 1 in
+# its own bank (an F42x's bank 2), the tick (vector table, ISR, walk, base tables) in RAM: out of both.
+STM32F4_WORST = FlashModel(sector_size=128 << 10, slot_sectors=1, bank_size=384 << 10, tick_banks=0,
+                           erase_us=2_000_000, word_us=100)
+# ... and the datasheets' typical figures (128 KB sector 1 s, word 16 µs).
+STM32F4_TYPICAL = FlashModel(sector_size=128 << 10, slot_sectors=1, bank_size=384 << 10, tick_banks=0,
+                             erase_us=1_000_000, word_us=16)
 
 
 @dataclass(frozen=True)
@@ -36,6 +76,13 @@ class QemuPersonalise:
     counters: dict[str, Any]
     blobs: list[bytes]
     status: int
+    erases: int = 0  # sector erases
+    programs: int = 0  # program units
+    stall_instr: int = 0  # total stall windows (flash busy)
+    isr_stalled: int = 0  # ticks that waited for the flash (they read the busy bank)
+    max_isr_stall_instr: int = 0
+    first_erase_tick: int = 0  # tick counter at the first erase (the install's flash work begins)
+    last_status: int = 0  # the task's last fit/install status (FG_ERR_BANK: an erase refused)
 
 
 def _c_array(ctype: str, name: str, values: Any) -> str:
@@ -77,9 +124,8 @@ def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key:
 
 def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray, key: bytes,
                 X: np.ndarray, work: Path | str, instr_per_tick: int = INSTR_PER_TICK,
-                timeout_s: float = 300.0, slot_kib: int = 16) -> QemuPersonalise:
-    """Build the proof image around ``X`` (ticks × features) and run it on qemu; ``slot_kib``: A/B slot
-    size (4 KiB sectors; the study's 100 × depth-10 update needs 80)."""
+                timeout_s: float = 300.0, flash: FlashModel = FlashModel()) -> QemuPersonalise:
+    """Build the proof image around ``X`` (ticks × features) and run it on qemu."""
     from .firmware_qemu import run_qemu
     from .paths import firmware_dir, monocypher_dir, templates_dir
     from .target.image import MemoryConfig, build_image
@@ -94,8 +140,7 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     img = build_image([fw / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
                        fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c", fw / "fg_mem.c", mono / "monocypher.c", data],
                       work / "build", memory=memory, include_dirs=[work, fw / "ab", templates_dir(), mono],
-                      name="fg_personalise_qemu",
-                      defines={"FG_BOARD_MPS2_AN386": "", "FG_PQ_SLOT_SECTORS": f"{max(1, int(slot_kib) // 4)}u"})
+                      name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": "", **flash.defines(reload)})
     out = work / "fg_pq.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)
@@ -106,13 +151,15 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     c = [int(v) for v in w[N_HEADER : N_HEADER + N_COUNTERS]]
     counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:7])), "skipped": c[7], "fitted": c[8],
                 "installed": c[9], "confirmed": c[10], "rolled_back": c[11], "failed": c[12]}
-    ev_off = N_HEADER + N_COUNTERS
+    fl = [int(v) for v in w[N_HEADER + N_COUNTERS : N_HEADER + N_COUNTERS + N_FLASH]]
+    ev_off = N_HEADER + N_COUNTERS + N_FLASH
     events = [(int(v) >> 8, EVENTS[int(v) & 0xFF]) for v in w[ev_off : ev_off + n_events]]
-    raw = w[ev_off + 64 :].tobytes()[:blob_bytes]
+    raw = w[ev_off + MAX_EVENTS :].tobytes()[:blob_bytes]
     blobs, off = [], 0
     while off < len(raw):
         n = int.from_bytes(raw[off + 8 : off + 12], "little")
         blobs.append(raw[off : off + n])
         off += n
     return QemuPersonalise(int(w[0]), int(w[1]), int(w[2]) * SYSTICK_NS, int(w[3]) * SYSTICK_NS, reload * SYSTICK_NS,
-                           events, counters, blobs, int(w[7]))
+                           events, counters, blobs, int(w[7]), fl[0], fl[1], fl[2] * SYSTICK_NS, fl[3],
+                           fl[4] * SYSTICK_NS, fl[5], fl[6])

@@ -181,6 +181,25 @@ def _power_cut_sweep(dev: AbDevice, model, old: str, new: str, tear: int, counte
     return outcomes
 
 
+def test_no_erase_in_a_bank_the_tick_reads(model):
+    """The board's bank descriptor (docs/personalise.md "Flash stalls"): an erase stalls every read of
+    its bank, so the loader refuses (FG_ERR_BANK, nothing erased, the running model unchanged) to erase
+    a sector of the active image's bank or of a bank the tick reads; slots in two banks alternate."""
+    g = FlashGeometry()  # [record 0][record 1][slot 0][slot 1], 1 KiB sectors, 8 per slot
+    two = device(model, FlashGeometry(bank_size=(2 + g.slot_sectors) * g.sector_size))  # bank 1 = slot 1
+    for name in ("u1", "u12"):
+        assert two.install(model[name]) == S.OK and two.confirm() == S.OK and runs(two, model, name, 50)
+    assert two.state["slot"] == 1 and two.stage(model["image"]("u1", 3)) == S.OK  # slot 0, bank 0: allowed
+    one = device(model, FlashGeometry(bank_size=g.size))  # one bank: the slots share it
+    assert one.install(model["u1"]) == S.OK and one.confirm() == S.OK  # base only: nothing in flash is read
+    ops, flash = one.flash_ops, one.flash_image()
+    assert one.install(model["u12"]) == S.BANK and one.stage(model["u12"]) == S.BANK
+    assert one.flash_ops == ops and one.flash_image() == flash and runs(one, model, "u1", 50)
+    code = device(model, FlashGeometry(bank_size=g.size, tick_banks=1))  # the tick's code is in that bank
+    assert code.install(model["u1"]) == S.BANK and code.stage(model["u1"]) == S.BANK and code.flash_ops == 0
+    assert code.state["slot"] == -1 and runs(code, model, "base", 50)
+
+
 @pytest.mark.parametrize("tear", [0, 4])
 def test_power_cut_at_every_step_leaves_a_valid_model(model, tear):
     dev = device(model)

@@ -55,11 +55,11 @@ def test_c_crc32_matches_zlib():
 
 def test_status_codes_equal_the_c_values_and_names():
     ffi, lib = load_lib()
-    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(23))
+    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(24))
     assert lib.sizeof_fg_status() == 4  # int32_t, whatever the compiler does with enums
     names = [ffi.string(lib.fg_status_str(int(s))).decode() for s in Status]
     assert names == ["OK"] + [f"ERR_{s.name}" for s in list(Status)[1:]]
-    assert ffi.string(lib.fg_status_str(23)) == ffi.string(lib.fg_status_str(-1)) == b"ERR_UNKNOWN"
+    assert ffi.string(lib.fg_status_str(24)) == ffi.string(lib.fg_status_str(-1)) == b"ERR_UNKNOWN"
 
 
 # ------------------------------------------------------------------------------ round trip

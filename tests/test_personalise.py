@@ -549,40 +549,65 @@ def test_personalise_command_prints_the_table(tmp_path, capsys):
 
 
 @pytest.mark.target
-def test_qemu_fit_in_thread_mode_never_delays_a_tick(world, tmp_path):
-    """The tick from the SysTick interrupt, the task in thread mode, on qemu (-icount: 1 instruction =
-    1 ns; a tick every 100 000 instructions, fewer than 1 ms of a 168 MHz M4): every one of the 5 780
-    ticks meets its deadline while the fit + install runs for tens of ticks, and the device does
-    exactly what the Python specification does; so does the study's 100 x depth-10 update over hundreds
-    of ticks. With a period shorter than the ISR the check fails."""
+def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
+    """The study's update (100 trees of depth 10) fitted and streamed into the slot in thread mode while
+    the tick runs from SysTick, on qemu (-icount: 1 instruction = 1 ns; a tick every 100 000
+    instructions, fewer than 1 ms of a 168 MHz M4), the flash stalling its bank as an STM32F4's
+    typically does (a 128 KB sector erase 1 s, a word 16 µs) in a bank the tick does not read: every one
+    of the 5 780 ticks meets its deadline while the install runs for over a thousand ticks, and the
+    device does exactly what the Python specification does. With a period shorter than the ISR the
+    check fails."""
     from needs import tool_or_skip
 
-    from forestgen.personalise_qemu import run_on_qemu
+    from forestgen.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
     X = world["stream"].X
-    q = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path / "ok")
-    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
+    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path / "ok",
+                    flash=STM32F4_TYPICAL)
+    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
     ev = P.run_stream(py, X)
     assert q.status == 0 and q.ticks == X.shape[0] and q.late == 0
     assert q.max_latency_instr + q.max_isr_instr < q.period_instr
     assert [e for _, e in q.events] == [e for _, e in ev] and q.counters == py.counters
-    assert q.blobs == py.blobs
-    # the install came tens of ticks after its heel strike: the fit ran across them, preempted by each
-    assert q.events[0][0] - ev[0][0] >= 10
+    assert q.blobs == py.blobs and len(q.blobs[0]) > 80_000
+    # the flash stalled for more than a thousand ticks (one sector erase, ~10 700 program units),
+    # the fit and install ran across them, and the model the tick walked afterwards was base + 100 trees
+    assert q.erases == 1 and q.programs > 10_000 and q.stall_instr > 1_000 * q.period_instr
+    assert q.events[0][0] - ev[0][0] > 1_000 and q.first_erase_tick >= ev[0][0]
+    assert q.max_isr_instr > 5_000
     tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:300],
-                        tmp_path / "tight", instr_per_tick=q.max_isr_instr // 2)
-    assert tight.late > 0
-    # the study's update (100 trees, depth 10: ~30 M instructions of fit, MAC, staging, validation) spans
-    # hundreds of ticks, all on time, and streams the Python specification's bytes into a 96 KiB slot
-    big = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
-    qb = run_on_qemu(big, world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:2600], tmp_path / "big",
-                     slot_kib=96)
-    pyb = P.Personaliser(big, world["fp"].segments[:1], world["abi"], world["table"], KEY)
-    evb = P.run_stream(pyb, X[:2600])
-    assert qb.status == 0 and qb.late == 0 and [e for _, e in qb.events] == [e for _, e in evb] == ["installed"]
-    assert qb.blobs == pyb.blobs and len(qb.blobs[0]) > 70000 and qb.events[0][0] - evb[0][0] >= 200
+                        tmp_path / "tight", instr_per_tick=400)
+    assert tight.max_isr_instr > tight.period_instr and tight.late > 0
+
+
+@pytest.mark.target
+def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, tmp_path):
+    """One flash bank holds the tick's code and both slots (a single-bank STM32F405/407 with the ISR in
+    flash): with the board descriptor saying so, the task's install is refused (FG_ERR_BANK) before
+    anything is erased and no tick is late; with a descriptor that wrongly puts the tick elsewhere the
+    erase's stall (5 ms here) reaches the ISR and ticks are late: the stall model can fail."""
+    import dataclasses
+
+    from needs import tool_or_skip
+
+    from forestgen.blob import Status
+    from forestgen.personalise_qemu import FlashModel, run_on_qemu
+
+    tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
+    tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
+    X = world["stream"].X[900:2200]  # from just before a heel strike: the first cycle ends at tick ~1 030
+    single = FlashModel(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1, erase_us=5_000,
+                        word_us=16)
+    args = (world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X)
+    safe = run_on_qemu(*args, tmp_path / "refused", flash=single)
+    assert safe.late == 0 and safe.erases == 0 and safe.last_status == Status.BANK
+    assert safe.counters["failed"] == 1 and safe.counters["installed"] == 0 and not safe.blobs
+    wrong = run_on_qemu(*args, tmp_path / "wrong", flash=dataclasses.replace(single, tick_banks=0, tick_in_banks=1))
+    assert wrong.counters["installed"] == 1 and wrong.isr_stalled > 0 and wrong.late > 0
+    assert wrong.max_isr_instr > wrong.period_instr
 
 
 def test_two_speed_bands_keep_one_local_segment_each(world):

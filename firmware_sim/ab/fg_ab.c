@@ -14,6 +14,35 @@ static uint32_t fg__ab_slot_bytes(const fg_ab_t *ab) { return ab->slot_sectors *
 
 static uint32_t fg__ab_records_per_sector(const fg_ab_t *ab) { return ab->flash->sector_size / FG_AB_RECORD_SIZE; }
 
+/* The banks bytes [addr, addr + n) of the region lie in (bit b = bank b; 0 if the board declared none). */
+static uint32_t fg__ab_banks(const fg_flash_t *fl, uint32_t addr, uint32_t n)
+{
+    uint32_t b, m = 0u;
+    if (fl->bank_size == 0u || n == 0u) {
+        return 0u;
+    }
+    for (b = addr / fl->bank_size; b <= (addr + n - 1u) / fl->bank_size && b < 32u; ++b) {
+        m |= (uint32_t)1u << b;
+    }
+    return m;
+}
+
+/* Erase the sector at addr, unless the tick reads its bank now: the board's tick banks (code, vector
+ * table, base tables) or the active image's slot. An erase stalls every read of its bank (an STM32F4
+ * sector: up to 2 s), so it would stall the tick: FG_ERR_BANK, nothing erased. */
+static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
+{
+    const fg_flash_t *fl = ab->flash;
+    uint32_t busy = fl->tick_banks;
+    if (ab->active.slot != FG_AB_NO_SLOT) {
+        busy |= fg__ab_banks(fl, fg__ab_slot_addr(ab, ab->active.slot), fg__ab_slot_bytes(ab));
+    }
+    if ((fg__ab_banks(fl, addr, fl->sector_size) & busy) != 0u) {
+        return FG_ERR_BANK;
+    }
+    return fg_flash_erase(ab->flash, addr);
+}
+
 static const uint8_t *fg__ab_record_ptr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
 {
     return ab->flash->mem + sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE;
@@ -157,7 +186,7 @@ static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
         fg_ab_record_t keep;
         sector = 1u - sector;
         idx = 0u;
-        st = fg_flash_erase(ab->flash, sector * ab->flash->sector_size);
+        st = fg__ab_erase(ab, sector * ab->flash->sector_size);
         if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
             st = fg__ab_record_program(ab, sector, idx++, &keep);
         }
@@ -308,7 +337,7 @@ static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t 
     uint32_t a, i;
     fg_status_t st = FG_OK;
     for (a = 0u; st == FG_OK && a < len; a += ab->flash->sector_size) {
-        st = fg_flash_erase(ab->flash, base + a);
+        st = fg__ab_erase(ab, base + a);
     }
     if (st == FG_OK && whole > 0u) {
         st = fg_flash_program(ab->flash, base, image, whole);
@@ -438,7 +467,7 @@ static fg_status_t fg__ab_stage_erase_to(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t
         return FG_ERR_BUDGET;
     }
     while (st == FG_OK && s->erased < end) {
-        st = fg_flash_erase(ab->flash, fg__ab_slot_addr(ab, s->slot) + s->erased);
+        st = fg__ab_erase(ab, fg__ab_slot_addr(ab, s->slot) + s->erased);
         s->erased += ab->flash->sector_size;
     }
     return st;

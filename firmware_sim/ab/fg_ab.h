@@ -23,6 +23,11 @@
  * unchanged, but it has erased the inactive slot: the older fallback image that slot held is lost
  * (the base model stays the last fallback). fg_ab_install checks in RAM first and never costs it.
  *
+ * Flash banks: every erase (slot sectors, and a record sector when the records are compacted) is
+ * refused with FG_ERR_BANK, before anything is erased, if its bank is one the tick reads now - the
+ * board's fg_flash_t.tick_banks or the active image's slot (fg_flash_sim.h; docs/personalise.md
+ * "Flash stalls"). Programming is not refused: it stalls its bank for one program unit at a time.
+ *
  * Anti-rollback: every blob of an image carries the same signed security counter. The highest
  * counter of a CONFIRMED record (security_floor) only rises when a confirm record is complete;
  * install refuses an image whose counter is not above it (FG_ERR_ROLLBACK: an older update, or

@@ -1,6 +1,12 @@
 /* fg_flash_sim.c - simulated NOR flash with power cuts (see fg_flash_sim.h). */
 #include "fg_flash_sim.h"
 
+#ifdef FG_FLASH_SIM_STALL
+#define FG__FLASH_STALL(fl, addr, erase) fg_flash_sim_stall((fl), (addr), (erase))
+#else
+#define FG__FLASH_STALL(fl, addr, erase) ((void)0)
+#endif
+
 /* Count one operation; returns the number of bytes of it that take effect (n, or tear_bytes). */
 static uint32_t fg__flash_begin(fg_flash_t *fl, uint32_t n)
 {
@@ -21,6 +27,7 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
     if (fl == 0 || addr % fl->sector_size != 0u || addr >= fl->size) {
         return FG_ERR_FLASH;
     }
+    FG__FLASH_STALL(fl, addr, 1u);
     done = fg__flash_begin(fl, fl->sector_size);
     for (i = 0u; i < done; ++i) {
         fl->mem[addr + i] = 0xFFu;
@@ -41,6 +48,7 @@ fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, 
                 return FG_ERR_FLASH; /* programming a unit that is not erased */
             }
         }
+        FG__FLASH_STALL(fl, addr + u, 0u);
         done = fg__flash_begin(fl, fl->prog_unit);
         for (i = 0u; i < done; ++i) {
             fl->mem[addr + u + i] = (uint8_t)(fl->mem[addr + u + i] & src[u + i]);

@@ -6,6 +6,15 @@
  * Every erase and every unit programmed is one "operation". With cut_at = k (1-based) power is
  * lost during operation k: only its first tear_bytes bytes take effect (a torn erase/program),
  * it and every later operation fail with FG_ERR_FLASH, until the host "reboots" (clears dead).
+ *
+ * Banks (the board descriptor, docs/personalise.md "Flash stalls"): on a real part an erase or program
+ * stalls every read of its bank (instruction fetch and data) until it completes - a sector erase of
+ * an STM32F4 for up to 2 s. bank_size splits the region into banks from its start (0: the board
+ * declared none, nothing is checked: a host simulation); tick_banks names the banks the 1 kHz tick
+ * reads outside the A/B slots (vector table, ISR, control law, model walk, base tables). The A/B
+ * layer (fg_ab.c) refuses to erase a sector of such a bank, or of the active image's bank, with
+ * FG_ERR_BANK. Built with -DFG_FLASH_SIM_STALL, every erase / program unit first calls the board's
+ * fg_flash_sim_stall (the qemu proof image: the operation's stall window, a busy wait).
  */
 #ifndef FG_FLASH_SIM_H
 #define FG_FLASH_SIM_H
@@ -27,7 +36,14 @@ typedef struct {
     uint32_t cut_at;      /* 0 = never; else power is cut during operation number cut_at */
     uint32_t tear_bytes;  /* bytes of the interrupted operation that still take effect */
     uint8_t dead;         /* 1 after the cut: all operations fail */
+    uint32_t bank_size;   /* bytes of one bank, banks counted from the region's start (0: not declared) */
+    uint32_t tick_banks;  /* bit b: the tick reads bank b (code, vector table, tables); banks 0..31 */
 } fg_flash_t;
+
+#ifdef FG_FLASH_SIM_STALL
+/* The board's stall window of one operation at addr (erase = 1: a sector, 0: a program unit). */
+void fg_flash_sim_stall(const fg_flash_t *fl, uint32_t addr, uint32_t erase);
+#endif
 
 /* Erase the sector starting at addr (sector aligned) to 0xFF. */
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr);

@@ -135,7 +135,8 @@ typedef int32_t fg_status_t;
 #define FG_ERR_BASE ((fg_status_t)20)      /* segment made for another base model */
 #define FG_ERR_ROLLBACK ((fg_status_t)21)  /* security counter not above the highest confirmed one */
 #define FG_ERR_UNSIGNED ((fg_status_t)22)  /* unsigned blob (accepted only with -DFG_ALLOW_UNSIGNED_DEV) */
-#define FG_STATUS_COUNT 23u
+#define FG_ERR_BANK ((fg_status_t)23)      /* erase refused: the tick reads that flash bank (it would stall) */
+#define FG_STATUS_COUNT 24u
 
 /* Name of a status code ("OK", "ERR_CRC", ...; "ERR_UNKNOWN" for any other value). */
 static inline const char *fg_status_str(fg_status_t st)
@@ -144,7 +145,7 @@ static inline const char *fg_status_str(fg_status_t st)
         "OK", "ERR_NULL", "ERR_LENGTH", "ERR_MAGIC", "ERR_VERSION", "ERR_ABI", "ERR_CRC", "ERR_SIGNATURE",
         "ERR_ROOT", "ERR_CHILD", "ERR_FEATURE", "ERR_DEPTH", "ERR_LEAF", "ERR_OVERFLOW", "ERR_BUDGET",
         "ERR_WEIGHT", "ERR_SELFTEST", "ERR_FLASH", "ERR_STATE", "ERR_KEY", "ERR_BASE", "ERR_ROLLBACK",
-        "ERR_UNSIGNED"};
+        "ERR_UNSIGNED", "ERR_BANK"};
     return (st >= 0 && (uint32_t)st < FG_STATUS_COUNT) ? names[(uint32_t)st] : "ERR_UNKNOWN";
 }
 

@@ -1,0 +1,76 @@
+"""The study's update in the background of the 1 kHz tick, with flash stalls (docs/personalise.md,
+"Never delaying a tick" and "Flash stalls"): the qemu proof image (forestgen.personalise_qemu) fits
+and streams a 100-tree depth-10 segment in thread mode while the SysTick ISR runs the model and the
+sampler, the simulated flash stalling its bank as an STM32F4's datasheet says (typical and maximum),
+and once with the tick's code declared in the erased bank but the board descriptor saying otherwise.
+
+Base: RandomForestRegressor(10, max_depth=6) on causal thigh4 features of 17 subjects; stream: subject
+2014001's C4 right and left cycles, 6 times back to back (11 580 ticks at 1 kHz).
+
+Run:  python benchmarks/bench_isrproof.py [--out results/isrproof.md]   (~1-2 min, three qemu runs)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+from pathlib import Path
+
+from sklearn.ensemble import RandomForestRegressor
+
+import forestgen
+from forestgen import personalise as P
+from forestgen.blob import BaseAbi, Status
+from forestgen.data import load_cycles
+from forestgen.device_features import DeviceFeatureConfig
+from forestgen.features import FeatureConfig, build_dataset
+from forestgen.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
+
+SUBJECT = "2014001"
+KEY = bytes(range(32))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, help="also write the table here")
+    args = ap.parse_args()
+    cycles = load_cycles()
+    ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
+    keep = ds.groups != SUBJECT
+    rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[keep], ds.y[keep])
+    fp = forestgen.quantize(rf, X_train=ds.X[keep], feature_names=ds.config.names, layout="preorder")
+    table, _ = P.normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[SUBJECT])
+    cfg = dataclasses.replace(P.default_config(fp, ds.X[keep]), n_trees=100, max_depth=10)
+    X = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp), repeats=6).X
+    py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
+    strike = P.run_stream(py, X)[0][0]  # the heel strike that handed over the first cycle
+    runs = {"STM32F4 typical (erase 1 s / 128 KB, 16 µs / word), tick out of the bank": STM32F4_TYPICAL,
+            "STM32F4 maximum (erase 2 s / 128 KB, 100 µs / word), tick out of the bank": STM32F4_WORST,
+            "maximum, tick in the erased bank, descriptor says it is not": dataclasses.replace(
+                STM32F4_WORST, bank_size=512 << 10, tick_in_banks=1)}
+    rows = ["| flash model | ticks | late | worst ISR, instr (% of period) | ticks the ISR waited for flash | "
+            "heel strike → installed, ticks | first erase → installed | erases / program units | flash busy, ticks "
+            "| events | C == Python blob |", "| --- " * 10 + "|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (name, flash) in enumerate(runs.items()):
+            q = run_on_qemu(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY, X, Path(tmp) / str(i),
+                            timeout_s=900.0, flash=flash)
+            inst = next((k for k, e in q.events if e == "installed"), None)
+            ev = ", ".join(f"{k} {e}" for k, e in q.events)
+            rows.append(f"| {name} | {q.ticks} | {q.late} | {q.max_isr_instr} "
+                        f"({100 * q.max_isr_instr / q.period_instr:.1f} %) | {q.isr_stalled} | "
+                        f"{'-' if inst is None else inst - strike} | {'-' if inst is None else inst - q.first_erase_tick} | "
+                        f"{q.erases} / {q.programs} | {q.stall_instr / q.period_instr:.0f} | {ev} | "
+                        f"{'yes' if q.blobs[:1] == py.blobs[:1] else 'no'} |")
+            if q.status != Status.OK:
+                rows[-1] += f" status {Status(q.status).name}"
+    text = "\n".join(rows) + "\n"
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
