@@ -224,7 +224,12 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
     X = rng.integers(-32768, 32768, size=(200, 4)).astype(np.int16)
     y = rng.integers(-32768, 32768, size=200).astype(np.int16)
     few = rng.integers(0, 3, size=(200, 4)).astype(np.int16)
+    # an outlier at the top of every feature: splitting it off alone would win, but min_samples_leaf = 2
+    # forbids it (the scan must stop one position before the end of each list)
+    top, ytop = X.copy(), (y // 256).astype(np.int16)
+    top[7], ytop[7] = 32767, 32767
     cases = [(X, y, "lower", {}), (X, y, "mid", {}), (few, y, "lower", {}),
+             (top, ytop, "lower", {"min_samples_leaf": 2}),
              (X, (y // 64).astype(np.int16), "lower", {"min_samples_split": 9, "min_samples_leaf": 3}),
              # per-node feature subsampling: the drawn subset, and the search past it when it has no split
              (X, y, "mid", {"max_features": 1}), (few, y, "lower", {"max_features": 2}),

@@ -532,6 +532,24 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "cmp    lr, r10\n\t"
         "sbcs   r12, r12, r11\n\t"
         "blo    6f\n"                    /* maybe better: the exact comparison */
+        "cmp    r0, r1\n\t"              /* (unrolled twice: the same body for the next position) */
+        "bhi    7f\n\t"
+        "uxtb   r11, r9\n\t"
+        "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */
+        "ldr    r11, [r2, r11, lsl #2]\n\t"
+        "ldr    r9, [r0], #4\n\t"        /* the next word (at most the node's last row) */
+        "add    r5, r5, r11\n\t"         /* delta += e[row] */
+        "smull  r10, r11, r5, r5\n\t"    /* a2 = delta^2 = A * 2^32 + a (r11:r10) */
+        "sub    r12, r3, r4\n\t"
+        "mul    r12, r12, r4\n\t"        /* d = wl * (w - wl) */
+        "orrs   lr, r11, r7\n\t"
+        "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */
+        "add    lr, r11, #1\n\t"         /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
+        "umull  r10, r11, lr, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
+        "umull  lr, r12, r7, r12\n\t"    /* B * d >= (A + 1) * bd means not better */
+        "cmp    lr, r10\n\t"
+        "sbcs   r12, r12, r11\n\t"
+        "blo    6f\n"                    /* maybe better: the exact comparison */
         "3:\n\t"
         "cmp    r0, r1\n\t"
         "bls    1b\n"
