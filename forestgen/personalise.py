@@ -51,7 +51,7 @@ class PersonaliseConfig:
     r2_skip_q15: int = 32769  # > 32768: never skip
     weight: int = 1
     speed_aware: int = 1
-    worse_pct: int = 50
+    worse_pct: int = 20  # was 50: python -m forestgen.judgesweep (docs/personalise.md, "The trial judge")
     rig_torque: int = 0  # 1: a measured torque channel beside x (gated, resampled; judges the trial)
     target_measured: int = 0  # 1 (needs rig_torque): fit to the cycle's measured torque, not the normative table
     tau_min: int = -32768  # rig_torque: a sample is valid in [tau_min, tau_max] (leaf Q format)
@@ -274,10 +274,7 @@ class Personaliser:
             # the running release's local counters are used up: the next one is the clinic's
             self.failed += 1
             return "failed", dict(info, status="ROLLBACK")
-        seg = fit_segment_q(X, target, c.n_trees, c.max_depth, (c.seed + self.fitted) & 0xFFFFFFFF,
-                            n_features=c.n_features, min_samples_split=c.min_samples_split,
-                            min_samples_leaf=c.min_samples_leaf, threshold=("lower", "mid")[c.threshold_rule],
-                            max_features=c.max_features, weight=c.weight)
+        seg = self.fit(X, target, (c.seed + self.fitted) & 0xFFFFFFFF)
         self.fitted += 1
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
         counter = self.ab.floor + 1
@@ -308,6 +305,15 @@ class Personaliser:
         self.ab.active = [(FixedSegment(i.nodes, i.roots, i.n_trees, i.weight), int(i.header["band"]), i.tests_x, raw)
                           for i, raw in zip(infos, split_image(image))]
         self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, infos[0].security_counter
+
+    def fit(self, X: np.ndarray, target: np.ndarray, seed: int) -> FixedSegment:
+        """The update of one cycle: ``fg_fit_segment`` (:func:`forestgen.fit_segment_q`) with the
+        configuration's fitter settings (a subclass may fit otherwise: forestgen.devicefit)."""
+        c = self.cfg
+        return fit_segment_q(X, target, c.n_trees, c.max_depth, seed, n_features=c.n_features,
+                             min_samples_split=c.min_samples_split, min_samples_leaf=c.min_samples_leaf,
+                             threshold=("lower", "mid")[c.threshold_rule], max_features=c.max_features,
+                             weight=c.weight)
 
     def _rollback(self) -> None:
         self.ab.active, self.ab.trial = list(self.ab.confirmed), False

@@ -266,7 +266,7 @@ def test_rig_judges_a_harmful_segment_on_later_cycles_and_rolls_it_back(world):
     """A harmful update: during the first cycle the torque channel lags 100 ms (a latency fault; in
     range, so every gate passes), and the segment fitted to it would look better than the base on that
     cycle. The trial is judged on the measured torque of the *following* cycle (held out) and rolled
-    back at the default 50 % slack; C == Python."""
+    back at the default slack; C == Python."""
     s = world["stream"]
     tau = P.rig_torque_q(s.torque, world["fp"].leaf_frac_bits)
     cfg = _rig(world, target_measured=1)
@@ -704,3 +704,27 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
     release2 = write_segment_blob(seg, abi, 1, security_counter=release_counter(2), base_id=base_identity(fp.segments[:1], abi),
                                   key=key, tests_x=tx, tests_y=two.predict_q(tx))
     assert c.device.install(release2) == Status.OK  # the clinic's next release outranks every local fit
+
+
+def test_devicefit_outputs_are_what_the_c_loop_ran_and_the_host_fit_is_fastfits_trees(world):
+    """forestgen.devicefit's measurement: run_outputs of the Python task equals the C loop's model
+    output at every tick; the host fit's segment is fastfit's trees on the same cycle, leaves rounded."""
+    from forestgen.devicefit import HostFitPersonaliser, run_outputs
+    from forestgen.fastfit import fit_forest
+    from forestgen.fixedpoint import FixedSegment
+    from forestgen.personalise_c import CPersonaliser
+
+    X, cfg, abi = world["stream"].X, world["cfg"], world["abi"]
+    ev, out = run_outputs(P.Personaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY), X)
+    ev_c, out_c = CPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY).run(X)
+    assert ev == ev_c and np.array_equal(out, out_c)
+    host = HostFitPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY)
+    run_outputs(host, X[: ev[0][0] + 1])  # up to the first install
+    first = host.log[0]
+    seg = first["segment"]
+    trees = fit_forest(first["X"].astype(float), first["target"].astype(float), cfg.n_trees, cfg.max_depth, cfg.seed)
+    ends = [*seg.roots[1:].tolist(), seg.nodes.size]
+    for t, tree in enumerate(trees):
+        one = FixedSegment(seg.nodes[seg.roots[t] : ends[t]], np.zeros(1, np.uint32), 1, 1)
+        walk = FixedPointForest.from_words([one], abi.input_frac_bits, abi.leaf_frac_bits).predict_q(first["X"])
+        assert np.array_equal(walk, np.rint(tree.predict(first["X"].astype(float))).astype(np.int64)), t

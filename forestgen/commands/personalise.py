@@ -33,8 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="trees per fitted segment (default 10; the study's update: 100, --depth 10)")
     p.add_argument("--depth", type=options.int_range(1, 10), default=6, help="max depth (default 6)")
     p.add_argument("--confirm", type=options.int_range(1, 1000), default=3, help="good cycles to confirm (default 3)")
-    p.add_argument("--worse-pct", type=options.int_range(0, 1000), default=50,
-                   help="a trial cycle is good if its error is at most this %% above the base's (default 50)")
+    p.add_argument("--worse-pct", type=options.int_range(0, 1000), default=20,
+                   help="a trial cycle is good if its error is at most this %% above the base's (default 20: "
+                        "docs/personalise.md, 'The trial judge')")
     p.add_argument("--r2-min", type=options.float_range(-1.0, 1.0), default=0.0,
                    help="base-fit gate: reject cycles whose base-model R² on the target is below (default 0)")
     p.add_argument("--skip-above", type=options.float_range(-1.0, 1.0), default=None, metavar="R2",
