@@ -17,14 +17,9 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-from sklearn.ensemble import RandomForestRegressor
-
-import forestgen
 from forestgen import personalise as P
 from forestgen.blob import BaseAbi, Status
-from forestgen.data import load_cycles
 from forestgen.device_features import DeviceFeatureConfig
-from forestgen.features import FeatureConfig, build_dataset
 from forestgen.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
 
 SUBJECT = "2014001"
@@ -35,13 +30,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="also write the table here")
     args = ap.parse_args()
-    cycles = load_cycles()
-    ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
-    keep = ds.groups != SUBJECT
-    rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[keep], ds.y[keep])
-    fp = forestgen.quantize(rf, X_train=ds.X[keep], feature_names=ds.config.names, layout="preorder")
-    table, _ = P.normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[SUBJECT])
-    cfg = dataclasses.replace(P.default_config(fp, ds.X[keep]), n_trees=100, max_depth=10)
+    fp, table, X_ref, _ = P.held_out_base(SUBJECT)
+    cfg = dataclasses.replace(P.default_config(fp, X_ref), n_trees=100, max_depth=10)
     X = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp), repeats=6).X
     py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
     strike = P.run_stream(py, X)[0][0]  # the heel strike that handed over the first cycle

@@ -446,6 +446,26 @@ class WalkStream:
     mass_kg: float
 
 
+def held_out_base(subject: str, n_trees: int = 10, max_depth: int = 6
+                  ) -> tuple[FixedPointForest, np.ndarray, np.ndarray, np.ndarray]:
+    """The device-side world of one held-out subject, as the tests and benchmarks of the task use it:
+    a causal thigh4 scikit-learn base trained on the other subjects and quantized in the pre-order
+    layout, the normative table without the subject, and the training inputs and targets."""
+    from sklearn.ensemble import RandomForestRegressor
+
+    from . import quantize
+    from .data import load_cycles
+    from .features import FeatureConfig, build_dataset
+
+    cycles = load_cycles()
+    ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
+    train = ds.groups != subject
+    rf = RandomForestRegressor(n_estimators=n_trees, max_depth=max_depth, random_state=0, n_jobs=1)
+    fp = quantize(rf.fit(ds.X[train], ds.y[train]), X_train=ds.X[train], feature_names=ds.config.names, layout="preorder")
+    table, _ = normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[subject])
+    return fp, table, ds.X[train], ds.y[train]
+
+
 def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")),
                    repeats: int = 3) -> WalkStream:
     """The annotated heel-strike-to-heel-strike cycles of ``subject`` (``(condition, side)``, each trial

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
 from forestgen import personalise as P
@@ -25,19 +24,11 @@ SUBJECT = "2014001"
 def world():
     """A causal thigh4 base (10 trees, depth 6, subject 2014001 held out), its normative table, the
     default configuration and a real walking stream of the held-out subject."""
-    from forestgen.data import load_cycles
-    from forestgen.features import FeatureConfig, build_dataset
-
-    cycles = load_cycles()
-    ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
-    train = ds.groups != SUBJECT
-    rf = RandomForestRegressor(n_estimators=10, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
-    fp = forestgen.quantize(rf, X_train=ds.X[train], feature_names=ds.config.names, layout="preorder")
-    table, _ = P.normative_table(cycles, fp.leaf_frac_bits, exclude_subjects=[SUBJECT])
-    cfg = P.default_config(fp, ds.X[train])
+    fp, table, X_ref, y_ref = P.held_out_base(SUBJECT)
+    cfg = P.default_config(fp, X_ref)
     stream = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp))
     return {"fp": fp, "abi": BaseAbi.from_forest(fp), "table": table, "cfg": cfg, "stream": stream,
-            "X_ref": ds.X[train], "y_ref": ds.y[train]}
+            "X_ref": X_ref, "y_ref": y_ref}
 
 
 def _both(w, X, cfg=None, fallback=None, tau=None, **device):
