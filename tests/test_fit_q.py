@@ -281,3 +281,31 @@ def test_first_tree_fits_a_segment_in_chunks_of_trees(c):
     assert np.array_equal(c.fit(X2, y, 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2, y, 2, 5, 11).nodes)
     assert np.array_equal(c.fit(X2[:60], y[:60], 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2[:60], y[:60], 2, 5, 11).nodes)
     assert not np.array_equal(parts[1].nodes, fit_segment_q(X, y, 2, 5, 11).nodes)  # tree 3 is not tree 0
+
+
+@pytest.mark.target
+def test_m4_thumb2_build_on_the_issues_adversarial_cycles():
+    """The Thumb-2 build (what the device runs) on issue 11's adversarial cycles — all-equal features,
+    duplicated rows, constant target, int16 extremes, n = 1 / 2 / 256 — at the issue's rule (lower
+    threshold, all features) and at the device's default (mid threshold, 2 features per node):
+    measure_m4 raises unless the emulator's node words equal fit_segment_q's."""
+    from forestgen.fitcost import measure_m4
+
+    rng = np.random.default_rng(11)
+    X, y = rng.integers(-2000, 2000, size=(64, 4)), rng.integers(-30000, 30000, size=64)
+    ends = [-32768, -32767, 0, 32766, 32767]
+    cases = {
+        "equal-features": (np.full((64, 4), 17), y),
+        "duplicated-rows": (np.repeat(X[:8], 8, axis=0), np.repeat(y[:8], 8)),
+        "constant-target": (X, np.full(64, -5)),
+        "int16-extremes": (rng.choice(ends, size=(256, 4)), rng.choice([-32768, 32767], size=256)),
+        "n1": (rng.integers(-32768, 32768, size=(1, 4)), rng.integers(-32768, 32768, size=1)),
+        "n2": (rng.integers(-32768, 32768, size=(2, 4)), rng.integers(-32768, 32768, size=2)),
+        "n256": (rng.integers(-32768, 32768, size=(256, 4)), rng.integers(-32768, 32768, size=256)),
+    }
+    for name, (Xc, yc) in cases.items():
+        for threshold, mf in (("lower", 0), ("mid", 2)):
+            m = measure_m4(Xc.astype(np.int16), yc.astype(np.int16), 4, 10, seed=5, threshold=threshold, max_features=mf)
+            assert m["scan"] == "thumb2", name
+            leaves_only = name in ("equal-features", "constant-target", "n1")
+            assert (m["n_nodes"] == 4) == leaves_only, name  # one leaf per tree exactly when nothing can split
