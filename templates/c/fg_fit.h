@@ -17,7 +17,7 @@
  * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
  * max_features = mf (0 < mf < n_features): each node searches mf features of a per-node shuffle
- * (fg_fit_node_visit), and more of them, in that order, while none has a split (scikit-learn's rule).
+ * (fg_fit_node_visit), and more of them, in that order, while none has a split (not scikit-learn's rule: docs/fit-q.md step 4).
  *
  * Speed (docs/fit-q.md, "Measured" and "Speed"): the split scan adds one precomputed term per row
  * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum) and returns the best's W_L
