@@ -1,7 +1,7 @@
 """The device pipeline against a host fit (docs/personalise.md, "Device pipeline vs host fit").
 
 ``python -m forestgen.devicefit``: for each held-out subject, the main job's base on the other 17
-(:func:`forestgen.hslag._base`) and the subject's recorded walk (C4/r C4/l three times, then C5/r C5/l three times)
+(:func:`forestgen.personalise.main_job_base`) and the subject's recorded walk (C4/r C4/l three times, then C5/r C5/l three times)
 through the device task's Python specification (:class:`~forestgen.personalise.Personaliser`: its own
 heel strikes at 100 Hz, resampling, normative target, gates, trial and confirm), three ways:
 
@@ -71,11 +71,11 @@ def compare(subject: str, work: Path, walk: Sequence[tuple[str, str]] = WALK, re
     from .data import load_cycles
     from .device_features import DeviceFeatureConfig
     from .features import FeatureConfig, build_dataset
-    from .hslag import _base
+    from .personalise import main_job_base
     from .metrics import r2_score
     from .personalise import default_config, normative_table, walking_stream
 
-    fp = _base(subject, work)
+    fp = main_job_base(subject, work)
     ref = load_cycles()
     ds = build_dataset(ref, FeatureConfig("thigh4", causal=True))
     table, _ = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject])

@@ -129,29 +129,10 @@ def alignment_summary(rows: Sequence[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _base(subject: str, work: Path) -> Any:
-    """The main job's base for ``subject`` (step 2a: ``forestgen train --exclude-subjects S
-    --feature-set thigh4 --causal``), loaded as ``forestgen personalise`` loads it."""
-    import contextlib
-    import io
-
-    from .cli import main as cli
-    from .codegen import model_metadata
-    from .fixedpoint import quantize
-    from .modelio import load_model
-
-    path = work / f"base_{subject}.npz"
-    with contextlib.redirect_stdout(io.StringIO()):
-        if cli(["train", "--exclude-subjects", subject, "--feature-set", "thigh4", "--causal", "--out", str(path)]):
-            raise RuntimeError(f"forestgen train failed for {subject}")
-    model = load_model(path)
-    return quantize(model, **model_metadata(model))  # the export's Q formats, as forestgen personalise
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     from .data import load_cycles
     from .features import FeatureConfig, build_dataset
-    from .personalise import NORMATIVE_LAG_MS, default_config, normative_table, replay
+    from .personalise import NORMATIVE_LAG_MS, default_config, main_job_base, normative_table, replay
     from .progress import Progress
 
     ap = argparse.ArgumentParser(prog="python -m forestgen.hslag", description=__doc__.split("\n\n")[0])
@@ -170,7 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows, effect = [], []
     with tempfile.TemporaryDirectory(prefix="fg_hslag_") as work, Progress(len(subjects), "heel-strike lag") as bar:
         for s in subjects:
-            fp = _base(s, Path(work))
+            fp = main_job_base(s, Path(work))
             tables = {lag: normative_table(ref, fp.leaf_frac_bits, [s], lag_ms=lag)[0]
                       for lag in dict.fromkeys([0.0, *args.scan_ms])}
             rows += heel_strike_lags(fp, default_config(fp, ds.X[ds.groups != s]), [s], tables=tables)

@@ -1,7 +1,7 @@
 """What the trial judge does across subjects (docs/personalise.md, "The trial judge").
 
 ``python -m forestgen.judgesweep``: for each held-out subject, the main job's base on the other 17
-(:func:`forestgen.hslag._base`), the device task over the subject's recorded walk (``forestgen
+(:func:`forestgen.personalise.main_job_base`), the device task over the subject's recorded walk (``forestgen
 personalise``'s :func:`~forestgen.personalise.replay`, C checked against Python) once per judge
 setting: the normative target with ``worse_pct`` 50 (the old default) and stricter values, the
 normative target judged on the rig's measured torque, and the measured target. Per setting: walks
@@ -35,14 +35,14 @@ SETTINGS: dict[str, dict[str, Any]] = {
 def sweep(subjects: Sequence[str], walk: Sequence[tuple[str, str]], settings: Sequence[str], work: Path,
           repeats: int = 3) -> list[dict[str, Any]]:
     """One row per (subject, setting): counters, whether C == Python, and the R² after the first confirm."""
-    from .hslag import _base
+    from .personalise import main_job_base
     from .personalise import replay
     from .progress import Progress
 
     rows = []
     with Progress(len(subjects) * len(settings), "trial judge") as bar:
         for s in subjects:
-            fp = _base(s, work)
+            fp = main_job_base(s, work)
             for name in settings:
                 res = replay(fp, s, walk, repeats, **SETTINGS[name])
                 rows.append(dict(subject=s, setting=name, confirmed=res["counters"]["confirmed"],

@@ -446,6 +446,40 @@ class WalkStream:
     mass_kg: float
 
 
+def load_base(path: Path) -> FixedPointForest:
+    """The device's model from a trained model file (in its export's Q formats; its first segment is
+    the base) or from an export folder, as ``forestgen personalise MODEL`` reads it."""
+    from .errors import ModelFormatError
+
+    if path.is_dir():
+        from .codegen import load_export
+
+        return load_export(path)
+    if not path.is_file():
+        raise ModelFormatError(f"{path}: no such model file or export folder")
+    from .codegen import model_metadata
+    from .fixedpoint import quantize
+    from .modelio import load_model
+
+    model = load_model(path)
+    return quantize(model, **model_metadata(model))
+
+
+def main_job_base(subject: str, work: Path) -> FixedPointForest:
+    """The main job's base for ``subject`` (step 2a: ``forestgen train --exclude-subjects S
+    --feature-set thigh4 --causal``, written to ``work``), loaded as ``forestgen personalise`` loads it."""
+    import contextlib
+    import io
+
+    from .cli import main as cli
+
+    path = work / f"base_{subject}.npz"
+    with contextlib.redirect_stdout(io.StringIO()):
+        if cli(["train", "--exclude-subjects", subject, "--feature-set", "thigh4", "--causal", "--out", str(path)]):
+            raise RuntimeError(f"forestgen train failed for {subject}")
+    return load_base(path)
+
+
 def held_out_base(subject: str, n_trees: int = 10, max_depth: int = 6
                   ) -> tuple[FixedPointForest, np.ndarray, np.ndarray, np.ndarray]:
     """The device-side world of one held-out subject, as the tests and benchmarks of the task use it:

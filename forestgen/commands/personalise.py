@@ -56,23 +56,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --target normative: the rig's measured torque judges the trial (held-out cycles)")
 
 
-def _base(path: Path) -> Any:
-    from ..errors import ModelFormatError
-
-    if path.is_dir():
-        from ..codegen import load_export
-
-        return load_export(path)
-    if not path.is_file():
-        raise ModelFormatError(f"{path}: no such model file or export folder")
-    from ..fixedpoint import quantize
-    from ..codegen import model_metadata
-    from ..modelio import load_model
-
-    model = load_model(path)
-    return quantize(model, **model_metadata(model))  # the export's Q formats; its first segment is the base
-
-
 def run(args: argparse.Namespace) -> int:
     from ..outputs import check_output, write_atomic
     from ..personalise import NORMATIVE_LAG_MS, REASONS, replay
@@ -84,7 +67,9 @@ def run(args: argparse.Namespace) -> int:
                         "channel); drop --target measured / --rig-judge")
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
-    fp = _base(args.model)
+    from ..personalise import load_base
+
+    fp = load_base(args.model)
     if args.m4_cost:
         from ..target.toolchain import find_toolchain
 
