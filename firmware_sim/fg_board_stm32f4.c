@@ -14,9 +14,9 @@
  * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
  * Flash banks (RM0090 "Embedded flash memory"): F405/407 one bank of 1 MB (sectors 0-3 16 KB, 4 64 KB,
  * 5-11 128 KB); F42x/43x 2 MB two banks of 1 MB (each 4 x 16 KB, 64 KB, 7 x 128 KB; read-while-write).
- * An erase or program stalls every fetch from its bank (DS8626, x32: word 16 us typ / 100 us max,
- * 128 KB sector 1 s / 2 s, 16 KB 250 / 500 ms); no erase suspend. The tick (vector table, ISR, walk,
- * tables) must not read the bank being written: docs/personalise.md "Flash stalls".
+ * An erase or program stalls every fetch from its bank (DS8626 Rev 12 Table 40, x32: word 16 us typ /
+ * 100 us max, 128 KB sector 1 s / 2 s, 16 KB 250 / 500 ms); no erase suspend. The tick (vector table,
+ * ISR, walk, tables) must not read the bank being written: docs/personalise.md "Flash stalls".
  */
 #include <stdint.h>
 

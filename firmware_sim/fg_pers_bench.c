@@ -6,8 +6,9 @@
  * machine twice:
  *   in[0] = 0: boot the A/B device (flash simulated in RAM, FG_PB_SECTOR x FG_PB_SLOT_SECTORS per
  *              slot), fg_pers_init, then ticks 0 .. k-1 (k = in[1] | in[2] << 16) with
- *              fg_pers_sample + fg_pers_step each (as forestgen.personalise.run_stream), and tick k's
- *              fg_pers_sample; returns the status;
+ *              fg_pers_sample + fg_pers_step each (as forestgen.personalise.run_stream; fg_pers_sample_rig
+ *              with the recorded torque when the rig's channel is linked in), and tick k's sample;
+ *              returns the status;
  *   in[0] = 1: tick k's fg_pers_step - the measured background step (gates, resampling, the fit in
  *              chunks streamed to the slot, self-tests, MAC and CRC, validation from flash, commit);
  *              returns its event (FG_PERS_EV_*). fg_pb_flash.ops counts its erase / program operations.
@@ -43,7 +44,7 @@ static fg_status_t fg_pb_setup(uint32_t k)
         st = FG_ERR_LENGTH;
     }
     for (i = 0u; st == FG_OK && i <= k; ++i) {
-        fg_pers_sample(&fg_pb_pers, &fg_pq_X[(size_t)i * fg_pq_cfg.n_features]);
+        fg_pq_sample(&fg_pb_pers, &fg_pq_X[(size_t)i * fg_pq_cfg.n_features], i);
         if (i < k) {
             (void)fg_pers_step(&fg_pb_pers, 0u);
         }

@@ -2,10 +2,11 @@
  * fg_personalise_qemu_main.c - proof image (qemu -M mps2-an386, -icount): the personalisation task
  * runs in thread mode while the tick runs from the SysTick interrupt, so a fit (hundreds of ticks
  * long) never delays a tick. Every tick: the model the loop runs (fg_pers_predict) on the next
- * recorded feature vector, then fg_pers_sample; its deadline is checked in the ISR itself against a
- * free-running CMSDK timer (TIMER1, the same 25 MHz clock as SysTick, started with it): tick k is
- * due at (k + 1) periods and must have returned before tick k + 1 is due, and no further tick may be
- * pending when it returns (SCB ICSR.PENDSTSET). main() calls fg_pers_step in a
+ * recorded feature vector, then fg_pers_sample (fg_pers_sample_rig with the recorded torque when the
+ * rig's channel is linked in); its deadline is checked in the ISR itself against a free-running CMSDK
+ * timer (TIMER1, the same 25 MHz clock as SysTick, started with it): tick k is due at (k + 1) periods
+ * and must have returned before tick k + 1 is due, and no further tick may be pending when it returns
+ * (SCB ICSR.PENDSTSET). main() calls fg_pers_step in a
  * loop. The data (recording, base model, keys, configuration, and the normative table of the
  * generated fg_normative.h) is linked in from fg_pq_data.c (forestgen.personalise_qemu); results go
  * to the host file "fg_pq.bin" by semihosting:
@@ -159,7 +160,7 @@ void SysTick_Handler(void)
     if (k < fg_pq_n_ticks) {
         const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];
         fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
-        fg_pers_sample(&fg_pq_pers, x);
+        fg_pq_sample(&fg_pq_pers, x, k); /* with the rig's torque channel when one is linked in */
     }
     fg_pq_tick = k + 1u;
     done = fg_pq_now();

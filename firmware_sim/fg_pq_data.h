@@ -1,7 +1,7 @@
 /*
  * fg_pq_data.h - the data the personalisation proof and bench images link in (fg_pq_data.c, generated
- * by forestgen.personalise_qemu.write_data: recorded ticks, base model, board key, configuration,
- * normative table) and the device bring-up both images share.
+ * by forestgen.personalise_qemu.write_data: recorded ticks, the rig's torque channel if any, base model,
+ * board key, configuration, normative table) and the device bring-up and tick side both images share.
  */
 #ifndef FG_PQ_DATA_H
 #define FG_PQ_DATA_H
@@ -14,6 +14,8 @@
 extern const uint32_t fg_pq_n_ticks, fg_pq_reload, fg_pq_base_n_nodes, fg_pq_base_n_trees, fg_pq_base_weight;
 extern const uint32_t fg_pq_abi_id;
 extern const int16_t fg_pq_X[];
+extern const uint32_t fg_pq_n_tau;  /* 0: no torque channel linked in, else fg_pq_n_ticks */
+extern const int32_t fg_pq_tau[];   /* the rig's torque per tick (leaf Q, int32, before saturation) */
 extern const uint32_t fg_pq_base_nodes[], fg_pq_base_roots[];
 extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
 extern const int16_t *const fg_pq_normative; /* fg_normative_torque of the generated fg_normative.h */
@@ -61,6 +63,17 @@ static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size
     abi.local_key = fg_pq_key;
     st = fg_ab_boot(ab, fl, slot_sectors, &abi, base, 1u);
     return (st == FG_OK) ? fg_pers_init(p, &fg_pq_cfg, ab, fg_pq_normative) : st;
+}
+
+/* The tick side of recorded tick k (x = its feature vector): fg_pers_sample_rig with the linked-in torque
+ * channel when there is one (a rig), else fg_pers_sample. */
+static inline void fg_pq_sample(fg_pers_t *p, const int16_t *x, uint32_t k)
+{
+    if (fg_pq_n_tau != 0u) {
+        fg_pers_sample_rig(p, x, fg_pq_tau[k]);
+    } else {
+        fg_pers_sample(p, x);
+    }
 }
 
 #endif /* FG_PQ_DATA_H */

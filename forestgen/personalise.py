@@ -551,7 +551,6 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     from .features import FEATURE_SETS, FeatureConfig, build_dataset
     from .metrics import r2_score
     from .personalise_c import CPersonaliser
-    from .personalise_m4 import measure_step_m4
 
     names = tuple(fp.feature_names)
     fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
@@ -599,10 +598,22 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
             "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
             "base_output": base_out * 2.0**-fp.leaf_frac_bits,
             "device": c.device.state,
-            "m4": None if m4_work is None else [  # the task's default chunk buffer, and one chunk for the whole segment
-                measure_step_m4(cfg, base, abi, table, local_key, stream.X, Path(m4_work) / "chunked"),
-                measure_step_m4(cfg, base, abi, table, local_key, stream.X, Path(m4_work) / "one_chunk",
-                                chunk_words=cfg.n_trees * (2 * ROWS - 1))]}
+            "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, local_key, stream.X, tau, Path(m4_work))}
+
+
+def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, key: bytes, X: np.ndarray,
+             tau: np.ndarray | None, work: Path) -> list[dict[str, Any]]:
+    """``replay``'s Cortex-M4 columns: the task's default chunk buffer and one chunk for the whole segment;
+    with a rig's torque, first the same walk with the normative target and no torque channel beside them."""
+    from .personalise_m4 import measure_step_m4
+
+    runs = [measure_step_m4(cfg, base, abi, table, key, X, work / "chunked", tau=tau),
+            measure_step_m4(cfg, base, abi, table, key, X, work / "one_chunk", chunk_words=cfg.n_trees * (2 * ROWS - 1),
+                            tau=tau)]
+    if cfg.rig_torque:
+        plain = replace(cfg, rig_torque=0, target_measured=0)
+        runs.insert(0, measure_step_m4(plain, base, abi, table, key, X, work / "normative"))
+    return runs
 
 
 def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,

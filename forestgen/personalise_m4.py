@@ -21,7 +21,8 @@ from .personalise import EVENTS, PersonaliseConfig, Personaliser, run_stream
 SECTOR, SLOT_SECTORS = 16384, 8  # the bench's flash: 16 KiB sectors, 128 KiB slots (FG_PB_*)
 CFLAGS = ["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"]  # forestgen fitbench's
 SOURCES = ("fg_pers_bench.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c", "fg_mem.c")
-# STM32F405/407 datasheet typical flash times (x32 parallelism): not emulated, listed beside the CPU cost
+# STM32F405/407 typical flash times at x32 parallelism (DS8626 Rev 12, Table 40: t_prog, t_ERASE16KB): not
+# emulated, listed beside the CPU cost
 T_PROGRAM_WORD_US, T_ERASE_16K_MS = 16.0, 250.0
 
 
@@ -55,9 +56,11 @@ def _by_function(emu: Any, image: Any, stats: Any) -> dict[str, int]:
 
 
 def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray,
-                    key: bytes, X: np.ndarray, work: Path | str, chunk_words: int | None = None) -> dict[str, Any]:
+                    key: bytes, X: np.ndarray, work: Path | str, chunk_words: int | None = None,
+                    tau: np.ndarray | None = None) -> dict[str, Any]:
     """Emulate the task over ``X`` (ticks × features) up to its first install and measure that step;
-    ``chunk_words`` builds the task with that ``FG_PERS_CHUNK_WORDS`` (default: fg_personalise.h's)."""
+    ``chunk_words`` builds the task with that ``FG_PERS_CHUNK_WORDS`` (default: fg_personalise.h's);
+    ``tau``: the rig's torque per tick (``fg_pers_sample_rig``; ``cfg.rig_torque``)."""
     from .fitcost import _paint_stack, _stack_used
     from .paths import firmware_dir, monocypher_dir, templates_dir
     from .personalise_qemu import write_data
@@ -65,13 +68,14 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
 
     X = np.ascontiguousarray(X, dtype=np.int16)
     py = Personaliser(cfg, base_segments, abi, table, key)
-    events = run_stream(py, X)
+    events = run_stream(py, X, tau=tau)
     k = next((t for t, e in events if e == "installed"), None)
     if k is None:
         raise DataError(f"the task installed nothing over these {X.shape[0]} ticks ({events}): no step to measure")
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, key, table, X[: k + 1], 2)
+    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, key, table, X[: k + 1], 2,
+                      None if tau is None else np.asarray(tau)[: k + 1])
     defines = {"FG_PB_SECTOR": f"{SECTOR}u", "FG_PB_SLOT_SECTORS": f"{SLOT_SECTORS}u"}
     if chunk_words is not None:
         defines["FG_PERS_CHUNK_WORDS"] = f"{int(chunk_words)}u"
@@ -123,7 +127,8 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
             "cycles_5ws": est.typical_flash, "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "groups": groups, "stack_bytes": stack, "ram": ram, "code": code, "flash_ops": ops,
             "flash_hw_ms": sectors * T_ERASE_16K_MS + n_units * 2 * T_PROGRAM_WORD_US / 1e3, "sectors": sectors,
-            "chunk_words": int(chunk_words), "chunk_trees": min(cfg.n_trees, int(chunk_words) // per_tree)}
+            "chunk_words": int(chunk_words), "chunk_trees": min(cfg.n_trees, int(chunk_words) // per_tree),
+            "target": "measured" if cfg.target_measured else "normative, rig judges" if cfg.rig_torque else "normative"}
 
 
 def _n(x: float) -> str:
@@ -138,11 +143,13 @@ def markdown(runs: dict[str, Any] | Sequence[dict[str, Any]], command: str) -> s
     def row(label: str, cell: Any) -> str:
         return f"| {label} | " + " | ".join(cell(m) for m in runs) + " |"
 
-    head = " | ".join(f"FG_PERS_CHUNK_WORDS = {_n(m['chunk_words'])} ({m['chunk_trees']} trees a chunk)" for m in runs)
+    head = " | ".join(f"{m['target']} target, FG_PERS_CHUNK_WORDS = {_n(m['chunk_words'])} ({m['chunk_trees']} trees a "
+                      "chunk)" for m in runs)
     names = sorted(runs[0]["groups"], key=lambda g: -runs[0]["groups"][g])
     lines = [f"Reproduce: `{command}`", "", f"| Cortex-M4 (emulated), the background step that installs | {head} |",
              "| --- |" + " --- |" * len(runs),
              row("segment", lambda m: f"{m['n_trees']} trees, depth ≤ {m['max_depth']}, {_n(m['n_nodes'])} node words"),
+             row("the installing step (at tick)", lambda m: _n(m["tick"])),
              row("image staged", lambda m: f"{_n(m['image_bytes'])} B into a {SLOT_SECTORS} × {SECTOR // 1024} KiB slot"),
              row("instructions", lambda m: _n(m["instructions"])),
              row("cycles, zero wait states (typical)", lambda m: f"{_n(m['cycles'])} = **{m['ms']:.1f} ms** at 168 MHz"),

@@ -575,6 +575,40 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
 
 
 @pytest.mark.target
+def test_qemu_rig_measured_target_in_thread_mode_never_delays_a_tick(world, tmp_path):
+    """The rig's path on qemu: the SysTick ISR feeds the recorded ankle moment to fg_pers_sample_rig
+    beside x, the task gates it (one cycle carries int32 extremes: TORQUE), fits the study's update
+    (100 trees, depth 10) to the next cycle's measured torque, streams it into the slot while the flash
+    stalls at the STM32F4's typical times, and judges the trial on later cycles' measured torque:
+    0 late ticks, the events, counters and image of the Python specification (confirm after 2 good
+    cycles, so that the 5 780-tick stream holds the rejection, the install and the confirm)."""
+    from needs import tool_or_skip
+
+    from forestgen.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
+
+    tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
+    tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
+    s = world["stream"]
+    tau = P.rig_torque_q(s.torque, world["fp"].leaf_frac_bits)
+    a, _ = _cycle_ticks(world, 1)
+    tau[a + 300], tau[a + 310] = 2**31 - 1, -(2**31)  # the first detected cycle: beyond the envelope, no torque
+    cfg = _rig(world, target_measured=1, n_trees=100, max_depth=10, confirm_cycles=2)
+    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, s.X, tmp_path / "rig",
+                    flash=STM32F4_TYPICAL, tau=tau)
+    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    ev = P.run_stream(py, s.X, tau=tau)
+    assert q.status == 0 and q.ticks == s.X.shape[0] and q.late == 0
+    assert q.max_latency_instr + q.max_isr_instr < q.period_instr
+    assert [e for _, e in q.events] == [e for _, e in ev] == ["rejected", "installed", "good", "confirmed"]
+    assert q.counters == py.counters and q.counters["rejected"]["torque"] == 1
+    assert q.blobs == py.blobs and len(q.blobs[0]) > 80_000  # the same node words, the same sealed image
+    fitted = next(e for e in py.log if e["event"] == "installed")
+    assert np.array_equal(fitted["target"], fitted["measured"])  # fitted to the cycle's measured torque
+    assert not np.array_equal(fitted["target"], world["table"][fitted["band"] - 1])
+    assert q.erases == 1 and q.programs > 10_000 and q.events[1][0] - ev[1][0] > 1_000  # the stalls ran
+
+
+@pytest.mark.target
 def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, tmp_path):
     """One flash bank holds the tick's code and both slots (a single-bank STM32F405/407 with the ISR in
     flash): with the board descriptor saying so, the task's install is refused (FG_ERR_BANK) before
@@ -630,16 +664,21 @@ def test_two_speed_bands_keep_one_local_segment_each(world):
 
 
 @pytest.mark.target
-def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, tmp_path):
+@pytest.mark.parametrize("target", ["normative", "measured"])
+def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, tmp_path, target):
     """`forestgen personalise --m4-cost`'s measurement on the small segment: the emulated step installs
-    exactly the Python specification's image, integer only, and its cost splits into the named parts."""
+    exactly the Python specification's image, integer only, and its cost splits into the named parts;
+    with the rig's torque channel fed by the tick side (fg_pers_sample_rig) and the measured target too."""
     from needs import tool_or_skip
 
     from forestgen.personalise_m4 import markdown, measure_step_m4
 
     tool_or_skip("arm-none-eabi-gcc", "the Cortex-M4 cost of the personalisation step")
-    m = measure_step_m4(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY,
-                        world["stream"].X[:2300], tmp_path)
+    X, cfg, tau = world["stream"].X[:2300], world["cfg"], None
+    if target == "measured":
+        cfg, tau = _rig(world, target_measured=1), P.rig_torque_q(world["stream"].torque[:2300], world["fp"].leaf_frac_bits)
+    m = measure_step_m4(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path, tau=tau)
+    assert m["target"] == target
     assert m["image_bytes"] > 3000 and m["chunk_trees"] == 10 and m["flash_ops"] > m["image_bytes"] // 8
     assert sum(m["groups"].values()) == m["instructions"] and m["groups"]["fit (fg_fit_segment in chunks)"] > m["instructions"] / 3
     assert m["groups"]["MAC (BLAKE2b, Monocypher)"] > 0 and m["groups"]["validation from flash"] > 0

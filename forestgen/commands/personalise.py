@@ -48,7 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
     p.add_argument("--m4-cost", action="store_true",
                    help="also measure the Cortex-M4 cost of the background step that installs first (emulated: "
-                        "instructions, cycles, ms at 168 MHz, RAM, stack, code; docs/personalise.md)")
+                        "instructions, cycles, ms at 168 MHz, RAM, stack, code; with the rig's torque also the "
+                        "normative target beside it; docs/personalise.md)")
     p.add_argument("--target", choices=("normative", "measured"), default="normative",
                    help="fit target: the normative torque of the band (flash table, default) or the rig's measured "
                         "torque (the recorded ankle moment as the rig's torque channel; it also judges the trial)")
@@ -60,11 +61,6 @@ def run(args: argparse.Namespace) -> int:
     from ..outputs import check_output, write_atomic
     from ..personalise import NORMATIVE_LAG_MS, REASONS, replay
 
-    if args.m4_cost and (args.target == "measured" or args.rig_judge):
-        from ..errors import DataError
-
-        raise DataError("--m4-cost measures the step with the normative target (the bench image has no torque "
-                        "channel); drop --target measured / --rig-judge")
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
     from ..personalise import load_base
