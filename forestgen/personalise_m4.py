@@ -157,7 +157,7 @@ def markdown(runs: dict[str, Any] | Sequence[dict[str, Any]], command: str) -> s
     lines += [row(f"— {g}", lambda m, g=g: f"{_n(m['groups'].get(g, 0))} ({100 * m['groups'].get(g, 0) / m['instructions']:.1f} %)")
               for g in names]
     lines += [row("flash operations (erase, 8-byte program units)", lambda m: f"{_n(m['flash_ops'])} ({m['sectors']} erases)"),
-              row("flash busy time, STM32F405/407 datasheet typical (not emulated)", lambda m: f"≈ {_n(m['flash_hw_ms'])} ms"),
+              row("flash busy time, STM32F405/407 typical, DS8626 Table 40 (not emulated)", lambda m: f"≈ {_n(m['flash_hw_ms'])} ms"),
               *(row(f"static RAM: {k}", lambda m, k=k: f"{_n(m['ram'][k])} B") for k in runs[0]["ram"]),
               row("stack (high-water mark of the step)", lambda m: f"{_n(m['stack_bytes'])} B"),
               row("peak RAM (static + stack)", lambda m: f"**{_n(sum(m['ram'].values()) + m['stack_bytes'])} B**"),
