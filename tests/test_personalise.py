@@ -575,7 +575,7 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
 
 
 @pytest.mark.target
-def test_qemu_rig_measured_target_in_thread_mode_never_delays_a_tick(world, tmp_path):
+def test_qemu_measured_torque_target_never_delays_a_tick_and_equals_python(world, tmp_path):
     """The rig's path on qemu: the SysTick ISR feeds the recorded ankle moment to fg_pers_sample_rig
     beside x, the task gates it (one cycle carries int32 extremes: TORQUE), fits the study's update
     (100 trees, depth 10) to the next cycle's measured torque, streams it into the slot while the flash
