@@ -180,35 +180,64 @@ static inline uint32_t fg_fit_xorshift32(uint32_t x)
     return x;
 }
 
-/* The order in which the split search of node `heap` visits the features (returned: visit[0, nf)),
- * and how many it must visit before it may stop (*need: nf, or mf when 0 < mf < nf; docs/fit-q.md
- * step 4). All features (mf 0 or >= nf): rot, rot + 1, ..., cyclic (fg_fit_node_rotation), read from
- * cyc = 0..nf-1 written twice. Else a Fisher-Yates shuffle of 0..nf-1 into buf from
- * z = fmix32(state + heap * 0x85EBCA6B): for i = 0..nf-2, z = xorshift32(z),
- * j = i + ((z * (nf - i)) >> 32), swap visit[i] and visit[j]. */
-static inline const uint8_t *fg_fit_node_visit(uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf,
-                                               const uint8_t *cyc, uint8_t *visit, uint32_t *need)
+/* The order in which the split search of node `heap` visits the features, drawn lazily: the search
+ * reads position i of it (fg__fit_visit_at) only after positions 0..i-1, and a position is drawn when
+ * it is first read, so a node that stops after two features draws two. The order is that of the
+ * specification either way (docs/fit-q.md step 4): all features (mf 0 or >= nf): rot, rot + 1, ...,
+ * cyclic (fg_fit_node_rotation), read from cyc = 0..nf-1 written twice, nothing to draw. Else a
+ * Fisher-Yates shuffle of 0..nf-1 from z = fmix32(state + heap * 0x85EBCA6B): for i = 0..nf-2,
+ * z = xorshift32(z), j = i + ((z * (nf - i)) >> 32), swap visit[i] and visit[j]; step i fixes
+ * position i. */
+typedef struct {
+    uint8_t *at;          /* position 0 of the order */
+    const uint8_t *limit; /* positions from here on are final (at + nf - 1 for a shuffle, else at) */
+    uint32_t z;           /* the shuffle's xorshift32 state */
+} fg__fit_visit_t;
+
+#define FG__FIT_VISIT_WORDS ((FG_FIT_MAX_FEATURES + 3u) / 4u)
+
+/* Starts node `heap`'s visit order in *v (buf: the caller's, for a shuffle); returns how many
+ * features the search must visit before it may stop (nf, or mf when 0 < mf < nf). */
+static inline uint32_t fg__fit_visit_begin(fg__fit_visit_t *v, uint32_t state, uint32_t heap, uint32_t nf, uint32_t mf,
+                                           uint8_t *cyc, uint32_t buf[FG__FIT_VISIT_WORDS])
 {
-    uint32_t i, k, z;
+    uint8_t *b = (uint8_t *)buf;
+    uint32_t i;
     if (mf == 0u || mf >= nf) {
-        *need = nf;
-        return cyc + fg_fit_node_rotation(state, heap, nf);
+        v->at = cyc + fg_fit_node_rotation(state, heap, nf);
+        v->limit = v->at;
+        v->z = 0;
+        return nf;
     }
-    *need = mf;
+#if defined(FG_FIT_SCAN_THUMB2) && !defined(__ARM_BIG_ENDIAN)
+    for (i = 0; 4u * i < nf; i++) { /* bytes 4i .. 4i + 3 = 4i .. 4i + 3, a word at a time */
+        buf[i] = 0x03020100u + 0x04040404u * i;
+    }
+#else
     for (i = 0; i < nf; i++) {
-        visit[i] = cyc[i];
+        b[i] = (uint8_t)i;
     }
-    z = fg_fit_mix32(state + heap * 0x85EBCA6Bu);
-    for (k = nf, i = 0; k > 1u; k--, i++) { /* k = nf - i */
-        uint32_t j;
-        uint8_t v;
-        z = fg_fit_xorshift32(z);
-        j = i + fg__fit_mulhi(z, k);
-        v = visit[i];
-        visit[i] = visit[j];
-        visit[j] = v;
+#endif
+    v->at = b;
+    v->limit = b + nf - 1u;
+    v->z = fg_fit_mix32(state + heap * 0x85EBCA6Bu);
+    return mf;
+}
+
+/* The feature at position p of the order (p: at + i, read after positions 0..i-1): step i of the
+ * shuffle when p is before limit. The Thumb-2 scan does the same steps inline. */
+static inline uint32_t fg__fit_visit_at(uint8_t *p, const uint8_t *limit, uint32_t *z)
+{
+    if (p < limit) {
+        uint32_t d;
+        uint8_t f;
+        *z = fg_fit_xorshift32(*z);
+        d = fg__fit_mulhi(*z, (uint32_t)(limit - p) + 1u); /* j - i, k = nf - i */
+        f = p[d];
+        p[d] = p[0];
+        p[0] = f;
     }
-    return visit;
+    return p[0];
 }
 
 /* a2 * db > b2 * da, exactly (a2, b2 <= 2^60, da, db <= 2^14: products < 2^74). When both a2 and
@@ -387,7 +416,7 @@ typedef struct {
     const uint32_t *base;        /* 8: wk->order[0][0] + lo */
     uint32_t span;               /* 12: 4 * (hi - lo - msl): bytes from list[f] to its end of candidates */
     uint32_t prefix;             /* 16: msl - 1 */
-    const uint8_t *visit;        /* 20: the features in visit order (nf of them) */
+    uint8_t *visit;              /* 20: the node's visit order (fg__fit_visit_t.at; drawn lazily) */
     uint32_t nf;                 /* 24: features */
     uint32_t stop;               /* 28: nf - mf: once this few are left and a best exists, stop */
     const uint32_t *at;          /* 32: out: the best position (0: none) */
@@ -399,6 +428,8 @@ typedef struct {
     uint32_t half;               /* 56: bytes of one wk->order[b] */
     const fg__fit_work_t *wk;    /* 60: (the C scan) */
     uint32_t lo;                 /* 64: (the C scan) */
+    const uint8_t *limit;        /* 68: fg__fit_visit_t.limit */
+    uint32_t z;                  /* 72: fg__fit_visit_t.z (the scan advances it) */
 } fg__fit_job_t;
 
 /* The candidates of every feature in visit order. e[row] = cy * W - S * count (mod 2^32), so after
@@ -415,7 +446,7 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
     job->wl = 0;
     job->delta = 0;
     for (i = 0; i < job->nf; i++) {
-        const uint32_t f = job->visit[i];
+        const uint32_t f = fg__fit_visit_at(job->visit + i, job->limit, &job->z);
         const uint32_t *o = fg__fit_list(job->wk, job->mask, f) + job->lo, *end = o + job->span / 4u;
         uint32_t wl = 0, delta = 0;
         for (k = 0; k < job->prefix; k++, o++) {
@@ -447,7 +478,8 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
-typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, delta) == 44u) ? 1 : -1];
+typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, delta) == 44u &&
+                                  offsetof(fg__fit_job_t, z) == 72u) ? 1 : -1];
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same result: delta^2 by SMULL (= |delta|^2); both squares below 2^32: the 64-bit cross products;
  * else an exact pre-test on the high words (below), and the candidates it passes get the 64-bit cross
@@ -485,6 +517,22 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "str    r9, [sp, #12]\n\t"
         "ldr    r10, [sp, #16]\n\t"
         "ldr    r12, [sp, #20]\n\t"
+        "ldr    r4, [r10, #68]\n\t"      /* limit */
+        "cmp    r12, r4\n\t"
+        "bhs    12f\n\t"                 /* a final position: nothing to draw */
+        "ldr    r5, [r10, #72]\n\t"      /* the shuffle's step (fg__fit_visit_at) */
+        "eor    r5, r5, r5, lsl #13\n\t"
+        "eor    r5, r5, r5, lsr #17\n\t"
+        "eor    r5, r5, r5, lsl #5\n\t"
+        "str    r5, [r10, #72]\n\t"
+        "subs   r4, r4, r12\n\t"
+        "adds   r4, r4, #1\n\t"          /* k = nf - i */
+        "umull  r0, r4, r5, r4\n\t"      /* j - i */
+        "ldrb   r0, [r12]\n\t"
+        "ldrb   r5, [r12, r4]\n\t"
+        "strb   r0, [r12, r4]\n\t"
+        "strb   r5, [r12]\n"
+        "12:\n\t"
         "ldrb   r11, [r12], #1\n\t"     /* f = *visit++ */
         "str    r12, [sp, #20]\n\t"
         "str    r11, [sp, #8]\n\t"
@@ -648,7 +696,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
  * values come from X. Returns the feature (nf: none) and the lower and upper x, the left row's count
  * and count * y. */
 static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *X, const int16_t *y, uint32_t nf,
-                                    const uint32_t *o, const uint8_t *visit, int32_t *lower, int32_t *upper,
+                                    const uint32_t *o, fg__fit_visit_t *visit, int32_t *lower, int32_t *upper,
                                     int32_t *wl, int32_t *sl)
 {
     uint32_t i;
@@ -657,7 +705,7 @@ static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *X, 
         return nf;
     }
     for (i = 0; i < nf; i++) {
-        const uint32_t f = visit[i];
+        const uint32_t f = fg__fit_visit_at(visit->at + i, visit->limit, &visit->z);
         const int32_t xa = X[a * nf + f], xb = X[b * nf + f];
         if (xa != xb) {
             const uint32_t first = xa < xb ? o[0] : o[1]; /* the left row */
@@ -683,7 +731,7 @@ static inline int32_t fg__fit_s32(uint32_t u)
  * in the feature's list, and the left child's weight and sum in *wl, *sl (S_L = (delta + S * W_L) / W,
  * exact: |S_L * W| < 2^31). */
 static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uint32_t lo, uint32_t hi, uint32_t msl,
-                                      const uint8_t *visit, uint32_t mf, uint32_t mask, int32_t w, int32_t s,
+                                      const fg__fit_visit_t *visit, uint32_t mf, uint32_t mask, int32_t w, int32_t s,
                                       uint32_t *at, int32_t *wl, int32_t *sl)
 {
     fg__fit_job_t job;
@@ -697,7 +745,9 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     job.lo = lo;
     job.span = 4u * (hi - lo - msl);
     job.prefix = msl - 1u;
-    job.visit = visit;
+    job.visit = visit->at;
+    job.limit = visit->limit;
+    job.z = visit->z;
     job.nf = nf;
     job.stop = nf - mf;
     FG__FIT_SCAN(&job);
@@ -980,14 +1030,14 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 nodes[parent] |= (idx - parent) << FG_NODE_R_SHIFT;
             }
             if (depth < cfg->max_depth && hi - lo >= split_min) {
-                uint8_t buf[FG_FIT_MAX_FEATURES];
-                uint32_t mf;
-                const uint8_t *visit = fg_fit_node_visit(state, heap, nf, cfg->max_features, cyc, buf, &mf);
+                uint32_t buf[FG__FIT_VISIT_WORDS];
+                fg__fit_visit_t visit;
+                const uint32_t mf = fg__fit_visit_begin(&visit, state, heap, nf, cfg->max_features, cyc, buf);
                 if (hi - lo == 2u) { /* a third of the searched nodes */
-                    fb = fg__fit_pair(&wk, X, y, nf, fg__fit_list(&wk, mask, pfb) + lo, visit, &lower, &upper, &wl, &sl);
+                    fb = fg__fit_pair(&wk, X, y, nf, fg__fit_list(&wk, mask, pfb) + lo, &visit, &lower, &upper, &wl, &sl);
                     at = lo;
                 } else {
-                    fb = fg__fit_search(&wk, nf, lo, hi, msl, visit, mf, mask, w, s, &at, &wl, &sl);
+                    fb = fg__fit_search(&wk, nf, lo, hi, msl, &visit, mf, mask, w, s, &at, &wl, &sl);
                     if (fb != nf) {
                         const uint32_t *ob = fg__fit_list(&wk, mask, fb);
                         lower = fg__fit_x(ob[at]);
