@@ -510,28 +510,16 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "movs   r6, #0\n\t"              /* best D^2 = 0, W_L * W_R = 1: a split needs delta != 0 */
         "movs   r7, #0\n\t"
         "mov    r8, #1\n"
+        "ldr    r9, [r0, #28]\n"         /* stop (kept in r9 at 0) */
         "0:\n\t"                         /* the next feature */
-        "ldr    r9, [sp, #12]\n\t"
-        "subs   r9, r9, #1\n\t"
+        "ldr    r11, [sp, #12]\n\t"
+        "subs   r11, r11, #1\n\t"
         "blo    9f\n\t"
-        "str    r9, [sp, #12]\n\t"
+        "str    r11, [sp, #12]\n\t"
         "ldr    r10, [sp, #16]\n\t"
         "ldr    r12, [sp, #20]\n\t"
-        "ldr    r4, [r10, #68]\n\t"      /* limit */
-        "cmp    r12, r4\n\t"
-        "bhs    12f\n\t"                 /* a final position: nothing to draw */
-        "ldr    r5, [r10, #72]\n\t"      /* the shuffle's step (fg__fit_visit_at) */
-        "eor    r5, r5, r5, lsl #13\n\t"
-        "eor    r5, r5, r5, lsr #17\n\t"
-        "eor    r5, r5, r5, lsl #5\n\t"
-        "str    r5, [r10, #72]\n\t"
-        "subs   r4, r4, r12\n\t"
-        "adds   r4, r4, #1\n\t"          /* k = nf - i */
-        "umull  r0, r4, r5, r4\n\t"      /* j - i */
-        "ldrb   r0, [r12]\n\t"
-        "ldrb   r5, [r12, r4]\n\t"
-        "strb   r0, [r12, r4]\n\t"
-        "strb   r5, [r12]\n"
+        "cmp    r9, #0\n\t"
+        "bne    13f\n"                   /* stop != 0: mf < nf, a shuffle: draw this position */
         "12:\n\t"
         "ldrb   r11, [r12], #1\n\t"     /* f = *visit++ */
         "str    r12, [sp, #20]\n\t"
@@ -622,6 +610,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "str    r1, [r0, #44]\n\t"
         "add    sp, sp, #32\n\t"
         "pop    {r4-r11, pc}\n"
+        ".p2align 2\n"
         "10:\n\t"                        /* Q = b2 * d, P = a2 * bd in 64 bits (both squares < 2^32) */
         "umull  lr, r11, r6, r12\n\t"
         "umull  r10, r12, r10, r8\n\t"
@@ -631,6 +620,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "cmp    r0, r1\n\t"
         "bls    1b\n\t"
         "b      7b\n"
+        ".p2align 2\n"
         "4:\n\t"                         /* better, if x differs from the next row's (else no candidate) */
         "ldr    r9, [r0, #-4]\n\t"       /* the next word (again: the slow paths use r9) */
         "ldr    r10, [r0, #-8]\n\t"
@@ -647,9 +637,11 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "str    r4, [sp, #24]\n\t"
         "str    r5, [sp, #28]\n\t"
         "b      3b\n"
+        ".p2align 2\n"
         "11:\n\t"                        /* not better (from the slow paths): the next word again */
         "ldr    r9, [r0, #-4]\n\t"
         "b      3b\n"
+        ".p2align 2\n"
         "6:\n\t"
         "smull  r9, r10, r5, r5\n\t"     /* a2 and d again (r9: scratch here) */
         "sub    r11, r3, r4\n\t"
@@ -665,6 +657,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "sbcs   lr, lr, r11\n\t"
         "blo    4b\n\t"                  /* Q < P: a better candidate */
         "b      11b\n"
+        ".p2align 2\n"
         "5:\n\t"                         /* P = a2 * bd, Q = b2 * d as (64-bit hi) : (32-bit lo) */
         "push   {r0-r3}\n\t"
         "umull  r0, r1, r9, r8\n\t"
@@ -680,7 +673,21 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "sbcs   r9, r9, r3\n\t"
         "pop    {r0-r3}\n\t"             /* (flags kept) */
         "blo    4b\n\t"
-        "b      11b\n");
+        "b      11b\n"
+        ".p2align 2\n"
+        "13:\n\t"                        /* step i of the shuffle (fg__fit_visit_at), k = nf - i = r11 + 1; */
+        "ldr    r5, [r10, #72]\n\t"      /* at the last position k = 1: no swap (z is not read after) */
+        "eor    r5, r5, r5, lsl #13\n\t"
+        "eor    r5, r5, r5, lsr #17\n\t"
+        "eor    r5, r5, r5, lsl #5\n\t"
+        "str    r5, [r10, #72]\n\t"
+        "adds   r4, r11, #1\n\t"
+        "umull  r0, r4, r5, r4\n\t"      /* j - i */
+        "ldrb   r0, [r12]\n\t"
+        "ldrb   r5, [r12, r4]\n\t"
+        "strb   r0, [r12, r4]\n\t"
+        "strb   r5, [r12]\n\t"
+        "b      12b\n");
 }
 #define FG__FIT_SCAN fg__fit_scan_t2
 #else
