@@ -210,6 +210,12 @@ def test_errors_are_clear_and_the_c_refuses_the_same(c):
     need = fit_segment_q(Xr, yr, 4, 8, 1).n_nodes
     assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need - 1)[0] == FG_ERR_BUDGET
     assert c.fit_sanitized(Xr, yr, 4, 8, 1, nodes_cap=need)[0] == FG_OK
+    # every capacity short of the need is refused without a write past it (the buffer is exactly
+    # nodes_cap words under ASan): the fitter writes nodes in three places (a searched node, a leaf
+    # child written beside its parent, a leaf)
+    Xs, ys = Xr[:14], yr[:14]
+    need = fit_segment_q(Xs, ys, 1, 4, 2).n_nodes
+    assert [c.fit_sanitized(Xs, ys, 1, 4, 2, nodes_cap=cap)[0] for cap in range(1, need)] == [FG_ERR_BUDGET] * (need - 1)
 
 
 @pytest.mark.target

@@ -694,6 +694,15 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
 #define FG__FIT_SCAN fg__fit_scan_c
 #endif
 
+/* The node word of a leaf of weight w, sum s (fg__fit_leaf), widening [*lo, *hi] to its value. */
+static inline uint32_t fg__fit_leaf_word(int32_t s, int32_t w, int16_t *lo, int16_t *hi)
+{
+    const int16_t v = fg__fit_leaf(s, w);
+    *lo = v < *lo ? v : *lo;
+    *hi = v > *hi ? v : *hi;
+    return FG_NODE_WORD(0u, 0u, (uint16_t)v);
+}
+
 /* The search of a node of two rows a, b (msl = 1): on every feature whose x differs, the one
  * candidate puts one row left, with delta = +-c_a * c_b * (y_a - y_b) and D = c_a * c_b either way,
  * so all such candidates tie and the first feature of the visit order whose x differs wins (no
@@ -985,7 +994,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     static uint32_t sorted_shape;      /* their n | n_features << 16 */
     fg__fit_pending_t stack[FG_FIT_MAX_DEPTH + 1u];
     uint8_t cyc[2u * FG_FIT_MAX_FEATURES]; /* 0..nf-1 twice: the visit order from any rotation */
-    uint32_t nf, t, pos = 0, n_leaves = 0, deepest = 0, msl, split_min;
+    uint32_t nf, t, pos = 0, deepest = 0, msl, split_min;
     int16_t leaf_min = INT16_MAX, leaf_max = INT16_MIN;
     if (X == 0 || y == 0 || cfg == 0 || nodes == 0 || roots == 0) {
         return FG_ERR_NULL;
@@ -1065,6 +1074,31 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                                                    (hi - mid >= split_min && hi - mid > 2u))) {
                     mask = fg__fit_partition(&wk, nf, lo, mid, hi, fb, mask, w, s, wl, sl);
                 }
+                if (depth + 1u >= cfg->max_depth || mid - lo < split_min) {
+                    /* the left child is a leaf: written here (idx + 1); the right child is next
+                     * (idx + 2), without a pending entry */
+                    if (pos >= nodes_cap) {
+                        return FG_ERR_BUDGET;
+                    }
+                    nodes[pos++] = fg__fit_leaf_word(sl, wl, &leaf_min, &leaf_max);
+                    depth++;
+                    deepest = depth > deepest ? depth : deepest;
+                    if (depth >= cfg->max_depth || hi - mid < split_min) { /* and the right child too */
+                        if (pos >= nodes_cap) {
+                            return FG_ERR_BUDGET;
+                        }
+                        nodes[idx] |= 2u << FG_NODE_R_SHIFT;
+                        nodes[pos++] = fg__fit_leaf_word(s - sl, w - wl, &leaf_min, &leaf_max);
+                        goto pop;
+                    }
+                    lo = mid;
+                    heap = 2u * heap + 1u;
+                    pfb = fb;
+                    w -= wl;
+                    s -= sl;
+                    parent = idx;
+                    continue;
+                }
                 stack[sp].lo = (uint16_t)mid;
                 stack[sp].mask = (uint16_t)mask;
                 stack[sp].hi = (uint16_t)hi;
@@ -1084,14 +1118,9 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                 parent = UINT32_MAX; /* the left child is idx + 1 */
                 continue;
             }
-            {
-                int16_t v = fg__fit_leaf(s, w);
-                nodes[idx] = FG_NODE_WORD(0u, 0u, (uint16_t)v);
-                n_leaves++;
-                leaf_min = v < leaf_min ? v : leaf_min;
-                leaf_max = v > leaf_max ? v : leaf_max;
-                deepest = depth > deepest ? depth : deepest;
-            }
+            nodes[idx] = fg__fit_leaf_word(s, w, &leaf_min, &leaf_max);
+            deepest = depth > deepest ? depth : deepest;
+        pop:
             if (sp == 0u) {
                 break;
             }
@@ -1109,7 +1138,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     }
     if (out != 0) {
         out->n_nodes = pos;
-        out->n_leaves = n_leaves;
+        out->n_leaves = (pos + cfg->n_trees) / 2u; /* a tree of L leaves has 2 L - 1 nodes */
         out->depth = (uint16_t)deepest;
         out->leaf_min = leaf_min;
         out->leaf_max = leaf_max;
