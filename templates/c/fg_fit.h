@@ -17,7 +17,7 @@
  * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
  * max_features = mf (0 < mf < n_features): each node searches mf features of a per-node shuffle
- * (fg_fit_node_visit), and more of them, in that order, while none has a split (not scikit-learn's rule: docs/fit-q.md step 4).
+ * (fg__fit_visit_begin, drawn lazily by fg__fit_visit_at), and more of them, in that order, while none has a split (not scikit-learn's rule: docs/fit-q.md step 4).
  *
  * Speed (docs/fit-q.md, "Measured" and "Speed"): the split scan adds one precomputed term per row
  * (e = cy * W - S * count, so delta = S_L * W - S * W_L is a running sum) and returns the best's W_L
@@ -76,7 +76,7 @@ typedef struct {
     uint16_t min_samples_split; /* a node with fewer distinct in-bag rows is a leaf; 0 and 1 mean 2 */
     uint16_t min_samples_leaf;  /* distinct in-bag rows on each side of a split; 0 means 1 */
     uint16_t threshold_rule;    /* FG_FIT_THRESHOLD_LOWER (0) or FG_FIT_THRESHOLD_MID */
-    uint16_t max_features;      /* features drawn per node (fg_fit_node_visit); 0 or >= n_features: all */
+    uint16_t max_features;      /* features drawn per node (fg__fit_visit_begin); 0 or >= n_features: all */
     uint16_t first_tree;        /* the i-th tree fitted is tree first_tree + i of the seed's stream (0: today's) */
     uint16_t keep_sort;         /* 1: reuse the last call's sort of X if X, n, n_features are the same (a fit in
                                    chunks; the caller keeps X unchanged); 0: sort X (the words never differ) */
