@@ -25,7 +25,8 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
             c->speed_aware <= 1u && c->worse_pct <= 1000u && c->rig_torque <= 1u &&
             c->target_measured <= c->rig_torque && c->tau_min <= c->tau_max && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
             c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
-            c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH)
+            c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH &&
+            (c->still_samples == 0u || (c->still_vel >= 0 && c->window_request <= 1u)))
                ? 1u
                : 0u;
 }
@@ -93,6 +94,17 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     p->last_len = 0u;
     p->last_sse_base = 0;
     p->last_sse_active = 0;
+    p->still = 0u;
+    p->request = 0u;
+    p->hold = 0u;
+    p->hold_ack = 0u;
+    p->pending = 0u;
+    p->pending_target = NULL;
+    p->deferred = 0u;
+    p->held_ticks = 0u;
+    /* the A/B layer lets an erase of the tick's bank run only while this task's output stage holds the
+     * motor command at zero (fg_pers_output); without a deferred install, never */
+    ab->flash->tick_hold = (cfg->still_samples != 0u) ? &p->hold_ack : NULL;
     p->base_view.n_segs = ab->n_base;
     p->base_view.total_weight = ab->base_totals.total_weight;
     p->base_view.band = FG_BAND_ANY;
@@ -112,6 +124,32 @@ int32_t fg_pers_predict(const void *p, const int16_t *x)
 }
 
 /* ------------------------------------------------------------------------------ tick side */
+
+/* The safe window of a deferred install: standing still long enough and, if configured, the
+ * application's consent. Read by the tick (fg_pers_output) and by the task. */
+static uint32_t fg__pers_window_open(const fg_pers_t *p)
+{
+    const fg_pers_config_t *c = p->cfg;
+    return (c->still_samples != 0u && p->still >= (uint32_t)c->still_samples &&
+            (c->window_request == 0u || p->request != 0u))
+               ? 1u
+               : 0u;
+}
+
+int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
+{
+    if (p->hold != 0u) {
+        if (fg__pers_window_open(p) != 0u) {
+            p->hold_ack = 1u; /* held at zero, in the window: from now on until the task releases the hold */
+        }
+        p->held_ticks += 1u;
+        return 0;
+    }
+    p->hold_ack = 0u;
+    return cmd;
+}
+
+void fg_pers_request_install(fg_pers_t *p, uint32_t on) { p->request = (on != 0u) ? 1u : 0u; }
 
 static void fg__pers_push(fg_pers_t *p, const int16_t *x, int32_t tau)
 {
@@ -144,6 +182,11 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
     p->phase = (p->phase + 1u >= (uint32_t)c->decimate) ? 0u : p->phase + 1u;
     if (keep == 0u) {
         return;
+    }
+    if (v >= -c->still_vel && v <= c->still_vel) { /* standing still: the shank does not rotate */
+        p->still = (p->still < 0xFFFFu) ? p->still + 1u : p->still;
+    } else {
+        p->still = 0u;
     }
     if (p->armed == 0u) {
         p->armed = (v > c->hs_arm) ? 1u : 0u;
@@ -549,6 +592,15 @@ static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
         return FG_PERS_EV_FAILED;
     }
     s = fg_ab_stage_begin(p->ab, &p->stage);
+    if (s == FG_ERR_BANK && p->cfg->still_samples != 0u && p->hold == 0u) {
+        /* the tick reads the bank (a single-bank part): nothing erased, nothing fitted yet; keep the
+         * gated cycle (X, tq, band stay: later cycles are not taken while pending) for the window */
+        p->last_status = s;
+        p->pending = 1u;
+        p->pending_target = target;
+        p->deferred += 1u;
+        return FG_PERS_EV_DEFERRED;
+    }
     if (s == FG_OK) {
         s = fg__pers_new_blob(p, target, &v);
     }
@@ -615,6 +667,31 @@ static uint32_t fg__pers_trial_cycle(fg_pers_t *p, const int16_t *target, int64_
     return FG_PERS_EV_CONFIRMED;
 }
 
+/* A pending install: a cycle that ends meanwhile is taken and counted BUSY (the pending one is kept);
+ * in the safe window the tick is asked to hold the motor command at zero, and once it has acknowledged
+ * the hold (hold_ack) the segment is fitted and installed - the erase stalls the tick, which commands
+ * no torque - and the hold is released. */
+static uint32_t fg__pers_pending_step(fg_pers_t *p)
+{
+    uint32_t ev;
+    if (p->ready != 0u) {
+        p->ready = 0u;
+        p->cycles += 1u;
+        p->rejected[FG_PERS_REJ_BUSY] += 1u;
+        p->last_reason = FG_PERS_REJ_BUSY;
+        return FG_PERS_EV_REJECTED;
+    }
+    if (p->hold_ack == 0u) {
+        p->hold = fg__pers_window_open(p); /* ask the tick to hold (or let go if the window closed) */
+        return FG_PERS_EV_NONE;
+    }
+    ev = fg__pers_fit_install(p, p->pending_target);
+    p->pending = 0u;
+    p->hold = 0u; /* the next tick commands torque again (through the envelope), on the trial if installed */
+    p->hold_ack = 0u;
+    return ev;
+}
+
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
 {
     const fg_pers_config_t *c = p->cfg;
@@ -622,6 +699,9 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
     const int16_t *src, *tsrc;
     uint32_t m, reason = 0u, band;
     int64_t sse;
+    if (p->pending != 0u) {
+        return fg__pers_pending_step(p);
+    }
     if (p->ready == 0u) {
         return FG_PERS_EV_NONE;
     }

@@ -97,6 +97,8 @@ extern "C" {
 #define FG_PERS_EV_CONFIRMED 6  /* the trial was confirmed */
 #define FG_PERS_EV_ROLLED_BACK 7 /* the trial was worse than the base or the envelope fell back */
 #define FG_PERS_EV_OTHER_BAND 8 /* a cycle of another band ended the trial (rolled back, counted) */
+#define FG_PERS_EV_DEFERRED 9   /* the flash bank rule refused the install (FG_ERR_BANK, nothing erased):
+                                 * the gated cycle is kept pending until the safe window (still_samples) */
 
 typedef struct {
     uint16_t n_features;     /* columns of x (the model's inputs), 1..FG_PERS_MAX_FEATURES */
@@ -124,6 +126,14 @@ typedef struct {
     uint16_t span_min[FG_PERS_MAX_FEATURES]; /* max - min over the cycle >= span_min (stuck sensor) */
     uint32_t seed;           /* fit seed of the k-th fit: seed + k */
     fg_fit_config_t fit;     /* n_trees <= FG_PERS_MAX_TREES, n_features = n_features, first_tree = 0 */
+    /* Deferred install (a single-bank part, docs/personalise.md "Single-bank parts"): 0 = off (a refused
+     * install fails). Else an install the bank rule refuses is kept pending and run only in the safe
+     * window: the user has stood still for still_samples consecutive kept samples (|x[hs_feature]| <=
+     * still_vel) and, with window_request, the application asks for it (fg_pers_request_install); the
+     * tick then holds the motor command at zero (fg_pers_output) until the install has ended. */
+    uint16_t still_samples;
+    int16_t still_vel;       /* >= 0, the heel-strike signal's Q format (e.g. 20 deg/s) */
+    uint16_t window_request; /* 1: the window also needs fg_pers_request_install(p, 1) */
 } fg_pers_config_t;
 
 typedef struct {
@@ -164,6 +174,16 @@ typedef struct {
     fg_status_t last_status;
     uint32_t last_len;   /* bytes of the last image staged */
     int64_t last_sse_base, last_sse_active; /* of the last cycle that reached the fit gate */
+    /* deferred install (still_samples != 0) */
+    volatile uint32_t still;    /* tick side: consecutive kept samples with |x[hs_feature]| <= still_vel */
+    volatile uint32_t request;  /* the application's fg_pers_request_install */
+    volatile uint32_t hold;     /* task: 1 = hold the motor command at zero (the window is open) */
+    volatile uint32_t hold_ack; /* tick (fg_pers_output): 1 = held at zero in an open window; the A/B
+                                 * layer lets an erase of the tick's bank run only then (fg_flash_t.tick_hold) */
+    uint32_t pending;           /* 1: a gated cycle (X, tq, band) waits for the window */
+    const int16_t *pending_target; /* its fit target (the band's normative table or tq) */
+    uint32_t deferred;          /* installs deferred */
+    uint32_t held_ticks;        /* ticks fg_pers_output held at zero */
 } fg_pers_t;
 
 /* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK or
@@ -193,6 +213,14 @@ const fg_ab_view_t *fg_pers_model(const fg_pers_t *p);
 
 /* Output of fg_pers_model(p) for x (an fg_control_model_t with ctx = the task). */
 int32_t fg_pers_predict(const void *p, const int16_t *x);
+
+/* Tick side, the last stage before the motor driver: the command cmd (after the torque envelope), or
+ * 0 while the task holds the output for a deferred install (then it also acknowledges the hold in
+ * hold_ack when the window is open: the A/B layer erases the tick's bank only after that). */
+int32_t fg_pers_output(fg_pers_t *p, int32_t cmd);
+
+/* The application's consent to the install window (cfg->window_request): 1 = may open, 0 = not. */
+void fg_pers_request_install(fg_pers_t *p, uint32_t on);
 
 /* Resample m >= 2 rows of n_features int16 (row stride in_stride) to FG_PERS_ROWS rows (stride n_features):
  * row j sits at u = j (m - 1) / (ROWS - 1), i = floor(u), r = j (m - 1) mod (ROWS - 1);

@@ -15,7 +15,11 @@
  *   then         the fg_pers_t counters (cycles, rejected[6], skipped, fitted, installed, confirmed,
  *                rolled_back, failed), the last torque, the flash words (sector erases, program units,
  *                stall window total, ticks the ISR stalled, longest ISR stall, tick of the first erase),
- *                the task's last_status,
+ *                the task's last_status, then the deferred install's words (ticks served with the hold
+ *                set, late ones among them, ticks with the hold set whose motor command was nonzero,
+ *                ticks that waited for the flash with a nonzero motor command, erases of a bank the tick
+ *                reads without the tick's hold acknowledged, installs deferred, still pending at the end,
+ *                first and last tick served with the hold set, held ticks whose model output was nonzero),
  *                the events (tick << 8 | event), every installed blob.
  *
  * Flash stalls (docs/personalise.md "Flash stalls"): the simulated flash (a RAM array, FG_PQ_SECTOR x
@@ -26,6 +30,12 @@
  * declares the ISR, the control law, the walk and the base tables) or the bank of a segment of the view
  * it walks - waits in the ISR until the window ends (a real part stalls its fetches). FG_PQ_TICK_BANKS
  * is what the board descriptor tells the A/B layer (fg_flash_t.tick_banks), which refuses such erases.
+ *
+ * Deferred install (a single-bank part, docs/personalise.md "Single-bank parts"): the motor command is
+ * fg_pers_output(task, model output) - zero while the task holds it for the install in the safe window.
+ * A tick served with the hold set may be late (it stalls with the erase: expected, no torque); its
+ * lateness is counted apart, and the deadline schedule restarts from the SysTick firings after it
+ * (ticks lost in a stall are not counted late again).
  */
 #include <stddef.h>
 #include <stdint.h>
@@ -66,7 +76,7 @@
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
 #define FG_PQ_N_COUNTERS 14u /* cycles, rejected[6], skipped .. failed, the last torque */
-#define FG_PQ_N_FLASH 7u
+#define FG_PQ_N_FLASH 17u
 #define FG_PQ_EV_OFF (8u + FG_PQ_N_COUNTERS + FG_PQ_N_FLASH)
 #define FG_PQ_OUT_WORDS (FG_PQ_EV_OFF + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
 
@@ -82,6 +92,11 @@ static volatile int32_t fg_pq_torque; /* the model's output of the last tick (th
 static volatile uint32_t fg_pq_busy_banks, fg_pq_busy_until; /* the flash operation in progress (its window) */
 static uint32_t fg_pq_erases, fg_pq_programs, fg_pq_stall_total, fg_pq_first_erase_tick;
 static volatile uint32_t fg_pq_isr_stalled, fg_pq_isr_max_stall;
+static volatile int32_t fg_pq_motor; /* what reached the motor driver in the last tick */
+static volatile uint32_t fg_pq_lost; /* SysTick firings lost in stalls of held ticks (the schedule restarts) */
+static volatile uint32_t fg_pq_held, fg_pq_late_held, fg_pq_motor_held, fg_pq_model_held, fg_pq_motor_stalled, fg_pq_hold_first,
+    fg_pq_hold_last;
+static uint32_t fg_pq_erase_unheld;
 
 static uint32_t fg_pq_now(void)
 {
@@ -111,6 +126,9 @@ void fg_flash_sim_stall(const fg_flash_t *fl, uint32_t addr, uint32_t erase)
     const uint32_t n = (erase != 0u) ? FG_PQ_ERASE_STALL : FG_PQ_PROG_STALL;
     (void)fl;
     if (erase != 0u) {
+        if ((fg_pq_bank_bit(addr) & FG_PQ_TICK_IN_BANKS) != 0u && fg_pq_pers.hold_ack == 0u) {
+            fg_pq_erase_unheld += 1u; /* an erase the tick stalls on, without the motor held: must not happen */
+        }
         if (fg_pq_erases == 0u) {
             fg_pq_first_erase_tick = fg_pq_tick;
         }
@@ -148,10 +166,15 @@ void SysTick_Handler(void)
 {
     const uint32_t entry = fg_pq_now();
     const uint32_t k = fg_pq_tick;
-    const uint32_t due = (k + 1u) * fg_pq_reload; /* tick k fires one period after tick k - 1 */
-    uint32_t done, latency, busy;
+    const uint32_t held = fg_pq_pers.hold; /* the task holds the motor command for a deferred install */
+    uint32_t due, done, latency, busy, stalled = 0u;
+    if (held != 0u && entry / fg_pq_reload > k + 1u + fg_pq_lost) {
+        fg_pq_lost = entry / fg_pq_reload - (k + 1u); /* firings lost in the stall: the schedule restarts */
+    }
+    due = (k + 1u + fg_pq_lost) * fg_pq_reload; /* tick k fires one period after tick k - 1 */
     if ((fg_pq_busy_banks & fg_pq_tick_reads()) != 0u) { /* a fetch from the busy bank: wait for the op */
         fg_pq_wait_window();
+        stalled = 1u;
         fg_pq_isr_stalled = fg_pq_isr_stalled + 1u;
         if (fg_pq_now() - entry > fg_pq_isr_max_stall) {
             fg_pq_isr_max_stall = fg_pq_now() - entry;
@@ -160,7 +183,24 @@ void SysTick_Handler(void)
     if (k < fg_pq_n_ticks) {
         const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];
         fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
+        fg_pq_motor = fg_pers_output(&fg_pq_pers, fg_pq_torque); /* the motor driver's input */
         fg_pq_sample(&fg_pq_pers, x, k); /* with the rig's torque channel when one is linked in */
+        if (fg_pq_motor != 0 && held != 0u) {
+            fg_pq_motor_held = fg_pq_motor_held + 1u;
+        }
+        if (fg_pq_torque != 0 && held != 0u) {
+            fg_pq_model_held = fg_pq_model_held + 1u; /* the model asked for torque: the hold took it away */
+        }
+        if (fg_pq_motor != 0 && stalled != 0u) {
+            fg_pq_motor_stalled = fg_pq_motor_stalled + 1u;
+        }
+    }
+    if (held != 0u) {
+        if (fg_pq_held == 0u) {
+            fg_pq_hold_first = k;
+        }
+        fg_pq_held = fg_pq_held + 1u;
+        fg_pq_hold_last = k;
     }
     fg_pq_tick = k + 1u;
     done = fg_pq_now();
@@ -173,7 +213,11 @@ void SysTick_Handler(void)
         fg_pq_max_busy = busy;
     }
     if ((FG_SCB_ICSR & FG_ICSR_PENDSTSET) != 0u || done >= due + fg_pq_reload) {
-        fg_pq_late = fg_pq_late + 1u; /* the next tick was due before this one was served */
+        if (held != 0u) {
+            fg_pq_late_held = fg_pq_late_held + 1u; /* expected: it stalled with the erase, no torque */
+        } else {
+            fg_pq_late = fg_pq_late + 1u; /* the next tick was due before this one was served */
+        }
     }
 }
 
@@ -243,7 +287,10 @@ int main(void)
     {
         const uint32_t flash[FG_PQ_N_FLASH] = {fg_pq_erases, fg_pq_programs, fg_pq_stall_total, fg_pq_isr_stalled,
                                                fg_pq_isr_max_stall, fg_pq_first_erase_tick,
-                                               (uint32_t)fg_pq_pers.last_status};
+                                               (uint32_t)fg_pq_pers.last_status, fg_pq_held, fg_pq_late_held,
+                                               fg_pq_motor_held, fg_pq_motor_stalled, fg_pq_erase_unheld,
+                                               fg_pq_pers.deferred, fg_pq_pers.pending, fg_pq_hold_first,
+                                               fg_pq_hold_last, fg_pq_model_held};
         fg_pq_copy(&fg_pq_out[8u + FG_PQ_N_COUNTERS], flash, FG_PQ_N_FLASH);
     }
     fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_pq_out,

@@ -45,7 +45,7 @@ typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } 
 typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
 typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
                  uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; uint32_t bank_size;
-                 uint32_t tick_banks; } fg_flash_t;
+                 uint32_t tick_banks; const volatile uint32_t *tick_hold; } fg_flash_t;
 typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
                  uint32_t security_counter; } fg_ab_record_t;
 typedef int... fg_ab_boot_t;

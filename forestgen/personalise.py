@@ -27,7 +27,8 @@ MAX_TREES = 128  # FG_PERS_MAX_TREES
 BAND_ANY, BAND_COMFORTABLE, BAND_FAST = 0, 1, 2
 REASONS = ("short", "long", "range", "fit", "busy", "torque")
 TAU_NONE = -(2**31)  # FG_PERS_TAU_NONE: a tick without a torque (fg_pers_sample on a rig)
-EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band")
+EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band",
+          "deferred")
 EV = {name: i for i, name in enumerate(EVENTS)}
 
 
@@ -64,6 +65,12 @@ class PersonaliseConfig:
     min_samples_leaf: int = 1
     threshold_rule: int = 1  # FG_FIT_THRESHOLD_MID and 2 features per node: the configuration that meets issue
     max_features: int = 2  # 11's accuracy bar at the least M4 cost (docs/fit-q.md, "on-device candidates")
+    # deferred install on a single-bank part (docs/personalise.md "Single-bank parts"; the C task only: the
+    # specification has no flash banks, so it never defers): the safe window opens after still_samples kept
+    # samples with |x[hs_feature]| <= still_vel (and the application's request with window_request); 0 = off
+    still_samples: int = 0
+    still_vel: int = 0
+    window_request: int = 0
 
     def __post_init__(self) -> None:
         nf = self.n_features
@@ -73,7 +80,8 @@ class PersonaliseConfig:
               and 1 <= self.n_trees <= MAX_TREES and len(self.feat_min) == nf == len(self.feat_max) == len(self.span_min)
               and self.threshold_rule in (0, 1) and 0 <= self.max_features <= 16
               and self.rig_torque in (0, 1) and self.target_measured in (0, self.rig_torque)
-              and -32768 <= self.tau_min <= self.tau_max <= 32767 and 0 <= self.tau_span_min <= 65535)
+              and -32768 <= self.tau_min <= self.tau_max <= 32767 and 0 <= self.tau_span_min <= 65535
+              and 0 <= self.still_samples <= 65535 and 0 <= self.still_vel <= 32767 and self.window_request in (0, 1))
         if not ok:
             raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
 
@@ -81,7 +89,7 @@ class PersonaliseConfig:
         """The ``fg_pers_config_t`` initialiser (cffi)."""
         names = ("n_features hs_feature hs_arm hs_fire decimate min_samples max_samples fast_below confirm_cycles "
                  "weight speed_aware worse_pct rig_torque target_measured tau_min tau_max tau_span_min r2_min_q15 "
-                 "r2_skip_q15 seed").split()
+                 "r2_skip_q15 seed still_samples still_vel window_request").split()
         out: dict[str, Any] = {n: int(getattr(self, n)) for n in names}
         out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
                    fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,

@@ -33,16 +33,18 @@ typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint1
                  max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct, rig_torque,
                  target_measured; int16_t tau_min, tau_max; uint16_t tau_span_min; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
-                 fg_fit_config_t fit; } fg_pers_config_t;
+                 fg_fit_config_t fit; uint16_t still_samples; int16_t still_vel; uint16_t window_request; }
+                 fg_pers_config_t;
 typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
 typedef struct { uint32_t cycles; uint32_t rejected[6]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
-                 int64_t last_sse_base, last_sse_active; ...; } fg_pers_t;
+                 int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks; ...; } fg_pers_t;
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 void fg_pers_sample(fg_pers_t *p, const int16_t *x);
+void fg_pers_request_install(fg_pers_t *p, uint32_t on);
 void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau);
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
 void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_t n_features, int16_t *out);
@@ -62,7 +64,7 @@ uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, ui
 {
     uint32_t k;
     for (k = start; k < n; ++k) {
-        model_out[k] = fg_pers_predict(p, X + (size_t)k * nf);
+        model_out[k] = fg_pers_output(p, fg_pers_predict(p, X + (size_t)k * nf)); /* what reaches the motor */
         if (tau != NULL) {
             fg_pers_sample_rig(p, X + (size_t)k * nf, tau[k]);
         } else {

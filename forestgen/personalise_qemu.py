@@ -5,7 +5,8 @@ the SysTick interrupt, the task in thread mode (docs/personalise.md, "Never dela
 :func:`run_on_qemu` links the recording, base model, board key, normative table and configuration
 into the image, runs it and returns what the device did plus the ISR's deadline statistics.
 :class:`FlashModel` sets the simulated flash's geometry, banks and stalls ("Flash stalls");
-:data:`STM32F4_WORST` is the STM32F4's datasheet maximum with the tick out of the erased bank.
+:data:`STM32F4_WORST` is the STM32F4's datasheet maximum with the tick out of the erased bank;
+:data:`STM32F405_SINGLE_BANK` a single-bank part (the deferred install).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from .personalise import EVENTS, REASONS, PersonaliseConfig
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
-N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 7, 64
+N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 17, 64
 TICK_US = 1000  # one tick = 1 ms of the device: stalls in µs become timer counts of the period
 
 
@@ -62,6 +63,10 @@ STM32F4_WORST = FlashModel(sector_size=128 << 10, slot_sectors=1, bank_size=384 
 # ... and the same table's typical figures (128 KB sector 1 s, word 16 µs).
 STM32F4_TYPICAL = FlashModel(sector_size=128 << 10, slot_sectors=1, bank_size=384 << 10, tick_banks=0,
                              erase_us=1_000_000, word_us=16)
+# A single-bank STM32F405/407 (one 1 MB bank: records, both slots and the tick's code in it), typical
+# times: every install erases the bank the tick runs from, so the task defers it to the safe window.
+STM32F405_SINGLE_BANK = FlashModel(sector_size=128 << 10, slot_sectors=1, bank_size=1 << 20, tick_banks=1,
+                                   erase_us=1_000_000, word_us=16)
 
 
 @dataclass(frozen=True)
@@ -84,6 +89,17 @@ class QemuPersonalise:
     max_isr_stall_instr: int = 0
     first_erase_tick: int = 0  # tick counter at the first erase (the install's flash work begins)
     last_status: int = 0  # the task's last fit/install status (FG_ERR_BANK: an erase refused)
+    # the deferred install of a single-bank part (docs/personalise.md "Single-bank parts")
+    held: int = 0  # ticks served with the task's hold set (motor command forced to zero)
+    late_held: int = 0  # late ones among them (they stall with the erase: expected; not in ``late``)
+    motor_held: int = 0  # held ticks whose motor command was nonzero (must be 0)
+    motor_stalled: int = 0  # ticks that waited for the flash with a nonzero motor command (must be 0)
+    erases_unheld: int = 0  # erases of a bank the tick reads while the tick had not acknowledged the hold
+    deferred: int = 0  # installs the task deferred (FG_PERS_EV_DEFERRED)
+    pending: int = 0  # 1: an install still waited for its window at the end
+    hold_first: int = 0  # first and last tick served with the hold set
+    hold_last: int = 0
+    model_held: int = 0  # held ticks whose model output was nonzero (the torque the hold kept off the motor)
 
 
 def _c_array(ctype: str, name: str, values: Any) -> str:
@@ -175,4 +191,4 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
         off += n
     return QemuPersonalise(int(w[0]), int(w[1]), int(w[2]) * SYSTICK_NS, int(w[3]) * SYSTICK_NS, reload * SYSTICK_NS,
                            events, counters, blobs, int(w[7]), fl[0], fl[1], fl[2] * SYSTICK_NS, fl[3],
-                           fl[4] * SYSTICK_NS, fl[5], fl[6])
+                           fl[4] * SYSTICK_NS, fl[5], fl[6], *fl[7:17])

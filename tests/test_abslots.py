@@ -198,6 +198,13 @@ def test_no_erase_in_a_bank_the_tick_reads(model):
     code = device(model, FlashGeometry(bank_size=g.size, tick_banks=1))  # the tick's code is in that bank
     assert code.install(model["u1"]) == S.BANK and code.stage(model["u1"]) == S.BANK and code.flash_ops == 0
     assert code.state["slot"] == -1 and runs(code, model, "base", 50)
+    # the deferred install of a single-bank part: only the tick's acknowledgement that it holds the motor
+    # command at zero (fg_flash_t.tick_hold, fg_pers_output) lets such an erase run
+    hold = code.ffi.new("uint32_t *", 0)
+    code._flash.tick_hold = hold  # noqa: SLF001 - the board descriptor
+    assert code.install(model["u1"]) == S.BANK and code.flash_ops == 0  # held off: no
+    hold[0] = 1
+    assert code.install(model["u1"]) == S.OK and code.confirm() == S.OK and runs(code, model, "u1", 50)
 
 
 @pytest.mark.parametrize("tear", [0, 4])

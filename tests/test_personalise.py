@@ -635,6 +635,120 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
     assert wrong.max_isr_instr > wrong.period_instr
 
 
+STILL_DEG_S = 20.0  # the safe window: the shank rotates slower than this ...
+STILL_SAMPLES = 100  # ... for 1 s of kept samples (docs/personalise.md "Single-bank parts")
+
+
+def _single_bank(w, **kw):
+    """The configuration of a single-bank part: an install the bank rule refuses waits for the window."""
+    hs = w["cfg"].hs_feature
+    vel = int(round(STILL_DEG_S * 2.0 ** int(w["fp"].input_frac_bits[hs])))
+    return P.PersonaliseConfig(**{**w["cfg"].__dict__, "still_samples": STILL_SAMPLES, "still_vel": vel, **kw})
+
+
+def _walk_stop_walk(w, stand_ticks=1500):
+    """2014001 walks (its first cycle ends at ~1 050), stands still for ``stand_ticks`` (early stance's
+    posture, no segment rotating), then walks on from a heel strike for three more cycles."""
+    X = w["stream"].X
+    stand = X[2100].copy()
+    stand[[i for i, n in enumerate(w["fp"].feature_names) if n.endswith("velocity")]] = 0
+    walk1 = X[900:2100]
+    return np.concatenate([walk1, np.repeat(stand[None], stand_ticks, axis=0), X[1930:5000]]), walk1.shape[0]
+
+
+def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(world):
+    """A single-bank part (one bank: the tick's code and both slots): while walking the bank rule refuses
+    the install (FG_ERR_BANK, nothing erased) and the task keeps the gated cycle pending; later cycles are
+    counted BUSY and the flash is untouched. It is installed only in the window - standing still, and
+    with window_request only once the application asks - with the motor output at zero while it runs;
+    a power cut during that install reboots the model the device ran before."""
+    from forestgen.abslots import FlashGeometry
+    from forestgen.personalise_c import CPersonaliser
+
+    geo = FlashGeometry(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1)
+    X = world["stream"].X
+    walking = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+                            geometry=geo)
+    flash = walking.device.flash_image()
+    ev, out = walking.run(X)  # the window never comes
+    assert [e for _, e in ev] == ["deferred"] + ["rejected"] * (len(ev) - 1) and len(ev) >= 4
+    assert walking.counters["rejected"]["busy"] == len(ev) - 1 and walking.counters["fitted"] == 0
+    assert walking._p.pending == 1 and walking.last_status == Status.BANK
+    assert walking.device.flash_ops == 0 and walking.device.flash_image() == flash
+    assert np.array_equal(out, world["fp"].predict_q(X))  # no hold: the motor got the model's command
+    v = np.abs(X[::10, world["cfg"].hs_feature].astype(int)) <= _single_bank(world).still_vel
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], v.astype(int), [0]]))))[::2]
+    assert runs.max() * 10 < STILL_SAMPLES  # walking never looks still for long (2014001: at most 2 samples)
+    Xs, n_walk = _walk_stop_walk(world)
+    ask = CPersonaliser(_single_bank(world, window_request=1), world["fp"].segments[:1], world["abi"],
+                        world["table"], KEY, geometry=geo)
+    ev, _ = ask.run(Xs[: n_walk + 1400])  # standing, but the application has not asked
+    assert [e for _, e in ev] == ["deferred"] and ask.device.flash_ops == 0
+    ask.lib.fg_pers_request_install(ask._p, 1)
+    ev, out = ask.run(Xs[n_walk + 1400 :])
+    assert [e for _, e in ev][:1] == ["installed"] and ask._p.held_ticks >= 1 and out[ev[0][0]] == 0
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    P.run_stream(py, Xs[:n_walk])
+    assert ask.blobs[:1] == py.blobs[:1]  # the pending cycle's segment, as the specification fits it at once
+    # power cut during the window's install: the pending cycle lived in RAM, the half-written slot has no
+    # record, the loader boots what ran before (the base)
+    probe = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+                          geometry=geo)
+    ev, _ = probe.run(Xs)
+    k = [t for t, e in ev if e == "installed"][0]
+    n_ops = probe.device.flash_ops
+    for cut in (1, n_ops // 2, n_ops - 5):
+        c = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+                          geometry=geo)
+        c.run(Xs[:k])
+        c.device.power_cut_at(cut)
+        c.run(Xs[k : k + 1])
+        assert c.counters["installed"] + c.counters["failed"] == 1
+        c.device.boot()
+        assert c.device.state["slot"] == -1 and np.array_equal(c.device.predict(X[:50]),
+                                                                world["fp"].predict_q(X[:50])), cut
+
+
+@pytest.mark.target
+def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(world, tmp_path):
+    """The deferred install on qemu (a single-bank STM32F405/407: the tick's code and both slots in one
+    bank, typical times: the 128 KB sector erase stalls the bank 1 s): while the user walks the install is
+    deferred and no tick is late; after 1 s of standing still the task holds the motor output, the tick
+    acknowledges, the erase stalls the tick (late, expected) and no nonzero command reaches the motor while
+    the model asks for torque; walking resumes on the trial, which is confirmed. Walking on instead, the
+    install stays pending and the flash untouched. A period of 20 000 instructions (a 10-tree update):
+    fewer than a 168 MHz M4's 1 ms."""
+    from needs import tool_or_skip
+
+    from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+
+    tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
+    tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
+    Xs, n_walk = _walk_stop_walk(world)
+    q = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY, Xs,
+                    tmp_path / "single", instr_per_tick=20_000, flash=STM32F405_SINGLE_BANK)
+    assert q.status == 0 and q.ticks == Xs.shape[0]
+    assert [e for _, e in q.events] == ["deferred", "installed", "rejected", "good", "good", "confirmed"]
+    deferred, installed = q.events[0][0], q.events[1][0]
+    assert deferred < n_walk and q.deferred == 1 and q.pending == 0
+    # walking (and standing before the window): every tick on time
+    assert q.late == 0 and q.hold_first >= n_walk + 10 * (STILL_SAMPLES - 1)
+    # the window: the erase ran while the tick held the motor at zero; the model asked for torque meanwhile
+    assert q.hold_first <= q.first_erase_tick <= q.hold_last < installed and q.erases == 1
+    assert q.erases_unheld == 0 and q.isr_stalled >= 1 and q.late_held >= 1
+    assert q.max_isr_stall_instr > 900 * q.period_instr  # the 1 s erase stalled the tick
+    assert q.motor_held == 0 and q.motor_stalled == 0 and q.model_held == q.held > 0
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    P.run_stream(py, Xs[:n_walk])
+    assert q.blobs[:1] == py.blobs[:1] and q.counters["confirmed"] == 1
+    # the window never comes (walking on): the install stays pending, nothing is erased or programmed
+    walk = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+                       world["stream"].X[900:3900], tmp_path / "walking", instr_per_tick=20_000,
+                       flash=STM32F405_SINGLE_BANK)
+    assert [e for _, e in walk.events] == ["deferred", "rejected", "rejected"] and walk.pending == 1
+    assert walk.erases == walk.programs == walk.held == walk.late == 0 and walk.counters["fitted"] == 0
+
+
 def test_two_speed_bands_keep_one_local_segment_each(world):
     """Comfortable then fast walking (2014004 C4 then C5): the comfortable segment is confirmed, then
     carried (re-sequenced, re-sealed, same node words) into the image after the new fast one; a trial

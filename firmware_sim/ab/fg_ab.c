@@ -29,7 +29,9 @@ static uint32_t fg__ab_banks(const fg_flash_t *fl, uint32_t addr, uint32_t n)
 
 /* Erase the sector at addr, unless the tick reads its bank now: the board's tick banks (code, vector
  * table, base tables) or the active image's slot. An erase stalls every read of its bank (an STM32F4
- * sector: up to 2 s), so it would stall the tick: FG_ERR_BANK, nothing erased. */
+ * sector: up to 2 s), so it would stall the tick: FG_ERR_BANK, nothing erased - unless the tick has
+ * acknowledged (fl->tick_hold, written by the tick's output stage) that it holds the motor command at
+ * zero in the device's safe window: then the stall is expected and commands no torque. */
 static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
 {
     const fg_flash_t *fl = ab->flash;
@@ -37,7 +39,7 @@ static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
     if (ab->active.slot != FG_AB_NO_SLOT) {
         busy |= fg__ab_banks(fl, fg__ab_slot_addr(ab, ab->active.slot), fg__ab_slot_bytes(ab));
     }
-    if ((fg__ab_banks(fl, addr, fl->sector_size) & busy) != 0u) {
+    if ((fg__ab_banks(fl, addr, fl->sector_size) & busy) != 0u && (fl->tick_hold == NULL || *fl->tick_hold == 0u)) {
         return FG_ERR_BANK;
     }
     return fg_flash_erase(ab->flash, addr);

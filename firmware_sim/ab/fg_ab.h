@@ -26,7 +26,9 @@
  * Flash banks: every erase (slot sectors, and a record sector when the records are compacted) is
  * refused with FG_ERR_BANK, before anything is erased, if its bank is one the tick reads now - the
  * board's fg_flash_t.tick_banks or the active image's slot (fg_flash_sim.h; docs/personalise.md
- * "Flash stalls"). Programming is not refused: it stalls its bank for one program unit at a time.
+ * "Flash stalls"), unless fg_flash_t.tick_hold reads nonzero (the tick holds the motor command at zero
+ * in the device's safe window: the deferred install of a single-bank part). Programming is not
+ * refused: it stalls its bank for one program unit at a time.
  *
  * Anti-rollback: every blob of an image carries the same signed security counter. The highest
  * counter of a CONFIRMED record (security_floor) only rises when a confirm record is complete;

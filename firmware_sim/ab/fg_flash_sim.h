@@ -13,7 +13,10 @@
  * declared none, nothing is checked: a host simulation); tick_banks names the banks the 1 kHz tick
  * reads outside the A/B slots (vector table, ISR, control law, model walk, base tables). The A/B
  * layer (fg_ab.c) refuses to erase a sector of such a bank, or of the active image's bank, with
- * FG_ERR_BANK. Built with -DFG_FLASH_SIM_STALL, every erase / program unit first calls the board's
+ * FG_ERR_BANK - unless tick_hold is set and reads nonzero: the tick has acknowledged that it holds the
+ * motor command at zero in the device's safe window (fg_pers_output, docs/personalise.md "Single-bank
+ * parts: a deferred install"), so the stall is expected and no torque is commanded through it.
+ * Built with -DFG_FLASH_SIM_STALL, every erase / program unit first calls the board's
  * fg_flash_sim_stall (the qemu proof image: the operation's stall window, a busy wait).
  */
 #ifndef FG_FLASH_SIM_H
@@ -38,6 +41,8 @@ typedef struct {
     uint8_t dead;         /* 1 after the cut: all operations fail */
     uint32_t bank_size;   /* bytes of one bank, banks counted from the region's start (0: not declared) */
     uint32_t tick_banks;  /* bit b: the tick reads bank b (code, vector table, tables); banks 0..31 */
+    const volatile uint32_t *tick_hold; /* NULL, or the tick's word "motor command held at 0 in a safe
+                                         * window" (fg_pers_t.hold_ack): nonzero lets such an erase run */
 } fg_flash_t;
 
 #ifdef FG_FLASH_SIM_STALL
