@@ -5,6 +5,7 @@
  * fg_board_mps2.c), selected by the build (examples/m4_firmware BOARD=...):
  *   fg_board_clock_init()   core clock, flash wait states, caches; returns the core clock in Hz
  *   fg_board_watchdog_start() / fg_board_watchdog_feed()   independent hardware watchdog
+ *   fg_board_watchdog_window(on)  a timeout beyond the longest flash stall (a deferred install)
  *   fg_board_flash_bank_bytes()  the flash bank size (the A/B layer's bank rule, fg_flash_sim.h)
  *
  * Application hooks: REQUIRED, no weak defaults. A firmware that does not define one of them (or
@@ -35,6 +36,11 @@ uint32_t fg_board_clock_source(void);
 uint32_t fg_board_flash_bank_bytes(void);
 void fg_board_watchdog_start(void);
 void fg_board_watchdog_feed(void);
+/* The deferred install's window (docs/personalise.md "Single-bank parts"): on = 1 lengthens the watchdog
+ * beyond the longest flash stall (one sector erase: 2 s on an STM32F4), 0 restores the loop's timeout.
+ * The tick calls it right after fg_pers_output with the task's hold_ack, so it is long before the task
+ * (thread mode) erases. */
+void fg_board_watchdog_window(uint32_t on);
 
 void fg_board_read_sensors(int16_t *raw);
 void fg_board_write_torque(int32_t torque_nm);

@@ -50,3 +50,8 @@ void fg_board_watchdog_feed(void)
     FG_WDOG_INTCLR = 1u; /* clears the interrupt and reloads the counter */
     FG_WDOG_LOCK = 0u;
 }
+
+void fg_board_watchdog_window(uint32_t on)
+{
+    (void)on; /* no on-chip flash: nothing stalls the CPU, the loop's timeout stays */
+}

@@ -12,6 +12,9 @@
  * Voltage: regulator scale 1 (needed above 144 MHz); no over-drive (F429 only needs it above 168 MHz).
  * Watchdog: IWDG on the ~32 kHz LSI, prescaler /32 (~1 ms per count), reload FG_IWDG_RELOAD
  * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
+ * fg_board_watchdog_window(1) raises the reload to FG_IWDG_WINDOW_RELOAD (4095: 2.79-7.7 s) for the
+ * deferred install of a single-bank part, whose sector erase stalls the CPU up to 2 s with nothing able
+ * to feed the watchdog (docs/personalise.md "Single-bank parts"); (0) restores FG_IWDG_RELOAD.
  * Flash banks (RM0090 "Embedded flash memory"): F405/407 one bank of 1 MB (sectors 0-3 16 KB, 4 64 KB,
  * 5-11 128 KB); F42x/43x 2 MB two banks of 1 MB (each 4 x 16 KB, 64 KB, 7 x 128 KB; read-while-write).
  * An erase or program stalls every fetch from its bank (DS8626 Rev 12 Table 40, x32: word 16 us typ /
@@ -31,6 +34,10 @@
 #ifndef FG_IWDG_RELOAD
 #define FG_IWDG_RELOAD 50u
 #endif
+#ifndef FG_IWDG_WINDOW_RELOAD
+#define FG_IWDG_WINDOW_RELOAD 4095u /* LSI / 32 at 47 kHz: 2.79 s > the 2 s maximum 128 KB sector erase */
+#endif
+typedef char fg_iwdg_window_fits[(FG_IWDG_WINDOW_RELOAD <= 4095u && FG_IWDG_WINDOW_RELOAD >= FG_IWDG_RELOAD) ? 1 : -1];
 
 typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 4000000u && FG_HSE_HZ <= 26000000u) ? 1
                                                                                                            : -1];
@@ -154,4 +161,25 @@ void fg_board_watchdog_start(void)
 void fg_board_watchdog_feed(void)
 {
     FG_IWDG_KR = 0xAAAAu;
+}
+
+static uint32_t fg_iwdg_window = 0u;
+
+void fg_board_watchdog_window(uint32_t on)
+{
+    uint32_t want = 0u;
+    if (on != 0u) {
+        want = 1u;
+    }
+    if (want != fg_iwdg_window) { /* only on a change: the update waits for the watchdog domain */
+        FG_IWDG_KR = 0x5555u;     /* unlock PR/RLR */
+        if (want != 0u) {
+            FG_IWDG_RLR = FG_IWDG_WINDOW_RELOAD;
+        } else {
+            FG_IWDG_RLR = FG_IWDG_RELOAD;
+        }
+        (void)fg_wait(&FG_IWDG_SR, 2u, 0u); /* RVU: the reload reached the watchdog domain */
+        FG_IWDG_KR = 0xAAAAu;               /* reload the counter with it */
+        fg_iwdg_window = want;
+    }
 }

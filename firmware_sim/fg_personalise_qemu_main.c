@@ -19,7 +19,8 @@
  *                set, late ones among them, ticks with the hold set whose motor command was nonzero,
  *                ticks that waited for the flash with a nonzero motor command, erases of a bank the tick
  *                reads without the tick's hold acknowledged, installs deferred, still pending at the end,
- *                first and last tick served with the hold set, held ticks whose model output was nonzero),
+ *                first and last tick served with the hold set, held ticks whose model output was nonzero,
+ *                SysTick firings lost in stalls of held ticks),
  *                the events (tick << 8 | event), every installed blob.
  *
  * Flash stalls (docs/personalise.md "Flash stalls"): the simulated flash (a RAM array, FG_PQ_SECTOR x
@@ -76,7 +77,7 @@
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
 #define FG_PQ_N_COUNTERS 14u /* cycles, rejected[6], skipped .. failed, the last torque */
-#define FG_PQ_N_FLASH 17u
+#define FG_PQ_N_FLASH 18u
 #define FG_PQ_EV_OFF (8u + FG_PQ_N_COUNTERS + FG_PQ_N_FLASH)
 #define FG_PQ_OUT_WORDS (FG_PQ_EV_OFF + FG_PQ_MAX_EVENTS + 2u * FG_PQ_SLOT_WORDS)
 
@@ -290,7 +291,7 @@ int main(void)
                                                (uint32_t)fg_pq_pers.last_status, fg_pq_held, fg_pq_late_held,
                                                fg_pq_motor_held, fg_pq_motor_stalled, fg_pq_erase_unheld,
                                                fg_pq_pers.deferred, fg_pq_pers.pending, fg_pq_hold_first,
-                                               fg_pq_hold_last, fg_pq_model_held};
+                                               fg_pq_hold_last, fg_pq_model_held, fg_pq_lost};
         fg_pq_copy(&fg_pq_out[8u + FG_PQ_N_COUNTERS], flash, FG_PQ_N_FLASH);
     }
     fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_pq_out,

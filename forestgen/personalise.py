@@ -488,6 +488,31 @@ def main_job_base(subject: str, work: Path) -> FixedPointForest:
     return load_base(path)
 
 
+STILL_DEG_S, STILL_S = 20.0, 1.0  # the deferred install's safe window: the shank slower than this for this long
+
+
+def single_bank_config(cfg: PersonaliseConfig, fp: Any, still_deg_s: float = STILL_DEG_S, still_s: float = STILL_S,
+                       **overrides: Any) -> PersonaliseConfig:
+    """``cfg`` for a single-bank part (docs/personalise.md "Single-bank parts"): an install the bank rule
+    refuses waits for the safe window, ``still_s`` seconds of kept samples whose heel-strike signal (the
+    shank velocity, in ``fp``'s input Q format) stays within ±``still_deg_s``."""
+    frac = int(np.asarray(fp.input_frac_bits)[cfg.hs_feature])
+    return replace(cfg, still_samples=int(round(still_s * KEEP_HZ)), still_vel=int(round(still_deg_s * 2.0**frac)),
+                   **overrides)
+
+
+def walk_stop_walk(X: np.ndarray, feature_names: Sequence[str], walk: tuple[int, int] = (900, 2100),
+                   stand_ticks: int = 1500, resume: tuple[int, int] = (1930, 5000)) -> tuple[np.ndarray, int]:
+    """Ticks of a walk, a stop and a walk on: ``X[walk]``, then ``stand_ticks`` of standing still (the
+    posture of ``X[walk[1]]`` with every ``*velocity`` input 0), then ``X[resume]`` (from a heel strike);
+    and the first walk's length. The defaults fit :func:`walking_stream` of 2014001 (its first cycle
+    ends at ~1 050 of the first walk, the second walk has three cycles and a half)."""
+    stand = np.array(X[walk[1]], copy=True)
+    stand[[i for i, n in enumerate(feature_names) if n.endswith("velocity")]] = 0
+    out = np.concatenate([X[walk[0] : walk[1]], np.repeat(stand[None], stand_ticks, axis=0), X[resume[0] : resume[1]]])
+    return out, walk[1] - walk[0]
+
+
 def held_out_base(subject: str, n_trees: int = 10, max_depth: int = 6
                   ) -> tuple[FixedPointForest, np.ndarray, np.ndarray, np.ndarray]:
     """The device-side world of one held-out subject, as the tests and benchmarks of the task use it:
@@ -639,4 +664,5 @@ def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,
 
 
 __all__ = ["PersonaliseConfig", "Personaliser", "resample_q", "r2_at_least", "run_stream", "REASONS", "EVENTS",
-           "normative_table", "render_normative", "default_config", "rig_torque_q", "TAU_NONE", "walking_stream", "WalkStream", "replay"]
+           "normative_table", "render_normative", "default_config", "rig_torque_q", "TAU_NONE", "walking_stream", "WalkStream", "replay",
+           "single_bank_config", "walk_stop_walk", "STILL_DEG_S", "STILL_S"]

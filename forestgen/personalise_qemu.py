@@ -23,7 +23,7 @@ from .personalise import EVENTS, REASONS, PersonaliseConfig
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
-N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 17, 64
+N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 18, 64
 TICK_US = 1000  # one tick = 1 ms of the device: stalls in µs become timer counts of the period
 
 
@@ -100,6 +100,7 @@ class QemuPersonalise:
     hold_first: int = 0  # first and last tick served with the hold set
     hold_last: int = 0
     model_held: int = 0  # held ticks whose model output was nonzero (the torque the hold kept off the motor)
+    lost: int = 0  # SysTick firings lost in the stalls of held ticks (held + lost = the hold's length in periods)
 
 
 def _c_array(ctype: str, name: str, values: Any) -> str:
@@ -191,4 +192,4 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
         off += n
     return QemuPersonalise(int(w[0]), int(w[1]), int(w[2]) * SYSTICK_NS, int(w[3]) * SYSTICK_NS, reload * SYSTICK_NS,
                            events, counters, blobs, int(w[7]), fl[0], fl[1], fl[2] * SYSTICK_NS, fl[3],
-                           fl[4] * SYSTICK_NS, fl[5], fl[6], *fl[7:17])
+                           fl[4] * SYSTICK_NS, fl[5], fl[6], *fl[7:18])

@@ -635,25 +635,16 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
     assert wrong.max_isr_instr > wrong.period_instr
 
 
-STILL_DEG_S = 20.0  # the safe window: the shank rotates slower than this ...
-STILL_SAMPLES = 100  # ... for 1 s of kept samples (docs/personalise.md "Single-bank parts")
+STILL_SAMPLES = round(P.STILL_S * P.KEEP_HZ)  # the safe window: 1 s standing still (docs/personalise.md)
 
 
 def _single_bank(w, **kw):
     """The configuration of a single-bank part: an install the bank rule refuses waits for the window."""
-    hs = w["cfg"].hs_feature
-    vel = int(round(STILL_DEG_S * 2.0 ** int(w["fp"].input_frac_bits[hs])))
-    return P.PersonaliseConfig(**{**w["cfg"].__dict__, "still_samples": STILL_SAMPLES, "still_vel": vel, **kw})
+    return P.single_bank_config(w["cfg"], w["fp"], **kw)
 
 
-def _walk_stop_walk(w, stand_ticks=1500):
-    """2014001 walks (its first cycle ends at ~1 050), stands still for ``stand_ticks`` (early stance's
-    posture, no segment rotating), then walks on from a heel strike for three more cycles."""
-    X = w["stream"].X
-    stand = X[2100].copy()
-    stand[[i for i, n in enumerate(w["fp"].feature_names) if n.endswith("velocity")]] = 0
-    walk1 = X[900:2100]
-    return np.concatenate([walk1, np.repeat(stand[None], stand_ticks, axis=0), X[1930:5000]]), walk1.shape[0]
+def _walk_stop_walk(w):
+    return P.walk_stop_walk(w["stream"].X, w["fp"].feature_names)
 
 
 def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(world):

@@ -1,0 +1,68 @@
+"""The deferred install of a single-bank STM32F405/407 (docs/personalise.md "Single-bank parts"): the
+qemu proof image (forestgen.personalise_qemu) with the tick's code and both slots in one flash bank; the
+user walks (the install is deferred: the bank rule refuses the erase), stands still (after 1 s the task
+holds the motor output at zero, the tick acknowledges, the segment is fitted and installed while the
+erase stalls the tick), walks on (the trial is judged and confirmed). The study's update (100 trees,
+depth 10) at the datasheet's typical and maximum flash times, a tick every 100 000 instructions.
+
+Base: RandomForestRegressor(10, max_depth=6) on causal thigh4 features of 17 subjects; stream: subject
+2014001's C4 cycles, 900..2100, 5 s standing, 1930..5780 (10 050 ticks). The hold's length in ms:
+ticks served in it + SysTick firings lost in its stalls (a period = 1 ms of the device; 100 000
+instructions are fewer than a 168 MHz M4's 1 ms, so the fit spans more of them than on the device).
+
+Run:  python benchmarks/bench_singlebank.py [--out results/singlebank.md]   (~2 min, two qemu runs)
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+from pathlib import Path
+
+from forestgen import personalise as P
+from forestgen.blob import BaseAbi, Status
+from forestgen.device_features import DeviceFeatureConfig
+from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+
+SUBJECT = "2014001"
+KEY = bytes(range(32))
+STAND_TICKS = 5000  # the user stands 5 s: the whole hold (up to ~4.5 s at the maximum times) falls in it
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, help="also write the table here")
+    args = ap.parse_args()
+    fp, table, X_ref, _ = P.held_out_base(SUBJECT)
+    cfg = P.single_bank_config(P.default_config(fp, X_ref, n_trees=100, max_depth=10), fp)
+    X, n_walk = P.walk_stop_walk(P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp)).X, fp.feature_names,
+                                 stand_ticks=STAND_TICKS, resume=(1930, 5780))
+    py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
+    P.run_stream(py, X[:n_walk])
+    runs = {"typical (erase 1 s / 128 KB, 16 µs / word)": STM32F405_SINGLE_BANK,
+            "maximum (erase 2 s / 128 KB, 100 µs / word)": dataclasses.replace(STM32F405_SINGLE_BANK,
+                                                                              erase_us=2_000_000, word_us=100)}
+    rows = ["| single-bank F405/407, flash | ticks | late outside the hold | deferred at tick | hold: ticks served "
+            "+ lost = ms | late in the hold | longest tick stall, ms | nonzero motor commands in the hold "
+            "(model asked) | erases without the hold | events | C == Python blob |", "| --- " * 11 + "|"]
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (name, flash) in enumerate(runs.items()):
+            q = run_on_qemu(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY, X, Path(tmp) / str(i),
+                            timeout_s=900.0, flash=flash)
+            ev = ", ".join(f"{k} {e}" for k, e in q.events)
+            rows.append(f"| {name} | {q.ticks} | {q.late} | {q.events[0][0] if q.events else '-'} | "
+                        f"{q.held} + {q.lost} = {q.held + q.lost} | {q.late_held} | "
+                        f"{q.max_isr_stall_instr / q.period_instr:.0f} | {q.motor_held} ({q.model_held}) | "
+                        f"{q.erases_unheld} | {ev} | {'yes' if q.blobs[:1] == py.blobs[:1] else 'no'} |")
+            if q.status != Status.OK:
+                rows[-1] += f" status {Status(q.status).name}"
+    text = "\n".join(rows) + "\n"
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
