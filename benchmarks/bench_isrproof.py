@@ -59,13 +59,22 @@ def main() -> None:
                         f"{'-' if inst is None else inst - strike} | {'-' if inst is None else inst - q.first_erase_tick} | "
                         f"{q.erases} / {q.programs} | {q.stall_instr / q.period_instr:.0f} | {ev} | "
                         f"{'yes' if q.blobs[:1] == py.blobs[:1] else 'no'} |")
-            if q.status != Status.OK:
-                rows[-1] += f" status {Status(q.status).name}"
+            rows[-1] += status_note(q.status)
+    write_table(rows, args.out)
+
+
+def status_note(status: int) -> str:
+    """What a row says after its cells when the image did not finish cleanly."""
+    return "" if status == Status.OK else f" status {Status(status).name}"
+
+
+def write_table(rows: list[str], out: Path | None) -> None:
+    """Print the table and, with ``--out``, write it there too."""
     text = "\n".join(rows) + "\n"
     print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+    if out:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text)
 
 
 if __name__ == "__main__":

@@ -20,8 +20,10 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
+from bench_isrproof import status_note, write_table
+
 from forestgen import personalise as P
-from forestgen.blob import BaseAbi, Status
+from forestgen.blob import BaseAbi
 from forestgen.device_features import DeviceFeatureConfig
 from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
 
@@ -55,13 +57,8 @@ def main() -> None:
                         f"{q.held} + {q.lost} = {q.held + q.lost} | {q.late_held} | "
                         f"{q.max_isr_stall_instr / q.period_instr:.0f} | {q.motor_held} ({q.model_held}) | "
                         f"{q.erases_unheld} | {ev} | {'yes' if q.blobs[:1] == py.blobs[:1] else 'no'} |")
-            if q.status != Status.OK:
-                rows[-1] += f" status {Status(q.status).name}"
-    text = "\n".join(rows) + "\n"
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text)
+            rows[-1] += status_note(q.status)
+    write_table(rows, args.out)
 
 
 if __name__ == "__main__":
