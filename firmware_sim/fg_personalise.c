@@ -26,7 +26,7 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
             c->target_measured <= c->rig_torque && c->tau_min <= c->tau_max && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
             c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
             c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH &&
-            (c->still_samples == 0u || (c->still_vel >= 0 && c->window_request <= 1u)))
+            (c->still_samples == 0u || (c->still_vel >= 0 && c->window_request <= 1u && c->release_step <= 32767u)))
                ? 1u
                : 0u;
 }
@@ -102,6 +102,8 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     p->pending_target = NULL;
     p->deferred = 0u;
     p->held_ticks = 0u;
+    p->ramping = 0u;
+    p->out_last = 0;
     /* the A/B layer lets an erase of the tick's bank run only while this task's output stage holds the
      * motor command at zero (fg_pers_output); without a deferred install, never */
     ab->flash->tick_hold = (cfg->still_samples != 0u) ? &p->hold_ack : NULL;
@@ -138,15 +140,31 @@ static uint32_t fg__pers_window_open(const fg_pers_t *p)
 
 int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
 {
+    const int32_t step = (int32_t)p->cfg->release_step;
+    int32_t out = cmd;
     if (p->hold != 0u) {
-        if (fg__pers_window_open(p) != 0u) {
+        if (p->hold_ack != 0u || fg__pers_window_open(p) != 0u) {
             p->hold_ack = 1u; /* held at zero, in the window: from now on until the task releases the hold */
+            p->held_ticks += 1u;
+            p->ramping = (step != 0) ? 1u : 0u;
+            p->out_last = 0;
+            return 0;
         }
-        p->held_ticks += 1u;
-        return 0;
+        /* else the window closed before the hold took effect: the task lets go at its next step */
+    } else {
+        p->hold_ack = 0u;
     }
-    p->hold_ack = 0u;
-    return cmd;
+    if (p->ramping != 0u) { /* back from the hold: at most step per tick towards cmd (|values| < 2^31 - step) */
+        if (cmd > p->out_last + step) {
+            out = p->out_last + step;
+        } else if (cmd < p->out_last - step) {
+            out = p->out_last - step;
+        } else {
+            p->ramping = 0u; /* caught up */
+        }
+    }
+    p->out_last = out;
+    return out;
 }
 
 void fg_pers_request_install(fg_pers_t *p, uint32_t on) { p->request = (on != 0u) ? 1u : 0u; }

@@ -134,6 +134,9 @@ typedef struct {
     uint16_t still_samples;
     int16_t still_vel;       /* >= 0, the heel-strike signal's Q format (e.g. 20 deg/s) */
     uint16_t window_request; /* 1: the window also needs fg_pers_request_install(p, 1) */
+    uint16_t release_step;   /* after the hold the command returns from 0 by at most this per tick (leaf
+                              * Q format; 0: at once): fg_pers_output sits after the torque envelope,
+                              * whose slew limit did not see the hold */
 } fg_pers_config_t;
 
 typedef struct {
@@ -184,6 +187,8 @@ typedef struct {
     const int16_t *pending_target; /* its fit target (the band's normative table or tq) */
     uint32_t deferred;          /* installs deferred */
     uint32_t held_ticks;        /* ticks fg_pers_output held at zero */
+    uint32_t ramping;           /* tick side: 1 while the command returns from the hold (release_step) */
+    int32_t out_last;           /* tick side: the last command fg_pers_output returned */
 } fg_pers_t;
 
 /* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK or
@@ -215,8 +220,10 @@ const fg_ab_view_t *fg_pers_model(const fg_pers_t *p);
 int32_t fg_pers_predict(const void *p, const int16_t *x);
 
 /* Tick side, the last stage before the motor driver: the command cmd (after the torque envelope), or
- * 0 while the task holds the output for a deferred install (then it also acknowledges the hold in
- * hold_ack when the window is open: the A/B layer erases the tick's bank only after that). */
+ * 0 while the task holds the output for a deferred install: from the first tick that finds the hold
+ * requested and the window open (it sets hold_ack; the A/B layer erases the tick's bank only after
+ * that) until the task releases it; then it returns towards cmd by at most cfg->release_step per tick.
+ * A hold requested while the window has closed again passes cmd. */
 int32_t fg_pers_output(fg_pers_t *p, int32_t cmd);
 
 /* The application's consent to the install window (cfg->window_request): 1 = may open, 0 = not. */

@@ -19,6 +19,7 @@
  *                set, late ones among them, ticks with the hold set whose motor command was nonzero,
  *                ticks that waited for the flash with a nonzero motor command, erases of a bank the tick
  *                reads without the tick's hold acknowledged, installs deferred, still pending at the end,
+ *                (the motor words count ticks after which the task's hold_ack was set),
  *                first and last tick served with the hold set, held ticks whose model output was nonzero,
  *                SysTick firings lost in stalls of held ticks),
  *                the events (tick << 8 | event), every installed blob.
@@ -186,10 +187,10 @@ void SysTick_Handler(void)
         fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
         fg_pq_motor = fg_pers_output(&fg_pq_pers, fg_pq_torque); /* the motor driver's input */
         fg_pq_sample(&fg_pq_pers, x, k); /* with the rig's torque channel when one is linked in */
-        if (fg_pq_motor != 0 && held != 0u) {
+        if (fg_pq_motor != 0 && fg_pq_pers.hold_ack != 0u) { /* the device says it holds the motor */
             fg_pq_motor_held = fg_pq_motor_held + 1u;
         }
-        if (fg_pq_torque != 0 && held != 0u) {
+        if (fg_pq_torque != 0 && fg_pq_pers.hold_ack != 0u) {
             fg_pq_model_held = fg_pq_model_held + 1u; /* the model asked for torque: the hold took it away */
         }
         if (fg_pq_motor != 0 && stalled != 0u) {

@@ -71,6 +71,7 @@ class PersonaliseConfig:
     still_samples: int = 0
     still_vel: int = 0
     window_request: int = 0
+    release_step: int = 0  # after the hold the command returns from 0 by at most this per tick (leaf Q; 0: at once)
 
     def __post_init__(self) -> None:
         nf = self.n_features
@@ -81,7 +82,8 @@ class PersonaliseConfig:
               and self.threshold_rule in (0, 1) and 0 <= self.max_features <= 16
               and self.rig_torque in (0, 1) and self.target_measured in (0, self.rig_torque)
               and -32768 <= self.tau_min <= self.tau_max <= 32767 and 0 <= self.tau_span_min <= 65535
-              and 0 <= self.still_samples <= 65535 and 0 <= self.still_vel <= 32767 and self.window_request in (0, 1))
+              and 0 <= self.still_samples <= 65535 and 0 <= self.still_vel <= 32767 and self.window_request in (0, 1)
+              and 0 <= self.release_step <= 32767)
         if not ok:
             raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
 
@@ -89,7 +91,7 @@ class PersonaliseConfig:
         """The ``fg_pers_config_t`` initialiser (cffi)."""
         names = ("n_features hs_feature hs_arm hs_fire decimate min_samples max_samples fast_below confirm_cycles "
                  "weight speed_aware worse_pct rig_torque target_measured tau_min tau_max tau_span_min r2_min_q15 "
-                 "r2_skip_q15 seed still_samples still_vel window_request").split()
+                 "r2_skip_q15 seed still_samples still_vel window_request release_step").split()
         out: dict[str, Any] = {n: int(getattr(self, n)) for n in names}
         out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
                    fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,
@@ -489,16 +491,19 @@ def main_job_base(subject: str, work: Path) -> FixedPointForest:
 
 
 STILL_DEG_S, STILL_S = 20.0, 1.0  # the deferred install's safe window: the shank slower than this for this long
+RELEASE_NM_KG_PER_MS = 0.015  # after the hold, torque returns at most this fast (1.5 N·m/kg in 100 ms)
 
 
 def single_bank_config(cfg: PersonaliseConfig, fp: Any, still_deg_s: float = STILL_DEG_S, still_s: float = STILL_S,
                        **overrides: Any) -> PersonaliseConfig:
     """``cfg`` for a single-bank part (docs/personalise.md "Single-bank parts"): an install the bank rule
     refuses waits for the safe window, ``still_s`` seconds of kept samples whose heel-strike signal (the
-    shank velocity, in ``fp``'s input Q format) stays within ±``still_deg_s``."""
+    shank velocity, in ``fp``'s input Q format) stays within ±``still_deg_s``; after the hold the command
+    returns from 0 by at most ``RELEASE_NM_KG_PER_MS`` per 1 ms tick (leaf Q format)."""
     frac = int(np.asarray(fp.input_frac_bits)[cfg.hs_feature])
-    return replace(cfg, still_samples=int(round(still_s * KEEP_HZ)), still_vel=int(round(still_deg_s * 2.0**frac)),
-                   **overrides)
+    step = max(1, int(round(RELEASE_NM_KG_PER_MS * 2.0**fp.leaf_frac_bits)))
+    return replace(cfg, **{"still_samples": int(round(still_s * KEEP_HZ)),
+                           "still_vel": int(round(still_deg_s * 2.0**frac)), "release_step": step, **overrides})
 
 
 def walk_stop_walk(X: np.ndarray, feature_names: Sequence[str], walk: tuple[int, int] = (900, 2100),

@@ -33,12 +33,13 @@ typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint1
                  max_samples, fast_below, confirm_cycles, weight, speed_aware, worse_pct, rig_torque,
                  target_measured; int16_t tau_min, tau_max; uint16_t tau_span_min; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
-                 fg_fit_config_t fit; uint16_t still_samples; int16_t still_vel; uint16_t window_request; }
+                 fg_fit_config_t fit; uint16_t still_samples; int16_t still_vel; uint16_t window_request;
+                 uint16_t release_step; }
                  fg_pers_config_t;
 typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
 typedef struct { uint32_t cycles; uint32_t rejected[6]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
-                 int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks; ...; } fg_pers_t;
+                 int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks, ramping; ...; } fg_pers_t;
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);

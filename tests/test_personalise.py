@@ -671,16 +671,27 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], v.astype(int), [0]]))))[::2]
     assert runs.max() * 10 < STILL_SAMPLES  # walking never looks still for long (2014001: at most 2 samples)
     Xs, n_walk = _walk_stop_walk(world)
-    ask = CPersonaliser(_single_bank(world, window_request=1), world["fp"].segments[:1], world["abi"],
+    ask = CPersonaliser(_single_bank(world, window_request=1, release_step=10), world["fp"].segments[:1], world["abi"],
                         world["table"], KEY, geometry=geo)
     ev, _ = ask.run(Xs[: n_walk + 1400])  # standing, but the application has not asked
     assert [e for _, e in ev] == ["deferred"] and ask.device.flash_ops == 0
     ask.lib.fg_pers_request_install(ask._p, 1)
-    ev, out = ask.run(Xs[n_walk + 1400 :])
-    assert [e for _, e in ev][:1] == ["installed"] and ask._p.held_ticks >= 1 and out[ev[0][0]] == 0
+    rest = Xs[n_walk + 1400 :]
+    ev, out = ask.run(rest)
+    k = ev[0][0]
+    assert [e for _, e in ev][:1] == ["installed"] and ask._p.held_ticks >= 1 and out[k] == 0
     py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
     P.run_stream(py, Xs[:n_walk])
     assert ask.blobs[:1] == py.blobs[:1]  # the pending cycle's segment, as the specification fits it at once
+    # after the hold the command returns from 0 by at most release_step a tick (10 here: the standing
+    # command, -0.01 N·m/kg, is within the default step), then follows base + segment
+    after = FixedPointForest.from_words([world["fp"].segments[0], py.log[0]["segment"]],
+                                        world["abi"].input_frac_bits, world["abi"].leaf_frac_bits).predict_q(rest)
+    step = ask.cfg.release_step
+    ramp = np.flatnonzero(out[k + 1 :] == after[k + 1 :])[0]
+    assert ramp > 1 and np.abs(np.diff(out[k : k + 2 + ramp])).max() <= step and ask._p.ramping == 0
+    j = ev[1][0] + 1  # (until the stop's cycle, of the fast band by its length, switches the speed-aware view)
+    assert ramp < 50 and np.array_equal(out[k + 1 + ramp : j], after[k + 1 + ramp : j])
     # power cut during the window's install: the pending cycle lived in RAM, the half-written slot has no
     # record, the loader boots what ran before (the base)
     probe = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
