@@ -10,7 +10,10 @@ Base: RandomForestRegressor(10, max_depth=6) on causal thigh4 features of 17 sub
 ticks served in it + SysTick firings lost in its stalls (a period = 1 ms of the device; 100 000
 instructions are fewer than a 168 MHz M4's 1 ms, so the fit spans more of them than on the device).
 
-Run:  python benchmarks/bench_singlebank.py [--out results/singlebank.md]   (~2 min, two qemu runs)
+First, whether walking can open the window: the longest run of kept samples (100 Hz) whose shank velocity
+stays within the window's ±20 deg/s, on the device features of 3 subjects' recorded cycles at both speeds.
+
+Run:  python benchmarks/bench_singlebank.py [--out results/singlebank.md] [--no-qemu]   (~2 min, two qemu runs)
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
+import numpy as np
 from bench_isrproof import status_note, write_table
 
 from forestgen import personalise as P
@@ -29,15 +33,21 @@ from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))
+STILL_SUBJECTS = ("2014001", "2014004", "2014007")
 STAND_TICKS = 5000  # the user stands 5 s: the whole hold (up to ~4.5 s at the maximum times) falls in it
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="also write the table here")
+    ap.add_argument("--no-qemu", action="store_true", help="only the walking-stillness table")
     args = ap.parse_args()
     fp, table, X_ref, _ = P.held_out_base(SUBJECT)
     cfg = P.single_bank_config(P.default_config(fp, X_ref, n_trees=100, max_depth=10), fp)
+    still = still_runs(fp, cfg)
+    if args.no_qemu:
+        write_table(still, args.out)
+        return
     X, n_walk = P.walk_stop_walk(P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp)).X, fp.feature_names,
                                  stand_ticks=STAND_TICKS, resume=(1930, 5780))
     py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
@@ -58,7 +68,22 @@ def main() -> None:
                         f"{q.max_isr_stall_instr / q.period_instr:.0f} | {q.motor_held} ({q.model_held}) | "
                         f"{q.erases_unheld} | {ev} | {'yes' if q.blobs[:1] == py.blobs[:1] else 'no'} |")
             rows[-1] += status_note(q.status)
-    write_table(rows, args.out)
+    write_table(still + [""] + rows, args.out)
+
+
+def still_runs(fp: object, cfg: P.PersonaliseConfig) -> list[str]:
+    """The longest run of kept samples within the window's stillness band while walking, per subject and speed."""
+    rows = [f"| walking (device features, 2 cycles × 2) | kept samples | longest run with \\|shank velocity\\| "
+            f"<= {P.STILL_DEG_S:g} deg/s | the window needs |", "| --- " * 4 + "|"]
+    for subject in STILL_SUBJECTS:
+        for cond in ("C4", "C5"):
+            X = P.walking_stream(subject, DeviceFeatureConfig.from_forest(fp), cycles=((cond, "r"), (cond, "l")),
+                                 repeats=2).X
+            v = np.abs(X[:: cfg.decimate, cfg.hs_feature].astype(int)) <= cfg.still_vel
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], v.astype(int), [0]])))
+            longest = int((edges[1::2] - edges[::2]).max()) if edges.size else 0
+            rows.append(f"| {subject} {cond} | {v.size} | {longest} | {cfg.still_samples} |")
+    return rows
 
 
 if __name__ == "__main__":
