@@ -61,7 +61,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, flash) in enumerate(runs.items()):
             q = run_on_qemu(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY, X, Path(tmp) / str(i),
-                            timeout_s=900.0, flash=flash)
+                            timeout_s=900.0, flash=flash, request_tick=n_walk)  # consent as the user stops
             ev = ", ".join(f"{k} {e}" for k, e in q.events)
             rows.append(f"| {name} | {q.ticks} | {q.late} | {q.events[0][0] if q.events else '-'} | "
                         f"{q.held} + {q.lost} = {q.held + q.lost} | {q.late_held} | "

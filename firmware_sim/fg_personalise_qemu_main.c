@@ -77,6 +77,10 @@
 #define FG_PQ_FLASH_BYTES ((2u + 2u * FG_PQ_SLOT_SECTORS) * FG_PQ_SECTOR)
 #define FG_PQ_MAX_EVENTS 64u
 #define FG_PQ_SLOT_WORDS (FG_PQ_SLOT_SECTORS * FG_PQ_SECTOR / 4u)
+#ifndef FG_PQ_REQUEST_TICK
+#define FG_PQ_REQUEST_TICK 0xFFFFFFFFu /* the tick at which the application consents to the install window
+                                          (fg_pers_request_install: the user sat down / pressed "update"); never */
+#endif
 #define FG_PQ_N_COUNTERS 14u /* cycles, rejected[6], skipped .. failed, the last torque */
 #define FG_PQ_N_FLASH 18u
 #define FG_PQ_EV_OFF (8u + FG_PQ_N_COUNTERS + FG_PQ_N_FLASH)
@@ -181,6 +185,9 @@ void SysTick_Handler(void)
         if (fg_pq_now() - entry > fg_pq_isr_max_stall) {
             fg_pq_isr_max_stall = fg_pq_now() - entry;
         }
+    }
+    if (k == FG_PQ_REQUEST_TICK) {
+        fg_pers_request_install(&fg_pq_pers, 1u);
     }
     if (k < fg_pq_n_ticks) {
         const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];

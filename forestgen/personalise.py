@@ -498,11 +498,14 @@ def single_bank_config(cfg: PersonaliseConfig, fp: Any, still_deg_s: float = STI
                        **overrides: Any) -> PersonaliseConfig:
     """``cfg`` for a single-bank part (docs/personalise.md "Single-bank parts"): an install the bank rule
     refuses waits for the safe window, ``still_s`` seconds of kept samples whose heel-strike signal (the
-    shank velocity, in ``fp``'s input Q format) stays within ±``still_deg_s``; after the hold the command
-    returns from 0 by at most ``RELEASE_NM_KG_PER_MS`` per 1 ms tick (leaf Q format)."""
+    shank velocity, in ``fp``'s input Q format) stays within ±``still_deg_s`` **and** the application's
+    consent (``window_request = 1``, ``fg_pers_request_install``: the motor is held at zero for the whole
+    install, 1.6-4.5 s, so the window must be one where the user does not stand on the ankle - seated,
+    docked, doffed; standing still alone never opens it unless ``window_request=0`` is passed); after the
+    hold the command returns from 0 by at most ``RELEASE_NM_KG_PER_MS`` per 1 ms tick (leaf Q format)."""
     frac = int(np.asarray(fp.input_frac_bits)[cfg.hs_feature])
     step = max(1, int(round(RELEASE_NM_KG_PER_MS * 2.0**fp.leaf_frac_bits)))
-    return replace(cfg, **{"still_samples": int(round(still_s * KEEP_HZ)),
+    return replace(cfg, **{"still_samples": int(round(still_s * KEEP_HZ)), "window_request": 1,
                            "still_vel": int(round(still_deg_s * 2.0**frac)), "release_step": step, **overrides})
 
 

@@ -152,9 +152,10 @@ def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key:
 def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray, key: bytes,
                 X: np.ndarray, work: Path | str, instr_per_tick: int = INSTR_PER_TICK,
                 timeout_s: float = 300.0, flash: FlashModel = FlashModel(),
-                tau: np.ndarray | None = None) -> QemuPersonalise:
+                tau: np.ndarray | None = None, request_tick: int | None = None) -> QemuPersonalise:
     """Build the proof image around ``X`` (ticks × features; ``tau``: the rig's torque per tick, which the
-    ISR passes to ``fg_pers_sample_rig``) and run it on qemu."""
+    ISR passes to ``fg_pers_sample_rig``; ``request_tick``: the tick at which the application consents
+    to the install window, ``fg_pers_request_install``, else never) and run it on qemu."""
     from .firmware_qemu import run_qemu
     from .paths import firmware_dir, monocypher_dir, templates_dir
     from .target.image import MemoryConfig, build_image
@@ -170,7 +171,9 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     img = build_image([fw / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
                        fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c", fw / "fg_mem.c", mono / "monocypher.c", data],
                       work / "build", memory=memory, include_dirs=[work, fw / "ab", templates_dir(), mono],
-                      name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": "", **flash.defines(reload)})
+                      name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": "", **flash.defines(reload),
+                                                           **({} if request_tick is None
+                                                              else {"FG_PQ_REQUEST_TICK": f"{int(request_tick)}u"})})
     out = work / "fg_pq.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)

@@ -658,8 +658,10 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
 
     geo = FlashGeometry(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1)
     X = world["stream"].X
+    assert _single_bank(world).window_request == 1  # the motor is held for the install: consent by default
     walking = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
                             geometry=geo)
+    walking.lib.fg_pers_request_install(walking._p, 1)  # consent given, but walking never looks still
     flash = walking.device.flash_image()
     ev, out = walking.run(X)  # the window never comes
     assert [e for _, e in ev] == ["deferred"] + ["rejected"] * (len(ev) - 1) and len(ev) >= 4
@@ -671,7 +673,7 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], v.astype(int), [0]]))))[::2]
     assert runs.max() * 10 < STILL_SAMPLES  # walking never looks still for long (2014001: at most 2 samples)
     Xs, n_walk = _walk_stop_walk(world)
-    ask = CPersonaliser(_single_bank(world, window_request=1, release_step=10), world["fp"].segments[:1], world["abi"],
+    ask = CPersonaliser(_single_bank(world, release_step=10), world["fp"].segments[:1], world["abi"],
                         world["table"], KEY, geometry=geo)
     ev, _ = ask.run(Xs[: n_walk + 1400])  # standing, but the application has not asked
     assert [e for _, e in ev] == ["deferred"] and ask.device.flash_ops == 0
@@ -694,14 +696,14 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     assert ramp < 50 and np.array_equal(out[k + 1 + ramp : j], after[k + 1 + ramp : j])
     # power cut during the window's install: the pending cycle lived in RAM, the half-written slot has no
     # record, the loader boots what ran before (the base)
-    probe = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
-                          geometry=geo)
+    probe = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
+                          world["table"], KEY, geometry=geo)  # (standstill alone opens the window here)
     ev, _ = probe.run(Xs)
     k = [t for t, e in ev if e == "installed"][0]
     n_ops = probe.device.flash_ops
     for cut in (1, n_ops // 2, n_ops - 5):
-        c = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
-                          geometry=geo)
+        c = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
+                          world["table"], KEY, geometry=geo)
         c.run(Xs[:k])
         c.device.power_cut_at(cut)
         c.run(Xs[k : k + 1])
@@ -728,7 +730,8 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
     Xs, n_walk = _walk_stop_walk(world)
     q = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY, Xs,
-                    tmp_path / "single", instr_per_tick=20_000, flash=STM32F405_SINGLE_BANK)
+                    tmp_path / "single", instr_per_tick=20_000, flash=STM32F405_SINGLE_BANK,
+                    request_tick=n_walk)  # the application consents as the user stops (sits down)
     assert q.status == 0 and q.ticks == Xs.shape[0]
     assert [e for _, e in q.events] == ["deferred", "installed", "rejected", "good", "good", "confirmed"]
     deferred, installed = q.events[0][0], q.events[1][0]
@@ -746,7 +749,7 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     # the window never comes (walking on): the install stays pending, nothing is erased or programmed
     walk = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
                        world["stream"].X[900:3900], tmp_path / "walking", instr_per_tick=20_000,
-                       flash=STM32F405_SINGLE_BANK)
+                       flash=STM32F405_SINGLE_BANK, request_tick=0)  # consent, but the user never stops
     assert [e for _, e in walk.events] == ["deferred", "rejected", "rejected"] and walk.pending == 1
     assert walk.erases == walk.programs == walk.held == walk.late == 0 and walk.counters["fitted"] == 0
 
