@@ -143,6 +143,13 @@ int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
     const int32_t step = (int32_t)p->cfg->release_step;
     int32_t out = cmd;
     if (p->hold != 0u) {
+        if (p->hold_ack == 0u && fg__pers_window_open(p) != 0u && step != 0 &&
+            (p->out_last > step || p->out_last < -step)) {
+            /* in the window, not yet at zero: down by step per tick from the last output (the command
+             * does not reach the motor any more); the hold is acknowledged only once the output is 0 */
+            p->out_last = (p->out_last > 0) ? p->out_last - step : p->out_last + step;
+            return p->out_last;
+        }
         if (p->hold_ack != 0u || fg__pers_window_open(p) != 0u) {
             p->hold_ack = 1u; /* held at zero, in the window: from now on until the task releases the hold */
             p->held_ticks += 1u;

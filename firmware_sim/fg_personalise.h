@@ -134,9 +134,10 @@ typedef struct {
     uint16_t still_samples;
     int16_t still_vel;       /* >= 0, the heel-strike signal's Q format (e.g. 20 deg/s) */
     uint16_t window_request; /* 1: the window also needs fg_pers_request_install(p, 1) */
-    uint16_t release_step;   /* after the hold the command returns from 0 by at most this per tick (leaf
-                              * Q format; 0: at once): fg_pers_output sits after the torque envelope,
-                              * whose slew limit did not see the hold */
+    uint16_t release_step;   /* into and out of the hold the output moves by at most this per tick (leaf
+                              * Q format; 0: at once): down to 0 before the hold is acknowledged, back
+                              * up to the command after it (fg_pers_output sits after the torque
+                              * envelope, whose slew limit does not see the hold) */
 } fg_pers_config_t;
 
 typedef struct {

@@ -222,13 +222,15 @@ def fit_segment_q(
     weight: int = 1,
     label: str = "update-q",
     first_tree: int = 0,
+    threshold_rule: int | None = None,
 ) -> FixedSegment:
     """Fit one update segment in integer arithmetic (docs/fit-q.md); same words as ``fg_fit_segment``.
 
     ``Xq`` int16 (n × F, the model's input Q formats), ``yq`` int16 (leaf Q format), n <= 256,
     F <= 16. ``min_samples_split`` 0/1 mean 2, ``min_samples_leaf`` 0 means 1 (as the C config).
     ``threshold`` 'lower' (the lower of the two adjacent distinct values, the default) or 'mid'
-    (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``). ``max_features`` 0 (or >= F):
+    (floor of their mean; ``threshold_rule = FG_FIT_THRESHOLD_MID``); ``threshold_rule`` 0 / 1, the C
+    config's field (FG_FIT_THRESHOLD_LOWER / _MID), is the same choice by number (not both). ``max_features`` 0 (or >= F):
     every node searches all features; else that many of a per-node shuffle, and more while none splits.
     ``first_tree`` (``fg_fit_config_t.first_tree``): fit trees ``first_tree .. first_tree + n_trees - 1``
     of the seed's stream (each tree depends only on (seed, tree index): a segment fitted in chunks
@@ -243,6 +245,11 @@ def fit_segment_q(
     weight = _int("weight", weight, 1, 0xFFFF)
     mf = _int("max_features", max_features, 0, 0xFFFF)
     first = _int("first_tree", first_tree, 0, 0xFFFF)
+    if threshold_rule is not None:
+        rule = _int("threshold_rule", threshold_rule, 0, max(THRESHOLD_RULES.values()))
+        if threshold != "lower":
+            raise ForestgenError("give threshold= or threshold_rule=, not both")
+        threshold = {v: k for k, v in THRESHOLD_RULES.items()}[rule]
     if threshold not in THRESHOLD_RULES:
         raise ForestgenError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {threshold!r}")
     X, y = _check(Xq, yq, n_features)

@@ -92,15 +92,18 @@ def _stack_used(emu: Any, top: int, size: int) -> int:
 
 def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
                threshold: str = "lower", min_samples_split: int = 2, min_samples_leaf: int = 1,
-               portable: bool = False, max_features: int = 0) -> dict[str, Any]:
+               portable: bool = False, max_features: int = 0, build_features: int | None = None) -> dict[str, Any]:
     """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
-    ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones."""
+    ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones; ``build_features``: the
+    image's FG_FIT_MAX_FEATURES (default: the cycle's feature count; larger: a build fitting fewer)."""
     from .target import estimate_cycles
     from .target.cycles import cycles_per_block
 
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
-    image, emu = fit_bench(n_features=nf, n_trees=max(n_trees, 100), portable=portable)
+    if build_features is not None and not nf <= build_features <= 16:
+        raise ValueError(f"build_features must be in {nf}..16 for {nf} features, got {build_features}")
+    image, emu = fit_bench(n_features=build_features or nf, n_trees=max(n_trees, 100), portable=portable)
     params = struct.pack("<10I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
                          THRESHOLD_RULES[threshold], 0, max_features)
     data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()

@@ -103,6 +103,22 @@ def test_public_name():
     assert forestgen.fit_segment_q is fit_segment_q
 
 
+def test_keywords_match_the_c_config():
+    """The issue: the Python function takes the C config's parameters as keywords (threshold_rule by
+    number, as fg_fit_config_t has it, beside threshold= by name)."""
+    rng = np.random.default_rng(5)
+    X, y = rng.integers(-500, 500, size=(40, 3)).astype(np.int16), rng.integers(-900, 900, size=40).astype(np.int16)
+    kw = dict(n_trees=3, max_depth=5, seed=2, n_features=3, min_samples_split=2, min_samples_leaf=1)
+    mid, lower = fit_segment_q(X, y, threshold="mid", **kw), fit_segment_q(X, y, **kw)
+    assert not np.array_equal(mid.nodes, lower.nodes)
+    assert np.array_equal(fit_segment_q(X, y, threshold_rule=1, **kw).nodes, mid.nodes)
+    assert np.array_equal(fit_segment_q(X, y, threshold_rule=0, **kw).nodes, lower.nodes)
+    with pytest.raises(ForestgenError, match="not both"):
+        fit_segment_q(X, y, threshold="mid", threshold_rule=1, **kw)
+    with pytest.raises(ForestgenError, match="threshold_rule"):
+        fit_segment_q(X, y, threshold_rule=2, **kw)
+
+
 @pytest.mark.parametrize("case", ["equal-features", "duplicated-rows", "constant-target", "int16-extremes",
                                   "n1", "n2", "n256", "min-samples", "depth0", "few-values", "mid-threshold",
                                   "max-features-1", "max-features-2-min-samples"])
@@ -287,6 +303,23 @@ def test_first_tree_fits_a_segment_in_chunks_of_trees(c):
     assert np.array_equal(c.fit(X2, y, 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2, y, 2, 5, 11).nodes)
     assert np.array_equal(c.fit(X2[:60], y[:60], 2, 5, 11, keep_sort=1)[1], fit_segment_q(X2[:60], y[:60], 2, 5, 11).nodes)
     assert not np.array_equal(parts[1].nodes, fit_segment_q(X, y, 2, 5, 11).nodes)  # tree 3 is not tree 0
+
+
+@pytest.mark.target
+def test_m4_thumb2_build_at_other_feature_counts():
+    """The Thumb-2 build at F = 1 and F = 16 (the header's range; the device has 4), and a 16-feature
+    build fitting fewer features (n_features < FG_FIT_MAX_FEATURES: the stride of the order buffers is the
+    build's): the words equal fit_segment_q's (measure_m4 raises otherwise)."""
+    from forestgen.fitcost import measure_m4
+
+    rng = np.random.default_rng(12)
+    for nf, build in ((1, None), (16, None), (5, 16), (1, 16)):
+        X = rng.integers(-32768, 32768, size=(64, nf)).astype(np.int16)
+        X[::5, 0] = X[0, 0]  # some equal values
+        y = rng.integers(-30000, 30000, size=64).astype(np.int16)
+        for threshold, mf in (("lower", 0), ("mid", min(2, nf))):
+            m = measure_m4(X, y, 3, 10, seed=9, threshold=threshold, max_features=mf, build_features=build)
+            assert m["scan"] == "thumb2" and m["n_nodes"] > 3, (nf, build)
 
 
 @pytest.mark.target

@@ -505,6 +505,8 @@ def test_c_task_is_clean_under_asan_ubsan():
 
     libasan = subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True).stdout.strip()
     if not Path(libasan).is_file():
+        if os.environ.get("CI") == "true":  # as needs.tool_or_skip: CI must run it (install.sh's gcc has it)
+            pytest.fail("CI=true but gcc's libasan.so is missing")
         pytest.skip("gcc's libasan.so is not installed")
     repo = Path(__file__).resolve().parent.parent
     env = {**os.environ, SANITIZE_ENV: "1"}
@@ -682,6 +684,11 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     ev, out = ask.run(rest)
     k = ev[0][0]
     assert [e for _, e in ev][:1] == ["installed"] and ask._p.held_ticks >= 1 and out[k] == 0
+    # into the hold: the standing command (~ -0.01 N·m/kg, more than the step of 10 here) falls to 0 by
+    # at most release_step a tick, and only then is the hold acknowledged (the erase may start)
+    first0 = int(np.flatnonzero(out[: k + 1] == 0)[0])
+    assert first0 > 2 and abs(int(out[0])) > 2 * ask.cfg.release_step
+    assert np.abs(np.diff(out[: first0 + 1].astype(int))).max() <= ask.cfg.release_step
     py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
     P.run_stream(py, Xs[:n_walk])
     assert ask.blobs[:1] == py.blobs[:1]  # the pending cycle's segment, as the specification fits it at once

@@ -11,8 +11,9 @@
  *   n  1..FG_FIT_MAX_ROWS (<= 256) rows; n_features 1..FG_FIT_MAX_FEATURES (<= 16)
  *
  * PRNG: xorshift32 per tree, state_t = fmix32(seed + 0x9E3779B9 * (t + 1)) (0 -> 0x6D2B79F5);
- * bootstrap: n draws row = (state * n) >> 32. Split: maximise G = D^2 / (W_L * W_R) with
- * D = S_L * W - S * W_L (exactly the weighted variance reduction times W), compared by
+ * bootstrap: n draws row = (state * n) >> 32. Split: maximise G = delta^2 / D with
+ * delta = S_L * W - S * W_L and D = W_L * W_R (G / W is the weighted variance reduction; docs/fit-q.md
+ * names them the same), compared by
  * cross-multiplication in 96 bits; threshold = the lower of two adjacent distinct values (or,
  * with threshold_rule = FG_FIT_THRESHOLD_MID, floor of their mean); ties go to the feature
  * visited first (from a per-node pseudo-random start feature, cyclic), then the lowest threshold. Leaf = floor((2 S + W) / (2 W)).
