@@ -190,57 +190,110 @@ def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_t
     }
 
 
+def paired_bootstrap(a: np.ndarray, ref: np.ndarray, groups: Sequence[Any], n_boot: int = 2000, seed: int = 0,
+                     level: float = 0.95) -> dict[str, list]:
+    """Percentile CI of the difference of medians ``median(a) - median(ref)`` per column (k), resampling
+    the *groups* (subjects) with replacement, each with all its rows (streams) in both arrays (paired);
+    ``worst``: the same for the lowest difference over columns 1.. (k ≥ 1). Seeded: the same ``groups``
+    and ``seed`` give the same resamples, so fitters compared on one reference share them."""
+    a, ref = np.asarray(a, float), np.asarray(ref, float)
+    if a.shape != ref.shape or a.ndim != 2 or len(groups) != a.shape[0]:
+        raise ValueError(f"a {a.shape}, ref {ref.shape} and {len(groups)} groups do not pair up")
+    if n_boot < 1 or not 0.0 < level < 1.0:
+        raise ValueError(f"need n_boot >= 1 and 0 < level < 1, got {n_boot}, {level}")
+    _, g = np.unique(np.asarray(groups), return_inverse=True)
+    rows = [np.flatnonzero(g == i) for i in range(g.max() + 1)]
+    rng = np.random.default_rng(seed)
+    diffs = np.empty((n_boot, a.shape[1]))
+    for b in range(n_boot):
+        idx = np.concatenate([rows[i] for i in rng.integers(len(rows), size=len(rows))])
+        diffs[b] = np.median(a[idx], axis=0) - np.median(ref[idx], axis=0)
+    q = [100 * (1 - level) / 2, 100 * (1 + level) / 2]
+    worst = diffs[:, 1:].min(axis=1) if a.shape[1] > 1 else diffs[:, 0]
+    return {"ci": np.percentile(diffs, q, axis=0).T.tolist(), "worst_ci": np.percentile(worst, q).tolist()}
+
+
 def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: Any = None,
                       progress: bool = True, max_features: Sequence[int] = (0,),
-                      thresholds: Sequence[str] = ("lower", "mid")) -> dict[str, Any]:
+                      thresholds: Sequence[str] = ("lower", "mid"), seeds: Sequence[int] = (0,),
+                      n_boot: int = 2000) -> dict[str, Any]:
     """Held-out design (every held-out cycle × every rotation of the other cycles, always update):
-    R² after each update with each fitter of :func:`accuracy_fitters` (each fitted once per stream);
-    per fitter and iteration the median/mean over streams, the difference of medians and the paired
-    median difference to the float fitter at all features (and to the float fitter at the same
-    ``max_features``)."""
+    R² after each update with each fitter of :func:`accuracy_fitters` (each fitted once per stream and
+    fitting seed); per fitter and iteration the median/mean over streams, the difference of medians
+    and the paired median difference to the float fitter at all features (and to the float fitter at
+    the same ``max_features``), with a paired subject bootstrap CI (:func:`paired_bootstrap`).
+
+    ``seeds``: fitting seeds of the updates (the root seed of both the float and the integer fitter,
+    ``HybridForestRegressor.seed_``, offset by each; the base is the same): seed 0 is the protocol's own.
+    ``fitters`` pools every seed's streams; ``per_seed`` has each seed's differences and worst, and
+    ``across_seeds`` the mean and range of the worst."""
     from .progress import Progress
     from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
     config = config or ProtocolConfig()
     subjects = list(subjects) if subjects else sorted(np.unique(data.groups).tolist())
+    seeds = list(dict.fromkeys(int(s) for s in seeds))
+    if not seeds:
+        raise ValueError("seeds: need at least one fitting seed")
     fitters = accuracy_fitters(max_features, thresholds)
     scores: dict[str, list[list[float]]] = {name: [] for name in fitters}
+    tags: list[tuple[str, int]] = []  # (subject, seed) of each row
     streams = {s: [(held, order) for ids in [_subject_cycle_ids(data, s)] for held in ids
                    for order in rotations([c for c in ids if c != held])] for s in subjects}
-    with Progress(sum(map(len, streams.values())), f"fitter accuracy, {len(fitters)} fitters", enabled=progress) as bar:
+    total = sum(map(len, streams.values())) * len(seeds)
+    with Progress(total, f"fitter accuracy, {len(fitters)} fitters × {len(seeds)} seeds", enabled=progress) as bar:
         for subject in subjects:
             train = data.groups != subject
             base = make_base(config, data.X[train], data.y[train])
             for held, order in streams[subject]:
                 Xh, yh = data.cycle(held)
                 stream = [data.cycle(c) for c in order]
-                for name, (fitter, mf) in fitters.items():
-                    model = copy.deepcopy(base)
-                    model.fitter = fitter
-                    if mf is not None:
-                        model.max_features = mf
-                    ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
-                                     dict(subject=subject, design="held-out", policy=name, sequence=0))
-                    scores[name].append([e.r2 for e in ev])
-                bar.step(note=subject)
+                for seed in seeds:
+                    for name, (fitter, mf) in fitters.items():
+                        model = copy.deepcopy(base)
+                        model.fitter = fitter
+                        model.seed_ = base.seed_ + seed  # the update streams: default_rng([seed_, seq])
+                        if mf is not None:
+                            model.max_features = mf
+                        ev = _run_stream(model, "threshold:1.0", stream, [("held", Xh, yh, None)],
+                                         dict(subject=subject, design="held-out", policy=name, sequence=0))
+                        scores[name].append([e.r2 for e in ev])
+                    tags.append((subject, seed))
+                    bar.step(note=f"{subject} seed {seed}")
     arrays = {name: np.array(rows) for name, rows in scores.items()}
+    groups = np.array([t[0] for t in tags])
+    seed_of = np.array([t[1] for t in tags])
     same = {mf: name for name, (fitter, mf) in fitters.items() if fitter == "fast"}
 
     def versus(a: np.ndarray, ref: np.ndarray) -> dict[str, list[float]]:
         return {"median_minus": (np.median(a, axis=0) - np.median(ref, axis=0)).tolist(),
                 "paired_median_diff": np.median(a - ref, axis=0).tolist()}
 
-    out: dict[str, Any] = {"subjects": subjects, "n_streams": int(arrays[REFERENCE].shape[0]), "reference": REFERENCE,
-                           "fitters": {}}
+    def worst(diff: Sequence[float]) -> float:
+        return float(min(diff[1:], default=0.0))
+
+    out: dict[str, Any] = {"subjects": subjects, "n_streams": int(np.count_nonzero(seed_of == seeds[0])),
+                           "reference": REFERENCE, "seeds": seeds, "n_boot": n_boot, "fitters": {},
+                           "per_seed": {}, "across_seeds": {}}
     for name, a in arrays.items():
         fitter, mf = fitters[name]
         ref = versus(a, arrays[REFERENCE])
+        boot = paired_bootstrap(a, arrays[REFERENCE], groups, n_boot)
         row = {"fitter": fitter, "max_features": mf or 0, "r2_median": np.median(a, axis=0).tolist(),
                "r2_mean": a.mean(axis=0).tolist(), "median_minus_float": ref["median_minus"],
-               "paired_median_diff": ref["paired_median_diff"]}
+               "paired_median_diff": ref["paired_median_diff"], "ci_median_minus_float": boot["ci"],
+               "worst": worst(ref["median_minus"]), "worst_ci": boot["worst_ci"]}
         if mf and fitter != "fast":
             row["vs_float_same_max_features"] = versus(a, arrays[same[mf]])
         out["fitters"][name] = row
+        per = {}
+        for seed in seeds:
+            m = seed_of == seed
+            d = versus(a[m], arrays[REFERENCE][m])["median_minus"]
+            per[str(seed)] = {"r2_median": np.median(a[m], axis=0).tolist(), "median_minus_float": d, "worst": worst(d)}
+        out["per_seed"][name] = per
+        ws = [p["worst"] for p in per.values()]
+        out["across_seeds"][name] = {"worst_mean": float(np.mean(ws)), "worst_min": min(ws), "worst_max": max(ws)}
     return out
 
 
@@ -335,23 +388,51 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
 BAR = 0.005  # issue 11: within 0.005 median R² of the float fitter
 
 
+def bar_verdict(lo: float, hi: float) -> str:
+    """Where a CI of a difference of medians lies against the bar −BAR."""
+    return "above the bar" if lo >= -BAR else ("below the bar" if hi < -BAR else "contains the bar")
+
+
 def accuracy_markdown(acc: dict) -> list[str]:
     """The accuracy tables: every fitter against the float fitter at all features (k = 0 is the base,
-    the same for all), the worst difference of medians over k ≥ 1 against the bar, and each integer
-    fitter with a feature subset against the float fitter at the same subset."""
+    the same for all) with the subject-bootstrap CI, the worst difference of medians over k ≥ 1 against
+    the bar, per fitting seed when there are several, and each integer fitter with a feature subset
+    against the float fitter at the same subset."""
     fitters = acc["fitters"]
     k = len(next(iter(fitters.values()))["r2_median"])
     head = " | ".join(f"k={i}" for i in range(k))
-    lines = [f"Held-out design, {len(acc['subjects'])} subjects, {acc['n_streams']} streams, always update: "
+    seeds = acc.get("seeds", [0])
+    pooled = f", {len(seeds)} fitting seeds pooled ({len(seeds) * acc['n_streams']} stream fits per fitter)" if len(seeds) > 1 else ""
+    lines = [f"Held-out design, {len(acc['subjects'])} subjects, {acc['n_streams']} streams{pooled}, always update: "
              "median R² after k updates (difference of medians to the float fitter at all features, median of "
-             f"paired differences); last column: the lowest difference of medians over k ≥ 1 (bar: ≥ −{BAR})", "",
+             f"paired differences; 95 % CI of the difference of medians, paired bootstrap over subjects, "
+             f"{acc.get('n_boot', 0)} resamples); last column: the lowest difference of medians over k ≥ 1 "
+             f"(bar: ≥ −{BAR}) and its CI", "",
              f"| fitter | {head} | worst |", "| --- |" + " --- |" * (k + 1)]
     for name, f in fitters.items():
-        cells = " | ".join(f"{m:.4f} ({dm:+.4f}, {d:+.4f})" for m, dm, d in
-                           zip(f["r2_median"], f["median_minus_float"], f["paired_median_diff"]))
+        cis = f.get("ci_median_minus_float", [None] * k)
+        cells = " | ".join(f"{m:.4f} ({dm:+.4f}, {d:+.4f}" + (f"; {ci[0]:+.4f} … {ci[1]:+.4f})" if ci and i else ")")
+                           for i, (m, dm, d, ci) in enumerate(zip(f["r2_median"], f["median_minus_float"],
+                                                                  f["paired_median_diff"], cis)))
         worst = min(f["median_minus_float"][1:], default=0.0)
-        mark = "" if name == acc.get("reference", REFERENCE) else (" ok" if worst >= -BAR else " **below**")
-        lines.append(f"| {name} | {cells} | {worst:+.4f}{mark} |")
+        ref = name == acc.get("reference", REFERENCE)
+        mark = "" if ref else (" ok" if worst >= -BAR else " **below**")
+        wci = "" if ref or "worst_ci" not in f else f" [{f['worst_ci'][0]:+.4f} … {f['worst_ci'][1]:+.4f}]"
+        lines.append(f"| {name} | {cells} | {worst:+.4f}{wci}{mark} |")
+    if len(seeds) > 1:
+        lines += ["", f"Per fitting seed (the update fitters' root seed + s; the same base): the worst difference of "
+                  f"medians over k ≥ 1; across seeds the mean and range; pooled: all seeds' streams, CI by the "
+                  f"subject bootstrap (where it lies against −{BAR}):", "",
+                  f"| fitter | {' | '.join(f'seed {s}' for s in seeds)} | mean | range | pooled [95 % CI] |",
+                  "| --- |" + " --- |" * (len(seeds) + 3)]
+        for name, f in fitters.items():
+            if name == acc.get("reference", REFERENCE):
+                continue
+            per, over = acc["per_seed"][name], acc["across_seeds"][name]
+            lo, hi = f["worst_ci"]
+            lines.append(f"| {name} | " + " | ".join(f"{per[str(s)]['worst']:+.4f}" for s in seeds)
+                         + f" | {over['worst_mean']:+.4f} | {over['worst_min']:+.4f} … {over['worst_max']:+.4f} | "
+                         f"{f['worst']:+.4f} [{lo:+.4f} … {hi:+.4f}] {bar_verdict(lo, hi)} |")
     same = [(name, f["vs_float_same_max_features"]) for name, f in fitters.items() if "vs_float_same_max_features" in f]
     if same:
         lines += ["", "The integer fitters against the float fitter at the same max_features "

@@ -127,6 +127,8 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["fitbench", "--depth", "0"], "--depth: must be 1..16, got 0"),
     (["fitbench", "--trees", "0"], "--trees: must be 1..256, got 0"),
     (["fitbench", "--threshold", "upper"], "--threshold: invalid choice: 'upper'"),
+    (["fitbench", "--seeds", "0"], "--seeds: must be 1..64, got 0"),
+    (["fitbench", "--seeds", "two"], "--seeds: expected an integer, got 'two'"),
     (["fitbench", "--out", "/dev/full"], "/dev/full exists and is not a folder"),
     (["device", "--flash", "/dev/full", "status"], "device file /dev/full is not a regular file"),
     (["device", "--flash", "/dev/zero", "status"], "device file /dev/zero is not a regular file"),

@@ -92,3 +92,70 @@ def test_m4_over_cycles_reports_the_worst_cycle_and_how_many_exceed_100_ms(monke
     assert (s2["ms_max"], s2["over_100ms"], s2["worst_cycle"], s2["worst_nodes"], s2["ms_5ws_max"]) == (101.5, 1, "S/b", 1015, 116.5)
     md = "\n".join(fitcost.cycles_markdown(over))
     assert "| 2 | 2 | 99.0 / 100.2 / **101.5** | 1 | 116.5 | S/b (1015) |" in md
+
+
+def test_paired_bootstrap_resamples_subjects_with_their_streams():
+    """Known answers: a constant shift has a zero-width CI at the shift; two subjects whose streams sit at
+    0 and at 1 (the reference at 0) give the resamples {0,0}, {1,1}, {0,1} (median 0, 1, 0.5 with
+    probability 1/4, 1/4, 1/2), so the 95 % CI is [0, 1] and half the resamples are 0.5. Resampling the
+    streams instead of the subjects would put nearly every resample near 0.5."""
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=(30, 3))
+    groups = np.repeat(["a", "b", "c"], 10)
+    shift = fitcost.paired_bootstrap(ref - 0.25, ref, groups, n_boot=300)
+    assert np.allclose(shift["ci"], -0.25) and np.allclose(shift["worst_ci"], -0.25)
+    a = np.repeat([[0.0], [1.0]], 20, axis=0)
+    two = fitcost.paired_bootstrap(a, np.zeros_like(a), np.repeat([1, 2], 20), n_boot=2000, seed=3)
+    assert two["ci"] == [[0.0, 1.0]]
+    # the middle 40 %: only the mixed resample {0,1} (median 0.5; resampled streams would give 0 or 1 there)
+    assert fitcost.paired_bootstrap(a, np.zeros_like(a), np.repeat([1, 2], 20), n_boot=2000, seed=3, level=0.4)["ci"] == [[0.5, 0.5]]
+    # seeded: the same seed the same resamples, another seed others
+    noisy = ref + rng.normal(size=ref.shape)
+    one = fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=1)
+    assert one == fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=1) != fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=2)
+    with pytest.raises(ValueError, match="pair up"):
+        fitcost.paired_bootstrap(a, a[:-1], np.repeat([1, 2], 20))
+
+
+def test_fitting_seeds_change_both_update_fitters_and_seed_0_is_the_protocols_own():
+    data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
+    cfg = ProtocolConfig(n_estimators=4, max_depth=3, update_n_estimators=4, update_max_depth=4)
+    run = lambda seeds: fitcost.protocol_accuracy(data, ["S00", "S01"], cfg, progress=False, thresholds=("lower",),
+                                                  seeds=seeds, n_boot=50)
+    one, two = run((0,)), run((0, 1))
+    assert two["seeds"] == [0, 1] and two["n_streams"] == one["n_streams"] == 24
+    for name in ("float (fastfit)", "integer, lower threshold"):
+        s0, s1 = (two["per_seed"][name][s]["r2_median"] for s in ("0", "1"))
+        assert s0[0] == s1[0] and s0[1:] != s1[1:]  # the same base, other updates
+        assert s0 == one["fitters"][name]["r2_median"]
+        worsts = [two["per_seed"][name][s]["worst"] for s in ("0", "1")]
+        over = two["across_seeds"][name]
+        assert (over["worst_min"], over["worst_max"], over["worst_mean"]) == (min(worsts), max(worsts), np.mean(worsts))
+    lower = two["fitters"]["integer, lower threshold"]
+    assert lower["worst"] == min(lower["median_minus_float"][1:])
+    assert all(lo <= d <= hi for d, (lo, hi) in zip(lower["median_minus_float"][1:], lower["ci_median_minus_float"][1:]))
+    text = "\n".join(fitcost.accuracy_markdown(two))
+    assert "2 fitting seeds pooled (48 stream fits per fitter)" in text and "| integer, lower threshold | " in text
+    assert "| fitter | seed 0 | seed 1 | mean | range | pooled [95 % CI] |" in text
+
+
+def test_fitbench_seeds_option_parses_and_reaches_the_accuracy_run(monkeypatch, tmp_path):
+    """--seeds N: fitting seeds 0..N-1 of the accuracy run (bad values: tests/test_bad_inputs.py)."""
+    import argparse
+
+    from forestgen.commands import fitbench
+
+    p = argparse.ArgumentParser()
+    fitbench.add_arguments(p)
+    assert p.parse_args([]).seeds == 1 and p.parse_args(["--seeds", "3"]).seeds == 3
+    seen = {}
+
+    def fake(data, subjects, progress, max_features, thresholds, seeds):
+        seen["seeds"] = list(seeds)
+        raise SystemExit(0)
+
+    monkeypatch.setattr(fitcost, "protocol_accuracy", fake)
+    monkeypatch.setattr(fitcost, "host_times", lambda *a, **k: {})
+    with pytest.raises(SystemExit):
+        fitbench.run(p.parse_args(["--no-m4", "--seeds", "3", "--out", str(tmp_path / "o")]))
+    assert seen["seeds"] == [0, 1, 2]

@@ -29,6 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cycles", choices=("first", "all"), default="first",
                    help="M4 cost on --subject's first cycle (default), or also on every cycle of --subjects: the "
                         "distribution and the worst cycle (~4 s per cycle and max_features value)")
+    p.add_argument("--seeds", type=options.int_range(1, 64), default=1, metavar="N",
+                   help="repeat the accuracy run with N fitting seeds of the update fitters (0..N-1 added to the "
+                        "root seed of the float and the integer fitter; the base stays): the worst difference per "
+                        "seed, its mean and range, and a pooled subject-bootstrap CI (default 1: the protocol's seed)")
     p.add_argument("--no-m4", action="store_true", help="skip the Cortex-M4 emulation")
     p.add_argument("--no-accuracy", action="store_true", help="skip the protocol accuracy run")
     p.add_argument("--quiet", action="store_true")
@@ -64,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     result["host"] = host_times(X, y, Xq, yq, args.trees, args.depth, max_features=args.max_features)
     if not args.no_accuracy:
         result["accuracy"] = protocol_accuracy(data, args.subjects, progress=not args.quiet,
-                                               max_features=args.max_features, thresholds=args.threshold)
+                                               max_features=args.max_features, thresholds=args.threshold,
+                                               seeds=range(args.seeds))
     given = sys.argv[sys.argv.index("fitbench") + 1:] if "fitbench" in sys.argv else []
     command = shlex.join(["forestgen", "fitbench", *given])
     md = markdown(result.get("m4"), result["host"], result.get("accuracy"), command)
