@@ -454,6 +454,7 @@ class WalkStream:
     heel_strikes: np.ndarray  # annotated heel strikes, tick index
     keys: tuple[str, ...]  # the cycles, in order
     mass_kg: float
+    raw: np.ndarray | None = None  # int16 (ticks, channels) Q9.6 deg, the sensor samples X was computed from
 
 
 def load_base(path: Path) -> FixedPointForest:
@@ -568,9 +569,11 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
     t100 = np.arange(A.shape[0]) / 100.0
     t_new = np.arange(0.0, t100[-1], 1.0 / config.fs_hz)
     ang = np.column_stack([CubicSpline(t100, A[:, j])(t_new) for j in range(A.shape[1])])
-    X = device_features(config, quantize_sensors(ang))
+    raw = quantize_sensors(ang)
+    X = device_features(config, raw)
     ticks = np.rint(np.asarray(hs) * config.fs_hz / 100.0).astype(np.int64)
-    return WalkStream(X, CubicSpline(t100, T)(t_new), ticks, tuple(keys), float(next(iter(trials.values())).mass_kg))
+    return WalkStream(X, CubicSpline(t100, T)(t_new), ticks, tuple(keys), float(next(iter(trials.values())).mass_kg),
+                      raw)
 
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,

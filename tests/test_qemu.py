@@ -121,3 +121,71 @@ def test_missing_board_hook_is_a_link_error(models, tmp_path):
         build_example(model_dir, "qm", tmp_path / "b", "stm32f407", HOOKS=hooks)
     with pytest.raises(ToolchainError, match="BOARD must be"):
         build_example(model_dir, "qm", tmp_path / "c", "stm32f999")
+
+
+# ------------------------------------------------ the personalising firmware (-DFG_FIRMWARE_PERSONALISE)
+
+PERS_KEY = bytes(range(32))
+
+
+@pytest.fixture(scope="module")
+def pers_world(tmp_path_factory):
+    """The task's test world (tests/test_personalise.py): a causal thigh4 base (10 trees, depth 6, 2014001
+    held out) exported for the firmware, its normative table, the default task configuration and the
+    subject's real walking stream (raw sensor samples and the device features computed from them)."""
+    from forestgen import personalise as P
+    from forestgen.codegen import export_forest
+    from forestgen.device_features import DeviceFeatureConfig
+
+    fp, table, X_ref, _ = P.held_out_base("2014001")
+    d = tmp_path_factory.mktemp("pexp")
+    export_forest(fp, d, "pm")
+    stream = P.walking_stream("2014001", DeviceFeatureConfig.from_forest(fp))
+    return {"fp": fp, "dir": d, "table": table, "cfg": P.default_config(fp, X_ref), "stream": stream}
+
+
+def _pers_run(w, work, in_isr=False):
+    from forestgen.firmware_qemu import qemu_personalise
+
+    s = w["stream"]
+    return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_KEY,
+                            in_isr=in_isr)
+
+
+def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(pers_world, tmp_path):
+    """fg_firmware_main.c with -DFG_FIRMWARE_PERSONALISE on qemu over 5 780 ticks of real gait: the tick
+    (control step on the task's model view, the sampler on the step's features, fg_pers_output) in the
+    SysTick ISR, fg_pers_step in the background loop; the task installs its fit through the A/B loader
+    and confirms it, 0 late ticks, the longest tick a small part of the period; the events, counters
+    and the image in the slot are the Python specification's, and the model the tick ran is the base
+    before the install and base + the fitted segment after the confirm."""
+    from forestgen import personalise as P
+    from forestgen.blob import BaseAbi
+    from forestgen.fixedpoint import FixedPointForest
+
+    need("qemu-system-arm")
+    w, fp = pers_world, pers_world["fp"]
+    X = w["stream"].X
+    q = _pers_run(w, tmp_path)
+    py = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_KEY)
+    ev = P.run_stream(py, X)
+    tr = q.trace
+    assert tr.exit_code == 0 and tr.stats["steps"] == len(X) and tr.stats["overruns"] == 0
+    assert q.late == 0 and 0 < q.tick_max_counts < q.period_counts // 10
+    assert [e for _, e in q.events] == [e for _, e in ev] == ["installed", "good", "good", "confirmed"]
+    assert q.counters == py.counters and q.last_status == 0
+    assert q.image == py.blobs[-1]  # the same node words, the same sealed image, validated by the loader
+    k_inst, k_conf = q.events[0][0], q.events[-1][0]
+    assert np.array_equal(tr.model_output[: k_inst - 1], fp.predict_q(X[: k_inst - 1]))
+    after = FixedPointForest.from_words([fp.segments[0], py.log[0]["segment"]], fp.input_frac_bits, fp.leaf_frac_bits)
+    assert np.array_equal(tr.model_output[k_conf:], after.predict_q(X[k_conf:]))
+    assert not np.array_equal(tr.model_output[k_conf:], fp.predict_q(X[k_conf:]))
+    assert tr.stats["fallback"] == 0 and np.array_equal(tr.torque_nm != 0, tr.torque != 0)
+
+
+def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_world, tmp_path):
+    """The negative control: the same image with fg_pers_step called from the SysTick ISR
+    (PERS_IN_ISR=1) - the fit runs inside a tick and the next tick fires before it ends."""
+    need("qemu-system-arm")
+    q = _pers_run(pers_world, tmp_path, in_isr=True)
+    assert q.counters["installed"] == 1 and q.late >= 1

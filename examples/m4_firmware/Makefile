@@ -15,6 +15,13 @@
 #            hooks of firmware_sim/fg_board_replay.c with REPLAY_DATA=/abs/fg_replay_data.c)
 # UPDATE_DIR/UPDATE_NAME (optional, with the replay hooks): an exported update model run under the
 #            torque envelope from the first step.
+# PERSONALISE=1 (mps2_an386): the device personalises itself (-DFG_FIRMWARE_PERSONALISE,
+#            firmware_sim/fg_firmware_pers.h; docs/personalise.md "In the control firmware"): the tick
+#            in the SysTick ISR, fg_pers_step in the background loop. PERS_DATA=/abs/fg_pq_data.c (board
+#            key, task configuration, base identity; its folder holds fg_normative.h), MONO_DIR=/abs
+#            (Monocypher 4.0.3: python3 -m forestgen.vendor). PERS_IN_ISR=1: the negative control
+#            of the tests (the task inside the tick; never a product build); PERS_PROFILE=1: time
+#            the sampler + output stage per tick (SysTick counts).
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
@@ -75,14 +82,34 @@ ifneq ($(UPDATE_DIR),)
   UPDATE_SRCS  = $(FG_DIR)/fg_control_model.c $(UPDATE_DIR)/$(UPDATE_NAME).c
 endif
 
+PERS_FLAGS =
+PERS_SRCS  =
+ifeq ($(PERSONALISE),1)
+  ifneq ($(BOARD),mps2_an386)
+    $(error PERSONALISE=1 needs the board's update flash driver; only mps2_an386 (RAM flash) has one)
+  endif
+  PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
+  MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
+  PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -DFG_MODEL_SEGMENTS=$(NAME)_segments -I$(FG_DIR)/ab \
+               -I$(abspath $(HERE)/../../templates/c) -I$(MONO_DIR) -I$(dir $(PERS_DATA))
+  ifeq ($(PERS_IN_ISR),1)
+    PERS_FLAGS += -DFG_FIRMWARE_PERS_IN_ISR
+  endif
+  ifeq ($(PERS_PROFILE),1)
+    PERS_FLAGS += -DFG_FIRMWARE_PERS_PROFILE
+  endif
+  PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
+               $(FG_DIR)/ab/fg_flash_sim.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c $(PERS_DATA)
+endif
+
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
 CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
-         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS)
+         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS)
 LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_LD) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
 SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRC) \
-       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS)
+       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
 all: $(BUILD_DIR)/firmware.elf
