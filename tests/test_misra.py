@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from forestgen.cli import main
-from forestgen.paths import REPO_DIR, firmware_dir
+from forestgen.paths import REPO_DIR, firmware_dir, templates_dir
 from needs import tool_or_skip
 
 NAME = "ank"
@@ -29,7 +29,10 @@ VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the 
 # host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
 FIRMWARE = {"FG_BOARD_STM32F407": ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_stm32f4.c",
                                    "ab/fg_ab.c"),
-            "FG_BOARD_MPS2_AN386": ("fg_startup.c", "fg_board_mps2.c")}
+            "FG_BOARD_MPS2_AN386": ("fg_startup.c", "fg_board_mps2.c"),
+            # the personalising build (-DFG_FIRMWARE_PERSONALISE): its main and the task's integration
+            f"FG_BOARD_MPS2_AN386 FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments":
+                ("fg_firmware_main.c", "fg_firmware_pers.c")}
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 
 
@@ -83,7 +86,8 @@ def firmware_findings(cppcheck: str, export_dir: Path) -> collections.Counter:
     seen = set()
     for board, sources in FIRMWARE.items():
         proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
-                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), f"-D{board}",
+                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), "-I", str(templates_dir()),
+                               *(f"-D{d}" for d in board.split()),
                                "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources)],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
