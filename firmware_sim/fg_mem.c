@@ -27,3 +27,18 @@ void *memcpy(void *dst, const void *src, size_t n)
     }
     return dst;
 }
+
+/* clang (--target=thumbv7em) calls the ARM run-time ABI's aligned variants instead (note the
+ * argument order of memclr: no fill value). */
+void __aeabi_memclr4(void *dst, size_t n);
+void __aeabi_memcpy4(void *dst, const void *src, size_t n);
+
+void __aeabi_memclr4(void *dst, size_t n)
+{
+    (void)memset(dst, 0, n);
+}
+
+void __aeabi_memcpy4(void *dst, const void *src, size_t n)
+{
+    (void)memcpy(dst, src, n);
+}

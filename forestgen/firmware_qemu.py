@@ -192,7 +192,7 @@ class QemuPersonalisingTrace:
 
 def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
                      cfg: Any, table: np.ndarray, key: bytes, in_isr: bool = False, profile: bool = False,
-                     timeout_s: float = 120.0) -> QemuPersonalisingTrace:
+                     compiler: str = "gcc", timeout_s: float = 120.0) -> QemuPersonalisingTrace:
     """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
     recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
     ISR, ``fg_pers_step`` in the background loop (``in_isr``: inside the tick, the negative control;
@@ -211,8 +211,8 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     (work / "pers").mkdir(parents=True, exist_ok=True)
     pers = write_data(work / "pers" / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), key, table,
                       np.zeros((1, fp.n_features), np.int16), 1)
-    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=data.resolve(), MASS_G=int(mass_g),
-                        PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
+    elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
+                        MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
                         PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))
     for f in ("fg_replay.bin", "fg_fwp.bin"):
         (work / f).unlink(missing_ok=True)
