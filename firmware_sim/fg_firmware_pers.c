@@ -39,15 +39,7 @@ fg_status_t fg_firmware_pers_init(void)
     fg_fwp_flash.bank_size = 0u;  /* RAM: erasing never stalls a read (a dual-bank part: its bank size) */
     fg_fwp_flash.tick_banks = 0u; /* the tick's code and base tables are outside the update region */
     fg_fwp_flash.tick_hold = &fg_fwp_task.hold_ack;
-    abi.abi_id = fg_pq_abi_id;
-    abi.n_features = fg_pq_cfg.n_features;
-    abi.max_depth = 12u;
-    abi.max_nodes = FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u;
-    abi.max_total_trees = 4096u;
-    abi.public_key = NULL;
-    abi.base_id = fg_pq_base_id;
-    abi.min_security_counter = 0u;
-    abi.local_key = fg_pq_key;
+    fg_pq_abi(&abi, FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u);
     st = fg_ab_boot(&fg_fwp_ab, &fg_fwp_flash, FG_FIRMWARE_PERS_SLOT_SECTORS, &abi, &FG_MODEL_SEGMENTS[0], 1u);
     if (st == FG_OK) {
         st = fg_pers_init(&fg_fwp_task, &fg_pq_cfg, &fg_fwp_ab, fg_pq_normative);

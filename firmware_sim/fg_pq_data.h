@@ -21,6 +21,21 @@ extern const uint8_t fg_pq_key[32], fg_pq_base_id[32];
 extern const int16_t *const fg_pq_normative; /* fg_normative_torque of the generated fg_normative.h */
 extern const fg_pers_config_t fg_pq_cfg;
 
+/* The device's loader limits and trust for the linked-in base: the board key (local blobs), no clinic
+ * key, slots of max_nodes node words. */
+static inline void fg_pq_abi(fg_abi_t *abi, uint32_t max_nodes)
+{
+    abi->abi_id = fg_pq_abi_id;
+    abi->n_features = fg_pq_cfg.n_features;
+    abi->max_depth = 12u;
+    abi->max_nodes = max_nodes;
+    abi->max_total_trees = 4096u;
+    abi->public_key = NULL;
+    abi->base_id = fg_pq_base_id;
+    abi->min_security_counter = 0u;
+    abi->local_key = fg_pq_key;
+}
+
 /* Erased flash of `size` bytes at mem (8-byte program unit), the linked-in base model in *base, the
  * A/B boot (the board key, slots of slot_sectors sectors) and fg_pers_init: FG_OK or the first status. */
 static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector,
@@ -52,15 +67,7 @@ static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size
     base->n_heap = 0u;
     base->leaves = NULL;
     base->heap_depth = 0u;
-    abi.abi_id = fg_pq_abi_id;
-    abi.n_features = fg_pq_cfg.n_features;
-    abi.max_depth = 12u;
-    abi.max_nodes = slot_sectors * sector / 4u;
-    abi.max_total_trees = 4096u;
-    abi.public_key = NULL;
-    abi.base_id = fg_pq_base_id;
-    abi.min_security_counter = 0u;
-    abi.local_key = fg_pq_key;
+    fg_pq_abi(&abi, slot_sectors * sector / 4u);
     st = fg_ab_boot(ab, fl, slot_sectors, &abi, base, 1u);
     return (st == FG_OK) ? fg_pers_init(p, &fg_pq_cfg, ab, fg_pq_normative) : st;
 }
