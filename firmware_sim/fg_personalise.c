@@ -71,6 +71,8 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     p->fill = 0u;
     p->count = 0u;
     p->overflow = 0u;
+    p->swings = 0u;
+    p->in_swing = 0u;
     p->ready = 0u;
     p->ready_count = 0u;
     p->ready_long = 0u;
@@ -213,6 +215,14 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
     } else {
         p->still = 0u;
     }
+    if (v > c->hs_arm) { /* a swing (hysteresis: a new one only after falling below hs_arm / 2) */
+        if (p->in_swing == 0u) {
+            p->in_swing = 1u;
+            p->swings = (p->swings < 0xFFFFu) ? p->swings + 1u : p->swings;
+        }
+    } else if (v < c->hs_arm / 2) {
+        p->in_swing = 0u;
+    }
     if (p->armed == 0u) {
         p->armed = (v > c->hs_arm) ? 1u : 0u;
     } else if (v <= c->hs_fire) { /* heel strike: this sample ends one cycle and starts the next */
@@ -221,7 +231,7 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
             fg__pers_push(p, x, tau);
             if (p->ready == 0u) {
                 p->ready_count = p->count;
-                p->ready_long = p->overflow;
+                p->ready_long = (p->overflow != 0u || p->swings > 1u) ? 1u : 0u; /* two strides: too long */
                 p->ready_tbad = p->tbad;
                 p->fill = 1u - p->fill;
                 p->ready = 1u; /* hand-over: written last */
@@ -232,6 +242,7 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
         p->recording = 1u;
         p->count = 0u;
         p->overflow = 0u;
+        p->swings = 0u;
         p->tbad = 0u;
     }
     if (p->recording != 0u) {

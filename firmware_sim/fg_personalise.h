@@ -152,6 +152,9 @@ typedef struct {
     volatile uint32_t fill; /* which buffer the tick side fills (read by the task after ready) */
     uint32_t count;     /* samples in it */
     uint32_t overflow;  /* 1: more than max_samples */
+    uint32_t swings;    /* swings in the cycle being filled: rises above hs_arm from below hs_arm / 2 (a
+                         * cycle of two is two strides merged by a missed heel strike: rejected LONG) */
+    uint32_t in_swing;  /* 1 while above hs_arm since the last fall below hs_arm / 2 */
     volatile uint32_t ready;       /* 1: buf[1 - fill] holds a finished cycle for the task */
     volatile uint32_t ready_count; /* its samples (0 with ready_long) */
     volatile uint32_t ready_long;

@@ -148,7 +148,7 @@ class Personaliser:
                                   int(s.weight)) for s in base_segments]
         self.base_id = base_identity(self.base, base_abi)
         self.ab = _Ab(self.base)
-        self.phase = self.armed = self.recording = 0
+        self.phase = self.armed = self.recording = self.swings = self.in_swing = 0
         self.rows: list[np.ndarray] = []
         self.taus: list[int] = []
         self.overflow = self.tbad = False
@@ -182,18 +182,24 @@ class Personaliser:
         if not keep:
             return
         v = int(x[c.hs_feature])
+        if v > c.hs_arm:  # a swing; a new one only after falling below hs_arm / 2 (C's int division)
+            if not self.in_swing:
+                self.in_swing, self.swings = 1, min(self.swings + 1, 0xFFFF)
+        elif v < int(c.hs_arm / 2):
+            self.in_swing = 0
         if not self.armed:
             self.armed = int(v > c.hs_arm)
         elif v <= c.hs_fire:
             self.armed = 0
             if self.recording:
                 self._push(x, tau)
-                if self.ready is None:
-                    self.ready = (np.array(self.rows, dtype=np.int16), self.overflow,
+                if self.ready is None:  # two swings: two strides merged by a missed heel strike, too long
+                    self.ready = (np.array(self.rows, dtype=np.int16), self.overflow or self.swings > 1,
                                   np.array(self.taus, dtype=np.int16), self.tbad)
                 else:
                     self.rejected["busy"] += 1
             self.recording, self.rows, self.taus, self.overflow, self.tbad = 1, [], [], False, False
+            self.swings = 0
         if self.recording:
             self._push(x, tau)
 

@@ -637,6 +637,31 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
     assert wrong.max_isr_instr > wrong.period_instr
 
 
+def test_a_missed_heel_strike_merges_two_strides_and_is_rejected_long(world):
+    """Fast walking with one heel strike the detector misses (the shank velocity kept just above the fire
+    level from one swing to the next): the merged cycle is two strides, short enough for max_samples
+    (~1.9 s < 2.0 s) and banded comfortable by its length; it holds two swings (rises above hs_arm from
+    below hs_arm / 2), which no real stride has, and is rejected LONG by C and Python alike."""
+    cfg = world["cfg"]
+    st = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(world["fp"]), (("C5", "r"), ("C5", "l")), 3)
+    X, hs = st.X.copy(), cfg.hs_feature
+    v = X[:, hs].astype(int)
+    k = int(st.heel_strikes[3])  # a heel strike in the middle of the stream
+    before = k - int(np.flatnonzero(v[:k][::-1] > cfg.hs_arm)[0])  # the end of the swing before it
+    after = k + int(np.flatnonzero(v[k:] > cfg.hs_arm)[0])  # the start of the next swing
+    lift = max(1, cfg.hs_arm // 8)  # above the fire level (0), below the re-arm level (hs_arm / 2)
+    X[before:after, hs] = np.maximum(X[before:after, hs], lift)
+    py, c, ev_py, ev_c, _ = _both(world, X)
+    _same(py, c, ev_py, ev_c)
+    merged = [e for e in py.log if e["event"] == "rejected"]
+    assert py.counters["rejected"]["long"] == 1 and len(merged) == 1
+    span = int(st.heel_strikes[4] - st.heel_strikes[2]) // cfg.decimate  # its samples: two strides
+    assert span < cfg.max_samples and span > cfg.fast_below  # too short for the length rule, banded comfortable
+    plain = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    P.run_stream(plain, st.X)  # the same walk with the strike detected: one cycle more, none too long
+    assert plain.counters["rejected"]["long"] == 0 and plain.counters["cycles"] == py.counters["cycles"] + 1
+
+
 STILL_SAMPLES = round(P.STILL_S * P.KEEP_HZ)  # the safe window: 1 s standing still (docs/personalise.md)
 
 
