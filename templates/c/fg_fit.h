@@ -481,6 +481,25 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
 #if defined(FG_FIT_SCAN_THUMB2)
 typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t, delta) == 44u &&
                                   offsetof(fg__fit_job_t, z) == 72u) ? 1 : -1];
+/* One position of the scan (r9 = the word at p, r0 = p + 1): the running sums, then the pre-test.
+ * The inner loop is this body twice (an end check between). */
+#define FG__FIT_SCAN_STEP \
+    "uxtb   r11, r9\n\t" \
+    "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */ \
+    "ldr    r11, [r2, r11, lsl #2]\n\t" \
+    "ldr    r9, [r0], #4\n\t"        /* the next word (at most the node's last row) */ \
+    "add    r5, r5, r11\n\t"         /* delta += e[row] */ \
+    "smull  r10, r11, r5, r5\n\t"    /* a2 = delta^2 = A * 2^32 + a (r11:r10) */ \
+    "sub    r12, r3, r4\n\t" \
+    "mul    r12, r12, r4\n\t"        /* d = wl * (w - wl) */ \
+    "orrs   lr, r11, r7\n\t" \
+    "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */ \
+    "add    lr, r11, #1\n\t"         /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */ \
+    "umull  r10, r11, lr, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */ \
+    "umull  lr, r12, r7, r12\n\t"    /* B * d >= (A + 1) * bd means not better */ \
+    "cmp    lr, r10\n\t" \
+    "sbcs   r12, r12, r11\n\t" \
+    "blo    6f\n"                    /* maybe better: the exact comparison */
 /* fg__fit_scan_c by hand for ARMv7-M (Cortex-M3/M4/M7): every value of the inner loop in a register.
  * The same result: delta^2 by SMULL (= |delta|^2); both squares below 2^32: the 64-bit cross products;
  * else an exact pre-test on the high words (below), and the candidates it passes get the 64-bit cross
@@ -553,40 +572,10 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "ldr    r9, [r0], #4\n\t"        /* the first candidate's word; r0 -> the next row */
         ".p2align 2\n"
         "1:\n\t"                         /* r9 = the word at p, r0 = p + 1 */
-        "uxtb   r11, r9\n\t"
-        "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */
-        "ldr    r11, [r2, r11, lsl #2]\n\t"
-        "ldr    r9, [r0], #4\n\t"        /* the next word (at most the node's last row) */
-        "add    r5, r5, r11\n\t"         /* delta += e[row] */
-        "smull  r10, r11, r5, r5\n\t"    /* a2 = delta^2 = A * 2^32 + a (r11:r10) */
-        "sub    r12, r3, r4\n\t"
-        "mul    r12, r12, r4\n\t"        /* d = wl * (w - wl) */
-        "orrs   lr, r11, r7\n\t"
-        "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */
-        "add    lr, r11, #1\n\t"         /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
-        "umull  r10, r11, lr, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
-        "umull  lr, r12, r7, r12\n\t"    /* B * d >= (A + 1) * bd means not better */
-        "cmp    lr, r10\n\t"
-        "sbcs   r12, r12, r11\n\t"
-        "blo    6f\n"                    /* maybe better: the exact comparison */
+        FG__FIT_SCAN_STEP
         "cmp    r0, r1\n\t"              /* (unrolled twice: the same body for the next position) */
         "bhi    7f\n\t"
-        "uxtb   r11, r9\n\t"
-        "uxtab  r4, r4, r9, ror #8\n\t"  /* wl += count */
-        "ldr    r11, [r2, r11, lsl #2]\n\t"
-        "ldr    r9, [r0], #4\n\t"        /* the next word (at most the node's last row) */
-        "add    r5, r5, r11\n\t"         /* delta += e[row] */
-        "smull  r10, r11, r5, r5\n\t"    /* a2 = delta^2 = A * 2^32 + a (r11:r10) */
-        "sub    r12, r3, r4\n\t"
-        "mul    r12, r12, r4\n\t"        /* d = wl * (w - wl) */
-        "orrs   lr, r11, r7\n\t"
-        "beq    10f\n\t"                 /* both squares below 2^32: 64-bit products */
-        "add    lr, r11, #1\n\t"         /* exact pre-test: a2 * bd < (A + 1) * bd * 2^32 and */
-        "umull  r10, r11, lr, r8\n\t"    /* b2 * d >= B * d * 2^32 (b2 = B * 2^32 + b), so */
-        "umull  lr, r12, r7, r12\n\t"    /* B * d >= (A + 1) * bd means not better */
-        "cmp    lr, r10\n\t"
-        "sbcs   r12, r12, r11\n\t"
-        "blo    6f\n"                    /* maybe better: the exact comparison */
+        FG__FIT_SCAN_STEP
         "3:\n\t"
         "cmp    r0, r1\n\t"
         "bls    1b\n"
@@ -690,6 +679,7 @@ __attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit
         "strb   r5, [r12]\n\t"
         "b      12b\n");
 }
+#undef FG__FIT_SCAN_STEP
 #define FG__FIT_SCAN fg__fit_scan_t2
 #else
 #define FG__FIT_SCAN fg__fit_scan_c
