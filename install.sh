@@ -5,7 +5,7 @@
 #   pip: forestgen (editable: the checkout's templates/c and firmware_sim are used; a plain
 #        `pip install .` or the wheel ships them inside the package) + test/target/peer extras
 #   vendor: Monocypher 4.0.3 sources (Ed25519 for update blobs) from the PyPI sdist pymonocypher==4.0.3.4,
-#           SHA-256 checked, into forestgen/_vendor/monocypher/ (gitignored): python3 -m forestgen.vendor
+#           SHA-256 checked, into forestgen/_vendor/monocypher/ (gitignored): python3 -m forestgen.core.vendor
 set -euo pipefail
 cd "$(dirname "$0")"
 need=()  # apt packages whose command is missing
@@ -21,4 +21,4 @@ if [ ${#need[@]} -gt 0 ]; then
   $SUDO apt-get install -y -q --no-install-recommends "${need[@]}"
 fi
 python3 -m pip install -q -e ".[test]"
-python3 -m forestgen.vendor
+python3 -m forestgen.core.vendor

@@ -13,7 +13,7 @@ export XDG_CACHE_HOME="$work/cache"  # no per-user Monocypher copy: the package 
 import sys
 from pathlib import Path
 import forestgen
-from forestgen.paths import firmware_dir, templates_dir
+from forestgen.core.paths import firmware_dir, templates_dir
 repo = Path(sys.argv[1]).resolve()
 for what, p in (("package", Path(forestgen.__file__)), ("templates", templates_dir()), ("firmware", firmware_dir())):
     print(f"{what}: {p}")

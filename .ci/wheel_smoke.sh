@@ -5,7 +5,7 @@ set -euo pipefail
 repo=$(cd "$(dirname "$0")/.." && pwd)
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/fg_wheel.XXXXXX")
 trap 'rm -rf "$tmp"' EXIT
-(cd "$repo" && python3 -m forestgen.vendor)  # forestgen/_vendor/ (gitignored) must be in the wheel
+(cd "$repo" && python3 -m forestgen.core.vendor)  # forestgen/_vendor/ (gitignored) must be in the wheel
 python3 -m pip wheel -q --no-deps -w "$tmp/dist" "$repo"
 wheel=$(ls "$tmp"/dist/forestgen-*.whl)
 python3 - "$wheel" <<'PY'

@@ -27,11 +27,11 @@ import numpy as np
 
 from bench_isrproof import write_table
 
-from forestgen import personalise as P
-from forestgen.blob import BaseAbi
-from forestgen.codegen import export_forest
-from forestgen.device_features import DeviceFeatureConfig
-from forestgen.firmware_qemu import qemu_personalise, qemu_replay
+from forestgen.device import personalise as P
+from forestgen.update.blob import BaseAbi
+from forestgen.codegen.export import export_forest
+from forestgen.device.features import DeviceFeatureConfig
+from forestgen.firmware.qemu import qemu_personalise, qemu_replay
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))
@@ -55,8 +55,8 @@ def stage_m4(cfg, fp, table, X: np.ndarray, cmd: np.ndarray, work: Path) -> dict
     """The stage on the Cortex-M4 emulator (firmware_sim/fg_fwp_bench.c, gcc -Os as the firmware): every
     tick's fg_pers_sample + fg_pers_output measured (instructions, cycle model typical, zero wait
     states), fg_pers_step between the ticks (not measured)."""
-    from forestgen.paths import firmware_dir, monocypher_dir, templates_dir
-    from forestgen.personalise_qemu import write_data
+    from forestgen.core.paths import firmware_dir, monocypher_dir, templates_dir
+    from forestgen.firmware.personalise_qemu import write_data
     from forestgen.target import Emulator, MemoryConfig, build_image, estimate_cycles
 
     work.mkdir(parents=True, exist_ok=True)

@@ -1,5 +1,5 @@
 """The study's update in the background of the 1 kHz tick, with flash stalls (docs/personalise.md,
-"Never delaying a tick" and "Flash stalls"): the qemu proof image (forestgen.personalise_qemu) fits
+"Never delaying a tick" and "Flash stalls"): the qemu proof image (forestgen.firmware.personalise_qemu) fits
 and streams a 100-tree depth-10 segment in thread mode while the SysTick ISR runs the model and the
 sampler, the simulated flash stalling its bank as an STM32F4's datasheet says (typical and maximum),
 and once with the tick's code declared in the erased bank but the board descriptor saying otherwise;
@@ -19,10 +19,10 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-from forestgen import personalise as P
-from forestgen.blob import BaseAbi, Status
-from forestgen.device_features import DeviceFeatureConfig
-from forestgen.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
+from forestgen.device import personalise as P
+from forestgen.update.blob import BaseAbi, Status
+from forestgen.device.features import DeviceFeatureConfig
+from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))

@@ -1,5 +1,5 @@
 """The deferred install of a single-bank STM32F405/407 (docs/personalise.md "Single-bank parts"): the
-qemu proof image (forestgen.personalise_qemu) with the tick's code and both slots in one flash bank; the
+qemu proof image (forestgen.firmware.personalise_qemu) with the tick's code and both slots in one flash bank; the
 user walks (the install is deferred: the bank rule refuses the erase), stands still (after 1 s the task
 holds the motor output at zero, the tick acknowledges, the segment is fitted and installed while the
 erase stalls the tick), walks on (the trial is judged and confirmed). The study's update (100 trees,
@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 from bench_isrproof import status_note, write_table
 
-from forestgen import personalise as P
-from forestgen.blob import BaseAbi
-from forestgen.device_features import DeviceFeatureConfig
-from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+from forestgen.device import personalise as P
+from forestgen.update.blob import BaseAbi
+from forestgen.device.features import DeviceFeatureConfig
+from forestgen.firmware.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))

@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 from sklearn.ensemble import RandomForestRegressor
 
-from forestgen.codegen import export
-from forestgen.data import load_cycles
-from forestgen.features import FeatureConfig, build_dataset
-from forestgen.harness import STRICT_FLAGS, build_harness
+from forestgen.codegen.export import export
+from forestgen.data.gait import load_cycles
+from forestgen.data.features import FeatureConfig, build_dataset
+from forestgen.codegen.harness import STRICT_FLAGS, build_harness
 
 N_SINGLE = 300
 

@@ -1,4 +1,4 @@
-/* fg_board_emu.c - board of the emulator measurement image (forestgen.firmware.build_firmware_image):
+/* fg_board_emu.c - board of the emulator measurement image (forestgen.firmware.host.build_firmware_image):
  * no hardware. The emulator writes each sample into fg_firmware_raw before it calls the step, and
  * reads the command from fg_board_torque_nm. Never link this into a device firmware: it is the
  * explicit "no sensors" board (the real hooks are required, fg_board.h). */

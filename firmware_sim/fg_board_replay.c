@@ -2,7 +2,7 @@
  * fg_board_replay.c - board hooks that replay a recording through the firmware under an emulator
  * with semihosting (qemu -semihosting-config enable=on,target=native), for bit-exact tests.
  *
- * The recording is linked in (fg_replay_data.c, written by forestgen.firmware_qemu): FG_REPLAY_N
+ * The recording is linked in (fg_replay_data.c, written by forestgen.firmware.qemu): FG_REPLAY_N
  * samples of FG_FEATURES_N_CHANNELS int16. fg_board_read_sensors() hands out one sample per step;
  * fg_board_write_torque() records per step {raw model output, command N*m/kg, command N*m}. After
  * the last sample the trace and the envelope counters (fg_envelope_stats_t, 7 words) are written

@@ -1,4 +1,4 @@
-/* Measurement image of the integer update fitter (forestgen.fitcost): the emulator calls
+/* Measurement image of the integer update fitter (forestgen.study.fitcost): the emulator calls
  * fg_fit_bench_run() on the RAM buffer fg_bench_input, which holds
  *
  *   the job header of templates/c/fg_fit_job.h (nodes_cap ignored: the segment goes to

@@ -2,7 +2,7 @@
  * fg_fwp_bench.c - measurement image of the stage the personalising control firmware adds to its tick
  * (fg_firmware_pers_tick: fg_pers_sample on the step's features, then fg_pers_output on the envelope's
  * command; benchmarks/bench_fwpers.py, docs/personalise.md "In the control firmware"). The data is the
- * generated fg_pq_data.c of forestgen.personalise_qemu. The emulator calls fg_fwp_bench_run(in):
+ * generated fg_pq_data.c of forestgen.firmware.personalise_qemu. The emulator calls fg_fwp_bench_run(in):
  *   in[0] = 0: boot the A/B device (flash simulated in RAM) and fg_pers_init; returns the status;
  *   in[0] = 1: the measured stage on x = in[1..4], cmd = in[5] | in[6] << 16; returns fg_pers_output;
  *   in[0] = 2: one fg_pers_step (the background side between two ticks); returns its event.

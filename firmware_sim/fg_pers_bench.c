@@ -1,12 +1,12 @@
 /*
  * fg_pers_bench.c - measurement image of one background step of the personalisation task on the
- * Cortex-M4 (forestgen.personalise_m4, `forestgen personalise ... --m4-cost`). The data (recorded
+ * Cortex-M4 (forestgen.firmware.personalise_m4, `forestgen personalise ... --m4-cost`). The data (recorded
  * ticks, base model, board key, configuration, normative table) is linked in from the generated
- * fg_pq_data.c of forestgen.personalise_qemu. The emulator calls fg_pers_bench_run(in) on the same
+ * fg_pq_data.c of forestgen.firmware.personalise_qemu. The emulator calls fg_pers_bench_run(in) on the same
  * machine twice:
  *   in[0] = 0: boot the A/B device (flash simulated in RAM, FG_PB_SECTOR x FG_PB_SLOT_SECTORS per
  *              slot), fg_pers_init, then ticks 0 .. k-1 (k = in[1] | in[2] << 16) with
- *              fg_pers_sample + fg_pers_step each (as forestgen.personalise.run_stream; fg_pers_sample_rig
+ *              fg_pers_sample + fg_pers_step each (as forestgen.device.personalise.run_stream; fg_pers_sample_rig
  *              with the recorded torque when the rig's channel is linked in), and tick k's sample;
  *              returns the status;
  *   in[0] = 1: tick k's fg_pers_step - the measured background step (gates, resampling, the fit in

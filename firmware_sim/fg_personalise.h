@@ -22,7 +22,7 @@
  *                          and the control loop's envelope did not fall back; a cycle of another band
  *                          ends the trial), else it is
  *                          rolled back (fg_ab_boot: the boot rule, without a reset).
- * forestgen.personalise is the Python specification: same events, same node words, same blob bytes.
+ * forestgen.device.personalise is the Python specification: same events, same node words, same blob bytes.
  */
 #ifndef FG_PERSONALISE_H
 #define FG_PERSONALISE_H

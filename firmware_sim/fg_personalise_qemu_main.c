@@ -8,7 +8,7 @@
  * and must have returned before tick k + 1 is due, and no further tick may be pending when it returns
  * (SCB ICSR.PENDSTSET). main() calls fg_pers_step in a
  * loop. The data (recording, base model, keys, configuration, and the normative table of the
- * generated fg_normative.h) is linked in from fg_pq_data.c (forestgen.personalise_qemu); results go
+ * generated fg_normative.h) is linked in from fg_pq_data.c (forestgen.firmware.personalise_qemu); results go
  * to the host file "fg_pq.bin" by semihosting:
  *   words 0..7   ticks served, late ticks, max entry latency, max ISR time (timer counts), reload,
  *                n_events, blob bytes written, status

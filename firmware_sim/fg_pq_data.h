@@ -1,6 +1,6 @@
 /*
  * fg_pq_data.h - the data the personalisation proof and bench images link in (fg_pq_data.c, generated
- * by forestgen.personalise_qemu.write_data: recorded ticks, the rig's torque channel if any, base model,
+ * by forestgen.firmware.personalise_qemu.write_data: recorded ticks, the rig's torque channel if any, base model,
  * board key, configuration, normative table) and the device bring-up and tick side both images share.
  */
 #ifndef FG_PQ_DATA_H

@@ -1,5 +1,5 @@
 /* fg_predict_replay_main.c - emulator image that only runs the model: FG_MODEL_PREDICT over the
- * fg_replay_n rows of fg_replay_rows (linked in, written by forestgen.firmware_qemu), outputs to the
+ * fg_replay_n rows of fg_replay_rows (linked in, written by forestgen.firmware.qemu), outputs to the
  * host file "fg_predict.bin" by semihosting, exit code 0. Build with
  *   -DFG_MODEL_HEADER='"name.h"' -DFG_MODEL_PREDICT=name_predict -DFG_MODEL_N_FEATURES=name_N_FEATURES */
 #include <stdint.h>

@@ -9,44 +9,44 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.1.0"
+from .core.version import __version__
 
 _LAZY = {
     # data and features
-    "load_cycles": "forestgen.data",
-    "GaitCycle": "forestgen.data",
-    "make_synthetic_cycles": "forestgen.synthetic",
-    "FeatureConfig": "forestgen.features",
-    "FEATURE_SETS": "forestgen.features",
-    "build_dataset": "forestgen.features",
-    "normative_torque": "forestgen.normative",
-    "load_trial_timeseries": "forestgen.data",
-    "Dataset": "forestgen.features",
+    "load_cycles": "forestgen.data.gait",
+    "GaitCycle": "forestgen.data.gait",
+    "make_synthetic_cycles": "forestgen.data.synthetic",
+    "FeatureConfig": "forestgen.data.features",
+    "FEATURE_SETS": "forestgen.data.features",
+    "build_dataset": "forestgen.data.features",
+    "normative_torque": "forestgen.data.normative",
+    "load_trial_timeseries": "forestgen.data.gait",
+    "Dataset": "forestgen.data.features",
     # models
-    "HybridForestRegressor": "forestgen.hybrid",
-    "Segment": "forestgen.hybrid",
-    "TreeArrays": "forestgen.trees",
-    "save_model": "forestgen.modelio",
-    "load_model": "forestgen.modelio",
-    "read_header": "forestgen.modelio",
-    "UpdateReport": "forestgen.hybrid",
-    "fit_forest": "forestgen.fastfit",
-    "fit_segment_q": "forestgen.fit_q",
-    "policy_from_spec": "forestgen.policies",
-    "grid_search_base": "forestgen.gridsearch",
+    "HybridForestRegressor": "forestgen.forest.hybrid",
+    "Segment": "forestgen.forest.hybrid",
+    "TreeArrays": "forestgen.forest.trees",
+    "save_model": "forestgen.forest.modelio",
+    "load_model": "forestgen.forest.modelio",
+    "read_header": "forestgen.forest.modelio",
+    "UpdateReport": "forestgen.forest.hybrid",
+    "fit_forest": "forestgen.forest.fastfit",
+    "fit_segment_q": "forestgen.fixed.fit_q",
+    "policy_from_spec": "forestgen.forest.policies",
+    "grid_search_base": "forestgen.forest.gridsearch",
     # fixed point and C
-    "to_ir": "forestgen.ir",
-    "quantize": "forestgen.fixedpoint",
-    "export": "forestgen.codegen",
-    "verify": "forestgen.harness",
-    "ForestIR": "forestgen.ir",
-    "FixedPointForest": "forestgen.fixedpoint",
-    "build_harness": "forestgen.harness",
+    "to_ir": "forestgen.fixed.ir",
+    "quantize": "forestgen.fixed.fixedpoint",
+    "export": "forestgen.codegen.export",
+    "verify": "forestgen.codegen.harness",
+    "ForestIR": "forestgen.fixed.ir",
+    "FixedPointForest": "forestgen.fixed.fixedpoint",
+    "build_harness": "forestgen.codegen.harness",
     # runtime update blobs
-    "BaseAbi": "forestgen.blob",
-    "write_segment_blob": "forestgen.blob",
-    "validate_blob": "forestgen.blob",
-    "export_blobs": "forestgen.blob",
+    "BaseAbi": "forestgen.update.blob",
+    "write_segment_blob": "forestgen.update.blob",
+    "validate_blob": "forestgen.update.blob",
+    "export_blobs": "forestgen.update.blob",
 }
 
 __all__ = sorted(_LAZY) + ["__version__"]

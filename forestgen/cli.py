@@ -11,7 +11,7 @@ import sys
 from typing import Sequence
 
 from . import commands
-from .errors import ForestgenError
+from .core.errors import ForestgenError
 
 
 def _command_modules():

@@ -6,7 +6,7 @@
    10^6), re-signed with the test key and re-checksummed so they reach the semantic checks.
    0 findings = the process exits 0 and prints its summary line.
 2. ``--diff M``: M Python-side mutations (re-signed too), each checked by both the Python mirror
-   (``forestgen.blob.check_blob``) and the C loader; any disagreement on the status is a finding.
+   (``forestgen.update.blob.check_blob``) and the C loader; any disagreement on the status is a finding.
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from forestgen.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
-from forestgen.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
-from forestgen.errors import ToolchainError  # noqa: E402
-from forestgen.paths import cache_dir, monocypher_dir, templates_dir  # noqa: E402
+from forestgen.update.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
+from forestgen.update.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
+from forestgen.core.errors import ToolchainError  # noqa: E402
+from forestgen.core.paths import cache_dir, monocypher_dir, templates_dir  # noqa: E402
 from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
 
 MONOCYPHER_FLAGS = [f for f in C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion") and not f.startswith("-O")]

@@ -2,7 +2,7 @@
 
 The trees are random pre-order node-word trees (docs/architecture.md) built directly, so the
 loader can be exercised on any shape (lone leaves, full trees, 16 features, negative values)
-without training a model; ``forestgen.fixedpoint.FixedPointForest`` is the Python reference.
+without training a model; ``forestgen.fixed.fixedpoint.FixedPointForest`` is the Python reference.
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from forestgen.blob import BaseAbi, Trust, base_identity, split_image, write_segment_blob
-from forestgen.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
-from forestgen.signing import SigningKey
+from forestgen.update.blob import BaseAbi, Trust, base_identity, split_image, write_segment_blob
+from forestgen.fixed.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
+from forestgen.update.signing import SigningKey
 
 TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed
 OTHER_KEY_SEED = b"forestgen other key: not trusted!!!"[:32]

@@ -12,7 +12,7 @@ import pytest
 def pytest_runtest_setup(item: pytest.Item) -> None:
     if item.get_closest_marker("target") is None:
         return
-    from forestgen.errors import ToolchainError
+    from forestgen.core.errors import ToolchainError
     from forestgen.target.emulator import require_emulator
     from forestgen.target.toolchain import find_toolchain
 

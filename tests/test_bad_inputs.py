@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from forestgen.cli import main
-from forestgen.codegen import export
-from forestgen.hybrid import HybridForestRegressor
-from forestgen.features import FEATURE_UNITS, FeatureConfig
-from forestgen.modelio import feature_pipeline, save_model
+from forestgen.codegen.export import export
+from forestgen.forest.hybrid import HybridForestRegressor
+from forestgen.data.features import FEATURE_UNITS, FeatureConfig
+from forestgen.forest.modelio import feature_pipeline, save_model
 from test_fixedpoint import gait_like
 
 @pytest.fixture(scope="module")
@@ -154,16 +154,16 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
 
 @pytest.mark.parametrize("argv,fragment", BAD, ids=[" ".join(a[:3]) + f" #{k}" for k, (a, _) in enumerate(BAD)])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(work, capsys, monkeypatch, argv, fragment):
-    import forestgen.codegen
-    import forestgen.features
+    import forestgen.codegen.export
+    import forestgen.data.features
 
     def work_started(*a, **k):
         raise AssertionError("the bad input was found only after the work started")
     monkeypatch.setattr(HybridForestRegressor, "fit", work_started)  # every check comes before any training,
     monkeypatch.setattr(HybridForestRegressor, "adapt", work_started)
-    monkeypatch.setattr(forestgen.features, "build_dataset", work_started)  # data loading
+    monkeypatch.setattr(forestgen.data.features, "build_dataset", work_started)  # data loading
     if "collapse" not in fragment and "input_frac_bits" not in fragment:  # ... and before quantizing
-        monkeypatch.setattr(forestgen.codegen, "quantize", work_started)
+        monkeypatch.setattr(forestgen.codegen.export, "quantize", work_started)
     subs = {"model": str(work / "m.npz"), "export": str(work / "exp"), "out": str(work / "new_out"),
             "root": str(work)}
     argv = [a.format(**subs) for a in argv]
@@ -209,7 +209,7 @@ def test_target_without_unicorn_is_the_toolchain_error_line(work):
 
 
 def test_library_parameters_are_checked_too():
-    from forestgen.errors import ForestgenError
+    from forestgen.core.errors import ForestgenError
 
     X, y = gait_like(50)
     for bad in [dict(random_state=-1), dict(max_depth=0), dict(n_jobs=0), dict(random_state=2**32)]:

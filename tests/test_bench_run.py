@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from figures import assert_png_drawn, record_figures
-from forestgen import bench
-from forestgen.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
+from forestgen.study import bench
+from forestgen.study.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
 from forestgen.cli import main
-from forestgen.errors import DataError
-from forestgen.features import FeatureConfig, build_dataset
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.core.errors import DataError
+from forestgen.data.features import FeatureConfig, build_dataset
+from forestgen.data.synthetic import make_synthetic_cycles
 
 
 

@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import pytest
 
-from forestgen import blob as fb
-from forestgen.abslots import aligned_copy, c_validate, load_lib
-from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, reseal, validate_blob
-from forestgen.paths import REPO_DIR
+from forestgen.update import blob as fb
+from forestgen.update.abslots import aligned_copy, c_validate, load_lib
+from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, reseal, validate_blob
+from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -71,7 +71,7 @@ def test_layout_blobs_are_accepted_decoded_and_self_tested_in_c(layouts):
 
 
 def fb_cabi(ffi, abi):
-    from forestgen.abslots import _CAbi
+    from forestgen.update.abslots import _CAbi
 
     return _CAbi(ffi, abi, LoaderLimits(), TRUST)
 

@@ -8,10 +8,10 @@ import pytest
 from sklearn.ensemble import GradientBoostingRegressor, RandomForestRegressor
 
 from forestgen import cli
-from forestgen.codegen import export, load_export, validate_name
-from forestgen.errors import ExportError, QuantizationError
-from forestgen.harness import STRICT_FLAGS
-from forestgen.paths import templates_dir
+from forestgen.codegen.export import export, load_export, validate_name
+from forestgen.core.errors import ExportError, QuantizationError
+from forestgen.codegen.harness import STRICT_FLAGS
+from forestgen.core.paths import templates_dir
 from test_fixedpoint import _leaf, gait_like, hybrid, sk_trees
 
 ARM = ["arm-none-eabi-gcc", "-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Os", "-c"]
@@ -57,7 +57,7 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     assert [s["n_trees"] for s in m["segments"]] == [6, 4] and m["rounding_rule"].startswith("y = floor(")
     assert m["features"][0]["name"] == "hip_angle" and m["forestgen_version"]
     assert res.runtime.read_text() == (templates_dir() / "fg_runtime.h").read_text()
-    from forestgen.blob import BaseAbi
+    from forestgen.update.blob import BaseAbi
 
     assert f"#define ankle_ABI_ID 0x{BaseAbi.from_forest(fp).abi_id:08X}u" in h
     again = load_export(tmp_path / "out")
@@ -136,8 +136,8 @@ def test_tampered_export_is_detected_on_load(small, tmp_path):
 
 
 def test_cli_export(tmp_path, capsys):
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import save_model
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import save_model
 
     X, y = gait_like(200)
     model = HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y)
@@ -154,7 +154,7 @@ def test_cli_export(tmp_path, capsys):
 
 
 def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path):
-    from forestgen.fixedpoint import encode_nodes
+    from forestgen.fixed.fixedpoint import encode_nodes
 
     src = tmp_path / "nodes.c"
     src.write_text(
@@ -176,10 +176,10 @@ def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path
 
 
 def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
-    from forestgen.blob import BaseAbi, Status, check_blob, read_blob
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import save_model
-    from forestgen.policies import policy_from_spec
+    from forestgen.update.blob import BaseAbi, Status, check_blob, read_blob
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import save_model
+    from forestgen.forest.policies import policy_from_spec
 
     X, y = gait_like(400)
     model = HybridForestRegressor(n_estimators=4, max_depth=4, update_n_estimators=3, update_max_depth=5,
@@ -191,7 +191,7 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
     blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
-    from forestgen.blob import Trust, base_identity
+    from forestgen.update.blob import Trust, base_identity
 
     dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True)
     data = blobs[0].read_bytes()
@@ -312,7 +312,7 @@ def test_with_segments_defines_tables_equal_to_the_code(walk, walk_exports, tmp_
 
 
 def test_bad_walk_and_trees_per_function_are_refused(small, tmp_path):
-    from forestgen.codegen import export_forest
+    from forestgen.codegen.export import export_forest
 
     with pytest.raises(ExportError, match="unknown walk 'fast'; choose one of table, unrolled, hybrid"):
         export(small[0], tmp_path / "w", walk="fast")
@@ -323,8 +323,8 @@ def test_bad_walk_and_trees_per_function_are_refused(small, tmp_path):
 
 
 def test_cli_export_walks(tmp_path, capsys):
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import save_model
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import save_model
 
     X, y = gait_like(200)
     path = save_model(HybridForestRegressor(n_estimators=5, max_depth=4, random_state=0).fit(X, y), tmp_path / "m.fgm")

@@ -9,10 +9,10 @@ import sys
 
 import pytest
 
-from forestgen import blob as fb
+from forestgen.update import blob as fb
 from forestgen.cli import main
-from forestgen.codegen import export_forest
-from forestgen.paths import REPO_DIR
+from forestgen.codegen.export import export_forest
+from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

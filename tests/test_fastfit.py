@@ -7,9 +7,9 @@ from sklearn.ensemble import RandomForestRegressor
 from sklearn.metrics import r2_score
 from sklearn.tree import DecisionTreeRegressor
 
-from forestgen.errors import DataError, ForestgenError
-from forestgen.fastfit import fit_forest, resolve_max_features
-from forestgen.trees import pack, predict_packed
+from forestgen.core.errors import DataError, ForestgenError
+from forestgen.forest.fastfit import fit_forest, resolve_max_features
+from forestgen.forest.trees import pack, predict_packed
 
 
 def _data(seed: int, n: int = 200, p: int = 4, noise: float = 0.3):

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from forestgen.cli import main
-from forestgen.ablation import markdown_table, run_ablation
-from forestgen.data import GaitCycle, load_cycles
-from forestgen.errors import DataError, OutputError
-from forestgen.features import (FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset, cycle_features,
+from forestgen.study.ablation import markdown_table, run_ablation
+from forestgen.data.gait import GaitCycle, load_cycles
+from forestgen.core.errors import DataError, OutputError
+from forestgen.data.features import (FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset, cycle_features,
                                 derivative, filter_signal, resample_cycle)
-from forestgen.report import write_json
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.study.report import write_json
+from forestgen.data.synthetic import make_synthetic_cycles
 
 PCT = np.linspace(0.0, 1.0, 101)
 

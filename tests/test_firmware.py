@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from fwmodels import base_and_bad_update
-from forestgen.device_features import quantize_sensors
-from forestgen.errors import DataError
-from forestgen.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
-from forestgen.firmware import (HostFirmware, build_firmware_image, loop_reference, replay_trial, torque_nm_reference,
+from forestgen.device.features import quantize_sensors
+from forestgen.core.errors import DataError
+from forestgen.device.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
+from forestgen.firmware.host import (HostFirmware, build_firmware_image, loop_reference, replay_trial, torque_nm_reference,
                                 trial_signals)
 from forestgen.target import Emulator
 
@@ -211,7 +211,7 @@ def test_m4_tick_has_no_64bit_division(model, tmp_path):
 @pytest.mark.target
 def test_bench_harness_survives_lto(model, tmp_path):
     """-flto sees the whole program: the harness must keep an out-of-line NAME_predict that computes."""
-    from forestgen.paths import firmware_dir
+    from forestgen.core.paths import firmware_dir
     from forestgen.target.image import build_image
 
     img = build_image([model[0] / "fwm.c", firmware_dir() / "fg_bench_main.c"], tmp_path, include_dirs=[model[0]],
@@ -232,7 +232,7 @@ def test_envelope_under_sanitizers(host, tmp_path):
     import shutil
     import subprocess
 
-    from forestgen.paths import firmware_dir
+    from forestgen.core.paths import firmware_dir
     from forestgen.target.toolchain import WARNING_FLAGS
 
     cc = shutil.which("gcc")

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import forestgen
-from forestgen.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
-from forestgen.errors import DataError, ForestgenError
-from forestgen.fit_harness import build_fit_harness
-from forestgen.fit_q import (bootstrap_counts_q, fit_segment_q, mix32, node_rotation, node_visit_rank, segment_trees,
+from forestgen.update.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
+from forestgen.core.errors import DataError, ForestgenError
+from forestgen.codegen.fit_harness import build_fit_harness
+from forestgen.fixed.fit_q import (bootstrap_counts_q, fit_segment_q, mix32, node_rotation, node_visit_rank, segment_trees,
                               tree_seeds)
-from forestgen.fixedpoint import FixedPointForest, decode_nodes, quantize
+from forestgen.fixed.fixedpoint import FixedPointForest, decode_nodes, quantize
 
 FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
 
@@ -28,9 +28,9 @@ def c():
 @pytest.fixture(scope="module")
 def real():
     """A small base model on 3 subjects, its Q formats, and 2 cycles of a 4th subject quantized with them."""
-    from forestgen.data import list_subjects, load_cycles
-    from forestgen.features import FeatureConfig, build_dataset
-    from forestgen.hybrid import HybridForestRegressor
+    from forestgen.data.gait import list_subjects, load_cycles
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.forest.hybrid import HybridForestRegressor
 
     subjects = list_subjects()[:4]
     config = FeatureConfig(feature_set="thigh4")
@@ -88,7 +88,7 @@ def test_real_cycles_are_bit_exact_and_the_segment_works_everywhere(c, real, tmp
                          Trust(verify=False))
     assert np.array_equal(info.nodes, seg.nodes)
     # quantize of the float trees gives back the same words, and the float trees predict like predict_q
-    from forestgen.hybrid import Segment
+    from forestgen.forest.hybrid import Segment
 
     model.segments_.append(Segment(segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits), 1, "update-1", 1, 10))
     again = quantize(model, input_frac_bits=fp.input_frac_bits, leaf_frac_bits=fp.leaf_frac_bits)
@@ -240,7 +240,7 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
     # the default M4 build runs fg_fit.h's Thumb-2 scan and partition, -DFG_FIT_PORTABLE its C loops:
     # both must write fit_segment_q's words (measure_m4 raises otherwise) on full-range int16 values
     # (the 96-bit comparison), few distinct values (ties, equal x) and min-samples limits (the prefix)
-    from forestgen.fitcost import measure_m4
+    from forestgen.study.fitcost import measure_m4
 
     rng = np.random.default_rng(11)
     X = rng.integers(-32768, 32768, size=(200, 4)).astype(np.int16)
@@ -270,8 +270,8 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
 def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_features, want):
     # HybridForestRegressor(fitter="integer-mid").max_features (scikit-learn meaning) becomes the
     # integer fitter's max_features (all features -> 0, the default words); F = 4, sqrt(4) = 2 -> 2
-    import forestgen.fit_q as fq
-    from forestgen.hybrid import HybridForestRegressor
+    import forestgen.fixed.fit_q as fq
+    from forestgen.forest.hybrid import HybridForestRegressor
 
     seen = []
     real_fit = fq.fit_segment_q
@@ -310,7 +310,7 @@ def test_m4_thumb2_build_at_other_feature_counts():
     """The Thumb-2 build at F = 1 and F = 16 (the header's range; the device has 4), and a 16-feature
     build fitting fewer features (n_features < FG_FIT_MAX_FEATURES: the stride of the order buffers is the
     build's): the words equal fit_segment_q's (measure_m4 raises otherwise)."""
-    from forestgen.fitcost import measure_m4
+    from forestgen.study.fitcost import measure_m4
 
     rng = np.random.default_rng(12)
     for nf, build in ((1, None), (16, None), (5, 16), (1, 16)):
@@ -328,7 +328,7 @@ def test_m4_thumb2_build_on_the_issues_adversarial_cycles():
     duplicated rows, constant target, int16 extremes, n = 1 / 2 / 256 — at the issue's rule (lower
     threshold, all features) and at the device's default (mid threshold, 2 features per node):
     measure_m4 raises unless the emulator's node words equal fit_segment_q's."""
-    from forestgen.fitcost import measure_m4
+    from forestgen.study.fitcost import measure_m4
 
     rng = np.random.default_rng(11)
     X, y = rng.integers(-2000, 2000, size=(64, 4)), rng.integers(-30000, 30000, size=64)

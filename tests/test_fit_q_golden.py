@@ -13,8 +13,8 @@ import zlib
 import numpy as np
 import pytest
 
-from forestgen.fit_harness import build_fit_harness
-from forestgen.fit_q import fit_segment_q
+from forestgen.codegen.fit_harness import build_fit_harness
+from forestgen.fixed.fit_q import fit_segment_q
 
 
 def lcg_cycle(n: int, nf: int, seed: int, lo: int = -3000, hi: int = 3000) -> tuple[np.ndarray, np.ndarray]:

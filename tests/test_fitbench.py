@@ -1,4 +1,4 @@
-"""``forestgen fitbench``'s accuracy run (forestgen.fitcost, docs/fit-q.md): which fitters, each
+"""``forestgen fitbench``'s accuracy run (forestgen.study.fitcost, docs/fit-q.md): which fitters, each
 fitted once per stream, with the max_features and threshold rule it is named for."""
 
 from __future__ import annotations
@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestgen import fitcost
-from forestgen.features import FeatureConfig, build_dataset
-from forestgen.protocol import ProtocolConfig
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.study import fitcost
+from forestgen.data.features import FeatureConfig, build_dataset
+from forestgen.study.protocol import ProtocolConfig
+from forestgen.data.synthetic import make_synthetic_cycles
 
 
 def test_accuracy_fitters_reference_once_then_float_and_each_rule_per_subset():
@@ -29,7 +29,7 @@ def test_accuracy_fitters_reference_once_then_float_and_each_rule_per_subset():
 
 def test_protocol_accuracy_fits_each_configuration_as_named(monkeypatch):
     data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
-    from forestgen import hybrid
+    from forestgen.forest import hybrid
 
     seen = []
     fit = hybrid.HybridForestRegressor._fit_segment_trees
@@ -61,7 +61,7 @@ def test_protocol_accuracy_fits_each_configuration_as_named(monkeypatch):
 def test_soft_float_helpers_are_recognised_and_integer_helpers_are_not():
     """The M4 fitter image must not link soft-float helpers (fitcost.measure_m4 refuses it): an FPU
     instruction count of 0 says nothing about float arithmetic done in library calls."""
-    from forestgen.fitcost import soft_float_symbols
+    from forestgen.study.fitcost import soft_float_symbols
 
     floats = ["__aeabi_fdiv", "__aeabi_fmul", "__aeabi_i2f", "__aeabi_f2iz", "__aeabi_dadd", "__aeabi_l2d",
               "__aeabi_ui2d", "__aeabi_ul2f", "__aeabi_dcmplt", "__addsf3", "__divdf3", "__floatsisf", "__floatunsidf",
@@ -74,7 +74,7 @@ def test_soft_float_helpers_are_recognised_and_integer_helpers_are_not():
 def test_m4_over_cycles_reports_the_worst_cycle_and_how_many_exceed_100_ms(monkeypatch):
     """fitbench --cycles all: the distribution per max_features and the worst cycle (the M4 emulation
     itself is replaced by a table here; tests/test_fit_q.py runs it)."""
-    from forestgen import fitcost
+    from forestgen.study import fitcost
 
     cycles = [("S/a", None, None, np.zeros((3, 2)), np.zeros(3)), ("S/b", None, None, np.ones((3, 2)), np.zeros(3))]
     cost = {("S/a", 0): 120.0, ("S/b", 0): 110.0, ("S/a", 2): 99.0, ("S/b", 2): 101.5}

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
 
-from forestgen.errors import DataError, ModelFormatError, QuantizationError
-from forestgen.fixedpoint import (
+from forestgen.core.errors import DataError, ModelFormatError, QuantizationError
+from forestgen.fixed.fixedpoint import (
     FixedPointForest, decode_nodes, encode_nodes, input_frac_bits_for, quantize, threshold_ints,
 )
-from forestgen.trees import TreeArrays, from_sklearn
+from forestgen.forest.trees import TreeArrays, from_sklearn
 
 
 def gait_like(n=400, seed=0):

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from forestgen.paths import REPO_DIR, templates_dir
+from forestgen.core.paths import REPO_DIR, templates_dir
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import run  # noqa: E402

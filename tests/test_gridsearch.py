@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 
 from forestgen.cli import main
-from forestgen.errors import DataError, ForestgenError
-from forestgen.data import load_cycles
-from forestgen.features import FEATURE_SETS, FeatureConfig, build_dataset
-from forestgen.gridsearch import QUICK_GRID, STUDY_GRID, format_table, grid_search_base
-from forestgen.modelio import load_model, read_header
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.core.errors import DataError, ForestgenError
+from forestgen.data.gait import load_cycles
+from forestgen.data.features import FEATURE_SETS, FeatureConfig, build_dataset
+from forestgen.forest.gridsearch import QUICK_GRID, STUDY_GRID, format_table, grid_search_base
+from forestgen.forest.modelio import load_model, read_header
+from forestgen.data.synthetic import make_synthetic_cycles
 
 SUBJECTS3 = ["2014001", "2014004", "2014007"]
 
@@ -40,7 +40,7 @@ def test_search_table_and_best(synth, capsys):
 
 
 def test_folds_hold_out_whole_subjects(synth, monkeypatch):
-    import forestgen.gridsearch as gs
+    import forestgen.forest.gridsearch as gs
 
     seen = []
     real = gs._fit_score
@@ -101,10 +101,10 @@ def test_train_command_fixed_params(tmp_path, capsys):
 
 
 def test_train_command_quick_grid_and_exclude(tmp_path, capsys, monkeypatch):
-    import forestgen.gridsearch as gs
+    import forestgen.forest.gridsearch as gs
 
     monkeypatch.setitem(gs.GRIDS, "quick", {"max_depth": [2, 5], "n_estimators": [4]})
-    from forestgen.data import list_subjects
+    from forestgen.data.gait import list_subjects
 
     exclude = [s for s in list_subjects() if s not in SUBJECTS3]
     out = tmp_path / "grid.npz"

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from forestgen import cli
-from forestgen.codegen import export, export_forest
-from forestgen.errors import ToolchainError, VerificationError
-from forestgen.harness import adversarial_rows, build_harness, check_rows, verify
-from forestgen.fixedpoint import FixedPointForest, decode_nodes, encode_nodes, quantize
+from forestgen.codegen.export import export, export_forest
+from forestgen.core.errors import ToolchainError, VerificationError
+from forestgen.codegen.harness import adversarial_rows, build_harness, check_rows, verify
+from forestgen.fixed.fixedpoint import FixedPointForest, decode_nodes, encode_nodes, quantize
 from test_fixedpoint import gait_like, hybrid, sk_trees
 
 
@@ -54,7 +54,7 @@ def test_verify_zero_mismatches_and_error_within_bound(model):
 
 def test_adversarial_rows_cover_every_threshold_at_t_minus_1_t_t_plus_1(model):
     m, X, _ = model
-    from forestgen.fixedpoint import quantize
+    from forestgen.fixed.fixedpoint import quantize
 
     fp = quantize(m)
     bases = fp.quantize_inputs(X[:5])
@@ -154,9 +154,9 @@ def test_harness_input_errors(model, tmp_path):
 
 
 def _model_file(tmp_path):
-    from forestgen.features import FeatureConfig
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import save_model
+    from forestgen.data.features import FeatureConfig
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import save_model
 
     X, y = gait_like(200)
     model = HybridForestRegressor(n_estimators=6, max_depth=5, random_state=0).fit(X, y)
@@ -213,7 +213,7 @@ def test_tampered_unrolled_code_is_a_mismatch(walk, model, tmp_path):
 
 
 def test_verify_export_dir_of_another_walk_is_refused(model, tmp_path):
-    from forestgen.errors import ExportError
+    from forestgen.core.errors import ExportError
 
     export(model[0], tmp_path, name="model", walk="hybrid")
     assert verify(tmp_path, n_random=100).walk == "hybrid"

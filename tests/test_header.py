@@ -9,8 +9,8 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from forestgen.codegen import export
-from forestgen.hybrid import HybridForestRegressor
+from forestgen.codegen.export import export
+from forestgen.forest.hybrid import HybridForestRegressor
 from forestgen.target.toolchain import WARNING_FLAGS
 from needs import tool_or_skip
 

@@ -1,4 +1,4 @@
-"""The heap layout (forestgen.heaplayout, fg_heap_sum): the per-tree choice, exact inverse of the
+"""The heap layout (forestgen.fixed.heap, fg_heap_sum): the per-tree choice, exact inverse of the
 pre-order words, same outputs on every input in Python, C (ASan/UBSan) and on the M4, strict validation
 of hand-broken tables, tampering caught."""
 
@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
 
-from forestgen.codegen import c_words, export_forest, load_export
-from forestgen.errors import ExportError, ModelFormatError, QuantizationError, ToolchainError
-from forestgen.fixedpoint import FixedPointForest, encode_nodes, quantize
-from forestgen.harness import build_harness, check_rows
-from forestgen.heaplayout import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
-from forestgen.layout import SegmentTables
-from forestgen.trees import from_sklearn
+from forestgen.codegen.export import c_words, export_forest, load_export
+from forestgen.core.errors import ExportError, ModelFormatError, QuantizationError, ToolchainError
+from forestgen.fixed.fixedpoint import FixedPointForest, encode_nodes, quantize
+from forestgen.codegen.harness import build_harness, check_rows
+from forestgen.fixed.heap import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
+from forestgen.fixed.pair import SegmentTables
+from forestgen.forest.trees import from_sklearn
 from test_fixedpoint import hybrid
 from test_node_layout import _edge_rows
 
@@ -158,7 +158,7 @@ def test_heap_walk_in_c_is_bit_exact_under_sanitizers_and_tampering_is_caught(fo
 
 @pytest.mark.target
 def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_step(forest, tmp_path):
-    from forestgen.paths import templates_dir
+    from forestgen.core.paths import templates_dir
     from forestgen.target import Emulator, build_model_image
     from forestgen.target.walkcode import heap_loops
 
@@ -193,7 +193,7 @@ def heap_quads(tmp_path_factory):
     """Heap segments whose heap trees cover every n_heap % 4 of the four-tree M4 walk, even and odd depths
     (pre-root pads, early leaves), depth 2 (the portable loop only) and pair trees beside them; plus a model
     of heap trees only (the heap-only walk). Rows: thresholds ±1, int16 extremes, random."""
-    from forestgen.harness import adversarial_rows
+    from forestgen.codegen.harness import adversarial_rows
 
     rng = np.random.default_rng(5)
     X = rng.normal(size=(2000, 5)) * [1, 50, 200, 5, 30]

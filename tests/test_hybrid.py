@@ -8,9 +8,9 @@ from sklearn.base import clone
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.exceptions import NotFittedError
 
-from forestgen.errors import DataError, ForestgenError
-from forestgen.hybrid import HybridForestRegressor, ModelNotFittedError, Segment, UpdateReport
-from forestgen.policies import AlwaysUpdate, Compose, DropOldest, ThresholdPolicy, TreeBudget, WeightedSegments
+from forestgen.core.errors import DataError, ForestgenError
+from forestgen.forest.hybrid import HybridForestRegressor, ModelNotFittedError, Segment, UpdateReport
+from forestgen.forest.policies import AlwaysUpdate, Compose, DropOldest, ThresholdPolicy, TreeBudget, WeightedSegments
 
 
 def _cycle(rng, shift=0.0, gain=1.0, n=200):
@@ -201,7 +201,7 @@ def test_errors():
 
 # ---------------------------------------------------------------------- the adapt command
 from forestgen.cli import main  # noqa: E402
-from forestgen.modelio import load_model, read_header  # noqa: E402
+from forestgen.forest.modelio import load_model, read_header  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import pytest
 from sklearn.ensemble import ExtraTreesRegressor, GradientBoostingRegressor, RandomForestClassifier, RandomForestRegressor
 from sklearn.tree import DecisionTreeRegressor
 
-from forestgen.errors import ExportError, QuantizationError
-from forestgen.ir import ForestIR, to_ir
-from forestgen.trees import TreeArrays, from_sklearn
+from forestgen.core.errors import ExportError, QuantizationError
+from forestgen.fixed.ir import ForestIR, to_ir
+from forestgen.forest.trees import TreeArrays, from_sklearn
 
 
 def _data(n=300, n_features=4, seed=0):

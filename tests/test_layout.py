@@ -9,7 +9,7 @@ import pytest
 from sklearn.metrics import r2_score as sk_r2
 
 import forestgen
-from forestgen.metrics import r2_score
+from forestgen.core.metrics import r2_score
 
 PKG = Path(forestgen.__file__).parent
 
@@ -55,6 +55,6 @@ def test_r2_and_warning_flags_are_defined_once():
     sources = {p: p.read_text(encoding="utf-8") for p in PKG.rglob("*.py")}
     r2_defs = [str(p.relative_to(PKG)) for p, s in sources.items()
                if "(y - y.mean()) ** 2" in s or "def _r2" in s or "ss_tot" in s or "sklearn.metrics import r2" in s]
-    assert r2_defs == ["metrics.py"]
+    assert r2_defs == ["core/metrics.py"]
     flag_defs = [str(p.relative_to(PKG)) for p, s in sources.items() if '"-Wconversion"' in s]
     assert flag_defs == ["target/toolchain.py"]

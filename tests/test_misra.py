@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from forestgen.cli import main
-from forestgen.paths import REPO_DIR, firmware_dir, templates_dir
+from forestgen.core.paths import REPO_DIR, firmware_dir, templates_dir
 from needs import tool_or_skip
 
 NAME = "ank"

@@ -8,10 +8,10 @@ import zipfile
 import numpy as np
 import pytest
 
-from forestgen.errors import ModelFormatError, OutputError
-from forestgen.hybrid import HybridForestRegressor, ModelNotFittedError
-from forestgen.modelio import FORMAT_VERSION, MAGIC, archive_bytes, arrays_digest, load_model, read_header, save_model
-from forestgen.policies import Compose, ThresholdPolicy, TreeBudget, WeightedSegments
+from forestgen.core.errors import ModelFormatError, OutputError
+from forestgen.forest.hybrid import HybridForestRegressor, ModelNotFittedError
+from forestgen.forest.modelio import FORMAT_VERSION, MAGIC, archive_bytes, arrays_digest, load_model, read_header, save_model
+from forestgen.forest.policies import Compose, ThresholdPolicy, TreeBudget, WeightedSegments
 
 
 @pytest.fixture(scope="module")

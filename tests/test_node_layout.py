@@ -1,13 +1,13 @@
-"""The pair layout (forestgen.layout): exact inverse of the pre-order words, same outputs on every
+"""The pair layout (forestgen.fixed.pair): exact inverse of the pre-order words, same outputs on every
 input, strict validation of hand-broken tables, fallback to pre-order where it cannot apply."""
 
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
 
-from forestgen.errors import ModelFormatError, QuantizationError
-from forestgen.fixedpoint import FixedPointForest, encode_nodes, quantize
-from forestgen.layout import PAIR_LEAF_F, SegmentTables, pair_check, pair_decode, pair_encode, walk_levels
+from forestgen.core.errors import ModelFormatError, QuantizationError
+from forestgen.fixed.fixedpoint import FixedPointForest, encode_nodes, quantize
+from forestgen.fixed.pair import PAIR_LEAF_F, SegmentTables, pair_check, pair_decode, pair_encode, walk_levels
 
 
 @pytest.fixture(scope="module")

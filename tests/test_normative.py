@@ -7,10 +7,10 @@ import warnings
 import numpy as np
 import pytest
 
-from forestgen.data import GaitCycle, load_cycles
-from forestgen.errors import DataError
-from forestgen.normative import normative_torque
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.data.gait import GaitCycle, load_cycles
+from forestgen.core.errors import DataError
+from forestgen.data.normative import normative_torque
+from forestgen.data.synthetic import make_synthetic_cycles
 from test_features import lerp_by_hand
 
 

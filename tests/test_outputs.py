@@ -10,11 +10,11 @@ import time
 
 import pytest
 
-from forestgen import outputs
-from forestgen.codegen import export, export_files, export_forest, previous_set
-from forestgen.errors import ForestgenError, OutputError
-from forestgen.fixedpoint import quantize
-from forestgen.harness import STRICT_FLAGS
+from forestgen.core import outputs
+from forestgen.codegen.export import export, export_files, export_forest, previous_set
+from forestgen.core.errors import ForestgenError, OutputError
+from forestgen.fixed.fixedpoint import quantize
+from forestgen.codegen.harness import STRICT_FLAGS
 from test_fixedpoint import gait_like, hybrid, sk_trees
 
 
@@ -31,7 +31,7 @@ def forests():
 
 
 def _set(fp, name="m"):
-    from forestgen.blob import blob_files
+    from forestgen.update.blob import blob_files
 
     return export_files(fp, name, extra_files={f"{name}_blobs/{k}": v
                                                for k, v in blob_files(fp, security_counter=1).items()})
@@ -104,8 +104,8 @@ def test_write_atomic_failure_keeps_the_old_file(tmp_path, monkeypatch):
 
 
 def test_dev_full_is_refused_in_one_line():
-    proc = subprocess.run(["python3", "-c", "import sys; from forestgen.outputs import write_atomic\n"
-                           "from forestgen.errors import OutputError\ntry: write_atomic('/dev/full', 'x')\n"
+    proc = subprocess.run(["python3", "-c", "import sys; from forestgen.core.outputs import write_atomic\n"
+                           "from forestgen.core.errors import OutputError\ntry: write_atomic('/dev/full', 'x')\n"
                            "except OutputError as e: print(e); sys.exit(2)"], capture_output=True, text=True)
     assert proc.returncode == 2 and "not a regular file" in proc.stdout
     assert stat.S_ISCHR(os.lstat("/dev/full").st_mode)
@@ -166,7 +166,7 @@ def test_blob_failure_and_blobs_path_that_is_a_file_change_nothing(forests, tmp_
 
 
 def _base_only(fp):
-    from forestgen.fixedpoint import FixedPointForest
+    from forestgen.fixed.fixedpoint import FixedPointForest
 
     return FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
 

@@ -2,8 +2,8 @@
 
 import pytest
 
-from forestgen import paths
-from forestgen.errors import ExportError, ToolchainError
+from forestgen.core import paths
+from forestgen.core.errors import ExportError, ToolchainError
 
 
 def test_checkout_folders_when_the_package_has_none():
@@ -41,8 +41,8 @@ def test_cffi_builds_share_no_object_files_in_the_cache(monkeypatch, tmp_path):
     """Two builds of one source with other flags (the FG_ALLOW_UNSIGNED_DEV loader and the
     production one) must not share object files in the per-user cache: each build compiles in its
     own folder and only the finished module is renamed into the cache."""
-    from forestgen.abslots import build_module
-    from forestgen.paths import templates_dir
+    from forestgen.update.abslots import build_module
+    from forestgen.core.paths import templates_dir
 
     monkeypatch.setenv("FORESTGEN_CACHE", str(tmp_path))
     src = tmp_path / "probe.c"

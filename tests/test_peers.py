@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor as SkForest
 
-from forestgen.errors import DataError, ExportError
-from forestgen.hybrid import HybridForestRegressor, Segment
-from forestgen.peers import (
+from forestgen.core.errors import DataError, ExportError
+from forestgen.forest.hybrid import HybridForestRegressor, Segment
+from forestgen.study.peers import (
     PeerMeasurement,
     PeerTimeout,
     RandomForestRegressor,
@@ -22,9 +22,9 @@ from forestgen.peers import (
     emlearn_forest_from,
     measure_emlearn,
 )
-from forestgen.fixedpoint import quantize
+from forestgen.fixed.fixedpoint import quantize
 from forestgen.target.measure import visited_nodes
-from forestgen.trees import from_sklearn
+from forestgen.forest.trees import from_sklearn
 
 if importlib.util.find_spec("emlearn") is None:  # not importorskip: importing emlearn changes numpy.seterr
     pytest.skip("emlearn is not installed (pip install emlearn)", allow_module_level=True)
@@ -193,7 +193,7 @@ def test_compare_ratios(measured):
 
 
 def test_importing_emlearn_leaves_numpy_error_state_alone():
-    from forestgen.peers import _import_emlearn
+    from forestgen.study.peers import _import_emlearn
 
     before = np.geterr()
     _import_emlearn()

@@ -1,5 +1,5 @@
 """On-device personalisation (issue 11 item 2, docs/personalise.md): the C task
-(firmware_sim/fg_personalise.c, cffi) against its Python specification (forestgen.personalise) on real
+(firmware_sim/fg_personalise.c, cffi) against its Python specification (forestgen.device.personalise) on real
 gait, the device-local trust path (sig_kind 2) and the speed-band views of the A/B layer."""
 
 from __future__ import annotations
@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 import forestgen
-from forestgen import personalise as P
-from forestgen.abslots import AbDevice, BootKind, c_local_seal, c_validate
-from forestgen.blob import (HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
+from forestgen.device import personalise as P
+from forestgen.update.abslots import AbDevice, BootKind, c_local_seal, c_validate
+from forestgen.update.blob import (HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
                             check_blob, local_key_id, reseal, seal_local, write_segment_blob)
-from forestgen.device_features import DeviceFeatureConfig
-from forestgen.fixedpoint import FixedPointForest
+from forestgen.device.features import DeviceFeatureConfig
+from forestgen.fixed.fixedpoint import FixedPointForest
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(100, 132))
@@ -33,7 +33,7 @@ def world():
 
 def _both(w, X, cfg=None, fallback=None, tau=None, **device):
     """(Python task, C task, Python events, C events, C model outputs) over the ticks X (tau: the rig's torque)."""
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     cfg = cfg or w["cfg"]
     py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
@@ -81,7 +81,7 @@ def test_study_size_update_streams_through_a_small_buffer_into_the_slot(world):
     """The study's update, 100 trees of depth 10 (a ~77 KB blob), fitted 5 trees at a time into the
     task's 8 KiB chunk buffer and streamed into a 128 KiB slot, header programmed last, validated there:
     C == Python byte for byte, and the loop then runs base + that segment from flash."""
-    from forestgen.abslots import FlashGeometry
+    from forestgen.update.abslots import FlashGeometry
 
     cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
     X = world["stream"].X[:2300]
@@ -100,9 +100,9 @@ def test_normative_shift_reads_the_curve_later_and_the_c_task_still_equals_pytho
     """The detector's lag (docs/personalise.md): the table read ``lag`` later is a circular shift by
     lag / the band's median stride (a whole number of rows = a roll over the 199 intervals); the C
     task and Python give the same blobs on it; hslag's detector fires where the task's events are."""
-    from forestgen import hslag
-    from forestgen.data import load_cycles
-    from forestgen.normative import band_normative, shift_cycle
+    from forestgen.study import hslag
+    from forestgen.data.gait import load_cycles
+    from forestgen.data.normative import band_normative, shift_cycle
 
     x = np.sin(2 * np.pi * np.arange(200) / 199.0) + np.arange(200) % 7
     x[199] = x[0]
@@ -128,8 +128,8 @@ def test_heel_strike_lag_on_whole_trials_and_the_shifted_target_fits_the_measure
     """hslag on 2014001's four whole trials: the second strike of every trial is detected 0-40 ms late
     (a multiple of the 10 ms kept-sample period), and on the cycles cut by the detector the table read
     10 ms late is closer to the measured torque than the unshifted one."""
-    from forestgen import hslag
-    from forestgen.data import load_cycles
+    from forestgen.study import hslag
+    from forestgen.data.gait import load_cycles
 
     f = world["fp"].leaf_frac_bits
     tables = {lag: P.normative_table(load_cycles(), f, [SUBJECT], lag_ms=lag)[0] for lag in (0.0, 10.0)}
@@ -148,9 +148,9 @@ def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
     local part ``low``, a local fit takes floor + 1 only while the low half has room (0xFFFE -> the
     trial carries 7 << 16 | 0xFFFF); at 0xFFFF it is refused (ROLLBACK, counted as failed) in C and
     Python alike, so the clinic's release 8 (8 << 16) stays above every local counter."""
-    import forestgen.blob as fb
-    from forestgen.blob import release_counter
-    from forestgen.personalise_c import CPersonaliser
+    import forestgen.update.blob as fb
+    from forestgen.update.blob import release_counter
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     floor = release_counter(7) | low
     X = world["stream"].X[:2600]
@@ -174,7 +174,7 @@ def test_strict_trial_rule_and_envelope_fallback_roll_back(world):
     strict = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 0})
     # with the default (lag-shifted) target every trial of this walk is at least as good as the base on
     # the next cycle; the unshifted one makes the first trial worse, which is what this test needs
-    from forestgen.data import load_cycles
+    from forestgen.data.gait import load_cycles
 
     unshifted = dict(world, table=P.normative_table(load_cycles(), world["fp"].leaf_frac_bits, [SUBJECT], lag_ms=0.0)[0])
     py, c, ev_py, ev_c, _ = _both(unshifted, X, strict)
@@ -219,7 +219,7 @@ def test_rig_measured_target_fits_the_measured_torque_c_equals_python(world):
                                   max_features=cfg.max_features, weight=cfg.weight)
     assert np.array_equal(first["segment"].nodes, seg.nodes)
     # fitted to the user's torque, the device after the confirm explains the measured torque better than the base
-    from forestgen.metrics import r2_score
+    from forestgen.core.metrics import r2_score
 
     k = ev_c[3][0] + 1
     assert r2_score(s.torque[k:], out[k:] * 2.0**-world["fp"].leaf_frac_bits) > r2_score(
@@ -249,7 +249,7 @@ def test_rig_adversarial_torque_is_rejected_and_saturated_in_c_and_python(world)
     py, c, ev_py, ev_c, _ = _both(world, s.X, cfg)  # a rig configuration fed without torque (fg_pers_sample)
     _same(py, c, ev_py, ev_c)
     assert c.counters["rejected"]["torque"] == c.counters["cycles"] > 0 and not c.blobs
-    with pytest.raises(forestgen.errors.DataError):
+    with pytest.raises(forestgen.core.errors.DataError):
         P.PersonaliseConfig(**{**world["cfg"].__dict__, "target_measured": 1})  # measured target without a rig
 
 
@@ -309,7 +309,7 @@ def test_adversarial_cycles_are_rejected_with_their_reason_in_c_and_python(world
 def test_power_cut_during_install_keeps_the_running_model(world):
     """Every flash operation of the first install cut once (light sweep): the device reboots on the
     model it ran before (base), and the task installs and confirms on the next cycles."""
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     X = world["stream"].X
     probe = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
@@ -332,7 +332,7 @@ def test_power_cut_during_install_keeps_the_running_model(world):
 
 
 def test_resample_and_r2_gate_equal_python_on_extremes(world):
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
     rng = np.random.default_rng(0)
@@ -419,7 +419,7 @@ def test_forged_flipped_other_device_and_foreign_base_local_blobs_are_refused(wo
 
 def _same_segment(local_blob, world, base_id=None):
     blob, bid, seg = local_blob
-    from forestgen.blob import read_blob
+    from forestgen.update.blob import read_blob
 
     info = read_blob(blob)
     return (seg, world["abi"], 1), {"security_counter": 1, "base_id": base_id if base_id is not None else bid,
@@ -445,7 +445,7 @@ def test_replayed_local_blob_is_refused_after_confirm_and_reboot(world, local_bl
 def test_band_views_use_the_base_and_the_segments_of_the_band(world, local_blob):
     """An image with a comfortable and a fast segment: view(1) = base + comfortable, view(2) = base +
     fast, view(0) = everything (plain averaging), each equal to the Python reference."""
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     fp, abi = world["fp"], world["abi"]
     X = world["stream"].X[::37]
@@ -501,7 +501,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     import sys
     from pathlib import Path
 
-    from forestgen.personalise_c import SANITIZE_ENV
+    from forestgen.firmware.personalise_c import SANITIZE_ENV
 
     libasan = subprocess.run(["gcc", "-print-file-name=libasan.so"], capture_output=True, text=True).stdout.strip()
     if not Path(libasan).is_file():
@@ -511,7 +511,7 @@ def test_c_task_is_clean_under_asan_ubsan():
     repo = Path(__file__).resolve().parent.parent
     env = {**os.environ, SANITIZE_ENV: "1"}
     # compile first without the preloaded runtime (gcc must not run under it); importing it here fails, fine
-    subprocess.run([sys.executable, "-c", "from forestgen.personalise_c import load_lib; load_lib()"], env=env,
+    subprocess.run([sys.executable, "-c", "from forestgen.firmware.personalise_c import load_lib; load_lib()"], env=env,
                    cwd=repo, capture_output=True, timeout=600)
     env.update(LD_PRELOAD=libasan, ASAN_OPTIONS="detect_leaks=0", UBSAN_OPTIONS="halt_on_error=1")
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
@@ -521,10 +521,10 @@ def test_c_task_is_clean_under_asan_ubsan():
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):
     from forestgen.cli import main
-    from forestgen.data import load_cycles
-    from forestgen.features import FEATURE_UNITS, FeatureConfig, build_dataset
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import feature_pipeline, save_model
+    from forestgen.data.gait import load_cycles
+    from forestgen.data.features import FEATURE_UNITS, FeatureConfig, build_dataset
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import feature_pipeline, save_model
 
     config = FeatureConfig("thigh4", causal=True)
     ds = build_dataset(load_cycles(), config)
@@ -552,7 +552,7 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
     check fails."""
     from needs import tool_or_skip
 
-    from forestgen.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
+    from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -586,7 +586,7 @@ def test_qemu_measured_torque_target_never_delays_a_tick_and_equals_python(world
     cycles, so that the 5 780-tick stream holds the rejection, the install and the confirm)."""
     from needs import tool_or_skip
 
-    from forestgen.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
+    from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -620,8 +620,8 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
 
     from needs import tool_or_skip
 
-    from forestgen.blob import Status
-    from forestgen.personalise_qemu import FlashModel, run_on_qemu
+    from forestgen.update.blob import Status
+    from forestgen.firmware.personalise_qemu import FlashModel, run_on_qemu
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -680,8 +680,8 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     counted BUSY and the flash is untouched. It is installed only in the window - standing still, and
     with window_request only once the application asks - with the motor output at zero while it runs;
     a power cut during that install reboots the model the device ran before."""
-    from forestgen.abslots import FlashGeometry
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.update.abslots import FlashGeometry
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     geo = FlashGeometry(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1)
     X = world["stream"].X
@@ -756,7 +756,7 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     fewer than a 168 MHz M4's 1 ms."""
     from needs import tool_or_skip
 
-    from forestgen.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+    from forestgen.firmware.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -790,7 +790,7 @@ def test_two_speed_bands_keep_one_local_segment_each(world):
     """Comfortable then fast walking (2014004 C4 then C5): the comfortable segment is confirmed, then
     carried (re-sequenced, re-sealed, same node words) into the image after the new fast one; a trial
     ended by a cycle of the other band is rolled back; the band views run base + that band's segment."""
-    from forestgen.blob import read_blob, split_image
+    from forestgen.update.blob import read_blob, split_image
 
     cycles = [("C4", "r"), ("C4", "l")] * 3 + [("C5", "r"), ("C5", "l")] * 3
     stream = P.walking_stream("2014004", DeviceFeatureConfig.from_forest(world["fp"]), cycles, 1)
@@ -806,7 +806,7 @@ def test_two_speed_bands_keep_one_local_segment_each(world):
     assert carried.security_counter == new.security_counter == 2 and c.device.state["n_segments"] == 3
     X = stream.X[::50]
     fp, abi = world["fp"], world["abi"]
-    from forestgen.fixedpoint import FixedSegment
+    from forestgen.fixed.fixedpoint import FixedSegment
 
     for band, blob in ((1, carried), (2, new)):
         ref = FixedPointForest.from_words([fp.segments[0], FixedSegment(blob.nodes, blob.roots, blob.n_trees, blob.weight)],
@@ -822,7 +822,7 @@ def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, 
     with the rig's torque channel fed by the tick side (fg_pers_sample_rig) and the measured target too."""
     from needs import tool_or_skip
 
-    from forestgen.personalise_m4 import markdown, measure_step_m4
+    from forestgen.firmware.personalise_m4 import markdown, measure_step_m4
 
     tool_or_skip("arm-none-eabi-gcc", "the Cortex-M4 cost of the personalisation step")
     X, cfg, tau = world["stream"].X[:2300], world["cfg"], None
@@ -846,9 +846,9 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
     reboot (the carried blob verified by its MAC); a cycle of the other band carries it again."""
     import sys
 
-    from forestgen.blob import SIG_ED25519, read_blob, release_counter, split_image
-    from forestgen.paths import REPO_DIR
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.update.blob import SIG_ED25519, read_blob, release_counter, split_image
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     sys.path.insert(0, str(REPO_DIR))
     from fuzz import seeds
@@ -888,12 +888,12 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
 
 
 def test_devicefit_outputs_are_what_the_c_loop_ran_and_the_host_fit_is_fastfits_trees(world):
-    """forestgen.devicefit's measurement: run_outputs of the Python task equals the C loop's model
+    """forestgen.study.devicefit's measurement: run_outputs of the Python task equals the C loop's model
     output at every tick; the host fit's segment is fastfit's trees on the same cycle, leaves rounded."""
-    from forestgen.devicefit import HostFitPersonaliser, run_outputs
-    from forestgen.fastfit import fit_forest
-    from forestgen.fixedpoint import FixedSegment
-    from forestgen.personalise_c import CPersonaliser
+    from forestgen.study.devicefit import HostFitPersonaliser, run_outputs
+    from forestgen.forest.fastfit import fit_forest
+    from forestgen.fixed.fixedpoint import FixedSegment
+    from forestgen.firmware.personalise_c import CPersonaliser
 
     X, cfg, abi = world["stream"].X, world["cfg"], world["abi"]
     ev, out = run_outputs(P.Personaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY), X)

@@ -6,11 +6,11 @@ import json
 import pytest
 
 from forestgen.cli import main
-from forestgen.errors import ModelFormatError
-from forestgen.features import FeatureConfig
-from forestgen.hybrid import HybridForestRegressor
-from forestgen.modelio import feature_pipeline, read_header, save_model
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.core.errors import ModelFormatError
+from forestgen.data.features import FeatureConfig
+from forestgen.forest.hybrid import HybridForestRegressor
+from forestgen.forest.modelio import feature_pipeline, read_header, save_model
+from forestgen.data.synthetic import make_synthetic_cycles
 
 TRAIN = ["train", "--subjects", "2014001", "2014004", "--n-estimators", "5", "--max-depth", "4", "--quiet"]
 
@@ -88,7 +88,7 @@ def test_malformed_pipeline_records_are_refused(tmp_path):
 
 
 def make_xy():
-    from forestgen.features import build_dataset
+    from forestgen.data.features import build_dataset
 
     data = build_dataset(make_synthetic_cycles(n_subjects=2, seed=1), FeatureConfig(n_samples=30))
     return data.X, data.y

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from forestgen.hybrid import Segment
-from forestgen.policies import (
+from forestgen.forest.hybrid import Segment
+from forestgen.forest.policies import (
     DEFAULT_ZETA,
     AlwaysUpdate,
     Compose,
@@ -19,7 +19,7 @@ from forestgen.policies import (
     as_policy,
     policy_from_spec,
 )
-from forestgen.trees import TreeArrays
+from forestgen.forest.trees import TreeArrays
 
 
 def _stump(n_nodes: int = 1) -> TreeArrays:

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from scipy.stats import wilcoxon
 
-from forestgen.errors import DataError
-from forestgen.features import FeatureConfig, build_dataset
-from forestgen.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
-from forestgen import report
-from forestgen.report import protocol_markdown, protocol_plots
-from forestgen.synthetic import make_synthetic_cycles
+from forestgen.core.errors import DataError
+from forestgen.data.features import FeatureConfig, build_dataset
+from forestgen.study.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
+from forestgen.study import report
+from forestgen.study.report import protocol_markdown, protocol_plots
+from forestgen.data.synthetic import make_synthetic_cycles
 from figures import assert_png_drawn, record_figures
 
 SMALL = dict(n_estimators=5, max_depth=4, update_n_estimators=4, update_max_depth=4, n_jobs=1)
@@ -131,7 +131,7 @@ def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):
 
 
 def test_holm_step_down_by_hand():
-    from forestgen.protocol import holm
+    from forestgen.study.protocol import holm
 
     # sorted 0.005, 0.01, 0.03, 0.04 -> ×4, ×3, ×2, ×1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.06
     assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
@@ -171,7 +171,7 @@ def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
 
 
 def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
-    from forestgen.hybrid import HybridForestRegressor, speed_band
+    from forestgen.forest.hybrid import HybridForestRegressor, speed_band
 
     assert speed_band(0.9) == "fast" and speed_band(1.1) == "comfortable"
     X0, y0 = data.cycle(0)
@@ -194,8 +194,8 @@ def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
 def test_the_normative_windows_widened_on_the_bundled_data_are_the_four_docs_protocol_names():
     """docs/protocol.md: the ±0.1 m/s window is widened for 4 of the 72 cycles (the fast walkers
     2014001 and 2014025), with the other 17 subjects as references."""
-    from forestgen.data import load_cycles
-    from forestgen.protocol import widened_windows
+    from forestgen.data.gait import load_cycles
+    from forestgen.study.protocol import widened_windows
 
     real = build_dataset(load_cycles(), FeatureConfig(n_samples=60))
     w = widened_windows(real, sorted(np.unique(real.groups).tolist()))

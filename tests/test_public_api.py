@@ -6,11 +6,11 @@ import forestgen
 
 
 def test_quantize_is_the_function_after_submodule_imports():
-    importlib.import_module("forestgen.fixedpoint")
-    importlib.import_module("forestgen.codegen")
+    importlib.import_module("forestgen.fixed.fixedpoint")
+    importlib.import_module("forestgen.codegen.export")
     assert callable(forestgen.quantize)
     assert forestgen.quantize.__name__ == "quantize"
-    assert forestgen.quantize.__module__ == "forestgen.fixedpoint"
+    assert forestgen.quantize.__module__ == "forestgen.fixed.fixedpoint"
 
 
 def test_every_lazy_name_resolves_to_its_own_module():

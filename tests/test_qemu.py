@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 from fwmodels import base_and_bad_update
 
-from forestgen.codegen import read_manifest
-from forestgen.device_features import DeviceFeatureConfig, quantize_sensors
-from forestgen.envelope import TorqueEnvelope
-from forestgen.errors import ToolchainError
-from forestgen.firmware import loop_reference, trial_signals
-from forestgen.firmware_qemu import build_example, example_dir, qemu_predict, qemu_replay, stage_model
-from forestgen.harness import adversarial_rows
+from forestgen.codegen.export import read_manifest
+from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
+from forestgen.device.envelope import TorqueEnvelope
+from forestgen.core.errors import ToolchainError
+from forestgen.firmware.host import loop_reference, trial_signals
+from forestgen.firmware.qemu import build_example, example_dir, qemu_predict, qemu_replay, stage_model
+from forestgen.codegen.harness import adversarial_rows
 
 pytestmark = pytest.mark.target
 
@@ -67,7 +67,7 @@ def test_qemu_firmware_replays_recording_bit_exact(models, recording, tmp_path, 
 def test_qemu_predict_adversarial_rows(models, recording, tmp_path):
     need("qemu-system-arm")
     cfg, _, raw, _ = recording
-    from forestgen.device_features import device_features
+    from forestgen.device.features import device_features
 
     fp = models[1]
     rows = adversarial_rows(fp, device_features(cfg, raw)[::40])
@@ -133,9 +133,9 @@ def pers_world(tmp_path_factory):
     """The task's test world (tests/test_personalise.py): a causal thigh4 base (10 trees, depth 6, 2014001
     held out) exported for the firmware, its normative table, the default task configuration and the
     subject's real walking stream (raw sensor samples and the device features computed from them)."""
-    from forestgen import personalise as P
-    from forestgen.codegen import export_forest
-    from forestgen.device_features import DeviceFeatureConfig
+    from forestgen.device import personalise as P
+    from forestgen.codegen.export import export_forest
+    from forestgen.device.features import DeviceFeatureConfig
 
     fp, table, X_ref, _ = P.held_out_base("2014001")
     d = tmp_path_factory.mktemp("pexp")
@@ -145,7 +145,7 @@ def pers_world(tmp_path_factory):
 
 
 def _pers_run(w, work, in_isr=False):
-    from forestgen.firmware_qemu import qemu_personalise
+    from forestgen.firmware.qemu import qemu_personalise
 
     s = w["stream"]
     return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_KEY,
@@ -159,9 +159,9 @@ def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(per
     and confirms it, 0 late ticks, the longest tick a small part of the period; the events, counters
     and the image in the slot are the Python specification's, and the model the tick ran is the base
     before the install and base + the fitted segment after the confirm."""
-    from forestgen import personalise as P
-    from forestgen.blob import BaseAbi
-    from forestgen.fixedpoint import FixedPointForest
+    from forestgen.device import personalise as P
+    from forestgen.update.blob import BaseAbi
+    from forestgen.fixed.fixedpoint import FixedPointForest
 
     need("qemu-system-arm")
     w, fp = pers_world, pers_world["fp"]

@@ -11,11 +11,11 @@ import sys
 import numpy as np
 import pytest
 
-from forestgen import signing
-from forestgen.abslots import c_ed25519_verify, c_sha512
+from forestgen.update import signing
+from forestgen.update.abslots import c_ed25519_verify, c_sha512
 from forestgen.cli import main
-from forestgen.errors import ExportError
-from forestgen.paths import REPO_DIR
+from forestgen.core.errors import ExportError
+from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -8,14 +8,14 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
-from forestgen.errors import BudgetError, ToolchainError, VerificationError
-from forestgen.fixedpoint import decode_nodes
+from forestgen.core.errors import BudgetError, ToolchainError, VerificationError
+from forestgen.fixed.fixedpoint import decode_nodes
 from forestgen.target import Emulator, MemoryConfig, build_image, build_model_image, estimate_cycles, find_toolchain
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
 from forestgen.target.emulator import Block, Insn
 from forestgen.target.image import check_tables_in_flash
 from forestgen.target.measure import measure, visited_nodes
-from forestgen.target.unrolled import write_unrolled
+from forestgen.codegen.unrolled import write_unrolled
 
 # Tests that build or emulate an image are marked ``target`` (conftest: skipped without the cross
 # toolchain or unicorn, a failure under CI=true); the cycle/cache models and the refusals are pure Python.
@@ -23,8 +23,8 @@ from forestgen.target.unrolled import write_unrolled
 
 @pytest.fixture(scope="module")
 def real_data():
-    from forestgen.data import load_cycles
-    from forestgen.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.data.features import FeatureConfig, build_dataset
 
     ds = build_dataset(load_cycles(), FeatureConfig("study4"))
     test_subject = np.unique(ds.groups)[0]
@@ -223,7 +223,7 @@ def two_segments(real_data, tmp_path_factory):
     """A base (8 × d6) + one update segment (5 × d8, weight 2) forest on real study4 rows, table export."""
     from test_fixedpoint import hybrid
 
-    from forestgen.trees import from_sklearn
+    from forestgen.forest.trees import from_sklearn
 
     ds, train = real_data
     base = RandomForestRegressor(n_estimators=8, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
@@ -238,7 +238,7 @@ def two_segments(real_data, tmp_path_factory):
 
 @pytest.mark.target
 def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segments, tmp_path):
-    from forestgen.codegen import export_forest
+    from forestgen.codegen.export import export_forest
     from forestgen.target.measure import measure
 
     out, fp, Xq = two_segments
@@ -261,7 +261,7 @@ def test_measure_reads_the_walk_from_the_manifest_and_builds_any_other(two_segme
 
 
 def test_measure_refuses_a_forest_that_is_not_the_exports(two_segments, exported, tmp_path):
-    from forestgen.errors import ExportError
+    from forestgen.core.errors import ExportError
     from forestgen.target.measure import measure
 
     out, _, Xq = two_segments
@@ -301,7 +301,7 @@ def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp
 
 @pytest.mark.parametrize("opt", ["-Os", "-O2"])
 def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_path):
-    from forestgen.paths import templates_dir
+    from forestgen.core.paths import templates_dir
     from forestgen.target.walkcode import pair_loops
 
     def two_tree_loops(runtime_dir=None):
@@ -321,8 +321,8 @@ def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_p
 
 
 def test_place_ram_copies_tables_at_boot_and_saves_the_flash_wait_states(exported, tmp_path):
-    from forestgen.codegen import export_forest, ram_segments
-    from forestgen.errors import ExportError
+    from forestgen.codegen.export import export_forest, ram_segments
+    from forestgen.core.errors import ExportError
 
     _, fp, Xq = exported
     assert ram_segments(fp, "table", "ram:0") == [] and ram_segments(fp, "table", "ram") == [0]
@@ -339,7 +339,7 @@ def test_place_ram_copies_tables_at_boot_and_saves_the_flash_wait_states(exporte
 
 
 def test_walk_auto_picks_the_fastest_walk_that_fits_and_says_why(exported, tmp_path):
-    from forestgen.autowalk import WalkBudget, measure_candidates, pick
+    from forestgen.target.autowalk import WalkBudget, measure_candidates, pick
 
     _, fp, Xq = exported
     cands = measure_candidates(fp, "m4t", Xq[:6], workdir=tmp_path, layout="pair")
@@ -370,9 +370,9 @@ def test_walk_auto_picks_the_fastest_walk_that_fits_and_says_why(exported, tmp_p
 def quads(tmp_path_factory):
     """Pair-layout segments of 7, 6, 5 and 4 trees (every n % 4 of the four-tree M4 walk), mixed depths (groups
     whose two pairs walk different level counts) and single-leaf trees, with edge rows (thresholds ±1, extremes)."""
-    from forestgen.codegen import export_forest
-    from forestgen.fixedpoint import quantize
-    from forestgen.harness import adversarial_rows
+    from forestgen.codegen.export import export_forest
+    from forestgen.fixed.fixedpoint import quantize
+    from forestgen.codegen.harness import adversarial_rows
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(400, 5)) * [1, 50, 200, 5, 30]

@@ -5,8 +5,8 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.tree import DecisionTreeRegressor
 
-from forestgen.errors import ModelFormatError
-from forestgen.trees import TreeArrays, from_sklearn, pack, predict_packed
+from forestgen.core.errors import ModelFormatError
+from forestgen.forest.trees import TreeArrays, from_sklearn, pack, predict_packed
 
 
 @pytest.fixture(scope="module")

@@ -10,12 +10,12 @@ import sys
 import numpy as np
 import pytest
 
-from forestgen import blob as fb
-from forestgen.abslots import AbDevice, build_image, c_validate
-from forestgen.blob import BaseAbi, LoaderLimits, Status, Totals, Trust
+from forestgen.update import blob as fb
+from forestgen.update.abslots import AbDevice, build_image, c_validate
+from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust
 from forestgen.cli import main
-from forestgen.harness import STRICT_FLAGS
-from forestgen.paths import REPO_DIR
+from forestgen.codegen.harness import STRICT_FLAGS
+from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -119,9 +119,9 @@ def test_replay_after_a_newer_confirmed_update_is_refused_across_reboots(world, 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """A model file with 3 updates in its history, exported with --blob --sign."""
-    from forestgen.hybrid import HybridForestRegressor
-    from forestgen.modelio import save_model
-    from forestgen.policies import policy_from_spec
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import save_model
+    from forestgen.forest.policies import policy_from_spec
 
     d = tmp_path_factory.mktemp("exp")
     rng = np.random.default_rng(0)
@@ -138,8 +138,8 @@ def exported(tmp_path_factory):
 
 
 def test_export_signs_with_the_counter_from_the_history_and_the_device_installs_it(exported, capsys):
-    from forestgen.codegen import load_export, read_manifest
-    from forestgen.signing import load_public_key
+    from forestgen.codegen.export import load_export, read_manifest
+    from forestgen.update.signing import load_public_key
 
     d, model = exported
     blobs = sorted((d / "e" / "ank_blobs").iterdir())

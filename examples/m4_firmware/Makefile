@@ -19,7 +19,7 @@
 #            firmware_sim/fg_firmware_pers.h; docs/personalise.md "In the control firmware"): the tick
 #            in the SysTick ISR, fg_pers_step in the background loop. PERS_DATA=/abs/fg_pq_data.c (board
 #            key, task configuration, base identity; its folder holds fg_normative.h), MONO_DIR=/abs
-#            (Monocypher 4.0.3: python3 -m forestgen.vendor). PERS_IN_ISR=1: the negative control
+#            (Monocypher 4.0.3: python3 -m forestgen.core.vendor). PERS_IN_ISR=1: the negative control
 #            of the tests (the task inside the tick; never a product build); PERS_PROFILE=1: time
 #            the sampler + output stage per tick (SysTick counts).
 

@@ -1,4 +1,4 @@
-/* Measurement image of the update-blob loader (forestgen.blobcost): the emulator calls
+/* Measurement image of the update-blob loader (forestgen.target.blobcost): the emulator calls
  * fg_vb_validate() / fg_vb_selftest() on the RAM buffer fg_bench_input, which holds
  *
  *   word  0      blob length in bytes

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .. import options
-from ..errors import DataError
+from ..core import options
+from ..core.errors import DataError
 
 HELP = "leave-one-subject-out random forest per feature set on the bundled real data (Markdown table)"
 
@@ -14,7 +14,7 @@ QUICK_TREES = 20
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from ..features import FEATURE_SETS
+    from ..data.features import FEATURE_SETS
 
     parser.add_argument("--feature-sets", default="study4,study9,thigh4,thigh9,thigh_knee_shank,shank2",
                         help=f"comma-separated, from: {', '.join(FEATURE_SETS)} (default: all of these)")
@@ -31,10 +31,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..ablation import markdown_table, run_ablation
-    from ..data import load_cycles
-    from ..outputs import check_output
-    from ..report import write_json
+    from ..study.ablation import markdown_table, run_ablation
+    from ..data.gait import load_cycles
+    from ..core.outputs import check_output
+    from ..study.report import write_json
 
     feature_sets = [s.strip() for s in args.feature_sets.split(",") if s.strip()]
     if not feature_sets:

@@ -24,7 +24,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def select_cycles(cycles: Sequence, spec: str) -> list:
     """Cycles matching ``spec`` ('all' or tokens C4, C4/r, C4_05/l), in token order, without repeats."""
-    from ..errors import DataError
+    from ..core.errors import DataError
 
     if spec.strip() == "all":
         return list(cycles)
@@ -41,8 +41,8 @@ def select_cycles(cycles: Sequence, spec: str) -> list:
 
 def feature_config(info: dict[str, Any], n_features: int):
     """The FeatureConfig the model was trained with (from its provenance)."""
-    from ..errors import ModelFormatError
-    from ..features import FEATURE_SETS, FeatureConfig
+    from ..core.errors import ModelFormatError
+    from ..data.features import FEATURE_SETS, FeatureConfig
 
     stored = (info.get("provenance") or {}).get("feature_config")
     if not isinstance(stored, dict):
@@ -59,8 +59,8 @@ def feature_config(info: dict[str, Any], n_features: int):
 
 def cycle_xy(cycle, config, normative_reference: Sequence | None):
     """(X, y) of one cycle; y is the normative torque of the reference cycles when given."""
-    from ..features import build_dataset
-    from ..normative import normative_torque
+    from ..data.features import build_dataset
+    from ..data.normative import normative_torque
 
     data = build_dataset([cycle], config)
     if normative_reference is None:
@@ -77,9 +77,9 @@ def report_line(key: str, rep) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..data import load_cycles
-    from ..modelio import load_model, save_model
-    from ..policies import as_policy, policy_from_spec
+    from ..data.gait import load_cycles
+    from ..forest.modelio import load_model, save_model
+    from ..forest.policies import as_policy, policy_from_spec
     from .train import check_out_path
 
     check_out_path(args.out)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .. import options
+from ..core import options
 
 HELP = "per update policy and iteration: R², trees, nodes, flash/RAM, M4 instructions and µs, host ns (real data)"
 
@@ -28,13 +28,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_bench_job(args: argparse.Namespace) -> dict:
-    from ..bench import BenchConfig, Budget, bench_markdown, bench_plots, run_bench
-    from ..data import load_cycles
-    from ..features import FeatureConfig, build_dataset
-    from ..report import write_outputs
+    from ..study.bench import BenchConfig, Budget, bench_markdown, bench_plots, run_bench
+    from ..data.gait import load_cycles
+    from ..data.features import FeatureConfig, build_dataset
+    from ..study.report import write_outputs
     from ..target.toolchain import find_toolchain
 
-    from ..outputs import check_output_dir
+    from ..core.outputs import check_output_dir
 
     check_output_dir(args.out)  # fail fast: a bad --out, or a missing toolchain with the install hint
     find_toolchain()

@@ -17,8 +17,8 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-from .. import options
-from ..errors import ForestgenError, ModelFormatError
+from ..core import options
+from ..core.errors import ForestgenError, ModelFormatError
 
 HELP = ("simulated device on the real C update loader: install BLOB | confirm | reboot | status, "
         "state kept in --flash FILE")
@@ -67,9 +67,9 @@ def _unb64(text: str) -> bytes:
 def _new_state(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from ..abslots import FlashGeometry
-    from ..codegen import load_export, read_manifest
-    from ..signing import load_public_key
+    from ..update.abslots import FlashGeometry
+    from ..codegen.export import load_export, read_manifest
+    from ..update.signing import load_public_key
 
     if args.base is None:
         raise ForestgenError(f"{args.flash} does not exist yet: pass --base DIR (an export folder) to create the device")
@@ -94,7 +94,7 @@ def _new_state(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _load_state(path: Path) -> dict[str, Any]:
-    from ..outputs import read_bounded
+    from ..core.outputs import read_bounded
 
     raw = read_bounded(path, STATE_LIMIT, "device file", ModelFormatError)
     try:
@@ -109,9 +109,9 @@ def _load_state(path: Path) -> dict[str, Any]:
 def _device(state: dict[str, Any]):
     import numpy as np
 
-    from ..abslots import AbDevice, FlashGeometry
-    from ..blob import BaseAbi
-    from ..fixedpoint import FixedSegment
+    from ..update.abslots import AbDevice, FlashGeometry
+    from ..update.blob import BaseAbi
+    from ..fixed.fixedpoint import FixedSegment
 
     a, b = state["abi"], state["base"]
     abi = BaseAbi(a["n_features"], tuple(a["input_frac_bits"]), a["leaf_frac_bits"], tuple(a["feature_names"]))
@@ -134,7 +134,7 @@ def _status_name(dev: Any, status: int) -> str:
 
 def describe(dev: Any) -> list[str]:
     """Slot states and the running model, as printed by the command."""
-    from ..abslots import STATE_NAMES
+    from ..update.abslots import STATE_NAMES
 
     st = dev.state
     active = "base model only" if st["slot"] < 0 else (
@@ -157,7 +157,7 @@ def describe(dev: Any) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..outputs import write_atomic
+    from ..core.outputs import write_atomic
 
     if (args.action == "install") != (args.blob is not None):
         raise ForestgenError("install takes one BLOB; confirm, reboot and status take none")
@@ -165,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
     dev = _device(state)
     status = 0
     if args.action == "install":
-        from ..outputs import read_bounded
+        from ..core.outputs import read_bounded
 
         image = read_bounded(args.blob, BLOB_LIMIT, "blob", ModelFormatError)
         status = dev.install(image)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .. import options
+from ..core import options
 
 HELP = "run the study's evaluation protocol (leave-one-subject-out, updates per policy) on the bundled real data"
 
@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--feature-set", default="study4", help="feature set (see forestgen ablation; default: study4)")
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all 18)")
     p.add_argument("--policies", nargs="*", default=None, metavar="NAME=SPEC",
-                   help="policies to compare as name=spec (default: the built-in set, see forestgen.protocol.DEFAULT_POLICIES)")
+                   help="policies to compare as name=spec (default: the built-in set, see forestgen.study.protocol.DEFAULT_POLICIES)")
     p.add_argument("--n-estimators", type=options.n_trees, default=100)
     p.add_argument("--max-depth", type=options.base_depth, default=6)
     p.add_argument("--update-n-estimators", type=options.n_trees, default=100)
@@ -28,8 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def parse_policies(items: list[str] | None) -> dict[str, str] | None:
     """``["ζ=0.9=threshold:0.9", ...]`` style is ambiguous, so the name ends at the first '='."""
-    from ..errors import ForestgenError
-    from ..policies import policy_from_spec
+    from ..core.errors import ForestgenError
+    from ..forest.policies import policy_from_spec
 
     if not items:
         return None
@@ -45,11 +45,11 @@ def parse_policies(items: list[str] | None) -> dict[str, str] | None:
 
 def run_protocol_job(args: argparse.Namespace) -> dict:
     """Load data, run the protocol and write protocol.json / protocol.md / plots into args.out."""
-    from ..data import load_cycles
-    from ..features import FeatureConfig, build_dataset
-    from ..protocol import ProtocolConfig, example_curves, run_protocol
-    from ..outputs import check_output_dir
-    from ..report import protocol_markdown, protocol_plots, write_outputs
+    from ..data.gait import load_cycles
+    from ..data.features import FeatureConfig, build_dataset
+    from ..study.protocol import ProtocolConfig, example_curves, run_protocol
+    from ..core.outputs import check_output_dir
+    from ..study.report import protocol_markdown, protocol_plots, write_outputs
 
     check_output_dir(args.out)
     policies = parse_policies(args.policies)

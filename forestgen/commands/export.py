@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from .. import options
+from ..core import options
 
 HELP = "export a model file to integer-only C (NAME.h, NAME.c, fg_runtime.h, NAME.json)"
 
@@ -59,7 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def parse_frac_bits(text: str | None) -> list[int] | None:
     """``"9,5,5,6"`` -> ``[9, 5, 5, 6]`` (ExportError on anything else)."""
-    from ..errors import ExportError
+    from ..core.errors import ExportError
 
     if text is None:
         return None
@@ -74,7 +74,7 @@ def parse_frac_bits(text: str | None) -> list[int] | None:
 
 def walk_summary(fp: Any, walk: str, name: str) -> str:
     """One line on what the walk compiles in (tables vs code) and where its sizes come from."""
-    from ..codegen import walk_manifest
+    from ..codegen.export import walk_manifest
 
     resident = walk_manifest(fp, walk)["resident_table_bytes"]
     if walk == "table":
@@ -85,14 +85,14 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
 
 
 def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None) -> tuple[str, str, str, dict]:
-    """``--walk auto``: measure the candidates (forestgen.autowalk) on real rows, print the choice, return
+    """``--walk auto``: measure the candidates (forestgen.target.autowalk) on real rows, print the choice, return
     (walk, place, layout, manifest fields); BudgetError when nothing fits."""
     import numpy as np
 
-    from ..autowalk import WalkBudget, choose_walk
-    from ..codegen import model_metadata
-    from ..errors import BudgetError, DataError
-    from ..fixedpoint import quantize
+    from ..target.autowalk import WalkBudget, choose_walk
+    from ..codegen.export import model_metadata
+    from ..core.errors import BudgetError, DataError
+    from ..fixed.fixedpoint import quantize
     from ..target.measure import real_rows
 
     previous: dict = {}
@@ -122,12 +122,12 @@ def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import export, model_metadata, security_counter_of, validate_name
-    from ..errors import ExportError
-    from ..modelio import check_device_pipeline, load_model
-    from ..signing import load_signing_key
+    from ..codegen.export import export, model_metadata, security_counter_of, validate_name
+    from ..core.errors import ExportError
+    from ..forest.modelio import check_device_pipeline, load_model
+    from ..update.signing import load_signing_key
 
-    from ..outputs import check_set_dir
+    from ..core.outputs import check_set_dir
 
     validate_name(args.name)
     frac_bits = parse_frac_bits(args.input_frac_bits)

@@ -6,7 +6,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from .. import options
+from ..core import options
 
 HELP = "replay a real trial through the firmware control loop (host build): bit-exactness and torque error"
 
@@ -32,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..errors import VerificationError
-    from ..firmware import HostFirmware, replay_trial
-    from ..codegen import export_dir_of
+    from ..core.errors import VerificationError
+    from ..firmware.host import HostFirmware, replay_trial
+    from ..codegen.export import export_dir_of
 
     if args.m4:
         from ..target.emulator import require_emulator
@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         find_toolchain()
         require_emulator()
     if args.write_features is not None:
-        from ..outputs import check_output_dir
+        from ..core.outputs import check_output_dir
 
         check_output_dir(args.write_features)
     export_dir, name, fp = export_dir_of(args.model, args.name)
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     if args.m4:
         _m4_report(export_dir, name, args)
     if args.write_features is not None:
-        from ..firmware import render_features
+        from ..firmware.host import render_features
 
         paths = render_features(fw.config, name, args.write_features, fw.envelope, fw.output_frac_bits)
         print("wrote " + ", ".join(str(p) for p in paths))
@@ -80,9 +80,9 @@ def run(args: argparse.Namespace) -> int:
 def device_cutoff(export_dir: Path, name: str, args: argparse.Namespace) -> float:
     """The feature cutoff for the device: ``--cutoff``, else the model's training cutoff, else 6 Hz.
     With ``--write-features`` (the device's code) the model must be causal and the cutoff its own."""
-    from ..codegen import read_manifest
-    from ..errors import ExportError
-    from ..modelio import check_device_pipeline
+    from ..codegen.export import read_manifest
+    from ..core.errors import ExportError
+    from ..forest.modelio import check_device_pipeline
 
     pipeline = read_manifest(export_dir, name).get("feature_pipeline")
     trained = None if pipeline is None else float(pipeline["filter"]["cutoff_hz"])
@@ -99,7 +99,7 @@ def device_cutoff(export_dir: Path, name: str, args: argparse.Namespace) -> floa
 def _m4_report(export_dir: Path, name: str, args: argparse.Namespace) -> None:
     import numpy as np
 
-    from ..firmware import build_firmware_image
+    from ..firmware.host import build_firmware_image
     from ..target.emulator import Emulator
 
     img = build_firmware_image(export_dir, name, args.fs, args.cutoff)

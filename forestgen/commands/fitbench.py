@@ -7,8 +7,8 @@ import shlex
 import sys
 from pathlib import Path
 
-from .. import options
-from ..fit_q import THRESHOLD_RULES
+from ..core import options
+from ..fixed.fit_q import THRESHOLD_RULES
 
 HELP = "the integer update fitter: M4 cost of one update, host times beside scikit-learn, R² on the protocol"
 
@@ -41,12 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..data import load_cycles
-    from ..errors import DataError
-    from ..features import FeatureConfig, build_dataset
-    from ..fitcost import cycles_markdown, host_times, m4_over_cycles, markdown, measure_m4, protocol_accuracy, quantized_cycles
-    from ..outputs import check_output_dir
-    from ..report import write_outputs
+    from ..data.gait import load_cycles
+    from ..core.errors import DataError
+    from ..data.features import FeatureConfig, build_dataset
+    from ..study.fitcost import cycles_markdown, host_times, m4_over_cycles, markdown, measure_m4, protocol_accuracy, quantized_cycles
+    from ..core.outputs import check_output_dir
+    from ..study.report import write_outputs
 
     check_output_dir(args.out)  # a bad --out fails before any work
     data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))

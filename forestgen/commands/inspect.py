@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..blob import (SIG_ED25519, AbiRef, BaseAbi, BlobError, BlobInfo, LoaderLimits, Status, Totals, Trust,
+from ..update.blob import (SIG_ED25519, AbiRef, BaseAbi, BlobError, BlobInfo, LoaderLimits, Status, Totals, Trust,
                     base_identity, read_blob, split_image, validate_blob, validate_image)
-from .. import options
-from ..errors import ModelFormatError
-from ..outputs import read_bounded
+from ..core import options
+from ..core.errors import ModelFormatError
+from ..core.outputs import read_bounded
 
 MAX_IMAGE_BYTES = 64 << 20  # far above any A/B slot image
 
@@ -65,8 +65,8 @@ def _layout(info) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import load_export, read_manifest
-    from ..signing import load_public_key
+    from ..codegen.export import load_export, read_manifest
+    from ..update.signing import load_public_key
 
     data = read_bounded(args.blob, MAX_IMAGE_BYTES, "update blob", ModelFormatError)
     if not data:

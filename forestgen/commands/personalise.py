@@ -10,7 +10,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .. import options
+from ..core import options
 
 HELP = ("run the on-device personalisation task (C, checked against its Python specification) over a "
         "subject's recorded gait cycles and print what it did")
@@ -44,7 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also write the flash table of the target (fg_normative.h, the subject left out) to FILE")
     p.add_argument("--normative-lag-ms", type=options.float_range(-500.0, 500.0), default=None, metavar="MS",
                    help="read the normative target this much later, circularly (the heel-strike detector's lag; "
-                        "default: forestgen.personalise.NORMATIVE_LAG_MS, docs/personalise.md)")
+                        "default: forestgen.device.personalise.NORMATIVE_LAG_MS, docs/personalise.md)")
     p.add_argument("--plain", action="store_true", help="run all segments (plain averaging), not the current band's")
     p.add_argument("--m4-cost", action="store_true",
                    help="also measure the Cortex-M4 cost of the background step that installs first (emulated: "
@@ -58,12 +58,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..outputs import check_output, write_atomic
-    from ..personalise import NORMATIVE_LAG_MS, REASONS, replay
+    from ..core.outputs import check_output, write_atomic
+    from ..device.personalise import NORMATIVE_LAG_MS, REASONS, replay
 
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
-    from ..personalise import load_base
+    from ..device.personalise import load_base
 
     fp = load_base(args.model)
     if args.m4_cost:
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
     d = res["device"]
     print(f"device: slot {d['slot']}, trial {d['trial']}, security floor {d['security_floor']}")
     if res["m4"] is not None:
-        from ..personalise_m4 import markdown
+        from ..firmware.personalise_m4 import markdown
 
         given = sys.argv[sys.argv.index("personalise") + 1:] if "personalise" in sys.argv else []
         print()

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _step(title: str, argv: list[str], expect: int = 0) -> None:
     """Run one forestgen command in-process; ``expect`` is its required exit code (2: a refusal)."""
     from ..cli import main
-    from ..errors import ForestgenError
+    from ..core.errors import ForestgenError
 
     print(f"\n=== {title}\n$ forestgen {shlex.join(argv)}", flush=True)
     t0 = time.perf_counter()
@@ -50,7 +50,7 @@ def _step(title: str, argv: list[str], expect: int = 0) -> None:
 def _deliver_signed_update(model: Path, out: Path) -> None:
     """Step 2f: the clinic signs the update segment and a (simulated) device running the real C
     loader installs it, confirms it, reboots, and refuses the same blob again (anti-rollback)."""
-    from ..report import make_dir
+    from ..study.report import make_dir
 
     key, release = out / "keys" / "clinic", out / "release"
     flash, blob = out / "device" / "flash.json", release / "ankle_blobs" / "segment_0001.fgsb"
@@ -69,10 +69,10 @@ def _deliver_signed_update(model: Path, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..modelio import load_model
-    from ..outputs import check_output_dir
-    from ..policies import policy_from_spec
-    from ..report import make_dir
+    from ..forest.modelio import load_model
+    from ..core.outputs import check_output_dir
+    from ..forest.policies import policy_from_spec
+    from ..study.report import make_dir
 
     out = check_output_dir(Path(args.out))
     policy_from_spec(args.policy)  # before the first step

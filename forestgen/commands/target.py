@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .. import options
+from ..core import options
 
 HELP = "measure a model on a Cortex-M4F (flash/RAM, emulated instructions, cycle and µs estimates)"
 
@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import export_dir_of
+    from ..codegen.export import export_dir_of
     from ..target.cycles import CycleModel
     from ..target.image import MemoryConfig
     from ..target.emulator import require_emulator
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from ..target.toolchain import find_toolchain
 
     if not args.model.is_dir() and not args.model.is_file():
-        from ..errors import ExportError
+        from ..core.errors import ExportError
 
         raise ExportError(f"{args.model} is neither an export folder nor a model file")
     find_toolchain()  # both before any export or build: one line with the install hint

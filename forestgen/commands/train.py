@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from .. import options
+from ..core import options
 
 HELP = "train the base forest on the bundled real gait data (optionally grid-searched) and save a model file"
 
@@ -16,7 +16,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     who = p.add_mutually_exclusive_group()
     who.add_argument("--subjects", nargs="+", metavar="ID", help="train on these subjects only (default: all)")
     who.add_argument("--exclude-subjects", nargs="+", metavar="ID", help="train on all subjects but these")
-    p.add_argument("--feature-set", default="study4", help="feature set (forestgen.features.FEATURE_SETS; default study4)")
+    p.add_argument("--feature-set", default="study4", help="feature set (forestgen.data.features.FEATURE_SETS; default study4)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--causal", dest="causal", action="store_true", default=True,
                       help="causal low-pass and backward-difference velocities: the device's pipeline (the default)")
@@ -41,8 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def check_out_path(path: Path) -> None:
     """Fail before any work if ``--out`` cannot be written (missing, read-only or full folder; a
     device, symlink or folder at the path); the file itself is written atomically at the end."""
-    from ..errors import OutputError
-    from ..outputs import check_output
+    from ..core.errors import OutputError
+    from ..core.outputs import check_output
 
     if path.is_dir() and not path.is_symlink():
         raise OutputError(f"--out {path} is a folder; give a file name such as {path / 'model.npz'}")
@@ -51,8 +51,8 @@ def check_out_path(path: Path) -> None:
 
 def select_cycles(subjects: list[str] | None, exclude: list[str] | None) -> list:
     """Cycles of the chosen subjects; refuses fewer than 2 subjects."""
-    from ..data import list_subjects, load_cycles
-    from ..errors import DataError
+    from ..data.gait import list_subjects, load_cycles
+    from ..core.errors import DataError
 
     if exclude:
         known = list_subjects()
@@ -71,7 +71,7 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
     """Base hyper-parameters: fixed from the options, or the grid-search winner."""
     if args.grid == "none":
         return {"n_estimators": args.n_estimators, "max_depth": args.max_depth}, None
-    from ..gridsearch import GRIDS, format_table, grid_search_base
+    from ..forest.gridsearch import GRIDS, format_table, grid_search_base
 
     result = grid_search_base(data.X, data.y, data.groups, GRIDS[args.grid], n_jobs=args.n_jobs,
                               progress=not args.quiet, random_state=args.seed)
@@ -84,10 +84,10 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..features import FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset
-    from ..hybrid import HybridForestRegressor
-    from ..modelio import feature_pipeline, save_model
-    from ..policies import policy_from_spec
+    from ..data.features import FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset
+    from ..forest.hybrid import HybridForestRegressor
+    from ..forest.modelio import feature_pipeline, save_model
+    from ..forest.policies import policy_from_spec
 
     check_out_path(args.out)
     policy = policy_from_spec(args.policy) if args.policy else None

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from .. import options
+from ..core import options
 
 HELP = "compile the exported C on the host and check it bit-exact against the fixed-point reference"
 
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def feature_set_for(names: tuple[str, ...] | list[str], info: dict[str, Any] | None = None) -> str | None:
     """The bundled feature set whose columns are ``names`` (or the one recorded in the model file)."""
-    from ..features import FEATURE_SETS
+    from ..data.features import FEATURE_SETS
 
     recorded = ((info or {}).get("metadata") or {}).get("feature_set")
     if recorded in FEATURE_SETS:
@@ -40,9 +40,9 @@ def feature_set_for(names: tuple[str, ...] | list[str], info: dict[str, Any] | N
 
 def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None):
     """(X, y, note) of the bundled real data in the model's feature set (None, None, why if impossible)."""
-    from ..data import load_cycles
-    from ..errors import DataError
-    from ..features import FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
+    from ..core.errors import DataError
+    from ..data.features import FeatureConfig, build_dataset
 
     fset = feature_set_for(names, info)
     if fset is None:
@@ -57,14 +57,14 @@ def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen import read_manifest
-    from ..errors import VerificationError
-    from ..harness import verify
-    from ..codegen import model_metadata
+    from ..codegen.export import read_manifest
+    from ..core.errors import VerificationError
+    from ..codegen.harness import verify
+    from ..codegen.export import model_metadata
     from .export import parse_frac_bits
 
     if args.export_dir is not None:
-        from ..outputs import check_set_dir
+        from ..core.outputs import check_set_dir
 
         check_set_dir(args.export_dir)
     if args.model.is_dir():
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         model, info, names, kwargs = args.model, None, [f["name"] for f in manifest["features"]], {}
         name = manifest["name"]
     else:
-        from ..modelio import load_model
+        from ..forest.modelio import load_model
 
         model = load_model(args.model)
         info, kwargs, name = getattr(model, "model_info_", None), model_metadata(model), args.name

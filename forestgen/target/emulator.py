@@ -15,7 +15,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from ..errors import ToolchainError
+from ..core.errors import ToolchainError
 from .image import Image
 
 SENTINEL = 0x30000000  # mapped page that the called function "returns" to (LR = SENTINEL | 1)

@@ -4,7 +4,7 @@ Flash = ``.isr_vector + .text + .rodata + .ARM.exidx + .data`` (the load image);
 RAM = ``.data + .bss + .stack`` (``arm-none-eabi-size -A``). The linker script is
 ``firmware_sim/fg_m4.ld``; the memory sizes come from :class:`MemoryConfig` (written to
 ``fg_m4_memory.ld`` in the build folder), so a model that does not fit fails at link time with
-:class:`~forestgen.errors.BudgetError`.
+:class:`~forestgen.core.errors.BudgetError`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from ..errors import BudgetError, ToolchainError
-from ..paths import firmware_dir
+from ..core.errors import BudgetError, ToolchainError
+from ..core.paths import firmware_dir
 from .toolchain import CPU_FLAGS, WARNING_FLAGS, Toolchain, find_toolchain
 
 OPT_FLAGS = ("-Os", "-ffunction-sections", "-fdata-sections")

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import VerificationError
+from ..core.errors import VerificationError
 from .cycles import CycleModel, estimate_cycles
 from .emulator import Emulator
 from .image import MemoryConfig, build_model_image
@@ -25,7 +25,7 @@ VARIANTS = ("table", "unrolled", "hybrid", "preorder")  # preorder = the table w
 
 def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
     """Nodes visited per row (leaves included) by a walk of all trees (vectorised over rows × trees)."""
-    from ..fixedpoint import decode_nodes
+    from ..fixed.fixedpoint import decode_nodes
 
     Xq = np.asarray(Xq, dtype=np.int64)
     total = np.zeros(Xq.shape[0], dtype=np.int64)
@@ -143,7 +143,7 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
             build_dir: Path | str | None = None) -> Measurement:
     """Build the export's walk (``variant=None``, read from the manifest) or the walk ``variant`` of
     ``forest``, emulate it on rows ``Xq`` and check == predict_q."""
-    from ..codegen import export_forest, read_manifest, validate_walk
+    from ..codegen.export import export_forest, read_manifest, validate_walk
 
     build = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_measure_"))
     manifest = read_manifest(export_dir, name)
@@ -197,9 +197,9 @@ def format_measurement(m: Measurement) -> str:
 
 def real_rows(forest: Any, n_rows: int) -> np.ndarray:
     """Quantized real feature rows (every k-th row of the bundled cycles) for the model's feature set."""
-    from ..data import load_cycles
-    from ..errors import DataError
-    from ..features import FEATURE_SETS, FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
+    from ..core.errors import DataError
+    from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
 
     names = tuple(forest.feature_names)
     match = [k for k, v in FEATURE_SETS.items() if v == names]

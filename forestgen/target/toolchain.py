@@ -9,7 +9,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Sequence
 
-from ..errors import ToolchainError
+from ..core.errors import ToolchainError
 
 INSTALL_HINT = "apt-get install --no-install-recommends gcc-arm-none-eabi"
 

@@ -14,7 +14,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..paths import templates_dir
+from ..core.paths import templates_dir
 from .toolchain import CPU_FLAGS, WARNING_FLAGS, find_toolchain
 
 _WRAPPER = ('#include "fg_runtime.h"\n'

@@ -3,7 +3,7 @@
  *
  * Fits one update segment (a bootstrap forest of regression trees) on one gait cycle, on the
  * device, and writes it as pre-order node words (docs/architecture.md). The algorithm is specified
- * in docs/fit-q.md; forestgen.fit_segment_q (forestgen/fit_q.py) is the Python reference and
+ * in docs/fit-q.md; forestgen.fit_segment_q (forestgen/fixed/fit_q.py) is the Python reference and
  * produces the same node words for every input.
  *
  *   X  int16, row-major n x n_features, in the model's input Q formats

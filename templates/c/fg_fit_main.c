@@ -1,4 +1,4 @@
-/* Host driver of fg_fit.h for the sanitizer tests (forestgen.fit_harness): reads one job from
+/* Host driver of fg_fit.h for the sanitizer tests (forestgen.codegen.fit_harness): reads one job from
  * stdin and writes the fitted segment to stdout, all little-endian:
  *
  *   in : the job header of fg_fit_job.h (nodes_cap: the node buffer's words); int16 X[n * n_features];

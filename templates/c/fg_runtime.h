@@ -110,7 +110,7 @@ typedef struct {
 
 /* Status codes of the loaders and validators (fg_segment.h, fg_ab.h). A fixed-size integer, not an
  * enum (whose size differs between compilers: 1 byte with gcc -fshort-enums, 4 with clang): the
- * type sits in structs shared across toolchains. Values are stable (forestgen.blob.Status). */
+ * type sits in structs shared across toolchains. Values are stable (forestgen.update.blob.Status). */
 typedef int32_t fg_status_t;
 #define FG_OK ((fg_status_t)0)
 #define FG_ERR_NULL ((fg_status_t)1)       /* a required pointer is NULL, or the blob is not 4-byte aligned */

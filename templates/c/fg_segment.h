@@ -7,7 +7,7 @@
  * fg_segment_validate() checks EVERYTHING once, before use, and returns the FIRST failed check;
  * the signature is verified right after the fixed header and the CRC, before any other field is
  * trusted. On success the returned fg_segment_t points into the blob (zero copy), so the hot path
- * fg_forest_predict() stays check-free. forestgen.blob.validate_blob() is the Python mirror:
+ * fg_forest_predict() stays check-free. forestgen.update.blob.validate_blob() is the Python mirror:
  * same checks, same order, same codes.
  *
  * Memory rule: the validator reads the blob only with byte loads (no alignment or aliasing
@@ -134,7 +134,7 @@ extern "C" {
 
 /* What the device accepts: the base model's ABI, identity and trusted key, plus budgets. */
 typedef struct {
-    uint32_t abi_id;               /* forestgen.blob.BaseAbi.abi_id of the compiled-in base model */
+    uint32_t abi_id;               /* forestgen.update.blob.BaseAbi.abi_id of the compiled-in base model */
     uint32_t n_features;           /* inputs of the base model (1..16) */
     uint32_t max_depth;            /* deepest tree accepted (capped at FG_SEGMENT_MAX_DEPTH) */
     uint32_t max_nodes;            /* memory budget: node words of one segment */

@@ -1,0 +1,74 @@
+"""Where the bundled data, the C templates, the firmware sources and the build cache live.
+
+``templates/c`` and ``firmware_sim`` sit at the repository top; the wheel maps them inside the
+package (``forestgen/templates/c``, ``forestgen/firmware_sim``; see ``pyproject.toml``). Each
+lookup takes the installed package's copy first, then the checkout's.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+PACKAGE_DIR = Path(__file__).resolve().parent.parent  # forestgen/
+REPO_DIR = PACKAGE_DIR.parent
+
+
+def _shipped(*parts: str) -> Path:
+    """``PACKAGE_DIR/parts`` (installed wheel) if it is a folder, else ``REPO_DIR/parts`` (checkout)."""
+    inside = PACKAGE_DIR.joinpath(*parts)
+    return inside if inside.is_dir() else REPO_DIR.joinpath(*parts)
+
+
+def datasets_dir() -> Path:
+    """Folder of the bundled real gait data (shipped as package data)."""
+    return PACKAGE_DIR / "datasets"
+
+
+def templates_dir() -> Path:
+    """Folder of the jinja2 C templates and runtime headers (``templates/c``)."""
+    path = _shipped("templates", "c")
+    if not path.is_dir():
+        from .errors import ExportError
+
+        raise ExportError(f"C templates not found in {PACKAGE_DIR} nor at {path}; reinstall forestgen "
+                          f"(pip install forestgen, or pip install -e . from a checkout)")
+    return path
+
+
+def firmware_dir() -> Path:
+    """Folder of the firmware-shaped C sources (``firmware_sim``)."""
+    path = _shipped("firmware_sim")
+    if not path.is_dir():
+        from .errors import ToolchainError
+
+        raise ToolchainError(f"firmware sources not found in {PACKAGE_DIR} nor at {path}; reinstall forestgen")
+    return path
+
+
+def vendor_dir() -> Path:
+    """Folder of third-party C sources fetched by ``install.sh`` (gitignored, shipped when present)."""
+    return PACKAGE_DIR / "_vendor"
+
+
+def cache_dir(what: str) -> Path:
+    """Per-user folder for compiled artefacts (``$FORESTGEN_CACHE`` or the temp folder) / ``what``;
+    never inside the package, which may be read-only once installed."""
+    base = os.environ.get("FORESTGEN_CACHE") or os.path.join(tempfile.gettempdir(), f"forestgen-{os.getuid()}")
+    return Path(base) / what
+
+
+def monocypher_dir() -> Path:
+    """Folder of the Monocypher 4.0.3 sources (``monocypher.c``, ``monocypher.h``, ``LICENSE.txt``)
+    that ``install.sh`` fetches (``python3 -m forestgen.core.vendor``): ``vendor_dir() / "monocypher"``,
+    else the per-user cache. Each file must match its pinned SHA-256."""
+    from .vendor import cache_vendor_dir, package_vendor_dir, verified
+
+    for path in (package_vendor_dir(), cache_vendor_dir()):
+        if verified(path):
+            return path
+    from .errors import ToolchainError
+
+    raise ToolchainError("Monocypher sources (Ed25519 verification of update blobs) are missing or altered: "
+                         "run `python3 -m forestgen.core.vendor` (part of install.sh)")

@@ -1,0 +1,254 @@
+"""Readable outputs of the protocol: a Markdown report beside the study's figures, JSON, plots."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..core.errors import OutputError
+from ..core.outputs import write_atomic
+from .protocol import STUDY_FIGURES
+
+
+def write_json(path: Path, obj: Any) -> Path:
+    """``obj`` as indented UTF-8 JSON (numpy values as Python numbers), written atomically."""
+    return write_atomic(path, json.dumps(obj, indent=1, default=_json_default, ensure_ascii=False) + "\n")
+
+
+def make_dir(folder: Path) -> Path:
+    """Create an output folder (and its parents); OutputError when that is impossible."""
+    try:
+        Path(folder).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create output folder {folder}: {exc.strerror}") from exc
+    if not Path(folder).is_dir():
+        raise OutputError(f"{folder} is not a folder")
+    return Path(folder)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (set, tuple)):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _fmt_p(entry: dict, key: str = "wilcoxon_vs_prev") -> str:
+    """``p (Holm p)`` of one Wilcoxon test of the summary, or empty."""
+    w = entry.get(key)
+    if w is None:
+        return ""
+    return f"{w['p']:.3g} ({w['p_holm']:.3g})" if "p_holm" in w else f"{w['p']:.3g}"
+
+
+def _design_title(design: str, titles: dict) -> str:
+    if design.startswith("cross-speed "):
+        direction = design.split(" ", 1)[1]
+        which = "comfortable → fast, the study's direction" if direction == "C4→C5" else (
+            "fast → comfortable" if direction == "C5→C4" else direction)
+        return f"Cross-speed {direction} ({which}): adapt on one speed's 2 cycles, score on the other speed's"
+    return titles.get(design, design)
+
+
+def _widened_line(w: dict) -> str:
+    """How many normative windows had to be widened (docs/protocol.md), and which."""
+    cycles = "; ".join(f"{c['cycle']} {c['speed_m_s']:.2f} m/s → ±{c['window_m_s']:g} m/s ({c['n_reference']} cycles)"
+                       for c in w["widened"])
+    return (f"Normative window ±{w['window_m_s']:g} m/s widened (doubled until a reference cycle is in it) for "
+            f"{len(w['widened'])} of {w['n_cycles']} cycles" + (f": {cycles}." if cycles else "."))
+
+
+def protocol_markdown(result: dict) -> str:
+    """The protocol's Markdown report: per design and policy, one row per iteration."""
+    s = result["summary"]
+    cfg = result["config"]
+    lines = [
+        "# Protocol results (real data: Schreiber & Moissenet 2019 subset)",
+        "",
+        f"Feature set `{cfg['feature_set']}`; base {cfg['n_estimators']} trees depth {cfg['max_depth']}; "
+        f"updates {cfg['update_n_estimators']} trees depth {cfg['update_max_depth']}; "
+        f"{len(result['subjects'])} test subjects (leave-one-subject-out); {result['elapsed_s']:.0f} s.",
+        "",
+    ]
+    mc = s.get("multiple_comparisons")
+    if mc:
+        lines += [
+            f"Statistics: Wilcoxon signed-rank tests on per-subject mean R² (paired by subject), k vs k−1, "
+            f"k vs the base (k = 0), and the pure individual model vs each policy's final hybrid; p-values in "
+            f"parentheses are {mc['method']}-corrected over all {mc['n_tests']} tests of this report.",
+            "",
+            "Speed-aware: the same models predicting with the base plus only the segments fitted in the scored "
+            "cycle's speed band (stride time < 1.0 s = fast), beside plain averaging over all segments.",
+            "",
+            "Policies: ζ = 0.95 is forestgen's default update threshold (`HybridForestRegressor(policy=None)`), "
+            "not the study's: the study used ζ = 0.99 (row `ζ=0.99`).",
+            "",
+        ]
+    if s["designs"].get("held-out"):
+        lines += _study_side_by_side(s["designs"])
+    titles = {
+        "held-out": "Held-out cycle, adaptation stream = the subject's 3 other cycles in every rotation",
+        "remaining": "The study's design: every rotation of the 4 cycles, state k scored on the 4 − k cycles not yet shown (the scored set shrinks)",
+        "same-speed": "Same speed: adapt on one cycle, score on the other cycle of the same speed (closest to the study)",
+        "cross-speed": "Cross-speed: adapt on one speed's 2 cycles, score on the other speed's",
+        "normative": "Amputee variant: stream targets = normative torque; R² vs the subject's own torque (and vs the normative target)",
+    }
+    for design, per_policy in s["designs"].items():
+        lines += [f"## {_design_title(design, titles)}", ""]
+        has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
+        has_band = any("r2_speed_aware_mean" in e for rows in per_policy.values() for e in rows)
+        head = ("| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms "
+                "| predict ms/cycle | Wilcoxon p k vs k−1 (Holm) | p k vs 0 (Holm) |")
+        if has_norm:
+            head += " R² vs normative |"
+        if has_band:
+            head += " R² speed-aware mean / median, p vs plain (Holm) |"
+        lines += [head, "|" + "---|" * (head.count("|") - 1)]
+        for policy, rows in per_policy.items():
+            for e in rows:
+                row = (
+                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {e['r2_subject_median']:.3f} | "
+                    f"{e['rmse_mean']:.3f} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
+                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_p(e)} | {_fmt_p(e, 'wilcoxon_vs_base')} |"
+                )
+                if has_norm:
+                    row += f" {e.get('r2_vs_normative_mean', float('nan')):.3f} |"
+                if has_band:
+                    row += (f" {e.get('r2_speed_aware_mean', float('nan')):.3f} / {e.get('r2_speed_aware_median', float('nan')):.3f}"
+                            f" {_fmt_p(e, 'wilcoxon_speed_aware')} |")
+                lines.append(row)
+        lines.append("")
+        if design == "normative" and result.get("normative_windows"):
+            lines += [_widened_line(result["normative_windows"]), ""]
+    if "individual" in s:
+        i = s["individual"]
+        lines += [
+            "## Pure individual model (100 trees depth 10 on the 3 stream cycles, scored on the held-out cycle)",
+            "",
+            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; RMSE {i['rmse_mean']:.3f} N·m/kg.",
+            "",
+        ]
+        if i.get("wilcoxon_vs_hybrid"):
+            lines += ["| hybrid policy (final k, held-out) vs individual | median Δ R² (hybrid − individual) | subjects | p (Holm) |",
+                      "|---|---|---|---|"]
+            for policy, w in i["wilcoxon_vs_hybrid"].items():
+                lines.append(f"| {policy} | {w['median_diff']:+.3f} | {w['n_subjects']} | {_fmt_p({'w': w}, 'w')} |")
+            lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def _study_side_by_side(designs: dict) -> list[str]:
+    held = designs["held-out"]
+    always = held.get("always (ζ=1.0)") or next(iter(held.values()))
+    base = always[0]["r2_mean"]
+    final = always[-1]["r2_mean"]
+    lines = [
+        "## Side by side with the study (Dey et al.)",
+        "",
+        "| figure | study | here |",
+        "|---|---|---|",
+        f"| base model R² (inter-individual) | {STUDY_FIGURES['base_r2']:.2f} | {base:.3f} |",
+        f"| R² after updates (held-out design, k = {always[-1]['iteration']}) | {STUDY_FIGURES['after_updates_r2']:.2f} | {final:.3f} |",
+    ]
+    same = designs.get("same-speed", {}).get("always (ζ=1.0)")
+    if same:
+        lines.append(f"| R² after 1 update at the same speed (same-speed design) | — | {same[0]['r2_mean']:.3f} → {same[-1]['r2_mean']:.3f} |")
+    z = held.get("ζ=0.95")
+    if z:
+        cost = 100.0 * (final - z[-1]["r2_mean"]) / max(abs(final), 1e-12)
+        trees = f"{z[-1]['trees_mean']:.0f} vs {always[-1]['trees_mean']:.0f} trees"
+        lines.append(f"| R² cost of ζ = 0.95 vs always updating | {STUDY_FIGURES['zeta_0.95_r2_cost_pct']:.1f} % | {cost:.1f} % ({trees}) |")
+    lines.append("")
+    return lines
+
+
+def pyplot():
+    """matplotlib.pyplot on the non-interactive Agg backend (no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: Path) -> Path:
+    """Lay out, save (110 dpi PNG, atomically) and close a figure."""
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    pyplot().close(fig)
+    return write_atomic(path, buf.getvalue())
+
+
+def write_outputs(out_dir: Path, stem: str, result: dict, markdown: str, plots, echo: bool = True) -> list[str]:
+    """``stem.json`` + ``stem.md`` (atomic) and the figures of ``plots(result, out_dir)``; with
+    ``echo`` the Markdown and the written paths are printed too."""
+    out_dir = make_dir(Path(out_dir))
+    write_json(out_dir / f"{stem}.json", result)
+    write_atomic(out_dir / f"{stem}.md", markdown)
+    figures = [str(p) for p in plots(result, out_dir)]
+    if echo:
+        print(markdown)
+        print(f"wrote {out_dir / stem}.json, {stem}.md and figures: {', '.join(figures)}")
+    return figures
+
+
+def protocol_plots(result: dict, out_dir: Path) -> list[Path]:
+    """R²/RMSE vs iteration per policy, time vs iteration, predicted-vs-target curves (if present)."""
+    plt = pyplot()
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    designs = result["summary"]["designs"]
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
+    held = designs.get("held-out", {})
+    for policy, rows in held.items():
+        k = [e["iteration"] for e in rows]
+        axes[0].plot(k, [e["r2_mean"] for e in rows], marker="o", label=policy)
+        axes[1].plot(k, [e["rmse_mean"] for e in rows], marker="o", label=policy)
+        axes[2].plot(k, [e["trees_mean"] for e in rows], marker="o", label=policy)
+    axes[0].axhline(0.98, color="grey", ls=":", lw=1, label="study after updates (0.98)")
+    axes[0].axhline(0.86, color="grey", ls="--", lw=1, label="study base (0.86)")
+    for ax, t in zip(axes, ("R² on held-out cycle", "RMSE (N·m/kg)", "trees in model")):
+        ax.set_xlabel("update iteration k")
+        ax.set_title(t)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    paths.append(save_figure(fig, out_dir / "accuracy_per_update.png"))
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for policy, rows in held.items():
+        k = [e["iteration"] for e in rows]
+        axes[0].plot(k[1:], [e["fit_ms_mean"] for e in rows[1:]], marker="o", label=policy)
+        axes[1].plot(k, [e["predict_ms_mean"] for e in rows], marker="o", label=policy)
+    axes[0].set_title("update fit time (ms, when updated)")
+    axes[1].set_title("prediction time per 200-sample cycle (ms, Python)")
+    for ax in axes:
+        ax.set_xlabel("update iteration k")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    paths.append(save_figure(fig, out_dir / "time_per_update.png"))
+
+    curves = result.get("curves")
+    if curves:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        pct = np.linspace(0, 100, len(curves["target"]))
+        ax.plot(pct, curves["target"], color="k", lw=2, label="measured torque")
+        for label, y in curves["predictions"].items():
+            ax.plot(pct, y, label=label)
+        ax.set_xlabel("gait cycle (%)")
+        ax.set_ylabel("ankle torque (N·m/kg, plantar-flexion +)")
+        ax.set_title(curves["title"])
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        paths.append(save_figure(fig, out_dir / "torque_curves.png"))
+    return paths

@@ -1,0 +1,381 @@
+"""Host driver of the C update loader and A/B slots (``templates/c/fg_segment.h``,
+``firmware_sim/ab/``), built with cffi: a simulated flash device with power cuts.
+
+:class:`AbDevice` is one device: base model compiled in, two update slots and commit records in
+a simulated flash. ``install`` / ``confirm`` / ``boot`` call the firmware code; ``power_cut_at``
+makes the n-th flash operation the last one. :func:`c_validate` runs ``fg_segment_validate()``.
+Two builds: the production loader, and ``dev=True`` (``-DFG_ALLOW_UNSIGNED_DEV``, accepts unsigned
+blobs). Both compile Monocypher (``forestgen.core.paths.monocypher_dir``) for Ed25519.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+import zlib
+from dataclasses import dataclass
+from enum import IntEnum
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
+from ..core.cbuild import compile_module, load_module
+from ..core.errors import ToolchainError, VerificationError
+from ..core.paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
+from ..target.toolchain import WARNING_FLAGS
+
+C_FLAGS = [*WARNING_FLAGS, "-O1"]
+AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
+AB_HEADERS = ("fg_ab.h", "fg_flash_sim.h")
+LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
+DEV_DEFINE = "FG_ALLOW_UNSIGNED_DEV"
+
+_CDEF_TYPES = """
+typedef int32_t fg_status_t;
+typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
+                 uint16_t weight; uint8_t layout; uint8_t n_features; uint16_t n_heap;
+                 const int16_t *leaves; uint32_t heap_depth; } fg_segment_t;
+typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
+                 uint32_t max_total_trees; const uint8_t *public_key; const uint8_t *base_id;
+                 uint32_t min_security_counter; const uint8_t *local_key; } fg_abi_t;
+typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
+typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
+typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
+                 uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; uint32_t bank_size;
+                 uint32_t tick_banks; const volatile uint32_t *tick_hold; } fg_flash_t;
+typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
+                 uint32_t security_counter; } fg_ab_record_t;
+typedef int... fg_ab_boot_t;
+typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
+                 uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error;
+                 uint32_t security_floor; ...; } fg_ab_t;
+typedef struct { uint32_t slot, pos, flushed, erased, hole, hole_len, open; fg_status_t status; ...; } fg_ab_stage_t;
+"""
+_CDEF_FUNCS = """
+fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
+                                fg_segment_t *out);
+fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight);
+uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n);
+void fg_sha512_init(fg_sha512_t *c);
+void fg_sha512_update(fg_sha512_t *c, const uint8_t *p, uint32_t n);
+void fg_sha512_final(fg_sha512_t *c, uint8_t digest[64]);
+void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t key[32]);
+fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg, uint32_t len);
+const char *fg_status_str(fg_status_t st);
+int sizeof_fg_status(void);
+int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight, const int16_t *x);
+fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
+                       const fg_segment_t *base, uint32_t n_base);
+fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
+fg_status_t fg_ab_confirm(fg_ab_t *ab);
+fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s);
+fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data, uint32_t n);
+fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
+fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
+fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
+int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+#define FG_AB_MAX_SEGS ...
+#define FG_AB_NO_SLOT ...
+#define FG_AB_STATE_TEST ...
+#define FG_AB_STATE_CONFIRMED ...
+"""
+
+
+class BootKind(IntEnum):
+    """How a boot chose its model (``fg_ab_boot_t``)."""
+
+    BASE = 0
+    CONFIRMED = 1
+    ROLLBACK = 2
+    FALLBACK = 3
+
+
+def _sources_digest(dev: bool, heap_only: bool = False) -> str:
+    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}"
+                        + (" heap_only" if heap_only else "")).encode())
+    for p in [templates_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
+             [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
+        h.update(p.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@lru_cache(maxsize=4)
+def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
+    """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
+    builds the loader with -DFG_ALLOW_UNSIGNED_DEV, ``heap_only`` with -DFG_WALK_HEAP_ONLY (the walk
+    without pair and pre-order code: the loader refuses every blob that is not all heap trees)."""
+    ab = firmware_dir() / "ab"
+    mono = monocypher_dir()
+    tag = ("dev_" if dev else "") + ("heap_" if heap_only else "")
+    ffi, lib = build_module(f"_fg_ab_{tag}{_sources_digest(dev, heap_only)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
+                            '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
+                            [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [templates_dir(), ab, mono],
+                            C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []) + (["-DFG_WALK_HEAP_ONLY"] if heap_only else []),
+                            "the C loader")
+    _check_status_values(lib)
+    return ffi, lib
+
+
+def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequence[Path], include_dirs: Sequence[Path],
+                 flags: Sequence[str], what: str, link_flags: Sequence[str] = ()) -> tuple[Any, Any]:
+    """Compile (once: cached under ``paths.cache_dir(cache)`` by ``name``) and import a cffi module whose
+    cdef is ``cdef`` plus the ``fg_status_t`` codes; ToolchainError naming ``what`` if it fails."""
+    try:
+        import cffi
+    except ImportError as exc:  # pragma: no cover - cffi is a dependency
+        raise ToolchainError(f"cffi is needed to run {what} (pip install cffi)") from exc
+
+    out = cache_dir(cache)
+    out.mkdir(parents=True, exist_ok=True)
+    built = sorted(out.glob(f"{name}*.so"))
+    if not built:
+        ffi = cffi.FFI()
+        consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
+        ffi.cdef(cdef + consts)
+        ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
+                       extra_compile_args=list(flags), extra_link_args=list(link_flags))
+        built = [out / f"{name}.so"]
+        compile_module(ffi, built[0], f"building {what}")
+    module = load_module(built[0], name)
+    return module.ffi, module.lib
+
+
+def _check_status_values(lib: Any) -> None:
+    for s in Status:
+        c = getattr(lib, f"FG_{'OK' if s == Status.OK else 'ERR_' + s.name}")
+        if c != int(s):
+            raise VerificationError(f"fg_status_t {s.name} is {c} in C but {int(s)} in forestgen.update.blob.Status")
+
+
+class _CAbi:
+    """An ``fg_abi_t`` and the key / base id buffers it points to (kept alive together)."""
+
+    def __init__(self, ffi: Any, abi: Any, limits: LoaderLimits, trust: Trust) -> None:
+        self.c = ffi.new("fg_abi_t *")
+        self.c.abi_id, self.c.n_features, self.c.max_depth = abi.abi_id, abi.n_features, limits.max_depth
+        self.c.max_nodes = min(limits.max_nodes, 0xFFFFFFFF)
+        self.c.max_total_trees = min(limits.max_total_trees, 0xFFFFFFFF)
+        self._key = ffi.new("uint8_t[32]", trust.public_key) if trust.public_key is not None else ffi.NULL
+        self._base = ffi.new("uint8_t[32]", bytes(trust.base_id)) if trust.base_id is not None else ffi.NULL
+        self.c.public_key, self.c.base_id = self._key, self._base
+        self._local = ffi.new("uint8_t[32]", bytes(trust.local_key)) if trust.local_key is not None else ffi.NULL
+        self.c.local_key = self._local
+        self.c.min_security_counter = min(int(trust.min_counter), 0xFFFFFFFF)
+
+
+def aligned_copy(ffi: Any, data: bytes) -> Any:
+    """``data`` in a fresh 4-byte-aligned C buffer of exactly ``len(data)`` bytes (kept alive by the result)."""
+    buf = ffi.new("uint32_t[]", max(1, (len(data) + 3) // 4))
+    ffi.memmove(buf, data, len(data))
+    return buf
+
+
+def c_validate(data: bytes, base_abi: Any, limits: LoaderLimits = LoaderLimits(),
+               totals: Totals = Totals(), trust: Trust = Trust(), heap_only: bool = False) -> tuple[Status, Totals]:
+    """Run the C ``fg_segment_validate()`` on ``data`` (the dev build if ``trust.allow_unsigned``, the
+    heap-only build if ``heap_only``); returns its status and the totals after."""
+    ffi, lib = load_lib(trust.allow_unsigned, heap_only)
+    buf = aligned_copy(ffi, data)
+    t = ffi.new("fg_totals_t *", [totals.n_trees, totals.total_weight, totals.leaf_mass])
+    seg = ffi.new("fg_segment_t *")
+    abi = _CAbi(ffi, base_abi, limits, trust)
+    st = lib.fg_segment_validate(ffi.cast("uint8_t *", buf), len(data), abi.c, t, seg)
+    return Status(st), Totals(t.n_trees, t.total_weight, t.leaf_mass)
+
+
+def c_sha512(data: bytes) -> bytes:
+    """SHA-512 of ``data`` computed by ``fg_sha512.h``."""
+    ffi, lib = load_lib()
+    ctx = ffi.new("fg_sha512_t *")
+    out = ffi.new("uint8_t[64]")
+    lib.fg_sha512_init(ctx)
+    lib.fg_sha512_update(ctx, data, len(data))
+    lib.fg_sha512_final(ctx, out)
+    return bytes(ffi.buffer(out, 64))
+
+
+def c_ed25519_verify(public_key: bytes, signature: bytes, message: bytes) -> bool:
+    """The device's ``fg_ed25519_verify`` (fg_sha512 + Monocypher) on host."""
+    ffi, lib = load_lib()
+    msg = ffi.new("uint8_t[]", max(1, len(message)))
+    ffi.memmove(msg, message, len(message))
+    return lib.fg_ed25519_verify(bytes(signature), bytes(public_key), msg, len(message)) == Status.OK
+
+
+def c_local_seal(data: bytes, key: bytes) -> bytes:
+    """``fg_blob_local_seal`` (key id, keyed BLAKE2b MAC, CRC) applied by the C loader header."""
+    ffi, lib = load_lib()
+    buf = ffi.new("uint8_t[]", bytes(data))
+    lib.fg_blob_local_seal(buf, len(data), bytes(key))
+    return bytes(ffi.buffer(buf, len(data)))
+
+
+def c_crc32(data: bytes) -> int:
+    """CRC-32 of ``data`` computed by the C implementation in fg_segment.h."""
+    ffi, lib = load_lib()
+    return int(lib.fg_crc32_update(0, data, len(data)))
+
+
+@dataclass(frozen=True)
+class FlashGeometry:
+    """Simulated flash: sector (erase) size, program unit, sectors per update slot; the board's bank
+    descriptor (``fg_flash_t``): banks of ``bank_size`` bytes from the region's start (0: none declared)
+    and ``tick_banks``, the banks the tick reads outside the slots (bit b = bank b)."""
+
+    sector_size: int = 1024
+    prog_unit: int = 8
+    slot_sectors: int = 8
+    bank_size: int = 0
+    tick_banks: int = 0
+
+    @property
+    def size(self) -> int:
+        return (2 + 2 * self.slot_sectors) * self.sector_size
+
+
+class AbDevice:
+    """A simulated device: base segments and trusted key in 'ROM', A/B slots + commit records in flash.
+
+    ``public_key`` (32 bytes) is the key blobs must be signed with, ``local_key`` the board's own
+    secret for the segments it fits itself (sig_kind 2); ``dev=True`` runs the loader
+    built with -DFG_ALLOW_UNSIGNED_DEV; ``libs`` = another cffi build holding the same loader
+    (``forestgen.firmware.personalise_c``). The base identity is computed from ``base_segments``."""
+
+    def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
+                 geometry: FlashGeometry = FlashGeometry(), *, public_key: bytes | None = None,
+                 dev: bool = False, local_key: bytes | None = None, libs: tuple[Any, Any] | None = None) -> None:
+        self.ffi, self.lib = libs if libs is not None else load_lib(dev)
+        self.geometry = geometry
+        self.n_features = base_abi.n_features
+        self.base_id = base_identity(base_segments, base_abi)
+        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id, local_key=local_key))
+        self._abi = self._abi_keep.c
+        self._keep: list[Any] = []
+        self._base = self.ffi.new("fg_segment_t[]", len(base_segments))
+        for c, s in zip(self._base, base_segments):
+            nodes = self.ffi.new("uint32_t[]", [int(w) for w in np.asarray(s.nodes, dtype=np.uint32)])
+            roots = self.ffi.new("uint32_t[]", [int(r) for r in np.asarray(s.roots, dtype=np.uint32)])
+            self._keep += [nodes, roots]
+            c.nodes, c.roots, c.n_nodes, c.n_trees, c.weight = nodes, roots, len(nodes), int(s.n_trees), int(s.weight)
+        self._mem = self.ffi.new("uint8_t[]", geometry.size)
+        self.ffi.memmove(self._mem, b"\xff" * geometry.size, geometry.size)
+        self._flash = self.ffi.new("fg_flash_t *")
+        self._flash.mem, self._flash.size = self._mem, geometry.size
+        self._flash.sector_size, self._flash.prog_unit = geometry.sector_size, geometry.prog_unit
+        self._flash.bank_size, self._flash.tick_banks = geometry.bank_size, geometry.tick_banks
+        self._ab = self.ffi.new("fg_ab_t *")
+        self._image: Any = None
+        self.boot()
+
+    # -- power and flash
+    def power_cut_at(self, op: int, tear_bytes: int = 0) -> None:
+        """Cut power during the ``op``-th flash operation from now (1 = the next one)."""
+        self._flash.cut_at = self._flash.ops + op if op > 0 else 0
+        self._flash.tear_bytes = tear_bytes
+
+    @property
+    def flash_ops(self) -> int:
+        """Erase/program operations performed since the device was created."""
+        return int(self._flash.ops)
+
+    @property
+    def powered(self) -> bool:
+        return not self._flash.dead
+
+    def flash_image(self) -> bytes:
+        return bytes(self.ffi.buffer(self._mem, self.geometry.size))
+
+    def restore_flash(self, content: bytes) -> None:
+        """Overwrite the simulated flash contents (to replay a scenario from a snapshot)."""
+        self.ffi.memmove(self._mem, content, self.geometry.size)
+
+    # -- firmware calls
+    def boot(self) -> Status:
+        """Power on (restore power, clear RAM) and run ``fg_ab_boot``."""
+        self._flash.dead, self._flash.cut_at = 0, 0
+        self._ab = self.ffi.new("fg_ab_t *")
+        return Status(self.lib.fg_ab_boot(self._ab, self._flash, self.geometry.slot_sectors, self._abi,
+                                          self._base, len(self._base)))
+
+    def install(self, image: bytes) -> Status:
+        """Install an update image (blobs back to back) and run it as a trial."""
+        self._image = aligned_copy(self.ffi, image)
+        return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
+
+    def stage(self, image: bytes, chunk: int = 1000, header: int = 128) -> Status:
+        """Install ``image`` through the staging API (``fg_ab_stage_*``), as a device streams an image too
+        large for RAM: its first ``header`` bytes reserved and programmed last, the rest written in
+        ``chunk``-byte pieces, then validated in flash and committed as a trial. The first failing
+        call's status (the stage is sticky: a failure mid-way is what commit returns)."""
+        s = self.ffi.new("fg_ab_stage_t *")
+        lib, ab = self.lib, self._ab
+        st = lib.fg_ab_stage_begin(ab, s)
+        if st == Status.OK and header:
+            st = lib.fg_ab_stage_reserve(ab, s, header)
+        for off in range(header, len(image), chunk):
+            if st == Status.OK:
+                st = lib.fg_ab_stage_write(ab, s, image[off : off + chunk], len(image[off : off + chunk]))
+        if st == Status.OK and header:
+            st = lib.fg_ab_stage_fill(ab, s, 0, image[:header], header)
+        if st == Status.OK:
+            st = lib.fg_ab_stage_commit(ab, s)
+        return Status(st)
+
+    def confirm(self) -> Status:
+        return Status(self.lib.fg_ab_confirm(self._ab))
+
+    def predict(self, Xq: np.ndarray) -> np.ndarray:
+        """Active model's int32 outputs for int16 rows ``Xq`` (n, n_features)."""
+        X = np.ascontiguousarray(Xq, dtype=np.int16).reshape(-1, self.n_features)
+        x = self.ffi.new("int16_t[]", self.n_features)
+        out = np.empty(X.shape[0], dtype=np.int32)
+        for i, row in enumerate(X):
+            self.ffi.memmove(x, row.tobytes(), 2 * self.n_features)
+            out[i] = self.lib.fg_ab_predict(self._ab, x)
+        return out
+
+    # -- state
+    @property
+    def state(self) -> dict[str, Any]:
+        """Active slot (-1: base only), seq of its record, segments, trial flag, boot kind, last error,
+        the active image's security counter and the highest confirmed one (the floor)."""
+        a = self._ab
+        base_only = a.active.slot == self.lib.FG_AB_NO_SLOT
+        return {"slot": -1 if base_only else int(a.active.slot),
+                "record_seq": int(a.active.seq), "n_segments": int(a.n_segs), "trial": int(a.trial),
+                "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight),
+                "security_counter": 0 if base_only else int(a.active.security_counter),
+                "security_floor": int(a.security_floor)}
+
+    def records(self) -> list[dict[str, int]]:
+        """Every complete commit record in flash (Python decoder of the 32-byte record)."""
+        return read_records(self.flash_image(), self.geometry)
+
+
+RECORD_MAGIC = 0x52434746  # "FGCR"
+RECORD = struct.Struct("<IIIIBBHI4sI")  # magic seq image_len image_crc slot state n_blobs counter pad crc
+STATE_NAMES = {1: "TEST", 2: "CONFIRMED"}
+
+
+def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, int]]:
+    """Decode the valid commit records of both record sectors (as ``fg__ab_record_decode``)."""
+    out = []
+    for sector in (0, 1):
+        for i in range(geometry.sector_size // RECORD.size):
+            off = sector * geometry.sector_size + i * RECORD.size
+            magic, seq, ilen, icrc, slot, state, nb, counter, _, crc = RECORD.unpack_from(flash, off)
+            if magic != RECORD_MAGIC or zlib.crc32(flash[off : off + 28]) != crc or slot > 1 or state not in STATE_NAMES:
+                continue
+            out.append({"sector": sector, "seq": seq, "slot": slot, "state": state, "image_len": ilen,
+                        "n_blobs": nb, "security_counter": counter})
+    return sorted(out, key=lambda r: r["seq"])
+
+
+def build_image(blobs: Sequence[bytes]) -> bytes:
+    """An update image for one slot: blobs back to back (each a multiple of 4 bytes)."""
+    if any(len(b) % 4 or len(b) < HEADER_SIZE for b in blobs):
+        raise VerificationError("every blob must be a whole blob (multiple of 4 bytes)")
+    return b"".join(blobs)
