@@ -24,14 +24,14 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-
 from bench_isrproof import write_table
 
-from forestgen.device import personalise as P
-from forestgen.update.blob import BaseAbi
 from forestgen.codegen.export import export_forest
+from forestgen.device import personalise as P
 from forestgen.device.features import DeviceFeatureConfig
-from forestgen.firmware.qemu import qemu_personalise, qemu_replay
+from forestgen.firmware.personalise_qemu import qemu_personalise
+from forestgen.firmware.qemu import qemu_replay
+from forestgen.update.blob import BaseAbi
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))

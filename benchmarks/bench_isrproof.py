@@ -20,9 +20,9 @@ import tempfile
 from pathlib import Path
 
 from forestgen.device import personalise as P
-from forestgen.update.blob import BaseAbi, Status
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
+from forestgen.update.blob import BaseAbi, Status
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))

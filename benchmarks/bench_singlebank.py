@@ -27,9 +27,9 @@ import numpy as np
 from bench_isrproof import status_note, write_table
 
 from forestgen.device import personalise as P
-from forestgen.update.blob import BaseAbi
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.firmware.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+from forestgen.update.blob import BaseAbi
 
 SUBJECT = "2014001"
 KEY = bytes(range(32))

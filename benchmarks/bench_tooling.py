@@ -27,9 +27,10 @@ import numpy as np
 from sklearn.ensemble import RandomForestRegressor
 
 from forestgen.codegen.export import export
-from forestgen.data.gait import load_cycles
+from forestgen.codegen.harness import build_harness
+from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.data.features import FeatureConfig, build_dataset
-from forestgen.codegen.harness import STRICT_FLAGS, build_harness
+from forestgen.data.gait import load_cycles
 
 N_SINGLE = 300
 
@@ -61,7 +62,7 @@ def best_of(fn, repeats: int = 3) -> float:
 
 def host_compile_seconds(export_dir: Path, name: str) -> float:
     t = time.perf_counter()
-    subprocess.run(["gcc", *STRICT_FLAGS, "-O2", "-c", str(export_dir / f"{name}.c"), "-o",
+    subprocess.run(["gcc", *WARNING_FLAGS, "-O2", "-c", str(export_dir / f"{name}.c"), "-o",
                     str(export_dir / f"{name}.o")], check=True)
     return time.perf_counter() - t
 

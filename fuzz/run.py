@@ -26,10 +26,10 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from forestgen.update.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
-from forestgen.update.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from forestgen.core.errors import ToolchainError  # noqa: E402
 from forestgen.core.paths import cache_dir, monocypher_dir, templates_dir  # noqa: E402
+from forestgen.update.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
+from forestgen.update.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
 
 MONOCYPHER_FLAGS = [f for f in C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion") and not f.startswith("-O")]

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from forestgen.fixed.fixedpoint import FixedPointForest, FixedSegment
+from forestgen.fixed.nodeword import encode_nodes
 from forestgen.update.blob import BaseAbi, Trust, base_identity, split_image, write_segment_blob
-from forestgen.fixed.fixedpoint import FixedPointForest, FixedSegment, encode_nodes
 from forestgen.update.signing import SigningKey
 
 TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed

@@ -13,8 +13,8 @@ import forestgen
 
 def base_and_bad_update(base_dir: Path, upd_dir: Path, base_name: str, upd_name: str, n_trees: int = 10):
     """(base export dir, base FixedPointForest, update export dir, update FixedPointForest)."""
-    from forestgen.data.gait import load_cycles
     from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
 
     ds = build_dataset(load_cycles(), FeatureConfig("study4"))
     train = ds.groups != "2014001"

@@ -10,11 +10,11 @@ import sys
 import numpy as np
 import pytest
 
+from forestgen.core.errors import VerificationError
+from forestgen.core.paths import REPO_DIR
 from forestgen.update import blob as fb
 from forestgen.update.abslots import AbDevice, BootKind, FlashGeometry, build_image
 from forestgen.update.blob import BaseAbi, Status
-from forestgen.core.errors import VerificationError
-from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -236,8 +236,8 @@ def test_build_image_refuses_partial_blobs(model):
 
 def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
     """HybridForestRegressor -> quantize -> export_blobs -> install/confirm/boot == predict_q."""
-    from forestgen.forest.hybrid import HybridForestRegressor
     from forestgen.fixed.fixedpoint import quantize
+    from forestgen.forest.hybrid import HybridForestRegressor
 
     rng = np.random.default_rng(0)
     X = rng.normal(size=(300, 4))

@@ -13,13 +13,14 @@ import sys
 
 import numpy as np
 import pytest
+from test_fixedpoint import gait_like
 
 from forestgen.cli import main
 from forestgen.codegen.export import export
-from forestgen.forest.hybrid import HybridForestRegressor
 from forestgen.data.features import FEATURE_UNITS, FeatureConfig
+from forestgen.forest.hybrid import HybridForestRegressor
 from forestgen.forest.modelio import feature_pipeline, save_model
-from test_fixedpoint import gait_like
+
 
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):

@@ -11,12 +11,12 @@ import zlib
 import numpy as np
 import pytest
 
-from forestgen.update import blob as fb
-from forestgen.update.abslots import c_crc32, c_validate, load_lib, aligned_copy
-from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, check_blob, reseal
 from forestgen.cli import main
 from forestgen.core.errors import ExportError, ForestgenError
 from forestgen.core.paths import REPO_DIR
+from forestgen.update import blob as fb
+from forestgen.update.abslots import aligned_copy, c_crc32, c_validate, load_lib
+from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, check_blob, reseal
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -10,10 +10,10 @@ import sys
 import numpy as np
 import pytest
 
+from forestgen.core.paths import REPO_DIR
 from forestgen.update import blob as fb
 from forestgen.update.abslots import aligned_copy, c_validate, load_lib
 from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, check_blob, reseal, validate_blob
-from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -9,10 +9,10 @@ import sys
 import numpy as np
 import pytest
 
-from forestgen.target import blobcost as bc
-from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob, export_blobs
 from forestgen.core.errors import ExportError, VerificationError
 from forestgen.core.paths import REPO_DIR
+from forestgen.target import blobcost as bc
+from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob, export_blobs
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -6,13 +6,13 @@ import subprocess
 import numpy as np
 import pytest
 from sklearn.ensemble import GradientBoostingRegressor, RandomForestRegressor
+from test_fixedpoint import _leaf, gait_like, hybrid, sk_trees
 
 from forestgen import cli
 from forestgen.codegen.export import export, load_export, validate_name
+from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.core.errors import ExportError, QuantizationError
-from forestgen.codegen.harness import STRICT_FLAGS
 from forestgen.core.paths import templates_dir
-from test_fixedpoint import _leaf, gait_like, hybrid, sk_trees
 
 ARM = ["arm-none-eabi-gcc", "-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Os", "-c"]
 
@@ -26,7 +26,7 @@ def small():
 
 
 def _compile(cmd_prefix, out_dir, name, tmp_path):
-    cmd = [*cmd_prefix, *STRICT_FLAGS, "-pedantic", "-I", str(out_dir), str(out_dir / f"{name}.c"),
+    cmd = [*cmd_prefix, *WARNING_FLAGS, "-pedantic", "-I", str(out_dir), str(out_dir / f"{name}.c"),
            "-o", str(tmp_path / f"{name}.o")]
     if "-c" not in cmd:
         cmd.insert(1, "-c")
@@ -154,7 +154,7 @@ def test_cli_export(tmp_path, capsys):
 
 
 def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path):
-    from forestgen.fixed.fixedpoint import encode_nodes
+    from forestgen.fixed.nodeword import encode_nodes
 
     src = tmp_path / "nodes.c"
     src.write_text(
@@ -170,16 +170,16 @@ def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path
         "    return bad != 0u;\n}\n"
     )
     exe = tmp_path / "nodes"
-    subprocess.run(["gcc", *STRICT_FLAGS, "-I", str(templates_dir()), str(src), "-o", str(exe)], check=True)
+    subprocess.run(["gcc", *WARNING_FLAGS, "-I", str(templates_dir()), str(src), "-o", str(exe)], check=True)
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
     assert out[0] == "0" and int(out[1], 16) == int(encode_nodes([17], [3], [-5])[0])
 
 
 def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
-    from forestgen.update.blob import BaseAbi, Status, check_blob, read_blob
     from forestgen.forest.hybrid import HybridForestRegressor
     from forestgen.forest.modelio import save_model
     from forestgen.forest.policies import policy_from_spec
+    from forestgen.update.blob import BaseAbi, Status, check_blob, read_blob
 
     X, y = gait_like(400)
     model = HybridForestRegressor(n_estimators=4, max_depth=4, update_n_estimators=3, update_max_depth=5,
@@ -217,7 +217,7 @@ def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_p
     )
     for cc in (["gcc"], ARM):
         for src in ("use.c", "monocypher.c"):
-            cmd = [*cc, *STRICT_FLAGS, "-pedantic", "-c", str(tmp_path / src), "-o", str(tmp_path / "x.o")]
+            cmd = [*cc, *WARNING_FLAGS, "-pedantic", "-c", str(tmp_path / src), "-o", str(tmp_path / "x.o")]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             assert proc.returncode == 0, proc.stderr
 
@@ -302,11 +302,11 @@ def test_with_segments_defines_tables_equal_to_the_code(walk, walk_exports, tmp_
         '    printf("%u\\n", (unsigned)bad);\n'
         "    return bad != 0u;\n}\n")
     exe = tmp_path / "both"
-    subprocess.run(["gcc", *STRICT_FLAGS, "-O1", "-DANKLE_WITH_SEGMENTS", "-I", str(out), str(out / "ankle.c"),
+    subprocess.run(["gcc", *WARNING_FLAGS, "-O1", "-DANKLE_WITH_SEGMENTS", "-I", str(out), str(out / "ankle.c"),
                     str(src), "-o", str(exe)], check=True)
     assert subprocess.run([str(exe)], capture_output=True, text=True).stdout.strip() == "0"
     # without the macro the tables are not part of the program: using them is a compile error
-    proc = subprocess.run(["gcc", *STRICT_FLAGS, "-c", "-I", str(out), str(src), "-o", str(tmp_path / "n.o")],
+    proc = subprocess.run(["gcc", *WARNING_FLAGS, "-c", "-I", str(out), str(src), "-o", str(tmp_path / "n.o")],
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "ankle_segments" in proc.stderr
 

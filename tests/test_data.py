@@ -9,9 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from forestgen.data.gait import (CHANNELS, GaitCycle, default_data_dir, list_subjects, load_cycles,
-                            load_trial_timeseries, validate_cycle)
 from forestgen.core.errors import DataError, ForestgenError
+from forestgen.data.gait import (
+    CHANNELS,
+    GaitCycle,
+    default_data_dir,
+    list_subjects,
+    load_cycles,
+    load_trial_timeseries,
+    validate_cycle,
+)
 from forestgen.data.synthetic import make_synthetic_cycles
 
 SOURCE = default_data_dir()

@@ -9,10 +9,10 @@ import sys
 
 import pytest
 
-from forestgen.update import blob as fb
 from forestgen.cli import main
 from forestgen.codegen.export import export_forest
 from forestgen.core.paths import REPO_DIR
+from forestgen.update import blob as fb
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -8,9 +8,16 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
-from forestgen.device.features import (DeviceFeatureConfig, dequantize_features, device_features,
-                                       filter_coefficients, filter_states, float_features, quantize_sensors)
 from forestgen.core.errors import DataError
+from forestgen.device.features import (
+    DeviceFeatureConfig,
+    dequantize_features,
+    device_features,
+    filter_coefficients,
+    filter_states,
+    float_features,
+    quantize_sensors,
+)
 from forestgen.firmware.host import HostFirmware, trial_signals
 
 NAMES = ("hip_angle", "knee_velocity", "shank_velocity", "hip_velocity")

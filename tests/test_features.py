@@ -8,13 +8,21 @@ import numpy as np
 import pytest
 
 from forestgen.cli import main
-from forestgen.study.ablation import markdown_table, run_ablation
-from forestgen.data.gait import GaitCycle, load_cycles
 from forestgen.core.errors import DataError, OutputError
-from forestgen.data.features import (FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset, cycle_features,
-                                derivative, filter_signal, resample_cycle)
-from forestgen.study.report import write_json
+from forestgen.data.features import (
+    FEATURE_SETS,
+    FEATURE_UNITS,
+    FeatureConfig,
+    build_dataset,
+    cycle_features,
+    derivative,
+    filter_signal,
+    resample_cycle,
+)
+from forestgen.data.gait import GaitCycle, load_cycles
 from forestgen.data.synthetic import make_synthetic_cycles
+from forestgen.study.ablation import markdown_table, run_ablation
+from forestgen.study.report import write_json
 
 PCT = np.linspace(0.0, 1.0, 101)
 

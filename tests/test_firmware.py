@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
-
 from fwmodels import base_and_bad_update
-from forestgen.device.features import quantize_sensors
+
 from forestgen.core.errors import DataError
 from forestgen.device.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
-from forestgen.firmware.host import (HostFirmware, build_firmware_image, loop_reference, replay_trial, torque_nm_reference,
-                                trial_signals)
+from forestgen.device.features import quantize_sensors
+from forestgen.firmware.host import (
+    HostFirmware,
+    build_firmware_image,
+    loop_reference,
+    replay_trial,
+    torque_nm_reference,
+    trial_signals,
+)
 from forestgen.target import Emulator
 
 
@@ -232,8 +237,8 @@ def test_envelope_under_sanitizers(host, tmp_path):
     import shutil
     import subprocess
 
+    from forestgen.core.cbuild import WARNING_FLAGS
     from forestgen.core.paths import firmware_dir
-    from forestgen.target.toolchain import WARNING_FLAGS
 
     cc = shutil.which("gcc")
     exe = tmp_path / "stress"

@@ -10,12 +10,20 @@ import numpy as np
 import pytest
 
 import forestgen
-from forestgen.update.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
-from forestgen.core.errors import DataError, ForestgenError
 from forestgen.codegen.fit_harness import build_fit_harness
-from forestgen.fixed.fit_q import (bootstrap_counts_q, fit_segment_q, mix32, node_rotation, node_visit_rank, segment_trees,
-                              tree_seeds)
-from forestgen.fixed.fixedpoint import FixedPointForest, decode_nodes, quantize
+from forestgen.core.errors import DataError, ForestgenError
+from forestgen.fixed.fit_q import (
+    bootstrap_counts_q,
+    fit_segment_q,
+    mix32,
+    node_rotation,
+    node_visit_rank,
+    segment_trees,
+    tree_seeds,
+)
+from forestgen.fixed.fixedpoint import FixedPointForest, quantize
+from forestgen.fixed.nodeword import decode_nodes
+from forestgen.update.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
 
 FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
 
@@ -28,8 +36,8 @@ def c():
 @pytest.fixture(scope="module")
 def real():
     """A small base model on 3 subjects, its Q formats, and 2 cycles of a 4th subject quantized with them."""
-    from forestgen.data.gait import list_subjects, load_cycles
     from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import list_subjects, load_cycles
     from forestgen.forest.hybrid import HybridForestRegressor
 
     subjects = list_subjects()[:4]
@@ -268,7 +276,7 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
 
 @pytest.mark.parametrize("max_features, want", [(1.0, 0), (4, 0), (2, 2), ("sqrt", 2)])
 def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_features, want):
-    # HybridForestRegressor(fitter="integer-mid").max_features (scikit-learn meaning) becomes the
+    # HybridForestRegressor(fitter=IntegerFitter("mid")).max_features (scikit-learn meaning) becomes the
     # integer fitter's max_features (all features -> 0, the default words); F = 4, sqrt(4) = 2 -> 2
     import forestgen.fixed.fit_q as fq
     from forestgen.forest.hybrid import HybridForestRegressor
@@ -280,7 +288,7 @@ def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_featu
     X, y = rng.normal(size=(80, 4)), rng.normal(size=80)
     model = HybridForestRegressor(n_estimators=3, max_depth=3, update_n_estimators=3, update_max_depth=3,
                                   policy="threshold:1.0", random_state=0).fit(X, y)
-    model.fitter, model.max_features = "integer-mid", max_features
+    model.fitter, model.max_features = fq.IntegerFitter("mid"), max_features
     assert model.adapt(X[:40], y[:40]).updated
     assert seen == [want]
 

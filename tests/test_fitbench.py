@@ -6,21 +6,22 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from forestgen.study import fitcost
 from forestgen.data.features import FeatureConfig, build_dataset
-from forestgen.study.protocol import ProtocolConfig
 from forestgen.data.synthetic import make_synthetic_cycles
+from forestgen.fixed.fit_q import IntegerFitter
+from forestgen.study import fitcost
+from forestgen.study.protocol import ProtocolConfig
 
 
 def test_accuracy_fitters_reference_once_then_float_and_each_rule_per_subset():
     got = fitcost.accuracy_fitters((1, 2, 1), ("lower", "mid"))
     assert got == {"float (fastfit)": ("fast", None),
                    "float (fastfit), max_features=1": ("fast", 1),
-                   "integer, lower threshold, max_features=1": ("integer", 1),
-                   "integer, mid threshold, max_features=1": ("integer-mid", 1),
+                   "integer, lower threshold, max_features=1": (IntegerFitter("lower"), 1),
+                   "integer, mid threshold, max_features=1": (IntegerFitter("mid"), 1),
                    "float (fastfit), max_features=2": ("fast", 2),
-                   "integer, lower threshold, max_features=2": ("integer", 2),
-                   "integer, mid threshold, max_features=2": ("integer-mid", 2)}
+                   "integer, lower threshold, max_features=2": (IntegerFitter("lower"), 2),
+                   "integer, mid threshold, max_features=2": (IntegerFitter("mid"), 2)}
     # 0 = all features: the table of before (the float reference is not repeated)
     assert list(fitcost.accuracy_fitters()) == ["float (fastfit)", "integer, lower threshold", "integer, mid threshold"]
     with pytest.raises(ValueError, match="threshold"):
@@ -43,7 +44,7 @@ def test_protocol_accuracy_fits_each_configuration_as_named(monkeypatch):
     acc = fitcost.protocol_accuracy(data, ["S00"], cfg, progress=False, max_features=(1,), thresholds=("lower", "mid"))
     assert acc["n_streams"] == 12  # 4 held-out cycles × 3 rotations of the other 3
     # every configuration once per update of every stream: 12 streams × 3 updates
-    assert set(seen) == {("fast", "1.0"), ("fast", "1"), ("integer", "1"), ("integer-mid", "1")}
+    assert set(seen) == {("fast", "1.0"), ("fast", "1"), (IntegerFitter("lower"), "1"), (IntegerFitter("mid"), "1")}
     assert all(seen.count(c) == 36 for c in set(seen))
     f = acc["fitters"]
     ref = np.array(f["float (fastfit)"]["r2_median"])

@@ -8,9 +8,8 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 from forestgen.core.errors import DataError, ModelFormatError, QuantizationError
-from forestgen.fixed.fixedpoint import (
-    FixedPointForest, decode_nodes, encode_nodes, input_frac_bits_for, quantize, threshold_ints,
-)
+from forestgen.fixed.fixedpoint import FixedPointForest, input_frac_bits_for, quantize, threshold_ints
+from forestgen.fixed.nodeword import decode_nodes, encode_nodes
 from forestgen.forest.trees import TreeArrays, from_sklearn
 
 

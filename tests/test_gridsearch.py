@@ -5,11 +5,11 @@ import pytest
 
 from forestgen.cli import main
 from forestgen.core.errors import DataError, ForestgenError
-from forestgen.data.gait import load_cycles
 from forestgen.data.features import FEATURE_SETS, FeatureConfig, build_dataset
+from forestgen.data.gait import load_cycles
+from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.forest.gridsearch import QUICK_GRID, STUDY_GRID, format_table, grid_search_base
 from forestgen.forest.modelio import load_model, read_header
-from forestgen.data.synthetic import make_synthetic_cycles
 
 SUBJECTS3 = ["2014001", "2014004", "2014007"]
 

@@ -4,13 +4,14 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+from test_fixedpoint import gait_like, hybrid, sk_trees
 
 from forestgen import cli
 from forestgen.codegen.export import export, export_forest
-from forestgen.core.errors import ToolchainError, VerificationError
 from forestgen.codegen.harness import adversarial_rows, build_harness, check_rows, verify
-from forestgen.fixed.fixedpoint import FixedPointForest, decode_nodes, encode_nodes, quantize
-from test_fixedpoint import gait_like, hybrid, sk_trees
+from forestgen.core.errors import ToolchainError, VerificationError
+from forestgen.fixed.fixedpoint import FixedPointForest, quantize
+from forestgen.fixed.nodeword import decode_nodes, encode_nodes
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -5,16 +5,16 @@ of hand-broken tables, tampering caught."""
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
-
-from forestgen.codegen.export import c_words, export_forest, load_export
-from forestgen.core.errors import ExportError, ModelFormatError, QuantizationError, ToolchainError
-from forestgen.fixed.fixedpoint import FixedPointForest, encode_nodes, quantize
-from forestgen.codegen.harness import build_harness, check_rows
-from forestgen.fixed.heap import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
-from forestgen.fixed.pair import SegmentTables
-from forestgen.forest.trees import from_sklearn
 from test_fixedpoint import hybrid
 from test_node_layout import _edge_rows
+
+from forestgen.codegen.export import c_words, export_forest, load_export
+from forestgen.codegen.harness import build_harness, check_rows
+from forestgen.core.errors import ExportError, ModelFormatError, QuantizationError, ToolchainError
+from forestgen.fixed.fixedpoint import FixedPointForest, quantize
+from forestgen.fixed.heap import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
+from forestgen.fixed.nodeword import SegmentTables, encode_nodes
+from forestgen.forest.trees import from_sklearn
 
 
 @pytest.fixture(scope="module")
@@ -225,8 +225,9 @@ def _heap_reads(fp) -> int:
 @pytest.mark.target
 @pytest.mark.parametrize("name", ["hq", "ho"])
 def test_m4_four_tree_heap_walk_equals_predict_q_and_the_portable_walk(heap_quads, name, tmp_path):
-    from forestgen.target import Emulator, build_model_image
     from test_target import table_reads
+
+    from forestgen.target import Emulator, build_model_image
 
     fp, Xq, export = heap_quads[name]
     tabs = fp.tables

@@ -10,7 +10,15 @@ import pytest
 
 from forestgen.core.errors import ModelFormatError, OutputError
 from forestgen.forest.hybrid import HybridForestRegressor, ModelNotFittedError
-from forestgen.forest.modelio import FORMAT_VERSION, MAGIC, archive_bytes, arrays_digest, load_model, read_header, save_model
+from forestgen.forest.modelio import (
+    FORMAT_VERSION,
+    MAGIC,
+    archive_bytes,
+    arrays_digest,
+    load_model,
+    read_header,
+    save_model,
+)
 from forestgen.forest.policies import Compose, ThresholdPolicy, TreeBudget, WeightedSegments
 
 

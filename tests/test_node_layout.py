@@ -6,8 +6,9 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 from forestgen.core.errors import ModelFormatError, QuantizationError
-from forestgen.fixed.fixedpoint import FixedPointForest, encode_nodes, quantize
-from forestgen.fixed.pair import PAIR_LEAF_F, SegmentTables, pair_check, pair_decode, pair_encode, walk_levels
+from forestgen.fixed.fixedpoint import FixedPointForest, quantize
+from forestgen.fixed.nodeword import SegmentTables, encode_nodes
+from forestgen.fixed.pair import PAIR_LEAF_F, pair_check, pair_decode, pair_encode, walk_levels
 
 
 @pytest.fixture(scope="module")

@@ -9,13 +9,13 @@ import subprocess
 import time
 
 import pytest
+from test_fixedpoint import gait_like, hybrid, sk_trees
 
-from forestgen.core import outputs
 from forestgen.codegen.export import export, export_files, export_forest, previous_set
+from forestgen.core import outputs
+from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.core.errors import ForestgenError, OutputError
 from forestgen.fixed.fixedpoint import quantize
-from forestgen.codegen.harness import STRICT_FLAGS
-from test_fixedpoint import gait_like, hybrid, sk_trees
 
 
 @pytest.fixture(scope="module")
@@ -199,10 +199,10 @@ def test_c_source_refuses_the_header_of_another_export(forests, tmp_path):
     fa, fb = forests
     a, b = export_forest(fa, tmp_path / "a", "m"), export_forest(fb, tmp_path / "b", "m")
     a.header.write_bytes(b.header.read_bytes())  # NAME.h of B beside NAME.c of A
-    proc = subprocess.run(["gcc", *STRICT_FLAGS, "-c", "-I", str(tmp_path / "a"), str(a.source), "-o",
+    proc = subprocess.run(["gcc", *WARNING_FLAGS, "-c", "-I", str(tmp_path / "a"), str(a.source), "-o",
                            str(tmp_path / "m.o")], capture_output=True, text=True)
     assert proc.returncode != 0 and "m.h is not the header exported with this m.c" in proc.stderr
-    proc = subprocess.run(["gcc", *STRICT_FLAGS, "-c", "-I", str(tmp_path / "b"), str(b.source), "-o",
+    proc = subprocess.run(["gcc", *WARNING_FLAGS, "-c", "-I", str(tmp_path / "b"), str(b.source), "-o",
                            str(tmp_path / "m.o")], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
 

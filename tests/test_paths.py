@@ -41,8 +41,8 @@ def test_cffi_builds_share_no_object_files_in_the_cache(monkeypatch, tmp_path):
     """Two builds of one source with other flags (the FG_ALLOW_UNSIGNED_DEV loader and the
     production one) must not share object files in the per-user cache: each build compiles in its
     own folder and only the finished module is renamed into the cache."""
-    from forestgen.update.abslots import build_module
     from forestgen.core.paths import templates_dir
+    from forestgen.update.abslots import build_module
 
     monkeypatch.setenv("FORESTGEN_CACHE", str(tmp_path))
     src = tmp_path / "probe.c"

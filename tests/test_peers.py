@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import importlib.util
 
 import numpy as np
@@ -10,7 +9,9 @@ import pytest
 from sklearn.ensemble import RandomForestRegressor as SkForest
 
 from forestgen.core.errors import DataError, ExportError
+from forestgen.fixed.fixedpoint import quantize
 from forestgen.forest.hybrid import HybridForestRegressor, Segment
+from forestgen.forest.trees import from_sklearn
 from forestgen.study.peers import (
     PeerMeasurement,
     PeerTimeout,
@@ -22,9 +23,7 @@ from forestgen.study.peers import (
     emlearn_forest_from,
     measure_emlearn,
 )
-from forestgen.fixed.fixedpoint import quantize
 from forestgen.target.measure import visited_nodes
-from forestgen.forest.trees import from_sklearn
 
 if importlib.util.find_spec("emlearn") is None:  # not importorskip: importing emlearn changes numpy.seterr
     pytest.skip("emlearn is not installed (pip install emlearn)", allow_module_level=True)

@@ -9,11 +9,25 @@ import pytest
 
 import forestgen
 from forestgen.device import personalise as P
-from forestgen.update.abslots import AbDevice, BootKind, c_local_seal, c_validate
-from forestgen.update.blob import (HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity,
-                            check_blob, local_key_id, reseal, seal_local, write_segment_blob)
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.fixed.fixedpoint import FixedPointForest
+from forestgen.update.abslots import AbDevice, BootKind, c_local_seal, c_validate
+from forestgen.update.blob import (
+    HEADER_OFFSETS,
+    HEADER_SIZE,
+    SIG_LOCAL,
+    BaseAbi,
+    LoaderLimits,
+    Status,
+    Totals,
+    Trust,
+    base_identity,
+    check_blob,
+    local_key_id,
+    reseal,
+    seal_local,
+    write_segment_blob,
+)
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(100, 132))
@@ -100,9 +114,9 @@ def test_normative_shift_reads_the_curve_later_and_the_c_task_still_equals_pytho
     """The detector's lag (docs/personalise.md): the table read ``lag`` later is a circular shift by
     lag / the band's median stride (a whole number of rows = a roll over the 199 intervals); the C
     task and Python give the same blobs on it; hslag's detector fires where the task's events are."""
-    from forestgen.study import hslag
     from forestgen.data.gait import load_cycles
     from forestgen.data.normative import band_normative, shift_cycle
+    from forestgen.study import hslag
 
     x = np.sin(2 * np.pi * np.arange(200) / 199.0) + np.arange(200) % 7
     x[199] = x[0]
@@ -128,8 +142,8 @@ def test_heel_strike_lag_on_whole_trials_and_the_shifted_target_fits_the_measure
     """hslag on 2014001's four whole trials: the second strike of every trial is detected 0-40 ms late
     (a multiple of the 10 ms kept-sample period), and on the cycles cut by the detector the table read
     10 ms late is closer to the measured torque than the unshifted one."""
-    from forestgen.study import hslag
     from forestgen.data.gait import load_cycles
+    from forestgen.study import hslag
 
     f = world["fp"].leaf_frac_bits
     tables = {lag: P.normative_table(load_cycles(), f, [SUBJECT], lag_ms=lag)[0] for lag in (0.0, 10.0)}
@@ -149,8 +163,8 @@ def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
     trial carries 7 << 16 | 0xFFFF); at 0xFFFF it is refused (ROLLBACK, counted as failed) in C and
     Python alike, so the clinic's release 8 (8 << 16) stays above every local counter."""
     import forestgen.update.blob as fb
-    from forestgen.update.blob import release_counter
     from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.blob import release_counter
 
     floor = release_counter(7) | low
     X = world["stream"].X[:2600]
@@ -521,8 +535,8 @@ def test_c_task_is_clean_under_asan_ubsan():
 
 def test_personalise_command_prints_the_table(tmp_path, capsys):
     from forestgen.cli import main
-    from forestgen.data.gait import load_cycles
     from forestgen.data.features import FEATURE_UNITS, FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
     from forestgen.forest.hybrid import HybridForestRegressor
     from forestgen.forest.modelio import feature_pipeline, save_model
 
@@ -620,8 +634,8 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
 
     from needs import tool_or_skip
 
-    from forestgen.update.blob import Status
     from forestgen.firmware.personalise_qemu import FlashModel, run_on_qemu
+    from forestgen.update.blob import Status
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -680,8 +694,8 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     counted BUSY and the flash is untouched. It is installed only in the window - standing still, and
     with window_request only once the application asks - with the motor output at zero while it runs;
     a power cut during that install reboots the model the device ran before."""
-    from forestgen.update.abslots import FlashGeometry
     from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.abslots import FlashGeometry
 
     geo = FlashGeometry(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1)
     X = world["stream"].X
@@ -846,9 +860,9 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
     reboot (the carried blob verified by its MAC); a cycle of the other band carries it again."""
     import sys
 
-    from forestgen.update.blob import SIG_ED25519, read_blob, release_counter, split_image
     from forestgen.core.paths import REPO_DIR
     from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.blob import SIG_ED25519, read_blob, release_counter, split_image
 
     sys.path.insert(0, str(REPO_DIR))
     from fuzz import seeds
@@ -890,10 +904,10 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
 def test_devicefit_outputs_are_what_the_c_loop_ran_and_the_host_fit_is_fastfits_trees(world):
     """forestgen.study.devicefit's measurement: run_outputs of the Python task equals the C loop's model
     output at every tick; the host fit's segment is fastfit's trees on the same cycle, leaves rounded."""
-    from forestgen.study.devicefit import HostFitPersonaliser, run_outputs
-    from forestgen.forest.fastfit import fit_forest
-    from forestgen.fixed.fixedpoint import FixedSegment
     from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.fixed.fixedpoint import FixedSegment
+    from forestgen.forest.fastfit import fit_forest
+    from forestgen.study.devicefit import HostFitPersonaliser, run_outputs
 
     X, cfg, abi = world["stream"].X, world["cfg"], world["abi"]
     ev, out = run_outputs(P.Personaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY), X)

@@ -8,9 +8,9 @@ import pytest
 from forestgen.cli import main
 from forestgen.core.errors import ModelFormatError
 from forestgen.data.features import FeatureConfig
+from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.forest.hybrid import HybridForestRegressor
 from forestgen.forest.modelio import feature_pipeline, read_header, save_model
-from forestgen.data.synthetic import make_synthetic_cycles
 
 TRAIN = ["train", "--subjects", "2014001", "2014004", "--n-estimators", "5", "--max-depth", "4", "--quiet"]
 

@@ -2,15 +2,15 @@
 
 import numpy as np
 import pytest
+from figures import assert_png_drawn, record_figures
 from scipy.stats import wilcoxon
 
 from forestgen.core.errors import DataError
 from forestgen.data.features import FeatureConfig, build_dataset
-from forestgen.study.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
-from forestgen.study import report
-from forestgen.study.report import protocol_markdown, protocol_plots
 from forestgen.data.synthetic import make_synthetic_cycles
-from figures import assert_png_drawn, record_figures
+from forestgen.study import report
+from forestgen.study.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
+from forestgen.study.report import protocol_markdown, protocol_plots
 
 SMALL = dict(n_estimators=5, max_depth=4, update_n_estimators=4, update_max_depth=4, n_jobs=1)
 POLICIES = {"always (ζ=1.0)": "threshold:1.0", "ζ=0.95": "threshold:0.95", "weighted 2×2": "threshold:1.0,weighted:2x2"}
@@ -171,7 +171,8 @@ def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
 
 
 def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
-    from forestgen.forest.hybrid import HybridForestRegressor, speed_band
+    from forestgen.data.normative import speed_band
+    from forestgen.forest.hybrid import HybridForestRegressor
 
     assert speed_band(0.9) == "fast" and speed_band(1.1) == "comfortable"
     X0, y0 = data.cycle(0)

@@ -13,12 +13,12 @@ import pytest
 from fwmodels import base_and_bad_update
 
 from forestgen.codegen.export import read_manifest
-from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
-from forestgen.device.envelope import TorqueEnvelope
+from forestgen.codegen.harness import adversarial_rows
 from forestgen.core.errors import ToolchainError
+from forestgen.device.envelope import TorqueEnvelope
+from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
 from forestgen.firmware.qemu import build_example, example_dir, qemu_predict, qemu_replay, stage_model
-from forestgen.codegen.harness import adversarial_rows
 
 pytestmark = pytest.mark.target
 
@@ -133,8 +133,8 @@ def pers_world(tmp_path_factory):
     """The task's test world (tests/test_personalise.py): a causal thigh4 base (10 trees, depth 6, 2014001
     held out) exported for the firmware, its normative table, the default task configuration and the
     subject's real walking stream (raw sensor samples and the device features computed from them)."""
-    from forestgen.device import personalise as P
     from forestgen.codegen.export import export_forest
+    from forestgen.device import personalise as P
     from forestgen.device.features import DeviceFeatureConfig
 
     fp, table, X_ref, _ = P.held_out_base("2014001")
@@ -145,7 +145,7 @@ def pers_world(tmp_path_factory):
 
 
 def _pers_run(w, work, in_isr=False):
-    from forestgen.firmware.qemu import qemu_personalise
+    from forestgen.firmware.personalise_qemu import qemu_personalise
 
     s = w["stream"]
     return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_KEY,
@@ -160,8 +160,8 @@ def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(per
     and the image in the slot are the Python specification's, and the model the tick ran is the base
     before the install and base + the fitted segment after the confirm."""
     from forestgen.device import personalise as P
-    from forestgen.update.blob import BaseAbi
     from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.update.blob import BaseAbi
 
     need("qemu-system-arm")
     w, fp = pers_world, pers_world["fp"]

@@ -11,11 +11,11 @@ import sys
 import numpy as np
 import pytest
 
-from forestgen.update import signing
-from forestgen.update.abslots import c_ed25519_verify, c_sha512
 from forestgen.cli import main
 from forestgen.core.errors import ExportError
 from forestgen.core.paths import REPO_DIR
+from forestgen.update import signing
+from forestgen.update.abslots import c_ed25519_verify, c_sha512
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402

@@ -2,20 +2,19 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
 
 import forestgen
+from forestgen.codegen.unrolled import write_unrolled
 from forestgen.core.errors import BudgetError, ToolchainError, VerificationError
-from forestgen.fixed.fixedpoint import decode_nodes
+from forestgen.fixed.nodeword import decode_nodes
 from forestgen.target import Emulator, MemoryConfig, build_image, build_model_image, estimate_cycles, find_toolchain
 from forestgen.target.cycles import CycleModel, block_cycles, dcache_misses
 from forestgen.target.emulator import Block, Insn
 from forestgen.target.image import check_tables_in_flash
 from forestgen.target.measure import measure, visited_nodes
-from forestgen.codegen.unrolled import write_unrolled
 
 # Tests that build or emulate an image are marked ``target`` (conftest: skipped without the cross
 # toolchain or unicorn, a failure under CI=true); the cycle/cache models and the refusals are pure Python.
@@ -23,8 +22,8 @@ from forestgen.codegen.unrolled import write_unrolled
 
 @pytest.fixture(scope="module")
 def real_data():
-    from forestgen.data.gait import load_cycles
     from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
 
     ds = build_dataset(load_cycles(), FeatureConfig("study4"))
     test_subject = np.unique(ds.groups)[0]
@@ -106,7 +105,7 @@ def test_emulated_predict_equals_python_reference(image, exported):
     # constant reads (the segment descriptor, literals): recomputed from the roots' level counts
     reads = np.array([len(s.flash_reads) for s in stats])
     extra = reads - table_reads(fp, m4=True)
-    assert extra.min() == extra.max() and 0 <= extra[0] <= 8, (reads.min(), steps, fp.n_trees)
+    assert extra.min() == extra.max() and 0 <= extra[0] <= 8, (reads.min(), extra, fp.n_trees)
     per_node = ins / visited_nodes(fp, Xq)
     assert 5 < per_node.min() <= per_node.max() < 30
 
@@ -275,8 +274,9 @@ def test_measure_refuses_a_forest_that_is_not_the_exports(two_segments, exported
 def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp_path, monkeypatch):
     """unicorn's read hook can fail on unrolled code: unrolled falls back (no data-side flash
     reads), the table walk refuses rather than report cycles without its table reads."""
-    import forestgen.target.measure as measure_mod
     from unicorn import UcError
+
+    import forestgen.target.measure as measure_mod
 
     out, fp, Xq = exported
     real = measure_mod.Emulator
@@ -371,8 +371,8 @@ def quads(tmp_path_factory):
     """Pair-layout segments of 7, 6, 5 and 4 trees (every n % 4 of the four-tree M4 walk), mixed depths (groups
     whose two pairs walk different level counts) and single-leaf trees, with edge rows (thresholds ±1, extremes)."""
     from forestgen.codegen.export import export_forest
-    from forestgen.fixed.fixedpoint import quantize
     from forestgen.codegen.harness import adversarial_rows
+    from forestgen.fixed.fixedpoint import quantize
 
     rng = np.random.default_rng(3)
     X = rng.normal(size=(400, 5)) * [1, 50, 200, 5, 30]

@@ -10,12 +10,12 @@ import sys
 import numpy as np
 import pytest
 
+from forestgen.cli import main
+from forestgen.core.cbuild import WARNING_FLAGS
+from forestgen.core.paths import REPO_DIR
 from forestgen.update import blob as fb
 from forestgen.update.abslots import AbDevice, build_image, c_validate
 from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust
-from forestgen.cli import main
-from forestgen.codegen.harness import STRICT_FLAGS
-from forestgen.core.paths import REPO_DIR
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -187,7 +187,7 @@ int main(int argc, char **argv) {
 }
 ''')
     exe = tmp_path / "check"
-    subprocess.run(["gcc", *[f for f in STRICT_FLAGS if f != "-Wconversion"], "-I", str(e), str(tmp_path / "check.c"),
+    subprocess.run(["gcc", *[f for f in WARNING_FLAGS if f != "-Wconversion"], "-I", str(e), str(tmp_path / "check.c"),
                     str(e / "ank.c"), str(e / "monocypher.c"), "-o", str(exe)], check=True)
     good = e / "ank_blobs" / "segment_0001.fgsb"
     bad = tmp_path / "bad.fgsb"

@@ -36,11 +36,18 @@ from typing import Any, Mapping
 import numpy as np
 
 from ..core.errors import ExportError, ModelFormatError
+from ..core.outputs import read_bounded, set_lock, write_set
+from ..core.paths import monocypher_dir, templates_dir
+from ..core.version import __version__
+from ..device.envelope import envelope_manifest
 from ..fixed.fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
 from ..fixed.heap import heap_check, heap_decode
-from ..fixed.pair import HEAP, PAIR, PREORDER, SegmentTables, pair_decode
-from ..core.outputs import read_bounded, set_lock, write_set
-from ..core.paths import templates_dir
+from ..fixed.nodeword import HEAP, PAIR, PREORDER, SegmentTables
+from ..fixed.pair import pair_decode
+from ..forest.modelio import load_model
+from ..update.blob import FORMAT_VERSION, MAX_RELEASE, BaseAbi, base_identity, release_counter
+from ..update.signing import key_id
+from .unrolled import POSTAMBLE, PREAMBLE, accumulate_lines, tree_functions
 
 WALKS = ("table", "unrolled", "hybrid")
 RUNTIME_HEADER = "fg_runtime.h"
@@ -237,8 +244,6 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
          "qual": "" if k in in_ram else "const ", "in_ram": k in in_ram}
         for k, (s, t) in enumerate(zip(fp.segments, fp.tables))
     ]
-    from ..update.blob import BaseAbi
-
     upper = name.upper()
     return dict(
         manifest, name=name, version=manifest["forestgen_version"], abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}",
@@ -254,14 +259,10 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
 
 def export_id(fp: FixedPointForest, name: str, walk: str) -> str:
     """32-bit id of one export (model hash, name, walk, version): ``NAME.c`` checks ``NAME.h`` carries it."""
-    from ..core.version import __version__
-
     return hashlib.sha256(f"{fp.model_hash}|{name}|{walk}|{__version__}".encode()).hexdigest()[:8].upper()
 
 
 def _unrolled_context(fp: FixedPointForest, name: str, walk: str, trees_per_function: int) -> dict[str, str]:
-    from .unrolled import POSTAMBLE, PREAMBLE, accumulate_lines, tree_functions
-
     coded = [k for k in range(len(fp.segments)) if k not in set(resident_segments(fp, walk))]
     code, calls = tree_functions(fp, name, coded, trees_per_function)
     return {"unrolled_code": "\n".join([*PREAMBLE, *code, *POSTAMBLE]), "accumulate": "\n".join(accumulate_lines(calls))}
@@ -269,9 +270,6 @@ def _unrolled_context(fp: FixedPointForest, name: str, walk: str, trees_per_func
 
 def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, Any]:
     """Manifest ``trust`` section: blob format, base identity, trusted Ed25519 key (hex) or None."""
-    from ..update.blob import FORMAT_VERSION, BaseAbi, base_identity
-    from ..update.signing import key_id
-
     return {"blob_format": FORMAT_VERSION,
             "base_id": base_identity(fp.segments[:1], BaseAbi.from_forest(fp)).hex(),
             "public_key": None if public_key is None else bytes(public_key).hex(),
@@ -280,9 +278,6 @@ def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, 
 
 def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes | None) -> dict[str, str]:
     """The update-blob loader next to the model: fg_segment.h + fg_sha512.h, Monocypher, NAME_trust.h."""
-    from ..update.blob import BaseAbi
-    from ..core.paths import monocypher_dir
-
     mono = monocypher_dir()
     files = {f: (templates_dir() / f).read_text() for f in (SEGMENT_HEADER, *LOADER_FILES)}
     files.update({out: (mono / src).read_text(encoding="utf-8") for src, out in MONOCYPHER_FILES.items()})
@@ -334,8 +329,6 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
     files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key, place),
                                         **(extra_files or {})}
     mname = f"{name}.json"
-    from ..device.envelope import envelope_manifest
-
     manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk, place),
                     torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline,
                     trust=trust_manifest(fp, public_key), **(extra_manifest or {}), files=sorted([*files, mname]))
@@ -389,8 +382,6 @@ def security_counter_of(model: Any, override: int | None = None) -> int:
     same model file), so a later export never restarts at 1; a model without a history (a
     FixedPointForest, scikit-learn forests) counts its update segments (the device refuses it if that
     is not above what it confirmed: pass ``override``). ExportError outside 1..65535."""
-    from ..update.blob import MAX_RELEASE, release_counter
-
     if override is not None:
         release = int(override)
     elif hasattr(model, "last_seq_"):
@@ -458,8 +449,6 @@ def export_dir_of(path: Path, name: str | None) -> tuple[Path, str, Any]:
         return path, manifest["name"], load_export(path, manifest["name"])
     if not path.is_file():
         raise ExportError(f"{path} is neither an export folder nor a model file")
-    from ..forest.modelio import load_model
-
     model = load_model(path)
     out = Path(tempfile.mkdtemp(prefix="fg_target_export_"))
     res = export(model, out, name=name or "model", **model_metadata(model))

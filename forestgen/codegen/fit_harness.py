@@ -20,11 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from ..core.cbuild import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, WARNING_FLAGS, compile_module, load_module
 from ..core.errors import ToolchainError
-from ..core.cbuild import compile_module, load_module
-from .harness import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, STRICT_FLAGS, cache_root
-from ..fixed.fit_q import THRESHOLD_RULES
 from ..core.paths import templates_dir
+from ..fixed.fit_q import THRESHOLD_RULES
+from .harness import cache_root
 
 SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_fit_main.c", "fg_runtime.h")
 _CDEF = """
@@ -104,7 +104,7 @@ def _cap(n_trees: int, n: int) -> int:
 
 
 def _key() -> str:
-    h = hashlib.sha256((_CDEF + _SOURCE + " ".join(STRICT_FLAGS + SANITIZE_FLAGS + CFFI_FLAGS)).encode())
+    h = hashlib.sha256((_CDEF + _SOURCE + " ".join(WARNING_FLAGS + SANITIZE_FLAGS + CFFI_FLAGS)).encode())
     for name in SOURCES:
         h.update((templates_dir() / name).read_bytes())
     return h.hexdigest()[:20]
@@ -125,13 +125,13 @@ def build_fit_harness() -> FitHarness:
     if not module_path.exists():
         ffi = cffi.FFI()
         ffi.cdef(_CDEF)
-        ffi.set_source(module_name, _SOURCE, include_dirs=[inc], extra_compile_args=[*CFFI_FLAGS, *STRICT_FLAGS[1:]])
+        ffi.set_source(module_name, _SOURCE, include_dirs=[inc], extra_compile_args=[*CFFI_FLAGS, *WARNING_FLAGS[1:]])
         compile_module(ffi, module_path, "host compile of fg_fit.h")
     binary = folder / "fg_fit_asan"
     if not binary.exists():
         with tempfile.TemporaryDirectory(prefix="forestgen-asan-", dir=folder) as tmp:
             out = Path(tmp) / "fg_fit_asan"
-            cmd = [HOST_CC, *STRICT_FLAGS, *SANITIZE_FLAGS, "-I", inc, str(templates_dir() / "fg_fit_main.c"), "-o", str(out)]
+            cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", inc, str(templates_dir() / "fg_fit_main.c"), "-o", str(out)]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise ToolchainError(f"sanitizer build of fg_fit.h failed: {' '.join(cmd)}\n{proc.stderr[:2000]}")

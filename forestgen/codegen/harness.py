@@ -24,18 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from ..core.cbuild import compile_module, load_module
-from ..core.errors import ToolchainError, VerificationError
+from ..core.cbuild import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, WARNING_FLAGS, compile_module, load_module
+from ..core.errors import ExportError, ToolchainError, VerificationError
 from ..core.metrics import r2_score
 from ..core.paths import cache_dir, templates_dir
 from ..core.progress import Progress
-from ..target.toolchain import WARNING_FLAGS
-from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, decode_nodes
-
-HOST_CC = os.environ.get("CC", "gcc")
-STRICT_FLAGS = list(WARNING_FLAGS)  # the one set of C warning flags (toolchain.WARNING_FLAGS), as a list
-SANITIZE_FLAGS = ["-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
-CFFI_FLAGS = ["-O2"]
+from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, quantize
+from ..fixed.nodeword import decode_nodes
+from .export import export_forest, load_export, model_pipeline, read_manifest, validate_walk
 
 
 def _render(template: str, name: str) -> str:
@@ -113,7 +109,7 @@ class Harness:
         return out
 
 
-def _build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> None:
+def build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> None:
     import cffi
 
     ffi = cffi.FFI()
@@ -124,7 +120,7 @@ def _build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> 
         batch.write_text(_render("harness_batch.c.j2", name))
         ffi.set_source(module_name, f'#include "{name}.h"\nvoid {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);\n',
                        sources=[str(export_dir / f"{name}.c"), str(batch)], include_dirs=[str(export_dir)],
-                       extra_compile_args=CFFI_FLAGS)
+                       extra_compile_args=list(CFFI_FLAGS))
         compile_module(ffi, target, f"host compile of {export_dir / (name + '.c')}")
 
 
@@ -136,7 +132,7 @@ def build_sanitizer_binary(export_dir: Path, name: str, target: Path) -> None:
         main = Path(tmp) / f"{name}_harness.c"
         main.write_text(_render("harness_main.c.j2", name))
         out = Path(tmp) / "harness"
-        cmd = [HOST_CC, *STRICT_FLAGS, *SANITIZE_FLAGS, "-I", str(export_dir), str(export_dir / f"{name}.c"),
+        cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", str(export_dir), str(export_dir / f"{name}.c"),
                str(main), "-o", str(out)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
@@ -146,8 +142,6 @@ def build_sanitizer_binary(export_dir: Path, name: str, target: Path) -> None:
 
 def build_harness(export_dir: str | os.PathLike, name: str | None = None, sanitize: bool = False) -> Harness:
     """Compile an export folder for the host (cached by the sources' hash) and load it."""
-    from .export import read_manifest
-
     export_dir = Path(export_dir).resolve()
     manifest = read_manifest(export_dir, name)
     name, n_features = manifest["name"], int(manifest["n_features"])
@@ -157,7 +151,7 @@ def build_harness(export_dir: str | os.PathLike, name: str | None = None, saniti
     module_name = f"_fgh_{name}_{key}"
     module_path = folder / f"{module_name}.so"
     if not module_path.exists():
-        _build_cffi(export_dir, name, module_path, module_name)
+        build_cffi(export_dir, name, module_path, module_name)
     module = load_module(module_path, module_name)
     sanitizer = None
     if sanitize:
@@ -283,10 +277,6 @@ def check_rows(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness
 def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,
              quantize_kwargs: dict) -> tuple[FixedPointForest, Path, str, Any, str]:
     """(forest, export folder, name, float model, walk) for a model, a FixedPointForest or an export folder."""
-    from .export import export_forest, load_export, model_pipeline, read_manifest, validate_walk
-    from ..core.errors import ExportError
-    from ..fixed.fixedpoint import quantize
-
     if isinstance(model, (str, os.PathLike)) and Path(model).is_dir():
         manifest = read_manifest(model, None if name == "model" and not (Path(model) / "model.json").exists() else name)
         if walk is not None and validate_walk(walk) != manifest["walk"]:

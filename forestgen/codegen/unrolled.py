@@ -18,7 +18,8 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import ExportError
-from ..fixed.fixedpoint import decode_nodes
+from ..core.outputs import write_atomic
+from ..fixed.nodeword import decode_nodes
 
 #: Lines that open the unrolled code: the optimizer barrier and GCC-only pragmas, guarded so that
 #: other compilers build the same file (without the barrier, which only affects code size).
@@ -111,6 +112,4 @@ def render_unrolled(forest: Any, name: str, trees_per_function: int = 50) -> str
 
 def write_unrolled(forest: Any, out_dir: Path | str, name: str, trees_per_function: int = 50) -> Path:
     """Write ``out_dir/NAME_unrolled.c`` (compile it instead of NAME.c, with NAME.h and fg_runtime.h)."""
-    from ..core.outputs import write_atomic
-
     return write_atomic(Path(out_dir) / f"{name}_unrolled.c", render_unrolled(forest, name, trees_per_function))

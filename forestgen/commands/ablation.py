@@ -31,9 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..study.ablation import markdown_table, run_ablation
-    from ..data.gait import load_cycles
     from ..core.outputs import check_output
+    from ..data.gait import load_cycles
+    from ..study.ablation import markdown_table, run_ablation
     from ..study.report import write_json
 
     feature_sets = [s.strip() for s in args.feature_sets.split(",") if s.strip()]

@@ -28,13 +28,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_bench_job(args: argparse.Namespace) -> dict:
-    from ..study.bench import BenchConfig, Budget, bench_markdown, bench_plots, run_bench
-    from ..data.gait import load_cycles
+    from ..core.outputs import check_output_dir
     from ..data.features import FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
+    from ..study.bench import BenchConfig, Budget, bench_markdown, bench_plots, run_bench
     from ..study.report import write_outputs
     from ..target.toolchain import find_toolchain
-
-    from ..core.outputs import check_output_dir
 
     check_output_dir(args.out)  # fail fast: a bad --out, or a missing toolchain with the install hint
     find_toolchain()

@@ -67,8 +67,8 @@ def _unb64(text: str) -> bytes:
 def _new_state(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from ..update.abslots import FlashGeometry
     from ..codegen.export import load_export, read_manifest
+    from ..update.abslots import FlashGeometry
     from ..update.signing import load_public_key
 
     if args.base is None:
@@ -109,9 +109,9 @@ def _load_state(path: Path) -> dict[str, Any]:
 def _device(state: dict[str, Any]):
     import numpy as np
 
+    from ..fixed.fixedpoint import FixedSegment
     from ..update.abslots import AbDevice, FlashGeometry
     from ..update.blob import BaseAbi
-    from ..fixed.fixedpoint import FixedSegment
 
     a, b = state["abi"], state["base"]
     abi = BaseAbi(a["n_features"], tuple(a["input_frac_bits"]), a["leaf_frac_bits"], tuple(a["feature_names"]))

@@ -45,10 +45,10 @@ def parse_policies(items: list[str] | None) -> dict[str, str] | None:
 
 def run_protocol_job(args: argparse.Namespace) -> dict:
     """Load data, run the protocol and write protocol.json / protocol.md / plots into args.out."""
-    from ..data.gait import load_cycles
-    from ..data.features import FeatureConfig, build_dataset
-    from ..study.protocol import ProtocolConfig, example_curves, run_protocol
     from ..core.outputs import check_output_dir
+    from ..data.features import FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
+    from ..study.protocol import ProtocolConfig, example_curves, run_protocol
     from ..study.report import protocol_markdown, protocol_plots, write_outputs
 
     check_output_dir(args.out)

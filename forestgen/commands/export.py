@@ -89,10 +89,10 @@ def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None)
     (walk, place, layout, manifest fields); BudgetError when nothing fits."""
     import numpy as np
 
-    from ..target.autowalk import WalkBudget, choose_walk
     from ..codegen.export import model_metadata
     from ..core.errors import BudgetError, DataError
     from ..fixed.fixedpoint import quantize
+    from ..target.autowalk import WalkBudget, choose_walk
     from ..target.measure import real_rows
 
     previous: dict = {}
@@ -124,10 +124,9 @@ def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None)
 def run(args: argparse.Namespace) -> int:
     from ..codegen.export import export, model_metadata, security_counter_of, validate_name
     from ..core.errors import ExportError
+    from ..core.outputs import check_set_dir
     from ..forest.modelio import check_device_pipeline, load_model
     from ..update.signing import load_signing_key
-
-    from ..core.outputs import check_set_dir
 
     validate_name(args.name)
     frac_bits = parse_frac_bits(args.input_frac_bits)

@@ -32,9 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..codegen.export import export_dir_of
     from ..core.errors import VerificationError
     from ..firmware.host import HostFirmware, replay_trial
-    from ..codegen.export import export_dir_of
 
     if args.m4:
         from ..target.emulator import require_emulator

@@ -41,11 +41,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from ..data.gait import load_cycles
     from ..core.errors import DataError
-    from ..data.features import FeatureConfig, build_dataset
-    from ..study.fitcost import cycles_markdown, host_times, m4_over_cycles, markdown, measure_m4, protocol_accuracy, quantized_cycles
     from ..core.outputs import check_output_dir
+    from ..data.features import FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
+    from ..study.fitcost import (
+        cycles_markdown,
+        host_times,
+        m4_over_cycles,
+        markdown,
+        measure_m4,
+        protocol_accuracy,
+        quantized_cycles,
+    )
     from ..study.report import write_outputs
 
     check_output_dir(args.out)  # a bad --out fails before any work

@@ -5,11 +5,25 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..update.blob import (SIG_ED25519, AbiRef, BaseAbi, BlobError, BlobInfo, LoaderLimits, Status, Totals, Trust,
-                    base_identity, read_blob, split_image, validate_blob, validate_image)
 from ..core import options
 from ..core.errors import ModelFormatError
 from ..core.outputs import read_bounded
+from ..update.blob import (
+    SIG_ED25519,
+    AbiRef,
+    BaseAbi,
+    BlobError,
+    BlobInfo,
+    LoaderLimits,
+    Status,
+    Totals,
+    Trust,
+    base_identity,
+    read_blob,
+    split_image,
+    validate_blob,
+    validate_image,
+)
 
 MAX_IMAGE_BYTES = 64 << 20  # far above any A/B slot image
 

@@ -14,7 +14,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..update.signing import generate_keypair, load_public_key, key_id
+    from ..update.signing import generate_keypair, key_id, load_public_key
 
     pem, pub = generate_keypair(args.out, force=args.force)
     print(f"private key {pem} (mode 0600: keep it off the device and out of version control)")

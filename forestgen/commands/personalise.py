@@ -8,7 +8,6 @@ import shlex
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
 
 from ..core import options
 
@@ -59,11 +58,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..core.outputs import check_output, write_atomic
-    from ..device.personalise import NORMATIVE_LAG_MS, REASONS, replay
+    from ..device.personalise import NORMATIVE_LAG_MS, REASONS
+    from ..firmware.replay import replay
 
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
-    from ..device.personalise import load_base
+    from ..firmware.replay import load_base
 
     fp = load_base(args.model)
     if args.m4_cost:

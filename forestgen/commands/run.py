@@ -69,8 +69,8 @@ def _deliver_signed_update(model: Path, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..forest.modelio import load_model
     from ..core.outputs import check_output_dir
+    from ..forest.modelio import load_model
     from ..forest.policies import policy_from_spec
     from ..study.report import make_dir
 

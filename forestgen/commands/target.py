@@ -30,8 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from ..codegen.export import export_dir_of
     from ..target.cycles import CycleModel
-    from ..target.image import MemoryConfig
     from ..target.emulator import require_emulator
+    from ..target.image import MemoryConfig
     from ..target.measure import format_measurement, measure, real_rows
     from ..target.toolchain import find_toolchain
 

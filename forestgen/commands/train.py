@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -51,8 +50,8 @@ def check_out_path(path: Path) -> None:
 
 def select_cycles(subjects: list[str] | None, exclude: list[str] | None) -> list:
     """Cycles of the chosen subjects; refuses fewer than 2 subjects."""
-    from ..data.gait import list_subjects, load_cycles
     from ..core.errors import DataError
+    from ..data.gait import list_subjects, load_cycles
 
     if exclude:
         known = list_subjects()
@@ -84,10 +83,10 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..data.features import FEATURE_SETS, FEATURE_UNITS, FeatureConfig, build_dataset
-    from ..forest.hybrid import HybridForestRegressor
-    from ..forest.modelio import feature_pipeline, save_model
+    from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
+    from ..forest.modelio import save_model
     from ..forest.policies import policy_from_spec
+    from ..forest.training import base_metadata, train_base
 
     check_out_path(args.out)
     policy = policy_from_spec(args.policy) if args.policy else None
@@ -95,19 +94,13 @@ def run(args: argparse.Namespace) -> int:
     cycles = select_cycles(args.subjects, args.exclude_subjects)
     data = build_dataset(cycles, config)
     params, grid = choose_params(args, data)
-    model = HybridForestRegressor(**params, update_n_estimators=args.update_n_estimators,
-                                  update_max_depth=args.update_max_depth, policy=policy,
-                                  n_jobs=args.n_jobs, random_state=args.seed).fit(data.X, data.y)
+    model = train_base(data, **params, update_n_estimators=args.update_n_estimators,
+                       update_max_depth=args.update_max_depth, policy=policy, n_jobs=args.n_jobs,
+                       random_state=args.seed)
     names = list(FEATURE_SETS[config.feature_set])
-    provenance = {"data": "schreiber2019", "subjects": data.subjects, "n_cycles": data.n_cycles,
-                  "n_rows": int(data.y.shape[0]), "feature_config": dataclasses.asdict(config), "command": "train"}
-    if grid:
-        provenance["grid_search"] = grid
-    save_model(model, args.out, {"feature_names": names, "feature_units": [FEATURE_UNITS[n] for n in names],
-                                 "feature_pipeline": feature_pipeline(config, data.cycles), "provenance": provenance})
+    save_model(model, args.out, base_metadata(data, "train", grid))
     print(f"trained base forest: n_estimators={model.n_estimators}, max_depth={model.max_depth} on "
           f"{len(data.subjects)} subjects, {data.n_cycles} cycles, {data.y.shape[0]} rows "
           f"({config.feature_set}: {', '.join(names)}; {'causal' if config.causal else 'zero-phase'} features)")
     print(f"training R² {model.score(data.X, data.y):.3f}; {model.n_trees_} trees, {model.n_nodes_} nodes; wrote {args.out}")
     return 0
-

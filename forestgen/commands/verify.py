@@ -40,9 +40,9 @@ def feature_set_for(names: tuple[str, ...] | list[str], info: dict[str, Any] | N
 
 def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None):
     """(X, y, note) of the bundled real data in the model's feature set (None, None, why if impossible)."""
-    from ..data.gait import load_cycles
     from ..core.errors import DataError
     from ..data.features import FeatureConfig, build_dataset
+    from ..data.gait import load_cycles
 
     fset = feature_set_for(names, info)
     if fset is None:
@@ -57,10 +57,9 @@ def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..codegen.export import read_manifest
-    from ..core.errors import VerificationError
+    from ..codegen.export import model_metadata, read_manifest
     from ..codegen.harness import verify
-    from ..codegen.export import model_metadata
+    from ..core.errors import VerificationError
     from .export import parse_frac_bits
 
     if args.export_dir is not None:

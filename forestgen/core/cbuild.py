@@ -19,6 +19,16 @@ from typing import Any
 
 from .errors import ToolchainError
 
+#: The project's C warning flags (docs/architecture.md): every host and target build of generated or
+#: hand-written C uses them.
+WARNING_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror")
+#: AddressSanitizer + UndefinedBehaviorSanitizer, aborting on the first finding.
+SANITIZE_FLAGS = ("-O1", "-g", "-fno-omit-frame-pointer", "-fsanitize=address,undefined", "-fno-sanitize-recover=all")
+#: Optimisation of the cffi host modules.
+CFFI_FLAGS = ("-O2",)
+#: The host C compiler (``$CC``, default gcc).
+HOST_CC = os.environ.get("CC", "gcc")
+
 
 def compile_module(ffi: Any, target: Path, what: str) -> None:
     """``ffi.compile`` (sources set) in a private folder beside ``target``, then an atomic rename to

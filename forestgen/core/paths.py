@@ -11,6 +11,9 @@ import os
 import tempfile
 from pathlib import Path
 
+from .errors import ToolchainError
+from .vendor import cache_vendor_dir, package_vendor_dir, verified
+
 PACKAGE_DIR = Path(__file__).resolve().parent.parent  # forestgen/
 REPO_DIR = PACKAGE_DIR.parent
 
@@ -63,12 +66,8 @@ def monocypher_dir() -> Path:
     """Folder of the Monocypher 4.0.3 sources (``monocypher.c``, ``monocypher.h``, ``LICENSE.txt``)
     that ``install.sh`` fetches (``python3 -m forestgen.core.vendor``): ``vendor_dir() / "monocypher"``,
     else the per-user cache. Each file must match its pinned SHA-256."""
-    from .vendor import cache_vendor_dir, package_vendor_dir, verified
-
     for path in (package_vendor_dir(), cache_vendor_dir()):
         if verified(path):
             return path
-    from .errors import ToolchainError
-
     raise ToolchainError("Monocypher sources (Ed25519 verification of update blobs) are missing or altered: "
                          "run `python3 -m forestgen.core.vendor` (part of install.sh)")

@@ -22,8 +22,8 @@ from typing import Sequence
 import numpy as np
 from scipy import signal
 
-from .gait import CYCLE_POINTS, GaitCycle
 from ..core.errors import DataError
+from .gait import CYCLE_POINTS, GaitCycle
 
 TARGET = "ankle_torque"
 MIN_SAMPLES = 10  # per cycle; fewer cannot resolve a gait cycle (the study uses 200)

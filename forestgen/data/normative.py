@@ -8,9 +8,21 @@ from typing import Sequence
 
 import numpy as np
 
-from .gait import GaitCycle
 from ..core.errors import DataError
 from .features import TARGET, resample_cycle
+from .gait import GaitCycle
+
+#: Stride time (s) below which a cycle is in the 'fast' band (bundled data: comfortable-speed strides
+#: 0.93–1.50 s, median 1.10; fast 0.75–1.08 s, median 0.92).
+FAST_STRIDE_S = 1.0
+
+
+def speed_band(stride_time_s: float, fast_below_s: float = FAST_STRIDE_S) -> str:
+    """The speed band of a gait cycle from its stride time (what the device measures): 'fast' or 'comfortable'."""
+    if not stride_time_s > 0:
+        raise DataError(f"stride time must be positive, got {stride_time_s!r}")
+    return "fast" if stride_time_s < fast_below_s else "comfortable"
+
 
 @dataclass(frozen=True, eq=False)
 class NormativeTarget:
@@ -85,10 +97,9 @@ def band_normative(
     n_samples: int = 200,
     exclude_subjects: Sequence[str] = (),
 ) -> NormativeTarget:
-    """Median ankle torque of the ``reference`` cycles of one speed band (``hybrid.speed_band`` of their
+    """Median ankle torque of the ``reference`` cycles of one speed band (:func:`speed_band` of their
     stride time: 'comfortable' or 'fast'), ``exclude_subjects`` left out: the target the device
     personalises towards (exported into flash, docs/personalise.md). ``window_used`` is 0."""
-    from ..forest.hybrid import speed_band
 
     excluded = set([exclude_subjects] if isinstance(exclude_subjects, str) else exclude_subjects)
     cycles = [c for c in reference if c.subject not in excluded and speed_band(c.duration_s) == band]

@@ -15,8 +15,8 @@ from typing import Sequence
 
 import numpy as np
 
-from .gait import CYCLE_POINTS, GaitCycle, validate_cycle
 from ..core.errors import DataError
+from .gait import CYCLE_POINTS, GaitCycle, validate_cycle
 
 _SPEED = {"C4": (1.10, 0.15), "C5": (1.55, 0.20)}  # mean, sd (m/s), as measured in schreiber2019
 

@@ -24,6 +24,7 @@ import numpy as np
 from scipy import signal
 
 from ..core.errors import DataError
+from ..data.features import ANGLE_FEATURES, VELOCITY_FEATURES
 
 SENSOR_FRAC_BITS = 6  # raw angles: Q9.6 deg in int16
 STATE_FRAC_BITS = 21  # filter state: Q10.21 deg in int32
@@ -35,8 +36,6 @@ MAX_FS_HZ = 65535
 
 
 def _kind_channel(name: str) -> tuple[str, str]:
-    from ..data.features import ANGLE_FEATURES, VELOCITY_FEATURES
-
     if name in ANGLE_FEATURES:
         return "angle", ANGLE_FEATURES[name]
     if name in VELOCITY_FEATURES:

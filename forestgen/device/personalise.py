@@ -9,16 +9,34 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..update.blob import (COUNTER_LOCAL_MASK, HEADER_OFFSETS, HEADER_SIZE, SIG_LOCAL, BaseAbi, LoaderLimits, Totals,
-                   Trust, base_identity, read_header, seal_local, split_image, validate_image, write_segment_blob)
 from ..core.errors import DataError
+from ..core.paths import templates_dir
+from ..core.version import __version__
+from ..data.features import FeatureConfig, build_dataset
+from ..data.gait import load_cycles, load_trial_timeseries
+from ..data.normative import FAST_STRIDE_S, band_normative, shift_cycle
 from ..fixed.fit_q import fit_segment_q
-from ..fixed.fixedpoint import FixedPointForest, FixedSegment
+from ..fixed.fixedpoint import FixedPointForest, FixedSegment, quantize
+from ..update.blob import (
+    COUNTER_LOCAL_MASK,
+    HEADER_OFFSETS,
+    HEADER_SIZE,
+    SIG_LOCAL,
+    BaseAbi,
+    LoaderLimits,
+    Trust,
+    base_identity,
+    read_header,
+    seal_local,
+    split_image,
+    validate_image,
+    write_segment_blob,
+)
+from .features import device_features, quantize_sensors
 
 ROWS = 200
 N_TESTS = 8
@@ -377,8 +395,6 @@ def normative_table(reference: Sequence[Any], leaf_frac_bits: int, exclude_subje
     ``lag_ms``: the heel-strike detector's lag; each band's curve is read that much later
     (:func:`~forestgen.data.normative.shift_cycle` by ``lag / the band's median stride``), so row j is the
     torque at the device's row j (its cycle starts at the detection, not the annotated strike)."""
-    from ..data.normative import band_normative, shift_cycle
-
     rows, counts = [], []
     for band in ("comfortable", "fast"):
         nt = band_normative(reference, band, ROWS, exclude_subjects)
@@ -391,9 +407,6 @@ def normative_table(reference: Sequence[Any], leaf_frac_bits: int, exclude_subje
 def render_normative(table: np.ndarray, leaf_frac_bits: int, n_cycles: tuple[int, int], source: str) -> str:
     """``fg_normative.h`` (templates/c/fg_normative.h.j2): the table in flash."""
     import jinja2
-
-    from ..core.version import __version__
-    from ..core.paths import templates_dir
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
                              lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
@@ -430,8 +443,6 @@ def default_config(fp: Any, X_reference: np.ndarray, fs_hz: int = 1000, n_trees:
     span = hi - lo
     decimate = max(1, int(fs_hz) // KEEP_HZ)
     keep_hz = fs_hz / decimate
-    from ..forest.hybrid import FAST_STRIDE_S
-
     base_trees = int(sum(s.n_trees * s.weight for s in fp.segments[:1]))
     args: dict[str, Any] = dict(
         n_features=len(names), hs_feature=hs, hs_arm=int(round(HS_ARM_DEG_S * 2.0 ** fb[hs])),
@@ -461,40 +472,6 @@ class WalkStream:
     keys: tuple[str, ...]  # the cycles, in order
     mass_kg: float
     raw: np.ndarray | None = None  # int16 (ticks, channels) Q9.6 deg, the sensor samples X was computed from
-
-
-def load_base(path: Path) -> FixedPointForest:
-    """The device's model from a trained model file (in its export's Q formats; its first segment is
-    the base) or from an export folder, as ``forestgen personalise MODEL`` reads it."""
-    from ..core.errors import ModelFormatError
-
-    if path.is_dir():
-        from ..codegen.export import load_export
-
-        return load_export(path)
-    if not path.is_file():
-        raise ModelFormatError(f"{path}: no such model file or export folder")
-    from ..codegen.export import model_metadata
-    from ..fixed.fixedpoint import quantize
-    from ..forest.modelio import load_model
-
-    model = load_model(path)
-    return quantize(model, **model_metadata(model))
-
-
-def main_job_base(subject: str, work: Path) -> FixedPointForest:
-    """The main job's base for ``subject`` (step 2a: ``forestgen train --exclude-subjects S
-    --feature-set thigh4 --causal``, written to ``work``), loaded as ``forestgen personalise`` loads it."""
-    import contextlib
-    import io
-
-    from ..cli import main as cli
-
-    path = work / f"base_{subject}.npz"
-    with contextlib.redirect_stdout(io.StringIO()):
-        if cli(["train", "--exclude-subjects", subject, "--feature-set", "thigh4", "--causal", "--out", str(path)]):
-            raise RuntimeError(f"forestgen train failed for {subject}")
-    return load_base(path)
 
 
 STILL_DEG_S, STILL_S = 20.0, 1.0  # the deferred install's safe window: the shank slower than this for this long
@@ -535,10 +512,6 @@ def held_out_base(subject: str, n_trees: int = 10, max_depth: int = 6
     layout, the normative table without the subject, and the training inputs and targets."""
     from sklearn.ensemble import RandomForestRegressor
 
-    from ..fixed.fixedpoint import quantize
-    from ..data.gait import load_cycles
-    from ..data.features import FeatureConfig, build_dataset
-
     cycles = load_cycles()
     ds = build_dataset(cycles, FeatureConfig("thigh4", causal=True))
     train = ds.groups != subject
@@ -555,9 +528,6 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
     (cubic spline, as :func:`forestgen.firmware.host.trial_signals`) and run through the device feature
     pipeline (``config``: a :class:`~forestgen.device.features.DeviceFeatureConfig`)."""
     from scipy.interpolate import CubicSpline
-
-    from ..data.gait import load_trial_timeseries
-    from .features import device_features, quantize_sensors
 
     trials = {c: load_trial_timeseries(subject, c) for c in {c for c, _ in cycles}}
     pieces, torque, hs, keys, n = [], [], [], [], 0
@@ -582,90 +552,6 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
                       raw)
 
 
-def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
-           local_key: bytes = bytes(range(32)), fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
-           m4_work: Any = None, target: str = "normative", rig: bool = False,
-           **overrides: Any) -> dict[str, Any]:
-    """Run the device task (the C build, :mod:`forestgen.firmware.personalise_c`) and its Python specification
-    over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
-    the base): counters, events, whether C == Python (events, counters, blob words), and R² of the base
-    vs the model the device ran on the ticks after the confirm (measured torque and normative target).
-    The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
-    ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
-    first (:mod:`forestgen.firmware.personalise_m4`). ``target="measured"``: the rig's torque channel (the recorded
-    ankle moment, :func:`rig_torque_q`) is the fit target and judges the trial; ``rig=True`` with the
-    normative target: the rig's torque only judges the trial."""
-    from ..update.abslots import FlashGeometry
-    from ..data.gait import load_cycles
-    from .features import DeviceFeatureConfig
-    from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
-    from ..core.metrics import r2_score
-    from ..firmware.personalise_c import CPersonaliser
-
-    names = tuple(fp.feature_names)
-    fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
-    if fset is None:
-        raise DataError(f"the model's inputs {list(names)} are no bundled feature set: no reference data")
-    ref = load_cycles()
-    if subject not in {c.subject for c in ref}:
-        raise DataError(f"unknown subject {subject!r}; known: {', '.join(sorted({c.subject for c in ref}))}")
-    if target not in ("normative", "measured"):
-        raise DataError(f"target is 'normative' or 'measured', not {target!r}")
-    ds = build_dataset(ref, FeatureConfig(fset, causal=True))
-    others = ds.groups != subject
-    measured = target == "measured"
-    overrides = {"rig_torque": int(measured or rig), "target_measured": int(measured), **overrides}
-    cfg = default_config(fp, ds.X[others], fs_hz, y_reference=ds.y[others], **overrides)
-    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
-    stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
-    base = list(fp.segments[:1])
-    abi = BaseAbi.from_forest(fp)
-    tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
-    py = Personaliser(cfg, base, abi, table, local_key)
-    ev_py = run_stream(py, stream.X, tau=tau)
-    # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
-    c = CPersonaliser(cfg, base, abi, table, local_key, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
-    ev_c, out = c.run(stream.X, tau=tau)
-    mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
-                     if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
-    base_out = FixedPointForest.from_words(base, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(stream.X)
-    confirm = next((k for k, e in ev_c if e == "confirmed"), None)
-    r2: dict[str, float] = {}
-    if confirm is not None and confirm + 1 < stream.X.shape[0]:
-        after = slice(confirm + 1, None)
-        scale = 2.0**-fp.leaf_frac_bits
-        r2 = {"base_measured": r2_score(stream.torque[after], base_out[after] * scale),
-              "device_measured": r2_score(stream.torque[after], out[after] * scale),
-              "ticks_after": int(stream.X.shape[0] - confirm - 1)}
-    header = render_normative(table, fp.leaf_frac_bits, counts,
-                              f"forestgen.data.normative.band_normative of the bundled cycles, subject {subject} left out, "
-                              f"read {normative_lag_ms:g} ms late (the heel-strike detector's lag)")
-    return {"subject": subject, "cycles": list(stream.keys), "ticks": int(stream.X.shape[0]), "config": cfg,
-            "normative_header": header,
-            "counters": c.counters, "events": ev_c, "normative_cycles": counts,
-            "c_equals_python": ev_c == ev_py and c.counters == py.counters and len(c.blobs) == len(py.blobs)
-            and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,
-            "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
-            "base_output": base_out * 2.0**-fp.leaf_frac_bits,
-            "device": c.device.state,
-            "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, local_key, stream.X, tau, Path(m4_work))}
-
-
-def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, key: bytes, X: np.ndarray,
-             tau: np.ndarray | None, work: Path) -> list[dict[str, Any]]:
-    """``replay``'s Cortex-M4 columns: the task's default chunk buffer and one chunk for the whole segment;
-    with a rig's torque, first the same walk with the normative target and no torque channel beside them."""
-    from ..firmware.personalise_m4 import measure_step_m4
-
-    runs = [measure_step_m4(cfg, base, abi, table, key, X, work / "chunked", tau=tau),
-            measure_step_m4(cfg, base, abi, table, key, X, work / "one_chunk", chunk_words=cfg.n_trees * (2 * ROWS - 1),
-                            tau=tau)]
-    if cfg.rig_torque:
-        plain = replace(cfg, rig_torque=0, target_measured=0)
-        runs.insert(0, measure_step_m4(plain, base, abi, table, key, X, work / "normative"))
-    return runs
-
-
 def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,
                tau: np.ndarray | None = None) -> list[tuple[int, str]]:
     """Feed ``X`` (ticks × n_features int16; ``tau``: the rig's torque per tick, int32 leaf Q) to a task
@@ -681,5 +567,5 @@ def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,
 
 
 __all__ = ["PersonaliseConfig", "Personaliser", "resample_q", "r2_at_least", "run_stream", "REASONS", "EVENTS",
-           "normative_table", "render_normative", "default_config", "rig_torque_q", "TAU_NONE", "walking_stream", "WalkStream", "replay",
+           "normative_table", "render_normative", "default_config", "rig_torque_q", "TAU_NONE", "walking_stream", "WalkStream",
            "single_bank_config", "walk_stop_walk", "STILL_DEG_S", "STILL_S"]

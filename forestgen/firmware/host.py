@@ -16,14 +16,23 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..device.features import (DeviceFeatureConfig, dequantize_features, device_features, float_features,
-                              quantize_sensors, template_context)
-from ..device.envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
+from ..codegen.export import read_manifest
+from ..core.cbuild import WARNING_FLAGS
 from ..core.errors import DataError, ToolchainError, VerificationError
 from ..core.metrics import r2_score
 from ..core.outputs import write_atomic
 from ..core.paths import firmware_dir, templates_dir
-from ..target.toolchain import WARNING_FLAGS
+from ..data.gait import SIDES, load_trial_timeseries
+from ..device.envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
+from ..device.features import (
+    DeviceFeatureConfig,
+    dequantize_features,
+    device_features,
+    float_features,
+    quantize_sensors,
+    template_context,
+)
+from ..target.image import build_image
 
 _CDEF = """
 typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
@@ -68,8 +77,6 @@ def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str,
 
 
 def _manifest(export_dir: Path, name: str | None) -> dict[str, Any]:
-    from ..codegen.export import read_manifest
-
     return read_manifest(export_dir, name)
 
 
@@ -229,8 +236,6 @@ def trial_signals(subject: str, condition: str, channels: Sequence[str], fs_hz: 
     """Load ``subject``'s whole trial and resample it (cubic spline) from 100 Hz to ``fs_hz``."""
     from scipy.interpolate import CubicSpline
 
-    from ..data.gait import SIDES, load_trial_timeseries
-
     if side not in SIDES:
         raise DataError(f"side must be one of {', '.join(SIDES)}, got {side!r}")
     trial = load_trial_timeseries(subject, condition)
@@ -304,8 +309,6 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
                          cutoff_hz: float = 6.0, out_dir: Path | str | None = None, **image_kwargs: Any):
     """The Cortex-M4 firmware image for the unicorn emulator (fg_firmware_main.c + control loop + features +
     model, the STM32F4 bring-up and the emulator's explicit no-hardware hooks ``fg_board_emu.c``)."""
-    from ..target.image import build_image
-
     export_dir = Path(export_dir)
     manifest = _manifest(export_dir, name)
     name = manifest["name"]

@@ -16,13 +16,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..core.cbuild import SANITIZE_FLAGS
+from ..core.errors import ToolchainError
+from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
 from ..update import abslots
 from ..update.abslots import AbDevice, FlashGeometry
 from ..update.blob import BaseAbi, LoaderLimits, Status
-from ..core.errors import ToolchainError
-from ..codegen.harness import SANITIZE_FLAGS
-from ..core.paths import firmware_dir, monocypher_dir, templates_dir
-from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
 
 SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
 HEADERS = ("fg_personalise.h", "ab/fg_ab.h", "ab/fg_flash_sim.h")

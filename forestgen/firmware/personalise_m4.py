@@ -14,9 +14,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..update.blob import BaseAbi
 from ..core.errors import DataError, VerificationError
+from ..core.paths import firmware_dir, monocypher_dir, templates_dir
 from ..device.personalise import EVENTS, PersonaliseConfig, Personaliser, run_stream
+from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
+from ..update.blob import BaseAbi
+from .personalise_qemu import write_data
 
 SECTOR, SLOT_SECTORS = 16384, 8  # the bench's flash: 16 KiB sectors, 128 KiB slots (FG_PB_*)
 CFLAGS = ["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"]  # forestgen fitbench's
@@ -61,11 +64,6 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
     """Emulate the task over ``X`` (ticks × features) up to its first install and measure that step;
     ``chunk_words`` builds the task with that ``FG_PERS_CHUNK_WORDS`` (default: fg_personalise.h's);
     ``tau``: the rig's torque per tick (``fg_pers_sample_rig``; ``cfg.rig_torque``)."""
-    from ..study.fitcost import _paint_stack, _stack_used
-    from ..core.paths import firmware_dir, monocypher_dir, templates_dir
-    from .personalise_qemu import write_data
-    from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
-
     X = np.ascontiguousarray(X, dtype=np.int16)
     py = Personaliser(cfg, base_segments, abi, table, key)
     events = run_stream(py, X, tau=tau)
@@ -90,12 +88,12 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
     st, _ = emu.call([0, *arg])
     if st != 0:
         raise VerificationError(f"the bench's set-up failed with status {st}")
-    top, size = _paint_stack(emu, image)
+    emu.paint_stack()
     ev, stats = emu.call([1, *arg])
-    stack = _stack_used(emu, top, size)
+    stack = emu.stack_used()
     want = py.blobs[0]
     slot0 = image.symbol("fg_pb_flash_mem").address + 2 * SECTOR
-    got = bytes(emu._uc.mem_read(slot0, len(want)))  # noqa: SLF001 - read back the staged image
+    got = emu.read(slot0, len(want))  # read back the staged image
     if EVENTS[ev] != "installed" or got != want:
         raise VerificationError(f"the emulated step returned {EVENTS[ev] if 0 <= ev < len(EVENTS) else ev} and "
                                 f"{'the same' if got == want else 'other'} image bytes than the Python specification")
@@ -103,7 +101,7 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
         raise VerificationError(f"the step executed {stats.mix['fpu']} FPU instructions (integer only)")
     est = estimate_cycles(emu, stats, flash_reads=[])
     flash = image.symbol("fg_pb_flash").address
-    ops = int.from_bytes(bytes(emu._uc.mem_read(flash + 16, 4)), "little")  # noqa: SLF001 - fg_flash_t.ops
+    ops = int.from_bytes(emu.read(flash + 16, 4), "little")  # fg_flash_t.ops
     syms = image.symbols
     per_fn = _by_function(emu, image, stats)
     groups: dict[str, int] = {}

@@ -17,9 +17,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..update.blob import BaseAbi, base_identity
+from ..codegen.export import load_export
 from ..core.errors import VerificationError
-from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
+from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_normative
+from ..target.image import MemoryConfig, build_image
+from ..update.blob import BaseAbi, base_identity
+from .qemu import N_STATS, STAT_NAMES, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
@@ -125,8 +129,6 @@ def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key:
     (:func:`forestgen.device.personalise.render_normative`: the table as the device has it in flash). ``tau``:
     the rig's torque channel per tick (int32 leaf Q, :func:`forestgen.device.personalise.rig_torque_q`), which
     the images' tick side passes to ``fg_pers_sample_rig``; None: no channel (``fg_pers_sample``)."""
-    from ..device.personalise import render_normative
-
     if tau is not None and len(tau) != X.shape[0]:
         raise VerificationError(f"{len(tau)} torque samples for {X.shape[0]} ticks")
     tau_q = np.zeros(0, np.int64) if tau is None else np.asarray(tau, np.int64)
@@ -156,10 +158,6 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     """Build the proof image around ``X`` (ticks × features; ``tau``: the rig's torque per tick, which the
     ISR passes to ``fg_pers_sample_rig``; ``request_tick``: the tick at which the application consents
     to the install window, ``fg_pers_request_install``, else never) and run it on qemu."""
-    from .qemu import run_qemu
-    from ..core.paths import firmware_dir, monocypher_dir, templates_dir
-    from ..target.image import MemoryConfig, build_image
-
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     reload = max(2, int(instr_per_tick) // SYSTICK_NS)
@@ -196,3 +194,61 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     return QemuPersonalise(int(w[0]), int(w[1]), int(w[2]) * SYSTICK_NS, int(w[3]) * SYSTICK_NS, reload * SYSTICK_NS,
                            events, counters, blobs, int(w[7]), fl[0], fl[1], fl[2] * SYSTICK_NS, fl[3],
                            fl[4] * SYSTICK_NS, fl[5], fl[6], *fl[7:18])
+
+
+PERS_HEAD, PERS_MAX_EVENTS = 20, 32  # fg_board_replay.c's report "fg_fwp.bin" (FG_FIRMWARE_PERSONALISE)
+
+
+@dataclass(frozen=True)
+class QemuPersonalisingTrace:
+    """The personalising firmware on qemu: the replay trace and what the task did."""
+
+    trace: QemuTrace
+    late: int  # ticks that ended with the next one already pending (fg_firmware_late)
+    tick_max_counts: int  # longest tick, SysTick counts (25 MHz) from its firing to its end
+    period_counts: int
+    counters: dict[str, Any]
+    last_status: int
+    events: list[tuple[int, str]]  # (control steps when fg_pers_step returned, event)
+    image: bytes  # the A/B layer's active image at the end (b"" when the base runs)
+    stage_counts: tuple[int, int] = (0, 0)  # profile: SysTick counts in the sampler + output stage (sum, max)
+
+
+def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
+                     cfg: Any, table: np.ndarray, key: bytes, in_isr: bool = False, profile: bool = False,
+                     compiler: str = "gcc", timeout_s: float = 120.0) -> QemuPersonalisingTrace:
+    """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
+    recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
+    ISR, ``fg_pers_step`` in the background loop (``in_isr``: inside the tick, the negative control;
+    ``profile``: time the sampler + output stage).
+    ``cfg``: a :class:`forestgen.device.personalise.PersonaliseConfig`; the base is the export's first segment."""
+    work = Path(work)
+    fp = load_export(Path(export_dir), name)
+    model_dir = stage_model(Path(export_dir), name, work / "model")
+    data = write_replay_data(raw, work / "fg_replay_data.c")
+    (work / "pers").mkdir(parents=True, exist_ok=True)
+    pers = write_data(work / "pers" / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), key, table,
+                      np.zeros((1, fp.n_features), np.int16), 1)
+    elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
+                        MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
+                        PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))
+    for f in ("fg_replay.bin", "fg_fwp.bin"):
+        (work / f).unlink(missing_ok=True)
+    code = run_qemu(elf, work, timeout_s)
+    n = np.asarray(raw).shape[0]
+    if code != 0 or not (work / "fg_replay.bin").is_file() or not (work / "fg_fwp.bin").is_file():
+        raise VerificationError(f"the personalising firmware exited with code {code}")
+    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
+    if words.size != 3 * n + N_STATS:
+        raise VerificationError(f"qemu trace has {words.size} words, expected {3 * n + N_STATS}")
+    t = words[: 3 * n].reshape(n, 3)
+    trace = QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(),
+                      dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))), code)
+    w = [int(v) for v in np.fromfile(work / "fg_fwp.bin", dtype="<u4")]
+    c = w[3:16]
+    counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:7])), "skipped": c[7], "fitted": c[8],
+                "installed": c[9], "confirmed": c[10], "rolled_back": c[11], "failed": c[12]}
+    events = [(v >> 8, EVENTS[v & 0xFF]) for v in w[PERS_HEAD : PERS_HEAD + w[17]]]
+    o = PERS_HEAD + PERS_MAX_EVENTS
+    image = np.asarray(w[o + 1 :], "<u4").tobytes()[: w[o]]
+    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]))

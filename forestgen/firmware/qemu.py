@@ -18,8 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from ..codegen.export import read_manifest
 from ..core.errors import ToolchainError, VerificationError
 from ..core.paths import firmware_dir
+from ..device.envelope import TorqueEnvelope
+from ..device.features import DeviceFeatureConfig
+from ..target.image import MemoryConfig, build_image
+from .host import render_features
 
 QEMU_MACHINE = "mps2-an386"
 N_STATS = 7  # steps, range_clips, slew_clips, window_faults, fallback, fallback_step, overruns
@@ -98,11 +103,6 @@ def build_example(model_dir: Path, name: str, build_dir: Path, board: str = "mps
 
 def stage_model(export_dir: Path, name: str, out: Path, fs_hz: int = 1000, cutoff_hz: float = 6.0) -> Path:
     """A MODEL_DIR for the example: the export's C files plus the rendered fg_features.h/.c."""
-    from ..codegen.export import read_manifest
-    from ..device.features import DeviceFeatureConfig
-    from ..device.envelope import TorqueEnvelope
-    from .host import render_features
-
     manifest = read_manifest(export_dir, name)
     out.mkdir(parents=True, exist_ok=True)
     for f in (f"{name}.h", f"{name}.c", "fg_runtime.h", "fg_segment.h"):
@@ -150,8 +150,6 @@ def qemu_replay(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,
                  timeout_s: float = 120.0) -> np.ndarray:
     """``NAME_predict`` on every row of ``Xq``, run on qemu (predict-only image)."""
-    from ..target.image import MemoryConfig, build_image
-
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     export_dir = Path(export_dir)
@@ -170,67 +168,3 @@ def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path |
     if code != 0 or not out.is_file():
         raise VerificationError(f"the qemu predict image exited with code {code}")
     return np.fromfile(out, dtype="<i4")
-
-
-PERS_HEAD, PERS_MAX_EVENTS = 20, 32  # fg_board_replay.c's report "fg_fwp.bin" (FG_FIRMWARE_PERSONALISE)
-
-
-@dataclass(frozen=True)
-class QemuPersonalisingTrace:
-    """The personalising firmware on qemu: the replay trace and what the task did."""
-
-    trace: QemuTrace
-    late: int  # ticks that ended with the next one already pending (fg_firmware_late)
-    tick_max_counts: int  # longest tick, SysTick counts (25 MHz) from its firing to its end
-    period_counts: int
-    counters: dict[str, Any]
-    last_status: int
-    events: list[tuple[int, str]]  # (control steps when fg_pers_step returned, event)
-    image: bytes  # the A/B layer's active image at the end (b"" when the base runs)
-    stage_counts: tuple[int, int] = (0, 0)  # profile: SysTick counts in the sampler + output stage (sum, max)
-
-
-def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
-                     cfg: Any, table: np.ndarray, key: bytes, in_isr: bool = False, profile: bool = False,
-                     compiler: str = "gcc", timeout_s: float = 120.0) -> QemuPersonalisingTrace:
-    """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
-    recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
-    ISR, ``fg_pers_step`` in the background loop (``in_isr``: inside the tick, the negative control;
-    ``profile``: time the sampler + output stage).
-    ``cfg``: a :class:`forestgen.device.personalise.PersonaliseConfig`; the base is the export's first segment."""
-    from ..update.blob import BaseAbi
-    from ..codegen.export import load_export
-    from ..core.paths import monocypher_dir
-    from ..device.personalise import EVENTS, REASONS
-    from .personalise_qemu import write_data
-
-    work = Path(work)
-    fp = load_export(Path(export_dir), name)
-    model_dir = stage_model(Path(export_dir), name, work / "model")
-    data = write_replay_data(raw, work / "fg_replay_data.c")
-    (work / "pers").mkdir(parents=True, exist_ok=True)
-    pers = write_data(work / "pers" / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), key, table,
-                      np.zeros((1, fp.n_features), np.int16), 1)
-    elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
-                        MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
-                        PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))
-    for f in ("fg_replay.bin", "fg_fwp.bin"):
-        (work / f).unlink(missing_ok=True)
-    code = run_qemu(elf, work, timeout_s)
-    n = np.asarray(raw).shape[0]
-    if code != 0 or not (work / "fg_replay.bin").is_file() or not (work / "fg_fwp.bin").is_file():
-        raise VerificationError(f"the personalising firmware exited with code {code}")
-    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
-    if words.size != 3 * n + N_STATS:
-        raise VerificationError(f"qemu trace has {words.size} words, expected {3 * n + N_STATS}")
-    t = words[: 3 * n].reshape(n, 3)
-    trace = QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(),
-                      dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))), code)
-    w = [int(v) for v in np.fromfile(work / "fg_fwp.bin", dtype="<u4")]
-    c = w[3:16]
-    counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:7])), "skipped": c[7], "fitted": c[8],
-                "installed": c[9], "confirmed": c[10], "rolled_back": c[11], "failed": c[12]}
-    events = [(v >> 8, EVENTS[v & 0xFF]) for v in w[PERS_HEAD : PERS_HEAD + w[17]]]
-    o = PERS_HEAD + PERS_MAX_EVENTS
-    image = np.asarray(w[o + 1 :], "<u4").tobytes()[: w[o]]
-    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]))

@@ -14,14 +14,24 @@ it; every such sum stays below 2^53 and is exact (docs/fit-q.md, "No overflow").
 from __future__ import annotations
 
 import numbers
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
 from ..core.errors import DataError, ForestgenError
-from ..forest.fastfit import UNDEFINED, _assemble, _drop_entries, _Entries, _level, _number_children, _partition
-from .fixedpoint import FixedSegment, _layout_tree, _pack_segment, decode_nodes
+from ..forest.fastfit import (
+    UNDEFINED,
+    Entries,
+    assemble_trees,
+    drop_entries,
+    level_sums,
+    number_children,
+    partition_entries,
+)
 from ..forest.trees import LEAF, TreeArrays
+from .fixedpoint import FixedSegment, layout_tree, pack_segment
+from .nodeword import decode_nodes
 
 MAX_ROWS = 256  # FG_FIT_MAX_ROWS
 MAX_FEATURES = 16  # FG_FIT_MAX_FEATURES
@@ -115,7 +125,7 @@ def _check(Xq: Any, yq: Any, n_features: int | None) -> tuple[np.ndarray, np.nda
     return X.astype(np.int64), y.astype(np.int64)
 
 
-def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, rank: np.ndarray, msl: int,
+def _best_splits_q(ent: Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, rank: np.ndarray, msl: int,
                    mid: bool, mf: int):
     """Best split of every node in ``ent.perm``: node ids, feature, threshold, ok.
 
@@ -126,7 +136,7 @@ def _best_splits_q(ent: _Entries, W: np.ndarray, S: np.ndarray, C: np.ndarray, r
     position (= lowest threshold). With ``mf`` (0 < mf < F) a node searches the features of rank
     < max(mf, j + 1), j = the lowest rank of a feature that has a candidate.
     """
-    lv = _level(ent)
+    lv = level_sums(ent)
     p, m, nd, starts, last, seg_of, starts_f = lv.p, lv.m, lv.nd, lv.starts, lv.last, lv.seg_of, lv.starts_f
     wl, sl, cl, xs = lv.wl.astype(np.int64), lv.wyl.astype(np.int64), lv.cl, lv.xs
     node_of = lv.node_of
@@ -173,7 +183,7 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, 
     ``states`` are the trees' start states (for the per-node feature order), ``mf`` max_features."""
     n_trees = counts.shape[0]
     heap = np.ones(n_trees, dtype=np.int64)
-    ent = _Entries(counts, X.astype(np.float64), y.astype(np.float64))
+    ent = Entries(counts, X.astype(np.float64), y.astype(np.float64))
     node_tree = np.arange(n_trees)
     node_id = np.zeros(n_trees, dtype=np.int64)
     next_id = np.ones(n_trees, dtype=np.int64)
@@ -190,21 +200,21 @@ def _grow(X: np.ndarray, y: np.ndarray, counts: np.ndarray, states: np.ndarray, 
         feat = np.full(k, UNDEFINED, dtype=np.int64)
         thr = np.full(k, float(UNDEFINED))
         if can.any():
-            ent.perm = _drop_entries(ent.perm, can.take(nd))
+            ent.perm = drop_entries(ent.perm, can.take(nd))
             rank = node_visit_rank(states.take(node_tree), heap, X.shape[1], mf)
             seg_node, f, t, ok = _best_splits_q(ent, W, S, C, rank, msl, mid, mf)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
-        left, sk, s_tree = _number_children(node_tree, feat, next_id)
+        left, sk, s_tree = number_children(node_tree, feat, next_id)
         levels.append((node_tree, node_id, feat, thr, value.astype(np.float64), left))
         if not sk.size:
             break
-        ent.perm = _partition(ent, feat, thr, sk)
+        ent.perm = partition_entries(ent, feat, thr, sk)
         node_tree = np.repeat(s_tree, 2)
         node_id = np.stack([left[sk], left[sk] + 1], axis=1).ravel()
         heap = np.stack([2 * heap[sk], 2 * heap[sk] + 1], axis=1).ravel()
         depth += 1
-    return _assemble(levels, next_id)
+    return assemble_trees(levels, next_id)
 
 
 def fit_segment_q(
@@ -256,8 +266,8 @@ def fit_segment_q(
     counts = bootstrap_counts_q(seed, n_trees, X.shape[0], first)
     trees = _grow(X, y, counts, tree_seeds(seed, n_trees, first), max_depth, mss, msl, threshold == "mid", mf)
     zero = np.zeros(X.shape[1], dtype=np.int64)
-    laid = [_layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
-    return _pack_segment(laid, weight, label, 0)
+    laid = [layout_tree(t, zero, f"{label} tree {i}") for i, t in enumerate(trees)]
+    return pack_segment(laid, weight, label, 0)
 
 
 def segment_trees(segment: Any, input_frac_bits: Sequence[int], leaf_frac_bits: int) -> list[TreeArrays]:
@@ -315,5 +325,28 @@ def fit_trees_q(model: Any, X: np.ndarray, y: np.ndarray, n_trees: int, max_dept
     return segment_trees(seg, fp.input_frac_bits, fp.leaf_frac_bits)
 
 
-__all__ = ["fit_segment_q", "segment_trees", "fit_trees_q", "base_fixed_point", "bootstrap_counts_q", "tree_seeds", "mix32",
+
+@dataclass(frozen=True)
+class IntegerFitter:
+    """The device's integer fitter as a :class:`~forestgen.forest.hybrid.HybridForestRegressor` update
+    fitter (``HybridForestRegressor(fitter=IntegerFitter("mid"))``): each update is
+    :func:`fit_trees_q` with threshold rule ``threshold``; its name is 'integer' (lower rule) or
+    'integer-<rule>'."""
+
+    threshold: str = "lower"
+
+    def __post_init__(self) -> None:
+        if self.threshold not in THRESHOLD_RULES:
+            raise ForestgenError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {self.threshold!r}")
+
+    def __str__(self) -> str:
+        return "integer" if self.threshold == "lower" else f"integer-{self.threshold}"
+
+    def fit_trees(self, model: Any, X: np.ndarray, y: np.ndarray, n_trees: int, max_depth: int, seed: int,
+                  max_features: int = 0) -> list[TreeArrays]:
+        """The update's float trees (:func:`fit_trees_q`)."""
+        return fit_trees_q(model, X, y, n_trees, max_depth, seed, threshold=self.threshold, max_features=max_features)
+
+
+__all__ = ["IntegerFitter", "fit_segment_q", "segment_trees", "fit_trees_q", "base_fixed_point", "bootstrap_counts_q", "tree_seeds", "mix32",
            "node_visit_rank"]

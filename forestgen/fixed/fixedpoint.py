@@ -24,11 +24,12 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import DataError, ModelFormatError, QuantizationError
-from .ir import MAX_FEATURES, MAX_WEIGHT, ForestIR, to_ir
-from .heap import heap_check, heap_encode, heap_sums, heap_trees
-from .pair import (HEAP, LAYOUTS, PAIR, PREORDER, SegmentTables, pair_check, pair_encode, pair_inputs, pair_sums,
-                     pair_unsupported)
+from ..core.version import __version__
 from ..forest.trees import TreeArrays
+from .heap import heap_check, heap_encode, heap_sums, heap_trees
+from .ir import MAX_FEATURES, MAX_WEIGHT, ForestIR, to_ir
+from .nodeword import HEAP, LAYOUTS, PAIR, PREORDER, SegmentTables, decode_nodes, encode_nodes
+from .pair import pair_check, pair_encode, pair_inputs, pair_sums, pair_unsupported
 
 INT16_MIN, INT16_MAX = -32768, 32767
 INT32_MAX = 2**31 - 1
@@ -41,21 +42,6 @@ ROUNDING_RULE = "y = floor((2*acc + W) / (2*W)), acc = sum_s w_s*sum_t leaf_t, W
 INPUT_ROUNDING = "q = clip(rint(x*2^f), -32768, 32767), rint = round half to even; saturating"
 FORMAT_VERSION = 1
 _ROW_CHUNK = 2048
-
-
-# ---------------------------------------------------------------------------- node words
-
-
-def encode_nodes(r: np.ndarray, f: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Pack offset r, feature f and int16 value v into uint32 node words."""
-    r, f, v = (np.asarray(a, dtype=np.int64) for a in (r, f, v))
-    return ((r << 20) | ((f & 0xF) << 16) | (v & 0xFFFF)).astype(np.uint32)
-
-
-def decode_nodes(words: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(r, f, v) of node words as int64 arrays; v sign-extended from 16 bits."""
-    w = np.asarray(words, dtype=np.int64)
-    return w >> 20, (w >> 16) & 0xF, ((w & 0xFFFF) ^ 0x8000) - 0x8000
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,8 +322,6 @@ class FixedPointForest:
 
     def to_manifest(self) -> dict[str, Any]:
         """JSON-ready description of formats, sizes and identity (written next to the C)."""
-        from ..core.version import __version__
-
         acc = check_accumulator(self.segments)
         return {
             "format_version": FORMAT_VERSION,
@@ -440,7 +424,7 @@ def _choose_input_frac_bits(ir: ForestIR, X_train: Any, input_frac_bits: Any, he
 
 
 @dataclass(frozen=True)
-class _LaidTree:
+class LaidTree:
     order: np.ndarray  # original node ids in pre-order
     r: np.ndarray  # right offset per emitted node, 0 at leaves
     f: np.ndarray  # feature per emitted node, 0 at leaves
@@ -454,7 +438,7 @@ def threshold_ints(tree: TreeArrays, frac_bits: np.ndarray) -> np.ndarray:
     return np.floor(tree.threshold * np.ldexp(1.0, frac_bits[feat]))
 
 
-def _layout_tree(tree: TreeArrays, frac_bits: np.ndarray, where: str) -> _LaidTree:
+def layout_tree(tree: TreeArrays, frac_bits: np.ndarray, where: str) -> LaidTree:
     """Collapse one-way nodes and emit the tree in pre-order with implicit left children."""
     T = threshold_ints(tree, frac_bits)
     internal = ~tree.is_leaf
@@ -472,7 +456,7 @@ def _layout_tree(tree: TreeArrays, frac_bits: np.ndarray, where: str) -> _LaidTr
     live_internal = r != 0
     thr = np.where(live_internal, np.clip(T[order], INT16_MIN, INT16_MAX), 0).astype(np.int64)
     f = np.where(live_internal, tree.feature[order], 0).astype(np.int64)
-    return _LaidTree(order, r.astype(np.int64), f, thr, tree.value[order])
+    return LaidTree(order, r.astype(np.int64), f, thr, tree.value[order])
 
 
 def _preorder(tree: TreeArrays, way: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -497,7 +481,7 @@ def _preorder(tree: TreeArrays, way: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.array(order, dtype=np.int64), np.array(r, dtype=np.int64)
 
 
-def _leaf_bits_ok(laid: list[list[_LaidTree]], weights: list[int], fl: int) -> tuple[bool, int, float]:
+def _leaf_bits_ok(laid: list[list[LaidTree]], weights: list[int], fl: int) -> tuple[bool, int, float]:
     """(fits, accumulator bound, max |leaf|·2^fl) for leaf Q format fl."""
     W = sum(w * len(ts) for w, ts in zip(weights, laid))
     bound, peak = W, 0.0
@@ -508,7 +492,7 @@ def _leaf_bits_ok(laid: list[list[_LaidTree]], weights: list[int], fl: int) -> t
     return peak <= INT16_MAX and bound <= INT32_MAX and 2 * W <= INT32_MAX, bound, peak
 
 
-def _choose_leaf_frac_bits(laid: list[list[_LaidTree]], weights: list[int], requested: int | None) -> int:
+def _choose_leaf_frac_bits(laid: list[list[LaidTree]], weights: list[int], requested: int | None) -> int:
     if requested is not None:
         if not 0 <= int(requested) <= MAX_LEAF_FRAC_BITS:
             raise QuantizationError(f"leaf_frac_bits {requested} is outside 0..{MAX_LEAF_FRAC_BITS}")
@@ -539,7 +523,7 @@ def _training_range(ir: ForestIR, X_train: Any) -> tuple[np.ndarray, np.ndarray]
     return None
 
 
-def _check_collapse(ir: ForestIR, laid: list[list[_LaidTree]], ifb: np.ndarray, X_train: Any) -> None:
+def _check_collapse(ir: ForestIR, laid: list[list[LaidTree]], ifb: np.ndarray, X_train: Any) -> None:
     """Refuse collapsed nodes unless the input formats cover the training range (then every collapsed
     node goes one way for every training input too: the documented always-left/always-right rule)."""
     total = sum(tree.node_count for seg in ir.segments for tree in seg.trees)
@@ -563,7 +547,7 @@ def _check_collapse(ir: ForestIR, laid: list[list[_LaidTree]], ifb: np.ndarray, 
         "input fractional bits or a larger headroom, or allow it explicitly (--allow-collapse, allow_collapse=True)")
 
 
-def _pack_segment(trees: list[_LaidTree], weight: int, label: str, fl: int) -> FixedSegment:
+def pack_segment(trees: list[LaidTree], weight: int, label: str, fl: int) -> FixedSegment:
     sizes = np.array([t.order.size for t in trees], dtype=np.int64)
     roots = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.uint32)
     r = np.concatenate([t.r for t in trees])
@@ -594,14 +578,14 @@ def quantize(
     ir = model if isinstance(model, ForestIR) else to_ir(model, feature_names, feature_units)
     ifb = _choose_input_frac_bits(ir, X_train, input_frac_bits, headroom)
     laid = [
-        [_layout_tree(tree, ifb, f"segment {k} ({seg.label}) tree {t}") for t, tree in enumerate(seg.trees)]
+        [layout_tree(tree, ifb, f"segment {k} ({seg.label}) tree {t}") for t, tree in enumerate(seg.trees)]
         for k, seg in enumerate(ir.segments)
     ]
     if not allow_collapse:
         _check_collapse(ir, laid, ifb, X_train)
     weights = [seg.weight for seg in ir.segments]
     fl = _choose_leaf_frac_bits(laid, weights, leaf_frac_bits)
-    segments = [_pack_segment(ts, seg.weight, seg.label, fl) for ts, seg in zip(laid, ir.segments)]
+    segments = [pack_segment(ts, seg.weight, seg.label, fl) for ts, seg in zip(laid, ir.segments)]
     return FixedPointForest(
         segments, ifb, fl, ir.feature_names, ir.feature_units, ir.target_name, ir.target_unit, ir=ir, layout=layout
     )

@@ -42,7 +42,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.errors import ModelFormatError
-from .pair import HEAP, PAIR, PAIR_LEAF_F, SegmentTables, pair_check, pair_decode, pair_encode, pair_sums
+from .nodeword import HEAP, PAIR, SegmentTables, decode_nodes, encode_nodes
+from .pair import PAIR_LEAF_F, pair_check, pair_decode, pair_encode, pair_sums
 
 HEAP_MIN_DEPTH, HEAP_MAX_DEPTH = 2, 10
 HEAP_PAD_F = PAIR_LEAF_F  # the pad's feature slot (xb[15] = 0: always the left child)
@@ -181,8 +182,6 @@ def _decode_tree(words: np.ndarray, leaves: np.ndarray, d: int) -> tuple[list[in
 
 def heap_decode(tables: SegmentTables) -> tuple[np.ndarray, np.ndarray]:
     """Canonical pre-order (nodes, roots) of heap tables (inverse of :func:`heap_encode`)."""
-    from .fixedpoint import decode_nodes, encode_nodes
-
     d = int(tables.heap_depth)
     st, e = heap_stride(d), d & 1
     heap_trees_words = [_decode_tree(tables.nodes[k * st + e : (k + 1) * st], tables.leaves[k << d : (k + 1) << d], d)

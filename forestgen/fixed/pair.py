@@ -24,42 +24,16 @@ trees stay in ``nodes`` in their original order.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from ..core.errors import ModelFormatError
+from .nodeword import PAIR, SegmentTables, encode_nodes
 
-PREORDER, PAIR, HEAP = "preorder", "pair", "heap"
-LAYOUTS = (PREORDER, PAIR, HEAP)
-LAYOUT_CODES = {PREORDER: 0, PAIR: 1, HEAP: 2}  # fg_segment_t.layout (FG_LAYOUT_*); heap: forestgen.fixed.heap
 PAIR_MAX_FEATURES = 15
 PAIR_LEAF_F = 15
 PAIR_MAX_TREE_NODES = 4096
 PAIR_MAX_START = (1 << 24) - 1
 PAIR_MAX_LEVELS = 254
-
-
-@dataclass(frozen=True, eq=False)
-class SegmentTables:
-    """The words and roots of one segment as the C walks them, and their layout name. The heap layout
-    (:mod:`forestgen.fixed.heap`) adds ``leaves`` (int16, apart), ``n_heap`` heap trees of depth
-    ``heap_depth`` (no root words; ``roots`` are the pair trees') and ``kinds`` (per tree in the
-    canonical order: "h" heap or "p" pair)."""
-
-    layout: str
-    nodes: np.ndarray
-    roots: np.ndarray
-    leaves: np.ndarray | None = None
-    n_heap: int = 0
-    kinds: str = ""
-    heap_depth: int = 0
-
-    @property
-    def table_bytes(self) -> int:
-        """Bytes of the C tables: node words, roots and the int16 leaves (padded to 4)."""
-        n_leaves = 0 if self.leaves is None else int(self.leaves.size)
-        return 4 * int(self.nodes.size) + 4 * int(self.roots.size) + 4 * ((n_leaves + 1) // 2)
 
 
 def _decode_preorder(words: np.ndarray) -> tuple[list[int], list[int], list[int]]:
@@ -143,7 +117,6 @@ def pair_decode(words: np.ndarray, roots: np.ndarray) -> tuple[np.ndarray, np.nd
             else:
                 r.append(0), f.append(x & 0xF), v.append(32767 - c)
                 stack += [((x >> 20) + 1, len(r) - 1), (x >> 20, -1)]
-    from .fixedpoint import encode_nodes
 
     return encode_nodes(np.array(r), np.array(f), np.array(v)), np.array(out_roots, dtype=np.uint32)
 

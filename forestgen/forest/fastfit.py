@@ -27,13 +27,12 @@ Run ``python -m forestgen.forest.fastfit`` for the benchmark against scikit-lear
 from __future__ import annotations
 
 import numbers
-import statistics
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..core.errors import DataError, ForestgenError
+from ..core.timing import median_ms
 from .trees import LEAF, TreeArrays
 
 FEATURE_THRESHOLD = 1e-7
@@ -84,7 +83,7 @@ def _bootstrap_counts(rng: np.random.Generator, n_trees: int, n: int, bootstrap:
     return np.bincount(draws.ravel(), minlength=n_trees * n).reshape(n_trees, n)
 
 
-class _Entries:
+class Entries:
     """The (tree, in-bag row) pairs with their weight and targets.
 
     ``perm`` (n_features, n_active) holds, per feature, the ids of the entries of the nodes still
@@ -124,7 +123,7 @@ def _left_sums(values: np.ndarray, starts_flat: np.ndarray, seg_of_flat: np.ndar
 
 
 @dataclass(frozen=True)
-class _Level:
+class Level:
     """Per (feature, position) prefix sums of the entries of one level, grouped by node."""
 
     p: int  # features
@@ -141,7 +140,7 @@ class _Level:
     xs: np.ndarray  # (p, m) feature values in the sorted order
 
 
-def _level(ent: _Entries) -> _Level:
+def level_sums(ent: Entries) -> Level:
     """The prefix sums of every node and feature of ``ent.perm`` (shared with forestgen.fixed.fit_q)."""
     P = ent.perm
     p, m = P.shape
@@ -153,15 +152,15 @@ def _level(ent: _Entries) -> _Level:
     flat = P.ravel()
     wl = _left_sums(ent.w.take(flat), starts_f, seg_of_f).reshape(p, m)
     wyl = _left_sums(ent.wy.take(flat), starts_f, seg_of_f).reshape(p, m)
-    return _Level(p, m, nd, starts, last, seg_of, starts_f, nd.take(starts).take(seg_of), wl, wyl,
+    return Level(p, m, nd, starts, last, seg_of, starts_f, nd.take(starts).take(seg_of), wl, wyl,
                   np.arange(1, m + 1) - starts.take(seg_of), ent.xT.take(P + ent.feature_offset))
 
 
-def _best_splits(ent: _Entries, totals, mf: int, msl: int, rng) -> tuple:
+def _best_splits(ent: Entries, totals, mf: int, msl: int, rng) -> tuple:
     """Best (feature, threshold) of every node present in ``ent.perm``; returns node ids,
     feature, threshold and ok (a valid split exists)."""
     Wn, WYn, Cn = totals
-    lv = _level(ent)
+    lv = level_sums(ent)
     p, m, nd, starts, last, seg_of, starts_f = lv.p, lv.m, lv.nd, lv.starts, lv.last, lv.seg_of, lv.starts_f
     wl, wyl, node_of, cl, xs = lv.wl, lv.wyl, lv.node_of, lv.cl, lv.xs
     n_seg = starts.shape[0]
@@ -217,7 +216,7 @@ def fit_forest(
     n, p = X.shape
     mf = resolve_max_features(max_features, p)
     msl = int(min_samples_leaf)
-    ent = _Entries(_bootstrap_counts(rng, n_trees, n, bootstrap), X, y)
+    ent = Entries(_bootstrap_counts(rng, n_trees, n, bootstrap), X, y)
     node_tree = np.arange(n_trees)
     node_id = np.zeros(n_trees, dtype=np.int64)
     next_id = np.ones(n_trees, dtype=np.int64)
@@ -238,22 +237,22 @@ def fit_forest(
         feat = np.full(k, UNDEFINED, dtype=np.int64)
         thr = np.full(k, float(UNDEFINED))
         if can.any():
-            ent.perm = _drop_entries(ent.perm, can.take(nd))
+            ent.perm = drop_entries(ent.perm, can.take(nd))
             seg_node, f, t, ok = _best_splits(ent, (Wn, WYn, Cn), mf, msl, rng)
             feat[seg_node[ok]] = f[ok]
             thr[seg_node[ok]] = t[ok]
-        left, sk, s_tree = _number_children(node_tree, feat, next_id)
+        left, sk, s_tree = number_children(node_tree, feat, next_id)
         levels.append((node_tree, node_id, feat, thr, value, left))
         if not sk.size:
             break
-        ent.perm = _partition(ent, feat, thr, sk)
+        ent.perm = partition_entries(ent, feat, thr, sk)
         node_tree = np.repeat(s_tree, 2)
         node_id = np.stack([left[sk], left[sk] + 1], axis=1).ravel()
         depth += 1
-    return _assemble(levels, next_id)
+    return assemble_trees(levels, next_id)
 
 
-def _number_children(node_tree: np.ndarray, feat: np.ndarray, next_id: np.ndarray):
+def number_children(node_tree: np.ndarray, feat: np.ndarray, next_id: np.ndarray):
     """Per-tree ids of the children of this level's split nodes (left = id, right = id + 1);
     advances ``next_id`` in place. Returns (left id per node or LEAF, split nodes, their trees)."""
     left = np.full(node_tree.shape[0], LEAF, dtype=np.int64)
@@ -265,7 +264,7 @@ def _number_children(node_tree: np.ndarray, feat: np.ndarray, next_id: np.ndarra
     return left, sk, s_tree
 
 
-def _drop_entries(perm: np.ndarray, keep_first_row: np.ndarray) -> np.ndarray:
+def drop_entries(perm: np.ndarray, keep_first_row: np.ndarray) -> np.ndarray:
     """Keep the entries flagged in row 0's order (every row holds the same entries)."""
     if keep_first_row.all():
         return perm
@@ -274,7 +273,7 @@ def _drop_entries(perm: np.ndarray, keep_first_row: np.ndarray) -> np.ndarray:
     return perm[keep_ids[perm]].reshape(perm.shape[0], -1)
 
 
-def _partition(ent: _Entries, feat, thr, sk) -> np.ndarray:
+def partition_entries(ent: Entries, feat, thr, sk) -> np.ndarray:
     """Send entries to their child (new level-local node index) and regroup each feature's order."""
     child_rank = np.full(feat.shape[0], -1, dtype=np.int64)
     child_rank[sk] = 2 * np.arange(sk.shape[0])
@@ -286,7 +285,7 @@ def _partition(ent: _Entries, feat, thr, sk) -> np.ndarray:
     new_node = np.full(ent.node.shape[0], -1, dtype=np.int64)
     new_node[e] = np.where(rank >= 0, rank + go_right, -1)
     ent.node = new_node
-    perm = _drop_entries(ent.perm, new_node.take(e) >= 0)
+    perm = drop_entries(ent.perm, new_node.take(e) >= 0)
     if not perm.size:
         return perm
     key = new_node.take(perm)
@@ -295,7 +294,7 @@ def _partition(ent: _Entries, feat, thr, sk) -> np.ndarray:
     return perm.ravel().take(order + (np.arange(perm.shape[0]) * perm.shape[1])[:, None])
 
 
-def _assemble(levels, sizes: np.ndarray) -> list[TreeArrays]:
+def assemble_trees(levels, sizes: np.ndarray) -> list[TreeArrays]:
     """Scatter the per-level node records into per-tree breadth-first arrays."""
     tree, nid, feat, thr, value, left = (np.concatenate(c) for c in zip(*levels))
     offsets = np.concatenate(([0], np.cumsum(sizes)))
@@ -313,15 +312,6 @@ def _assemble(levels, sizes: np.ndarray) -> list[TreeArrays]:
 
 
 # ---------------------------------------------------------------------- benchmark
-def _median_ms(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(1000.0 * (time.perf_counter() - start))
-    return statistics.median(times)
-
-
 def benchmark(n_rows: int = 200, n_features: int = 4, n_trees: int = 100, max_depth: int = 10,
               repeats: int = 7, seed: int = 0) -> dict[str, float]:
     """Median ms of one update (``n_trees`` trees, depth ``max_depth``, one 200-sample cycle)."""
@@ -339,9 +329,9 @@ def benchmark(n_rows: int = 200, n_features: int = 4, n_trees: int = 100, max_de
 
     fit_forest(X, y, n_trees, max_depth, rng)  # warm-up
     return {
-        "fastfit": _median_ms(lambda: fit_forest(X, y, n_trees, max_depth, rng), repeats),
-        "sklearn_rf": _median_ms(lambda: RandomForestRegressor(n_trees, max_depth=max_depth, n_jobs=1).fit(X, y), repeats),
-        "sklearn_tree_loop": _median_ms(loop, repeats),
+        "fastfit": median_ms(lambda: fit_forest(X, y, n_trees, max_depth, rng), repeats),
+        "sklearn_rf": median_ms(lambda: RandomForestRegressor(n_trees, max_depth=max_depth, n_jobs=1).fit(X, y), repeats),
+        "sklearn_tree_loop": median_ms(loop, repeats),
     }
 
 

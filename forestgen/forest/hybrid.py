@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
@@ -29,7 +30,7 @@ from ..core.metrics import r2_score
 from .policies import SegmentShape, as_policy
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
-FITTERS = ("fast", "sklearn", "integer", "integer-mid")
+FITTERS = ("fast", "sklearn")  # by name; any object with fit_trees() is a fitter too (forestgen.fixed.fit_q.IntegerFitter)
 
 
 class ModelNotFittedError(ForestgenError, NotFittedError):
@@ -95,11 +96,11 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     ``update_n_estimators`` / ``update_max_depth`` shape the update segments (a
     :class:`~forestgen.forest.policies.WeightedSegments` rule in ``policy`` overrides them).
     ``policy`` is a rule from :mod:`forestgen.forest.policies`, a spec string, or None (update iff
-    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.forest.fastfit.fit_forest`), 'sklearn', 'integer'
-    or 'integer-mid' (:func:`forestgen.fixed.fit_q.fit_segment_q`, the device's fitter, threshold rule
-    'lower' or 'mid', on the cycle quantized with the base segment's Q formats; ``max_features``
-    is its per-node feature subset, all features = its ``max_features=0``; ``bootstrap`` does not
-    apply to it).
+    R² < 0.95). ``fitter`` is 'fast' (:func:`forestgen.forest.fastfit.fit_forest`), 'sklearn', or a
+    fitter object whose ``fit_trees(model, X, y, n_trees, max_depth, seed, max_features)`` returns the
+    update's trees (``max_features``: the resolved per-node subset, 0 = all features), such as
+    :class:`forestgen.fixed.fit_q.IntegerFitter`, the device's integer fitter (``bootstrap`` does
+    not apply to it).
     """
 
     def __init__(
@@ -112,7 +113,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         min_samples_leaf: int = 1,
         max_features=1.0,
         bootstrap: bool = True,
-        fitter: str = "fast",
+        fitter: Any = "fast",
         n_jobs: int | None = 1,
         random_state=None,
     ) -> None:
@@ -155,8 +156,9 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return X, y
 
     def _check_params(self) -> None:
-        if self.fitter not in FITTERS:
-            raise ForestgenError(f"fitter must be one of {FITTERS}, got {self.fitter!r}")
+        if isinstance(self.fitter, str) and self.fitter not in FITTERS or not isinstance(self.fitter, str) and not callable(
+                getattr(self.fitter, "fit_trees", None)):
+            raise ForestgenError(f"fitter must be one of {FITTERS} or an object with fit_trees(), got {self.fitter!r}")
         for name in ("n_estimators", "update_n_estimators", "update_max_depth", "min_samples_leaf"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
@@ -179,7 +181,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         trees = self._sklearn_trees(X, y, self.n_estimators, self.max_depth, self.n_jobs, self.seed_)
         depth = self.max_depth if self.max_depth is not None else max(t.depth() for t in trees)
         self.segments_ = [Segment(trees, 1, "base", 0, int(depth))]
-        self.q_base_ = None  # the base in fixed point, for the 'integer' fitter (fit_q.base_fixed_point)
+        self.q_base_ = None  # the base in fixed point, for an integer fitter (forestgen.fixed.fit_q.base_fixed_point)
         self.feature_min_ = X.min(axis=0)
         self.feature_max_ = X.max(axis=0)
         self.last_seq_ = 0
@@ -198,15 +200,12 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
 
     def _fit_segment_trees(self, X: np.ndarray, y: np.ndarray, shape: SegmentShape, seq: int) -> list[TreeArrays]:
         rng = np.random.default_rng([self.seed_, seq])
-        if self.fitter.startswith("integer"):
-            from ..fixed.fit_q import fit_trees_q
-
+        if not isinstance(self.fitter, str):
             from .fastfit import resolve_max_features
 
             mf = resolve_max_features(self.max_features, X.shape[1])
-            return fit_trees_q(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)),
-                               threshold="mid" if self.fitter == "integer-mid" else "lower",
-                               max_features=0 if mf >= X.shape[1] else mf)
+            return self.fitter.fit_trees(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)),
+                                         0 if mf >= X.shape[1] else mf)
         if self.fitter == "fast":
             from .fastfit import fit_forest
 
@@ -232,7 +231,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     def adapt(self, X, y, band: str = "") -> UpdateReport:
         """Show the model one gait cycle; add an update segment if the policy says so.
 
-        ``band`` tags the new segment with the speed band of the cycle (:func:`speed_band` of its
+        ``band`` tags the new segment with the speed band of the cycle (:func:`forestgen.data.normative.speed_band` of its
         stride time); ``predict(X, band=...)`` can then use the base plus that band's segments."""
         self._check_fitted()
         self._check_params()
@@ -293,18 +292,6 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return sum(s.n_nodes for s in self.segments_)
 
 
-#: Stride time (s) below which a cycle is in the 'fast' band (bundled data: comfortable-speed strides
-#: 0.93–1.50 s, median 1.10; fast 0.75–1.08 s, median 0.92).
-FAST_STRIDE_S = 1.0
-
-
-def speed_band(stride_time_s: float, fast_below_s: float = FAST_STRIDE_S) -> str:
-    """The speed band of a gait cycle from its stride time (what the device measures): 'fast' or 'comfortable'."""
-    if not stride_time_s > 0:
-        raise DataError(f"stride time must be positive, got {stride_time_s!r}")
-    return "fast" if stride_time_s < fast_below_s else "comfortable"
-
-
 def _weighted_mean(segments: list[Segment], X: np.ndarray) -> np.ndarray:
     """Σ_s w_s Σ_{t∈s} tree_t(x) / Σ_s w_s n_s."""
     total = sum(float(s.weight) * s.tree_sum(X) for s in segments)
@@ -316,4 +303,4 @@ def _segment_means(segments: list[Segment], X: np.ndarray) -> dict[int, np.ndarr
     return {s.seq: s.tree_sum(X) / s.n_trees for s in segments}
 
 
-__all__ = ["HybridForestRegressor", "Segment", "UpdateReport", "ModelNotFittedError", "FITTERS", "speed_band"]
+__all__ = ["HybridForestRegressor", "Segment", "UpdateReport", "ModelNotFittedError", "FITTERS"]

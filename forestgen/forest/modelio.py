@@ -20,9 +20,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..core.version import __version__
 from ..core.errors import ExportError, ModelFormatError
 from ..core.outputs import read_bounded, write_atomic
+from ..core.version import __version__
+from ..data.features import FEATURE_UNITS
 from .hybrid import HybridForestRegressor, Segment
 from .policies import as_policy, policy_from_spec
 from .trees import TreeArrays
@@ -116,6 +117,9 @@ def _header(model: HybridForestRegressor, metadata: dict, arrays: dict[str, np.n
 def _json_params(model: HybridForestRegressor) -> dict[str, Any]:
     params = model.get_params(deep=False)
     params["policy"] = None
+    if not isinstance(params["fitter"], str):
+        raise ModelFormatError(f"a model fitting its updates with {params['fitter']} cannot be saved: a model file "
+                               f"stores the fitter by name ('fast' or 'sklearn')")
     rs = params["random_state"]
     if not (rs is None or (isinstance(rs, (int, np.integer)) and not isinstance(rs, bool))):
         params["random_state"] = int(model.seed_)  # a RandomState object: keep the seed it gave
@@ -151,8 +155,6 @@ def feature_pipeline(config: Any, cycles: Sequence[Any] = ()) -> dict[str, Any]:
     """The record of how a model's inputs were computed (``features.FeatureConfig`` ``config`` over
     the training ``cycles``): feature set, names and units, causal or zero-phase, filter, velocity
     rule and the training sample rate (``n_samples`` points per cycle: fs = (n_samples - 1) / duration)."""
-    from ..data.features import FEATURE_UNITS
-
     fs = np.array([(config.n_samples - 1) / c.duration_s for c in cycles], dtype=np.float64)
     causal = bool(config.causal)
     return {

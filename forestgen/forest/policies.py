@@ -33,6 +33,7 @@ from typing import Callable, ClassVar, Sequence
 import numpy as np
 
 from ..core.errors import ForestgenError
+from ..core.limits import LoaderLimits
 
 DEFAULT_ZETA = 0.95
 
@@ -154,8 +155,6 @@ class WeightedSegments(Rule):
     name: ClassVar[str] = "weighted"
 
     def __post_init__(self) -> None:
-        from ..update.blob import LoaderLimits
-
         limits = LoaderLimits()
         _positive_int(self.n_trees, "weighted: number of trees")
         _positive_int(self.weight, "weighted: weight")

@@ -10,6 +10,8 @@ import numpy as np
 from ..core.errors import DataError
 from ..core.metrics import r2_score
 from ..core.progress import Progress
+from ..data.features import FeatureConfig, build_dataset
+
 
 @dataclass(frozen=True)
 class AblationResult:
@@ -93,8 +95,6 @@ def markdown_table(results: Sequence[AblationResult]) -> str:
 def run_ablation(cycles, feature_sets: Sequence[str], n_estimators: int, max_depth: int, causal: bool = False,
                  importance: str = "impurity", seed: int = 0, show_progress: bool = True) -> list[AblationResult]:
     """Build each feature set's dataset from ``cycles`` and evaluate it leave-one-subject-out."""
-    from ..data.features import FeatureConfig, build_dataset
-
     configs = [FeatureConfig(feature_set=fs, causal=causal) for fs in feature_sets]  # validates names first
     n_subjects = len({c.subject for c in cycles})
     results = []

@@ -17,15 +17,20 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+
 from ..codegen.export import DEFAULT_RAM_TABLE_KIB, export
-from ..data.features import Dataset
-from ..core.metrics import r2_score
 from ..codegen.harness import build_harness
-from ..forest.hybrid import HybridForestRegressor
-from .protocol import make_base
-from ..forest.policies import policy_from_spec
+from ..core.metrics import r2_score
 from ..core.progress import Progress
+from ..data.features import Dataset
 from ..fixed.fixedpoint import quantize
+from ..forest.hybrid import HybridForestRegressor
+from ..forest.policies import policy_from_spec
+from ..target.autowalk import WalkBudget, measure_candidates, pick
+from ..target.image import MemoryConfig
+from ..target.measure import measure
+from .peers import side_by_side
+from .protocol import make_base
 from .report import pyplot, save_figure
 
 #: Policies of the bench (issue: ζ ∈ {1.0, 0.99, 0.95}, a flash budget, drop-oldest, weighted).
@@ -100,9 +105,6 @@ class _Measurer:
         self.cache: dict[str, dict] = {}
 
     def __call__(self, model: HybridForestRegressor, X_eval: np.ndarray, y_eval: np.ndarray, X_range: np.ndarray) -> dict:
-        from ..target.image import MemoryConfig
-        from ..target.measure import measure
-
         fp = quantize(model, X_train=X_range)
         key = fp.model_hash
         if key not in self.cache:
@@ -168,8 +170,6 @@ def _auto_pick(fp, rows: np.ndarray, budget: Budget, workdir: Path, known: dict)
     """Every candidate of ``forestgen export --walk auto`` (walk × table placement, ``forestgen.target.autowalk``)
     built and emulated for this model (``known``: the walks with flash tables the bench measured
     already): its model flash and µs with and without flash wait states."""
-    from ..target.autowalk import measure_candidates
-
     cands = measure_candidates(fp, "model", rows, ram_kib=budget.ram_kib, flash_budget=budget.flash_bytes,
                                workdir=workdir, measured=known)
     keep = ("walk", "place", "layout", "layouts", "model_bytes", "us_zero_wait", "us_flash", "ram_table_bytes", "skipped")
@@ -178,8 +178,6 @@ def _auto_pick(fp, rows: np.ndarray, budget: Budget, workdir: Path, known: dict)
 
 def auto_choice(row: dict, budget: Budget):
     """What ``--walk auto`` picks for a measured bench row within ``budget`` (a ``WalkChoice``)."""
-    from ..target.autowalk import WalkBudget, pick
-
     return pick(row["auto_candidates"], WalkBudget(budget.flash_bytes, budget.latency_us, budget.ram_kib))
 
 
@@ -229,8 +227,6 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
 
 def _peer_rows(models: dict, X_eval: np.ndarray, X_range: np.ndarray, config: BenchConfig, workdir: Path, progress: bool) -> list[dict]:
     """emlearn vs ours on the same models and rows (conversion in a subprocess with a timeout)."""
-    from .peers import side_by_side
-
     out = []
     with Progress(len(models), "emlearn", enabled=progress) as bar:
         for label, model in models.items():

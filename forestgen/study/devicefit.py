@@ -1,7 +1,7 @@
 """The device pipeline against a host fit (docs/personalise.md, "Device pipeline vs host fit").
 
 ``python -m forestgen.study.devicefit``: for each held-out subject, the main job's base on the other 17
-(:func:`forestgen.device.personalise.main_job_base`) and the subject's recorded walk (C4/r C4/l three times, then C5/r C5/l three times)
+(:func:`forestgen.firmware.replay.main_job_base`) and the subject's recorded walk (C4/r C4/l three times, then C5/r C5/l three times)
 through the device task's Python specification (:class:`~forestgen.device.personalise.Personaliser`: its own
 heel strikes at 100 Hz, resampling, normative target, gates, trial and confirm), three ways:
 
@@ -25,7 +25,16 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..device.personalise import Personaliser
+from ..core.metrics import r2_score
+from ..core.progress import Progress
+from ..data.features import FeatureConfig, build_dataset
+from ..data.gait import load_cycles
+from ..device.features import DeviceFeatureConfig
+from ..device.personalise import Personaliser, default_config, normative_table, walking_stream
+from ..firmware.replay import main_job_base
+from ..fixed.fixedpoint import layout_tree, pack_segment
+from ..forest.fastfit import fit_forest
+from ..update.blob import BaseAbi
 
 RUNS = ("device", "host", "device, plain")
 
@@ -34,13 +43,10 @@ class HostFitPersonaliser(Personaliser):
     """The device pipeline with the update fitted on the host: float CART (fastfit) on the same cycle."""
 
     def fit(self, X: np.ndarray, target: np.ndarray, seed: int) -> Any:
-        from ..forest.fastfit import fit_forest
-        from ..fixed.fixedpoint import _layout_tree, _pack_segment
-
         c = self.cfg
         trees = fit_forest(np.asarray(X, float), np.asarray(target, float), c.n_trees, c.max_depth, seed)
         zero = np.zeros(c.n_features, dtype=np.int64)  # X and the target are already integers: x <= floor(t)
-        return _pack_segment([_layout_tree(t, zero, f"host tree {i}") for i, t in enumerate(trees)], c.weight,
+        return pack_segment([layout_tree(t, zero, f"host tree {i}") for i, t in enumerate(trees)], c.weight,
                              "host fit", 0)
 
 
@@ -67,14 +73,6 @@ WALK = (("C4", "r"), ("C4", "l")) * 3 + (("C5", "r"), ("C5", "l")) * 3  # comfor
 def compare(subject: str, work: Path, walk: Sequence[tuple[str, str]] = WALK, repeats: int = 1) -> dict[str, Any]:
     """Counters of each run, and R² vs the measured torque of the base and of each run on the same
     ticks: those after the latest of the runs' first confirms (none when a run confirmed nothing)."""
-    from ..update.blob import BaseAbi
-    from ..data.gait import load_cycles
-    from ..device.features import DeviceFeatureConfig
-    from ..data.features import FeatureConfig, build_dataset
-    from ..device.personalise import main_job_base
-    from ..core.metrics import r2_score
-    from ..device.personalise import default_config, normative_table, walking_stream
-
     fp = main_job_base(subject, work)
     ref = load_cycles()
     ds = build_dataset(ref, FeatureConfig("thigh4", causal=True))
@@ -116,8 +114,6 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from ..core.progress import Progress
-
     ap = argparse.ArgumentParser(prog="python -m forestgen.study.devicefit", description=__doc__.split("\n\n")[0])
     ap.add_argument("--subjects", nargs="+", default=None, help="held-out subjects (default: all 18, ~3 min)")
     args = ap.parse_args(argv)

@@ -25,9 +25,16 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from ..codegen.fit_harness import build_fit_harness
 from ..core.errors import VerificationError
-from ..fixed.fit_q import THRESHOLD_RULES, base_fixed_point, fit_segment_q
 from ..core.paths import firmware_dir, templates_dir
+from ..core.progress import Progress
+from ..core.timing import median_ms
+from ..fixed.fit_q import THRESHOLD_RULES, IntegerFitter, base_fixed_point, fit_segment_q
+from ..forest.fastfit import fit_forest
+from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
+from ..target.cycles import cycles_per_block
+from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
 BENCH_SOURCE = "fg_fit_bench.c"
 PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
@@ -36,20 +43,20 @@ REFERENCE = "float (fastfit)"
 
 
 def accuracy_fitters(max_features: Sequence[int] = (0,), thresholds: Sequence[str] = ("lower", "mid")
-                     ) -> dict[str, tuple[str, int | None]]:
+                     ) -> dict[str, tuple[Any, int | None]]:
     """Name -> (HybridForestRegressor fitter, max_features of the updates; None = all features): the
     float reference at all features (once), then per ``max_features`` value (0 = all) the float fitter
     at that subset (not again at 0) and the integer fitter with each threshold rule."""
     for rule in thresholds:
         if rule not in THRESHOLD_RULES:
             raise ValueError(f"threshold must be one of {sorted(THRESHOLD_RULES)}, got {rule!r}")
-    out: dict[str, tuple[str, int | None]] = {REFERENCE: ("fast", None)}
+    out: dict[str, tuple[Any, int | None]] = {REFERENCE: ("fast", None)}
     for mf in dict.fromkeys(max_features):
         tag = f", max_features={mf}" if mf else ""
         if mf:
             out[f"float (fastfit){tag}"] = ("fast", mf)
         for rule in dict.fromkeys(thresholds):
-            out[f"integer, {rule} threshold{tag}"] = ("integer" if rule == "lower" else f"integer-{rule}", mf or None)
+            out[f"integer, {rule} threshold{tag}"] = (IntegerFitter(rule), mf or None)
     return out
 
 
@@ -58,8 +65,6 @@ def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes:
               portable: bool = False) -> Any:
     """Build (once per size) the M4 fitter image; returns (image, emulator). ``portable`` builds the
     C scan and partition (-DFG_FIT_PORTABLE) instead of fg_fit.h's Thumb-2 ones."""
-    from ..target import Emulator, MemoryConfig, build_image
-
     build = Path(tempfile.mkdtemp(prefix="fg_fitcost_"))
     input_bytes = 4 * PARAMS + 2 * n_rows * (n_features + 1)
     input_bytes = -(-input_bytes // 4) * 4
@@ -73,21 +78,6 @@ def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes:
     return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0)
 
 
-_PAINT = 0xA5
-
-
-def _paint_stack(emu: Any, image: Any) -> tuple[int, int]:
-    """Fill the stack with a pattern before a call (the high-water mark is read after it)."""
-    top = image.symbol("_estack").address
-    size = image.memory.stack_size
-    emu._uc.mem_write(top - size, bytes([_PAINT]) * size)  # noqa: SLF001 - the emulator's memory
-    return top, size
-
-
-def _stack_used(emu: Any, top: int, size: int) -> int:
-    raw = bytes(emu._uc.mem_read(top - size, size))  # noqa: SLF001
-    first = next((i for i, b in enumerate(raw) if b != _PAINT), size)
-    return size - first
 
 
 def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
@@ -96,9 +86,6 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
     ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones; ``build_features``: the
     image's FG_FIT_MAX_FEATURES (default: the cycle's feature count; larger: a build fitting fewer)."""
-    from ..target import estimate_cycles
-    from ..target.cycles import cycles_per_block
-
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
     if build_features is not None and not nf <= build_features <= 16:
@@ -108,9 +95,9 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
                          THRESHOLD_RULES[threshold], 0, max_features)
     data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()
     n_in = emu._input.size // 2  # noqa: SLF001 - the image's input buffer size
-    top, size = _paint_stack(emu, image)
+    emu.paint_stack()
     status, stats = emu.call(np.frombuffer(data.ljust(2 * n_in, b"\0"), dtype="<i2"))
-    stack = _stack_used(emu, top, size)
+    stack = emu.stack_used()
     want = fit_segment_q(X, y, n_trees, max_depth, seed, threshold=threshold, min_samples_split=min_samples_split,
                          min_samples_leaf=min_samples_leaf, max_features=max_features)
     got = _read_words(emu, image, "fg_fit_bench_nodes", want.n_nodes)
@@ -164,7 +151,7 @@ def soft_float_symbols(names: Iterable[str]) -> list[str]:
 
 
 def _read_words(emu: Any, image: Any, symbol: str, count: int) -> np.ndarray:
-    raw = emu._uc.mem_read(image.symbol(symbol).address, 4 * count)  # noqa: SLF001 - read back the output
+    raw = emu.read(image.symbol(symbol).address, 4 * count)  # the output
     return np.frombuffer(bytes(raw), dtype="<u4").astype(np.uint32)
 
 
@@ -174,18 +161,15 @@ def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_t
     (and the C fitter at each non-zero ``max_features``)."""
     from sklearn.ensemble import RandomForestRegressor
 
-    from ..forest.fastfit import _median_ms, fit_forest
-    from ..codegen.fit_harness import build_fit_harness
-
     c = build_fit_harness()
     sub = {f"fg_fit_segment (C, host -O2), max_features={mf}":
-           _median_ms(lambda mf=mf: c.fit(Xq, yq, n_trees, max_depth, 1, max_features=mf), repeats)
+           median_ms(lambda mf=mf: c.fit(Xq, yq, n_trees, max_depth, 1, max_features=mf), repeats)
            for mf in dict.fromkeys(max_features) if mf}
     return {
-        "fg_fit_segment (C, host -O2)": _median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats), **sub,
-        "fit_segment_q (Python reference)": _median_ms(lambda: fit_segment_q(Xq, yq, n_trees, max_depth, 1), repeats),
-        "fastfit.fit_forest (float)": _median_ms(lambda: fit_forest(X, y, n_trees, max_depth, 1), repeats),
-        "RandomForestRegressor.fit": _median_ms(
+        "fg_fit_segment (C, host -O2)": median_ms(lambda: c.fit(Xq, yq, n_trees, max_depth, 1), repeats), **sub,
+        "fit_segment_q (Python reference)": median_ms(lambda: fit_segment_q(Xq, yq, n_trees, max_depth, 1), repeats),
+        "fastfit.fit_forest (float)": median_ms(lambda: fit_forest(X, y, n_trees, max_depth, 1), repeats),
+        "RandomForestRegressor.fit": median_ms(
             lambda: RandomForestRegressor(n_trees, max_depth=max_depth, n_jobs=1, random_state=0).fit(X, y), repeats),
     }
 
@@ -227,9 +211,6 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
     ``HybridForestRegressor.seed_``, offset by each; the base is the same): seed 0 is the protocol's own.
     ``fitters`` pools every seed's streams; ``per_seed`` has each seed's differences and worst, and
     ``across_seeds`` the mean and range of the worst."""
-    from ..core.progress import Progress
-    from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
-
     config = config or ProtocolConfig()
     subjects = list(subjects) if subjects else sorted(np.unique(data.groups).tolist())
     seeds = list(dict.fromkeys(int(s) for s in seeds))
@@ -279,7 +260,7 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
         fitter, mf = fitters[name]
         ref = versus(a, arrays[REFERENCE])
         boot = paired_bootstrap(a, arrays[REFERENCE], groups, n_boot)
-        row = {"fitter": fitter, "max_features": mf or 0, "r2_median": np.median(a, axis=0).tolist(),
+        row = {"fitter": str(fitter), "max_features": mf or 0, "r2_median": np.median(a, axis=0).tolist(),
                "r2_mean": a.mean(axis=0).tolist(), "median_minus_float": ref["median_minus"],
                "paired_median_diff": ref["paired_median_diff"], "ci_median_minus_float": boot["ci"],
                "worst": worst(ref["median_minus"]), "worst_ci": boot["worst_ci"]}
@@ -300,8 +281,6 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
 def quantized_cycles(data: Any, subject: str) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """The subject's cycles in the Q formats of the protocol's base trained on the other subjects
     (what the device of that subject fits): (cycle key, X, y, Xq, yq) each."""
-    from .protocol import ProtocolConfig, make_base
-
     train = data.groups != subject
     fp = base_fixed_point(make_base(ProtocolConfig(), data.X[train], data.y[train]))
     out = []
@@ -316,8 +295,6 @@ def m4_over_cycles(data: Any, subjects: Sequence[str], n_trees: int = 100, max_d
                    max_features: Sequence[int] = (0,), threshold: str = "lower", progress: bool = True) -> dict[str, Any]:
     """The M4 cost of one update on every cycle of ``subjects`` (each checked word for word against
     fit_segment_q), per max_features: the distribution and the worst cycle."""
-    from ..core.progress import Progress
-
     mfs = list(dict.fromkeys(max_features))
     rows: list[dict[str, Any]] = []
     with Progress(len(subjects), "M4 fit per cycle", enabled=progress) as bar:

@@ -18,6 +18,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..core.metrics import r2_score
+from ..core.progress import Progress
+from ..data.features import FeatureConfig, build_dataset
+from ..data.gait import load_cycles, load_trial_timeseries
+from ..device.features import DeviceFeatureConfig, device_features, quantize_sensors
+from ..device.personalise import NORMATIVE_LAG_MS, ROWS, Personaliser, default_config, normative_table
+from ..firmware.replay import main_job_base, replay
+from ..update.blob import BaseAbi
+
 MATCH_WINDOW_MS = (-100.0, 200.0)  # a firing this close to an annotated strike is its detection
 WALKS = {"2g": (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l")),  # the main job's step 2g
          "C4": (("C4", "r"), ("C4", "l")), "C5": (("C5", "r"), ("C5", "l"))}  # one speed (the command's default: C4)
@@ -26,9 +35,6 @@ WALKS = {"2g": (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l")),  # the main
 def detector_fires(fp: Any, cfg: Any, X: np.ndarray) -> np.ndarray:
     """Ticks at which the task's heel-strike detector fires over ``X`` (ticks × features, int16):
     :meth:`Personaliser.sample` (the specification of ``fg_pers_sample``), a firing = armed 1 → 0."""
-    from ..update.blob import BaseAbi
-    from ..device.personalise import ROWS, Personaliser
-
     task = Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), np.zeros((2, ROWS), np.int16), bytes(32))
     out = []
     for k, x in enumerate(np.asarray(X, np.int16)):
@@ -45,9 +51,6 @@ def trial_features(subject: str, condition: str, side: str, config: Any
     """Device features (int16, loop rate) of one side over the whole trial, the side's annotated foot
     strikes (trial ticks), its stride time (s) and its measured torque at the data's 100 Hz."""
     from scipy.interpolate import CubicSpline
-
-    from ..data.gait import load_trial_timeseries
-    from ..device.features import device_features, quantize_sensors
 
     t = load_trial_timeseries(subject, condition)
     ang = np.column_stack([t.channels[side][ch] for ch in config.channels])
@@ -67,10 +70,6 @@ def heel_strike_lags(fp: Any, cfg: Any, subjects: Sequence[str], fs_hz: int = 10
     ``tables`` (lag ms -> normative table) the second strike's row also scores each table against the
     measured torque of the cycle *as the device cuts it* (firing to firing, resampled to 200 rows):
     ``r2`` per lag."""
-    from ..device.features import DeviceFeatureConfig
-    from ..core.metrics import r2_score
-    from ..device.personalise import ROWS
-
     config = DeviceFeatureConfig.from_forest(fp, fs_hz)
     lo, hi = (w * fs_hz / 1000.0 for w in MATCH_WINDOW_MS)
     per_sample = fs_hz // 100  # ticks per 100 Hz data sample
@@ -130,11 +129,6 @@ def alignment_summary(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from ..data.gait import load_cycles
-    from ..data.features import FeatureConfig, build_dataset
-    from ..device.personalise import NORMATIVE_LAG_MS, default_config, main_job_base, normative_table, replay
-    from ..core.progress import Progress
-
     ap = argparse.ArgumentParser(prog="python -m forestgen.study.hslag", description=__doc__.split("\n\n")[0])
     ap.add_argument("--subjects", nargs="*", default=None, help="default: all 18")
     ap.add_argument("--lag-ms", type=float, default=NORMATIVE_LAG_MS,
@@ -176,8 +170,6 @@ def _first_confirm(res: dict[str, Any]) -> int | None:
 def effect_table(effect: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> str:
     """Markdown: per subject, base vs the device's output with the unshifted and the shifted table,
     scored on the same ticks; then the median of the paired differences."""
-    from ..core.metrics import r2_score
-
     lines = ["| subject | confirmed (0 / shifted) | ticks scored | base | device, 0 ms | device, shifted | C == Python |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     diffs = []

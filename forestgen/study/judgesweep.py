@@ -1,8 +1,8 @@
 """What the trial judge does across subjects (docs/personalise.md, "The trial judge").
 
 ``python -m forestgen.study.judgesweep``: for each held-out subject, the main job's base on the other 17
-(:func:`forestgen.device.personalise.main_job_base`), the device task over the subject's recorded walk (``forestgen
-personalise``'s :func:`~forestgen.device.personalise.replay`, C checked against Python) once per judge
+(:func:`forestgen.firmware.replay.main_job_base`), the device task over the subject's recorded walk (``forestgen
+personalise``'s :func:`~forestgen.firmware.replay.replay`, C checked against Python) once per judge
 setting: the normative target with ``worse_pct`` 50 (the old default) and stricter values, the
 normative target judged on the rig's measured torque, and the measured target. Per setting: walks
 with a confirm, rollbacks, and R² vs the measured torque of the base and of what the device ran on
@@ -17,6 +17,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+
+from ..core.progress import Progress
+from ..firmware.replay import main_job_base, replay
+from .hslag import WALKS
 
 # name -> replay keywords
 SETTINGS: dict[str, dict[str, Any]] = {
@@ -35,10 +39,6 @@ SETTINGS: dict[str, dict[str, Any]] = {
 def sweep(subjects: Sequence[str], walk: Sequence[tuple[str, str]], settings: Sequence[str], work: Path,
           repeats: int = 3) -> list[dict[str, Any]]:
     """One row per (subject, setting): counters, whether C == Python, and the R² after the first confirm."""
-    from ..device.personalise import main_job_base
-    from ..device.personalise import replay
-    from ..core.progress import Progress
-
     rows = []
     with Progress(len(subjects) * len(settings), "trial judge") as bar:
         for s in subjects:
@@ -74,8 +74,6 @@ def summary(rows: Sequence[dict[str, Any]], settings: Sequence[str]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .hslag import WALKS
-
     ap = argparse.ArgumentParser(prog="python -m forestgen.study.judgesweep", description=__doc__.split("\n\n")[0])
     ap.add_argument("--subjects", nargs="*", default=None, help="default: all 18")
     ap.add_argument("--walk", choices=sorted(WALKS), default="C4", help="replayed walk (× 3; default C4)")

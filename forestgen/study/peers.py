@@ -29,9 +29,17 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..codegen.export import export_dir_of, export_forest
+from ..codegen.harness import Harness, build_cffi, build_harness
+from ..core.cbuild import load_module
 from ..core.errors import DataError, ExportError, ToolchainError
+from ..core.paths import firmware_dir
 from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest
+from ..fixed.ir import ForestIR, to_ir
+from ..forest.modelio import load_model
 from ..forest.trees import LEAF, TreeArrays, pack, predict_packed
+from ..target import Emulator, build_image, estimate_cycles
+from ..target.measure import measure, real_rows
 
 EML_NAME = "emlm"  # emlearn's model name in the generated C
 WRAP_NAME = "emlwrap"  # our one-function wrapper: int32_t emlwrap_predict(const int16_t *)
@@ -124,8 +132,6 @@ class RandomForestRegressor:
 
 
 def _ir_of(model: Any, fp: FixedPointForest) -> Any:
-    from ..fixed.ir import ForestIR, to_ir
-
     if model is None:
         if fp.ir is None:
             raise ExportError("this FixedPointForest carries no float trees (from_words/load_export); pass the model")
@@ -264,9 +270,6 @@ def _write_sources(work: Path, n_features: int) -> Path:
 
 
 def _build_m4(work: Path, stubs: Path) -> Any:
-    from ..core.paths import firmware_dir
-    from ..target import build_image
-
     return build_image(
         [work / f"{WRAP_NAME}.c", firmware_dir() / "fg_bench_main.c"], work / "m4",
         include_dirs=[work, stubs],
@@ -279,16 +282,13 @@ def _build_m4(work: Path, stubs: Path) -> Any:
 
 def _build_host(work: Path, n_features: int) -> Any:
     """cffi build of emlwrap.c + the harness batch loop (same template and flags as our harness)."""
-    from ..core.cbuild import load_module
-    from ..codegen.harness import Harness, _build_cffi
-
     h = hashlib.sha256()
     for f in sorted(work.glob("*.[ch]")):
         h.update(f.read_bytes())
     module_name = f"_fgpeer_{h.hexdigest()[:16]}"
     target = work / f"{module_name}.so"
     if not target.exists():
-        _build_cffi(work, WRAP_NAME, target, module_name)
+        build_cffi(work, WRAP_NAME, target, module_name)
     module = load_module(target, module_name)
     return Harness(WRAP_NAME, n_features, target, None, module.lib, module.ffi)
 
@@ -320,8 +320,6 @@ def _emulate(image: Any, function: str, Xq: np.ndarray) -> tuple[np.ndarray, dic
     No flash-read hook: with a memory hook installed, unicorn 2.1.4 raises "invalid instruction" in
     VFP code even with FPEXC.EN set, so emlearn's flash wait-state cycles are not simulated.
     """
-    from ..target import Emulator, estimate_cycles
-
     em = Emulator(image, function)
     _enable_fpu(em)
     out, stats = em.run(Xq)
@@ -425,10 +423,6 @@ def measure_emlearn(model: Any, fp: FixedPointForest, Xq: Any, timeout_s: float 
 
 def measure_ours(fp: FixedPointForest, Xq: Any, workdir: Any = None, name: str = "fgpeer") -> dict[str, Any]:
     """Our table walk on the same M4 image shape and host loop: the dict :func:`compare` takes."""
-    from ..codegen.export import export_forest
-    from ..codegen.harness import build_harness
-    from ..target.measure import measure
-
     work = Path(workdir) if workdir is not None else Path(tempfile.mkdtemp(prefix="fg_ours_"))
     export_forest(fp, work / "export", name)
     Xq = np.asarray(Xq)
@@ -476,17 +470,12 @@ def _main(argv: Sequence[str]) -> int:
     """``python -m forestgen.study.peers MODEL [--rows N] [--timeout S] [--exact]``: side by side as JSON."""
     import argparse
 
-    from ..codegen.export import export_dir_of
-    from ..target.measure import real_rows
-
     p = argparse.ArgumentParser(prog="python -m forestgen.study.peers", description=_main.__doc__)
     p.add_argument("model", type=Path)
     p.add_argument("--rows", type=int, default=100)
     p.add_argument("--timeout", type=float, default=120.0)
     p.add_argument("--exact", action="store_true", help="thresholds floor(t·2^f)+1 (routing equal to ours)")
     args = p.parse_args(argv)
-    from ..forest.modelio import load_model
-
     _, _, fp = export_dir_of(args.model, None)
     result = side_by_side(load_model(args.model), fp, real_rows(fp, args.rows), args.timeout,
                           threshold_mode="exact" if args.exact else "emlearn")

@@ -32,12 +32,12 @@ from sklearn.ensemble import RandomForestRegressor
 from sklearn.metrics import mean_squared_error
 
 from ..core.errors import DataError
-from ..data.features import Dataset
 from ..core.metrics import r2_score
-from ..forest.hybrid import HybridForestRegressor, speed_band
-from ..data.normative import normative_torque, window_for
-from ..forest.policies import policy_from_spec
 from ..core.progress import Progress
+from ..data.features import Dataset
+from ..data.normative import normative_torque, speed_band, window_for
+from ..forest.hybrid import HybridForestRegressor
+from ..forest.policies import policy_from_spec
 
 #: The policies the main job compares, by name -> policy spec (see forestgen.forest.policies).
 DEFAULT_POLICIES: dict[str, str] = {

@@ -3,10 +3,10 @@ instructions (``emulator``), estimate cycles (``cycles``). See docs/target.md.""
 
 from __future__ import annotations
 
-from .toolchain import Toolchain, find_toolchain
-from .image import Image, MemoryConfig, build_image, build_model_image
-from .emulator import CallStats, Emulator
 from .cycles import CycleEstimate, CycleModel, estimate_cycles
+from .emulator import CallStats, Emulator
+from .image import Image, MemoryConfig, build_image, build_model_image
+from .toolchain import Toolchain, find_toolchain
 
 __all__ = [
     "Toolchain", "find_toolchain",

@@ -20,7 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from ..codegen.export import export_forest
 from ..core.errors import BudgetError
+from .cycles import CycleModel
+from .image import MemoryConfig
+from .measure import measure
 
 #: (walk, place) candidates in the order they are tried.
 CANDIDATES = (("table", "flash"), ("table", "ram"), ("hybrid", "flash"), ("hybrid", "ram"), ("unrolled", "flash"))
@@ -94,11 +98,6 @@ def measure_candidates(fp: Any, name: str, Xq: np.ndarray, ram_kib: int = 112, f
     ``layout``); the unrolled walk is skipped when it cannot fit ``flash_budget``. ``measured`` maps a
     walk with its tables in flash to a ``Measurement`` already made on the same rows for ``fp`` (not rebuilt)."""
     import json
-
-    from ..codegen.export import export_forest
-    from .cycles import CycleModel
-    from .image import MemoryConfig
-    from .measure import measure
 
     memory = memory or MemoryConfig(flash_size=2 * 1024 * 1024)
     cycle_model = cycle_model or CycleModel()

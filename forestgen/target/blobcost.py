@@ -22,10 +22,26 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..update.blob import (HEADER_SIZE, SIG_ED25519, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob,
-                   export_blobs, read_header, validate_blob)
 from ..core.errors import ExportError, VerificationError
 from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..fixed.fixedpoint import FixedPointForest, FixedSegment, quantize
+from ..forest.modelio import load_model
+from ..update.blob import (
+    HEADER_SIZE,
+    SIG_ED25519,
+    BaseAbi,
+    LoaderLimits,
+    Status,
+    Totals,
+    Trust,
+    base_identity,
+    check_blob,
+    export_blobs,
+    read_header,
+    validate_blob,
+)
+from ..update.signing import SigningKey
+from . import Emulator, MemoryConfig, build_image, estimate_cycles
 
 PARAM_BYTES = 128  # FG_VB_PARAM_BYTES in fg_validate_bench.c
 BENCH_SOURCE = "fg_validate_bench.c"
@@ -74,8 +90,6 @@ def _needed_bytes(blob: bytes, base: Sequence[Any]) -> int:
 def loader_bench(capacity: int, dev: bool = False) -> LoaderBench:
     """Build (once per capacity) the bench image with an input buffer of ``capacity`` bytes;
     ``dev``: the -DFG_ALLOW_UNSIGNED_DEV loader."""
-    from . import Emulator, MemoryConfig, build_image
-
     if capacity < PARAM_BYTES or capacity % 4:
         raise ExportError(f"bench buffer must be a multiple of 4 bytes >= {PARAM_BYTES}, got {capacity}")
     ram = max(MemoryConfig().ram_size, -(-(capacity + 16384) // _GRANULE) * _GRANULE)
@@ -105,8 +119,6 @@ def pack_input(blob: bytes, abi: BaseAbi, totals: Totals, limits: LoaderLimits,
 
 
 def _cost(emulator: Any, stats: Any) -> dict[str, float]:
-    from . import estimate_cycles
-
     est = estimate_cycles(emulator, stats, flash_reads=[])  # buffer in RAM: only code fetches wait
     return {"instructions": stats.instructions, "cycles": est.typical, "cycles_min": est.min,
             "cycles_max": est.max, "cycles_5ws": est.typical_flash, "us": est.us(est.typical),
@@ -115,8 +127,6 @@ def _cost(emulator: Any, stats: Any) -> dict[str, float]:
 
 def _python_selftest(blob: bytes, abi: BaseAbi, base: Sequence[Any], totals: Totals, limits: LoaderLimits,
                      trust: Trust) -> Status:
-    from ..fixed.fixedpoint import FixedPointForest, FixedSegment
-
     info = validate_blob(blob, abi, limits, totals, trust)
     if info.tests_y.size == 0:
         return Status.OK
@@ -184,8 +194,6 @@ def _measure_selftest(bench: LoaderBench, buffer: np.ndarray, blob: bytes, abi: 
 def update_blobs(forest: Any, key: Any, n_trees: int | None = None, n_selftest: int = 8) -> dict[bool, bytes]:
     """Blob of the first update segment of a quantized forest (optionally its first ``n_trees``
     trees only), unsigned (False) and signed with ``key`` (True); self-tests of base + segment."""
-    from ..fixed.fixedpoint import FixedPointForest, FixedSegment
-
     if len(forest.segments) < 2:
         raise ExportError("the forest has no update segment")
     seg = forest.segments[1]
@@ -233,8 +241,6 @@ def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, 
     """Table rows (Markdown) for the first update segment of ``forest`` and a ``small_trees``
     prefix of it: signed and unsigned (dev build) blobs, plus the cost of the early stages alone
     (a corrupted CRC trailer; a payload byte altered behind a valid CRC, refused by the signature)."""
-    from ..update.signing import SigningKey
-
     key = SigningKey.from_seed(bytes(32))  # a measurement key: the cost does not depend on it
     base = forest.segments[:1]
     totals = Totals.of_segments(base)
@@ -258,9 +264,6 @@ def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Print the validation-cost table for the first update segment of MODEL (a forestgen .npz)."""
-    from ..forest.modelio import load_model
-    from ..fixed.fixedpoint import quantize
-
     p = argparse.ArgumentParser(prog="python -m forestgen.target.blobcost", description=main.__doc__)
     p.add_argument("model", help="adapted model (.npz) with at least one update segment")
     p.add_argument("--small-trees", type=int, default=10, help="trees of the small segment (default 10)")

@@ -20,6 +20,7 @@ from .image import Image
 
 SENTINEL = 0x30000000  # mapped page that the called function "returns" to (LR = SENTINEL | 1)
 _PAGE = 0x1000
+STACK_PAINT = 0xA5  # the byte :meth:`Emulator.paint_stack` fills the stack with
 
 
 @dataclass(frozen=True)
@@ -259,6 +260,25 @@ class Emulator:
     @property
     def blocks(self) -> Mapping[tuple[int, int], Block]:
         return self._blocks
+
+    def read(self, address: int, size: int) -> bytes:
+        """``size`` bytes of the emulated memory at ``address`` (results the image left there)."""
+        return bytes(self._uc.mem_read(address, size))
+
+    def write(self, address: int, data: bytes) -> None:
+        """Write ``data`` into the emulated memory at ``address``."""
+        self._uc.mem_write(address, bytes(data))
+
+    def paint_stack(self) -> None:
+        """Fill the image's stack with a pattern before a call; :meth:`stack_used` reads the high-water mark."""
+        size = self.image.memory.stack_size
+        self.write(self._stack_top - size, bytes([STACK_PAINT]) * size)
+
+    def stack_used(self) -> int:
+        """Bytes of stack touched since :meth:`paint_stack` (the deepest word that lost the pattern)."""
+        size = self.image.memory.stack_size
+        raw = self.read(self._stack_top - size, size)
+        return size - next((i for i, b in enumerate(raw) if b != STACK_PAINT), size)
 
 
 def _round_up(n: int) -> int:

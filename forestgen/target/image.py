@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from ..core.cbuild import WARNING_FLAGS
 from ..core.errors import BudgetError, ToolchainError
 from ..core.paths import firmware_dir
-from .toolchain import CPU_FLAGS, WARNING_FLAGS, Toolchain, find_toolchain
+from .toolchain import CPU_FLAGS, Toolchain, find_toolchain
 
 OPT_FLAGS = ("-Os", "-ffunction-sections", "-fdata-sections")
 FLASH_SECTIONS = (".isr_vector", ".text", ".rodata", ".ARM.exidx", ".data")

@@ -15,7 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from ..core.errors import VerificationError
+from ..codegen.export import export_forest, read_manifest, validate_walk
+from ..core.errors import DataError, VerificationError
+from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
+from ..data.gait import load_cycles
+from ..fixed.nodeword import decode_nodes
 from .cycles import CycleModel, estimate_cycles
 from .emulator import Emulator
 from .image import MemoryConfig, build_model_image
@@ -25,8 +29,6 @@ VARIANTS = ("table", "unrolled", "hybrid", "preorder")  # preorder = the table w
 
 def visited_nodes(forest: Any, Xq: np.ndarray) -> np.ndarray:
     """Nodes visited per row (leaves included) by a walk of all trees (vectorised over rows × trees)."""
-    from ..fixed.fixedpoint import decode_nodes
-
     Xq = np.asarray(Xq, dtype=np.int64)
     total = np.zeros(Xq.shape[0], dtype=np.int64)
     rows = np.arange(Xq.shape[0])[:, None]
@@ -143,8 +145,6 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
             build_dir: Path | str | None = None) -> Measurement:
     """Build the export's walk (``variant=None``, read from the manifest) or the walk ``variant`` of
     ``forest``, emulate it on rows ``Xq`` and check == predict_q."""
-    from ..codegen.export import export_forest, read_manifest, validate_walk
-
     build = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_measure_"))
     manifest = read_manifest(export_dir, name)
     if manifest["model_hash"] != forest.model_hash:
@@ -197,10 +197,6 @@ def format_measurement(m: Measurement) -> str:
 
 def real_rows(forest: Any, n_rows: int) -> np.ndarray:
     """Quantized real feature rows (every k-th row of the bundled cycles) for the model's feature set."""
-    from ..data.gait import load_cycles
-    from ..core.errors import DataError
-    from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
-
     names = tuple(forest.feature_names)
     match = [k for k, v in FEATURE_SETS.items() if v == names]
     if not match:

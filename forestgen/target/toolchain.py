@@ -13,9 +13,6 @@ from ..core.errors import ToolchainError
 
 INSTALL_HINT = "apt-get install --no-install-recommends gcc-arm-none-eabi"
 
-#: Project warning flags (docs/architecture.md); the generated C must build with them.
-WARNING_FLAGS = ("-std=c99", "-Wall", "-Wextra", "-Wconversion", "-Wsign-conversion", "-Wshadow", "-Werror")
-
 #: Cortex-M4F code generation flags of every forestgen image.
 CPU_FLAGS = ("-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16")
 

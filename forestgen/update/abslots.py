@@ -21,11 +21,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
-from ..core.cbuild import compile_module, load_module
+from ..core.cbuild import WARNING_FLAGS, compile_module, load_module
 from ..core.errors import ToolchainError, VerificationError
 from ..core.paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
-from ..target.toolchain import WARNING_FLAGS
+from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 
 C_FLAGS = [*WARNING_FLAGS, "-O1"]
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")

@@ -21,11 +21,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .bloblayout import canonical, check_layout, heap_fields_bad, pack_tables, payload_length
-from ..fixed.fixedpoint import decode_nodes
-from ..fixed.pair import PREORDER, SegmentTables
-
 from ..core.errors import ExportError, ModelFormatError
+from ..core.limits import LoaderLimits
+from ..core.outputs import write_atomic
+from ..fixed.nodeword import PREORDER, SegmentTables, decode_nodes
+from .bloblayout import canonical, check_layout, heap_fields_bad, pack_tables, payload_length
 from .signing import SIGNATURE_SIZE, SigningKey, key_id, verify
 
 MAGIC = b"FGSB"
@@ -205,15 +205,6 @@ def seal_local(blob: bytes, key: bytes) -> bytes:
     b[end : end + SIG_SIZE] = local_mac(key, bytes(b[:end]))
     b[-CRC_SIZE:] = struct.pack("<I", zlib.crc32(bytes(b[:-CRC_SIZE])))
     return bytes(b)
-
-
-@dataclass(frozen=True)
-class LoaderLimits:
-    """Budgets the device loader enforces (``fg_abi_t`` besides the ABI id and feature count)."""
-
-    max_depth: int = 12
-    max_nodes: int = 1 << 20
-    max_total_trees: int = 4096
 
 
 @dataclass(frozen=True)
@@ -722,8 +713,6 @@ def blob_files(
 
 def export_blobs(forest: Any, out_dir: str | Path, base_abi: BaseAbi | None = None, **kwargs: Any) -> list[Path]:
     """Write :func:`blob_files` into ``out_dir`` (each file atomically); returns the paths."""
-    from ..core.outputs import write_atomic
-
     files = blob_files(forest, base_abi, **kwargs)
     out = Path(out_dir)
     try:

@@ -14,7 +14,8 @@ from typing import Any, Callable
 import numpy as np
 
 from ..fixed.heap import HEAP_KIND, HEAP_MAX_DEPTH, HEAP_MIN_DEPTH, HEAP_PAD_F, PAIR_KIND, heap_decode, heap_stride
-from ..fixed.pair import HEAP, LAYOUT_CODES, PAIR, PAIR_LEAF_F, PAIR_MAX_TREE_NODES, PREORDER, SegmentTables, pair_decode
+from ..fixed.nodeword import HEAP, LAYOUT_CODES, PAIR, PREORDER, SegmentTables
+from ..fixed.pair import PAIR_LEAF_F, PAIR_MAX_TREE_NODES, pair_decode
 
 LAYOUT_NAMES = {code: name for name, code in LAYOUT_CODES.items()}
 KIND_CODES = {PAIR_KIND: LAYOUT_CODES[PAIR], HEAP_KIND: LAYOUT_CODES[HEAP]}  # per-tree layout table bytes

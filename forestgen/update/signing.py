@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 
 from ..core.errors import ExportError
-from ..core.outputs import write_atomic
+from ..core.outputs import read_bounded, write_atomic
 
 PUBLIC_KEY_SIZE = 32
 SIGNATURE_SIZE = 64
@@ -88,8 +88,6 @@ def generate_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path,
 
 
 def _read_key_file(path: str | os.PathLike, what: str) -> bytes:
-    from ..core.outputs import read_bounded
-
     return read_bounded(path, 1 << 16, what, ExportError)
 
 
