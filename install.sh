@@ -10,9 +10,9 @@ set -euo pipefail
 cd "$(dirname "$0")"
 need=()  # apt packages whose command is missing
 command -v arm-none-eabi-gcc >/dev/null 2>&1 || need+=(gcc-arm-none-eabi)
-command -v clang >/dev/null 2>&1 || need+=(clang)        # NAME.h for thumbv7em (tests/test_header.py), the example
-command -v cppcheck >/dev/null 2>&1 || need+=(cppcheck)  # + its MISRA addon (tests/test_misra.py)
-command -v qemu-system-arm >/dev/null 2>&1 || need+=(qemu-system-arm)  # tests/test_qemu.py
+command -v clang >/dev/null 2>&1 || need+=(clang)        # NAME.h for thumbv7em (tests/codegen/test_header.py), the example
+command -v cppcheck >/dev/null 2>&1 || need+=(cppcheck)  # + its MISRA addon (tests/codegen/test_misra.py)
+command -v qemu-system-arm >/dev/null 2>&1 || need+=(qemu-system-arm)  # tests/firmware/test_qemu.py
 command -v make >/dev/null 2>&1 || need+=(make)          # examples/m4_firmware
 if [ ${#need[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"

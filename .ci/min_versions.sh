@@ -25,6 +25,6 @@ $py -m venv "$tmp/venv"
 "$tmp/venv/bin/python" -m pip install -q --no-deps "$repo"
 bash "$repo/.ci/cli_smoke.sh" "$tmp/venv"
 cd "$repo"
-"$tmp/venv/bin/python" -m pytest -q -p no:cacheprovider --disable-warnings -m "not target" tests/test_hybrid.py tests/test_modelio.py \
-  tests/test_features.py tests/test_protocol.py tests/test_codegen.py tests/test_harness.py tests/test_device_features.py \
-  tests/test_signing.py
+"$tmp/venv/bin/python" -m pytest -q -p no:cacheprovider --disable-warnings -m "not target" tests/forest/test_hybrid.py tests/forest/test_modelio.py \
+  tests/data/test_features.py tests/study/test_protocol.py tests/codegen/test_codegen.py tests/codegen/test_harness.py tests/device/test_device_features.py \
+  tests/update/test_signing.py

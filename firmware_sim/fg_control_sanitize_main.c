@@ -1,5 +1,5 @@
 /* fg_control_sanitize_main.c - host stress driver of fg_control.c for -fsanitize=address,undefined
- * (tests/test_firmware.py): the widest envelope (+-(2^30 - 1), slew 2^30 - 1), 500 kg, int16-extreme sensor
+ * (tests/firmware/test_firmware.py): the widest envelope (+-(2^30 - 1), slew 2^30 - 1), 500 kg, int16-extreme sensor
  * samples and an update model that outputs the int32 extremes. Checks the envelope invariants on
  * every step; exit code 0 when they hold (UBSan aborts on any overflow). */
 #include <stdint.h>

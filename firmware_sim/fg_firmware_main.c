@@ -19,7 +19,7 @@
  * background loop runs fg_firmware_pers_idle (fg_pers_step: gates, fit, install; hundreds of ticks long,
  * preempted by every tick), sleeping when it has nothing to do. A tick that ends with the next one
  * already pending is counted in fg_firmware_late. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
- * instead: the negative control of tests/test_qemu.py, never a product build.)
+ * instead: the negative control of tests/firmware/test_qemu.py, never a product build.)
  * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable are
  * required (fg_board.h): there are no weak defaults, a missing one is a link error.
  * Build option: -DFG_BODY_MASS_G=70000 (grams).

@@ -63,8 +63,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.write_normative is not None:
         check_output(args.write_normative)  # a bad path fails before any work
+    from ..data.gait import check_subjects
     from ..firmware.replay import load_base
 
+    check_subjects(args.subject)
     fp = load_base(args.model)
     if args.m4_cost:
         from ..target.toolchain import find_toolchain

@@ -193,6 +193,11 @@ def _check_subjects(wanted: Sequence[str] | None, known: Iterable[str]) -> list[
     return list(wanted)
 
 
+def check_subjects(wanted: Sequence[str] | str, data_dir: str | Path | None = None) -> list[str]:
+    """``wanted`` as a list if every id is a subject of the dataset, else DataError naming the known ones."""
+    return _check_subjects(wanted, list_subjects(data_dir)) or []
+
+
 def validate_cycle(cycle: GaitCycle) -> None:
     """Raise DataError unless every canonical channel is present, 1-D, 101 points and finite."""
     missing = [c for c in CHANNELS if c not in cycle.channels]

@@ -97,7 +97,7 @@ SANITIZE_ENV = "FORESTGEN_PERSONALISE_SANITIZE"  # "1": build with ASan/UBSan (r
 @lru_cache(maxsize=1)
 def load_lib() -> tuple[Any, Any]:
     """Build (cached by the sources' hash) and import the cffi module: loader + A/B + task; with
-    ``$FORESTGEN_PERSONALISE_SANITIZE=1`` the ASan/UBSan build (``tests/test_personalise.py`` runs it in a
+    ``$FORESTGEN_PERSONALISE_SANITIZE=1`` the ASan/UBSan build (``tests/device/test_personalise.py`` runs it in a
     child process with the sanitizer runtime preloaded)."""
     fw, mono = firmware_dir(), monocypher_dir()
     san = os.environ.get(SANITIZE_ENV) == "1"

@@ -15,7 +15,7 @@ from ..codegen.export import load_export, model_metadata
 from ..core.errors import DataError, ModelFormatError
 from ..core.metrics import r2_score
 from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
-from ..data.gait import list_subjects, load_cycles
+from ..data.gait import check_subjects, list_subjects, load_cycles
 from ..device.features import DeviceFeatureConfig
 from ..device.personalise import (
     NORMATIVE_LAG_MS,
@@ -78,9 +78,8 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
     if fset is None:
         raise DataError(f"the model's inputs {list(names)} are no bundled feature set: no reference data")
+    check_subjects(subject)
     ref = load_cycles()
-    if subject not in {c.subject for c in ref}:
-        raise DataError(f"unknown subject {subject!r}; known: {', '.join(sorted({c.subject for c in ref}))}")
     if target not in ("normative", "measured"):
         raise DataError(f"target is 'normative' or 'measured', not {target!r}")
     ds = build_dataset(ref, FeatureConfig(fset, causal=True))

@@ -1,6 +1,6 @@
 """Fixed-point rules and the Python fixed-point reference (``FixedPointForest``).
 
-The rules (each argued in docs/fixed-point.md and enforced by tests/test_fixedpoint.py):
+The rules (each argued in docs/fixed-point.md and enforced by tests/fixed/test_fixedpoint.py):
 
 * inputs: int16 in Q(f_j) per feature, ``clip(rint(x·2^f), -32768, 32767)`` (np.rint: half to even);
 * thresholds: float tree sends left iff ``float32(x) <= t``; for int16 ``q`` in Q(f) that is

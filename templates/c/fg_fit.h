@@ -506,7 +506,7 @@ typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t,
  * products when both squares are below 2^50, else the 96-bit hi:lo comparison of fg__fit_gain_gt.
  * The inner loop does not compare x with the next row's: only a candidate that beats the best checks
  * it (an equal x is no candidate: it is skipped there, the same result). Build with -DFG_FIT_PORTABLE
- * for the C loop (both are checked word for word against fit_segment_q in tests/test_fit_q.py).
+ * for the C loop (both are checked word for word against fit_segment_q in tests/fixed/test_fit_q.py).
  * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R;
  * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job, [sp+20] next visit entry,
  * [sp+24] wl and [sp+28] delta of the best. */

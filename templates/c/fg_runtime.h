@@ -237,7 +237,7 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
  * and input loads issue back to back, max(levels of roots 4g, 4g + 2) steps per group (extra steps on a
  * leaf are no-ops), the root word loaded before the loop and the leaf word by its last step. Register
  * use is fixed (r0-r12, lr), hence a naked function (AAPCS: r0 = nodes, r1 = roots, r2 = n_groups,
- * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/test_target.py checks it == predict_q in
+ * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/target/test_target.py checks it == predict_q in
  * the emulator; -DFG_PORTABLE_WALK builds the portable C instead. */
 #define FG_ASM_ARG __attribute__((unused)) /* read from r0-r3 by the asm */
 #if defined(FG_PAIR_SUM_M4)
@@ -287,7 +287,7 @@ __attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const ui
 /* Unweighted leaf sum of a pair-layout segment: two trees in flight (roots t and t + 1 carry the same
  * even level count), two levels per loop pass, no branch inside a
  * tree (extra steps on a leaf are no-ops). One step is ldr, and, ldr, add, lsr on the Cortex-M4
- * (tests/test_target.py counts the loop). */
+ * (tests/target/test_target.py counts the loop). */
 static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
 {
     const uint32_t *nodes = seg->nodes;
@@ -354,7 +354,7 @@ static inline int32_t fg_pair_sum(const fg_segment_t *seg, const uint32_t *xb)
  * root words (the stride S is fixed), no IT block. AAPCS: r0 = nodes, r1 = leaves, r2 = gd, r3 = xb,
  * returns the leaf sum in r0; r4-r11 saved. Stack: [0] groups left, [4] passes - 1, [8] 1 - (d & 1)
  * (the second tree's leaf offset), [12] 4 * 2^d (bytes from a block's leaves to the next's), [16] sum.
- * tests/test_heap_layout.py checks it == predict_q in the emulator; -DFG_PORTABLE_WALK builds the C. */
+ * tests/fixed/test_heap_layout.py checks it == predict_q in the emulator; -DFG_PORTABLE_WALK builds the C. */
 __attribute__((naked, unused)) static int32_t fg_heap_sum_m4(FG_ASM_ARG const uint32_t *nodes,
                                                             FG_ASM_ARG const int16_t *leaves, FG_ASM_ARG uint32_t gd,
                                                             FG_ASM_ARG const uint32_t *xb)

@@ -3,7 +3,7 @@
  *
  * The one primitive of the update-blob signature check that forestgen writes itself: the curve
  * arithmetic is Monocypher's (fg_segment.h). Tested against hashlib on every length 0..300 and
- * random ones, and through RFC 8032 test vectors (tests/test_signing.py). Byte-wise big-endian
+ * random ones, and through RFC 8032 test vectors (tests/update/test_signing.py). Byte-wise big-endian
  * loads: no alignment or aliasing assumption on the input.
  */
 #ifndef FG_SHA512_H

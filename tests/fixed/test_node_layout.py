@@ -10,6 +10,8 @@ from forestgen.fixed.fixedpoint import FixedPointForest, quantize
 from forestgen.fixed.nodeword import SegmentTables, encode_nodes
 from forestgen.fixed.pair import PAIR_LEAF_F, pair_check, pair_decode, pair_encode, walk_levels
 
+from helpers import edge_rows
+
 
 @pytest.fixture(scope="module")
 def forest():
@@ -18,21 +20,8 @@ def forest():
     y = np.sin(X[:, 0]) + X[:, 1] / 50 + 0.1 * rng.normal(size=500)
     a = RandomForestRegressor(9, max_depth=7, random_state=0).fit(X, y)  # odd tree count: the lone last tree
     b = RandomForestRegressor(6, max_depth=3, min_samples_leaf=40, random_state=1).fit(X, y)  # mixed depths
-    return quantize([a, b], X_train=X, layout="pair"), X  # heap trees: tests/test_heap_layout.py
+    return quantize([a, b], X_train=X, layout="pair"), X  # heap trees: tests/fixed/test_heap_layout.py
 
-
-def _edge_rows(fp, rng, n=3000):
-    """Random int16 rows plus every stored threshold T at T-1, T, T+1 and the int16 extremes."""
-    rows = [rng.integers(-32768, 32768, (n, fp.n_features))]
-    for seg in fp.segments:
-        w = seg.nodes.astype(np.int64)
-        r, f, v = w >> 20, (w >> 16) & 0xF, ((w & 0xFFFF) ^ 0x8000) - 0x8000
-        for d in (-1, 0, 1):
-            x = rng.integers(-2000, 2000, (int((r != 0).sum()), fp.n_features))
-            x[np.arange(x.shape[0]), f[r != 0]] = np.clip(v[r != 0] + d, -32768, 32767)
-            rows.append(x)
-    rows.append(np.array([[-32768] * fp.n_features, [32767] * fp.n_features, [0] * fp.n_features]))
-    return np.concatenate(rows).astype(np.int16)
 
 
 def test_pair_tables_round_trip_and_walk_like_preorder(forest):
@@ -45,7 +34,7 @@ def test_pair_tables_round_trip_and_walk_like_preorder(forest):
         np.testing.assert_array_equal(nodes, seg.nodes)
         np.testing.assert_array_equal(roots, seg.roots)
         assert tab.nodes.size == seg.n_nodes and tab.roots.size == seg.n_trees  # no padding: same bytes
-    Xq = _edge_rows(fp, np.random.default_rng(1))
+    Xq = edge_rows(fp, np.random.default_rng(1))
     np.testing.assert_array_equal(fp.segment_sums(Xq), pre.segment_sums(Xq))
 
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-from figures import assert_png_drawn, record_figures
 from scipy.stats import wilcoxon
 
 from forestgen.core.errors import DataError
@@ -11,6 +10,8 @@ from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.study import report
 from forestgen.study.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
 from forestgen.study.report import protocol_markdown, protocol_plots
+
+from helpers import assert_png_drawn, record_figures
 
 SMALL = dict(n_estimators=5, max_depth=4, update_n_estimators=4, update_max_depth=4, n_jobs=1)
 POLICIES = {"always (ζ=1.0)": "threshold:1.0", "ζ=0.95": "threshold:0.95", "weighted 2×2": "threshold:1.0,weighted:2x2"}

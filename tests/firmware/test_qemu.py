@@ -10,7 +10,6 @@ import subprocess
 
 import numpy as np
 import pytest
-from fwmodels import base_and_bad_update
 
 from forestgen.codegen.export import read_manifest
 from forestgen.codegen.harness import adversarial_rows
@@ -19,6 +18,8 @@ from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
 from forestgen.firmware.qemu import build_example, example_dir, qemu_predict, qemu_replay, stage_model
+
+from helpers import base_and_bad_update
 
 pytestmark = pytest.mark.target
 
@@ -130,7 +131,7 @@ PERS_KEY = bytes(range(32))
 
 @pytest.fixture(scope="module")
 def pers_world(tmp_path_factory):
-    """The task's test world (tests/test_personalise.py): a causal thigh4 base (10 trees, depth 6, 2014001
+    """The task's test world (tests/device/test_personalise.py): a causal thigh4 base (10 trees, depth 6, 2014001
     held out) exported for the firmware, its normative table, the default task configuration and the
     subject's real walking stream (raw sensor samples and the device features computed from them)."""
     from forestgen.codegen.export import export_forest

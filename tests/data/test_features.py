@@ -24,6 +24,8 @@ from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.study.ablation import markdown_table, run_ablation
 from forestgen.study.report import write_json
 
+from helpers import lerp_by_hand
+
 PCT = np.linspace(0.0, 1.0, 101)
 
 
@@ -110,16 +112,6 @@ def test_zero_phase_has_no_lag_but_causal_does():
     assert lag(filter_signal(x, fs, FeatureConfig())) == 0
     assert lag(filter_signal(x, fs, FeatureConfig(causal=True))) > 0
 
-
-def lerp_by_hand(x, n):
-    """Linear interpolation of the curve x (points at 0..1 evenly) to n points, written out per point."""
-    m, out = len(x), []
-    for i in range(n):
-        pos = i * (m - 1) / (n - 1)
-        k = min(int(pos), m - 2)
-        frac = pos - k
-        out.append(x[k] * (1 - frac) + x[k + 1] * frac)
-    return np.array(out)
 
 
 def test_resample_is_linear_interpolation():

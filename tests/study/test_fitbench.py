@@ -74,7 +74,7 @@ def test_soft_float_helpers_are_recognised_and_integer_helpers_are_not():
 
 def test_m4_over_cycles_reports_the_worst_cycle_and_how_many_exceed_100_ms(monkeypatch):
     """fitbench --cycles all: the distribution per max_features and the worst cycle (the M4 emulation
-    itself is replaced by a table here; tests/test_fit_q.py runs it)."""
+    itself is replaced by a table here; tests/fixed/test_fit_q.py runs it)."""
     from forestgen.study import fitcost
 
     cycles = [("S/a", None, None, np.zeros((3, 2)), np.zeros(3)), ("S/b", None, None, np.ones((3, 2)), np.zeros(3))]
@@ -141,7 +141,7 @@ def test_fitting_seeds_change_both_update_fitters_and_seed_0_is_the_protocols_ow
 
 
 def test_fitbench_seeds_option_parses_and_reaches_the_accuracy_run(monkeypatch, tmp_path):
-    """--seeds N: fitting seeds 0..N-1 of the accuracy run (bad values: tests/test_bad_inputs.py)."""
+    """--seeds N: fitting seeds 0..N-1 of the accuracy run (bad values: tests/commands/test_bad_inputs.py)."""
     import argparse
 
     from forestgen.commands import fitbench

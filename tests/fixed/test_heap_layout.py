@@ -5,8 +5,6 @@ of hand-broken tables, tampering caught."""
 import numpy as np
 import pytest
 from sklearn.ensemble import RandomForestRegressor
-from test_fixedpoint import hybrid
-from test_node_layout import _edge_rows
 
 from forestgen.codegen.export import c_words, export_forest, load_export
 from forestgen.codegen.harness import build_harness, check_rows
@@ -15,6 +13,8 @@ from forestgen.fixed.fixedpoint import FixedPointForest, quantize
 from forestgen.fixed.heap import HEAP_PAD_F, heap_check, heap_decode, heap_tree_bytes
 from forestgen.fixed.nodeword import SegmentTables, encode_nodes
 from forestgen.forest.trees import from_sklearn
+
+from helpers import edge_rows, hybrid
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_heap_tables_round_trip_and_walk_like_preorder(forest):
         nodes, roots = heap_decode(tab)
         np.testing.assert_array_equal(nodes, seg.nodes)
         np.testing.assert_array_equal(roots, seg.roots)
-    Xq = _edge_rows(fp, np.random.default_rng(1))
+    Xq = edge_rows(fp, np.random.default_rng(1))
     np.testing.assert_array_equal(fp.segment_sums(Xq), pre.segment_sums(Xq))
     np.testing.assert_array_equal(fp.segment_sums(Xq), fp.with_layout("pair").segment_sums(Xq))
 
@@ -125,7 +125,7 @@ def test_heap_walk_in_c_is_bit_exact_under_sanitizers_and_tampering_is_caught(fo
     back = load_export(tmp_path / "ok")
     assert back.layouts == ["heap", "heap"] and back.model_hash == fp.model_hash
     h = build_harness(tmp_path / "ok", "hp", sanitize=True)
-    rows = _edge_rows(fp, np.random.default_rng(2), n=500)
+    rows = edge_rows(fp, np.random.default_rng(2), n=500)
     result = check_rows("edge", rows, fp, h, sanitize=True)
     assert result.n_rows == rows.shape[0] and result.mismatches == 0 and result.sanitizer_mismatches == 0
     text = res.source.read_text()
@@ -167,7 +167,7 @@ def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_s
     image = build_model_image(tmp_path / "e", "hp", tmp_path / "b")
     assert image.bytes_of("hp")["rodata"] == fp.table_bytes  # words, roots, int16 leaves, 28-byte fg_segment_t
     em = Emulator(image, "hp_predict", collect_flash_reads=True)
-    Xq = _edge_rows(fp, np.random.default_rng(3), n=50)[::5]
+    Xq = edge_rows(fp, np.random.default_rng(3), n=50)[::5]
     out, stats = em.run(Xq)
     np.testing.assert_array_equal(out, fp.predict_q(Xq))
     # the walk is input-independent: heap trees read d + (d & 1) words and one leaf each, no root word
@@ -225,9 +225,9 @@ def _heap_reads(fp) -> int:
 @pytest.mark.target
 @pytest.mark.parametrize("name", ["hq", "ho"])
 def test_m4_four_tree_heap_walk_equals_predict_q_and_the_portable_walk(heap_quads, name, tmp_path):
-    from test_target import table_reads
-
     from forestgen.target import Emulator, build_model_image
+
+    from helpers import table_reads
 
     fp, Xq, export = heap_quads[name]
     tabs = fp.tables

@@ -18,6 +18,7 @@ from forestgen.target.measure import measure, visited_nodes
 
 # Tests that build or emulate an image are marked ``target`` (conftest: skipped without the cross
 # toolchain or unicorn, a failure under CI=true); the cycle/cache models and the refusals are pure Python.
+from helpers import table_reads
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def exported(real_data, tmp_path_factory):
     rf = RandomForestRegressor(n_estimators=12, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
     out = tmp_path_factory.mktemp("export")
     res = forestgen.export(rf, out, "m4t", X_train=ds.X[train], feature_names=ds.config.names,
-                           layout="pair")  # the heap layout on the M4: tests/test_heap_layout.py
+                           layout="pair")  # the heap layout on the M4: tests/fixed/test_heap_layout.py
     Xq = res.forest.quantize_inputs(ds.X[~train][::7][:80])
     return out, res.forest, Xq
 
@@ -220,9 +221,9 @@ def test_cli_target_bad_path(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def two_segments(real_data, tmp_path_factory):
     """A base (8 × d6) + one update segment (5 × d8, weight 2) forest on real study4 rows, table export."""
-    from test_fixedpoint import hybrid
-
     from forestgen.forest.trees import from_sklearn
+
+    from helpers import hybrid
 
     ds, train = real_data
     base = RandomForestRegressor(n_estimators=8, max_depth=6, random_state=0, n_jobs=1).fit(ds.X[train], ds.y[train])
@@ -388,16 +389,6 @@ def quads(tmp_path_factory):
     Xq = np.concatenate([adversarial_rows(fp, base), rng.integers(-32768, 32768, (60, 5))]).astype(np.int16)
     return out, fp, Xq
 
-
-def table_reads(fp, m4: bool) -> int:
-    """Flash reads of node tables per call: per tree its root word, one node word per step and the leaf word;
-    the M4 walk steps each group of four trees max(levels of its two pairs) times (n % 4 trees: the C walk)."""
-    reads = 0
-    for t in fp.tables:
-        lv = (t.roots & 0xFF).astype(np.int64)
-        g = 4 * (lv.size // 4) if m4 else 0
-        reads += int(4 * np.maximum(lv[0:g:4], lv[2:g:4]).sum() + 2 * g + (lv[g:] + 2).sum())
-    return reads
 
 
 @pytest.mark.target

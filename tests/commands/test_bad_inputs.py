@@ -13,13 +13,15 @@ import sys
 
 import numpy as np
 import pytest
-from test_fixedpoint import gait_like
 
 from forestgen.cli import main
 from forestgen.codegen.export import export
-from forestgen.data.features import FEATURE_UNITS, FeatureConfig
+from forestgen.data.features import FEATURE_UNITS, FeatureConfig, build_dataset
+from forestgen.fixed.fixedpoint import quantize
 from forestgen.forest.hybrid import HybridForestRegressor
 from forestgen.forest.modelio import feature_pipeline, save_model
+
+from helpers import gait_like
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +143,7 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["device", "--flash", "{root}/dev.json", "--base", E, "--dev", "install", "/dev/zero"],
      "blob /dev/zero is not a regular file"),
     (["keygen", "--out", "{root}/missing/k"], "folder {root}/missing does not exist"),
-    (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject 'nobody'"),
+    (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject(s) nobody"),
     (["personalise", "{root}/missing.npz", "--subject", "2014001"], "no such model file or export folder"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "129"], "--trees: must be 1..128, got 129"),
@@ -153,18 +155,34 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
 ]
 
 
+def patch_everywhere(monkeypatch, original, replacement) -> None:
+    """Replace ``original`` in every forestgen module that binds it (modules import names at the top:
+    patching the defining module alone would miss them). Every module is imported first, so none
+    binds the replacement for good."""
+    import importlib
+    import pkgutil
+    import sys
+
+    import forestgen
+
+    for info in pkgutil.walk_packages(forestgen.__path__, "forestgen."):
+        importlib.import_module(info.name)
+    for name, module in list(sys.modules.items()):
+        if name.split(".")[0] == "forestgen":
+            for attr, value in list(vars(module).items()):
+                if value is original:
+                    monkeypatch.setattr(module, attr, replacement)
+
+
 @pytest.mark.parametrize("argv,fragment", BAD, ids=[" ".join(a[:3]) + f" #{k}" for k, (a, _) in enumerate(BAD)])
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(work, capsys, monkeypatch, argv, fragment):
-    import forestgen.codegen.export
-    import forestgen.data.features
-
     def work_started(*a, **k):
         raise AssertionError("the bad input was found only after the work started")
     monkeypatch.setattr(HybridForestRegressor, "fit", work_started)  # every check comes before any training,
     monkeypatch.setattr(HybridForestRegressor, "adapt", work_started)
-    monkeypatch.setattr(forestgen.data.features, "build_dataset", work_started)  # data loading
+    patch_everywhere(monkeypatch, build_dataset, work_started)  # data loading
     if "collapse" not in fragment and "input_frac_bits" not in fragment:  # ... and before quantizing
-        monkeypatch.setattr(forestgen.codegen.export, "quantize", work_started)
+        patch_everywhere(monkeypatch, quantize, work_started)
     subs = {"model": str(work / "m.npz"), "export": str(work / "exp"), "out": str(work / "new_out"),
             "root": str(work)}
     argv = [a.format(**subs) for a in argv]

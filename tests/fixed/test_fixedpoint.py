@@ -1,39 +1,16 @@
 """The fixed-point rules of docs/fixed-point.md, each enforced here."""
 
 from fractions import Fraction
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from sklearn.ensemble import RandomForestRegressor
 
 from forestgen.core.errors import DataError, ModelFormatError, QuantizationError
 from forestgen.fixed.fixedpoint import FixedPointForest, input_frac_bits_for, quantize, threshold_ints
 from forestgen.fixed.nodeword import decode_nodes, encode_nodes
-from forestgen.forest.trees import TreeArrays, from_sklearn
+from forestgen.forest.trees import TreeArrays
 
-
-def gait_like(n=400, seed=0):
-    """Small gait-shaped rows: hip angle (deg), knee/shank/hip velocity (deg/s); torque N·m/kg."""
-    rng = np.random.default_rng(seed)
-    phase = rng.uniform(0, 2 * np.pi, n)
-    X = np.c_[25 * np.sin(phase), 350 * np.cos(phase), 250 * np.sin(2 * phase), 150 * np.cos(phase + 1)]
-    X += rng.normal(size=X.shape) * [1, 10, 10, 5]
-    y = 1.5 * np.maximum(np.sin(phase - 1), 0) - 0.1 + 0.02 * rng.normal(size=n)
-    return X, y
-
-
-def hybrid(segments, X):
-    """A duck-typed HybridForestRegressor: segments given as (trees, weight, label)."""
-    return SimpleNamespace(
-        segments_=[SimpleNamespace(trees=list(t), weight=w, label=l) for t, w, l in segments],
-        n_features_in_=X.shape[1], feature_min_=X.min(axis=0), feature_max_=X.max(axis=0),
-    )
-
-
-def sk_trees(X, y, n=10, depth=6, seed=0):
-    rf = RandomForestRegressor(n, max_depth=depth, random_state=seed).fit(X, y)
-    return rf, [from_sklearn(t) for t in rf.estimators_]
+from helpers import gait_like, hybrid, leaf_tree, sk_trees
 
 
 @pytest.fixture(scope="module")
@@ -211,19 +188,15 @@ def _scaled(trees, k, X):
     return hybrid([([TreeArrays(t.feature, t.threshold, t.left, t.right, t.value * k) for t in trees], 1, "s")], X)
 
 
-def _leaf(value):
-    return TreeArrays(np.array([-2], np.int32), np.array([-2.0]), np.array([-1], np.int32),
-                      np.array([-1], np.int32), np.array([float(value)]))
-
 
 def test_accumulator_overflow_is_proven_at_quantize_time():
     X = np.zeros((2, 1))
-    big = hybrid([([_leaf(1.0)] * 200, 60000, "heavy")], X)
+    big = hybrid([([leaf_tree(1.0)] * 200, 60000, "heavy")], X)
     with pytest.raises(QuantizationError, match=r"accumulator bound 2·Σ w·n·max\|leaf\| \+ W = \d+"):
         quantize(big, leaf_frac_bits=14)
     assert quantize(big).leaf_frac_bits == 6  # 2·200·60000·2^6 + W < 2^31 <= 2·200·60000·2^7
     with pytest.raises(QuantizationError, match="no leaf Q format fits"):
-        quantize(hybrid([([_leaf(30000.0)] * 300, 65535, "x")], X))
+        quantize(hybrid([([leaf_tree(30000.0)] * 300, 65535, "x")], X))
     with pytest.raises(QuantizationError, match="int32 accumulator overflow"):
         FixedPointForest.from_words([(encode_nodes([0] * 300, [0] * 300, [30000] * 300), np.arange(300), 65535)], [0], 0)
 

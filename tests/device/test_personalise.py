@@ -522,7 +522,7 @@ def test_c_task_is_clean_under_asan_ubsan():
         if os.environ.get("CI") == "true":  # as needs.tool_or_skip: CI must run it (install.sh's gcc has it)
             pytest.fail("CI=true but gcc's libasan.so is missing")
         pytest.skip("gcc's libasan.so is not installed")
-    repo = Path(__file__).resolve().parent.parent
+    repo = Path(__file__).resolve().parents[2]
     env = {**os.environ, SANITIZE_ENV: "1"}
     # compile first without the preloaded runtime (gcc must not run under it); importing it here fails, fine
     subprocess.run([sys.executable, "-c", "from forestgen.firmware.personalise_c import load_lib; load_lib()"], env=env,
@@ -564,9 +564,9 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
     of the 5 780 ticks meets its deadline while the install runs for over a thousand ticks, and the
     device does exactly what the Python specification does. With a period shorter than the ISR the
     check fails."""
-    from needs import tool_or_skip
-
     from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
+
+    from helpers import tool_or_skip
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -598,9 +598,9 @@ def test_qemu_measured_torque_target_never_delays_a_tick_and_equals_python(world
     stalls at the STM32F4's typical times, and judges the trial on later cycles' measured torque:
     0 late ticks, the events, counters and image of the Python specification (confirm after 2 good
     cycles, so that the 5 780-tick stream holds the rejection, the install and the confirm)."""
-    from needs import tool_or_skip
-
     from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, run_on_qemu
+
+    from helpers import tool_or_skip
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -632,10 +632,10 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
     erase's stall (5 ms here) reaches the ISR and ticks are late: the stall model can fail."""
     import dataclasses
 
-    from needs import tool_or_skip
-
     from forestgen.firmware.personalise_qemu import FlashModel, run_on_qemu
     from forestgen.update.blob import Status
+
+    from helpers import tool_or_skip
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -768,9 +768,9 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     the model asks for torque; walking resumes on the trial, which is confirmed. Walking on instead, the
     install stays pending and the flash untouched. A period of 20 000 instructions (a 10-tree update):
     fewer than a 168 MHz M4's 1 ms."""
-    from needs import tool_or_skip
-
     from forestgen.firmware.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
+
+    from helpers import tool_or_skip
 
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
@@ -834,9 +834,9 @@ def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, 
     """`forestgen personalise --m4-cost`'s measurement on the small segment: the emulated step installs
     exactly the Python specification's image, integer only, and its cost splits into the named parts;
     with the rig's torque channel fed by the tick side (fg_pers_sample_rig) and the measured target too."""
-    from needs import tool_or_skip
-
     from forestgen.firmware.personalise_m4 import markdown, measure_step_m4
+
+    from helpers import tool_or_skip
 
     tool_or_skip("arm-none-eabi-gcc", "the Cortex-M4 cost of the personalisation step")
     X, cfg, tau = world["stream"].X[:2300], world["cfg"], None

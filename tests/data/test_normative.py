@@ -6,12 +6,13 @@ import warnings
 
 import numpy as np
 import pytest
-from test_features import lerp_by_hand
 
 from forestgen.core.errors import DataError
 from forestgen.data.gait import GaitCycle, load_cycles
 from forestgen.data.normative import normative_torque
 from forestgen.data.synthetic import make_synthetic_cycles
+
+from helpers import lerp_by_hand
 
 
 def _at_speed(cycle: GaitCycle, speed: float, subject: str | None = None) -> GaitCycle:

@@ -6,13 +6,14 @@ import subprocess
 import numpy as np
 import pytest
 from sklearn.ensemble import GradientBoostingRegressor, RandomForestRegressor
-from test_fixedpoint import _leaf, gait_like, hybrid, sk_trees
 
 from forestgen import cli
 from forestgen.codegen.export import export, load_export, validate_name
 from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.core.errors import ExportError, QuantizationError
 from forestgen.core.paths import templates_dir
+
+from helpers import gait_like, hybrid, leaf_tree, sk_trees
 
 ARM = ["arm-none-eabi-gcc", "-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16", "-Os", "-c"]
 
@@ -102,12 +103,12 @@ def test_failed_exports_leave_no_partial_files(tmp_path):
     X = np.zeros((2, 1))
     target = tmp_path / "out"
     with pytest.raises(QuantizationError, match="accumulator"):
-        export(hybrid([([_leaf(1.0)] * 200, 60000, "heavy")], X), target, leaf_frac_bits=14)
+        export(hybrid([([leaf_tree(1.0)] * 200, 60000, "heavy")], X), target, leaf_frac_bits=14)
     assert not target.exists() or not any(target.iterdir())
     target.mkdir(exist_ok=True)
     (target / "model.c").write_text("old")
     with pytest.raises(QuantizationError):
-        export(hybrid([([_leaf(np.nan)], 1, "nan")], X), target)
+        export(hybrid([([leaf_tree(np.nan)], 1, "nan")], X), target)
     assert [p.name for p in target.iterdir()] == ["model.c"] and (target / "model.c").read_text() == "old"
 
 

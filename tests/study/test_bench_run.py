@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-from figures import assert_png_drawn, record_figures
 
 from forestgen.cli import main
 from forestgen.core.errors import DataError
@@ -12,6 +11,8 @@ from forestgen.data.features import FeatureConfig, build_dataset
 from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.study import bench
 from forestgen.study.bench import BenchConfig, Budget, bench_markdown, bench_plots, fits_budget, run_bench
+
+from helpers import assert_png_drawn, record_figures
 
 SMALL = dict(n_estimators=6, max_depth=4, update_n_estimators=5, update_max_depth=5, rows_emulated=4)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fwmodels import base_and_bad_update
 
 from forestgen.core.errors import DataError
 from forestgen.device.envelope import TorqueEnvelope, envelope_reference, mass_q16, torque_nm_q
@@ -18,6 +17,8 @@ from forestgen.firmware.host import (
     trial_signals,
 )
 from forestgen.target import Emulator
+
+from helpers import base_and_bad_update
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ import zlib
 import numpy as np
 import pytest
 
-from forestgen.codegen.fit_harness import build_fit_harness
 from forestgen.fixed.fit_q import fit_segment_q
 
 
@@ -46,11 +45,6 @@ def golden_input(name: str) -> tuple[np.ndarray, np.ndarray]:
 
 def crc_of(seg) -> int:
     return zlib.crc32(np.concatenate([seg.nodes, seg.roots]).astype("<u4").tobytes())
-
-
-@pytest.fixture(scope="module")
-def c():
-    return build_fit_harness()
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))

@@ -8,11 +8,12 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from needs import tool_or_skip
 
 from forestgen.codegen.export import export
 from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.forest.hybrid import HybridForestRegressor
+
+from helpers import tool_or_skip
 
 WARN = [f for f in WARNING_FLAGS if not f.startswith("-std=")] + ["-Wpedantic"]  # the project flags, any -std
 C_STDS = ["c99", "c11"]

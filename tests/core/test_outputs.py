@@ -9,13 +9,14 @@ import subprocess
 import time
 
 import pytest
-from test_fixedpoint import gait_like, hybrid, sk_trees
 
 from forestgen.codegen.export import export, export_files, export_forest, previous_set
 from forestgen.core import outputs
 from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.core.errors import ForestgenError, OutputError
 from forestgen.fixed.fixedpoint import quantize
+
+from helpers import gait_like, hybrid, sk_trees
 
 
 @pytest.fixture(scope="module")
@@ -251,8 +252,12 @@ def test_parallel_exports_and_sigkills_leave_the_old_or_the_new_complete_set(for
     (out / "user.txt").write_bytes(user["user.txt"])
     valid = [{**s, **user} for s in sets]
     rng = random.Random(0)
-    killed = completed = snapshots = 0
-    for _ in range(20):
+    killed = completed = snapshots = rounds = 0
+    # at least 20 rounds, and on until 5 exports were killed mid-way and 20 completed: how many a round
+    # kills depends on the machine's load, so the count of rounds does, not the verdict
+    while rounds < 20 or killed < 5 or completed < 20:
+        assert rounds < 500, f"{rounds} rounds: only {killed} exports killed mid-way, {completed} completed"
+        rounds += 1
         kids = []
         for k in range(4):
             pid = os.fork()
@@ -264,11 +269,13 @@ def test_parallel_exports_and_sigkills_leave_the_old_or_the_new_complete_set(for
             kids.append(pid)
         deadline = time.monotonic() + rng.uniform(0.0, 0.03)
         victims = set(rng.sample(kids, 2))
-        while time.monotonic() < deadline:
+        while True:
             snap = _snapshot(out)  # a lock-free reader at some instant
             if snap is not None:
                 snapshots += 1
                 assert snap in valid, "a reader saw a mix of two sets"
+            if time.monotonic() >= deadline:
+                break
         for pid in victims:
             os.kill(pid, signal.SIGKILL)
         for pid in kids:
@@ -276,8 +283,8 @@ def test_parallel_exports_and_sigkills_leave_the_old_or_the_new_complete_set(for
             killed += os.WIFSIGNALED(status)
             completed += os.WIFEXITED(status)
         assert _tree(out) in valid  # after the round: one complete set, the user's file kept
-    print(f"20 rounds x 4 exporters: {killed} SIGKILLed mid-export, {completed} completed, {snapshots} lock-free "
+    print(f"{rounds} rounds x 4 exporters: {killed} SIGKILLed mid-export, {completed} completed, {snapshots} lock-free "
           "snapshots, 0 mixes")
-    assert killed >= 5 and completed >= 20 and snapshots > 0
+    assert snapshots > 0
     outputs.write_set(out, sets[1], previous_set("m"))  # the next export cleans up after killed ones
     assert _tree(out) == valid[1] and os.listdir(tmp_path) == ["out"]

@@ -4,7 +4,6 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from test_fixedpoint import gait_like, hybrid, sk_trees
 
 from forestgen import cli
 from forestgen.codegen.export import export, export_forest
@@ -12,6 +11,8 @@ from forestgen.codegen.harness import adversarial_rows, build_harness, check_row
 from forestgen.core.errors import ToolchainError, VerificationError
 from forestgen.fixed.fixedpoint import FixedPointForest, quantize
 from forestgen.fixed.nodeword import decode_nodes, encode_nodes
+
+from helpers import gait_like, hybrid, sk_trees
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -98,7 +99,7 @@ def test_c_rounding_matches_floor_half_up_for_negative_values_and_ties(tmp_path)
 
 def test_tampered_c_tables_are_mismatches(model, tmp_path):
     m, X, _ = model
-    res = export(m, tmp_path, name="tamp", layout="pair")  # heap tables: tests/test_heap_layout.py
+    res = export(m, tmp_path, name="tamp", layout="pair")  # heap tables: tests/fixed/test_heap_layout.py
     fp = res.forest
     text = res.source.read_text()
     words = fp.tables[0].nodes  # the words the C walks (pair layout: a leaf has feature slot 15)

@@ -10,10 +10,11 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from needs import tool_or_skip
 
 from forestgen.cli import main
 from forestgen.core.paths import REPO_DIR, firmware_dir, templates_dir
+
+from helpers import tool_or_skip
 
 NAME = "ank"
 RECORD = REPO_DIR / "docs" / "misra.md"

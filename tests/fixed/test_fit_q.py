@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 import forestgen
-from forestgen.codegen.fit_harness import build_fit_harness
 from forestgen.core.errors import DataError, ForestgenError
 from forestgen.fixed.fit_q import (
     bootstrap_counts_q,
@@ -26,11 +25,6 @@ from forestgen.fixed.nodeword import decode_nodes
 from forestgen.update.blob import BaseAbi, LoaderLimits, Totals, Trust, export_blobs, validate_blob
 
 FG_OK, FG_ERR_LENGTH, FG_ERR_FEATURE, FG_ERR_DEPTH, FG_ERR_BUDGET = 0, 2, 10, 11, 14
-
-
-@pytest.fixture(scope="module")
-def c():
-    return build_fit_harness()
 
 
 @pytest.fixture(scope="module")
