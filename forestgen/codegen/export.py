@@ -195,7 +195,6 @@ def ram_segments(fp: FixedPointForest, walk: str, place: str = "flash") -> list[
 def walk_manifest(fp: FixedPointForest, walk: str, place: str = "flash") -> dict[str, Any]:
     """Manifest fields of a walk: ``walk``, placement, resident table bytes, and that code bytes need a compile."""
     keep = resident_segments(fp, walk)
-    segs = [fp.segments[k] for k in keep]
     table = sum(_segment_table_bytes(fp, k) + SEGMENT_STRUCT_BYTES for k in keep)
     ram = ram_segments(fp, walk, place)
     return {

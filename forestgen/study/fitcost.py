@@ -34,6 +34,7 @@ from ..fixed.fit_q import THRESHOLD_RULES, IntegerFitter, base_fixed_point, fit_
 from ..forest.fastfit import fit_forest
 from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
 from ..target.cycles import cycles_per_block
+from .evaluation import paired_subject_bootstrap
 from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
 BENCH_SOURCE = "fg_fit_bench.c"
@@ -174,29 +175,6 @@ def host_times(X: np.ndarray, y: np.ndarray, Xq: np.ndarray, yq: np.ndarray, n_t
     }
 
 
-def paired_bootstrap(a: np.ndarray, ref: np.ndarray, groups: Sequence[Any], n_boot: int = 2000, seed: int = 0,
-                     level: float = 0.95) -> dict[str, list]:
-    """Percentile CI of the difference of medians ``median(a) - median(ref)`` per column (k), resampling
-    the *groups* (subjects) with replacement, each with all its rows (streams) in both arrays (paired);
-    ``worst``: the same for the lowest difference over columns 1.. (k ≥ 1). Seeded: the same ``groups``
-    and ``seed`` give the same resamples, so fitters compared on one reference share them."""
-    a, ref = np.asarray(a, float), np.asarray(ref, float)
-    if a.shape != ref.shape or a.ndim != 2 or len(groups) != a.shape[0]:
-        raise ValueError(f"a {a.shape}, ref {ref.shape} and {len(groups)} groups do not pair up")
-    if n_boot < 1 or not 0.0 < level < 1.0:
-        raise ValueError(f"need n_boot >= 1 and 0 < level < 1, got {n_boot}, {level}")
-    _, g = np.unique(np.asarray(groups), return_inverse=True)
-    rows = [np.flatnonzero(g == i) for i in range(g.max() + 1)]
-    rng = np.random.default_rng(seed)
-    diffs = np.empty((n_boot, a.shape[1]))
-    for b in range(n_boot):
-        idx = np.concatenate([rows[i] for i in rng.integers(len(rows), size=len(rows))])
-        diffs[b] = np.median(a[idx], axis=0) - np.median(ref[idx], axis=0)
-    q = [100 * (1 - level) / 2, 100 * (1 + level) / 2]
-    worst = diffs[:, 1:].min(axis=1) if a.shape[1] > 1 else diffs[:, 0]
-    return {"ci": np.percentile(diffs, q, axis=0).T.tolist(), "worst_ci": np.percentile(worst, q).tolist()}
-
-
 def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: Any = None,
                       progress: bool = True, max_features: Sequence[int] = (0,),
                       thresholds: Sequence[str] = ("lower", "mid"), seeds: Sequence[int] = (0,),
@@ -205,7 +183,7 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
     R² after each update with each fitter of :func:`accuracy_fitters` (each fitted once per stream and
     fitting seed); per fitter and iteration the median/mean over streams, the difference of medians
     and the paired median difference to the float fitter at all features (and to the float fitter at
-    the same ``max_features``), with a paired subject bootstrap CI (:func:`paired_bootstrap`).
+    the same ``max_features``), with a paired subject bootstrap CI (:func:`forestgen.study.evaluation.paired_subject_bootstrap`).
 
     ``seeds``: fitting seeds of the updates (the root seed of both the float and the integer fitter,
     ``HybridForestRegressor.seed_``, offset by each; the base is the same): seed 0 is the protocol's own.
@@ -259,7 +237,7 @@ def protocol_accuracy(data: Any, subjects: Sequence[str] | None = None, config: 
     for name, a in arrays.items():
         fitter, mf = fitters[name]
         ref = versus(a, arrays[REFERENCE])
-        boot = paired_bootstrap(a, arrays[REFERENCE], groups, n_boot)
+        boot = paired_subject_bootstrap(a, arrays[REFERENCE], groups, n_boot)
         row = {"fitter": str(fitter), "max_features": mf or 0, "r2_median": np.median(a, axis=0).tolist(),
                "r2_mean": a.mean(axis=0).tolist(), "median_minus_float": ref["median_minus"],
                "paired_median_diff": ref["paired_median_diff"], "ci_median_minus_float": boot["ci"],

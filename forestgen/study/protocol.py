@@ -38,6 +38,7 @@ from ..data.features import Dataset
 from ..data.normative import normative_torque, speed_band, window_for
 from ..forest.hybrid import HybridForestRegressor
 from ..forest.policies import policy_from_spec
+from .evaluation import holm
 
 #: The policies the main job compares, by name -> policy spec (see forestgen.forest.policies).
 DEFAULT_POLICIES: dict[str, str] = {
@@ -329,17 +330,6 @@ def _per_subject_mean(rows: list[dict], key: str = "r2") -> dict[str, float]:
     for r in rows:
         acc.setdefault(r["subject"], []).append(r[key])
     return {s: float(np.mean(v)) for s, v in sorted(acc.items())}
-
-
-def holm(pvalues: Sequence[float]) -> list[float]:
-    """Holm–Bonferroni adjusted p-values (step-down, monotone, capped at 1), in input order."""
-    m = len(pvalues)
-    order = sorted(range(m), key=lambda i: pvalues[i])
-    out, running = [0.0] * m, 0.0
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (m - rank) * pvalues[i]))
-        out[i] = running
-    return out
 
 
 def _paired(after: dict[str, float], before: dict[str, float]) -> dict | None:

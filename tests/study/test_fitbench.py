@@ -95,29 +95,6 @@ def test_m4_over_cycles_reports_the_worst_cycle_and_how_many_exceed_100_ms(monke
     assert "| 2 | 2 | 99.0 / 100.2 / **101.5** | 1 | 116.5 | S/b (1015) |" in md
 
 
-def test_paired_bootstrap_resamples_subjects_with_their_streams():
-    """Known answers: a constant shift has a zero-width CI at the shift; two subjects whose streams sit at
-    0 and at 1 (the reference at 0) give the resamples {0,0}, {1,1}, {0,1} (median 0, 1, 0.5 with
-    probability 1/4, 1/4, 1/2), so the 95 % CI is [0, 1] and half the resamples are 0.5. Resampling the
-    streams instead of the subjects would put nearly every resample near 0.5."""
-    rng = np.random.default_rng(0)
-    ref = rng.normal(size=(30, 3))
-    groups = np.repeat(["a", "b", "c"], 10)
-    shift = fitcost.paired_bootstrap(ref - 0.25, ref, groups, n_boot=300)
-    assert np.allclose(shift["ci"], -0.25) and np.allclose(shift["worst_ci"], -0.25)
-    a = np.repeat([[0.0], [1.0]], 20, axis=0)
-    two = fitcost.paired_bootstrap(a, np.zeros_like(a), np.repeat([1, 2], 20), n_boot=2000, seed=3)
-    assert two["ci"] == [[0.0, 1.0]]
-    # the middle 40 %: only the mixed resample {0,1} (median 0.5; resampled streams would give 0 or 1 there)
-    assert fitcost.paired_bootstrap(a, np.zeros_like(a), np.repeat([1, 2], 20), n_boot=2000, seed=3, level=0.4)["ci"] == [[0.5, 0.5]]
-    # seeded: the same seed the same resamples, another seed others
-    noisy = ref + rng.normal(size=ref.shape)
-    one = fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=1)
-    assert one == fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=1) != fitcost.paired_bootstrap(noisy, ref, groups, 200, seed=2)
-    with pytest.raises(ValueError, match="pair up"):
-        fitcost.paired_bootstrap(a, a[:-1], np.repeat([1, 2], 20))
-
-
 def test_fitting_seeds_change_both_update_fitters_and_seed_0_is_the_protocols_own():
     data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
     cfg = ProtocolConfig(n_estimators=4, max_depth=3, update_n_estimators=4, update_max_depth=4)

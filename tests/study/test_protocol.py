@@ -131,14 +131,6 @@ def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
 
 
-def test_holm_step_down_by_hand():
-    from forestgen.study.protocol import holm
-
-    # sorted 0.005, 0.01, 0.03, 0.04 -> ×4, ×3, ×2, ×1 = 0.02, 0.03, 0.06, 0.04 -> monotone 0.06
-    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
-    assert holm([0.5, 0.9]) == [1.0, 1.0] and holm([]) == []
-
-
 def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
     cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0"}, subjects=("S00", "S01", "S02"),
                          normative=False, remaining=False, **SMALL)
