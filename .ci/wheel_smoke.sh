@@ -11,7 +11,7 @@ wheel=$(ls "$tmp"/dist/forestgen-*.whl)
 python3 - "$wheel" <<'PY'
 import sys, zipfile
 names = set(zipfile.ZipFile(sys.argv[1]).namelist())
-need = ["forestgen/templates/c/model.h.j2", "forestgen/templates/c/fg_runtime.h", "forestgen/firmware_sim/fg_control.c",
+need = ["forestgen/templates/c/model.h.j2", "forestgen/templates/runtime/fg_runtime.h", "forestgen/firmware_sim/fg_control.c",
         "forestgen/datasets/schreiber2019/cycles_101.csv", "forestgen/_vendor/monocypher/monocypher.c"]
 missing = [n for n in need if n not in names]
 if missing:

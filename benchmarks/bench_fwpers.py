@@ -7,7 +7,7 @@ RAM = data + bss, the 8 KiB stack included; both hold the replay harness' record
 a device adds; the tick's added cost = the sampler + output stage
 (fg_firmware_pers_tick: fg_control_features, fg_pers_sample, fg_pers_output) timed with SysTick in the
 ISR (PERS_PROFILE=1; mean and max over the ticks, 40-instruction resolution) and on the Cortex-M4
-emulator with the cycle model (firmware_sim/fg_fwp_bench.c: every tick's stage, the envelope's real
+emulator with the cycle model (firmware_sim/mains/fg_fwp_bench.c: every tick's stage, the envelope's real
 commands), and the whole tick's longest run; late ticks; what the task did.
 
 Base: RandomForestRegressor(10, max_depth=6) on causal thigh4 features of 17 subjects, the task's default
@@ -52,10 +52,10 @@ def symbol_bytes(elf: Path, *names: str) -> int:
 
 
 def stage_m4(cfg, fp, table, X: np.ndarray, cmd: np.ndarray, work: Path) -> dict[str, float]:
-    """The stage on the Cortex-M4 emulator (firmware_sim/fg_fwp_bench.c, gcc -Os as the firmware): every
+    """The stage on the Cortex-M4 emulator (firmware_sim/mains/fg_fwp_bench.c, gcc -Os as the firmware): every
     tick's fg_pers_sample + fg_pers_output measured (instructions, cycle model typical, zero wait
     states), fg_pers_step between the ticks (not measured)."""
-    from forestgen.core.paths import firmware_dir, monocypher_dir, templates_dir
+    from forestgen.core.paths import firmware_dir, monocypher_dir, runtime_dir
     from forestgen.firmware.personalise_qemu import write_data
     from forestgen.target import Emulator, MemoryConfig, build_image, estimate_cycles
 
@@ -64,9 +64,9 @@ def stage_m4(cfg, fp, table, X: np.ndarray, cmd: np.ndarray, work: Path) -> dict
     fw, mono = firmware_dir(), monocypher_dir()
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
                           stack_size=16384)
-    image = build_image([fw / "fg_fwp_bench.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
+    image = build_image([fw / "mains" / "fg_fwp_bench.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
                          fw / "ab" / "fg_flash_sim.c", fw / "fg_mem.c", mono / "monocypher.c", data], work / "build",
-                        memory=memory, include_dirs=[work, fw / "ab", templates_dir(), mono], name="fg_fwp_bench")
+                        memory=memory, include_dirs=[work, fw / "ab", runtime_dir(), mono], name="fg_fwp_bench")
     emu = Emulator(image, "fg_fwp_bench_run", timeout_s=600.0)
     if emu.call([0] * 7)[0] != 0:
         raise SystemExit("the stage bench's boot failed")

@@ -27,7 +27,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from forestgen.core.errors import ToolchainError  # noqa: E402
-from forestgen.core.paths import cache_dir, monocypher_dir, templates_dir  # noqa: E402
+from forestgen.core.paths import cache_dir, monocypher_dir, runtime_dir  # noqa: E402
 from forestgen.update.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
 from forestgen.update.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
@@ -48,7 +48,7 @@ def build(out: Path, dev: bool = False) -> Path:
     mono_obj.parent.mkdir(parents=True, exist_ok=True)
     cmds = [] if mono_obj.is_file() else [
         ["gcc", *MONOCYPHER_FLAGS, *SANITIZE, "-c", str(mono / "monocypher.c"), "-o", str(mono_obj)]]
-    cmds += [["gcc", *flags, *SANITIZE, "-I", str(templates_dir()), "-I", str(mono), str(REPO / "fuzz" / "fg_fuzz.c"),
+    cmds += [["gcc", *flags, *SANITIZE, "-I", str(runtime_dir()), "-I", str(mono), str(REPO / "fuzz" / "fg_fuzz.c"),
              str(mono_obj), "-o", str(exe)]]
     try:
         for cmd in cmds:

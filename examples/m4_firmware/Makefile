@@ -91,7 +91,7 @@ ifeq ($(PERSONALISE),1)
   PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
   MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
   PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -DFG_MODEL_SEGMENTS=$(NAME)_segments -I$(FG_DIR)/ab \
-               -I$(abspath $(HERE)/../../templates/c) -I$(MONO_DIR) -I$(dir $(PERS_DATA))
+               -I$(abspath $(HERE)/../../templates/runtime) -I$(MONO_DIR) -I$(dir $(PERS_DATA))
   ifeq ($(PERS_IN_ISR),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_IN_ISR
   endif

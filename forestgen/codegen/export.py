@@ -37,7 +37,7 @@ import numpy as np
 
 from ..core.errors import ExportError, ModelFormatError
 from ..core.outputs import read_bounded, set_lock, write_set
-from ..core.paths import monocypher_dir, templates_dir
+from ..core.paths import monocypher_dir, runtime_dir, templates_dir
 from ..core.version import __version__
 from ..device.envelope import envelope_manifest
 from ..fixed.fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
@@ -278,7 +278,7 @@ def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, 
 def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes | None) -> dict[str, str]:
     """The update-blob loader next to the model: fg_segment.h + fg_sha512.h, Monocypher, NAME_trust.h."""
     mono = monocypher_dir()
-    files = {f: (templates_dir() / f).read_text() for f in (SEGMENT_HEADER, *LOADER_FILES)}
+    files = {f: (runtime_dir() / f).read_text() for f in (SEGMENT_HEADER, *LOADER_FILES)}
     files.update({out: (mono / src).read_text(encoding="utf-8") for src, out in MONOCYPHER_FILES.items()})
     trust = trust_manifest(fp, public_key)
     base_id = bytes.fromhex(trust["base_id"])
@@ -313,7 +313,7 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
     return {
         f"{name}.h": env.get_template("model.h.j2").render(ctx),
         f"{name}.c": source,
-        RUNTIME_HEADER: (templates_dir() / RUNTIME_HEADER).read_text(),
+        RUNTIME_HEADER: (runtime_dir() / RUNTIME_HEADER).read_text(),
         **_loader_files(fp, name, env, public_key),
     }
 

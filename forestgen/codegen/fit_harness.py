@@ -1,4 +1,4 @@
-"""Host builds of the integer fitter ``templates/c/fg_fit.h``: a cffi module and an ASan/UBSan program.
+"""Host builds of the integer fitter ``templates/runtime/fg_fit.h``: a cffi module and an ASan/UBSan program.
 
 :func:`build_fit_harness` compiles both (cached by the sources' hash, strict warnings as errors)
 and returns a :class:`FitHarness` whose :meth:`~FitHarness.fit` / :meth:`~FitHarness.fit_sanitized`
@@ -22,11 +22,11 @@ import numpy as np
 
 from ..core.cbuild import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, WARNING_FLAGS, compile_module, load_module
 from ..core.errors import ToolchainError
-from ..core.paths import templates_dir
+from ..core.paths import mains_dir, runtime_dir
 from ..fixed.fit_q import THRESHOLD_RULES
 from .harness import cache_root
 
-SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_fit_main.c", "fg_runtime.h")
+SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_runtime.h")  # in runtime_dir(); and mains/fg_fit_main.c
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, max_features, first_tree, keep_sort; } fg_fit_config_t;
 typedef struct { uint32_t n_nodes, n_leaves; uint16_t depth; int16_t leaf_min, leaf_max; uint16_t reserved; } fg_fit_stats_t;
@@ -105,8 +105,8 @@ def _cap(n_trees: int, n: int) -> int:
 
 def _key() -> str:
     h = hashlib.sha256((_CDEF + _SOURCE + " ".join(WARNING_FLAGS + SANITIZE_FLAGS + CFFI_FLAGS)).encode())
-    for name in SOURCES:
-        h.update((templates_dir() / name).read_bytes())
+    for path in [runtime_dir() / name for name in SOURCES] + [mains_dir() / "fg_fit_main.c"]:
+        h.update(path.read_bytes())
     return h.hexdigest()[:20]
 
 
@@ -121,7 +121,7 @@ def build_fit_harness() -> FitHarness:
     folder.mkdir(parents=True, exist_ok=True)
     module_name = f"_fg_fit_{key}"
     module_path = folder / f"{module_name}.so"
-    inc = str(templates_dir())
+    inc = str(runtime_dir())
     if not module_path.exists():
         ffi = cffi.FFI()
         ffi.cdef(_CDEF)
@@ -131,7 +131,7 @@ def build_fit_harness() -> FitHarness:
     if not binary.exists():
         with tempfile.TemporaryDirectory(prefix="forestgen-asan-", dir=folder) as tmp:
             out = Path(tmp) / "fg_fit_asan"
-            cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", inc, str(templates_dir() / "fg_fit_main.c"), "-o", str(out)]
+            cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", inc, str(mains_dir() / "fg_fit_main.c"), "-o", str(out)]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 raise ToolchainError(f"sanitizer build of fg_fit.h failed: {' '.join(cmd)}\n{proc.stderr[:2000]}")

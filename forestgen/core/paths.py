@@ -1,8 +1,9 @@
 """Where the bundled data, the C templates, the firmware sources and the build cache live.
 
-``templates/c`` and ``firmware_sim`` sit at the repository top; the wheel maps them inside the
-package (``forestgen/templates/c``, ``forestgen/firmware_sim``; see ``pyproject.toml``). Each
-lookup takes the installed package's copy first, then the checkout's.
+``templates/c`` (jinja2 templates), ``templates/runtime`` (hand-written C shipped verbatim) and
+``firmware_sim`` sit at the repository top; the wheel maps them inside the package
+(``forestgen/templates/...``, ``forestgen/firmware_sim``; see ``pyproject.toml``). Each lookup takes
+the installed package's copy first, then the checkout's.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from .errors import ToolchainError
+from .errors import ExportError, ToolchainError
 from .vendor import cache_vendor_dir, package_vendor_dir, verified
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent  # forestgen/
@@ -30,22 +31,34 @@ def datasets_dir() -> Path:
 
 
 def templates_dir() -> Path:
-    """Folder of the jinja2 C templates and runtime headers (``templates/c``)."""
+    """Folder of the jinja2 C templates (``templates/c``)."""
     path = _shipped("templates", "c")
     if not path.is_dir():
-        from .errors import ExportError
-
         raise ExportError(f"C templates not found in {PACKAGE_DIR} nor at {path}; reinstall forestgen "
                           f"(pip install forestgen, or pip install -e . from a checkout)")
     return path
+
+
+def runtime_dir() -> Path:
+    """Folder of the hand-written C that ships verbatim with every export and device image
+    (``templates/runtime``: ``fg_runtime.h``, the update loader ``fg_segment.h`` + ``fg_sha512.h``,
+    the integer fitter ``fg_fit.h`` + ``fg_fit_job.h``)."""
+    path = _shipped("templates", "runtime")
+    if not path.is_dir():
+        raise ExportError(f"C runtime headers not found in {PACKAGE_DIR} nor at {path}; reinstall forestgen "
+                          f"(pip install forestgen, or pip install -e . from a checkout)")
+    return path
+
+
+def mains_dir() -> Path:
+    """Folder of the benchmark, proof and sanitizer mains (``firmware_sim/mains``)."""
+    return firmware_dir() / "mains"
 
 
 def firmware_dir() -> Path:
     """Folder of the firmware-shaped C sources (``firmware_sim``)."""
     path = _shipped("firmware_sim")
     if not path.is_dir():
-        from .errors import ToolchainError
-
         raise ToolchainError(f"firmware sources not found in {PACKAGE_DIR} nor at {path}; reinstall forestgen")
     return path
 

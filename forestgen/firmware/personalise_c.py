@@ -18,7 +18,7 @@ import numpy as np
 
 from ..core.cbuild import SANITIZE_FLAGS
 from ..core.errors import ToolchainError
-from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
 from ..update import abslots
 from ..update.abslots import AbDevice, FlashGeometry
@@ -85,7 +85,7 @@ uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, ui
 def _digest() -> str:
     h = hashlib.sha256((_CDEF + _SOURCE + abslots._CDEF_TYPES + abslots._CDEF_FUNCS).encode())
     for p in [firmware_dir() / n for n in SOURCES + HEADERS] + \
-             [templates_dir() / n for n in (*abslots.LOADER_HEADERS, "fg_fit.h")] + [monocypher_dir() / "monocypher.c"]:
+             [runtime_dir() / n for n in (*abslots.LOADER_HEADERS, "fg_fit.h")] + [monocypher_dir() / "monocypher.c"]:
         h.update(p.read_bytes())
     h.update(" ".join(abslots.C_FLAGS).encode())
     return h.hexdigest()[:12]
@@ -107,7 +107,7 @@ def load_lib() -> tuple[Any, Any]:
     flags = [*(f for f in abslots.C_FLAGS if "conversion" not in f), *SANITIZE_FLAGS] if san else abslots.C_FLAGS
     return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
                                 abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
-                                [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", templates_dir(), mono],
+                                [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", runtime_dir(), mono],
                                 flags, "the personalisation task", link_flags=SANITIZE_FLAGS if san else ())
 
 

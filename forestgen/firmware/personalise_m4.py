@@ -1,5 +1,5 @@
 """Cortex-M4 cost of one background step of the personalisation task (docs/personalise.md, "Cost of a
-step on the M4"): ``firmware_sim/fg_pers_bench.c`` + the task, the A/B loader, the flash model and
+step on the M4"): ``firmware_sim/mains/fg_pers_bench.c`` + the task, the A/B loader, the flash model and
 Monocypher, built like ``forestgen fitbench``'s image, run in the emulator (unicorn, the cycle model
 of docs/target.md) on a recorded walk. The measured call is the ``fg_pers_step`` that installs: gates,
 resampling, base fit, the fit in chunks streamed to the slot, self-tests, MAC and CRC, validation
@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import DataError, VerificationError
-from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, PersonaliseConfig, Personaliser, run_stream
 from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
 from ..update.blob import BaseAbi
@@ -23,7 +23,7 @@ from .personalise_qemu import write_data
 
 SECTOR, SLOT_SECTORS = 16384, 8  # the bench's flash: 16 KiB sectors, 128 KiB slots (FG_PB_*)
 CFLAGS = ["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"]  # forestgen fitbench's
-SOURCES = ("fg_pers_bench.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c", "fg_mem.c")
+SOURCES = ("mains/fg_pers_bench.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c", "fg_mem.c")
 # STM32F405/407 typical flash times at x32 parallelism (DS8626 Rev 12, Table 40: t_prog, t_ERASE16KB): not
 # emulated, listed beside the CPU cost
 T_PROGRAM_WORD_US, T_ERASE_16K_MS = 16.0, 250.0
@@ -81,7 +81,7 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
                           stack_size=16384)
     image = build_image([*(fw / s for s in SOURCES), mono / "monocypher.c", data], work / "build", memory=memory,
-                        include_dirs=[work, fw / "ab", templates_dir(), mono], extra_cflags=CFLAGS, defines=defines,
+                        include_dirs=[work, fw / "ab", runtime_dir(), mono], extra_cflags=CFLAGS, defines=defines,
                         name="fg_pers_bench")
     emu = Emulator(image, "fg_pers_bench_run", timeout_s=1800.0)
     arg = [int(np.int16(np.uint16(k & 0xFFFF))), int(np.int16(np.uint16(k >> 16))), 0]

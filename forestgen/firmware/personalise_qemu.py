@@ -1,4 +1,4 @@
-"""Proof that the personalisation task never delays a tick: ``firmware_sim/fg_personalise_qemu_main.c``
+"""Proof that the personalisation task never delays a tick: ``firmware_sim/mains/fg_personalise_qemu_main.c``
 on qemu (``-M mps2-an386``, ``-icount shift=0``: one instruction = 1 ns of virtual time), the tick from
 the SysTick interrupt, the task in thread mode (docs/personalise.md, "Never delaying a tick").
 
@@ -19,7 +19,7 @@ import numpy as np
 
 from ..codegen.export import load_export
 from ..core.errors import VerificationError
-from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_normative
 from ..target.image import MemoryConfig, build_image
 from ..update.blob import BaseAbi, base_identity
@@ -166,9 +166,9 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     fw, mono = firmware_dir(), monocypher_dir()
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
                           stack_size=16384)
-    img = build_image([fw / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
+    img = build_image([fw / "mains" / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
                        fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c", fw / "fg_mem.c", mono / "monocypher.c", data],
-                      work / "build", memory=memory, include_dirs=[work, fw / "ab", templates_dir(), mono],
+                      work / "build", memory=memory, include_dirs=[work, fw / "ab", runtime_dir(), mono],
                       name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": "", **flash.defines(reload),
                                                            **({} if request_tick is None
                                                               else {"FG_PQ_REQUEST_TICK": f"{int(request_tick)}u"})})

@@ -4,7 +4,7 @@ The firmware image is built by ``examples/m4_firmware/Makefile`` (``BOARD=mps2_a
 semihosting replay hooks (``firmware_sim/fg_board_replay.c``): the recording is linked in as C
 arrays, the loop runs on its SysTick as on a device, and the per-step trace {raw model output,
 command N·m/kg, command N·m} plus the envelope counters come back in a host file. The predict image
-(``firmware_sim/fg_predict_replay_main.c``) only runs ``NAME_predict`` over linked-in rows.
+(``firmware_sim/mains/fg_predict_replay_main.c``) only runs ``NAME_predict`` over linked-in rows.
 qemu runs with ``-icount shift=0`` (deterministic virtual time) under a host timeout.
 """
 
@@ -157,7 +157,7 @@ def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path |
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
                           stack_size=8192)
     fw = firmware_dir()
-    img = build_image([export_dir / f"{name}.c", fw / "fg_predict_replay_main.c", fw / "fg_semihost.c", data],
+    img = build_image([export_dir / f"{name}.c", fw / "mains" / "fg_predict_replay_main.c", fw / "fg_semihost.c", data],
                       work / "build", memory=memory, include_dirs=[export_dir], name=f"{name}_predict",
                       defines={"FG_BOARD_MPS2_AN386": "", "FG_MODEL_HEADER": f'"{name}.h"',
                                "FG_MODEL_PREDICT": f"{name}_predict",

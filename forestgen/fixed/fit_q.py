@@ -1,4 +1,4 @@
-"""The integer update fitter, Python reference of ``templates/c/fg_fit.h`` (spec: docs/fit-q.md).
+"""The integer update fitter, Python reference of ``templates/runtime/fg_fit.h`` (spec: docs/fit-q.md).
 
 :func:`fit_segment_q` fits a bootstrap forest on one int16 cycle (inputs in the model's input Q
 formats, targets in its leaf Q format) with integer rules only and returns the segment as the

@@ -1,6 +1,6 @@
 """What one on-device update costs, and what it is worth (docs/fit-q.md, "Measured").
 
-* :func:`measure_m4`: ``fg_fit_segment()`` in the Cortex-M4 emulator (``firmware_sim/fg_fit_bench.c``):
+* :func:`measure_m4`: ``fg_fit_segment()`` in the Cortex-M4 emulator (``firmware_sim/mains/fg_fit_bench.c``):
   instructions, cycles, ms at 168 MHz, static work RAM, stack (``-fstack-usage``), code bytes; the
   node words it writes must equal :func:`forestgen.fixed.fit_q.fit_segment_q` (else VerificationError).
 * :func:`host_times`: the same update on the host: the C (cffi, -O2), the Python reference,
@@ -27,7 +27,7 @@ import numpy as np
 
 from ..codegen.fit_harness import build_fit_harness
 from ..core.errors import VerificationError
-from ..core.paths import firmware_dir, templates_dir
+from ..core.paths import mains_dir, runtime_dir
 from ..core.progress import Progress
 from ..core.timing import median_ms
 from ..fixed.fit_q import THRESHOLD_RULES, IntegerFitter, base_fixed_point, fit_segment_q
@@ -38,7 +38,7 @@ from .evaluation import paired_subject_bootstrap
 from .protocol import ProtocolConfig, _run_stream, _subject_cycle_ids, make_base, rotations
 
 BENCH_SOURCE = "fg_fit_bench.c"
-PARAMS = 10  # FG_FIT_JOB_WORDS of templates/c/fg_fit_job.h (uint32 words before X)
+PARAMS = 10  # FG_FIT_JOB_WORDS of templates/runtime/fg_fit_job.h (uint32 words before X)
 SCAN_NAMES = {"thumb2": "Thumb-2 (fg__fit_scan_t2, fg__fit_split_t2, fg__fit_terms_t2, fg__fit_gather_t2)", "c": "portable C (-DFG_FIT_PORTABLE)"}
 REFERENCE = "float (fastfit)"
 
@@ -73,7 +73,7 @@ def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes:
                "FG_FIT_BENCH_TREES": str(n_trees), "FG_FIT_MAX_ROWS": f"{n_rows}u", "FG_FIT_MAX_FEATURES": f"{n_features}u"}
     if portable:
         defines["FG_FIT_PORTABLE"] = ""
-    image = build_image([firmware_dir() / BENCH_SOURCE], build, include_dirs=[templates_dir()], defines=defines,
+    image = build_image([mains_dir() / BENCH_SOURCE], build, include_dirs=[runtime_dir()], defines=defines,
                         memory=MemoryConfig(ram_size=-(-(4 * nodes + 65536) // 4096) * 4096),
                         extra_cflags=["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"], name="fg_fit_bench")
     return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0)

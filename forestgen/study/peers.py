@@ -33,7 +33,7 @@ from ..codegen.export import export_dir_of, export_forest
 from ..codegen.harness import Harness, build_cffi, build_harness
 from ..core.cbuild import load_module
 from ..core.errors import DataError, ExportError, ToolchainError
-from ..core.paths import firmware_dir
+from ..core.paths import mains_dir
 from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest
 from ..fixed.ir import ForestIR, to_ir
 from ..forest.modelio import load_model
@@ -271,7 +271,7 @@ def _write_sources(work: Path, n_features: int) -> Path:
 
 def _build_m4(work: Path, stubs: Path) -> Any:
     return build_image(
-        [work / f"{WRAP_NAME}.c", firmware_dir() / "fg_bench_main.c"], work / "m4",
+        [work / f"{WRAP_NAME}.c", mains_dir() / "fg_bench_main.c"], work / "m4",
         include_dirs=[work, stubs],
         defines={"FG_MODEL_HEADER": f'"{WRAP_NAME}.h"', "FG_MODEL_PREDICT": f"{WRAP_NAME}_predict",
                  "FG_MODEL_N_FEATURES": "EMLWRAP_N_FEATURES"},

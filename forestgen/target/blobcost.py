@@ -1,7 +1,7 @@
 """Cortex-M4 cost of checking a runtime update blob (docs/blob-format.md, "Validation cost").
 
-:func:`measure_validation` emulates ``fg_segment_validate()`` (``templates/c/fg_segment.h``)
-on the loader bench image ``firmware_sim/ab/fg_validate_bench.c`` and counts instructions and
+:func:`measure_validation` emulates ``fg_segment_validate()`` (``templates/runtime/fg_segment.h``)
+on the loader bench image ``firmware_sim/mains/fg_validate_bench.c`` and counts instructions and
 cycles (:mod:`forestgen.target`); the emulated status must equal the Python verdict
 (:func:`forestgen.update.blob.check_blob`). With the base segments it also measures
 ``fg_segment_selftest()`` (the self-test vectors run after validation).
@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import ExportError, VerificationError
-from ..core.paths import firmware_dir, monocypher_dir, templates_dir
+from ..core.paths import firmware_dir, mains_dir, monocypher_dir, runtime_dir
 from ..fixed.fixedpoint import FixedPointForest, FixedSegment, quantize
 from ..forest.modelio import load_model
 from ..update.blob import (
@@ -94,8 +94,8 @@ def loader_bench(capacity: int, dev: bool = False) -> LoaderBench:
         raise ExportError(f"bench buffer must be a multiple of 4 bytes >= {PARAM_BYTES}, got {capacity}")
     ram = max(MemoryConfig().ram_size, -(-(capacity + 16384) // _GRANULE) * _GRANULE)
     defines = {"FG_VB_INPUT_BYTES": str(capacity), **({"FG_ALLOW_UNSIGNED_DEV": ""} if dev else {})}
-    image = build_image([firmware_dir() / "ab" / BENCH_SOURCE, firmware_dir() / "fg_mem.c", monocypher_dir() / "monocypher.c"],
-                        tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[templates_dir(), monocypher_dir()],
+    image = build_image([mains_dir() / BENCH_SOURCE, firmware_dir() / "fg_mem.c", monocypher_dir() / "monocypher.c"],
+                        tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[runtime_dir(), monocypher_dir()],
                         defines=defines, memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
     return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity)
 
@@ -275,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print("\n".join(rows))
     print(f"\nloader flash (signed loader): validate {lb['validate_code']} B code + {lb['tables']} B tables, "
           f"self-test {lb['selftest_code']} B, Monocypher (kept by the linker) {lb['monocypher_code']} B code + "
-          f"{lb['monocypher_tables']} B tables (firmware_sim/ab/fg_validate_bench.c, arm-none-eabi-gcc -Os)")
+          f"{lb['monocypher_tables']} B tables (firmware_sim/mains/fg_validate_bench.c, arm-none-eabi-gcc -Os)")
     return 0
 
 

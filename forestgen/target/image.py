@@ -17,7 +17,7 @@ from typing import Mapping, Sequence
 
 from ..core.cbuild import WARNING_FLAGS
 from ..core.errors import BudgetError, ToolchainError
-from ..core.paths import firmware_dir
+from ..core.paths import firmware_dir, mains_dir
 from .toolchain import CPU_FLAGS, Toolchain, find_toolchain
 
 OPT_FLAGS = ("-Os", "-ffunction-sections", "-fdata-sections")
@@ -239,7 +239,7 @@ def build_model_image(
         if not path.is_file():
             raise ToolchainError(f"exported model file not found: {path} (run forestgen export first)")
     image = build_image(
-        [source, *extra_sources, firmware_dir() / "fg_bench_main.c"],
+        [source, *extra_sources, mains_dir() / "fg_bench_main.c"],
         out_dir,
         include_dirs=[export_dir],
         defines={"FG_MODEL_HEADER": f'"{name}.h"', "FG_MODEL_PREDICT": f"{name}_predict",

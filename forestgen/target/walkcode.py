@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..core.cbuild import WARNING_FLAGS
-from ..core.paths import templates_dir
+from ..core import paths
 from .toolchain import CPU_FLAGS, find_toolchain
 
 _WRAPPER = ('#include "fg_runtime.h"\n'
@@ -67,7 +67,7 @@ def pair_loops(opt: str = "-Os", runtime_dir: Path | None = None, walk: str = "f
 
     md = capstone.Cs(capstone.CS_ARCH_ARM, capstone.CS_MODE_THUMB | capstone.CS_MODE_MCLASS)
     loops = []
-    for code in _sections(opt, runtime_dir or templates_dir(), walk):
+    for code in _sections(opt, runtime_dir or paths.runtime_dir(), walk):
         insns = list(md.disasm(code, 0))
         for k, ins in enumerate(insns):
             if not (_is_branch(ins.mnemonic) and ins.mnemonic.startswith("b") and ins.op_str.startswith("#")):

@@ -1,4 +1,4 @@
-"""Host driver of the C update loader and A/B slots (``templates/c/fg_segment.h``,
+"""Host driver of the C update loader and A/B slots (``templates/runtime/fg_segment.h``,
 ``firmware_sim/ab/``), built with cffi: a simulated flash device with power cuts.
 
 :class:`AbDevice` is one device: base model compiled in, two update slots and commit records in
@@ -23,7 +23,7 @@ import numpy as np
 
 from ..core.cbuild import WARNING_FLAGS, compile_module, load_module
 from ..core.errors import ToolchainError, VerificationError
-from ..core.paths import cache_dir, firmware_dir, monocypher_dir, templates_dir
+from ..core.paths import cache_dir, firmware_dir, monocypher_dir, runtime_dir
 from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 
 C_FLAGS = [*WARNING_FLAGS, "-O1"]
@@ -95,7 +95,7 @@ class BootKind(IntEnum):
 def _sources_digest(dev: bool, heap_only: bool = False) -> str:
     h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}"
                         + (" heap_only" if heap_only else "")).encode())
-    for p in [templates_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
+    for p in [runtime_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
              [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
         h.update(p.read_bytes())
     return h.hexdigest()[:12]
@@ -111,7 +111,7 @@ def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
     tag = ("dev_" if dev else "") + ("heap_" if heap_only else "")
     ffi, lib = build_module(f"_fg_ab_{tag}{_sources_digest(dev, heap_only)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
                             '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
-                            [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [templates_dir(), ab, mono],
+                            [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [runtime_dir(), ab, mono],
                             C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []) + (["-DFG_WALK_HEAP_ONLY"] if heap_only else []),
                             "the C loader")
     _check_status_values(lib)

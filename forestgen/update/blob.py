@@ -3,7 +3,7 @@
 :func:`write_segment_blob` packs a segment (the node words and roots the C runtime walks), its
 self-test vectors, the security counter and base identity, an Ed25519 signature
 (:mod:`forestgen.update.signing`) and the CRC-32 trailer. :func:`validate_blob` is the Python mirror of
-the C loader ``fg_segment_validate()`` (``templates/c/fg_segment.h``): same checks, same order,
+the C loader ``fg_segment_validate()`` (``templates/runtime/fg_segment.h``): same checks, same order,
 same :class:`Status` codes, so the first failure reported by both is identical for any input bytes.
 """
 
@@ -68,7 +68,7 @@ HEADER_OFFSETS = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, 
 
 
 class Status(IntEnum):
-    """Loader status codes; values equal ``fg_status_t`` in ``templates/c/fg_runtime.h``."""
+    """Loader status codes; values equal ``fg_status_t`` in ``templates/runtime/fg_runtime.h``."""
 
     OK = 0
     NULL = 1

@@ -2,7 +2,7 @@
 
 :func:`pack_tables` lays a segment's C tables (:class:`forestgen.fixed.pair.SegmentTables`) out as a blob
 payload; :func:`check_layout` is the Python mirror of ``fg__blob_check_layout`` in
-``templates/c/fg_segment.h`` (same checks, same order, same status codes) and returns the tables, and
+``templates/runtime/fg_segment.h`` (same checks, same order, same status codes) and returns the tables, and
 :func:`canonical` their pre-order words. Header byte 46 is the layout, the word at offset 52
 (``layout_info``) holds ``n_heap | heap_depth << 16`` for the heap layout (0 otherwise).
 """

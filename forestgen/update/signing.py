@@ -2,7 +2,7 @@
 
 :func:`generate_keypair` writes ``KEY.pem`` (PKCS#8 private key, mode 0600) and ``KEY.pub``
 (SubjectPublicKeyInfo PEM). :func:`verify` is the host mirror of the device check
-(``fg_ed25519_verify`` in ``templates/c/fg_segment.h``): the same canonical-encoding checks on R
+(``fg_ed25519_verify`` in ``templates/runtime/fg_segment.h``): the same canonical-encoding checks on R
 and A, then the RFC 8032 equation. The device's key id of a public key is its first 8 bytes.
 """
 

@@ -11,7 +11,7 @@ from forestgen import cli
 from forestgen.codegen.export import export, load_export, validate_name
 from forestgen.core.cbuild import WARNING_FLAGS
 from forestgen.core.errors import ExportError, QuantizationError
-from forestgen.core.paths import templates_dir
+from forestgen.core.paths import runtime_dir
 
 from helpers import gait_like, hybrid, leaf_tree, sk_trees
 
@@ -57,7 +57,7 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     assert m["model_hash"] == fp.model_hash and m["bytes_per_node"] == 4 and m["n_trees"] == 10
     assert [s["n_trees"] for s in m["segments"]] == [6, 4] and m["rounding_rule"].startswith("y = floor(")
     assert m["features"][0]["name"] == "hip_angle" and m["forestgen_version"]
-    assert res.runtime.read_text() == (templates_dir() / "fg_runtime.h").read_text()
+    assert res.runtime.read_text() == (runtime_dir() / "fg_runtime.h").read_text()
     from forestgen.update.blob import BaseAbi
 
     assert f"#define ankle_ABI_ID 0x{BaseAbi.from_forest(fp).abi_id:08X}u" in h
@@ -171,7 +171,7 @@ def test_runtime_node_helpers_match_the_architecture_formula_and_python(tmp_path
         "    return bad != 0u;\n}\n"
     )
     exe = tmp_path / "nodes"
-    subprocess.run(["gcc", *WARNING_FLAGS, "-I", str(templates_dir()), str(src), "-o", str(exe)], check=True)
+    subprocess.run(["gcc", *WARNING_FLAGS, "-I", str(runtime_dir()), str(src), "-o", str(exe)], check=True)
     out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()
     assert out[0] == "0" and int(out[1], 16) == int(encode_nodes([17], [3], [-5])[0])
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from forestgen.cli import main
-from forestgen.core.paths import REPO_DIR, firmware_dir, templates_dir
+from forestgen.core.paths import firmware_dir, REPO_DIR, runtime_dir
 
 from helpers import tool_or_skip
 
@@ -87,7 +87,7 @@ def firmware_findings(cppcheck: str, export_dir: Path) -> collections.Counter:
     seen = set()
     for board, sources in FIRMWARE.items():
         proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
-                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), "-I", str(templates_dir()),
+                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), "-I", str(runtime_dir()),
                                *(f"-D{d}" for d in board.split()),
                                "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources)],
                               capture_output=True, text=True, timeout=300)

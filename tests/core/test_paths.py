@@ -1,4 +1,4 @@
-"""paths.py: the installed package's copy of templates/c and firmware_sim first, then the checkout's."""
+"""paths.py: the installed package's copy of templates/c, templates/runtime and firmware_sim first, then the checkout's."""
 
 import pytest
 
@@ -10,14 +10,20 @@ def test_checkout_folders_when_the_package_has_none():
     assert paths.templates_dir() == paths.REPO_DIR / "templates" / "c"
     assert paths.firmware_dir() == paths.REPO_DIR / "firmware_sim"
     assert (paths.templates_dir() / "model.h.j2").is_file()
+    assert paths.runtime_dir() == paths.REPO_DIR / "templates" / "runtime"
+    assert (paths.runtime_dir() / "fg_runtime.h").is_file() and not list(paths.runtime_dir().glob("*.j2"))
+    assert not [p.name for p in paths.templates_dir().iterdir() if p.suffix != ".j2"]  # templates only
+    assert (paths.mains_dir() / "fg_bench_main.c").is_file()
 
 
 def test_installed_copy_wins(tmp_path, monkeypatch):
     pkg = tmp_path / "site-packages" / "forestgen"
     (pkg / "templates" / "c").mkdir(parents=True)
+    (pkg / "templates" / "runtime").mkdir(parents=True)
     (pkg / "firmware_sim").mkdir()
     monkeypatch.setattr(paths, "PACKAGE_DIR", pkg)
     assert paths.templates_dir() == pkg / "templates" / "c"
+    assert paths.runtime_dir() == pkg / "templates" / "runtime"
     assert paths.firmware_dir() == pkg / "firmware_sim"
 
 
@@ -26,6 +32,8 @@ def test_missing_everywhere_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setattr(paths, "REPO_DIR", tmp_path)
     with pytest.raises(ExportError, match="C templates not found"):
         paths.templates_dir()
+    with pytest.raises(ExportError, match="C runtime headers not found"):
+        paths.runtime_dir()
     with pytest.raises(ToolchainError, match="firmware sources not found"):
         paths.firmware_dir()
 
@@ -41,15 +49,15 @@ def test_cffi_builds_share_no_object_files_in_the_cache(monkeypatch, tmp_path):
     """Two builds of one source with other flags (the FG_ALLOW_UNSIGNED_DEV loader and the
     production one) must not share object files in the per-user cache: each build compiles in its
     own folder and only the finished module is renamed into the cache."""
-    from forestgen.core.paths import templates_dir
+    from forestgen.core.paths import runtime_dir
     from forestgen.update.abslots import build_module
 
     monkeypatch.setenv("FORESTGEN_CACHE", str(tmp_path))
     src = tmp_path / "probe.c"
     src.write_text("int fg_probe(void) {\n#ifdef PROBE_DEV\n    return 1;\n#else\n    return 0;\n#endif\n}\n")
     cdef, source = "int fg_probe(void);\n", '#include "fg_runtime.h"\nint fg_probe(void);\n'
-    _, prod = build_module("_fg_probe_prod", "probe", cdef, source, [src], [templates_dir()], [], "probe")
-    _, dev = build_module("_fg_probe_dev", "probe", cdef, source, [src], [templates_dir()], ["-DPROBE_DEV"], "probe")
+    _, prod = build_module("_fg_probe_prod", "probe", cdef, source, [src], [runtime_dir()], [], "probe")
+    _, dev = build_module("_fg_probe_dev", "probe", cdef, source, [src], [runtime_dir()], ["-DPROBE_DEV"], "probe")
     assert (prod.fg_probe(), dev.fg_probe()) == (0, 1)
     left = sorted(p.name for p in (tmp_path / "probe").rglob("*") if p.is_file())
     assert all(n.endswith(".so") for n in left) and len(left) == 2, left

@@ -217,10 +217,10 @@ def test_m4_tick_has_no_64bit_division(model, tmp_path):
 @pytest.mark.target
 def test_bench_harness_survives_lto(model, tmp_path):
     """-flto sees the whole program: the harness must keep an out-of-line NAME_predict that computes."""
-    from forestgen.core.paths import firmware_dir
+    from forestgen.core.paths import mains_dir
     from forestgen.target.image import build_image
 
-    img = build_image([model[0] / "fwm.c", firmware_dir() / "fg_bench_main.c"], tmp_path, include_dirs=[model[0]],
+    img = build_image([model[0] / "fwm.c", mains_dir() / "fg_bench_main.c"], tmp_path, include_dirs=[model[0]],
                       extra_cflags=["-flto"], name="lto",
                       defines={"FG_MODEL_HEADER": '"fwm.h"', "FG_MODEL_PREDICT": "fwm_predict",
                                "FG_MODEL_N_FEATURES": "FWM_N_FEATURES"})
@@ -246,7 +246,7 @@ def test_envelope_under_sanitizers(host, tmp_path):
     fw = firmware_dir()
     cmd = [cc, *WARNING_FLAGS, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
            f"-I{host.build_dir}", f"-I{host.export_dir}", f"-I{fw}", str(host.build_dir / "fg_features.c"),
-           str(fw / "fg_control.c"), str(host.export_dir / "fwm.c"), str(fw / "fg_control_sanitize_main.c"),
+           str(fw / "fg_control.c"), str(host.export_dir / "fwm.c"), str(fw / "mains" / "fg_control_sanitize_main.c"),
            "-o", str(exe)]
     subprocess.run(cmd, check=True, capture_output=True)
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)

@@ -158,7 +158,7 @@ def test_heap_walk_in_c_is_bit_exact_under_sanitizers_and_tampering_is_caught(fo
 
 @pytest.mark.target
 def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_step(forest, tmp_path):
-    from forestgen.core.paths import templates_dir
+    from forestgen.core.paths import runtime_dir
     from forestgen.target import Emulator, build_model_image
     from forestgen.target.walkcode import heap_loops
 
@@ -181,7 +181,7 @@ def test_heap_walk_on_the_m4_equals_predict_q_and_its_loop_is_5_instructions_a_s
         loops = flat(opt=opt)
         assert loops and all(lp.per_step <= 6 for lp in loops), [(lp.per_step, lp.mnemonics) for lp in loops]
     # the count sees a regression: a leaf test per level in the heap loop leaves one flat loop (the pair one)
-    text = (templates_dir() / "fg_runtime.h").read_text()
+    text = (runtime_dir() / "fg_runtime.h").read_text()
     step = "(i) = (wi_ + xi_) >> FG_PAIR_L_SHIFT;"
     assert text.count(step) == 1
     (tmp_path / "fg_runtime.h").write_text(text.replace(step, "(i) = ((wi_ & 15u) == 15u) ? (i) : ((wi_ + xi_) >> 20);"))

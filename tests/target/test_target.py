@@ -302,7 +302,7 @@ def test_failing_memory_read_hook_falls_back_only_where_it_is_safe(exported, tmp
 
 @pytest.mark.parametrize("opt", ["-Os", "-O2"])
 def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_path):
-    from forestgen.core.paths import templates_dir
+    from forestgen.core.paths import runtime_dir
     from forestgen.target.walkcode import pair_loops
 
     def two_tree_loops(runtime_dir=None):
@@ -314,7 +314,7 @@ def test_pair_walk_inner_loop_is_at_most_7_instructions_per_tree_step(opt, tmp_p
     quad = [lp for lp in pair_loops(opt) if lp.steps == 8 and lp.inner_branches == 0]
     assert [lp.instructions for lp in quad] == [42], [lp.mnemonics for lp in quad]
     # the count sees a regression: a step with a leaf test (a branch per level) is no longer a flat 4-step loop
-    text = (templates_dir() / "fg_runtime.h").read_text()
+    text = (runtime_dir() / "fg_runtime.h").read_text()
     step = "a = (wa + xa) >> FG_PAIR_L_SHIFT;"
     assert text.count(step) == 2
     (tmp_path / "fg_runtime.h").write_text(text.replace(step, "a = ((wa & 15u) == 15u) ? a : ((wa + xa) >> 20);"))

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from forestgen.core.paths import REPO_DIR, templates_dir
+from forestgen.core.paths import REPO_DIR, runtime_dir
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import run  # noqa: E402
@@ -60,11 +60,11 @@ def test_fuzzer_catches_a_planted_bug(bug, workdir, tmp_path, monkeypatch):
     inc = tmp_path / "inc"
     inc.mkdir()
     for name in ("fg_runtime.h", "fg_sha512.h"):
-        shutil.copy(templates_dir() / name, inc)
-    text = (templates_dir() / "fg_segment.h").read_text()
+        shutil.copy(runtime_dir() / name, inc)
+    text = (runtime_dir() / "fg_segment.h").read_text()
     old, new = PLANTED[bug]
     assert text.count(old) == 1
     (inc / "fg_segment.h").write_text(text.replace(old, new))
-    monkeypatch.setattr(run, "templates_dir", lambda: inc)
+    monkeypatch.setattr(run, "runtime_dir", lambda: inc)
     with pytest.raises(AssertionError, match="FINDING|AddressSanitizer"):
         run.run_c(100_000, seed=7, out=tmp_path)

@@ -1,6 +1,6 @@
 /*
  * fg_fit_job.h - the job header of the fitter's test and measurement drivers (fg_fit_main.c on the
- * host, firmware_sim/fg_fit_bench.c in the emulator): FG_FIT_JOB_WORDS little-endian uint32 words
+ * host, firmware_sim/mains/fg_fit_bench.c in the emulator): FG_FIT_JOB_WORDS little-endian uint32 words
  *
  *   n, n_features, n_trees, max_depth, min_samples_split, min_samples_leaf, seed, threshold_rule,
  *   nodes_cap (0 in the bench: its static segment buffer), max_features

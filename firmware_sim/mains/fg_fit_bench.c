@@ -1,7 +1,7 @@
 /* Measurement image of the integer update fitter (forestgen.study.fitcost): the emulator calls
  * fg_fit_bench_run() on the RAM buffer fg_bench_input, which holds
  *
- *   the job header of templates/c/fg_fit_job.h (nodes_cap ignored: the segment goes to
+ *   the job header of templates/runtime/fg_fit_job.h (nodes_cap ignored: the segment goes to
  *   fg_fit_bench_nodes), then int16 X[n * n_features] (row-major), int16 y[n]
  *
  * and returns fg_fit_segment()'s status; the segment is left in fg_fit_bench_nodes /
