@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import argparse
-import hashlib
 import os
 import subprocess
 import sys
@@ -26,43 +25,25 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from forestgen.core.errors import ToolchainError  # noqa: E402
-from forestgen.core.paths import cache_dir, monocypher_dir, runtime_dir  # noqa: E402
-from forestgen.update.abslots import C_FLAGS, DEV_DEFINE, c_validate  # noqa: E402
+from forestgen.core.cbuild import sanitized_program  # noqa: E402
+from forestgen.core.paths import monocypher_dir, runtime_dir  # noqa: E402
+from forestgen.update.abslots import DEV_DEFINE, c_validate  # noqa: E402
 from forestgen.update.blob import AbiRef, LoaderLimits, Status, Totals, check_blob, read_header, reseal  # noqa: E402
 from fuzz.seeds import TEST_KEY_SEED, small_trust, test_key, write_seeds  # noqa: E402
 
-MONOCYPHER_FLAGS = [f for f in C_FLAGS if f not in ("-Wconversion", "-Wsign-conversion") and not f.startswith("-O")]
-SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g", "-O1"]
 
-
-def build(out: Path, dev: bool = False) -> Path:
-    """Compile the fuzz target and Monocypher with ASan + UBSan (and the project's warning flags)."""
-    exe = out / ("fg_fuzz_dev" if dev else "fg_fuzz")
-    flags = [f for f in C_FLAGS if not f.startswith("-O")] + ([f"-D{DEV_DEFINE}"] if dev else [])
+def build(dev: bool = False) -> Path:
+    """The fuzz target and Monocypher with ASan + UBSan and the project's warning flags (the third-party
+    rule for Monocypher: forestgen.core.cbuild), cached by their sources."""
     mono = monocypher_dir()
-    # Monocypher itself: the project's flags minus -Wconversion/-Wsign-conversion (UBSan's
-    # instrumentation makes gcc 12 flag its `(u8)x << 7`); -Werror stays on for our code.
-    tag = hashlib.sha256(((mono / "monocypher.c").read_bytes() + " ".join(MONOCYPHER_FLAGS + SANITIZE).encode())).hexdigest()
-    mono_obj = cache_dir("fuzz") / f"monocypher_san_{tag[:12]}.o"  # shared by builds (the planted-bug tests)
-    mono_obj.parent.mkdir(parents=True, exist_ok=True)
-    cmds = [] if mono_obj.is_file() else [
-        ["gcc", *MONOCYPHER_FLAGS, *SANITIZE, "-c", str(mono / "monocypher.c"), "-o", str(mono_obj)]]
-    cmds += [["gcc", *flags, *SANITIZE, "-I", str(runtime_dir()), "-I", str(mono), str(REPO / "fuzz" / "fg_fuzz.c"),
-             str(mono_obj), "-o", str(exe)]]
-    try:
-        for cmd in cmds:
-            subprocess.run(cmd, check=True, capture_output=True, text=True)
-    except FileNotFoundError as exc:
-        raise ToolchainError("gcc not found: install gcc to build the fuzz target") from exc
-    except subprocess.CalledProcessError as exc:
-        raise ToolchainError(f"building the fuzz target failed:\n{exc.stderr}") from exc
-    return exe
+    return sanitized_program("fg_fuzz_dev" if dev else "fg_fuzz", [REPO / "fuzz" / "fg_fuzz.c", mono / "monocypher.c"],
+                             [runtime_dir(), mono], kind="fuzz", what="the fuzz target",
+                             defines=[DEV_DEFINE] if dev else [])
 
 
 def run_c(iterations: int, seed: int, out: Path, dev: bool = False) -> dict[str, object]:
     """Run the sanitized mutation loop; returns the parsed summary (raises on a finding)."""
-    exe = build(out, dev)
+    exe = build(dev)
     seeds = write_seeds(out / "seeds")
     env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=1", UBSAN_OPTIONS="print_stacktrace=1")
     t0 = time.perf_counter()

@@ -8,25 +8,19 @@ those words with :func:`forestgen.fixed.fit_q.fit_segment_q`.
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
 import struct
 import subprocess
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..core.cbuild import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, WARNING_FLAGS, compile_module, load_module
+from ..core.cbuild import cffi_module, sanitized_program
 from ..core.errors import ToolchainError
 from ..core.paths import mains_dir, runtime_dir
 from ..fixed.fit_q import THRESHOLD_RULES
-from .harness import cache_root
 
-SOURCES = ("fg_fit.h", "fg_fit_job.h", "fg_runtime.h")  # in runtime_dir(); and mains/fg_fit_main.c
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule, max_features, first_tree, keep_sort; } fg_fit_config_t;
 typedef struct { uint32_t n_nodes, n_leaves; uint16_t depth; int16_t leaf_min, leaf_max; uint16_t reserved; } fg_fit_stats_t;
@@ -103,38 +97,8 @@ def _cap(n_trees: int, n: int) -> int:
     return n_trees * (2 * n - 1)  # FG_FIT_NODES_BOUND
 
 
-def _key() -> str:
-    h = hashlib.sha256((_CDEF + _SOURCE + " ".join(WARNING_FLAGS + SANITIZE_FLAGS + CFFI_FLAGS)).encode())
-    for path in [runtime_dir() / name for name in SOURCES] + [mains_dir() / "fg_fit_main.c"]:
-        h.update(path.read_bytes())
-    return h.hexdigest()[:20]
-
-
 def build_fit_harness() -> FitHarness:
     """Compile (once per source hash) and load the host builds of ``fg_fit.h``."""
-    import cffi
-
-    if shutil.which(HOST_CC) is None:
-        raise ToolchainError(f"host compiler {HOST_CC!r} not found; install gcc")
-    key = _key()
-    folder = cache_root() / f"fg_fit_{key}"
-    folder.mkdir(parents=True, exist_ok=True)
-    module_name = f"_fg_fit_{key}"
-    module_path = folder / f"{module_name}.so"
-    inc = str(runtime_dir())
-    if not module_path.exists():
-        ffi = cffi.FFI()
-        ffi.cdef(_CDEF)
-        ffi.set_source(module_name, _SOURCE, include_dirs=[inc], extra_compile_args=[*CFFI_FLAGS, *WARNING_FLAGS[1:]])
-        compile_module(ffi, module_path, "host compile of fg_fit.h")
-    binary = folder / "fg_fit_asan"
-    if not binary.exists():
-        with tempfile.TemporaryDirectory(prefix="forestgen-asan-", dir=folder) as tmp:
-            out = Path(tmp) / "fg_fit_asan"
-            cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", inc, str(mains_dir() / "fg_fit_main.c"), "-o", str(out)]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise ToolchainError(f"sanitizer build of fg_fit.h failed: {' '.join(cmd)}\n{proc.stderr[:2000]}")
-            os.replace(out, binary)
-    module = load_module(module_path, module_name)
+    module = cffi_module("_fg_fit", _CDEF, _SOURCE, [], [runtime_dir()], kind="fit", what="host compile of fg_fit.h")
+    binary = sanitized_program("fg_fit", [mains_dir() / "fg_fit_main.c"], [runtime_dir()], kind="fit", what="fg_fit.h")
     return FitHarness(module.lib, module.ffi, binary)

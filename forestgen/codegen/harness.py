@@ -12,9 +12,7 @@ fixed-point reference.
 
 from __future__ import annotations
 
-import hashlib
 import os
-import shutil
 import subprocess
 import tempfile
 import time
@@ -24,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from ..core.cbuild import CFFI_FLAGS, HOST_CC, SANITIZE_FLAGS, WARNING_FLAGS, compile_module, load_module
+from ..core.cbuild import cffi_module, sanitized_program
 from ..core.errors import ExportError, ToolchainError, VerificationError
 from ..core.metrics import r2_score
-from ..core.paths import cache_dir, templates_dir
+from ..core.paths import templates_dir
 from ..core.progress import Progress
 from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest, quantize
 from ..fixed.nodeword import decode_nodes
@@ -40,21 +38,6 @@ def _render(template: str, name: str) -> str:
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), undefined=jinja2.StrictUndefined,
                              keep_trailing_newline=True)
     return env.get_template(template).render(name=name)
-
-
-def cache_root() -> Path:
-    """Per-user folder of compiled harnesses (``$FORESTGEN_CACHE`` or the temp folder)."""
-    return cache_dir("harness")
-
-
-def _sources_key(export_dir: Path, name: str, extra: str) -> str:
-    h = hashlib.sha256(extra.encode())
-    for fname in (f"{name}.h", f"{name}.c", "fg_runtime.h"):
-        try:
-            h.update((export_dir / fname).read_bytes())
-        except OSError as exc:
-            raise ToolchainError(f"{export_dir}: missing {fname} ({exc.strerror}); export the model first") from exc
-    return h.hexdigest()[:20]
 
 
 @dataclass
@@ -109,35 +92,24 @@ class Harness:
         return out
 
 
-def build_cffi(export_dir: Path, name: str, target: Path, module_name: str) -> None:
-    import cffi
-
-    ffi = cffi.FFI()
-    ffi.cdef(f"int32_t {name}_predict(const int16_t *features);\n"
-             f"void {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);")
-    with tempfile.TemporaryDirectory(prefix="forestgen-build-", dir=target.parent) as tmp:
-        batch = Path(tmp) / f"{name}_batch.c"
-        batch.write_text(_render("harness_batch.c.j2", name))
-        ffi.set_source(module_name, f'#include "{name}.h"\nvoid {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);\n',
-                       sources=[str(export_dir / f"{name}.c"), str(batch)], include_dirs=[str(export_dir)],
-                       extra_compile_args=list(CFFI_FLAGS))
-        compile_module(ffi, target, f"host compile of {export_dir / (name + '.c')}")
+def _export_sources(export_dir: Path, name: str, foreign: bool = False) -> Path:
+    source = export_dir / f"{name}.c"
+    for f in (f"{name}.h", f"{name}.c", *(() if foreign else ("fg_runtime.h",))):
+        if not (export_dir / f).is_file():
+            raise ToolchainError(f"{export_dir}: missing {f}; export the model first")
+    return source
 
 
-def build_sanitizer_binary(export_dir: Path, name: str, target: Path) -> None:
-    """Compile exported C + a file-driven main with ASan/UBSan (strict warnings as errors)."""
-    if shutil.which(HOST_CC) is None:
-        raise ToolchainError(f"host compiler {HOST_CC!r} not found; install gcc")
-    with tempfile.TemporaryDirectory(prefix="forestgen-asan-", dir=target.parent) as tmp:
-        main = Path(tmp) / f"{name}_harness.c"
-        main.write_text(_render("harness_main.c.j2", name))
-        out = Path(tmp) / "harness"
-        cmd = [HOST_CC, *WARNING_FLAGS, *SANITIZE_FLAGS, "-I", str(export_dir), str(export_dir / f"{name}.c"),
-               str(main), "-o", str(out)]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise ToolchainError(f"sanitizer build failed: {' '.join(cmd)}\n{proc.stderr[:2000]}")
-        os.replace(out, target)
+def build_module(export_dir: Path, name: str, foreign: bool = False) -> Any:
+    """The cffi module of an export folder's ``NAME.c`` with the batch loop (cached; ``foreign``: a
+    peer's C, compiled without warnings)."""
+    cdef = (f"int32_t {name}_predict(const int16_t *features);\n"
+            f"void {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);")
+    wrapper = f'#include "{name}.h"\nvoid {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);\n'
+    return cffi_module(f"_fgh_{name}", cdef, wrapper,
+                       [_export_sources(export_dir, name, foreign), (f"{name}_batch.c", _render("harness_batch.c.j2", name))],
+                       [export_dir], kind="harness", what=f"host compile of {export_dir / (name + '.c')}",
+                       foreign=foreign)
 
 
 def build_harness(export_dir: str | os.PathLike, name: str | None = None, sanitize: bool = False) -> Harness:
@@ -145,20 +117,13 @@ def build_harness(export_dir: str | os.PathLike, name: str | None = None, saniti
     export_dir = Path(export_dir).resolve()
     manifest = read_manifest(export_dir, name)
     name, n_features = manifest["name"], int(manifest["n_features"])
-    key = _sources_key(export_dir, name, "|".join([*CFFI_FLAGS, _render("harness_batch.c.j2", name)]))
-    folder = cache_root() / f"{name}-{key}"
-    folder.mkdir(parents=True, exist_ok=True)
-    module_name = f"_fgh_{name}_{key}"
-    module_path = folder / f"{module_name}.so"
-    if not module_path.exists():
-        build_cffi(export_dir, name, module_path, module_name)
-    module = load_module(module_path, module_name)
+    module = build_module(export_dir, name)
     sanitizer = None
     if sanitize:
-        sanitizer = folder / "harness_asan"
-        if not sanitizer.exists():
-            build_sanitizer_binary(export_dir, name, sanitizer)
-    return Harness(name, n_features, module_path, sanitizer, module.lib, module.ffi)
+        sanitizer = sanitized_program(f"{name}_harness", [_export_sources(export_dir, name),
+                                                          (f"{name}_harness.c", _render("harness_main.c.j2", name))],
+                                      [export_dir], kind="harness", what=f"{export_dir / (name + '.c')}")
+    return Harness(name, n_features, Path(module.__file__), sanitizer, module.lib, module.ffi)
 
 
 # ---------------------------------------------------------------------------- row sets

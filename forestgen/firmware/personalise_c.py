@@ -9,14 +9,13 @@ events, counters and every blob the device built can be compared with the Python
 
 from __future__ import annotations
 
-import hashlib
 import os
 from functools import lru_cache
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..core.cbuild import SANITIZE_FLAGS
+from ..core.cbuild import cffi_module
 from ..core.errors import ToolchainError
 from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
@@ -25,7 +24,6 @@ from ..update.abslots import AbDevice, FlashGeometry
 from ..update.blob import BaseAbi, LoaderLimits, Status
 
 SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
-HEADERS = ("fg_personalise.h", "ab/fg_ab.h", "ab/fg_flash_sim.h")
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
                  max_features, first_tree, keep_sort; } fg_fit_config_t;
@@ -82,15 +80,6 @@ uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, ui
 """
 
 
-def _digest() -> str:
-    h = hashlib.sha256((_CDEF + _SOURCE + abslots._CDEF_TYPES + abslots._CDEF_FUNCS).encode())
-    for p in [firmware_dir() / n for n in SOURCES + HEADERS] + \
-             [runtime_dir() / n for n in (*abslots.LOADER_HEADERS, "fg_fit.h")] + [monocypher_dir() / "monocypher.c"]:
-        h.update(p.read_bytes())
-    h.update(" ".join(abslots.C_FLAGS).encode())
-    return h.hexdigest()[:12]
-
-
 SANITIZE_ENV = "FORESTGEN_PERSONALISE_SANITIZE"  # "1": build with ASan/UBSan (run under LD_PRELOAD=libasan)
 
 
@@ -100,15 +89,11 @@ def load_lib() -> tuple[Any, Any]:
     ``$FORESTGEN_PERSONALISE_SANITIZE=1`` the ASan/UBSan build (``tests/device/test_personalise.py`` runs it in a
     child process with the sanitizer runtime preloaded)."""
     fw, mono = firmware_dir(), monocypher_dir()
-    san = os.environ.get(SANITIZE_ENV) == "1"
-    # sanitized: without -Wconversion (UBSan's instrumentation makes gcc 12 flag Monocypher's `(u8)x << 7`,
-    # as in fuzz/run.py); the normal build compiles everything with the full strict flags. Each build
-    # compiles in its own folder (forestgen.core.cbuild), so the two never share object files.
-    flags = [*(f for f in abslots.C_FLAGS if "conversion" not in f), *SANITIZE_FLAGS] if san else abslots.C_FLAGS
-    return abslots.build_module(f"_fg_pers_{'san_' if san else ''}{_digest()}", "personalise",
-                                abslots._CDEF_TYPES + abslots._CDEF_FUNCS + _CDEF, _SOURCE,
-                                [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", runtime_dir(), mono],
-                                flags, "the personalisation task", link_flags=SANITIZE_FLAGS if san else ())
+    module = cffi_module("_fg_pers", abslots.c_cdef(abslots.CDEF_TYPES + abslots.CDEF_FUNCS + _CDEF), _SOURCE,
+                         [fw / n for n in SOURCES] + [mono / "monocypher.c"], [fw, fw / "ab", runtime_dir(), mono],
+                         kind="personalise", what="the personalisation task",
+                         sanitize=os.environ.get(SANITIZE_ENV) == "1")
+    return module.ffi, module.lib
 
 
 class CPersonaliser:

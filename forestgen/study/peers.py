@@ -16,7 +16,6 @@ See docs/peers.md for what is made equal and the measured numbers.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import subprocess
@@ -30,8 +29,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from ..codegen.export import export_dir_of, export_forest
-from ..codegen.harness import Harness, build_cffi, build_harness
-from ..core.cbuild import load_module
+from ..codegen.harness import Harness, build_harness, build_module
 from ..core.errors import DataError, ExportError, ToolchainError
 from ..core.paths import mains_dir
 from ..fixed.fixedpoint import INT16_MAX, INT16_MIN, FixedPointForest
@@ -281,16 +279,10 @@ def _build_m4(work: Path, stubs: Path) -> Any:
 
 
 def _build_host(work: Path, n_features: int) -> Any:
-    """cffi build of emlwrap.c + the harness batch loop (same template and flags as our harness)."""
-    h = hashlib.sha256()
-    for f in sorted(work.glob("*.[ch]")):
-        h.update(f.read_bytes())
-    module_name = f"_fgpeer_{h.hexdigest()[:16]}"
-    target = work / f"{module_name}.so"
-    if not target.exists():
-        build_cffi(work, WRAP_NAME, target, module_name)
-    module = load_module(target, module_name)
-    return Harness(WRAP_NAME, n_features, target, None, module.lib, module.ffi)
+    """cffi build of emlwrap.c + the harness batch loop (the same template as our harness; emlearn's C
+    compiled without warnings: its code, its warnings)."""
+    module = build_module(work, WRAP_NAME, foreign=True)
+    return Harness(WRAP_NAME, n_features, Path(module.__file__), None, module.lib, module.ffi)
 
 
 def host_ns_per_row(predict_batch: Callable[[np.ndarray], Any], Xq: np.ndarray, min_rows: int = 20000,

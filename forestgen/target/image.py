@@ -15,12 +15,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from ..core.cbuild import WARNING_FLAGS
+from ..core.cbuild import CPU_FLAGS, TARGET_OPT_FLAGS, compile_flags
 from ..core.errors import BudgetError, ToolchainError
 from ..core.paths import firmware_dir, mains_dir
-from .toolchain import CPU_FLAGS, Toolchain, find_toolchain
+from .toolchain import Toolchain, find_toolchain
 
-OPT_FLAGS = ("-Os", "-ffunction-sections", "-fdata-sections")
 FLASH_SECTIONS = (".isr_vector", ".text", ".rodata", ".ARM.exidx", ".data")
 RAM_SECTIONS = (".data", ".bss", ".stack")
 _OVERFLOW = re.compile(r"region `(\w+)' overflowed by (\d+) bytes")
@@ -170,7 +169,7 @@ def build_image(
     tc = toolchain or find_toolchain()
     build = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="fg_m4_"))
     build.mkdir(parents=True, exist_ok=True)
-    cflags = [*CPU_FLAGS, *WARNING_FLAGS, *OPT_FLAGS, *extra_cflags, f"-I{firmware_dir()}"]
+    cflags = [*CPU_FLAGS, *TARGET_OPT_FLAGS, *extra_cflags, f"-I{firmware_dir()}"]
     cflags += [f"-I{d}" for d in include_dirs]
     cflags += [f"-D{k}={v}" if v != "" else f"-D{k}" for k, v in (defines or {}).items()]
     objects, object_symbols = [], {}
@@ -179,7 +178,7 @@ def build_image(
         if not src.is_file():
             raise ToolchainError(f"C source not found: {src}")
         obj = build / (src.stem + ".o")
-        tc.run([tc.gcc, *cflags, "-c", str(src), "-o", str(obj)])
+        tc.run([tc.gcc, *compile_flags(src), *cflags, "-c", str(src), "-o", str(obj)])
         objects.append(obj)
         object_symbols[src.stem] = _defined_names(tc, obj)
     elf = build / f"{name}.elf"

@@ -13,8 +13,6 @@ from ..core.errors import ToolchainError
 
 INSTALL_HINT = "apt-get install --no-install-recommends gcc-arm-none-eabi"
 
-#: Cortex-M4F code generation flags of every forestgen image.
-CPU_FLAGS = ("-mthumb", "-mcpu=cortex-m4", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16")
 
 
 @dataclass(frozen=True)

@@ -14,9 +14,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..core.cbuild import WARNING_FLAGS
 from ..core import paths
-from .toolchain import CPU_FLAGS, find_toolchain
+from ..core.cbuild import CPU_FLAGS, WARNING_FLAGS
+from .toolchain import find_toolchain
 
 _WRAPPER = ('#include "fg_runtime.h"\n'
             "int32_t fg_walk_probe(const fg_segment_t *seg, const uint32_t *xb);\n"

@@ -10,29 +10,25 @@ blobs). Both compile Monocypher (``forestgen.core.paths.monocypher_dir``) for Ed
 
 from __future__ import annotations
 
-import hashlib
 import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..core.cbuild import WARNING_FLAGS, compile_module, load_module
-from ..core.errors import ToolchainError, VerificationError
-from ..core.paths import cache_dir, firmware_dir, monocypher_dir, runtime_dir
+from ..core.cbuild import cffi_module
+from ..core.errors import VerificationError
+from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 
-C_FLAGS = [*WARNING_FLAGS, "-O1"]
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
-AB_HEADERS = ("fg_ab.h", "fg_flash_sim.h")
 LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
 DEV_DEFINE = "FG_ALLOW_UNSIGNED_DEV"
 
-_CDEF_TYPES = """
+CDEF_TYPES = """
 typedef int32_t fg_status_t;
 typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
                  uint16_t weight; uint8_t layout; uint8_t n_features; uint16_t n_heap;
@@ -53,7 +49,7 @@ typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_rec
                  uint32_t security_floor; ...; } fg_ab_t;
 typedef struct { uint32_t slot, pos, flushed, erased, hole, hole_len, open; fg_status_t status; ...; } fg_ab_stage_t;
 """
-_CDEF_FUNCS = """
+CDEF_FUNCS = """
 fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
                                 fg_segment_t *out);
 fg_status_t fg_segment_selftest(const uint8_t *blob, const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight);
@@ -92,15 +88,6 @@ class BootKind(IntEnum):
     FALLBACK = 3
 
 
-def _sources_digest(dev: bool, heap_only: bool = False) -> str:
-    h = hashlib.sha256((_CDEF_TYPES + _CDEF_FUNCS + " ".join(C_FLAGS) + f"dev={dev}"
-                        + (" heap_only" if heap_only else "")).encode())
-    for p in [runtime_dir() / n for n in LOADER_HEADERS] + [monocypher_dir() / "monocypher.c"] + \
-             [firmware_dir() / "ab" / n for n in AB_SOURCES + AB_HEADERS]:
-        h.update(p.read_bytes())
-    return h.hexdigest()[:12]
-
-
 @lru_cache(maxsize=4)
 def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
     """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
@@ -108,38 +95,18 @@ def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
     without pair and pre-order code: the loader refuses every blob that is not all heap trees)."""
     ab = firmware_dir() / "ab"
     mono = monocypher_dir()
-    tag = ("dev_" if dev else "") + ("heap_" if heap_only else "")
-    ffi, lib = build_module(f"_fg_ab_{tag}{_sources_digest(dev, heap_only)}", "abslots", _CDEF_TYPES + _CDEF_FUNCS,
-                            '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
-                            [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [runtime_dir(), ab, mono],
-                            C_FLAGS + ([f"-D{DEV_DEFINE}"] if dev else []) + (["-DFG_WALK_HEAP_ONLY"] if heap_only else []),
-                            "the C loader")
-    _check_status_values(lib)
-    return ffi, lib
-
-
-def build_module(name: str, cache: str, cdef: str, source: str, sources: Sequence[Path], include_dirs: Sequence[Path],
-                 flags: Sequence[str], what: str, link_flags: Sequence[str] = ()) -> tuple[Any, Any]:
-    """Compile (once: cached under ``paths.cache_dir(cache)`` by ``name``) and import a cffi module whose
-    cdef is ``cdef`` plus the ``fg_status_t`` codes; ToolchainError naming ``what`` if it fails."""
-    try:
-        import cffi
-    except ImportError as exc:  # pragma: no cover - cffi is a dependency
-        raise ToolchainError(f"cffi is needed to run {what} (pip install cffi)") from exc
-
-    out = cache_dir(cache)
-    out.mkdir(parents=True, exist_ok=True)
-    built = sorted(out.glob(f"{name}*.so"))
-    if not built:
-        ffi = cffi.FFI()
-        consts = "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
-        ffi.cdef(cdef + consts)
-        ffi.set_source(name, source, sources=[str(p) for p in sources], include_dirs=[str(p) for p in include_dirs],
-                       extra_compile_args=list(flags), extra_link_args=list(link_flags))
-        built = [out / f"{name}.so"]
-        compile_module(ffi, built[0], f"building {what}")
-    module = load_module(built[0], name)
+    module = cffi_module("_fg_ab", c_cdef(CDEF_TYPES + CDEF_FUNCS),
+                         '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
+                         [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [runtime_dir(), ab, mono],
+                         kind="abslots", what="the C loader",
+                         defines=([DEV_DEFINE] if dev else []) + (["FG_WALK_HEAP_ONLY"] if heap_only else []))
+    _check_status_values(module.lib)
     return module.ffi, module.lib
+
+
+def c_cdef(cdef: str) -> str:
+    """``cdef`` plus the ``fg_status_t`` codes as cffi constants (checked against :class:`Status`)."""
+    return cdef + "".join(f"static const int FG_{'OK' if s == Status.OK else 'ERR_' + s.name};\n" for s in Status)
 
 
 def _check_status_values(lib: Any) -> None:

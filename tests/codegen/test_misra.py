@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from forestgen.cli import main
-from forestgen.core.paths import firmware_dir, REPO_DIR, runtime_dir
+from forestgen.core.paths import REPO_DIR, firmware_dir, runtime_dir
 
 from helpers import tool_or_skip
 

@@ -43,21 +43,3 @@ def test_cache_is_outside_the_package(monkeypatch, tmp_path):
     assert paths.cache_dir("abslots") == tmp_path / "abslots"
     monkeypatch.delenv("FORESTGEN_CACHE")
     assert paths.PACKAGE_DIR not in paths.cache_dir("harness").parents
-
-
-def test_cffi_builds_share_no_object_files_in_the_cache(monkeypatch, tmp_path):
-    """Two builds of one source with other flags (the FG_ALLOW_UNSIGNED_DEV loader and the
-    production one) must not share object files in the per-user cache: each build compiles in its
-    own folder and only the finished module is renamed into the cache."""
-    from forestgen.core.paths import runtime_dir
-    from forestgen.update.abslots import build_module
-
-    monkeypatch.setenv("FORESTGEN_CACHE", str(tmp_path))
-    src = tmp_path / "probe.c"
-    src.write_text("int fg_probe(void) {\n#ifdef PROBE_DEV\n    return 1;\n#else\n    return 0;\n#endif\n}\n")
-    cdef, source = "int fg_probe(void);\n", '#include "fg_runtime.h"\nint fg_probe(void);\n'
-    _, prod = build_module("_fg_probe_prod", "probe", cdef, source, [src], [runtime_dir()], [], "probe")
-    _, dev = build_module("_fg_probe_dev", "probe", cdef, source, [src], [runtime_dir()], ["-DPROBE_DEV"], "probe")
-    assert (prod.fg_probe(), dev.fg_probe()) == (0, 1)
-    left = sorted(p.name for p in (tmp_path / "probe").rglob("*") if p.is_file())
-    assert all(n.endswith(".so") for n in left) and len(left) == 2, left

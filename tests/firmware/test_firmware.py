@@ -235,20 +235,15 @@ def test_bench_harness_survives_lto(model, tmp_path):
 def test_envelope_under_sanitizers(host, tmp_path):
     """The widest envelope, 500 kg, int16-extreme samples, an update that outputs the int32 extremes:
     invariants hold on every step and ASan/UBSan find nothing (fg_control_sanitize_main.c)."""
-    import shutil
     import subprocess
 
-    from forestgen.core.cbuild import WARNING_FLAGS
-    from forestgen.core.paths import firmware_dir
+    from forestgen.core.cbuild import sanitized_program
+    from forestgen.core.paths import firmware_dir, mains_dir
 
-    cc = shutil.which("gcc")
-    exe = tmp_path / "stress"
     fw = firmware_dir()
-    cmd = [cc, *WARNING_FLAGS, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
-           f"-I{host.build_dir}", f"-I{host.export_dir}", f"-I{fw}", str(host.build_dir / "fg_features.c"),
-           str(fw / "fg_control.c"), str(host.export_dir / "fwm.c"), str(fw / "mains" / "fg_control_sanitize_main.c"),
-           "-o", str(exe)]
-    subprocess.run(cmd, check=True, capture_output=True)
+    exe = sanitized_program("fg_control_stress", [host.build_dir / "fg_features.c", fw / "fg_control.c",
+                                                  host.export_dir / "fwm.c", mains_dir() / "fg_control_sanitize_main.c"],
+                            [host.build_dir, host.export_dir, fw], kind="firmware", what="the control loop")
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "steps 20000" in proc.stdout and "fallback 1" in proc.stdout and "runtime error" not in proc.stderr

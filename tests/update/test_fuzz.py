@@ -10,6 +10,7 @@ import sys
 
 import pytest
 
+from forestgen.core.cbuild import SANITIZE_FLAGS
 from forestgen.core.paths import REPO_DIR, runtime_dir
 
 sys.path.insert(0, str(REPO_DIR))
@@ -19,7 +20,7 @@ from fuzz import run  # noqa: E402
 def _sanitizers_work(tmp_path) -> bool:
     src = tmp_path / "t.c"
     src.write_text("int main(void) { return 0; }\n")
-    return subprocess.run(["gcc", *run.SANITIZE, str(src), "-o", str(tmp_path / "t")], capture_output=True).returncode == 0
+    return subprocess.run(["gcc", *SANITIZE_FLAGS, str(src), "-o", str(tmp_path / "t")], capture_output=True).returncode == 0
 
 
 @pytest.fixture(scope="module")
