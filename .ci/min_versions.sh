@@ -21,7 +21,6 @@ py=${FG_MIN_PYTHON:-python3}
 echo "minimum versions on $($py --version): $(echo $pins)"
 $py -m venv "$tmp/venv"
 "$tmp/venv/bin/python" -m pip install -q --only-binary=:all: $pins "pytest>=7"
-(cd "$repo" && python3 -m forestgen.core.vendor)
 "$tmp/venv/bin/python" -m pip install -q --no-deps "$repo"
 bash "$repo/.ci/cli_smoke.sh" "$tmp/venv"
 cd "$repo"

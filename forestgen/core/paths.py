@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 from .errors import ExportError, ToolchainError
-from .vendor import cache_vendor_dir, package_vendor_dir, verified
+from .vendor import ENV_DIR, VendorError, cache_vendor_dir, fetch, package_vendor_dir, verified
 
 PACKAGE_DIR = Path(__file__).resolve().parent.parent  # forestgen/
 REPO_DIR = PACKAGE_DIR.parent
@@ -63,6 +63,21 @@ def firmware_dir() -> Path:
     return path
 
 
+def example_dir() -> Path:
+    """The example Cortex-M4 firmware project (``examples/m4_firmware``: its Makefile builds an export
+    into an image for a board; shipped in the wheel beside ``firmware_sim``)."""
+    path = _shipped("examples", "m4_firmware")
+    if not (path / "Makefile").is_file():
+        raise ToolchainError(f"the firmware example is not in {PACKAGE_DIR} nor at {path}; reinstall forestgen")
+    return path
+
+
+def include_dirs() -> list[Path]:
+    """The folders a firmware build adds with ``-I`` for the runtime, the control loop, the A/B loader
+    and Monocypher (``forestgen paths --include``)."""
+    return [runtime_dir(), firmware_dir(), firmware_dir() / "ab", monocypher_dir()]
+
+
 def vendor_dir() -> Path:
     """Folder of third-party C sources fetched by ``install.sh`` (gitignored, shipped when present)."""
     return PACKAGE_DIR / "_vendor"
@@ -76,11 +91,18 @@ def cache_dir(what: str) -> Path:
 
 
 def monocypher_dir() -> Path:
-    """Folder of the Monocypher 4.0.3 sources (``monocypher.c``, ``monocypher.h``, ``LICENSE.txt``)
-    that ``install.sh`` fetches (``python3 -m forestgen.core.vendor``): ``vendor_dir() / "monocypher"``,
-    else the per-user cache. Each file must match its pinned SHA-256."""
+    """Folder of the Monocypher 4.0.3 sources (``monocypher.c``, ``monocypher.h``, ``LICENSE.txt``):
+    the package's ``_vendor/monocypher`` (a wheel carries it; ``install.sh`` fills it in a checkout),
+    else the per-user cache, else a copy of ``$FORESTGEN_MONOCYPHER_DIR``. Each C file must match its
+    pinned SHA-256 (:mod:`forestgen.core.vendor`)."""
     for path in (package_vendor_dir(), cache_vendor_dir()):
         if verified(path):
             return path
+    if os.environ.get(ENV_DIR):
+        try:
+            return fetch(cache_vendor_dir())
+        except VendorError as exc:
+            raise ToolchainError(str(exc)) from None
     raise ToolchainError("Monocypher sources (Ed25519 verification of update blobs) are missing or altered: "
-                         "run `python3 -m forestgen.core.vendor` (part of install.sh)")
+                         "run `python3 -m forestgen.core.vendor` (part of install.sh; offline: set "
+                         f"{ENV_DIR} to a Monocypher 4.0.3 folder)")

@@ -20,7 +20,7 @@ import numpy as np
 
 from ..codegen.export import read_manifest
 from ..core.errors import ToolchainError, VerificationError
-from ..core.paths import firmware_dir
+from ..core.paths import example_dir, firmware_dir
 from ..device.envelope import TorqueEnvelope
 from ..device.features import DeviceFeatureConfig
 from ..target.image import MemoryConfig, build_image
@@ -36,14 +36,6 @@ def find_qemu() -> str:
     path = shutil.which("qemu-system-arm")
     if path is None:
         raise ToolchainError("qemu-system-arm not found; install it with: apt-get install qemu-system-arm")
-    return path
-
-
-def example_dir() -> Path:
-    """``examples/m4_firmware`` next to ``firmware_sim/``."""
-    path = firmware_dir().parent / "examples" / "m4_firmware"
-    if not (path / "Makefile").is_file():
-        raise ToolchainError(f"the firmware example is not at {path} (it ships with the source tree)")
     return path
 
 

@@ -17,7 +17,8 @@ from forestgen.core.errors import ToolchainError
 from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
-from forestgen.firmware.qemu import build_example, example_dir, qemu_predict, qemu_replay, stage_model
+from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
+from forestgen.core.paths import example_dir
 
 from helpers import base_and_bad_update
 
