@@ -340,7 +340,7 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
     return "\n".join(lines)
 
 
-BAR = 0.005  # issue 11: within 0.005 median R² of the float fitter
+BAR = 0.005  # the integer fitter must stay within 0.005 median R² of the float fitter
 
 
 def bar_verdict(lo: float, hi: float) -> str:

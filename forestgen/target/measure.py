@@ -132,7 +132,7 @@ def _emulate_checked(image: Any, name: str, forest: Any, Xq: np.ndarray, variant
 
 
 #: ``measure`` variants that re-export the table walk in another node layout: ``heap`` (complete-enough
-#: trees in the heap layout), ``pair`` (no heap trees) and ``preorder`` (the walk before issue 12).
+#: trees in the heap layout), ``pair`` (no heap trees) and ``preorder`` (the canonical pre-order walk).
 LAYOUT_VARIANTS = {
     "heap": lambda fp: "heap",
     "pair": lambda fp: ["pair" if lay == "heap" else lay for lay in fp.layouts],

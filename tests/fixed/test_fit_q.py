@@ -326,7 +326,7 @@ def test_m4_thumb2_build_at_other_feature_counts():
 
 @pytest.mark.target
 def test_m4_thumb2_build_on_the_issues_adversarial_cycles():
-    """The Thumb-2 build (what the device runs) on issue 11's adversarial cycles — all-equal features,
+    """The Thumb-2 build (what the device runs) on adversarial cycles — all-equal features,
     duplicated rows, constant target, int16 extremes, n = 1 / 2 / 256 — at the issue's rule (lower
     threshold, all features) and at the device's default (mid threshold, 2 features per node):
     measure_m4 raises unless the emulator's node words equal fit_segment_q's."""
