@@ -32,9 +32,10 @@ from forestgen.device.features import DeviceFeatureConfig
 from forestgen.firmware.personalise_qemu import qemu_personalise
 from forestgen.firmware.qemu import qemu_replay
 from forestgen.update.blob import BaseAbi
+from forestgen.update.provision import Provision
 
 SUBJECT = "2014001"
-KEY = bytes(range(32))
+UNIT = Provision.new()  # a unit of this run: its own device id and board key
 INSTR_PER_COUNT = 40
 
 
@@ -60,7 +61,7 @@ def stage_m4(cfg, fp, table, X: np.ndarray, cmd: np.ndarray, work: Path) -> dict
     from forestgen.target import Emulator, MemoryConfig, build_image, estimate_cycles
 
     work.mkdir(parents=True, exist_ok=True)
-    data = write_data(work / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), KEY, table, X[:1], 2)
+    data = write_data(work / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), UNIT, table, X[:1], 2)
     fw, mono = firmware_dir(), monocypher_dir()
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
                           stack_size=16384)
@@ -96,7 +97,7 @@ def main() -> None:
         d = Path(tmp)
         export_forest(fp, d / "exp", "pm")
         plain = qemu_replay(d / "exp", "pm", s.raw, mass, d / "plain")
-        q = qemu_personalise(d / "exp", "pm", s.raw, mass, d / "pers", cfg, table, KEY, profile=True)
+        q = qemu_personalise(d / "exp", "pm", s.raw, mass, d / "pers", cfg, table, UNIT, profile=True)
         f0, r0 = sizes(d / "plain" / "build" / "firmware.elf")
         f1, r1 = sizes(d / "pers" / "build" / "firmware.elf")
         report = symbol_bytes(d / "pers" / "build" / "firmware.elf", "fg_fwp_out")

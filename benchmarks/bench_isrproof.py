@@ -23,9 +23,10 @@ from forestgen.device import personalise as P
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.firmware.personalise_qemu import STM32F4_TYPICAL, STM32F4_WORST, run_on_qemu
 from forestgen.update.blob import BaseAbi, Status
+from forestgen.update.provision import Provision
 
 SUBJECT = "2014001"
-KEY = bytes(range(32))
+UNIT = Provision.new()  # a unit of this run: its own device id and board key
 
 
 def main() -> None:
@@ -48,9 +49,9 @@ def main() -> None:
             "| events | C == Python blob |", "| --- " * 10 + "|"]
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, (flash, c, t)) in enumerate(runs.items()):
-            py = P.Personaliser(c, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
+            py = P.Personaliser(c, fp.segments[:1], BaseAbi.from_forest(fp), table, UNIT)
             strike = P.run_stream(py, X, tau=t)[0][0]  # the heel strike that handed over the first cycle
-            q = run_on_qemu(c, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY, X, Path(tmp) / str(i),
+            q = run_on_qemu(c, fp.segments[:1], BaseAbi.from_forest(fp), table, UNIT, X, Path(tmp) / str(i),
                             timeout_s=900.0, flash=flash, tau=t)
             inst = next((k for k, e in q.events if e == "installed"), None)
             ev = ", ".join(f"{k} {e}" for k, e in q.events)

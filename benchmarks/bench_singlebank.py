@@ -30,9 +30,10 @@ from forestgen.device import personalise as P
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.firmware.personalise_qemu import STM32F405_SINGLE_BANK, run_on_qemu
 from forestgen.update.blob import BaseAbi
+from forestgen.update.provision import Provision
 
 SUBJECT = "2014001"
-KEY = bytes(range(32))
+UNIT = Provision.new()  # a unit of this run: its own device id and board key
 STILL_SUBJECTS = ("2014001", "2014004", "2014007")
 STAND_TICKS = 5000  # the user stands 5 s: the whole hold (up to ~4.5 s at the maximum times) falls in it
 
@@ -50,7 +51,7 @@ def main() -> None:
         return
     X, n_walk = P.walk_stop_walk(P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp)).X, fp.feature_names,
                                  stand_ticks=STAND_TICKS, resume=(1930, 5780))
-    py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY)
+    py = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, UNIT)
     P.run_stream(py, X[:n_walk])
     runs = {"typical (erase 1 s / 128 KB, 16 µs / word)": STM32F405_SINGLE_BANK,
             "maximum (erase 2 s / 128 KB, 100 µs / word)": dataclasses.replace(STM32F405_SINGLE_BANK,
@@ -60,7 +61,7 @@ def main() -> None:
             "(model asked) | erases without the hold | events | C == Python blob |", "| --- " * 11 + "|"]
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, flash) in enumerate(runs.items()):
-            q = run_on_qemu(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, KEY, X, Path(tmp) / str(i),
+            q = run_on_qemu(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, UNIT, X, Path(tmp) / str(i),
                             timeout_s=900.0, flash=flash, request_tick=n_walk)  # consent as the user stops
             ev = ", ".join(f"{k} {e}" for k, e in q.events)
             rows.append(f"| {name} | {q.ticks} | {q.late} | {q.events[0][0] if q.events else '-'} | "

@@ -24,6 +24,9 @@
 #include <stdint.h>
 
 #include "fg_board.h"
+#ifdef FG_STM32F4_PROTECT
+#include "fg_stm32f4_protect.h"
+#endif
 
 #ifndef FG_HSE_HZ
 #define FG_HSE_HZ 8000000u
@@ -97,6 +100,21 @@ uint32_t fg_board_clock_init(void)
 {
     uint32_t pll_m;
     uint32_t src;
+#ifdef FG_STM32F4_PROTECT
+    /* a production image: read-out and write protection, hardware watchdog, brown-out level, the OTP
+     * provisioning record locked (fg_stm32f4_protect.h, docs/trust.md) */
+    {
+        const fg_status_t prot = fg_stm32f4_protect_apply();
+        if (prot == FG_ERR_STATE) {
+            FG_REG(0xE000ED0Cu) = 0x05FA0004u; /* SCB AIRCR SYSRESETREQ: the new option bytes load at reset */
+            for (;;) {
+            }
+        }
+        if (prot != FG_OK) {
+            return 0u; /* not provisioned, or not protectable: the caller stops in the safe state */
+        }
+    }
+#endif
     FG_RCC_APB1ENR |= FG_RCC_APB1ENR_PWREN;
     FG_PWR_CR |= FG_PWR_CR_VOS_SCALE1;
     FG_RCC_CR |= FG_RCC_CR_HSEON;

@@ -39,6 +39,10 @@ fg_status_t fg_firmware_pers_init(void)
     fg_fwp_flash.bank_size = 0u;  /* RAM: erasing never stalls a read (a dual-bank part: its bank size) */
     fg_fwp_flash.tick_banks = 0u; /* the tick's code and base tables are outside the update region */
     fg_fwp_flash.tick_hold = &fg_fwp_task.hold_ack;
+    fg_fwp_flash.otp = NULL; /* the RAM update region has no OTP floor (a part with OTP: its descriptor) */
+    fg_fwp_flash.on_op = NULL;
+    fg_fwp_flash.on_op_ctx = NULL;
+    fg_fwp_flash.power = NULL;
     fg_pq_abi(&abi, FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u);
     st = fg_ab_boot(&fg_fwp_ab, &fg_fwp_flash, FG_FIRMWARE_PERS_SLOT_SECTORS, &abi, &FG_MODEL_SEGMENTS[0], 1u);
     if (st == FG_OK) {

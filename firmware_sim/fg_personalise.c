@@ -46,8 +46,10 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     if (p == NULL || cfg == NULL || ab == NULL || normative == NULL) {
         return FG_ERR_NULL;
     }
-    if (fg__pers_config_ok(cfg) == 0u || ab->abi.local_key == NULL || ab->abi.n_features != cfg->n_features ||
-        ab->flash == NULL) {
+    if (ab->abi.local_key == NULL || ab->abi.device_id == NULL) {
+        return FG_ERR_PROVISION; /* no provisioning record: no board key to seal with, no device id to name */
+    }
+    if (fg__pers_config_ok(cfg) == 0u || ab->abi.n_features != cfg->n_features || ab->flash == NULL) {
         return FG_ERR_STATE;
     }
     {
@@ -390,22 +392,52 @@ static fg_status_t fg__pers_emit(fg_pers_t *p, crypto_blake2b_ctx *mac, uint32_t
     return fg_ab_stage_write(p->ab, &p->stage, data, n);
 }
 
-/* Stage the MAC (the 64 bytes after the sealed bytes) and the CRC trailer of a blob. */
+/* Stage the MAC (the 64 bytes after the sealed bytes) and the CRC trailer of a blob; its first half is
+ * the link the next blob of the image names it by (prev_sig). */
 static fg_status_t fg__pers_seal_trailer(fg_pers_t *p, crypto_blake2b_ctx *mac, uint32_t crc)
 {
     uint8_t t[FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE];
+    uint32_t i;
     crypto_blake2b_final(mac, t);
+    for (i = 0u; i < FG_BLOB_LINK_SIZE; ++i) {
+        p->link[i] = t[i];
+    }
     crc = fg_crc32_update(crc, t, FG_BLOB_SIG_SIZE);
     fg__pers_le32(t + FG_BLOB_SIG_SIZE, crc);
     return fg_ab_stage_write(p->ab, &p->stage, t, (uint32_t)sizeof t);
 }
 
+/* The signature (kind 1: the clinic's, strict Ed25519, a key still trusted) or the board's MAC (kind 2,
+ * and its carried segment's clinic key still trusted) of blob b (blen bytes, in the active slot),
+ * checked again on the bytes in the slot now: FG_OK, or KEY / REVOKED / SIGNATURE / LENGTH. */
+static fg_status_t fg__pers_reverify(const fg_pers_t *p, const uint8_t *b, uint32_t blen)
+{
+    const fg_abi_t *abi = &p->ab->abi;
+    const uint8_t *key = NULL;
+    uint32_t end;
+    fg_status_t st;
+    if (blen < FG_BLOB_HEADER_SIZE + FG_BLOB_SIGNED_TRAILER) {
+        return FG_ERR_LENGTH;
+    }
+    end = blen - FG_BLOB_SIGNED_TRAILER;
+    if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_ED25519) {
+        st = fg_keyset_find(abi, b + FG_BLOB_OFF_KEY_ID, &key);
+        return (st == FG_OK) ? fg_ed25519_verify(b + end, key, b, end) : st;
+    }
+    st = fg_blob_local_verify(b + end, abi->local_key, b, end);
+    if (st == FG_OK && fg__bytes_zero(b + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u) {
+        st = fg_keyset_find(abi, b + FG_BLOB_OFF_ORIGIN_KEY_ID, &key);
+    }
+    return st;
+}
+
 /* Carry one blob b (blen bytes, validated, in the active slot; seg = its validated descriptor) into the
  * image at seq: the same bytes (node words, layout tables, self-test inputs) as a device-local blob
- * (sig_kind 2, the board's key id) re-sequenced under the new counter, its self-test outputs recomputed
- * on v + its segment (walked in the active slot), re-sealed: MAC and CRC run as it is streamed. A
- * clinic blob (Ed25519) is re-sealed so; it was verified when its image was installed or booted, and
- * the loader checks the MAC at commit. */
+ * (sig_kind 2, the board's key id, origin_key_id = the clinic key that signed the segment) at its place
+ * in the new image (seq, n_blobs, prev_sig) under the new counter, its self-test outputs recomputed on
+ * v + its segment (walked in the active slot), re-sealed: MAC and CRC run as it is streamed. Its
+ * signature (or MAC) is first checked again on the bytes in the slot (fg__pers_reverify): the device
+ * seals only what was signed. */
 static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t blen, const fg_segment_t *seg,
                                       uint32_t seq, fg_ab_view_t *v)
 {
@@ -419,13 +451,26 @@ static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t b
     if (nf > FG_PERS_MAX_FEATURES || x_end > blen || blen - x_end != 4u * nt + FG_BLOB_SIGNED_TRAILER) {
         return FG_ERR_LENGTH; /* cannot happen for a validated blob */
     }
+    st = fg__pers_reverify(p, b, blen);
+    if (st != FG_OK) {
+        return st;
+    }
     for (i = 0u; i < FG_BLOB_HEADER_SIZE; ++i) {
         h[i] = b[i];
+    }
+    if (b[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_ED25519) {
+        for (i = 0u; i < FG_BLOB_KEY_ID_SIZE; ++i) {
+            h[FG_BLOB_OFF_ORIGIN_KEY_ID + i] = b[FG_BLOB_OFF_KEY_ID + i]; /* revoking that key drops the segment */
+        }
     }
     h[FG_BLOB_OFF_SIG_KIND] = (uint8_t)FG_BLOB_SIG_LOCAL;
     fg_blob_local_key_id(p->ab->abi.local_key, h + FG_BLOB_OFF_KEY_ID);
     fg__pers_le32(h + FG_BLOB_OFF_SEQ, seq);
-    fg__pers_le32(h + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
+    fg__pers_le32(h + FG_BLOB_OFF_SECURITY_COUNTER, p->ab->security_floor + 1u);
+    fg__pers_le16(h + FG_BLOB_OFF_N_BLOBS, p->n_image);
+    for (i = 0u; i < FG_BLOB_LINK_SIZE; ++i) {
+        h[FG_BLOB_OFF_PREV_SIG + i] = p->link[i];
+    }
     fg__pers_view_add(v, seg);
     crypto_blake2b_keyed_init(&mac, FG_BLOB_SIG_SIZE, p->ab->abi.local_key, FG_LOCAL_KEY_SIZE);
     st = fg__pers_emit(p, &mac, &crc, h, FG_BLOB_HEADER_SIZE);
@@ -444,23 +489,35 @@ static fg_status_t fg__pers_carry_one(fg_pers_t *p, const uint8_t *b, uint32_t b
     return st;
 }
 
-/* Carry after the new blob (seq 2, ...) the running image's clinic segments (any band) and its local
- * segments of the other speed band. */
-static fg_status_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v)
+/* 1 if blob b of the running image is carried into the new one: a clinic segment (any band; signed by the
+ * clinic, or carried before: it names its clinic key), or a local segment of the other speed band. */
+static uint32_t fg__pers_carried(const fg_pers_t *p, const uint8_t *b)
 {
-    uint32_t len = 0u, off = 0u, seq = 1u, j = 0u;
+    const uint32_t band = fg_blob_band(b), kind = b[FG_BLOB_OFF_SIG_KIND];
+    const uint32_t clinic = (kind == FG_BLOB_SIG_ED25519 ||
+                             fg__bytes_zero(b + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u) ? 1u : 0u;
+    return (clinic != 0u || (kind == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band)) ? 1u : 0u;
+}
+
+/* Carry after the new blob (seq 2, ...) the blobs of the running image fg__pers_carried picks (count_only:
+ * only count them into *n). */
+static fg_status_t fg__pers_carry(fg_pers_t *p, fg_ab_view_t *v, uint32_t count_only, uint32_t *n)
+{
+    uint32_t len = 0u, off = 0u, j = 0u;
     fg_status_t st = FG_OK;
     const uint8_t *img = fg_ab_active_image(p->ab, &len);
+    *n = 0u;
     while (st == FG_OK && img != NULL && off + FG_BLOB_HEADER_SIZE <= len && p->ab->n_base + j < p->ab->n_segs) {
         const uint8_t *b = img + off;
         const uint32_t blen = fg_blob_length(b, len - off);
-        const uint32_t band = fg_blob_band(b), kind = b[FG_BLOB_OFF_SIG_KIND];
         if (blen < FG_BLOB_HEADER_SIZE || blen > len - off) {
             break; /* cannot happen for a validated image */
         }
-        if (kind == FG_BLOB_SIG_ED25519 || (kind == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band)) {
-            seq += 1u;
-            st = fg__pers_carry_one(p, b, blen, &p->ab->segs[p->ab->n_base + j], seq, v);
+        if (fg__pers_carried(p, b) != 0u) {
+            *n += 1u;
+            if (count_only == 0u) {
+                st = fg__pers_carry_one(p, b, blen, &p->ab->segs[p->ab->n_base + j], 1u + *n, v);
+            }
         }
         off += blen;
         j += 1u;
@@ -522,7 +579,7 @@ static void fg__pers_header(fg_pers_t *p, const fg_fit_stats_t *st, uint32_t len
     fg__pers_le32(b + FG_BLOB_OFF_TOTAL_LEN, len);
     fg__pers_le32(b + FG_BLOB_OFF_ABI_ID, p->ab->abi.abi_id);
     fg__pers_le32(b + FG_BLOB_OFF_SEQ, 1u);
-    fg__pers_le32(b + FG_BLOB_OFF_COUNTER, p->ab->security_floor + 1u);
+    fg__pers_le32(b + FG_BLOB_OFF_SECURITY_COUNTER, p->ab->security_floor + 1u);
     fg__pers_le32(b + FG_BLOB_OFF_N_NODES, st->n_nodes);
     fg__pers_le32(b + FG_BLOB_OFF_PAYLOAD_LEN, 4u * (st->n_nodes + (uint32_t)c->fit.n_trees));
     fg__pers_le16(b + FG_BLOB_OFF_N_TREES, c->fit.n_trees);
@@ -540,6 +597,10 @@ static void fg__pers_header(fg_pers_t *p, const fg_fit_stats_t *st, uint32_t len
     for (i = 0u; i < FG_BLOB_BASE_ID_SIZE; ++i) {
         b[FG_BLOB_OFF_BASE_ID + i] = p->ab->abi.base_id[i];
     }
+    for (i = 0u; i < FG_DEVICE_ID_SIZE; ++i) {
+        b[FG_BLOB_OFF_DEVICE_ID + i] = p->ab->abi.device_id[i]; /* device_class 0: this unit, any class */
+    }
+    fg__pers_le16(b + FG_BLOB_OFF_N_BLOBS, p->n_image); /* seq 1, prev_sig 0 */
 }
 
 /* The new blob, first in the image (seq 1): its header reserved (known only after the fit), the
@@ -622,11 +683,18 @@ static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
 {
     fg_status_t s;
     fg_ab_view_t v = p->base_view;
-    if ((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK) {
-        p->last_status = FG_ERR_ROLLBACK; /* this release's local counters are used up: the next is the clinic's */
+    uint32_t n_carried = 0u;
+    const uint32_t running = (p->ab->active.slot == FG_AB_NO_SLOT) ? 0u : p->ab->active.security_counter;
+    if ((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK ||
+        running < p->ab->security_floor) {
+        /* this release's local counters are used up (the next number is the clinic's), or the running
+         * image is older than the floor (a fallback): sealing it under floor + 1 would launder it */
+        p->last_status = FG_ERR_ROLLBACK;
         p->failed += 1u;
         return FG_PERS_EV_FAILED;
     }
+    (void)fg__pers_carry(p, &v, 1u, &n_carried);
+    p->n_image = 1u + n_carried;
     s = fg_ab_stage_begin(p->ab, &p->stage);
     if (s == FG_ERR_BANK && p->cfg->still_samples != 0u && p->hold == 0u) {
         /* the tick reads the bank (a single-bank part): nothing erased, nothing fitted yet; keep the
@@ -641,7 +709,7 @@ static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
         s = fg__pers_new_blob(p, target, &v);
     }
     if (s == FG_OK) {
-        s = fg__pers_carry(p, &v);
+        s = fg__pers_carry(p, &v, 0u, &n_carried);
     }
     p->last_len = p->stage.pos;
     if (s == FG_OK) {

@@ -170,6 +170,8 @@ typedef struct {
     uint32_t hdr[FG_BLOB_HEADER_SIZE / 4u]; /* the header of the blob being staged */
     uint32_t chunk_trees; /* trees per chunk (fg_pers_init: FG_PERS_CHUNK_WORDS / nodes per tree) */
     fg_ab_stage_t stage;  /* the image streamed into the inactive slot */
+    uint32_t n_image;     /* blobs of the image being staged (its n_blobs) */
+    uint8_t link[FG_BLOB_LINK_SIZE]; /* the last staged blob's MAC, first half: the next one's prev_sig */
     fg_ab_view_t base_view, views[2];
     volatile uint32_t view; /* views[view] is the one the loop runs (fg_pers_model): written last, one store */
     uint32_t band;       /* band of the last used cycle (FG_BAND_*; 0 before the first) */

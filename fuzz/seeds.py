@@ -7,17 +7,35 @@ without training a model; ``forestgen.fixed.fixedpoint.FixedPointForest`` is the
 
 from __future__ import annotations
 
+import secrets
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from forestgen.fixed.fixedpoint import FixedPointForest, FixedSegment
 from forestgen.fixed.nodeword import encode_nodes
-from forestgen.update.blob import BaseAbi, Trust, base_identity, split_image, write_segment_blob
+from forestgen.update.blob import BaseAbi, Trust, base_identity, link, split_image, write_segment_blob
+from forestgen.update.keyset import rotation_record
+from forestgen.update.provision import Provision
 from forestgen.update.signing import SigningKey
 
 TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed
 OTHER_KEY_SEED = b"forestgen other key: not trusted!!!"[:32]
+NEW_KEY_SEED = b"forestgen rotation test: new key!!"[:32]  # the key the fuzzer's rotation records add
+TEST_DEVICE_ID = bytes.fromhex("f0e1d2c3b4a5968778695a4b3c2d1e0f")  # the unit of the suite and the fuzzer
+OTHER_DEVICE_ID = bytes.fromhex("0102030405060708090a0b0c0d0e0f10")
+
+
+@lru_cache(maxsize=1)
+def test_unit() -> Provision:
+    """The test unit: TEST_DEVICE_ID and a board key drawn once per run (never a fixed key)."""
+    return Provision(TEST_DEVICE_ID, secrets.token_bytes(32))
+
+
+def other_unit() -> Provision:
+    """Another unit (another patient's device), a fresh board key."""
+    return Provision(OTHER_DEVICE_ID, secrets.token_bytes(32))
 
 
 def test_key() -> SigningKey:
@@ -30,8 +48,14 @@ def other_key() -> SigningKey:
     return SigningKey.from_seed(OTHER_KEY_SEED)
 
 
+def new_key() -> SigningKey:
+    """The key the fuzzer's rotation records add."""
+    return SigningKey.from_seed(NEW_KEY_SEED)
+
+
 def trust_for(base_segments, abi: BaseAbi, **kw) -> Trust:
-    """What a device with these base segments and the test key trusts."""
+    """What the test unit with these base segments and the test key trusts."""
+    kw.setdefault("device_id", TEST_DEVICE_ID)
     return Trust(test_key().public_key, base_identity(base_segments, abi), **kw)
 
 
@@ -88,11 +112,13 @@ def small_blob(seed: int = 0, signed: bool = True, n_tests: int = 2, counter: in
     x = rng.integers(-1000, 1001, size=(n_tests, 3))
     y = rng.integers(-500, 501, size=n_tests)
     return write_segment_blob(seg, abi, 1, security_counter=counter, base_id=SMALL_BASE_ID,
-                              key=test_key() if signed else None, tests_x=x, tests_y=y), abi
+                              key=test_key() if signed else None, tests_x=x, tests_y=y,
+                              device_id=TEST_DEVICE_ID), abi
 
 
 def small_trust(**kw) -> Trust:
-    """What a device trusts for small_blob(): the test key and SMALL_BASE_ID."""
+    """What a device trusts for small_blob(): the test key, SMALL_BASE_ID, the test unit."""
+    kw.setdefault("device_id", TEST_DEVICE_ID)
     return Trust(test_key().public_key, SMALL_BASE_ID, **kw)
 
 
@@ -134,12 +160,15 @@ def layout_blobs(signed: bool = True) -> dict[str, bytes]:
     abi = BaseAbi.from_forest(fp)
     out = {}
     for name, forest in (("heap", fp), ("pair", fp.with_layout("pair"))):
+        prev = bytes(32)
         for i in (1, 2):
             x = np.random.default_rng(i).integers(-2000, 2001, size=(3, 3))
             y = type(fp).from_words(fp.segments[: i + 1], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(x)
             out[f"{name}{i}"] = write_segment_blob(fp.segments[i], abi, i, security_counter=9, base_id=SMALL_BASE_ID,
                                                    key=test_key() if signed else None, tests_x=x, tests_y=y,
-                                                   tables=forest.tables[i])
+                                                   tables=forest.tables[i], device_id=TEST_DEVICE_ID, n_blobs=2,
+                                                   prev_sig=prev)
+            prev = link(out[f"{name}{i}"])
     return out
 
 
@@ -150,13 +179,16 @@ def write_seeds(out_dir: Path) -> list[Path]:
     paths = []
     for k, (signed, nf) in enumerate([(True, 3), (False, 3), (True, 16), (True, 1)]):
         fp = random_forest(100 + k, n_features=nf, n_updates=2, update_depth=4 + k % 2, weights=(1, 3))
+        prev = bytes(32)
         for i, seg in enumerate(fp.segments[1:], start=1):
             abi = BaseAbi.from_forest(fp)
             x = np.random.default_rng(k).integers(-2000, 2001, size=(2 + k, nf))
             blob = write_segment_blob(seg, abi, i, security_counter=5 + k, base_id=SMALL_BASE_ID,
                                       key=test_key() if signed else None, tests_x=x,
                                       tests_y=type(fp).from_words(fp.segments[: i + 1], fp.input_frac_bits,
-                                                                  fp.leaf_frac_bits).predict_q(x))
+                                                                  fp.leaf_frac_bits).predict_q(x),
+                                      device_id=TEST_DEVICE_ID, n_blobs=2, prev_sig=prev)
+            prev = link(blob)
             paths.append(out_dir / f"seed{k}_{i}.fgsb")
             paths[-1].write_bytes(blob)
     for name, blob in layout_blobs().items():  # the pair and heap layouts (docs/blob-format.md, "Layouts")
@@ -166,4 +198,14 @@ def write_seeds(out_dir: Path) -> list[Path]:
     (out_dir / "seed_small.fgsb").write_bytes(blob)
     paths.append(out_dir / "seed_small.fgsb")
     assert all(split_image(p.read_bytes()) for p in paths)
+    local = write_segment_blob(random_segment(np.random.default_rng(9), 2, 3, 3), BaseAbi(3, (8, 8, 8), 10), 1,
+                               security_counter=6, base_id=SMALL_BASE_ID, local_key=test_unit().board_key,
+                               tests_x=np.zeros((1, 3)), tests_y=[0], device_id=TEST_DEVICE_ID, band=1)
+    (out_dir / "seed_local.fgsb").write_bytes(local)  # device-sealed (sig_kind 2)
+    paths.append(out_dir / "seed_local.fgsb")
+    for name, revoke in (("rot_add", ()), ("rot_revoke_signer", (test_key().key_id,))):
+        paths.append(out_dir / f"{name}.fgrr")
+        paths[-1].write_bytes(rotation_record(test_key(), new_key(), TEST_DEVICE_ID, 5, revoke))
+    paths.append(out_dir / "unit.fgpr")
+    paths[-1].write_bytes(test_unit().record())
     return paths

@@ -53,6 +53,18 @@ else
   $(error BOARD must be stm32f405, stm32f407, stm32f429 or mps2_an386, got '$(BOARD)')
 endif
 
+# PROTECT=1 (stm32f4 boards): a production image sets read-out / write protection and the option bytes
+# at boot and refuses to run unprovisioned (-DFG_STM32F4_PROTECT, fg_stm32f4_protect.c; docs/trust.md)
+PROTECT_SRCS  =
+PROTECT_FLAGS =
+ifeq ($(PROTECT),1)
+  ifeq ($(BOARD),mps2_an386)
+    $(error PROTECT=1 sets STM32F4 option bytes: BOARD must be an stm32f4 board)
+  endif
+  PROTECT_SRCS  = $(FG_DIR)/fg_stm32f4_protect.c
+  PROTECT_FLAGS = -DFG_STM32F4_PROTECT
+endif
+
 ifeq ($(BOARD),mps2_an386)
   REPLAY_DATA ?= $(error BOARD=mps2_an386 replays a recording: set REPLAY_DATA=/abs/fg_replay_data.c)
   HOOKS ?= $(FG_DIR)/fg_board_replay.c $(FG_DIR)/fg_semihost.c $(REPLAY_DATA)
@@ -104,12 +116,12 @@ endif
 
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
 CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
-         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS)
+         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS) $(PROTECT_FLAGS)
 LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_LD) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
 SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRC) \
-       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS)
+       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
 all: $(BUILD_DIR)/firmware.elf

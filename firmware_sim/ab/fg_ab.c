@@ -64,44 +64,124 @@ static void fg__ab_record_encode(const fg_ab_record_t *r, uint8_t out[FG_AB_RECO
     for (i = 0u; i < FG_AB_RECORD_SIZE; ++i) {
         out[i] = 0u;
     }
-    fg__le32_write(out, FG_AB_RECORD_MAGIC);
-    fg__le32_write(out + 4, r->seq);
-    fg__le32_write(out + 8, r->image_len);
-    fg__le32_write(out + 12, r->image_crc);
-    out[16] = (uint8_t)r->slot;
-    out[17] = (uint8_t)r->state;
-    out[18] = (uint8_t)r->n_blobs;
-    out[19] = (uint8_t)(r->n_blobs >> 8);
-    fg__le32_write(out + 20, r->security_counter);
-    fg__le32_write(out + 28, fg_crc32_update(0u, out, 28u));
+    fg__le32_write(out + FG_AB_REC_OFF_MAGIC, FG_AB_RECORD_MAGIC);
+    fg__le32_write(out + FG_AB_REC_OFF_SEQ, r->seq);
+    fg__le32_write(out + FG_AB_REC_OFF_IMAGE_LEN, r->image_len);
+    fg__le32_write(out + FG_AB_REC_OFF_IMAGE_CRC, r->image_crc);
+    out[FG_AB_REC_OFF_SLOT] = (uint8_t)r->slot;
+    out[FG_AB_REC_OFF_STATE] = (uint8_t)r->state;
+    out[FG_AB_REC_OFF_N_BLOBS] = (uint8_t)r->n_blobs;
+    out[FG_AB_REC_OFF_N_BLOBS + 1u] = (uint8_t)(r->n_blobs >> 8);
+    fg__le32_write(out + FG_AB_REC_OFF_SECURITY_COUNTER, r->security_counter);
+    fg__le32_write(out + FG_AB_REC_OFF_CRC, fg_crc32_update(0u, out, FG_AB_REC_OFF_CRC));
 }
 
-/* 1 if p holds a complete record (magic, CRC, known state and slot). */
+/* 1 if p holds a complete commit record (magic, CRC, known state and slot). */
 static uint32_t fg__ab_record_decode(const uint8_t *p, fg_ab_record_t *r)
 {
-    if (fg_le32_read(p) != FG_AB_RECORD_MAGIC || fg_crc32_update(0u, p, 28u) != fg_le32_read(p + 28)) {
+    if (fg_le32_read(p) != FG_AB_RECORD_MAGIC ||
+        fg_crc32_update(0u, p, FG_AB_REC_OFF_CRC) != fg_le32_read(p + FG_AB_REC_OFF_CRC)) {
         return 0u;
     }
     r->magic = FG_AB_RECORD_MAGIC;
-    r->seq = fg_le32_read(p + 4);
-    r->image_len = fg_le32_read(p + 8);
-    r->image_crc = fg_le32_read(p + 12);
-    r->slot = p[16];
-    r->state = p[17];
-    r->n_blobs = (uint32_t)fg_le16_read(p + 18);
-    r->security_counter = fg_le32_read(p + 20);
+    r->seq = fg_le32_read(p + FG_AB_REC_OFF_SEQ);
+    r->image_len = fg_le32_read(p + FG_AB_REC_OFF_IMAGE_LEN);
+    r->image_crc = fg_le32_read(p + FG_AB_REC_OFF_IMAGE_CRC);
+    r->slot = p[FG_AB_REC_OFF_SLOT];
+    r->state = p[FG_AB_REC_OFF_STATE];
+    r->n_blobs = (uint32_t)fg_le16_read(p + FG_AB_REC_OFF_N_BLOBS);
+    r->security_counter = fg_le32_read(p + FG_AB_REC_OFF_SECURITY_COUNTER);
     return (r->slot < 2u && (r->state == FG_AB_STATE_TEST || r->state == FG_AB_STATE_CONFIRMED)) ? 1u : 0u;
 }
 
-/* Newest record of one sector with seq < below and the given state (0: any); 1 if found. */
+/* CRC of a key-set record: bytes [0, crc) and [crc + 4, end). */
+static uint32_t fg__ab_keyset_crc(const uint8_t *p)
+{
+    const uint32_t crc = fg_crc32_update(0u, p, FG_AB_KS_OFF_CRC);
+    return fg_crc32_update(crc, p + FG_AB_KS_OFF_CRC + 4u, FG_AB_KS_SIZE - FG_AB_KS_OFF_CRC - 4u);
+}
+
+static void fg__ab_keyset_encode(const fg_keyset_t *ks, uint32_t seq, uint8_t out[FG_AB_KS_SIZE])
+{
+    uint32_t i, k;
+    for (i = 0u; i < FG_AB_KS_SIZE; ++i) {
+        out[i] = 0u;
+    }
+    fg__le32_write(out + FG_AB_KS_OFF_MAGIC, FG_AB_KEYSET_MAGIC);
+    fg__le32_write(out + FG_AB_KS_OFF_SEQ, seq);
+    fg__le32_write(out + FG_AB_KS_OFF_EPOCH, ks->epoch);
+    for (k = 0u; k < FG_KEYSET_MAX; ++k) {
+        out[FG_AB_KS_OFF_STATES + k] = ks->state[k];
+        for (i = 0u; i < FG_ED25519_KEY_SIZE; ++i) {
+            out[FG_AB_KS_OFF_KEYS + FG_ED25519_KEY_SIZE * k + i] = ks->keys[k][i];
+        }
+    }
+    fg__le32_write(out + FG_AB_KS_OFF_CRC, fg__ab_keyset_crc(out));
+}
+
+/* 1 if p (FG_AB_KS_SIZE readable bytes) holds a complete key-set record: magic, CRC, known states,
+ * zero reserved bytes and empty slots, at least one active key. */
+static uint32_t fg__ab_keyset_decode(const uint8_t *p, fg_keyset_t *ks, uint32_t *seq)
+{
+    uint32_t i, k, active = 0u, ok;
+    if (fg_le32_read(p) != FG_AB_KEYSET_MAGIC || fg__ab_keyset_crc(p) != fg_le32_read(p + FG_AB_KS_OFF_CRC)) {
+        return 0u;
+    }
+    ok = fg__bytes_zero(p + FG_AB_KS_OFF_RESERVED, FG_AB_KS_OFF_CRC - FG_AB_KS_OFF_RESERVED);
+    for (k = 0u; k < FG_KEYSET_MAX; ++k) {
+        const uint8_t st = p[FG_AB_KS_OFF_STATES + k];
+        ok &= (st <= FG_KEY_REVOKED) ? 1u : 0u;
+        ok &= (st != FG_KEY_EMPTY || fg__bytes_zero(p + FG_AB_KS_OFF_KEYS + FG_ED25519_KEY_SIZE * k,
+                                                    FG_ED25519_KEY_SIZE) != 0u) ? 1u : 0u;
+        active += (st == FG_KEY_ACTIVE) ? 1u : 0u;
+        ks->state[k] = st;
+        for (i = 0u; i < FG_ED25519_KEY_SIZE; ++i) {
+            ks->keys[k][i] = p[FG_AB_KS_OFF_KEYS + FG_ED25519_KEY_SIZE * k + i];
+        }
+    }
+    ks->epoch = fg_le32_read(p + FG_AB_KS_OFF_EPOCH);
+    *seq = fg_le32_read(p + FG_AB_KS_OFF_SEQ);
+    return (ok != 0u && active > 0u) ? 1u : 0u;
+}
+
+/* What a record sector holds at slot idx, records being read in order from slot 0: the end of the log (the
+ * slot's first word is erased: records are programmed first word first and appended at the end, so
+ * nothing valid follows), a commit record (one slot), a key-set record (FG_AB_KEYSET_SLOTS slots from its
+ * first word on, complete or torn: an appended record never overlaps it), or junk (a torn record: one
+ * slot). Reading stops at the end, so a scan costs the records written, not the sector's size. */
+#define FG__AB_ITEM_END 0u
+#define FG__AB_ITEM_COMMIT 1u
+#define FG__AB_ITEM_KEYSET 2u
+#define FG__AB_ITEM_JUNK 3u
+
+static uint32_t fg__ab_item(const fg_ab_t *ab, uint32_t sector, uint32_t idx, uint32_t *span)
+{
+    const uint32_t w = fg_le32_read(fg__ab_record_ptr(ab, sector, idx));
+    const uint32_t left = fg__ab_records_per_sector(ab) - idx;
+    *span = 1u;
+    if (w == FG_AB_KEYSET_MAGIC) {
+        *span = (left < FG_AB_KEYSET_SLOTS) ? left : FG_AB_KEYSET_SLOTS;
+        return FG__AB_ITEM_KEYSET;
+    }
+    if (w == FG_AB_RECORD_MAGIC) {
+        return FG__AB_ITEM_COMMIT;
+    }
+    return (w == 0xFFFFFFFFu) ? FG__AB_ITEM_END : FG__AB_ITEM_JUNK;
+}
+
+/* Newest commit record of one sector with seq < below and the given state (0: any); 1 if found. */
 static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t below, uint32_t state,
                                    fg_ab_record_t *best)
 {
-    uint32_t i, found = 0u;
+    uint32_t i, span, kind, found = 0u;
     fg_ab_record_t r;
-    for (i = 0u; i < fg__ab_records_per_sector(ab); ++i) {
-        if (fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u && r.seq < below &&
-            (state == FG_AB_ANY_STATE || r.state == state) && (found == 0u || r.seq > best->seq)) {
+    for (i = 0u; i < fg__ab_records_per_sector(ab); i += span) {
+        kind = fg__ab_item(ab, sector, i, &span);
+        if (kind == FG__AB_ITEM_END) {
+            break;
+        }
+        if (kind == FG__AB_ITEM_COMMIT && fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u &&
+            r.seq < below && (state == FG_AB_ANY_STATE || r.state == state) && (found == 0u || r.seq > best->seq)) {
             *best = r;
             found = 1u;
         }
@@ -109,7 +189,7 @@ static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t 
     return found;
 }
 
-/* Newest record of both sectors with seq < below and the given state; 1 if found. */
+/* Newest commit record of both sectors with seq < below and the given state; 1 if found. */
 static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, fg_ab_record_t *best)
 {
     fg_ab_record_t r1;
@@ -121,15 +201,44 @@ static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, f
     return f0 | f1;
 }
 
+/* The newest complete key-set record of both sectors: 1 and *ks, *seq and where it is (*sector, *idx). */
+static uint32_t fg__ab_keyset_find(const fg_ab_t *ab, fg_keyset_t *ks, uint32_t *seq, uint32_t *sector,
+                                   uint32_t *idx)
+{
+    uint32_t sec, i, span, kind, s, found = 0u;
+    fg_keyset_t k;
+    for (sec = 0u; sec < 2u; ++sec) {
+        for (i = 0u; i < fg__ab_records_per_sector(ab); i += span) {
+            kind = fg__ab_item(ab, sec, i, &span);
+            if (kind == FG__AB_ITEM_END) {
+                break;
+            }
+            if (kind == FG__AB_ITEM_KEYSET && span == FG_AB_KEYSET_SLOTS &&
+                fg__ab_keyset_decode(fg__ab_record_ptr(ab, sec, i), &k, &s) != 0u && (found == 0u || s > *seq)) {
+                *ks = k;
+                *seq = s;
+                *sector = sec;
+                *idx = i;
+                found = 1u;
+            }
+        }
+    }
+    return found;
+}
+
 /* Highest security counter of a valid CONFIRMED record in either sector (0: none). Confirmed
  * counters only increase, so the newest CONFIRMED record (the one compaction keeps) holds it. */
 static uint32_t fg__ab_floor(const fg_ab_t *ab)
 {
-    uint32_t sector, i, floor = 0u;
+    uint32_t sector, i, span, kind, floor = 0u;
     fg_ab_record_t r;
     for (sector = 0u; sector < 2u; ++sector) {
-        for (i = 0u; i < fg__ab_records_per_sector(ab); ++i) {
-            if (fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u &&
+        for (i = 0u; i < fg__ab_records_per_sector(ab); i += span) {
+            kind = fg__ab_item(ab, sector, i, &span);
+            if (kind == FG__AB_ITEM_END) {
+                break;
+            }
+            if (kind == FG__AB_ITEM_COMMIT && fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u &&
                 r.state == FG_AB_STATE_CONFIRMED && r.security_counter > floor) {
                 floor = r.security_counter;
             }
@@ -138,71 +247,168 @@ static uint32_t fg__ab_floor(const fg_ab_t *ab)
     return floor;
 }
 
-/* Index after the last record slot of a sector that is not fully erased. */
+/* Slot index after the last record (complete or torn) of a sector: where the next one goes. */
 static uint32_t fg__ab_sector_fill(const fg_ab_t *ab, uint32_t sector)
 {
-    uint32_t n = fg__ab_records_per_sector(ab), i;
-    while (n > 0u) {
-        const uint8_t *p = fg__ab_record_ptr(ab, sector, n - 1u);
-        for (i = 0u; i < FG_AB_RECORD_SIZE; ++i) {
-            if (p[i] != 0xFFu) {
-                return n;
-            }
+    uint32_t i, span;
+    for (i = 0u; i < fg__ab_records_per_sector(ab); i += span) {
+        if (fg__ab_item(ab, sector, i, &span) == FG__AB_ITEM_END) {
+            return i;
         }
-        --n;
     }
-    return 0u;
+    return fg__ab_records_per_sector(ab);
+}
+
+/* Seq of the newest record (commit or key set) of a sector; 1 if it holds one. */
+static uint32_t fg__ab_sector_newest(const fg_ab_t *ab, uint32_t sector, uint32_t *seq)
+{
+    fg_ab_record_t r;
+    fg_keyset_t ks;
+    uint32_t s = 0u, sec = 0u, idx = 0u, found = fg__ab_sector_best(ab, sector, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r);
+    *seq = (found != 0u) ? r.seq : 0u;
+    if (fg__ab_keyset_find(ab, &ks, &s, &sec, &idx) != 0u && sec == sector && (found == 0u || s > *seq)) {
+        *seq = s;
+        found = 1u;
+    }
+    return found;
 }
 
 /* Sector to append to: the one holding the newest record (on a tie the one with room). */
 static uint32_t fg__ab_current_sector(const fg_ab_t *ab)
 {
-    fg_ab_record_t r0, r1;
-    const uint32_t f0 = fg__ab_sector_best(ab, 0u, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r0);
-    const uint32_t f1 = fg__ab_sector_best(ab, 1u, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r1);
-    if (f1 != 0u && (f0 == 0u || r1.seq > r0.seq)) {
+    uint32_t s0 = 0u, s1 = 0u;
+    const uint32_t f0 = fg__ab_sector_newest(ab, 0u, &s0);
+    const uint32_t f1 = fg__ab_sector_newest(ab, 1u, &s1);
+    if (f1 != 0u && (f0 == 0u || s1 > s0)) {
         return 1u;
     }
-    if (f1 != 0u && f0 != 0u && r1.seq == r0.seq) {
+    if (f1 != 0u && f0 != 0u && s1 == s0) {
         return (fg__ab_sector_fill(ab, 0u) < fg__ab_records_per_sector(ab)) ? 0u : 1u;
     }
     return 0u;
 }
 
-static fg_status_t fg__ab_record_program(fg_ab_t *ab, uint32_t sector, uint32_t idx, const fg_ab_record_t *r)
+static uint32_t fg__ab_record_addr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
 {
-    uint8_t buf[FG_AB_RECORD_SIZE];
-    fg__ab_record_encode(r, buf);
-    return fg_flash_program(ab->flash, sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE, buf,
-                            FG_AB_RECORD_SIZE);
+    return sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE;
 }
 
-/* Append a record (seq assigned here), compacting into the other sector when full. */
+/* Where a record of `slots` slots goes: after the current sector's last record or, when it does not
+ * fit, in the other sector after compaction (erase it, copy the newest CONFIRMED commit record and,
+ * unless the new record is a key set itself, the newest key-set record). */
+static fg_status_t fg__ab_room(fg_ab_t *ab, uint32_t slots, uint32_t new_keyset, uint32_t *sector, uint32_t *idx)
+{
+    fg_ab_record_t keep;
+    fg_keyset_t ks;
+    uint8_t buf[FG_AB_RECORD_SIZE];
+    uint32_t s = 0u, ks_sector = 0u, ks_idx = 0u;
+    fg_status_t st;
+    *sector = fg__ab_current_sector(ab);
+    *idx = fg__ab_sector_fill(ab, *sector);
+    if (*idx + slots <= fg__ab_records_per_sector(ab)) {
+        return FG_OK;
+    }
+    *sector = 1u - *sector;
+    *idx = 0u;
+    st = fg__ab_erase(ab, *sector * ab->flash->sector_size);
+    if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
+        fg__ab_record_encode(&keep, buf);
+        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, *sector, *idx), buf, FG_AB_RECORD_SIZE);
+        *idx += 1u;
+    }
+    if (st == FG_OK && new_keyset == 0u && fg__ab_keyset_find(ab, &ks, &s, &ks_sector, &ks_idx) != 0u) {
+        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, *sector, *idx), fg__ab_record_ptr(ab, ks_sector, ks_idx),
+                              FG_AB_KS_SIZE); /* the record's own bytes, from the other sector */
+        *idx += FG_AB_KEYSET_SLOTS;
+    }
+    return st;
+}
+
+/* Append a commit record (seq assigned here), compacting into the other sector when full. */
 static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
 {
-    uint32_t sector = fg__ab_current_sector(ab);
-    uint32_t idx = fg__ab_sector_fill(ab, sector);
-    fg_status_t st = FG_OK;
+    uint8_t buf[FG_AB_RECORD_SIZE];
+    uint32_t sector, idx;
+    fg_status_t st = fg__ab_room(ab, 1u, 0u, &sector, &idx);
     r->seq = ab->next_seq++;
-    if (idx >= fg__ab_records_per_sector(ab)) {
-        fg_ab_record_t keep;
-        sector = 1u - sector;
-        idx = 0u;
-        st = fg__ab_erase(ab, sector * ab->flash->sector_size);
-        if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
-            st = fg__ab_record_program(ab, sector, idx++, &keep);
-        }
+    if (st == FG_OK) {
+        fg__ab_record_encode(r, buf);
+        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_RECORD_SIZE);
     }
-    return (st == FG_OK) ? fg__ab_record_program(ab, sector, idx, r) : st;
+    return st;
 }
 
-/* Validate and self-test an image of len bytes at img (4-byte aligned); fills segs/totals/
- * n_blobs and the counter on FG_OK. Every blob must carry a security counter >= min_counter, all the same. */
+/* Append a key-set record (one program call: a power cut leaves it torn, its CRC fails). */
+static fg_status_t fg__ab_keyset_append(fg_ab_t *ab, const fg_keyset_t *ks)
+{
+    uint8_t buf[FG_AB_KS_SIZE];
+    uint32_t sector, idx;
+    fg_status_t st = fg__ab_room(ab, FG_AB_KEYSET_SLOTS, 1u, &sector, &idx);
+    const uint32_t seq = ab->next_seq++;
+    if (st == FG_OK) {
+        fg__ab_keyset_encode(ks, seq, buf);
+        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_KS_SIZE);
+    }
+    return st;
+}
+
+/* ------------------------------------------------------------------------------ OTP floor */
+
+/* Highest counter of a valid OTP floor entry (0: none, or no OTP area). */
+static uint32_t fg__ab_otp_floor(const fg_flash_t *otp)
+{
+    uint32_t off, floor = 0u;
+    if (otp == NULL) {
+        return 0u;
+    }
+    for (off = 0u; off + FG_AB_OTP_SIZE <= otp->size; off += FG_AB_OTP_SIZE) {
+        const uint32_t c = fg_le32_read(otp->mem + off + FG_AB_OTP_OFF_COUNTER);
+        if (fg_le32_read(otp->mem + off + FG_AB_OTP_OFF_CHECK) == ~c && c > floor) {
+            floor = c;
+        }
+    }
+    return floor;
+}
+
+/* Program an OTP floor entry for release counter c if it is above the OTP floor (the next erased
+ * entry; none left: nothing, the flash floor still holds). */
+static fg_status_t fg__ab_otp_raise(fg_ab_t *ab, uint32_t c)
+{
+    fg_flash_t *otp = ab->flash->otp;
+    uint8_t e[FG_AB_OTP_SIZE];
+    uint32_t off, i, erased;
+    if (otp == NULL || c <= ab->otp_floor) {
+        return FG_OK;
+    }
+    for (off = 0u; off + FG_AB_OTP_SIZE <= otp->size; off += FG_AB_OTP_SIZE) {
+        erased = 1u;
+        for (i = 0u; i < FG_AB_OTP_SIZE; ++i) {
+            erased &= (otp->mem[off + i] == 0xFFu) ? 1u : 0u;
+        }
+        if (erased != 0u) {
+            fg__le32_write(e + FG_AB_OTP_OFF_COUNTER, c);
+            fg__le32_write(e + FG_AB_OTP_OFF_CHECK, ~c);
+            if (fg_flash_program(otp, off, e, FG_AB_OTP_SIZE) != FG_OK) {
+                return FG_ERR_FLASH;
+            }
+            ab->otp_floor = c;
+            return FG_OK;
+        }
+    }
+    return FG_OK;
+}
+
+/* Validate and self-test an image of len bytes at img (4-byte aligned): every blob validated with
+ * running totals (counter >= min_counter), then the release rules (RELEASE: blob j is seq j + 1 of one
+ * release of n_blobs blobs under one counter, naming blob j - 1 by its signature, and the image holds
+ * exactly n_blobs blobs), then its self-tests on the base + the blobs so far. Fills segs/bands/totals/
+ * n_blobs and the counter on FG_OK. */
 static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uint32_t len, uint32_t min_counter,
                                       fg_segment_t *segs, uint8_t *bands, fg_totals_t *totals, uint32_t *n_blobs,
                                       uint32_t *counter)
 {
-    uint32_t off = 0u, j = 0u, prev_seq = 0u;
+    uint32_t off = 0u, j = 0u, prev_len = 0u, release = 0u;
+    uint8_t link[FG_BLOB_LINK_SIZE];
     fg_abi_t abi = ab->abi;
     fg_status_t st;
     abi.min_security_counter = min_counter;
@@ -217,8 +423,15 @@ static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uin
             return FG_ERR_BUDGET;
         }
         st = fg_segment_validate(blob, blen, &abi, totals, &segs[ab->n_base + j]);
-        if (st == FG_OK && j > 0u && (fg_blob_seq(blob) <= prev_seq || fg_blob_counter(blob) != *counter)) {
-            st = FG_ERR_STATE; /* seq must increase within an image, under one security counter */
+        if (st == FG_OK && (fg_blob_seq(blob) != j + 1u || (j > 0u && (fg_blob_n_blobs(blob) != release ||
+                                                                        fg_blob_counter(blob) != *counter)))) {
+            st = FG_ERR_RELEASE; /* out of order, or a blob of another release */
+        }
+        if (st == FG_OK && j > 0u) {
+            fg_blob_link(blob - prev_len, prev_len, link);
+            if (fg__bytes_equal(blob + FG_BLOB_OFF_PREV_SIG, link, FG_BLOB_LINK_SIZE) == 0u) {
+                st = FG_ERR_RELEASE; /* it names another predecessor: a mix of releases */
+            }
         }
         if (st == FG_OK) {
             st = fg_segment_selftest(blob, segs, ab->n_base + j + 1u, totals->total_weight);
@@ -226,17 +439,22 @@ static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uin
         if (st != FG_OK) {
             return st;
         }
-        prev_seq = fg_blob_seq(blob);
+        release = fg_blob_n_blobs(blob);
         *counter = fg_blob_counter(blob);
         bands[ab->n_base + j] = (uint8_t)fg_blob_band(blob);
+        prev_len = blen;
         off += blen;
         ++j;
+    }
+    if (j != release) {
+        return FG_ERR_RELEASE; /* a prefix (or nothing) of a release */
     }
     *n_blobs = j;
     return FG_OK;
 }
 
-/* Check the image a record describes, in its slot (boot): length, image CRC, then every blob. */
+/* Check the image a record describes, in its slot (boot): length, image CRC, then every blob, none
+ * below the OTP floor. */
 static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs, uint8_t *bands,
                                fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
 {
@@ -247,7 +465,8 @@ static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_
     if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
         return FG_ERR_CRC;
     }
-    return fg__ab_check_image(ab, img, rec->image_len, 1u, segs, bands, totals, n_blobs, counter);
+    return fg__ab_check_image(ab, img, rec->image_len, (ab->otp_floor > 1u) ? ab->otp_floor : 1u, segs, bands,
+                              totals, n_blobs, counter);
 }
 
 /* Make the image of rec (already loaded into segs/totals) the running model. */
@@ -275,9 +494,12 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     if (ab == NULL || flash == NULL || flash->mem == NULL || abi == NULL || base == NULL) {
         return FG_ERR_NULL;
     }
-    if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || slot_sectors == 0u || flash->sector_size < FG_AB_RECORD_SIZE ||
+    if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || slot_sectors == 0u ||
+        flash->sector_size < (FG_AB_KEYSET_SLOTS + 2u) * FG_AB_RECORD_SIZE ||
         flash->sector_size % FG_AB_RECORD_SIZE != 0u || flash->prog_unit == 0u ||
-        FG_AB_RECORD_SIZE % flash->prog_unit != 0u || flash->size / flash->sector_size < 2u + 2u * slot_sectors) {
+        FG_AB_RECORD_SIZE % flash->prog_unit != 0u || flash->size / flash->sector_size < 2u + 2u * slot_sectors ||
+        (flash->otp != NULL && (flash->otp->mem == NULL || flash->otp->prog_unit == 0u ||
+                                FG_AB_OTP_SIZE % flash->otp->prog_unit != 0u))) {
         return FG_ERR_BUDGET;
     }
     ab->flash = flash;
@@ -300,9 +522,25 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
     ab->trial = 0u;
     ab->boot = FG_AB_BOOT_BASE;
     ab->last_error = FG_OK;
+    {
+        uint32_t ks_seq = 0u, ks_sector = 0u, ks_idx = 0u;
+        if (fg__ab_keyset_find(ab, &ab->keyset, &ks_seq, &ks_sector, &ks_idx) == 0u) {
+            fg_keyset_root(abi, &ab->keyset);
+        }
+    }
+    ab->abi.keyset = &ab->keyset;
+    ab->otp_floor = fg__ab_otp_floor(flash->otp);
     ab->security_floor = fg__ab_floor(ab);
+    if (ab->otp_floor > ab->security_floor) {
+        ab->security_floor = ab->otp_floor; /* the record sectors lost a confirmed release: OTP remembers it */
+    }
+    {
+        uint32_t s0 = 0u, s1 = 0u; /* the next record's seq: after the newest of either kind */
+        (void)fg__ab_sector_newest(ab, 0u, &s0);
+        (void)fg__ab_sector_newest(ab, 1u, &s1);
+        ab->next_seq = ((s0 > s1) ? s0 : s1) + 1u;
+    }
     found = fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &rec);
-    ab->next_seq = (found != 0u) ? rec.seq + 1u : 1u;
     if (found != 0u && rec.state == FG_AB_STATE_TEST) {
         ab->boot = FG_AB_BOOT_ROLLBACK;
         found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
@@ -417,7 +655,6 @@ static fg_status_t fg__ab_commit(fg_ab_t *ab, fg__ab_candidate_t *c)
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
 {
     fg__ab_candidate_t c;
-    uint32_t i;
     fg_status_t st;
     if (ab == NULL || ab->flash == NULL || image == NULL) {
         return FG_ERR_NULL;
@@ -437,15 +674,13 @@ fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
     if (st == FG_OK) {
         st = fg__ab_write_image(ab, c.rec.slot, image, len); /* erase, program, read back == image */
     }
+    /* The decision is made on the bytes in flash, never on the caller's buffer: the same checks again,
+     * so bytes that changed after the RAM check (a transport still filling it, DMA) are refused. */
+    if (st == FG_OK) {
+        st = fg__ab_check_new(ab, ab->flash->mem + fg__ab_slot_addr(ab, c.rec.slot), len, &c);
+    }
     if (st != FG_OK) {
         return ab->last_error = st;
-    }
-    {
-        const uint8_t *slot = ab->flash->mem + fg__ab_slot_addr(ab, c.rec.slot);
-        for (i = ab->n_base; i < ab->n_base + c.n_blobs; ++i) { /* same bytes: walk them in flash */
-            c.segs[i].nodes = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)c.segs[i].nodes - image));
-            c.segs[i].roots = (const uint32_t *)(const void *)(slot + ((const uint8_t *)(const void *)c.segs[i].roots - image));
-        }
     }
     return fg__ab_commit(ab, &c);
 }
@@ -658,8 +893,32 @@ fg_status_t fg_ab_confirm(fg_ab_t *ab)
         ab->active = rec;
         ab->trial = 0u;
         ab->security_floor = rec.security_counter; /* > the old floor: install refused anything else */
+        /* then the OTP floor, when the release (the high half) rose; a failure here leaves the flash
+         * floor, which holds it, and the next confirm catches up */
+        (void)fg__ab_otp_raise(ab, rec.security_counter & ~FG_AB_COUNTER_LOCAL_MASK);
     }
     return st;
+}
+
+fg_status_t fg_ab_rotate(fg_ab_t *ab, const uint8_t *rec, uint32_t len)
+{
+    fg_keyset_t next;
+    fg_status_t st;
+    if (ab == NULL || ab->flash == NULL || rec == NULL) {
+        return FG_ERR_NULL;
+    }
+    if (ab->trial != 0u) {
+        return ab->last_error = FG_ERR_STATE; /* confirm (or reboot) the running trial first */
+    }
+    st = fg_keyset_apply(&ab->abi, rec, len, &next);
+    if (st == FG_OK) {
+        st = fg__ab_keyset_append(ab, &next);
+    }
+    if (st != FG_OK) {
+        return ab->last_error = st;
+    }
+    ab->keyset = next;
+    return FG_OK;
 }
 
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len)

@@ -3,25 +3,37 @@
  *
  * Flash layout (sector_size S, slot_sectors K):
  *   [record sector 0][record sector 1][slot 0: K sectors][slot 1: K sectors]
- * An update image is one or more segment blobs back to back (fg_segment.h). Install erases the
- * inactive slot, programs the image, validates every blob from flash (running totals from the
- * base model), runs each blob's self-test vectors against base + blobs so far, and only then
- * appends a commit record {seq, slot, image length, image CRC, security counter, state TEST}; the
- * new model runs as a trial. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest
- * seq wins: CONFIRMED -> that image; TEST (not confirmed) -> rolled back to the latest CONFIRMED
- * image that still validates; none -> base model only. Records are 32 bytes, CRC'd, written
- * last; a torn record fails its CRC and is ignored. A full record sector is compacted into the
- * other one (erase, copy the latest CONFIRMED record, then append). Boot never writes flash.
+ * An update image is one release: its segment blobs back to back (fg_segment.h), seq 1..n_blobs,
+ * each naming its predecessor's signature (the release chain), all under one security counter and
+ * for this unit. Install checks the image in RAM (so a refused image never erases the fallback in
+ * the inactive slot), erases the inactive slot, programs the image, compares the read-back and then
+ * decides on the bytes IN FLASH: every blob validated there (running totals from the base model,
+ * signatures first), the release whole (FG_ERR_RELEASE: a prefix, a mix, a reordering), each blob's
+ * self-tests run against base + blobs so far; only then it appends a commit record {seq, slot, image
+ * length, image CRC, security counter, state TEST}; the new model runs as a trial, walked in flash.
+ * A buffer that changes after the RAM check (a transport still filling it, DMA) is refused from
+ * flash. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest seq wins:
+ * CONFIRMED -> that image; TEST (not confirmed) -> rolled back to the latest CONFIRMED image that
+ * still validates; none -> base model only. Records are CRC'd and written last; a torn record fails
+ * its CRC and is ignored. A full record sector is compacted into the other one (erase, copy the
+ * latest CONFIRMED record and the latest key-set record, then append). Boot never writes flash.
  * Segments point into flash (zero copy); the active slot is never erased while in use.
+ *
+ * Trusted keys (docs/trust.md): the device starts from the root key of fg_abi_t.public_key (the trust
+ * header); fg_ab_rotate() applies a signed rotation record (fg_keyset_apply: signed by an active key
+ * and by the new key, for this unit, a higher epoch) and appends a key-set record (160 bytes, five
+ * record slots, one CRC: a torn one is ignored, the previous set stays). Boot takes the newest
+ * key-set record; every image is validated against that set, so an image signed by a key revoked
+ * since it was installed is refused at the next boot (FG_ERR_REVOKED) and the device falls back.
  *
  * Staging (fg_ab_stage_*, MCUboot's "write the download into the secondary slot, validate it in
  * place"): an image too large for RAM is streamed into the inactive slot in order (sectors erased as
  * the write reaches them, whole program units programmed as they fill, one region - e.g. a header
  * known last - reserved erased and programmed later), then fg_ab_stage_commit validates it FROM
- * FLASH with exactly fg_ab_install's checks (MAC / signature first, CRC, counters, base identity,
- * self-tests) before the TEST record. A refused or interrupted staging leaves the running model
- * unchanged, but it has erased the inactive slot: the older fallback image that slot held is lost
- * (the base model stays the last fallback). fg_ab_install checks in RAM first and never costs it.
+ * FLASH with exactly fg_ab_install's checks before the TEST record. A refused or interrupted staging
+ * leaves the running model unchanged, but it has erased the inactive slot: the older fallback image
+ * that slot held is lost (the base model stays the last fallback). fg_ab_install checks in RAM
+ * first and never costs it.
  *
  * Flash banks: every erase (slot sectors, and a record sector when the records are compacted) is
  * refused with FG_ERR_BANK, before anything is erased, if its bank is one the tick reads now - the
@@ -34,7 +46,10 @@
  * counter of a CONFIRMED record (security_floor) only rises when a confirm record is complete;
  * install refuses an image whose counter is not above it (FG_ERR_ROLLBACK: an older update, or
  * the same one again), across reboots. A power cut before the CONFIRMED record is complete
- * leaves the floor at the running model's counter.
+ * leaves the floor at the running model's counter. With an OTP area (fg_flash_t.otp), every confirm
+ * that raises the release (the counter's high half) also programs an 8-byte OTP floor entry; boot
+ * takes the floor as the larger of the two and refuses any image below the OTP floor, so erasing the
+ * record sectors does not bring an older release back.
  */
 #ifndef FG_AB_H
 #define FG_AB_H
@@ -53,11 +68,44 @@ extern "C" {
 #define FG_AB_MAX_SEGS 16u /* base segments + update segments held in RAM descriptors */
 #endif
 
-#define FG_AB_RECORD_SIZE 32u
+/* BEGIN GENERATED records (forestgen.update.wireformat: python -m forestgen.update.wireformat --write) */
+/* A/B commit record: 32 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_AB_REC_SIZE 32u
+#define FG_AB_REC_OFF_MAGIC 0u /* 4 B u32: "FGCR" read as a little-endian uint32 */
+#define FG_AB_REC_OFF_SEQ 4u /* 4 B u32: record sequence number (commit and key-set records share it) */
+#define FG_AB_REC_OFF_IMAGE_LEN 8u /* 4 B u32: bytes of the image in the slot */
+#define FG_AB_REC_OFF_IMAGE_CRC 12u /* 4 B u32: CRC-32 of the image */
+#define FG_AB_REC_OFF_SLOT 16u /* 1 B u8: 0 or 1 */
+#define FG_AB_REC_OFF_STATE 17u /* 1 B u8: 1 TEST, 2 CONFIRMED */
+#define FG_AB_REC_OFF_N_BLOBS 18u /* 2 B u16: blobs of the image */
+#define FG_AB_REC_OFF_SECURITY_COUNTER 20u /* 4 B u32: of every blob of the image */
+#define FG_AB_REC_OFF_RESERVED 24u /* 4 B u32: 0 */
+#define FG_AB_REC_OFF_CRC 28u /* 4 B u32: CRC-32 of bytes [0, 28) */
+
+/* A/B key-set record: 160 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_AB_KS_SIZE 160u
+#define FG_AB_KS_OFF_MAGIC 0u /* 4 B u32: "FGKS" read as a little-endian uint32 */
+#define FG_AB_KS_OFF_SEQ 4u /* 4 B u32: record sequence number */
+#define FG_AB_KS_OFF_EPOCH 8u /* 4 B u32: key-set epoch (0: the trust header's root key alone) */
+#define FG_AB_KS_OFF_STATES 12u /* 4 B bytes: per key slot: 0 empty, 1 active, 2 revoked */
+#define FG_AB_KS_OFF_RESERVED 16u /* 12 B bytes: 0 */
+#define FG_AB_KS_OFF_CRC 28u /* 4 B u32: CRC-32 of bytes [0, 28) and [32, 160) */
+#define FG_AB_KS_OFF_KEYS 32u /* 128 B bytes: the Ed25519 keys of the slots (empty slot: 0) */
+
+/* OTP floor entry: 8 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_AB_OTP_SIZE 8u
+#define FG_AB_OTP_OFF_COUNTER 0u /* 4 B u32: a confirmed release's security counter (low half 0) */
+#define FG_AB_OTP_OFF_CHECK 4u /* 4 B u32: ~counter (a torn entry does not match) */
+/* END GENERATED records */
+
+#define FG_AB_RECORD_SIZE FG_AB_REC_SIZE /* one record slot of a record sector */
 #define FG_AB_RECORD_MAGIC 0x52434746u /* "FGCR" */
+#define FG_AB_KEYSET_MAGIC 0x534B4746u /* "FGKS" */
+#define FG_AB_KEYSET_SLOTS (FG_AB_KS_SIZE / FG_AB_REC_SIZE) /* record slots a key-set record spans */
 #define FG_AB_STATE_TEST 1u
 #define FG_AB_STATE_CONFIRMED 2u
 #define FG_AB_NO_SLOT 0xFFFFFFFFu
+#define FG_AB_COUNTER_LOCAL_MASK 0xFFFFu /* the security counter's low half: the device's own fits */
 
 /* How the last boot chose its model. */
 typedef enum {
@@ -76,7 +124,8 @@ typedef struct {
 typedef struct {
     fg_flash_t *flash;
     uint32_t slot_sectors;
-    fg_abi_t abi; /* its public_key and base_id must stay valid (e.g. static const arrays) */
+    fg_abi_t abi; /* its public_key, base_id, device_id and local_key must stay valid (static arrays, the
+                   * provisioning area); abi.keyset points to keyset below (do not copy an fg_ab_t) */
     fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the active image's segments */
     uint32_t n_base, n_segs;
     fg_totals_t base_totals, totals;
@@ -87,6 +136,8 @@ typedef struct {
     fg_status_t last_error; /* status of the last rejected image (boot or install) */
     uint32_t security_floor; /* highest security counter of a CONFIRMED record (0: none) */
     uint8_t bands[FG_AB_MAX_SEGS]; /* speed band of each segment (FG_BAND_*; base segments: FG_BAND_ANY) */
+    fg_keyset_t keyset;      /* the trusted keys: the newest key-set record, else the root key */
+    uint32_t otp_floor;      /* highest release counter of a valid OTP floor entry (0: none / no OTP) */
 } fg_ab_t;
 
 /* One model to walk: the active forest, or its base + the segments of one speed band. A view is a
@@ -98,13 +149,20 @@ typedef struct {
 } fg_ab_view_t;
 
 /* Boot: choose and validate the image to run (never writes flash). A usable model (at worst
- * the base) is always active afterwards; returns FG_ERR_NULL/BUDGET on a bad configuration. */
+ * the base) is always active afterwards; returns FG_ERR_NULL/BUDGET on a bad configuration (a record
+ * sector must hold FG_AB_KEYSET_SLOTS + 2 records; an OTP area's program unit must divide 8). */
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base);
 
-/* Install an image of len bytes into the inactive slot and run it as a trial (see above).
- * On any failure the running model is unchanged and the error is returned. */
+/* Install an image of len bytes into the inactive slot and run it as a trial (see above): checked in
+ * RAM, written, and decided on the bytes in flash. On any failure the running model is unchanged and
+ * the error is returned (a failure found only in flash has erased the inactive slot). */
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
+
+/* Apply a key-rotation record (fg_keyset_apply) and store the new key set (a key-set record). FG_ERR_STATE
+ * during a trial; on any failure the key set is unchanged. Blobs signed by a key it revokes are refused
+ * from now on; the running image stays until the next boot. */
+fg_status_t fg_ab_rotate(fg_ab_t *ab, const uint8_t *rec, uint32_t len);
 
 #ifndef FG_AB_STAGE_UNIT_MAX
 #define FG_AB_STAGE_UNIT_MAX 32u /* largest flash program unit staging supports */

@@ -7,18 +7,25 @@
 #define FG__FLASH_STALL(fl, addr, erase) ((void)0)
 #endif
 
-/* Count one operation; returns the number of bytes of it that take effect (n, or tear_bytes). */
+/* Count one operation on the region's supply; returns the number of bytes of it that take effect (n, or
+ * tear_bytes). */
 static uint32_t fg__flash_begin(fg_flash_t *fl, uint32_t n)
 {
-    if (fl->dead != 0u) {
+    fg_flash_t *pw = (fl->power != 0) ? fl->power : fl;
+    if (pw->dead != 0u) {
         return 0u;
     }
-    fl->ops += 1u;
-    if (fl->cut_at != 0u && fl->ops == fl->cut_at) {
-        fl->dead = 1u;
-        return (fl->tear_bytes < n) ? fl->tear_bytes : n;
+    pw->ops += 1u;
+    if (pw->cut_at != 0u && pw->ops == pw->cut_at) {
+        pw->dead = 1u;
+        return (pw->tear_bytes < n) ? pw->tear_bytes : n;
     }
     return n;
+}
+
+static uint32_t fg__flash_dead(const fg_flash_t *fl)
+{
+    return ((fl->power != 0) ? fl->power : fl)->dead;
 }
 
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
@@ -28,11 +35,14 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
         return FG_ERR_FLASH;
     }
     FG__FLASH_STALL(fl, addr, 1u);
+    if (fl->on_op != 0) {
+        fl->on_op(fl->on_op_ctx, addr, 1u);
+    }
     done = fg__flash_begin(fl, fl->sector_size);
     for (i = 0u; i < done; ++i) {
         fl->mem[addr + i] = 0xFFu;
     }
-    return (fl->dead != 0u) ? FG_ERR_FLASH : FG_OK;
+    return (fg__flash_dead(fl) != 0u) ? FG_ERR_FLASH : FG_OK;
 }
 
 fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, uint32_t n)
@@ -49,11 +59,14 @@ fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, 
             }
         }
         FG__FLASH_STALL(fl, addr + u, 0u);
+        if (fl->on_op != 0) {
+            fl->on_op(fl->on_op_ctx, addr + u, 0u);
+        }
         done = fg__flash_begin(fl, fl->prog_unit);
         for (i = 0u; i < done; ++i) {
             fl->mem[addr + u + i] = (uint8_t)(fl->mem[addr + u + i] & src[u + i]);
         }
-        if (fl->dead != 0u) {
+        if (fg__flash_dead(fl) != 0u) {
             return FG_ERR_FLASH;
         }
     }

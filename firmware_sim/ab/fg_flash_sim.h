@@ -18,6 +18,9 @@
  * parts: a deferred install"), so the stall is expected and no torque is commanded through it.
  * Built with -DFG_FLASH_SIM_STALL, every erase / program unit first calls the board's
  * fg_flash_sim_stall (the qemu proof image: the operation's stall window, a busy wait).
+ *
+ * OTP: a descriptor's otp names a second region that is programmed once and never erased (an
+ * STM32F4's 512-byte OTP area); the A/B layer keeps an anti-rollback floor there (fg_ab.h).
  */
 #ifndef FG_FLASH_SIM_H
 #define FG_FLASH_SIM_H
@@ -30,7 +33,7 @@
 extern "C" {
 #endif
 
-typedef struct {
+typedef struct fg_flash_s {
     uint8_t *mem;         /* memory-mapped flash contents (reads are plain loads) */
     uint32_t size;        /* bytes, a multiple of sector_size */
     uint32_t sector_size; /* erase granularity */
@@ -43,6 +46,13 @@ typedef struct {
     uint32_t tick_banks;  /* bit b: the tick reads bank b (code, vector table, tables); banks 0..31 */
     const volatile uint32_t *tick_hold; /* NULL, or the tick's word "motor command held at 0 in a safe
                                          * window" (fg_pers_t.hold_ack): nonzero lets such an erase run */
+    struct fg_flash_s *otp; /* NULL, or the part's one-time-programmable area for the anti-rollback floor
+                             * (programmed, never erased: the A/B layer's OTP floor entries) */
+    void (*on_op)(void *ctx, uint32_t addr, uint32_t erase); /* NULL, or called before every operation
+                                                               * (host tests: a DMA still writing a buffer) */
+    void *on_op_ctx;
+    struct fg_flash_s *power; /* simulation: the region whose operation count and power cut this one shares
+                               * (the OTP area shares the main flash's supply; NULL: its own) */
 } fg_flash_t;
 
 #ifdef FG_FLASH_SIM_STALL

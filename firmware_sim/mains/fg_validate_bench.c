@@ -7,9 +7,11 @@
  *   words 9..11  base segment for the self-test: n_nodes, n_trees (0 = none), weight
  *   word  12     fg_abi_t.min_security_counter
  *   word  13     1 if bytes 64..95 hold the trusted Ed25519 public key (else none)
- *   words 14..15 0
- *   bytes 64..95 trusted public key, bytes 96..127 base identity
- *   byte  128    the blob, zero-padded to 4 bytes, then the base node words and roots.
+ *   word  14     the unit's device class
+ *   word  15     0
+ *   bytes 64..95 trusted public key, bytes 96..127 base identity, bytes 128..143 the unit's device id,
+ *   bytes 144..159 0
+ *   byte  160    the blob, zero-padded to 4 bytes, then the base node words and roots.
  *
  * fg_vb_validate() returns fg_segment_validate()'s status; fg_vb_selftest() runs
  * fg_segment_selftest() of the (validated) blob against base + its segment. Each call stands
@@ -24,11 +26,11 @@
 #ifndef FG_VB_INPUT_BYTES
 #error "define FG_VB_INPUT_BYTES (size of the input buffer in bytes)"
 #endif
-#if (FG_VB_INPUT_BYTES % 4) != 0 || FG_VB_INPUT_BYTES < 128
-#error "FG_VB_INPUT_BYTES must be a multiple of 4 and at least 128"
+#if (FG_VB_INPUT_BYTES % 4) != 0 || FG_VB_INPUT_BYTES < 160
+#error "FG_VB_INPUT_BYTES must be a multiple of 4 and at least 160"
 #endif
 
-#define FG_VB_PARAM_BYTES 128u
+#define FG_VB_PARAM_BYTES 160u
 
 /* int16 view for the emulator, word view for the loader (4-byte aligned). */
 union fg_vb_buffer {
@@ -77,6 +79,9 @@ static void fg_vb_abi(const uint32_t *p, fg_abi_t *abi, fg_totals_t *totals)
     abi->public_key = (p[13] != 0u) ? (const uint8_t *)(const void *)(p + 16) : 0;
     abi->base_id = (const uint8_t *)(const void *)(p + 24);
     abi->local_key = 0;
+    abi->keyset = 0;
+    abi->device_id = (const uint8_t *)(const void *)(p + 32);
+    abi->device_class = p[14];
     totals->n_trees = p[6];
     totals->total_weight = p[7];
     totals->leaf_mass = p[8];

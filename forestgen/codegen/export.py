@@ -46,13 +46,14 @@ from ..fixed.nodeword import HEAP, PAIR, PREORDER, SegmentTables
 from ..fixed.pair import pair_decode
 from ..forest.modelio import load_model
 from ..update.blob import FORMAT_VERSION, MAX_RELEASE, BaseAbi, base_identity, release_counter
-from ..update.signing import key_id
+from ..update.signing import check_public_key, key_id
 from .unrolled import POSTAMBLE, PREAMBLE, accumulate_lines, tree_functions
 
 WALKS = ("table", "unrolled", "hybrid")
 RUNTIME_HEADER = "fg_runtime.h"
 SEGMENT_HEADER = "fg_segment.h"  # runtime update-blob loader, for firmware that accepts updates
 LOADER_FILES = ("fg_sha512.h",)  # used by fg_segment.h, copied from templates/c
+RESERVED_SUFFIXES = ("_trust", "_blobs")  # NAME_trust.h, NAME_blobs/: no model may be called m_trust or m_blobs
 MONOCYPHER_FILES = {"monocypher.c": "monocypher.c", "monocypher.h": "monocypher.h",
                     "LICENSE.txt": "monocypher_LICENSE.txt"}  # vendored file -> exported name
 _IDENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -103,6 +104,13 @@ def validate_name(name: str) -> str:
                           "choose another --name")
     if name.lower().startswith("fg_") or name.startswith("_"):
         raise ExportError(f"model name {name!r}: the prefixes 'fg_' and '_' are reserved (runtime, C library)")
+    shipped = {Path(f).stem.lower() for f in (RUNTIME_HEADER, SEGMENT_HEADER, *LOADER_FILES, *MONOCYPHER_FILES.values())}
+    if name.lower() in shipped or name.lower().startswith("monocypher"):
+        raise ExportError(f"model name {name!r} is the stem of a file the export ships ({', '.join(sorted(shipped))}); "
+                          "choose another --name")
+    if any(name.lower().endswith(suffix) for suffix in RESERVED_SUFFIXES):
+        raise ExportError(f"model name {name!r} ends in {', '.join(RESERVED_SUFFIXES)}: another model's generated files "
+                          "have that form (m_trust.h, m_blobs/); choose another --name")
     return name
 
 
@@ -277,6 +285,8 @@ def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, 
 
 def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes | None) -> dict[str, str]:
     """The update-blob loader next to the model: fg_segment.h + fg_sha512.h, Monocypher, NAME_trust.h."""
+    if public_key is not None:
+        check_public_key(public_key, "the key NAME_trust.h would trust")
     mono = monocypher_dir()
     files = {f: (runtime_dir() / f).read_text() for f in (SEGMENT_HEADER, *LOADER_FILES)}
     files.update({out: (mono / src).read_text(encoding="utf-8") for src, out in MONOCYPHER_FILES.items()})
@@ -395,13 +405,14 @@ def security_counter_of(model: Any, override: int | None = None) -> int:
 def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: str = "table", blobs: bool = False,
            pipeline: dict[str, Any] | None = None, key: Any = None, security_counter: int | None = None,
            place: str = "flash", extra_manifest: Mapping[str, Any] | None = None,
-           **quantize_kwargs: Any) -> ExportResult:
+           device_id: bytes | None = None, device_class: int = 0, **quantize_kwargs: Any) -> ExportResult:
     """Quantize ``model`` (our HybridForestRegressor, a fitted sklearn forest/tree, a list of them, or a
     FixedPointForest) and write the C model to ``out_dir`` with ``walk`` ("table", "unrolled" or
     "hybrid"); ``blobs=True`` adds one update blob per update segment in ``NAME_blobs/`` to the set,
     signed with ``key`` (a :class:`forestgen.update.signing.SigningKey`, whose public key NAME_trust.h then
     trusts; None: unsigned dev blobs) under the raw counter ``security_counter`` (default:
-    :func:`security_counter_of`, the model's release << 16).
+    :func:`security_counter_of`, the model's release << 16), for the unit ``device_id`` (16 bytes, needed
+    with ``blobs``: its provisioning record's id) of class ``device_class`` (0: any).
     ``quantize_kwargs`` go to :func:`quantize` (``X_train`` or ``input_frac_bits`` are
     needed when the model carries no training range). The manifest's ``feature_pipeline`` is
     ``pipeline``, else that of a loaded model file (``model.model_info_``), else null. ``place``:
@@ -419,9 +430,12 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     if blobs:
         from ..update.blob import blob_files
 
+        if device_id is None:
+            raise ExportError("update blobs name the unit they are for: pass its device id (forestgen provision)")
         counter = security_counter_of(model) if security_counter is None else int(security_counter)
         extra = {f"{name}_blobs/{fname}": data
-                 for fname, data in blob_files(fp, key=key, security_counter=counter).items()}
+                 for fname, data in blob_files(fp, key=key, security_counter=counter, device_id=device_id,
+                                               device_class=device_class).items()}
     result = export_forest(fp, out, name, walk, extra_files=extra, pipeline=pipeline,
                            public_key=None if key is None else key.public_key, place=place,
                            extra_manifest=extra_manifest)
@@ -561,6 +575,47 @@ def _same_tables(a: SegmentTables, b: SegmentTables) -> bool:
 
 
 _TABLE = re.compile(r"static (?:const )?(uint32_t|int16_t) (\w+)_seg(\d+)_(nodes|roots|leaves)\[(\d+)\] = \{([^}]*)\};")
+
+
+_TRUSTED_KEY = re.compile(r"static const uint8_t (\w+)_trusted_key\[32\] = \{([^}]*)\};")
+_NO_KEY = re.compile(r"#define (\w+)_TRUSTED_KEY \(\(const uint8_t \*\)0\)")
+
+
+def export_trust(export_dir: str | os.PathLike, name: str | None = None) -> bytes | None:
+    """The Ed25519 key an export's update loader trusts (None: none): the key of ``NAME_trust.h``, the
+    header the firmware compiles, which must equal the manifest's ``trust.public_key`` (ExportError when
+    they differ, a field has the wrong type, or the key is not one a device accepts)."""
+    with set_lock(export_dir):
+        manifest = _read_manifest(Path(export_dir), name)
+        name = manifest["name"]
+        path = Path(export_dir) / f"{name}_trust.h"
+        try:
+            text = read_bounded(path, 1 << 20, "trust header", ExportError).decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ExportError(f"cannot read {path}: {exc}") from exc
+    trust = manifest.get("trust")
+    listed = trust.get("public_key") if isinstance(trust, dict) else None
+    if trust is not None and not isinstance(trust, dict) or \
+            (listed is not None and not (isinstance(listed, str) and re.fullmatch(r"[0-9a-f]{64}", listed))):
+        raise ExportError(f"{name}.json: trust.public_key must be 64 hex digits or null; re-export")
+    m, none = _TRUSTED_KEY.search(text), _NO_KEY.search(text)
+    if m is not None and m.group(1) == name:
+        try:
+            header_key: bytes | None = bytes(int(v.strip().rstrip("u"), 0) for v in m.group(2).split(",") if v.strip())
+        except ValueError:
+            header_key = b""
+        if len(header_key or b"") != 32:
+            raise ExportError(f"{path}: the trusted key is not 32 bytes; re-export")
+    elif none is not None and none.group(1) == name:
+        header_key = None
+    else:
+        raise ExportError(f"{path} names no trusted key of model {name!r}; re-export")
+    manifest_key = None if listed is None else bytes.fromhex(listed)
+    if manifest_key != header_key:
+        raise ExportError(f"{name}.json trusts key {manifest_key.hex()[:16] if manifest_key else 'none'} but "
+                          f"{name}_trust.h, which the firmware compiles, trusts "
+                          f"{header_key.hex()[:16] if header_key else 'none'}: re-export the folder")
+    return None if header_key is None else check_public_key(header_key, f"the key of {path}")
 
 
 def load_export(export_dir: str | os.PathLike, name: str | None = None) -> FixedPointForest:

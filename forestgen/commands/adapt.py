@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -83,6 +84,10 @@ def run(args: argparse.Namespace) -> int:
     from .train import check_out_path
 
     check_out_path(args.out)
+    if args.out.exists() and args.model.exists() and os.path.samefile(args.out, args.model):
+        from ..core.errors import OutputError
+
+        raise OutputError(f"--out {args.out} is the input model: write the adapted model to another file")
     model = load_model(args.model)
     if args.policy:
         model.set_params(policy=policy_from_spec(args.policy))

@@ -1,17 +1,21 @@
-"""``forestgen device --flash FILE install BLOB | confirm | reboot | status``: a host device
+"""``forestgen device --flash FILE install BLOB | rotate RECORD | confirm | reboot | status``: a host device
 simulator on the real C loader (``firmware_sim/ab`` + ``fg_segment.h``, via cffi).
 
 FILE keeps the simulated device between calls: its "ROM" (the base model of an export folder,
-its trusted Ed25519 key, dev or production loader, flash geometry) and its flash. RAM does not
-survive a process, so FILE also keeps the flash as it was at the last boot plus the successful
-install/confirm calls since, which every call replays on the real loader before its own action
-(the loader is deterministic); ``reboot`` starts a new session from the current flash.
+its root Ed25519 key, dev or production loader, flash geometry), its provisioning area (the record of
+``forestgen provision``, or none), its OTP floor area if it has one, and its flash. RAM does not
+survive a process, so FILE also keeps the flash (and OTP) as they were at the last boot plus the
+successful install/rotate/confirm calls since, which every call replays on the real loader before its
+own action (the loader is deterministic); ``reboot`` starts a new session from the current flash.
+FILE is checked before anything runs (schema, types, sizes, geometry): a damaged or edited file is one
+line and exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import base64
+import binascii
 import json
 import zlib
 from pathlib import Path
@@ -20,19 +24,28 @@ from typing import Any
 from ..core import options
 from ..core.errors import ForestgenError, ModelFormatError
 
-HELP = ("simulated device on the real C update loader: install BLOB | confirm | reboot | status, "
+HELP = ("simulated device on the real C update loader: install BLOB | rotate RECORD | confirm | reboot | status, "
         "state kept in --flash FILE")
 FORMAT = "forestgen-device-sim"
-VERSION = 1
+VERSION = 2
 BLOB_LIMIT = 64 << 20  # an update image never exceeds a slot (at most 64 sectors of 256 KiB)
 STATE_LIMIT = 256 << 20  # the flash (base64) plus the session's images
 RECORD_SIZE = 32  # FG_AB_RECORD_SIZE: a sector holds whole commit records
+MIN_SECTOR = 256  # a record sector holds a key-set record (5 slots), a commit record and one more
+ACTIONS = ("install", "rotate", "confirm", "reboot", "status")
 
 
 def _sector_size(text: str) -> int:
-    value = options.int_range(64, 1 << 18)(text)
+    value = options.int_range(MIN_SECTOR, 1 << 18)(text)
     if value % RECORD_SIZE:
         raise argparse.ArgumentTypeError(f"must be a multiple of {RECORD_SIZE} (whole commit records), got {value}")
+    return value
+
+
+def _otp_bytes(text: str) -> int:
+    value = options.int_range(0, 4096)(text)
+    if value % 8:
+        raise argparse.ArgumentTypeError(f"must be a multiple of 8 (one OTP floor entry each), got {value}")
     return value
 
 
@@ -41,44 +54,61 @@ class DeviceRefused(ForestgenError):
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", choices=("install", "confirm", "reboot", "status"))
-    p.add_argument("blob", nargs="?", type=Path, help="install: a blob (.fgsb) or an image of blobs back to back")
+    p.add_argument("action", choices=ACTIONS)
+    p.add_argument("blob", nargs="?", type=Path,
+                   help="install: a blob (.fgsb) or an image of blobs back to back; rotate: a key-rotation record")
     p.add_argument("--flash", type=Path, required=True, metavar="FILE", help="the device's state file (created if missing)")
     p.add_argument("--base", type=Path, default=None, metavar="DIR",
                    help="export folder of the base model (forestgen export); needed to create FILE")
     p.add_argument("--name", default=None, help="model name in --base (default: the only one)")
     p.add_argument("--pubkey", type=Path, default=None, metavar="KEY.pub",
-                   help="trusted Ed25519 key (default: the one in --base's NAME_trust.h / manifest)")
+                   help="root Ed25519 key (default: the one of --base's NAME_trust.h, checked against its manifest)")
+    p.add_argument("--provision", type=Path, default=None, metavar="UNIT.fgpr",
+                   help="with --base: the unit's provisioning record (forestgen provision); without it the unit "
+                        "refuses every update (ERR_DEVICE)")
     p.add_argument("--dev", action="store_true", help="with --base: a -DFG_ALLOW_UNSIGNED_DEV loader (accepts unsigned blobs)")
-    p.add_argument("--sector-size", type=_sector_size, default=16384,
-                   help="with --base: flash erase sector bytes (64 .. 256 KiB)")
-    p.add_argument("--slot-sectors", type=options.int_range(1, 64), default=8,
-                   help="with --base: sectors per update slot (1 .. 64)")
+    p.add_argument("--sector-size", type=_sector_size, default=None,
+                   help=f"with --base: flash erase sector bytes ({MIN_SECTOR} .. 256 KiB; default 16384)")
+    p.add_argument("--slot-sectors", type=options.int_range(1, 64), default=None,
+                   help="with --base: sectors per update slot (1 .. 64; default 8)")
+    p.add_argument("--otp-bytes", type=_otp_bytes, default=None,
+                   help="with --base: bytes of an OTP floor area (0 .. 4096, 8 per entry; default 0: none)")
 
 
 def _b64(data: bytes) -> str:
     return base64.b64encode(zlib.compress(data, 6)).decode("ascii")
 
 
-def _unb64(text: str) -> bytes:
-    return zlib.decompress(base64.b64decode(text))
+def _unb64(text: Any, what: str, size: int | None = None, limit: int = STATE_LIMIT) -> bytes:
+    """Decoded bytes of a state-file field (ModelFormatError if it is not base64 of zlib data of ``size``)."""
+    if not isinstance(text, str):
+        raise ModelFormatError(f"device file: {what} must be a base64 string")
+    try:
+        d = zlib.decompressobj()
+        data = d.decompress(base64.b64decode(text.encode("ascii"), validate=True), limit + 1)
+    except (binascii.Error, zlib.error, ValueError) as exc:
+        raise ModelFormatError(f"device file: {what} is not base64 of zlib data ({exc})") from None
+    if len(data) > limit or d.unconsumed_tail:
+        raise ModelFormatError(f"device file: {what} is larger than {limit} bytes")
+    if size is not None and len(data) != size:
+        raise ModelFormatError(f"device file: {what} holds {len(data)} bytes, its geometry says {size}")
+    return data
 
 
 def _new_state(args: argparse.Namespace) -> dict[str, Any]:
     import numpy as np
 
-    from ..codegen.export import load_export, read_manifest
+    from ..codegen.export import export_trust, load_export
     from ..update.abslots import FlashGeometry
+    from ..update.provision import load_record
     from ..update.signing import load_public_key
 
     if args.base is None:
         raise ForestgenError(f"{args.flash} does not exist yet: pass --base DIR (an export folder) to create the device")
     fp = load_export(args.base, args.name)
-    key = load_public_key(args.pubkey) if args.pubkey is not None else None
-    manifest_key = (read_manifest(args.base, args.name).get("trust") or {}).get("public_key")
-    if key is None and manifest_key:
-        key = bytes.fromhex(manifest_key)
-    geometry = FlashGeometry(args.sector_size, 8, args.slot_sectors)
+    key = load_public_key(args.pubkey) if args.pubkey is not None else export_trust(args.base, args.name)
+    area = load_record(args.provision).record() if args.provision is not None else b""
+    geometry = FlashGeometry(args.sector_size or 16384, 8, args.slot_sectors or 8, otp_size=args.otp_bytes or 0)
     base = fp.segments[0]
     return {
         "format": FORMAT, "version": VERSION, "export": str(args.base),
@@ -86,15 +116,34 @@ def _new_state(args: argparse.Namespace) -> dict[str, Any]:
                 "leaf_frac_bits": int(fp.leaf_frac_bits), "feature_names": list(fp.feature_names)},
         "base": {"nodes": _b64(np.asarray(base.nodes, "<u4").tobytes()), "roots": _b64(np.asarray(base.roots, "<u4").tobytes()),
                  "n_trees": int(base.n_trees), "weight": int(base.weight)},
-        "public_key": None if key is None else key.hex(), "dev": bool(args.dev),
+        "public_key": None if key is None else key.hex(), "dev": bool(args.dev), "provision": _b64(area),
         "geometry": {"sector_size": geometry.sector_size, "prog_unit": geometry.prog_unit,
-                     "slot_sectors": geometry.slot_sectors},
-        "flash_at_boot": _b64(b"\xff" * geometry.size), "session": [],
+                     "slot_sectors": geometry.slot_sectors, "otp_size": geometry.otp_size},
+        "flash_at_boot": _b64(b"\xff" * geometry.size), "otp_at_boot": _b64(b"\xff" * geometry.otp_size),
+        "session": [],
     }
 
 
+def _field(d: Any, key: str, kind: type | tuple, what: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise ModelFormatError(f"device file: {what} is missing {key!r}")
+    v = d[key]
+    if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+        raise ModelFormatError(f"device file: {what}.{key} has the wrong type ({type(v).__name__})")
+    return v
+
+
+def _int(d: Any, key: str, lo: int, hi: int, what: str) -> int:
+    v = _field(d, key, int, what)
+    if isinstance(v, bool) or not lo <= v <= hi:
+        raise ModelFormatError(f"device file: {what}.{key} = {v} is outside {lo}..{hi}")
+    return v
+
+
 def _load_state(path: Path) -> dict[str, Any]:
+    """The device file, checked field by field (schema, types, sizes, geometry)."""
     from ..core.outputs import read_bounded
+    from ..update.abslots import FlashGeometry
 
     raw = read_bounded(path, STATE_LIMIT, "device file", ModelFormatError)
     try:
@@ -103,7 +152,55 @@ def _load_state(path: Path) -> dict[str, Any]:
         raise ModelFormatError(f"cannot read device file {path}: {exc}") from exc
     if not isinstance(state, dict) or state.get("format") != FORMAT or state.get("version") != VERSION:
         raise ModelFormatError(f"{path} is not a forestgen device file (format {FORMAT} v{VERSION})")
+    g = _field(state, "geometry", dict, "the file")
+    geometry = FlashGeometry(sector_size=_int(g, "sector_size", MIN_SECTOR, 1 << 18, "geometry"),
+                             prog_unit=_int(g, "prog_unit", 8, 8, "geometry"),
+                             slot_sectors=_int(g, "slot_sectors", 1, 64, "geometry"),
+                             otp_size=_int(g, "otp_size", 0, 4096, "geometry"))
+    if geometry.sector_size % RECORD_SIZE or geometry.otp_size % 8:
+        raise ModelFormatError("device file: geometry.sector_size must hold whole records, otp_size whole entries")
+    a = _field(state, "abi", dict, "the file")
+    n = _int(a, "n_features", 1, 16, "abi")
+    bits = _field(a, "input_frac_bits", list, "abi")
+    names = _field(a, "feature_names", list, "abi")
+    if len(bits) != n or not all(isinstance(b, int) and 0 <= b <= 15 for b in bits) \
+            or not all(isinstance(x, str) for x in names) or len(names) not in (0, n):
+        raise ModelFormatError("device file: abi.input_frac_bits / feature_names do not fit n_features")
+    _int(a, "leaf_frac_bits", 0, 15, "abi")
+    b = _field(state, "base", dict, "the file")
+    n_trees = _int(b, "n_trees", 1, 0xFFFF, "base")
+    _int(b, "weight", 1, 0xFFFF, "base")
+    nodes, roots = _unb64(b.get("nodes"), "base.nodes"), _unb64(b.get("roots"), "base.roots")
+    if not nodes or len(nodes) % 4 or len(roots) != 4 * n_trees:
+        raise ModelFormatError("device file: base.nodes / base.roots are not the node words and roots of n_trees trees")
+    key = state.get("public_key")
+    if key is not None and not (isinstance(key, str) and len(key) == 64 and all(c in "0123456789abcdef" for c in key)):
+        raise ModelFormatError("device file: public_key must be 64 hex digits or null")
+    _field(state, "dev", bool, "the file")
+    _unb64(state.get("provision"), "provision", limit=4096)
+    _unb64(state.get("flash_at_boot"), "flash_at_boot", geometry.size)
+    _unb64(state.get("otp_at_boot"), "otp_at_boot", geometry.otp_size)
+    session = _field(state, "session", list, "the file")
+    for op in session:
+        kind = _field(op, "op", str, "a session entry")
+        if kind not in ("install", "rotate", "confirm"):
+            raise ModelFormatError(f"device file: unknown session operation {kind!r}")
+        if kind != "confirm":
+            _unb64(op.get("data"), f"session {kind}", limit=BLOB_LIMIT)
     return state
+
+
+def _check_same_rom(args: argparse.Namespace, state: dict[str, Any]) -> None:
+    """Options that describe the device's ROM only create it: on an existing FILE they must not differ."""
+    g = state["geometry"]
+    for opt, value, have in (("--sector-size", args.sector_size, g["sector_size"]),
+                             ("--slot-sectors", args.slot_sectors, g["slot_sectors"]),
+                             ("--otp-bytes", args.otp_bytes, g["otp_size"])):
+        if value is not None and value != have:
+            raise ModelFormatError(f"{args.flash} is a device with {opt} {have}: its geometry cannot change "
+                                   f"(a new FILE for another device)")
+    if args.provision is not None or args.dev or args.pubkey is not None:
+        raise ModelFormatError(f"{args.flash} exists: --provision, --pubkey and --dev only create a device")
 
 
 def _device(state: dict[str, Any]):
@@ -111,18 +208,29 @@ def _device(state: dict[str, Any]):
 
     from ..fixed.fixedpoint import FixedSegment
     from ..update.abslots import AbDevice, FlashGeometry
-    from ..update.blob import BaseAbi
+    from ..update.blob import BaseAbi, Status
 
     a, b = state["abi"], state["base"]
     abi = BaseAbi(a["n_features"], tuple(a["input_frac_bits"]), a["leaf_frac_bits"], tuple(a["feature_names"]))
-    base = FixedSegment(np.frombuffer(_unb64(b["nodes"]), "<u4").copy(), np.frombuffer(_unb64(b["roots"]), "<u4").copy(),
-                        b["n_trees"], b["weight"], "base")
+    base = FixedSegment(np.frombuffer(_unb64(b["nodes"], "base.nodes"), "<u4").copy(),
+                        np.frombuffer(_unb64(b["roots"], "base.roots"), "<u4").copy(), b["n_trees"], b["weight"], "base")
     key = bytes.fromhex(state["public_key"]) if state["public_key"] else None
-    dev = AbDevice([base], abi, geometry=FlashGeometry(**state["geometry"]), public_key=key, dev=state["dev"])
-    dev.restore_flash(_unb64(state["flash_at_boot"]))
-    dev.boot()
+    geometry = FlashGeometry(**state["geometry"])
+    try:
+        dev = AbDevice([base], abi, geometry=geometry, public_key=key, dev=state["dev"],
+                       provision=_unb64(state["provision"], "provision", limit=4096) or None)
+    except (ValueError, OverflowError) as exc:  # a base table the loader structures cannot hold
+        raise ModelFormatError(f"device file: the base model does not load ({exc})") from None
+    dev.restore_flash(_unb64(state["flash_at_boot"], "flash_at_boot", geometry.size))
+    dev.restore_otp(_unb64(state["otp_at_boot"], "otp_at_boot", geometry.otp_size))
+    st = dev.boot()
+    if st != Status.OK:
+        raise DeviceRefused(f"{_status_name(dev, st)}: the device does not boot with this file's ROM and geometry")
     for op in state["session"]:  # replay this power-on session (only calls that succeeded are kept)
-        st = dev.install(_unb64(op["image"])) if op["op"] == "install" else dev.confirm()
+        if op["op"] == "confirm":
+            st = dev.confirm()
+        else:
+            st = (dev.install if op["op"] == "install" else dev.rotate)(_unb64(op["data"], "session", limit=BLOB_LIMIT))
         if st != 0:
             raise ModelFormatError(f"replaying the device session failed ({st.name}): the device file is inconsistent")
     return dev
@@ -133,17 +241,22 @@ def _status_name(dev: Any, status: int) -> str:
 
 
 def describe(dev: Any) -> list[str]:
-    """Slot states and the running model, as printed by the command."""
+    """Slot states, the running model, the unit and its keys, as printed by the command."""
     from ..update.abslots import STATE_NAMES
 
     st = dev.state
     active = "base model only" if st["slot"] < 0 else (
         f"slot {st['slot']} (record {st['record_seq']}, security counter {st['security_counter']}, "
         f"{'TRIAL: confirm or reboot' if st['trial'] else 'confirmed'})")
+    trust = dev.trust
+    unit = (f"unit {trust.device_id.hex()}, device class {trust.device_class}" if trust.device_id else
+            f"NOT PROVISIONED ({_status_name(dev, dev.provision_status)}): every update is refused")
     lines = [f"running: {active}; {st['n_segments']} segment(s), W = {st['total_weight']}",
-             f"boot: {st['boot'].name}; highest confirmed security counter {st['security_floor']}; "
-             f"last refused: {_status_name(dev, st['last_error'])}"]
-    records = dev.records()
+             f"boot: {st['boot'].name}; highest confirmed security counter {st['security_floor']}"
+             + (f" (OTP floor {st['otp_floor']})" if dev.geometry.otp_size else "")
+             + f"; last refused: {_status_name(dev, st['last_error'])}",
+             f"{unit}; trusted keys {dev.keyset.describe()}"]
+    records = [r for r in dev.records() if r["kind"] == "commit"]
     for slot in (0, 1):
         mine = [r for r in records if r["slot"] == slot]
         if not mine:
@@ -157,28 +270,34 @@ def describe(dev: Any) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..core.outputs import write_atomic
+    from ..core.outputs import check_output, read_bounded, write_atomic
 
-    if (args.action == "install") != (args.blob is not None):
-        raise ForestgenError("install takes one BLOB; confirm, reboot and status take none")
-    state = _load_state(args.flash) if args.flash.exists() else _new_state(args)
+    if (args.action in ("install", "rotate")) != (args.blob is not None):
+        raise ForestgenError("install and rotate take one file; confirm, reboot and status take none")
+    if args.flash.exists():
+        state = _load_state(args.flash)
+        _check_same_rom(args, state)
+    else:
+        state = _new_state(args)
+    check_output(args.flash)
+    data = read_bounded(args.blob, BLOB_LIMIT, "blob" if args.action == "install" else "key-rotation record",
+                        ModelFormatError) if args.blob is not None else b""
     dev = _device(state)
     status = 0
-    if args.action == "install":
-        from ..core.outputs import read_bounded
-
-        image = read_bounded(args.blob, BLOB_LIMIT, "blob", ModelFormatError)
-        status = dev.install(image)
+    if args.action in ("install", "rotate"):
+        status = dev.install(data) if args.action == "install" else dev.rotate(data)
         if status == 0:
-            state["session"].append({"op": "install", "image": _b64(image)})
+            state["session"].append({"op": args.action, "data": _b64(data)})
     elif args.action == "confirm":
         status = dev.confirm()
         if status == 0:
             state["session"].append({"op": "confirm"})
     elif args.action == "reboot":
-        state["flash_at_boot"], state["session"] = _b64(dev.flash_image()), []
-        dev.boot()
-    write_atomic(args.flash, (json.dumps(state) + "\n").encode())
+        state["flash_at_boot"], state["otp_at_boot"], state["session"] = \
+            _b64(dev.flash_image()), _b64(dev.otp_image()), []
+        status = dev.boot()
+    if args.action != "reboot" or status == 0:
+        write_atomic(args.flash, (json.dumps(state) + "\n").encode())
     for line in describe(dev):
         print(line)
     if status != 0:

@@ -28,9 +28,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(~5x faster on the M4, ~7.5 B/node); hybrid: base unrolled, update segments as tables "
                         "(default: table; sizes and cycles: forestgen target DIR); auto: build and emulate every "
                         "walk/placement on the M4 and keep the fastest within --flash-budget-kb and --latency-us")
-    p.add_argument("--flash-budget-kb", type=float, default=None,
+    p.add_argument("--flash-budget-kb", type=options.float_range(0.0, 1e6, lo_open=True), default=None,
                    help="--walk auto: model flash budget in KiB (default: the previous manifest's, else 256)")
-    p.add_argument("--latency-us", type=float, default=None,
+    p.add_argument("--latency-us", type=options.float_range(0.0, 1e6, lo_open=True), default=None,
                    help="--walk auto: µs per call with flash wait states at 168 MHz (default: the previous "
                         "manifest's, else 200 = 20 %% of a 1 kHz tick)")
     p.add_argument("--allow-collapse", action="store_true",
@@ -51,6 +51,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sign", type=Path, default=None, metavar="KEY.pem",
                    help="Ed25519 private key (forestgen keygen): sign every blob and make NAME_trust.h trust its "
                         "public key (without: unsigned blobs, accepted only by -DFG_ALLOW_UNSIGNED_DEV builds)")
+    p.add_argument("--device-id", default=None, metavar="HEX",
+                   help="with --blob: the unit the release is for (32 hex digits: forestgen provision prints it); "
+                        "a device refuses another unit's release")
+    p.add_argument("--device-class", type=options.int_range(0, 2**32 - 1), default=0, metavar="N",
+                   help="with --blob: also bind the release to this device class (0, the default: any class)")
     p.add_argument("--security-counter", type=int, default=None, metavar="N",
                    help="release number N (1..65535) of the blobs: their anti-rollback counter is N << 16, the low "
                         "half being the device's own fits (default: the number of updates in the model's "
@@ -84,9 +89,31 @@ def walk_summary(fp: Any, walk: str, name: str) -> str:
             f"{name}_segments only with -D{name.upper()}_WITH_SEGMENTS (+{fp.table_bytes - resident} B)")
 
 
-def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None) -> tuple[str, str, str, dict]:
+def previous_budget(args: argparse.Namespace) -> dict:
+    """``--walk auto``'s budget of the previous export in ``--out`` (its manifest's ``walk_choice.budget``);
+    ExportError (one line) on a stale field of the wrong type."""
+    from ..core.errors import ExportError
+
+    previous: Any = {}
+    try:
+        previous = (json.loads((args.out / f"{args.name}.json").read_text(encoding="utf-8")).get("walk_choice")
+                    or {}).get("budget") or {}
+    except (OSError, ValueError, AttributeError):
+        previous = {}
+    if not isinstance(previous, dict):
+        previous = {}
+    for field in ("flash_bytes", "latency_us", "ram_kib"):
+        v = previous.get(field)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1e12):
+            raise ExportError(f"{args.out / (args.name + '.json')}: walk_choice.budget.{field} = {v!r} is not a "
+                              "positive number; pass the budget on the command line or remove the stale folder")
+    return previous
+
+
+def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None,
+              previous: dict) -> tuple[str, str, str, dict]:
     """``--walk auto``: measure the candidates (forestgen.target.autowalk) on real rows, print the choice, return
-    (walk, place, layout, manifest fields); BudgetError when nothing fits."""
+    (walk, place, layout, manifest fields); BudgetError when nothing fits. ``previous``: :func:`previous_budget`."""
     import numpy as np
 
     from ..codegen.export import model_metadata
@@ -95,12 +122,6 @@ def auto_walk(args: argparse.Namespace, model: Any, frac_bits: list[int] | None)
     from ..target.autowalk import WalkBudget, choose_walk
     from ..target.measure import real_rows
 
-    previous: dict = {}
-    try:
-        previous = (json.loads((args.out / f"{args.name}.json").read_text(encoding="utf-8")).get("walk_choice")
-                    or {}).get("budget") or {}
-    except (OSError, ValueError, AttributeError):
-        previous = {}
     mode, _, kib = str(args.place).partition(":")
     budget = WalkBudget(
         flash_bytes=int(1024 * (args.flash_budget_kb if args.flash_budget_kb is not None else
@@ -126,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
     from ..core.errors import ExportError
     from ..core.outputs import check_set_dir
     from ..forest.modelio import check_device_pipeline, load_model
+    from ..update.provision import parse_device_id
     from ..update.signing import load_signing_key
 
     validate_name(args.name)
@@ -133,15 +155,22 @@ def run(args: argparse.Namespace) -> int:
     key = load_signing_key(args.sign) if args.sign is not None else None
     if args.security_counter is not None and not args.blob:
         raise ExportError("--security-counter needs --blob (it is the counter of the blobs)")
+    if (args.device_id is not None or args.device_class) and not args.blob:
+        raise ExportError("--device-id and --device-class need --blob (they name the unit of the blobs)")
+    if args.blob and args.device_id is None:
+        raise ExportError("--blob needs --device-id HEX: a release names the unit it is for (forestgen provision)")
+    device_id = parse_device_id(args.device_id) if args.device_id is not None else None
     check_set_dir(args.out, [f"{args.name}.h", f"{args.name}.c", f"{args.name}.json"]
                   + ([f"{args.name}_blobs/x"] if args.blob else []))
+    previous = previous_budget(args) if args.walk == "auto" else {}
     model = load_model(args.model)
     check_device_pipeline(model.model_info_.get("feature_pipeline"), f"model {args.model}", args.allow_zero_phase)
     counter = security_counter_of(model, args.security_counter) if args.blob else None
     walk, place, layout, extra = args.walk, args.place, args.layout, None
     if walk == "auto":
-        walk, place, layout, extra = auto_walk(args, model, frac_bits)
+        walk, place, layout, extra = auto_walk(args, model, frac_bits, previous)
     result = export(model, args.out, name=args.name, walk=walk, blobs=args.blob, key=key, security_counter=counter,
+                    device_id=device_id, device_class=args.device_class,
                     place=place, extra_manifest=extra, layout=layout,
                     input_frac_bits=frac_bits, headroom=args.headroom,
                     leaf_frac_bits=args.leaf_frac_bits, allow_collapse=args.allow_collapse, **model_metadata(model))
@@ -166,4 +195,6 @@ def run(args: argparse.Namespace) -> int:
         signed = f"signed (Ed25519, key id {key.key_id.hex()})" if key else \
             "UNSIGNED (accepted only by firmware built with -DFG_ALLOW_UNSIGNED_DEV)"
         print(f"update blobs ({args.name}_blobs/): {signed}, security counter {counter} = release {counter >> 16} << 16 (from {source})")
+        print(f"  for unit {device_id.hex()}" + (f", device class {args.device_class}" if args.device_class else
+                                                  " (any device class)") + ": no other unit installs them")
     return 0

@@ -48,21 +48,29 @@ def _step(title: str, argv: list[str], expect: int = 0) -> None:
 
 
 def _deliver_signed_update(model: Path, out: Path) -> None:
-    """Step 2f: the clinic signs the update segment and a (simulated) device running the real C
-    loader installs it, confirms it, reboots, and refuses the same blob again (anti-rollback)."""
+    """Step 2f: the unit is provisioned (its id and board key, for its own provisioning area), the clinic
+    signs the update segment as a release for that unit, and a (simulated) device running the real C
+    loader installs it, confirms it, reboots, and refuses the same release again (anti-rollback)."""
     from ..study.report import make_dir
+    from ..update.provision import load_record
 
-    key, release = out / "keys" / "clinic", out / "release"
+    key, release, unit = out / "keys" / "clinic", out / "release", out / "device" / "unit"
     flash, blob = out / "device" / "flash.json", release / "ankle_blobs" / "segment_0001.fgsb"
     make_dir(key.parent)
     make_dir(flash.parent)
-    flash.unlink(missing_ok=True)  # a new device each run
-    _step("2f. the clinic's Ed25519 signing key (a demo key: a clinic keeps its own off the device)",
-          ["keygen", "--out", str(key), "--force"])
-    _step("2f. the release: the export with its update segment as a signed blob (the device trusts this key)",
-          ["export", str(model), "--out", str(release), "--name", "ankle", "--blob", "--sign", f"{key}.pem"])
+    for stale in (flash, unit.with_name("unit.fgpr"), key.with_name("clinic.pem"), key.with_name("clinic.pub")):
+        stale.unlink(missing_ok=True)  # a new unit and a new demo key each run
+    _step("2f. provision the unit: its device id and secret board key (a demo: a factory writes them into OTP)",
+          ["provision", "--out", str(unit)])
+    device_id = load_record(unit.with_name("unit.fgpr")).device_id.hex()
+    _step("2f. the clinic's Ed25519 signing key (a demo key of this run: a clinic keeps its own off the device)",
+          ["keygen", "--out", str(key)])
+    _step("2f. the release for this unit: the export with its update segment as a signed blob (the device trusts this key)",
+          ["export", str(model), "--out", str(release), "--name", "ankle", "--blob", "--sign", f"{key}.pem",
+           "--device-id", device_id])
     dev = ["device", "--flash", str(flash)]
-    _step("2f. install the signed update on the device (A/B slot, trial)", [*dev, "--base", str(release), "install", str(blob)])
+    _step("2f. install the signed update on the device (A/B slot, trial)",
+          [*dev, "--base", str(release), "--provision", str(unit.with_name("unit.fgpr")), "install", str(blob)])
     _step("2f. confirm the trial", [*dev, "confirm"])
     _step("2f. reboot", [*dev, "reboot"])
     _step("2f. replay the same blob after the reboot (anti-rollback)", [*dev, "install", str(blob)], expect=2)

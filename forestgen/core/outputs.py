@@ -147,6 +147,24 @@ def check_output(path: str | os.PathLike) -> Path:
     return path
 
 
+def check_stem(out: str | os.PathLike) -> Path:
+    """``out`` as the stem of files ``OUT.<suffix>`` a command writes (a key pair, a provisioning record):
+    OutputError when it is empty, ends in a separator, names an existing folder, device or symlink
+    (``--out /dev/full`` must not write ``/dev/full.pem``), lies in ``/dev`` or ``/proc``, or its folder is
+    missing."""
+    text = os.fspath(out)
+    base = Path(text)
+    if not text or text.endswith(os.sep) or base.name in ("", ".", ".."):
+        raise OutputError(f"--out {text!r} is not a file stem (give e.g. keys/clinic)")
+    if os.path.lexists(base) and (base.is_symlink() or not base.is_file()):
+        raise OutputError(f"--out {base} is an existing folder, device or link, not a file stem")
+    if not base.parent.is_dir():
+        raise OutputError(f"cannot write {base}.*: folder {base.parent} does not exist")
+    if any(base.parent.resolve().is_relative_to(d) for d in ("/dev", "/proc", "/sys")):
+        raise OutputError(f"--out {base}: {base.parent} is a system folder, not a place for files")
+    return base
+
+
 def check_output_dir(folder: str | os.PathLike) -> Path:
     """Fail now (OutputError) if ``folder`` cannot be created or written (probe file in it or in its
     nearest existing ancestor, which ``mkdir -p`` would write)."""
@@ -164,6 +182,8 @@ def check_output_dir(folder: str | os.PathLike) -> Path:
 
 # ---------------------------------------------------------------------- export sets
 def _set_dir(out_dir: str | os.PathLike) -> Path:
+    if os.path.islink(out_dir):
+        raise OutputError(f"--out {out_dir} is a symbolic link; give the folder itself (an export never follows a link)")
     out = Path(os.path.realpath(out_dir))
     if out.exists() and not out.is_dir():
         raise OutputError(f"--out {out_dir} exists and is not a folder; give a folder path")

@@ -1,8 +1,9 @@
 """The device personalises itself: the Python specification of ``firmware_sim/fg_personalise.c``
 (docs/personalise.md). Same heel-strike detector, cycle buffer, integer resampling, gates, fit
 (:func:`forestgen.fit_segment_q`), self-tests, device-local blob (sig_kind 2,
-:func:`forestgen.update.blob.write_segment_blob` with ``local_key``), trial, confirm and rollback, so the
-C task and :class:`Personaliser` produce the same events, node words and blob bytes.
+:func:`forestgen.update.blob.write_segment_blob` with ``local_key``: the board key of the unit's
+provisioning record), trial, confirm and rollback, so the C task and :class:`Personaliser` produce the
+same events, node words and blob bytes.
 """
 
 from __future__ import annotations
@@ -25,17 +26,21 @@ from ..update.blob import (
     COUNTER_LOCAL_MASK,
     HEADER_OFFSETS,
     HEADER_SIZE,
+    LINK_SIZE,
+    SIG_ED25519,
     SIG_LOCAL,
     BaseAbi,
     LoaderLimits,
     Trust,
     base_identity,
+    link,
     read_header,
     seal_local,
     split_image,
     validate_image,
     write_segment_blob,
 )
+from ..update.provision import Provision
 from .features import device_features, quantize_sensors
 
 ROWS = 200
@@ -150,17 +155,22 @@ class _Ab:
     trial: bool = False
     floor: int = 0
     trial_counter: int = 0
+    running: int = 0  # security counter of the running image (0: the base alone)
+    confirmed_counter: int = 0
 
 
 class Personaliser:
-    """The task of ``fg_personalise.c`` on a base model (its segments, Q formats, ABI) and a board key.
+    """The task of ``fg_personalise.c`` on a base model (its segments, Q formats, ABI) and a provisioned
+    unit (its device id and board key: :class:`forestgen.update.provision.Provision`).
 
     Feed :meth:`sample` every tick and call :meth:`step` after it; the counters, events and
     blobs equal the C task's for the same inputs."""
 
     def __init__(self, cfg: PersonaliseConfig, base_segments: Sequence[Any], base_abi: BaseAbi,
-                 normative: np.ndarray, local_key: bytes, limits: LoaderLimits = LoaderLimits()) -> None:
-        self.cfg, self.abi, self.key, self.limits = cfg, base_abi, bytes(local_key), limits
+                 normative: np.ndarray, unit: Provision, limits: LoaderLimits = LoaderLimits()) -> None:
+        self.cfg, self.abi, self.unit, self.limits = cfg, base_abi, unit, limits
+        self.key = unit.board_key
+        self.clinic_key: bytes | None = None  # the root key the device trusts (install_clinic)
         self.normative = np.asarray(normative, dtype=np.int16).reshape(2, ROWS)
         self.base = [FixedSegment(np.asarray(s.nodes, np.uint32), np.asarray(s.roots, np.uint32), int(s.n_trees),
                                   int(s.weight)) for s in base_segments]
@@ -293,6 +303,7 @@ class Personaliser:
             if self.good < c.confirm_cycles:
                 return "good", info
             self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, self.ab.trial_counter
+            self.ab.confirmed_counter = self.ab.trial_counter
             self.confirmed += 1
             return "confirmed", info
         if c.r2_skip_q15 <= 32768:
@@ -304,8 +315,9 @@ class Personaliser:
 
     def _fit_install(self, X: np.ndarray, target: np.ndarray, info: dict[str, Any]) -> tuple[str, dict[str, Any]]:
         c = self.cfg
-        if self.ab.floor & COUNTER_LOCAL_MASK == COUNTER_LOCAL_MASK:
-            # the running release's local counters are used up: the next one is the clinic's
+        if self.ab.floor & COUNTER_LOCAL_MASK == COUNTER_LOCAL_MASK or self.ab.running < self.ab.floor:
+            # the running release's local counters are used up (the next one is the clinic's), or the
+            # running image is older than the floor (a fallback): sealing it would launder it
             self.failed += 1
             return "failed", dict(info, status="ROLLBACK")
         seg = self.fit(X, target, (c.seed + self.fitted) & 0xFFFFFFFF)
@@ -313,32 +325,45 @@ class Personaliser:
         rows = np.arange(N_TESTS) * (ROWS // N_TESTS)
         counter = self.ab.floor + 1
         # the image: the new segment first (seq 1; the device streams it into the slot, its header known
-        # last), then the running clinic segments and the local ones of the other band (re-sequenced,
-        # re-sealed with the board's key, self-tests on base + the new one + the carried ones)
+        # last), then the running clinic segments and the local ones of the other band (at their place in
+        # the new release, re-sealed with the board's key, self-tests on base + the new one + the carried ones)
         image = [(seg, self.band, X[rows])] + [a for a in self.ab.active
                                                if len(a) > 3 or a[1] not in (BAND_ANY, self.band)]
-        blobs = []
+        blobs, prev = [], bytes(LINK_SIZE)
         for k, a in enumerate(image):
             y = self._forest(image[: k + 1]).predict_q(a[2])
-            blobs.append(_reseal_local(a[3], k + 1, counter, y, self.key) if len(a) > 3 else
+            blobs.append(_reseal_local(a[3], k + 1, counter, y, self.key, len(image), prev) if len(a) > 3 else
                          write_segment_blob(a[0], self.abi, k + 1, security_counter=counter, base_id=self.base_id,
-                                            local_key=self.key, tests_x=a[2], tests_y=y, band=a[1]))
+                                            local_key=self.key, tests_x=a[2], tests_y=y, band=a[1],
+                                            device_id=self.unit.device_id, n_blobs=len(image), prev_sig=prev))
+            prev = link(blobs[-1])
         self.blobs.append(b"".join(blobs))
-        validate_image(self.blobs[-1], self.abi, self.limits, self.base,
-                       Trust(base_id=self.base_id, min_counter=counter, local_key=self.key))
-        self.ab.active, self.ab.trial, self.ab.trial_counter = image, True, counter
+        validate_image(self.blobs[-1], self.abi, self.limits, self.base, self.trust(counter))
+        self.ab.active, self.ab.trial, self.ab.trial_counter, self.ab.running = image, True, counter, counter
         self.installed += 1
         self.trial_band, self.good = self.band, 0
         return "installed", dict(info, segment=seg, image=self.blobs[-1])
 
+    def trust(self, min_counter: int) -> Trust:
+        """What the unit trusts: its base, device id and board key, the clinic's root key."""
+        return Trust(self.clinic_key, self.base_id, min_counter=min_counter, local_key=self.key,
+                     device_id=self.unit.device_id, device_class=self.unit.device_class)
+
     def install_clinic(self, image: bytes, public_key: bytes) -> None:
         """A clinic image (Ed25519-signed blobs) installed and confirmed on the device (``fg_ab_install`` +
         ``fg_ab_confirm``): it runs, raises the floor, and its segments are carried into local images."""
-        infos = validate_image(image, self.abi, self.limits, self.base,
-                               Trust(public_key, self.base_id, min_counter=self.ab.floor + 1, local_key=self.key))
+        self.clinic_key = bytes(public_key)
+        infos = validate_image(image, self.abi, self.limits, self.base, self.trust(self.ab.floor + 1))
         self.ab.active = [(FixedSegment(i.nodes, i.roots, i.n_trees, i.weight), int(i.header["band"]), i.tests_x, raw)
                           for i, raw in zip(infos, split_image(image))]
         self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, infos[0].security_counter
+        self.ab.running = self.ab.confirmed_counter = infos[0].security_counter
+
+    def fall_back(self, entries: list[tuple[Any, ...]], counter: int) -> None:
+        """The boot fell back to an older confirmed image (``entries``, its ``counter``; the newest one rotted):
+        it runs, the floor stays."""
+        self.ab.active, self.ab.confirmed, self.ab.trial = list(entries), list(entries), False
+        self.ab.running = self.ab.confirmed_counter = counter
 
     def fit(self, X: np.ndarray, target: np.ndarray, seed: int) -> FixedSegment:
         """The update of one cycle: ``fg_fit_segment`` (:func:`forestgen.fit_segment_q`) with the
@@ -350,7 +375,7 @@ class Personaliser:
                              weight=c.weight)
 
     def _rollback(self) -> None:
-        self.ab.active, self.ab.trial = list(self.ab.confirmed), False
+        self.ab.active, self.ab.trial, self.ab.running = list(self.ab.confirmed), False, self.ab.confirmed_counter
         self.rolled_back += 1
         self.good = 0
 
@@ -367,13 +392,19 @@ class Personaliser:
                 "failed": self.failed}
 
 
-def _reseal_local(blob: bytes, seq: int, counter: int, tests_y: np.ndarray, key: bytes) -> bytes:
+def _reseal_local(blob: bytes, seq: int, counter: int, tests_y: np.ndarray, key: bytes, n_blobs: int,
+                  prev: bytes) -> bytes:
     """A validated blob (a clinic one) carried into a local image as ``fg__pers_carry_one`` does: the same
-    bytes, sig_kind 2, seq and counter of the new image, its self-test outputs, sealed with the board key."""
+    bytes, sig_kind 2 with the clinic key's id as its origin, seq, counter, n_blobs and prev_sig of the new
+    image, its self-test outputs, sealed with the board key."""
     b = bytearray(blob)
     h = read_header(blob)
+    if h["sig_kind"] == SIG_ED25519:
+        b[HEADER_OFFSETS["origin_key_id"] : HEADER_OFFSETS["origin_key_id"] + 8] = h["key_id"]
     b[HEADER_OFFSETS["sig_kind"]] = SIG_LOCAL
     struct.pack_into("<II", b, HEADER_OFFSETS["seq"], seq, counter)
+    struct.pack_into("<H", b, HEADER_OFFSETS["n_blobs"], n_blobs)
+    b[HEADER_OFFSETS["prev_sig"] : HEADER_OFFSETS["prev_sig"] + LINK_SIZE] = prev
     off = HEADER_SIZE + h["payload_len"] + ((2 * h["n_tests"] * h["n_features"] + 3) & ~3)
     b[off : off + 4 * h["n_tests"]] = np.asarray(tests_y, dtype="<i4").tobytes()
     return seal_local(bytes(b), key)

@@ -22,6 +22,7 @@ from ..device.personalise import EVENTS, REASONS, PersonaliseConfig
 from ..update import abslots
 from ..update.abslots import AbDevice, FlashGeometry
 from ..update.blob import BaseAbi, LoaderLimits, Status
+from ..update.provision import Provision
 
 SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
 _CDEF = """
@@ -97,17 +98,18 @@ def load_lib() -> tuple[Any, Any]:
 
 
 class CPersonaliser:
-    """The C task on a simulated device (base model in ROM, A/B slots in flash, the board's local key)."""
+    """The C task on a simulated device (base model in ROM, A/B slots in flash, the unit's provisioning
+    record: its device id and board key; ``unit=None``: an unprovisioned unit, whose task refuses to start)."""
 
     def __init__(self, cfg: PersonaliseConfig, base_segments: Sequence[Any], base_abi: BaseAbi,
-                 normative: np.ndarray, local_key: bytes, limits: LoaderLimits = LoaderLimits(),
+                 normative: np.ndarray, unit: Provision | None, limits: LoaderLimits = LoaderLimits(),
                  geometry: FlashGeometry = FlashGeometry(sector_size=4096, slot_sectors=4),
                  public_key: bytes | None = None) -> None:
         self.ffi, self.lib = load_lib()
         if cfg.n_features > self.lib.FG_PERS_MAX_FEATURES:
             raise ToolchainError(f"the task is built for {self.lib.FG_PERS_MAX_FEATURES} features")
         self.cfg = cfg
-        self.device = AbDevice(base_segments, base_abi, limits, geometry, local_key=local_key, public_key=public_key,
+        self.device = AbDevice(base_segments, base_abi, limits, geometry, provision=unit, public_key=public_key,
                                libs=(self.ffi, self.lib))
         self._cfg = self.ffi.new("fg_pers_config_t *", cfg.c_fields())
         self._norm = self.ffi.new("int16_t[]", [int(v) for v in np.asarray(normative, np.int16).reshape(-1)])

@@ -19,6 +19,7 @@ from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, PersonaliseConfig, Personaliser, run_stream
 from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
 from ..update.blob import BaseAbi
+from ..update.provision import Provision
 from .personalise_qemu import write_data
 
 SECTOR, SLOT_SECTORS = 16384, 8  # the bench's flash: 16 KiB sectors, 128 KiB slots (FG_PB_*)
@@ -59,20 +60,20 @@ def _by_function(emu: Any, image: Any, stats: Any) -> dict[str, int]:
 
 
 def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray,
-                    key: bytes, X: np.ndarray, work: Path | str, chunk_words: int | None = None,
+                    unit: Provision, X: np.ndarray, work: Path | str, chunk_words: int | None = None,
                     tau: np.ndarray | None = None) -> dict[str, Any]:
     """Emulate the task over ``X`` (ticks × features) up to its first install and measure that step;
     ``chunk_words`` builds the task with that ``FG_PERS_CHUNK_WORDS`` (default: fg_personalise.h's);
     ``tau``: the rig's torque per tick (``fg_pers_sample_rig``; ``cfg.rig_torque``)."""
     X = np.ascontiguousarray(X, dtype=np.int16)
-    py = Personaliser(cfg, base_segments, abi, table, key)
+    py = Personaliser(cfg, base_segments, abi, table, unit)
     events = run_stream(py, X, tau=tau)
     k = next((t for t, e in events if e == "installed"), None)
     if k is None:
         raise DataError(f"the task installed nothing over these {X.shape[0]} ticks ({events}): no step to measure")
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, key, table, X[: k + 1], 2,
+    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, unit, table, X[: k + 1], 2,
                       None if tau is None else np.asarray(tau)[: k + 1])
     defines = {"FG_PB_SECTOR": f"{SECTOR}u", "FG_PB_SLOT_SECTORS": f"{SLOT_SECTORS}u"}
     if chunk_words is not None:

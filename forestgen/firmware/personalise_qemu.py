@@ -17,12 +17,13 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..codegen.export import load_export
+from ..codegen.export import load_export, read_manifest
 from ..core.errors import VerificationError
 from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_normative
 from ..target.image import MemoryConfig, build_image
 from ..update.blob import BaseAbi, base_identity
+from ..update.provision import Provision
 from .qemu import N_STATS, STAT_NAMES, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
@@ -123,12 +124,15 @@ def _initialiser(value: Any) -> str:
     return str(int(value))
 
 
-def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key: bytes, table: np.ndarray,
-               X: np.ndarray, reload: int, tau: np.ndarray | None = None) -> Path:
+def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, unit: Provision, table: np.ndarray,
+               X: np.ndarray, reload: int, tau: np.ndarray | None = None, clinic_key: bytes | None = None) -> Path:
     """``fg_pq_data.c`` (everything the proof image links in) and the ``fg_normative.h`` it includes
     (:func:`forestgen.device.personalise.render_normative`: the table as the device has it in flash). ``tau``:
     the rig's torque channel per tick (int32 leaf Q, :func:`forestgen.device.personalise.rig_torque_q`), which
-    the images' tick side passes to ``fg_pers_sample_rig``; None: no channel (``fg_pers_sample``)."""
+    the images' tick side passes to ``fg_pers_sample_rig``; None: no channel (``fg_pers_sample``).
+    ``unit``'s provisioning record goes into its own section ``.fg_provision``: on the emulated targets it
+    stands for the part's provisioning area (an STM32F4 build reads the OTP block instead, fg_pq_data.h);
+    ``clinic_key``: the clinic's root key the task trusts (the export's NAME_trust.h key; None: none)."""
     if tau is not None and len(tau) != X.shape[0]:
         raise VerificationError(f"{len(tau)} torque samples for {X.shape[0]} ticks")
     tau_q = np.zeros(0, np.int64) if tau is None else np.asarray(tau, np.int64)
@@ -144,14 +148,18 @@ def write_data(path: Path, cfg: PersonaliseConfig, base: Any, abi: BaseAbi, key:
             f"fg_pq_base_weight = {int(base.weight)}u, fg_pq_abi_id = {abi.abi_id}u;\n"
             + _c_array("int16_t", "fg_pq_X", X) + f"const uint32_t fg_pq_n_tau = {tau_q.size}u;\n"
             + _c_array("int32_t", "fg_pq_tau", tau_q) + _c_array("uint32_t", "fg_pq_base_nodes", base.nodes)
-            + _c_array("uint32_t", "fg_pq_base_roots", base.roots) + _c_array("uint8_t", "fg_pq_key", list(key))
+            + _c_array("uint32_t", "fg_pq_base_roots", base.roots)
+            + "__attribute__((section(\".fg_provision\"), used)) " + _c_array("uint8_t", "fg_pq_provision",
+                                                                               list(unit.record()))
+            + f"const uint32_t fg_pq_has_clinic_key = {0 if clinic_key is None else 1}u;\n"
+            + _c_array("uint8_t", "fg_pq_clinic_key", list(clinic_key or bytes(32)))
             + _c_array("uint8_t", "fg_pq_base_id", list(base_id))
             + f"const fg_pers_config_t fg_pq_cfg = {_initialiser(cfg.c_fields())};\n")
     path.write_text(text)
     return path
 
 
-def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray, key: bytes,
+def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseAbi, table: np.ndarray, unit: Provision,
                 X: np.ndarray, work: Path | str, instr_per_tick: int = INSTR_PER_TICK,
                 timeout_s: float = 300.0, flash: FlashModel = FlashModel(),
                 tau: np.ndarray | None = None, request_tick: int | None = None) -> QemuPersonalise:
@@ -161,7 +169,7 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     reload = max(2, int(instr_per_tick) // SYSTICK_NS)
-    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, key, table, np.asarray(X, np.int16), reload,
+    data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, unit, table, np.asarray(X, np.int16), reload,
                       tau)
     fw, mono = firmware_dir(), monocypher_dir()
     memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
@@ -215,7 +223,7 @@ class QemuPersonalisingTrace:
 
 
 def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
-                     cfg: Any, table: np.ndarray, key: bytes, in_isr: bool = False, profile: bool = False,
+                     cfg: Any, table: np.ndarray, unit: Provision, in_isr: bool = False, profile: bool = False,
                      compiler: str = "gcc", timeout_s: float = 120.0) -> QemuPersonalisingTrace:
     """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
     recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
@@ -227,8 +235,9 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     model_dir = stage_model(Path(export_dir), name, work / "model")
     data = write_replay_data(raw, work / "fg_replay_data.c")
     (work / "pers").mkdir(parents=True, exist_ok=True)
-    pers = write_data(work / "pers" / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), key, table,
-                      np.zeros((1, fp.n_features), np.int16), 1)
+    trusted = (read_manifest(Path(export_dir), name).get("trust") or {}).get("public_key")
+    pers = write_data(work / "pers" / "fg_pq_data.c", cfg, fp.segments[0], BaseAbi.from_forest(fp), unit, table,
+                      np.zeros((1, fp.n_features), np.int16), 1, clinic_key=bytes.fromhex(trusted) if trusted else None)
     elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
                         MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
                         PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))

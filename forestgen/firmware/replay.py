@@ -34,6 +34,7 @@ from ..forest.modelio import load_model, save_model
 from ..forest.training import base_metadata, train_base
 from ..update.abslots import FlashGeometry
 from ..update.blob import BaseAbi
+from ..update.provision import Provision
 from .personalise_c import CPersonaliser
 from .personalise_m4 import measure_step_m4
 
@@ -61,12 +62,13 @@ def main_job_base(subject: str, work: Path) -> FixedPointForest:
 
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
-           local_key: bytes = bytes(range(32)), fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
+           unit: Provision | None = None, fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
            m4_work: Any = None, target: str = "normative", rig: bool = False,
            **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.firmware.personalise_c`) and its Python specification
     over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
-    the base): counters, events, whether C == Python (events, counters, blob words), and R² of the base
+    the base) on the provisioned ``unit`` (default: a new one, :meth:`Provision.new`): counters, events,
+    whether C == Python (events, counters, blob words), and R² of the base
     vs the model the device ran on the ticks after the confirm (measured torque and normative target).
     The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
     ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
@@ -92,10 +94,11 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     base = list(fp.segments[:1])
     abi = BaseAbi.from_forest(fp)
     tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
-    py = Personaliser(cfg, base, abi, table, local_key)
+    unit = unit or Provision.new()
+    py = Personaliser(cfg, base, abi, table, unit)
     ev_py = run_stream(py, stream.X, tau=tau)
     # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
-    c = CPersonaliser(cfg, base, abi, table, local_key, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
+    c = CPersonaliser(cfg, base, abi, table, unit, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
     ev_c, out = c.run(stream.X, tau=tau)
     mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
                      if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
@@ -119,19 +122,19 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
             "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
             "base_output": base_out * 2.0**-fp.leaf_frac_bits,
             "device": c.device.state,
-            "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, local_key, stream.X, tau, Path(m4_work))}
+            "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, unit, stream.X, tau, Path(m4_work))}
 
 
-def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, key: bytes, X: np.ndarray,
+def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, unit: Provision, X: np.ndarray,
              tau: np.ndarray | None, work: Path) -> list[dict[str, Any]]:
     """``replay``'s Cortex-M4 columns: the task's default chunk buffer and one chunk for the whole segment;
     with a rig's torque, first the same walk with the normative target and no torque channel beside them."""
-    runs = [measure_step_m4(cfg, base, abi, table, key, X, work / "chunked", tau=tau),
-            measure_step_m4(cfg, base, abi, table, key, X, work / "one_chunk", chunk_words=cfg.n_trees * (2 * ROWS - 1),
+    runs = [measure_step_m4(cfg, base, abi, table, unit, X, work / "chunked", tau=tau),
+            measure_step_m4(cfg, base, abi, table, unit, X, work / "one_chunk", chunk_words=cfg.n_trees * (2 * ROWS - 1),
                             tau=tau)]
     if cfg.rig_torque:
         plain = replace(cfg, rig_torque=0, target_measured=0)
-        runs.insert(0, measure_step_m4(plain, base, abi, table, key, X, work / "normative"))
+        runs.insert(0, measure_step_m4(plain, base, abi, table, unit, X, work / "normative"))
     return runs
 
 

@@ -117,6 +117,9 @@ class ThresholdPolicy(Rule):
     def __post_init__(self) -> None:
         if isinstance(self.zeta, bool) or not isinstance(self.zeta, (int, float)) or not np.isfinite(self.zeta):
             raise PolicyError(f"threshold zeta must be a finite number, got {self.zeta!r}")
+        if not -1.0 <= self.zeta <= 1.0:
+            raise PolicyError(f"threshold zeta is an R² level in -1..1 (1.0: update on almost every cycle), "
+                              f"got {self.zeta!r}")
         object.__setattr__(self, "zeta", float(self.zeta))
 
     @property

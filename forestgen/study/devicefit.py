@@ -35,6 +35,7 @@ from ..firmware.replay import main_job_base
 from ..fixed.fixedpoint import layout_tree, pack_segment
 from ..forest.fastfit import fit_forest
 from ..update.blob import BaseAbi
+from ..update.provision import Provision
 
 RUNS = ("device", "host", "device, plain")
 
@@ -80,10 +81,11 @@ def compare(subject: str, work: Path, walk: Sequence[tuple[str, str]] = WALK, re
     stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp), walk, repeats)
     abi, base = BaseAbi.from_forest(fp), list(fp.segments[:1])
     row: dict[str, Any] = {"subject": subject, "runs": {}}
+    unit = Provision.new()  # a unit of this run (its board key never fixed)
     outs, firsts = {"base": fp.predict_q(stream.X)}, []
     for name in RUNS:
         cfg = default_config(fp, ds.X[ds.groups != subject], speed_aware=0 if name.endswith("plain") else 1)
-        task = (HostFitPersonaliser if name == "host" else Personaliser)(cfg, base, abi, table, bytes(range(32)))
+        task = (HostFitPersonaliser if name == "host" else Personaliser)(cfg, base, abi, table, unit)
         events, outs[name] = run_outputs(task, stream.X)
         firsts.append(next((k for k, e in events if e == "confirmed"), None))
         row["runs"][name] = dict(confirmed=task.confirmed, rolled_back=task.rolled_back)

@@ -26,6 +26,7 @@ from ..device.features import DeviceFeatureConfig, device_features, quantize_sen
 from ..device.personalise import NORMATIVE_LAG_MS, ROWS, Personaliser, default_config, normative_table
 from ..firmware.replay import main_job_base, replay
 from ..update.blob import BaseAbi
+from ..update.provision import Provision
 
 MATCH_WINDOW_MS = (-100.0, 200.0)  # a firing this close to an annotated strike is its detection
 WALKS = {"2g": (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l")),  # the main job's step 2g
@@ -35,7 +36,7 @@ WALKS = {"2g": (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l")),  # the main
 def detector_fires(fp: Any, cfg: Any, X: np.ndarray) -> np.ndarray:
     """Ticks at which the task's heel-strike detector fires over ``X`` (ticks × features, int16):
     :meth:`Personaliser.sample` (the specification of ``fg_pers_sample``), a firing = armed 1 → 0."""
-    task = Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), np.zeros((2, ROWS), np.int16), bytes(32))
+    task = Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), np.zeros((2, ROWS), np.int16), Provision.new())
     out = []
     for k, x in enumerate(np.asarray(X, np.int16)):
         was = task.armed

@@ -43,7 +43,7 @@ from ..update.blob import (
 from ..update.signing import SigningKey
 from . import Emulator, MemoryConfig, build_image, estimate_cycles
 
-PARAM_BYTES = 128  # FG_VB_PARAM_BYTES in fg_validate_bench.c
+PARAM_BYTES = 160  # FG_VB_PARAM_BYTES in fg_validate_bench.c
 BENCH_SOURCE = "fg_validate_bench.c"
 _GRANULE = 4096  # input buffer sizes are rounded up to this, so one image serves many blobs
 
@@ -105,11 +105,12 @@ def pack_input(blob: bytes, abi: BaseAbi, totals: Totals, limits: LoaderLimits,
     """The bench's input buffer (layout in fg_validate_bench.c) as int16 values."""
     seg = base[0] if base else None
     n_nodes = int(np.asarray(seg.nodes).size) if seg is not None else 0
-    params = struct.pack("<14I", len(blob), abi.abi_id, abi.n_features, limits.max_depth, limits.max_nodes,
+    params = struct.pack("<15I", len(blob), abi.abi_id, abi.n_features, limits.max_depth, limits.max_nodes,
                          limits.max_total_trees, totals.n_trees, totals.total_weight, totals.leaf_mass, n_nodes,
                          int(seg.n_trees) if seg is not None else 0, int(seg.weight) if seg is not None else 0,
-                         trust.min_counter, int(trust.public_key is not None))
-    params = params.ljust(64, b"\0") + bytes(trust.public_key or bytes(32)) + bytes(trust.base_id or bytes(32))
+                         trust.min_counter, int(trust.public_key is not None), trust.device_class)
+    params = params.ljust(64, b"\0") + bytes(trust.public_key or bytes(32)) + bytes(trust.base_id or bytes(32)) \
+        + bytes(trust.device_id or bytes(16)).ljust(32, b"\0")
     data = params + bytes(blob).ljust(_pad4(len(blob)), b"\0")
     if seg is not None:
         data += np.asarray(seg.nodes, dtype="<u4").tobytes() + np.asarray(seg.roots, dtype="<u4").tobytes()
@@ -191,6 +192,9 @@ def _measure_selftest(bench: LoaderBench, buffer: np.ndarray, blob: bytes, abi: 
 # ----------------------------------------------------------------------------- command line
 
 
+MEASURE_DEVICE = bytes(range(1, 17))  # the unit of the measurement (the cost does not depend on it)
+
+
 def update_blobs(forest: Any, key: Any, n_trees: int | None = None, n_selftest: int = 8) -> dict[bool, bytes]:
     """Blob of the first update segment of a quantized forest (optionally its first ``n_trees``
     trees only), unsigned (False) and signed with ``key`` (True); self-tests of base + segment."""
@@ -207,7 +211,7 @@ def update_blobs(forest: Any, key: Any, n_trees: int | None = None, n_selftest: 
     with tempfile.TemporaryDirectory() as tmp:
         for signed in (False, True):
             out[signed] = export_blobs(fp, tmp, BaseAbi.from_forest(forest), n_selftest=n_selftest,
-                                       key=key if signed else None, security_counter=1,
+                                       key=key if signed else None, security_counter=1, device_id=MEASURE_DEVICE,
                                        prefix=f"s{int(signed)}")[0].read_bytes()
     return out
 
@@ -241,12 +245,12 @@ def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, 
     """Table rows (Markdown) for the first update segment of ``forest`` and a ``small_trees``
     prefix of it: signed and unsigned (dev build) blobs, plus the cost of the early stages alone
     (a corrupted CRC trailer; a payload byte altered behind a valid CRC, refused by the signature)."""
-    key = SigningKey.from_seed(bytes(32))  # a measurement key: the cost does not depend on it
+    key = SigningKey.generate()  # a measurement key of this run: the cost does not depend on it
     base = forest.segments[:1]
     totals = Totals.of_segments(base)
     abi = BaseAbi.from_forest(forest)
-    trust = Trust(key.public_key, base_identity(base, abi))
-    dev = Trust(key.public_key, base_identity(base, abi), allow_unsigned=True)
+    trust = Trust(key.public_key, base_identity(base, abi), device_id=MEASURE_DEVICE)
+    dev = Trust(key.public_key, base_identity(base, abi), allow_unsigned=True, device_id=MEASURE_DEVICE)
     rows, measured = [], None
     for label, n in (("update segment", None), ("small segment", small_trees)):
         blobs = update_blobs(forest, key, n)

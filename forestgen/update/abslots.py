@@ -1,16 +1,17 @@
 """Host driver of the C update loader and A/B slots (``templates/runtime/fg_segment.h``,
 ``firmware_sim/ab/``), built with cffi: a simulated flash device with power cuts.
 
-:class:`AbDevice` is one device: base model compiled in, two update slots and commit records in
-a simulated flash. ``install`` / ``confirm`` / ``boot`` call the firmware code; ``power_cut_at``
-makes the n-th flash operation the last one. :func:`c_validate` runs ``fg_segment_validate()``.
+:class:`AbDevice` is one device: base model and root key compiled in, its provisioning record in a
+dedicated area, two update slots, commit and key-set records in a simulated flash, optionally an
+OTP area for the anti-rollback floor. ``install`` / ``confirm`` / ``rotate`` / ``boot`` call the
+firmware code; ``power_cut_at`` makes the n-th flash operation the last one (the OTP area shares the
+supply). :func:`c_validate` runs ``fg_segment_validate()``.
 Two builds: the production loader, and ``dev=True`` (``-DFG_ALLOW_UNSIGNED_DEV``, accepts unsigned
 blobs). Both compile Monocypher (``forestgen.core.paths.monocypher_dir``) for Ed25519.
 """
 
 from __future__ import annotations
 
-import struct
 import zlib
 from dataclasses import dataclass
 from enum import IntEnum
@@ -22,7 +23,10 @@ import numpy as np
 from ..core.cbuild import cffi_module
 from ..core.errors import VerificationError
 from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
-from .blob import HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
+from .blob import HEADER_SIZE, AbiRef, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
+from .keyset import KeySet
+from .provision import Provision
+from .wireformat import COMMIT_RECORD, KEYSET_MAX, KEYSET_RECORD, OTP_FLOOR_ENTRY
 
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
 LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
@@ -33,21 +37,29 @@ typedef int32_t fg_status_t;
 typedef struct { const uint32_t *nodes; const uint32_t *roots; uint32_t n_nodes; uint16_t n_trees;
                  uint16_t weight; uint8_t layout; uint8_t n_features; uint16_t n_heap;
                  const int16_t *leaves; uint32_t heap_depth; } fg_segment_t;
+typedef struct { uint32_t epoch; uint8_t state[4]; uint8_t keys[4][32]; } fg_keyset_t;
 typedef struct { uint32_t abi_id; uint32_t n_features; uint32_t max_depth; uint32_t max_nodes;
                  uint32_t max_total_trees; const uint8_t *public_key; const uint8_t *base_id;
-                 uint32_t min_security_counter; const uint8_t *local_key; } fg_abi_t;
+                 uint32_t min_security_counter; const uint8_t *local_key; const fg_keyset_t *keyset;
+                 const uint8_t *device_id; uint32_t device_class; } fg_abi_t;
 typedef struct { uint32_t n_trees; uint32_t total_weight; uint32_t leaf_mass; } fg_totals_t;
 typedef struct { uint64_t state[8]; ...; } fg_sha512_t;
-typedef struct { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
+typedef struct fg_flash_s { uint8_t *mem; uint32_t size; uint32_t sector_size; uint32_t prog_unit; uint32_t ops;
                  uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; uint32_t bank_size;
-                 uint32_t tick_banks; const volatile uint32_t *tick_hold; } fg_flash_t;
+                 uint32_t tick_banks; const volatile uint32_t *tick_hold; struct fg_flash_s *otp;
+                 void (*on_op)(void *ctx, uint32_t addr, uint32_t erase); void *on_op_ctx;
+                 struct fg_flash_s *power; } fg_flash_t;
 typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
                  uint32_t security_counter; } fg_ab_record_t;
 typedef int... fg_ab_boot_t;
 typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
                  uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error;
-                 uint32_t security_floor; ...; } fg_ab_t;
+                 uint32_t security_floor; fg_keyset_t keyset; uint32_t otp_floor; ...; } fg_ab_t;
 typedef struct { uint32_t slot, pos, flushed, erased, hole, hole_len, open; fg_status_t status; ...; } fg_ab_stage_t;
+typedef struct { uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, layout_info,
+                 device_class; uint16_t version, header_size, n_trees, weight, n_tests, n_blobs;
+                 int16_t leaf_min, leaf_max; uint8_t max_depth, n_features, sig_kind, flags, layout, band;
+                 } fg_blob_header_t;
 """
 CDEF_FUNCS = """
 fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
@@ -66,6 +78,11 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
                        const fg_segment_t *base, uint32_t n_base);
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
 fg_status_t fg_ab_confirm(fg_ab_t *ab);
+fg_status_t fg_ab_rotate(fg_ab_t *ab, const uint8_t *rec, uint32_t len);
+fg_status_t fg_keyset_apply(const fg_abi_t *abi, const uint8_t *rec, uint32_t len, fg_keyset_t *next);
+fg_status_t fg_provision_read(const uint8_t *area, uint32_t len, fg_abi_t *abi);
+uint32_t fg_ed25519_key_ok(const uint8_t pub[32]);
+void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h);
 fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s);
 fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data, uint32_t n);
 fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
@@ -116,8 +133,24 @@ def _check_status_values(lib: Any) -> None:
             raise VerificationError(f"fg_status_t {s.name} is {c} in C but {int(s)} in forestgen.update.blob.Status")
 
 
+def c_keyset(ffi: Any, ks: KeySet) -> Any:
+    """An ``fg_keyset_t`` holding ``ks``."""
+    c = ffi.new("fg_keyset_t *")
+    c.epoch = ks.epoch
+    for k in range(KEYSET_MAX):
+        c.state[k] = ks.states[k]
+        ffi.memmove(c.keys[k], bytes(ks.keys[k]), 32)
+    return c
+
+
+def py_keyset(c: Any) -> KeySet:
+    """The :class:`KeySet` of an ``fg_keyset_t``."""
+    return KeySet(int(c.epoch), tuple(int(c.state[k]) for k in range(KEYSET_MAX)),
+                  tuple(bytes(c.keys[k]) for k in range(KEYSET_MAX)))
+
+
 class _CAbi:
-    """An ``fg_abi_t`` and the key / base id buffers it points to (kept alive together)."""
+    """An ``fg_abi_t`` and the key / base id / device buffers it points to (kept alive together)."""
 
     def __init__(self, ffi: Any, abi: Any, limits: LoaderLimits, trust: Trust) -> None:
         self.c = ffi.new("fg_abi_t *")
@@ -129,6 +162,10 @@ class _CAbi:
         self.c.public_key, self.c.base_id = self._key, self._base
         self._local = ffi.new("uint8_t[32]", bytes(trust.local_key)) if trust.local_key is not None else ffi.NULL
         self.c.local_key = self._local
+        self._device = ffi.new("uint8_t[16]", bytes(trust.device_id)) if trust.device_id is not None else ffi.NULL
+        self.c.device_id, self.c.device_class = self._device, int(trust.device_class)
+        self._keyset = c_keyset(ffi, trust.keyset) if trust.keyset is not None else ffi.NULL
+        self.c.keyset = self._keyset
         self.c.min_security_counter = min(int(trust.min_counter), 0xFFFFFFFF)
 
 
@@ -179,6 +216,29 @@ def c_local_seal(data: bytes, key: bytes) -> bytes:
     return bytes(ffi.buffer(buf, len(data)))
 
 
+def c_keyset_apply(trust: Trust, record: bytes) -> tuple[Status, KeySet | None]:
+    """``fg_keyset_apply`` of a rotation record against ``trust`` (its key set or root key, device id)."""
+    ffi, lib = load_lib()
+    abi = _CAbi(ffi, AbiRef(0, 1), LoaderLimits(), trust)  # a rotation does not use the ABI
+    nxt = ffi.new("fg_keyset_t *")
+    buf = ffi.new("uint8_t[]", max(1, len(record)))
+    ffi.memmove(buf, bytes(record), len(record))
+    st = Status(lib.fg_keyset_apply(abi.c, buf, len(record), nxt))
+    return st, (py_keyset(nxt) if st == Status.OK else None)
+
+
+def c_provision_read(area: bytes) -> tuple[Status, bytes | None, int, bytes | None]:
+    """``fg_provision_read`` of an area: status, device id, device class, board key."""
+    ffi, lib = load_lib()
+    abi = ffi.new("fg_abi_t *")
+    buf = ffi.new("uint8_t[]", max(1, len(area)))
+    ffi.memmove(buf, bytes(area), len(area))
+    st = Status(lib.fg_provision_read(buf, len(area), abi))
+    if st != Status.OK:
+        return st, None, int(abi.device_class), None
+    return st, bytes(ffi.buffer(abi.device_id, 16)), int(abi.device_class), bytes(ffi.buffer(abi.local_key, 32))
+
+
 def c_crc32(data: bytes) -> int:
     """CRC-32 of ``data`` computed by the C implementation in fg_segment.h."""
     ffi, lib = load_lib()
@@ -196,6 +256,7 @@ class FlashGeometry:
     slot_sectors: int = 8
     bank_size: int = 0
     tick_banks: int = 0
+    otp_size: int = 0  # bytes of the OTP floor area (0: the part has none), 8 per entry
 
     @property
     def size(self) -> int:
@@ -203,22 +264,31 @@ class FlashGeometry:
 
 
 class AbDevice:
-    """A simulated device: base segments and trusted key in 'ROM', A/B slots + commit records in flash.
+    """A simulated device: base segments and root key in 'ROM', its provisioning record in its own area,
+    A/B slots + commit and key-set records in flash, optionally an OTP floor area.
 
-    ``public_key`` (32 bytes) is the key blobs must be signed with, ``local_key`` the board's own
-    secret for the segments it fits itself (sig_kind 2); ``dev=True`` runs the loader
-    built with -DFG_ALLOW_UNSIGNED_DEV; ``libs`` = another cffi build holding the same loader
-    (``forestgen.firmware.personalise_c``). The base identity is computed from ``base_segments``."""
+    ``public_key`` (32 bytes) is the root key of the trust header; ``provision`` (a
+    :class:`forestgen.update.provision.Provision` or the raw bytes of the provisioning area; None: an
+    unprovisioned unit) is read by ``fg_provision_read`` at power-on: the unit's device id, class and
+    board key (sig_kind 2); ``dev=True`` runs the loader built with -DFG_ALLOW_UNSIGNED_DEV; ``libs`` =
+    another cffi build holding the same loader (``forestgen.firmware.personalise_c``). The base
+    identity is computed from ``base_segments``."""
 
     def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
                  geometry: FlashGeometry = FlashGeometry(), *, public_key: bytes | None = None,
-                 dev: bool = False, local_key: bytes | None = None, libs: tuple[Any, Any] | None = None) -> None:
+                 dev: bool = False, provision: Provision | bytes | None = None,
+                 libs: tuple[Any, Any] | None = None) -> None:
         self.ffi, self.lib = libs if libs is not None else load_lib(dev)
         self.geometry = geometry
         self.n_features = base_abi.n_features
         self.base_id = base_identity(base_segments, base_abi)
-        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id, local_key=local_key))
+        self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id))
         self._abi = self._abi_keep.c
+        area = provision.record() if isinstance(provision, Provision) else bytes(provision or b"")
+        self._prov = self.ffi.new("uint8_t[]", max(1, len(area)))
+        self.ffi.memmove(self._prov, area, len(area))
+        self.provision_status = Status(self.lib.fg_provision_read(self._prov if area else self.ffi.NULL, len(area),
+                                                                  self._abi))
         self._keep: list[Any] = []
         self._base = self.ffi.new("fg_segment_t[]", len(base_segments))
         for c, s in zip(self._base, base_segments):
@@ -232,6 +302,13 @@ class AbDevice:
         self._flash.mem, self._flash.size = self._mem, geometry.size
         self._flash.sector_size, self._flash.prog_unit = geometry.sector_size, geometry.prog_unit
         self._flash.bank_size, self._flash.tick_banks = geometry.bank_size, geometry.tick_banks
+        if geometry.otp_size:
+            self._otp_mem = self.ffi.new("uint8_t[]", geometry.otp_size)
+            self.ffi.memmove(self._otp_mem, b"\xff" * geometry.otp_size, geometry.otp_size)
+            self._otp = self.ffi.new("fg_flash_t *")
+            self._otp.mem, self._otp.size, self._otp.sector_size = self._otp_mem, geometry.otp_size, geometry.otp_size
+            self._otp.prog_unit, self._otp.power = 8, self._flash
+            self._flash.otp = self._otp
         self._ab = self.ffi.new("fg_ab_t *")
         self._image: Any = None
         self.boot()
@@ -256,7 +333,20 @@ class AbDevice:
 
     def restore_flash(self, content: bytes) -> None:
         """Overwrite the simulated flash contents (to replay a scenario from a snapshot)."""
+        if len(content) != self.geometry.size:
+            raise VerificationError(f"a flash image of this device is {self.geometry.size} bytes, got {len(content)}")
         self.ffi.memmove(self._mem, content, self.geometry.size)
+
+    def otp_image(self) -> bytes:
+        """The OTP floor area (empty when the part has none)."""
+        return bytes(self.ffi.buffer(self._otp_mem, self.geometry.otp_size)) if self.geometry.otp_size else b""
+
+    def restore_otp(self, content: bytes) -> None:
+        """Overwrite the OTP floor area (a snapshot of :meth:`otp_image`)."""
+        if len(content) != self.geometry.otp_size:
+            raise VerificationError(f"the OTP area of this device is {self.geometry.otp_size} bytes, got {len(content)}")
+        if content:
+            self.ffi.memmove(self._otp_mem, content, len(content))
 
     # -- firmware calls
     def boot(self) -> Status:
@@ -293,6 +383,26 @@ class AbDevice:
     def confirm(self) -> Status:
         return Status(self.lib.fg_ab_confirm(self._ab))
 
+    def rotate(self, record: bytes) -> Status:
+        """Apply a key-rotation record (``fg_ab_rotate``)."""
+        buf = self.ffi.new("uint8_t[]", max(1, len(record)))
+        self.ffi.memmove(buf, bytes(record), len(record))
+        return Status(self.lib.fg_ab_rotate(self._ab, buf, len(record)))
+
+    @property
+    def keyset(self) -> KeySet:
+        """The key set the device trusts now (``fg_ab_t.keyset``)."""
+        return py_keyset(self._ab.keyset)
+
+    @property
+    def trust(self) -> Trust:
+        """What this device trusts, as the Python validator's :class:`Trust` (its floor + 1 as the minimum)."""
+        a = self._abi
+        dev = bytes(self.ffi.buffer(a.device_id, 16)) if a.device_id != self.ffi.NULL else None
+        local = bytes(self.ffi.buffer(a.local_key, 32)) if a.local_key != self.ffi.NULL else None
+        return Trust(None, self.base_id, self.state["security_floor"] + 1, local_key=local, device_id=dev,
+                     device_class=int(a.device_class), keyset=self.keyset)
+
     def predict(self, Xq: np.ndarray) -> np.ndarray:
         """Active model's int32 outputs for int16 rows ``Xq`` (n, n_features)."""
         X = np.ascontiguousarray(Xq, dtype=np.int16).reshape(-1, self.n_features)
@@ -314,7 +424,8 @@ class AbDevice:
                 "record_seq": int(a.active.seq), "n_segments": int(a.n_segs), "trial": int(a.trial),
                 "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight),
                 "security_counter": 0 if base_only else int(a.active.security_counter),
-                "security_floor": int(a.security_floor)}
+                "security_floor": int(a.security_floor), "otp_floor": int(a.otp_floor),
+                "key_epoch": int(a.keyset.epoch)}
 
     def records(self) -> list[dict[str, int]]:
         """Every complete commit record in flash (Python decoder of the 32-byte record)."""
@@ -322,22 +433,63 @@ class AbDevice:
 
 
 RECORD_MAGIC = 0x52434746  # "FGCR"
-RECORD = struct.Struct("<IIIIBBHI4sI")  # magic seq image_len image_crc slot state n_blobs counter pad crc
+KEYSET_MAGIC = 0x534B4746  # "FGKS"
 STATE_NAMES = {1: "TEST", 2: "CONFIRMED"}
 
 
-def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, int]]:
-    """Decode the valid commit records of both record sectors (as ``fg__ab_record_decode``)."""
-    out = []
+def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, Any]]:
+    """Decode the valid commit and key-set records of both record sectors, walked in order up to the end of
+    each sector's log as ``fg__ab_item`` does (a key-set record spans ``KEYSET_RECORD.size // 32`` slots)."""
+    out: list[dict[str, Any]] = []
+    slot, per = COMMIT_RECORD.size, geometry.sector_size // COMMIT_RECORD.size
     for sector in (0, 1):
-        for i in range(geometry.sector_size // RECORD.size):
-            off = sector * geometry.sector_size + i * RECORD.size
-            magic, seq, ilen, icrc, slot, state, nb, counter, _, crc = RECORD.unpack_from(flash, off)
-            if magic != RECORD_MAGIC or zlib.crc32(flash[off : off + 28]) != crc or slot > 1 or state not in STATE_NAMES:
+        i = 0
+        while i < per:
+            off = sector * geometry.sector_size + i * slot
+            magic = int.from_bytes(flash[off : off + 4], "little")
+            if magic == 0xFFFFFFFF:  # the end of the sector's log
+                break
+            if magic == KEYSET_MAGIC:
+                span = min(KEYSET_RECORD.size // slot, per - i)
+                ks = _keyset_record(flash[off : off + span * slot])
+                if ks is not None:
+                    out.append({"sector": sector, **ks})
+                i += span
                 continue
-            out.append({"sector": sector, "seq": seq, "slot": slot, "state": state, "image_len": ilen,
-                        "n_blobs": nb, "security_counter": counter})
+            r = COMMIT_RECORD.unpack(flash, off)
+            if magic == RECORD_MAGIC and zlib.crc32(flash[off : off + COMMIT_RECORD.offset("crc")]) == r["crc"] \
+                    and r["slot"] <= 1 and r["state"] in STATE_NAMES:
+                out.append({"sector": sector, "kind": "commit", "seq": r["seq"], "slot": r["slot"], "state": r["state"],
+                            "image_len": r["image_len"], "n_blobs": r["n_blobs"],
+                            "security_counter": r["security_counter"]})
+            i += 1
     return sorted(out, key=lambda r: r["seq"])
+
+
+def _keyset_record(data: bytes) -> dict[str, Any] | None:
+    """A complete key-set record (``fg__ab_keyset_decode``), or None."""
+    if len(data) < KEYSET_RECORD.size:
+        return None
+    r = KEYSET_RECORD.unpack(data)
+    crc_at = KEYSET_RECORD.offset("crc")
+    if zlib.crc32(data[crc_at + 4 : KEYSET_RECORD.size], zlib.crc32(data[:crc_at])) != r["crc"]:
+        return None
+    keys = tuple(r["keys"][32 * k : 32 * k + 32] for k in range(KEYSET_MAX))
+    if any(st > 2 or (st == 0 and any(k)) for st, k in zip(r["states"], keys)) or any(r["reserved"]) \
+            or 1 not in r["states"]:
+        return None
+    return {"kind": "keyset", "seq": r["seq"], "keyset": KeySet(r["epoch"], tuple(r["states"]), keys)}
+
+
+def otp_entries(otp: bytes) -> list[int]:
+    """The counters of the valid OTP floor entries (``fg__ab_otp_floor``), in order."""
+    n = OTP_FLOOR_ENTRY.size
+    out = []
+    for off in range(0, len(otp) - n + 1, n):
+        e = OTP_FLOOR_ENTRY.unpack(otp, off)
+        if e["check"] == (~e["counter"]) & 0xFFFFFFFF:
+            out.append(e["counter"])
+    return out
 
 
 def build_image(blobs: Sequence[bytes]) -> bytes:

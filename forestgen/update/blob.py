@@ -1,10 +1,13 @@
 """Runtime model-update blobs: one update segment as a signed, self-checking binary (docs/blob-format.md).
 
 :func:`write_segment_blob` packs a segment (the node words and roots the C runtime walks), its
-self-test vectors, the security counter and base identity, an Ed25519 signature
-(:mod:`forestgen.update.signing`) and the CRC-32 trailer. :func:`validate_blob` is the Python mirror of
-the C loader ``fg_segment_validate()`` (``templates/runtime/fg_segment.h``): same checks, same order,
-same :class:`Status` codes, so the first failure reported by both is identical for any input bytes.
+self-test vectors, the security counter, base identity, the unit it is for and its place in its
+release, an Ed25519 signature (:mod:`forestgen.update.signing`) and the CRC-32 trailer;
+:func:`blob_files` writes a whole release. :func:`validate_blob` is the Python mirror of the C loader
+``fg_segment_validate()`` (``templates/runtime/fg_segment.h``), :func:`validate_image` of the A/B
+layer's image check: same checks, same order, same :class:`Status` codes, so the first failure
+reported by both is identical for any input bytes. The header layout is
+:data:`forestgen.update.wireformat.BLOB_HEADER`.
 """
 
 from __future__ import annotations
@@ -15,22 +18,25 @@ import hmac
 import struct
 import zlib
 from dataclasses import dataclass, field
-from enum import IntEnum
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..core.errors import ExportError, ModelFormatError
+from ..core.errors import ExportError
 from ..core.limits import LoaderLimits
 from ..core.outputs import write_atomic
 from ..fixed.nodeword import PREORDER, SegmentTables, decode_nodes
 from .bloblayout import canonical, check_layout, heap_fields_bad, pack_tables, payload_length
-from .signing import SIGNATURE_SIZE, SigningKey, key_id, verify
+from .keyset import KeySet
+from .signing import SIGNATURE_SIZE, SigningKey, verify
+from .wireformat import BLOB_HEADER, BlobError, Status, fail
+
+__all__ = ["BlobError", "Status"]  # re-exported: defined with the layouts (forestgen.update.wireformat)
 
 MAGIC = b"FGSB"
-FORMAT_VERSION = 2
-HEADER_SIZE = 128
+FORMAT_VERSION = 3
+HEADER_SIZE = BLOB_HEADER.size
 CRC_SIZE = 4
 SIG_SIZE = SIGNATURE_SIZE
 SIG_NONE = 0  # unsigned: accepted only by loaders built with -DFG_ALLOW_UNSIGNED_DEV
@@ -46,62 +52,15 @@ MAX_RELEASE = 0xFFFF
 BANDS = {"": 0, "any": 0, "comfortable": 1, "fast": 2}  # header byte 47: speed band of the segment
 BAND_NAMES = {0: "any", 1: "comfortable", 2: "fast"}
 BASE_ID_SIZE = 32
+DEVICE_ID_SIZE = 16
+LINK_SIZE = 32  # prev_sig: the first half of the previous blob's signature / MAC
 FLAG_SELFTEST = 0x01
 MAX_FEATURES = 16
 LOADER_MAX_DEPTH = 16  # FG_SEGMENT_MAX_DEPTH in fg_segment.h (size of the validator's stack)
 INT32_MAX = 0x7FFFFFFF
 
-# magic, version, header_size, total_len, abi_id, seq, security_counter, n_nodes, payload_len, n_trees,
-# weight, leaf_min, leaf_max, max_depth, n_features, sig_kind, flags, n_tests, layout, band,
-# tests_len, layout_info, key_id, base_id, reserved
-HEADER = struct.Struct("<4sHHIIIIIIHHhhBBBBHBBII8s32s32s")
-assert HEADER.size == HEADER_SIZE
-_HEADER_FIELDS = (
-    "magic version header_size total_len abi_id seq security_counter n_nodes payload_len n_trees weight "
-    "leaf_min leaf_max max_depth n_features sig_kind flags n_tests layout band tests_len layout_info "
-    "key_id base_id reserved"
-).split()
-HEADER_OFFSETS = {"version": 4, "header_size": 6, "total_len": 8, "abi_id": 12, "seq": 16, "security_counter": 20,
-                  "n_nodes": 24, "payload_len": 28, "n_trees": 32, "weight": 34, "leaf_min": 36, "leaf_max": 38,
-                  "max_depth": 40, "n_features": 41, "sig_kind": 42, "flags": 43, "n_tests": 44, "layout": 46,
-                  "band": 47, "tests_len": 48, "layout_info": 52, "key_id": 56, "base_id": 64, "reserved": 96}
-
-
-class Status(IntEnum):
-    """Loader status codes; values equal ``fg_status_t`` in ``templates/runtime/fg_runtime.h``."""
-
-    OK = 0
-    NULL = 1
-    LENGTH = 2
-    MAGIC = 3
-    VERSION = 4
-    ABI = 5
-    CRC = 6
-    SIGNATURE = 7
-    ROOT = 8
-    CHILD = 9
-    FEATURE = 10
-    DEPTH = 11
-    LEAF = 12
-    OVERFLOW = 13
-    BUDGET = 14
-    WEIGHT = 15
-    SELFTEST = 16
-    FLASH = 17
-    STATE = 18
-    KEY = 19
-    BASE = 20
-    ROLLBACK = 21
-    UNSIGNED = 22
-    BANK = 23  # erase refused: the tick reads that flash bank (firmware_sim/ab/fg_flash_sim.h)
-
-
-class BlobError(ModelFormatError):
-    """A blob the loader rejects; ``status`` is the first failed check (same code as the C loader)."""
-
-    def __init__(self, status: Status, message: str) -> None:
-        super().__init__(f"{status.name}: {message}")
-        self.status = status
+HEADER = struct.Struct(BLOB_HEADER.format)
+HEADER_OFFSETS = {f.name: f.offset for f in BLOB_HEADER.fields}
 
 
 @dataclass(frozen=True)
@@ -167,9 +126,11 @@ def base_identity(base_segments: Sequence[Any], base_abi: BaseAbi) -> bytes:
 
 @dataclass(frozen=True)
 class Trust:
-    """What the device trusts beyond the ABI (``fg_abi_t.public_key``, ``base_id``,
-    ``min_security_counter``; ``allow_unsigned`` = a loader built with -DFG_ALLOW_UNSIGNED_DEV).
-    ``verify=False`` skips signature, base and counter checks (inspection of a blob's structure)."""
+    """What the device trusts beyond the ABI (``fg_abi_t``: the root ``public_key`` or the ``keyset``,
+    ``base_id``, ``min_security_counter``, the unit's ``device_id`` / ``device_class`` and board key
+    ``local_key`` from its provisioning record; ``allow_unsigned`` = a loader built with
+    -DFG_ALLOW_UNSIGNED_DEV). ``verify=False`` skips signature, base, device and counter checks
+    (inspection of a blob's structure)."""
 
     public_key: bytes | None = None
     base_id: bytes | None = None
@@ -177,6 +138,13 @@ class Trust:
     allow_unsigned: bool = False
     verify: bool = True
     local_key: bytes | None = None  # the board's secret for sig_kind 2 (fg_abi_t.local_key)
+    device_id: bytes | None = None  # the unit's 16-byte id (None: not provisioned, every blob is DEVICE)
+    device_class: int = 0
+    keyset: KeySet | None = None  # the trusted key set (None: public_key alone, fg_keyset_root)
+
+    @property
+    def keys(self) -> KeySet:
+        return self.keyset if self.keyset is not None else KeySet.root(self.public_key)
 
 
 def local_key_id(key: bytes) -> bytes:
@@ -195,6 +163,13 @@ def _local_key(key: bytes) -> bytes:
     if len(key) != LOCAL_KEY_SIZE:
         raise ExportError(f"a device-local key is {LOCAL_KEY_SIZE} bytes, got {len(key)}")
     return key
+
+
+def link(blob: bytes) -> bytes:
+    """``fg_blob_link``: the 32 bytes the next blob of a release names this one by (its ``prev_sig``)."""
+    if blob[HEADER_OFFSETS["sig_kind"]] == SIG_NONE:
+        return bytes(blob[-CRC_SIZE:]).ljust(LINK_SIZE, b"\0")
+    return bytes(blob[-CRC_SIZE - SIG_SIZE : -CRC_SIZE - SIG_SIZE + LINK_SIZE])
 
 
 def seal_local(blob: bytes, key: bytes) -> bytes:
@@ -252,6 +227,10 @@ class BlobInfo:
     @property
     def signed(self) -> bool:
         return self.header["sig_kind"] == SIG_ED25519
+
+    @property
+    def n_blobs(self) -> int:
+        return int(self.header["n_blobs"])
 
     @property
     def n_trees(self) -> int:
@@ -337,11 +316,18 @@ def write_segment_blob(
     local_key: bytes | None = None,
     band: int = 0,
     tables: SegmentTables | None = None,
+    device_id: bytes,
+    device_class: int = 0,
+    n_blobs: int = 1,
+    prev_sig: bytes = bytes(LINK_SIZE),
+    origin_key_id: bytes = bytes(8),
 ) -> bytes:
     """Pack one segment (``nodes``, ``roots``, ``n_trees``, ``weight``) as a blob (bytes).
 
-    ``seq`` is the segment's position in its image (1..n), ``security_counter`` (>= 1) the
-    anti-rollback counter, ``base_id`` the :func:`base_identity` of the base it extends. With
+    ``seq`` is the segment's position in its release of ``n_blobs`` blobs (1..n_blobs; ``prev_sig`` = the
+    :func:`link` of the blob before it, zero for the first), ``security_counter`` (>= 1) the
+    anti-rollback counter, ``base_id`` the :func:`base_identity` of the base it extends, ``device_id``
+    (16 bytes) the unit it is for and ``device_class`` (0: any) its class. With
     ``key`` the blob is signed (and must carry self-tests); without, it is an unsigned dev blob.
     ``tests_x`` (int16, n × n_features) and ``tests_y`` (int32, n) are the self-test vectors of
     the whole model after activation. With ``local_key`` instead of ``key`` it is a device-local
@@ -359,6 +345,12 @@ def write_segment_blob(
         raise ExportError(f"security counter must be in 1..2^32-1, got {security_counter}")
     if len(bytes(base_id)) != BASE_ID_SIZE:
         raise ExportError(f"base identity must be {BASE_ID_SIZE} bytes (forestgen.update.blob.base_identity)")
+    if len(bytes(device_id)) != DEVICE_ID_SIZE or not any(device_id):
+        raise ExportError(f"a blob names its unit: device id of {DEVICE_ID_SIZE} bytes, not all zero "
+                          "(forestgen provision prints it)")
+    if not 1 <= int(seq) <= int(n_blobs) <= 0xFFFF or (int(seq) == 1) != (not any(prev_sig)) \
+            or len(bytes(prev_sig)) != LINK_SIZE:
+        raise ExportError(f"blob {seq} of a release of {n_blobs}: seq in 1..n_blobs, prev_sig the link of the blob before")
     depth = max(tree_depths(nodes, roots)) if max_depth is None else int(max_depth)
     r, _, v = decode_nodes(nodes)
     leaves = v[r == 0]
@@ -377,18 +369,23 @@ def write_segment_blob(
     if tables is not None and tables.layout != PREORDER:
         payload, layout, layout_info = pack_tables(tables)
         n_words = int(tables.nodes.size)
-    header = HEADER.pack(
-        MAGIC, FORMAT_VERSION, HEADER_SIZE, HEADER_SIZE + len(payload) + len(tests) + trailer,
-        base_abi.abi_id, int(seq) & 0xFFFFFFFF, int(security_counter), n_words, len(payload), n_trees,
-        weight, int(leaves.min()), int(leaves.max()), depth, base_abi.n_features,
-        kind, FLAG_SELFTEST if ty.size else 0, ty.size, layout, int(band), len(tests), layout_info,
-        bytes(8) if key is None else key.key_id, bytes(base_id), bytes(32),
+    header = BLOB_HEADER.pack(
+        magic=MAGIC, version=FORMAT_VERSION, header_size=HEADER_SIZE,
+        total_len=HEADER_SIZE + len(payload) + len(tests) + trailer, abi_id=base_abi.abi_id, seq=int(seq),
+        security_counter=int(security_counter), n_nodes=n_words, payload_len=len(payload), n_trees=n_trees,
+        weight=weight, leaf_min=int(leaves.min()), leaf_max=int(leaves.max()), max_depth=depth,
+        n_features=base_abi.n_features, sig_kind=kind, flags=FLAG_SELFTEST if ty.size else 0, n_tests=ty.size,
+        layout=layout, band=int(band), tests_len=len(tests), layout_info=layout_info,
+        key_id=bytes(8) if key is None else key.key_id, base_id=bytes(base_id), device_id=bytes(device_id),
+        device_class=int(device_class), n_blobs=int(n_blobs), origin_key_id=bytes(origin_key_id),
+        prev_sig=bytes(prev_sig),
     )
     raw = header + payload + tests + bytes(trailer)
     blob = seal_local(raw, local_key) if local_key is not None else reseal(raw, key)
     validate_blob(blob, base_abi, LoaderLimits(max_depth=LOADER_MAX_DEPTH, max_nodes=1 << 31, max_total_trees=1 << 31),
                   trust=Trust(None if key is None else key.public_key, bytes(base_id), allow_unsigned=True,
-                              local_key=local_key))
+                              local_key=local_key, device_id=bytes(device_id), device_class=int(device_class),
+                              verify=not any(origin_key_id)))
     return blob
 
 
@@ -407,15 +404,14 @@ def _tests_arrays(tests_x, tests_y, n_features: int) -> tuple[np.ndarray, np.nda
 # ---------------------------------------------------------------------------------- validator
 
 
-def _fail(status: Status, message: str) -> None:
-    raise BlobError(status, message)
+_fail = fail
 
 
 def read_header(data: bytes) -> dict[str, Any]:
     """Header fields of ``data`` (no checks beyond its length)."""
     if len(data) < HEADER_SIZE:
         _fail(Status.LENGTH, f"{len(data)} bytes is shorter than the {HEADER_SIZE}-byte header")
-    return dict(zip(_HEADER_FIELDS, HEADER.unpack_from(data, 0)))
+    return BLOB_HEADER.unpack(data)
 
 
 def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
@@ -434,7 +430,7 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
         _fail(Status.CRC, "CRC-32 mismatch: the blob is corrupt")
     if h["sig_kind"] not in (SIG_NONE, SIG_ED25519, SIG_LOCAL) or h["flags"] & ~FLAG_SELFTEST or h["layout"] > 2 \
             or (h["layout"] != 2 and h["layout_info"]) or h["layout_info"] >> 24 \
-            or h["band"] not in BAND_NAMES or any(h["reserved"]):
+            or h["band"] not in BAND_NAMES or h["reserved"] or (h["sig_kind"] != SIG_LOCAL and any(h["origin_key_id"])):
         _fail(Status.VERSION, "unknown signature kind, flags, layout, band or non-zero reserved fields (newer format?)")
     if h["sig_kind"] == SIG_NONE:
         if trust.verify and not trust.allow_unsigned:
@@ -451,13 +447,12 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
                               f"{'none' if trust.local_key is None else local_key_id(trust.local_key).hex()}")
         if not hmac.compare_digest(local_mac(trust.local_key, data[:end]), data[end : end + SIG_SIZE]):
             _fail(Status.SIGNATURE, "device-local MAC does not verify: the blob was forged or altered")
+        if any(h["origin_key_id"]):  # a clinic segment the device carried: its signer must still be trusted
+            trust.keys.find(h["origin_key_id"])
         return h
-    if trust.public_key is None or h["key_id"] != key_id(trust.public_key):
-        _fail(Status.KEY, f"signed by key {h['key_id'].hex()}, the device trusts "
-                          f"{'no key' if trust.public_key is None else key_id(trust.public_key).hex()}")
-    end = n - CRC_SIZE - SIG_SIZE
-    if not verify(trust.public_key, data[end : end + SIG_SIZE], data[:end]):
-        _fail(Status.SIGNATURE, "Ed25519 signature does not verify: the blob was forged or altered")
+    public_key = trust.keys.find(h["key_id"])
+    if not verify(public_key, data[end : end + SIG_SIZE], data[:end]):
+        _fail(Status.SIGNATURE, "Ed25519 signature does not verify (strict rules): the blob was forged or altered")
     return h
 
 
@@ -470,9 +465,16 @@ def _check_header(h: dict[str, Any], n: int, base_abi: BaseAbi, limits: LoaderLi
     if trust.verify and (trust.base_id is None or h["base_id"] != bytes(trust.base_id)):
         _fail(Status.BASE, f"made for base model {h['base_id'][:8].hex()}…, the device runs "
                            f"{'an unknown base' if trust.base_id is None else bytes(trust.base_id)[:8].hex() + '…'}")
+    if trust.verify and (trust.device_id is None or not any(trust.device_id) or h["device_id"] != bytes(trust.device_id)
+                         or h["device_class"] not in (0, trust.device_class)):
+        _fail(Status.DEVICE, f"made for unit {h['device_id'].hex()} (class {h['device_class']}), this is "
+                             + ("a unit without a provisioning record" if not trust.device_id else
+                                f"{bytes(trust.device_id).hex()} (class {trust.device_class})"))
     if trust.verify and h["security_counter"] < max(1, trust.min_counter):
         _fail(Status.ROLLBACK, f"security counter {h['security_counter']} is below the lowest accepted "
                                f"{max(1, trust.min_counter)} (an older or already installed update)")
+    if not 1 <= h["seq"] <= h["n_blobs"] or (h["seq"] == 1) != (not any(h["prev_sig"])):
+        _fail(Status.RELEASE, f"blob {h['seq']} of {h['n_blobs']}: not a position of a release")
     if h["n_trees"] == 0 or h["weight"] == 0:
         _fail(Status.WEIGHT, "a segment needs n_trees >= 1 and weight >= 1")
     trailer = CRC_SIZE + (SIG_SIZE if h["sig_kind"] != SIG_NONE else 0)
@@ -626,16 +628,21 @@ def split_image(image: bytes) -> list[bytes]:
 def validate_image(image: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits, base_segments: Sequence[Any],
                    trust: Trust, *, selftest: bool = True) -> list[BlobInfo]:
     """Python mirror of the A/B layer's image check (``fg__ab_check_image``): every blob validated
-    with running totals from the base, ``seq`` increasing under one security counter
-    (``Status.STATE``), then each blob's self-tests on base + segments so far (``Status.SELFTEST``;
-    needs a :class:`BaseAbi` with Q formats)."""
+    with running totals from the base, then the release rules (``Status.RELEASE``: blob j is seq j + 1
+    of one release under one counter, naming blob j - 1 by its :func:`link`, and the image holds all
+    ``n_blobs``), then each blob's self-tests on base + segments so far (``Status.SELFTEST``; needs a
+    :class:`BaseAbi` with Q formats)."""
     totals = Totals.of_segments(base_segments)
     infos: list[BlobInfo] = []
-    for blob in split_image(image):
+    blobs = split_image(image)
+    for j, blob in enumerate(blobs):
         info = validate_blob(blob, base_abi, limits, totals, trust)
-        if infos and (info.seq <= infos[-1].seq or info.security_counter != infos[-1].security_counter):
-            _fail(Status.STATE, f"blob seq {info.seq} / counter {info.security_counter} after seq {infos[-1].seq} / "
-                                f"counter {infos[-1].security_counter}: one image, increasing seq, one counter")
+        if info.seq != j + 1 or (infos and (info.n_blobs != infos[0].n_blobs
+                                            or info.security_counter != infos[0].security_counter)):
+            _fail(Status.RELEASE, f"blob {j + 1} of the image is blob {info.seq} of a release of {info.n_blobs} "
+                                  f"(counter {info.security_counter}): not the release's blobs in order")
+        if j and info.header["prev_sig"] != link(blobs[j - 1]):
+            _fail(Status.RELEASE, f"blob {j + 1} names another predecessor: a mix of releases")
         infos.append(info)
         if selftest and info.tests_y.size:
             from ..fixed.fixedpoint import FixedPointForest, FixedSegment
@@ -645,6 +652,9 @@ def validate_image(image: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLim
             if not np.array_equal(forest.predict_q(info.tests_x), info.tests_y):
                 _fail(Status.SELFTEST, f"blob seq {info.seq}: its self-test vectors do not reproduce on this base")
         totals = info.totals
+    if not infos or len(infos) != infos[-1].n_blobs:
+        _fail(Status.RELEASE, f"the image holds {len(infos)} blob(s) of a release of "
+                              f"{infos[-1].n_blobs if infos else '?'}: a prefix of the release")
     return infos
 
 
@@ -684,15 +694,18 @@ def blob_files(
     base_abi: BaseAbi | None = None,
     *,
     security_counter: int,
+    device_id: bytes,
+    device_class: int = 0,
     key: SigningKey | None = None,
     n_selftest: int = 8,
     seed: int = 0,
     prefix: str = "segment",
 ) -> dict[str, bytes]:
-    """One blob per update segment of a quantized forest (segments[1:]; segment 0 is the compiled-in
-    base) as ``{"<prefix>_<seq:04d>.fgsb": bytes}``, all under one ``security_counter`` and signed
-    with ``key`` (unsigned dev blobs without); blob ``k`` carries self-tests of the model base +
-    updates 1..k, computed with ``forest.predict_q``."""
+    """One release for unit ``device_id``: one blob per update segment of a quantized forest
+    (segments[1:]; segment 0 is the compiled-in base) as ``{"<prefix>_<seq:04d>.fgsb": bytes}``, all
+    under one ``security_counter``, chained (each names the one before it) and signed with ``key``
+    (unsigned dev blobs without); blob ``k`` carries self-tests of the model base + updates 1..k,
+    computed with ``forest.predict_q``. The device installs them only all together, in order."""
     base_abi = base_abi or BaseAbi.from_forest(forest)
     segments = list(forest.segments)
     if len(segments) < 2:
@@ -700,14 +713,16 @@ def blob_files(
     if n_selftest < 1:
         raise ExportError("blobs need at least one self-test vector")
     base_id = base_identity(segments[:1], base_abi)
-    files = {}
+    files, prev = {}, bytes(LINK_SIZE)
     for k in range(1, len(segments)):
         X = selftest_inputs(segments[: k + 1], base_abi.n_features, n_selftest, seed + k)
         y = np.asarray(_prefix_forest(forest, k + 1).predict_q(X)).astype(np.int64).reshape(-1)
         tables = forest.tables[k] if hasattr(forest, "tables") else None  # the segment's layout (pair/heap)
-        files[f"{prefix}_{k:04d}.fgsb"] = write_segment_blob(segments[k], base_abi, k, security_counter=security_counter,
-                                                              base_id=base_id, key=key, tests_x=X, tests_y=y,
-                                                              tables=tables)
+        blob = write_segment_blob(segments[k], base_abi, k, security_counter=security_counter, base_id=base_id,
+                                  key=key, tests_x=X, tests_y=y, tables=tables, device_id=device_id,
+                                  device_class=device_class, n_blobs=len(segments) - 1, prev_sig=prev)
+        files[f"{prefix}_{k:04d}.fgsb"] = blob
+        prev = link(blob)
     return files
 
 

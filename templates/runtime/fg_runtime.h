@@ -110,33 +110,39 @@ typedef struct {
 
 /* Status codes of the loaders and validators (fg_segment.h, fg_ab.h). A fixed-size integer, not an
  * enum (whose size differs between compilers: 1 byte with gcc -fshort-enums, 4 with clang): the
- * type sits in structs shared across toolchains. Values are stable (forestgen.update.blob.Status). */
+ * type sits in structs shared across toolchains. Values are stable (forestgen.update.wireformat.Status: the block below is generated from it). */
+/* BEGIN GENERATED status (forestgen.update.wireformat: python -m forestgen.update.wireformat --write) */
 typedef int32_t fg_status_t;
 #define FG_OK ((fg_status_t)0)
-#define FG_ERR_NULL ((fg_status_t)1)       /* a required pointer is NULL, or the blob is not 4-byte aligned */
-#define FG_ERR_LENGTH ((fg_status_t)2)     /* buffer too short / length fields inconsistent */
-#define FG_ERR_MAGIC ((fg_status_t)3)      /* not a forestgen blob */
-#define FG_ERR_VERSION ((fg_status_t)4)    /* unsupported format version, field or flag */
-#define FG_ERR_ABI ((fg_status_t)5)        /* built for other input/leaf Q formats or feature set */
-#define FG_ERR_CRC ((fg_status_t)6)        /* CRC-32 mismatch (corrupt bytes) */
-#define FG_ERR_SIGNATURE ((fg_status_t)7)  /* Ed25519 signature invalid: forged or altered */
-#define FG_ERR_ROOT ((fg_status_t)8)       /* a root index outside nodes[] */
-#define FG_ERR_CHILD ((fg_status_t)9)      /* a child offset outside its tree, backwards or shared */
-#define FG_ERR_FEATURE ((fg_status_t)10)   /* a feature index >= n_features */
-#define FG_ERR_DEPTH ((fg_status_t)11)     /* a tree deeper than allowed */
-#define FG_ERR_LEAF ((fg_status_t)12)      /* a leaf value outside the declared range */
-#define FG_ERR_OVERFLOW ((fg_status_t)13)  /* the int32 accumulator bound would not hold */
-#define FG_ERR_BUDGET ((fg_status_t)14)    /* memory / tree / node budget exceeded */
-#define FG_ERR_WEIGHT ((fg_status_t)15)    /* weight == 0 or n_trees == 0 */
-#define FG_ERR_SELFTEST ((fg_status_t)16)  /* self-tests missing (signed blob) or not reproduced */
-#define FG_ERR_FLASH ((fg_status_t)17)     /* flash erase/program failed */
-#define FG_ERR_STATE ((fg_status_t)18)     /* operation not allowed in the current state */
-#define FG_ERR_KEY ((fg_status_t)19)       /* signed with another key than the trusted one */
-#define FG_ERR_BASE ((fg_status_t)20)      /* segment made for another base model */
-#define FG_ERR_ROLLBACK ((fg_status_t)21)  /* security counter not above the highest confirmed one */
-#define FG_ERR_UNSIGNED ((fg_status_t)22)  /* unsigned blob (accepted only with -DFG_ALLOW_UNSIGNED_DEV) */
-#define FG_ERR_BANK ((fg_status_t)23)      /* erase refused: the tick reads that flash bank (it would stall) */
-#define FG_STATUS_COUNT 24u
+#define FG_ERR_NULL ((fg_status_t)1) /* a required pointer is NULL, or the blob is not 4-byte aligned */
+#define FG_ERR_LENGTH ((fg_status_t)2) /* buffer too short / length fields inconsistent */
+#define FG_ERR_MAGIC ((fg_status_t)3) /* not a forestgen blob or record */
+#define FG_ERR_VERSION ((fg_status_t)4) /* unsupported format version, field or flag */
+#define FG_ERR_ABI ((fg_status_t)5) /* built for other input/leaf Q formats or feature set */
+#define FG_ERR_CRC ((fg_status_t)6) /* CRC-32 mismatch (corrupt bytes) */
+#define FG_ERR_SIGNATURE ((fg_status_t)7) /* Ed25519 signature or device MAC invalid: forged or altered (strict rules) */
+#define FG_ERR_ROOT ((fg_status_t)8) /* a root index outside nodes[] */
+#define FG_ERR_CHILD ((fg_status_t)9) /* a child offset outside its tree, backwards or shared */
+#define FG_ERR_FEATURE ((fg_status_t)10) /* a feature index >= n_features */
+#define FG_ERR_DEPTH ((fg_status_t)11) /* a tree deeper than allowed */
+#define FG_ERR_LEAF ((fg_status_t)12) /* a leaf value outside the declared range */
+#define FG_ERR_OVERFLOW ((fg_status_t)13) /* the int32 accumulator bound would not hold */
+#define FG_ERR_BUDGET ((fg_status_t)14) /* memory / tree / node budget exceeded */
+#define FG_ERR_WEIGHT ((fg_status_t)15) /* weight == 0 or n_trees == 0 */
+#define FG_ERR_SELFTEST ((fg_status_t)16) /* self-tests missing (signed blob) or not reproduced */
+#define FG_ERR_FLASH ((fg_status_t)17) /* flash erase/program failed */
+#define FG_ERR_STATE ((fg_status_t)18) /* operation not allowed in the current state */
+#define FG_ERR_KEY ((fg_status_t)19) /* signed with a key the device does not trust */
+#define FG_ERR_BASE ((fg_status_t)20) /* segment made for another base model */
+#define FG_ERR_ROLLBACK ((fg_status_t)21) /* security counter or key epoch not above the device's */
+#define FG_ERR_UNSIGNED ((fg_status_t)22) /* unsigned blob (accepted only with -DFG_ALLOW_UNSIGNED_DEV) */
+#define FG_ERR_BANK ((fg_status_t)23) /* erase refused: the tick reads that flash bank (it would stall) */
+#define FG_ERR_DEVICE ((fg_status_t)24) /* made for another unit or device class (or the unit is not provisioned) */
+#define FG_ERR_RELEASE ((fg_status_t)25) /* not a whole release: a prefix, a mix or a reordering of its blobs */
+#define FG_ERR_REVOKED ((fg_status_t)26) /* signed with (or carrying a segment of) a revoked key */
+#define FG_ERR_KEYSET ((fg_status_t)27) /* key rotation refused: bad new key, unknown key to revoke, or no free key slot */
+#define FG_ERR_PROVISION ((fg_status_t)28) /* no valid provisioning record (device id, board key) */
+#define FG_STATUS_COUNT 29u
 
 /* Name of a status code ("OK", "ERR_CRC", ...; "ERR_UNKNOWN" for any other value). */
 static inline const char *fg_status_str(fg_status_t st)
@@ -145,9 +151,11 @@ static inline const char *fg_status_str(fg_status_t st)
         "OK", "ERR_NULL", "ERR_LENGTH", "ERR_MAGIC", "ERR_VERSION", "ERR_ABI", "ERR_CRC", "ERR_SIGNATURE",
         "ERR_ROOT", "ERR_CHILD", "ERR_FEATURE", "ERR_DEPTH", "ERR_LEAF", "ERR_OVERFLOW", "ERR_BUDGET",
         "ERR_WEIGHT", "ERR_SELFTEST", "ERR_FLASH", "ERR_STATE", "ERR_KEY", "ERR_BASE", "ERR_ROLLBACK",
-        "ERR_UNSIGNED", "ERR_BANK"};
+        "ERR_UNSIGNED", "ERR_BANK", "ERR_DEVICE", "ERR_RELEASE", "ERR_REVOKED", "ERR_KEYSET", "ERR_PROVISION"
+    };
     return (st >= 0 && (uint32_t)st < FG_STATUS_COUNT) ? names[(uint32_t)st] : "ERR_UNKNOWN";
 }
+/* END GENERATED status */
 
 /* Right-child offset r of a node word (0 for a leaf). */
 static inline uint32_t fg_node_offset(uint32_t w) { return w >> FG_NODE_R_SHIFT; }

@@ -1,14 +1,15 @@
 /*
  * fg_segment.h - loader of runtime model-update blobs (C99, integer only, no malloc, no recursion).
  *
- * A blob (docs/blob-format.md, format version 2) carries one update segment: a 128-byte
+ * A blob (docs/blob-format.md, format version 3) carries one update segment: a 160-byte
  * little-endian header, the node words + roots that fg_runtime.h walks, self-test vectors, an
  * Ed25519 signature (RFC 8032, over header + payload + self-tests) and a CRC-32 trailer.
  * fg_segment_validate() checks EVERYTHING once, before use, and returns the FIRST failed check;
  * the signature is verified right after the fixed header and the CRC, before any other field is
  * trusted. On success the returned fg_segment_t points into the blob (zero copy), so the hot path
  * fg_forest_predict() stays check-free. forestgen.update.blob.validate_blob() is the Python mirror:
- * same checks, same order, same codes.
+ * same checks, same order, same codes. The byte layouts (blob header, provisioning and rotation
+ * records) are generated from forestgen.update.wireformat (the block marked below).
  *
  * Memory rule: the validator reads the blob only with byte loads (no alignment or aliasing
  * assumption, never outside [blob, blob + len) for any input bytes; fuzzed under ASan/UBSan). The
@@ -18,33 +19,42 @@
  *
  * Signatures: Ed25519 verification uses Monocypher 4.0.3 (monocypher.c/.h next to this header,
  * fetched by install.sh, exported with the model) for the curve arithmetic and fg_sha512.h for the
- * hash. Unsigned blobs (sig_kind 0) are refused with FG_ERR_UNSIGNED unless the loader is compiled
- * with -DFG_ALLOW_UNSIGNED_DEV (development builds only). Segments the device fitted itself
- * (sig_kind 2, docs/personalise.md) carry a keyed BLAKE2b-512 MAC (Monocypher crypto_blake2b_keyed)
- * under the board's secret 32-byte key (fg_abi_t.local_key, never exported, never in a blob) in the
- * same 64-byte trailer field, checked at the same step as a signature: a forged or other-device
- * local blob fails KEY / SIGNATURE before any other field is read. Header byte 47 is the speed band
- * the segment was fitted on (0 any, 1 comfortable, 2 fast).
+ * hash, under strict rules (fg_ed25519_verify: canonical A, R and S, neither A nor R of small order,
+ * the cofactored equation). The device trusts a key set (fg_keyset_t: the trust header's root key,
+ * then the keys of signed rotation records, fg_ab.h); a blob names its key by id, a revoked key's
+ * blobs are FG_ERR_REVOKED. Unsigned blobs (sig_kind 0) are refused with FG_ERR_UNSIGNED unless the
+ * loader is compiled with -DFG_ALLOW_UNSIGNED_DEV (development builds only). Segments the device
+ * fitted itself (sig_kind 2, docs/personalise.md) carry a keyed BLAKE2b-512 MAC (Monocypher
+ * crypto_blake2b_keyed) under the board's secret 32-byte key (fg_abi_t.local_key: from the unit's
+ * provisioning record, never in the image, never in a blob) in the same 64-byte trailer field,
+ * checked at the same step as a signature. Every blob names the unit it is for (device_id, and
+ * optionally its device class) and its release (n_blobs, seq, prev_sig: docs/blob-format.md).
  *
  * Check order (first failure wins):
  *   NULL      blob/abi/totals/out NULL, or blob not 4-byte aligned
- *   LENGTH    len < 132 (header + CRC)
+ *   LENGTH    len < 164 (header + CRC)
  *   MAGIC     bytes 0..3 != "FGSB"
- *   VERSION   format version != 2
- *   LENGTH    header_size != 128 or total_len != len
+ *   VERSION   format version != 3
+ *   LENGTH    header_size != 160 or total_len != len
  *   CRC       CRC-32 (IEEE, as zlib) of bytes [0, len-4) != last 4 bytes
  *   VERSION   unknown sig_kind / flags, layout > 2, layout_info != 0 unless layout 2 (or its top
- *             byte), band > 2, non-zero reserved bytes; built with FG_WALK_HEAP_ONLY (fg_runtime.h: no
- *             pair/pre-order walk): any blob that is not layout 2 with n_heap == n_trees
+ *             byte), band > 2, non-zero reserved bytes, origin_key_id set on a blob not of kind 2;
+ *             built with FG_WALK_HEAP_ONLY (fg_runtime.h: no pair/pre-order walk): any blob that is
+ *             not layout 2 with n_heap == n_trees
  *   UNSIGNED  sig_kind 0 and not built with FG_ALLOW_UNSIGNED_DEV
- *   LENGTH    signed (kind 1 or 2) but len < 196
- *   KEY       kind 1: no trusted key or key_id != its first 8 bytes;
+ *   LENGTH    signed (kind 1 or 2) but len < 228
+ *   KEY       kind 1: key_id names no key of the trusted set (or the set holds no valid key);
  *             kind 2: no local key or key_id != fg_blob_local_key_id(local key)
- *   SIGNATURE kind 1: Ed25519 check of the 64 bytes before the CRC over [0, len-68) fails;
+ *   REVOKED   kind 1: key_id names a revoked key of the set
+ *   SIGNATURE kind 1: strict Ed25519 check of the 64 bytes before the CRC over [0, len-68) fails;
  *             kind 2: those 64 bytes != keyed BLAKE2b-512 of [0, len-68) (constant-time compare)
+ *   KEY / REVOKED  kind 2 with origin_key_id set: it names no key of the set / a revoked one
  *   ABI       abi_id or n_features differ from the base model's
  *   BASE      base_id differs from the compiled-in base model's identity
+ *   DEVICE    the unit has no device id (not provisioned), device_id differs from it, or
+ *             device_class is neither 0 nor the unit's class
  *   ROLLBACK  security_counter < max(1, abi->min_security_counter)
+ *   RELEASE   n_blobs == 0, seq outside 1..n_blobs, or prev_sig zero iff seq != 1
  *   WEIGHT    n_trees == 0 or weight == 0
  *   LENGTH    n_nodes < n_trees, layout 2 with n_heap outside 1..n_trees, heap depth outside 2..10 or
  *             fewer words than the heap trees need, payload/tests/trailer lengths inconsistent with len
@@ -69,6 +79,8 @@
  *             a leaf not pointing to itself), FEATURE, DEPTH, LEAF; CHILD (words left after the
  *             trees); then ROOT (a pair root is not (start << 8) | levels of its walk position:
  *             roots sorted by depth, stable; levels = the pair's depth rounded up to even, >= 2).
+ * An image (several blobs, one release) is checked by the A/B layer (fg_ab.c): RELEASE when the
+ * blobs are not exactly seq 1..n_blobs of one release, each naming its predecessor's signature.
  */
 #ifndef FG_SEGMENT_H
 #define FG_SEGMENT_H
@@ -84,82 +96,6 @@
 extern "C" {
 #endif
 
-#define FG_BLOB_MAGIC 0x42534746u /* "FGSB" read as a little-endian uint32 */
-#define FG_BLOB_VERSION 2u
-#define FG_BLOB_HEADER_SIZE 128u
-#define FG_BLOB_CRC_SIZE 4u
-#define FG_BLOB_SIG_SIZE 64u
-#define FG_BLOB_SIGNED_TRAILER 68u /* signature + CRC */
-#define FG_BLOB_KEY_ID_SIZE 8u
-#define FG_BLOB_BASE_ID_SIZE 32u
-#define FG_ED25519_KEY_SIZE 32u
-#define FG_BLOB_SIG_NONE 0u    /* unsigned: development builds only */
-#define FG_BLOB_SIG_ED25519 1u /* Ed25519 (RFC 8032, SHA-512) */
-#define FG_BLOB_SIG_LOCAL 2u   /* device-local: keyed BLAKE2b-512 MAC under the board's secret key */
-#define FG_LOCAL_KEY_SIZE 32u
-#define FG_BAND_ANY 0u         /* header byte 47: speed band the segment was fitted on */
-#define FG_BAND_COMFORTABLE 1u
-#define FG_BAND_FAST 2u
-#define FG_BAND_MAX 2u
-#define FG_BLOB_FLAG_SELFTEST 0x01u
-#ifndef FG_SEGMENT_MAX_DEPTH
-#define FG_SEGMENT_MAX_DEPTH 16u /* size of the validator's explicit stack (words on the C stack) */
-#endif
-
-/* Header byte offsets (all fields little-endian). */
-#define FG_BLOB_OFF_VERSION 4u
-#define FG_BLOB_OFF_HEADER_SIZE 6u
-#define FG_BLOB_OFF_TOTAL_LEN 8u
-#define FG_BLOB_OFF_ABI_ID 12u
-#define FG_BLOB_OFF_SEQ 16u
-#define FG_BLOB_OFF_COUNTER 20u
-#define FG_BLOB_OFF_N_NODES 24u
-#define FG_BLOB_OFF_PAYLOAD_LEN 28u
-#define FG_BLOB_OFF_N_TREES 32u
-#define FG_BLOB_OFF_WEIGHT 34u
-#define FG_BLOB_OFF_LEAF_MIN 36u
-#define FG_BLOB_OFF_LEAF_MAX 38u
-#define FG_BLOB_OFF_MAX_DEPTH 40u
-#define FG_BLOB_OFF_N_FEATURES 41u
-#define FG_BLOB_OFF_SIG_KIND 42u
-#define FG_BLOB_OFF_FLAGS 43u
-#define FG_BLOB_OFF_N_TESTS 44u
-#define FG_BLOB_OFF_LAYOUT 46u /* node layout of the segment: FG_LAYOUT_PREORDER, _PAIR or _HEAP */
-#define FG_BLOB_OFF_BAND 47u /* speed band (FG_BAND_*) */
-#define FG_BLOB_OFF_TESTS_LEN 48u
-#define FG_BLOB_OFF_LAYOUT_INFO 52u /* layout 2: n_heap | heap_depth << 16 (bits 24..31 zero); else 0 */
-#define FG_BLOB_OFF_KEY_ID 56u
-#define FG_BLOB_OFF_BASE_ID 64u
-#define FG_BLOB_OFF_RESERVED 96u
-
-/* What the device accepts: the base model's ABI, identity and trusted key, plus budgets. */
-typedef struct {
-    uint32_t abi_id;               /* forestgen.update.blob.BaseAbi.abi_id of the compiled-in base model */
-    uint32_t n_features;           /* inputs of the base model (1..16) */
-    uint32_t max_depth;            /* deepest tree accepted (capped at FG_SEGMENT_MAX_DEPTH) */
-    uint32_t max_nodes;            /* memory budget: node words of one segment */
-    uint32_t max_total_trees;      /* tree budget of the whole forest after activation */
-    const uint8_t *public_key;     /* 32-byte Ed25519 key blobs must be signed with (NULL: none) */
-    const uint8_t *base_id;        /* 32-byte identity of the compiled-in base (NAME_BASE_ID) */
-    uint32_t min_security_counter; /* lowest security counter accepted (A/B: highest confirmed + 1) */
-    const uint8_t *local_key;      /* 32-byte secret of this board for sig_kind 2 (NULL: local blobs refused) */
-} fg_abi_t;
-
-/* Running totals of the active forest (base + validated segments). */
-typedef struct {
-    uint32_t n_trees;      /* sum of n_trees */
-    uint32_t total_weight; /* W = sum of weight * n_trees */
-    uint32_t leaf_mass;    /* sum of weight * n_trees * max|leaf| */
-} fg_totals_t;
-
-/* Parsed header of a blob (filled by fg_blob_header_read; meaningful after validation). */
-typedef struct {
-    uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, layout_info;
-    uint16_t version, header_size, n_trees, weight, n_tests;
-    int16_t leaf_min, leaf_max;
-    uint8_t max_depth, n_features, sig_kind, flags, layout, band;
-} fg_blob_header_t;
-
 /* ---------------------------------------------------------------- little-endian reads */
 
 static inline uint32_t fg_le32_read(const uint8_t *p)
@@ -173,6 +109,191 @@ static inline uint16_t fg_le16_read(const uint8_t *p) { return (uint16_t)((uint3
 static inline int16_t fg_s16_from_u16(uint16_t u)
 {
     return (int16_t)((int32_t)u - (int32_t)(((uint32_t)u & 0x8000u) << 1));
+}
+
+/* BEGIN GENERATED formats (forestgen.update.wireformat: python -m forestgen.update.wireformat --write) */
+/* blob header (format version 3): 160 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_BLOB_SIZE 160u
+#define FG_BLOB_OFF_MAGIC 0u /* 4 B bytes: "FGSB" */
+#define FG_BLOB_OFF_VERSION 4u /* 2 B u16: format version: 3 */
+#define FG_BLOB_OFF_HEADER_SIZE 6u /* 2 B u16: 160 */
+#define FG_BLOB_OFF_TOTAL_LEN 8u /* 4 B u32: whole blob, trailer included */
+#define FG_BLOB_OFF_ABI_ID 12u /* 4 B u32: BaseAbi.abi_id of the base model (Q formats, features) */
+#define FG_BLOB_OFF_SEQ 16u /* 4 B u32: position of the blob in its release, 1..n_blobs */
+#define FG_BLOB_OFF_SECURITY_COUNTER 20u /* 4 B u32: anti-rollback counter (release << 16 | local), the same for every blob of a release */
+#define FG_BLOB_OFF_N_NODES 24u /* 4 B u32: node words */
+#define FG_BLOB_OFF_PAYLOAD_LEN 28u /* 4 B u32: node words, roots and layout tables in bytes */
+#define FG_BLOB_OFF_N_TREES 32u /* 2 B u16: >= 1 */
+#define FG_BLOB_OFF_WEIGHT 34u /* 2 B u16: >= 1 */
+#define FG_BLOB_OFF_LEAF_MIN 36u /* 2 B i16: lowest leaf value (leaf Q format) */
+#define FG_BLOB_OFF_LEAF_MAX 38u /* 2 B i16: highest leaf value */
+#define FG_BLOB_OFF_MAX_DEPTH 40u /* 1 B u8: deepest tree (a lone leaf has depth 0) */
+#define FG_BLOB_OFF_N_FEATURES 41u /* 1 B u8: = the base model's */
+#define FG_BLOB_OFF_SIG_KIND 42u /* 1 B u8: 1 Ed25519 (clinic), 2 device-local MAC, 0 unsigned (dev builds only) */
+#define FG_BLOB_OFF_FLAGS 43u /* 1 B u8: bit 0: self-tests present (others 0) */
+#define FG_BLOB_OFF_N_TESTS 44u /* 2 B u16: self-test vectors (>= 1 when signed) */
+#define FG_BLOB_OFF_LAYOUT 46u /* 1 B u8: node layout: 0 pre-order, 1 pair, 2 heap (+ pair trees) */
+#define FG_BLOB_OFF_BAND 47u /* 1 B u8: speed band fitted on: 0 any, 1 comfortable, 2 fast */
+#define FG_BLOB_OFF_TESTS_LEN 48u /* 4 B u32: self-test bytes: pad4(2 n_tests n_features) + 4 n_tests */
+#define FG_BLOB_OFF_LAYOUT_INFO 52u /* 4 B u32: layout 2: n_heap | heap_depth << 16 (top byte 0); else 0 */
+#define FG_BLOB_OFF_KEY_ID 56u /* 8 B bytes: kind 1: first 8 bytes of the signing key; kind 2: the board key's id; 0 unsigned */
+#define FG_BLOB_OFF_BASE_ID 64u /* 32 B bytes: identity of the base model (base_identity) */
+#define FG_BLOB_OFF_DEVICE_ID 96u /* 16 B bytes: the unit the blob is for (its provisioning record's device id) */
+#define FG_BLOB_OFF_DEVICE_CLASS 112u /* 4 B u32: 0: any class, else the unit's provisioned device class */
+#define FG_BLOB_OFF_N_BLOBS 116u /* 2 B u16: blobs in the release (its manifest: count) */
+#define FG_BLOB_OFF_RESERVED 118u /* 2 B u16: 0 */
+#define FG_BLOB_OFF_ORIGIN_KEY_ID 120u /* 8 B bytes: kind 2 carrying a clinic segment: the clinic key that signed it; else 0 */
+#define FG_BLOB_OFF_PREV_SIG 128u /* 32 B bytes: first 32 bytes of the previous blob's signature / MAC (seq 1: 0): the release chain */
+
+/* The numeric header fields (fg_blob_header_read; meaningful after validation). */
+typedef struct {
+    uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, layout_info, device_class;
+    uint16_t version, header_size, n_trees, weight, n_tests, n_blobs;
+    int16_t leaf_min, leaf_max;
+    uint8_t max_depth, n_features, sig_kind, flags, layout, band;
+} fg_blob_header_t;
+
+/* Decode the numeric header fields of a blob of at least 160 bytes (no checks). */
+static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
+{
+    h->version = fg_le16_read(p + FG_BLOB_OFF_VERSION);
+    h->header_size = fg_le16_read(p + FG_BLOB_OFF_HEADER_SIZE);
+    h->total_len = fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN);
+    h->abi_id = fg_le32_read(p + FG_BLOB_OFF_ABI_ID);
+    h->seq = fg_le32_read(p + FG_BLOB_OFF_SEQ);
+    h->security_counter = fg_le32_read(p + FG_BLOB_OFF_SECURITY_COUNTER);
+    h->n_nodes = fg_le32_read(p + FG_BLOB_OFF_N_NODES);
+    h->payload_len = fg_le32_read(p + FG_BLOB_OFF_PAYLOAD_LEN);
+    h->n_trees = fg_le16_read(p + FG_BLOB_OFF_N_TREES);
+    h->weight = fg_le16_read(p + FG_BLOB_OFF_WEIGHT);
+    h->leaf_min = fg_s16_from_u16(fg_le16_read(p + FG_BLOB_OFF_LEAF_MIN));
+    h->leaf_max = fg_s16_from_u16(fg_le16_read(p + FG_BLOB_OFF_LEAF_MAX));
+    h->max_depth = p[FG_BLOB_OFF_MAX_DEPTH];
+    h->n_features = p[FG_BLOB_OFF_N_FEATURES];
+    h->sig_kind = p[FG_BLOB_OFF_SIG_KIND];
+    h->flags = p[FG_BLOB_OFF_FLAGS];
+    h->n_tests = fg_le16_read(p + FG_BLOB_OFF_N_TESTS);
+    h->layout = p[FG_BLOB_OFF_LAYOUT];
+    h->band = p[FG_BLOB_OFF_BAND];
+    h->tests_len = fg_le32_read(p + FG_BLOB_OFF_TESTS_LEN);
+    h->layout_info = fg_le32_read(p + FG_BLOB_OFF_LAYOUT_INFO);
+    h->device_class = fg_le32_read(p + FG_BLOB_OFF_DEVICE_CLASS);
+    h->n_blobs = fg_le16_read(p + FG_BLOB_OFF_N_BLOBS);
+}
+
+/* provisioning record: 96 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_PROV_SIZE 96u
+#define FG_PROV_OFF_MAGIC 0u /* 4 B bytes: "FGPR" */
+#define FG_PROV_OFF_VERSION 4u /* 2 B u16: 1 */
+#define FG_PROV_OFF_SIZE 6u /* 2 B u16: 96 */
+#define FG_PROV_OFF_DEVICE_CLASS 8u /* 4 B u32: device class of the unit (hardware revision; 0: none) */
+#define FG_PROV_OFF_FLAGS 12u /* 4 B u32: 0 */
+#define FG_PROV_OFF_DEVICE_ID 16u /* 16 B bytes: the unit's id (not 0): every update names it */
+#define FG_PROV_OFF_BOARD_KEY 32u /* 32 B bytes: the unit's secret MAC key (sig_kind 2 blobs) */
+#define FG_PROV_OFF_RESERVED 64u /* 28 B bytes: 0 */
+#define FG_PROV_OFF_CRC 92u /* 4 B u32: CRC-32 of bytes [0, 92) */
+
+/* key-rotation record: 228 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_ROT_SIZE 228u
+#define FG_ROT_OFF_MAGIC 0u /* 4 B bytes: "FGRR" */
+#define FG_ROT_OFF_VERSION 4u /* 2 B u16: 1 */
+#define FG_ROT_OFF_SIZE 6u /* 2 B u16: 228 */
+#define FG_ROT_OFF_EPOCH 8u /* 4 B u32: key-set epoch after the rotation (> the device's) */
+#define FG_ROT_OFF_N_REVOKE 12u /* 1 B u8: key ids in revoke (0..3) */
+#define FG_ROT_OFF_RESERVED 13u /* 3 B bytes: 0 */
+#define FG_ROT_OFF_DEVICE_ID 16u /* 16 B bytes: the unit the rotation is for */
+#define FG_ROT_OFF_NEW_KEY 32u /* 32 B bytes: Ed25519 key added to the set */
+#define FG_ROT_OFF_SIGNER_KEY_ID 64u /* 8 B bytes: id of the active key that signed the rotation */
+#define FG_ROT_OFF_REVOKE 72u /* 24 B bytes: ids of the active keys revoked (n_revoke of them, rest 0) */
+#define FG_ROT_OFF_SIGNER_SIG 96u /* 64 B bytes: Ed25519 signature of bytes [0, 96) by the signer */
+#define FG_ROT_OFF_NEW_SIG 160u /* 64 B bytes: Ed25519 signature of bytes [0, 96) by new_key (possession of the new key) */
+#define FG_ROT_OFF_CRC 224u /* 4 B u32: CRC-32 of bytes [0, 224) */
+#define FG_ROT_SIGNED_BYTES 96u /* the bytes both signatures cover */
+#define FG_KEYSET_MAX 4u /* keys the device trusts at once (active or revoked) */
+#define FG_ROT_MAX_REVOKE 3u
+/* END GENERATED formats */
+
+#define FG_BLOB_MAGIC 0x42534746u /* "FGSB" read as a little-endian uint32 */
+#define FG_BLOB_VERSION 3u
+#define FG_BLOB_HEADER_SIZE FG_BLOB_SIZE
+#define FG_BLOB_CRC_SIZE 4u
+#define FG_BLOB_SIG_SIZE 64u
+#define FG_BLOB_SIGNED_TRAILER 68u /* signature + CRC */
+#define FG_BLOB_KEY_ID_SIZE 8u
+#define FG_BLOB_BASE_ID_SIZE 32u
+#define FG_BLOB_LINK_SIZE 32u /* prev_sig: the release chain */
+#define FG_DEVICE_ID_SIZE 16u
+#define FG_ED25519_KEY_SIZE 32u
+#define FG_BLOB_SIG_NONE 0u    /* unsigned: development builds only */
+#define FG_BLOB_SIG_ED25519 1u /* Ed25519 (RFC 8032, SHA-512) */
+#define FG_BLOB_SIG_LOCAL 2u   /* device-local: keyed BLAKE2b-512 MAC under the board's secret key */
+#define FG_LOCAL_KEY_SIZE 32u
+#define FG_BAND_ANY 0u         /* header field band: speed band the segment was fitted on */
+#define FG_BAND_COMFORTABLE 1u
+#define FG_BAND_FAST 2u
+#define FG_BAND_MAX 2u
+#define FG_BLOB_FLAG_SELFTEST 0x01u
+#define FG_PROV_MAGIC 0x52504746u /* "FGPR" */
+#define FG_PROV_VERSION 1u
+#define FG_ROT_MAGIC 0x52524746u /* "FGRR" */
+#define FG_ROT_VERSION 1u
+#define FG_KEY_EMPTY 0u   /* fg_keyset_t.state */
+#define FG_KEY_ACTIVE 1u
+#define FG_KEY_REVOKED 2u
+#ifndef FG_SEGMENT_MAX_DEPTH
+#define FG_SEGMENT_MAX_DEPTH 16u /* size of the validator's explicit stack (words on the C stack) */
+#endif
+
+/* The Ed25519 keys the device trusts: epoch 0 is the trust header's root key alone; every signed
+ * rotation record (fg_ab_rotate) adds a key, may revoke others and raises the epoch. A revoked key
+ * keeps its slot (its blobs are FG_ERR_REVOKED) until a rotation needs the slot. */
+typedef struct {
+    uint32_t epoch;
+    uint8_t state[FG_KEYSET_MAX]; /* FG_KEY_EMPTY / FG_KEY_ACTIVE / FG_KEY_REVOKED */
+    uint8_t keys[FG_KEYSET_MAX][FG_ED25519_KEY_SIZE];
+} fg_keyset_t;
+
+/* What the device accepts: the base model's ABI, identity and trusted keys, the unit's identity, budgets. */
+typedef struct {
+    uint32_t abi_id;               /* forestgen.update.blob.BaseAbi.abi_id of the compiled-in base model */
+    uint32_t n_features;           /* inputs of the base model (1..16) */
+    uint32_t max_depth;            /* deepest tree accepted (capped at FG_SEGMENT_MAX_DEPTH) */
+    uint32_t max_nodes;            /* memory budget: node words of one segment */
+    uint32_t max_total_trees;      /* tree budget of the whole forest after activation */
+    const uint8_t *public_key;     /* 32-byte root Ed25519 key (NAME_TRUSTED_KEY; NULL: none); used when keyset is NULL */
+    const uint8_t *base_id;        /* 32-byte identity of the compiled-in base (NAME_BASE_ID) */
+    uint32_t min_security_counter; /* lowest security counter accepted (A/B: highest confirmed + 1) */
+    const uint8_t *local_key;      /* 32-byte board key for sig_kind 2, from the provisioning record (NULL: refused) */
+    const fg_keyset_t *keyset;     /* the trusted key set (the A/B layer's); NULL: public_key alone */
+    const uint8_t *device_id;      /* 16-byte id of this unit, from the provisioning record (NULL: not provisioned) */
+    uint32_t device_class;         /* the unit's device class (provisioning record) */
+} fg_abi_t;
+
+/* Running totals of the active forest (base + validated segments). */
+typedef struct {
+    uint32_t n_trees;      /* sum of n_trees */
+    uint32_t total_weight; /* W = sum of weight * n_trees */
+    uint32_t leaf_mass;    /* sum of weight * n_trees * max|leaf| */
+} fg_totals_t;
+
+/* 1 if n bytes at a equal those at b (constant time in n). */
+static inline uint32_t fg__bytes_equal(const uint8_t *a, const uint8_t *b, uint32_t n)
+{
+    uint32_t i, diff = 0u;
+    for (i = 0u; i < n; ++i) {
+        diff |= (uint32_t)a[i] ^ (uint32_t)b[i];
+    }
+    return (diff == 0u) ? 1u : 0u;
+}
+
+/* 1 if the n bytes at a are all zero. */
+static inline uint32_t fg__bytes_zero(const uint8_t *a, uint32_t n)
+{
+    uint32_t i, any = 0u;
+    for (i = 0u; i < n; ++i) {
+        any |= a[i];
+    }
+    return (any == 0u) ? 1u : 0u;
 }
 
 /* ---------------------------------------------------------------- CRC-32 (IEEE 802.3, as zlib) */
@@ -194,7 +315,7 @@ static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t 
     return ~crc;
 }
 
-/* ---------------------------------------------------------------- Ed25519 (RFC 8032) */
+/* ---------------------------------------------------------------- Ed25519 (RFC 8032, strict) */
 
 /* 1 if p is the canonical encoding of a curve y coordinate: y < 2^255 - 19, and no sign bit on
  * the two points with x = 0 (y = 1, y = p - 1). Monocypher accepts non-canonical A and R. */
@@ -219,17 +340,53 @@ static inline uint32_t fg__ed25519_canonical(const uint8_t p[32])
     return 1u;
 }
 
-/* Ed25519 verification of sig (R || S) over msg[0..len) with public key pub: FG_OK or
- * FG_ERR_SIGNATURE. S >= L and points off the curve are refused by Monocypher, non-canonical
- * encodings of R and A here; h = SHA-512(R || A || M) mod L (RFC 8032 section 5.1.7; Monocypher
- * checks the cofactored equation [8][S]B = [8]R + [8][h]A). */
+/* 1 if the canonical encoding p is one of the 8 points of small order (the torsion subgroup: the
+ * identity y = 1, y = p - 1 of order 2, y = 0 of order 4 (two signs), and the four of order 8);
+ * compared without the sign bit: 5 y coordinates. */
+static inline uint32_t fg__ed25519_small_order(const uint8_t p[32])
+{
+    static const uint8_t ys[5][32] = {
+        {0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u,
+         0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u},
+        {0x01u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u,
+         0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u, 0x00u},
+        {0xECu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu,
+         0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0xFFu, 0x7Fu},
+        {0x26u, 0xE8u, 0x95u, 0x8Fu, 0xC2u, 0xB2u, 0x27u, 0xB0u, 0x45u, 0xC3u, 0xF4u, 0x89u, 0xF2u, 0xEFu, 0x98u, 0xF0u,
+         0xD5u, 0xDFu, 0xACu, 0x05u, 0xD3u, 0xC6u, 0x33u, 0x39u, 0xB1u, 0x38u, 0x02u, 0x88u, 0x6Du, 0x53u, 0xFCu, 0x05u},
+        {0xC7u, 0x17u, 0x6Au, 0x70u, 0x3Du, 0x4Du, 0xD8u, 0x4Fu, 0xBAu, 0x3Cu, 0x0Bu, 0x76u, 0x0Du, 0x10u, 0x67u, 0x0Fu,
+         0x2Au, 0x20u, 0x53u, 0xFAu, 0x2Cu, 0x39u, 0xCCu, 0xC6u, 0x4Eu, 0xC7u, 0xFDu, 0x77u, 0x92u, 0xACu, 0x03u, 0x7Au}};
+    uint32_t k, i, diff;
+    for (k = 0u; k < 5u; ++k) {
+        diff = ((uint32_t)p[31] & 0x7Fu) ^ (uint32_t)ys[k][31];
+        for (i = 0u; i < 31u; ++i) {
+            diff |= (uint32_t)p[i] ^ (uint32_t)ys[k][i];
+        }
+        if (diff == 0u) {
+            return 1u;
+        }
+    }
+    return 0u;
+}
+
+/* 1 if pub may be trusted as an Ed25519 key: canonical and not of small order (the identity included). */
+static inline uint32_t fg_ed25519_key_ok(const uint8_t pub[32])
+{
+    return (fg__ed25519_canonical(pub) != 0u && fg__ed25519_small_order(pub) == 0u) ? 1u : 0u;
+}
+
+/* Strict Ed25519 verification of sig (R || S) over msg[0..len) with public key pub: FG_OK or
+ * FG_ERR_SIGNATURE. Refused before the curve: a non-canonical or small-order A or R; S >= L and
+ * points off the curve are refused by Monocypher; h = SHA-512(R || A || M) mod L (RFC 8032 section
+ * 5.1.7) and Monocypher checks the cofactored equation [8][S]B = [8]R + [8][h]A
+ * (forestgen.update.signing.verify is the same rule in Python). */
 static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg,
                                             uint32_t len)
 {
     fg_sha512_t sha;
     uint8_t digest[64];
     uint8_t h_ram[32];
-    if (fg__ed25519_canonical(sig) == 0u || fg__ed25519_canonical(pub) == 0u) {
+    if (fg_ed25519_key_ok(sig) == 0u || fg_ed25519_key_ok(pub) == 0u) {
         return FG_ERR_SIGNATURE;
     }
     fg_sha512_init(&sha);
@@ -239,6 +396,33 @@ static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t
     fg_sha512_final(&sha, digest);
     crypto_eddsa_reduce(h_ram, digest);
     return (crypto_eddsa_check_equation(sig, pub, h_ram) == 0) ? FG_OK : FG_ERR_SIGNATURE;
+}
+
+/* The trusted key whose first 8 bytes are id: FG_OK and *key (an active key of abi->keyset, or the root
+ * key abi->public_key when there is no key set), FG_ERR_REVOKED (a revoked key of the set) or FG_ERR_KEY
+ * (none, or the root key is not a valid key). */
+static inline fg_status_t fg_keyset_find(const fg_abi_t *abi, const uint8_t id[8], const uint8_t **key)
+{
+    uint32_t i;
+    if (abi->keyset == NULL) {
+        if (abi->public_key != NULL && fg_ed25519_key_ok(abi->public_key) != 0u &&
+            fg__bytes_equal(id, abi->public_key, FG_BLOB_KEY_ID_SIZE) != 0u) {
+            *key = abi->public_key;
+            return FG_OK;
+        }
+        return FG_ERR_KEY;
+    }
+    for (i = 0u; i < FG_KEYSET_MAX; ++i) {
+        if (abi->keyset->state[i] != FG_KEY_EMPTY &&
+            fg__bytes_equal(id, abi->keyset->keys[i], FG_BLOB_KEY_ID_SIZE) != 0u) {
+            if (abi->keyset->state[i] != FG_KEY_ACTIVE) {
+                return FG_ERR_REVOKED;
+            }
+            *key = abi->keyset->keys[i];
+            return FG_OK;
+        }
+    }
+    return FG_ERR_KEY;
 }
 
 /* ---------------------------------------------------------------- device-local MAC (sig_kind 2) */
@@ -283,6 +467,36 @@ static inline void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t
     }
 }
 
+/* ---------------------------------------------------------------- provisioning record */
+
+/*
+ * Read the unit's provisioning record (FG_PROV_SIZE bytes at area: a dedicated flash / OTP area no
+ * update erases, written once by `forestgen provision` at manufacturing; docs/trust.md) into abi:
+ * device_id and local_key point into the area (the board key is never copied into the image),
+ * device_class is copied. FG_OK, or FG_ERR_PROVISION (no record, bad magic / version / size / CRC,
+ * non-zero reserved bytes, a zero device id): then device_id and local_key are NULL, so the unit
+ * refuses every blob (FG_ERR_DEVICE) and cannot fit or seal.
+ */
+static inline fg_status_t fg_provision_read(const uint8_t *area, uint32_t len, fg_abi_t *abi)
+{
+    abi->device_id = NULL;
+    abi->local_key = NULL;
+    abi->device_class = 0u;
+    if (area == NULL || len < FG_PROV_SIZE || fg_le32_read(area) != FG_PROV_MAGIC ||
+        fg_le16_read(area + FG_PROV_OFF_VERSION) != FG_PROV_VERSION ||
+        fg_le16_read(area + FG_PROV_OFF_SIZE) != FG_PROV_SIZE ||
+        fg_crc32_update(0u, area, FG_PROV_OFF_CRC) != fg_le32_read(area + FG_PROV_OFF_CRC) ||
+        fg_le32_read(area + FG_PROV_OFF_FLAGS) != 0u ||
+        fg__bytes_zero(area + FG_PROV_OFF_RESERVED, FG_PROV_OFF_CRC - FG_PROV_OFF_RESERVED) == 0u ||
+        fg__bytes_zero(area + FG_PROV_OFF_DEVICE_ID, FG_DEVICE_ID_SIZE) != 0u) {
+        return FG_ERR_PROVISION;
+    }
+    abi->device_id = area + FG_PROV_OFF_DEVICE_ID;
+    abi->local_key = area + FG_PROV_OFF_BOARD_KEY;
+    abi->device_class = fg_le32_read(area + FG_PROV_OFF_DEVICE_CLASS);
+    return FG_OK;
+}
+
 /* ---------------------------------------------------------------- header */
 
 /* Declared total length of the blob starting at p (0 if fewer than 12 bytes are available). */
@@ -291,30 +505,22 @@ static inline uint32_t fg_blob_length(const uint8_t *p, uint32_t avail)
     return (p != NULL && avail >= 12u) ? fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN) : 0u;
 }
 
-/* Decode the header fields of a blob of at least FG_BLOB_HEADER_SIZE bytes (no checks). */
-static inline void fg_blob_header_read(const uint8_t *p, fg_blob_header_t *h)
+/* The 32 bytes a blob's successor names it by (its prev_sig): the first half of the signature / MAC of a
+ * signed blob (kind 1 or 2), the CRC-32 trailer zero-extended for an unsigned development blob. len is
+ * the blob's validated length. */
+static inline void fg_blob_link(const uint8_t *blob, uint32_t len, uint8_t link[FG_BLOB_LINK_SIZE])
 {
-    h->version = fg_le16_read(p + FG_BLOB_OFF_VERSION);
-    h->header_size = fg_le16_read(p + FG_BLOB_OFF_HEADER_SIZE);
-    h->total_len = fg_le32_read(p + FG_BLOB_OFF_TOTAL_LEN);
-    h->abi_id = fg_le32_read(p + FG_BLOB_OFF_ABI_ID);
-    h->seq = fg_le32_read(p + FG_BLOB_OFF_SEQ);
-    h->security_counter = fg_le32_read(p + FG_BLOB_OFF_COUNTER);
-    h->n_nodes = fg_le32_read(p + FG_BLOB_OFF_N_NODES);
-    h->payload_len = fg_le32_read(p + FG_BLOB_OFF_PAYLOAD_LEN);
-    h->n_trees = fg_le16_read(p + FG_BLOB_OFF_N_TREES);
-    h->weight = fg_le16_read(p + FG_BLOB_OFF_WEIGHT);
-    h->leaf_min = fg_s16_from_u16(fg_le16_read(p + FG_BLOB_OFF_LEAF_MIN));
-    h->leaf_max = fg_s16_from_u16(fg_le16_read(p + FG_BLOB_OFF_LEAF_MAX));
-    h->max_depth = p[FG_BLOB_OFF_MAX_DEPTH];
-    h->n_features = p[FG_BLOB_OFF_N_FEATURES];
-    h->sig_kind = p[FG_BLOB_OFF_SIG_KIND];
-    h->flags = p[FG_BLOB_OFF_FLAGS];
-    h->n_tests = fg_le16_read(p + FG_BLOB_OFF_N_TESTS);
-    h->layout = p[FG_BLOB_OFF_LAYOUT];
-    h->band = p[FG_BLOB_OFF_BAND];
-    h->tests_len = fg_le32_read(p + FG_BLOB_OFF_TESTS_LEN);
-    h->layout_info = fg_le32_read(p + FG_BLOB_OFF_LAYOUT_INFO);
+    uint32_t i, n = FG_BLOB_LINK_SIZE, at = len - FG_BLOB_SIGNED_TRAILER;
+    if (blob[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_NONE) {
+        n = FG_BLOB_CRC_SIZE;
+        at = len - FG_BLOB_CRC_SIZE;
+    }
+    for (i = 0u; i < FG_BLOB_LINK_SIZE; ++i) {
+        link[i] = 0u;
+        if (i < n) {
+            link[i] = blob[at + i];
+        }
+    }
 }
 
 /* Bytes of the self-test section: int16 inputs padded to 4, then int32 outputs. */
@@ -322,16 +528,6 @@ static inline uint64_t fg_blob_tests_length(uint32_t n_tests, uint32_t n_feature
 {
     const uint64_t x_bytes = 2u * (uint64_t)n_tests * n_features;
     return ((x_bytes + 3u) & ~(uint64_t)3u) + 4u * (uint64_t)n_tests;
-}
-
-/* 1 if n bytes at a equal those at b. */
-static inline uint32_t fg__bytes_equal(const uint8_t *a, const uint8_t *b, uint32_t n)
-{
-    uint32_t i, diff = 0u;
-    for (i = 0u; i < n; ++i) {
-        diff |= (uint32_t)a[i] ^ (uint32_t)b[i];
-    }
-    return (diff == 0u) ? 1u : 0u;
 }
 
 /* ---------------------------------------------------------------- node layouts (docs/blob-format.md) */
@@ -372,11 +568,12 @@ static inline uint64_t fg_blob_payload_length(const fg_blob_header_t *h)
 
 /* ---------------------------------------------------------------- validation steps */
 
-/* Length, magic, version, CRC-32, field/flag kinds and the signature; fills *h. */
+/* Length, magic, version, CRC-32, field/flag kinds, the key and the signature; fills *h. */
 static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
                                                   fg_blob_header_t *h)
 {
-    uint32_t i;
+    const uint8_t *key = NULL;
+    fg_status_t st;
     if (len < FG_BLOB_HEADER_SIZE + FG_BLOB_CRC_SIZE) {
         return FG_ERR_LENGTH;
     }
@@ -395,7 +592,8 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     }
     if (h->sig_kind > FG_BLOB_SIG_LOCAL || ((uint32_t)h->flags & ~FG_BLOB_FLAG_SELFTEST) != 0u ||
         h->layout > FG_LAYOUT_HEAP || (h->layout != FG_LAYOUT_HEAP && h->layout_info != 0u) ||
-        (h->layout_info >> 24) != 0u || h->band > FG_BAND_MAX) {
+        (h->layout_info >> 24) != 0u || h->band > FG_BAND_MAX || fg_le16_read(blob + FG_BLOB_OFF_RESERVED) != 0u ||
+        (h->sig_kind != FG_BLOB_SIG_LOCAL && fg__bytes_zero(blob + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u)) {
         return FG_ERR_VERSION;
     }
 #if defined(FG_WALK_HEAP_ONLY) /* a heap-only walk (fg_runtime.h) has no pair or pre-order walk: refuse such blobs */
@@ -403,11 +601,6 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         return FG_ERR_VERSION;
     }
 #endif
-    for (i = FG_BLOB_OFF_RESERVED; i < FG_BLOB_HEADER_SIZE; ++i) {
-        if (blob[i] != 0u) {
-            return FG_ERR_VERSION;
-        }
-    }
     if (h->sig_kind == FG_BLOB_SIG_NONE) {
 #if defined(FG_ALLOW_UNSIGNED_DEV)
         return FG_OK;
@@ -428,15 +621,18 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         if (fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, id, FG_BLOB_KEY_ID_SIZE) == 0u) {
             return FG_ERR_KEY;
         }
-        return fg_blob_local_verify(blob + end, abi->local_key, blob, end);
+        st = fg_blob_local_verify(blob + end, abi->local_key, blob, end);
+        if (st == FG_OK && fg__bytes_zero(blob + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u) {
+            st = fg_keyset_find(abi, blob + FG_BLOB_OFF_ORIGIN_KEY_ID, &key); /* a carried clinic segment */
+        }
+        return st;
     }
-    if (abi->public_key == NULL || fg__bytes_equal(blob + FG_BLOB_OFF_KEY_ID, abi->public_key, FG_BLOB_KEY_ID_SIZE) == 0u) {
-        return FG_ERR_KEY;
-    }
-    {
+    st = fg_keyset_find(abi, blob + FG_BLOB_OFF_KEY_ID, &key);
+    if (st == FG_OK) {
         const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
-        return fg_ed25519_verify(blob + end, abi->public_key, blob, end);
+        st = fg_ed25519_verify(blob + end, key, blob, end);
     }
+    return st;
 }
 
 /* 1 on a little-endian host (the blob's node words are walked in place as native uint32_t). */
@@ -465,8 +661,17 @@ static inline fg_status_t fg__blob_check_header(const uint8_t *blob, uint32_t le
     if (abi->base_id == NULL || fg__bytes_equal(blob + FG_BLOB_OFF_BASE_ID, abi->base_id, FG_BLOB_BASE_ID_SIZE) == 0u) {
         return FG_ERR_BASE;
     }
+    if (abi->device_id == NULL || fg__bytes_zero(abi->device_id, FG_DEVICE_ID_SIZE) != 0u ||
+        fg__bytes_equal(blob + FG_BLOB_OFF_DEVICE_ID, abi->device_id, FG_DEVICE_ID_SIZE) == 0u ||
+        (h->device_class != 0u && h->device_class != abi->device_class)) {
+        return FG_ERR_DEVICE;
+    }
     if (h->security_counter < min_counter) {
         return FG_ERR_ROLLBACK;
+    }
+    if (h->n_blobs == 0u || h->seq == 0u || h->seq > (uint32_t)h->n_blobs ||
+        (h->seq == 1u) != (fg__bytes_zero(blob + FG_BLOB_OFF_PREV_SIG, FG_BLOB_LINK_SIZE) != 0u)) {
+        return FG_ERR_RELEASE; /* not a position of a release (its manifest: n_blobs, seq, prev_sig) */
     }
     if (h->n_trees == 0u || h->weight == 0u) {
         return FG_ERR_WEIGHT;
@@ -888,7 +1093,144 @@ static inline uint32_t fg_blob_seq(const uint8_t *blob) { return fg_le32_read(bl
 static inline uint32_t fg_blob_band(const uint8_t *blob) { return blob[FG_BLOB_OFF_BAND]; }
 
 /* Security counter of a blob (header field; meaningful after validation). */
-static inline uint32_t fg_blob_counter(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_COUNTER); }
+static inline uint32_t fg_blob_counter(const uint8_t *blob) { return fg_le32_read(blob + FG_BLOB_OFF_SECURITY_COUNTER); }
+
+/* Blobs in the release a blob belongs to (header field; meaningful after validation). */
+static inline uint32_t fg_blob_n_blobs(const uint8_t *blob) { return fg_le16_read(blob + FG_BLOB_OFF_N_BLOBS); }
+
+/* ---------------------------------------------------------------- key rotation */
+
+/* The key set a device without rotations trusts: the root key abi->public_key in slot 0 (if it is a
+ * valid Ed25519 key), epoch 0. */
+static inline void fg_keyset_root(const fg_abi_t *abi, fg_keyset_t *ks)
+{
+    uint32_t i, k;
+    ks->epoch = 0u;
+    for (k = 0u; k < FG_KEYSET_MAX; ++k) {
+        ks->state[k] = FG_KEY_EMPTY;
+        for (i = 0u; i < FG_ED25519_KEY_SIZE; ++i) {
+            ks->keys[k][i] = 0u;
+        }
+    }
+    if (abi->public_key != NULL && fg_ed25519_key_ok(abi->public_key) != 0u) {
+        ks->state[0] = FG_KEY_ACTIVE;
+        for (i = 0u; i < FG_ED25519_KEY_SIZE; ++i) {
+            ks->keys[0][i] = abi->public_key[i];
+        }
+    }
+}
+
+/* Slot of the key set whose key has id (first 8 bytes), or FG_KEYSET_MAX. */
+static inline uint32_t fg__keyset_slot(const fg_keyset_t *ks, const uint8_t *id)
+{
+    uint32_t k;
+    for (k = 0u; k < FG_KEYSET_MAX; ++k) {
+        if (ks->state[k] != FG_KEY_EMPTY && fg__bytes_equal(ks->keys[k], id, FG_BLOB_KEY_ID_SIZE) != 0u) {
+            return k;
+        }
+    }
+    return FG_KEYSET_MAX;
+}
+
+/*
+ * Check a key-rotation record (len bytes at rec, docs/trust.md) against the unit's trusted key set
+ * (abi->keyset, or the root key alone) and identity, and compute the key set after it in *next.
+ * First failure wins: NULL; LENGTH (len or size field != 228); MAGIC; VERSION; CRC; VERSION (non-zero
+ * reserved bytes, n_revoke > 3, a revoke entry past n_revoke not 0); KEY / REVOKED (the signer is no
+ * key of the set / a revoked one); SIGNATURE (the signer's strict Ed25519 signature of bytes [0, 96));
+ * KEYSET (new_key not a valid key: non-canonical, small order); SIGNATURE (new_key's own signature of
+ * the same bytes: the new key's holder took part); DEVICE (another unit, or not provisioned); ROLLBACK
+ * (epoch not above the set's); KEYSET (new_key's id already in the set, a revoked id that names no
+ * active key or twice, no empty or revoked slot left for the new key). The new key takes the first
+ * empty slot, else the first revoked one.
+ */
+static inline fg_status_t fg_keyset_apply(const fg_abi_t *abi, const uint8_t *rec, uint32_t len, fg_keyset_t *next)
+{
+    const uint8_t *signer = NULL;
+    const uint8_t *new_key;
+    uint32_t k, j, n_revoke, slot = FG_KEYSET_MAX;
+    fg_status_t st;
+    if (abi == NULL || rec == NULL || next == NULL) {
+        return FG_ERR_NULL;
+    }
+    if (len != FG_ROT_SIZE) {
+        return FG_ERR_LENGTH;
+    }
+    if (fg_le32_read(rec) != FG_ROT_MAGIC) {
+        return FG_ERR_MAGIC;
+    }
+    if (fg_le16_read(rec + FG_ROT_OFF_VERSION) != FG_ROT_VERSION) {
+        return FG_ERR_VERSION;
+    }
+    if (fg_le16_read(rec + FG_ROT_OFF_SIZE) != FG_ROT_SIZE) {
+        return FG_ERR_LENGTH;
+    }
+    if (fg_crc32_update(0u, rec, FG_ROT_OFF_CRC) != fg_le32_read(rec + FG_ROT_OFF_CRC)) {
+        return FG_ERR_CRC;
+    }
+    n_revoke = rec[FG_ROT_OFF_N_REVOKE];
+    if (fg__bytes_zero(rec + FG_ROT_OFF_RESERVED, 3u) == 0u || n_revoke > FG_ROT_MAX_REVOKE ||
+        fg__bytes_zero(rec + FG_ROT_OFF_REVOKE + 8u * n_revoke, 8u * (FG_ROT_MAX_REVOKE - n_revoke)) == 0u) {
+        return FG_ERR_VERSION;
+    }
+    if (abi->keyset != NULL) {
+        *next = *abi->keyset;
+    } else {
+        fg_keyset_root(abi, next);
+    }
+    {
+        fg_abi_t cur = *abi;
+        cur.keyset = next; /* the set as it is now (a copy) */
+        st = fg_keyset_find(&cur, rec + FG_ROT_OFF_SIGNER_KEY_ID, &signer);
+    }
+    if (st == FG_OK) {
+        signer = next->keys[fg__keyset_slot(next, rec + FG_ROT_OFF_SIGNER_KEY_ID)];
+        st = fg_ed25519_verify(rec + FG_ROT_OFF_SIGNER_SIG, signer, rec, FG_ROT_SIGNED_BYTES);
+    }
+    new_key = rec + FG_ROT_OFF_NEW_KEY;
+    if (st == FG_OK && fg_ed25519_key_ok(new_key) == 0u) {
+        st = FG_ERR_KEYSET;
+    }
+    if (st == FG_OK) {
+        st = fg_ed25519_verify(rec + FG_ROT_OFF_NEW_SIG, new_key, rec, FG_ROT_SIGNED_BYTES);
+    }
+    if (st == FG_OK && (abi->device_id == NULL || fg__bytes_zero(abi->device_id, FG_DEVICE_ID_SIZE) != 0u ||
+                        fg__bytes_equal(rec + FG_ROT_OFF_DEVICE_ID, abi->device_id, FG_DEVICE_ID_SIZE) == 0u)) {
+        st = FG_ERR_DEVICE;
+    }
+    if (st == FG_OK && fg_le32_read(rec + FG_ROT_OFF_EPOCH) <= next->epoch) {
+        st = FG_ERR_ROLLBACK;
+    }
+    if (st == FG_OK && fg__keyset_slot(next, new_key) != FG_KEYSET_MAX) {
+        st = FG_ERR_KEYSET;
+    }
+    for (j = 0u; st == FG_OK && j < n_revoke; ++j) {
+        k = fg__keyset_slot(next, rec + FG_ROT_OFF_REVOKE + 8u * j);
+        if (k == FG_KEYSET_MAX || next->state[k] != FG_KEY_ACTIVE) {
+            st = FG_ERR_KEYSET; /* unknown, already revoked, or named twice */
+        } else {
+            next->state[k] = FG_KEY_REVOKED;
+        }
+    }
+    for (k = 0u; st == FG_OK && k < FG_KEYSET_MAX && slot == FG_KEYSET_MAX; ++k) {
+        slot = (next->state[k] == FG_KEY_EMPTY) ? k : slot;
+    }
+    for (k = 0u; st == FG_OK && k < FG_KEYSET_MAX && slot == FG_KEYSET_MAX; ++k) {
+        slot = (next->state[k] == FG_KEY_REVOKED) ? k : slot;
+    }
+    if (st == FG_OK && slot == FG_KEYSET_MAX) {
+        st = FG_ERR_KEYSET; /* every slot holds an active key: revoke one */
+    }
+    if (st != FG_OK) {
+        return st;
+    }
+    next->state[slot] = FG_KEY_ACTIVE;
+    for (j = 0u; j < FG_ED25519_KEY_SIZE; ++j) {
+        next->keys[slot][j] = new_key[j];
+    }
+    next->epoch = fg_le32_read(rec + FG_ROT_OFF_EPOCH);
+    return FG_OK;
+}
 
 /* Add a trusted segment (e.g. the compiled-in base forest) to *totals; scans its leaves once. */
 static inline void fg_totals_add_segment(fg_totals_t *totals, const fg_segment_t *seg)

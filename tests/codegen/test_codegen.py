@@ -187,14 +187,16 @@ def test_cli_export_blob_writes_one_blob_per_update_segment(tmp_path, capsys):
                                   policy=policy_from_spec("always"), random_state=0).fit(X, y)
     model.adapt(X[:200], y[:200] + 0.2)
     path = save_model(model, tmp_path / "m.fgm")
-    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "ab", "--blob"]) == 0
+    unit = bytes.fromhex("f0e1d2c3b4a5968778695a4b3c2d1e0f")
+    assert cli.main(["export", str(path), "--allow-zero-phase", "--out", str(tmp_path / "e"), "--name", "ab", "--blob",
+                     "--device-id", unit.hex()]) == 0
     assert "UNSIGNED" in capsys.readouterr().out
     blobs = sorted((tmp_path / "e" / "ab_blobs").iterdir())
     assert [b.name for b in blobs] == ["segment_0001.fgsb"]
     fp = load_export(tmp_path / "e")
     from forestgen.update.blob import Trust, base_identity
 
-    dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True)
+    dev = Trust(None, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), allow_unsigned=True, device_id=unit)
     data = blobs[0].read_bytes()
     assert check_blob(data, BaseAbi.from_forest(fp), trust=dev) == Status.OK
     assert check_blob(data, BaseAbi.from_forest(fp)) == Status.UNSIGNED
@@ -213,7 +215,9 @@ def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_p
         '#include "fw.h"\n#include "fw_trust.h"\n#include "fg_segment.h"\n'
         "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg);\n"
         "fg_status_t use_loader(const uint8_t *blob, uint32_t len, fg_totals_t *t, fg_segment_t *seg) {\n"
-        "    const fg_abi_t abi = {fw_ABI_ID, fw_N_FEATURES, 12u, 4096u, 512u, fw_TRUSTED_KEY, fw_BASE_ID, 0u, 0};\n"
+        "    static const uint8_t unit[16] = {1u};\n"
+        "    const fg_abi_t abi = {fw_ABI_ID, fw_N_FEATURES, 12u, 4096u, 512u, fw_TRUSTED_KEY, fw_BASE_ID, 0u, 0,\n"
+        "                          0, unit, 0u};\n"
         "    return fg_segment_validate(blob, len, &abi, t, seg);\n}\n"
     )
     for cc in (["gcc"], ARM):

@@ -3,9 +3,11 @@
 In-process (``forestgen.cli.main``) except where only a real process shows it (SIGPIPE, a missing
 emulator package)."""
 
+import base64
 import hashlib
 import json
 import os
+import zlib
 import shutil
 import stat
 import subprocess
@@ -49,6 +51,26 @@ def work(tmp_path_factory):
     (root / "blobsfile" / "m_blobs").write_text("a file, not a folder")
     (root / "afolder").mkdir()
     (root / "empty.fgsb").write_bytes(b"")
+    os.symlink(root / "nowhere", root / "dangling")
+    stale = dict(manifest, walk_choice={"budget": {"flash_bytes": "256k"}})
+    shutil.copytree(root / "exp", root / "stale")
+    (root / "stale" / "m.json").write_text(json.dumps(stale))
+    assert main(["device", "--flash", str(root / "dev_ok.json"), "--base", str(root / "exp"), "status"]) == 0
+    good = json.loads((root / "dev_ok.json").read_text())
+    geometry = good["geometry"]
+    devices = {  # broken device files
+        "dev_truncated": dict(good, flash_at_boot=base64.b64encode(zlib.compress(b"\xff" * 100)).decode()),
+        "dev_nogeometry": {k: v for k, v in good.items() if k != "geometry"},
+        "dev_badb64": dict(good, flash_at_boot="!!not base64!!"),
+        "dev_badzlib": dict(good, flash_at_boot=base64.b64encode(b"not zlib").decode()),
+        "dev_wrongtype": dict(good, geometry=dict(geometry, sector_size="16384")),
+        "dev_booltype": dict(good, dev="yes"),
+        "dev_badgeometry": dict(good, geometry=dict(geometry, sector_size=100)),
+        "dev_badsession": dict(good, session=[{"op": "erase"}]),
+        "dev_list": [good],
+    }
+    for name, st in devices.items():
+        (root / f"{name}.json").write_text(json.dumps(st))
     return root
 
 
@@ -86,7 +108,23 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["export", M, "--out", "/proc/fgx"], "/proc"),
     (["export", M, "--out", OUT, "--name", "stdint"], "would shadow the C library header <stdint.h>"),
     (["export", M, "--out", OUT, "--name", "int"], "C keyword"),
-    (["export", M, "--out", "{root}/blobsfile", "--name", "m", "--blob"], "m_blobs exists and is not a folder"),
+    (["export", M, "--out", "{root}/blobsfile", "--name", "m", "--blob", "--device-id", "ab" * 16],
+     "m_blobs exists and is not a folder"),
+    (["export", M, "--out", OUT, "--blob"], "--blob needs --device-id"),
+    (["export", M, "--out", OUT, "--blob", "--device-id", "00" * 16], "not all zero"),
+    (["export", M, "--out", OUT, "--blob", "--device-id", "xyz"], "32 hex digits"),
+    (["export", M, "--out", OUT, "--device-id", "ab" * 16], "need --blob"),
+    (["export", M, "--out", OUT, "--name", "monocypher"], "stem of a file the export ships"),
+    (["export", M, "--out", OUT, "--name", "fg_segment"], "reserved"),
+    (["export", M, "--out", OUT, "--name", "m_trust"], "ends in _trust"),
+    (["export", M, "--out", OUT, "--name", "m_blobs"], "ends in _trust, _blobs"),
+    (["export", M, "--out", OUT, "--walk", "auto", "--flash-budget-kb", "nan"], "--flash-budget-kb: must be a finite"),
+    (["export", M, "--out", OUT, "--walk", "auto", "--flash-budget-kb", "inf"], "--flash-budget-kb: must be a finite"),
+    (["export", M, "--out", OUT, "--walk", "auto", "--latency-us", "-1"], "--latency-us: must be a finite"),
+    (["export", M, "--out", "{root}/stale", "--name", "m", "--walk", "auto"], "walk_choice.budget.flash_bytes = '256k'"),
+    (["export", M, "--out", "{root}/dangling"], "is a symbolic link"),
+    (["adapt", M, "--subject", "2014001", "--policy", "threshold:2", "--out", OUT], "R² level in -1..1"),
+    (["adapt", M, "--subject", "2014001", "--out", M], "is the input model"),
     (["export", "/dev/zero", "--out", OUT], "/dev/zero is not a regular file"),
     (["export", M, "--out", OUT, "--input-frac-bits", "15,15,15,15"], "would collapse"),
     (["export", M, "--out", OUT, "--headroom", "1e-300"], "would collapse"),
@@ -136,13 +174,48 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["device", "--flash", "/dev/full", "status"], "device file /dev/full is not a regular file"),
     (["device", "--flash", "/dev/zero", "status"], "device file /dev/zero is not a regular file"),
     (["device", "--flash", "{root}/nodev.json", "status"], "does not exist yet: pass --base DIR"),
-    (["device", "--flash", "{root}/dev.json", "install"], "install takes one BLOB"),
-    (["device", "--flash", "{root}/dev.json", "--base", E, "--sector-size", "100", "status"], "multiple of 32"),
+    (["device", "--flash", "{root}/dev.json", "install"], "install and rotate take one file"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--sector-size", "100", "status"], "must be 256..262144"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--sector-size", "1000", "status"], "multiple of 32"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--otp-bytes", "12", "status"], "multiple of 8"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--provision", "{root}/m.npz", "status"],
+     "more than the 4096 a provisioning record may have"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--provision", "{root}/empty.fgsb", "status"],
+     "PROVISION: a provisioning record is 96 bytes, got 0"),
+    (["device", "--flash", "{root}/dev_truncated.json", "status"], "holds 100 bytes, its geometry says"),
+    (["device", "--flash", "{root}/dev_nogeometry.json", "status"], "is missing 'geometry'"),
+    (["device", "--flash", "{root}/dev_badb64.json", "status"], "flash_at_boot is not base64"),
+    (["device", "--flash", "{root}/dev_badzlib.json", "status"], "flash_at_boot is not base64 of zlib data"),
+    (["device", "--flash", "{root}/dev_wrongtype.json", "status"], "geometry.sector_size has the wrong type"),
+    (["device", "--flash", "{root}/dev_booltype.json", "status"], "dev has the wrong type"),
+    (["device", "--flash", "{root}/dev_badgeometry.json", "status"], "sector_size = 100 is outside"),
+    (["device", "--flash", "{root}/dev_badsession.json", "status"], "unknown session operation 'erase'"),
+    (["device", "--flash", "{root}/dev_list.json", "status"], "is not a forestgen device file"),
+    (["device", "--flash", "{root}/dev_ok.json", "--sector-size", "1024", "status"], "its geometry cannot change"),
+    (["device", "--flash", "{root}/dev_ok.json", "--dev", "status"], "only create a device"),
+    (["device", "--flash", "{root}/dev_ok.json", "rotate", "{root}/missing.fgrr"], "it does not exist"),
     (["device", "--flash", "{root}/dev.json", "--base", E, "--slot-sectors", "0", "status"],
      "--slot-sectors: must be 1..64, got 0"),
     (["device", "--flash", "{root}/dev.json", "--base", E, "--dev", "install", "/dev/zero"],
      "blob /dev/zero is not a regular file"),
     (["keygen", "--out", "{root}/missing/k"], "folder {root}/missing does not exist"),
+    (["keygen", "--out", ""], "is not a file stem"),
+    (["keygen", "--out", "/dev/full"], "is an existing folder, device or link"),
+    (["keygen", "--out", "/dev/fgkey"], "is a system folder"),
+    (["keygen", "--out", "{root}/afolder"], "is an existing folder"),
+    (["keygen", "--out", "{root}/dangling"], "is an existing folder, device or link"),
+    (["provision", "--out", "/dev/full"], "is an existing folder, device or link"),
+    (["provision", "--out", "{root}/u", "--device-id", "00" * 16], "not all zero"),
+    (["provision", "--out", "{root}/u", "--device-class", "-1"], "--device-class: must be"),
+    (["rotate", "--sign", "{root}/missing.pem", "--new", "{root}/missing.pem", "--device-id", "ab" * 16, "--epoch", "1",
+      "--out", "{root}/r.fgrr"], "cannot read signing key"),
+    (["rotate", "--sign", "{root}/m.npz", "--new", "{root}/m.npz", "--device-id", "ab", "--epoch", "1",
+      "--out", "{root}/r.fgrr"], "32 hex digits"),
+    (["rotate", "--sign", "{root}/m.npz", "--new", "{root}/m.npz", "--device-id", "ab" * 16, "--epoch", "0",
+      "--out", "{root}/r.fgrr"], "--epoch: must be 1..4294967295"),
+    (["rotate", "--sign", "{root}/m.npz", "--new", "{root}/m.npz", "--device-id", "ab" * 16, "--epoch", "1",
+      "--revoke", "xyz", "--out", "{root}/r.fgrr"], "a key id is 16 hex digits"),
+    (["inspect", "{root}/empty.fgsb", "--device-id", "ab" * 16, "--provision", "{root}/m.npz"], "not both"),
     (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject(s) nobody"),
     (["personalise", "{root}/missing.npz", "--subject", "2014001"], "no such model file or export folder"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),

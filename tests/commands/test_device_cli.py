@@ -22,27 +22,35 @@ KEY = seeds.test_key()
 
 @pytest.fixture(scope="module")
 def clinic(tmp_path_factory):
-    """An export folder trusting the test key, and images with security counters 1 and 2."""
+    """An export folder trusting the test key, the test unit's provisioning record, and images (releases for
+    the test unit) with security counters 1 and 2."""
     d = tmp_path_factory.mktemp("dev")
     fp = seeds.random_forest(40, n_features=3, n_updates=2, base_trees=4, update_trees=3)
     export_forest(fp, d / "e", "m", public_key=KEY.public_key)
+    (d / "unit.fgpr").write_bytes(seeds.test_unit().record())
     images = {}
     for counter in (1, 2):
-        paths = fb.export_blobs(fp, d / f"b{counter}", key=KEY, security_counter=counter, n_selftest=3)
+        paths = fb.export_blobs(fp, d / f"b{counter}", key=KEY, security_counter=counter, n_selftest=3,
+                                device_id=seeds.TEST_DEVICE_ID)
         images[counter] = d / f"image{counter}.bin"
         images[counter].write_bytes(b"".join(p.read_bytes() for p in paths))
-    return d, images
+    return d, images, fp
 
 
 def dev(flash, *args):
     return main(["device", "--flash", str(flash), *map(str, args)])
 
 
+def new(d):
+    """The options that create the test unit's device from the export."""
+    return ["--base", d / "e", "--provision", d / "unit.fgpr"]
+
+
 def test_install_confirm_reboot_status_across_calls(clinic, tmp_path, capsys):
-    d, images = clinic
+    d, images, _ = clinic
     flash = tmp_path / "dev.json"
     assert dev(flash, "status") == 2 and "pass --base" in capsys.readouterr().err
-    assert dev(flash, "status", "--base", d / "e") == 0
+    assert dev(flash, "status", *new(d)) == 0
     assert "running: base model only" in capsys.readouterr().out
     assert dev(flash, "install", images[1]) == 0
     out = capsys.readouterr().out
@@ -60,9 +68,9 @@ def test_install_confirm_reboot_status_across_calls(clinic, tmp_path, capsys):
 
 
 def test_refusals_exit_2_with_the_loader_status_name(clinic, tmp_path, capsys):
-    d, images = clinic
+    d, images, _ = clinic
     flash = tmp_path / "dev.json"
-    assert dev(flash, "install", images[2], "--base", d / "e") == 0 and dev(flash, "confirm") == 0
+    assert dev(flash, "install", images[2], *new(d)) == 0 and dev(flash, "confirm") == 0
     capsys.readouterr()
     assert dev(flash, "install", images[1]) == 2
     assert "ERR_ROLLBACK" in capsys.readouterr().err  # replay of an older update
@@ -74,12 +82,14 @@ def test_refusals_exit_2_with_the_loader_status_name(clinic, tmp_path, capsys):
     last[fb.HEADER_SIZE + 4] ^= 1  # a node word, CRC recomputed: only the signature can tell
     tampered.write_bytes(b"".join(first) + fb.reseal(bytes(last)))
     assert dev(flash, "install", tampered) == 2 and "ERR_ROLLBACK" in capsys.readouterr().err  # counter 2 first
-    assert dev(tmp_path / "fresh.json", "install", tampered, "--base", d / "e") == 2
+    assert dev(tmp_path / "fresh.json", "install", tampered, *new(d)) == 2
     assert "ERR_SIGNATURE" in capsys.readouterr().err
     assert dev(flash, "confirm") == 2 and "ERR_STATE" in capsys.readouterr().err  # no trial to confirm
     assert dev(flash, "status") == 0 and "slot 0: CONFIRMED record 2, security counter 2" in capsys.readouterr().out
     unsigned_dev = tmp_path / "dev2.json"
-    unsigned = fb.export_blobs(seeds.random_forest(40, n_features=3, n_updates=2, base_trees=4, update_trees=3),
-                               tmp_path / "u", security_counter=5)[0]
-    assert dev(unsigned_dev, "install", unsigned, "--base", d / "e") == 2 and "ERR_UNSIGNED" in capsys.readouterr().err
-    assert dev(tmp_path / "dev3.json", "install", unsigned, "--base", d / "e", "--dev") == 0
+    unsigned = tmp_path / "unsigned.bin"
+    unsigned.write_bytes(b"".join(p.read_bytes() for p in fb.export_blobs(
+        seeds.random_forest(40, n_features=3, n_updates=2, base_trees=4, update_trees=3), tmp_path / "u",
+        security_counter=5, device_id=seeds.TEST_DEVICE_ID)))
+    assert dev(unsigned_dev, "install", unsigned, *new(d)) == 2 and "ERR_UNSIGNED" in capsys.readouterr().err
+    assert dev(tmp_path / "dev3.json", "install", unsigned, *new(d), "--dev") == 0

@@ -31,11 +31,14 @@ def forests():
     return fa, fb
 
 
+UNIT = bytes.fromhex("f0e1d2c3b4a5968778695a4b3c2d1e0f")  # the unit the test releases are for
+
+
 def _set(fp, name="m"):
     from forestgen.update.blob import blob_files
 
     return export_files(fp, name, extra_files={f"{name}_blobs/{k}": v
-                                               for k, v in blob_files(fp, security_counter=1).items()})
+                                               for k, v in blob_files(fp, security_counter=1, device_id=UNIT).items()})
 
 
 def _tree(folder):
@@ -153,16 +156,16 @@ def test_failed_set_write_leaves_the_old_set(forests, tmp_path, monkeypatch):
 def test_blob_failure_and_blobs_path_that_is_a_file_change_nothing(forests, tmp_path):
     fa, fb = forests
     out = tmp_path / "out"
-    export(fa, out, name="m", blobs=True)
+    export(fa, out, name="m", blobs=True, device_id=UNIT)
     before = _tree(out)
     with pytest.raises(ForestgenError, match="no update segments"):
-        export(_base_only(fb), out, name="m", blobs=True)
+        export(_base_only(fb), out, name="m", blobs=True, device_id=UNIT)
     assert _tree(out) == before
     f = tmp_path / "o2"
     f.mkdir()
     (f / "m_blobs").write_text("a file")
     with pytest.raises(OutputError, match="m_blobs exists and is not a folder"):
-        export(fa, f, name="m", blobs=True)
+        export(fa, f, name="m", blobs=True, device_id=UNIT)
     assert os.listdir(f) == ["m_blobs"] and (f / "m_blobs").read_text() == "a file"
 
 

@@ -12,6 +12,7 @@ from forestgen.device import personalise as P
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.fixed.fixedpoint import FixedPointForest
 from forestgen.update.abslots import AbDevice, BootKind, c_local_seal, c_validate
+from forestgen.update.provision import Provision
 from forestgen.update.blob import (
     HEADER_OFFSETS,
     HEADER_SIZE,
@@ -23,14 +24,16 @@ from forestgen.update.blob import (
     Trust,
     base_identity,
     check_blob,
+    link,
     local_key_id,
     reseal,
     seal_local,
     write_segment_blob,
 )
 
-KEY = bytes(range(32))
-OTHER_KEY = bytes(range(100, 132))
+UNIT = Provision.new()  # the unit of this run: a fresh device id and board key
+OTHER = Provision.new()  # another unit
+KEY, OTHER_KEY = UNIT.board_key, OTHER.board_key
 SUBJECT = "2014001"
 
 
@@ -50,9 +53,9 @@ def _both(w, X, cfg=None, fallback=None, tau=None, **device):
     from forestgen.firmware.personalise_c import CPersonaliser
 
     cfg = cfg or w["cfg"]
-    py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY)
+    py = P.Personaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], UNIT)
     ev_py = P.run_stream(py, X, fallback, tau)
-    c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], KEY, **device)
+    c = CPersonaliser(cfg, w["fp"].segments[:1], w["abi"], w["table"], UNIT, **device)
     ev_c, out = c.run(X, fallback, tau)
     return py, c, ev_py, ev_c, out
 
@@ -166,13 +169,25 @@ def test_local_fits_never_take_the_clinics_next_release_counter(world, low):
     from forestgen.firmware.personalise_c import CPersonaliser
     from forestgen.update.blob import release_counter
 
+    from forestgen.fixed.fixedpoint import FixedSegment
+
     floor = release_counter(7) | low
     X = world["stream"].X[:2600]
-    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    fp, abi = world["fp"], world["abi"]
+    # the device runs a confirmed local image of that counter (one zero leaf, not carried: band 0)
+    zero = FixedSegment(np.zeros(1, np.uint32), np.zeros(1, np.uint32), 1, 1)
+    tx = X[:1]
+    running = write_segment_blob(zero, abi, 1, security_counter=floor, base_id=base_identity(fp.segments[:1], abi),
+                                 local_key=KEY, tests_x=tx, device_id=UNIT.device_id,
+                                 tests_y=FixedPointForest.from_words([fp.segments[0], zero], abi.input_frac_bits,
+                                                                     abi.leaf_frac_bits).predict_q(tx))
+    py = P.Personaliser(world["cfg"], fp.segments[:1], abi, world["table"], UNIT)
+    py.fall_back([(zero, 0, tx)], floor)
     py.ab.floor = floor
     ev_py = P.run_stream(py, X)
-    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
-    c.device._ab.security_floor = floor
+    c = CPersonaliser(world["cfg"], fp.segments[:1], abi, world["table"], UNIT)
+    assert c.device.install(running) == Status.OK and c.device.confirm() == Status.OK
+    c.init()
     ev_c, _ = c.run(X)
     _same(py, c, ev_py, ev_c)
     if low == 0xFFFF:
@@ -326,13 +341,13 @@ def test_power_cut_during_install_keeps_the_running_model(world):
     from forestgen.firmware.personalise_c import CPersonaliser
 
     X = world["stream"].X
-    probe = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    probe = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     ev, _ = probe.run(X)
     k_install = ev[0][0]
     n_ops = probe.device.flash_ops  # install + confirm
     assert n_ops > 4
     for cut in sorted({1, 2, n_ops // 3, n_ops // 2, n_ops - 5, n_ops - 4}):
-        c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+        c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
         c.run(X[:k_install])
         c.device.power_cut_at(cut)
         c.run(X[k_install : k_install + 1])
@@ -348,7 +363,7 @@ def test_power_cut_during_install_keeps_the_running_model(world):
 def test_resample_and_r2_gate_equal_python_on_extremes(world):
     from forestgen.firmware.personalise_c import CPersonaliser
 
-    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     rng = np.random.default_rng(0)
     for m in (2, 3, 199, 200, 201, 256):
         buf = rng.integers(-32768, 32768, size=(m, 4)).astype(np.int16)
@@ -381,7 +396,7 @@ def local_blob(world):
     y = FixedPointForest.from_words([fp.segments[0], seg], abi.input_frac_bits, abi.leaf_frac_bits).predict_q(rows)
     base_id = base_identity(fp.segments[:1], abi)
     blob = write_segment_blob(seg, abi, 1, security_counter=1, base_id=base_id, local_key=KEY, tests_x=rows,
-                              tests_y=y, band=2)
+                              tests_y=y, band=2, device_id=UNIT.device_id)
     return blob, base_id, seg
 
 
@@ -391,7 +406,7 @@ def test_local_blob_seal_is_the_devices_and_verifies(world, local_blob):
     assert blob[HEADER_OFFSETS["sig_kind"]] == SIG_LOCAL and blob[HEADER_OFFSETS["band"]] == 2
     assert c_local_seal(blob, KEY) == blob == seal_local(blob, KEY)
     assert blob[56:64] == local_key_id(KEY)
-    trust = Trust(base_id=base_id, local_key=KEY)
+    trust = Trust(base_id=base_id, local_key=KEY, device_id=UNIT.device_id)
     assert c_validate(blob, abi, trust=trust)[0] == Status.OK == check_blob(blob, abi, trust=trust)
 
 
@@ -402,7 +417,7 @@ def _codes(blob, abi, trust):
 def test_forged_flipped_other_device_and_foreign_base_local_blobs_are_refused(world, local_blob):
     blob, base_id, _ = local_blob
     abi = world["abi"]
-    trust = Trust(base_id=base_id, local_key=KEY)
+    trust = Trust(base_id=base_id, local_key=KEY, device_id=UNIT.device_id)
     end = len(blob) - 68
     forged = reseal(blob[:end] + bytes(64) + blob[-4:])  # our key id, no key: a made-up MAC
     flipped = bytearray(blob)
@@ -423,12 +438,13 @@ def test_forged_flipped_other_device_and_foreign_base_local_blobs_are_refused(wo
     for name, (data, want) in cases.items():
         t = trust
         if name == "on a board without a local key":
-            t = Trust(base_id=base_id)
+            t = Trust(base_id=base_id, device_id=UNIT.device_id)
         if name == "counter below the floor":
-            t = Trust(base_id=base_id, local_key=KEY, min_counter=2)
+            t = Trust(base_id=base_id, local_key=KEY, min_counter=2, device_id=UNIT.device_id)
         assert _codes(data, abi, t) == (want, want), name
     # an Ed25519-only build (no local key) never lets a local blob near the motor, nor an unsigned one
-    assert _codes(seal_local(blob, OTHER_KEY), abi, Trust(base_id=base_id, local_key=KEY)) == (Status.KEY,) * 2
+    assert _codes(seal_local(blob, OTHER_KEY), abi, Trust(base_id=base_id, local_key=KEY, device_id=UNIT.device_id)) == \
+        (Status.KEY,) * 2
 
 
 def _same_segment(local_blob, world, base_id=None):
@@ -437,7 +453,8 @@ def _same_segment(local_blob, world, base_id=None):
 
     info = read_blob(blob)
     return (seg, world["abi"], 1), {"security_counter": 1, "base_id": base_id if base_id is not None else bid,
-                                    "tests_x": info.tests_x, "tests_y": info.tests_y, "band": 2}
+                                    "tests_x": info.tests_x, "tests_y": info.tests_y, "band": 2,
+                                    "device_id": UNIT.device_id}
 
 
 def write_segment_blob_kw(args_kwargs, **extra):
@@ -447,13 +464,15 @@ def write_segment_blob_kw(args_kwargs, **extra):
 
 def test_replayed_local_blob_is_refused_after_confirm_and_reboot(world, local_blob):
     blob, _, _ = local_blob
-    dev = AbDevice(world["fp"].segments[:1], world["abi"], local_key=KEY)
+    dev = AbDevice(world["fp"].segments[:1], world["abi"], provision=UNIT)
     assert dev.install(blob) == Status.OK and dev.confirm() == Status.OK
     assert dev.install(blob) == Status.ROLLBACK
     dev.boot()
     assert dev.state["boot"] == BootKind.CONFIRMED and dev.install(blob) == Status.ROLLBACK
-    other = AbDevice(world["fp"].segments[:1], world["abi"], local_key=OTHER_KEY)
+    other = AbDevice(world["fp"].segments[:1], world["abi"], provision=OTHER)
     assert other.install(blob) == Status.KEY and other.state["slot"] == -1
+    same_key = AbDevice(world["fp"].segments[:1], world["abi"], provision=Provision(OTHER.device_id, KEY))
+    assert same_key.install(blob) == Status.DEVICE  # even a unit holding the same key: it names another unit
 
 
 def test_band_views_use_the_base_and_the_segments_of_the_band(world, local_blob):
@@ -471,14 +490,15 @@ def test_band_views_use_the_base_and_the_segments_of_the_band(world, local_blob)
         upto = [fp.segments[0]] + [segs[k] for k in (1, 2)[:seq]]
         y = FixedPointForest.from_words(upto, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(X[:4])
         blobs.append(write_segment_blob(segs[b], abi, seq, security_counter=1, base_id=base_id, local_key=KEY,
-                                        tests_x=X[:4], tests_y=y, band=b))
-    c = CPersonaliser(world["cfg"], fp.segments[:1], abi, world["table"], KEY)
+                                        tests_x=X[:4], tests_y=y, band=b, device_id=UNIT.device_id, n_blobs=2,
+                                        prev_sig=link(blobs[-1]) if blobs else bytes(32)))
+    c = CPersonaliser(world["cfg"], fp.segments[:1], abi, world["table"], UNIT)
     assert c.device.install(b"".join(blobs)) == Status.OK
     for band, use in ((1, [1]), (2, [2]), (0, [1, 2])):
         ref = FixedPointForest.from_words([fp.segments[0]] + [segs[k] for k in use], abi.input_frac_bits,
                                           abi.leaf_frac_bits).predict_q(X)
         assert np.array_equal(c.view_predict(band, X), ref), band
-    py = P.Personaliser(world["cfg"], fp.segments[:1], abi, world["table"], KEY)
+    py = P.Personaliser(world["cfg"], fp.segments[:1], abi, world["table"], UNIT)
     py.ab.active = [(segs[1], 1, None), (segs[2], 2, None)]
     py.band = 2
     assert np.array_equal(py.model().predict_q(X), c.view_predict(2, X))
@@ -572,9 +592,9 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
     X = world["stream"].X
     cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "n_trees": 100, "max_depth": 10})
-    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path / "ok",
+    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT, X, tmp_path / "ok",
                     flash=STM32F4_TYPICAL)
-    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     ev = P.run_stream(py, X)
     assert q.status == 0 and q.ticks == X.shape[0] and q.late == 0
     assert q.max_latency_instr + q.max_isr_instr < q.period_instr
@@ -585,7 +605,7 @@ def test_qemu_study_update_in_thread_mode_never_delays_a_tick(world, tmp_path):
     assert q.erases == 1 and q.programs > 10_000 and q.stall_instr > 1_000 * q.period_instr
     assert q.events[0][0] - ev[0][0] > 1_000 and q.first_erase_tick >= ev[0][0]
     assert q.max_isr_instr > 5_000
-    tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X[:300],
+    tight = run_on_qemu(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT, X[:300],
                         tmp_path / "tight", instr_per_tick=400)
     assert tight.max_isr_instr > tight.period_instr and tight.late > 0
 
@@ -609,9 +629,9 @@ def test_qemu_measured_torque_target_never_delays_a_tick_and_equals_python(world
     a, _ = _cycle_ticks(world, 1)
     tau[a + 300], tau[a + 310] = 2**31 - 1, -(2**31)  # the first detected cycle: beyond the envelope, no torque
     cfg = _rig(world, target_measured=1, n_trees=100, max_depth=10, confirm_cycles=2)
-    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, s.X, tmp_path / "rig",
+    q = run_on_qemu(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT, s.X, tmp_path / "rig",
                     flash=STM32F4_TYPICAL, tau=tau)
-    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     ev = P.run_stream(py, s.X, tau=tau)
     assert q.status == 0 and q.ticks == s.X.shape[0] and q.late == 0
     assert q.max_latency_instr + q.max_isr_instr < q.period_instr
@@ -642,7 +662,7 @@ def test_qemu_erasing_the_bank_the_tick_reads_is_refused_or_delays_ticks(world, 
     X = world["stream"].X[900:2200]  # from just before a heel strike: the first cycle ends at tick ~1 030
     single = FlashModel(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1, erase_us=5_000,
                         word_us=16)
-    args = (world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY, X)
+    args = (world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT, X)
     safe = run_on_qemu(*args, tmp_path / "refused", flash=single)
     assert safe.late == 0 and safe.erases == 0 and safe.last_status == Status.BANK
     assert safe.counters["failed"] == 1 and safe.counters["installed"] == 0 and not safe.blobs
@@ -671,7 +691,7 @@ def test_a_missed_heel_strike_merges_two_strides_and_is_rejected_long(world):
     assert py.counters["rejected"]["long"] == 1 and len(merged) == 1
     span = int(st.heel_strikes[4] - st.heel_strikes[2]) // cfg.decimate  # its samples: two strides
     assert span < cfg.max_samples and span > cfg.fast_below  # too short for the length rule, banded comfortable
-    plain = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    plain = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     P.run_stream(plain, st.X)  # the same walk with the strike detected: one cycle more, none too long
     assert plain.counters["rejected"]["long"] == 0 and plain.counters["cycles"] == py.counters["cycles"] + 1
 
@@ -700,7 +720,7 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     geo = FlashGeometry(sector_size=4096, slot_sectors=4, bank_size=10 * 4096, tick_banks=1)
     X = world["stream"].X
     assert _single_bank(world).window_request == 1  # the motor is held for the install: consent by default
-    walking = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+    walking = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], UNIT,
                             geometry=geo)
     walking.lib.fg_pers_request_install(walking._p, 1)  # consent given, but walking never looks still
     flash = walking.device.flash_image()
@@ -715,7 +735,7 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     assert runs.max() * 10 < STILL_SAMPLES  # walking never looks still for long (2014001: at most 2 samples)
     Xs, n_walk = _walk_stop_walk(world)
     ask = CPersonaliser(_single_bank(world, release_step=10), world["fp"].segments[:1], world["abi"],
-                        world["table"], KEY, geometry=geo)
+                        world["table"], UNIT, geometry=geo)
     ev, _ = ask.run(Xs[: n_walk + 1400])  # standing, but the application has not asked
     assert [e for _, e in ev] == ["deferred"] and ask.device.flash_ops == 0
     ask.lib.fg_pers_request_install(ask._p, 1)
@@ -728,7 +748,7 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     first0 = int(np.flatnonzero(out[: k + 1] == 0)[0])
     assert first0 > 2 and abs(int(out[0])) > 2 * ask.cfg.release_step
     assert np.abs(np.diff(out[: first0 + 1].astype(int))).max() <= ask.cfg.release_step
-    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     P.run_stream(py, Xs[:n_walk])
     assert ask.blobs[:1] == py.blobs[:1]  # the pending cycle's segment, as the specification fits it at once
     # after the hold the command returns from 0 by at most release_step a tick (10 here: the standing
@@ -743,13 +763,13 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     # power cut during the window's install: the pending cycle lived in RAM, the half-written slot has no
     # record, the loader boots what ran before (the base)
     probe = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
-                          world["table"], KEY, geometry=geo)  # (standstill alone opens the window here)
+                          world["table"], UNIT, geometry=geo)  # (standstill alone opens the window here)
     ev, _ = probe.run(Xs)
     k = [t for t, e in ev if e == "installed"][0]
     n_ops = probe.device.flash_ops
     for cut in (1, n_ops // 2, n_ops - 5):
         c = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
-                          world["table"], KEY, geometry=geo)
+                          world["table"], UNIT, geometry=geo)
         c.run(Xs[:k])
         c.device.power_cut_at(cut)
         c.run(Xs[k : k + 1])
@@ -775,7 +795,7 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     tool_or_skip("qemu-system-arm", "the interrupt-driven personalisation proof")
     tool_or_skip("arm-none-eabi-gcc", "the interrupt-driven personalisation proof")
     Xs, n_walk = _walk_stop_walk(world)
-    q = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY, Xs,
+    q = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], UNIT, Xs,
                     tmp_path / "single", instr_per_tick=20_000, flash=STM32F405_SINGLE_BANK,
                     request_tick=n_walk)  # the application consents as the user stops (sits down)
     assert q.status == 0 and q.ticks == Xs.shape[0]
@@ -789,11 +809,11 @@ def test_qemu_single_bank_install_is_deferred_to_a_stop_with_the_motor_held(worl
     assert q.erases_unheld == 0 and q.isr_stalled >= 1 and q.late_held >= 1
     assert q.max_isr_stall_instr > 900 * q.period_instr  # the 1 s erase stalled the tick
     assert q.motor_held == 0 and q.motor_stalled == 0 and q.model_held == q.held > 0
-    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], KEY)
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
     P.run_stream(py, Xs[:n_walk])
     assert q.blobs[:1] == py.blobs[:1] and q.counters["confirmed"] == 1
     # the window never comes (walking on): the install stays pending, nothing is erased or programmed
-    walk = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], KEY,
+    walk = run_on_qemu(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], UNIT,
                        world["stream"].X[900:3900], tmp_path / "walking", instr_per_tick=20_000,
                        flash=STM32F405_SINGLE_BANK, request_tick=0)  # consent, but the user never stops
     assert [e for _, e in walk.events] == ["deferred", "rejected", "rejected"] and walk.pending == 1
@@ -842,7 +862,7 @@ def test_m4_cost_of_the_installing_step_is_measured_on_the_devices_bytes(world, 
     X, cfg, tau = world["stream"].X[:2300], world["cfg"], None
     if target == "measured":
         cfg, tau = _rig(world, target_measured=1), P.rig_torque_q(world["stream"].torque[:2300], world["fp"].leaf_frac_bits)
-    m = measure_step_m4(cfg, world["fp"].segments[:1], world["abi"], world["table"], KEY, X, tmp_path, tau=tau)
+    m = measure_step_m4(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT, X, tmp_path, tau=tau)
     assert m["target"] == target
     assert m["image_bytes"] > 3000 and m["chunk_trees"] == 10 and m["flash_ops"] > m["image_bytes"] // 8
     assert sum(m["groups"].values()) == m["instructions"] and m["groups"]["fit (fg_fit_segment in chunks)"] > m["instructions"] / 3
@@ -873,12 +893,13 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
     two = FixedPointForest([fp.segments[0], seg], abi.input_frac_bits, abi.leaf_frac_bits, layout=["preorder", "pair"])
     tx = X[::700][:6]
     clinic = write_segment_blob(seg, abi, 1, security_counter=release_counter(1), base_id=base_identity(fp.segments[:1], abi),
-                                key=key, tests_x=tx, tests_y=two.predict_q(tx), tables=two.tables[1])
+                                key=key, tests_x=tx, tests_y=two.predict_q(tx), tables=two.tables[1],
+                                device_id=UNIT.device_id)
     assert clinic[HEADER_OFFSETS["sig_kind"]] == SIG_ED25519 and clinic[HEADER_OFFSETS["layout"]] == 1
     cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 1000})  # judge the carry, not the fit
-    py = P.Personaliser(cfg, fp.segments[:1], abi, world["table"], KEY)
+    py = P.Personaliser(cfg, fp.segments[:1], abi, world["table"], UNIT)
     py.install_clinic(clinic, key.public_key)
-    c = CPersonaliser(cfg, fp.segments[:1], abi, world["table"], KEY, public_key=key.public_key)
+    c = CPersonaliser(cfg, fp.segments[:1], abi, world["table"], UNIT, public_key=key.public_key)
     assert c.device.install(clinic) == Status.OK and c.device.confirm() == Status.OK
     c.init()
     ev_py = P.run_stream(py, X)
@@ -897,7 +918,7 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
     assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
     assert c.device.state["n_segments"] == 3 and np.array_equal(c.device.predict(X[:300]), model.predict_q(X[:300]))
     release2 = write_segment_blob(seg, abi, 1, security_counter=release_counter(2), base_id=base_identity(fp.segments[:1], abi),
-                                  key=key, tests_x=tx, tests_y=two.predict_q(tx))
+                                  key=key, tests_x=tx, tests_y=two.predict_q(tx), device_id=UNIT.device_id)
     assert c.device.install(release2) == Status.OK  # the clinic's next release outranks every local fit
 
 
@@ -910,10 +931,10 @@ def test_devicefit_outputs_are_what_the_c_loop_ran_and_the_host_fit_is_fastfits_
     from forestgen.study.devicefit import HostFitPersonaliser, run_outputs
 
     X, cfg, abi = world["stream"].X, world["cfg"], world["abi"]
-    ev, out = run_outputs(P.Personaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY), X)
-    ev_c, out_c = CPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY).run(X)
+    ev, out = run_outputs(P.Personaliser(cfg, world["fp"].segments[:1], abi, world["table"], UNIT), X)
+    ev_c, out_c = CPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], UNIT).run(X)
     assert ev == ev_c and np.array_equal(out, out_c)
-    host = HostFitPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], KEY)
+    host = HostFitPersonaliser(cfg, world["fp"].segments[:1], abi, world["table"], UNIT)
     run_outputs(host, X[: ev[0][0] + 1])  # up to the first install
     first = host.log[0]
     seg = first["segment"]

@@ -19,6 +19,7 @@ from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
 from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
 from forestgen.core.paths import example_dir
+from forestgen.update.provision import Provision
 
 from helpers import base_and_bad_update
 
@@ -127,7 +128,7 @@ def test_missing_board_hook_is_a_link_error(models, tmp_path):
 
 # ------------------------------------------------ the personalising firmware (-DFG_FIRMWARE_PERSONALISE)
 
-PERS_KEY = bytes(range(32))
+PERS_UNIT = Provision.new()  # the unit of this run
 
 
 @pytest.fixture(scope="module")
@@ -150,7 +151,7 @@ def _pers_run(w, work, in_isr=False):
     from forestgen.firmware.personalise_qemu import qemu_personalise
 
     s = w["stream"]
-    return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_KEY,
+    return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_UNIT,
                             in_isr=in_isr)
 
 
@@ -169,7 +170,7 @@ def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(per
     w, fp = pers_world, pers_world["fp"]
     X = w["stream"].X
     q = _pers_run(w, tmp_path)
-    py = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_KEY)
+    py = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_UNIT)
     ev = P.run_stream(py, X)
     tr = q.trace
     assert tr.exit_code == 0 and tr.stats["steps"] == len(X) and tr.stats["overruns"] == 0

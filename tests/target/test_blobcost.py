@@ -12,7 +12,8 @@ import pytest
 from forestgen.core.errors import ExportError, VerificationError
 from forestgen.core.paths import REPO_DIR
 from forestgen.target import blobcost as bc
-from forestgen.update.blob import BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob, export_blobs
+from forestgen.update.blob import (HEADER_SIZE, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity, check_blob,
+                                   export_blobs)
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -27,13 +28,14 @@ KEY = seeds.test_key()
 
 
 def _trust(fp, **kw) -> Trust:
-    return Trust(KEY.public_key, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), **kw)
+    return Trust(KEY.public_key, base_identity(fp.segments[:1], BaseAbi.from_forest(fp)), device_id=seeds.TEST_DEVICE_ID,
+                 **kw)
 
 
 @pytest.fixture(scope="module")
 def case(tmp_path_factory):
     fp = _forest(3)
-    blob = export_blobs(fp, tmp_path_factory.mktemp("b"), n_selftest=4, key=KEY, security_counter=1)[0].read_bytes()
+    blob = export_blobs(fp, tmp_path_factory.mktemp("b"), n_selftest=4, key=KEY, security_counter=1, device_id=seeds.TEST_DEVICE_ID)[0].read_bytes()
     return fp, blob, BaseAbi.from_forest(fp), Totals.of_segments(fp.segments[:1])
 
 
@@ -64,7 +66,7 @@ def test_pack_input_layout(case):
 
 def test_bad_arguments_are_clear_errors(case):
     fp, blob, abi, totals = case
-    with pytest.raises(ExportError, match="at least 128 bytes"):
+    with pytest.raises(ExportError, match=f"at least {HEADER_SIZE} bytes"):
         bc.measure_validation(blob[:10], abi, totals)
     with pytest.raises(ExportError, match="one base segment"):
         bc.measure_validation(blob, abi, totals, base_segments=fp.segments)
@@ -99,11 +101,11 @@ def test_corrupt_blobs_fail_early_with_the_python_status(case, valid):
     fp, blob, abi, totals = case
     bench = bc.loader_bench(4096)
     trust = _trust(fp)
-    node_flip = bc.flip_bit(blob, 128 + 4 * 1, 3)  # a node word: CRC mismatch
+    node_flip = bc.flip_bit(blob, HEADER_SIZE + 4 * 1, 3)  # a node word: CRC mismatch
     m = bc.measure_validation(node_flip, abi, totals, trust=trust, bench=bench)
     assert m["status"] == Status.CRC and 0 < m["instructions"] < valid["instructions"]
     assert "selftest" not in m
-    feature = bc.recrc(bc.flip_bit(blob, 128 + 2, 3))  # root's feature field behind a valid CRC: the signature
+    feature = bc.recrc(bc.flip_bit(blob, HEADER_SIZE + 2, 3))  # root's feature field behind a valid CRC: the signature
     expected = check_blob(feature, abi, totals=totals, trust=trust)
     assert expected == Status.SIGNATURE
     m2 = bc.measure_validation(feature, abi, totals, trust=trust, bench=bench)
@@ -116,12 +118,12 @@ def test_corrupt_blobs_fail_early_with_the_python_status(case, valid):
 def test_instructions_grow_with_nodes_and_with_the_signature(tmp_path, valid, case):
     _, _, abi, totals = case
     big = _forest(12)
-    unsigned = export_blobs(big, tmp_path, n_selftest=1, security_counter=1)[0].read_bytes()
+    unsigned = export_blobs(big, tmp_path, n_selftest=1, security_counter=1, device_id=seeds.TEST_DEVICE_ID)[0].read_bytes()
     m = bc.measure_validation(unsigned, abi, totals, trust=_trust(big, allow_unsigned=True))
-    small = bc.measure_validation(export_blobs(_forest(3), tmp_path, n_selftest=1, security_counter=1, prefix="s")[0]
+    small = bc.measure_validation(export_blobs(_forest(3), tmp_path, n_selftest=1, security_counter=1, prefix="s", device_id=seeds.TEST_DEVICE_ID)[0]
                                   .read_bytes(), abi, totals, trust=_trust(_forest(3), allow_unsigned=True))
     assert m["n_nodes"] > 2 * small["n_nodes"] and m["instructions"] > 2 * small["instructions"]
-    signed = export_blobs(big, tmp_path, n_selftest=1, key=KEY, security_counter=1, prefix="k")[0].read_bytes()
+    signed = export_blobs(big, tmp_path, n_selftest=1, key=KEY, security_counter=1, prefix="k", device_id=seeds.TEST_DEVICE_ID)[0].read_bytes()
     assert bc.measure_validation(signed, abi, totals, trust=_trust(big))["instructions"] > 10 * m["instructions"]
 
 

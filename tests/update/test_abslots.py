@@ -33,12 +33,13 @@ def model(tmp_path_factory):
     folder = tmp_path_factory.mktemp("blobs")
     cache: dict = {}
 
-    def image(name: str, counter: int, key=KEY) -> bytes:
-        if (name, counter, key) not in cache:
-            paths = fb.export_blobs(fp, folder, n_selftest=6, key=key, security_counter=counter, prefix=f"c{counter}")
-            blobs = [p.read_bytes() for p in paths]
-            cache[(name, counter, key)] = build_image(blobs[:1] if name == "u1" else blobs)
-        return cache[(name, counter, key)]
+    def image(name: str, counter: int, key=KEY, device=seeds.TEST_DEVICE_ID) -> bytes:
+        """'u1': update 1 alone (a release of one blob); 'u12': updates 1 and 2 (a release of two)."""
+        if (name, counter, key, device) not in cache:
+            forest = fp if name == "u12" else type(fp).from_words(fp.segments[:2], fp.input_frac_bits, fp.leaf_frac_bits)
+            blobs = fb.blob_files(forest, n_selftest=6, key=key, security_counter=counter, device_id=device).values()
+            cache[(name, counter, key, device)] = build_image(list(blobs))
+        return cache[(name, counter, key, device)]
 
     rng = np.random.default_rng(0)
     X = np.vstack([fb.selftest_inputs(fp.segments, 4, 200, seed=1), rng.integers(-32768, 32768, (100, 4))])
@@ -49,6 +50,7 @@ def model(tmp_path_factory):
 
 
 def device(model, geometry=FlashGeometry(), **kw) -> AbDevice:
+    kw.setdefault("provision", seeds.test_unit())
     return AbDevice(model["fp"].segments[:1], model["abi"], geometry=geometry, public_key=KEY.public_key, **kw)
 
 
@@ -106,17 +108,21 @@ def test_any_failed_install_keeps_the_last_good_model(model):
         "self-test output off by one": (_with_expected_y(model["u12"], 1), S.SELFTEST),
         "corrupt byte": (model["u12"][:100] + bytes([model["u12"][100] ^ 4]) + model["u12"][101:], S.CRC),
         "truncated image": (model["u12"][:-8], S.LENGTH),
-        "segments out of order": (build_image([b2, b1]), S.SELFTEST),
-        "same segment twice": (build_image([b1, b1]), S.STATE),
+        "segments out of order": (build_image([b2, b1]), S.RELEASE),
+        "same segment twice": (build_image([b1, b1]), S.RELEASE),
+        "a prefix of the release": (build_image([b1]), S.RELEASE),
+        "another unit's release": (model["image"]("u12", 3, device=seeds.OTHER_DEVICE_ID), S.DEVICE),
         "too large for a slot": (model["u12"] * 40, S.BUDGET),
         "empty": (b"", S.BUDGET),
         "other ABI": (fb.write_segment_blob(other_abi.segments[1], BaseAbi(4, (7,) * 4, 10), 1, security_counter=5,
-                                            base_id=dev.base_id, key=KEY, tests_x=np.zeros((1, 4)), tests_y=[0]),
+                                            base_id=dev.base_id, key=KEY, tests_x=np.zeros((1, 4)), tests_y=[0],
+                                            device_id=seeds.TEST_DEVICE_ID),
                       S.ABI),
         "older counter (replay of u1)": (model["u1"], S.ROLLBACK),
         "signed by another key": (model["image"]("u12", 3, seeds.other_key()), S.KEY),
         "unsigned": (build_image([fb.write_segment_blob(other_abi.segments[1], model["abi"], 1, security_counter=5,
-                                                        base_id=dev.base_id)]), S.UNSIGNED),
+                                                        base_id=dev.base_id, device_id=seeds.TEST_DEVICE_ID)]),
+                     S.UNSIGNED),
     }
     for name, (image, want) in bad.items():
         assert dev.install(image) == want, name
@@ -216,7 +222,7 @@ def test_power_cut_at_every_step_leaves_a_valid_model(model, tear):
 
 
 def test_power_cuts_across_record_sector_compaction(model):
-    geo = FlashGeometry(sector_size=256, prog_unit=8, slot_sectors=8)  # 8 commit records per sector
+    geo = FlashGeometry(sector_size=256, prog_unit=8, slot_sectors=8)  # 8 record slots per sector
     dev = device(model, geo)
     total_ops, names = 0, ["u1", "u12"]
     for cycle in range(10):  # 20 records: two compactions, each swept at every operation, counter 1..10
@@ -246,8 +252,8 @@ def test_real_hybrid_model_exported_as_blobs_runs_bit_exact(tmp_path):
     X2 = rng.normal(size=(200, 4))
     assert m.adapt(X2, np.cos(2 * X2[:, 0]) - X2[:, 2]).updated
     fp = quantize(m, X)
-    paths = fb.export_blobs(fp, tmp_path, key=KEY, security_counter=1)
-    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=KEY.public_key)
+    paths = fb.export_blobs(fp, tmp_path, key=KEY, security_counter=1, device_id=seeds.TEST_DEVICE_ID)
+    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=KEY.public_key, provision=seeds.test_unit())
     assert dev.install(build_image([p.read_bytes() for p in paths])) == S.OK
     assert dev.confirm() == S.OK and dev.boot() == S.OK and dev.state["n_segments"] == 2
     Xq = fp.quantize_inputs(rng.normal(size=(400, 4)) * 2)
@@ -270,7 +276,8 @@ def test_staged_install_validates_in_flash_like_install(model):
     bad = {"self-test output off by one": (_with_expected_y(model["u12"], 1), S.SELFTEST),
            "corrupt byte": (model["u12"][:100] + bytes([model["u12"][100] ^ 4]) + model["u12"][101:], S.CRC),
            "node word changed behind a valid CRC": (build_image([fb.reseal(bytes(flipped)), b2]), S.SIGNATURE),
-           "segments out of order": (build_image([b2, b1]), S.SELFTEST),
+           "segments out of order": (build_image([b2, b1]), S.RELEASE),
+           "a prefix of the release": (build_image([b1]), S.RELEASE),
            "older counter (replay of u1)": (model["u1"], S.ROLLBACK),
            "signed by another key": (model["image"]("u12", 3, seeds.other_key()), S.KEY),
            "too large for a slot": (model["u12"] * 40, S.BUDGET)}

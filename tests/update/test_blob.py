@@ -55,11 +55,12 @@ def test_c_crc32_matches_zlib():
 
 def test_status_codes_equal_the_c_values_and_names():
     ffi, lib = load_lib()
-    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(24))
+    n = len(Status)
+    assert [getattr(lib, "FG_OK")] + [getattr(lib, f"FG_ERR_{s.name}") for s in list(Status)[1:]] == list(range(n))
     assert lib.sizeof_fg_status() == 4  # int32_t, whatever the compiler does with enums
     names = [ffi.string(lib.fg_status_str(int(s))).decode() for s in Status]
     assert names == ["OK"] + [f"ERR_{s.name}" for s in list(Status)[1:]]
-    assert ffi.string(lib.fg_status_str(24)) == ffi.string(lib.fg_status_str(-1)) == b"ERR_UNKNOWN"
+    assert ffi.string(lib.fg_status_str(n)) == ffi.string(lib.fg_status_str(-1)) == b"ERR_UNKNOWN"
 
 
 # ------------------------------------------------------------------------------ round trip
@@ -74,19 +75,28 @@ def test_roundtrip_fields_arrays_and_totals():
     trust = seeds.trust_for(fp.segments[:1], abi, allow_unsigned=True)
     for key in (None, KEY):
         data = fb.write_segment_blob(seg, abi, 42, security_counter=77, base_id=trust.base_id, key=key,
-                                     tests_x=x, tests_y=y)
+                                     tests_x=x, tests_y=y, device_id=seeds.TEST_DEVICE_ID, device_class=7, n_blobs=42,
+                                     prev_sig=bytes(range(32)))
         base = Totals.of_segments(fp.segments[:1])
-        info = fb.validate_blob(data, abi, totals=base, trust=trust)
-        assert info.seq == 42 and info.weight == 3 and info.n_trees == seg.n_trees
+        with pytest.raises(fb.BlobError, match="DEVICE"):  # a class-7 blob on a unit of class 0
+            fb.validate_blob(data, abi, totals=base, trust=trust)
+        class7 = seeds.trust_for(fp.segments[:1], abi, allow_unsigned=True, device_class=7)
+        info = fb.validate_blob(data, abi, totals=base, trust=class7)
+        assert info.seq == 42 == info.n_blobs and info.weight == 3 and info.n_trees == seg.n_trees
+        assert info.header["device_id"] == seeds.TEST_DEVICE_ID and info.header["device_class"] == 7
+        assert info.header["prev_sig"] == bytes(range(32)) and fb.link(data) == (data[-68:-36] if key else
+                                                                                   data[-4:] + bytes(28))
         assert info.security_counter == 77 and info.signed == (key is not None)
         assert info.header["base_id"] == trust.base_id and info.header["layout"] == 0
         assert np.array_equal(info.nodes, seg.nodes) and np.array_equal(info.roots, seg.roots)
         assert np.array_equal(info.tests_x, x) and np.array_equal(info.tests_y, y)
         assert info.header["max_depth"] == max(fb.tree_depths(seg.nodes, seg.roots))
         assert info.totals == Totals.of_segments(fp.segments)
-        assert c_validate(data, abi, totals=base, trust=trust) == (S.OK, info.totals)
+        assert c_validate(data, abi, totals=base, trust=class7) == (S.OK, info.totals)
+        assert c_validate(data, abi, totals=base, trust=trust)[0] == S.DEVICE
         assert len(data) % 4 == 0
-        assert info.overhead == 128 + info.sizes["tests"] + (68 if key else 4)
+        assert info.overhead == fb.HEADER_SIZE + info.sizes["tests"] + (68 if key else 4) == 160 + info.sizes["tests"] + \
+            (68 if key else 4)
 
 
 def test_abi_binds_q_formats_and_features():
@@ -104,7 +114,8 @@ def test_abi_binds_q_formats_and_features():
 
 
 def _write(seg, abi, **kw):
-    return fb.write_segment_blob(seg, abi, 1, **{"security_counter": 1, "base_id": seeds.SMALL_BASE_ID, **kw})
+    return fb.write_segment_blob(seg, abi, 1, **{"security_counter": 1, "base_id": seeds.SMALL_BASE_ID,
+                                                 "device_id": seeds.TEST_DEVICE_ID, **kw})
 
 
 def test_writer_refuses_bad_segments_and_tests(small):
@@ -120,6 +131,10 @@ def test_writer_refuses_bad_segments_and_tests(small):
         _write(seg, abi, security_counter=0)
     with pytest.raises(ExportError, match="base identity"):
         _write(seg, abi, base_id=b"short")
+    with pytest.raises(ExportError, match="names its unit"):
+        _write(seg, abi, device_id=bytes(16))
+    with pytest.raises(ExportError, match="release of"):
+        _write(seg, abi, n_blobs=2, prev_sig=bytes(range(32)))  # seq 1 names no predecessor
     broken = seeds.FixedSegment(seg.nodes, seg.roots[:1], 1, 1)  # one tree spanning two
     with pytest.raises(ExportError, match="pre-order"):
         _write(broken, abi)
@@ -132,7 +147,7 @@ def test_writer_refuses_bad_segments_and_tests(small):
 
 def test_export_blobs_selftests_are_predict_q_of_each_prefix(tmp_path):
     fp = seeds.random_forest(5, n_updates=3, weights=(1, 2, 5))
-    paths = fb.export_blobs(fp, tmp_path, n_selftest=6, key=KEY, security_counter=9)
+    paths = fb.export_blobs(fp, tmp_path, n_selftest=6, key=KEY, security_counter=9, device_id=seeds.TEST_DEVICE_ID)
     assert [p.name for p in paths] == ["segment_0001.fgsb", "segment_0002.fgsb", "segment_0003.fgsb"]
     abi = BaseAbi.from_forest(fp)
     trust = seeds.trust_for(fp.segments[:1], abi)
@@ -140,12 +155,13 @@ def test_export_blobs_selftests_are_predict_q_of_each_prefix(tmp_path):
     for k, p in enumerate(paths, start=1):
         info = fb.validate_blob(p.read_bytes(), abi, totals=totals, trust=trust)
         prefix = type(fp).from_words(fp.segments[: k + 1], fp.input_frac_bits, fp.leaf_frac_bits)
-        assert np.array_equal(info.tests_y, prefix.predict_q(info.tests_x)) and info.seq == k
+        assert np.array_equal(info.tests_y, prefix.predict_q(info.tests_x)) and info.seq == k and info.n_blobs == 3
         assert info.security_counter == 9 and info.signed
+        assert info.header["prev_sig"] == (fb.link(paths[k - 2].read_bytes()) if k > 1 else bytes(32))
         totals = info.totals
     assert not list(tmp_path.glob(".*tmp"))
     with pytest.raises(ExportError, match="no update segments"):
-        fb.export_blobs(seeds.random_forest(5, n_updates=0), tmp_path, security_counter=1)
+        fb.export_blobs(seeds.random_forest(5, n_updates=0), tmp_path, security_counter=1, device_id=seeds.TEST_DEVICE_ID)
 
 
 def test_base_identity_binds_node_words_roots_weights_and_q_formats():
@@ -207,7 +223,7 @@ def test_misaligned_and_null_inputs_are_refused_in_c(small):
     data, abi = small
     ffi, lib = load_lib()
     buf = aligned_copy(ffi, b"\0" + data)
-    cabi = ffi.new("fg_abi_t *", [abi.abi_id, 3, 12, 1000, 1000, ffi.NULL, ffi.NULL, 0])
+    cabi = ffi.new("fg_abi_t *", [abi.abi_id, 3, 12, 1000, 1000, ffi.NULL, ffi.NULL, 0, ffi.NULL, ffi.NULL, ffi.NULL, 0])
     tot, seg = ffi.new("fg_totals_t *"), ffi.new("fg_segment_t *")
     p = ffi.cast("uint8_t *", buf)
     assert lib.fg_segment_validate(p + 1, len(data), cabi, tot, seg) == S.NULL
@@ -252,8 +268,8 @@ def hostile_base():
         seg = seeds.random_segment(rng, 3, 3, 4, weight=2, leaf_abs=2000)
         if seg.nodes[1] >> 20:
             break
-    data = fb.write_segment_blob(seg, abi, 9, security_counter=3, base_id=seeds.SMALL_BASE_ID, key=KEY,
-                                 tests_x=np.zeros((1, 4)), tests_y=[0], max_depth=3)
+    data = fb.write_segment_blob(seg, abi, 1, security_counter=3, base_id=seeds.SMALL_BASE_ID, key=KEY,
+                                 tests_x=np.zeros((1, 4)), tests_y=[0], max_depth=3, device_id=seeds.TEST_DEVICE_ID)
     leaves = [i for i, w in enumerate(seg.nodes.tolist()) if w >> 20 == 0]
     return data, abi, seg, leaves
 
@@ -296,7 +312,14 @@ def _hostile_cases(data, abi, seg, leaves):
         "local kind on a device without a local key": (_field(data, "sig_kind", 2, "B"), S.KEY),
         "unknown speed band": (_field(data, "band", 3, "B"), S.VERSION),
         "unknown layout (0..2 defined)": (_field(data, "layout", 3, "B"), S.VERSION),
-        "non-zero reserved byte": (_field(data, "reserved", 1, "B", extra=5), S.VERSION),
+        "non-zero reserved byte": (_field(data, "reserved", 1, "B", extra=1), S.VERSION),
+        "origin key id on a clinic blob": (_field(data, "origin_key_id", 1, "B"), S.VERSION),
+        "another unit's device id": (_field(data, "device_id", 1, "B", extra=15), S.DEVICE),
+        "another device class": (_field(data, "device_class", 5, "I"), S.DEVICE),
+        "seq beyond n_blobs": (_field(data, "seq", 2, "I"), S.RELEASE),
+        "n_blobs 0": (_field(data, "n_blobs", 0, "H"), S.RELEASE),
+        "seq 1 naming a predecessor": (_field(data, "prev_sig", 1, "B"), S.RELEASE),
+        "seq 0": (_field(data, "seq", 0, "I"), S.RELEASE),
         "layout_info on a pre-order blob": (_field(data, "layout_info", 1, "I"), S.VERSION),
         "security counter 0": (_field(data, "security_counter", 0, "I"), S.ROLLBACK),
         "segment for another base (re-signed)": (_field(data, "base_id", 1, "B", extra=31), S.BASE),
@@ -320,7 +343,7 @@ def test_hostile_blobs_resigned_and_rechecksummed_get_the_right_code_in_c_and_py
         assert both(reseal(bad, KEY), abi) == (want, want), name
         if want not in (S.LENGTH, S.MAGIC, S.VERSION):  # behind the signature: only the key holder gets there
             assert both(reseal(bad), abi)[0] in (S.SIGNATURE, S.KEY), name
-    assert len(cases) >= 38
+    assert len(cases) >= 46
 
 
 def test_hostile_budgets_and_accumulated_overflow(hostile_base):
@@ -349,8 +372,9 @@ def test_blob_signed_by_another_key_is_refused(small):
     assert both(reseal(data, other), abi) == (S.SIGNATURE, S.SIGNATURE)  # claims our key id, other signature
     renamed = reseal(_field(data, "key_id", other.key_id, "8s"), other)
     assert both(renamed, abi) == (S.KEY, S.KEY)
-    assert both(renamed, abi, trust=Trust(other.public_key, seeds.SMALL_BASE_ID)) == (S.OK, S.OK)
-    assert both(data, abi, trust=Trust(None, seeds.SMALL_BASE_ID)) == (S.KEY, S.KEY)  # a device without a key
+    assert both(renamed, abi, trust=Trust(other.public_key, seeds.SMALL_BASE_ID, device_id=seeds.TEST_DEVICE_ID)) == \
+        (S.OK, S.OK)
+    assert both(data, abi, trust=Trust(None, seeds.SMALL_BASE_ID, device_id=seeds.TEST_DEVICE_ID)) == (S.KEY, S.KEY)
 
 
 # ------------------------------------------------------------------------------ CLI
@@ -365,7 +389,8 @@ def test_inspect_prints_and_validates(tmp_path, capsys, small):
     seg = seeds.random_segment(np.random.default_rng(0), 2, 2, 3, weight=2, leaf_abs=500)  # what small_blob(0) wrote
     assert f"{seg.n_trees} trees, {seg.n_nodes} nodes" in out and f"weight {seg.weight}" in out
     assert f"ABI {abi.abi_id:#010x}, 3 features" in out and f"{len(data)} bytes" in out
-    assert "NOT CHECKED: pass --pubkey" in out and out.strip().endswith("OK (not checked: signature, base)")
+    assert "NOT CHECKED: pass --pubkey" in out and out.strip().endswith("OK (not checked: signature, device, base)")
+    assert "seq 1 of 1" in out and f"for unit {seeds.TEST_DEVICE_ID.hex()}, any device class" in out
     path.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))
     assert main(["inspect", str(path)]) == 2
     assert "CRC-32 mismatch" in capsys.readouterr().err

@@ -66,7 +66,7 @@ def test_layout_blobs_are_accepted_decoded_and_self_tested_in_c(layouts):
     x = np.zeros((1, 3), np.int16)
     y = type(fp).from_words(fp.segments[:2], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(x)
     pre = fb.write_segment_blob(fp.segments[1], abi, 1, security_counter=9, base_id=seeds.SMALL_BASE_ID, key=KEY,
-                                tests_x=x, tests_y=y)
+                                tests_x=x, tests_y=y, device_id=seeds.TEST_DEVICE_ID)
     assert pre[fb.HEADER_OFFSETS["layout"]] == 0 and both(pre, abi) == (S.OK, S.OK)
 
 
@@ -172,7 +172,7 @@ def test_the_heap_only_loader_refuses_every_blob_the_heap_only_walk_cannot_walk(
     assert pure.tables[1].n_heap == full.n_trees and pure.tables[1].roots.size == 0
     x = np.random.default_rng(1).integers(-2000, 2001, size=(3, 3))
     made = {lay: fb.write_segment_blob(full, abi, 1, security_counter=9, base_id=seeds.SMALL_BASE_ID, key=KEY,
-                                       tests_x=x, tests_y=pure.predict_q(x), tables=tabs)
+                                       tests_x=x, tests_y=pure.predict_q(x), tables=tabs, device_id=seeds.TEST_DEVICE_ID)
             for lay, tabs in (("heap", pure.tables[1]), ("preorder", None))}
     assert made["heap"][fb.HEADER_OFFSETS["layout"]] == 2 and made["preorder"][fb.HEADER_OFFSETS["layout"]] == 0
     assert c_validate(made["heap"], abi, trust=TRUST, heap_only=True)[0] == S.OK

@@ -101,17 +101,17 @@ def test_s_at_or_above_l_and_non_canonical_points_are_refused():
 
 def test_non_canonical_encodings_that_monocypher_would_accept_are_refused():
     """With A = the identity point, (R, S) = (B, 1) and (identity, 0) satisfy the equation for any
-    message. Encoded canonically they verify (the equation holds; a device never trusts such a
-    key); encoded with y = p + 1 (same point), only fg__ed25519_canonical refuses them."""
+    message; Monocypher alone accepts them, also with y = p + 1 (the same point). The strict rules
+    refuse them all: the identity is of small order, y = p + 1 is not canonical."""
     p = 2**255 - 19
     identity, identity_nc = (1).to_bytes(32, "little"), (p + 1).to_bytes(32, "little")
     base_point = bytes.fromhex("5866666666666666666666666666666666666666666666666666666666666666")
     one, zero = (1).to_bytes(32, "little"), bytes(32)
     for msg in (b"", b"any message"):
-        assert c_ed25519_verify(identity, base_point + one, msg) and c_ed25519_verify(identity, identity + zero, msg)
-        assert not c_ed25519_verify(identity_nc, base_point + one, msg)  # non-canonical A
-        assert not c_ed25519_verify(identity, identity_nc + zero, msg)  # non-canonical R
-        assert not signing.verify(identity_nc, base_point + one, msg) and not signing.verify(identity, identity_nc + zero, msg)
+        assert signing.cofactored_equation(identity, base_point + one, msg)  # the bare equation holds
+        for pub, sig in ((identity, base_point + one), (identity, identity + zero), (identity_nc, base_point + one),
+                         (identity, identity_nc + zero)):
+            assert not c_ed25519_verify(pub, sig, msg) and not signing.verify(pub, sig, msg)
 
 
 def test_keygen_writes_a_0600_private_key_and_a_public_key(tmp_path, capsys):

@@ -45,7 +45,8 @@ def _blob(fp, segment, base_segments, abi, counter=1, key=KEY, tests=True, seq=1
     y = type(fp).from_words([*base_segments, segment], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(x) \
         if tests else None
     return fb.write_segment_blob(segment, abi, seq, security_counter=counter,
-                                 base_id=fb.base_identity(base_segments, abi), key=key, tests_x=x, tests_y=y)
+                                 base_id=fb.base_identity(base_segments, abi), key=key, tests_x=x, tests_y=y,
+                                 device_id=seeds.TEST_DEVICE_ID)
 
 
 def test_issue_76_byte_forgery_is_refused(world):
@@ -55,14 +56,15 @@ def test_issue_76_byte_forgery_is_refused(world):
     struct.pack_into("<4sHHIIIIIHHhhBBBB", v1, 0, b"FGSB", 1, 64, 76, abi.abi_id, 1, 1, 8, 1, 32000, 32767, 32767,
                      0, 4, 1, 0)
     struct.pack_into("<II", v1, 64, 0x7FFF, 0)
-    assert both(fb.reseal(bytes(v1)), abi, totals, trust) == (S.LENGTH, S.LENGTH)  # shorter than a v2 header
-    assert both(fb.reseal(bytes(v1) + bytes(64)), abi, totals, trust) == (S.VERSION, S.VERSION)
+    assert both(fb.reseal(bytes(v1)), abi, totals, trust) == (S.LENGTH, S.LENGTH)  # shorter than a v3 header
+    assert both(fb.reseal(bytes(v1) + bytes(fb.HEADER_SIZE)), abi, totals, trust) == (S.VERSION, S.VERSION)
     lone = seeds.FixedSegment(np.array([0x7FFF], np.uint32), np.array([0], np.uint32), 1, 32000)
-    forged = fb.write_segment_blob(lone, abi, 1, security_counter=99, base_id=trust.base_id)  # v2, unsigned
+    forged = fb.write_segment_blob(lone, abi, 1, security_counter=99, base_id=trust.base_id,
+                                   device_id=seeds.TEST_DEVICE_ID)  # the current format, unsigned
     assert both(forged, abi, totals, trust) == (S.UNSIGNED, S.UNSIGNED)
     attacker = seeds.other_key()
     signed = fb.write_segment_blob(lone, abi, 1, security_counter=99, base_id=trust.base_id, key=attacker,
-                                   tests_x=np.zeros((1, 4)), tests_y=[32767])
+                                   tests_x=np.zeros((1, 4)), tests_y=[32767], device_id=seeds.TEST_DEVICE_ID)
     assert both(signed, abi, totals, trust) == (S.KEY, S.KEY)
     claimed = fb.reseal(signed[:56] + KEY.key_id + signed[64:])  # our key id, the attacker's signature
     assert both(claimed, abi, totals, trust) == (S.SIGNATURE, S.SIGNATURE)
@@ -83,7 +85,7 @@ def test_segment_for_another_base_is_refused_with_and_without_self_tests(world):
     for_b = _blob(b, b.segments[1], b.segments[:1], abi)  # genuine, signed by the clinic, for base B
     assert both(for_b, abi, totals, trust) == (S.BASE, S.BASE)
     untested = _blob(b, b.segments[1], b.segments[:1], abi, key=None, tests=False)
-    dev = Trust(trust.public_key, trust.base_id, allow_unsigned=True)
+    dev = Trust(trust.public_key, trust.base_id, allow_unsigned=True, device_id=seeds.TEST_DEVICE_ID)
     assert both(untested, abi, totals, dev) == (S.BASE, S.BASE)
     assert both(_blob(a, a.segments[1], a.segments[:1], abi, key=None, tests=False), abi, totals, dev) == (S.OK, S.OK)
 
@@ -93,7 +95,7 @@ def test_overflow_blob_of_16400_zero_leaf_trees_at_weight_65535_is_refused(world
     n = 16400
     zeros = seeds.FixedSegment(np.zeros(n, np.uint32), np.arange(n, dtype=np.uint32), n, 1)
     blob = fb.write_segment_blob(zeros, abi, 1, security_counter=5, base_id=trust.base_id, key=KEY,
-                                 tests_x=np.zeros((1, 4)), tests_y=[0])  # the writer refuses weight 65535 itself
+                                 tests_x=np.zeros((1, 4)), tests_y=[0], device_id=seeds.TEST_DEVICE_ID)  # the writer refuses weight 65535 itself
     blob = fb.reseal(blob[:34] + struct.pack("<H", 65535) + blob[36:], KEY)  # so the key holder patches it in
     assert 2 * (totals.total_weight + 65535 * n) > fb.INT32_MAX  # 2·W overflows, the leaf mass does not
     assert both(blob, abi, totals, trust, BIG) == (S.OVERFLOW, S.OVERFLOW)
@@ -101,7 +103,7 @@ def test_overflow_blob_of_16400_zero_leaf_trees_at_weight_65535_is_refused(world
 
 def test_replay_after_a_newer_confirmed_update_is_refused_across_reboots(world, tmp_path):
     a, abi, trust = world["a"], world["abi"], world["trust"]
-    dev = AbDevice(a.segments[:1], abi, public_key=KEY.public_key)
+    dev = AbDevice(a.segments[:1], abi, public_key=KEY.public_key, provision=seeds.test_unit())
     seq1 = build_image([_blob(a, a.segments[1], a.segments[:1], abi, counter=1)])
     seq7 = build_image([_blob(a, a.segments[1], a.segments[:1], abi, counter=7)])
     assert dev.install(seq1) == S.OK and dev.confirm() == S.OK
@@ -110,7 +112,8 @@ def test_replay_after_a_newer_confirmed_update_is_refused_across_reboots(world, 
     for _ in range(2):
         assert dev.install(seq1) == S.ROLLBACK and dev.install(seq7) == S.ROLLBACK  # older, and the same again
         assert dev.boot() == S.OK and dev.state["security_counter"] == 7
-    floor = Trust(trust.public_key, trust.base_id, min_counter=dev.state["security_floor"] + 1)
+    floor = Trust(trust.public_key, trust.base_id, min_counter=dev.state["security_floor"] + 1,
+                  device_id=seeds.TEST_DEVICE_ID)
     assert fb.check_blob(fb.split_image(seq1)[0], abi, trust=floor, totals=world["totals"]) == S.ROLLBACK
     with pytest.raises(fb.BlobError, match="ROLLBACK"):
         fb.validate_image(seq7, abi, LoaderLimits(), a.segments[:1], floor)
@@ -133,7 +136,7 @@ def exported(tmp_path_factory):
     path = save_model(m, d / "m.npz")
     assert main(["keygen", "--out", str(d / "clinic")]) == 0
     assert main(["export", str(path), "--allow-zero-phase", "--out", str(d / "e"), "--name", "ank", "--blob", "--sign",
-                 str(d / "clinic.pem")]) == 0
+                 str(d / "clinic.pem"), "--device-id", seeds.TEST_DEVICE_ID.hex()]) == 0
     return d, m
 
 
@@ -149,13 +152,13 @@ def test_export_signs_with_the_counter_from_the_history_and_the_device_installs_
     fp = load_export(d / "e")
     key = load_public_key(d / "clinic.pub")
     assert read_manifest(d / "e")["trust"]["public_key"] == key.hex()
-    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=key)
+    dev = AbDevice(fp.segments[:1], BaseAbi.from_forest(fp), public_key=key, provision=seeds.test_unit())
     assert dev.install(build_image([p.read_bytes() for p in blobs])) == S.OK and dev.confirm() == S.OK
     assert dev.boot() == S.OK and dev.state["security_counter"] == 3 << 16 and dev.state["n_segments"] == 4
     Xq = fp.quantize_inputs(np.random.default_rng(1).normal(size=(200, 4)))
     assert np.array_equal(dev.predict(Xq), fp.predict_q(Xq))
     assert main(["export", str(d / "m.npz"), "--allow-zero-phase", "--out", str(d / "e2"), "--name", "ank", "--blob", "--sign",
-                 str(d / "clinic.pem"), "--security-counter", "40"]) == 0
+                 str(d / "clinic.pem"), "--security-counter", "40", "--device-id", seeds.TEST_DEVICE_ID.hex()]) == 0
     assert "security counter 2621440 = release 40 << 16 (from --security-counter)" in capsys.readouterr().out
     assert fb.read_blob((d / "e2" / "ank_blobs" / "segment_0001.fgsb").read_bytes()).security_counter == 40 << 16
 
@@ -176,7 +179,9 @@ int main(int argc, char **argv) {
     static uint32_t buf[1 << 16];
     FILE *f = fopen(argv[1], "rb");
     size_t n = fread(buf, 1, sizeof buf, f);
-    const fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 1u << 16, 4096u, ank_TRUSTED_KEY, ank_BASE_ID, 0u, 0};
+    static const uint8_t unit[16] = {DEVICE_ID};
+    const fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 1u << 16, 4096u, ank_TRUSTED_KEY, ank_BASE_ID, 0u, 0, 0,
+                          unit, 0u};
     fg_totals_t t = {0u, 0u, 0u};
     fg_segment_t seg;
     (void)argc;
@@ -187,7 +192,9 @@ int main(int argc, char **argv) {
 }
 ''')
     exe = tmp_path / "check"
-    subprocess.run(["gcc", *[f for f in WARNING_FLAGS if f != "-Wconversion"], "-I", str(e), str(tmp_path / "check.c"),
+    device = ",".join(f"0x{b:02x}" for b in seeds.TEST_DEVICE_ID)
+    subprocess.run(["gcc", *[f for f in WARNING_FLAGS if f != "-Wconversion"], f"-DDEVICE_ID={device}", "-I", str(e),
+                    str(tmp_path / "check.c"),
                     str(e / "ank.c"), str(e / "monocypher.c"), "-o", str(exe)], check=True)
     good = e / "ank_blobs" / "segment_0001.fgsb"
     bad = tmp_path / "bad.fgsb"
@@ -202,16 +209,22 @@ int main(int argc, char **argv) {
 def test_inspect_checks_signature_base_and_totals_against_an_export(exported, tmp_path, capsys):
     d, _ = exported
     blob = d / "e" / "ank_blobs" / "segment_0001.fgsb"
-    assert main(["inspect", str(blob), "--pubkey", str(d / "clinic.pub"), "--base", str(d / "e")]) == 0
-    out = capsys.readouterr().out
-    assert "verified" in out and "matches" in out and out.strip().endswith("(signature, base identity, totals, self-tests)")
     image = tmp_path / "image.bin"
     image.write_bytes(b"".join(p.read_bytes() for p in sorted((d / "e" / "ank_blobs").iterdir())))
-    assert main(["inspect", str(image), "--base", str(d / "e")]) == 0  # key from the export's manifest
+    unit = ["--device-id", seeds.TEST_DEVICE_ID.hex()]
+    assert main(["inspect", str(image), "--pubkey", str(d / "clinic.pub"), "--base", str(d / "e"), *unit]) == 0
+    out = capsys.readouterr().out
+    assert "verified" in out and "matches" in out and \
+        out.strip().endswith("(signature, unit, base identity, totals, self-tests, whole release)")
+    assert main(["inspect", str(image), "--base", str(d / "e"), *unit]) == 0  # key from the export's trust header
     capsys.readouterr()
+    assert main(["inspect", str(blob), "--base", str(d / "e"), *unit]) == 2  # blob 1 of 3: not the whole release
+    assert "RELEASE" in capsys.readouterr().err
+    assert main(["inspect", str(image), "--base", str(d / "e"), "--device-id", seeds.OTHER_DEVICE_ID.hex()]) == 2
+    assert "DEVICE" in capsys.readouterr().err
     other = tmp_path / "other"
     assert main(["keygen", "--out", str(other)]) == 0
-    assert main(["inspect", str(blob), "--pubkey", str(tmp_path / "other.pub"), "--base", str(d / "e")]) == 2
+    assert main(["inspect", str(image), "--pubkey", str(tmp_path / "other.pub"), "--base", str(d / "e"), *unit]) == 2
     assert "KEY" in capsys.readouterr().err
-    assert main(["inspect", str(image), "--base", str(d / "e"), "--min-counter", str((3 << 16) + 1)]) == 2
+    assert main(["inspect", str(image), "--base", str(d / "e"), "--min-counter", str((3 << 16) + 1), *unit]) == 2
     assert "ROLLBACK" in capsys.readouterr().err
