@@ -18,7 +18,7 @@ from forestgen.fixed.nodeword import encode_nodes
 from forestgen.update.blob import BaseAbi, Trust, base_identity, link, split_image, write_segment_blob
 from forestgen.update.keyset import rotation_record
 from forestgen.update.provision import Provision
-from forestgen.update.signing import SigningKey
+from forestgen.update.signing import SMALL_ORDER_Y, SigningKey
 
 TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed
 OTHER_KEY_SEED = b"forestgen other key: not trusted!!!"[:32]
@@ -209,3 +209,68 @@ def write_seeds(out_dir: Path) -> list[Path]:
     paths.append(out_dir / "unit.fgpr")
     paths[-1].write_bytes(test_unit().record())
     return paths
+
+
+def small_order_encodings() -> list[tuple[str, bytes]]:
+    """Every 32-byte encoding of the 8 points of small order (the torsion subgroup): the canonical one of
+    each point, the sign bit set on the two with x = 0, and y + p wherever it stays below 2^255."""
+    p = 2**255 - 19
+    out = []
+    for y in SMALL_ORDER_Y:
+        for sign in (0, 1):
+            if sign and y in (1, p - 1) or not sign or y not in (1, p - 1):
+                out.append((f"y={_short(y)}{' x<0' if sign else ''}", (y | sign << 255).to_bytes(32, "little")))
+        if y + p < 2**255:
+            for sign in (0, 1):
+                out.append((f"y={_short(y)}+p{' x<0' if sign else ''}", ((y + p) | sign << 255).to_bytes(32, "little")))
+    return out
+
+
+def _short(y: int) -> str:
+    p = 2**255 - 19
+    return {0: "0", 1: "1", p - 1: "p-1"}.get(y, f"{y:#x}"[:8] + "…")
+
+
+def ed25519_edge_cases() -> list[tuple[str, bytes, bytes, bytes]]:
+    """(case, public key, signature, message) of the strict rules' edge cases: small-order A and R in every
+    encoding (with S = 0, the forgery a bare cofactored check accepts), non-canonical A, R and S, and the
+    mixed-order R and A that only the key holder can make (cofactored and cofactorless checks differ)."""
+    import hashlib
+
+    from forestgen.update.signing import GROUP_ORDER as L
+    from forestgen.update.signing import base_point_mul, point_add
+
+    key = test_key()
+    msg = b"forestgen edge case"
+    good = key.sign(msg)
+    identity = (1).to_bytes(32, "little")
+    cases = [("valid signature", key.public_key, good, msg)]
+    for name, enc in small_order_encodings():
+        cases.append((f"small-order A {name}, R = identity, S = 0", enc, identity + bytes(32), msg))
+        cases.append((f"small-order R {name}, S = 0", key.public_key, enc + bytes(32), msg))
+    p = 2**255 - 19
+    for y in (2, 3, 4):  # y + p: non-canonical encodings of y = 2, 3, 4 (the curve may have no point there)
+        enc = (y + p).to_bytes(32, "little")
+        cases.append((f"non-canonical A y={y}+p", enc, good, msg))
+        cases.append((f"non-canonical R y={y}+p", key.public_key, enc + good[32:], msg))
+    a_nc = (int.from_bytes(key.public_key, "little") ^ (1 << 255)).to_bytes(32, "little")
+    cases.append(("A with its sign bit flipped (another point)", a_nc, good, msg))
+    s = int.from_bytes(good[32:], "little")
+    cases.append(("S + L (malleated)", key.public_key, good[:32] + (s + L).to_bytes(32, "little"), msg))
+    cases.append(("S = L", key.public_key, good[:32] + L.to_bytes(32, "little"), msg))
+    cases.append(("S = 2^256 - 1", key.public_key, good[:32] + bytes([255]) * 32, msg))
+    # the key holder's signatures with a small-order component: a point of order 8 added to R or to A
+    order8 = SMALL_ORDER_Y[3].to_bytes(32, "little")
+    a = int.from_bytes(hashlib.sha256(b"edge a").digest(), "little") % L
+    r = int.from_bytes(hashlib.sha256(b"edge r").digest(), "little") % L
+    A, R = base_point_mul(a), point_add(base_point_mul(r), order8)
+    h = int.from_bytes(hashlib.sha512(R + A + msg).digest(), "little") % L
+    cases.append(("mixed-order R = [r]B + T8 (key holder)", A, R + ((r + h * a) % L).to_bytes(32, "little"), msg))
+    A8, R0 = point_add(A, order8), base_point_mul(r)
+    for k in range(64):  # a message whose h is not a multiple of 8: the torsion part of [h]A8 stays
+        m = msg + bytes([k])
+        h = int.from_bytes(hashlib.sha512(R0 + A8 + m).digest(), "little") % L
+        if h % 8:
+            break
+    cases.append(("mixed-order A = [a]B + T8 (key holder)", A8, R0 + ((r + h * a) % L).to_bytes(32, "little"), m))
+    return cases

@@ -22,7 +22,7 @@ PUBLIC_KEY_SIZE = 32
 SIGNATURE_SIZE = 64
 KEY_ID_SIZE = 8
 _P = 2**255 - 19
-_L = 2**252 + 27742317777372353535851937790883648493
+_L = GROUP_ORDER = 2**252 + 27742317777372353535851937790883648493  # L, the order of the base point
 _D = -121665 * pow(121666, _P - 2, _P) % _P
 _SQRT_M1 = pow(2, (_P - 1) // 4, _P)
 _B = (15112221349535400772501151409588531511454012693041857206046113283949847762202,
@@ -205,6 +205,17 @@ def point_mul(k: int, encoding: bytes) -> bytes:
     if p is None:
         raise ValueError("not a curve point")
     x, y, z, _ = _mul(k, p)
+    zi = pow(z, _P - 2, _P)
+    x, y = x * zi % _P, y * zi % _P
+    return (y | ((x & 1) << 255)).to_bytes(32, "little")
+
+
+def point_add(a: bytes, b: bytes) -> bytes:
+    """Encoding of P + Q for the points encoded by ``a`` and ``b`` (tests: building edge cases)."""
+    p, q = _decode(bytes(a)), _decode(bytes(b))
+    if p is None or q is None:
+        raise ValueError("not a curve point")
+    x, y, z, _ = _add(p, q)
     zi = pow(z, _P - 2, _P)
     x, y = x * zi % _P, y * zi % _P
     return (y | ((x & 1) << 255)).to_bytes(32, "little")
