@@ -130,13 +130,18 @@ def run(args: argparse.Namespace) -> int:
         if base and key is None and declared["base_id"] != base_identity(base, abi):  # type: ignore[arg-type]
             raise BlobError(Status.BASE, f"blob {k} was made for another base model than {args.base}")
 
+    def checkable(kind: int) -> bool:
+        return unit is not None if kind == SIG_LOCAL else key is not None
+
+    seals = all(checkable(read_blob(b).header["sig_kind"]) for b in blobs)
+
     def trust_of(blob: bytes) -> Trust:
         h = read_blob(blob).header
-        verify = key is not None or (unit is not None and h["sig_kind"] == SIG_LOCAL)
+        seal = seals if base else checkable(h["sig_kind"])
         return Trust(key, base_identity(base, abi) if base else h["base_id"], args.min_counter,  # type: ignore[arg-type]
-                     args.allow_unsigned, verify=verify, local_key=unit.board_key if unit else None,
+                     args.allow_unsigned, local_key=unit.board_key if unit else None,
                      device_id=device if device is not None else h["device_id"],
-                     device_class=device_class if device is not None else h["device_class"])
+                     device_class=device_class if device is not None else h["device_class"], check_seal=seal)
 
     if base:
         infos = validate_image(data, abi, limits, base, trust_of(blobs[0]))

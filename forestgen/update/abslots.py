@@ -361,7 +361,28 @@ class AbDevice:
         self._image = aligned_copy(self.ffi, image)
         return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
 
-    def stage(self, image: bytes, chunk: int = 1000, header: int = 128) -> Status:
+    def install_racing(self, image: bytes, changed: bytes) -> Status:
+        """``install(image)`` while something still writes the caller's buffer (a transport, a DMA): at the
+        first flash operation the buffer becomes ``changed`` (same length). The loader must decide on what
+        it wrote to flash, not on what it checked in RAM."""
+        if len(changed) != len(image):
+            raise VerificationError("the changed buffer must have the image's length")
+        self._image = aligned_copy(self.ffi, image)
+        buf, done = self._image, []
+
+        def dma(_ctx: Any, _addr: int, _erase: int) -> None:
+            if not done:
+                self.ffi.memmove(buf, changed, len(changed))
+                done.append(1)
+
+        hook = self.ffi.callback("void(void *, uint32_t, uint32_t)", dma)
+        self._flash.on_op = hook
+        try:
+            return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
+        finally:
+            self._flash.on_op = self.ffi.NULL
+
+    def stage(self, image: bytes, chunk: int = 1000, header: int = 160) -> Status:
         """Install ``image`` through the staging API (``fg_ab_stage_*``), as a device streams an image too
         large for RAM: its first ``header`` bytes reserved and programmed last, the rest written in
         ``chunk``-byte pieces, then validated in flash and committed as a trial. The first failing

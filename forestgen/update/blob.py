@@ -141,6 +141,7 @@ class Trust:
     device_id: bytes | None = None  # the unit's 16-byte id (None: not provisioned, every blob is DEVICE)
     device_class: int = 0
     keyset: KeySet | None = None  # the trusted key set (None: public_key alone, fg_keyset_root)
+    check_seal: bool = True  # False: skip the signature / MAC step alone (inspect without the key)
 
     @property
     def keys(self) -> KeySet:
@@ -438,7 +439,7 @@ def _check_envelope(data: bytes, trust: Trust) -> dict[str, Any]:
         return h
     if n < HEADER_SIZE + SIG_SIZE + CRC_SIZE:
         _fail(Status.LENGTH, "too short for a signature")
-    if not trust.verify:
+    if not trust.verify or not trust.check_seal:
         return h
     end = n - CRC_SIZE - SIG_SIZE
     if h["sig_kind"] == SIG_LOCAL:

@@ -5,6 +5,7 @@ loader's status name."""
 from __future__ import annotations
 
 import json
+import secrets
 import sys
 
 import pytest
@@ -13,6 +14,7 @@ from forestgen.cli import main
 from forestgen.codegen.export import export_forest
 from forestgen.core.paths import REPO_DIR
 from forestgen.update import blob as fb
+from forestgen.update.provision import Provision
 
 sys.path.insert(0, str(REPO_DIR))
 from fuzz import seeds  # noqa: E402
@@ -93,3 +95,136 @@ def test_refusals_exit_2_with_the_loader_status_name(clinic, tmp_path, capsys):
         security_counter=5, device_id=seeds.TEST_DEVICE_ID)))
     assert dev(unsigned_dev, "install", unsigned, *new(d)) == 2 and "ERR_UNSIGNED" in capsys.readouterr().err
     assert dev(tmp_path / "dev3.json", "install", unsigned, *new(d), "--dev") == 0
+
+
+# ------------------------------------------------------------------------------ the attacks of docs/trust.md
+
+
+def _image(tmp, fp, name, **kw):
+    paths = fb.export_blobs(fp, tmp / name, key=kw.pop("key", KEY), n_selftest=3, **kw)
+    (tmp / f"{name}.bin").write_bytes(b"".join(p.read_bytes() for p in paths))
+    return tmp / f"{name}.bin", paths
+
+
+def test_another_patients_release_is_refused_with_device(clinic, tmp_path, capsys):
+    """Two patients adapted from one base get the same release number; the release signed for the other
+    unit is refused (ERR_DEVICE) on this one by the device and by inspect, its own release installs."""
+    d, _, fp = clinic
+    theirs, _ = _image(tmp_path, fp, "theirs", security_counter=1 << 16, device_id=seeds.OTHER_DEVICE_ID)
+    mine, _ = _image(tmp_path, fp, "mine", security_counter=1 << 16, device_id=seeds.TEST_DEVICE_ID)
+    flash = tmp_path / "dev.json"
+    assert dev(flash, "install", theirs, *new(d)) == 2 and "ERR_DEVICE" in capsys.readouterr().err
+    assert main(["inspect", str(theirs), "--base", str(d / "e"), "--provision", str(d / "unit.fgpr")]) == 2
+    assert "DEVICE: made for unit 0102030405060708090a0b0c0d0e0f10" in capsys.readouterr().err
+    assert dev(flash, "install", mine) == 0 and dev(flash, "confirm") == 0  # the release counter was not used up
+    unprovisioned = tmp_path / "bare.json"
+    assert dev(unprovisioned, "install", mine, "--base", d / "e") == 2
+    assert "ERR_DEVICE" in capsys.readouterr().err
+
+
+def test_a_partial_release_is_refused_and_does_not_use_up_the_counter(clinic, tmp_path, capsys):
+    d, images, _ = clinic
+    first = tmp_path / "first.fgsb"
+    first.write_bytes(fb.split_image(images[2].read_bytes())[0])
+    second = tmp_path / "second.fgsb"
+    second.write_bytes(fb.split_image(images[2].read_bytes())[1])
+    mixed = tmp_path / "mixed.bin"
+    mixed.write_bytes(fb.split_image(images[1].read_bytes())[0] + fb.split_image(images[2].read_bytes())[1])
+    swapped = tmp_path / "swapped.bin"
+    swapped.write_bytes(second.read_bytes() + first.read_bytes())
+    flash = tmp_path / "dev.json"
+    for bad in (first, second, mixed, swapped):
+        assert dev(flash, "install", bad, *(new(d) if not flash.exists() else [])) == 2, bad
+        assert "ERR_RELEASE" in capsys.readouterr().err, bad
+        assert main(["inspect", str(bad), "--base", str(d / "e"), "--provision", str(d / "unit.fgpr")]) == 2, bad
+        assert "RELEASE" in capsys.readouterr().err, bad
+    assert dev(flash, "install", images[2]) == 0 and dev(flash, "confirm") == 0  # the whole release installs
+
+
+def test_small_order_keys_are_refused_by_device_and_inspect(clinic, tmp_path, capsys):
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric import ed25519
+
+    d, images, _ = clinic
+    zero = tmp_path / "zero.pub"
+    zero.write_bytes(ed25519.Ed25519PublicKey.from_public_bytes(bytes(32)).public_bytes(
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    assert dev(tmp_path / "z.json", "status", *new(d), "--pubkey", zero) == 2
+    assert "small order" in capsys.readouterr().err and not (tmp_path / "z.json").exists()
+    assert main(["inspect", str(images[1]), "--pubkey", str(zero)]) == 2 and "small order" in capsys.readouterr().err
+
+
+def test_the_manifest_key_must_be_the_trust_headers(clinic, tmp_path, capsys):
+    """The host tools trust the key the firmware compiles (NAME_trust.h), and refuse an export whose
+    manifest names another one."""
+    import shutil
+
+    d, images, _ = clinic
+    e = tmp_path / "e"
+    shutil.copytree(d / "e", e)
+    trust_h = e / "m_trust.h"
+    text = trust_h.read_text()
+    first = text.index("0x", text.index("m_trusted_key[32]"))
+    trust_h.write_text(text[:first] + "0x00u" + text[first + 5:])
+    for argv in (["device", "--flash", str(tmp_path / "x.json"), "--base", str(e), "status"],
+                 ["inspect", str(images[1]), "--base", str(e)]):
+        assert main(argv) == 2, argv
+        assert "m_trust.h, which the firmware compiles, trusts" in capsys.readouterr().err
+
+
+def test_inspect_names_device_sealed_blobs_and_checks_their_mac(clinic, tmp_path, capsys):
+    import numpy as np
+
+    d, _, fp = clinic
+    unit = seeds.test_unit()
+    abi = fb.BaseAbi.from_forest(fp)
+    x = np.zeros((1, 3), np.int16)
+    y = type(fp).from_words(fp.segments[:2], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(x)
+    local = tmp_path / "local.fgsb"
+    local.write_bytes(fb.write_segment_blob(fp.segments[1], abi, 1, security_counter=3, local_key=unit.board_key,
+                                            base_id=fb.base_identity(fp.segments[:1], abi), tests_x=x, tests_y=y,
+                                            device_id=unit.device_id, band=1))
+    assert main(["inspect", str(local), "--base", str(d / "e")]) == 0
+    out = capsys.readouterr().out
+    assert "DEVICE-SEALED: the board MAC" in out and "UNSIGNED" not in out and "NOT CHECKED: pass --provision" in out
+    assert main(["inspect", str(local), "--base", str(d / "e"), "--provision", str(d / "unit.fgpr")]) == 0
+    assert "verified with the unit's board key" in capsys.readouterr().out
+    other = tmp_path / "other.fgpr"
+    other.write_bytes(Provision(unit.device_id, secrets.token_bytes(32)).record())  # this unit, another board key
+    assert main(["inspect", str(local), "--base", str(d / "e"), "--provision", str(other)]) == 2
+    assert "KEY" in capsys.readouterr().err  # another board key: not this unit's seal
+
+
+def test_rotation_through_the_cli_revokes_the_old_key(clinic, tmp_path, capsys):
+    from forestgen.update.signing import load_signing_key
+
+    d, images, fp = clinic
+    (tmp_path / "k1.pem").write_bytes(KEY.private_pem())
+    assert main(["keygen", "--out", str(tmp_path / "k2")]) == 0
+    k2 = load_signing_key(tmp_path / "k2.pem")
+    capsys.readouterr()
+    rec = tmp_path / "r.fgrr"
+    assert main(["rotate", "--sign", str(tmp_path / "k1.pem"), "--new", str(tmp_path / "k2.pem"), "--device-id",
+                 seeds.TEST_DEVICE_ID.hex(), "--epoch", "1", "--revoke", KEY.key_id.hex(), "--out", str(rec)]) == 0
+    flash = tmp_path / "dev.json"
+    assert dev(flash, "rotate", rec, *new(d)) == 0
+    assert f"epoch 1: {KEY.key_id.hex()} revoked, {k2.key_id.hex()} active" in capsys.readouterr().out
+    assert dev(flash, "install", images[1]) == 2 and "ERR_REVOKED" in capsys.readouterr().err
+    assert dev(flash, "rotate", rec) == 2 and "ERR_REVOKED" in capsys.readouterr().err  # replayed: its signer is gone
+    assert dev(flash, "reboot") == 0 and "epoch 1" in capsys.readouterr().out  # the set is in flash
+    mine, _ = _image(tmp_path, fp, "k2rel", security_counter=2, device_id=seeds.TEST_DEVICE_ID, key=k2)
+    assert dev(flash, "install", mine) == 0
+
+
+def test_a_boot_refusing_the_files_rom_is_reported(clinic, tmp_path):
+    """fg_ab_boot's own refusal (ERR_BUDGET: a geometry the A/B layer cannot hold) is an error, not ignored."""
+    from forestgen.commands.device import DeviceRefused, _b64, _device
+
+    d, _, _ = clinic
+    flash = tmp_path / "dev.json"
+    assert dev(flash, "status", *new(d)) == 0
+    state = json.loads(flash.read_text())
+    state["geometry"]["sector_size"] = 96  # below what the file's checks allow: only fg_ab_boot sees it here
+    state["flash_at_boot"] = _b64(b"\xff" * (2 + 2 * state["geometry"]["slot_sectors"]) * 96)
+    with pytest.raises(DeviceRefused, match="ERR_BUDGET: the device does not boot"):
+        _device(state)

@@ -944,3 +944,101 @@ def test_devicefit_outputs_are_what_the_c_loop_ran_and_the_host_fit_is_fastfits_
         one = FixedSegment(seg.nodes[seg.roots[t] : ends[t]], np.zeros(1, np.uint32), 1, 1)
         walk = FixedPointForest.from_words([one], abi.input_frac_bits, abi.leaf_frac_bits).predict_q(first["X"])
         assert np.array_equal(walk, np.rint(tree.predict(first["X"].astype(float))).astype(np.int64)), t
+
+
+def _clinic_release(world, release: int, seed: int = 99) -> bytes:
+    """A clinic release for this run's unit: one Ed25519-signed segment fitted on a cycle (release << 16)."""
+    import sys
+
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.update.blob import release_counter
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    fp, abi, X = world["fp"], world["abi"], world["stream"].X
+    seg = forestgen.fit_segment_q(X[500:700], world["table"][0], 6, 4, seed)
+    two = FixedPointForest.from_words([fp.segments[0], seg], abi.input_frac_bits, abi.leaf_frac_bits)
+    tx = X[::700][:6]
+    return write_segment_blob(seg, abi, 1, security_counter=release_counter(release), key=seeds.test_key(),
+                              base_id=base_identity(fp.segments[:1], abi), tests_x=tx, tests_y=two.predict_q(tx),
+                              device_id=UNIT.device_id)
+
+
+def test_a_carried_clinic_segment_is_verified_again_in_the_slot(world):
+    """What the task seals is what the clinic signed: the running clinic segment altered in flash after it
+    was validated (no reboot since) is not carried into the device's image - its signature, checked again
+    on the bytes in the slot, fails (SIGNATURE) and nothing is installed."""
+    import sys
+
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.firmware.personalise_c import CPersonaliser
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 1000})
+    c = CPersonaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT,
+                      public_key=seeds.test_key().public_key)
+    clinic = _clinic_release(world, 1)
+    assert c.device.install(clinic) == Status.OK and c.device.confirm() == Status.OK
+    c.init()
+    flash = bytearray(c.device.flash_image())
+    slot0 = 2 * c.device.geometry.sector_size
+    assert bytes(flash[slot0 : slot0 + len(clinic)]) == clinic
+    leaf = next(i for i in range(clinic[HEADER_OFFSETS["n_nodes"]]) if i > 3)
+    flash[slot0 + HEADER_SIZE + 4 * leaf] ^= 0x01  # one node word: the walk and the self-tests still run
+    c.device.restore_flash(bytes(flash))
+    events, _ = c.run(world["stream"].X[:2600])
+    assert [e for _, e in events][0] == "failed" and c.last_status == Status.SIGNATURE
+    assert not c.blobs and c.device.state["trial"] == 0 and c.counters["installed"] == 0
+
+
+def test_after_a_fallback_below_the_floor_the_task_seals_nothing(world):
+    """Release 1 confirmed, release 2 confirmed, release 2 rots, the boot falls back to release 1 (its
+    counter below the floor): the task does not fit, carry or seal (ROLLBACK), C and Python alike, so
+    release 1 is never laundered under floor + 1; the clinic's release 3 installs."""
+    import sys
+
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.blob import read_blob, release_counter
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    key = seeds.test_key()
+    r1, r2, r3 = (_clinic_release(world, r, 99 + r) for r in (1, 2, 3))
+    c = CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT, public_key=key.public_key)
+    for r in (r1, r2):
+        assert c.device.install(r) == Status.OK and c.device.confirm() == Status.OK
+    flash = bytearray(c.device.flash_image())
+    slot1 = (2 + c.device.geometry.slot_sectors) * c.device.geometry.sector_size
+    flash[slot1 + HEADER_SIZE + 8] ^= 0x40  # bit rot in release 2
+    c.device.restore_flash(bytes(flash))
+    assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.FALLBACK
+    assert c.device.state["security_counter"] == release_counter(1) < c.device.state["security_floor"] == release_counter(2)
+    c.init()
+    py = P.Personaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], UNIT)
+    py.install_clinic(r1, key.public_key)
+    py.ab.floor = release_counter(2)
+    X = world["stream"].X[:2600]
+    ev_py = P.run_stream(py, X)
+    ev_c, _ = c.run(X)
+    _same(py, c, ev_py, ev_c)
+    assert ev_c and {e for _, e in ev_c} <= {"failed", "rejected", "skipped"} and "failed" in {e for _, e in ev_c}
+    assert c.last_status == Status.ROLLBACK and not c.blobs and c.device.state["security_floor"] == release_counter(2)
+    assert c.device.install(r2) == Status.ROLLBACK  # the floor does not go back ...
+    assert c.device.install(r3) == Status.OK and read_blob(r3).security_counter == release_counter(3)  # ... a new release
+
+
+def test_an_unprovisioned_unit_neither_fits_nor_seals(world):
+    from forestgen.core.errors import ToolchainError
+    from forestgen.firmware.personalise_c import CPersonaliser
+
+    with pytest.raises(ToolchainError, match="PROVISION"):
+        CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], None)
+    broken = Provision(UNIT.device_id, UNIT.board_key).record()
+    broken = broken[:20] + bytes([broken[20] ^ 1]) + broken[21:]  # one bit of the device id, CRC not fixed
+    with pytest.raises(ToolchainError, match="PROVISION"):
+        CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], broken)

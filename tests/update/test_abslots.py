@@ -306,3 +306,22 @@ def test_power_cut_at_every_step_of_a_staged_install(model, tear):
     assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
     out = _power_cut_sweep(dev, model, "u1", "u12", tear, staged=True)
     assert out["ops"] > 60 and out["old"] > 0 and out["rollback"] >= 4
+
+
+def test_what_is_written_is_what_was_verified(model):
+    """A buffer that changes after the RAM check (a transport still filling it, DMA): the loader programs
+    the changed bytes, compares the read-back with them, and then decides on the flash: the change - a node
+    word altered, the CRC made again, no signature - is refused (SIGNATURE), the running model stays, and
+    no record names the slot (a reboot runs the old model)."""
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
+    good = model["image"]("u12", 5)
+    tampered = bytearray(good)
+    leaf = fb.HEADER_SIZE + 4 * 3
+    tampered[leaf] ^= 0x10
+    tampered = fb.reseal(bytes(tampered[: len(fb.split_image(good)[0])])) + bytes(tampered[len(fb.split_image(good)[0]):])
+    assert dev.install_racing(good, tampered) == S.SIGNATURE
+    assert dev.state["trial"] == 0 and dev.state["last_error"] == S.SIGNATURE and runs(dev, model, "u1", 50)
+    assert max(r["seq"] for r in dev.records()) == 2  # no TEST record for the slot
+    assert dev.boot() == S.OK and dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1", 50)
+    assert dev.install_racing(good, good) == S.OK and runs(dev, model, "u12", 50)  # an unchanged buffer installs
