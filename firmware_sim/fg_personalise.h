@@ -11,8 +11,8 @@
  *                          (rejections counted per reason), resample to FG_PERS_ROWS rows, target = the
  *                          normative torque of the cycle's speed band (flash table) or, on a rig
  *                          (rig_torque, target_measured), the cycle's measured torque, fg_fit_segment,
- *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key,
- *                          band in byte 47) staged straight into the inactive A/B slot (the fit
+ *                          self-tests, a device-local blob (sig_kind 2, MAC'd with the board key of
+ *                          the unit's provisioning record, band in byte 47) staged straight into the inactive A/B slot (the fit
  *                          streams FG_PERS_CHUNK_WORDS node words at a time: no RAM image), validated
  *                          there by the loader and run as a TRIAL (the image: the new segment, then
  *                          the running clinic segments and local segment of the other band, re-sealed); the
@@ -197,9 +197,13 @@ typedef struct {
     int32_t out_last;           /* tick side: the last command fg_pers_output returned */
 } fg_pers_t;
 
-/* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK or
- * FG_ERR_STATE (invalid configuration; also when 4 n_trees + the self-test inputs' bytes are fewer
- * than the flash program unit: the segment's words must reach flash before its self-tests) / FG_ERR_NULL. */
+/* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK,
+ * FG_ERR_PROVISION (the A/B layer's fg_abi_t has no device id or board key: the unit has no valid
+ * provisioning record, so it never fits or seals), FG_ERR_STATE (invalid configuration; also when
+ * 4 n_trees + the self-test inputs' bytes are fewer than the flash program unit: the segment's words must
+ * reach flash before its self-tests) or FG_ERR_NULL. A fit is refused (FG_PERS_EV_FAILED, FG_ERR_ROLLBACK)
+ * while the running image's counter is below the A/B floor (a fallback) or the release's local counters
+ * are used up; a carried segment's signature or MAC is checked again in the slot before it is re-sealed. */
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 
 /* Tick side: one feature vector (cfg->n_features int16); with rig_torque the tick has no torque

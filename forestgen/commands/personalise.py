@@ -54,6 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "torque (the recorded ankle moment as the rig's torque channel; it also judges the trial)")
     p.add_argument("--rig-judge", action="store_true",
                    help="with --target normative: the rig's measured torque judges the trial (held-out cycles)")
+    p.add_argument("--provision", type=Path, default=None, metavar="UNIT.fgpr",
+                   help="the unit's provisioning record (forestgen provision: its device id and board key); "
+                        "default: a new unit drawn for this run")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -67,13 +70,17 @@ def run(args: argparse.Namespace) -> int:
     from ..firmware.replay import load_base
 
     check_subjects(args.subject)
+    from ..update.provision import Provision, load_record
+
+    unit = load_record(args.provision) if args.provision is not None else Provision.new()
     fp = load_base(args.model)
     if args.m4_cost:
         from ..target.toolchain import find_toolchain
 
         find_toolchain()  # fail fast with the install hint
     work = Path(tempfile.mkdtemp(prefix="fg_pers_m4_")) if args.m4_cost else None
-    res = replay(fp, args.subject, args.cycles, args.repeats, m4_work=work, n_trees=args.trees, max_depth=args.depth,
+    res = replay(fp, args.subject, args.cycles, args.repeats, unit=unit, m4_work=work, n_trees=args.trees,
+                 max_depth=args.depth,
                  confirm_cycles=args.confirm, worse_pct=args.worse_pct, r2_min_q15=int(round(args.r2_min * 32768)),
                  speed_aware=0 if args.plain else 1, target=args.target, rig=args.rig_judge,
                  normative_lag_ms=NORMATIVE_LAG_MS if args.normative_lag_ms is None else args.normative_lag_ms,
@@ -103,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     if args.write_normative is not None:
         print(f"wrote {write_atomic(args.write_normative, res['normative_header'])}")
     d = res["device"]
-    print(f"device: slot {d['slot']}, trial {d['trial']}, security floor {d['security_floor']}")
+    print(f"device: unit {unit.device_id.hex()}, slot {d['slot']}, trial {d['trial']}, "
+          f"security floor {d['security_floor']}")
     if res["m4"] is not None:
         from ..firmware.personalise_m4 import markdown
 

@@ -59,7 +59,6 @@ MAX_FEATURES = 16
 LOADER_MAX_DEPTH = 16  # FG_SEGMENT_MAX_DEPTH in fg_segment.h (size of the validator's stack)
 INT32_MAX = 0x7FFFFFFF
 
-HEADER = struct.Struct(BLOB_HEADER.format)
 HEADER_OFFSETS = {f.name: f.offset for f in BLOB_HEADER.fields}
 
 

@@ -10,13 +10,10 @@ others. Blobs signed by a revoked key are refused with ``REVOKED``.
 
 from __future__ import annotations
 
-import os
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
 
 from ..core.errors import ExportError
-from ..core.outputs import read_bounded
 from .signing import SigningKey, key_ok, verify
 from .wireformat import KEYSET_MAX, ROTATION, ROTATION_MAX_REVOKE, ROTATION_SIGNED_BYTES, Status, fail
 
@@ -129,7 +126,3 @@ def rotation_record(signer: SigningKey, new: SigningKey, device_id: bytes, epoch
     rec[-4:] = zlib.crc32(bytes(rec[:-4])).to_bytes(4, "little")
     return bytes(rec)
 
-
-def read_rotation(path: str | os.PathLike) -> bytes:
-    """The bytes of a rotation record file (size-bounded read; the device decides on its contents)."""
-    return read_bounded(Path(path), 1 << 12, "key-rotation record", ExportError)

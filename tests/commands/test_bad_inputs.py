@@ -217,6 +217,8 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
       "--revoke", "xyz", "--out", "{root}/r.fgrr"], "a key id is 16 hex digits"),
     (["inspect", "{root}/empty.fgsb", "--device-id", "ab" * 16, "--provision", "{root}/m.npz"], "not both"),
     (["personalise", "{root}/m.npz", "--subject", "nobody"], "unknown subject(s) nobody"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--provision", "{root}/empty.fgsb"],
+     "PROVISION: a provisioning record is 96 bytes, got 0"),
     (["personalise", "{root}/missing.npz", "--subject", "2014001"], "no such model file or export folder"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--cycles", "C9/r"], "a cycle is CONDITION/SIDE"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--trees", "129"], "--trees: must be 1..128, got 129"),
