@@ -57,7 +57,8 @@ def run_c(iterations: int, seed: int, out: Path, dev: bool = False) -> dict[str,
                            TEST_DEVICE_ID.hex(), test_unit().board_key.hex(), *map(str, seeds)], cwd=out,
                           env=env, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise AssertionError(f"fuzz target failed (exit {proc.returncode}):\n{proc.stderr[-4000:]}")
+        raise AssertionError(f"fuzz target failed (exit {proc.returncode}; keys of this run: test {TEST_KEY_SEED.hex()}, "
+                             f"new {NEW_KEY_SEED.hex()}, board {test_unit().board_key.hex()}):\n{proc.stderr[-4000:]}")
     words = proc.stdout.split()
     codes = [int(c) for c in words[words.index("codes") + 1 :]]
     return {"inputs": int(words[1]), "accepted": int(words[3]), "findings": int(words[5]),

@@ -20,9 +20,11 @@ from forestgen.update.keyset import rotation_record
 from forestgen.update.provision import Provision
 from forestgen.update.signing import SMALL_ORDER_Y, SigningKey
 
-TEST_KEY_SEED = b"forestgen test key: never a clinic key!"[:32]  # fuzz/fg_fuzz.c signs with the same seed
-OTHER_KEY_SEED = b"forestgen other key: not trusted!!!"[:32]
-NEW_KEY_SEED = b"forestgen rotation test: new key!!"[:32]  # the key the fuzzer's rotation records add
+# The keys of the suite and the fuzzer, drawn once per run (fuzz/fg_fuzz.c gets the seeds on its command
+# line and signs with the same keys; run.py prints them with a finding).
+TEST_KEY_SEED = secrets.token_bytes(32)
+OTHER_KEY_SEED = secrets.token_bytes(32)
+NEW_KEY_SEED = secrets.token_bytes(32)  # the key the fuzzer's rotation records add
 TEST_DEVICE_ID = bytes.fromhex("f0e1d2c3b4a5968778695a4b3c2d1e0f")  # the unit of the suite and the fuzzer
 OTHER_DEVICE_ID = bytes.fromhex("0102030405060708090a0b0c0d0e0f10")
 
@@ -39,12 +41,12 @@ def other_unit() -> Provision:
 
 
 def test_key() -> SigningKey:
-    """The fixed test signing key of the suite and the fuzzer (public, so worthless on a device)."""
+    """The test signing key of the suite and the fuzzer (drawn for this run)."""
     return SigningKey.from_seed(TEST_KEY_SEED)
 
 
 def other_key() -> SigningKey:
-    """A second fixed key: blobs signed with it must be refused by a device trusting test_key()."""
+    """A second key of this run: blobs signed with it must be refused by a device trusting test_key()."""
     return SigningKey.from_seed(OTHER_KEY_SEED)
 
 

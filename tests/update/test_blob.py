@@ -323,7 +323,7 @@ def _hostile_cases(data, abi, seg, leaves):
         "layout_info on a pre-order blob": (_field(data, "layout_info", 1, "I"), S.VERSION),
         "security counter 0": (_field(data, "security_counter", 0, "I"), S.ROLLBACK),
         "segment for another base (re-signed)": (_field(data, "base_id", 1, "B", extra=31), S.BASE),
-        "key id of another key": (_field(data, "key_id", 0, "B"), S.KEY),
+        "key id of another key": (_field(data, "key_id", KEY.key_id[0] ^ 1, "B"), S.KEY),
         "signed without self-tests": (untested, S.SELFTEST),
         "wrong magic": (b"FGSX" + data[4:], S.MAGIC),
         "total_len != length": (_field(data, "total_len", n + 4, "I") + b"\0\0\0\0", S.LENGTH),
