@@ -78,8 +78,8 @@ def mutate_py(data: bytes, rng: np.random.Generator) -> bytes:
         elif kind == 1 and len(b) >= 4:
             i = 4 * int(rng.integers(len(b) // 4))
             b[i : i + 4] = int(rng.choice([0, 1, 2, 0xFFFF, 0x7FFFFFFF, 0xFFFFFFFF, int(rng.integers(2**32))])).to_bytes(4, "little")
-        elif kind == 2 and len(b) > 128:
-            i = 128 + 4 * int(rng.integers((len(b) - 128) // 4))
+        elif kind == 2 and len(b) > HEADER_SIZE:
+            i = HEADER_SIZE + 4 * int(rng.integers((len(b) - HEADER_SIZE) // 4))
             b[i + 2 + int(rng.integers(2))] = int(rng.integers(256))  # r or f field of a node word
         elif b:
             b[int(rng.integers(56 if len(b) >= 56 else len(b)))] = int(rng.integers(256))
