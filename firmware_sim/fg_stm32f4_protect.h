@@ -5,9 +5,11 @@
  * A unit holds a secret (its board MAC key, in the OTP provisioning record) and a firmware whose flash
  * must not be rewritten from outside. fg_stm32f4_protect_apply() runs first at boot of an image built
  * with -DFG_STM32F4_PROTECT (fg_board_stm32f4.c) and brings the option bytes to
- *   RDP      level FG_STM32F4_RDP_LEVEL: 1 (default: no debug access to flash, OTP or SRAM; a regression
- *            to level 0 mass-erases the flash) or 2 (the debug port is disabled for good and the option
- *            bytes can never change again: irreversible, so it also needs -DFG_STM32F4_ALLOW_RDP2);
+ *   RDP      level FG_STM32F4_RDP_LEVEL: 1 (default: no flash access with a debugger connected or a boot
+ *            from RAM / the system bootloader; a regression to level 0 mass-erases the user flash but not
+ *            the OTP area, so the board key survives it) or 2 (the debug port is disabled for good and the
+ *            option bytes can never change again: irreversible, so it also needs -DFG_STM32F4_ALLOW_RDP2;
+ *            what keeps the board key: docs/trust.md);
  *   nWRP     the sectors of FG_STM32F4_WRP_SECTORS write-protected (bit s = sector s: the boot code, the
  *            firmware and the base tables; the A/B record sectors and slots must stay writable);
  *   WDG_SW   0: the independent watchdog is started by hardware at reset and cannot be left off;

@@ -84,8 +84,8 @@ def test_real_cycles_are_bit_exact_and_the_segment_works_everywhere(c, real, tmp
     alone = FixedPointForest.from_words([seg], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(X)
     assert np.corrcoef(alone, y)[0, 1] > 0.95
     # a device-fitted segment is not signed by the clinic: the loader's structural checks
-    # (Trust(verify=False): everything but signature, base identity and counter) accept it
-    (path,) = export_blobs(forest, tmp_path, security_counter=1)
+    # (Trust(verify=False): everything but signature, base identity, unit and counter) accept it
+    (path,) = export_blobs(forest, tmp_path, security_counter=1, device_id=bytes(range(1, 17)))
     info = validate_blob(path.read_bytes(), BaseAbi.from_forest(fp), LoaderLimits(), Totals.of_segments(fp.segments[:1]),
                          Trust(verify=False))
     assert np.array_equal(info.nodes, seg.nodes)
