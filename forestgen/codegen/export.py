@@ -272,7 +272,9 @@ def export_id(fp: FixedPointForest, name: str, walk: str) -> str:
 def _unrolled_context(fp: FixedPointForest, name: str, walk: str, trees_per_function: int) -> dict[str, str]:
     coded = [k for k in range(len(fp.segments)) if k not in set(resident_segments(fp, walk))]
     code, calls = tree_functions(fp, name, coded, trees_per_function)
-    return {"unrolled_code": "\n".join([*PREAMBLE, *code, *POSTAMBLE]), "accumulate": "\n".join(accumulate_lines(calls))}
+    lines = accumulate_lines(calls)  # one per unrolled segment, the base (segment 0) first
+    return {"unrolled_code": "\n".join([*PREAMBLE, *code, *POSTAMBLE]), "accumulate": "\n".join(lines),
+            "accumulate_base": lines[0], "accumulate_rest": "\n".join(lines[1:])}
 
 
 def trust_manifest(fp: FixedPointForest, public_key: bytes | None) -> dict[str, Any]:

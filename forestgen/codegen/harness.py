@@ -32,12 +32,12 @@ from ..fixed.nodeword import decode_nodes
 from .export import export_forest, load_export, model_pipeline, read_manifest, validate_walk
 
 
-def _render(template: str, name: str) -> str:
+def _render(template: str, name: str, **ctx: Any) -> str:
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), undefined=jinja2.StrictUndefined,
                              keep_trailing_newline=True)
-    return env.get_template(template).render(name=name)
+    return env.get_template(template).render(name=name, **ctx)
 
 
 @dataclass
@@ -66,6 +66,15 @@ class Harness:
         fn = getattr(self._lib, f"{self.name}_predict_batch")
         fn(self._ffi.from_buffer("int16_t[]", X), X.shape[0], self._ffi.from_buffer("int32_t[]", out))
         return out
+
+    def predict_split_batch(self, Xq: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``NAME_predict_split`` of every row: (the whole model's output, the base segment's)."""
+        X = self._rows(Xq)
+        out, base = np.empty(X.shape[0], dtype=np.int32), np.empty(X.shape[0], dtype=np.int32)
+        fn = getattr(self._lib, f"{self.name}_predict_split_batch")
+        fn(self._ffi.from_buffer("int16_t[]", X), X.shape[0], self._ffi.from_buffer("int32_t[]", out),
+           self._ffi.from_buffer("int32_t[]", base))
+        return out, base
 
     def predict_one(self, x: Any) -> int:
         """``NAME_predict`` of one row (the single-call path)."""
@@ -103,11 +112,14 @@ def _export_sources(export_dir: Path, name: str, foreign: bool = False) -> Path:
 def build_module(export_dir: Path, name: str, foreign: bool = False) -> Any:
     """The cffi module of an export folder's ``NAME.c`` with the batch loop (cached; ``foreign``: a
     peer's C, compiled without warnings)."""
-    cdef = (f"int32_t {name}_predict(const int16_t *features);\n"
-            f"void {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);")
-    wrapper = f'#include "{name}.h"\nvoid {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);\n'
+    decl = f"void {name}_predict_batch(const int16_t *X, uint32_t n_rows, int32_t *out);"
+    if not foreign:  # forestgen's own export: also the split walk (the do-no-harm bound's reference)
+        decl += f"\nvoid {name}_predict_split_batch(const int16_t *X, uint32_t n_rows, int32_t *out, int32_t *base);"
+    cdef = f"int32_t {name}_predict(const int16_t *features);\n{decl}"
+    wrapper = f'#include "{name}.h"\n{decl}\n'
+    batch = _render("harness_batch.c.j2", name, split=not foreign)
     return cffi_module(f"_fgh_{name}", cdef, wrapper,
-                       [_export_sources(export_dir, name, foreign), (f"{name}_batch.c", _render("harness_batch.c.j2", name))],
+                       [_export_sources(export_dir, name, foreign), (f"{name}_batch.c", batch)],
                        [export_dir], kind="harness", what=f"host compile of {export_dir / (name + '.c')}",
                        foreign=foreign)
 
@@ -231,12 +243,14 @@ def check_rows(name: str, Xq: np.ndarray, fp: FixedPointForest, harness: Harness
     """Run one set of int16 rows through C (and the sanitizer build) and ``predict_q``; count mismatches."""
     ref = fp.predict_q(Xq)
     c = harness.predict_batch(Xq)
+    split, base = harness.predict_split_batch(Xq)  # the do-no-harm bound's reference: the base segment alone
+    wrong = int(np.count_nonzero((c != ref) | (split != ref) | (base != fp.predict_q_base(Xq))))
     san = int(np.count_nonzero(harness.predict_sanitized(Xq) != ref)) if sanitize else None
     mx = mn = None
     if float_model is not None and Xq.shape[0]:
         err = np.abs(fp.dequantize(ref) - float_model.predict(fp.dequantize_inputs(Xq)))
         mx, mn = float(err.max()), float(err.mean())
-    return SetResult(name, int(Xq.shape[0]), int(np.count_nonzero(c != ref)), san, mx, mn)
+    return SetResult(name, int(Xq.shape[0]), wrong, san, mx, mn)
 
 
 def _resolve(model: Any, export_dir: Any, name: str, walk: str | None,

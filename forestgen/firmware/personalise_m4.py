@@ -36,7 +36,7 @@ def _groups(name: str) -> str:
         return "fit (fg_fit_segment in chunks)"
     if name.startswith(("crypto_", "blake2b")):
         return "MAC (BLAKE2b, Monocypher)"
-    if name.startswith(("fg_forest_predict", "fg_preorder", "fg_pair", "fg_heap", "fg_ab_view_predict",
+    if name.startswith(("fg_forest_predict", "fg_forest_acc", "fg_preorder", "fg_pair", "fg_heap", "fg_ab_view_predict",
                         "fg__pers_predict", "fg__pers_tests_y", "fg_segment_selftest")):
         return "model walks (gates, self-tests)"
     if name.startswith(("fg_segment_validate", "fg__blob", "fg__ab_check")):

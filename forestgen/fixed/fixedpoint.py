@@ -298,6 +298,18 @@ class FixedPointForest:
         W = self.total_weight
         return np.floor_divide(2 * acc + W, 2 * W).astype(np.int32)
 
+    @property
+    def base_weight(self) -> int:
+        """W of the base segment alone (segment 0): its weight × n_trees."""
+        return int(self.segments[0].weight) * int(self.segments[0].n_trees)
+
+    def predict_q_base(self, Xq: Any) -> np.ndarray:
+        """The base segment's output alone (int32), as ``fg_forest_predict_split`` writes it to ``*base``:
+        the reference of the do-no-harm bound (forestgen.device.envelope)."""
+        s0 = self.segment_sums(Xq)[0] * int(self.segments[0].weight)
+        W0 = self.base_weight
+        return np.floor_divide(2 * s0 + W0, 2 * W0).astype(np.int32)
+
     def predict(self, X: Any) -> np.ndarray:
         """Float in, float out through the fixed-point model (quantize, predict_q, dequantize)."""
         return self.dequantize(self.predict_q(self.quantize_inputs(X)))
@@ -342,6 +354,7 @@ class FixedPointForest:
             "n_trees": self.n_trees,
             "n_nodes": self.n_nodes,
             "total_weight": self.total_weight,
+            "base_weight": self.base_weight,
             "bytes_per_node": BYTES_PER_NODE,
             "table_bytes": self.table_bytes,
             "max_path_nodes": self.max_path_nodes(),

@@ -543,10 +543,9 @@ static inline int32_t fg_output_round(int32_t acc, uint32_t total_weight)
     return q;
 }
 
-/* Weighted mean over all trees of all segments, rounded half up, in the leaf Q format. The pair
- * walk's biased inputs are built once per call (again only if a segment declares other n_features). */
-static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight,
-                                        const int16_t *x)
+/* Weighted leaf sum acc = sum_s weight_s * sum_{t in s} leaf_t over n_segs segments. The pair walk's
+ * biased inputs are built once per call (again only if a segment declares other n_features). */
+static inline int32_t fg_forest_acc(const fg_segment_t *segs, uint32_t n_segs, const int16_t *x)
 {
     int32_t acc = 0;
     uint32_t s, xb_n = 0xFFFFFFFFu;
@@ -572,7 +571,26 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
 #endif
         acc += (int32_t)segs[s].weight * sum;
     }
-    return fg_output_round(acc, total_weight);
+    return acc;
+}
+
+/* Weighted mean over all trees of all segments, rounded half up, in the leaf Q format. */
+static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight,
+                                        const int16_t *x)
+{
+    return fg_output_round(fg_forest_acc(segs, n_segs, x), total_weight);
+}
+
+/* fg_forest_predict of all n_segs segments (returned) and of the base segment segs[0] alone (*base), from
+ * one walk: the base's leaf sum is the first term of the whole forest's (n_segs >= 1). The base's output
+ * is the reference of the do-no-harm bound (fg_control.h); with one segment both are equal. */
+static inline int32_t fg_forest_predict_split(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight,
+                                              const int16_t *x, int32_t *base)
+{
+    const int32_t acc0 = fg_forest_acc(segs, 1u, x);
+    const uint32_t w0 = (uint32_t)segs[0].weight * (uint32_t)segs[0].n_trees;
+    *base = fg_output_round(acc0, w0);
+    return (n_segs > 1u) ? fg_output_round(acc0 + fg_forest_acc(&segs[1], n_segs - 1u, x), total_weight) : *base;
 }
 
 /* The int16 input for the physical value v / den in Q(15-f).f (den 1..65535, frac_bits 0..15; else 0):
