@@ -5,7 +5,8 @@
  * The recording is linked in (fg_replay_data.c, written by forestgen.firmware.qemu): FG_REPLAY_N
  * samples of FG_FEATURES_N_CHANNELS int16. fg_board_read_sensors() hands out one sample per step;
  * fg_board_write_torque() records per step {raw model output, command N*m/kg, command N*m}. After
- * the last sample the trace and the envelope counters (fg_envelope_stats_t, 7 words) are written
+ * the last sample the trace and the envelope counters (FG_REPLAY_N_STATS words: fg_envelope_stats_t's
+ * counters, the overruns, the do-no-harm and plausibility counters, the latch's cause) are written
  * to the host file FG_REPLAY_OUT ("fg_replay.bin" in qemu's working directory) and the program
  * exits with code 0 (SYS_EXIT_EXTENDED). With -DFG_REPLAY_UPDATE the exported model built into
  * fg_control_model.c runs as the update model (fg_control_set_model before the first step).
@@ -30,12 +31,13 @@
 
 extern const uint32_t fg_replay_n;
 extern const int16_t fg_replay_samples[];
-extern int32_t fg_replay_trace[]; /* 3 * fg_replay_n words + 7 */
+#define FG_REPLAY_N_STATS 13u
+extern int32_t fg_replay_trace[]; /* 3 * fg_replay_n words + FG_REPLAY_N_STATS */
 
 static uint32_t fg_replay_k; /* samples handed out */
 
 #if defined(FG_REPLAY_UPDATE)
-int32_t fg_control_update_predict(const void *ctx, const int16_t *x); /* fg_control_model.c */
+int32_t fg_control_update_predict(const void *ctx, const int16_t *x, int32_t *base); /* fg_control_model.c */
 #endif
 
 static void fg_replay_finish(uint32_t code) __attribute__((noreturn));
@@ -107,12 +109,18 @@ static void fg_replay_finish(uint32_t code)
     fg_replay_trace[n + 4u] = (int32_t)st.fallback;
     fg_replay_trace[n + 5u] = (int32_t)st.fallback_step;
     fg_replay_trace[n + 6u] = (int32_t)fg_control_overruns();
+    fg_replay_trace[n + 7u] = (int32_t)st.delta_clips;
+    fg_replay_trace[n + 8u] = (int32_t)st.range_faults;
+    fg_replay_trace[n + 9u] = (int32_t)st.rate_faults;
+    fg_replay_trace[n + 10u] = (int32_t)st.stuck_faults;
+    fg_replay_trace[n + 11u] = (int32_t)st.fallback_cause;
+    fg_replay_trace[n + 12u] = (int32_t)st.fault_channels;
 #ifdef FG_FIRMWARE_PERSONALISE
     if (fg_replay_pers_report() != 0u) {
         code = 3u;
     }
 #endif
-    if (fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_replay_trace, (n + 7u) * 4u) != 0u) {
+    if (fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_replay_trace, (n + FG_REPLAY_N_STATS) * 4u) != 0u) {
         code = 3u;
     }
     fg_semihost_exit(code);

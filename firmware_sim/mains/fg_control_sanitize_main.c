@@ -1,7 +1,8 @@
 /* fg_control_sanitize_main.c - host stress driver of fg_control.c for -fsanitize=address,undefined
- * (tests/firmware/test_firmware.py): the widest envelope (+-(2^30 - 1), slew 2^30 - 1), 500 kg, int16-extreme sensor
- * samples and an update model that outputs the int32 extremes. Checks the envelope invariants on
- * every step; exit code 0 when they hold (UBSan aborts on any overflow). */
+ * (tests/firmware/test_firmware.py): the widest envelope (+-(2^30 - 1), slew 2^30 - 1, do-no-harm bound
+ * 2^30 - 1), the widest plausibility limits (every int16 sample plausible, any change per step), 500 kg,
+ * int16-extreme sensor samples and an update model that outputs the int32 extremes. Checks the envelope
+ * invariants on every step; exit code 0 when they hold (UBSan aborts on any overflow). */
 #include <stdint.h>
 #include <stdio.h>
 
@@ -10,10 +11,10 @@
 static const int32_t fg_stress_outputs[] = {INT32_MAX, INT32_MIN, 0, 1073741823, -1073741823, 1073741824, -1073741824,
                                             -1073741825, 1073741825, 1, -1, INT32_MAX, INT32_MAX, INT32_MIN, INT32_MIN};
 
-static int32_t fg_stress_predict(const void *ctx, const int16_t *x)
+static int32_t fg_stress_predict(const void *ctx, const int16_t *x, int32_t *base)
 {
     const uint32_t *k = (const uint32_t *)ctx;
-    (void)x;
+    *base = (int32_t)x[0]; /* any int16 as the base model's output */
     return fg_stress_outputs[*k % (uint32_t)(sizeof(fg_stress_outputs) / sizeof(fg_stress_outputs[0]))];
 }
 
@@ -21,13 +22,22 @@ int main(void)
 {
     static const int16_t levels[] = {INT16_MIN, INT16_MAX, 0, -1, 1};
     int16_t raw[FG_FEATURES_N_CHANNELS];
-    fg_envelope_t env = {-FG_ENVELOPE_LIMIT_MAX, FG_ENVELOPE_LIMIT_MAX, FG_ENVELOPE_LIMIT_MAX, 32u, 31u};
+    fg_envelope_t env = {-FG_ENVELOPE_LIMIT_MAX, FG_ENVELOPE_LIMIT_MAX, FG_ENVELOPE_LIMIT_MAX, 32u, 31u,
+                         FG_ENVELOPE_LIMIT_MAX};
+    static fg_plausibility_t wide;
     fg_envelope_stats_t st;
     uint32_t k = 0u;
     uint32_t c;
     int32_t prev = 0;
     int32_t nm = 0;
-    if (fg_control_init(FG_CONTROL_MASS_MAX_G) != 0 || fg_control_set_envelope(&env) != 0) {
+    for (c = 0u; c < FG_FEATURES_N_CHANNELS; ++c) {
+        wide.raw_min[c] = INT16_MIN;
+        wide.raw_max[c] = INT16_MAX;
+        wide.rate_max[c] = UINT16_MAX;
+    }
+    wide.stuck_ticks = UINT16_MAX;
+    if (fg_control_init(FG_CONTROL_MASS_MAX_G) != 0 || fg_control_set_envelope(&env) != 0 ||
+        fg_control_set_plausibility(&wide) != 0) {
         return 1;
     }
     fg_control_set_model(fg_stress_predict, &k);
@@ -47,7 +57,7 @@ int main(void)
         }
         prev = t;
         if (k == 10000u) { /* a tight envelope mid-run: the command is pulled inside it */
-            fg_envelope_t tight = {-5, 5, 1, 1u, 0u};
+            fg_envelope_t tight = {-5, 5, 1, 1u, 0u, 2};
             if (fg_control_set_envelope(&tight) != 0) {
                 return 4;
             }

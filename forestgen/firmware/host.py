@@ -23,7 +23,7 @@ from ..core.metrics import r2_score
 from ..core.outputs import write_atomic
 from ..core.paths import firmware_dir, templates_dir
 from ..data.gait import SIDES, load_trial_timeseries
-from ..device.envelope import EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
+from ..device.envelope import DELTA_SOURCE, EnvelopeTrace, TorqueEnvelope, envelope_reference, torque_nm_q
 from ..device.features import (
     DeviceFeatureConfig,
     dequantize_features,
@@ -32,21 +32,30 @@ from ..device.features import (
     quantize_sensors,
     template_context,
 )
+from ..device.plausibility import Plausibility, PlausibilityTrace, default_plausibility, plausibility_reference
 from ..target.image import build_image
 
 _CDEF = """
-typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
-typedef struct { int32_t torque_min, torque_max, slew_max; uint32_t fault_window, fault_limit; } fg_envelope_t;
+typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x, int32_t *base);
+typedef struct { int32_t torque_min, torque_max, slew_max; uint32_t fault_window, fault_limit; int32_t delta; }
+                 fg_envelope_t;
+typedef struct { int16_t raw_min[%(n)d]; int16_t raw_max[%(n)d]; uint16_t rate_max[%(n)d]; uint16_t stuck_ticks; }
+                 fg_plausibility_t;
 typedef struct { uint32_t steps, range_clips, slew_clips, window_faults, fallback, fallback_step;
-                 int32_t model_output; } fg_envelope_stats_t;
+                 int32_t model_output; uint32_t delta_clips, range_faults, rate_faults, stuck_faults, fallback_cause,
+                 fault_channels, implausible; int32_t base_output; } fg_envelope_stats_t;
 int32_t fg_control_init(uint32_t body_mass_g);
 int32_t fg_control_set_envelope(const fg_envelope_t *env);
 void fg_control_envelope(fg_envelope_t *out);
+int32_t fg_control_set_plausibility(const fg_plausibility_t *pl);
+const fg_plausibility_t *fg_control_plausibility(void);
 void fg_control_set_model(fg_control_model_t predict, const void *ctx);
+void fg_control_latch(uint32_t cause);
+void fg_control_clear_latch(void);
 void fg_control_stats(fg_envelope_stats_t *out);
 uint32_t fg_mass_q16(uint32_t mass_g);
 int32_t fg_torque_nm(int32_t torque, uint32_t mass_q16);
-int32_t fg_control_update_predict(const void *ctx, const int16_t *x);
+int32_t fg_control_update_predict(const void *ctx, const int16_t *x, int32_t *base);
 int32_t fg_control_step(const int16_t *raw);
 void fg_control_tick(void);
 uint32_t fg_control_pending(void);
@@ -60,16 +69,20 @@ int16_t fg_sensor_saturate(int32_t q6);
 
 
 def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str, envelope: TorqueEnvelope,
-                    output_frac_bits: int) -> list[Path]:
-    """Write ``fg_features.h`` (with the envelope defaults) and ``fg_features.c`` for model ``name``."""
+                    output_frac_bits: int, plausibility: Plausibility | None = None) -> list[Path]:
+    """Write ``fg_features.h`` (with the envelope and sensor plausibility defaults; ``plausibility`` None:
+    :func:`~forestgen.device.plausibility.default_plausibility` of the config's channels) and
+    ``fg_features.c`` for model ``name``."""
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
                              lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    pl = plausibility or default_plausibility(config.channels, config.fs_hz)
     ctx = dict(template_context(config), name=name, envelope=envelope, output_frac_bits=int(output_frac_bits),
-               envelope_source="the model's leaf range widened to contain 0, slew limit")
+               envelope_source="the model's leaf range widened to contain 0, slew limit", delta_source=DELTA_SOURCE,
+               plausibility=pl.template(config.fs_hz))
     paths = []
     for fname in ("fg_features.h", "fg_features.c"):
         paths.append(write_atomic(out / fname, env.get_template(fname + ".j2").render(**ctx)))
@@ -89,6 +102,12 @@ class LoopTrace:
     features: np.ndarray  # int16 (n, n_features)
     model_output: np.ndarray  # raw output of the model that ran, before the envelope
     stats: dict[str, int]  # fg_envelope_stats_t at the end
+    base_output: np.ndarray | None = None  # the base segment's output per step (the do-no-harm reference)
+
+
+STATS = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "model_output",
+         "delta_clips", "range_faults", "rate_faults", "stuck_faults", "fallback_cause", "fault_channels", "implausible",
+         "base_output")
 
 
 class HostFirmware:
@@ -101,7 +120,7 @@ class HostFirmware:
     def __init__(self, export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
                  cutoff_hz: float = 6.0, build_dir: Path | str | None = None,
                  update_dir: Path | str | None = None, update_name: str | None = None,
-                 envelope: TorqueEnvelope | None = None) -> None:
+                 envelope: TorqueEnvelope | None = None, plausibility: Plausibility | None = None) -> None:
         from cffi import FFI
 
         self.export_dir = Path(export_dir)
@@ -110,6 +129,7 @@ class HostFirmware:
         self.output_frac_bits = int(manifest["output_frac_bits"])
         self.config = DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz)
         self.envelope = envelope or TorqueEnvelope.from_manifest(manifest, fs_hz)
+        self.plausibility = plausibility or default_plausibility(self.config.channels, fs_hz)
         self.update = None if update_dir is None else _manifest(Path(update_dir), update_name)
         if self.update is not None:
             self.update_dir = Path(update_dir)  # type: ignore[arg-type]
@@ -117,14 +137,15 @@ class HostFirmware:
         self.build_dir = Path(build_dir) if build_dir else Path(tempfile.mkdtemp(prefix="fg_fw_"))
         lib_path = self._build()
         self.ffi = FFI()
-        self.ffi.cdef(_CDEF)
+        self.ffi.cdef(_CDEF % {"n": len(self.config.channels)})
         self.lib = self.ffi.dlopen(str(lib_path))
 
     def _build(self) -> Path:
         cc = shutil.which("cc") or shutil.which("gcc")
         if cc is None:
             raise ToolchainError("no host C compiler (cc/gcc) on PATH; install it with: apt-get install gcc")
-        feat_c = render_features(self.config, self.name, self.build_dir, self.envelope, self.output_frac_bits)[1]
+        feat_c = render_features(self.config, self.name, self.build_dir, self.envelope, self.output_frac_bits,
+                                 self.plausibility)[1]
         out = self.build_dir / f"libfg_firmware_{self.name}.so"
         cmd = [cc, *WARNING_FLAGS, "-O2", "-shared", "-fPIC", f"-I{self.build_dir}", f"-I{self.export_dir}",
                f"-I{firmware_dir()}", str(feat_c), str(firmware_dir() / "fg_control.c"),
@@ -142,9 +163,11 @@ class HostFirmware:
         if self.lib.fg_control_init(int(round(body_mass_kg * 1000))) != 0:
             raise DataError(f"body mass {body_mass_kg} kg is outside 1..500 kg")
         e = self.envelope
-        env = self.ffi.new("fg_envelope_t *", [e.torque_min, e.torque_max, e.slew_max, e.fault_window, e.fault_limit])
-        if self.lib.fg_control_set_envelope(env) != 0:
+        if self.lib.fg_control_set_envelope(self.ffi.new("fg_envelope_t *", e.c_fields())) != 0:
             raise DataError(f"the firmware refused the envelope {e}")
+        self._plaus = self.ffi.new("fg_plausibility_t *", self.plausibility.c_fields())  # the loop keeps a pointer
+        if self.lib.fg_control_set_plausibility(self._plaus) != 0:
+            raise DataError(f"the firmware refused the plausibility limits {self.plausibility}")
         if self.update is not None:
             self.lib.fg_control_set_model(self.lib.fg_control_update_predict, self.ffi.NULL)
 
@@ -152,8 +175,7 @@ class HostFirmware:
         """The loop's fg_envelope_stats_t."""
         st = self.ffi.new("fg_envelope_stats_t *")
         self.lib.fg_control_stats(st)
-        return {k: int(getattr(st, k)) for k in ("steps", "range_clips", "slew_clips", "window_faults", "fallback",
-                                                  "fallback_step", "model_output")}
+        return {k: int(getattr(st, k)) for k in STATS}
 
     def trace(self, raw: np.ndarray, body_mass_kg: float) -> LoopTrace:
         """Drive the fixed-rate loop (one tick, one poll per sample) over raw Q9.6 samples from init."""
@@ -169,6 +191,7 @@ class HostFirmware:
         out_kg = np.empty(raw.shape[0], dtype=np.int32)
         out_nm = np.empty(raw.shape[0], dtype=np.int32)
         out_y = np.empty(raw.shape[0], dtype=np.int32)
+        out_b = np.empty(raw.shape[0], dtype=np.int32)
         out_x = np.empty((raw.shape[0], n_f), dtype=np.int16)
         buf = ffi.new(f"int16_t[{n_ch}]")
         for k, row in enumerate(raw):
@@ -182,9 +205,10 @@ class HostFirmware:
             out_nm[k] = nm[0]
             out_kg[k] = lib.fg_control_torque()
             out_y[k] = st.model_output
+            out_b[k] = st.base_output
         if lib.fg_control_overruns() != 0:
             raise VerificationError(f"the control loop counted {lib.fg_control_overruns()} overruns")
-        return LoopTrace(out_kg, out_nm, out_x, out_y, self.stats())
+        return LoopTrace(out_kg, out_nm, out_x, out_y, self.stats(), out_b)
 
     def run(self, raw: np.ndarray, body_mass_kg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Torque command N·m/kg and N·m (int32, Q(output_frac_bits)) and the int16 features per sample."""
@@ -206,14 +230,17 @@ def _check_update(base: dict[str, Any], update: dict[str, Any]) -> None:
 
 
 def loop_reference(config: DeviceFeatureConfig, envelope: TorqueEnvelope, raw: np.ndarray, body_mass_kg: float,
-                   forest: Any, update_forest: Any = None) -> tuple[EnvelopeTrace, np.ndarray, np.ndarray]:
+                   forest: Any, update_forest: Any = None, plausibility: Plausibility | None = None
+                   ) -> tuple[EnvelopeTrace, np.ndarray, np.ndarray, PlausibilityTrace]:
     """Python reference of the loop from ``fg_control_init`` (:meth:`HostFirmware.trace`, the qemu
-    firmware): envelope trace, N·m command and features."""
-    X = device_features(config, np.asarray(raw, dtype=np.int16))
-    base = forest.predict_q(X)
+    firmware): envelope trace, N·m command, features and the sensor plausibility trace (``plausibility``
+    None: the defaults of the config's channels)."""
+    raw = np.asarray(raw, dtype=np.int16)
+    X = device_features(config, raw)
+    pl = plausibility_reference(plausibility or default_plausibility(config.channels, config.fs_hz), raw)
     upd = None if update_forest is None else update_forest.predict_q(X)
-    ref = envelope_reference(envelope, base, upd)
-    return ref, torque_nm_q(ref.command, int(round(body_mass_kg * 1000))), X
+    ref = envelope_reference(envelope, forest.predict_q_base(X), upd, forest.predict_q(X), pl.causes)
+    return ref, torque_nm_q(ref.command, int(round(body_mass_kg * 1000))), X, pl
 
 
 def torque_nm_reference(torque_q: np.ndarray, body_mass_kg: float) -> np.ndarray:
@@ -270,6 +297,9 @@ class FirmwareReport:
     slew_clips: int
     fallback: bool
     fallback_step: int
+    delta_clips: int = 0
+    fallback_cause: int = 0
+    plausibility_faults: tuple[int, int, int] = (0, 0, 0)  # steps with a range, rate, stuck fault
 
 
 def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "C4", side: str = "r",
@@ -280,19 +310,22 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
     sig = trial_signals(subject, condition, cfg.channels, cfg.fs_hz, side)
     raw = quantize_sensors(sig.angles_deg)
     tr = fw.trace(raw, sig.mass_kg)
-    ref, nm_ref, X_ref = loop_reference(cfg, fw.envelope, raw, sig.mass_kg, forest, update_forest)
+    ref, nm_ref, X_ref, pl = loop_reference(cfg, fw.envelope, raw, sig.mass_kg, forest, update_forest,
+                                            fw.plausibility)
     err = dequantize_features(cfg, tr.features) - float_features(cfg, sig.angles_deg)
     y = tr.torque / 2.0**fw.output_frac_bits
     c = sig.in_cycle
     resid = y[c] - sig.torque[c]
-    counters = (ref.range_clips, ref.slew_clips, int(ref.fallback), ref.fallback_step)
+    counters = (ref.range_clips, ref.slew_clips, int(ref.fallback), ref.fallback_step, ref.delta_clips,
+                ref.fallback_cause, pl.range_faults, pl.rate_faults, pl.stuck_faults, pl.fault_channels)
+    names = ("range_clips", "slew_clips", "fallback", "fallback_step", "delta_clips", "fallback_cause", "range_faults",
+             "rate_faults", "stuck_faults", "fault_channels")
     return FirmwareReport(
         n_samples=int(raw.shape[0]), fs_hz=int(cfg.fs_hz),
         features_bit_exact=bool(np.array_equal(tr.features, X_ref)),
         model_bit_exact=bool(np.array_equal(tr.model_output, ref.model_output)),
         torque_bit_exact=bool(np.array_equal(tr.torque, ref.command)
-                              and counters == tuple(tr.stats[k] for k in ("range_clips", "slew_clips", "fallback",
-                                                                          "fallback_step"))),
+                              and counters == tuple(tr.stats[k] for k in names)),
         torque_nm_bit_exact=bool(np.array_equal(tr.torque_nm, nm_ref)),
         feature_names=cfg.feature_names,
         feature_rms_error=np.sqrt(np.mean(err**2, axis=0)), feature_max_error=np.abs(err).max(axis=0),
@@ -301,7 +334,9 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
         torque_r2_cycle=r2_score(sig.torque[c], y[c]),
         peak_torque_nm=float(np.abs(tr.torque_nm).max() / 2.0**fw.output_frac_bits),
         range_clips=tr.stats["range_clips"], slew_clips=tr.stats["slew_clips"], fallback=bool(tr.stats["fallback"]),
-        fallback_step=tr.stats["fallback_step"],
+        fallback_step=tr.stats["fallback_step"], delta_clips=tr.stats["delta_clips"],
+        fallback_cause=tr.stats["fallback_cause"],
+        plausibility_faults=(tr.stats["range_faults"], tr.stats["rate_faults"], tr.stats["stuck_faults"]),
     )
 
 

@@ -27,8 +27,9 @@ from ..target.image import MemoryConfig, build_image
 from .host import render_features
 
 QEMU_MACHINE = "mps2-an386"
-N_STATS = 7  # steps, range_clips, slew_clips, window_faults, fallback, fallback_step, overruns
-STAT_NAMES = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "overruns")
+STAT_NAMES = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "overruns",
+              "delta_clips", "range_faults", "rate_faults", "stuck_faults", "fallback_cause", "fault_channels")
+N_STATS = len(STAT_NAMES)  # FG_REPLAY_N_STATS of fg_board_replay.c
 
 
 def find_qemu() -> str:

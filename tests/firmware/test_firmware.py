@@ -111,7 +111,7 @@ def test_envelope_clips_slews_and_falls_back_to_base(guarded, model):
     sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
     raw = quantize_sensors(sig.angles_deg)
     tr = guarded.trace(raw, sig.mass_kg)
-    ref, nm_ref, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
+    ref, nm_ref, _, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
     np.testing.assert_array_equal(tr.model_output, ref.model_output)
     np.testing.assert_array_equal(tr.torque, ref.command)
     np.testing.assert_array_equal(tr.torque_nm, nm_ref)
@@ -137,7 +137,7 @@ def test_envelope_watchdog_window_matches_reference(guarded, model, window, limi
         sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
         raw = quantize_sensors(sig.angles_deg)[:1500]
         tr = guarded.trace(raw, sig.mass_kg)
-        ref, _, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
+        ref, _, _, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
     finally:
         guarded.envelope = env
     np.testing.assert_array_equal(tr.torque, ref.command)
@@ -247,3 +247,131 @@ def test_envelope_under_sanitizers(host, tmp_path):
     proc = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "steps 20000" in proc.stdout and "fallback 1" in proc.stdout and "runtime error" not in proc.stderr
+
+
+# ------------------------------------------------ do-no-harm bound, sensor plausibility, the latch
+
+
+def test_do_no_harm_bound_holds_an_update_within_delta_of_the_base(guarded, model):
+    """An update trained on 1.5x the torque runs in the loop: every command stays within delta of the base
+    segment's output (unless the slew limit holds it back), the clamp is counted, C == the Python
+    reference step for step; with the bound off (2^30 - 1) nothing is clamped."""
+    from forestgen.device.envelope import LIMIT_MAX
+
+    sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)[:2500]
+    env = guarded.envelope
+    assert 0 < env.delta < LIMIT_MAX  # the manifest's default
+    tr = guarded.trace(raw, sig.mass_kg)
+    ref, _, X, _ = loop_reference(guarded.config, env, raw, sig.mass_kg, model[1], model[3])
+    np.testing.assert_array_equal(tr.torque, ref.command)
+    np.testing.assert_array_equal(tr.base_output, model[1].predict_q_base(X))
+    assert tr.stats["delta_clips"] == ref.delta_clips > 100
+    k = tr.stats["fallback_step"] or len(raw)
+    upd, base = tr.model_output[:k].astype(int), tr.base_output[:k].astype(int)
+    assert np.abs(upd - base).max() > 2 * env.delta  # the update wanted far more than the bound
+    held = np.clip(upd, base - env.delta, base + env.delta)
+    free = np.abs(np.diff(tr.torque[:k].astype(int), prepend=0)) < env.slew_max  # the slew limit did not bind
+    assert np.array_equal(tr.torque[:k][free], np.clip(held, env.torque_min, env.torque_max)[free])
+    guarded.envelope = TorqueEnvelope(env.torque_min, env.torque_max, env.slew_max, env.fault_window, env.fault_limit,
+                                      LIMIT_MAX)
+    try:
+        off = guarded.trace(raw, sig.mass_kg)
+        ref_off, _, _, _ = loop_reference(guarded.config, guarded.envelope, raw, sig.mass_kg, model[1], model[3])
+    finally:
+        guarded.envelope = env
+    assert off.stats["delta_clips"] == ref_off.delta_clips == 0
+    np.testing.assert_array_equal(off.torque, ref_off.command)
+    assert not np.array_equal(off.torque, tr.torque)
+
+
+def _faulty(raw: np.ndarray) -> tuple[np.ndarray, dict[str, int]]:
+    """The trial with three sensor faults (ticks): channel 0 at INT16_MIN (stuck at the rail) for 300
+    ticks, a 20 deg spike on channel 1 for one tick, channel 2 frozen at a plausible value for 400 ticks."""
+    bad = raw.copy()
+    bad[1000:1300, 0] = -32768
+    bad[1800, 1] += 20 * 64
+    bad[2500:2900, 2] = bad[2500, 2]
+    return bad, {"rail": 1000, "spike": 1800, "frozen": 2500}
+
+
+def test_sensor_plausibility_counts_each_fault_forces_the_safe_state_and_latches(host, model):
+    """Stuck at the rail (range), a spike (rate, on it and back) and a frozen channel while the others move
+    (stuck, after stuck_ticks): each counted, its cause and channel recorded, the command driven to 0 while
+    the sample is implausible, the fallback latched (the safe model: the base segment) for the rest; C ==
+    the Python reference (plausibility_reference, envelope_reference) at every step."""
+    from forestgen.device.personalise import walking_stream
+    from forestgen.device.plausibility import CAUSE_RANGE, CAUSE_RATE, CAUSE_STUCK, plausibility_reference
+
+    walk = walking_stream("2014001", host.config)  # real gait, 5 780 ticks
+    raw = walk.raw[:3200]
+    clean = plausibility_reference(host.plausibility, walk.raw)
+    assert not clean.causes.any()  # real gait is plausible
+    bad, at = _faulty(raw)
+    pl = plausibility_reference(host.plausibility, bad)
+    tr = host.trace(bad, walk.mass_kg)
+    ref, _, _, _ = loop_reference(host.config, host.envelope, bad, walk.mass_kg, model[1], None, host.plausibility)
+    np.testing.assert_array_equal(tr.torque, ref.command)
+    st = tr.stats
+    assert (st["range_faults"], st["rate_faults"], st["stuck_faults"], st["fault_channels"]) == \
+        (pl.range_faults, pl.rate_faults, pl.stuck_faults, pl.fault_channels)
+    # rate: into and out of the rail, the spike and back, out of the frozen value; stuck: the rail (300 ticks)
+    # and the frozen channel (400), each after stuck_ticks
+    n = host.plausibility.stuck_ticks
+    assert pl.range_faults == 300 and pl.rate_faults == 5 and pl.fault_channels == 0b111
+    assert pl.stuck_faults == (300 - n) + (400 - n) and list(pl.channel_steps) == [301, 2, 400 - n + 1]
+    assert st["fallback"] == 1 and st["fallback_step"] == at["rail"] + 1
+    assert st["fallback_cause"] == CAUSE_RANGE | CAUSE_RATE | CAUSE_STUCK == ref.fallback_cause
+    assert np.all(pl.causes[1000:1300] & CAUSE_RANGE) and pl.causes[1800] & CAUSE_RATE
+    # the safe state: no torque while implausible (reached through the slew limit), the base segment afterwards
+    assert np.all(tr.torque[1100:1300] == 0) and np.all(tr.torque[2500 + n + 50 : 2900] == 0) and tr.torque[1400] != 0
+    np.testing.assert_array_equal(tr.model_output[1300:], tr.base_output[1300:])
+
+
+def test_the_latch_is_cleared_only_by_the_clinic_reset_not_by_a_new_model(guarded):
+    """fg_control_set_model (what the device does when it installs a trial) and fg_control_set_envelope no
+    longer clear the latched fallback; fg_control_latch restores a persisted one before the first step;
+    only fg_control_clear_latch clears it."""
+    from forestgen.device.plausibility import CAUSE_STUCK
+
+    lib, ffi = guarded.lib, guarded.ffi
+    sig = trial_signals("2014001", "C4", guarded.config.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)[:50]
+    guarded.init(sig.mass_kg)
+    lib.fg_control_latch(CAUSE_STUCK)  # restored from the persistent record
+    nm = ffi.new("int32_t *")
+    buf = ffi.new(f"int16_t[{raw.shape[1]}]")
+    for row in raw[:10]:
+        buf[0 : raw.shape[1]] = row.tolist()
+        lib.fg_control_tick()
+        lib.fg_control_poll(buf, nm)
+    lib.fg_control_set_model(lib.fg_control_update_predict, ffi.NULL)
+    env = ffi.new("fg_envelope_t *")
+    lib.fg_control_envelope(env)
+    assert lib.fg_control_set_envelope(env) == 0
+    st = guarded.stats()
+    assert st["fallback"] == 1 and st["fallback_cause"] == CAUSE_STUCK and st["fallback_step"] == 0
+    assert st["model_output"] == st["base_output"]  # the safe model ran, not the update
+    lib.fg_control_clear_latch()
+    assert guarded.stats()["fallback"] == 0
+
+
+def test_plausibility_refuses_bad_limits(host):
+    from forestgen.device.plausibility import Plausibility
+
+    lib, ffi = host.lib, host.ffi
+    pl = host.plausibility
+    n = pl.n_channels
+    goods = dict(raw_min=pl.raw_min, raw_max=pl.raw_max, rate_max=pl.rate_max, stuck_ticks=pl.stuck_ticks)
+    for bad in (dict(raw_min=(10,) * n, raw_max=(9,) * n), dict(rate_max=(0,) * n), dict(stuck_ticks=1),
+                dict(stuck_ticks=0)):
+        fields = {**goods, **bad}
+        c = ffi.new("fg_plausibility_t *", {k: list(v) if isinstance(v, tuple) else v for k, v in fields.items()})
+        assert lib.fg_control_set_plausibility(c) == -1, bad
+        with pytest.raises(DataError):
+            Plausibility(**fields)
+    assert lib.fg_control_set_plausibility(ffi.NULL) == -1
+    for bad in ([-10, 10, 1, 8, 0, -1], [-10, 10, 1, 8, 0, 2**30]):
+        assert lib.fg_control_set_envelope(ffi.new("fg_envelope_t *", bad)) == -1, bad
+        with pytest.raises(DataError):
+            TorqueEnvelope(*bad)

@@ -58,7 +58,7 @@ def test_qemu_firmware_replays_recording_bit_exact(models, recording, tmp_path, 
     kw = dict(update_dir=models[2], update_name="qupd") if update else {}
     tr = qemu_replay(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, **kw)
     assert tr.exit_code == 0 and tr.stats["steps"] == len(raw) and tr.stats["overruns"] == 0
-    ref, nm, _ = loop_reference(cfg, env, raw, mass, models[1], models[3] if update else None)
+    ref, nm, _, _ = loop_reference(cfg, env, raw, mass, models[1], models[3] if update else None)
     np.testing.assert_array_equal(tr.model_output, ref.model_output)
     np.testing.assert_array_equal(tr.torque, ref.command)
     np.testing.assert_array_equal(tr.torque_nm, nm)
