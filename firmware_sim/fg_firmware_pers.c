@@ -6,49 +6,73 @@
 #include "fg_firmware_pers.h"
 #include "fg_pq_data.h"
 
-#ifndef FG_MODEL_SEGMENTS
-#error "FG_FIRMWARE_PERSONALISE needs -DFG_MODEL_SEGMENTS=NAME_segments (the export's segments, base first)"
+#if !defined(FG_MODEL_SEGMENTS) || !defined(FG_MODEL_N_SEGMENTS)
+#error "FG_FIRMWARE_PERSONALISE needs -DFG_MODEL_SEGMENTS=NAME_segments -DFG_MODEL_N_SEGMENTS=NAME_N_SEGMENTS (the export's segments, base first)"
 #endif
 #if !defined(FG_BOARD_MPS2_AN386)
 #error "FG_FIRMWARE_PERSONALISE: only mps2_an386's update region (RAM, fg_flash_sim.c) is provided; a board needs its flash driver"
 #endif
 
 static uint8_t fg_fwp_flash_mem[FG_FIRMWARE_PERS_FLASH_BYTES]; /* the update region: records, slot 0, slot 1 */
-static fg_flash_t fg_fwp_flash;
+static uint8_t fg_fwp_latch_mem[2u * FG_FIRMWARE_PERS_SECTOR]; /* the persistent latch's region */
+static fg_flash_t fg_fwp_flash, fg_fwp_latch_flash;
 static fg_ab_t fg_fwp_ab;
+static fg_latch_t fg_fwp_latch;
 static fg_pers_t fg_fwp_task;
 static uint32_t fg_fwp_log[FG_FIRMWARE_PERS_MAX_EVENTS];
 static uint32_t fg_fwp_n_log;
 
+/* A RAM-backed flash region (mps2_an386 has no on-chip flash): erased at power-up. */
+static void fg__fwp_region(fg_flash_t *fl, uint8_t *mem, uint32_t size)
+{
+    uint32_t i;
+    for (i = 0u; i < size; ++i) {
+        mem[i] = 0xFFu; /* RAM flash: erased at power-up (a real part keeps its records) */
+    }
+    fl->mem = mem;
+    fl->size = size;
+    fl->sector_size = FG_FIRMWARE_PERS_SECTOR;
+    fl->prog_unit = 8u;
+    fl->ops = 0u;
+    fl->cut_at = 0u;
+    fl->tear_bytes = 0u;
+    fl->dead = 0u;
+    fl->bank_size = 0u;  /* RAM: erasing never stalls a read (a dual-bank part: its bank size) */
+    fl->tick_banks = 0u; /* the tick's code and base tables are outside the update region */
+    fl->tick_hold = NULL;
+}
+
 fg_status_t fg_firmware_pers_init(void)
 {
     fg_abi_t abi;
-    uint32_t i;
+    fg_envelope_t env;
     fg_status_t st;
-    for (i = 0u; i < FG_FIRMWARE_PERS_FLASH_BYTES; ++i) {
-        fg_fwp_flash_mem[i] = 0xFFu; /* RAM flash: erased at power-up (a real part keeps its records) */
-    }
-    fg_fwp_flash.mem = fg_fwp_flash_mem;
-    fg_fwp_flash.size = FG_FIRMWARE_PERS_FLASH_BYTES;
-    fg_fwp_flash.sector_size = FG_FIRMWARE_PERS_SECTOR;
-    fg_fwp_flash.prog_unit = 8u;
-    fg_fwp_flash.ops = 0u;
-    fg_fwp_flash.cut_at = 0u;
-    fg_fwp_flash.tear_bytes = 0u;
-    fg_fwp_flash.dead = 0u;
-    fg_fwp_flash.bank_size = 0u;  /* RAM: erasing never stalls a read (a dual-bank part: its bank size) */
-    fg_fwp_flash.tick_banks = 0u; /* the tick's code and base tables are outside the update region */
+    fg__fwp_region(&fg_fwp_flash, fg_fwp_flash_mem, FG_FIRMWARE_PERS_FLASH_BYTES);
+    fg__fwp_region(&fg_fwp_latch_flash, fg_fwp_latch_mem, 2u * FG_FIRMWARE_PERS_SECTOR);
     fg_fwp_flash.tick_hold = &fg_fwp_task.hold_ack;
     fg_fwp_flash.otp = NULL; /* the RAM update region has no OTP floor (a part with OTP: its descriptor) */
     fg_fwp_flash.on_op = NULL;
     fg_fwp_flash.on_op_ctx = NULL;
     fg_fwp_flash.power = NULL;
     fg_pq_abi(&abi, FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u);
-    st = fg_ab_boot(&fg_fwp_ab, &fg_fwp_flash, FG_FIRMWARE_PERS_SLOT_SECTORS, &abi, &FG_MODEL_SEGMENTS[0], 1u);
+    fg_control_envelope(&env);
+    /* the judge scores a trial as the loop runs it: the task's bound must be the loop's */
+    st = (fg_pq_cfg.delta == env.delta) ? FG_OK : FG_ERR_STATE;
+    if (st == FG_OK) {
+        st = fg_latch_boot(&fg_fwp_latch, &fg_fwp_latch_flash);
+    }
+    if (st == FG_OK) {
+        /* the exported model, all its segments: the tick runs exactly it until the first install */
+        st = fg_ab_boot(&fg_fwp_ab, &fg_fwp_flash, FG_FIRMWARE_PERS_SLOT_SECTORS, &abi, FG_MODEL_SEGMENTS,
+                        FG_MODEL_N_SEGMENTS);
+    }
     if (st == FG_OK) {
         st = fg_pers_init(&fg_fwp_task, &fg_pq_cfg, &fg_fwp_ab, fg_pq_normative);
     }
     if (st == FG_OK) {
+        if (fg_fwp_latch.latched != 0u) {
+            fg_control_latch(fg_fwp_latch.cause); /* latched before this boot: the safe model from the first tick */
+        }
         fg_control_set_model(fg_pers_predict, (const void *)&fg_fwp_task); /* the tick walks the task's view */
     }
     return st;
@@ -71,10 +95,12 @@ uint32_t fg_firmware_pers_idle(void)
     fg_envelope_stats_t st;
     uint32_t ev;
     fg_control_stats(&st);
+    if (st.fallback != 0u && (fg_fwp_latch.latched == 0u || (st.fallback_cause & ~fg_fwp_latch.cause) != 0u)) {
+        (void)fg_latch_set(&fg_fwp_latch, st.fallback_cause); /* persist it: it survives installs and reboots */
+    }
     ev = fg_pers_step(&fg_fwp_task, st.fallback);
     if (ev == (uint32_t)FG_PERS_EV_INSTALLED) {
-        /* a new trial: the envelope's watchdog judges it from a clear window (and lifts a latched
-         * fallback of the previous model); a few stores with the tick masked */
+        /* a new trial: the envelope's watchdog judges it from a clear window; a few stores with the tick masked */
         __asm volatile("cpsid i" ::: "memory");
         fg_control_set_model(fg_pers_predict, (const void *)&fg_fwp_task);
         __asm volatile("cpsie i" ::: "memory");
@@ -85,6 +111,27 @@ uint32_t fg_firmware_pers_idle(void)
         fg_fwp_n_log += 1u;
     }
     return ev;
+}
+
+fg_status_t fg_firmware_pers_clinic_reset(const uint8_t sig[FG_CLINIC_SIG_SIZE])
+{
+    const fg_status_t st = fg_latch_clear(&fg_fwp_latch, &fg_fwp_ab.abi, sig);
+    if (st == FG_OK) {
+        __asm volatile("cpsid i" ::: "memory");
+        fg_control_clear_latch();
+        __asm volatile("cpsie i" ::: "memory");
+    }
+    return st;
+}
+
+fg_status_t fg_firmware_pers_clinic_confirm(const uint8_t sig[FG_CLINIC_SIG_SIZE])
+{
+    return fg_pers_clinic_confirm(&fg_fwp_task, &fg_fwp_latch, sig);
+}
+
+const fg_latch_t *fg_firmware_pers_latch(void)
+{
+    return &fg_fwp_latch;
 }
 
 const fg_pers_t *fg_firmware_pers_task(void)

@@ -26,7 +26,10 @@ static uint32_t fg__pers_config_ok(const fg_pers_config_t *c)
             c->target_measured <= c->rig_torque && c->tau_min <= c->tau_max && c->r2_min_q15 >= -32768 && c->r2_min_q15 <= 32768 &&
             c->fit.n_trees >= 1u && c->fit.n_trees <= FG_PERS_MAX_TREES && c->fit.n_features == c->n_features &&
             c->fit.first_tree == 0u && c->fit.keep_sort == 0u && c->fit.max_depth <= FG_FIT_MAX_DEPTH &&
-            (c->still_samples == 0u || (c->still_vel >= 0 && c->window_request <= 1u && c->release_step <= 32767u)))
+            c->delta >= 0 && c->delta <= FG_PERS_DELTA_MAX && c->bound_pct <= 100u && c->confirm_mode <= 1u &&
+            /* a deferred install holds the motor at zero: the application's consent and a ramp back */
+            (c->still_samples == 0u ||
+             (c->still_vel >= 0 && c->window_request == 1u && c->release_step >= 1u && c->release_step <= 32767u)))
                ? 1u
                : 0u;
 }
@@ -108,6 +111,9 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
     p->held_ticks = 0u;
     p->ramping = 0u;
     p->out_last = 0;
+    p->awaiting = 0u;
+    p->latched = 0u;
+    p->last_beyond = 0u;
     /* the A/B layer lets an erase of the tick's bank run only while this task's output stage holds the
      * motor command at zero (fg_pers_output); without a deferred install, never */
     ab->flash->tick_hold = (cfg->still_samples != 0u) ? &p->hold_ack : NULL;
@@ -124,9 +130,10 @@ fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab,
 
 const fg_ab_view_t *fg_pers_model(const fg_pers_t *p) { return &p->views[p->view]; }
 
-int32_t fg_pers_predict(const void *p, const int16_t *x)
+int32_t fg_pers_predict(const void *p, const int16_t *x, int32_t *base)
 {
-    return fg_ab_view_predict(fg_pers_model((const fg_pers_t *)p), x);
+    const fg_ab_view_t *v = fg_pers_model((const fg_pers_t *)p);
+    return fg_forest_predict_split(v->segs, v->n_segs, v->total_weight, x, base);
 }
 
 /* ------------------------------------------------------------------------------ tick side */
@@ -297,12 +304,27 @@ uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t
     }
 }
 
-static void fg__pers_predict(fg_pers_t *p, const fg_ab_view_t *v)
+/* pred[j] = what the loop runs for row j on view v: its output held within delta of the base
+ * segment's (fg_control.h step 4); returns the rows that needed the clamp. */
+static uint32_t fg__pers_predict(fg_pers_t *p, const fg_ab_view_t *v)
 {
-    uint32_t j;
+    const int32_t delta = p->cfg->delta;
+    uint32_t j, beyond = 0u;
     for (j = 0u; j < FG_PERS_ROWS; ++j) {
-        p->pred[j] = fg_ab_view_predict(v, &p->X[j * p->cfg->n_features]);
+        int32_t b = 0;
+        int32_t y = fg_forest_predict_split(v->segs, v->n_segs, v->total_weight, &p->X[j * p->cfg->n_features], &b);
+        if (y > b + delta) { /* |b| <= 2^15, delta <= 2^30 - 1: no overflow */
+            y = b + delta;
+            beyond += 1u;
+        } else if (y < b - delta) {
+            y = b - delta;
+            beyond += 1u;
+        } else {
+            /* within the bound */
+        }
+        p->pred[j] = y;
     }
+    return beyond;
 }
 
 /* Gates on the raw buffered samples: duration, then per feature range and span, then (rig_torque)
@@ -741,26 +763,32 @@ static void fg__pers_rollback(fg_pers_t *p)
     p->last_status = fg_ab_boot(ab, ab->flash, ab->slot_sectors, &abi, base, n_base);
     p->rolled_back += 1u;
     p->good = 0u;
+    p->awaiting = 0u;
     fg__pers_refresh(p);
 }
 
 /* A cycle of the trial's band: good (trial error <= base error * (1 + worse_pct/100) on target, the
  * cycle's measured torque on a rig, else the normative one; no envelope fallback) or not.
  * SSE <= 200 * 2^32 < 2^40: the products fit uint64. */
-static uint32_t fg__pers_trial_cycle(fg_pers_t *p, const int16_t *target, int64_t sse_base, uint32_t envelope_fallback)
+static uint32_t fg__pers_trial_cycle(fg_pers_t *p, const int16_t *target, int64_t sse_base)
 {
     int64_t sse;
-    fg__pers_predict(p, &p->views[p->view]);
+    const uint32_t beyond = fg__pers_predict(p, &p->views[p->view]);
     (void)fg_pers_r2_at_least(p->pred, target, 0, &sse);
     p->last_sse_active = sse;
-    if (envelope_fallback != 0u ||
+    p->last_beyond = beyond;
+    if (beyond * 100u > (uint32_t)p->cfg->bound_pct * FG_PERS_ROWS ||
         (uint64_t)sse * 100u > (uint64_t)sse_base * (100u + (uint64_t)p->cfg->worse_pct)) {
         fg__pers_rollback(p);
         return FG_PERS_EV_ROLLED_BACK;
     }
     p->good += 1u;
-    if (p->good < (uint32_t)p->cfg->confirm_cycles) {
+    if (p->good < (uint32_t)p->cfg->confirm_cycles || p->awaiting != 0u) {
         return FG_PERS_EV_GOOD;
+    }
+    if (p->cfg->confirm_mode == FG_PERS_CONFIRM_CLINIC) {
+        p->awaiting = 1u; /* the trial keeps running; the clinic confirms it (a reboot rolls it back) */
+        return FG_PERS_EV_AWAITING;
     }
     p->last_status = fg_ab_confirm(p->ab);
     if (p->last_status != FG_OK) {
@@ -769,6 +797,40 @@ static uint32_t fg__pers_trial_cycle(fg_pers_t *p, const int16_t *target, int64_
     }
     p->confirmed += 1u;
     return FG_PERS_EV_CONFIRMED;
+}
+
+fg_status_t fg_pers_clinic_confirm(fg_pers_t *p, const fg_latch_t *latch, const uint8_t sig[FG_CLINIC_SIG_SIZE])
+{
+    fg_status_t st = (p->awaiting != 0u) ? fg_clinic_confirm(latch, p->ab, sig) : FG_ERR_STATE;
+    if (st == FG_OK) {
+        p->awaiting = 0u;
+        p->confirmed += 1u;
+    }
+    p->last_status = st;
+    return st;
+}
+
+/* The loop's fallback is latched: roll a trial back, drop a pending install, take a finished cycle
+ * unused; nothing is fitted or installed. */
+static uint32_t fg__pers_latched_step(fg_pers_t *p)
+{
+    if (p->ab->trial != 0u) {
+        fg__pers_rollback(p);
+        return FG_PERS_EV_ROLLED_BACK;
+    }
+    if (p->pending != 0u) {
+        p->pending = 0u;
+        p->hold = 0u;
+        p->latched += 1u;
+        return FG_PERS_EV_LATCHED;
+    }
+    if (p->ready != 0u) {
+        p->ready = 0u;
+        p->cycles += 1u;
+        p->latched += 1u;
+        return FG_PERS_EV_LATCHED;
+    }
+    return FG_PERS_EV_NONE;
 }
 
 /* A pending install: a cycle that ends meanwhile is taken and counted BUSY (the pending one is kept);
@@ -803,6 +865,9 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
     const int16_t *src, *tsrc;
     uint32_t m, reason = 0u, band;
     int64_t sse;
+    if (envelope_fallback != 0u) {
+        return fg__pers_latched_step(p);
+    }
     if (p->pending != 0u) {
         return fg__pers_pending_step(p);
     }
@@ -832,7 +897,7 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
     norm = p->normative + (size_t)(band - 1u) * FG_PERS_ROWS;
     target = (c->target_measured != 0u) ? p->tq : norm; /* what the fit and the gates use */
     judge = (c->rig_torque != 0u) ? p->tq : norm;       /* what a trial cycle is judged on */
-    fg__pers_predict(p, &p->base_view);
+    (void)fg__pers_predict(p, &p->base_view);
     if (fg_pers_r2_at_least(p->pred, target, c->r2_min_q15, &sse) == 0u) {
         p->last_sse_base = sse;
         p->rejected[FG_PERS_REJ_FIT] += 1u;
@@ -849,11 +914,11 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
             (void)fg_pers_r2_at_least(p->pred, judge, 0, &sse);
             p->last_sse_base = sse;
         }
-        return fg__pers_trial_cycle(p, judge, sse, envelope_fallback);
+        return fg__pers_trial_cycle(p, judge, sse);
     }
     if (c->r2_skip_q15 <= 32768) {
         int64_t sse_active;
-        fg__pers_predict(p, &p->views[p->view]);
+        (void)fg__pers_predict(p, &p->views[p->view]);
         if (fg_pers_r2_at_least(p->pred, target, c->r2_skip_q15, &sse_active) != 0u) {
             p->last_sse_active = sse_active;
             p->skipped += 1u;

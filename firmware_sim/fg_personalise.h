@@ -17,11 +17,15 @@
  *                          there by the loader and run as a TRIAL (the image: the new segment, then
  *                          the running clinic segments and local segment of the other band, re-sealed); the
  *                          following cycles of that band confirm it after confirm_cycles good ones
- *                          (trial error at most worse_pct % above the base's on the cycle's measured
- *                          torque with rig_torque, else on the normative target,
- *                          and the control loop's envelope did not fall back; a cycle of another band
- *                          ends the trial), else it is
- *                          rolled back (fg_ab_boot: the boot rule, without a reset).
+ *                          (judged as the loop runs it, within delta of the base segment's output:
+ *                          its error at most worse_pct % above the base's - 0 by default - on the
+ *                          cycle's measured torque with rig_torque, else on the normative target, its
+ *                          bound held - at most bound_pct % of the rows needed the delta clamp - and the
+ *                          control loop did not fall back; a cycle of another band ends the trial),
+ *                          else it is rolled back (fg_ab_boot: the boot rule, without a reset). With
+ *                          confirm_mode clinic the judged trial waits for the clinic's signed
+ *                          confirmation (fg_pers_clinic_confirm). While the loop's fallback is
+ *                          latched the task neither fits nor installs (a running trial is rolled back).
  * forestgen.device.personalise is the Python specification: same events, same node words, same blob bytes.
  */
 #ifndef FG_PERSONALISE_H
@@ -30,6 +34,7 @@
 #include <stdint.h>
 
 #include "fg_ab.h"
+#include "fg_latch.h"
 
 #ifndef FG_PERS_MAX_FEATURES
 #define FG_PERS_MAX_FEATURES 4u /* features buffered per sample */
@@ -99,6 +104,13 @@ extern "C" {
 #define FG_PERS_EV_OTHER_BAND 8 /* a cycle of another band ended the trial (rolled back, counted) */
 #define FG_PERS_EV_DEFERRED 9   /* the flash bank rule refused the install (FG_ERR_BANK, nothing erased):
                                  * the gated cycle is kept pending until the safe window (still_samples) */
+#define FG_PERS_EV_LATCHED 10   /* the loop's fallback is latched: the cycle was not used (or a pending
+                                 * install dropped); nothing is fitted or installed until a clinic reset */
+#define FG_PERS_EV_AWAITING 11  /* confirm_mode clinic: the trial passed the judge and waits for the
+                                 * clinic's signed confirmation (fg_pers_clinic_confirm) */
+#define FG_PERS_CONFIRM_DEVICE 0u
+#define FG_PERS_CONFIRM_CLINIC 1u
+#define FG_PERS_DELTA_MAX 1073741823 /* the do-no-harm bound's range (fg_control.h FG_ENVELOPE_LIMIT_MAX) */
 
 typedef struct {
     uint16_t n_features;     /* columns of x (the model's inputs), 1..FG_PERS_MAX_FEATURES */
@@ -112,7 +124,7 @@ typedef struct {
     uint16_t confirm_cycles; /* good trial cycles to confirm (>= 1) */
     uint16_t weight;         /* weight of a fitted segment (>= 1) */
     uint16_t speed_aware;    /* 1: the loop runs base + the segments of the current band */
-    uint16_t worse_pct;      /* a trial cycle is good if SSE_trial * 100 <= SSE_base * (100 + worse_pct) */
+    uint16_t worse_pct;      /* a trial cycle is good if SSE_trial * 100 <= SSE_base * (100 + worse_pct) (default 0) */
     uint16_t rig_torque;     /* 1: the rig measures torque (fg_pers_sample_rig), buffered beside x, gated,
                               * resampled like x; the trial is judged on it (held out: later cycles) */
     uint16_t target_measured; /* 1 (needs rig_torque): fit to the cycle's measured torque, 0: the normative table */
@@ -135,9 +147,13 @@ typedef struct {
     int16_t still_vel;       /* >= 0, the heel-strike signal's Q format (e.g. 20 deg/s) */
     uint16_t window_request; /* 1: the window also needs fg_pers_request_install(p, 1) */
     uint16_t release_step;   /* into and out of the hold the output moves by at most this per tick (leaf
-                              * Q format; 0: at once): down to 0 before the hold is acknowledged, back
-                              * up to the command after it (fg_pers_output sits after the torque
-                              * envelope, whose slew limit does not see the hold) */
+                              * Q format; >= 1 with a deferred install): down to 0 before the hold is
+                              * acknowledged, back up to the command after it (fg_pers_output sits after
+                              * the torque envelope, whose slew limit does not see the hold) */
+    int32_t delta;           /* the loop's do-no-harm bound (fg_envelope_t.delta, leaf Q format): the judge
+                              * scores the trial as the loop runs it, clamp(y, b - delta, b + delta) */
+    uint16_t bound_pct;      /* its bound held: at most this % of a judged cycle's rows needed the clamp */
+    uint16_t confirm_mode;   /* FG_PERS_CONFIRM_DEVICE, or _CLINIC: the clinic's signed confirmation */
 } fg_pers_config_t;
 
 typedef struct {
@@ -195,15 +211,20 @@ typedef struct {
     uint32_t held_ticks;        /* ticks fg_pers_output held at zero */
     uint32_t ramping;           /* tick side: 1 while the command returns from the hold (release_step) */
     int32_t out_last;           /* tick side: the last command fg_pers_output returned */
+    uint32_t awaiting;          /* confirm_mode clinic: 1 = the trial passed the judge, awaits the clinic */
+    uint32_t latched;           /* cycles not used (and pending installs dropped) because the loop is latched */
+    uint32_t last_beyond;       /* rows of the last judged cycle that needed the delta clamp */
 } fg_pers_t;
 
 /* Bind the task to a booted A/B device, its configuration and the normative table; FG_OK,
  * FG_ERR_PROVISION (the A/B layer's fg_abi_t has no device id or board key: the unit has no valid
- * provisioning record, so it never fits or seals), FG_ERR_STATE (invalid configuration; also when
- * 4 n_trees + the self-test inputs' bytes are fewer than the flash program unit: the segment's words must
- * reach flash before its self-tests) or FG_ERR_NULL. A fit is refused (FG_PERS_EV_FAILED, FG_ERR_ROLLBACK)
- * while the running image's counter is below the A/B floor (a fallback) or the release's local counters
- * are used up; a carried segment's signature or MAC is checked again in the slot before it is re-sealed. */
+ * provisioning record, so it never fits or seals), FG_ERR_STATE (invalid configuration - among others a
+ * deferred install without release_step >= 1 or without the application's consent, window_request = 1:
+ * the motor is held at zero; also when 4 n_trees + the self-test inputs' bytes are fewer than the flash
+ * program unit: the segment's words must reach flash before its self-tests) or FG_ERR_NULL. A fit is
+ * refused (FG_PERS_EV_FAILED, FG_ERR_ROLLBACK) while the running image's counter is below the A/B floor (a
+ * fallback) or the release's local counters are used up; a carried segment's signature or MAC is checked
+ * again in the slot before it is re-sealed. */
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
 
 /* Tick side: one feature vector (cfg->n_features int16); with rig_torque the tick has no torque
@@ -216,8 +237,15 @@ void fg_pers_sample(fg_pers_t *p, const int16_t *x);
 void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau);
 
 /* Task side: process at most one finished cycle; envelope_fallback = the control loop's latched
- * fallback flag (fg_envelope_stats_t.fallback) since the trial started. Returns FG_PERS_EV_*. */
+ * fallback flag (fg_envelope_stats_t.fallback: the envelope or a sensor, also restored from the
+ * persistent latch). Latched, a running trial is rolled back and no cycle is fitted. Returns FG_PERS_EV_*. */
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
+
+/* The clinic's signed confirmation of a trial awaiting it (confirm_mode clinic): fg_clinic_confirm
+ * (fg_latch.h: sig over {FG_CLINIC_CONFIRM_TRIAL, the trial image's security counter, its image CRC},
+ * refused while latched). FG_OK (confirmed), FG_ERR_STATE when no trial awaits, or the refusal.
+ * Background context only (it appends a record). */
+fg_status_t fg_pers_clinic_confirm(fg_pers_t *p, const fg_latch_t *latch, const uint8_t sig[FG_CLINIC_SIG_SIZE]);
 
 /* The model the loop runs now: base + the active segments (of the current band when speed_aware).
  * fg_pers_step rebuilds the view the loop does not use and then publishes it with one aligned 32-bit
@@ -226,8 +254,9 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
  * model the task installs (a trial included). */
 const fg_ab_view_t *fg_pers_model(const fg_pers_t *p);
 
-/* Output of fg_pers_model(p) for x (an fg_control_model_t with ctx = the task). */
-int32_t fg_pers_predict(const void *p, const int16_t *x);
+/* Output of fg_pers_model(p) for x and, from the same walk, the base segment's in *base (an
+ * fg_control_model_t with ctx = the task: the loop clamps the output to *base +- delta). */
+int32_t fg_pers_predict(const void *p, const int16_t *x, int32_t *base);
 
 /* Tick side, the last stage before the motor driver: the command cmd (after the torque envelope), or
  * 0 while the task holds the output for a deferred install: from the first tick that finds the hold

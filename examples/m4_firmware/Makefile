@@ -102,7 +102,8 @@ ifeq ($(PERSONALISE),1)
   endif
   PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
   MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
-  PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -DFG_MODEL_SEGMENTS=$(NAME)_segments -I$(FG_DIR)/ab \
+  PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -DFG_MODEL_SEGMENTS=$(NAME)_segments \
+               -DFG_MODEL_N_SEGMENTS=$(NAME)_N_SEGMENTS -I$(FG_DIR)/ab \
                -I$(abspath $(HERE)/../../templates/runtime) -I$(MONO_DIR) -I$(dir $(PERS_DATA))
   ifeq ($(PERS_IN_ISR),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_IN_ISR
@@ -111,7 +112,8 @@ ifeq ($(PERSONALISE),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_PROFILE
   endif
   PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
-               $(FG_DIR)/ab/fg_flash_sim.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c $(PERS_DATA)
+               $(FG_DIR)/ab/fg_flash_sim.c $(FG_DIR)/ab/fg_latch.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c \
+               $(PERS_DATA)
 endif
 
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror

@@ -191,7 +191,8 @@ void SysTick_Handler(void)
     }
     if (k < fg_pq_n_ticks) {
         const int16_t *x = &fg_pq_X[(size_t)k * fg_pq_cfg.n_features];
-        fg_pq_torque = fg_pers_predict(&fg_pq_pers, x);
+        int32_t base = 0;
+        fg_pq_torque = fg_pers_predict(&fg_pq_pers, x, &base); /* the model (the proof image has no envelope) */
         fg_pq_motor = fg_pers_output(&fg_pq_pers, fg_pq_torque); /* the motor driver's input */
         fg_pq_sample(&fg_pq_pers, x, k); /* with the rig's torque channel when one is linked in */
         if (fg_pq_motor != 0 && fg_pq_pers.hold_ack != 0u) { /* the device says it holds the motor */

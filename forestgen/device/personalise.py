@@ -9,6 +9,7 @@ same events, node words and blob bytes.
 from __future__ import annotations
 
 import struct
+import zlib
 from dataclasses import dataclass, field, replace
 from typing import Any, Sequence
 
@@ -41,6 +42,9 @@ from ..update.blob import (
     write_segment_blob,
 )
 from ..update.provision import Provision
+from ..update.clinic import CONFIRM_TRIAL, verify_command
+from ..update.blob import local_key_id
+from .envelope import DEFAULT_DELTA, LIMIT_MAX, delta_clamp, delta_to_q
 from .features import device_features, quantize_sensors
 
 ROWS = 200
@@ -51,7 +55,8 @@ BAND_ANY, BAND_COMFORTABLE, BAND_FAST = 0, 1, 2
 REASONS = ("short", "long", "range", "fit", "busy", "torque")
 TAU_NONE = -(2**31)  # FG_PERS_TAU_NONE: a tick without a torque (fg_pers_sample on a rig)
 EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band",
-          "deferred")
+          "deferred", "latched", "awaiting")
+CONFIRM_MODES = ("device", "clinic")  # FG_PERS_CONFIRM_DEVICE, FG_PERS_CONFIRM_CLINIC
 EV = {name: i for i, name in enumerate(EVENTS)}
 
 
@@ -75,7 +80,7 @@ class PersonaliseConfig:
     r2_skip_q15: int = 32769  # > 32768: never skip
     weight: int = 1
     speed_aware: int = 1
-    worse_pct: int = 20  # was 50: python -m forestgen.study.judgesweep (docs/personalise.md, "The trial judge")
+    worse_pct: int = 0  # no slack: a trial is confirmed only if no worse than the base (docs/personalise.md)
     rig_torque: int = 0  # 1: a measured torque channel beside x (gated, resampled; judges the trial)
     target_measured: int = 0  # 1 (needs rig_torque): fit to the cycle's measured torque, not the normative table
     tau_min: int = -32768  # rig_torque: a sample is valid in [tau_min, tau_max] (leaf Q format)
@@ -94,7 +99,10 @@ class PersonaliseConfig:
     still_samples: int = 0
     still_vel: int = 0
     window_request: int = 0
-    release_step: int = 0  # after the hold the command returns from 0 by at most this per tick (leaf Q; 0: at once)
+    release_step: int = 0  # after the hold the command returns from 0 by at most this per tick (leaf Q; >= 1 with a hold)
+    delta: int = LIMIT_MAX  # the loop's do-no-harm bound (leaf Q); default_config: the export's default
+    bound_pct: int = 25  # its bound held: at most this % of a judged cycle's rows needed the clamp (docs/personalise.md)
+    confirm_mode: int = 0  # 0 device, 1 clinic: a judged trial waits for the clinic's signed confirmation
 
     def __post_init__(self) -> None:
         nf = self.n_features
@@ -106,7 +114,10 @@ class PersonaliseConfig:
               and self.rig_torque in (0, 1) and self.target_measured in (0, self.rig_torque)
               and -32768 <= self.tau_min <= self.tau_max <= 32767 and 0 <= self.tau_span_min <= 65535
               and 0 <= self.still_samples <= 65535 and 0 <= self.still_vel <= 32767 and self.window_request in (0, 1)
-              and 0 <= self.release_step <= 32767)
+              and 0 <= self.release_step <= 32767 and 0 <= self.delta <= LIMIT_MAX and 0 <= self.bound_pct <= 100
+              and self.confirm_mode in (0, 1)
+              # a deferred install holds the motor at zero: the application's consent and a ramp back
+              and (self.still_samples == 0 or (self.window_request == 1 and self.release_step >= 1)))
         if not ok:
             raise DataError("invalid personalisation configuration (fg_pers_config_t rules, docs/personalise.md)")
 
@@ -114,7 +125,8 @@ class PersonaliseConfig:
         """The ``fg_pers_config_t`` initialiser (cffi)."""
         names = ("n_features hs_feature hs_arm hs_fire decimate min_samples max_samples fast_below confirm_cycles "
                  "weight speed_aware worse_pct rig_torque target_measured tau_min tau_max tau_span_min r2_min_q15 "
-                 "r2_skip_q15 seed still_samples still_vel window_request release_step").split()
+                 "r2_skip_q15 seed still_samples still_vel window_request release_step delta bound_pct "
+                 "confirm_mode").split()
         out: dict[str, Any] = {n: int(getattr(self, n)) for n in names}
         out.update(feat_min=list(self.feat_min), feat_max=list(self.feat_max), span_min=list(self.span_min),
                    fit={"n_trees": self.n_trees, "max_depth": self.max_depth, "n_features": self.n_features,
@@ -174,7 +186,7 @@ class Personaliser:
         self.normative = np.asarray(normative, dtype=np.int16).reshape(2, ROWS)
         self.base = [FixedSegment(np.asarray(s.nodes, np.uint32), np.asarray(s.roots, np.uint32), int(s.n_trees),
                                   int(s.weight)) for s in base_segments]
-        self.base_id = base_identity(self.base, base_abi)
+        self.base_id = base_identity(self.base[:1], base_abi)  # the validated base's (NAME_BASE_ID)
         self.ab = _Ab(self.base)
         self.phase = self.armed = self.recording = self.swings = self.in_swing = 0
         self.rows: list[np.ndarray] = []
@@ -185,6 +197,9 @@ class Personaliser:
         self.trial_band = BAND_ANY
         self.good = 0
         self.cycles = self.skipped = self.fitted = self.installed = self.confirmed = self.rolled_back = self.failed = 0
+        self.latched = 0  # cycles not used because the loop's fallback was latched
+        self.awaiting = False  # confirm_mode clinic: the judged trial waits for the clinic
+        self.last_beyond = 0  # rows of the last judged cycle that needed the delta clamp
         self.rejected = dict.fromkeys(REASONS, 0)
         self.blobs: list[bytes] = []  # every image built (its blobs back to back), in order
         self.log: list[dict[str, Any]] = []  # one entry per step that did something
@@ -198,6 +213,14 @@ class Personaliser:
         """What the loop runs now (``fg_pers_model``): base + active segments of the band (speed-aware)."""
         band = self.band if self.cfg.speed_aware else BAND_ANY
         return self._forest([a for a in self.ab.active if band == BAND_ANY or a[1] in (BAND_ANY, band)])
+
+    def run(self, forest: FixedPointForest, X: np.ndarray) -> tuple[np.ndarray, int]:
+        """``fg__pers_predict``: what the loop runs on ``forest`` for the rows ``X`` (its output held within
+        ``delta`` of the base segment's, :func:`forestgen.device.envelope.delta_clamp`) and the rows that
+        needed the clamp."""
+        y = forest.predict_q(X)
+        out = delta_clamp(y, forest.predict_q_base(X), self.cfg.delta)
+        return out, int(np.count_nonzero(out != y))
 
     # ------------------------------------------------------------------ tick side
     def sample(self, x: np.ndarray, tau: int | None = None) -> None:
@@ -243,15 +266,43 @@ class Personaliser:
 
     # ------------------------------------------------------------------ task side
     def step(self, envelope_fallback: bool = False) -> str:
-        """``fg_pers_step``: process at most one finished cycle; returns the event name."""
+        """``fg_pers_step``: process at most one finished cycle; returns the event name. ``envelope_fallback``:
+        the loop's latched fallback (a running trial is rolled back, no cycle is fitted)."""
+        if envelope_fallback:
+            return self._latched_step()
         if self.ready is None:
             return "none"
         buf, too_long, taus, tbad = self.ready
         self.ready = None
         self.cycles += 1
-        ev, info = self._process(buf, too_long, envelope_fallback, taus, tbad)
+        ev, info = self._process(buf, too_long, taus, tbad)
         self.log.append(dict(info, event=ev, cycle=self.cycles))
         return ev
+
+    def _latched_step(self) -> str:
+        if self.ab.trial:
+            self._rollback()
+            ev = "rolled_back"
+        elif self.ready is not None:
+            self.ready = None
+            self.cycles += 1
+            self.latched += 1
+            ev = "latched"
+        else:
+            return "none"
+        self.log.append({"event": ev, "cycle": self.cycles})
+        return ev
+
+    def clinic_confirm(self, signature: bytes, public_key: bytes) -> bool:
+        """``fg_pers_clinic_confirm``: the clinic's signed confirmation of the trial awaiting it."""
+        if not (self.awaiting and self.ab.trial):
+            return False
+        if not verify_command(public_key, signature, self.base_id, local_key_id(self.key), CONFIRM_TRIAL,
+                              self.ab.trial_counter, zlib.crc32(self.blobs[-1])):
+            return False
+        self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, self.ab.trial_counter
+        self.awaiting, self.confirmed = False, self.confirmed + 1
+        return True
 
     def _gate(self, buf: np.ndarray, too_long: bool, taus: np.ndarray, tbad: bool) -> str | None:
         c = self.cfg
@@ -267,7 +318,7 @@ class Personaliser:
             return "torque"
         return None
 
-    def _process(self, buf: np.ndarray, too_long: bool, fallback: bool, taus: np.ndarray,
+    def _process(self, buf: np.ndarray, too_long: bool, taus: np.ndarray,
                  tbad: bool) -> tuple[str, dict[str, Any]]:
         c = self.cfg
         reason = self._gate(buf, too_long, taus, tbad)
@@ -282,7 +333,7 @@ class Personaliser:
         target = tq if c.target_measured else norm  # what the fit and the gates use
         judge = tq if c.rig_torque else norm  # what a trial cycle is judged on
         info: dict[str, Any] = {"samples": m, "band": self.band, "X": X, "target": target, "measured": tq}
-        base_pred = FixedPointForest.from_words(self.base, self.abi.input_frac_bits, self.abi.leaf_frac_bits).predict_q(X)
+        base_pred = self.run(self._forest([]), X)[0]
         ok, sse_base = r2_at_least(base_pred, target, c.r2_min_q15)
         info["sse_base"] = sse_base
         if not ok:
@@ -294,20 +345,25 @@ class Personaliser:
                 return "other_band", info
             if judge is not target:
                 sse_base = info["sse_base"] = r2_at_least(base_pred, judge, 0)[1]
-            _, sse = r2_at_least(self.model().predict_q(X), judge, 0)
-            info["sse_active"] = sse
-            if fallback or sse * 100 > sse_base * (100 + c.worse_pct):
+            pred, beyond = self.run(self.model(), X)
+            _, sse = r2_at_least(pred, judge, 0)
+            info.update(sse_active=sse, beyond=beyond)
+            self.last_beyond = beyond
+            if beyond * 100 > c.bound_pct * ROWS or sse * 100 > sse_base * (100 + c.worse_pct):
                 self._rollback()
                 return "rolled_back", info
             self.good += 1
-            if self.good < c.confirm_cycles:
+            if self.good < c.confirm_cycles or self.awaiting:
                 return "good", info
+            if c.confirm_mode:
+                self.awaiting = True  # the trial keeps running until the clinic confirms it
+                return "awaiting", info
             self.ab.confirmed, self.ab.trial, self.ab.floor = list(self.ab.active), False, self.ab.trial_counter
             self.ab.confirmed_counter = self.ab.trial_counter
             self.confirmed += 1
             return "confirmed", info
         if c.r2_skip_q15 <= 32768:
-            ok, sse = r2_at_least(self.model().predict_q(X), target, c.r2_skip_q15)
+            ok, sse = r2_at_least(self.run(self.model(), X)[0], target, c.r2_skip_q15)
             if ok:
                 self.skipped += 1
                 return "skipped", dict(info, sse_active=sse)
@@ -377,7 +433,7 @@ class Personaliser:
     def _rollback(self) -> None:
         self.ab.active, self.ab.trial, self.ab.running = list(self.ab.confirmed), False, self.ab.confirmed_counter
         self.rolled_back += 1
-        self.good = 0
+        self.good, self.awaiting = 0, False
 
     @property
     def last_sse(self) -> tuple[int, int]:
@@ -483,7 +539,7 @@ def default_config(fp: Any, X_reference: np.ndarray, fs_hz: int = 1000, n_trees:
         feat_min=tuple(int(max(-32767, v)) for v in lo - span // 4),
         feat_max=tuple(int(min(32766, v)) for v in hi + span // 4),
         span_min=tuple(int(v) for v in span // 10), weight=max(1, round(base_trees / n_trees)),
-        n_trees=n_trees, max_depth=max_depth)
+        n_trees=n_trees, max_depth=max_depth, delta=delta_to_q(DEFAULT_DELTA, int(fp.leaf_frac_bits)))
     if y_reference is not None:
         t = np.clip(np.rint(np.asarray(y_reference, float) * 2.0**fp.leaf_frac_bits), -32768, 32767)
         t_span = int(t.max() - t.min())
@@ -503,6 +559,13 @@ class WalkStream:
     keys: tuple[str, ...]  # the cycles, in order
     mass_kg: float
     raw: np.ndarray | None = None  # int16 (ticks, channels) Q9.6 deg, the sensor samples X was computed from
+    ankle_deg: np.ndarray | None = None  # the ankle angle, deg (dorsiflexion positive): the positive work
+    fs_hz: int = 1000
+
+    def strides(self) -> list[slice]:
+        """The annotated strides: tick of each heel strike to the next one (the last one to the end)."""
+        ends = [*self.heel_strikes[1:], self.X.shape[0]]
+        return [slice(int(a), int(b)) for a, b in zip(self.heel_strikes, ends)]
 
 
 STILL_DEG_S, STILL_S = 20.0, 1.0  # the deferred install's safe window: the shank slower than this for this long
@@ -561,7 +624,7 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
     from scipy.interpolate import CubicSpline
 
     trials = {c: load_trial_timeseries(subject, c) for c in {c for c, _ in cycles}}
-    pieces, torque, hs, keys, n = [], [], [], [], 0
+    pieces, torque, ankle, hs, keys, n = [], [], [], [], [], 0
     for _ in range(int(repeats)):
         for cond, side in cycles:
             t = trials[cond]
@@ -569,6 +632,7 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
             ang = np.column_stack([t.channels[side][ch] for ch in config.channels])[sl][:-1]
             pieces.append(ang)
             torque.append(np.asarray(t.channels[side]["ankle_torque"])[sl][:-1])
+            ankle.append(np.asarray(t.channels[side]["ankle"])[sl][:-1])
             hs.append(n)
             keys.append(f"{subject}/{t.trial}/{side}")
             n += ang.shape[0]
@@ -580,7 +644,7 @@ def walking_stream(subject: str, config: Any, cycles: Sequence[tuple[str, str]] 
     X = device_features(config, raw)
     ticks = np.rint(np.asarray(hs) * config.fs_hz / 100.0).astype(np.int64)
     return WalkStream(X, CubicSpline(t100, T)(t_new), ticks, tuple(keys), float(next(iter(trials.values())).mass_kg),
-                      raw)
+                      raw, CubicSpline(t100, np.concatenate(ankle))(t_new), int(config.fs_hz))
 
 
 def run_stream(task: Any, X: np.ndarray, fallback: np.ndarray | None = None,

@@ -24,7 +24,7 @@ from ..update.abslots import AbDevice, FlashGeometry
 from ..update.blob import BaseAbi, LoaderLimits, Status
 from ..update.provision import Provision
 
-SOURCES = ("fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c")
+SOURCES = ("fg_personalise.c", *(f"ab/{n}" for n in abslots.AB_SOURCES))
 _CDEF = """
 typedef struct { uint16_t n_trees, max_depth, n_features, min_samples_split, min_samples_leaf, threshold_rule,
                  max_features, first_tree, keep_sort; } fg_fit_config_t;
@@ -33,12 +33,13 @@ typedef struct { uint16_t n_features, hs_feature; int16_t hs_arm, hs_fire; uint1
                  target_measured; int16_t tau_min, tau_max; uint16_t tau_span_min; int32_t r2_min_q15,
                  r2_skip_q15; int16_t feat_min[...]; int16_t feat_max[...]; uint16_t span_min[...]; uint32_t seed;
                  fg_fit_config_t fit; uint16_t still_samples; int16_t still_vel; uint16_t window_request;
-                 uint16_t release_step; }
+                 uint16_t release_step; int32_t delta; uint16_t bound_pct, confirm_mode; }
                  fg_pers_config_t;
 typedef struct { uint32_t n_segs, total_weight, band; ...; } fg_ab_view_t;
 typedef struct { uint32_t cycles; uint32_t rejected[6]; uint32_t skipped, fitted, installed, confirmed, rolled_back,
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
-                 int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks, ramping; ...; } fg_pers_t;
+                 int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks, ramping;
+                 uint32_t awaiting, latched, last_beyond; ...; } fg_pers_t;
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);
@@ -47,24 +48,34 @@ void fg_pers_sample(fg_pers_t *p, const int16_t *x);
 void fg_pers_request_install(fg_pers_t *p, uint32_t on);
 void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau);
 uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback);
+fg_status_t fg_pers_clinic_confirm(fg_pers_t *p, const fg_latch_t *latch, const uint8_t sig[64]);
+int32_t fg_pers_predict(const void *p, const int16_t *x, int32_t *base);
 void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_t n_features, int16_t *out);
 uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t r2_q15, int64_t *sse);
 uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, uint32_t start, uint32_t n,
-                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, uint32_t *event);
+                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, int32_t *base_out,
+                          int32_t *motor_out, uint32_t *event);
 #define FG_PERS_MAX_FEATURES ...
 #define FG_PERS_CHUNK_WORDS ...
 """
 _SOURCE = """#include "fg_personalise.h"
 int sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }
-/* Ticks start..n-1: the loop's model output (model_out[k], the model running in that tick), then
- * sample (with the rig's torque tau[k] unless tau is NULL) + step; stops after the first step that
- * did something (returns its tick, *event). */
+/* Ticks start..n-1 as the personalising firmware runs them: the model the loop runs (model_out[k], and the
+ * base segment's output base_out[k]), held within the task's delta of the base (fg_control.h step 4; range
+ * and slew are the loop's, not modelled here), through fg_pers_output (motor_out[k]: what reaches the
+ * motor), then sample (with the rig's torque tau[k] unless tau is NULL) + step; stops after the first step
+ * that did something (returns its tick, *event). */
 uint32_t fg_pers_host_run(fg_pers_t *p, const int16_t *X, const int32_t *tau, uint32_t start, uint32_t n,
-                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, uint32_t *event)
+                          uint32_t nf, const uint8_t *fallback, int32_t *model_out, int32_t *base_out,
+                          int32_t *motor_out, uint32_t *event)
 {
     uint32_t k;
     for (k = start; k < n; ++k) {
-        model_out[k] = fg_pers_output(p, fg_pers_predict(p, X + (size_t)k * nf)); /* what reaches the motor */
+        const int32_t d = p->cfg->delta;
+        int32_t y = fg_pers_predict(p, X + (size_t)k * nf, &base_out[k]);
+        model_out[k] = y;
+        y = (y > base_out[k] + d) ? base_out[k] + d : ((y < base_out[k] - d) ? base_out[k] - d : y);
+        motor_out[k] = fg_pers_output(p, y);
         if (tau != NULL) {
             fg_pers_sample_rig(p, X + (size_t)k * nf, tau[k]);
         } else {
@@ -145,14 +156,15 @@ class CPersonaliser:
             tau: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:
         """All ticks of ``X`` in C (``tau``: the rig's torque channel per tick, int32 leaf Q); ``(tick,
         event)`` of every step that did something and the output of the model the loop ran at every
-        tick (int32, leaf Q format)."""
+        tick (int32, leaf Q format, before the do-no-harm bound; :attr:`last_run` holds the base
+        segment's output and the command through the bound and ``fg_pers_output`` too)."""
         X = np.ascontiguousarray(X, dtype=np.int16)
         n, nf = X.shape
         fb = np.zeros(n, np.uint8) if fallback is None else np.ascontiguousarray(fallback, dtype=np.uint8)
-        out = np.zeros(n, np.int32)
+        out, base, motor = np.zeros(n, np.int32), np.zeros(n, np.int32), np.zeros(n, np.int32)
         cx = self.ffi.from_buffer("int16_t[]", X)
         cf = self.ffi.from_buffer("uint8_t[]", fb)
-        co = self.ffi.from_buffer("int32_t[]", out)
+        co, cb, cm = (self.ffi.from_buffer("int32_t[]", a) for a in (out, base, motor))
         ct = self.ffi.NULL
         if tau is not None:
             t = np.ascontiguousarray(tau, dtype=np.int32)
@@ -162,13 +174,18 @@ class CPersonaliser:
         ev = self.ffi.new("uint32_t *")
         events, k = [], 0
         while k < n:
-            k = self.lib.fg_pers_host_run(self._p, cx, ct, k, n, nf, cf, co, ev)
+            k = self.lib.fg_pers_host_run(self._p, cx, ct, k, n, nf, cf, co, cb, cm, ev)
             if k < n:
                 events.append((k, EVENTS[ev[0]]))
                 if ev[0] == EVENTS.index("installed"):
                     self.blobs.append(self.last_blob())
                 k += 1
+        self.last_run = {"model": out, "base": base, "motor": motor}
         return events, out
+
+    def clinic_confirm(self, signature: bytes) -> Status:
+        """``fg_pers_clinic_confirm``: the clinic's signed confirmation of the trial awaiting it."""
+        return Status(self.lib.fg_pers_clinic_confirm(self._p, self.device._latch, bytes(signature)))
 
     @property
     def counters(self) -> dict[str, Any]:

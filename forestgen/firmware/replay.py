@@ -1,11 +1,23 @@
 """The personalisation task over a subject's recorded walk: the C build and its Python
 specification side by side (events, counters, blob words), R² of the base and of the model the
 device ran, and the Cortex-M4 cost of the installing step; the device model of a model file or
-export folder as ``forestgen personalise`` reads it."""
+export folder as ``forestgen personalise`` reads it.
+
+**Held out** (:func:`held_out`, :data:`FOLDS`): the data hold one stride per subject, speed and leg, so
+a walk that fits, judges and scores on the same recorded strides scores a replay of the fitted one. A
+fold fits on one stride F (the walk ``F F J J J J``: the first F only arms the heel-strike detector, the
+last J only ends the third judged cycle), judges on the other leg's stride J of the same speed (the
+judge's cycles are of the trial's band; the data have no other stride of that speed and leg, so the
+three judged cycles are one recorded stride) and scores the confirmed model on the two strides of the
+other speed, which neither the fit nor the judge saw. On those the speed-aware device would run the
+base alone (no segment of that band): the scored model is base + the confirmed segment(s) as the loop
+runs them in plain mode (through the do-no-harm bound), a cross-speed test of what the update does on
+strides it never saw; the judged stride is scored too, labelled (the judge selected the update on it).
+"""
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -13,7 +25,6 @@ import numpy as np
 
 from ..codegen.export import load_export, model_metadata
 from ..core.errors import DataError, ModelFormatError
-from ..core.metrics import r2_score
 from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
 from ..data.gait import check_subjects, list_subjects, load_cycles
 from ..device.features import DeviceFeatureConfig
@@ -32,6 +43,7 @@ from ..device.personalise import (
 from ..fixed.fixedpoint import FixedPointForest, quantize
 from ..forest.modelio import load_model, save_model
 from ..forest.training import base_metadata, train_base
+from ..device.envelope import delta_clamp
 from ..update.abslots import FlashGeometry
 from ..update.blob import BaseAbi
 from ..update.provision import Provision
@@ -66,10 +78,12 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
            m4_work: Any = None, target: str = "normative", rig: bool = False,
            **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.firmware.personalise_c`) and its Python specification
-    over ``subject``'s recorded cycles with base model ``fp`` (a FixedPointForest; its first segment is
-    the base) on the provisioned ``unit`` (default: a new one, :meth:`Provision.new`): counters, events,
-    whether C == Python (events, counters, blob words), and R² of the base
-    vs the model the device ran on the ticks after the confirm (measured torque and normative target).
+    over ``subject``'s recorded cycles with ``fp`` (a FixedPointForest: the exported model the device starts
+    from, its first segment the base) on the provisioned ``unit`` (default: a new one,
+    :meth:`Provision.new`): counters, events, whether C == Python (events, counters, blob
+    words), what the device ran at every tick (through the do-no-harm bound) and the Python task (its
+    log and confirmed segments). Nothing is scored here: every stride the walk replays is one the task
+    fitted or judged (:func:`held_out` and :mod:`forestgen.study.judgesweep` score on strides it never saw).
     The reference data (feature envelope, normative table shifted by ``normative_lag_ms``) leaves
     ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
     first (:mod:`forestgen.firmware.personalise_m4`). ``target="measured"``: the rig's torque channel (the recorded
@@ -91,7 +105,7 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     cfg = default_config(fp, ds.X[others], fs_hz, y_reference=ds.y[others], **overrides)
     table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
     stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
-    base = list(fp.segments[:1])
+    base = list(fp.segments)
     abi = BaseAbi.from_forest(fp)
     tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
     unit = unit or Provision.new()
@@ -99,30 +113,88 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     ev_py = run_stream(py, stream.X, tau=tau)
     # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
     c = CPersonaliser(cfg, base, abi, table, unit, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
-    ev_c, out = c.run(stream.X, tau=tau)
+    ev_c, _ = c.run(stream.X, tau=tau)
     mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
                      if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
-    base_out = FixedPointForest.from_words(base, abi.input_frac_bits, abi.leaf_frac_bits).predict_q(stream.X)
-    confirm = next((k for k, e in ev_c if e == "confirmed"), None)
-    r2: dict[str, float] = {}
-    if confirm is not None and confirm + 1 < stream.X.shape[0]:
-        after = slice(confirm + 1, None)
-        scale = 2.0**-fp.leaf_frac_bits
-        r2 = {"base_measured": r2_score(stream.torque[after], base_out[after] * scale),
-              "device_measured": r2_score(stream.torque[after], out[after] * scale),
-              "ticks_after": int(stream.X.shape[0] - confirm - 1)}
     header = render_normative(table, fp.leaf_frac_bits, counts,
                               f"forestgen.data.normative.band_normative of the bundled cycles, subject {subject} left out, "
                               f"read {normative_lag_ms:g} ms late (the heel-strike detector's lag)")
+    scale = 2.0**-fp.leaf_frac_bits
     return {"subject": subject, "cycles": list(stream.keys), "ticks": int(stream.X.shape[0]), "config": cfg,
             "normative_header": header,
             "counters": c.counters, "events": ev_c, "normative_cycles": counts,
             "c_equals_python": ev_c == ev_py and c.counters == py.counters and len(c.blobs) == len(py.blobs)
-            and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs], "r2": r2,
-            "measured": stream.torque, "device_output": out * 2.0**-fp.leaf_frac_bits,
-            "base_output": base_out * 2.0**-fp.leaf_frac_bits,
-            "device": c.device.state,
+            and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs],
+            "measured": stream.torque, "device_output": c.last_run["motor"] * scale,
+            "base_output": delta_clamp(fp.predict_q(stream.X), fp.predict_q_base(stream.X), cfg.delta) * scale,
+            "device": c.device.state, "python": py, "stream": stream,
             "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, unit, stream.X, tau, Path(m4_work))}
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One held-out design of a subject's four strides: fit on ``fit``, judge on ``judge`` (the other leg,
+    the same speed), score on ``scored`` (the other speed's two strides)."""
+
+    fit: tuple[str, str]
+    judge: tuple[str, str]
+    scored: tuple[tuple[str, str], ...]
+
+    @property
+    def walk(self) -> tuple[tuple[str, str], ...]:
+        """What the device walks: F (arms the detector), F (fitted), J × 3 (judged), J (ends the third)."""
+        return (self.fit, self.fit, self.judge, self.judge, self.judge, self.judge)
+
+    @property
+    def name(self) -> str:
+        return f"fit {'/'.join(self.fit)}, judge {'/'.join(self.judge)}"
+
+
+FOLDS = tuple(Fold((c, s), (c, o), ((oc, "r"), (oc, "l"))) for c, oc in (("C4", "C5"), ("C5", "C4"))
+              for s, o in (("r", "l"), ("l", "r")))
+
+
+@dataclass(frozen=True)
+class StrideOutputs:
+    """A model on recorded strides (device features at the loop rate): per tick the measured torque, the
+    ankle angle and the outputs of the base (the exported model as the loop runs it) and of the device
+    (the base + the confirmed segments through the do-no-harm bound), N·m/kg; the strides' tick slices."""
+
+    keys: tuple[str, ...]
+    strides: tuple[slice, ...]
+    measured: np.ndarray
+    ankle_deg: np.ndarray
+    base: np.ndarray
+    device: np.ndarray
+    dt_s: float
+
+
+def stride_outputs(fp: FixedPointForest, segments: Sequence[Any], subject: str, cycles: Sequence[tuple[str, str]],
+                   delta: int, fs_hz: int = 1000) -> StrideOutputs:
+    """:class:`StrideOutputs` of ``fp`` (the exported model) and of ``fp`` + ``segments`` on ``subject``'s
+    recorded ``cycles`` (each once, back to back)."""
+    st = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, 1)
+    dev = FixedPointForest.from_words(list(fp.segments) + list(segments), fp.input_frac_bits, fp.leaf_frac_bits)
+    scale = 2.0**-fp.leaf_frac_bits
+    run = [delta_clamp(m.predict_q(st.X), m.predict_q_base(st.X), delta) * scale for m in (fp, dev)]
+    return StrideOutputs(st.keys, tuple(st.strides()), st.torque, st.ankle_deg, run[0], run[1], 1.0 / fs_hz)
+
+
+def held_out(fp: FixedPointForest, subject: str, fold: Fold, **replay_kw: Any) -> dict[str, Any]:
+    """One fold: :func:`replay` of ``fold.walk`` (C and Python), then the model the device confirmed on the
+    judged stride and on the scored ones (:func:`stride_outputs`). ``fitted_on_fit``: the first install
+    came from the fit stride (if a gate rejected it the walk fitted the judged stride: no held-out update);
+    ``segments``: the confirmed segments (empty: the device kept the base)."""
+    res = replay(fp, subject, fold.walk, 1, **replay_kw)
+    strides = res["stream"].strides()
+    installs = [k for k, e in res["events"] if e == "installed"]
+    fitted_on_fit = bool(installs) and strides[2].start <= installs[0] < strides[3].start
+    confirmed = fitted_on_fit and any(e == "confirmed" for _, e in res["events"])
+    segments = [a[0] for a in res["python"].ab.confirmed] if confirmed else []
+    delta = res["config"].delta
+    return dict(res, fold=fold, fitted_on_fit=fitted_on_fit, confirmed=confirmed, segments=segments,
+                judged=stride_outputs(fp, segments, subject, [fold.judge], delta),
+                scored=stride_outputs(fp, segments, subject, fold.scored, delta))
 
 
 def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, unit: Provision, X: np.ndarray,
@@ -138,4 +210,4 @@ def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray,
     return runs
 
 
-__all__ = ["load_base", "main_job_base", "replay"]
+__all__ = ["load_base", "main_job_base", "replay", "held_out", "stride_outputs", "Fold", "FOLDS", "StrideOutputs"]

@@ -28,7 +28,7 @@ from .keyset import KeySet
 from .provision import Provision
 from .wireformat import COMMIT_RECORD, KEYSET_MAX, KEYSET_RECORD, OTP_FLOOR_ENTRY
 
-AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c")
+AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c", "fg_latch.c")
 LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
 DEV_DEFINE = "FG_ALLOW_UNSIGNED_DEV"
 
@@ -60,6 +60,7 @@ typedef struct { uint32_t total_len, abi_id, seq, security_counter, n_nodes, pay
                  device_class; uint16_t version, header_size, n_trees, weight, n_tests, n_blobs;
                  int16_t leaf_min, leaf_max; uint8_t max_depth, n_features, sig_kind, flags, layout, band;
                  } fg_blob_header_t;
+typedef struct { fg_flash_t *flash; uint32_t seq, latched, cause; } fg_latch_t;
 """
 CDEF_FUNCS = """
 fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi, fg_totals_t *totals,
@@ -89,6 +90,13 @@ fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
 fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
 fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash);
+fg_status_t fg_latch_set(fg_latch_t *l, uint32_t cause);
+fg_status_t fg_latch_clear(fg_latch_t *l, const fg_abi_t *abi, const uint8_t sig[64]);
+fg_status_t fg_latch_install(const fg_latch_t *l, fg_ab_t *ab, const uint8_t *image, uint32_t len);
+fg_status_t fg_clinic_confirm(const fg_latch_t *l, fg_ab_t *ab, const uint8_t sig[64]);
+void fg_clinic_message(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, uint8_t msg[56]);
+fg_status_t fg_clinic_verify(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, const uint8_t sig[64]);
 #define FG_AB_MAX_SEGS ...
 #define FG_AB_NO_SLOT ...
 #define FG_AB_STATE_TEST ...
@@ -113,7 +121,7 @@ def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
     ab = firmware_dir() / "ab"
     mono = monocypher_dir()
     module = cffi_module("_fg_ab", c_cdef(CDEF_TYPES + CDEF_FUNCS),
-                         '#include "fg_ab.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
+                         '#include "fg_latch.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
                          [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [runtime_dir(), ab, mono],
                          kind="abslots", what="the C loader",
                          defines=([DEV_DEFINE] if dev else []) + (["FG_WALK_HEAP_ONLY"] if heap_only else []))
@@ -262,6 +270,11 @@ class FlashGeometry:
     def size(self) -> int:
         return (2 + 2 * self.slot_sectors) * self.sector_size
 
+    @property
+    def latch_size(self) -> int:
+        """The persistent latch's own region (``fg_latch.h``): two sectors."""
+        return 2 * self.sector_size
+
 
 class AbDevice:
     """A simulated device: base segments and root key in 'ROM', its provisioning record in its own area,
@@ -271,8 +284,9 @@ class AbDevice:
     :class:`forestgen.update.provision.Provision` or the raw bytes of the provisioning area; None: an
     unprovisioned unit) is read by ``fg_provision_read`` at power-on: the unit's device id, class and
     board key (sig_kind 2); ``dev=True`` runs the loader built with -DFG_ALLOW_UNSIGNED_DEV; ``libs`` =
-    another cffi build holding the same loader (``forestgen.firmware.personalise_c``). The base
-    identity is computed from ``base_segments``."""
+    another cffi build holding the same loader (``forestgen.firmware.personalise_c``). ``base_segments``: the
+    exported model the device starts from (base first); the base identity is its first segment's, as the
+    export's ``NAME_BASE_ID``. The persistent safety latch (``fg_latch.h``) has its own two-sector region."""
 
     def __init__(self, base_segments: Sequence[Any], base_abi: BaseAbi, limits: LoaderLimits = LoaderLimits(),
                  geometry: FlashGeometry = FlashGeometry(), *, public_key: bytes | None = None,
@@ -281,7 +295,7 @@ class AbDevice:
         self.ffi, self.lib = libs if libs is not None else load_lib(dev)
         self.geometry = geometry
         self.n_features = base_abi.n_features
-        self.base_id = base_identity(base_segments, base_abi)
+        self.base_id = base_identity(base_segments[:1], base_abi)  # the validated base's (NAME_BASE_ID)
         self._abi_keep = _CAbi(self.ffi, base_abi, limits, Trust(public_key, self.base_id))
         self._abi = self._abi_keep.c
         area = provision.record() if isinstance(provision, Provision) else bytes(provision or b"")
@@ -310,14 +324,22 @@ class AbDevice:
             self._otp.prog_unit, self._otp.power = 8, self._flash
             self._flash.otp = self._otp
         self._ab = self.ffi.new("fg_ab_t *")
+        self._lmem = self.ffi.new("uint8_t[]", geometry.latch_size)
+        self.ffi.memmove(self._lmem, b"\xff" * geometry.latch_size, geometry.latch_size)
+        self._lflash = self.ffi.new("fg_flash_t *")
+        self._lflash.mem, self._lflash.size = self._lmem, geometry.latch_size
+        self._lflash.sector_size, self._lflash.prog_unit = geometry.sector_size, geometry.prog_unit
+        self._latch = self.ffi.new("fg_latch_t *")
         self._image: Any = None
         self.boot()
 
     # -- power and flash
-    def power_cut_at(self, op: int, tear_bytes: int = 0) -> None:
-        """Cut power during the ``op``-th flash operation from now (1 = the next one)."""
-        self._flash.cut_at = self._flash.ops + op if op > 0 else 0
-        self._flash.tear_bytes = tear_bytes
+    def power_cut_at(self, op: int, tear_bytes: int = 0, latch: bool = False) -> None:
+        """Cut power during the ``op``-th flash operation from now (1 = the next one) of the A/B region, or of
+        the latch's region (``latch``)."""
+        fl = self._lflash if latch else self._flash
+        fl.cut_at = fl.ops + op if op > 0 else 0
+        fl.tear_bytes = tear_bytes
 
     @property
     def flash_ops(self) -> int:
@@ -348,18 +370,60 @@ class AbDevice:
         if content:
             self.ffi.memmove(self._otp_mem, content, len(content))
 
+    def latch_image(self) -> bytes:
+        """The persistent latch's region (two sectors)."""
+        return bytes(self.ffi.buffer(self._lmem, self.geometry.latch_size))
+
+    def restore_latch(self, content: bytes) -> None:
+        self.ffi.memmove(self._lmem, content, self.geometry.latch_size)
+
     # -- firmware calls
     def boot(self) -> Status:
         """Power on (restore power, clear RAM) and run ``fg_ab_boot``."""
         self._flash.dead, self._flash.cut_at = 0, 0
+        self._lflash.dead, self._lflash.cut_at = 0, 0
         self._ab = self.ffi.new("fg_ab_t *")
+        st = Status(self.lib.fg_latch_boot(self._latch, self._lflash))
+        if st != Status.OK:
+            raise VerificationError(f"fg_latch_boot refused the latch region: {st.name}")
         return Status(self.lib.fg_ab_boot(self._ab, self._flash, self.geometry.slot_sectors, self._abi,
                                           self._base, len(self._base)))
 
     def install(self, image: bytes) -> Status:
-        """Install an update image (blobs back to back) and run it as a trial."""
+        """Install an update image (blobs back to back) and run it as a trial: the clinic's path,
+        ``fg_latch_install`` (refused with STATE while the safety latch is set)."""
         self._image = aligned_copy(self.ffi, image)
-        return Status(self.lib.fg_ab_install(self._ab, self.ffi.cast("uint8_t *", self._image), len(image)))
+        return Status(self.lib.fg_latch_install(self._latch, self._ab, self.ffi.cast("uint8_t *", self._image),
+                                                len(image)))
+
+    # -- the persistent safety latch and the clinic's commands (fg_latch.h)
+    def latch(self, cause: int) -> Status:
+        """Persist the safety latch with FG_CAUSE_* bits (what the firmware does when its loop latched)."""
+        return Status(self.lib.fg_latch_set(self._latch, int(cause)))
+
+    @property
+    def latch_state(self) -> dict[str, int]:
+        """The newest latch record: ``latched``, ``cause`` (FG_CAUSE_* bits), ``seq``."""
+        return {"latched": int(self._latch.latched), "cause": int(self._latch.cause), "seq": int(self._latch.seq)}
+
+    def clinic_message(self, kind: int, a: int, b: int) -> bytes:
+        """``fg_clinic_message``: the 56 bytes the clinic signs for a command to this device."""
+        out = self.ffi.new("uint8_t[56]")
+        self.lib.fg_clinic_message(self._abi, int(kind), int(a), int(b), out)
+        return bytes(self.ffi.buffer(out, 56))
+
+    def clear_latch(self, signature: bytes) -> Status:
+        """``fg_latch_clear``: the clinic's signed reset of the newest latch record."""
+        return Status(self.lib.fg_latch_clear(self._latch, self._abi, bytes(signature)))
+
+    def clinic_confirm(self, signature: bytes) -> Status:
+        """``fg_clinic_confirm``: the clinic's signed confirmation of the running trial."""
+        return Status(self.lib.fg_clinic_confirm(self._latch, self._ab, bytes(signature)))
+
+    @property
+    def trial_image(self) -> tuple[int, int]:
+        """(security counter, image CRC) of the running image: what a clinic confirmation names."""
+        return int(self._ab.active.security_counter), int(self._ab.active.image_crc)
 
     def install_racing(self, image: bytes, changed: bytes) -> Status:
         """``install(image)`` while something still writes the caller's buffer (a transport, a DMA): at the

@@ -9,6 +9,7 @@ import pytest
 
 import forestgen
 from forestgen.device import personalise as P
+from forestgen.device.envelope import delta_clamp
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.fixed.fixedpoint import FixedPointForest
 from forestgen.update.abslots import AbDevice, BootKind, c_local_seal, c_validate
@@ -704,6 +705,28 @@ def _single_bank(w, **kw):
     return P.single_bank_config(w["cfg"], w["fp"], **kw)
 
 
+def test_unsafe_configurations_are_refused_in_c_and_python(world):
+    """A deferred install holds the motor at zero: it needs the application's consent (window_request = 1)
+    and a ramp back (release_step >= 1); the do-no-harm bound, the bound check and the confirm mode have
+    their ranges. fg_pers_init and PersonaliseConfig refuse the same configurations."""
+    from forestgen.core.errors import DataError
+    from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.abslots import FlashGeometry
+
+    good = _single_bank(world)
+    assert good.window_request == 1 and good.release_step >= 1
+    CPersonaliser(good, world["fp"].segments[:1], world["abi"], world["table"], UNIT)  # accepted
+    for bad in (dict(window_request=0), dict(release_step=0), dict(delta=-1), dict(delta=2**30), dict(bound_pct=101),
+                dict(confirm_mode=2)):
+        fields = {**good.__dict__, **bad}
+        with pytest.raises(DataError):
+            P.PersonaliseConfig(**fields)
+        c = CPersonaliser(good, world["fp"].segments[:1], world["abi"], world["table"], UNIT,
+                          geometry=FlashGeometry(sector_size=4096, slot_sectors=4))
+        raw = c.ffi.new("fg_pers_config_t *", {**good.c_fields(), **bad})
+        assert c.lib.fg_pers_init(c._p, raw, c.device._ab, c._norm) == Status.STATE, bad
+
+
 def _walk_stop_walk(w):
     return P.walk_stop_walk(w["stream"].X, w["fp"].feature_names)
 
@@ -724,12 +747,13 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
                             geometry=geo)
     walking.lib.fg_pers_request_install(walking._p, 1)  # consent given, but walking never looks still
     flash = walking.device.flash_image()
-    ev, out = walking.run(X)  # the window never comes
+    ev, _ = walking.run(X)  # the window never comes
     assert [e for _, e in ev] == ["deferred"] + ["rejected"] * (len(ev) - 1) and len(ev) >= 4
     assert walking.counters["rejected"]["busy"] == len(ev) - 1 and walking.counters["fitted"] == 0
     assert walking._p.pending == 1 and walking.last_status == Status.BANK
     assert walking.device.flash_ops == 0 and walking.device.flash_image() == flash
-    assert np.array_equal(out, world["fp"].predict_q(X))  # no hold: the motor got the model's command
+    motor = walking.last_run["motor"]
+    assert np.array_equal(motor, world["fp"].predict_q(X))  # no hold: the motor got the model's command
     v = np.abs(X[::10, world["cfg"].hs_feature].astype(int)) <= _single_bank(world).still_vel
     runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], v.astype(int), [0]]))))[::2]
     assert runs.max() * 10 < STILL_SAMPLES  # walking never looks still for long (2014001: at most 2 samples)
@@ -740,7 +764,8 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     assert [e for _, e in ev] == ["deferred"] and ask.device.flash_ops == 0
     ask.lib.fg_pers_request_install(ask._p, 1)
     rest = Xs[n_walk + 1400 :]
-    ev, out = ask.run(rest)
+    ev, _ = ask.run(rest)
+    out = ask.last_run["motor"]  # what reached the motor (the model's output through the bound and the hold)
     k = ev[0][0]
     assert [e for _, e in ev][:1] == ["installed"] and ask._p.held_ticks >= 1 and out[k] == 0
     # into the hold: the standing command (~ -0.01 N·m/kg, more than the step of 10 here) falls to 0 by
@@ -756,20 +781,23 @@ def test_single_bank_install_waits_for_the_window_and_never_comes_without_it(wor
     after = FixedPointForest.from_words([world["fp"].segments[0], py.log[0]["segment"]],
                                         world["abi"].input_frac_bits, world["abi"].leaf_frac_bits).predict_q(rest)
     step = ask.cfg.release_step
+    after = delta_clamp(after, world["fp"].predict_q(rest), ask.cfg.delta)  # through the do-no-harm bound
     ramp = np.flatnonzero(out[k + 1 :] == after[k + 1 :])[0]
     assert ramp > 1 and np.abs(np.diff(out[k : k + 2 + ramp])).max() <= step and ask._p.ramping == 0
     j = ev[1][0] + 1  # (until the stop's cycle, of the fast band by its length, switches the speed-aware view)
     assert ramp < 50 and np.array_equal(out[k + 1 + ramp : j], after[k + 1 + ramp : j])
     # power cut during the window's install: the pending cycle lived in RAM, the half-written slot has no
     # record, the loader boots what ran before (the base)
-    probe = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
-                          world["table"], UNIT, geometry=geo)  # (standstill alone opens the window here)
+    probe = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], UNIT,
+                          geometry=geo)
+    probe.lib.fg_pers_request_install(probe._p, 1)  # consent given up front: the standstill opens the window
     ev, _ = probe.run(Xs)
     k = [t for t, e in ev if e == "installed"][0]
     n_ops = probe.device.flash_ops
     for cut in (1, n_ops // 2, n_ops - 5):
-        c = CPersonaliser(_single_bank(world, window_request=0), world["fp"].segments[:1], world["abi"],
-                          world["table"], UNIT, geometry=geo)
+        c = CPersonaliser(_single_bank(world), world["fp"].segments[:1], world["abi"], world["table"], UNIT,
+                          geometry=geo)
+        c.lib.fg_pers_request_install(c._p, 1)
         c.run(Xs[:k])
         c.device.power_cut_at(cut)
         c.run(Xs[k : k + 1])
@@ -896,7 +924,7 @@ def test_clinic_segments_are_carried_into_local_images_resealed(world):
                                 key=key, tests_x=tx, tests_y=two.predict_q(tx), tables=two.tables[1],
                                 device_id=UNIT.device_id)
     assert clinic[HEADER_OFFSETS["sig_kind"]] == SIG_ED25519 and clinic[HEADER_OFFSETS["layout"]] == 1
-    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 1000})  # judge the carry, not the fit
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "worse_pct": 1000, "bound_pct": 100})  # the carry, not the fit
     py = P.Personaliser(cfg, fp.segments[:1], abi, world["table"], UNIT)
     py.install_clinic(clinic, key.public_key)
     c = CPersonaliser(cfg, fp.segments[:1], abi, world["table"], UNIT, public_key=key.public_key)
@@ -1042,3 +1070,61 @@ def test_an_unprovisioned_unit_neither_fits_nor_seals(world):
     broken = broken[:20] + bytes([broken[20] ^ 1]) + broken[21:]  # one bit of the device id, CRC not fixed
     with pytest.raises(ToolchainError, match="PROVISION"):
         CPersonaliser(world["cfg"], world["fp"].segments[:1], world["abi"], world["table"], broken)
+
+
+# ------------------------------------------------------------------------------ latch, clinic confirmation
+
+
+def test_a_latched_device_neither_fits_nor_installs_and_rolls_a_trial_back(world):
+    """The loop's fallback latched (envelope or sensor, also restored at boot): a running trial is rolled back
+    at once and every later cycle is taken unused (LATCHED), nothing is fitted or installed; C == Python."""
+    X = world["stream"].X
+    fb = np.zeros(X.shape[0], np.uint8)
+    fb[2500:] = 1  # latched during the first trial
+    py, c, ev_py, ev_c, _ = _both(world, X, fallback=fb)
+    _same(py, c, ev_py, ev_c)
+    names = [e for _, e in ev_c]
+    assert names[0] == "installed" and ev_c[1] == (2500, "rolled_back") and set(names[2:]) == {"latched"}
+    assert c.counters["installed"] == 1 and c._p.latched == py.latched == len(names) - 2 >= 2
+    assert c.device.state["slot"] == -1  # back on the base
+    fb[:] = 1  # latched from the first tick (a persisted latch): nothing ever fitted
+    py, c, ev_py, ev_c, _ = _both(world, X, fallback=fb)
+    _same(py, c, ev_py, ev_c)
+    assert {e for _, e in ev_c} == {"latched"} and c.counters["fitted"] == 0 and c.device.flash_ops == 0
+
+
+def test_clinic_mode_waits_for_the_clinics_signed_confirmation(world):
+    """confirm_mode clinic: the judged trial keeps running as a trial (AWAITING) and is confirmed only by the
+    clinic's Ed25519 signature over this device, base and trial image (counter, CRC); an unsigned, a
+    foreign or a stale confirmation is refused; a reboot before it rolls the trial back (TEST record)."""
+    from forestgen.firmware.personalise_c import CPersonaliser
+    from forestgen.update.blob import local_key_id
+    from forestgen.update.clinic import CONFIRM_TRIAL, sign_command
+    from forestgen.update.signing import SigningKey
+
+    clinic, other = SigningKey.from_seed(bytes(range(1, 33))), SigningKey.from_seed(bytes(range(2, 34)))
+    cfg = P.PersonaliseConfig(**{**world["cfg"].__dict__, "confirm_mode": 1})
+    X = world["stream"].X
+    py = P.Personaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT)
+    ev_py = P.run_stream(py, X)
+    c = CPersonaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT, public_key=clinic.public_key)
+    ev_c, _ = c.run(X)
+    _same(py, c, ev_py, ev_c)
+    assert [e for _, e in ev_c][:4] == ["installed", "good", "good", "awaiting"] and c.counters["confirmed"] == 0
+    assert c.device.state["trial"] == 1 and c._p.awaiting == 1 and py.awaiting
+    counter, crc = c.device.trial_image
+
+    def sign(key, a=counter, b=crc):
+        return sign_command(key, c.device.base_id, local_key_id(KEY), CONFIRM_TRIAL, a, b)
+
+    assert crc == __import__("zlib").crc32(c.blobs[-1]) and counter == py.ab.trial_counter
+    for bad in (sign(other), sign(clinic, a=counter - 1), sign(clinic, b=crc ^ 1), bytes(64)):
+        assert c.clinic_confirm(bad) == Status.SIGNATURE and not py.clinic_confirm(bad, clinic.public_key)
+    assert c.clinic_confirm(sign(clinic)) == Status.OK and py.clinic_confirm(sign(clinic), clinic.public_key)
+    assert c.counters == py.counters and c.counters["confirmed"] == 1 and c.device.state["trial"] == 0
+    assert c.clinic_confirm(sign(clinic)) == Status.STATE  # nothing awaits any more
+    assert c.device.boot() == Status.OK and c.device.state["boot"] == BootKind.CONFIRMED
+    waiting = CPersonaliser(cfg, world["fp"].segments[:1], world["abi"], world["table"], UNIT,
+                            public_key=clinic.public_key)
+    waiting.run(X)
+    assert waiting.device.boot() == Status.OK and waiting.device.state["slot"] == -1  # the reboot rolled it back

@@ -325,3 +325,65 @@ def test_what_is_written_is_what_was_verified(model):
     assert max(r["seq"] for r in dev.records()) == 2  # no TEST record for the slot
     assert dev.boot() == S.OK and dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1", 50)
     assert dev.install_racing(good, good) == S.OK and runs(dev, model, "u12", 50)  # an unchanged buffer installs
+
+
+# ------------------------------------------------ the persistent safety latch and the clinic's commands
+
+
+def _reset(dev: AbDevice, key=KEY, seq=None, cause=None) -> bytes:
+    from forestgen.update.clinic import RESET_LATCH, sign_command
+
+    st = dev.latch_state
+    return sign_command(key, dev.base_id, dev.clinic_message(RESET_LATCH, 0, 0)[40:48], RESET_LATCH,
+                        st["seq"] if seq is None else seq, st["cause"] if cause is None else cause)
+
+
+def test_latch_survives_reboots_and_refuses_installs_until_the_clinics_signed_reset(model):
+    """fg_latch: a latched device (the loop's fallback persisted) stays latched across reboots and refuses
+    installs (STATE) until the clinic's reset, signed with its key over this device's base, key id and
+    the latch record (seq, cause): another key, another record or a replayed reset are refused."""
+    from forestgen.device.plausibility import CAUSE_RANGE, CAUSE_STUCK
+    from forestgen.update.blob import local_key_id
+    from forestgen.update.clinic import RESET_LATCH, clinic_message
+
+    board = seeds.test_unit().board_key
+    dev = device(model)
+    assert dev.latch_state == {"latched": 0, "cause": 0, "seq": 0}
+    assert dev.clinic_message(RESET_LATCH, 7, 9) == clinic_message(dev.base_id, local_key_id(board), RESET_LATCH, 7, 9)
+    assert dev.latch(CAUSE_STUCK) == S.OK and dev.latch(CAUSE_STUCK) == S.OK  # the second writes nothing
+    assert dev.latch_state == {"latched": 1, "cause": CAUSE_STUCK, "seq": 1}
+    assert dev.latch(CAUSE_RANGE) == S.OK and dev.latch_state["cause"] == CAUSE_STUCK | CAUSE_RANGE
+    ops = dev.flash_ops
+    assert dev.boot() == S.OK and dev.latch_state["latched"] == 1 and dev.flash_ops == ops  # boot never writes
+    assert dev.install(model["u1"]) == S.STATE and dev.state["slot"] == -1  # a latched device installs nothing
+    from forestgen.update.signing import SigningKey
+
+    other = SigningKey.from_seed(bytes(range(7, 39)))
+    old = _reset(dev, seq=1, cause=CAUSE_STUCK)  # names the earlier record
+    assert dev.clear_latch(_reset(dev, key=other)) == S.SIGNATURE and dev.clear_latch(old) == S.SIGNATURE
+    good = _reset(dev)
+    assert dev.clear_latch(good) == S.OK and dev.latch_state["latched"] == 0
+    assert dev.clear_latch(good) == S.STATE  # nothing latched any more
+    assert dev.boot() == S.OK and dev.latch_state["latched"] == 0 and dev.install(model["u1"]) == S.OK
+    assert dev.latch(CAUSE_RANGE) == S.OK and dev.clear_latch(good) == S.SIGNATURE  # a replayed reset: a new record
+    other_dev = device(model, provision=seeds.other_unit())
+    assert other_dev.latch(CAUSE_RANGE) == S.OK and other_dev.clear_latch(_reset(dev)) == S.SIGNATURE
+    without_key = AbDevice(model["fp"].segments[:1], model["abi"], provision=seeds.test_unit())
+    assert without_key.latch(CAUSE_RANGE) == S.OK and without_key.clear_latch(_reset(without_key)) == S.KEY
+
+
+def test_latch_records_compact_and_a_torn_record_keeps_the_previous_state(model):
+    """Many latch / reset cycles fill a sector (32 records of 32 bytes in 1 KiB): the log moves to the other
+    sector and the state after every reboot is the newest record's; a power cut during the append leaves
+    the previous state."""
+    from forestgen.device.plausibility import CAUSE_RATE
+
+    dev = device(model)
+    for k in range(45):
+        assert dev.latch(CAUSE_RATE) == S.OK and dev.clear_latch(_reset(dev)) == S.OK, k
+        assert dev.boot() == S.OK and dev.latch_state["latched"] == 0 and dev.latch_state["seq"] == 2 * k + 2
+    for tear in (0, 16, 31):
+        dev.power_cut_at(1, tear, latch=True)
+        st = dev.latch(CAUSE_RATE)
+        assert st == S.FLASH and dev.boot() == S.OK and dev.latch_state["latched"] == 0, tear
+    assert dev.latch(CAUSE_RATE) == S.OK and dev.boot() == S.OK and dev.latch_state["latched"] == 1
