@@ -192,3 +192,41 @@ def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_worl
     need("qemu-system-arm")
     q = _pers_run(pers_world, tmp_path, in_isr=True)
     assert q.counters["installed"] == 1 and q.late >= 1
+
+
+@pytest.mark.parametrize("clinic", [False, True], ids=["base", "base+clinic"])
+def test_qemu_personalising_firmware_starts_from_exactly_the_exported_model(pers_world, tmp_path, clinic):
+    """One model per export: the personalising firmware boots the A/B layer with every segment of the export
+    (FG_MODEL_SEGMENTS, FG_MODEL_N_SEGMENTS), so until the first install the tick runs exactly the exported
+    model - with a clinic segment in the export too - and the command is the Python reference's (the
+    do-no-harm bound around the base segment, range, slew)."""
+    from forestgen.codegen.export import export_forest
+    from forestgen.device import personalise as P
+    from forestgen.device.envelope import TorqueEnvelope, envelope_reference
+    from forestgen.device.features import DeviceFeatureConfig
+    from forestgen.firmware.personalise_qemu import qemu_personalise
+    from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.update.blob import BaseAbi
+
+    need("qemu-system-arm")
+    w, fp = pers_world, pers_world["fp"]
+    s = w["stream"]
+    if clinic:  # a clinic's update of the base, fitted on another subject's cycle, compiled into the export
+        other = P.walking_stream("2014004", DeviceFeatureConfig.from_forest(fp), repeats=1)
+        rows = P.resample_q(other.X[other.heel_strikes[0] : other.heel_strikes[1] : 10])
+        seg = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_KEY).fit(
+            rows, w["table"][0], 7)
+        fp = FixedPointForest.from_words([fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits,
+                                         feature_names=fp.feature_names)
+    d = tmp_path / "export"
+    export_forest(fp, d, "pm")
+    q = qemu_personalise(d, "pm", s.raw, int(round(s.mass_kg * 1000)), tmp_path / "run", w["cfg"], w["table"], PERS_KEY)
+    tr, X = q.trace, s.X
+    k = q.events[0][0] - 1  # the first install publishes its view after this step
+    assert q.events[0][1] == "installed" and k > 1000 and q.late == 0
+    np.testing.assert_array_equal(tr.model_output[:k], fp.predict_q(X[:k]))
+    env = TorqueEnvelope.from_manifest(__import__("json").loads((d / "pm.json").read_text()), 1000)
+    ref = envelope_reference(env, fp.predict_q_base(X[:k]), fp.predict_q(X[:k]))
+    np.testing.assert_array_equal(tr.torque[:k], ref.command)
+    if clinic:  # the clinic segment did change the model, and the bound held it near the base
+        assert not np.array_equal(fp.predict_q(X[:k]), fp.predict_q_base(X[:k])) and ref.delta_clips >= 0
