@@ -13,7 +13,8 @@
  * With -DFG_FIRMWARE_PERSONALISE the task's report goes to "fg_fwp.bin" before that file:
  *   late ticks, longest tick (SysTick counts), reload, the fg_pers_t counters (cycles, rejected[6],
  *   skipped, fitted, installed, confirmed, rolled_back, failed), last_status, n_events, with
- *   -DFG_FIRMWARE_PERS_PROFILE the SysTick counts spent in fg_firmware_pers_tick (sum, max), the events
+ *   -DFG_FIRMWARE_PERS_PROFILE the SysTick counts spent in fg_firmware_pers_tick (sum, max), the ticks that
+ *   did not feed the watchdog, three words 0, the events
  *   (steps << 8 | event, FG_FIRMWARE_PERS_MAX_EVENTS words), the active image's bytes, the image.
  */
 #include <stdint.h>
@@ -43,9 +44,9 @@ int32_t fg_control_update_predict(const void *ctx, const int16_t *x, int32_t *ba
 static void fg_replay_finish(uint32_t code) __attribute__((noreturn));
 
 #ifdef FG_FIRMWARE_PERSONALISE
-#define FG_FWP_HEAD 20u
+#define FG_FWP_HEAD 24u
 #define FG_FWP_WORDS (FG_FWP_HEAD + FG_FIRMWARE_PERS_MAX_EVENTS + 1u + 2u * FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u)
-extern volatile uint32_t fg_firmware_late, fg_firmware_tick_max; /* fg_firmware_main.c */
+extern volatile uint32_t fg_firmware_late, fg_firmware_tick_max, fg_firmware_unfed; /* fg_firmware_main.c */
 #ifdef FG_FIRMWARE_PERS_PROFILE
 extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
 #endif
@@ -81,6 +82,10 @@ static uint32_t fg_replay_pers_report(void)
     fg_fwp_out[18] = 0u;
     fg_fwp_out[19] = 0u;
 #endif
+    fg_fwp_out[20] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
+    fg_fwp_out[21] = 0u;
+    fg_fwp_out[22] = 0u;
+    fg_fwp_out[23] = 0u;
     for (i = 0u; i < n_ev; ++i) {
         fg_fwp_out[FG_FWP_HEAD + i] = log[i];
     }

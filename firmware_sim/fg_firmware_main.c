@@ -18,7 +18,8 @@
  * features, fg_pers_output as the last stage before fg_board_write_torque, watchdog feed - and the
  * background loop runs fg_firmware_pers_idle (fg_pers_step: gates, fit, install; hundreds of ticks long,
  * preempted by every tick), sleeping when it has nothing to do. A tick that ends with the next one
- * already pending is counted in fg_firmware_late. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
+ * already pending is counted in fg_firmware_late. The tick feeds the watchdog only while the background
+ * loop keeps checking in (fg_firmware_pers_alive): a hung fit stops the feeds and the watchdog resets. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
  * instead: the negative control of tests/firmware/test_qemu.py, never a product build.)
  * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable are
  * required (fg_board.h): there are no weak defaults, a missing one is a link error.
@@ -53,6 +54,8 @@ extern volatile uint32_t fg_firmware_late; /* ticks that ended after the next on
 volatile uint32_t fg_firmware_late;
 extern volatile uint32_t fg_firmware_tick_max; /* longest tick: SysTick counts from its firing to its end */
 volatile uint32_t fg_firmware_tick_max;
+extern volatile uint32_t fg_firmware_unfed; /* ticks that did not feed the watchdog: the background was quiet */
+volatile uint32_t fg_firmware_unfed;
 static uint32_t fg_firmware_mass_q16;
 #ifdef FG_FIRMWARE_PERS_PROFILE
 extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max; /* SysTick counts in fg_firmware_pers_tick */
@@ -81,7 +84,11 @@ void SysTick_Handler(void)
 #endif
         fg_board_watchdog_window(fg_firmware_pers_task()->hold_ack);
         fg_board_write_torque(fg_torque_nm(cmd, fg_firmware_mass_q16));
-        fg_board_watchdog_feed();
+        if (fg_firmware_pers_alive() != 0u) {
+            fg_board_watchdog_feed(); /* only while the background task keeps checking in */
+        } else {
+            fg_firmware_unfed = fg_firmware_unfed + 1u;
+        }
     }
 #ifdef FG_FIRMWARE_PERS_IN_ISR
     (void)fg_firmware_pers_idle(); /* the negative control: the task inside the tick */

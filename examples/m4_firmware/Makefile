@@ -21,7 +21,8 @@
 #            key, task configuration, base identity; its folder holds fg_normative.h), MONO_DIR=/abs
 #            (Monocypher 4.0.3: python3 -m forestgen.core.vendor). PERS_IN_ISR=1: the negative control
 #            of the tests (the task inside the tick; never a product build); PERS_PROFILE=1: time
-#            the sampler + output stage per tick (SysTick counts).
+#            the sampler + output stage per tick (SysTick counts); PERS_CHECKIN=N: the ticks the
+#            background loop may go without checking in before the tick stops feeding the watchdog.
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
@@ -110,6 +111,9 @@ ifeq ($(PERSONALISE),1)
   endif
   ifeq ($(PERS_PROFILE),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_PROFILE
+  endif
+  ifneq ($(PERS_CHECKIN),)
+    PERS_FLAGS += -DFG_FIRMWARE_PERS_CHECKIN_TICKS=$(PERS_CHECKIN)u
   endif
   PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
                $(FG_DIR)/ab/fg_flash_sim.c $(FG_DIR)/ab/fg_latch.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c \

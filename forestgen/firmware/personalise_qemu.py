@@ -204,7 +204,7 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
                            fl[4] * SYSTICK_NS, fl[5], fl[6], *fl[7:18])
 
 
-PERS_HEAD, PERS_MAX_EVENTS = 20, 32  # fg_board_replay.c's report "fg_fwp.bin" (FG_FIRMWARE_PERSONALISE)
+PERS_HEAD, PERS_MAX_EVENTS = 24, 32  # fg_board_replay.c's report "fg_fwp.bin" (FG_FIRMWARE_PERSONALISE)
 
 
 @dataclass(frozen=True)
@@ -220,15 +220,18 @@ class QemuPersonalisingTrace:
     events: list[tuple[int, str]]  # (control steps when fg_pers_step returned, event)
     image: bytes  # the A/B layer's active image at the end (b"" when the base runs)
     stage_counts: tuple[int, int] = (0, 0)  # profile: SysTick counts in the sampler + output stage (sum, max)
+    unfed: int = 0  # ticks that did not feed the watchdog (the background loop had not checked in)
 
 
 def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
                      cfg: Any, table: np.ndarray, unit: Provision, in_isr: bool = False, profile: bool = False,
-                     compiler: str = "gcc", timeout_s: float = 120.0) -> QemuPersonalisingTrace:
+                     compiler: str = "gcc", timeout_s: float = 120.0, checkin_ticks: int | None = None
+                     ) -> QemuPersonalisingTrace:
     """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
     recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
     ISR, ``fg_pers_step`` in the background loop (``in_isr``: inside the tick, the negative control;
-    ``profile``: time the sampler + output stage).
+    ``profile``: time the sampler + output stage; ``checkin_ticks``: FG_FIRMWARE_PERS_CHECKIN_TICKS, the
+    watchdog's check-in window of the background loop).
     ``cfg``: a :class:`forestgen.device.personalise.PersonaliseConfig`; the base is the export's first segment."""
     work = Path(work)
     fp = load_export(Path(export_dir), name)
@@ -240,7 +243,8 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
                       np.zeros((1, fp.n_features), np.int16), 1, clinic_key=bytes.fromhex(trusted) if trusted else None)
     elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
                         MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
-                        PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))
+                        PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)),
+                        **({} if checkin_ticks is None else {"PERS_CHECKIN": int(checkin_ticks)}))
     for f in ("fg_replay.bin", "fg_fwp.bin"):
         (work / f).unlink(missing_ok=True)
     code = run_qemu(elf, work, timeout_s)
@@ -260,4 +264,4 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     events = [(v >> 8, EVENTS[v & 0xFF]) for v in w[PERS_HEAD : PERS_HEAD + w[17]]]
     o = PERS_HEAD + PERS_MAX_EVENTS
     image = np.asarray(w[o + 1 :], "<u4").tobytes()[: w[o]]
-    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]))
+    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]), w[20])

@@ -147,12 +147,12 @@ def pers_world(tmp_path_factory):
     return {"fp": fp, "dir": d, "table": table, "cfg": P.default_config(fp, X_ref), "stream": stream}
 
 
-def _pers_run(w, work, in_isr=False):
+def _pers_run(w, work, in_isr=False, raw=None, **kw):
     from forestgen.firmware.personalise_qemu import qemu_personalise
 
     s = w["stream"]
-    return qemu_personalise(w["dir"], "pm", s.raw, int(round(s.mass_kg * 1000)), work, w["cfg"], w["table"], PERS_UNIT,
-                            in_isr=in_isr)
+    return qemu_personalise(w["dir"], "pm", s.raw if raw is None else raw, int(round(s.mass_kg * 1000)), work,
+                            w["cfg"], w["table"], PERS_UNIT, in_isr=in_isr, **kw)
 
 
 def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(pers_world, tmp_path):
@@ -184,6 +184,7 @@ def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(per
     assert np.array_equal(tr.model_output[k_conf:], after.predict_q(X[k_conf:]))
     assert not np.array_equal(tr.model_output[k_conf:], fp.predict_q(X[k_conf:]))
     assert tr.stats["fallback"] == 0 and np.array_equal(tr.torque_nm != 0, tr.torque != 0)
+    assert q.unfed == 0  # the background kept checking in
 
 
 def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_world, tmp_path):
@@ -214,13 +215,13 @@ def test_qemu_personalising_firmware_starts_from_exactly_the_exported_model(pers
     if clinic:  # a clinic's update of the base, fitted on another subject's cycle, compiled into the export
         other = P.walking_stream("2014004", DeviceFeatureConfig.from_forest(fp), repeats=1)
         rows = P.resample_q(other.X[other.heel_strikes[0] : other.heel_strikes[1] : 10])
-        seg = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_KEY).fit(
+        seg = P.Personaliser(w["cfg"], fp.segments[:1], BaseAbi.from_forest(fp), w["table"], PERS_UNIT).fit(
             rows, w["table"][0], 7)
         fp = FixedPointForest.from_words([fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits,
                                          feature_names=fp.feature_names)
     d = tmp_path / "export"
     export_forest(fp, d, "pm")
-    q = qemu_personalise(d, "pm", s.raw, int(round(s.mass_kg * 1000)), tmp_path / "run", w["cfg"], w["table"], PERS_KEY)
+    q = qemu_personalise(d, "pm", s.raw, int(round(s.mass_kg * 1000)), tmp_path / "run", w["cfg"], w["table"], PERS_UNIT)
     tr, X = q.trace, s.X
     k = q.events[0][0] - 1  # the first install publishes its view after this step
     assert q.events[0][1] == "installed" and k > 1000 and q.late == 0
@@ -230,3 +231,17 @@ def test_qemu_personalising_firmware_starts_from_exactly_the_exported_model(pers
     np.testing.assert_array_equal(tr.torque[:k], ref.command)
     if clinic:  # the clinic segment did change the model, and the bound held it near the base
         assert not np.array_equal(fp.predict_q(X[:k]), fp.predict_q_base(X[:k])) and ref.delta_clips >= 0
+
+
+def test_qemu_the_tick_feeds_the_watchdog_only_while_the_background_checks_in(pers_world, tmp_path):
+    """With a check-in window of one tick, the ticks that run while the background loop is inside its long
+    fg_pers_step (the fit and install) do not feed the watchdog; the feeds resume when it checks in again
+    (the default window, 8 000 ticks, is longer than any step: 0 unfed ticks in the test above)."""
+    from dataclasses import replace
+
+    need("qemu-system-arm")
+    w = dict(pers_world, cfg=replace(pers_world["cfg"], n_trees=30))  # an install of several ticks
+    q = _pers_run(w, tmp_path, checkin_ticks=1)
+    assert q.counters["installed"] == 1 and q.late == 0
+    assert 0 < q.unfed < len(pers_world["stream"].raw) // 10
+
