@@ -14,7 +14,7 @@
  *   late ticks, longest tick (SysTick counts), reload, the fg_pers_t counters (cycles, rejected[6],
  *   skipped, fitted, installed, confirmed, rolled_back, failed), last_status, n_events, with
  *   -DFG_FIRMWARE_PERS_PROFILE the SysTick counts spent in fg_firmware_pers_tick (sum, max), the ticks that
- *   did not feed the watchdog, three words 0, the events
+ *   did not feed the watchdog, the persistent latch (latched, cause), the task's latched cycles, the events
  *   (steps << 8 | event, FG_FIRMWARE_PERS_MAX_EVENTS words), the active image's bytes, the image.
  */
 #include <stdint.h>
@@ -83,9 +83,9 @@ static uint32_t fg_replay_pers_report(void)
     fg_fwp_out[19] = 0u;
 #endif
     fg_fwp_out[20] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
-    fg_fwp_out[21] = 0u;
-    fg_fwp_out[22] = 0u;
-    fg_fwp_out[23] = 0u;
+    fg_fwp_out[21] = fg_firmware_pers_latch()->latched; /* the persistent latch */
+    fg_fwp_out[22] = fg_firmware_pers_latch()->cause;
+    fg_fwp_out[23] = t->latched; /* cycles the task left unused while latched */
     for (i = 0u; i < n_ev; ++i) {
         fg_fwp_out[FG_FWP_HEAD + i] = log[i];
     }

@@ -221,6 +221,8 @@ class QemuPersonalisingTrace:
     image: bytes  # the A/B layer's active image at the end (b"" when the base runs)
     stage_counts: tuple[int, int] = (0, 0)  # profile: SysTick counts in the sampler + output stage (sum, max)
     unfed: int = 0  # ticks that did not feed the watchdog (the background loop had not checked in)
+    latch: tuple[int, int] = (0, 0)  # the persistent latch at the end: (latched, FG_CAUSE_* bits)
+    latched_cycles: int = 0  # cycles the task left unused while the loop was latched
 
 
 def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
@@ -264,4 +266,5 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     events = [(v >> 8, EVENTS[v & 0xFF]) for v in w[PERS_HEAD : PERS_HEAD + w[17]]]
     o = PERS_HEAD + PERS_MAX_EVENTS
     image = np.asarray(w[o + 1 :], "<u4").tobytes()[: w[o]]
-    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]), w[20])
+    return QemuPersonalisingTrace(trace, w[0], w[1], w[2], counters, w[16], events, image, (w[18], w[19]), w[20],
+                                  (w[21], w[22]), w[23])

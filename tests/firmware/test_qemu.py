@@ -184,7 +184,7 @@ def test_qemu_personalising_firmware_installs_and_confirms_with_no_late_tick(per
     assert np.array_equal(tr.model_output[k_conf:], after.predict_q(X[k_conf:]))
     assert not np.array_equal(tr.model_output[k_conf:], fp.predict_q(X[k_conf:]))
     assert tr.stats["fallback"] == 0 and np.array_equal(tr.torque_nm != 0, tr.torque != 0)
-    assert q.unfed == 0  # the background kept checking in
+    assert q.unfed == 0 and q.latch == (0, 0)  # the background kept checking in; nothing latched
 
 
 def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_world, tmp_path):
@@ -245,3 +245,32 @@ def test_qemu_the_tick_feeds_the_watchdog_only_while_the_background_checks_in(pe
     assert q.counters["installed"] == 1 and q.late == 0
     assert 0 < q.unfed < len(pers_world["stream"].raw) // 10
 
+
+def test_qemu_a_stuck_sensor_latches_the_safe_model_persists_it_and_stops_personalisation(pers_world, tmp_path):
+    """A sensor channel freezes at a plausible value while the others move (before the first install): the
+    loop flags it stuck after stuck_ticks, drives the command to 0 while it lasts, latches the fallback (the
+    base segment) - persisted in the latch record by the background loop - and the task uses no later cycle:
+    nothing is fitted or installed. The commands are the Python reference's at every tick."""
+    from forestgen.device.envelope import TorqueEnvelope, envelope_reference
+    from forestgen.device.plausibility import CAUSE_RATE, CAUSE_STUCK, default_plausibility, plausibility_reference
+    from forestgen.device.features import DeviceFeatureConfig
+
+    need("qemu-system-arm")
+    w, fp = pers_world, pers_world["fp"]
+    raw = w["stream"].raw.copy()
+    raw[500:900, 2] = raw[500, 2]
+    q = _pers_run(w, tmp_path, raw=raw)
+    cfg = DeviceFeatureConfig.from_forest(fp)
+    pl = plausibility_reference(default_plausibility(cfg.channels), raw)
+    assert pl.stuck_faults == 400 - default_plausibility(cfg.channels).stuck_ticks and pl.fault_channels == 0b100
+    tr, X = q.trace, w["stream"].X
+    assert tr.stats["stuck_faults"] == pl.stuck_faults and tr.stats["fallback_cause"] == CAUSE_STUCK | CAUSE_RATE
+    assert q.latch == (1, CAUSE_STUCK | CAUSE_RATE)  # persisted by the background loop
+    assert q.counters["installed"] == 0 and q.counters["fitted"] == 0 and q.latched_cycles >= 3
+    env = TorqueEnvelope.from_manifest(__import__("json").loads((w["dir"] / "pm.json").read_text()), 1000)
+    from forestgen.device.features import device_features
+
+    Xr = device_features(cfg, raw)
+    ref = envelope_reference(env, fp.predict_q_base(Xr), fp.predict_q(Xr), causes=pl.causes)
+    np.testing.assert_array_equal(tr.torque, ref.command)
+    assert np.all(tr.torque[850:900] == 0) and tr.stats["fallback_step"] == int(np.flatnonzero(pl.causes)[0]) + 1
