@@ -46,10 +46,6 @@ static void fg_replay_finish(uint32_t code) __attribute__((noreturn));
 #ifdef FG_FIRMWARE_PERSONALISE
 #define FG_FWP_HEAD 24u
 #define FG_FWP_WORDS (FG_FWP_HEAD + FG_FIRMWARE_PERS_MAX_EVENTS + 1u + 2u * FG_FIRMWARE_PERS_SLOT_SECTORS * FG_FIRMWARE_PERS_SECTOR / 4u)
-extern volatile uint32_t fg_firmware_late, fg_firmware_tick_max, fg_firmware_unfed; /* fg_firmware_main.c */
-#ifdef FG_FIRMWARE_PERS_PROFILE
-extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
-#endif
 static uint32_t fg_fwp_out[FG_FWP_WORDS];
 
 static uint32_t fg_replay_pers_report(void)

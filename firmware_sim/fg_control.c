@@ -62,7 +62,7 @@ static int32_t fg_envelope_ok(const fg_envelope_t *env)
 static int32_t fg_plausibility_ok(const fg_plausibility_t *pl)
 {
     uint32_t c;
-    int32_t ok = (pl->stuck_ticks >= 2u) ? 1 : 0;
+    int32_t ok = (pl->stuck_ticks >= 2u) ? (int32_t)1 : (int32_t)0;
     for (c = 0u; c < FG_FEATURES_N_CHANNELS; ++c) {
         if (pl->raw_min[c] > pl->raw_max[c] || pl->rate_max[c] == 0u) {
             ok = 0;
@@ -273,7 +273,7 @@ static void fg_watchdog_step(uint32_t out_of_range)
 int32_t fg_control_step(const int16_t *raw)
 {
     const int32_t prev = fg_ctl_torque;
-    const uint32_t first = (fg_ctl_stats.steps == 0u) ? 1u : 0u;
+    const uint32_t first = (fg_ctl_stats.steps == 0u) ? (uint32_t)1u : (uint32_t)0u;
     uint32_t update, implausible, out_of_range = 0u;
     int32_t y;
     int32_t b = 0;
@@ -295,7 +295,7 @@ int32_t fg_control_step(const int16_t *raw)
     }
     fg_ctl_stats.model_output = y;
     fg_ctl_stats.base_output = b;
-    fg_ctl_stats.implausible = (implausible != 0u) ? 1u : 0u;
+    fg_ctl_stats.implausible = (implausible != 0u) ? (uint32_t)1u : (uint32_t)0u;
     /* |b| <= 2^15 (a leaf value) and delta <= 2^30 - 1: b +- delta fits in int32 */
     c = y;
     if (c > b + fg_ctl_env.delta) {

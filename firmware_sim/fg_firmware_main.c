@@ -50,15 +50,11 @@ void fg_firmware_safe_stop(void) __attribute__((noreturn));
 #ifdef FG_FIRMWARE_PERSONALISE
 #define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
 #define FG_ICSR_PENDSTSET (1u << 26)
-extern volatile uint32_t fg_firmware_late; /* ticks that ended after the next one was due */
-volatile uint32_t fg_firmware_late;
-extern volatile uint32_t fg_firmware_tick_max; /* longest tick: SysTick counts from its firing to its end */
+volatile uint32_t fg_firmware_late; /* the tick's report: fg_firmware_pers.h */
 volatile uint32_t fg_firmware_tick_max;
-extern volatile uint32_t fg_firmware_unfed; /* ticks that did not feed the watchdog: the background was quiet */
 volatile uint32_t fg_firmware_unfed;
 static uint32_t fg_firmware_mass_q16;
 #ifdef FG_FIRMWARE_PERS_PROFILE
-extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max; /* SysTick counts in fg_firmware_pers_tick */
 volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
 #endif
 

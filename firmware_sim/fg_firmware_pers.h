@@ -77,6 +77,16 @@ const fg_pers_t *fg_firmware_pers_task(void);
 const fg_ab_t *fg_firmware_pers_ab(void);
 uint32_t fg_firmware_pers_events(const uint32_t **log);
 
+/* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
+ * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the
+ * background was quiet); with FG_FIRMWARE_PERS_PROFILE the SysTick counts in fg_firmware_pers_tick. */
+extern volatile uint32_t fg_firmware_late;
+extern volatile uint32_t fg_firmware_tick_max;
+extern volatile uint32_t fg_firmware_unfed;
+#ifdef FG_FIRMWARE_PERS_PROFILE
+extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
+#endif
+
 #ifdef FG_FIRMWARE_PERS_RIG
 /* Board hook with a rig's torque channel: the measured torque of this tick in the leaf Q format, or
  * FG_PERS_TAU_NONE. */

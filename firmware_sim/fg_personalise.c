@@ -3,7 +3,10 @@
 
 #include "fg_personalise.h"
 
-#define FG_PERS_D (FG_PERS_ROWS - 1u)
+#define FG_PERS_D 199u /* FG_PERS_ROWS - 1: the resampling's intervals */
+#if FG_PERS_D + 1u != FG_PERS_ROWS
+#error "FG_PERS_D must be FG_PERS_ROWS - 1"
+#endif
 
 static void fg__pers_le16(uint8_t *p, uint32_t v)
 {
@@ -164,7 +167,7 @@ int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
         if (p->hold_ack != 0u || fg__pers_window_open(p) != 0u) {
             p->hold_ack = 1u; /* held at zero, in the window: from now on until the task releases the hold */
             p->held_ticks += 1u;
-            p->ramping = (step != 0) ? 1u : 0u;
+            p->ramping = (step != 0) ? (uint32_t)1u : (uint32_t)0u;
             p->out_last = 0;
             return 0;
         }
@@ -185,7 +188,7 @@ int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
     return out;
 }
 
-void fg_pers_request_install(fg_pers_t *p, uint32_t on) { p->request = (on != 0u) ? 1u : 0u; }
+void fg_pers_request_install(fg_pers_t *p, uint32_t on) { p->request = (on != 0u) ? (uint32_t)1u : (uint32_t)0u; }
 
 static void fg__pers_push(fg_pers_t *p, const int16_t *x, int32_t tau)
 {
@@ -214,7 +217,7 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
 {
     const fg_pers_config_t *c = p->cfg;
     const int16_t v = x[c->hs_feature];
-    const uint32_t keep = (p->phase == 0u) ? 1u : 0u;
+    const uint32_t keep = (p->phase == 0u) ? (uint32_t)1u : (uint32_t)0u;
     p->phase = (p->phase + 1u >= (uint32_t)c->decimate) ? 0u : p->phase + 1u;
     if (keep == 0u) {
         return;
@@ -231,16 +234,18 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
         }
     } else if (v < c->hs_arm / 2) {
         p->in_swing = 0u;
+    } else {
+        /* between the thresholds: the swing state holds */
     }
     if (p->armed == 0u) {
-        p->armed = (v > c->hs_arm) ? 1u : 0u;
+        p->armed = (v > c->hs_arm) ? (uint32_t)1u : (uint32_t)0u;
     } else if (v <= c->hs_fire) { /* heel strike: this sample ends one cycle and starts the next */
         p->armed = 0u;
         if (p->recording != 0u) {
             fg__pers_push(p, x, tau);
             if (p->ready == 0u) {
                 p->ready_count = p->count;
-                p->ready_long = (p->overflow != 0u || p->swings > 1u) ? 1u : 0u; /* two strides: too long */
+                p->ready_long = (p->overflow != 0u || p->swings > 1u) ? (uint32_t)1u : (uint32_t)0u; /* two strides */
                 p->ready_tbad = p->tbad;
                 p->fill = 1u - p->fill;
                 p->ready = 1u; /* hand-over: written last */
@@ -253,6 +258,8 @@ void fg_pers_sample_rig(fg_pers_t *p, const int16_t *x, int32_t tau)
         p->overflow = 0u;
         p->swings = 0u;
         p->tbad = 0u;
+    } else {
+        /* armed, not yet at the heel strike */
     }
     if (p->recording != 0u) {
         fg__pers_push(p, x, tau);
@@ -274,9 +281,11 @@ void fg_pers_resample(const int16_t *in, uint32_t in_stride, uint32_t m, uint32_
                 out[j * n_features + f] = (int16_t)a;
             } else {
                 /* v + 32768 D >= 0: the division truncates a non-negative numerator (= floor) */
-                const int32_t v = a * (int32_t)(FG_PERS_D - r) + (int32_t)in[(i + 1u) * in_stride + f] * (int32_t)r;
-                const uint32_t biased = (uint32_t)(v + 32768 * (int32_t)FG_PERS_D);
-                out[j * n_features + f] = (int16_t)((int32_t)((2u * biased + FG_PERS_D) / (2u * FG_PERS_D)) - 32768);
+                const uint32_t dr = FG_PERS_D - r;
+                const int32_t v = a * (int32_t)dr + (int32_t)in[(i + 1u) * in_stride + f] * (int32_t)r;
+                const int32_t sum = v + (32768 * (int32_t)FG_PERS_D);
+                const uint32_t q = ((2u * (uint32_t)sum) + FG_PERS_D) / (2u * FG_PERS_D);
+                out[j * n_features + f] = (int16_t)((int32_t)q - 32768);
             }
         }
     }
@@ -289,18 +298,22 @@ uint32_t fg_pers_r2_at_least(const int32_t *pred, const int16_t *target, int32_t
     uint32_t j;
     for (j = 0u; j < FG_PERS_ROWS; ++j) {
         const int64_t d = (int64_t)pred[j] - (int64_t)target[j];
-        e += (uint64_t)(d * d);
+        const int64_t dd = d * d;
+        const int64_t tt = (int64_t)target[j] * (int64_t)target[j];
+        e += (uint64_t)dd;
         s1 += target[j];
-        s2 += (uint64_t)((int64_t)target[j] * (int64_t)target[j]);
+        s2 += (uint64_t)tt;
     }
     *sse = (int64_t)e;
     {
         const uint64_t n = FG_PERS_ROWS;
-        const uint64_t sst_n = n * s2 - (uint64_t)(s1 * s1); /* n * SST >= 0 */
+        const int64_t s11 = s1 * s1;
+        const uint64_t sst_n = (n * s2) - (uint64_t)s11; /* n * SST >= 0 */
+        const int64_t r = 32768 - (int64_t)r2_q15;
         if (sst_n == 0u) {
             return 0u;
         }
-        return (n * e * 32768u <= (uint64_t)(32768 - (int64_t)r2_q15) * sst_n) ? 1u : 0u;
+        return ((n * e * 32768u) <= ((uint64_t)r * sst_n)) ? (uint32_t)1u : (uint32_t)0u;
     }
 }
 
@@ -344,23 +357,27 @@ static uint32_t fg__pers_gate(const fg_pers_t *p, const int16_t *in, const int16
     }
     for (f = 0u; f < (uint32_t)c->n_features; ++f) {
         int16_t lo = in[f], hi = in[f];
+        int32_t span;
         for (i = 1u; i < m; ++i) {
             const int16_t v = in[i * FG_PERS_MAX_FEATURES + f];
             lo = (v < lo) ? v : lo;
             hi = (v > hi) ? v : hi;
         }
-        if (lo < c->feat_min[f] || hi > c->feat_max[f] || (uint32_t)((int32_t)hi - (int32_t)lo) < c->span_min[f]) {
+        span = (int32_t)hi - (int32_t)lo;
+        if (lo < c->feat_min[f] || hi > c->feat_max[f] || (uint32_t)span < c->span_min[f]) {
             *reason = FG_PERS_REJ_RANGE;
             return 0u;
         }
     }
     if (c->rig_torque != 0u) {
         int16_t lo = tau[0], hi = tau[0];
+        int32_t span;
         for (i = 1u; i < m; ++i) {
             lo = (tau[i] < lo) ? tau[i] : lo;
             hi = (tau[i] > hi) ? tau[i] : hi;
         }
-        if (p->ready_tbad != 0u || (uint32_t)((int32_t)hi - (int32_t)lo) < c->tau_span_min) {
+        span = (int32_t)hi - (int32_t)lo;
+        if (p->ready_tbad != 0u || (uint32_t)span < c->tau_span_min) {
             *reason = FG_PERS_REJ_TORQUE;
             return 0u;
         }
@@ -566,7 +583,7 @@ static fg_status_t fg__pers_fit_stream(fg_pers_t *p, const int16_t *target, fg_f
         fg_fit_stats_t one;
         fc.n_trees = (uint16_t)k;
         fc.first_tree = (uint16_t)t0; /* the trees depend only on (seed, tree index) */
-        fc.keep_sort = (t0 > 0u) ? 1u : 0u; /* the same X: sort it once per fit */
+        fc.keep_sort = (t0 > 0u) ? (uint16_t)1u : (uint16_t)0u; /* the same X: sort it once per fit */
         st = fg_fit_segment(p->X, target, (uint16_t)FG_PERS_ROWS, &fc, c->seed + p->fitted, p->chunk,
                             FG_PERS_CHUNK_WORDS, p->roots + t0, &one);
         if (st == FG_OK) { /* node words are little-endian uint32 (the loader refuses other hosts) */
@@ -704,11 +721,12 @@ static fg_status_t fg__pers_new_blob(fg_pers_t *p, const int16_t *target, fg_ab_
 static uint32_t fg__pers_fit_install(fg_pers_t *p, const int16_t *target)
 {
     fg_status_t s;
-    fg_ab_view_t v = p->base_view;
+    fg_ab_view_t v;
     uint32_t n_carried = 0u;
     const uint32_t running = (p->ab->active.slot == FG_AB_NO_SLOT) ? 0u : p->ab->active.security_counter;
-    if ((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK ||
-        running < p->ab->security_floor) {
+    v = p->base_view;
+    if (((p->ab->security_floor & FG_PERS_COUNTER_LOCAL_MASK) == FG_PERS_COUNTER_LOCAL_MASK) ||
+        (running < p->ab->security_floor)) {
         /* this release's local counters are used up (the next number is the clinic's), or the running
          * image is older than the floor (a fallback): sealing it under floor + 1 would launder it */
         p->last_status = FG_ERR_ROLLBACK;
@@ -889,12 +907,12 @@ uint32_t fg_pers_step(fg_pers_t *p, uint32_t envelope_fallback)
         fg_pers_resample(tsrc, 1u, m, 1u, p->tq); /* the same rows, the same rule */
     }
     p->ready = 0u; /* the buffer is free again: the tick side may hand over the next cycle */
-    band = (m - 1u < (uint32_t)c->fast_below) ? FG_BAND_FAST : FG_BAND_COMFORTABLE;
+    band = (m - 1u < (uint32_t)c->fast_below) ? (uint32_t)FG_BAND_FAST : (uint32_t)FG_BAND_COMFORTABLE;
     if (band != p->band) {
         p->band = band;
         fg__pers_refresh(p);
     }
-    norm = p->normative + (size_t)(band - 1u) * FG_PERS_ROWS;
+    norm = p->normative + ((size_t)band - 1u) * FG_PERS_ROWS;
     target = (c->target_measured != 0u) ? p->tq : norm; /* what the fit and the gates use */
     judge = (c->rig_torque != 0u) ? p->tq : norm;       /* what a trial cycle is judged on */
     (void)fg__pers_predict(p, &p->base_view);

@@ -18,6 +18,7 @@ static uint32_t fg_semihost(uint32_t op, const void *arg)
 
 uint32_t fg_semihost_write_file(const char *path, uint32_t path_len, const void *buf, uint32_t len)
 {
+    const uint8_t *bytes = (const uint8_t *)buf;
     uint32_t args[3];
     uint32_t handle;
     uint32_t left;
@@ -29,7 +30,7 @@ uint32_t fg_semihost_write_file(const char *path, uint32_t path_len, const void 
         return 1u;
     }
     args[0] = handle;
-    args[1] = (uint32_t)(uintptr_t)buf;
+    args[1] = (uint32_t)(uintptr_t)bytes;
     args[2] = len;
     left = fg_semihost(FG_SYS_WRITE, args); /* bytes NOT written */
     (void)fg_semihost(FG_SYS_CLOSE, &handle);

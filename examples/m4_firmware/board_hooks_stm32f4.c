@@ -12,6 +12,9 @@
 #include "fg_board.h"
 #include "fg_control.h"
 
+extern volatile int16_t fg_app_sensor_dma[FG_FEATURES_N_CHANNELS];
+extern volatile int32_t fg_app_motor_setpoint_nm;
+extern volatile uint32_t fg_app_motor_enabled;
 volatile int16_t fg_app_sensor_dma[FG_FEATURES_N_CHANNELS]; /* REPLACE: written by your sensor DMA */
 volatile int32_t fg_app_motor_setpoint_nm;                  /* REPLACE: your motor driver's set-point */
 volatile uint32_t fg_app_motor_enabled = 1u;                /* REPLACE: your driver's enable line */

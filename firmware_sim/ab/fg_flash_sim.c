@@ -1,4 +1,6 @@
 /* fg_flash_sim.c - simulated NOR flash with power cuts (see fg_flash_sim.h). */
+#include <stddef.h>
+
 #include "fg_flash_sim.h"
 
 #ifdef FG_FLASH_SIM_STALL
@@ -31,7 +33,7 @@ static uint32_t fg__flash_dead(const fg_flash_t *fl)
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
 {
     uint32_t i, done;
-    if (fl == 0 || addr % fl->sector_size != 0u || addr >= fl->size) {
+    if (fl == NULL || addr % fl->sector_size != 0u || addr >= fl->size) {
         return FG_ERR_FLASH;
     }
     FG__FLASH_STALL(fl, addr, 1u);
@@ -48,7 +50,7 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
 fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, uint32_t n)
 {
     uint32_t u, i, done;
-    if (fl == 0 || src == 0 || addr % fl->prog_unit != 0u || n % fl->prog_unit != 0u || addr > fl->size ||
+    if (fl == NULL || src == NULL || addr % fl->prog_unit != 0u || n % fl->prog_unit != 0u || addr > fl->size ||
         n > fl->size - addr) {
         return FG_ERR_FLASH;
     }

@@ -81,7 +81,7 @@ fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash)
             uint32_t seq = 0u, state = 0u, cause = 0u;
             if (fg__latch_decode(fg__latch_slot(l, s, i), &seq, &state, &cause) != 0u && seq > l->seq) {
                 l->seq = seq;
-                l->latched = (state == FG_LATCH_SET) ? 1u : 0u;
+                l->latched = (state == FG_LATCH_SET) ? (uint32_t)1u : (uint32_t)0u;
                 l->cause = cause;
             }
         }
@@ -115,7 +115,7 @@ static fg_status_t fg__latch_append(fg_latch_t *l, uint32_t state, uint32_t caus
     }
     if (st == FG_OK) {
         l->seq += 1u;
-        l->latched = (state == FG_LATCH_SET) ? 1u : 0u;
+        l->latched = (state == FG_LATCH_SET) ? (uint32_t)1u : (uint32_t)0u;
         l->cause = cause;
     }
     return st;

@@ -230,10 +230,11 @@ static inline uint32_t fg__fit_visit_begin(fg__fit_visit_t *v, uint32_t state, u
 static inline uint32_t fg__fit_visit_at(uint8_t *p, const uint8_t *limit, uint32_t *z)
 {
     if (p < limit) {
+        const ptrdiff_t left = limit - p;
         uint32_t d;
         uint8_t f;
         *z = fg_fit_xorshift32(*z);
-        d = fg__fit_mulhi(*z, (uint32_t)(limit - p) + 1u); /* j - i, k = nf - i */
+        d = fg__fit_mulhi(*z, (uint32_t)left + 1u); /* j - i, k = nf - i */
         f = p[d];
         p[d] = p[0];
         p[0] = f;
@@ -276,7 +277,8 @@ static inline void fg__fit_presort(fg__fit_work_t *wk, const int16_t *X, uint32_
     for (f = 0; f < nf; f++) {
         uint32_t *src = wk->e, *dst = (uint32_t *)wk->cy, *t;
         for (i = 0; i < n; i++) {
-            src[i] = ((uint32_t)(X[i * nf + f] + 32768) << 8) | i;
+            const int32_t key = (int32_t)X[i * nf + f] + 32768;
+            src[i] = ((uint32_t)key << 8) | i;
         }
         for (run = 1; run < n; run *= 2u) {
             for (i = 0; i < n; i += 2u * run) {
@@ -321,7 +323,10 @@ static inline uint32_t fg__fit_gather_c(uint32_t *o, const uint8_t *srt, const u
             *o++ = ((uint32_t)(uint16_t)g->xf[r * (g->stride / 2u)] << 16) | ((c & 0xFFu) << 8) | r;
         }
     }
-    return (uint32_t)(o - start);
+    {
+        const ptrdiff_t n = o - start;
+        return (uint32_t)n;
+    }
 }
 
 #if defined(FG_FIT_SCAN_THUMB2)
@@ -394,7 +399,8 @@ static FG_FIT_NOINLINE uint32_t fg__fit_bootstrap(fg__fit_work_t *wk, const int1
 /* x_f of an order word, sign-extended without implementation-defined conversions. */
 static inline int32_t fg__fit_x(uint32_t word)
 {
-    return (int32_t)((word >> 16) ^ 0x8000u) - 32768;
+    const uint32_t u = (word >> 16) ^ 0x8000u;
+    return (int32_t)u - 32768;
 }
 
 /* The bootstrap count of an order word's row. The word keeps it mod 256: a count of 256 means all
@@ -442,7 +448,7 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
     const uint32_t w = job->w, *e = job->e;
     uint32_t i, k, bd = 1;
     uint64_t b2 = 0; /* a split must have delta != 0 (reduce the impurity) */
-    job->at = 0;
+    job->at = NULL;
     job->hit = 0;
     job->wl = 0;
     job->delta = 0;
@@ -458,11 +464,11 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
             uint32_t word = o[0];
             wl += fg__fit_count(word);
             delta += e[word & 0xFFu];
-            if ((word ^ o[1]) >> 16) { /* x differs from the next row's */
+            if (((word ^ o[1]) >> 16) != 0u) { /* x differs from the next row's */
                 uint32_t mag = (delta & 0x80000000u) != 0u ? 0u - delta : delta;
                 uint64_t a2 = (uint64_t)mag * mag;
                 uint32_t d = wl * (w - wl);
-                if (fg__fit_gain_gt(a2, bd, b2, d)) {
+                if (fg__fit_gain_gt(a2, bd, b2, d) != 0) {
                     b2 = a2;
                     bd = d;
                     job->at = o;
@@ -472,7 +478,7 @@ static inline void fg__fit_scan_c(fg__fit_job_t *job)
                 }
             }
         }
-        if (job->nf - 1u - i <= job->stop && job->at != 0) {
+        if (job->nf - 1u - i <= job->stop && job->at != NULL) {
             break; /* mf features visited and a split found */
         }
     }
@@ -729,7 +735,8 @@ static inline uint32_t fg__fit_pair(const fg__fit_work_t *wk, const int16_t *X, 
 /* int32 of a uint32 bit pattern (two's complement), without implementation-defined conversions. */
 static inline int32_t fg__fit_s32(uint32_t u)
 {
-    return u < 0x80000000u ? (int32_t)u : -(int32_t)(~u) - 1;
+    const uint32_t nu = ~u;
+    return u < 0x80000000u ? (int32_t)u : -(int32_t)nu - 1;
 }
 
 /* The best split of the node [lo, hi) (weight w, sum s; wk->e holds its rows' terms; mask names its
@@ -758,10 +765,13 @@ static inline uint32_t fg__fit_search(const fg__fit_work_t *wk, uint32_t nf, uin
     job.nf = nf;
     job.stop = nf - mf;
     FG__FIT_SCAN(&job);
-    if (job.at == 0) {
+    if (job.at == NULL) {
         return nf;
     }
-    *at = (uint32_t)(job.at - fg__fit_list(wk, mask, job.hit));
+    {
+        const ptrdiff_t k = job.at - fg__fit_list(wk, mask, job.hit);
+        *at = (uint32_t)k;
+    }
     *wl = (int32_t)job.wl;
     *sl = fg__fit_s32(job.delta + (uint32_t)s * job.wl) / w;
     return job.hit;
@@ -866,8 +876,11 @@ static inline void fg__fit_terms(fg__fit_work_t *wk, const uint32_t *o, uint32_t
     t.left = wk->left;
     t.wl = (uint32_t)wl;
     t.sl = (uint32_t)sl;
-    t.wr = (uint32_t)(w - wl);
-    t.sr = (uint32_t)(s - sl);
+    {
+        const int32_t wr = w - wl, sr = s - sl;
+        t.wr = (uint32_t)wr;
+        t.sr = (uint32_t)sr;
+    }
     FG__FIT_TERMS(o, nl, &t, m - nl);
 }
 
@@ -987,7 +1000,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
     uint8_t cyc[2u * FG_FIT_MAX_FEATURES]; /* 0..nf-1 twice: the visit order from any rotation */
     uint32_t nf, t, pos = 0, deepest = 0, msl, split_min;
     int16_t leaf_min = INT16_MAX, leaf_max = INT16_MIN;
-    if (X == 0 || y == 0 || cfg == 0 || nodes == 0 || roots == 0) {
+    if (X == NULL || y == NULL || cfg == NULL || nodes == NULL || roots == NULL) {
         return FG_ERR_NULL;
     }
     nf = cfg->n_features;
@@ -1055,9 +1068,9 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             if (fb != nf) {
                 uint32_t mid = at + 1u;
                 /* upper > lower: floor((lower + upper) / 2) = lower + (upper - lower) / 2, no negative shift */
-                int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID
-                                            ? lower + (int32_t)((uint32_t)(upper - lower) >> 1)
-                                            : lower);
+                const int32_t gap = upper - lower;
+                const uint32_t half = (uint32_t)gap >> 1;
+                int16_t thr = (int16_t)(cfg->threshold_rule == FG_FIT_THRESHOLD_MID ? lower + (int32_t)half : lower);
                 nodes[idx] = FG_NODE_WORD(0u, fb, (uint16_t)thr);
                 /* a child is searched iff it is below max_depth and has split_min rows; one of two rows
                  * (fg__fit_pair) needs only the list of fb, which stays where it is */
@@ -1078,7 +1091,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
                         if (pos >= nodes_cap) {
                             return FG_ERR_BUDGET;
                         }
-                        nodes[idx] |= 2u << FG_NODE_R_SHIFT;
+                        nodes[idx] |= (uint32_t)2u << FG_NODE_R_SHIFT;
                         nodes[pos++] = fg__fit_leaf_word(s - sl, w - wl, &leaf_min, &leaf_max);
                         goto pop;
                     }
@@ -1127,7 +1140,7 @@ static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uin
             s = stack[sp].s;
         }
     }
-    if (out != 0) {
+    if (out != NULL) {
         out->n_nodes = pos;
         out->n_leaves = (pos + cfg->n_trees) / 2u; /* a tree of L leaves has 2 L - 1 nodes */
         out->depth = (uint16_t)deepest;

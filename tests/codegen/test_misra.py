@@ -1,7 +1,9 @@
 """MISRA C:2012 with cppcheck's addon over the exported C of a small model (table and hybrid walks,
-fg_runtime.h, the update loader headers, the rendered fg_features.c/.h) and over the example firmware's
-device sources (start-up, control loop, main, board support, A/B slots): every Required or Mandatory
-finding must be fixed or recorded, with its count, in docs/misra.md (and no stale record stays)."""
+fg_runtime.h, the update loader headers, the rendered fg_features.c/.h) and over everything the example
+firmware links into a device image (start-up, control loop, main, board support and hooks, the
+personalising build's task, fitter, A/B slots, flash driver, latch, memory functions, its generated data):
+every Required or Mandatory finding must be fixed or recorded, with its count, in docs/misra.md (and no
+stale record stays), and the counts docs/misra.md states are the tool's."""
 
 import collections
 import re
@@ -9,6 +11,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from forestgen.cli import main
@@ -26,15 +29,23 @@ ADVISORY = {"1.2", "2.3", "2.4", "2.5", "2.6", "2.7", "4.2", "5.9", "8.7", "8.9"
 MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21.17", "21.18", "21.19", "21.20",
              "22.2", "22.4", "22.5", "22.6"}
 VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
-# The example firmware's device code (issue 9: the bring-up a firmware team copies), per board define;
-# host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
+EXAMPLE = REPO_DIR / "examples" / "m4_firmware"
+PERS = ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_firmware_pers.c", "fg_personalise.c",
+        "ab/fg_ab.c", "ab/fg_flash_sim.c", "ab/fg_latch.c", "fg_mem.c", "fg_board_mps2.c", "fg_board_replay.c",
+        "fg_semihost.c", "pers/fg_pq_data.c")
+# Everything linked into a device image of examples/m4_firmware, per build (its defines): the STM32 boards
+# with their default hooks, mps2_an386 with the replay hooks and an update model (the qemu images), and the
+# personalising build (PERSONALISE=1: the task, fg_fit.h, the A/B slots, the flash driver, the latch, the
+# memory functions and the generated data "pers/fg_pq_data.c" of the export folder); Monocypher is vendored.
 FIRMWARE = {"FG_BOARD_STM32F407": ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_stm32f4.c",
-                                   "ab/fg_ab.c"),
-            "FG_BOARD_MPS2_AN386": ("fg_startup.c", "fg_board_mps2.c"),
-            # the personalising build (-DFG_FIRMWARE_PERSONALISE): its main and the task's integration
-            f"FG_BOARD_MPS2_AN386 FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments":
-                ("fg_firmware_main.c", "fg_firmware_pers.c")}
+                                   "board_hooks_stm32f4.c"),
+            f"FG_BOARD_MPS2_AN386 FG_REPLAY_UPDATE FG_UPDATE_HEADER=\"{NAME}.h\" FG_UPDATE_PREDICT={NAME}_predict":
+                ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_mps2.c", "fg_board_replay.c",
+                 "fg_semihost.c", "fg_control_model.c"),
+            f"FG_BOARD_MPS2_AN386 FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments "
+            f"FG_MODEL_N_SEGMENTS={NAME}_N_SEGMENTS": PERS}
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
+_COUNTS = re.compile(r"\*\*Tool counts\*\*: (?P<gated>\d+) Required/Mandatory, (?P<advisory>\d+) Advisory")
 
 
 def category(rule: str) -> str:
@@ -61,7 +72,29 @@ def exports(tmp_path_factory):
         headers = sorted(p.name for p in e.glob("*.h") if not VENDORED.match(p.name))
         (e / "all_headers.c").write_text("".join(f'#include "{h}"\n' for h in headers))
         out[walk] = (e, template)
+    _personalising_data(out["table"][0])
     return out
+
+
+def _personalising_data(export_dir: Path) -> None:
+    """What the personalising build adds beside the export, as examples/m4_firmware compiles it: the fitter's
+    headers (one copy of every runtime header: fg_fit.h includes fg_runtime.h from its own folder) and the
+    generated data (fg_pq_data.c, fg_normative.h) of the export's base."""
+    from forestgen.codegen.export import load_export
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.device import personalise as P
+    from forestgen.firmware.personalise_qemu import write_data
+    from forestgen.update.blob import BaseAbi
+
+    for f in ("fg_fit.h", "fg_fit_job.h"):
+        shutil.copy2(runtime_dir() / f, export_dir / f)
+    fp = load_export(export_dir, NAME)
+    ds = build_dataset(load_cycles(), FeatureConfig("thigh4", causal=True))
+    table = P.normative_table(load_cycles(), fp.leaf_frac_bits)[0]
+    (export_dir / "pers").mkdir()
+    write_data(export_dir / "pers" / "fg_pq_data.c", P.default_config(fp, ds.X), fp.segments[0], BaseAbi.from_forest(fp),
+               bytes(32), table, np.zeros((1, fp.n_features), np.int16), 1)
 
 
 def misra_findings(cppcheck: str, exports) -> collections.Counter:
@@ -81,23 +114,45 @@ def misra_findings(cppcheck: str, exports) -> collections.Counter:
     return collections.Counter((f, r) for f, _, r in seen)
 
 
-def firmware_findings(cppcheck: str, export_dir: Path) -> collections.Counter:
-    """("firmware_sim/<file>", rule) -> distinct findings in the example firmware's device sources."""
+def _source(f: str, export_dir: Path, fw: Path) -> Path:
+    if f.startswith("pers/"):
+        return export_dir / f
+    return EXAMPLE / f if (EXAMPLE / f).is_file() else fw / f
+
+
+def _label(path: Path, export_dir: Path, fw: Path) -> str | None:
+    """The record's name of a finding's file: firmware_sim/..., examples/m4_firmware/..., or the generated
+    data (fg_pq_data.c); None for the export's own files (gated by misra_findings) and vendored code."""
+    p = path.resolve()
+    for root, prefix in ((fw, "firmware_sim"), (EXAMPLE, "examples/m4_firmware")):
+        if p.is_relative_to(root.resolve()):
+            return f"{prefix}/{p.relative_to(root.resolve()).as_posix()}"
+    if p.is_relative_to((export_dir / "pers").resolve()):
+        return f"generated {p.name}"
+    if p.parent == export_dir.resolve() and p.name in ("fg_fit.h", "fg_fit_job.h"):
+        return f"templates/runtime/{p.name}"
+    return None
+
+
+def firmware_findings(cppcheck: str, export_dir: Path) -> tuple[collections.Counter, int]:
+    """("firmware_sim/<file>" etc., rule) -> distinct Required/Mandatory findings in every source a device
+    image of the example links, and the number of distinct Advisory ones."""
     fw = firmware_dir()
     seen = set()
     for board, sources in FIRMWARE.items():
         proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
-                               "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), "-I", str(runtime_dir()),
+                               "-I", str(export_dir), "-I", str(export_dir / "pers"), "-I", str(fw), "-I", str(fw / "ab"),
                                *(f"-D{d}" for d in board.split()),
-                               "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources)],
-                              capture_output=True, text=True, timeout=300)
+                               "-DFG_BODY_MASS_G=70000u", *(str(_source(f, export_dir, fw)) for f in sources)],
+                              capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr
         for line in proc.stderr.splitlines():
             m = _FINDING.match(line.strip())
-            if m and Path(m["file"]).resolve().is_relative_to(fw.resolve()):
-                rel = Path(m["file"]).resolve().relative_to(fw.resolve()).as_posix()
-                seen.add((f"firmware_sim/{rel}", int(m["line"]), m["rule"]))
-    return collections.Counter((f, r) for f, _, r in seen)
+            label = _label(Path(m["file"]), export_dir, fw) if m else None
+            if m and label is not None:
+                seen.add((label, int(m["line"]), m["rule"]))
+    gated = collections.Counter((f, r) for f, _, r in seen if category(r) != "Advisory")
+    return gated, sum(1 for _, _, r in seen if category(r) == "Advisory")
 
 
 def recorded_deviations() -> collections.Counter:
@@ -114,9 +169,10 @@ def recorded_deviations() -> collections.Counter:
 
 def test_every_required_finding_is_fixed_or_recorded(exports):
     cppcheck = _cppcheck_or_skip()
-    found = misra_findings(cppcheck, exports) + firmware_findings(cppcheck, exports["table"][0])
-    gated = collections.Counter({k: n for k, n in found.items() if category(k[1]) != "Advisory"})
-    advisory = sum(n for k, n in found.items() if category(k[1]) == "Advisory")
+    found = misra_findings(cppcheck, exports)
+    device, device_advisory = firmware_findings(cppcheck, exports["table"][0])
+    gated = collections.Counter({k: n for k, n in found.items() if category(k[1]) != "Advisory"}) + device
+    advisory = sum(n for k, n in found.items() if category(k[1]) == "Advisory") + device_advisory
     print(f"\nMISRA C:2012 (cppcheck addon): {sum(gated.values())} Required/Mandatory, {advisory} Advisory")
     for (f, r), n in sorted(gated.items()):
         print(f"  {f} {r} ({category(r)}) x{n}")
@@ -125,6 +181,10 @@ def test_every_required_finding_is_fixed_or_recorded(exports):
     stale = {k: n - gated[k] for k, n in recorded.items() if n > gated[k]}
     assert not unrecorded, f"fix these or record them in docs/misra.md (file, rule: count): {unrecorded}"
     assert not stale, f"docs/misra.md records deviations that are gone (fixed?): {stale}; update the table"
+    counts = _COUNTS.search(RECORD.read_text(encoding="utf-8"))
+    assert counts, "docs/misra.md must state '**Tool counts**: N Required/Mandatory, M Advisory'"
+    assert (int(counts["gated"]), int(counts["advisory"])) == (sum(gated.values()), advisory), \
+        f"docs/misra.md states {counts[0]!r}; the tool finds {sum(gated.values())} Required/Mandatory, {advisory} Advisory"
 
 
 def test_the_gate_catches_a_new_violation(exports, tmp_path):
@@ -149,5 +209,21 @@ def test_the_gate_covers_the_example_firmware(exports, tmp_path, monkeypatch):
     src.write_text(src.read_text() + "\nint32_t fg_control_is_null(const int16_t *p);\n"
                    "int32_t fg_control_is_null(const int16_t *p)\n{\n    return (p == 0) ? 1 : 0;\n}\n")
     monkeypatch.setattr(__import__(__name__), "firmware_dir", lambda: fw)
-    found = firmware_findings(cppcheck, exports["table"][0])
+    found, _ = firmware_findings(cppcheck, exports["table"][0])
     assert found[("firmware_sim/fg_control.c", "11.9")] >= 1
+
+
+def test_the_gate_covers_the_personalising_build(exports, tmp_path, monkeypatch):
+    """A Required violation in a file only the personalising image links (fg_flash_sim.c, fg_mem.c,
+    fg_latch.c, the generated data) is found too."""
+    cppcheck = _cppcheck_or_skip()
+    fw = tmp_path / "firmware_sim"
+    shutil.copytree(firmware_dir(), fw)
+    for f in ("ab/fg_flash_sim.c", "fg_mem.c", "ab/fg_latch.c"):
+        src = fw / f
+        src.write_text(src.read_text() + "\nint32_t fg_probe_is_null(const int16_t *p);\n"
+                       "int32_t fg_probe_is_null(const int16_t *p)\n{\n    return (p == 0) ? 1 : 0;\n}\n")
+    monkeypatch.setattr(__import__(__name__), "firmware_dir", lambda: fw)
+    found, _ = firmware_findings(cppcheck, exports["table"][0])
+    for f in ("ab/fg_flash_sim.c", "fg_mem.c", "ab/fg_latch.c"):
+        assert found[(f"firmware_sim/{f}", "11.9")] >= 1, f
