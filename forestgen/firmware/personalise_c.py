@@ -126,6 +126,7 @@ class CPersonaliser:
         self._norm = self.ffi.new("int16_t[]", [int(v) for v in np.asarray(normative, np.int16).reshape(-1)])
         self._p = self.ffi.new("fg_pers_t *")
         self.blobs: list[bytes] = []
+        self.flash_before_install: bytes | None = None  # the A/B flash right before the last install
         self.init()
 
     def init(self) -> None:
@@ -174,11 +175,13 @@ class CPersonaliser:
         ev = self.ffi.new("uint32_t *")
         events, k = [], 0
         while k < n:
+            before = self.device.flash_image()  # only events write flash: this is the flash before the next one
             k = self.lib.fg_pers_host_run(self._p, cx, ct, k, n, nf, cf, co, cb, cm, ev)
             if k < n:
                 events.append((k, EVENTS[ev[0]]))
                 if ev[0] == EVENTS.index("installed"):
                     self.blobs.append(self.last_blob())
+                    self.flash_before_install = before
                 k += 1
         self.last_run = {"model": out, "base": base, "motor": motor}
         return events, out

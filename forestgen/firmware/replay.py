@@ -75,7 +75,7 @@ def main_job_base(subject: str, work: Path) -> FixedPointForest:
 
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
            unit: Provision | None = None, fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
-           m4_work: Any = None, target: str = "normative", rig: bool = False,
+           m4_work: Any = None, target: str = "normative", rig: bool = False, public_key: bytes | None = None,
            **overrides: Any) -> dict[str, Any]:
     """Run the device task (the C build, :mod:`forestgen.firmware.personalise_c`) and its Python specification
     over ``subject``'s recorded cycles with ``fp`` (a FixedPointForest: the exported model the device starts
@@ -88,7 +88,8 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     ``subject`` out. With ``m4_work`` (a folder), also the Cortex-M4 cost of the step that installs
     first (:mod:`forestgen.firmware.personalise_m4`). ``target="measured"``: the rig's torque channel (the recorded
     ankle moment, :func:`rig_torque_q`) is the fit target and judges the trial; ``rig=True`` with the
-    normative target: the rig's torque only judges the trial."""
+    normative target: the rig's torque only judges the trial. ``public_key``: the clinic's key the C device
+    trusts (its signed commands, clinic blobs)."""
 
     names = tuple(fp.feature_names)
     fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
@@ -112,7 +113,8 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     py = Personaliser(cfg, base, abi, table, unit)
     ev_py = run_stream(py, stream.X, tau=tau)
     # 16 KiB sectors, 192 KiB slots: room for two bands of the study's 100 x depth-10 update
-    c = CPersonaliser(cfg, base, abi, table, unit, geometry=FlashGeometry(sector_size=16384, slot_sectors=12))
+    c = CPersonaliser(cfg, base, abi, table, unit, geometry=FlashGeometry(sector_size=16384, slot_sectors=12),
+                      public_key=public_key)
     ev_c, _ = c.run(stream.X, tau=tau)
     mismatched = sum(int(np.count_nonzero(np.frombuffer(a, "<u4") != np.frombuffer(b, "<u4")))
                      if len(a) == len(b) else max(len(a), len(b)) // 4 for a, b in zip(c.blobs, py.blobs))
@@ -127,7 +129,9 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
             and mismatched == 0, "mismatched_words": mismatched, "blobs": [len(b) for b in c.blobs],
             "measured": stream.torque, "device_output": c.last_run["motor"] * scale,
             "base_output": delta_clamp(fp.predict_q(stream.X), fp.predict_q_base(stream.X), cfg.delta) * scale,
-            "device": c.device.state, "python": py, "stream": stream,
+            "device": c.device.state, "python": py, "stream": stream, "c_device": c.device, "images": c.blobs,
+            "flash_before_install": c.flash_before_install, "forest": fp, "unit": unit,
+            "public_key": None if public_key is None else bytes(public_key).hex(),
             "m4": None if m4_work is None else _m4_runs(cfg, base, abi, table, unit, stream.X, tau, Path(m4_work))}
 
 

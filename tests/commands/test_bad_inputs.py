@@ -226,6 +226,14 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--normative-lag-ms", "600"], "--normative-lag-ms: must be"),
     (["personalise", "{root}/m.npz", "--subject", "2014001", "--write-normative", "{root}/missing/n.h"],
      "folder {root}/missing does not exist"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--device", "{root}/d.json"],
+     "--device writes the device after one walk: give --cycles too"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--bound-pct", "101"], "--bound-pct: must be 0..100"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--delta", "-1"], "--delta: must be"),
+    (["personalise", "{root}/m.npz", "--subject", "2014001", "--confirm-mode", "nobody"], "invalid choice"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "confirm-trial"], "--sign KEY.pem goes with confirm-trial"),
+    (["device", "--flash", "{root}/dev.json", "--base", E, "--sign", "{root}/k.pem", "status"],
+     "--sign KEY.pem goes with confirm-trial"),
     (["nosuchcommand"], "invalid choice"),
 ]
 

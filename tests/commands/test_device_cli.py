@@ -228,3 +228,37 @@ def test_a_boot_refusing_the_files_rom_is_reported(clinic, tmp_path):
     state["flash_at_boot"] = _b64(b"\xff" * (2 + 2 * state["geometry"]["slot_sectors"]) * 96)
     with pytest.raises(DeviceRefused, match="ERR_BUDGET: the device does not boot"):
         _device(state)
+
+
+def test_a_device_fitted_trial_waits_for_the_clinics_signed_confirmation(tmp_path, capsys):
+    """forestgen personalise --confirm-mode clinic --device FILE leaves the judged trial awaiting the clinic;
+    forestgen device confirm-trial --sign confirms it only with the key the device trusts (the same
+    command signed by another key is refused with ERR_SIGNATURE), and it survives a reboot."""
+    from forestgen.data.features import FEATURE_UNITS, FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.forest.modelio import feature_pipeline, save_model
+    from forestgen.update.signing import generate_keypair
+
+    config = FeatureConfig("thigh4", causal=True)
+    ds = build_dataset(load_cycles(), config)
+    model = HybridForestRegressor(n_estimators=10, max_depth=6, random_state=0).fit(ds.X[ds.groups != "2014001"],
+                                                                                 ds.y[ds.groups != "2014001"])
+    save_model(model, tmp_path / "m.npz", {"feature_names": list(config.names), "feature_pipeline": feature_pipeline(config),
+                                           "feature_units": [FEATURE_UNITS[n] for n in config.names]})
+    clinic, other = generate_keypair(tmp_path / "clinic"), generate_keypair(tmp_path / "other")
+    flash = tmp_path / "dev.json"
+    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014001", "--cycles", "C4/r", "C4/l",
+                 "--confirm-mode", "clinic", "--device", str(flash), "--pubkey", str(clinic[1])]) == 0
+    assert "awaiting" in capsys.readouterr().out
+    assert dev(flash, "status") == 0
+    out = capsys.readouterr().out
+    assert "TRIAL" in out and "trial image: security counter 1" in out and "safety latch: clear" in out
+    assert dev(flash, "confirm-trial", "--sign", other[0]) == 2
+    assert "ERR_SIGNATURE" in capsys.readouterr().err
+    assert dev(flash, "confirm-trial", "--sign", clinic[0]) == 0
+    assert "confirm-trial: OK" in capsys.readouterr().out
+    assert dev(flash, "reboot") == 0
+    assert "boot: CONFIRMED; highest confirmed security counter 1" in capsys.readouterr().out
+    assert dev(flash, "reset-latch", "--sign", clinic[0]) == 2  # nothing latched
+    assert "ERR_STATE" in capsys.readouterr().err

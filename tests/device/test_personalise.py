@@ -567,13 +567,19 @@ def test_personalise_command_prints_the_table(tmp_path, capsys):
     model = HybridForestRegressor(n_estimators=10, max_depth=6, random_state=0).fit(ds.X[train], ds.y[train])
     save_model(model, tmp_path / "m.npz", {"feature_names": list(config.names), "feature_pipeline": feature_pipeline(config),
                                            "feature_units": [FEATURE_UNITS[n] for n in config.names]})
-    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004", "--repeats", "4",
-                 "--write-normative", str(tmp_path / "fg_normative.h")]) == 0
+    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004", "--cycles", "C4/r", "C4/l",
+                 "--repeats", "4", "--write-normative", str(tmp_path / "fg_normative.h")]) == 0
     out = capsys.readouterr().out
     header = (tmp_path / "fg_normative.h").read_text()
     assert "2014004 left out" in header and "#define FG_NORMATIVE_ROWS 200u" in header
-    assert "| cycles seen | rejected short |" in out and "confirmed" in out
-    assert "yes, 0 mismatching words" in out and "R² vs the measured torque" in out
+    assert "| cycles seen | rejected short |" in out and "installed" in out
+    assert "yes, 0 mismatching words" in out and "not scored" in out and "R²" not in out
+    # the held-out folds: every fold's walk, C == Python, the scored strides base -> device
+    assert main(["personalise", str(tmp_path / "m.npz"), "--subject", "2014004"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| fit C")]
+    assert len(rows) == 4 and all("| yes |" in r for r in rows)  # C == Python on every fold
+    assert "fit C4/r, judge C4/l" in out and "fit C5/l, judge C5/r" in out and "→" in rows[0]
 
 
 @pytest.mark.target
