@@ -75,6 +75,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dev", action="store_true", help="with --base: a -DFG_ALLOW_UNSIGNED_DEV loader (accepts unsigned blobs)")
     p.add_argument("--sign", type=Path, default=None, metavar="KEY.pem",
                    help="confirm-trial, reset-latch: the clinic's signing key (forestgen keygen)")
+    p.add_argument("--reviewed", type=Path, default=None, metavar="review.json",
+                   help="confirm-trial: the review page's JSON of this very trial (forestgen review --device FILE)")
     p.add_argument("--sector-size", type=_sector_size, default=None,
                    help=f"with --base: flash erase sector bytes ({MIN_SECTOR} .. 256 KiB; default 16384)")
     p.add_argument("--slot-sectors", type=options.int_range(1, 64), default=None,
@@ -156,7 +158,8 @@ def save_trial(path: Path, res: dict[str, Any]) -> Path:
              "base": _segments_state(res["forest"].segments), "public_key": res["public_key"], "dev": False,
              "provision": _b64(res["unit"].record()), "geometry": _geometry_state(dev.geometry),
              "flash_at_boot": _b64(before if session else dev.flash_image()), "otp_at_boot": _b64(dev.otp_image()),
-             "latch": _b64(dev.latch_image()), "session": session}
+             "latch": _b64(dev.latch_image()), "session": session, "subject": res["subject"],
+             "walk": sorted({"/".join((k.split("/")[1][:2], k.split("/")[2])) for k in res["cycles"]})}
     return write_atomic(path, (json.dumps(state) + "\n").encode())
 
 
@@ -343,6 +346,25 @@ def _clinic_command(dev: Any, action: str, key_path: Path | None) -> bytes:
     return sign_command(key, dev.base_id, dev.clinic_message(kind, 0, 0)[40:48], kind, a, b)
 
 
+def _check_review(dev: Any, path: Path | None) -> None:
+    """A device-fitted trial is confirmed only after its review page: the JSON must name this trial."""
+    from ..core.outputs import read_bounded
+
+    if path is None:
+        raise ForestgenError("confirm-trial needs --reviewed review.json: write the review page of this trial first "
+                             "(forestgen review --device FILE --subject S --out DIR)")
+    try:
+        ident = json.loads(read_bounded(path, 64 << 20, "review", ModelFormatError))["identity"]
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ModelFormatError(f"{path} is not a review page's JSON (forestgen review): {exc}") from exc
+    counter, crc = dev.trial_image
+    want = {"device key id": dev.clinic_message(1, 0, 0)[40:48].hex(), "trial security counter": counter,
+            "trial image CRC": f"0x{crc:08x}", "base identity": dev.base_id.hex()}
+    wrong = [k for k, v in want.items() if ident.get(k) != v]
+    if wrong:
+        raise DeviceRefused(f"ERR_STATE: {path} reviews another trial ({', '.join(wrong)} differ): review this one")
+
+
 def run(args: argparse.Namespace) -> int:
     from ..core.outputs import check_output, read_bounded, write_atomic
 
@@ -370,6 +392,8 @@ def run(args: argparse.Namespace) -> int:
         if status == 0:
             state["session"].append({"op": "confirm"})
     elif args.action in ("confirm-trial", "reset-latch"):
+        if args.action == "confirm-trial" and dev.state["trial"]:
+            _check_review(dev, args.reviewed)
         sig = _clinic_command(dev, args.action, args.sign)
         status = dev.clinic_confirm(sig) if args.action == "confirm-trial" else dev.clear_latch(sig)
         if status == 0:

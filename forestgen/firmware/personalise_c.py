@@ -40,7 +40,6 @@ typedef struct { uint32_t cycles; uint32_t rejected[6]; uint32_t skipped, fitted
                  failed, last_reason; fg_status_t last_status; uint32_t last_len; uint32_t band; uint32_t chunk_trees;
                  int64_t last_sse_base, last_sse_active; uint32_t pending, deferred, held_ticks, ramping;
                  uint32_t awaiting, latched, last_beyond; ...; } fg_pers_t;
-const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 void fg_ab_view(const fg_ab_t *ab, uint32_t band, fg_ab_view_t *out);
 int32_t fg_ab_view_predict(const void *view, const int16_t *x);
 fg_status_t fg_pers_init(fg_pers_t *p, const fg_pers_config_t *cfg, fg_ab_t *ab, const int16_t *normative);
@@ -149,9 +148,7 @@ class CPersonaliser:
 
     def last_blob(self) -> bytes:
         """The image the task just installed, read from the slot it staged it into."""
-        n = self.ffi.new("uint32_t *")
-        img = self.lib.fg_ab_active_image(self.device._ab, n)
-        return bytes(self.ffi.buffer(img, n[0])) if img != self.ffi.NULL else b""
+        return self.device.active_image()
 
     def run(self, X: np.ndarray, fallback: np.ndarray | None = None,
             tau: np.ndarray | None = None) -> tuple[list[tuple[int, str]], np.ndarray]:

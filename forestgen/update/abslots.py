@@ -90,6 +90,7 @@ fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
 fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
 fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
+const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash);
 fg_status_t fg_latch_set(fg_latch_t *l, uint32_t cause);
 fg_status_t fg_latch_clear(fg_latch_t *l, const fg_abi_t *abi, const uint8_t sig[64]);
@@ -304,6 +305,7 @@ class AbDevice:
         self.provision_status = Status(self.lib.fg_provision_read(self._prov if area else self.ffi.NULL, len(area),
                                                                   self._abi))
         self._keep: list[Any] = []
+        self.base_segments = list(base_segments)
         self._base = self.ffi.new("fg_segment_t[]", len(base_segments))
         for c, s in zip(self._base, base_segments):
             nodes = self.ffi.new("uint32_t[]", [int(w) for w in np.asarray(s.nodes, dtype=np.uint32)])
@@ -419,6 +421,12 @@ class AbDevice:
     def clinic_confirm(self, signature: bytes) -> Status:
         """``fg_clinic_confirm``: the clinic's signed confirmation of the running trial."""
         return Status(self.lib.fg_clinic_confirm(self._latch, self._ab, bytes(signature)))
+
+    def active_image(self) -> bytes:
+        """The running image's bytes in flash (b"" when the base alone runs)."""
+        n = self.ffi.new("uint32_t *")
+        img = self.lib.fg_ab_active_image(self._ab, n)
+        return bytes(self.ffi.buffer(img, n[0])) if img != self.ffi.NULL else b""
 
     @property
     def trial_image(self) -> tuple[int, int]:

@@ -254,9 +254,18 @@ def test_a_device_fitted_trial_waits_for_the_clinics_signed_confirmation(tmp_pat
     assert dev(flash, "status") == 0
     out = capsys.readouterr().out
     assert "TRIAL" in out and "trial image: security counter 1" in out and "safety latch: clear" in out
-    assert dev(flash, "confirm-trial", "--sign", other[0]) == 2
+    assert dev(flash, "confirm-trial", "--sign", clinic[0]) == 2  # not before the review page
+    assert "write the review page of this trial first" in capsys.readouterr().err
+    stale = tmp_path / "stale.json"
+    stale.write_text(json.dumps({"identity": {"trial security counter": 7}}))
+    assert dev(flash, "confirm-trial", "--sign", clinic[0], "--reviewed", stale) == 2
+    assert "reviews another trial" in capsys.readouterr().err
+    assert main(["review", "--device", str(flash), "--subject", "2014001", "--out", str(tmp_path / "review")]) == 0
+    reviewed = tmp_path / "review" / "review.json"
+    capsys.readouterr()
+    assert dev(flash, "confirm-trial", "--sign", other[0], "--reviewed", reviewed) == 2
     assert "ERR_SIGNATURE" in capsys.readouterr().err
-    assert dev(flash, "confirm-trial", "--sign", clinic[0]) == 0
+    assert dev(flash, "confirm-trial", "--sign", clinic[0], "--reviewed", reviewed) == 0
     assert "confirm-trial: OK" in capsys.readouterr().out
     assert dev(flash, "reboot") == 0
     assert "boot: CONFIRMED; highest confirmed security counter 1" in capsys.readouterr().out
