@@ -5,7 +5,11 @@
    the device computes them), ``adapt`` on the subject's cycle of the replayed speed (per speed, as
    the protocol advises), ``export`` to C, ``verify``
    bit-exactness and the error vs the float model, and run it in ``firmware`` (1 kHz control loop
-   over the subject's real recording, fixed-point features on the device)
+   over the subject's real recording, fixed-point features on the device); the device's own
+   personalisation held out across subjects (``python -m forestgen.study.judgesweep``: fit, judge and
+   score on disjoint strides, per-subject metrics with subject-bootstrap CIs) → results/personalise/;
+   the clinic's release: its review page first (``forestgen review``), then signed, installed,
+   confirmed; and the device personalising itself over a walk (``forestgen personalise --cycles``)
 3. the policy table on the Cortex-M4 (``forestgen bench``, a short default run) → results/bench/
 
 Each step is the same code as its own sub-command, called with the arguments printed here, so every
@@ -20,6 +24,7 @@ import time
 from pathlib import Path
 
 HELP = "the main job: protocol, a personalised model exported to C and verified, and the M4 policy table"
+QUICK_SUBJECTS = ("2014001", "2014019", "2014048", "2015026")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -31,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true", help="protocol on 4 subjects only (a smoke run, ~1 min)")
     p.add_argument("--skip-protocol", action="store_true")
     p.add_argument("--skip-bench", action="store_true")
+    p.add_argument("--skip-held-out", action="store_true",
+                   help="skip step 2f, the device's personalisation held out across subjects (~6 min on 2 cores)")
 
 
 def _step(title: str, argv: list[str], expect: int = 0) -> None:
@@ -47,10 +54,30 @@ def _step(title: str, argv: list[str], expect: int = 0) -> None:
     print(f"--- {title}: {done}", flush=True)
 
 
-def _deliver_signed_update(model: Path, out: Path) -> None:
-    """Step 2f: the unit is provisioned (its id and board key, for its own provisioning area), the clinic
-    signs the update segment as a release for that unit, and a (simulated) device running the real C
-    loader installs it, confirms it, reboots, and refuses the same release again (anti-rollback)."""
+def _held_out(out: Path, quick: bool) -> Path:
+    """Step 2f: the device's personalisation held out across subjects (forestgen.study.judgesweep)."""
+    from ..study import judgesweep
+
+    settings = ["normative, before (worse 20 %, no bound)", "normative (defaults)",
+                "measured, before (worse 20 %, no bound)", "measured (defaults)"]
+    argv = ["--settings", *settings, "--out", str(out / "personalise")]
+    if quick:
+        argv = ["--subjects", *QUICK_SUBJECTS, *argv]
+    print(f"\n=== 2f. the device's personalisation held out: fit, judge and score on disjoint strides, base on the "
+          f"other subjects\n$ python -m forestgen.study.judgesweep {shlex.join(argv)}", flush=True)
+    t0 = time.perf_counter()
+    if judgesweep.main(argv) != 0:
+        from ..core.errors import ForestgenError
+
+        raise ForestgenError("step '2f. held out' failed")
+    print(f"--- 2f. held out: {time.perf_counter() - t0:.1f} s", flush=True)
+    return out / "personalise" / "heldout.json"
+
+
+def _deliver_signed_update(model: Path, out: Path, subject: str, held_out: Path | None) -> None:
+    """Step 2g: the unit is provisioned (its id and board key, for its own provisioning area), the clinic
+    reviews the update segment and signs it as a release for that unit, and a (simulated) device running
+    the real C loader installs it, confirms it, reboots, and refuses the same release again (anti-rollback)."""
     from ..study.report import make_dir
     from ..update.provision import load_record
 
@@ -60,20 +87,23 @@ def _deliver_signed_update(model: Path, out: Path) -> None:
     make_dir(flash.parent)
     for stale in (flash, unit.with_name("unit.fgpr"), key.with_name("clinic.pem"), key.with_name("clinic.pub")):
         stale.unlink(missing_ok=True)  # a new unit and a new demo key each run
-    _step("2f. provision the unit: its device id and secret board key (a demo: a factory writes them into OTP)",
+    _step("2g. provision the unit: its device id and secret board key (a demo: a factory writes them into OTP)",
           ["provision", "--out", str(unit)])
     device_id = load_record(unit.with_name("unit.fgpr")).device_id.hex()
-    _step("2f. the clinic's Ed25519 signing key (a demo key of this run: a clinic keeps its own off the device)",
+    _step("2g. the clinic's Ed25519 signing key (a demo key of this run: a clinic keeps its own off the device)",
           ["keygen", "--out", str(key)])
-    _step("2f. the release for this unit: the export with its update segment as a signed blob (the device trusts this key)",
+    _step("2g. the review page the clinician signs off, before the release is signed",
+          ["review", str(model), "--subject", subject, "--out", str(out / "review"), "--pubkey", f"{key}.pub",
+           *(["--held-out", str(held_out)] if held_out else [])])
+    _step("2g. the release for this unit: the export with its update segment as a signed blob (the device trusts this key)",
           ["export", str(model), "--out", str(release), "--name", "ankle", "--blob", "--sign", f"{key}.pem",
            "--device-id", device_id])
     dev = ["device", "--flash", str(flash)]
-    _step("2f. install the signed update on the device (A/B slot, trial)",
+    _step("2g. install the signed update on the device (A/B slot, trial)",
           [*dev, "--base", str(release), "--provision", str(unit.with_name("unit.fgpr")), "install", str(blob)])
-    _step("2f. confirm the trial", [*dev, "confirm"])
-    _step("2f. reboot", [*dev, "reboot"])
-    _step("2f. replay the same blob after the reboot (anti-rollback)", [*dev, "install", str(blob)], expect=2)
+    _step("2g. confirm the trial", [*dev, "confirm"])
+    _step("2g. reboot", [*dev, "reboot"])
+    _step("2g. replay the same blob after the reboot (anti-rollback)", [*dev, "install", str(blob)], expect=2)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -86,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     policy_from_spec(args.policy)  # before the first step
     fs = ["--feature-set", args.feature_set]
     if not args.skip_protocol:
-        subjects = ["--subjects", "2014001", "2014019", "2014048", "2015026"] if args.quick else []
+        subjects = ["--subjects", *QUICK_SUBJECTS] if args.quick else []
         _step("1. the study's protocol on the real data", ["evaluate", "--out", str(out / "protocol"), *fs, *subjects])
     base, mine = out / "model" / "base.npz", out / "model" / "personalised.npz"
     make_dir(base.parent)
@@ -102,12 +132,14 @@ def run(args: argparse.Namespace) -> int:
           ["verify", str(mine), "--export-dir", str(out / "export"), "--name", "ankle", "--subject", args.subject])
     _step("2e. firmware control loop at 1 kHz over the subject's real recording",
           ["firmware", str(out / "export"), "--subject", args.subject, "--condition", "C4", "--side", "r"])
+    held_out = None if args.skip_held_out else _held_out(out, args.quick)
     if len(load_model(mine).segments_) > 1:  # the policy may have kept the base model alone
-        _deliver_signed_update(mine, out)
+        _deliver_signed_update(mine, out, args.subject, held_out)
     else:
         print("\n(no update segment: the policy kept the base model, nothing to deliver to the device)")
     # the device closes the loop itself: heel strikes, gates, integer fit, device-sealed blob, trial, confirm
-    _step("2g. the device personalises itself while the subject walks both speeds (the C task, checked against Python)",
+    _step("2h. the device personalises itself while the subject walks both speeds (the C task, checked against "
+          "Python; the walk replays its strides: scored held out in 2f)",
           ["personalise", str(base), "--subject", args.subject, "--cycles", "C4/r", "C4/l", "C5/r", "C5/l"])
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])

@@ -73,6 +73,31 @@ def main_job_base(subject: str, work: Path) -> FixedPointForest:
     return load_base(path)
 
 
+def device_world(fp: Any, subject: str, cycles: Sequence[tuple[str, str]], repeats: int = 1, fs_hz: int = 1000,
+                 normative_lag_ms: float = NORMATIVE_LAG_MS, target: str = "normative", rig: bool = False,
+                 **overrides: Any) -> dict[str, Any]:
+    """What a walk of ``subject`` gives the device task with ``fp``: its configuration (the reference data's
+    envelope, ``subject`` left out; ``overrides``), the normative table (read ``normative_lag_ms`` late) and
+    its cycle counts, the walk's stream and, on a rig, its torque channel."""
+    names = tuple(fp.feature_names)
+    fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
+    if fset is None:
+        raise DataError(f"the model's inputs {list(names)} are no bundled feature set: no reference data")
+    check_subjects(subject)
+    ref = load_cycles()
+    if target not in ("normative", "measured"):
+        raise DataError(f"target is 'normative' or 'measured', not {target!r}")
+    ds = build_dataset(ref, FeatureConfig(fset, causal=True))
+    others = ds.groups != subject
+    measured = target == "measured"
+    overrides = {"rig_torque": int(measured or rig), "target_measured": int(measured), **overrides}
+    cfg = default_config(fp, ds.X[others], fs_hz, y_reference=ds.y[others], **overrides)
+    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
+    stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
+    tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
+    return {"config": cfg, "table": table, "normative_cycles": counts, "stream": stream, "tau": tau}
+
+
 def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r"), ("C4", "l")), repeats: int = 3,
            unit: Provision | None = None, fs_hz: int = 1000, normative_lag_ms: float = NORMATIVE_LAG_MS,
            m4_work: Any = None, target: str = "normative", rig: bool = False, public_key: bytes | None = None,
@@ -91,24 +116,9 @@ def replay(fp: Any, subject: str, cycles: Sequence[tuple[str, str]] = (("C4", "r
     normative target: the rig's torque only judges the trial. ``public_key``: the clinic's key the C device
     trusts (its signed commands, clinic blobs)."""
 
-    names = tuple(fp.feature_names)
-    fset = next((k for k, v in FEATURE_SETS.items() if tuple(v) == names), None)
-    if fset is None:
-        raise DataError(f"the model's inputs {list(names)} are no bundled feature set: no reference data")
-    check_subjects(subject)
-    ref = load_cycles()
-    if target not in ("normative", "measured"):
-        raise DataError(f"target is 'normative' or 'measured', not {target!r}")
-    ds = build_dataset(ref, FeatureConfig(fset, causal=True))
-    others = ds.groups != subject
-    measured = target == "measured"
-    overrides = {"rig_torque": int(measured or rig), "target_measured": int(measured), **overrides}
-    cfg = default_config(fp, ds.X[others], fs_hz, y_reference=ds.y[others], **overrides)
-    table, counts = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject], lag_ms=normative_lag_ms)
-    stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp, fs_hz), cycles, repeats)
-    base = list(fp.segments)
-    abi = BaseAbi.from_forest(fp)
-    tau = rig_torque_q(stream.torque, fp.leaf_frac_bits) if cfg.rig_torque else None
+    w = device_world(fp, subject, cycles, repeats, fs_hz, normative_lag_ms, target, rig, **overrides)
+    cfg, table, counts, stream, tau = w["config"], w["table"], w["normative_cycles"], w["stream"], w["tau"]
+    base, abi = list(fp.segments), BaseAbi.from_forest(fp)
     unit = unit or Provision.new()
     py = Personaliser(cfg, base, abi, table, unit)
     ev_py = run_stream(py, stream.X, tau=tau)
@@ -184,21 +194,27 @@ def stride_outputs(fp: FixedPointForest, segments: Sequence[Any], subject: str, 
     return StrideOutputs(st.keys, tuple(st.strides()), st.torque, st.ankle_deg, run[0], run[1], 1.0 / fs_hz)
 
 
-def held_out(fp: FixedPointForest, subject: str, fold: Fold, **replay_kw: Any) -> dict[str, Any]:
-    """One fold: :func:`replay` of ``fold.walk`` (C and Python), then the model the device confirmed on the
-    judged stride and on the scored ones (:func:`stride_outputs`). ``fitted_on_fit``: the first install
-    came from the fit stride (if a gate rejected it the walk fitted the judged stride: no held-out update);
-    ``segments``: the confirmed segments (empty: the device kept the base)."""
-    res = replay(fp, subject, fold.walk, 1, **replay_kw)
-    strides = res["stream"].strides()
-    installs = [k for k, e in res["events"] if e == "installed"]
+def fold_outcome(fp: FixedPointForest, subject: str, fold: Fold, stream: Any, events: Sequence[tuple[int, str]],
+                 confirmed: Sequence[Any], delta: int) -> dict[str, Any]:
+    """What a fold's walk (``stream``, the task's ``events``, its ``confirmed`` segments) gives on the judged
+    and scored strides (:func:`stride_outputs`). ``fitted_on_fit``: the first install came from the fit
+    stride (if a gate rejected it the walk fitted the judged stride: no held-out update); ``segments``: the
+    confirmed segments (empty: the device kept the base)."""
+    strides = stream.strides()
+    installs = [k for k, e in events if e == "installed"]
     fitted_on_fit = bool(installs) and strides[2].start <= installs[0] < strides[3].start
-    confirmed = fitted_on_fit and any(e == "confirmed" for _, e in res["events"])
-    segments = [a[0] for a in res["python"].ab.confirmed] if confirmed else []
-    delta = res["config"].delta
-    return dict(res, fold=fold, fitted_on_fit=fitted_on_fit, confirmed=confirmed, segments=segments,
-                judged=stride_outputs(fp, segments, subject, [fold.judge], delta),
-                scored=stride_outputs(fp, segments, subject, fold.scored, delta))
+    ok = fitted_on_fit and any(e == "confirmed" for _, e in events)
+    segments = list(confirmed) if ok else []
+    return {"fold": fold, "fitted_on_fit": fitted_on_fit, "confirmed": ok, "segments": segments,
+            "judged": stride_outputs(fp, segments, subject, [fold.judge], delta),
+            "scored": stride_outputs(fp, segments, subject, fold.scored, delta)}
+
+
+def held_out(fp: FixedPointForest, subject: str, fold: Fold, **replay_kw: Any) -> dict[str, Any]:
+    """One fold: :func:`replay` of ``fold.walk`` (C and Python), then :func:`fold_outcome`."""
+    res = replay(fp, subject, fold.walk, 1, **replay_kw)
+    return dict(res, **fold_outcome(fp, subject, fold, res["stream"], res["events"],
+                                    [a[0] for a in res["python"].ab.confirmed], res["config"].delta))
 
 
 def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray, unit: Provision, X: np.ndarray,
@@ -214,4 +230,5 @@ def _m4_runs(cfg: PersonaliseConfig, base: Any, abi: BaseAbi, table: np.ndarray,
     return runs
 
 
-__all__ = ["load_base", "main_job_base", "replay", "held_out", "stride_outputs", "Fold", "FOLDS", "StrideOutputs"]
+__all__ = ["load_base", "main_job_base", "device_world", "replay", "held_out", "fold_outcome", "stride_outputs", "Fold",
+           "FOLDS", "StrideOutputs"]

@@ -1,19 +1,23 @@
 """The device pipeline against a host fit (docs/personalise.md, "Device pipeline vs host fit").
 
-``python -m forestgen.study.devicefit``: for each held-out subject, the main job's base on the other 17
-(:func:`forestgen.firmware.replay.main_job_base`) and the subject's recorded walk (C4/r C4/l three times, then C5/r C5/l three times)
-through the device task's Python specification (:class:`~forestgen.device.personalise.Personaliser`: its own
-heel strikes at 100 Hz, resampling, normative target, gates, trial and confirm), three ways:
+``python -m forestgen.study.devicefit``: for each subject, the main job's base on the other 17
+(:func:`forestgen.firmware.replay.main_job_base`) and the four held-out folds of
+:data:`forestgen.firmware.replay.FOLDS` (fit one stride, judge the other leg's at that speed, score the
+other speed's two strides) through the device task's Python specification
+(:class:`~forestgen.device.personalise.Personaliser`: its own heel strikes at 100 Hz, resampling,
+normative target, gates, trial and confirm, the do-no-harm bound), two ways:
 
 * **device** — the update fitted by the device's integer fitter (:func:`forestgen.fit_segment_q`, what
-  the C task fits word for word), speed-aware (the loop runs base + the current band's segment);
+  the C task fits word for word);
 * **host** — the same pipeline and the same cycles, the update fitted by the host's float fitter
   (:func:`forestgen.forest.fastfit.fit_forest`, scikit-learn's CART on the same integer X and target, all
-  features per node), its leaves rounded into the leaf Q format;
-* **device, plain** — the device fit with ``speed_aware = 0`` (every segment runs at both speeds).
+  features per node), its leaves rounded into the leaf Q format.
 
-R² vs the measured torque of what the loop ran, on the same ticks for the three runs (after the
-latest of their first confirms).
+Scored with :mod:`forestgen.study.judgesweep`'s :func:`stride_scores` on the scored strides (what the
+confirmed segment does on strides neither fitted nor judged; a fold that confirmed nothing scores the
+base); per subject the mean over its folds, across subjects the median of the paired differences with
+a subject-bootstrap 95 % CI. (Speed-aware against plain averaging is not compared: on the held-out
+strides of the other speed both run base + the one confirmed segment.)
 """
 
 from __future__ import annotations
@@ -25,19 +29,17 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..core.metrics import r2_score
 from ..core.progress import Progress
-from ..data.features import FeatureConfig, build_dataset
-from ..data.gait import load_cycles
-from ..device.features import DeviceFeatureConfig
-from ..device.personalise import Personaliser, default_config, normative_table, walking_stream
-from ..firmware.replay import main_job_base
+from ..device.personalise import Personaliser, run_stream
+from ..firmware.replay import FOLDS, device_world, fold_outcome, main_job_base
 from ..fixed.fixedpoint import layout_tree, pack_segment
 from ..forest.fastfit import fit_forest
 from ..update.blob import BaseAbi
 from ..update.provision import Provision
+from .evaluation import subject_bootstrap_ci
+from .judgesweep import stride_scores
 
-RUNS = ("device", "host", "device, plain")
+RUNS = ("device", "host")
 
 
 class HostFitPersonaliser(Personaliser):
@@ -52,8 +54,9 @@ class HostFitPersonaliser(Personaliser):
 
 
 def run_outputs(task: Personaliser, X: np.ndarray) -> tuple[list[tuple[int, str]], np.ndarray]:
-    """``run_stream`` plus the output of the model the loop ran at every tick (leaf Q), as the C
-    harness records it: tick k runs the model in place before its sample and step."""
+    """``run_stream`` plus the output of the model the loop ran at every tick (leaf Q, before the
+    do-no-harm bound), as the C harness records it: tick k runs the model in place before its sample
+    and step."""
     X = np.asarray(X, dtype=np.int16)
     out = np.zeros(X.shape[0], dtype=np.int64)
     events, start, model = [], 0, task.model()
@@ -68,69 +71,64 @@ def run_outputs(task: Personaliser, X: np.ndarray) -> tuple[list[tuple[int, str]
     return events, out
 
 
-WALK = (("C4", "r"), ("C4", "l")) * 3 + (("C5", "r"), ("C5", "l")) * 3  # comfortable, then fast
-
-
-def compare(subject: str, work: Path, walk: Sequence[tuple[str, str]] = WALK, repeats: int = 1) -> dict[str, Any]:
-    """Counters of each run, and R² vs the measured torque of the base and of each run on the same
-    ticks: those after the latest of the runs' first confirms (none when a run confirmed nothing)."""
+def compare(subject: str, work: Path) -> list[dict[str, Any]]:
+    """Per fold and run: confirmed or not, and the scored strides' R² of base and device."""
     fp = main_job_base(subject, work)
-    ref = load_cycles()
-    ds = build_dataset(ref, FeatureConfig("thigh4", causal=True))
-    table, _ = normative_table(ref, fp.leaf_frac_bits, exclude_subjects=[subject])
-    stream = walking_stream(subject, DeviceFeatureConfig.from_forest(fp), walk, repeats)
-    abi, base = BaseAbi.from_forest(fp), list(fp.segments[:1])
-    row: dict[str, Any] = {"subject": subject, "runs": {}}
+    abi = BaseAbi.from_forest(fp)
+    rows = []
     unit = Provision.new()  # a unit of this run (its board key never fixed)
-    outs, firsts = {"base": fp.predict_q(stream.X)}, []
-    for name in RUNS:
-        cfg = default_config(fp, ds.X[ds.groups != subject], speed_aware=0 if name.endswith("plain") else 1)
-        task = (HostFitPersonaliser if name == "host" else Personaliser)(cfg, base, abi, table, unit)
-        events, outs[name] = run_outputs(task, stream.X)
-        firsts.append(next((k for k, e in events if e == "confirmed"), None))
-        row["runs"][name] = dict(confirmed=task.confirmed, rolled_back=task.rolled_back)
-    if None not in firsts:
-        after = slice(max(firsts) + 1, None)
-        row["ticks"] = int(stream.X.shape[0] - max(firsts) - 1)
-        row["r2"] = {n: r2_score(stream.torque[after], o[after] * 2.0**-fp.leaf_frac_bits) for n, o in outs.items()}
-    return row
+    for fold in FOLDS:
+        w = device_world(fp, subject, fold.walk)
+        for name in RUNS:
+            task = (HostFitPersonaliser if name == "host" else Personaliser)(w["config"], list(fp.segments), abi,
+                                                                            w["table"], unit)
+            events = run_stream(task, w["stream"].X)
+            out = fold_outcome(fp, subject, fold, w["stream"], events, [a[0] for a in task.ab.confirmed],
+                               w["config"].delta)
+            sc = stride_scores(out["scored"])
+            rows.append({"subject": subject, "fold": fold.name, "run": name, "confirmed": out["confirmed"],
+                         "base_r2": float(np.mean([x["base_r2"] for x in sc])),
+                         "r2": float(np.mean([x["device_r2"] for x in sc]))})
+    return rows
 
 
 def table(rows: Sequence[dict[str, Any]]) -> str:
-    """Markdown: per subject confirms / rollbacks per run and R² on the common ticks; paired medians."""
-    lines = ["| subject | " + " | ".join(f"{n}: confirmed / rolled back" for n in RUNS) + " | ticks scored | R² base | "
-             + " | ".join(f"R² {n}" for n in RUNS) + " |", "|" + " --- |" * (2 * len(RUNS) + 3)]
-    for r in rows:
-        cells = [f"{v['confirmed']} / {v['rolled_back']}" for v in r["runs"].values()]
-        cells += [str(r["ticks"]), *(f"{r['r2'][n]:.3f}" for n in ("base", *RUNS))] if "r2" in r else [""] * (len(RUNS) + 2)
-        lines.append(f"| {r['subject']} | " + " | ".join(cells) + " |")
-    scored = [r for r in rows if "r2" in r]
+    """Markdown: per subject the confirmed folds and the mean scored R² per run; paired differences."""
+    subjects = list(dict.fromkeys(r["subject"] for r in rows))
+
+    def mean(s: str, run: str, key: str) -> float:
+        return float(np.mean([r[key] for r in rows if r["subject"] == s and r["run"] == run]))
+
+    lines = ["| subject | " + " | ".join(f"{n}: confirmed folds" for n in RUNS) + " | R² base | "
+             + " | ".join(f"R² {n}" for n in RUNS) + " |", "|" + " --- |" * (2 * len(RUNS) + 2)]
+    for s in subjects:
+        conf = [sum(r["confirmed"] for r in rows if r["subject"] == s and r["run"] == n) for n in RUNS]
+        lines.append(f"| {s} | " + " | ".join(f"{c} of {len(FOLDS)}" for c in conf) + f" | {mean(s, 'device', 'base_r2'):.3f} | "
+                     + " | ".join(f"{mean(s, n, 'r2'):.3f}" for n in RUNS) + " |")
     lines.append("")
-    for a, b in (("device", "host"), ("device", "device, plain"), ("device", "base"), ("host", "base")):
-        if scored:
-            d = np.array([r["r2"][a] - r["r2"][b] for r in scored])
-            lines.append(f"- {a} − {b}, paired over the {d.size} subjects where every run confirmed (of {len(rows)}): "
-                         f"median {np.median(d):+.4f}, mean {d.mean():+.4f}, higher in {int((d > 0).sum())}, "
-                         f"lower in {int((d < 0).sum())}")
+    for a, b in (("device", "host"), ("device", "base"), ("host", "base")):
+        d = [mean(s, a, "r2") - (mean(s, "device", "base_r2") if b == "base" else mean(s, b, "r2")) for s in subjects]
+        est, lo, hi = subject_bootstrap_ci(d)
+        lines.append(f"- {a} − {b} (scored strides, per subject the mean over its folds, {len(d)} subjects): median "
+                     f"{est:+.4f} [{lo:+.4f}, {hi:+.4f}], higher in {sum(x > 0 for x in d)}, lower in {sum(x < 0 for x in d)}")
     return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m forestgen.study.devicefit", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--subjects", nargs="+", default=None, help="held-out subjects (default: all 18, ~3 min)")
+    ap.add_argument("--subjects", nargs="+", default=None, help="held-out subjects (default: all 18)")
     args = ap.parse_args(argv)
     if not args.subjects:
-        from ..data.gait import load_cycles
+        from ..data.gait import list_subjects
 
-        args.subjects = sorted({c.subject for c in load_cycles()})
+        args.subjects = list_subjects()
     rows = []
     with tempfile.TemporaryDirectory(prefix="fg_devfit_") as work, Progress(len(args.subjects), "device vs host") as bar:
         for s in args.subjects:
-            rows.append(compare(s, Path(work)))
+            rows += compare(s, Path(work))
             bar.step(note=s)
-    print("walk: C4/r C4/l three times, then C5/r C5/l three times; base on the other 17 (thigh4, causal); 10-tree "
-          "depth-6 updates, normative target, the task's defaults; R² vs the measured torque of what the loop ran, "
-          "on the ticks after the latest of the three runs' first confirms\n")
+    print("held-out folds (fit one stride, judge the other leg's at that speed, score the other speed's two); base "
+          "on the other 17 (thigh4, causal); 10-tree depth-6 updates, normative target, the task's defaults\n")
     print(table(rows))
     return 0
 

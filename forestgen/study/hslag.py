@@ -4,9 +4,10 @@ normative target by that lag does (docs/personalise.md, "Heel-strike lag").
 * :func:`heel_strike_lags`: every annotated foot strike of every trial (both speeds, both sides)
   against the detector of the personalisation task (:class:`forestgen.device.personalise.Personaliser`'s
   tick side, fed the device features of the *whole* continuous trial at the loop rate).
-* ``python -m forestgen.study.hslag``: the lag distribution over all 18 subjects, then step 2g of the main
-  job (``forestgen personalise``, both speeds) for each subject with a base trained on the other 17,
-  once with the unshifted normative table and once shifted by ``--lag-ms``: R² vs the measured torque.
+* ``python -m forestgen.study.hslag``: the lag distribution over all 18 subjects, then the held-out folds
+  of :data:`forestgen.firmware.replay.FOLDS` (fit, judge and score on disjoint strides) for each subject
+  with a base trained on the other 17, once with the unshifted normative table and once shifted by
+  ``--lag-ms``: R² vs the measured torque of the scored strides (neither fitted nor judged).
 """
 
 from __future__ import annotations
@@ -24,13 +25,13 @@ from ..data.features import FeatureConfig, build_dataset
 from ..data.gait import load_cycles, load_trial_timeseries
 from ..device.features import DeviceFeatureConfig, device_features, quantize_sensors
 from ..device.personalise import NORMATIVE_LAG_MS, ROWS, Personaliser, default_config, normative_table
-from ..firmware.replay import main_job_base, replay
+from ..firmware.replay import FOLDS, held_out, main_job_base
 from ..update.blob import BaseAbi
 from ..update.provision import Provision
+from .evaluation import subject_bootstrap_ci
+from .judgesweep import stride_scores
 
 MATCH_WINDOW_MS = (-100.0, 200.0)  # a firing this close to an annotated strike is its detection
-WALKS = {"2g": (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l")),  # the main job's step 2g
-         "C4": (("C4", "r"), ("C4", "l")), "C5": (("C5", "r"), ("C5", "l"))}  # one speed (the command's default: C4)
 
 
 def detector_fires(fp: Any, cfg: Any, X: np.ndarray) -> np.ndarray:
@@ -136,9 +137,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help=f"normative shift compared with 0 (default {NORMATIVE_LAG_MS:g}, the package default)")
     ap.add_argument("--scan-ms", type=float, nargs="+", default=[0.0, 5.0, 10.0, 15.0, 20.0, 30.0],
                     help="normative shifts scored against the measured torque of the device-cut cycles")
-    ap.add_argument("--walks", nargs="+", choices=sorted(WALKS), default=list(WALKS),
-                    help="replayed walks (× 3): 2g = C4/r C4/l C5/r C5/l (the main job), C4, C5 (one speed)")
-    ap.add_argument("--no-effect", action="store_true", help="no replays (lag and alignment only)")
+    ap.add_argument("--no-effect", action="store_true", help="no device walks (lag and alignment only)")
     args = ap.parse_args(argv)
     ref = load_cycles()
     ds = build_dataset(ref, FeatureConfig("thigh4", causal=True))
@@ -150,47 +149,38 @@ def main(argv: Sequence[str] | None = None) -> int:
             tables = {lag: normative_table(ref, fp.leaf_frac_bits, [s], lag_ms=lag)[0]
                       for lag in dict.fromkeys([0.0, *args.scan_ms])}
             rows += heel_strike_lags(fp, default_config(fp, ds.X[ds.groups != s]), [s], tables=tables)
-            for walk in [] if args.no_effect else args.walks:
-                effect.append((walk, s, [replay(fp, s, WALKS[walk], normative_lag_ms=lag) for lag in (0.0, args.lag_ms)]))
+            for fold in [] if args.no_effect else FOLDS:
+                effect.append((s, [held_out(fp, s, fold, normative_lag_ms=lag) for lag in (0.0, args.lag_ms)]))
             bar.step(note=s)
     print("\n".join(lag_summary(rows)))
     print("\nthe normative table against the measured torque of each cycle as the device cuts it (firing to firing)\n")
     print("\n".join(alignment_summary(rows)))
-    for walk in dict.fromkeys(w for w, _, _ in effect):
-        print(f"\nwalk {walk} ({' '.join(c + '/' + d for c, d in WALKS[walk])} × 3), base on the other 17, normative "
-              f"read 0 vs {args.lag_ms:g} ms late: R² vs the measured torque on the ticks after the later of the two "
-              "runs' first confirms (blank: a run confirmed nothing)\n")
-        print(effect_table([(s, res) for w, s, res in effect if w == walk]))
+    if effect:
+        print(f"\nheld-out folds, base on the other 17, normative read 0 vs {args.lag_ms:g} ms late: R² vs the measured "
+              "torque of the scored strides (neither fitted nor judged)\n")
+        print(effect_table(effect))
     return 0
 
 
-def _first_confirm(res: dict[str, Any]) -> int | None:
-    return next((k for k, e in res["events"] if e == "confirmed"), None)
-
-
 def effect_table(effect: Sequence[tuple[str, Sequence[dict[str, Any]]]]) -> str:
-    """Markdown: per subject, base vs the device's output with the unshifted and the shifted table,
-    scored on the same ticks; then the median of the paired differences."""
-    lines = ["| subject | confirmed (0 / shifted) | ticks scored | base | device, 0 ms | device, shifted | C == Python |",
-             "| --- | --- | --- | --- | --- | --- | --- |"]
+    """Markdown: per subject (the mean over its folds' scored strides) the base and the device's R² with the
+    unshifted and the shifted table; then the median of the paired differences with its subject-bootstrap CI."""
+    def r2(res: dict[str, Any], who: str) -> float:
+        return float(np.mean([x[f"{who}_r2"] for x in stride_scores(res["scored"])]))
+
+    lines = ["| subject | folds confirmed (0 / shifted) | base | device, 0 ms | device, shifted | C == Python |",
+             "| --- | --- | --- | --- | --- | --- |"]
     diffs = []
-    for s, (a, b) in effect:
-        firsts = [_first_confirm(r) for r in (a, b)]
-        cells = ["", "", "", ""]
-        if None not in firsts:
-            after = slice(max(firsts) + 1, None)
-            y = a["measured"][after]
-            r0, r1 = (r2_score(y, r["device_output"][after]) for r in (a, b))
-            base = r2_score(y, a["base_output"][after])
-            cells = [str(y.size), f"{base:.3f}", f"{r0:.3f}", f"{r1:.3f}"]
-            diffs.append(r1 - r0)
-        same = "yes" if a["c_equals_python"] and b["c_equals_python"] else "NO"
-        lines.append(f"| {s} | {a['counters']['confirmed']} / {b['counters']['confirmed']} | " + " | ".join(cells)
-                     + f" | {same} |")
-    if diffs:
-        d = np.array(diffs)
-        lines += ["", f"shifted − unshifted R² over {d.size} subjects: median {np.median(d):+.4f}, mean {d.mean():+.4f}, "
-                      f"higher in {int((d > 0).sum())}, lower in {int((d < 0).sum())}"]
+    for s in dict.fromkeys(s for s, _ in effect):
+        mine = [pair for t, pair in effect if t == s]
+        r0, r1 = (float(np.mean([r2(p[i], "device") for p in mine])) for i in (0, 1))
+        same = "yes" if all(p[i]["c_equals_python"] for p in mine for i in (0, 1)) else "NO"
+        lines.append(f"| {s} | {sum(p[0]['confirmed'] for p in mine)} / {sum(p[1]['confirmed'] for p in mine)} | "
+                     f"{float(np.mean([r2(p[0], 'base') for p in mine])):.3f} | {r0:.3f} | {r1:.3f} | {same} |")
+        diffs.append(r1 - r0)
+    est, lo, hi = subject_bootstrap_ci(diffs)
+    lines += ["", f"shifted − unshifted R² over {len(diffs)} subjects: median {est:+.4f} [{lo:+.4f}, {hi:+.4f}], higher in "
+                  f"{sum(d > 0 for d in diffs)}, lower in {sum(d < 0 for d in diffs)}"]
     return "\n".join(lines)
 
 

@@ -14,12 +14,14 @@ strides; across subjects the median with a subject-bootstrap 95 % CI (:func:`sub
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..core.outputs import check_output_dir, write_atomic
 from ..core.progress import Progress
 from ..device.envelope import DEFAULT_DELTA, LIMIT_MAX, delta_to_q
 from ..firmware.replay import FOLDS, StrideOutputs, held_out, main_job_base
@@ -184,7 +186,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="instead: the do-no-harm bound δ swept over " + ", ".join(
                         "none" if d is None else f"{d:g}" for d in DELTA_SWEEP) + " N·m/kg (normative and measured targets)")
     ap.add_argument("--per-subject", metavar="NAME", default=None, help="also the per-subject table of one setting")
+    ap.add_argument("--out", type=Path, default=None, metavar="DIR",
+                    help="also write heldout.md and heldout.json (the rows, for forestgen review --held-out)")
     args = ap.parse_args(argv)
+    if args.out is not None:
+        check_output_dir(args.out)
     if args.subjects:
         subjects = list(args.subjects)
     else:
@@ -199,10 +205,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         settings = {k: SETTINGS[k] for k in args.settings}
     with tempfile.TemporaryDirectory(prefix="fg_judge_") as work:
         rows = sweep(subjects, settings, Path(work))
-    print(report(rows, list(settings)))
+    text = report(rows, list(settings))
     if args.per_subject:
-        print(f"\nper subject, {args.per_subject} (scored strides)\n")
-        print(subject_table(rows, args.per_subject))
+        text += f"\n\nper subject, {args.per_subject} (scored strides)\n\n" + subject_table(rows, args.per_subject)
+    print(text)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        for path in (write_atomic(args.out / "heldout.md", text + "\n"),
+                     write_atomic(args.out / "heldout.json", json.dumps({"settings": list(settings), "rows": rows}) + "\n")):
+            print(f"wrote {path}")
     return 0
 
 

@@ -112,7 +112,7 @@ def test_bench_fits_table_lets_walk_auto_place_the_tables_and_says_why_not(tmp_p
 
 def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     """forestgen run without the long protocol and bench: train, adapt, export, verify, firmware replay."""
-    assert main(["run", "--out", str(tmp_path), "--skip-protocol", "--skip-bench"]) == 0
+    assert main(["run", "--out", str(tmp_path), "--skip-protocol", "--skip-bench", "--skip-held-out"]) == 0
     out = capsys.readouterr().out
     assert "OK: 0 mismatches" in out and "error bound" in out
     assert "features == Python fixed-point reference: True; torque == predict_q: True" in out
@@ -124,3 +124,5 @@ def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     assert "boot: CONFIRMED; highest confirmed security counter 65536" in out  # release 1
     assert "last refused: ERR_ROLLBACK" in out  # the replay after the reboot
     assert "C task == Python specification (events, counters, blob words): yes, 0 mismatching words" in out
+    assert (tmp_path / "review" / "review.html").is_file()  # written before the release was signed
+    assert out.index("2g. the review page") < out.index("2g. the release: the export with its update segment")
