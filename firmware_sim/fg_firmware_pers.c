@@ -24,33 +24,15 @@ static uint32_t fg_fwp_n_log;
 static volatile uint32_t fg_fwp_checkin; /* the background loop's heartbeat (written by it only) */
 static uint32_t fg_fwp_seen, fg_fwp_quiet; /* tick side: the last heartbeat seen, ticks since it changed */
 
-/* A RAM-backed flash region (mps2_an386 has no on-chip flash): erased at power-up. */
-static void fg__fwp_region(fg_flash_t *fl, uint8_t *mem, uint32_t size)
-{
-    uint32_t i;
-    for (i = 0u; i < size; ++i) {
-        mem[i] = 0xFFu; /* RAM flash: erased at power-up (a real part keeps its records) */
-    }
-    fl->mem = mem;
-    fl->size = size;
-    fl->sector_size = FG_FIRMWARE_PERS_SECTOR;
-    fl->prog_unit = 8u;
-    fl->ops = 0u;
-    fl->cut_at = 0u;
-    fl->tear_bytes = 0u;
-    fl->dead = 0u;
-    fl->bank_size = 0u;  /* RAM: erasing never stalls a read (a dual-bank part: its bank size) */
-    fl->tick_banks = 0u; /* the tick's code and base tables are outside the update region */
-    fl->tick_hold = NULL;
-}
-
 fg_status_t fg_firmware_pers_init(void)
 {
     fg_abi_t abi;
     fg_envelope_t env;
     fg_status_t st;
-    fg__fwp_region(&fg_fwp_flash, fg_fwp_flash_mem, FG_FIRMWARE_PERS_FLASH_BYTES);
-    fg__fwp_region(&fg_fwp_latch_flash, fg_fwp_latch_mem, 2u * FG_FIRMWARE_PERS_SECTOR);
+    /* RAM-backed regions (mps2_an386 has no on-chip flash; a real part keeps its records): erased at power-up;
+     * RAM: erasing never stalls a read, the tick's code and base tables are outside the update region */
+    fg_pq_flash(&fg_fwp_flash, fg_fwp_flash_mem, FG_FIRMWARE_PERS_FLASH_BYTES, FG_FIRMWARE_PERS_SECTOR);
+    fg_pq_flash(&fg_fwp_latch_flash, fg_fwp_latch_mem, 2u * FG_FIRMWARE_PERS_SECTOR, FG_FIRMWARE_PERS_SECTOR);
     fg_fwp_flash.tick_hold = &fg_fwp_task.hold_ack;
     fg_fwp_flash.otp = NULL; /* the RAM update region has no OTP floor (a part with OTP: its descriptor) */
     fg_fwp_flash.on_op = NULL;

@@ -52,14 +52,11 @@ static inline void fg_pq_abi(fg_abi_t *abi, uint32_t max_nodes)
     (void)fg_provision_read(FG_PQ_PROVISION, FG_PROV_SIZE, abi); /* NULL device id / key on failure */
 }
 
-/* Erased flash of `size` bytes at mem (8-byte program unit), the linked-in base model in *base, the
- * A/B boot (the board key, slots of slot_sectors sectors) and fg_pers_init: FG_OK or the first status. */
-static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector,
-                                     uint32_t slot_sectors, fg_segment_t *base, fg_ab_t *ab, fg_pers_t *p)
+/* A flash region of `size` bytes at mem (RAM standing for flash: erased at power-up), 8-byte program unit,
+ * no banks declared (the caller sets its board descriptor), no hold word. */
+static inline void fg_pq_flash(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector)
 {
-    fg_abi_t abi;
     uint32_t i;
-    fg_status_t st;
     for (i = 0u; i < size; ++i) {
         mem[i] = 0xFFu;
     }
@@ -71,13 +68,23 @@ static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size
     fl->cut_at = 0u;
     fl->tear_bytes = 0u;
     fl->dead = 0u;
-    fl->bank_size = 0u; /* no banks declared: the caller sets its board descriptor */
+    fl->bank_size = 0u;
     fl->tick_banks = 0u;
     fl->tick_hold = NULL;
     fl->otp = NULL;
     fl->on_op = NULL;
     fl->on_op_ctx = NULL;
     fl->power = NULL;
+}
+
+/* Erased flash of `size` bytes at mem (fg_pq_flash), the linked-in base model in *base, the A/B boot (the
+ * board key, slots of slot_sectors sectors) and fg_pers_init: FG_OK or the first status. */
+static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector,
+                                     uint32_t slot_sectors, fg_segment_t *base, fg_ab_t *ab, fg_pers_t *p)
+{
+    fg_abi_t abi;
+    fg_status_t st;
+    fg_pq_flash(fl, mem, size, sector);
     base->nodes = fg_pq_base_nodes;
     base->roots = fg_pq_base_roots;
     base->n_nodes = fg_pq_base_n_nodes;

@@ -1,0 +1,105 @@
+"""The tick cost of the loop's risk controls on the Cortex-M4 (docs/personalise.md, "Cost of the checks"):
+fg_control_step - features, sensor plausibility, the model and the base segment from one walk
+(NAME_predict_split), the do-no-harm bound, range, watchdog, slew - against the same step of
+firmware_sim/fg_control.c at ``--before`` (the loop without the plausibility checks and the bound), both
+linked into the firmware image (fg_firmware_main.c, the STM32F4 bring-up, gcc -O2 as forestgen.target
+builds it) and called on the emulator (unicorn, the cycle model of forestgen.target: typical cycles,
+zero wait states) once per tick over subject 2014001's real walk (5 780 ticks, the device's raw
+sensor samples), for an export of the main job's base alone and of the base with a clinic segment.
+
+Run:  python benchmarks/bench_checks.py [--before 9b69138] [--out results/checks.md]   (~1-2 min)
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from bench_isrproof import write_table
+
+from forestgen.codegen.export import export_forest, read_manifest
+from forestgen.core.paths import REPO_DIR, firmware_dir
+from forestgen.data.gait import load_cycles
+from forestgen.device import personalise as P
+from forestgen.device.envelope import TorqueEnvelope
+from forestgen.device.features import DeviceFeatureConfig
+from forestgen.firmware.host import render_features
+from forestgen.firmware.replay import main_job_base
+from forestgen.fixed.fixedpoint import FixedPointForest
+from forestgen.target.cycles import estimate_cycles
+from forestgen.target.emulator import Emulator
+from forestgen.target.image import build_image
+from forestgen.update.blob import BaseAbi
+
+SUBJECT = "2014001"
+BEFORE = "9b69138"  # the loop before the sensor plausibility and the do-no-harm bound
+
+
+def image(export_dir: Path, control_c: Path, work: Path):
+    """The firmware image of the export with ``control_c`` as the loop (forestgen.firmware.host.build_firmware_image's
+    sources, one file swapped)."""
+    manifest = read_manifest(export_dir, "ank")
+    feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest), "ank", work,
+                             TorqueEnvelope.from_manifest(manifest, 1000), int(manifest["output_frac_bits"]))[1]
+    fw = firmware_dir()
+    return build_image([feat_c, control_c, fw / "fg_firmware_main.c", fw / "fg_board_stm32f4.c", fw / "fg_board_emu.c",
+                        export_dir / "ank.c"], work, include_dirs=[work, export_dir], name="ank_firmware")
+
+
+def per_tick(img, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    em = Emulator(img, "fg_control_step", input_symbol="fg_firmware_raw")
+    ins, cyc = [], []
+    for row in raw:
+        _, st = em.call(row)
+        ins.append(st.instructions)
+        cyc.append(estimate_cycles(em, st).typical)
+    return np.array(ins), np.array(cyc)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--before", default=BEFORE, help=f"the revision of fg_control.c compared with (default {BEFORE})")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="fg_checks_"))
+    before = work / "before"
+    before.mkdir()
+    for f in ("fg_control.c", "fg_control.h"):  # the old loop with its own header (found first: its folder)
+        (before / f).write_text(subprocess.run(["git", "-C", str(REPO_DIR), "show", f"{args.before}:firmware_sim/{f}"],
+                                               check=True, capture_output=True, text=True).stdout)
+    old = before / "fg_control.c"
+    fp = main_job_base(SUBJECT, work)
+    raw = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp)).raw
+    # a clinic's update: the task's default fit of another subject's cycle towards the normative table
+    other = P.walking_stream("2014004", DeviceFeatureConfig.from_forest(fp), repeats=1)
+    rows = P.resample_q(other.X[other.heel_strikes[0] : other.heel_strikes[1] : 10])
+    table = P.normative_table(load_cycles(), fp.leaf_frac_bits, [SUBJECT])[0]
+    cfg = P.default_config(fp, other.X / 2.0 ** np.asarray(fp.input_frac_bits))
+    seg = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, bytes(32)).fit(rows, table[0], 7)
+    models = {"base alone (100 trees, depth 6)": fp,
+              "base + a clinic segment (10 trees, depth 6)": FixedPointForest.from_words(
+                  [fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits, feature_names=fp.feature_names)}
+    out = [f"fg_control_step per tick on the Cortex-M4 emulator (gcc -O2, typical cycles, zero wait states), "
+           f"{raw.shape[0]} ticks of {SUBJECT}'s walk; before = firmware_sim/fg_control.c at {args.before}", "",
+           "| exported model | loop | instructions: mean | max | cycles: mean | max | µs at 168 MHz: mean | max |",
+           "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, model in models.items():
+        d = work / name.split()[0] / ("clinic" if "clinic" in name else "base")
+        export_forest(model, d, "ank")
+        res = {}
+        for loop, src in (("before", old), ("with the checks", firmware_dir() / "fg_control.c")):
+            res[loop] = per_tick(image(d, src, d / loop.split()[0]), raw)
+            ins, cyc = res[loop]
+            out.append(f"| {name} | {loop} | {ins.mean():.1f} | {ins.max()} | {cyc.mean():.1f} | {cyc.max():.0f} | "
+                       f"{cyc.mean() / 168:.2f} | {cyc.max() / 168:.2f} |")
+        (i0, c0), (i1, c1) = res["before"], res["with the checks"]
+        out.append(f"| {name} | added | {i1.mean() - i0.mean():+.1f} | {(i1 - i0).max():+d} | {c1.mean() - c0.mean():+.1f} "
+                   f"| {(c1 - c0).max():+.0f} | {(c1.mean() - c0.mean()) / 168:+.2f} | {(c1 - c0).max() / 168:+.2f} |")
+    write_table(out, args.out)
+
+
+if __name__ == "__main__":
+    main()
