@@ -6,8 +6,11 @@ linked into the firmware image (fg_firmware_main.c, the STM32F4 bring-up, gcc -O
 builds it) and called on the emulator (unicorn, the cycle model of forestgen.target: typical cycles,
 zero wait states) once per tick over subject 2014001's real walk (5 780 ticks, the device's raw
 sensor samples), for an export of the main job's base alone and of the base with a clinic segment.
+Then the plausibility counters of the loop (the host build, C, checked against the Python reference at
+every step) on the same walk with sensor faults: every channel at the int16 rail, one channel frozen
+at a plausible value, a one-tick spike, glitches on 1 % of the ticks, and the clean walk.
 
-Run:  python benchmarks/bench_checks.py [--before 9b69138] [--out results/checks.md]   (~1-2 min)
+Run:  python benchmarks/bench_checks.py [--before 9b69138] [--out results/checks.md]   (~2-3 min)
 """
 
 from __future__ import annotations
@@ -26,7 +29,8 @@ from forestgen.data.gait import load_cycles
 from forestgen.device import personalise as P
 from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig
-from forestgen.firmware.host import render_features
+from forestgen.device.plausibility import cause_names
+from forestgen.firmware.host import HostFirmware, loop_reference, render_features
 from forestgen.firmware.replay import main_job_base
 from forestgen.fixed.fixedpoint import FixedPointForest
 from forestgen.target.cycles import estimate_cycles
@@ -98,7 +102,48 @@ def main() -> None:
         (i0, c0), (i1, c1) = res["before"], res["with the checks"]
         out.append(f"| {name} | added | {i1.mean() - i0.mean():+.1f} | {(i1 - i0).max():+d} | {c1.mean() - c0.mean():+.1f} "
                    f"| {(c1 - c0).max():+.0f} | {(c1.mean() - c0.mean()) / 168:+.2f} | {(c1 - c0).max() / 168:+.2f} |")
+    out += ["", *fault_table(work, fp, raw)]
     write_table(out, args.out)
+
+
+def faults(raw: np.ndarray) -> dict[str, np.ndarray]:
+    """The walk with one sensor fault each (ticks from 1000; channel 1 = the knee unless said)."""
+    rng = np.random.default_rng(0)
+    rail = raw.copy()
+    rail[1000:] = -32768  # every sensor stuck at INT16_MIN
+    frozen = raw.copy()
+    frozen[1000:2000, 1] = frozen[1000, 1]  # one channel frozen at a plausible value for 1 s
+    spike = raw.copy()
+    spike[1000, 1] += 20 * 64  # +20 deg for one tick
+    glitch = raw.copy()
+    hit = rng.random(raw.shape[0]) < 0.01
+    glitch[hit, 1] += rng.choice([-5 * 64, 5 * 64], size=int(hit.sum())).astype(np.int16)  # ±5 deg, 1 % of the ticks
+    return {"clean walk": raw, "every sensor at INT16_MIN (from tick 1000)": rail,
+            "knee frozen 1 s at a plausible value": frozen, "knee +20 deg for one tick": spike,
+            "knee ±5 deg glitches on 1 % of the ticks": glitch}
+
+
+def fault_table(work: Path, fp, raw: np.ndarray) -> list[str]:
+    d = work / "faults"
+    export_forest(fp, d, "ank")
+    fw = HostFirmware(d, "ank", build_dir=d / "host")
+    mass = P.walking_stream(SUBJECT, DeviceFeatureConfig.from_forest(fp), repeats=1).mass_kg
+    rows = ["the loop's sensor plausibility on the host build (C == the Python reference at every step), "
+            f"{raw.shape[0]} ticks of {SUBJECT}'s walk (channels {', '.join(fw.config.channels)})", "",
+            "| input | range faults | rate faults | stuck faults | channels | latched (cause, at tick) | "
+            "ticks commanding 0 | last command, N·m/kg | C == Python |", "| --- | ---: | ---: | ---: | --- | --- | ---: | ---: | --- |"]
+    for name, r in faults(raw).items():
+        tr = fw.trace(r, mass)
+        ref, _, _, pl = loop_reference(fw.config, fw.envelope, r, mass, fp, None, fw.plausibility)
+        st = tr.stats
+        same = np.array_equal(tr.torque, ref.command) and (st["range_faults"], st["rate_faults"], st["stuck_faults"]) \
+            == (pl.range_faults, pl.rate_faults, pl.stuck_faults)
+        chans = [c for i, c in enumerate(fw.config.channels) if st["fault_channels"] >> i & 1]
+        latched = (f"{'+'.join(cause_names(st['fallback_cause']))}, {st['fallback_step'] - 1}" if st["fallback"] else "no")
+        rows.append(f"| {name} | {st['range_faults']} | {st['rate_faults']} | {st['stuck_faults']} | "
+                    f"{', '.join(chans) or '–'} | {latched} | {int(np.count_nonzero(tr.torque == 0))} | "
+                    f"{tr.torque[-1] * 2.0 ** -fw.output_frac_bits:.3f} | {'yes' if same else 'NO'} |")
+    return rows
 
 
 if __name__ == "__main__":

@@ -69,3 +69,18 @@ def test_plausibility_defaults_keep_real_postures_and_refuse_the_rails():
     assert tr.stuck_faults == 300 - 250 and tr.fault_channels == 0b101 and tr.rate_faults == 0
     still = np.tile(np.array([[100, 200, 300]], np.int16), (300, 1))  # nothing moves: standing, not stuck
     assert not plausibility_reference(pl, still).causes.any()
+
+
+def test_real_gait_of_every_subject_is_plausible():
+    """No false alarm: the defaults flag nothing on any bundled subject's walk at either speed (both legs,
+    the device's raw sensor samples at 1 kHz)."""
+    from forestgen.data.gait import list_subjects
+    from forestgen.device.features import DeviceFeatureConfig
+    from forestgen.device.personalise import walking_stream
+
+    cfg = DeviceFeatureConfig(("thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity"), (8, 4, 4, 4))
+    pl = default_plausibility(cfg.channels)
+    for s in list_subjects():
+        for speed in ("C4", "C5"):
+            raw = walking_stream(s, cfg, ((speed, "r"), (speed, "l")), 2).raw
+            assert not plausibility_reference(pl, raw).causes.any(), (s, speed)
