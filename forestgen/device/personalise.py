@@ -35,15 +35,15 @@ from ..update.blob import (
     Trust,
     base_identity,
     link,
+    local_key_id,
     read_header,
     seal_local,
     split_image,
     validate_image,
     write_segment_blob,
 )
-from ..update.provision import Provision
 from ..update.clinic import CONFIRM_TRIAL, verify_command
-from ..update.blob import local_key_id
+from ..update.provision import Provision
 from .envelope import DEFAULT_DELTA, LIMIT_MAX, delta_clamp, delta_to_q
 from .features import device_features, quantize_sensors
 
@@ -56,7 +56,6 @@ REASONS = ("short", "long", "range", "fit", "busy", "torque")
 TAU_NONE = -(2**31)  # FG_PERS_TAU_NONE: a tick without a torque (fg_pers_sample on a rig)
 EVENTS = ("none", "rejected", "skipped", "installed", "failed", "good", "confirmed", "rolled_back", "other_band",
           "deferred", "latched", "awaiting")
-CONFIRM_MODES = ("device", "clinic")  # FG_PERS_CONFIRM_DEVICE, FG_PERS_CONFIRM_CLINIC
 EV = {name: i for i, name in enumerate(EVENTS)}
 
 
