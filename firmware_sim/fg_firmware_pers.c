@@ -31,8 +31,8 @@ fg_status_t fg_firmware_pers_init(void)
     fg_status_t st;
     /* RAM-backed regions (mps2_an386 has no on-chip flash; a real part keeps its records): erased at power-up;
      * RAM: erasing never stalls a read, the tick's code and base tables are outside the update region */
-    fg_pq_flash(&fg_fwp_flash, fg_fwp_flash_mem, FG_FIRMWARE_PERS_FLASH_BYTES, FG_FIRMWARE_PERS_SECTOR);
-    fg_pq_flash(&fg_fwp_latch_flash, fg_fwp_latch_mem, 2u * FG_FIRMWARE_PERS_SECTOR, FG_FIRMWARE_PERS_SECTOR);
+    fg_pq_flash_init(&fg_fwp_flash, fg_fwp_flash_mem, FG_FIRMWARE_PERS_FLASH_BYTES, FG_FIRMWARE_PERS_SECTOR);
+    fg_pq_flash_init(&fg_fwp_latch_flash, fg_fwp_latch_mem, 2u * FG_FIRMWARE_PERS_SECTOR, FG_FIRMWARE_PERS_SECTOR);
     fg_fwp_flash.tick_hold = &fg_fwp_task.hold_ack;
     fg_fwp_flash.otp = NULL; /* the RAM update region has no OTP floor (a part with OTP: its descriptor) */
     fg_fwp_flash.on_op = NULL;

@@ -54,7 +54,7 @@ static inline void fg_pq_abi(fg_abi_t *abi, uint32_t max_nodes)
 
 /* A flash region of `size` bytes at mem (RAM standing for flash: erased at power-up), 8-byte program unit,
  * no banks declared (the caller sets its board descriptor), no hold word. */
-static inline void fg_pq_flash(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector)
+static inline void fg_pq_flash_init(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector)
 {
     uint32_t i;
     for (i = 0u; i < size; ++i) {
@@ -77,14 +77,14 @@ static inline void fg_pq_flash(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint
     fl->power = NULL;
 }
 
-/* Erased flash of `size` bytes at mem (fg_pq_flash), the linked-in base model in *base, the A/B boot (the
+/* Erased flash of `size` bytes at mem (fg_pq_flash_init), the linked-in base model in *base, the A/B boot (the
  * board key, slots of slot_sectors sectors) and fg_pers_init: FG_OK or the first status. */
 static inline fg_status_t fg_pq_boot(fg_flash_t *fl, uint8_t *mem, uint32_t size, uint32_t sector,
                                      uint32_t slot_sectors, fg_segment_t *base, fg_ab_t *ab, fg_pers_t *p)
 {
     fg_abi_t abi;
     fg_status_t st;
-    fg_pq_flash(fl, mem, size, sector);
+    fg_pq_flash_init(fl, mem, size, sector);
     base->nodes = fg_pq_base_nodes;
     base->roots = fg_pq_base_roots;
     base->n_nodes = fg_pq_base_n_nodes;
