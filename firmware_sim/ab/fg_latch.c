@@ -11,24 +11,24 @@ static void fg__latch_le32(uint8_t *p, uint32_t v)
     p[3] = (uint8_t)(v >> 24);
 }
 
-static uint32_t fg__latch_per_sector(const fg_latch_t *l) { return l->flash->sector_size / FG_LATCH_RECORD_SIZE; }
+static uint32_t fg__latch_per_sector(const fg_latch_t *l) { return l->flash->sector_size / FG_LATCH_REC_SIZE; }
 
 static const uint8_t *fg__latch_slot(const fg_latch_t *l, uint32_t sector, uint32_t idx)
 {
-    return &l->flash->mem[sector * l->flash->sector_size + idx * FG_LATCH_RECORD_SIZE];
+    return &l->flash->mem[sector * l->flash->sector_size + idx * FG_LATCH_REC_SIZE];
 }
 
 /* 1 if p is a complete record (magic, known state, CRC); its seq, state and cause. */
 static uint32_t fg__latch_decode(const uint8_t *p, uint32_t *seq, uint32_t *state, uint32_t *cause)
 {
-    const uint32_t st = fg_le32_read(p + 8);
-    if (fg_le32_read(p) != FG_LATCH_MAGIC || (st != FG_LATCH_SET && st != FG_LATCH_CLEARED) ||
-        fg_crc32_update(0u, p, FG_LATCH_RECORD_SIZE - 4u) != fg_le32_read(p + (FG_LATCH_RECORD_SIZE - 4u))) {
+    const uint32_t st = fg_le32_read(p + FG_LATCH_REC_OFF_STATE);
+    if (fg_le32_read(p + FG_LATCH_REC_OFF_MAGIC) != FG_LATCH_MAGIC || (st != FG_LATCH_SET && st != FG_LATCH_CLEARED) ||
+        fg_crc32_update(0u, p, FG_LATCH_REC_OFF_CRC) != fg_le32_read(p + FG_LATCH_REC_OFF_CRC)) {
         return 0u;
     }
-    *seq = fg_le32_read(p + 4);
+    *seq = fg_le32_read(p + FG_LATCH_REC_OFF_SEQ);
     *state = st;
-    *cause = fg_le32_read(p + 12);
+    *cause = fg_le32_read(p + FG_LATCH_REC_OFF_CAUSE);
     return 1u;
 }
 
@@ -51,7 +51,7 @@ static void fg__latch_tail(const fg_latch_t *l, uint32_t *sector, uint32_t *next
     for (i = fg__latch_per_sector(l); i > 0u; --i) { /* after the last slot that is not erased */
         const uint8_t *p = fg__latch_slot(l, *sector, i - 1u);
         uint32_t j, erased = 1u;
-        for (j = 0u; j < FG_LATCH_RECORD_SIZE; ++j) {
+        for (j = 0u; j < FG_LATCH_REC_SIZE; ++j) {
             erased = (p[j] == 0xFFu) ? erased : 0u;
         }
         if (erased == 0u) {
@@ -67,9 +67,9 @@ fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash)
     if (l == NULL || flash == NULL || flash->mem == NULL) {
         return FG_ERR_NULL;
     }
-    if (flash->sector_size < FG_LATCH_RECORD_SIZE || flash->sector_size % FG_LATCH_RECORD_SIZE != 0u ||
-        flash->size != 2u * flash->sector_size || flash->prog_unit > FG_LATCH_RECORD_SIZE ||
-        FG_LATCH_RECORD_SIZE % flash->prog_unit != 0u) {
+    if (flash->sector_size < FG_LATCH_REC_SIZE || flash->sector_size % FG_LATCH_REC_SIZE != 0u ||
+        flash->size != 2u * flash->sector_size || flash->prog_unit > FG_LATCH_REC_SIZE ||
+        FG_LATCH_REC_SIZE % flash->prog_unit != 0u) {
         return FG_ERR_BUDGET;
     }
     l->flash = flash;
@@ -92,17 +92,17 @@ fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash)
 /* Append the record {seq + 1, state, cause}; a full sector: erase the other one and write it there. */
 static fg_status_t fg__latch_append(fg_latch_t *l, uint32_t state, uint32_t cause)
 {
-    uint8_t r[FG_LATCH_RECORD_SIZE];
+    uint8_t r[FG_LATCH_REC_SIZE];
     uint32_t sector = 0u, next = 0u, i;
     fg_status_t st = FG_OK;
-    for (i = 0u; i < FG_LATCH_RECORD_SIZE; ++i) {
+    for (i = 0u; i < FG_LATCH_REC_SIZE; ++i) {
         r[i] = 0u;
     }
-    fg__latch_le32(r, FG_LATCH_MAGIC);
-    fg__latch_le32(r + 4, l->seq + 1u);
-    fg__latch_le32(r + 8, state);
-    fg__latch_le32(r + 12, cause);
-    fg__latch_le32(r + (FG_LATCH_RECORD_SIZE - 4u), fg_crc32_update(0u, r, FG_LATCH_RECORD_SIZE - 4u));
+    fg__latch_le32(r + FG_LATCH_REC_OFF_MAGIC, FG_LATCH_MAGIC);
+    fg__latch_le32(r + FG_LATCH_REC_OFF_SEQ, l->seq + 1u);
+    fg__latch_le32(r + FG_LATCH_REC_OFF_STATE, state);
+    fg__latch_le32(r + FG_LATCH_REC_OFF_CAUSE, cause);
+    fg__latch_le32(r + FG_LATCH_REC_OFF_CRC, fg_crc32_update(0u, r, FG_LATCH_REC_OFF_CRC));
     fg__latch_tail(l, &sector, &next);
     if (next >= fg__latch_per_sector(l)) {
         sector = 1u - sector;
@@ -110,8 +110,8 @@ static fg_status_t fg__latch_append(fg_latch_t *l, uint32_t state, uint32_t caus
         st = fg_flash_erase(l->flash, sector * l->flash->sector_size);
     }
     if (st == FG_OK) {
-        st = fg_flash_program(l->flash, sector * l->flash->sector_size + next * FG_LATCH_RECORD_SIZE, r,
-                              FG_LATCH_RECORD_SIZE);
+        st = fg_flash_program(l->flash, sector * l->flash->sector_size + next * FG_LATCH_REC_SIZE, r,
+                              FG_LATCH_REC_SIZE);
     }
     if (st == FG_OK) {
         l->seq += 1u;
@@ -157,19 +157,19 @@ fg_status_t fg_clinic_confirm(const fg_latch_t *l, fg_ab_t *ab, const uint8_t si
 void fg_clinic_message(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, uint8_t msg[FG_CLINIC_MSG_SIZE])
 {
     uint32_t i;
-    fg__latch_le32(msg, FG_CLINIC_MAGIC);
-    fg__latch_le32(msg + 4, kind);
+    fg__latch_le32(msg + FG_CLINIC_MSG_OFF_MAGIC, FG_CLINIC_MAGIC);
+    fg__latch_le32(msg + FG_CLINIC_MSG_OFF_KIND, kind);
     for (i = 0u; i < FG_BLOB_BASE_ID_SIZE; ++i) {
-        msg[8u + i] = (abi->base_id != NULL) ? abi->base_id[i] : 0u;
+        msg[FG_CLINIC_MSG_OFF_BASE_ID + i] = (abi->base_id != NULL) ? abi->base_id[i] : 0u;
     }
     for (i = 0u; i < FG_BLOB_KEY_ID_SIZE; ++i) {
-        msg[40u + i] = 0u;
+        msg[FG_CLINIC_MSG_OFF_KEY_ID + i] = 0u;
     }
     if (abi->local_key != NULL) {
-        fg_blob_local_key_id(abi->local_key, msg + 40);
+        fg_blob_local_key_id(abi->local_key, msg + FG_CLINIC_MSG_OFF_KEY_ID);
     }
-    fg__latch_le32(msg + 48, a);
-    fg__latch_le32(msg + 52, b);
+    fg__latch_le32(msg + FG_CLINIC_MSG_OFF_A, a);
+    fg__latch_le32(msg + FG_CLINIC_MSG_OFF_B, b);
 }
 
 fg_status_t fg_clinic_verify(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b,

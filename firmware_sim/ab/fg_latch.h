@@ -29,7 +29,26 @@
 extern "C" {
 #endif
 
-#define FG_LATCH_RECORD_SIZE 32u
+/* BEGIN GENERATED records (forestgen.update.wireformat: python -m forestgen.update.wireformat --write) */
+/* safety latch record: 32 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_LATCH_REC_SIZE 32u
+#define FG_LATCH_REC_OFF_MAGIC 0u /* 4 B u32: "FGLT" read as a little-endian uint32 */
+#define FG_LATCH_REC_OFF_SEQ 4u /* 4 B u32: record sequence number (the newest valid record is the latch's state) */
+#define FG_LATCH_REC_OFF_STATE 8u /* 4 B u32: 1 SET (latched), 2 CLEARED (the clinic's reset) */
+#define FG_LATCH_REC_OFF_CAUSE 12u /* 4 B u32: FG_CAUSE_* bits of the fallback (fg_control.h); 0 when cleared */
+#define FG_LATCH_REC_OFF_RESERVED 16u /* 12 B bytes: 0 */
+#define FG_LATCH_REC_OFF_CRC 28u /* 4 B u32: CRC-32 of bytes [0, 28) */
+
+/* clinic command (the bytes the clinic signs): 56 bytes, little-endian (forestgen.update.wireformat). */
+#define FG_CLINIC_MSG_SIZE 56u
+#define FG_CLINIC_MSG_OFF_MAGIC 0u /* 4 B u32: "FGCK" read as a little-endian uint32 */
+#define FG_CLINIC_MSG_OFF_KIND 4u /* 4 B u32: 1 reset the safety latch, 2 confirm the running device-fitted trial */
+#define FG_CLINIC_MSG_OFF_BASE_ID 8u /* 32 B bytes: identity of the device's base model (base_identity) */
+#define FG_CLINIC_MSG_OFF_KEY_ID 40u /* 8 B bytes: the unit the command is for: the id of its board key (fg_blob_local_key_id) */
+#define FG_CLINIC_MSG_OFF_A 48u /* 4 B u32: reset: the latch record's seq; confirm: the trial image's security counter */
+#define FG_CLINIC_MSG_OFF_B 52u /* 4 B u32: reset: the latch record's cause; confirm: the trial image's CRC-32 */
+/* END GENERATED records */
+
 #define FG_LATCH_MAGIC 0x544C4746u /* "FGLT" */
 #define FG_LATCH_SET 1u
 #define FG_LATCH_CLEARED 2u
@@ -37,7 +56,6 @@ extern "C" {
 #define FG_CLINIC_MAGIC 0x4B434746u /* "FGCK" */
 #define FG_CLINIC_RESET_LATCH 1u    /* a = the latch record's seq, b = its cause */
 #define FG_CLINIC_CONFIRM_TRIAL 2u  /* a = the trial image's security counter, b = its image CRC */
-#define FG_CLINIC_MSG_SIZE 56u
 #define FG_CLINIC_SIG_SIZE 64u
 
 typedef struct {

@@ -319,7 +319,7 @@ def describe(dev: Any) -> list[str]:
     if st["trial"]:
         counter, crc = dev.trial_image
         lines.append(f"trial image: security counter {counter}, CRC 0x{crc:08x}; device key id "
-                     f"{dev.clinic_message(1, 0, 0)[40:48].hex()}, base {dev.base_id.hex()[:16]}…")
+                     f"{dev.clinic_key_id.hex()}, base {dev.base_id.hex()[:16]}…")
     records = [r for r in dev.records() if r["kind"] == "commit"]
     for slot in (0, 1):
         mine = [r for r in records if r["slot"] == slot]
@@ -343,7 +343,7 @@ def _clinic_command(dev: Any, action: str, key_path: Path | None) -> bytes:
     key = load_signing_key(key_path)
     kind = KINDS[action]
     a, b = dev.trial_image if kind == CONFIRM_TRIAL else (dev.latch_state["seq"], dev.latch_state["cause"])
-    return sign_command(key, dev.base_id, dev.clinic_message(kind, 0, 0)[40:48], kind, a, b)
+    return sign_command(key, dev.base_id, dev.clinic_key_id, kind, a, b)
 
 
 def _check_review(dev: Any, path: Path | None) -> None:
@@ -358,7 +358,7 @@ def _check_review(dev: Any, path: Path | None) -> None:
     except (ValueError, KeyError, TypeError) as exc:
         raise ModelFormatError(f"{path} is not a review page's JSON (forestgen review): {exc}") from exc
     counter, crc = dev.trial_image
-    want = {"device key id": dev.clinic_message(1, 0, 0)[40:48].hex(), "trial security counter": counter,
+    want = {"device key id": dev.clinic_key_id.hex(), "trial security counter": counter,
             "trial image CRC": f"0x{crc:08x}", "base identity": dev.base_id.hex()}
     wrong = [k for k, v in want.items() if ident.get(k) != v]
     if wrong:

@@ -68,7 +68,7 @@ def _trial(args: argparse.Namespace) -> tuple[Any, list, dict, list[str]]:
     infos = [read_blob(b) for b in split_image(dev.active_image())]
     counter, crc = dev.trial_image
     identity = {"reviewed": "a device-fitted trial awaiting the clinic's confirmation",
-                "device key id": dev.clinic_message(1, 0, 0)[40:48].hex(), "trial security counter": counter,
+                "device key id": dev.clinic_key_id.hex(), "trial security counter": counter,
                 "trial image CRC": f"0x{crc:08x}", "base identity": dev.base_id.hex(), "trial segments": len(infos)}
     return base, [FixedSegment(i.nodes, i.roots, i.n_trees, i.weight) for i in infos], identity, state.get("walk", [])
 

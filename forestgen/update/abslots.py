@@ -26,7 +26,7 @@ from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from .blob import HEADER_SIZE, AbiRef, BaseAbi, LoaderLimits, Status, Totals, Trust, base_identity
 from .keyset import KeySet
 from .provision import Provision
-from .wireformat import COMMIT_RECORD, KEYSET_MAX, KEYSET_RECORD, OTP_FLOOR_ENTRY
+from .wireformat import CLINIC_COMMAND, COMMIT_RECORD, KEYSET_MAX, KEYSET_RECORD, OTP_FLOOR_ENTRY
 
 AB_SOURCES = ("fg_ab.c", "fg_flash_sim.c", "fg_latch.c")
 LOADER_HEADERS = ("fg_runtime.h", "fg_segment.h", "fg_sha512.h")
@@ -96,7 +96,7 @@ fg_status_t fg_latch_set(fg_latch_t *l, uint32_t cause);
 fg_status_t fg_latch_clear(fg_latch_t *l, const fg_abi_t *abi, const uint8_t sig[64]);
 fg_status_t fg_latch_install(const fg_latch_t *l, fg_ab_t *ab, const uint8_t *image, uint32_t len);
 fg_status_t fg_clinic_confirm(const fg_latch_t *l, fg_ab_t *ab, const uint8_t sig[64]);
-void fg_clinic_message(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, uint8_t msg[56]);
+void fg_clinic_message(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, uint8_t *msg);
 fg_status_t fg_clinic_verify(const fg_abi_t *abi, uint32_t kind, uint32_t a, uint32_t b, const uint8_t sig[64]);
 #define FG_AB_MAX_SEGS ...
 #define FG_AB_NO_SLOT ...
@@ -409,10 +409,15 @@ class AbDevice:
         return {"latched": int(self._latch.latched), "cause": int(self._latch.cause), "seq": int(self._latch.seq)}
 
     def clinic_message(self, kind: int, a: int, b: int) -> bytes:
-        """``fg_clinic_message``: the 56 bytes the clinic signs for a command to this device."""
-        out = self.ffi.new("uint8_t[56]")
+        """``fg_clinic_message``: the bytes the clinic signs for a command to this device (CLINIC_COMMAND)."""
+        out = self.ffi.new("uint8_t[]", CLINIC_COMMAND.size)
         self.lib.fg_clinic_message(self._abi, int(kind), int(a), int(b), out)
-        return bytes(self.ffi.buffer(out, 56))
+        return bytes(self.ffi.buffer(out, CLINIC_COMMAND.size))
+
+    @property
+    def clinic_key_id(self) -> bytes:
+        """The key id this device's clinic commands name (its board key's, ``fg_blob_local_key_id``)."""
+        return bytes(CLINIC_COMMAND.unpack(self.clinic_message(1, 0, 0))["key_id"])
 
     def clear_latch(self, signature: bytes) -> Status:
         """``fg_latch_clear``: the clinic's signed reset of the newest latch record."""

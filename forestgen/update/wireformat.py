@@ -1,10 +1,12 @@
 """The binary layouts the device and the host share, declared once (docs/blob-format.md).
 
 Every byte layout the C loader and the A/B layer read or write — the blob header, the provisioning
-record, the key-rotation record, the A/B commit and key-set records, the OTP floor entry — and the
-status codes are tables here. The C side is generated from them: the marked blocks of
-``templates/runtime/fg_runtime.h`` (status codes), ``templates/runtime/fg_segment.h`` (blob header,
-provisioning and rotation records) and ``firmware_sim/ab/fg_ab.h`` (A/B records), and the header
+record, the key-rotation record, the A/B commit and key-set records, the OTP floor entry, the safety
+latch's record and the clinic's signed command — and the status codes are tables here. The C side is
+generated from them: the marked blocks of ``templates/runtime/fg_runtime.h`` (status codes),
+``templates/runtime/fg_segment.h`` (blob header, provisioning and rotation records),
+``firmware_sim/ab/fg_ab.h`` (A/B records) and ``firmware_sim/ab/fg_latch.h`` (latch record, clinic
+command), and the header
 listing of ``docs/blob-format.md``. ``python -m forestgen.update.wireformat --write`` rewrites the
 blocks; ``tests/update/test_wireformat.py`` checks that every block equals its table and compiles a
 probe that decodes random bytes in C and in Python field by field.
@@ -194,6 +196,24 @@ OTP_FLOOR_ENTRY = _layout("OTP floor entry", "FG_AB_OTP", [
     ("check", "u32", 0, "~counter (a torn entry does not match)"),
 ])
 
+LATCH_RECORD = _layout("safety latch record", "FG_LATCH_REC", [
+    ("magic", "u32", 0, '"FGLT" read as a little-endian uint32'),
+    ("seq", "u32", 0, "record sequence number (the newest valid record is the latch's state)"),
+    ("state", "u32", 0, "1 SET (latched), 2 CLEARED (the clinic's reset)"),
+    ("cause", "u32", 0, "FG_CAUSE_* bits of the fallback (fg_control.h); 0 when cleared"),
+    ("reserved", "bytes", 12, "0"),
+    ("crc", "u32", 0, "CRC-32 of bytes [0, 28)"),
+])
+
+CLINIC_COMMAND = _layout("clinic command (the bytes the clinic signs)", "FG_CLINIC_MSG", [
+    ("magic", "u32", 0, '"FGCK" read as a little-endian uint32'),
+    ("kind", "u32", 0, "1 reset the safety latch, 2 confirm the running device-fitted trial"),
+    ("base_id", "bytes", 32, "identity of the device's base model (base_identity)"),
+    ("key_id", "bytes", 8, "the unit the command is for: the id of its board key (fg_blob_local_key_id)"),
+    ("a", "u32", 0, "reset: the latch record's seq; confirm: the trial image's security counter"),
+    ("b", "u32", 0, "reset: the latch record's cause; confirm: the trial image's CRC-32"),
+])
+
 
 class Status(IntEnum):
     """Loader status codes; values and names equal ``fg_status_t`` / ``fg_status_str`` in C."""
@@ -336,6 +356,11 @@ def ab_block() -> str:
     return "\n".join(COMMIT_RECORD.c_macros() + [""] + KEYSET_RECORD.c_macros() + [""] + OTP_FLOOR_ENTRY.c_macros())
 
 
+def latch_block() -> str:
+    """The latch record's and the clinic command's offsets (firmware_sim/ab/fg_latch.h)."""
+    return "\n".join(LATCH_RECORD.c_macros() + [""] + CLINIC_COMMAND.c_macros())
+
+
 def docs_block() -> str:
     """The header listing of docs/blob-format.md."""
     rows = [f"{f.offset:<7} {f.size:<4} {f.kind:<6} {f.name:<18} {f.meaning}" for f in BLOB_HEADER.fields]
@@ -346,6 +371,7 @@ BLOCKS = {  # (file relative to the checkout, block name) -> generator
     ("templates/runtime/fg_runtime.h", "status"): status_block,
     ("templates/runtime/fg_segment.h", "formats"): blob_block,
     ("firmware_sim/ab/fg_ab.h", "records"): ab_block,
+    ("firmware_sim/ab/fg_latch.h", "records"): latch_block,
     ("docs/blob-format.md", "header"): docs_block,
 }
 

@@ -226,6 +226,7 @@ def test_a_boot_refusing_the_files_rom_is_reported(clinic, tmp_path):
     state = json.loads(flash.read_text())
     state["geometry"]["sector_size"] = 96  # below what the file's checks allow: only fg_ab_boot sees it here
     state["flash_at_boot"] = _b64(b"\xff" * (2 + 2 * state["geometry"]["slot_sectors"]) * 96)
+    state["latch"] = _b64(b"\xff" * 2 * 96)  # the latch's region: two sectors
     with pytest.raises(DeviceRefused, match="ERR_BUDGET: the device does not boot"):
         _device(state)
 

@@ -334,7 +334,7 @@ def _reset(dev: AbDevice, key=KEY, seq=None, cause=None) -> bytes:
     from forestgen.update.clinic import RESET_LATCH, sign_command
 
     st = dev.latch_state
-    return sign_command(key, dev.base_id, dev.clinic_message(RESET_LATCH, 0, 0)[40:48], RESET_LATCH,
+    return sign_command(key, dev.base_id, dev.clinic_key_id, RESET_LATCH,
                         st["seq"] if seq is None else seq, st["cause"] if cause is None else cause)
 
 

@@ -16,6 +16,10 @@ from forestgen.update import wireformat as wf
 from forestgen.update.abslots import load_lib
 
 
+LAYOUTS = (wf.BLOB_HEADER, wf.PROVISION, wf.ROTATION, wf.COMMIT_RECORD, wf.KEYSET_RECORD, wf.OTP_FLOOR_ENTRY,
+           wf.LATCH_RECORD, wf.CLINIC_COMMAND)
+
+
 def test_every_generated_block_equals_its_table():
     assert wf.stale_blocks() == []
     assert set(wf.STATUS_MEANINGS) == set(wf.Status)
@@ -50,7 +54,7 @@ def test_c_header_reader_decodes_each_field_at_the_tables_offset_size_and_sign()
 
 PROBE = r"""
 #include <stdio.h>
-#include "fg_ab.h"
+#include "fg_latch.h"
 #define P(name) printf(#name " %u\n", (unsigned)(name));
 int main(void) {
 BODY
@@ -62,7 +66,7 @@ BODY
 def test_c_macros_equal_the_tables(tmp_path):
     """A probe compiled against the runtime headers prints every offset and size macro of every layout."""
     want = {}
-    for layout in (wf.BLOB_HEADER, wf.PROVISION, wf.ROTATION, wf.COMMIT_RECORD, wf.KEYSET_RECORD, wf.OTP_FLOOR_ENTRY):
+    for layout in LAYOUTS:
         want[f"{layout.prefix}_SIZE"] = layout.size
         for f in layout.fields:
             want[f"{layout.prefix}_OFF_{f.name.upper()}"] = f.offset
@@ -82,7 +86,7 @@ def test_c_macros_equal_the_tables(tmp_path):
 
 
 def test_layouts_tile_and_pack_roundtrip():
-    for layout in (wf.BLOB_HEADER, wf.PROVISION, wf.ROTATION, wf.COMMIT_RECORD, wf.KEYSET_RECORD, wf.OTP_FLOOR_ENTRY):
+    for layout in LAYOUTS:
         values = {f.name: (bytes(range(f.size)) if f.kind == "bytes" else 1) for f in layout.fields}
         assert layout.unpack(layout.pack(**values)) == values
     with pytest.raises(AssertionError, match="does not tile"):
