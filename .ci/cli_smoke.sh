@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The installed forestgen, run from an empty folder outside the checkout: train (small), export, verify,
-# firmware (host control loop), a signed update blob checked by inspect, and the example firmware built
+# firmware (host control loop), a unit provisioned and a signed update blob for it checked by inspect, and the example firmware built
 # from the installed package for an STM32F407 (when the cross toolchain is there). Fails if forestgen,
 # its C or its firmware sources resolve into the checkout.
 #   usage: .ci/cli_smoke.sh VENV
@@ -28,8 +28,11 @@ PY
 "$fg" firmware export --subject 2014007
 "$fg" adapt base.npz --subject 2014014 --policy threshold:1.0 --out adapted.npz > /dev/null
 "$fg" keygen --out clinic
-"$fg" export adapted.npz --out release --name smoke --blob --sign clinic.pem
-"$fg" inspect release/smoke_blobs/segment_0001.fgsb --pubkey clinic.pub --base release
+"$fg" provision --out unit --device-id 0123456789abcdef0123456789abcdef
+"$fg" export adapted.npz --out release --name smoke --blob --sign clinic.pem \
+  --device-id 0123456789abcdef0123456789abcdef
+cat release/smoke_blobs/segment_*.fgsb > update.img  # a release is installed whole: one image, its blobs back to back
+"$fg" inspect update.img --pubkey clinic.pub --base release --provision unit.fgpr
 if command -v arm-none-eabi-gcc >/dev/null 2>&1 && command -v make >/dev/null 2>&1; then
   "$fg" firmware export --subject 2014007 --write-features export
   make -s -C "$("$venv/bin/python" -c 'import json; print(json.load(open("paths.json"))["example"])')" \
