@@ -1,8 +1,9 @@
 /*
  * fg_board.h - what fg_firmware_main.c needs from a board (C99).
  *
- * Bring-up, implemented once per board family in firmware_sim/ (fg_board_stm32f4.c,
- * fg_board_mps2.c), selected by the build (examples/m4_firmware BOARD=...):
+ * Bring-up, implemented once per board family (fg_board_stm32f4.c with the part of the board folder,
+ * boards/mps2_an386/fg_board_mps2.c), selected by the build (examples/m4_firmware BOARD=..., the boards of
+ * firmware_sim/boards/boards.mk; docs/target.md "Boards"):
  *   fg_board_clock_init()   core clock, flash wait states, caches; returns the core clock in Hz
  *   fg_board_watchdog_start() / fg_board_watchdog_feed()   independent hardware watchdog
  *   fg_board_watchdog_window(on)  a timeout beyond the longest flash stall (a deferred install)

@@ -24,6 +24,7 @@
 #include <stdint.h>
 
 #include "fg_board.h"
+#include "fg_board_stm32f4.h"
 #ifdef FG_STM32F4_PROTECT
 #include "fg_stm32f4_protect.h"
 #endif
@@ -69,7 +70,6 @@ typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 400000
 #define FG_RCC_CFGR_PPRE1_DIV4 (5u << 10)
 #define FG_RCC_CFGR_PPRE2_DIV2 (4u << 13)
 #define FG_RCC_APB1ENR_PWREN ((uint32_t)1u << 28)
-#define FG_PWR_CR_VOS_SCALE1 (3u << 14) /* F405/407: bit 14 only (bit 15 reads 0); F429: VOS = 11 */
 #define FG_FLASH_ACR_LATENCY_5WS 5u
 #define FG_FLASH_ACR_LATENCY_MASK 0xFu
 #define FG_FLASH_ACR_PRFTEN ((uint32_t)1u << 8)
@@ -116,7 +116,7 @@ uint32_t fg_board_clock_init(void)
     }
 #endif
     FG_RCC_APB1ENR |= FG_RCC_APB1ENR_PWREN;
-    FG_PWR_CR |= FG_PWR_CR_VOS_SCALE1;
+    FG_PWR_CR |= fg_stm32f4_part.vos_bits; /* scale 1: the part's VOS bits (fg_board_stm32f4.h) */
     FG_RCC_CR |= FG_RCC_CR_HSEON;
     if (fg_wait(&FG_RCC_CR, FG_RCC_CR_HSERDY, FG_RCC_CR_HSERDY) != 0u) {
         pll_m = FG_HSE_HZ / 1000000u;
@@ -161,9 +161,7 @@ uint32_t fg_board_clock_source(void)
 
 uint32_t fg_board_flash_bank_bytes(void)
 {
-    /* F405/407: the whole 1 MB is one bank; F429 (2 MB): bank 1 at 0x08000000, bank 2 at 0x08100000.
-     * (A 1 MB F42x with the DB1M option bit has two 512 KB banks: not this board's default.) */
-    return 1024u * 1024u;
+    return fg_stm32f4_part.bank_bytes; /* the board's part (F405/407: 1 MB, one bank; F429: 2 x 1 MB) */
 }
 
 void fg_board_watchdog_start(void)

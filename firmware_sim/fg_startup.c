@@ -1,8 +1,8 @@
 /* Cortex-M4F start-up for forestgen images: vector table (core + the device's IRQs), reset handler
  * (copy .data, zero .bss, enable the FPU, call main), default handlers. C99, no libc.
- * The device table follows the board macro: -DFG_BOARD_STM32F405 / _STM32F407 (82 IRQs, RM0090),
- * -DFG_BOARD_STM32F429 (91 IRQs), -DFG_BOARD_MPS2_AN386 (32 IRQs, CMSDK); without one (measurement
- * images run in unicorn) only the 16 core vectors. Every handler is weak: define e.g.
+ * The device table is the board folder's (firmware_sim/boards/BOARD/fg_board_irqs.h, on the include
+ * path with -DFG_BOARD_DEVICE_IRQS=N, N its IRQ count: checked); without a board (measurement images
+ * run in unicorn) only the 16 core vectors. Every handler is weak: define e.g.
  * void TIM2_IRQHandler(void) to take the interrupt. */
 #include <stdint.h>
 
@@ -23,33 +23,8 @@ FG_WEAK_HANDLER(DebugMon_Handler)
 FG_WEAK_HANDLER(PendSV_Handler)
 FG_WEAK_HANDLER(SysTick_Handler)
 
-#if defined(FG_BOARD_STM32F405) || defined(FG_BOARD_STM32F407) || defined(FG_BOARD_STM32F429)
-#if defined(FG_BOARD_STM32F429)
-#define FG_IRQ_FSMC FMC
-#define FG_IRQS_F429(X) X(UART7) X(UART8) X(SPI4) X(SPI5) X(SPI6) X(SAI1) X(LTDC) X(LTDC_ER) X(DMA2D)
-#else
-#define FG_IRQ_FSMC FSMC
-#define FG_IRQS_F429(X)
-#endif
-/* RM0090 table 61, positions 0..81 (F405/407), then 82..90 (F429). */
-#define FG_DEVICE_IRQS(X)                                                                                           \
-    X(WWDG) X(PVD) X(TAMP_STAMP) X(RTC_WKUP) X(FLASH) X(RCC) X(EXTI0) X(EXTI1) X(EXTI2) X(EXTI3) X(EXTI4)           \
-    X(DMA1_Stream0) X(DMA1_Stream1) X(DMA1_Stream2) X(DMA1_Stream3) X(DMA1_Stream4) X(DMA1_Stream5)                \
-    X(DMA1_Stream6) X(ADC) X(CAN1_TX) X(CAN1_RX0) X(CAN1_RX1) X(CAN1_SCE) X(EXTI9_5) X(TIM1_BRK_TIM9)              \
-    X(TIM1_UP_TIM10) X(TIM1_TRG_COM_TIM11) X(TIM1_CC) X(TIM2) X(TIM3) X(TIM4) X(I2C1_EV) X(I2C1_ER) X(I2C2_EV)     \
-    X(I2C2_ER) X(SPI1) X(SPI2) X(USART1) X(USART2) X(USART3) X(EXTI15_10) X(RTC_Alarm) X(OTG_FS_WKUP)              \
-    X(TIM8_BRK_TIM12) X(TIM8_UP_TIM13) X(TIM8_TRG_COM_TIM14) X(TIM8_CC) X(DMA1_Stream7) X(FG_IRQ_FSMC) X(SDIO)     \
-    X(TIM5) X(SPI3) X(UART4) X(UART5) X(TIM6_DAC) X(TIM7) X(DMA2_Stream0) X(DMA2_Stream1) X(DMA2_Stream2)          \
-    X(DMA2_Stream3) X(DMA2_Stream4) X(ETH) X(ETH_WKUP) X(CAN2_TX) X(CAN2_RX0) X(CAN2_RX1) X(CAN2_SCE) X(OTG_FS)    \
-    X(DMA2_Stream5) X(DMA2_Stream6) X(DMA2_Stream7) X(USART6) X(I2C3_EV) X(I2C3_ER) X(OTG_HS_EP1_OUT)              \
-    X(OTG_HS_EP1_IN) X(OTG_HS_WKUP) X(OTG_HS) X(DCMI) X(CRYP) X(HASH_RNG) X(FPU) FG_IRQS_F429(X)
-#elif defined(FG_BOARD_MPS2_AN386)
-/* AN386 (CMSDK), IRQ 0..31 */
-#define FG_DEVICE_IRQS(X)                                                                                           \
-    X(UARTRX0) X(UARTTX0) X(UARTRX1) X(UARTTX1) X(UARTRX2) X(UARTTX2) X(PORT0_COMB) X(PORT1_COMB) X(TIMER0)        \
-    X(TIMER1) X(DUALTIMER) X(SPI) X(UARTOVF) X(ETHERNET) X(I2S) X(TSC) X(PORT2_COMB) X(PORT3_COMB) X(UARTRX3)      \
-    X(UARTTX3) X(UARTRX4) X(UARTTX4) X(ADCSPI) X(SHIELDSPI) X(PORT0_0) X(PORT0_1) X(PORT0_2) X(PORT0_3)            \
-    X(PORT0_4) X(PORT0_5) X(PORT0_6) X(PORT0_7)
+#if defined(FG_BOARD_DEVICE_IRQS)
+#include "fg_board_irqs.h" /* the board folder's FG_DEVICE_IRQS(X): one X(name) per IRQ position */
 #else
 #define FG_DEVICE_IRQS(X)
 #endif
@@ -97,6 +72,9 @@ void fg_default_handler(void)
 typedef void (*fg_vector_t)(void);
 
 #define FG_N_VECTORS (16 FG_DEVICE_IRQS(FG_IRQ_COUNT))
+#if defined(FG_BOARD_DEVICE_IRQS)
+typedef char fg_board_irq_count_ok[(FG_N_VECTORS == 16 + (FG_BOARD_DEVICE_IRQS)) ? 1 : -1];
+#endif
 
 extern const fg_vector_t fg_vector_table[FG_N_VECTORS]; /* the linker script places .isr_vector */
 __attribute__((section(".isr_vector"), used)) const fg_vector_t fg_vector_table[FG_N_VECTORS] = {

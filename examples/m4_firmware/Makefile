@@ -6,16 +6,18 @@
 #
 # MODEL_DIR: NAME.h, NAME.c, fg_runtime.h (forestgen export) and fg_features.h/.c
 #            (forestgen firmware EXPORT --subject S --write-features MODEL_DIR).
-# BOARD:     stm32f405 | stm32f407 | stm32f429 | mps2_an386 (qemu -M mps2-an386)
+# BOARD:     one of firmware_sim/boards/boards.mk (stm32f405 | stm32f407 | stm32f429 | mps2_an386, the
+#            last for qemu -M mps2-an386); `make boards` lists them
 # COMPILER:  gcc (arm-none-eabi-gcc) | clang (--target=thumbv7em-none-eabihf -ffreestanding,
 #            linked by arm-none-eabi-gcc with libgcc)
 # BUILD_DIR: default MODEL_DIR/m4_BOARD_COMPILER
 # HOOKS:     the board's fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable
-#            (required; default: board_hooks_stm32f4.c here; on mps2_an386 the semihosting replay
-#            hooks of firmware_sim/fg_board_replay.c with REPLAY_DATA=/abs/fg_replay_data.c)
+#            (required; default: board_hooks_FAMILY.c here; on a board qemu emulates the semihosting
+#            replay hooks of firmware_sim/fg_board_replay.c with REPLAY_DATA=/abs/fg_replay_data.c)
 # UPDATE_DIR/UPDATE_NAME (optional, with the replay hooks): an exported update model run under the
 #            torque envelope from the first step.
-# PERSONALISE=1 (mps2_an386): the device personalises itself (-DFG_FIRMWARE_PERSONALISE,
+# PERSONALISE=1 (a board with an update flash driver, BOARD_UPDATE_FLASH): the device personalises
+#            itself (-DFG_FIRMWARE_PERSONALISE,
 #            firmware_sim/fg_firmware_pers.h; docs/personalise.md "In the control firmware"): the tick
 #            in the SysTick ISR, fg_pers_step in the background loop. PERS_DATA=/abs/fg_pq_data.c (board
 #            key, task configuration, base identity; its folder holds fg_normative.h), MONO_DIR=/abs
@@ -33,43 +35,37 @@ MASS_G    ?= 70000
 HERE   := $(abspath $(dir $(lastword $(MAKEFILE_LIST))))
 FG_DIR := $(abspath $(HERE)/../../firmware_sim)
 
-ifeq ($(BOARD),stm32f405)
-  BOARD_DEF := FG_BOARD_STM32F405
-  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
-  BOARD_LD  := $(FG_DIR)/boards/stm32f407
-else ifeq ($(BOARD),stm32f407)
-  BOARD_DEF := FG_BOARD_STM32F407
-  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
-  BOARD_LD  := $(FG_DIR)/boards/stm32f407
-else ifeq ($(BOARD),stm32f429)
-  BOARD_DEF := FG_BOARD_STM32F429
-  BOARD_SRC := $(FG_DIR)/fg_board_stm32f4.c
-  BOARD_LD  := $(FG_DIR)/boards/stm32f429
-else ifeq ($(BOARD),mps2_an386)
-  BOARD_DEF := FG_BOARD_MPS2_AN386
-  BOARD_SRC := $(FG_DIR)/fg_board_mps2.c
-  BOARD_LD  := $(FG_DIR)/boards/mps2_an386
-else
-  $(error BOARD must be stm32f405, stm32f407, stm32f429 or mps2_an386, got '$(BOARD)')
+# The boards: firmware_sim/boards/boards.mk lists them, each folder's board.mk describes one.
+include $(FG_DIR)/boards/boards.mk
+ifeq ($(filter $(BOARD),$(FG_BOARDS)),)
+  $(error BOARD must be one of $(FG_BOARDS), got '$(BOARD)')
 endif
+BOARD_DIR := $(FG_DIR)/boards/$(BOARD)
+include $(BOARD_DIR)/board.mk
 
 # PROTECT=1 (stm32f4 boards): a production image sets read-out / write protection and the option bytes
 # at boot and refuses to run unprovisioned (-DFG_STM32F4_PROTECT, fg_stm32f4_protect.c; docs/trust.md)
 PROTECT_SRCS  =
 PROTECT_FLAGS =
 ifeq ($(PROTECT),1)
-  ifeq ($(BOARD),mps2_an386)
-    $(error PROTECT=1 sets STM32F4 option bytes: BOARD must be an stm32f4 board)
+  ifneq ($(BOARD_FAMILY),stm32f4)
+    $(error PROTECT=1 sets STM32F4 option bytes: BOARD must be an stm32f4 board, got $(BOARD))
   endif
   PROTECT_SRCS  = $(FG_DIR)/fg_stm32f4_protect.c
   PROTECT_FLAGS = -DFG_STM32F4_PROTECT
 endif
 
-ifeq ($(BOARD),mps2_an386)
-  REPLAY_DATA ?= $(error BOARD=mps2_an386 replays a recording: set REPLAY_DATA=/abs/fg_replay_data.c)
+ifeq ($(MAKECMDGOALS),boards)
+boards:
+	@echo $(FG_BOARDS)
+.PHONY: boards
+else
+
+ifneq ($(BOARD_QEMU),)
+  REPLAY_DATA ?= $(error BOARD=$(BOARD) runs on qemu and replays a recording: set REPLAY_DATA=/abs/fg_replay_data.c)
   HOOKS ?= $(FG_DIR)/fg_board_replay.c $(FG_DIR)/fg_semihost.c $(REPLAY_DATA)
 else
-  HOOKS ?= $(HERE)/board_hooks_stm32f4.c
+  HOOKS ?= $(HERE)/board_hooks_$(BOARD_FAMILY).c
 endif
 
 CPU  = -mthumb -mcpu=cortex-m4 -mfloat-abi=hard -mfpu=fpv4-sp-d16
@@ -97,8 +93,8 @@ endif
 PERS_FLAGS =
 PERS_SRCS  =
 ifeq ($(PERSONALISE),1)
-  ifneq ($(BOARD),mps2_an386)
-    $(error PERSONALISE=1 needs the board's update flash driver; only mps2_an386 (RAM flash) has one)
+  ifeq ($(BOARD_UPDATE_FLASH),)
+    $(error PERSONALISE=1 needs the board's update flash driver (BOARD_UPDATE_FLASH in its board.mk); $(BOARD) has none)
   endif
   PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
   MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
@@ -111,16 +107,17 @@ ifeq ($(PERSONALISE),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_PROFILE
   endif
   PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
-               $(FG_DIR)/ab/fg_flash_sim.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c $(PERS_DATA)
+               $(BOARD_UPDATE_FLASH) $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c $(PERS_DATA)
 endif
 
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
 CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
-         -D$(BOARD_DEF) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS) $(PROTECT_FLAGS)
-LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_LD) -L$(FG_DIR) -T fg_m4.ld \
+         -I$(BOARD_DIR) $(addprefix -D,$(BOARD_DEFS)) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS) \
+         $(PROTECT_FLAGS)
+LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_DIR) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
-SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRC) \
+SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRCS) \
        $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
@@ -143,3 +140,4 @@ clean:
 	rm -rf $(BUILD_DIR)
 
 .PHONY: all clean
+endif

@@ -32,7 +32,10 @@ from ..device.features import (
     quantize_sensors,
     template_context,
 )
-from ..target.image import build_image
+from ..target.boards import build_board_image
+from ..target.image import MemoryConfig
+
+EMULATED_PART = "stm32f407"  # the board whose bring-up the unicorn firmware image links
 
 _CDEF = """
 typedef int32_t (*fg_control_model_t)(const void *ctx, const int16_t *x);
@@ -308,7 +311,8 @@ def replay_trial(fw: HostFirmware, forest: Any, subject: str, condition: str = "
 def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz: int = 1000,
                          cutoff_hz: float = 6.0, out_dir: Path | str | None = None, **image_kwargs: Any):
     """The Cortex-M4 firmware image for the unicorn emulator (fg_firmware_main.c + control loop + features +
-    model, the STM32F4 bring-up and the emulator's explicit no-hardware hooks ``fg_board_emu.c``)."""
+    model, the board :data:`EMULATED_PART`'s bring-up and the emulator's explicit no-hardware hooks
+    ``fg_board_emu.c``), in the default :class:`~forestgen.target.image.MemoryConfig` unless ``memory`` is given."""
     export_dir = Path(export_dir)
     manifest = _manifest(export_dir, name)
     name = manifest["name"]
@@ -316,6 +320,7 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
     feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build,
                              TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))[1]
     fw = firmware_dir()
-    return build_image([feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_board_stm32f4.c",
-                        fw / "fg_board_emu.c", export_dir / f"{name}.c"], build, include_dirs=[build, export_dir], name=f"{name}_firmware",
-                       **image_kwargs)
+    image_kwargs.setdefault("memory", MemoryConfig())
+    return build_board_image(EMULATED_PART, [feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_board_emu.c",
+                                             export_dir / f"{name}.c"], build, include_dirs=[build, export_dir],
+                             name=f"{name}_firmware", **image_kwargs)

@@ -21,10 +21,10 @@ from ..codegen.export import load_export, read_manifest
 from ..core.errors import VerificationError
 from ..core.paths import firmware_dir, monocypher_dir, runtime_dir
 from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_normative
-from ..target.image import MemoryConfig, build_image
+from ..target.boards import build_board_image
 from ..update.blob import BaseAbi, base_identity
 from ..update.provision import Provision
-from .qemu import N_STATS, STAT_NAMES, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
+from .qemu import N_STATS, QEMU_BOARD, STAT_NAMES, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
 
 SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
@@ -172,14 +172,13 @@ def run_on_qemu(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: BaseA
     data = write_data(work / "fg_pq_data.c", cfg, base_segments[0], abi, unit, table, np.asarray(X, np.int16), reload,
                       tau)
     fw, mono = firmware_dir(), monocypher_dir()
-    memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
-                          stack_size=16384)
-    img = build_image([fw / "mains" / "fg_personalise_qemu_main.c", fw / "fg_personalise.c", fw / "ab" / "fg_ab.c",
-                       fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c", fw / "fg_mem.c", mono / "monocypher.c", data],
-                      work / "build", memory=memory, include_dirs=[work, fw / "ab", runtime_dir(), mono],
-                      name="fg_personalise_qemu", defines={"FG_BOARD_MPS2_AN386": "", **flash.defines(reload),
-                                                           **({} if request_tick is None
-                                                              else {"FG_PQ_REQUEST_TICK": f"{int(request_tick)}u"})})
+    img = build_board_image(QEMU_BOARD, [fw / "mains" / "fg_personalise_qemu_main.c", fw / "fg_personalise.c",
+                                         fw / "ab" / "fg_ab.c", fw / "ab" / "fg_flash_sim.c", fw / "fg_semihost.c",
+                                         fw / "fg_mem.c", mono / "monocypher.c", data],
+                            work / "build", board_sources=False, stack_size=16384,
+                            include_dirs=[work, fw / "ab", runtime_dir(), mono], name="fg_personalise_qemu",
+                            defines={**flash.defines(reload),
+                                     **({} if request_tick is None else {"FG_PQ_REQUEST_TICK": f"{int(request_tick)}u"})})
     out = work / "fg_pq.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)

@@ -1,6 +1,7 @@
 """Run the example firmware and a predict-only image on an emulated Cortex-M4 (qemu ``mps2-an386``).
 
-The firmware image is built by ``examples/m4_firmware/Makefile`` (``BOARD=mps2_an386``) with the
+The firmware image is built by ``examples/m4_firmware/Makefile`` (``BOARD=mps2_an386``, the board of
+``firmware_sim/boards/`` whose ``BOARD_QEMU`` is qemu's ``mps2-an386``) with the
 semihosting replay hooks (``firmware_sim/fg_board_replay.c``): the recording is linked in as C
 arrays, the loop runs on its SysTick as on a device, and the per-step trace {raw model output,
 command N·m/kg, command N·m} plus the envelope counters come back in a host file. The predict image
@@ -23,10 +24,10 @@ from ..core.errors import ToolchainError, VerificationError
 from ..core.paths import example_dir, firmware_dir
 from ..device.envelope import TorqueEnvelope
 from ..device.features import DeviceFeatureConfig
-from ..target.image import MemoryConfig, build_image
+from ..target.boards import board, build_board_image
 from .host import render_features
 
-QEMU_MACHINE = "mps2-an386"
+QEMU_BOARD = "mps2_an386"  # the board of firmware_sim/boards/ that qemu runs the firmware on
 N_STATS = 7  # steps, range_clips, slew_clips, window_faults, fallback, fallback_step, overruns
 STAT_NAMES = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "overruns")
 
@@ -69,8 +70,8 @@ def write_rows_data(Xq: np.ndarray, path: Path | str) -> Path:
 
 
 def run_qemu(elf: Path, cwd: Path, timeout_s: float = 120.0) -> int:
-    """Boot ``elf`` on mps2-an386 with semihosting (files in ``cwd``); returns qemu's exit code."""
-    cmd = [find_qemu(), "-M", QEMU_MACHINE, "-nographic", "-monitor", "none", "-serial", "none",
+    """Boot ``elf`` on the qemu board (mps2-an386) with semihosting (files in ``cwd``); returns qemu's exit code."""
+    cmd = [find_qemu(), "-M", str(board(QEMU_BOARD).qemu_machine), "-nographic", "-monitor", "none", "-serial", "none",
            "-icount", "shift=0,align=off,sleep=off", "-semihosting-config", "enable=on,target=native",
            "-kernel", str(elf)]
     try:
@@ -80,16 +81,16 @@ def run_qemu(elf: Path, cwd: Path, timeout_s: float = 120.0) -> int:
     return proc.returncode
 
 
-def build_example(model_dir: Path, name: str, build_dir: Path, board: str = "mps2_an386", compiler: str = "gcc",
+def build_example(model_dir: Path, name: str, build_dir: Path, board_name: str = QEMU_BOARD, compiler: str = "gcc",
                   **make_vars: Any) -> Path:
     """``make -C examples/m4_firmware`` for one board and compiler; returns the ELF (ToolchainError on failure)."""
     if shutil.which("make") is None:
         raise ToolchainError("make not found; install it with: apt-get install make")
-    args = [f"MODEL_DIR={Path(model_dir).resolve()}", f"NAME={name}", f"BOARD={board}", f"COMPILER={compiler}",
+    args = [f"MODEL_DIR={Path(model_dir).resolve()}", f"NAME={name}", f"BOARD={board_name}", f"COMPILER={compiler}",
             f"BUILD_DIR={Path(build_dir).resolve()}", *(f"{k}={v}" for k, v in make_vars.items())]
     proc = subprocess.run(["make", "-s", "-C", str(example_dir()), *args], capture_output=True, text=True)
     if proc.returncode != 0:
-        raise ToolchainError(f"make {board} {compiler} failed: {(proc.stderr or proc.stdout).strip()}")
+        raise ToolchainError(f"make {board_name} {compiler} failed: {(proc.stderr or proc.stdout).strip()}")
     return Path(build_dir) / "firmware.elf"
 
 
@@ -146,14 +147,12 @@ def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path |
     work.mkdir(parents=True, exist_ok=True)
     export_dir = Path(export_dir)
     data = write_rows_data(Xq, work / "fg_rows_data.c")
-    memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
-                          stack_size=8192)
     fw = firmware_dir()
-    img = build_image([export_dir / f"{name}.c", fw / "mains" / "fg_predict_replay_main.c", fw / "fg_semihost.c", data],
-                      work / "build", memory=memory, include_dirs=[export_dir], name=f"{name}_predict",
-                      defines={"FG_BOARD_MPS2_AN386": "", "FG_MODEL_HEADER": f'"{name}.h"',
-                               "FG_MODEL_PREDICT": f"{name}_predict",
-                               "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES"})
+    img = build_board_image(QEMU_BOARD, [export_dir / f"{name}.c", fw / "mains" / "fg_predict_replay_main.c",
+                                         fw / "fg_semihost.c", data],
+                            work / "build", board_sources=False, include_dirs=[export_dir], name=f"{name}_predict",
+                            defines={"FG_MODEL_HEADER": f'"{name}.h"', "FG_MODEL_PREDICT": f"{name}_predict",
+                                     "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES"})
     out = work / "fg_predict.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)

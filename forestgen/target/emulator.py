@@ -168,7 +168,7 @@ class Emulator:
         uc = unicorn.Uc(unicorn.UC_ARCH_ARM, unicorn.UC_MODE_THUMB | unicorn.UC_MODE_MCLASS)
         uc.ctl_set_cpu_model(arm_const.UC_CPU_ARM_CORTEX_M4)
         mem = image.memory
-        for origin, size in ((mem.flash_origin, mem.flash_size), (mem.ram_origin, mem.ram_size), (SENTINEL, _PAGE)):
+        for origin, size in (*mem.regions(), (SENTINEL, _PAGE)):
             uc.mem_map(origin, _round_up(size))
         self._load_segments(uc)
         self._lo, self._hi = mem.flash_origin, mem.flash_origin + mem.flash_size

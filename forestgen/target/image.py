@@ -27,38 +27,53 @@ _OVERFLOW = re.compile(r"region `(\w+)' overflowed by (\d+) bytes")
 
 @dataclass(frozen=True)
 class MemoryConfig:
-    """Memory map of the target part (defaults: 1 MB flash @0x08000000, 192 KB RAM @0x20000000)."""
+    """Memory map of the target part (defaults: 1 MB flash @0x08000000, 192 KB RAM @0x20000000; a board's
+    ``fg_m4_memory.ld`` adds the STM32F4's 64 KB core-coupled RAM, ``ccm_*``, and puts the stack there)."""
 
     flash_origin: int = 0x08000000
     flash_size: int = 1024 * 1024
     ram_origin: int = 0x20000000
     ram_size: int = 192 * 1024
     stack_size: int = 4096
+    ccm_origin: int = 0
+    ccm_size: int = 0  # 0: no CCM region
+    stack_in_ccm: bool = False
 
     def __post_init__(self) -> None:
         for name in ("flash_size", "ram_size", "stack_size"):
             value = getattr(self, name)
             if value <= 0 or value % 4:
                 raise BudgetError(f"{name} must be a positive multiple of 4 bytes, got {value}")
-        if self.stack_size >= self.ram_size:
-            raise BudgetError(f"stack_size {self.stack_size} B does not fit in ram_size {self.ram_size} B")
+        if self.stack_in_ccm and not self.ccm_size:
+            raise BudgetError("stack_in_ccm needs a CCM region (ccm_size > 0)")
+        room = self.ccm_size if self.stack_in_ccm else self.ram_size
+        if self.stack_size >= room:
+            raise BudgetError(f"stack_size {self.stack_size} B does not fit in the stack's region ({room} B)")
 
     def linker_text(self) -> str:
         """Contents of ``fg_m4_memory.ld`` for this configuration."""
+        ccm = f"  CCM   (rw)  : ORIGIN = {self.ccm_origin:#010x}, LENGTH = {self.ccm_size}\n" if self.ccm_size else ""
         return (
             "MEMORY\n{\n"
             f"  FLASH (rx)  : ORIGIN = {self.flash_origin:#010x}, LENGTH = {self.flash_size}\n"
             f"  RAM   (rwx) : ORIGIN = {self.ram_origin:#010x}, LENGTH = {self.ram_size}\n"
+            f"{ccm}"
             "}\n"
-            'REGION_ALIAS("STACK_RAM", RAM);\n'
+            f'REGION_ALIAS("STACK_RAM", {"CCM" if self.stack_in_ccm else "RAM"});\n'
             f"__fg_stack_size = {self.stack_size};\n"
         )
+
+    def regions(self) -> list[tuple[int, int]]:
+        """(origin, size) of every region: flash, RAM and, if present, CCM."""
+        out = [(self.flash_origin, self.flash_size), (self.ram_origin, self.ram_size)]
+        return out + ([(self.ccm_origin, self.ccm_size)] if self.ccm_size else [])
 
     def in_flash(self, address: int) -> bool:
         return self.flash_origin <= address < self.flash_origin + self.flash_size
 
     def in_ram(self, address: int) -> bool:
-        return self.ram_origin <= address < self.ram_origin + self.ram_size
+        return self.ram_origin <= address < self.ram_origin + self.ram_size or \
+            self.ccm_origin <= address < self.ccm_origin + self.ccm_size
 
 
 @dataclass(frozen=True)
@@ -143,7 +158,7 @@ def _link(tc: Toolchain, objects: Sequence[Path], out: Path, build: Path, memory
         over = _OVERFLOW.findall(str(exc))
         if not over:
             raise
-        size = {"FLASH": memory.flash_size, "RAM": memory.ram_size}
+        size = {"FLASH": memory.flash_size, "RAM": memory.ram_size, "CCM": memory.ccm_size}
         parts = [f"{region.lower()} needs {size.get(region, 0) + int(n)} B > {size.get(region, 0)} B available "
                  f"(over by {n} B)" for region, n in over]
         raise BudgetError("image does not fit the configured memory: " + "; ".join(parts)

@@ -13,6 +13,7 @@ import pytest
 
 from forestgen.cli import main
 from forestgen.core.paths import REPO_DIR, firmware_dir, runtime_dir
+from forestgen.target.boards import board
 
 from helpers import tool_or_skip
 
@@ -26,14 +27,14 @@ ADVISORY = {"1.2", "2.3", "2.4", "2.5", "2.6", "2.7", "4.2", "5.9", "8.7", "8.9"
 MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21.17", "21.18", "21.19", "21.20",
              "22.2", "22.4", "22.5", "22.6"}
 VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
-# The example firmware's device code (issue 9: the bring-up a firmware team copies), per board define;
-# host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
-FIRMWARE = {"FG_BOARD_STM32F407": ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_stm32f4.c",
-                                   "ab/fg_ab.c"),
-            "FG_BOARD_MPS2_AN386": ("fg_startup.c", "fg_board_mps2.c"),
+# The example firmware's device code (issue 9: the bring-up a firmware team copies), per board of
+# firmware_sim/boards/ (its defines and folder) plus extra defines; sources relative to firmware_sim/ (the
+# board's own C added); host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
+FIRMWARE = (("stm32f407", "", ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "ab/fg_ab.c")),
+            ("mps2_an386", "", ("fg_startup.c",)),
             # the personalising build (-DFG_FIRMWARE_PERSONALISE): its main and the task's integration
-            f"FG_BOARD_MPS2_AN386 FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments":
-                ("fg_firmware_main.c", "fg_firmware_pers.c")}
+            ("mps2_an386", f"FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments",
+             ("fg_firmware_main.c", "fg_firmware_pers.c")))
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 
 
@@ -85,11 +86,15 @@ def firmware_findings(cppcheck: str, export_dir: Path) -> collections.Counter:
     """("firmware_sim/<file>", rule) -> distinct findings in the example firmware's device sources."""
     fw = firmware_dir()
     seen = set()
-    for board, sources in FIRMWARE.items():
+    for name, extra, sources in FIRMWARE:
+        b = board(name)
+        folder = fw / "boards" / name  # under fw: the gate test swaps firmware_dir
+        defines = [f"-D{k}={v}" if v else f"-D{k}" for k, v in b.defines.items()] + [f"-D{d}" for d in extra.split()]
+        own = [str(fw / p.relative_to(b.folder.parent.parent)) for p in b.sources] if not extra else []
         proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
                                "-I", str(export_dir), "-I", str(fw), "-I", str(fw / "ab"), "-I", str(runtime_dir()),
-                               *(f"-D{d}" for d in board.split()),
-                               "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources)],
+                               "-I", str(folder), *defines,
+                               "-DFG_BODY_MASS_G=70000u", *(str(fw / f) for f in sources), *own],
                               capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
         for line in proc.stderr.splitlines():

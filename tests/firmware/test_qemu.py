@@ -17,15 +17,14 @@ from forestgen.core.errors import ToolchainError
 from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
-from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
 from forestgen.core.paths import example_dir
+from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
+from forestgen.target.boards import board, board_names
 from forestgen.update.provision import Provision
 
 from helpers import base_and_bad_update
 
 pytestmark = pytest.mark.target
-
-BOARD_IRQS = {"stm32f405": 82, "stm32f407": 82, "stm32f429": 91, "mps2_an386": 32}
 
 
 def need(tool: str) -> None:
@@ -100,14 +99,15 @@ def test_example_builds_for_every_board_out_of_tree(models, tmp_path, compiler):
                     "int32_t fg_replay_trace[10];\n")
     before = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                             text=True).stdout
-    for board, n_irq in BOARD_IRQS.items():
-        elf = build_example(model_dir, "qm", tmp_path / board, board, compiler, REPLAY_DATA=data)
+    for name in board_names():
+        b = board(name)
+        elf = build_example(model_dir, "qm", tmp_path / name, name, compiler, REPLAY_DATA=data)
         syms = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True).stdout
         table = [ln.split() for ln in syms.splitlines() if ln.endswith(" fg_vector_table")]
-        assert int(table[0][1], 16) == 4 * (16 + n_irq), board
+        assert int(table[0][1], 16) == 4 * (16 + b.device_irqs), name
         assert "__aeabi_ldivmod" not in syms and "__aeabi_uldivmod" not in syms and " memcpy" not in syms
         stack = [ln.split() for ln in syms.splitlines() if ln.endswith(" _estack")][0]
-        if board.startswith("stm32"):
+        if b.memory.stack_in_ccm:
             assert 0x10000000 < int(stack[0], 16) <= 0x10010000  # the stack lives in the CCM RAM
     after = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                            text=True).stdout

@@ -1,4 +1,4 @@
-/* STM32F405xG / STM32F407xG (RM0090, DS8626): 1 MB flash at 0x08000000; SRAM1 112 KB + SRAM2 16 KB
+/* STM32F407xG (RM0090, DS8626): 1 MB flash at 0x08000000; SRAM1 112 KB + SRAM2 16 KB
  * contiguous at 0x20000000 (DMA-capable: .data, .bss); 64 KB core-coupled RAM at 0x10000000 (CPU
  * only, zero wait state, no DMA: the stack). */
 MEMORY
