@@ -732,13 +732,14 @@ static void fg__pers_rollback(fg_pers_t *p)
 {
     fg_ab_t *ab = p->ab;
     fg_abi_t abi = ab->abi;
+    const fg_ab_map_t map = ab->map;
     fg_segment_t base[FG_AB_MAX_SEGS];
     uint32_t i;
     const uint32_t n_base = ab->n_base;
     for (i = 0u; i < n_base; ++i) {
         base[i] = ab->segs[i];
     }
-    p->last_status = fg_ab_boot(ab, ab->flash, ab->slot_sectors, &abi, base, n_base);
+    p->last_status = fg_ab_boot_map(ab, ab->flash, &map, &abi, base, n_base);
     p->rolled_back += 1u;
     p->good = 0u;
     fg__pers_refresh(p);

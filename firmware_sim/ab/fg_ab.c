@@ -5,14 +5,11 @@
 #define FG_AB_ANY_STATE 0u
 #define FG_AB_SEQ_ANY 0xFFFFFFFFu
 
-static uint32_t fg__ab_slot_addr(const fg_ab_t *ab, uint32_t slot)
-{
-    return (2u + slot * ab->slot_sectors) * ab->flash->sector_size;
-}
+static uint32_t fg__ab_slot_addr(const fg_ab_t *ab, uint32_t slot) { return ab->map.slot[slot]; }
 
-static uint32_t fg__ab_slot_bytes(const fg_ab_t *ab) { return ab->slot_sectors * ab->flash->sector_size; }
+static uint32_t fg__ab_slot_bytes(const fg_ab_t *ab) { return ab->map.slot_bytes; }
 
-static uint32_t fg__ab_records_per_sector(const fg_ab_t *ab) { return ab->flash->sector_size / FG_AB_RECORD_SIZE; }
+static uint32_t fg__ab_records_per_sector(const fg_ab_t *ab) { return ab->record_bytes / FG_AB_RECORD_SIZE; }
 
 /* The banks bytes [addr, addr + n) of the region lie in (bit b = bank b; 0 if the board declared none). */
 static uint32_t fg__ab_banks(const fg_flash_t *fl, uint32_t addr, uint32_t n)
@@ -39,7 +36,8 @@ static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
     if (ab->active.slot != FG_AB_NO_SLOT) {
         busy |= fg__ab_banks(fl, fg__ab_slot_addr(ab, ab->active.slot), fg__ab_slot_bytes(ab));
     }
-    if ((fg__ab_banks(fl, addr, fl->sector_size) & busy) != 0u && (fl->tick_hold == NULL || *fl->tick_hold == 0u)) {
+    if ((fg__ab_banks(fl, addr, fg_flash_sector_bytes(fl, addr)) & busy) != 0u &&
+        (fl->tick_hold == NULL || *fl->tick_hold == 0u)) {
         return FG_ERR_BANK;
     }
     return fg_flash_erase(ab->flash, addr);
@@ -47,7 +45,7 @@ static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
 
 static const uint8_t *fg__ab_record_ptr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
 {
-    return ab->flash->mem + sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE;
+    return ab->flash->mem + ab->map.record[sector] + idx * FG_AB_RECORD_SIZE;
 }
 
 static void fg__le32_write(uint8_t *p, uint32_t v)
@@ -290,7 +288,7 @@ static uint32_t fg__ab_current_sector(const fg_ab_t *ab)
 
 static uint32_t fg__ab_record_addr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
 {
-    return sector * ab->flash->sector_size + idx * FG_AB_RECORD_SIZE;
+    return ab->map.record[sector] + idx * FG_AB_RECORD_SIZE;
 }
 
 /* Where a record of `slots` slots goes: after the current sector's last record or, when it does not
@@ -310,7 +308,7 @@ static fg_status_t fg__ab_room(fg_ab_t *ab, uint32_t slots, uint32_t new_keyset,
     }
     *sector = 1u - *sector;
     *idx = 0u;
-    st = fg__ab_erase(ab, *sector * ab->flash->sector_size);
+    st = fg__ab_erase(ab, ab->map.record[*sector]);
     if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
         fg__ab_record_encode(&keep, buf);
         st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, *sector, *idx), buf, FG_AB_RECORD_SIZE);
@@ -483,27 +481,76 @@ static void fg__ab_activate(fg_ab_t *ab, const fg_ab_record_t *rec, const fg_seg
     ab->active = *rec;
 }
 
+/* 1 if [a, a + na) and [b, b + nb) do not overlap. */
+static uint32_t fg__ab_apart(uint32_t a, uint32_t na, uint32_t b, uint32_t nb)
+{
+    return (a >= b + nb || b >= a + na) ? 1u : 0u;
+}
+
+/* FG_OK if map fits the flash's geometry (fg_ab_map_t), else FG_ERR_BUDGET. */
+static fg_status_t fg__ab_map_check(const fg_flash_t *fl, const fg_ab_map_t *m)
+{
+    const uint32_t rb = fg_flash_sector_bytes(fl, m->record[0]);
+    const uint32_t sb = m->slot_bytes;
+    uint32_t ok = 0u;
+    if (rb >= (FG_AB_KEYSET_SLOTS + 2u) * FG_AB_RECORD_SIZE && rb % FG_AB_RECORD_SIZE == 0u &&
+        fg_flash_sector_bytes(fl, m->record[1]) == rb && sb > 0u && fg_flash_whole_sectors(fl, m->slot[0], sb) != 0u &&
+        fg_flash_whole_sectors(fl, m->slot[1], sb) != 0u) {
+        ok = 1u;
+    }
+    if (ok != 0u) {
+        ok = fg__ab_apart(m->record[0], rb, m->record[1], rb) & fg__ab_apart(m->slot[0], sb, m->slot[1], sb) &
+             fg__ab_apart(m->record[0], rb, m->slot[0], sb) & fg__ab_apart(m->record[0], rb, m->slot[1], sb) &
+             fg__ab_apart(m->record[1], rb, m->slot[0], sb) & fg__ab_apart(m->record[1], rb, m->slot[1], sb);
+    }
+    return (ok != 0u) ? FG_OK : FG_ERR_BUDGET;
+}
+
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base)
+{
+    fg_ab_map_t map;
+    fg_status_t st;
+    if (flash == NULL) {
+        return FG_ERR_NULL;
+    }
+    if (slot_sectors == 0u || flash->sectors != NULL || flash->sector_size == 0u ||
+        flash->size / flash->sector_size < 2u + 2u * slot_sectors) {
+        return FG_ERR_BUDGET; /* uniform sectors only: a table of sectors needs fg_ab_boot_map */
+    }
+    map.record[0] = 0u;
+    map.record[1] = flash->sector_size;
+    map.slot[0] = 2u * flash->sector_size;
+    map.slot[1] = (2u + slot_sectors) * flash->sector_size;
+    map.slot_bytes = slot_sectors * flash->sector_size;
+    st = fg_ab_boot_map(ab, flash, &map, abi, base, n_base);
+    if (ab != NULL && st == FG_OK) {
+        ab->slot_sectors = slot_sectors;
+    }
+    return st;
+}
+
+fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi,
+                           const fg_segment_t *base, uint32_t n_base)
 {
     fg_segment_t segs[FG_AB_MAX_SEGS];
     uint8_t bands[FG_AB_MAX_SEGS];
     fg_totals_t totals;
     fg_ab_record_t rec;
     uint32_t i, n_blobs = 0u, found;
-    if (ab == NULL || flash == NULL || flash->mem == NULL || abi == NULL || base == NULL) {
+    if (ab == NULL || flash == NULL || flash->mem == NULL || map == NULL || abi == NULL || base == NULL) {
         return FG_ERR_NULL;
     }
-    if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || slot_sectors == 0u ||
-        flash->sector_size < (FG_AB_KEYSET_SLOTS + 2u) * FG_AB_RECORD_SIZE ||
-        flash->sector_size % FG_AB_RECORD_SIZE != 0u || flash->prog_unit == 0u ||
-        FG_AB_RECORD_SIZE % flash->prog_unit != 0u || flash->size / flash->sector_size < 2u + 2u * slot_sectors ||
+    if (n_base == 0u || n_base >= FG_AB_MAX_SEGS || flash->prog_unit == 0u ||
+        FG_AB_RECORD_SIZE % flash->prog_unit != 0u || fg__ab_map_check(flash, map) != FG_OK ||
         (flash->otp != NULL && (flash->otp->mem == NULL || flash->otp->prog_unit == 0u ||
                                 FG_AB_OTP_SIZE % flash->otp->prog_unit != 0u))) {
         return FG_ERR_BUDGET;
     }
     ab->flash = flash;
-    ab->slot_sectors = slot_sectors;
+    ab->slot_sectors = 0u;
+    ab->map = *map;
+    ab->record_bytes = fg_flash_sector_bytes(flash, map->record[0]);
     ab->abi = *abi;
     ab->n_base = n_base;
     ab->base_totals.n_trees = 0u;
@@ -576,7 +623,7 @@ static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t 
     uint8_t tail[FG_AB_RECORD_SIZE];
     uint32_t a, i;
     fg_status_t st = FG_OK;
-    for (a = 0u; st == FG_OK && a < len; a += ab->flash->sector_size) {
+    for (a = 0u; st == FG_OK && a < len; a += fg_flash_sector_bytes(ab->flash, base + a)) {
         st = fg__ab_erase(ab, base + a);
     }
     if (st == FG_OK && whole > 0u) {
@@ -704,8 +751,9 @@ static fg_status_t fg__ab_stage_erase_to(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t
         return FG_ERR_BUDGET;
     }
     while (st == FG_OK && s->erased < end) {
-        st = fg__ab_erase(ab, fg__ab_slot_addr(ab, s->slot) + s->erased);
-        s->erased += ab->flash->sector_size;
+        const uint32_t at = fg__ab_slot_addr(ab, s->slot) + s->erased;
+        st = fg__ab_erase(ab, at);
+        s->erased += fg_flash_sector_bytes(ab->flash, at);
     }
     return st;
 }

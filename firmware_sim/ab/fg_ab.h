@@ -1,7 +1,10 @@
 /*
  * fg_ab.h - A/B activation of model-update images over a flash region (MCUboot-style).
  *
- * Flash layout (sector_size S, slot_sectors K):
+ * Flash layout: a map (fg_ab_map_t) of two record sectors and two slots inside the flash region, each
+ * on sector boundaries of the flash's geometry (fg_flash.h: uniform sectors, or a part's table such as
+ * the STM32F4's 16/64/128 KB sectors), e.g. records in two 16 KB sectors and slots of 128 KB sectors.
+ * fg_ab_boot (uniform sectors S, slot_sectors K) uses the map
  *   [record sector 0][record sector 1][slot 0: K sectors][slot 1: K sectors]
  * An update image is one release: its segment blobs back to back (fg_segment.h), seq 1..n_blobs,
  * each naming its predecessor's signature (the release chain), all under one security counter and
@@ -121,9 +124,20 @@ typedef struct {
     uint32_t security_counter; /* of every blob in the image */
 } fg_ab_record_t;
 
+/* Where the records and slots are: offsets from fg_flash_t.mem. record[0], record[1] start one sector each
+ * (both of the same size, a multiple of FG_AB_RECORD_SIZE); slot[0], slot[1] start runs of whole sectors of
+ * exactly slot_bytes each; the four do not overlap (checked by fg_ab_boot_map: FG_ERR_BUDGET otherwise). */
+typedef struct {
+    uint32_t record[2];
+    uint32_t slot[2];
+    uint32_t slot_bytes;
+} fg_ab_map_t;
+
 typedef struct {
     fg_flash_t *flash;
-    uint32_t slot_sectors;
+    uint32_t slot_sectors; /* fg_ab_boot's K (0 after fg_ab_boot_map) */
+    fg_ab_map_t map;
+    uint32_t record_bytes; /* bytes of one record sector */
     fg_abi_t abi; /* its public_key, base_id, device_id and local_key must stay valid (static arrays, the
                    * provisioning area); abi.keyset points to keyset below (do not copy an fg_ab_t) */
     fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the active image's segments */
@@ -153,6 +167,10 @@ typedef struct {
  * sector must hold FG_AB_KEYSET_SLOTS + 2 records; an OTP area's program unit must divide 8). */
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base);
+
+/* fg_ab_boot over any map of the flash region (its geometry's sectors; see fg_ab_map_t). */
+fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi,
+                           const fg_segment_t *base, uint32_t n_base);
 
 /* Install an image of len bytes into the inactive slot and run it as a trial (see above): checked in
  * RAM, written, and decided on the bytes in flash. On any failure the running model is unchanged and

@@ -30,15 +30,19 @@ static uint32_t fg__flash_dead(const fg_flash_t *fl)
 
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
 {
-    uint32_t i, done;
-    if (fl == 0 || addr % fl->sector_size != 0u || addr >= fl->size) {
+    uint32_t i, done, bytes;
+    if (fl == 0) {
+        return FG_ERR_FLASH;
+    }
+    bytes = fg_flash_sector_bytes(fl, addr);
+    if (bytes == 0u || bytes > fl->size - addr) {
         return FG_ERR_FLASH;
     }
     FG__FLASH_STALL(fl, addr, 1u);
     if (fl->on_op != 0) {
         fl->on_op(fl->on_op_ctx, addr, 1u);
     }
-    done = fg__flash_begin(fl, fl->sector_size);
+    done = fg__flash_begin(fl, bytes);
     for (i = 0u; i < done; ++i) {
         fl->mem[addr + i] = 0xFFu;
     }

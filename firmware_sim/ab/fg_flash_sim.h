@@ -1,10 +1,11 @@
 /*
- * fg_flash_sim.h - a simulated NOR flash with power cuts (host tests of the A/B update logic).
+ * fg_flash_sim.h - a simulated NOR flash with power cuts (host tests of the A/B update logic, the RAM
+ * update region of mps2_an386): the operations of fg_flash.h over plain memory.
  *
- * Semantics of a typical MCU flash: erase sets a whole sector to 0xFF; program writes one
- * program unit (prog_unit bytes, e.g. 8) that must be erased before, and can only clear bits.
- * Every erase and every unit programmed is one "operation". With cut_at = k (1-based) power is
- * lost during operation k: only its first tear_bytes bytes take effect (a torn erase/program),
+ * Semantics of a typical MCU flash: erase sets a whole sector (fg_flash_t.sectors, or sector_size) to
+ * 0xFF; program writes one program unit (prog_unit bytes, e.g. 8) that must be erased before, and can
+ * only clear bits. Every erase and every unit programmed is one "operation". With cut_at = k (1-based)
+ * power is lost during operation k: only its first tear_bytes bytes take effect (a torn erase/program),
  * it and every later operation fail with FG_ERR_FLASH, until the host "reboots" (clears dead).
  *
  * Banks (the board descriptor, docs/personalise.md "Flash stalls"): on a real part an erase or program
@@ -25,46 +26,16 @@
 #ifndef FG_FLASH_SIM_H
 #define FG_FLASH_SIM_H
 
-#include <stdint.h>
-
-#include "fg_runtime.h"
+#include "fg_flash.h"
 
 #ifdef __cplusplus
 extern "C" {
 #endif
 
-typedef struct fg_flash_s {
-    uint8_t *mem;         /* memory-mapped flash contents (reads are plain loads) */
-    uint32_t size;        /* bytes, a multiple of sector_size */
-    uint32_t sector_size; /* erase granularity */
-    uint32_t prog_unit;   /* program granularity (4, 8, 16 or 32) */
-    uint32_t ops;         /* operations attempted so far */
-    uint32_t cut_at;      /* 0 = never; else power is cut during operation number cut_at */
-    uint32_t tear_bytes;  /* bytes of the interrupted operation that still take effect */
-    uint8_t dead;         /* 1 after the cut: all operations fail */
-    uint32_t bank_size;   /* bytes of one bank, banks counted from the region's start (0: not declared) */
-    uint32_t tick_banks;  /* bit b: the tick reads bank b (code, vector table, tables); banks 0..31 */
-    const volatile uint32_t *tick_hold; /* NULL, or the tick's word "motor command held at 0 in a safe
-                                         * window" (fg_pers_t.hold_ack): nonzero lets such an erase run */
-    struct fg_flash_s *otp; /* NULL, or the part's one-time-programmable area for the anti-rollback floor
-                             * (programmed, never erased: the A/B layer's OTP floor entries) */
-    void (*on_op)(void *ctx, uint32_t addr, uint32_t erase); /* NULL, or called before every operation
-                                                               * (host tests: a DMA still writing a buffer) */
-    void *on_op_ctx;
-    struct fg_flash_s *power; /* simulation: the region whose operation count and power cut this one shares
-                               * (the OTP area shares the main flash's supply; NULL: its own) */
-} fg_flash_t;
-
 #ifdef FG_FLASH_SIM_STALL
 /* The board's stall window of one operation at addr (erase = 1: a sector, 0: a program unit). */
 void fg_flash_sim_stall(const fg_flash_t *fl, uint32_t addr, uint32_t erase);
 #endif
-
-/* Erase the sector starting at addr (sector aligned) to 0xFF. */
-fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr);
-
-/* Program n bytes (n and addr multiples of prog_unit) into erased units; one operation per unit. */
-fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, uint32_t n);
 
 #ifdef __cplusplus
 }

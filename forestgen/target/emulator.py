@@ -9,9 +9,10 @@ iff the next block does not start at its fall-through address.
 
 from __future__ import annotations
 
+import struct
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -151,7 +152,11 @@ class Emulator:
     """An image loaded in unicorn (Cortex-M4, THUMB|MCLASS), ready to call ``function(int16 *in)``."""
 
     def __init__(self, image: Image, function: str, input_symbol: str = "fg_bench_input",
-                 timeout_s: float = 20.0, collect_flash_reads: bool = False) -> None:
+                 timeout_s: float = 20.0, collect_flash_reads: bool = False, count: bool = True,
+                 devices: Sequence[Any] = ()) -> None:
+        """``count=False`` runs without the per-block hook (no statistics: far faster); ``devices`` are
+        memory-mapped peripherals (an ``attach(uc)`` method; after a run ``check()`` raises why they
+        stopped it, e.g. a power cut)."""
         require_emulator()
         import unicorn
         from unicorn import arm_const
@@ -172,7 +177,11 @@ class Emulator:
             uc.mem_map(origin, _round_up(size))
         self._load_segments(uc)
         self._lo, self._hi = mem.flash_origin, mem.flash_origin + mem.flash_size
-        uc.hook_add(unicorn.UC_HOOK_BLOCK, self._on_block)
+        if count:
+            uc.hook_add(unicorn.UC_HOOK_BLOCK, self._on_block)
+        self.devices = tuple(devices)
+        for dev in self.devices:
+            dev.attach(uc)
         self._reads: list[int] = []
         if collect_flash_reads:  # restricted to flash: checked against the load count in _stats
             uc.hook_add(unicorn.UC_HOOK_MEM_READ, self._on_read, begin=self._lo, end=self._hi - 1)
@@ -221,6 +230,8 @@ class Emulator:
         uc.reg_write(a.UC_ARM_REG_R0, self._input.address)
         self._trace, self._reads = [], []
         uc.emu_start(self._func.address | 1, SENTINEL, timeout=self._timeout_us)
+        for dev in self.devices:
+            dev.check()
         pc = uc.reg_read(a.UC_ARM_REG_PC)
         if pc & ~1 != SENTINEL:
             raise ToolchainError(f"{self._func.name} did not return (stopped at {pc:#010x})")
@@ -247,6 +258,14 @@ class Emulator:
         if len(self._reads) > loads:
             raise ToolchainError(f"emulator reported {len(self._reads)} flash reads for {loads} loads")
         return stats
+
+    def call_words(self, words: Sequence[int], data: bytes = b"") -> tuple[int, CallStats]:
+        """:meth:`call` with the input buffer holding uint32 ``words`` then ``data`` (zero-padded)."""
+        raw = struct.pack(f"<{len(words)}I", *(int(w) & 0xFFFFFFFF for w in words)) + bytes(data)
+        if len(raw) > self._input.size:
+            raise ToolchainError(f"{len(raw)} B of input for a {self._input.size} B buffer")
+        raw = raw.ljust(self._input.size // 2 * 2, b"\0")
+        return self.call(np.frombuffer(raw, dtype="<i2"))
 
     def run(self, X: np.ndarray) -> tuple[np.ndarray, list[CallStats]]:
         """Call once per row of X (int16); return outputs (int32) and per-call stats."""

@@ -48,7 +48,8 @@ typedef struct fg_flash_s { uint8_t *mem; uint32_t size; uint32_t sector_size; u
                  uint32_t cut_at; uint32_t tear_bytes; uint8_t dead; uint32_t bank_size;
                  uint32_t tick_banks; const volatile uint32_t *tick_hold; struct fg_flash_s *otp;
                  void (*on_op)(void *ctx, uint32_t addr, uint32_t erase); void *on_op_ctx;
-                 struct fg_flash_s *power; } fg_flash_t;
+                 struct fg_flash_s *power; const uint32_t *sectors; uint32_t n_sectors; uint32_t hw_status; } fg_flash_t;
+typedef struct { uint32_t record[2]; uint32_t slot[2]; uint32_t slot_bytes; } fg_ab_map_t;
 typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state, n_blobs;
                  uint32_t security_counter; } fg_ab_record_t;
 typedef int... fg_ab_boot_t;
@@ -76,6 +77,8 @@ int sizeof_fg_status(void);
 int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_segs, uint32_t total_weight, const int16_t *x);
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base);
+fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi,
+                           const fg_segment_t *base, uint32_t n_base);
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len);
 fg_status_t fg_ab_confirm(fg_ab_t *ab);
 fg_status_t fg_ab_rotate(fg_ab_t *ab, const uint8_t *rec, uint32_t len);
@@ -257,10 +260,12 @@ class FlashGeometry:
     bank_size: int = 0
     tick_banks: int = 0
     otp_size: int = 0  # bytes of the OTP floor area (0: the part has none), 8 per entry
+    sectors: tuple[int, ...] = ()  # a sector table (fg_flash_t.sectors), e.g. an STM32F4 bank; () = uniform
+    ab_map: tuple[int, int, int, int, int] | None = None  # fg_ab_map_t (record0, record1, slot0, slot1, slot_bytes)
 
     @property
     def size(self) -> int:
-        return (2 + 2 * self.slot_sectors) * self.sector_size
+        return sum(self.sectors) if self.sectors else (2 + 2 * self.slot_sectors) * self.sector_size
 
 
 class AbDevice:
@@ -309,6 +314,9 @@ class AbDevice:
             self._otp.mem, self._otp.size, self._otp.sector_size = self._otp_mem, geometry.otp_size, geometry.otp_size
             self._otp.prog_unit, self._otp.power = 8, self._flash
             self._flash.otp = self._otp
+        if geometry.sectors:
+            self._sectors = self.ffi.new("uint32_t[]", list(geometry.sectors))
+            self._flash.sectors, self._flash.n_sectors, self._flash.sector_size = self._sectors, len(geometry.sectors), 0
         self._ab = self.ffi.new("fg_ab_t *")
         self._image: Any = None
         self.boot()
@@ -353,6 +361,11 @@ class AbDevice:
         """Power on (restore power, clear RAM) and run ``fg_ab_boot``."""
         self._flash.dead, self._flash.cut_at = 0, 0
         self._ab = self.ffi.new("fg_ab_t *")
+        if self.geometry.ab_map is not None:
+            m = self.ffi.new("fg_ab_map_t *")
+            r0, r1, s0, s1, m.slot_bytes = self.geometry.ab_map
+            m.record, m.slot = [r0, r1], [s0, s1]
+            return Status(self.lib.fg_ab_boot_map(self._ab, self._flash, m, self._abi, self._base, len(self._base)))
         return Status(self.lib.fg_ab_boot(self._ab, self._flash, self.geometry.slot_sectors, self._abi,
                                           self._base, len(self._base)))
 

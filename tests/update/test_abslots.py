@@ -235,6 +235,46 @@ def test_power_cuts_across_record_sector_compaction(model):
     assert dev.install(model["image"]("u12", 9)) == S.ROLLBACK  # the floor survived both compactions
 
 
+# An STM32F4 bank's shape scaled down 8x (4 x 2 KB, 8 KB, 3 x 16 KB for 4 x 16 KB, 64 KB, 7 x 128 KB): records
+# in the two first small sectors, slots in the large ones, sectors 2-4 unused (the A/B layer never erases them).
+F4_SHAPE = FlashGeometry(sectors=(2048,) * 4 + (8192,) + (16384,) * 3,
+                         ab_map=(0, 2048, 8192 + 8192, 8192 + 8192 + 16384, 16384))
+
+
+# Slots of mixed sectors (a 256 B then a 1 KB sector each: the ~1 KB images span both) and 256 B record
+# sectors (8 records: the sweeps compact them), sector 6 unused.
+MIXED = FlashGeometry(sectors=(256, 256, 256, 1024, 256, 1024, 512), ab_map=(0, 256, 512, 1792, 1280))
+
+
+@pytest.mark.parametrize("geometry", [F4_SHAPE, MIXED], ids=["f4-shape", "mixed"])
+@pytest.mark.parametrize("tear", [0, 4])
+def test_power_cut_at_every_step_on_non_uniform_sectors(model, geometry, tear):
+    """The A/B layer over a sector table (fg_flash_t.sectors) and a map (fg_ab_boot_map): install,
+    confirm and a power cut at every operation, plain and staged; unused sectors are never touched."""
+    dev = device(model, geometry)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
+    out = _power_cut_sweep(dev, model, "u1", "u12", tear)
+    assert out["ops"] > 60 and out["old"] > 0 and out["rollback"] >= 4
+    out = _power_cut_sweep(dev, model, "u12", "u1", tear, counter=3, staged=True)
+    assert out["old"] > 0
+    unused = (4096, 16384) if geometry is F4_SHAPE else (3072, 3584)
+    assert dev.flash_image()[unused[0] : unused[1]] == b"\xff" * (unused[1] - unused[0])
+
+
+@pytest.mark.parametrize("bad", [(0, 2048, 16384, 16384, 16384),  # slots overlap
+                                 (0, 2048, 16384, 24576, 16384),  # slot 1 not on a sector start
+                                 (0, 2048, 16384, 32768, 12288),  # a slot not made of whole sectors
+                                 (0, 0, 16384, 32768, 16384),  # both records in one sector
+                                 (2048, 8192, 16384, 32768, 16384)])  # record sectors of different sizes
+def test_a_map_that_does_not_fit_the_sectors_is_refused(model, bad):
+    from dataclasses import replace
+
+    dev = device(model, F4_SHAPE)
+    assert dev.boot() == S.OK
+    dev.geometry = replace(F4_SHAPE, ab_map=bad)
+    assert dev.boot() == S.BUDGET
+
+
 def test_build_image_refuses_partial_blobs(model):
     with pytest.raises(VerificationError, match="whole blob"):
         build_image([model["u1"][:-2]])
