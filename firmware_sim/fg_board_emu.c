@@ -23,3 +23,13 @@ void fg_board_motor_disable(void)
 {
     fg_board_motor_off = 1u;
 }
+
+void fg_board_motor_enable(void)
+{
+    fg_board_motor_off = 0u;
+}
+
+uint32_t fg_board_resume_request(void)
+{
+    return 0u; /* no user: an attended restart never resumes */
+}

@@ -14,11 +14,27 @@
  *   skipped, fitted, installed, confirmed, rolled_back, failed), last_status, n_events, with
  *   -DFG_FIRMWARE_PERS_PROFILE the SysTick counts spent in fg_firmware_pers_tick (sum, max), the events
  *   (steps << 8 | event, FG_FIRMWARE_PERS_MAX_EVENTS words), the active image's bytes, the image.
+ * The motor: main disables it at reset (the first fg_board_motor_disable of a boot); a second one is
+ * the safe stop (exit code 2). fg_board_resume_request() is 1 from step FG_REPLAY_RESUME_STEP on (never
+ * without it).
+ *
+ * -DFG_REPLAY_FAULT=K injects fault K at step FG_REPLAY_FAULT_STEP (tests/firmware/test_qemu.py, the
+ * fault-injection table): 1 HardFault (an undefined instruction with UsageFault disabled: escalated),
+ * 2 MemManage (a store into the MPU's stack guard), 3 BusFault (a load from an unmapped address),
+ * 4 UsageFault (an undefined instruction), 5 divide by zero (DIV_0_TRP), 6 an unused interrupt (IRQ 0
+ * enabled and pended), 7 NMI (the clock security system's path on an STM32F4), 8 stack overflow (a
+ * recursion into the guard), 9 a hung loop (the watchdog's NMI), 10 a store into the model tables
+ * placed in RAM (read-only by the MPU). The fault path's fg_board_motor_disable records the SysTick
+ * counts since the injection in .noinit; the reset follows; the next boot (an attended restart)
+ * runs FG_REPLAY_AFTER steps and writes "fg_fault.bin": magic, fault kind injected, step, counts to
+ * the motor's safe state, period, the reset cause seen, steps after the reset, motor enables, nonzero
+ * torques written, the first nonzero torque's step and value, fg_fault_record (12 words); exit 0.
  */
 #include <stdint.h>
 
 #include "fg_board.h"
 #include "fg_control.h"
+#include "fg_fault.h"
 #include "fg_semihost.h"
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
@@ -33,6 +49,11 @@ extern const int16_t fg_replay_samples[];
 extern int32_t fg_replay_trace[]; /* 3 * fg_replay_n words + 7 */
 
 static uint32_t fg_replay_k; /* samples handed out */
+static uint32_t fg_replay_disables; /* fg_board_motor_disable calls this boot (the first: main at reset) */
+
+#ifndef FG_REPLAY_RESUME_STEP
+#define FG_REPLAY_RESUME_STEP 0xFFFFFFFFu
+#endif
 
 #if defined(FG_REPLAY_UPDATE)
 int32_t fg_control_update_predict(const void *ctx, const int16_t *x); /* fg_control_model.c */
@@ -118,9 +139,141 @@ static void fg_replay_finish(uint32_t code)
     fg_semihost_exit(code);
 }
 
+#if defined(FG_REPLAY_FAULT)
+#define FG_SYST_CSR (*(volatile uint32_t *)0xE000E010u)
+#define FG_SYST_RVR (*(volatile uint32_t *)0xE000E014u)
+#define FG_SYST_CVR (*(volatile uint32_t *)0xE000E018u)
+#define FG_REPLAY_FAULT_MAGIC 0x464A4E49u /* "INJF" */
+#ifndef FG_REPLAY_FAULT_STEP
+#define FG_REPLAY_FAULT_STEP 100u
+#endif
+#ifndef FG_REPLAY_AFTER
+#define FG_REPLAY_AFTER 300u
+#endif
+#define FG_FAULT_OUT_WORDS (16u + 12u)
+typedef struct {
+    uint32_t magic, kind, step, cvr, pending, counts, period, done;
+} fg_replay_fault_t;
+__attribute__((section(".noinit"))) static fg_replay_fault_t fg_replay_fault;
+static uint32_t fg_replay_cause, fg_replay_enables, fg_replay_nonzero, fg_replay_first_step;
+static int32_t fg_replay_first_value;
+extern uint32_t _sstack[];
+extern uint8_t __fg_ro_ram_start[];
+
+static uint32_t fg_replay_recurse(uint32_t n) /* a frame of 256 B per call: into the stack guard */
+{
+    volatile uint32_t frame[64];
+    frame[n & 63u] = n;
+    return (n == 0u) ? frame[0] : fg_replay_recurse(n + 1u) + frame[n & 63u];
+}
+
+static void fg_replay_inject(void)
+{
+    volatile uint32_t zero = 0u;
+    fg_replay_fault.magic = FG_REPLAY_FAULT_MAGIC;
+    fg_replay_fault.kind = (uint32_t)FG_REPLAY_FAULT;
+    fg_replay_fault.step = fg_replay_k;
+    fg_replay_fault.done = 0u;
+    fg_replay_fault.period = FG_SYST_RVR + 1u;
+    (void)FG_SYST_CSR; /* clears COUNTFLAG */
+    fg_replay_fault.pending = fg_control_pending();
+    fg_replay_fault.cvr = FG_SYST_CVR;
+    switch (FG_REPLAY_FAULT) {
+    case 1: /* HardFault: UsageFault off, so the undefined instruction escalates */
+        *(volatile uint32_t *)0xE000ED24u &= ~((uint32_t)1u << 18);
+        __asm volatile("udf #0");
+        break;
+    case 2:
+        *(volatile uint32_t *)(void *)&_sstack[1] = 0u;
+        break;
+    case 3:
+        zero = *(volatile uint32_t *)0x60000000u;
+        break;
+    case 4:
+        __asm volatile("udf #0");
+        break;
+    case 5:
+        zero = 7u / zero;
+        break;
+    case 6:
+        *(volatile uint32_t *)0xE000E100u = 1u; /* NVIC ISER0: IRQ 0, no handler */
+        *(volatile uint32_t *)0xE000E200u = 1u; /* ISPR0: pend it */
+        break;
+    case 7:
+        *(volatile uint32_t *)0xE000ED04u = (uint32_t)1u << 31; /* ICSR.NMIPENDSET */
+        break;
+    case 8:
+        zero = fg_replay_recurse(1u);
+        break;
+    case 9:
+        for (;;) {
+            __asm volatile("" ::: "memory"); /* the loop hangs: nothing feeds the watchdog */
+        }
+    case 10:
+        *(volatile uint32_t *)(void *)__fg_ro_ram_start = 0u;
+        break;
+    default:
+        break;
+    }
+    (void)zero;
+}
+
+static void fg_replay_fault_report(void)
+{
+    static const char path[] = "fg_fault.bin";
+    uint32_t out[FG_FAULT_OUT_WORDS], i;
+    const uint32_t *rec = (const uint32_t *)(const void *)&fg_fault_record;
+    out[0] = fg_replay_fault.magic;
+    out[1] = fg_replay_fault.kind;
+    out[2] = fg_replay_fault.step;
+    out[3] = fg_replay_fault.counts;
+    out[4] = fg_replay_fault.period;
+    out[5] = fg_replay_cause;
+    out[6] = fg_replay_k;
+    out[7] = fg_replay_enables;
+    out[8] = fg_replay_nonzero;
+    out[9] = fg_replay_first_step;
+    out[10] = (uint32_t)fg_replay_first_value;
+    for (i = 11u; i < 16u; ++i) {
+        out[i] = 0u;
+    }
+    for (i = 0u; i < 12u; ++i) {
+        out[16u + i] = rec[i];
+    }
+    fg_replay_fault.magic = 0u;
+    fg_semihost_exit(fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), out, sizeof(out)));
+}
+#endif
+
+uint32_t fg_board_resume_request(void)
+{
+    return (fg_replay_k >= FG_REPLAY_RESUME_STEP) ? 1u : 0u;
+}
+
+void fg_board_motor_enable(void)
+{
+#if defined(FG_REPLAY_FAULT)
+    fg_replay_enables += 1u;
+#endif
+}
+
 void fg_board_read_sensors(int16_t *raw)
 {
     uint32_t c;
+#if defined(FG_REPLAY_FAULT)
+    if (fg_replay_k == 0u) {
+        fg_replay_cause = fg_fault_reset_cause(); /* the record main acted on (nothing cleared it yet) */
+    }
+    if (fg_replay_fault.magic == FG_REPLAY_FAULT_MAGIC && fg_replay_fault.done != 0u) {
+        if (fg_replay_k >= FG_REPLAY_AFTER) {
+            fg_replay_fault_report(); /* after the reset: the attended restart ran this long */
+        }
+    } else if (fg_replay_k == FG_REPLAY_FAULT_STEP) {
+        fg_replay_inject();
+    } else {
+        /* before the fault */
+    }
+#endif
 #if defined(FG_REPLAY_UPDATE)
     if (fg_replay_k == 0u) {
         fg_control_set_model(fg_control_update_predict, (const void *)0);
@@ -142,6 +295,18 @@ void fg_board_write_torque(int32_t torque_nm)
     if (fg_replay_k == 0u) {
         return; /* fg_firmware_safe_stop before the first sample: fg_board_motor_disable() reports it */
     }
+#if defined(FG_REPLAY_FAULT)
+    if (fg_replay_fault.magic == FG_REPLAY_FAULT_MAGIC && fg_replay_fault.done != 0u) {
+        if (torque_nm != 0) {
+            if (fg_replay_nonzero == 0u) {
+                fg_replay_first_step = fg_replay_k;
+                fg_replay_first_value = torque_nm;
+            }
+            fg_replay_nonzero += 1u;
+        }
+        return; /* after the fault's reset: the report, not the trace */
+    }
+#endif
     fg_control_stats(&st);
     fg_replay_trace[3u * k + 0u] = st.model_output;
     fg_replay_trace[3u * k + 1u] = fg_control_torque();
@@ -153,5 +318,21 @@ void fg_board_write_torque(int32_t torque_nm)
 
 void fg_board_motor_disable(void)
 {
+    fg_replay_disables += 1u;
+    if (fg_replay_disables == 1u) {
+        return; /* main, at reset */
+    }
+#if defined(FG_REPLAY_FAULT)
+    if (fg_replay_fault.magic == FG_REPLAY_FAULT_MAGIC && fg_replay_fault.done == 0u) {
+        const uint32_t csr = FG_SYST_CSR, cvr = FG_SYST_CVR; /* read first: the counts to this point */
+        uint32_t ticks = fg_control_pending() - fg_replay_fault.pending;
+        if ((csr & ((uint32_t)1u << 16)) != 0u && ticks == 0u) {
+            ticks = 1u; /* the counter wrapped with the tick masked */
+        }
+        fg_replay_fault.counts = ticks * fg_replay_fault.period + fg_replay_fault.cvr - cvr;
+        fg_replay_fault.done = 1u;
+        return; /* the fault path records and resets */
+    }
+#endif
     fg_replay_finish(2u); /* the firmware stopped in its safe state */
 }

@@ -9,8 +9,17 @@
  * the returned frequency, so the loop rate stays right.
  * Flash: 5 wait states (168 MHz at 2.7-3.6 V, RM0090 table 10), set and read back BEFORE the switch;
  * ART accelerator: prefetch, instruction and data cache (caches reset first).
- * Voltage: regulator scale 1 (needed above 144 MHz); no over-drive (F429 only needs it above 168 MHz).
- * Watchdog: IWDG on the ~32 kHz LSI, prescaler /32 (~1 ms per count), reload FG_IWDG_RELOAD
+ * Voltage: regulator scale 1 (needed above 144 MHz): the part's VOS bits (F405/407: bit 14 only, bit 15 is
+ * reserved; F42x/43x: VOS = 11, applied once the PLL is on and awaited on PWR_CSR.VOSRDY before the switch);
+ * no over-drive (F429 only needs it above 168 MHz).
+ * Prefetch: on, except on STM32F40x revision A (DBGMCU_IDCODE REV_ID 0x1000), whose prefetch erratum
+ * (ES0182) asks for it off. Clock security system: on once the crystal runs (RCC_CR.CSSON): an HSE failure
+ * switches the core to the HSI and raises the NMI - the fault path (fg_fault.c) puts the motor in its safe
+ * state; at the next boot the crystal does not start, the PLL runs from the HSI and main applies no torque
+ * (fg_board_clock_source() != FG_CLOCK_PLL_HSE: the RC's -8/+4.5 % over temperature would scale the loop
+ * rate and every deg/s feature). fg_board_reset_cause(): RCC_CSR's flags, then cleared (RMVF).
+ * Watchdog: IWDG on the ~32 kHz LSI (frozen while a debugger halts the core: DBGMCU_APB1_FZ), prescaler
+ * /32 (~1 ms per count), reload FG_IWDG_RELOAD
  * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
  * fg_board_watchdog_window(1) raises the reload to FG_IWDG_WINDOW_RELOAD (4095: 2.79-7.7 s) for the
  * deferred install of a single-bank part, whose sector erase stalls the CPU up to 2 s with nothing able
@@ -25,6 +34,7 @@
 
 #include "fg_board.h"
 #include "fg_board_stm32f4.h"
+#include "fg_fault.h"
 #ifdef FG_STM32F4_PROTECT
 #include "fg_stm32f4_protect.h"
 #endif
@@ -53,6 +63,11 @@ typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 400000
 #define FG_RCC_APB1ENR FG_REG(0x40023840u)
 #define FG_FLASH_ACR FG_REG(0x40023C00u)
 #define FG_PWR_CR FG_REG(0x40007000u)
+#define FG_PWR_CSR FG_REG(0x40007004u)
+#define FG_RCC_CIR FG_REG(0x4002380Cu)
+#define FG_RCC_CSR FG_REG(0x40023874u)
+#define FG_DBGMCU_IDCODE FG_REG(0xE0042000u)
+#define FG_DBGMCU_APB1_FZ FG_REG(0xE0042008u)
 #define FG_IWDG_KR FG_REG(0x40003000u)
 #define FG_IWDG_PR FG_REG(0x40003004u)
 #define FG_IWDG_RLR FG_REG(0x40003008u)
@@ -60,7 +75,21 @@ typedef char fg_hse_whole_mhz[(FG_HSE_HZ % 1000000u == 0u && FG_HSE_HZ >= 400000
 
 #define FG_RCC_CR_HSEON ((uint32_t)1u << 16)
 #define FG_RCC_CR_HSERDY ((uint32_t)1u << 17)
+#define FG_RCC_CR_CSSON ((uint32_t)1u << 19)
 #define FG_RCC_CR_PLLON ((uint32_t)1u << 24)
+#define FG_RCC_CIR_CSSF ((uint32_t)1u << 7)
+#define FG_RCC_CIR_CSSC ((uint32_t)1u << 23)
+#define FG_RCC_CSR_RMVF ((uint32_t)1u << 24)
+#define FG_RCC_CSR_BORRSTF ((uint32_t)1u << 25)
+#define FG_RCC_CSR_PINRSTF ((uint32_t)1u << 26)
+#define FG_RCC_CSR_PORRSTF ((uint32_t)1u << 27)
+#define FG_RCC_CSR_SFTRSTF ((uint32_t)1u << 28)
+#define FG_RCC_CSR_IWDGRSTF ((uint32_t)1u << 29)
+#define FG_RCC_CSR_WWDGRSTF ((uint32_t)1u << 30)
+#define FG_RCC_CSR_LPWRRSTF ((uint32_t)1u << 31)
+#define FG_PWR_CSR_VOSRDY ((uint32_t)1u << 14)
+#define FG_DBG_IWDG_WWDG_STOP (((uint32_t)1u << 12) | ((uint32_t)1u << 11))
+#define FG_REV_A 0x1000u
 #define FG_RCC_CR_PLLRDY ((uint32_t)1u << 25)
 #define FG_RCC_PLLCFGR_SRC_HSE ((uint32_t)1u << 22)
 #define FG_RCC_PLLCFGR_RESERVED 0xF0BC8000u /* bits 31:28, 23, 21:18, 15: keep at their reset value */
@@ -96,6 +125,13 @@ static uint32_t fg_wait(const volatile uint32_t *reg, uint32_t mask, uint32_t wa
     return 0u;
 }
 
+/* FLASH_ACR.PRFTEN, unless the part is an STM32F40x revision A (ES0182: prefetch must stay off). */
+static uint32_t fg_prefetch(void)
+{
+    const uint32_t id = FG_DBGMCU_IDCODE;
+    return ((id & 0xFFFu) == FG_STM32F4_DEV_F40X && (id >> 16) == FG_REV_A) ? 0u : FG_FLASH_ACR_PRFTEN;
+}
+
 uint32_t fg_board_clock_init(void)
 {
     uint32_t pll_m;
@@ -122,8 +158,9 @@ uint32_t fg_board_clock_init(void)
         pll_m = FG_HSE_HZ / 1000000u;
         src = FG_RCC_PLLCFGR_SRC_HSE;
         fg_clock_source = FG_CLOCK_PLL_HSE;
+        FG_RCC_CR |= FG_RCC_CR_CSSON; /* from now an HSE failure is an NMI (the fault path) */
     } else {
-        FG_RCC_CR &= ~FG_RCC_CR_HSEON; /* documented HSI fallback: PLL from the 16 MHz RC */
+        FG_RCC_CR &= ~FG_RCC_CR_HSEON; /* PLL from the 16 MHz RC: reported, main applies no torque on it */
         pll_m = FG_HSI_HZ / 1000000u;
         src = 0u;
         fg_clock_source = FG_CLOCK_PLL_HSI;
@@ -137,9 +174,14 @@ uint32_t fg_board_clock_init(void)
         fg_clock_source = FG_CLOCK_HSI;
         return FG_HSI_HZ; /* reset state: HSI, 0 wait states are enough at 16 MHz */
     }
-    /* wait states before the clock goes up; reset then enable the ART caches */
+    if (fg_stm32f4_part.vos_ready != 0u && fg_wait(&FG_PWR_CSR, FG_PWR_CSR_VOSRDY, FG_PWR_CSR_VOSRDY) == 0u) {
+        FG_RCC_CR &= ~FG_RCC_CR_PLLON; /* scale 1 not reached: 168 MHz is out of the regulator's range */
+        fg_clock_source = FG_CLOCK_HSI;
+        return FG_HSI_HZ;
+    }
+    /* wait states before the clock goes up; reset then enable the ART caches (prefetch: not on F40x rev A) */
     FG_FLASH_ACR = FG_FLASH_ACR_LATENCY_5WS | FG_FLASH_ACR_ICRST | FG_FLASH_ACR_DCRST;
-    FG_FLASH_ACR = FG_FLASH_ACR_LATENCY_5WS | FG_FLASH_ACR_PRFTEN | FG_FLASH_ACR_ICEN | FG_FLASH_ACR_DCEN;
+    FG_FLASH_ACR = FG_FLASH_ACR_LATENCY_5WS | fg_prefetch() | FG_FLASH_ACR_ICEN | FG_FLASH_ACR_DCEN;
     if ((FG_FLASH_ACR & FG_FLASH_ACR_LATENCY_MASK) != FG_FLASH_ACR_LATENCY_5WS) {
         fg_clock_source = FG_CLOCK_HSI;
         return FG_HSI_HZ; /* never run 168 MHz on too few wait states */
@@ -164,8 +206,42 @@ uint32_t fg_board_flash_bank_bytes(void)
     return fg_stm32f4_part.bank_bytes; /* the board's part (F405/407: 1 MB, one bank; F429: 2 x 1 MB) */
 }
 
+uint32_t fg_board_reset_cause(void)
+{
+    const uint32_t csr = FG_RCC_CSR;
+    uint32_t cause = FG_RESET_SOFTWARE; /* no flag: not a reset this firmware knows */
+    FG_RCC_CSR = csr | FG_RCC_CSR_RMVF; /* clear the flags for the next reset */
+    if ((csr & (FG_RCC_CSR_IWDGRSTF | FG_RCC_CSR_WWDGRSTF)) != 0u) {
+        cause = FG_RESET_WATCHDOG;
+    } else if ((csr & FG_RCC_CSR_LPWRRSTF) != 0u) {
+        cause = FG_RESET_LOW_POWER;
+    } else if ((csr & FG_RCC_CSR_PORRSTF) != 0u) {
+        cause = FG_RESET_POWER_ON;
+    } else if ((csr & FG_RCC_CSR_BORRSTF) != 0u) {
+        cause = FG_RESET_BROWNOUT;
+    } else if ((csr & FG_RCC_CSR_SFTRSTF) != 0u) {
+        cause = FG_RESET_SOFTWARE;
+    } else if ((csr & FG_RCC_CSR_PINRSTF) != 0u) {
+        cause = FG_RESET_PIN;
+    } else {
+        /* none set */
+    }
+    return cause;
+}
+
+uint32_t fg_board_nmi_cause(void)
+{
+    uint32_t cause = FG_NMI_OTHER;
+    if ((FG_RCC_CIR & FG_RCC_CIR_CSSF) != 0u) {
+        FG_RCC_CIR |= FG_RCC_CIR_CSSC; /* acknowledge, or the NMI fires again */
+        cause = FG_NMI_CLOCK;
+    }
+    return cause;
+}
+
 void fg_board_watchdog_start(void)
 {
+    FG_DBGMCU_APB1_FZ |= FG_DBG_IWDG_WWDG_STOP; /* a debugger halting the core does not reset it */
     FG_IWDG_KR = 0xCCCCu; /* start (cannot be stopped again until reset) */
     FG_IWDG_KR = 0x5555u; /* unlock PR/RLR */
     FG_IWDG_PR = 3u;      /* LSI / 32 */

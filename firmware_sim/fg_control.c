@@ -216,6 +216,12 @@ uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm)
     return 1u;
 }
 
+void fg_control_zero_command(void)
+{
+    fg_ctl_torque = 0;
+    fg_ctl_torque_nm = 0;
+}
+
 int32_t fg_control_torque(void)
 {
     return fg_ctl_torque;

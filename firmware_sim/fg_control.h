@@ -86,6 +86,9 @@ uint32_t fg_control_pending(void);
  * Returns the number of steps run (0 or 1); writes the command in N*m to *torque_nm when it ran. */
 uint32_t fg_control_poll(const int16_t *raw, int32_t *torque_nm);
 
+/* The next command slews from zero (the motor was off: the envelope's previous command becomes 0). */
+void fg_control_zero_command(void);
+
 int32_t fg_control_torque(void);          /* last command in N*m/kg, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
 int32_t fg_control_torque_nm(void);       /* last command in N*m, Q(FG_MODEL_OUTPUT_FRAC_BITS) */
 uint32_t fg_control_overruns(void);       /* ticks dropped because the loop was late */

@@ -1,14 +1,25 @@
 /*
  * fg_firmware_main.c - Cortex-M4 main of the forestgen control loop.
  *
- *   fg_board_clock_init()            core clock (returns Hz; SysTick is derived from it)
+ *   fg_board_motor_disable()         the motor off at reset, whatever state the driver's lines are in
+ *   fg_fault_reset_cause()           how the last reset happened (fg_fault.h): only a power-on or the
+ *                                    reset pin start torque unattended; after a watchdog, a fault, a
+ *                                    brown-out... the loop runs with the motor off until
+ *                                    fg_board_resume_request() (an attended restart)
+ *   fg_board_clock_init()            core clock (returns Hz; SysTick is derived from it); torque only on
+ *                                    an accurate clock (the crystal's PLL, or a board's fixed clock): on
+ *                                    the internal RC the loop rate and every deg/s feature would be off
+ *                                    by its error (about -8/+4.5 % over temperature)
+ *   fg_fault_init()                  fault exceptions, divide-by-zero trap, SysTick priority, MPU
  *   fg_control_init(FG_BODY_MASS_G)  controller, torque envelope defaults, base model
  *   SysTick at FG_FEATURES_FS_HZ  -> fg_control_tick()
  *   fg_board_watchdog_start()        only once everything is initialised
+ *   fg_board_motor_enable()          when torque is allowed (now, or at the attended restart)
  *   loop: sleep until a tick; read the sensors; one step (features -> model -> envelope);
- *         write the torque; feed the watchdog (only after a step ran: a stalled loop resets).
- * Any failure before the loop -> fg_firmware_safe_stop(): torque 0, motor disabled, interrupts off,
- * spin forever without feeding a watchdog.
+ *         write the torque (0 while the motor is off); feed the watchdog (only after a step ran).
+ * Any failure before the loop -> fg_firmware_safe_stop() (fg_fault_halt): motor disabled, the reason
+ * recorded, interrupts off, spin forever without feeding a watchdog. Every fault and unused interrupt
+ * -> the fault path (fg_fault.c): motor disabled first, recorded, reset.
  * Extension point for an on-device update task (fg_control_set_model, fg_control.h): run it in
  * the loop after fg_board_write_torque(), within the slack of the step (FG_FEATURES_FS_HZ budget).
  *
@@ -20,13 +31,15 @@
  * preempted by every tick), sleeping when it has nothing to do. A tick that ends with the next one
  * already pending is counted in fg_firmware_late. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
  * instead: the negative control of tests/firmware/test_qemu.py, never a product build.)
- * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable are
- * required (fg_board.h): there are no weak defaults, a missing one is a link error.
+ * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable /
+ * fg_board_motor_enable / fg_board_resume_request are required (fg_board.h): there are no weak
+ * defaults, a missing one is a link error.
  * Build option: -DFG_BODY_MASS_G=70000 (grams).
  */
 #include <stdint.h>
 #include "fg_board.h"
 #include "fg_control.h"
+#include "fg_fault.h"
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
 #endif
@@ -44,7 +57,28 @@ extern int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* external: a debugger,
 int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* last sensor sample (Q9.6 deg) */
 
 void SysTick_Handler(void);
-void fg_firmware_safe_stop(void) __attribute__((noreturn));
+void fg_firmware_safe_stop(uint32_t kind) __attribute__((noreturn));
+
+static uint32_t fg_firmware_attended; /* 1 until fg_board_resume_request(): the motor stays off */
+static uint32_t fg_firmware_motor_on;  /* fg_board_motor_enable() was called */
+
+/* The motor stage of a step: torque only once the motor is allowed on; an attended restart waits for
+ * the resume request, then the command slews from zero. */
+static void fg_firmware_output(int32_t torque_nm)
+{
+    if (fg_firmware_motor_on == 0u && fg_firmware_attended != 0u && fg_board_resume_request() != 0u) {
+        fg_fault_clear();
+        fg_control_zero_command();
+        fg_firmware_attended = 0u;
+        fg_board_motor_enable();
+        fg_firmware_motor_on = 1u;
+        fg_board_write_torque(0); /* this step: the command is still the one computed with the motor off */
+    } else if (fg_firmware_motor_on != 0u) {
+        fg_board_write_torque(torque_nm);
+    } else {
+        fg_board_write_torque(0);
+    }
+}
 
 #ifdef FG_FIRMWARE_PERSONALISE
 #define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
@@ -80,7 +114,7 @@ void SysTick_Handler(void)
         }
 #endif
         fg_board_watchdog_window(fg_firmware_pers_task()->hold_ack);
-        fg_board_write_torque(fg_torque_nm(cmd, fg_firmware_mass_q16));
+        fg_firmware_output(fg_torque_nm(cmd, fg_firmware_mass_q16));
         fg_board_watchdog_feed();
     }
 #ifdef FG_FIRMWARE_PERS_IN_ISR
@@ -102,30 +136,40 @@ void SysTick_Handler(void)
 }
 #endif
 
-void fg_firmware_safe_stop(void)
+void fg_firmware_safe_stop(uint32_t kind)
 {
-    __asm volatile("cpsid i" ::: "memory");
     fg_board_write_torque(0);
-    fg_board_motor_disable();
-    for (;;) {
-        __asm volatile("" ::: "memory"); /* no watchdog feed, no torque */
-    }
+    fg_fault_halt(kind, 0u); /* motor disabled, recorded, interrupts off, no watchdog feed */
 }
 
 int main(void)
 {
     int32_t torque_nm = 0;
-    const uint32_t cpu_hz = fg_board_clock_init();
-    const uint32_t ticks = cpu_hz / FG_FEATURES_FS_HZ;
+    uint32_t cause, cpu_hz, ticks, clock;
+    fg_board_motor_disable(); /* off at reset, before anything else */
+    cause = fg_fault_reset_cause();
+    cpu_hz = fg_board_clock_init();
+    clock = fg_board_clock_source();
+    fg_fault_init();
+    ticks = cpu_hz / FG_FEATURES_FS_HZ;
     if (fg_control_init(FG_BODY_MASS_G) != 0 || ticks < 2u || ticks - 1u > FG_SYST_RELOAD_MAX) {
-        fg_firmware_safe_stop();
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
+    }
+    if (clock != FG_CLOCK_PLL_HSE && clock != FG_CLOCK_FIXED) {
+        fg_firmware_safe_stop(FG_FAULT_SW_CLOCK); /* the crystal failed: no loop on the RC's rate */
     }
 #ifdef FG_FIRMWARE_PERSONALISE
     fg_firmware_mass_q16 = fg_mass_q16(FG_BODY_MASS_G);
     if (fg_firmware_pers_init() != FG_OK) {
-        fg_firmware_safe_stop();
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
     }
 #endif
+    fg_firmware_attended = 1u; /* a watchdog, a fault, a brown-out...: no torque until the resume request */
+    if (cause == FG_RESET_POWER_ON || cause == FG_RESET_PIN) {
+        fg_firmware_attended = 0u;
+        fg_board_motor_enable();
+        fg_firmware_motor_on = 1u;
+    }
     FG_SYST_RVR = ticks - 1u;
     FG_SYST_CVR = 0u;
     FG_SYST_CSR = 7u; /* processor clock, interrupt, enable */
@@ -147,7 +191,7 @@ int main(void)
         if (fg_control_pending() != 0u) {
             fg_board_read_sensors(fg_firmware_raw);
             if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
-                fg_board_write_torque(torque_nm);
+                fg_firmware_output(torque_nm);
                 fg_board_watchdog_feed();
             }
         }

@@ -42,10 +42,22 @@ SECTIONS
 
   _sidata = LOADADDR(.data);
 
+  /* .data starts with the model tables an export places in RAM (section .fg_model_ram, "--place ram"):
+   * at the start of RAM, padded to a whole MPU subregion (an eighth of the next power of two >= their size,
+   * at least 32 B) so that one MPU region with subregions makes exactly them read-only (fg_fault.c). */
   .data :
   {
     . = ALIGN(4);
     _sdata = .;
+    __fg_ro_ram_start = .;
+    KEEP(*(.fg_model_ram*))
+    __fg_ro_ram_used = ABSOLUTE(. - __fg_ro_ram_start);
+    __fg_ro_ram_sub = ABSOLUTE(__fg_ro_ram_used <= 256 ? 32 : __fg_ro_ram_used <= 512 ? 64 : __fg_ro_ram_used <= 1024 ? 128 :
+                      __fg_ro_ram_used <= 2048 ? 256 : __fg_ro_ram_used <= 4096 ? 512 : __fg_ro_ram_used <= 8192 ? 1024 :
+                      __fg_ro_ram_used <= 16384 ? 2048 : __fg_ro_ram_used <= 32768 ? 4096 :
+                      __fg_ro_ram_used <= 65536 ? 8192 : __fg_ro_ram_used <= 131072 ? 16384 : 32768);
+    . = __fg_ro_ram_used == 0 ? . : __fg_ro_ram_start + ALIGN(__fg_ro_ram_used, __fg_ro_ram_sub);
+    __fg_ro_ram_end = .;
     *(.data)
     *(.data*)
     . = ALIGN(4);
@@ -63,9 +75,19 @@ SECTIONS
     _ebss = .;
   } > RAM
 
+  /* not zeroed, not loaded: survives a reset (the fault record of fg_fault.c) */
+  .noinit (NOLOAD) :
+  {
+    . = ALIGN(4);
+    *(.noinit)
+    *(.noinit*)
+    . = ALIGN(4);
+  } > RAM
+
+  /* the stack; its lowest 1 KB is the MPU's stack guard (fg_fault.c): aligned to it */
   .stack (NOLOAD) :
   {
-    . = ALIGN(8);
+    . = ALIGN(1024);
     _sstack = .;
     . = . + __fg_stack_size;
     . = ALIGN(8);

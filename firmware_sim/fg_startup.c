@@ -3,7 +3,7 @@
  * The device table is the board folder's (firmware_sim/boards/BOARD/fg_board_irqs.h, on the include
  * path with -DFG_BOARD_DEVICE_IRQS=N, N its IRQ count: checked); without a board (measurement images
  * run in unicorn) only the 16 core vectors. Every handler is weak: define e.g.
- * void TIM2_IRQHandler(void) to take the interrupt. */
+ * void TIM2_IRQHandler(void) to take the interrupt; the others are the fault path (fg_default_handler). */
 #include <stdint.h>
 
 extern uint32_t _sidata[], _sdata[], _edata[], _sbss[], _ebss[], _estack[]; /* linker script symbols */
@@ -63,11 +63,22 @@ void Reset_Handler(void)
     }
 }
 
-void fg_default_handler(void)
+/* Every exception and interrupt without its own handler - the core faults included - is a fault:
+ * fg_fault_handler (fg_fault.c: motor off, record, reset). A branch, no stack: naked. Images without
+ * a motor (measurement and proof images, -DFG_IMAGE_WITHOUT_FAULT_PATH) spin instead. */
+__attribute__((naked)) void fg_default_handler(void)
+{
+    __asm volatile("b fg_fault_handler");
+}
+
+#if defined(FG_IMAGE_WITHOUT_FAULT_PATH)
+void fg_fault_handler(void) __attribute__((used)); /* referenced from the branch above only (-flto) */
+void fg_fault_handler(void)
 {
     for (;;) {
     }
 }
+#endif
 
 typedef void (*fg_vector_t)(void);
 

@@ -90,6 +90,18 @@ ifneq ($(UPDATE_DIR),)
   UPDATE_SRCS  = $(FG_DIR)/fg_control_model.c $(UPDATE_DIR)/$(UPDATE_NAME).c
 endif
 
+# REPLAY_FAULT=K (with the replay hooks; tests only): inject fault K of fg_board_replay.c at step
+#            REPLAY_FAULT_STEP, then run REPLAY_AFTER steps after the reset; REPLAY_RESUME=N: the user asks to
+#            resume torque from step N.
+REPLAY_FLAGS =
+ifneq ($(REPLAY_FAULT),)
+  REPLAY_FLAGS += -DFG_REPLAY_FAULT=$(REPLAY_FAULT) -DFG_REPLAY_FAULT_STEP=$(or $(REPLAY_FAULT_STEP),100)u \
+                  -DFG_REPLAY_AFTER=$(or $(REPLAY_AFTER),300)u
+endif
+ifneq ($(REPLAY_RESUME),)
+  REPLAY_FLAGS += -DFG_REPLAY_RESUME_STEP=$(REPLAY_RESUME)u
+endif
+
 PERS_FLAGS =
 PERS_SRCS  =
 ifeq ($(PERSONALISE),1)
@@ -113,12 +125,13 @@ endif
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
 CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
          -I$(BOARD_DIR) $(addprefix -D,$(BOARD_DEFS)) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS) \
-         $(PROTECT_FLAGS)
+         $(PROTECT_FLAGS) $(REPLAY_FLAGS)
 LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_DIR) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
-SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c $(BOARD_SRCS) \
-       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS)
+SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_fault.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c \
+       $(BOARD_SRCS) $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) \
+       $(PROTECT_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
 all: $(BUILD_DIR)/firmware.elf

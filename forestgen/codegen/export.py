@@ -248,7 +248,7 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
                  f"FG_LAYOUT_{t.layout.upper()}, {fp.n_features}u, {t.n_heap}u, "
                  f"{'NULL' if t.leaves is None else f'{name}_seg{k}_leaves'}, {t.heap_depth}u}}",
          "n_roots": int(t.roots.size), "heap_depth": t.heap_depth,
-         "qual": "" if k in in_ram else "const ", "in_ram": k in in_ram}
+         "qual": "FG_MODEL_RAM " if k in in_ram else "const ", "in_ram": k in in_ram}
         for k, (s, t) in enumerate(zip(fp.segments, fp.tables))
     ]
     upper = name.upper()

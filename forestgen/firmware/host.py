@@ -321,6 +321,6 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
                              TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))[1]
     fw = firmware_dir()
     image_kwargs.setdefault("memory", MemoryConfig())
-    return build_board_image(EMULATED_PART, [feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_board_emu.c",
-                                             export_dir / f"{name}.c"], build, include_dirs=[build, export_dir],
-                             name=f"{name}_firmware", **image_kwargs)
+    return build_board_image(EMULATED_PART, [feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_fault.c",
+                                             fw / "fg_board_emu.c", export_dir / f"{name}.c"], build,
+                             include_dirs=[build, export_dir], name=f"{name}_firmware", fault_path=True, **image_kwargs)

@@ -24,9 +24,8 @@ from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_norm
 from ..target.boards import build_board_image
 from ..update.blob import BaseAbi, base_identity
 from ..update.provision import Provision
-from .qemu import N_STATS, QEMU_BOARD, STAT_NAMES, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
+from .qemu import N_STATS, QEMU_BOARD, STAT_NAMES, SYSTICK_NS, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
 
-SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
 N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 18, 64
 TICK_US = 1000  # one tick = 1 ms of the device: stalls in µs become timer counts of the period

@@ -28,6 +28,7 @@ from ..target.boards import board, build_board_image
 from .host import render_features
 
 QEMU_BOARD = "mps2_an386"  # the board of firmware_sim/boards/ that qemu runs the firmware on
+SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 N_STATS = 7  # steps, range_clips, slew_clips, window_faults, fallback, fallback_step, overruns
 STAT_NAMES = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "overruns")
 
@@ -138,6 +139,56 @@ def qemu_replay(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     trace = words[: 3 * n].reshape(n, 3)
     stats = dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:])))
     return QemuTrace(trace[:, 0].copy(), trace[:, 1].copy(), trace[:, 2].copy(), stats, code)
+
+
+FAULTS = {1: "HardFault (escalated undefined instruction)", 2: "MemManage (store into the stack guard)",
+          3: "BusFault (load from an unmapped address)", 4: "UsageFault (undefined instruction)",
+          5: "UsageFault (divide by zero)", 6: "unused interrupt (IRQ 0 pended)", 7: "NMI (the clock security system's path)",
+          8: "stack overflow (recursion into the guard)", 9: "hung loop (the watchdog's NMI)",
+          10: "store into the RAM model tables (MPU read-only)"}
+FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4}  # the exception that must catch it
+
+
+@dataclass(frozen=True)
+class FaultRun:
+    """One injected fault on qemu (``fg_board_replay.c`` with ``-DFG_REPLAY_FAULT``): what the motor did."""
+
+    kind: int
+    step: int  # the control step the fault was injected at
+    to_safe_us: float  # from the injection to fg_board_motor_disable (SysTick counts, 40 ns each)
+    reset_cause: int  # what the next boot saw (FG_RESET_*: 3 = the fault path's record)
+    steps_after: int  # control steps run after the reset
+    motor_enables: int  # fg_board_motor_enable calls after the reset
+    nonzero_torques: int  # nonzero commands written after the reset
+    first_torque: tuple[int, int]  # (step, N·m Q) of the first nonzero command after the reset (0, 0: none)
+    record: dict[str, int]  # fg_fault_record after the reset
+    exit_code: int
+
+
+RECORD_FIELDS = ("magic", "count", "kind", "cfsr", "hfsr", "mmfar", "bfar", "pc", "lr", "nmi", "detail", "check")
+
+
+def qemu_fault(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, kind: int,
+               step: int = 100, after: int = 300, resume: int | None = None, timeout_s: float = 120.0) -> FaultRun:
+    """Inject fault ``kind`` (:data:`FAULTS`) at control step ``step`` of the example firmware replaying ``raw``
+    on qemu; after the fault path's reset, run ``after`` steps (``resume``: the user asks to resume torque
+    from that step of the second boot) and report what the motor did."""
+    work = Path(work)
+    model_dir = stage_model(Path(export_dir), name, work / "model")
+    data = write_replay_data(raw, work / "fg_replay_data.c")
+    extra = {"REPLAY_FAULT": int(kind), "REPLAY_FAULT_STEP": int(step), "REPLAY_AFTER": int(after)}
+    if resume is not None:
+        extra["REPLAY_RESUME"] = int(resume)
+    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=data.resolve(), MASS_G=int(mass_g), **extra)
+    out = work / "fg_fault.bin"
+    out.unlink(missing_ok=True)
+    code = run_qemu(elf, work, timeout_s)
+    if code != 0 or not out.is_file():
+        raise VerificationError(f"the fault-injection firmware (fault {kind}) exited with code {code}")
+    w = [int(v) for v in np.fromfile(out, dtype="<u4")]
+    first = w[10] - (1 << 32) if w[10] >= 1 << 31 else w[10]
+    return FaultRun(w[1], w[2], w[3] * SYSTICK_NS / 1000.0, w[5], w[6], w[7], w[8], (w[9], first),
+                    dict(zip(RECORD_FIELDS, w[16:28])), code)
 
 
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,

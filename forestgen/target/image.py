@@ -21,7 +21,7 @@ from ..core.paths import firmware_dir, mains_dir
 from .toolchain import Toolchain, find_toolchain
 
 FLASH_SECTIONS = (".isr_vector", ".text", ".rodata", ".ARM.exidx", ".data")
-RAM_SECTIONS = (".data", ".bss", ".stack")
+RAM_SECTIONS = (".data", ".bss", ".noinit", ".stack")
 _OVERFLOW = re.compile(r"region `(\w+)' overflowed by (\d+) bytes")
 
 
@@ -175,9 +175,12 @@ def build_image(
     extra_cflags: Sequence[str] = (),
     name: str = "image",
     toolchain: Toolchain | None = None,
+    fault_path: bool = False,
 ) -> Image:
     """Compile ``sources`` (plus ``firmware_sim/fg_startup.c``) for the Cortex-M4F and link an image.
 
+    ``fault_path``: the sources include the firmware's fault path (``fg_fault.c``); without it (a
+    measurement or proof image, no motor) an unexpected exception spins (``FG_IMAGE_WITHOUT_FAULT_PATH``).
     Raises BudgetError when the image does not fit ``memory`` and ToolchainError on any
     compiler failure (the message carries the compiler's diagnostics).
     """
@@ -185,6 +188,8 @@ def build_image(
     build = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="fg_m4_"))
     build.mkdir(parents=True, exist_ok=True)
     cflags = [*CPU_FLAGS, *TARGET_OPT_FLAGS, *extra_cflags, f"-I{firmware_dir()}"]
+    if not fault_path:
+        cflags.append("-DFG_IMAGE_WITHOUT_FAULT_PATH")
     cflags += [f"-I{d}" for d in include_dirs]
     cflags += [f"-D{k}={v}" if v != "" else f"-D{k}" for k, v in (defines or {}).items()]
     objects, object_symbols = [], {}

@@ -60,6 +60,14 @@ extern "C" {
 
 #define FG_RUNTIME_VERSION 2u
 
+/* Storage of the model tables an export places in RAM (--place ram): one section, which the firmware's
+ * linker script puts first in RAM and the MPU makes read-only after the start-up copy (fg_fault.c). */
+#if defined(__GNUC__) || defined(__clang__)
+#define FG_MODEL_RAM __attribute__((section(".fg_model_ram")))
+#else
+#define FG_MODEL_RAM
+#endif
+
 #define FG_NODE_R_SHIFT 20u
 #define FG_NODE_R_MAX 4095u
 #define FG_NODE_F_SHIFT 16u

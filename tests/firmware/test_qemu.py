@@ -192,3 +192,55 @@ def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_worl
     need("qemu-system-arm")
     q = _pers_run(pers_world, tmp_path, in_isr=True)
     assert q.counters["installed"] == 1 and q.late >= 1
+
+
+# ------------------------------------------------ the fault path (fg_fault.c) and the attended restart
+
+@pytest.mark.parametrize("kind", [1, 2, 3, 4, 5, 6, 7, 8, 9])
+def test_qemu_every_fault_disables_the_motor_first_and_no_torque_follows_the_reset(models, recording, tmp_path, kind):
+    """A fault injected at step 100 of the replay (fg_board_replay.c -DFG_REPLAY_FAULT): the exception that
+    catches it (HardFault, MemManage, BusFault, UsageFault, an unused IRQ, NMI; a stack overflow into the
+    MPU guard; a hung loop by the watchdog's NMI) calls fg_board_motor_disable within two SysTick counts
+    (80 ns of qemu time; the watchdog: its 50 ms time-out), records itself and resets; the next boot sees
+    FG_RESET_FAULT and runs 300 steps with the motor never enabled and no nonzero torque written."""
+    from forestgen.firmware.qemu import FAULT_EXCEPTIONS, qemu_fault
+
+    need("qemu-system-arm")
+    _, _, raw, mass = recording
+    r = qemu_fault(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, kind)
+    assert r.step == 100 and r.reset_cause == 3 and r.record["kind"] == FAULT_EXCEPTIONS[kind]
+    if kind == 9:
+        assert 30_000 < r.to_safe_us < 100_000 and r.record["nmi"] == 2  # the watchdog's NMI
+    else:
+        assert 0 < r.to_safe_us <= 0.2 + 1e-9
+    assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
+
+
+def test_qemu_ram_model_tables_are_read_only_and_run_bit_exact(models, recording, tmp_path):
+    """--place ram: the tables in .fg_model_ram, read-only by the MPU after the start-up copy - the
+    replay is bit-exact with them, and a store into them is a MemManage fault (motor off, reset)."""
+    from forestgen.codegen.export import export_forest
+    from forestgen.firmware.qemu import qemu_fault
+
+    need("qemu-system-arm")
+    cfg, env, raw, mass = recording
+    e = tmp_path / "ram"
+    export_forest(models[1], e, "qm", place="ram")
+    tr = qemu_replay(e, "qm", raw[:400], int(round(mass * 1000)), tmp_path / "replay")
+    ref, nm, _ = loop_reference(cfg, env, raw[:400], mass, models[1])
+    assert tr.exit_code == 0 and np.array_equal(tr.model_output, ref.model_output) and np.array_equal(tr.torque_nm, nm)
+    r = qemu_fault(e, "qm", raw, int(round(mass * 1000)), tmp_path / "fault", 10)
+    assert r.record["kind"] == 4 and r.record["mmfar"] == 0x20000000 and r.nonzero_torques == 0
+
+
+def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recording, tmp_path):
+    """After a fault's reset the motor stays off until fg_board_resume_request() (step 150 here): then it
+    is enabled once and the command slews from zero (the first nonzero torque within one slew step)."""
+    from forestgen.device.envelope import torque_nm_q
+    from forestgen.firmware.qemu import qemu_fault
+
+    need("qemu-system-arm")
+    _, env, raw, mass = recording
+    r = qemu_fault(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, 4, resume=150)
+    assert r.motor_enables == 1 and r.first_torque[0] == 151 and r.nonzero_torques > 100
+    assert 0 < abs(r.first_torque[1]) <= abs(int(torque_nm_q(np.array([env.slew_max]), int(round(mass * 1000)))[0]))

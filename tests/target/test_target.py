@@ -330,7 +330,7 @@ def test_place_ram_copies_tables_at_boot_and_saves_the_flash_wait_states(exporte
     with pytest.raises(ExportError, match="unknown placement"):
         ram_segments(fp, "table", "ccm")
     res = {p: export_forest(fp, tmp_path / p.replace(":", ""), "m4t", place=p) for p in ("flash", "ram")}
-    assert "static uint32_t m4t_seg0_nodes" in res["ram"].source.read_text()
+    assert "static FG_MODEL_RAM uint32_t m4t_seg0_nodes" in res["ram"].source.read_text()
     ms = {p: measure(r.out_dir, "m4t", fp, Xq[:20], build_dir=tmp_path / f"b{p}") for p, r in res.items()}
     img = build_model_image(res["ram"].out_dir, "m4t", tmp_path / "img")
     assert not img.memory.in_flash(img.symbols["m4t_seg0_nodes"].address)  # in RAM, and accepted as such

@@ -1,11 +1,13 @@
 /*
  * fg_board_mps2.c - bring-up of the Arm MPS2 AN386 (Cortex-M4 FPGA image; qemu -M mps2-an386) for
  * the forestgen firmware: one fixed 25 MHz clock (nothing to configure, FG_CLOCK_FIXED) and the
- * CMSDK APB watchdog at 0x40008000 (reset on the second time-out; one count per clock cycle).
+ * CMSDK APB watchdog at 0x40008000 (its interrupt is the NMI at the first time-out - the fault path -, the
+ * reset at the second; one count per clock cycle).
  */
 #include <stdint.h>
 
 #include "fg_board.h"
+#include "fg_fault.h"
 
 #ifndef FG_MPS2_CLOCK_HZ
 #define FG_MPS2_CLOCK_HZ 25000000u
@@ -18,6 +20,7 @@
 #define FG_WDOG_LOAD FG_REG(0x40008000u)
 #define FG_WDOG_CTRL FG_REG(0x40008008u)
 #define FG_WDOG_INTCLR FG_REG(0x4000800Cu)
+#define FG_WDOG_RIS FG_REG(0x40008010u)
 #define FG_WDOG_LOCK FG_REG(0x40008C00u)
 #define FG_WDOG_UNLOCK_KEY 0x1ACCE551u
 
@@ -34,6 +37,16 @@ uint32_t fg_board_clock_source(void)
 uint32_t fg_board_flash_bank_bytes(void)
 {
     return 0u; /* no on-chip flash: code and data in SSRAM */
+}
+
+uint32_t fg_board_reset_cause(void)
+{
+    return FG_RESET_POWER_ON; /* no reset-cause register: a fault or the watchdog's NMI is in fg_fault_record */
+}
+
+uint32_t fg_board_nmi_cause(void)
+{
+    return ((FG_WDOG_RIS & 1u) != 0u) ? FG_NMI_WATCHDOG : FG_NMI_OTHER; /* the watchdog interrupt is the NMI */
 }
 
 void fg_board_watchdog_start(void)
