@@ -24,7 +24,9 @@
  * 4 UsageFault (an undefined instruction), 5 divide by zero (DIV_0_TRP), 6 an unused interrupt (IRQ 0
  * enabled and pended), 7 NMI (the clock security system's path on an STM32F4), 8 stack overflow (a
  * recursion into the guard), 9 a hung loop (the watchdog's NMI), 10 a store into the model tables
- * placed in RAM (read-only by the MPU). The fault path's fg_board_motor_disable records the SysTick
+ * placed in RAM (read-only by the MPU), 11 a bit flipped in those RAM tables (the MPU off for the flip:
+ * a memory upset), 12 a bit flipped in the tables in "flash" (mps2's code SSRAM: a flash cell error), both
+ * found by the background CRC (fg_integrity.h). The fault path's fg_board_motor_disable records the SysTick
  * counts since the injection in .noinit; the reset follows; the next boot (an attended restart)
  * runs FG_REPLAY_AFTER steps and writes "fg_fault.bin": magic, fault kind injected, step, counts to
  * the motor's safe state, period, the reset cause seen, steps after the reset, motor enables, nonzero
@@ -212,6 +214,14 @@ static void fg_replay_inject(void)
     case 10:
         *(volatile uint32_t *)(void *)__fg_ro_ram_start = 0u;
         break;
+    case 11:
+        *(volatile uint32_t *)0xE000ED94u = 0u; /* MPU_CTRL: off */
+        __asm volatile("dsb\n\tisb" ::: "memory");
+        *(volatile uint32_t *)(void *)__fg_ro_ram_start ^= 1u;
+        break;
+    case 12:
+        *(volatile uint32_t *)(uintptr_t)FG_MODEL_SEGMENTS[0].nodes ^= (uint32_t)1u << 7;
+        break;
     default:
         break;
     }
@@ -325,7 +335,8 @@ void fg_board_motor_disable(void)
 #if defined(FG_REPLAY_FAULT)
     if (fg_replay_fault.magic == FG_REPLAY_FAULT_MAGIC && fg_replay_fault.done == 0u) {
         const uint32_t csr = FG_SYST_CSR, cvr = FG_SYST_CVR; /* read first: the counts to this point */
-        uint32_t ticks = fg_control_pending() - fg_replay_fault.pending;
+        /* ticks since the injection: the steps served since (one tick each), plus the change of the pending count */
+        uint32_t ticks = (fg_replay_k - fg_replay_fault.step) + fg_control_pending() - fg_replay_fault.pending;
         if ((csr & ((uint32_t)1u << 16)) != 0u && ticks == 0u) {
             ticks = 1u; /* the counter wrapped with the tick masked */
         }

@@ -12,11 +12,13 @@
  *                                    by its error (about -8/+4.5 % over temperature)
  *   fg_fault_init()                  fault exceptions, divide-by-zero trap, SysTick priority, MPU
  *   fg_control_init(FG_BODY_MASS_G)  controller, torque envelope defaults, base model
+ *   fg_integrity_check()             the model's tables have the export's CRC (else no torque)
  *   SysTick at FG_FEATURES_FS_HZ  -> fg_control_tick()
  *   fg_board_watchdog_start()        only once everything is initialised
  *   fg_board_motor_enable()          when torque is allowed (now, or at the attended restart)
  *   loop: sleep until a tick; read the sensors; one step (features -> model -> envelope);
- *         write the torque (0 while the motor is off); feed the watchdog (only after a step ran).
+ *         write the torque (0 while the motor is off); feed the watchdog (only after a step ran);
+ *         FG_INTEGRITY_SLICE bytes of the tables' CRC (a mismatch: the fault path).
  * Any failure before the loop -> fg_firmware_safe_stop() (fg_fault_halt): motor disabled, the reason
  * recorded, interrupts off, spin forever without feeding a watchdog. Every fault and unused interrupt
  * -> the fault path (fg_fault.c): motor disabled first, recorded, reset.
@@ -40,6 +42,7 @@
 #include "fg_board.h"
 #include "fg_control.h"
 #include "fg_fault.h"
+#include "fg_integrity.h"
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
 #endif
@@ -145,7 +148,7 @@ void fg_firmware_safe_stop(uint32_t kind)
 int main(void)
 {
     int32_t torque_nm = 0;
-    uint32_t cause, cpu_hz, ticks, clock;
+    uint32_t cause, cpu_hz, ticks, clock, crc = 0u;
     fg_board_motor_disable(); /* off at reset, before anything else */
     cause = fg_fault_reset_cause();
     cpu_hz = fg_board_clock_init();
@@ -157,6 +160,9 @@ int main(void)
     }
     if (clock != FG_CLOCK_PLL_HSE && clock != FG_CLOCK_FIXED) {
         fg_firmware_safe_stop(FG_FAULT_SW_CLOCK); /* the crystal failed: no loop on the RC's rate */
+    }
+    if (fg_integrity_check(&crc) != FG_OK) {
+        fg_fault_halt(FG_FAULT_SW_CRC, crc); /* the model's constants are not the export's */
     }
 #ifdef FG_FIRMWARE_PERSONALISE
     fg_firmware_mass_q16 = fg_mass_q16(FG_BODY_MASS_G);
@@ -177,6 +183,9 @@ int main(void)
 #ifdef FG_FIRMWARE_PERSONALISE
     (void)torque_nm;
     for (;;) {
+        if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
+            fg_fault_stop(FG_FAULT_SW_CRC, crc);
+        }
         if (fg_firmware_pers_idle() == (uint32_t)FG_PERS_EV_NONE) {
             __asm volatile("wfi"); /* nothing to fit: sleep until the next tick */
         }
@@ -193,6 +202,9 @@ int main(void)
             if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
                 fg_firmware_output(torque_nm);
                 fg_board_watchdog_feed();
+                if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
+                    fg_fault_stop(FG_FAULT_SW_CRC, crc); /* a table changed: motor off, reset */
+                }
             }
         }
     }

@@ -7,7 +7,7 @@
 #include "fg_pq_data.h"
 
 #ifndef FG_MODEL_SEGMENTS
-#error "FG_FIRMWARE_PERSONALISE needs -DFG_MODEL_SEGMENTS=NAME_segments (the export's segments, base first)"
+#error "FG_FIRMWARE_PERSONALISE needs the export's segments (FG_MODEL_SEGMENTS: fg_features.h of a table-walk export)"
 #endif
 #if !defined(FG_BOARD_MPS2_AN386)
 #error "FG_FIRMWARE_PERSONALISE: only mps2_an386's update region (RAM, fg_flash_sim.c) is provided; a board needs its flash driver"

@@ -58,6 +58,8 @@ SECTIONS
                       __fg_ro_ram_used <= 65536 ? 8192 : __fg_ro_ram_used <= 131072 ? 16384 : 32768);
     . = __fg_ro_ram_used == 0 ? . : __fg_ro_ram_start + ALIGN(__fg_ro_ram_used, __fg_ro_ram_sub);
     __fg_ro_ram_end = .;
+    *(.ramfunc)     /* code run from SRAM (fg_fit.h -DFG_FIT_IN_RAM): copied with .data */
+    *(.ramfunc*)
     *(.data)
     *(.data*)
     . = ALIGN(4);
@@ -83,6 +85,18 @@ SECTIONS
     *(.noinit*)
     . = ALIGN(4);
   } > RAM
+
+  /* zero-initialised data in the stack's RAM (the CCM on STM32F4: CPU only, no bus contention with SRAM):
+   * fg_fit.h's work buffers with -DFG_FIT_IN_RAM; zeroed by the reset handler */
+  .ccmbss (NOLOAD) :
+  {
+    . = ALIGN(4);
+    _sccmbss = .;
+    *(.ccmbss)
+    *(.ccmbss*)
+    . = ALIGN(4);
+    _eccmbss = .;
+  } > STACK_RAM
 
   /* the stack; its lowest 1 KB is the MPU's stack guard (fg_fault.c): aligned to it */
   .stack (NOLOAD) :

@@ -6,7 +6,7 @@
  * void TIM2_IRQHandler(void) to take the interrupt; the others are the fault path (fg_default_handler). */
 #include <stdint.h>
 
-extern uint32_t _sidata[], _sdata[], _edata[], _sbss[], _ebss[], _estack[]; /* linker script symbols */
+extern uint32_t _sidata[], _sdata[], _edata[], _sbss[], _ebss[], _sccmbss[], _eccmbss[], _estack[]; /* fg_m4.ld */
 extern int main(void);
 
 void Reset_Handler(void);
@@ -53,6 +53,11 @@ void Reset_Handler(void)
     }
     dst = _sbss;
     n = (uint32_t)(((uintptr_t)_ebss - (uintptr_t)_sbss) / sizeof(uint32_t));
+    for (i = 0u; i < n; ++i) {
+        dst[i] = 0u;
+    }
+    dst = _sccmbss;
+    n = (uint32_t)(((uintptr_t)_eccmbss - (uintptr_t)_sccmbss) / sizeof(uint32_t));
     for (i = 0u; i < n; ++i) {
         dst[i] = 0u;
     }

@@ -110,7 +110,7 @@ ifeq ($(PERSONALISE),1)
   endif
   PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
   MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
-  PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -DFG_MODEL_SEGMENTS=$(NAME)_segments -I$(FG_DIR)/ab \
+  PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -I$(FG_DIR)/ab \
                -I$(abspath $(HERE)/../../templates/runtime) -I$(MONO_DIR) -I$(dir $(PERS_DATA))
   ifeq ($(PERS_IN_ISR),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_IN_ISR
@@ -129,9 +129,9 @@ CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_D
 LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_DIR) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
-SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_fault.c $(FG_DIR)/fg_control.c $(FG_DIR)/fg_firmware_main.c \
-       $(BOARD_SRCS) $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) \
-       $(PROTECT_SRCS)
+SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_fault.c $(FG_DIR)/fg_integrity.c $(FG_DIR)/fg_control.c \
+       $(FG_DIR)/fg_firmware_main.c $(BOARD_SRCS) \
+       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
 all: $(BUILD_DIR)/firmware.elf

@@ -27,7 +27,7 @@ union fg_fit_bench_buffer {
     uint32_t w[FG_FIT_BENCH_INPUT_BYTES / 4];
 };
 
-union fg_fit_bench_buffer fg_bench_input;
+FG_FIT_WORK union fg_fit_bench_buffer fg_bench_input; /* -DFG_FIT_IN_RAM: in the CCM with the work buffers */
 uint32_t fg_fit_bench_nodes[FG_FIT_BENCH_NODES];
 uint32_t fg_fit_bench_roots[FG_FIT_BENCH_TREES];
 fg_fit_stats_t fg_fit_bench_stats;

@@ -29,6 +29,7 @@ import json
 import os
 import re
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -261,7 +262,20 @@ def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = 
         c_target_unit=_c_string(fp.target_unit), output_one=2 ** fp.output_frac_bits,
         input_formats=", ".join(f"{f['name']} {f['q_format']}" for f in features),
         walk=walk, upper=upper, walk_note=_WALK_NOTES[walk].format(name=name, upper=upper),
+        tables_crc32=f"0x{tables_crc32(fp):08X}",
     )
+
+
+def tables_crc32(fp: FixedPointForest) -> int:
+    """CRC-32 of the forest's tables as ``fg_tables_crc_step`` (fg_runtime.h) reads them: per segment the node
+    words, the root words, the heap leaves, little-endian (``NAME_TABLES_CRC32``)."""
+    crc = 0
+    for t in fp.tables:
+        crc = zlib.crc32(np.asarray(t.nodes, dtype="<u4").tobytes(), crc)
+        crc = zlib.crc32(np.asarray(t.roots, dtype="<u4").tobytes(), crc)
+        if t.leaves is not None:
+            crc = zlib.crc32(np.asarray(t.leaves, dtype="<i2").tobytes(), crc)
+    return crc
 
 
 def export_id(fp: FixedPointForest, name: str, walk: str) -> str:
@@ -339,7 +353,7 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
                                         **(extra_files or {})}
     mname = f"{name}.json"
     manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk, place),
-                    torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline,
+                    torque_envelope=envelope_manifest(fp), feature_pipeline=pipeline, tables_crc32=tables_crc32(fp),
                     trust=trust_manifest(fp, public_key), **(extra_manifest or {}), files=sorted([*files, mname]))
     files[mname] = json.dumps(manifest, indent=2, ensure_ascii=False) + "\n"
     return files

@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write_features is not None:
         from ..firmware.host import render_features
 
-        paths = render_features(fw.config, name, args.write_features, fw.envelope, fw.output_frac_bits)
+        paths = render_features(fw.config, name, args.write_features, fw.envelope, fw.output_frac_bits, fw.walk)
         print("wrote " + ", ".join(str(p) for p in paths))
     if not (rep.features_bit_exact and rep.model_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")

@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
         from ..target.toolchain import find_toolchain
 
         find_toolchain()  # fail fast with the install hint
-        result["m4"] = [measure_m4(Xq, yq, args.trees, args.depth, threshold=args.threshold[0], max_features=mf)
+        result["m4"] = [measure_m4(Xq, yq, args.trees, args.depth, threshold=args.threshold[0], max_features=mf,
+                                   with_sram=True)
                         for mf in dict.fromkeys([0, *args.max_features])]
         if args.cycles == "all":
             result["m4_cycles"] = m4_over_cycles(data, args.subjects or sorted(known), args.trees, args.depth,

@@ -63,15 +63,16 @@ int16_t fg_sensor_saturate(int32_t q6);
 
 
 def render_features(config: DeviceFeatureConfig, name: str, out_dir: Path | str, envelope: TorqueEnvelope,
-                    output_frac_bits: int) -> list[Path]:
-    """Write ``fg_features.h`` (with the envelope defaults) and ``fg_features.c`` for model ``name``."""
+                    output_frac_bits: int, walk: str = "table") -> list[Path]:
+    """Write ``fg_features.h`` (with the envelope defaults and, for a table walk, the model's segments and
+    their CRC) and ``fg_features.c`` for model ``name``, exported with ``walk``."""
     import jinja2
 
     env = jinja2.Environment(loader=jinja2.FileSystemLoader(str(templates_dir())), trim_blocks=True,
                              lstrip_blocks=True, undefined=jinja2.StrictUndefined, keep_trailing_newline=True)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ctx = dict(template_context(config), name=name, envelope=envelope, output_frac_bits=int(output_frac_bits),
+    ctx = dict(template_context(config), name=name, envelope=envelope, output_frac_bits=int(output_frac_bits), walk=walk,
                envelope_source="the model's leaf range widened to contain 0, slew limit")
     paths = []
     for fname in ("fg_features.h", "fg_features.c"):
@@ -110,6 +111,7 @@ class HostFirmware:
         self.export_dir = Path(export_dir)
         manifest = _manifest(self.export_dir, name)
         self.name = manifest["name"]
+        self.walk = manifest.get("walk", "table")
         self.output_frac_bits = int(manifest["output_frac_bits"])
         self.config = DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz)
         self.envelope = envelope or TorqueEnvelope.from_manifest(manifest, fs_hz)
@@ -127,7 +129,8 @@ class HostFirmware:
         cc = shutil.which("cc") or shutil.which("gcc")
         if cc is None:
             raise ToolchainError("no host C compiler (cc/gcc) on PATH; install it with: apt-get install gcc")
-        feat_c = render_features(self.config, self.name, self.build_dir, self.envelope, self.output_frac_bits)[1]
+        feat_c = render_features(self.config, self.name, self.build_dir, self.envelope, self.output_frac_bits,
+                                 self.walk)[1]
         out = self.build_dir / f"libfg_firmware_{self.name}.so"
         cmd = [cc, *WARNING_FLAGS, "-O2", "-shared", "-fPIC", f"-I{self.build_dir}", f"-I{self.export_dir}",
                f"-I{firmware_dir()}", str(feat_c), str(firmware_dir() / "fg_control.c"),
@@ -318,9 +321,10 @@ def build_firmware_image(export_dir: Path | str, name: str | None = None, fs_hz:
     name = manifest["name"]
     build = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="fg_fw_m4_"))
     feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, build,
-                             TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))[1]
+                             TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]),
+                             manifest.get("walk", "table"))[1]
     fw = firmware_dir()
     image_kwargs.setdefault("memory", MemoryConfig())
-    return build_board_image(EMULATED_PART, [feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_fault.c",
+    return build_board_image(EMULATED_PART, [feat_c, fw / "fg_control.c", fw / "fg_firmware_main.c", fw / "fg_fault.c", fw / "fg_integrity.c",
                                              fw / "fg_board_emu.c", export_dir / f"{name}.c"], build,
                              include_dirs=[build, export_dir], name=f"{name}_firmware", fault_path=True, **image_kwargs)

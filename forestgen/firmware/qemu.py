@@ -103,7 +103,8 @@ def stage_model(export_dir: Path, name: str, out: Path, fs_hz: int = 1000, cutof
         if (Path(export_dir) / f).is_file():
             shutil.copy2(Path(export_dir) / f, out / f)
     render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, out,
-                    TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))
+                    TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]),
+                    manifest.get("walk", "table"))
     return out
 
 
@@ -145,8 +146,10 @@ FAULTS = {1: "HardFault (escalated undefined instruction)", 2: "MemManage (store
           3: "BusFault (load from an unmapped address)", 4: "UsageFault (undefined instruction)",
           5: "UsageFault (divide by zero)", 6: "unused interrupt (IRQ 0 pended)", 7: "NMI (the clock security system's path)",
           8: "stack overflow (recursion into the guard)", 9: "hung loop (the watchdog's NMI)",
-          10: "store into the RAM model tables (MPU read-only)"}
-FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4}  # the exception that must catch it
+          10: "store into the RAM model tables (MPU read-only)", 11: "bit flip in the RAM model tables (CRC)",
+          12: "bit flip in the flash model tables (CRC)"}
+# the exception (or FG_FAULT_SW_CRC, 0x100) that must catch it
+FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4, 11: 0x100, 12: 0x100}
 
 
 @dataclass(frozen=True)

@@ -63,9 +63,11 @@ def accuracy_fitters(max_features: Sequence[int] = (0,), thresholds: Sequence[st
 
 @lru_cache(maxsize=4)
 def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes: int = 40000,
-              portable: bool = False) -> Any:
+              portable: bool = False, in_ram: bool = False) -> Any:
     """Build (once per size) the M4 fitter image; returns (image, emulator). ``portable`` builds the
-    C scan and partition (-DFG_FIT_PORTABLE) instead of fg_fit.h's Thumb-2 ones."""
+    C scan and partition (-DFG_FIT_PORTABLE) instead of fg_fit.h's Thumb-2 ones; ``in_ram`` the STM32F4
+    placement of the firmware (-DFG_FIT_IN_RAM: the fitter's code in SRAM, its work buffers, the input
+    and the stack in a 64 KB CCM; the segment in SRAM)."""
     build = Path(tempfile.mkdtemp(prefix="fg_fitcost_"))
     input_bytes = 4 * PARAMS + 2 * n_rows * (n_features + 1)
     input_bytes = -(-input_bytes // 4) * 4
@@ -73,25 +75,33 @@ def fit_bench(n_rows: int = 256, n_features: int = 4, n_trees: int = 100, nodes:
                "FG_FIT_BENCH_TREES": str(n_trees), "FG_FIT_MAX_ROWS": f"{n_rows}u", "FG_FIT_MAX_FEATURES": f"{n_features}u"}
     if portable:
         defines["FG_FIT_PORTABLE"] = ""
+    memory = MemoryConfig(ram_size=-(-(4 * nodes + 65536) // 4096) * 4096)
+    if in_ram:
+        defines["FG_FIT_IN_RAM"] = ""
+        memory = MemoryConfig(ram_size=memory.ram_size, ccm_origin=0x10000000, ccm_size=64 << 10, stack_in_ccm=True)
     image = build_image([mains_dir() / BENCH_SOURCE], build, include_dirs=[runtime_dir()], defines=defines,
-                        memory=MemoryConfig(ram_size=-(-(4 * nodes + 65536) // 4096) * 4096),
-                        extra_cflags=["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"], name="fg_fit_bench")
-    return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0)
+                        memory=memory, name="fg_fit_bench" + ("_ram" if in_ram else ""),
+                        extra_cflags=["-O2", "-mgeneral-regs-only", "-fno-tree-loop-distribute-patterns"])
+    return image, Emulator(image, "fg_fit_bench_run", timeout_s=600.0, collect_sram_accesses=in_ram)
 
 
 
 
 def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: int = 10, seed: int = 1,
                threshold: str = "lower", min_samples_split: int = 2, min_samples_leaf: int = 1,
-               portable: bool = False, max_features: int = 0, build_features: int | None = None) -> dict[str, Any]:
+               portable: bool = False, max_features: int = 0, build_features: int | None = None,
+               in_ram: bool = False, with_sram: bool = False) -> dict[str, Any]:
     """Emulated cost of one ``fg_fit_segment()`` call on the Cortex-M4 (checked against Python);
     ``portable``: the build with fg_fit.h's C loops instead of its Thumb-2 ones; ``build_features``: the
-    image's FG_FIT_MAX_FEATURES (default: the cycle's feature count; larger: a build fitting fewer)."""
+    image's FG_FIT_MAX_FEATURES (default: the cycle's feature count; larger: a build fitting fewer);
+    ``in_ram``: the fitter in SRAM and its data in the CCM (:func:`fit_bench`); ``with_sram``: also that
+    build's 5-wait-state figure (``cycles_5ws_sram``, ``ms_5ws_sram``: the firmware's placement on STM32F4)."""
     X, y = np.asarray(Xq, np.int16), np.asarray(yq, np.int16)
     n, nf = X.shape
     if build_features is not None and not nf <= build_features <= 16:
         raise ValueError(f"build_features must be in {nf}..16 for {nf} features, got {build_features}")
-    image, emu = fit_bench(n_features=build_features or nf, n_trees=max(n_trees, 100), portable=portable)
+    image, emu = fit_bench(n_features=build_features or nf, n_trees=max(n_trees, 100), portable=portable,
+                           in_ram=in_ram)
     params = struct.pack("<10I", n, nf, n_trees, max_depth, min_samples_split, min_samples_leaf, seed,
                          THRESHOLD_RULES[threshold], 0, max_features)
     data = params + X.astype("<i2").tobytes() + y.astype("<i2").tobytes()
@@ -116,13 +126,18 @@ def measure_m4(Xq: np.ndarray, yq: np.ndarray, n_trees: int = 100, max_depth: in
     work = sum(s.size for name, s in syms.items() if name.startswith("wk."))
     code = sum(syms[s].size for s in image.object_symbols.get(Path(BENCH_SOURCE).stem, ())
                if s in syms and syms[s].kind.lower() == "t")
-    return {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "max_features": max_features,
+    out = {"n_rows": n, "n_features": nf, "n_trees": n_trees, "max_depth": max_depth, "max_features": max_features,
             "threshold": threshold, "n_nodes": want.n_nodes,
             "instructions": stats.instructions, "cycles": est.typical, "cycles_5ws": est.typical_flash,
             "ms": est.us(est.typical) / 1e3, "ms_5ws": est.us(est.typical_flash) / 1e3,
             "work_bytes": work, "stack_bytes": stack, "code_bytes": code,
             "scan": "c" if portable or "fg__fit_scan_t2" not in syms else "thumb2",
             "segment_bytes": 4 * (want.n_nodes + n_trees), "mix": dict(stats.mix), "profile": profile}
+    if with_sram and not in_ram:
+        sram = measure_m4(X, y, n_trees, max_depth, seed, threshold, min_samples_split, min_samples_leaf, portable,
+                          max_features, build_features, in_ram=True)
+        out.update(cycles_5ws_sram=sram["cycles_5ws"], ms_5ws_sram=sram["ms_5ws"])
+    return out
 
 
 def function_cycles(image: Any, per_block: dict) -> dict[str, float]:
@@ -324,6 +339,9 @@ def markdown(m4: dict | list[dict] | None, host: dict | None, acc: dict | None, 
                   row("instructions", lambda r: f"{r['instructions']:,}"),
                   row("cycles (0 wait states)", lambda r: f"{r['cycles']:,.0f} → **{r['ms']:.1f} ms** at 168 MHz"),
                   row("cycles (5 flash WS, ART cache model)", lambda r: f"{r['cycles_5ws']:,.0f} → {r['ms_5ws']:.1f} ms"),
+                  *([row("cycles (5 flash WS, the fitter in SRAM, its buffers in CCM: -DFG_FIT_IN_RAM)",
+                         lambda r: f"{r['cycles_5ws_sram']:,.0f} → **{r['ms_5ws_sram']:.1f} ms**")]
+                    if all("ms_5ws_sram" in r for r in runs) else []),
                   row(f"work buffers (static, FG_FIT_MAX_ROWS=256, FG_FIT_MAX_FEATURES={m['n_features']})", lambda r: f"{r['work_bytes']} B"),
                   row("stack high-water mark of the call (painted stack)", lambda r: f"{r['stack_bytes']} B"),
                   row("code (arm-none-eabi-gcc -O2 -mgeneral-regs-only)", lambda r: f"{r['code_bytes']} B"),

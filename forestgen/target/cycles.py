@@ -17,6 +17,10 @@ Zero-wait-state cycles per instruction, after the Cortex-M4 TRM (r0p1, table 3-1
 P, the pipeline refill, is 1..3: min 1; typical 1, plus 1 when the target is a 32-bit
 instruction on a half-word (not word) address (two fetches); max 3.
 
+Code in SRAM (a ``.ramfunc`` section) waits for no flash; its fetches share the S-bus with the call's data
+accesses to SRAM, counted as one cycle each (``Emulator(collect_sram_accesses=True)``: an upper bound; data
+in the CCM, the D-bus, does not contend).
+
 Flash wait states (STM32F4 at 168 MHz: 5 WS, ART accelerator): every instruction fetch of a
 16-byte line that misses the ART instruction cache (64 lines × 16 B, LRU, simulated over the
 executed blocks of the call, cold at the call's start; the sequential prefetch is ignored, which
@@ -148,8 +152,14 @@ def estimate_cycles(emulator: Emulator, stats: CallStats, model: CycleModel = Cy
                 for k, n in stats.blocks.items())
     ws = model.flash_wait_states
     lb = model.line_bytes
-    lines = (line * lb for key in stats.trace for line in range(key[0] // lb, (key[0] + key[1] - 1) // lb + 1))
+    in_flash = emulator.image.memory.in_flash
+    lines = (line * lb for key in stats.trace if in_flash(key[0])
+             for line in range(key[0] // lb, (key[0] + key[1] - 1) // lb + 1))
     i_wait = ws * dcache_misses(lines, model, model.icache_lines)
+    # code in SRAM: no wait state, but its fetches share the S-bus with every data access to SRAM (1 cycle
+    # each, an upper bound: all SRAM accesses of the call counted, the stack and CCM data not)
+    if any(not in_flash(key[0]) for key in stats.blocks):
+        i_wait += stats.sram_accesses
     if flash_reads is not None:
         wait_typ = i_wait + ws * dcache_misses(flash_reads, model)
         wait_max = wait_typ

@@ -57,6 +57,7 @@ class CallStats:
     mix: Counter = field(default_factory=Counter)  # instruction class -> count
     taken_branches: int = 0
     flash_reads: list = field(default_factory=list)  # data read addresses in flash (if collected)
+    sram_accesses: int = 0  # data loads and stores to SRAM (if collected: the S-bus contention of code in SRAM)
     trace: list = field(default_factory=list)  # executed blocks (start, size) in order
 
 
@@ -153,10 +154,11 @@ class Emulator:
 
     def __init__(self, image: Image, function: str, input_symbol: str = "fg_bench_input",
                  timeout_s: float = 20.0, collect_flash_reads: bool = False, count: bool = True,
-                 devices: Sequence[Any] = ()) -> None:
+                 devices: Sequence[Any] = (), collect_sram_accesses: bool = False) -> None:
         """``count=False`` runs without the per-block hook (no statistics: far faster); ``devices`` are
         memory-mapped peripherals (an ``attach(uc)`` method; after a run ``check()`` raises why they
-        stopped it, e.g. a power cut)."""
+        stopped it, e.g. a power cut); ``collect_sram_accesses`` counts the data accesses to the SRAM
+        region (not the CCM), for the cycle model of code run from SRAM."""
         require_emulator()
         import unicorn
         from unicorn import arm_const
@@ -185,6 +187,10 @@ class Emulator:
         self._reads: list[int] = []
         if collect_flash_reads:  # restricted to flash: checked against the load count in _stats
             uc.hook_add(unicorn.UC_HOOK_MEM_READ, self._on_read, begin=self._lo, end=self._hi - 1)
+        self._sram = 0
+        if collect_sram_accesses:  # checked against the load/store count in _stats
+            uc.hook_add(unicorn.UC_HOOK_MEM_READ | unicorn.UC_HOOK_MEM_WRITE, self._on_sram, begin=mem.ram_origin,
+                        end=mem.ram_origin + mem.ram_size - 1)
         self._uc = uc
 
     def _load_segments(self, uc) -> None:
@@ -204,6 +210,9 @@ class Emulator:
 
     def _on_read(self, uc, _access, address: int, _size: int, _value: int, _user) -> None:
         self._reads.append(address)
+
+    def _on_sram(self, uc, _access, _address: int, _size: int, _value: int, _user) -> None:
+        self._sram += 1
 
     def block(self, key: tuple[int, int]) -> Block:
         """Decoded block ``(start, size)`` (cached)."""
@@ -228,7 +237,7 @@ class Emulator:
         uc.reg_write(a.UC_ARM_REG_SP, self._stack_top)
         uc.reg_write(a.UC_ARM_REG_LR, SENTINEL | 1)
         uc.reg_write(a.UC_ARM_REG_R0, self._input.address)
-        self._trace, self._reads = [], []
+        self._trace, self._reads, self._sram = [], [], 0
         uc.emu_start(self._func.address | 1, SENTINEL, timeout=self._timeout_us)
         for dev in self.devices:
             dev.check()
@@ -240,7 +249,7 @@ class Emulator:
 
     def _stats(self, trace: list[tuple[int, int]]) -> CallStats:
         stats = CallStats()
-        trace = [t for t in trace if self._lo <= t[0] < self._hi]
+        trace = [t for t in trace if not SENTINEL <= t[0] < SENTINEL + _PAGE]  # code in flash or in RAM
         stats.blocks.update(trace)
         stats.trace = trace
         stats.edges.update(zip(trace, [t[0] for t in trace[1:]] + [SENTINEL]))
@@ -257,6 +266,12 @@ class Emulator:
                                         for k, n in stats.blocks.items())
         if len(self._reads) > loads:
             raise ToolchainError(f"emulator reported {len(self._reads)} flash reads for {loads} loads")
+        stores = stats.mix["store"] + sum(n * sum(i.nregs for i in self.block(k).insns if i.cls == "stm")
+                                          for k, n in stats.blocks.items())
+        if self._sram > loads + stores + sum(n * sum(i.nregs for i in self.block(k).insns if i.nregs == 2)
+                                             for k, n in stats.blocks.items()):
+            raise ToolchainError(f"emulator reported {self._sram} SRAM accesses for {loads + stores} loads and stores")
+        stats.sram_accesses = self._sram
         return stats
 
     def call_words(self, words: Sequence[int], data: bytes = b"") -> tuple[int, CallStats]:

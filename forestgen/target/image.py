@@ -21,7 +21,7 @@ from ..core.paths import firmware_dir, mains_dir
 from .toolchain import Toolchain, find_toolchain
 
 FLASH_SECTIONS = (".isr_vector", ".text", ".rodata", ".ARM.exidx", ".data")
-RAM_SECTIONS = (".data", ".bss", ".noinit", ".stack")
+RAM_SECTIONS = (".data", ".bss", ".noinit", ".ccmbss", ".stack")
 _OVERFLOW = re.compile(r"region `(\w+)' overflowed by (\d+) bytes")
 
 

@@ -93,8 +93,23 @@ typedef struct {
     uint16_t reserved;
 } fg_fit_stats_t;
 
+/* -DFG_FIT_IN_RAM (GCC/clang, a part whose flash has wait states: STM32F4 at 168 MHz has 5): the fitter's
+ * code in SRAM (section .ramfunc, copied from flash with .data at start-up by fg_m4.ld / fg_startup.c) and
+ * its work buffers in the core-coupled RAM where the board has one (section .ccmbss, zeroed at start-up;
+ * else RAM): instruction fetches over the S-bus and data over the D-bus, no flash wait state and no bus
+ * contention but the segment's own stores (docs/fit-q.md "Measured"). */
+#if defined(FG_FIT_IN_RAM) && defined(__GNUC__)
+#define FG_FIT_CODE __attribute__((section(".ramfunc"), noinline))
+#define FG_FIT_ENTRY static __attribute__((section(".ramfunc"), noinline, unused))
+#define FG_FIT_WORK __attribute__((section(".ccmbss")))
+#else
+#define FG_FIT_CODE
+#define FG_FIT_ENTRY static inline
+#define FG_FIT_WORK
+#endif
+
 #if defined(__GNUC__)
-#define FG_FIT_NOINLINE __attribute__((noinline, unused)) /* the loops keep their registers to themselves */
+#define FG_FIT_NOINLINE __attribute__((noinline, unused)) FG_FIT_CODE /* the loops keep their registers */
 #else
 #define FG_FIT_NOINLINE
 #endif
@@ -326,7 +341,7 @@ static inline uint32_t fg__fit_gather_c(uint32_t *o, const uint8_t *srt, const u
 
 #if defined(FG_FIT_SCAN_THUMB2)
 /* fg__fit_gather_c by hand (r0 o, r1 srt, r2 end, r3 g). */
-__attribute__((naked, noinline)) static uint32_t fg__fit_gather_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG const uint8_t *srt,
+__attribute__((naked, noinline)) FG_FIT_CODE static uint32_t fg__fit_gather_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG const uint8_t *srt,
                                                                    FG__FIT_ARG const uint8_t *end,
                                                                    FG__FIT_ARG const fg__fit_gather_t *g)
 {
@@ -510,7 +525,7 @@ typedef char fg__fit_job_layout[(sizeof(void *) == 4u && offsetof(fg__fit_job_t,
  * r0 p, r1 end, r2 e, r3 w, r4 wl, r5 delta, r6:r7 best D^2, r8 best W_L * W_R;
  * [sp] at, [sp+4] hit, [sp+8] feature, [sp+12] features left, [sp+16] job, [sp+20] next visit entry,
  * [sp+24] wl and [sp+28] delta of the best. */
-__attribute__((naked, noinline)) static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
+__attribute__((naked, noinline)) FG_FIT_CODE static void fg__fit_scan_t2(FG__FIT_ARG fg__fit_job_t *job)
 {
     __asm__ volatile(
         "push   {r4-r11, lr}\n\t"
@@ -798,7 +813,7 @@ static inline void fg__fit_terms_c(const uint32_t *o, uint32_t nl, const fg__fit
 #if defined(FG_FIT_SCAN_THUMB2)
 typedef char fg__fit_terms_layout[(sizeof(void *) == 4u && offsetof(fg__fit_terms_t, sr) == 24u) ? 1 : -1];
 /* fg__fit_terms_c by hand (r0 o, r1 nl, r2 t, r3 nr; two rows per step, the left rows then the right). */
-__attribute__((naked, noinline)) static void fg__fit_terms_t2(FG__FIT_ARG const uint32_t *o, FG__FIT_ARG uint32_t nl,
+__attribute__((naked, noinline)) FG_FIT_CODE static void fg__fit_terms_t2(FG__FIT_ARG const uint32_t *o, FG__FIT_ARG uint32_t nl,
                                                               FG__FIT_ARG const fg__fit_terms_t *t, FG__FIT_ARG uint32_t nr)
 {
     __asm__ volatile(
@@ -889,7 +904,7 @@ static inline void fg__fit_split_c(const uint32_t *src, uint32_t m, const uint8_
 #if defined(FG_FIT_SCAN_THUMB2)
 /* fg__fit_split_c by hand (r0 src, r1 m, r2 left, r3 dl, [sp] dr; four rows per step, the flags in low
  * registers so that each compare is 16-bit and its IT folds). */
-__attribute__((naked, noinline)) static void fg__fit_split_t2(FG__FIT_ARG const uint32_t *src, FG__FIT_ARG uint32_t m,
+__attribute__((naked, noinline)) FG_FIT_CODE static void fg__fit_split_t2(FG__FIT_ARG const uint32_t *src, FG__FIT_ARG uint32_t m,
                                                               FG__FIT_ARG const uint8_t *left, FG__FIT_ARG uint32_t *dl,
                                                               FG__FIT_ARG uint32_t *dr)
 {
@@ -976,11 +991,11 @@ static inline uint32_t fg__fit_partition(fg__fit_work_t *wk, uint32_t nf, uint32
  * 1..FG_FIT_MAX_ROWS), FG_ERR_FEATURE (n_features), FG_ERR_WEIGHT (n_trees == 0), FG_ERR_DEPTH
  * (max_depth), FG_ERR_STATE (unknown threshold_rule) or FG_ERR_BUDGET
  * (nodes_cap too small; FG_FIT_NODES_BOUND always suffices). `out` may be NULL. */
-static inline fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg,
-                                         uint32_t seed, uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots,
-                                         fg_fit_stats_t *out)
+FG_FIT_ENTRY fg_status_t fg_fit_segment(const int16_t *X, const int16_t *y, uint16_t n, const fg_fit_config_t *cfg,
+                                        uint32_t seed, uint32_t *nodes, uint32_t nodes_cap, uint32_t *roots,
+                                        fg_fit_stats_t *out)
 {
-    static fg__fit_work_t wk;
+    static FG_FIT_WORK fg__fit_work_t wk;
     static const int16_t *sorted_x;    /* the rows wk.sorted was sorted for (keep_sort) */
     static uint32_t sorted_shape;      /* their n | n_features << 16 */
     fg__fit_pending_t stack[FG_FIT_MAX_DEPTH + 1u];

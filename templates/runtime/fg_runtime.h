@@ -583,6 +583,81 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
     return fg_output_round(acc, total_weight);
 }
 
+/* Continue a CRC-32: start with crc = 0; nibble table (64 bytes of flash). */
+static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n)
+{
+    static const uint32_t tab[16] = {0x00000000u, 0x1DB71064u, 0x3B6E20C8u, 0x26D930ACu,
+                                     0x76DC4190u, 0x6B6B51F4u, 0x4DB26158u, 0x5005713Cu,
+                                     0xEDB88320u, 0xF00F9344u, 0xD6D6A3E8u, 0xCB61B38Cu,
+                                     0x9B64C2B0u, 0x86D3D2D4u, 0xA00AE278u, 0xBDBDF21Cu};
+    uint32_t i;
+    crc = ~crc;
+    for (i = 0u; i < n; ++i) {
+        crc ^= p[i];
+        crc = (crc >> 4) ^ tab[crc & 0xFu];
+        crc = (crc >> 4) ^ tab[crc & 0xFu];
+    }
+    return ~crc;
+}
+
+/* CRC-32 of a forest's constants - every segment's nodes, roots and (heap) leaves in order, the bytes as
+ * they are stored (little-endian on the Cortex-M and on x86) - in slices of at most `budget` bytes per call,
+ * so that a device can check its model in the background (IEC 60730 class B: invariable memory). Start
+ * with a zeroed fg_tables_crc_t; a call returns 1 when it ended a pass (the CRC of the whole forest in
+ * s->last, the next call starts again), else 0. NAME_TABLES_CRC32 of the export is the value to expect. */
+typedef struct {
+    uint32_t seg;  /* segment being read */
+    uint32_t part; /* 0 nodes, 1 roots, 2 leaves */
+    uint32_t off;  /* bytes of that part read */
+    uint32_t crc;  /* of the pass so far */
+    uint32_t last; /* of the last complete pass */
+} fg_tables_crc_t;
+
+static inline uint32_t fg_tables_crc_step(fg_tables_crc_t *s, const fg_segment_t *segs, uint32_t n_segs,
+                                          uint32_t budget)
+{
+    uint32_t left = budget, ended = 0u;
+    if (n_segs == 0u) {
+        s->last = 0u;
+        return 1u;
+    }
+    while (left > 0u && ended == 0u) {
+        const fg_segment_t *g = &segs[s->seg];
+        const uint8_t *p = (const uint8_t *)(const void *)g->nodes;
+        uint32_t bytes = 4u * g->n_nodes, n;
+        if (s->part == 1u) {
+            p = (const uint8_t *)(const void *)g->roots;
+            bytes = 4u * ((g->layout == FG_LAYOUT_HEAP) ? ((uint32_t)g->n_trees - g->n_heap) : (uint32_t)g->n_trees);
+        } else if (s->part == 2u) {
+            p = (const uint8_t *)(const void *)g->leaves;
+            bytes = (g->layout == FG_LAYOUT_HEAP) ? (2u * ((uint32_t)g->n_heap << g->heap_depth)) : 0u;
+        } else {
+            /* the nodes */
+        }
+        n = (bytes - s->off < left) ? (bytes - s->off) : left;
+        if (n > 0u && p != NULL) {
+            s->crc = fg_crc32_update(s->crc, &p[s->off], n);
+        }
+        s->off += n;
+        left -= n;
+        if (s->off >= bytes) {
+            s->off = 0u;
+            s->part += 1u;
+            if (s->part > 2u) {
+                s->part = 0u;
+                s->seg += 1u;
+                if (s->seg >= n_segs) {
+                    s->seg = 0u;
+                    s->last = s->crc;
+                    s->crc = 0u;
+                    ended = 1u;
+                }
+            }
+        }
+    }
+    return ended;
+}
+
 /* The int16 input for the physical value v / den in Q(15-f).f (den 1..65535, frac_bits 0..15; else 0):
  * round(v * 2^f / den) exactly, ties to even (as FixedPointForest.quantize_inputs), saturated to
  * [-32768, 32767]. Integer only: |v| <= (2^31 - 1) >> f keeps v * 2^f in int32; a larger |v| gives

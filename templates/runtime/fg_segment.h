@@ -298,22 +298,7 @@ static inline uint32_t fg__bytes_zero(const uint8_t *a, uint32_t n)
 
 /* ---------------------------------------------------------------- CRC-32 (IEEE 802.3, as zlib) */
 
-/* Continue a CRC-32: start with crc = 0; nibble table (64 bytes of flash). */
-static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n)
-{
-    static const uint32_t tab[16] = {0x00000000u, 0x1DB71064u, 0x3B6E20C8u, 0x26D930ACu,
-                                     0x76DC4190u, 0x6B6B51F4u, 0x4DB26158u, 0x5005713Cu,
-                                     0xEDB88320u, 0xF00F9344u, 0xD6D6A3E8u, 0xCB61B38Cu,
-                                     0x9B64C2B0u, 0x86D3D2D4u, 0xA00AE278u, 0xBDBDF21Cu};
-    uint32_t i;
-    crc = ~crc;
-    for (i = 0u; i < n; ++i) {
-        crc ^= p[i];
-        crc = (crc >> 4) ^ tab[crc & 0xFu];
-        crc = (crc >> 4) ^ tab[crc & 0xFu];
-    }
-    return ~crc;
-}
+/* CRC-32: fg_crc32_update (fg_runtime.h). */
 
 /* ---------------------------------------------------------------- Ed25519 (RFC 8032, strict) */
 

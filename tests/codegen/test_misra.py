@@ -30,11 +30,11 @@ VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the 
 # The example firmware's device code (issue 9: the bring-up a firmware team copies), per board of
 # firmware_sim/boards/ (its defines and folder) plus extra defines; sources relative to firmware_sim/ (the
 # board's own C added); host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
-FIRMWARE = (("stm32f407", "", ("fg_startup.c", "fg_fault.c", "fg_control.c", "fg_firmware_main.c", "ab/fg_ab.c",
-                               "fg_flash_stm32f4.c")),
+FIRMWARE = (("stm32f407", "", ("fg_startup.c", "fg_fault.c", "fg_integrity.c", "fg_control.c", "fg_firmware_main.c",
+                               "ab/fg_ab.c", "fg_flash_stm32f4.c")),
             ("mps2_an386", "", ("fg_startup.c",)),
             # the personalising build (-DFG_FIRMWARE_PERSONALISE): its main and the task's integration
-            ("mps2_an386", f"FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments",
+            ("mps2_an386", "FG_FIRMWARE_PERSONALISE",
              ("fg_firmware_main.c", "fg_firmware_pers.c")))
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 

@@ -196,13 +196,14 @@ def test_qemu_personalising_firmware_with_the_task_in_the_tick_is_late(pers_worl
 
 # ------------------------------------------------ the fault path (fg_fault.c) and the attended restart
 
-@pytest.mark.parametrize("kind", [1, 2, 3, 4, 5, 6, 7, 8, 9])
+@pytest.mark.parametrize("kind", [1, 2, 3, 4, 5, 6, 7, 8, 9, 12])
 def test_qemu_every_fault_disables_the_motor_first_and_no_torque_follows_the_reset(models, recording, tmp_path, kind):
     """A fault injected at step 100 of the replay (fg_board_replay.c -DFG_REPLAY_FAULT): the exception that
     catches it (HardFault, MemManage, BusFault, UsageFault, an unused IRQ, NMI; a stack overflow into the
-    MPU guard; a hung loop by the watchdog's NMI) calls fg_board_motor_disable within two SysTick counts
-    (80 ns of qemu time; the watchdog: its 50 ms time-out), records itself and resets; the next boot sees
-    FG_RESET_FAULT and runs 300 steps with the motor never enabled and no nonzero torque written."""
+    MPU guard; a hung loop by the watchdog's NMI; a bit flipped in the model's tables by the background
+    CRC) calls fg_board_motor_disable within a few SysTick counts (40 ns each of qemu time; the watchdog:
+    its 50 ms time-out; the CRC: within one pass over the tables), records itself and resets; the next
+    boot sees FG_RESET_FAULT and runs 300 steps with the motor never enabled and no nonzero torque written."""
     from forestgen.firmware.qemu import FAULT_EXCEPTIONS, qemu_fault
 
     need("qemu-system-arm")
@@ -211,6 +212,8 @@ def test_qemu_every_fault_disables_the_motor_first_and_no_torque_follows_the_res
     assert r.step == 100 and r.reset_cause == 3 and r.record["kind"] == FAULT_EXCEPTIONS[kind]
     if kind == 9:
         assert 30_000 < r.to_safe_us < 100_000 and r.record["nmi"] == 2  # the watchdog's NMI
+    elif kind == 12:  # FG_FAULT_SW_CRC: 8 trees of ~5 KB at 256 B a step
+        assert 0 < r.to_safe_us < 30_000 and r.record["detail"] != 0
     else:
         assert 0 < r.to_safe_us <= 0.2 + 1e-9
     assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
@@ -231,6 +234,8 @@ def test_qemu_ram_model_tables_are_read_only_and_run_bit_exact(models, recording
     assert tr.exit_code == 0 and np.array_equal(tr.model_output, ref.model_output) and np.array_equal(tr.torque_nm, nm)
     r = qemu_fault(e, "qm", raw, int(round(mass * 1000)), tmp_path / "fault", 10)
     assert r.record["kind"] == 4 and r.record["mmfar"] == 0x20000000 and r.nonzero_torques == 0
+    r = qemu_fault(e, "qm", raw, int(round(mass * 1000)), tmp_path / "flip", 11)  # a memory upset behind the MPU
+    assert r.record["kind"] == 0x100 and 0 < r.to_safe_us < 30_000 and r.nonzero_torques == 0
 
 
 def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recording, tmp_path):

@@ -268,6 +268,26 @@ def test_m4_build_writes_the_same_words_without_fpu_instructions(portable):
         assert 0 < m["work_bytes"] <= 16 * 1024 and 0 < m["stack_bytes"] < 4096
 
 
+@pytest.mark.target
+def test_m4_fitter_in_sram_waits_for_no_flash():
+    """-DFG_FIT_IN_RAM (the STM32F4 firmware's placement): the fitter's code in SRAM (.ramfunc), its work
+    buffers in the CCM; the same words, the same instructions, and at 5 flash wait states only the S-bus
+    accesses to SRAM added (< 2 %), where the flash build pays the ART misses of its node loop."""
+    from forestgen.study.fitcost import fit_bench, measure_m4
+
+    rng = np.random.default_rng(12)
+    X = rng.integers(-3000, 3000, size=(200, 4)).astype(np.int16)
+    y = rng.integers(-3000, 3000, size=200).astype(np.int16)
+    flash = measure_m4(X, y, n_trees=8, max_depth=10, seed=3, threshold="mid", max_features=2)
+    ram = measure_m4(X, y, n_trees=8, max_depth=10, seed=3, threshold="mid", max_features=2, in_ram=True)
+    assert ram["n_nodes"] == flash["n_nodes"] and abs(ram["instructions"] - flash["instructions"]) <= 8
+    assert ram["cycles_5ws"] < 1.02 * ram["cycles"] and flash["cycles_5ws"] > 1.08 * flash["cycles"]
+    image, _ = fit_bench(in_ram=True)
+    syms = image.symbols
+    assert image.memory.in_ram(syms["fg__fit_scan_t2"].address) and syms["fg__fit_scan_t2"].address >= 0x20000000
+    assert [s for n, s in syms.items() if n.startswith("wk.")][0].address >> 24 == 0x10  # the CCM
+
+
 @pytest.mark.parametrize("max_features, want", [(1.0, 0), (4, 0), (2, 2), ("sqrt", 2)])
 def test_hybrid_passes_max_features_to_the_integer_fitter(monkeypatch, max_features, want):
     # HybridForestRegressor(fitter=IntegerFitter("mid")).max_features (scikit-learn meaning) becomes the

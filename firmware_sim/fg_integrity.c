@@ -1,0 +1,51 @@
+/* fg_integrity.c - the model constants' CRC at start-up and in slices (see fg_integrity.h). */
+#include <stddef.h>
+#include <stdint.h>
+
+#include "fg_integrity.h"
+
+#if defined(FG_MODEL_TABLES_CRC32)
+static fg_tables_crc_t fg_integrity_scan;
+
+fg_status_t fg_integrity_check(uint32_t *crc)
+{
+    fg_tables_crc_t s;
+    s.seg = 0u; /* field by field: an initialiser may become a memset call (absent: -nostdlib) */
+    s.part = 0u;
+    s.off = 0u;
+    s.crc = 0u;
+    s.last = 0u;
+    while (fg_tables_crc_step(&s, FG_MODEL_SEGMENTS, FG_MODEL_N_SEGMENTS, 0xFFFFFFFFu) == 0u) {
+        /* one call reads everything */
+    }
+    *crc = s.last;
+    return (s.last == (uint32_t)FG_MODEL_TABLES_CRC32) ? FG_OK : FG_ERR_CRC;
+}
+
+uint32_t fg_integrity_step(uint32_t *crc)
+{
+    uint32_t r = FG_INTEGRITY_RUNNING;
+    if (fg_tables_crc_step(&fg_integrity_scan, FG_MODEL_SEGMENTS, FG_MODEL_N_SEGMENTS, FG_INTEGRITY_SLICE) != 0u) {
+        *crc = fg_integrity_scan.last;
+        r = FG_INTEGRITY_MISMATCH;
+        if (fg_integrity_scan.last == (uint32_t)FG_MODEL_TABLES_CRC32) {
+            r = FG_INTEGRITY_PASS_OK;
+        }
+    }
+    return r;
+}
+#elif defined(FG_MODEL_CONSTANTS_IN_CODE)
+fg_status_t fg_integrity_check(uint32_t *crc)
+{
+    *crc = 0u;
+    return FG_OK; /* the constants are instructions (fg_integrity.h) */
+}
+
+uint32_t fg_integrity_step(uint32_t *crc)
+{
+    *crc = 0u;
+    return FG_INTEGRITY_PASS_OK;
+}
+#else
+#error "fg_features.h names no model tables (render it with forestgen firmware --write-features)"
+#endif
