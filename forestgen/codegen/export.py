@@ -40,6 +40,7 @@ from ..core.errors import ExportError, ModelFormatError
 from ..core.outputs import read_bounded, set_lock, write_set
 from ..core.paths import monocypher_dir, runtime_dir, templates_dir
 from ..core.version import __version__
+from ..data.features import TARGET_CONVENTION, feature_convention
 from ..device.envelope import envelope_manifest
 from ..fixed.fixedpoint import SEGMENT_STRUCT_BYTES, FixedPointForest, quantize
 from ..fixed.heap import heap_check, heap_decode
@@ -89,7 +90,8 @@ class ExportResult:
 
     @property
     def files(self) -> list[Path]:
-        loader = [SEGMENT_HEADER, *LOADER_FILES, f"{self.name}_trust.h", *MONOCYPHER_FILES.values()]
+        loader = [SEGMENT_HEADER, *LOADER_FILES, f"{self.name}_trust.h", f"{self.name}_trust.c",
+                  *MONOCYPHER_FILES.values()]
         return [self.header, self.source, self.runtime, *(self.runtime.parent / f for f in loader), self.manifest,
                 *self.extra]
 
@@ -231,6 +233,7 @@ _WALK_NOTES = {
 def _context(fp: FixedPointForest, name: str, walk: str = "table", place: str = "flash") -> dict[str, Any]:
     manifest = fp.to_manifest()
     features = [dict(f, name=_comment_safe(f["name"]), unit=_comment_safe(f["unit"]), c_name=_c_string(f["name"]),
+                     convention=_comment_safe(feature_convention(f["name"])),
                      c_unit=_c_string(f["unit"]),
                      c_train=None if f["train_min"] is None else
                      {"min_q": _c_int(f["train_min_q"]), "max_q": _c_int(f["train_max_q"]),
@@ -306,16 +309,42 @@ def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes |
     files.update({out: (mono / src).read_text(encoding="utf-8") for src, out in MONOCYPHER_FILES.items()})
     trust = trust_manifest(fp, public_key)
     base_id = bytes.fromhex(trust["base_id"])
-    files[f"{name}_trust.h"] = env.get_template("model_trust.h.j2").render(
-        name=name, upper=name.upper(), version=fp.to_manifest()["forestgen_version"],
-        abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}", has_key=public_key is not None,
-        public_key=c_words(list(public_key or b""), "0x{:02X}u", 8), key_id=trust["key_id"],
-        base_id=c_words(list(base_id), "0x{:02X}u", 8), base_id_hex=trust["base_id"])
+    ctx = dict(name=name, upper=name.upper(), version=fp.to_manifest()["forestgen_version"],
+               abi_id=f"0x{BaseAbi.from_forest(fp).abi_id:08X}", has_key=public_key is not None,
+               public_key=c_words(list(public_key or b""), "0x{:02X}u", 8), key_id=trust["key_id"],
+               base_id=c_words(list(base_id), "0x{:02X}u", 8), base_id_hex=trust["base_id"])
+    files[f"{name}_trust.h"] = env.get_template("model_trust.h.j2").render(ctx)
+    files[f"{name}_trust.c"] = env.get_template("model_trust.c.j2").render(ctx)
     return files
 
 
+def runtime_version() -> int:
+    """``FG_RUNTIME_VERSION`` of the shipped ``fg_runtime.h`` (every ``NAME.h`` checks it at compile time)."""
+    m = re.search(r"#define FG_RUNTIME_VERSION (\d+)u", (runtime_dir() / RUNTIME_HEADER).read_text())
+    if m is None:
+        raise ExportError(f"{runtime_dir() / RUNTIME_HEADER} defines no FG_RUNTIME_VERSION")
+    return int(m[1])
+
+
+def pipeline_lines(pipeline: Mapping[str, Any] | None) -> list[str]:
+    """The feature pipeline a device must run, as comment lines of ``NAME.h``."""
+    if not pipeline:
+        return ["not recorded with the model: compute the features exactly as its training data was"]
+    f, rate = pipeline.get("filter") or {}, pipeline.get("sample_rate_hz") or {}
+    lines = [f"{pipeline.get('mode', '?')} (the device's: each output depends on past samples only)"
+             if pipeline.get("mode") == "causal" else f"{pipeline.get('mode', '?')} (NOT what a device can run)",
+             f"angles low-passed: {f.get('kind', '?')}, order {f.get('order', '?')}, cutoff {f.get('cutoff_hz', '?')} Hz, "
+             f"{f.get('applied', '')}",
+             f"velocities: {pipeline.get('velocity', '?')}"]
+    if rate:
+        lines.append(f"trained at {rate.get('min', 0):.0f}-{rate.get('max', 0):.0f} Hz (median {rate.get('median', 0):.0f}); "
+                     "the cutoff in Hz and velocities in deg/s make the features rate-independent")
+    return lines + ["on the device: fg_features.c at the loop rate (forestgen firmware --write-features)"]
+
+
 def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_function: int = 50,
-           public_key: bytes | None = None, place: str = "flash") -> dict[str, str]:
+           public_key: bytes | None = None, place: str = "flash", pipeline: Mapping[str, Any] | None = None
+           ) -> dict[str, str]:
     """File name -> text of the exported C model (header, source, runtime and loader copies) for
     ``walk``; ``public_key`` (32 bytes) is the Ed25519 key the update loader trusts (NAME_trust.h);
     the tables :func:`ram_segments` picks for ``place`` go to RAM (non-const: copied from flash at boot)."""
@@ -328,6 +357,8 @@ def render(fp: FixedPointForest, name: str, walk: str = "table", trees_per_funct
         keep_trailing_newline=True, autoescape=False,
     )
     ctx = _context(fp, name, walk, place)
+    ctx.update(runtime_version=runtime_version(), pipeline_lines=[_comment_safe(x) for x in pipeline_lines(pipeline)],
+               target_convention=_comment_safe(TARGET_CONVENTION))
     if walk == "table":
         source = env.get_template("model.c.j2").render(ctx)
     else:
@@ -349,7 +380,7 @@ def export_files(fp: FixedPointForest, name: str, walk: str = "table", trees_per
     """The whole export set, relative path -> content: the rendered C (with the update loader trusting
     ``public_key``), ``extra_files`` and the manifest ``NAME.json`` (whose ``files`` lists the set;
     ``feature_pipeline`` is ``pipeline``; ``trust`` the blob format, base identity and key)."""
-    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key, place),
+    files: dict[str, str | bytes] = {**render(fp, name, walk, trees_per_function, public_key, place, pipeline),
                                         **(extra_files or {})}
     mname = f"{name}.json"
     manifest = dict(fp.to_manifest(), features=feature_descriptors(fp), name=name, **walk_manifest(fp, walk, place),
@@ -591,43 +622,47 @@ def _same_tables(a: SegmentTables, b: SegmentTables) -> bool:
 _TABLE = re.compile(r"static (?:const )?(uint32_t|int16_t) (\w+)_seg(\d+)_(nodes|roots|leaves)\[(\d+)\] = \{([^}]*)\};")
 
 
-_TRUSTED_KEY = re.compile(r"static const uint8_t (\w+)_trusted_key\[32\] = \{([^}]*)\};")
+_TRUSTED_KEY = re.compile(r"^const uint8_t (\w+)_trusted_key\[32\] = \{([^}]*)\};", re.MULTILINE)
 _NO_KEY = re.compile(r"#define (\w+)_TRUSTED_KEY \(\(const uint8_t \*\)0\)")
 
 
 def export_trust(export_dir: str | os.PathLike, name: str | None = None) -> bytes | None:
-    """The Ed25519 key an export's update loader trusts (None: none): the key of ``NAME_trust.h``, the
-    header the firmware compiles, which must equal the manifest's ``trust.public_key`` (ExportError when
-    they differ, a field has the wrong type, or the key is not one a device accepts)."""
+    """The Ed25519 key an export's update loader trusts (None: none): the key the firmware compiles
+    (``NAME_trust.c`` defines it, ``NAME_trust.h`` declares it or says there is none), which must equal the
+    manifest's ``trust.public_key`` (ExportError when they differ, a field has the wrong type, or the key is
+    not one a device accepts)."""
     with set_lock(export_dir):
         manifest = _read_manifest(Path(export_dir), name)
         name = manifest["name"]
-        path = Path(export_dir) / f"{name}_trust.h"
-        try:
-            text = read_bounded(path, 1 << 20, "trust header", ExportError).decode("utf-8")
-        except UnicodeDecodeError as exc:
-            raise ExportError(f"cannot read {path}: {exc}") from exc
+        texts = []
+        for path in (Path(export_dir) / f"{name}_trust.h", Path(export_dir) / f"{name}_trust.c"):
+            try:
+                texts.append(read_bounded(path, 1 << 20, "trust data", ExportError).decode("utf-8"))
+            except UnicodeDecodeError as exc:
+                raise ExportError(f"cannot read {path}: {exc}") from exc
     trust = manifest.get("trust")
     listed = trust.get("public_key") if isinstance(trust, dict) else None
     if trust is not None and not isinstance(trust, dict) or \
             (listed is not None and not (isinstance(listed, str) and re.fullmatch(r"[0-9a-f]{64}", listed))):
         raise ExportError(f"{name}.json: trust.public_key must be 64 hex digits or null; re-export")
-    m, none = _TRUSTED_KEY.search(text), _NO_KEY.search(text)
-    if m is not None and m.group(1) == name:
+    m, none = _TRUSTED_KEY.search(texts[1]), _NO_KEY.search(texts[0])
+    if m is not None and m.group(1) == name and none is None:
+        path = path.with_name(f"{name}_trust.c")
         try:
             header_key: bytes | None = bytes(int(v.strip().rstrip("u"), 0) for v in m.group(2).split(",") if v.strip())
         except ValueError:
             header_key = b""
         if len(header_key or b"") != 32:
             raise ExportError(f"{path}: the trusted key is not 32 bytes; re-export")
-    elif none is not None and none.group(1) == name:
+    elif m is None and none is not None and none.group(1) == name:
+        path = path.with_name(f"{name}_trust.h")
         header_key = None
     else:
-        raise ExportError(f"{path} names no trusted key of model {name!r}; re-export")
+        raise ExportError(f"{name}_trust.h / {name}_trust.c name no trusted key of model {name!r}; re-export")
     manifest_key = None if listed is None else bytes.fromhex(listed)
     if manifest_key != header_key:
         raise ExportError(f"{name}.json trusts key {manifest_key.hex()[:16] if manifest_key else 'none'} but "
-                          f"{name}_trust.h, which the firmware compiles, trusts "
+                          f"{path.name}, which the firmware compiles, trusts "
                           f"{header_key.hex()[:16] if header_key else 'none'}: re-export the folder")
     return None if header_key is None else check_public_key(header_key, f"the key of {path}")
 

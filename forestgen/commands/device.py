@@ -62,7 +62,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="export folder of the base model (forestgen export); needed to create FILE")
     p.add_argument("--name", default=None, help="model name in --base (default: the only one)")
     p.add_argument("--pubkey", type=Path, default=None, metavar="KEY.pub",
-                   help="root Ed25519 key (default: the one of --base's NAME_trust.h, checked against its manifest)")
+                   help="root Ed25519 key (default: the one of --base's NAME_trust.c, checked against its manifest)")
     p.add_argument("--provision", type=Path, default=None, metavar="UNIT.fgpr",
                    help="with --base: the unit's provisioning record (forestgen provision); without it the unit "
                         "refuses every update (ERR_DEVICE)")

@@ -117,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         abi: BaseAbi | AbiRef = BaseAbi.from_forest(fp)
         base = list(fp.segments[:1])
         if key is None:
-            key = export_trust(args.base, args.name)  # NAME.json's key, checked against NAME_trust.h
+            key = export_trust(args.base, args.name)  # NAME.json's key, checked against NAME_trust.c
     checked = {"signature": "verified" if key is not None else "NOT CHECKED: pass --pubkey",
                "mac": "verified with the unit's board key" if unit else "NOT CHECKED: pass --provision",
                "device": "matches the unit" if device is not None else "NOT CHECKED: pass --device-id or --provision",

@@ -19,5 +19,5 @@ def run(args: argparse.Namespace) -> int:
     pem, pub = generate_keypair(args.out, force=args.force)
     print(f"private key {pem} (mode 0600: keep it off the device and out of version control)")
     print(f"public key  {pub} (key id {key_id(load_public_key(pub)).hex()}): forestgen export --sign {pem} "
-          "puts it in NAME_trust.h")
+          "puts it in NAME_trust.c")
     return 0

@@ -41,6 +41,29 @@ FEATURE_UNITS: dict[str, str] = {
     "height": "m", "mass": "kg", "leg_length": "m",
 }
 
+# Sign and zero of each source channel (the bundled data's OpenSim Rajagopal model, datasets/schreiber2019/README.md):
+# what a device's sensors must report for the model to see its training inputs.
+CHANNEL_CONVENTIONS: dict[str, str] = {
+    "hip": "sagittal hip flexion, + flexion, 0 = thigh along the pelvis frame (carries the pelvis tilt)",
+    "knee": "knee flexion, + flexion, 0 = straight leg",
+    "ankle": "ankle dorsiflexion, + dorsiflexion, 0 = foot at right angles to the shank",
+    "thigh": "global sagittal thigh angle from vertical, + knee anterior (walking direction), 0 = vertical",
+    "shank": "global sagittal shank angle from vertical, + ankle anterior (walking direction), 0 = vertical",
+    "foot": "global heel-to-toe angle from horizontal, + toes up",
+    "pelvis_tilt": "pelvis tilt, the model's pelvis_tilt coordinate",
+}
+TARGET_CONVENTION = "net ankle moment, + plantar flexion (push-off), N*m per kg of body mass"
+
+
+def feature_convention(name: str) -> str:
+    """Sign, zero and unit of a feature as the sensors must give it (velocities: d/dt of that angle)."""
+    if name in ANGLE_FEATURES:
+        return CHANNEL_CONVENTIONS[ANGLE_FEATURES[name]]
+    if name in VELOCITY_FEATURES:
+        return "d/dt of the " + CHANNEL_CONVENTIONS[VELOCITY_FEATURES[name]].split(",")[0] + ", deg/s, same sign"
+    return {"height": "body height, m", "mass": "body mass, kg", "leg_length": "leg length, m"}.get(name, "as trained")
+
+
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     # the study's 4 inputs
     "study4": ("hip_angle", "knee_velocity", "shank_velocity", "hip_velocity"),

@@ -227,6 +227,7 @@ class Status(IntEnum):
     REVOKED = 26
     KEYSET = 27
     PROVISION = 28
+    RANGE = 29
 
 
 class BlobError(ModelFormatError):
@@ -272,6 +273,7 @@ STATUS_MEANINGS = {
     Status.REVOKED: "signed with (or carrying a segment of) a revoked key",
     Status.KEYSET: "key rotation refused: bad new key, unknown key to revoke, or no free key slot",
     Status.PROVISION: "no valid provisioning record (device id, board key)",
+    Status.RANGE: "an argument outside its range (a conversion's den or Q format)",
 }
 
 

@@ -58,7 +58,8 @@
 extern "C" {
 #endif
 
-#define FG_RUNTIME_VERSION 2u
+/* The runtime's version: every exported NAME.h refuses to compile against another (#error). */
+#define FG_RUNTIME_VERSION 3u
 
 /* Storage of the model tables an export places in RAM (--place ram): one section, which the firmware's
  * linker script puts first in RAM and the MPU makes read-only after the start-up copy (fg_fault.c). */
@@ -150,7 +151,8 @@ typedef int32_t fg_status_t;
 #define FG_ERR_REVOKED ((fg_status_t)26) /* signed with (or carrying a segment of) a revoked key */
 #define FG_ERR_KEYSET ((fg_status_t)27) /* key rotation refused: bad new key, unknown key to revoke, or no free key slot */
 #define FG_ERR_PROVISION ((fg_status_t)28) /* no valid provisioning record (device id, board key) */
-#define FG_STATUS_COUNT 29u
+#define FG_ERR_RANGE ((fg_status_t)29) /* an argument outside its range (a conversion's den or Q format) */
+#define FG_STATUS_COUNT 30u
 
 /* Name of a status code ("OK", "ERR_CRC", ...; "ERR_UNKNOWN" for any other value). */
 static inline const char *fg_status_str(fg_status_t st)
@@ -159,7 +161,8 @@ static inline const char *fg_status_str(fg_status_t st)
         "OK", "ERR_NULL", "ERR_LENGTH", "ERR_MAGIC", "ERR_VERSION", "ERR_ABI", "ERR_CRC", "ERR_SIGNATURE",
         "ERR_ROOT", "ERR_CHILD", "ERR_FEATURE", "ERR_DEPTH", "ERR_LEAF", "ERR_OVERFLOW", "ERR_BUDGET",
         "ERR_WEIGHT", "ERR_SELFTEST", "ERR_FLASH", "ERR_STATE", "ERR_KEY", "ERR_BASE", "ERR_ROLLBACK",
-        "ERR_UNSIGNED", "ERR_BANK", "ERR_DEVICE", "ERR_RELEASE", "ERR_REVOKED", "ERR_KEYSET", "ERR_PROVISION"
+        "ERR_UNSIGNED", "ERR_BANK", "ERR_DEVICE", "ERR_RELEASE", "ERR_REVOKED", "ERR_KEYSET", "ERR_PROVISION",
+        "ERR_RANGE"
     };
     return (st >= 0 && (uint32_t)st < FG_STATUS_COUNT) ? names[(uint32_t)st] : "ERR_UNKNOWN";
 }
@@ -686,6 +689,34 @@ static inline int16_t fg_q16_from_scaled(int32_t v, uint32_t den, uint32_t frac_
         }
     }
     return (int16_t)q;
+}
+
+/* fg_q16_from_scaled with a status: FG_OK and *out = the value; FG_ERR_OVERFLOW and *out = the saturated
+ * value (-32768 or 32767) when v / den is outside the Q format's range; FG_ERR_RANGE and *out = 0 when den is
+ * outside 1..65535 or frac_bits > 15; FG_ERR_NULL when out is NULL. */
+static inline fg_status_t fg_q16_from_scaled_status(int32_t v, uint32_t den, uint32_t frac_bits, int16_t *out)
+{
+    fg_status_t st = FG_OK;
+    if (out == NULL) {
+        st = FG_ERR_NULL;
+    } else if ((den == 0u) || (den > 65535u) || (frac_bits > 15u)) {
+        *out = 0;
+        st = FG_ERR_RANGE;
+    } else {
+        const int16_t q = fg_q16_from_scaled(v, den, frac_bits);
+        *out = q;
+        if ((q == INT16_MAX) || (q == INT16_MIN)) {
+            /* at an extreme: saturated when v * 2^f / den rounds (half to even) outside [-32768, 32767],
+             * i.e. it is >= 32767.5 or < -32768.5 (diff = v * 2^f - q * den, exact in int64) */
+            const uint32_t uscale = (uint32_t)1u << frac_bits;
+            const int64_t scale = (int64_t)uscale;
+            const int64_t diff = ((int64_t)v * scale) - ((int64_t)q * (int64_t)den);
+            if (((q == INT16_MAX) && (2 * diff >= (int64_t)den)) || ((q == INT16_MIN) && (-2 * diff > (int64_t)den))) {
+                st = FG_ERR_OVERFLOW;
+            }
+        }
+    }
+    return st;
 }
 
 #ifdef __cplusplus

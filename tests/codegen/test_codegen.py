@@ -40,7 +40,7 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     res = export(model, tmp_path / "out", name="ankle", feature_names=["hip_angle", "knee_velocity", "shank_velocity",
                                                                      "hip_velocity"])
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "ankle.c", "ankle.h", "ankle.json", "ankle_trust.h", "fg_runtime.h", "fg_segment.h", "fg_sha512.h",
+        "ankle.c", "ankle.h", "ankle.json", "ankle_trust.c", "ankle_trust.h", "fg_runtime.h", "fg_segment.h", "fg_sha512.h",
         "monocypher.c", "monocypher.h", "monocypher_LICENSE.txt"]
     assert sorted(p.name for p in res.files) == sorted(p.name for p in (tmp_path / "out").iterdir())
     h, c = res.header.read_text(), res.source.read_text()
@@ -221,7 +221,7 @@ def test_firmware_including_model_and_update_loader_compiles_strict(small, tmp_p
         "    return fg_segment_validate(blob, len, &abi, t, seg);\n}\n"
     )
     for cc in (["gcc"], ARM):
-        for src in ("use.c", "monocypher.c"):
+        for src in ("use.c", "fw_trust.c", "monocypher.c"):
             cmd = [*cc, *WARNING_FLAGS, "-pedantic", "-c", str(tmp_path / src), "-o", str(tmp_path / "x.o")]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             assert proc.returncode == 0, proc.stderr

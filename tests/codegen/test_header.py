@@ -182,3 +182,64 @@ int32_t fg_device_step(const int16_t *raw_mdeg, int32_t *y)
     for d, _, _ in exported.values():
         for src in (d / f"{NAME}.c", device):
             _run([clang, *target, *WARN, "-I", str(d), "-c", str(src), "-o", str(tmp_path / "x.o")])
+
+
+def test_fg_q16_from_scaled_status_reports_saturation_and_range(tmp_path, exported):
+    """The conversion with a status: FG_OK in range, FG_ERR_OVERFLOW (13) with the saturated value when
+    v / den rounds outside int16 (the tie at +32767.5 rounds to even 32768: saturated; -32768.5 to -32768:
+    not), FG_ERR_RANGE (24) with 0 for a den outside 1..65535 or frac_bits > 15."""
+    d = exported["table"][0]
+    cases = [(1953, 1000, 8), (32767, 1, 0), (32768, 1, 0), (-32768, 1, 0), (-32769, 1, 0), (65535, 2, 0),
+             (-65537, 2, 0), (-65539, 2, 0), (2**31 - 1, 1, 15), (5, 0, 4), (5, 65536, 4), (5, 1, 16)]
+    body = "\n".join(f"  s = fg_q16_from_scaled_status({v if v != -(2**31) else '(-2147483647 - 1)'}, {den}u, {f}u, &q);"
+                     f' printf("%d %d\\n", (int)s, (int)q);' for v, den, f in cases)
+    (tmp_path / "st.c").write_text(f'#include <stdio.h>\n#include "fg_runtime.h"\nint main(void)\n{{\n  int16_t q = 7;\n'
+                                   f'  fg_status_t s;\n{body}\n  printf("%d\\n", (int)fg_q16_from_scaled_status(1, 1u, 0u, NULL));\n'
+                                   f'  return 0;\n}}\n')
+    exe = tmp_path / "st"
+    _run(["gcc", "-std=c99", *WARN, "-O1", "-fsanitize=undefined", "-fno-sanitize-recover=all", "-I", str(d),
+          str(tmp_path / "st.c"), "-o", str(exe)])
+    out = _run([str(exe)]).split("\n")
+    got = [tuple(int(x) for x in line.split()) for line in out[: len(cases)]]
+    assert got == [(0, 500), (0, 32767), (13, 32767), (0, -32768), (13, -32768), (13, 32767), (0, -32768),
+                   (13, -32768), (13, 32767), (24, 0), (24, 0), (24, 0)]
+    assert int(out[len(cases)]) == 1  # FG_ERR_NULL
+
+
+def test_header_states_conventions_pipeline_and_contexts(exported):
+    d, manifest, _ = exported["table"]
+    h = (d / f"{NAME}.h").read_text()
+    assert "sign: net ankle moment, + plantar flexion" in h
+    assert "thigh_angle [deg] Q" in h and "0 = vertical" in h
+    assert "Feature pipeline" in h and "reentrant, safe from an ISR" in h
+    assert f"{NAME}_FEATURE_0_FROM_SCALED_STATUS" in h
+
+
+def test_runtime_version_is_checked_at_compile_time(exported, tmp_path):
+    d = exported["table"][0]
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "fg_runtime.h").write_text((d / "fg_runtime.h").read_text().replace("#define FG_RUNTIME_VERSION 3u",
+                                                                               "#define FG_RUNTIME_VERSION 2u"))
+    for f in (f"{NAME}.h", f"{NAME}.c"):
+        (old / f).write_text((d / f).read_text())
+    proc = subprocess.run(["gcc", "-std=c99", "-I", str(old), "-c", str(old / f"{NAME}.c"), "-o", str(tmp_path / "m.o")],
+                          capture_output=True, text=True, cwd=old)
+    assert proc.returncode != 0 and "needs fg_runtime.h version 3" in proc.stderr
+
+
+def test_trust_header_declares_and_one_source_defines(exported, tmp_path):
+    """NAME_trust.h holds no data (two translation units include it and link: one definition, in NAME_trust.c)."""
+    d = exported["table"][0]
+    import re
+
+    assert not re.search(r"\] = \{", (d / f"{NAME}_trust.h").read_text())
+    for k in (1, 2):
+        (tmp_path / f"u{k}.c").write_text(f'#include "{NAME}_trust.h"\nconst uint8_t *u{k}(void);\n'
+                                          f'const uint8_t *u{k}(void) {{ return {NAME}_BASE_ID; }}\n')
+    (tmp_path / "m.c").write_text("#include <stdint.h>\nconst uint8_t *u1(void);\nconst uint8_t *u2(void);\n"
+                                  "int main(void) { return u1() == u2() ? 0 : 1; }\n")
+    exe = tmp_path / "t"
+    _run(["gcc", "-std=c99", *WARN, "-I", str(d), str(tmp_path / "u1.c"), str(tmp_path / "u2.c"), str(tmp_path / "m.c"),
+          str(d / f"{NAME}_trust.c"), "-o", str(exe)])
+    assert subprocess.run([str(exe)]).returncode == 0

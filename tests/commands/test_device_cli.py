@@ -155,21 +155,21 @@ def test_small_order_keys_are_refused_by_device_and_inspect(clinic, tmp_path, ca
 
 
 def test_the_manifest_key_must_be_the_trust_headers(clinic, tmp_path, capsys):
-    """The host tools trust the key the firmware compiles (NAME_trust.h), and refuse an export whose
+    """The host tools trust the key the firmware compiles (NAME_trust.c), and refuse an export whose
     manifest names another one."""
     import shutil
 
     d, images, _ = clinic
     e = tmp_path / "e"
     shutil.copytree(d / "e", e)
-    trust_h = e / "m_trust.h"
-    text = trust_h.read_text()
+    trust_c = e / "m_trust.c"
+    text = trust_c.read_text()
     first = text.index("0x", text.index("m_trusted_key[32]"))
-    trust_h.write_text(text[:first] + "0x00u" + text[first + 5:])
+    trust_c.write_text(text[:first] + "0x00u" + text[first + 5:])
     for argv in (["device", "--flash", str(tmp_path / "x.json"), "--base", str(e), "status"],
                  ["inspect", str(images[1]), "--base", str(e)]):
         assert main(argv) == 2, argv
-        assert "m_trust.h, which the firmware compiles, trusts" in capsys.readouterr().err
+        assert "m_trust.c, which the firmware compiles, trusts" in capsys.readouterr().err
 
 
 def test_inspect_names_device_sealed_blobs_and_checks_their_mac(clinic, tmp_path, capsys):

@@ -195,7 +195,7 @@ int main(int argc, char **argv) {
     device = ",".join(f"0x{b:02x}" for b in seeds.TEST_DEVICE_ID)
     subprocess.run(["gcc", *[f for f in WARNING_FLAGS if f != "-Wconversion"], f"-DDEVICE_ID={device}", "-I", str(e),
                     str(tmp_path / "check.c"),
-                    str(e / "ank.c"), str(e / "monocypher.c"), "-o", str(exe)], check=True)
+                    str(e / "ank.c"), str(e / "ank_trust.c"), str(e / "monocypher.c"), "-o", str(exe)], check=True)
     good = e / "ank_blobs" / "segment_0001.fgsb"
     bad = tmp_path / "bad.fgsb"
     data = bytearray(good.read_bytes())
