@@ -1,4 +1,5 @@
-"""``forestgen firmware MODEL --subject S``: run the firmware control loop over a real trial."""
+"""``forestgen firmware MODEL --subject S``: run the firmware control loop over a real trial;
+``forestgen firmware MODEL --write-features DIR``: only write the device's feature C (no recording needed)."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ HELP = "replay a real trial through the firmware control loop (host build): bit-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("model", type=Path, help="an export folder (NAME.h/.c/.json) or a model file")
-    p.add_argument("--subject", required=True, help="bundled subject id, e.g. 2014001")
+    p.add_argument("--subject", default=None,
+                   help="bundled subject id, e.g. 2014001 (required unless --write-features alone)")
     p.add_argument("--condition", default="C4", choices=("C4", "C5"), help="trial condition (default C4)")
     p.add_argument("--side", default="r", choices=("r", "l"), help="leg (default r)")
     p.add_argument("--name", default=None, help="model name inside the export folder")
@@ -33,9 +35,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ..codegen.export import export_dir_of
-    from ..core.errors import VerificationError
+    from ..core.errors import DataError, VerificationError
     from ..firmware.host import HostFirmware, replay_trial
 
+    if args.subject is None and (args.write_features is None or args.m4 or args.update is not None):
+        raise DataError("--subject is required to replay a trial (only --write-features works from the model alone)")
     if args.m4:
         from ..target.emulator import require_emulator
         from ..target.toolchain import find_toolchain
@@ -48,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
         check_output_dir(args.write_features)
     export_dir, name, fp = export_dir_of(args.model, args.name)
     args.cutoff = device_cutoff(export_dir, name, args)
+    if args.subject is None:
+        return _write_features_only(export_dir, name, args)
     upd_dir, upd_name, upd_fp = export_dir_of(args.update, None) if args.update is not None else (None, None, None)
     fw = HostFirmware(export_dir, name, fs_hz=args.fs, cutoff_hz=args.cutoff,
                       build_dir=tempfile.mkdtemp(prefix="fg_firmware_"), update_dir=upd_dir, update_name=upd_name)
@@ -74,6 +80,21 @@ def run(args: argparse.Namespace) -> int:
         print("wrote " + ", ".join(str(p) for p in paths))
     if not (rep.features_bit_exact and rep.model_bit_exact and rep.torque_bit_exact and rep.torque_nm_bit_exact):
         raise VerificationError("the firmware does not reproduce the Python fixed-point reference")
+    return 0
+
+
+def _write_features_only(export_dir: Path, name: str, args: argparse.Namespace) -> int:
+    """``fg_features.h/.c`` from the export's manifest alone: pipeline, envelope, walk."""
+    from ..codegen.export import read_manifest
+    from ..device.envelope import TorqueEnvelope
+    from ..device.features import DeviceFeatureConfig
+    from ..firmware.host import render_features
+
+    manifest = read_manifest(export_dir, name)
+    paths = render_features(DeviceFeatureConfig.from_manifest(manifest, args.fs, args.cutoff), name,
+                            args.write_features, TorqueEnvelope.from_manifest(manifest, args.fs),
+                            int(manifest["output_frac_bits"]), manifest.get("walk", "table"))
+    print("wrote " + ", ".join(str(p) for p in paths) + f" ({args.fs} Hz, cutoff {args.cutoff:g} Hz; no trial replayed)")
     return 0
 
 

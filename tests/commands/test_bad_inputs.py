@@ -151,6 +151,8 @@ BAD = [  # (argv with placeholders, a fragment of the one error line)
     (["firmware", E, "--subject", "2014001", "--fs", "0"], "--fs: must be 100..100000"),
     (["firmware", E, "--subject", "2014001", "--cutoff", "-1"], "--cutoff: must be a finite number > 0"),
     (["firmware", E, "--subject", "2014001", "--write-features", "/dev/full"], "/dev/full exists and is not a folder"),
+    (["firmware", E], "--subject is required to replay a trial"),
+    (["firmware", E, "--write-features", "{root}/wf", "--m4"], "--subject is required to replay a trial"),
     (["inspect", "/dev/zero"], "/dev/zero is not a regular file"),
     (["inspect", "{root}/missing.fgsb"], "it does not exist"),
     (["inspect", M, "--max-depth", "-1"], "--max-depth: must be 0..255"),

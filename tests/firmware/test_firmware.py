@@ -104,6 +104,19 @@ def test_cli_firmware(model, capsys):
     assert "RMSE" in out
 
 
+def test_write_features_from_the_model_alone(model, tmp_path, capsys):
+    """--write-features without --subject: the same fg_features.h/.c as after a replay, from the manifest."""
+    from forestgen.cli import main
+
+    assert main(["firmware", str(model[0]), "--write-features", str(tmp_path / "alone"), "--allow-zero-phase"]) == 0
+    assert "no trial replayed" in capsys.readouterr().out
+    assert main(["firmware", str(model[0]), "--subject", "2014001", "--write-features", str(tmp_path / "replay"),
+                 "--allow-zero-phase"]) == 0
+    for f in ("fg_features.h", "fg_features.c"):
+        assert (tmp_path / "alone" / f).read_text() == (tmp_path / "replay" / f).read_text()
+    assert "FG_MODEL_TABLES_CRC32" in (tmp_path / "alone" / "fg_features.h").read_text()
+
+
 def test_envelope_clips_slews_and_falls_back_to_base(guarded, model):
     """A bad update jumps out of the envelope: the command is clipped and slew-limited, the watchdog
     latches the base model, and the C equals the Python reference step for step (and its counters)."""
