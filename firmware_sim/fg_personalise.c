@@ -3,6 +3,10 @@
 
 #include "fg_personalise.h"
 
+#if defined(FG_NO_DEVICE_MAC)
+#error "the personalisation task seals its blobs with the device MAC: build it without FG_NO_DEVICE_MAC"
+#endif
+
 #define FG_PERS_D (FG_PERS_ROWS - 1u)
 
 static void fg__pers_le16(uint8_t *p, uint32_t v)

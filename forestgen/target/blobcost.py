@@ -86,18 +86,36 @@ def _needed_bytes(blob: bytes, base: Sequence[Any]) -> int:
     return PARAM_BYTES + _pad4(len(blob)) + 4 * words
 
 
-@lru_cache(maxsize=4)
-def loader_bench(capacity: int, dev: bool = False) -> LoaderBench:
+# The loader's crypto footprint switches (docs/blob-format.md "Footprint"): Monocypher's BLAKE2b serves only the
+# device-sealed blobs (sig_kind 2); Ed25519 verification hashes with fg_sha512.h.
+FOOTPRINTS = {"as shipped": (), "no device MAC (-DFG_NO_DEVICE_MAC)": ("FG_NO_DEVICE_MAC",),
+              "BLAKE2b not unrolled (-DBLAKE2_NO_UNROLLING)": ("BLAKE2_NO_UNROLLING",)}
+
+
+@lru_cache(maxsize=8)
+def loader_bench(capacity: int, dev: bool = False, switches: tuple[str, ...] = ()) -> LoaderBench:
     """Build (once per capacity) the bench image with an input buffer of ``capacity`` bytes;
-    ``dev``: the -DFG_ALLOW_UNSIGNED_DEV loader."""
+    ``dev``: the -DFG_ALLOW_UNSIGNED_DEV loader; ``switches``: footprint macros (:data:`FOOTPRINTS`)."""
     if capacity < PARAM_BYTES or capacity % 4:
         raise ExportError(f"bench buffer must be a multiple of 4 bytes >= {PARAM_BYTES}, got {capacity}")
     ram = max(MemoryConfig().ram_size, -(-(capacity + 16384) // _GRANULE) * _GRANULE)
-    defines = {"FG_VB_INPUT_BYTES": str(capacity), **({"FG_ALLOW_UNSIGNED_DEV": ""} if dev else {})}
+    defines = {"FG_VB_INPUT_BYTES": str(capacity), **({"FG_ALLOW_UNSIGNED_DEV": ""} if dev else {}),
+               **{s: "" for s in switches}}
     image = build_image([mains_dir() / BENCH_SOURCE, firmware_dir() / "fg_mem.c", monocypher_dir() / "monocypher.c"],
                         tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[runtime_dir(), monocypher_dir()],
                         defines=defines, memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
     return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity)
+
+
+def loader_footprint(capacity: int = 4096) -> dict[str, dict[str, int]]:
+    """Flash of the loader bench image and of Monocypher's code and tables in it, per :data:`FOOTPRINTS`."""
+    out = {}
+    for label, switches in FOOTPRINTS.items():
+        image = loader_bench(capacity, switches=switches).image
+        mono = image.bytes_of("monocypher")
+        out[label] = {"image_flash": image.flash_bytes, "monocypher_code": mono["code"],
+                      "monocypher_tables": mono["rodata"], "blake2b": int(any("blake2b" in n for n in image.symbols))}
+    return out
 
 
 def pack_input(blob: bytes, abi: BaseAbi, totals: Totals, limits: LoaderLimits,

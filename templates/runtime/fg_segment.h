@@ -411,6 +411,9 @@ static inline fg_status_t fg_keyset_find(const fg_abi_t *abi, const uint8_t id[8
 }
 
 /* ---------------------------------------------------------------- device-local MAC (sig_kind 2) */
+/* -DFG_NO_DEVICE_MAC: a loader that accepts only the clinic's Ed25519 blobs - sig_kind 2 is FG_ERR_KEY and
+ * BLAKE2b is not linked (docs/blob-format.md "Footprint"; the personalising task needs the MAC). */
+#if !defined(FG_NO_DEVICE_MAC)
 
 /* Key id of a local key: the first 8 bytes of BLAKE2b-512 keyed with it over "fgkeyid1" (names the
  * key without revealing it). */
@@ -451,6 +454,7 @@ static inline void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t
         blob[len - FG_BLOB_CRC_SIZE + i] = (uint8_t)(crc >> (8u * i));
     }
 }
+#endif /* FG_NO_DEVICE_MAC */
 
 /* ---------------------------------------------------------------- provisioning record */
 
@@ -597,6 +601,9 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         return FG_ERR_LENGTH;
     }
     if (h->sig_kind == FG_BLOB_SIG_LOCAL) {
+#if defined(FG_NO_DEVICE_MAC)
+        return FG_ERR_KEY; /* this loader takes no device-sealed blob */
+#else
         uint8_t id[FG_BLOB_KEY_ID_SIZE];
         const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
         if (abi->local_key == NULL) {
@@ -611,6 +618,7 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
             st = fg_keyset_find(abi, blob + FG_BLOB_OFF_ORIGIN_KEY_ID, &key); /* a carried clinic segment */
         }
         return st;
+#endif
     }
     st = fg_keyset_find(abi, blob + FG_BLOB_OFF_KEY_ID, &key);
     if (st == FG_OK) {

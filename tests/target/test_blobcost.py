@@ -141,3 +141,15 @@ def test_cost_rows_cover_signed_unsigned_and_the_early_stages():
     assert len(rows) == 6 and lb["total"] > 0
     statuses = [r.split(" | ")[4] for r in rows]
     assert statuses == ["OK", "OK", "CRC", "SIGNATURE", "OK", "OK"]
+
+
+def test_loader_footprint_switches():
+    """-DFG_NO_DEVICE_MAC leaves BLAKE2b out of the loader (only Ed25519 blobs), -DBLAKE2_NO_UNROLLING keeps it
+    smaller: the bench image's flash drops by more than 10 KB either way (docs/blob-format.md "Footprint")."""
+    from forestgen.target.blobcost import loader_footprint
+
+    f = loader_footprint()
+    shipped, no_mac, small = f.values()
+    assert shipped["blake2b"] and not no_mac["blake2b"] and small["blake2b"]
+    assert shipped["image_flash"] - no_mac["image_flash"] > 10_000
+    assert shipped["image_flash"] - small["image_flash"] > 10_000 and small["image_flash"] > no_mac["image_flash"]

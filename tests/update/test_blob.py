@@ -408,3 +408,49 @@ def test_read_blob_errors_are_forestgen_errors(small):
     with pytest.raises(fb.BlobError) as exc:
         fb.split_image(data + data[:30])
     assert exc.value.status == S.LENGTH
+
+
+def test_a_loader_without_the_device_mac_refuses_sealed_blobs_and_keeps_ed25519(tmp_path):
+    """-DFG_NO_DEVICE_MAC: a device-sealed blob (sig_kind 2) is FG_ERR_KEY even with a local key configured,
+    the clinic's Ed25519 blob still validates; without the switch the sealed blob validates."""
+    import subprocess
+
+    from forestgen.core.paths import monocypher_dir, runtime_dir
+
+    signed, abi = seeds.small_blob(4)
+    rng = np.random.default_rng(4)
+    seg = seeds.random_segment(rng, 2, 2, 3, weight=2, leaf_abs=500)
+    key = bytes(range(32))
+    sealed = fb.write_segment_blob(seg, abi, 1, security_counter=1, base_id=seeds.SMALL_BASE_ID, local_key=key,
+                                   tests_x=rng.integers(-1000, 1001, (2, 3)), tests_y=rng.integers(-500, 501, 2))
+    (tmp_path / "s.bin").write_bytes(sealed)
+    (tmp_path / "e.bin").write_bytes(signed)
+    pub = ", ".join(str(b) for b in seeds.test_key().public_key)
+    bid = ", ".join(str(b) for b in seeds.SMALL_BASE_ID)
+    lkey = ", ".join(str(b) for b in key)
+    (tmp_path / "v.c").write_text(f"""#include <stdio.h>
+#include "fg_segment.h"
+static const uint8_t pub[32] = {{{pub}}}, bid[32] = {{{bid}}}, lkey[32] = {{{lkey}}};
+int main(int argc, char **argv) {{
+    static uint32_t buf[4096];
+    int k;
+    for (k = 1; k < argc; ++k) {{
+        FILE *f = fopen(argv[k], "rb");
+        size_t n = fread(buf, 1, sizeof buf, f);
+        const fg_abi_t a = {{{abi.abi_id}u, 3u, 12u, 4096u, 512u, pub, bid, 0u, lkey}};
+        fg_totals_t t = {{0u, 0u, 0u}};
+        fg_segment_t seg;
+        fclose(f);
+        printf("%s\\n", fg_status_str(fg_segment_validate((const uint8_t *)buf, (uint32_t)n, &a, &t, &seg)));
+    }}
+    return 0;
+}}
+""")
+    out = {}
+    for flag in ([], ["-DFG_NO_DEVICE_MAC"]):
+        exe = tmp_path / f"v{len(flag)}"
+        subprocess.run(["gcc", "-O1", *flag, "-I", str(runtime_dir()), "-I", str(monocypher_dir()), str(tmp_path / "v.c"),
+                        str(monocypher_dir() / "monocypher.c"), "-o", str(exe)], check=True)
+        out[bool(flag)] = subprocess.run([str(exe), str(tmp_path / "s.bin"), str(tmp_path / "e.bin")],
+                                         capture_output=True, text=True, check=True).stdout.split()
+    assert out[False] == ["OK", "OK"] and out[True] == ["ERR_KEY", "OK"]
