@@ -2,7 +2,9 @@
 
 ``export(model, out_dir, name, walk=...)`` writes ``NAME.h``, ``NAME.c``, copies of ``fg_runtime.h`` and
 the update-blob loader (``fg_segment.h``, ``fg_sha512.h``, Monocypher 4.0.3's ``monocypher.c/.h`` and its
-licence), ``NAME_trust.h`` (the trusted Ed25519 key, if any, and the base identity) and the manifest ``NAME.json``. Three walks, same ``NAME.h`` API and bit-exact results
+licence), ``NAME_trust.h``/``.c`` (the trusted Ed25519 key, if any, and the base identity), ``NAME.cmake`` (the
+CMake targets ``NAME::model`` and ``NAME::loader``) and the manifest ``NAME.json``. Three walks, same ``NAME.h`` API
+and bit-exact results
 (docs/target.md has the measured trade-off):
 
 * ``table`` (default): node-word tables (pair layout, forestgen.fixed.pair) walked by ``fg_forest_predict`` (4 B/node,
@@ -90,7 +92,7 @@ class ExportResult:
 
     @property
     def files(self) -> list[Path]:
-        loader = [SEGMENT_HEADER, *LOADER_FILES, f"{self.name}_trust.h", f"{self.name}_trust.c",
+        loader = [SEGMENT_HEADER, *LOADER_FILES, f"{self.name}_trust.h", f"{self.name}_trust.c", f"{self.name}.cmake",
                   *MONOCYPHER_FILES.values()]
         return [self.header, self.source, self.runtime, *(self.runtime.parent / f for f in loader), self.manifest,
                 *self.extra]
@@ -315,6 +317,7 @@ def _loader_files(fp: FixedPointForest, name: str, env: Any, public_key: bytes |
                base_id=c_words(list(base_id), "0x{:02X}u", 8), base_id_hex=trust["base_id"])
     files[f"{name}_trust.h"] = env.get_template("model_trust.h.j2").render(ctx)
     files[f"{name}_trust.c"] = env.get_template("model_trust.c.j2").render(ctx)
+    files[f"{name}.cmake"] = env.get_template("model.cmake.j2").render(ctx)
     return files
 
 

@@ -40,7 +40,8 @@ def test_export_writes_header_source_runtime_and_manifest(small, tmp_path):
     res = export(model, tmp_path / "out", name="ankle", feature_names=["hip_angle", "knee_velocity", "shank_velocity",
                                                                      "hip_velocity"])
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [
-        "ankle.c", "ankle.h", "ankle.json", "ankle_trust.c", "ankle_trust.h", "fg_runtime.h", "fg_segment.h", "fg_sha512.h",
+        "ankle.c", "ankle.cmake", "ankle.h", "ankle.json", "ankle_trust.c", "ankle_trust.h", "fg_runtime.h", "fg_segment.h",
+        "fg_sha512.h",
         "monocypher.c", "monocypher.h", "monocypher_LICENSE.txt"]
     assert sorted(p.name for p in res.files) == sorted(p.name for p in (tmp_path / "out").iterdir())
     h, c = res.header.read_text(), res.source.read_text()
