@@ -23,6 +23,7 @@ from ..fixed.nodeword import decode_nodes
 from .cycles import CycleModel, estimate_cycles
 from .emulator import Emulator
 from .image import MemoryConfig, build_model_image
+from .stack import worst_stack
 
 VARIANTS = ("table", "unrolled", "hybrid", "preorder")  # preorder = the table walk over pre-order words
 
@@ -66,6 +67,7 @@ class Measurement:
     static_worst_instructions: float  # max instructions/visited-node ratio × max_path_nodes
     max_path_nodes: int
     clock_hz: float
+    stack_bytes: int = 0  # worst-case stack of NAME_predict, naked walks included (forestgen.target.stack)
 
     @property
     def model_bytes(self) -> int:
@@ -173,6 +175,7 @@ def measure(export_dir: Path | str, name: str, forest: Any, Xq: np.ndarray, vari
         cycles_flash_typical=float(np.mean([e.typical_flash for e in est])),
         static_worst_instructions=float((ins / visited).max() * forest.max_path_nodes()),
         max_path_nodes=forest.max_path_nodes(), clock_hz=cycle_model.clock_hz,
+        stack_bytes=worst_stack(image, f"{name}_predict"),
     )
 
 
@@ -192,6 +195,8 @@ def format_measurement(m: Measurement) -> str:
         f"[{m.variant}] per comparison (internal node visited, {m.comparisons_mean:.0f} per call): "
         f"{m.instructions_per_comparison:.2f} instructions, {m.cycles_per_comparison:.2f} cycles zero-wait, "
         f"{m.cycles_flash_typical / m.comparisons_mean:.2f} with flash wait states",
+        f"[{m.variant}] stack of one call: {m.stack_bytes} B worst case (the naked M4 walk's own pushes included: "
+        f"-fstack-usage shows 0 for it)",
     ])
 
 

@@ -339,6 +339,13 @@ static inline uint32_t fg__fit_gather_c(uint32_t *o, const uint8_t *srt, const u
     return (uint32_t)(o - start);
 }
 
+/* Stack the naked Thumb-2 loops push themselves (-fstack-usage reports 0 for them; forestgen.target.stack
+ * reads them from the code): add them to fg_fit_segment's compiled frame for a static stack analysis. */
+#define FG_FIT_GATHER_T2_STACK_BYTES 24u
+#define FG_FIT_SCAN_T2_STACK_BYTES 84u
+#define FG_FIT_TERMS_T2_STACK_BYTES 40u
+#define FG_FIT_SPLIT_T2_STACK_BYTES 36u
+
 #if defined(FG_FIT_SCAN_THUMB2)
 /* fg__fit_gather_c by hand (r0 o, r1 srt, r2 end, r3 g). */
 __attribute__((naked, noinline)) FG_FIT_CODE static uint32_t fg__fit_gather_t2(FG__FIT_ARG uint32_t *o, FG__FIT_ARG const uint8_t *srt,

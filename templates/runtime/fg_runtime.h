@@ -259,6 +259,10 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
  * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/target/test_target.py checks it == predict_q in
  * the emulator; -DFG_PORTABLE_WALK builds the portable C instead. */
 #define FG_ASM_ARG __attribute__((unused)) /* read from r0-r3 by the asm */
+/* Stack the naked M4 walks push themselves (-fstack-usage reports 0 for a naked function; a static stack
+ * analysis must add these: forestgen.target.stack reads them from the code and the tests check both). */
+#define FG_PAIR_SUM_M4_STACK_BYTES 56u /* push {r4-r11, lr}, sub sp, #20 */
+#define FG_HEAP_SUM_M4_STACK_BYTES 56u
 #if defined(FG_PAIR_SUM_M4)
 __attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const uint32_t *nodes,
                                                             FG_ASM_ARG const uint32_t *roots,
