@@ -18,6 +18,13 @@
  * the safe stop (exit code 2). fg_board_resume_request() is 1 from step FG_REPLAY_RESUME_STEP on (never
  * without it).
  *
+ * With -DFG_FIRMWARE_CLINIC_UPDATE the board's UART receives the linked byte stream (fg_stream_data.c:
+ * fg_stream_n bytes fg_stream_bytes, from step fg_stream_start at fg_stream_num / fg_stream_den bytes per
+ * step, as a 115 200 Bd UART delivers 11.52 a millisecond), fed to fg_update_rx_byte in the tick as its
+ * receive interrupt would; the report "fg_clinic.bin": late ticks, longest tick, period, qemu ns from
+ * main's first statement to the first torque written, fg_update_status (state, next, length, frames,
+ * dropped, overruns, last_error), the A/B state (boot, active slot, trial, security floor), bytes
+ * delivered, n_events, the events (steps << 8 | event).
  * -DFG_REPLAY_FAULT=K injects fault K at step FG_REPLAY_FAULT_STEP (tests/firmware/test_qemu.py, the
  * fault-injection table): 1 HardFault (an undefined instruction with UsageFault disabled: escalated),
  * 2 MemManage (a store into the MPU's stack guard), 3 BusFault (a load from an unmapped address),
@@ -41,6 +48,9 @@
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
 #endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+#include "fg_firmware_clinic.h"
+#endif
 
 #ifndef FG_REPLAY_OUT
 #define FG_REPLAY_OUT "fg_replay.bin"
@@ -62,6 +72,9 @@ int32_t fg_control_update_predict(const void *ctx, const int16_t *x); /* fg_cont
 #endif
 
 static void fg_replay_finish(uint32_t code) __attribute__((noreturn));
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+static uint32_t fg_clinic_report(void);
+#endif
 
 #ifdef FG_FIRMWARE_PERSONALISE
 #define FG_FWP_HEAD 20u
@@ -135,11 +148,71 @@ static void fg_replay_finish(uint32_t code)
         code = 3u;
     }
 #endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+    if (fg_clinic_report() != 0u) {
+        code = 3u;
+    }
+#endif
     if (fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), fg_replay_trace, (n + 7u) * 4u) != 0u) {
         code = 3u;
     }
     fg_semihost_exit(code);
 }
+
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+extern volatile uint32_t fg_firmware_late, fg_firmware_tick_max; /* fg_firmware_main.c */
+extern const uint32_t fg_stream_n, fg_stream_start, fg_stream_num, fg_stream_den;
+extern const uint8_t fg_stream_bytes[];
+static uint32_t fg_stream_sent, fg_clinic_t0, fg_clinic_first;
+#define FG_CLINIC_WORDS (24u + FG_FIRMWARE_CLINIC_MAX_EVENTS)
+
+static void fg_clinic_deliver(void)
+{
+    uint32_t due = 0u;
+    if (fg_replay_k >= fg_stream_start) {
+        due = ((fg_replay_k - fg_stream_start + 1u) * fg_stream_num) / fg_stream_den;
+    }
+    while (fg_stream_sent < due && fg_stream_sent < fg_stream_n) {
+        fg_update_rx_byte(fg_stream_bytes[fg_stream_sent]); /* the UART's receive interrupt, one byte */
+        fg_stream_sent += 1u;
+    }
+}
+
+static uint32_t fg_clinic_report(void)
+{
+    static const char path[] = "fg_clinic.bin";
+    static uint32_t out[FG_CLINIC_WORDS];
+    const fg_update_status_t *s = fg_update_status();
+    const fg_ab_t *ab = fg_update_ab();
+    const uint32_t *log = (const uint32_t *)0;
+    const uint32_t n_ev = fg_firmware_clinic_events(&log);
+    uint32_t i;
+    out[0] = fg_firmware_late;
+    out[1] = fg_firmware_tick_max;
+    out[2] = (*(volatile uint32_t *)0xE000E014u) + 1u;
+    out[3] = fg_clinic_first - fg_clinic_t0;
+    out[4] = s->state;
+    out[5] = s->next;
+    out[6] = s->length;
+    out[7] = s->frames;
+    out[8] = s->dropped;
+    out[9] = s->overruns;
+    out[10] = (uint32_t)s->last_error;
+    out[11] = (uint32_t)ab->boot;
+    out[12] = ab->active.slot;
+    out[13] = ab->trial;
+    out[14] = ab->security_floor;
+    out[15] = fg_stream_sent;
+    out[16] = n_ev;
+    for (i = 17u; i < 24u; ++i) {
+        out[i] = 0u;
+    }
+    for (i = 0u; i < n_ev; ++i) {
+        out[24u + i] = log[i];
+    }
+    return fg_semihost_write_file(path, (uint32_t)(sizeof(path) - 1u), out, 4u * (24u + n_ev));
+}
+#endif
 
 #if defined(FG_REPLAY_FAULT)
 #define FG_SYST_CSR (*(volatile uint32_t *)0xE000E010u)
@@ -295,6 +368,9 @@ void fg_board_read_sensors(int16_t *raw)
     for (c = 0u; c < FG_FEATURES_N_CHANNELS; ++c) {
         raw[c] = fg_replay_samples[fg_replay_k * FG_FEATURES_N_CHANNELS + c];
     }
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+    fg_clinic_deliver();
+#endif
     fg_replay_k += 1u;
 }
 
@@ -317,6 +393,11 @@ void fg_board_write_torque(int32_t torque_nm)
         return; /* after the fault's reset: the report, not the trace */
     }
 #endif
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+    if (fg_clinic_first == 0u) {
+        fg_clinic_first = fg_semihost_elapsed(); /* the first torque written: boot-to-torque ends */
+    }
+#endif
     fg_control_stats(&st);
     fg_replay_trace[3u * k + 0u] = st.model_output;
     fg_replay_trace[3u * k + 1u] = fg_control_torque();
@@ -330,6 +411,9 @@ void fg_board_motor_disable(void)
 {
     fg_replay_disables += 1u;
     if (fg_replay_disables == 1u) {
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+        fg_clinic_t0 = fg_semihost_elapsed(); /* main's first statement */
+#endif
         return; /* main, at reset */
     }
 #if defined(FG_REPLAY_FAULT)

@@ -38,6 +38,10 @@
 #ifdef FG_STM32F4_PROTECT
 #include "fg_stm32f4_protect.h"
 #endif
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+#include "fg_firmware_clinic.h"
+#include "fg_flash_stm32f4.h"
+#endif
 
 #ifndef FG_HSE_HZ
 #define FG_HSE_HZ 8000000u
@@ -275,3 +279,23 @@ void fg_board_watchdog_window(uint32_t on)
         fg_iwdg_window = want;
     }
 }
+
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+static uint32_t fg_update_sectors[24];
+
+fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
+{
+    const fg_stm32f4_part_t *p = &fg_stm32f4_part;
+    fg_status_t st = FG_ERR_BUDGET;
+    if (p->update_n <= 24u) {
+        st = fg_flash_stm32f4_region(flash, p->update_first, p->update_n, fg_update_sectors, FG_CORE_HZ);
+    }
+    flash->tick_banks = p->update_tick_banks;
+    map->record[0] = p->update_map[0];
+    map->record[1] = p->update_map[1];
+    map->slot[0] = p->update_map[2];
+    map->slot[1] = p->update_map[3];
+    map->slot_bytes = p->update_map[4];
+    return st;
+}
+#endif

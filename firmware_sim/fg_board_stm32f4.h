@@ -36,6 +36,10 @@ typedef struct {
     uint32_t sr_rderr;    /* FLASH_SR has RDERR (bit 8, PCROP read error: F42x/43x) */
     uint32_t n_runs;      /* sector runs from FG_STM32F4_FLASH_BASE, in address order */
     fg_stm32f4_sectors_t runs[FG_STM32F4_MAX_RUNS];
+    uint32_t update_first;   /* the update region: chip sectors [update_first, update_first + update_n) */
+    uint32_t update_n;
+    uint32_t update_map[5];  /* the A/B map in it (fg_ab_map_t: record 0, record 1, slot 0, slot 1, slot bytes) */
+    uint32_t update_tick_banks; /* the region's banks the tick reads (code, tables): fg_flash_t.tick_banks */
 } fg_stm32f4_part_t;
 
 extern const fg_stm32f4_part_t fg_stm32f4_part;

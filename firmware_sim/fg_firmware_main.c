@@ -36,6 +36,10 @@
  * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable /
  * fg_board_motor_enable / fg_board_resume_request are required (fg_board.h): there are no weak
  * defaults, a missing one is a link error.
+ * -DFG_FIRMWARE_CLINIC_UPDATE (fg_firmware_clinic.h, fg_update.h): the clinic's update path. The tick runs in
+ * the SysTick interrupt as above on the published model (the base from the first step); the background
+ * loop boots the A/B slots (validation from flash), then parses the received byte stream, stages an image
+ * into the inactive slot, validates it from flash and publishes it to the tick (a trial, until CONFIRM).
  * Build option: -DFG_BODY_MASS_G=70000 (grams).
  */
 #include <stdint.h>
@@ -45,6 +49,15 @@
 #include "fg_integrity.h"
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
+#endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+#include "fg_firmware_clinic.h"
+#endif
+#if defined(FG_FIRMWARE_PERSONALISE) || defined(FG_FIRMWARE_CLINIC_UPDATE)
+#define FG_FIRMWARE_TICK_IN_ISR 1 /* a background task: the whole tick in the SysTick interrupt */
+#endif
+#if defined(FG_FIRMWARE_PERSONALISE) && defined(FG_FIRMWARE_CLINIC_UPDATE)
+#error "one update path per image: the device's own (FG_FIRMWARE_PERSONALISE) or the clinic's (FG_FIRMWARE_CLINIC_UPDATE)"
 #endif
 
 #ifndef FG_BODY_MASS_G
@@ -83,14 +96,16 @@ static void fg_firmware_output(int32_t torque_nm)
     }
 }
 
-#ifdef FG_FIRMWARE_PERSONALISE
+#ifdef FG_FIRMWARE_TICK_IN_ISR
 #define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
 #define FG_ICSR_PENDSTSET (1u << 26)
 extern volatile uint32_t fg_firmware_late; /* ticks that ended after the next one was due */
 volatile uint32_t fg_firmware_late;
 extern volatile uint32_t fg_firmware_tick_max; /* longest tick: SysTick counts from its firing to its end */
 volatile uint32_t fg_firmware_tick_max;
+#ifdef FG_FIRMWARE_PERSONALISE
 static uint32_t fg_firmware_mass_q16;
+#endif
 #ifdef FG_FIRMWARE_PERS_PROFILE
 extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max; /* SysTick counts in fg_firmware_pers_tick */
 volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
@@ -103,6 +118,10 @@ void SysTick_Handler(void)
     fg_control_tick();
     fg_board_read_sensors(fg_firmware_raw);
     if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+        fg_firmware_output(torque_nm); /* the step walked the published view (fg_update_predict) */
+        fg_board_watchdog_feed();
+#else
 #ifdef FG_FIRMWARE_PERS_PROFILE
         const uint32_t c0 = FG_SYST_CVR;
 #endif
@@ -119,6 +138,7 @@ void SysTick_Handler(void)
         fg_board_watchdog_window(fg_firmware_pers_task()->hold_ack);
         fg_firmware_output(fg_torque_nm(cmd, fg_firmware_mass_q16));
         fg_board_watchdog_feed();
+#endif
     }
 #ifdef FG_FIRMWARE_PERS_IN_ISR
     (void)fg_firmware_pers_idle(); /* the negative control: the task inside the tick */
@@ -170,6 +190,11 @@ int main(void)
         fg_firmware_safe_stop(FG_FAULT_SW_INIT);
     }
 #endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+    if (fg_firmware_clinic_init() != FG_OK) { /* the tick runs the base at once; the A/B boot in the loop */
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
+    }
+#endif
     fg_firmware_attended = 1u; /* a watchdog, a fault, a brown-out...: no torque until the resume request */
     if (cause == FG_RESET_POWER_ON || cause == FG_RESET_PIN) {
         fg_firmware_attended = 0u;
@@ -180,15 +205,21 @@ int main(void)
     FG_SYST_CVR = 0u;
     FG_SYST_CSR = 7u; /* processor clock, interrupt, enable */
     fg_board_watchdog_start();
-#ifdef FG_FIRMWARE_PERSONALISE
+#ifdef FG_FIRMWARE_TICK_IN_ISR
     (void)torque_nm;
     for (;;) {
         if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
             fg_fault_stop(FG_FAULT_SW_CRC, crc);
         }
+#ifdef FG_FIRMWARE_PERSONALISE
         if (fg_firmware_pers_idle() == (uint32_t)FG_PERS_EV_NONE) {
             __asm volatile("wfi"); /* nothing to fit: sleep until the next tick */
         }
+#else
+        if (fg_firmware_clinic_idle() == FG_UPDATE_EV_NONE) {
+            __asm volatile("wfi"); /* no byte to parse: sleep until the next interrupt */
+        }
+#endif
     }
 #else
     for (;;) {

@@ -10,7 +10,7 @@
 #error "FG_FIRMWARE_PERSONALISE needs the export's segments (FG_MODEL_SEGMENTS: fg_features.h of a table-walk export)"
 #endif
 #if !defined(FG_BOARD_MPS2_AN386)
-#error "FG_FIRMWARE_PERSONALISE: only mps2_an386's update region (RAM, fg_flash_sim.c) is provided; a board needs its flash driver"
+#error "FG_FIRMWARE_PERSONALISE runs on mps2_an386's RAM update region (fg_flash_sim.c); the STM32F4 boards' region (fg_board_update_flash) is wired to the clinic's path only"
 #endif
 
 static uint8_t fg_fwp_flash_mem[FG_FIRMWARE_PERS_FLASH_BYTES]; /* the update region: records, slot 0, slot 1 */

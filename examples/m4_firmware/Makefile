@@ -102,6 +102,22 @@ ifneq ($(REPLAY_RESUME),)
   REPLAY_FLAGS += -DFG_REPLAY_RESUME_STEP=$(REPLAY_RESUME)u
 endif
 
+# CLINIC=1 (a board with an update flash driver): the clinic's update path (-DFG_FIRMWARE_CLINIC_UPDATE,
+#            firmware_sim/fg_update.h): the tick in the SysTick ISR, the A/B boot, the received stream, staging,
+#            validation from flash and the swap in the background loop; the export's loader and NAME_trust.c
+#            (FG_NO_DEVICE_MAC: the clinic's signed blobs only, no BLAKE2b).
+#            With the replay hooks STREAM_DATA=/abs/fg_stream_data.c is the byte stream the board receives.
+CLINIC_FLAGS =
+CLINIC_SRCS  =
+ifeq ($(CLINIC),1)
+  ifeq ($(BOARD_UPDATE_FLASH),)
+    $(error CLINIC=1 needs the board's update flash driver (BOARD_UPDATE_FLASH in its board.mk); $(BOARD) has none)
+  endif
+  CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab
+  CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
+                 $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
+endif
+
 PERS_FLAGS =
 PERS_SRCS  =
 ifeq ($(PERSONALISE),1)
@@ -125,13 +141,14 @@ endif
 WARN   = -std=c99 -Wall -Wextra -Wconversion -Wsign-conversion -Wshadow -Werror
 CFLAGS = $(CC_FLAGS) $(WARN) -Os -ffunction-sections -fdata-sections -I$(MODEL_DIR) -I$(FG_DIR) \
          -I$(BOARD_DIR) $(addprefix -D,$(BOARD_DEFS)) -DFG_BODY_MASS_G=$(MASS_G)u $(UPDATE_FLAGS) $(PERS_FLAGS) \
-         $(PROTECT_FLAGS) $(REPLAY_FLAGS)
+         $(PROTECT_FLAGS) $(CLINIC_FLAGS) $(REPLAY_FLAGS)
 LDFLAGS = $(CPU) -nostdlib -Wl,--gc-sections -L$(BOARD_DIR) -L$(FG_DIR) -T fg_m4.ld \
           -Wl,-Map,$(BUILD_DIR)/firmware.map
 
 SRCS = $(FG_DIR)/fg_startup.c $(FG_DIR)/fg_fault.c $(FG_DIR)/fg_integrity.c $(FG_DIR)/fg_control.c \
        $(FG_DIR)/fg_firmware_main.c $(BOARD_SRCS) \
-       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS)
+       $(MODEL_DIR)/fg_features.c $(MODEL_DIR)/$(NAME).c $(HOOKS) $(UPDATE_SRCS) $(PERS_SRCS) $(PROTECT_SRCS) \
+       $(CLINIC_SRCS)
 OBJS = $(addprefix $(BUILD_DIR)/,$(addsuffix .o,$(basename $(notdir $(SRCS)))))
 
 all: $(BUILD_DIR)/firmware.elf

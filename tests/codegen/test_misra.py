@@ -34,6 +34,9 @@ FIRMWARE = (("stm32f407", "", ("fg_startup.c", "fg_fault.c", "fg_integrity.c", "
                                "ab/fg_ab.c", "fg_flash_stm32f4.c")),
             ("mps2_an386", "", ("fg_startup.c",)),
             # the personalising build (-DFG_FIRMWARE_PERSONALISE): its main and the task's integration
+            # the clinic's update path (-DFG_FIRMWARE_CLINIC_UPDATE), on the STM32F4 flash driver
+            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", ("fg_firmware_main.c", "fg_firmware_clinic.c", "fg_update.c",
+                                                        "fg_board_stm32f4.c")),
             ("mps2_an386", "FG_FIRMWARE_PERSONALISE",
              ("fg_firmware_main.c", "fg_firmware_pers.c")))
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")

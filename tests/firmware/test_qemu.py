@@ -11,6 +11,7 @@ import subprocess
 import numpy as np
 import pytest
 
+import forestgen
 from forestgen.codegen.export import read_manifest
 from forestgen.codegen.harness import adversarial_rows
 from forestgen.core.errors import ToolchainError
@@ -109,6 +110,10 @@ def test_example_builds_for_every_board_out_of_tree(models, tmp_path, compiler):
         stack = [ln.split() for ln in syms.splitlines() if ln.endswith(" _estack")][0]
         if b.memory.stack_in_ccm:
             assert 0x10000000 < int(stack[0], 16) <= 0x10010000  # the stack lives in the CCM RAM
+        if b.family == "stm32f4":  # the clinic's update path on the board's flash driver links too
+            clinic = build_example(model_dir, "qm", tmp_path / f"{name}_clinic", name, compiler, CLINIC=1)
+            syms = subprocess.run(["arm-none-eabi-nm", str(clinic)], capture_output=True, text=True).stdout
+            assert " fg_flash_erase" in syms and " fg_ab_stage_commit" in syms and " fg_update_poll" in syms
     after = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                            text=True).stdout
     assert after == before  # nothing written inside the repository
@@ -249,3 +254,89 @@ def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recordi
     r = qemu_fault(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, 4, resume=150)
     assert r.motor_enables == 1 and r.first_torque[0] == 151 and r.nonzero_torques > 100
     assert 0 < abs(r.first_torque[1]) <= abs(int(torque_nm_q(np.array([env.slew_max]), int(round(mass * 1000)))[0]))
+
+
+# ------------------------------------------------ the clinic's update path (-DFG_FIRMWARE_CLINIC_UPDATE)
+
+@pytest.fixture(scope="module")
+def clinic_world(tmp_path_factory):
+    """A causal study4 hybrid (an 8-tree base without 2014001, one 8-tree update on 2014004's rows) exported with
+    the test key and its update as a signed blob; the image of that blob; 2014001's C4 recording."""
+    import sys
+
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.update.abslots import build_image
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    ds = build_dataset(load_cycles(), FeatureConfig("study4", causal=True))
+    train, other = ds.groups != "2014001", ds.groups == "2014004"
+    m = HybridForestRegressor(n_estimators=8, max_depth=6, update_n_estimators=8, update_max_depth=6, random_state=0,
+                              policy="always").fit(ds.X[train], ds.y[train])
+    m.adapt(ds.X[other][:200], ds.y[other][:200])
+    d = tmp_path_factory.mktemp("clinic")
+    res = forestgen.export(m, d, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
+                           feature_names=list(ds.config.names))
+    image = build_image([p.read_bytes() for p in sorted(d.glob("qm_blobs/*.fgsb"))])
+    manifest = read_manifest(d, "qm")
+    cfg = DeviceFeatureConfig.from_manifest(manifest, 1000, 6.0)
+    sig = trial_signals("2014001", "C4", cfg.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)
+    from forestgen.device.features import device_features
+
+    X = device_features(cfg, raw)
+    fp = res.forest
+    base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
+    return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
+            "base_y": base.predict_q(X), "full_y": fp.predict_q(X)}
+
+
+def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
+    """The clinic's signed update streamed over the UART (115 200 Bd, from step 200; one frame corrupted and
+    resent, one repeated) while the 1 kHz tick runs in its interrupt: the background loop boots the slots,
+    stages the image, validates it from flash and publishes it; 0 late ticks; every step's model output is
+    the base model's (predict_q) up to the swap and base + update's from it - exactly one switch, no step
+    that is neither (no torn model); the trial confirmed; the tick ran from the first step (boot-to-torque
+    does not wait for a signature)."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    data = transport.stream(w["image"], corrupt=[3], repeat=[5])
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, data, start=200)
+    y = r.trace.model_output
+    assert r.trace.exit_code == 0 and r.trace.stats["steps"] == len(w["raw"]) and r.trace.stats["overruns"] == 0
+    assert r.late == 0 and r.delivered == len(data)
+    assert [e for _, e in r.events] == ["booted", "begin", "bad_frame", "committed", "confirmed"]
+    k = next(s for s, e in r.events if e == "committed")
+    base, full = y == w["base_y"], y == w["full_y"]
+    assert not np.any(~base & ~full)  # never a torn model
+    switch = np.flatnonzero(full & ~base)[0]
+    assert np.all(base[:switch]) and np.all(full[switch:]) and switch <= k  # one swap, at the commit
+    assert not np.array_equal(w["base_y"][switch:], w["full_y"][switch:])  # the update changes the output
+    assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
+    assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
+    assert 0 < r.boot_to_torque_ns < 20_000_000
+
+
+def test_qemu_clinic_refuses_a_tampered_image_and_keeps_the_base(clinic_world, tmp_path):
+    """A byte of the image changed (its CRC fixed): fg_ab_stage_commit refuses it from flash
+    (FG_ERR_SIGNATURE), nothing is published, the tick runs the base for the whole recording."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import blob as fb
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    bad = bytearray(w["image"])
+    bad[fb.HEADER_SIZE + 3] ^= 1
+    image = fb.reseal(bytes(bad))
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(image, confirm=False), start=200)
+    assert [e for _, e in r.events] == ["booted", "begin", "refused"] and r.status["last_error"] == 7
+    assert np.array_equal(r.trace.model_output, w["base_y"]) and r.late == 0

@@ -8,6 +8,9 @@
 
 #include "fg_board.h"
 #include "fg_fault.h"
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+#include "fg_firmware_clinic.h"
+#endif
 
 #ifndef FG_MPS2_CLOCK_HZ
 #define FG_MPS2_CLOCK_HZ 25000000u
@@ -68,3 +71,34 @@ void fg_board_watchdog_window(uint32_t on)
 {
     (void)on; /* no on-chip flash: nothing stalls the CPU, the loop's timeout stays */
 }
+
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+#ifndef FG_MPS2_UPDATE_SECTOR
+#define FG_MPS2_UPDATE_SECTOR 4096u
+#endif
+#ifndef FG_MPS2_UPDATE_SLOT_SECTORS
+#define FG_MPS2_UPDATE_SLOT_SECTORS 16u /* 64 KiB slots */
+#endif
+#define FG_MPS2_UPDATE_BYTES ((2u + 2u * FG_MPS2_UPDATE_SLOT_SECTORS) * FG_MPS2_UPDATE_SECTOR)
+static uint8_t fg_mps2_update_mem[FG_MPS2_UPDATE_BYTES] __attribute__((aligned(4)));
+
+fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
+{
+    uint32_t i;
+    for (i = 0u; i < FG_MPS2_UPDATE_BYTES; ++i) {
+        fg_mps2_update_mem[i] = 0xFFu; /* RAM "flash": erased at power-up (a real part keeps its records) */
+    }
+    flash->mem = fg_mps2_update_mem;
+    flash->size = FG_MPS2_UPDATE_BYTES;
+    flash->sector_size = FG_MPS2_UPDATE_SECTOR;
+    flash->prog_unit = 8u;
+    flash->bank_size = 0u; /* RAM: an erase stalls nothing */
+    flash->tick_banks = 0u;
+    map->record[0] = 0u;
+    map->record[1] = FG_MPS2_UPDATE_SECTOR;
+    map->slot[0] = 2u * FG_MPS2_UPDATE_SECTOR;
+    map->slot[1] = (2u + FG_MPS2_UPDATE_SLOT_SECTORS) * FG_MPS2_UPDATE_SECTOR;
+    map->slot_bytes = FG_MPS2_UPDATE_SLOT_SECTORS * FG_MPS2_UPDATE_SECTOR;
+    return FG_OK;
+}
+#endif

@@ -3,4 +3,4 @@ BOARD_DEFS         := FG_BOARD_STM32F407 FG_BOARD_DEVICE_IRQS=82 FG_FIT_IN_RAM
 BOARD_SRCS         := $(FG_DIR)/fg_board_stm32f4.c $(BOARD_DIR)/fg_board_part.c
 BOARD_FAMILY       := stm32f4
 BOARD_QEMU         :=
-BOARD_UPDATE_FLASH :=
+BOARD_UPDATE_FLASH := $(FG_DIR)/fg_flash_stm32f4.c

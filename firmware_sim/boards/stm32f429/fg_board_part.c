@@ -7,4 +7,7 @@
 const fg_stm32f4_part_t fg_stm32f4_part = {
     FG_STM32F4_DEV_F42X, (uint32_t)3u << 14, 1u, 2048u * 1024u, 1024u * 1024u, 1u,
     6u, {{4u, 16u * 1024u, 0u}, {1u, 64u * 1024u, 4u}, {7u, 128u * 1024u, 5u},
-         {4u, 16u * 1024u, 16u}, {1u, 64u * 1024u, 20u}, {7u, 128u * 1024u, 21u}}};
+         {4u, 16u * 1024u, 16u}, {1u, 64u * 1024u, 20u}, {7u, 128u * 1024u, 21u}},
+    /* update region: bank 2 (sectors 12-23); records in the 16 KB sectors 12, 13, slots in the 128 KB sectors 17, 18;
+     * the code in bank 1: the tick reads bank 2 only through the active image (fg_ab.h "Flash banks") */
+    12u, 12u, {0x0u, 0x4000u, 0x20000u, 0x40000u, 0x20000u}, 0u};

@@ -1,0 +1,60 @@
+/* fg_firmware_clinic.c - the clinic's update path in the control firmware (see fg_firmware_clinic.h). */
+#include <stddef.h>
+#include <stdint.h>
+
+#include "fg_control.h"
+#include "fg_firmware_clinic.h"
+
+#if !defined(FG_MODEL_SEGMENTS) || !defined(FG_MODEL_TRUST_HEADER)
+#error "FG_FIRMWARE_CLINIC_UPDATE needs a table-walk export (fg_features.h: FG_MODEL_SEGMENTS, FG_MODEL_TRUST_HEADER)"
+#endif
+#include FG_MODEL_TRUST_HEADER
+
+#ifndef FG_FIRMWARE_CLINIC_MAX_DEPTH
+#define FG_FIRMWARE_CLINIC_MAX_DEPTH 12u
+#endif
+#ifndef FG_FIRMWARE_CLINIC_MAX_TREES
+#define FG_FIRMWARE_CLINIC_MAX_TREES 4096u
+#endif
+
+static fg_flash_t fg_fwc_flash;
+static fg_ab_map_t fg_fwc_map;
+static fg_abi_t fg_fwc_abi;
+static uint32_t fg_fwc_log[FG_FIRMWARE_CLINIC_MAX_EVENTS];
+static uint32_t fg_fwc_n_log;
+
+fg_status_t fg_firmware_clinic_init(void)
+{
+    fg_status_t st = fg_board_update_flash(&fg_fwc_flash, &fg_fwc_map);
+    fg_fwc_abi.abi_id = FG_MODEL_ABI_ID;
+    fg_fwc_abi.n_features = FG_FEATURES_N_FEATURES;
+    fg_fwc_abi.max_depth = FG_FIRMWARE_CLINIC_MAX_DEPTH;
+    fg_fwc_abi.max_nodes = fg_fwc_map.slot_bytes / 4u;
+    fg_fwc_abi.max_total_trees = FG_FIRMWARE_CLINIC_MAX_TREES;
+    fg_fwc_abi.public_key = FG_MODEL_TRUSTED_KEY;
+    fg_fwc_abi.base_id = FG_MODEL_BASE_ID;
+    fg_fwc_abi.min_security_counter = 0u;
+    fg_fwc_abi.local_key = NULL; /* the clinic's path: signed blobs only */
+    if (st == FG_OK) {
+        st = fg_update_init(&fg_fwc_flash, &fg_fwc_map, &fg_fwc_abi, &FG_MODEL_SEGMENTS[0]);
+    }
+    return st;
+}
+
+uint32_t fg_firmware_clinic_idle(void)
+{
+    fg_envelope_stats_t st;
+    const uint32_t ev = fg_update_poll();
+    if (ev != FG_UPDATE_EV_NONE && fg_fwc_n_log < FG_FIRMWARE_CLINIC_MAX_EVENTS) {
+        fg_control_stats(&st);
+        fg_fwc_log[fg_fwc_n_log] = (st.steps << 8) | ev;
+        fg_fwc_n_log += 1u;
+    }
+    return ev;
+}
+
+uint32_t fg_firmware_clinic_events(const uint32_t **log)
+{
+    *log = fg_fwc_log;
+    return fg_fwc_n_log;
+}

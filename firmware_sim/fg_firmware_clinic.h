@@ -1,0 +1,35 @@
+/*
+ * fg_firmware_clinic.h - the clinic's update path inside the control firmware (fg_firmware_main.c built with
+ * -DFG_FIRMWARE_CLINIC_UPDATE; fg_update.h). The board gives its update region and map
+ * (fg_board_update_flash: mps2_an386 a RAM region, STM32F4 the flash driver over its part's sectors); the
+ * trust is the export's (NAME_trust.h: the clinic's Ed25519 key and the base identity; fg_features.h names it).
+ *
+ *   fg_firmware_clinic_init()   after fg_control_init, before the tick starts: the tick runs the base at once
+ *   fg_firmware_clinic_idle()   the background loop (thread mode, preempted by the tick): fg_update_poll
+ * The events are logged as (control steps << 8 | event), the first FG_FIRMWARE_CLINIC_MAX_EVENTS.
+ */
+#ifndef FG_FIRMWARE_CLINIC_H
+#define FG_FIRMWARE_CLINIC_H
+
+#include <stdint.h>
+
+#include "fg_update.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define FG_FIRMWARE_CLINIC_MAX_EVENTS 32u
+
+/* The board's update region and where the A/B records and slots are in it: FG_OK or FG_ERR_BUDGET. */
+fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map);
+
+fg_status_t fg_firmware_clinic_init(void);
+uint32_t fg_firmware_clinic_idle(void);
+uint32_t fg_firmware_clinic_events(const uint32_t **log);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* FG_FIRMWARE_CLINIC_H */

@@ -1,0 +1,92 @@
+/*
+ * fg_update.h - the clinic's update path in the control firmware (fg_firmware_main.c built with
+ * -DFG_FIRMWARE_CLINIC_UPDATE; docs/target.md "The clinic update path"). C99, no malloc, one instance.
+ *
+ * Boot: the tick starts on the image's base model (FG_MODEL_SEGMENTS[0]) at once - boot-to-torque does not
+ * wait for any signature check. fg_update_poll, in the background loop, then boots the A/B slots
+ * (fg_ab_boot_map: the newest confirmed image validated from flash) and publishes its model to the tick.
+ *
+ * Transport: a byte stream (a UART's receive interrupt calls fg_update_rx_byte for every byte: a lock-free
+ * ring of FG_UPDATE_RING bytes, the ISR the only writer of its head, the loop the only reader). Frames:
+ *     0xA5 | type | len (u16 LE, <= FG_UPDATE_MAX_PAYLOAD) | payload | CRC-32 (IEEE) of type, len, payload
+ *     BEGIN    payload: image length (u32)       the inactive slot is staged (fg_ab_stage_begin)
+ *     DATA     payload: offset (u32), bytes      appended in order (fg_ab_stage_write); a frame at another
+ *                                                offset than the next expected one is ignored: the sender
+ *                                                resumes from fg_update_status()->next (a lost or corrupt
+ *                                                frame, a ring overflow cost a resend, never a wrong byte)
+ *     END      (empty)                           the image is validated FROM FLASH (fg_ab_stage_commit:
+ *                                                signature, base identity, counters, tables, self-tests)
+ *                                                and runs as a trial
+ *     CONFIRM  (empty)                           the trial becomes the confirmed image (fg_ab_confirm)
+ * Activation: the tick walks the published view (fg_update_predict): the new view is built in the buffer the
+ * tick is not reading and published with interrupts masked for the two stores of fg_control_set_model; the
+ * tick never sees a half-copied model (the A/B layer's own arrays are never read by the tick).
+ * The image's slot is never erased while its view is published (the A/B layer erases the inactive slot).
+ */
+#ifndef FG_UPDATE_H
+#define FG_UPDATE_H
+
+#include <stdint.h>
+
+#include "fg_ab.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#ifndef FG_UPDATE_RING
+#define FG_UPDATE_RING 1024u /* receive ring, a power of two: ~90 ms of 115 200 Bd */
+#endif
+#define FG_UPDATE_MAX_PAYLOAD 256u
+#define FG_UPDATE_SYNC 0xA5u
+#define FG_UPDATE_BEGIN 1u
+#define FG_UPDATE_DATA 2u
+#define FG_UPDATE_END 3u
+#define FG_UPDATE_CONFIRM 4u
+
+/* What the path is doing (fg_update_status_t.state). */
+#define FG_UPDATE_BOOTING 0u   /* the tick runs the base; the A/B boot is still to come */
+#define FG_UPDATE_IDLE 1u      /* the booted (or installed) model is published */
+#define FG_UPDATE_STAGING 2u   /* an image is being received into the inactive slot */
+
+/* Events (fg_update_poll's return value and the log). */
+#define FG_UPDATE_EV_NONE 0u
+#define FG_UPDATE_EV_BOOTED 1u    /* the A/B boot's model is published */
+#define FG_UPDATE_EV_BEGIN 2u
+#define FG_UPDATE_EV_COMMITTED 3u /* validated in flash, published as a trial */
+#define FG_UPDATE_EV_REFUSED 4u   /* END or BEGIN refused: the running model is unchanged (last_error) */
+#define FG_UPDATE_EV_CONFIRMED 5u
+#define FG_UPDATE_EV_RESEND 6u    /* a DATA frame at another offset than the next one: ignored */
+#define FG_UPDATE_EV_BAD_FRAME 7u /* a CRC or length mismatch: the frame is dropped */
+
+typedef struct {
+    uint32_t state;
+    uint32_t next;        /* image offset the next DATA frame must start at */
+    uint32_t length;      /* of the image being staged */
+    uint32_t frames;      /* frames accepted */
+    uint32_t dropped;     /* frames dropped (CRC, length, offset) */
+    uint32_t overruns;    /* bytes lost to a full ring */
+    fg_status_t last_error;
+} fg_update_status_t;
+
+/* Before the tick starts: the region, the map and the trust the A/B boot will use (kept by pointer: static
+ * storage), the base segment; binds fg_control to fg_update_predict on the base. */
+fg_status_t fg_update_init(fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi, const fg_segment_t *base);
+
+/* The UART receive interrupt (or whatever delivers the stream): one byte. */
+void fg_update_rx_byte(uint8_t b);
+
+/* The background loop: the A/B boot once, then the received frames; returns the last event (EV_NONE: idle). */
+uint32_t fg_update_poll(void);
+
+/* The tick's model (an fg_control_model_t over the published view). */
+int32_t fg_update_predict(const void *ctx, const int16_t *x);
+
+const fg_update_status_t *fg_update_status(void);
+const fg_ab_t *fg_update_ab(void);
+
+#ifdef __cplusplus
+}
+#endif
+
+#endif /* FG_UPDATE_H */
