@@ -93,6 +93,10 @@ endif
 # REPLAY_FAULT=K (with the replay hooks; tests only): inject fault K of fg_board_replay.c at step
 #            REPLAY_FAULT_STEP, then run REPLAY_AFTER steps after the reset; REPLAY_RESUME=N: the user asks to
 #            resume torque from step N.
+# $(call need_update_flash,OPTION): the board must have an update flash driver for that option
+need_update_flash = $(if $(BOARD_UPDATE_FLASH),,$(error $(1)=1 needs the board's update flash driver \
+                      (BOARD_UPDATE_FLASH in its board.mk); $(BOARD) has none))
+
 REPLAY_FLAGS =
 ifneq ($(REPLAY_FAULT),)
   REPLAY_FLAGS += -DFG_REPLAY_FAULT=$(REPLAY_FAULT) -DFG_REPLAY_FAULT_STEP=$(or $(REPLAY_FAULT_STEP),100)u \
@@ -110,9 +114,7 @@ endif
 CLINIC_FLAGS =
 CLINIC_SRCS  =
 ifeq ($(CLINIC),1)
-  ifeq ($(BOARD_UPDATE_FLASH),)
-    $(error CLINIC=1 needs the board's update flash driver (BOARD_UPDATE_FLASH in its board.mk); $(BOARD) has none)
-  endif
+  $(call need_update_flash,CLINIC)
   CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab
   CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
@@ -121,9 +123,7 @@ endif
 PERS_FLAGS =
 PERS_SRCS  =
 ifeq ($(PERSONALISE),1)
-  ifeq ($(BOARD_UPDATE_FLASH),)
-    $(error PERSONALISE=1 needs the board's update flash driver (BOARD_UPDATE_FLASH in its board.mk); $(BOARD) has none)
-  endif
+  $(call need_update_flash,PERSONALISE)
   PERS_DATA ?= $(error PERSONALISE=1: set PERS_DATA=/abs/fg_pq_data.c)
   MONO_DIR  ?= $(error PERSONALISE=1: set MONO_DIR to the Monocypher 4.0.3 sources)
   PERS_FLAGS = -DFG_FIRMWARE_PERSONALISE -I$(FG_DIR)/ab \

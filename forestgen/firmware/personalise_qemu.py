@@ -24,7 +24,7 @@ from ..device.personalise import EVENTS, REASONS, PersonaliseConfig, render_norm
 from ..target.boards import build_board_image
 from ..update.blob import BaseAbi, base_identity
 from ..update.provision import Provision
-from .qemu import N_STATS, QEMU_BOARD, STAT_NAMES, SYSTICK_NS, QemuTrace, build_example, run_qemu, stage_model, write_replay_data
+from .qemu import QEMU_BOARD, SYSTICK_NS, QemuTrace, build_example, run_qemu, run_replay, stage_model, write_replay_data
 
 INSTR_PER_TICK = 100_000  # default tick period: fewer instructions than 1 ms of a 168 MHz M4 (~129 k at 1.3 CPI)
 N_HEADER, N_COUNTERS, N_FLASH, MAX_EVENTS = 8, 14, 18, 64
@@ -239,18 +239,7 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
                         MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
                         PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)))
-    for f in ("fg_replay.bin", "fg_fwp.bin"):
-        (work / f).unlink(missing_ok=True)
-    code = run_qemu(elf, work, timeout_s)
-    n = np.asarray(raw).shape[0]
-    if code != 0 or not (work / "fg_replay.bin").is_file() or not (work / "fg_fwp.bin").is_file():
-        raise VerificationError(f"the personalising firmware exited with code {code}")
-    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
-    if words.size != 3 * n + N_STATS:
-        raise VerificationError(f"qemu trace has {words.size} words, expected {3 * n + N_STATS}")
-    t = words[: 3 * n].reshape(n, 3)
-    trace = QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(),
-                      dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))), code)
+    trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_fwp.bin",), "personalising firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_fwp.bin", dtype="<u4")]
     c = w[3:16]
     counters = {"cycles": c[0], "rejected": dict(zip(REASONS, c[1:7])), "skipped": c[7], "fitted": c[8],

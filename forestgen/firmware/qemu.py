@@ -120,6 +120,23 @@ class QemuTrace:
     exit_code: int
 
 
+def run_replay(elf: Path, work: Path, n: int, reports: tuple[str, ...], what: str,
+               timeout_s: float = 120.0) -> QemuTrace:
+    """Run a replay firmware on qemu and read its trace of ``n`` steps (``fg_replay.bin``); the files
+    ``reports`` must be written too (VerificationError naming ``what`` otherwise)."""
+    for f in ("fg_replay.bin", *reports):
+        (work / f).unlink(missing_ok=True)
+    code = run_qemu(elf, work, timeout_s)
+    if code != 0 or not all((work / f).is_file() for f in ("fg_replay.bin", *reports)):
+        raise VerificationError(f"the {what} exited with code {code}")
+    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
+    if words.size != 3 * n + N_STATS:
+        raise VerificationError(f"qemu trace has {words.size} words, expected {3 * n + N_STATS}")
+    t = words[: 3 * n].reshape(n, 3)
+    return QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(),
+                     dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))), code)
+
+
 def qemu_replay(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
                 update_dir: Path | str | None = None, update_name: str | None = None,
                 timeout_s: float = 120.0) -> QemuTrace:
@@ -235,16 +252,7 @@ def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     stream = write_stream_data(data, start, work / "fg_stream_data.c")
     elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g), CLINIC=1,
                         STREAM_DATA=stream.resolve())
-    for f in ("fg_replay.bin", "fg_clinic.bin"):
-        (work / f).unlink(missing_ok=True)
-    code = run_qemu(elf, work, timeout_s)
-    n = np.asarray(raw).shape[0]
-    if code != 0 or not (work / "fg_replay.bin").is_file() or not (work / "fg_clinic.bin").is_file():
-        raise VerificationError(f"the clinic firmware exited with code {code}")
-    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
-    t = words[: 3 * n].reshape(n, 3)
-    trace = QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(), dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))),
-                      code)
+    trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
     ab = dict(zip(("boot", "active_slot", "trial", "security_floor"), w[11:15]))

@@ -317,6 +317,13 @@ class Stm32f4Flash:
     def _error(self, flag: int) -> None:
         self.sr |= flag | (OPERR if self.cr & CR_ERRIE else 0)
 
+    def _refused(self, sector: int, fault: str | None) -> bool:
+        """The operation does not start: the sector is write-protected (WRPERR) or an error flag is injected."""
+        flag = WRPERR if sector in self.protected else FLAGS.get(fault or "")
+        if flag is not None:
+            self._error(flag)
+        return flag is not None
+
     def _start_erase(self, cr: int) -> None:
         if cr & CR_MER or cr & CR_MER1:
             self.violations.append("mass erase requested (the driver erases sectors)")
@@ -334,11 +341,7 @@ class Stm32f4Flash:
         fault = self._begin_op("erase", snb, idx)
         nbytes, _, bank = self.part.sectors[idx]
         start = self.part.starts()[idx]
-        if idx in self.protected:
-            self._error(WRPERR)
-            return
-        if fault in FLAGS:
-            self._error(FLAGS[fault])
+        if self._refused(idx, fault):
             return
         dur = ERASE_US[nbytes][self.timing][min(self._psize(), 2)] * 1000
         if self._psize() == 3:
@@ -421,11 +424,7 @@ class Stm32f4Flash:
             return
         idx = self.part.sector_of(off)
         fault = self._begin_op("program", off, idx)
-        if idx in self.protected:
-            self._error(WRPERR)
-            return
-        if fault in FLAGS:
-            self._error(FLAGS[fault])
+        if self._refused(idx, fault):
             return
         old = int.from_bytes(self.mem[off : off + size], "little")
         if old & value != value:
