@@ -9,7 +9,7 @@
  *   2 program  addr, n                   data          fg_flash_program
  *   3 boot     rec0, rec1, slot0, slot1, slot_bytes, n_base_nodes, n_base_trees
  *              data: abi (abi_id, n_features, max_depth, max_nodes, max_total_trees, weight), public key
- *              (32 B), base id (32 B), then the base's pre-order node words and roots
+ *              (32 B), base id (32 B), the unit's device id (16 B), then the base's pre-order node words and roots
  *   4 install  len                       data: image   fg_ab_install
  *   5 confirm                                          fg_ab_confirm
  *   6 predict                            data: int16 x fg_ab_predict (the return value)
@@ -41,7 +41,7 @@ static uint32_t fg_fr_sizes[32];
 static fg_ab_t fg_fr_ab;
 static fg_segment_t fg_fr_base;
 static uint32_t fg_fr_base_words[FG_FR_MAX_BASE];
-static uint8_t fg_fr_key[32], fg_fr_id[32];
+static uint8_t fg_fr_key[32], fg_fr_id[32], fg_fr_device[16];
 static uint32_t fg_fr_image[FG_FR_IN_WORDS];
 static volatile uint32_t fg_fr_hold; /* the tick's "motor held at zero" word (fg_ab.h "Flash banks") */
 
@@ -61,8 +61,11 @@ static fg_status_t fg_fr_boot(const uint32_t *a)
         fg_fr_key[i] = fg_fr_data()[24u + i];
         fg_fr_id[i] = fg_fr_data()[56u + i];
     }
+    for (i = 0u; i < 16u; ++i) {
+        fg_fr_device[i] = fg_fr_data()[88u + i];
+    }
     for (i = 0u; i < n_nodes + n_trees; ++i) {
-        fg_fr_base_words[i] = d[22u + i];
+        fg_fr_base_words[i] = d[26u + i];
     }
     fg_fr_base.nodes = fg_fr_base_words;
     fg_fr_base.roots = &fg_fr_base_words[n_nodes];
@@ -83,6 +86,9 @@ static fg_status_t fg_fr_boot(const uint32_t *a)
     abi.base_id = fg_fr_id;
     abi.min_security_counter = 0u;
     abi.local_key = NULL;
+    abi.keyset = NULL; /* the A/B boot points it at the stored key set */
+    abi.device_id = fg_fr_device;
+    abi.device_class = 0u;
     map.record[0] = a[0];
     map.record[1] = a[1];
     map.slot[0] = a[2];

@@ -125,13 +125,14 @@ class FlashRig:
         return self._run("program", [addr, len(data)], data)
 
     # -- the A/B layer
-    def boot(self, ab_map: Sequence[int], base: Any, abi: Any, public_key: bytes, base_id: bytes,
+    def boot(self, ab_map: Sequence[int], base: Any, abi: Any, public_key: bytes, base_id: bytes, device_id: bytes,
              max_depth: int = 16, max_nodes: int = 1 << 20, max_total_trees: int = 4096) -> int:
-        """``fg_ab_boot_map`` with ``ab_map`` = (record0, record1, slot0, slot1, slot_bytes) and the base segment."""
+        """``fg_ab_boot_map`` with ``ab_map`` = (record0, record1, slot0, slot1, slot_bytes) and the base segment, for
+        the unit ``device_id`` (16 bytes: the images must name it)."""
         nodes = np.asarray(base.nodes, "<u4")
         roots = np.asarray(base.roots, "<u4")
         head = struct.pack("<6I", abi.abi_id, abi.n_features, max_depth, max_nodes, max_total_trees, int(base.weight))
-        data = head + bytes(public_key) + bytes(base_id) + nodes.tobytes() + roots.tobytes()
+        data = head + bytes(public_key) + bytes(base_id) + bytes(device_id) + nodes.tobytes() + roots.tobytes()
         return self._run("boot", [*ab_map, nodes.size, roots.size], data)
 
     def hold(self, on: bool, tick_banks: int = 0) -> int:

@@ -46,14 +46,15 @@ void *memcpy(void *d, const void *s, size_t n)
 
 volatile int32_t out;
 uint32_t blob[64];      /* written by a transport: its content is unknown here */
-uint8_t board_key[32]; /* the board's own key, provisioned */
+uint8_t provision[FG_PROV_SIZE]; /* the unit's provisioning record (device id, board key) */
 void reset(void);
 void reset(void)
 {
     int16_t x[ANK_N_FEATURES] = {0};
-    const fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 4096u, 512u, ank_TRUSTED_KEY, ank_BASE_ID, 0u, board_key};
+    fg_abi_t abi = {ank_ABI_ID, ank_N_FEATURES, 12u, 4096u, 512u, ank_TRUSTED_KEY, ank_BASE_ID, 0u, NULL, NULL, NULL, 0u};
     fg_totals_t t = {0u, 0u, 0u};
     fg_segment_t seg;
+    (void)fg_provision_read(provision, FG_PROV_SIZE, &abi);
     out = ank_predict(x) + (int32_t)fg_segment_validate((const uint8_t *)blob, sizeof blob, &abi, &t, &seg);
     for (;;) {
     }

@@ -187,7 +187,7 @@ int32_t fg_device_step(const int16_t *raw_mdeg, int32_t *y)
 def test_fg_q16_from_scaled_status_reports_saturation_and_range(tmp_path, exported):
     """The conversion with a status: FG_OK in range, FG_ERR_OVERFLOW (13) with the saturated value when
     v / den rounds outside int16 (the tie at +32767.5 rounds to even 32768: saturated; -32768.5 to -32768:
-    not), FG_ERR_RANGE (24) with 0 for a den outside 1..65535 or frac_bits > 15."""
+    not), FG_ERR_RANGE (29) with 0 for a den outside 1..65535 or frac_bits > 15."""
     d = exported["table"][0]
     cases = [(1953, 1000, 8), (32767, 1, 0), (32768, 1, 0), (-32768, 1, 0), (-32769, 1, 0), (65535, 2, 0),
              (-65537, 2, 0), (-65539, 2, 0), (2**31 - 1, 1, 15), (5, 0, 4), (5, 65536, 4), (5, 1, 16)]
@@ -202,7 +202,7 @@ def test_fg_q16_from_scaled_status_reports_saturation_and_range(tmp_path, export
     out = _run([str(exe)]).split("\n")
     got = [tuple(int(x) for x in line.split()) for line in out[: len(cases)]]
     assert got == [(0, 500), (0, 32767), (13, 32767), (0, -32768), (13, -32768), (13, 32767), (0, -32768),
-                   (13, -32768), (13, 32767), (24, 0), (24, 0), (24, 0)]
+                   (13, -32768), (13, 32767), (29, 0), (29, 0), (29, 0)]
     assert int(out[len(cases)]) == 1  # FG_ERR_NULL
 
 

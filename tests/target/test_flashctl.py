@@ -175,10 +175,11 @@ def model(tmp_path_factory):
     folder = tmp_path_factory.mktemp("rigblobs")
     abi = BaseAbi.from_forest(fp)
     images = {}
-    for counter, name in ((1, "u1"), (2, "u12")):
-        blobs = [p.read_bytes() for p in fb.export_blobs(fp, folder, n_selftest=6, key=KEY, security_counter=counter,
-                                                         prefix=f"r{counter}")]
-        images[name] = build_image(blobs[:1] if name == "u1" else blobs)
+    for counter, name, n_updates in ((1, "u1", 1), (2, "u12", 2)):  # two releases: one blob, then both
+        release = type(fp).from_words(fp.segments[: 1 + n_updates], fp.input_frac_bits, fp.leaf_frac_bits)
+        images[name] = build_image([p.read_bytes() for p in fb.export_blobs(
+            release, folder, n_selftest=6, key=KEY, security_counter=counter, prefix=f"r{counter}",
+            device_id=seeds.TEST_DEVICE_ID)])
     X = np.random.default_rng(0).integers(-3000, 3000, (12, 4)).astype(np.int16)
     prefix = [type(fp).from_words(fp.segments[:k], fp.input_frac_bits, fp.leaf_frac_bits) for k in (1, 2, 3)]
     return {"fp": fp, "abi": abi, "base_id": base_identity(fp.segments[:1], abi), **images, "X": X,
@@ -191,7 +192,8 @@ def ab_device(model, board="stm32f429", flash=None):
     r = FlashRig(board, flash=flash)
     (first, n), ab_map = MAPS[board]
     assert r.region(first, n) == S.OK
-    assert r.boot(ab_map, model["fp"].segments[0], model["abi"], KEY.public_key, model["base_id"]) == S.OK
+    assert r.boot(ab_map, model["fp"].segments[0], model["abi"], KEY.public_key, model["base_id"],
+                  seeds.TEST_DEVICE_ID) == S.OK
     return r
 
 
@@ -211,7 +213,8 @@ def test_ab_install_confirm_reboot_on_the_real_geometry(model, board):
     r = r.reboot()
     (first, n), ab_map = MAPS[board]
     assert r.region(first, n) == S.OK
-    assert r.boot(ab_map, model["fp"].segments[0], model["abi"], KEY.public_key, model["base_id"]) == S.OK
+    assert r.boot(ab_map, model["fp"].segments[0], model["abi"], KEY.public_key, model["base_id"],
+                  seeds.TEST_DEVICE_ID) == S.OK
     assert r.state().boot == 1 and runs(r, model, "u1")  # FG_AB_BOOT_CONFIRMED
     # both slots share a bank (the F429's bank 2, the F407's only bank): the tick walks the active image
     # there, so the next erase waits for the hold

@@ -422,22 +422,24 @@ def test_a_loader_without_the_device_mac_refuses_sealed_blobs_and_keeps_ed25519(
     seg = seeds.random_segment(rng, 2, 2, 3, weight=2, leaf_abs=500)
     key = bytes(range(32))
     sealed = fb.write_segment_blob(seg, abi, 1, security_counter=1, base_id=seeds.SMALL_BASE_ID, local_key=key,
-                                   tests_x=rng.integers(-1000, 1001, (2, 3)), tests_y=rng.integers(-500, 501, 2))
+                                   tests_x=rng.integers(-1000, 1001, (2, 3)), tests_y=rng.integers(-500, 501, 2),
+                                   device_id=seeds.TEST_DEVICE_ID)
     (tmp_path / "s.bin").write_bytes(sealed)
     (tmp_path / "e.bin").write_bytes(signed)
     pub = ", ".join(str(b) for b in seeds.test_key().public_key)
     bid = ", ".join(str(b) for b in seeds.SMALL_BASE_ID)
     lkey = ", ".join(str(b) for b in key)
+    did = ", ".join(str(b) for b in seeds.TEST_DEVICE_ID)
     (tmp_path / "v.c").write_text(f"""#include <stdio.h>
 #include "fg_segment.h"
-static const uint8_t pub[32] = {{{pub}}}, bid[32] = {{{bid}}}, lkey[32] = {{{lkey}}};
+static const uint8_t pub[32] = {{{pub}}}, bid[32] = {{{bid}}}, lkey[32] = {{{lkey}}}, did[16] = {{{did}}};
 int main(int argc, char **argv) {{
     static uint32_t buf[4096];
     int k;
     for (k = 1; k < argc; ++k) {{
         FILE *f = fopen(argv[k], "rb");
         size_t n = fread(buf, 1, sizeof buf, f);
-        const fg_abi_t a = {{{abi.abi_id}u, 3u, 12u, 4096u, 512u, pub, bid, 0u, lkey}};
+        const fg_abi_t a = {{{abi.abi_id}u, 3u, 12u, 4096u, 512u, pub, bid, 0u, lkey, NULL, did, 0u}};
         fg_totals_t t = {{0u, 0u, 0u}};
         fg_segment_t seg;
         fclose(f);
