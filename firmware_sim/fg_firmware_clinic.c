@@ -17,6 +17,13 @@
 #define FG_FIRMWARE_CLINIC_MAX_TREES 4096u
 #endif
 
+#ifdef FG_PROVISION_AREA
+#define FG_FWC_PROVISION ((const uint8_t *)(FG_PROVISION_AREA))
+#else
+extern const uint8_t fg_fwc_provision[]; /* the board data's stand-in for the provisioning area */
+#define FG_FWC_PROVISION fg_fwc_provision
+#endif
+
 static fg_flash_t fg_fwc_flash;
 static fg_ab_map_t fg_fwc_map;
 static fg_abi_t fg_fwc_abi;
@@ -34,7 +41,9 @@ fg_status_t fg_firmware_clinic_init(void)
     fg_fwc_abi.public_key = FG_MODEL_TRUSTED_KEY;
     fg_fwc_abi.base_id = FG_MODEL_BASE_ID;
     fg_fwc_abi.min_security_counter = 0u;
-    fg_fwc_abi.local_key = NULL; /* the clinic's path: signed blobs only */
+    fg_fwc_abi.keyset = NULL; /* the A/B boot points it at the stored key set */
+    (void)fg_provision_read(FG_FWC_PROVISION, FG_PROV_SIZE, &fg_fwc_abi); /* on failure: no device id */
+    fg_fwc_abi.local_key = NULL; /* the clinic's path: signed blobs only (no board key in this image) */
     if (st == FG_OK) {
         st = fg_update_init(&fg_fwc_flash, &fg_fwc_map, &fg_fwc_abi, &FG_MODEL_SEGMENTS[0]);
     }

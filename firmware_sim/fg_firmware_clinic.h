@@ -2,7 +2,11 @@
  * fg_firmware_clinic.h - the clinic's update path inside the control firmware (fg_firmware_main.c built with
  * -DFG_FIRMWARE_CLINIC_UPDATE; fg_update.h). The board gives its update region and map
  * (fg_board_update_flash: mps2_an386 a RAM region, STM32F4 the flash driver over its part's sectors); the
- * trust is the export's (NAME_trust.h: the clinic's Ed25519 key and the base identity; fg_features.h names it).
+ * trust is the export's (NAME_trust.h: the clinic's Ed25519 key and the base identity; fg_features.h names it)
+ * and the unit's provisioning record (docs/trust.md: the device id every blob must name), read where the board
+ * keeps it: -DFG_PROVISION_AREA=address (the STM32F4 boards: OTP block 0, 0x1FFF7800), else the board data's
+ * fg_fwc_provision[] (the emulated board: its own section .fg_provision). Without a valid record the tick runs
+ * the base and every update is refused (FG_ERR_DEVICE).
  *
  *   fg_firmware_clinic_init()   after fg_control_init, before the tick starts: the tick runs the base at once
  *   fg_firmware_clinic_idle()   the background loop (thread mode, preempted by the tick): fg_update_poll

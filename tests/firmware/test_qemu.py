@@ -280,8 +280,9 @@ def clinic_world(tmp_path_factory):
                               policy="always").fit(ds.X[train], ds.y[train])
     m.adapt(ds.X[other][:200], ds.y[other][:200])
     d = tmp_path_factory.mktemp("clinic")
+    unit = Provision.new()
     res = forestgen.export(m, d, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
-                           feature_names=list(ds.config.names))
+                           feature_names=list(ds.config.names), device_id=unit.device_id)
     image = build_image([p.read_bytes() for p in sorted(d.glob("qm_blobs/*.fgsb"))])
     manifest = read_manifest(d, "qm")
     cfg = DeviceFeatureConfig.from_manifest(manifest, 1000, 6.0)
@@ -293,7 +294,7 @@ def clinic_world(tmp_path_factory):
     fp = res.forest
     base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
     return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
-            "base_y": base.predict_q(X), "full_y": fp.predict_q(X)}
+            "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit}
 
 
 def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
@@ -309,7 +310,7 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     need("qemu-system-arm")
     w = clinic_world
     data = transport.stream(w["image"], corrupt=[3], repeat=[5])
-    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, data, start=200)
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, data, 200, w["unit"])
     y = r.trace.model_output
     assert r.trace.exit_code == 0 and r.trace.stats["steps"] == len(w["raw"]) and r.trace.stats["overruns"] == 0
     assert r.late == 0 and r.delivered == len(data)
@@ -337,6 +338,22 @@ def test_qemu_clinic_refuses_a_tampered_image_and_keeps_the_base(clinic_world, t
     bad = bytearray(w["image"])
     bad[fb.HEADER_SIZE + 3] ^= 1
     image = fb.reseal(bytes(bad))
-    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(image, confirm=False), start=200)
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(image, confirm=False), 200,
+                    w["unit"])
     assert [e for _, e in r.events] == ["booted", "begin", "refused"] and r.status["last_error"] == 7
+    assert np.array_equal(r.trace.model_output, w["base_y"]) and r.late == 0
+
+
+def test_qemu_clinic_refuses_another_units_image(clinic_world, tmp_path):
+    """The clinic firmware reads its unit's provisioning record: on a board provisioned as another unit the same
+    signed image is refused (FG_ERR_DEVICE), nothing is published, the tick runs the base throughout."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+    from forestgen.update.wireformat import Status
+
+    need("qemu-system-arm")
+    w = clinic_world
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(w["image"], confirm=False), 200,
+                    Provision.new())
+    assert [e for _, e in r.events] == ["booted", "begin", "refused"] and r.status["last_error"] == Status.DEVICE
     assert np.array_equal(r.trace.model_output, w["base_y"]) and r.late == 0

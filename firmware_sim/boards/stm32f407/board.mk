@@ -1,5 +1,5 @@
 # stm32f407: the STM32F4 family bring-up and this part's description (fg_board_part.c); 82 device IRQs.
-BOARD_DEFS         := FG_BOARD_STM32F407 FG_BOARD_DEVICE_IRQS=82 FG_FIT_IN_RAM
+BOARD_DEFS         := FG_BOARD_STM32F407 FG_BOARD_DEVICE_IRQS=82 FG_FIT_IN_RAM FG_PROVISION_AREA=0x1FFF7800u
 BOARD_SRCS         := $(FG_DIR)/fg_board_stm32f4.c $(BOARD_DIR)/fg_board_part.c
 BOARD_FAMILY       := stm32f4
 BOARD_QEMU         :=
