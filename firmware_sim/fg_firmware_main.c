@@ -1,14 +1,27 @@
 /*
  * fg_firmware_main.c - Cortex-M4 main of the forestgen control loop.
  *
- *   fg_board_clock_init()            core clock (returns Hz; SysTick is derived from it)
+ *   fg_board_motor_disable()         the motor off at reset, whatever state the driver's lines are in
+ *   fg_fault_reset_cause()           how the last reset happened (fg_fault.h): only a power-on or the
+ *                                    reset pin start torque unattended; after a watchdog, a fault, a
+ *                                    brown-out... the loop runs with the motor off until
+ *                                    fg_board_resume_request() (an attended restart)
+ *   fg_board_clock_init()            core clock (returns Hz; SysTick is derived from it); torque only on
+ *                                    an accurate clock (the crystal's PLL, or a board's fixed clock): on
+ *                                    the internal RC the loop rate and every deg/s feature would be off
+ *                                    by its error (about -8/+4.5 % over temperature)
+ *   fg_fault_init()                  fault exceptions, divide-by-zero trap, SysTick priority, MPU
  *   fg_control_init(FG_BODY_MASS_G)  controller, torque envelope defaults, base model
+ *   fg_integrity_check()             the model's tables have the export's CRC (else no torque)
  *   SysTick at FG_FEATURES_FS_HZ  -> fg_control_tick()
  *   fg_board_watchdog_start()        only once everything is initialised
+ *   fg_board_motor_enable()          when torque is allowed (now, or at the attended restart)
  *   loop: sleep until a tick; read the sensors; one step (features -> model -> envelope);
- *         write the torque; feed the watchdog (only after a step ran: a stalled loop resets).
- * Any failure before the loop -> fg_firmware_safe_stop(): torque 0, motor disabled, interrupts off,
- * spin forever without feeding a watchdog.
+ *         write the torque (0 while the motor is off); feed the watchdog (only after a step ran);
+ *         FG_INTEGRITY_SLICE bytes of the tables' CRC (a mismatch: the fault path).
+ * Any failure before the loop -> fg_firmware_safe_stop() (fg_fault_halt): motor disabled, the reason
+ * recorded, interrupts off, spin forever without feeding a watchdog. Every fault and unused interrupt
+ * -> the fault path (fg_fault.c): motor disabled first, recorded, reset.
  * Extension point for an on-device update task (fg_control_set_model, fg_control.h): run it in
  * the loop after fg_board_write_torque(), within the slack of the step (FG_FEATURES_FS_HZ budget).
  *
@@ -20,15 +33,31 @@
  * preempted by every tick), sleeping when it has nothing to do. A tick that ends with the next one
  * already pending is counted in fg_firmware_late. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
  * instead: the negative control of tests/firmware/test_qemu.py, never a product build.)
- * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable are
- * required (fg_board.h): there are no weak defaults, a missing one is a link error.
+ * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable /
+ * fg_board_motor_enable / fg_board_resume_request are required (fg_board.h): there are no weak
+ * defaults, a missing one is a link error.
+ * -DFG_FIRMWARE_CLINIC_UPDATE (fg_firmware_clinic.h, fg_update.h): the clinic's update path. The tick runs in
+ * the SysTick interrupt as above on the published model (the base from the first step); the background
+ * loop boots the A/B slots (validation from flash), then parses the received byte stream, stages an image
+ * into the inactive slot, validates it from flash and publishes it to the tick (a trial, until CONFIRM).
  * Build option: -DFG_BODY_MASS_G=70000 (grams).
  */
 #include <stdint.h>
 #include "fg_board.h"
 #include "fg_control.h"
+#include "fg_fault.h"
+#include "fg_integrity.h"
 #ifdef FG_FIRMWARE_PERSONALISE
 #include "fg_firmware_pers.h"
+#endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+#include "fg_firmware_clinic.h"
+#endif
+#if defined(FG_FIRMWARE_PERSONALISE) || defined(FG_FIRMWARE_CLINIC_UPDATE)
+#define FG_FIRMWARE_TICK_IN_ISR 1 /* a background task: the whole tick in the SysTick interrupt */
+#endif
+#if defined(FG_FIRMWARE_PERSONALISE) && defined(FG_FIRMWARE_CLINIC_UPDATE)
+#error "one update path per image: the device's own (FG_FIRMWARE_PERSONALISE) or the clinic's (FG_FIRMWARE_CLINIC_UPDATE)"
 #endif
 
 #ifndef FG_BODY_MASS_G
@@ -44,16 +73,39 @@ extern int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* external: a debugger,
 int16_t fg_firmware_raw[FG_FEATURES_N_CHANNELS]; /* last sensor sample (Q9.6 deg) */
 
 void SysTick_Handler(void);
-void fg_firmware_safe_stop(void) __attribute__((noreturn));
+void fg_firmware_safe_stop(uint32_t kind) __attribute__((noreturn));
 
-#ifdef FG_FIRMWARE_PERSONALISE
+static uint32_t fg_firmware_attended; /* 1 until fg_board_resume_request(): the motor stays off */
+static uint32_t fg_firmware_motor_on;  /* fg_board_motor_enable() was called */
+
+/* The motor stage of a step: torque only once the motor is allowed on; an attended restart waits for
+ * the resume request, then the command slews from zero. */
+static void fg_firmware_output(int32_t torque_nm)
+{
+    if (fg_firmware_motor_on == 0u && fg_firmware_attended != 0u && fg_board_resume_request() != 0u) {
+        fg_fault_clear();
+        fg_control_zero_command();
+        fg_firmware_attended = 0u;
+        fg_board_motor_enable();
+        fg_firmware_motor_on = 1u;
+        fg_board_write_torque(0); /* this step: the command is still the one computed with the motor off */
+    } else if (fg_firmware_motor_on != 0u) {
+        fg_board_write_torque(torque_nm);
+    } else {
+        fg_board_write_torque(0);
+    }
+}
+
+#ifdef FG_FIRMWARE_TICK_IN_ISR
 #define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
 #define FG_ICSR_PENDSTSET (1u << 26)
 extern volatile uint32_t fg_firmware_late; /* ticks that ended after the next one was due */
 volatile uint32_t fg_firmware_late;
 extern volatile uint32_t fg_firmware_tick_max; /* longest tick: SysTick counts from its firing to its end */
 volatile uint32_t fg_firmware_tick_max;
+#ifdef FG_FIRMWARE_PERSONALISE
 static uint32_t fg_firmware_mass_q16;
+#endif
 #ifdef FG_FIRMWARE_PERS_PROFILE
 extern volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max; /* SysTick counts in fg_firmware_pers_tick */
 volatile uint32_t fg_firmware_pers_sum, fg_firmware_pers_max;
@@ -66,6 +118,10 @@ void SysTick_Handler(void)
     fg_control_tick();
     fg_board_read_sensors(fg_firmware_raw);
     if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+        fg_firmware_output(torque_nm); /* the step walked the published view (fg_update_predict) */
+        fg_board_watchdog_feed();
+#else
 #ifdef FG_FIRMWARE_PERS_PROFILE
         const uint32_t c0 = FG_SYST_CVR;
 #endif
@@ -80,8 +136,9 @@ void SysTick_Handler(void)
         }
 #endif
         fg_board_watchdog_window(fg_firmware_pers_task()->hold_ack);
-        fg_board_write_torque(fg_torque_nm(cmd, fg_firmware_mass_q16));
+        fg_firmware_output(fg_torque_nm(cmd, fg_firmware_mass_q16));
         fg_board_watchdog_feed();
+#endif
     }
 #ifdef FG_FIRMWARE_PERS_IN_ISR
     (void)fg_firmware_pers_idle(); /* the negative control: the task inside the tick */
@@ -102,40 +159,67 @@ void SysTick_Handler(void)
 }
 #endif
 
-void fg_firmware_safe_stop(void)
+void fg_firmware_safe_stop(uint32_t kind)
 {
-    __asm volatile("cpsid i" ::: "memory");
     fg_board_write_torque(0);
-    fg_board_motor_disable();
-    for (;;) {
-        __asm volatile("" ::: "memory"); /* no watchdog feed, no torque */
-    }
+    fg_fault_halt(kind, 0u); /* motor disabled, recorded, interrupts off, no watchdog feed */
 }
 
 int main(void)
 {
     int32_t torque_nm = 0;
-    const uint32_t cpu_hz = fg_board_clock_init();
-    const uint32_t ticks = cpu_hz / FG_FEATURES_FS_HZ;
+    uint32_t cause, cpu_hz, ticks, clock, crc = 0u;
+    fg_board_motor_disable(); /* off at reset, before anything else */
+    cause = fg_fault_reset_cause();
+    cpu_hz = fg_board_clock_init();
+    clock = fg_board_clock_source();
+    fg_fault_init();
+    ticks = cpu_hz / FG_FEATURES_FS_HZ;
     if (fg_control_init(FG_BODY_MASS_G) != 0 || ticks < 2u || ticks - 1u > FG_SYST_RELOAD_MAX) {
-        fg_firmware_safe_stop();
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
+    }
+    if (clock != FG_CLOCK_PLL_HSE && clock != FG_CLOCK_FIXED) {
+        fg_firmware_safe_stop(FG_FAULT_SW_CLOCK); /* the crystal failed: no loop on the RC's rate */
+    }
+    if (fg_integrity_check(&crc) != FG_OK) {
+        fg_fault_halt(FG_FAULT_SW_CRC, crc); /* the model's constants are not the export's */
     }
 #ifdef FG_FIRMWARE_PERSONALISE
     fg_firmware_mass_q16 = fg_mass_q16(FG_BODY_MASS_G);
     if (fg_firmware_pers_init() != FG_OK) {
-        fg_firmware_safe_stop();
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
     }
 #endif
+#ifdef FG_FIRMWARE_CLINIC_UPDATE
+    if (fg_firmware_clinic_init() != FG_OK) { /* the tick runs the base at once; the A/B boot in the loop */
+        fg_firmware_safe_stop(FG_FAULT_SW_INIT);
+    }
+#endif
+    fg_firmware_attended = 1u; /* a watchdog, a fault, a brown-out...: no torque until the resume request */
+    if (cause == FG_RESET_POWER_ON || cause == FG_RESET_PIN) {
+        fg_firmware_attended = 0u;
+        fg_board_motor_enable();
+        fg_firmware_motor_on = 1u;
+    }
     FG_SYST_RVR = ticks - 1u;
     FG_SYST_CVR = 0u;
     FG_SYST_CSR = 7u; /* processor clock, interrupt, enable */
     fg_board_watchdog_start();
-#ifdef FG_FIRMWARE_PERSONALISE
+#ifdef FG_FIRMWARE_TICK_IN_ISR
     (void)torque_nm;
     for (;;) {
+        if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
+            fg_fault_stop(FG_FAULT_SW_CRC, crc);
+        }
+#ifdef FG_FIRMWARE_PERSONALISE
         if (fg_firmware_pers_idle() == (uint32_t)FG_PERS_EV_NONE) {
             __asm volatile("wfi"); /* nothing to fit: sleep until the next tick */
         }
+#else
+        if (fg_firmware_clinic_idle() == FG_UPDATE_EV_NONE) {
+            __asm volatile("wfi"); /* no byte to parse: sleep until the next interrupt */
+        }
+#endif
     }
 #else
     for (;;) {
@@ -147,8 +231,11 @@ int main(void)
         if (fg_control_pending() != 0u) {
             fg_board_read_sensors(fg_firmware_raw);
             if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
-                fg_board_write_torque(torque_nm);
+                fg_firmware_output(torque_nm);
                 fg_board_watchdog_feed();
+                if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
+                    fg_fault_stop(FG_FAULT_SW_CRC, crc); /* a table changed: motor off, reset */
+                }
             }
         }
     }

@@ -1,6 +1,7 @@
 """Run the example firmware and a predict-only image on an emulated Cortex-M4 (qemu ``mps2-an386``).
 
-The firmware image is built by ``examples/m4_firmware/Makefile`` (``BOARD=mps2_an386``) with the
+The firmware image is built by ``examples/m4_firmware/Makefile`` (``BOARD=mps2_an386``, the board of
+``firmware_sim/boards/`` whose ``BOARD_QEMU`` is qemu's ``mps2-an386``) with the
 semihosting replay hooks (``firmware_sim/fg_board_replay.c``): the recording is linked in as C
 arrays, the loop runs on its SysTick as on a device, and the per-step trace {raw model output,
 command N·m/kg, command N·m} plus the envelope counters come back in a host file. The predict image
@@ -23,10 +24,12 @@ from ..core.errors import ToolchainError, VerificationError
 from ..core.paths import example_dir, firmware_dir
 from ..device.envelope import TorqueEnvelope
 from ..device.features import DeviceFeatureConfig
-from ..target.image import MemoryConfig, build_image
+from ..target.boards import board, build_board_image
+from ..update.provision import Provision
 from .host import render_features
 
-QEMU_MACHINE = "mps2-an386"
+QEMU_BOARD = "mps2_an386"  # the board of firmware_sim/boards/ that qemu runs the firmware on
+SYSTICK_NS = 40  # mps2-an386: SysTick counts the 25 MHz system clock
 N_STATS = 7  # steps, range_clips, slew_clips, window_faults, fallback, fallback_step, overruns
 STAT_NAMES = ("steps", "range_clips", "slew_clips", "window_faults", "fallback", "fallback_step", "overruns")
 
@@ -69,8 +72,8 @@ def write_rows_data(Xq: np.ndarray, path: Path | str) -> Path:
 
 
 def run_qemu(elf: Path, cwd: Path, timeout_s: float = 120.0) -> int:
-    """Boot ``elf`` on mps2-an386 with semihosting (files in ``cwd``); returns qemu's exit code."""
-    cmd = [find_qemu(), "-M", QEMU_MACHINE, "-nographic", "-monitor", "none", "-serial", "none",
+    """Boot ``elf`` on the qemu board (mps2-an386) with semihosting (files in ``cwd``); returns qemu's exit code."""
+    cmd = [find_qemu(), "-M", str(board(QEMU_BOARD).qemu_machine), "-nographic", "-monitor", "none", "-serial", "none",
            "-icount", "shift=0,align=off,sleep=off", "-semihosting-config", "enable=on,target=native",
            "-kernel", str(elf)]
     try:
@@ -80,16 +83,16 @@ def run_qemu(elf: Path, cwd: Path, timeout_s: float = 120.0) -> int:
     return proc.returncode
 
 
-def build_example(model_dir: Path, name: str, build_dir: Path, board: str = "mps2_an386", compiler: str = "gcc",
+def build_example(model_dir: Path, name: str, build_dir: Path, board_name: str = QEMU_BOARD, compiler: str = "gcc",
                   **make_vars: Any) -> Path:
     """``make -C examples/m4_firmware`` for one board and compiler; returns the ELF (ToolchainError on failure)."""
     if shutil.which("make") is None:
         raise ToolchainError("make not found; install it with: apt-get install make")
-    args = [f"MODEL_DIR={Path(model_dir).resolve()}", f"NAME={name}", f"BOARD={board}", f"COMPILER={compiler}",
+    args = [f"MODEL_DIR={Path(model_dir).resolve()}", f"NAME={name}", f"BOARD={board_name}", f"COMPILER={compiler}",
             f"BUILD_DIR={Path(build_dir).resolve()}", *(f"{k}={v}" for k, v in make_vars.items())]
     proc = subprocess.run(["make", "-s", "-C", str(example_dir()), *args], capture_output=True, text=True)
     if proc.returncode != 0:
-        raise ToolchainError(f"make {board} {compiler} failed: {(proc.stderr or proc.stdout).strip()}")
+        raise ToolchainError(f"make {board_name} {compiler} failed: {(proc.stderr or proc.stdout).strip()}")
     return Path(build_dir) / "firmware.elf"
 
 
@@ -97,11 +100,13 @@ def stage_model(export_dir: Path, name: str, out: Path, fs_hz: int = 1000, cutof
     """A MODEL_DIR for the example: the export's C files plus the rendered fg_features.h/.c."""
     manifest = read_manifest(export_dir, name)
     out.mkdir(parents=True, exist_ok=True)
-    for f in (f"{name}.h", f"{name}.c", "fg_runtime.h", "fg_segment.h"):
+    for f in (f"{name}.h", f"{name}.c", "fg_runtime.h", "fg_segment.h", "fg_sha512.h", f"{name}_trust.h",
+              f"{name}_trust.c", "monocypher.c", "monocypher.h"):
         if (Path(export_dir) / f).is_file():
             shutil.copy2(Path(export_dir) / f, out / f)
     render_features(DeviceFeatureConfig.from_manifest(manifest, fs_hz, cutoff_hz), name, out,
-                    TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]))
+                    TorqueEnvelope.from_manifest(manifest, fs_hz), int(manifest["output_frac_bits"]),
+                    manifest.get("walk", "table"))
     return out
 
 
@@ -114,6 +119,23 @@ class QemuTrace:
     torque_nm: np.ndarray
     stats: dict[str, int]
     exit_code: int
+
+
+def run_replay(elf: Path, work: Path, n: int, reports: tuple[str, ...], what: str,
+               timeout_s: float = 120.0) -> QemuTrace:
+    """Run a replay firmware on qemu and read its trace of ``n`` steps (``fg_replay.bin``); the files
+    ``reports`` must be written too (VerificationError naming ``what`` otherwise)."""
+    for f in ("fg_replay.bin", *reports):
+        (work / f).unlink(missing_ok=True)
+    code = run_qemu(elf, work, timeout_s)
+    if code != 0 or not all((work / f).is_file() for f in ("fg_replay.bin", *reports)):
+        raise VerificationError(f"the {what} exited with code {code}")
+    words = np.fromfile(work / "fg_replay.bin", dtype="<i4")
+    if words.size != 3 * n + N_STATS:
+        raise VerificationError(f"qemu trace has {words.size} words, expected {3 * n + N_STATS}")
+    t = words[: 3 * n].reshape(n, 3)
+    return QemuTrace(t[:, 0].copy(), t[:, 1].copy(), t[:, 2].copy(),
+                     dict(zip(STAT_NAMES, (int(v) for v in words[3 * n:]))), code)
 
 
 def qemu_replay(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str,
@@ -139,6 +161,112 @@ def qemu_replay(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     return QemuTrace(trace[:, 0].copy(), trace[:, 1].copy(), trace[:, 2].copy(), stats, code)
 
 
+FAULTS = {1: "HardFault (escalated undefined instruction)", 2: "MemManage (store into the stack guard)",
+          3: "BusFault (load from an unmapped address)", 4: "UsageFault (undefined instruction)",
+          5: "UsageFault (divide by zero)", 6: "unused interrupt (IRQ 0 pended)", 7: "NMI (the clock security system's path)",
+          8: "stack overflow (recursion into the guard)", 9: "hung loop (the watchdog's NMI)",
+          10: "store into the RAM model tables (MPU read-only)", 11: "bit flip in the RAM model tables (CRC)",
+          12: "bit flip in the flash model tables (CRC)"}
+# the exception (or FG_FAULT_SW_CRC, 0x100) that must catch it
+FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4, 11: 0x100, 12: 0x100}
+
+
+@dataclass(frozen=True)
+class FaultRun:
+    """One injected fault on qemu (``fg_board_replay.c`` with ``-DFG_REPLAY_FAULT``): what the motor did."""
+
+    kind: int
+    step: int  # the control step the fault was injected at
+    to_safe_us: float  # from the injection to fg_board_motor_disable (SysTick counts, 40 ns each)
+    reset_cause: int  # what the next boot saw (FG_RESET_*: 3 = the fault path's record)
+    steps_after: int  # control steps run after the reset
+    motor_enables: int  # fg_board_motor_enable calls after the reset
+    nonzero_torques: int  # nonzero commands written after the reset
+    first_torque: tuple[int, int]  # (step, N·m Q) of the first nonzero command after the reset (0, 0: none)
+    record: dict[str, int]  # fg_fault_record after the reset
+    exit_code: int
+
+
+RECORD_FIELDS = ("magic", "count", "kind", "cfsr", "hfsr", "mmfar", "bfar", "pc", "lr", "nmi", "detail", "check")
+
+
+def qemu_fault(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, kind: int,
+               step: int = 100, after: int = 300, resume: int | None = None, timeout_s: float = 120.0) -> FaultRun:
+    """Inject fault ``kind`` (:data:`FAULTS`) at control step ``step`` of the example firmware replaying ``raw``
+    on qemu; after the fault path's reset, run ``after`` steps (``resume``: the user asks to resume torque
+    from that step of the second boot) and report what the motor did."""
+    work = Path(work)
+    model_dir = stage_model(Path(export_dir), name, work / "model")
+    data = write_replay_data(raw, work / "fg_replay_data.c")
+    extra = {"REPLAY_FAULT": int(kind), "REPLAY_FAULT_STEP": int(step), "REPLAY_AFTER": int(after)}
+    if resume is not None:
+        extra["REPLAY_RESUME"] = int(resume)
+    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=data.resolve(), MASS_G=int(mass_g), **extra)
+    out = work / "fg_fault.bin"
+    out.unlink(missing_ok=True)
+    code = run_qemu(elf, work, timeout_s)
+    if code != 0 or not out.is_file():
+        raise VerificationError(f"the fault-injection firmware (fault {kind}) exited with code {code}")
+    w = [int(v) for v in np.fromfile(out, dtype="<u4")]
+    first = w[10] - (1 << 32) if w[10] >= 1 << 31 else w[10]
+    return FaultRun(w[1], w[2], w[3] * SYSTICK_NS / 1000.0, w[5], w[6], w[7], w[8], (w[9], first),
+                    dict(zip(RECORD_FIELDS, w[16:28])), code)
+
+
+@dataclass(frozen=True)
+class ClinicRun:
+    """The firmware with the clinic's update path (``CLINIC=1``) on qemu: its trace and what the path did."""
+
+    trace: QemuTrace
+    late: int  # ticks that ended with the next one already pending
+    tick_max_counts: int  # longest tick, SysTick counts (25 MHz) from its firing to its end
+    period_counts: int
+    boot_to_torque_ns: int  # qemu virtual time from main's first statement to the first torque written
+    status: dict[str, int]  # fg_update_status_t
+    ab: dict[str, int]  # boot kind, active slot, trial, security floor
+    delivered: int  # stream bytes the UART delivered
+    events: list[tuple[int, str]]  # (control steps when fg_update_poll returned it, event)
+
+
+CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame")
+
+
+def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision,
+                      rate: tuple[int, int] = (1152, 100)) -> Path:
+    """C file with the byte stream the board's UART receives (``fg_stream_bytes``) from control step ``start`` at
+    ``rate`` = (num, den) bytes per step (115 200 Bd 8N1: 1152 / 100 per millisecond), and ``unit``'s provisioning
+    record (``fg_fwc_provision``, alone in the section ``.fg_provision``: the emulated board's stand-in for the
+    part's provisioning area, docs/trust.md)."""
+    arr = np.frombuffer(bytes(data), dtype=np.uint8)
+    text = ("/* the byte stream of the clinic's update (generated by forestgen.firmware.qemu) */\n#include <stdint.h>\n"
+            f"const uint32_t fg_stream_n = {arr.size}u, fg_stream_start = {int(start)}u, fg_stream_num = {int(rate[0])}u, "
+            f"fg_stream_den = {int(rate[1])}u;\n" + _c_array("uint8_t", "fg_stream_bytes", arr)
+            + "__attribute__((section(\".fg_provision\"), used)) "
+            + _c_array("uint8_t", "fg_fwc_provision", np.frombuffer(unit.record(), dtype=np.uint8)))
+    path = Path(path)
+    path.write_text(text)
+    return path
+
+
+def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, data: bytes,
+                start: int, unit: Provision, timeout_s: float = 120.0) -> ClinicRun:
+    """The example firmware built with ``CLINIC=1`` for the unit ``unit`` (its provisioning record) replaying ``raw``
+    while its UART receives ``data`` (the bytes of :func:`forestgen.update.transport.stream`) from step ``start``,
+    on qemu."""
+    work = Path(work)
+    model_dir = stage_model(Path(export_dir), name, work / "model")
+    replay = write_replay_data(raw, work / "fg_replay_data.c")
+    stream = write_stream_data(data, start, work / "fg_stream_data.c", unit)
+    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g), CLINIC=1,
+                        STREAM_DATA=stream.resolve())
+    trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
+    w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
+    status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
+    ab = dict(zip(("boot", "active_slot", "trial", "security_floor"), w[11:15]))
+    events = [(v >> 8, CLINIC_EVENTS[v & 0xFF]) for v in w[24 : 24 + w[16]]]
+    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events)
+
+
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,
                  timeout_s: float = 120.0) -> np.ndarray:
     """``NAME_predict`` on every row of ``Xq``, run on qemu (predict-only image)."""
@@ -146,14 +274,12 @@ def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path |
     work.mkdir(parents=True, exist_ok=True)
     export_dir = Path(export_dir)
     data = write_rows_data(Xq, work / "fg_rows_data.c")
-    memory = MemoryConfig(flash_origin=0x0, flash_size=4 << 20, ram_origin=0x20000000, ram_size=4 << 20,
-                          stack_size=8192)
     fw = firmware_dir()
-    img = build_image([export_dir / f"{name}.c", fw / "mains" / "fg_predict_replay_main.c", fw / "fg_semihost.c", data],
-                      work / "build", memory=memory, include_dirs=[export_dir], name=f"{name}_predict",
-                      defines={"FG_BOARD_MPS2_AN386": "", "FG_MODEL_HEADER": f'"{name}.h"',
-                               "FG_MODEL_PREDICT": f"{name}_predict",
-                               "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES"})
+    img = build_board_image(QEMU_BOARD, [export_dir / f"{name}.c", fw / "mains" / "fg_predict_replay_main.c",
+                                         fw / "fg_semihost.c", data],
+                            work / "build", board_sources=False, include_dirs=[export_dir], name=f"{name}_predict",
+                            defines={"FG_MODEL_HEADER": f'"{name}.h"', "FG_MODEL_PREDICT": f"{name}_predict",
+                                     "FG_MODEL_N_FEATURES": f"{name.upper()}_N_FEATURES"})
     out = work / "fg_predict.bin"
     out.unlink(missing_ok=True)
     code = run_qemu(img.elf, work, timeout_s)

@@ -58,7 +58,16 @@
 extern "C" {
 #endif
 
-#define FG_RUNTIME_VERSION 2u
+/* The runtime's version: every exported NAME.h refuses to compile against another (#error). */
+#define FG_RUNTIME_VERSION 3u
+
+/* Storage of the model tables an export places in RAM (--place ram): one section, which the firmware's
+ * linker script puts first in RAM and the MPU makes read-only after the start-up copy (fg_fault.c). */
+#if defined(__GNUC__) || defined(__clang__)
+#define FG_MODEL_RAM __attribute__((section(".fg_model_ram")))
+#else
+#define FG_MODEL_RAM
+#endif
 
 #define FG_NODE_R_SHIFT 20u
 #define FG_NODE_R_MAX 4095u
@@ -142,7 +151,8 @@ typedef int32_t fg_status_t;
 #define FG_ERR_REVOKED ((fg_status_t)26) /* signed with (or carrying a segment of) a revoked key */
 #define FG_ERR_KEYSET ((fg_status_t)27) /* key rotation refused: bad new key, unknown key to revoke, or no free key slot */
 #define FG_ERR_PROVISION ((fg_status_t)28) /* no valid provisioning record (device id, board key) */
-#define FG_STATUS_COUNT 29u
+#define FG_ERR_RANGE ((fg_status_t)29) /* an argument outside its range (a conversion's den or Q format) */
+#define FG_STATUS_COUNT 30u
 
 /* Name of a status code ("OK", "ERR_CRC", ...; "ERR_UNKNOWN" for any other value). */
 static inline const char *fg_status_str(fg_status_t st)
@@ -151,7 +161,8 @@ static inline const char *fg_status_str(fg_status_t st)
         "OK", "ERR_NULL", "ERR_LENGTH", "ERR_MAGIC", "ERR_VERSION", "ERR_ABI", "ERR_CRC", "ERR_SIGNATURE",
         "ERR_ROOT", "ERR_CHILD", "ERR_FEATURE", "ERR_DEPTH", "ERR_LEAF", "ERR_OVERFLOW", "ERR_BUDGET",
         "ERR_WEIGHT", "ERR_SELFTEST", "ERR_FLASH", "ERR_STATE", "ERR_KEY", "ERR_BASE", "ERR_ROLLBACK",
-        "ERR_UNSIGNED", "ERR_BANK", "ERR_DEVICE", "ERR_RELEASE", "ERR_REVOKED", "ERR_KEYSET", "ERR_PROVISION"
+        "ERR_UNSIGNED", "ERR_BANK", "ERR_DEVICE", "ERR_RELEASE", "ERR_REVOKED", "ERR_KEYSET", "ERR_PROVISION",
+        "ERR_RANGE"
     };
     return (st >= 0 && (uint32_t)st < FG_STATUS_COUNT) ? names[(uint32_t)st] : "ERR_UNKNOWN";
 }
@@ -248,6 +259,10 @@ static inline int32_t fg_pair_tree(const uint32_t *nodes, uint32_t r, const uint
  * r3 = xb, returns the leaf sum in r0; r4-r11 saved). tests/target/test_target.py checks it == predict_q in
  * the emulator; -DFG_PORTABLE_WALK builds the portable C instead. */
 #define FG_ASM_ARG __attribute__((unused)) /* read from r0-r3 by the asm */
+/* Stack the naked M4 walks push themselves (-fstack-usage reports 0 for a naked function; a static stack
+ * analysis must add these: forestgen.target.stack reads them from the code and the tests check both). */
+#define FG_PAIR_SUM_M4_STACK_BYTES 56u /* push {r4-r11, lr}, sub sp, #20 */
+#define FG_HEAP_SUM_M4_STACK_BYTES 56u
 #if defined(FG_PAIR_SUM_M4)
 __attribute__((naked, unused)) static int32_t fg_pair_sum_m4(FG_ASM_ARG const uint32_t *nodes,
                                                             FG_ASM_ARG const uint32_t *roots,
@@ -575,6 +590,81 @@ static inline int32_t fg_forest_predict(const fg_segment_t *segs, uint32_t n_seg
     return fg_output_round(acc, total_weight);
 }
 
+/* Continue a CRC-32: start with crc = 0; nibble table (64 bytes of flash). */
+static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n)
+{
+    static const uint32_t tab[16] = {0x00000000u, 0x1DB71064u, 0x3B6E20C8u, 0x26D930ACu,
+                                     0x76DC4190u, 0x6B6B51F4u, 0x4DB26158u, 0x5005713Cu,
+                                     0xEDB88320u, 0xF00F9344u, 0xD6D6A3E8u, 0xCB61B38Cu,
+                                     0x9B64C2B0u, 0x86D3D2D4u, 0xA00AE278u, 0xBDBDF21Cu};
+    uint32_t i;
+    crc = ~crc;
+    for (i = 0u; i < n; ++i) {
+        crc ^= p[i];
+        crc = (crc >> 4) ^ tab[crc & 0xFu];
+        crc = (crc >> 4) ^ tab[crc & 0xFu];
+    }
+    return ~crc;
+}
+
+/* CRC-32 of a forest's constants - every segment's nodes, roots and (heap) leaves in order, the bytes as
+ * they are stored (little-endian on the Cortex-M and on x86) - in slices of at most `budget` bytes per call,
+ * so that a device can check its model in the background (IEC 60730 class B: invariable memory). Start
+ * with a zeroed fg_tables_crc_t; a call returns 1 when it ended a pass (the CRC of the whole forest in
+ * s->last, the next call starts again), else 0. NAME_TABLES_CRC32 of the export is the value to expect. */
+typedef struct {
+    uint32_t seg;  /* segment being read */
+    uint32_t part; /* 0 nodes, 1 roots, 2 leaves */
+    uint32_t off;  /* bytes of that part read */
+    uint32_t crc;  /* of the pass so far */
+    uint32_t last; /* of the last complete pass */
+} fg_tables_crc_t;
+
+static inline uint32_t fg_tables_crc_step(fg_tables_crc_t *s, const fg_segment_t *segs, uint32_t n_segs,
+                                          uint32_t budget)
+{
+    uint32_t left = budget, ended = 0u;
+    if (n_segs == 0u) {
+        s->last = 0u;
+        return 1u;
+    }
+    while (left > 0u && ended == 0u) {
+        const fg_segment_t *g = &segs[s->seg];
+        const uint8_t *p = (const uint8_t *)(const void *)g->nodes;
+        uint32_t bytes = 4u * g->n_nodes, n;
+        if (s->part == 1u) {
+            p = (const uint8_t *)(const void *)g->roots;
+            bytes = 4u * ((g->layout == FG_LAYOUT_HEAP) ? ((uint32_t)g->n_trees - g->n_heap) : (uint32_t)g->n_trees);
+        } else if (s->part == 2u) {
+            p = (const uint8_t *)(const void *)g->leaves;
+            bytes = (g->layout == FG_LAYOUT_HEAP) ? (2u * ((uint32_t)g->n_heap << g->heap_depth)) : 0u;
+        } else {
+            /* the nodes */
+        }
+        n = (bytes - s->off < left) ? (bytes - s->off) : left;
+        if (n > 0u && p != NULL) {
+            s->crc = fg_crc32_update(s->crc, &p[s->off], n);
+        }
+        s->off += n;
+        left -= n;
+        if (s->off >= bytes) {
+            s->off = 0u;
+            s->part += 1u;
+            if (s->part > 2u) {
+                s->part = 0u;
+                s->seg += 1u;
+                if (s->seg >= n_segs) {
+                    s->seg = 0u;
+                    s->last = s->crc;
+                    s->crc = 0u;
+                    ended = 1u;
+                }
+            }
+        }
+    }
+    return ended;
+}
+
 /* The int16 input for the physical value v / den in Q(15-f).f (den 1..65535, frac_bits 0..15; else 0):
  * round(v * 2^f / den) exactly, ties to even (as FixedPointForest.quantize_inputs), saturated to
  * [-32768, 32767]. Integer only: |v| <= (2^31 - 1) >> f keeps v * 2^f in int32; a larger |v| gives
@@ -603,6 +693,34 @@ static inline int16_t fg_q16_from_scaled(int32_t v, uint32_t den, uint32_t frac_
         }
     }
     return (int16_t)q;
+}
+
+/* fg_q16_from_scaled with a status: FG_OK and *out = the value; FG_ERR_OVERFLOW and *out = the saturated
+ * value (-32768 or 32767) when v / den is outside the Q format's range; FG_ERR_RANGE and *out = 0 when den is
+ * outside 1..65535 or frac_bits > 15; FG_ERR_NULL when out is NULL. */
+static inline fg_status_t fg_q16_from_scaled_status(int32_t v, uint32_t den, uint32_t frac_bits, int16_t *out)
+{
+    fg_status_t st = FG_OK;
+    if (out == NULL) {
+        st = FG_ERR_NULL;
+    } else if ((den == 0u) || (den > 65535u) || (frac_bits > 15u)) {
+        *out = 0;
+        st = FG_ERR_RANGE;
+    } else {
+        const int16_t q = fg_q16_from_scaled(v, den, frac_bits);
+        *out = q;
+        if ((q == INT16_MAX) || (q == INT16_MIN)) {
+            /* at an extreme: saturated when v * 2^f / den rounds (half to even) outside [-32768, 32767],
+             * i.e. it is >= 32767.5 or < -32768.5 (diff = v * 2^f - q * den, exact in int64) */
+            const uint32_t uscale = (uint32_t)1u << frac_bits;
+            const int64_t scale = (int64_t)uscale;
+            const int64_t diff = ((int64_t)v * scale) - ((int64_t)q * (int64_t)den);
+            if (((q == INT16_MAX) && (2 * diff >= (int64_t)den)) || ((q == INT16_MIN) && (-2 * diff > (int64_t)den))) {
+                st = FG_ERR_OVERFLOW;
+            }
+        }
+    }
+    return st;
 }
 
 #ifdef __cplusplus

@@ -298,22 +298,7 @@ static inline uint32_t fg__bytes_zero(const uint8_t *a, uint32_t n)
 
 /* ---------------------------------------------------------------- CRC-32 (IEEE 802.3, as zlib) */
 
-/* Continue a CRC-32: start with crc = 0; nibble table (64 bytes of flash). */
-static inline uint32_t fg_crc32_update(uint32_t crc, const uint8_t *p, uint32_t n)
-{
-    static const uint32_t tab[16] = {0x00000000u, 0x1DB71064u, 0x3B6E20C8u, 0x26D930ACu,
-                                     0x76DC4190u, 0x6B6B51F4u, 0x4DB26158u, 0x5005713Cu,
-                                     0xEDB88320u, 0xF00F9344u, 0xD6D6A3E8u, 0xCB61B38Cu,
-                                     0x9B64C2B0u, 0x86D3D2D4u, 0xA00AE278u, 0xBDBDF21Cu};
-    uint32_t i;
-    crc = ~crc;
-    for (i = 0u; i < n; ++i) {
-        crc ^= p[i];
-        crc = (crc >> 4) ^ tab[crc & 0xFu];
-        crc = (crc >> 4) ^ tab[crc & 0xFu];
-    }
-    return ~crc;
-}
+/* CRC-32: fg_crc32_update (fg_runtime.h). */
 
 /* ---------------------------------------------------------------- Ed25519 (RFC 8032, strict) */
 
@@ -426,6 +411,9 @@ static inline fg_status_t fg_keyset_find(const fg_abi_t *abi, const uint8_t id[8
 }
 
 /* ---------------------------------------------------------------- device-local MAC (sig_kind 2) */
+/* -DFG_NO_DEVICE_MAC: a loader that accepts only the clinic's Ed25519 blobs - sig_kind 2 is FG_ERR_KEY and
+ * BLAKE2b is not linked (docs/blob-format.md "Footprint"; the personalising task needs the MAC). */
+#if !defined(FG_NO_DEVICE_MAC)
 
 /* Key id of a local key: the first 8 bytes of BLAKE2b-512 keyed with it over "fgkeyid1" (names the
  * key without revealing it). */
@@ -466,6 +454,7 @@ static inline void fg_blob_local_seal(uint8_t *blob, uint32_t len, const uint8_t
         blob[len - FG_BLOB_CRC_SIZE + i] = (uint8_t)(crc >> (8u * i));
     }
 }
+#endif /* FG_NO_DEVICE_MAC */
 
 /* ---------------------------------------------------------------- provisioning record */
 
@@ -612,6 +601,9 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
         return FG_ERR_LENGTH;
     }
     if (h->sig_kind == FG_BLOB_SIG_LOCAL) {
+#if defined(FG_NO_DEVICE_MAC)
+        return FG_ERR_KEY; /* this loader takes no device-sealed blob */
+#else
         uint8_t id[FG_BLOB_KEY_ID_SIZE];
         const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
         if (abi->local_key == NULL) {
@@ -626,6 +618,7 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
             st = fg_keyset_find(abi, blob + FG_BLOB_OFF_ORIGIN_KEY_ID, &key); /* a carried clinic segment */
         }
         return st;
+#endif
     }
     st = fg_keyset_find(abi, blob + FG_BLOB_OFF_KEY_ID, &key);
     if (st == FG_OK) {
