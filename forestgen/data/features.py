@@ -5,13 +5,16 @@ Per cycle (details and rationale in ``docs/features.md``):
 1. resample each 101-point channel linearly to ``n_samples`` points over the cycle; the real sample
    period is ``dt = duration_s / (n_samples - 1)``;
 2. low-pass the angles with a Butterworth filter (``cutoff_hz``, ``filter_order``) at
-   ``fs = 1 / dt``: zero-phase ``filtfilt`` by default, or causal ``lfilter`` started in steady
-   state at the first sample (``causal=True``);
-3. angular velocities are the time derivative of the filtered angles in **deg/s** (central
-   differences for zero-phase, backward differences for causal);
+   ``fs = 1 / dt``: causal ``lfilter`` started in steady state at the first sample (the default,
+   what the device runs), or zero-phase ``filtfilt`` (``causal=False``, the study's offline path);
+3. angular velocities are the time derivative of the filtered angles in **deg/s** (backward
+   differences for causal, central differences for zero-phase);
 4. the target is ``ankle_torque`` (N·m/kg, plantar-flexion positive), resampled the same way and
    **not** filtered (it is the quantity to reproduce, already low-passed at 10 Hz by the source);
-5. anthropometric features (``height`` m, ``mass`` kg, ``leg_length`` m) are constant per cycle.
+5. anthropometric features (``height`` m, ``mass`` kg, ``leg_length`` m) are constant per cycle;
+6. ``gait_phase`` (0 .. 1) is the causal gait phase a device computes from the shank velocity
+   (:mod:`forestgen.data.phase`), in a periodic walk and always from the causal filter (it is a
+   device quantity, also in zero-phase mode).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from scipy import signal
 
 from ..core.errors import DataError
 from .gait import CYCLE_POINTS, GaitCycle
+from .phase import cycle_phase
 
 TARGET = "ankle_torque"
 MIN_SAMPLES = 10  # per cycle; fewer cannot resolve a gait cycle (the study uses 200)
@@ -34,11 +38,12 @@ _ANGLE_SOURCES = {"hip": "hip", "knee": "knee", "ankle": "ankle", "thigh": "thig
 ANGLE_FEATURES: dict[str, str] = {f"{k}_angle": ch for k, ch in _ANGLE_SOURCES.items()}
 VELOCITY_FEATURES: dict[str, str] = {f"{k}_velocity": ch for k, ch in _ANGLE_SOURCES.items()}
 ANTHROPOMETRIC_FEATURES: dict[str, str] = {"height": "height_m", "mass": "mass_kg", "leg_length": "leg_length_m"}
+PHASE_FEATURE, PHASE_CHANNEL = "gait_phase", "shank"  # the causal gait phase, from the shank velocity
 
 FEATURE_UNITS: dict[str, str] = {
     **{name: "deg" for name in ANGLE_FEATURES},
     **{name: "deg/s" for name in VELOCITY_FEATURES},
-    "height": "m", "mass": "kg", "leg_length": "m",
+    "height": "m", "mass": "kg", "leg_length": "m", PHASE_FEATURE: "1",
 }
 
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
@@ -57,7 +62,13 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
                          "shank_velocity"),
     # shank IMU only (angle + rate): the least instrumentation
     "shank2": ("shank_angle", "shank_velocity"),
+    # thigh4 and the causal gait phase (time since the detected heel strike / previous stride)
+    "thigh4_phase": ("thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity", PHASE_FEATURE),
 }
+
+
+#: The feature set of the main job, the protocol, the bench and fitbench (docs/protocol.md, "Primary analysis").
+DEFAULT_FEATURE_SET = "thigh4"
 
 
 @dataclass(frozen=True)
@@ -68,7 +79,7 @@ class FeatureConfig:
     n_samples: int = 200
     cutoff_hz: float = 6.0
     filter_order: int = 2
-    causal: bool = False
+    causal: bool = True
 
     def __post_init__(self) -> None:
         if self.feature_set not in FEATURE_SETS:
@@ -162,6 +173,9 @@ def cycle_features(cycle: GaitCycle, config: FeatureConfig) -> tuple[np.ndarray,
             columns.append(angle(ANGLE_FEATURES[name], name))
         elif name in VELOCITY_FEATURES:
             columns.append(derivative(angle(VELOCITY_FEATURES[name], name), dt, config.causal))
+        elif name == PHASE_FEATURE:
+            shank = resample_cycle(_channel(cycle, PHASE_CHANNEL, name), config.n_samples)
+            columns.append(cycle_phase(shank, dt, *butter_coefficients(1.0 / dt, config)))
         else:
             columns.append(np.full(config.n_samples, float(getattr(cycle, ANTHROPOMETRIC_FEATURES[name]))))
     y = resample_cycle(_channel(cycle, TARGET, "target"), config.n_samples)

@@ -46,7 +46,7 @@ def test_feature_sets_are_known_and_have_units():
     assert FEATURE_SETS["thigh4"] == ("thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity")
     assert len(FEATURE_SETS["study9"]) == 9
     for names in FEATURE_SETS.values():
-        assert all(FEATURE_UNITS[n] in ("deg", "deg/s", "m", "kg") for n in names)
+        assert all(FEATURE_UNITS[n] in ("deg", "deg/s", "m", "kg", "1") for n in names)
     assert FeatureConfig("study9").units[-3:] == ("m", "kg", "m")
 
 
@@ -78,7 +78,7 @@ def test_causal_filter_depends_only_on_the_past():
     x = np.cumsum(rng.standard_normal(200))
     future = x.copy()
     future[121:] += rng.standard_normal(79) * 10
-    causal, zero_phase = FeatureConfig(causal=True), FeatureConfig()
+    causal, zero_phase = FeatureConfig(causal=True), FeatureConfig(causal=False)
     a, b = filter_signal(x, 200.0, causal), filter_signal(future, 200.0, causal)
     np.testing.assert_array_equal(a[:121], b[:121])
     assert not np.allclose(a[121:], b[121:])
@@ -109,7 +109,7 @@ def test_zero_phase_has_no_lag_but_causal_does():
         core = slice(100, 300)
         return lags[np.argmax([np.dot(x[core], np.roll(y, -k)[core]) for k in lags])]
 
-    assert lag(filter_signal(x, fs, FeatureConfig())) == 0
+    assert lag(filter_signal(x, fs, FeatureConfig(causal=False))) == 0
     assert lag(filter_signal(x, fs, FeatureConfig(causal=True))) > 0
 
 
