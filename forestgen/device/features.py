@@ -10,7 +10,13 @@
 * started in steady state at the first sample (velocities 0 there), like ``lfilter`` with zi;
 * angle feature = ``sat16(round_half_up(y / 2^(21 - f)))``; velocity feature (deg/s) =
   ``sat16(round_half_up((y - y_prev) · fs / 2^(21 - f)))``, ``f`` = the model's input frac bits;
-  sat16 clamps to [-32768, 32767]: out-of-range values saturate, nothing overflows.
+  sat16 clamps to [-32768, 32767]: out-of-range values saturate, nothing overflows;
+* ``gait_phase`` (docs/features.md, :mod:`forestgen.data.phase`): the heel-strike detector on the
+  shank channel's velocity ``v = (y - y_prev) · fs`` (Q21 deg/s, int64): armed when ``v > 150·2^21``,
+  fires at the first tick with ``v <= 0``; ``elapsed`` (ticks since the last accepted firing, this one
+  included, saturated at ``max + 1``) and ``stride`` (uint32) follow :func:`forestgen.data.phase.phase_counts`
+  with the stride bounds in ticks at ``fs``; the feature is
+  ``sat16(min(floor((elapsed · 2^f + floor(stride / 2)) / stride), 2^f))``, 1.0 before a heel strike.
 """
 
 from __future__ import annotations
@@ -24,7 +30,8 @@ import numpy as np
 from scipy import signal
 
 from ..core.errors import DataError
-from ..data.features import ANGLE_FEATURES, VELOCITY_FEATURES
+from ..data.features import ANGLE_FEATURES, PHASE_CHANNEL, PHASE_FEATURE, VELOCITY_FEATURES
+from ..data.phase import HS_ARM_DEG_S, HS_FIRE_DEG_S, causal_phase, detector_fires, phase_counts, stride_ticks
 
 SENSOR_FRAC_BITS = 6  # raw angles: Q9.6 deg in int16
 STATE_FRAC_BITS = 21  # filter state: Q10.21 deg in int32
@@ -40,8 +47,10 @@ def _kind_channel(name: str) -> tuple[str, str]:
         return "angle", ANGLE_FEATURES[name]
     if name in VELOCITY_FEATURES:
         return "velocity", VELOCITY_FEATURES[name]
-    raise DataError(f"feature {name!r} is not an angle or angular velocity; the device pipeline computes only "
-                    f"<segment>_angle and <segment>_velocity features")
+    if name == PHASE_FEATURE:
+        return "phase", PHASE_CHANNEL
+    raise DataError(f"feature {name!r} is not an angle, an angular velocity or the gait phase; the device pipeline "
+                    f"computes only <segment>_angle, <segment>_velocity and {PHASE_FEATURE} features")
 
 
 @dataclass(frozen=True)
@@ -137,11 +146,23 @@ class DeviceFeatureConfig:
 
     @property
     def feature_plan(self) -> tuple[tuple[str, int, int], ...]:
-        """Per feature: (kind, channel index, right shift 21 - f)."""
+        """Per feature: (kind, channel index, right shift 21 - f; for the phase: f itself)."""
         chans = self.channels
-        return tuple((kind, chans.index(ch), STATE_FRAC_BITS - int(f))
+        return tuple((kind, chans.index(ch), int(f) if kind == "phase" else STATE_FRAC_BITS - int(f))
                      for (kind, ch), f in ((_kind_channel(n), f) for n, f in zip(self.feature_names,
                                                                                  self.input_frac_bits)))
+
+    @property
+    def phase(self) -> dict[str, int] | None:
+        """The gait-phase detector in the state's units (Q21 deg/s thresholds, stride bounds in ticks) and
+        its channel, or None when no feature is the phase."""
+        plan = [p for p in self.feature_plan if p[0] == "phase"]
+        if not plan:
+            return None
+        lo, hi, nominal = stride_ticks(self.fs_hz)
+        return {"channel": plan[0][1], "arm": int(round(HS_ARM_DEG_S * 2**STATE_FRAC_BITS)),
+                "fire": int(round(HS_FIRE_DEG_S * 2**STATE_FRAC_BITS)), "min_ticks": lo, "max_ticks": hi,
+                "nominal_ticks": nominal, "div32": ((hi + 1) << 15) + (hi >> 1) < 2**32}
 
 
 def quantize_sensors(angles_deg: np.ndarray) -> np.ndarray:
@@ -195,9 +216,22 @@ def device_features(config: DeviceFeatureConfig, raw: np.ndarray) -> np.ndarray:
     dy = np.diff(y, axis=0, prepend=y[:1])
     out = np.empty((y.shape[0], len(config.feature_names)), dtype=np.int16)
     for j, (kind, ch, shift) in enumerate(config.feature_plan):
+        if kind == "phase":
+            out[:, j] = _phase_q(config, dy[:, ch] * int(config.fs_hz), shift)
+            continue
         v = y[:, ch] if kind == "angle" else dy[:, ch] * int(config.fs_hz)
         out[:, j] = _sat16(_round_shift(v, shift))
     return out
+
+
+def _phase_q(config: DeviceFeatureConfig, velocity_q21: np.ndarray, frac_bits: int) -> np.ndarray:
+    """The gait-phase feature (int16, ``frac_bits``) of a Q21 deg/s shank-velocity stream (the module doc)."""
+    ph = config.phase
+    assert ph is not None
+    fires = detector_fires(velocity_q21, ph["arm"], ph["fire"])
+    elapsed, stride = phase_counts(fires, ph["min_ticks"], ph["max_ticks"], ph["nominal_ticks"])
+    q = ((elapsed << frac_bits) + (stride >> 1)) // stride
+    return _sat16(np.minimum(q, 1 << frac_bits))
 
 
 def float_features(config: DeviceFeatureConfig, angles_deg: np.ndarray) -> np.ndarray:
@@ -208,7 +242,8 @@ def float_features(config: DeviceFeatureConfig, angles_deg: np.ndarray) -> np.nd
     filt = np.column_stack([signal.lfilter(b, a, angles[:, i], zi=zi * angles[0, i])[0]
                             for i in range(angles.shape[1])])
     vel = np.diff(filt, axis=0, prepend=filt[:1]) * config.fs_hz
-    cols = [filt[:, ch] if kind == "angle" else vel[:, ch] for kind, ch, _ in config.feature_plan]
+    cols = [filt[:, ch] if kind == "angle" else causal_phase(vel[:, ch], config.fs_hz) if kind == "phase"
+            else vel[:, ch] for kind, ch, _ in config.feature_plan]
     return np.column_stack(cols)
 
 
@@ -225,7 +260,7 @@ def template_context(config: DeviceFeatureConfig) -> dict[str, Any]:
         "channels": config.channels, "features": [
             {"name": n, "kind": k, "channel": ch, "shift": s, "frac_bits": int(f)}
             for n, (k, ch, s), f in zip(config.feature_names, config.feature_plan, config.input_frac_bits)],
-        "a1": c.a1, "a2": c.a2, "gain": c.gain,
+        "a1": c.a1, "a2": c.a2, "gain": c.gain, "phase": config.phase,
         "sensor_frac_bits": SENSOR_FRAC_BITS, "state_frac_bits": STATE_FRAC_BITS,
         "coef_frac_bits": COEF_FRAC_BITS, "gain_frac_bits": GAIN_FRAC_BITS,
         "float_b": c.float_b, "float_a": c.float_a,
