@@ -76,19 +76,29 @@ def normative_torque(
 
     Cycles of ``exclude_subjects`` are left out (e.g. the user being evaluated). If no cycle is in
     the window, the window is doubled until some are, with a warning."""
+    chosen, window = normative_cycles(reference, speed_m_s, window_m_s, n_samples, exclude_subjects)
+    if window != window_m_s:
+        warnings.warn(f"no reference cycle within ±{window_m_s} m/s of {speed_m_s} m/s; "
+                      f"window widened to ±{window:g} m/s ({len(chosen)} cycles)", stacklevel=2)
+    curves = np.stack([resample_cycle(c.channels[TARGET], n_samples) for c in chosen])
+    torque = np.median(curves, axis=0)
+    torque.flags.writeable = False
+    return NormativeTarget(torque=torque, n_cycles=len(chosen), window_used=window)
+
+
+def normative_cycles(
+    reference: Sequence[GaitCycle],
+    speed_m_s: float,
+    window_m_s: float = 0.1,
+    n_samples: int = 200,
+    exclude_subjects: Sequence[str] = (),
+) -> tuple[list[GaitCycle], float]:
+    """The ``reference`` cycles :func:`normative_torque` takes the median of, and its window (m/s)."""
     excluded = set([exclude_subjects] if isinstance(exclude_subjects, str) else exclude_subjects)
     cycles = [c for c in reference if c.subject not in excluded]
     _check_inputs(cycles, speed_m_s, window_m_s, n_samples)
-    speeds = np.array([c.speed_m_s for c in cycles])
     window, _ = window_for(cycles, speed_m_s, window_m_s)
-    chosen = np.flatnonzero(np.abs(speeds - speed_m_s) <= window)
-    if window != window_m_s:
-        warnings.warn(f"no reference cycle within ±{window_m_s} m/s of {speed_m_s} m/s; "
-                      f"window widened to ±{window:g} m/s ({chosen.size} cycles)", stacklevel=2)
-    curves = np.stack([resample_cycle(cycles[i].channels[TARGET], n_samples) for i in chosen])
-    torque = np.median(curves, axis=0)
-    torque.flags.writeable = False
-    return NormativeTarget(torque=torque, n_cycles=int(chosen.size), window_used=window)
+    return [c for c in cycles if abs(c.speed_m_s - speed_m_s) <= window], window
 
 
 def band_normative(
