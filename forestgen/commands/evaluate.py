@@ -6,13 +6,17 @@ import argparse
 from pathlib import Path
 
 from ..core import options
+from ..data.features import DEFAULT_FEATURE_SET
 
 HELP = "run the study's evaluation protocol (leave-one-subject-out, updates per policy) on the bundled real data"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("results/protocol"), help="output folder (default: results/protocol)")
-    p.add_argument("--feature-set", default="study4", help="feature set (see forestgen ablation; default: study4)")
+    p.add_argument("--feature-set", default=DEFAULT_FEATURE_SET,
+                   help=f"feature set (see forestgen ablation; default: {DEFAULT_FEATURE_SET}, the main job's)")
+    p.add_argument("--zero-phase", action="store_true",
+                   help="the study's zero-phase features (a labelled replication; the device computes causal ones)")
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all 18)")
     p.add_argument("--policies", nargs="*", default=None, metavar="NAME=SPEC",
                    help="policies to compare as name=spec (default: the built-in set, see forestgen.study.protocol.DEFAULT_POLICIES)")
@@ -22,6 +26,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--update-max-depth", type=options.update_depth, default=10)
     p.add_argument("--no-normative", action="store_true", help="skip the amputee (normative target) variant")
     p.add_argument("--no-cross-speed", action="store_true", help="skip the cross-speed design")
+    p.add_argument("--no-baselines", action="store_true",
+                   help="skip the side-by-side block (baselines, the other feature sets' forests, the primary family)")
+    p.add_argument("--compare-feature-sets", nargs="*", default=None, metavar="SET",
+                   help="base forests beside the protocol's own in the side-by-side block (default: thigh4_phase thigh4)")
     p.add_argument("--jobs", type=options.n_jobs, default=2, help="parallel processes (default 2)")
     p.add_argument("--quiet", action="store_true")
 
@@ -53,7 +61,9 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
 
     check_output_dir(args.out)
     policies = parse_policies(args.policies)
-    fcfg = FeatureConfig(feature_set=args.feature_set)
+    fcfg = FeatureConfig(feature_set=args.feature_set, causal=not args.zero_phase)
+    for fs in args.compare_feature_sets or ():
+        FeatureConfig(feature_set=fs)  # an unknown set fails here, before any work
     data = build_dataset(load_cycles(), fcfg)
     kwargs = dict(
         n_estimators=args.n_estimators,
@@ -63,8 +73,11 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
         subjects=tuple(args.subjects) if args.subjects else None,
         normative=not args.no_normative,
         cross_speed=not args.no_cross_speed,
+        baselines=not args.no_baselines,
         n_jobs=args.jobs,
     )
+    if args.compare_feature_sets is not None:
+        kwargs["compare_feature_sets"] = tuple(args.compare_feature_sets)
     if policies:
         kwargs["policies"] = policies
     config = ProtocolConfig(**kwargs)

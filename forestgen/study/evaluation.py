@@ -4,7 +4,8 @@ Per stride (:func:`stride_metrics`): R², RMSE, the error of the peak plantar-fl
 timing, and the error of the positive ankle work. Across subjects: a percentile CI that resamples
 subjects (:func:`subject_bootstrap_ci`, :func:`paired_subject_bootstrap`), the Wilcoxon signed-rank test
 of paired per-subject values that counts only the subjects that contributed a difference
-(:func:`wilcoxon_paired`), and Holm's step-down adjustment (:func:`holm`).
+(:func:`wilcoxon_paired`), both side by side for a paired contrast (:func:`paired_contrast`), and Holm's
+step-down adjustment (:func:`holm`). :func:`per_subject` reduces per-stride rows to one value per subject.
 
 Signs: torque in N·m/kg, plantar flexion positive; the ankle angle in degrees, dorsiflexion positive
 (the bundled data's convention), so the plantar-flexion velocity is ``-d(ankle)/dt``.
@@ -106,6 +107,31 @@ def wilcoxon_paired(after: Mapping[Any, float], before: Mapping[Any, float]) -> 
             "median_diff": float(np.median(d))}
 
 
+def per_subject(rows: Sequence[Mapping[str, Any]], key: str, statistic: Callable = np.median,
+                transform: Callable = lambda v: v) -> dict[Any, float]:
+    """One value per subject: ``statistic`` of ``transform(row[key])`` over the subject's rows (its
+    strides), rows whose value is None or not finite left out; subjects sorted."""
+    acc: dict[Any, list[float]] = {}
+    for r in rows:
+        v = r.get(key)
+        if v is not None and np.isfinite(v):
+            acc.setdefault(r["subject"], []).append(float(transform(v)))
+    return {s: float(statistic(v)) for s, v in sorted(acc.items())}
+
+
+def paired_contrast(a: Mapping[Any, float], b: Mapping[Any, float], n_boot: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """``a − b`` paired by subject: the median of the per-subject differences with its subject-bootstrap
+    CI (``ci``), and the Wilcoxon test of :func:`wilcoxon_paired` (``p`` None when fewer than 2
+    subjects differ); ``n`` counts the subjects that contributed a difference, ``n_paired`` all pairs."""
+    common = sorted(set(a) & set(b))
+    d = {s: a[s] - b[s] for s in common}
+    est, lo, hi = subject_bootstrap_ci(list(d.values()), n_boot=n_boot, seed=seed)
+    w = wilcoxon_paired({s: a[s] for s in common}, {s: b[s] for s in common})
+    nonzero = int(sum(1 for v in d.values() if np.isfinite(v) and v != 0))
+    return {"median_diff": est, "ci": [lo, hi], "p": None if w is None else w["p"], "n": nonzero,
+            "n_paired": len(common), "statistic": None if w is None else w["statistic"]}
+
+
 def holm(pvalues: Sequence[float]) -> list[float]:
     """Holm–Bonferroni adjusted p-values (step-down, monotone, capped at 1), in input order."""
     m = len(pvalues)
@@ -117,4 +143,5 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     return out
 
 
-__all__ = ["stride_metrics", "subject_bootstrap_ci", "paired_subject_bootstrap", "wilcoxon_paired", "holm"]
+__all__ = ["stride_metrics", "subject_bootstrap_ci", "paired_subject_bootstrap", "wilcoxon_paired", "per_subject",
+           "paired_contrast", "holm"]

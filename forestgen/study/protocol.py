@@ -14,8 +14,14 @@ the study's 8, so the protocol is (see docs/protocol.md for the deviations):
   subjects' cycles within ±0.1 m/s), the inputs the subject's own kinematics; scored against the
   subject's measured torque and against the normative target.
 * **Comparators**: the base model, and a pure individual forest fit on the stream cycles only.
+* **Side by side** (docs/protocol.md, "Primary analysis"): on every cycle of the test subject, the
+  baselines of :mod:`forestgen.study.baselines` (fitted on the training subjects) and the base forests
+  of ``compare_feature_sets``, beside the protocol's own base and hybrids; the pre-specified primary
+  family of contrasts with subject-bootstrap CIs and Holm over that family only.
 
-Each evaluation records R², RMSE, the update decisions, trees, nodes, fit and predict times.
+Each evaluation records R², RMSE, the peak plantar-flexion torque error and its timing, the positive
+work error, the update decisions, trees, nodes, fit and predict times. Every other test of the
+summary is exploratory: its CI beside the raw p, no correction, identical models tested once.
 """
 
 from __future__ import annotations
@@ -23,22 +29,22 @@ from __future__ import annotations
 import copy
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.stats import wilcoxon
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.metrics import mean_squared_error
 
 from ..core.errors import DataError
 from ..core.metrics import r2_score
 from ..core.progress import Progress
-from ..data.features import Dataset
+from ..data.features import Dataset, FeatureConfig, build_dataset
 from ..data.normative import normative_torque, speed_band, window_for
 from ..forest.hybrid import HybridForestRegressor
 from ..forest.policies import policy_from_spec
-from .evaluation import holm
+from .baselines import BASELINES, Stride, baseline_predictions, make_stride
+from .evaluation import holm, paired_contrast, per_subject, stride_metrics, subject_bootstrap_ci
 
 #: The policies the main job compares, by name -> policy spec (see forestgen.forest.policies).
 DEFAULT_POLICIES: dict[str, str] = {
@@ -75,6 +81,9 @@ class ProtocolConfig:
     normative: bool = True  # also run the amputee (normative-target) variant
     cross_speed: bool = True
     remaining: bool = True  # the study's literal design (scores on a shrinking set of cycles)
+    baselines: bool = True  # the side-by-side block: baselines and the compare_feature_sets' forests
+    compare_feature_sets: tuple[str, ...] = ("thigh4_phase", "thigh4")  # base forests beside the protocol's own
+    n_boot: int = 2000  # subject-bootstrap resamples of every CI
     n_jobs: int = 2
     random_state: int = 0
 
@@ -99,6 +108,9 @@ class Evaluation:
     r2_vs_normative: float | None = None
     direction: str | None = None  # cross-speed: 'C4→C5' (adapt on C4, score on C5)
     r2_speed_aware: float | None = None  # predict with the base + the segments of the cycle's speed band
+    peak_error: float | None = None  # N·m/kg, predicted − measured peak plantar-flexion torque
+    peak_timing_error_pct: float | None = None  # % of the stride, predicted − measured
+    positive_work_error: float | None = None  # J/kg, predicted − measured positive ankle work
 
 
 def make_base(config, X: np.ndarray, y: np.ndarray, policy: str | None = None, n_jobs: int = 1) -> HybridForestRegressor:
@@ -116,6 +128,19 @@ def make_base(config, X: np.ndarray, y: np.ndarray, policy: str | None = None, n
 
 def _score(y: np.ndarray, p: np.ndarray) -> tuple[float, float]:
     return float(r2_score(y, p)), float(np.sqrt(mean_squared_error(y, p)))
+
+
+#: The per-stride scores of the summaries: name -> how a stride's value enters (absolute errors).
+STRIDE_SCORES = {"r2": None, "rmse": None, "peak_error": abs, "peak_timing_error_pct": abs, "positive_work_error": abs}
+
+
+def stride_scores(stride: Stride | None, y: np.ndarray, p: np.ndarray) -> dict[str, float]:
+    """R², RMSE and (with the cycle's ``stride``) the peak, timing and positive-work errors of ``p``."""
+    if stride is None:
+        r2, rmse = _score(y, p)
+        return {"r2": r2, "rmse": rmse}
+    m = stride_metrics(y, p, stride.ankle, stride.dt_s)
+    return {k: m[k] for k in STRIDE_SCORES}
 
 
 def _timed_predict(model, X: np.ndarray) -> tuple[np.ndarray, float]:
@@ -172,17 +197,17 @@ def _run_stream(
     for k in range(len(stream) + 1):
         if k > 0:
             report = model.adapt(*stream[k - 1])
-        for label, X, y, y_norm, *band in evals[k:] if remaining else evals:
+        for item in evals[k:] if remaining else evals:
+            label, X, y, y_norm, band, stride = (*item, None, None)[:6]
             p, dt = _timed_predict(model, X)
-            r2, rmse = _score(y, p)
-            r2_band = _score(y, model.predict(X, band=band[0]))[0] if band else None
+            scores = stride_scores(stride, y, p)
+            r2_band = _score(y, model.predict(X, band=band))[0] if band is not None else None
             out.append(
                 Evaluation(
                     **meta,
                     iteration=k,
                     eval_cycle=label,
-                    r2=r2,
-                    rmse=rmse,
+                    **scores,
                     updated=bool(report.updated) if report is not None else False,
                     n_trees=int(model.n_trees_),
                     n_nodes=int(model.n_nodes_),
@@ -207,6 +232,8 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     ids = _subject_cycle_ids(data, subject)
     cyc = {cid: data.cycle(cid) for cid in ids}
     band = {cid: speed_band(data.cycles[cid].duration_s) for cid in ids}  # from the stride time
+    strides = {cid: make_stride(data.cycles[cid], data.config) for cid in ids}
+    primary = primary_policy(config.policies)
     evals: list[Evaluation] = []
     individual: list[dict] = []
     seq = 0
@@ -215,7 +242,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
         Xh, yh = cyc[held]
         for order in rotations(stream_ids):
             stream = [(*cyc[c], band[c]) for c in order]
-            ev = [(_cycle_label(data, held), Xh, yh, None, band[held])]
+            ev = [(_cycle_label(data, held), Xh, yh, None, band[held], strides[held])]
             for name, spec in config.policies.items():
                 evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="held-out", policy=name, sequence=seq))
             seq += 1
@@ -223,14 +250,13 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
         ind = RandomForestRegressor(
             n_estimators=config.update_n_estimators, max_depth=config.update_max_depth, random_state=config.random_state, n_jobs=1
         ).fit(np.vstack([cyc[c][0] for c in stream_ids]), np.concatenate([cyc[c][1] for c in stream_ids]))
-        r2, rmse = _score(yh, ind.predict(Xh))
-        individual.append(dict(subject=subject, eval_cycle=_cycle_label(data, held), r2=r2, rmse=rmse))
+        individual.append(dict(subject=subject, eval_cycle=_cycle_label(data, held),
+                               **stride_scores(strides[held], yh, ind.predict(Xh))))
         if config.normative:
             norm_stream = [_normative_target(data, c, train_subjects) for c in stream_ids]
             y_norm_h = _normative_target(data, held, train_subjects)[1]
-            ev = [(_cycle_label(data, held), Xh, yh, y_norm_h)]
-            spec = config.policies.get("always (ζ=1.0)", next(iter(config.policies.values())))
-            evals += _run_stream(base, spec, norm_stream, ev, dict(subject=subject, design="normative", policy="normative targets", sequence=seq))
+            ev = [(_cycle_label(data, held), Xh, yh, y_norm_h, None, strides[held])]
+            evals += _run_stream(base, config.policies[primary], norm_stream, ev, dict(subject=subject, design="normative", policy="normative targets", sequence=seq))
             seq += 1
     by_speed: dict[str, list[int]] = {}
     for cid in ids:
@@ -238,7 +264,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
     # the study's own design: every rotation of all cycles, state k scored on the cycles not yet shown
     if config.remaining:
         for order in rotations(ids):
-            ev = [(_cycle_label(data, c), *cyc[c], None) for c in order]
+            ev = [(_cycle_label(data, c), *cyc[c], None, None, strides[c]) for c in order]
             stream = [cyc[c] for c in order[:-1]]
             for name, spec in config.policies.items():
                 evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="remaining", policy=name, sequence=seq),
@@ -250,7 +276,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
             others = [c for c in same if c != cid]
             if not others:
                 continue
-            ev = [(_cycle_label(data, c), *cyc[c], None) for c in others]
+            ev = [(_cycle_label(data, c), *cyc[c], None, None, strides[c]) for c in others]
             for name, spec in config.policies.items():
                 evals += _run_stream(base, spec, [cyc[cid]], ev, dict(subject=subject, design="same-speed", policy=name, sequence=seq))
             seq += 1
@@ -259,7 +285,7 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
             others = [c for c in ids if data.cycles[c].condition != cond]
             if not others:
                 continue
-            ev = [(_cycle_label(data, c), *cyc[c], None, band[c]) for c in others]
+            ev = [(_cycle_label(data, c), *cyc[c], None, band[c], strides[c]) for c in others]
             direction = f"{cond}→{'+'.join(sorted({data.cycles[c].condition for c in others}))}"
             for order in rotations(adapt_ids):
                 stream = [(*cyc[c], band[c]) for c in order]
@@ -267,7 +293,46 @@ def evaluate_subject(data: Dataset, subject: str, config: ProtocolConfig) -> dic
                     evals += _run_stream(base, spec, stream, ev, dict(subject=subject, design="cross-speed", policy=name,
                                                                       sequence=seq, direction=direction))
                 seq += 1
-    return dict(subject=subject, base_fit_s=base_fit_s, evaluations=[asdict(e) for e in evals], individual=individual)
+    side = _side_by_side(data, subject, ids, base, config) if config.baselines else []
+    return dict(subject=subject, base_fit_s=base_fit_s, evaluations=[asdict(e) for e in evals], individual=individual,
+                side_by_side=side)
+
+
+def primary_policy(policies: Mapping[str, str]) -> str:
+    """The policy of the primary analysis: the one that always updates (spec ``threshold:1.0``), else the first."""
+    return next((name for name, spec in policies.items() if spec.replace(" ", "") == "threshold:1.0"), next(iter(policies)))
+
+
+def _side_by_side(data: Dataset, subject: str, ids: Sequence[int], base: HybridForestRegressor,
+                  config: ProtocolConfig) -> list[dict]:
+    """Per cycle of ``subject``: the scores of every baseline (fitted on the other subjects), of the
+    protocol's base and of a base forest per ``config.compare_feature_sets`` (the same shape and seed)."""
+    train = data.groups != subject
+    all_strides = [make_stride(c, data.config) for c in data.cycles]
+    test = [all_strides[cid] for cid in ids]
+    rows: list[dict] = []
+
+    def add(model: str, preds: Sequence[np.ndarray | None]) -> None:
+        for cid, st, p in zip(ids, test, preds):
+            if p is not None:
+                rows.append(dict(subject=subject, eval_cycle=_cycle_label(data, cid), model=model,
+                                 **stride_scores(st, st.torque, p)))
+
+    for name, preds in baseline_predictions(test, [s for s in all_strides if s.cycle.subject != subject]).items():
+        add(name, preds)
+    add(forest_name(data.config.feature_set), [base.predict(data.cycle(cid)[0]) for cid in ids])
+    for fs in config.compare_feature_sets:
+        if fs == data.config.feature_set:
+            continue
+        other = build_dataset(data.cycles, replace(data.config, feature_set=fs))
+        model = make_base(config, other.X[train], other.y[train])
+        add(forest_name(fs), [model.predict(other.cycle(cid)[0]) for cid in ids])
+    return rows
+
+
+def forest_name(feature_set: str) -> str:
+    """The side-by-side name of the base forest on ``feature_set``."""
+    return f"forest {feature_set}"
 
 
 def widened_windows(data: Dataset, subjects: Sequence[str], window_m_s: float = 0.1) -> dict:
@@ -313,35 +378,20 @@ def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progr
     results.sort(key=lambda r: r["subject"])
     evaluations = [e for r in results for e in r["evaluations"]]
     individual = [i for r in results for i in r["individual"]]
+    side = [row for r in results for row in r["side_by_side"]]
     return dict(
-        config=dict(asdict(config), policies=dict(config.policies), feature_set=data.config.feature_set),
+        config=dict(asdict(config), policies=dict(config.policies), feature_set=data.config.feature_set,
+                    causal=bool(data.config.causal)),
         subjects=subjects,
         elapsed_s=time.perf_counter() - t0,
         base_fit_s=[r["base_fit_s"] for r in results],
         evaluations=evaluations,
         individual=individual,
-        summary=summarize(evaluations, individual),
+        side_by_side=side,
+        summary=summarize(evaluations, individual, side, primary_policy(config.policies), data.config.feature_set,
+                          config.n_boot),
         normative_windows=widened_windows(data, subjects) if config.normative else None,
     )
-
-
-def _per_subject_mean(rows: list[dict], key: str = "r2") -> dict[str, float]:
-    acc: dict[str, list[float]] = {}
-    for r in rows:
-        acc.setdefault(r["subject"], []).append(r[key])
-    return {s: float(np.mean(v)) for s, v in sorted(acc.items())}
-
-
-def _paired(after: dict[str, float], before: dict[str, float]) -> dict | None:
-    """Wilcoxon signed-rank of per-subject means (None with < 2 subjects or no difference)."""
-    common = sorted(set(after) & set(before))
-    a = np.array([before[s] for s in common])
-    b = np.array([after[s] for s in common])
-    if len(common) < 2 or not np.any(a != b):
-        return None
-    stat = wilcoxon(b, a)
-    return dict(statistic=float(stat.statistic), p=float(stat.pvalue), n_subjects=len(common),
-                median_diff=float(np.median(b - a)))
 
 
 def design_key(e: dict) -> str:
@@ -349,31 +399,162 @@ def design_key(e: dict) -> str:
     return e["design"] if not e.get("direction") else f"{e['design']} {e['direction']}"
 
 
-def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
-    """Per design, policy and iteration: mean/median R² and RMSE, sizes, times, and Wilcoxon
-    signed-rank tests on per-subject mean R² (k vs k−1, k vs the base k = 0, speed-aware vs plain
-    prediction, and the pure individual model vs each policy's final hybrid on the held-out design), all Holm-corrected
-    together (``p_holm``; ``tests`` counts them)."""
+#: Designs whose scored cycles change with k: described, never tested across iterations.
+UNPAIRED_DESIGNS = ("remaining",)
+
+
+def _subject_values(rows: Sequence[dict], key: str = "r2") -> dict[str, float]:
+    """Per subject, the median over its rows (strides, orders) of a score (absolute for errors)."""
+    return per_subject(rows, key, transform=STRIDE_SCORES.get(key) or (lambda v: v))
+
+
+class _Tests:
+    """The exploratory tests of a summary: a paired contrast with its CI, made once per pair of models
+    (a pair whose per-subject values are identical to one already tested refers to it)."""
+
+    def __init__(self, n_boot: int) -> None:
+        self.n_boot = n_boot
+        self.seen: dict[tuple, str] = {}
+
+    def __call__(self, after: dict[str, float], before: dict[str, float], label: str) -> dict | None:
+        common = sorted(set(after) & set(before))
+        if len(common) < 2:
+            return None
+        key = tuple((s, round(after[s], 12), round(before[s], 12)) for s in common)
+        if key in self.seen:
+            return {"same_as": self.seen[key]}
+        self.seen[key] = label
+        return dict(paired_contrast(after, before, self.n_boot), label=label, family="exploratory")
+
+
+def _stride_summary(rows: Sequence[dict], n_boot: int) -> dict:
+    """Per-stride scores of a set of rows: per-cycle mean/median R², and for every score the median
+    over subjects of the per-subject medians with its subject-bootstrap CI."""
+    out: dict = dict(n=len(rows), n_subjects=len({r["subject"] for r in rows}),
+                     r2_mean=float(np.mean([r["r2"] for r in rows])), r2_median=float(np.median([r["r2"] for r in rows])),
+                     rmse_mean=float(np.mean([r["rmse"] for r in rows])))
+    for key in STRIDE_SCORES:
+        vals = _subject_values(rows, key)
+        if vals:
+            est, lo, hi = subject_bootstrap_ci(list(vals.values()), n_boot=n_boot)
+            out[f"{key}_subject"] = [est, lo, hi]
+    return out
+
+
+def _mean_per_cycle(rows: Sequence[dict]) -> list[dict]:
+    """One row per (subject, cycle): the mean over its rows (orders) of every score."""
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["subject"], r["eval_cycle"]), []).append(r)
+    out = []
+    for (subject, cycle), rs in sorted(groups.items()):
+        row = dict(subject=subject, eval_cycle=cycle)
+        for key, tf in STRIDE_SCORES.items():
+            vals = [(tf or (lambda v: v))(r[key]) for r in rs if r.get(key) is not None]
+            if vals:
+                row[key] = float(np.mean(vals))
+        out.append(row)
+    return out
+
+
+#: The pre-specified primary family (docs/protocol.md, "Primary analysis"): (id, A, B), A − B.
+PHASE_FOREST, PLAIN_FOREST = forest_name("thigh4_phase"), forest_name("thigh4")
+PRIMARY_FAMILY = (
+    ("P1", PHASE_FOREST, "oracle template"),
+    ("P2", PHASE_FOREST, "causal template"),
+    ("P3", PHASE_FOREST, "individual template"),
+    ("P4", PHASE_FOREST, "impedance law"),
+    ("P5", PHASE_FOREST, PLAIN_FOREST),
+    ("P6", "same-speed hybrid", "base"),
+    ("P7", "held-out hybrid", "base"),
+    ("P8", "amputee hybrid", "base"),
+)
+CAUSAL_BASELINE_CONTRASTS = ("P2", "P3", "P4")
+ORACLE_MARGIN = 0.01  # the phase forest's per-cycle median R² over the oracle template's (decision rule)
+
+
+def side_by_side(side: Sequence[dict], evaluations: Sequence[dict], primary: str, feature_set: str,
+                 n_boot: int = 2000) -> dict:
+    """The side-by-side table (every baseline, forest and hybrid on the same held-out strides), the
+    primary family with Holm over it, and the decision rule's outcome."""
+    models: dict[str, list[dict]] = {}
+    for r in side:
+        models.setdefault(r["model"], []).append(r)
+    last = {d: max((e["iteration"] for e in evaluations if e["design"] == d), default=0) for d in ("held-out", "normative")}
+    hybrids = {
+        "same-speed hybrid": [e for e in evaluations if e["design"] == "same-speed" and e["policy"] == primary
+                              and e["iteration"] == 1],
+        "held-out hybrid": [e for e in evaluations if e["design"] == "held-out" and e["policy"] == primary
+                            and e["iteration"] == last["held-out"]],
+        "amputee hybrid": [e for e in evaluations if e["design"] == "normative" and e["iteration"] == last["normative"]],
+    }
+    for name, rows in hybrids.items():
+        if rows:
+            models[name] = _mean_per_cycle(rows)
+    base = forest_name(feature_set)
+    order = [*BASELINES, *sorted(m for m in models if m.startswith("forest ")), *hybrids]
+    table = {m: _stride_summary(models[m], n_boot) for m in order if m in models}
+    if base in table:
+        table[base]["protocol_base"] = True
+    family = []
+    for cid, a, b in PRIMARY_FAMILY:
+        b = base if b == "base" else b
+        if a in models and b in models:
+            c = paired_contrast(_subject_values(models[a]), _subject_values(models[b]), n_boot)
+            family.append(dict(c, id=cid, a=a, b=b))
+        else:
+            family.append(dict(id=cid, a=a, b=b, missing=[m for m in (a, b) if m not in models]))
+    tested = [f for f in family if f.get("p") is not None]
+    for f, adj in zip(tested, holm([f["p"] for f in tested])):
+        f["p_holm"] = adj
+    return dict(models=table, primary=family, n_primary_tests=len(tested), decision=_decision(table, family),
+                primary_policy=primary, protocol_base=base)
+
+
+def _decision(table: dict, family: Sequence[dict]) -> dict:
+    """Docs/protocol.md's decision rule: does the phase forest become the main job's default?"""
+    by_id = {f["id"]: f for f in family}
+    failed = []
+    for cid in CAUSAL_BASELINE_CONTRASTS:
+        f = by_id[cid]
+        if f.get("p_holm") is None:
+            failed.append(f"{cid} not computed")
+        elif not (f["ci"][0] > 0 and f["p_holm"] < 0.05):
+            failed.append(f"{cid} ({f['a']} − {f['b']}): CI [{f['ci'][0]:+.4f}, {f['ci'][1]:+.4f}], Holm p {f['p_holm']:.3g}")
+    phase, oracle = table.get(PHASE_FOREST), table.get("oracle template")
+    margin = None if phase is None or oracle is None else phase["r2_median"] - oracle["r2_median"]
+    if margin is None:
+        failed.append("per-cycle median R² margin not computed")
+    elif margin < ORACLE_MARGIN:
+        failed.append(f"per-cycle median R² {phase['r2_median']:.4f} is {margin:+.4f} over the oracle template's "
+                      f"{oracle['r2_median']:.4f} (needs {ORACLE_MARGIN:+.2f})")
+    return dict(phase_forest_wins=not failed, failed=failed, oracle_margin=margin)
+
+
+def summarize(evaluations: list[dict], individual: list[dict], side: Sequence[dict] = (), primary: str | None = None,
+              feature_set: str = "", n_boot: int = 2000) -> dict:
+    """Per design, policy and iteration: per-stride scores (per-cycle mean/median R², per-subject medians
+    with subject-bootstrap CIs), sizes, times; exploratory paired contrasts of per-subject median R²
+    (k vs k−1, k vs the base k = 0, speed-aware vs plain prediction, the pure individual model vs each
+    policy's final hybrid on the held-out design), each with its CI, identical models tested once, the
+    designs of ``UNPAIRED_DESIGNS`` not tested; with ``side``, the side-by-side block and the primary family."""
     out: dict = {"designs": {}}
     groups: dict[tuple[str, str], list[dict]] = {}
     for e in evaluations:
         groups.setdefault((design_key(e), e["policy"]), []).append(e)
     order = {d: i for i, d in enumerate(DESIGNS)}
-    tests: list[dict] = []
+    test = _Tests(n_boot)
     for (design, policy), rows in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0].split()[0], 99), kv[0])):
+        paired = design.split()[0] not in UNPAIRED_DESIGNS
         its = sorted({r["iteration"] for r in rows})
         per_it = []
-        prev_subject_means = base_subject_means = None
+        prev = base_vals = None
         for k in its:
             rk = [r for r in rows if r["iteration"] == k]
-            subj = _per_subject_mean(rk)
+            subj = _subject_values(rk)
             entry = dict(
                 iteration=k,
-                n=len(rk),
-                r2_mean=float(np.mean([r["r2"] for r in rk])),
-                r2_median=float(np.median([r["r2"] for r in rk])),
-                r2_subject_median=float(np.median(list(subj.values()))),
-                rmse_mean=float(np.mean([r["rmse"] for r in rk])),
+                **_stride_summary(rk, n_boot),
                 update_rate=float(np.mean([r["updated"] for r in rk])) if k > 0 else 0.0,
                 trees_mean=float(np.mean([r["n_trees"] for r in rk])),
                 nodes_mean=float(np.mean([r["n_nodes"] for r in rk])),
@@ -385,38 +566,31 @@ def summarize(evaluations: list[dict], individual: list[dict]) -> dict:
             if rk[0].get("r2_speed_aware") is not None:
                 entry["r2_speed_aware_mean"] = float(np.mean([r["r2_speed_aware"] for r in rk]))
                 entry["r2_speed_aware_median"] = float(np.median([r["r2_speed_aware"] for r in rk]))
-                test = _paired(_per_subject_mean(rk, "r2_speed_aware"), subj) if k > 0 else None
-                if test is not None:  # speed-aware minus plain averaging, same models
-                    entry["wilcoxon_speed_aware"] = test
-                    tests.append(test)
-            for key, ref in (("wilcoxon_vs_prev", prev_subject_means), ("wilcoxon_vs_base", base_subject_means)):
-                test = _paired(subj, ref) if ref is not None and not (key == "wilcoxon_vs_base" and k == 1) else None
-                if test is not None:
-                    entry[key] = test
-                    tests.append(test)
-            prev_subject_means = subj
-            base_subject_means = subj if base_subject_means is None else base_subject_means
+                if k > 0:  # speed-aware minus plain averaging, same models
+                    entry["test_speed_aware"] = test(_subject_values(rk, "r2_speed_aware"), subj,
+                                                     f"{design} {policy} k={k} speed-aware vs plain")
+            if paired:
+                for key, ref in (("test_vs_prev", prev), ("test_vs_base", base_vals if k > 1 else None)):
+                    if ref is not None:
+                        entry[key] = test(subj, ref, f"{design} {policy} k={k} vs k={k - 1 if key == 'test_vs_prev' else 0}")
+            prev = subj
+            base_vals = subj if base_vals is None else base_vals
             per_it.append(entry)
         out["designs"].setdefault(design, {})[policy] = per_it
     if individual:
-        ind_subj = _per_subject_mean(individual)
-        out["individual"] = dict(
-            r2_mean=float(np.mean([i["r2"] for i in individual])),
-            r2_median=float(np.median([i["r2"] for i in individual])),
-            rmse_mean=float(np.mean([i["rmse"] for i in individual])),
-            wilcoxon_vs_hybrid={},
-        )
+        ind_subj = _subject_values(individual)
+        out["individual"] = dict(_stride_summary(individual, n_boot), tests_vs_hybrid={})
         for policy, rows in out["designs"].get("held-out", {}).items():
             final = [e for e in groups[("held-out", policy)] if e["iteration"] == rows[-1]["iteration"]]
-            test = _paired(_per_subject_mean(final), ind_subj)  # hybrid minus individual
-            if test is not None:
-                out["individual"]["wilcoxon_vs_hybrid"][policy] = test
-                tests.append(test)
-    for test, adj in zip(tests, holm([t["p"] for t in tests])):
-        test["p_holm"] = adj
-        test["n_tests"] = len(tests)
-    out["multiple_comparisons"] = dict(method="Holm–Bonferroni", n_tests=len(tests),
-                                       family="every Wilcoxon test of this summary")
+            t = test(_subject_values(final), ind_subj, f"held-out {policy} final hybrid vs individual")
+            if t is not None:  # hybrid minus individual
+                out["individual"]["tests_vs_hybrid"][policy] = t
+    if side:
+        out["side_by_side"] = side_by_side(side, evaluations, primary or "", feature_set, n_boot)
+    out["multiple_comparisons"] = dict(
+        method="Holm–Bonferroni over the primary family only (docs/protocol.md)",
+        n_primary=out.get("side_by_side", {}).get("n_primary_tests", 0),
+        n_exploratory=len(test.seen), exploratory="raw p beside its subject-bootstrap CI, no correction")
     return out
 
 

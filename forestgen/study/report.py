@@ -40,12 +40,21 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def _fmt_p(entry: dict, key: str = "wilcoxon_vs_prev") -> str:
-    """``p (Holm p)`` of one Wilcoxon test of the summary, or empty."""
-    w = entry.get(key)
-    if w is None:
+def _fmt_ci(v: list | None, digits: int = 3) -> str:
+    """``est [lo, hi]`` of a ``[est, lo, hi]`` triple, or empty."""
+    return "" if not v else f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
+
+
+def _fmt_test(t: dict | None, holm_key: str | None = None) -> str:
+    """A paired contrast: ``Δ [CI] p (n)`` (+ Holm p), a reference to the identical test, or empty."""
+    if not t:
         return ""
-    return f"{w['p']:.3g} ({w['p_holm']:.3g})" if "p_holm" in w else f"{w['p']:.3g}"
+    if "same_as" in t:
+        return f"= {t['same_as']}"
+    ci = f"{t['median_diff']:+.3f} [{t['ci'][0]:+.3f}, {t['ci'][1]:+.3f}]"
+    p = "p —" if t.get("p") is None else f"p {t['p']:.3g}"
+    holm = f", Holm {t[holm_key]:.3g}" if holm_key and t.get(holm_key) is not None else ""
+    return f"{ci} {p}{holm} (n {t['n']})"
 
 
 def _design_title(design: str, titles: dict) -> str:
@@ -77,12 +86,17 @@ def protocol_markdown(result: dict) -> str:
         f"{len(result['subjects'])} test subjects (leave-one-subject-out); {result['elapsed_s']:.0f} s.",
         "",
     ]
+    mode = "causal (the device's)" if cfg.get("causal", True) else "zero-phase (the study's offline features: a replication)"
+    lines += [f"Features: {mode}.", ""]
     mc = s.get("multiple_comparisons")
     if mc:
         lines += [
-            f"Statistics: Wilcoxon signed-rank tests on per-subject mean R² (paired by subject), k vs k−1, "
-            f"k vs the base (k = 0), and the pure individual model vs each policy's final hybrid; p-values in "
-            f"parentheses are {mc['method']}-corrected over all {mc['n_tests']} tests of this report.",
+            "Statistics: every score is first reduced to one value per subject (the median over its held-out strides "
+            "and orders); contrasts are paired by subject: median difference of per-subject median R² with its "
+            "subject-bootstrap 95 % CI, two-sided Wilcoxon p, n = subjects whose difference is not zero. "
+            f"{mc['method']}: {mc['n_primary']} tests; the other {mc['n_exploratory']} tests are exploratory "
+            f"({mc['exploratory']}); `= …` marks a test of models identical to an earlier one (not tested again). "
+            "The remaining design's scored cycles change with k: it is described, not tested.",
             "",
             "Speed-aware: the same models predicting with the base plus only the segments fitted in the scored "
             "cycle's speed band (stride time < 1.0 s = fast), beside plain averaging over all segments.",
@@ -91,6 +105,8 @@ def protocol_markdown(result: dict) -> str:
             "not the study's: the study used ζ = 0.99 (row `ζ=0.99`).",
             "",
         ]
+    if s.get("side_by_side"):
+        lines += side_by_side_markdown(s["side_by_side"])
     if s["designs"].get("held-out"):
         lines += _study_side_by_side(s["designs"])
     titles = {
@@ -104,25 +120,27 @@ def protocol_markdown(result: dict) -> str:
         lines += [f"## {_design_title(design, titles)}", ""]
         has_norm = any("r2_vs_normative_mean" in e for rows in per_policy.values() for e in rows)
         has_band = any("r2_speed_aware_mean" in e for rows in per_policy.values() for e in rows)
-        head = ("| policy | k | R² mean | R² median | subj-median R² | RMSE N·m/kg | update rate | trees | nodes | fit ms "
-                "| predict ms/cycle | Wilcoxon p k vs k−1 (Holm) | p k vs 0 (Holm) |")
+        head = ("| policy | k | R² mean | R² median | subject R² [CI] | RMSE N·m/kg | abs. peak err N·m/kg | abs. peak timing err % "
+                "| abs. work err J/kg | update rate | trees | nodes | fit ms | predict ms/cycle | ΔR² k vs k−1 [CI] p | ΔR² k vs 0 [CI] p |")
         if has_norm:
             head += " R² vs normative |"
         if has_band:
-            head += " R² speed-aware mean / median, p vs plain (Holm) |"
+            head += " R² speed-aware mean / median, Δ vs plain [CI] p |"
         lines += [head, "|" + "---|" * (head.count("|") - 1)]
         for policy, rows in per_policy.items():
             for e in rows:
                 row = (
-                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {e['r2_subject_median']:.3f} | "
-                    f"{e['rmse_mean']:.3f} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
-                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_p(e)} | {_fmt_p(e, 'wilcoxon_vs_base')} |"
+                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {_fmt_ci(e.get('r2_subject'))} | "
+                    f"{_sub(e, 'rmse')} | {_sub(e, 'peak_error')} | {_sub(e, 'peak_timing_error_pct', 1)} | "
+                    f"{_sub(e, 'positive_work_error')} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
+                    f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_test(e.get('test_vs_prev'))} | "
+                    f"{_fmt_test(e.get('test_vs_base'))} |"
                 )
                 if has_norm:
                     row += f" {e.get('r2_vs_normative_mean', float('nan')):.3f} |"
                 if has_band:
                     row += (f" {e.get('r2_speed_aware_mean', float('nan')):.3f} / {e.get('r2_speed_aware_median', float('nan')):.3f}"
-                            f" {_fmt_p(e, 'wilcoxon_speed_aware')} |")
+                            f" {_fmt_test(e.get('test_speed_aware'))} |")
                 lines.append(row)
         lines.append("")
         if design == "normative" and result.get("normative_windows"):
@@ -132,16 +150,61 @@ def protocol_markdown(result: dict) -> str:
         lines += [
             "## Pure individual model (100 trees depth 10 on the 3 stream cycles, scored on the held-out cycle)",
             "",
-            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; RMSE {i['rmse_mean']:.3f} N·m/kg.",
+            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; subject R² {_fmt_ci(i.get('r2_subject'))}; "
+            f"RMSE {_fmt_ci(i.get('rmse_subject'))} N·m/kg.",
             "",
         ]
-        if i.get("wilcoxon_vs_hybrid"):
-            lines += ["| hybrid policy (final k, held-out) vs individual | median Δ R² (hybrid − individual) | subjects | p (Holm) |",
-                      "|---|---|---|---|"]
-            for policy, w in i["wilcoxon_vs_hybrid"].items():
-                lines.append(f"| {policy} | {w['median_diff']:+.3f} | {w['n_subjects']} | {_fmt_p({'w': w}, 'w')} |")
+        if i.get("tests_vs_hybrid"):
+            lines += ["| hybrid policy (final k, held-out) vs individual | ΔR² hybrid − individual [CI] p (exploratory) |",
+                      "|---|---|"]
+            for policy, t in i["tests_vs_hybrid"].items():
+                lines.append(f"| {policy} | {_fmt_test(t)} |")
             lines.append("")
     return "\n".join(lines) + "\n"
+
+
+def _sub(e: dict, key: str, digits: int = 3) -> str:
+    """The per-subject median of a score (without its CI: the side-by-side table carries those)."""
+    v = e.get(f"{key}_subject")
+    return "" if not v else f"{v[0]:.{digits}f}"
+
+
+def side_by_side_markdown(side: dict) -> list[str]:
+    """The side-by-side table, the primary family and the decision rule's outcome."""
+    base = side["protocol_base"]
+    lines = [
+        "## Side by side on the same held-out strides (baselines, forests, hybrids)",
+        "",
+        "Every model scored on each test subject's 4 cycles (docs/protocol.md, \"Primary analysis\"): per-cycle median R², "
+        "then per subject the median over its strides and across subjects the median with its subject-bootstrap 95 % CI. "
+        f"`{base}` is the protocol's base; the hybrids use the policy `{side['primary_policy']}`.",
+        "",
+        "| model | strides (subjects) | R² per-cycle median | R² [CI] | RMSE N·m/kg [CI] | abs. peak PF torque err N·m/kg [CI] "
+        "| abs. peak timing err % [CI] | abs. positive work err J/kg [CI] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, m in side["models"].items():
+        label = f"{name} (protocol base)" if m.get("protocol_base") else name
+        lines.append(f"| {label} | {m['n']} ({m['n_subjects']}) | {m['r2_median']:.3f} | {_fmt_ci(m.get('r2_subject'))} | "
+                     f"{_fmt_ci(m.get('rmse_subject'))} | {_fmt_ci(m.get('peak_error_subject'))} | "
+                     f"{_fmt_ci(m.get('peak_timing_error_pct_subject'), 1)} | {_fmt_ci(m.get('positive_work_error_subject'))} |")
+    lines += ["", "### Primary family (pre-specified, Holm over these tests only)", "",
+              "| # | contrast (per-subject median R², A − B) | median Δ [95 % CI] | n (paired) | Wilcoxon p | Holm p |",
+              "|---|---|---|---|---|---|"]
+    for f in side["primary"]:
+        if "missing" in f:
+            lines.append(f"| {f['id']} | {f['a']} − {f['b']} | not run ({', '.join(f['missing'])} missing) | | | |")
+            continue
+        p = "—" if f.get("p") is None else f"{f['p']:.3g}"
+        holm = "—" if f.get("p_holm") is None else f"{f['p_holm']:.3g}"
+        lines.append(f"| {f['id']} | {f['a']} − {f['b']} | {f['median_diff']:+.4f} [{f['ci'][0]:+.4f}, {f['ci'][1]:+.4f}] | "
+                     f"{f['n']} ({f['n_paired']}) | {p} | {holm} |")
+    d = side["decision"]
+    lines += ["", ("**Decision rule met**: the phase forest beats every causal baseline (CI above 0, Holm p < 0.05) and the "
+                   f"oracle template by {d['oracle_margin']:+.4f} per-cycle median R²." if d["phase_forest_wins"] else
+                   "**Decision rule not met** (the phase forest does not become the default): " + "; ".join(d["failed"]) + "."),
+              ""]
+    return lines
 
 
 def _study_side_by_side(designs: dict) -> list[str]:

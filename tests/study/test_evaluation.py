@@ -5,7 +5,9 @@ import pytest
 
 from forestgen.study.evaluation import (
     holm,
+    paired_contrast,
     paired_subject_bootstrap,
+    per_subject,
     stride_metrics,
     subject_bootstrap_ci,
     wilcoxon_paired,
@@ -89,3 +91,27 @@ def test_paired_bootstrap_resamples_subjects_with_their_streams():
     assert one == paired_subject_bootstrap(noisy, ref, groups, 200, seed=1) != paired_subject_bootstrap(noisy, ref, groups, 200, seed=2)
     with pytest.raises(ValueError, match="pair up"):
         paired_subject_bootstrap(a, a[:-1], np.repeat([1, 2], 20))
+
+
+def test_per_subject_median_of_its_strides_with_transform_and_gaps():
+    rows = [dict(subject="b", v=-3.0), dict(subject="a", v=1.0), dict(subject="a", v=5.0), dict(subject="a", v=2.0),
+            dict(subject="b", v=None), dict(subject="c", v=float("nan"))]
+    assert per_subject(rows, "v") == {"a": 2.0, "b": -3.0}
+    assert per_subject(rows, "v", transform=abs) == {"a": 2.0, "b": 3.0}
+    assert per_subject(rows, "v", statistic=np.mean) == {"a": pytest.approx(8 / 3), "b": -3.0}
+
+
+def test_paired_contrast_is_the_bootstrap_ci_beside_the_wilcoxon_test():
+    rng = np.random.default_rng(3)
+    b = {f"s{i}": float(v) for i, v in enumerate(rng.normal(0.9, 0.05, 12))}
+    a = {s: v + 0.02 + 0.01 * rng.standard_normal() for s, v in b.items()}
+    a["s0"] = b["s0"]  # one subject without a difference: not counted in n
+    c = paired_contrast(a, b, n_boot=500)
+    d = [a[s] - b[s] for s in sorted(b)]
+    assert c["median_diff"] == pytest.approx(np.median(d))
+    assert (c["median_diff"], *c["ci"]) == pytest.approx(subject_bootstrap_ci(d, n_boot=500))
+    w = wilcoxon_paired(a, b)
+    assert c["p"] == w["p"] and c["n"] == 11 == w["n"] and c["n_paired"] == 12
+    assert c["ci"][0] > 0  # a clear gain
+    one = paired_contrast({"x": 1.0, "y": 2.0}, {"x": 1.0, "y": 1.0})
+    assert one["p"] is None and one["n"] == 1  # fewer than 2 subjects differ: no test, the CI still given

@@ -8,6 +8,7 @@ from forestgen.core.errors import DataError
 from forestgen.data.features import FeatureConfig, build_dataset
 from forestgen.data.synthetic import make_synthetic_cycles
 from forestgen.study import report
+from forestgen.study.evaluation import holm
 from forestgen.study.protocol import ProtocolConfig, evaluate_subject, rotations, run_protocol, summarize
 from forestgen.study.report import protocol_markdown, protocol_plots
 
@@ -64,16 +65,17 @@ def test_run_protocol_summary_and_report(data, tmp_path, monkeypatch):
     assert [r["iteration"] for r in rows] == [0, 1, 2, 3]
     k1 = [e["r2"] for e in res["evaluations"] if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)" and e["iteration"] == 1]
     assert rows[1]["r2_mean"] == pytest.approx(np.mean(k1))
-    # the paired test recomputed: per-subject mean R² at k=1 vs k=0, scipy's Wilcoxon signed-rank
-    def subject_means(k):
+    # the paired test recomputed: per-subject median R² at k vs k−1, scipy's Wilcoxon signed-rank
+    def subject_medians(k):
         ev = [e for e in res["evaluations"] if e["design"] == "held-out" and e["policy"] == "always (ζ=1.0)"
               and e["iteration"] == k]
-        return np.array([np.mean([e["r2"] for e in ev if e["subject"] == s]) for s in ("S00", "S01", "S02")])
+        return np.array([np.median([e["r2"] for e in ev if e["subject"] == s]) for s in ("S00", "S01", "S02")])
     for k in (1, 2, 3):
-        expect = wilcoxon(subject_means(k), subject_means(k - 1))
-        got = rows[k]["wilcoxon_vs_prev"]
-        assert got["n_subjects"] == 3 and got["statistic"] == pytest.approx(expect.statistic)
-        assert got["p"] == pytest.approx(expect.pvalue)
+        d = subject_medians(k) - subject_medians(k - 1)
+        got = rows[k]["test_vs_prev"]
+        assert got["n"] == 3 and got["family"] == "exploratory"
+        assert got["p"] == pytest.approx(wilcoxon(d).pvalue) and got["median_diff"] == pytest.approx(np.median(d))
+        assert got["ci"][0] <= got["median_diff"] <= got["ci"][1]
     md = protocol_markdown(res)
     assert "Side by side with the study" in md and "| always (ζ=1.0) | 3 |" in md
     nw = res["normative_windows"]
@@ -131,36 +133,87 @@ def test_evaluate_command_rejects_bad_policy_spec(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
 
 
-def test_statistics_vs_base_vs_individual_holm_and_cross_speed_directions(data):
+def test_statistics_vs_base_vs_individual_and_cross_speed_directions(data):
     cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0"}, subjects=("S00", "S01", "S02"),
-                         normative=False, remaining=False, **SMALL)
+                         normative=False, remaining=False, baselines=False, **SMALL)
     res = run_protocol(data, cfg, progress=False)
     s, ev = res["summary"], res["evaluations"]
     conds = sorted({c.condition for c in data.cycles})
     assert {k for k in s["designs"] if k.startswith("cross-speed")} == {
         f"cross-speed {conds[0]}→{conds[1]}", f"cross-speed {conds[1]}→{conds[0]}"}
 
-    def means(design, k, direction=None):
+    def medians(design, k, direction=None):
         rows = [e for e in ev if e["design"] == design and e["iteration"] == k and e.get("direction") == direction]
-        return np.array([np.mean([e["r2"] for e in rows if e["subject"] == x]) for x in ("S00", "S01", "S02")])
+        return np.array([np.median([e["r2"] for e in rows if e["subject"] == x]) for x in ("S00", "S01", "S02")])
 
     rows = s["designs"]["held-out"]["always (ζ=1.0)"]
     for k in (2, 3):
-        expect = wilcoxon(means("held-out", k), means("held-out", 0))
-        assert rows[k]["wilcoxon_vs_base"]["p"] == pytest.approx(expect.pvalue)
-    assert "wilcoxon_vs_base" not in rows[1]  # k = 1 vs 0 is the k vs k−1 test already
-    ind = np.array([np.mean([i["r2"] for i in res["individual"] if i["subject"] == x]) for x in ("S00", "S01", "S02")])
-    got = s["individual"]["wilcoxon_vs_hybrid"]["always (ζ=1.0)"]
-    assert got["p"] == pytest.approx(wilcoxon(means("held-out", 3), ind).pvalue)
+        expect = wilcoxon(medians("held-out", k), medians("held-out", 0))
+        assert rows[k]["test_vs_base"]["p"] == pytest.approx(expect.pvalue)
+    assert "test_vs_base" not in rows[1]  # k = 1 vs 0 is the k vs k−1 test already
+    ind = np.array([np.median([i["r2"] for i in res["individual"] if i["subject"] == x]) for x in ("S00", "S01", "S02")])
+    got = s["individual"]["tests_vs_hybrid"]["always (ζ=1.0)"]
+    assert got["p"] == pytest.approx(wilcoxon(medians("held-out", 3), ind).pvalue)
+    # no Holm without the primary family: every test here is exploratory, none corrected
     tests = [e[key] for rs in s["designs"].values() for r in rs.values() for e in r
-             for key in ("wilcoxon_vs_prev", "wilcoxon_vs_base", "wilcoxon_speed_aware") if key in e] + [got]
-    n = s["multiple_comparisons"]["n_tests"]
-    assert n == len(tests) > 5
-    assert all(t["p_holm"] >= t["p"] and t["n_tests"] == n for t in tests)
-    assert min(t["p_holm"] for t in tests) == pytest.approx(min(1.0, n * min(t["p"] for t in tests)))
+             for key in ("test_vs_prev", "test_vs_base", "test_speed_aware") if key in e] + [got]
+    assert s["multiple_comparisons"]["n_primary"] == 0
+    assert all(t.get("family") == "exploratory" and "p_holm" not in t for t in tests if "same_as" not in t)
     md = protocol_markdown(res)
-    assert "Holm–Bonferroni-corrected over all" in md and "the study used ζ = 0.99" in md
+    assert "over the primary family only" in md and "the study used ζ = 0.99" in md
     assert f"Cross-speed {conds[0]}→{conds[1]}" in md and "hybrid policy (final k, held-out) vs individual" in md
+
+
+def test_identical_models_are_tested_once_and_the_remaining_design_not_at_all(data):
+    """At k = 1 always-update and drop-oldest K=1 are the same model (one update, nothing to drop):
+    its test is made once, the second refers to it; the remaining design scores other cycles at each
+    k, so it carries no test."""
+    pol = {"always (ζ=1.0)": "threshold:1.0", "drop-oldest K=1": "threshold:1.0,drop-oldest:1"}
+    cfg = ProtocolConfig(policies=pol, subjects=("S00", "S01", "S02"), normative=False, cross_speed=False,
+                         baselines=False, **SMALL)
+    s = run_protocol(data, cfg, progress=False)["summary"]
+    held = s["designs"]["held-out"]
+    assert "p" in held["always (ζ=1.0)"][1]["test_vs_prev"]
+    assert held["drop-oldest K=1"][1]["test_vs_prev"] == {"same_as": "held-out always (ζ=1.0) k=1 vs k=0"}
+    assert "p" in held["drop-oldest K=1"][2]["test_vs_prev"]  # from the 2nd update on they differ
+    assert not any(key.startswith("test_") for rows in s["designs"]["remaining"].values() for e in rows for key in e)
+    md = protocol_markdown({"summary": s, "config": dict(feature_set="x", n_estimators=1, max_depth=1,
+                                                          update_n_estimators=1, update_max_depth=1),
+                            "subjects": ["S00"], "elapsed_s": 0.0})
+    assert "= held-out always (ζ=1.0) k=1 vs k=0" in md
+
+
+def test_side_by_side_block_primary_family_and_decision(data):
+    """Baselines, the compared forests and the hybrids on the same strides; the primary family holds
+    exactly the 8 pre-specified contrasts, Holm over them only."""
+    from forestgen.study.protocol import PRIMARY_FAMILY
+
+    cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0", "ζ=0.95": "threshold:0.95"},
+                         cross_speed=False, remaining=False, **SMALL)
+    res = run_protocol(data, cfg, progress=False)
+    side = res["summary"]["side_by_side"]
+    models = side["models"]
+    assert {"oracle template", "causal template", "individual template", "impedance law", "forest thigh4",
+            "forest thigh4_phase", "same-speed hybrid", "held-out hybrid", "amputee hybrid"} <= set(models)
+    assert models["forest study4"]["protocol_base"] and all(m["n"] == 16 for m in models.values())
+    # every side-by-side row of a model is on a cycle the protocol also held out
+    held = {(e["subject"], e["eval_cycle"]) for e in res["evaluations"] if e["design"] == "held-out"}
+    assert {(r["subject"], r["eval_cycle"]) for r in res["side_by_side"]} == held
+    fam = side["primary"]
+    assert [f["id"] for f in fam] == [f[0] for f in PRIMARY_FAMILY] and side["n_primary_tests"] == 8
+    ps = [f["p"] for f in fam]
+    assert [f["p_holm"] for f in fam] == pytest.approx(holm(ps))
+    # P6: the same-speed hybrid against the protocol's base, from per-subject medians of the same strides
+    base = {s: np.median([r["r2"] for r in res["side_by_side"] if r["model"] == "forest study4" and r["subject"] == s])
+            for s in res["subjects"]}
+    same = {s: np.median([e["r2"] for e in res["evaluations"] if e["design"] == "same-speed" and e["iteration"] == 1
+                          and e["policy"] == "always (ζ=1.0)" and e["subject"] == s]) for s in res["subjects"]}
+    assert fam[5]["b"] == "forest study4" and fam[5]["median_diff"] == pytest.approx(
+        np.median([same[s] - base[s] for s in res["subjects"]]))
+    assert side["decision"]["phase_forest_wins"] is False and side["decision"]["failed"]
+    md = protocol_markdown(res)
+    assert "### Primary family (pre-specified, Holm over these tests only)" in md and "| P8 | amputee hybrid" in md
+    assert "Decision rule not met" in md
 
 
 def test_speed_aware_prediction_uses_the_base_and_the_bands_segments(data):
