@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numbers
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
@@ -334,6 +334,7 @@ class IntegerFitter:
     'integer-<rule>'."""
 
     threshold: str = "lower"
+    max_rows: ClassVar[int] = MAX_ROWS  # rows one fit takes (FG_FIT_MAX_ROWS; a consolidation pools at most these)
 
     def __post_init__(self) -> None:
         if self.threshold not in THRESHOLD_RULES:

@@ -27,7 +27,7 @@ from sklearn.utils.validation import validate_data
 
 from ..core.errors import DataError, ForestgenError
 from ..core.metrics import r2_score
-from .policies import SegmentShape, as_policy
+from .policies import SegmentShape, as_policy, consolidation, pool_strides
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
 FITTERS = ("fast", "sklearn")  # by name; any object with fit_trees() is a fitter too (forestgen.fixed.fit_q.IntegerFitter)
@@ -186,6 +186,7 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         self.feature_max_ = X.max(axis=0)
         self.last_seq_ = 0
         self.update_log_: list[UpdateReport] = []
+        self.strides_: list[tuple[np.ndarray, np.ndarray, str]] = []  # a consolidating policy's stored strides
         return self
 
     def _root_seed(self) -> int:
@@ -229,7 +230,8 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
         return [from_sklearn(e) for e in rf.estimators_]
 
     def adapt(self, X, y, band: str = "") -> UpdateReport:
-        """Show the model one gait cycle; add an update segment if the policy says so.
+        """Show the model one gait cycle; add an update segment if the policy says so (a consolidating
+        policy refits one segment on the stored strides of its last updates, this one included).
 
         ``band`` tags the new segment with the speed band of the cycle (:func:`forestgen.data.normative.speed_band` of its
         stride time); ``predict(X, band=...)`` can then use the base plus that band's segments."""
@@ -246,10 +248,15 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
             return self._log(False, r2, rmse, 0.0, reason, None, ())
         shape = policy.segment_shape(self.update_n_estimators, self.update_max_depth)
         seq = self.last_seq_ + 1
+        cons = consolidation(policy)
+        stored = None if cons is None else [*getattr(self, "strides_", []), (X, y, str(band))][-cons.strides:]
+        fit_X, fit_y = (X, y) if stored is None else pool_strides(
+            [(a, b) for a, b, _ in stored], cons.row_cap(getattr(self.fitter, "max_rows", None)))
         start = time.perf_counter()
-        trees = self._fit_segment_trees(X, y, shape, seq)
+        trees = self._fit_segment_trees(fit_X, fit_y, shape, seq)
         fit_time = time.perf_counter() - start
-        new = Segment(trees, shape.weight, f"update-{seq}", seq, shape.max_depth, str(band))
+        seg_band = str(band) if stored is None else (stored[0][2] if len({b for *_, b in stored}) == 1 else "")
+        new = Segment(trees, shape.weight, f"update-{seq}", seq, shape.max_depth, seg_band)
         candidate = [*self.segments_, new]
         outcome = policy.settle(candidate, seq, lambda: _segment_means(candidate, X))
         reason = "; ".join(r for r in (reason, outcome.reason) if r)
@@ -257,6 +264,8 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
             return self._log(False, r2, rmse, fit_time, reason, None, ())
         self.segments_ = list(outcome.segments)
         self.last_seq_ = seq
+        if stored is not None:
+            self.strides_ = stored
         self.feature_min_ = np.minimum(self.feature_min_, X.min(axis=0))
         self.feature_max_ = np.maximum(self.feature_max_, X.max(axis=0))
         return self._log(True, r2, rmse, fit_time, reason, seq, outcome.dropped_seqs)

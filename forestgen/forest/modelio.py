@@ -68,6 +68,11 @@ def _model_arrays(model: HybridForestRegressor) -> dict[str, np.ndarray]:
         arrays[f"seg{i}_tree_sizes"] = np.array([t.node_count for t in seg.trees], dtype=np.int64)
         for name in TREE_FIELDS:
             arrays[f"seg{i}_{name}"] = np.concatenate([getattr(t, name) for t in seg.trees]).astype(_DTYPES[name])
+    strides = getattr(model, "strides_", [])
+    if strides:  # a consolidating policy's stored strides (forest/policies.py, Consolidate)
+        arrays["strides_rows"] = np.array([len(y) for _, y, _ in strides], dtype=np.int64)
+        arrays["strides_X"] = np.vstack([X for X, _, _ in strides]).astype(np.float64)
+        arrays["strides_y"] = np.concatenate([y for _, y, _ in strides]).astype(np.float64)
     return arrays
 
 
@@ -103,6 +108,7 @@ def _header(model: HybridForestRegressor, metadata: dict, arrays: dict[str, np.n
              "n_trees": s.n_trees, "n_nodes": s.n_nodes}
             for s in model.segments_
         ],
+        "stored_strides": [{"band": b, "rows": len(y)} for _, y, b in getattr(model, "strides_", [])],
         "provenance": provenance,
         "metadata": metadata,
         "arrays_sha256": arrays_digest(arrays),
@@ -221,8 +227,19 @@ def load_model(path: str | os.PathLike) -> HybridForestRegressor:
     model.seed_ = int(header["seed"])
     model.last_seq_ = int(header["last_seq"])
     model.update_log_ = []
+    model.strides_ = _strides(header, arrays)
     model.model_info_ = header
     return model
+
+
+def _strides(header: dict[str, Any], arrays: dict[str, np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, str]]:
+    """The stored strides of a consolidating model (empty for every other model and older files)."""
+    meta = header.get("stored_strides") or []
+    if not meta:
+        return []
+    cuts = np.cumsum(arrays["strides_rows"])[:-1]
+    return [(X.copy(), y.copy(), m["band"]) for X, y, m in zip(np.split(arrays["strides_X"], cuts),
+                                                                np.split(arrays["strides_y"], cuts), meta)]
 
 
 def _read(path: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -299,8 +316,11 @@ def _check_consistency(path: Path, header: dict[str, Any], arrays: dict[str, np.
     segs = header["segments"]
     if not isinstance(segs, list) or not segs:
         _fail(path, "no segments")
+    strides = header.get("stored_strides") or []  # absent in files before consolidation
     expected = {"feature_min", "feature_max"} | {f"seg{i}_{f}" for i in range(len(segs))
                                                  for f in TREE_FIELDS + ("tree_sizes",)}
+    if strides:
+        expected |= {"strides_rows", "strides_X", "strides_y"}
     if set(arrays) != expected:
         extra, lacking = sorted(set(arrays) - expected), sorted(expected - set(arrays))
         _fail(path, f"arrays do not match the {len(segs)} segments (unexpected {extra}, missing {lacking})")
@@ -317,6 +337,22 @@ def _check_consistency(path: Path, header: dict[str, Any], arrays: dict[str, np.
         _fail(path, f"last_seq {header['last_seq']!r} is below the newest segment seq {max(seqs)}")
     for i, seg in enumerate(segs):
         _check_segment(path, i, seg, arrays)
+    if strides:
+        _check_strides(path, n, strides, arrays)
+
+
+def _check_strides(path: Path, n: int, strides: Any, arrays: dict[str, np.ndarray]) -> None:
+    if not isinstance(strides, list) or any(not isinstance(m, dict) or not isinstance(m.get("band"), str)
+                                            or not isinstance(m.get("rows"), int) for m in strides):
+        _fail(path, "stored_strides must list {band, rows} entries")
+    rows = arrays["strides_rows"]
+    total = int(rows.sum()) if rows.dtype == np.int64 else -1
+    if rows.dtype != np.int64 or rows.tolist() != [m["rows"] for m in strides] or np.any(rows < 2):
+        _fail(path, "strides_rows must be the int64 row counts (>= 2) of stored_strides")
+    X, y = arrays["strides_X"], arrays["strides_y"]
+    if X.dtype != np.float64 or X.shape != (total, n) or y.dtype != np.float64 or y.shape != (total,) \
+            or not (np.all(np.isfinite(X)) and np.all(np.isfinite(y))):
+        _fail(path, f"strides_X / strides_y must be {total} finite float64 rows of {n} features and targets")
 
 
 def _check_segment(path: Path, i: int, seg: dict[str, Any], arrays: dict[str, np.ndarray]) -> None:

@@ -5,7 +5,15 @@ A policy answers three questions for each new gait cycle:
 1. **trigger** -- does the cycle cause an update? (:class:`ThresholdPolicy`, :class:`AlwaysUpdate`)
 2. **shape** -- how many trees, how deep, with which integer weight? (:class:`WeightedSegments`)
 3. **settle** -- after adding the new segment, what is dropped? (:class:`DropOldest`,
-   :class:`DropMostRedundant`) and is a budget exceeded? (:class:`CountBudget`: :func:`TreeBudget`, :func:`NodeBudget`)
+   :class:`DropMostRedundant`, :class:`Consolidate`) and is a budget exceeded? (:class:`CountBudget`:
+   :func:`TreeBudget`, :func:`NodeBudget`)
+
+**Consolidation** (:class:`Consolidate`, ``consolidate:K[rROWS]``) is the drop rule that bounds flash
+without ending personalisation: the model keeps the strides of its last ``K`` updates and every update
+refits *one* segment of the policy's shape on all of them (pooled, at most ``ROWS`` rows and the
+fitter's row capacity: :func:`pool_strides`), replacing every earlier update segment. The model is then always the base
+plus one segment of fixed shape, at most ``n_trees · min(2^(depth+1) − 1, 2·rows − 1)`` nodes
+(:meth:`Consolidate.max_nodes`), however many updates it has seen.
 
 Rules combine with :class:`Compose` or the ``&`` operator; a composition holds at most one
 trigger, one shape and one drop rule, and any number of budgets. Missing parts take defaults:
@@ -242,6 +250,67 @@ class DropOldest(_DropRule):
 
 
 @dataclass(frozen=True)
+class Consolidate(Rule):
+    """Refit one segment on the stored strides of the last ``strides`` updates, at most ``rows`` rows
+    (None: the fitter's capacity), replacing every earlier update segment (a drop rule that keeps 1:
+    the new, consolidated segment)."""
+
+    strides: int
+    rows: int | None = None
+    kind: ClassVar[str] = "drop"
+    name: ClassVar[str] = "consolidate"
+    keep: ClassVar[int] = 1
+
+    def __post_init__(self) -> None:
+        _positive_int(self.strides, "consolidate: number of strides to keep")
+        if self.rows is not None and _positive_int(self.rows, "consolidate: rows") < 2 * self.strides:
+            raise PolicyError(f"consolidate: {self.rows} rows leave fewer than 2 per stride of {self.strides}")
+
+    @property
+    def spec(self) -> str:
+        return f"{self.name}:{self.strides}" + ("" if self.rows is None else f"r{self.rows}")
+
+    def row_cap(self, fitter_rows: int | None) -> int | None:
+        """The rows a refit may take: this rule's cap and the fitter's capacity, the smaller."""
+        caps = [r for r in (self.rows, fitter_rows) if r is not None]
+        return min(caps) if caps else None
+
+    def victim(self, candidates: Sequence, segments: Sequence, segment_means: SegmentMeans):
+        return min(candidates, key=lambda s: s.seq)
+
+    @staticmethod
+    def max_nodes(n_trees: int, max_depth: int, rows: int) -> int:
+        """The most nodes the consolidated segment can have: per tree a full binary tree of
+        ``max_depth`` or, with one row per leaf at most, ``2·rows − 1``."""
+        return int(n_trees) * min(2 ** (int(max_depth) + 1) - 1, 2 * int(rows) - 1)
+
+
+def consolidation(policy: Rule) -> Consolidate | None:
+    """The :class:`Consolidate` rule of ``policy``, or None."""
+    drop = policy if isinstance(policy, Consolidate) else policy.drop if isinstance(policy, Compose) else None
+    return drop if isinstance(drop, Consolidate) else None
+
+
+def pool_strides(strides: Sequence[tuple[np.ndarray, np.ndarray]], max_rows: int | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The rows a consolidated segment is fitted on: every stride's rows, or, when they exceed
+    ``max_rows`` (the fitter's capacity, e.g. 256 for the device's integer fitter), the same number
+    of evenly spaced rows of each stride (``max_rows // len(strides)``, first and last included)."""
+    if not strides:
+        raise PolicyError("consolidation needs at least one stored stride")
+    total = sum(len(y) for _, y in strides)
+    if max_rows is None or total <= max_rows:
+        return np.vstack([X for X, _ in strides]), np.concatenate([y for _, y in strides])
+    per = max_rows // len(strides)
+    if per < 2:
+        raise PolicyError(f"consolidate: {len(strides)} strides leave {per} rows each within the fitter's "
+                          f"{max_rows} rows; keep fewer strides")
+    picks = [np.unique(np.rint(np.linspace(0, len(y) - 1, min(per, len(y)))).astype(np.int64)) for _, y in strides]
+    return (np.vstack([X[i] for (X, _), i in zip(strides, picks)]),
+            np.concatenate([y[i] for (_, y), i in zip(strides, picks)]))
+
+
+@dataclass(frozen=True)
 class DropMostRedundant(_DropRule):
     """Keep ``keep`` update segments; drop the one whose predictions on the new cycle correlate
     most with the (weighted) mean prediction of all other segments. A constant-prediction
@@ -363,11 +432,13 @@ _PARSERS: dict[str, Callable[[str], Rule]] = {
     "node-budget": lambda a: NodeBudget(int(a)),
     "drop-oldest": lambda a: DropOldest(int(a)),
     "drop-redundant": lambda a: DropMostRedundant(int(a)),
+    "consolidate": lambda a: Consolidate(int(a.partition("r")[0]), int(a.partition("r")[2]) if "r" in a else None),
 }
 
 SPEC_HELP = (
     "comma-separated rules: threshold:ZETA | always | weighted:NxW[dDEPTH] | tree-budget:N | "
-    "node-budget:N | drop-oldest:K | drop-redundant:K (e.g. threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3)"
+    "node-budget:N | drop-oldest:K | drop-redundant:K | consolidate:K[rROWS] "
+    "(e.g. threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3)"
 )
 
 

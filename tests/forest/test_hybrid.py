@@ -111,6 +111,40 @@ def test_policy_drop_and_budget_through_adapt():
     assert m.adapt(*_cycle(rng)).added_seq == 5  # refused updates do not consume a seq
 
 
+@pytest.mark.parametrize("fitter", ["fast", "integer"])
+def test_consolidation_refits_one_segment_on_the_last_strides(fitter, tmp_path):
+    """consolidate:2 — after every update the model is the base plus one segment fitted on the last 2
+    strides (pooled within the fitter's rows: the integer fitter takes 256), whatever the number of
+    updates; the stored strides survive a model file and the next update is the same after it."""
+    from forestgen.fixed.fit_q import IntegerFitter
+    from forestgen.forest.fastfit import fit_forest
+    from forestgen.forest.modelio import load_model, save_model
+    from forestgen.forest.policies import Consolidate, pool_strides
+
+    X, y, rng = _base_data()
+    fit = IntegerFitter("mid") if fitter == "integer" else "fast"
+    m = _model(policy="always,consolidate:2", update_max_depth=8, fitter=fit).fit(X, y)
+    cycles = [_cycle(rng, shift=0.1 * k) for k in range(4)]
+    for k, c in enumerate(cycles[:3], start=1):
+        rep = m.adapt(*c, band="fast" if k == 3 else "")
+        assert rep.updated and [s.seq for s in m.segments_] == [0, k] and rep.dropped_seqs == ((k - 1,) if k > 1 else ())
+        assert [len(b) for _, b, _ in m.strides_] == [200] * min(k, 2)
+        assert m.segments_[1].n_nodes <= Consolidate.max_nodes(10, 8, 400)
+    assert m.segments_[1].band == ""  # strides of two bands: untagged
+    np.testing.assert_array_equal(m.strides_[1][0], cycles[2][0])
+    Xp, yp = pool_strides([s[:2] for s in m.strides_], 256 if fitter == "integer" else None)
+    assert len(yp) == (256 if fitter == "integer" else 400)
+    if fitter == "fast":  # the segment is the fast fitter's forest on the pooled rows, seeded as every update
+        trees = fit_forest(Xp, yp, 10, 8, np.random.default_rng([m.seed_, 3]))
+        np.testing.assert_allclose(m.segments_[1].tree_sum(X), sum(t.predict(X) for t in trees), atol=1e-12)
+        path = save_model(m, tmp_path / "c.npz")
+        again = load_model(path)
+        assert [(len(b), band) for _, b, band in again.strides_] == [(200, ""), (200, "fast")]
+        m.adapt(*cycles[3])
+        again.adapt(*cycles[3])
+        np.testing.assert_array_equal(again.predict(X), m.predict(X))
+
+
 def test_seeded_updates_are_reproducible():
     X, y, rng = _base_data()
     cyc = _cycle(rng, shift=0.3)

@@ -8,6 +8,7 @@ from forestgen.forest.policies import (
     DEFAULT_ZETA,
     AlwaysUpdate,
     Compose,
+    Consolidate,
     DropMostRedundant,
     DropOldest,
     NodeBudget,
@@ -17,7 +18,9 @@ from forestgen.forest.policies import (
     TreeBudget,
     WeightedSegments,
     as_policy,
+    consolidation,
     policy_from_spec,
+    pool_strides,
 )
 from forestgen.forest.trees import TreeArrays
 
@@ -144,6 +147,8 @@ def test_compose_rules_and_operator():
         "weighted:20x5d8",
         "threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3",
         "always,node-budget:40000,drop-redundant:4",
+        "threshold:1.0,consolidate:3",
+        "always,weighted:50x2d8,consolidate:4r256,node-budget:60000",
     ],
 )
 def test_spec_round_trip(spec):
@@ -172,6 +177,9 @@ def test_spec_values():
         ("drop-oldest:-1", "positive integer"),
         ("threshold:nan", "finite"),
         ("threshold:0.9,always", "only one trigger"),
+        ("consolidate:0", "positive integer"),
+        ("consolidate:3r5", "fewer than 2 per stride"),
+        ("drop-oldest:1,consolidate:3", "only one drop rule"),
     ],
 )
 def test_bad_specs(spec, match):
@@ -183,3 +191,26 @@ def test_as_policy_rejects_other_types():
     with pytest.raises(PolicyError, match="policy must be"):
         as_policy(0.95)
     assert as_policy("always") == AlwaysUpdate()
+
+
+def test_consolidate_drops_every_earlier_update_and_bounds_the_segment():
+    pol = policy_from_spec("threshold:1.0,consolidate:3")
+    assert consolidation(pol) == Consolidate(3) and consolidation(ThresholdPolicy(0.9)) is None
+    segs = [_seg(0, 4), _seg(1, 2), _seg(2, 2), _seg(3, 2)]
+    out = pol.settle(segs, 3, _no_means)
+    assert out.accepted and [s.seq for s in out.segments] == [0, 3] and out.dropped_seqs == (1, 2)
+    assert Consolidate.max_nodes(100, 10, 256) == 100 * 511 and Consolidate.max_nodes(100, 6, 256) == 100 * 127
+    assert Consolidate(3, 256).row_cap(None) == 256 and Consolidate(3).row_cap(256) == 256
+    assert Consolidate(3, 600).row_cap(256) == 256 and Consolidate(3).row_cap(None) is None
+
+
+def test_pool_strides_keeps_everything_or_an_even_share_of_each_stride():
+    a = (np.arange(20.0).reshape(10, 2), np.arange(10.0))
+    b = (100 + np.arange(12.0).reshape(6, 2), 100 + np.arange(6.0))
+    X, y = pool_strides([a, b])
+    assert X.shape == (16, 2) and y.tolist() == list(range(10)) + [100 + v for v in range(6)]
+    X, y = pool_strides([a, b], max_rows=8)
+    assert y.tolist() == [0.0, 3.0, 6.0, 9.0, 100.0, 102.0, 103.0, 105.0]  # 4 each, first and last included
+    assert np.array_equal(X[:, 1] - 1, X[:, 0]) and len(y) <= 8
+    with pytest.raises(PolicyError, match="keep fewer strides"):
+        pool_strides([a, b, a, b, a], max_rows=8)
