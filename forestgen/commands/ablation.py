@@ -16,12 +16,16 @@ QUICK_TREES = 20
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..data.features import FEATURE_SETS
 
-    parser.add_argument("--feature-sets", default="study4,study9,thigh4,thigh9,thigh_knee_shank,shank2",
+    parser.add_argument("--feature-sets", default="study4,study9,thigh4,thigh9,thigh_knee_shank,shank2,thigh4_phase",
                         help=f"comma-separated, from: {', '.join(FEATURE_SETS)} (default: all of these)")
     parser.add_argument("--n-estimators", type=options.n_trees, default=100, help="trees per forest (default 100)")
     parser.add_argument("--max-depth", type=options.base_depth, default=6, help="tree depth (default 6)")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_TREES} trees instead of --n-estimators")
-    parser.add_argument("--causal", action="store_true", help="causal filter + backward differences (device path)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--causal", dest="causal", action="store_true", default=True,
+                      help="causal filter + backward differences: the device's path (the default)")
+    mode.add_argument("--zero-phase", dest="causal", action="store_false",
+                      help="the study's zero-phase features (a replication; the device computes causal ones)")
     parser.add_argument("--importance", choices=("impurity", "permutation"), default="impurity",
                         help="feature importance: impurity (training) or permutation (held-out subject)")
     parser.add_argument("--seed", type=options.seed, default=0, help="random_state of the forests")

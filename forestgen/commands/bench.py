@@ -11,8 +11,11 @@ HELP = "per update policy and iteration: R², trees, nodes, flash/RAM, M4 instru
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..data.features import DEFAULT_FEATURE_SET
+
     p.add_argument("--out", type=Path, default=Path("results/bench"), help="output folder (default: results/bench)")
-    p.add_argument("--feature-set", default="thigh4", help="feature set (default: thigh4)")
+    p.add_argument("--feature-set", default=DEFAULT_FEATURE_SET, help=f"feature set (default: {DEFAULT_FEATURE_SET})")
+    p.add_argument("--zero-phase", action="store_true", help="the study's zero-phase features (the device computes causal ones)")
     p.add_argument("--subjects", nargs="+", default=["2014001", "2014019", "2015026"], help="test subjects")
     p.add_argument("--rows", type=options.int_range(1, 5000), default=24, help="M4 calls emulated per measurement (default 24)")
     p.add_argument("--loop-hz", type=options.float_range(0.0, 1e6, lo_open=True), default=1000.0, help="control loop rate (default 1000)")
@@ -37,7 +40,7 @@ def run_bench_job(args: argparse.Namespace) -> dict:
 
     check_output_dir(args.out)  # fail fast: a bad --out, or a missing toolchain with the install hint
     find_toolchain()
-    data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
+    data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set, causal=not args.zero_phase))
     config = BenchConfig(
         subjects=tuple(args.subjects), rows_emulated=args.rows, unrolled=not args.no_unrolled,
         peers=not args.no_peers, peer_timeout_s=args.peer_timeout, auto=not args.no_auto,

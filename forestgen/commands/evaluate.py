@@ -6,12 +6,13 @@ import argparse
 from pathlib import Path
 
 from ..core import options
-from ..data.features import DEFAULT_FEATURE_SET
 
 HELP = "run the study's evaluation protocol (leave-one-subject-out, updates per policy) on the bundled real data"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..data.features import DEFAULT_FEATURE_SET
+
     p.add_argument("--out", type=Path, default=Path("results/protocol"), help="output folder (default: results/protocol)")
     p.add_argument("--feature-set", default=DEFAULT_FEATURE_SET,
                    help=f"feature set (see forestgen ablation; default: {DEFAULT_FEATURE_SET}, the main job's)")

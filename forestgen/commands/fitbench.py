@@ -14,8 +14,12 @@ HELP = "the integer update fitter: M4 cost of one update, host times beside scik
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..data.features import DEFAULT_FEATURE_SET
+
     p.add_argument("--out", type=Path, default=Path("results/fitbench"), help="output folder (default: results/fitbench)")
-    p.add_argument("--feature-set", default="thigh4", help="feature set (default: thigh4)")
+    p.add_argument("--feature-set", default=DEFAULT_FEATURE_SET, help=f"feature set (default: {DEFAULT_FEATURE_SET})")
+    p.add_argument("--zero-phase", action="store_true",
+                   help="the study's zero-phase features (the device computes causal ones; docs/fit-q.md's accuracy table)")
     p.add_argument("--subject", default="2014001", help="whose first cycle is fitted for the cost (default 2014001)")
     p.add_argument("--subjects", nargs="*", default=None, help="test subjects of the accuracy run (default: all 18)")
     p.add_argument("--trees", type=options.int_range(1, 256), default=100, help="trees per update (default 100)")
@@ -57,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     from ..study.report import write_outputs
 
     check_output_dir(args.out)  # a bad --out fails before any work
-    data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set))
+    data = build_dataset(load_cycles(), FeatureConfig(feature_set=args.feature_set, causal=not args.zero_phase))
     known = set(np.unique(data.groups).tolist())
     unknown = sorted({args.subject, *(args.subjects or [])} - known)
     if unknown:

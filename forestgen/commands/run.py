@@ -23,9 +23,11 @@ HELP = "the main job: protocol, a personalised model exported to C and verified,
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from ..data.features import DEFAULT_FEATURE_SET
+
     p.add_argument("--out", type=Path, default=Path("results"), help="output folder (default: results)")
-    p.add_argument("--feature-set", default="thigh4",
-                   help="feature set (default thigh4: global thigh angle; see docs/features.md for why not study4)")
+    p.add_argument("--feature-set", default=DEFAULT_FEATURE_SET,
+                   help=f"feature set (default {DEFAULT_FEATURE_SET}; docs/protocol.md, 'Primary analysis', says why)")
     p.add_argument("--subject", default="2014001", help="the subject to personalise for (default 2014001)")
     p.add_argument("--policy", default="threshold:0.95", help="update policy of the personalised model")
     p.add_argument("--quick", action="store_true", help="protocol on 4 subjects only (a smoke run, ~1 min)")

@@ -23,9 +23,11 @@ from ..codegen.harness import build_harness
 from ..core.metrics import r2_score
 from ..core.progress import Progress
 from ..data.features import Dataset
+from ..fixed.fit_q import IntegerFitter
 from ..fixed.fixedpoint import quantize
 from ..forest.hybrid import HybridForestRegressor
-from ..forest.policies import policy_from_spec
+from ..forest.policies import Consolidate, consolidation, policy_from_spec
+from .baselines import BASELINES, baseline_predictions, make_stride
 from ..target.autowalk import WalkBudget, measure_candidates, pick
 from ..target.image import MemoryConfig
 from ..target.measure import measure
@@ -41,7 +43,20 @@ BENCH_POLICIES: dict[str, str] = {
     "flash budget 160 KiB": "threshold:1.0,node-budget:40000",
     "drop-oldest K=1": "threshold:1.0,drop-oldest:1",
     "weighted 20×5": "threshold:1.0,weighted:20x5",
+    "consolidate K=3 (≤ 256 rows)": "threshold:1.0,consolidate:3r256",
+    "consolidate K=3, device fitter": "threshold:1.0,consolidate:3",
 }
+
+#: Policies whose updates the device's integer fitter makes (fg_fit.h, 256 rows a fit) with the on-device
+#: setting: midpoint thresholds, 2 features per node (docs/fit-q.md, PersonaliseConfig's defaults).
+DEVICE_FITTER_POLICIES = ("consolidate K=3, device fitter",)
+DEVICE_FITTER, DEVICE_MAX_FEATURES = IntegerFitter("mid"), 2
+
+#: Flash of each baseline's tables on the device (bytes; a template is 200 int16 samples, the band
+#: template one per band as fg_normative.h stores it, the impedance law 3 boundaries and 4 × 3
+#: coefficients as int32). Computed from the sizes, not measured.
+BASELINE_BYTES = {"oracle template": 400, "causal template": 400, "band template": 800, "individual template": 400,
+                  "individual oracle": 400, "impedance law": 60}
 
 
 @dataclass(frozen=True)
@@ -72,6 +87,8 @@ class BenchConfig:
     auto: bool = True  # also let `--walk auto` pick walk and table placement (RAM) per model within the budget
     heap: bool = True  # also measure the table walk with complete-enough trees in the heap layout (fewer bytes)
     peers: bool = True  # emlearn side by side on the first subject's base and final hybrid
+    baselines: bool = True  # the baselines' R² on each subject's held-out cycle (no M4 cost: tables)
+    device_fitter: tuple[str, ...] = DEVICE_FITTER_POLICIES  # policies updated by the device's integer fitter
     peer_timeout_s: float = 180.0
     budget: Budget = Budget()
     random_state: int = 0
@@ -185,6 +202,7 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
     """Policies × update iterations × cost, for each configured test subject."""
     rows: list[dict] = []
     peers: list[dict] = []
+    baselines: list[dict] = []
     tmp = tempfile.TemporaryDirectory(prefix="forestgen-bench-") if workdir is None else None
     measurer = _Measurer(Path(tmp.name if tmp else workdir), config)
     steps = len(config.subjects) * len(config.policies) * 4
@@ -205,6 +223,8 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
                 for name, spec in config.policies.items():
                     model = copy.deepcopy(base)
                     model.policy = policy_from_spec(spec)
+                    if name in config.device_fitter:
+                        model.fitter, model.max_features = DEVICE_FITTER, DEVICE_MAX_FEATURES
                     for k in range(len(stream) + 1):
                         report = model.adapt(*data.cycle(stream[k - 1])) if k else None
                         cost = measurer(model, Xh, yh, X_range)
@@ -219,10 +239,23 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
                         peer_models[f"hybrid, {name}, k={len(stream)} ({model.n_trees_} trees)"] = model
                 if config.peers and subject == config.subjects[0]:
                     peers = _peer_rows(peer_models, Xh, X_range, config, measurer.workdir / "peers", progress)
+                if config.baselines:
+                    baselines += _baseline_rows(data, subject, held)
     finally:
         if tmp is not None:
             tmp.cleanup()
-    return dict(config=_config_dict(config), rows=rows, fits=fits_budget(rows, config.budget), peers=peers)
+    return dict(config=_config_dict(config), rows=rows, fits=fits_budget(rows, config.budget, config), peers=peers,
+                baselines=baselines)
+
+
+def _baseline_rows(data: Dataset, subject: str, held: int) -> list[dict]:
+    """Each baseline's R² on the bench's held-out cycle (fitted on the other subjects) and its table bytes."""
+    strides = [make_stride(c, data.config) for c in data.cycles]
+    own = [s for s in strides if s.cycle.subject == subject]
+    test = strides[held]
+    preds = baseline_predictions([test, *[s for s in own if s is not test]], [s for s in strides if s.cycle.subject != subject])
+    return [dict(subject=subject, baseline=name, r2=None if preds[name][0] is None else float(r2_score(test.torque, preds[name][0])),
+                 table_bytes=BASELINE_BYTES[name]) for name in BASELINES]
 
 
 def _peer_rows(models: dict, X_eval: np.ndarray, X_range: np.ndarray, config: BenchConfig, workdir: Path, progress: bool) -> list[dict]:
@@ -266,11 +299,18 @@ def _config_dict(config: BenchConfig) -> dict:
     return d
 
 
-def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
+def fits_budget(rows: Sequence[dict], budget: Budget, config: BenchConfig | None = None) -> dict[str, dict]:
     """Per policy: worst flash and M4 µs (with flash wait states) over iterations per walk, final
     R², whether it fits the budget with the table walk (pair layout, the default), the pre-order
-    table walk (before) and the unrolled walk, and why not (``why``: the first iteration over budget)."""
+    table walk (before) and the unrolled walk, and why not (``why``: the first iteration over budget);
+    for a consolidating policy also ``bound_bytes``, the most its model can take at any iteration (the
+    base's bytes + the largest possible consolidated segment at 4 B/node, :meth:`Consolidate.max_nodes`)."""
     out: dict[str, dict] = {}
+    for r in rows:
+        bound = _consolidation_bound(r, config) if r["iteration"] == 0 and config is not None else None
+        if bound is not None:
+            out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, _final=[]))
+            out[r["policy"]]["bound_bytes"] = max(out[r["policy"]].get("bound_bytes", 0), bound)
     last_k = max((r["iteration"] for r in rows), default=0)
     for r in rows:
         p = out.setdefault(r["policy"], dict(max_model_bytes=0, max_us_flash=0.0, _final=[]))
@@ -308,6 +348,18 @@ def fits_budget(rows: Sequence[dict], budget: Budget) -> dict[str, dict]:
             p["fits_auto"] = "none" not in p["auto_picks"]
             p.setdefault("why_auto", "")
     return out
+
+
+def _consolidation_bound(base_row: dict, config: BenchConfig) -> int | None:
+    """The worst-case model bytes of a consolidating policy (None for the others), from its base row."""
+    cons = consolidation(policy_from_spec(base_row["spec"]))
+    if cons is None:
+        return None
+    shape = policy_from_spec(base_row["spec"]).segment_shape(config.update_n_estimators, config.update_max_depth)
+    rows = cons.row_cap(DEVICE_FITTER.max_rows if base_row["policy"] in config.device_fitter else None)
+    if rows is None:
+        return None  # the float fitter without a row cap: no bound below the pooled strides' rows
+    return int(base_row["model_bytes"] + 4 * (Consolidate.max_nodes(shape.n_trees, shape.max_depth, rows) + shape.n_trees))
 
 
 def _picked(choice) -> list[dict]:
@@ -397,7 +449,7 @@ def bench_markdown(result: dict) -> str:
             line += (f" {_auto_label(choice)}, {_auto_us(choice):.0f} |" if choice.walk else
                      f" nothing fits (fastest {_auto_us(choice):.0f}) |")
         lines.append(line)
-    head = "| policy | final R² | max model KiB | max µs (flash) | fits (table walk) | why not |"
+    head = "| policy | final R² | max model KiB | worst-case KiB (bound) | max µs (flash) | fits (table walk) | why not |"
     if preorder:
         head += " max µs pre-order (before) | fits (before) |"
     if unrolled:
@@ -406,7 +458,8 @@ def bench_markdown(result: dict) -> str:
         head += " fits (walk auto, placement per iteration) | auto picks k=0.. | max µs (auto) | why not (auto) |"
     lines += ["", "## Which policies fit the budget", "", head, "|" + "---|" * (head.count("|") - 1)]
     for name, p in result["fits"].items():
-        line = (f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {p['max_us_flash']:.0f} | "
+        bound = f"{p['bound_bytes'] / 1024:.1f}" if "bound_bytes" in p else "—"
+        line = (f"| {name} | {p['final_r2']:.3f} | {p['max_model_bytes'] / 1024:.1f} | {bound} | {p['max_us_flash']:.0f} | "
                 f"{'yes' if p['fits'] else 'no'} | {p.get('why') or '—'} |")
         if preorder:
             line += f" {p['max_preorder_us_flash']:.0f} | {'yes' if p['fits_preorder'] else 'no'} |"
@@ -416,6 +469,19 @@ def bench_markdown(result: dict) -> str:
             line += (f" {'yes' if p['fits_auto'] else 'no'} | {', '.join(p['auto_picks'])} | {p['max_auto_us_flash']:.0f} | "
                      f"{p['why_auto'] or '—'} |")
         lines.append(line)
+    lines += ["", "Consolidating policies refit one segment on the last K updates' strides (`consolidate:K`, "
+              "docs/protocol.md): the bound is the base's bytes plus the largest segment the shape and the rows "
+              "allow (per tree min(2^(depth+1) − 1, 2·rows − 1) nodes, 4 B each, and a root word); "
+              "'device fitter' = the integer fitter of fg_fit.h (256 rows a fit, midpoint thresholds, 2 features per node)."]
+    if result.get("baselines"):
+        lines += ["", "## Baselines on the same held-out cycles (fitted on the other subjects; docs/protocol.md)", "",
+                  "| subject | baseline | R² | tables on the device, B (computed) |", "|---|---|---|---|"]
+        for b in result["baselines"]:
+            r2 = "—" if b["r2"] is None else f"{b['r2']:.3f}"
+            lines.append(f"| {b['subject']} | {b['baseline']} | {r2} | {b['table_bytes']} |")
+        lines += ["", "A template is read at the phase (a table lookup and one interpolation), the impedance law is two "
+                  "multiply-adds per tick: their M4 time is not emulated here; the oracle rows need the true heel "
+                  "strike and speed, which no device has."]
     peers = result.get("peers")
     if peers:
         lines += ["", "## Side by side with emlearn (same trees, same int16 inputs, same M4 image)", ""]

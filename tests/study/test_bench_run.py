@@ -124,3 +124,44 @@ def test_main_job_model_steps_on_real_data(tmp_path, capsys):
     assert "boot: CONFIRMED; highest confirmed security counter 65536" in out  # release 1
     assert "last refused: ERR_ROLLBACK" in out  # the replay after the reboot
     assert "C task == Python specification (events, counters, blob words): yes, 0 mismatching words" in out
+
+
+def test_bench_consolidation_rows_device_fitter_bound_and_baselines(tmp_path, monkeypatch):
+    """The consolidating policies of the bench: base + one segment at every iteration, the device's
+    integer fitter (midpoint rule, 2 features per node) where the policy says so, a worst-case bound
+    that covers every measured size; and the baselines' R² on the same held-out cycle. The M4
+    measurement is replaced by a size model here (the target tests above run it)."""
+    from forestgen.fixed.fit_q import IntegerFitter
+    from forestgen.forest import hybrid
+
+    data = build_dataset(make_synthetic_cycles(n_subjects=3, seed=2), FeatureConfig(n_samples=50, feature_set="thigh4"))
+    fake = dict(mismatches=0, r2_fixed=0.0, flash_bytes=0, ram_bytes=0, bytes_per_node=4.0, m4_instructions_mean=1.0,
+                m4_instructions_worst=1, m4_us_typical=1.0, m4_us_flash=1.0, m4_cycles_per_visited_node=1.0,
+                m4_instructions_per_cmp=1.0, m4_cycles_per_cmp=1.0, host_ns=1.0)
+    monkeypatch.setattr(bench._Measurer, "__call__",
+                        lambda self, model, X, y, R: dict(fake, model_bytes=4 * (model.n_nodes_ + model.n_trees_)))
+    seen = []
+    fit = hybrid.HybridForestRegressor._fit_segment_trees
+
+    def spy(self, X, y, shape, seq):
+        seen.append((str(self.fitter), self.max_features, X.shape[0]))
+        return fit(self, X, y, shape, seq)
+
+    monkeypatch.setattr(hybrid.HybridForestRegressor, "_fit_segment_trees", spy)
+    pol = {"always": "threshold:1.0", "consolidate K=3 (≤ 256 rows)": "threshold:1.0,consolidate:3r256",
+           "consolidate K=3, device fitter": "threshold:1.0,consolidate:3"}
+    cfg = BenchConfig(subjects=("S01",), policies=pol, peers=False, auto=False, unrolled=False, preorder=False,
+                      heap=False, **SMALL)
+    res = run_bench(data, cfg, progress=False, workdir=tmp_path)
+    for name in list(pol)[1:]:
+        rows = [r for r in res["rows"] if r["policy"] == name]
+        assert [r["n_trees"] for r in rows] == [6, 11, 11, 11]  # base + one consolidated segment
+        assert res["fits"][name]["bound_bytes"] >= max(r["model_bytes"] for r in rows)
+    assert "bound_bytes" not in res["fits"]["always"]
+    assert seen[3:6] == [("fast", 1.0, 50), ("fast", 1.0, 100), ("fast", 1.0, 150)]  # the pooled strides
+    assert seen[6:9] == [(str(IntegerFitter("mid")), 2, 50), (str(IntegerFitter("mid")), 2, 100),
+                         (str(IntegerFitter("mid")), 2, 150)]
+    names = [b["baseline"] for b in res["baselines"]]
+    assert names[0] == "oracle template" and "impedance law" in names and all(b["subject"] == "S01" for b in res["baselines"])
+    md = bench_markdown(res)
+    assert "worst-case KiB (bound)" in md and "## Baselines on the same held-out cycles" in md
