@@ -18,7 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"feature set (see forestgen ablation; default: {DEFAULT_FEATURE_SET}, the main job's)")
     p.add_argument("--zero-phase", action="store_true",
                    help="the study's zero-phase features (a labelled replication; the device computes causal ones)")
-    p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all 18)")
+    p.add_argument("--data", type=Path, default=None, metavar="TABLE",
+                   help="your own gait cycles: a long-format CSV table (docs/data-table.md; default: the bundled data)")
+    p.add_argument("--subjects", nargs="*", default=None, help="test subjects (default: all)")
     p.add_argument("--policies", nargs="*", default=None, metavar="NAME=SPEC",
                    help="policies to compare as name=spec (default: the built-in set, see forestgen.study.protocol.DEFAULT_POLICIES)")
     p.add_argument("--n-estimators", type=options.n_trees, default=100)
@@ -56,7 +58,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     """Load data, run the protocol and write protocol.json / protocol.md / plots into args.out."""
     from ..core.outputs import check_output_dir
     from ..data.features import FeatureConfig, build_dataset
-    from ..data.gait import load_cycles
+    from ..data.table import load_gait, source_name
     from ..study.protocol import ProtocolConfig, example_curves, run_protocol
     from ..study.report import protocol_markdown, protocol_plots, write_outputs
 
@@ -65,7 +67,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     fcfg = FeatureConfig(feature_set=args.feature_set, causal=not args.zero_phase)
     for fs in args.compare_feature_sets or ():
         FeatureConfig(feature_set=fs)  # an unknown set fails here, before any work
-    data = build_dataset(load_cycles(), fcfg)
+    data = build_dataset(load_gait(args.data), fcfg)
     kwargs = dict(
         n_estimators=args.n_estimators,
         max_depth=args.max_depth,
@@ -83,6 +85,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
         kwargs["policies"] = policies
     config = ProtocolConfig(**kwargs)
     result = run_protocol(data, config, progress=not args.quiet)
+    result["data"] = source_name(args.data)
     result["curves"] = example_curves(data, result["subjects"][0], config)
     result["figures"] = write_outputs(args.out, "protocol", result, protocol_markdown(result), protocol_plots)
     return result

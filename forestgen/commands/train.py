@@ -12,6 +12,8 @@ HELP = "train the base forest on the bundled real gait data (optionally grid-sea
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", type=Path, default=None, metavar="TABLE",
+                   help="your own gait cycles: a long-format CSV table (docs/data-table.md; default: the bundled data)")
     who = p.add_mutually_exclusive_group()
     who.add_argument("--subjects", nargs="+", metavar="ID", help="train on these subjects only (default: all)")
     who.add_argument("--exclude-subjects", nargs="+", metavar="ID", help="train on all subjects but these")
@@ -48,18 +50,18 @@ def check_out_path(path: Path) -> None:
     check_output(path)
 
 
-def select_cycles(subjects: list[str] | None, exclude: list[str] | None) -> list:
-    """Cycles of the chosen subjects; refuses fewer than 2 subjects."""
+def select_cycles(subjects: list[str] | None, exclude: list[str] | None, data: Path | None = None) -> list:
+    """Cycles of the chosen subjects (of the bundled data, or of the table ``data``); refuses fewer than 2 subjects."""
     from ..core.errors import DataError
-    from ..data.gait import list_subjects, load_cycles
+    from ..data.table import load_gait
 
     if exclude:
-        known = list_subjects()
+        known = sorted({c.subject for c in load_gait(data)})
         unknown = [s for s in exclude if s not in known]
         if unknown:
             raise DataError(f"unknown subject(s) {', '.join(unknown)} in --exclude-subjects; known: {', '.join(known)}")
         subjects = [s for s in known if s not in set(exclude)]
-    cycles = load_cycles(subjects) if subjects is None or subjects else []
+    cycles = load_gait(data, subjects) if subjects is None or subjects else []
     n_subjects = len({c.subject for c in cycles})
     if n_subjects < 2:
         raise DataError(f"training needs cycles of at least 2 subjects, got {n_subjects}; choose more --subjects")
@@ -84,6 +86,7 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
 
 def run(args: argparse.Namespace) -> int:
     from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
+    from ..data.table import source_name
     from ..forest.modelio import save_model
     from ..forest.policies import policy_from_spec
     from ..forest.training import base_metadata, train_base
@@ -91,14 +94,14 @@ def run(args: argparse.Namespace) -> int:
     check_out_path(args.out)
     policy = policy_from_spec(args.policy) if args.policy else None
     config = FeatureConfig(feature_set=args.feature_set, causal=args.causal)
-    cycles = select_cycles(args.subjects, args.exclude_subjects)
+    cycles = select_cycles(args.subjects, args.exclude_subjects, args.data)
     data = build_dataset(cycles, config)
     params, grid = choose_params(args, data)
     model = train_base(data, **params, update_n_estimators=args.update_n_estimators,
                        update_max_depth=args.update_max_depth, policy=policy, n_jobs=args.n_jobs,
                        random_state=args.seed)
     names = list(FEATURE_SETS[config.feature_set])
-    save_model(model, args.out, base_metadata(data, "train", grid))
+    save_model(model, args.out, base_metadata(data, "train", grid, source_name(args.data)))
     print(f"trained base forest: n_estimators={model.n_estimators}, max_depth={model.max_depth} on "
           f"{len(data.subjects)} subjects, {data.n_cycles} cycles, {data.y.shape[0]} rows "
           f"({config.feature_set}: {', '.join(names)}; {'causal' if config.causal else 'zero-phase'} features)")

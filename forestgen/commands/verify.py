@@ -17,6 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--export-dir", type=Path, default=None, help="where to export a model file (default: temporary)")
     p.add_argument("--name", default="model", help="C prefix (default: model; for an export folder: its NAME.json)")
     p.add_argument("--subject", default=None, help="use only this subject's real rows (default: all subjects)")
+    p.add_argument("--data", type=Path, default=None, metavar="TABLE",
+                   help="real rows from your own gait table (docs/data-table.md; default: the bundled data)")
     p.add_argument("--random", type=options.int_range(0, 10_000_000), default=20000, metavar="N", help="random int16 rows (default 20000)")
     p.add_argument("--seed", type=options.seed, default=0, help="seed of the random rows (default 0)")
     p.add_argument("--sanitize", action="store_true", help="also run an ASan+UBSan build on every row")
@@ -38,16 +40,17 @@ def feature_set_for(names: tuple[str, ...] | list[str], info: dict[str, Any] | N
     return next((k for k, v in FEATURE_SETS.items() if tuple(v) == tuple(names)), None)
 
 
-def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None):
-    """(X, y, note) of the bundled real data in the model's feature set (None, None, why if impossible)."""
+def real_rows(names: list[str], info: dict[str, Any] | None, subject: str | None, data: Path | None = None):
+    """(X, y, note) of the real data (bundled, or the table ``data``) in the model's feature set (None, None,
+    why if impossible)."""
     from ..core.errors import DataError
     from ..data.features import FeatureConfig, build_dataset
-    from ..data.gait import load_cycles
+    from ..data.table import load_gait
 
     fset = feature_set_for(names, info)
     if fset is None:
         return None, None, f"features {list(names)} match no bundled feature set: real rows skipped"
-    cycles = load_cycles(subjects=[subject] if subject else None)
+    cycles = load_gait(data, subjects=[subject] if subject else None)
     stored = ((info or {}).get("provenance") or {}).get("feature_config")
     config = FeatureConfig(**stored) if isinstance(stored, dict) and stored.get("feature_set") == fset else FeatureConfig(feature_set=fset)
     data = build_dataset(cycles, config)
@@ -78,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         names = kwargs.get("feature_names") or list(getattr(model, "feature_names_in_", []))
         kwargs["input_frac_bits"] = parse_frac_bits(args.input_frac_bits)
         kwargs["allow_collapse"] = args.allow_collapse
-    X, y, note = real_rows(names, info, args.subject)
+    X, y, note = real_rows(names, info, args.subject, args.data)
     report = verify(model, X_real=X, y_real=y, n_random=args.random, seed=args.seed, sanitize=args.sanitize,
                     export_dir=args.export_dir, name=name, progress=not args.quiet, walk=args.walk, **kwargs)
     report.notes.insert(0, note)

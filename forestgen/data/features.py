@@ -177,7 +177,11 @@ def cycle_features(cycle: GaitCycle, config: FeatureConfig) -> tuple[np.ndarray,
             shank = resample_cycle(_channel(cycle, PHASE_CHANNEL, name), config.n_samples)
             columns.append(cycle_phase(shank, dt, *butter_coefficients(1.0 / dt, config)))
         else:
-            columns.append(np.full(config.n_samples, float(getattr(cycle, ANTHROPOMETRIC_FEATURES[name]))))
+            value = float(getattr(cycle, ANTHROPOMETRIC_FEATURES[name]))
+            if not np.isfinite(value):
+                raise DataError(f"feature {name} needs the subject's {ANTHROPOMETRIC_FEATURES[name]}, which cycle "
+                                f"{cycle.key} lacks")
+            columns.append(np.full(config.n_samples, value))
     y = resample_cycle(_channel(cycle, TARGET, "target"), config.n_samples)
     return np.column_stack(columns), y
 

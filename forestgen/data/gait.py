@@ -35,6 +35,15 @@ CHANNELS: tuple[str, ...] = (
 SIDES: tuple[str, ...] = ("r", "l")
 CONDITIONS: tuple[str, ...] = ("C4", "C5")
 
+PLANTAR_FLEXION_SIGN = -1.0  # forestgen's ankle_torque = this × an ankle dorsiflexion moment
+
+
+def plantar_flexion_torque(dorsiflexion_moment: np.ndarray) -> np.ndarray:
+    """forestgen's ``ankle_torque`` (plantar flexion positive) of an ankle *dorsiflexion* moment
+    (dorsiflexor positive, the source's and LocoHub's convention): the one place the sign flips."""
+    return PLANTAR_FLEXION_SIGN * np.asarray(dorsiflexion_moment, dtype=np.float64)
+
+
 # canonical channel -> (cycles_101.csv column, time-series column template with {s} = side, sign)
 _SOURCE_COLUMNS: dict[str, tuple[str, str, float]] = {
     "pelvis_tilt": ("pelvis_tilt_deg", "pelvis_tilt_deg", 1.0),
@@ -46,7 +55,7 @@ _SOURCE_COLUMNS: dict[str, tuple[str, str, float]] = {
     "foot": ("foot_angle_deg", "foot_angle_{s}_deg", 1.0),
     "hip_moment": ("hip_flexion_moment_Nm_kg", "hip_flexion_{s}_moment_Nm_kg", 1.0),
     "knee_moment": ("knee_flexion_moment_Nm_kg", "knee_angle_{s}_moment_Nm_kg", 1.0),
-    "ankle_torque": ("ankle_dorsiflexion_moment_Nm_kg", "ankle_angle_{s}_moment_Nm_kg", -1.0),
+    "ankle_torque": ("ankle_dorsiflexion_moment_Nm_kg", "ankle_angle_{s}_moment_Nm_kg", PLANTAR_FLEXION_SIGN),
     "vgrf": ("vgrf_N_kg", "vgrf_{s}_N_kg", 1.0),
 }
 

@@ -249,6 +249,24 @@ def trial_signals(subject: str, condition: str, channels: Sequence[str], fs_hz: 
     return TrialSignals(t_new, angles, torque, in_cycle, float(trial.mass_kg))
 
 
+def cycle_stream(cycles: Sequence[Any], channels: Sequence[str], fs_hz: int) -> TrialSignals:
+    """Consecutive recorded cycles (e.g. a trial's steps from a gait table, forestgen.data.table) played
+    back to back at the loop rate: each cycle's 101-point curves resampled linearly over its duration
+    (the next cycle starts where it ends). Body mass: the first cycle's (70 kg when it has none)."""
+    if not cycles:
+        raise DataError("no cycles to stream")
+    parts_a, parts_t = [], []
+    for c in cycles:
+        n = max(2, int(round(c.duration_s * fs_hz)))
+        grid = np.linspace(0.0, 1.0, n, endpoint=False)
+        src = np.linspace(0.0, 1.0, len(c.channels["ankle_torque"]))
+        parts_a.append(np.column_stack([np.interp(grid, src, c.channels[ch]) for ch in channels]))
+        parts_t.append(np.interp(grid, src, c.channels["ankle_torque"]))
+    angles, torque = np.vstack(parts_a), np.concatenate(parts_t)
+    mass = float(cycles[0].mass_kg) if np.isfinite(cycles[0].mass_kg) else 70.0
+    return TrialSignals(np.arange(angles.shape[0]) / fs_hz, angles, torque, np.ones(angles.shape[0], bool), mass)
+
+
 @dataclass(frozen=True)
 class FirmwareReport:
     """Result of replaying one trial through the host-built firmware."""

@@ -22,12 +22,14 @@ def train_base(data: Dataset, n_estimators: int = 100, max_depth: int = 6, updat
                                  policy=policy, n_jobs=n_jobs, random_state=random_state).fit(data.X, data.y)
 
 
-def base_metadata(data: Dataset, command: str, grid: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The model file's metadata of a base trained on ``data``: feature names and units, the feature
-    pipeline the device must reproduce, and the provenance (data, subjects, rows, the command)."""
+def base_metadata(data: Dataset, command: str, grid: dict[str, Any] | None = None,
+                  source: str = "schreiber2019") -> dict[str, Any]:
+    """The model file's metadata of a base trained on ``data`` (from ``source``: the bundled data's name or
+    a table's path): feature names and units, the feature pipeline the device must reproduce, and the
+    provenance (data, subjects, rows, the command)."""
     config = data.config
     names = list(FEATURE_SETS[config.feature_set])
-    provenance: dict[str, Any] = {"data": "schreiber2019", "subjects": data.subjects, "n_cycles": data.n_cycles,
+    provenance: dict[str, Any] = {"data": source, "subjects": data.subjects, "n_cycles": data.n_cycles,
                                   "n_rows": int(data.y.shape[0]), "feature_config": dataclasses.asdict(config),
                                   "command": command}
     if grid:

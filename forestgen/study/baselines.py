@@ -56,6 +56,10 @@ class Stride:
 
 def make_stride(cycle: GaitCycle, config: FeatureConfig) -> Stride:
     """The :class:`Stride` of ``cycle`` with the causal filter of ``config`` (its n_samples, cutoff, order)."""
+    lacking = [ch for ch in ("ankle", PHASE_CHANNEL, "ankle_torque") if ch not in cycle.channels]
+    if lacking:
+        raise DataError(f"the baselines need the ankle and {PHASE_CHANNEL} angles and the ankle torque; cycle {cycle.key} "
+                        f"lacks {', '.join(lacking)} (run the protocol with baselines off)")
     cfg = FeatureConfig(config.feature_set, config.n_samples, config.cutoff_hz, config.filter_order, causal=True)
     n = cfg.n_samples
     dt = cycle.duration_s / (n - 1)

@@ -79,7 +79,8 @@ def protocol_markdown(result: dict) -> str:
     s = result["summary"]
     cfg = result["config"]
     lines = [
-        "# Protocol results (real data: Schreiber & Moissenet 2019 subset)",
+        "# Protocol results (" + ("real data: Schreiber & Moissenet 2019 subset" if result.get("data", "schreiber2019")
+                                 == "schreiber2019" else f"data: {result['data']}") + ")",
         "",
         f"Feature set `{cfg['feature_set']}`; base {cfg['n_estimators']} trees depth {cfg['max_depth']}; "
         f"updates {cfg['update_n_estimators']} trees depth {cfg['update_max_depth']}; "
