@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compare-feature-sets", nargs="*", default=None, metavar="SET",
                    help="base forests beside the protocol's own in the side-by-side block (default: thigh4_phase thigh4)")
     p.add_argument("--jobs", type=options.n_jobs, default=2, help="parallel processes (default 2)")
+    p.add_argument("--scheduler", type=options.scheduler, default=None, metavar="local:N|ADDRESS",
+                   help='run the subjects on a dask.distributed cluster instead of --jobs local processes: local:N '
+                        'starts N worker processes, or the address of a running scheduler (pip install "forestgen[dask]")')
     p.add_argument("--quiet", action="store_true")
 
 
@@ -84,7 +87,7 @@ def run_protocol_job(args: argparse.Namespace) -> dict:
     if policies:
         kwargs["policies"] = policies
     config = ProtocolConfig(**kwargs)
-    result = run_protocol(data, config, progress=not args.quiet)
+    result = run_protocol(data, config, progress=not args.quiet, scheduler=args.scheduler)
     result["data"] = source_name(args.data)
     result["curves"] = example_curves(data, result["subjects"][0], config)
     result["figures"] = write_outputs(args.out, "protocol", result, protocol_markdown(result), protocol_plots)

@@ -34,6 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default=None, metavar="SPEC", help="update policy stored with the model "
                    "(e.g. threshold:0.95,weighted:20x5,tree-budget:600,drop-oldest:3; default: threshold:0.95)")
     p.add_argument("--n-jobs", type=options.n_jobs, default=2, help="parallel workers (default 2)")
+    p.add_argument("--scheduler", type=options.scheduler, default=None, metavar="local:N|ADDRESS",
+                   help='run the --grid search on a dask.distributed cluster (local:N worker processes, or a '
+                        'scheduler address; pip install "forestgen[dask]")')
     p.add_argument("--seed", type=options.seed, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
@@ -75,7 +78,7 @@ def choose_params(args: argparse.Namespace, data) -> tuple[dict[str, Any], dict[
     from ..forest.gridsearch import GRIDS, format_table, grid_search_base
 
     result = grid_search_base(data.X, data.y, data.groups, GRIDS[args.grid], n_jobs=args.n_jobs,
-                              progress=not args.quiet, random_state=args.seed)
+                              progress=not args.quiet, random_state=args.seed, scheduler=args.scheduler)
     print(format_table(result))
     print(f"grid search ({args.grid}, {result.n_splits} subject-grouped folds): best {result.best_params}, "
           f"held-out R² {result.best_score:.3f}, {result.elapsed_s:.1f} s")

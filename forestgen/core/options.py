@@ -7,6 +7,9 @@ import argparse
 import math
 from typing import Callable
 
+from .errors import ForestgenError
+from .parallel import check_scheduler
+
 # Bounds that mirror what the exported model and the device loader accept (docs/fixed-point.md,
 # docs/blob-format.md): every tree fits the 12-bit right-child offset up to depth 11 and the update
 # loader's default depth limit is 12 (LoaderLimits.max_depth); it holds at most 4096 trees.
@@ -54,3 +57,11 @@ base_depth = int_range(1, MAX_BASE_DEPTH)
 update_depth = int_range(1, MAX_UPDATE_DEPTH)
 positive = int_range(1)
 non_negative = int_range(0)
+
+
+def scheduler(text: str) -> str:
+    """``--scheduler``: ``local:N`` or a dask scheduler address (forestgen.core.parallel)."""
+    try:
+        return check_scheduler(text)
+    except ForestgenError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--scheduler ")) from None

@@ -2,7 +2,8 @@
 
 Every (grid cell, fold) pair is one job: a scikit-learn ``RandomForestRegressor`` (n_jobs=1)
 fitted on the training subjects and scored (R², RMSE) on the held-out subjects. Jobs run on
-``n_jobs`` threads (tree fitting releases the GIL), largest first, with progress on stderr.
+``n_jobs`` threads (tree fitting releases the GIL), or on a dask.distributed cluster, largest first,
+with progress on stderr.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from sklearn.model_selection import GroupKFold
 
 from ..core.errors import DataError, ForestgenError
 from ..core.metrics import r2_score
+from ..core.parallel import scheduler_context
 from ..core.progress import Progress
 
 STUDY_GRID: dict[str, list] = {"max_depth": [4, 6, 10, 20, 50, 100], "n_estimators": [10, 20, 50, 100, 500, 1000]}
@@ -85,18 +87,20 @@ def grid_search_base(
     n_jobs: int = 2,
     progress: bool = True,
     random_state: int = 0,
+    scheduler: Any = None,
 ) -> GridSearchResult:
     """Grouped (by subject) ``n_splits``-fold search; the best cell maximises mean held-out R²
-    (ties: the cheaper cell)."""
+    (ties: the cheaper cell). ``scheduler``: run the jobs on a dask.distributed cluster
+    (:func:`forestgen.core.parallel.scheduler_context`) instead of ``n_jobs`` local threads."""
     X, y, groups, n_splits = _check(X, y, groups, grid, n_splits)
     folds = list(GroupKFold(n_splits=n_splits).split(X, y, groups))
     cells = _cells(grid)
     jobs = sorted(((c, f) for c in range(len(cells)) for f in range(n_splits)), key=lambda j: -_cost(cells[j[0]]))
     start = time.perf_counter()
     scores: dict[tuple[int, int], tuple[float, float, float]] = {}
-    runner = Parallel(n_jobs=n_jobs, prefer="threads", return_as="generator")
     tasks = (delayed(_fit_score)(cells[c], X, y, *folds[f], random_state) for c, f in jobs)
-    with Progress(len(jobs), "grid search", enabled=progress) as bar:
+    with scheduler_context(scheduler) as cluster_jobs, Progress(len(jobs), "grid search", enabled=progress) as bar:
+        runner = Parallel(n_jobs=cluster_jobs or n_jobs, prefer=None if cluster_jobs else "threads", return_as="generator")
         for (c, f), result in zip(jobs, runner(tasks)):
             scores[(c, f)] = result
             bar.step(note=f"{cells[c]}")

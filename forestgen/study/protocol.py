@@ -30,14 +30,16 @@ import copy
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
+from joblib import Parallel, delayed
 from sklearn.ensemble import RandomForestRegressor
 from sklearn.metrics import mean_squared_error
 
 from ..core.errors import DataError
 from ..core.metrics import r2_score
+from ..core.parallel import scheduler_context
 from ..core.progress import Progress
 from ..data.features import Dataset, FeatureConfig, build_dataset
 from ..data.normative import normative_torque, speed_band, window_for
@@ -55,6 +57,7 @@ DEFAULT_POLICIES: dict[str, str] = {
     "drop-oldest K=1": "threshold:1.0,drop-oldest:1",
     "drop-redundant K=1": "threshold:1.0,drop-redundant:1",
     "node budget 40k": "threshold:1.0,node-budget:40000",
+    "consolidate K=3 (≤ 256 rows)": "threshold:1.0,consolidate:3r256",
 }
 
 #: The designs, in report order (docs/protocol.md).
@@ -350,8 +353,11 @@ def widened_windows(data: Dataset, subjects: Sequence[str], window_m_s: float = 
     return dict(window_m_s=window_m_s, n_cycles=n, widened=widened)
 
 
-def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progress: bool = True) -> dict:
-    """Run the protocol for every test subject (in parallel over ``config.n_jobs`` processes)."""
+def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progress: bool = True,
+                 scheduler: Any = None) -> dict:
+    """Run the protocol for every test subject, one joblib job each: on ``config.n_jobs`` local processes,
+    or on a dask.distributed ``scheduler`` (:func:`forestgen.core.parallel.scheduler_context`: ``local:N``,
+    an address or a Client; the same results, every subject is seeded on its own)."""
     subjects = list(config.subjects) if config.subjects else sorted(np.unique(data.groups).tolist())
     known = set(np.unique(data.groups).tolist())
     unknown = [s for s in subjects if s not in known]
@@ -361,11 +367,10 @@ def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progr
         raise DataError("the protocol needs at least 3 subjects (1 test + 2 training)")
     t0 = time.perf_counter()
     results = []
-    with Progress(len(subjects), "protocol", enabled=progress) as bar:
-        if config.n_jobs > 1 and len(subjects) > 1:
-            from joblib import Parallel, delayed
-
-            gen = Parallel(n_jobs=config.n_jobs, return_as="generator_unordered")(
+    with scheduler_context(scheduler) as cluster_jobs, Progress(len(subjects), "protocol", enabled=progress) as bar:
+        n_jobs = cluster_jobs or config.n_jobs
+        if n_jobs != 1 and len(subjects) > 1:
+            gen = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
                 delayed(evaluate_subject)(data, s, config) for s in subjects
             )
             for res in gen:
@@ -384,6 +389,7 @@ def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progr
                     causal=bool(data.config.causal)),
         subjects=subjects,
         elapsed_s=time.perf_counter() - t0,
+        executor="local" if scheduler is None else "dask" if not isinstance(scheduler, str) else f"dask {scheduler}",
         base_fit_s=[r["base_fit_s"] for r in results],
         evaluations=evaluations,
         individual=individual,

@@ -138,3 +138,22 @@ def test_train_command_errors_keep_existing_file(tmp_path, capsys, argv, match):
 def test_train_command_missing_folder(tmp_path, capsys):
     assert main(["train", "--subjects", *SUBJECTS3, "--out", str(tmp_path / "no" / "m.npz")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_grid_search_on_a_dask_cluster_equals_the_local_search():
+    """The grid's (cell, subject-grouped fold) jobs on a dask.distributed cluster: the same table."""
+    distributed = pytest.importorskip("distributed")
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.synthetic import make_synthetic_cycles
+    from forestgen.forest.gridsearch import grid_search_base
+
+    d = build_dataset(make_synthetic_cycles(n_subjects=4, seed=0), FeatureConfig("thigh4", n_samples=40))
+    grid = {"max_depth": [2, 4], "n_estimators": [3, 5]}
+    local = grid_search_base(d.X, d.y, d.groups, grid, n_splits=2, n_jobs=1, progress=False)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        with distributed.get_task_stream(client) as stream:
+            remote = grid_search_base(d.X, d.y, d.groups, grid, n_splits=2, progress=False, scheduler=client)
+    assert len(stream.data) >= 8  # 4 cells × 2 folds on the cluster
+    strip = lambda t: [{k: v for k, v in r.items() if k != "fit_s"} for r in t]  # noqa: E731
+    assert strip(remote.table) == strip(local.table) and remote.best_params == local.best_params

@@ -250,3 +250,28 @@ def test_the_normative_windows_widened_on_the_bundled_data_are_the_four_docs_pro
     assert w["n_cycles"] == 72
     assert got == {("2014001/C5_01/r", 0.4, 2), ("2014001/C5_01/l", 0.4, 3),
                    ("2014025/C5_02/r", 0.2, 4), ("2014025/C5_02/l", 0.2, 4)}
+
+
+def _tables(res):
+    """What a protocol run reports, without its wall times."""
+    timing = {"fit_time_s", "predict_time_s"}
+    ev = [{k: v for k, v in e.items() if k not in timing} for e in res["evaluations"]]
+    designs = {d: {p: [{k: v for k, v in e.items() if not k.startswith(("fit_ms", "predict_ms"))} for e in rows]
+                   for p, rows in per.items()} for d, per in res["summary"]["designs"].items()}
+    return ev, designs, res["summary"]["side_by_side"], res["side_by_side"]
+
+
+def test_protocol_on_a_dask_cluster_gives_the_same_tables(data):
+    """The protocol's subjects as dask.distributed jobs (an in-process LocalCluster, 2 threads) give the
+    tables of the local run, every number equal; the result says where it ran."""
+    distributed = pytest.importorskip("distributed")
+    cfg = ProtocolConfig(policies={"always (ζ=1.0)": "threshold:1.0"}, subjects=("S00", "S01", "S02"),
+                         cross_speed=False, remaining=False, **SMALL)
+    local = run_protocol(data, cfg, progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        with distributed.get_task_stream(client) as stream:
+            remote = run_protocol(data, cfg, progress=False, scheduler=client)
+    assert len(stream.data) >= 3  # the 3 subjects ran as the cluster's tasks
+    assert _tables(remote) == _tables(local)
+    assert local["executor"] == "local" and remote["executor"] == "dask"
