@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="causal filter + backward differences: the device's path (the default)")
     mode.add_argument("--zero-phase", dest="causal", action="store_false",
                       help="the study's zero-phase features (a replication; the device computes causal ones)")
+    parser.add_argument("--nested-depths", type=options.base_depth, nargs="+", default=None, metavar="D",
+                        help="choose each fold's depth among these by a subject-grouped 5-fold search on its "
+                             "training subjects (nested; default: --max-depth in every fold)")
     parser.add_argument("--importance", choices=("impurity", "permutation"), default="impurity",
                         help="feature importance: impurity (training) or permutation (held-out subject)")
     parser.add_argument("--seed", type=options.seed, default=0, help="random_state of the forests")
@@ -48,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out is not None:
         check_output(args.out)
     results = run_ablation(load_cycles(subjects), feature_sets, n_estimators, args.max_depth, args.causal,
-                           args.importance, args.seed, not args.no_progress)
+                           args.importance, args.seed, not args.no_progress, depth_grid=args.nested_depths)
     print(markdown_table(results))
     if args.out is not None:
         write_json(args.out, {"dataset": "schreiber2019", "results": [r.to_json() for r in results]})

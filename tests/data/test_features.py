@@ -203,6 +203,27 @@ def test_synthetic_torque_is_learnable_across_subjects():
     assert table.splitlines()[2].startswith(f"| thigh4 | {result.pooled_r2:.3f} |")
 
 
+def test_nested_depth_is_chosen_on_the_training_subjects_only(monkeypatch):
+    """--nested-depths: each fold's grid search sees its training subjects' rows only; the chosen depth
+    is the one the forest of that fold is fitted with; per-cycle R² beside the per-subject one."""
+    from forestgen.study import ablation
+
+    cycles = make_synthetic_cycles(n_subjects=4, seed=2)
+    seen = []
+    search = ablation.grid_search_base
+
+    def spy(X, y, groups, grid, **kw):
+        seen.append(sorted(set(groups)))
+        return search(X, y, groups, grid, **kw)
+
+    monkeypatch.setattr(ablation, "grid_search_base", spy)
+    (r,) = run_ablation(cycles, ["thigh4"], n_estimators=5, max_depth=6, show_progress=False, depth_grid=(2, 8))
+    assert seen == [sorted({f"S0{i}" for i in range(4)} - {s}) for s in ("S00", "S01", "S02", "S03")]
+    assert set(r.chosen_depths) == {"S00", "S01", "S02", "S03"} and set(r.chosen_depths.values()) <= {2, 8}
+    assert len(r.cycle_r2) == 16 and r.median_cycle_r2 == pytest.approx(np.median(list(r.cycle_r2.values())))
+    assert "depths chosen (folds)" in markdown_table([r])
+
+
 def test_ablation_command_writes_json(tmp_path, capsys):
     out = tmp_path / "ablation.json"
     rc = main(["ablation", "--feature-sets", "shank2", "--n-estimators", "3", "--subjects", "2014001,2014004,2014007",
