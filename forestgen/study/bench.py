@@ -27,10 +27,10 @@ from ..fixed.fit_q import IntegerFitter
 from ..fixed.fixedpoint import quantize
 from ..forest.hybrid import HybridForestRegressor
 from ..forest.policies import Consolidate, consolidation, policy_from_spec
-from .baselines import BASELINES, baseline_predictions, make_stride
 from ..target.autowalk import WalkBudget, measure_candidates, pick
 from ..target.image import MemoryConfig
 from ..target.measure import measure
+from .baselines import BASELINES, baseline_predictions, make_stride
 from .peers import side_by_side
 from .protocol import make_base
 from .report import pyplot, save_figure

@@ -41,7 +41,7 @@ from ..core.errors import DataError
 from ..core.metrics import r2_score
 from ..core.parallel import scheduler_context
 from ..core.progress import Progress
-from ..data.features import Dataset, FeatureConfig, build_dataset
+from ..data.features import Dataset, build_dataset
 from ..data.normative import normative_torque, speed_band, window_for
 from ..forest.hybrid import HybridForestRegressor
 from ..forest.policies import policy_from_spec

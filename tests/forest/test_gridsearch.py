@@ -155,5 +155,8 @@ def test_grid_search_on_a_dask_cluster_equals_the_local_search():
         with distributed.get_task_stream(client) as stream:
             remote = grid_search_base(d.X, d.y, d.groups, grid, n_splits=2, progress=False, scheduler=client)
     assert len(stream.data) >= 8  # 4 cells × 2 folds on the cluster
-    strip = lambda t: [{k: v for k, v in r.items() if k != "fit_s"} for r in t]  # noqa: E731
+
+    def strip(t):
+        return [{k: v for k, v in r.items() if k != "fit_s"} for r in t]
+
     assert strip(remote.table) == strip(local.table) and remote.best_params == local.best_params
