@@ -196,18 +196,14 @@ def test_phase_resets_at_the_device_heel_strikes_and_saturates_in_a_pause(phase_
 def test_phase_features_under_sanitizers(phase_firmware, tmp_path):
     """fg_features.c with the phase, built with -fsanitize=address,undefined, on the adversarial inputs:
     no finding and the same features as the Python reference (fg_features_replay_main.c)."""
-    import shutil
     import subprocess
 
-    from forestgen.core.cbuild import WARNING_FLAGS
-    from forestgen.core.paths import firmware_dir
+    from forestgen.core.cbuild import sanitized_program
+    from forestgen.core.paths import mains_dir
 
     fw = phase_firmware
-    exe = tmp_path / "features_asan"
-    cmd = [shutil.which("gcc"), *WARNING_FLAGS, "-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
-           f"-I{fw.build_dir}", f"-I{fw.export_dir}", str(fw.build_dir / "fg_features.c"),
-           str(firmware_dir() / "fg_features_replay_main.c"), "-o", str(exe)]
-    subprocess.run(cmd, check=True, capture_output=True)
+    exe = sanitized_program("fg_features_replay", [fw.build_dir / "fg_features.c", mains_dir() / "fg_features_replay_main.c"],
+                            [fw.build_dir, fw.export_dir], kind="firmware", what="the feature pipeline with the phase")
     for name, raw in adversarial_phase_inputs(3).items():
         proc = subprocess.run([str(exe)], input=raw.astype("<i2").tobytes(), capture_output=True, timeout=60)
         assert proc.returncode == 0 and b"runtime error" not in proc.stderr, (name, proc.stderr[-400:])
