@@ -9,7 +9,7 @@ fold) call joblib; :func:`scheduler_context` routes every ``joblib.Parallel`` in
 * an address (``tcp://host:8786``): the running scheduler there;
 * a ``dask.distributed.Client`` (tests: a ``LocalCluster(processes=False)``).
 
-dask is an optional dependency (``pip install "forestgen[dask]"``); without it a scheduler is refused
+Each job runs its own inner joblib calls sequentially (:func:`in_one_worker`). dask is an optional dependency (``pip install "forestgen[dask]"``); without it a scheduler is refused
 with one line. The results do not depend on where the jobs ran: every job is seeded on its own.
 """
 
@@ -70,6 +70,22 @@ def scheduler_context(scheduler: Any = None) -> Iterator[int]:
         yield -1
 
 
+def in_one_worker(function: Any) -> Any:
+    """``function`` as one job: the joblib calls inside it (scikit-learn's tree fits) run in its own
+    worker, one after the other, instead of going back to the scheduler as jobs of their own (joblib's
+    dask backend would otherwise nest: every tree a task)."""
+    import functools
+
+    @functools.wraps(function)
+    def job(*args: Any, **kwargs: Any) -> Any:
+        import joblib
+
+        with joblib.parallel_config(backend="sequential"):
+            return function(*args, **kwargs)
+
+    return job
+
+
 @contextlib.contextmanager
 def _as_default(client: Any) -> Iterator[None]:
     """``client`` as the default dask client inside (joblib's dask backend submits to it)."""
@@ -77,4 +93,4 @@ def _as_default(client: Any) -> Iterator[None]:
         yield
 
 
-__all__ = ["scheduler_context", "check_scheduler", "LOCAL_PREFIX"]
+__all__ = ["scheduler_context", "in_one_worker", "check_scheduler", "LOCAL_PREFIX"]

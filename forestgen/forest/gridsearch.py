@@ -20,7 +20,7 @@ from sklearn.model_selection import GroupKFold
 
 from ..core.errors import DataError, ForestgenError
 from ..core.metrics import r2_score
-from ..core.parallel import scheduler_context
+from ..core.parallel import in_one_worker, scheduler_context
 from ..core.progress import Progress
 
 STUDY_GRID: dict[str, list] = {"max_depth": [4, 6, 10, 20, 50, 100], "n_estimators": [10, 20, 50, 100, 500, 1000]}
@@ -98,7 +98,7 @@ def grid_search_base(
     jobs = sorted(((c, f) for c in range(len(cells)) for f in range(n_splits)), key=lambda j: -_cost(cells[j[0]]))
     start = time.perf_counter()
     scores: dict[tuple[int, int], tuple[float, float, float]] = {}
-    tasks = (delayed(_fit_score)(cells[c], X, y, *folds[f], random_state) for c, f in jobs)
+    tasks = (delayed(in_one_worker(_fit_score))(cells[c], X, y, *folds[f], random_state) for c, f in jobs)
     with scheduler_context(scheduler) as cluster_jobs, Progress(len(jobs), "grid search", enabled=progress) as bar:
         runner = Parallel(n_jobs=cluster_jobs or n_jobs, prefer=None if cluster_jobs else "threads", return_as="generator")
         for (c, f), result in zip(jobs, runner(tasks)):

@@ -39,7 +39,7 @@ from sklearn.metrics import mean_squared_error
 
 from ..core.errors import DataError
 from ..core.metrics import r2_score
-from ..core.parallel import scheduler_context
+from ..core.parallel import in_one_worker, scheduler_context
 from ..core.progress import Progress
 from ..data.features import Dataset, build_dataset
 from ..data.normative import normative_torque, speed_band, window_for
@@ -371,7 +371,7 @@ def run_protocol(data: Dataset, config: ProtocolConfig = ProtocolConfig(), progr
         n_jobs = cluster_jobs or config.n_jobs
         if n_jobs != 1 and len(subjects) > 1:
             gen = Parallel(n_jobs=n_jobs, return_as="generator_unordered")(
-                delayed(evaluate_subject)(data, s, config) for s in subjects
+                delayed(in_one_worker(evaluate_subject))(data, s, config) for s in subjects
             )
             for res in gen:
                 results.append(res)

@@ -272,6 +272,8 @@ def test_protocol_on_a_dask_cluster_gives_the_same_tables(data):
             distributed.Client(cluster) as client:
         with distributed.get_task_stream(client) as stream:
             remote = run_protocol(data, cfg, progress=False, scheduler=client)
-    assert len(stream.data) >= 3  # the 3 subjects ran as the cluster's tasks
+    keys = [str(t["key"]) for t in stream.data]
+    assert sum("evaluate_subject" in k for k in keys) >= 1  # the subjects ran as the cluster's tasks ...
+    assert not any("build_trees" in k for k in keys)  # ... each whole in its worker, no tree as a task of its own
     assert _tables(remote) == _tables(local)
     assert local["executor"] == "local" and remote["executor"] == "dask"
