@@ -3,6 +3,10 @@
 
 #include "fg_personalise.h"
 
+#if defined(FG_NO_DEVICE_MAC)
+#error "the personalisation task seals its blobs with the device MAC: build it without FG_NO_DEVICE_MAC"
+#endif
+
 #define FG_PERS_D 199u /* FG_PERS_ROWS - 1: the resampling's intervals */
 #if FG_PERS_D + 1u != FG_PERS_ROWS
 #error "FG_PERS_D must be FG_PERS_ROWS - 1"
@@ -534,8 +538,10 @@ static uint32_t fg__pers_carried(const fg_pers_t *p, const uint8_t *b)
 {
     const uint32_t band = fg_blob_band(b), kind = b[FG_BLOB_OFF_SIG_KIND];
     const uint32_t clinic = (kind == FG_BLOB_SIG_ED25519 ||
-                             fg__bytes_zero(b + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u) ? 1u : 0u;
-    return (clinic != 0u || (kind == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band)) ? 1u : 0u;
+                             fg__bytes_zero(b + FG_BLOB_OFF_ORIGIN_KEY_ID, FG_BLOB_KEY_ID_SIZE) == 0u)
+                                ? (uint32_t)1u : (uint32_t)0u;
+    return (clinic != 0u || (kind == FG_BLOB_SIG_LOCAL && band != FG_BAND_ANY && band != p->band)) ? (uint32_t)1u
+                                                                                                      : (uint32_t)0u;
 }
 
 /* Carry after the new blob (seq 2, ...) the blobs of the running image fg__pers_carried picks (count_only:
@@ -772,13 +778,15 @@ static void fg__pers_rollback(fg_pers_t *p)
 {
     fg_ab_t *ab = p->ab;
     fg_abi_t abi = ab->abi;
+    fg_ab_map_t map;
     fg_segment_t base[FG_AB_MAX_SEGS];
     uint32_t i;
     const uint32_t n_base = ab->n_base;
+    map = ab->map; /* the struct with arrays assigned, not initialised from another (9.3) */
     for (i = 0u; i < n_base; ++i) {
         base[i] = ab->segs[i];
     }
-    p->last_status = fg_ab_boot(ab, ab->flash, ab->slot_sectors, &abi, base, n_base);
+    p->last_status = fg_ab_boot_map(ab, ab->flash, &map, &abi, base, n_base);
     p->rolled_back += 1u;
     p->good = 0u;
     p->awaiting = 0u;

@@ -75,6 +75,9 @@ static inline void fg_pq_flash_init(fg_flash_t *fl, uint8_t *mem, uint32_t size,
     fl->on_op = NULL;
     fl->on_op_ctx = NULL;
     fl->power = NULL;
+    fl->sectors = NULL; /* uniform sectors */
+    fl->n_sectors = 0u;
+    fl->hw_status = 0u;
 }
 
 /* Erased flash of `size` bytes at mem (fg_pq_flash_init), the linked-in base model in *base, the A/B boot (the

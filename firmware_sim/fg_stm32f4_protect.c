@@ -5,7 +5,7 @@
 
 uint32_t fg_stm32f4_optcr_target(uint32_t optcr, uint32_t rdp_level, uint32_t wrp_sectors)
 {
-    const uint32_t rdp = (rdp_level == 2u) ? FG_STM32F4_RDP_LEVEL2 : FG_STM32F4_RDP_LEVEL1;
+    const uint32_t rdp = (rdp_level == 2u) ? (uint32_t)FG_STM32F4_RDP_LEVEL2 : (uint32_t)FG_STM32F4_RDP_LEVEL1;
     uint32_t v = optcr & ~(FG_STM32F4_OPTCR_RDP | FG_STM32F4_OPTCR_WDG_SW | FG_STM32F4_OPTCR_BOR_LEV |
                            FG_STM32F4_OPTCR_OPTSTRT | FG_STM32F4_OPTCR_OPTLOCK);
     v |= rdp << FG_STM32F4_OPTCR_RDP_SHIFT;                                     /* read-out protection */
@@ -75,7 +75,7 @@ fg_status_t fg_stm32f4_protect(fg_stm32f4_flash_t *fl, const volatile uint8_t *o
 
 fg_status_t fg_stm32f4_protect_apply(void)
 {
-    return fg_stm32f4_protect((fg_stm32f4_flash_t *)FG_STM32F4_FLASH_BASE,
+    return fg_stm32f4_protect((fg_stm32f4_flash_t *)FG_STM32F4_FLASH_REGS,
                               (const volatile uint8_t *)FG_STM32F4_OTP_LOCK_BASE, FG_STM32F4_RDP_LEVEL,
                               FG_STM32F4_WRP_SECTORS, FG_STM32F4_OTP_BLOCKS);
 }

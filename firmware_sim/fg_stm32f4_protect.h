@@ -48,7 +48,7 @@ extern "C" {
 #error "FG_STM32F4_RDP_LEVEL must be 1 or 2"
 #endif
 
-#define FG_STM32F4_FLASH_BASE 0x40023C00u
+#define FG_STM32F4_FLASH_REGS 0x40023C00u /* the flash interface registers (RM0090 3.9) */
 #define FG_STM32F4_OTP_BASE 0x1FFF7800u
 #define FG_STM32F4_OTP_LOCK_BASE 0x1FFF7A00u
 #define FG_STM32F4_OPTKEY1 0x08192A3Bu

@@ -13,7 +13,7 @@
  * tear_bytes). */
 static uint32_t fg__flash_begin(fg_flash_t *fl, uint32_t n)
 {
-    fg_flash_t *pw = (fl->power != 0) ? fl->power : fl;
+    fg_flash_t *pw = (fl->power != NULL) ? fl->power : fl;
     if (pw->dead != 0u) {
         return 0u;
     }
@@ -27,20 +27,24 @@ static uint32_t fg__flash_begin(fg_flash_t *fl, uint32_t n)
 
 static uint32_t fg__flash_dead(const fg_flash_t *fl)
 {
-    return ((fl->power != 0) ? fl->power : fl)->dead;
+    return ((fl->power != NULL) ? fl->power : fl)->dead;
 }
 
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
 {
-    uint32_t i, done;
-    if (fl == NULL || addr % fl->sector_size != 0u || addr >= fl->size) {
+    uint32_t i, done, bytes;
+    if (fl == NULL) {
+        return FG_ERR_FLASH;
+    }
+    bytes = fg_flash_sector_bytes(fl, addr);
+    if (bytes == 0u || bytes > fl->size - addr) {
         return FG_ERR_FLASH;
     }
     FG__FLASH_STALL(fl, addr, 1u);
-    if (fl->on_op != 0) {
+    if (fl->on_op != NULL) {
         fl->on_op(fl->on_op_ctx, addr, 1u);
     }
-    done = fg__flash_begin(fl, fl->sector_size);
+    done = fg__flash_begin(fl, bytes);
     for (i = 0u; i < done; ++i) {
         fl->mem[addr + i] = 0xFFu;
     }
@@ -61,7 +65,7 @@ fg_status_t fg_flash_program(fg_flash_t *fl, uint32_t addr, const uint8_t *src, 
             }
         }
         FG__FLASH_STALL(fl, addr + u, 0u);
-        if (fl->on_op != 0) {
+        if (fl->on_op != NULL) {
             fl->on_op(fl->on_op_ctx, addr + u, 0u);
         }
         done = fg__flash_begin(fl, fl->prog_unit);

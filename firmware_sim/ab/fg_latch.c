@@ -11,11 +11,25 @@ static void fg__latch_le32(uint8_t *p, uint32_t v)
     p[3] = (uint8_t)(v >> 24);
 }
 
-static uint32_t fg__latch_per_sector(const fg_latch_t *l) { return l->flash->sector_size / FG_LATCH_REC_SIZE; }
+/* Offset of the region's sector 0 or 1 (the region is exactly two sectors: fg_latch_boot). */
+static uint32_t fg__latch_base(const fg_latch_t *l, uint32_t sector)
+{
+    return (sector == 0u) ? 0u : fg_flash_sector_bytes(l->flash, 0u);
+}
+
+static uint32_t fg__latch_per_sector(const fg_latch_t *l, uint32_t sector)
+{
+    return fg_flash_sector_bytes(l->flash, fg__latch_base(l, sector)) / FG_LATCH_REC_SIZE;
+}
+
+static uint32_t fg__latch_addr(const fg_latch_t *l, uint32_t sector, uint32_t idx)
+{
+    return fg__latch_base(l, sector) + idx * FG_LATCH_REC_SIZE;
+}
 
 static const uint8_t *fg__latch_slot(const fg_latch_t *l, uint32_t sector, uint32_t idx)
 {
-    return &l->flash->mem[sector * l->flash->sector_size + idx * FG_LATCH_REC_SIZE];
+    return &l->flash->mem[fg__latch_addr(l, sector, idx)];
 }
 
 /* 1 if p is a complete record (magic, known state, CRC); its seq, state and cause. */
@@ -39,7 +53,7 @@ static void fg__latch_tail(const fg_latch_t *l, uint32_t *sector, uint32_t *next
     *sector = 0u;
     *next = 0u;
     for (s = 0u; s < 2u; ++s) {
-        for (i = 0u; i < fg__latch_per_sector(l); ++i) {
+        for (i = 0u; i < fg__latch_per_sector(l, s); ++i) {
             uint32_t seq = 0u, state = 0u, cause = 0u;
             const uint8_t *p = fg__latch_slot(l, s, i);
             if (fg__latch_decode(p, &seq, &state, &cause) != 0u && seq > best) {
@@ -48,7 +62,7 @@ static void fg__latch_tail(const fg_latch_t *l, uint32_t *sector, uint32_t *next
             }
         }
     }
-    for (i = fg__latch_per_sector(l); i > 0u; --i) { /* after the last slot that is not erased */
+    for (i = fg__latch_per_sector(l, *sector); i > 0u; --i) { /* after the last slot that is not erased */
         const uint8_t *p = fg__latch_slot(l, *sector, i - 1u);
         uint32_t j, erased = 1u;
         for (j = 0u; j < FG_LATCH_REC_SIZE; ++j) {
@@ -63,13 +77,15 @@ static void fg__latch_tail(const fg_latch_t *l, uint32_t *sector, uint32_t *next
 
 fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash)
 {
-    uint32_t s, i;
+    uint32_t s, i, s0, s1;
     if (l == NULL || flash == NULL || flash->mem == NULL) {
         return FG_ERR_NULL;
     }
-    if (flash->sector_size < FG_LATCH_REC_SIZE || flash->sector_size % FG_LATCH_REC_SIZE != 0u ||
-        flash->size != 2u * flash->sector_size || flash->prog_unit > FG_LATCH_REC_SIZE ||
-        FG_LATCH_REC_SIZE % flash->prog_unit != 0u) {
+    s0 = fg_flash_sector_bytes(flash, 0u);
+    s1 = (s0 < flash->size) ? fg_flash_sector_bytes(flash, s0) : 0u;
+    if (s0 < FG_LATCH_REC_SIZE || s1 < FG_LATCH_REC_SIZE || s0 % FG_LATCH_REC_SIZE != 0u ||
+        s1 % FG_LATCH_REC_SIZE != 0u || s0 + s1 != flash->size || flash->prog_unit == 0u ||
+        flash->prog_unit > FG_LATCH_REC_SIZE || FG_LATCH_REC_SIZE % flash->prog_unit != 0u) {
         return FG_ERR_BUDGET;
     }
     l->flash = flash;
@@ -77,7 +93,7 @@ fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash)
     l->latched = 0u;
     l->cause = 0u;
     for (s = 0u; s < 2u; ++s) {
-        for (i = 0u; i < fg__latch_per_sector(l); ++i) {
+        for (i = 0u; i < fg__latch_per_sector(l, s); ++i) {
             uint32_t seq = 0u, state = 0u, cause = 0u;
             if (fg__latch_decode(fg__latch_slot(l, s, i), &seq, &state, &cause) != 0u && seq > l->seq) {
                 l->seq = seq;
@@ -104,14 +120,13 @@ static fg_status_t fg__latch_append(fg_latch_t *l, uint32_t state, uint32_t caus
     fg__latch_le32(r + FG_LATCH_REC_OFF_CAUSE, cause);
     fg__latch_le32(r + FG_LATCH_REC_OFF_CRC, fg_crc32_update(0u, r, FG_LATCH_REC_OFF_CRC));
     fg__latch_tail(l, &sector, &next);
-    if (next >= fg__latch_per_sector(l)) {
+    if (next >= fg__latch_per_sector(l, sector)) {
         sector = 1u - sector;
         next = 0u;
-        st = fg_flash_erase(l->flash, sector * l->flash->sector_size);
+        st = fg_flash_erase(l->flash, fg__latch_base(l, sector));
     }
     if (st == FG_OK) {
-        st = fg_flash_program(l->flash, sector * l->flash->sector_size + next * FG_LATCH_REC_SIZE, r,
-                              FG_LATCH_REC_SIZE);
+        st = fg_flash_program(l->flash, fg__latch_addr(l, sector, next), r, FG_LATCH_REC_SIZE);
     }
     if (st == FG_OK) {
         l->seq += 1u;

@@ -4,7 +4,8 @@
  * When the control loop latches its fallback (fg_control.h: the torque envelope's watchdog or an
  * implausible sensor), the device runs the safe model - the base segment alone - and must keep doing
  * so across installs and reboots until the clinic resets it explicitly. The latch is a record log in a
- * flash region of its own (two sectors, next to the A/B layer's; the same fg_flash_t operations):
+ * flash region of its own (next to the A/B layer's; the same fg_flash_t operations, fg_flash.h): exactly
+ * two sectors, uniform or two entries of the region's sector table (their sizes may differ):
  *   [sector 0][sector 1], records of 32 bytes {magic "FGLT", seq, state SET | CLEARED, FG_CAUSE_* bits,
  *   0 x 12, CRC-32 of the first 28 bytes}, programmed last and whole: a torn record fails its CRC.
  * The newest valid record (highest seq) is the state; none = not latched. A full sector is compacted by
@@ -59,14 +60,15 @@ extern "C" {
 #define FG_CLINIC_SIG_SIZE 64u
 
 typedef struct {
-    fg_flash_t *flash; /* the latch's own region: two sectors of flash->sector_size */
+    fg_flash_t *flash; /* the latch's own region: two sectors (fg_flash_sector_bytes) */
     uint32_t seq;      /* seq of the newest record (0: none) */
     uint32_t latched;  /* 1: the newest record is SET */
     uint32_t cause;    /* its FG_CAUSE_* bits (fg_control.h) */
 } fg_latch_t;
 
 /* Read the newest valid record of the region (never writes): FG_OK, or FG_ERR_NULL / FG_ERR_BUDGET
- * for a region that is not two sectors of whole records. */
+ * for a region that is not exactly two sectors (uniform or from its sector table, fg_flash.h) of whole
+ * records. */
 fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash);
 
 /* Persist the latch with the cause bits (merged with a latched record's): FG_OK (also when the

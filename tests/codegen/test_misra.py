@@ -16,6 +16,7 @@ import pytest
 
 from forestgen.cli import main
 from forestgen.core.paths import REPO_DIR, firmware_dir, runtime_dir
+from forestgen.target.boards import board
 
 from helpers import tool_or_skip
 
@@ -30,20 +31,24 @@ MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21
              "22.2", "22.4", "22.5", "22.6"}
 VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
 EXAMPLE = REPO_DIR / "examples" / "m4_firmware"
-PERS = ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_firmware_pers.c", "fg_personalise.c",
-        "ab/fg_ab.c", "ab/fg_flash_sim.c", "ab/fg_latch.c", "fg_mem.c", "fg_board_mps2.c", "fg_board_replay.c",
-        "fg_semihost.c", "pers/fg_pq_data.c")
-# Everything linked into a device image of examples/m4_firmware, per build (its defines): the STM32 boards
-# with their default hooks, mps2_an386 with the replay hooks and an update model (the qemu images), and the
-# personalising build (PERSONALISE=1: the task, fg_fit.h, the A/B slots, the flash driver, the latch, the
-# memory functions and the generated data "pers/fg_pq_data.c" of the export folder); Monocypher is vendored.
-FIRMWARE = {"FG_BOARD_STM32F407": ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_stm32f4.c",
-                                   "board_hooks_stm32f4.c"),
-            f"FG_BOARD_MPS2_AN386 FG_REPLAY_UPDATE FG_UPDATE_HEADER=\"{NAME}.h\" FG_UPDATE_PREDICT={NAME}_predict":
-                ("fg_startup.c", "fg_control.c", "fg_firmware_main.c", "fg_board_mps2.c", "fg_board_replay.c",
-                 "fg_semihost.c", "fg_control_model.c"),
-            f"FG_BOARD_MPS2_AN386 FG_FIRMWARE_PERSONALISE FG_MODEL_SEGMENTS={NAME}_segments "
-            f"FG_MODEL_N_SEGMENTS={NAME}_N_SEGMENTS": PERS}
+LOOP = ("fg_startup.c", "fg_fault.c", "fg_integrity.c", "fg_control.c", "fg_firmware_main.c")
+REPLAY = ("fg_board_replay.c", "fg_semihost.c")
+# Everything linked into a device image of examples/m4_firmware, per board of firmware_sim/boards/ (its
+# defines, folder and board C) plus extra defines; sources relative to firmware_sim/, or the example's
+# folder (the default hooks), or "pers/" (the personalising build's generated data in the export folder).
+# The STM32 board with its default hooks and with PROTECT=1, the clinic's update path on the STM32F4 flash
+# driver, mps2_an386 with the replay hooks and an update model (the qemu images), and the personalising
+# build (PERSONALISE=1: the task, fg_fit.h, the A/B slots, the flash driver, the latch, the memory
+# functions and the generated data). Monocypher is vendored.
+FIRMWARE = (("stm32f407", "", (*LOOP, "board_hooks_stm32f4.c")),
+            ("stm32f407", "FG_STM32F4_PROTECT", ("fg_startup.c", "fg_stm32f4_protect.c")),
+            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", (*LOOP, "fg_firmware_clinic.c", "fg_update.c", "ab/fg_ab.c",
+                                                        "fg_flash_stm32f4.c", "fg_mem.c", "board_hooks_stm32f4.c")),
+            ("mps2_an386", f"FG_REPLAY_UPDATE FG_UPDATE_HEADER=\"{NAME}.h\" FG_UPDATE_PREDICT={NAME}_predict",
+             (*LOOP, *REPLAY, "fg_control_model.c")),
+            ("mps2_an386", "FG_FIRMWARE_PERSONALISE",
+             (*LOOP, "fg_firmware_pers.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c", "ab/fg_latch.c",
+              "fg_mem.c", *REPLAY, "pers/fg_pq_data.c")))
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 _COUNTS = re.compile(r"\*\*Tool counts\*\*: (?P<gated>\d+) Required/Mandatory, (?P<advisory>\d+) Advisory")
 
@@ -86,6 +91,7 @@ def _personalising_data(export_dir: Path) -> None:
     from forestgen.device import personalise as P
     from forestgen.firmware.personalise_qemu import write_data
     from forestgen.update.blob import BaseAbi
+    from forestgen.update.provision import Provision
 
     for f in ("fg_fit.h", "fg_fit_job.h"):
         shutil.copy2(runtime_dir() / f, export_dir / f)
@@ -94,7 +100,7 @@ def _personalising_data(export_dir: Path) -> None:
     table = P.normative_table(load_cycles(), fp.leaf_frac_bits)[0]
     (export_dir / "pers").mkdir()
     write_data(export_dir / "pers" / "fg_pq_data.c", P.default_config(fp, ds.X), fp.segments[0], BaseAbi.from_forest(fp),
-               bytes(32), table, np.zeros((1, fp.n_features), np.int16), 1)
+               Provision(bytes(range(1, 17)), bytes(32)), table, np.zeros((1, fp.n_features), np.int16), 1)
 
 
 def misra_findings(cppcheck: str, exports) -> collections.Counter:
@@ -139,11 +145,15 @@ def firmware_findings(cppcheck: str, export_dir: Path) -> tuple[collections.Coun
     image of the example links, and the number of distinct Advisory ones."""
     fw = firmware_dir()
     seen = set()
-    for board, sources in FIRMWARE.items():
+    for name, extra, sources in FIRMWARE:
+        b = board(name)
+        folder = fw / "boards" / name  # under fw: the gate test swaps firmware_dir
+        defines = [f"-D{k}={v}" if v else f"-D{k}" for k, v in b.defines.items()] + [f"-D{d}" for d in extra.split()]
+        own = [str(fw / p.relative_to(b.folder.parent.parent)) for p in b.sources]
         proc = subprocess.run([cppcheck, "--addon=misra", "--std=c99", "-q", "--template={file}:{line}:{id}",
                                "-I", str(export_dir), "-I", str(export_dir / "pers"), "-I", str(fw), "-I", str(fw / "ab"),
-                               *(f"-D{d}" for d in board.split()),
-                               "-DFG_BODY_MASS_G=70000u", *(str(_source(f, export_dir, fw)) for f in sources)],
+                               "-I", str(runtime_dir()), "-I", str(folder), *defines,
+                               "-DFG_BODY_MASS_G=70000u", *(str(_source(f, export_dir, fw)) for f in sources), *own],
                               capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, proc.stderr
         for line in proc.stderr.splitlines():

@@ -46,7 +46,7 @@ def test_feature_sets_are_known_and_have_units():
     assert FEATURE_SETS["thigh4"] == ("thigh_angle", "knee_velocity", "shank_velocity", "thigh_velocity")
     assert len(FEATURE_SETS["study9"]) == 9
     for names in FEATURE_SETS.values():
-        assert all(FEATURE_UNITS[n] in ("deg", "deg/s", "m", "kg") for n in names)
+        assert all(FEATURE_UNITS[n] in ("deg", "deg/s", "m", "kg", "1") for n in names)
     assert FeatureConfig("study9").units[-3:] == ("m", "kg", "m")
 
 
@@ -78,7 +78,7 @@ def test_causal_filter_depends_only_on_the_past():
     x = np.cumsum(rng.standard_normal(200))
     future = x.copy()
     future[121:] += rng.standard_normal(79) * 10
-    causal, zero_phase = FeatureConfig(causal=True), FeatureConfig()
+    causal, zero_phase = FeatureConfig(causal=True), FeatureConfig(causal=False)
     a, b = filter_signal(x, 200.0, causal), filter_signal(future, 200.0, causal)
     np.testing.assert_array_equal(a[:121], b[:121])
     assert not np.allclose(a[121:], b[121:])
@@ -109,7 +109,7 @@ def test_zero_phase_has_no_lag_but_causal_does():
         core = slice(100, 300)
         return lags[np.argmax([np.dot(x[core], np.roll(y, -k)[core]) for k in lags])]
 
-    assert lag(filter_signal(x, fs, FeatureConfig())) == 0
+    assert lag(filter_signal(x, fs, FeatureConfig(causal=False))) == 0
     assert lag(filter_signal(x, fs, FeatureConfig(causal=True))) > 0
 
 
@@ -201,6 +201,27 @@ def test_synthetic_torque_is_learnable_across_subjects():
     assert sum(result.importances.values()) == pytest.approx(1.0)
     table = markdown_table([result])
     assert table.splitlines()[2].startswith(f"| thigh4 | {result.pooled_r2:.3f} |")
+
+
+def test_nested_depth_is_chosen_on_the_training_subjects_only(monkeypatch):
+    """--nested-depths: each fold's grid search sees its training subjects' rows only; the chosen depth
+    is the one the forest of that fold is fitted with; per-cycle R² beside the per-subject one."""
+    from forestgen.study import ablation
+
+    cycles = make_synthetic_cycles(n_subjects=4, seed=2)
+    seen = []
+    search = ablation.grid_search_base
+
+    def spy(X, y, groups, grid, **kw):
+        seen.append(sorted(set(groups)))
+        return search(X, y, groups, grid, **kw)
+
+    monkeypatch.setattr(ablation, "grid_search_base", spy)
+    (r,) = run_ablation(cycles, ["thigh4"], n_estimators=5, max_depth=6, show_progress=False, depth_grid=(2, 8))
+    assert seen == [sorted({f"S0{i}" for i in range(4)} - {s}) for s in ("S00", "S01", "S02", "S03")]
+    assert set(r.chosen_depths) == {"S00", "S01", "S02", "S03"} and set(r.chosen_depths.values()) <= {2, 8}
+    assert len(r.cycle_r2) == 16 and r.median_cycle_r2 == pytest.approx(np.median(list(r.cycle_r2.values())))
+    assert "depths chosen (folds)" in markdown_table([r])
 
 
 def test_ablation_command_writes_json(tmp_path, capsys):

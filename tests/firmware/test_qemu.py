@@ -11,21 +11,21 @@ import subprocess
 import numpy as np
 import pytest
 
+import forestgen
 from forestgen.codegen.export import read_manifest
 from forestgen.codegen.harness import adversarial_rows
 from forestgen.core.errors import ToolchainError
 from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import loop_reference, trial_signals
-from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
 from forestgen.core.paths import example_dir
+from forestgen.firmware.qemu import build_example, qemu_predict, qemu_replay, stage_model
+from forestgen.target.boards import board, board_names
 from forestgen.update.provision import Provision
 
 from helpers import base_and_bad_update
 
 pytestmark = pytest.mark.target
-
-BOARD_IRQS = {"stm32f405": 82, "stm32f407": 82, "stm32f429": 91, "mps2_an386": 32}
 
 
 def need(tool: str) -> None:
@@ -100,15 +100,20 @@ def test_example_builds_for_every_board_out_of_tree(models, tmp_path, compiler):
                     "int32_t fg_replay_trace[10];\n")
     before = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                             text=True).stdout
-    for board, n_irq in BOARD_IRQS.items():
-        elf = build_example(model_dir, "qm", tmp_path / board, board, compiler, REPLAY_DATA=data)
+    for name in board_names():
+        b = board(name)
+        elf = build_example(model_dir, "qm", tmp_path / name, name, compiler, REPLAY_DATA=data)
         syms = subprocess.run(["arm-none-eabi-nm", "-S", str(elf)], capture_output=True, text=True).stdout
         table = [ln.split() for ln in syms.splitlines() if ln.endswith(" fg_vector_table")]
-        assert int(table[0][1], 16) == 4 * (16 + n_irq), board
+        assert int(table[0][1], 16) == 4 * (16 + b.device_irqs), name
         assert "__aeabi_ldivmod" not in syms and "__aeabi_uldivmod" not in syms and " memcpy" not in syms
         stack = [ln.split() for ln in syms.splitlines() if ln.endswith(" _estack")][0]
-        if board.startswith("stm32"):
+        if b.memory.stack_in_ccm:
             assert 0x10000000 < int(stack[0], 16) <= 0x10010000  # the stack lives in the CCM RAM
+        if b.family == "stm32f4":  # the clinic's update path on the board's flash driver links too
+            clinic = build_example(model_dir, "qm", tmp_path / f"{name}_clinic", name, compiler, CLINIC=1)
+            syms = subprocess.run(["arm-none-eabi-nm", str(clinic)], capture_output=True, text=True).stdout
+            assert " fg_flash_erase" in syms and " fg_ab_stage_commit" in syms and " fg_update_poll" in syms
     after = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                            text=True).stdout
     assert after == before  # nothing written inside the repository
@@ -263,7 +268,7 @@ def test_qemu_a_stuck_sensor_latches_the_safe_model_persists_it_and_stops_person
     cfg = DeviceFeatureConfig.from_forest(fp)
     pl = plausibility_reference(default_plausibility(cfg.channels), raw)
     assert pl.stuck_faults == 400 - default_plausibility(cfg.channels).stuck_ticks and pl.fault_channels == 0b100
-    tr, X = q.trace, w["stream"].X
+    tr = q.trace
     assert tr.stats["stuck_faults"] == pl.stuck_faults and tr.stats["fallback_cause"] == CAUSE_STUCK | CAUSE_RATE
     assert q.latch == (1, CAUSE_STUCK | CAUSE_RATE)  # persisted by the background loop
     assert q.counters["installed"] == 0 and q.counters["fitted"] == 0 and q.latched_cycles >= 3
@@ -274,3 +279,185 @@ def test_qemu_a_stuck_sensor_latches_the_safe_model_persists_it_and_stops_person
     ref = envelope_reference(env, fp.predict_q_base(Xr), fp.predict_q(Xr), causes=pl.causes)
     np.testing.assert_array_equal(tr.torque, ref.command)
     assert np.all(tr.torque[850:900] == 0) and tr.stats["fallback_step"] == int(np.flatnonzero(pl.causes)[0]) + 1
+
+
+# ------------------------------------------------ the fault path (fg_fault.c) and the attended restart
+
+@pytest.mark.parametrize("kind", [1, 2, 3, 4, 5, 6, 7, 8, 9, 12])
+def test_qemu_every_fault_disables_the_motor_first_and_no_torque_follows_the_reset(models, recording, tmp_path, kind):
+    """A fault injected at step 100 of the replay (fg_board_replay.c -DFG_REPLAY_FAULT): the exception that
+    catches it (HardFault, MemManage, BusFault, UsageFault, an unused IRQ, NMI; a stack overflow into the
+    MPU guard; a hung loop by the watchdog's NMI; a bit flipped in the model's tables by the background
+    CRC) calls fg_board_motor_disable within a few SysTick counts (40 ns each of qemu time; the watchdog:
+    its 50 ms time-out; the CRC: within one pass over the tables), records itself and resets; the next
+    boot sees FG_RESET_FAULT and runs 300 steps with the motor never enabled and no nonzero torque written."""
+    from forestgen.firmware.qemu import FAULT_EXCEPTIONS, qemu_fault
+
+    need("qemu-system-arm")
+    _, _, raw, mass = recording
+    r = qemu_fault(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, kind)
+    assert r.step == 100 and r.reset_cause == 3 and r.record["kind"] == FAULT_EXCEPTIONS[kind]
+    if kind == 9:
+        assert 30_000 < r.to_safe_us < 100_000 and r.record["nmi"] == 2  # the watchdog's NMI
+    elif kind == 12:  # FG_FAULT_SW_CRC: 8 trees of ~5 KB at 256 B a step
+        assert 0 < r.to_safe_us < 30_000 and r.record["detail"] != 0
+    else:
+        assert 0 < r.to_safe_us <= 0.2 + 1e-9
+    assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
+
+
+def test_qemu_ram_model_tables_are_read_only_and_run_bit_exact(models, recording, tmp_path):
+    """--place ram: the tables in .fg_model_ram, read-only by the MPU after the start-up copy - the
+    replay is bit-exact with them, and a store into them is a MemManage fault (motor off, reset)."""
+    from forestgen.codegen.export import export_forest
+    from forestgen.firmware.qemu import qemu_fault
+
+    need("qemu-system-arm")
+    cfg, env, raw, mass = recording
+    e = tmp_path / "ram"
+    export_forest(models[1], e, "qm", place="ram")
+    tr = qemu_replay(e, "qm", raw[:400], int(round(mass * 1000)), tmp_path / "replay")
+    ref, nm, _, _ = loop_reference(cfg, env, raw[:400], mass, models[1])
+    assert tr.exit_code == 0 and np.array_equal(tr.model_output, ref.model_output) and np.array_equal(tr.torque_nm, nm)
+    r = qemu_fault(e, "qm", raw, int(round(mass * 1000)), tmp_path / "fault", 10)
+    assert r.record["kind"] == 4 and r.record["mmfar"] == 0x20000000 and r.nonzero_torques == 0
+    r = qemu_fault(e, "qm", raw, int(round(mass * 1000)), tmp_path / "flip", 11)  # a memory upset behind the MPU
+    assert r.record["kind"] == 0x100 and 0 < r.to_safe_us < 30_000 and r.nonzero_torques == 0
+
+
+def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recording, tmp_path):
+    """After a fault's reset the motor stays off until fg_board_resume_request() (step 150 here): then it
+    is enabled once and the command slews from zero (the first nonzero torque within one slew step)."""
+    from forestgen.device.envelope import torque_nm_q
+    from forestgen.firmware.qemu import qemu_fault
+
+    need("qemu-system-arm")
+    _, env, raw, mass = recording
+    r = qemu_fault(models[0], "qm", raw, int(round(mass * 1000)), tmp_path, 4, resume=150)
+    assert r.motor_enables == 1 and r.first_torque[0] == 151 and r.nonzero_torques > 100
+    assert 0 < abs(r.first_torque[1]) <= abs(int(torque_nm_q(np.array([env.slew_max]), int(round(mass * 1000)))[0]))
+
+
+# ------------------------------------------------ the clinic's update path (-DFG_FIRMWARE_CLINIC_UPDATE)
+
+@pytest.fixture(scope="module")
+def clinic_world(tmp_path_factory):
+    """A causal study4 hybrid (an 8-tree base without 2014001, one 8-tree update on 2014004's rows): the firmware's
+    export is the base alone (one model per export: a firmware runs exactly what its export holds), the update a
+    signed blob of the same base (the release exported beside it); the image of that blob; 2014001's C4 recording."""
+    import copy
+    import sys
+
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.update.abslots import build_image
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    ds = build_dataset(load_cycles(), FeatureConfig("study4", causal=True))
+    train, other = ds.groups != "2014001", ds.groups == "2014004"
+    m = HybridForestRegressor(n_estimators=8, max_depth=6, update_n_estimators=8, update_max_depth=6, random_state=0,
+                              policy="always").fit(ds.X[train], ds.y[train])
+    base_model = copy.deepcopy(m)
+    m.adapt(ds.X[other][:200], ds.y[other][:200])
+    d, rel = tmp_path_factory.mktemp("clinic"), tmp_path_factory.mktemp("release")
+    unit = Provision.new()
+    forestgen.export(base_model, d, "qm", key=seeds.test_key(), feature_names=list(ds.config.names),
+                     device_id=unit.device_id)
+    res = forestgen.export(m, rel, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
+                           feature_names=list(ds.config.names), device_id=unit.device_id)
+    image = build_image([p.read_bytes() for p in sorted(rel.glob("qm_blobs/*.fgsb"))])
+    manifest = read_manifest(d, "qm")
+    cfg = DeviceFeatureConfig.from_manifest(manifest, 1000, 6.0)
+    sig = trial_signals("2014001", "C4", cfg.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)
+    from forestgen.device.features import device_features
+
+    X = device_features(cfg, raw)
+    fp = res.forest
+    base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
+    return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
+            "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit, "model": m, "key": seeds.test_key(),
+            "names": list(ds.config.names)}
+
+
+def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
+    """The clinic's signed update streamed over the UART (115 200 Bd, from step 200; one frame corrupted and
+    resent, one repeated) while the 1 kHz tick runs in its interrupt: the background loop boots the slots,
+    stages the image, validates it from flash and publishes it; 0 late ticks; every step's model output is
+    the base model's (predict_q) up to the swap and base + update's from it - exactly one switch, no step
+    that is neither (no torn model); the trial confirmed; the tick ran from the first step (boot-to-torque
+    does not wait for a signature)."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    data = transport.stream(w["image"], corrupt=[3], repeat=[5])
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, data, 200, w["unit"])
+    y = r.trace.model_output
+    assert r.trace.exit_code == 0 and r.trace.stats["steps"] == len(w["raw"]) and r.trace.stats["overruns"] == 0
+    assert r.late == 0 and r.delivered == len(data)
+    assert [e for _, e in r.events] == ["booted", "begin", "bad_frame", "committed", "confirmed"]
+    k = next(s for s, e in r.events if e == "committed")
+    base, full = y == w["base_y"], y == w["full_y"]
+    assert not np.any(~base & ~full)  # never a torn model
+    switch = np.flatnonzero(full & ~base)[0]
+    assert np.all(base[:switch]) and np.all(full[switch:]) and switch <= k  # one swap, at the commit
+    assert not np.array_equal(w["base_y"][switch:], w["full_y"][switch:])  # the update changes the output
+    assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
+    assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
+    assert 0 < r.boot_to_torque_ns < 20_000_000
+
+
+def test_qemu_clinic_refuses_a_tampered_image_and_keeps_the_base(clinic_world, tmp_path):
+    """A byte of the image changed (its CRC fixed): fg_ab_stage_commit refuses it from flash
+    (FG_ERR_SIGNATURE), nothing is published, the tick runs the base for the whole recording."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import blob as fb
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    bad = bytearray(w["image"])
+    bad[fb.HEADER_SIZE + 3] ^= 1
+    image = fb.reseal(bytes(bad))
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(image, confirm=False), 200,
+                    w["unit"])
+    assert [e for _, e in r.events] == ["booted", "begin", "refused"] and r.status["last_error"] == 7
+    assert np.array_equal(r.trace.model_output, w["base_y"]) and r.late == 0
+
+
+def test_qemu_clinic_refuses_another_units_image(clinic_world, tmp_path):
+    """The clinic firmware reads its unit's provisioning record: on a board provisioned as another unit the same
+    signed image is refused (FG_ERR_DEVICE), nothing is published, the tick runs the base throughout."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+    from forestgen.update.wireformat import Status
+
+    need("qemu-system-arm")
+    w = clinic_world
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(w["image"], confirm=False), 200,
+                    Provision.new())
+    assert [e for _, e in r.events] == ["booted", "begin", "refused"] and r.status["last_error"] == Status.DEVICE
+    assert np.array_equal(r.trace.model_output, w["base_y"]) and r.late == 0
+
+
+def test_qemu_clinic_firmware_starts_from_exactly_the_exported_model(clinic_world, tmp_path):
+    """One model per export on the clinic's path too: an export with its update segment compiled in (no blob) runs
+    base + update (predict_q of every segment) from the first step and through the A/B boot, not the base alone."""
+    from forestgen.firmware.qemu import qemu_clinic
+
+    need("qemu-system-arm")
+    w = clinic_world
+    d = tmp_path / "export"
+    res = forestgen.export(w["model"], d, "qm", key=w["key"], feature_names=w["names"], device_id=w["unit"].device_id)
+    assert len(res.forest.segments) == 2
+    r = qemu_clinic(d, "qm", w["raw"], w["mass_g"], tmp_path / "run", b"\x00", 200, w["unit"])  # one byte of noise
+    assert r.trace.exit_code == 0 and [e for _, e in r.events] == ["booted"] and r.late == 0
+    np.testing.assert_array_equal(r.trace.model_output, w["full_y"])
+    assert not np.array_equal(w["full_y"], w["base_y"])  # the compiled-in segment changes the output
