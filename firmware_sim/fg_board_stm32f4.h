@@ -16,7 +16,8 @@ extern "C" {
 #define FG_STM32F4_DEV_F40X 0x413u /* DBGMCU_IDCODE DEV_ID: STM32F405/407/415/417 */
 #define FG_STM32F4_DEV_F42X 0x419u /* STM32F427/429/437/439 */
 #define FG_STM32F4_MAX_RUNS 6u
-#define FG_STM32F4_FLASH_BASE 0x08000000u
+#define FG_STM32F4_FLASH_BASE 0x08000000u /* main flash memory */
+#define FG_STM32F4_FLASH_REGS 0x40023C00u /* the flash interface registers, FLASH_ACR on (RM0090 3.9) */
 
 /* `count` equal sectors of `bytes` each; the first is numbered `snb` in FLASH_CR.SNB (a dual-bank part
  * numbers its second bank's sectors from 16: RM0090 3.5, "Sector number"). */

@@ -4,7 +4,7 @@
 
 #include "fg_flash_stm32f4.h"
 
-#define FG_FL_REG(off) (*(volatile uint32_t *)(0x40023C00u + (off)))
+#define FG_FL_REG(off) (*(volatile uint32_t *)(FG_STM32F4_FLASH_REGS + (off)))
 #define FG_FL_ACR FG_FL_REG(0x00u)
 #define FG_FL_KEYR FG_FL_REG(0x04u)
 #define FG_FL_SR FG_FL_REG(0x0Cu)

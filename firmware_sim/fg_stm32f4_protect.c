@@ -75,7 +75,7 @@ fg_status_t fg_stm32f4_protect(fg_stm32f4_flash_t *fl, const volatile uint8_t *o
 
 fg_status_t fg_stm32f4_protect_apply(void)
 {
-    return fg_stm32f4_protect((fg_stm32f4_flash_t *)FG_STM32F4_FLASH_BASE,
+    return fg_stm32f4_protect((fg_stm32f4_flash_t *)FG_STM32F4_FLASH_REGS,
                               (const volatile uint8_t *)FG_STM32F4_OTP_LOCK_BASE, FG_STM32F4_RDP_LEVEL,
                               FG_STM32F4_WRP_SECTORS, FG_STM32F4_OTP_BLOCKS);
 }

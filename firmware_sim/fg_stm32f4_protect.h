@@ -26,6 +26,7 @@
 
 #include <stdint.h>
 
+#include "fg_board_stm32f4.h"
 #include "fg_runtime.h"
 
 #ifdef __cplusplus
@@ -48,7 +49,6 @@ extern "C" {
 #error "FG_STM32F4_RDP_LEVEL must be 1 or 2"
 #endif
 
-#define FG_STM32F4_FLASH_BASE 0x40023C00u
 #define FG_STM32F4_OTP_BASE 0x1FFF7800u
 #define FG_STM32F4_OTP_LOCK_BASE 0x1FFF7A00u
 #define FG_STM32F4_OPTKEY1 0x08192A3Bu
