@@ -113,5 +113,11 @@ def run(args: argparse.Namespace) -> int:
           ["personalise", str(base), "--subject", args.subject, "--cycles", "C4/r", "C4/l", "C5/r", "C5/l"])
     if not args.skip_bench:
         _step("3. update policies on the Cortex-M4", ["bench", "--out", str(out / "bench"), *fs, "--subjects", args.subject, "--no-peers"])
+    from ..study.summary import load_rows, markdown_table, write_summary
+
+    summary = write_summary(out)
+    if summary is not None:
+        print(f"\n=== the headline results ({summary}; the README's table is docs/results/summary.json's)\n"
+              + markdown_table(load_rows(summary)))
     print(f"\nall outputs under {out}/")
     return 0
