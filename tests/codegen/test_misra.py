@@ -27,7 +27,7 @@ ADVISORY = {"1.2", "2.3", "2.4", "2.5", "2.6", "2.7", "4.2", "5.9", "8.7", "8.9"
 MANDATORY = {"9.1", "12.5", "13.6", "17.3", "17.4", "17.6", "19.1", "21.13", "21.17", "21.18", "21.19", "21.20",
              "22.2", "22.4", "22.5", "22.6"}
 VENDORED = re.compile(r"^monocypher")  # third-party sources shipped beside the loader: out of scope
-# The example firmware's device code (issue 9: the bring-up a firmware team copies), per board of
+# The example firmware's device code (the bring-up a firmware team copies), per board of
 # firmware_sim/boards/ (its defines and folder) plus extra defines; sources relative to firmware_sim/ (the
 # board's own C added); host/emulator harnesses (bench, replay, sanitizer mains) are test code and out of scope.
 FIRMWARE = (("stm32f407", "", ("fg_startup.c", "fg_fault.c", "fg_integrity.c", "fg_control.c", "fg_firmware_main.c",

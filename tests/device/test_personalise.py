@@ -1,4 +1,4 @@
-"""On-device personalisation (issue 11 item 2, docs/personalise.md): the C task
+"""On-device personalisation (docs/personalise.md): the C task
 (firmware_sim/fg_personalise.c, cffi) against its Python specification (forestgen.device.personalise) on real
 gait, the device-local trust path (sig_kind 2) and the speed-band views of the A/B layer."""
 

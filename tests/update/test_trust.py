@@ -1,4 +1,4 @@
-"""The forged-update corpus of issue 8, each refused with the right code in C and Python, and the
+"""A corpus of forged updates, each refused with the right code in C and Python, and the
 genuine signed update exported from a model file (counter from its history), installed and confirmed."""
 
 from __future__ import annotations
