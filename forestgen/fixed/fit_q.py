@@ -13,6 +13,7 @@ it; every such sum stays below 2^53 and is exact (docs/fit-q.md, "No overflow").
 
 from __future__ import annotations
 
+import copy
 import numbers
 from dataclasses import dataclass
 from typing import Any, ClassVar, Sequence
@@ -30,7 +31,7 @@ from ..forest.fastfit import (
     partition_entries,
 )
 from ..forest.trees import LEAF, TreeArrays
-from .fixedpoint import FixedSegment, layout_tree, pack_segment
+from .fixedpoint import FixedSegment, layout_tree, pack_segment, quantize
 from .nodeword import decode_nodes
 
 MAX_ROWS = 256  # FG_FIT_MAX_ROWS
@@ -303,10 +304,6 @@ def base_fixed_point(model: Any) -> Any:
     alone: the device's input and leaf Q formats); cached on the model as ``q_base_``."""
     fp = getattr(model, "q_base_", None)
     if fp is None:
-        import copy
-
-        from .fixedpoint import quantize
-
         base = copy.copy(model)
         base.segments_ = model.segments_[:1]
         fp = model.q_base_ = quantize(base)

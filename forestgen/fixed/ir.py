@@ -14,6 +14,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.errors import ExportError, ModelFormatError, QuantizationError
+from ..data.features import FEATURE_UNITS
 from ..forest.trees import TreeArrays, from_sklearn, pack, predict_packed
 
 MAX_FEATURES = 16
@@ -60,10 +61,6 @@ class ForestIR:
 
 
 def _default_units(names: Sequence[str]) -> tuple[str, ...]:
-    try:  # the feature module (another engineer's) knows the units of its feature names
-        from ..data.features import FEATURE_UNITS  # type: ignore[attr-defined]
-    except Exception:  # noqa: BLE001 - optional metadata only
-        FEATURE_UNITS = {}
     return tuple(str(FEATURE_UNITS.get(n, "")) for n in names)
 
 

@@ -27,6 +27,7 @@ from sklearn.utils.validation import validate_data
 
 from ..core.errors import DataError, ForestgenError
 from ..core.metrics import r2_score
+from .fastfit import fit_forest, resolve_max_features
 from .policies import SegmentShape, as_policy, consolidation, pool_strides
 from .trees import PackedTrees, TreeArrays, from_sklearn, pack, predict_packed
 
@@ -202,14 +203,10 @@ class HybridForestRegressor(RegressorMixin, BaseEstimator):
     def _fit_segment_trees(self, X: np.ndarray, y: np.ndarray, shape: SegmentShape, seq: int) -> list[TreeArrays]:
         rng = np.random.default_rng([self.seed_, seq])
         if not isinstance(self.fitter, str):
-            from .fastfit import resolve_max_features
-
             mf = resolve_max_features(self.max_features, X.shape[1])
             return self.fitter.fit_trees(self, X, y, shape.n_trees, shape.max_depth, int(rng.integers(2**32)),
                                          0 if mf >= X.shape[1] else mf)
         if self.fitter == "fast":
-            from .fastfit import fit_forest
-
             return fit_forest(
                 X, y, shape.n_trees, shape.max_depth, rng,
                 bootstrap=self.bootstrap, max_features=self.max_features, min_samples_leaf=self.min_samples_leaf,

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..codegen.export import DEFAULT_RAM_TABLE_KIB, export
 from ..codegen.harness import build_harness
+from ..core.errors import DataError
 from ..core.metrics import r2_score
 from ..core.progress import Progress
 from ..data.features import Dataset
@@ -211,8 +212,6 @@ def run_bench(data: Dataset, config: BenchConfig = BenchConfig(), progress: bool
             for subject in config.subjects:
                 train = data.groups != subject
                 if not np.any(~train):
-                    from ..core.errors import DataError
-
                     raise DataError(f"unknown subject {subject!r}")
                 base = make_base(config, data.X[train], data.y[train], n_jobs=2)
                 ids = sorted({int(c) for c, g in zip(data.cycle_id, data.groups) if g == subject})

@@ -58,7 +58,7 @@ def protocol_rows(result: dict) -> list[Row]:
             rows.append(Row(f"R² of the {name} (a baseline the device can compute)", _ci(models[name]["r2_subject"]),
                             scored, cmd))
     for t in side["primary"]:
-        if "same_as" in t:
+        if "same_as" in t or t.get("median_diff") is None:  # tested once under its first id, or a model missing
             continue
         rows.append(Row(f"{t['id']}: {t['a']} − {t['b']} (ΔR²)",
                         f"{t['median_diff']:+.3f} [{t['ci'][0]:+.3f}, {t['ci'][1]:+.3f}], Holm p {_p(t.get('p_holm'))}",
@@ -122,7 +122,7 @@ def markdown_table(rows: list[Row]) -> str:
 
 def readme_with_table(readme: str, rows: list[Row]) -> str:
     """``readme`` with the text between the results markers replaced by :func:`markdown_table`."""
-    pattern = re.compile(re.escape(BEGIN) + r"\n.*?\n" + re.escape(END), re.S)
+    pattern = re.compile(re.escape(BEGIN) + r"\n.*?\n" + re.escape(END), re.DOTALL)
     if not pattern.search(readme):
         raise DataError("the README has no results markers")
     return pattern.sub(lambda _: f"{BEGIN}\n{markdown_table(rows)}\n{END}", readme)

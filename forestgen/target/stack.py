@@ -17,6 +17,7 @@ import re
 from pathlib import Path
 from typing import Mapping
 
+from ..core.errors import ToolchainError
 from .image import Image
 
 _REGS = re.compile(r"\{([^}]*)\}")
@@ -102,8 +103,6 @@ def _calls(code: bytes, address: int) -> list[int]:
 def worst_stack(image: Image, function: str) -> int:
     """Worst-case stack of a call to ``function``: its frame plus the deepest chain of calls below it (``bl``
     targets and the functions whose address its code loads; recursion: ToolchainError)."""
-    from ..core.errors import ToolchainError
-
     frames = stack_frames(image)
     by_addr = {s.address & ~1: n for n, s in image.symbols.items() if n in frames}
     code = _function_code(image)

@@ -26,6 +26,7 @@ import numpy as np
 from ..core.errors import ExportError
 from ..core.limits import LoaderLimits
 from ..core.outputs import write_atomic
+from ..fixed.fixedpoint import FixedPointForest, FixedSegment
 from ..fixed.nodeword import PREORDER, SegmentTables, decode_nodes
 from .bloblayout import canonical, check_layout, heap_fields_bad, pack_tables, payload_length
 from .keyset import KeySet
@@ -645,8 +646,6 @@ def validate_image(image: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLim
             _fail(Status.RELEASE, f"blob {j + 1} names another predecessor: a mix of releases")
         infos.append(info)
         if selftest and info.tests_y.size:
-            from ..fixed.fixedpoint import FixedPointForest, FixedSegment
-
             segs = [*base_segments, *(FixedSegment(i.nodes, i.roots, i.n_trees, i.weight) for i in infos)]
             forest = FixedPointForest.from_words(segs, base_abi.input_frac_bits, base_abi.leaf_frac_bits)
             if not np.array_equal(forest.predict_q(info.tests_x), info.tests_y):
