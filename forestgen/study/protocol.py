@@ -513,11 +513,11 @@ def side_by_side(side: Sequence[dict], evaluations: Sequence[dict], primary: str
     tested = [f for f in family if f.get("p") is not None]
     for f, adj in zip(tested, holm([f["p"] for f in tested])):
         f["p_holm"] = adj
-    return dict(models=table, primary=family, n_primary_tests=len(tested), decision=_decision(table, family),
+    return dict(models=table, primary=family, n_primary_tests=len(tested), decision=decision_rule(table, family),
                 primary_policy=primary, protocol_base=base)
 
 
-def _decision(table: dict, family: Sequence[dict]) -> dict:
+def decision_rule(table: dict, family: Sequence[dict]) -> dict:
     """Docs/protocol.md's decision rule: does the phase forest become the main job's default?"""
     by_id = {f["id"]: f for f in family}
     failed = []

@@ -277,3 +277,21 @@ def test_protocol_on_a_dask_cluster_gives_the_same_tables(data):
     assert not any("build_trees" in k for k in keys)  # ... each whole in its worker, no tree as a task of its own
     assert _tables(remote) == _tables(local)
     assert local["executor"] == "local" and remote["executor"] == "dask"
+
+
+def test_the_decision_rule_passes_only_when_every_causal_baseline_and_the_oracle_margin_are_beaten():
+    """docs/protocol.md's rule: each causal-baseline contrast with its CI above 0 and Holm p < 0.05, and the
+    phase forest's per-cycle median R² at least ORACLE_MARGIN over the oracle template's."""
+    from forestgen.study.protocol import CAUSAL_BASELINE_CONTRASTS, ORACLE_MARGIN, PHASE_FOREST, decision_rule
+
+    win = [dict(id=c, a=PHASE_FOREST, b="x", ci=[0.01, 0.03], p_holm=0.01) for c in CAUSAL_BASELINE_CONTRASTS]
+    table = {PHASE_FOREST: {"r2_median": 0.97}, "oracle template": {"r2_median": 0.97 - ORACLE_MARGIN - 1e-9}}
+    assert decision_rule(table, win) == dict(phase_forest_wins=True, failed=[], oracle_margin=pytest.approx(ORACLE_MARGIN))
+    for i, broken in enumerate(({"ci": [-0.001, 0.03]}, {"p_holm": 0.06}, {"p_holm": None})):
+        family = [dict(f, **broken) if j == i else f for j, f in enumerate(win)]
+        out = decision_rule(table, family)
+        assert not out["phase_forest_wins"] and len(out["failed"]) == 1 and CAUSAL_BASELINE_CONTRASTS[i] in out["failed"][0]
+    short = {**table, "oracle template": {"r2_median": 0.965}}
+    out = decision_rule(short, win)
+    assert not out["phase_forest_wins"] and "needs +0.01" in out["failed"][0]
+    assert not decision_rule({}, win)["phase_forest_wins"]
