@@ -5,9 +5,9 @@ the 25 MHz clock, 40 ns a count): which exception caught it, what the motor did,
 time, and what the next boot did (300 steps without a resume request, then one run with a request).
 
 Base: RandomForestRegressor(8, max_depth=6) on study4 features of 17 subjects (tests/helpers.base_and_bad_update);
-the RAM-table fault on the same model exported with --place ram.
+the RAM-table faults on the same model exported with --place ram.
 
-Run:  python benchmarks/bench_faults.py [--out results/faults.md]   (~20 s, eleven qemu runs)
+Run:  python benchmarks/bench_faults.py [--out results/faults.md]   (~30 s, one qemu run per fault and one with a resume request)
 """
 
 from __future__ import annotations
@@ -22,12 +22,13 @@ from bench_isrproof import write_table
 from forestgen.codegen.export import export_forest, read_manifest
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import trial_signals
-from forestgen.firmware.qemu import FAULTS, qemu_fault
+from forestgen.firmware.qemu import FAULTS, RAM_TABLE_FAULTS, qemu_fault
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from helpers import base_and_bad_update  # noqa: E402
 
-EXCEPTIONS = {2: "NMI", 3: "HardFault", 4: "MemManage", 5: "BusFault", 6: "UsageFault", 16: "IRQ 0 (unused)"}
+EXCEPTIONS = {2: "NMI", 3: "HardFault", 4: "MemManage", 5: "BusFault", 6: "UsageFault", 16: "IRQ 0 (unused)",
+              0x100: "the tables' CRC (background check)"}
 CAUSES = {0: "power-on", 1: "pin", 2: "watchdog", 3: "fault", 4: "software", 5: "brown-out", 6: "low power"}
 
 
@@ -46,7 +47,7 @@ def main() -> None:
             "300 steps after: motor enables / nonzero torques |",
             "| --- | --- | --- | --- | --- | --- | --- |"]
     for kind, what in FAULTS.items():
-        r = qemu_fault(ram_dir if kind == 10 else base_dir, "qm", raw, mass_g, work / f"f{kind}", kind)
+        r = qemu_fault(ram_dir if kind in RAM_TABLE_FAULTS else base_dir, "qm", raw, mass_g, work / f"f{kind}", kind)
         caught = EXCEPTIONS.get(r.record["kind"], str(r.record["kind"]))
         if r.record["kind"] == 2:
             caught += " (watchdog)" if r.record["nmi"] == 2 else ""

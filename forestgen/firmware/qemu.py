@@ -167,6 +167,7 @@ FAULTS = {1: "HardFault (escalated undefined instruction)", 2: "MemManage (store
           8: "stack overflow (recursion into the guard)", 9: "hung loop (the watchdog's NMI)",
           10: "store into the RAM model tables (MPU read-only)", 11: "bit flip in the RAM model tables (CRC)",
           12: "bit flip in the flash model tables (CRC)"}
+RAM_TABLE_FAULTS = frozenset({10, 11})  # the kinds that need an export with the tables in RAM (--place ram)
 # the exception (or FG_FAULT_SW_CRC, 0x100) that must catch it
 FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4, 11: 0x100, 12: 0x100}
 
