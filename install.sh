@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Install forestgen and everything its tests and measurements use, in two parallel steps:
 #   apt: gcc-arm-none-eabi (Cortex-M4 cross toolchain), clang, cppcheck, qemu-system-arm (the example
-#        firmware on an emulated Cortex-M4), make (each skipped if present; --no-install-recommends)
+#        firmware on an emulated Cortex-M4), make, cmake (each skipped if present; --no-install-recommends)
 #   pip: forestgen, editable (the checkout's templates and firmware_sim are used; a plain
 #        `pip install .` or the wheel ships them inside the package) + the test/target/peer extras.
 #        Its build hook (hatch_build.py) puts the pinned Monocypher 4.0.3 sources into
@@ -15,6 +15,7 @@ command -v clang >/dev/null 2>&1 || need+=(clang)        # NAME.h for thumbv7em 
 command -v cppcheck >/dev/null 2>&1 || need+=(cppcheck)  # + its MISRA addon (tests/codegen/test_misra.py)
 command -v qemu-system-arm >/dev/null 2>&1 || need+=(qemu-system-arm)  # tests/firmware/test_qemu.py
 command -v make >/dev/null 2>&1 || need+=(make)          # examples/m4_firmware
+command -v cmake >/dev/null 2>&1 || need+=(cmake)        # the export's NAME.cmake in an out-of-tree project (tests/codegen/test_cmake.py)
 apt_pid=""
 apt_log=$(mktemp "${TMPDIR:-/tmp}/forestgen-apt.XXXXXX")
 if [ ${#need[@]} -gt 0 ]; then
