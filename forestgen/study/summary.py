@@ -15,7 +15,7 @@ import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ..core.errors import DataError
+from ..core.errors import DataError, ForestgenError
 from ..core.outputs import write_atomic
 from .report import write_json
 
@@ -84,7 +84,7 @@ def bench_rows(result: dict) -> list[Row]:
     no = [name for name, p in fits.items() if not p[key]]
     out.append(Row(f"Update policies within {budget['latency_us']:.0f} µs a tick and "
                    f"{budget['flash_bytes'] / 1024:.0f} KiB after every update",
-                   f"{len(yes)} of {len(fits)} fit: {', '.join(yes) or 'none'}" + (f"; not: {', '.join(no)}" if no else ""),
+                   f"{len(yes)} of {len(fits)} fit: {'; '.join(yes) or 'none'}" + (f" — not: {'; '.join(no)}" if no else ""),
                    scored, BENCH))
     return out
 
@@ -122,7 +122,7 @@ def markdown_table(rows: list[Row]) -> str:
 
 def readme_with_table(readme: str, rows: list[Row]) -> str:
     """``readme`` with the text between the results markers replaced by :func:`markdown_table`."""
-    pattern = re.compile(re.escape(BEGIN) + r"\n.*?\n" + re.escape(END), re.DOTALL)
+    pattern = re.compile(re.escape(BEGIN) + r"\n(?:.*?\n)?" + re.escape(END), re.DOTALL)
     if not pattern.search(readme):
         raise DataError("the README has no results markers")
     return pattern.sub(lambda _: f"{BEGIN}\n{markdown_table(rows)}\n{END}", readme)
@@ -134,11 +134,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="a summary.json (default: the snapshot docs/results/summary.json)")
     ap.add_argument("--readme", type=Path, help="rewrite this README's results table from the summary")
     args = ap.parse_args(argv)
-    rows = load_rows(args.summary)
-    if args.readme:
-        write_atomic(args.readme, readme_with_table(args.readme.read_text(encoding="utf-8"), rows))
-    else:
-        print(markdown_table(rows))
+    try:
+        rows = load_rows(args.summary)
+        if args.readme:
+            write_atomic(args.readme, readme_with_table(args.readme.read_text(encoding="utf-8"), rows))
+        else:
+            print(markdown_table(rows))
+    except (ForestgenError, OSError) as exc:
+        print(f"{ap.prog}: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

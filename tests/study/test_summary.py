@@ -48,7 +48,7 @@ def test_rows_come_from_the_protocol_and_the_bench_outputs(protocol, tmp_path):
     m4, exact, fits = rows[-3:]
     assert "27 µs zero-wait, 46 µs" in m4.result and "37.6 KiB" in m4.result
     assert exact.result.startswith("2 mismatching outputs (2 models)")
-    assert fits.result == "1 of 2 fit: drop-oldest; not: always"  # walk auto's verdict where the bench has one
+    assert fits.result == "1 of 2 fit: drop-oldest — not: always"  # walk auto's verdict where the bench has one
 
 
 def test_nothing_to_summarise_writes_nothing(tmp_path):
