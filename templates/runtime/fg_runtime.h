@@ -69,6 +69,14 @@ extern "C" {
 #define FG_MODEL_RAM
 #endif
 
+/* The forest walk is inlined into each NAME_predict / NAME_predict_split: with the export's constant
+ * segments the compiler keeps only the walks of their layouts (and the worst-case stack is the walk's). */
+#if defined(__GNUC__) || defined(__clang__)
+#define FG_ALWAYS_INLINE __attribute__((always_inline))
+#else
+#define FG_ALWAYS_INLINE
+#endif
+
 #define FG_NODE_R_SHIFT 20u
 #define FG_NODE_R_MAX 4095u
 #define FG_NODE_F_SHIFT 16u
@@ -560,7 +568,7 @@ static inline int32_t fg_output_round(int32_t acc, uint32_t total_weight)
 
 /* Weighted leaf sum acc = sum_s weight_s * sum_{t in s} leaf_t over n_segs segments. The pair walk's
  * biased inputs are built once per call (again only if a segment declares other n_features). */
-static inline int32_t fg_forest_acc(const fg_segment_t *segs, uint32_t n_segs, const int16_t *x)
+FG_ALWAYS_INLINE static inline int32_t fg_forest_acc(const fg_segment_t *segs, uint32_t n_segs, const int16_t *x)
 {
     int32_t acc = 0;
     uint32_t s, xb_n = 0xFFFFFFFFu;
