@@ -30,13 +30,15 @@ from forestgen.device import personalise as P
 from forestgen.device.envelope import TorqueEnvelope
 from forestgen.device.features import DeviceFeatureConfig
 from forestgen.device.plausibility import cause_names
-from forestgen.firmware.host import HostFirmware, loop_reference, render_features
+from forestgen.firmware.host import EMULATED_PART, HostFirmware, loop_reference, render_features
 from forestgen.firmware.replay import main_job_base
 from forestgen.fixed.fixedpoint import FixedPointForest
+from forestgen.target.boards import build_board_image
 from forestgen.target.cycles import estimate_cycles
 from forestgen.target.emulator import Emulator
-from forestgen.target.image import build_image
+from forestgen.target.image import MemoryConfig
 from forestgen.update.blob import BaseAbi
+from forestgen.update.provision import Provision
 
 SUBJECT = "2014001"
 BEFORE = "9b69138"  # the loop before the sensor plausibility and the do-no-harm bound
@@ -44,13 +46,21 @@ BEFORE = "9b69138"  # the loop before the sensor plausibility and the do-no-harm
 
 def image(export_dir: Path, control_c: Path, work: Path):
     """The firmware image of the export with ``control_c`` as the loop (forestgen.firmware.host.build_firmware_image's
-    sources, one file swapped)."""
+    sources, one file swapped; the old loop has no fg_control_zero_command, the attended restart's, which the
+    emulated ticks never call: a stub)."""
     manifest = read_manifest(export_dir, "ank")
     feat_c = render_features(DeviceFeatureConfig.from_manifest(manifest), "ank", work,
-                             TorqueEnvelope.from_manifest(manifest, 1000), int(manifest["output_frac_bits"]))[1]
+                             TorqueEnvelope.from_manifest(manifest, 1000), int(manifest["output_frac_bits"]),
+                             walk=manifest.get("walk", "table"))[1]
     fw = firmware_dir()
-    return build_image([feat_c, control_c, fw / "fg_firmware_main.c", fw / "fg_board_stm32f4.c", fw / "fg_board_emu.c",
-                        export_dir / "ank.c"], work, include_dirs=[work, export_dir], name="ank_firmware")
+    extra = []
+    if control_c.parent != fw:
+        extra = [work / "fg_zero_stub.c"]
+        extra[0].write_text("void fg_control_zero_command(void);\nvoid fg_control_zero_command(void) {}\n")
+    return build_board_image(EMULATED_PART, [feat_c, control_c, fw / "fg_firmware_main.c", fw / "fg_fault.c",
+                                             fw / "fg_integrity.c", fw / "fg_board_emu.c", export_dir / "ank.c", *extra],
+                             work, include_dirs=[work, export_dir], name="ank_firmware", fault_path=True,
+                             memory=MemoryConfig())
 
 
 def per_tick(img, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,7 +92,7 @@ def main() -> None:
     rows = P.resample_q(other.X[other.heel_strikes[0] : other.heel_strikes[1] : 10])
     table = P.normative_table(load_cycles(), fp.leaf_frac_bits, [SUBJECT])[0]
     cfg = P.default_config(fp, other.X / 2.0 ** np.asarray(fp.input_frac_bits))
-    seg = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, bytes(32)).fit(rows, table[0], 7)
+    seg = P.Personaliser(cfg, fp.segments[:1], BaseAbi.from_forest(fp), table, Provision.new()).fit(rows, table[0], 7)
     models = {"base alone (100 trees, depth 6)": fp,
               "base + a clinic segment (10 trees, depth 6)": FixedPointForest.from_words(
                   [fp.segments[0], seg], fp.input_frac_bits, fp.leaf_frac_bits, feature_names=fp.feature_names)}
