@@ -49,7 +49,7 @@ from ..fixed.heap import heap_check, heap_decode
 from ..fixed.nodeword import HEAP, PAIR, PREORDER, SegmentTables
 from ..fixed.pair import pair_decode
 from ..forest.modelio import load_model
-from ..update.blob import FORMAT_VERSION, MAX_RELEASE, BaseAbi, base_identity, release_counter
+from ..update.blob import FORMAT_VERSION, MAX_RELEASE, BaseAbi, base_identity, blob_files, release_counter
 from ..update.signing import check_public_key, key_id
 from .unrolled import POSTAMBLE, PREAMBLE, accumulate_lines, tree_functions
 
@@ -478,8 +478,6 @@ def export(model: Any, out_dir: str | os.PathLike, name: str = "model", walk: st
     fp = model if isinstance(model, FixedPointForest) else quantize(model, **quantize_kwargs)
     extra = None
     if blobs:
-        from ..update.blob import blob_files
-
         if device_id is None:
             raise ExportError("update blobs name the unit they are for: pass its device id (forestgen provision)")
         counter = security_counter_of(model) if security_counter is None else int(security_counter)

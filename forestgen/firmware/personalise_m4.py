@@ -20,6 +20,7 @@ from ..device.personalise import EVENTS, PersonaliseConfig, Personaliser, run_st
 from ..target import Emulator, MemoryConfig, build_image, estimate_cycles
 from ..update.blob import BaseAbi
 from ..update.provision import Provision
+from .personalise_c import load_lib
 from .personalise_qemu import write_data
 
 SECTOR, SLOT_SECTORS = 16384, 8  # the bench's flash: 16 KiB sectors, 128 KiB slots (FG_PB_*)
@@ -115,8 +116,6 @@ def measure_step_m4(cfg: PersonaliseConfig, base_segments: Sequence[Any], abi: B
                       if s in syms and syms[s].kind.lower() == "t")
             for stem in ("fg_personalise", "fg_ab", "monocypher", "fg_flash_sim")}
     if chunk_words is None:
-        from .personalise_c import load_lib
-
         chunk_words = int(load_lib()[1].FG_PERS_CHUNK_WORDS)  # fg_personalise.h's default
     per_tree = min(2 * 200 - 1, (2 << cfg.max_depth) - 1)  # fg_pers_init's chunk_trees rule
     n_units = (len(want) + 7) // 8

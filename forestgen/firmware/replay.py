@@ -27,6 +27,7 @@ from ..codegen.export import load_export, model_metadata
 from ..core.errors import DataError, ModelFormatError
 from ..data.features import FEATURE_SETS, FeatureConfig, build_dataset
 from ..data.gait import check_subjects, list_subjects, load_cycles
+from ..device.envelope import delta_clamp
 from ..device.features import DeviceFeatureConfig
 from ..device.personalise import (
     NORMATIVE_LAG_MS,
@@ -43,7 +44,6 @@ from ..device.personalise import (
 from ..fixed.fixedpoint import FixedPointForest, quantize
 from ..forest.modelio import load_model, save_model
 from ..forest.training import base_metadata, train_base
-from ..device.envelope import delta_clamp
 from ..update.abslots import FlashGeometry
 from ..update.blob import BaseAbi
 from ..update.provision import Provision

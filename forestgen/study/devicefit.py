@@ -30,6 +30,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..core.progress import Progress
+from ..data.gait import list_subjects
 from ..device.personalise import Personaliser, run_stream
 from ..firmware.replay import FOLDS, device_world, fold_outcome, main_job_base
 from ..fixed.fixedpoint import layout_tree, pack_segment
@@ -119,8 +120,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--subjects", nargs="+", default=None, help="held-out subjects (default: all 18)")
     args = ap.parse_args(argv)
     if not args.subjects:
-        from ..data.gait import list_subjects
-
         args.subjects = list_subjects()
     rows = []
     with tempfile.TemporaryDirectory(prefix="fg_devfit_") as work, Progress(len(args.subjects), "device vs host") as bar:

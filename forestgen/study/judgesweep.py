@@ -23,6 +23,7 @@ import numpy as np
 
 from ..core.outputs import check_output_dir, write_atomic
 from ..core.progress import Progress
+from ..data.gait import list_subjects
 from ..device.envelope import DEFAULT_DELTA, LIMIT_MAX, delta_to_q
 from ..firmware.replay import FOLDS, StrideOutputs, held_out, main_job_base
 from .evaluation import stride_metrics, subject_bootstrap_ci, wilcoxon_paired
@@ -194,8 +195,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.subjects:
         subjects = list(args.subjects)
     else:
-        from ..data.gait import list_subjects
-
         subjects = list_subjects()
     if args.delta_sweep:
         settings = {f"{t}, δ = {'none' if d is None else f'{d:g}'}": delta_setting(d, **({} if t == "normative" else

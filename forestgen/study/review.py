@@ -24,14 +24,15 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from ..core.outputs import write_atomic
-from ..data.gait import load_cycles
 from ..data.features import resample_cycle
+from ..data.gait import load_cycles
 from ..data.normative import band_normative, speed_band
 from ..device.envelope import TorqueEnvelope
 from ..device.features import DeviceFeatureConfig
 from ..device.plausibility import Plausibility
 from ..firmware.replay import stride_outputs
 from .evaluation import stride_metrics
+from .judgesweep import summary
 
 STRIDES = (("C4", "r"), ("C4", "l"), ("C5", "r"), ("C5", "l"))
 POINTS = 101  # per stride, 0..100 % of the gait cycle
@@ -174,8 +175,6 @@ def write_review(data: Mapping[str, Any], out_dir: Path) -> tuple[Path, Path]:
 
 def held_out_table(rows: Sequence[Mapping[str, Any]], settings: Sequence[str]) -> dict[str, Any]:
     """The held-out summary of :mod:`forestgen.study.judgesweep` rows as the page's table (head, rows)."""
-    from .judgesweep import summary
-
     lines = [line for line in summary(rows, settings).splitlines() if line.startswith("|")]
     cells = [[c.strip() for c in line.strip().strip("|").split("|")] for line in lines]
     n = len({r["subject"] for r in rows})
