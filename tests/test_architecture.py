@@ -84,6 +84,21 @@ def test_no_library_module_imports_the_command_line():
     assert not bad, bad
 
 
+def test_library_modules_import_at_the_top():
+    """Only the command modules import inside functions (a sub-command loads its library when it runs, so
+    ``forestgen --help`` starts fast); a library module's internal imports sit at its top."""
+    inner = []
+    for m, path in _modules().items():
+        if _layer(m) in (None, LAYERS.index("commands")):
+            continue
+        for fn in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                inner += [f"{m}.{fn.name}:{n.lineno}" for n in ast.walk(fn) if isinstance(n, (ast.Import, ast.ImportFrom))
+                          and (isinstance(n, ast.ImportFrom) and (n.level or (n.module or "").startswith("forestgen"))
+                               or isinstance(n, ast.Import) and any(a.name.startswith("forestgen") for a in n.names))]
+    assert not inner, "internal imports inside library functions (hoist them):\n" + "\n".join(sorted(set(inner)))
+
+
 def test_no_import_cycles():
     graph = {m: {t for t, _ in edges if t != m} for m, edges in _graph().items()}
     index: dict[str, int] = {}
