@@ -1,9 +1,9 @@
 """The headline results: a few rows, each with the command that reproduces it, drawn from the main job's outputs.
 
-``forestgen run`` writes ``results/summary.json`` from ``results/protocol/protocol.json`` and
-``results/bench/bench.json``; the README's results table is :func:`markdown_table` of the snapshot in
-``docs/results/summary.json`` (``python -m forestgen.study.summary --readme README.md`` rewrites it,
-``tests/study/test_summary.py`` checks that the two agree).
+``forestgen run`` writes ``results/summary.json`` from ``results/protocol/protocol.json``,
+``results/personalise/heldout.json`` and ``results/bench/bench.json``; the README's results table is
+:func:`markdown_table` of the snapshot in ``docs/results/summary.json`` (``python -m forestgen.study.summary
+--readme README.md`` rewrites it, ``tests/study/test_summary.py`` checks that the two agree).
 """
 
 from __future__ import annotations
@@ -17,6 +17,8 @@ from pathlib import Path
 
 from ..core.errors import DataError, ForestgenError
 from ..core.outputs import write_atomic
+from .evaluation import subject_bootstrap_ci
+from .judgesweep import per_subject
 from .report import write_json
 
 EVALUATE = "forestgen evaluate"
@@ -89,10 +91,34 @@ def bench_rows(result: dict) -> list[Row]:
     return out
 
 
+def heldout_rows(result: dict) -> list[Row]:
+    """The device's own personalisation, held out (fit, judge and score on disjoint strides): per setting with
+    the device's defaults, the median over subjects of device − base R² and peak plantar-flexion torque error
+    with their CIs, the folds confirmed and the worst deviation from the base."""
+    out = []
+    for setting in result["settings"]:
+        if "defaults" not in setting:
+            continue
+        subj = per_subject(result["rows"], setting)
+        r2 = subject_bootstrap_ci([v["delta_r2"] for v in subj.values()])
+        peak = subject_bootstrap_ci([v["delta_peak_abs_error"] for v in subj.values()])
+        mine = [r for r in result["rows"] if r["setting"] == setting]
+        target = {"normative": "the normative torque", "measured": "a rig's measured torque"}.get(
+            setting.split(" ")[0], setting)
+        out.append(Row(f"The device personalising itself towards {target}: device − base",
+                       f"ΔR² {r2[0]:+.4f} [{r2[1]:+.4f}, {r2[2]:+.4f}], Δ peak PF error {peak[0]:+.3f} "
+                       f"[{peak[1]:+.3f}, {peak[2]:+.3f}] N·m/kg; {sum(r['confirmed'] for r in mine)} of {len(mine)} "
+                       f"folds confirmed; ≤ {max(v['deviation'] for v in subj.values()):.2f} N·m/kg from the base",
+                       f"{len(subj)} subjects × {len(mine) // max(len(subj), 1)} folds; scored strides neither fitted "
+                       "nor judged", "python -m forestgen.study.judgesweep"))
+    return out
+
+
 def summarize(results_dir: Path) -> list[Row]:
-    """Rows of every main-job output present under ``results_dir`` (protocol/, bench/)."""
+    """Rows of every main-job output present under ``results_dir`` (protocol/, personalise/, bench/)."""
     rows: list[Row] = []
-    for rel, make in (("protocol/protocol.json", protocol_rows), ("bench/bench.json", bench_rows)):
+    for rel, make in (("protocol/protocol.json", protocol_rows), ("personalise/heldout.json", heldout_rows),
+                      ("bench/bench.json", bench_rows)):
         path = Path(results_dir) / rel
         if path.is_file():
             rows += make(json.loads(path.read_text(encoding="utf-8")))

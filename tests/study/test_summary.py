@@ -8,6 +8,8 @@ import pytest
 from forestgen.core.errors import DataError
 from forestgen.data.features import FeatureConfig, build_dataset
 from forestgen.data.synthetic import make_synthetic_cycles
+from forestgen.study.evaluation import subject_bootstrap_ci
+from forestgen.study.judgesweep import METRICS
 from forestgen.study.protocol import ProtocolConfig, run_protocol
 from forestgen.study.report import make_dir, write_json
 from forestgen.study.summary import (BEGIN, END, load_rows, markdown_table, readme_with_table, summarize,
@@ -23,6 +25,29 @@ def _bench_result() -> dict:
     return dict(config=dict(budget=dict(latency_us=200.0, flash_bytes=256 * 1024)),
                 rows=[row, {**row, "iteration": 1, "mismatches": 2}],
                 fits={"always": dict(fits=True, fits_auto=False), "drop-oldest": dict(fits=False, fits_auto=True)})
+
+
+def _heldout_result() -> dict:
+    """Two settings, three subjects, two folds; the device gains 0.01·subject R² on the scored strides."""
+    def stride(subject: int, deviation: float) -> dict:
+        out = {"deviation": deviation}
+        for key, *_ in METRICS:
+            out.update({f"base_{key}": 0.9, f"device_{key}": 0.9 + 0.01 * subject})
+        return out
+    rows = [dict(subject=f"S{s}", setting=setting, fold=f"f{f}", same=True, fitted_on_fit=True, confirmed=f == 0,
+                 rolled_back=0, judged=[stride(s, 0.0)], scored=[stride(s, 0.05 * s), stride(s, 0.01)])
+            for setting in ("normative, before", "normative (defaults)") for s in (1, 2, 3) for f in (0, 1)]
+    return dict(settings=["normative, before", "normative (defaults)"], rows=rows)
+
+
+def test_the_device_rows_come_from_the_held_out_evaluation(tmp_path):
+    write_json(make_dir(tmp_path / "personalise") / "heldout.json", _heldout_result())
+    (row,) = summarize(tmp_path)  # the defaults' setting only
+    est, lo, hi = subject_bootstrap_ci([0.01, 0.02, 0.03])
+    assert row.result.startswith(f"ΔR² {est:+.4f} [{lo:+.4f}, {hi:+.4f}], Δ peak PF error {est:+.3f}")
+    assert row.result.endswith("; 3 of 6 folds confirmed; ≤ 0.15 N·m/kg from the base")
+    assert "towards the normative torque" in row.what
+    assert row.scored_on.startswith("3 subjects × 2 folds") and row.command == "python -m forestgen.study.judgesweep"
 
 
 @pytest.fixture(scope="module")
