@@ -109,7 +109,10 @@ def test_corrupt_blobs_fail_early_with_the_python_status(case, valid):
     expected = check_blob(feature, abi, totals=totals, trust=trust)
     assert expected == Status.SIGNATURE
     m2 = bc.measure_validation(feature, abi, totals, trust=trust, bench=bench)
-    assert m2["status"] == expected and m["instructions"] < m2["instructions"] <= valid["instructions"]
+    # a bad signature costs one whole verification (its instruction count varies by a few % with the digest,
+    # and the keys are drawn per run), then stops: no self-test
+    assert m2["status"] == expected and m["instructions"] < m2["instructions"] < 1.1 * valid["instructions"]
+    assert "selftest" not in m2
     magic = bc.measure_validation(bc.flip_bit(blob, 0), abi, totals, trust=trust, bench=bench)
     assert magic["status"] == Status.MAGIC and magic["instructions"] < 100
 
