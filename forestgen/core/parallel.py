@@ -5,12 +5,12 @@ fold) call joblib; :func:`scheduler_context` routes every ``joblib.Parallel`` in
 
 * ``None``: joblib's own backends (loky processes, threads where a job asks for them);
 * ``"local:N"``: a ``dask.distributed.LocalCluster`` of ``N`` single-threaded worker processes, started
-  for the run and closed after it;
+  for the run and closed after it (``local:1``: joblib runs a one-worker pool's jobs in the caller);
 * an address (``tcp://host:8786``): the running scheduler there;
 * a ``dask.distributed.Client`` (tests: a ``LocalCluster(processes=False)``).
 
-Each job runs its own inner joblib calls sequentially (:func:`in_one_worker`). dask is an optional dependency (``pip install "forestgen[dask]"``); without it a scheduler is refused
-with one line. The results do not depend on where the jobs ran: every job is seeded on its own.
+Each job runs its own inner joblib calls sequentially (:func:`in_one_worker`). dask is an optional
+dependency (``pip install "forestgen[dask]"``); without it a scheduler is refused with one line. The results do not depend on where the jobs ran: every job is seeded on its own.
 """
 
 from __future__ import annotations
