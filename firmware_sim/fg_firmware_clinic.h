@@ -33,9 +33,11 @@ uint32_t fg_firmware_clinic_idle(void);
 uint32_t fg_firmware_clinic_events(const uint32_t **log);
 
 /* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
- * longest tick (SysTick counts from its firing to its end). */
+ * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the
+ * background loop had not checked in, fg_checkin.h). */
 extern volatile uint32_t fg_firmware_late;
 extern volatile uint32_t fg_firmware_tick_max;
+extern volatile uint32_t fg_firmware_unfed;
 
 #ifdef __cplusplus
 }

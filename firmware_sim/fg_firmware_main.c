@@ -31,8 +31,7 @@
  * features, fg_pers_output as the last stage before fg_board_write_torque, watchdog feed - and the
  * background loop runs fg_firmware_pers_idle (fg_pers_step: gates, fit, install; hundreds of ticks long,
  * preempted by every tick), sleeping when it has nothing to do. A tick that ends with the next one
- * already pending is counted in fg_firmware_late. The tick feeds the watchdog only while the background
- * loop keeps checking in (fg_firmware_pers_alive): a hung fit stops the feeds and the watchdog resets. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
+ * already pending is counted in fg_firmware_late. (-DFG_FIRMWARE_PERS_IN_ISR runs the task in the tick
  * instead: the negative control of tests/firmware/test_qemu.py, never a product build.)
  * The board hooks fg_board_read_sensors / fg_board_write_torque / fg_board_motor_disable /
  * fg_board_motor_enable / fg_board_resume_request are required (fg_board.h): there are no weak
@@ -41,6 +40,9 @@
  * the SysTick interrupt as above on the published model (the exported model from the first step); the background
  * loop boots the A/B slots (validation from flash), then parses the received byte stream, stages an image
  * into the inactive slot, validates it from flash and publishes it to the tick (a trial, until CONFIRM).
+ * With either background task the tick feeds the watchdog only while the background loop keeps checking in
+ * (fg_checkin.h: one beat per pass of the loop; fg_firmware_unfed counts the ticks that did not feed): a hung
+ * fit, install or CRC pass stops the feeds and the watchdog resets the part.
  * Build option: -DFG_BODY_MASS_G=70000 (grams).
  */
 #include <stdint.h>
@@ -56,6 +58,7 @@
 #endif
 #if defined(FG_FIRMWARE_PERSONALISE) || defined(FG_FIRMWARE_CLINIC_UPDATE)
 #define FG_FIRMWARE_TICK_IN_ISR 1 /* a background task: the whole tick in the SysTick interrupt */
+#include "fg_checkin.h"
 #endif
 #if defined(FG_FIRMWARE_PERSONALISE) && defined(FG_FIRMWARE_CLINIC_UPDATE)
 #error "one update path per image: the device's own (FG_FIRMWARE_PERSONALISE) or the clinic's (FG_FIRMWARE_CLINIC_UPDATE)"
@@ -102,8 +105,8 @@ static void fg_firmware_output(int32_t torque_nm)
 #define FG_ICSR_PENDSTSET (1u << 26)
 volatile uint32_t fg_firmware_late; /* the tick's report: fg_firmware_pers.h */
 volatile uint32_t fg_firmware_tick_max;
-#ifdef FG_FIRMWARE_PERSONALISE
 volatile uint32_t fg_firmware_unfed;
+#ifdef FG_FIRMWARE_PERSONALISE
 static uint32_t fg_firmware_mass_q16;
 #endif
 #ifdef FG_FIRMWARE_PERS_PROFILE
@@ -119,7 +122,6 @@ void SysTick_Handler(void)
     if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
 #ifdef FG_FIRMWARE_CLINIC_UPDATE
         fg_firmware_output(torque_nm); /* the step walked the published view (fg_update_predict) */
-        fg_board_watchdog_feed();
 #else
 #ifdef FG_FIRMWARE_PERS_PROFILE
         const uint32_t c0 = FG_SYST_CVR;
@@ -136,12 +138,12 @@ void SysTick_Handler(void)
 #endif
         fg_board_watchdog_window(fg_firmware_pers_task()->hold_ack);
         fg_firmware_output(fg_torque_nm(cmd, fg_firmware_mass_q16));
-        if (fg_firmware_pers_alive() != 0u) {
-            fg_board_watchdog_feed(); /* only while the background task keeps checking in */
+#endif
+        if (fg_checkin_alive() != 0u) {
+            fg_board_watchdog_feed(); /* only while the background loop keeps checking in */
         } else {
             fg_firmware_unfed = fg_firmware_unfed + 1u;
         }
-#endif
     }
 #ifdef FG_FIRMWARE_PERS_IN_ISR
     (void)fg_firmware_pers_idle(); /* the negative control: the task inside the tick */
@@ -211,6 +213,7 @@ int main(void)
 #ifdef FG_FIRMWARE_TICK_IN_ISR
     (void)torque_nm;
     for (;;) {
+        fg_checkin_beat(); /* one pass of the background loop: the tick may feed the watchdog */
         if (fg_integrity_step(&crc) == FG_INTEGRITY_MISMATCH) {
             fg_fault_stop(FG_FAULT_SW_CRC, crc);
         }

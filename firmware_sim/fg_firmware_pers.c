@@ -21,8 +21,6 @@ static fg_latch_t fg_fwp_latch;
 static fg_pers_t fg_fwp_task;
 static uint32_t fg_fwp_log[FG_FIRMWARE_PERS_MAX_EVENTS];
 static uint32_t fg_fwp_n_log;
-static volatile uint32_t fg_fwp_checkin; /* the background loop's heartbeat (written by it only) */
-static uint32_t fg_fwp_seen, fg_fwp_quiet; /* tick side: the last heartbeat seen, ticks since it changed */
 
 fg_status_t fg_firmware_pers_init(void)
 {
@@ -74,25 +72,10 @@ int32_t fg_firmware_pers_tick(int32_t cmd)
     return fg_pers_output(&fg_fwp_task, cmd);
 }
 
-uint32_t fg_firmware_pers_alive(void)
-{
-    const uint32_t beat = fg_fwp_checkin;
-    if (beat != fg_fwp_seen) {
-        fg_fwp_seen = beat;
-        fg_fwp_quiet = 0u;
-    } else if (fg_fwp_quiet < FG_FIRMWARE_PERS_CHECKIN_TICKS) {
-        fg_fwp_quiet += 1u;
-    } else {
-        /* no check-in for FG_FIRMWARE_PERS_CHECKIN_TICKS ticks: stays quiet */
-    }
-    return (fg_fwp_quiet < FG_FIRMWARE_PERS_CHECKIN_TICKS) ? 1u : 0u;
-}
-
 uint32_t fg_firmware_pers_idle(void)
 {
     fg_envelope_stats_t st;
     uint32_t ev;
-    fg_fwp_checkin = fg_fwp_checkin + 1u;
     fg_control_stats(&st);
     if (st.fallback != 0u && (fg_fwp_latch.latched == 0u || (st.fallback_cause & ~fg_fwp_latch.cause) != 0u)) {
         (void)fg_latch_set(&fg_fwp_latch, st.fallback_cause); /* persist it: it survives installs and reboots */

@@ -41,12 +41,6 @@
 #endif
 #define FG_FIRMWARE_PERS_FLASH_BYTES ((2u + 2u * FG_FIRMWARE_PERS_SLOT_SECTORS) * FG_FIRMWARE_PERS_SECTOR)
 #define FG_FIRMWARE_PERS_MAX_EVENTS 32u
-#ifndef FG_FIRMWARE_PERS_CHECKIN_TICKS
-/* The tick feeds the watchdog only while the background loop checked in within this many ticks: longer
- * than its longest step (an install of the study's update on an STM32F4: ~4.5 s at the datasheet's
- * maximum flash times, docs/personalise.md), so a hung fit or install stops the feeds. */
-#define FG_FIRMWARE_PERS_CHECKIN_TICKS 8000u
-#endif
 
 #ifdef __cplusplus
 extern "C" {
@@ -58,13 +52,8 @@ fg_status_t fg_firmware_pers_init(void);
 /* Tick side: cmd = the envelope's command (N*m/kg, fg_control_torque()); returns what goes to the motor. */
 int32_t fg_firmware_pers_tick(int32_t cmd);
 
-/* Background side: checks in (fg_firmware_pers_alive), one fg_pers_step; returns its FG_PERS_EV_*
- * (FG_PERS_EV_NONE: nothing to do). */
+/* Background side: one fg_pers_step; returns its FG_PERS_EV_* (FG_PERS_EV_NONE: nothing to do). */
 uint32_t fg_firmware_pers_idle(void);
-
-/* Tick side: 1 while the background loop checked in within FG_FIRMWARE_PERS_CHECKIN_TICKS ticks (the
- * tick then feeds the watchdog), 0 once it has not: a hung background task is caught by the watchdog. */
-uint32_t fg_firmware_pers_alive(void);
 
 /* The clinic's reset of the persistent latch (fg_latch_clear; then the loop's latch is cleared) and its
  * confirmation of a trial awaiting it (fg_pers_clinic_confirm): FG_OK or the refusal. */
@@ -79,7 +68,7 @@ uint32_t fg_firmware_pers_events(const uint32_t **log);
 
 /* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
  * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the
- * background was quiet); with FG_FIRMWARE_PERS_PROFILE the SysTick counts in fg_firmware_pers_tick. */
+ * background loop had not checked in, fg_checkin.h); with FG_FIRMWARE_PERS_PROFILE the SysTick counts in fg_firmware_pers_tick. */
 extern volatile uint32_t fg_firmware_late;
 extern volatile uint32_t fg_firmware_tick_max;
 extern volatile uint32_t fg_firmware_unfed;

@@ -23,8 +23,9 @@
 #            key, task configuration, base identity; its folder holds fg_normative.h), MONO_DIR=/abs
 #            (Monocypher 4.0.3: python3 -m forestgen.core.vendor). PERS_IN_ISR=1: the negative control
 #            of the tests (the task inside the tick; never a product build); PERS_PROFILE=1: time
-#            the sampler + output stage per tick (SysTick counts); PERS_CHECKIN=N: the ticks the
-#            background loop may go without checking in before the tick stops feeding the watchdog.
+#            the sampler + output stage per tick (SysTick counts).
+# CHECKIN=N (PERSONALISE=1 or CLINIC=1): the ticks the background loop may go without checking in before the
+#            tick stops feeding the watchdog (FG_FIRMWARE_CHECKIN_TICKS, firmware_sim/fg_checkin.h).
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
@@ -112,12 +113,16 @@ endif
 #            validation from flash and the swap in the background loop; the export's loader and NAME_trust.c
 #            (FG_NO_DEVICE_MAC: the clinic's signed blobs only, no BLAKE2b).
 #            With the replay hooks STREAM_DATA=/abs/fg_stream_data.c is the byte stream the board receives.
+# The background loop's check-in with the tick (both background tasks: the clinic's path, personalisation)
+CHECKIN_FLAGS = $(if $(CHECKIN),-DFG_FIRMWARE_CHECKIN_TICKS=$(CHECKIN)u)
+CHECKIN_SRCS  = $(FG_DIR)/fg_checkin.c
+
 CLINIC_FLAGS =
 CLINIC_SRCS  =
 ifeq ($(CLINIC),1)
   $(call need_update_flash,CLINIC)
-  CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab
-  CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
+  CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS)
+  CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
 endif
 
@@ -135,10 +140,8 @@ ifeq ($(PERSONALISE),1)
   ifeq ($(PERS_PROFILE),1)
     PERS_FLAGS += -DFG_FIRMWARE_PERS_PROFILE
   endif
-  ifneq ($(PERS_CHECKIN),)
-    PERS_FLAGS += -DFG_FIRMWARE_PERS_CHECKIN_TICKS=$(PERS_CHECKIN)u
-  endif
-  PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
+  PERS_FLAGS += $(CHECKIN_FLAGS)
+  PERS_SRCS  = $(FG_DIR)/fg_firmware_pers.c $(CHECKIN_SRCS) $(FG_DIR)/fg_personalise.c $(FG_DIR)/ab/fg_ab.c \
                $(BOARD_UPDATE_FLASH) $(FG_DIR)/ab/fg_latch.c $(FG_DIR)/fg_mem.c $(MONO_DIR)/monocypher.c \
                $(PERS_DATA)
 endif

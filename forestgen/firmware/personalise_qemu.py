@@ -230,7 +230,7 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     """The example firmware built with ``PERSONALISE=1`` (``-DFG_FIRMWARE_PERSONALISE``) around the
     recording ``raw``: the tick (control step, the task's sampler, ``fg_pers_output``) in the SysTick
     ISR, ``fg_pers_step`` in the background loop (``in_isr``: inside the tick, the negative control;
-    ``profile``: time the sampler + output stage; ``checkin_ticks``: FG_FIRMWARE_PERS_CHECKIN_TICKS, the
+    ``profile``: time the sampler + output stage; ``checkin_ticks``: FG_FIRMWARE_CHECKIN_TICKS, the
     watchdog's check-in window of the background loop).
     ``cfg``: a :class:`forestgen.device.personalise.PersonaliseConfig`; the base is the export's first segment."""
     work = Path(work)
@@ -244,7 +244,7 @@ def qemu_personalise(export_dir: Path | str, name: str, raw: np.ndarray, mass_g:
     elf = build_example(model_dir, name, work / "build", compiler=compiler, REPLAY_DATA=data.resolve(),
                         MASS_G=int(mass_g), PERSONALISE=1, PERS_DATA=pers.resolve(), MONO_DIR=monocypher_dir(),
                         PERS_IN_ISR=int(bool(in_isr)), PERS_PROFILE=int(bool(profile)),
-                        **({} if checkin_ticks is None else {"PERS_CHECKIN": int(checkin_ticks)}))
+                        **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}))
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_fwp.bin",), "personalising firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_fwp.bin", dtype="<u4")]
     c = w[3:16]

@@ -39,16 +39,17 @@ REPLAY = ("fg_board_replay.c", "fg_semihost.c")
 # The STM32 board with its default hooks and with PROTECT=1, the clinic's update path on the STM32F4 flash
 # driver, mps2_an386 with the replay hooks and an update model (the qemu images), and the personalising
 # build (PERSONALISE=1: the task, fg_fit.h, the A/B slots, the flash driver, the latch, the memory
-# functions and the generated data). Monocypher is vendored.
+# functions and the generated data); both background builds link the check-in. Monocypher is vendored.
 FIRMWARE = (("stm32f407", "", (*LOOP, "board_hooks_stm32f4.c")),
             ("stm32f407", "FG_STM32F4_PROTECT", ("fg_startup.c", "fg_stm32f4_protect.c")),
-            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", (*LOOP, "fg_firmware_clinic.c", "fg_update.c", "ab/fg_ab.c",
-                                                        "fg_flash_stm32f4.c", "fg_mem.c", "board_hooks_stm32f4.c")),
+            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", (*LOOP, "fg_firmware_clinic.c", "fg_checkin.c", "fg_update.c",
+                                                        "ab/fg_ab.c", "fg_flash_stm32f4.c", "fg_mem.c",
+                                                        "board_hooks_stm32f4.c")),
             ("mps2_an386", f"FG_REPLAY_UPDATE FG_UPDATE_HEADER=\"{NAME}.h\" FG_UPDATE_PREDICT={NAME}_predict",
              (*LOOP, *REPLAY, "fg_control_model.c")),
             ("mps2_an386", "FG_FIRMWARE_PERSONALISE",
-             (*LOOP, "fg_firmware_pers.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c", "ab/fg_latch.c",
-              "fg_mem.c", *REPLAY, "pers/fg_pq_data.c")))
+             (*LOOP, "fg_firmware_pers.c", "fg_checkin.c", "fg_personalise.c", "ab/fg_ab.c", "ab/fg_flash_sim.c",
+              "ab/fg_latch.c", "fg_mem.c", *REPLAY, "pers/fg_pq_data.c")))
 _FINDING = re.compile(r"^(?P<file>[^:]+):(?P<line>\d+):misra-c2012-(?P<rule>[0-9.]+)$")
 _COUNTS = re.compile(r"\*\*Tool counts\*\*: (?P<gated>\d+) Required/Mandatory, (?P<advisory>\d+) Advisory")
 
