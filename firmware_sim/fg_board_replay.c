@@ -218,7 +218,8 @@ static uint32_t fg_clinic_report(void)
     out[14] = ab->security_floor;
     out[15] = fg_stream_sent;
     out[16] = n_ev;
-    for (i = 17u; i < 24u; ++i) {
+    out[17] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
+    for (i = 18u; i < 24u; ++i) {
         out[i] = 0u;
     }
     for (i = 0u; i < n_ev; ++i) {

@@ -228,6 +228,7 @@ class ClinicRun:
     ab: dict[str, int]  # boot kind, active slot, trial, security floor
     delivered: int  # stream bytes the UART delivered
     events: list[tuple[int, str]]  # (control steps when fg_update_poll returned it, event)
+    unfed: int = 0  # ticks that did not feed the watchdog (the background loop had not checked in)
 
 
 CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame")
@@ -251,22 +252,24 @@ def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision
 
 
 def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, data: bytes,
-                start: int, unit: Provision, timeout_s: float = 120.0) -> ClinicRun:
+                start: int, unit: Provision, timeout_s: float = 120.0,
+                checkin_ticks: int | None = None) -> ClinicRun:
     """The example firmware built with ``CLINIC=1`` for the unit ``unit`` (its provisioning record) replaying ``raw``
     while its UART receives ``data`` (the bytes of :func:`forestgen.update.transport.stream`) from step ``start``,
-    on qemu."""
+    on qemu (``checkin_ticks``: FG_FIRMWARE_CHECKIN_TICKS, the watchdog's check-in window of the background loop)."""
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     replay = write_replay_data(raw, work / "fg_replay_data.c")
     stream = write_stream_data(data, start, work / "fg_stream_data.c", unit)
     elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g), CLINIC=1,
-                        STREAM_DATA=stream.resolve())
+                        STREAM_DATA=stream.resolve(),
+                        **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}))
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
     ab = dict(zip(("boot", "active_slot", "trial", "security_floor"), w[11:15]))
     events = [(v >> 8, CLINIC_EVENTS[v & 0xFF]) for v in w[24 : 24 + w[16]]]
-    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events)
+    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events, w[17])
 
 
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,

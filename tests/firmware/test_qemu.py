@@ -391,7 +391,8 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     stages the image, validates it from flash and publishes it; 0 late ticks; every step's model output is
     the base model's (predict_q) up to the swap and base + update's from it - exactly one switch, no step
     that is neither (no torn model); the trial confirmed; the tick ran from the first step (boot-to-torque
-    does not wait for a signature)."""
+    does not wait for a signature); every tick fed the watchdog (the background loop checked in within the
+    default window throughout the install)."""
     from forestgen.firmware.qemu import qemu_clinic
     from forestgen.update import transport
 
@@ -401,7 +402,7 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, data, 200, w["unit"])
     y = r.trace.model_output
     assert r.trace.exit_code == 0 and r.trace.stats["steps"] == len(w["raw"]) and r.trace.stats["overruns"] == 0
-    assert r.late == 0 and r.delivered == len(data)
+    assert r.late == 0 and r.delivered == len(data) and r.unfed == 0
     assert [e for _, e in r.events] == ["booted", "begin", "bad_frame", "committed", "confirmed"]
     k = next(s for s, e in r.events if e == "committed")
     base, full = y == w["base_y"], y == w["full_y"]
@@ -412,6 +413,22 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
     assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
     assert 0 < r.boot_to_torque_ns < 20_000_000
+
+
+def test_qemu_clinic_tick_feeds_the_watchdog_only_while_the_background_checks_in(clinic_world, tmp_path):
+    """With a check-in window of one tick (CHECKIN=1), the ticks that run while the clinic's background loop is
+    inside a long step (the A/B boot's validation, the install's validation from flash) do not feed the
+    watchdog; the feeds resume when it checks in again, and the install still completes."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, transport.stream(w["image"]), 200, w["unit"],
+                    checkin_ticks=1)
+    assert r.trace.exit_code == 0 and r.late == 0
+    assert [e for _, e in r.events] == ["booted", "begin", "committed", "confirmed"]
+    assert 0 < r.unfed < len(w["raw"]) // 10
 
 
 def test_qemu_clinic_refuses_a_tampered_image_and_keeps_the_base(clinic_world, tmp_path):
