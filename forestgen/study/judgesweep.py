@@ -118,7 +118,8 @@ def _rule(head: str) -> str:
     return "|" + " --- |" * (head.count("|") - 1)
 
 
-def _ci(values: Sequence[float], digits: int = 3) -> str:
+def ci_text(values: Sequence[float], digits: int = 3) -> str:
+    """``+est [+lo, +hi]``: the median of per-subject ``values`` with its subject-bootstrap 95 % CI."""
     est, lo, hi = subject_bootstrap_ci(list(values))
     return f"{est:+.{digits}f} [{lo:+.{digits}f}, {hi:+.{digits}f}]"
 
@@ -145,7 +146,7 @@ def summary(rows: Sequence[Mapping[str, Any]], settings: Sequence[str], strides:
         w = wilcoxon_paired({s: v["device_r2"] for s, v in subj.items()}, {s: v["base_r2"] for s, v in subj.items()})
         b = np.median([v["base_r2"] for v in subj.values()])
         d = np.median([v["device_r2"] for v in subj.values()])
-        cells = [_ci([v[f"delta_{k}"] for v in subj.values()], 4 if k == "r2" else 3) for k, *_ in METRICS]
+        cells = [ci_text([v[f"delta_{k}"] for v in subj.values()], 4 if k == "r2" else 3) for k, *_ in METRICS]
         lines.append(f"| {name} | {len(conf)} of {len(rs)} | {sum(not r['fitted_on_fit'] for r in rs)} | "
                      f"{worse} of {len(conf)} | {sum(v['delta_r2'] < 0 for v in subj.values())} of {len(subj)} | "
                      f"{peak:+.3f} | {dev:.3f} | {b:.3f} → {d:.3f} | " + " | ".join(cells) + " | "

@@ -40,7 +40,7 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def _fmt_ci(v: list | None, digits: int = 3) -> str:
+def fmt_ci(v: list | None, digits: int = 3) -> str:
     """``est [lo, hi]`` of a ``[est, lo, hi]`` triple, or empty."""
     return "" if not v else f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
 
@@ -131,7 +131,7 @@ def protocol_markdown(result: dict) -> str:
         for policy, rows in per_policy.items():
             for e in rows:
                 row = (
-                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {_fmt_ci(e.get('r2_subject'))} | "
+                    f"| {policy} | {e['iteration']} | {e['r2_mean']:.3f} | {e['r2_median']:.3f} | {fmt_ci(e.get('r2_subject'))} | "
                     f"{_sub(e, 'rmse')} | {_sub(e, 'peak_error')} | {_sub(e, 'peak_timing_error_pct', 1)} | "
                     f"{_sub(e, 'positive_work_error')} | {e['update_rate']:.2f} | {e['trees_mean']:.0f} | {e['nodes_mean']:.0f} | "
                     f"{e['fit_ms_mean']:.1f} | {e['predict_ms_mean']:.2f} | {_fmt_test(e.get('test_vs_prev'))} | "
@@ -151,8 +151,8 @@ def protocol_markdown(result: dict) -> str:
         lines += [
             "## Pure individual model (100 trees depth 10 on the 3 stream cycles, scored on the held-out cycle)",
             "",
-            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; subject R² {_fmt_ci(i.get('r2_subject'))}; "
-            f"RMSE {_fmt_ci(i.get('rmse_subject'))} N·m/kg.",
+            f"R² mean {i['r2_mean']:.3f}, median {i['r2_median']:.3f}; subject R² {fmt_ci(i.get('r2_subject'))}; "
+            f"RMSE {fmt_ci(i.get('rmse_subject'))} N·m/kg.",
             "",
         ]
         if i.get("tests_vs_hybrid"):
@@ -186,9 +186,9 @@ def side_by_side_markdown(side: dict) -> list[str]:
     ]
     for name, m in side["models"].items():
         label = f"{name} (protocol base)" if m.get("protocol_base") else name
-        lines.append(f"| {label} | {m['n']} ({m['n_subjects']}) | {m['r2_median']:.3f} | {_fmt_ci(m.get('r2_subject'))} | "
-                     f"{_fmt_ci(m.get('rmse_subject'))} | {_fmt_ci(m.get('peak_error_subject'))} | "
-                     f"{_fmt_ci(m.get('peak_timing_error_pct_subject'), 1)} | {_fmt_ci(m.get('positive_work_error_subject'))} |")
+        lines.append(f"| {label} | {m['n']} ({m['n_subjects']}) | {m['r2_median']:.3f} | {fmt_ci(m.get('r2_subject'))} | "
+                     f"{fmt_ci(m.get('rmse_subject'))} | {fmt_ci(m.get('peak_error_subject'))} | "
+                     f"{fmt_ci(m.get('peak_timing_error_pct_subject'), 1)} | {fmt_ci(m.get('positive_work_error_subject'))} |")
     lines += ["", "### Primary family (pre-specified, Holm over these tests only)", "",
               "| # | contrast (per-subject median R², A − B) | median Δ [95 % CI] | n (paired) | Wilcoxon p | Holm p |",
               "|---|---|---|---|---|---|"]

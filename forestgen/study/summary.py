@@ -17,9 +17,8 @@ from pathlib import Path
 
 from ..core.errors import DataError, ForestgenError
 from ..core.outputs import write_atomic
-from .evaluation import subject_bootstrap_ci
-from .judgesweep import per_subject
-from .report import write_json
+from .judgesweep import ci_text, per_subject
+from .report import fmt_ci, write_json
 
 EVALUATE = "forestgen evaluate"
 BENCH = "forestgen bench --subjects 2014001 --no-peers"
@@ -36,10 +35,6 @@ class Row:
     command: str
 
 
-def _ci(v: list[float], digits: int = 3) -> str:
-    return f"{v[0]:.{digits}f} [{v[1]:.{digits}f}, {v[2]:.{digits}f}]"
-
-
 def _p(p: float | None) -> str:
     return "—" if p is None else f"{p:.2g}"
 
@@ -54,10 +49,10 @@ def protocol_rows(result: dict) -> list[Row]:
         f"{EVALUATE} --feature-set {result['config']['feature_set']}" + ("" if result["config"].get("causal", True)
                                                                          else " --zero-phase"))
     rows = [Row(f"R² of the base forest ({base}, {result['config']['n_estimators']} trees, depth "
-                f"{result['config']['max_depth']})", _ci(models[base]["r2_subject"]), scored, cmd)]
+                f"{result['config']['max_depth']})", fmt_ci(models[base]["r2_subject"]), scored, cmd)]
     for name in ("causal template", "impedance law"):
         if name in models:
-            rows.append(Row(f"R² of the {name} (a baseline the device can compute)", _ci(models[name]["r2_subject"]),
+            rows.append(Row(f"R² of the {name} (a baseline the device can compute)", fmt_ci(models[name]["r2_subject"]),
                             scored, cmd))
     for t in side["primary"]:
         if "same_as" in t or t.get("median_diff") is None:  # tested once under its first id, or a model missing
@@ -100,14 +95,13 @@ def heldout_rows(result: dict) -> list[Row]:
         if "defaults" not in setting:
             continue
         subj = per_subject(result["rows"], setting)
-        r2 = subject_bootstrap_ci([v["delta_r2"] for v in subj.values()])
-        peak = subject_bootstrap_ci([v["delta_peak_abs_error"] for v in subj.values()])
+        r2 = ci_text([v["delta_r2"] for v in subj.values()], 4)
+        peak = ci_text([v["delta_peak_abs_error"] for v in subj.values()])
         mine = [r for r in result["rows"] if r["setting"] == setting]
         target = {"normative": "the normative torque", "measured": "a rig's measured torque"}.get(
             setting.split(" ")[0], setting)
         out.append(Row(f"The device personalising itself towards {target}: device − base",
-                       f"ΔR² {r2[0]:+.4f} [{r2[1]:+.4f}, {r2[2]:+.4f}], Δ peak PF error {peak[0]:+.3f} "
-                       f"[{peak[1]:+.3f}, {peak[2]:+.3f}] N·m/kg; {sum(r['confirmed'] for r in mine)} of {len(mine)} "
+                       f"ΔR² {r2}, Δ peak PF error {peak} N·m/kg; {sum(r['confirmed'] for r in mine)} of {len(mine)} "
                        f"folds confirmed; ≤ {max(v['deviation'] for v in subj.values()):.2f} N·m/kg from the base",
                        f"{len(subj)} subjects × {len(mine) // max(len(subj), 1)} folds; scored strides neither fitted "
                        "nor judged", "python -m forestgen.study.judgesweep"))
