@@ -2,8 +2,10 @@
 #include <stddef.h>
 #include "fg_ab.h"
 
-#define FG_AB_ANY_STATE 0u
+#define FG_AB_ANY_STATE 0u     /* a record filter: TEST or CONFIRMED (an image's record) */
+#define FG_AB_EVERY_STATE 0xFFu /* a record filter: every commit record, ERASED ones too */
 #define FG_AB_SEQ_ANY 0xFFFFFFFFu
+#define FG_AB_ANY_SLOT FG_AB_NO_SLOT
 
 static uint32_t fg__ab_slot_addr(const fg_ab_t *ab, uint32_t slot) { return ab->map.slot[slot]; }
 
@@ -40,7 +42,15 @@ static fg_status_t fg__ab_erase(fg_ab_t *ab, uint32_t addr)
         (fl->tick_hold == NULL || *fl->tick_hold == 0u)) {
         return FG_ERR_BANK;
     }
+    ab->writes += 1u;
     return fg_flash_erase(ab->flash, addr);
+}
+
+/* Program n bytes of the A/B region (every write counts: a verification spanning one is void). */
+static fg_status_t fg__ab_program(fg_ab_t *ab, uint32_t addr, const uint8_t *src, uint32_t n)
+{
+    ab->writes += 1u;
+    return fg_flash_program(ab->flash, addr, src, n);
 }
 
 static const uint8_t *fg__ab_record_ptr(const fg_ab_t *ab, uint32_t sector, uint32_t idx)
@@ -89,7 +99,8 @@ static uint32_t fg__ab_record_decode(const uint8_t *p, fg_ab_record_t *r)
     r->state = p[FG_AB_REC_OFF_STATE];
     r->n_blobs = (uint32_t)fg_le16_read(p + FG_AB_REC_OFF_N_BLOBS);
     r->security_counter = fg_le32_read(p + FG_AB_REC_OFF_SECURITY_COUNTER);
-    return (r->slot < 2u && (r->state == FG_AB_STATE_TEST || r->state == FG_AB_STATE_CONFIRMED)) ? 1u : 0u;
+    return (r->slot < 2u && (r->state == FG_AB_STATE_TEST || r->state == FG_AB_STATE_CONFIRMED ||
+                             r->state == FG_AB_STATE_ERASED)) ? 1u : 0u;
 }
 
 /* CRC of a key-set record: bytes [0, crc) and [crc + 4, end). */
@@ -167,8 +178,18 @@ static uint32_t fg__ab_item(const fg_ab_t *ab, uint32_t sector, uint32_t idx, ui
     return (w == 0xFFFFFFFFu) ? FG__AB_ITEM_END : FG__AB_ITEM_JUNK;
 }
 
-/* Newest commit record of one sector with seq < below and the given state (0: any); 1 if found. */
-static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t below, uint32_t state,
+/* 1 if record r passes the filter: its state (or FG_AB_ANY_STATE / FG_AB_EVERY_STATE), its slot (or
+ * FG_AB_ANY_SLOT). */
+static uint32_t fg__ab_record_matches(const fg_ab_record_t *r, uint32_t state, uint32_t slot)
+{
+    const uint32_t image = (r->state != FG_AB_STATE_ERASED) ? 1u : 0u;
+    const uint32_t st = (state == FG_AB_EVERY_STATE || r->state == state || (state == FG_AB_ANY_STATE && image != 0u))
+                            ? 1u : 0u;
+    return (st != 0u && (slot == FG_AB_ANY_SLOT || r->slot == slot)) ? 1u : 0u;
+}
+
+/* Newest commit record of one sector with seq < below that passes the filter (state, slot); 1 if found. */
+static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t below, uint32_t state, uint32_t slot,
                                    fg_ab_record_t *best)
 {
     uint32_t i, span, kind, found = 0u;
@@ -179,7 +200,7 @@ static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t 
             break;
         }
         if (kind == FG__AB_ITEM_COMMIT && fg__ab_record_decode(fg__ab_record_ptr(ab, sector, i), &r) != 0u &&
-            r.seq < below && (state == FG_AB_ANY_STATE || r.state == state) && (found == 0u || r.seq > best->seq)) {
+            r.seq < below && fg__ab_record_matches(&r, state, slot) != 0u && (found == 0u || r.seq > best->seq)) {
             *best = r;
             found = 1u;
         }
@@ -187,12 +208,12 @@ static uint32_t fg__ab_sector_best(const fg_ab_t *ab, uint32_t sector, uint32_t 
     return found;
 }
 
-/* Newest commit record of both sectors with seq < below and the given state; 1 if found. */
-static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, fg_ab_record_t *best)
+/* Newest commit record of both sectors with seq < below that passes the filter (state, slot); 1 if found. */
+static uint32_t fg__ab_find(const fg_ab_t *ab, uint32_t below, uint32_t state, uint32_t slot, fg_ab_record_t *best)
 {
     fg_ab_record_t r1;
-    const uint32_t f0 = fg__ab_sector_best(ab, 0u, below, state, best);
-    const uint32_t f1 = fg__ab_sector_best(ab, 1u, below, state, &r1);
+    const uint32_t f0 = fg__ab_sector_best(ab, 0u, below, state, slot, best);
+    const uint32_t f1 = fg__ab_sector_best(ab, 1u, below, state, slot, &r1);
     if (f1 != 0u && (f0 == 0u || r1.seq > best->seq)) {
         *best = r1;
     }
@@ -262,7 +283,8 @@ static uint32_t fg__ab_sector_newest(const fg_ab_t *ab, uint32_t sector, uint32_
 {
     fg_ab_record_t r;
     fg_keyset_t ks;
-    uint32_t s = 0u, sec = 0u, idx = 0u, found = fg__ab_sector_best(ab, sector, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &r);
+    uint32_t s = 0u, sec = 0u, idx = 0u, found = fg__ab_sector_best(ab, sector, FG_AB_SEQ_ANY, FG_AB_EVERY_STATE,
+                                                                     FG_AB_ANY_SLOT, &r);
     *seq = (found != 0u) ? r.seq : 0u;
     if (fg__ab_keyset_find(ab, &ks, &s, &sec, &idx) != 0u && sec == sector && (found == 0u || s > *seq)) {
         *seq = s;
@@ -292,11 +314,12 @@ static uint32_t fg__ab_record_addr(const fg_ab_t *ab, uint32_t sector, uint32_t 
 }
 
 /* Where a record of `slots` slots goes: after the current sector's last record or, when it does not
- * fit, in the other sector after compaction (erase it, copy the newest CONFIRMED commit record and,
- * unless the new record is a key set itself, the newest key-set record). */
+ * fit, in the other sector after compaction (erase it, copy the newest CONFIRMED commit record, the
+ * ERASED record that voids it if its slot was erased since and, unless the new record is a key set
+ * itself, the newest key-set record). */
 static fg_status_t fg__ab_room(fg_ab_t *ab, uint32_t slots, uint32_t new_keyset, uint32_t *sector, uint32_t *idx)
 {
-    fg_ab_record_t keep;
+    fg_ab_record_t keep, gone;
     fg_keyset_t ks;
     uint8_t buf[FG_AB_RECORD_SIZE];
     uint32_t s = 0u, ks_sector = 0u, ks_idx = 0u;
@@ -309,13 +332,19 @@ static fg_status_t fg__ab_room(fg_ab_t *ab, uint32_t slots, uint32_t new_keyset,
     *sector = 1u - *sector;
     *idx = 0u;
     st = fg__ab_erase(ab, ab->map.record[*sector]);
-    if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, &keep) != 0u) {
+    if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_CONFIRMED, FG_AB_ANY_SLOT, &keep) != 0u) {
         fg__ab_record_encode(&keep, buf);
-        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, *sector, *idx), buf, FG_AB_RECORD_SIZE);
+        st = fg__ab_program(ab, fg__ab_record_addr(ab, *sector, *idx), buf, FG_AB_RECORD_SIZE);
         *idx += 1u;
+        if (st == FG_OK && fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_ERASED, keep.slot, &gone) != 0u &&
+            gone.seq > keep.seq) {
+            fg__ab_record_encode(&gone, buf);
+            st = fg__ab_program(ab, fg__ab_record_addr(ab, *sector, *idx), buf, FG_AB_RECORD_SIZE);
+            *idx += 1u;
+        }
     }
     if (st == FG_OK && new_keyset == 0u && fg__ab_keyset_find(ab, &ks, &s, &ks_sector, &ks_idx) != 0u) {
-        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, *sector, *idx), fg__ab_record_ptr(ab, ks_sector, ks_idx),
+        st = fg__ab_program(ab, fg__ab_record_addr(ab, *sector, *idx), fg__ab_record_ptr(ab, ks_sector, ks_idx),
                               FG_AB_KS_SIZE); /* the record's own bytes, from the other sector */
         *idx += FG_AB_KEYSET_SLOTS;
     }
@@ -331,9 +360,32 @@ static fg_status_t fg__ab_record_append(fg_ab_t *ab, fg_ab_record_t *r)
     r->seq = ab->next_seq++;
     if (st == FG_OK) {
         fg__ab_record_encode(r, buf);
-        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_RECORD_SIZE);
+        st = fg__ab_program(ab, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_RECORD_SIZE);
     }
     return st;
+}
+
+/* 1 if an ERASED record newer than rec names rec's slot: the slot was erased after rec was written. */
+static uint32_t fg__ab_voided(const fg_ab_t *ab, const fg_ab_record_t *rec)
+{
+    fg_ab_record_t gone;
+    return (fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_STATE_ERASED, rec->slot, &gone) != 0u && gone.seq > rec->seq) ? 1u
+                                                                                                            : 0u;
+}
+
+/* Before a slot's first erase: an ERASED record for it, if a record that is not voided yet names it. */
+static fg_status_t fg__ab_void_slot(fg_ab_t *ab, uint32_t slot)
+{
+    fg_ab_record_t r;
+    if (fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, slot, &r) == 0u || fg__ab_voided(ab, &r) != 0u) {
+        return FG_OK;
+    }
+    r.state = FG_AB_STATE_ERASED;
+    r.image_len = 0u;
+    r.image_crc = 0u;
+    r.n_blobs = 0u;
+    r.security_counter = 0u;
+    return fg__ab_record_append(ab, &r);
 }
 
 /* Append a key-set record (one program call: a power cut leaves it torn, its CRC fails). */
@@ -345,7 +397,7 @@ static fg_status_t fg__ab_keyset_append(fg_ab_t *ab, const fg_keyset_t *ks)
     const uint32_t seq = ab->next_seq++;
     if (st == FG_OK) {
         fg__ab_keyset_encode(ks, seq, buf);
-        st = fg_flash_program(ab->flash, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_KS_SIZE);
+        st = fg__ab_program(ab, fg__ab_record_addr(ab, sector, idx), buf, FG_AB_KS_SIZE);
     }
     return st;
 }
@@ -396,89 +448,165 @@ static fg_status_t fg__ab_otp_raise(fg_ab_t *ab, uint32_t c)
     return FG_OK;
 }
 
-/* Validate and self-test an image of len bytes at img (4-byte aligned): every blob validated with
- * running totals (counter >= min_counter), then the release rules (RELEASE: blob j is seq j + 1 of one
- * release of n_blobs blobs under one counter, naming blob j - 1 by its signature, and the image holds
- * exactly n_blobs blobs), then its self-tests on the base + the blobs so far. Fills segs/bands/totals/
- * n_blobs and the counter on FG_OK. */
-static fg_status_t fg__ab_check_image(const fg_ab_t *ab, const uint8_t *img, uint32_t len, uint32_t min_counter,
-                                      fg_segment_t *segs, uint8_t *bands, fg_totals_t *totals, uint32_t *n_blobs,
-                                      uint32_t *counter)
+/* ------------------------------------------------------------------------------ verification */
+
+/* Start checking the len-byte image at img (4-byte aligned) against the base and the trust of ab, every blob's
+ * counter >= min_counter; presigned: its signatures were verified when it was committed (fg_ab.h "Validated
+ * once"). */
+static void fg__ab_verify_init(const fg_ab_t *ab, fg_ab_verify_t *v, const uint8_t *img, uint32_t len,
+                               uint32_t min_counter, uint32_t presigned)
 {
-    uint32_t off = 0u, j = 0u, prev_len = 0u, release = 0u;
-    uint8_t link[FG_BLOB_LINK_SIZE];
-    fg_abi_t abi = ab->abi;
-    fg_status_t st;
-    abi.min_security_counter = min_counter;
-    *totals = ab->base_totals;
-    while (off < len) {
-        const uint32_t blen = fg_blob_length(img + off, len - off);
-        const uint8_t *blob = img + off;
-        if (blen == 0u || blen > len - off) {
-            return FG_ERR_LENGTH;
-        }
-        if (ab->n_base + j >= FG_AB_MAX_SEGS) {
-            return FG_ERR_BUDGET;
-        }
-        st = fg_segment_validate(blob, blen, &abi, totals, &segs[ab->n_base + j]);
-        if (st == FG_OK && (fg_blob_seq(blob) != j + 1u || (j > 0u && (fg_blob_n_blobs(blob) != release ||
-                                                                        fg_blob_counter(blob) != *counter)))) {
-            st = FG_ERR_RELEASE; /* out of order, or a blob of another release */
-        }
-        if (st == FG_OK && j > 0u) {
-            fg_blob_link(blob - prev_len, prev_len, link);
-            if (fg__bytes_equal(blob + FG_BLOB_OFF_PREV_SIG, link, FG_BLOB_LINK_SIZE) == 0u) {
-                st = FG_ERR_RELEASE; /* it names another predecessor: a mix of releases */
-            }
-        }
-        if (st == FG_OK) {
-            st = fg_segment_selftest(blob, segs, ab->n_base + j + 1u, totals->total_weight);
-        }
-        if (st != FG_OK) {
-            return st;
-        }
-        release = fg_blob_n_blobs(blob);
-        *counter = fg_blob_counter(blob);
-        bands[ab->n_base + j] = (uint8_t)fg_blob_band(blob);
-        prev_len = blen;
-        off += blen;
-        ++j;
+    uint32_t i;
+    v->ab = ab;
+    v->img = img;
+    v->len = len;
+    v->off = 0u;
+    v->blen = 0u;
+    v->prev_len = 0u;
+    v->release = 0u;
+    v->counter = 0u;
+    v->n_blobs = 0u;
+    v->presigned = presigned;
+    v->phase = FG_AB_VERIFY_NEXT;
+    v->steps = 0u;
+    v->writes = ab->writes;
+    v->status = FG_OK;
+    v->abi = ab->abi;
+    v->abi.min_security_counter = min_counter;
+    v->totals = ab->base_totals;
+    for (i = 0u; i < ab->n_base; ++i) {
+        v->segs[i] = ab->segs[i];
+        v->bands[i] = (uint8_t)FG_BAND_ANY;
     }
-    if (j != release) {
-        return FG_ERR_RELEASE; /* a prefix (or nothing) of a release */
-    }
-    *n_blobs = j;
-    return FG_OK;
+    fg_segment_signature_begin(&v->sig, NULL, 0u, NULL); /* no verdict yet */
 }
 
-/* Check the image a record describes, in its slot (boot): length, image CRC, then every blob, none
- * below the OTP floor. */
-static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_segment_t *segs, uint8_t *bands,
-                               fg_totals_t *totals, uint32_t *n_blobs, uint32_t *counter)
+static void fg__ab_verify_stop(fg_ab_verify_t *v, fg_status_t st)
+{
+    v->status = st;
+    v->phase = FG_AB_VERIFY_DONE;
+}
+
+/* The next blob: its length and room, then its signature job (none for a presigned image). At the end of the
+ * image: a whole release (FG_ERR_RELEASE: a prefix, or nothing). */
+static void fg__ab_verify_next(fg_ab_verify_t *v)
+{
+    const uint8_t *blob = v->img + v->off;
+    if (v->off == v->len) {
+        fg__ab_verify_stop(v, (v->n_blobs == v->release && v->n_blobs > 0u) ? FG_OK : FG_ERR_RELEASE);
+        return;
+    }
+    v->blen = fg_blob_length(blob, v->len - v->off);
+    if (v->blen == 0u || v->blen > v->len - v->off) {
+        fg__ab_verify_stop(v, FG_ERR_LENGTH);
+    } else if (v->ab->n_base + v->n_blobs >= FG_AB_MAX_SEGS) {
+        fg__ab_verify_stop(v, FG_ERR_BUDGET);
+    } else if (v->presigned != 0u) {
+        v->phase = FG_AB_VERIFY_CHECK;
+    } else {
+        fg_segment_signature_begin(&v->sig, blob, v->blen, &v->abi);
+        v->phase = FG_AB_VERIFY_SIG;
+    }
+}
+
+/* Blob j (= n_blobs) with its signature's verdict: validated with running totals, then the release rules
+ * (RELEASE: blob j is seq j + 1 of one release of n_blobs blobs under one counter, naming blob j - 1 by its
+ * signature), then its self-tests on the base + the blobs so far. */
+static void fg__ab_verify_blob(fg_ab_verify_t *v)
+{
+    const uint8_t *blob = v->img + v->off;
+    const uint32_t j = v->n_blobs, at = v->ab->n_base + v->n_blobs;
+    uint8_t link[FG_BLOB_LINK_SIZE];
+    fg_status_t st = fg_segment_validate_signed(blob, v->blen, &v->abi, &v->totals, &v->segs[at],
+                                                (v->presigned != 0u) ? FG_OK : v->sig.status);
+    if (st == FG_OK && (fg_blob_seq(blob) != j + 1u ||
+                        (j > 0u && (fg_blob_n_blobs(blob) != v->release || fg_blob_counter(blob) != v->counter)))) {
+        st = FG_ERR_RELEASE; /* out of order, or a blob of another release */
+    }
+    if (st == FG_OK && j > 0u) {
+        fg_blob_link(blob - v->prev_len, v->prev_len, link);
+        if (fg__bytes_equal(blob + FG_BLOB_OFF_PREV_SIG, link, FG_BLOB_LINK_SIZE) == 0u) {
+            st = FG_ERR_RELEASE; /* it names another predecessor: a mix of releases */
+        }
+    }
+    if (st == FG_OK) {
+        st = fg_segment_selftest(blob, v->segs, at + 1u, v->totals.total_weight);
+    }
+    if (st != FG_OK) {
+        fg__ab_verify_stop(v, st);
+        return;
+    }
+    v->release = fg_blob_n_blobs(blob);
+    v->counter = fg_blob_counter(blob);
+    v->bands[at] = (uint8_t)fg_blob_band(blob);
+    v->prev_len = v->blen;
+    v->off += v->blen;
+    v->n_blobs = j + 1u;
+    v->phase = FG_AB_VERIFY_NEXT;
+}
+
+uint32_t fg_ab_verify_step(fg_ab_verify_t *v)
+{
+    if (v == NULL || v->ab == NULL) {
+        return 1u;
+    }
+    if (v->phase != FG_AB_VERIFY_DONE) {
+        v->steps += 1u;
+    }
+    if (v->phase == FG_AB_VERIFY_NEXT) {
+        fg__ab_verify_next(v);
+    } else if (v->phase == FG_AB_VERIFY_SIG) {
+        if (fg_ed25519_job_step(&v->sig) != 0u) {
+            v->phase = FG_AB_VERIFY_CHECK;
+        }
+    } else if (v->phase == FG_AB_VERIFY_CHECK) {
+        fg__ab_verify_blob(v);
+    } else {
+        /* done: the verdict stays */
+    }
+    return (v->phase == FG_AB_VERIFY_DONE) ? 1u : 0u;
+}
+
+/* The whole check in one call (install, boot): its status. */
+static fg_status_t fg__ab_verify_run(fg_ab_verify_t *v)
+{
+    while (fg_ab_verify_step(v) == 0u) {
+    }
+    return v->status;
+}
+
+/* Check the image a record describes, in its slot (boot): length, image CRC, then every blob, none below the
+ * OTP floor; its signatures again unless the record's slot was never erased since the record was written (the
+ * bytes whose CRC it holds were verified then) or the build validates at every boot. */
+static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_ab_verify_t *v)
 {
     const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
+    uint32_t presigned = (fg__ab_voided(ab, rec) == 0u) ? 1u : 0u;
+#if defined(FG_AB_VALIDATE_EVERY_BOOT)
+    presigned = 0u;
+#endif
     if (rec->slot > 1u || rec->image_len == 0u || rec->image_len > fg__ab_slot_bytes(ab)) {
         return FG_ERR_LENGTH;
     }
     if (fg_crc32_update(0u, img, rec->image_len) != rec->image_crc) {
         return FG_ERR_CRC;
     }
-    return fg__ab_check_image(ab, img, rec->image_len, (ab->otp_floor > 1u) ? ab->otp_floor : 1u, segs, bands,
-                              totals, n_blobs, counter);
+    fg__ab_verify_init(ab, v, img, rec->image_len, (ab->otp_floor > 1u) ? ab->otp_floor : 1u, presigned);
+    v->rec = *rec;
+    return fg__ab_verify_run(v);
 }
 
-/* Make the image of rec (already loaded into segs/totals) the running model. */
-static void fg__ab_activate(fg_ab_t *ab, const fg_ab_record_t *rec, const fg_segment_t *segs, const uint8_t *bands,
-                            const fg_totals_t *totals, uint32_t n_blobs)
+/* Make the image v checked (its record v->rec) the running model. */
+static void fg__ab_activate(fg_ab_t *ab, const fg_ab_verify_t *v)
 {
     uint32_t i;
-    for (i = ab->n_base; i < ab->n_base + n_blobs; ++i) {
-        ab->segs[i] = segs[i];
-        ab->bands[i] = bands[i];
+    for (i = ab->n_base; i < ab->n_base + v->n_blobs; ++i) {
+        ab->segs[i] = v->segs[i];
+        ab->bands[i] = v->bands[i];
     }
-    ab->n_segs = ab->n_base + n_blobs;
-    ab->totals = *totals;
-    ab->active = *rec;
+    ab->n_segs = ab->n_base + v->n_blobs;
+    ab->totals = v->totals;
+    ab->active = v->rec;
 }
 
 /* 1 if [a, a + na) and [b, b + nb) do not overlap. */
@@ -493,7 +621,7 @@ static fg_status_t fg__ab_map_check(const fg_flash_t *fl, const fg_ab_map_t *m)
     const uint32_t rb = fg_flash_sector_bytes(fl, m->record[0]);
     const uint32_t sb = m->slot_bytes;
     uint32_t ok = 0u;
-    if (rb >= (FG_AB_KEYSET_SLOTS + 2u) * FG_AB_RECORD_SIZE && rb % FG_AB_RECORD_SIZE == 0u &&
+    if (rb >= (FG_AB_KEYSET_SLOTS + 3u) * FG_AB_RECORD_SIZE && rb % FG_AB_RECORD_SIZE == 0u &&
         fg_flash_sector_bytes(fl, m->record[1]) == rb && sb > 0u && fg_flash_whole_sectors(fl, m->slot[0], sb) != 0u &&
         fg_flash_whole_sectors(fl, m->slot[1], sb) != 0u) {
         ok = 1u;
@@ -533,11 +661,9 @@ fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, co
 fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi,
                            const fg_segment_t *base, uint32_t n_base)
 {
-    fg_segment_t segs[FG_AB_MAX_SEGS];
-    uint8_t bands[FG_AB_MAX_SEGS];
-    fg_totals_t totals;
+    fg_ab_verify_t v;
     fg_ab_record_t rec;
-    uint32_t i, n_blobs = 0u, found;
+    uint32_t i, found;
     if (ab == NULL || flash == NULL || flash->mem == NULL || map == NULL || abi == NULL || base == NULL) {
         return FG_ERR_NULL;
     }
@@ -559,7 +685,6 @@ fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *ma
     for (i = 0u; i < n_base; ++i) {
         ab->segs[i] = base[i];
         ab->bands[i] = (uint8_t)FG_BAND_ANY;
-        segs[i] = base[i];
         fg_totals_add_segment(&ab->base_totals, &base[i]);
     }
     ab->n_segs = n_base;
@@ -568,6 +693,7 @@ fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *ma
     ab->active.seq = 0u;
     ab->trial = 0u;
     ab->boot = FG_AB_BOOT_BASE;
+    ab->boot_presigned = 0u;
     ab->last_error = FG_OK;
     {
         uint32_t ks_seq = 0u, ks_sector = 0u, ks_idx = 0u;
@@ -587,19 +713,19 @@ fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *ma
         (void)fg__ab_sector_newest(ab, 1u, &s1);
         ab->next_seq = ((s0 > s1) ? s0 : s1) + 1u;
     }
-    found = fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, &rec);
+    found = fg__ab_find(ab, FG_AB_SEQ_ANY, FG_AB_ANY_STATE, FG_AB_ANY_SLOT, &rec);
     if (found != 0u && rec.state == FG_AB_STATE_TEST) {
         ab->boot = FG_AB_BOOT_ROLLBACK;
-        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
+        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, FG_AB_ANY_SLOT, &rec);
     }
     while (found != 0u) {
-        uint32_t counter = 0u;
-        fg_status_t st = fg__ab_load(ab, &rec, segs, bands, &totals, &n_blobs, &counter);
-        if (st == FG_OK && (n_blobs != rec.n_blobs || counter != rec.security_counter)) {
+        fg_status_t st = fg__ab_load(ab, &rec, &v);
+        if (st == FG_OK && (v.n_blobs != rec.n_blobs || v.counter != rec.security_counter)) {
             st = FG_ERR_STATE; /* the image is not the one its record committed */
         }
         if (st == FG_OK) {
-            fg__ab_activate(ab, &rec, segs, bands, &totals, n_blobs);
+            fg__ab_activate(ab, &v);
+            ab->boot_presigned = v.presigned;
             if (ab->boot == FG_AB_BOOT_BASE) {
                 ab->boot = FG_AB_BOOT_CONFIRMED;
             }
@@ -609,7 +735,7 @@ fg_status_t fg_ab_boot_map(fg_ab_t *ab, fg_flash_t *flash, const fg_ab_map_t *ma
         if (ab->boot != FG_AB_BOOT_ROLLBACK) {
             ab->boot = FG_AB_BOOT_FALLBACK;
         }
-        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, &rec);
+        found = fg__ab_find(ab, rec.seq, FG_AB_STATE_CONFIRMED, FG_AB_ANY_SLOT, &rec);
     }
     return FG_OK;
 }
@@ -622,18 +748,18 @@ static fg_status_t fg__ab_write_image(fg_ab_t *ab, uint32_t slot, const uint8_t 
     const uint32_t whole = len - len % unit;
     uint8_t tail[FG_AB_RECORD_SIZE];
     uint32_t a, i;
-    fg_status_t st = FG_OK;
+    fg_status_t st = fg__ab_void_slot(ab, slot);
     for (a = 0u; st == FG_OK && a < len; a += fg_flash_sector_bytes(ab->flash, base + a)) {
         st = fg__ab_erase(ab, base + a);
     }
     if (st == FG_OK && whole > 0u) {
-        st = fg_flash_program(ab->flash, base, image, whole);
+        st = fg__ab_program(ab, base, image, whole);
     }
     if (st == FG_OK && whole < len) {
         for (i = 0u; i < unit; ++i) {
             tail[i] = (whole + i < len) ? image[whole + i] : 0xFFu;
         }
-        st = fg_flash_program(ab->flash, base + whole, tail, unit);
+        st = fg__ab_program(ab, base + whole, tail, unit);
     }
     for (i = 0u; st == FG_OK && i < len; ++i) {
         if (ab->flash->mem[base + i] != image[i]) {
@@ -655,53 +781,47 @@ static fg_status_t fg__ab_install_ready(const fg_ab_t *ab)
     return FG_OK;
 }
 
-/* An image checked for the inactive slot: its TEST record and the model it makes. */
-typedef struct {
-    fg_ab_record_t rec;
-    fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the image's */
-    uint8_t bands[FG_AB_MAX_SEGS];
-    fg_totals_t totals;
-    uint32_t n_blobs;
-} fg__ab_candidate_t;
-
-/* fg_ab_install's checks of the len-byte image at img (in RAM, or already in the inactive slot):
- * every blob validated (counter above the floor) and self-tested on the base + the blobs before it. */
-static fg_status_t fg__ab_check_new(const fg_ab_t *ab, const uint8_t *img, uint32_t len, fg__ab_candidate_t *c)
+/* Start fg_ab_install's checks of the len-byte image at img (in RAM, or already in the inactive slot): every
+ * blob validated (counter above the floor) and self-tested on the base + the blobs before it; v->rec becomes its
+ * TEST record. */
+static void fg__ab_check_new_init(const fg_ab_t *ab, const uint8_t *img, uint32_t len, fg_ab_verify_t *v)
 {
-    uint32_t i;
-    c->rec.magic = FG_AB_RECORD_MAGIC;
-    c->rec.seq = 0u;
-    c->rec.slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
-    c->rec.state = FG_AB_STATE_TEST;
-    c->rec.image_len = len;
-    c->rec.image_crc = 0u;
-    c->rec.security_counter = 0u;
-    c->n_blobs = 0u;
-    for (i = 0u; i < ab->n_base; ++i) {
-        c->segs[i] = ab->segs[i];
-    }
-    return fg__ab_check_image(ab, img, len, ab->security_floor + 1u, c->segs, c->bands, &c->totals, &c->n_blobs,
-                              &c->rec.security_counter);
+    fg__ab_verify_init(ab, v, img, len, ab->security_floor + 1u, 0u);
+    v->rec.magic = FG_AB_RECORD_MAGIC;
+    v->rec.seq = 0u;
+    v->rec.slot = (ab->active.slot == 0u) ? (uint32_t)1u : (uint32_t)0u;
+    v->rec.state = FG_AB_STATE_TEST;
+    v->rec.image_len = len;
+    v->rec.image_crc = 0u;
+    v->rec.n_blobs = 0u;
+    v->rec.security_counter = 0u;
 }
 
-/* Record and run as a trial the checked image now in slot c->rec.slot (c->segs point into it). */
-static fg_status_t fg__ab_commit(fg_ab_t *ab, fg__ab_candidate_t *c)
+static fg_status_t fg__ab_check_new(const fg_ab_t *ab, const uint8_t *img, uint32_t len, fg_ab_verify_t *v)
+{
+    fg__ab_check_new_init(ab, img, len, v);
+    return fg__ab_verify_run(v);
+}
+
+/* Record and run as a trial the checked image now in slot v->rec.slot (v->segs point into it). */
+static fg_status_t fg__ab_commit(fg_ab_t *ab, fg_ab_verify_t *v)
 {
     fg_status_t st;
-    c->rec.image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, c->rec.slot), c->rec.image_len);
-    c->rec.n_blobs = c->n_blobs;
-    st = fg__ab_record_append(ab, &c->rec);
+    v->rec.image_crc = fg_crc32_update(0u, ab->flash->mem + fg__ab_slot_addr(ab, v->rec.slot), v->rec.image_len);
+    v->rec.n_blobs = v->n_blobs;
+    v->rec.security_counter = v->counter;
+    st = fg__ab_record_append(ab, &v->rec);
     if (st != FG_OK) {
         return ab->last_error = st;
     }
-    fg__ab_activate(ab, &c->rec, c->segs, c->bands, &c->totals, c->n_blobs);
+    fg__ab_activate(ab, v);
     ab->trial = 1u;
     return FG_OK;
 }
 
 fg_status_t fg_ab_install(fg_ab_t *ab, const uint8_t *image, uint32_t len)
 {
-    fg__ab_candidate_t c;
+    fg_ab_verify_t c;
     fg_status_t st;
     if (ab == NULL || ab->flash == NULL || image == NULL) {
         return FG_ERR_NULL;
@@ -762,7 +882,7 @@ static fg_status_t fg__ab_stage_erase_to(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t
 static fg_status_t fg__ab_stage_program(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *src, uint32_t n)
 {
     const fg_status_t st = fg__ab_stage_erase_to(ab, s, off + n);
-    return (st == FG_OK) ? fg_flash_program(ab->flash, fg__ab_slot_addr(ab, s->slot) + off, src, n) : st;
+    return (st == FG_OK) ? fg__ab_program(ab, fg__ab_slot_addr(ab, s->slot) + off, src, n) : st;
 }
 
 /* FG_OK if s is an open, healthy stage (else its status: sticky). */
@@ -771,7 +891,7 @@ static fg_status_t fg__ab_stage_usable(const fg_ab_stage_t *s)
     if (s->status != FG_OK) {
         return s->status;
     }
-    return (s->open != 0u) ? FG_OK : FG_ERR_STATE;
+    return (s->open == FG_AB_STAGE_OPEN) ? FG_OK : FG_ERR_STATE;
 }
 
 fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s)
@@ -786,11 +906,14 @@ fg_status_t fg_ab_stage_begin(fg_ab_t *ab, fg_ab_stage_t *s)
     s->erased = 0u;
     s->hole = 0u;
     s->hole_len = 0u;
-    s->open = 1u;
+    s->open = FG_AB_STAGE_OPEN;
     s->status = FG_OK;
     st = fg__ab_install_ready(ab);
     if (st == FG_OK && ab->flash->prog_unit > FG_AB_STAGE_UNIT_MAX) {
         st = FG_ERR_BUDGET;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_void_slot(ab, s->slot); /* before its first erase: no record vouches for it any more */
     }
     if (st == FG_OK) {
         st = fg__ab_stage_erase_to(ab, s, 1u); /* the first sector: the slot is no longer a fallback */
@@ -892,14 +1015,14 @@ const uint8_t *fg_ab_stage_bytes(const fg_ab_t *ab, const fg_ab_stage_t *s, uint
     return NULL;
 }
 
-fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
+fg_status_t fg_ab_stage_verify(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v)
 {
-    fg__ab_candidate_t c;
     uint32_t i;
     fg_status_t st;
-    if (ab == NULL || ab->flash == NULL || s == NULL) {
+    if (ab == NULL || ab->flash == NULL || s == NULL || v == NULL) {
         return FG_ERR_NULL;
     }
+    v->ab = NULL; /* no job until it is started below */
     st = fg__ab_stage_usable(s);
     if (st == FG_OK && (s->hole_len != 0u || s->pos == 0u || s->slot == ab->active.slot)) {
         st = FG_ERR_STATE; /* a reserved region never programmed, nothing staged, or the slot became active */
@@ -914,14 +1037,53 @@ fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
     if (st == FG_OK) {
         st = fg__ab_install_ready(ab);
     }
-    if (st == FG_OK) { /* fg_ab_install's checks, on the bytes in flash */
-        st = fg__ab_check_new(ab, ab->flash->mem + fg__ab_slot_addr(ab, s->slot), s->pos, &c);
+    if (st != FG_OK) {
+        return fg__ab_stage_fail(ab, s, st);
+    }
+    fg__ab_check_new_init(ab, ab->flash->mem + fg__ab_slot_addr(ab, s->slot), s->pos, v); /* on the bytes in flash */
+    s->open = FG_AB_STAGE_VERIFYING;
+    return FG_OK;
+}
+
+fg_status_t fg_ab_stage_finish(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v)
+{
+    fg_status_t st;
+    if (ab == NULL || ab->flash == NULL || s == NULL || v == NULL) {
+        return FG_ERR_NULL;
+    }
+    st = (s->status != FG_OK) ? s->status : FG_OK;
+    if (st == FG_OK && (s->open != FG_AB_STAGE_VERIFYING || v->ab != ab || v->phase != FG_AB_VERIFY_DONE ||
+                        v->img != ab->flash->mem + fg__ab_slot_addr(ab, s->slot) || v->len != s->pos)) {
+        st = FG_ERR_STATE; /* not this stage's finished verification */
+    }
+    if (st == FG_OK && v->writes != ab->writes) {
+        st = FG_ERR_STATE; /* the A/B region was written during the verification: its verdict is void */
+    }
+    if (st == FG_OK && s->slot == ab->active.slot) {
+        st = FG_ERR_STATE;
+    }
+    if (st == FG_OK) {
+        st = fg__ab_install_ready(ab);
+    }
+    if (st == FG_OK) {
+        st = v->status;
     }
     if (st != FG_OK) {
         return fg__ab_stage_fail(ab, s, st);
     }
     s->open = 0u;
-    return fg__ab_commit(ab, &c);
+    return fg__ab_commit(ab, v);
+}
+
+fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s)
+{
+    fg_ab_verify_t v;
+    fg_status_t st = fg_ab_stage_verify(ab, s, &v);
+    if (st != FG_OK) {
+        return st;
+    }
+    (void)fg__ab_verify_run(&v);
+    return fg_ab_stage_finish(ab, s, &v);
 }
 
 fg_status_t fg_ab_confirm(fg_ab_t *ab)

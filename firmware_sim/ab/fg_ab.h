@@ -14,12 +14,15 @@
  * signatures first), the release whole (FG_ERR_RELEASE: a prefix, a mix, a reordering), each blob's
  * self-tests run against base + blobs so far; only then it appends a commit record {seq, slot, image
  * length, image CRC, security counter, state TEST}; the new model runs as a trial, walked in flash.
+ * Before the first erase of a slot that a record still names, an ERASED record for the slot is appended:
+ * every older record of that slot is void from then on (its bytes are gone).
  * A buffer that changes after the RAM check (a transport still filling it, DMA) is refused from
  * flash. fg_ab_confirm() appends a CONFIRMED record. At boot the record with the highest seq wins:
  * CONFIRMED -> that image; TEST (not confirmed) -> rolled back to the latest CONFIRMED image that
  * still validates; none -> base model only. Records are CRC'd and written last; a torn record fails
  * its CRC and is ignored. A full record sector is compacted into the other one (erase, copy the
- * latest CONFIRMED record and the latest key-set record, then append). Boot never writes flash.
+ * latest CONFIRMED record, the ERASED record voiding it if any, and the latest key-set record, then
+ * append). Boot never writes flash.
  * Segments point into flash (zero copy); the active slot is never erased while in use.
  *
  * Trusted keys (docs/trust.md): the device starts from the root key of fg_abi_t.public_key (the trust
@@ -28,6 +31,25 @@
  * record slots, one CRC: a torn one is ignored, the previous set stays). Boot takes the newest
  * key-set record; every image is validated against that set, so an image signed by a key revoked
  * since it was installed is refused at the next boot (FG_ERR_REVOKED) and the device falls back.
+ *
+ * Validated once (MCUboot's VALIDATE_PRIMARY_SLOT_ONCE, with the gap it leaves closed for the update path):
+ * a commit record that no ERASED record voids names bytes that passed every check, signatures included,
+ * when the record was written, and the slot was not erased since; boot then checks the image's CRC-32
+ * against the record's, every blob's CRC, header, key (in the current key set: a key revoked since is
+ * FG_ERR_REVOKED), counter (the OTP floor), base and unit, its tables and self-tests - everything but the
+ * Ed25519 arithmetic (SHA-512 of the blob and the curve check, ~85 % of a validation on an M4,
+ * docs/blob-format.md). So boot-to-update is bounded by the CRC pass and the structural checks. What it
+ * does not catch: bytes changed in flash behind the firmware's back (a debugger, a code-execution flaw)
+ * with both CRCs kept - a writer that could as well change the code; staged bytes never inherit a
+ * verdict (their slot's records are void). -DFG_AB_VALIDATE_EVERY_BOOT verifies every signature at every
+ * boot (fg_ab_t.boot_presigned says which path the last boot took).
+ *
+ * Verification in slices (the background loop's resumable API): fg_ab_stage_verify starts the staged
+ * image's check, each fg_ab_verify_step does one bounded piece of it - the next blob's framing, at most
+ * FG_ED25519_SLICE_BYTES of its SHA-512, its curve check (one double-scalar multiplication, the longest
+ * step), or its structural checks and self-tests - and fg_ab_stage_finish commits on the verdict. Any
+ * write to the A/B region between the start and the finish (another stage, a record, a rotation) voids
+ * the verdict (FG_ERR_STATE). fg_ab_stage_commit is the three back to back.
  *
  * Staging (fg_ab_stage_*, MCUboot's "write the download into the secondary slot, validate it in
  * place"): an image too large for RAM is streamed into the inactive slot in order (sectors erased as
@@ -79,7 +101,7 @@ extern "C" {
 #define FG_AB_REC_OFF_IMAGE_LEN 8u /* 4 B u32: bytes of the image in the slot */
 #define FG_AB_REC_OFF_IMAGE_CRC 12u /* 4 B u32: CRC-32 of the image */
 #define FG_AB_REC_OFF_SLOT 16u /* 1 B u8: 0 or 1 */
-#define FG_AB_REC_OFF_STATE 17u /* 1 B u8: 1 TEST, 2 CONFIRMED */
+#define FG_AB_REC_OFF_STATE 17u /* 1 B u8: 1 TEST, 2 CONFIRMED, 3 ERASED (older records of the slot are void) */
 #define FG_AB_REC_OFF_N_BLOBS 18u /* 2 B u16: blobs of the image */
 #define FG_AB_REC_OFF_SECURITY_COUNTER 20u /* 4 B u32: of every blob of the image */
 #define FG_AB_REC_OFF_RESERVED 24u /* 4 B u32: 0 */
@@ -107,6 +129,7 @@ extern "C" {
 #define FG_AB_KEYSET_SLOTS (FG_AB_KS_SIZE / FG_AB_REC_SIZE) /* record slots a key-set record spans */
 #define FG_AB_STATE_TEST 1u
 #define FG_AB_STATE_CONFIRMED 2u
+#define FG_AB_STATE_ERASED 3u /* the slot was erased: every older record of it is void */
 #define FG_AB_NO_SLOT 0xFFFFFFFFu
 #define FG_AB_COUNTER_LOCAL_MASK 0xFFFFu /* the security counter's low half: the device's own fits */
 
@@ -152,6 +175,8 @@ typedef struct {
     uint8_t bands[FG_AB_MAX_SEGS]; /* speed band of each segment (FG_BAND_*; base segments: FG_BAND_ANY) */
     fg_keyset_t keyset;      /* the trusted keys: the newest key-set record, else the root key */
     uint32_t otp_floor;      /* highest release counter of a valid OTP floor entry (0: none / no OTP) */
+    uint32_t boot_presigned; /* 1: the last boot ran an image validated once (its signatures not verified again) */
+    uint32_t writes;         /* erase and program operations so far (a verification spanning one is void) */
 } fg_ab_t;
 
 /* One model to walk: the active forest, or its base + the segments of one speed band. A view is a
@@ -164,7 +189,7 @@ typedef struct {
 
 /* Boot: choose and validate the image to run (never writes flash). A usable model (at worst
  * the base) is always active afterwards; returns FG_ERR_NULL/BUDGET on a bad configuration (a record
- * sector must hold FG_AB_KEYSET_SLOTS + 2 records; an OTP area's program unit must divide 8). */
+ * sector must hold FG_AB_KEYSET_SLOTS + 3 records; an OTP area's program unit must divide 8). */
 fg_status_t fg_ab_boot(fg_ab_t *ab, fg_flash_t *flash, uint32_t slot_sectors, const fg_abi_t *abi,
                        const fg_segment_t *base, uint32_t n_base);
 
@@ -194,10 +219,39 @@ typedef struct {
     uint32_t flushed; /* a multiple of the program unit */
     uint32_t erased;  /* slot bytes erased so far (whole sectors) */
     uint32_t hole, hole_len; /* the reserved region still to program (hole_len 0: none) */
-    uint32_t open;    /* 1 between fg_ab_stage_begin and fg_ab_stage_commit */
+    uint32_t open;    /* FG_AB_STAGE_OPEN from fg_ab_stage_begin, FG_AB_STAGE_VERIFYING from fg_ab_stage_verify
+                       * (writes refused) to fg_ab_stage_finish, 0 closed */
     fg_status_t status; /* first failure (sticky: every later call returns it) */
     uint8_t pend[FG_AB_STAGE_UNIT_MAX];
 } fg_ab_stage_t;
+
+#define FG_AB_STAGE_OPEN 1u
+#define FG_AB_STAGE_VERIFYING 2u
+
+/* A verification of an image in progress (fg_ab_stage_verify, fg_ab_verify_step; ~1 KB: static storage). */
+#define FG_AB_VERIFY_NEXT 0u  /* the next blob's framing, or the end of the image */
+#define FG_AB_VERIFY_SIG 1u   /* its Ed25519 job */
+#define FG_AB_VERIFY_CHECK 2u /* its checks with the verdict, the release rules, its self-tests */
+#define FG_AB_VERIFY_DONE 3u
+typedef struct {
+    const fg_ab_t *ab;
+    const uint8_t *img;
+    uint32_t len;
+    uint32_t off, blen;        /* the blob being checked: offset, length */
+    uint32_t prev_len, release; /* the blob before it, the release's n_blobs */
+    uint32_t counter, n_blobs; /* security counter of the release, blobs accepted */
+    uint32_t presigned;        /* 1: signatures verified when the image was committed (boot, validated once) */
+    uint32_t phase;            /* FG_AB_VERIFY_* */
+    uint32_t steps;            /* slices run */
+    uint32_t writes;           /* ab->writes at the start */
+    fg_status_t status;        /* the verdict once phase is DONE */
+    fg_abi_t abi;              /* the A/B layer's trust with this check's counter floor */
+    fg_ed25519_job_t sig;
+    fg_ab_record_t rec;        /* the record the image gets (install) or has (boot) */
+    fg_segment_t segs[FG_AB_MAX_SEGS]; /* base segments, then the image's */
+    uint8_t bands[FG_AB_MAX_SEGS];
+    fg_totals_t totals;
+} fg_ab_verify_t;
 
 /* Start staging an image into the inactive slot (erases its first sector). FG_ERR_STATE during a
  * trial, FG_ERR_ROLLBACK when the counter is exhausted, FG_ERR_BUDGET if the program unit is larger
@@ -218,9 +272,19 @@ fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const 
  * and *n contiguous bytes (NULL, 0 past the end). Reserved bytes read as erased until filled. */
 const uint8_t *fg_ab_stage_bytes(const fg_ab_t *ab, const fg_ab_stage_t *s, uint32_t off, uint32_t *n);
 
-/* Program the last unit (padded with 0xFF), validate the whole image from flash as fg_ab_install
- * does, append the TEST record and run it as a trial. On any failure the running model is unchanged
- * and the error is returned; the stage is closed either way. */
+/* Program the last unit (padded with 0xFF) and start validating the whole image from flash as fg_ab_install
+ * does, into *v (writes to the stage are refused from now on). FG_OK, or the failure (the stage is closed). */
+fg_status_t fg_ab_stage_verify(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v);
+
+/* One bounded piece of a verification (see "Verification in slices"): 1 when the verdict is in v->status. */
+uint32_t fg_ab_verify_step(fg_ab_verify_t *v);
+
+/* After the last step: on a good verdict append the TEST record and run the image as a trial. On any failure
+ * (the verdict, the A/B region written meanwhile, a trial started) the running model is unchanged and the
+ * error is returned; the stage is closed either way. */
+fg_status_t fg_ab_stage_finish(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v);
+
+/* fg_ab_stage_verify, every step and fg_ab_stage_finish in one call. */
 fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
 
 /* Confirm the trial image (appends a CONFIRMED record); FG_ERR_STATE if there is no trial. */

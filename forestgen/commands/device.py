@@ -328,6 +328,9 @@ def describe(dev: Any) -> list[str]:
             continue
         r = mine[-1]
         tag = " [running]" if slot == st["slot"] else ""
+        if STATE_NAMES[r["state"]] == "ERASED":
+            lines.append(f"slot {slot}: erased (record {r['seq']}): no image{tag}")
+            continue
         lines.append(f"slot {slot}: {STATE_NAMES[r['state']]} record {r['seq']}, security counter "
                      f"{r['security_counter']}, {r['n_blobs']} blob(s), {r['image_len']} bytes{tag}")
     return lines

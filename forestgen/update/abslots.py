@@ -16,7 +16,7 @@ import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -55,7 +55,9 @@ typedef struct { uint32_t magic, seq, image_len, image_crc; uint32_t slot, state
 typedef int... fg_ab_boot_t;
 typedef struct { uint32_t n_base; uint32_t n_segs; fg_totals_t totals; fg_ab_record_t active;
                  uint32_t trial; uint32_t next_seq; fg_ab_boot_t boot; fg_status_t last_error;
-                 uint32_t security_floor; fg_keyset_t keyset; uint32_t otp_floor; ...; } fg_ab_t;
+                 uint32_t security_floor; fg_keyset_t keyset; uint32_t otp_floor; uint32_t boot_presigned;
+                 uint32_t writes; ...; } fg_ab_t;
+typedef struct { uint32_t steps; uint32_t phase; fg_status_t status; uint32_t presigned; ...; } fg_ab_verify_t;
 typedef struct { uint32_t slot, pos, flushed, erased, hole, hole_len, open; fg_status_t status; ...; } fg_ab_stage_t;
 typedef struct { uint32_t total_len, abi_id, seq, security_counter, n_nodes, payload_len, tests_len, layout_info,
                  device_class; uint16_t version, header_size, n_trees, weight, n_tests, n_blobs;
@@ -92,6 +94,9 @@ fg_status_t fg_ab_stage_write(fg_ab_t *ab, fg_ab_stage_t *s, const uint8_t *data
 fg_status_t fg_ab_stage_reserve(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t n);
 fg_status_t fg_ab_stage_fill(fg_ab_t *ab, fg_ab_stage_t *s, uint32_t off, const uint8_t *data, uint32_t n);
 fg_status_t fg_ab_stage_commit(fg_ab_t *ab, fg_ab_stage_t *s);
+fg_status_t fg_ab_stage_verify(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v);
+uint32_t fg_ab_verify_step(fg_ab_verify_t *v);
+fg_status_t fg_ab_stage_finish(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v);
 int32_t fg_ab_predict(const fg_ab_t *ab, const int16_t *x);
 const uint8_t *fg_ab_active_image(const fg_ab_t *ab, uint32_t *len);
 fg_status_t fg_latch_boot(fg_latch_t *l, fg_flash_t *flash);
@@ -118,17 +123,19 @@ class BootKind(IntEnum):
 
 
 @lru_cache(maxsize=4)
-def load_lib(dev: bool = False, heap_only: bool = False) -> tuple[Any, Any]:
+def load_lib(dev: bool = False, heap_only: bool = False, every_boot: bool = False) -> tuple[Any, Any]:
     """Build (once per source version, cached under ``build/``) and import the cffi module; ``dev``
     builds the loader with -DFG_ALLOW_UNSIGNED_DEV, ``heap_only`` with -DFG_WALK_HEAP_ONLY (the walk
-    without pair and pre-order code: the loader refuses every blob that is not all heap trees)."""
+    without pair and pre-order code: the loader refuses every blob that is not all heap trees),
+    ``every_boot`` with -DFG_AB_VALIDATE_EVERY_BOOT (every signature verified at every boot, fg_ab.h)."""
     ab = firmware_dir() / "ab"
     mono = monocypher_dir()
     module = cffi_module("_fg_ab", c_cdef(CDEF_TYPES + CDEF_FUNCS),
                          '#include "fg_latch.h"\nint sizeof_fg_status(void) { return (int)sizeof(fg_status_t); }\n',
                          [ab / n for n in AB_SOURCES] + [mono / "monocypher.c"], [runtime_dir(), ab, mono],
                          kind="abslots", what="the C loader",
-                         defines=([DEV_DEFINE] if dev else []) + (["FG_WALK_HEAP_ONLY"] if heap_only else []))
+                         defines=([DEV_DEFINE] if dev else []) + (["FG_WALK_HEAP_ONLY"] if heap_only else [])
+                         + (["FG_AB_VALIDATE_EVERY_BOOT"] if every_boot else []))
     _check_status_values(module.lib)
     return module.ffi, module.lib
 
@@ -476,11 +483,14 @@ class AbDevice:
         finally:
             self._flash.on_op = self.ffi.NULL
 
-    def stage(self, image: bytes, chunk: int = 1000, header: int = 160) -> Status:
+    def stage(self, image: bytes, chunk: int = 1000, header: int = 160,
+              between: Callable[[int], None] | None = None) -> Status:
         """Install ``image`` through the staging API (``fg_ab_stage_*``), as a device streams an image too
         large for RAM: its first ``header`` bytes reserved and programmed last, the rest written in
-        ``chunk``-byte pieces, then validated in flash and committed as a trial. The first failing
-        call's status (the stage is sticky: a failure mid-way is what commit returns)."""
+        ``chunk``-byte pieces, then validated in flash in slices (``fg_ab_stage_verify``, ``fg_ab_verify_step``
+        until the verdict, ``fg_ab_stage_finish``) and committed as a trial. ``between(k)`` runs after the k-th
+        slice (what the background loop does between two). The first failing call's status (the stage is
+        sticky: a failure mid-way is what finish returns); the slices it took in :attr:`verify_steps`."""
         s = self.ffi.new("fg_ab_stage_t *")
         lib, ab = self.lib, self._ab
         st = lib.fg_ab_stage_begin(ab, s)
@@ -491,8 +501,15 @@ class AbDevice:
                 st = lib.fg_ab_stage_write(ab, s, image[off : off + chunk], len(image[off : off + chunk]))
         if st == Status.OK and header:
             st = lib.fg_ab_stage_fill(ab, s, 0, image[:header], header)
+        v = self.ffi.new("fg_ab_verify_t *")
         if st == Status.OK:
-            st = lib.fg_ab_stage_commit(ab, s)
+            st = lib.fg_ab_stage_verify(ab, s, v)
+        while st == Status.OK and not lib.fg_ab_verify_step(v):
+            if between is not None:
+                between(int(v.steps))
+        if st == Status.OK:
+            st = lib.fg_ab_stage_finish(ab, s, v)
+        self.verify_steps = int(v.steps)
         return Status(st)
 
     def confirm(self) -> Status:
@@ -540,7 +557,7 @@ class AbDevice:
                 "boot": BootKind(a.boot), "last_error": Status(a.last_error), "total_weight": int(a.totals.total_weight),
                 "security_counter": 0 if base_only else int(a.active.security_counter),
                 "security_floor": int(a.security_floor), "otp_floor": int(a.otp_floor),
-                "key_epoch": int(a.keyset.epoch)}
+                "key_epoch": int(a.keyset.epoch), "presigned": int(a.boot_presigned)}
 
     def records(self) -> list[dict[str, int]]:
         """Every complete commit record in flash (Python decoder of the 32-byte record)."""
@@ -549,7 +566,7 @@ class AbDevice:
 
 RECORD_MAGIC = 0x52434746  # "FGCR"
 KEYSET_MAGIC = 0x534B4746  # "FGKS"
-STATE_NAMES = {1: "TEST", 2: "CONFIRMED"}
+STATE_NAMES = {1: "TEST", 2: "CONFIRMED", 3: "ERASED"}
 
 
 def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, Any]]:
@@ -574,7 +591,8 @@ def read_records(flash: bytes, geometry: FlashGeometry) -> list[dict[str, Any]]:
             r = COMMIT_RECORD.unpack(flash, off)
             if magic == RECORD_MAGIC and zlib.crc32(flash[off : off + COMMIT_RECORD.offset("crc")]) == r["crc"] \
                     and r["slot"] <= 1 and r["state"] in STATE_NAMES:
-                out.append({"sector": sector, "kind": "commit", "seq": r["seq"], "slot": r["slot"], "state": r["state"],
+                out.append({"sector": sector, "offset": off, "kind": "commit", "seq": r["seq"], "slot": r["slot"],
+                            "state": r["state"],
                             "image_len": r["image_len"], "n_blobs": r["n_blobs"],
                             "security_counter": r["security_counter"]})
             i += 1

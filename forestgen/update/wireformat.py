@@ -174,7 +174,7 @@ COMMIT_RECORD = _layout("A/B commit record", "FG_AB_REC", [
     ("image_len", "u32", 0, "bytes of the image in the slot"),
     ("image_crc", "u32", 0, "CRC-32 of the image"),
     ("slot", "u8", 0, "0 or 1"),
-    ("state", "u8", 0, "1 TEST, 2 CONFIRMED"),
+    ("state", "u8", 0, "1 TEST, 2 CONFIRMED, 3 ERASED (older records of the slot are void)"),
     ("n_blobs", "u16", 0, "blobs of the image"),
     ("security_counter", "u32", 0, "of every blob of the image"),
     ("reserved", "u32", 0, "0"),

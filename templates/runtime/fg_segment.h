@@ -360,27 +360,83 @@ static inline uint32_t fg_ed25519_key_ok(const uint8_t pub[32])
     return (fg__ed25519_canonical(pub) != 0u && fg__ed25519_small_order(pub) == 0u) ? 1u : 0u;
 }
 
-/* Strict Ed25519 verification of sig (R || S) over msg[0..len) with public key pub: FG_OK or
- * FG_ERR_SIGNATURE. Refused before the curve: a non-canonical or small-order A or R; S >= L and
- * points off the curve are refused by Monocypher; h = SHA-512(R || A || M) mod L (RFC 8032 section
- * 5.1.7) and Monocypher checks the cofactored equation [8][S]B = [8]R + [8][h]A
- * (forestgen.update.signing.verify is the same rule in Python). */
+/* Strict Ed25519 verification in bounded steps (the background loop's resumable check, fg_ab.h
+ * "Verification in slices"): fg_ed25519_job_begin checks A and R (canonical, not of small order) and
+ * starts h = SHA-512(R || A || M); each fg_ed25519_job_step hashes at most FG_ED25519_SLICE_BYTES of M,
+ * the step after the last byte reduces h mod L (RFC 8032 section 5.1.7) and Monocypher checks the
+ * cofactored equation [8][S]B = [8]R + [8][h]A - the one step that cannot be cut (one double-scalar
+ * multiplication, ~2.4 M cycles on an M4, docs/blob-format.md). A step returns 1 once the verdict is in
+ * job->status (FG_OK or FG_ERR_SIGNATURE); S >= L and points off the curve are refused by Monocypher. msg
+ * must not change between the steps. */
+#ifndef FG_ED25519_SLICE_BYTES
+#define FG_ED25519_SLICE_BYTES 4096u /* message bytes hashed per step (~0.6 M cycles on an M4) */
+#endif
+#define FG_ED25519_JOB_HASH 0u
+#define FG_ED25519_JOB_CURVE 1u
+#define FG_ED25519_JOB_DONE 2u
+
+typedef struct {
+    fg_sha512_t sha;
+    const uint8_t *sig; /* R || S */
+    const uint8_t *pub;
+    const uint8_t *msg;
+    uint32_t len, done; /* message bytes, and those hashed so far */
+    uint32_t phase;     /* FG_ED25519_JOB_* */
+    fg_status_t status; /* the verdict once phase is DONE (FG_ERR_SIGNATURE until then: fails closed) */
+} fg_ed25519_job_t;
+
+static inline void fg_ed25519_job_begin(fg_ed25519_job_t *job, const uint8_t sig[64], const uint8_t pub[32],
+                                        const uint8_t *msg, uint32_t len)
+{
+    job->sig = sig;
+    job->pub = pub;
+    job->msg = msg;
+    job->len = len;
+    job->done = 0u;
+    job->status = FG_ERR_SIGNATURE;
+    job->phase = FG_ED25519_JOB_DONE;
+    if (fg_ed25519_key_ok(sig) != 0u && fg_ed25519_key_ok(pub) != 0u) {
+        fg_sha512_init(&job->sha);
+        fg_sha512_update(&job->sha, sig, 32u);
+        fg_sha512_update(&job->sha, pub, 32u);
+        job->phase = FG_ED25519_JOB_HASH;
+    }
+}
+
+static inline uint32_t fg_ed25519_job_step(fg_ed25519_job_t *job)
+{
+    if (job->phase == FG_ED25519_JOB_HASH) {
+        const uint32_t left = job->len - job->done;
+        const uint32_t n = (left < FG_ED25519_SLICE_BYTES) ? left : FG_ED25519_SLICE_BYTES;
+        fg_sha512_update(&job->sha, job->msg + job->done, n);
+        job->done += n;
+        if (job->done == job->len) {
+            job->phase = FG_ED25519_JOB_CURVE;
+        }
+    } else if (job->phase == FG_ED25519_JOB_CURVE) {
+        uint8_t digest[64];
+        uint8_t h_ram[32];
+        fg_sha512_final(&job->sha, digest);
+        crypto_eddsa_reduce(h_ram, digest);
+        job->status = (crypto_eddsa_check_equation(job->sig, job->pub, h_ram) == 0) ? FG_OK : FG_ERR_SIGNATURE;
+        job->phase = FG_ED25519_JOB_DONE;
+    } else {
+        /* done: the verdict stays */
+    }
+    return (job->phase == FG_ED25519_JOB_DONE) ? 1u : 0u;
+}
+
+/* Strict Ed25519 verification of sig (R || S) over msg[0..len) with public key pub, in one call (the steps
+ * above back to back): FG_OK or FG_ERR_SIGNATURE (forestgen.update.signing.verify is the same rule in
+ * Python). */
 static inline fg_status_t fg_ed25519_verify(const uint8_t sig[64], const uint8_t pub[32], const uint8_t *msg,
                                             uint32_t len)
 {
-    fg_sha512_t sha;
-    uint8_t digest[64];
-    uint8_t h_ram[32];
-    if (fg_ed25519_key_ok(sig) == 0u || fg_ed25519_key_ok(pub) == 0u) {
-        return FG_ERR_SIGNATURE;
+    fg_ed25519_job_t job;
+    fg_ed25519_job_begin(&job, sig, pub, msg, len);
+    while (fg_ed25519_job_step(&job) == 0u) {
     }
-    fg_sha512_init(&sha);
-    fg_sha512_update(&sha, sig, 32u);
-    fg_sha512_update(&sha, pub, 32u);
-    fg_sha512_update(&sha, msg, len);
-    fg_sha512_final(&sha, digest);
-    crypto_eddsa_reduce(h_ram, digest);
-    return (crypto_eddsa_check_equation(sig, pub, h_ram) == 0) ? FG_OK : FG_ERR_SIGNATURE;
+    return job.status;
 }
 
 /* The trusted key whose first 8 bytes are id: FG_OK and *key (an active key of abi->keyset, or the root
@@ -559,7 +615,7 @@ static inline uint64_t fg_blob_payload_length(const fg_blob_header_t *h)
 
 /* Length, magic, version, CRC-32, field/flag kinds, the key and the signature; fills *h. */
 static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
-                                                  fg_blob_header_t *h)
+                                                  fg_blob_header_t *h, const fg_status_t *signature)
 {
     const uint8_t *key = NULL;
     fg_status_t st;
@@ -623,7 +679,7 @@ static inline fg_status_t fg__blob_check_envelope(const uint8_t *blob, uint32_t 
     st = fg_keyset_find(abi, blob + FG_BLOB_OFF_KEY_ID, &key);
     if (st == FG_OK) {
         const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
-        st = fg_ed25519_verify(blob + end, key, blob, end);
+        st = (signature != NULL) ? *signature : fg_ed25519_verify(blob + end, key, blob, end);
     }
     return st;
 }
@@ -988,14 +1044,9 @@ static inline fg_status_t fg__blob_check_layout(const uint8_t *nodes, const fg_b
     return st;
 }
 
-/*
- * Validate a blob of len bytes for the base model described by abi, given the totals of the
- * forest it will join (*totals: base + segments already accepted). On FG_OK, *out points into
- * blob (which must stay mapped and unchanged) and *totals is updated to include the segment;
- * on failure neither is touched. Returns the first failed check (see the list at the top).
- */
-static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
-                                              fg_totals_t *totals, fg_segment_t *out)
+/* fg_segment_validate, with the Ed25519 verdict taken from *signature when it is not NULL. */
+static inline fg_status_t fg__segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
+                                               fg_totals_t *totals, fg_segment_t *out, const fg_status_t *signature)
 {
     fg_blob_header_t h;
     fg_status_t st;
@@ -1005,7 +1056,7 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
     if (blob == NULL || abi == NULL || totals == NULL || out == NULL || ((uintptr_t)blob & 3u) != 0u) {
         return FG_ERR_NULL;
     }
-    st = fg__blob_check_envelope(blob, len, abi, &h);
+    st = fg__blob_check_envelope(blob, len, abi, &h, signature);
     if (st == FG_OK) {
         st = fg__blob_check_header(blob, len, &h, abi, totals, &depth_limit);
     }
@@ -1050,6 +1101,48 @@ static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len,
         out->leaves = (const int16_t *)(const void *)(nodes + off);
     }
     return FG_OK;
+}
+
+/*
+ * Validate a blob of len bytes for the base model described by abi, given the totals of the
+ * forest it will join (*totals: base + segments already accepted). On FG_OK, *out points into
+ * blob (which must stay mapped and unchanged) and *totals is updated to include the segment;
+ * on failure neither is touched. Returns the first failed check (see the list at the top).
+ */
+static inline fg_status_t fg_segment_validate(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
+                                              fg_totals_t *totals, fg_segment_t *out)
+{
+    return fg__segment_validate(blob, len, abi, totals, out, NULL);
+}
+
+/* The Ed25519 check fg_segment_validate would make of a blob (sig_kind 1: the 64 bytes before the CRC over
+ * [0, len - 68), under the trusted key its key_id names), begun as a job to run in steps
+ * (fg_ed25519_job_step). A blob fg_segment_validate would refuse before its signature (too short, not
+ * kind 1, no such key) gets a job that is done at once with FG_ERR_SIGNATURE: the verdict is then never
+ * used (validation stops at the earlier check) and a verdict is never FG_OK unless the curve said so. */
+static inline void fg_segment_signature_begin(fg_ed25519_job_t *job, const uint8_t *blob, uint32_t len,
+                                              const fg_abi_t *abi)
+{
+    const uint8_t *key = NULL;
+    job->phase = FG_ED25519_JOB_DONE;
+    job->status = FG_ERR_SIGNATURE;
+    if (blob != NULL && abi != NULL && len >= FG_BLOB_HEADER_SIZE + FG_BLOB_SIG_SIZE + FG_BLOB_CRC_SIZE &&
+        blob[FG_BLOB_OFF_SIG_KIND] == FG_BLOB_SIG_ED25519 &&
+        fg_keyset_find(abi, blob + FG_BLOB_OFF_KEY_ID, &key) == FG_OK) {
+        const uint32_t end = len - FG_BLOB_CRC_SIZE - FG_BLOB_SIG_SIZE;
+        fg_ed25519_job_begin(job, blob + end, key, blob, end);
+    }
+}
+
+/* fg_segment_validate of a blob whose Ed25519 signature was checked apart: `signature` is the verdict of
+ * fg_segment_signature_begin's job run to its end over these very bytes (FG_OK or FG_ERR_SIGNATURE), or
+ * FG_OK from the A/B layer for an image whose signatures it verified when it committed it (fg_ab.h
+ * "Validated once"). Every other check runs, in the same order, with the same first failure; a blob of
+ * sig_kind 2 has its MAC computed here as always. */
+static inline fg_status_t fg_segment_validate_signed(const uint8_t *blob, uint32_t len, const fg_abi_t *abi,
+                                                     fg_totals_t *totals, fg_segment_t *out, fg_status_t signature)
+{
+    return fg__segment_validate(blob, len, abi, totals, out, &signature);
 }
 
 /*

@@ -442,3 +442,110 @@ def test_the_latch_region_may_be_two_unequal_sectors_of_a_sector_table(model):
     assert dev.latch(CAUSE_STUCK) == S.OK and dev.boot() == S.OK and dev.latch_state["latched"] == 1
     with pytest.raises(VerificationError, match="ERR_BUDGET|BUDGET"):
         device(model, FlashGeometry(latch_sectors=(1024, 1000)))
+
+
+# ------------------------------------------------ validated once, verification in slices
+
+
+def _crc_kept(data: bytes, flip: int, fix: int) -> bytes:
+    """``data`` with a bit flipped at byte ``flip`` and the 4 bytes at ``fix`` chosen so that its CRC-32 is
+    unchanged: what a sender choosing the bytes of a staged image can do to any CRC (it is linear over
+    GF(2)): solve the 32 x 32 system of the effect of each bit of ``fix``."""
+    import zlib
+
+    n = len(data)
+    zero = zlib.crc32(bytes(n))
+
+    def effect(pos: int, bit: int) -> int:
+        d = bytearray(n)
+        d[pos] = 1 << bit
+        return zlib.crc32(bytes(d)) ^ zero
+
+    target = effect(flip, 0)
+    rows = [(effect(fix + k // 8, k % 8), 1 << k) for k in range(32)]  # (effect, which fix bits)
+    solution, pivots = 0, []
+    for bit in range(32):  # Gaussian elimination on the effects
+        i = next(i for i, (e, _) in enumerate(rows) if i >= len(pivots) and e >> bit & 1)
+        rows[len(pivots)], rows[i] = rows[i], rows[len(pivots)]
+        p = rows[len(pivots)]
+        rows = [(e ^ p[0], m ^ p[1]) if j != len(pivots) and e >> bit & 1 else (e, m) for j, (e, m) in enumerate(rows)]
+        pivots.append(bit)
+    for e, m in rows:
+        if target & e & -e:  # e has a single bit left after full elimination
+            solution ^= m
+    out = bytearray(data)
+    out[flip] ^= 1
+    for k in range(32):
+        if solution >> k & 1:
+            out[fix + k // 8] ^= 1 << (k % 8)
+    assert zlib.crc32(bytes(out)) == zlib.crc32(data) and out != bytearray(data)
+    return bytes(out)
+
+
+def _broken_signature(image: bytes) -> bytes:
+    """A one-blob image with its Ed25519 S altered and both CRCs (the blob's trailer, the image's) kept."""
+    end = len(image) - 4
+    sig = end - fb.SIG_SIZE
+    return _crc_kept(image[:end], sig + 40, sig + 48) + image[end:]
+
+
+def test_a_committed_image_is_validated_once_and_never_inherits_a_verdict_once_its_slot_is_erased(model):
+    """Boot skips the Ed25519 arithmetic of an image whose record no ERASED record voids (its bytes passed every
+    check when the record was written; the CRCs say they are the same bytes), and only that: a key revoked since,
+    a CRC, a table are checked as always. A slot erased for staging gets an ERASED record first, so bytes streamed
+    into it - even bytes crafted to keep the old record's CRC - are verified again at boot and refused. The build
+    that verifies at every boot (-DFG_AB_VALIDATE_EVERY_BOOT) refuses them in any case."""
+    from forestgen.update.abslots import load_lib
+
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK and dev.boot() == S.OK
+    assert dev.state["presigned"] == 1 and dev.state["boot"] == BootKind.CONFIRMED and runs(dev, model, "u1")
+    slot0 = 2 * 1024
+    forged = bytearray(dev.flash_image())
+    forged[slot0 : slot0 + len(model["u1"])] = _broken_signature(model["u1"])
+    assert dev.restore_flash(bytes(forged)) is None and dev.boot() == S.OK
+    assert dev.state["presigned"] == 1 and dev.state["slot"] == 0  # behind the firmware's back: not caught (docs)
+    every = device(model, libs=load_lib(every_boot=True))
+    every.restore_flash(bytes(forged))
+    assert every.boot() == S.OK and every.state["presigned"] == 0 and every.state["slot"] == -1
+    assert every.state["last_error"] == S.SIGNATURE
+    # the update path: slot 0 erased for a staging (slot 1 runs), then bytes that keep u1's CRC streamed into it
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
+    assert dev.install(model["u12"]) == S.OK and dev.confirm() == S.OK
+    s = dev.ffi.new("fg_ab_stage_t *")
+    assert dev.lib.fg_ab_stage_begin(dev._ab, s) == S.OK and s.slot == 0
+    assert [r["state"] for r in dev.records() if r["kind"] == "commit"][-1] == 3  # ERASED, slot 0
+    flash = bytearray(dev.flash_image())
+    flash[slot0 : slot0 + len(model["u1"])] = _broken_signature(model["u1"])
+    slot1 = (2 + 8) * 1024
+    flash[slot1 + 70] ^= 1  # and the running u12 rots: boot falls back to u1's record
+    dev.restore_flash(bytes(flash))
+    assert dev.boot() == S.OK and dev.state["boot"] == BootKind.FALLBACK and dev.state["slot"] == -1
+    assert dev.state["last_error"] == S.SIGNATURE and dev.state["presigned"] == 0 and runs(dev, model, "base")
+    erased = next(r for r in dev.records() if r["kind"] == "commit" and r["state"] == 3)
+    flash[erased["offset"] : erased["offset"] + 32] = b"\xff" * 32  # without it the forged bytes would run
+    dev.restore_flash(bytes(flash))
+    assert dev.boot() == S.OK and dev.state["slot"] == 0 and dev.state["presigned"] == 1
+
+
+def test_verification_runs_in_bounded_slices_and_a_write_between_them_voids_it(model):
+    """The staged image is verified in slices (fg_ab_verify_step): per blob its framing, its SHA-512 in
+    FG_ED25519_SLICE_BYTES pieces, its curve check and its structural checks and self-tests; the verdict and the
+    model are those of the one-call install. A write to the A/B region between two slices (another staging
+    erasing the slot) voids the verdict: FG_ERR_STATE, the running model stays."""
+    dev = device(model)
+    assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
+    assert dev.stage(model["u12"]) == S.OK and runs(dev, model, "u12")
+    msgs = [len(b) - 4 - fb.SIG_SIZE for b in fb.split_image(model["u12"])]
+    assert dev.verify_steps == sum(3 + -(-m // 4096) for m in msgs) + 1
+    dev.boot()
+    assert runs(dev, model, "u1")  # the trial was not confirmed
+    other = dev.ffi.new("fg_ab_stage_t *")
+
+    def interloper(k: int) -> None:
+        if k == 3:
+            assert dev.lib.fg_ab_stage_begin(dev._ab, other) == S.OK  # erases the slot being verified
+
+    assert dev.stage(model["u12"], between=interloper) == S.STATE
+    assert dev.state["trial"] == 0 and runs(dev, model, "u1") and dev.boot() == S.OK and runs(dev, model, "u1")
