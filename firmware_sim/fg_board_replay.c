@@ -219,7 +219,10 @@ static uint32_t fg_clinic_report(void)
     out[15] = fg_stream_sent;
     out[16] = n_ev;
     out[17] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
-    for (i = 18u; i < 24u; ++i) {
+    out[18] = s->slices;
+    out[19] = ab->boot_presigned;
+    out[20] = fg_firmware_clinic_longest();
+    for (i = 21u; i < 24u; ++i) {
         out[i] = 0u;
     }
     for (i = 0u; i < n_ev; ++i) {

@@ -29,6 +29,7 @@ static fg_ab_map_t fg_fwc_map;
 static fg_abi_t fg_fwc_abi;
 static uint32_t fg_fwc_log[FG_FIRMWARE_CLINIC_MAX_EVENTS];
 static uint32_t fg_fwc_n_log;
+static uint32_t fg_fwc_longest;
 
 fg_status_t fg_firmware_clinic_init(void)
 {
@@ -53,13 +54,24 @@ fg_status_t fg_firmware_clinic_init(void)
 uint32_t fg_firmware_clinic_idle(void)
 {
     fg_envelope_stats_t st;
-    const uint32_t ev = fg_update_poll();
-    if (ev != FG_UPDATE_EV_NONE && fg_fwc_n_log < FG_FIRMWARE_CLINIC_MAX_EVENTS) {
-        fg_control_stats(&st);
+    uint32_t ev, t0;
+    fg_control_stats(&st);
+    t0 = st.steps;
+    ev = fg_update_poll();
+    fg_control_stats(&st);
+    if (st.steps - t0 > fg_fwc_longest) {
+        fg_fwc_longest = st.steps - t0;
+    }
+    if (ev != FG_UPDATE_EV_NONE && ev != FG_UPDATE_EV_VERIFYING && fg_fwc_n_log < FG_FIRMWARE_CLINIC_MAX_EVENTS) {
         fg_fwc_log[fg_fwc_n_log] = (st.steps << 8) | ev;
         fg_fwc_n_log += 1u;
     }
     return ev;
+}
+
+uint32_t fg_firmware_clinic_longest(void)
+{
+    return fg_fwc_longest;
 }
 
 uint32_t fg_firmware_clinic_events(const uint32_t **log)

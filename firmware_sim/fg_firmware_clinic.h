@@ -32,6 +32,9 @@ fg_status_t fg_firmware_clinic_init(void);
 uint32_t fg_firmware_clinic_idle(void);
 uint32_t fg_firmware_clinic_events(const uint32_t **log);
 
+/* The longest fg_firmware_clinic_idle call so far, in control steps (ticks that ran during it). */
+uint32_t fg_firmware_clinic_longest(void);
+
 /* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
  * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the
  * background loop had not checked in, fg_checkin.h). */

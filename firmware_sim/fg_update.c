@@ -22,6 +22,7 @@ static const fg_segment_t *fg_upd_base; /* the exported model's segments, base f
 static uint32_t fg_upd_n_base;
 static fg_ab_t fg_upd_ab;
 static fg_ab_stage_t fg_upd_stage;
+static fg_ab_verify_t fg_upd_verify; /* the staged image's check, one slice per poll */
 static fg_ab_view_t fg_upd_views[2];
 static const fg_ab_view_t *volatile fg_upd_published; /* the tick's view: one aligned word */
 static uint32_t fg_upd_back;                          /* the buffer the tick is not reading */
@@ -128,12 +129,12 @@ static uint32_t fg__upd_frame(void)
             ev = (st == FG_OK) ? FG_UPDATE_EV_NONE : fg__upd_refused(st);
         }
     } else if (fg_upd_type == FG_UPDATE_END && fg_upd_status.state == FG_UPDATE_STAGING) {
-        st = (fg_upd_status.next == fg_upd_status.length) ? fg_ab_stage_commit(&fg_upd_ab, &fg_upd_stage)
-                                                          : FG_ERR_LENGTH;
+        st = (fg_upd_status.next == fg_upd_status.length)
+                 ? fg_ab_stage_verify(&fg_upd_ab, &fg_upd_stage, &fg_upd_verify)
+                 : FG_ERR_LENGTH;
         if (st == FG_OK) {
-            fg__upd_publish();
-            fg_upd_status.state = FG_UPDATE_IDLE;
-            ev = FG_UPDATE_EV_COMMITTED;
+            fg_upd_status.state = FG_UPDATE_VERIFYING; /* fg_update_poll: one slice at a time */
+            ev = FG_UPDATE_EV_VERIFYING;
         } else {
             ev = fg__upd_refused(st);
         }
@@ -146,6 +147,23 @@ static uint32_t fg__upd_frame(void)
     }
     fg_upd_status.frames += (ev == FG_UPDATE_EV_BAD_FRAME || ev == FG_UPDATE_EV_RESEND) ? 0u : 1u;
     return ev;
+}
+
+/* One slice of the staged image's verification; at the verdict the commit (published as a trial) or the refusal. */
+static uint32_t fg__upd_verify_slice(void)
+{
+    fg_status_t st;
+    fg_upd_status.slices += 1u;
+    if (fg_ab_verify_step(&fg_upd_verify) == 0u) {
+        return FG_UPDATE_EV_VERIFYING;
+    }
+    st = fg_ab_stage_finish(&fg_upd_ab, &fg_upd_stage, &fg_upd_verify);
+    if (st != FG_OK) {
+        return fg__upd_refused(st);
+    }
+    fg__upd_publish();
+    fg_upd_status.state = FG_UPDATE_IDLE;
+    return FG_UPDATE_EV_COMMITTED;
 }
 
 /* Feed one received byte to the frame parser; an event when it completed a frame. */
@@ -223,9 +241,12 @@ uint32_t fg_update_poll(void)
         }
         fg_upd_status.state = FG_UPDATE_IDLE;
         ev = FG_UPDATE_EV_BOOTED;
+    } else if (fg_upd_status.state == FG_UPDATE_VERIFYING) {
+        ev = fg__upd_verify_slice(); /* the stream waits in the ring meanwhile */
     } else {
         const uint32_t head = fg_upd_head;
-        while (fg_upd_tail != head && (ev == FG_UPDATE_EV_NONE || ev == FG_UPDATE_EV_RESEND)) {
+        while (fg_upd_tail != head && (ev == FG_UPDATE_EV_NONE || ev == FG_UPDATE_EV_RESEND) &&
+               fg_upd_status.state != FG_UPDATE_VERIFYING) {
             const uint8_t b = fg_upd_ring[fg_upd_tail & (FG_UPDATE_RING - 1u)];
             fg_upd_tail += 1u; /* the ISR may now reuse the byte's place */
             ev = fg__upd_byte(b);

@@ -3,8 +3,9 @@
  * -DFG_FIRMWARE_CLINIC_UPDATE; docs/target.md "The clinic update path"). C99, no malloc, one instance.
  *
  * Boot: the tick starts on the image's exported model (FG_MODEL_SEGMENTS: the base and every segment compiled
- * into the export) at once - boot-to-torque does not wait for any signature check. fg_update_poll, in the background loop, then boots the A/B slots
- * (fg_ab_boot_map: the newest confirmed image validated from flash) and publishes its model to the tick.
+ * into the export) at once - boot-to-torque does not wait for any signature check. fg_update_poll, in the
+ * background loop, then boots the A/B slots (fg_ab_boot_map: the newest confirmed image, validated once -
+ * fg_ab.h: its CRCs, key, counters and tables checked, its signatures not again) and publishes its model.
  *
  * Transport: a byte stream (a UART's receive interrupt calls fg_update_rx_byte for every byte: a lock-free
  * ring of FG_UPDATE_RING bytes, the ISR the only writer of its head, the loop the only reader). Frames:
@@ -14,9 +15,11 @@
  *                                                offset than the next expected one is ignored: the sender
  *                                                resumes from fg_update_status()->next (a lost or corrupt
  *                                                frame, a ring overflow cost a resend, never a wrong byte)
- *     END      (empty)                           the image is validated FROM FLASH (fg_ab_stage_commit:
- *                                                signature, base identity, counters, tables, self-tests)
- *                                                and runs as a trial
+ *     END      (empty)                           the image is validated FROM FLASH (fg_ab_stage_verify, then
+ *                                                one fg_ab_verify_step per fg_update_poll - signature in
+ *                                                slices, base identity, counters, tables, self-tests - and
+ *                                                fg_ab_stage_finish) and runs as a trial; frames that
+ *                                                arrive meanwhile wait in the ring
  *     CONFIRM  (empty)                           the trial becomes the confirmed image (fg_ab_confirm)
  * Activation: the tick walks the published view (fg_update_predict): the new view is built in the buffer the
  * tick is not reading and published with interrupts masked for the two stores of fg_control_set_model; the
@@ -48,6 +51,7 @@ extern "C" {
 #define FG_UPDATE_BOOTING 0u   /* the tick runs the base; the A/B boot is still to come */
 #define FG_UPDATE_IDLE 1u      /* the booted (or installed) model is published */
 #define FG_UPDATE_STAGING 2u   /* an image is being received into the inactive slot */
+#define FG_UPDATE_VERIFYING 3u /* the staged image is being verified from flash, a slice per poll */
 
 /* Events (fg_update_poll's return value and the log). */
 #define FG_UPDATE_EV_NONE 0u
@@ -58,6 +62,7 @@ extern "C" {
 #define FG_UPDATE_EV_CONFIRMED 5u
 #define FG_UPDATE_EV_RESEND 6u    /* a DATA frame at another offset than the next one: ignored */
 #define FG_UPDATE_EV_BAD_FRAME 7u /* a CRC or length mismatch: the frame is dropped */
+#define FG_UPDATE_EV_VERIFYING 8u /* a slice of the verification done, more to come (not logged) */
 
 typedef struct {
     uint32_t state;
@@ -67,6 +72,7 @@ typedef struct {
     uint32_t dropped;     /* frames dropped (CRC, length, offset) */
     uint32_t overruns;    /* bytes lost to a full ring */
     fg_status_t last_error;
+    uint32_t slices;      /* verification slices run (all installs) */
 } fg_update_status_t;
 
 /* Before the tick starts: the region, the map and the trust the A/B boot will use (kept by pointer: static
@@ -78,7 +84,8 @@ fg_status_t fg_update_init(fg_flash_t *flash, const fg_ab_map_t *map, const fg_a
 /* The UART receive interrupt (or whatever delivers the stream): one byte. */
 void fg_update_rx_byte(uint8_t b);
 
-/* The background loop: the A/B boot once, then the received frames; returns the last event (EV_NONE: idle). */
+/* The background loop: the A/B boot once, then the received frames, or one slice of a verification; returns the
+ * last event (EV_NONE: idle, EV_VERIFYING: call again). */
 uint32_t fg_update_poll(void);
 
 /* The tick's model (an fg_control_model_t over the published view): its output and, in *base, its base

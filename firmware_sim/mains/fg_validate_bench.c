@@ -13,7 +13,9 @@
  *   bytes 144..159 0
  *   byte  160    the blob, zero-padded to 4 bytes, then the base node words and roots.
  *
- * fg_vb_validate() returns fg_segment_validate()'s status; fg_vb_selftest() runs
+ * fg_vb_validate() returns fg_segment_validate()'s status, fg_vb_validate_once() the status of the check a boot
+ * makes of an image validated once (fg_segment_validate_signed with the verdict FG_OK: every check but the
+ * Ed25519 arithmetic; fg_ab.h "Validated once"); fg_vb_selftest() runs
  * fg_segment_selftest() of the (validated) blob against base + its segment. Each call stands
  * alone (no state between calls), so each can run in its own emulator.
  * Build with -DFG_VB_INPUT_BYTES=<multiple of 4, at least 128> (and Monocypher's monocypher.c). */
@@ -98,6 +100,17 @@ int32_t fg_vb_validate(const int16_t *in)
     return (int32_t)fg_segment_validate(fg_vb_blob(p), p[0], &abi, &totals, &seg);
 }
 
+/* The boot's check of a blob validated once: fg_segment_validate_signed() with the verdict FG_OK. */
+int32_t fg_vb_validate_once(const int16_t *in)
+{
+    const uint32_t *p = fg_vb_words(in);
+    fg_abi_t abi;
+    fg_totals_t totals;
+    fg_segment_t seg;
+    fg_vb_abi(p, &abi, &totals);
+    return (int32_t)fg_segment_validate_signed(fg_vb_blob(p), p[0], &abi, &totals, &seg, FG_OK);
+}
+
 /* fg_segment_selftest() of the buffer's blob, which must have passed fg_vb_validate(), against
  * base + its segment (the descriptor fg_segment_validate() returns, in the blob's node layout). */
 int32_t fg_vb_selftest(const int16_t *in)
@@ -121,6 +134,7 @@ int main(void)
 {
     for (;;) {
         fg_bench_output = fg_vb_validate(fg_bench_input.h);
+        fg_bench_output = fg_vb_validate_once(fg_bench_input.h);
         fg_bench_output = fg_vb_selftest(fg_bench_input.h);
     }
 }

@@ -229,9 +229,12 @@ class ClinicRun:
     delivered: int  # stream bytes the UART delivered
     events: list[tuple[int, str]]  # (control steps when fg_update_poll returned it, event)
     unfed: int = 0  # ticks that did not feed the watchdog (the background loop had not checked in)
+    slices: int = 0  # verification slices the background loop ran (fg_update_status_t.slices)
+    presigned: int = 0  # 1: the A/B boot ran its image validated once (fg_ab_t.boot_presigned)
+    longest_step: int = 0  # longest fg_firmware_clinic_idle call, in control steps (the tick's periods)
 
 
-CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame")
+CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame", "verifying")
 
 
 def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision,
@@ -269,7 +272,7 @@ def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
     ab = dict(zip(("boot", "active_slot", "trial", "security_floor"), w[11:15]))
     events = [(v >> 8, CLINIC_EVENTS[v & 0xFF]) for v in w[24 : 24 + w[16]]]
-    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events, w[17])
+    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events, w[17], w[18], w[19], w[20])
 
 
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,

@@ -54,12 +54,14 @@ def _pad4(n: int) -> int:
 
 @dataclass(frozen=True)
 class LoaderBench:
-    """The loader bench image and its emulators (validate, selftest); ``capacity`` = buffer bytes."""
+    """The loader bench image and its emulators (validate, selftest, the boot's check of an image validated once);
+    ``capacity`` = buffer bytes."""
 
     image: Any
     validate: Any
     selftest: Any
     capacity: int
+    once: Any
 
     def code_bytes(self) -> dict[str, int]:
         """Flash bytes of the loader in the image: validator code (+ the bench's few unpacking
@@ -72,6 +74,7 @@ class LoaderBench:
         code = {s.name: s.size for s in bench if s.kind.lower() == "t"}
         selftest = code.pop("fg_vb_selftest", 0)
         code.pop("main", None)
+        code.pop("fg_vb_validate_once", None)  # the bench's second entry into the same validator
         tables = sum(s.size for s in bench if s.kind.lower() == "r")
         mono = syms("monocypher")
         mono_code = sum(s.size for s in mono if s.kind.lower() == "t")
@@ -104,7 +107,8 @@ def loader_bench(capacity: int, dev: bool = False, switches: tuple[str, ...] = (
     image = build_image([mains_dir() / BENCH_SOURCE, firmware_dir() / "fg_mem.c", monocypher_dir() / "monocypher.c"],
                         tempfile.mkdtemp(prefix="fg_blobcost_"), include_dirs=[runtime_dir(), monocypher_dir()],
                         defines=defines, memory=MemoryConfig(ram_size=ram), name="fg_validate_bench")
-    return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity)
+    return LoaderBench(image, Emulator(image, "fg_vb_validate"), Emulator(image, "fg_vb_selftest"), capacity,
+                       Emulator(image, "fg_vb_validate_once"))
 
 
 def loader_footprint(capacity: int = 4096) -> dict[str, dict[str, int]]:
@@ -169,8 +173,9 @@ def measure_validation(
     ``totals`` are those of the forest the blob joins, ``limits`` the loader's budgets, ``trust``
     the key / base identity / counter floor the device trusts (``allow_unsigned``: the dev build).
     With ``base_segments`` (the base forest: at most one segment) a valid blob's self-test is
-    measured too (``selftest``). Raises VerificationError when the emulated status differs from
-    :func:`check_blob`.
+    measured too (``selftest``), and a valid signed blob's check at the boot of an image validated once
+    (``once``: every check but the Ed25519 arithmetic, firmware_sim/ab/fg_ab.h). Raises VerificationError
+    when the emulated status differs from :func:`check_blob`.
     """
     blob = bytes(blob)
     if len(blob) < HEADER_SIZE:
@@ -194,6 +199,13 @@ def measure_validation(
     out["instructions_per_byte"] = out["instructions"] / len(blob)
     if base_segments and expected == Status.OK:
         out["selftest"] = _measure_selftest(bench, buffer, blob, abi, base_segments, totals, limits, trust)
+    if expected == Status.OK and out["signed"]:
+        status, stats = bench.once.call(buffer)
+        if Status(status) != Status.OK:
+            raise VerificationError(f"emulated validation of a validated-once blob returned {Status(status).name}")
+        out["once"] = {**out, **_cost(bench.once, stats), "status": Status.OK}
+        out["once"]["instructions_per_node"] = out["once"]["instructions"] / n_nodes if n_nodes else float("nan")
+        out["once"].pop("selftest", None)
     return out
 
 
@@ -275,6 +287,8 @@ def cost_rows(forest: Any, small_trees: int = 10) -> tuple[list[str], dict[str, 
         for signed, blob in blobs.items():
             measured = measure_validation(blob, abi, totals, trust=trust if signed else dev, base_segments=base)
             rows.append(_row(label, measured))
+            if "once" in measured:
+                rows.append(_row("  same, validated once (the A/B boot of a committed image)", measured["once"]))
         if n is None:
             rows.append(_row("  same, CRC trailer corrupted", measure_validation(flip_bit(blobs[True], -1), abi, totals,
                                                                                  trust=trust)))

@@ -94,6 +94,8 @@ def test_valid_blob_numbers_are_positive_and_match_python(case, valid):
     assert lb["monocypher_code"] > 2000 and lb["monocypher_tables"] > 1000
     st = valid["selftest"]
     assert st["status"] == Status.OK and st["n_tests"] == 4 and st["instructions"] > 0
+    once = valid["once"]  # the boot's check of an image validated once: everything but the Ed25519 arithmetic
+    assert once["status"] == Status.OK and 0 < once["instructions"] < valid["instructions"] / 4
 
 
 @pytest.mark.target
@@ -141,9 +143,10 @@ def test_status_mismatch_is_a_verification_error(case, monkeypatch):
 @pytest.mark.target
 def test_cost_rows_cover_signed_unsigned_and_the_early_stages():
     rows, lb = bc.cost_rows(_forest(3), small_trees=2)
-    assert len(rows) == 6 and lb["total"] > 0
+    assert len(rows) == 8 and lb["total"] > 0
     statuses = [r.split(" | ")[4] for r in rows]
-    assert statuses == ["OK", "OK", "CRC", "SIGNATURE", "OK", "OK"]
+    assert statuses == ["OK", "OK", "OK", "CRC", "SIGNATURE", "OK", "OK", "OK"]
+    assert "validated once" in rows[2] and "validated once" in rows[7]
 
 
 def test_loader_footprint_switches():
