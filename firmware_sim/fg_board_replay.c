@@ -26,7 +26,10 @@
  * receive interrupt would; the report "fg_clinic.bin": late ticks, longest tick, period, qemu ns from
  * main's first statement to the first torque written, fg_update_status (state, next, length, frames,
  * dropped, overruns, last_error), the A/B state (boot, active slot, trial, security floor), bytes
- * delivered, n_events, the events (steps << 8 | event).
+ * delivered, n_events, the ticks that did not feed the watchdog, the verification slices, whether the A/B boot
+ * ran its image validated once, the longest background step (control steps), the events (steps << 8 | event).
+ * -DFG_REPLAY_REBOOT_STEP=K resets the part at step K of the first boot (fg_clinic_reboot): the reports are
+ * the second boot's, which finds what the first installed in the update region.
  * -DFG_REPLAY_FAULT=K injects fault K at step FG_REPLAY_FAULT_STEP (tests/firmware/test_qemu.py, the
  * fault-injection table): 1 HardFault (an undefined instruction with UsageFault disabled: escalated),
  * 2 MemManage (a store into the MPU's stack guard), 3 BusFault (a load from an unmapped address),
@@ -182,9 +185,32 @@ extern const uint8_t fg_stream_bytes[];
 static uint32_t fg_stream_sent, fg_clinic_t0, fg_clinic_first;
 #define FG_CLINIC_WORDS (24u + FG_FIRMWARE_CLINIC_MAX_EVENTS)
 
+#if defined(FG_REPLAY_REBOOT_STEP)
+#define FG_REPLAY_REBOOT_MAGIC 0x544F4252u /* "RBOT" */
+__attribute__((section(".noinit"))) static uint32_t fg_replay_rebooted;
+
+/* At step FG_REPLAY_REBOOT_STEP of the first boot: a system reset (SYSRESETREQ); the update region keeps what the
+ * clinic installed, the second boot replays the recording from its start with no stream and writes the reports. */
+static void fg_clinic_reboot(void)
+{
+    if (fg_replay_rebooted != FG_REPLAY_REBOOT_MAGIC && fg_replay_k == FG_REPLAY_REBOOT_STEP) {
+        fg_replay_rebooted = FG_REPLAY_REBOOT_MAGIC;
+        __asm volatile("dsb" ::: "memory");
+        *(volatile uint32_t *)0xE000ED0Cu = 0x05FA0004u; /* SCB AIRCR: SYSRESETREQ */
+        for (;;) {
+        }
+    }
+}
+#endif
+
 static void fg_clinic_deliver(void)
 {
     uint32_t due = 0u;
+#if defined(FG_REPLAY_REBOOT_STEP)
+    if (fg_replay_rebooted == FG_REPLAY_REBOOT_MAGIC) {
+        return; /* the second boot: the stream was the first one's */
+    }
+#endif
     if (fg_replay_k >= fg_stream_start) {
         due = ((fg_replay_k - fg_stream_start + 1u) * fg_stream_num) / fg_stream_den;
     }
@@ -392,6 +418,9 @@ void fg_board_read_sensors(int16_t *raw)
     fg_clinic_deliver();
 #endif
     fg_replay_k += 1u;
+#if defined(FG_FIRMWARE_CLINIC_UPDATE) && defined(FG_REPLAY_REBOOT_STEP)
+    fg_clinic_reboot();
+#endif
 }
 
 void fg_board_write_torque(int32_t torque_nm)

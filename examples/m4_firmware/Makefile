@@ -107,12 +107,19 @@ endif
 ifneq ($(REPLAY_RESUME),)
   REPLAY_FLAGS += -DFG_REPLAY_RESUME_STEP=$(REPLAY_RESUME)u
 endif
+# REPLAY_REBOOT=K (CLINIC=1 with the replay hooks; tests only): a system reset at step K, the reports from the
+#            second boot.
+ifneq ($(REPLAY_REBOOT),)
+  REPLAY_FLAGS += -DFG_REPLAY_REBOOT_STEP=$(REPLAY_REBOOT)u
+endif
 
 # CLINIC=1 (a board with an update flash driver): the clinic's update path (-DFG_FIRMWARE_CLINIC_UPDATE,
 #            firmware_sim/fg_update.h): the tick in the SysTick ISR, the A/B boot, the received stream, staging,
 #            validation from flash and the swap in the background loop; the export's loader and NAME_trust.c
 #            (FG_NO_DEVICE_MAC: the clinic's signed blobs only, no BLAKE2b).
 #            With the replay hooks STREAM_DATA=/abs/fg_stream_data.c is the byte stream the board receives.
+#            VALIDATE_EVERY_BOOT=1: the A/B boot verifies every signature again (-DFG_AB_VALIDATE_EVERY_BOOT,
+#            firmware_sim/ab/fg_ab.h "Validated once").
 # The background loop's check-in with the tick (both background tasks: the clinic's path, personalisation)
 CHECKIN_FLAGS = $(if $(CHECKIN),-DFG_FIRMWARE_CHECKIN_TICKS=$(CHECKIN)u)
 CHECKIN_SRCS  = $(FG_DIR)/fg_checkin.c
@@ -121,7 +128,8 @@ CLINIC_FLAGS =
 CLINIC_SRCS  =
 ifeq ($(CLINIC),1)
   $(call need_update_flash,CLINIC)
-  CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS)
+  CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS) \
+                 $(if $(filter 1,$(VALIDATE_EVERY_BOOT)),-DFG_AB_VALIDATE_EVERY_BOOT)
   CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
 endif

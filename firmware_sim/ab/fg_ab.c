@@ -511,7 +511,7 @@ static void fg__ab_verify_next(fg_ab_verify_t *v)
 
 /* Blob j (= n_blobs) with its signature's verdict: validated with running totals, then the release rules
  * (RELEASE: blob j is seq j + 1 of one release of n_blobs blobs under one counter, naming blob j - 1 by its
- * signature), then its self-tests on the base + the blobs so far. */
+ * signature). */
 static void fg__ab_verify_blob(fg_ab_verify_t *v)
 {
     const uint8_t *blob = v->img + v->off;
@@ -529,9 +529,19 @@ static void fg__ab_verify_blob(fg_ab_verify_t *v)
             st = FG_ERR_RELEASE; /* it names another predecessor: a mix of releases */
         }
     }
-    if (st == FG_OK) {
-        st = fg_segment_selftest(blob, v->segs, at + 1u, v->totals.total_weight);
+    if (st != FG_OK) {
+        fg__ab_verify_stop(v, st);
+    } else {
+        v->phase = FG_AB_VERIFY_TEST;
     }
+}
+
+/* Blob j's self-tests on the base + the blobs so far (its own segment last); then the next blob. */
+static void fg__ab_verify_tests(fg_ab_verify_t *v)
+{
+    const uint8_t *blob = v->img + v->off;
+    const uint32_t j = v->n_blobs, at = v->ab->n_base + v->n_blobs;
+    const fg_status_t st = fg_segment_selftest(blob, v->segs, at + 1u, v->totals.total_weight);
     if (st != FG_OK) {
         fg__ab_verify_stop(v, st);
         return;
@@ -561,6 +571,8 @@ uint32_t fg_ab_verify_step(fg_ab_verify_t *v)
         }
     } else if (v->phase == FG_AB_VERIFY_CHECK) {
         fg__ab_verify_blob(v);
+    } else if (v->phase == FG_AB_VERIFY_TEST) {
+        fg__ab_verify_tests(v);
     } else {
         /* done: the verdict stays */
     }

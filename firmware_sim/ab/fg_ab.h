@@ -47,7 +47,7 @@
  * Verification in slices (the background loop's resumable API): fg_ab_stage_verify starts the staged
  * image's check, each fg_ab_verify_step does one bounded piece of it - the next blob's framing, at most
  * FG_ED25519_SLICE_BYTES of its SHA-512, its curve check (one double-scalar multiplication, the longest
- * step), or its structural checks and self-tests - and fg_ab_stage_finish commits on the verdict. Any
+ * step), its structural checks, or its self-tests - and fg_ab_stage_finish commits on the verdict. Any
  * write to the A/B region between the start and the finish (another stage, a record, a rotation) voids
  * the verdict (FG_ERR_STATE). fg_ab_stage_commit is the three back to back.
  *
@@ -231,8 +231,9 @@ typedef struct {
 /* A verification of an image in progress (fg_ab_stage_verify, fg_ab_verify_step; ~1 KB: static storage). */
 #define FG_AB_VERIFY_NEXT 0u  /* the next blob's framing, or the end of the image */
 #define FG_AB_VERIFY_SIG 1u   /* its Ed25519 job */
-#define FG_AB_VERIFY_CHECK 2u /* its checks with the verdict, the release rules, its self-tests */
-#define FG_AB_VERIFY_DONE 3u
+#define FG_AB_VERIFY_CHECK 2u /* its checks with the verdict (fg_segment_validate_signed), the release rules */
+#define FG_AB_VERIFY_TEST 3u  /* its self-tests */
+#define FG_AB_VERIFY_DONE 4u
 typedef struct {
     const fg_ab_t *ab;
     const uint8_t *img;

@@ -256,17 +256,22 @@ def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision
 
 def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, data: bytes,
                 start: int, unit: Provision, timeout_s: float = 120.0,
-                checkin_ticks: int | None = None) -> ClinicRun:
+                checkin_ticks: int | None = None, reboot_step: int | None = None,
+                every_boot: bool = False) -> ClinicRun:
     """The example firmware built with ``CLINIC=1`` for the unit ``unit`` (its provisioning record) replaying ``raw``
     while its UART receives ``data`` (the bytes of :func:`forestgen.update.transport.stream`) from step ``start``,
-    on qemu (``checkin_ticks``: FG_FIRMWARE_CHECKIN_TICKS, the watchdog's check-in window of the background loop)."""
+    on qemu (``checkin_ticks``: FG_FIRMWARE_CHECKIN_TICKS, the watchdog's check-in window of the background loop;
+    ``reboot_step``: a system reset at that step, the run returned is the second boot's - the recording replayed
+    from its start with what the first boot installed; ``every_boot``: built with -DFG_AB_VALIDATE_EVERY_BOOT)."""
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     replay = write_replay_data(raw, work / "fg_replay_data.c")
     stream = write_stream_data(data, start, work / "fg_stream_data.c", unit)
     elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g), CLINIC=1,
                         STREAM_DATA=stream.resolve(),
-                        **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}))
+                        **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}),
+                        **({} if reboot_step is None else {"REPLAY_REBOOT": int(reboot_step)}),
+                        **({"VALIDATE_EVERY_BOOT": 1} if every_boot else {}))
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))

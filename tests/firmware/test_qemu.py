@@ -413,6 +413,38 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
     assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
     assert 0 < r.boot_to_torque_ns < 20_000_000
+    assert r.slices >= 4  # framing, hash, curve, checks: one slice per background poll
+    print(f"\nclinic install: committed at step {k}, {r.slices} verification slices, longest background step "
+          f"{r.longest_step} ms, longest tick {r.tick_max_counts} of {r.period_counts} counts")
+
+
+def test_qemu_clinic_reboot_runs_the_confirmed_update_validated_once(clinic_world, tmp_path):
+    """The clinic's update installed and confirmed, then a system reset (the update region kept, as flash is): the
+    second boot's tick runs the base from its first step, its background A/B boot publishes the confirmed update
+    validated once (CRCs, key, counters, tables, self-tests; not the Ed25519 arithmetic again) and every step from
+    then on is base + update's; the build that verifies every signature at every boot publishes it later, the same
+    model. (mps2 has no reset-cause register: a reset without a fault record counts as a power-on.)"""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    data = transport.stream(w["image"])
+    runs = {every: qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path / str(every), data, 200, w["unit"],
+                               reboot_step=900, every_boot=every) for every in (False, True)}
+    booted = {}
+    for every, r in runs.items():
+        assert r.trace.exit_code == 0 and r.trace.stats["steps"] == len(w["raw"]) and r.late == 0
+        assert [e for _, e in r.events] == ["booted"] and r.delivered == 0
+        assert r.ab["boot"] == 1 and r.ab["active_slot"] == 0 and r.ab["trial"] == 0 and r.presigned == int(not every)
+        y = r.trace.model_output
+        base, full = y == w["base_y"], y == w["full_y"]
+        switch = np.flatnonzero(full & ~base)[0]
+        assert np.all(base[:switch]) and np.all(full[switch:])  # the base, then the update: one switch
+        booted[every] = r.events[0][0]
+        assert switch <= booted[every] + 1
+    print(f"\nboot to the update's first step: {booted[False]} ms validated once, {booted[True]} ms every boot")
+    assert booted[False] < booted[True]
 
 
 def test_qemu_clinic_tick_feeds_the_watchdog_only_while_the_background_checks_in(clinic_world, tmp_path):

@@ -531,14 +531,14 @@ def test_a_committed_image_is_validated_once_and_never_inherits_a_verdict_once_i
 
 def test_verification_runs_in_bounded_slices_and_a_write_between_them_voids_it(model):
     """The staged image is verified in slices (fg_ab_verify_step): per blob its framing, its SHA-512 in
-    FG_ED25519_SLICE_BYTES pieces, its curve check and its structural checks and self-tests; the verdict and the
+    FG_ED25519_SLICE_BYTES pieces, its curve check, its structural checks, its self-tests; the verdict and the
     model are those of the one-call install. A write to the A/B region between two slices (another staging
     erasing the slot) voids the verdict: FG_ERR_STATE, the running model stays."""
     dev = device(model)
     assert dev.install(model["u1"]) == S.OK and dev.confirm() == S.OK
     assert dev.stage(model["u12"]) == S.OK and runs(dev, model, "u12")
     msgs = [len(b) - 4 - fb.SIG_SIZE for b in fb.split_image(model["u12"])]
-    assert dev.verify_steps == sum(3 + -(-m // 4096) for m in msgs) + 1
+    assert dev.verify_steps == sum(4 + -(-m // 4096) for m in msgs) + 1
     dev.boot()
     assert runs(dev, model, "u1")  # the trial was not confirmed
     other = dev.ffi.new("fg_ab_stage_t *")

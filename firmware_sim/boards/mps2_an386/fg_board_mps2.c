@@ -80,13 +80,19 @@ void fg_board_watchdog_window(uint32_t on)
 #define FG_MPS2_UPDATE_SLOT_SECTORS 16u /* 64 KiB slots */
 #endif
 #define FG_MPS2_UPDATE_BYTES ((2u + 2u * FG_MPS2_UPDATE_SLOT_SECTORS) * FG_MPS2_UPDATE_SECTOR)
-static uint8_t fg_mps2_update_mem[FG_MPS2_UPDATE_BYTES] __attribute__((aligned(4)));
+#define FG_MPS2_UPDATE_MAGIC 0x48534C46u /* "FLSH": the region was erased once, at the first power-up */
+/* Not zeroed, not loaded: the RAM "flash" keeps its records and slots across a reset, as a part keeps its flash. */
+__attribute__((section(".noinit"), aligned(4))) static uint8_t fg_mps2_update_mem[FG_MPS2_UPDATE_BYTES];
+__attribute__((section(".noinit"))) static uint32_t fg_mps2_update_erased;
 
 fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
 {
     uint32_t i;
-    for (i = 0u; i < FG_MPS2_UPDATE_BYTES; ++i) {
-        fg_mps2_update_mem[i] = 0xFFu; /* RAM "flash": erased at power-up (a real part keeps its records) */
+    if (fg_mps2_update_erased != FG_MPS2_UPDATE_MAGIC) { /* the emulator's first power-up (its RAM starts zeroed) */
+        for (i = 0u; i < FG_MPS2_UPDATE_BYTES; ++i) {
+            fg_mps2_update_mem[i] = 0xFFu;
+        }
+        fg_mps2_update_erased = FG_MPS2_UPDATE_MAGIC;
     }
     flash->mem = fg_mps2_update_mem;
     flash->size = FG_MPS2_UPDATE_BYTES;
