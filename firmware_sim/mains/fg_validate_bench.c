@@ -89,26 +89,27 @@ static void fg_vb_abi(const uint32_t *p, fg_abi_t *abi, fg_totals_t *totals)
     totals->leaf_mass = p[8];
 }
 
-/* fg_segment_validate() of the buffer's blob: its status. */
-int32_t fg_vb_validate(const int16_t *in)
+/* The buffer's blob validated as a fresh blob (once == 0: fg_segment_validate) or as the A/B boot checks a blob
+ * validated once (fg_segment_validate_signed with the verdict FG_OK): its status. */
+static int32_t fg_vb_check(const int16_t *in, uint32_t once)
 {
     const uint32_t *p = fg_vb_words(in);
     fg_abi_t abi;
     fg_totals_t totals;
     fg_segment_t seg;
     fg_vb_abi(p, &abi, &totals);
-    return (int32_t)fg_segment_validate(fg_vb_blob(p), p[0], &abi, &totals, &seg);
+    return (int32_t)((once != 0u) ? fg_segment_validate_signed(fg_vb_blob(p), p[0], &abi, &totals, &seg, FG_OK)
+                                  : fg_segment_validate(fg_vb_blob(p), p[0], &abi, &totals, &seg));
 }
 
-/* The boot's check of a blob validated once: fg_segment_validate_signed() with the verdict FG_OK. */
+int32_t fg_vb_validate(const int16_t *in)
+{
+    return fg_vb_check(in, 0u);
+}
+
 int32_t fg_vb_validate_once(const int16_t *in)
 {
-    const uint32_t *p = fg_vb_words(in);
-    fg_abi_t abi;
-    fg_totals_t totals;
-    fg_segment_t seg;
-    fg_vb_abi(p, &abi, &totals);
-    return (int32_t)fg_segment_validate_signed(fg_vb_blob(p), p[0], &abi, &totals, &seg, FG_OK);
+    return fg_vb_check(in, 1u);
 }
 
 /* fg_segment_selftest() of the buffer's blob, which must have passed fg_vb_validate(), against

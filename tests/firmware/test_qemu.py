@@ -113,7 +113,7 @@ def test_example_builds_for_every_board_out_of_tree(models, tmp_path, compiler):
         if b.family == "stm32f4":  # the clinic's update path on the board's flash driver links too
             clinic = build_example(model_dir, "qm", tmp_path / f"{name}_clinic", name, compiler, CLINIC=1)
             syms = subprocess.run(["arm-none-eabi-nm", str(clinic)], capture_output=True, text=True).stdout
-            assert " fg_flash_erase" in syms and " fg_ab_stage_commit" in syms and " fg_update_poll" in syms
+            assert " fg_flash_erase" in syms and " fg_ab_verify_step" in syms and " fg_update_poll" in syms
     after = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                            text=True).stdout
     assert after == before  # nothing written inside the repository
