@@ -628,7 +628,7 @@ def split_image(image: bytes) -> list[bytes]:
 
 def validate_image(image: bytes, base_abi: "BaseAbi | AbiRef", limits: LoaderLimits, base_segments: Sequence[Any],
                    trust: Trust, *, selftest: bool = True) -> list[BlobInfo]:
-    """Python mirror of the A/B layer's image check (``fg__ab_check_image``): every blob validated
+    """Python mirror of the A/B layer's image check (``fg_ab_verify_step`` run to its verdict): every blob validated
     with running totals from the base, then the release rules (``Status.RELEASE``: blob j is seq j + 1
     of one release under one counter, naming blob j - 1 by its :func:`link`, and the image holds all
     ``n_blobs``), then each blob's self-tests on base + segments so far (``Status.SELFTEST``; needs a
