@@ -5,7 +5,6 @@
 #define FG_SYS_CLOSE 0x02u
 #define FG_SYS_WRITE 0x05u
 #define FG_SYS_EXIT_EXTENDED 0x20u
-#define FG_SYS_ELAPSED 0x30u
 #define FG_ADP_STOPPED_APPLICATION_EXIT 0x20026u
 #define FG_OPEN_MODE_WB 5u
 
@@ -36,13 +35,6 @@ uint32_t fg_semihost_write_file(const char *path, uint32_t path_len, const void 
     left = fg_semihost(FG_SYS_WRITE, args); /* bytes NOT written */
     (void)fg_semihost(FG_SYS_CLOSE, &handle);
     return (left == 0u) ? 0u : 2u;
-}
-
-uint32_t fg_semihost_elapsed(void)
-{
-    uint32_t t[2] = {0u, 0u};
-    (void)fg_semihost(FG_SYS_ELAPSED, t);
-    return t[0];
 }
 
 void fg_semihost_exit(uint32_t code)

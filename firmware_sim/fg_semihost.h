@@ -13,8 +13,6 @@ extern "C" {
 /* Create/overwrite the host file path and write len bytes; 0 on success. */
 uint32_t fg_semihost_write_file(const char *path, uint32_t path_len, const void *buf, uint32_t len);
 
-/* SYS_ELAPSED: the emulator's virtual time in ticks of SYS_TICKFREQ (qemu: ns), the low 32 bits. */
-uint32_t fg_semihost_elapsed(void);
 
 /* SYS_EXIT_EXTENDED: the emulator exits with code. */
 void fg_semihost_exit(uint32_t code) __attribute__((noreturn));

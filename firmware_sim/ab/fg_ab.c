@@ -182,9 +182,9 @@ static uint32_t fg__ab_item(const fg_ab_t *ab, uint32_t sector, uint32_t idx, ui
  * FG_AB_ANY_SLOT). */
 static uint32_t fg__ab_record_matches(const fg_ab_record_t *r, uint32_t state, uint32_t slot)
 {
-    const uint32_t image = (r->state != FG_AB_STATE_ERASED) ? 1u : 0u;
+    const uint32_t image = (r->state != FG_AB_STATE_ERASED) ? (uint32_t)1u : (uint32_t)0u;
     const uint32_t st = (state == FG_AB_EVERY_STATE || r->state == state || (state == FG_AB_ANY_STATE && image != 0u))
-                            ? 1u : 0u;
+                            ? (uint32_t)1u : (uint32_t)0u;
     return (st != 0u && (slot == FG_AB_ANY_SLOT || r->slot == slot)) ? 1u : 0u;
 }
 
@@ -593,7 +593,7 @@ static fg_status_t fg__ab_verify_run(fg_ab_verify_t *v)
 static fg_status_t fg__ab_load(const fg_ab_t *ab, const fg_ab_record_t *rec, fg_ab_verify_t *v)
 {
     const uint8_t *img = ab->flash->mem + fg__ab_slot_addr(ab, rec->slot);
-    uint32_t presigned = (fg__ab_voided(ab, rec) == 0u) ? 1u : 0u;
+    uint32_t presigned = (fg__ab_voided(ab, rec) == 0u) ? (uint32_t)1u : (uint32_t)0u;
 #if defined(FG_AB_VALIDATE_EVERY_BOOT)
     presigned = 0u;
 #endif

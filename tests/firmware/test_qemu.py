@@ -412,10 +412,11 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     assert not np.array_equal(w["base_y"][switch:], w["full_y"][switch:])  # the update changes the output
     assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
     assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
-    assert 0 < r.boot_to_torque_ns < 20_000_000
+    assert 0 < r.boot_to_torque_ns < 5_000_000  # virtual time (the emulated timer under -icount): deterministic
     assert r.slices >= 4  # framing, hash, curve, checks: one slice per background poll
     print(f"\nclinic install: committed at step {k}, {r.slices} verification slices, longest background step "
-          f"{r.longest_step} ms, longest tick {r.tick_max_counts} of {r.period_counts} counts")
+          f"{r.longest_step} ms, longest tick {r.tick_max_counts} of {r.period_counts} counts, boot-to-torque "
+          f"{r.boot_to_torque_ns / 1e6:.2f} ms")
 
 
 def test_qemu_clinic_reboot_runs_the_confirmed_update_validated_once(clinic_world, tmp_path):
