@@ -26,7 +26,10 @@
  * receive interrupt would; the report "fg_clinic.bin": late ticks, longest tick, period, qemu ns from
  * main's first statement to the first torque written, fg_update_status (state, next, length, frames,
  * dropped, overruns, last_error), the A/B state (boot, active slot, trial, security floor), bytes
- * delivered, n_events, the events (steps << 8 | event).
+ * delivered, n_events, the ticks that did not feed the watchdog, the verification slices, whether the A/B boot
+ * ran its image validated once, the longest background step (control steps), the events (steps << 8 | event).
+ * -DFG_REPLAY_REBOOT_STEP=K resets the part at step K of the first boot (fg_clinic_reboot): the reports are
+ * the second boot's, which finds what the first installed in the update region.
  * -DFG_REPLAY_FAULT=K injects fault K at step FG_REPLAY_FAULT_STEP (tests/firmware/test_qemu.py, the
  * fault-injection table): 1 HardFault (an undefined instruction with UsageFault disabled: escalated),
  * 2 MemManage (a store into the MPU's stack guard), 3 BusFault (a load from an unmapped address),
@@ -179,12 +182,39 @@ static void fg_replay_finish(uint32_t code)
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
 extern const uint32_t fg_stream_n, fg_stream_start, fg_stream_num, fg_stream_den;
 extern const uint8_t fg_stream_bytes[];
-static uint32_t fg_stream_sent, fg_clinic_t0, fg_clinic_first;
+static uint32_t fg_stream_sent, fg_clinic_first;
+#define FG_T1_CTRL (*(volatile uint32_t *)0x40001000u) /* CMSDK APB TIMER1 of mps2: a down counter at 25 MHz */
+#define FG_T1_VALUE (*(volatile uint32_t *)0x40001004u)
+#define FG_T1_RELOAD (*(volatile uint32_t *)0x40001008u)
+#define FG_T1_NS 40u
 #define FG_CLINIC_WORDS (24u + FG_FIRMWARE_CLINIC_MAX_EVENTS)
+
+#if defined(FG_REPLAY_REBOOT_STEP)
+#define FG_REPLAY_REBOOT_MAGIC 0x544F4252u /* "RBOT" */
+__attribute__((section(".noinit"))) static uint32_t fg_replay_rebooted;
+
+/* At step FG_REPLAY_REBOOT_STEP of the first boot: a system reset (SYSRESETREQ); the update region keeps what the
+ * clinic installed, the second boot replays the recording from its start with no stream and writes the reports. */
+static void fg_clinic_reboot(void)
+{
+    if (fg_replay_rebooted != FG_REPLAY_REBOOT_MAGIC && fg_replay_k == FG_REPLAY_REBOOT_STEP) {
+        fg_replay_rebooted = FG_REPLAY_REBOOT_MAGIC;
+        __asm volatile("dsb" ::: "memory");
+        *(volatile uint32_t *)0xE000ED0Cu = 0x05FA0004u; /* SCB AIRCR: SYSRESETREQ */
+        for (;;) {
+        }
+    }
+}
+#endif
 
 static void fg_clinic_deliver(void)
 {
     uint32_t due = 0u;
+#if defined(FG_REPLAY_REBOOT_STEP)
+    if (fg_replay_rebooted == FG_REPLAY_REBOOT_MAGIC) {
+        return; /* the second boot: the stream was the first one's */
+    }
+#endif
     if (fg_replay_k >= fg_stream_start) {
         due = ((fg_replay_k - fg_stream_start + 1u) * fg_stream_num) / fg_stream_den;
     }
@@ -204,7 +234,7 @@ static uint32_t fg_clinic_report(void)
     const uint32_t n_ev = fg_firmware_clinic_events(&log);
     uint32_t i;
     fg_replay_tick_report(out);
-    out[3] = fg_clinic_first - fg_clinic_t0;
+    out[3] = (fg_clinic_first - 1u) * FG_T1_NS; /* ns of virtual time (-icount: instruction-counted, not the host's clock) */
     out[4] = s->state;
     out[5] = s->next;
     out[6] = s->length;
@@ -219,7 +249,10 @@ static uint32_t fg_clinic_report(void)
     out[15] = fg_stream_sent;
     out[16] = n_ev;
     out[17] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
-    for (i = 18u; i < 24u; ++i) {
+    out[18] = s->slices;
+    out[19] = ab->boot_presigned;
+    out[20] = fg_firmware_clinic_longest();
+    for (i = 21u; i < 24u; ++i) {
         out[i] = 0u;
     }
     for (i = 0u; i < n_ev; ++i) {
@@ -389,6 +422,9 @@ void fg_board_read_sensors(int16_t *raw)
     fg_clinic_deliver();
 #endif
     fg_replay_k += 1u;
+#if defined(FG_FIRMWARE_CLINIC_UPDATE) && defined(FG_REPLAY_REBOOT_STEP)
+    fg_clinic_reboot();
+#endif
 }
 
 void fg_board_write_torque(int32_t torque_nm)
@@ -412,7 +448,7 @@ void fg_board_write_torque(int32_t torque_nm)
 #endif
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
     if (fg_clinic_first == 0u) {
-        fg_clinic_first = fg_semihost_elapsed(); /* the first torque written: boot-to-torque ends */
+        fg_clinic_first = 0xFFFFFFFFu - FG_T1_VALUE + 1u; /* the first torque written: boot-to-torque ends */
     }
 #endif
     fg_control_stats(&st);
@@ -429,7 +465,10 @@ void fg_board_motor_disable(void)
     fg_replay_disables += 1u;
     if (fg_replay_disables == 1u) {
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
-        fg_clinic_t0 = fg_semihost_elapsed(); /* main's first statement */
+        FG_T1_CTRL = 0u; /* main's first statement: the emulated timer counts from here (qemu's virtual time) */
+        FG_T1_RELOAD = 0xFFFFFFFFu;
+        FG_T1_VALUE = 0xFFFFFFFFu;
+        FG_T1_CTRL = 1u;
 #endif
         return; /* main, at reset */
     }
