@@ -26,7 +26,8 @@
  * receive interrupt would; the report "fg_clinic.bin": late ticks, longest tick, period, qemu ns from
  * main's first statement to the first torque written, fg_update_status (state, next, length, frames,
  * dropped, overruns, last_error), the A/B state (boot, active slot, trial, security floor), bytes
- * delivered, n_events, the events (steps << 8 | event).
+ * delivered, n_events, the ticks that did not feed the watchdog, the passes of the running image's CRC that
+ * matched and the bytes of that image, the events (steps << 8 | event).
  * -DFG_REPLAY_FAULT=K injects fault K at step FG_REPLAY_FAULT_STEP (tests/firmware/test_qemu.py, the
  * fault-injection table): 1 HardFault (an undefined instruction with UsageFault disabled: escalated),
  * 2 MemManage (a store into the MPU's stack guard), 3 BusFault (a load from an unmapped address),
@@ -35,7 +36,8 @@
  * recursion into the guard), 9 a hung loop (the watchdog's NMI), 10 a store into the model tables
  * placed in RAM (read-only by the MPU), 11 a bit flipped in those RAM tables (the MPU off for the flip:
  * a memory upset), 12 a bit flipped in the tables in "flash" (mps2's code SSRAM: a flash cell error), both
- * found by the background CRC (fg_integrity.h). The fault path's fg_board_motor_disable records the SysTick
+ * found by the background CRC (fg_integrity.h), 13 a bit flipped in the installed update image in its A/B slot
+ * (the clinic build, mps2's RAM "flash": found by the background loop's image CRC). The fault path's fg_board_motor_disable records the SysTick
  * counts since the injection in .noinit; the reset follows; the next boot (an attended restart)
  * runs FG_REPLAY_AFTER steps and writes "fg_fault.bin": magic, fault kind injected, step, counts to
  * the motor's safe state, period, the reset cause seen, steps after the reset, motor enables, nonzero
@@ -219,7 +221,9 @@ static uint32_t fg_clinic_report(void)
     out[15] = fg_stream_sent;
     out[16] = n_ev;
     out[17] = fg_firmware_unfed; /* ticks that did not feed the watchdog */
-    for (i = 18u; i < 24u; ++i) {
+    out[18] = fg_firmware_clinic_image_check()->passes;
+    out[19] = fg_firmware_clinic_image_check()->len;
+    for (i = 20u; i < 24u; ++i) {
         out[i] = 0u;
     }
     for (i = 0u; i < n_ev; ++i) {
@@ -312,6 +316,16 @@ static void fg_replay_inject(void)
     case 12:
         *(volatile uint32_t *)(uintptr_t)FG_MODEL_SEGMENTS[0].nodes ^= (uint32_t)1u << 7;
         break;
+#if defined(FG_FIRMWARE_CLINIC_UPDATE)
+    case 13: { /* the middle byte of the running image, in its slot */
+        uint32_t len = 0u;
+        const uint8_t *img = fg_ab_active_image(fg_update_ab(), &len);
+        if (img != (const uint8_t *)0 && len > 0u) {
+            *(volatile uint8_t *)(uintptr_t)&img[len / 2u] ^= (uint8_t)0x10u;
+        }
+        break;
+    }
+#endif
     default:
         break;
     }

@@ -33,6 +33,7 @@ extern "C" {
 #define FG_FAULT_SW_CRC 0x100u   /* the model constants changed (fg_control_check_model) */
 #define FG_FAULT_SW_CLOCK 0x101u /* no accurate clock: the crystal failed, the PLL runs from the RC */
 #define FG_FAULT_SW_INIT 0x102u  /* initialisation failed */
+#define FG_FAULT_SW_IMAGE 0x103u /* the installed update image changed (its commit record's CRC, fg_firmware_clinic.c) */
 
 /* How the last reset happened (fg_board_reset_cause, fg_fault_reset_cause). Only POWER_ON and PIN let
  * the firmware apply torque without an attended restart. */

@@ -3,7 +3,9 @@
 #include <stdint.h>
 
 #include "fg_control.h"
+#include "fg_fault.h"
 #include "fg_firmware_clinic.h"
+#include "fg_integrity.h"
 
 #if !defined(FG_MODEL_SEGMENTS) || !defined(FG_MODEL_TRUST_HEADER)
 #error "FG_FIRMWARE_CLINIC_UPDATE needs a table-walk export (fg_features.h: FG_MODEL_SEGMENTS, FG_MODEL_TRUST_HEADER)"
@@ -15,6 +17,9 @@
 #endif
 #ifndef FG_FIRMWARE_CLINIC_MAX_TREES
 #define FG_FIRMWARE_CLINIC_MAX_TREES 4096u
+#endif
+#ifndef FG_FIRMWARE_CLINIC_IMAGE_SLICE
+#define FG_FIRMWARE_CLINIC_IMAGE_SLICE 256u /* bytes of the running image's CRC per pass of the background loop */
 #endif
 
 #ifdef FG_PROVISION_AREA
@@ -29,6 +34,7 @@ static fg_ab_map_t fg_fwc_map;
 static fg_abi_t fg_fwc_abi;
 static uint32_t fg_fwc_log[FG_FIRMWARE_CLINIC_MAX_EVENTS];
 static uint32_t fg_fwc_n_log;
+static fg_integrity_image_t fg_fwc_scan;
 
 fg_status_t fg_firmware_clinic_init(void)
 {
@@ -50,6 +56,26 @@ fg_status_t fg_firmware_clinic_init(void)
     return st;
 }
 
+/* One slice of the running image's CRC against its commit record; a new active image (the boot's, an install's)
+ * starts a new check from its first byte. A mismatch is the fault path (motor off, record, reset). */
+static void fg__fwc_check_image(void)
+{
+    const fg_ab_t *ab;
+    const uint8_t *img;
+    uint32_t len = 0u, crc = 0u;
+    if (fg_update_status()->state == FG_UPDATE_BOOTING) {
+        return; /* no A/B state yet: the tick runs the exported model (fg_integrity_step checks it) */
+    }
+    ab = fg_update_ab();
+    img = fg_ab_active_image(ab, &len);
+    if (img != fg_fwc_scan.image || len != fg_fwc_scan.len || ab->active.seq != fg_fwc_scan.tag) {
+        fg_integrity_image_start(&fg_fwc_scan, img, len, ab->active.image_crc, ab->active.seq);
+    }
+    if (fg_integrity_image_step(&fg_fwc_scan, FG_FIRMWARE_CLINIC_IMAGE_SLICE, &crc) == FG_INTEGRITY_MISMATCH) {
+        fg_fault_stop(FG_FAULT_SW_IMAGE, crc);
+    }
+}
+
 uint32_t fg_firmware_clinic_idle(void)
 {
     fg_envelope_stats_t st;
@@ -59,7 +85,13 @@ uint32_t fg_firmware_clinic_idle(void)
         fg_fwc_log[fg_fwc_n_log] = (st.steps << 8) | ev;
         fg_fwc_n_log += 1u;
     }
+    fg__fwc_check_image();
     return ev;
+}
+
+const fg_integrity_image_t *fg_firmware_clinic_image_check(void)
+{
+    return &fg_fwc_scan;
 }
 
 uint32_t fg_firmware_clinic_events(const uint32_t **log)

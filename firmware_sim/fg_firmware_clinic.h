@@ -9,7 +9,12 @@
  * the base and every update is refused (FG_ERR_DEVICE).
  *
  *   fg_firmware_clinic_init()   after fg_control_init, before the tick starts: the tick runs the base at once
- *   fg_firmware_clinic_idle()   the background loop (thread mode, preempted by the tick): fg_update_poll
+ *   fg_firmware_clinic_idle()   the background loop (thread mode, preempted by the tick): fg_update_poll, then
+ *                               FG_FIRMWARE_CLINIC_IMAGE_SLICE bytes (256) of the running update image's CRC-32
+ *                               against its commit record's image_crc (fg_ab_active_image, pass after pass; a new
+ *                               active image - the A/B boot's, an install's - restarts it): a mismatch takes the
+ *                               fault path (fg_fault_stop(FG_FAULT_SW_IMAGE): motor off, record, reset; the next
+ *                               boot's validation refuses the image and falls back)
  * The events are logged as (control steps << 8 | event), the first FG_FIRMWARE_CLINIC_MAX_EVENTS.
  */
 #ifndef FG_FIRMWARE_CLINIC_H
@@ -17,6 +22,7 @@
 
 #include <stdint.h>
 
+#include "fg_integrity.h"
 #include "fg_update.h"
 
 #ifdef __cplusplus
@@ -31,6 +37,8 @@ fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map);
 fg_status_t fg_firmware_clinic_init(void);
 uint32_t fg_firmware_clinic_idle(void);
 uint32_t fg_firmware_clinic_events(const uint32_t **log);
+/* The background check of the running update image (its passes: fg_integrity_image_t). */
+const fg_integrity_image_t *fg_firmware_clinic_image_check(void);
 
 /* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
  * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the

@@ -4,6 +4,36 @@
 
 #include "fg_integrity.h"
 
+void fg_integrity_image_start(fg_integrity_image_t *s, const uint8_t *image, uint32_t len, uint32_t want, uint32_t tag)
+{
+    s->image = image;
+    s->len = len;
+    s->want = want;
+    s->tag = tag;
+    s->off = 0u;
+    s->crc = 0u;
+    s->passes = 0u;
+}
+
+uint32_t fg_integrity_image_step(fg_integrity_image_t *s, uint32_t slice, uint32_t *crc)
+{
+    uint32_t r = FG_INTEGRITY_RUNNING;
+    const uint32_t n = (s->len - s->off < slice) ? (s->len - s->off) : slice;
+    if (s->image == NULL) {
+        return FG_INTEGRITY_PASS_OK;
+    }
+    s->crc = fg_crc32_update(s->crc, &s->image[s->off], n);
+    s->off += n;
+    if (s->off >= s->len) {
+        *crc = s->crc;
+        r = (s->crc == s->want) ? FG_INTEGRITY_PASS_OK : FG_INTEGRITY_MISMATCH;
+        s->passes += (r == FG_INTEGRITY_PASS_OK) ? 1u : 0u;
+        s->off = 0u;
+        s->crc = 0u;
+    }
+    return r;
+}
+
 #if defined(FG_MODEL_TABLES_CRC32)
 static fg_tables_crc_t fg_integrity_scan;
 

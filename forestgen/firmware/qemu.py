@@ -167,10 +167,11 @@ FAULTS = {1: "HardFault (escalated undefined instruction)", 2: "MemManage (store
           5: "UsageFault (divide by zero)", 6: "unused interrupt (IRQ 0 pended)", 7: "NMI (the clock security system's path)",
           8: "stack overflow (recursion into the guard)", 9: "hung loop (the watchdog's NMI)",
           10: "store into the RAM model tables (MPU read-only)", 11: "bit flip in the RAM model tables (CRC)",
-          12: "bit flip in the flash model tables (CRC)"}
+          12: "bit flip in the flash model tables (CRC)", 13: "bit flip in the installed update image (its slot's CRC)"}
 RAM_TABLE_FAULTS = frozenset({10, 11})  # the kinds that need an export with the tables in RAM (--place ram)
-# the exception (or FG_FAULT_SW_CRC, 0x100) that must catch it
-FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4, 11: 0x100, 12: 0x100}
+CLINIC_FAULTS = frozenset({13})  # the kinds that need the clinic build and an installed image (qemu_fault's clinic)
+# the exception (or FG_FAULT_SW_CRC 0x100, FG_FAULT_SW_IMAGE 0x103) that must catch it
+FAULT_EXCEPTIONS = {1: 3, 2: 4, 3: 5, 4: 6, 5: 6, 6: 16, 7: 2, 8: 4, 9: 2, 10: 4, 11: 0x100, 12: 0x100, 13: 0x103}
 
 
 @dataclass(frozen=True)
@@ -193,16 +194,20 @@ RECORD_FIELDS = ("magic", "count", "kind", "cfsr", "hfsr", "mmfar", "bfar", "pc"
 
 
 def qemu_fault(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, kind: int,
-               step: int = 100, after: int = 300, resume: int | None = None, timeout_s: float = 120.0) -> FaultRun:
+               step: int = 100, after: int = 300, resume: int | None = None, timeout_s: float = 120.0,
+               clinic: tuple[bytes, int, Provision] | None = None) -> FaultRun:
     """Inject fault ``kind`` (:data:`FAULTS`) at control step ``step`` of the example firmware replaying ``raw``
     on qemu; after the fault path's reset, run ``after`` steps (``resume``: the user asks to resume torque
-    from that step of the second boot) and report what the motor did."""
+    from that step of the second boot) and report what the motor did. ``clinic`` = (stream, start step, unit):
+    the firmware built with the clinic's update path receiving that stream (:func:`qemu_clinic`)."""
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     data = write_replay_data(raw, work / "fg_replay_data.c")
-    extra = {"REPLAY_FAULT": int(kind), "REPLAY_FAULT_STEP": int(step), "REPLAY_AFTER": int(after)}
+    extra: dict[str, Any] = {"REPLAY_FAULT": int(kind), "REPLAY_FAULT_STEP": int(step), "REPLAY_AFTER": int(after)}
     if resume is not None:
         extra["REPLAY_RESUME"] = int(resume)
+    if clinic is not None:
+        extra.update(_clinic_vars(work, *clinic))
     elf = build_example(model_dir, name, work / "build", REPLAY_DATA=data.resolve(), MASS_G=int(mass_g), **extra)
     out = work / "fg_fault.bin"
     out.unlink(missing_ok=True)
@@ -229,6 +234,8 @@ class ClinicRun:
     delivered: int  # stream bytes the UART delivered
     events: list[tuple[int, str]]  # (control steps when fg_update_poll returned it, event)
     unfed: int = 0  # ticks that did not feed the watchdog (the background loop had not checked in)
+    image_passes: int = 0  # whole passes of the running image's CRC that matched its commit record
+    image_bytes: int = 0  # bytes of the image that check reads (0: the base alone runs)
 
 
 CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame")
@@ -251,6 +258,12 @@ def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision
     return path
 
 
+def _clinic_vars(work: Path, data: bytes, start: int, unit: Provision) -> dict[str, Any]:
+    """The example's make variables for the clinic's update path receiving ``data`` from step ``start``."""
+    stream = write_stream_data(data, start, work / "fg_stream_data.c", unit)
+    return {"CLINIC": 1, "STREAM_DATA": stream.resolve()}
+
+
 def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, data: bytes,
                 start: int, unit: Provision, timeout_s: float = 120.0,
                 checkin_ticks: int | None = None) -> ClinicRun:
@@ -260,16 +273,15 @@ def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     replay = write_replay_data(raw, work / "fg_replay_data.c")
-    stream = write_stream_data(data, start, work / "fg_stream_data.c", unit)
-    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g), CLINIC=1,
-                        STREAM_DATA=stream.resolve(),
+    elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g),
+                        **_clinic_vars(work, data, start, unit),
                         **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}))
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
     ab = dict(zip(("boot", "active_slot", "trial", "security_floor"), w[11:15]))
     events = [(v >> 8, CLINIC_EVENTS[v & 0xFF]) for v in w[24 : 24 + w[16]]]
-    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events, w[17])
+    return ClinicRun(trace, w[0], w[1], w[2], w[3], status, ab, w[15], events, w[17], w[18], w[19])
 
 
 def qemu_predict(export_dir: Path | str, name: str, Xq: np.ndarray, work: Path | str,

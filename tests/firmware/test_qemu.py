@@ -413,6 +413,26 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     assert r.status["dropped"] == 2 and r.status["next"] == len(w["image"]) and r.status["last_error"] == 0
     assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["overruns"] == 0
     assert 0 < r.boot_to_torque_ns < 20_000_000
+    assert r.image_bytes == len(w["image"]) and r.image_passes >= 1  # the installed image checked, no false alarm
+
+
+def test_qemu_clinic_a_bit_flipped_in_the_installed_image_stops_the_motor_and_resets(clinic_world, tmp_path):
+    """The image installed and confirmed (the stream from step 200, committed near step 550), one bit of its middle
+    byte flipped in its slot at step 800: the background loop's CRC of the running image (256 B a pass, one pass
+    a tick while idle) finds it within two passes over the image - at most 2 * ceil(len / 256) + 1 ticks of 1 ms -
+    and takes the fault path: the motor off, FG_FAULT_SW_IMAGE recorded with the CRC it computed, the reset; the
+    next boot (an attended restart) runs 300 steps with the motor never enabled and no nonzero torque."""
+    from forestgen.firmware.qemu import FAULT_EXCEPTIONS, qemu_fault
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    r = qemu_fault(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, 13, step=800,
+                   clinic=(transport.stream(w["image"]), 200, w["unit"]))
+    slices = -(-len(w["image"]) // 256)
+    assert r.step == 800 and r.reset_cause == 3 and r.record["kind"] == FAULT_EXCEPTIONS[13] == 0x103
+    assert r.record["detail"] != 0 and 0 < r.to_safe_us <= (2 * slices + 1) * 1000
+    assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
 
 
 def test_qemu_clinic_tick_feeds_the_watchdog_only_while_the_background_checks_in(clinic_world, tmp_path):
