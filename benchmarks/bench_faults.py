@@ -5,9 +5,11 @@ the 25 MHz clock, 40 ns a count): which exception caught it, what the motor did,
 time, and what the next boot did (300 steps without a resume request, then one run with a request).
 
 Base: RandomForestRegressor(8, max_depth=6) on study4 features of 17 subjects (tests/helpers.base_and_bad_update);
-the RAM-table faults on the same model exported with --place ram.
+the RAM-table faults on the same model exported with --place ram; the installed image's bit flip on the clinic
+build (CLINIC=1) that installed tests/helpers.clinic_release's signed 8-tree update from a stream starting at
+step 200 (committed near step 550), the flip at step 800.
 
-Run:  python benchmarks/bench_faults.py [--out results/faults.md]   (~30 s, one qemu run per fault and one with a resume request)
+Run:  python benchmarks/bench_faults.py [--out results/faults.md]   (~40 s, one qemu run per fault and one with a resume request)
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ from bench_isrproof import write_table
 from forestgen.codegen.export import export_forest, read_manifest
 from forestgen.device.features import DeviceFeatureConfig, quantize_sensors
 from forestgen.firmware.host import trial_signals
-from forestgen.firmware.qemu import FAULTS, RAM_TABLE_FAULTS, qemu_fault
+from forestgen.firmware.qemu import CLINIC_FAULTS, FAULTS, RAM_TABLE_FAULTS, qemu_fault
+from forestgen.update import transport
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from helpers import base_and_bad_update  # noqa: E402
+from helpers import base_and_bad_update, clinic_release  # noqa: E402
 
 EXCEPTIONS = {2: "NMI", 3: "HardFault", 4: "MemManage", 5: "BusFault", 6: "UsageFault", 16: "IRQ 0 (unused)",
-              0x100: "the tables' CRC (background check)"}
+              0x100: "the tables' CRC (background check)", 0x103: "the installed image's CRC (background check)"}
 CAUSES = {0: "power-on", 1: "pin", 2: "watchdog", 3: "fault", 4: "software", 5: "brown-out", 6: "low power"}
 
 
@@ -46,8 +49,14 @@ def main() -> None:
     rows = ["| fault injected (step 100) | caught by | CFSR | motor | to the safe state: SysTick counts (µs, qemu) | next boot | "
             "300 steps after: motor enables / nonzero torques |",
             "| --- | --- | --- | --- | --- | --- | --- |"]
+    clinic = clinic_release(work / "clinic", work / "release")
     for kind, what in FAULTS.items():
-        r = qemu_fault(ram_dir if kind in RAM_TABLE_FAULTS else base_dir, "qm", raw, mass_g, work / f"f{kind}", kind)
+        if kind in CLINIC_FAULTS:
+            r = qemu_fault(clinic["dir"], "qm", clinic["raw"], clinic["mass_g"], work / f"f{kind}", kind, step=800,
+                           clinic=(transport.stream(clinic["image"]), 200, clinic["unit"]))
+            what += f" (step 800, a {len(clinic['image'])} B image)"
+        else:
+            r = qemu_fault(ram_dir if kind in RAM_TABLE_FAULTS else base_dir, "qm", raw, mass_g, work / f"f{kind}", kind)
         caught = EXCEPTIONS.get(r.record["kind"], str(r.record["kind"]))
         if r.record["kind"] == 2:
             caught += " (watchdog)" if r.record["nmi"] == 2 else ""

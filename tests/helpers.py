@@ -133,3 +133,48 @@ def base_and_bad_update(base_dir: Path, upd_dir: Path, base_name: str, upd_name:
     ures = forestgen.export(bad, upd_dir, upd_name, input_frac_bits=list(res.forest.input_frac_bits),
                             leaf_frac_bits=res.forest.leaf_frac_bits, feature_names=ds.config.names)
     return base_dir, res.forest, upd_dir, ures.forest
+
+
+def clinic_release(d: Path, rel: Path) -> dict:
+    """A causal study4 hybrid (an 8-tree base without 2014001, one 8-tree update on 2014004's rows): the firmware's
+    export in ``d`` is the base alone (one model per export: a firmware runs exactly what its export holds), the
+    update a signed blob of the same base (the release exported in ``rel``) for a new unit; the image of that blob;
+    2014001's C4 recording and the base's and base + update's outputs on it."""
+    import copy
+    import sys
+
+    from forestgen.codegen.export import read_manifest
+    from forestgen.core.paths import REPO_DIR
+    from forestgen.data.features import FeatureConfig, build_dataset
+    from forestgen.data.gait import load_cycles
+    from forestgen.device.features import DeviceFeatureConfig, device_features, quantize_sensors
+    from forestgen.firmware.host import trial_signals
+    from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.forest.hybrid import HybridForestRegressor
+    from forestgen.update.abslots import build_image
+    from forestgen.update.provision import Provision
+
+    sys.path.insert(0, str(REPO_DIR))
+    from fuzz import seeds
+
+    ds = build_dataset(load_cycles(), FeatureConfig("study4", causal=True))
+    train, other = ds.groups != "2014001", ds.groups == "2014004"
+    m = HybridForestRegressor(n_estimators=8, max_depth=6, update_n_estimators=8, update_max_depth=6, random_state=0,
+                              policy="always").fit(ds.X[train], ds.y[train])
+    base_model = copy.deepcopy(m)
+    m.adapt(ds.X[other][:200], ds.y[other][:200])
+    unit = Provision.new()
+    forestgen.export(base_model, d, "qm", key=seeds.test_key(), feature_names=list(ds.config.names),
+                     device_id=unit.device_id)
+    res = forestgen.export(m, rel, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
+                           feature_names=list(ds.config.names), device_id=unit.device_id)
+    image = build_image([p.read_bytes() for p in sorted(rel.glob("qm_blobs/*.fgsb"))])
+    cfg = DeviceFeatureConfig.from_manifest(read_manifest(d, "qm"), 1000, 6.0)
+    sig = trial_signals("2014001", "C4", cfg.channels, 1000)
+    raw = quantize_sensors(sig.angles_deg)
+    X = device_features(cfg, raw)
+    fp = res.forest
+    base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
+    return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
+            "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit, "model": m, "key": seeds.test_key(),
+            "names": list(ds.config.names)}

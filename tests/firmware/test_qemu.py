@@ -342,47 +342,10 @@ def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recordi
 
 @pytest.fixture(scope="module")
 def clinic_world(tmp_path_factory):
-    """A causal study4 hybrid (an 8-tree base without 2014001, one 8-tree update on 2014004's rows): the firmware's
-    export is the base alone (one model per export: a firmware runs exactly what its export holds), the update a
-    signed blob of the same base (the release exported beside it); the image of that blob; 2014001's C4 recording."""
-    import copy
-    import sys
+    """tests/helpers.clinic_release: the clinic firmware's base export, a signed release image of one update."""
+    from helpers import clinic_release
 
-    from forestgen.core.paths import REPO_DIR
-    from forestgen.data.features import FeatureConfig, build_dataset
-    from forestgen.data.gait import load_cycles
-    from forestgen.fixed.fixedpoint import FixedPointForest
-    from forestgen.forest.hybrid import HybridForestRegressor
-    from forestgen.update.abslots import build_image
-
-    sys.path.insert(0, str(REPO_DIR))
-    from fuzz import seeds
-
-    ds = build_dataset(load_cycles(), FeatureConfig("study4", causal=True))
-    train, other = ds.groups != "2014001", ds.groups == "2014004"
-    m = HybridForestRegressor(n_estimators=8, max_depth=6, update_n_estimators=8, update_max_depth=6, random_state=0,
-                              policy="always").fit(ds.X[train], ds.y[train])
-    base_model = copy.deepcopy(m)
-    m.adapt(ds.X[other][:200], ds.y[other][:200])
-    d, rel = tmp_path_factory.mktemp("clinic"), tmp_path_factory.mktemp("release")
-    unit = Provision.new()
-    forestgen.export(base_model, d, "qm", key=seeds.test_key(), feature_names=list(ds.config.names),
-                     device_id=unit.device_id)
-    res = forestgen.export(m, rel, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
-                           feature_names=list(ds.config.names), device_id=unit.device_id)
-    image = build_image([p.read_bytes() for p in sorted(rel.glob("qm_blobs/*.fgsb"))])
-    manifest = read_manifest(d, "qm")
-    cfg = DeviceFeatureConfig.from_manifest(manifest, 1000, 6.0)
-    sig = trial_signals("2014001", "C4", cfg.channels, 1000)
-    raw = quantize_sensors(sig.angles_deg)
-    from forestgen.device.features import device_features
-
-    X = device_features(cfg, raw)
-    fp = res.forest
-    base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
-    return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
-            "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit, "model": m, "key": seeds.test_key(),
-            "names": list(ds.config.names)}
+    return clinic_release(tmp_path_factory.mktemp("clinic"), tmp_path_factory.mktemp("release"))
 
 
 def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
