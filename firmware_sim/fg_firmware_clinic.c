@@ -60,19 +60,18 @@ fg_status_t fg_firmware_clinic_init(void)
  * starts a new check from its first byte. A mismatch is the fault path (motor off, record, reset). */
 static void fg__fwc_check_image(void)
 {
-    const fg_ab_t *ab;
-    const uint8_t *img;
-    uint32_t len = 0u, crc = 0u;
-    if (fg_update_status()->state == FG_UPDATE_BOOTING) {
-        return; /* no A/B state yet: the tick runs the exported model (fg_integrity_step checks it) */
-    }
-    ab = fg_update_ab();
-    img = fg_ab_active_image(ab, &len);
-    if (img != fg_fwc_scan.image || len != fg_fwc_scan.len || ab->active.seq != fg_fwc_scan.tag) {
-        fg_integrity_image_start(&fg_fwc_scan, img, len, ab->active.image_crc, ab->active.seq);
-    }
-    if (fg_integrity_image_step(&fg_fwc_scan, FG_FIRMWARE_CLINIC_IMAGE_SLICE, &crc) == FG_INTEGRITY_MISMATCH) {
-        fg_fault_stop(FG_FAULT_SW_IMAGE, crc);
+    uint32_t len = 0u;
+    uint32_t crc = 0u;
+    if (fg_update_status()->state != FG_UPDATE_BOOTING) { /* booting: no A/B state yet (fg_integrity_step checks the
+                                                           * exported model the tick runs) */
+        const fg_ab_t *ab = fg_update_ab();
+        const uint8_t *img = fg_ab_active_image(ab, &len);
+        if ((img != fg_fwc_scan.image) || (len != fg_fwc_scan.len) || (ab->active.seq != fg_fwc_scan.tag)) {
+            fg_integrity_image_start(&fg_fwc_scan, img, len, ab->active.image_crc, ab->active.seq);
+        }
+        if (fg_integrity_image_step(&fg_fwc_scan, FG_FIRMWARE_CLINIC_IMAGE_SLICE, &crc) == FG_INTEGRITY_MISMATCH) {
+            fg_fault_stop(FG_FAULT_SW_IMAGE, crc);
+        }
     }
 }
 

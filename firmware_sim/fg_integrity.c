@@ -17,19 +17,25 @@ void fg_integrity_image_start(fg_integrity_image_t *s, const uint8_t *image, uin
 
 uint32_t fg_integrity_image_step(fg_integrity_image_t *s, uint32_t slice, uint32_t *crc)
 {
-    uint32_t r = FG_INTEGRITY_RUNNING;
-    const uint32_t n = (s->len - s->off < slice) ? (s->len - s->off) : slice;
-    if (s->image == NULL) {
-        return FG_INTEGRITY_PASS_OK;
-    }
-    s->crc = fg_crc32_update(s->crc, &s->image[s->off], n);
-    s->off += n;
-    if (s->off >= s->len) {
-        *crc = s->crc;
-        r = (s->crc == s->want) ? FG_INTEGRITY_PASS_OK : FG_INTEGRITY_MISMATCH;
-        s->passes += (r == FG_INTEGRITY_PASS_OK) ? 1u : 0u;
-        s->off = 0u;
-        s->crc = 0u;
+    uint32_t r = FG_INTEGRITY_PASS_OK; /* no image: nothing to check */
+    uint32_t n = slice;
+    if (s->image != NULL) {
+        r = FG_INTEGRITY_RUNNING;
+        if ((s->len - s->off) < n) {
+            n = s->len - s->off;
+        }
+        s->crc = fg_crc32_update(s->crc, &s->image[s->off], n);
+        s->off += n;
+        if (s->off >= s->len) {
+            *crc = s->crc;
+            r = FG_INTEGRITY_MISMATCH;
+            if (s->crc == s->want) {
+                r = FG_INTEGRITY_PASS_OK;
+                s->passes += 1u;
+            }
+            s->off = 0u;
+            s->crc = 0u;
+        }
     }
     return r;
 }
