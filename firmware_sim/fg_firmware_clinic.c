@@ -62,8 +62,9 @@ static void fg__fwc_check_image(void)
 {
     uint32_t len = 0u;
     uint32_t crc = 0u;
-    if (fg_update_status()->state != FG_UPDATE_BOOTING) { /* booting: no A/B state yet (fg_integrity_step checks the
-                                                           * exported model the tick runs) */
+    const uint32_t state = fg_update_status()->state;
+    if ((state == FG_UPDATE_IDLE) || (state == FG_UPDATE_STAGING)) { /* the A/B state is booted (before: the tick
+                                                                      * runs the exported model, fg_integrity_step) */
         const fg_ab_t *ab = fg_update_ab();
         const uint8_t *img = fg_ab_active_image(ab, &len);
         if ((img != fg_fwc_scan.image) || (len != fg_fwc_scan.len) || (ab->active.seq != fg_fwc_scan.tag)) {
