@@ -220,8 +220,9 @@ class Scs:
 class Stm32f407:
     """The example firmware's ELF (examples/m4_firmware, BOARD=stm32f407, its board_hooks_stm32f4.c) on a
     Cortex-M4 in unicorn with the Rcc and Scs models: booted from its vector table, its SysTick taken at the
-    main loop's wfi (the handler run on the interrupted stack, the context restored, as the core's exception
-    entry and return would), an exception entered as the core does (a basic or FPU frame stacked on the
+    main loop's wfi (the handler called below the interrupted stack and the caller-saved registers restored
+    after it: what the core's exception entry and return preserve), an exception entered as the core does (a
+    basic or FPU frame stacked on the
     interrupted stack, EXC_RETURN in LR, IPSR, PC from the vector table), and every store to the motor hook's
     enable line and set-point and to fg_fault_record logged with the instruction count since the NMI."""
 
