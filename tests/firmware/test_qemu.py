@@ -342,47 +342,10 @@ def test_qemu_attended_restart_resumes_only_on_request_from_zero(models, recordi
 
 @pytest.fixture(scope="module")
 def clinic_world(tmp_path_factory):
-    """A causal study4 hybrid (an 8-tree base without 2014001, one 8-tree update on 2014004's rows): the firmware's
-    export is the base alone (one model per export: a firmware runs exactly what its export holds), the update a
-    signed blob of the same base (the release exported beside it); the image of that blob; 2014001's C4 recording."""
-    import copy
-    import sys
+    """tests/helpers.clinic_release: the clinic firmware's base export, a signed release image of one update."""
+    from helpers import clinic_release
 
-    from forestgen.core.paths import REPO_DIR
-    from forestgen.data.features import FeatureConfig, build_dataset
-    from forestgen.data.gait import load_cycles
-    from forestgen.fixed.fixedpoint import FixedPointForest
-    from forestgen.forest.hybrid import HybridForestRegressor
-    from forestgen.update.abslots import build_image
-
-    sys.path.insert(0, str(REPO_DIR))
-    from fuzz import seeds
-
-    ds = build_dataset(load_cycles(), FeatureConfig("study4", causal=True))
-    train, other = ds.groups != "2014001", ds.groups == "2014004"
-    m = HybridForestRegressor(n_estimators=8, max_depth=6, update_n_estimators=8, update_max_depth=6, random_state=0,
-                              policy="always").fit(ds.X[train], ds.y[train])
-    base_model = copy.deepcopy(m)
-    m.adapt(ds.X[other][:200], ds.y[other][:200])
-    d, rel = tmp_path_factory.mktemp("clinic"), tmp_path_factory.mktemp("release")
-    unit = Provision.new()
-    forestgen.export(base_model, d, "qm", key=seeds.test_key(), feature_names=list(ds.config.names),
-                     device_id=unit.device_id)
-    res = forestgen.export(m, rel, "qm", key=seeds.test_key(), blobs=True, security_counter=1,
-                           feature_names=list(ds.config.names), device_id=unit.device_id)
-    image = build_image([p.read_bytes() for p in sorted(rel.glob("qm_blobs/*.fgsb"))])
-    manifest = read_manifest(d, "qm")
-    cfg = DeviceFeatureConfig.from_manifest(manifest, 1000, 6.0)
-    sig = trial_signals("2014001", "C4", cfg.channels, 1000)
-    raw = quantize_sensors(sig.angles_deg)
-    from forestgen.device.features import device_features
-
-    X = device_features(cfg, raw)
-    fp = res.forest
-    base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
-    return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
-            "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit, "model": m, "key": seeds.test_key(),
-            "names": list(ds.config.names)}
+    return clinic_release(tmp_path_factory.mktemp("clinic"), tmp_path_factory.mktemp("release"))
 
 
 def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
@@ -417,6 +380,7 @@ def test_qemu_clinic_install_while_the_tick_runs(clinic_world, tmp_path):
     print(f"\nclinic install: committed at step {k}, {r.slices} verification slices, longest background step "
           f"{r.longest_step} ms, longest tick {r.tick_max_counts} of {r.period_counts} counts, boot-to-torque "
           f"{r.boot_to_torque_ns / 1e6:.2f} ms")
+    assert r.image_bytes == len(w["image"]) and r.image_passes >= 1  # the installed image checked, no false alarm
 
 
 def test_qemu_clinic_reboot_runs_the_confirmed_update_validated_once(clinic_world, tmp_path):
@@ -446,6 +410,25 @@ def test_qemu_clinic_reboot_runs_the_confirmed_update_validated_once(clinic_worl
         assert switch <= booted[every] + 1
     print(f"\nboot to the update's first step: {booted[False]} ms validated once, {booted[True]} ms every boot")
     assert booted[False] < booted[True]
+
+
+def test_qemu_clinic_a_bit_flipped_in_the_installed_image_stops_the_motor_and_resets(clinic_world, tmp_path):
+    """The image installed and confirmed (the stream from step 200, committed near step 550), one bit of its middle
+    byte flipped in its slot at step 800: the background loop's CRC of the running image (256 B a pass, one pass
+    a tick while idle) finds it within two passes over the image - at most 2 * ceil(len / 256) + 1 ticks of 1 ms -
+    and takes the fault path: the motor off, FG_FAULT_SW_IMAGE recorded with the CRC it computed, the reset; the
+    next boot (an attended restart) runs 300 steps with the motor never enabled and no nonzero torque."""
+    from forestgen.firmware.qemu import FAULT_EXCEPTIONS, qemu_fault
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    r = qemu_fault(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path, 13, step=800,
+                   clinic=(transport.stream(w["image"]), 200, w["unit"]))
+    slices = -(-len(w["image"]) // 256)
+    assert r.step == 800 and r.reset_cause == 3 and r.record["kind"] == FAULT_EXCEPTIONS[13] == 0x103
+    assert r.record["detail"] != 0 and 0 < r.to_safe_us <= (2 * slices + 1) * 1000
+    assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
 
 
 def test_qemu_clinic_tick_feeds_the_watchdog_only_while_the_background_checks_in(clinic_world, tmp_path):
