@@ -40,7 +40,8 @@ def _groups(name: str) -> str:
     if name.startswith(("fg_forest_predict", "fg_forest_acc", "fg_preorder", "fg_pair", "fg_heap", "fg_ab_view_predict",
                         "fg__pers_predict", "fg__pers_tests_y", "fg_segment_selftest")):
         return "model walks (gates, self-tests)"
-    if name.startswith(("fg_segment_validate", "fg__blob", "fg__ab_check")):
+    if name.startswith(("fg_segment_validate", "fg__segment_validate", "fg__blob", "fg__ab_check", "fg__ab_verify",
+                        "fg_ab_verify", "fg_ed25519")):
         return "validation from flash"
     if name.startswith(("fg_flash_", "fg__flash")):
         return "flash driver (simulated)"
