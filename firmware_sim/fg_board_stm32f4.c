@@ -21,9 +21,12 @@
  * Watchdog: IWDG on the ~32 kHz LSI (frozen while a debugger halts the core: DBGMCU_APB1_FZ), prescaler
  * /32 (~1 ms per count), reload FG_IWDG_RELOAD
  * (default 50: ~50 ms, i.e. 50 missed 1 kHz steps; the LSI spreads 17-47 kHz, so 34-94 ms).
- * fg_board_watchdog_window(1) raises the reload to FG_IWDG_WINDOW_RELOAD (4095: 2.79-7.7 s) for the
- * deferred install of a single-bank part, whose sector erase stalls the CPU up to 2 s with nothing able
- * to feed the watchdog (docs/personalise.md "Single-bank parts"); (0) restores FG_IWDG_RELOAD.
+ * fg_board_watchdog_window(1) raises the reload to FG_IWDG_WINDOW_RELOAD (4095: 2.79-7.7 s) for an erase
+ * of a bank the tick reads, whose stall (up to 2 s for a 128 KB sector) leaves nothing able to feed the
+ * watchdog; (0) restores FG_IWDG_RELOAD. The flash driver calls it around every erase it runs while the
+ * tick holds the motor (fg_flash_t.tick_hold: fg_flash_stm32f4.h), so the long timeout covers that erase
+ * only; it masks interrupts for its register sequence (the tick may call it too: docs/personalise.md
+ * "Single-bank parts").
  * Flash banks (RM0090 "Embedded flash memory"): F405/407 one bank of 1 MB (sectors 0-3 16 KB, 4 64 KB,
  * 5-11 128 KB); F42x/43x 2 MB two banks of 1 MB (each 4 x 16 KB, 64 KB, 7 x 128 KB; read-while-write).
  * An erase or program stalls every fetch from its bank (DS8626 Rev 12 Table 40, x32: word 16 us typ /
@@ -267,7 +270,11 @@ void fg_board_watchdog_window(uint32_t on)
     if (on != 0u) {
         want = 1u;
     }
+    uint32_t primask;
+    __asm volatile("mrs %0, primask" : "=r"(primask));
+    __asm volatile("cpsid i" ::: "memory"); /* the tick and the flash driver both call it: one sequence at a time */
     if (want != fg_iwdg_window) { /* only on a change: the update waits for the watchdog domain */
+        (void)fg_wait(&FG_IWDG_SR, 2u, 0u); /* RVU: an earlier reload update has reached the domain */
         FG_IWDG_KR = 0x5555u;     /* unlock PR/RLR */
         if (want != 0u) {
             FG_IWDG_RLR = FG_IWDG_WINDOW_RELOAD;
@@ -278,6 +285,7 @@ void fg_board_watchdog_window(uint32_t on)
         FG_IWDG_KR = 0xAAAAu;               /* reload the counter with it */
         fg_iwdg_window = want;
     }
+    __asm volatile("msr primask, %0" ::"r"(primask) : "memory");
 }
 
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)

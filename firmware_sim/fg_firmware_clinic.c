@@ -22,6 +22,18 @@
 #define FG_FIRMWARE_CLINIC_IMAGE_SLICE 256u /* bytes of the running image's CRC per pass of the background loop */
 #endif
 
+/* The standstill the tick's hold needs (fg_hold.h): every sensor channel within 2 deg (Q9.6) for 1 s, and the
+ * ramp into and out of the hold: 1 N*m per tick (0 to a 100 N*m push-off in 0.1 s at 1 kHz). */
+#ifndef FG_FIRMWARE_CLINIC_STILL_TICKS
+#define FG_FIRMWARE_CLINIC_STILL_TICKS FG_FEATURES_FS_HZ
+#endif
+#ifndef FG_FIRMWARE_CLINIC_STILL_Q6
+#define FG_FIRMWARE_CLINIC_STILL_Q6 128
+#endif
+#ifndef FG_FIRMWARE_CLINIC_HOLD_STEP
+#define FG_FIRMWARE_CLINIC_HOLD_STEP ((int32_t)1 << FG_MODEL_OUTPUT_FRAC_BITS)
+#endif
+
 #ifdef FG_PROVISION_AREA
 #define FG_FWC_PROVISION ((const uint8_t *)(FG_PROVISION_AREA))
 #else
@@ -36,6 +48,7 @@ static uint32_t fg_fwc_log[FG_FIRMWARE_CLINIC_MAX_EVENTS];
 static uint32_t fg_fwc_n_log;
 static uint32_t fg_fwc_longest;
 static fg_integrity_image_t fg_fwc_scan;
+static fg_hold_t fg_fwc_hold;
 
 fg_status_t fg_firmware_clinic_init(void)
 {
@@ -51,8 +64,14 @@ fg_status_t fg_firmware_clinic_init(void)
     fg_fwc_abi.keyset = NULL; /* the A/B boot points it at the stored key set */
     (void)fg_provision_read(FG_FWC_PROVISION, FG_PROV_SIZE, &fg_fwc_abi); /* on failure: no device id */
     fg_fwc_abi.local_key = NULL; /* the clinic's path: signed blobs only (no board key in this image) */
+    if (st == FG_OK && fg_hold_init(&fg_fwc_hold, FG_FIRMWARE_CLINIC_STILL_TICKS, FG_FIRMWARE_CLINIC_STILL_Q6,
+                                    FG_FIRMWARE_CLINIC_HOLD_STEP) != 0) {
+        st = FG_ERR_STATE;
+    }
     if (st == FG_OK) {
+        fg_fwc_flash.tick_hold = &fg_fwc_hold.ack; /* the A/B layer erases the tick's bank only while held */
         st = fg_update_init(&fg_fwc_flash, &fg_fwc_map, &fg_fwc_abi, FG_MODEL_SEGMENTS, FG_MODEL_N_SEGMENTS);
+        fg_update_set_hold(&fg_fwc_hold);
     }
     return st;
 }
@@ -105,6 +124,16 @@ uint32_t fg_firmware_clinic_longest(void)
 const fg_integrity_image_t *fg_firmware_clinic_image_check(void)
 {
     return &fg_fwc_scan;
+}
+
+int32_t fg_firmware_clinic_output(const int16_t *raw, int32_t torque_nm)
+{
+    return fg_hold_output(&fg_fwc_hold, raw, FG_FEATURES_N_CHANNELS, torque_nm);
+}
+
+const fg_hold_t *fg_firmware_clinic_hold(void)
+{
+    return &fg_fwc_hold;
 }
 
 uint32_t fg_firmware_clinic_events(const uint32_t **log)

@@ -15,6 +15,8 @@
  *                               active image - the A/B boot's, an install's - restarts it): a mismatch takes the
  *                               fault path (fg_fault_stop(FG_FAULT_SW_IMAGE): motor off, record, reset; the next
  *                               boot's validation refuses the image and falls back)
+ *   fg_firmware_clinic_output() the tick's last stage: the standstill hold (fg_hold.h) for an erase of a bank
+ *                               the tick reads (the flash descriptor's tick_hold is the hold's ack)
  * The events are logged as (control steps << 8 | event), the first FG_FIRMWARE_CLINIC_MAX_EVENTS.
  */
 #ifndef FG_FIRMWARE_CLINIC_H
@@ -42,6 +44,11 @@ const fg_integrity_image_t *fg_firmware_clinic_image_check(void);
 
 /* The longest fg_firmware_clinic_idle call so far, in control steps (ticks that ran during it). */
 uint32_t fg_firmware_clinic_longest(void);
+
+/* The tick's last stage before the motor (SysTick ISR): the standstill hold (fg_hold.h) on this step's raw
+ * sample and the envelope's command in N*m: the command to write. */
+int32_t fg_firmware_clinic_output(const int16_t *raw, int32_t torque_nm);
+const fg_hold_t *fg_firmware_clinic_hold(void);
 
 /* The tick's report (defined in fg_firmware_main.c): ticks that ended after the next one was due, the
  * longest tick (SysTick counts from its firing to its end), ticks that did not feed the watchdog (the

@@ -121,7 +121,8 @@ void SysTick_Handler(void)
     fg_board_read_sensors(fg_firmware_raw);
     if (fg_control_poll(fg_firmware_raw, &torque_nm) != 0u) {
 #ifdef FG_FIRMWARE_CLINIC_UPDATE
-        fg_firmware_output(torque_nm); /* the step walked the published view (fg_update_predict) */
+        /* the step walked the published view (fg_update_predict); the hold for an erase is the last stage */
+        fg_firmware_output(fg_firmware_clinic_output(fg_firmware_raw, torque_nm));
 #else
 #ifdef FG_FIRMWARE_PERS_PROFILE
         const uint32_t c0 = FG_SYST_CVR;

@@ -2,6 +2,7 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#include "fg_board.h"
 #include "fg_flash_stm32f4.h"
 
 #define FG_FL_REG(off) (*(volatile uint32_t *)(FG_STM32F4_FLASH_REGS + (off)))
@@ -145,7 +146,7 @@ static uint32_t fg__fl_offset(const fg_flash_t *fl, uint32_t addr)
 
 fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
 {
-    uint32_t snb = 0u, bytes = 0u, i;
+    uint32_t snb = 0u, bytes = 0u, i, held;
     fg_status_t st;
     if (fl == NULL) {
         return FG_ERR_FLASH;
@@ -154,6 +155,10 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
         bytes != fg_flash_sector_bytes(fl, addr)) {
         fl->hw_status = FG_FLASH_HW_ARGS;
         return FG_ERR_FLASH;
+    }
+    held = (fl->tick_hold != NULL && *fl->tick_hold != 0u) ? 1u : 0u;
+    if (held != 0u) {
+        fg_board_watchdog_window(1u); /* the tick is held and may stall for the whole erase: the long timeout */
     }
     st = fg__fl_open(fl);
     if (st == FG_OK) {
@@ -167,6 +172,9 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
             fl->hw_status |= FG_FLASH_HW_VERIFY;
             st = FG_ERR_FLASH;
         }
+    }
+    if (held != 0u) {
+        fg_board_watchdog_window(0u); /* the loop's timeout again (the tick feeds it once it runs) */
     }
     return st;
 }

@@ -13,7 +13,13 @@
  * FLASH_CR unlocked: writing it while BSY would stall the bus; the caller puts the device in its safe
  * state. The driver runs in thread mode; no interrupt handler may touch the flash controller.
  * Erase and program stall every read of their bank (RM0090: no read-while-write within a bank): the
- * tick must not read that bank (fg_ab.h "Flash banks"; fg_flash_t.bank_size from the part).
+ * tick must not read that bank (fg_ab.h "Flash banks"; fg_flash_t.bank_size from the part) unless it holds
+ * the motor (fg_flash_t.tick_hold, fg_hold.h). The watchdog across such a stall: an erase that starts with
+ * *tick_hold nonzero runs inside fg_board_watchdog_window(1) ... (0) (fg_board_stm32f4.c: the IWDG reload
+ * 4095 at LSI/32, 2.79 s at the fastest LSI, 47 kHz, above the 2 s maximum of a 128 KB sector; the 34-94 ms
+ * timeout again right after the blank check), so the IWDG does not fire during a legitimate erase and
+ * guards everything else at the loop's timeout. An erase still busy after 2.79 s (a part beyond the
+ * datasheet) ends in a watchdog reset with the motor held, before the driver's own 4 s timeout.
  */
 #ifndef FG_FLASH_STM32F4_H
 #define FG_FLASH_STM32F4_H

@@ -3,6 +3,7 @@
 #include <stdint.h>
 
 #include "fg_control.h"
+#include "fg_hold.h"
 #include "fg_update.h"
 
 #if (FG_UPDATE_RING & (FG_UPDATE_RING - 1u)) != 0u
@@ -27,6 +28,8 @@ static fg_ab_view_t fg_upd_views[2];
 static const fg_ab_view_t *volatile fg_upd_published; /* the tick's view: one aligned word */
 static uint32_t fg_upd_back;                          /* the buffer the tick is not reading */
 static fg_update_status_t fg_upd_status;
+static fg_hold_t *fg_upd_hold;  /* the tick's standstill hold (NULL: none, a refused erase refuses the frame) */
+static uint32_t fg_upd_pending; /* 1: the frame in fg_upd_payload waits for the hold (BEGIN or CONFIRM) */
 
 /* The frame being received. */
 static uint32_t fg_upd_phase; /* 0 sync, 1 type, 2 len lo, 3 len hi, 4 payload, 5..8 CRC */
@@ -106,6 +109,32 @@ static uint32_t fg__upd_refused(fg_status_t st)
     return FG_UPDATE_EV_REFUSED;
 }
 
+void fg_update_set_hold(fg_hold_t *hold)
+{
+    fg_upd_hold = hold;
+}
+
+/* An erase the A/B layer refused because the tick reads its bank (fg_ab.h "Flash banks"): with a hold, the
+ * frame is kept, the tick is asked to hold the motor, and the frame runs again once the tick has acknowledged
+ * (fg_update_poll). 1: the frame waits. */
+static uint32_t fg__upd_wait_hold(fg_status_t st)
+{
+    if (st == FG_ERR_BANK && fg_upd_hold != NULL && fg_upd_hold->ack == 0u) {
+        fg_hold_request(fg_upd_hold, 1u);
+        fg_upd_pending = 1u;
+    }
+    return fg_upd_pending;
+}
+
+/* The hold lasts while a frame waits for it and while an image is staged (every erase of the slot, and the
+ * records' at END); then it is released and the tick ramps the torque back from zero. */
+static void fg__upd_hold_release(void)
+{
+    if (fg_upd_hold != NULL && fg_upd_pending == 0u && fg_upd_status.state != FG_UPDATE_STAGING) {
+        fg_hold_request(fg_upd_hold, 0u);
+    }
+}
+
 /* One complete frame whose CRC matched. */
 static uint32_t fg__upd_frame(void)
 {
@@ -115,8 +144,8 @@ static uint32_t fg__upd_frame(void)
         fg_upd_status.length = fg__upd_le32(fg_upd_payload);
         fg_upd_status.next = 0u;
         st = fg_ab_stage_begin(&fg_upd_ab, &fg_upd_stage);
-        fg_upd_status.state = FG_UPDATE_STAGING;
-        ev = (st == FG_OK) ? FG_UPDATE_EV_BEGIN : fg__upd_refused(st);
+        fg_upd_status.state = (fg__upd_wait_hold(st) != 0u) ? FG_UPDATE_HOLDING : FG_UPDATE_STAGING;
+        ev = (fg_upd_pending != 0u) ? FG_UPDATE_EV_HOLD : (st == FG_OK) ? FG_UPDATE_EV_BEGIN : fg__upd_refused(st);
     } else if (fg_upd_type == FG_UPDATE_DATA && fg_upd_len > 4u && fg_upd_status.state == FG_UPDATE_STAGING) {
         if (fg__upd_le32(fg_upd_payload) != fg_upd_status.next) {
             fg_upd_status.dropped += 1u;
@@ -140,12 +169,15 @@ static uint32_t fg__upd_frame(void)
         }
     } else if (fg_upd_type == FG_UPDATE_CONFIRM && fg_upd_status.state == FG_UPDATE_IDLE) {
         st = fg_ab_confirm(&fg_upd_ab);
-        ev = (st == FG_OK) ? FG_UPDATE_EV_CONFIRMED : fg__upd_refused(st);
+        ev = (fg__upd_wait_hold(st) != 0u) ? FG_UPDATE_EV_HOLD
+             : (st == FG_OK)              ? FG_UPDATE_EV_CONFIRMED
+                                          : fg__upd_refused(st);
     } else {
         fg_upd_status.dropped += 1u; /* not a frame for this state */
         ev = FG_UPDATE_EV_BAD_FRAME;
     }
-    fg_upd_status.frames += (ev == FG_UPDATE_EV_BAD_FRAME || ev == FG_UPDATE_EV_RESEND) ? 0u : 1u;
+    fg_upd_status.frames +=
+        (ev == FG_UPDATE_EV_BAD_FRAME || ev == FG_UPDATE_EV_RESEND || ev == FG_UPDATE_EV_HOLD) ? 0u : 1u;
     return ev;
 }
 
@@ -243,6 +275,11 @@ uint32_t fg_update_poll(void)
         ev = FG_UPDATE_EV_BOOTED;
     } else if (fg_upd_status.state == FG_UPDATE_VERIFYING) {
         ev = fg__upd_verify_slice(); /* the stream waits in the ring meanwhile */
+    } else if (fg_upd_pending != 0u) {
+        if (fg_upd_hold->ack != 0u) { /* held: the kept frame again (its type, length and payload are unchanged) */
+            fg_upd_pending = 0u;
+            ev = fg__upd_frame();
+        } /* else the received bytes wait in the ring (a full ring drops bytes: the sender resumes from next) */
     } else {
         const uint32_t head = fg_upd_head;
         while (fg_upd_tail != head && (ev == FG_UPDATE_EV_NONE || ev == FG_UPDATE_EV_RESEND) &&
@@ -252,6 +289,7 @@ uint32_t fg_update_poll(void)
             ev = fg__upd_byte(b);
         }
     }
+    fg__upd_hold_release();
     return ev;
 }
 

@@ -25,6 +25,11 @@
  * tick is not reading and published with interrupts masked for the two stores of fg_control_set_model; the
  * tick never sees a half-copied model (the A/B layer's own arrays are never read by the tick).
  * The image's slot is never erased while its view is published (the A/B layer erases the inactive slot).
+ * Standstill hold (fg_hold.h, fg_update_set_hold): where an erase stalls the tick (a single-bank STM32F405/407,
+ * or the F429's bank 2 once an image runs there) the A/B layer refuses it with FG_ERR_BANK before erasing
+ * anything; BEGIN (and a CONFIRM whose record compaction erases) then asks the tick for the hold, is kept
+ * (EV_HOLD, state HOLDING) and runs again once the tick holds the motor at zero at a standstill; the hold
+ * lasts until END has been handled (or the stage is refused), then the torque ramps back from zero.
  */
 #ifndef FG_UPDATE_H
 #define FG_UPDATE_H
@@ -32,6 +37,7 @@
 #include <stdint.h>
 
 #include "fg_ab.h"
+#include "fg_hold.h"
 
 #ifdef __cplusplus
 extern "C" {
@@ -52,6 +58,7 @@ extern "C" {
 #define FG_UPDATE_IDLE 1u      /* the booted (or installed) model is published */
 #define FG_UPDATE_STAGING 2u   /* an image is being received into the inactive slot */
 #define FG_UPDATE_VERIFYING 3u /* the staged image is being verified from flash, a slice per poll */
+#define FG_UPDATE_HOLDING 4u   /* BEGIN waits for the tick's standstill hold (the ring is not read meanwhile) */
 
 /* Events (fg_update_poll's return value and the log). */
 #define FG_UPDATE_EV_NONE 0u
@@ -63,6 +70,7 @@ extern "C" {
 #define FG_UPDATE_EV_RESEND 6u    /* a DATA frame at another offset than the next one: ignored */
 #define FG_UPDATE_EV_BAD_FRAME 7u /* a CRC or length mismatch: the frame is dropped */
 #define FG_UPDATE_EV_VERIFYING 8u /* a slice of the verification done, more to come (not logged) */
+#define FG_UPDATE_EV_HOLD 9u      /* BEGIN or CONFIRM would erase a bank the tick reads: waits for the hold */
 
 typedef struct {
     uint32_t state;
@@ -80,6 +88,10 @@ typedef struct {
  * fg_update_predict on exactly that model. FG_ERR_BUDGET for 0 or more than FG_AB_MAX_SEGS segments. */
 fg_status_t fg_update_init(fg_flash_t *flash, const fg_ab_map_t *map, const fg_abi_t *abi, const fg_segment_t *segments,
                            uint32_t n_segments);
+
+/* The tick's standstill hold (fg_hold.h; its ack is the flash descriptor's tick_hold), before the tick starts;
+ * NULL (the default): an erase of a bank the tick reads refuses the frame (FG_ERR_BANK). */
+void fg_update_set_hold(fg_hold_t *hold);
 
 /* The UART receive interrupt (or whatever delivers the stream): one byte. */
 void fg_update_rx_byte(uint8_t b);

@@ -130,7 +130,7 @@ ifeq ($(CLINIC),1)
   $(call need_update_flash,CLINIC)
   CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS) \
                  $(if $(filter 1,$(VALIDATE_EVERY_BOOT)),-DFG_AB_VALIDATE_EVERY_BOOT)
-  CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
+  CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/fg_hold.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
 endif
 

@@ -241,7 +241,7 @@ class ClinicRun:
     image_bytes: int = 0  # bytes of the image that check reads (0: the base alone runs)
 
 
-CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame", "verifying")
+CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame", "verifying", "hold")
 
 
 def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision,
