@@ -15,13 +15,21 @@
  *   6 predict                            data: int16 x fg_ab_predict (the return value)
  *   7 state    (fg_fr_out: boot, active slot, seq, trial, security floor, n_segs, last_error)
  *   8 hold     on, tick_banks                         fg_flash_t.tick_hold -> a word holding `on`, tick_banks
+ *   9 standstill  still_ticks, still_q6, step, tick_banks   the clinic's standstill hold (fg_hold_init):
+ *                                                     fg_flash_t.tick_hold -> its ack, tick_banks
+ *  10 request  on                                     fg_hold_request (the background's side)
+ *  11 tick     n, n_channels   data: n x n_channels int16 raw, then n int32 commands
+ *                                                     fg_hold_output per step, the outputs in fg_fr_ticks
+ *  12 watchdog                                        fg_board_watchdog_start (the IWDG at its 34-94 ms)
  * Every command returns its status (predict: the output) and leaves fg_flash_t.hw_status in fg_fr_out[7].
  * Built for a board (its fg_board_part.c) with Monocypher; memset/memcpy from fg_mem.c. */
 #include <stddef.h>
 #include <stdint.h>
 
 #include "fg_ab.h"
+#include "fg_board.h"
 #include "fg_flash_stm32f4.h"
+#include "fg_hold.h"
 
 #ifndef FG_FR_IN_WORDS
 #define FG_FR_IN_WORDS 16384u
@@ -44,6 +52,9 @@ static uint32_t fg_fr_base_words[FG_FR_MAX_BASE];
 static uint8_t fg_fr_key[32], fg_fr_id[32], fg_fr_device[16];
 static uint32_t fg_fr_image[FG_FR_IN_WORDS];
 static volatile uint32_t fg_fr_hold; /* the tick's "motor held at zero" word (fg_ab.h "Flash banks") */
+static fg_hold_t fg_fr_standstill;    /* the clinic's standstill hold (command 9) */
+const volatile uint32_t *volatile fg_fr_hold_word; /* what tick_hold points at (the flash model reads it) */
+int32_t fg_fr_ticks[4096];            /* fg_hold_output of the last tick command */
 
 static const uint8_t *fg_fr_data(void) { return (const uint8_t *)(const void *)&fg_fr_in.w[8]; }
 
@@ -135,10 +146,31 @@ int32_t fg_fr_run(const int16_t *in)
         fg_fr_flash.tick_banks = a[1];
         r = (int32_t)FG_OK;
         break;
+    case 9u:
+        r = fg_hold_init(&fg_fr_standstill, a[0], (int32_t)a[1], (int32_t)a[2]);
+        fg_fr_flash.tick_hold = &fg_fr_standstill.ack;
+        fg_fr_flash.tick_banks = a[3];
+        break;
+    case 10u:
+        fg_hold_request(&fg_fr_standstill, a[0]);
+        r = (int32_t)FG_OK;
+        break;
+    case 11u:
+        for (i = 0u; i < a[0] && i < 4096u && a[1] <= FG_HOLD_MAX_CHANNELS; ++i) {
+            const int32_t *cmd = (const int32_t *)(const void *)&fg_fr_in.h[16u + ((a[0] * a[1] + 1u) & ~1u)];
+            fg_fr_ticks[i] = fg_hold_output(&fg_fr_standstill, &fg_fr_in.h[16u + i * a[1]], a[1], cmd[i]);
+        }
+        r = (int32_t)fg_fr_standstill.ack;
+        break;
+    case 12u:
+        fg_board_watchdog_start();
+        r = (int32_t)FG_OK;
+        break;
     default:
         r = (int32_t)FG_OK;
         break;
     }
+    fg_fr_hold_word = fg_fr_flash.tick_hold;
     fg_fr_out[0] = (uint32_t)fg_fr_ab.boot;
     fg_fr_out[1] = fg_fr_ab.active.slot;
     fg_fr_out[2] = fg_fr_ab.active.seq;

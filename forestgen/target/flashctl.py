@@ -28,6 +28,17 @@ What is modelled (everything the driver touches, from the reference manual):
   word half-erased, the rest old; a program leaves a random subset of its bits cleared) and the
   emulation stops, as at a brown-out; the array keeps what was torn.
 
+* the independent watchdog (RM0090 §19, ``IWDG_KR/PR/RLR/SR`` at 0x40003000, :class:`Iwdg`): started by
+  0xCCCC, fed by 0xAAAA, PR/RLR written only after 0x5555 (else ignored: a violation), a new value in
+  effect only once PVU/RVU has cleared (5 cycles of the LSI at its slowest, 17 kHz: a reload before then
+  still loads the old value), the counter running at the LSI's fastest (47 kHz, DS8626: the shortest
+  timeout, reload 50 at /32 = 34 ms); the emulated firmware's 1 kHz tick, which the rig does not run, is
+  modelled as feeding the watchdog whenever it can run: not while the CPU waits on a stalled bus, nor while
+  a bank the tick reads (``tick_banks``, by default the code's bank 0) is being erased or programmed. A
+  watchdog that expires stops the emulation (:class:`WatchdogReset`, :attr:`Iwdg.resets`);
+  every erase is logged with the word the rig's ``erase_probe`` reads at its start (the tick's hold) and
+  the watchdog timeout then in effect (:attr:`Stm32f4Flash.erases`);
+
 Time: a virtual clock in ns advanced by the flash operations and by ``poll_ns`` per register read (the
 CPU time of one poll); the Cortex-M4's DWT cycle counter (``DWT_CYCCNT``) reads that clock at the core
 clock. While BSY, a status read jumps the clock to the end of the operation (the CPU would only have
@@ -47,6 +58,10 @@ from dataclasses import dataclass, field
 
 FLASH_BASE = 0x08000000
 REG_BASE = 0x40023C00
+IWDG_BASE = 0x40003000
+DBGMCU_BASE = 0xE0042000
+LSI_HZ = (17_000, 47_000)  # DS8626 Table 36: the LSI's spread (the watchdog's clock)
+IWDG_UPDATE_LSI = 5  # RM0090 §19.4.4: PVU/RVU clear within 5 LSI cycles
 DWT_BASE = 0xE0001000
 SCS_BASE = 0xE000E000
 DEMCR = 0xE000EDFC
@@ -130,6 +145,56 @@ class PowerCut(Exception):
     """The model cut the power (the emulation was stopped)."""
 
 
+class WatchdogReset(Exception):
+    """The independent watchdog expired (the emulation was stopped)."""
+
+
+@dataclass
+class Iwdg:
+    """The independent watchdog's registers and counter, in the flash model's virtual time (ns)."""
+
+    lsi_hz: int = LSI_HZ[1]  # the counter's clock: the fastest LSI, the shortest timeout
+    update_ns: int = IWDG_UPDATE_LSI * 1_000_000_000 // LSI_HZ[0]  # PVU/RVU at the slowest LSI
+    running: bool = False
+    unlocked: bool = False
+    pr: int = 0
+    rlr: int = 0xFFF
+    reload_ns: int = 0  # when the counter was last reloaded
+    loaded_ns: int = 0  # the timeout it was reloaded with
+    pending: dict = field(default_factory=dict)  # "pr"/"rlr" -> (value, in effect from ns)
+    resets: list = field(default_factory=list)  # virtual times at which it expired
+
+    def _settle(self, now: int) -> None:
+        for reg, (value, at) in list(self.pending.items()):
+            if now >= at:
+                setattr(self, reg, value)
+                del self.pending[reg]
+
+    def timeout_ns(self, now: int) -> int:
+        """The time from a reload to the reset at the values in effect at ``now``."""
+        self._settle(now)
+        return self.rlr * (4 << self.pr) * 1_000_000_000 // self.lsi_hz
+
+    def status(self, now: int) -> int:
+        self._settle(now)
+        return (1 if "pr" in self.pending else 0) | (2 if "rlr" in self.pending else 0)
+
+    def reload(self, now: int) -> None:
+        """The counter loads the reload value in effect at ``now``."""
+        self.reload_ns, self.loaded_ns = now, self.timeout_ns(now)
+
+    def key(self, value: int, now: int) -> None:
+        self.unlocked = value == 0x5555
+        if value == 0xCCCC:
+            self.running = True
+        if value in (0xAAAA, 0xCCCC):
+            self.reload(now)
+
+    def expired(self, now: int) -> bool:
+        """The counter reached 0 by ``now`` (no reload since :attr:`reload_ns`)."""
+        return self.running and now - self.reload_ns > self.loaded_ns
+
+
 @dataclass
 class Injection:
     op: int  # 1-based operation number (erase or word program) counted from the model's creation
@@ -150,6 +215,9 @@ class Stm32f4Flash:
     now_ns: int = 0
     violations: list = field(default_factory=list)
     log: list = field(default_factory=list)  # (kind, sector or address, duration ns) per operation
+    tick_banks: frozenset = frozenset({0})  # the banks the (modelled) tick reads: its code, tables
+    erase_probe: object = None  # None, or a callable: the tick's hold word at the start of an erase
+    erases: list = field(default_factory=list)  # (sector, bank, probe value, watchdog timeout ns or None)
 
     def __post_init__(self) -> None:
         if self.timing not in ("typ", "max"):
@@ -171,6 +239,8 @@ class Stm32f4Flash:
         self._torn_sectors: set[int] = set()  # sectors a power cut tore (an operation on one is a violation)
         self._pending = None  # what completes the operation in progress
         self.pending_exception: Exception | None = None  # why the last run stopped
+        self.iwdg = Iwdg()
+        self._dbgmcu: dict[int, int] = {}
 
     # ---------------------------------------------------------------- configuration
     def inject(self, op: int, kind: str) -> None:
@@ -194,6 +264,9 @@ class Stm32f4Flash:
         uc.mmio_map(REG_BASE, 0x400, self._read_reg, None, self._write_reg, None)
         uc.mmio_map(DWT_BASE, 0x1000, self._read_dwt, None, self._write_dwt, None)
         uc.mmio_map(SCS_BASE, 0x1000, self._read_scs, None, self._write_scs, None)
+        uc.mmio_map(IWDG_BASE, 0x400, self._read_iwdg, None, self._write_iwdg, None)
+        uc.mmio_map(DBGMCU_BASE, 0x1000, lambda uc, off, size, ud: self._dbgmcu.get(off, 0), None,
+                    lambda uc, off, size, value, ud: self._dbgmcu.__setitem__(off, value), None)
 
     def _stop(self, exc: Exception) -> None:
         self.pending_exception = exc
@@ -202,8 +275,22 @@ class Stm32f4Flash:
 
     # ---------------------------------------------------------------- time
     def _tick(self, ns: int) -> None:
-        self.now_ns += ns
+        self._elapse(self.now_ns + ns, stalled=self._busy() and self._busy_bank in self.tick_banks)
         self._finish_if_done()
+
+    def _elapse(self, to_ns: int, stalled: bool) -> None:
+        """Virtual time runs to ``to_ns``; the tick feeds the watchdog unless it is ``stalled`` all along."""
+        w = self.iwdg
+        if stalled and w.expired(to_ns):
+            at = w.reload_ns + w.loaded_ns
+            w.resets.append(at)
+            self.now_ns = max(self.now_ns, at)
+            self._stop(WatchdogReset(f"the IWDG expired at {at / 1e6:.3f} ms (reloaded at {w.reload_ns / 1e6:.3f} ms, "
+                                     f"timeout {w.loaded_ns / 1e6:.3f} ms)"))
+            return
+        self.now_ns = to_ns
+        if w.running and not stalled:
+            w.reload(to_ns)  # the 1 kHz tick ran and fed it
 
     def _busy(self) -> bool:
         return self.busy_until > self.now_ns
@@ -216,7 +303,7 @@ class Stm32f4Flash:
                 self.now_ns += 10**10
                 return
             self.stalled_ns += self.busy_until - self.now_ns
-            self.now_ns = self.busy_until
+            self._elapse(self.busy_until, stalled=True)  # the CPU waits on the bus: nothing runs
         self._finish_if_done()
 
     def _finish_if_done(self) -> None:
@@ -340,6 +427,8 @@ class Stm32f4Flash:
             return
         fault = self._begin_op("erase", snb, idx)
         nbytes, _, bank = self.part.sectors[idx]
+        self.erases.append((idx, bank, self.erase_probe() if callable(self.erase_probe) else None,
+                            self.iwdg.timeout_ns(self.now_ns) if self.iwdg.running else None))
         start = self.part.starts()[idx]
         if self._refused(idx, fault):
             return
@@ -441,6 +530,29 @@ class Stm32f4Flash:
 
         self._run(dur, self.part.sectors[idx][2], done, fault, ("program", off, value), off, size)
 
+    # ---------------------------------------------------------------- IWDG
+    def _read_iwdg(self, uc, off: int, size: int, _ud) -> int:
+        self._tick(self.poll_ns)
+        if off == 0x04:
+            return self.iwdg.pr
+        if off == 0x08:
+            return self.iwdg.rlr
+        return self.iwdg.status(self.now_ns) if off == 0x0C else 0
+
+    def _write_iwdg(self, uc, off: int, size: int, value: int, _ud) -> None:
+        self._tick(self.poll_ns)
+        w = self.iwdg
+        if off == 0x00:
+            w.key(value & 0xFFFF, self.now_ns)
+        elif off in (0x04, 0x08):
+            reg = "pr" if off == 0x04 else "rlr"
+            if not w.unlocked:
+                self.violations.append(f"IWDG_{reg.upper()} written while write-protected (ignored)")
+            elif reg in w.pending:
+                self.violations.append(f"IWDG_{reg.upper()} written while its previous update is pending")
+            else:
+                w.pending[reg] = (value & (7 if reg == "pr" else 0xFFF), self.now_ns + w.update_ns)
+
     # ---------------------------------------------------------------- DWT, DEMCR
     def cycles(self) -> int:
         return (self.now_ns * self.core_hz // 1_000_000_000) & 0xFFFFFFFF
@@ -480,7 +592,7 @@ class Stm32f4Flash:
     def reboot(self) -> "Stm32f4Flash":
         """The same array after a reset: registers, caches and clock back to their reset values."""
         fresh = Stm32f4Flash(self.part, self.timing, self.core_hz, self.poll_ns, self.protected, self.seed + 1,
-                             bytearray(self.mem))
+                             bytearray(self.mem), tick_banks=self.tick_banks)
         fresh._torn_sectors = set(self._torn_sectors)
         return fresh
 

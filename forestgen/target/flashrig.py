@@ -31,7 +31,7 @@ IN_WORDS = 16384
 RIG_MEMORY = MemoryConfig(flash_origin=0x00200000, flash_size=1 << 20, ram_origin=0x20000000, ram_size=512 << 10,
                           stack_size=16384)
 CMD = {"region": 0, "erase": 1, "program": 2, "boot": 3, "install": 4, "confirm": 5, "predict": 6, "state": 7,
-       "hold": 8}
+       "hold": 8, "standstill": 9, "request": 10, "tick": 11, "watchdog": 12}
 
 
 @lru_cache(maxsize=4)
@@ -39,7 +39,7 @@ def rig_image(board_name: str) -> Image:
     """The rig built (once per board) for ``board_name``'s part."""
     fw, mono = firmware_dir(), monocypher_dir()
     return build_board_image(board_name, [mains_dir() / RIG_SOURCE, fw / "fg_flash_stm32f4.c", fw / "ab" / "fg_ab.c",
-                                          fw / "fg_mem.c", mono / "monocypher.c"],
+                                          fw / "fg_hold.c", fw / "fg_mem.c", mono / "monocypher.c"],
                              tempfile.mkdtemp(prefix="fg_flashrig_"), memory=RIG_MEMORY,
                              include_dirs=[fw / "ab", runtime_dir(), mono], defines={"FG_FR_IN_WORDS": f"{IN_WORDS}u"},
                              name=f"fg_flashrig_{board_name}")
@@ -103,6 +103,9 @@ class FlashRig:
         self.emu = Emulator(self.image, "fg_fr_run", input_symbol="fg_fr_in", timeout_s=600.0, count=count,
                             devices=[self.flash])
         self._out = self.image.symbol("fg_fr_out").address
+        self._ticks = self.image.symbol("fg_fr_ticks").address
+        hold_word = self.image.symbol("fg_fr_hold_word").address
+        self.flash.erase_probe = lambda: self._word_at(self._word_at(hold_word))
         self.last_stats: Any = None
 
     def _run(self, cmd: str, args: Sequence[int] = (), data: bytes = b"") -> int:
@@ -138,6 +141,28 @@ class FlashRig:
     def hold(self, on: bool, tick_banks: int = 0) -> int:
         """The board descriptor: the tick reads ``tick_banks`` and holds the motor at zero (``on``)."""
         return self._run("hold", [int(bool(on)), tick_banks])
+
+    def standstill(self, still_ticks: int, still_q6: int, step: int, tick_banks: int = 0) -> int:
+        """The clinic's standstill hold (``fg_hold_init``) as the flash descriptor's ``tick_hold``."""
+        return self._run("standstill", [still_ticks, still_q6, step, tick_banks])
+
+    def request(self, on: bool) -> int:
+        """``fg_hold_request``: the background asks for the hold (``on``) or releases it."""
+        return self._run("request", [int(bool(on))])
+
+    def tick(self, raw: np.ndarray, cmd: Sequence[int]) -> list[int]:
+        """``fg_hold_output`` on each step's raw sample (rows of ``raw``) and command: the outputs."""
+        raw = np.asarray(raw, "<i2").reshape(len(cmd), -1)
+        flat = raw.tobytes() + b"\0" * (raw.size % 2 * 2)
+        self._run("tick", [len(cmd), raw.shape[1]], flat + np.asarray(cmd, "<i4").tobytes())
+        return list(struct.unpack(f"<{len(cmd)}i", self.emu.read(self._ticks, 4 * len(cmd))))
+
+    def watchdog(self) -> int:
+        """``fg_board_watchdog_start``: the IWDG runs (the flash model's, at the LSI's fastest)."""
+        return self._run("watchdog")
+
+    def _word_at(self, address: int) -> int:
+        return struct.unpack("<I", self.emu.read(address, 4))[0] if address else 0
 
     def install(self, image: bytes) -> int:
         return self._run("install", [len(image)], image)

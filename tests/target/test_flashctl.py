@@ -287,3 +287,85 @@ def test_ab_survives_a_power_cut_at_any_flash_operation(model):
         assert d.hold(True) == S.OK and d.install(model["u12"]) == S.OK and d.confirm() == S.OK, k
         assert runs(d, model, "u12") and d.flash.violations == [], k
     assert phases == {"erase slot", "program image", "program record"}
+
+
+# ------------------------------------------------------------------ the clinic path's standstill hold, the IWDG
+
+PART_OF = {"stm32f407": "stm32f40x_1m", "stm32f429": "stm32f42x_2m"}
+IWDG_LOOP_NS = 50 * 32 * 10**9 // 47_000  # fg_board_stm32f4.c: reload 50 at LSI/32, the fastest LSI
+
+
+def _walk_then_stand(n_walk: int, n_still: int) -> np.ndarray:
+    """Raw samples (3 channels, Q9.6 deg): walking (10 deg steps), then standing within ±1 deg (< still_q6 128)."""
+    rng = np.random.default_rng(1)
+    walk = (np.arange(n_walk)[:, None] * 640 % 6400 + np.array([0, 1000, -1000])).astype(np.int16)
+    still = (np.array([300, -500, 200]) + rng.integers(-64, 64, (n_still, 3))).astype(np.int16)
+    return np.vstack([walk, still])
+
+
+def _hold(r, still_ticks=20, step=100, cmd=300) -> list[int]:
+    """Request the hold and run the tick (fg_hold_output) through a walk and a standstill: its outputs."""
+    assert r.request(True) == S.OK
+    return r.tick(_walk_then_stand(30, still_ticks + 10), [cmd] * (40 + still_ticks))
+
+
+@pytest.mark.parametrize("board", ["stm32f407", "stm32f429"])
+def test_clinic_hold_installs_only_held_and_the_iwdg_spans_each_stalling_erase(model, board):
+    """The clinic path's standstill hold (fg_hold.c in the rig) on the real geometry at the datasheet's maximum
+    flash times, the IWDG started by fg_board_watchdog_start (34 ms at the fastest LSI) and the tick modelled as
+    feeding it whenever it can run. The install is refused (FG_ERR_BANK, nothing erased) while the hold is only
+    requested and the user walks; the tick grants it only after 20 still steps, ramping 300 -> 0 by 100 per tick,
+    then commands 0; every erase of a bank the tick reads then runs with the hold acknowledged and the IWDG
+    reloaded with the 4095 window (2.79 s > the 2 s of a 128 KB sector), none trips it, the 34 ms timeout is back
+    after each; the release ramps the torque from 0. F407: the tick's code shares the region's one bank, every
+    erase needs the hold. F429: the first install (base active, bank 2 unread by the tick) needs none; the
+    second (the active image in bank 2) does. Both then boot the confirmed image after a reset."""
+    (first, n), ab_map = MAPS[board]
+    single = board == "stm32f407"
+    f = fc.Stm32f4Flash(fc.PARTS[PART_OF[board]], "max")
+    r = ab_device(model, board, flash=f)
+    assert r.watchdog() == S.OK and f.iwdg.running and f.iwdg.loaded_ns == IWDG_LOOP_NS
+    assert r.standstill(20, 128, 100, tick_banks=1 if single else 0) == 0
+    for name, needs_hold in (("u1", single), ("u12", True)):
+        if needs_hold:
+            before = bytes(f.mem)
+            assert r.install(model[name]) == S.BANK and bytes(f.mem) == before  # no hold asked
+            assert r.request(True) == S.OK
+            assert r.tick(_walk_then_stand(30, 0), [300] * 30) == [300] * 30  # walking: passed, not granted
+            assert r.install(model[name]) == S.BANK and bytes(f.mem) == before
+            out = _hold(r)
+            assert out == [300] * 50 + [200, 100] + [0] * 8, out  # 20 still steps, the ramp, then held at 0
+            assert r.tick(_walk_then_stand(5, 0), [300] * 5) == [0] * 5  # held whatever the user does now
+        n0 = len(f.erases)
+        f.tick_banks = frozenset({0}) if name == "u1" else frozenset({0, 1})  # F429: the tick walks bank 2 now
+        assert r.install(model[name]) == S.OK and r.confirm() == S.OK and runs(r, model, name)
+        erases = f.erases[n0:]
+        assert erases and f.iwdg.resets == [] and f.violations == []
+        stalling = [e for e in erases if e[1] in f.tick_banks]
+        assert [e[2] for e in stalling] == [1] * len(stalling)  # every stalling erase: the hold acknowledged
+        assert all(e[3] > fc.erase_ns(part_bytes, "max") for e in stalling
+                   for part_bytes in [f.part.sectors[e[0]][0]])
+        assert len(stalling) == (len(erases) if needs_hold else 0)
+        assert f.iwdg.timeout_ns(f.now_ns) == IWDG_LOOP_NS  # restored after every erase
+        if needs_hold:
+            assert r.request(False) == S.OK
+            assert r.tick(_walk_then_stand(0, 6), [300] * 6) == [100, 200, 300, 300, 300, 300]  # from 0, slewed
+    r = r.reboot()
+    assert r.region(first, n) == S.OK
+    assert r.boot(ab_map, model["fp"].segments[0], model["abi"], KEY.public_key, model["base_id"],
+                  seeds.TEST_DEVICE_ID) == S.OK and r.state().boot == 1 and runs(r, model, "u12")
+
+
+def test_an_erase_of_the_ticks_bank_without_the_window_trips_the_iwdg():
+    """The model's IWDG is not a formality: on the F407 an erase of the code's bank that the driver runs without
+    the tick's hold (no window) stalls the modelled tick for the 2 s sector erase and the 34 ms watchdog resets
+    the part; an erase of the same sector with the F429's other bank for code stalls nothing and never trips it."""
+    r = rig("stm32f407", timing="max")
+    assert r.region(1, 11) == S.OK and r.watchdog() == S.OK
+    with pytest.raises(fc.WatchdogReset):
+        r.erase(0x7C000)  # chip sector 8, 128 KB, in the tick's bank 0
+    assert len(r.flash.iwdg.resets) == 1
+    assert r.flash.iwdg.resets[0] - r.flash.iwdg.reload_ns == IWDG_LOOP_NS
+    r = rig("stm32f429", timing="max")
+    assert r.region(12, 12) == S.OK and r.watchdog() == S.OK and r.erase(0x20000) == S.OK  # bank 2
+    assert r.flash.iwdg.resets == [] and r.flash.erases[-1][1] == 1
