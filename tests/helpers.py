@@ -177,4 +177,4 @@ def clinic_release(d: Path, rel: Path) -> dict:
     base = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits)
     return {"dir": d, "image": image, "raw": raw, "mass_g": int(round(sig.mass_kg * 1000)),
             "base_y": base.predict_q(X), "full_y": fp.predict_q(X), "unit": unit, "model": m, "key": seeds.test_key(),
-            "names": list(ds.config.names)}
+            "names": list(ds.config.names), "cfg": cfg, "forest": fp}

@@ -26,6 +26,10 @@
 #            the sampler + output stage per tick (SysTick counts).
 # CHECKIN=N (PERSONALISE=1 or CLINIC=1): the ticks the background loop may go without checking in before the
 #            tick stops feeding the watchdog (FG_FIRMWARE_CHECKIN_TICKS, firmware_sim/fg_checkin.h).
+# TICK_BANK=1 (CLINIC=1 on mps2_an386): the RAM update region declared in the tick's bank, as an STM32F405/407's
+#            region is: every erase waits for the standstill hold (firmware_sim/fg_hold.h; a test build).
+# HOLD_STEP=N (CLINIC=1): the hold's ramp into and out of it, N*m per tick in the output's Q format
+#            (FG_FIRMWARE_CLINIC_HOLD_STEP; default 1 N*m).
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
@@ -129,7 +133,8 @@ CLINIC_SRCS  =
 ifeq ($(CLINIC),1)
   $(call need_update_flash,CLINIC)
   CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS) \
-                 $(if $(filter 1,$(VALIDATE_EVERY_BOOT)),-DFG_AB_VALIDATE_EVERY_BOOT)
+                 $(if $(filter 1,$(VALIDATE_EVERY_BOOT)),-DFG_AB_VALIDATE_EVERY_BOOT) \
+                 $(if $(TICK_BANK),-DFG_MPS2_UPDATE_IN_TICK_BANK) $(if $(HOLD_STEP),-DFG_FIRMWARE_CLINIC_HOLD_STEP=$(HOLD_STEP))
   CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/fg_hold.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
 endif

@@ -431,6 +431,53 @@ def test_qemu_clinic_a_bit_flipped_in_the_installed_image_stops_the_motor_and_re
     assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
 
 
+def test_qemu_clinic_install_in_the_ticks_bank_waits_for_the_standstill_hold(clinic_world, tmp_path):
+    """The update region declared in the tick's bank (TICK_BANK=1: every erase refused unless the tick holds, as on
+    an STM32F405/407): 2014001 walks 400 steps, stands 2 s (±0.3 deg of noise), walks again. BEGIN arrives while
+    they walk (step 200): it waits (`hold`), the tick grants the hold only after 1 s of standstill, ramping its
+    output to 0 by at most 1 N*m per tick; from the grant to the end of END's validation every torque written is 0;
+    then the torque comes back from 0 by at most 1 N*m per tick until it meets the envelope's; 0 late ticks; the
+    model output is the base's before the swap and base + update's after it (never a torn model); confirmed."""
+    from forestgen.device.features import device_features
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.fixed.fixedpoint import FixedPointForest
+    from forestgen.update import transport
+
+    need("qemu-system-arm")
+    w = clinic_world
+    rng = np.random.default_rng(3)
+    walk, stand_at, n_stand = w["raw"], 400, 2000
+    raw = np.vstack([walk[:stand_at], walk[stand_at] + rng.integers(-20, 21, (n_stand, walk.shape[1])),
+                     walk[stand_at : stand_at + 600]]).astype(np.int16)
+    s = transport.stream(w["image"])
+    begin = transport.frame(transport.BEGIN, len(w["image"]).to_bytes(4, "little"))
+    assert s.startswith(begin)
+    data = begin + b"\0" * 16_000 + s[len(begin):]  # BEGIN, a pause (the sender waits), the image: DATA, END, CONFIRM
+    step = 1 << (w["forest"].leaf_frac_bits - 6)  # 1/64 N*m per tick: a ramp of many ticks at standing torques
+    r = qemu_clinic(w["dir"], "qm", raw, w["mass_g"], tmp_path, data, 200, w["unit"], tick_bank=True, hold_step=step)
+    assert r.trace.exit_code == 0 and r.late == 0 and r.unfed == 0
+    ev = dict((e, k) for k, e in reversed(r.events))
+    assert [e for _, e in r.events] == ["booted", "hold", "begin", "committed", "confirmed"], r.events
+    assert ev["hold"] < stand_at and stand_at + 950 < ev["begin"] < ev["committed"] < stand_at + n_stand
+    tq = r.trace.torque_nm
+    held = np.flatnonzero(tq[: ev["begin"]] != 0)[-1] + 1  # the grant: the last nonzero torque before BEGIN ran
+    assert stand_at + 950 <= held and np.all(tq[held : ev["committed"]] == 0)  # held at 0 through the install
+    ramp = np.flatnonzero(np.abs(np.diff(tq[stand_at:held])) > step)
+    down = stand_at + 1 + (ramp[-1] if ramp.size else 0)  # the ramp down starts after the last larger change
+    assert held - down >= 10 and np.all(np.abs(np.diff(tq[down : held + 1])) <= step)  # into the hold: slewed
+    back = tq[ev["committed"] : stand_at + n_stand]  # released at END: from 0, at most step per tick
+    assert np.all(np.abs(np.diff(np.r_[0, back])) <= step) and np.count_nonzero(np.diff(back[:30]) == step) >= 5
+    X = device_features(w["cfg"], raw)
+    fp = w["forest"]
+    base_y = FixedPointForest.from_words(fp.segments[:1], fp.input_frac_bits, fp.leaf_frac_bits).predict_q(X)
+    y = r.trace.model_output
+    base, full = y == base_y, y == fp.predict_q(X)
+    switch = np.flatnonzero(full & ~base)[0]
+    assert not np.any(~base & ~full) and np.all(base[:switch]) and np.all(full[switch:]) and switch <= ev["committed"]
+    assert r.ab["trial"] == 0 and r.ab["security_floor"] == 1 and r.status["last_error"] == 0
+    assert r.status["next"] == len(w["image"]) and r.status["overruns"] > 0  # the pause's bytes, dropped while held
+
+
 def test_qemu_clinic_tick_feeds_the_watchdog_only_while_the_background_checks_in(clinic_world, tmp_path):
     """With a check-in window of one tick (CHECKIN=1), the ticks that run while the clinic's background loop is
     inside a long step (the A/B boot's validation, the install's validation from flash) do not feed the

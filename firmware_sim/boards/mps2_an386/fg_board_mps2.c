@@ -98,8 +98,13 @@ fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
     flash->size = FG_MPS2_UPDATE_BYTES;
     flash->sector_size = FG_MPS2_UPDATE_SECTOR;
     flash->prog_unit = 8u;
+#ifdef FG_MPS2_UPDATE_IN_TICK_BANK
+    flash->bank_size = FG_MPS2_UPDATE_BYTES; /* a test build: one bank with the tick's code, as on an STM32F407: */
+    flash->tick_banks = 1u;                  /* every erase waits for the standstill hold (fg_hold.h) */
+#else
     flash->bank_size = 0u; /* RAM: an erase stalls nothing */
     flash->tick_banks = 0u;
+#endif
     map->record[0] = 0u;
     map->record[1] = FG_MPS2_UPDATE_SECTOR;
     map->slot[0] = 2u * FG_MPS2_UPDATE_SECTOR;
