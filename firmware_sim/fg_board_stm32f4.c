@@ -290,13 +290,18 @@ void fg_board_watchdog_window(uint32_t on)
 
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
 static uint32_t fg_update_sectors[24];
+extern const uint8_t _sidata[], _sdata[], _edata[]; /* fg_m4.ld: the load image ends with .data's initial values */
 
 fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
 {
     const fg_stm32f4_part_t *p = &fg_stm32f4_part;
+    const uintptr_t image_end = (uintptr_t)_sidata + ((uintptr_t)_edata - (uintptr_t)_sdata);
     fg_status_t st = FG_ERR_BUDGET;
     if (p->update_n <= 24u) {
         st = fg_flash_stm32f4_region(flash, p->update_first, p->update_n, fg_update_sectors, FG_CORE_HZ);
+    }
+    if (st == FG_OK && image_end > (uintptr_t)flash->mem) {
+        st = FG_ERR_BUDGET; /* the image reaches into the update region: an erase there would erase the firmware */
     }
     flash->tick_banks = p->update_tick_banks;
     map->record[0] = p->update_map[0];

@@ -114,6 +114,9 @@ def test_example_builds_for_every_board_out_of_tree(models, tmp_path, compiler):
             clinic = build_example(model_dir, "qm", tmp_path / f"{name}_clinic", name, compiler, CLINIC=1)
             syms = subprocess.run(["arm-none-eabi-nm", str(clinic)], capture_output=True, text=True).stdout
             assert " fg_flash_erase" in syms and " fg_ab_verify_step" in syms and " fg_update_poll" in syms
+            addr = {ln.split()[-1]: int(ln.split()[0], 16) for ln in syms.splitlines() if len(ln.split()) == 3}
+            end = addr["_sidata"] + addr["_edata"] - addr["_sdata"]  # the load image: below the update region
+            assert end <= {"stm32f429": 0x08100000}.get(name, 0x08040000), (name, hex(end))
     after = subprocess.run(["git", "status", "--porcelain", "--ignored"], cwd=example_dir(), capture_output=True,
                            text=True).stdout
     assert after == before  # nothing written inside the repository

@@ -164,9 +164,9 @@ def test_a_wrong_key_locks_the_controller_until_reset():
 # ------------------------------------------------------------------ the A/B layer on the real geometry
 
 # F429 bank 2 (chip sectors 12-23 from 0x08100000): records in the 16 KB sectors 12 and 13, slots in the
-# 128 KB sectors 17 and 18. F407: records in sectors 1, 2 (region from sector 1), slots 8-9 and 10-11.
+# 128 KB sectors 17 and 18. F407: records in the 128 KB sectors 6, 7 (region from sector 6), slots 8-9 and 10-11.
 MAPS = {"stm32f429": ((12, 12), (0x0, 0x4000, 0x20000, 0x40000, 0x20000)),
-        "stm32f407": ((1, 11), (0x0, 0x4000, 0x7C000, 0xBC000, 0x40000))}
+        "stm32f407": ((6, 6), (0x0, 0x20000, 0x40000, 0x80000, 0x40000))}
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +223,7 @@ def test_ab_install_confirm_reboot_on_the_real_geometry(model, board):
     assert r.install(model["u12"]) == S.OK and r.confirm() == S.OK and runs(r, model, "u12")
     erased = [i for kind, i, _ in r.flash.log if kind == "erase"]
     slot_sectors = {"stm32f429": {17, 18}, "stm32f407": {8, 9, 10, 11}}[board]
-    assert set(erased) <= slot_sectors | {12, 13, 1, 2}
+    assert set(erased) <= slot_sectors | {12, 13, 6, 7}
     assert r.flash.violations == []
 
 
@@ -361,9 +361,9 @@ def test_an_erase_of_the_ticks_bank_without_the_window_trips_the_iwdg():
     the tick's hold (no window) stalls the modelled tick for the 2 s sector erase and the 34 ms watchdog resets
     the part; an erase of the same sector with the F429's other bank for code stalls nothing and never trips it."""
     r = rig("stm32f407", timing="max")
-    assert r.region(1, 11) == S.OK and r.watchdog() == S.OK
+    assert r.region(6, 6) == S.OK and r.watchdog() == S.OK
     with pytest.raises(fc.WatchdogReset):
-        r.erase(0x7C000)  # chip sector 8, 128 KB, in the tick's bank 0
+        r.erase(0x40000)  # chip sector 8, 128 KB, in the tick's bank 0
     assert len(r.flash.iwdg.resets) == 1
     assert r.flash.iwdg.resets[0] - r.flash.iwdg.reload_ns == IWDG_LOOP_NS
     r = rig("stm32f429", timing="max")
