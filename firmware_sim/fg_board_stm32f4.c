@@ -290,7 +290,7 @@ void fg_board_watchdog_window(uint32_t on)
 
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
 static uint32_t fg_update_sectors[24];
-extern const uint8_t _sidata[], _sdata[], _edata[]; /* fg_m4.ld: the load image ends with .data's initial values */
+extern uint32_t _sidata[], _sdata[], _edata[]; /* fg_m4.ld (as fg_startup.c): the load image ends with .data's initial values */
 
 fg_status_t fg_board_update_flash(fg_flash_t *flash, fg_ab_map_t *map)
 {

@@ -156,7 +156,7 @@ fg_status_t fg_flash_erase(fg_flash_t *fl, uint32_t addr)
         fl->hw_status = FG_FLASH_HW_ARGS;
         return FG_ERR_FLASH;
     }
-    held = (fl->tick_hold != NULL && *fl->tick_hold != 0u) ? 1u : 0u;
+    held = (fl->tick_hold != NULL && *fl->tick_hold != 0u) ? (uint32_t)1u : (uint32_t)0u;
     if (held != 0u) {
         fg_board_watchdog_window(1u); /* the tick is held and may stall for the whole erase: the long timeout */
     }

@@ -27,7 +27,7 @@ int32_t fg_hold_init(fg_hold_t *h, uint32_t still_ticks, int32_t still_q6, int32
 
 void fg_hold_request(fg_hold_t *h, uint32_t on)
 {
-    h->request = (on != 0u) ? 1u : 0u;
+    h->request = (on != 0u) ? (uint32_t)1u : (uint32_t)0u;
 }
 
 /* The standstill: every channel within still_q6 of ref for still_ticks steps (a move re-anchors ref). */
@@ -50,7 +50,7 @@ static uint32_t fg__hold_still(fg_hold_t *h, const int16_t *raw, uint32_t n)
     } else {
         /* still, long enough */
     }
-    return (h->still >= h->still_ticks) ? 1u : 0u;
+    return (h->still >= h->still_ticks) ? (uint32_t)1u : (uint32_t)0u;
 }
 
 int32_t fg_hold_output(fg_hold_t *h, const int16_t *raw, uint32_t n, int32_t cmd)
@@ -75,13 +75,8 @@ int32_t fg_hold_output(fg_hold_t *h, const int16_t *raw, uint32_t n, int32_t cmd
         h->ack = 0u;
     }
     if (h->ramping != 0u) { /* back from the hold: at most step per tick towards cmd */
-        if (cmd > h->out_last + step) {
-            out = h->out_last + step;
-        } else if (cmd < h->out_last - step) {
-            out = h->out_last - step;
-        } else {
-            h->ramping = 0u; /* caught up */
-        }
+        out = fg_hold_slew(h->out_last, cmd, step);
+        h->ramping = (out == cmd) ? (uint32_t)0u : (uint32_t)1u; /* caught up */
     }
     h->out_last = out;
     return out;

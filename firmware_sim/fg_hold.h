@@ -40,6 +40,21 @@ typedef struct {
     int16_t ref[FG_HOLD_MAX_CHANNELS];
 } fg_hold_t;
 
+/* from moved towards to by at most step (>= 1; |from|, |to| < 2^31 - step): the ramp into and out of a hold
+ * (here and fg_pers_output). */
+static inline int32_t fg_hold_slew(int32_t from, int32_t to, int32_t step)
+{
+    int32_t out = to;
+    if (to > from + step) {
+        out = from + step;
+    } else if (to < from - step) {
+        out = from - step;
+    } else {
+        /* within one step: there */
+    }
+    return out;
+}
+
 /* still_ticks >= 1, still_q6 >= 0, 1 <= step <= 2^30: 0, else -1 (h unchanged). */
 int32_t fg_hold_init(fg_hold_t *h, uint32_t still_ticks, int32_t still_q6, int32_t step);
 

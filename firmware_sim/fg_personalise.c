@@ -1,6 +1,7 @@
 /* fg_personalise.c - the on-device personalisation task (see fg_personalise.h, docs/personalise.md). */
 #include <stddef.h>
 
+#include "fg_hold.h"
 #include "fg_personalise.h"
 
 #if defined(FG_NO_DEVICE_MAC)
@@ -180,13 +181,8 @@ int32_t fg_pers_output(fg_pers_t *p, int32_t cmd)
         p->hold_ack = 0u;
     }
     if (p->ramping != 0u) { /* back from the hold: at most step per tick towards cmd (|values| < 2^31 - step) */
-        if (cmd > p->out_last + step) {
-            out = p->out_last + step;
-        } else if (cmd < p->out_last - step) {
-            out = p->out_last - step;
-        } else {
-            p->ramping = 0u; /* caught up */
-        }
+        out = fg_hold_slew(p->out_last, cmd, step);
+        p->ramping = (out == cmd) ? (uint32_t)0u : (uint32_t)1u; /* caught up */
     }
     p->out_last = out;
     return out;

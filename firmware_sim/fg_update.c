@@ -144,7 +144,7 @@ static uint32_t fg__upd_frame(void)
         fg_upd_status.length = fg__upd_le32(fg_upd_payload);
         fg_upd_status.next = 0u;
         st = fg_ab_stage_begin(&fg_upd_ab, &fg_upd_stage);
-        fg_upd_status.state = (fg__upd_wait_hold(st) != 0u) ? FG_UPDATE_HOLDING : FG_UPDATE_STAGING;
+        fg_upd_status.state = (fg__upd_wait_hold(st) != 0u) ? (uint32_t)FG_UPDATE_HOLDING : (uint32_t)FG_UPDATE_STAGING;
         ev = (fg_upd_pending != 0u) ? FG_UPDATE_EV_HOLD : (st == FG_OK) ? FG_UPDATE_EV_BEGIN : fg__upd_refused(st);
     } else if (fg_upd_type == FG_UPDATE_DATA && fg_upd_len > 4u && fg_upd_status.state == FG_UPDATE_STAGING) {
         if (fg__upd_le32(fg_upd_payload) != fg_upd_status.next) {

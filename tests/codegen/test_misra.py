@@ -42,7 +42,7 @@ REPLAY = ("fg_board_replay.c", "fg_semihost.c")
 # functions and the generated data); both background builds link the check-in. Monocypher is vendored.
 FIRMWARE = (("stm32f407", "", (*LOOP, "board_hooks_stm32f4.c")),
             ("stm32f407", "FG_STM32F4_PROTECT", ("fg_startup.c", "fg_stm32f4_protect.c")),
-            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", (*LOOP, "fg_firmware_clinic.c", "fg_checkin.c", "fg_update.c",
+            ("stm32f407", "FG_FIRMWARE_CLINIC_UPDATE", (*LOOP, "fg_firmware_clinic.c", "fg_checkin.c", "fg_update.c", "fg_hold.c",
                                                         "ab/fg_ab.c", "fg_flash_stm32f4.c", "fg_mem.c",
                                                         "board_hooks_stm32f4.c")),
             ("mps2_an386", f"FG_REPLAY_UPDATE FG_UPDATE_HEADER=\"{NAME}.h\" FG_UPDATE_PREDICT={NAME}_predict",
