@@ -39,7 +39,9 @@
  * -DFG_FIRMWARE_CLINIC_UPDATE (fg_firmware_clinic.h, fg_update.h): the clinic's update path. The tick runs in
  * the SysTick interrupt as above on the published model (the exported model from the first step); the background
  * loop boots the A/B slots (validation from flash), then parses the received byte stream, stages an image
- * into the inactive slot, validates it from flash and publishes it to the tick (a trial, until CONFIRM).
+ * into the inactive slot, validates it from flash and publishes it to the tick (a trial, until CONFIRM). The tick's
+ * last stage before the motor is the standstill hold (fg_firmware_clinic_output, fg_hold.h): zero torque while the
+ * background erases a bank the tick reads.
  * With either background task the tick feeds the watchdog only while the background loop keeps checking in
  * (fg_checkin.h: one beat per pass of the loop; fg_firmware_unfed counts the ticks that did not feed): a hung
  * fit, install or CRC pass stops the feeds and the watchdog resets the part.

@@ -64,7 +64,8 @@
  * refused with FG_ERR_BANK, before anything is erased, if its bank is one the tick reads now - the
  * board's fg_flash_t.tick_banks or the active image's slot (fg_flash_sim.h; docs/personalise.md
  * "Flash stalls"), unless fg_flash_t.tick_hold reads nonzero (the tick holds the motor command at zero
- * in the device's safe window: the deferred install of a single-bank part). Programming is not
+ * in the device's safe window: the personaliser's deferred install, the clinic path's standstill hold,
+ * fg_hold.h). Programming is not
  * refused: it stalls its bank for one program unit at a time.
  *
  * Anti-rollback: every blob of an image carries the same signed security counter. The highest

@@ -33,7 +33,8 @@ typedef struct fg_flash_s {
     uint32_t bank_size;   /* bytes of one bank, banks counted from the region's start (0: not declared) */
     uint32_t tick_banks;  /* bit b: the tick reads bank b (code, vector table, tables); banks 0..31 */
     const volatile uint32_t *tick_hold; /* NULL, or the tick's word "motor command held at 0 in a safe
-                                         * window" (fg_pers_t.hold_ack): nonzero lets such an erase run */
+                                         * window" (fg_pers_t.hold_ack, fg_hold_t.ack): nonzero lets such
+                                         * an erase run */
     struct fg_flash_s *otp; /* NULL, or the part's one-time-programmable area for the anti-rollback floor
                              * (programmed, never erased: the A/B layer's OTP floor entries) */
     void (*on_op)(void *ctx, uint32_t addr, uint32_t erase); /* fg_flash_sim.c: NULL, or called before every
