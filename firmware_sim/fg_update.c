@@ -126,11 +126,12 @@ static uint32_t fg__upd_wait_hold(fg_status_t st)
     return fg_upd_pending;
 }
 
-/* The hold lasts while a frame waits for it and while an image is staged (every erase of the slot, and the
- * records' at END); then it is released and the tick ramps the torque back from zero. */
+/* The hold lasts while a frame waits for it, while an image is staged (every erase of the slot) and verified
+ * (the TEST record may compact a record sector); then it is released and the tick ramps the torque back from 0. */
 static void fg__upd_hold_release(void)
 {
-    if (fg_upd_hold != NULL && fg_upd_pending == 0u && fg_upd_status.state != FG_UPDATE_STAGING) {
+    if (fg_upd_hold != NULL && fg_upd_pending == 0u && fg_upd_status.state != FG_UPDATE_STAGING &&
+        fg_upd_status.state != FG_UPDATE_VERIFYING) {
         fg_hold_request(fg_upd_hold, 0u);
     }
 }

@@ -29,7 +29,8 @@
  * or the F429's bank 2 once an image runs there) the A/B layer refuses it with FG_ERR_BANK before erasing
  * anything; BEGIN (and a CONFIRM whose record compaction erases) then asks the tick for the hold, is kept
  * (EV_HOLD, state HOLDING) and runs again once the tick holds the motor at zero at a standstill; the hold
- * lasts until END has been handled (or the stage is refused), then the torque ramps back from zero.
+ * lasts until the image staged by BEGIN..END is verified and committed (or refused), then the torque ramps back
+ * from zero.
  */
 #ifndef FG_UPDATE_H
 #define FG_UPDATE_H
