@@ -30,6 +30,7 @@ static uint32_t fg_upd_back;                          /* the buffer the tick is 
 static fg_update_status_t fg_upd_status;
 static fg_hold_t *fg_upd_hold;  /* the tick's standstill hold (NULL: none, a refused erase refuses the frame) */
 static uint32_t fg_upd_pending; /* 1: the frame in fg_upd_payload waits for the hold (BEGIN or CONFIRM) */
+static uint32_t fg_upd_pending_since; /* control steps when it began to wait */
 
 /* The frame being received. */
 static uint32_t fg_upd_phase; /* 0 sync, 1 type, 2 len lo, 3 len hi, 4 payload, 5..8 CRC */
@@ -120,8 +121,11 @@ void fg_update_set_hold(fg_hold_t *hold)
 static uint32_t fg__upd_wait_hold(fg_status_t st)
 {
     if (st == FG_ERR_BANK && fg_upd_hold != NULL && fg_upd_hold->ack == 0u) {
+        fg_envelope_stats_t es;
+        fg_control_stats(&es);
         fg_hold_request(fg_upd_hold, 1u);
         fg_upd_pending = 1u;
+        fg_upd_pending_since = es.steps;
     }
     return fg_upd_pending;
 }
@@ -277,10 +281,17 @@ uint32_t fg_update_poll(void)
     } else if (fg_upd_status.state == FG_UPDATE_VERIFYING) {
         ev = fg__upd_verify_slice(); /* the stream waits in the ring meanwhile */
     } else if (fg_upd_pending != 0u) {
+        fg_envelope_stats_t es;
+        fg_control_stats(&es);
         if (fg_upd_hold->ack != 0u) { /* held: the kept frame again (its type, length and payload are unchanged) */
             fg_upd_pending = 0u;
             ev = fg__upd_frame();
-        } /* else the received bytes wait in the ring (a full ring drops bytes: the sender resumes from next) */
+        } else if (es.steps - fg_upd_pending_since >= FG_UPDATE_HOLD_WAIT_STEPS) {
+            fg_upd_pending = 0u; /* no standstill in time: the frame is refused, the request dropped below */
+            ev = fg__upd_refused(FG_ERR_BANK);
+        } else {
+            /* the received bytes wait in the ring (a full ring drops bytes: the sender resumes from next) */
+        }
     } else {
         const uint32_t head = fg_upd_head;
         while (fg_upd_tail != head && (ev == FG_UPDATE_EV_NONE || ev == FG_UPDATE_EV_RESEND) &&

@@ -30,7 +30,8 @@
  * anything; BEGIN (and a CONFIRM whose record compaction erases) then asks the tick for the hold, is kept
  * (EV_HOLD, state HOLDING) and runs again once the tick holds the motor at zero at a standstill; the hold
  * lasts until the image staged by BEGIN..END is verified and committed (or refused), then the torque ramps back
- * from zero.
+ * from zero. A frame that waits FG_UPDATE_HOLD_WAIT_STEPS control steps without a standstill is refused
+ * (EV_REFUSED, last_error FG_ERR_BANK) and the request dropped: the clinic sends it again when the user is still.
  */
 #ifndef FG_UPDATE_H
 #define FG_UPDATE_H
@@ -48,6 +49,9 @@ extern "C" {
 #define FG_UPDATE_RING 1024u /* receive ring, a power of two: ~90 ms of 115 200 Bd */
 #endif
 #define FG_UPDATE_MAX_PAYLOAD 256u
+#ifndef FG_UPDATE_HOLD_WAIT_STEPS
+#define FG_UPDATE_HOLD_WAIT_STEPS 60000u /* how long a frame waits for the standstill hold: 60 s at 1 kHz */
+#endif
 #define FG_UPDATE_SYNC 0xA5u
 #define FG_UPDATE_BEGIN 1u
 #define FG_UPDATE_DATA 2u

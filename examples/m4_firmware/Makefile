@@ -30,6 +30,8 @@
 #            region is: every erase waits for the standstill hold (firmware_sim/fg_hold.h; a test build).
 # HOLD_STEP=N (CLINIC=1): the hold's ramp into and out of it, N*m per tick in the output's Q format
 #            (FG_FIRMWARE_CLINIC_HOLD_STEP; default 1 N*m).
+# HOLD_WAIT=N (CLINIC=1): the control steps a frame waits for the standstill hold before it is refused
+#            (FG_UPDATE_HOLD_WAIT_STEPS; default 60 000: 60 s).
 
 MODEL_DIR ?= $(error set MODEL_DIR to the folder written by forestgen export)
 NAME      ?= model
@@ -134,7 +136,8 @@ ifeq ($(CLINIC),1)
   $(call need_update_flash,CLINIC)
   CLINIC_FLAGS = -DFG_FIRMWARE_CLINIC_UPDATE -DFG_NO_DEVICE_MAC -I$(FG_DIR)/ab $(CHECKIN_FLAGS) \
                  $(if $(filter 1,$(VALIDATE_EVERY_BOOT)),-DFG_AB_VALIDATE_EVERY_BOOT) \
-                 $(if $(TICK_BANK),-DFG_MPS2_UPDATE_IN_TICK_BANK) $(if $(HOLD_STEP),-DFG_FIRMWARE_CLINIC_HOLD_STEP=$(HOLD_STEP))
+                 $(if $(TICK_BANK),-DFG_MPS2_UPDATE_IN_TICK_BANK) $(if $(HOLD_STEP),-DFG_FIRMWARE_CLINIC_HOLD_STEP=$(HOLD_STEP)) \
+                 $(if $(HOLD_WAIT),-DFG_UPDATE_HOLD_WAIT_STEPS=$(HOLD_WAIT)u)
   CLINIC_SRCS  = $(FG_DIR)/fg_firmware_clinic.c $(CHECKIN_SRCS) $(FG_DIR)/fg_update.c $(FG_DIR)/fg_hold.c $(FG_DIR)/ab/fg_ab.c $(BOARD_UPDATE_FLASH) \
                  $(FG_DIR)/fg_mem.c $(MODEL_DIR)/monocypher.c $(MODEL_DIR)/$(NAME)_trust.c $(STREAM_DATA)
 endif

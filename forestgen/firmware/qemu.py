@@ -270,14 +270,16 @@ def _clinic_vars(work: Path, data: bytes, start: int, unit: Provision) -> dict[s
 def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int, work: Path | str, data: bytes,
                 start: int, unit: Provision, timeout_s: float = 120.0,
                 checkin_ticks: int | None = None, reboot_step: int | None = None,
-                every_boot: bool = False, tick_bank: bool = False, hold_step: int | None = None) -> ClinicRun:
+                every_boot: bool = False, tick_bank: bool = False, hold_step: int | None = None,
+                hold_wait: int | None = None) -> ClinicRun:
     """The example firmware built with ``CLINIC=1`` for the unit ``unit`` (its provisioning record) replaying ``raw``
     while its UART receives ``data`` (the bytes of :func:`forestgen.update.transport.stream`) from step ``start``,
     on qemu (``checkin_ticks``: FG_FIRMWARE_CHECKIN_TICKS, the watchdog's check-in window of the background loop;
     ``reboot_step``: a system reset at that step, the run returned is the second boot's - the recording replayed
     from its start with what the first boot installed; ``every_boot``: built with -DFG_AB_VALIDATE_EVERY_BOOT;
     ``tick_bank``: the update region declared in the tick's bank, every erase waiting for the standstill hold;
-    ``hold_step``: the hold's ramp per tick, N*m in the output's Q format)."""
+    ``hold_step``: the hold's ramp per tick, N*m in the output's Q format; ``hold_wait``: the steps a frame waits
+    for the hold before it is refused)."""
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     replay = write_replay_data(raw, work / "fg_replay_data.c")
@@ -286,7 +288,8 @@ def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
                         **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}),
                         **({} if reboot_step is None else {"REPLAY_REBOOT": int(reboot_step)}),
                         **({"VALIDATE_EVERY_BOOT": 1} if every_boot else {}),
-                        **({"TICK_BANK": 1} if tick_bank else {}), **({} if hold_step is None else {"HOLD_STEP": int(hold_step)}))
+                        **({"TICK_BANK": 1} if tick_bank else {}), **({} if hold_step is None else {"HOLD_STEP": int(hold_step)}),
+                        **({} if hold_wait is None else {"HOLD_WAIT": int(hold_wait)}))
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))

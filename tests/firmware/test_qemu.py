@@ -434,6 +434,30 @@ def test_qemu_clinic_a_bit_flipped_in_the_installed_image_stops_the_motor_and_re
     assert r.steps_after == 300 and r.motor_enables == 0 and r.nonzero_torques == 0
 
 
+def test_qemu_clinic_hold_that_never_comes_refuses_the_frame_and_leaves_the_walk_alone(clinic_world, tmp_path):
+    """The update region in the tick's bank and a user who walks throughout: BEGIN waits for the standstill hold
+    (`hold`), no standstill comes, and after HOLD_WAIT steps the frame is refused (FG_ERR_BANK) and the request
+    dropped; nothing was erased or published, and every torque written is the one the same firmware writes with no
+    stream at all - a request the tick cannot grant never touches the motor."""
+    from forestgen.firmware.qemu import qemu_clinic
+    from forestgen.update import transport
+    from forestgen.update.wireformat import Status
+
+    need("qemu-system-arm")
+    w = clinic_world
+    begin = transport.frame(transport.BEGIN, len(w["image"]).to_bytes(4, "little"))
+    r = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path / "wait", begin, 200, w["unit"], tick_bank=True,
+                    hold_wait=300)
+    quiet = qemu_clinic(w["dir"], "qm", w["raw"], w["mass_g"], tmp_path / "quiet", b"", 200, w["unit"],
+                        tick_bank=True, hold_wait=300)
+    assert r.trace.exit_code == 0 and r.late == 0 and r.unfed == 0
+    assert [e for _, e in r.events] == ["booted", "hold", "refused"] and r.status["last_error"] == Status.BANK
+    (k_hold, _), (k_refused, _) = r.events[1], r.events[2]
+    assert 300 <= k_refused - k_hold <= 302 and r.status["state"] == 1  # back to IDLE
+    assert np.array_equal(r.trace.model_output, w["base_y"]) and np.any(r.trace.torque_nm != 0)
+    assert np.array_equal(r.trace.torque_nm, quiet.trace.torque_nm)
+
+
 def test_qemu_clinic_install_in_the_ticks_bank_waits_for_the_standstill_hold(clinic_world, tmp_path):
     """The update region declared in the tick's bank (TICK_BANK=1: every erase refused unless the tick holds, as on
     an STM32F405/407): 2014001 walks 400 steps, stands 2 s (±0.3 deg of noise), walks again. BEGIN arrives while
