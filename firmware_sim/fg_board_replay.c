@@ -185,10 +185,6 @@ static void fg_replay_finish(uint32_t code)
 extern const uint32_t fg_stream_n, fg_stream_start, fg_stream_num, fg_stream_den;
 extern const uint8_t fg_stream_bytes[];
 static uint32_t fg_stream_sent, fg_clinic_first;
-#define FG_T1_CTRL (*(volatile uint32_t *)0x40001000u) /* CMSDK APB TIMER1 of mps2: a down counter at 25 MHz */
-#define FG_T1_VALUE (*(volatile uint32_t *)0x40001004u)
-#define FG_T1_RELOAD (*(volatile uint32_t *)0x40001008u)
-#define FG_T1_NS 40u
 #define FG_CLINIC_WORDS (24u + FG_FIRMWARE_CLINIC_MAX_EVENTS)
 
 #if defined(FG_REPLAY_REBOOT_STEP)
@@ -201,10 +197,7 @@ static void fg_clinic_reboot(void)
 {
     if (fg_replay_rebooted != FG_REPLAY_REBOOT_MAGIC && fg_replay_k == FG_REPLAY_REBOOT_STEP) {
         fg_replay_rebooted = FG_REPLAY_REBOOT_MAGIC;
-        __asm volatile("dsb" ::: "memory");
-        *(volatile uint32_t *)0xE000ED0Cu = 0x05FA0004u; /* SCB AIRCR: SYSRESETREQ */
-        for (;;) {
-        }
+        fg_fault_reset();
     }
 }
 #endif
@@ -236,7 +229,7 @@ static uint32_t fg_clinic_report(void)
     const uint32_t n_ev = fg_firmware_clinic_events(&log);
     uint32_t i;
     fg_replay_tick_report(out);
-    out[3] = (fg_clinic_first - 1u) * FG_T1_NS; /* ns of virtual time (-icount: instruction-counted, not the host's clock) */
+    out[3] = (fg_clinic_first - 1u) * FG_EMU_T1_NS; /* ns of virtual time (-icount: instruction-counted, not the host's clock) */
     out[4] = s->state;
     out[5] = s->next;
     out[6] = s->length;
@@ -462,7 +455,7 @@ void fg_board_write_torque(int32_t torque_nm)
 #endif
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
     if (fg_clinic_first == 0u) {
-        fg_clinic_first = 0xFFFFFFFFu - FG_T1_VALUE + 1u; /* the first torque written: boot-to-torque ends */
+        fg_clinic_first = 0xFFFFFFFFu - FG_EMU_T1_VALUE + 1u; /* the first torque written: boot-to-torque ends */
     }
 #endif
     fg_control_stats(&st);
@@ -479,10 +472,10 @@ void fg_board_motor_disable(void)
     fg_replay_disables += 1u;
     if (fg_replay_disables == 1u) {
 #if defined(FG_FIRMWARE_CLINIC_UPDATE)
-        FG_T1_CTRL = 0u; /* main's first statement: the emulated timer counts from here (qemu's virtual time) */
-        FG_T1_RELOAD = 0xFFFFFFFFu;
-        FG_T1_VALUE = 0xFFFFFFFFu;
-        FG_T1_CTRL = 1u;
+        FG_EMU_T1_CTRL = 0u; /* main's first statement: the emulated timer counts from here (qemu's virtual time) */
+        FG_EMU_T1_RELOAD = 0xFFFFFFFFu;
+        FG_EMU_T1_VALUE = 0xFFFFFFFFu;
+        FG_EMU_T1_CTRL = 1u;
 #endif
         return; /* main, at reset */
     }

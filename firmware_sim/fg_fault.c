@@ -41,8 +41,7 @@ static uint32_t fg_fault_stack[FG_FAULT_STACK_WORDS] __attribute__((used)); /* t
 
 void fg_fault_safe(uint32_t ipsr, const uint32_t *frame) __attribute__((noreturn, used));
 
-static void fg__fault_reset(void) __attribute__((noreturn));
-static void fg__fault_reset(void)
+void fg_fault_reset(void)
 {
     __asm volatile("dsb" ::: "memory");
     FG_SCB_AIRCR = FG_AIRCR_SYSRESETREQ;
@@ -85,7 +84,7 @@ void fg_fault_safe(uint32_t ipsr, const uint32_t *frame)
 {
     fg_board_motor_disable(); /* first: the actuator's safe state */
     fg__fault_record(ipsr & 0x1FFu, frame, 0u);
-    fg__fault_reset();
+    fg_fault_reset();
 }
 
 /* Every fault and unused interrupt: interrupts masked, the exception number and the faulting stack
@@ -106,7 +105,7 @@ void fg_fault_stop(uint32_t kind, uint32_t detail)
     __asm volatile("cpsid i" ::: "memory");
     fg_board_motor_disable();
     fg__fault_record(kind, NULL, detail);
-    fg__fault_reset();
+    fg_fault_reset();
 }
 
 void fg_fault_halt(uint32_t kind, uint32_t detail)

@@ -76,6 +76,9 @@ void fg_fault_handler(void);
 /* A fault the firmware detected itself: the same path (motor off, record, reset). */
 void fg_fault_stop(uint32_t kind, uint32_t detail) __attribute__((noreturn));
 
+/* The system reset (AIRCR.SYSRESETREQ) alone, no record: the next boot sees no fault. */
+void fg_fault_reset(void) __attribute__((noreturn));
+
 /* A condition no reset cures (initialisation failed, no accurate clock): motor off, record, interrupts
  * off, spin without feeding a watchdog (a running watchdog resets into an attended restart). */
 void fg_fault_halt(uint32_t kind, uint32_t detail) __attribute__((noreturn));

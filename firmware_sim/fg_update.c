@@ -115,17 +115,23 @@ void fg_update_set_hold(fg_hold_t *hold)
     fg_upd_hold = hold;
 }
 
+/* Control steps so far (the tick's count). */
+static uint32_t fg__upd_steps(void)
+{
+    fg_envelope_stats_t es;
+    fg_control_stats(&es);
+    return es.steps;
+}
+
 /* An erase the A/B layer refused because the tick reads its bank (fg_ab.h "Flash banks"): with a hold, the
  * frame is kept, the tick is asked to hold the motor, and the frame runs again once the tick has acknowledged
  * (fg_update_poll). 1: the frame waits. */
 static uint32_t fg__upd_wait_hold(fg_status_t st)
 {
     if (st == FG_ERR_BANK && fg_upd_hold != NULL && fg_upd_hold->ack == 0u) {
-        fg_envelope_stats_t es;
-        fg_control_stats(&es);
         fg_hold_request(fg_upd_hold, 1u);
         fg_upd_pending = 1u;
-        fg_upd_pending_since = es.steps;
+        fg_upd_pending_since = fg__upd_steps();
     }
     return fg_upd_pending;
 }
@@ -281,12 +287,10 @@ uint32_t fg_update_poll(void)
     } else if (fg_upd_status.state == FG_UPDATE_VERIFYING) {
         ev = fg__upd_verify_slice(); /* the stream waits in the ring meanwhile */
     } else if (fg_upd_pending != 0u) {
-        fg_envelope_stats_t es;
-        fg_control_stats(&es);
         if (fg_upd_hold->ack != 0u) { /* held: the kept frame again (its type, length and payload are unchanged) */
             fg_upd_pending = 0u;
             ev = fg__upd_frame();
-        } else if (es.steps - fg_upd_pending_since >= FG_UPDATE_HOLD_WAIT_STEPS) {
+        } else if (fg__upd_steps() - fg_upd_pending_since >= FG_UPDATE_HOLD_WAIT_STEPS) {
             fg_upd_pending = 0u; /* no standstill in time: the frame is refused, the request dropped below */
             ev = fg__upd_refused(FG_ERR_BANK);
         } else {

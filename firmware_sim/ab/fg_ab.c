@@ -1063,7 +1063,7 @@ fg_status_t fg_ab_stage_finish(fg_ab_t *ab, fg_ab_stage_t *s, fg_ab_verify_t *v)
     if (ab == NULL || ab->flash == NULL || s == NULL || v == NULL) {
         return FG_ERR_NULL;
     }
-    st = (s->status != FG_OK) ? s->status : FG_OK;
+    st = s->status;
     if (st == FG_OK && (s->open != FG_AB_STAGE_VERIFYING || v->ab != ab || v->phase != FG_AB_VERIFY_DONE ||
                         v->img != ab->flash->mem + fg__ab_slot_addr(ab, s->slot) || v->len != s->pos)) {
         st = FG_ERR_STATE; /* not this stage's finished verification */

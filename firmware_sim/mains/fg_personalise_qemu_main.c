@@ -50,9 +50,6 @@
 #define FG_SYST_CVR (*(volatile uint32_t *)0xE000E018u)
 #define FG_SCB_ICSR (*(volatile uint32_t *)0xE000ED04u)
 #define FG_ICSR_PENDSTSET (1u << 26)
-#define FG_T1_CTRL (*(volatile uint32_t *)0x40001000u) /* CMSDK APB TIMER1: down counter at 25 MHz */
-#define FG_T1_VALUE (*(volatile uint32_t *)0x40001004u)
-#define FG_T1_RELOAD (*(volatile uint32_t *)0x40001008u)
 #ifndef FG_PQ_SECTOR
 #define FG_PQ_SECTOR 4096u
 #endif
@@ -106,7 +103,7 @@ static uint32_t fg_pq_erase_unheld;
 
 static uint32_t fg_pq_now(void)
 {
-    return fg_pq_t0 - FG_T1_VALUE; /* timer counts since SysTick started */
+    return fg_pq_t0 - FG_EMU_T1_VALUE; /* timer counts since SysTick started */
 }
 
 static const uint32_t fg_pq_bank_size = FG_PQ_BANK_SIZE;
@@ -251,13 +248,13 @@ int main(void)
     fg_pq_flash.tick_banks = FG_PQ_TICK_BANKS;
     o = FG_PQ_EV_OFF + FG_PQ_MAX_EVENTS;
     if (st == FG_OK) {
-        FG_T1_RELOAD = 0xFFFFFFFFu;
-        FG_T1_VALUE = 0xFFFFFFFFu;
+        FG_EMU_T1_RELOAD = 0xFFFFFFFFu;
+        FG_EMU_T1_VALUE = 0xFFFFFFFFu;
         FG_SYST_RVR = fg_pq_reload - 1u;
         FG_SYST_CVR = 0u;
-        FG_T1_CTRL = 1u;  /* enable, no interrupt */
+        FG_EMU_T1_CTRL = 1u;  /* enable, no interrupt */
         FG_SYST_CSR = 7u; /* processor clock, interrupt, enable */
-        fg_pq_t0 = FG_T1_VALUE;
+        fg_pq_t0 = FG_EMU_T1_VALUE;
         while (fg_pq_tick < fg_pq_n_ticks) {
             const uint32_t ev = fg_pers_step(&fg_pq_pers, 0u); /* preempted by every tick */
             if (ev != FG_PERS_EV_NONE && n_events < FG_PQ_MAX_EVENTS) {

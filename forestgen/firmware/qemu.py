@@ -241,7 +241,8 @@ class ClinicRun:
     image_bytes: int = 0  # bytes of the image that check reads (0: the base alone runs)
 
 
-CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame", "verifying", "hold")
+CLINIC_EVENTS = ("none", "booted", "begin", "committed", "refused", "confirmed", "resend", "bad_frame", "verifying",
+                 "hold")
 
 
 def write_stream_data(data: bytes, start: int, path: Path | str, unit: Provision,
@@ -283,13 +284,11 @@ def qemu_clinic(export_dir: Path | str, name: str, raw: np.ndarray, mass_g: int,
     work = Path(work)
     model_dir = stage_model(Path(export_dir), name, work / "model")
     replay = write_replay_data(raw, work / "fg_replay_data.c")
+    options = {"CHECKIN": checkin_ticks, "REPLAY_REBOOT": reboot_step, "HOLD_STEP": hold_step, "HOLD_WAIT": hold_wait,
+               "VALIDATE_EVERY_BOOT": 1 if every_boot else None, "TICK_BANK": 1 if tick_bank else None}
     elf = build_example(model_dir, name, work / "build", REPLAY_DATA=replay.resolve(), MASS_G=int(mass_g),
                         **_clinic_vars(work, data, start, unit),
-                        **({} if checkin_ticks is None else {"CHECKIN": int(checkin_ticks)}),
-                        **({} if reboot_step is None else {"REPLAY_REBOOT": int(reboot_step)}),
-                        **({"VALIDATE_EVERY_BOOT": 1} if every_boot else {}),
-                        **({"TICK_BANK": 1} if tick_bank else {}), **({} if hold_step is None else {"HOLD_STEP": int(hold_step)}),
-                        **({} if hold_wait is None else {"HOLD_WAIT": int(hold_wait)}))
+                        **{k: int(v) for k, v in options.items() if v is not None})
     trace = run_replay(elf, work, np.asarray(raw).shape[0], ("fg_clinic.bin",), "clinic firmware", timeout_s)
     w = [int(v) for v in np.fromfile(work / "fg_clinic.bin", dtype="<u4")]
     status = dict(zip(("state", "next", "length", "frames", "dropped", "overruns", "last_error"), w[4:11]))
